@@ -1,0 +1,8 @@
+//! mmrl-shared: what every mmrl process agrees on.
+//!
+//! - [`wire`]: the `#[repr(C)]` types that cross shared memory, and payload layouts.
+//! - [`native`]: where the native libraries and model assets installed by `deploy/setup.sh` are.
+//! - `nets` (feature `nets`): tch network modules shared by the learner and the actors.
+
+pub mod native;
+pub mod wire;

@@ -1,0 +1,718 @@
+//! The wire schema: every `#[repr(C)]` type that crosses shared memory between mmrl
+//! processes, and the byte layout of the `[u8]` payloads they describe.
+//!
+//! Each type's iceoryx2 type name carries [`SCHEMA_VERSION`] (`mmrl.StepHeader.v1`), so a
+//! process built against another schema cannot even open the service; every header also
+//! carries the version and the [`EnvSpec::layout_hash`], which readers check anyway
+//! (see [`crate::validate`]).
+//!
+//! Step convention (dm_env / DrQ-v2): the step record of time `t` holds the observation
+//! `o_t` (frame, proprio, state), the action `a_{t-1}` that led to it (zeros on the first
+//! step), the reward `r_t` and discount `d_t` received on arriving (0 and 1 on the first
+//! step). A terminal step has discount 0; a truncated one (time limit, dead actor) keeps
+//! its discount so returns bootstrap through it.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Version of this schema; bump on any layout change of a type in this file.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Largest action vector any task uses (humanoid: 21, Jaco: 9), rounded up.
+pub const MAX_ACTION: usize = 32;
+
+/// Length of the fixed task-name field of [`EnvSpec`].
+pub const TASK_NAME_LEN: usize = 48;
+
+/// Describes the observations and actions of one task as they travel on the wire.
+/// Every process of a run must agree on it: the [`EnvSpec::layout_hash`] is checked in
+/// every header.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mmrl.EnvSpec.v1")]
+#[repr(C)]
+pub struct EnvSpec {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// Colour channels of one frame (3 for RGB).
+    pub image_channels: u32,
+    /// Frame height in pixels.
+    pub image_height: u32,
+    /// Frame width in pixels.
+    pub image_width: u32,
+    /// Length of the proprioceptive vector.
+    pub proprio_size: u32,
+    /// Length of the privileged state vector.
+    pub state_size: u32,
+    /// Length of the action vector (at most [`MAX_ACTION`]).
+    pub action_size: u32,
+    /// Frames stacked for acting (the replay rebuilds stacks of this depth).
+    pub frame_stack: u32,
+    /// Lower action bounds; entries past `action_size` are 0.
+    pub action_low: [f32; MAX_ACTION],
+    /// Upper action bounds; entries past `action_size` are 0.
+    pub action_high: [f32; MAX_ACTION],
+    /// Task name, UTF-8, NUL-padded (`dmc/cheetah-run`).
+    pub task: [u8; TASK_NAME_LEN],
+    /// Hash of every field above ([`EnvSpec::compute_layout_hash`]).
+    pub layout_hash: u64,
+}
+
+/// Why an [`EnvSpec`] could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SpecError {
+    #[error("action size {0} exceeds the wire maximum {MAX_ACTION}")]
+    ActionTooLarge(usize),
+    #[error("action bounds have {low} low and {high} high values for action size {size}")]
+    BoundsLength { size: usize, low: usize, high: usize },
+    #[error("action bound {index} is not a finite interval: [{low}, {high}]")]
+    BadBound { index: usize, low: f32, high: f32 },
+    #[error("task name {0:?} is longer than {TASK_NAME_LEN} bytes")]
+    TaskNameTooLong(String),
+    #[error("{field} must be at least 1")]
+    Zero { field: &'static str },
+}
+
+/// The plain parameters of an [`EnvSpec`], for building one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvSpecParams<'a> {
+    /// Task name (`dmc/cheetah-run`).
+    pub task: &'a str,
+    /// Colour channels, height, width of one frame.
+    pub image: (u32, u32, u32),
+    /// Proprio vector length.
+    pub proprio_size: u32,
+    /// Privileged state vector length.
+    pub state_size: u32,
+    /// Lower action bounds (their count is the action size).
+    pub action_low: &'a [f32],
+    /// Upper action bounds.
+    pub action_high: &'a [f32],
+    /// Frames stacked for acting.
+    pub frame_stack: u32,
+}
+
+impl EnvSpec {
+    /// Builds a spec and its layout hash, checking sizes and bounds.
+    pub fn new(params: &EnvSpecParams<'_>) -> Result<Self, SpecError> {
+        let size = params.action_low.len();
+        if size > MAX_ACTION {
+            return Err(SpecError::ActionTooLarge(size));
+        }
+        if params.action_high.len() != size {
+            return Err(SpecError::BoundsLength {
+                size,
+                low: params.action_low.len(),
+                high: params.action_high.len(),
+            });
+        }
+        for (index, (&low, &high)) in params.action_low.iter().zip(params.action_high).enumerate()
+        {
+            if !(low.is_finite() && high.is_finite() && low < high) {
+                return Err(SpecError::BadBound { index, low, high });
+            }
+        }
+        if params.task.len() > TASK_NAME_LEN {
+            return Err(SpecError::TaskNameTooLong(params.task.to_string()));
+        }
+        let (image_channels, image_height, image_width) = params.image;
+        for (field, value) in [
+            ("image_channels", image_channels),
+            ("image_height", image_height),
+            ("image_width", image_width),
+            ("frame_stack", params.frame_stack),
+            ("action_size", size as u32),
+        ] {
+            if value == 0 {
+                return Err(SpecError::Zero { field });
+            }
+        }
+        let mut spec = EnvSpec {
+            schema_version: SCHEMA_VERSION,
+            image_channels,
+            image_height,
+            image_width,
+            proprio_size: params.proprio_size,
+            state_size: params.state_size,
+            action_size: size as u32,
+            frame_stack: params.frame_stack,
+            action_low: [0.0; MAX_ACTION],
+            action_high: [0.0; MAX_ACTION],
+            task: [0; TASK_NAME_LEN],
+            layout_hash: 0,
+        };
+        spec.action_low[..size].copy_from_slice(params.action_low);
+        spec.action_high[..size].copy_from_slice(params.action_high);
+        spec.task[..params.task.len()].copy_from_slice(params.task.as_bytes());
+        spec.layout_hash = spec.compute_layout_hash();
+        Ok(spec)
+    }
+
+    /// FNV-1a over every field except the hash itself.
+    pub fn compute_layout_hash(&self) -> u64 {
+        let mut hash = Fnv1a::new();
+        for value in [
+            self.schema_version,
+            self.image_channels,
+            self.image_height,
+            self.image_width,
+            self.proprio_size,
+            self.state_size,
+            self.action_size,
+            self.frame_stack,
+        ] {
+            hash.write(&value.to_le_bytes());
+        }
+        for value in self.action_low.iter().chain(&self.action_high) {
+            hash.write(&value.to_bits().to_le_bytes());
+        }
+        hash.write(&self.task);
+        hash.finish()
+    }
+
+    /// The task name as text (up to the first NUL).
+    pub fn task_name(&self) -> String {
+        let end = self.task.iter().position(|&b| b == 0).unwrap_or(TASK_NAME_LEN);
+        String::from_utf8_lossy(&self.task[..end]).into_owned()
+    }
+
+    /// Lower action bounds, `action_size` long.
+    pub fn low(&self) -> &[f32] {
+        &self.action_low[..(self.action_size as usize).min(MAX_ACTION)]
+    }
+
+    /// Upper action bounds, `action_size` long.
+    pub fn high(&self) -> &[f32] {
+        &self.action_high[..(self.action_size as usize).min(MAX_ACTION)]
+    }
+
+    /// Bytes of one frame (C × H × W u8).
+    pub fn frame_bytes(&self) -> usize {
+        self.image_channels as usize * self.image_height as usize * self.image_width as usize
+    }
+
+    /// The byte layout of one step payload on the `steps` service.
+    pub fn step_layout(&self) -> StepLayout {
+        StepLayout::new(self)
+    }
+}
+
+impl std::fmt::Display for EnvSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "EnvSpec {{ task: {:?}, schema: v{}, image: {}x{}x{}, proprio: {}, state: {}, \
+             action: {} in {:?}..{:?}, frame_stack: {}, layout_hash: {:#018x} }}",
+            self.task_name(),
+            self.schema_version,
+            self.image_channels,
+            self.image_height,
+            self.image_width,
+            self.proprio_size,
+            self.state_size,
+            self.action_size,
+            self.low(),
+            self.high(),
+            self.frame_stack,
+            self.layout_hash
+        )
+    }
+}
+
+/// Where each part of a step payload lies (bytes from the payload start). The frame comes
+/// first, then f32 arrays at 4-byte aligned offsets: proprio, state, action.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StepLayout {
+    /// Frame bytes (C × H × W).
+    pub frame_len: usize,
+    /// Offset of the proprio f32 array.
+    pub proprio_offset: usize,
+    /// Proprio length in f32s.
+    pub proprio_len: usize,
+    /// Offset of the state f32 array.
+    pub state_offset: usize,
+    /// State length in f32s.
+    pub state_len: usize,
+    /// Offset of the action f32 array.
+    pub action_offset: usize,
+    /// Action length in f32s.
+    pub action_len: usize,
+    /// Total payload bytes.
+    pub total: usize,
+}
+
+impl StepLayout {
+    /// The layout for a spec.
+    pub fn new(spec: &EnvSpec) -> Self {
+        let frame_len = spec.frame_bytes();
+        let proprio_offset = frame_len.next_multiple_of(4);
+        let proprio_len = spec.proprio_size as usize;
+        let state_offset = proprio_offset + 4 * proprio_len;
+        let state_len = spec.state_size as usize;
+        let action_offset = state_offset + 4 * state_len;
+        let action_len = spec.action_size as usize;
+        StepLayout {
+            frame_len,
+            proprio_offset,
+            proprio_len,
+            state_offset,
+            state_len,
+            action_offset,
+            action_len,
+            total: action_offset + 4 * action_len,
+        }
+    }
+
+    /// Writes a step payload into `out` (exactly `total` bytes long).
+    pub fn write(
+        &self,
+        out: &mut [u8],
+        frame: &[u8],
+        proprio: &[f32],
+        state: &[f32],
+        action: &[f32],
+    ) -> Result<(), LayoutError> {
+        self.check_parts(out.len(), frame.len(), proprio.len(), state.len(), action.len())?;
+        out[..self.frame_len].copy_from_slice(frame);
+        out[self.frame_len..self.proprio_offset].fill(0);
+        write_f32s(&mut out[self.proprio_offset..self.state_offset], proprio);
+        write_f32s(&mut out[self.state_offset..self.action_offset], state);
+        write_f32s(&mut out[self.action_offset..self.total], action);
+        Ok(())
+    }
+
+    fn check_parts(
+        &self,
+        total: usize,
+        frame: usize,
+        proprio: usize,
+        state: usize,
+        action: usize,
+    ) -> Result<(), LayoutError> {
+        for (part, got, want) in [
+            ("payload", total, self.total),
+            ("frame", frame, self.frame_len),
+            ("proprio", proprio, self.proprio_len),
+            ("state", state, self.state_len),
+            ("action", action, self.action_len),
+        ] {
+            if got != want {
+                return Err(LayoutError { part, got, want });
+            }
+        }
+        Ok(())
+    }
+
+    /// The frame bytes of a payload of the right length.
+    pub fn frame<'a>(&self, payload: &'a [u8]) -> &'a [u8] {
+        &payload[..self.frame_len]
+    }
+
+    /// Reads the proprio f32s of a payload of the right length.
+    pub fn proprio(&self, payload: &[u8], out: &mut [f32]) {
+        read_f32s(&payload[self.proprio_offset..self.state_offset], out);
+    }
+
+    /// Reads the state f32s of a payload of the right length.
+    pub fn state(&self, payload: &[u8], out: &mut [f32]) {
+        read_f32s(&payload[self.state_offset..self.action_offset], out);
+    }
+
+    /// Reads the action f32s of a payload of the right length.
+    pub fn action(&self, payload: &[u8], out: &mut [f32]) {
+        read_f32s(&payload[self.action_offset..self.total], out);
+    }
+}
+
+/// A part of a payload has the wrong length.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{part} has {got} elements, the layout wants {want}")]
+pub struct LayoutError {
+    /// Which part (payload, frame, proprio, state, action).
+    pub part: &'static str,
+    /// Its length.
+    pub got: usize,
+    /// The expected length.
+    pub want: usize,
+}
+
+/// Writes f32s little-endian into `out` (`4 × values.len()` bytes).
+pub fn write_f32s(out: &mut [u8], values: &[f32]) {
+    for (chunk, value) in out.chunks_exact_mut(4).zip(values) {
+        chunk.copy_from_slice(&value.to_le_bytes());
+    }
+}
+
+/// Reads little-endian f32s from `bytes` into `out`.
+pub fn read_f32s(bytes: &[u8], out: &mut [f32]) {
+    for (chunk, value) in bytes.chunks_exact(4).zip(out.iter_mut()) {
+        *value = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
+    }
+}
+
+/// Bits of [`StepHeader::flags`].
+pub mod step_flags {
+    /// First step of an episode (action zeros, reward 0, discount 1).
+    pub const FIRST: u8 = 1;
+    /// Last step of an episode ended by the task (discount 0).
+    pub const TERMINAL: u8 = 2;
+    /// Last step of an episode cut by a time limit or a dead actor (discount kept).
+    pub const TRUNCATED: u8 = 4;
+    /// The task's success condition holds at this step.
+    pub const SUCCESS: u8 = 8;
+    /// Every defined bit.
+    pub const ALL: u8 = FIRST | TERMINAL | TRUNCATED | SUCCESS;
+}
+
+/// User header of one step on the `steps` service; the payload is laid out by
+/// [`StepLayout`].
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mmrl.StepHeader.v1")]
+#[repr(C)]
+pub struct StepHeader {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// Actor process index (0-based).
+    pub actor: u32,
+    /// Environment slot inside the actor.
+    pub env_slot: u32,
+    /// Step index within the episode (0 on the first step).
+    pub step_index: u32,
+    /// Episode counter of this (actor, slot), increasing.
+    pub episode: u64,
+    /// Version of the policy weights that chose the action leading here.
+    pub policy_version: u64,
+    /// [`EnvSpec::layout_hash`] of the writer.
+    pub layout_hash: u64,
+    /// Reward received on arriving at this step.
+    pub reward: f32,
+    /// Discount received on arriving (0 at a terminal).
+    pub discount: f32,
+    /// [`step_flags`] bits.
+    pub flags: u8,
+    /// Zero.
+    pub reserved: [u8; 7],
+}
+
+impl StepHeader {
+    /// True when the flag bit is set.
+    pub fn has(&self, flag: u8) -> bool {
+        self.flags & flag != 0
+    }
+}
+
+/// Which kind of batch a [`SampleRequest`] asks for.
+pub mod sample_kind {
+    /// n-step transitions (MERL, DDPG, SAC).
+    pub const TRANSITIONS: u32 = 1;
+    /// Contiguous sub-sequences (CoRAL).
+    pub const SEQUENCES: u32 = 2;
+}
+
+/// A learner's request on the `sample` service.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mmrl.SampleRequest.v1")]
+#[repr(C)]
+pub struct SampleRequest {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// A [`sample_kind`] value.
+    pub kind: u32,
+    /// Items in the batch.
+    pub batch: u32,
+    /// n of the n-step return (transitions).
+    pub n_step: u32,
+    /// Sub-sequence length (sequences).
+    pub sequence_len: u32,
+    /// How long the server may wait (rate limiter) before answering with a timeout.
+    pub timeout_ms: u32,
+    /// Discount of the n-step return (transitions).
+    pub gamma: f32,
+    /// Zero.
+    pub reserved: u32,
+    /// Echoed in the response.
+    pub request_id: u64,
+    /// [`EnvSpec::layout_hash`] the learner expects.
+    pub layout_hash: u64,
+}
+
+/// Element type of one array of a batch.
+pub mod dtype {
+    /// u8 (frames).
+    pub const U8: u32 = 1;
+    /// f32 (vectors, rewards, discounts).
+    pub const F32: u32 = 2;
+    /// u64 (keys for priority updates).
+    pub const U64: u32 = 3;
+
+    /// Bytes of one element, or None for an unknown dtype.
+    pub fn size(dtype: u32) -> Option<usize> {
+        match dtype {
+            U8 => Some(1),
+            F32 => Some(4),
+            U64 => Some(8),
+            _ => None,
+        }
+    }
+}
+
+/// Most arrays one batch response carries.
+pub const MAX_ARRAYS: usize = 16;
+/// Most dimensions of one array.
+pub const MAX_DIMS: usize = 6;
+/// Length of an array name.
+pub const ARRAY_NAME_LEN: usize = 16;
+
+/// Where one array of a batch lies in the response slice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mmrl.ArrayDesc.v1")]
+#[repr(C)]
+pub struct ArrayDesc {
+    /// Name, ASCII, NUL-padded (`obs`, `action`, `reward`, ...).
+    pub name: [u8; ARRAY_NAME_LEN],
+    /// A [`dtype`] value.
+    pub dtype: u32,
+    /// Number of used entries of `shape`.
+    pub ndim: u32,
+    /// Shape (row-major), entries past `ndim` are 0.
+    pub shape: [u32; MAX_DIMS],
+    /// Byte offset in the response slice.
+    pub offset: u64,
+}
+
+/// Status of a batch response.
+pub mod batch_status {
+    /// The arrays are valid.
+    pub const OK: u32 = 0;
+    /// The rate limiter or an empty table held the request past its timeout.
+    pub const TIMEOUT: u32 = 1;
+    /// The request was malformed or did not match the table (see `detail`).
+    pub const REJECTED: u32 = 2;
+    /// The server is shutting down.
+    pub const SHUTDOWN: u32 = 3;
+}
+
+/// Header of one batch response on the `sample` service.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mmrl.BatchHeader.v1")]
+#[repr(C)]
+pub struct BatchHeader {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// A [`batch_status`] value.
+    pub status: u32,
+    /// Used entries of `arrays`.
+    pub array_count: u32,
+    /// A rejection-reason code when status is REJECTED.
+    pub detail: u32,
+    /// The request's id.
+    pub request_id: u64,
+    /// [`EnvSpec::layout_hash`] of the server's table.
+    pub layout_hash: u64,
+    /// Total bytes of the response slice that the arrays use.
+    pub total_bytes: u64,
+    /// The arrays.
+    pub arrays: [ArrayDesc; MAX_ARRAYS],
+}
+
+/// Header of one weight broadcast on the `weights` service; the payload is every
+/// parameter as f32, in VarStore name order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mmrl.WeightsHeader.v1")]
+#[repr(C)]
+pub struct WeightsHeader {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// Policy version, increasing from 1.
+    pub version: u64,
+    /// Learner updates done when these weights were taken.
+    pub learner_step: u64,
+    /// Number of f32 parameters in the payload.
+    pub parameter_count: u64,
+    /// Hash of the parameter names and shapes (the network layout).
+    pub layout_hash: u64,
+    /// [`EnvSpec::layout_hash`] of the run.
+    pub env_layout_hash: u64,
+}
+
+/// One finished episode, on the `episodes` service.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mmrl.EpisodeStats.v1")]
+#[repr(C)]
+pub struct EpisodeStats {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// Actor process index.
+    pub actor: u32,
+    /// Environment slot inside the actor.
+    pub env_slot: u32,
+    /// Steps in the episode (agent steps, after action repeat).
+    pub length: u32,
+    /// Episode counter of this (actor, slot).
+    pub episode: u64,
+    /// Policy version at the episode's end.
+    pub policy_version: u64,
+    /// Env steps this actor had taken in all when the episode ended.
+    pub actor_env_steps: u64,
+    /// Undiscounted return.
+    pub episode_return: f64,
+    /// 1 when the task's success condition held at any step.
+    pub success: u8,
+    /// 1 for an evaluation episode (deterministic policy, not stored in the replay).
+    pub eval: u8,
+    /// 1 when the episode ended by the time limit, 0 at a terminal.
+    pub truncated: u8,
+    /// Zero.
+    pub reserved: [u8; 5],
+}
+
+/// Replay-server telemetry, published beside the episodes.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mmrl.ReplayStats.v1")]
+#[repr(C)]
+pub struct ReplayStats {
+    /// [`SCHEMA_VERSION`] of the writer.
+    pub schema_version: u32,
+    /// Zero.
+    pub reserved: u32,
+    /// Steps stored now.
+    pub size: u64,
+    /// Bytes stored now.
+    pub bytes: u64,
+    /// Steps inserted since start.
+    pub inserts: u64,
+    /// Items sampled since start.
+    pub samples: u64,
+    /// Times an inserting actor was held back by the rate limiter.
+    pub insert_waits: u64,
+    /// Times a sample request was held back by the rate limiter.
+    pub sample_waits: u64,
+    /// Steps rejected by validation, all reasons.
+    pub rejected: u64,
+    /// Rejections per rejection reason code.
+    pub rejected_by_reason: [u64; 16],
+}
+
+/// Event ids on the `control` service.
+pub mod control_event {
+    /// Every process shuts down cleanly (checkpoints flushed).
+    pub const SHUTDOWN: usize = 1;
+    /// Actors stop stepping until RESUME.
+    pub const PAUSE: usize = 2;
+    /// Actors go on.
+    pub const RESUME: usize = 3;
+}
+
+/// 64-bit FNV-1a, for layout hashes (stable across processes and builds).
+#[derive(Debug, Clone, Copy)]
+pub struct Fnv1a(u64);
+
+impl Fnv1a {
+    /// A fresh hasher.
+    pub fn new() -> Self {
+        Fnv1a(0xcbf2_9ce4_8422_2325)
+    }
+
+    /// Feeds bytes.
+    pub fn write(&mut self, bytes: &[u8]) {
+        for &byte in bytes {
+            self.0 ^= u64::from(byte);
+            self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+
+    /// The hash.
+    pub fn finish(&self) -> u64 {
+        self.0
+    }
+}
+
+impl Default for Fnv1a {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(task: &str, proprio: u32) -> EnvSpec {
+        EnvSpec::new(&EnvSpecParams {
+            task,
+            image: (3, 84, 84),
+            proprio_size: proprio,
+            state_size: 17,
+            action_low: &[-1.0; 6],
+            action_high: &[1.0; 6],
+            frame_stack: 3,
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn layout_hash_changes_with_every_field() {
+        let base = spec("dmc/cheetah-run", 8);
+        assert_eq!(base.layout_hash, base.compute_layout_hash());
+        assert_ne!(base.layout_hash, spec("dmc/cheetah-run", 9).layout_hash);
+        assert_ne!(base.layout_hash, spec("dmc/walker-walk", 8).layout_hash);
+        let mut other = base;
+        other.action_high[0] = 2.0;
+        assert_ne!(base.layout_hash, other.compute_layout_hash());
+    }
+
+    #[test]
+    fn bad_specs_are_refused() {
+        let too_many = [0.0f32; MAX_ACTION + 1];
+        let mut params = EnvSpecParams {
+            task: "x",
+            image: (3, 84, 84),
+            proprio_size: 1,
+            state_size: 1,
+            action_low: &too_many,
+            action_high: &too_many,
+            frame_stack: 3,
+        };
+        assert_eq!(EnvSpec::new(&params), Err(SpecError::ActionTooLarge(MAX_ACTION + 1)));
+        params.action_low = &[1.0];
+        params.action_high = &[-1.0];
+        assert!(matches!(EnvSpec::new(&params), Err(SpecError::BadBound { index: 0, .. })));
+        params.action_high = &[f32::NAN];
+        assert!(matches!(EnvSpec::new(&params), Err(SpecError::BadBound { .. })));
+        params.action_low = &[-1.0];
+        params.action_high = &[1.0];
+        params.frame_stack = 0;
+        assert_eq!(EnvSpec::new(&params), Err(SpecError::Zero { field: "frame_stack" }));
+    }
+
+    #[test]
+    fn step_layout_round_trips() {
+        let spec = spec("dmc/cheetah-run", 8);
+        let layout = spec.step_layout();
+        assert_eq!(layout.total, 84 * 84 * 3 + 4 * (8 + 17 + 6));
+        let frame: Vec<u8> = (0..layout.frame_len).map(|i| (i % 251) as u8).collect();
+        let proprio: Vec<f32> = (0..8).map(|i| i as f32 * 0.5).collect();
+        let state: Vec<f32> = (0..17).map(|i| -(i as f32)).collect();
+        let action = [0.1f32, -0.2, 0.3, -0.4, 0.5, -0.6];
+        let mut out = vec![0u8; layout.total];
+        layout.write(&mut out, &frame, &proprio, &state, &action).unwrap();
+        assert_eq!(layout.frame(&out), &frame[..]);
+        let mut p = vec![0.0; 8];
+        layout.proprio(&out, &mut p);
+        assert_eq!(p, proprio);
+        let mut s = vec![0.0; 17];
+        layout.state(&out, &mut s);
+        assert_eq!(s, state);
+        let mut a = vec![0.0; 6];
+        layout.action(&out, &mut a);
+        assert_eq!(a, action);
+        let err = layout.write(&mut out, &frame, &proprio[..7], &state, &action).unwrap_err();
+        assert_eq!(err, LayoutError { part: "proprio", got: 7, want: 8 });
+    }
+
+    #[test]
+    fn display_names_the_task_and_hash() {
+        let text = spec("dmc/cheetah-run", 8).to_string();
+        assert!(text.contains("dmc/cheetah-run") && text.contains("layout_hash"), "{text}");
+    }
+}
