@@ -454,6 +454,35 @@ pub mod dtype {
     }
 }
 
+/// Names of the arrays in batch responses (the [`ArrayDesc::name`] values).
+///
+/// Transitions (`batch` B, frame stack S, frame C×H×W): `obs` u8 [B, S·C, H, W],
+/// `proprio` f32 [B, P], `state` f32 [B, X], `action` f32 [B, A], `reward` f32 [B]
+/// (discounted n-step sum), `discount` f32 [B] (γ^k times the product of step discounts,
+/// 0 after a terminal), `next_obs`, `next_proprio`, `next_state` like their firsts, and
+/// `key` u64 [B] (item keys for priority updates), `priority_weight` f32 [B].
+///
+/// Sequences (B sub-sequences of length L): `frames` u8 [B, L, C, H, W], `proprio` f32
+/// [B, L, P], `state` f32 [B, L, X], `action` f32 [B, L, A] (the action leading to each
+/// step), `reward` f32 [B, L], `discount` f32 [B, L], `first` u8 [B, L], `terminal` u8
+/// [B, L], `key` u64 [B].
+pub mod array_names {
+    pub const OBS: &str = "obs";
+    pub const PROPRIO: &str = "proprio";
+    pub const STATE: &str = "state";
+    pub const ACTION: &str = "action";
+    pub const REWARD: &str = "reward";
+    pub const DISCOUNT: &str = "discount";
+    pub const NEXT_OBS: &str = "next_obs";
+    pub const NEXT_PROPRIO: &str = "next_proprio";
+    pub const NEXT_STATE: &str = "next_state";
+    pub const KEY: &str = "key";
+    pub const PRIORITY_WEIGHT: &str = "priority_weight";
+    pub const FRAMES: &str = "frames";
+    pub const FIRST: &str = "first";
+    pub const TERMINAL: &str = "terminal";
+}
+
 /// Most arrays one batch response carries.
 pub const MAX_ARRAYS: usize = 16;
 /// Most dimensions of one array.
