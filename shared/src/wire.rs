@@ -364,7 +364,7 @@ pub mod step_flags {
 
 /// User header of one step on the `steps` service; the payload is laid out by
 /// [`StepLayout`].
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
 #[type_name("mmrl.StepHeader.v1")]
 #[repr(C)]
 pub struct StepHeader {
@@ -393,6 +393,11 @@ pub struct StepHeader {
 }
 
 impl StepHeader {
+    /// A zeroed header carrying this schema's version.
+    pub fn versioned() -> Self {
+        StepHeader { schema_version: SCHEMA_VERSION, ..Default::default() }
+    }
+
     /// True when the flag bit is set.
     pub fn has(&self, flag: u8) -> bool {
         self.flags & flag != 0
@@ -408,7 +413,7 @@ pub mod sample_kind {
 }
 
 /// A learner's request on the `sample` service.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
 #[type_name("mmrl.SampleRequest.v1")]
 #[repr(C)]
 pub struct SampleRequest {
@@ -491,7 +496,7 @@ pub const MAX_DIMS: usize = 6;
 pub const ARRAY_NAME_LEN: usize = 16;
 
 /// Where one array of a batch lies in the response slice.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Default)]
 #[type_name("mmrl.ArrayDesc.v1")]
 #[repr(C)]
 pub struct ArrayDesc {
@@ -520,7 +525,7 @@ pub mod batch_status {
 }
 
 /// Header of one batch response on the `sample` service.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
 #[type_name("mmrl.BatchHeader.v1")]
 #[repr(C)]
 pub struct BatchHeader {
@@ -544,7 +549,7 @@ pub struct BatchHeader {
 
 /// Header of one weight broadcast on the `weights` service; the payload is every
 /// parameter as f32, in VarStore name order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Default)]
 #[type_name("mmrl.WeightsHeader.v1")]
 #[repr(C)]
 pub struct WeightsHeader {
@@ -565,7 +570,7 @@ pub struct WeightsHeader {
 }
 
 /// One finished episode, on the `episodes` service.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
 #[type_name("mmrl.EpisodeStats.v1")]
 #[repr(C)]
 pub struct EpisodeStats {
@@ -596,7 +601,7 @@ pub struct EpisodeStats {
 }
 
 /// Replay-server telemetry, published beside the episodes.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
 #[type_name("mmrl.ReplayStats.v1")]
 #[repr(C)]
 pub struct ReplayStats {

@@ -1,0 +1,508 @@
+//! The iceoryx2 services of a run: the one place in the workspace that names them.
+//!
+//! Every service lives under `mmrl/<run-id>/` and every file a run creates carries the run's
+//! own prefix ([`run_prefix`]), so two runs on one host never see each other and the
+//! leftovers of a killed run can be found and removed by name. One function per service
+//! opens or creates it with its settings:
+//!
+//! | service | pattern | settings |
+//! |---|---|---|
+//! | `steps` | pub/sub `[u8]` + [`StepHeader`] | slice = one step ([`StepLayout`]), publishers = actors (+ restarts), backpressure: publishers wait (bounded), no history |
+//! | `sample` | request/response [`SampleRequest`] → `[u8]` + [`BatchHeader`] | one server, clients = learners, responses grow (power-of-two) up to the batch size |
+//! | `weights` | pub/sub `[f32]` + [`WeightsHeader`] | latest only: history 1, buffer 1, overflow drops the older version |
+//! | `episodes` | pub/sub [`EpisodeStats`] | buffer 1024, overflow drops the oldest (telemetry must never stall an actor) |
+//! | `replay_stats` | pub/sub [`ReplayStats`] | latest only, beside the episodes |
+//! | `control` | event | ids of [`crate::wire::control_event`] |
+//!
+//! The `steps` and `sample` services carry the run's [`EnvSpec`] as service attributes; a
+//! process that opens them with another spec is refused with [`IpcError::SpecMismatch`],
+//! which prints both.
+//!
+//! Access control: iceoryx2 (built without its `dev_permissions` feature, as here) creates
+//! every shared-memory segment and event socket of a run with mode 0600 and its static
+//! service files 0400, owned by the creating user: other (non-root) users can neither open
+//! nor write a run's memory. That is the strictest setting iceoryx2 offers; see
+//! `docs/architecture.md` ("Access control").
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::config::Config;
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue, AttributeVerifier};
+use iceoryx2::service::ipc;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+
+use crate::wire::{
+    BatchHeader, EnvSpec, EpisodeStats, ReplayStats, SampleRequest, StepHeader, StepLayout,
+    WeightsHeader,
+};
+
+/// The iceoryx2 service flavour of every mmrl service (inter-process, shared memory).
+pub type Service = ipc::Service;
+/// The `steps` service.
+pub type StepsService = publish_subscribe::PortFactory<Service, [u8], StepHeader>;
+/// A publisher of steps.
+pub type StepPublisher = Publisher<Service, [u8], StepHeader>;
+/// The replay server's subscriber of steps.
+pub type StepSubscriber = Subscriber<Service, [u8], StepHeader>;
+/// The `sample` service.
+pub type SampleService =
+    request_response::PortFactory<Service, SampleRequest, (), [u8], BatchHeader>;
+/// The `weights` service.
+pub type WeightsService = publish_subscribe::PortFactory<Service, [f32], WeightsHeader>;
+/// The `episodes` service.
+pub type EpisodesService = publish_subscribe::PortFactory<Service, EpisodeStats, ()>;
+/// The `replay_stats` service.
+pub type ReplayStatsService = publish_subscribe::PortFactory<Service, ReplayStats, ()>;
+/// The `control` service.
+pub type ControlService = event::PortFactory<Service>;
+
+/// Service names, relative to `mmrl/<run-id>/`.
+pub mod names {
+    /// Actor → replay steps.
+    pub const STEPS: &str = "steps";
+    /// Learner ↔ replay batches.
+    pub const SAMPLE: &str = "sample";
+    /// Learner → actor weights.
+    pub const WEIGHTS: &str = "weights";
+    /// Actor → learner/launcher episode stats.
+    pub const EPISODES: &str = "episodes";
+    /// Replay → learner/launcher telemetry.
+    pub const REPLAY_STATS: &str = "replay_stats";
+    /// Launcher → all control events.
+    pub const CONTROL: &str = "control";
+}
+
+const ATTR_LAYOUT_HASH: &str = "mmrl.layout_hash";
+const ATTR_ENV_SPEC: &str = "mmrl.env_spec";
+
+/// Depth of the replay server's step queue per publisher.
+pub const STEPS_BUFFER: usize = 256;
+/// Depth of the episode-stats queue per subscriber.
+pub const EPISODES_BUFFER: usize = 1024;
+
+/// How an IPC operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("invalid run id {0:?}: use 1-64 characters of [A-Za-z0-9_-]")]
+    BadRunId(String),
+    #[error("cannot create the iceoryx2 node {name:?}: {detail}")]
+    Node { name: String, detail: String },
+    #[error("cannot open or create service {service:?}: {detail}")]
+    Service { service: String, detail: String },
+    #[error(
+        "service {service:?} was created for another environment layout; refusing to mix \
+         them.\n  this process: {ours}\n  the run's:    {theirs}"
+    )]
+    SpecMismatch { service: String, ours: String, theirs: String },
+    #[error("cannot create a {port} port on {service:?}: {detail}")]
+    Port { service: String, port: &'static str, detail: String },
+}
+
+/// The prefix of every iceoryx2 file of a run (`mmrl_<hash of run id>_`).
+pub fn run_prefix(run_id: &str) -> String {
+    let mut hash = crate::wire::Fnv1a::new();
+    hash.write(run_id.as_bytes());
+    format!("mmrl_{:08x}_", hash.finish() as u32)
+}
+
+/// Checks a run id: 1-64 characters of `[A-Za-z0-9_-]`.
+pub fn check_run_id(run_id: &str) -> Result<(), IpcError> {
+    let ok = !run_id.is_empty()
+        && run_id.len() <= 64
+        && run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if ok { Ok(()) } else { Err(IpcError::BadRunId(run_id.to_string())) }
+}
+
+/// The iceoryx2 config of a run: the default config with the run's file prefix.
+pub fn run_config(run_id: &str) -> Result<Config, IpcError> {
+    check_run_id(run_id)?;
+    let mut config = Config::default();
+    let prefix = run_prefix(run_id);
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| IpcError::BadRunId(format!("{run_id} (prefix {prefix}: {e:?})")))?;
+    Ok(config)
+}
+
+/// Most processes a run's services admit: the sizes the services are created with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunLimits {
+    /// Actor processes (each publishes steps and episodes).
+    pub actors: usize,
+    /// Evaluator processes (publish episodes, read weights).
+    pub evaluators: usize,
+}
+
+impl RunLimits {
+    /// Step publishers: every actor, twice, so that a restarted actor can connect before
+    /// its dead predecessor's port is cleaned up.
+    pub fn step_publishers(&self) -> usize {
+        2 * self.actors.max(1)
+    }
+
+    /// Nodes of the run: actors and evaluators (twice, for restarts), replay, learner,
+    /// launcher, and two spare for tools and tests.
+    pub fn nodes(&self) -> usize {
+        2 * (self.actors + self.evaluators) + 5
+    }
+}
+
+/// One process's membership of a run: its iceoryx2 node and the run id.
+#[derive(Debug)]
+pub struct RunIpc {
+    run_id: String,
+    node: Node<Service>,
+    limits: RunLimits,
+}
+
+impl RunIpc {
+    /// Joins run `run_id` as node `node_name` (e.g. `actor-3`), first removing what dead
+    /// nodes of this run left behind (a SIGKILLed process cannot clean up after itself).
+    pub fn join(run_id: &str, node_name: &str, limits: RunLimits) -> Result<Self, IpcError> {
+        let config = run_config(run_id)?;
+        let name = NodeName::new(node_name).map_err(|e| IpcError::Node {
+            name: node_name.to_string(),
+            detail: format!("{e:?}"),
+        })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            // Signals are the launcher's business: iceoryx2 must not swallow SIGTERM.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Service>()
+            .map_err(|e| IpcError::Node { name: node_name.to_string(), detail: format!("{e:?}") })?;
+        let ipc = RunIpc { run_id: run_id.to_string(), node, limits };
+        ipc.cleanup_dead_nodes();
+        Ok(ipc)
+    }
+
+    /// Removes the resources of dead nodes of this run; returns how many were cleaned.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        let state = self.node.try_cleanup_dead_nodes();
+        if state.cleanups > 0 || state.failed_cleanups > 0 {
+            tracing::info!(
+                cleaned = state.cleanups,
+                failed = state.failed_cleanups,
+                "removed stale iceoryx2 resources of dead nodes"
+            );
+        }
+        state.cleanups
+    }
+
+    /// The run id.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    /// The node (for `node.wait` loops).
+    pub fn node(&self) -> &Node<Service> {
+        &self.node
+    }
+
+    /// The limits the services are created with.
+    pub fn limits(&self) -> RunLimits {
+        self.limits
+    }
+
+    /// `mmrl/<run-id>/<service>`.
+    pub fn service_name(&self, service: &str) -> Result<ServiceName, IpcError> {
+        let full = format!("mmrl/{}/{}", self.run_id, service);
+        ServiceName::new(&full).map_err(|e| IpcError::Service { service: full, detail: format!("{e:?}") })
+    }
+
+    fn spec_verifier(&self, spec: &EnvSpec, service: &str) -> Result<AttributeVerifier, IpcError> {
+        let err = |detail: String| IpcError::Service { service: service.to_string(), detail };
+        let key = |k: &str| AttributeKey::new(k.as_bytes()).map_err(|e| err(format!("{e:?}")));
+        let value = |v: &str| AttributeValue::new(v.as_bytes()).map_err(|e| err(format!("{e:?}")));
+        let (hash_key, hash_value) =
+            (key(ATTR_LAYOUT_HASH)?, value(&format!("{:016x}", spec.layout_hash))?);
+        let (spec_key, spec_value) = (key(ATTR_ENV_SPEC)?, value(&spec_summary(spec))?);
+        AttributeVerifier::new()
+            .require(&hash_key, &hash_value)
+            .and_then(|v| v.require(&spec_key, &spec_value))
+            .map_err(|e| err(format!("{e:?}")))
+    }
+
+    /// Turns an attribute incompatibility into [`IpcError::SpecMismatch`] with both specs.
+    fn mismatch_or<E: std::fmt::Debug>(
+        &self,
+        service: &str,
+        spec: &EnvSpec,
+        error: E,
+        theirs: Option<String>,
+    ) -> IpcError {
+        let detail = format!("{error:?}");
+        if detail.contains("IncompatibleAttributes") {
+            IpcError::SpecMismatch {
+                service: service.to_string(),
+                ours: spec_summary(spec),
+                theirs: theirs.unwrap_or_else(|| "(unreadable)".to_string()),
+            }
+        } else {
+            IpcError::Service { service: service.to_string(), detail }
+        }
+    }
+
+    fn existing_spec_attribute(&self, name: &ServiceName) -> Option<String> {
+        let found = <Service as iceoryx2::service::Service>::details(name, self.node.config(), MessagingPattern::PublishSubscribe)
+            .ok()
+            .flatten()
+            .or_else(|| {
+                <Service as iceoryx2::service::Service>::details(name, self.node.config(), MessagingPattern::RequestResponse)
+                    .ok()
+                    .flatten()
+            })?;
+        let key = AttributeKey::new(ATTR_ENV_SPEC.as_bytes()).ok()?;
+        found.static_details.attributes().key_value(&key, 0).map(|v| v.to_string())
+    }
+
+    /// The `steps` service (actors → replay), sized for one step of `spec`.
+    pub fn steps(&self, spec: &EnvSpec) -> Result<StepsService, IpcError> {
+        let name = self.service_name(names::STEPS)?;
+        let label = name.to_string();
+        let verifier = self.spec_verifier(spec, &label)?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<StepHeader>()
+            .max_publishers(self.limits.step_publishers())
+            .max_subscribers(2)
+            .max_nodes(self.limits.nodes())
+            .history_size(0)
+            .subscriber_max_buffer_size(STEPS_BUFFER)
+            .subscriber_max_borrowed_samples(4)
+            .enable_safe_overflow(false)
+            .open_or_create_with_attributes(&verifier)
+            .map_err(|e| self.mismatch_or(&label, spec, e, self.existing_spec_attribute(&name)))
+    }
+
+    /// A step publisher that waits (backpressure) up to `max_wait` for a full replay
+    /// queue to drain, then fails the send.
+    pub fn step_publisher(
+        &self,
+        service: &StepsService,
+        spec: &EnvSpec,
+        max_wait: Duration,
+    ) -> Result<StepPublisher, IpcError> {
+        service
+            .publisher_builder()
+            .initial_max_slice_len(StepLayout::new(spec).total)
+            .max_loaned_samples(2)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                if info.elapsed_time >= max_wait {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    // Give the replay server's core the time slice (2 cores, many actors).
+                    std::thread::sleep(Duration::from_micros(20));
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| port_error(service.name().as_str(), "publisher", e))
+    }
+
+    /// The `sample` service (learner ↔ replay). `max_response_bytes` is the largest batch
+    /// response the server writes.
+    pub fn sample(&self, spec: &EnvSpec) -> Result<SampleService, IpcError> {
+        let name = self.service_name(names::SAMPLE)?;
+        let label = name.to_string();
+        let verifier = self.spec_verifier(spec, &label)?;
+        self.node
+            .service_builder(&name)
+            .request_response::<SampleRequest, [u8]>()
+            .response_user_header::<BatchHeader>()
+            .max_servers(1)
+            .max_clients(4)
+            .max_nodes(self.limits.nodes())
+            .max_active_requests_per_client(4)
+            .max_response_buffer_size(4)
+            .max_borrowed_responses_per_pending_response(2)
+            .enable_safe_overflow_for_requests(false)
+            .enable_safe_overflow_for_responses(false)
+            .open_or_create_with_attributes(&verifier)
+            .map_err(|e| self.mismatch_or(&label, spec, e, self.existing_spec_attribute(&name)))
+    }
+
+    /// The `weights` service (learner → actors), latest version only.
+    pub fn weights(&self) -> Result<WeightsService, IpcError> {
+        let name = self.service_name(names::WEIGHTS)?;
+        let label = name.to_string();
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<[f32]>()
+            .user_header::<WeightsHeader>()
+            .max_publishers(2)
+            .max_subscribers(2 * (self.limits.actors + self.limits.evaluators) + 2)
+            .max_nodes(self.limits.nodes())
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+    }
+
+    /// The `episodes` service (actors → learner and launcher).
+    pub fn episodes(&self) -> Result<EpisodesService, IpcError> {
+        let name = self.service_name(names::EPISODES)?;
+        let label = name.to_string();
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<EpisodeStats>()
+            .max_publishers(2 * (self.limits.actors + self.limits.evaluators) + 2)
+            .max_subscribers(4)
+            .max_nodes(self.limits.nodes())
+            .history_size(0)
+            .subscriber_max_buffer_size(EPISODES_BUFFER)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+    }
+
+    /// The `replay_stats` service (replay → learner and launcher), latest only.
+    pub fn replay_stats(&self) -> Result<ReplayStatsService, IpcError> {
+        let name = self.service_name(names::REPLAY_STATS)?;
+        let label = name.to_string();
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<ReplayStats>()
+            .max_publishers(2)
+            .max_subscribers(4)
+            .max_nodes(self.limits.nodes())
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+    }
+
+    /// The `control` event service (launcher → all).
+    pub fn control(&self) -> Result<ControlService, IpcError> {
+        let name = self.service_name(names::CONTROL)?;
+        let label = name.to_string();
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(4)
+            .max_listeners(self.limits.nodes())
+            .max_nodes(self.limits.nodes())
+            .event_id_max_value(16)
+            .open_or_create()
+            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+    }
+}
+
+fn port_error<E: std::fmt::Debug>(service: &str, port: &'static str, error: E) -> IpcError {
+    IpcError::Port { service: service.to_string(), port, detail: format!("{error:?}") }
+}
+
+/// Creates a port, naming the service and port kind on failure (for callers' builders).
+pub fn port<T, E: std::fmt::Debug>(
+    service: &str,
+    port: &'static str,
+    result: Result<T, E>,
+) -> Result<T, IpcError> {
+    result.map_err(|e| port_error(service, port, e))
+}
+
+/// A one-line description of a spec that fits an iceoryx2 attribute value (256 bytes).
+pub fn spec_summary(spec: &EnvSpec) -> String {
+    let mut text = format!(
+        "v{} {} image={}x{}x{} proprio={} state={} action={} frame_stack={} hash={:016x}",
+        spec.schema_version,
+        spec.task_name(),
+        spec.image_channels,
+        spec.image_height,
+        spec.image_width,
+        spec.proprio_size,
+        spec.state_size,
+        spec.action_size,
+        spec.frame_stack,
+        spec.layout_hash
+    );
+    text.truncate(250);
+    text
+}
+
+/// Waits until `done()` holds, polling every `step` and waking on node events, up to
+/// `timeout`. Returns whether it held.
+pub fn wait_until(
+    node: &Node<Service>,
+    timeout: Duration,
+    step: Duration,
+    mut done: impl FnMut() -> bool,
+) -> bool {
+    let start = Instant::now();
+    loop {
+        if done() {
+            return true;
+        }
+        if start.elapsed() >= timeout || node.wait(step).is_err() {
+            return done();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::EnvSpecParams;
+
+    fn spec(proprio: u32) -> EnvSpec {
+        EnvSpec::new(&EnvSpecParams {
+            task: "test/ipc",
+            image: (3, 8, 8),
+            proprio_size: proprio,
+            state_size: 2,
+            action_low: &[-1.0; 2],
+            action_high: &[1.0; 2],
+            frame_stack: 3,
+        })
+        .unwrap()
+    }
+
+    fn unique_run(tag: &str) -> String {
+        format!("unit-{tag}-{}-{}", std::process::id(), Instant::now().elapsed().as_nanos())
+    }
+
+    #[test]
+    fn run_ids_are_checked_and_prefixed() {
+        assert!(check_run_id("run-1_a").is_ok());
+        assert!(check_run_id("").is_err());
+        assert!(check_run_id("a/b").is_err());
+        assert!(check_run_id(&"x".repeat(65)).is_err());
+        assert_ne!(run_prefix("a"), run_prefix("b"));
+        assert!(run_prefix("a").starts_with("mmrl_"));
+    }
+
+    #[test]
+    fn steps_flow_in_process_and_spec_mismatch_is_refused() {
+        let run = unique_run("steps");
+        let limits = RunLimits { actors: 1, evaluators: 0 };
+        let a = RunIpc::join(&run, "a", limits).unwrap();
+        let spec_a = spec(4);
+        let steps = a.steps(&spec_a).unwrap();
+        let subscriber = steps.subscriber_builder().create().unwrap();
+        let publisher = a.step_publisher(&steps, &spec_a, Duration::from_millis(100)).unwrap();
+        let layout = spec_a.step_layout();
+        let sample = publisher.loan_slice_uninit(layout.total).unwrap();
+        let mut sample = sample.write_from_fn(|i| (i % 7) as u8);
+        sample.user_header_mut().reward = 0.5;
+        sample.send().unwrap();
+        let got = subscriber.receive().unwrap().unwrap();
+        assert_eq!(got.payload().len(), layout.total);
+        assert_eq!(got.user_header().reward, 0.5);
+        assert_eq!(got.payload()[8], 1);
+
+        let b = RunIpc::join(&run, "b", limits).unwrap();
+        let err = b.steps(&spec(5)).unwrap_err();
+        let text = err.to_string();
+        assert!(matches!(err, IpcError::SpecMismatch { .. }), "{text}");
+        assert!(text.contains("proprio=4") && text.contains("proprio=5"), "{text}");
+    }
+}
