@@ -1,1 +1,24 @@
-//! placeholder
+//! mmrl-replay: the replay server's table as a transport-independent library — ring
+//! storage with frames stored once, episode tracking, selectors, a Reverb rate limiter,
+//! n-step transition and sequence assembly straight into response memory, incremental
+//! checkpoints — and (in `main.rs`) the `mmrl-replay` process that wires it to the
+//! iceoryx2 services.
+//!
+//! - [`config`]: [`ReplayConfig`], the serde config.
+//! - [`table`]: [`Table`], storage, items, sampling.
+//! - [`selector`], [`limiter`], [`ring`]: its parts.
+//! - [`batch`]: the response layout and a reader for it.
+//! - [`checkpoint`]: incremental checkpoints and restore.
+
+pub mod batch;
+pub mod checkpoint;
+pub mod config;
+pub mod limiter;
+pub mod ring;
+pub mod selector;
+pub mod table;
+
+pub(crate) use mmrl_shared::wire::array_names as batch_names;
+
+pub use config::{ReplayConfig, SelectorKind};
+pub use table::{InsertError, Reason, SampleError, SampleSummary, Table};

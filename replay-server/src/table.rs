@@ -1,0 +1,1543 @@
+//! The replay table: every step stored once in a preallocated ring keyed by a global step
+//! id, episodes tracked per (actor, env slot) as links between steps, items (sampleable
+//! steps) held by a [`Selector`], a Reverb [`RateLimiter`], and batch assembly — frame
+//! stacks, n-step windows and sequences built at sample time by index, written straight
+//! into the caller's response slice by worker threads.
+//!
+//! Semantics (step t holds o_t, a_{t-1}, r_t, d_t; see `mmrl_shared::wire`):
+//! - Step t is an *item* once its n-step window exists: `n_step` later steps of its
+//!   episode arrived, or the episode ended (terminal or truncated) before that. The last
+//!   step of an episode is never an item (no action follows it).
+//! - A transition at t with request n ≤ `n_step`: m = min(n, steps to episode end),
+//!   action a_{t+1} (stored on step t+1), reward Σ_{k=1..m} γ^{k-1}(Π_{j<k} d_{t+j}) r_{t+k},
+//!   discount γ^m Π_{j≤m} d_{t+j} (0 after a terminal, nonzero through a truncation), obs
+//!   the stack at t and next obs the stack at t+m. A stack of depth S holds the frames of
+//!   t−S+1..t, oldest first (channels concatenated), repeating the episode's first frame
+//!   before the episode start (DrQ-v2).
+//! - A sequence of length L starting at item t holds t..t+L−1 of one episode.
+//! - Eviction is FIFO by step id: the table holds the newest `capacity` steps. Evicting a
+//!   step removes the items whose frame stack needs it. The ring has a few more slots
+//!   than the capacity, and a batch being copied pins the oldest step it reads: an insert
+//!   that would overwrite a pinned slot waits, so no window being served is ever broken.
+//! - An actor that dies (`close_actor`), or a FIRST step for a slot whose episode is still
+//!   open, closes the open episode as truncated.
+
+use std::collections::HashMap;
+use std::sync::{Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use mmrl_shared::wire::{
+    EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, StepHeader, StepLayout, batch_status,
+    sample_kind, step_flags,
+};
+
+use crate::batch::{ArraySpec, BatchLayout, HEADER_BYTES, empty_header, encode_header};
+use crate::config::{ReplayConfig, SelectorKind};
+use crate::limiter::{LimiterError, RateLimiter};
+use crate::ring::{Ring, RingAllocError};
+use crate::selector::{Selector, SplitMix64};
+
+#[cfg(target_endian = "big")]
+compile_error!("the replay table copies little-endian wire f32s verbatim into batches");
+
+/// "No step" in links.
+pub const NONE: u64 = u64::MAX;
+/// Largest batch a request may ask for.
+pub const MAX_BATCH: u32 = 1 << 16;
+
+/// Why a step or request was refused; the code indexes `ReplayStats::rejected_by_reason`
+/// and is the `detail` of a REJECTED batch header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum Reason {
+    /// Header schema version differs from ours.
+    SchemaVersion = 0,
+    /// Header layout hash differs from the table's `EnvSpec`.
+    LayoutHash = 1,
+    /// Payload length differs from the step layout.
+    PayloadLength = 2,
+    /// A NaN or infinite value in the step.
+    NonFinite = 3,
+    /// An action outside the spec's bounds.
+    ActionBounds = 4,
+    /// Unknown or contradictory flag bits.
+    BadFlags = 5,
+    /// Episode order broken (no FIRST step, a gap in step indices).
+    EpisodeOrder = 6,
+    /// Discount outside [0, 1], or a terminal with a nonzero discount.
+    BadDiscount = 7,
+    /// A malformed sample request (kind, batch, gamma, length).
+    BadRequest = 8,
+    /// A request for another `EnvSpec` (layout hash) or schema.
+    RequestLayout = 9,
+    /// The response buffer is too small for the batch.
+    BufferTooSmall = 10,
+    /// The batch is larger than the rate limiter's error buffer can ever admit.
+    BatchAboveLimiter = 11,
+    /// The request's n-step exceeds the table's `n_step`.
+    NStepTooLong = 12,
+    /// A priority update that is negative or not finite.
+    BadPriority = 13,
+    /// No episode in the table is long enough for the requested sequence.
+    SequenceUnavailable = 14,
+}
+
+impl Reason {
+    /// Every reason, by code.
+    pub const ALL: [Reason; 15] = [
+        Reason::SchemaVersion,
+        Reason::LayoutHash,
+        Reason::PayloadLength,
+        Reason::NonFinite,
+        Reason::ActionBounds,
+        Reason::BadFlags,
+        Reason::EpisodeOrder,
+        Reason::BadDiscount,
+        Reason::BadRequest,
+        Reason::RequestLayout,
+        Reason::BufferTooSmall,
+        Reason::BatchAboveLimiter,
+        Reason::NStepTooLong,
+        Reason::BadPriority,
+        Reason::SequenceUnavailable,
+    ];
+
+    /// The code.
+    pub fn code(self) -> u32 {
+        self as u32
+    }
+
+    /// A short name for logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Reason::SchemaVersion => "schema_version",
+            Reason::LayoutHash => "layout_hash",
+            Reason::PayloadLength => "payload_length",
+            Reason::NonFinite => "non_finite",
+            Reason::ActionBounds => "action_bounds",
+            Reason::BadFlags => "bad_flags",
+            Reason::EpisodeOrder => "episode_order",
+            Reason::BadDiscount => "bad_discount",
+            Reason::BadRequest => "bad_request",
+            Reason::RequestLayout => "request_layout",
+            Reason::BufferTooSmall => "buffer_too_small",
+            Reason::BatchAboveLimiter => "batch_above_limiter",
+            Reason::NStepTooLong => "n_step_too_long",
+            Reason::BadPriority => "bad_priority",
+            Reason::SequenceUnavailable => "sequence_unavailable",
+        }
+    }
+}
+
+/// Why a table could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum TableError {
+    #[error("rate limiter: {0}")]
+    Limiter(#[from] LimiterError),
+    #[error(transparent)]
+    Alloc(#[from] RingAllocError),
+    #[error("{field} must be at least 1")]
+    Zero { field: &'static str },
+    #[error(
+        "byte_budget {budget} holds {fits} steps of {per_step} bytes; the table needs at \
+         least frame_stack + n_step + 1 = {needed}"
+    )]
+    BudgetTooSmall { budget: u64, per_step: usize, fits: u64, needed: u64 },
+    #[error("{name} = {value} must be a finite number >= 0")]
+    BadExponent { name: &'static str, value: f64 },
+}
+
+/// Why an insert did not store the step.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InsertError {
+    #[error("step rejected ({}): {detail}", reason.name())]
+    Rejected { reason: Reason, detail: String },
+    #[error("insert waited {waited_ms} ms for {why} and timed out")]
+    Timeout { waited_ms: u64, why: &'static str },
+    #[error("the table is shutting down")]
+    Shutdown,
+}
+
+/// Why a sample request was not served (a header saying so was written when it fits).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SampleError {
+    #[error("request rejected ({}): {detail}", reason.name())]
+    Rejected { reason: Reason, detail: String },
+    #[error("sample waited {waited_ms} ms for {why} and timed out")]
+    Timeout { waited_ms: u64, why: &'static str },
+    #[error("the table is shutting down")]
+    Shutdown,
+}
+
+/// What a served batch held.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleSummary {
+    /// Rows.
+    pub rows: usize,
+    /// Bytes of the response used.
+    pub bytes: usize,
+    /// Whether the request had to wait for the rate limiter or an empty table.
+    pub waited: bool,
+}
+
+/// Per-step metadata (the payload lives in the ring).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct StepMeta {
+    /// Global id held by this slot, or NONE.
+    pub id: u64,
+    /// Previous step of the episode, or NONE at its first step.
+    pub prev: u64,
+    /// Next step of the episode, or NONE (not arrived, or the episode ended here).
+    pub next: u64,
+    pub episode: u64,
+    pub policy_version: u64,
+    pub actor: u32,
+    pub env_slot: u32,
+    pub step_index: u32,
+    pub times_sampled: u32,
+    pub reward: f32,
+    pub discount: f32,
+    pub flags: u8,
+    /// Held by the selector.
+    pub item: bool,
+}
+
+impl StepMeta {
+    pub(crate) const EMPTY: StepMeta = StepMeta {
+        id: NONE,
+        prev: NONE,
+        next: NONE,
+        episode: 0,
+        policy_version: 0,
+        actor: 0,
+        env_slot: 0,
+        step_index: 0,
+        times_sampled: 0,
+        reward: 0.0,
+        discount: 0.0,
+        flags: 0,
+        item: false,
+    };
+
+    fn ends(&self) -> bool {
+        self.flags & (step_flags::TERMINAL | step_flags::TRUNCATED) != 0
+    }
+}
+
+/// The open episode of one (actor, env slot).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct OpenEpisode {
+    pub episode: u64,
+    pub last_id: u64,
+    pub last_index: u32,
+}
+
+/// Event counters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub(crate) struct Counters {
+    pub steps_inserted: u64,
+    pub items_sampled: u64,
+    pub batches: u64,
+    pub insert_waits: u64,
+    pub sample_waits: u64,
+    pub insert_timeouts: u64,
+    pub sample_timeouts: u64,
+    pub episodes_truncated: u64,
+    pub rejected: [u64; 16],
+}
+
+/// Everything behind the table lock.
+#[derive(Debug)]
+pub(crate) struct State {
+    pub next_id: u64,
+    pub meta: Vec<StepMeta>,
+    pub episodes: HashMap<(u32, u32), OpenEpisode>,
+    pub selector: Selector,
+    pub limiter: RateLimiter,
+    /// In-flight readers: (pin id, oldest step id they read).
+    pub pins: Vec<(u64, u64)>,
+    pub next_pin: u64,
+    pub rng: SplitMix64,
+    pub counters: Counters,
+    pub shutdown: bool,
+}
+
+/// Sizes derived from the config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Geometry {
+    /// Steps held (logical capacity).
+    pub capacity: u64,
+    /// Ring slots (capacity plus slack for in-flight readers).
+    pub slots: u64,
+}
+
+/// The replay table (see the module doc).
+#[derive(Debug)]
+pub struct Table {
+    pub(crate) spec: EnvSpec,
+    pub(crate) layout: StepLayout,
+    pub(crate) config: ReplayConfig,
+    pub(crate) geometry: Geometry,
+    pub(crate) ring: Ring,
+    pub(crate) state: Mutex<State>,
+    changed: Condvar,
+    frame_stack: u64,
+    n_step: u32,
+    workers: usize,
+}
+
+fn recover<T>(result: std::sync::LockResult<T>) -> T {
+    result.unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+impl Table {
+    /// Builds an empty table for `spec`, checking the config (rate-limiter deadlocks,
+    /// budget) and allocating the ring.
+    pub fn new(spec: EnvSpec, config: &ReplayConfig) -> Result<Self, TableError> {
+        if config.capacity == 0 {
+            return Err(TableError::Zero { field: "capacity" });
+        }
+        if config.n_step == 0 {
+            return Err(TableError::Zero { field: "n_step" });
+        }
+        for (name, value) in [
+            ("priority_exponent", config.priority_exponent),
+            ("importance_exponent", config.importance_exponent),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(TableError::BadExponent { name, value });
+            }
+        }
+        let layout = spec.step_layout();
+        let record = layout.total.max(1).next_multiple_of(64);
+        let selector_bytes = match config.selector {
+            SelectorKind::Uniform => 12,
+            SelectorKind::Prioritized => 32,
+            SelectorKind::Fifo | SelectorKind::Lifo => 24,
+        };
+        let per_step = record + std::mem::size_of::<StepMeta>() + selector_bytes;
+        let fits = config.byte_budget / per_step as u64;
+        let mut capacity = config.capacity.min(fits - fits / 33);
+        let needed = u64::from(spec.frame_stack) + u64::from(config.n_step) + 1;
+        if capacity < needed {
+            return Err(TableError::BudgetTooSmall {
+                budget: config.byte_budget,
+                per_step,
+                fits,
+                needed,
+            });
+        }
+        capacity = capacity.max(needed);
+        let slack = (capacity / 32).max(8);
+        let geometry = Geometry { capacity, slots: capacity + slack };
+        let limiter = RateLimiter::new(&config.rate_limiter, capacity, config.max_times_sampled)?;
+        let ring = Ring::new(geometry.slots as usize, layout.total)?;
+        let state = State {
+            next_id: 0,
+            meta: vec![StepMeta::EMPTY; geometry.slots as usize],
+            episodes: HashMap::new(),
+            selector: Selector::new(config.selector, geometry.slots as usize),
+            limiter,
+            pins: Vec::new(),
+            next_pin: 0,
+            rng: SplitMix64(config.seed ^ 0x5eed_0f_7ab1e),
+            counters: Counters::default(),
+            shutdown: false,
+        };
+        Ok(Table {
+            spec,
+            layout,
+            config: config.clone(),
+            geometry,
+            ring,
+            state: Mutex::new(state),
+            changed: Condvar::new(),
+            frame_stack: u64::from(spec.frame_stack),
+            n_step: config.n_step,
+            workers: config.worker_count(),
+        })
+    }
+
+    /// The table's spec.
+    pub fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    /// Steps the table holds at most (after the byte budget).
+    pub fn capacity(&self) -> u64 {
+        self.geometry.capacity
+    }
+
+    /// Bytes of storage per stored step (ring record, metadata, selector entry).
+    pub fn bytes_per_step(&self) -> usize {
+        let selector = match self.config.selector {
+            SelectorKind::Uniform => 12,
+            SelectorKind::Prioritized => 32,
+            SelectorKind::Fifo | SelectorKind::Lifo => 24,
+        };
+        self.ring.record_bytes() + std::mem::size_of::<StepMeta>() + selector
+    }
+
+    /// Response bytes a request needs (header included), or the rejection.
+    pub fn response_bytes(&self, request: &SampleRequest) -> Result<usize, SampleError> {
+        self.request_layout(request).map(|layout| layout.total).map_err(|(reason, detail)| {
+            SampleError::Rejected { reason, detail }
+        })
+    }
+
+    pub(crate) fn lock(&self) -> MutexGuard<'_, State> {
+        recover(self.state.lock())
+    }
+
+    pub(crate) fn notify(&self) {
+        self.changed.notify_all();
+    }
+
+    /// Wakes every waiter with a shutdown answer; later inserts and samples fail.
+    pub fn shutdown(&self) {
+        self.lock().shutdown = true;
+        self.notify();
+    }
+
+    pub(crate) fn slot(&self, id: u64) -> usize {
+        (id % self.geometry.slots) as usize
+    }
+
+    fn oldest(&self, state: &State) -> u64 {
+        state.next_id.saturating_sub(self.geometry.capacity)
+    }
+
+    fn present(&self, state: &State, id: u64) -> bool {
+        id != NONE && id < state.next_id && id >= self.oldest(state)
+    }
+
+    fn count_reject(&self, reason: Reason) {
+        self.lock().counters.rejected[reason.code() as usize] += 1;
+    }
+
+    /// Checks everything of a step that does not need the table state.
+    fn validate_step(&self, header: &StepHeader, payload: &[u8]) -> Result<(), (Reason, String)> {
+        if header.schema_version != SCHEMA_VERSION {
+            return Err((
+                Reason::SchemaVersion,
+                format!("step schema v{}, replay schema v{SCHEMA_VERSION}", header.schema_version),
+            ));
+        }
+        if header.layout_hash != self.spec.layout_hash {
+            return Err((
+                Reason::LayoutHash,
+                format!(
+                    "step layout hash {:#018x}, replay table {:#018x} ({})",
+                    header.layout_hash, self.spec.layout_hash, self.spec
+                ),
+            ));
+        }
+        if payload.len() != self.layout.total {
+            return Err((
+                Reason::PayloadLength,
+                format!("payload of {} bytes, the layout has {}", payload.len(), self.layout.total),
+            ));
+        }
+        let flags = header.flags;
+        let first = flags & step_flags::FIRST != 0;
+        let terminal = flags & step_flags::TERMINAL != 0;
+        if flags & !step_flags::ALL != 0
+            || (terminal && flags & step_flags::TRUNCATED != 0)
+            || (first && header.step_index != 0)
+            || (!first && header.step_index == 0)
+        {
+            return Err((
+                Reason::BadFlags,
+                format!("flags {flags:#04x} at step index {}", header.step_index),
+            ));
+        }
+        if !header.reward.is_finite() || !header.discount.is_finite() {
+            return Err((
+                Reason::NonFinite,
+                format!("reward {} discount {}", header.reward, header.discount),
+            ));
+        }
+        if !(0.0..=1.0).contains(&header.discount) || (terminal && header.discount != 0.0) {
+            return Err((
+                Reason::BadDiscount,
+                format!("discount {} (terminal: {terminal})", header.discount),
+            ));
+        }
+        let floats = &payload[self.layout.proprio_offset..self.layout.total];
+        for (index, chunk) in floats.chunks_exact(4).enumerate() {
+            let value = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
+            if !value.is_finite() {
+                return Err((Reason::NonFinite, format!("payload f32 #{index} is {value}")));
+            }
+        }
+        if !first {
+            let actions = &payload[self.layout.action_offset..self.layout.total];
+            for (index, chunk) in actions.chunks_exact(4).enumerate() {
+                let value = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
+                let (low, high) = (self.spec.action_low[index], self.spec.action_high[index]);
+                let slack = 1e-5 * (high - low);
+                if value < low - slack || value > high + slack {
+                    return Err((
+                        Reason::ActionBounds,
+                        format!("action[{index}] = {value} outside [{low}, {high}]"),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Stores one step from the wire. Waits (up to the limiter's `insert_timeout_ms`) while
+    /// the rate limiter holds inserts back or a batch still reads the slot it would reuse.
+    /// Returns the step's global id.
+    pub fn insert(&self, header: &StepHeader, payload: &[u8]) -> Result<u64, InsertError> {
+        if let Err((reason, detail)) = self.validate_step(header, payload) {
+            self.count_reject(reason);
+            return Err(InsertError::Rejected { reason, detail });
+        }
+        let start = Instant::now();
+        let deadline = start + Duration::from_millis(self.config.rate_limiter.insert_timeout_ms);
+        let mut state = self.lock();
+        let mut waited = false;
+        loop {
+            if state.shutdown {
+                return Err(InsertError::Shutdown);
+            }
+            let limiter_ok = state.limiter.can_insert(1);
+            let id = state.next_id;
+            let reused = id.checked_sub(self.geometry.slots);
+            let pin_ok = reused.is_none_or(|old| state.pins.iter().all(|&(_, min)| min > old));
+            if limiter_ok && pin_ok {
+                break;
+            }
+            if !waited {
+                waited = true;
+                state.counters.insert_waits += 1;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                state.counters.insert_timeouts += 1;
+                return Err(InsertError::Timeout {
+                    waited_ms: (now - start).as_millis() as u64,
+                    why: if limiter_ok { "a batch reading the oldest slot" } else { "the rate limiter" },
+                });
+            }
+            state = recover(self.changed.wait_timeout(state, deadline - now)).0;
+        }
+        let key = (header.actor, header.env_slot);
+        let first = header.has(step_flags::FIRST);
+        let prev = if first {
+            if let Some(open) = state.episodes.remove(&key) {
+                self.truncate_open(&mut state, open);
+            }
+            NONE
+        } else {
+            match state.episodes.get(&key).copied() {
+                Some(open)
+                    if open.episode == header.episode
+                        && header.step_index == open.last_index.wrapping_add(1) =>
+                {
+                    open.last_id
+                }
+                Some(open) => {
+                    state.episodes.remove(&key);
+                    self.truncate_open(&mut state, open);
+                    state.counters.rejected[Reason::EpisodeOrder.code() as usize] += 1;
+                    drop(state);
+                    self.notify();
+                    return Err(InsertError::Rejected {
+                        reason: Reason::EpisodeOrder,
+                        detail: format!(
+                            "actor {} slot {}: step {} of episode {} after step {} of episode \
+                             {}; the open episode was closed as truncated",
+                            key.0, key.1, header.step_index, header.episode, open.last_index,
+                            open.episode
+                        ),
+                    });
+                }
+                None => {
+                    state.counters.rejected[Reason::EpisodeOrder.code() as usize] += 1;
+                    return Err(InsertError::Rejected {
+                        reason: Reason::EpisodeOrder,
+                        detail: format!(
+                            "actor {} slot {}: step {} of episode {} without an open episode \
+                             (its FIRST step is missing)",
+                            key.0, key.1, header.step_index, header.episode
+                        ),
+                    });
+                }
+            }
+        };
+        let id = state.next_id;
+        state.next_id = id + 1;
+        if let Some(evicted) = (id + 1).checked_sub(self.geometry.capacity + 1) {
+            self.evict(&mut state, evicted);
+        }
+        let slot = self.slot(id);
+        state.meta[slot] = StepMeta {
+            id,
+            prev,
+            next: NONE,
+            episode: header.episode,
+            policy_version: header.policy_version,
+            actor: header.actor,
+            env_slot: header.env_slot,
+            step_index: header.step_index,
+            times_sampled: 0,
+            reward: header.reward,
+            discount: header.discount,
+            flags: header.flags,
+            item: false,
+        };
+        // SAFETY: under the lock; the loop above saw no pin on the step this slot held.
+        unsafe { self.ring.record_mut(slot)[..payload.len()].copy_from_slice(payload) };
+        if prev != NONE {
+            let prev_slot = self.slot(prev);
+            if state.meta[prev_slot].id == prev {
+                state.meta[prev_slot].next = id;
+            }
+        }
+        let ends = header.flags & (step_flags::TERMINAL | step_flags::TRUNCATED) != 0;
+        if ends {
+            state.episodes.remove(&key);
+        } else {
+            state.episodes.insert(
+                key,
+                OpenEpisode { episode: header.episode, last_id: id, last_index: header.step_index },
+            );
+        }
+        self.release_ready(&mut state, id, ends, true);
+        state.counters.steps_inserted += 1;
+        drop(state);
+        self.notify();
+        Ok(id)
+    }
+
+    /// Closes every open episode of an actor as truncated (it died or restarted); returns
+    /// how many were closed.
+    pub fn close_actor(&self, actor: u32) -> usize {
+        let mut state = self.lock();
+        let mut keys: Vec<(u32, u32)> =
+            state.episodes.keys().filter(|key| key.0 == actor).copied().collect();
+        keys.sort_unstable();
+        for key in &keys {
+            if let Some(open) = state.episodes.remove(key) {
+                self.truncate_open(&mut state, open);
+            }
+        }
+        drop(state);
+        self.notify();
+        keys.len()
+    }
+
+    /// Marks the last step of an open episode truncated and makes the steps whose window
+    /// it shortened sampleable.
+    fn truncate_open(&self, state: &mut State, open: OpenEpisode) {
+        state.counters.episodes_truncated += 1;
+        if !self.present(state, open.last_id) {
+            return;
+        }
+        let slot = self.slot(open.last_id);
+        state.meta[slot].flags |= step_flags::TRUNCATED;
+        self.release_ready(state, open.last_id, true, false);
+    }
+
+    /// After step `id` arrived: its n-th predecessor becomes an item (when `with_nth`),
+    /// and when the episode ends here, every nearer predecessor too.
+    fn release_ready(&self, state: &mut State, id: u64, ends: bool, with_nth: bool) {
+        let mut current = id;
+        let mut made = 0;
+        for k in 1..=self.n_step {
+            let prev = state.meta[self.slot(current)].prev;
+            if !self.present(state, prev) {
+                break;
+            }
+            current = prev;
+            if (k == self.n_step && with_nth) || (k < self.n_step && ends) {
+                made += self.make_item(state, current);
+            }
+        }
+        state.limiter.inserted(made);
+    }
+
+    /// Makes step `id` an item if it and the steps of its frame stack are present.
+    fn make_item(&self, state: &mut State, id: u64) -> u64 {
+        if !self.present(state, id) || state.meta[self.slot(id)].item {
+            return 0;
+        }
+        let mut current = id;
+        for _ in 1..self.frame_stack {
+            let meta = &state.meta[self.slot(current)];
+            if meta.flags & step_flags::FIRST != 0 {
+                break;
+            }
+            if !self.present(state, meta.prev) {
+                return 0;
+            }
+            current = meta.prev;
+        }
+        let slot = self.slot(id);
+        state.meta[slot].item = true;
+        state.selector.insert(id, slot, None);
+        1
+    }
+
+    fn remove_item(&self, state: &mut State, id: u64) {
+        let slot = self.slot(id);
+        if state.meta[slot].id == id && state.meta[slot].item {
+            state.meta[slot].item = false;
+            state.selector.remove(id, slot, self.geometry.slots as usize);
+            state.limiter.deleted(1);
+        }
+    }
+
+    /// Step `id` left the table: drop its item and the items whose stack reaches it.
+    fn evict(&self, state: &mut State, id: u64) {
+        let slot = self.slot(id);
+        if state.meta[slot].id != id {
+            return;
+        }
+        self.remove_item(state, id);
+        let mut current = id;
+        for _ in 1..self.frame_stack {
+            let next = state.meta[self.slot(current)].next;
+            if next == NONE {
+                break;
+            }
+            self.remove_item(state, next);
+            current = next;
+        }
+    }
+
+    /// Sets priorities of items by key (the learner's TD errors); keys no longer held are
+    /// skipped. Returns how many were applied.
+    pub fn update_priorities(&self, updates: &[(u64, f64)]) -> Result<usize, SampleError> {
+        let mut state = self.lock();
+        let mut applied = 0;
+        for &(key, priority) in updates {
+            if !(priority.is_finite() && priority >= 0.0) {
+                state.counters.rejected[Reason::BadPriority.code() as usize] += 1;
+                return Err(SampleError::Rejected {
+                    reason: Reason::BadPriority,
+                    detail: format!("priority {priority} for key {key}"),
+                });
+            }
+            if self.present(&state, key) && state.meta[self.slot(key)].item {
+                let slot = self.slot(key);
+                state.selector.set_priority(slot, priority.powf(self.config.priority_exponent));
+                applied += 1;
+            }
+        }
+        Ok(applied)
+    }
+
+    fn request_layout(&self, request: &SampleRequest) -> Result<BatchLayout, (Reason, String)> {
+        if request.schema_version != SCHEMA_VERSION {
+            return Err((
+                Reason::RequestLayout,
+                format!("request schema v{}, replay v{SCHEMA_VERSION}", request.schema_version),
+            ));
+        }
+        if request.layout_hash != self.spec.layout_hash {
+            return Err((
+                Reason::RequestLayout,
+                format!(
+                    "request layout hash {:#018x}, replay table {:#018x} ({})",
+                    request.layout_hash, self.spec.layout_hash, self.spec
+                ),
+            ));
+        }
+        if request.batch == 0 || request.batch > MAX_BATCH {
+            return Err((Reason::BadRequest, format!("batch {} not in 1..={MAX_BATCH}", request.batch)));
+        }
+        let batch = request.batch as usize;
+        match request.kind {
+            sample_kind::TRANSITIONS => {
+                if request.n_step == 0 {
+                    return Err((Reason::BadRequest, "n_step 0".to_string()));
+                }
+                if request.n_step > self.n_step {
+                    return Err((
+                        Reason::NStepTooLong,
+                        format!("n_step {} above the table's n_step {}", request.n_step, self.n_step),
+                    ));
+                }
+                if !(request.gamma.is_finite() && (0.0..=1.0).contains(&request.gamma)) {
+                    return Err((Reason::BadRequest, format!("gamma {} not in [0, 1]", request.gamma)));
+                }
+                Ok(BatchLayout::transitions(&self.spec, batch))
+            }
+            sample_kind::SEQUENCES => {
+                let len = u64::from(request.sequence_len);
+                if len == 0 || len > self.geometry.capacity {
+                    return Err((
+                        Reason::BadRequest,
+                        format!("sequence_len {len} not in 1..={}", self.geometry.capacity),
+                    ));
+                }
+                Ok(BatchLayout::sequences(&self.spec, batch, len as usize))
+            }
+            kind => Err((Reason::BadRequest, format!("unknown sample kind {kind}"))),
+        }
+    }
+
+    /// Serves one request into `out` (header at the start, arrays after it; see
+    /// [`crate::batch`]) with every worker thread. On refusal or timeout a header saying
+    /// so is written when `out` holds one.
+    pub fn sample_into(&self, request: &SampleRequest, out: &mut [u8]) -> Result<SampleSummary, SampleError> {
+        self.sample_into_with(request, out, self.workers)
+    }
+
+    /// [`Table::sample_into`] with a given number of worker threads.
+    pub fn sample_into_with(
+        &self,
+        request: &SampleRequest,
+        out: &mut [u8],
+        workers: usize,
+    ) -> Result<SampleSummary, SampleError> {
+        let reject = |table: &Table, out: &mut [u8], reason: Reason, detail: String| {
+            table.count_reject(reason);
+            if out.len() >= HEADER_BYTES {
+                let header = empty_header(
+                    batch_status::REJECTED,
+                    reason.code(),
+                    request.request_id,
+                    table.spec.layout_hash,
+                );
+                encode_header(&header, out);
+            }
+            Err(SampleError::Rejected { reason, detail })
+        };
+        let layout = match self.request_layout(request) {
+            Ok(layout) => layout,
+            Err((reason, detail)) => return reject(self, out, reason, detail),
+        };
+        if out.len() < layout.total {
+            let detail = format!("response of {} bytes, the batch needs {}", out.len(), layout.total);
+            return reject(self, out, Reason::BufferTooSmall, detail);
+        }
+        let rows = layout.rows;
+        let start = Instant::now();
+        let deadline = start + Duration::from_millis(u64::from(request.timeout_ms));
+        let mut state = self.lock();
+        if rows as u64 > state.limiter.max_batch() {
+            let detail = format!(
+                "batch {rows} exceeds the rate limiter's error-buffer span {}: it could never be admitted",
+                state.limiter.max_batch()
+            );
+            drop(state);
+            return reject(self, out, Reason::BatchAboveLimiter, detail);
+        }
+        let need_items = if self.config.max_times_sampled > 0 { rows as u64 } else { 1 };
+        let mut waited = false;
+        loop {
+            if state.shutdown {
+                return Err(SampleError::Shutdown);
+            }
+            let limiter_ok = state.limiter.can_sample(rows as u64);
+            if limiter_ok && state.selector.len() >= need_items {
+                break;
+            }
+            if !waited {
+                waited = true;
+                state.counters.sample_waits += 1;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                state.counters.sample_timeouts += 1;
+                let header = empty_header(
+                    batch_status::TIMEOUT,
+                    0,
+                    request.request_id,
+                    self.spec.layout_hash,
+                );
+                encode_header(&header, out);
+                return Err(SampleError::Timeout {
+                    waited_ms: (now - start).as_millis() as u64,
+                    why: if limiter_ok { "items in the table" } else { "the rate limiter" },
+                });
+            }
+            state = recover(self.changed.wait_timeout(state, deadline - now)).0;
+        }
+        let plan = match request.kind {
+            sample_kind::TRANSITIONS => self.plan_transitions(&mut state, request, &layout, out),
+            _ => self.plan_sequences(&mut state, request, &layout, out),
+        };
+        let plan = match plan {
+            Ok(plan) => plan,
+            Err((reason, detail)) => {
+                drop(state);
+                return reject(self, out, reason, detail);
+            }
+        };
+        state.limiter.sampled(rows as u64);
+        state.counters.items_sampled += rows as u64;
+        state.counters.batches += 1;
+        let pin = state.next_pin;
+        state.next_pin += 1;
+        let oldest_read = plan.ids.iter().copied().min().unwrap_or(NONE);
+        state.pins.push((pin, oldest_read));
+        drop(state);
+        self.notify();
+
+        self.copy_rows(&plan, &layout, out, workers.max(1).min(rows));
+
+        let mut state = self.lock();
+        state.pins.retain(|&(id, _)| id != pin);
+        drop(state);
+        self.notify();
+        encode_header(&layout.header(request.request_id, self.spec.layout_hash), out);
+        Ok(SampleSummary { rows, bytes: layout.total, waited })
+    }
+
+    /// Records one sample of an item; drops it once `max_times_sampled` is reached.
+    /// Returns true when it was dropped.
+    fn sampled_once(&self, state: &mut State, key: u64) -> bool {
+        let slot = self.slot(key);
+        state.meta[slot].times_sampled += 1;
+        let max = self.config.max_times_sampled;
+        if max > 0 && state.meta[slot].times_sampled >= max {
+            self.remove_item(state, key);
+            return true;
+        }
+        false
+    }
+
+    /// The frame-stack ids ending at `id`, oldest first, repeating the episode's first.
+    fn stack_ids(&self, state: &State, id: u64, out: &mut [u64]) {
+        let depth = out.len();
+        let mut current = id;
+        out[depth - 1] = id;
+        for index in (0..depth - 1).rev() {
+            let meta = &state.meta[self.slot(current)];
+            if meta.flags & step_flags::FIRST == 0 && meta.prev != NONE {
+                current = meta.prev;
+            }
+            out[index] = current;
+        }
+    }
+
+    fn plan_transitions(
+        &self,
+        state: &mut State,
+        request: &SampleRequest,
+        layout: &BatchLayout,
+        out: &mut [u8],
+    ) -> Result<Plan, (Reason, String)> {
+        let rows = layout.rows;
+        let depth = self.frame_stack as usize;
+        let width = 2 * depth + 3;
+        let mut ids = vec![0u64; rows * width];
+        let mut probabilities = vec![1.0f64; rows];
+        let gamma = request.gamma;
+        let base = state.next_id.saturating_sub(self.geometry.slots);
+        let slots = self.geometry.slots as usize;
+        let mut offset = 0;
+        for row in 0..rows {
+            let Some(key) = state.selector.pick(&mut state.rng, offset, 0, slots, base) else {
+                return Err((Reason::BadRequest, "the table ran out of items mid-batch".into()));
+            };
+            probabilities[row] = state.selector.probability(self.slot(key));
+            let row_ids = &mut ids[row * width..(row + 1) * width];
+            self.stack_ids(state, key, &mut row_ids[..depth]);
+            let mut reward = 0.0f32;
+            let mut discount = 1.0f32;
+            let mut current = key;
+            let mut action_id = NONE;
+            for _ in 0..request.n_step {
+                let meta = &state.meta[self.slot(current)];
+                if meta.ends() || meta.next == NONE {
+                    break;
+                }
+                let next = state.meta[self.slot(meta.next)];
+                if action_id == NONE {
+                    action_id = meta.next;
+                }
+                reward += discount * next.reward;
+                discount *= gamma * next.discount;
+                current = meta.next;
+            }
+            self.stack_ids(state, current, &mut row_ids[depth..2 * depth]);
+            row_ids[2 * depth] = key;
+            row_ids[2 * depth + 1] = if action_id == NONE { key } else { action_id };
+            row_ids[2 * depth + 2] = current;
+            write_f32(out, layout, crate::batch_names::REWARD, row, reward);
+            write_f32(out, layout, crate::batch_names::DISCOUNT, row, discount);
+            write_u64(out, layout, crate::batch_names::KEY, row, key);
+            if !self.sampled_once(state, key) {
+                offset += 1;
+            }
+        }
+        // Importance weights (N·P)^-β normalised by the batch maximum; 1 for uniform.
+        let count = state.selector.len().max(1) as f64;
+        let beta = self.config.importance_exponent;
+        let weights: Vec<f64> = probabilities.iter().map(|&p| (count * p).powf(-beta)).collect();
+        let max = weights.iter().copied().fold(f64::MIN_POSITIVE, f64::max);
+        for (row, weight) in weights.iter().enumerate() {
+            let value = if self.config.selector == SelectorKind::Prioritized { weight / max } else { 1.0 };
+            write_f32(out, layout, crate::batch_names::PRIORITY_WEIGHT, row, value as f32);
+        }
+        Ok(Plan { kind: PlanKind::Transitions { depth }, ids, width })
+    }
+
+    fn plan_sequences(
+        &self,
+        state: &mut State,
+        request: &SampleRequest,
+        layout: &BatchLayout,
+        out: &mut [u8],
+    ) -> Result<Plan, (Reason, String)> {
+        let rows = layout.rows;
+        let len = request.sequence_len as usize;
+        let mut ids = vec![0u64; rows * len];
+        let base = state.next_id.saturating_sub(self.geometry.slots);
+        let slots = self.geometry.slots as usize;
+        let attempts = 64 + 4 * state.selector.len().min(1 << 12) as usize;
+        let mut offset = 0;
+        for row in 0..rows {
+            let mut found = None;
+            for attempt in 0..attempts {
+                let Some(key) = state.selector.pick(&mut state.rng, offset, attempt, slots, base) else {
+                    break;
+                };
+                let row_ids = &mut ids[row * len..(row + 1) * len];
+                let mut current = key;
+                let mut complete = true;
+                for (index, slot_id) in row_ids.iter_mut().enumerate() {
+                    *slot_id = current;
+                    if index + 1 < len {
+                        let meta = &state.meta[self.slot(current)];
+                        if meta.ends() || meta.next == NONE {
+                            complete = false;
+                            break;
+                        }
+                        current = meta.next;
+                    }
+                }
+                if complete {
+                    found = Some((key, attempt));
+                    break;
+                }
+            }
+            let Some((key, attempt)) = found else {
+                return Err((
+                    Reason::SequenceUnavailable,
+                    format!("no item starts {len} steps of one episode (tried {attempts} picks)"),
+                ));
+            };
+            for step in 0..len {
+                let meta = state.meta[self.slot(ids[row * len + step])];
+                let at = row * len + step;
+                write_f32(out, layout, crate::batch_names::REWARD, at, meta.reward);
+                write_f32(out, layout, crate::batch_names::DISCOUNT, at, meta.discount);
+                write_u8(out, layout, crate::batch_names::FIRST, at, u8::from(meta.flags & step_flags::FIRST != 0));
+                write_u8(out, layout, crate::batch_names::TERMINAL, at, u8::from(meta.flags & step_flags::TERMINAL != 0));
+            }
+            write_u64(out, layout, crate::batch_names::KEY, row, key);
+            if !self.sampled_once(state, key) {
+                offset += 1 + attempt;
+            }
+        }
+        Ok(Plan { kind: PlanKind::Sequences { len }, ids, width: len })
+    }
+
+    /// Copies the per-step payload parts of a plan into the response, rows split between
+    /// `workers` threads.
+    fn copy_rows(&self, plan: &Plan, layout: &BatchLayout, out: &mut [u8], workers: usize) {
+        let names: &[&str] = match plan.kind {
+            PlanKind::Transitions { .. } => &[
+                crate::batch_names::OBS,
+                crate::batch_names::PROPRIO,
+                crate::batch_names::STATE,
+                crate::batch_names::ACTION,
+                crate::batch_names::NEXT_OBS,
+                crate::batch_names::NEXT_PROPRIO,
+                crate::batch_names::NEXT_STATE,
+            ],
+            PlanKind::Sequences { .. } => &[
+                crate::batch_names::FRAMES,
+                crate::batch_names::PROPRIO,
+                crate::batch_names::STATE,
+                crate::batch_names::ACTION,
+            ],
+        };
+        let arrays: Vec<ArraySpec> = names.iter().filter_map(|name| layout.array(name).copied()).collect();
+        let rows = layout.rows;
+        let bounds: Vec<usize> = (0..=workers).map(|w| w * rows / workers).collect();
+        let mut parts = split_rows(out, &arrays, rows, &bounds);
+        if workers == 1 {
+            if let Some(slices) = parts.pop() {
+                self.copy_part(plan, 0..rows, slices);
+            }
+            return;
+        }
+        std::thread::scope(|scope| {
+            let mut handles = Vec::with_capacity(workers);
+            let mut first = None;
+            for (worker, slices) in parts.into_iter().enumerate() {
+                let range = bounds[worker]..bounds[worker + 1];
+                if worker == 0 {
+                    first = Some((range, slices));
+                } else {
+                    handles.push(scope.spawn(move || self.copy_part(plan, range, slices)));
+                }
+            }
+            if let Some((range, slices)) = first {
+                self.copy_part(plan, range, slices);
+            }
+        });
+    }
+
+    fn copy_part(&self, plan: &Plan, rows: std::ops::Range<usize>, mut slices: Vec<&mut [u8]>) {
+        let l = &self.layout;
+        let frame = l.frame_len;
+        let proprio = l.proprio_offset..l.state_offset;
+        let state = l.state_offset..l.action_offset;
+        let action = l.action_offset..l.total;
+        // SAFETY (every `record` below): the plan's ids are pinned until the copy ends.
+        let record = |id: u64| unsafe { self.ring.record(self.slot(id)) };
+        match plan.kind {
+            PlanKind::Transitions { depth } => {
+                let [obs, prop, st, act, next_obs, next_prop, next_st] = &mut slices[..] else {
+                    return;
+                };
+                for (local, row) in rows.enumerate() {
+                    let ids = &plan.ids[row * plan.width..(row + 1) * plan.width];
+                    let stack = depth * frame;
+                    for (index, &id) in ids[..depth].iter().enumerate() {
+                        obs[local * stack + index * frame..][..frame].copy_from_slice(&record(id)[..frame]);
+                    }
+                    for (index, &id) in ids[depth..2 * depth].iter().enumerate() {
+                        next_obs[local * stack + index * frame..][..frame].copy_from_slice(&record(id)[..frame]);
+                    }
+                    let (key, action_id, next) = (ids[2 * depth], ids[2 * depth + 1], ids[2 * depth + 2]);
+                    copy_row(prop, local, &record(key)[proprio.clone()]);
+                    copy_row(st, local, &record(key)[state.clone()]);
+                    copy_row(act, local, &record(action_id)[action.clone()]);
+                    copy_row(next_prop, local, &record(next)[proprio.clone()]);
+                    copy_row(next_st, local, &record(next)[state.clone()]);
+                }
+            }
+            PlanKind::Sequences { len } => {
+                let [frames, prop, st, act] = &mut slices[..] else {
+                    return;
+                };
+                for (local, row) in rows.enumerate() {
+                    for step in 0..len {
+                        let id = plan.ids[row * len + step];
+                        let at = local * len + step;
+                        let data = record(id);
+                        frames[at * frame..][..frame].copy_from_slice(&data[..frame]);
+                        copy_row(prop, at, &data[proprio.clone()]);
+                        copy_row(st, at, &data[state.clone()]);
+                        copy_row(act, at, &data[action.clone()]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Telemetry as published on the `episodes` side.
+    pub fn stats(&self) -> ReplayStats {
+        let state = self.lock();
+        let size = state.next_id.min(self.geometry.capacity);
+        let c = &state.counters;
+        ReplayStats {
+            schema_version: SCHEMA_VERSION,
+            reserved: 0,
+            size,
+            bytes: size * self.bytes_per_step() as u64,
+            inserts: c.steps_inserted,
+            samples: c.items_sampled,
+            insert_waits: c.insert_waits,
+            sample_waits: c.sample_waits,
+            rejected: c.rejected.iter().sum(),
+            rejected_by_reason: c.rejected,
+        }
+    }
+
+    /// Items (sampleable steps) held now.
+    pub fn item_count(&self) -> u64 {
+        self.lock().selector.len()
+    }
+
+    /// Keys of every item held now, ascending (diagnostics and tests).
+    pub fn item_keys(&self) -> Vec<u64> {
+        let state = self.lock();
+        let start = self.oldest(&state);
+        (start..state.next_id).filter(|&id| state.meta[self.slot(id)].item).collect()
+    }
+
+    /// Id the next stored step gets (steps inserted since the table began).
+    pub fn next_id(&self) -> u64 {
+        self.lock().next_id
+    }
+
+    /// The limiter's counters.
+    pub fn limiter_counters(&self) -> crate::limiter::LimiterCounters {
+        self.lock().limiter.counters
+    }
+
+    /// Timeouts so far: (inserts, samples).
+    pub fn timeouts(&self) -> (u64, u64) {
+        let state = self.lock();
+        (state.counters.insert_timeouts, state.counters.sample_timeouts)
+    }
+}
+
+/// Step ids a batch reads, row-major.
+struct Plan {
+    kind: PlanKind,
+    ids: Vec<u64>,
+    width: usize,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum PlanKind {
+    Transitions { depth: usize },
+    Sequences { len: usize },
+}
+
+fn copy_row(out: &mut [u8], row: usize, data: &[u8]) {
+    out[row * data.len()..][..data.len()].copy_from_slice(data);
+}
+
+fn write_f32(out: &mut [u8], layout: &BatchLayout, name: &str, index: usize, value: f32) {
+    if let Some(array) = layout.array(name) {
+        out[array.offset + 4 * index..][..4].copy_from_slice(&value.to_le_bytes());
+    }
+}
+
+fn write_u64(out: &mut [u8], layout: &BatchLayout, name: &str, index: usize, value: u64) {
+    if let Some(array) = layout.array(name) {
+        out[array.offset + 8 * index..][..8].copy_from_slice(&value.to_le_bytes());
+    }
+}
+
+fn write_u8(out: &mut [u8], layout: &BatchLayout, name: &str, index: usize, value: u8) {
+    if let Some(array) = layout.array(name) {
+        out[array.offset + index] = value;
+    }
+}
+
+/// Splits the regions of `arrays` (by increasing offset) into per-worker row ranges.
+fn split_rows<'a>(
+    out: &'a mut [u8],
+    arrays: &[ArraySpec],
+    rows: usize,
+    bounds: &[usize],
+) -> Vec<Vec<&'a mut [u8]>> {
+    let workers = bounds.len() - 1;
+    let mut parts: Vec<Vec<&'a mut [u8]>> = (0..workers).map(|_| Vec::with_capacity(arrays.len())).collect();
+    let mut rest: &'a mut [u8] = out;
+    let mut at = 0;
+    for array in arrays {
+        let tail = std::mem::take(&mut rest);
+        let (_, tail) = tail.split_at_mut(array.offset - at);
+        let (mut region, tail) = tail.split_at_mut(rows * array.row_bytes);
+        rest = tail;
+        at = array.offset + rows * array.row_bytes;
+        for (worker, part) in parts.iter_mut().enumerate() {
+            let bytes = (bounds[worker + 1] - bounds[worker]) * array.row_bytes;
+            let (chunk, remaining) = std::mem::take(&mut region).split_at_mut(bytes);
+            part.push(chunk);
+            region = remaining;
+        }
+    }
+    parts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::batch::BatchView;
+    use crate::config::RateLimiterConfig;
+    use mmrl_shared::wire::EnvSpecParams;
+    use std::sync::Arc;
+
+    fn spec() -> EnvSpec {
+        EnvSpec::new(&EnvSpecParams {
+            task: "test/tiny",
+            image: (1, 2, 2),
+            proprio_size: 2,
+            state_size: 1,
+            action_low: &[-1.0],
+            action_high: &[1.0],
+            frame_stack: 2,
+        })
+        .unwrap()
+    }
+
+    fn config(capacity: u64, min_size: u64) -> ReplayConfig {
+        ReplayConfig {
+            capacity,
+            n_step: 2,
+            workers: 2,
+            rate_limiter: RateLimiterConfig { min_size_to_sample: min_size, insert_timeout_ms: 50, ..Default::default() },
+            ..Default::default()
+        }
+    }
+
+    fn step(table: &Table, actor: u32, index: u32, flags: u8, reward: f32) -> Result<u64, InsertError> {
+        let spec = table.spec;
+        let layout = spec.step_layout();
+        let mut payload = vec![0u8; layout.total];
+        let v = index as f32;
+        layout.write(&mut payload, &[index as u8; 4], &[v, -v], &[v * 10.0], &[0.5]).unwrap();
+        let header = StepHeader {
+            schema_version: SCHEMA_VERSION,
+            actor,
+            env_slot: 0,
+            step_index: index,
+            episode: 0,
+            policy_version: 0,
+            layout_hash: spec.layout_hash,
+            reward,
+            discount: if flags & step_flags::TERMINAL != 0 { 0.0 } else { 1.0 },
+            flags,
+            reserved: [0; 7],
+        };
+        table.insert(&header, &payload)
+    }
+
+    fn request(table: &Table, batch: u32, n_step: u32, timeout_ms: u32) -> SampleRequest {
+        SampleRequest {
+            schema_version: SCHEMA_VERSION,
+            kind: sample_kind::TRANSITIONS,
+            batch,
+            n_step,
+            sequence_len: 0,
+            timeout_ms,
+            gamma: 0.5,
+            reserved: 0,
+            request_id: 9,
+            layout_hash: table.spec.layout_hash,
+        }
+    }
+
+    #[test]
+    fn items_appear_once_their_window_exists() {
+        let table = Table::new(spec(), &config(100, 1)).unwrap();
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        step(&table, 0, 1, 0, 1.0).unwrap();
+        assert_eq!(table.item_count(), 0, "n_step 2: step 0 needs step 2");
+        step(&table, 0, 2, 0, 2.0).unwrap();
+        assert_eq!(table.item_keys(), vec![0]);
+        step(&table, 0, 3, step_flags::TERMINAL, 4.0).unwrap();
+        assert_eq!(table.item_keys(), vec![0, 1, 2], "the terminal releases the nearer steps");
+    }
+
+    #[test]
+    fn n_step_return_stops_at_a_terminal() {
+        let table = Table::new(spec(), &config(100, 1)).unwrap();
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        step(&table, 0, 1, 0, 1.0).unwrap();
+        step(&table, 0, 2, step_flags::TERMINAL, 2.0).unwrap();
+        let req = request(&table, 64, 2, 0);
+        let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+        table.sample_into(&req, &mut out).unwrap();
+        let view = BatchView::parse(&out).unwrap();
+        let keys = view.u64s("key").unwrap();
+        let rewards = view.f32s("reward").unwrap();
+        let discounts = view.f32s("discount").unwrap();
+        let obs = view.u8s("obs").unwrap();
+        for row in 0..64 {
+            match keys[row] {
+                0 => {
+                    assert_eq!(rewards[row], 1.0 + 0.5 * 2.0);
+                    assert_eq!(discounts[row], 0.0);
+                    assert_eq!(&obs[row * 8..row * 8 + 8], &[0, 0, 0, 0, 0, 0, 0, 0]);
+                }
+                1 => {
+                    assert_eq!(rewards[row], 2.0);
+                    assert_eq!(discounts[row], 0.0);
+                    assert_eq!(&obs[row * 8..row * 8 + 8], &[0, 0, 0, 0, 1, 1, 1, 1]);
+                }
+                key => panic!("key {key} is not an item"),
+            }
+        }
+    }
+
+    #[test]
+    fn bad_steps_are_rejected_and_counted_by_reason() {
+        let table = Table::new(spec(), &config(100, 1)).unwrap();
+        let err = step(&table, 0, 1, 0, 0.0).unwrap_err();
+        assert!(matches!(err, InsertError::Rejected { reason: Reason::EpisodeOrder, .. }), "{err}");
+        let err = step(&table, 0, 0, step_flags::FIRST, f32::NAN).unwrap_err();
+        assert!(matches!(err, InsertError::Rejected { reason: Reason::NonFinite, .. }), "{err}");
+        let err = step(&table, 0, 0, step_flags::FIRST | step_flags::TERMINAL | step_flags::TRUNCATED, 0.0)
+            .unwrap_err();
+        assert!(matches!(err, InsertError::Rejected { reason: Reason::BadFlags, .. }), "{err}");
+        let header = StepHeader {
+            schema_version: SCHEMA_VERSION,
+            actor: 0,
+            env_slot: 0,
+            step_index: 0,
+            episode: 0,
+            policy_version: 0,
+            layout_hash: 1234,
+            reward: 0.0,
+            discount: 1.0,
+            flags: step_flags::FIRST,
+            reserved: [0; 7],
+        };
+        let err = table.insert(&header, &[0u8; 3]).unwrap_err();
+        assert!(err.to_string().contains("layout hash"), "{err}");
+        let stats = table.stats();
+        assert_eq!(stats.rejected, 4);
+        assert_eq!(stats.rejected_by_reason[Reason::EpisodeOrder.code() as usize], 1);
+        assert_eq!(stats.rejected_by_reason[Reason::LayoutHash.code() as usize], 1);
+        assert_eq!(stats.size, 0);
+    }
+
+    #[test]
+    fn sampler_waits_for_min_size_then_is_served() {
+        let table = Arc::new(Table::new(spec(), &config(100, 3)).unwrap());
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        let req = request(&table, 4, 1, 30);
+        let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+        let err = table.sample_into(&req, &mut out).unwrap_err();
+        assert!(matches!(err, SampleError::Timeout { .. }), "{err}");
+        assert_eq!(BatchView::parse(&out).unwrap().header.status, batch_status::TIMEOUT);
+        let inserter = {
+            let table = Arc::clone(&table);
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(50));
+                for index in 1..6 {
+                    step(&table, 0, index, 0, 1.0).unwrap();
+                }
+            })
+        };
+        let req = request(&table, 4, 1, 5000);
+        let summary = table.sample_into(&req, &mut out).unwrap();
+        assert!(summary.waited);
+        inserter.join().unwrap();
+        assert_eq!(BatchView::parse(&out).unwrap().header.status, batch_status::OK);
+        assert_eq!(table.stats().sample_waits, 2);
+        assert_eq!(table.timeouts().1, 1);
+    }
+
+    #[test]
+    fn inserter_waits_for_samples_under_a_ratio() {
+        let mut cfg = config(100, 2);
+        cfg.rate_limiter.samples_per_insert = Some(1.0);
+        cfg.rate_limiter.error_buffer = 4.0;
+        let table = Arc::new(Table::new(spec(), &cfg).unwrap());
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        let mut index = 1;
+        let blocked = loop {
+            match step(&table, 0, index, 0, 1.0) {
+                Ok(_) => index += 1,
+                Err(err) => break err,
+            }
+            assert!(index < 50, "the limiter never held the inserter");
+        };
+        assert!(matches!(blocked, InsertError::Timeout { why: "the rate limiter", .. }), "{blocked}");
+        let items = table.item_count();
+        assert_eq!(items, 2 + 4, "min_size 2 plus error buffer 4");
+        let sampler = {
+            let table = Arc::clone(&table);
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(20));
+                let req = request(&table, 3, 1, 1000);
+                let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+                table.sample_into(&req, &mut out).unwrap();
+            })
+        };
+        // The timed-out step was not stored; retry it with a wait long enough for the sample.
+        let mut retried = Err(InsertError::Shutdown);
+        for _ in 0..40 {
+            retried = step(&table, 0, index, 0, 1.0);
+            if retried.is_ok() {
+                break;
+            }
+        }
+        sampler.join().unwrap();
+        assert!(retried.is_ok(), "{retried:?}");
+        assert!(table.stats().insert_waits >= 2);
+    }
+
+    #[test]
+    fn oversized_batches_and_deadlocking_configs_are_refused() {
+        let mut cfg = config(100, 2);
+        cfg.rate_limiter.samples_per_insert = Some(1.0);
+        cfg.rate_limiter.error_buffer = 4.0;
+        let table = Table::new(spec(), &cfg).unwrap();
+        let req = request(&table, 9, 1, 0);
+        let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+        let err = table.sample_into(&req, &mut out).unwrap_err();
+        assert!(matches!(err, SampleError::Rejected { reason: Reason::BatchAboveLimiter, .. }), "{err}");
+        let view = BatchView::parse(&out).unwrap();
+        assert_eq!((view.header.status, view.header.detail), (batch_status::REJECTED, Reason::BatchAboveLimiter.code()));
+        cfg.rate_limiter.min_size_to_sample = 1000;
+        let err = Table::new(spec(), &cfg).unwrap_err();
+        assert!(err.to_string().contains("never hold enough"), "{err}");
+        let err = table.sample_into(&request(&table, 2, 3, 0), &mut out).unwrap_err();
+        assert!(matches!(err, SampleError::Rejected { reason: Reason::NStepTooLong, .. }), "{err}");
+    }
+
+    #[test]
+    fn close_actor_truncates_and_bootstraps() {
+        let table = Table::new(spec(), &config(100, 1)).unwrap();
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        step(&table, 0, 1, 0, 1.0).unwrap();
+        assert_eq!(table.item_count(), 0);
+        assert_eq!(table.close_actor(0), 1);
+        assert_eq!(table.item_keys(), vec![0]);
+        let req = request(&table, 8, 2, 0);
+        let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+        table.sample_into(&req, &mut out).unwrap();
+        let view = BatchView::parse(&out).unwrap();
+        assert!(view.f32s("discount").unwrap().iter().all(|&d| d == 0.5), "bootstraps through truncation");
+        assert!(view.f32s("reward").unwrap().iter().all(|&r| r == 1.0));
+        // The actor comes back mid-episode: refused until a FIRST step.
+        assert!(step(&table, 0, 2, 0, 1.0).is_err());
+    }
+
+    #[test]
+    fn priorities_steer_sampling() {
+        let mut cfg = config(100, 1);
+        cfg.selector = SelectorKind::Prioritized;
+        let table = Table::new(spec(), &cfg).unwrap();
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        for index in 1..6 {
+            step(&table, 0, index, 0, 1.0).unwrap();
+        }
+        step(&table, 0, 6, step_flags::TERMINAL, 1.0).unwrap();
+        let keys = table.item_keys();
+        let updates: Vec<(u64, f64)> = keys.iter().map(|&k| (k, if k == 3 { 1000.0 } else { 1e-6 })).collect();
+        assert_eq!(table.update_priorities(&updates).unwrap(), keys.len());
+        assert!(table.update_priorities(&[(3, f64::NAN)]).is_err());
+        let req = request(&table, 100, 1, 0);
+        let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+        table.sample_into(&req, &mut out).unwrap();
+        let view = BatchView::parse(&out).unwrap();
+        let picked = view.u64s("key").unwrap();
+        assert!(picked.iter().filter(|&&k| k == 3).count() >= 95, "{picked:?}");
+        let weights = view.f32s("priority_weight").unwrap();
+        assert!(weights.iter().all(|&w| w > 0.0 && w <= 1.0));
+    }
+
+    #[test]
+    fn fifo_with_max_times_sampled_is_a_queue() {
+        let mut cfg = config(100, 1);
+        cfg.selector = SelectorKind::Fifo;
+        cfg.max_times_sampled = 1;
+        let table = Table::new(spec(), &cfg).unwrap();
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        for index in 1..5 {
+            step(&table, 0, index, 0, 1.0).unwrap();
+        }
+        step(&table, 0, 5, step_flags::TERMINAL, 1.0).unwrap();
+        let req = request(&table, 2, 1, 0);
+        let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+        let mut seen = Vec::new();
+        for _ in 0..2 {
+            table.sample_into(&req, &mut out).unwrap();
+            seen.extend(BatchView::parse(&out).unwrap().u64s("key").unwrap());
+        }
+        assert_eq!(seen, vec![0, 1, 2, 3]);
+        assert_eq!(table.item_keys(), vec![4]);
+        assert!(table.sample_into(&req, &mut out).is_err(), "one item left, a batch of 2 waits");
+    }
+}
