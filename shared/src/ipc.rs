@@ -98,9 +98,17 @@ pub enum IpcError {
         "service {service:?} was created for another environment layout; refusing to mix \
          them.\n  this process: {ours}\n  the run's:    {theirs}"
     )]
-    SpecMismatch { service: String, ours: String, theirs: String },
+    SpecMismatch {
+        service: String,
+        ours: String,
+        theirs: String,
+    },
     #[error("cannot create a {port} port on {service:?}: {detail}")]
-    Port { service: String, port: &'static str, detail: String },
+    Port {
+        service: String,
+        port: &'static str,
+        detail: String,
+    },
 }
 
 /// The prefix of every iceoryx2 file of a run (`mmrl_<hash of run id>_`).
@@ -114,8 +122,14 @@ pub fn run_prefix(run_id: &str) -> String {
 pub fn check_run_id(run_id: &str) -> Result<(), IpcError> {
     let ok = !run_id.is_empty()
         && run_id.len() <= 64
-        && run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-    if ok { Ok(()) } else { Err(IpcError::BadRunId(run_id.to_string())) }
+        && run_id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(IpcError::BadRunId(run_id.to_string()))
+    }
 }
 
 /// The iceoryx2 config of a run: the default config with the run's file prefix.
@@ -174,8 +188,15 @@ impl RunIpc {
             // Signals are the launcher's business: iceoryx2 must not swallow SIGTERM.
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Service>()
-            .map_err(|e| IpcError::Node { name: node_name.to_string(), detail: format!("{e:?}") })?;
-        let ipc = RunIpc { run_id: run_id.to_string(), node, limits };
+            .map_err(|e| IpcError::Node {
+                name: node_name.to_string(),
+                detail: format!("{e:?}"),
+            })?;
+        let ipc = RunIpc {
+            run_id: run_id.to_string(),
+            node,
+            limits,
+        };
         ipc.cleanup_dead_nodes();
         Ok(ipc)
     }
@@ -211,15 +232,23 @@ impl RunIpc {
     /// `mmrl/<run-id>/<service>`.
     pub fn service_name(&self, service: &str) -> Result<ServiceName, IpcError> {
         let full = format!("mmrl/{}/{}", self.run_id, service);
-        ServiceName::new(&full).map_err(|e| IpcError::Service { service: full, detail: format!("{e:?}") })
+        ServiceName::new(&full).map_err(|e| IpcError::Service {
+            service: full,
+            detail: format!("{e:?}"),
+        })
     }
 
     fn spec_verifier(&self, spec: &EnvSpec, service: &str) -> Result<AttributeVerifier, IpcError> {
-        let err = |detail: String| IpcError::Service { service: service.to_string(), detail };
+        let err = |detail: String| IpcError::Service {
+            service: service.to_string(),
+            detail,
+        };
         let key = |k: &str| AttributeKey::new(k.as_bytes()).map_err(|e| err(format!("{e:?}")));
         let value = |v: &str| AttributeValue::new(v.as_bytes()).map_err(|e| err(format!("{e:?}")));
-        let (hash_key, hash_value) =
-            (key(ATTR_LAYOUT_HASH)?, value(&format!("{:016x}", spec.layout_hash))?);
+        let (hash_key, hash_value) = (
+            key(ATTR_LAYOUT_HASH)?,
+            value(&format!("{:016x}", spec.layout_hash))?,
+        );
         let (spec_key, spec_value) = (key(ATTR_ENV_SPEC)?, value(&spec_summary(spec))?);
         AttributeVerifier::new()
             .require(&hash_key, &hash_value)
@@ -243,21 +272,36 @@ impl RunIpc {
                 theirs: theirs.unwrap_or_else(|| "(unreadable)".to_string()),
             }
         } else {
-            IpcError::Service { service: service.to_string(), detail }
+            IpcError::Service {
+                service: service.to_string(),
+                detail,
+            }
         }
     }
 
     fn existing_spec_attribute(&self, name: &ServiceName) -> Option<String> {
-        let found = <Service as iceoryx2::service::Service>::details(name, self.node.config(), MessagingPattern::PublishSubscribe)
+        let found = <Service as iceoryx2::service::Service>::details(
+            name,
+            self.node.config(),
+            MessagingPattern::PublishSubscribe,
+        )
+        .ok()
+        .flatten()
+        .or_else(|| {
+            <Service as iceoryx2::service::Service>::details(
+                name,
+                self.node.config(),
+                MessagingPattern::RequestResponse,
+            )
             .ok()
             .flatten()
-            .or_else(|| {
-                <Service as iceoryx2::service::Service>::details(name, self.node.config(), MessagingPattern::RequestResponse)
-                    .ok()
-                    .flatten()
-            })?;
+        })?;
         let key = AttributeKey::new(ATTR_ENV_SPEC.as_bytes()).ok()?;
-        found.static_details.attributes().key_value(&key, 0).map(|v| v.to_string())
+        found
+            .static_details
+            .attributes()
+            .key_value(&key, 0)
+            .map(|v| v.to_string())
     }
 
     /// The `steps` service (actors → replay), sized for one step of `spec`.
@@ -344,7 +388,10 @@ impl RunIpc {
             .subscriber_max_borrowed_samples(1)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+            .map_err(|e| IpcError::Service {
+                service: label,
+                detail: format!("{e:?}"),
+            })
     }
 
     /// The `episodes` service (actors → learner and launcher).
@@ -361,7 +408,10 @@ impl RunIpc {
             .subscriber_max_buffer_size(EPISODES_BUFFER)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+            .map_err(|e| IpcError::Service {
+                service: label,
+                detail: format!("{e:?}"),
+            })
     }
 
     /// The `replay_stats` service (replay → learner and launcher), latest only.
@@ -378,7 +428,10 @@ impl RunIpc {
             .subscriber_max_buffer_size(1)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+            .map_err(|e| IpcError::Service {
+                service: label,
+                detail: format!("{e:?}"),
+            })
     }
 
     /// The `control` event service (launcher → all).
@@ -393,12 +446,19 @@ impl RunIpc {
             .max_nodes(self.limits.nodes())
             .event_id_max_value(16)
             .open_or_create()
-            .map_err(|e| IpcError::Service { service: label, detail: format!("{e:?}") })
+            .map_err(|e| IpcError::Service {
+                service: label,
+                detail: format!("{e:?}"),
+            })
     }
 }
 
 fn port_error<E: std::fmt::Debug>(service: &str, port: &'static str, error: E) -> IpcError {
-    IpcError::Port { service: service.to_string(), port, detail: format!("{error:?}") }
+    IpcError::Port {
+        service: service.to_string(),
+        port,
+        detail: format!("{error:?}"),
+    }
 }
 
 /// Creates a port, naming the service and port kind on failure (for callers' builders).
@@ -467,7 +527,11 @@ mod tests {
     }
 
     fn unique_run(tag: &str) -> String {
-        format!("unit-{tag}-{}-{}", std::process::id(), Instant::now().elapsed().as_nanos())
+        format!(
+            "unit-{tag}-{}-{}",
+            std::process::id(),
+            Instant::now().elapsed().as_nanos()
+        )
     }
 
     #[test]
@@ -483,12 +547,17 @@ mod tests {
     #[test]
     fn steps_flow_in_process_and_spec_mismatch_is_refused() {
         let run = unique_run("steps");
-        let limits = RunLimits { actors: 1, evaluators: 0 };
+        let limits = RunLimits {
+            actors: 1,
+            evaluators: 0,
+        };
         let a = RunIpc::join(&run, "a", limits).unwrap();
         let spec_a = spec(4);
         let steps = a.steps(&spec_a).unwrap();
         let subscriber = steps.subscriber_builder().create().unwrap();
-        let publisher = a.step_publisher(&steps, &spec_a, Duration::from_millis(100)).unwrap();
+        let publisher = a
+            .step_publisher(&steps, &spec_a, Duration::from_millis(100))
+            .unwrap();
         let layout = spec_a.step_layout();
         let sample = publisher.loan_slice_uninit(layout.total).unwrap();
         let mut sample = sample.write_from_fn(|i| (i % 7) as u8);
@@ -503,6 +572,9 @@ mod tests {
         let err = b.steps(&spec(5)).unwrap_err();
         let text = err.to_string();
         assert!(matches!(err, IpcError::SpecMismatch { .. }), "{text}");
-        assert!(text.contains("proprio=4") && text.contains("proprio=5"), "{text}");
+        assert!(
+            text.contains("proprio=4") && text.contains("proprio=5"),
+            "{text}"
+        );
     }
 }

@@ -3,10 +3,12 @@
 //! - [`wire`]: the `#[repr(C)]` types that cross shared memory, and payload layouts.
 //! - [`ipc`]: the iceoryx2 services of a run (the only code that names them).
 //! - [`native`]: where the native libraries and model assets installed by `deploy/setup.sh` are.
+//! - [`validate`]: checks of everything read from shared memory, with typed rejection reasons.
 //! - `nets` (feature `nets`): tch network modules shared by the learner and the actors.
 
 pub mod ipc;
 pub mod native;
-pub mod wire;
 #[cfg(feature = "nets")]
 pub mod nets;
+pub mod validate;
+pub mod wire;

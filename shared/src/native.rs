@@ -26,11 +26,17 @@ fn resolve(
     let dir = std::env::var_os(runtime_var)
         .map(PathBuf::from)
         .or_else(|| built.map(PathBuf::from))
-        .ok_or_else(|| MissingNative { what, path: format!("${runtime_var} (unset)") })?;
+        .ok_or_else(|| MissingNative {
+            what,
+            path: format!("${runtime_var} (unset)"),
+        })?;
     if dir.join(probe).exists() {
         Ok(dir)
     } else {
-        Err(MissingNative { what, path: dir.display().to_string() })
+        Err(MissingNative {
+            what,
+            path: dir.display().to_string(),
+        })
     }
 }
 
@@ -47,7 +53,12 @@ pub fn dm_control_dir() -> Result<PathBuf, MissingNative> {
 
 /// The folder of links to libtorch and libmujoco.
 pub fn native_dir() -> Result<PathBuf, MissingNative> {
-    resolve("MMRL_NATIVE_DIR", option_env!("MMRL_NATIVE_DIR"), "native libraries", "READY")
+    resolve(
+        "MMRL_NATIVE_DIR",
+        option_env!("MMRL_NATIVE_DIR"),
+        "native libraries",
+        "READY",
+    )
 }
 
 #[cfg(test)]
@@ -56,7 +67,8 @@ mod tests {
 
     #[test]
     fn missing_assets_name_the_fix() {
-        let err = resolve("MMRL_TEST_UNSET_VAR", Some("/nonexistent/x"), "things", "y").unwrap_err();
+        let err =
+            resolve("MMRL_TEST_UNSET_VAR", Some("/nonexistent/x"), "things", "y").unwrap_err();
         assert!(err.to_string().contains("deploy/setup.sh"), "{err}");
         assert!(err.to_string().contains("/nonexistent/x"), "{err}");
     }

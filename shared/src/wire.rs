@@ -62,7 +62,11 @@ pub enum SpecError {
     #[error("action size {0} exceeds the wire maximum {MAX_ACTION}")]
     ActionTooLarge(usize),
     #[error("action bounds have {low} low and {high} high values for action size {size}")]
-    BoundsLength { size: usize, low: usize, high: usize },
+    BoundsLength {
+        size: usize,
+        low: usize,
+        high: usize,
+    },
     #[error("action bound {index} is not a finite interval: [{low}, {high}]")]
     BadBound { index: usize, low: f32, high: f32 },
     #[error("task name {0:?} is longer than {TASK_NAME_LEN} bytes")]
@@ -104,8 +108,7 @@ impl EnvSpec {
                 high: params.action_high.len(),
             });
         }
-        for (index, (&low, &high)) in params.action_low.iter().zip(params.action_high).enumerate()
-        {
+        for (index, (&low, &high)) in params.action_low.iter().zip(params.action_high).enumerate() {
             if !(low.is_finite() && high.is_finite() && low < high) {
                 return Err(SpecError::BadBound { index, low, high });
             }
@@ -170,7 +173,11 @@ impl EnvSpec {
 
     /// The task name as text (up to the first NUL).
     pub fn task_name(&self) -> String {
-        let end = self.task.iter().position(|&b| b == 0).unwrap_or(TASK_NAME_LEN);
+        let end = self
+            .task
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(TASK_NAME_LEN);
         String::from_utf8_lossy(&self.task[..end]).into_owned()
     }
 
@@ -270,7 +277,13 @@ impl StepLayout {
         state: &[f32],
         action: &[f32],
     ) -> Result<(), LayoutError> {
-        self.check_parts(out.len(), frame.len(), proprio.len(), state.len(), action.len())?;
+        self.check_parts(
+            out.len(),
+            frame.len(),
+            proprio.len(),
+            state.len(),
+            action.len(),
+        )?;
         out[..self.frame_len].copy_from_slice(frame);
         out[self.frame_len..self.proprio_offset].fill(0);
         write_f32s(&mut out[self.proprio_offset..self.state_offset], proprio);
@@ -395,7 +408,10 @@ pub struct StepHeader {
 impl StepHeader {
     /// A zeroed header carrying this schema's version.
     pub fn versioned() -> Self {
-        StepHeader { schema_version: SCHEMA_VERSION, ..Default::default() }
+        StepHeader {
+            schema_version: SCHEMA_VERSION,
+            ..Default::default()
+        }
     }
 
     /// True when the flag bit is set.
@@ -623,7 +639,7 @@ pub struct ReplayStats {
     pub sample_waits: u64,
     /// Steps rejected by validation, all reasons.
     pub rejected: u64,
-    /// Rejections per rejection reason code.
+    /// Rejections per [`crate::validate::Rejection::code`].
     pub rejected_by_reason: [u64; 16],
 }
 
@@ -707,16 +723,30 @@ mod tests {
             action_high: &too_many,
             frame_stack: 3,
         };
-        assert_eq!(EnvSpec::new(&params), Err(SpecError::ActionTooLarge(MAX_ACTION + 1)));
+        assert_eq!(
+            EnvSpec::new(&params),
+            Err(SpecError::ActionTooLarge(MAX_ACTION + 1))
+        );
         params.action_low = &[1.0];
         params.action_high = &[-1.0];
-        assert!(matches!(EnvSpec::new(&params), Err(SpecError::BadBound { index: 0, .. })));
+        assert!(matches!(
+            EnvSpec::new(&params),
+            Err(SpecError::BadBound { index: 0, .. })
+        ));
         params.action_high = &[f32::NAN];
-        assert!(matches!(EnvSpec::new(&params), Err(SpecError::BadBound { .. })));
+        assert!(matches!(
+            EnvSpec::new(&params),
+            Err(SpecError::BadBound { .. })
+        ));
         params.action_low = &[-1.0];
         params.action_high = &[1.0];
         params.frame_stack = 0;
-        assert_eq!(EnvSpec::new(&params), Err(SpecError::Zero { field: "frame_stack" }));
+        assert_eq!(
+            EnvSpec::new(&params),
+            Err(SpecError::Zero {
+                field: "frame_stack"
+            })
+        );
     }
 
     #[test]
@@ -729,7 +759,9 @@ mod tests {
         let state: Vec<f32> = (0..17).map(|i| -(i as f32)).collect();
         let action = [0.1f32, -0.2, 0.3, -0.4, 0.5, -0.6];
         let mut out = vec![0u8; layout.total];
-        layout.write(&mut out, &frame, &proprio, &state, &action).unwrap();
+        layout
+            .write(&mut out, &frame, &proprio, &state, &action)
+            .unwrap();
         assert_eq!(layout.frame(&out), &frame[..]);
         let mut p = vec![0.0; 8];
         layout.proprio(&out, &mut p);
@@ -740,13 +772,25 @@ mod tests {
         let mut a = vec![0.0; 6];
         layout.action(&out, &mut a);
         assert_eq!(a, action);
-        let err = layout.write(&mut out, &frame, &proprio[..7], &state, &action).unwrap_err();
-        assert_eq!(err, LayoutError { part: "proprio", got: 7, want: 8 });
+        let err = layout
+            .write(&mut out, &frame, &proprio[..7], &state, &action)
+            .unwrap_err();
+        assert_eq!(
+            err,
+            LayoutError {
+                part: "proprio",
+                got: 7,
+                want: 8
+            }
+        );
     }
 
     #[test]
     fn display_names_the_task_and_hash() {
         let text = spec("dmc/cheetah-run", 8).to_string();
-        assert!(text.contains("dmc/cheetah-run") && text.contains("layout_hash"), "{text}");
+        assert!(
+            text.contains("dmc/cheetah-run") && text.contains("layout_hash"),
+            "{text}"
+        );
     }
 }

@@ -1,0 +1,250 @@
+//! Serde config types of the network modules (the MERL paper's switches, Appendix C.1 and
+//! §5.3). The learner and the actors both build their networks from these, so one TOML
+//! section describes both sides of a run.
+
+use serde::{Deserialize, Serialize};
+
+/// One input modality of the agent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Modality {
+    /// Stacked RGB frames from the fixed camera (`obs` in a batch).
+    Image,
+    /// Joint angles and velocities (`proprio`).
+    Proprio,
+    /// Privileged simulator state (`state`), for the state-based baselines.
+    State,
+}
+
+/// Everything that fixes the shapes of the MERL-family networks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetworkConfig {
+    /// Modalities the agent sees, in fusion order (MERL: image and proprio).
+    pub modalities: Vec<Modality>,
+    /// The convolutional image encoder.
+    pub image_encoder: ImageEncoderConfig,
+    /// The encoder of the proprio (and state) vectors.
+    pub vector_encoder: VectorEncoderConfig,
+    /// The multimodal fusion.
+    pub fusion: FusionConfig,
+    /// The actor and critic MLPs.
+    pub mlp: MlpConfig,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        NetworkConfig {
+            modalities: vec![Modality::Image, Modality::Proprio],
+            image_encoder: ImageEncoderConfig::default(),
+            vector_encoder: VectorEncoderConfig::default(),
+            fusion: FusionConfig::default(),
+            mlp: MlpConfig::default(),
+        }
+    }
+}
+
+/// The SAC+AE / DrQ convolutional encoder (Appendix C.1).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageEncoderConfig {
+    /// Number of 3×3 convolutions (the first has stride 2, the others 1); paper: 4.
+    pub conv_layers: usize,
+    /// Channels of every convolution; paper: 32.
+    pub channels: i64,
+}
+
+impl Default for ImageEncoderConfig {
+    fn default() -> Self {
+        ImageEncoderConfig {
+            conv_layers: 4,
+            channels: 32,
+        }
+    }
+}
+
+/// How proprio and state vectors are encoded before fusion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VectorEncoderKind {
+    /// The vector itself (the paper's final choice, Appendix C.1, Figure 6).
+    Identity,
+    /// A 2-layer MLP with ReLU after each layer (the paper's ablation).
+    Mlp,
+}
+
+/// The proprio / state encoder.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VectorEncoderConfig {
+    /// Identity (paper default) or a 2-layer MLP.
+    pub kind: VectorEncoderKind,
+    /// Width of both MLP layers (used only by `mlp`; the paper does not give it, 256 here).
+    pub hidden_dim: i64,
+}
+
+impl Default for VectorEncoderConfig {
+    fn default() -> Self {
+        VectorEncoderConfig {
+            kind: VectorEncoderKind::Identity,
+            hidden_dim: 256,
+        }
+    }
+}
+
+/// Which fusion networks exist and who trains them (§4.1, Appendix D).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FusionArchitecture {
+    /// One fusion for the actor (trained by the actor loss) and one for the critic
+    /// (trained by the critic loss): MERL's final version.
+    Decoupled,
+    /// One fusion used by both, trained by the critic loss only (Figure 7).
+    Shared,
+    /// No fusion layer: the encoded vectors are concatenated as they are (state-based
+    /// DDPG).
+    None,
+}
+
+/// The multimodal fusion: per modality Linear → LayerNorm → tanh, concatenated to
+/// `latent_dim`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionConfig {
+    /// Decoupled (paper), shared, or none.
+    pub architecture: FusionArchitecture,
+    /// d, the size of the concatenated latent; split evenly over the modalities, the
+    /// remainder going to the first. Paper: 128 (ablation 64, 256).
+    pub latent_dim: i64,
+    /// LayerNorm after each modality's Linear (paper: on; ablation off).
+    pub layer_norm: bool,
+    /// tanh after the LayerNorm, to match the latent to the action scale (paper: on).
+    pub tanh: bool,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        FusionConfig {
+            architecture: FusionArchitecture::Decoupled,
+            latent_dim: 128,
+            layer_norm: true,
+            tanh: true,
+        }
+    }
+}
+
+/// Actor and critic MLPs (Appendix C.1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MlpConfig {
+    /// Hidden width; paper: 1024.
+    pub hidden_dim: i64,
+    /// Linear layers including the output one; paper: 3 for jaco-reach-duplo, 6 otherwise.
+    pub layers: usize,
+    /// LayerNorm before each hidden ReLU (paper: on; Appendix E ablation off).
+    pub layer_norm: bool,
+}
+
+impl Default for MlpConfig {
+    fn default() -> Self {
+        MlpConfig {
+            hidden_dim: 1024,
+            layers: 6,
+            layer_norm: true,
+        }
+    }
+}
+
+/// Exploration standard deviation over training (§5.3 "Exploration Noise").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum StdSchedule {
+    /// A constant σ (MERL: 0.2).
+    Fixed {
+        /// The standard deviation.
+        std: f64,
+    },
+    /// DrQ-v2's `linear(initial, final, duration)`: σ goes linearly from `initial` to
+    /// `final` over `duration` env steps, then stays.
+    Linear {
+        /// σ at step 0.
+        initial: f64,
+        /// σ from `duration` on.
+        #[serde(rename = "final")]
+        final_std: f64,
+        /// Env steps of the ramp.
+        duration: u64,
+    },
+}
+
+impl Default for StdSchedule {
+    fn default() -> Self {
+        StdSchedule::Fixed { std: 0.2 }
+    }
+}
+
+impl StdSchedule {
+    /// σ after `env_steps` environment steps.
+    pub fn std_at(&self, env_steps: u64) -> f64 {
+        match *self {
+            StdSchedule::Fixed { std } => std,
+            StdSchedule::Linear {
+                initial,
+                final_std,
+                duration,
+            } => {
+                let mix = if duration == 0 {
+                    1.0
+                } else {
+                    (env_steps as f64 / duration as f64).clamp(0.0, 1.0)
+                };
+                (1.0 - mix) * initial + mix * final_std
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_paper_values() {
+        let config = NetworkConfig::default();
+        assert_eq!(config.modalities, vec![Modality::Image, Modality::Proprio]);
+        assert_eq!(config.fusion.latent_dim, 128);
+        assert_eq!(config.fusion.architecture, FusionArchitecture::Decoupled);
+        assert_eq!(config.mlp.hidden_dim, 1024);
+        assert_eq!(config.vector_encoder.kind, VectorEncoderKind::Identity);
+        assert_eq!(StdSchedule::default().std_at(1_000_000), 0.2);
+    }
+
+    #[test]
+    fn toml_round_trip_and_unknown_fields_refused() {
+        let text = r#"
+            modalities = ["image", "proprio", "state"]
+            [fusion]
+            architecture = "shared"
+            latent_dim = 64
+        "#;
+        let config: NetworkConfig = toml::from_str(text).unwrap();
+        assert_eq!(config.fusion.architecture, FusionArchitecture::Shared);
+        assert_eq!(config.fusion.latent_dim, 64);
+        assert!(config.fusion.layer_norm);
+        let again: NetworkConfig = toml::from_str(&toml::to_string(&config).unwrap()).unwrap();
+        assert_eq!(again, config);
+        let err = toml::from_str::<NetworkConfig>("[fusion]\nlatent = 3\n").unwrap_err();
+        assert!(err.to_string().contains("latent"), "{err}");
+    }
+
+    #[test]
+    fn linear_schedule_ramps_then_holds() {
+        let schedule: StdSchedule =
+            toml::from_str("kind = \"linear\"\ninitial = 1.0\nfinal = 0.1\nduration = 100\n")
+                .unwrap();
+        assert!((schedule.std_at(0) - 1.0).abs() < 1e-12);
+        assert!((schedule.std_at(50) - 0.55).abs() < 1e-12);
+        assert!((schedule.std_at(1000) - 0.1).abs() < 1e-12);
+        assert!(toml::from_str::<StdSchedule>("kind = \"fixed\"\nstd = 0.2\nx = 1\n").is_err());
+    }
+}

@@ -1,0 +1,637 @@
+//! The MERL network modules (Appendix C.1): the conv image encoder, the proprio/state
+//! encoder, the per-modality fusion and the LayerNorm MLP, plus [`PolicyNet`], the part
+//! the actors run (encoders → actor fusion → actor MLP → tanh).
+//!
+//! Every convolution and Linear is orthogonally initialised with zero bias (DrQ-v2's
+//! `weight_init`: gain √2 for convolutions, 1 for Linears).
+
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+use super::config::{
+    FusionArchitecture, FusionConfig, ImageEncoderConfig, MlpConfig, Modality, NetworkConfig,
+    VectorEncoderConfig, VectorEncoderKind,
+};
+use super::{NetError, ObsDims, ObsTensors};
+
+fn linear(path: nn::Path<'_>, input: i64, output: i64) -> nn::Linear {
+    let config = nn::LinearConfig {
+        ws_init: nn::Init::Orthogonal { gain: 1.0 },
+        bs_init: Some(nn::Init::Const(0.0)),
+        bias: true,
+    };
+    nn::linear(path, input, output, config)
+}
+
+/// Four 3×3 convolutions (stride 2 then 1), ReLU after each; input `pixels / 255 − 0.5`.
+#[derive(Debug)]
+pub struct ImageEncoder {
+    convs: Vec<nn::Conv2D>,
+    /// Length of the flattened output.
+    pub output_dim: i64,
+}
+
+impl ImageEncoder {
+    /// Builds the encoder for `[channels, height, width]` inputs.
+    pub fn new(
+        path: &nn::Path<'_>,
+        config: &ImageEncoderConfig,
+        (channels, height, width): (i64, i64, i64),
+    ) -> Result<Self, NetError> {
+        if config.conv_layers == 0 || config.channels <= 0 {
+            return Err(NetError::BadConfig(
+                "image encoder needs at least one convolution",
+            ));
+        }
+        let mut convs = Vec::with_capacity(config.conv_layers);
+        let (mut h, mut w, mut c) = (height, width, channels);
+        for index in 0..config.conv_layers {
+            let stride = if index == 0 { 2 } else { 1 };
+            let conv_config = nn::ConvConfig {
+                stride,
+                ws_init: nn::Init::Orthogonal { gain: 2f64.sqrt() },
+                bs_init: nn::Init::Const(0.0),
+                ..Default::default()
+            };
+            convs.push(nn::conv2d(
+                path / format!("conv{index}"),
+                c,
+                config.channels,
+                3,
+                conv_config,
+            ));
+            h = (h - 3) / stride + 1;
+            w = (w - 3) / stride + 1;
+            c = config.channels;
+            if h <= 0 || w <= 0 {
+                return Err(NetError::ImageTooSmall { height, width });
+            }
+        }
+        Ok(ImageEncoder {
+            convs,
+            output_dim: c * h * w,
+        })
+    }
+
+    /// `[B, C, H, W]` u8 (or float 0..255) frames → `[B, output_dim]`.
+    pub fn forward(&self, images: &Tensor) -> Tensor {
+        let mut x = images.to_kind(Kind::Float) / 255.0 - 0.5;
+        for conv in &self.convs {
+            x = conv.forward(&x).relu();
+        }
+        x.flatten(1, -1)
+    }
+}
+
+/// The proprio / state encoder: identity, or a 2-layer MLP with ReLUs.
+#[derive(Debug)]
+pub struct VectorEncoder {
+    layers: Vec<nn::Linear>,
+    /// Length of the output.
+    pub output_dim: i64,
+}
+
+impl VectorEncoder {
+    /// Builds it for vectors of length `input_dim`.
+    pub fn new(
+        path: &nn::Path<'_>,
+        config: &VectorEncoderConfig,
+        input_dim: i64,
+    ) -> Result<Self, NetError> {
+        if input_dim <= 0 {
+            return Err(NetError::BadConfig("a vector modality has length 0"));
+        }
+        match config.kind {
+            VectorEncoderKind::Identity => Ok(VectorEncoder {
+                layers: vec![],
+                output_dim: input_dim,
+            }),
+            VectorEncoderKind::Mlp => {
+                if config.hidden_dim <= 0 {
+                    return Err(NetError::BadConfig(
+                        "vector encoder hidden_dim must be positive",
+                    ));
+                }
+                let layers = vec![
+                    linear(path / "fc0", input_dim, config.hidden_dim),
+                    linear(path / "fc1", config.hidden_dim, config.hidden_dim),
+                ];
+                Ok(VectorEncoder {
+                    layers,
+                    output_dim: config.hidden_dim,
+                })
+            }
+        }
+    }
+
+    /// `[B, input_dim]` → `[B, output_dim]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let mut x = x.shallow_clone();
+        for layer in &self.layers {
+            x = layer.forward(&x).relu();
+        }
+        x
+    }
+}
+
+/// One encoder per modality, in the config's modality order.
+#[derive(Debug)]
+pub struct Encoders {
+    modalities: Vec<Modality>,
+    image: Option<ImageEncoder>,
+    proprio: Option<VectorEncoder>,
+    state: Option<VectorEncoder>,
+}
+
+impl Encoders {
+    /// Builds the encoders under `path` (`image_encoder`, `proprio_encoder`,
+    /// `state_encoder`).
+    pub fn new(
+        path: &nn::Path<'_>,
+        config: &NetworkConfig,
+        dims: &ObsDims,
+    ) -> Result<Self, NetError> {
+        if config.modalities.is_empty() {
+            return Err(NetError::BadConfig("no modality configured"));
+        }
+        let mut encoders = Encoders {
+            modalities: config.modalities.clone(),
+            image: None,
+            proprio: None,
+            state: None,
+        };
+        for (index, modality) in config.modalities.iter().enumerate() {
+            if config.modalities[..index].contains(modality) {
+                return Err(NetError::DuplicateModality(*modality));
+            }
+            match modality {
+                Modality::Image => {
+                    encoders.image = Some(ImageEncoder::new(
+                        &(path / "image_encoder"),
+                        &config.image_encoder,
+                        dims.image
+                            .ok_or(NetError::MissingModality(Modality::Image))?,
+                    )?)
+                }
+                Modality::Proprio => {
+                    encoders.proprio = Some(VectorEncoder::new(
+                        &(path / "proprio_encoder"),
+                        &config.vector_encoder,
+                        dims.proprio,
+                    )?)
+                }
+                Modality::State => {
+                    encoders.state = Some(VectorEncoder::new(
+                        &(path / "state_encoder"),
+                        &config.vector_encoder,
+                        dims.state,
+                    )?)
+                }
+            }
+        }
+        Ok(encoders)
+    }
+
+    /// Output length per modality, in order.
+    pub fn output_dims(&self) -> Vec<i64> {
+        self.modalities
+            .iter()
+            .map(|modality| match modality {
+                Modality::Image => self.image.as_ref().map_or(0, |e| e.output_dim),
+                Modality::Proprio => self.proprio.as_ref().map_or(0, |e| e.output_dim),
+                Modality::State => self.state.as_ref().map_or(0, |e| e.output_dim),
+            })
+            .collect()
+    }
+
+    /// Encodes each configured modality of `obs` (images already augmented, if at all).
+    pub fn forward(&self, obs: &ObsTensors) -> Result<Vec<Tensor>, NetError> {
+        self.modalities
+            .iter()
+            .map(|&modality| {
+                let missing = NetError::MissingModality(modality);
+                Ok(match modality {
+                    Modality::Image => self.image.as_ref().ok_or(missing)?.forward(
+                        obs.image
+                            .as_ref()
+                            .ok_or(NetError::MissingModality(modality))?,
+                    ),
+                    Modality::Proprio => self.proprio.as_ref().ok_or(missing)?.forward(
+                        obs.proprio
+                            .as_ref()
+                            .ok_or(NetError::MissingModality(modality))?,
+                    ),
+                    Modality::State => self.state.as_ref().ok_or(missing)?.forward(
+                        obs.state
+                            .as_ref()
+                            .ok_or(NetError::MissingModality(modality))?,
+                    ),
+                })
+            })
+            .collect()
+    }
+}
+
+/// Multimodal fusion: per modality Linear → LayerNorm → tanh, concatenated.
+#[derive(Debug)]
+pub struct Fusion {
+    branches: Vec<(nn::Linear, Option<nn::LayerNorm>)>,
+    tanh: bool,
+    /// d, the concatenated output length.
+    pub output_dim: i64,
+}
+
+impl Fusion {
+    /// Builds one branch (`m{index}`) per input of the given lengths.
+    pub fn new(
+        path: &nn::Path<'_>,
+        config: &FusionConfig,
+        input_dims: &[i64],
+    ) -> Result<Self, NetError> {
+        let count = input_dims.len() as i64;
+        if count == 0 || config.latent_dim < count {
+            return Err(NetError::LatentTooSmall {
+                latent_dim: config.latent_dim,
+                modalities: count as usize,
+            });
+        }
+        let share = config.latent_dim / count;
+        let remainder = config.latent_dim - share * count;
+        let branches = input_dims
+            .iter()
+            .enumerate()
+            .map(|(index, &input)| {
+                let output = if index == 0 { share + remainder } else { share };
+                let branch = path / format!("m{index}");
+                let norm = config
+                    .layer_norm
+                    .then(|| nn::layer_norm(&branch / "norm", vec![output], Default::default()));
+                (linear(&branch / "linear", input, output), norm)
+            })
+            .collect();
+        Ok(Fusion {
+            branches,
+            tanh: config.tanh,
+            output_dim: config.latent_dim,
+        })
+    }
+
+    /// Encoded modalities → `[B, d]`.
+    pub fn forward(&self, features: &[Tensor]) -> Tensor {
+        let parts: Vec<Tensor> = self
+            .branches
+            .iter()
+            .zip(features)
+            .map(|((linear, norm), x)| {
+                let mut y = linear.forward(x);
+                if let Some(norm) = norm {
+                    y = norm.forward(&y);
+                }
+                if self.tanh { y.tanh() } else { y }
+            })
+            .collect();
+        Tensor::cat(&parts, 1)
+    }
+}
+
+/// What turns encoded modalities into one latent: a [`Fusion`] or plain concatenation.
+#[derive(Debug)]
+pub enum Latent {
+    /// Learned fusion.
+    Fused(Fusion),
+    /// Concatenation of the encoded vectors (state-based DDPG).
+    Concat {
+        /// Sum of the input lengths.
+        output_dim: i64,
+    },
+}
+
+impl Latent {
+    /// Builds the fusion the config asks for (or a concatenation for `none`).
+    pub fn new(
+        path: &nn::Path<'_>,
+        config: &FusionConfig,
+        input_dims: &[i64],
+    ) -> Result<Self, NetError> {
+        match config.architecture {
+            FusionArchitecture::None => Ok(Latent::Concat {
+                output_dim: input_dims.iter().sum(),
+            }),
+            _ => Ok(Latent::Fused(Fusion::new(path, config, input_dims)?)),
+        }
+    }
+
+    /// Its output length.
+    pub fn output_dim(&self) -> i64 {
+        match self {
+            Latent::Fused(fusion) => fusion.output_dim,
+            Latent::Concat { output_dim } => *output_dim,
+        }
+    }
+
+    /// Encoded modalities → latent.
+    pub fn forward(&self, features: &[Tensor]) -> Tensor {
+        match self {
+            Latent::Fused(fusion) => fusion.forward(features),
+            Latent::Concat { .. } => Tensor::cat(features, 1),
+        }
+    }
+}
+
+/// An MLP: `layers − 1` × (Linear → LayerNorm → ReLU), then a Linear.
+#[derive(Debug)]
+pub struct Mlp {
+    hidden: Vec<(nn::Linear, Option<nn::LayerNorm>)>,
+    output: nn::Linear,
+}
+
+impl Mlp {
+    /// Builds it under `path` (`fc{i}`, `norm{i}`, `out`).
+    pub fn new(
+        path: &nn::Path<'_>,
+        config: &MlpConfig,
+        input: i64,
+        output: i64,
+    ) -> Result<Self, NetError> {
+        if config.layers < 2 || config.hidden_dim <= 0 {
+            return Err(NetError::BadConfig(
+                "an MLP needs at least 2 layers and a positive width",
+            ));
+        }
+        let mut width = input;
+        let hidden = (0..config.layers - 1)
+            .map(|index| {
+                let layer = linear(path / format!("fc{index}"), width, config.hidden_dim);
+                width = config.hidden_dim;
+                let norm = config.layer_norm.then(|| {
+                    nn::layer_norm(
+                        path / format!("norm{index}"),
+                        vec![config.hidden_dim],
+                        Default::default(),
+                    )
+                });
+                (layer, norm)
+            })
+            .collect();
+        Ok(Mlp {
+            hidden,
+            output: linear(path / "out", width, output),
+        })
+    }
+
+    /// `[B, input]` → `[B, output]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let mut x = x.shallow_clone();
+        for (layer, norm) in &self.hidden {
+            x = layer.forward(&x);
+            if let Some(norm) = norm {
+                x = norm.forward(&x);
+            }
+            x = x.relu();
+        }
+        self.output.forward(&x)
+    }
+}
+
+/// The network the actors run: encoders, the actor's fusion (or the shared one), and the
+/// actor MLP with a tanh output. The learner builds the very same module in its policy
+/// VarStore, so the flat weights of one load into the other.
+///
+/// VarStore paths: `image_encoder.*`, `proprio_encoder.*`, `state_encoder.*`,
+/// `actor_fusion.*` (decoupled) or `fusion.*` (shared), `actor.*`.
+#[derive(Debug)]
+pub struct PolicyNet {
+    /// Per-modality encoders (trained by the critic in the learner).
+    pub encoders: Encoders,
+    /// The actor's latent: its own fusion, the shared one, or a concatenation.
+    pub latent: Latent,
+    /// The actor MLP (output: action mean before tanh).
+    pub actor: Mlp,
+}
+
+impl PolicyNet {
+    /// Builds the policy for `dims` under `path`.
+    pub fn new(
+        path: &nn::Path<'_>,
+        config: &NetworkConfig,
+        dims: &ObsDims,
+    ) -> Result<Self, NetError> {
+        if dims.action <= 0 {
+            return Err(NetError::BadConfig("action size must be positive"));
+        }
+        let encoders = Encoders::new(path, config, dims)?;
+        let fusion_name = match config.fusion.architecture {
+            FusionArchitecture::Shared => "fusion",
+            _ => "actor_fusion",
+        };
+        let latent = Latent::new(
+            &(path / fusion_name),
+            &config.fusion,
+            &encoders.output_dims(),
+        )?;
+        let actor = Mlp::new(
+            &(path / "actor"),
+            &config.mlp,
+            latent.output_dim(),
+            dims.action,
+        )?;
+        Ok(PolicyNet {
+            encoders,
+            latent,
+            actor,
+        })
+    }
+
+    /// The actor head on encoded features: `tanh(mean)` in `[-1, 1]`.
+    pub fn actor_mean(&self, features: &[Tensor]) -> Tensor {
+        self.actor.forward(&self.latent.forward(features)).tanh()
+    }
+
+    /// The deterministic action for raw observations (no augmentation, no gradient).
+    pub fn act(&self, obs: &ObsTensors) -> Result<Tensor, NetError> {
+        tch::no_grad(|| Ok(self.actor_mean(&self.encoders.forward(obs)?)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, nn::VarStore};
+
+    fn dims() -> ObsDims {
+        ObsDims {
+            image: Some((9, 84, 84)),
+            proprio: 27,
+            state: 40,
+            action: 9,
+        }
+    }
+
+    fn param_count(vs: &VarStore) -> i64 {
+        vs.variables().values().map(|t| t.numel() as i64).sum()
+    }
+
+    #[test]
+    fn smoke_forward_and_backward_on_cpu() {
+        tch::set_num_threads(1);
+        let vs = VarStore::new(Device::Cpu);
+        let mut config = NetworkConfig::default();
+        config.mlp.hidden_dim = 32;
+        config.mlp.layers = 3;
+        let small = ObsDims {
+            image: Some((9, 20, 20)),
+            ..dims()
+        };
+        let policy = PolicyNet::new(&vs.root(), &config, &small).unwrap();
+        let obs = ObsTensors {
+            image: Some(Tensor::randint(
+                256,
+                [4, 9, 20, 20],
+                (Kind::Uint8, Device::Cpu),
+            )),
+            proprio: Some(Tensor::randn([4, 27], (Kind::Float, Device::Cpu))),
+            state: None,
+        };
+        let action = policy.actor_mean(&policy.encoders.forward(&obs).unwrap());
+        assert_eq!(action.size(), vec![4, 9]);
+        assert!(action.abs().max().double_value(&[]) <= 1.0);
+        action.square().sum(Kind::Float).backward();
+        for (name, var) in vs.variables() {
+            let grad = var.grad();
+            assert!(grad.defined(), "{name} got no gradient");
+            assert!(
+                grad.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+                "{name}: zero gradient"
+            );
+        }
+    }
+
+    #[test]
+    fn image_encoder_has_the_paper_shape() {
+        let vs = VarStore::new(Device::Cpu);
+        let encoder =
+            ImageEncoder::new(&vs.root(), &ImageEncoderConfig::default(), (9, 84, 84)).unwrap();
+        assert_eq!(encoder.output_dim, 32 * 35 * 35);
+        // 4 convs: 9→32 then 32→32, 3×3, with biases
+        let expected = (9 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32);
+        assert_eq!(param_count(&vs), expected);
+        let out = encoder.forward(&Tensor::zeros([2, 9, 84, 84], (Kind::Uint8, Device::Cpu)));
+        assert_eq!(out.size(), vec![2, 39200]);
+        assert!(matches!(
+            ImageEncoder::new(
+                &(vs.root() / "x"),
+                &ImageEncoderConfig::default(),
+                (3, 8, 8)
+            ),
+            Err(NetError::ImageTooSmall { .. })
+        ));
+    }
+
+    #[test]
+    fn init_is_orthogonal_with_zero_bias() {
+        let vs = VarStore::new(Device::Cpu);
+        let mlp = Mlp::new(
+            &vs.root(),
+            &MlpConfig {
+                hidden_dim: 64,
+                layers: 3,
+                layer_norm: true,
+            },
+            16,
+            4,
+        )
+        .unwrap();
+        let _ = mlp;
+        let vars = vs.variables();
+        let w = &vars["fc1.weight"];
+        let gram = w.matmul(&w.tr());
+        let eye = Tensor::eye(64, (Kind::Float, Device::Cpu));
+        assert!((gram - eye).abs().max().double_value(&[]) < 1e-4);
+        assert_eq!(
+            vars["fc0.bias"].abs().sum(Kind::Float).double_value(&[]),
+            0.0
+        );
+        assert_eq!(
+            vars["norm0.weight"].mean(Kind::Float).double_value(&[]),
+            1.0
+        );
+    }
+
+    #[test]
+    fn fusion_splits_latent_and_bounds_output() {
+        let vs = VarStore::new(Device::Cpu);
+        let fusion = Fusion::new(
+            &vs.root(),
+            &FusionConfig {
+                latent_dim: 128,
+                ..Default::default()
+            },
+            &[100, 7, 5],
+        )
+        .unwrap();
+        let vars = vs.variables();
+        assert_eq!(vars["m0.linear.weight"].size(), vec![44, 100]);
+        assert_eq!(vars["m1.linear.weight"].size(), vec![42, 7]);
+        assert_eq!(vars["m2.norm.weight"].size(), vec![42]);
+        let x = [
+            Tensor::randn([3, 100], (Kind::Float, Device::Cpu)) * 100.0,
+            Tensor::randn([3, 7], (Kind::Float, Device::Cpu)),
+            Tensor::randn([3, 5], (Kind::Float, Device::Cpu)),
+        ];
+        let y = fusion.forward(&x);
+        assert_eq!(y.size(), vec![3, 128]);
+        assert!(y.abs().max().double_value(&[]) < 1.0);
+        let no_norm = FusionConfig {
+            layer_norm: false,
+            ..Default::default()
+        };
+        let vs2 = VarStore::new(Device::Cpu);
+        Fusion::new(&vs2.root(), &no_norm, &[10, 10]).unwrap();
+        assert_eq!(
+            vs2.variables().len(),
+            4,
+            "no LayerNorm parameters when it is off"
+        );
+        assert!(
+            Fusion::new(
+                &(vs2.root() / "z"),
+                &FusionConfig {
+                    latent_dim: 1,
+                    ..Default::default()
+                },
+                &[1, 2]
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn mlp_proprio_encoder_and_modalities() {
+        let vs = VarStore::new(Device::Cpu);
+        let mut config = NetworkConfig::default();
+        config.modalities = vec![Modality::Proprio, Modality::State];
+        config.vector_encoder.kind = VectorEncoderKind::Mlp;
+        let encoders = Encoders::new(&vs.root(), &config, &dims()).unwrap();
+        assert_eq!(encoders.output_dims(), vec![256, 256]);
+        assert!(vs.variables().contains_key("state_encoder.fc1.weight"));
+        assert!(
+            !vs.variables()
+                .keys()
+                .any(|name| name.starts_with("image_encoder"))
+        );
+        let obs = ObsTensors {
+            image: None,
+            proprio: Some(Tensor::ones([2, 27], (Kind::Float, Device::Cpu))),
+            state: None,
+        };
+        assert!(matches!(
+            encoders.forward(&obs),
+            Err(NetError::MissingModality(Modality::State))
+        ));
+        config.modalities = vec![Modality::Proprio, Modality::Proprio];
+        assert!(matches!(
+            Encoders::new(&(vs.root() / "d"), &config, &dims()),
+            Err(NetError::DuplicateModality(_))
+        ));
+    }
+}

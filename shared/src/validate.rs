@@ -1,0 +1,743 @@
+//! Validation of everything read from shared memory. Other processes write it, so nothing
+//! in it is trusted: every header field and payload value is checked before use, and a
+//! failure is a typed [`Rejection`] that callers count per reason ([`RejectionCounts`]).
+//!
+//! - [`check_step`]: one step (header + payload) against the run's [`EnvSpec`].
+//! - [`EpisodeTracker`]: the order of steps per (actor, env slot): an episode starts with
+//!   a FIRST step, step indices increase by one, nothing arrives after its end.
+//! - [`check_sample_request`]: a learner's request against the server's limits.
+//! - [`check_weights_header`]: a weight broadcast against the expected layout.
+
+use std::collections::HashMap;
+
+use crate::wire::{
+    EnvSpec, SCHEMA_VERSION, SampleRequest, StepHeader, StepLayout, WeightsHeader, sample_kind,
+    step_flags,
+};
+
+/// Why a message from shared memory was refused. `code()` indexes
+/// [`crate::wire::ReplayStats::rejected_by_reason`].
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum Rejection {
+    #[error("schema version {got}, this build speaks {SCHEMA_VERSION}")]
+    SchemaVersion { got: u32 },
+    #[error("layout hash {got:#018x}, the run's is {want:#018x}")]
+    LayoutHash { got: u64, want: u64 },
+    #[error("payload of {got} bytes, the layout wants {want}")]
+    PayloadLength { got: usize, want: usize },
+    #[error("unknown flag bits {0:#04x}")]
+    UnknownFlags(u8),
+    #[error("flags {0:#04x} are contradictory (terminal and truncated, or first and last)")]
+    ConflictingFlags(u8),
+    #[error("reward is not finite")]
+    NonFiniteReward,
+    #[error("discount {0} is not in [0, 1] (or not 0 at a terminal)")]
+    BadDiscount(f32),
+    #[error("proprio value {index} is not finite")]
+    NonFiniteProprio { index: usize },
+    #[error("state value {index} is not finite")]
+    NonFiniteState { index: usize },
+    #[error("action value {index} = {value} is not finite or outside the bounds")]
+    ActionOutOfBounds { index: usize, value: f32 },
+    #[error("step {step_index} of episode {episode} arrived out of order")]
+    EpisodeOrder { episode: u64, step_index: u32 },
+    #[error("request kind {0} is unknown")]
+    UnknownKind(u32),
+    #[error("request field {field} = {value} is outside [{min}, {max}]")]
+    RequestField {
+        field: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
+    #[error("weights carry {got} parameters, the network has {want}")]
+    ParameterCount { got: u64, want: u64 },
+}
+
+/// Number of distinct [`Rejection`] codes.
+pub const REJECTION_KINDS: usize = 14;
+
+impl Rejection {
+    /// Stable small integer of the reason (for counters on the wire).
+    pub fn code(&self) -> usize {
+        match self {
+            Rejection::SchemaVersion { .. } => 0,
+            Rejection::LayoutHash { .. } => 1,
+            Rejection::PayloadLength { .. } => 2,
+            Rejection::UnknownFlags(_) => 3,
+            Rejection::ConflictingFlags(_) => 4,
+            Rejection::NonFiniteReward => 5,
+            Rejection::BadDiscount(_) => 6,
+            Rejection::NonFiniteProprio { .. } => 7,
+            Rejection::NonFiniteState { .. } => 8,
+            Rejection::ActionOutOfBounds { .. } => 9,
+            Rejection::EpisodeOrder { .. } => 10,
+            Rejection::UnknownKind(_) => 11,
+            Rejection::RequestField { .. } => 12,
+            Rejection::ParameterCount { .. } => 13,
+        }
+    }
+
+    /// Metric name of a code (`dropped_nan_reward`, ...), for logs and `metrics.csv`.
+    pub fn name_of(code: usize) -> &'static str {
+        const NAMES: [&str; REJECTION_KINDS] = [
+            "dropped_schema_version",
+            "dropped_layout_hash",
+            "dropped_payload_length",
+            "dropped_unknown_flags",
+            "dropped_conflicting_flags",
+            "dropped_nan_reward",
+            "dropped_bad_discount",
+            "dropped_nan_proprio",
+            "dropped_nan_state",
+            "dropped_action_bounds",
+            "dropped_episode_order",
+            "dropped_unknown_kind",
+            "dropped_request_field",
+            "dropped_parameter_count",
+        ];
+        NAMES.get(code).copied().unwrap_or("dropped_unknown")
+    }
+}
+
+/// Rejections counted per reason.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RejectionCounts {
+    /// Count per [`Rejection::code`].
+    pub by_reason: [u64; REJECTION_KINDS],
+}
+
+impl RejectionCounts {
+    /// Counts one rejection.
+    pub fn count(&mut self, rejection: &Rejection) {
+        self.by_reason[rejection.code()] += 1;
+    }
+
+    /// All rejections.
+    pub fn total(&self) -> u64 {
+        self.by_reason.iter().sum()
+    }
+
+    /// `(metric name, count)` of every reason with a non-zero count.
+    pub fn nonzero(&self) -> Vec<(&'static str, u64)> {
+        (0..REJECTION_KINDS)
+            .filter(|&code| self.by_reason[code] > 0)
+            .map(|code| (Rejection::name_of(code), self.by_reason[code]))
+            .collect()
+    }
+}
+
+/// Tolerance on action bounds (actions are clipped in f32 by the actor).
+const ACTION_SLACK: f32 = 1e-5;
+
+/// Checks one step against the run's spec: version, layout hash, length, flags, finite
+/// reward/discount/proprio/state, actions within bounds.
+pub fn check_step(spec: &EnvSpec, header: &StepHeader, payload: &[u8]) -> Result<(), Rejection> {
+    if header.schema_version != SCHEMA_VERSION {
+        return Err(Rejection::SchemaVersion {
+            got: header.schema_version,
+        });
+    }
+    if header.layout_hash != spec.layout_hash {
+        return Err(Rejection::LayoutHash {
+            got: header.layout_hash,
+            want: spec.layout_hash,
+        });
+    }
+    let layout = StepLayout::new(spec);
+    if payload.len() != layout.total {
+        return Err(Rejection::PayloadLength {
+            got: payload.len(),
+            want: layout.total,
+        });
+    }
+    check_flags(header)?;
+    if !header.reward.is_finite() {
+        return Err(Rejection::NonFiniteReward);
+    }
+    let discount = header.discount;
+    let terminal_ok = !header.has(step_flags::TERMINAL) || discount == 0.0;
+    if !(0.0..=1.0).contains(&discount) || !terminal_ok {
+        return Err(Rejection::BadDiscount(discount));
+    }
+    let floats = |range: std::ops::Range<usize>| {
+        payload[range]
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    };
+    if let Some(index) =
+        floats(layout.proprio_offset..layout.state_offset).position(|v| !v.is_finite())
+    {
+        return Err(Rejection::NonFiniteProprio { index });
+    }
+    if let Some(index) =
+        floats(layout.state_offset..layout.action_offset).position(|v| !v.is_finite())
+    {
+        return Err(Rejection::NonFiniteState { index });
+    }
+    let action = floats(layout.action_offset..layout.total);
+    for (index, ((value, &low), &high)) in action.zip(spec.low()).zip(spec.high()).enumerate() {
+        if !(value >= low - ACTION_SLACK && value <= high + ACTION_SLACK) {
+            return Err(Rejection::ActionOutOfBounds { index, value });
+        }
+    }
+    Ok(())
+}
+
+fn check_flags(header: &StepHeader) -> Result<(), Rejection> {
+    let flags = header.flags;
+    if flags & !step_flags::ALL != 0 {
+        return Err(Rejection::UnknownFlags(flags & !step_flags::ALL));
+    }
+    let last = flags & (step_flags::TERMINAL | step_flags::TRUNCATED);
+    let both_ends = last == step_flags::TERMINAL | step_flags::TRUNCATED;
+    let first_and_last = flags & step_flags::FIRST != 0 && last != 0;
+    let first_not_zero = flags & step_flags::FIRST != 0 && header.step_index != 0;
+    if both_ends || first_and_last || first_not_zero {
+        return Err(Rejection::ConflictingFlags(flags));
+    }
+    Ok(())
+}
+
+/// Where one (actor, env slot) stream stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct StreamPosition {
+    episode: u64,
+    step_index: u32,
+    ended: bool,
+}
+
+/// What [`EpisodeTracker::accept`] says of a valid step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StreamEvent {
+    /// The step continues (or ends) the open episode.
+    Continues,
+    /// The step starts a new episode; `truncated_previous` when the stream still had an
+    /// open episode (an actor restarted): the caller must close it as truncated.
+    Starts { truncated_previous: bool },
+}
+
+/// Checks the order of steps per (actor, env slot).
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeTracker {
+    streams: HashMap<(u32, u32), StreamPosition>,
+}
+
+impl EpisodeTracker {
+    /// A tracker with no streams.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Accepts the step if it follows its stream's last one, and records it.
+    pub fn accept(&mut self, header: &StepHeader) -> Result<StreamEvent, Rejection> {
+        let key = (header.actor, header.env_slot);
+        let out_of_order = Rejection::EpisodeOrder {
+            episode: header.episode,
+            step_index: header.step_index,
+        };
+        let ended = header.has(step_flags::TERMINAL) || header.has(step_flags::TRUNCATED);
+        let next = StreamPosition {
+            episode: header.episode,
+            step_index: header.step_index,
+            ended,
+        };
+        let event = match (self.streams.get(&key), header.has(step_flags::FIRST)) {
+            (None, true) => StreamEvent::Starts {
+                truncated_previous: false,
+            },
+            (Some(last), true) if header.episode > last.episode => StreamEvent::Starts {
+                truncated_previous: !last.ended,
+            },
+            (Some(last), false)
+                if !last.ended
+                    && header.episode == last.episode
+                    && header.step_index == last.step_index + 1 =>
+            {
+                StreamEvent::Continues
+            }
+            _ => return Err(out_of_order),
+        };
+        self.streams.insert(key, next);
+        Ok(event)
+    }
+
+    /// Forgets every stream of an actor (it died): returns the slots whose episode was
+    /// still open, which the caller closes as truncated.
+    pub fn close_actor(&mut self, actor: u32) -> Vec<u32> {
+        let mut open = Vec::new();
+        self.streams.retain(|&(a, slot), position| {
+            if a == actor {
+                if !position.ended {
+                    open.push(slot);
+                }
+                false
+            } else {
+                true
+            }
+        });
+        open.sort_unstable();
+        open
+    }
+}
+
+/// Limits a server puts on sample requests.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RequestLimits {
+    /// Largest batch.
+    pub max_batch: u32,
+    /// Largest n-step.
+    pub max_n_step: u32,
+    /// Longest sub-sequence.
+    pub max_sequence_len: u32,
+}
+
+/// Checks a sample request against the server's spec and limits.
+pub fn check_sample_request(
+    spec: &EnvSpec,
+    request: &SampleRequest,
+    limits: &RequestLimits,
+) -> Result<(), Rejection> {
+    if request.schema_version != SCHEMA_VERSION {
+        return Err(Rejection::SchemaVersion {
+            got: request.schema_version,
+        });
+    }
+    if request.layout_hash != spec.layout_hash {
+        return Err(Rejection::LayoutHash {
+            got: request.layout_hash,
+            want: spec.layout_hash,
+        });
+    }
+    let field = |field: &'static str, value: f64, min: f64, max: f64| {
+        if value >= min && value <= max {
+            Ok(())
+        } else {
+            Err(Rejection::RequestField {
+                field,
+                value,
+                min,
+                max,
+            })
+        }
+    };
+    field(
+        "batch",
+        f64::from(request.batch),
+        1.0,
+        f64::from(limits.max_batch),
+    )?;
+    match request.kind {
+        sample_kind::TRANSITIONS => {
+            field(
+                "n_step",
+                f64::from(request.n_step),
+                1.0,
+                f64::from(limits.max_n_step),
+            )?;
+            let gamma = f64::from(request.gamma);
+            field(
+                "gamma",
+                if gamma.is_finite() { gamma } else { -1.0 },
+                0.0,
+                1.0,
+            )
+        }
+        sample_kind::SEQUENCES => field(
+            "sequence_len",
+            f64::from(request.sequence_len),
+            1.0,
+            f64::from(limits.max_sequence_len),
+        ),
+        other => Err(Rejection::UnknownKind(other)),
+    }
+}
+
+/// Checks a weights header against the network layout and the run's env layout.
+pub fn check_weights_header(
+    header: &WeightsHeader,
+    payload_len: usize,
+    network_layout_hash: u64,
+    parameter_count: u64,
+    env_layout_hash: u64,
+) -> Result<(), Rejection> {
+    if header.schema_version != SCHEMA_VERSION {
+        return Err(Rejection::SchemaVersion {
+            got: header.schema_version,
+        });
+    }
+    if header.env_layout_hash != env_layout_hash {
+        return Err(Rejection::LayoutHash {
+            got: header.env_layout_hash,
+            want: env_layout_hash,
+        });
+    }
+    if header.layout_hash != network_layout_hash {
+        return Err(Rejection::LayoutHash {
+            got: header.layout_hash,
+            want: network_layout_hash,
+        });
+    }
+    if header.parameter_count != parameter_count || payload_len as u64 != parameter_count {
+        return Err(Rejection::ParameterCount {
+            got: header.parameter_count.min(payload_len as u64),
+            want: parameter_count,
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::{EnvSpecParams, write_f32s};
+
+    fn spec() -> EnvSpec {
+        EnvSpec::new(&EnvSpecParams {
+            task: "test/validate",
+            image: (3, 4, 4),
+            proprio_size: 3,
+            state_size: 2,
+            action_low: &[-1.0, -2.0],
+            action_high: &[1.0, 2.0],
+            frame_stack: 3,
+        })
+        .unwrap()
+    }
+
+    fn good(spec: &EnvSpec) -> (StepHeader, Vec<u8>) {
+        let layout = spec.step_layout();
+        let mut payload = vec![0u8; layout.total];
+        layout
+            .write(
+                &mut payload,
+                &[7; 48],
+                &[0.1, 0.2, 0.3],
+                &[1.0, 2.0],
+                &[0.5, -1.5],
+            )
+            .unwrap();
+        let header = StepHeader {
+            layout_hash: spec.layout_hash,
+            step_index: 1,
+            reward: 1.0,
+            discount: 1.0,
+            ..StepHeader::versioned()
+        };
+        (header, payload)
+    }
+
+    #[test]
+    fn a_good_step_passes() {
+        let spec = spec();
+        let (header, payload) = good(&spec);
+        assert_eq!(check_step(&spec, &header, &payload), Ok(()));
+    }
+
+    #[test]
+    fn each_malformed_field_is_rejected_with_its_reason() {
+        let spec = spec();
+        let layout = spec.step_layout();
+        let (header, payload) = good(&spec);
+        let check = |h: StepHeader, p: &[u8]| check_step(&spec, &h, p).unwrap_err();
+
+        assert_eq!(
+            check(
+                StepHeader {
+                    schema_version: 9,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            0
+        );
+        assert_eq!(
+            check(
+                StepHeader {
+                    layout_hash: 1,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            1
+        );
+        assert_eq!(
+            check(header, &payload[1..]),
+            Rejection::PayloadLength {
+                got: layout.total - 1,
+                want: layout.total
+            }
+        );
+        assert_eq!(
+            check(
+                StepHeader {
+                    flags: 0x40,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            3
+        );
+        let both = step_flags::TERMINAL | step_flags::TRUNCATED;
+        assert_eq!(
+            check(
+                StepHeader {
+                    flags: both,
+                    discount: 0.0,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            4
+        );
+        assert_eq!(
+            check(
+                StepHeader {
+                    flags: step_flags::FIRST,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            4
+        );
+        assert_eq!(
+            check(
+                StepHeader {
+                    reward: f32::NAN,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            5
+        );
+        assert_eq!(
+            check(
+                StepHeader {
+                    reward: f32::INFINITY,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            5
+        );
+        assert_eq!(
+            check(
+                StepHeader {
+                    discount: 1.5,
+                    ..header
+                },
+                &payload
+            )
+            .code(),
+            6
+        );
+        let terminal = StepHeader {
+            flags: step_flags::TERMINAL,
+            ..header
+        };
+        assert_eq!(check(terminal, &payload), Rejection::BadDiscount(1.0));
+
+        let mut bad = payload.clone();
+        write_f32s(&mut bad[layout.proprio_offset + 4..], &[f32::NAN]);
+        assert_eq!(
+            check(header, &bad),
+            Rejection::NonFiniteProprio { index: 1 }
+        );
+        let mut bad = payload.clone();
+        write_f32s(&mut bad[layout.state_offset..], &[f32::NEG_INFINITY]);
+        assert_eq!(check(header, &bad), Rejection::NonFiniteState { index: 0 });
+        let mut bad = payload.clone();
+        write_f32s(&mut bad[layout.action_offset + 4..], &[2.5]);
+        assert_eq!(
+            check(header, &bad),
+            Rejection::ActionOutOfBounds {
+                index: 1,
+                value: 2.5
+            }
+        );
+        let mut bad = payload.clone();
+        write_f32s(&mut bad[layout.action_offset..], &[f32::NAN]);
+        assert_eq!(check(header, &bad).code(), 9);
+    }
+
+    #[test]
+    fn counts_name_their_reasons() {
+        let mut counts = RejectionCounts::default();
+        counts.count(&Rejection::NonFiniteReward);
+        counts.count(&Rejection::NonFiniteReward);
+        counts.count(&Rejection::ActionOutOfBounds {
+            index: 0,
+            value: 3.0,
+        });
+        assert_eq!(counts.total(), 3);
+        assert_eq!(
+            counts.nonzero(),
+            vec![("dropped_nan_reward", 2), ("dropped_action_bounds", 1)]
+        );
+    }
+
+    fn step(actor: u32, episode: u64, step_index: u32, flags: u8) -> StepHeader {
+        StepHeader {
+            actor,
+            episode,
+            step_index,
+            flags,
+            ..StepHeader::versioned()
+        }
+    }
+
+    #[test]
+    fn tracker_enforces_episode_order() {
+        let mut tracker = EpisodeTracker::new();
+        let first = StreamEvent::Starts {
+            truncated_previous: false,
+        };
+        assert_eq!(tracker.accept(&step(0, 0, 0, step_flags::FIRST)), Ok(first));
+        assert_eq!(
+            tracker.accept(&step(0, 0, 1, 0)),
+            Ok(StreamEvent::Continues)
+        );
+        // A gap, a repeat and a step without a FIRST are refused.
+        assert!(tracker.accept(&step(0, 0, 3, 0)).is_err());
+        assert!(tracker.accept(&step(0, 0, 1, 0)).is_err());
+        assert!(tracker.accept(&step(1, 0, 5, 0)).is_err());
+        assert_eq!(
+            tracker.accept(&step(0, 0, 2, step_flags::TERMINAL)),
+            Ok(StreamEvent::Continues)
+        );
+        // Nothing after the end of an episode.
+        assert!(tracker.accept(&step(0, 0, 3, 0)).is_err());
+        // An older episode cannot restart.
+        assert!(tracker.accept(&step(0, 0, 0, step_flags::FIRST)).is_err());
+        assert_eq!(tracker.accept(&step(0, 1, 0, step_flags::FIRST)), Ok(first));
+        // A new episode while one is open: the open one is reported truncated.
+        assert_eq!(
+            tracker.accept(&step(0, 2, 0, step_flags::FIRST)),
+            Ok(StreamEvent::Starts {
+                truncated_previous: true
+            })
+        );
+        let mut slot1 = step(0, 0, 0, step_flags::FIRST);
+        slot1.env_slot = 1;
+        tracker.accept(&slot1).unwrap();
+        assert_eq!(tracker.close_actor(0), vec![0, 1]);
+        assert_eq!(tracker.accept(&step(0, 7, 0, step_flags::FIRST)), Ok(first));
+    }
+
+    #[test]
+    fn sample_requests_are_checked() {
+        let spec = spec();
+        let limits = RequestLimits {
+            max_batch: 512,
+            max_n_step: 10,
+            max_sequence_len: 64,
+        };
+        let request = SampleRequest {
+            schema_version: SCHEMA_VERSION,
+            kind: sample_kind::TRANSITIONS,
+            batch: 256,
+            n_step: 3,
+            gamma: 0.99,
+            layout_hash: spec.layout_hash,
+            ..Default::default()
+        };
+        assert_eq!(check_sample_request(&spec, &request, &limits), Ok(()));
+        let bad = |r: SampleRequest| check_sample_request(&spec, &r, &limits).unwrap_err();
+        assert_eq!(
+            bad(SampleRequest { kind: 7, ..request }),
+            Rejection::UnknownKind(7)
+        );
+        assert_eq!(
+            bad(SampleRequest {
+                batch: 0,
+                ..request
+            })
+            .code(),
+            12
+        );
+        assert_eq!(
+            bad(SampleRequest {
+                batch: 513,
+                ..request
+            })
+            .code(),
+            12
+        );
+        assert_eq!(
+            bad(SampleRequest {
+                n_step: 0,
+                ..request
+            })
+            .code(),
+            12
+        );
+        assert_eq!(
+            bad(SampleRequest {
+                gamma: f32::NAN,
+                ..request
+            })
+            .code(),
+            12
+        );
+        assert_eq!(
+            bad(SampleRequest {
+                layout_hash: 3,
+                ..request
+            })
+            .code(),
+            1
+        );
+        let sequences = SampleRequest {
+            kind: sample_kind::SEQUENCES,
+            sequence_len: 32,
+            ..request
+        };
+        assert_eq!(check_sample_request(&spec, &sequences, &limits), Ok(()));
+        assert_eq!(
+            bad(SampleRequest {
+                sequence_len: 65,
+                ..sequences
+            })
+            .code(),
+            12
+        );
+    }
+
+    #[test]
+    fn weights_headers_are_checked() {
+        let header = WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            version: 1,
+            parameter_count: 10,
+            layout_hash: 5,
+            env_layout_hash: 6,
+            ..Default::default()
+        };
+        assert_eq!(check_weights_header(&header, 10, 5, 10, 6), Ok(()));
+        assert_eq!(
+            check_weights_header(&header, 9, 5, 10, 6)
+                .unwrap_err()
+                .code(),
+            13
+        );
+        assert_eq!(
+            check_weights_header(&header, 10, 4, 10, 6)
+                .unwrap_err()
+                .code(),
+            1
+        );
+        assert_eq!(
+            check_weights_header(&header, 10, 5, 10, 7)
+                .unwrap_err()
+                .code(),
+            1
+        );
+    }
+}
