@@ -17,6 +17,7 @@ pub const ARRAY_ALIGN: usize = 64;
 const DESC_BYTES: usize = ARRAY_NAME_LEN + 4 + 4 + 4 * MAX_DIMS + 8;
 /// Encoded size of a [`BatchHeader`].
 pub const ENCODED_HEADER_BYTES: usize = 4 * 4 + 8 * 3 + DESC_BYTES * MAX_ARRAYS;
+const _: () = assert!(ENCODED_HEADER_BYTES <= HEADER_BYTES);
 
 /// One array of a batch layout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -344,7 +345,6 @@ mod tests {
 
     #[test]
     fn header_fits_and_round_trips() {
-        assert!(ENCODED_HEADER_BYTES <= HEADER_BYTES);
         let layout = BatchLayout::transitions(&spec(), 256);
         let header = layout.header(42, 7);
         let mut out = vec![0u8; layout.total];

@@ -73,7 +73,7 @@ impl SumTree {
         while node < self.leaves {
             let left = self.nodes[2 * node];
             if mass < left || self.nodes[2 * node + 1] <= 0.0 {
-                node = 2 * node;
+                node *= 2;
             } else {
                 mass -= left;
                 node = 2 * node + 1;

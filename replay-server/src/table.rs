@@ -340,7 +340,7 @@ impl Table {
             limiter,
             pins: Vec::new(),
             next_pin: 0,
-            rng: SplitMix64(config.seed ^ 0x5eed_0f_7ab1e),
+            rng: SplitMix64(config.seed ^ 0x05ee_d0f7_ab1e),
             counters: Counters::default(),
             shutdown: false,
         };
@@ -992,37 +992,40 @@ impl Table {
         let mut ids = vec![0u64; rows * len];
         let base = state.next_id.saturating_sub(self.geometry.slots);
         let slots = self.geometry.slots as usize;
-        let attempts = 64 + 4 * state.selector.len().min(1 << 12) as usize;
+        let ordered = matches!(state.selector, Selector::Fifo(_) | Selector::Lifo(_));
         let mut offset = 0;
         for row in 0..rows {
+            // Random picks first (rejection sampling keeps the selector's distribution over
+            // the items that start a long enough window); FIFO/LIFO walk their order.
+            let attempts = if ordered { state.selector.len() as usize } else { 64 };
             let mut found = None;
             for attempt in 0..attempts {
                 let Some(key) = state.selector.pick(&mut state.rng, offset, attempt, slots, base) else {
                     break;
                 };
-                let row_ids = &mut ids[row * len..(row + 1) * len];
-                let mut current = key;
-                let mut complete = true;
-                for (index, slot_id) in row_ids.iter_mut().enumerate() {
-                    *slot_id = current;
-                    if index + 1 < len {
-                        let meta = &state.meta[self.slot(current)];
-                        if meta.ends() || meta.next == NONE {
-                            complete = false;
-                            break;
-                        }
-                        current = meta.next;
-                    }
-                }
-                if complete {
+                if self.sequence_ids(state, key, &mut ids[row * len..(row + 1) * len]) {
                     found = Some((key, attempt));
                     break;
+                }
+            }
+            if found.is_none() && !ordered {
+                // Few items start a long enough window: choose uniformly among those that do.
+                let starts: Vec<u64> = (self.oldest(state)..state.next_id)
+                    .filter(|&id| {
+                        let meta = &state.meta[self.slot(id)];
+                        meta.item && self.window_exists(state, id, len)
+                    })
+                    .collect();
+                if !starts.is_empty() {
+                    let key = starts[state.rng.below(starts.len() as u64) as usize];
+                    self.sequence_ids(state, key, &mut ids[row * len..(row + 1) * len]);
+                    found = Some((key, 0));
                 }
             }
             let Some((key, attempt)) = found else {
                 return Err((
                     Reason::SequenceUnavailable,
-                    format!("no item starts {len} steps of one episode (tried {attempts} picks)"),
+                    format!("no item starts {len} steps of one episode"),
                 ));
             };
             for step in 0..len {
@@ -1039,6 +1042,37 @@ impl Table {
             }
         }
         Ok(Plan { kind: PlanKind::Sequences { len }, ids, width: len })
+    }
+
+    /// True when `len` steps of one episode start at `id`.
+    fn window_exists(&self, state: &State, id: u64, len: usize) -> bool {
+        let mut current = id;
+        for _ in 1..len {
+            let meta = &state.meta[self.slot(current)];
+            if meta.ends() || meta.next == NONE {
+                return false;
+            }
+            current = meta.next;
+        }
+        true
+    }
+
+    /// Fills `out` with the ids of the sequence starting at `id`; false when the episode
+    /// has fewer steps from there.
+    fn sequence_ids(&self, state: &State, id: u64, out: &mut [u64]) -> bool {
+        let mut current = id;
+        let len = out.len();
+        for (index, slot_id) in out.iter_mut().enumerate() {
+            *slot_id = current;
+            if index + 1 < len {
+                let meta = &state.meta[self.slot(current)];
+                if meta.ends() || meta.next == NONE {
+                    return false;
+                }
+                current = meta.next;
+            }
+        }
+        true
     }
 
     /// Copies the per-step payload parts of a plan into the response, rows split between
