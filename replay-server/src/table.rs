@@ -31,6 +31,10 @@ use mmrl_shared::wire::{
     sample_kind, step_flags,
 };
 
+use mmrl_shared::validate::{
+    REJECTION_KINDS, Rejection, RequestLimits, check_sample_request, check_step,
+};
+
 use crate::batch::{ArraySpec, BatchLayout, HEADER_BYTES, empty_header, encode_header};
 use crate::config::{ReplayConfig, SelectorKind};
 use crate::limiter::{LimiterError, RateLimiter};
@@ -45,86 +49,52 @@ pub const NONE: u64 = u64::MAX;
 /// Largest batch a request may ask for.
 pub const MAX_BATCH: u32 = 1 << 16;
 
-/// Why a step or request was refused; the code indexes `ReplayStats::rejected_by_reason`
-/// and is the `detail` of a REJECTED batch header.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
+/// Why a step or request was refused. Validation failures are the shared
+/// [`Rejection`]s (their code indexes `ReplayStats::rejected_by_reason`); the rest are
+/// the table's own refusals of a well-formed request, counted under
+/// [`TABLE_REFUSAL_SLOT`].
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Reason {
-    /// Header schema version differs from ours.
-    SchemaVersion = 0,
-    /// Header layout hash differs from the table's `EnvSpec`.
-    LayoutHash = 1,
-    /// Payload length differs from the step layout.
-    PayloadLength = 2,
-    /// A NaN or infinite value in the step.
-    NonFinite = 3,
-    /// An action outside the spec's bounds.
-    ActionBounds = 4,
-    /// Unknown or contradictory flag bits.
-    BadFlags = 5,
-    /// Episode order broken (no FIRST step, a gap in step indices).
-    EpisodeOrder = 6,
-    /// Discount outside [0, 1], or a terminal with a nonzero discount.
-    BadDiscount = 7,
-    /// A malformed sample request (kind, batch, gamma, length).
-    BadRequest = 8,
-    /// A request for another `EnvSpec` (layout hash) or schema.
-    RequestLayout = 9,
+    /// A field read from shared memory failed validation.
+    Invalid(Rejection),
     /// The response buffer is too small for the batch.
-    BufferTooSmall = 10,
-    /// The batch is larger than the rate limiter's error buffer can ever admit.
-    BatchAboveLimiter = 11,
-    /// The request's n-step exceeds the table's `n_step`.
-    NStepTooLong = 12,
-    /// A priority update that is negative or not finite.
-    BadPriority = 13,
+    BufferTooSmall,
     /// No episode in the table is long enough for the requested sequence.
-    SequenceUnavailable = 14,
+    SequenceUnavailable,
+    /// A priority update that is negative or not finite.
+    BadPriority,
 }
 
-impl Reason {
-    /// Every reason, by code.
-    pub const ALL: [Reason; 15] = [
-        Reason::SchemaVersion,
-        Reason::LayoutHash,
-        Reason::PayloadLength,
-        Reason::NonFinite,
-        Reason::ActionBounds,
-        Reason::BadFlags,
-        Reason::EpisodeOrder,
-        Reason::BadDiscount,
-        Reason::BadRequest,
-        Reason::RequestLayout,
-        Reason::BufferTooSmall,
-        Reason::BatchAboveLimiter,
-        Reason::NStepTooLong,
-        Reason::BadPriority,
-        Reason::SequenceUnavailable,
-    ];
+/// `rejected_by_reason` slot of the table's own refusals (after the shared codes).
+pub const TABLE_REFUSAL_SLOT: usize = REJECTION_KINDS;
 
-    /// The code.
+impl Reason {
+    /// The `detail` code of a REJECTED batch header: the [`Rejection::code`], or 32 +
+    /// the table refusal's index.
     pub fn code(self) -> u32 {
-        self as u32
+        match self {
+            Reason::Invalid(rejection) => rejection.code() as u32,
+            Reason::BufferTooSmall => 32,
+            Reason::SequenceUnavailable => 33,
+            Reason::BadPriority => 34,
+        }
+    }
+
+    /// Index into `ReplayStats::rejected_by_reason`.
+    pub fn stat_slot(self) -> usize {
+        match self {
+            Reason::Invalid(rejection) => rejection.code(),
+            _ => TABLE_REFUSAL_SLOT,
+        }
     }
 
     /// A short name for logs.
     pub fn name(self) -> &'static str {
         match self {
-            Reason::SchemaVersion => "schema_version",
-            Reason::LayoutHash => "layout_hash",
-            Reason::PayloadLength => "payload_length",
-            Reason::NonFinite => "non_finite",
-            Reason::ActionBounds => "action_bounds",
-            Reason::BadFlags => "bad_flags",
-            Reason::EpisodeOrder => "episode_order",
-            Reason::BadDiscount => "bad_discount",
-            Reason::BadRequest => "bad_request",
-            Reason::RequestLayout => "request_layout",
+            Reason::Invalid(rejection) => Rejection::name_of(rejection.code()),
             Reason::BufferTooSmall => "buffer_too_small",
-            Reason::BatchAboveLimiter => "batch_above_limiter",
-            Reason::NStepTooLong => "n_step_too_long",
-            Reason::BadPriority => "bad_priority",
             Reason::SequenceUnavailable => "sequence_unavailable",
+            Reason::BadPriority => "bad_priority",
         }
     }
 }
@@ -412,87 +382,20 @@ impl Table {
     }
 
     fn count_reject(&self, reason: Reason) {
-        self.lock().counters.rejected[reason.code() as usize] += 1;
-    }
-
-    /// Checks everything of a step that does not need the table state.
-    fn validate_step(&self, header: &StepHeader, payload: &[u8]) -> Result<(), (Reason, String)> {
-        if header.schema_version != SCHEMA_VERSION {
-            return Err((
-                Reason::SchemaVersion,
-                format!("step schema v{}, replay schema v{SCHEMA_VERSION}", header.schema_version),
-            ));
-        }
-        if header.layout_hash != self.spec.layout_hash {
-            return Err((
-                Reason::LayoutHash,
-                format!(
-                    "step layout hash {:#018x}, replay table {:#018x} ({})",
-                    header.layout_hash, self.spec.layout_hash, self.spec
-                ),
-            ));
-        }
-        if payload.len() != self.layout.total {
-            return Err((
-                Reason::PayloadLength,
-                format!("payload of {} bytes, the layout has {}", payload.len(), self.layout.total),
-            ));
-        }
-        let flags = header.flags;
-        let first = flags & step_flags::FIRST != 0;
-        let terminal = flags & step_flags::TERMINAL != 0;
-        if flags & !step_flags::ALL != 0
-            || (terminal && flags & step_flags::TRUNCATED != 0)
-            || (first && header.step_index != 0)
-            || (!first && header.step_index == 0)
-        {
-            return Err((
-                Reason::BadFlags,
-                format!("flags {flags:#04x} at step index {}", header.step_index),
-            ));
-        }
-        if !header.reward.is_finite() || !header.discount.is_finite() {
-            return Err((
-                Reason::NonFinite,
-                format!("reward {} discount {}", header.reward, header.discount),
-            ));
-        }
-        if !(0.0..=1.0).contains(&header.discount) || (terminal && header.discount != 0.0) {
-            return Err((
-                Reason::BadDiscount,
-                format!("discount {} (terminal: {terminal})", header.discount),
-            ));
-        }
-        let floats = &payload[self.layout.proprio_offset..self.layout.total];
-        for (index, chunk) in floats.chunks_exact(4).enumerate() {
-            let value = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
-            if !value.is_finite() {
-                return Err((Reason::NonFinite, format!("payload f32 #{index} is {value}")));
-            }
-        }
-        if !first {
-            let actions = &payload[self.layout.action_offset..self.layout.total];
-            for (index, chunk) in actions.chunks_exact(4).enumerate() {
-                let value = f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]);
-                let (low, high) = (self.spec.action_low[index], self.spec.action_high[index]);
-                let slack = 1e-5 * (high - low);
-                if value < low - slack || value > high + slack {
-                    return Err((
-                        Reason::ActionBounds,
-                        format!("action[{index}] = {value} outside [{low}, {high}]"),
-                    ));
-                }
-            }
-        }
-        Ok(())
+        self.lock().counters.rejected[reason.stat_slot()] += 1;
     }
 
     /// Stores one step from the wire. Waits (up to the limiter's `insert_timeout_ms`) while
     /// the rate limiter holds inserts back or a batch still reads the slot it would reuse.
     /// Returns the step's global id.
     pub fn insert(&self, header: &StepHeader, payload: &[u8]) -> Result<u64, InsertError> {
-        if let Err((reason, detail)) = self.validate_step(header, payload) {
+        if let Err(rejection) = check_step(&self.spec, header, payload) {
+            let reason = Reason::Invalid(rejection);
             self.count_reject(reason);
+            let detail = match rejection {
+                Rejection::LayoutHash { .. } => format!("{rejection}; replay table: {}", self.spec),
+                _ => rejection.to_string(),
+            };
             return Err(InsertError::Rejected { reason, detail });
         }
         let start = Instant::now();
@@ -526,6 +429,12 @@ impl Table {
         }
         let key = (header.actor, header.env_slot);
         let first = header.has(step_flags::FIRST);
+        let order = |header: &StepHeader| {
+            Reason::Invalid(Rejection::EpisodeOrder {
+                episode: header.episode,
+                step_index: header.step_index,
+            })
+        };
         let prev = if first {
             if let Some(open) = state.episodes.remove(&key) {
                 self.truncate_open(&mut state, open);
@@ -542,11 +451,12 @@ impl Table {
                 Some(open) => {
                     state.episodes.remove(&key);
                     self.truncate_open(&mut state, open);
-                    state.counters.rejected[Reason::EpisodeOrder.code() as usize] += 1;
+                    let reason = order(header);
+                    state.counters.rejected[reason.stat_slot()] += 1;
                     drop(state);
                     self.notify();
                     return Err(InsertError::Rejected {
-                        reason: Reason::EpisodeOrder,
+                        reason,
                         detail: format!(
                             "actor {} slot {}: step {} of episode {} after step {} of episode \
                              {}; the open episode was closed as truncated",
@@ -556,9 +466,10 @@ impl Table {
                     });
                 }
                 None => {
-                    state.counters.rejected[Reason::EpisodeOrder.code() as usize] += 1;
+                    let reason = order(header);
+                    state.counters.rejected[reason.stat_slot()] += 1;
                     return Err(InsertError::Rejected {
-                        reason: Reason::EpisodeOrder,
+                        reason,
                         detail: format!(
                             "actor {} slot {}: step {} of episode {} without an open episode \
                              (its FIRST step is missing)",
@@ -716,7 +627,7 @@ impl Table {
         let mut applied = 0;
         for &(key, priority) in updates {
             if !(priority.is_finite() && priority >= 0.0) {
-                state.counters.rejected[Reason::BadPriority.code() as usize] += 1;
+                state.counters.rejected[Reason::BadPriority.stat_slot()] += 1;
                 return Err(SampleError::Rejected {
                     reason: Reason::BadPriority,
                     detail: format!("priority {priority} for key {key}"),
@@ -732,53 +643,28 @@ impl Table {
     }
 
     fn request_layout(&self, request: &SampleRequest) -> Result<BatchLayout, (Reason, String)> {
-        if request.schema_version != SCHEMA_VERSION {
-            return Err((
-                Reason::RequestLayout,
-                format!("request schema v{}, replay v{SCHEMA_VERSION}", request.schema_version),
-            ));
-        }
-        if request.layout_hash != self.spec.layout_hash {
-            return Err((
-                Reason::RequestLayout,
-                format!(
-                    "request layout hash {:#018x}, replay table {:#018x} ({})",
-                    request.layout_hash, self.spec.layout_hash, self.spec
+        let max_batch = self.lock().limiter.max_batch().min(u64::from(MAX_BATCH)) as u32;
+        let limits = RequestLimits {
+            max_batch,
+            max_n_step: self.n_step,
+            max_sequence_len: self.geometry.capacity.min(u64::from(u32::MAX)) as u32,
+        };
+        if let Err(rejection) = check_sample_request(&self.spec, request, &limits) {
+            let detail = match rejection {
+                Rejection::RequestField { field: "batch", .. } if max_batch < MAX_BATCH => format!(
+                    "{rejection}: the rate limiter's error buffer admits at most {max_batch} \
+                     samples at once, a larger batch would wait forever"
                 ),
-            ));
-        }
-        if request.batch == 0 || request.batch > MAX_BATCH {
-            return Err((Reason::BadRequest, format!("batch {} not in 1..={MAX_BATCH}", request.batch)));
+                Rejection::LayoutHash { .. } => format!("{rejection}; replay table: {}", self.spec),
+                _ => rejection.to_string(),
+            };
+            return Err((Reason::Invalid(rejection), detail));
         }
         let batch = request.batch as usize;
-        match request.kind {
-            sample_kind::TRANSITIONS => {
-                if request.n_step == 0 {
-                    return Err((Reason::BadRequest, "n_step 0".to_string()));
-                }
-                if request.n_step > self.n_step {
-                    return Err((
-                        Reason::NStepTooLong,
-                        format!("n_step {} above the table's n_step {}", request.n_step, self.n_step),
-                    ));
-                }
-                if !(request.gamma.is_finite() && (0.0..=1.0).contains(&request.gamma)) {
-                    return Err((Reason::BadRequest, format!("gamma {} not in [0, 1]", request.gamma)));
-                }
-                Ok(BatchLayout::transitions(&self.spec, batch))
-            }
-            sample_kind::SEQUENCES => {
-                let len = u64::from(request.sequence_len);
-                if len == 0 || len > self.geometry.capacity {
-                    return Err((
-                        Reason::BadRequest,
-                        format!("sequence_len {len} not in 1..={}", self.geometry.capacity),
-                    ));
-                }
-                Ok(BatchLayout::sequences(&self.spec, batch, len as usize))
-            }
-            kind => Err((Reason::BadRequest, format!("unknown sample kind {kind}"))),
-        }
+        Ok(match request.kind {
+            sample_kind::TRANSITIONS => BatchLayout::transitions(&self.spec, batch),
+            _ => BatchLayout::sequences(&self.spec, batch, request.sequence_len as usize),
+        })
     }
 
     /// Serves one request into `out` (header at the start, arrays after it; see
@@ -820,14 +706,6 @@ impl Table {
         let start = Instant::now();
         let deadline = start + Duration::from_millis(u64::from(request.timeout_ms));
         let mut state = self.lock();
-        if rows as u64 > state.limiter.max_batch() {
-            let detail = format!(
-                "batch {rows} exceeds the rate limiter's error-buffer span {}: it could never be admitted",
-                state.limiter.max_batch()
-            );
-            drop(state);
-            return reject(self, out, Reason::BatchAboveLimiter, detail);
-        }
         let need_items = if self.config.max_times_sampled > 0 { rows as u64 } else { 1 };
         let mut waited = false;
         loop {
@@ -935,7 +813,7 @@ impl Table {
         let mut offset = 0;
         for row in 0..rows {
             let Some(key) = state.selector.pick(&mut state.rng, offset, 0, slots, base) else {
-                return Err((Reason::BadRequest, "the table ran out of items mid-batch".into()));
+                return Err((Reason::SequenceUnavailable, "the table ran out of items mid-batch".into()));
             };
             probabilities[row] = state.selector.probability(self.slot(key));
             let row_ids = &mut ids[row * width..(row + 1) * width];
@@ -1396,12 +1274,12 @@ mod tests {
     fn bad_steps_are_rejected_and_counted_by_reason() {
         let table = Table::new(spec(), &config(100, 1)).unwrap();
         let err = step(&table, 0, 1, 0, 0.0).unwrap_err();
-        assert!(matches!(err, InsertError::Rejected { reason: Reason::EpisodeOrder, .. }), "{err}");
+        assert!(matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::EpisodeOrder { .. }), .. }), "{err}");
         let err = step(&table, 0, 0, step_flags::FIRST, f32::NAN).unwrap_err();
-        assert!(matches!(err, InsertError::Rejected { reason: Reason::NonFinite, .. }), "{err}");
+        assert!(matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::NonFiniteReward), .. }), "{err}");
         let err = step(&table, 0, 0, step_flags::FIRST | step_flags::TERMINAL | step_flags::TRUNCATED, 0.0)
             .unwrap_err();
-        assert!(matches!(err, InsertError::Rejected { reason: Reason::BadFlags, .. }), "{err}");
+        assert!(matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::ConflictingFlags(_)), .. }), "{err}");
         let header = StepHeader {
             schema_version: SCHEMA_VERSION,
             actor: 0,
@@ -1419,8 +1297,8 @@ mod tests {
         assert!(err.to_string().contains("layout hash"), "{err}");
         let stats = table.stats();
         assert_eq!(stats.rejected, 4);
-        assert_eq!(stats.rejected_by_reason[Reason::EpisodeOrder.code() as usize], 1);
-        assert_eq!(stats.rejected_by_reason[Reason::LayoutHash.code() as usize], 1);
+        assert_eq!(stats.rejected_by_reason[10], 1, "episode order");
+        assert_eq!(stats.rejected_by_reason[1], 1, "layout hash");
         assert_eq!(stats.size, 0);
     }
 
@@ -1498,16 +1376,17 @@ mod tests {
         cfg.rate_limiter.error_buffer = 4.0;
         let table = Table::new(spec(), &cfg).unwrap();
         let req = request(&table, 9, 1, 0);
-        let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+        assert!(table.response_bytes(&req).is_err());
+        let mut out = vec![0u8; 1 << 16];
         let err = table.sample_into(&req, &mut out).unwrap_err();
-        assert!(matches!(err, SampleError::Rejected { reason: Reason::BatchAboveLimiter, .. }), "{err}");
+        assert!(err.to_string().contains("wait forever"), "{err}");
         let view = BatchView::parse(&out).unwrap();
-        assert_eq!((view.header.status, view.header.detail), (batch_status::REJECTED, Reason::BatchAboveLimiter.code()));
+        assert_eq!((view.header.status, view.header.detail), (batch_status::REJECTED, 12));
         cfg.rate_limiter.min_size_to_sample = 1000;
         let err = Table::new(spec(), &cfg).unwrap_err();
         assert!(err.to_string().contains("never hold enough"), "{err}");
         let err = table.sample_into(&request(&table, 2, 3, 0), &mut out).unwrap_err();
-        assert!(matches!(err, SampleError::Rejected { reason: Reason::NStepTooLong, .. }), "{err}");
+        assert!(matches!(err, SampleError::Rejected { reason: Reason::Invalid(Rejection::RequestField { field: "n_step", .. }), .. }), "{err}");
     }
 
     #[test]

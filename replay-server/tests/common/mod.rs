@@ -9,6 +9,7 @@ use std::collections::{BTreeSet, HashMap};
 use mmrl_replay::batch::BatchView;
 use mmrl_replay::selector::SplitMix64;
 use mmrl_replay::{InsertError, Reason, Table};
+use mmrl_shared::validate::Rejection;
 use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SCHEMA_VERSION, StepHeader, step_flags};
 
 /// A small spec: 1×3×3 frames (payload padding after the frame), 3 proprio, 2 state, 2 actions.
@@ -283,7 +284,10 @@ impl Driver {
             header.flags = 0;
             header.discount = header.discount.max(0.5);
             let err = table.insert(&header, &payload).unwrap_err();
-            assert!(matches!(err, InsertError::Rejected { reason: Reason::EpisodeOrder, .. }), "{err}");
+            assert!(
+                matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::EpisodeOrder { .. }), .. }),
+                "{err}"
+            );
             self.reference.gap(key);
             if let Some(stream) = self.streams.get_mut(&key) {
                 stream.open = false;
