@@ -1,1 +1,11 @@
-//! placeholder
+//! mmrl-actor: MuJoCo environments with camera images and proprioception (the DeepMind
+//! Control tasks), their wrappers and perturbations, and (later) the actor process that
+//! steps them and publishes every step.
+
+pub mod dmc;
+pub mod env;
+pub mod render;
+pub mod rewards;
+pub mod rng;
+
+pub use env::{Env, EnvError, TimeStep};

@@ -1,0 +1,2 @@
+//! The `mmrl-actor` binary (placeholder while the library lands).
+fn main() {}

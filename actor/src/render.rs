@@ -1,0 +1,306 @@
+//! Headless camera rendering of a MuJoCo model through mujoco-rs (`renderer` feature, EGL;
+//! Mesa's llvmpipe on CPU-only hosts): RGB frames at the configured size, and on request a
+//! segmentation pass that says which pixels show the background (skybox and floor).
+//!
+//! The settings that dominate CPU rendering cost are config values ([`RenderConfig`]). Their
+//! defaults turn shadows, reflections and multisampling off: on the 2-core development
+//! machine an 84x84 DMC frame then costs 1.4–12.6 ms instead of 26–146 ms with dm_control's
+//! own settings (DESIGN.md, "Measured facts"); agent, floor grid and target stay clearly
+//! visible under the headlight (see `docs/img/`).
+
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::{MjRenderer, RendererError};
+use mujoco_rs::wrappers::mj_rendering::MjrContext;
+use mujoco_rs::wrappers::mj_visualization::MjvScene;
+use serde::{Deserialize, Serialize};
+
+/// How frames are rendered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderConfig {
+    /// Frame height in pixels (84, as in DrQ-v2, MERL and CoRAL).
+    pub height: u32,
+    /// Frame width in pixels (84).
+    pub width: u32,
+    /// Shadow-map size in texels; 0 turns shadows off. dm_control's suite uses 2048, which
+    /// costs tens of milliseconds per frame on llvmpipe (the largest single cost). Default 0.
+    pub shadow_size: u32,
+    /// Keep the floor's reflections (material reflectance). Reflections re-render the scene
+    /// mirrored; off by default (reflectance set to 0 on every material).
+    pub reflections: bool,
+    /// Multisample anti-aliasing samples of the offscreen buffer (MuJoCo's default is 4);
+    /// each sample multiplies the fragment work. Default 0 (off).
+    pub offscreen_samples: u32,
+    /// A fixed camera id to render from instead of the task's own (camera 0; quadruped 2).
+    pub camera: Option<u32>,
+}
+
+impl Default for RenderConfig {
+    fn default() -> Self {
+        RenderConfig {
+            height: 84,
+            width: 84,
+            shadow_size: 0,
+            reflections: false,
+            offscreen_samples: 0,
+            camera: None,
+        }
+    }
+}
+
+impl RenderConfig {
+    /// dm_control's own settings for the suite (shadows 2048, reflections, 4 samples), for
+    /// comparisons; slow on CPU.
+    pub fn dm_control_defaults() -> Self {
+        RenderConfig { shadow_size: 2048, reflections: true, offscreen_samples: 4, ..Self::default() }
+    }
+
+    /// Writes the quality settings into `model` (before a rendering context is made for it).
+    pub fn apply_to_model(&self, model: &mut MjModel) {
+        let quality = &mut model.vis_mut().quality;
+        quality.shadowsize = self.shadow_size as i32;
+        quality.offsamples = self.offscreen_samples as i32;
+        if !self.reflections {
+            for r in model.mat_reflectance_mut() {
+                *r = 0.0;
+            }
+        }
+        let global = &mut model.vis_mut().global;
+        global.offwidth = global.offwidth.max(self.width as i32);
+        global.offheight = global.offheight.max(self.height as i32);
+    }
+}
+
+/// Rendering failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    /// The renderer (EGL context, scene, read-back) failed.
+    #[error("MuJoCo renderer: {0}")]
+    Renderer(#[from] RendererError),
+    /// Reading back the segmentation pass failed.
+    #[error("segmentation read-back: {0}")]
+    Segmentation(String),
+    /// The camera id does not exist in the model.
+    #[error("camera {camera} does not exist (the model has {ncam} cameras)")]
+    NoSuchCamera {
+        /// The asked-for camera.
+        camera: u32,
+        /// Cameras in the model.
+        ncam: i32,
+    },
+    /// Width or height is 0.
+    #[error("image size {width}x{height} must be at least 1x1")]
+    ZeroSize {
+        /// Width.
+        width: u32,
+        /// Height.
+        height: u32,
+    },
+}
+
+/// The second pass used by the distracting-background perturbation: MuJoCo's segmentation
+/// rendering (`mjRND_SEGMENT` + `mjRND_IDCOLOR`), which colours each geom by its segment id
+/// and leaves the skybox black.
+struct SegmentationPass {
+    scene: MjvScene,
+    context: MjrContext,
+    option: MjvOption,
+    camera: MjvCamera,
+    pixels: Vec<u8>,
+    /// Geom ids whose pixels count as background (the floor planes).
+    background_geoms: Vec<i32>,
+}
+
+/// An offscreen RGB camera for one model.
+pub struct CameraRenderer {
+    renderer: MjRenderer,
+    width: usize,
+    height: usize,
+    segmentation: Option<SegmentationPass>,
+}
+
+impl std::fmt::Debug for CameraRenderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CameraRenderer")
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("segmentation", &self.segmentation.is_some())
+            .finish()
+    }
+}
+
+impl CameraRenderer {
+    /// A renderer of `camera` at `config`'s size. The model must already carry the quality
+    /// settings ([`RenderConfig::apply_to_model`]).
+    pub fn new(model: &MjModel, camera: u32, config: &RenderConfig) -> Result<Self, RenderError> {
+        if config.width == 0 || config.height == 0 {
+            return Err(RenderError::ZeroSize { width: config.width, height: config.height });
+        }
+        let ncam = model.ffi().ncam;
+        if camera as i64 >= ncam as i64 {
+            return Err(RenderError::NoSuchCamera { camera, ncam: ncam as i32 });
+        }
+        let renderer = MjRenderer::builder()
+            .width(config.width)
+            .height(config.height)
+            .rgb(true)
+            .depth(false)
+            .camera(MjvCamera::new_fixed(camera as usize))
+            .build(model)?;
+        Ok(CameraRenderer {
+            renderer,
+            width: config.width as usize,
+            height: config.height as usize,
+            segmentation: None,
+        })
+    }
+
+    /// Turns on the segmentation pass; `background_geoms` are the geoms (floors) whose
+    /// pixels count as background together with the skybox.
+    pub fn enable_segmentation(&mut self, model: &MjModel, background_geoms: Vec<i32>) {
+        // The renderer's EGL context was made current on this thread when it was built; the
+        // segmentation context is created in (and shares) that GL context.
+        let mut context = unsafe { MjrContext::new(model) };
+        context.offscreen();
+        let mut scene = MjvScene::new(model, model.ffi().ngeom as usize + 100);
+        // SAFETY: only the render-flag bytes of a scene this struct owns are written.
+        unsafe {
+            let flags = &mut scene.ffi_mut().flags;
+            flags[MjtRndFlag::mjRND_SEGMENT as usize] = 1;
+            flags[MjtRndFlag::mjRND_IDCOLOR as usize] = 1;
+        }
+        self.segmentation = Some(SegmentationPass {
+            scene,
+            context,
+            option: MjvOption::default(),
+            camera: self.renderer.camera().clone(),
+            pixels: vec![0; self.width * self.height * 3],
+            background_geoms,
+        });
+    }
+
+    /// Renders the current state of `data` into `out` (H x W x 3, row 0 at the top).
+    pub fn render_hwc<M: mujoco_rs::wrappers::mj_model::traits::ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        out: &mut [u8],
+    ) -> Result<(), RenderError> {
+        self.renderer.sync_data(data)?;
+        self.renderer.render()?;
+        if let Some(rgb) = self.renderer.rgb_flat() {
+            out.copy_from_slice(rgb);
+        }
+        Ok(())
+    }
+
+    /// After [`Self::render_hwc`]: marks in `mask` (H x W, row 0 at the top) the pixels
+    /// that show the skybox or a background geom. Needs [`Self::enable_segmentation`].
+    pub fn background_mask<M: mujoco_rs::wrappers::mj_model::traits::ModelType>(
+        &mut self,
+        data: &mut MjData<M>,
+        mask: &mut [bool],
+    ) -> Result<(), RenderError> {
+        let Some(seg) = self.segmentation.as_mut() else {
+            return Err(RenderError::Segmentation("segmentation was not enabled".into()));
+        };
+        // The GL context is current: render_hwc made it so on this thread.
+        seg.scene.update(data, &seg.option, &MjvPerturb::default(), &mut seg.camera);
+        let vp = MjrRectangle::new(0, 0, self.width as i32, self.height as i32);
+        seg.scene.render(&vp, &seg.context);
+        seg.context
+            .read_pixels(Some(&mut seg.pixels), None, &vp)
+            .map_err(|e| RenderError::Segmentation(e.to_string()))?;
+        // Segment id + 1 is encoded in the colour; 0 is the skybox.
+        let geoms = seg.scene.geoms();
+        for row in 0..self.height {
+            // OpenGL reads bottom-up.
+            let src_row = self.height - 1 - row;
+            for col in 0..self.width {
+                let p = (src_row * self.width + col) * 3;
+                let id = seg.pixels[p] as u32
+                    | (seg.pixels[p + 1] as u32) << 8
+                    | (seg.pixels[p + 2] as u32) << 16;
+                let background = if id == 0 {
+                    true
+                } else {
+                    let segid = id as usize - 1;
+                    geoms.get(segid).is_some_and(|g| {
+                        g.objtype == MjtObjBase::mjOBJ_GEOM as i32
+                            && seg.background_geoms.contains(&g.objid)
+                    })
+                };
+                mask[row * self.width + col] = background;
+            }
+        }
+        Ok(())
+    }
+
+    /// Frame width.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Frame height.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+}
+
+/// H x W x 3 to 3 x H x W (the wire's frame layout).
+pub fn hwc_to_chw(hwc: &[u8], height: usize, width: usize, chw: &mut [u8]) {
+    let plane = height * width;
+    for (i, px) in hwc.chunks_exact(3).enumerate() {
+        chw[i] = px[0];
+        chw[plane + i] = px[1];
+        chw[2 * plane + i] = px[2];
+    }
+}
+
+/// 3 x H x W to H x W x 3 (for image files).
+pub fn chw_to_hwc(chw: &[u8], height: usize, width: usize) -> Vec<u8> {
+    let plane = height * width;
+    let mut hwc = vec![0u8; plane * 3];
+    for i in 0..plane {
+        hwc[3 * i] = chw[i];
+        hwc[3 * i + 1] = chw[plane + i];
+        hwc[3 * i + 2] = chw[2 * plane + i];
+    }
+    hwc
+}
+
+/// Writes an RGB (H x W x 3) image as PNG.
+pub fn write_png(path: &std::path::Path, hwc: &[u8], width: u32, height: u32) -> std::io::Result<()> {
+    use mujoco_rs::renderer::png;
+    let file = std::fs::File::create(path)?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(std::io::Error::other)?;
+    writer.write_image_data(hwc).map_err(std::io::Error::other)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chw_round_trip() {
+        let hwc: Vec<u8> = (0..2 * 3 * 3).map(|x| x as u8).collect();
+        let mut chw = vec![0; hwc.len()];
+        hwc_to_chw(&hwc, 2, 3, &mut chw);
+        assert_eq!(chw[0], 0);
+        assert_eq!(chw[6], 1);
+        assert_eq!(chw[12], 2);
+        assert_eq!(chw_to_hwc(&chw, 2, 3), hwc);
+    }
+
+    #[test]
+    fn defaults_are_the_fast_settings() {
+        let c = RenderConfig::default();
+        assert_eq!((c.height, c.width, c.shadow_size, c.reflections, c.offscreen_samples), (84, 84, 0, false, 0));
+        let parsed: RenderConfig = toml::from_str("shadow_size = 1024").unwrap();
+        assert_eq!(parsed.shadow_size, 1024);
+        assert!(toml::from_str::<RenderConfig>("shadows = 1").is_err());
+    }
+}
