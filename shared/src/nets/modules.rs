@@ -47,19 +47,21 @@ impl ImageEncoder {
         let (mut h, mut w, mut c) = (height, width, channels);
         for index in 0..config.conv_layers {
             let stride = if index == 0 { 2 } else { 1 };
-            let conv_config = nn::ConvConfig {
-                stride,
-                ws_init: nn::Init::Orthogonal { gain: 2f64.sqrt() },
-                bs_init: nn::Init::Const(0.0),
-                ..Default::default()
-            };
-            convs.push(nn::conv2d(
-                path / format!("conv{index}"),
-                c,
-                config.channels,
-                3,
-                conv_config,
-            ));
+            let conv_config =
+                nn::ConvConfig { stride, bs_init: nn::Init::Const(0.0), ..Default::default() };
+            let mut conv =
+                nn::conv2d(path / format!("conv{index}"), c, config.channels, 3, conv_config);
+            // tch's Init::Orthogonal returns the flattened 2-d matrix for 4-d weights, so
+            // draw it flat ([out, in·3·3], as PyTorch does) and reshape.
+            let dims = conv.ws.size();
+            let flat = nn::f_init(
+                nn::Init::Orthogonal { gain: 2f64.sqrt() },
+                &[dims[0], dims[1..].iter().product()],
+                path.device(),
+                Kind::Float,
+            )?;
+            tch::no_grad(|| conv.ws.f_copy_(&flat.f_view(dims.as_slice())?))?;
+            convs.push(conv);
             h = (h - 3) / stride + 1;
             w = (w - 3) / stride + 1;
             c = config.channels;
@@ -515,6 +517,12 @@ mod tests {
         // 4 convs: 9→32 then 32→32, 3×3, with biases
         let expected = (9 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32);
         assert_eq!(param_count(&vs), expected);
+        let w = &vs.variables()["conv1.weight"];
+        assert_eq!(w.size(), vec![32, 32, 3, 3]);
+        let flat = w.view([32, 288]);
+        let gram = flat.matmul(&flat.tr()) / 2.0;
+        let eye = Tensor::eye(32, (Kind::Float, Device::Cpu));
+        assert!((gram - eye).abs().max().double_value(&[]) < 1e-4);
         let out = encoder.forward(&Tensor::zeros([2, 9, 84, 84], (Kind::Uint8, Device::Cpu)));
         assert_eq!(out.size(), vec![2, 39200]);
         assert!(matches!(

@@ -1,0 +1,450 @@
+//! The learner's [`Batch`]: n-step transitions as tensors, parsed from a replay batch
+//! response (a [`BatchHeader`] and the response bytes) by [`parse_transitions`], a pure
+//! function that checks every descriptor (name, dtype, shape, offset, bounds) before
+//! touching the bytes, since they come from another process. [`encode_transitions`]
+//! writes the same layout (tests, benchmarks, in-process feeding).
+
+use std::collections::HashMap;
+
+use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
+use mmrl_shared::wire::{
+    ARRAY_NAME_LEN, ArrayDesc, BatchHeader, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION, array_names as names,
+    batch_status, dtype,
+};
+use tch::{Device, Kind, Tensor};
+
+/// A batch of n-step transitions `(o_t, a_t, Σγ^i r_{t+i}, γ^n·∏d, o_{t+n})`.
+#[derive(Debug)]
+pub struct Batch {
+    /// `o_t`.
+    pub obs: ObsTensors,
+    /// f32 `[B, A]`, `a_t`.
+    pub action: Tensor,
+    /// f32 `[B]`, the discounted n-step reward sum.
+    pub reward: Tensor,
+    /// f32 `[B]`, the bootstrap discount (0 after a terminal).
+    pub discount: Tensor,
+    /// `o_{t+n}`.
+    pub next_obs: ObsTensors,
+    /// Item keys for priority updates, when the replay sent them.
+    pub key: Option<Vec<u64>>,
+}
+
+impl Batch {
+    /// Items in the batch.
+    pub fn len(&self) -> i64 {
+        self.action.size()[0]
+    }
+
+    /// True for an empty batch.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The batch on `device` (a no-op copy on the same device).
+    pub fn to_device(&self, device: Device) -> Batch {
+        let move_obs = |obs: &ObsTensors| ObsTensors {
+            image: obs.image.as_ref().map(|t| t.to_device(device)),
+            proprio: obs.proprio.as_ref().map(|t| t.to_device(device)),
+            state: obs.state.as_ref().map(|t| t.to_device(device)),
+        };
+        Batch {
+            obs: move_obs(&self.obs),
+            action: self.action.to_device(device),
+            reward: self.reward.to_device(device),
+            discount: self.discount.to_device(device),
+            next_obs: move_obs(&self.next_obs),
+            key: self.key.clone(),
+        }
+    }
+
+    /// The same items, shallow (shares storage).
+    pub fn shallow_clone(&self) -> Batch {
+        self.to_device(self.action.device())
+    }
+}
+
+/// What a learner expects of a batch: the sizes and the modalities it will read.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BatchSpec {
+    /// Items per batch.
+    pub batch: usize,
+    /// Observation and action sizes.
+    pub dims: ObsDims,
+    /// Modalities that must be present.
+    pub modalities: Vec<Modality>,
+    /// The run's `EnvSpec::layout_hash`.
+    pub layout_hash: u64,
+}
+
+/// Why a batch response was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum BatchError {
+    #[error("batch schema version {got}, this learner speaks {SCHEMA_VERSION}")]
+    Schema { got: u32 },
+    #[error("the replay timed out the request (rate limiter or too few steps)")]
+    Timeout,
+    #[error("the replay rejected the request (detail code {0})")]
+    Rejected(u32),
+    #[error("the replay is shutting down")]
+    Shutdown,
+    #[error("unknown batch status {0}")]
+    UnknownStatus(u32),
+    #[error("batch layout hash {got:#018x}, the run's is {expected:#018x}")]
+    LayoutHash { expected: u64, got: u64 },
+    #[error("batch claims {count} arrays, at most {MAX_ARRAYS}")]
+    ArrayCount { count: u32 },
+    #[error("batch claims {claimed} bytes but the response has {actual}")]
+    TotalBytes { claimed: u64, actual: usize },
+    #[error("array {index} has a name that is not NUL-padded ASCII")]
+    BadName { index: usize },
+    #[error("array {name:?} appears twice")]
+    Duplicate { name: String },
+    #[error("array {name:?} has unknown dtype {dtype}")]
+    UnknownDtype { name: String, dtype: u32 },
+    #[error("array {name:?} has dtype {got}, expected {expected}")]
+    WrongDtype { name: String, expected: u32, got: u32 },
+    #[error("array {name:?} has ndim {ndim} (max {MAX_DIMS}) or non-zero unused dims")]
+    BadDims { name: String, ndim: u32 },
+    #[error("array {name:?} has shape {got:?}, expected {expected:?}")]
+    WrongShape { name: String, expected: Vec<i64>, got: Vec<i64> },
+    #[error("array {name:?} at offset {offset} is not aligned to its {align}-byte elements")]
+    Misaligned { name: String, offset: u64, align: usize },
+    #[error("array {name:?} spans bytes {start}..{end}, past the {total} used bytes")]
+    OutOfBounds { name: String, start: u64, end: u64, total: u64 },
+    #[error("required array {0:?} is missing")]
+    Missing(&'static str),
+    #[error("array {name:?} holds a non-finite value")]
+    NonFinite { name: String },
+}
+
+fn name_of(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {
+    let end = desc.name.iter().position(|&b| b == 0).unwrap_or(ARRAY_NAME_LEN);
+    let (used, padding) = desc.name.split_at(end);
+    if used.is_empty() || !used.iter().all(|b| b.is_ascii_graphic()) || padding.iter().any(|&b| b != 0) {
+        return Err(BatchError::BadName { index });
+    }
+    Ok(String::from_utf8_lossy(used).into_owned())
+}
+
+/// Parses a transitions batch response into CPU tensors, checking the header and every
+/// array descriptor against `spec`. Arrays the learner does not read are still checked
+/// for bounds; f32 arrays that are read must be finite.
+pub fn parse_transitions(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec) -> Result<Batch, BatchError> {
+    if header.schema_version != SCHEMA_VERSION {
+        return Err(BatchError::Schema { got: header.schema_version });
+    }
+    match header.status {
+        batch_status::OK => {}
+        batch_status::TIMEOUT => return Err(BatchError::Timeout),
+        batch_status::REJECTED => return Err(BatchError::Rejected(header.detail)),
+        batch_status::SHUTDOWN => return Err(BatchError::Shutdown),
+        other => return Err(BatchError::UnknownStatus(other)),
+    }
+    if header.layout_hash != spec.layout_hash {
+        return Err(BatchError::LayoutHash { expected: spec.layout_hash, got: header.layout_hash });
+    }
+    if header.array_count as usize > MAX_ARRAYS {
+        return Err(BatchError::ArrayCount { count: header.array_count });
+    }
+    if header.total_bytes > bytes.len() as u64 {
+        return Err(BatchError::TotalBytes { claimed: header.total_bytes, actual: bytes.len() });
+    }
+    let mut arrays: HashMap<String, (ArrayDesc, Vec<i64>)> = HashMap::new();
+    for (index, desc) in header.arrays[..header.array_count as usize].iter().enumerate() {
+        let name = name_of(desc, index)?;
+        let element = dtype::size(desc.dtype)
+            .ok_or_else(|| BatchError::UnknownDtype { name: name.clone(), dtype: desc.dtype })?;
+        let ndim = desc.ndim as usize;
+        if ndim > MAX_DIMS || desc.shape[ndim.min(MAX_DIMS)..].iter().any(|&d| d != 0) {
+            return Err(BatchError::BadDims { name, ndim: desc.ndim });
+        }
+        let shape: Vec<i64> = desc.shape[..ndim].iter().map(|&d| i64::from(d)).collect();
+        if desc.offset % element as u64 != 0 {
+            return Err(BatchError::Misaligned { name, offset: desc.offset, align: element });
+        }
+        let len = shape.iter().try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
+        let end = len.and_then(|len| desc.offset.checked_add(len));
+        match end {
+            Some(end) if end <= header.total_bytes => {}
+            _ => {
+                return Err(BatchError::OutOfBounds {
+                    name,
+                    start: desc.offset,
+                    end: end.unwrap_or(u64::MAX),
+                    total: header.total_bytes,
+                });
+            }
+        }
+        if arrays.insert(name.clone(), (*desc, shape)).is_some() {
+            return Err(BatchError::Duplicate { name });
+        }
+    }
+    let b = spec.batch as i64;
+    let take = |name: &'static str, kind: u32, expected: Vec<i64>| -> Result<Tensor, BatchError> {
+        let (desc, shape) = arrays.get(name).ok_or(BatchError::Missing(name))?;
+        if desc.dtype != kind {
+            return Err(BatchError::WrongDtype { name: name.into(), expected: kind, got: desc.dtype });
+        }
+        if *shape != expected {
+            return Err(BatchError::WrongShape { name: name.into(), expected, got: shape.clone() });
+        }
+        let element = dtype::size(kind).unwrap_or(1);
+        let start = desc.offset as usize;
+        let len = shape.iter().product::<i64>() as usize * element;
+        let (tch_kind, check_finite) = match kind {
+            dtype::U8 => (Kind::Uint8, false),
+            dtype::F32 => (Kind::Float, true),
+            _ => (Kind::Int64, false),
+        };
+        // Copies (from_data_size owns its storage), so the response can be released.
+        let tensor = Tensor::from_data_size(&bytes[start..start + len], &expected, tch_kind);
+        if check_finite && tensor.isfinite().all().int64_value(&[]) == 0 {
+            return Err(BatchError::NonFinite { name: name.into() });
+        }
+        Ok(tensor)
+    };
+    let uses = |modality| spec.modalities.contains(&modality);
+    let obs_pair = |modality, first: &'static str, next: &'static str, kind, dims: Vec<i64>| {
+        if !uses(modality) {
+            return Ok::<_, BatchError>((None, None));
+        }
+        let mut full = vec![b];
+        full.extend(dims);
+        Ok((Some(take(first, kind, full.clone())?), Some(take(next, kind, full)?)))
+    };
+    let image_dims = spec.dims.image.map(|(c, h, w)| vec![c, h, w]);
+    let (image, next_image) = match image_dims {
+        Some(dims) => obs_pair(Modality::Image, names::OBS, names::NEXT_OBS, dtype::U8, dims)?,
+        None if uses(Modality::Image) => return Err(BatchError::Missing(names::OBS)),
+        None => (None, None),
+    };
+    let (proprio, next_proprio) =
+        obs_pair(Modality::Proprio, names::PROPRIO, names::NEXT_PROPRIO, dtype::F32, vec![spec.dims.proprio])?;
+    let (state, next_state) =
+        obs_pair(Modality::State, names::STATE, names::NEXT_STATE, dtype::F32, vec![spec.dims.state])?;
+    let action = take(names::ACTION, dtype::F32, vec![b, spec.dims.action])?;
+    let reward = take(names::REWARD, dtype::F32, vec![b])?;
+    let discount = take(names::DISCOUNT, dtype::F32, vec![b])?;
+    let key = match arrays.get(names::KEY) {
+        Some(_) => {
+            let keys = take(names::KEY, dtype::U64, vec![b])?;
+            Some(Vec::<i64>::try_from(&keys).map_or_else(|_| vec![], |v| v.into_iter().map(|k| k as u64).collect()))
+        }
+        None => None,
+    };
+    Ok(Batch {
+        obs: ObsTensors { image, proprio, state },
+        action,
+        reward,
+        discount,
+        next_obs: ObsTensors { image: next_image, proprio: next_proprio, state: next_state },
+        key,
+    })
+}
+
+/// One array to encode: name, dtype and shape, and its bytes (little-endian).
+#[derive(Debug, Clone)]
+pub struct EncodedArray {
+    /// Array name (`obs`, `action`, ...).
+    pub name: &'static str,
+    /// A `wire::dtype` value.
+    pub dtype: u32,
+    /// Shape.
+    pub shape: Vec<u32>,
+    /// Raw bytes.
+    pub bytes: Vec<u8>,
+}
+
+/// Lays arrays out as the replay does: each at an offset aligned to 8 bytes, in order.
+/// Panics never; arrays past [`MAX_ARRAYS`] are dropped (tests pass fewer).
+pub fn encode_arrays(arrays: &[EncodedArray], layout_hash: u64) -> (BatchHeader, Vec<u8>) {
+    let empty = ArrayDesc { name: [0; ARRAY_NAME_LEN], dtype: 0, ndim: 0, shape: [0; MAX_DIMS], offset: 0 };
+    let mut header = BatchHeader {
+        schema_version: SCHEMA_VERSION,
+        status: batch_status::OK,
+        array_count: 0,
+        detail: 0,
+        request_id: 0,
+        layout_hash,
+        total_bytes: 0,
+        arrays: [empty; MAX_ARRAYS],
+    };
+    let mut bytes = Vec::new();
+    for (slot, array) in header.arrays.iter_mut().zip(arrays) {
+        let offset = bytes.len().next_multiple_of(8);
+        bytes.resize(offset, 0);
+        bytes.extend_from_slice(&array.bytes);
+        let mut name = [0u8; ARRAY_NAME_LEN];
+        let len = array.name.len().min(ARRAY_NAME_LEN);
+        name[..len].copy_from_slice(&array.name.as_bytes()[..len]);
+        let mut shape = [0u32; MAX_DIMS];
+        for (dst, &src) in shape.iter_mut().zip(&array.shape) {
+            *dst = src;
+        }
+        *slot = ArrayDesc { name, dtype: array.dtype, ndim: array.shape.len() as u32, shape, offset: offset as u64 };
+        header.array_count += 1;
+    }
+    header.total_bytes = bytes.len() as u64;
+    (header, bytes)
+}
+
+/// The arrays of a batch's tensors, for [`encode_arrays`].
+pub fn batch_arrays(batch: &Batch) -> Vec<EncodedArray> {
+    fn array(name: &'static str, tensor: &Tensor) -> EncodedArray {
+        let tensor = tensor.to_device(Device::Cpu).contiguous();
+        let (dtype, element) = match tensor.kind() {
+            Kind::Uint8 => (dtype::U8, 1),
+            Kind::Int64 => (dtype::U64, 8),
+            _ => (dtype::F32, 4),
+        };
+        let tensor = if dtype == dtype::F32 { tensor.to_kind(Kind::Float) } else { tensor };
+        let mut bytes = vec![0u8; tensor.numel() * element];
+        tensor.copy_data_u8(&mut bytes, tensor.numel());
+        EncodedArray { name, dtype, shape: tensor.size().iter().map(|&d| d as u32).collect(), bytes }
+    }
+    let mut out = Vec::new();
+    let mut push = |name, tensor: &Option<Tensor>| {
+        if let Some(tensor) = tensor {
+            out.push(array(name, tensor));
+        }
+    };
+    push(names::OBS, &batch.obs.image);
+    push(names::PROPRIO, &batch.obs.proprio);
+    push(names::STATE, &batch.obs.state);
+    push(names::NEXT_OBS, &batch.next_obs.image);
+    push(names::NEXT_PROPRIO, &batch.next_obs.proprio);
+    push(names::NEXT_STATE, &batch.next_obs.state);
+    out.push(array(names::ACTION, &batch.action));
+    out.push(array(names::REWARD, &batch.reward));
+    out.push(array(names::DISCOUNT, &batch.discount));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> BatchSpec {
+        BatchSpec {
+            batch: 4,
+            dims: ObsDims { image: Some((6, 8, 8)), proprio: 3, state: 2, action: 2 },
+            modalities: vec![Modality::Image, Modality::Proprio],
+            layout_hash: 0xabc,
+        }
+    }
+
+    fn sample_batch() -> Batch {
+        let options = (Kind::Float, Device::Cpu);
+        Batch {
+            obs: ObsTensors {
+                image: Some(Tensor::randint(256, [4, 6, 8, 8], (Kind::Uint8, Device::Cpu))),
+                proprio: Some(Tensor::randn([4, 3], options)),
+                state: None,
+            },
+            action: Tensor::rand([4, 2], options),
+            reward: Tensor::rand([4], options),
+            discount: Tensor::from_slice(&[0.99f32, 0.0, 0.97, 0.5]),
+            next_obs: ObsTensors {
+                image: Some(Tensor::randint(256, [4, 6, 8, 8], (Kind::Uint8, Device::Cpu))),
+                proprio: Some(Tensor::randn([4, 3], options)),
+                state: None,
+            },
+            key: None,
+        }
+    }
+
+    fn encoded() -> (Batch, BatchHeader, Vec<u8>) {
+        let batch = sample_batch();
+        let (header, bytes) = encode_arrays(&batch_arrays(&batch), 0xabc);
+        (batch, header, bytes)
+    }
+
+    #[test]
+    fn round_trips_every_array() {
+        let (batch, header, bytes) = encoded();
+        let parsed = parse_transitions(&header, &bytes, &spec()).unwrap();
+        assert!(parsed.obs.image.as_ref().unwrap().equal(batch.obs.image.as_ref().unwrap()));
+        assert!(parsed.next_obs.proprio.as_ref().unwrap().equal(batch.next_obs.proprio.as_ref().unwrap()));
+        assert!(parsed.action.equal(&batch.action));
+        assert!(parsed.discount.equal(&batch.discount));
+        assert!(parsed.obs.state.is_none());
+        assert_eq!(parsed.len(), 4);
+    }
+
+    #[test]
+    fn status_schema_and_hash_are_checked() {
+        let (_, mut header, bytes) = encoded();
+        header.status = batch_status::TIMEOUT;
+        assert_eq!(parse_transitions(&header, &bytes, &spec()).unwrap_err(), BatchError::Timeout);
+        header.status = batch_status::REJECTED;
+        header.detail = 7;
+        assert_eq!(parse_transitions(&header, &bytes, &spec()).unwrap_err(), BatchError::Rejected(7));
+        header.status = batch_status::OK;
+        header.layout_hash = 1;
+        assert!(matches!(parse_transitions(&header, &bytes, &spec()), Err(BatchError::LayoutHash { .. })));
+        header.layout_hash = 0xabc;
+        header.schema_version = 99;
+        assert_eq!(parse_transitions(&header, &bytes, &spec()).unwrap_err(), BatchError::Schema { got: 99 });
+    }
+
+    #[test]
+    fn bad_descriptors_are_refused_by_name() {
+        let (_, header, bytes) = encoded();
+        let parse = |h: &BatchHeader, b: &[u8]| parse_transitions(h, b, &spec()).unwrap_err();
+        let mut h = header;
+        h.total_bytes += 1;
+        assert!(matches!(parse(&h, &bytes), BatchError::TotalBytes { .. }));
+        let mut h = header;
+        h.arrays[1].offset += 2;
+        assert!(matches!(parse(&h, &bytes), BatchError::Misaligned { ref name, .. } if name == "proprio"));
+        let mut h = header;
+        h.arrays[0].shape[0] = 400;
+        assert!(matches!(parse(&h, &bytes), BatchError::OutOfBounds { ref name, .. } if name == "obs"));
+        let mut h = header;
+        h.arrays[0].shape[0] = u32::MAX;
+        h.arrays[0].shape[1] = u32::MAX;
+        assert!(matches!(parse(&h, &bytes), BatchError::OutOfBounds { .. }), "overflow is caught");
+        let mut h = header;
+        h.arrays[5].dtype = 9;
+        assert!(matches!(parse(&h, &bytes), BatchError::UnknownDtype { dtype: 9, .. }));
+        let mut h = header;
+        h.arrays[5].dtype = dtype::U8;
+        assert!(matches!(parse(&h, &bytes), BatchError::WrongDtype { .. }));
+        let mut h = header;
+        h.arrays[1].name = h.arrays[0].name;
+        assert!(matches!(parse(&h, &bytes), BatchError::Duplicate { .. }));
+        let mut h = header;
+        h.arrays[2].name[0] = 0xff;
+        assert!(matches!(parse(&h, &bytes), BatchError::BadName { index: 2 }));
+        let mut h = header;
+        h.arrays[4].ndim = 1;
+        assert!(matches!(parse(&h, &bytes), BatchError::BadDims { .. }), "unused dims must be 0");
+        let mut h = header;
+        h.array_count = 17;
+        assert!(matches!(parse(&h, &bytes), BatchError::ArrayCount { .. }));
+        let mut h = header;
+        h.array_count = 4; // drops action, reward, discount
+        assert_eq!(parse(&h, &bytes), BatchError::Missing("action"));
+        let mut wrong = spec();
+        wrong.dims.proprio = 5;
+        assert!(matches!(
+            parse_transitions(&header, &bytes, &wrong),
+            Err(BatchError::WrongShape { ref name, .. }) if name == "proprio"
+        ));
+        wrong = spec();
+        wrong.modalities.push(Modality::State);
+        assert_eq!(parse_transitions(&header, &bytes, &wrong).unwrap_err(), BatchError::Missing("state"));
+    }
+
+    #[test]
+    fn non_finite_rewards_are_refused() {
+        let mut batch = sample_batch();
+        batch.reward = Tensor::from_slice(&[0.0f32, f32::NAN, 1.0, 2.0]);
+        let (header, bytes) = encode_arrays(&batch_arrays(&batch), 0xabc);
+        assert_eq!(
+            parse_transitions(&header, &bytes, &spec()).unwrap_err(),
+            BatchError::NonFinite { name: "reward".into() }
+        );
+    }
+}

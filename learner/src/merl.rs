@@ -1,0 +1,643 @@
+//! MERL (`papers/merl.md`): DDPG with clipped double Q and n-step returns on a
+//! multimodal latent, with random-shift augmentation, and every ablation of the paper as
+//! a config switch, so that the same file is also the DrQ-v2 (image only) and
+//! DDPG-state baselines (`learner/configs/`).
+//!
+//! Networks and who trains them (Algorithm 1):
+//! - policy VarStore (what the actors load): encoders `f_ξ`, `g_ζ`; the actor fusion
+//!   `h_ψactor` (or the shared fusion); the actor `π_θ`.
+//! - critic VarStore: the critic fusion `h_ψcritic` (decoupled) and the twin Q MLPs.
+//! - target VarStore: Polyak copies of the Q MLPs (and of the critic fusion when
+//!   `target_includes_fusion`, DrQ-v2).
+//! The critic optimiser owns the encoders, the shared fusion (if any), and the critic
+//! VarStore; the actor optimiser owns the actor fusion and the actor. The actor loss
+//! sees detached encoder features, so only the critic's gradients reach the encoders.
+//!
+//! Randomness: each update reseeds libtorch's generator from `(seed, update index)`, so
+//! a resumed run draws the same augmentation shifts and noise as an uninterrupted one.
+
+use std::path::Path;
+
+use mmrl_shared::nets::{
+    self, FusionArchitecture, Latent, Mlp, Modality, ObsDims, ObsTensors, PolicyNet, augment,
+};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Reduction, Tensor};
+
+use crate::agent::{
+    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars, update_seed,
+    write_checkpoint,
+};
+use crate::batch::Batch;
+use crate::config::MerlConfig;
+use crate::optim::Adam;
+
+/// The twin Q-functions on a latent and an action.
+#[derive(Debug)]
+pub struct TwinQ {
+    /// Q1.
+    pub q1: Mlp,
+    /// Q2.
+    pub q2: Mlp,
+}
+
+impl TwinQ {
+    fn new(path: &tch::nn::Path<'_>, config: &MerlConfig, latent: i64, action: i64) -> Result<Self, AgentError> {
+        let mlp = &config.network.mlp;
+        Ok(TwinQ {
+            q1: Mlp::new(&(path / "q1"), mlp, latent + action, 1)?,
+            q2: Mlp::new(&(path / "q2"), mlp, latent + action, 1)?,
+        })
+    }
+
+    /// `(Q1, Q2)`, each `[B]`.
+    pub fn forward(&self, latent: &Tensor, action: &Tensor) -> (Tensor, Tensor) {
+        let input = Tensor::cat(&[latent, action], 1);
+        (self.q1.forward(&input).squeeze_dim(1), self.q2.forward(&input).squeeze_dim(1))
+    }
+}
+
+/// The MERL agent.
+#[derive(Debug)]
+pub struct MerlAgent {
+    config: MerlConfig,
+    device: Device,
+    seed: u64,
+    updates: u64,
+    env_steps: u64,
+    policy_vs: VarStore,
+    /// Encoders, actor fusion (or shared fusion), actor.
+    pub policy: PolicyNet,
+    critic_vs: VarStore,
+    /// The critic fusion (decoupled) or None (shared / concatenation use the policy's).
+    critic_latent: Option<Latent>,
+    /// The twin Q.
+    pub critic: TwinQ,
+    target_vs: VarStore,
+    target_latent: Option<Latent>,
+    target: TwinQ,
+    critic_opt: Adam,
+    actor_opt: Adam,
+}
+
+fn named(vs: &VarStore, keep: impl Fn(&str) -> bool) -> Vec<(String, Tensor)> {
+    nets::sorted_variables(vs).into_iter().filter(|(name, _)| keep(name)).collect()
+}
+
+fn is_encoder(name: &str) -> bool {
+    ["image_encoder.", "proprio_encoder.", "state_encoder."].iter().any(|p| name.starts_with(p))
+}
+
+impl MerlAgent {
+    /// Builds the networks for `dims` on `device`, initialised from `seed`.
+    pub fn new(config: &MerlConfig, dims: &ObsDims, device: Device, seed: u64) -> Result<Self, AgentError> {
+        tch::manual_seed(update_seed(seed, u64::MAX) & 0x7fff_ffff);
+        let network = &config.network;
+        let policy_vs = VarStore::new(device);
+        let policy = PolicyNet::new(&policy_vs.root(), network, dims)?;
+        let feature_dims = policy.encoders.output_dims();
+        let critic_vs = VarStore::new(device);
+        let target_vs = VarStore::new(device);
+        let decoupled = network.fusion.architecture == FusionArchitecture::Decoupled;
+        let critic_latent = if decoupled {
+            Some(Latent::new(&(critic_vs.root() / "critic_fusion"), &network.fusion, &feature_dims)?)
+        } else {
+            None
+        };
+        let latent_dim = critic_latent.as_ref().map_or(policy.latent.output_dim(), Latent::output_dim);
+        let critic = TwinQ::new(&critic_vs.root(), config, latent_dim, dims.action)?;
+        let target_latent = if decoupled && config.ddpg.target_includes_fusion {
+            Some(Latent::new(&(target_vs.root() / "critic_fusion"), &network.fusion, &feature_dims)?)
+        } else {
+            None
+        };
+        let target = TwinQ::new(&target_vs.root(), config, latent_dim, dims.action)?;
+        let mut target_vs = target_vs;
+        // The target store is the critic's or a subset of it (no fusion): copy by name.
+        target_vs.copy(&critic_vs)?;
+        let shared = network.fusion.architecture == FusionArchitecture::Shared;
+        let mut critic_params =
+            named(&policy_vs, |name| is_encoder(name) || (shared && name.starts_with("fusion.")));
+        critic_params.extend(nets::sorted_variables(&critic_vs));
+        let actor_params =
+            named(&policy_vs, |name| name.starts_with("actor.") || name.starts_with("actor_fusion."));
+        let optim = &config.optim;
+        let critic_opt = Adam::new(critic_params, optim.critic_lr, optim.beta1, optim.beta2, optim.eps);
+        let actor_opt = Adam::new(actor_params, optim.actor_lr, optim.beta1, optim.beta2, optim.eps);
+        Ok(MerlAgent {
+            config: config.clone(),
+            device,
+            seed,
+            updates: 0,
+            env_steps: 0,
+            policy_vs,
+            policy,
+            critic_vs,
+            critic_latent,
+            critic,
+            target_vs,
+            target_latent,
+            target,
+            critic_opt,
+            actor_opt,
+        })
+    }
+
+    /// The policy VarStore (what the actors load).
+    pub fn policy_vs(&self) -> &VarStore {
+        &self.policy_vs
+    }
+
+    /// The critic VarStore (critic fusion and twin Q).
+    pub fn critic_vs(&self) -> &VarStore {
+        &self.critic_vs
+    }
+
+    /// The target VarStore.
+    pub fn target_vs(&self) -> &VarStore {
+        &self.target_vs
+    }
+
+    /// Names of the parameters each optimiser updates: (critic, actor).
+    pub fn optimiser_params(&self) -> (Vec<String>, Vec<String>) {
+        let names = |opt: &Adam| opt.params().iter().map(|(n, _)| n.clone()).collect();
+        (names(&self.critic_opt), names(&self.actor_opt))
+    }
+
+    fn critic_latent(&self, features: &[Tensor]) -> Tensor {
+        match &self.critic_latent {
+            Some(latent) => latent.forward(features),
+            None => self.policy.latent.forward(features),
+        }
+    }
+
+    fn target_latent(&self, features: &[Tensor]) -> Tensor {
+        match &self.target_latent {
+            Some(latent) => latent.forward(features),
+            None => self.critic_latent(features),
+        }
+    }
+
+    fn std(&self) -> f64 {
+        self.config.ddpg.std_schedule.std_at(self.env_steps)
+    }
+
+    /// `clamp(μ + clip(N(0, σ²), −c, c), −1, 1)`.
+    fn noisy(&self, mean: &Tensor) -> Tensor {
+        let clip = self.config.ddpg.std_clip;
+        let noise = (mean.randn_like() * self.std()).clamp(-clip, clip);
+        (mean + noise).clamp(-1.0, 1.0)
+    }
+
+    fn augmented(&self, obs: &ObsTensors) -> ObsTensors {
+        let pad = self.config.augmentation.pad;
+        obs.with_image(obs.image.as_ref().map(|image| augment::random_shift(image, pad)))
+    }
+
+    /// The n-step TD target `y = R + D · min(Q̄1, Q̄2)(r̄_{t+n}, a_{t+n})`, with
+    /// `a_{t+n} = π(r^a_{t+n}) + clipped noise`, on encoded next features.
+    pub fn td_target(&self, next_features: &[Tensor], reward: &Tensor, discount: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let next_action = self.noisy(&self.policy.actor_mean(next_features));
+            let (q1, q2) = self.target.forward(&self.target_latent(next_features), &next_action);
+            reward + discount * q1.minimum(&q2)
+        })
+    }
+
+    /// Critic step; returns (loss, Q1 mean, Q2 mean, target mean, grad norm) and the
+    /// encoded (augmented) features of `o_t` for the actor step.
+    fn update_critic(&mut self, batch: &Batch) -> Result<([f64; 5], Vec<Tensor>), AgentError> {
+        let obs = self.augmented(&batch.obs);
+        let next_obs = self.augmented(&batch.next_obs);
+        let features = self.policy.encoders.forward(&obs)?;
+        let next_features = tch::no_grad(|| self.policy.encoders.forward(&next_obs))?;
+        let target = self.td_target(&next_features, &batch.reward, &batch.discount);
+        let (q1, q2) = self.critic.forward(&self.critic_latent(&features), &batch.action);
+        let loss = q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
+        self.critic_opt.zero_grad();
+        loss.backward();
+        let grad_norm = self.critic_opt.grad_norm();
+        self.critic_opt.step();
+        let scalars = [
+            loss.double_value(&[]),
+            q1.mean(Kind::Float).double_value(&[]),
+            q2.mean(Kind::Float).double_value(&[]),
+            target.mean(Kind::Float).double_value(&[]),
+            grad_norm,
+        ];
+        Ok((scalars, features.iter().map(Tensor::detach).collect()))
+    }
+
+    /// Actor step on detached features: `−min(Q1, Q2)(r^c_t, π(r^a_t) + noise)`.
+    fn update_actor(&mut self, features: &[Tensor]) -> [f64; 2] {
+        let action = self.noisy(&self.policy.actor_mean(features));
+        let latent = tch::no_grad(|| self.critic_latent(features));
+        let (q1, q2) = self.critic.forward(&latent, &action);
+        let loss = -q1.minimum(&q2).mean(Kind::Float);
+        self.actor_opt.zero_grad();
+        loss.backward();
+        let grad_norm = self.actor_opt.grad_norm();
+        self.actor_opt.step();
+        [loss.double_value(&[]), grad_norm]
+    }
+
+    /// `θ̄ ← (1 − τ) θ̄ + τ θ` for every target variable.
+    fn soft_update_target(&mut self) {
+        let tau = self.config.ddpg.tau;
+        let source = self.critic_vs.variables();
+        tch::no_grad(|| {
+            for (name, mut var) in self.target_vs.variables() {
+                if let Some(src) = source.get(&name) {
+                    let _ = var.lerp_(src, tau);
+                }
+            }
+        });
+    }
+
+    fn check_batch(&self, batch: &Batch) -> Result<(), AgentError> {
+        for modality in &self.config.network.modalities {
+            let (first, next, name) = match modality {
+                Modality::Image => (&batch.obs.image, &batch.next_obs.image, "obs"),
+                Modality::Proprio => (&batch.obs.proprio, &batch.next_obs.proprio, "proprio"),
+                Modality::State => (&batch.obs.state, &batch.next_obs.state, "state"),
+            };
+            if first.is_none() || next.is_none() {
+                return Err(AgentError::BatchMissing(name));
+            }
+        }
+        Ok(())
+    }
+
+    fn all_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
+        tensors.extend(prefixed_vars(&self.critic_vs, "critic/"));
+        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
+        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
+        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
+        tensors
+    }
+}
+
+impl Agent for MerlAgent {
+    fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
+        self.check_batch(batch)?;
+        tch::manual_seed(update_seed(self.seed, self.updates));
+        let batch = batch.to_device(self.device);
+        let ([critic_loss, q1, q2, target_q, critic_grad], features) = self.update_critic(&batch)?;
+        self.soft_update_target();
+        let [actor_loss, actor_grad] = self.update_actor(&features);
+        self.updates += 1;
+        Ok(vec![
+            ("critic_loss", critic_loss),
+            ("actor_loss", actor_loss),
+            ("q1_mean", q1),
+            ("q2_mean", q2),
+            ("target_q_mean", target_q),
+            ("critic_grad_norm", critic_grad),
+            ("actor_grad_norm", actor_grad),
+            ("reward_mean", batch.reward.mean(Kind::Float).double_value(&[])),
+            ("std", self.std()),
+        ])
+    }
+
+    fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
+        Ok(nets::flat_weights(&self.policy_vs)?)
+    }
+
+    fn actor_layout_hash(&self) -> u64 {
+        nets::weights_layout_hash(&self.policy_vs)
+    }
+
+    fn set_env_steps(&mut self, env_steps: u64) {
+        self.env_steps = env_steps;
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
+        let obs = obs.with_image(obs.image.as_ref().map(|t| t.to_device(self.device)));
+        let obs = ObsTensors {
+            proprio: obs.proprio.as_ref().map(|t| t.to_device(self.device)),
+            state: obs.state.as_ref().map(|t| t.to_device(self.device)),
+            image: obs.image,
+        };
+        Ok(self.policy.act(&obs)?)
+    }
+
+    fn save(&self, dir: &Path) -> Result<(), AgentError> {
+        let state = CheckpointState {
+            agent: "merl".into(),
+            updates: self.updates,
+            env_steps: self.env_steps,
+            seed: self.seed,
+            optimiser_steps: vec![("critic".into(), self.critic_opt.step), ("actor".into(), self.actor_opt.step)],
+            actor_layout_hash: self.actor_layout_hash(),
+        };
+        write_checkpoint(dir, &self.all_tensors(), &state)
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
+        let (tensors, state) = read_checkpoint(dir)?;
+        let fail = |message: String| AgentError::Checkpoint { path: dir.display().to_string(), message };
+        if state.agent != "merl" || state.actor_layout_hash != self.actor_layout_hash() {
+            return Err(fail(format!(
+                "written by agent {:?} with actor layout {:#018x}; this is merl with {:#018x}",
+                state.agent,
+                state.actor_layout_hash,
+                self.actor_layout_hash()
+            )));
+        }
+        restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
+        restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
+        restore_vars(dir, &self.target_vs, "target/", &tensors)?;
+        let step = |name: &str| state.optimiser_steps.iter().find(|(n, _)| n == name).map(|(_, s)| *s);
+        let critic_step = step("critic").ok_or_else(|| fail("no critic optimiser step".into()))?;
+        let actor_step = step("actor").ok_or_else(|| fail("no actor optimiser step".into()))?;
+        self.critic_opt.load_state("critic_opt/", &tensors, critic_step).map_err(fail)?;
+        self.actor_opt.load_state("actor_opt/", &tensors, actor_step).map_err(fail)?;
+        self.updates = state.updates;
+        self.env_steps = state.env_steps;
+        self.seed = state.seed;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::random_batch;
+    use mmrl_shared::nets::{StdSchedule, VectorEncoderKind};
+    use std::collections::HashMap;
+
+    fn dims() -> ObsDims {
+        ObsDims { image: Some((6, 20, 20)), proprio: 5, state: 4, action: 3 }
+    }
+
+    fn small() -> MerlConfig {
+        let mut config = MerlConfig::default();
+        config.network.mlp.hidden_dim = 32;
+        config.network.mlp.layers = 3;
+        config.network.fusion.latent_dim = 16;
+        config.augmentation.pad = 2;
+        config.optim.critic_lr = 1e-3;
+        config.optim.actor_lr = 1e-3;
+        config
+    }
+
+    fn agent(config: &MerlConfig, seed: u64) -> MerlAgent {
+        tch::set_num_threads(1);
+        MerlAgent::new(config, &dims(), Device::Cpu, seed).unwrap()
+    }
+
+    fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
+        vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect()
+    }
+
+    fn changed(before: &HashMap<String, Tensor>, vs: &VarStore) -> Vec<String> {
+        let mut names: Vec<String> =
+            vs.variables().into_iter().filter(|(k, v)| !v.equal(&before[k])).map(|(k, _)| k).collect();
+        names.sort();
+        names
+    }
+
+    fn batch(config: &MerlConfig, size: i64) -> Batch {
+        random_batch(&dims(), size, &config.network.modalities)
+    }
+
+    fn param_count(vs: &VarStore) -> i64 {
+        nets::parameter_count(vs) as i64
+    }
+
+    #[test]
+    fn gradients_reach_only_their_owners() {
+        let config = small();
+        let mut agent = agent(&config, 1);
+        let batch = batch(&config, 8);
+        let (policy0, critic0) = (snapshot(&agent.policy_vs), snapshot(&agent.critic_vs));
+        tch::manual_seed(5);
+        let (_, features) = agent.update_critic(&batch).unwrap();
+        let policy_changed = changed(&policy0, &agent.policy_vs);
+        assert!(policy_changed.iter().any(|n| n.starts_with("image_encoder.")), "{policy_changed:?}");
+        assert!(policy_changed.iter().any(|n| n.starts_with("proprio_encoder.")) || config.network.vector_encoder.kind == VectorEncoderKind::Identity);
+        assert!(
+            policy_changed.iter().all(|n| !n.starts_with("actor.") && !n.starts_with("actor_fusion.")),
+            "critic step changed {policy_changed:?}"
+        );
+        assert_eq!(changed(&critic0, &agent.critic_vs).len(), agent.critic_vs.variables().len(), "every critic weight moves");
+
+        let (policy1, critic1) = (snapshot(&agent.policy_vs), snapshot(&agent.critic_vs));
+        agent.update_actor(&features);
+        let policy_changed = changed(&policy1, &agent.policy_vs);
+        assert!(policy_changed.iter().any(|n| n.starts_with("actor.")));
+        assert!(policy_changed.iter().any(|n| n.starts_with("actor_fusion.")));
+        assert!(policy_changed.iter().all(|n| !is_encoder(n)), "actor step changed encoders: {policy_changed:?}");
+        assert!(changed(&critic1, &agent.critic_vs).is_empty(), "actor step changed the critic");
+    }
+
+    #[test]
+    fn shared_fusion_is_trained_by_the_critic_only() {
+        let mut config = small();
+        config.network.fusion.architecture = FusionArchitecture::Shared;
+        let mut agent = agent(&config, 2);
+        let (critic_names, actor_names) = agent.optimiser_params();
+        assert!(critic_names.iter().any(|n| n.starts_with("fusion.")));
+        assert!(actor_names.iter().all(|n| n.starts_with("actor.")), "{actor_names:?}");
+        let (_, features) = agent.update_critic(&batch(&config, 8)).unwrap();
+        let before = snapshot(&agent.policy_vs);
+        agent.update_actor(&features);
+        assert!(changed(&before, &agent.policy_vs).iter().all(|n| n.starts_with("actor.")));
+    }
+
+    #[test]
+    fn target_moves_by_exactly_tau() {
+        let config = small();
+        let mut agent = agent(&config, 3);
+        // Make target and critic differ first.
+        for _ in 0..2 {
+            agent.update(&batch(&config, 8)).unwrap();
+        }
+        let target0 = snapshot(&agent.target_vs);
+        agent.update(&batch(&config, 8)).unwrap();
+        let critic = agent.critic_vs.variables();
+        for (name, after) in agent.target_vs.variables() {
+            let expected = &target0[&name] * (1.0 - config.ddpg.tau) + &critic[&name] * config.ddpg.tau;
+            let err = (&after - expected).abs().max().double_value(&[]);
+            assert!(err < 1e-6, "{name}: off by {err}");
+            assert!(!after.equal(&target0[&name]), "{name} did not move");
+        }
+        assert!(!agent.target_vs.variables().keys().any(|n| n.starts_with("critic_fusion")), "MERL: no target fusion");
+    }
+
+    #[test]
+    fn n_step_target_on_a_hand_made_batch() {
+        let mut config = small();
+        config.ddpg.std_schedule = StdSchedule::Fixed { std: 0.0 };
+        let agent = agent(&config, 4);
+        // Target Q1 ≡ 2, Q2 ≡ 3: zero output weights, constant biases.
+        tch::no_grad(|| {
+            for (name, mut var) in agent.target_vs.variables() {
+                match name.as_str() {
+                    "q1.out.weight" | "q2.out.weight" => {
+                        let _ = var.zero_();
+                    }
+                    "q1.out.bias" => {
+                        let _ = var.fill_(2.0);
+                    }
+                    "q2.out.bias" => {
+                        let _ = var.fill_(3.0);
+                    }
+                    _ => {}
+                }
+            }
+        });
+        let b = batch(&config, 3);
+        let next_features = agent.policy.encoders.forward(&b.next_obs).unwrap();
+        let reward = Tensor::from_slice(&[1.0f32, 0.5, 0.0]);
+        let gamma3 = 0.99f32.powi(3);
+        let discount = Tensor::from_slice(&[gamma3, 0.0, 0.5]);
+        let y: Vec<f32> = Vec::try_from(&agent.td_target(&next_features, &reward, &discount)).unwrap();
+        let expected = [1.0 + gamma3 * 2.0, 0.5, 1.0];
+        for (got, want) in y.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-6, "{y:?} vs {expected:?}");
+        }
+    }
+
+    #[test]
+    fn config_switches_build_the_ablation_networks() {
+        let base = small();
+        let names = |vs: &VarStore| vs.variables().into_keys().collect::<Vec<_>>();
+        // decoupled: actor and critic fusion
+        let a = agent(&base, 1);
+        assert!(names(&a.policy_vs).iter().any(|n| n.starts_with("actor_fusion.")));
+        assert!(names(&a.critic_vs).iter().any(|n| n.starts_with("critic_fusion.")));
+        // shared: one fusion in the policy, none in the critic
+        let mut shared = base.clone();
+        shared.network.fusion.architecture = FusionArchitecture::Shared;
+        let s = agent(&shared, 1);
+        assert!(names(&s.policy_vs).iter().any(|n| n.starts_with("fusion.")));
+        assert!(!names(&s.critic_vs).iter().any(|n| n.contains("fusion")));
+        let critic_fusion = a
+            .critic_vs
+            .variables()
+            .iter()
+            .filter(|(n, _)| n.starts_with("critic_fusion."))
+            .map(|(_, t)| t.numel() as i64)
+            .sum::<i64>();
+        assert!(critic_fusion > 0);
+        assert_eq!(param_count(&s.policy_vs), param_count(&a.policy_vs), "same fusion, other name");
+        assert_eq!(param_count(&s.critic_vs), param_count(&a.critic_vs) - critic_fusion);
+        // d ∈ {64, 128, 256}: per-modality widths d/2, Q input d + A
+        for d in [64i64, 128, 256] {
+            let mut config = base.clone();
+            config.network.fusion.latent_dim = d;
+            let agent = agent(&config, 1);
+            let policy = agent.policy_vs.variables();
+            assert_eq!(policy["actor_fusion.m0.linear.weight"].size(), vec![d / 2, 288]);
+            assert_eq!(policy["actor_fusion.m1.linear.weight"].size(), vec![d / 2, 5]);
+            assert_eq!(policy["actor.fc0.weight"].size(), vec![32, d]);
+            assert_eq!(agent.critic_vs.variables()["q1.fc0.weight"].size(), vec![32, d + 3]);
+        }
+        // LayerNorm off in fusion and in the MLPs
+        let mut no_norm = base.clone();
+        no_norm.network.fusion.layer_norm = false;
+        no_norm.network.mlp.layer_norm = false;
+        let n = agent(&no_norm, 1);
+        assert!(!names(&n.policy_vs).iter().chain(&names(&n.critic_vs)).any(|name| name.contains("norm")));
+        // MLP proprio encoder: two Linears of 256
+        let mut mlp = base.clone();
+        mlp.network.vector_encoder.kind = VectorEncoderKind::Mlp;
+        let m = agent(&mlp, 1);
+        let policy = m.policy_vs.variables();
+        assert_eq!(policy["proprio_encoder.fc0.weight"].size(), vec![256, 5]);
+        assert_eq!(policy["proprio_encoder.fc1.weight"].size(), vec![256, 256]);
+        assert_eq!(policy["actor_fusion.m1.linear.weight"].size(), vec![8, 256]);
+        // modality sets: state-based DDPG has no image encoder and no fusion
+        let mut state = base.clone();
+        state.network.modalities = vec![Modality::Proprio, Modality::State];
+        state.network.fusion.architecture = FusionArchitecture::None;
+        let st = agent(&state, 1);
+        assert!(names(&st.policy_vs).iter().all(|n| n.starts_with("actor.")));
+        assert_eq!(st.policy_vs.variables()["actor.fc0.weight"].size(), vec![32, 5 + 4]);
+        let mut image_only = base.clone();
+        image_only.network.modalities = vec![Modality::Image];
+        let io = agent(&image_only, 1);
+        assert_eq!(io.policy_vs.variables()["actor_fusion.m0.linear.weight"].size(), vec![16, 288]);
+        assert!(!names(&io.policy_vs).iter().any(|n| n.starts_with("proprio")));
+        // DrQ-v2's target keeps a fusion copy
+        let mut drq = image_only.clone();
+        drq.ddpg.target_includes_fusion = true;
+        let dq = agent(&drq, 1);
+        assert_eq!(param_count(&dq.target_vs), param_count(&dq.critic_vs));
+    }
+
+    #[test]
+    fn the_paper_network_has_the_paper_size() {
+        tch::set_num_threads(2);
+        let dims = ObsDims { image: Some((9, 84, 84)), proprio: 27, state: 0, action: 9 };
+        let agent = MerlAgent::new(&MerlConfig::default(), &dims, Device::Cpu, 1).unwrap();
+        let encoder = (9 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32);
+        let fusion = (39200 * 64 + 64 + 128) + (27 * 64 + 64 + 128);
+        let mlp = |input: i64, output: i64| (input * 1024 + 1024 + 2048) + 4 * (1024 * 1024 + 1024 + 2048) + 1024 * output + output;
+        assert_eq!(param_count(&agent.policy_vs), encoder + fusion + mlp(128, 9));
+        assert_eq!(param_count(&agent.critic_vs), fusion + 2 * mlp(128 + 9, 1));
+        assert_eq!(param_count(&agent.target_vs), 2 * mlp(128 + 9, 1));
+    }
+
+    #[test]
+    fn resume_equals_uninterrupted() {
+        let config = small();
+        let batches: Vec<Batch> = (0..6).map(|i| {
+            tch::manual_seed(100 + i);
+            batch(&config, 8)
+        }).collect();
+        let mut straight = agent(&config, 9);
+        for b in &batches {
+            straight.update(b).unwrap();
+        }
+        let mut first = agent(&config, 9);
+        for b in &batches[..3] {
+            first.update(b).unwrap();
+        }
+        let dir = std::env::temp_dir().join(format!("mmrl-merl-resume-{}", std::process::id()));
+        first.save(&dir).unwrap();
+        drop(first);
+        let mut resumed = agent(&config, 77);
+        resumed.load(&dir).unwrap();
+        assert_eq!(resumed.updates(), 3);
+        for b in &batches[3..] {
+            resumed.update(b).unwrap();
+        }
+        let all = |a: &MerlAgent| a.all_tensors().into_iter().map(|(n, t)| (n, t.detach().copy())).collect::<Vec<_>>();
+        let (want, got) = (all(&straight), all(&resumed));
+        assert_eq!(want.len(), got.len());
+        for ((name, w), (name2, g)) in want.iter().zip(&got) {
+            assert_eq!(name, name2);
+            assert!(w.equal(g), "{name} differs after resume");
+        }
+        assert_eq!(straight.critic_opt.step, resumed.critic_opt.step);
+        // A checkpoint of another network is refused.
+        let mut other_config = config.clone();
+        other_config.network.fusion.latent_dim = 32;
+        let mut other = agent(&other_config, 1);
+        assert!(matches!(other.load(&dir), Err(AgentError::Checkpoint { .. })));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn missing_modalities_and_scheduled_std() {
+        let mut config = small();
+        config.ddpg.std_schedule = StdSchedule::Linear { initial: 1.0, final_std: 0.1, duration: 100 };
+        let mut agent = agent(&config, 1);
+        let mut b = batch(&config, 4);
+        b.next_obs.proprio = None;
+        assert!(matches!(agent.update(&b), Err(AgentError::BatchMissing("proprio"))));
+        let metrics = agent.update(&batch(&config, 4)).unwrap();
+        assert_eq!(metrics.iter().find(|(k, _)| *k == "std").unwrap().1, 1.0);
+        agent.set_env_steps(100);
+        let metrics = agent.update(&batch(&config, 4)).unwrap();
+        assert!((metrics.iter().find(|(k, _)| *k == "std").unwrap().1 - 0.1).abs() < 1e-12);
+        assert!(metrics.iter().all(|(_, v)| v.is_finite()));
+    }
+}

@@ -1,0 +1,161 @@
+//! Adam, PyTorch's formulation (`torch.optim.Adam`, no weight decay, not amsgrad),
+//! written over tch tensors so that its moments and step count can go into a checkpoint
+//! and come back bit for bit (tch's libtorch optimiser does not expose its state).
+
+use tch::{Kind, Tensor};
+
+/// Adam over a named set of parameters.
+#[derive(Debug)]
+pub struct Adam {
+    params: Vec<(String, Tensor)>,
+    exp_avg: Vec<Tensor>,
+    exp_avg_sq: Vec<Tensor>,
+    /// Steps taken.
+    pub step: u64,
+    /// Learning rate.
+    pub lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+}
+
+impl Adam {
+    /// Adam over `params` (name, parameter tensor sharing the model's storage).
+    pub fn new(params: Vec<(String, Tensor)>, lr: f64, beta1: f64, beta2: f64, eps: f64) -> Self {
+        let zeros = |params: &[(String, Tensor)]| params.iter().map(|(_, p)| p.zeros_like()).collect();
+        Adam { exp_avg: zeros(&params), exp_avg_sq: zeros(&params), params, step: 0, lr, beta1, beta2, eps }
+    }
+
+    /// The parameters it updates.
+    pub fn params(&self) -> &[(String, Tensor)] {
+        &self.params
+    }
+
+    /// Zeroes the gradients of its parameters.
+    pub fn zero_grad(&mut self) {
+        for (_, param) in &mut self.params {
+            param.zero_grad();
+        }
+    }
+
+    /// L2 norm of all gradients together (0 when none).
+    pub fn grad_norm(&self) -> f64 {
+        let squares: Vec<Tensor> = self
+            .params
+            .iter()
+            .map(|(_, p)| p.grad())
+            .filter(Tensor::defined)
+            .map(|g| g.square().sum(Kind::Float))
+            .collect();
+        if squares.is_empty() {
+            return 0.0;
+        }
+        Tensor::stack(&squares, 0).sum(Kind::Float).sqrt().double_value(&[])
+    }
+
+    /// One Adam step on the current gradients (parameters without one are skipped).
+    pub fn step(&mut self) {
+        self.step += 1;
+        let t = self.step as i32;
+        let bias1 = 1.0 - self.beta1.powi(t);
+        let bias2 = 1.0 - self.beta2.powi(t);
+        tch::no_grad(|| {
+            for (((_, param), m), v) in self.params.iter_mut().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq) {
+                let grad = param.grad();
+                if !grad.defined() {
+                    continue;
+                }
+                let _ = m.lerp_(&grad, 1.0 - self.beta1);
+                *v *= self.beta2;
+                *v += grad.square() * (1.0 - self.beta2);
+                let denom = v.sqrt() / bias2.sqrt() + self.eps;
+                *param -= (&*m / denom) * (self.lr / bias1);
+            }
+        });
+    }
+
+    /// Its state as named tensors (`{prefix}m.{name}`, `{prefix}v.{name}`), for a
+    /// checkpoint; the step count is saved separately.
+    pub fn state_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.params.len());
+        for (((name, _), m), v) in self.params.iter().zip(&self.exp_avg).zip(&self.exp_avg_sq) {
+            out.push((format!("{prefix}m.{name}"), m.shallow_clone()));
+            out.push((format!("{prefix}v.{name}"), v.shallow_clone()));
+        }
+        out
+    }
+
+    /// Restores the state from named tensors written by [`Adam::state_tensors`].
+    pub fn load_state(
+        &mut self,
+        prefix: &str,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        step: u64,
+    ) -> Result<(), String> {
+        for (((name, _), m), v) in self.params.iter().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq) {
+            for (moment, key) in [(m, format!("{prefix}m.{name}")), (v, format!("{prefix}v.{name}"))] {
+                let source = tensors.get(&key).ok_or_else(|| format!("optimiser state {key} is missing"))?;
+                if source.size() != moment.size() {
+                    return Err(format!("optimiser state {key} has shape {:?}, expected {:?}", source.size(), moment.size()));
+                }
+                tch::no_grad(|| moment.copy_(source));
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn matches_hand_computed_adam_steps() {
+        // f(x) = Σ x², grad 2x. First Adam step moves every coordinate by lr·sign(grad).
+        let x = Tensor::from_slice(&[1.0f32, -2.0, 0.5]).set_requires_grad(true);
+        let mut adam = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
+        adam.zero_grad();
+        x.square().sum(Kind::Float).backward();
+        adam.step();
+        let after: Vec<f32> = Vec::try_from(&x.detach()).unwrap();
+        for (got, want) in after.iter().zip([0.9f32, -1.9, 0.4]) {
+            assert!((got - want).abs() < 1e-5, "{after:?}");
+        }
+        // Second step by the formula, in f64.
+        let (b1, b2, lr) = (0.9f64, 0.999f64, 0.1f64);
+        let mut expected = Vec::new();
+        for (x0, x1) in [1.0f64, -2.0, 0.5].iter().zip(&after) {
+            let (g0, g1) = (2.0 * x0, 2.0 * f64::from(*x1));
+            let m = b1 * (1.0 - b1) * g0 + (1.0 - b1) * g1;
+            let v = b2 * (1.0 - b2) * g0 * g0 + (1.0 - b2) * g1 * g1;
+            let (mh, vh) = (m / (1.0 - b1 * b1), v / (1.0 - b2 * b2));
+            expected.push(f64::from(*x1) - lr * mh / (vh.sqrt() + 1e-8));
+        }
+        adam.zero_grad();
+        x.square().sum(Kind::Float).backward();
+        assert!((adam.grad_norm() - (after.iter().map(|v| 4.0 * f64::from(*v).powi(2)).sum::<f64>()).sqrt()).abs() < 1e-4);
+        adam.step();
+        let got: Vec<f32> = Vec::try_from(&x.detach()).unwrap();
+        for (got, want) in got.iter().zip(expected) {
+            assert!((f64::from(*got) - want).abs() < 1e-5);
+        }
+        assert_eq!(adam.step, 2);
+    }
+
+    #[test]
+    fn state_round_trips() {
+        let x = Tensor::ones([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let mut adam = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
+        x.sum(Kind::Float).backward();
+        adam.step();
+        let saved: std::collections::HashMap<String, Tensor> =
+            adam.state_tensors("opt.").into_iter().map(|(k, t)| (k, t.copy())).collect();
+        let y = Tensor::ones([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let mut other = Adam::new(vec![("x".into(), y.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
+        other.load_state("opt.", &saved, adam.step).unwrap();
+        assert!(other.exp_avg[0].equal(&adam.exp_avg[0]) && other.exp_avg_sq[0].equal(&adam.exp_avg_sq[0]));
+        assert!(other.load_state("nope.", &saved, 1).unwrap_err().contains("nope.m.x"));
+    }
+}
