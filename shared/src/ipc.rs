@@ -197,6 +197,7 @@ impl RunIpc {
             node,
             limits,
         };
+        restrict_to_owner(SHM_DIR, &run_prefix(run_id));
         ipc.cleanup_dead_nodes();
         Ok(ipc)
     }
@@ -453,6 +454,97 @@ impl RunIpc {
     }
 }
 
+/// Where POSIX shared memory lives on Linux.
+pub const SHM_DIR: &str = "/dev/shm";
+
+/// Removes group and other permissions from the run's files in `dir` that this user owns.
+/// iceoryx2 creates its per-domain node-counter segment (`<prefix>node…global_mgmt`)
+/// world-writable so that nodes of any user can share a domain; an mmrl run is one user's,
+/// so it is closed to others like the data segments (which iceoryx2 creates 0600).
+pub fn restrict_to_owner(dir: &str, prefix: &str) -> usize {
+    use std::os::unix::fs::PermissionsExt;
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    let mut changed = 0;
+    for entry in entries.flatten() {
+        if !entry.file_name().to_string_lossy().starts_with(prefix) {
+            continue;
+        }
+        let Ok(metadata) = entry.metadata() else {
+            continue;
+        };
+        let mode = metadata.permissions().mode();
+        if mode & 0o077 != 0 {
+            let tightened = std::fs::Permissions::from_mode(mode & 0o700);
+            match std::fs::set_permissions(entry.path(), tightened) {
+                Ok(()) => changed += 1,
+                Err(e) => tracing::warn!(path = %entry.path().display(), error = %e,
+                    "cannot restrict a shared-memory file of the run to its owner"),
+            }
+        }
+    }
+    changed
+}
+
+/// Removes every file of run `run_id` under `/dev/shm` and iceoryx2's root folder: what a
+/// crashed run left, and the node-counter segment that iceoryx2 keeps after the last node
+/// of a domain is gone. Call it only when no process of the run is alive (the launcher
+/// does, before the first and after the last process). Returns how many files it removed.
+pub fn remove_run_leftovers(run_id: &str) -> Result<usize, IpcError> {
+    let config = run_config(run_id)?;
+    let prefix = run_prefix(run_id);
+    let root = config.global.root_path().to_string();
+    let mut removed = 0;
+    let mut dirs = vec![
+        std::path::PathBuf::from(SHM_DIR),
+        std::path::PathBuf::from(root),
+    ];
+    while let Some(dir) = dirs.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let path = entry.path();
+            let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
+            if is_dir && !dir.starts_with(SHM_DIR) {
+                dirs.push(path);
+            } else if !is_dir && entry.file_name().to_string_lossy().starts_with(&prefix) {
+                if std::fs::remove_file(&path).is_ok() {
+                    removed += 1;
+                }
+            }
+        }
+    }
+    Ok(removed)
+}
+
+/// Lists the files of run `run_id` that exist now (for leak checks).
+pub fn run_files(run_id: &str) -> Vec<std::path::PathBuf> {
+    let prefix = run_prefix(run_id);
+    let root = run_config(run_id)
+        .map(|c| c.global.root_path().to_string())
+        .unwrap_or_default();
+    let mut found = Vec::new();
+    let mut dirs = vec![
+        std::path::PathBuf::from(SHM_DIR),
+        std::path::PathBuf::from(root),
+    ];
+    while let Some(dir) = dirs.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                dirs.push(entry.path());
+            } else if entry.file_name().to_string_lossy().starts_with(&prefix) {
+                found.push(entry.path());
+            }
+        }
+    }
+    found
+}
+
 fn port_error<E: std::fmt::Debug>(service: &str, port: &'static str, error: E) -> IpcError {
     IpcError::Port {
         service: service.to_string(),
@@ -468,6 +560,99 @@ pub fn port<T, E: std::fmt::Debug>(
     result: Result<T, E>,
 ) -> Result<T, IpcError> {
     result.map_err(|e| port_error(service, port, e))
+}
+
+/// A loaned, not yet written step sample.
+pub type StepSampleUninit =
+    iceoryx2::sample_mut_uninit::SampleMutUninit<Service, [std::mem::MaybeUninit<u8>], StepHeader>;
+/// A written step sample, ready to send.
+pub type StepSample = iceoryx2::sample_mut::SampleMut<Service, [u8], StepHeader>;
+
+/// Loans a step from `publisher` and writes header and payload into shared memory in one
+/// pass (every byte written once, no staging copy).
+pub fn write_step(
+    publisher: &StepPublisher,
+    layout: &StepLayout,
+    header: &StepHeader,
+    parts: StepParts<'_>,
+) -> Result<StepSample, StepWriteError> {
+    parts.check(layout)?;
+    let mut sample: StepSampleUninit = publisher
+        .loan_slice_uninit(layout.total)
+        .map_err(|e| StepWriteError::Loan(format!("{e:?}")))?;
+    *sample.user_header_mut() = *header;
+    let payload = sample.payload_mut();
+    if payload.len() != layout.total {
+        return Err(StepWriteError::Layout(crate::wire::LayoutError {
+            part: "loaned payload",
+            got: payload.len(),
+            want: layout.total,
+        }));
+    }
+    payload[..layout.frame_len].write_copy_of_slice(parts.frame);
+    for byte in &mut payload[layout.frame_len..layout.proprio_offset] {
+        byte.write(0);
+    }
+    write_f32s_uninit(
+        &mut payload[layout.proprio_offset..layout.state_offset],
+        parts.proprio,
+    );
+    write_f32s_uninit(
+        &mut payload[layout.state_offset..layout.action_offset],
+        parts.state,
+    );
+    write_f32s_uninit(
+        &mut payload[layout.action_offset..layout.total],
+        parts.action,
+    );
+    // SAFETY: the payload is exactly `layout.total` bytes (checked above) and every byte
+    // was written: the frame, the alignment padding, and the three f32 arrays whose
+    // lengths `parts.check` matched to the layout's offsets.
+    Ok(unsafe { sample.assume_init() })
+}
+
+fn write_f32s_uninit(out: &mut [std::mem::MaybeUninit<u8>], values: &[f32]) {
+    for (chunk, value) in out.chunks_exact_mut(4).zip(values) {
+        chunk.write_copy_of_slice(&value.to_le_bytes());
+    }
+}
+
+/// The parts of one step payload.
+#[derive(Debug, Clone, Copy)]
+pub struct StepParts<'a> {
+    /// One frame, C × H × W bytes.
+    pub frame: &'a [u8],
+    /// Proprio values.
+    pub proprio: &'a [f32],
+    /// Privileged state values.
+    pub state: &'a [f32],
+    /// The action that led to this step.
+    pub action: &'a [f32],
+}
+
+impl StepParts<'_> {
+    fn check(&self, layout: &StepLayout) -> Result<(), crate::wire::LayoutError> {
+        for (part, got, want) in [
+            ("frame", self.frame.len(), layout.frame_len),
+            ("proprio", self.proprio.len(), layout.proprio_len),
+            ("state", self.state.len(), layout.state_len),
+            ("action", self.action.len(), layout.action_len),
+        ] {
+            if got != want {
+                return Err(crate::wire::LayoutError { part, got, want });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A step could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum StepWriteError {
+    #[error("step parts do not match the layout: {0}")]
+    Layout(#[from] crate::wire::LayoutError),
+    #[error("cannot loan a step sample: {0}")]
+    Loan(String),
 }
 
 /// A one-line description of a spec that fits an iceoryx2 attribute value (256 bytes).

@@ -47,10 +47,18 @@ impl ImageEncoder {
         let (mut h, mut w, mut c) = (height, width, channels);
         for index in 0..config.conv_layers {
             let stride = if index == 0 { 2 } else { 1 };
-            let conv_config =
-                nn::ConvConfig { stride, bs_init: nn::Init::Const(0.0), ..Default::default() };
-            let mut conv =
-                nn::conv2d(path / format!("conv{index}"), c, config.channels, 3, conv_config);
+            let conv_config = nn::ConvConfig {
+                stride,
+                bs_init: nn::Init::Const(0.0),
+                ..Default::default()
+            };
+            let mut conv = nn::conv2d(
+                path / format!("conv{index}"),
+                c,
+                config.channels,
+                3,
+                conv_config,
+            );
             // tch's Init::Orthogonal returns the flattened 2-d matrix for 4-d weights, so
             // draw it flat ([out, in·3·3], as PyTorch does) and reshape.
             let dims = conv.ws.size();
