@@ -369,11 +369,37 @@ impl Table {
         self.notify();
     }
 
+    /// Pins steps from `oldest_read` on: no insert overwrites their slots until unpinned.
+    pub(crate) fn pin(&self, state: &mut State, oldest_read: u64) -> u64 {
+        let pin = state.next_pin;
+        state.next_pin += 1;
+        state.pins.push((pin, oldest_read));
+        pin
+    }
+
+    /// Moves a pin forward (a reader that finished its oldest steps).
+    pub(crate) fn repin(&self, pin: u64, oldest_read: u64) {
+        let mut state = self.lock();
+        if let Some(entry) = state.pins.iter_mut().find(|(id, _)| *id == pin) {
+            entry.1 = oldest_read;
+        }
+        drop(state);
+        self.notify();
+    }
+
+    /// Drops a pin.
+    pub(crate) fn unpin(&self, pin: u64) {
+        let mut state = self.lock();
+        state.pins.retain(|&(id, _)| id != pin);
+        drop(state);
+        self.notify();
+    }
+
     pub(crate) fn slot(&self, id: u64) -> usize {
         (id % self.geometry.slots) as usize
     }
 
-    fn oldest(&self, state: &State) -> u64 {
+    pub(crate) fn oldest(&self, state: &State) -> u64 {
         state.next_id.saturating_sub(self.geometry.capacity)
     }
 
@@ -751,19 +777,14 @@ impl Table {
         state.limiter.sampled(rows as u64);
         state.counters.items_sampled += rows as u64;
         state.counters.batches += 1;
-        let pin = state.next_pin;
-        state.next_pin += 1;
         let oldest_read = plan.ids.iter().copied().min().unwrap_or(NONE);
-        state.pins.push((pin, oldest_read));
+        let pin = self.pin(&mut state, oldest_read);
         drop(state);
         self.notify();
 
         self.copy_rows(&plan, &layout, out, workers.max(1).min(rows));
 
-        let mut state = self.lock();
-        state.pins.retain(|&(id, _)| id != pin);
-        drop(state);
-        self.notify();
+        self.unpin(pin);
         encode_header(&layout.header(request.request_id, self.spec.layout_hash), out);
         Ok(SampleSummary { rows, bytes: layout.total, waited })
     }

@@ -182,7 +182,10 @@ struct Stream {
 }
 
 /// Drives a table and a reference with the same random stream.
+#[derive(Clone)]
 pub struct Driver {
+    /// Only steps (no dead actors or gaps): the state after k inserts is then defined.
+    pub steps_only: bool,
     pub rng: SplitMix64,
     pub actors: u32,
     pub slots: u32,
@@ -193,7 +196,7 @@ pub struct Driver {
 
 impl Driver {
     pub fn new(seed: u64, actors: u32, slots: u32, reference: Reference, spec: EnvSpec) -> Self {
-        Driver { rng: SplitMix64(seed), actors, slots, streams: HashMap::new(), reference, spec }
+        Driver { steps_only: false, rng: SplitMix64(seed), actors, slots, streams: HashMap::new(), reference, spec }
     }
 
     fn f(&mut self) -> f32 {
@@ -264,7 +267,7 @@ impl Driver {
     /// One random event: mostly a step, sometimes a dead actor or a gap. Returns the id
     /// of a stored step.
     pub fn event(&mut self, table: &Table) -> Option<u64> {
-        let roll = self.rng.below(100);
+        let roll = if self.steps_only { 100 } else { self.rng.below(100) };
         if roll < 2 {
             let actor = self.rng.below(u64::from(self.actors)) as u32;
             table.close_actor(actor);

@@ -1,0 +1,209 @@
+//! Checkpoint round trips: sequential (with truncations, restarts and gaps, then the
+//! stream goes on against the restored table), torn files skipped, and checkpoints taken
+//! while another thread inserts and samples.
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use common::{Driver, Reference, check_transitions, spec};
+use mmrl_replay::batch::BatchView;
+use mmrl_replay::checkpoint::{Checkpointer, restore};
+use mmrl_replay::config::RateLimiterConfig;
+use mmrl_replay::{ReplayConfig, Table};
+use mmrl_shared::wire::{SCHEMA_VERSION, SampleRequest, sample_kind};
+
+fn dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("mmrl-replay-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn config(capacity: u64) -> ReplayConfig {
+    ReplayConfig {
+        capacity,
+        n_step: 3,
+        workers: 2,
+        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, ..Default::default() },
+        ..Default::default()
+    }
+}
+
+fn transitions(table: &Table, batch: u32) -> SampleRequest {
+    SampleRequest {
+        schema_version: SCHEMA_VERSION,
+        kind: sample_kind::TRANSITIONS,
+        batch,
+        n_step: 3,
+        sequence_len: 0,
+        timeout_ms: 0,
+        gamma: 0.9,
+        reserved: 0,
+        request_id: 1,
+        layout_hash: table.spec().layout_hash,
+    }
+}
+
+fn check_against(table: &Table, reference: &Reference) {
+    assert_eq!(table.next_id(), reference.next_id());
+    assert_eq!(table.item_keys(), reference.items());
+    let req = transitions(table, 32);
+    let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+    table.sample_into(&req, &mut out).unwrap();
+    check_transitions(reference, &BatchView::parse(&out).unwrap(), 3, 0.9);
+}
+
+#[test]
+fn sequential_round_trip_then_the_stream_goes_on() {
+    let folder = dir("sequential");
+    let spec = spec(3);
+    let table = Table::new(spec, &config(40)).unwrap();
+    let mut driver = Driver::new(77, 3, 2, Reference::new(40, 3, 3), spec);
+    let mut checkpointer = Checkpointer::new(&folder, None).unwrap();
+    for _ in 0..150 {
+        driver.event(&table);
+    }
+    let first = checkpointer.write(&table).unwrap();
+    assert_eq!((first.from, first.cut), (table.next_id() - 40, table.next_id()));
+    for _ in 0..30 {
+        driver.event(&table);
+    }
+    let second = checkpointer.write(&table).unwrap();
+    assert_eq!(second.from, first.cut, "incremental: only the new steps");
+    assert!(second.bytes < first.bytes);
+    let at_second = driver.clone();
+    let counters = table.limiter_counters();
+    let stats = table.stats();
+
+    let (restored, info) = restore(&folder, spec, &config(40)).unwrap().unwrap();
+    assert_eq!((info.seq, info.cut, info.skipped), (second.seq, second.cut, 0));
+    assert_eq!(restored.limiter_counters(), counters);
+    assert_eq!(restored.stats(), stats);
+    check_against(&restored, &at_second.reference);
+
+    // The actors go on where they were; the restored table follows the reference.
+    let mut resumed = at_second;
+    for event in 0..200 {
+        resumed.event(&restored);
+        if event % 10 == 0 {
+            check_against(&restored, &resumed.reference);
+        }
+    }
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+#[test]
+fn torn_checkpoints_are_detected_and_skipped() {
+    let folder = dir("torn");
+    let spec = spec(2);
+    let table = Table::new(spec, &config(30)).unwrap();
+    let mut driver = Driver::new(5, 2, 1, Reference::new(30, 3, 2), spec);
+    let mut checkpointer = Checkpointer::new(&folder, None).unwrap();
+    for _ in 0..60 {
+        driver.event(&table);
+    }
+    let first = checkpointer.write(&table).unwrap();
+    let at_first = driver.reference.clone();
+    for _ in 0..10 {
+        driver.event(&table);
+    }
+    let second = checkpointer.write(&table).unwrap();
+    let second_path = folder.join(format!("ckpt-{:010}.ckpt", second.seq));
+    let good = std::fs::read(&second_path).unwrap();
+
+    // A flipped byte in the middle.
+    let mut flipped = good.clone();
+    flipped[good.len() / 2] ^= 0x40;
+    std::fs::write(&second_path, &flipped).unwrap();
+    let (restored, info) = restore(&folder, spec, &config(30)).unwrap().unwrap();
+    assert_eq!((info.seq, info.cut, info.skipped), (first.seq, first.cut, 1));
+    check_against(&restored, &at_first);
+
+    // Truncated (a crash mid-write that still got renamed).
+    std::fs::write(&second_path, &good[..good.len() - 9]).unwrap();
+    let (_, info) = restore(&folder, spec, &config(30)).unwrap().unwrap();
+    assert_eq!(info.seq, first.seq);
+
+    // The older file torn: the newer one needs it for its chain, so nothing restores.
+    std::fs::write(&second_path, &good).unwrap();
+    let first_path = folder.join(format!("ckpt-{:010}.ckpt", first.seq));
+    let first_good = std::fs::read(&first_path).unwrap();
+    let mut older = first_good.clone();
+    older[100] ^= 1;
+    std::fs::write(&first_path, &older).unwrap();
+    assert!(second.from > second.cut - 30, "the second file alone does not cover the window");
+    assert!(restore(&folder, spec, &config(30)).unwrap().is_none());
+
+    // Another table's checkpoint is refused by name, not silently mixed in.
+    std::fs::write(&first_path, &first_good).unwrap();
+    assert!(restore(&folder, spec, &config(30)).unwrap().is_some());
+    let err = restore(&folder, spec, &config(31)).unwrap_err().to_string();
+    assert!(err.contains("capacity"), "{err}");
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+#[test]
+fn checkpoints_under_concurrent_inserts_and_samples() {
+    let folder = dir("concurrent");
+    let spec = spec(3);
+    let capacity = 300;
+    let table = Arc::new(Table::new(spec, &config(capacity)).unwrap());
+    let stop = Arc::new(AtomicBool::new(false));
+    let inserter = {
+        let (table, stop) = (Arc::clone(&table), Arc::clone(&stop));
+        std::thread::spawn(move || {
+            let mut driver = Driver::new(99, 3, 2, Reference::new(capacity, 3, 3), spec);
+            driver.steps_only = true;
+            while !stop.load(Ordering::Relaxed) {
+                driver.event(&table);
+            }
+        })
+    };
+    let sampler = {
+        let (table, stop) = (Arc::clone(&table), Arc::clone(&stop));
+        std::thread::spawn(move || {
+            let req = transitions(&table, 16);
+            let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
+            let mut served = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                if table.sample_into(&req, &mut out).is_ok() {
+                    served += 1;
+                }
+            }
+            served
+        })
+    };
+    let mut checkpointer = Checkpointer::new(&folder, None).unwrap();
+    let mut infos = Vec::new();
+    while infos.len() < 6 {
+        std::thread::sleep(std::time::Duration::from_millis(15));
+        let info = checkpointer.write(&table).unwrap();
+        if infos.last().is_none_or(|last: &mmrl_replay::checkpoint::CheckpointInfo| info.cut > last.cut) {
+            infos.push(info);
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    inserter.join().unwrap();
+    let served = sampler.join().unwrap();
+    assert!(served > 0, "the sampler was served while checkpoints were written");
+    let last = *infos.last().unwrap();
+    assert!(table.next_id() > last.cut, "inserts went on past the last checkpoint");
+    assert!(last.cut > capacity, "the ring wrapped");
+
+    let (restored, info) = restore(&folder, spec, &config(capacity)).unwrap().unwrap();
+    assert_eq!((info.seq, info.cut), (last.seq, last.cut));
+    // Replay the same stream sequentially up to the cut: the restored table must equal it.
+    let replay_table = Table::new(spec, &config(capacity)).unwrap();
+    let mut replay = Driver::new(99, 3, 2, Reference::new(capacity, 3, 3), spec);
+    replay.steps_only = true;
+    while replay.reference.next_id() < last.cut {
+        replay.event(&replay_table);
+    }
+    check_against(&restored, &replay.reference);
+    let (a, b) = (restored.limiter_counters(), replay_table.limiter_counters());
+    assert_eq!((a.inserts, a.deletes), (b.inserts, b.deletes));
+    assert_eq!(restored.stats().inserts, last.cut);
+    std::fs::remove_dir_all(&folder).unwrap();
+}
