@@ -514,6 +514,35 @@ impl DmcEnv {
         Ok(&self.frame_hwc)
     }
 
+    /// One control step with an f64 action (no rendering, no observation): writes `ctrl`,
+    /// steps the physics, counts the step. Returns (reward, truncated).
+    fn advance(&mut self, action: &[f64]) -> (f64, bool) {
+        self.data.ctrl_mut().copy_from_slice(action);
+        self.physics_step(self.n_sub_steps);
+        let reward = self.reward();
+        self.step_count += 1;
+        let truncated = self.step_count as f64 >= self.step_limit;
+        if truncated {
+            self.needs_reset = true;
+        }
+        (reward, truncated)
+    }
+
+    /// A control step with an f64 action, for exact comparisons with dm_control (whose
+    /// actions are f64). Returns (reward, discount). Checks the size and finiteness.
+    pub fn step_f64(&mut self, action: &[f64]) -> Result<(f64, f64), EnvError> {
+        if self.needs_reset {
+            return Err(EnvError::NeedsReset("before reset or after the last step"));
+        }
+        let as_f32: Vec<f32> = action.iter().map(|&a| a as f32).collect();
+        check_action(&self.spec, &as_f32)?;
+        if let Some(index) = action.iter().position(|a| !a.is_finite()) {
+            return Err(EnvError::NonFiniteAction { index, value: action[index] as f32 });
+        }
+        let (reward, _) = self.advance(action);
+        Ok((reward, 1.0))
+    }
+
     fn time_step(&mut self, reward: f64, first: bool, truncated: bool) -> Result<TimeStep, EnvError> {
         if self.data.qpos().iter().chain(self.data.qvel()).any(|v| !v.is_finite()) {
             self.needs_reset = true;
@@ -563,16 +592,8 @@ impl Env for DmcEnv {
             return Err(EnvError::NeedsReset("before reset or after the last step"));
         }
         check_action(&self.spec, action)?;
-        for (c, a) in self.data.ctrl_mut().iter_mut().zip(action) {
-            *c = *a as f64;
-        }
-        self.physics_step(self.n_sub_steps);
-        let reward = self.reward();
-        self.step_count += 1;
-        let truncated = self.step_count as f64 >= self.step_limit;
-        if truncated {
-            self.needs_reset = true;
-        }
+        let action: Vec<f64> = action.iter().map(|&a| a as f64).collect();
+        let (reward, truncated) = self.advance(&action);
         self.time_step(reward, false, truncated)
     }
 }
