@@ -7,5 +7,6 @@ pub mod env;
 pub mod render;
 pub mod rewards;
 pub mod rng;
+pub mod wrappers;
 
 pub use env::{Env, EnvError, TimeStep};
