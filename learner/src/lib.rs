@@ -10,3 +10,5 @@ pub mod config;
 pub mod merl;
 pub mod optim;
 pub mod synthetic;
+pub mod replay_client;
+pub mod run;

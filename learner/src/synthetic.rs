@@ -10,6 +10,7 @@ use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
 use tch::{Device, Kind, Tensor};
 
 use crate::batch::Batch;
+use crate::replay_client::{BatchSource, ReplayError};
 
 /// The reach-the-drawn-target task.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -119,6 +120,38 @@ impl DrawnTargetTask {
             discount: Tensor::zeros([batch], (Kind::Float, Device::Cpu)),
             key: None,
         }
+    }
+}
+
+/// A [`BatchSource`] drawing batches from a random-action data set of the drawn-target
+/// task (in-process; the learner binary's `--synthetic` mode and the benchmarks).
+#[derive(Debug)]
+pub struct SyntheticSource {
+    /// The task.
+    pub task: DrawnTargetTask,
+    data: Dataset,
+    batch: i64,
+    draws: i64,
+    seed: i64,
+}
+
+impl SyntheticSource {
+    /// A data set of `size` random-action contexts, batches of `batch`.
+    pub fn new(task: DrawnTargetTask, size: i64, batch: i64, seed: i64) -> Self {
+        let data = task.random_dataset(size, seed);
+        SyntheticSource { task, data, batch, draws: 0, seed }
+    }
+}
+
+impl BatchSource for SyntheticSource {
+    fn next_batch(&mut self) -> Result<Batch, ReplayError> {
+        tch::manual_seed(self.seed.wrapping_mul(1_000_003).wrapping_add(self.draws));
+        self.draws += 1;
+        Ok(self.task.sample(&self.data, self.batch))
+    }
+
+    fn env_steps(&mut self) -> u64 {
+        self.data.action.size()[0] as u64
     }
 }
 

@@ -1,0 +1,178 @@
+//! The learner's side of the replay server over iceoryx2 (`mmrl_shared::ipc`): sample
+//! requests for n-step transitions, parsed into [`Batch`]es by
+//! [`crate::batch::parse_transitions`]; the replay's stats (inserted steps, for σ
+//! schedules and metrics); and weight publishing to the actors ([`publish_weights`], the
+//! one function that puts weights on the wire).
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::client::Client;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::service::port_factory::PortFactory as _;
+use mmrl_shared::ipc::{self, RunIpc, Service};
+use mmrl_shared::wire::{
+    BatchHeader, EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, WeightsHeader, sample_kind,
+};
+
+use crate::batch::{Batch, BatchError, BatchSpec, parse_transitions};
+
+/// Why talking to the replay failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(transparent)]
+    Ipc(#[from] ipc::IpcError),
+    #[error("sample request failed: {0}")]
+    Send(String),
+    #[error("no batch response within {0:?}")]
+    NoResponse(Duration),
+    #[error(transparent)]
+    Batch(#[from] BatchError),
+    #[error("weights publish failed: {0}")]
+    Publish(String),
+}
+
+/// Where batches come from: the replay server, or a generator in-process (tests,
+/// benchmarks).
+pub trait BatchSource {
+    /// The next batch (blocking up to the source's timeout).
+    fn next_batch(&mut self) -> Result<Batch, ReplayError>;
+    /// Env steps inserted so far, as far as the source knows.
+    fn env_steps(&mut self) -> u64;
+}
+
+/// A sample client of the run's replay server.
+pub struct ReplaySource {
+    ipc: RunIpc,
+    client: Client<Service, SampleRequest, (), [u8], BatchHeader>,
+    stats: Subscriber<Service, ReplayStats, ()>,
+    spec: BatchSpec,
+    n_step: u32,
+    gamma: f32,
+    timeout: Duration,
+    next_id: u64,
+    last_stats: Option<ReplayStats>,
+}
+
+impl std::fmt::Debug for ReplaySource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReplaySource").field("run", &self.ipc.run_id()).field("spec", &self.spec).finish()
+    }
+}
+
+impl ReplaySource {
+    /// Connects to run `ipc`'s replay for batches of `spec`.
+    pub fn connect(
+        ipc: RunIpc,
+        env: &EnvSpec,
+        spec: BatchSpec,
+        n_step: u32,
+        gamma: f32,
+        timeout: Duration,
+    ) -> Result<Self, ReplayError> {
+        let sample = ipc.sample(env)?;
+        let label = sample.name().to_string();
+        let client = ipc::port(&label, "client", sample.client_builder().create())?;
+        let stats_service = ipc.replay_stats()?;
+        let stats_label = stats_service.name().to_string();
+        let stats = ipc::port(&stats_label, "subscriber", stats_service.subscriber_builder().create())?;
+        Ok(ReplaySource { ipc, client, stats, spec, n_step, gamma, timeout, next_id: 1, last_stats: None })
+    }
+
+    /// The latest replay stats seen.
+    pub fn stats(&mut self) -> Option<ReplayStats> {
+        while let Ok(Some(sample)) = self.stats.receive() {
+            self.last_stats = Some(*sample);
+        }
+        self.last_stats
+    }
+
+    /// The node, for publishing ports on the same run.
+    pub fn ipc(&self) -> &RunIpc {
+        &self.ipc
+    }
+}
+
+impl BatchSource for ReplaySource {
+    fn next_batch(&mut self) -> Result<Batch, ReplayError> {
+        let request = SampleRequest {
+            schema_version: SCHEMA_VERSION,
+            kind: sample_kind::TRANSITIONS,
+            batch: self.spec.batch as u32,
+            n_step: self.n_step,
+            sequence_len: 0,
+            timeout_ms: self.timeout.as_millis().min(u128::from(u32::MAX)) as u32,
+            gamma: self.gamma,
+            reserved: 0,
+            request_id: self.next_id,
+            layout_hash: self.spec.layout_hash,
+        };
+        self.next_id += 1;
+        let pending = self.client.send_copy(request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
+        let start = Instant::now();
+        // The server answers within its own timeout; allow it a margin.
+        let deadline = self.timeout + Duration::from_secs(2);
+        loop {
+            match pending.receive() {
+                Ok(Some(response)) => {
+                    let header = *response.user_header();
+                    return Ok(parse_transitions(&header, response.payload(), &self.spec)?);
+                }
+                Ok(None) => {}
+                Err(e) => return Err(ReplayError::Send(format!("{e:?}"))),
+            }
+            if start.elapsed() > deadline {
+                return Err(ReplayError::NoResponse(deadline));
+            }
+            let _ = self.ipc.node().wait(Duration::from_micros(100));
+        }
+    }
+
+    fn env_steps(&mut self) -> u64 {
+        self.stats().map_or(0, |stats| stats.inserts)
+    }
+}
+
+/// The learner's weights publisher (latest-only service).
+pub type WeightsPublisher = Publisher<Service, [f32], WeightsHeader>;
+
+/// Opens the run's weights publisher for `parameter_count` f32s.
+pub fn weights_publisher(ipc: &RunIpc, parameter_count: usize) -> Result<WeightsPublisher, ReplayError> {
+    let service = ipc.weights()?;
+    let label = service.name().to_string();
+    Ok(ipc::port(&label, "publisher", service.publisher_builder().initial_max_slice_len(parameter_count).create())?)
+}
+
+/// What one weights message says about itself.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WeightsVersion {
+    /// Policy version, increasing from 1.
+    pub version: u64,
+    /// Learner updates done.
+    pub learner_step: u64,
+    /// Network layout hash (`nets::weights_layout_hash`).
+    pub layout_hash: u64,
+    /// The run's `EnvSpec::layout_hash`.
+    pub env_layout_hash: u64,
+}
+
+/// Publishes actor weights: the one function that puts weights on the wire.
+pub fn publish_weights(
+    publisher: &WeightsPublisher,
+    weights: &[f32],
+    version: WeightsVersion,
+) -> Result<(), ReplayError> {
+    let mut sample =
+        publisher.loan_slice_uninit(weights.len()).map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
+    *sample.user_header_mut() = WeightsHeader {
+        schema_version: SCHEMA_VERSION,
+        reserved: 0,
+        version: version.version,
+        learner_step: version.learner_step,
+        parameter_count: weights.len() as u64,
+        layout_hash: version.layout_hash,
+        env_layout_hash: version.env_layout_hash,
+    };
+    sample.write_from_slice(weights).send().map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
+    Ok(())
+}
