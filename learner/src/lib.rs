@@ -12,3 +12,4 @@ pub mod optim;
 pub mod synthetic;
 pub mod replay_client;
 pub mod run;
+pub mod sac;

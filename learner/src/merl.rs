@@ -42,8 +42,8 @@ pub struct TwinQ {
 }
 
 impl TwinQ {
-    fn new(path: &tch::nn::Path<'_>, config: &MerlConfig, latent: i64, action: i64) -> Result<Self, AgentError> {
-        let mlp = &config.network.mlp;
+    /// Two MLPs `q1`, `q2` on `[latent, action]` under `path`.
+    pub fn new(path: &tch::nn::Path<'_>, mlp: &nets::MlpConfig, latent: i64, action: i64) -> Result<Self, AgentError> {
         Ok(TwinQ {
             q1: Mlp::new(&(path / "q1"), mlp, latent + action, 1)?,
             q2: Mlp::new(&(path / "q2"), mlp, latent + action, 1)?,
@@ -105,13 +105,13 @@ impl MerlAgent {
             None
         };
         let latent_dim = critic_latent.as_ref().map_or(policy.latent.output_dim(), Latent::output_dim);
-        let critic = TwinQ::new(&critic_vs.root(), config, latent_dim, dims.action)?;
+        let critic = TwinQ::new(&critic_vs.root(), &network.mlp, latent_dim, dims.action)?;
         let target_latent = if decoupled && config.ddpg.target_includes_fusion {
             Some(Latent::new(&(target_vs.root() / "critic_fusion"), &network.fusion, &feature_dims)?)
         } else {
             None
         };
-        let target = TwinQ::new(&target_vs.root(), config, latent_dim, dims.action)?;
+        let target = TwinQ::new(&target_vs.root(), &network.mlp, latent_dim, dims.action)?;
         let mut target_vs = target_vs;
         // The target store is the critic's or a subset of it (no fusion): copy by name.
         target_vs.copy(&critic_vs)?;

@@ -1,0 +1,373 @@
+//! SAC-state (Haarnoja et al. 2018b), the MERL paper's "SAC State" baseline: twin Q with
+//! Polyak targets, a tanh-squashed diagonal Gaussian actor, and a learned temperature α
+//! with target entropy `target_entropy_per_dim × |A|`, on the concatenated proprio and
+//! privileged state (no images, no fusion).
+//!
+//! The actor is a [`PolicyNet`] with `2|A|` outputs, so the actors load it like any other
+//! policy: after the net's tanh, the first `|A|` outputs are the deterministic action
+//! `tanh(μ)` and the last `|A|` are `tanh(raw log σ)`, which map to
+//! `log σ = lo + (hi − lo)(x + 1)/2` (CleanRL / SAC+AE bounds).
+//!
+//! Randomness is reseeded per update from `(seed, update index)`, as in [`crate::merl`].
+
+use std::path::Path;
+
+use mmrl_shared::nets::{
+    self, FusionArchitecture, Modality, NetworkConfig, ObsDims, ObsTensors, PolicyNet, VectorEncoderKind,
+};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Reduction, Tensor};
+
+use crate::agent::{
+    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars, update_seed,
+    write_checkpoint,
+};
+use crate::batch::Batch;
+use crate::config::SacConfig;
+use crate::merl::TwinQ;
+use crate::optim::Adam;
+
+/// The SAC agent.
+#[derive(Debug)]
+pub struct SacAgent {
+    config: SacConfig,
+    action_dim: i64,
+    device: Device,
+    seed: u64,
+    updates: u64,
+    env_steps: u64,
+    policy_vs: VarStore,
+    policy: PolicyNet,
+    critic_vs: VarStore,
+    critic: TwinQ,
+    target_vs: VarStore,
+    target: TwinQ,
+    log_alpha: Tensor,
+    critic_opt: Adam,
+    actor_opt: Adam,
+    alpha_opt: Adam,
+}
+
+impl SacAgent {
+    /// The network config SAC uses: its modalities, identity encoders, no fusion.
+    pub fn network_config(config: &SacConfig) -> NetworkConfig {
+        let mut network = NetworkConfig { modalities: config.modalities.clone(), mlp: config.mlp.clone(), ..Default::default() };
+        network.vector_encoder.kind = VectorEncoderKind::Identity;
+        network.fusion.architecture = FusionArchitecture::None;
+        network
+    }
+
+    /// Builds the agent for `dims` on `device`, initialised from `seed`.
+    pub fn new(config: &SacConfig, dims: &ObsDims, device: Device, seed: u64) -> Result<Self, AgentError> {
+        if config.modalities.contains(&Modality::Image) {
+            return Err(AgentError::Net(nets::NetError::BadConfig("sac_state takes no image modality")));
+        }
+        tch::manual_seed(update_seed(seed, u64::MAX) & 0x7fff_ffff);
+        let network = Self::network_config(config);
+        let policy_vs = VarStore::new(device);
+        let policy = PolicyNet::new(&policy_vs.root(), &network, &ObsDims { action: 2 * dims.action, ..*dims })?;
+        let latent_dim = policy.latent.output_dim();
+        let critic_vs = VarStore::new(device);
+        let critic = TwinQ::new(&critic_vs.root(), &config.mlp, latent_dim, dims.action)?;
+        let mut target_vs = VarStore::new(device);
+        let target = TwinQ::new(&target_vs.root(), &config.mlp, latent_dim, dims.action)?;
+        target_vs.copy(&critic_vs)?;
+        let log_alpha = Tensor::from_slice(&[config.initial_temperature.ln() as f32])
+            .to_device(device)
+            .set_requires_grad(true);
+        let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
+        let critic_opt = adam(nets::sorted_variables(&critic_vs), config.lr);
+        let actor_opt = adam(nets::sorted_variables(&policy_vs), config.lr);
+        let alpha_opt = adam(vec![("log_alpha".to_string(), log_alpha.shallow_clone())], config.lr);
+        Ok(SacAgent {
+            config: config.clone(),
+            action_dim: dims.action,
+            device,
+            seed,
+            updates: 0,
+            env_steps: 0,
+            policy_vs,
+            policy,
+            critic_vs,
+            critic,
+            target_vs,
+            target,
+            log_alpha,
+            critic_opt,
+            actor_opt,
+            alpha_opt,
+        })
+    }
+
+    /// Current temperature α.
+    pub fn alpha(&self) -> f64 {
+        self.log_alpha.exp().double_value(&[0])
+    }
+
+    /// The critic VarStore.
+    pub fn critic_vs(&self) -> &VarStore {
+        &self.critic_vs
+    }
+
+    /// The policy VarStore.
+    pub fn policy_vs(&self) -> &VarStore {
+        &self.policy_vs
+    }
+
+    /// A reparameterised sample `(a, log π(a|s))` on a latent.
+    fn sample(&self, latent: &Tensor) -> (Tensor, Tensor) {
+        let out = self.policy.actor.forward(latent);
+        let mean = out.narrow(1, 0, self.action_dim);
+        let (lo, hi) = self.config.log_std_bounds;
+        let log_std = (out.narrow(1, self.action_dim, self.action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+        let eps = mean.randn_like();
+        let action = (&mean + log_std.exp() * &eps).tanh();
+        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
+            .sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
+        let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
+        (action, gaussian - squash)
+    }
+
+    fn soft_update_target(&mut self) {
+        let tau = self.config.tau;
+        let source = self.critic_vs.variables();
+        tch::no_grad(|| {
+            for (name, mut var) in self.target_vs.variables() {
+                if let Some(src) = source.get(&name) {
+                    let _ = var.lerp_(src, tau);
+                }
+            }
+        });
+    }
+
+    fn all_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
+        tensors.extend(prefixed_vars(&self.critic_vs, "critic/"));
+        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
+        tensors.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
+        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
+        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
+        tensors.extend(self.alpha_opt.state_tensors("alpha_opt/"));
+        tensors
+    }
+}
+
+impl Agent for SacAgent {
+    fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
+        tch::manual_seed(update_seed(self.seed, self.updates));
+        let batch = batch.to_device(self.device);
+        let latent = self.policy.latent.forward(&self.policy.encoders.forward(&batch.obs)?);
+        let next_latent = self.policy.latent.forward(&self.policy.encoders.forward(&batch.next_obs)?);
+        let alpha = self.log_alpha.exp().detach();
+        // Critic.
+        let target = tch::no_grad(|| {
+            let (next_action, next_log_prob) = self.sample(&next_latent);
+            let (q1, q2) = self.target.forward(&next_latent, &next_action);
+            &batch.reward + &batch.discount * (q1.minimum(&q2) - &alpha * next_log_prob)
+        });
+        let (q1, q2) = self.critic.forward(&latent, &batch.action);
+        let critic_loss = q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
+        self.critic_opt.zero_grad();
+        critic_loss.backward();
+        let critic_grad = self.critic_opt.grad_norm();
+        self.critic_opt.step();
+        // Actor.
+        let (action, log_prob) = self.sample(&latent);
+        let (pq1, pq2) = self.critic.forward(&latent, &action);
+        let actor_loss = (&alpha * &log_prob - pq1.minimum(&pq2)).mean(Kind::Float);
+        self.actor_opt.zero_grad();
+        actor_loss.backward();
+        let actor_grad = self.actor_opt.grad_norm();
+        self.actor_opt.step();
+        // Temperature.
+        let target_entropy = self.config.target_entropy_per_dim * self.action_dim as f64;
+        let alpha_loss = -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
+        self.alpha_opt.zero_grad();
+        alpha_loss.backward();
+        self.alpha_opt.step();
+        self.soft_update_target();
+        self.updates += 1;
+        Ok(vec![
+            ("critic_loss", critic_loss.double_value(&[])),
+            ("actor_loss", actor_loss.double_value(&[])),
+            ("q1_mean", q1.mean(Kind::Float).double_value(&[])),
+            ("q2_mean", q2.mean(Kind::Float).double_value(&[])),
+            ("target_q_mean", target.mean(Kind::Float).double_value(&[])),
+            ("critic_grad_norm", critic_grad),
+            ("actor_grad_norm", actor_grad),
+            ("entropy", -log_prob.mean(Kind::Float).double_value(&[])),
+            ("alpha", self.alpha()),
+            ("reward_mean", batch.reward.mean(Kind::Float).double_value(&[])),
+        ])
+    }
+
+    fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
+        Ok(nets::flat_weights(&self.policy_vs)?)
+    }
+
+    fn actor_layout_hash(&self) -> u64 {
+        nets::weights_layout_hash(&self.policy_vs)
+    }
+
+    fn set_env_steps(&mut self, env_steps: u64) {
+        self.env_steps = env_steps;
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
+        let obs = ObsTensors {
+            image: None,
+            proprio: obs.proprio.as_ref().map(|t| t.to_device(self.device)),
+            state: obs.state.as_ref().map(|t| t.to_device(self.device)),
+        };
+        Ok(self.policy.act(&obs)?.narrow(1, 0, self.action_dim))
+    }
+
+    fn save(&self, dir: &Path) -> Result<(), AgentError> {
+        let state = CheckpointState {
+            agent: "sac_state".into(),
+            updates: self.updates,
+            env_steps: self.env_steps,
+            seed: self.seed,
+            optimiser_steps: vec![
+                ("critic".into(), self.critic_opt.step),
+                ("actor".into(), self.actor_opt.step),
+                ("alpha".into(), self.alpha_opt.step),
+            ],
+            actor_layout_hash: self.actor_layout_hash(),
+        };
+        write_checkpoint(dir, &self.all_tensors(), &state)
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
+        let (tensors, state) = read_checkpoint(dir)?;
+        let fail = |message: String| AgentError::Checkpoint { path: dir.display().to_string(), message };
+        if state.agent != "sac_state" || state.actor_layout_hash != self.actor_layout_hash() {
+            return Err(fail(format!("written by agent {:?} with another layout", state.agent)));
+        }
+        restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
+        restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
+        restore_vars(dir, &self.target_vs, "target/", &tensors)?;
+        let log_alpha = tensors.get("log_alpha").ok_or_else(|| fail("log_alpha is missing".into()))?;
+        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
+        let step = |name: &str| {
+            state.optimiser_steps.iter().find(|(n, _)| n == name).map(|(_, s)| *s).ok_or_else(|| fail(format!("no {name} step")))
+        };
+        self.critic_opt.load_state("critic_opt/", &tensors, step("critic")?).map_err(fail)?;
+        self.actor_opt.load_state("actor_opt/", &tensors, step("actor")?).map_err(fail)?;
+        self.alpha_opt.load_state("alpha_opt/", &tensors, step("alpha")?).map_err(fail)?;
+        self.updates = state.updates;
+        self.env_steps = state.env_steps;
+        self.seed = state.seed;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::random_batch;
+    use std::collections::HashMap;
+
+    fn dims() -> ObsDims {
+        ObsDims { image: None, proprio: 2, state: 3, action: 2 }
+    }
+
+    fn small() -> SacConfig {
+        let mut config = SacConfig::default();
+        config.mlp.hidden_dim = 64;
+        config.lr = 1e-3;
+        config.batch_size = 64;
+        config
+    }
+
+    fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
+        vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect()
+    }
+
+    #[test]
+    fn shapes_targets_and_temperature() {
+        tch::set_num_threads(1);
+        let config = small();
+        let mut agent = SacAgent::new(&config, &dims(), Device::Cpu, 1).unwrap();
+        let policy = agent.policy_vs.variables();
+        assert_eq!(policy["actor.fc0.weight"].size(), vec![64, 5]);
+        assert_eq!(policy["actor.out.weight"].size(), vec![4, 64], "mean and log σ");
+        assert_eq!(agent.critic_vs.variables()["q1.fc0.weight"].size(), vec![64, 5 + 2]);
+        assert!((agent.alpha() - 1.0).abs() < 1e-6);
+        let batch = random_batch(&dims(), 16, &config.modalities);
+        agent.update(&batch).unwrap();
+        let target0 = snapshot(&agent.target_vs);
+        let metrics = agent.update(&batch).unwrap();
+        let critic = agent.critic_vs.variables();
+        for (name, after) in agent.target_vs.variables() {
+            let expected = &target0[&name] * (1.0 - config.tau) + &critic[&name] * config.tau;
+            assert!((&after - expected).abs().max().double_value(&[]) < 1e-6, "{name}");
+        }
+        // Entropy of a near-uniform tanh-Gaussian is far above −|A|, so α must fall.
+        assert!(agent.alpha() < 1.0, "alpha {}", agent.alpha());
+        assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
+        let action = agent.act(&batch.obs).unwrap();
+        assert_eq!(action.size(), vec![16, 2]);
+        assert!(SacAgent::new(&SacConfig { modalities: vec![Modality::Image], ..config }, &dims(), Device::Cpu, 1).is_err());
+    }
+
+    #[test]
+    fn resume_equals_uninterrupted() {
+        tch::set_num_threads(1);
+        let config = small();
+        let batches: Vec<Batch> = (0..4).map(|i| {
+            tch::manual_seed(50 + i);
+            random_batch(&dims(), 16, &config.modalities)
+        }).collect();
+        let mut straight = SacAgent::new(&config, &dims(), Device::Cpu, 4).unwrap();
+        batches.iter().for_each(|b| drop(straight.update(b).unwrap()));
+        let mut first = SacAgent::new(&config, &dims(), Device::Cpu, 4).unwrap();
+        batches[..2].iter().for_each(|b| drop(first.update(b).unwrap()));
+        let dir = std::env::temp_dir().join(format!("mmrl-sac-resume-{}", std::process::id()));
+        first.save(&dir).unwrap();
+        let mut resumed = SacAgent::new(&config, &dims(), Device::Cpu, 5).unwrap();
+        resumed.load(&dir).unwrap();
+        batches[2..].iter().for_each(|b| drop(resumed.update(b).unwrap()));
+        for ((name, a), (_, b)) in straight.all_tensors().iter().zip(&resumed.all_tensors()) {
+            assert!(a.equal(b), "{name} differs");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn learns_a_state_bandit() {
+        // reward = exp(−‖a − s‖² / 0.08) for state s ∈ [−0.5, 0.5]²: the best action copies
+        // the state; random actions earn ≈ 0.06.
+        tch::set_num_threads(1);
+        let config = small();
+        let mut agent = SacAgent::new(&config, &dims(), Device::Cpu, 2).unwrap();
+        let reward = |state: &Tensor, action: &Tensor| {
+            ((action - state.narrow(1, 0, 2)).square().sum_dim_intlist([1i64].as_slice(), false, Kind::Float) / -0.08).exp()
+        };
+        let options = (Kind::Float, Device::Cpu);
+        for step in 0..2000 {
+            tch::manual_seed(7000 + step);
+            let state = Tensor::rand([64, 3], options) - 0.5;
+            let action = Tensor::rand([64, 2], options) * 2.0 - 1.0;
+            let obs = ObsTensors { image: None, proprio: Some(Tensor::zeros([64, 2], options)), state: Some(state.shallow_clone()) };
+            let batch = Batch {
+                next_obs: obs.with_image(None),
+                reward: reward(&state, &action),
+                obs,
+                action,
+                discount: Tensor::zeros([64], options),
+                key: None,
+            };
+            agent.update(&batch).unwrap();
+        }
+        tch::manual_seed(1);
+        let state = Tensor::rand([500, 3], options) - 0.5;
+        let obs = ObsTensors { image: None, proprio: Some(Tensor::zeros([500, 2], options)), state: Some(state.shallow_clone()) };
+        let earned = reward(&state, &agent.act(&obs).unwrap()).mean(Kind::Float).double_value(&[]);
+        assert!(earned > 0.5, "SAC earned {earned}");
+    }
+}
