@@ -1,0 +1,184 @@
+//! `mmrl-learner`: the learner process. Reads a [`LearnerConfig`] (a preset from
+//! `learner/configs/` or the run's resolved config), builds the agent, and trains it on
+//! batches from the run's replay server (`--run-id`, `--spec`) or, with `--synthetic`,
+//! from the in-process drawn-target task. Publishes actor weights on the run's `weights`
+//! service, writes `metrics.csv` and checkpoints into `--run-dir`, checkpoints and exits
+//! on SIGTERM / SIGINT, and continues exactly from the last checkpoint with `--resume`.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use mmrl_learner::agent::Agent;
+use mmrl_learner::batch::BatchSpec;
+use mmrl_learner::config::{AgentConfig, LearnerConfig};
+use mmrl_learner::merl::MerlAgent;
+use mmrl_learner::replay_client::{self, BatchSource, ReplaySource, WeightsVersion};
+use mmrl_learner::run::{checkpoint_dir, train};
+use mmrl_learner::sac::SacAgent;
+use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
+use mmrl_shared::ipc::{RunIpc, RunLimits};
+use mmrl_shared::nets::ObsDims;
+use mmrl_shared::wire::{EnvSpec, EnvSpecParams};
+use serde::Deserialize;
+
+/// Command line.
+#[derive(Debug, Parser)]
+#[command(name = "mmrl-learner", about = "mmrl learner: MERL, DrQ-v2, DDPG-state, SAC-state")]
+struct Cli {
+    /// Learner config (TOML, a `LearnerConfig`).
+    #[arg(long)]
+    config: PathBuf,
+    /// Run directory (metrics.csv, checkpoints/).
+    #[arg(long)]
+    run_dir: PathBuf,
+    /// Run id of the replay and actors to join (not with --synthetic).
+    #[arg(long)]
+    run_id: Option<String>,
+    /// The run's environment spec (the replay server's spec TOML).
+    #[arg(long)]
+    spec: Option<PathBuf>,
+    /// Train on the in-process drawn-target task instead of a replay server.
+    #[arg(long)]
+    synthetic: bool,
+    /// Continue from `<run-dir>/checkpoints/latest`.
+    #[arg(long)]
+    resume: bool,
+    /// Override `run.max_updates`.
+    #[arg(long)]
+    max_updates: Option<u64>,
+    /// Actor processes of the run (sizes the services).
+    #[arg(long, default_value_t = 4)]
+    actors: usize,
+    /// Evaluator processes of the run.
+    #[arg(long, default_value_t = 0)]
+    evaluators: usize,
+}
+
+/// The environment spec file the launcher writes (same format as `mmrl-replay --spec`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SpecFile {
+    /// Task name.
+    task: String,
+    /// Frame channels, height, width.
+    image: [u32; 3],
+    /// Proprio vector length.
+    proprio_size: u32,
+    /// Privileged state vector length.
+    state_size: u32,
+    /// Lower action bounds.
+    action_low: Vec<f32>,
+    /// Upper action bounds.
+    action_high: Vec<f32>,
+    /// Frames stacked.
+    frame_stack: u32,
+}
+
+fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading spec {}", path.display()))?;
+    let file: SpecFile = toml::from_str(&text).with_context(|| format!("parsing spec {}", path.display()))?;
+    EnvSpec::new(&EnvSpecParams {
+        task: &file.task,
+        image: (file.image[0], file.image[1], file.image[2]),
+        proprio_size: file.proprio_size,
+        state_size: file.state_size,
+        action_low: &file.action_low,
+        action_high: &file.action_high,
+        frame_stack: file.frame_stack,
+    })
+    .with_context(|| format!("spec {}", path.display()))
+}
+
+static TERMINATE: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    TERMINATE.store(true, Ordering::SeqCst);
+}
+
+fn install_signal_handlers() {
+    let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    // SAFETY: the handler only stores to an atomic (async-signal-safe).
+    unsafe {
+        libc::signal(libc::SIGTERM, handler);
+        libc::signal(libc::SIGINT, handler);
+    }
+}
+
+fn build_agent(config: &AgentConfig, dims: &ObsDims, device: tch::Device, seed: u64) -> anyhow::Result<Box<dyn Agent>> {
+    Ok(match config {
+        AgentConfig::Merl(merl) => Box::new(MerlAgent::new(merl, dims, device, seed).context("building the MERL agent")?),
+        AgentConfig::SacState(sac) => Box::new(SacAgent::new(sac, dims, device, seed).context("building the SAC agent")?),
+    })
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let mut config = LearnerConfig::from_file(&cli.config).context("reading the learner config")?;
+    if let Some(max_updates) = cli.max_updates {
+        config.run.max_updates = max_updates;
+    }
+    if config.run.threads > 0 {
+        tch::set_num_threads(config.run.threads);
+    }
+    let device = config.run.tch_device()?;
+    std::fs::create_dir_all(&cli.run_dir).with_context(|| format!("creating {}", cli.run_dir.display()))?;
+    let resolved = toml::to_string(&config).context("serialising the resolved config")?;
+    std::fs::write(cli.run_dir.join("learner-config.toml"), resolved).context("writing learner-config.toml")?;
+    install_signal_handlers();
+    let (batch, n_step, gamma, modalities) = match &config.agent {
+        AgentConfig::Merl(m) => (m.ddpg.batch_size, m.ddpg.n_step, m.ddpg.gamma, m.network.modalities.clone()),
+        AgentConfig::SacState(s) => (s.batch_size, s.n_step, s.gamma, s.modalities.clone()),
+    };
+
+    // Weights go out through replay_client::publish_weights only.
+    let (mut source, mut agent, env_hash, publisher): (Box<dyn BatchSource>, Box<dyn Agent>, u64, _) =
+        if cli.synthetic {
+            let task = DrawnTargetTask::default();
+            let agent = build_agent(&config.agent, &task.dims(), device, config.run.seed)?;
+            (Box::new(SyntheticSource::new(task, 8192, batch as i64, config.run.seed as i64)), agent, 0, None)
+        } else {
+            let (Some(run_id), Some(spec_path)) = (&cli.run_id, &cli.spec) else {
+                bail!("give --run-id and --spec to train from a replay server, or --synthetic");
+            };
+            let spec = read_spec(spec_path)?;
+            let dims = ObsDims::from_spec(&spec);
+            let agent = build_agent(&config.agent, &dims, device, config.run.seed)?;
+            let limits = RunLimits { actors: cli.actors, evaluators: cli.evaluators };
+            let ipc = RunIpc::join(run_id, "learner", limits).context("joining the run")?;
+            let parameters = agent.actor_weights()?.len();
+            let publisher =
+                replay_client::weights_publisher(&ipc, parameters).context("opening the weights publisher")?;
+            let batch_spec = BatchSpec { batch, dims, modalities, layout_hash: spec.layout_hash };
+            let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
+            let source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout)
+                .context("connecting to the replay server")?;
+            (Box::new(source), agent, spec.layout_hash, Some(publisher))
+        };
+    if cli.resume {
+        let dir = checkpoint_dir(&cli.run_dir);
+        agent.load(&dir).with_context(|| format!("resuming from {}", dir.display()))?;
+        tracing::info!(updates = agent.updates(), "resumed");
+    }
+    let mut publish = |weights: &[f32], version: WeightsVersion| match &publisher {
+        Some(publisher) => replay_client::publish_weights(publisher, weights, version),
+        None => Ok(()),
+    };
+    tracing::info!(device = ?device, parameters = agent.actor_weights()?.len(), "learner starting");
+    let summary = train(agent.as_mut(), source.as_mut(), &mut publish, &config.run, env_hash, &cli.run_dir, &TERMINATE)
+        .context("training")?;
+    tracing::info!(
+        updates = summary.updates,
+        published = summary.published,
+        update_s = summary.update_s,
+        batch_wait_s = summary.batch_wait_s,
+        "learner stopped; checkpoint written"
+    );
+    Ok(())
+}
