@@ -4,7 +4,10 @@
 
 pub mod dmc;
 pub mod env;
+pub mod jaco;
 pub mod render;
+pub mod perturb;
+pub mod process;
 pub mod rewards;
 pub mod rng;
 pub mod wrappers;

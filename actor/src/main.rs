@@ -66,6 +66,10 @@ enum Command {
         #[arg(long, default_value_t = 25.0)]
         fps: f64,
     },
+    /// Runs an actor (or, with --eval, the evaluator) of a run; the launcher starts it.
+    Run(mmrl_actor::process::RunArgs),
+    /// Checks the actor's sections of a run config and writes the run's EnvSpec TOML.
+    Spec(mmrl_actor::process::SpecArgs),
 }
 
 fn main() -> Result<()> {
@@ -78,6 +82,16 @@ fn main() -> Result<()> {
             rollout(&task, seed, steps, init_state, actions, frames)
         }
         Command::Render { task, seconds, out, seed, size, fps } => render(&task, seconds, &out, seed, size, fps),
+        Command::Run(args) => {
+            let steps = mmrl_actor::process::cli_run(&args).context("actor run")?;
+            eprintln!("actor {} stopped after {steps} agent steps", args.index);
+            Ok(())
+        }
+        Command::Spec(args) => {
+            let spec = mmrl_actor::process::cli_spec(&args).context("actor spec")?;
+            println!("{spec}");
+            Ok(())
+        }
     }
 }
 

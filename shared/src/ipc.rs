@@ -54,6 +54,8 @@ pub type SampleService =
     request_response::PortFactory<Service, SampleRequest, (), [u8], BatchHeader>;
 /// The `weights` service.
 pub type WeightsService = publish_subscribe::PortFactory<Service, [f32], WeightsHeader>;
+/// A publisher of episode stats.
+pub type EpisodePublisher = Publisher<Service, EpisodeStats, ()>;
 /// The `episodes` service.
 pub type EpisodesService = publish_subscribe::PortFactory<Service, EpisodeStats, ()>;
 /// The `replay_stats` service.

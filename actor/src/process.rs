@@ -1,0 +1,696 @@
+//! The actor process (`mmrl-actor run`): E environments stepped in one process, the
+//! policy forward pass on the newest weights it has, exploration noise, and every step and
+//! finished episode published over the run's iceoryx2 services; or, in the evaluation role
+//! (`--eval`), the deterministic policy every M learner versions, reporting return and
+//! success rate and nothing to the replay.
+//!
+//! It reads the run's one TOML config: `[env]` ([`EnvConfig`]), `[actor]`
+//! ([`ActorConfig`]), `[eval]` ([`EvalConfig`]) and, from `[learner.agent]`, the policy
+//! network (`network`) and exploration schedule (`ddpg.std_schedule`) of a MERL-family
+//! agent, so that it builds the same `PolicyNet` the learner trains.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use mmrl_shared::ipc::{IpcError, RunIpc, RunLimits, StepParts, StepPublisher, write_step};
+use mmrl_shared::nets::{NetworkConfig, ObsDims, ObsTensors, PolicyNet, StdSchedule};
+use mmrl_shared::validate::check_weights_header;
+use mmrl_shared::wire::{EnvSpec, EpisodeStats, SCHEMA_VERSION, StepHeader, control_event};
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn::VarStore};
+
+use crate::dmc::{DmcConfig, DmcEnv};
+use crate::env::{Env, EnvError, TimeStep};
+use crate::rng::RandomState;
+use crate::wrappers::{ActionRepeat, FrameStack, NormalizeActions, WrapperConfig};
+
+/// The environment of a run: which task and how it is built and wrapped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvConfig {
+    /// Task name (`dmc/cheetah-run`, `jaco/reach-duplo`).
+    pub task: String,
+    /// How a DMC task is built (rendering settings, pixels on/off).
+    #[serde(default)]
+    pub dmc: DmcConfig,
+    /// Action scaling, action repeat, frame stack.
+    #[serde(default)]
+    pub wrappers: WrapperConfig,
+}
+
+/// The acting role's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Environments stepped per actor process (their policy forward passes are batched).
+    pub envs_per_actor: usize,
+    /// Agent steps (summed over this actor's envs) with uniform random actions before the
+    /// policy acts (MERL/DrQ-v2: 4000 frames; the policy also waits for its first weights).
+    pub random_steps: u64,
+    /// libtorch threads for the policy forward pass (1: actors scale by processes).
+    pub torch_threads: i32,
+    /// Seconds a step may wait for the replay server to drain before the actor fails.
+    pub step_send_timeout_s: f64,
+    /// Base seed; env slot s of actor a gets episode seeds derived from (seed, a, s, episode).
+    pub seed: u64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        ActorConfig {
+            envs_per_actor: 1,
+            random_steps: 4000,
+            torch_threads: 1,
+            step_send_timeout_s: 60.0,
+            seed: 1,
+        }
+    }
+}
+
+/// The evaluation role's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Evaluate every this many learner weight versions (M).
+    pub every_versions: u64,
+    /// Episodes per evaluation.
+    pub episodes: u32,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig { every_versions: 10, episodes: 5 }
+    }
+}
+
+/// What the actor needs of the learner's agent config.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyConfig {
+    /// The policy network (`learner.agent.network`).
+    pub network: NetworkConfig,
+    /// Exploration noise (`learner.agent.ddpg.std_schedule`).
+    pub std_schedule: StdSchedule,
+}
+
+/// Everything `mmrl-actor run` reads from the run config.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActorRunConfig {
+    /// `[env]`.
+    pub env: EnvConfig,
+    /// `[actor]`.
+    pub actor: ActorConfig,
+    /// `[eval]`.
+    pub eval: EvalConfig,
+    /// From `[learner.agent]`.
+    pub policy: PolicyConfig,
+}
+
+/// Why the actor process failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ProcessError {
+    #[error("cannot read config {path}: {detail}")]
+    Config { path: String, detail: String },
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    #[error("policy network: {0}")]
+    Net(#[from] mmrl_shared::nets::NetError),
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    #[error("{0}")]
+    Transport(String),
+}
+
+fn section<T: serde::de::DeserializeOwned + Default>(
+    table: &toml::Table,
+    key: &str,
+    path: &str,
+) -> Result<T, ProcessError> {
+    match table.get(key) {
+        None => Ok(T::default()),
+        Some(value) => value.clone().try_into().map_err(|e: toml::de::Error| ProcessError::Config {
+            path: path.to_string(),
+            detail: format!("[{key}]: {e}"),
+        }),
+    }
+}
+
+impl ActorRunConfig {
+    /// Parses the actor's sections of a run config.
+    pub fn from_toml(text: &str, path: &str) -> Result<Self, ProcessError> {
+        let bad = |detail: String| ProcessError::Config { path: path.to_string(), detail };
+        let table: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        let env: EnvConfig = table
+            .get("env")
+            .ok_or_else(|| bad("missing [env] (at least `task`)".into()))?
+            .clone()
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(format!("[env]: {e}")))?;
+        let actor = section(&table, "actor", path)?;
+        let eval = section(&table, "eval", path)?;
+        let agent = table
+            .get("learner")
+            .and_then(|l| l.get("agent"))
+            .ok_or_else(|| bad("missing [learner.agent]".into()))?;
+        let kind = agent.get("kind").and_then(toml::Value::as_str).unwrap_or("merl");
+        if kind != "merl" {
+            return Err(bad(format!(
+                "the actor runs MERL-family policies (learner.agent.kind = \"merl\"); \"{kind}\" \
+                 has no actor-side policy yet"
+            )));
+        }
+        let network: NetworkConfig = match agent.get("network") {
+            None => NetworkConfig::default(),
+            Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.network]: {e}")))?,
+        };
+        let std_schedule: StdSchedule = match agent.get("ddpg").and_then(|d| d.get("std_schedule")) {
+            None => StdSchedule::default(),
+            Some(v) => v
+                .clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| bad(format!("[learner.agent.ddpg.std_schedule]: {e}")))?,
+        };
+        let config = ActorRunConfig { env, actor, eval, policy: PolicyConfig { network, std_schedule } };
+        if config.actor.envs_per_actor == 0 {
+            return Err(bad("actor.envs_per_actor must be at least 1".into()));
+        }
+        if !(config.actor.step_send_timeout_s > 0.0) {
+            return Err(bad("actor.step_send_timeout_s must be positive".into()));
+        }
+        if config.eval.every_versions == 0 || config.eval.episodes == 0 {
+            return Err(bad("eval.every_versions and eval.episodes must be at least 1".into()));
+        }
+        Ok(config)
+    }
+
+    /// Reads a run config file.
+    pub fn from_file(path: &Path) -> Result<Self, ProcessError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ProcessError::Config {
+            path: path.display().to_string(),
+            detail: e.to_string(),
+        })?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+}
+
+/// A task's environment with the run's wrappers: actions in [-1, 1], action repeat, frame
+/// stack (the stack is what the policy sees; the replay gets single frames).
+pub type WrappedEnv = FrameStack<ActionRepeat<NormalizeActions<Box<dyn Env>>>>;
+
+/// Builds the task's environment, wrapped as the run config says.
+pub fn make_env(config: &EnvConfig) -> Result<WrappedEnv, EnvError> {
+    let base: Box<dyn Env> = if config.task.starts_with("dmc/") {
+        Box::new(DmcEnv::new(&config.task, &config.dmc)?)
+    } else {
+        return Err(EnvError::UnknownTask {
+            name: config.task.clone(),
+            known: crate::dmc::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", "),
+        });
+    };
+    let normalized = NormalizeActions::new(base)?;
+    let repeated = ActionRepeat::new(normalized, config.wrappers.action_repeat)?;
+    FrameStack::new(repeated, config.wrappers.frame_stack)
+}
+
+/// The run's wire spec for a config (what `mmrl-actor spec` prints for the launcher).
+pub fn wire_spec(config: &EnvConfig) -> Result<EnvSpec, EnvError> {
+    Ok(*make_env(config)?.spec())
+}
+
+/// The policy the actor runs, on the newest weights it has received.
+pub struct Policy {
+    vs: VarStore,
+    net: PolicyNet,
+    dims: ObsDims,
+    layout_hash: u64,
+    parameters: u64,
+    /// Version of the loaded weights (0: none yet).
+    pub version: u64,
+}
+
+impl Policy {
+    /// Builds the network (random weights, version 0) on the CPU.
+    pub fn new(config: &NetworkConfig, spec: &EnvSpec) -> Result<Self, ProcessError> {
+        let vs = VarStore::new(Device::Cpu);
+        let dims = ObsDims::from_spec(spec);
+        let net = PolicyNet::new(&vs.root(), config, &dims)?;
+        let layout_hash = mmrl_shared::nets::weights_layout_hash(&vs);
+        let parameters = mmrl_shared::nets::parameter_count(&vs) as u64;
+        Ok(Policy { vs, net, dims, layout_hash, parameters, version: 0 })
+    }
+
+    /// Loads a weight broadcast if it is newer and matches this network.
+    pub fn maybe_load(
+        &mut self,
+        header: &mmrl_shared::wire::WeightsHeader,
+        weights: &[f32],
+        env_layout_hash: u64,
+    ) -> Result<bool, ProcessError> {
+        if header.version <= self.version {
+            return Ok(false);
+        }
+        check_weights_header(header, weights.len(), self.layout_hash, self.parameters, env_layout_hash)
+            .map_err(|r| ProcessError::Transport(format!("refused weights version {}: {r}", header.version)))?;
+        mmrl_shared::nets::load_flat_weights(&mut self.vs, header.layout_hash, weights)?;
+        self.version = header.version;
+        Ok(true)
+    }
+
+    /// Deterministic actions in [-1, 1] for a batch of observations.
+    pub fn act(&self, stacks: &[Vec<u8>], proprio: &[Vec<f32>], state: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, ProcessError> {
+        let batch = stacks.len() as i64;
+        let image = match self.dims.image {
+            Some((c, h, w)) => {
+                let flat: Vec<u8> = stacks.iter().flatten().copied().collect();
+                Some(Tensor::f_from_slice(&flat)?.view([batch, c, h, w]))
+            }
+            None => None,
+        };
+        let vectors = |rows: &[Vec<f32>], width: i64| -> Result<Tensor, ProcessError> {
+            let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+            Ok(Tensor::f_from_slice(&flat)?.view([batch, width]))
+        };
+        let obs = ObsTensors {
+            image,
+            proprio: Some(vectors(proprio, self.dims.proprio)?),
+            state: Some(vectors(state, self.dims.state)?),
+        };
+        let actions = self.net.act(&obs)?.to_kind(Kind::Float).contiguous();
+        let flat: Vec<f32> = Vec::<f32>::try_from(actions.view([-1]))?;
+        Ok(flat.chunks(self.dims.action as usize).map(<[f32]>::to_vec).collect())
+    }
+}
+
+/// One environment slot of an actor.
+struct Slot {
+    env: WrappedEnv,
+    last: TimeStep,
+    episode: u64,
+    step_index: u32,
+    episode_return: f64,
+    success: bool,
+    prev_action: Vec<f32>,
+}
+
+/// Seed of episode `episode` of slot `slot` of actor `actor`: distinct per stream and
+/// within NumPy's 32-bit range (dm_control seeds a `RandomState`).
+pub fn episode_seed(base: u64, actor: u32, slot: usize, episode: u64) -> u64 {
+    let mut hash = mmrl_shared::wire::Fnv1a::new();
+    for part in [base, u64::from(actor), slot as u64, episode] {
+        hash.write(&part.to_le_bytes());
+    }
+    hash.finish() & 0xffff_ffff
+}
+
+/// Command-line identity of an actor process.
+#[derive(Debug, Clone)]
+pub struct ActorIdentity {
+    /// Run id.
+    pub run_id: String,
+    /// Actor index (evaluators count separately).
+    pub index: u32,
+    /// Evaluation role.
+    pub eval: bool,
+    /// Sizes of the run's services.
+    pub limits: RunLimits,
+    /// Where the eval role writes `videos/eval.gif` (None: no video).
+    pub run_dir: Option<std::path::PathBuf>,
+}
+
+/// Whether the process was told to stop (SIGTERM/SIGINT or the control SHUTDOWN event).
+pub type StopFlag = std::sync::Arc<std::sync::atomic::AtomicBool>;
+
+fn stopped(stop: &StopFlag) -> bool {
+    stop.load(std::sync::atomic::Ordering::SeqCst)
+}
+
+/// Runs the actor until told to stop. Returns the agent steps it took.
+pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Result<u64, ProcessError> {
+    tch::set_num_threads(config.actor.torch_threads.max(1));
+    let role = if who.eval { "eval" } else { "actor" };
+    let ipc = RunIpc::join(&who.run_id, &format!("{role}-{}", who.index), who.limits)?;
+    let first_env = make_env(&config.env)?;
+    let spec = *first_env.spec();
+    let weights_service = ipc.weights()?;
+    let weights = mmrl_shared::ipc::port(mmrl_shared::ipc::names::WEIGHTS, "subscriber", weights_service.subscriber_builder().create())?;
+    let episodes_service = ipc.episodes()?;
+    let episodes = mmrl_shared::ipc::port(mmrl_shared::ipc::names::EPISODES, "publisher", episodes_service.publisher_builder().create())?;
+    let control = ipc.control()?;
+    let listener = mmrl_shared::ipc::port(mmrl_shared::ipc::names::CONTROL, "listener", control.listener_builder().create())?;
+    let mut policy = Policy::new(&config.policy.network, &spec)?;
+    let mut poll = |policy: &mut Policy| -> Result<(), ProcessError> {
+        let mut shutdown = false;
+        listener
+            .try_wait(|activation| shutdown |= activation.id.as_value() == control_event::SHUTDOWN)
+            .map_err(|e| ProcessError::Transport(format!("control: {e:?}")))?;
+        if shutdown {
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+        while let Some(sample) = weights.receive().map_err(|e| ProcessError::Transport(format!("weights: {e:?}")))? {
+            if policy.maybe_load(sample.user_header(), sample.payload(), spec.layout_hash)? {
+                tracing::info!(version = policy.version, "loaded policy weights");
+            }
+        }
+        Ok(())
+    };
+    if who.eval {
+        return run_eval(config, who, first_env, &mut policy, &episodes, &mut poll, stop);
+    }
+    let steps_service = ipc.steps(&spec)?;
+    let timeout = Duration::from_secs_f64(config.actor.step_send_timeout_s);
+    let publisher = ipc.step_publisher(&steps_service, &spec, timeout)?;
+    let layout = spec.step_layout();
+    let mut rng = RandomState::new((episode_seed(config.actor.seed, who.index, usize::MAX, 0) & 0xffff_ffff) as u32);
+    let mut slots = Vec::new();
+    let mut env = Some(first_env);
+    for slot in 0..config.actor.envs_per_actor {
+        let mut env = match env.take() {
+            Some(env) => env,
+            None => make_env(&config.env)?,
+        };
+        let episode = 0;
+        let last = env.reset(episode_seed(config.actor.seed, who.index, slot, episode))?;
+        slots.push(Slot { env, last, episode, step_index: 0, episode_return: 0.0, success: false, prev_action: vec![0.0; layout.action_len] });
+    }
+    let send = |publisher: &StepPublisher, slot_index: usize, slot: &Slot, version: u64| -> Result<(), ProcessError> {
+        let t = &slot.last;
+        let header = StepHeader {
+            actor: who.index,
+            env_slot: slot_index as u32,
+            step_index: slot.step_index,
+            episode: slot.episode,
+            policy_version: version,
+            layout_hash: spec.layout_hash,
+            reward: t.reward as f32,
+            discount: t.discount as f32,
+            flags: t.flags(),
+            ..StepHeader::versioned()
+        };
+        let parts = StepParts { frame: &t.frame, proprio: &t.proprio, state: &t.state, action: &slot.prev_action };
+        write_step(publisher, &layout, &header, parts)
+            .map_err(|e| ProcessError::Transport(e.to_string()))?
+            .send()
+            .map_err(|e| ProcessError::Transport(format!("step not delivered (replay server not draining for {timeout:?}?): {e:?}")))?;
+        Ok(())
+    };
+    for (index, slot) in slots.iter().enumerate() {
+        send(&publisher, index, slot, policy.version)?;
+    }
+    let mut agent_steps = 0u64;
+    let started = Instant::now();
+    let mut last_log = Instant::now();
+    while !stopped(stop) {
+        poll(&mut policy)?;
+        let explore = policy.version == 0 || agent_steps < config.actor.random_steps;
+        let actions: Vec<Vec<f32>> = if explore {
+            slots.iter().map(|_| (0..layout.action_len).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()).collect()
+        } else {
+            let stacks: Vec<Vec<u8>> = slots.iter().map(|s| s.env.stacked()).collect();
+            let proprio: Vec<Vec<f32>> = slots.iter().map(|s| s.last.proprio.clone()).collect();
+            let state: Vec<Vec<f32>> = slots.iter().map(|s| s.last.state.clone()).collect();
+            let std = config.policy.std_schedule.std_at(agent_steps);
+            policy
+                .act(&stacks, &proprio, &state)?
+                .into_iter()
+                .map(|mean| mean.iter().map(|&m| (m as f64 + std * rng.standard_normal()).clamp(-1.0, 1.0) as f32).collect())
+                .collect()
+        };
+        for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {
+            slot.last = slot.env.step(&action)?;
+            slot.step_index += 1;
+            slot.prev_action = action;
+            slot.episode_return += slot.last.reward;
+            slot.success |= slot.last.success;
+            agent_steps += 1;
+            send(&publisher, index, slot, policy.version)?;
+            if slot.last.last() {
+                let stats = EpisodeStats {
+                    schema_version: SCHEMA_VERSION,
+                    actor: who.index,
+                    env_slot: index as u32,
+                    length: slot.step_index,
+                    episode: slot.episode,
+                    policy_version: policy.version,
+                    actor_env_steps: agent_steps,
+                    episode_return: slot.episode_return,
+                    success: u8::from(slot.success),
+                    eval: 0,
+                    truncated: u8::from(slot.last.truncated),
+                    ..Default::default()
+                };
+                episodes.send_copy(stats).map_err(|e| ProcessError::Transport(format!("episodes: {e:?}")))?;
+                slot.episode += 1;
+                slot.step_index = 0;
+                slot.episode_return = 0.0;
+                slot.success = false;
+                slot.prev_action.fill(0.0);
+                slot.last = slot.env.reset(episode_seed(config.actor.seed, who.index, index, slot.episode))?;
+                send(&publisher, index, slot, policy.version)?;
+            }
+        }
+        if last_log.elapsed() > Duration::from_secs(10) {
+            let rate = agent_steps as f64 / started.elapsed().as_secs_f64();
+            tracing::info!(agent_steps, policy_version = policy.version, steps_per_s = rate, "actor/env_steps_per_s");
+            last_log = Instant::now();
+        }
+    }
+    // Let the replay server take the last steps before the publisher goes (iceoryx2 drops
+    // what a gone publisher had not yet delivered).
+    std::thread::sleep(Duration::from_millis(300));
+    Ok(agent_steps)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_eval(
+    config: &ActorRunConfig,
+    who: &ActorIdentity,
+    mut env: WrappedEnv,
+    policy: &mut Policy,
+    episodes: &mmrl_shared::ipc::EpisodePublisher,
+    poll: &mut dyn FnMut(&mut Policy) -> Result<(), ProcessError>,
+    stop: &StopFlag,
+) -> Result<u64, ProcessError> {
+    let mut last_evaluated = 0u64;
+    let mut steps = 0u64;
+    let mut round = 0u64;
+    while !stopped(stop) {
+        poll(policy)?;
+        let due = policy.version > 0
+            && (last_evaluated == 0 || policy.version >= last_evaluated + config.eval.every_versions);
+        if !due {
+            std::thread::sleep(Duration::from_millis(50));
+            continue;
+        }
+        last_evaluated = policy.version;
+        let mut frames = Vec::new();
+        for episode in 0..config.eval.episodes {
+            let seed = episode_seed(config.actor.seed ^ 0xe5a1, who.index, episode as usize, round);
+            let mut t = env.reset(seed)?;
+            let keep_frames = episode == 0 && who.run_dir.is_some();
+            let (mut total, mut success, mut length) = (0.0, false, 0u32);
+            while !t.last() && !stopped(stop) {
+                if keep_frames {
+                    frames.push(t.frame.clone());
+                }
+                let action = policy.act(&[env.stacked()], &[t.proprio.clone()], &[t.state.clone()])?;
+                t = env.step(&action[0])?;
+                total += t.reward;
+                success |= t.success;
+                length += 1;
+                steps += 1;
+            }
+            if stopped(stop) {
+                break;
+            }
+            let stats = EpisodeStats {
+                schema_version: SCHEMA_VERSION,
+                actor: who.index,
+                length,
+                episode: round * u64::from(config.eval.episodes) + u64::from(episode),
+                policy_version: policy.version,
+                actor_env_steps: steps,
+                episode_return: total,
+                success: u8::from(success),
+                eval: 1,
+                truncated: u8::from(t.truncated),
+                ..Default::default()
+            };
+            episodes.send_copy(stats).map_err(|e| ProcessError::Transport(format!("episodes: {e:?}")))?;
+            tracing::info!(version = policy.version, episode_return = total, success, "eval/episode");
+        }
+        if let (Some(dir), false) = (&who.run_dir, frames.is_empty()) {
+            let spec = env.spec();
+            let path = dir.join("videos").join("eval.gif");
+            if let Err(e) = write_gif(&path, &frames, spec.image_width, spec.image_height, 4) {
+                tracing::warn!(error = %e, "cannot write the eval GIF");
+            }
+        }
+        round += 1;
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    Ok(steps)
+}
+
+/// `mmrl-actor run`: act in a run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// The run's resolved config (TOML: [env], [actor], [eval], [learner.agent]).
+    #[arg(long)]
+    pub config: std::path::PathBuf,
+    /// Run id (namespaces the run's iceoryx2 services).
+    #[arg(long)]
+    pub run_id: String,
+    /// Actor index (0-based; evaluators count separately).
+    #[arg(long, default_value_t = 0)]
+    pub index: u32,
+    /// Evaluation role: the deterministic policy every M versions; publishes no steps.
+    #[arg(long)]
+    pub eval: bool,
+    /// Actor processes of the run (sizes the services).
+    #[arg(long)]
+    pub actors: usize,
+    /// Evaluator processes of the run.
+    #[arg(long, default_value_t = 1)]
+    pub evaluators: usize,
+    /// Run directory (the eval role writes videos/eval.gif there).
+    #[arg(long)]
+    pub run_dir: Option<std::path::PathBuf>,
+}
+
+/// `mmrl-actor spec`: check the actor's sections of a run config and write the run's
+/// EnvSpec file (for the replay server and the learner).
+#[derive(Debug, Clone, clap::Args)]
+pub struct SpecArgs {
+    /// The run config.
+    #[arg(long)]
+    pub config: std::path::PathBuf,
+    /// Where to write the spec TOML.
+    #[arg(long)]
+    pub out: std::path::PathBuf,
+}
+
+/// Runs `mmrl-actor run`.
+pub fn cli_run(args: &RunArgs) -> Result<u64, ProcessError> {
+    let config = ActorRunConfig::from_file(&args.config)?;
+    let stop = mmrl_shared::signals::stop_flag();
+    let who = ActorIdentity {
+        run_id: args.run_id.clone(),
+        index: args.index,
+        eval: args.eval,
+        limits: RunLimits { actors: args.actors, evaluators: args.evaluators },
+        run_dir: args.run_dir.clone(),
+    };
+    run(&config, &who, &stop)
+}
+
+/// Runs `mmrl-actor spec`.
+pub fn cli_spec(args: &SpecArgs) -> Result<EnvSpec, ProcessError> {
+    let config = ActorRunConfig::from_file(&args.config)?;
+    let spec = wire_spec(&config.env)?;
+    Policy::new(&config.policy.network, &spec)?;
+    mmrl_shared::spec_file::SpecFile::write(&spec, &args.out)
+        .map_err(|e| ProcessError::Config { path: args.out.display().to_string(), detail: e.to_string() })?;
+    Ok(spec)
+}
+
+/// Writes CHW frames as an animated GIF (`delay_cs` hundredths of a second per frame).
+pub fn write_gif(path: &Path, frames_chw: &[Vec<u8>], width: u32, height: u32, delay_cs: u16) -> Result<(), ProcessError> {
+    let io = |e: String| ProcessError::Config { path: path.display().to_string(), detail: e };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| io(e.to_string()))?;
+    }
+    let file = std::fs::File::create(path).map_err(|e| io(e.to_string()))?;
+    let mut encoder = gif::Encoder::new(std::io::BufWriter::new(file), width as u16, height as u16, &[])
+        .map_err(|e| io(e.to_string()))?;
+    encoder.set_repeat(gif::Repeat::Infinite).map_err(|e| io(e.to_string()))?;
+    for chw in frames_chw {
+        let rgb = crate::render::chw_to_hwc(chw, height as usize, width as usize);
+        let mut frame = gif::Frame::from_rgb_speed(width as u16, height as u16, &rgb, 10);
+        frame.delay = delay_cs.max(2);
+        encoder.write_frame(&frame).map_err(|e| io(e.to_string()))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CONFIG: &str = r#"
+[env]
+task = "dmc/cartpole-swingup"
+[env.dmc.render]
+height = 32
+width = 32
+[actor]
+envs_per_actor = 2
+random_steps = 10
+[learner.agent]
+kind = "merl"
+[learner.agent.network]
+modalities = ["image", "proprio"]
+"#;
+
+    #[test]
+    fn config_sections_parse_and_bad_ones_are_named() {
+        let config = ActorRunConfig::from_toml(CONFIG, "test.toml").unwrap();
+        assert_eq!(config.actor.envs_per_actor, 2);
+        assert_eq!(config.eval, EvalConfig::default());
+        let bad = CONFIG.replace("random_steps = 10", "random_stepz = 10");
+        let err = ActorRunConfig::from_toml(&bad, "test.toml").unwrap_err().to_string();
+        assert!(err.contains("[actor]") && err.contains("random_stepz"), "{err}");
+        let sac = CONFIG.replace("kind = \"merl\"", "kind = \"sac_state\"");
+        assert!(ActorRunConfig::from_toml(&sac, "t").unwrap_err().to_string().contains("sac_state"));
+        let zero = CONFIG.replace("envs_per_actor = 2", "envs_per_actor = 0");
+        assert!(ActorRunConfig::from_toml(&zero, "t").is_err());
+    }
+
+    #[test]
+    fn episode_seeds_differ_per_stream_and_fit_32_bits() {
+        let a = episode_seed(1, 0, 0, 0);
+        assert_ne!(a, episode_seed(1, 1, 0, 0));
+        assert_ne!(a, episode_seed(1, 0, 1, 0));
+        assert_ne!(a, episode_seed(1, 0, 0, 1));
+        assert!(a <= u64::from(u32::MAX));
+    }
+
+    #[test]
+    fn the_policy_acts_in_bounds_and_loads_only_matching_newer_weights() {
+        let config = ActorRunConfig::from_toml(CONFIG, "t").unwrap();
+        let env = make_env(&config.env).unwrap();
+        let spec = *env.spec();
+        assert_eq!(spec.low(), &[-1.0]);
+        let mut policy = Policy::new(&config.policy.network, &spec).unwrap();
+        let stacks = vec![env_stack(&spec); 2];
+        let proprio = vec![vec![0.1; spec.proprio_size as usize]; 2];
+        let state = vec![vec![0.0; spec.state_size as usize]; 2];
+        let actions = policy.act(&stacks, &proprio, &state).unwrap();
+        assert_eq!(actions.len(), 2);
+        assert!(actions.iter().flatten().all(|a| (-1.0..=1.0).contains(a)));
+
+        let weights = vec![0.0f32; policy.parameters as usize];
+        let header = mmrl_shared::wire::WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            version: 3,
+            parameter_count: policy.parameters,
+            layout_hash: policy.layout_hash,
+            env_layout_hash: spec.layout_hash,
+            ..Default::default()
+        };
+        assert!(policy.maybe_load(&header, &weights, spec.layout_hash).unwrap());
+        assert_eq!(policy.version, 3);
+        // All-zero weights: the action is tanh(0) = 0.
+        let actions = policy.act(&stacks, &proprio, &state).unwrap();
+        assert!(actions.iter().flatten().all(|&a| a == 0.0));
+        // An older version is ignored; another layout is refused.
+        assert!(!policy.maybe_load(&header, &weights, spec.layout_hash).unwrap());
+        let other = mmrl_shared::wire::WeightsHeader { version: 4, layout_hash: 1, ..header };
+        assert!(policy.maybe_load(&other, &weights, spec.layout_hash).is_err());
+        assert_eq!(policy.version, 3);
+    }
+
+    fn env_stack(spec: &EnvSpec) -> Vec<u8> {
+        vec![128u8; (spec.frame_stack * spec.image_channels * spec.image_height * spec.image_width) as usize]
+    }
+}
