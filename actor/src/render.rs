@@ -102,6 +102,9 @@ pub enum RenderError {
 /// rendering (`mjRND_SEGMENT` + `mjRND_IDCOLOR`), which colours each geom by its segment id
 /// and leaves the skybox black.
 struct SegmentationPass {
+    /// The RGB scene rendered through this pass's own context (see `render_hwc`).
+    rgb_scene: MjvScene,
+    rgb: Vec<u8>,
     scene: MjvScene,
     context: MjrContext,
     option: MjvOption,
@@ -113,10 +116,22 @@ struct SegmentationPass {
 
 /// An offscreen RGB camera for one model.
 pub struct CameraRenderer {
+    // Declared first: the segmentation context must go while the GL context still exists.
+    segmentation: Option<SegmentationPass>,
     renderer: MjRenderer,
     width: usize,
     height: usize,
-    segmentation: Option<SegmentationPass>,
+}
+
+impl Drop for CameraRenderer {
+    fn drop(&mut self) {
+        if self.segmentation.is_some() {
+            // The segmentation context lives in this renderer's GL context: make it current
+            // before freeing (another env on this thread may have rendered since).
+            let _ = self.make_current();
+            self.segmentation = None;
+        }
+    }
 }
 
 impl std::fmt::Debug for CameraRenderer {
@@ -157,11 +172,24 @@ impl CameraRenderer {
 
     /// Turns on the segmentation pass; `background_geoms` are the geoms (floors) whose
     /// pixels count as background together with the skybox.
-    pub fn enable_segmentation(&mut self, model: &MjModel, background_geoms: Vec<i32>) {
-        // The renderer's EGL context was made current on this thread when it was built; the
-        // segmentation context is created in (and shares) that GL context.
+    ///
+    /// `mjr_render` draws into the framebuffer bound last while `mjr_readPixels` reads from
+    /// its own context's buffer, so two contexts cannot take turns in one GL context
+    /// without rebinding, which mujoco-rs's renderer does not expose. With segmentation on,
+    /// both passes (RGB and segmentation) therefore run through this pass's own context
+    /// and scenes; the `MjRenderer` only holds the GL context. Multisampled models are
+    /// refused (the segmentation ids must not be blended).
+    pub fn enable_segmentation(&mut self, model: &MjModel, background_geoms: Vec<i32>) -> Result<(), RenderError> {
+        if model.vis().quality.offsamples > 0 {
+            return Err(RenderError::Segmentation(
+                "the background segmentation needs offscreen_samples = 0 (multisampling off)".into(),
+            ));
+        }
+        // The segmentation context is created in this renderer's GL context.
+        self.make_current()?;
         let mut context = unsafe { MjrContext::new(model) };
         context.offscreen();
+        let rgb_scene = MjvScene::new(model, model.ffi().ngeom as usize + 100);
         let mut scene = MjvScene::new(model, model.ffi().ngeom as usize + 100);
         // SAFETY: only the render-flag bytes of a scene this struct owns are written.
         unsafe {
@@ -170,6 +198,8 @@ impl CameraRenderer {
             flags[MjtRndFlag::mjRND_IDCOLOR as usize] = 1;
         }
         self.segmentation = Some(SegmentationPass {
+            rgb_scene,
+            rgb: vec![0; self.width * self.height * 3],
             scene,
             context,
             option: MjvOption::default(),
@@ -177,6 +207,15 @@ impl CameraRenderer {
             pixels: vec![0; self.width * self.height * 3],
             background_geoms,
         });
+        Ok(())
+    }
+
+    /// Makes this renderer's GL context current on the calling thread. mujoco-rs has no
+    /// direct call for it; setting the font scale makes the context current first (and
+    /// rebuilds the font textures, a few milliseconds), so this is for rare use only.
+    fn make_current(&mut self) -> Result<(), RenderError> {
+        self.renderer.set_font_scale(MjtFontScale::mjFONTSCALE_100)?;
+        Ok(())
     }
 
     /// Renders the current state of `data` into `out` (H x W x 3, row 0 at the top).
@@ -185,6 +224,24 @@ impl CameraRenderer {
         data: &mut MjData<M>,
         out: &mut [u8],
     ) -> Result<(), RenderError> {
+        if let Some(seg) = self.segmentation.as_mut() {
+            // Make the GL context current: with no heightfields in the model this uploads
+            // nothing (DMC models have none; quadruped's unused terrain is deleted).
+            self.renderer.update_hfields_from(data.model())?;
+            seg.context.offscreen();
+            seg.rgb_scene.update(data, &seg.option, &MjvPerturb::default(), &mut seg.camera);
+            let vp = MjrRectangle::new(0, 0, self.width as i32, self.height as i32);
+            seg.rgb_scene.render(&vp, &seg.context);
+            seg.context
+                .read_pixels(Some(&mut seg.rgb), None, &vp)
+                .map_err(|e| RenderError::Segmentation(e.to_string()))?;
+            let row = self.width * 3;
+            for y in 0..self.height {
+                let src = (self.height - 1 - y) * row;
+                out[y * row..(y + 1) * row].copy_from_slice(&seg.rgb[src..src + row]);
+            }
+            return Ok(());
+        }
         self.renderer.sync_data(data)?;
         self.renderer.render()?;
         if let Some(rgb) = self.renderer.rgb_flat() {
@@ -203,9 +260,11 @@ impl CameraRenderer {
         let Some(seg) = self.segmentation.as_mut() else {
             return Err(RenderError::Segmentation("segmentation was not enabled".into()));
         };
-        // The GL context is current: render_hwc made it so on this thread.
+        // The GL context is current: render_hwc made it so on this thread just before.
         seg.scene.update(data, &seg.option, &MjvPerturb::default(), &mut seg.camera);
         let vp = MjrRectangle::new(0, 0, self.width as i32, self.height as i32);
+        // Bind this context's offscreen buffer: mjr_render draws into the bound one.
+        seg.context.offscreen();
         seg.scene.render(&vp, &seg.context);
         seg.context
             .read_pixels(Some(&mut seg.pixels), None, &vp)

@@ -108,6 +108,12 @@ pub fn load_model(def: &TaskDef) -> Result<MjModel, EnvError> {
             let target = spec.site_mut("target").ok_or_else(|| model_error(def.name, "no target site"))?;
             // SAFETY: as above.
             unsafe { target.delete() }.map_err(|e| model_error(def.name, e))?;
+            // The terrain's heightfield asset is unused without its geom; dropping it leaves
+            // physics unchanged and keeps the renderer's heightfield uploads empty.
+            if let Some(hfield) = spec.hfield_iter_mut().next() {
+                // SAFETY: as above.
+                unsafe { hfield.delete() }.map_err(|e| model_error(def.name, e))?;
+            }
             while let Some(rf) = spec.sensor_iter_mut().find(|s| s.type_() == MjtSensor::mjSENS_RANGEFINDER) {
                 // SAFETY: one deletion per fresh iterator.
                 unsafe { rf.delete() }.map_err(|e| model_error(def.name, e))?;
@@ -719,5 +725,6 @@ mod tests {
         assert!(!m.sensor_type().contains(&MjtSensor::mjSENS_RANGEFINDER));
         let floor = m.name_to_id(MjtObjBase::mjOBJ_GEOM, "floor").unwrap();
         assert_eq!(m.geom_size()[floor][0], 100.0);
+        assert_eq!(m.ffi().nhfield, 0);
     }
 }

@@ -1,0 +1,1 @@
+//! The scripted expert (placeholder filled below).
