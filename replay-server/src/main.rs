@@ -1,6 +1,369 @@
-//! `mmrl-replay`: the replay server process (wiring to the iceoryx2 services comes with
-//! `mmrl_shared::ipc`).
+//! `mmrl-replay`: the replay server process. It joins a run's iceoryx2 services
+//! (`mmrl_shared::ipc`), stores every step from the `steps` service in a [`Table`],
+//! answers `sample` requests with batches assembled straight into the loaned response
+//! memory, publishes [`mmrl_shared::wire::ReplayStats`] on `replay_stats` (and logs them),
+//! writes incremental checkpoints on a period and on SIGTERM / the control SHUTDOWN event,
+//! and restores the newest complete checkpoint on start.
+//!
+//! Both sides wait without blocking each other: a step the rate limiter holds back stays
+//! borrowed from the subscriber and nothing more is drained (the actors feel
+//! backpressure), a request the limiter holds back stays pending until it can be served or
+//! its `timeout_ms` passes (then it is answered TIMEOUT). The iceoryx2 ports live on the
+//! main thread; batch rows are copied by the table's worker threads, checkpoints are
+//! written by their own thread.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_header};
+use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
+use mmrl_replay::{InsertError, ReplayConfig, SampleError, Table};
+use mmrl_shared::ipc::{RunIpc, RunLimits};
+use mmrl_shared::validate::Rejection;
+use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SampleRequest, batch_status, control_event};
+use serde::Deserialize;
+
+/// Command line.
+#[derive(Debug, Parser)]
+#[command(name = "mmrl-replay", about = "mmrl replay server")]
+struct Cli {
+    /// Run id (namespaces every iceoryx2 service of the run).
+    #[arg(long)]
+    run_id: String,
+    /// TOML file with the run's environment spec (see `SpecFile`).
+    #[arg(long)]
+    spec: PathBuf,
+    /// TOML file with the `ReplayConfig` (defaults when absent).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Actor processes of the run (sizes the services).
+    #[arg(long, default_value_t = 4)]
+    actors: usize,
+    /// Evaluator processes of the run.
+    #[arg(long, default_value_t = 0)]
+    evaluators: usize,
+}
+
+/// The environment spec as the launcher writes it for the replay server (which links no
+/// MuJoCo and so cannot build it from the task name).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SpecFile {
+    /// Task name (`dmc/cheetah-run`).
+    task: String,
+    /// Frame channels, height, width.
+    image: [u32; 3],
+    /// Proprio vector length.
+    proprio_size: u32,
+    /// Privileged state vector length.
+    state_size: u32,
+    /// Lower action bounds.
+    action_low: Vec<f32>,
+    /// Upper action bounds.
+    action_high: Vec<f32>,
+    /// Frames stacked for acting (the replay's stack depth).
+    frame_stack: u32,
+}
+
+fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading spec {}", path.display()))?;
+    let file: SpecFile = toml::from_str(&text).with_context(|| format!("parsing spec {}", path.display()))?;
+    EnvSpec::new(&EnvSpecParams {
+        task: &file.task,
+        image: (file.image[0], file.image[1], file.image[2]),
+        proprio_size: file.proprio_size,
+        state_size: file.state_size,
+        action_low: &file.action_low,
+        action_high: &file.action_high,
+        frame_stack: file.frame_stack,
+    })
+    .with_context(|| format!("spec {}", path.display()))
+}
+
+static TERMINATE: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    TERMINATE.store(true, Ordering::SeqCst);
+}
+
+fn install_signal_handlers() {
+    let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    // SAFETY: the handler only stores to an atomic (async-signal-safe).
+    unsafe {
+        libc::signal(libc::SIGTERM, handler);
+        libc::signal(libc::SIGINT, handler);
+    }
+}
+
+/// Writes checkpoints every `period` and once more when `stop` is set.
+fn checkpoint_thread(table: Arc<Table>, mut checkpointer: Checkpointer, period: Duration, stop: Arc<AtomicBool>) {
+    let mut last = Instant::now();
+    loop {
+        let stopping = stop.load(Ordering::SeqCst);
+        if stopping || last.elapsed() >= period {
+            let started = Instant::now();
+            match checkpointer.write(&table) {
+                Ok(info) => tracing::info!(
+                    seq = info.seq,
+                    steps = info.cut - info.from,
+                    cut = info.cut,
+                    mb = info.bytes as f64 / 1e6,
+                    seconds = started.elapsed().as_secs_f64(),
+                    "replay checkpoint written"
+                ),
+                Err(err) => tracing::error!(%err, "replay checkpoint failed"),
+            }
+            last = Instant::now();
+            if stopping {
+                return;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
 
 fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let spec = read_spec(&cli.spec)?;
+    let config: ReplayConfig = match &cli.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing replay config {}", path.display()))?
+        }
+        None => ReplayConfig::default(),
+    };
+    install_signal_handlers();
+
+    let mut restored: Option<RestoreInfo> = None;
+    let table = match (&config.checkpoint.dir, config.checkpoint.restore) {
+        (Some(dir), true) => match restore(dir, spec, &config).context("restoring the replay checkpoint")? {
+            Some((table, info)) => {
+                restored = Some(info);
+                table
+            }
+            None => Table::new(spec, &config).context("building the replay table")?,
+        },
+        _ => Table::new(spec, &config).context("building the replay table")?,
+    };
+    let table = Arc::new(table);
+    tracing::info!(
+        %spec,
+        capacity = table.capacity(),
+        bytes_per_step = table.bytes_per_step(),
+        restored_cut = restored.map(|info| info.cut),
+        "replay table ready"
+    );
+
+    let stop_checkpoints = Arc::new(AtomicBool::new(false));
+    let checkpoints = match &config.checkpoint.dir {
+        Some(dir) => {
+            let checkpointer = Checkpointer::new(dir, restored.as_ref())?;
+            let (table, stop) = (Arc::clone(&table), Arc::clone(&stop_checkpoints));
+            let period = Duration::from_secs_f64(config.checkpoint.period_s.max(0.1));
+            Some(
+                std::thread::Builder::new()
+                    .name("replay-checkpoint".into())
+                    .spawn(move || checkpoint_thread(table, checkpointer, period, stop))
+                    .context("starting the checkpoint thread")?,
+            )
+        }
+        None => None,
+    };
+
+    let result = serve(&cli, &spec, &config, &table);
+    table.shutdown();
+    stop_checkpoints.store(true, Ordering::SeqCst);
+    if let Some(handle) = checkpoints
+        && handle.join().is_err()
+    {
+        tracing::error!("the checkpoint thread panicked");
+    }
+    result
+}
+
+/// A request held until the limiter lets it through or its deadline passes.
+struct Pending<R> {
+    active: R,
+    request: SampleRequest,
+    deadline: Instant,
+}
+
+/// The IPC loop (the transport wiring): drains steps, serves requests, publishes stats.
+fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> anyhow::Result<()> {
+    let limits = RunLimits { actors: cli.actors, evaluators: cli.evaluators };
+    let ipc = RunIpc::join(&cli.run_id, "replay", limits).context("joining the run")?;
+    let steps = ipc.steps(spec).context("opening the steps service")?;
+    let subscriber = steps.subscriber_builder().create().map_err(|e| anyhow::anyhow!("steps subscriber: {e:?}"))?;
+    let sample = ipc.sample(spec).context("opening the sample service")?;
+    let server = sample
+        .server_builder()
+        .initial_max_slice_len(HEADER_BYTES)
+        .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(|e| anyhow::anyhow!("sample server: {e:?}"))?;
+    let stats_service = ipc.replay_stats().context("opening replay_stats")?;
+    let stats_publisher =
+        stats_service.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+    let control = ipc.control().context("opening control")?;
+    let listener = control.listener_builder().create().map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
+    tracing::info!(run_id = %cli.run_id, "replay server serving");
+
+    let workers = config.worker_count();
+    let stats_period = Duration::from_secs_f64(config.stats_period_s.max(0.1));
+    let mut last_stats = (Instant::now(), table.stats());
+    let mut held_step = None;
+    let mut pending: Vec<Pending<_>> = Vec::new();
+    let max_pending = config.prefetch.max(1) * 4;
+    loop {
+        if TERMINATE.load(Ordering::SeqCst) {
+            tracing::info!("terminating on signal");
+            break;
+        }
+        let mut shutdown = false;
+        listener
+            .try_wait(|activation| {
+                if activation.id.as_value() == control_event::SHUTDOWN {
+                    shutdown = true;
+                }
+            })
+            .map_err(|e| anyhow::anyhow!("control: {e:?}"))?;
+        if shutdown {
+            tracing::info!("shutdown event");
+            break;
+        }
+        let mut progressed = false;
+
+        // Steps: insert until the limiter holds one back (then keep it and stop draining).
+        for _ in 0..512 {
+            let step = match held_step.take() {
+                Some(step) => step,
+                None => match subscriber.receive().map_err(|e| anyhow::anyhow!("steps: {e:?}"))? {
+                    Some(step) => step,
+                    None => break,
+                },
+            };
+            match table.insert_with_timeout(step.user_header(), step.payload(), Duration::ZERO) {
+                Ok(_) => progressed = true,
+                Err(InsertError::WouldWait { .. }) => {
+                    if held_step.is_none() {
+                        table.note_wait(true, false);
+                    }
+                    held_step = Some(step);
+                    break;
+                }
+                Err(InsertError::Rejected { reason, detail }) => {
+                    progressed = true;
+                    tracing::debug!(reason = reason.name(), %detail, "step dropped");
+                }
+                Err(err) => bail!("insert: {err}"),
+            }
+        }
+
+        // Requests: take new ones, serve those the limiter admits, time out the rest.
+        while pending.len() < max_pending {
+            let Some(active) = server.receive().map_err(|e| anyhow::anyhow!("sample: {e:?}"))? else {
+                break;
+            };
+            let request = *active.payload();
+            let deadline = Instant::now() + Duration::from_millis(u64::from(request.timeout_ms));
+            if let Err(SampleError::Rejected { reason, detail }) = table.response_bytes(&request) {
+                tracing::warn!(reason = reason.name(), %detail, "sample request rejected");
+                let mut response = active.loan_slice(HEADER_BYTES).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+                let header = empty_header(batch_status::REJECTED, reason.code(), request.request_id, spec.layout_hash);
+                encode_header(&header, response.payload_mut());
+                *response.user_header_mut() = header;
+                response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+                progressed = true;
+                continue;
+            }
+            if !table.ready_to_sample(request.batch) {
+                table.note_wait(false, false);
+            }
+            pending.push(Pending { active, request, deadline });
+        }
+        let mut index = 0;
+        while index < pending.len() {
+            let item = &pending[index];
+            let now = Instant::now();
+            let ready = table.ready_to_sample(item.request.batch);
+            if !ready && now < item.deadline {
+                index += 1;
+                continue;
+            }
+            let item = pending.remove(index);
+            progressed = true;
+            let mut request = item.request;
+            request.timeout_ms = 0;
+            if !ready {
+                table.note_wait(false, true);
+                let header =
+                    empty_header(batch_status::TIMEOUT, 0, request.request_id, spec.layout_hash);
+                let mut response = item.active.loan_slice(HEADER_BYTES).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+                encode_header(&header, response.payload_mut());
+                *response.user_header_mut() = header;
+                response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+                continue;
+            }
+            let bytes = table.response_bytes(&request).unwrap_or(HEADER_BYTES);
+            let mut response = item.active.loan_slice(bytes).map_err(|e| anyhow::anyhow!("loan {bytes} bytes: {e:?}"))?;
+            match table.sample_into_with(&request, response.payload_mut(), workers) {
+                Ok(_) => {}
+                Err(err) => tracing::debug!(%err, "sample not served"),
+            }
+            let header = decode_header(response.payload()).map_err(|e| anyhow::anyhow!("{e}"))?;
+            *response.user_header_mut() = header;
+            response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+        }
+
+        // Stats.
+        if last_stats.0.elapsed() >= stats_period {
+            let stats = table.stats();
+            let seconds = last_stats.0.elapsed().as_secs_f64();
+            let _ = stats_publisher.send_copy(stats);
+            let dropped: Vec<String> = (0..stats.rejected_by_reason.len())
+                .filter(|&code| stats.rejected_by_reason[code] > 0)
+                .map(|code| format!("{}={}", Rejection::name_of(code), stats.rejected_by_reason[code]))
+                .collect();
+            tracing::info!(
+                size = stats.size,
+                mb = stats.bytes as f64 / 1e6,
+                inserts_per_s = (stats.inserts - last_stats.1.inserts) as f64 / seconds,
+                samples_per_s = (stats.samples - last_stats.1.samples) as f64 / seconds,
+                insert_waits = stats.insert_waits,
+                sample_waits = stats.sample_waits,
+                rejected = stats.rejected,
+                dropped = %dropped.join(" "),
+                "replay stats"
+            );
+            last_stats = (Instant::now(), stats);
+        }
+        if !progressed {
+            std::thread::sleep(Duration::from_micros(50));
+        }
+    }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spec_file_parses_and_refuses_unknown_keys() {
+        let text = "task = \"dmc/cheetah-run\"\nimage = [3, 84, 84]\nproprio_size = 17\n\
+                    state_size = 17\naction_low = [-1.0, -1.0]\naction_high = [1.0, 1.0]\nframe_stack = 3\n";
+        let file: SpecFile = toml::from_str(text).unwrap();
+        assert_eq!(file.image, [3, 84, 84]);
+        let bad = format!("{text}colour = 1\n");
+        let err = toml::from_str::<SpecFile>(&bad).unwrap_err().to_string();
+        assert!(err.contains("colour"), "{err}");
+    }
 }

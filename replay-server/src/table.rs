@@ -124,6 +124,8 @@ pub enum InsertError {
     Rejected { reason: Reason, detail: String },
     #[error("insert waited {waited_ms} ms for {why} and timed out")]
     Timeout { waited_ms: u64, why: &'static str },
+    #[error("insert would wait for {why}")]
+    WouldWait { why: &'static str },
     #[error("the table is shutting down")]
     Shutdown,
 }
@@ -415,6 +417,19 @@ impl Table {
     /// the rate limiter holds inserts back or a batch still reads the slot it would reuse.
     /// Returns the step's global id.
     pub fn insert(&self, header: &StepHeader, payload: &[u8]) -> Result<u64, InsertError> {
+        let timeout = Duration::from_millis(self.config.rate_limiter.insert_timeout_ms);
+        self.insert_with_timeout(header, payload, timeout)
+    }
+
+    /// [`Table::insert`] with its own wait limit; a zero timeout never waits and answers
+    /// [`InsertError::WouldWait`] without counting a wait (the server then holds the step
+    /// and stops draining: backpressure).
+    pub fn insert_with_timeout(
+        &self,
+        header: &StepHeader,
+        payload: &[u8],
+        timeout: Duration,
+    ) -> Result<u64, InsertError> {
         if let Err(rejection) = check_step(&self.spec, header, payload) {
             let reason = Reason::Invalid(rejection);
             self.count_reject(reason);
@@ -425,7 +440,7 @@ impl Table {
             return Err(InsertError::Rejected { reason, detail });
         }
         let start = Instant::now();
-        let deadline = start + Duration::from_millis(self.config.rate_limiter.insert_timeout_ms);
+        let deadline = start + timeout;
         let mut state = self.lock();
         let mut waited = false;
         loop {
@@ -438,6 +453,11 @@ impl Table {
             let pin_ok = reused.is_none_or(|old| state.pins.iter().all(|&(_, min)| min > old));
             if limiter_ok && pin_ok {
                 break;
+            }
+            if timeout.is_zero() {
+                return Err(InsertError::WouldWait {
+                    why: if limiter_ok { "a batch reading the oldest slot" } else { "the rate limiter" },
+                });
             }
             if !waited {
                 waited = true;
@@ -787,6 +807,26 @@ impl Table {
         self.unpin(pin);
         encode_header(&layout.header(request.request_id, self.spec.layout_hash), out);
         Ok(SampleSummary { rows, bytes: layout.total, waited })
+    }
+
+    /// True when a batch of `batch` items would be served now without waiting.
+    pub fn ready_to_sample(&self, batch: u32) -> bool {
+        let state = self.lock();
+        let need = if self.config.max_times_sampled > 0 { u64::from(batch) } else { 1 };
+        !state.shutdown && state.limiter.can_sample(u64::from(batch)) && state.selector.len() >= need
+    }
+
+    /// Counts a wait of a side held outside the table (the server holding a step or a
+    /// request instead of blocking in the table); `timed_out` counts its timeout too.
+    pub fn note_wait(&self, inserting: bool, timed_out: bool) {
+        let mut state = self.lock();
+        let c = &mut state.counters;
+        match (inserting, timed_out) {
+            (true, false) => c.insert_waits += 1,
+            (true, true) => c.insert_timeouts += 1,
+            (false, false) => c.sample_waits += 1,
+            (false, true) => c.sample_timeouts += 1,
+        }
     }
 
     /// Records one sample of an item; drops it once `max_times_sampled` is reached.

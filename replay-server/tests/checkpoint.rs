@@ -2,6 +2,8 @@
 //! stream goes on against the restored table), torn files skipped, and checkpoints taken
 //! while another thread inserts and samples.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use std::path::PathBuf;

@@ -3,6 +3,8 @@
 //! brute-force reference: the item set, every n-step return, discount, frame stack and
 //! sequence must equal the reference's.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use common::{Driver, Reference, check_sequences, check_transitions, spec};

@@ -1,4 +1,5 @@
 //! A brute-force reference model of the replay table and a random stream generator of
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 //! interleaved episodes from several actors (terminals, truncations, restarts, dead
 //! actors, gaps), shared by the property and checkpoint tests.
 

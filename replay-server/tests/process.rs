@@ -1,0 +1,240 @@
+//! Multi-process test of the `mmrl-replay` binary over the run's real iceoryx2 services:
+//! steps published by this process are served back as batches; the server is SIGKILLed
+//! mid-run and restarted, and its tables come back as of the last checkpoint with nothing
+//! half-written served; SIGTERM ends it cleanly with a final checkpoint.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use mmrl_replay::batch::BatchView;
+use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
+use mmrl_shared::wire::{
+    EnvSpec, EnvSpecParams, ReplayStats, SCHEMA_VERSION, SampleRequest, StepHeader, batch_status,
+    sample_kind, step_flags,
+};
+
+const SPEC_TOML: &str = "task = \"test/process\"\nimage = [3, 8, 8]\nproprio_size = 4\nstate_size = 2\n\
+                         action_low = [-1.0, -1.0]\naction_high = [1.0, 1.0]\nframe_stack = 3\n";
+
+fn spec() -> EnvSpec {
+    EnvSpec::new(&EnvSpecParams {
+        task: "test/process",
+        image: (3, 8, 8),
+        proprio_size: 4,
+        state_size: 2,
+        action_low: &[-1.0, -1.0],
+        action_high: &[1.0, 1.0],
+        frame_stack: 3,
+    })
+    .unwrap()
+}
+
+/// Kills the server when a failing test unwinds.
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn start_server(dir: &Path, run_id: &str) -> Server {
+    Server(Command::new(env!("CARGO_BIN_EXE_mmrl-replay"))
+        .args(["--run-id", run_id, "--actors", "2"])
+        .arg("--spec")
+        .arg(dir.join("spec.toml"))
+        .arg("--config")
+        .arg(dir.join("replay.toml"))
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .expect("starting mmrl-replay"))
+}
+
+/// Frame byte of global step `id` (one publisher, so ids follow publish order).
+fn frame_of(id: u64) -> Vec<u8> {
+    (0..192).map(|i| (id as usize * 7 + i) as u8).collect()
+}
+
+/// (status, keys, rewards, obs) of one response.
+type Answer = (u32, Vec<u64>, Vec<f32>, Vec<u8>);
+
+fn reward_of(id: u64) -> f32 {
+    (id % 10) as f32 * 0.5
+}
+
+#[test]
+fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
+    let run_id = format!("replay-proc-{}", std::process::id());
+    let dir: PathBuf = std::env::temp_dir().join(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("spec.toml"), SPEC_TOML).unwrap();
+    let checkpoints = dir.join("checkpoints");
+    std::fs::write(
+        dir.join("replay.toml"),
+        format!(
+            "capacity = 5000\nworkers = 2\nstats_period_s = 0.1\n[rate_limiter]\nmin_size_to_sample = 1\n\
+             [checkpoint]\ndir = {:?}\nperiod_s = 0.3\n",
+            checkpoints.display().to_string()
+        ),
+    )
+    .unwrap();
+    let spec = spec();
+    let layout = spec.step_layout();
+    let mut server = start_server(&dir, &run_id);
+
+    let ipc = RunIpc::join(&run_id, "test-peer", RunLimits { actors: 2, evaluators: 0 }).unwrap();
+    let steps = ipc.steps(&spec).unwrap();
+    let publisher = ipc.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
+    let sample = ipc.sample(&spec).unwrap();
+    let client = sample.client_builder().create().unwrap();
+    let stats_sub = ipc.replay_stats().unwrap().subscriber_builder().create().unwrap();
+
+    let request = |batch: u32, timeout_ms: u32| SampleRequest {
+        schema_version: SCHEMA_VERSION,
+        kind: sample_kind::TRANSITIONS,
+        batch,
+        n_step: 1,
+        sequence_len: 0,
+        timeout_ms,
+        gamma: 0.5,
+        reserved: 0,
+        request_id: 7,
+        layout_hash: spec.layout_hash,
+    };
+    // One round trip; None when no answer came within `wait`.
+    let ask = |batch: u32, wait: Duration| -> Option<Answer> {
+        let pending = client.send_copy(request(batch, 200)).ok()?;
+        let start = Instant::now();
+        while start.elapsed() < wait {
+            if let Some(response) = pending.receive().unwrap() {
+                let header = *response.user_header();
+                if header.status != batch_status::OK {
+                    return Some((header.status, vec![], vec![], vec![]));
+                }
+                let view = BatchView::parse(response.payload()).unwrap();
+                return Some((
+                    header.status,
+                    view.u64s("key").unwrap(),
+                    view.f32s("reward").unwrap(),
+                    view.u8s("obs").unwrap().to_vec(),
+                ));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        None
+    };
+    let wait_for_server = |timeout: Duration| {
+        let start = Instant::now();
+        while start.elapsed() < timeout {
+            if ask(1, Duration::from_millis(500)).is_some() {
+                return true;
+            }
+        }
+        false
+    };
+    assert!(wait_for_server(Duration::from_secs(20)), "the server never answered");
+
+    let mut next_id = 0u64;
+    let publish_episode = |len: u32, next_id: &mut u64| {
+        let episode = *next_id;
+        for index in 0..len {
+            let flags = if index == 0 {
+                step_flags::FIRST
+            } else if index + 1 == len {
+                step_flags::TERMINAL
+            } else {
+                0
+            };
+            let id = *next_id;
+            let header = StepHeader {
+                schema_version: SCHEMA_VERSION,
+                actor: 0,
+                env_slot: 0,
+                step_index: index,
+                episode,
+                policy_version: 0,
+                layout_hash: spec.layout_hash,
+                reward: if index == 0 { 0.0 } else { reward_of(id) },
+                discount: if flags == step_flags::TERMINAL { 0.0 } else { 1.0 },
+                flags,
+                reserved: [0; 7],
+            };
+            let frame = frame_of(id);
+            let parts = StepParts { frame: &frame, proprio: &[0.0; 4], state: &[0.0; 2], action: &[0.1, -0.1] };
+            write_step(&publisher, &layout, &header, parts).unwrap().send().unwrap();
+            *next_id += 1;
+        }
+    };
+    let check = |keys: &[u64], rewards: &[f32], obs: &[u8], sent: u64| {
+        assert!(!keys.is_empty());
+        for (row, &key) in keys.iter().enumerate() {
+            assert!(key < sent, "key {key} was never sent ({sent} sent)");
+            assert_eq!(rewards[row], reward_of(key + 1), "reward of key {key}");
+            // The newest frame of the stack is the step's own.
+            let stack = &obs[row * 576..(row + 1) * 576];
+            assert_eq!(&stack[384..], &frame_of(key)[..], "frame of key {key}");
+        }
+    };
+    for _ in 0..8 {
+        publish_episode(40, &mut next_id);
+    }
+    let sent_before_checkpoint = next_id;
+    let mut served = None;
+    let start = Instant::now();
+    while served.is_none() && start.elapsed() < Duration::from_secs(10) {
+        let answer = ask(64, Duration::from_secs(2));
+        if let Some((batch_status::OK, keys, rewards, obs)) = answer {
+            let stats: Option<ReplayStats> = stats_sub.receive().unwrap().map(|s| *s.payload());
+            if stats.is_some_and(|s| s.size == sent_before_checkpoint) {
+                served = Some((keys, rewards, obs));
+            }
+        }
+    }
+    let (keys, rewards, obs) = served.expect("all steps stored and served");
+    check(&keys, &rewards, &obs, next_id);
+
+    // Wait for a checkpoint that covers everything sent so far (period 0.3 s).
+    std::thread::sleep(Duration::from_millis(1200));
+    assert!(std::fs::read_dir(&checkpoints).unwrap().count() > 0, "no checkpoint written");
+    for _ in 0..3 {
+        publish_episode(40, &mut next_id);
+    }
+    server.0.kill().unwrap(); // SIGKILL
+    server.0.wait().unwrap();
+    while stats_sub.receive().unwrap().is_some() {} // the dead server's last stats
+
+    let mut server = start_server(&dir, &run_id);
+    assert!(wait_for_server(Duration::from_secs(20)), "the restarted server never answered");
+    let start = Instant::now();
+    let mut restored = None;
+    while restored.is_none() && start.elapsed() < Duration::from_secs(10) {
+        if let Some(stats) = stats_sub.receive().unwrap().map(|s| *s.payload()) {
+            restored = Some(stats);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let restored = restored.expect("stats from the restarted server");
+    assert!(
+        restored.size >= sent_before_checkpoint && restored.size <= next_id,
+        "restored {} steps; {sent_before_checkpoint} were checkpointed, {next_id} sent",
+        restored.size
+    );
+    let Some((batch_status::OK, keys, rewards, obs)) = ask(128, Duration::from_secs(5)) else {
+        panic!("no batch from the restored table");
+    };
+    check(&keys, &rewards, &obs, restored.size);
+
+    // SIGTERM: a clean exit after a final checkpoint.
+    let files_before = std::fs::read_dir(&checkpoints).unwrap().count();
+    // SAFETY: plain kill(2) on our child.
+    unsafe { libc::kill(server.0.id() as i32, libc::SIGTERM) };
+    let status = server.0.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    assert!(std::fs::read_dir(&checkpoints).unwrap().count() >= files_before.min(2));
+    let _ = std::fs::remove_dir_all(&dir);
+}
