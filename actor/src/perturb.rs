@@ -288,8 +288,8 @@ impl ProceduralVideo {
                 let mut rgb = [self.base[0] * 0.3, self.base[1] * 0.3, self.base[2] * 0.3];
                 for w in &self.waves {
                     let s = 0.5 + 0.5 * (w.kx * u + w.ky * v + w.omega * tf + w.phase).sin();
-                    for c in 0..3 {
-                        rgb[c] += 0.7 * s * w.colour[c] / n;
+                    for (channel, colour) in rgb.iter_mut().zip(&w.colour) {
+                        *channel += 0.7 * s * colour / n;
                     }
                 }
                 for &(bx, by, r, colour) in &blobs {
@@ -376,10 +376,63 @@ impl Env for DistractingBackground {
     }
 }
 
+/// Which perturbations a DMC env gets (none by default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerturbConfig {
+    /// Moving occluders drawn over the frames.
+    pub occlusions: Option<OcclusionConfig>,
+    /// Procedural video in place of the sky and floor.
+    pub background: Option<BackgroundConfig>,
+}
+
+impl PerturbConfig {
+    /// The same perturbations drawn from `split` (the eval role uses [`Split::Eval`]).
+    pub fn for_split(&self, split: Split) -> Self {
+        let mut c = self.clone();
+        if let Some(o) = c.occlusions.as_mut() {
+            o.split = split;
+        }
+        if let Some(b) = c.background.as_mut() {
+            b.split = split;
+        }
+        c
+    }
+}
+
+/// A DMC task with `perturb` applied: the background first (it needs the simulation), the
+/// occluders on top.
+pub fn perturbed_dmc(task: &str, dmc: &crate::dmc::DmcConfig, perturb: &PerturbConfig) -> Result<Box<dyn Env>, EnvError> {
+    let base = DmcEnv::new(task, dmc)?;
+    let with_background: Box<dyn Env> = match &perturb.background {
+        Some(b) => Box::new(DistractingBackground::new(base, b.clone())?),
+        None => Box::new(base),
+    };
+    Ok(match &perturb.occlusions {
+        Some(o) => Box::new(Occlusions::new(with_background, o.clone())?),
+        None => with_background,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::dmc::DmcConfig;
+
+    #[test]
+    fn perturb_config_builds_the_stack_and_switches_split() {
+        let cfg: PerturbConfig = toml::from_str("[occlusions]\ndisks = 1\n[background]\nwaves = 2\n").unwrap();
+        assert_eq!(cfg.occlusions.as_ref().unwrap().disks, 1);
+        let eval = cfg.for_split(Split::Eval);
+        assert_eq!(eval.background.as_ref().unwrap().split, Split::Eval);
+        assert_eq!(eval.occlusions.as_ref().unwrap().split, Split::Eval);
+        let mut env = perturbed_dmc("dmc/cartpole-swingup", &DmcConfig::with_pixels(), &cfg).unwrap();
+        let mut plain = DmcEnv::new("dmc/cartpole-swingup", &DmcConfig::with_pixels()).unwrap();
+        let (a, b) = (env.reset(0).unwrap(), plain.reset(0).unwrap());
+        assert_eq!(a.proprio, b.proprio);
+        assert_ne!(a.frame, b.frame);
+        assert!(toml::from_str::<PerturbConfig>("[occlusion]\ndisks = 1\n").is_err());
+    }
 
     fn cheetah() -> DmcEnv {
         DmcEnv::new("dmc/cheetah-run", &DmcConfig::with_pixels()).unwrap()
@@ -438,9 +491,9 @@ mod tests {
         assert!(background > plane / 2 && background < plane - 100, "{background} background pixels");
         // The cheetah's material is orange-brown (r > b); sky and floor are blue (b >= r).
         let (mut agent_warm, mut agent, mut bg_blue) = (0, 0, 0);
-        for i in 0..plane {
+        for (i, &background_pixel) in mask.iter().enumerate() {
             let (r, b) = (p.frame[i], p.frame[2 * plane + i]);
-            if mask[i] {
+            if background_pixel {
                 bg_blue += (b >= r) as usize;
             } else {
                 agent += 1;
@@ -461,9 +514,9 @@ mod tests {
             let plane = 84 * 84;
             let mask = env.mask();
             let mut changed = 0;
-            for i in 0..plane {
+            for (i, &background_pixel) in mask.iter().enumerate() {
                 let differs = (0..3).any(|c| a.frame[c * plane + i] != b.frame[c * plane + i]);
-                assert!(!differs || mask[i], "pixel {i} changed but is not background");
+                assert!(!differs || background_pixel, "pixel {i} changed but is not background");
                 changed += differs as usize;
             }
             assert!(changed > plane / 3, "only {changed} pixels replaced");

@@ -152,7 +152,7 @@ impl CameraRenderer {
             return Err(RenderError::ZeroSize { width: config.width, height: config.height });
         }
         let ncam = model.ffi().ncam;
-        if camera as i64 >= ncam as i64 {
+        if camera as i64 >= ncam {
             return Err(RenderError::NoSuchCamera { camera, ncam: ncam as i32 });
         }
         let renderer = MjRenderer::builder()
