@@ -508,27 +508,3 @@ impl Env for JacoEnv {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn explore() {
-        for def in TASKS {
-            let mut env = JacoEnv::new(def.name, &JacoConfig { render: RenderConfig { width: 240, height: 240, ..RenderConfig::default() }, pixels: true }).unwrap();
-            let m = env.data().model();
-            eprintln!("{}: nbody {} ngeom {} nmesh {} nq {} nv {} nu {} ncam {}", def.name, m.ffi().nbody, m.ffi().ngeom, m.ffi().nmesh, m.ffi().nq, m.ffi().nv, m.ffi().nu, m.ffi().ncam);
-            for seed in 0..5 {
-                let t0 = std::time::Instant::now();
-                let t = env.reset(seed).unwrap();
-                let dt = t0.elapsed();
-                eprintln!("  seed {seed}: {:?} tcp {:?} obj {:?} r {:?} ({dt:?})", env.last_reset(), env.tcp(), env.prop_centre(), env.reward_now());
-                let hwc = crate::render::chw_to_hwc(&t.frame, 240, 240);
-                crate::render::write_png(std::path::Path::new(&format!("/tmp/jaco_{}_{seed}.png", &def.name[5..])), &hwc, 240, 240).unwrap();
-            }
-            let t0 = std::time::Instant::now();
-            for _ in 0..50 { env.step(&[0.0; 9]).unwrap(); }
-            eprintln!("  50 zero steps {:?}: tcp {:?} obj {:?}", t0.elapsed(), env.tcp(), env.prop_centre());
-        }
-    }
-}
