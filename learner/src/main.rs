@@ -55,6 +55,9 @@ struct Cli {
     /// Evaluator processes of the run.
     #[arg(long, default_value_t = 0)]
     evaluators: usize,
+    /// Check the config (and, with --spec, build the agent for the run's spec) and exit.
+    #[arg(long)]
+    check: bool,
 }
 
 /// The environment spec file the launcher writes (same format as `mmrl-replay --spec`).
@@ -128,6 +131,14 @@ fn main() -> anyhow::Result<()> {
         tch::set_num_threads(config.run.threads);
     }
     let device = config.run.tch_device()?;
+    if cli.check {
+        if let Some(spec_path) = &cli.spec {
+            let dims = ObsDims::from_spec(&read_spec(spec_path)?);
+            build_agent(&config.agent, &dims, tch::Device::Cpu, config.run.seed)?;
+        }
+        println!("learner config ok");
+        return Ok(());
+    }
     std::fs::create_dir_all(&cli.run_dir).with_context(|| format!("creating {}", cli.run_dir.display()))?;
     let resolved = toml::to_string(&config).context("serialising the resolved config")?;
     std::fs::write(cli.run_dir.join("learner-config.toml"), resolved).context("writing learner-config.toml")?;

@@ -46,6 +46,9 @@ struct Cli {
     /// Evaluator processes of the run.
     #[arg(long, default_value_t = 0)]
     evaluators: usize,
+    /// Check the spec and the config (build the table once) and exit, starting nothing.
+    #[arg(long)]
+    check: bool,
 }
 
 /// The environment spec as the launcher writes it for the replay server (which links no
@@ -140,6 +143,11 @@ fn main() -> anyhow::Result<()> {
         }
         None => ReplayConfig::default(),
     };
+    if cli.check {
+        Table::new(spec, &config).context("checking the replay config")?;
+        println!("replay config ok");
+        return Ok(());
+    }
     install_signal_handlers();
 
     let mut restored: Option<RestoreInfo> = None;
