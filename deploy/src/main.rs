@@ -1,42 +1,151 @@
-//! `mmrl`: the launcher. It will read one run config, start the replay server, the
-//! learner, N actors and the evaluator, supervise them and write the run directory
-//! (issue "Runs"). Until then it parses its command line and says plainly what is missing.
+//! `mmrl`: the launcher. It reads one run config, checks it (every process checks its own
+//! sections before anything starts), creates the run directory, starts the replay server,
+//! the learner, N actors and the evaluator, supervises them (restarts a crashed actor with
+//! backoff; stops or restarts the learner and the replay server per config), shows
+//! progress, shuts the run down cleanly on SIGINT/SIGTERM or when a budget is spent, and
+//! ends with a summary table (non-zero exit if anything failed). `--test` is the
+//! single-host test mode: a tiny run whose every stage is checked, PASS or FAIL.
 
+mod config;
+mod supervise;
+
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use anyhow::{Context, Result, bail};
 use clap::Parser;
+
+use config::RunFile;
 
 /// Launch an mmrl run.
 #[derive(Parser, Debug)]
 #[command(name = "mmrl", version, about)]
 struct Args {
-    /// Run config (TOML). Default: MERL on jaco/reach-duplo.
-    config: Option<std::path::PathBuf>,
-    /// Number of actor processes.
+    /// Run config (TOML). Default: MERL on jaco/reach-duplo (CPU preset without a GPU).
+    config: Option<PathBuf>,
+    /// Number of actor processes (overrides run.actors).
     #[arg(long)]
     actors: Option<usize>,
     /// Override one config key (`key=value`), repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
-    /// Single-host test mode: a short run of every process with tiny sizes.
+    /// Single-host test mode: a short run of every process with tiny sizes; prints PASS
+    /// or FAIL per check and exits 0 only if all pass.
     #[arg(long)]
     test: bool,
 }
 
-/// The parts a run needs that do not exist yet.
-const MISSING: &[&str] = &[
-    "the actor process (`mmrl-actor run`: envs, policy forward pass, step publishing)",
-    "the supervising launcher (start, restart and stop the processes; the run directory)",
-    "the jaco/* tasks (the default task, jaco/reach-duplo)",
-];
+/// The repository's `deploy/configs/` folder (baked in at build time).
+fn configs_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs")
+}
+
+fn has_gpu() -> bool {
+    std::process::Command::new("nvidia-smi")
+        .arg("-L")
+        .output()
+        .is_ok_and(|o| o.status.success() && !o.stdout.is_empty())
+}
+
+fn default_config(test: bool) -> PathBuf {
+    let name = if test {
+        "test.toml"
+    } else if has_gpu() {
+        "merl-reach-duplo.toml"
+    } else {
+        "merl-reach-duplo-cpu.toml"
+    };
+    configs_dir().join(name)
+}
+
+/// The mmrl binaries beside this one.
+fn binaries() -> Result<supervise::Binaries> {
+    let exe = std::env::current_exe().context("locating the mmrl binary")?;
+    let dir = exe.parent().context("the mmrl binary has no folder")?;
+    let find = |name: &str| -> Result<PathBuf> {
+        let path = dir.join(name);
+        if path.is_file() {
+            Ok(path)
+        } else {
+            bail!("{} not found beside {} (build the workspace: cargo build --release --workspace --bins)", name, exe.display())
+        }
+    };
+    Ok(supervise::Binaries { actor: find("mmrl-actor")?, replay: find("mmrl-replay")?, learner: find("mmrl-learner")? })
+}
+
+fn run_id(file: &RunFile) -> String {
+    file.run.id.clone().unwrap_or_else(|| {
+        let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        format!("run-{secs}-{}", std::process::id())
+    })
+}
+
+fn prepare(args: &Args) -> Result<supervise::Run> {
+    let config_path = args.config.clone().unwrap_or_else(|| default_config(args.test));
+    let mut overrides = args.overrides.clone();
+    if let Some(actors) = args.actors {
+        overrides.push(format!("run.actors={actors}"));
+    }
+    let (mut file, mut table) =
+        RunFile::load(&config_path, &overrides).with_context(|| format!("config {}", config_path.display()))?;
+    let id = run_id(&file);
+    file.run.id = Some(id.clone());
+    config::apply_override(&mut table, &format!("run.id=\"{id}\""))?;
+    let dir = Path::new(&file.run.dir).join(&id);
+    config::derive_settings(&mut table, &dir)?;
+    file = toml::Value::Table(table.clone()).try_into().context("re-reading the derived config")?;
+    if dir.join("config.toml").exists() {
+        bail!("run directory {} exists already: choose another run.id", dir.display());
+    }
+    for sub in ["logs", "checkpoints", "replay", "plots", "videos"] {
+        std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.join(sub).display()))?;
+    }
+    let resolved = toml::to_string(&table).context("writing the resolved config")?;
+    std::fs::write(dir.join("config.toml"), &resolved).context("writing config.toml")?;
+    let write_section = |name: &str, section: &toml::Table| -> Result<PathBuf> {
+        let path = dir.join(format!("{name}.toml"));
+        std::fs::write(&path, toml::to_string(section)?).with_context(|| format!("writing {}", path.display()))?;
+        Ok(path)
+    };
+    let replay_config = write_section("replay", &file.replay)?;
+    let learner_config = write_section("learner", &file.learner)?;
+    Ok(supervise::Run {
+        id,
+        dir,
+        file,
+        binaries: binaries()?,
+        replay_config,
+        learner_config,
+        test_mode: args.test,
+    })
+}
 
 fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
     let args = Args::parse();
-    tracing::debug!(?args, "mmrl launcher");
-    eprintln!("mmrl: a run cannot start yet; missing:");
-    for part in MISSING {
-        eprintln!("  - {part}");
+    let run = match prepare(&args) {
+        Ok(run) => run,
+        Err(err) => {
+            eprintln!("mmrl: {err:#}");
+            return ExitCode::from(2);
+        }
+    };
+    let runtime = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+        Ok(runtime) => runtime,
+        Err(err) => {
+            eprintln!("mmrl: cannot start the async runtime: {err}");
+            return ExitCode::from(2);
+        }
+    };
+    match runtime.block_on(supervise::run(run)) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(1),
+        Err(err) => {
+            eprintln!("mmrl: {err:#}");
+            ExitCode::from(1)
+        }
     }
-    eprintln!("see README.md (\"Status\") for what works today: deploy/test.sh and deploy/bench.sh");
-    ExitCode::from(2)
 }

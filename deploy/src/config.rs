@@ -1,0 +1,306 @@
+//! The run config: one TOML file for every process of a run. The launcher owns `[run]`
+//! ([`RunSection`]); `[env]`, `[actor]` and `[eval]` belong to `mmrl-actor`, `[replay]` to
+//! `mmrl-replay` and `[learner]` to `mmrl-learner`, each of which checks its sections
+//! (deny-unknown-fields) before the run starts. `--set key=value` overrides one key.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+/// What to do when the learner or the replay server dies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CrashPolicy {
+    /// Stop the run (and report the failure).
+    Stop,
+    /// Restart the process from its newest checkpoint.
+    Restart,
+}
+
+/// The launcher's own section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Run id (namespaces shared memory; names the run directory). Default: `run-<time>`.
+    pub id: Option<String>,
+    /// Parent folder of run directories.
+    pub dir: String,
+    /// Actor processes.
+    pub actors: usize,
+    /// Evaluator processes (0 or 1).
+    pub evaluators: usize,
+    /// Stop after this many agent steps summed over the actors.
+    pub max_env_steps: u64,
+    /// Stop after this many seconds of wall time.
+    pub max_seconds: f64,
+    /// Restarts allowed per actor before the run fails.
+    pub actor_max_restarts: u32,
+    /// First restart delay (doubles per restart of the same actor), seconds.
+    pub restart_backoff_s: f64,
+    /// The learner died: stop or restart (`--resume` from its newest checkpoint).
+    pub on_learner_crash: CrashPolicy,
+    /// The replay server died: stop or restart (it restores its newest checkpoint).
+    pub on_replay_crash: CrashPolicy,
+    /// Seconds a process gets to exit after SHUTDOWN + SIGTERM before SIGKILL.
+    pub shutdown_grace_s: f64,
+    /// Seconds between progress lines.
+    pub progress_every_s: f64,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection {
+            id: None,
+            dir: "runs".into(),
+            actors: 1,
+            evaluators: 1,
+            max_env_steps: 100_000,
+            max_seconds: 1800.0,
+            actor_max_restarts: 5,
+            restart_backoff_s: 1.0,
+            on_learner_crash: CrashPolicy::Stop,
+            on_replay_crash: CrashPolicy::Stop,
+            shutdown_grace_s: 30.0,
+            progress_every_s: 10.0,
+        }
+    }
+}
+
+/// The whole run file as the launcher sees it: its section typed, the others opaque
+/// (their owners check them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunFile {
+    /// The launcher's section.
+    #[serde(default)]
+    pub run: RunSection,
+    /// `mmrl-actor`: the task and its wrappers.
+    pub env: toml::Table,
+    /// `mmrl-actor`: acting settings.
+    #[serde(default)]
+    pub actor: toml::Table,
+    /// `mmrl-actor --eval`: evaluation settings.
+    #[serde(default)]
+    pub eval: toml::Table,
+    /// `mmrl-replay`: the table.
+    #[serde(default)]
+    pub replay: toml::Table,
+    /// `mmrl-learner`: the agent and its update loop.
+    #[serde(default)]
+    pub learner: toml::Table,
+}
+
+/// A config problem, named by key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {detail}")]
+    Read { path: String, detail: String },
+    #[error("{path}: {detail}")]
+    Parse { path: String, detail: String },
+    #[error("--set {0:?}: expected key=value")]
+    BadOverride(String),
+    #[error("--set {key}: {detail}")]
+    OverridePath { key: String, detail: String },
+    #[error("run.{key}: {detail}")]
+    Invalid { key: &'static str, detail: String },
+}
+
+/// Sets dotted `key` to `value` in `table` (the value parsed as TOML, else as a string).
+/// Intermediate tables must exist, so that a typo in a section name is an error here;
+/// the last key may be new (its owner's deny-unknown-fields check catches typos there).
+pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), ConfigError> {
+    let (key, raw) = assignment
+        .split_once('=')
+        .ok_or_else(|| ConfigError::BadOverride(assignment.to_string()))?;
+    let key = key.trim();
+    let raw = raw.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let parts: Vec<&str> = key.split('.').collect();
+    let Some((last, parents)) = parts.split_last() else {
+        return Err(ConfigError::BadOverride(assignment.to_string()));
+    };
+    let mut cursor = table;
+    for (depth, part) in parents.iter().enumerate() {
+        if depth == 0 && !cursor.contains_key(*part) {
+            // Top-level sections may be absent from the file (defaults); make them.
+            cursor.insert((*part).to_string(), toml::Value::Table(toml::Table::new()));
+        }
+        cursor = match cursor.get_mut(*part) {
+            Some(toml::Value::Table(inner)) => inner,
+            Some(_) => {
+                return Err(ConfigError::OverridePath {
+                    key: key.to_string(),
+                    detail: format!("{part} is not a table"),
+                });
+            }
+            None => {
+                return Err(ConfigError::OverridePath {
+                    key: key.to_string(),
+                    detail: format!("no table {part} in the config"),
+                });
+            }
+        };
+    }
+    cursor.insert((*last).to_string(), value);
+    Ok(())
+}
+
+fn get<'a>(table: &'a toml::Table, path: &[&str]) -> Option<&'a toml::Value> {
+    let (first, rest) = path.split_first()?;
+    rest.iter().try_fold(table.get(*first)?, |value, key| value.get(*key))
+}
+
+/// Fills the settings one process derives from another's, unless the config sets them:
+/// the replay's checkpoint folder (`<run dir>/replay`), its n-step window (the learner's
+/// `n_step`) and its samples-per-insert ratio (`updates_per_step × batch_size`: the
+/// update-to-data ratio is enforced by the replay's rate limiter).
+pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), ConfigError> {
+    let agent = ["learner", "agent"];
+    let kind = get(table, &[agent[0], agent[1], "kind"]).and_then(toml::Value::as_str).unwrap_or("merl");
+    let algo = if kind == "merl" { "ddpg" } else { "" };
+    let from_agent = |key: &str| -> Option<&toml::Value> {
+        if algo.is_empty() { get(table, &[agent[0], agent[1], key]) } else { get(table, &[agent[0], agent[1], algo, key]) }
+    };
+    let batch = from_agent("batch_size").and_then(toml::Value::as_integer).unwrap_or(256);
+    let n_step = from_agent("n_step").and_then(toml::Value::as_integer).unwrap_or(3);
+    let updates_per_step = get(table, &["learner", "run", "updates_per_step"])
+        .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
+        .unwrap_or(1.0);
+    let mut sets = Vec::new();
+    if get(table, &["replay", "checkpoint", "dir"]).is_none() {
+        let dir = run_dir.join("replay").display().to_string();
+        sets.push(format!("replay.checkpoint.dir={}", toml::Value::String(dir)));
+    }
+    if get(table, &["replay", "n_step"]).is_none() {
+        sets.push(format!("replay.n_step={n_step}"));
+    }
+    if get(table, &["replay", "rate_limiter", "samples_per_insert"]).is_none() && updates_per_step > 0.0 {
+        sets.push(format!("replay.rate_limiter.samples_per_insert={:?}", updates_per_step * batch as f64));
+    }
+    for set in sets {
+        for section in ["replay", "replay.checkpoint", "replay.rate_limiter"] {
+            ensure_table(table, section);
+        }
+        apply_override(table, &set)?;
+    }
+    Ok(())
+}
+
+fn ensure_table(table: &mut toml::Table, dotted: &str) {
+    let mut cursor = table;
+    for part in dotted.split('.') {
+        let entry = cursor.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let toml::Value::Table(inner) = entry else { return };
+        cursor = inner;
+    }
+}
+
+impl RunFile {
+    /// Reads a config file, applies overrides, and checks the launcher's section.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<(Self, toml::Table), ConfigError> {
+        let name = path.display().to_string();
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::Read { path: name.clone(), detail: e.to_string() })?;
+        let mut table: toml::Table =
+            toml::from_str(&text).map_err(|e| ConfigError::Parse { path: name.clone(), detail: e.to_string() })?;
+        for assignment in overrides {
+            apply_override(&mut table, assignment)?;
+        }
+        let file: RunFile = toml::Value::Table(table.clone())
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse { path: name, detail: e.to_string() })?;
+        file.validate()?;
+        Ok((file, table))
+    }
+
+    /// Checks what serde cannot in `[run]`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let run = &self.run;
+        let invalid = |key: &'static str, detail: &str| Err(ConfigError::Invalid { key, detail: detail.into() });
+        if run.actors == 0 || run.actors > 64 {
+            return invalid("actors", "must be in 1..=64 (the services are sized for it)");
+        }
+        if run.evaluators > 1 {
+            return invalid("evaluators", "must be 0 or 1");
+        }
+        if !(run.max_seconds > 0.0) {
+            return invalid("max_seconds", "must be positive");
+        }
+        if !(run.shutdown_grace_s > 0.0) || !(run.restart_backoff_s >= 0.0) || !(run.progress_every_s > 0.0) {
+            return invalid("shutdown_grace_s", "grace and progress period must be positive, backoff not negative");
+        }
+        if let Some(id) = &run.id {
+            mmrl_shared::ipc::check_run_id(id)
+                .map_err(|e| ConfigError::Invalid { key: "id", detail: e.to_string() })?;
+        }
+        if !self.env.contains_key("task") {
+            return Err(ConfigError::Parse { path: "config".into(), detail: "[env] needs `task`".into() });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = "[run]\nactors = 2\n[env]\ntask = \"dmc/cartpole-swingup\"\n[replay]\n[learner.agent]\nkind = \"merl\"\n";
+
+    fn table() -> toml::Table {
+        toml::from_str(BASE).unwrap()
+    }
+
+    #[test]
+    fn overrides_parse_values_and_name_bad_paths() {
+        let mut t = table();
+        apply_override(&mut t, "run.actors=4").unwrap();
+        apply_override(&mut t, "env.task = dmc/walker-walk").unwrap();
+        apply_override(&mut t, "learner.agent.kind=\"sac_state\"").unwrap();
+        apply_override(&mut t, "eval.episodes=3").unwrap();
+        assert_eq!(t["run"]["actors"].as_integer(), Some(4));
+        assert_eq!(t["env"]["task"].as_str(), Some("dmc/walker-walk"));
+        assert_eq!(t["learner"]["agent"]["kind"].as_str(), Some("sac_state"));
+        assert_eq!(t["eval"]["episodes"].as_integer(), Some(3));
+        assert!(matches!(apply_override(&mut t, "novalue"), Err(ConfigError::BadOverride(_))));
+        let err = apply_override(&mut t, "learner.agnt.kind=x").unwrap_err().to_string();
+        assert!(err.contains("agnt"), "{err}");
+        assert!(apply_override(&mut t, "env.task.x=1").is_err());
+    }
+
+    #[test]
+    fn derived_settings_follow_the_learner_unless_set() {
+        let mut t = table();
+        apply_override(&mut t, "learner.agent.ddpg={ batch_size = 64, n_step = 5 }").unwrap();
+        derive_settings(&mut t, Path::new("/runs/x")).unwrap();
+        assert_eq!(t["replay"]["n_step"].as_integer(), Some(5));
+        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(64.0));
+        assert_eq!(t["replay"]["checkpoint"]["dir"].as_str(), Some("/runs/x/replay"));
+        let mut t = table();
+        apply_override(&mut t, "replay.n_step=2").unwrap();
+        derive_settings(&mut t, Path::new("/r")).unwrap();
+        assert_eq!(t["replay"]["n_step"].as_integer(), Some(2));
+        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(256.0));
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_in_run_are_refused() {
+        let file: Result<RunFile, _> = toml::Value::Table(table()).try_into();
+        assert!(file.unwrap().validate().is_ok());
+        let mut t = table();
+        apply_override(&mut t, "run.actorz=1").unwrap();
+        let err = toml::Value::Table(t).try_into::<RunFile>().unwrap_err().to_string();
+        assert!(err.contains("actorz"), "{err}");
+        let mut t = table();
+        t.insert("bogus".into(), toml::Value::Table(toml::Table::new()));
+        assert!(toml::Value::Table(t).try_into::<RunFile>().is_err());
+        for bad in ["run.actors=0", "run.actors=65", "run.evaluators=2", "run.max_seconds=-1", "run.id=\"a/b\""] {
+            let mut t = table();
+            apply_override(&mut t, bad).unwrap();
+            let file: RunFile = toml::Value::Table(t).try_into().unwrap();
+            assert!(file.validate().is_err(), "{bad} accepted");
+        }
+    }
+}

@@ -1,0 +1,525 @@
+//! Starting, watching and stopping the processes of one run, the progress display, the
+//! run directory's launcher-written files (`episodes.csv`, `eval.csv`, `summary.txt`) and
+//! the test mode's checks.
+//!
+//! The launcher is one thread (a current-thread tokio runtime): it polls its children,
+//! its iceoryx2 subscribers (episodes, replay stats) and the learner's `metrics.csv` every
+//! 100 ms, and reacts to SIGINT/SIGTERM.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use mmrl_shared::ipc::{RunIpc, RunLimits};
+use mmrl_shared::wire::{EpisodeStats, ReplayStats, control_event};
+use tokio::process::{Child, Command};
+
+use crate::config::{CrashPolicy, RunFile};
+
+/// Paths of the process binaries.
+#[derive(Debug, Clone)]
+pub struct Binaries {
+    /// `mmrl-actor`.
+    pub actor: PathBuf,
+    /// `mmrl-replay`.
+    pub replay: PathBuf,
+    /// `mmrl-learner`.
+    pub learner: PathBuf,
+}
+
+/// A prepared run: config checked, run directory made.
+#[derive(Debug)]
+pub struct Run {
+    /// Run id.
+    pub id: String,
+    /// Run directory.
+    pub dir: PathBuf,
+    /// The config.
+    pub file: RunFile,
+    /// The binaries to start.
+    pub binaries: Binaries,
+    /// `[replay]` as its own file.
+    pub replay_config: PathBuf,
+    /// `[learner]` as its own file.
+    pub learner_config: PathBuf,
+    /// `--test`: check every stage and print PASS/FAIL.
+    pub test_mode: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Kind {
+    Replay,
+    Learner,
+    Actor(u32),
+    Eval,
+}
+
+impl Kind {
+    fn name(self) -> String {
+        match self {
+            Kind::Replay => "replay".into(),
+            Kind::Learner => "learner".into(),
+            Kind::Actor(i) => format!("actor-{i}"),
+            Kind::Eval => "eval".into(),
+        }
+    }
+}
+
+struct Proc {
+    kind: Kind,
+    child: Option<Child>,
+    restarts: u32,
+    restart_at: Option<Instant>,
+    last_exit: Option<String>,
+    failed: bool,
+}
+
+/// One evaluation round: the mean over its episodes.
+#[derive(Debug, Clone, Copy)]
+struct EvalPoint {
+    version: u64,
+    env_steps: u64,
+    mean_return: f64,
+    success_rate: f64,
+}
+
+struct Monitor {
+    episodes_csv: std::fs::File,
+    episodes: u64,
+    train_returns_random: Vec<f64>,
+    max_train_version: u64,
+    eval_rounds: BTreeMap<u64, Vec<EpisodeStats>>,
+    eval_points: Vec<EvalPoint>,
+    eval_episodes_per_round: u64,
+    replay: Option<ReplayStats>,
+    updates: u64,
+    started: Instant,
+}
+
+impl Monitor {
+    fn env_steps(&self) -> u64 {
+        self.replay.map_or(0, |s| s.inserts)
+    }
+
+    fn record(&mut self, stats: &EpisodeStats) -> Result<()> {
+        writeln!(
+            self.episodes_csv,
+            "{:.3},{},{},{},{},{},{},{:.6},{},{}",
+            self.started.elapsed().as_secs_f64(),
+            stats.actor,
+            stats.env_slot,
+            stats.episode,
+            stats.eval,
+            stats.policy_version,
+            stats.length,
+            stats.episode_return,
+            stats.success,
+            self.env_steps()
+        )?;
+        let env_steps = self.env_steps();
+        if stats.eval == 1 {
+            let round = self.eval_rounds.entry(stats.policy_version).or_default();
+            round.push(*stats);
+            if round.len() as u64 == self.eval_episodes_per_round {
+                let n = round.len() as f64;
+                self.eval_points.push(EvalPoint {
+                    version: stats.policy_version,
+                    env_steps,
+                    mean_return: round.iter().map(|e| e.episode_return).sum::<f64>() / n,
+                    success_rate: round.iter().map(|e| f64::from(e.success)).sum::<f64>() / n,
+                });
+            }
+        } else {
+            self.episodes += 1;
+            self.max_train_version = self.max_train_version.max(stats.policy_version);
+            if stats.policy_version == 0 {
+                self.train_returns_random.push(stats.episode_return);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Reads the `update` column of the last row of `metrics.csv`.
+fn learner_updates(run_dir: &Path) -> Option<u64> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.csv")).ok()?;
+    let mut lines = text.lines();
+    let header = lines.next()?;
+    let column = header.split(',').position(|c| c == "update")?;
+    let last = text.lines().last()?;
+    last.split(',').nth(column)?.parse::<f64>().ok().map(|v| v as u64)
+}
+
+impl Run {
+    fn limits(&self) -> RunLimits {
+        RunLimits { actors: self.file.run.actors, evaluators: self.file.run.evaluators }
+    }
+
+    fn spec_path(&self) -> PathBuf {
+        self.dir.join("spec.toml")
+    }
+
+    fn command(&self, kind: Kind, resume: bool) -> Result<Command> {
+        let limits = self.limits();
+        let (actors, evaluators) = (limits.actors.to_string(), limits.evaluators.to_string());
+        let config = self.dir.join("config.toml");
+        let mut command = match kind {
+            Kind::Replay => {
+                let mut c = Command::new(&self.binaries.replay);
+                c.arg("--run-id").arg(&self.id).arg("--spec").arg(self.spec_path());
+                c.arg("--config").arg(&self.replay_config);
+                c
+            }
+            Kind::Learner => {
+                let mut c = Command::new(&self.binaries.learner);
+                c.arg("--config").arg(&self.learner_config).arg("--run-dir").arg(&self.dir);
+                c.arg("--run-id").arg(&self.id).arg("--spec").arg(self.spec_path());
+                if resume {
+                    c.arg("--resume");
+                }
+                c
+            }
+            Kind::Actor(index) => {
+                let mut c = Command::new(&self.binaries.actor);
+                c.arg("run").arg("--config").arg(&config).arg("--run-id").arg(&self.id);
+                c.arg("--index").arg(index.to_string());
+                c
+            }
+            Kind::Eval => {
+                let mut c = Command::new(&self.binaries.actor);
+                c.arg("run").arg("--config").arg(&config).arg("--run-id").arg(&self.id);
+                c.arg("--eval").arg("--run-dir").arg(&self.dir);
+                c
+            }
+        };
+        command.arg("--actors").arg(&actors).arg("--evaluators").arg(&evaluators);
+        let log_path = self.dir.join("logs").join(format!("{}.log", kind.name()));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("opening {}", log_path.display()))?;
+        let err = log.try_clone()?;
+        command.stdin(Stdio::null()).stdout(log).stderr(err).kill_on_drop(true);
+        command.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()));
+        Ok(command)
+    }
+
+    /// Runs a checking command before the run starts; fails with its output.
+    fn preflight(&self, what: &str, program: &Path, args: &[&std::ffi::OsStr]) -> Result<String> {
+        let out = std::process::Command::new(program)
+            .args(args)
+            .output()
+            .with_context(|| format!("running {}", program.display()))?;
+        if !out.status.success() {
+            bail!("{what} refused the config:\n{}", String::from_utf8_lossy(&out.stderr).trim());
+        }
+        Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
+    }
+}
+
+fn spawn(run: &Run, proc: &mut Proc, resume: bool) -> Result<()> {
+    let child = run.command(proc.kind, resume)?.spawn().with_context(|| format!("starting {}", proc.kind.name()))?;
+    proc.child = Some(child);
+    Ok(())
+}
+
+fn signal(child: &Child, sig: libc::c_int) {
+    if let Some(pid) = child.id() {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe {
+            libc::kill(pid as libc::pid_t, sig);
+        }
+    }
+}
+
+/// Runs the run to its end; returns whether everything succeeded (and, in test mode,
+/// every check passed).
+pub async fn run(run: Run) -> Result<bool> {
+    let started = Instant::now();
+    let settings = run.file.run.clone();
+    let config = run.dir.join("config.toml");
+    // Every process checks its own sections before anything starts.
+    let spec_line = run.preflight(
+        "mmrl-actor",
+        &run.binaries.actor,
+        &["spec".as_ref(), "--config".as_ref(), config.as_os_str(), "--out".as_ref(), run.spec_path().as_os_str()],
+    )?;
+    let spec = run.spec_path();
+    run.preflight(
+        "mmrl-replay",
+        &run.binaries.replay,
+        &["--check".as_ref(), "--run-id".as_ref(), run.id.as_ref(), "--spec".as_ref(), spec.as_os_str(), "--config".as_ref(), run.replay_config.as_os_str()],
+    )?;
+    run.preflight(
+        "mmrl-learner",
+        &run.binaries.learner,
+        &["--check".as_ref(), "--config".as_ref(), run.learner_config.as_os_str(), "--run-dir".as_ref(), run.dir.as_os_str(), "--spec".as_ref(), spec.as_os_str()],
+    )?;
+    println!("mmrl: run {} in {}", run.id, run.dir.display());
+    println!("mmrl: {spec_line}");
+    mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
+
+    let ipc = RunIpc::join(&run.id, "launcher", run.limits())?;
+    let episodes_service = ipc.episodes()?;
+    let episodes = episodes_service.subscriber_builder().create().map_err(|e| anyhow::anyhow!("episodes subscriber: {e:?}"))?;
+    let stats_service = ipc.replay_stats()?;
+    let stats = stats_service.subscriber_builder().create().map_err(|e| anyhow::anyhow!("replay stats subscriber: {e:?}"))?;
+    let control = ipc.control()?;
+    let notifier = control.notifier_builder().create().map_err(|e| anyhow::anyhow!("control notifier: {e:?}"))?;
+
+    let mut csv = std::fs::File::create(run.dir.join("episodes.csv"))?;
+    writeln!(csv, "wall_s,actor,env_slot,episode,eval,policy_version,length,return,success,env_steps")?;
+    let eval_episodes = run.file.eval.get("episodes").and_then(toml::Value::as_integer).unwrap_or(5).max(1) as u64;
+    let mut monitor = Monitor {
+        episodes_csv: csv,
+        episodes: 0,
+        train_returns_random: Vec::new(),
+        max_train_version: 0,
+        eval_rounds: BTreeMap::new(),
+        eval_points: Vec::new(),
+        eval_episodes_per_round: eval_episodes,
+        replay: None,
+        updates: 0,
+        started,
+    };
+
+    let mut kinds = vec![Kind::Replay, Kind::Learner];
+    kinds.extend((0..settings.actors as u32).map(Kind::Actor));
+    if settings.evaluators == 1 {
+        kinds.push(Kind::Eval);
+    }
+    let mut procs: Vec<Proc> = kinds
+        .into_iter()
+        .map(|kind| Proc { kind, child: None, restarts: 0, restart_at: None, last_exit: None, failed: false })
+        .collect();
+    for proc in &mut procs {
+        spawn(&run, proc, false)?;
+    }
+
+    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    let mut tick = tokio::time::interval(Duration::from_millis(100));
+    let mut last_progress = Instant::now();
+    let mut last_metrics = Instant::now();
+    let mut stop_reason: Option<String> = None;
+    let mut failure = false;
+    let mut last_steps = (Instant::now(), 0u64, 0u64);
+
+    while stop_reason.is_none() {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => stop_reason = Some("SIGINT".into()),
+            _ = sigterm.recv() => stop_reason = Some("SIGTERM".into()),
+            _ = tick.tick() => {}
+        }
+        while let Ok(Some(sample)) = episodes.receive() {
+            monitor.record(&sample)?;
+        }
+        while let Ok(Some(sample)) = stats.receive() {
+            monitor.replay = Some(*sample);
+        }
+        if last_metrics.elapsed() >= Duration::from_secs(1) {
+            if let Some(updates) = learner_updates(&run.dir) {
+                monitor.updates = updates;
+            }
+            last_metrics = Instant::now();
+        }
+        for proc in &mut procs {
+            if let Some(at) = proc.restart_at {
+                if Instant::now() >= at {
+                    proc.restart_at = None;
+                    let resume = proc.kind == Kind::Learner;
+                    spawn(&run, proc, resume)?;
+                    println!("mmrl: restarted {} (restart {})", proc.kind.name(), proc.restarts);
+                }
+                continue;
+            }
+            let Some(child) = proc.child.as_mut() else { continue };
+            let Some(status) = child.try_wait()? else { continue };
+            proc.child = None;
+            proc.last_exit = Some(status.to_string());
+            let name = proc.kind.name();
+            match proc.kind {
+                Kind::Learner if status.success() => {
+                    stop_reason.get_or_insert_with(|| "the learner finished its updates".into());
+                }
+                Kind::Learner | Kind::Replay => {
+                    let policy = if proc.kind == Kind::Learner { settings.on_learner_crash } else { settings.on_replay_crash };
+                    eprintln!("mmrl: {name} exited ({status}); see {}", run.dir.join("logs").join(format!("{name}.log")).display());
+                    if policy == CrashPolicy::Restart && proc.restarts < settings.actor_max_restarts {
+                        proc.restarts += 1;
+                        proc.restart_at = Some(Instant::now() + Duration::from_secs_f64(settings.restart_backoff_s));
+                    } else {
+                        proc.failed = true;
+                        failure = true;
+                        stop_reason.get_or_insert_with(|| format!("{name} exited ({status})"));
+                    }
+                }
+                Kind::Actor(_) | Kind::Eval => {
+                    eprintln!("mmrl: {name} exited ({status}); see {}", run.dir.join("logs").join(format!("{name}.log")).display());
+                    if proc.restarts < settings.actor_max_restarts {
+                        let backoff = settings.restart_backoff_s * 2f64.powi(proc.restarts as i32);
+                        proc.restarts += 1;
+                        proc.restart_at = Some(Instant::now() + Duration::from_secs_f64(backoff));
+                    } else {
+                        proc.failed = true;
+                        failure = true;
+                        stop_reason.get_or_insert_with(|| format!("{name} kept crashing ({status})"));
+                    }
+                }
+            }
+        }
+        if monitor.env_steps() >= settings.max_env_steps {
+            stop_reason.get_or_insert_with(|| format!("{} env steps reached", settings.max_env_steps));
+        }
+        if started.elapsed().as_secs_f64() >= settings.max_seconds {
+            stop_reason.get_or_insert_with(|| format!("{} s wall time reached", settings.max_seconds));
+        }
+        if last_progress.elapsed().as_secs_f64() >= settings.progress_every_s {
+            let (then, steps_then, updates_then) = last_steps;
+            let dt = then.elapsed().as_secs_f64().max(1e-9);
+            let steps = monitor.env_steps();
+            let eval = monitor.eval_points.last().map_or("-".to_string(), |p| {
+                format!("{:.1} (success {:.2}, v{})", p.mean_return, p.success_rate, p.version)
+            });
+            println!(
+                "[{:>6.0}s] env steps {} ({:.0}/s) | updates {} ({:.1}/s) | episodes {} | eval return {} | replay size {}",
+                started.elapsed().as_secs_f64(),
+                steps,
+                (steps - steps_then.min(steps)) as f64 / dt,
+                monitor.updates,
+                (monitor.updates - updates_then.min(monitor.updates)) as f64 / dt,
+                monitor.episodes,
+                eval,
+                monitor.replay.map_or(0, |s| s.size),
+            );
+            last_steps = (Instant::now(), steps, monitor.updates);
+            last_progress = Instant::now();
+        }
+    }
+    let reason = stop_reason.unwrap_or_default();
+    println!("mmrl: stopping: {reason}");
+
+    // Shutdown: the control event and SIGTERM; processes flush checkpoints and exit.
+    notifier.notify_with_custom_event_id(iceoryx2::prelude::EventId::new(control_event::SHUTDOWN)).ok();
+    for proc in &mut procs {
+        proc.restart_at = None;
+        if let Some(child) = &proc.child {
+            signal(child, libc::SIGTERM);
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs_f64(settings.shutdown_grace_s);
+    let mut killed = Vec::new();
+    loop {
+        let mut alive = 0;
+        for proc in &mut procs {
+            if let Some(child) = proc.child.as_mut() {
+                match child.try_wait()? {
+                    Some(status) => {
+                        proc.last_exit = Some(status.to_string());
+                        if !status.success() {
+                            proc.failed = true;
+                        }
+                        proc.child = None;
+                    }
+                    None => alive += 1,
+                }
+            }
+        }
+        while let Ok(Some(sample)) = episodes.receive() {
+            monitor.record(&sample)?;
+        }
+        while let Ok(Some(sample)) = stats.receive() {
+            monitor.replay = Some(*sample);
+        }
+        if alive == 0 {
+            break;
+        }
+        if Instant::now() >= deadline {
+            for proc in &mut procs {
+                if let Some(child) = proc.child.as_mut() {
+                    child.start_kill().ok();
+                    child.wait().await.ok();
+                    proc.last_exit = Some("killed after the grace period".into());
+                    proc.failed = true;
+                    killed.push(proc.kind.name());
+                    proc.child = None;
+                }
+            }
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    if let Some(updates) = learner_updates(&run.dir) {
+        monitor.updates = updates;
+    }
+    drop((episodes, stats, notifier, episodes_service, stats_service, control, ipc));
+    mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
+    let leftovers = mmrl_shared::ipc::run_files(&run.id);
+
+    // eval.csv: the learning curve.
+    let mut eval_csv = std::fs::File::create(run.dir.join("eval.csv"))?;
+    writeln!(eval_csv, "policy_version,env_steps,mean_return,success_rate")?;
+    for p in &monitor.eval_points {
+        writeln!(eval_csv, "{},{},{:.6},{:.4}", p.version, p.env_steps, p.mean_return, p.success_rate)?;
+    }
+
+    let any_failed = failure || procs.iter().any(|p| p.failed);
+    let mut summary = String::new();
+    summary.push_str(&format!("run {} — stopped: {reason}\n\n", run.id));
+    summary.push_str("| process | restarts | last exit |\n|---|---:|---|\n");
+    for proc in &procs {
+        summary.push_str(&format!(
+            "| {} | {} | {} |\n",
+            proc.kind.name(),
+            proc.restarts,
+            proc.last_exit.as_deref().unwrap_or("-")
+        ));
+    }
+    let random = if monitor.train_returns_random.is_empty() {
+        "-".to_string()
+    } else {
+        format!("{:.2}", monitor.train_returns_random.iter().sum::<f64>() / monitor.train_returns_random.len() as f64)
+    };
+    let final_eval = monitor.eval_points.last().map_or("-".to_string(), |p| {
+        format!("{:.2} (success rate {:.2}, policy version {})", p.mean_return, p.success_rate, p.version)
+    });
+    summary.push_str(&format!(
+        "\nenv steps {} | updates {} | episodes {} | wall {:.0} s\nfinal eval return {final_eval}\nrandom policy return (training episodes before the first weights) {random}\n",
+        monitor.env_steps(),
+        monitor.updates,
+        monitor.episodes,
+        started.elapsed().as_secs_f64()
+    ));
+    print!("\n{summary}");
+    std::fs::write(run.dir.join("summary.txt"), &summary)?;
+
+    if !run.test_mode {
+        return Ok(!any_failed);
+    }
+    let replay = monitor.replay.unwrap_or_default();
+    let nonempty = |dir: &Path| std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
+    let metrics_rows = std::fs::read_to_string(run.dir.join("metrics.csv")).map_or(0, |t| t.lines().count());
+    let checks = [
+        ("all processes started and stayed up (no restart)", procs.iter().all(|p| p.restarts == 0)),
+        ("steps stored in the replay", replay.inserts > 0 && replay.size > 0),
+        ("batches sampled by the learner", replay.samples > 0 && monitor.updates > 0),
+        ("learner metrics written", metrics_rows >= 2),
+        ("weight versions reached the actors", monitor.max_train_version >= 1),
+        ("evaluation reported", !monitor.eval_points.is_empty()),
+        ("eval video written", run.dir.join("videos").join("eval.gif").is_file()),
+        ("learner checkpoint written", nonempty(&run.dir.join("checkpoints"))),
+        ("replay checkpoint written", nonempty(&run.dir.join("replay"))),
+        ("clean shutdown (every process exited 0, none killed)", killed.is_empty() && !any_failed),
+        ("no shared-memory files left", leftovers.is_empty()),
+    ];
+    println!();
+    for (name, ok) in &checks {
+        println!("{} {name}", if *ok { "PASS" } else { "FAIL" });
+    }
+    let passed = checks.iter().filter(|(_, ok)| *ok).count();
+    println!("{passed} passed, {} failed", checks.len() - passed);
+    Ok(checks.iter().all(|(_, ok)| *ok))
+}
