@@ -202,11 +202,13 @@ pub type WrappedEnv = FrameStack<ActionRepeat<NormalizeActions<Box<dyn Env>>>>;
 pub fn make_env(config: &EnvConfig) -> Result<WrappedEnv, EnvError> {
     let base: Box<dyn Env> = if config.task.starts_with("dmc/") {
         Box::new(DmcEnv::new(&config.task, &config.dmc)?)
+    } else if config.task.starts_with("jaco/") {
+        // The Jaco tasks take the same render settings and pixels switch.
+        let jaco = crate::jaco::JacoConfig { render: config.dmc.render.clone(), pixels: config.dmc.pixels };
+        Box::new(crate::jaco::JacoEnv::new(&config.task, &jaco)?)
     } else {
-        return Err(EnvError::UnknownTask {
-            name: config.task.clone(),
-            known: crate::dmc::TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", "),
-        });
+        let names = crate::dmc::TASKS.iter().map(|t| t.name).chain(crate::jaco::TASKS.iter().map(|t| t.name));
+        return Err(EnvError::UnknownTask { name: config.task.clone(), known: names.collect::<Vec<_>>().join(", ") });
     };
     let normalized = NormalizeActions::new(base)?;
     let repeated = ActionRepeat::new(normalized, config.wrappers.action_repeat)?;
