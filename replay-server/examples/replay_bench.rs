@@ -1,0 +1,276 @@
+//! Replay benchmark (driven by `benchmarks/replay/run.sh`): 84×84×3 frames, frame stack 3,
+//! 42 proprio, 9 actions. Prints figures as `key=value` lines:
+//! - `insert_steps_per_s`: steps/s stored by the `mmrl-replay` binary from 2 actor
+//!   processes over iceoryx2 (this binary in `actor` mode);
+//! - `transitions_per_s_1w` / `transitions_per_s_all`: batch 256, n-step 3, one worker and
+//!   every core;
+//! - `sequences_per_s`: 32 sub-sequences of 32 steps per batch;
+//! - `assembly_gb_s` against `gather_gb_s`, a random 21 KB-gather memcpy measured here;
+//! - `rss_per_step` against `step_bytes` (one frame plus its vectors).
+
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use mmrl_replay::config::RateLimiterConfig;
+use mmrl_replay::{ReplayConfig, Table};
+use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
+use mmrl_shared::wire::{
+    EnvSpec, EnvSpecParams, SCHEMA_VERSION, SampleRequest, StepHeader, sample_kind, step_flags,
+};
+
+const EPISODE: u32 = 1000;
+
+fn spec() -> anyhow::Result<EnvSpec> {
+    Ok(EnvSpec::new(&EnvSpecParams {
+        task: "bench/replay",
+        image: (3, 84, 84),
+        proprio_size: 42,
+        state_size: 0,
+        action_low: &[-1.0; 9],
+        action_high: &[1.0; 9],
+        frame_stack: 3,
+    })?)
+}
+
+const SPEC_TOML: &str = "task = \"bench/replay\"\nimage = [3, 84, 84]\nproprio_size = 42\nstate_size = 0\n\
+    action_low = [-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0]\n\
+    action_high = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]\nframe_stack = 3\n";
+
+fn header(spec: &EnvSpec, actor: u32, index: u64) -> StepHeader {
+    let step_index = (index % u64::from(EPISODE)) as u32;
+    let flags = if step_index == 0 {
+        step_flags::FIRST
+    } else if step_index + 1 == EPISODE {
+        step_flags::TRUNCATED
+    } else {
+        0
+    };
+    StepHeader {
+        schema_version: SCHEMA_VERSION,
+        actor,
+        env_slot: 0,
+        step_index,
+        episode: index / u64::from(EPISODE),
+        policy_version: 0,
+        layout_hash: spec.layout_hash,
+        reward: (index % 7) as f32 * 0.1,
+        discount: 1.0,
+        flags,
+        reserved: [0; 7],
+    }
+}
+
+fn frame(index: u64, bytes: usize) -> Vec<u8> {
+    (0..bytes).map(|i| (i as u64 ^ index.wrapping_mul(2654435761)) as u8).collect()
+}
+
+fn rss_bytes() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|kb| kb.parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+/// `actor` mode: publish `steps` steps as fast as backpressure allows.
+fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
+    let spec = spec()?;
+    let layout = spec.step_layout();
+    let ipc = RunIpc::join(run_id, &format!("bench-actor-{actor}"), RunLimits { actors: 2, evaluators: 0 })?;
+    let service = ipc.steps(&spec)?;
+    let publisher = ipc.step_publisher(&service, &spec, Duration::from_secs(10))?;
+    let frames: Vec<Vec<u8>> = (0..16).map(|i| frame(i, layout.frame_len)).collect();
+    let proprio = [0.25f32; 42];
+    let action = [0.5f32; 9];
+    for index in 0..steps {
+        let h = header(&spec, actor, index);
+        let parts = StepParts { frame: &frames[(index % 16) as usize], proprio: &proprio, state: &[], action: &action };
+        write_step(&publisher, &layout, &h, parts)?.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+    }
+    Ok(())
+}
+
+fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<f64> {
+    let run_id = format!("replay-bench-{}", std::process::id());
+    let dir = std::env::temp_dir().join(&run_id);
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join("spec.toml"), SPEC_TOML)?;
+    std::fs::write(
+        dir.join("replay.toml"),
+        "capacity = 20000\nstats_period_s = 0.05\n[rate_limiter]\nmin_size_to_sample = 1\n",
+    )?;
+    let exe = std::env::current_exe()?;
+    let server_exe = exe
+        .parent()
+        .and_then(|p| p.parent())
+        .map(|p| p.join("mmrl-replay"))
+        .ok_or_else(|| anyhow::anyhow!("no target folder"))?;
+    let mut server = Command::new(&server_exe)
+        .args(["--run-id", &run_id, "--actors", "2"])
+        .arg("--spec")
+        .arg(dir.join("spec.toml"))
+        .arg("--config")
+        .arg(dir.join("replay.toml"))
+        .env("RUST_LOG", "warn")
+        .spawn()?;
+    let ipc = RunIpc::join(&run_id, "bench-main", RunLimits { actors: 2, evaluators: 0 })?;
+    let stats = ipc.replay_stats()?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    // Wait for the server to publish stats (it is up).
+    let start = Instant::now();
+    while stats.receive().map_err(|e| anyhow::anyhow!("{e:?}"))?.is_none() {
+        if start.elapsed() > Duration::from_secs(20) {
+            anyhow::bail!("the replay server did not start");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let spawn_actor = |actor: u32| -> anyhow::Result<Child> {
+        Ok(Command::new(&exe)
+            .args(["actor", &run_id, &actor.to_string(), &steps_per_actor.to_string()])
+            .spawn()?)
+    };
+    let mut actors = vec![spawn_actor(0)?, spawn_actor(1)?];
+    // Time from the first stored step to the last.
+    let total = 2 * steps_per_actor;
+    let mut first: Option<(Instant, u64)> = None;
+    let mut last = (Instant::now(), 0u64);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while last.1 < total && Instant::now() < deadline {
+        if let Some(sample) = stats.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            let inserts = sample.payload().inserts;
+            let now = Instant::now();
+            if first.is_none() && inserts > 0 {
+                first = Some((now, inserts));
+            }
+            last = (now, inserts);
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    for actor in actors.iter_mut() {
+        let _ = actor.wait();
+    }
+    let _ = server.kill();
+    let _ = server.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    let (t0, n0) = first.ok_or_else(|| anyhow::anyhow!("no steps stored"))?;
+    Ok((last.1 - n0) as f64 / (last.0 - t0).as_secs_f64().max(1e-9))
+}
+
+fn request(spec: &EnvSpec, kind: u32, batch: u32, len: u32) -> SampleRequest {
+    SampleRequest {
+        schema_version: SCHEMA_VERSION,
+        kind,
+        batch,
+        n_step: 3,
+        sequence_len: len,
+        timeout_ms: 1000,
+        gamma: 0.99,
+        reserved: 0,
+        request_id: 0,
+        layout_hash: spec.layout_hash,
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("actor") {
+        let index: u32 = args[3].parse()?;
+        let steps: u64 = args[4].parse()?;
+        return actor(&args[2], index, steps);
+    }
+    let capacity: u64 = std::env::var("BENCH_CAPACITY").ok().and_then(|v| v.parse().ok()).unwrap_or(50_000);
+    let seconds: f64 = std::env::var("BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
+    let spec = spec()?;
+    let layout = spec.step_layout();
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let config = ReplayConfig {
+        capacity,
+        workers: cores,
+        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, ..Default::default() },
+        ..Default::default()
+    };
+
+    // Memory: RSS growth while filling (the ring is calloc'd, pages count once written).
+    let rss_before = rss_bytes();
+    let table = Table::new(spec, &config)?;
+    let frames: Vec<Vec<u8>> = (0..64).map(|i| frame(i, layout.frame_len)).collect();
+    let proprio = [0.25f32; 42];
+    let action = [0.5f32; 9];
+    let mut payload = vec![0u8; layout.total];
+    let fill = capacity + capacity / 10;
+    let started = Instant::now();
+    for index in 0..fill {
+        let actor = (index % 2) as u32;
+        let h = header(&spec, actor, index / 2);
+        layout.write(&mut payload, &frames[(index % 64) as usize], &proprio, &[], &action)?;
+        table.insert(&h, &payload)?;
+    }
+    let insert_in_process = fill as f64 / started.elapsed().as_secs_f64();
+    let rss_per_step = (rss_bytes().saturating_sub(rss_before)) as f64 / capacity as f64;
+    let step_bytes = layout.total as f64;
+
+    // Random 21 KB gather memcpy baseline over the same amount of memory.
+    let source = vec![7u8; (capacity as usize) * layout.frame_len];
+    let batch = 256usize;
+    let frames_per_batch = batch * 6;
+    let mut out = vec![0u8; frames_per_batch * layout.frame_len];
+    let mut rng = mmrl_replay::selector::SplitMix64(1);
+    let mut gathered = 0u64;
+    let started = Instant::now();
+    while started.elapsed().as_secs_f64() < seconds {
+        for chunk in out.chunks_exact_mut(layout.frame_len) {
+            let at = rng.below(capacity) as usize * layout.frame_len;
+            chunk.copy_from_slice(&source[at..at + layout.frame_len]);
+        }
+        gathered += out.len() as u64;
+    }
+    let gather_gb_s = gathered as f64 / started.elapsed().as_secs_f64() / 1e9;
+    drop(source);
+
+    let transitions = request(&spec, sample_kind::TRANSITIONS, batch as u32, 0);
+    let mut response = vec![0u8; table.response_bytes(&transitions)?];
+    let time_sampling = |req: &SampleRequest, workers: usize, out: &mut Vec<u8>| -> anyhow::Result<(f64, f64)> {
+        out.resize(table.response_bytes(req)?, 0);
+        table.sample_into_with(req, out, workers)?; // warm-up
+        let started = Instant::now();
+        let mut batches = 0u64;
+        while started.elapsed().as_secs_f64() < seconds {
+            table.sample_into_with(req, out, workers)?;
+            batches += 1;
+        }
+        let per_s = batches as f64 / started.elapsed().as_secs_f64();
+        Ok((per_s * f64::from(req.batch), per_s * out.len() as f64))
+    };
+    let (t1, _) = time_sampling(&transitions, 1, &mut response)?;
+    let (t_all, bytes_all) = time_sampling(&transitions, cores, &mut response)?;
+    let sequences = request(&spec, sample_kind::SEQUENCES, 32, 32);
+    let (s_all, _) = time_sampling(&sequences, cores, &mut response)?;
+    let assembly_gb_s = bytes_all / 1e9;
+    drop(table);
+
+    let steps_per_actor: u64 = std::env::var("BENCH_ACTOR_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000);
+    let insert_ipc = match insert_from_processes(steps_per_actor) {
+        Ok(rate) => rate,
+        Err(err) => {
+            eprintln!("insert from processes failed: {err:#}");
+            0.0
+        }
+    };
+
+    println!("cores={cores}");
+    println!("capacity={capacity}");
+    println!("insert_steps_per_s={insert_ipc:.0}");
+    println!("insert_steps_per_s_in_process={insert_in_process:.0}");
+    println!("transitions_per_s_1w={t1:.0}");
+    println!("transitions_per_s_all={t_all:.0}");
+    println!("sequences_per_s={:.0}", s_all);
+    println!("sequence_batches_per_s={:.1}", s_all / 32.0);
+    println!("assembly_gb_s={assembly_gb_s:.2}");
+    println!("gather_gb_s={gather_gb_s:.2}");
+    println!("assembly_vs_gather={:.2}", assembly_gb_s / gather_gb_s);
+    println!("rss_per_step={rss_per_step:.0}");
+    println!("step_bytes={step_bytes:.0}");
+    println!("memory_ratio={:.3}", rss_per_step / step_bytes);
+    Ok(())
+}
