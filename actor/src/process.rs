@@ -49,7 +49,8 @@ pub struct ActorConfig {
     pub random_steps: u64,
     /// libtorch threads for the policy forward pass (1: actors scale by processes).
     pub torch_threads: i32,
-    /// Seconds a step may wait for the replay server to drain before the actor fails.
+    /// Seconds one send waits for the replay server to drain before it is logged and sent
+    /// again (the replay's rate limiter holds actors back while the learner catches up).
     pub step_send_timeout_s: f64,
     /// Base seed; env slot s of actor a gets episode seeds derived from (seed, a, s, episode).
     pub seed: u64,
@@ -61,7 +62,7 @@ impl Default for ActorConfig {
             envs_per_actor: 1,
             random_steps: 4000,
             torch_threads: 1,
-            step_send_timeout_s: 60.0,
+            step_send_timeout_s: 10.0,
             seed: 1,
         }
     }
@@ -390,11 +391,19 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
             ..StepHeader::versioned()
         };
         let parts = StepParts { frame: &t.frame, proprio: &t.proprio, state: &t.state, action: &slot.prev_action };
-        write_step(publisher, &layout, &header, parts)
-            .map_err(|e| ProcessError::Transport(e.to_string()))?
-            .send()
-            .map_err(|e| ProcessError::Transport(format!("step not delivered (replay server not draining for {timeout:?}?): {e:?}")))?;
-        Ok(())
+        // Backpressure: while the replay's rate limiter holds inserts back (a slow
+        // learner), the send waits up to `timeout` and then fails without delivering;
+        // the same step is sent again until it is taken or the actor is told to stop.
+        loop {
+            let sample = write_step(publisher, &layout, &header, parts).map_err(|e| ProcessError::Transport(e.to_string()))?;
+            match sample.send() {
+                Ok(_) => return Ok(()),
+                Err(e) if !stopped(stop) => {
+                    tracing::warn!(error = ?e, waited_s = timeout.as_secs_f64(), "actor/backpressure_wait: the replay server holds steps back; sending again");
+                }
+                Err(e) => return Err(ProcessError::Transport(format!("step not delivered at shutdown: {e:?}"))),
+            }
+        }
     };
     for (index, slot) in slots.iter().enumerate() {
         send(&publisher, index, slot, policy.version)?;

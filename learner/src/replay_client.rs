@@ -108,10 +108,21 @@ impl BatchSource for ReplaySource {
             layout_hash: self.spec.layout_hash,
         };
         self.next_id += 1;
-        let pending = self.client.send_copy(request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
         let start = Instant::now();
         // The server answers within its own timeout; allow it a margin.
         let deadline = self.timeout + Duration::from_secs(2);
+        // A request sent while no server is connected (the replay server still starting,
+        // or restarting) reaches nobody: wait for a server and send again.
+        let pending = loop {
+            let pending = self.client.send_copy(request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
+            if pending.number_of_server_connections() > 0 {
+                break pending;
+            }
+            if start.elapsed() > deadline {
+                return Err(ReplayError::NoResponse(deadline));
+            }
+            let _ = self.ipc.node().wait(Duration::from_millis(20));
+        };
         loop {
             match pending.receive() {
                 Ok(Some(response)) => {
