@@ -1,0 +1,141 @@
+//! Environment throughput for `benchmarks/envs/run.sh` (run on one core): per task, env
+//! steps/s with pixels (physics + 84x84 render + proprio/state), without pixels, and at
+//! dm_control's render settings; physics steps/s; frames/s; and a bare loop of `mj_step`
+//! x n_sub_steps + render of the same model, the baseline the env step is compared with.
+//! Prints one JSON line per task.
+//!
+//! Usage: env_bench [seconds per measurement] [task ...]
+
+use std::time::{Duration, Instant};
+
+use mmrl_actor::dmc::{DmcConfig, DmcEnv, TASKS, find_task};
+use mmrl_actor::env::Env;
+use mmrl_actor::render::RenderConfig;
+use mmrl_actor::rng::RandomState;
+
+/// Runs `f` repeatedly for at least `budget`; returns calls per second.
+fn rate(budget: Duration, mut f: impl FnMut()) -> f64 {
+    // Warm-up.
+    for _ in 0..3 {
+        f();
+    }
+    let start = Instant::now();
+    let mut n = 0u64;
+    while start.elapsed() < budget || n < 5 {
+        f();
+        n += 1;
+    }
+    n as f64 / start.elapsed().as_secs_f64()
+}
+
+fn env_rate(task: &str, config: &DmcConfig, budget: Duration) -> anyhow::Result<f64> {
+    let mut env = DmcEnv::new(task, config)?;
+    let spec = *env.spec();
+    let mut rng = RandomState::new(0);
+    env.reset(0)?;
+    let mut failure = None;
+    let r = rate(budget, || {
+        let a: Vec<f32> =
+            spec.low().iter().zip(spec.high()).map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32).collect();
+        match env.step(&a) {
+            Ok(t) if t.last() => {
+                if let Err(e) = env.reset(0) {
+                    failure = Some(e);
+                }
+            }
+            Ok(_) => {}
+            Err(e) => failure = Some(e),
+        }
+    });
+    match failure {
+        Some(e) => Err(e.into()),
+        None => Ok(r),
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let seconds: f64 = args.first().map(|s| s.parse()).transpose()?.unwrap_or(1.0);
+    let tasks: Vec<String> = if args.len() > 1 {
+        args[1..].to_vec()
+    } else {
+        TASKS.iter().map(|t| t.name.to_string()).collect()
+    };
+    let budget = Duration::from_secs_f64(seconds);
+    for task in &tasks {
+        find_task(task).ok_or_else(|| anyhow::anyhow!("unknown task {task}"))?;
+        let fast = DmcConfig::with_pixels();
+        let env_no_pixels = env_rate(task, &DmcConfig::without_pixels(), budget)?;
+        let slow = DmcConfig { render: RenderConfig::dm_control_defaults(), pixels: true };
+        let env_pixels_dm_settings = env_rate(task, &slow, budget / 2)?;
+
+        // The full env step against the bare loop (mj_step x n_sub_steps + one render) on the
+        // same model, scene and simulation (the env's own), interleaved in short rounds so
+        // that load from other processes hits both alike.
+        let mut env = DmcEnv::new(task, &fast)?;
+        env.reset(0)?;
+        let spec = *env.spec();
+        let n_sub = env.n_sub_steps();
+        let mut rng = RandomState::new(0);
+        let mut frame = vec![0u8; 84 * 84 * 3];
+        let rounds = 10;
+        let slice = budget / rounds;
+        let (mut env_n, mut env_t, mut bare_n, mut bare_t) = (0u64, 0.0, 0u64, 0.0);
+        for _ in 0..rounds {
+            let start = Instant::now();
+            while start.elapsed() < slice || env_n == 0 {
+                let a: Vec<f32> =
+                    spec.low().iter().zip(spec.high()).map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32).collect();
+                if env.step(&a)?.last() {
+                    env.reset(0)?;
+                }
+                env_n += 1;
+            }
+            env_t += start.elapsed().as_secs_f64();
+            let (renderer, data) = env.renderer_and_data();
+            let renderer = renderer.ok_or_else(|| anyhow::anyhow!("no renderer"))?;
+            let start = Instant::now();
+            while start.elapsed() < slice || bare_n == 0 {
+                for _ in 0..n_sub {
+                    data.step();
+                }
+                renderer.render_hwc(data, &mut frame)?;
+                bare_n += 1;
+            }
+            bare_t += start.elapsed().as_secs_f64();
+        }
+        let env_pixels = env_n as f64 / env_t;
+        let bare = bare_n as f64 / bare_t;
+        let (renderer, data) = env.renderer_and_data();
+        let renderer = renderer.ok_or_else(|| anyhow::anyhow!("no renderer"))?;
+        let mut render_failed = None;
+        let frames = rate(budget / 2, || {
+            if let Err(e) = renderer.render_hwc(data, &mut frame) {
+                render_failed = Some(e);
+            }
+        });
+        if let Some(e) = render_failed {
+            return Err(e.into());
+        }
+        let physics = rate(budget / 2, || {
+            for _ in 0..100 {
+                data.step();
+            }
+        }) * 100.0;
+        println!(
+            "{}",
+            serde_json::json!({
+                "task": task,
+                "n_sub_steps": n_sub,
+                "env_steps_per_s": env_pixels,
+                "env_steps_per_s_no_pixels": env_no_pixels,
+                "env_steps_per_s_dm_settings": env_pixels_dm_settings,
+                "bare_steps_per_s": bare,
+                "physics_steps_per_s": physics,
+                "frames_per_s": frames,
+                "env_over_bare": env_pixels / bare,
+            })
+        );
+    }
+    Ok(())
+}
