@@ -289,7 +289,8 @@ impl Table {
         };
         let per_step = record + std::mem::size_of::<StepMeta>() + selector_bytes;
         let fits = config.byte_budget / per_step as u64;
-        let mut capacity = config.capacity.min(fits - fits / 33);
+        // Keep room in the budget for the ring's slack slots (about 1/32 of the capacity).
+        let mut capacity = config.capacity.min(fits.saturating_sub((fits / 33).max(8)));
         let needed = u64::from(spec.frame_stack) + u64::from(config.n_step) + 1;
         if capacity < needed {
             return Err(TableError::BudgetTooSmall {
@@ -300,7 +301,7 @@ impl Table {
             });
         }
         capacity = capacity.max(needed);
-        let slack = (capacity / 32).max(8);
+        let slack = (capacity / 32).max(8).min(fits.saturating_sub(capacity)).max(1);
         let geometry = Geometry { capacity, slots: capacity + slack };
         let limiter = RateLimiter::new(&config.rate_limiter, capacity, config.max_times_sampled)?;
         let ring = Ring::new(geometry.slots as usize, layout.total)?;
@@ -1466,6 +1467,39 @@ mod tests {
         assert!(view.f32s("reward").unwrap().iter().all(|&r| r == 1.0));
         // The actor comes back mid-episode: refused until a FIRST step.
         assert!(step(&table, 0, 2, 0, 1.0).is_err());
+    }
+
+    #[test]
+    fn a_pinned_slot_is_never_overwritten() {
+        let table = Table::new(spec(), &config(16, 1)).unwrap();
+        let slots = table.geometry.slots;
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        let pin = {
+            let mut state = table.lock();
+            table.pin(&mut state, 0)
+        };
+        for index in 1..slots as u32 {
+            step(&table, 0, index, 0, 1.0).unwrap();
+        }
+        // The next insert would reuse step 0's slot while a reader holds it.
+        let err = step(&table, 0, slots as u32, 0, 1.0).unwrap_err();
+        assert!(matches!(err, InsertError::Timeout { why: "a batch reading the oldest slot", .. }), "{err}");
+        table.unpin(pin);
+        step(&table, 0, slots as u32, 0, 1.0).unwrap();
+        assert_eq!(table.stats().size, 16);
+    }
+
+    #[test]
+    fn the_byte_budget_caps_the_capacity() {
+        let mut cfg = config(1000, 1);
+        let per_step = Table::new(spec(), &cfg).unwrap().bytes_per_step() as u64;
+        cfg.byte_budget = 200 * per_step;
+        let table = Table::new(spec(), &cfg).unwrap();
+        assert!(table.capacity() < 200 && table.capacity() > 150, "{}", table.capacity());
+        assert!(table.geometry.slots * per_step <= cfg.byte_budget);
+        cfg.byte_budget = 3 * per_step;
+        let err = Table::new(spec(), &cfg).unwrap_err();
+        assert!(matches!(err, TableError::BudgetTooSmall { .. }), "{err}");
     }
 
     #[test]
