@@ -637,6 +637,47 @@ mod tests {
         assert_eq!(t.state.len(), 5);
     }
 
+    /// One frame per domain: not blank, not uniform, and the same bits for the same seed.
+    #[test]
+    fn every_domain_renders_a_real_deterministic_image() {
+        for name in [
+            "dmc/walker-walk",
+            "dmc/reacher-easy",
+            "dmc/cartpole-swingup",
+            "dmc/ball_in_cup-catch",
+            "dmc/quadruped-walk",
+            "dmc/humanoid-walk",
+        ] {
+            let frame = |seed| {
+                let mut env = DmcEnv::new(name, &DmcConfig::with_pixels()).unwrap();
+                env.reset(seed).unwrap();
+                let n = env.spec().action_size as usize;
+                env.step(&vec![0.2; n]).unwrap().frame
+            };
+            let f = frame(4);
+            let (distinct, spread) = colour_stats(&crate::render::chw_to_hwc(&f, 84, 84));
+            assert!(distinct > 30 && spread > 8.0, "{name}: {distinct} colours, spread {spread}");
+            assert_eq!(f, frame(4), "{name}: same seed, same frame");
+        }
+    }
+
+    #[test]
+    fn action_repeat_on_a_real_task_sums_the_single_steps() {
+        use crate::wrappers::ActionRepeat;
+        let mut single = DmcEnv::new("dmc/walker-run", &DmcConfig::without_pixels()).unwrap();
+        let mut repeated = ActionRepeat::new(DmcEnv::new("dmc/walker-run", &DmcConfig::without_pixels()).unwrap(), 2).unwrap();
+        single.reset(9).unwrap();
+        repeated.reset(9).unwrap();
+        for i in 0..5 {
+            let a = [0.1 * i as f32; 6];
+            let r1 = single.step(&a).unwrap().reward;
+            let last = single.step(&a).unwrap();
+            let t = repeated.step(&a).unwrap();
+            assert_eq!(t.reward, r1 + last.reward);
+            assert_eq!(t.proprio, last.proprio);
+        }
+    }
+
     #[test]
     fn every_task_resets_and_steps_with_dm_control_sizes() {
         // (task, proprio + state = dm_control's observation size, action size, sub-steps)
