@@ -1,16 +1,22 @@
 #!/usr/bin/env bash
-# deploy/test.sh — the whole test suite: setup (idempotent), then every workspace test.
+# deploy/test.sh — the whole test suite: setup (idempotent), the workspace's binaries (the
+# multi-process tests start them), every workspace test, then the single-host test mode
+# of a real run (`deploy/run.sh --test`).
 #
-# Prints nextest's per-test lines and its summary; exits non-zero on any failure.
-# Extra arguments go to nextest (e.g. `deploy/test.sh -p mmrl-replay`).
+# Prints nextest's per-test lines and summary, then the test run's PASS/FAIL lines; exits
+# non-zero on any failure. Extra arguments go to nextest (e.g. `deploy/test.sh -p mmrl-replay`).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 deploy/setup.sh
+cargo build --workspace --bins --quiet
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --workspace --no-fail-fast "$@"
   # nextest does not run doctests.
   cargo test --workspace --doc --quiet
 else
   cargo test --workspace --no-fail-fast "$@"
+fi
+if [ "$#" -eq 0 ]; then
+  deploy/run.sh --test --set run.dir=\"target/test-runs\"
 fi

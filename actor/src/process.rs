@@ -485,27 +485,38 @@ fn run_eval(
     let mut last_evaluated = 0u64;
     let mut steps = 0u64;
     let mut round = 0u64;
+    // Round 0 is the uniform random policy (version 0): the baseline the launcher reports.
+    let mut rng = RandomState::new((episode_seed(config.actor.seed, who.index, usize::MAX - 1, 0) & 0xffff_ffff) as u32);
+    let mut random_done = false;
     while !stopped(stop) {
         poll(policy)?;
-        let due = policy.version > 0
-            && (last_evaluated == 0 || policy.version >= last_evaluated + config.eval.every_versions);
+        let random_round = !random_done;
+        let due = random_round
+            || (policy.version > 0
+                && (last_evaluated == 0 || policy.version >= last_evaluated + config.eval.every_versions));
         if !due {
             std::thread::sleep(Duration::from_millis(50));
             continue;
         }
-        last_evaluated = policy.version;
+        random_done = true;
+        let version = if random_round { 0 } else { policy.version };
+        last_evaluated = version;
         let mut frames = Vec::new();
         for episode in 0..config.eval.episodes {
             let seed = episode_seed(config.actor.seed ^ 0xe5a1, who.index, episode as usize, round);
             let mut t = env.reset(seed)?;
-            let keep_frames = episode == 0 && who.run_dir.is_some();
+            let keep_frames = episode == 0 && who.run_dir.is_some() && !random_round;
             let (mut total, mut success, mut length) = (0.0, false, 0u32);
             while !t.last() && !stopped(stop) {
                 if keep_frames {
                     frames.push(t.frame.clone());
                 }
-                let action = policy.act(&[env.stacked()], &[t.proprio.clone()], &[t.state.clone()])?;
-                t = env.step(&action[0])?;
+                let action = if random_round {
+                    (0..env.spec().action_size).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()
+                } else {
+                    policy.act(&[env.stacked()], &[t.proprio.clone()], &[t.state.clone()])?.remove(0)
+                };
+                t = env.step(&action)?;
                 total += t.reward;
                 success |= t.success;
                 length += 1;
@@ -519,7 +530,7 @@ fn run_eval(
                 actor: who.index,
                 length,
                 episode: round * u64::from(config.eval.episodes) + u64::from(episode),
-                policy_version: policy.version,
+                policy_version: version,
                 actor_env_steps: steps,
                 episode_return: total,
                 success: u8::from(success),
@@ -528,7 +539,7 @@ fn run_eval(
                 ..Default::default()
             };
             episodes.send_copy(stats).map_err(|e| ProcessError::Transport(format!("episodes: {e:?}")))?;
-            tracing::info!(version = policy.version, episode_return = total, success, "eval/episode");
+            tracing::info!(version, episode_return = total, success, "eval/episode");
         }
         if let (Some(dir), false) = (&who.run_dir, frames.is_empty()) {
             let spec = env.spec();

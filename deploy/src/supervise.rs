@@ -478,16 +478,21 @@ pub async fn run(run: Run) -> Result<bool> {
             proc.last_exit.as_deref().unwrap_or("-")
         ));
     }
-    let random = if monitor.train_returns_random.is_empty() {
-        "-".to_string()
-    } else {
-        format!("{:.2}", monitor.train_returns_random.iter().sum::<f64>() / monitor.train_returns_random.len() as f64)
+    // The evaluator's round 0 is the uniform random policy; without an evaluator, the
+    // training episodes played before the first weights arrived stand in.
+    let random = match monitor.eval_points.iter().find(|p| p.version == 0) {
+        Some(p) => format!("{:.2} (success rate {:.2}, evaluator)", p.mean_return, p.success_rate),
+        None if !monitor.train_returns_random.is_empty() => format!(
+            "{:.2} (training episodes before the first weights)",
+            monitor.train_returns_random.iter().sum::<f64>() / monitor.train_returns_random.len() as f64
+        ),
+        None => "-".to_string(),
     };
-    let final_eval = monitor.eval_points.last().map_or("-".to_string(), |p| {
+    let final_eval = monitor.eval_points.iter().rev().find(|p| p.version > 0).map_or("-".to_string(), |p| {
         format!("{:.2} (success rate {:.2}, policy version {})", p.mean_return, p.success_rate, p.version)
     });
     summary.push_str(&format!(
-        "\nenv steps {} | updates {} | episodes {} | wall {:.0} s\nfinal eval return {final_eval}\nrandom policy return (training episodes before the first weights) {random}\n",
+        "\nenv steps {} | updates {} | episodes {} | wall {:.0} s\nfinal eval return {final_eval}\nrandom policy return {random}\n",
         monitor.env_steps(),
         monitor.updates,
         monitor.episodes,
@@ -508,7 +513,8 @@ pub async fn run(run: Run) -> Result<bool> {
         ("batches sampled by the learner", replay.samples > 0 && monitor.updates > 0),
         ("learner metrics written", metrics_rows >= 2),
         ("weight versions reached the actors", monitor.max_train_version >= 1),
-        ("evaluation reported", !monitor.eval_points.is_empty()),
+        ("random-policy baseline evaluated", monitor.eval_points.iter().any(|p| p.version == 0)),
+        ("evaluation of learned weights reported", monitor.eval_points.iter().any(|p| p.version > 0)),
         ("eval video written", run.dir.join("videos").join("eval.gif").is_file()),
         ("learner checkpoint written", nonempty(&run.dir.join("checkpoints"))),
         ("replay checkpoint written", nonempty(&run.dir.join("replay"))),

@@ -1,0 +1,82 @@
+//! End-to-end test of the launcher: `mmrl --test` starts the real replay server, learner,
+//! actor and evaluator processes with tiny sizes; every stage must pass, the shutdown must
+//! be clean, and the run directory must hold what docs/architecture.md lists.
+//!
+//! It uses the binaries of the workspace's build (deploy/test.sh runs
+//! `cargo build --workspace --bins` before the tests).
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test exe");
+    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>");
+    let path = profile_dir.join(name);
+    assert!(
+        path.is_file(),
+        "{} is missing: build the workspace's binaries first (cargo build --workspace --bins; deploy/test.sh does)",
+        path.display()
+    );
+    path
+}
+
+#[test]
+fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
+    let runs = std::env::temp_dir().join(format!("mmrl-launcher-test-{}", std::process::id()));
+    std::fs::create_dir_all(&runs).unwrap();
+    let run_id = format!("launcher-test-{}", std::process::id());
+    let out = Command::new(binary("mmrl"))
+        .arg("--test")
+        .arg("--set")
+        .arg(format!("run.dir={:?}", runs.display().to_string()))
+        .arg("--set")
+        .arg(format!("run.id={run_id:?}"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{stderr}");
+    assert!(stdout.contains("0 failed") && !stdout.contains("FAIL"), "{stdout}");
+    let dir = runs.join(&run_id);
+    for file in ["config.toml", "spec.toml", "metrics.csv", "episodes.csv", "eval.csv", "summary.txt", "videos/eval.gif"] {
+        let path = dir.join(file);
+        assert!(path.is_file() && std::fs::metadata(&path).unwrap().len() > 0, "{} missing or empty", path.display());
+    }
+    for log in ["replay", "learner", "actor-0", "eval"] {
+        assert!(dir.join("logs").join(format!("{log}.log")).is_file(), "log of {log} missing");
+    }
+    for folder in ["checkpoints", "replay"] {
+        assert!(std::fs::read_dir(dir.join(folder)).unwrap().next().is_some(), "{folder}/ is empty");
+    }
+    // The resolved config is complete: it names the run and the derived replay settings.
+    let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    assert!(config.contains(&run_id) && config.contains("samples_per_insert"), "{config}");
+    assert!(mmrl_shared::ipc::run_files(&run_id).is_empty(), "shared memory left behind");
+    std::fs::remove_dir_all(&runs).ok();
+}
+
+#[test]
+fn a_bad_config_fails_before_any_process_starts_and_names_the_key() {
+    let runs = std::env::temp_dir().join(format!("mmrl-launcher-bad-{}", std::process::id()));
+    for (set, expected) in [
+        ("run.actorz=2", "actorz"),
+        ("env.task=\"dmc/no-such-task\"", "no-such-task"),
+        ("replay.capacityy=5", "capacityy"),
+        ("learner.agent.ddpg.batch_sise=5", "batch_sise"),
+        ("run.actors=0", "run.actors"),
+    ] {
+        let out = Command::new(binary("mmrl"))
+            .arg("--test")
+            .arg("--set")
+            .arg(format!("run.dir={:?}", runs.display().to_string()))
+            .arg("--set")
+            .arg(set)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{set} was accepted");
+        assert!(stderr.contains(expected), "{set}: the error does not name {expected}:\n{stderr}");
+        assert!(!String::from_utf8_lossy(&out.stdout).contains("mmrl: run "), "{set}: a run started");
+    }
+    std::fs::remove_dir_all(&runs).ok();
+}
