@@ -5,12 +5,21 @@ import sys
 
 
 def load(path):
+  """Per task, the best value of every rate over the rounds (ratios recomputed)."""
   out = {}
   with open(path) as f:
     for line in f:
       if line.startswith('{'):
         row = json.loads(line)
-        out[row['task']] = row
+        best = out.setdefault(row['task'], {})
+        for k, v in row.items():
+          if isinstance(v, float):
+            best[k] = max(best.get(k, v), v)
+          else:
+            best[k] = v
+  for row in out.values():
+    if 'bare_steps_per_s' in row:
+      row['env_over_bare'] = row['env_steps_per_s'] / row['bare_steps_per_s']
   return out
 
 
