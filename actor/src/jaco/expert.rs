@@ -27,6 +27,10 @@ const DAMPING: f64 = 0.02;
 const APPROACH_HEIGHT: f64 = 0.1;
 /// TCP height over the box centre while grasping.
 const GRASP_OFFSET: f64 = 0.0;
+/// Where a grasped box's centre settles relative to the pinch site, along the site's x
+/// axis (the thumb side) and y axis, measured from successful grasps: the hand is placed
+/// so that the box centre starts there and the three fingers close on it evenly.
+const GRASP_CENTRE: [f64; 2] = [0.012, -0.006];
 /// The fingers count as closed on the box (or open) when every finger turns slower than
 /// this (rad/s) ...
 const FINGER_STILL: f64 = 0.05;
@@ -86,6 +90,15 @@ fn yaw_of_quat(q: [f64; 4]) -> f64 {
     (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
 }
 
+/// The TCP position that puts the box centre `obj` at [`GRASP_CENTRE`] of a hand turned
+/// by `yaw`.
+fn grasp_point(obj: [f64; 3], yaw: f64) -> [f64; 3] {
+    let r = down_rotation(yaw);
+    let (x_axis, y_axis) = ([r[0], r[3]], [r[1], r[4]]);
+    let [cx, cy] = GRASP_CENTRE;
+    [obj[0] - cx * x_axis[0] - cy * y_axis[0], obj[1] - cx * x_axis[1] - cy * y_axis[1], obj[2]]
+}
+
 /// Whether the fingers have stopped moving (closed on the box, or fully open).
 fn fingers_done(env: &JacoEnv, steps: u32) -> bool {
     let still = env.ids().finger_dof.iter().all(|&d| env.data().qvel()[d].abs() < FINGER_STILL);
@@ -131,7 +144,7 @@ impl ScriptedExpert {
             }
             (_, Phase::Approach) => {
                 self.yaw = box_yaw;
-                let goal = above(obj, APPROACH_HEIGHT);
+                let goal = above(grasp_point(obj, box_yaw), APPROACH_HEIGHT);
                 if distance(&tcp, &goal) < 0.015 && self.phase_steps > 3 {
                     self.go(Phase::Descend, tcp);
                 }
@@ -139,7 +152,7 @@ impl ScriptedExpert {
             }
             (_, Phase::Descend) => {
                 self.yaw = box_yaw;
-                let goal = above(obj, GRASP_OFFSET);
+                let goal = above(grasp_point(obj, box_yaw), GRASP_OFFSET);
                 if distance(&tcp, &goal) < 0.006 || self.phase_steps > 40 {
                     self.go(Phase::Close, tcp);
                 }
