@@ -2,7 +2,8 @@
 # Replay benchmark (issue 4): the mmrl table against TorchRL's ReplayBuffer, in one run on
 # this machine. 84x84x3 frames, frame stack 3, 42 proprio, 9 actions; batch 256, n-step 3.
 #   - ours: replay-server/examples/replay_bench.rs (inserts from 2 actor processes through
-#     the mmrl-replay binary over iceoryx2; transitions/s with 1 worker and all cores;
+#     the mmrl-replay binary over iceoryx2, and transitions/s a learner process receives
+#     from it over the sample service; in-process transitions/s with 1 worker and all cores;
 #     sequences/s at 32x32; assembly GB/s against a random 21 KB-gather memcpy measured in
 #     the same process; resident bytes per stored step against frame + vectors);
 #   - TorchRL 0.14.1 (LazyTensorStorage, stacked obs and next obs) in its own venv
@@ -40,6 +41,7 @@ floors=$(awk -v s="$vs_torchrl" -v m="$(get memory_ratio)" -v t="$memory_vs_torc
 echo "RESULT replay insert_steps_per_s=$(get insert_steps_per_s)" \
     "transitions_per_s_1w=$(get transitions_per_s_1w)" \
     "transitions_per_s_all=$(get transitions_per_s_all)" \
+    "transitions_per_s_ipc=$(get transitions_per_s_ipc)" \
     "sequences_per_s=$(get sequences_per_s)" \
     "assembly_gb_s=$(get assembly_gb_s) gather_gb_s=$(get gather_gb_s)" \
     "assembly_vs_gather=$(get assembly_vs_gather)" \

@@ -4,6 +4,8 @@
 //!   processes over iceoryx2 (this binary in `actor` mode);
 //! - `transitions_per_s_1w` / `transitions_per_s_all`: batch 256, n-step 3, one worker and
 //!   every core;
+//! - `transitions_per_s_ipc`: the same batches received by a learner process over the
+//!   `sample` service (2 requests in flight);
 //! - `sequences_per_s`: 32 sub-sequences of 32 steps per batch;
 //! - `assembly_gb_s` against `gather_gb_s`, a random 21 KB-gather memcpy measured here;
 //! - `rss_per_step` against `step_bytes` (one frame plus its vectors).
@@ -92,7 +94,7 @@ fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<f64> {
+fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
     let run_id = format!("replay-bench-{}", std::process::id());
     let dir = std::env::temp_dir().join(&run_id);
     std::fs::create_dir_all(&dir)?;
@@ -130,7 +132,7 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<f64> {
             .args(["actor", &run_id, &actor.to_string(), &steps_per_actor.to_string()])
             .spawn()?)
     };
-    let mut actors = vec![spawn_actor(0)?, spawn_actor(1)?];
+    let mut actors = [spawn_actor(0)?, spawn_actor(1)?];
     // Time from the first stored step to the last.
     let total = 2 * steps_per_actor;
     let mut first: Option<(Instant, u64)> = None;
@@ -150,11 +152,47 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<f64> {
     for actor in actors.iter_mut() {
         let _ = actor.wait();
     }
+    let (t0, n0) = first.ok_or_else(|| anyhow::anyhow!("no steps stored"))?;
+    let insert_rate = (last.1 - n0) as f64 / (last.0 - t0).as_secs_f64().max(1e-9);
+
+    // A learner process's view: transitions/s over the `sample` service, 2 requests in flight.
+    let spec = spec()?;
+    let sample = ipc.sample(&spec)?;
+    let client = sample.client_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let req = request(&spec, sample_kind::TRANSITIONS, 256, 0);
+    let mut in_flight = std::collections::VecDeque::new();
+    let mut received = 0u64;
+    let mut checksum = 0u64;
+    let seconds: f64 = std::env::var("BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
+    let started = Instant::now();
+    let mut measuring_from = None;
+    while started.elapsed().as_secs_f64() < seconds + 1.0 {
+        while in_flight.len() < 2 {
+            in_flight.push_back(client.send_copy(req).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+        }
+        let Some(pending) = in_flight.front() else { break };
+        if let Some(response) = pending.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+            if response.user_header().status == mmrl_shared::wire::batch_status::OK {
+                let bytes = response.payload();
+                checksum = checksum.wrapping_add(u64::from(bytes[bytes.len() / 2]));
+                if measuring_from.is_none() && started.elapsed().as_secs_f64() >= 1.0 {
+                    measuring_from = Some((Instant::now(), received));
+                }
+                received += 256;
+            }
+            drop(response);
+            in_flight.pop_front();
+        } else {
+            std::thread::yield_now();
+        }
+    }
+    let ipc_rate = measuring_from.map_or(0.0, |(t, n)| (received - n) as f64 / t.elapsed().as_secs_f64());
+    std::hint::black_box(checksum);
+    drop(in_flight);
     let _ = server.kill();
     let _ = server.wait();
     let _ = std::fs::remove_dir_all(&dir);
-    let (t0, n0) = first.ok_or_else(|| anyhow::anyhow!("no steps stored"))?;
-    Ok((last.1 - n0) as f64 / (last.0 - t0).as_secs_f64().max(1e-9))
+    Ok((insert_rate, ipc_rate))
 }
 
 fn request(spec: &EnvSpec, kind: u32, batch: u32, len: u32) -> SampleRequest {
@@ -250,11 +288,11 @@ fn main() -> anyhow::Result<()> {
     drop(table);
 
     let steps_per_actor: u64 = std::env::var("BENCH_ACTOR_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000);
-    let insert_ipc = match insert_from_processes(steps_per_actor) {
-        Ok(rate) => rate,
+    let (insert_ipc, sample_ipc) = match insert_from_processes(steps_per_actor) {
+        Ok(rates) => rates,
         Err(err) => {
             eprintln!("insert from processes failed: {err:#}");
-            0.0
+            (0.0, 0.0)
         }
     };
 
@@ -263,6 +301,7 @@ fn main() -> anyhow::Result<()> {
     println!("insert_steps_per_s={insert_ipc:.0}");
     println!("insert_steps_per_s_in_process={insert_in_process:.0}");
     println!("transitions_per_s_1w={t1:.0}");
+    println!("transitions_per_s_ipc={sample_ipc:.0}");
     println!("transitions_per_s_all={t_all:.0}");
     println!("sequences_per_s={:.0}", s_all);
     println!("sequence_batches_per_s={:.1}", s_all / 32.0);
