@@ -321,11 +321,14 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
                 continue;
             }
             let bytes = table.response_bytes(&request).unwrap_or(HEADER_BYTES);
-            let mut response = item.active.loan_slice(bytes).map_err(|e| anyhow::anyhow!("loan {bytes} bytes: {e:?}"))?;
-            match table.sample_into_with(&request, response.payload_mut(), workers) {
-                Ok(_) => {}
-                Err(err) => tracing::debug!(%err, "sample not served"),
+            let mut response =
+                item.active.loan_slice_uninit(bytes).map_err(|e| anyhow::anyhow!("loan {bytes} bytes: {e:?}"))?;
+            // Straight into the response memory, no zeroing pass first.
+            if let Err(err) = table.sample_into_uninit(&request, response.payload_mut(), workers) {
+                tracing::debug!(%err, "sample not served");
             }
+            // SAFETY: `sample_into_uninit` initializes every byte of the slice it is given.
+            let mut response = unsafe { response.assume_init() };
             let header = decode_header(response.payload()).map_err(|e| anyhow::anyhow!("{e}"))?;
             *response.user_header_mut() = header;
             response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;

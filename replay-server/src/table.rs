@@ -35,7 +35,24 @@ use mmrl_shared::validate::{
     REJECTION_KINDS, Rejection, RequestLimits, check_sample_request, check_step,
 };
 
-use crate::batch::{ArraySpec, BatchLayout, HEADER_BYTES, empty_header, encode_header};
+use std::mem::MaybeUninit;
+
+use crate::batch::{ArraySpec, BatchLayout, ENCODED_HEADER_BYTES, HEADER_BYTES, empty_header, encode_header};
+
+type Out = MaybeUninit<u8>;
+
+/// Writes an encoded header into possibly uninitialized response memory.
+fn put_header(header: &mmrl_shared::wire::BatchHeader, out: &mut [Out]) {
+    let mut bytes = [0u8; ENCODED_HEADER_BYTES];
+    encode_header(header, &mut bytes);
+    out[..ENCODED_HEADER_BYTES].write_copy_of_slice(&bytes);
+}
+
+fn zero(out: &mut [Out]) {
+    for byte in out {
+        byte.write(0);
+    }
+}
 use crate::config::{ReplayConfig, SelectorKind};
 use crate::limiter::{LimiterError, RateLimiter};
 use crate::ring::{Ring, RingAllocError};
@@ -728,7 +745,52 @@ impl Table {
         out: &mut [u8],
         workers: usize,
     ) -> Result<SampleSummary, SampleError> {
-        let reject = |table: &Table, out: &mut [u8], reason: Reason, detail: String| {
+        // SAFETY: MaybeUninit<u8> has the layout of u8, and the table writes only
+        // initialized bytes through this view, so `out` stays initialized.
+        let out = unsafe { &mut *(out as *mut [u8] as *mut [Out]) };
+        self.sample_into_uninit(request, out, workers)
+    }
+
+    /// [`Table::sample_into_with`] into uninitialized memory (a loaned response, without
+    /// zeroing it first). Every byte of `out` is initialized when this returns, whatever
+    /// the result: arrays, header, and zeros in the gaps.
+    pub fn sample_into_uninit(
+        &self,
+        request: &SampleRequest,
+        out: &mut [Out],
+        workers: usize,
+    ) -> Result<SampleSummary, SampleError> {
+        match self.sample_impl(request, out, workers) {
+            Ok((summary, layout)) => {
+                zero(&mut out[ENCODED_HEADER_BYTES..HEADER_BYTES]);
+                let mut end = HEADER_BYTES;
+                for array in &layout.arrays {
+                    zero(&mut out[end..array.offset]);
+                    end = array.offset + layout.rows * array.row_bytes;
+                }
+                zero(&mut out[end..]);
+                Ok(summary)
+            }
+            Err(err) => {
+                if err == SampleError::Shutdown && out.len() >= HEADER_BYTES {
+                    let header =
+                        empty_header(batch_status::SHUTDOWN, 0, request.request_id, self.spec.layout_hash);
+                    put_header(&header, out);
+                }
+                let written = if out.len() >= HEADER_BYTES { ENCODED_HEADER_BYTES } else { 0 };
+                zero(&mut out[written..]);
+                Err(err)
+            }
+        }
+    }
+
+    fn sample_impl(
+        &self,
+        request: &SampleRequest,
+        out: &mut [Out],
+        workers: usize,
+    ) -> Result<(SampleSummary, BatchLayout), SampleError> {
+        let reject = |table: &Table, out: &mut [Out], reason: Reason, detail: String| {
             table.count_reject(reason);
             if out.len() >= HEADER_BYTES {
                 let header = empty_header(
@@ -737,7 +799,7 @@ impl Table {
                     request.request_id,
                     table.spec.layout_hash,
                 );
-                encode_header(&header, out);
+                put_header(&header, out);
             }
             Err(SampleError::Rejected { reason, detail })
         };
@@ -776,7 +838,7 @@ impl Table {
                     request.request_id,
                     self.spec.layout_hash,
                 );
-                encode_header(&header, out);
+                put_header(&header, out);
                 return Err(SampleError::Timeout {
                     waited_ms: (now - start).as_millis() as u64,
                     why: if limiter_ok { "items in the table" } else { "the rate limiter" },
@@ -806,8 +868,8 @@ impl Table {
         self.copy_rows(&plan, &layout, out, workers.max(1).min(rows));
 
         self.unpin(pin);
-        encode_header(&layout.header(request.request_id, self.spec.layout_hash), out);
-        Ok(SampleSummary { rows, bytes: layout.total, waited })
+        put_header(&layout.header(request.request_id, self.spec.layout_hash), out);
+        Ok((SampleSummary { rows, bytes: layout.total, waited }, layout))
     }
 
     /// True when a batch of `batch` items would be served now without waiting.
@@ -862,7 +924,7 @@ impl Table {
         state: &mut State,
         request: &SampleRequest,
         layout: &BatchLayout,
-        out: &mut [u8],
+        out: &mut [Out],
     ) -> Result<Plan, (Reason, String)> {
         let rows = layout.rows;
         let depth = self.frame_stack as usize;
@@ -925,7 +987,7 @@ impl Table {
         state: &mut State,
         request: &SampleRequest,
         layout: &BatchLayout,
-        out: &mut [u8],
+        out: &mut [Out],
     ) -> Result<Plan, (Reason, String)> {
         let rows = layout.rows;
         let len = request.sequence_len as usize;
@@ -1017,7 +1079,7 @@ impl Table {
 
     /// Copies the per-step payload parts of a plan into the response, rows split between
     /// `workers` threads.
-    fn copy_rows(&self, plan: &Plan, layout: &BatchLayout, out: &mut [u8], workers: usize) {
+    fn copy_rows(&self, plan: &Plan, layout: &BatchLayout, out: &mut [Out], workers: usize) {
         let names: &[&str] = match plan.kind {
             PlanKind::Transitions { .. } => &[
                 crate::batch_names::OBS,
@@ -1062,7 +1124,7 @@ impl Table {
         });
     }
 
-    fn copy_part(&self, plan: &Plan, rows: std::ops::Range<usize>, mut slices: Vec<&mut [u8]>) {
+    fn copy_part(&self, plan: &Plan, rows: std::ops::Range<usize>, mut slices: Vec<&mut [Out]>) {
         let l = &self.layout;
         let frame = l.frame_len;
         let proprio = l.proprio_offset..l.state_offset;
@@ -1079,10 +1141,10 @@ impl Table {
                     let ids = &plan.ids[row * plan.width..(row + 1) * plan.width];
                     let stack = depth * frame;
                     for (index, &id) in ids[..depth].iter().enumerate() {
-                        obs[local * stack + index * frame..][..frame].copy_from_slice(&record(id)[..frame]);
+                        obs[local * stack + index * frame..][..frame].write_copy_of_slice(&record(id)[..frame]);
                     }
                     for (index, &id) in ids[depth..2 * depth].iter().enumerate() {
-                        next_obs[local * stack + index * frame..][..frame].copy_from_slice(&record(id)[..frame]);
+                        next_obs[local * stack + index * frame..][..frame].write_copy_of_slice(&record(id)[..frame]);
                     }
                     let (key, action_id, next) = (ids[2 * depth], ids[2 * depth + 1], ids[2 * depth + 2]);
                     copy_row(prop, local, &record(key)[proprio.clone()]);
@@ -1101,7 +1163,7 @@ impl Table {
                         let id = plan.ids[row * len + step];
                         let at = local * len + step;
                         let data = record(id);
-                        frames[at * frame..][..frame].copy_from_slice(&data[..frame]);
+                        frames[at * frame..][..frame].write_copy_of_slice(&data[..frame]);
                         copy_row(prop, at, &data[proprio.clone()]);
                         copy_row(st, at, &data[state.clone()]);
                         copy_row(act, at, &data[action.clone()]);
@@ -1172,38 +1234,38 @@ enum PlanKind {
     Sequences { len: usize },
 }
 
-fn copy_row(out: &mut [u8], row: usize, data: &[u8]) {
-    out[row * data.len()..][..data.len()].copy_from_slice(data);
+fn copy_row(out: &mut [Out], row: usize, data: &[u8]) {
+    out[row * data.len()..][..data.len()].write_copy_of_slice(data);
 }
 
-fn write_f32(out: &mut [u8], layout: &BatchLayout, name: &str, index: usize, value: f32) {
+fn write_f32(out: &mut [Out], layout: &BatchLayout, name: &str, index: usize, value: f32) {
     if let Some(array) = layout.array(name) {
-        out[array.offset + 4 * index..][..4].copy_from_slice(&value.to_le_bytes());
+        out[array.offset + 4 * index..][..4].write_copy_of_slice(&value.to_le_bytes());
     }
 }
 
-fn write_u64(out: &mut [u8], layout: &BatchLayout, name: &str, index: usize, value: u64) {
+fn write_u64(out: &mut [Out], layout: &BatchLayout, name: &str, index: usize, value: u64) {
     if let Some(array) = layout.array(name) {
-        out[array.offset + 8 * index..][..8].copy_from_slice(&value.to_le_bytes());
+        out[array.offset + 8 * index..][..8].write_copy_of_slice(&value.to_le_bytes());
     }
 }
 
-fn write_u8(out: &mut [u8], layout: &BatchLayout, name: &str, index: usize, value: u8) {
+fn write_u8(out: &mut [Out], layout: &BatchLayout, name: &str, index: usize, value: u8) {
     if let Some(array) = layout.array(name) {
-        out[array.offset + index] = value;
+        out[array.offset + index].write(value);
     }
 }
 
 /// Splits the regions of `arrays` (by increasing offset) into per-worker row ranges.
 fn split_rows<'a>(
-    out: &'a mut [u8],
+    out: &'a mut [Out],
     arrays: &[ArraySpec],
     rows: usize,
     bounds: &[usize],
-) -> Vec<Vec<&'a mut [u8]>> {
+) -> Vec<Vec<&'a mut [Out]>> {
     let workers = bounds.len() - 1;
-    let mut parts: Vec<Vec<&'a mut [u8]>> = (0..workers).map(|_| Vec::with_capacity(arrays.len())).collect();
-    let mut rest: &'a mut [u8] = out;
+    let mut parts: Vec<Vec<&'a mut [Out]>> = (0..workers).map(|_| Vec::with_capacity(arrays.len())).collect();
+    let mut rest: &'a mut [Out] = out;
     let mut at = 0;
     for array in arrays {
         let tail = std::mem::take(&mut rest);
@@ -1500,6 +1562,34 @@ mod tests {
         cfg.byte_budget = 3 * per_step;
         let err = Table::new(spec(), &cfg).unwrap_err();
         assert!(matches!(err, TableError::BudgetTooSmall { .. }), "{err}");
+    }
+
+    #[test]
+    fn every_byte_of_the_response_is_written() {
+        let table = Table::new(spec(), &config(100, 1)).unwrap();
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        for index in 1..4 {
+            step(&table, 0, index, 0, 1.0).unwrap();
+        }
+        let req = request(&table, 3, 1, 0);
+        let total = table.response_bytes(&req).unwrap();
+        // Poison the buffer: what the table does not write as data must come back zero.
+        let mut out = vec![0xAAu8; total + 100];
+        table.sample_into(&req, &mut out).unwrap();
+        let layout = BatchLayout::transitions(&table.spec, 3);
+        let mut end = HEADER_BYTES;
+        assert!(out[ENCODED_HEADER_BYTES..HEADER_BYTES].iter().all(|&b| b == 0));
+        for array in &layout.arrays {
+            assert!(out[end..array.offset].iter().all(|&b| b == 0), "gap before {}", array.name);
+            end = array.offset + 3 * array.row_bytes;
+        }
+        assert!(out[end..].iter().all(|&b| b == 0), "tail");
+        // A refusal zeroes everything after its header.
+        let mut out = vec![0xAAu8; total];
+        let mut bad = req;
+        bad.kind = 99;
+        assert!(table.sample_into(&bad, &mut out).is_err());
+        assert!(out[ENCODED_HEADER_BYTES..].iter().all(|&b| b == 0));
     }
 
     #[test]
