@@ -169,7 +169,8 @@ fn main() -> anyhow::Result<()> {
             let batch_spec = BatchSpec { batch, dims, modalities, layout_hash: spec.layout_hash };
             let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
             let source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout)
-                .context("connecting to the replay server")?;
+                .context("connecting to the replay server")?
+                .with_stop(&TERMINATE);
             (Box::new(source), agent, spec.layout_hash, Some(publisher))
         };
     if cli.resume {

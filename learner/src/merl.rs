@@ -574,7 +574,7 @@ mod tests {
 
     #[test]
     fn the_paper_network_has_the_paper_size() {
-        tch::set_num_threads(2);
+        tch::set_num_threads(1);
         let dims = ObsDims { image: Some((9, 84, 84)), proprio: 27, state: 0, action: 9 };
         let agent = MerlAgent::new(&MerlConfig::default(), &dims, Device::Cpu, 1).unwrap();
         let encoder = (9 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32);

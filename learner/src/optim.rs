@@ -45,12 +45,12 @@ impl Adam {
             .iter()
             .map(|(_, p)| p.grad())
             .filter(Tensor::defined)
-            .map(|g| g.square().sum(Kind::Float))
+            .map(|g| g.norm())
             .collect();
         if squares.is_empty() {
             return 0.0;
         }
-        Tensor::stack(&squares, 0).sum(Kind::Float).sqrt().double_value(&[])
+        Tensor::stack(&squares, 0).square().sum(Kind::Float).sqrt().double_value(&[])
     }
 
     /// One Adam step on the current gradients (parameters without one are skipped).
@@ -65,11 +65,16 @@ impl Adam {
                 if !grad.defined() {
                     continue;
                 }
+                // m ← β1 m + (1 − β1) g;  v ← β2 v + (1 − β2) g²
                 let _ = m.lerp_(&grad, 1.0 - self.beta1);
-                *v *= self.beta2;
-                *v += grad.square() * (1.0 - self.beta2);
-                let denom = v.sqrt() / bias2.sqrt() + self.eps;
-                *param -= (&*m / denom) * (self.lr / bias1);
+                let _ = v.lerp_(&grad.square(), 1.0 - self.beta2);
+                // p ← p − lr/bc1 · m / (√v/√bc2 + ε), as p + m / d with
+                // d = (√v/√bc2 + ε) · (−bc1/lr): two temporaries, the rest in place.
+                let mut denom = v.sqrt();
+                let _ = denom.g_div_scalar_(bias2.sqrt());
+                let _ = denom.g_add_scalar_(self.eps);
+                let _ = denom.g_mul_scalar_(-bias1 / self.lr);
+                let _ = param.addcdiv_(m, &denom);
             }
         });
     }

@@ -26,6 +26,8 @@ pub enum ReplayError {
     Send(String),
     #[error("no batch response within {0:?}")]
     NoResponse(Duration),
+    #[error("stopped while waiting for a batch")]
+    Stopped,
     #[error(transparent)]
     Batch(#[from] BatchError),
     #[error("weights publish failed: {0}")]
@@ -52,6 +54,7 @@ pub struct ReplaySource {
     timeout: Duration,
     next_id: u64,
     last_stats: Option<ReplayStats>,
+    stop: Option<&'static std::sync::atomic::AtomicBool>,
 }
 
 impl std::fmt::Debug for ReplaySource {
@@ -76,7 +79,7 @@ impl ReplaySource {
         let stats_service = ipc.replay_stats()?;
         let stats_label = stats_service.name().to_string();
         let stats = ipc::port(&stats_label, "subscriber", stats_service.subscriber_builder().create())?;
-        Ok(ReplaySource { ipc, client, stats, spec, n_step, gamma, timeout, next_id: 1, last_stats: None })
+        Ok(ReplaySource { ipc, client, stats, spec, n_step, gamma, timeout, next_id: 1, last_stats: None, stop: None })
     }
 
     /// The latest replay stats seen.
@@ -85,6 +88,57 @@ impl ReplaySource {
             self.last_stats = Some(*sample);
         }
         self.last_stats
+    }
+
+    /// Makes waiting for a batch give up (with [`ReplayError::Stopped`]) once `stop` is set.
+    pub fn with_stop(mut self, stop: &'static std::sync::atomic::AtomicBool) -> Self {
+        self.stop = Some(stop);
+        self
+    }
+
+    fn stopped(&self) -> bool {
+        self.stop.is_some_and(|s| s.load(std::sync::atomic::Ordering::SeqCst))
+    }
+
+    /// Sends one request and waits for its answer: `Some(batch)`, or `None` when the
+    /// server answered TIMEOUT. A request sent while no server is connected (the replay
+    /// server still starting, or restarting) reaches nobody: it waits for a server and
+    /// sends again.
+    fn request_once(&mut self, request: &SampleRequest) -> Result<Option<Batch>, ReplayError> {
+        let pending = loop {
+            if self.stopped() {
+                return Err(ReplayError::Stopped);
+            }
+            let pending = self.client.send_copy(*request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
+            if pending.number_of_server_connections() > 0 {
+                break pending;
+            }
+            let _ = self.ipc.node().wait(Duration::from_millis(20));
+        };
+        let start = Instant::now();
+        // The server answers within the request's timeout; allow it a margin.
+        let deadline = self.timeout + Duration::from_secs(2);
+        loop {
+            match pending.receive() {
+                Ok(Some(response)) => {
+                    let header = *response.user_header();
+                    return match parse_transitions(&header, response.payload(), &self.spec) {
+                        Ok(batch) => Ok(Some(batch)),
+                        Err(BatchError::Timeout) => Ok(None),
+                        Err(e) => Err(e.into()),
+                    };
+                }
+                Ok(None) => {}
+                Err(e) => return Err(ReplayError::Send(format!("{e:?}"))),
+            }
+            if self.stopped() {
+                return Err(ReplayError::Stopped);
+            }
+            if start.elapsed() > deadline {
+                return Err(ReplayError::NoResponse(deadline));
+            }
+            let _ = self.ipc.node().wait(Duration::from_micros(100));
+        }
     }
 
     /// The node, for publishing ports on the same run.
@@ -108,34 +162,19 @@ impl BatchSource for ReplaySource {
             layout_hash: self.spec.layout_hash,
         };
         self.next_id += 1;
-        let start = Instant::now();
-        // The server answers within its own timeout; allow it a margin.
-        let deadline = self.timeout + Duration::from_secs(2);
-        // A request sent while no server is connected (the replay server still starting,
-        // or restarting) reaches nobody: wait for a server and send again.
-        let pending = loop {
-            let pending = self.client.send_copy(request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
-            if pending.number_of_server_connections() > 0 {
-                break pending;
-            }
-            if start.elapsed() > deadline {
-                return Err(ReplayError::NoResponse(deadline));
-            }
-            let _ = self.ipc.node().wait(Duration::from_millis(20));
-        };
+        let mut last_log = Instant::now();
         loop {
-            match pending.receive() {
-                Ok(Some(response)) => {
-                    let header = *response.user_header();
-                    return Ok(parse_transitions(&header, response.payload(), &self.spec)?);
+            match self.request_once(&request)? {
+                Some(batch) => return Ok(batch),
+                // The rate limiter held the request past its timeout (the table is below
+                // `min_size_to_sample`, or the learner is ahead of the actors): ask again.
+                None => {
+                    if last_log.elapsed() > Duration::from_secs(30) {
+                        tracing::info!(stats = ?self.stats().map(|s| s.size), "learner/batch_wait: the replay holds requests back");
+                        last_log = Instant::now();
+                    }
                 }
-                Ok(None) => {}
-                Err(e) => return Err(ReplayError::Send(format!("{e:?}"))),
             }
-            if start.elapsed() > deadline {
-                return Err(ReplayError::NoResponse(deadline));
-            }
-            let _ = self.ipc.node().wait(Duration::from_micros(100));
         }
     }
 

@@ -105,7 +105,12 @@ pub fn train(
     publish_now(agent, &mut summary)?;
     while !stop.load(Ordering::Relaxed) && (config.max_updates == 0 || agent.updates() < config.max_updates) {
         let wait_start = Instant::now();
-        let batch = source.next_batch()?;
+        let batch = match source.next_batch() {
+            Ok(batch) => batch,
+            // Told to stop while waiting: leave the loop and write the final checkpoint.
+            Err(ReplayError::Stopped) => break,
+            Err(e) => return Err(e.into()),
+        };
         let waited = wait_start.elapsed().as_secs_f64();
         agent.set_env_steps(source.env_steps());
         let update_start = Instant::now();

@@ -19,7 +19,8 @@ use tch::{Device, Kind};
 
 #[test]
 fn merl_learns_a_task_that_needs_both_modalities() {
-    tch::set_num_threads(2);
+    let threads = std::env::var("MMRL_TEST_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    tch::set_num_threads(threads);
     let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/merl-cpu.toml");
     let config = LearnerConfig::from_file(&preset).unwrap();
     let AgentConfig::Merl(merl) = config.agent else { panic!("merl-cpu is not a merl preset") };

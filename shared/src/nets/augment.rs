@@ -29,6 +29,13 @@ pub fn random_shift(images: &Tensor, pad: i64) -> Tensor {
 /// image `b` is padded pixel `(i + shift_y[b], j + shift_x[b])`, i.e. input pixel
 /// `(clamp(i + shift_y − pad), clamp(j + shift_x − pad))`.
 pub fn shift_by(images: &Tensor, shifts: &Tensor, pad: i64) -> Tensor {
+    // A per-image `narrow` + `copy_` crop was measured 5× slower on CPU (strided u8
+    // copies); two batched gathers win on both CPU and GPU.
+    shift_by_gather(images, shifts, pad)
+}
+
+/// Two batched `gather`s with clamped per-image indices (no padded copy).
+pub fn shift_by_gather(images: &Tensor, shifts: &Tensor, pad: i64) -> Tensor {
     let size = images.size();
     let (batch, channels, height, width) = (size[0], size[1], size[2], size[3]);
     let device = images.device();

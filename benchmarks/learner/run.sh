@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# benchmarks/learner/run.sh — the learner's update time in tch against the same networks
+# and update in PyTorch (benchmarks/learner/merl_torch.py, own venv with torch 2.13.0),
+# same thread count and batch, on this machine; plus the augmentation's share of the
+# update and the batch parse time. On a GPU host, run with DEVICE=cuda for GPU figures.
+#
+# Env: THREADS (default 2), PAPER_REPEATS (5), CPU_REPEATS (30), DEVICE (cpu).
+# Ends with: RESULT learner key=value ...
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+cd "$root"
+threads="${THREADS:-2}"; paper="${PAPER_REPEATS:-5}"; cpu="${CPU_REPEATS:-30}"; device="${DEVICE:-cpu}"
+venv="benchmarks/.venv-learner"
+if ! "$venv/bin/python" -c "import torch; assert torch.__version__.startswith('2.13.0')" 2>/dev/null; then
+  echo "creating $venv (full torch 2.13.0, ~5 GB)" >&2
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install -q torch==2.13.0 numpy
+fi
+cargo build -q --release -p mmrl-learner --bin learner-bench
+args=(--threads "$threads" --paper-repeats "$paper" --cpu-repeats "$cpu" --device "$device")
+echo "== tch (mmrl-learner) =="
+tch_out="$(target/release/learner-bench "${args[@]}")"
+echo "$tch_out"
+echo "== PyTorch (merl_torch.py) =="
+torch_out="$("$venv/bin/python" -W ignore benchmarks/learner/merl_torch.py "${args[@]}")"
+echo "$torch_out"
+get() { grep -o "$2=[0-9.e+-]*" <<<"$1" | head -1 | cut -d= -f2; }
+t_paper="$(get "$tch_out" paper_update_ms)"; p_paper="$(get "$torch_out" paper_update_ms)"
+t_cpu="$(get "$tch_out" cpu_update_ms)"; p_cpu="$(get "$torch_out" cpu_update_ms)"
+share="$(get "$tch_out" paper_aug_share)"; cpu_share="$(get "$tch_out" cpu_aug_share)"
+t_aug="$(get "$tch_out" paper_aug_ms)"; t_grid="$(get "$tch_out" paper_grid_sample_aug_ms)"
+parse="$(get "$tch_out" paper_parse_ms)"
+ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
+echo
+printf '%-28s %12s %12s %8s\n' "figure" "tch" "pytorch" "pt/tch"
+printf '%-28s %12s %12s %8s\n' "paper update ms (B256)" "$t_paper" "$p_paper" "$(ratio "$p_paper" "$t_paper")"
+printf '%-28s %12s %12s %8s\n' "cpu preset update ms (B128)" "$t_cpu" "$p_cpu" "$(ratio "$p_cpu" "$t_cpu")"
+echo "augmentation (crop, obs+next): ${t_aug} ms = share ${share} of the paper update (cpu preset ${cpu_share}); grid_sample formulation ${t_grid} ms"
+echo "batch parse (paper size, bytes -> tensors): ${parse} ms"
+echo "batch wait with the replay server feeding: not measured here (needs the multi-process harness)"
+echo "RESULT learner device=$device threads=$threads paper_update_ms=$t_paper paper_update_ms_pytorch=$p_paper paper_speedup=$(ratio "$p_paper" "$t_paper") cpu_update_ms=$t_cpu cpu_update_ms_pytorch=$p_cpu cpu_speedup=$(ratio "$p_cpu" "$t_cpu") aug_share=$share aug_share_cpu=$cpu_share grid_sample_aug_ms=$t_grid parse_ms=$parse"
