@@ -96,6 +96,10 @@ fn main() -> anyhow::Result<()> {
             let renderer = renderer.ok_or_else(|| anyhow::anyhow!("no renderer"))?;
             let start = Instant::now();
             while start.elapsed() < slice || bare_n == 0 {
+                // The same kind of actions as the env gets, so both see similar states.
+                for (c, (&l, &h)) in data.ctrl_mut().iter_mut().zip(spec.low().iter().zip(spec.high())) {
+                    *c = rng.uniform(l as f64, h as f64);
+                }
                 for _ in 0..n_sub {
                     data.step();
                 }

@@ -18,19 +18,20 @@ pub use tasks::{TASKS, TaskDef, TaskKind, find_task};
 use tasks::{HINGE_RANGE, Ids, View, axis_angle_quat, norm};
 
 /// How a DMC environment is built.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DmcConfig {
     /// Camera rendering settings (size, shadows, reflections, multisampling, camera).
     pub render: RenderConfig,
     /// Render a frame every step. Off: frames are all zeros and no GL context is made
     /// (for state-only agents and benchmarks). Default on.
-    #[serde(default = "default_true")]
     pub pixels: bool,
 }
 
-fn default_true() -> bool {
-    true
+impl Default for DmcConfig {
+    fn default() -> Self {
+        Self::with_pixels()
+    }
 }
 
 impl DmcConfig {
@@ -754,6 +755,17 @@ mod tests {
         let e = env.set_physics_state(&PhysicsState { qpos: vec![0.0, f64::NAN], qvel: vec![0.0; 2], act: None }).unwrap_err();
         assert!(e.to_string().contains("qpos[1] is not finite"), "{e}");
         assert!(matches!(env.reset(1 << 40), Err(EnvError::SeedTooLarge(_))));
+    }
+
+    #[test]
+    fn config_defaults_render_pixels_and_refuse_unknown_keys() {
+        assert!(DmcConfig::default().pixels);
+        let c: DmcConfig = toml::from_str("[render]\nheight = 64\nwidth = 64\n").unwrap();
+        assert!(c.pixels);
+        assert_eq!(c.render.height, 64);
+        let c: DmcConfig = toml::from_str("pixels = false").unwrap();
+        assert!(!c.pixels);
+        assert!(toml::from_str::<DmcConfig>("pixel = false").is_err());
     }
 
     #[test]
