@@ -5,8 +5,9 @@
 //! The settings that dominate CPU rendering cost are config values ([`RenderConfig`]). Their
 //! defaults turn shadows, reflections and multisampling off: on the 2-core development
 //! machine an 84x84 DMC frame then costs 1.4–12.6 ms instead of 26–146 ms with dm_control's
-//! own settings (DESIGN.md, "Measured facts"); agent, floor grid and target stay clearly
-//! visible under the headlight (see `docs/img/`).
+//! own settings (DESIGN.md, "Measured facts"; `benchmarks/envs/run.sh` measured full env
+//! steps of 80–580/s with the defaults against 8–31/s with dm_control's settings, one core);
+//! agent, floor grid and target stay clearly visible under the headlight (see `docs/img/`).
 
 use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::{MjRenderer, RendererError};
