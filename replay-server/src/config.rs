@@ -77,7 +77,8 @@ pub struct ReplayConfig {
     /// Steps the table holds at most (MERL: 10^6).
     pub capacity: u64,
     /// Bytes the table's storage may take at most (frames, vectors, per-step metadata and
-    /// selector); the step capacity shrinks to fit.
+    /// selector); the step capacity shrinks to fit (logged). 8 GiB holds about 390 000
+    /// steps of 84×84×3 frames; raise it on hosts with the memory for the papers' 10^6.
     pub byte_budget: u64,
     /// Longest n-step window a transition request may ask for; a step becomes sampleable
     /// once this many later steps exist or its episode ended (MERL: 3).
@@ -109,7 +110,7 @@ impl Default for ReplayConfig {
     fn default() -> Self {
         ReplayConfig {
             capacity: 1_000_000,
-            byte_budget: 32 << 30,
+            byte_budget: 8 << 30,
             n_step: 3,
             selector: SelectorKind::Uniform,
             max_times_sampled: 0,

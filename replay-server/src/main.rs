@@ -24,8 +24,9 @@ use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::{InsertError, ReplayConfig, SampleError, Table};
 use mmrl_shared::ipc::{RunIpc, RunLimits};
 use mmrl_shared::validate::Rejection;
-use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SampleRequest, batch_status, control_event};
-use serde::Deserialize;
+use mmrl_shared::signals;
+use mmrl_shared::spec_file::SpecFile;
+use mmrl_shared::wire::{EnvSpec, SampleRequest, batch_status, control_event};
 
 /// Command line.
 #[derive(Debug, Parser)]
@@ -34,7 +35,7 @@ struct Cli {
     /// Run id (namespaces every iceoryx2 service of the run).
     #[arg(long)]
     run_id: String,
-    /// TOML file with the run's environment spec (see `SpecFile`).
+    /// TOML file with the run's environment spec (`mmrl_shared::spec_file`).
     #[arg(long)]
     spec: PathBuf,
     /// TOML file with the `ReplayConfig` (defaults when absent).
@@ -51,55 +52,8 @@ struct Cli {
     check: bool,
 }
 
-/// The environment spec as the launcher writes it for the replay server (which links no
-/// MuJoCo and so cannot build it from the task name).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct SpecFile {
-    /// Task name (`dmc/cheetah-run`).
-    task: String,
-    /// Frame channels, height, width.
-    image: [u32; 3],
-    /// Proprio vector length.
-    proprio_size: u32,
-    /// Privileged state vector length.
-    state_size: u32,
-    /// Lower action bounds.
-    action_low: Vec<f32>,
-    /// Upper action bounds.
-    action_high: Vec<f32>,
-    /// Frames stacked for acting (the replay's stack depth).
-    frame_stack: u32,
-}
-
 fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading spec {}", path.display()))?;
-    let file: SpecFile = toml::from_str(&text).with_context(|| format!("parsing spec {}", path.display()))?;
-    EnvSpec::new(&EnvSpecParams {
-        task: &file.task,
-        image: (file.image[0], file.image[1], file.image[2]),
-        proprio_size: file.proprio_size,
-        state_size: file.state_size,
-        action_low: &file.action_low,
-        action_high: &file.action_high,
-        frame_stack: file.frame_stack,
-    })
-    .with_context(|| format!("spec {}", path.display()))
-}
-
-static TERMINATE: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    TERMINATE.store(true, Ordering::SeqCst);
-}
-
-fn install_signal_handlers() {
-    let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
-    // SAFETY: the handler only stores to an atomic (async-signal-safe).
-    unsafe {
-        libc::signal(libc::SIGTERM, handler);
-        libc::signal(libc::SIGINT, handler);
-    }
+    SpecFile::read(path).context("reading the run's spec file")
 }
 
 /// Writes checkpoints every `period` and once more when `stop` is set.
@@ -148,7 +102,12 @@ fn main() -> anyhow::Result<()> {
         println!("replay config ok");
         return Ok(());
     }
-    install_signal_handlers();
+    if cli.check {
+        let capacity = Table::check_config(spec, &config).context("checking the replay config")?;
+        println!("replay config ok: {spec}, capacity {capacity} steps");
+        return Ok(());
+    }
+    signals::install();
 
     let mut restored: Option<RestoreInfo> = None;
     let table = match (&config.checkpoint.dir, config.checkpoint.restore) {
@@ -231,7 +190,7 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
     let mut pending: Vec<Pending<_>> = Vec::new();
     let max_pending = config.prefetch.max(1) * 4;
     loop {
-        if TERMINATE.load(Ordering::SeqCst) {
+        if signals::terminated() {
             tracing::info!("terminating on signal");
             break;
         }
@@ -368,13 +327,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn spec_file_parses_and_refuses_unknown_keys() {
-        let text = "task = \"dmc/cheetah-run\"\nimage = [3, 84, 84]\nproprio_size = 17\n\
-                    state_size = 17\naction_low = [-1.0, -1.0]\naction_high = [1.0, 1.0]\nframe_stack = 3\n";
-        let file: SpecFile = toml::from_str(text).unwrap();
-        assert_eq!(file.image, [3, 84, 84]);
-        let bad = format!("{text}colour = 1\n");
-        let err = toml::from_str::<SpecFile>(&bad).unwrap_err().to_string();
-        assert!(err.contains("colour"), "{err}");
+    fn cli_takes_the_launchers_arguments() {
+        let cli = Cli::try_parse_from([
+            "mmrl-replay", "--check", "--run-id", "r1", "--spec", "s.toml", "--config", "c.toml", "--actors", "3",
+            "--evaluators", "1",
+        ])
+        .unwrap();
+        assert!(cli.check);
+        assert_eq!((cli.actors, cli.evaluators), (3, 1));
+        assert!(Cli::try_parse_from(["mmrl-replay", "--run-id", "r1"]).is_err(), "--spec is required");
     }
 }

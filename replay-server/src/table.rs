@@ -283,6 +283,51 @@ impl Table {
     /// Builds an empty table for `spec`, checking the config (rate-limiter deadlocks,
     /// budget) and allocating the ring.
     pub fn new(spec: EnvSpec, config: &ReplayConfig) -> Result<Self, TableError> {
+        let (geometry, limiter) = Self::check(spec, config)?;
+        let layout = spec.step_layout();
+        if geometry.capacity < config.capacity {
+            tracing::warn!(
+                requested = config.capacity,
+                capacity = geometry.capacity,
+                byte_budget = config.byte_budget,
+                "the byte budget caps the replay capacity"
+            );
+        }
+        let ring = Ring::new(geometry.slots as usize, layout.total)?;
+        let state = State {
+            next_id: 0,
+            meta: vec![StepMeta::EMPTY; geometry.slots as usize],
+            episodes: HashMap::new(),
+            selector: Selector::new(config.selector, geometry.slots as usize),
+            limiter,
+            pins: Vec::new(),
+            next_pin: 0,
+            rng: SplitMix64(config.seed ^ 0x05ee_d0f7_ab1e),
+            counters: Counters::default(),
+            shutdown: false,
+        };
+        Ok(Table {
+            spec,
+            layout,
+            config: config.clone(),
+            geometry,
+            ring,
+            state: Mutex::new(state),
+            changed: Condvar::new(),
+            frame_stack: u64::from(spec.frame_stack),
+            n_step: config.n_step,
+            workers: config.worker_count(),
+        })
+    }
+
+    /// Checks a config against a spec without allocating anything: the step capacity the
+    /// byte budget leaves, and the rate limiter (deadlocks refused with the reason).
+    /// Returns the capacity in steps.
+    pub fn check_config(spec: EnvSpec, config: &ReplayConfig) -> Result<u64, TableError> {
+        Self::check(spec, config).map(|(geometry, _)| geometry.capacity)
+    }
+
+    fn check(spec: EnvSpec, config: &ReplayConfig) -> Result<(Geometry, RateLimiter), TableError> {
         if config.capacity == 0 {
             return Err(TableError::Zero { field: "capacity" });
         }
@@ -321,31 +366,7 @@ impl Table {
         let slack = (capacity / 32).max(8).min(fits.saturating_sub(capacity)).max(1);
         let geometry = Geometry { capacity, slots: capacity + slack };
         let limiter = RateLimiter::new(&config.rate_limiter, capacity, config.max_times_sampled)?;
-        let ring = Ring::new(geometry.slots as usize, layout.total)?;
-        let state = State {
-            next_id: 0,
-            meta: vec![StepMeta::EMPTY; geometry.slots as usize],
-            episodes: HashMap::new(),
-            selector: Selector::new(config.selector, geometry.slots as usize),
-            limiter,
-            pins: Vec::new(),
-            next_pin: 0,
-            rng: SplitMix64(config.seed ^ 0x05ee_d0f7_ab1e),
-            counters: Counters::default(),
-            shutdown: false,
-        };
-        Ok(Table {
-            spec,
-            layout,
-            config: config.clone(),
-            geometry,
-            ring,
-            state: Mutex::new(state),
-            changed: Condvar::new(),
-            frame_stack: u64::from(spec.frame_stack),
-            n_step: config.n_step,
-            workers: config.worker_count(),
-        })
+        Ok((geometry, limiter))
     }
 
     /// The table's spec.
