@@ -7,8 +7,10 @@
 //! - Initial states of `reset(seed)`: the NumPy-exact seeding draws the same numbers, so
 //!   qpos and qvel agree to 1e-12 for every task but cheetah, whose 200 settling steps run
 //!   through the MuJoCo version difference (draws exact, settled pose within 0.1).
-//! - Open-loop action sequences (6 control steps): rewards within 1e-3 absolute and
-//!   physics state within 1e-3 (documented tolerance for the MuJoCo version difference).
+//! - Open-loop action sequences (6 control steps from dm_control's initial state): rewards,
+//!   qpos within 1e-9, qvel and every observation within 1e-8 (measured: at most 1.4e-12,
+//!   humanoid's velocities; the two MuJoCo versions step these models identically up to
+//!   rounding).
 //! - Episode length and the final discount.
 
 use mmrl_actor::dmc::{DmcConfig, DmcEnv, PhysicsState};
@@ -208,14 +210,14 @@ fn open_loop_actions_track_dm_control() {
             }
             let t = step_with_current_ctrl(&mut env);
             let what = format!("{task} open-loop step {i}");
-            assert!(close(t.0, st.reward, 1e-3, 1e-3), "{what}: reward {} vs {}", t.0, st.reward);
+            assert!(close(t.0, st.reward, 1e-9, 1e-9), "{what}: reward {} vs {}", t.0, st.reward);
             assert_eq!(t.1, st.discount, "{what}");
             assert!(!st.last);
-            assert_all_close(&format!("{what} qpos"), env.data().qpos(), &st.qpos, 1e-3, 1e-3);
-            assert_all_close(&format!("{what} qvel"), env.data().qvel(), &st.qvel, 1e-2, 1e-2);
+            assert_all_close(&format!("{what} qpos"), env.data().qpos(), &st.qpos, 1e-9, 1e-9);
+            assert_all_close(&format!("{what} qvel"), env.data().qvel(), &st.qvel, 1e-8, 1e-8);
             let (p, s) = env.observation_f64();
-            let obs = dm_order(task, &p, &s);
-            assert_eq!(obs.len(), st.observation.len(), "{what}");
+            // Every observation, acceleration-stage sensors (quadruped's IMU, forces) included.
+            assert_all_close(&format!("{what} observation"), &dm_order(task, &p, &s), &st.observation, 1e-8, 1e-8);
         }
     }
 }
