@@ -98,11 +98,6 @@ fn main() -> anyhow::Result<()> {
         None => ReplayConfig::default(),
     };
     if cli.check {
-        Table::new(spec, &config).context("checking the replay config")?;
-        println!("replay config ok");
-        return Ok(());
-    }
-    if cli.check {
         let capacity = Table::check_config(spec, &config).context("checking the replay config")?;
         println!("replay config ok: {spec}, capacity {capacity} steps");
         return Ok(());
