@@ -95,8 +95,10 @@ pub struct ReplayConfig {
     pub rate_limiter: RateLimiterConfig,
     /// Threads that assemble one batch (rows are split between them); 0 means every core.
     pub workers: usize,
-    /// Sample requests served concurrently (each assembled straight into its response);
-    /// a learner that keeps this many requests in flight never waits for a copy.
+    /// Batches a learner keeps requested ahead: the server holds up to 4 × this many
+    /// requests (waiting for the limiter or queued) and assembles each, in arrival order,
+    /// straight into its loaned response, so a learner with this many requests in flight
+    /// finds the next batch ready while it trains on the last.
     pub prefetch: usize,
     /// Seed of the selectors' random numbers.
     pub seed: u64,
