@@ -103,7 +103,7 @@ enum RenderPolicy {
 
 /// A DMC or a Jaco task, for the commands that need more than the `Env` trait.
 enum TaskEnv {
-    Dmc(DmcEnv),
+    Dmc(Box<DmcEnv>),
     Jaco(Box<JacoEnv>),
 }
 
@@ -112,13 +112,13 @@ impl TaskEnv {
         Ok(if task.starts_with("jaco/") {
             TaskEnv::Jaco(Box::new(JacoEnv::new(task, &JacoConfig { render, pixels }).with_context(|| format!("making task {task}"))?))
         } else {
-            TaskEnv::Dmc(DmcEnv::new(task, &DmcConfig { render, pixels }).with_context(|| format!("making task {task}"))?)
+            TaskEnv::Dmc(Box::new(DmcEnv::new(task, &DmcConfig { render, pixels }).with_context(|| format!("making task {task}"))?))
         })
     }
 
     fn env(&mut self) -> &mut dyn Env {
         match self {
-            TaskEnv::Dmc(e) => e,
+            TaskEnv::Dmc(e) => e.as_mut(),
             TaskEnv::Jaco(e) => e.as_mut(),
         }
     }

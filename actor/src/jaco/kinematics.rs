@@ -2,6 +2,8 @@
 //! (`mj_jacSite`), a damped-least-squares step that turns a Cartesian twist into joint
 //! velocities, and the reset's inverse kinematics built on it.
 
+use std::f64::consts::FRAC_PI_2;
+
 use super::JacoEnv;
 
 /// A 6 x 6 matrix, row-major.
@@ -38,10 +40,11 @@ pub fn solve6(mut a: Mat6, mut b: [f64; 6]) -> Option<[f64; 6]> {
         }
         a.swap(col, pivot);
         b.swap(col, pivot);
+        let pivot_row = a[col];
         for row in col + 1..6 {
-            let f = a[row][col] / a[col][col];
-            for k in col..6 {
-                a[row][k] -= f * a[col][k];
+            let f = a[row][col] / pivot_row[col];
+            for (x, p) in a[row][col..].iter_mut().zip(&pivot_row[col..]) {
+                *x -= f * p;
             }
             b[row] -= f * b[col];
         }
@@ -88,9 +91,9 @@ impl JacoEnv {
 /// Starting configurations of the inverse kinematics, tried in order: elbow up, the hand
 /// over the table in front of the base, pointing down.
 const IK_STARTS: [[f64; 6]; 3] = [
-    [-1.5708, 3.6, 1.2, -1.5708, 0.0, 0.0],
+    [-FRAC_PI_2, 3.6, 1.2, -FRAC_PI_2, 0.0, 0.0],
     [4.71, 2.84, 0.5, 0.75, 4.62, 4.48],
-    [-1.5708, 3.9, 1.6, 0.0, 1.5708, 0.0],
+    [-FRAC_PI_2, 3.9, 1.6, 0.0, FRAC_PI_2, 0.0],
 ];
 
 /// Arm joint angles that put the pinch site at `pos` with rotation `rot` (row-major), by
