@@ -489,53 +489,14 @@ pub fn restrict_to_owner(dir: &str, prefix: &str) -> usize {
     changed
 }
 
-/// Removes every file of run `run_id` under `/dev/shm` and iceoryx2's root folder: what a
-/// crashed run left, and the node-counter segment that iceoryx2 keeps after the last node
-/// of a domain is gone. Call it only when no process of the run is alive (the launcher
-/// does, before the first and after the last process). Returns how many files it removed.
-pub fn remove_run_leftovers(run_id: &str) -> Result<usize, IpcError> {
-    let config = run_config(run_id)?;
-    let prefix = run_prefix(run_id);
-    let root = config.global.root_path().to_string();
-    let mut removed = 0;
-    let mut dirs = vec![
-        std::path::PathBuf::from(SHM_DIR),
-        std::path::PathBuf::from(root),
-    ];
-    while let Some(dir) = dirs.pop() {
-        let Ok(entries) = std::fs::read_dir(&dir) else {
-            continue;
-        };
-        for entry in entries.flatten() {
-            let path = entry.path();
-            let is_dir = entry.file_type().is_ok_and(|t| t.is_dir());
-            if is_dir && !dir.starts_with(SHM_DIR) {
-                dirs.push(path);
-            } else if !is_dir && entry.file_name().to_string_lossy().starts_with(&prefix) {
-                if std::fs::remove_file(&path).is_ok() {
-                    removed += 1;
-                }
-            }
-        }
-    }
-    Ok(removed)
-}
-
-/// Lists the files of run `run_id` that exist now (for leak checks).
+/// Every file of run `run_id` under `/dev/shm` and iceoryx2's root folder.
 pub fn run_files(run_id: &str) -> Vec<std::path::PathBuf> {
     let prefix = run_prefix(run_id);
-    let root = run_config(run_id)
-        .map(|c| c.global.root_path().to_string())
-        .unwrap_or_default();
+    let root = run_config(run_id).map(|c| c.global.root_path().to_string()).unwrap_or_default();
     let mut found = Vec::new();
-    let mut dirs = vec![
-        std::path::PathBuf::from(SHM_DIR),
-        std::path::PathBuf::from(root),
-    ];
+    let mut dirs = vec![std::path::PathBuf::from(SHM_DIR), std::path::PathBuf::from(root)];
     while let Some(dir) = dirs.pop() {
-        let Ok(entries) = std::fs::read_dir(&dir) else {
-            continue;
-        };
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
         for entry in entries.flatten() {
             if entry.file_type().is_ok_and(|t| t.is_dir()) {
                 dirs.push(entry.path());
@@ -545,6 +506,15 @@ pub fn run_files(run_id: &str) -> Vec<std::path::PathBuf> {
         }
     }
     found
+}
+
+/// Removes every file of run `run_id` ([`run_files`]): what a crashed run left, and the
+/// node-counter segment that iceoryx2 keeps after the last node of a domain is gone. Call
+/// it only when no process of the run is alive (the launcher does, before the first and
+/// after the last process). Returns how many files it removed.
+pub fn remove_run_leftovers(run_id: &str) -> Result<usize, IpcError> {
+    check_run_id(run_id)?;
+    Ok(run_files(run_id).iter().filter(|path| std::fs::remove_file(path).is_ok()).count())
 }
 
 fn port_error<E: std::fmt::Debug>(service: &str, port: &'static str, error: E) -> IpcError {
