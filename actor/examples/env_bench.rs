@@ -9,9 +9,61 @@
 use std::time::{Duration, Instant};
 
 use mmrl_actor::dmc::{DmcConfig, DmcEnv, TASKS, find_task};
-use mmrl_actor::env::Env;
-use mmrl_actor::render::RenderConfig;
+use mmrl_actor::env::{Env, EnvError, TimeStep};
+use mmrl_actor::jaco::{JacoConfig, JacoEnv};
+use mmrl_actor::render::{CameraRenderer, RenderConfig};
 use mmrl_actor::rng::RandomState;
+use mujoco_rs::prelude::{MjData, MjModel};
+
+/// A DMC or a Jaco task (`jaco/<task>` names), measured alike.
+enum BenchEnv {
+    Dmc(Box<DmcEnv>),
+    Jaco(Box<JacoEnv>),
+}
+
+impl BenchEnv {
+    fn new(task: &str, config: &DmcConfig) -> Result<Self, EnvError> {
+        Ok(if task.starts_with("jaco/") {
+            let jaco = JacoConfig { render: config.render.clone(), pixels: config.pixels };
+            BenchEnv::Jaco(Box::new(JacoEnv::new(task, &jaco)?))
+        } else {
+            BenchEnv::Dmc(Box::new(DmcEnv::new(task, config)?))
+        })
+    }
+
+    fn env(&mut self) -> &mut dyn Env {
+        match self {
+            BenchEnv::Dmc(e) => e.as_mut(),
+            BenchEnv::Jaco(e) => e.as_mut(),
+        }
+    }
+
+    fn spec(&mut self) -> mmrl_shared::wire::EnvSpec {
+        *self.env().spec()
+    }
+
+    fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError> {
+        self.env().reset(seed)
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.env().step(action)
+    }
+
+    fn n_sub_steps(&self) -> usize {
+        match self {
+            BenchEnv::Dmc(e) => e.n_sub_steps(),
+            BenchEnv::Jaco(_) => mmrl_actor::jaco::N_SUB_STEPS,
+        }
+    }
+
+    fn renderer_and_data(&mut self) -> (Option<&mut CameraRenderer>, &mut MjData<Box<MjModel>>) {
+        match self {
+            BenchEnv::Dmc(e) => e.renderer_and_data(),
+            BenchEnv::Jaco(e) => e.renderer_and_data(),
+        }
+    }
+}
 
 /// Runs `f` repeatedly for at least `budget`; returns calls per second.
 fn rate(budget: Duration, mut f: impl FnMut()) -> f64 {
@@ -29,8 +81,8 @@ fn rate(budget: Duration, mut f: impl FnMut()) -> f64 {
 }
 
 fn env_rate(task: &str, config: &DmcConfig, budget: Duration) -> anyhow::Result<f64> {
-    let mut env = DmcEnv::new(task, config)?;
-    let spec = *env.spec();
+    let mut env = BenchEnv::new(task, config)?;
+    let spec = env.spec();
     let mut rng = RandomState::new(0);
     env.reset(0)?;
     let mut failure = None;
@@ -59,11 +111,13 @@ fn main() -> anyhow::Result<()> {
     let tasks: Vec<String> = if args.len() > 1 {
         args[1..].to_vec()
     } else {
-        TASKS.iter().map(|t| t.name.to_string()).collect()
+        TASKS.iter().map(|t| t.name).chain(mmrl_actor::jaco::TASKS.iter().map(|t| t.name)).map(String::from).collect()
     };
     let budget = Duration::from_secs_f64(seconds);
     for task in &tasks {
-        find_task(task).ok_or_else(|| anyhow::anyhow!("unknown task {task}"))?;
+        if find_task(task).is_none() && mmrl_actor::jaco::find_task(task).is_none() {
+            anyhow::bail!("unknown task {task}");
+        }
         let fast = DmcConfig::with_pixels();
         let env_no_pixels = env_rate(task, &DmcConfig::without_pixels(), budget)?;
         let slow = DmcConfig { render: RenderConfig::dm_control_defaults(), pixels: true };
@@ -72,9 +126,9 @@ fn main() -> anyhow::Result<()> {
         // The full env step against the bare loop (mj_step x n_sub_steps + one render) on the
         // same model, scene and simulation (the env's own), interleaved in short rounds so
         // that load from other processes hits both alike.
-        let mut env = DmcEnv::new(task, &fast)?;
+        let mut env = BenchEnv::new(task, &fast)?;
         env.reset(0)?;
-        let spec = *env.spec();
+        let spec = env.spec();
         let n_sub = env.n_sub_steps();
         let mut rng = RandomState::new(0);
         let mut frame = vec![0u8; 84 * 84 * 3];

@@ -41,6 +41,8 @@ def rate(env, seconds, render=None):
 def main():
   seconds = float(sys.argv[1])
   for name in sys.argv[2:]:
+    if name.startswith('jaco/'):
+      continue  # MERL's Jaco tasks have no twin in dm_control: the Rust side runs alone.
     camera = 2 if 'quadruped' in name else 0
     env = make(name)
     no_pixels = rate(env, seconds)

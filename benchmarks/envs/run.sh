@@ -8,12 +8,13 @@
 # The two sides run alternately, task by task, for ENV_BENCH_ROUNDS rounds; each figure is the
 # best round (other processes on a shared machine only ever slow a run down).
 # Env: ENV_BENCH_SECONDS (per measurement, default 1), ENV_BENCH_ROUNDS (default 2),
-#      ENV_BENCH_TASKS (default: all 11).
+#      ENV_BENCH_TASKS (default: all 11 DMC and the 5 Jaco tasks; the Jaco tasks have no
+#      dm_control twin, so their dm_control columns stay empty).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SECS=${ENV_BENCH_SECONDS:-1}
 ROUNDS=${ENV_BENCH_ROUNDS:-2}
-TASKS=${ENV_BENCH_TASKS:-"dmc/cheetah-run dmc/walker-walk dmc/walker-run dmc/reacher-easy dmc/cartpole-swingup dmc/ball_in_cup-catch dmc/quadruped-walk dmc/quadruped-run dmc/humanoid-stand dmc/humanoid-walk dmc/humanoid-run"}
+TASKS=${ENV_BENCH_TASKS:-"dmc/cheetah-run dmc/walker-walk dmc/walker-run dmc/reacher-easy dmc/cartpole-swingup dmc/ball_in_cup-catch dmc/quadruped-walk dmc/quadruped-run dmc/humanoid-stand dmc/humanoid-walk dmc/humanoid-run jaco/reach-duplo jaco/move-box jaco/lift-box jaco/push-box-with-obstacle jaco/pick-and-stack"}
 OUT=$(mktemp -d)
 trap 'rm -rf "$OUT"' EXIT
 CORE=$(( $(nproc) - 1 ))

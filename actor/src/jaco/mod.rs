@@ -266,6 +266,11 @@ impl JacoEnv {
         &mut self.data
     }
 
+    /// The renderer and the simulation together (for benchmarks' bare render loop).
+    pub fn renderer_and_data(&mut self) -> (Option<&mut CameraRenderer>, &mut MjData<Box<MjModel>>) {
+        (self.renderer.as_mut(), &mut self.data)
+    }
+
     /// The model indices.
     pub fn ids(&self) -> &JacoIds {
         &self.ids
@@ -507,4 +512,5 @@ impl Env for JacoEnv {
         self.time_step(&reward, false, truncated)
     }
 }
+
 
