@@ -80,7 +80,7 @@ fn rss_bytes() -> u64 {
 fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
     let spec = spec()?;
     let layout = spec.step_layout();
-    let ipc = RunIpc::join(run_id, &format!("bench-actor-{actor}"), RunLimits { actors: 2, evaluators: 0 })?;
+    let ipc = RunIpc::join(run_id, &format!("actor-{actor}"), RunLimits { actors: 2, evaluators: 0 })?;
     let service = ipc.steps(&spec)?;
     let publisher = ipc.step_publisher(&service, &spec, Duration::from_secs(10))?;
     let frames: Vec<Vec<u8>> = (0..16).map(|i| frame(i, layout.frame_len)).collect();

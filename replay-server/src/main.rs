@@ -151,6 +151,38 @@ fn main() -> anyhow::Result<()> {
     result
 }
 
+/// Closes (as truncated) the open episodes of actors whose node (`actor-<index>`, see
+/// `mmrl-actor`) is no longer alive in the run. A restarted actor needs no help: its
+/// first step closes its old episode.
+fn close_dead_actors(ipc: &RunIpc, table: &Table) {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::{CallbackProgression, Node, NodeState};
+    let open = table.actors_with_open_episodes();
+    if open.is_empty() {
+        return;
+    }
+    let mut alive = std::collections::BTreeSet::new();
+    let listed = Node::<mmrl_shared::ipc::Service>::list(ipc.node().config(), |state| {
+        if let NodeState::Alive(view) = &state
+            && let Some(details) = view.details()
+            && let Some(index) = details.name().as_str().strip_prefix("actor-")
+            && let Ok(index) = index.parse::<u32>()
+        {
+            alive.insert(index);
+        }
+        CallbackProgression::Continue
+    });
+    if listed.is_err() {
+        return;
+    }
+    for actor in open {
+        if !alive.contains(&actor) {
+            let closed = table.close_actor(actor);
+            tracing::warn!(actor, episodes = closed, "actor is gone; its open episodes end as truncated");
+        }
+    }
+}
+
 /// A request held until the limiter lets it through or its deadline passes.
 struct Pending<R> {
     active: R,
@@ -181,6 +213,7 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
     let workers = config.worker_count();
     let stats_period = Duration::from_secs_f64(config.stats_period_s.max(0.1));
     let mut last_stats = (Instant::now(), table.stats());
+    let mut last_liveness = Instant::now();
     let mut held_step = None;
     let mut pending: Vec<Pending<_>> = Vec::new();
     let max_pending = config.prefetch.max(1) * 4;
@@ -286,6 +319,12 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             let header = decode_header(response.payload()).map_err(|e| anyhow::anyhow!("{e}"))?;
             *response.user_header_mut() = header;
             response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+        }
+
+        // Dead actors: their open episodes end as truncated.
+        if last_liveness.elapsed() >= Duration::from_secs(1) {
+            last_liveness = Instant::now();
+            close_dead_actors(&ipc, table);
         }
 
         // Stats.

@@ -705,6 +705,15 @@ impl Table {
         }
     }
 
+    /// Actors that have an open episode in the table, ascending.
+    pub fn actors_with_open_episodes(&self) -> Vec<u32> {
+        let state = self.lock();
+        let mut actors: Vec<u32> = state.episodes.keys().map(|key| key.0).collect();
+        actors.sort_unstable();
+        actors.dedup();
+        actors
+    }
+
     /// Sets priorities of items by key (the learner's TD errors); keys no longer held are
     /// skipped. Returns how many were applied.
     pub fn update_priorities(&self, updates: &[(u64, f64)]) -> Result<usize, SampleError> {

@@ -87,7 +87,9 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
     let layout = spec.step_layout();
     let mut server = start_server(&dir, &run_id);
 
-    let ipc = RunIpc::join(&run_id, "test-peer", RunLimits { actors: 2, evaluators: 0 }).unwrap();
+    // Named like actor 0's process: the server closes the open episodes of actors whose
+    // node is gone.
+    let ipc = RunIpc::join(&run_id, "actor-0", RunLimits { actors: 2, evaluators: 0 }).unwrap();
     let steps = ipc.steps(&spec).unwrap();
     let publisher = ipc.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
     let sample = ipc.sample(&spec).unwrap();
@@ -228,6 +230,46 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
         panic!("no batch from the restored table");
     };
     check(&keys, &rewards, &obs, restored.size);
+
+    // Actor 1 publishes an open episode of 6 steps and its process goes away: after the
+    // liveness check its episode ends as truncated, so its last steps become sampleable.
+    let first_id = restored.size;
+    {
+        let peer = RunIpc::join(&run_id, "actor-1", RunLimits { actors: 2, evaluators: 0 }).unwrap();
+        let steps = peer.steps(&spec).unwrap();
+        let publisher = peer.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
+        for index in 0..6u32 {
+            let header = StepHeader {
+                schema_version: SCHEMA_VERSION,
+                actor: 1,
+                env_slot: 0,
+                step_index: index,
+                episode: 1,
+                policy_version: 0,
+                layout_hash: spec.layout_hash,
+                reward: if index == 0 { 0.0 } else { reward_of(first_id + u64::from(index)) },
+                discount: 1.0,
+                flags: if index == 0 { step_flags::FIRST } else { 0 },
+                reserved: [0; 7],
+            };
+            let frame = frame_of(first_id + u64::from(index));
+            let parts = StepParts { frame: &frame, proprio: &[0.0; 4], state: &[0.0; 2], action: &[0.1, -0.1] };
+            write_step(&publisher, &layout, &header, parts).unwrap().send().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        let Some((batch_status::OK, keys, _, _)) = ask(4096, Duration::from_secs(5)) else {
+            panic!("no batch while actor 1 lives");
+        };
+        assert!(keys.contains(&(first_id + 2)), "n_step 3: step 2 of 6 is ready");
+        assert!(!keys.contains(&(first_id + 3)), "the open episode's last steps wait for their window");
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    let Some((batch_status::OK, keys, rewards, obs)) = ask(4096, Duration::from_secs(5)) else {
+        panic!("no batch after actor 1 died");
+    };
+    assert!(keys.contains(&(first_id + 3)) && keys.contains(&(first_id + 4)), "truncated episode's steps served");
+    assert!(!keys.contains(&(first_id + 5)), "the last step of an episode is never an item");
+    check(&keys, &rewards, &obs, first_id + 6);
 
     // SIGTERM: a clean exit after a final checkpoint.
     let files_before = std::fs::read_dir(&checkpoints).unwrap().count();
