@@ -159,6 +159,14 @@ fn same_seed_same_episode_other_seed_differs() {
     };
     assert_eq!(run(7), run(7));
     assert_ne!(run(7)[0].state, run(8)[0].state);
+    // A reset does not depend on what the env did before.
+    let mut e = env("jaco/pick-and-stack");
+    let fresh = e.reset(7).unwrap();
+    for i in 0..30 {
+        e.step(&wiggle(i)).unwrap();
+    }
+    e.reset(3).unwrap();
+    assert_eq!(e.reset(7).unwrap(), fresh);
 }
 
 #[test]

@@ -36,7 +36,12 @@ pub const ARM_OFFSET: [f64; 3] = [0.0, 0.4, 0.0];
 pub const BOX_HALF_SIZE: f64 = 0.025;
 /// Mass of the box in kg.
 pub const BOX_MASS: f64 = 0.1;
-/// Radius of the push task's occluding disk.
+/// Radius of the push task's occluding disk. The disk is an occluder: it is drawn but
+/// collides with nothing (contype and conaffinity 0). TASKS.md gives it only the role of
+/// hiding part of the workspace from the camera (seen from `front_close` it hides the back
+/// of the box's spawn square, y from about 0.03 to 0.23); as a solid it would make the task
+/// unsolvable with the hand pointing down (the vertical reward term) whenever the box starts
+/// under it, since the hand reaches about 0.2 m above the TCP.
 pub const OBSTACLE_RADIUS: f64 = 0.085;
 /// Height of the occluding disk's centre over the table.
 pub const OBSTACLE_HEIGHT: f64 = 0.135;
