@@ -7,6 +7,7 @@
 //! Also [`random_batch`], a batch of random arrays of any shape for unit tests.
 
 use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
+use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SpecError, step_flags};
 use tch::{Device, Kind, Tensor};
 
 use crate::batch::Batch;
@@ -55,6 +56,21 @@ impl DrawnTargetTask {
     /// Observation sizes (one RGB frame, 2-d proprio, no state, 2-d action).
     pub fn dims(&self) -> ObsDims {
         ObsDims { image: Some((3, self.image_size, self.image_size)), proprio: 2, state: 0, action: 2 }
+    }
+
+    /// The task's wire spec: one RGB frame (no stacking), proprio 2, no state, actions in
+    /// [-1, 1]².
+    pub fn spec(&self) -> Result<EnvSpec, SpecError> {
+        let side = self.image_size as u32;
+        EnvSpec::new(&EnvSpecParams {
+            task: "test/drawn-target",
+            image: (3, side, side),
+            proprio_size: 2,
+            state_size: 0,
+            action_low: &[-1.0, -1.0],
+            action_high: &[1.0, 1.0],
+            frame_stack: 1,
+        })
     }
 
     /// `n` fresh contexts drawn with libtorch's generator seeded by `seed`.
@@ -120,6 +136,52 @@ impl DrawnTargetTask {
             discount: Tensor::zeros([batch], (Kind::Float, Device::Cpu)),
             key: None,
         }
+    }
+}
+
+/// One step record of the wire convention (`o_t`, `a_{t-1}`, `r_t`, `d_t`), for
+/// publishing a data set to a replay server as an actor would.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRecord {
+    /// Step index within the episode.
+    pub step_index: u32,
+    /// One frame, C × H × W bytes.
+    pub frame: Vec<u8>,
+    /// Proprio (the hand position).
+    pub proprio: Vec<f32>,
+    /// The action that led here (zeros on the first step).
+    pub action: Vec<f32>,
+    /// Reward received on arriving.
+    pub reward: f32,
+    /// Discount received on arriving (0 at the terminal).
+    pub discount: f32,
+    /// `wire::step_flags` bits.
+    pub flags: u8,
+}
+
+impl Dataset {
+    /// Episode `item` as its two step records: the context (FIRST) and the terminal step
+    /// reached by the data set's action, carrying its reward (the terminal observation
+    /// repeats the context; it is never bootstrapped from).
+    pub fn episode_steps(&self, item: i64) -> Result<[StepRecord; 2], tch::TchError> {
+        let image = self.contexts.obs.image.as_ref().ok_or_else(|| tch::TchError::Kind("no image".into()))?;
+        let frame_tensor = image.get(item).contiguous();
+        let mut frame = vec![0u8; frame_tensor.numel()];
+        frame_tensor.f_copy_data_u8(&mut frame, frame_tensor.numel())?;
+        let proprio: Vec<f32> = Vec::try_from(&self.contexts.hand.get(item))?;
+        let action: Vec<f32> = Vec::try_from(&self.action.get(item))?;
+        let reward = self.reward.get(item).double_value(&[]) as f32;
+        let first = StepRecord {
+            step_index: 0,
+            frame: frame.clone(),
+            proprio: proprio.clone(),
+            action: vec![0.0; action.len()],
+            reward: 0.0,
+            discount: 1.0,
+            flags: step_flags::FIRST,
+        };
+        let last = StepRecord { step_index: 1, frame, proprio, action, reward, discount: 0.0, flags: step_flags::TERMINAL };
+        Ok([first, last])
     }
 }
 
@@ -198,6 +260,15 @@ mod tests {
         let random = task.random_dataset(2000, 6).reward.mean(Kind::Float).double_value(&[]);
         assert!(proprio_only < 0.45 && image_only < 0.45, "{proprio_only} {image_only}");
         assert!(random < 0.15, "{random}");
+        let spec = task.spec().unwrap();
+        assert_eq!(ObsDims::from_spec(&spec), task.dims());
+        let data = task.random_dataset(3, 1);
+        let [first, last] = data.episode_steps(2).unwrap();
+        assert_eq!(first.frame.len(), spec.frame_bytes());
+        assert_eq!(first.frame, last.frame);
+        assert_eq!((first.flags, last.flags, last.discount), (step_flags::FIRST, step_flags::TERMINAL, 0.0));
+        assert_eq!(last.reward, data.reward.get(2).double_value(&[]) as f32);
+        assert_eq!(last.action, Vec::<f32>::try_from(&data.action.get(2)).unwrap());
         // The target is drawn where the goal says.
         let image = contexts.obs.image.as_ref().unwrap();
         assert_eq!(image.get(0).sum(Kind::Int64).int64_value(&[]), 3 * 9 * 255);

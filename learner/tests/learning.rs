@@ -3,10 +3,9 @@
 //! clearly more on fresh contexts than the random policy, and more than the best policy
 //! that ignores either modality.
 //!
-//! Batches are fed directly to the agent. The multi-process version (the same data
-//! inserted into a real `mmrl-replay` and sampled over iceoryx2 by the learner binary)
-//! belongs in `tests/` once the learner's sample client is wired (see
-//! `mmrl_learner::run::sample_batch`).
+//! Batches are fed directly to the agent. The multi-process version (the same kind of
+//! data inserted into a real `mmrl-replay` and sampled over iceoryx2 by a real
+//! `mmrl-learner` process) is `replay_learning.rs` beside this file.
 
 use std::path::Path;
 use std::time::Instant;
