@@ -5,8 +5,8 @@
 //! - Rewards and observations at identical physics states: 1e-5 relative (plus 1e-9
 //!   absolute for values near 0).
 //! - Initial states of `reset(seed)`: the NumPy-exact seeding draws the same numbers, so
-//!   qpos and qvel agree to 1e-12 for every task but cheetah, whose 200 settling steps run
-//!   through the MuJoCo version difference (draws exact, settled pose within 0.1).
+//!   qpos agrees to 1e-9 and qvel to 1e-8 for every task and seed (cheetah's 200 settling
+//!   steps included).
 //! - Open-loop action sequences (6 control steps from dm_control's initial state): rewards,
 //!   qpos within 1e-9, qvel and every observation within 1e-8 (measured: at most 1.4e-12,
 //!   humanoid's velocities; the two MuJoCo versions step these models identically up to
@@ -159,24 +159,18 @@ fn reset_draws_dm_control_initial_states() {
             env.reset(rec.seed).unwrap();
             let d = env.data();
             let what = format!("{task} seed {}", rec.seed);
-            if *task == "cheetah-run" {
-                // Cheetah settles for 200 physics steps from the drawn pose, starting with an
-                // mj_step2 on freshly reset data (singular inertia in MuJoCo 3.17; MuJoCo 4
-                // handles it differently), so the settled pose agrees only roughly; the draws
-                // themselves are checked exactly below.
-                assert_all_close(&format!("{what} qpos"), d.qpos(), &rec.initial.qpos, 0.0, 0.1);
-                let draws = rec.cheetah_draws.as_ref().unwrap();
+            if let Some(draws) = &rec.cheetah_draws {
+                // The limited-joint draws before cheetah's 200 settling steps.
                 let mut rng = mmrl_actor::rng::RandomState::new(rec.seed as u32);
-                let model = env.data().model();
+                let model = d.model();
                 let ours: Vec<f64> = (0..model.ffi().njnt as usize)
                     .filter(|&j| model.jnt_limited()[j])
                     .map(|j| rng.uniform(model.jnt_range()[j][0], model.jnt_range()[j][1]))
                     .collect();
                 assert_all_close(&format!("{what} draws"), &ours, draws, 1e-14, 0.0);
-                continue;
             }
-            assert_all_close(&format!("{what} qpos"), d.qpos(), &rec.initial.qpos, 1e-12, 1e-12);
-            assert_all_close(&format!("{what} qvel"), d.qvel(), &rec.initial.qvel, 1e-12, 1e-12);
+            assert_all_close(&format!("{what} qpos"), d.qpos(), &rec.initial.qpos, 1e-9, 1e-9);
+            assert_all_close(&format!("{what} qvel"), d.qvel(), &rec.initial.qvel, 1e-8, 1e-8);
             if let Some(target) = &rec.target_pos {
                 let id = env.data().model().name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_GEOM, "target").unwrap();
                 assert_all_close(&format!("{what} target"), &env.data().model().geom_pos()[id], target, 1e-12, 1e-12);
@@ -198,8 +192,7 @@ fn open_loop_actions_track_dm_control() {
         assert_all_close(&format!("{task} action high"), &spec.high().iter().map(|&x| x as f64).collect::<Vec<_>>(), &f.action_high, 1e-7, 0.0);
         let rec = &f.seeds[0];
         env.reset(rec.seed).unwrap();
-        // Start from dm_control's own initial state (cheetah's settled pose differs a little
-        // between the MuJoCo versions, see reset_draws_dm_control_initial_states).
+        // Start from dm_control's own initial state (so the comparison is of the steps).
         let i0 = &rec.initial;
         let act = if i0.act.is_empty() { None } else { Some(i0.act.clone()) };
         env.set_physics_state(&PhysicsState { qpos: i0.qpos.clone(), qvel: i0.qvel.clone(), act }).unwrap();

@@ -1,8 +1,8 @@
 //! DeepMind Control suite environments on mujoco-rs: the wheel's suite XMLs, dm_control's
 //! stepping (its "legacy step": `mj_step2`, `mj_step` x (n-1), `mj_step1`, so that
 //! position- and velocity-dependent fields are current when rewards are computed), its
-//! resets (`mj_resetData`, the task's randomisation from `RandomState(seed)`, then
-//! `mj_forward` with actuation disabled) and its time limits.
+//! resets (`mj_resetData` and `mj_forward` without actuation, the task's randomisation from
+//! `RandomState(seed)`, then `mj_forward` without actuation again) and its time limits.
 
 pub mod tasks;
 
@@ -289,6 +289,14 @@ impl DmcEnv {
         self.data.model_opt_mut().disableflags = before;
     }
 
+    /// dm_control's `Physics.reset()`: `mj_resetData`, then `mj_forward` with actuation
+    /// disabled (so that a task stepping from here, like cheetah's settling, starts from
+    /// computed position-dependent quantities).
+    fn physics_reset(&mut self) {
+        self.data.reset();
+        self.after_reset();
+    }
+
     /// dm_control's `Physics.step(n)` with `legacy_step`.
     fn physics_step(&mut self, n: usize) {
         if self.data.model().opt().integrator != MjtIntegrator::mjINT_RK4 as i32 {
@@ -417,7 +425,7 @@ impl DmcEnv {
                 let mut z = 0.0;
                 let mut attempts = 0;
                 loop {
-                    self.data.reset();
+                    self.physics_reset();
                     let qpos = self.data.qpos_mut();
                     qpos[root..root + 3].copy_from_slice(&[0.0, 0.0, z]);
                     qpos[root + 3..root + 7].copy_from_slice(&orientation);
@@ -494,7 +502,7 @@ impl DmcEnv {
         if let Some(act) = &state.act {
             check("act", act, na)?;
         }
-        self.data.reset();
+        self.physics_reset();
         self.data.qpos_mut().copy_from_slice(&state.qpos);
         self.data.qvel_mut().copy_from_slice(&state.qvel);
         if let Some(act) = &state.act {
@@ -586,7 +594,7 @@ impl Env for DmcEnv {
     fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError> {
         let seed32 = u32::try_from(seed).map_err(|_| EnvError::SeedTooLarge(seed))?;
         let mut rng = RandomState::new(seed32);
-        self.data.reset();
+        self.physics_reset();
         self.initialize_episode(&mut rng)?;
         self.after_reset();
         self.step_count = 0;
