@@ -9,6 +9,7 @@
 //! - critic VarStore: the critic fusion `h_ψcritic` (decoupled) and the twin Q MLPs.
 //! - target VarStore: Polyak copies of the Q MLPs (and of the critic fusion when
 //!   `target_includes_fusion`, DrQ-v2).
+//!
 //! The critic optimiser owns the encoders, the shared fusion (if any), and the critic
 //! VarStore; the actor optimiser owns the actor fusion and the actor. The actor loss
 //! sees detached encoder features, so only the critic's gradients reach the encoders.

@@ -39,6 +39,10 @@ pub struct RunSummary {
     pub update_s: f64,
 }
 
+/// How the loop hands weights to the actors (the binary passes
+/// [`crate::replay_client::publish_weights`]; tests record them).
+pub type PublishFn<'a> = dyn FnMut(&[f32], WeightsVersion) -> Result<(), ReplayError> + 'a;
+
 /// The checkpoint folder of a run directory.
 pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoints").join("latest")
@@ -83,7 +87,7 @@ impl MetricsWriter {
 pub fn train(
     agent: &mut dyn Agent,
     source: &mut dyn BatchSource,
-    publish: &mut dyn FnMut(&[f32], WeightsVersion) -> Result<(), ReplayError>,
+    publish: &mut PublishFn<'_>,
     config: &RunConfig,
     env_layout_hash: u64,
     run_dir: &Path,
@@ -127,13 +131,13 @@ pub fn train(
         }
         let updates = agent.updates();
         summary.updates = updates;
-        if updates % config.publish_every == 0 {
+        if updates.is_multiple_of(config.publish_every) {
             publish_now(agent, &mut summary)?;
         }
-        if config.checkpoint_every > 0 && updates % config.checkpoint_every == 0 {
+        if config.checkpoint_every > 0 && updates.is_multiple_of(config.checkpoint_every) {
             agent.save(&checkpoint_dir(run_dir))?;
         }
-        if updates % config.metrics_every == 0 {
+        if updates.is_multiple_of(config.metrics_every) {
             let elapsed = window_start.elapsed().as_secs_f64();
             let n = window_updates.max(1) as f64;
             let mut row: Vec<(&str, f64)> = vec![

@@ -8,6 +8,9 @@
 //!
 //! Needs the workspace's binaries (`cargo build --workspace --bins`; deploy/test.sh does).
 
+// Test code: the helpers outside #[test] fns panic on setup failures too.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};

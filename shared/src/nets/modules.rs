@@ -624,8 +624,10 @@ mod tests {
     #[test]
     fn mlp_proprio_encoder_and_modalities() {
         let vs = VarStore::new(Device::Cpu);
-        let mut config = NetworkConfig::default();
-        config.modalities = vec![Modality::Proprio, Modality::State];
+        let mut config = NetworkConfig {
+            modalities: vec![Modality::Proprio, Modality::State],
+            ..Default::default()
+        };
         config.vector_encoder.kind = VectorEncoderKind::Mlp;
         let encoders = Encoders::new(&vs.root(), &config, &dims()).unwrap();
         assert_eq!(encoders.output_dims(), vec![256, 256]);
