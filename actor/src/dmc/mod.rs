@@ -657,15 +657,16 @@ mod tests {
             "dmc/quadruped-walk",
             "dmc/humanoid-walk",
         ] {
-            let frame = |seed| {
-                let mut env = DmcEnv::new(name, &DmcConfig::with_pixels()).unwrap();
+            let mut env = DmcEnv::new(name, &DmcConfig::with_pixels()).unwrap();
+            let n = env.spec().action_size as usize;
+            let mut frame = |seed| {
                 env.reset(seed).unwrap();
-                let n = env.spec().action_size as usize;
                 env.step(&vec![0.2; n]).unwrap().frame
             };
             let f = frame(4);
             let (distinct, spread) = colour_stats(&crate::render::chw_to_hwc(&f, 84, 84));
             assert!(distinct > 30 && spread > 8.0, "{name}: {distinct} colours, spread {spread}");
+            assert_ne!(f, frame(5), "{name}: another seed, another frame");
             assert_eq!(f, frame(4), "{name}: same seed, same frame");
         }
     }
