@@ -63,7 +63,9 @@ fn header(spec: &EnvSpec, actor: u32, index: u64) -> StepHeader {
 }
 
 fn frame(index: u64, bytes: usize) -> Vec<u8> {
-    (0..bytes).map(|i| (i as u64 ^ index.wrapping_mul(2654435761)) as u8).collect()
+    (0..bytes)
+        .map(|i| (i as u64 ^ index.wrapping_mul(2654435761)) as u8)
+        .collect()
 }
 
 fn rss_bytes() -> u64 {
@@ -80,7 +82,14 @@ fn rss_bytes() -> u64 {
 fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
     let spec = spec()?;
     let layout = spec.step_layout();
-    let ipc = RunIpc::join(run_id, &format!("actor-{actor}"), RunLimits { actors: 2, evaluators: 0 })?;
+    let ipc = RunIpc::join(
+        run_id,
+        &format!("actor-{actor}"),
+        RunLimits {
+            actors: 2,
+            evaluators: 0,
+        },
+    )?;
     let service = ipc.steps(&spec)?;
     let publisher = ipc.step_publisher(&service, &spec, Duration::from_secs(10))?;
     let frames: Vec<Vec<u8>> = (0..16).map(|i| frame(i, layout.frame_len)).collect();
@@ -88,8 +97,15 @@ fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
     let action = [0.5f32; 9];
     for index in 0..steps {
         let h = header(&spec, actor, index);
-        let parts = StepParts { frame: &frames[(index % 16) as usize], proprio: &proprio, state: &[], action: &action };
-        write_step(&publisher, &layout, &h, parts)?.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+        let parts = StepParts {
+            frame: &frames[(index % 16) as usize],
+            proprio: &proprio,
+            state: &[],
+            action: &action,
+        };
+        write_step(&publisher, &layout, &h, parts)?
+            .send()
+            .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
     }
     Ok(())
 }
@@ -117,11 +133,26 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
         .arg(dir.join("replay.toml"))
         .env("RUST_LOG", "warn")
         .spawn()?;
-    let ipc = RunIpc::join(&run_id, "bench-main", RunLimits { actors: 2, evaluators: 0 })?;
-    let stats = ipc.replay_stats()?.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let ipc = RunIpc::join(
+        &run_id,
+        "bench-main",
+        RunLimits {
+            actors: 2,
+            evaluators: 0,
+        },
+    )?;
+    let stats = ipc
+        .replay_stats()?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     // Wait for the server to publish stats (it is up).
     let start = Instant::now();
-    while stats.receive().map_err(|e| anyhow::anyhow!("{e:?}"))?.is_none() {
+    while stats
+        .receive()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?
+        .is_none()
+    {
         if start.elapsed() > Duration::from_secs(20) {
             anyhow::bail!("the replay server did not start");
         }
@@ -129,7 +160,12 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
     }
     let spawn_actor = |actor: u32| -> anyhow::Result<Child> {
         Ok(Command::new(&exe)
-            .args(["actor", &run_id, &actor.to_string(), &steps_per_actor.to_string()])
+            .args([
+                "actor",
+                &run_id,
+                &actor.to_string(),
+                &steps_per_actor.to_string(),
+            ])
             .spawn()?)
     };
     let mut actors = [spawn_actor(0)?, spawn_actor(1)?];
@@ -158,19 +194,31 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
     // A learner process's view: transitions/s over the `sample` service, 2 requests in flight.
     let spec = spec()?;
     let sample = ipc.sample(&spec)?;
-    let client = sample.client_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let client = sample
+        .client_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let req = request(&spec, sample_kind::TRANSITIONS, 256, 0);
     let mut in_flight = std::collections::VecDeque::new();
     let mut received = 0u64;
     let mut checksum = 0u64;
-    let seconds: f64 = std::env::var("BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
+    let seconds: f64 = std::env::var("BENCH_SECONDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3.0);
     let started = Instant::now();
     let mut measuring_from = None;
     while started.elapsed().as_secs_f64() < seconds + 1.0 {
         while in_flight.len() < 2 {
-            in_flight.push_back(client.send_copy(req).map_err(|e| anyhow::anyhow!("{e:?}"))?);
+            in_flight.push_back(
+                client
+                    .send_copy(req)
+                    .map_err(|e| anyhow::anyhow!("{e:?}"))?,
+            );
         }
-        let Some(pending) = in_flight.front() else { break };
+        let Some(pending) = in_flight.front() else {
+            break;
+        };
         if let Some(response) = pending.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
             if response.user_header().status == mmrl_shared::wire::batch_status::OK {
                 let bytes = response.payload();
@@ -186,7 +234,9 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
             std::thread::yield_now();
         }
     }
-    let ipc_rate = measuring_from.map_or(0.0, |(t, n)| (received - n) as f64 / t.elapsed().as_secs_f64());
+    let ipc_rate = measuring_from.map_or(0.0, |(t, n)| {
+        (received - n) as f64 / t.elapsed().as_secs_f64()
+    });
     std::hint::black_box(checksum);
     drop(in_flight);
     let _ = server.kill();
@@ -217,15 +267,26 @@ fn main() -> anyhow::Result<()> {
         let steps: u64 = args[4].parse()?;
         return actor(&args[2], index, steps);
     }
-    let capacity: u64 = std::env::var("BENCH_CAPACITY").ok().and_then(|v| v.parse().ok()).unwrap_or(50_000);
-    let seconds: f64 = std::env::var("BENCH_SECONDS").ok().and_then(|v| v.parse().ok()).unwrap_or(3.0);
+    let capacity: u64 = std::env::var("BENCH_CAPACITY")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(50_000);
+    let seconds: f64 = std::env::var("BENCH_SECONDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3.0);
     let spec = spec()?;
     let layout = spec.step_layout();
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let config = ReplayConfig {
         capacity,
         workers: cores,
-        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, ..Default::default() },
+        rate_limiter: RateLimiterConfig {
+            min_size_to_sample: 1,
+            ..Default::default()
+        },
         ..Default::default()
     };
 
@@ -241,7 +302,13 @@ fn main() -> anyhow::Result<()> {
     for index in 0..fill {
         let actor = (index % 2) as u32;
         let h = header(&spec, actor, index / 2);
-        layout.write(&mut payload, &frames[(index % 64) as usize], &proprio, &[], &action)?;
+        layout.write(
+            &mut payload,
+            &frames[(index % 64) as usize],
+            &proprio,
+            &[],
+            &action,
+        )?;
         table.insert(&h, &payload)?;
     }
     let insert_in_process = fill as f64 / started.elapsed().as_secs_f64();
@@ -268,18 +335,19 @@ fn main() -> anyhow::Result<()> {
 
     let transitions = request(&spec, sample_kind::TRANSITIONS, batch as u32, 0);
     let mut response = vec![0u8; table.response_bytes(&transitions)?];
-    let time_sampling = |req: &SampleRequest, workers: usize, out: &mut Vec<u8>| -> anyhow::Result<(f64, f64)> {
-        out.resize(table.response_bytes(req)?, 0);
-        table.sample_into_with(req, out, workers)?; // warm-up
-        let started = Instant::now();
-        let mut batches = 0u64;
-        while started.elapsed().as_secs_f64() < seconds {
-            table.sample_into_with(req, out, workers)?;
-            batches += 1;
-        }
-        let per_s = batches as f64 / started.elapsed().as_secs_f64();
-        Ok((per_s * f64::from(req.batch), per_s * out.len() as f64))
-    };
+    let time_sampling =
+        |req: &SampleRequest, workers: usize, out: &mut Vec<u8>| -> anyhow::Result<(f64, f64)> {
+            out.resize(table.response_bytes(req)?, 0);
+            table.sample_into_with(req, out, workers)?; // warm-up
+            let started = Instant::now();
+            let mut batches = 0u64;
+            while started.elapsed().as_secs_f64() < seconds {
+                table.sample_into_with(req, out, workers)?;
+                batches += 1;
+            }
+            let per_s = batches as f64 / started.elapsed().as_secs_f64();
+            Ok((per_s * f64::from(req.batch), per_s * out.len() as f64))
+        };
     let (t1, _) = time_sampling(&transitions, 1, &mut response)?;
     let (t_all, bytes_all) = time_sampling(&transitions, cores, &mut response)?;
     let sequences = request(&spec, sample_kind::SEQUENCES, 32, 32);
@@ -287,7 +355,10 @@ fn main() -> anyhow::Result<()> {
     let assembly_gb_s = bytes_all / 1e9;
     drop(table);
 
-    let steps_per_actor: u64 = std::env::var("BENCH_ACTOR_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(100_000);
+    let steps_per_actor: u64 = std::env::var("BENCH_ACTOR_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(100_000);
     let (insert_ipc, sample_ipc) = match insert_from_processes(steps_per_actor) {
         Ok(rates) => rates,
         Err(err) => {

@@ -57,10 +57,21 @@ impl BatchLayout {
             shape[1..=inner.len()].copy_from_slice(inner);
             let elements: usize = inner.iter().map(|&d| d as usize).product();
             let row_bytes = elements * dtype::size(kind).unwrap_or(1);
-            arrays.push(ArraySpec { name, dtype: kind, shape, ndim: 1 + inner.len(), offset, row_bytes });
+            arrays.push(ArraySpec {
+                name,
+                dtype: kind,
+                shape,
+                ndim: 1 + inner.len(),
+                offset,
+                row_bytes,
+            });
             offset = (offset + rows * row_bytes).next_multiple_of(ARRAY_ALIGN);
         }
-        BatchLayout { arrays, total: offset, rows }
+        BatchLayout {
+            arrays,
+            total: offset,
+            rows,
+        }
     }
 
     /// The layout of a transitions batch.
@@ -175,7 +186,12 @@ pub enum ViewError {
     #[error("response of {0} bytes is shorter than the header")]
     Short(usize),
     #[error("array {name} ({offset} + {bytes} bytes) lies outside the {len}-byte response")]
-    OutOfRange { name: String, offset: u64, bytes: usize, len: usize },
+    OutOfRange {
+        name: String,
+        offset: u64,
+        bytes: usize,
+        len: usize,
+    },
     #[error("array {name} has unknown dtype {dtype} or {ndim} dims")]
     BadDesc { name: String, dtype: u32, ndim: u32 },
     #[error("the header lists {0} arrays, at most {MAX_ARRAYS} fit")]
@@ -227,9 +243,16 @@ impl<'a> BatchView<'a> {
             let name = desc_name(desc).to_string();
             let size = dtype::size(desc.dtype);
             let (Some(size), true) = (size, desc.ndim as usize <= MAX_DIMS) else {
-                return Err(ViewError::BadDesc { name, dtype: desc.dtype, ndim: desc.ndim });
+                return Err(ViewError::BadDesc {
+                    name,
+                    dtype: desc.dtype,
+                    ndim: desc.ndim,
+                });
             };
-            let elements: usize = desc.shape[..desc.ndim as usize].iter().map(|&d| d as usize).product();
+            let elements: usize = desc.shape[..desc.ndim as usize]
+                .iter()
+                .map(|&d| d as usize)
+                .product();
             let end = (desc.offset as usize).checked_add(elements * size);
             if end.is_none_or(|end| end > bytes.len()) {
                 return Err(ViewError::OutOfRange {
@@ -248,7 +271,10 @@ impl<'a> BatchView<'a> {
         let desc = self.header.arrays[..self.header.array_count as usize]
             .iter()
             .find(|d| desc_name(d) == name)?;
-        let elements: usize = desc.shape[..desc.ndim as usize].iter().map(|&d| d as usize).product();
+        let elements: usize = desc.shape[..desc.ndim as usize]
+            .iter()
+            .map(|&d| d as usize)
+            .product();
         let size = dtype::size(desc.dtype)?;
         let start = desc.offset as usize;
         Some((desc, &self.bytes[start..start + elements * size]))
@@ -258,7 +284,10 @@ impl<'a> BatchView<'a> {
     pub fn f32s(&self, name: &str) -> Option<Vec<f32>> {
         let (desc, bytes) = self.array(name)?;
         (desc.dtype == dtype::F32).then(|| {
-            bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect()
         })
     }
 
@@ -282,7 +311,11 @@ impl<'a> BatchView<'a> {
 
 /// The name of a descriptor, up to its first NUL.
 pub fn desc_name(desc: &ArrayDesc) -> &str {
-    let end = desc.name.iter().position(|&b| b == 0).unwrap_or(ARRAY_NAME_LEN);
+    let end = desc
+        .name
+        .iter()
+        .position(|&b| b == 0)
+        .unwrap_or(ARRAY_NAME_LEN);
     std::str::from_utf8(&desc.name[..end]).unwrap_or("")
 }
 
@@ -356,14 +389,20 @@ mod tests {
         assert_eq!(bytes.len(), 256 * 9 * 84 * 84);
         assert_eq!(desc.offset % ARRAY_ALIGN as u64, 0);
         assert_eq!(view.f32s(array_names::STATE).unwrap().len(), 0);
-        assert!(view.f32s(array_names::OBS).is_none(), "dtype mismatch gives None");
+        assert!(
+            view.f32s(array_names::OBS).is_none(),
+            "dtype mismatch gives None"
+        );
     }
 
     #[test]
     fn arrays_do_not_overlap() {
         let layout = BatchLayout::sequences(&spec(), 32, 32);
         for pair in layout.arrays.windows(2) {
-            assert!(pair[0].offset + 32 * pair[0].row_bytes <= pair[1].offset, "{pair:?}");
+            assert!(
+                pair[0].offset + 32 * pair[0].row_bytes <= pair[1].offset,
+                "{pair:?}"
+            );
         }
         assert!(layout.total >= layout.arrays.last().unwrap().offset + 32 * 8);
     }
@@ -375,7 +414,13 @@ mod tests {
         let mut out = vec![0u8; layout.total];
         header.arrays[0].offset = layout.total as u64;
         encode_header(&header, &mut out);
-        assert!(matches!(BatchView::parse(&out), Err(ViewError::OutOfRange { .. })));
-        assert!(matches!(BatchView::parse(&out[..10]), Err(ViewError::Short(10))));
+        assert!(matches!(
+            BatchView::parse(&out),
+            Err(ViewError::OutOfRange { .. })
+        ));
+        assert!(matches!(
+            BatchView::parse(&out[..10]),
+            Err(ViewError::Short(10))
+        ));
     }
 }

@@ -39,18 +39,29 @@ const STATE_ENTRY_LEN: u64 = 16;
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     #[error("checkpoint i/o on {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error(
         "checkpoint {path} was written for another table ({what}: checkpoint {found}, now \
          {expected}); move the folder away or restore with the old settings"
     )]
-    Incompatible { path: PathBuf, what: &'static str, found: u64, expected: u64 },
+    Incompatible {
+        path: PathBuf,
+        what: &'static str,
+        found: u64,
+        expected: u64,
+    },
     #[error("building the restored table: {0}")]
     Table(#[from] TableError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
-    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
+    move |source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// What one written checkpoint holds.
@@ -173,7 +184,12 @@ impl Checkpointer {
                 }
             }
         }
-        Ok(Checkpointer { dir: dir.to_path_buf(), next_seq, last_cut, keep_from })
+        Ok(Checkpointer {
+            dir: dir.to_path_buf(),
+            next_seq,
+            last_cut,
+            keep_from,
+        })
     }
 
     /// The folder.
@@ -191,7 +207,12 @@ impl Checkpointer {
             .map(|id| {
                 let slot = table.slot(id);
                 let meta = &state.meta[slot];
-                (meta.flags, meta.item, meta.times_sampled, state.selector.priority(slot))
+                (
+                    meta.flags,
+                    meta.item,
+                    meta.times_sampled,
+                    state.selector.priority(slot),
+                )
             })
             .collect();
         let mut episodes: Vec<_> = state.episodes.iter().map(|(k, v)| (*k, *v)).collect();
@@ -229,12 +250,21 @@ impl Checkpointer {
         Ok(info)
     }
 
-    fn write_file(&self, table: &Table, snap: &Snapshot, pin: u64) -> Result<CheckpointInfo, CheckpointError> {
+    fn write_file(
+        &self,
+        table: &Table,
+        snap: &Snapshot,
+        pin: u64,
+    ) -> Result<CheckpointInfo, CheckpointError> {
         let seq = self.next_seq;
         let final_path = self.dir.join(file_name(seq));
         let tmp_path = self.dir.join(format!("ckpt-{seq:010}.tmp"));
         let file = File::create(&tmp_path).map_err(io(&tmp_path))?;
-        let mut w = CrcWriter { inner: BufWriter::with_capacity(1 << 20, file), crc: crc32fast::Hasher::new(), written: 0 };
+        let mut w = CrcWriter {
+            inner: BufWriter::with_capacity(1 << 20, file),
+            crc: crc32fast::Hasher::new(),
+            written: 0,
+        };
         let payload_len = table.layout.total;
         let e = io(&tmp_path);
         (|| -> std::io::Result<()> {
@@ -317,7 +347,12 @@ impl Checkpointer {
             let _ = dir.sync_all();
         }
         let bytes = fs::metadata(&final_path).map_err(io(&final_path))?.len();
-        Ok(CheckpointInfo { seq, from: snap.from, cut: snap.cut, bytes })
+        Ok(CheckpointInfo {
+            seq,
+            from: snap.from,
+            cut: snap.cut,
+            bytes,
+        })
     }
 
     /// Deletes files no longer needed by the last two checkpoints, and stray `.tmp` files.
@@ -367,7 +402,8 @@ fn read_u64(bytes: &[u8], at: usize) -> u64 {
 fn read_header(path: &Path) -> Result<FileHeader, String> {
     let mut file = File::open(path).map_err(|e| e.to_string())?;
     let mut bytes = [0u8; HEADER_LEN as usize];
-    file.read_exact(&mut bytes).map_err(|e| format!("header: {e}"))?;
+    file.read_exact(&mut bytes)
+        .map_err(|e| format!("header: {e}"))?;
     if &bytes[..8] != MAGIC {
         return Err("bad magic".into());
     }
@@ -396,9 +432,16 @@ fn verify(path: &Path) -> Result<FileHeader, String> {
         return Err(format!("{len} bytes is too short"));
     }
     let body = len - TRAILER_LEN;
-    let count = header.cut.checked_sub(header.from).ok_or("cut before from")?;
-    let live = header.cut.checked_sub(header.oldest).ok_or("cut before oldest")?;
-    let expected_min = HEADER_LEN + count * (RECORD_META_LEN + header.payload_len) + live * STATE_ENTRY_LEN;
+    let count = header
+        .cut
+        .checked_sub(header.from)
+        .ok_or("cut before from")?;
+    let live = header
+        .cut
+        .checked_sub(header.oldest)
+        .ok_or("cut before oldest")?;
+    let expected_min =
+        HEADER_LEN + count * (RECORD_META_LEN + header.payload_len) + live * STATE_ENTRY_LEN;
     if body < expected_min {
         return Err(format!("{len} bytes cannot hold {count} records"));
     }
@@ -408,12 +451,16 @@ fn verify(path: &Path) -> Result<FileHeader, String> {
     let mut buf = vec![0u8; 1 << 20];
     while remaining > 0 {
         let take = remaining.min(buf.len() as u64) as usize;
-        reader.read_exact(&mut buf[..take]).map_err(|e| format!("body: {e}"))?;
+        reader
+            .read_exact(&mut buf[..take])
+            .map_err(|e| format!("body: {e}"))?;
         crc.update(&buf[..take]);
         remaining -= take as u64;
     }
     let mut trailer = [0u8; TRAILER_LEN as usize];
-    reader.read_exact(&mut trailer).map_err(|e| format!("trailer: {e}"))?;
+    reader
+        .read_exact(&mut trailer)
+        .map_err(|e| format!("trailer: {e}"))?;
     let stored = u32::from_le_bytes([trailer[0], trailer[1], trailer[2], trailer[3]]);
     let total = read_u64(&trailer, 8);
     if &trailer[16..24] != END_MAGIC || total != len {
@@ -421,7 +468,9 @@ fn verify(path: &Path) -> Result<FileHeader, String> {
     }
     let computed = crc.finalize();
     if stored != computed {
-        return Err(format!("checksum {computed:#010x} != stored {stored:#010x}"));
+        return Err(format!(
+            "checksum {computed:#010x} != stored {stored:#010x}"
+        ));
     }
     Ok(header)
 }
@@ -449,7 +498,9 @@ pub fn restore(
     let files = list(dir)?;
     let mut verified: Vec<Option<Result<FileHeader, String>>> = vec![None; files.len()];
     let mut check = |index: usize| -> Result<FileHeader, String> {
-        verified[index].get_or_insert_with(|| verify(&files[index].1)).clone()
+        verified[index]
+            .get_or_insert_with(|| verify(&files[index].1))
+            .clone()
     };
     let mut skipped = 0;
     for candidate in (0..files.len()).rev() {
@@ -501,15 +552,35 @@ pub fn restore(
             ("layout hash", header.layout_hash, spec.layout_hash),
             ("capacity", header.capacity, table.geometry.capacity),
             ("ring slots", header.slots, table.geometry.slots),
-            ("payload bytes", header.payload_len, table.layout.total as u64),
+            (
+                "payload bytes",
+                header.payload_len,
+                table.layout.total as u64,
+            ),
         ] {
             if found != expected {
-                return Err(CheckpointError::Incompatible { path: path.clone(), what, found, expected });
+                return Err(CheckpointError::Incompatible {
+                    path: path.clone(),
+                    what,
+                    found,
+                    expected,
+                });
             }
         }
         load(&table, &files, &chain, &header)?;
-        let info = RestoreInfo { seq: header.seq, cut: header.cut, oldest: header.oldest, skipped };
-        tracing::info!(seq = info.seq, steps = header.cut - header.oldest, cut = info.cut, skipped, "restored replay checkpoint");
+        let info = RestoreInfo {
+            seq: header.seq,
+            cut: header.cut,
+            oldest: header.oldest,
+            skipped,
+        };
+        tracing::info!(
+            seq = info.seq,
+            steps = header.cut - header.oldest,
+            cut = info.cut,
+            skipped,
+            "restored replay checkpoint"
+        );
         return Ok(Some((table, info)));
     }
     Ok(None)
@@ -551,10 +622,17 @@ fn load(
     for (index, header) in chain {
         let path = &files[*index].1;
         let file = File::open(path).map_err(io(path))?;
-        let mut r = Reader { inner: BufReader::with_capacity(1 << 20, file) };
-        let skip = last.oldest.saturating_sub(header.from).min(header.cut - header.from);
+        let mut r = Reader {
+            inner: BufReader::with_capacity(1 << 20, file),
+        };
+        let skip = last
+            .oldest
+            .saturating_sub(header.from)
+            .min(header.cut - header.from);
         let skip_bytes = skip * (RECORD_META_LEN + last.payload_len);
-        r.inner.seek(SeekFrom::Start(HEADER_LEN + skip_bytes)).map_err(io(path))?;
+        r.inner
+            .seek(SeekFrom::Start(HEADER_LEN + skip_bytes))
+            .map_err(io(path))?;
         for id in header.from + skip..header.cut {
             let meta = (|| -> std::io::Result<StepMeta> {
                 let prev = r.u64()?;
@@ -586,16 +664,22 @@ fn load(
             let slot = table.slot(id);
             // SAFETY: the table is new and locked; nothing else reads its ring.
             let record = unsafe { table.ring.record_mut(slot) };
-            r.inner.read_exact(&mut record[..payload_len]).map_err(io(path))?;
+            r.inner
+                .read_exact(&mut record[..payload_len])
+                .map_err(io(path))?;
             state.meta[slot] = meta;
         }
     }
     // The last file's state section.
     let path = &files[chain[chain.len() - 1].0].1;
     let file = File::open(path).map_err(io(path))?;
-    let mut r = Reader { inner: BufReader::with_capacity(1 << 20, file) };
+    let mut r = Reader {
+        inner: BufReader::with_capacity(1 << 20, file),
+    };
     let records = (last.cut - last.from) * (RECORD_META_LEN + last.payload_len);
-    r.inner.seek(SeekFrom::Start(HEADER_LEN + records)).map_err(io(path))?;
+    r.inner
+        .seek(SeekFrom::Start(HEADER_LEN + records))
+        .map_err(io(path))?;
     let e = io(path);
     (|| -> std::io::Result<()> {
         state.next_id = last.cut;
@@ -626,9 +710,20 @@ fn load(
             let last_id = r.u64()?;
             let last_index = r.u32()?;
             let _ = r.u32()?;
-            state.episodes.insert((actor, slot), OpenEpisode { episode, last_id, last_index });
+            state.episodes.insert(
+                (actor, slot),
+                OpenEpisode {
+                    episode,
+                    last_id,
+                    last_index,
+                },
+            );
         }
-        state.limiter.counters = LimiterCounters { inserts: r.u64()?, samples: r.u64()?, deletes: r.u64()? };
+        state.limiter.counters = LimiterCounters {
+            inserts: r.u64()?,
+            samples: r.u64()?,
+            deletes: r.u64()?,
+        };
         state.rng = SplitMix64(r.u64()?);
         let c = &mut state.counters;
         for v in [

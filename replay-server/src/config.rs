@@ -66,7 +66,11 @@ pub struct CheckpointConfig {
 
 impl Default for CheckpointConfig {
     fn default() -> Self {
-        CheckpointConfig { dir: None, period_s: 300.0, restore: true }
+        CheckpointConfig {
+            dir: None,
+            period_s: 300.0,
+            restore: true,
+        }
     }
 }
 
@@ -134,7 +138,9 @@ impl ReplayConfig {
         if self.workers > 0 {
             self.workers
         } else {
-            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
         }
     }
 }
@@ -154,7 +160,9 @@ mod tests {
 
     #[test]
     fn unknown_fields_are_refused_by_name() {
-        let err = toml::from_str::<ReplayConfig>("capacty = 5").unwrap_err().to_string();
+        let err = toml::from_str::<ReplayConfig>("capacty = 5")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("capacty"), "{err}");
         let err = toml::from_str::<ReplayConfig>("[rate_limiter]\nmin_size = 5")
             .unwrap_err()

@@ -84,7 +84,10 @@ impl RateLimiter {
                     return Err(LimiterError::BadErrorBuffer(buffer));
                 }
                 if buffer < ratio.max(1.0) {
-                    return Err(LimiterError::BufferTooSmall { error_buffer: buffer, ratio });
+                    return Err(LimiterError::BufferTooSmall {
+                        error_buffer: buffer,
+                        ratio,
+                    });
                 }
                 if max_times_sampled > 0 && ratio > f64::from(max_times_sampled) {
                     return Err(LimiterError::RatioAboveMaxTimesSampled {
@@ -134,7 +137,11 @@ impl RateLimiter {
     /// `u64::MAX` without a ratio. A larger batch would wait forever.
     pub fn max_batch(&self) -> u64 {
         let span = self.max_diff - self.min_diff;
-        if span.is_finite() { span.floor() as u64 } else { u64::MAX }
+        if span.is_finite() {
+            span.floor() as u64
+        } else {
+            u64::MAX
+        }
     }
 
     /// Records inserts.
@@ -200,10 +207,16 @@ mod tests {
 
     #[test]
     fn deadlocking_configs_are_refused_with_the_reason() {
-        assert_eq!(RateLimiter::new(&config(0, None, 0.0), 10, 0), Err(LimiterError::ZeroMinSize));
+        assert_eq!(
+            RateLimiter::new(&config(0, None, 0.0), 10, 0),
+            Err(LimiterError::ZeroMinSize)
+        );
         assert!(matches!(
             RateLimiter::new(&config(20, None, 0.0), 10, 0),
-            Err(LimiterError::MinSizeAboveCapacity { min_size: 20, capacity: 10 })
+            Err(LimiterError::MinSizeAboveCapacity {
+                min_size: 20,
+                capacity: 10
+            })
         ));
         let err = RateLimiter::new(&config(1, Some(4.0), 2.0), 10, 0).unwrap_err();
         assert!(err.to_string().contains("deadlock"), "{err}");

@@ -23,9 +23,9 @@ use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_heade
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::{InsertError, ReplayConfig, SampleError, Table};
 use mmrl_shared::ipc::{RunIpc, RunLimits};
-use mmrl_shared::validate::Rejection;
 use mmrl_shared::signals;
 use mmrl_shared::spec_file::SpecFile;
+use mmrl_shared::validate::Rejection;
 use mmrl_shared::wire::{EnvSpec, SampleRequest, batch_status, control_event};
 
 /// Command line.
@@ -57,7 +57,12 @@ fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
 }
 
 /// Writes checkpoints every `period` and once more when `stop` is set.
-fn checkpoint_thread(table: Arc<Table>, mut checkpointer: Checkpointer, period: Duration, stop: Arc<AtomicBool>) {
+fn checkpoint_thread(
+    table: Arc<Table>,
+    mut checkpointer: Checkpointer,
+    period: Duration,
+    stop: Arc<AtomicBool>,
+) {
     let mut last = Instant::now();
     loop {
         let stopping = stop.load(Ordering::SeqCst);
@@ -85,15 +90,19 @@ fn checkpoint_thread(table: Arc<Table>, mut checkpointer: Checkpointer, period: 
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let spec = read_spec(&cli.spec)?;
     let config: ReplayConfig = match &cli.config {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            toml::from_str(&text).with_context(|| format!("parsing replay config {}", path.display()))?
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text)
+                .with_context(|| format!("parsing replay config {}", path.display()))?
         }
         None => ReplayConfig::default(),
     };
@@ -106,13 +115,15 @@ fn main() -> anyhow::Result<()> {
 
     let mut restored: Option<RestoreInfo> = None;
     let table = match (&config.checkpoint.dir, config.checkpoint.restore) {
-        (Some(dir), true) => match restore(dir, spec, &config).context("restoring the replay checkpoint")? {
-            Some((table, info)) => {
-                restored = Some(info);
-                table
+        (Some(dir), true) => {
+            match restore(dir, spec, &config).context("restoring the replay checkpoint")? {
+                Some((table, info)) => {
+                    restored = Some(info);
+                    table
+                }
+                None => Table::new(spec, &config).context("building the replay table")?,
             }
-            None => Table::new(spec, &config).context("building the replay table")?,
-        },
+        }
         _ => Table::new(spec, &config).context("building the replay table")?,
     };
     let table = Arc::new(table);
@@ -178,7 +189,11 @@ fn close_dead_actors(ipc: &RunIpc, table: &Table) {
     for actor in open {
         if !alive.contains(&actor) {
             let closed = table.close_actor(actor);
-            tracing::warn!(actor, episodes = closed, "actor is gone; its open episodes end as truncated");
+            tracing::warn!(
+                actor,
+                episodes = closed,
+                "actor is gone; its open episodes end as truncated"
+            );
         }
     }
 }
@@ -192,10 +207,16 @@ struct Pending<R> {
 
 /// The IPC loop (the transport wiring): drains steps, serves requests, publishes stats.
 fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> anyhow::Result<()> {
-    let limits = RunLimits { actors: cli.actors, evaluators: cli.evaluators };
+    let limits = RunLimits {
+        actors: cli.actors,
+        evaluators: cli.evaluators,
+    };
     let ipc = RunIpc::join(&cli.run_id, "replay", limits).context("joining the run")?;
     let steps = ipc.steps(spec).context("opening the steps service")?;
-    let subscriber = steps.subscriber_builder().create().map_err(|e| anyhow::anyhow!("steps subscriber: {e:?}"))?;
+    let subscriber = steps
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("steps subscriber: {e:?}"))?;
     let sample = ipc.sample(spec).context("opening the sample service")?;
     let server = sample
         .server_builder()
@@ -204,10 +225,15 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
         .create()
         .map_err(|e| anyhow::anyhow!("sample server: {e:?}"))?;
     let stats_service = ipc.replay_stats().context("opening replay_stats")?;
-    let stats_publisher =
-        stats_service.publisher_builder().create().map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+    let stats_publisher = stats_service
+        .publisher_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
     let control = ipc.control().context("opening control")?;
-    let listener = control.listener_builder().create().map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
+    let listener = control
+        .listener_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
     tracing::info!(run_id = %cli.run_id, "replay server serving");
 
     let workers = config.worker_count();
@@ -240,7 +266,10 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
         for _ in 0..512 {
             let step = match held_step.take() {
                 Some(step) => step,
-                None => match subscriber.receive().map_err(|e| anyhow::anyhow!("steps: {e:?}"))? {
+                None => match subscriber
+                    .receive()
+                    .map_err(|e| anyhow::anyhow!("steps: {e:?}"))?
+                {
                     Some(step) => step,
                     None => break,
                 },
@@ -264,25 +293,41 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
 
         // Requests: take new ones, serve those the limiter admits, time out the rest.
         while pending.len() < max_pending {
-            let Some(active) = server.receive().map_err(|e| anyhow::anyhow!("sample: {e:?}"))? else {
+            let Some(active) = server
+                .receive()
+                .map_err(|e| anyhow::anyhow!("sample: {e:?}"))?
+            else {
                 break;
             };
             let request = *active.payload();
             let deadline = Instant::now() + Duration::from_millis(u64::from(request.timeout_ms));
             if let Err(SampleError::Rejected { reason, detail }) = table.response_bytes(&request) {
                 tracing::warn!(reason = reason.name(), %detail, "sample request rejected");
-                let mut response = active.loan_slice(HEADER_BYTES).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
-                let header = empty_header(batch_status::REJECTED, reason.code(), request.request_id, spec.layout_hash);
+                let mut response = active
+                    .loan_slice(HEADER_BYTES)
+                    .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+                let header = empty_header(
+                    batch_status::REJECTED,
+                    reason.code(),
+                    request.request_id,
+                    spec.layout_hash,
+                );
                 encode_header(&header, response.payload_mut());
                 *response.user_header_mut() = header;
-                response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+                response
+                    .send()
+                    .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
                 progressed = true;
                 continue;
             }
             if !table.ready_to_sample(request.batch) {
                 table.note_wait(false, false);
             }
-            pending.push(Pending { active, request, deadline });
+            pending.push(Pending {
+                active,
+                request,
+                deadline,
+            });
         }
         let mut index = 0;
         while index < pending.len() {
@@ -299,17 +344,28 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             request.timeout_ms = 0;
             if !ready {
                 table.note_wait(false, true);
-                let header =
-                    empty_header(batch_status::TIMEOUT, 0, request.request_id, spec.layout_hash);
-                let mut response = item.active.loan_slice(HEADER_BYTES).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+                let header = empty_header(
+                    batch_status::TIMEOUT,
+                    0,
+                    request.request_id,
+                    spec.layout_hash,
+                );
+                let mut response = item
+                    .active
+                    .loan_slice(HEADER_BYTES)
+                    .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
                 encode_header(&header, response.payload_mut());
                 *response.user_header_mut() = header;
-                response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+                response
+                    .send()
+                    .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
                 continue;
             }
             let bytes = table.response_bytes(&request).unwrap_or(HEADER_BYTES);
-            let mut response =
-                item.active.loan_slice_uninit(bytes).map_err(|e| anyhow::anyhow!("loan {bytes} bytes: {e:?}"))?;
+            let mut response = item
+                .active
+                .loan_slice_uninit(bytes)
+                .map_err(|e| anyhow::anyhow!("loan {bytes} bytes: {e:?}"))?;
             // Straight into the response memory, no zeroing pass first.
             if let Err(err) = table.sample_into_uninit(&request, response.payload_mut(), workers) {
                 tracing::debug!(%err, "sample not served");
@@ -318,7 +374,9 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             let mut response = unsafe { response.assume_init() };
             let header = decode_header(response.payload()).map_err(|e| anyhow::anyhow!("{e}"))?;
             *response.user_header_mut() = header;
-            response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+            response
+                .send()
+                .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
         }
 
         // Dead actors: their open episodes end as truncated.
@@ -334,7 +392,13 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             let _ = stats_publisher.send_copy(stats);
             let dropped: Vec<String> = (0..stats.rejected_by_reason.len())
                 .filter(|&code| stats.rejected_by_reason[code] > 0)
-                .map(|code| format!("{}={}", Rejection::name_of(code), stats.rejected_by_reason[code]))
+                .map(|code| {
+                    format!(
+                        "{}={}",
+                        Rejection::name_of(code),
+                        stats.rejected_by_reason[code]
+                    )
+                })
                 .collect();
             tracing::info!(
                 size = stats.size,
@@ -363,12 +427,25 @@ mod tests {
     #[test]
     fn cli_takes_the_launchers_arguments() {
         let cli = Cli::try_parse_from([
-            "mmrl-replay", "--check", "--run-id", "r1", "--spec", "s.toml", "--config", "c.toml", "--actors", "3",
-            "--evaluators", "1",
+            "mmrl-replay",
+            "--check",
+            "--run-id",
+            "r1",
+            "--spec",
+            "s.toml",
+            "--config",
+            "c.toml",
+            "--actors",
+            "3",
+            "--evaluators",
+            "1",
         ])
         .unwrap();
         assert!(cli.check);
         assert_eq!((cli.actors, cli.evaluators), (3, 1));
-        assert!(Cli::try_parse_from(["mmrl-replay", "--run-id", "r1"]).is_err(), "--spec is required");
+        assert!(
+            Cli::try_parse_from(["mmrl-replay", "--run-id", "r1"]).is_err(),
+            "--spec is required"
+        );
     }
 }

@@ -37,7 +37,11 @@ impl Ring {
     /// Allocates `slots` records of `record` bytes (rounded up to 64).
     pub fn new(slots: usize, record: usize) -> Result<Self, RingAllocError> {
         let record = record.max(1).next_multiple_of(64);
-        let err = RingAllocError { bytes: slots.saturating_mul(record), slots, record };
+        let err = RingAllocError {
+            bytes: slots.saturating_mul(record),
+            slots,
+            record,
+        };
         let bytes = slots.checked_mul(record).ok_or(err.clone())?;
         let layout = Layout::from_size_align(bytes.max(64), 64).map_err(|_| err.clone())?;
         // SAFETY: the layout has a non-zero size.
@@ -45,7 +49,12 @@ impl Ring {
         if ptr.is_null() {
             return Err(err);
         }
-        Ok(Ring { ptr, layout, record, slots })
+        Ok(Ring {
+            ptr,
+            layout,
+            record,
+            slots,
+        })
     }
 
     /// Bytes per record (a multiple of 64).
@@ -91,7 +100,11 @@ impl Drop for Ring {
 
 impl std::fmt::Debug for Ring {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Ring {{ slots: {}, record: {} }}", self.slots, self.record)
+        write!(
+            f,
+            "Ring {{ slots: {}, record: {} }}",
+            self.slots, self.record
+        )
     }
 }
 

@@ -44,7 +44,10 @@ impl SumTree {
     /// A tree of `slots` zero leaves.
     pub fn new(slots: usize) -> Self {
         let leaves = slots.max(1).next_power_of_two();
-        SumTree { leaves, nodes: vec![0.0; 2 * leaves] }
+        SumTree {
+            leaves,
+            nodes: vec![0.0; 2 * leaves],
+        }
     }
 
     /// Sum of every leaf.
@@ -89,7 +92,11 @@ pub enum Selector {
     /// Dense array of keys; `positions[slot]` is the key's index in it.
     Uniform { keys: Vec<u64>, positions: Vec<u32> },
     /// Sum tree of `priority^α` by slot; `max_priority` is given to new items.
-    Prioritized { tree: SumTree, count: u64, max_priority: f64 },
+    Prioritized {
+        tree: SumTree,
+        count: u64,
+        max_priority: f64,
+    },
     /// Ordered keys, oldest first.
     Fifo(BTreeSet<u64>),
     /// Ordered keys, newest first.
@@ -100,12 +107,15 @@ impl Selector {
     /// An empty selector over `slots` ring slots.
     pub fn new(kind: SelectorKind, slots: usize) -> Self {
         match kind {
-            SelectorKind::Uniform => {
-                Selector::Uniform { keys: Vec::with_capacity(slots), positions: vec![NO_POS; slots] }
-            }
-            SelectorKind::Prioritized => {
-                Selector::Prioritized { tree: SumTree::new(slots), count: 0, max_priority: 1.0 }
-            }
+            SelectorKind::Uniform => Selector::Uniform {
+                keys: Vec::with_capacity(slots),
+                positions: vec![NO_POS; slots],
+            },
+            SelectorKind::Prioritized => Selector::Prioritized {
+                tree: SumTree::new(slots),
+                count: 0,
+                max_priority: 1.0,
+            },
             SelectorKind::Fifo => Selector::Fifo(BTreeSet::new()),
             SelectorKind::Lifo => Selector::Lifo(BTreeSet::new()),
         }
@@ -133,7 +143,11 @@ impl Selector {
                 positions[slot] = keys.len() as u32;
                 keys.push(key);
             }
-            Selector::Prioritized { tree, count, max_priority } => {
+            Selector::Prioritized {
+                tree,
+                count,
+                max_priority,
+            } => {
                 let value = priority.unwrap_or(*max_priority);
                 *max_priority = max_priority.max(value);
                 tree.set(slot, value.max(f64::MIN_POSITIVE));
@@ -175,7 +189,9 @@ impl Selector {
 
     /// Sets the priority of a held item (value already raised to α).
     pub fn set_priority(&mut self, slot: usize, value: f64) {
-        if let Selector::Prioritized { tree, max_priority, .. } = self
+        if let Selector::Prioritized {
+            tree, max_priority, ..
+        } = self
             && tree.get(slot) > 0.0
         {
             *max_priority = max_priority.max(value);
@@ -201,7 +217,14 @@ impl Selector {
 
     /// Picks the key for batch position `index` (`attempt` counts earlier refusals of
     /// this position, so FIFO/LIFO move on to the next candidate); None when empty.
-    pub fn pick(&self, rng: &mut SplitMix64, index: usize, attempt: usize, slots: usize, base: u64) -> Option<u64> {
+    pub fn pick(
+        &self,
+        rng: &mut SplitMix64,
+        index: usize,
+        attempt: usize,
+        slots: usize,
+        base: u64,
+    ) -> Option<u64> {
         match self {
             Selector::Uniform { keys, .. } => {
                 if keys.is_empty() {
@@ -221,11 +244,19 @@ impl Selector {
             }
             Selector::Fifo(set) => {
                 let len = set.len();
-                if len == 0 { None } else { set.iter().nth((index + attempt) % len).copied() }
+                if len == 0 {
+                    None
+                } else {
+                    set.iter().nth((index + attempt) % len).copied()
+                }
             }
             Selector::Lifo(set) => {
                 let len = set.len();
-                if len == 0 { None } else { set.iter().rev().nth((index + attempt) % len).copied() }
+                if len == 0 {
+                    None
+                } else {
+                    set.iter().rev().nth((index + attempt) % len).copied()
+                }
             }
         }
     }
@@ -246,7 +277,11 @@ mod tests {
         for _ in 0..40_000 {
             hits[tree.find(rng.unit() * tree.total())] += 1;
         }
-        assert_eq!(hits[1] + hits[2] + hits[4], 0, "zero leaves are never picked: {hits:?}");
+        assert_eq!(
+            hits[1] + hits[2] + hits[4],
+            0,
+            "zero leaves are never picked: {hits:?}"
+        );
         let ratio = f64::from(hits[3]) / f64::from(hits[0]);
         assert!((ratio - 3.0).abs() < 0.2, "ratio {ratio}");
         tree.set(3, 0.0);
@@ -278,10 +313,16 @@ mod tests {
         let mut selector = Selector::new(SelectorKind::Prioritized, slots);
         // Keys 6..10 occupy slots 2,3,0,1; base (oldest held) is 6.
         for key in 6..10u64 {
-            selector.insert(key, (key % 4) as usize, Some(if key == 8 { 100.0 } else { 1e-9 }));
+            selector.insert(
+                key,
+                (key % 4) as usize,
+                Some(if key == 8 { 100.0 } else { 1e-9 }),
+            );
         }
         let mut rng = SplitMix64(3);
-        let picks: Vec<u64> = (0..50).map(|_| selector.pick(&mut rng, 0, 0, slots, 6).unwrap()).collect();
+        let picks: Vec<u64> = (0..50)
+            .map(|_| selector.pick(&mut rng, 0, 0, slots, 6).unwrap())
+            .collect();
         assert!(picks.iter().filter(|&&k| k == 8).count() >= 49, "{picks:?}");
     }
 

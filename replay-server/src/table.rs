@@ -37,7 +37,9 @@ use mmrl_shared::validate::{
 
 use std::mem::MaybeUninit;
 
-use crate::batch::{ArraySpec, BatchLayout, ENCODED_HEADER_BYTES, HEADER_BYTES, empty_header, encode_header};
+use crate::batch::{
+    ArraySpec, BatchLayout, ENCODED_HEADER_BYTES, HEADER_BYTES, empty_header, encode_header,
+};
 
 type Out = MaybeUninit<u8>;
 
@@ -129,7 +131,12 @@ pub enum TableError {
         "byte_budget {budget} holds {fits} steps of {per_step} bytes; the table needs at \
          least frame_stack + n_step + 1 = {needed}"
     )]
-    BudgetTooSmall { budget: u64, per_step: usize, fits: u64, needed: u64 },
+    BudgetTooSmall {
+        budget: u64,
+        per_step: usize,
+        fits: u64,
+        needed: u64,
+    },
     #[error("{name} = {value} must be a finite number >= 0")]
     BadExponent { name: &'static str, value: f64 },
 }
@@ -363,8 +370,14 @@ impl Table {
             });
         }
         capacity = capacity.max(needed);
-        let slack = (capacity / 32).max(8).min(fits.saturating_sub(capacity)).max(1);
-        let geometry = Geometry { capacity, slots: capacity + slack };
+        let slack = (capacity / 32)
+            .max(8)
+            .min(fits.saturating_sub(capacity))
+            .max(1);
+        let geometry = Geometry {
+            capacity,
+            slots: capacity + slack,
+        };
         let limiter = RateLimiter::new(&config.rate_limiter, capacity, config.max_times_sampled)?;
         Ok((geometry, limiter))
     }
@@ -391,9 +404,9 @@ impl Table {
 
     /// Response bytes a request needs (header included), or the rejection.
     pub fn response_bytes(&self, request: &SampleRequest) -> Result<usize, SampleError> {
-        self.request_layout(request).map(|layout| layout.total).map_err(|(reason, detail)| {
-            SampleError::Rejected { reason, detail }
-        })
+        self.request_layout(request)
+            .map(|layout| layout.total)
+            .map_err(|(reason, detail)| SampleError::Rejected { reason, detail })
     }
 
     pub(crate) fn lock(&self) -> MutexGuard<'_, State> {
@@ -495,7 +508,11 @@ impl Table {
             }
             if timeout.is_zero() {
                 return Err(InsertError::WouldWait {
-                    why: if limiter_ok { "a batch reading the oldest slot" } else { "the rate limiter" },
+                    why: if limiter_ok {
+                        "a batch reading the oldest slot"
+                    } else {
+                        "the rate limiter"
+                    },
                 });
             }
             if !waited {
@@ -507,7 +524,11 @@ impl Table {
                 state.counters.insert_timeouts += 1;
                 return Err(InsertError::Timeout {
                     waited_ms: (now - start).as_millis() as u64,
-                    why: if limiter_ok { "a batch reading the oldest slot" } else { "the rate limiter" },
+                    why: if limiter_ok {
+                        "a batch reading the oldest slot"
+                    } else {
+                        "the rate limiter"
+                    },
                 });
             }
             state = recover(self.changed.wait_timeout(state, deadline - now)).0;
@@ -545,7 +566,11 @@ impl Table {
                         detail: format!(
                             "actor {} slot {}: step {} of episode {} after step {} of episode \
                              {}; the open episode was closed as truncated",
-                            key.0, key.1, header.step_index, header.episode, open.last_index,
+                            key.0,
+                            key.1,
+                            header.step_index,
+                            header.episode,
+                            open.last_index,
                             open.episode
                         ),
                     });
@@ -599,7 +624,11 @@ impl Table {
         } else {
             state.episodes.insert(
                 key,
-                OpenEpisode { episode: header.episode, last_id: id, last_index: header.step_index },
+                OpenEpisode {
+                    episode: header.episode,
+                    last_id: id,
+                    last_index: header.step_index,
+                },
             );
         }
         self.release_ready(&mut state, id, ends, true);
@@ -613,8 +642,12 @@ impl Table {
     /// how many were closed.
     pub fn close_actor(&self, actor: u32) -> usize {
         let mut state = self.lock();
-        let mut keys: Vec<(u32, u32)> =
-            state.episodes.keys().filter(|key| key.0 == actor).copied().collect();
+        let mut keys: Vec<(u32, u32)> = state
+            .episodes
+            .keys()
+            .filter(|key| key.0 == actor)
+            .copied()
+            .collect();
         keys.sort_unstable();
         for key in &keys {
             if let Some(open) = state.episodes.remove(key) {
@@ -682,7 +715,9 @@ impl Table {
         let slot = self.slot(id);
         if state.meta[slot].id == id && state.meta[slot].item {
             state.meta[slot].item = false;
-            state.selector.remove(id, slot, self.geometry.slots as usize);
+            state
+                .selector
+                .remove(id, slot, self.geometry.slots as usize);
             state.limiter.deleted(1);
         }
     }
@@ -729,7 +764,9 @@ impl Table {
             }
             if self.present(&state, key) && state.meta[self.slot(key)].item {
                 let slot = self.slot(key);
-                state.selector.set_priority(slot, priority.powf(self.config.priority_exponent));
+                state
+                    .selector
+                    .set_priority(slot, priority.powf(self.config.priority_exponent));
                 applied += 1;
             }
         }
@@ -764,7 +801,11 @@ impl Table {
     /// Serves one request into `out` (header at the start, arrays after it; see
     /// [`crate::batch`]) with every worker thread. On refusal or timeout a header saying
     /// so is written when `out` holds one.
-    pub fn sample_into(&self, request: &SampleRequest, out: &mut [u8]) -> Result<SampleSummary, SampleError> {
+    pub fn sample_into(
+        &self,
+        request: &SampleRequest,
+        out: &mut [u8],
+    ) -> Result<SampleSummary, SampleError> {
         self.sample_into_with(request, out, self.workers)
     }
 
@@ -803,11 +844,19 @@ impl Table {
             }
             Err(err) => {
                 if err == SampleError::Shutdown && out.len() >= HEADER_BYTES {
-                    let header =
-                        empty_header(batch_status::SHUTDOWN, 0, request.request_id, self.spec.layout_hash);
+                    let header = empty_header(
+                        batch_status::SHUTDOWN,
+                        0,
+                        request.request_id,
+                        self.spec.layout_hash,
+                    );
                     put_header(&header, out);
                 }
-                let written = if out.len() >= HEADER_BYTES { ENCODED_HEADER_BYTES } else { 0 };
+                let written = if out.len() >= HEADER_BYTES {
+                    ENCODED_HEADER_BYTES
+                } else {
+                    0
+                };
                 zero(&mut out[written..]);
                 Err(err)
             }
@@ -838,14 +887,22 @@ impl Table {
             Err((reason, detail)) => return reject(self, out, reason, detail),
         };
         if out.len() < layout.total {
-            let detail = format!("response of {} bytes, the batch needs {}", out.len(), layout.total);
+            let detail = format!(
+                "response of {} bytes, the batch needs {}",
+                out.len(),
+                layout.total
+            );
             return reject(self, out, Reason::BufferTooSmall, detail);
         }
         let rows = layout.rows;
         let start = Instant::now();
         let deadline = start + Duration::from_millis(u64::from(request.timeout_ms));
         let mut state = self.lock();
-        let need_items = if self.config.max_times_sampled > 0 { rows as u64 } else { 1 };
+        let need_items = if self.config.max_times_sampled > 0 {
+            rows as u64
+        } else {
+            1
+        };
         let mut waited = false;
         loop {
             if state.shutdown {
@@ -871,7 +928,11 @@ impl Table {
                 put_header(&header, out);
                 return Err(SampleError::Timeout {
                     waited_ms: (now - start).as_millis() as u64,
-                    why: if limiter_ok { "items in the table" } else { "the rate limiter" },
+                    why: if limiter_ok {
+                        "items in the table"
+                    } else {
+                        "the rate limiter"
+                    },
                 });
             }
             state = recover(self.changed.wait_timeout(state, deadline - now)).0;
@@ -898,15 +959,31 @@ impl Table {
         self.copy_rows(&plan, &layout, out, workers.max(1).min(rows));
 
         self.unpin(pin);
-        put_header(&layout.header(request.request_id, self.spec.layout_hash), out);
-        Ok((SampleSummary { rows, bytes: layout.total, waited }, layout))
+        put_header(
+            &layout.header(request.request_id, self.spec.layout_hash),
+            out,
+        );
+        Ok((
+            SampleSummary {
+                rows,
+                bytes: layout.total,
+                waited,
+            },
+            layout,
+        ))
     }
 
     /// True when a batch of `batch` items would be served now without waiting.
     pub fn ready_to_sample(&self, batch: u32) -> bool {
         let state = self.lock();
-        let need = if self.config.max_times_sampled > 0 { u64::from(batch) } else { 1 };
-        !state.shutdown && state.limiter.can_sample(u64::from(batch)) && state.selector.len() >= need
+        let need = if self.config.max_times_sampled > 0 {
+            u64::from(batch)
+        } else {
+            1
+        };
+        !state.shutdown
+            && state.limiter.can_sample(u64::from(batch))
+            && state.selector.len() >= need
     }
 
     /// Counts a wait of a side held outside the table (the server holding a step or a
@@ -967,7 +1044,10 @@ impl Table {
         let mut offset = 0;
         for row in 0..rows {
             let Some(key) = state.selector.pick(&mut state.rng, offset, 0, slots, base) else {
-                return Err((Reason::SequenceUnavailable, "the table ran out of items mid-batch".into()));
+                return Err((
+                    Reason::SequenceUnavailable,
+                    "the table ran out of items mid-batch".into(),
+                ));
             };
             probabilities[row] = state.selector.probability(self.slot(key));
             let row_ids = &mut ids[row * width..(row + 1) * width];
@@ -1003,13 +1083,30 @@ impl Table {
         // Importance weights (N·P)^-β normalised by the batch maximum; 1 for uniform.
         let count = state.selector.len().max(1) as f64;
         let beta = self.config.importance_exponent;
-        let weights: Vec<f64> = probabilities.iter().map(|&p| (count * p).powf(-beta)).collect();
+        let weights: Vec<f64> = probabilities
+            .iter()
+            .map(|&p| (count * p).powf(-beta))
+            .collect();
         let max = weights.iter().copied().fold(f64::MIN_POSITIVE, f64::max);
         for (row, weight) in weights.iter().enumerate() {
-            let value = if self.config.selector == SelectorKind::Prioritized { weight / max } else { 1.0 };
-            write_f32(out, layout, crate::batch_names::PRIORITY_WEIGHT, row, value as f32);
+            let value = if self.config.selector == SelectorKind::Prioritized {
+                weight / max
+            } else {
+                1.0
+            };
+            write_f32(
+                out,
+                layout,
+                crate::batch_names::PRIORITY_WEIGHT,
+                row,
+                value as f32,
+            );
         }
-        Ok(Plan { kind: PlanKind::Transitions { depth }, ids, width })
+        Ok(Plan {
+            kind: PlanKind::Transitions { depth },
+            ids,
+            width,
+        })
     }
 
     fn plan_sequences(
@@ -1029,10 +1126,17 @@ impl Table {
         for row in 0..rows {
             // Random picks first (rejection sampling keeps the selector's distribution over
             // the items that start a long enough window); FIFO/LIFO walk their order.
-            let attempts = if ordered { state.selector.len() as usize } else { 64 };
+            let attempts = if ordered {
+                state.selector.len() as usize
+            } else {
+                64
+            };
             let mut found = None;
             for attempt in 0..attempts {
-                let Some(key) = state.selector.pick(&mut state.rng, offset, attempt, slots, base) else {
+                let Some(key) = state
+                    .selector
+                    .pick(&mut state.rng, offset, attempt, slots, base)
+                else {
                     break;
                 };
                 if self.sequence_ids(state, key, &mut ids[row * len..(row + 1) * len]) {
@@ -1065,15 +1169,31 @@ impl Table {
                 let at = row * len + step;
                 write_f32(out, layout, crate::batch_names::REWARD, at, meta.reward);
                 write_f32(out, layout, crate::batch_names::DISCOUNT, at, meta.discount);
-                write_u8(out, layout, crate::batch_names::FIRST, at, u8::from(meta.flags & step_flags::FIRST != 0));
-                write_u8(out, layout, crate::batch_names::TERMINAL, at, u8::from(meta.flags & step_flags::TERMINAL != 0));
+                write_u8(
+                    out,
+                    layout,
+                    crate::batch_names::FIRST,
+                    at,
+                    u8::from(meta.flags & step_flags::FIRST != 0),
+                );
+                write_u8(
+                    out,
+                    layout,
+                    crate::batch_names::TERMINAL,
+                    at,
+                    u8::from(meta.flags & step_flags::TERMINAL != 0),
+                );
             }
             write_u64(out, layout, crate::batch_names::KEY, row, key);
             if !self.sampled_once(state, key) {
                 offset += 1 + attempt;
             }
         }
-        Ok(Plan { kind: PlanKind::Sequences { len }, ids, width: len })
+        Ok(Plan {
+            kind: PlanKind::Sequences { len },
+            ids,
+            width: len,
+        })
     }
 
     /// True when `len` steps of one episode start at `id`.
@@ -1127,7 +1247,10 @@ impl Table {
                 crate::batch_names::ACTION,
             ],
         };
-        let arrays: Vec<ArraySpec> = names.iter().filter_map(|name| layout.array(name).copied()).collect();
+        let arrays: Vec<ArraySpec> = names
+            .iter()
+            .filter_map(|name| layout.array(name).copied())
+            .collect();
         let rows = layout.rows;
         let bounds: Vec<usize> = (0..=workers).map(|w| w * rows / workers).collect();
         let mut parts = split_rows(out, &arrays, rows, &bounds);
@@ -1171,12 +1294,15 @@ impl Table {
                     let ids = &plan.ids[row * plan.width..(row + 1) * plan.width];
                     let stack = depth * frame;
                     for (index, &id) in ids[..depth].iter().enumerate() {
-                        obs[local * stack + index * frame..][..frame].write_copy_of_slice(&record(id)[..frame]);
+                        obs[local * stack + index * frame..][..frame]
+                            .write_copy_of_slice(&record(id)[..frame]);
                     }
                     for (index, &id) in ids[depth..2 * depth].iter().enumerate() {
-                        next_obs[local * stack + index * frame..][..frame].write_copy_of_slice(&record(id)[..frame]);
+                        next_obs[local * stack + index * frame..][..frame]
+                            .write_copy_of_slice(&record(id)[..frame]);
                     }
-                    let (key, action_id, next) = (ids[2 * depth], ids[2 * depth + 1], ids[2 * depth + 2]);
+                    let (key, action_id, next) =
+                        (ids[2 * depth], ids[2 * depth + 1], ids[2 * depth + 2]);
                     copy_row(prop, local, &record(key)[proprio.clone()]);
                     copy_row(st, local, &record(key)[state.clone()]);
                     copy_row(act, local, &record(action_id)[action.clone()]);
@@ -1231,7 +1357,9 @@ impl Table {
     pub fn item_keys(&self) -> Vec<u64> {
         let state = self.lock();
         let start = self.oldest(&state);
-        (start..state.next_id).filter(|&id| state.meta[self.slot(id)].item).collect()
+        (start..state.next_id)
+            .filter(|&id| state.meta[self.slot(id)].item)
+            .collect()
     }
 
     /// Id the next stored step gets (steps inserted since the table began).
@@ -1247,7 +1375,10 @@ impl Table {
     /// Timeouts so far: (inserts, samples).
     pub fn timeouts(&self) -> (u64, u64) {
         let state = self.lock();
-        (state.counters.insert_timeouts, state.counters.sample_timeouts)
+        (
+            state.counters.insert_timeouts,
+            state.counters.sample_timeouts,
+        )
     }
 }
 
@@ -1294,7 +1425,9 @@ fn split_rows<'a>(
     bounds: &[usize],
 ) -> Vec<Vec<&'a mut [Out]>> {
     let workers = bounds.len() - 1;
-    let mut parts: Vec<Vec<&'a mut [Out]>> = (0..workers).map(|_| Vec::with_capacity(arrays.len())).collect();
+    let mut parts: Vec<Vec<&'a mut [Out]>> = (0..workers)
+        .map(|_| Vec::with_capacity(arrays.len()))
+        .collect();
     let mut rest: &'a mut [Out] = out;
     let mut at = 0;
     for array in arrays {
@@ -1339,17 +1472,35 @@ mod tests {
             capacity,
             n_step: 2,
             workers: 2,
-            rate_limiter: RateLimiterConfig { min_size_to_sample: min_size, insert_timeout_ms: 50, ..Default::default() },
+            rate_limiter: RateLimiterConfig {
+                min_size_to_sample: min_size,
+                insert_timeout_ms: 50,
+                ..Default::default()
+            },
             ..Default::default()
         }
     }
 
-    fn step(table: &Table, actor: u32, index: u32, flags: u8, reward: f32) -> Result<u64, InsertError> {
+    fn step(
+        table: &Table,
+        actor: u32,
+        index: u32,
+        flags: u8,
+        reward: f32,
+    ) -> Result<u64, InsertError> {
         let spec = table.spec;
         let layout = spec.step_layout();
         let mut payload = vec![0u8; layout.total];
         let v = index as f32;
-        layout.write(&mut payload, &[index as u8; 4], &[v, -v], &[v * 10.0], &[0.5]).unwrap();
+        layout
+            .write(
+                &mut payload,
+                &[index as u8; 4],
+                &[v, -v],
+                &[v * 10.0],
+                &[0.5],
+            )
+            .unwrap();
         let header = StepHeader {
             schema_version: SCHEMA_VERSION,
             actor,
@@ -1359,7 +1510,11 @@ mod tests {
             policy_version: 0,
             layout_hash: spec.layout_hash,
             reward,
-            discount: if flags & step_flags::TERMINAL != 0 { 0.0 } else { 1.0 },
+            discount: if flags & step_flags::TERMINAL != 0 {
+                0.0
+            } else {
+                1.0
+            },
             flags,
             reserved: [0; 7],
         };
@@ -1390,7 +1545,11 @@ mod tests {
         step(&table, 0, 2, 0, 2.0).unwrap();
         assert_eq!(table.item_keys(), vec![0]);
         step(&table, 0, 3, step_flags::TERMINAL, 4.0).unwrap();
-        assert_eq!(table.item_keys(), vec![0, 1, 2], "the terminal releases the nearer steps");
+        assert_eq!(
+            table.item_keys(),
+            vec![0, 1, 2],
+            "the terminal releases the nearer steps"
+        );
     }
 
     #[test]
@@ -1428,12 +1587,45 @@ mod tests {
     fn bad_steps_are_rejected_and_counted_by_reason() {
         let table = Table::new(spec(), &config(100, 1)).unwrap();
         let err = step(&table, 0, 1, 0, 0.0).unwrap_err();
-        assert!(matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::EpisodeOrder { .. }), .. }), "{err}");
+        assert!(
+            matches!(
+                err,
+                InsertError::Rejected {
+                    reason: Reason::Invalid(Rejection::EpisodeOrder { .. }),
+                    ..
+                }
+            ),
+            "{err}"
+        );
         let err = step(&table, 0, 0, step_flags::FIRST, f32::NAN).unwrap_err();
-        assert!(matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::NonFiniteReward), .. }), "{err}");
-        let err = step(&table, 0, 0, step_flags::FIRST | step_flags::TERMINAL | step_flags::TRUNCATED, 0.0)
-            .unwrap_err();
-        assert!(matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::ConflictingFlags(_)), .. }), "{err}");
+        assert!(
+            matches!(
+                err,
+                InsertError::Rejected {
+                    reason: Reason::Invalid(Rejection::NonFiniteReward),
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        let err = step(
+            &table,
+            0,
+            0,
+            step_flags::FIRST | step_flags::TERMINAL | step_flags::TRUNCATED,
+            0.0,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                InsertError::Rejected {
+                    reason: Reason::Invalid(Rejection::ConflictingFlags(_)),
+                    ..
+                }
+            ),
+            "{err}"
+        );
         let header = StepHeader {
             schema_version: SCHEMA_VERSION,
             actor: 0,
@@ -1464,7 +1656,10 @@ mod tests {
         let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
         let err = table.sample_into(&req, &mut out).unwrap_err();
         assert!(matches!(err, SampleError::Timeout { .. }), "{err}");
-        assert_eq!(BatchView::parse(&out).unwrap().header.status, batch_status::TIMEOUT);
+        assert_eq!(
+            BatchView::parse(&out).unwrap().header.status,
+            batch_status::TIMEOUT
+        );
         let inserter = {
             let table = Arc::clone(&table);
             std::thread::spawn(move || {
@@ -1478,7 +1673,10 @@ mod tests {
         let summary = table.sample_into(&req, &mut out).unwrap();
         assert!(summary.waited);
         inserter.join().unwrap();
-        assert_eq!(BatchView::parse(&out).unwrap().header.status, batch_status::OK);
+        assert_eq!(
+            BatchView::parse(&out).unwrap().header.status,
+            batch_status::OK
+        );
         assert_eq!(table.stats().sample_waits, 2);
         assert_eq!(table.timeouts().1, 1);
     }
@@ -1498,7 +1696,16 @@ mod tests {
             }
             assert!(index < 50, "the limiter never held the inserter");
         };
-        assert!(matches!(blocked, InsertError::Timeout { why: "the rate limiter", .. }), "{blocked}");
+        assert!(
+            matches!(
+                blocked,
+                InsertError::Timeout {
+                    why: "the rate limiter",
+                    ..
+                }
+            ),
+            "{blocked}"
+        );
         let items = table.item_count();
         assert_eq!(items, 2 + 4, "min_size 2 plus error buffer 4");
         let sampler = {
@@ -1535,12 +1742,29 @@ mod tests {
         let err = table.sample_into(&req, &mut out).unwrap_err();
         assert!(err.to_string().contains("wait forever"), "{err}");
         let view = BatchView::parse(&out).unwrap();
-        assert_eq!((view.header.status, view.header.detail), (batch_status::REJECTED, 12));
+        assert_eq!(
+            (view.header.status, view.header.detail),
+            (batch_status::REJECTED, 12)
+        );
         cfg.rate_limiter.min_size_to_sample = 1000;
         let err = Table::new(spec(), &cfg).unwrap_err();
         assert!(err.to_string().contains("never hold enough"), "{err}");
-        let err = table.sample_into(&request(&table, 2, 3, 0), &mut out).unwrap_err();
-        assert!(matches!(err, SampleError::Rejected { reason: Reason::Invalid(Rejection::RequestField { field: "n_step", .. }), .. }), "{err}");
+        let err = table
+            .sample_into(&request(&table, 2, 3, 0), &mut out)
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                SampleError::Rejected {
+                    reason: Reason::Invalid(Rejection::RequestField {
+                        field: "n_step",
+                        ..
+                    }),
+                    ..
+                }
+            ),
+            "{err}"
+        );
     }
 
     #[test]
@@ -1555,7 +1779,10 @@ mod tests {
         let mut out = vec![0u8; table.response_bytes(&req).unwrap()];
         table.sample_into(&req, &mut out).unwrap();
         let view = BatchView::parse(&out).unwrap();
-        assert!(view.f32s("discount").unwrap().iter().all(|&d| d == 0.5), "bootstraps through truncation");
+        assert!(
+            view.f32s("discount").unwrap().iter().all(|&d| d == 0.5),
+            "bootstraps through truncation"
+        );
         assert!(view.f32s("reward").unwrap().iter().all(|&r| r == 1.0));
         // The actor comes back mid-episode: refused until a FIRST step.
         assert!(step(&table, 0, 2, 0, 1.0).is_err());
@@ -1575,7 +1802,16 @@ mod tests {
         }
         // The next insert would reuse step 0's slot while a reader holds it.
         let err = step(&table, 0, slots as u32, 0, 1.0).unwrap_err();
-        assert!(matches!(err, InsertError::Timeout { why: "a batch reading the oldest slot", .. }), "{err}");
+        assert!(
+            matches!(
+                err,
+                InsertError::Timeout {
+                    why: "a batch reading the oldest slot",
+                    ..
+                }
+            ),
+            "{err}"
+        );
         table.unpin(pin);
         step(&table, 0, slots as u32, 0, 1.0).unwrap();
         assert_eq!(table.stats().size, 16);
@@ -1587,7 +1823,11 @@ mod tests {
         let per_step = Table::new(spec(), &cfg).unwrap().bytes_per_step() as u64;
         cfg.byte_budget = 200 * per_step;
         let table = Table::new(spec(), &cfg).unwrap();
-        assert!(table.capacity() < 200 && table.capacity() > 150, "{}", table.capacity());
+        assert!(
+            table.capacity() < 200 && table.capacity() > 150,
+            "{}",
+            table.capacity()
+        );
         assert!(table.geometry.slots * per_step <= cfg.byte_budget);
         cfg.byte_budget = 3 * per_step;
         let err = Table::new(spec(), &cfg).unwrap_err();
@@ -1608,9 +1848,17 @@ mod tests {
         table.sample_into(&req, &mut out).unwrap();
         let layout = BatchLayout::transitions(&table.spec, 3);
         let mut end = HEADER_BYTES;
-        assert!(out[ENCODED_HEADER_BYTES..HEADER_BYTES].iter().all(|&b| b == 0));
+        assert!(
+            out[ENCODED_HEADER_BYTES..HEADER_BYTES]
+                .iter()
+                .all(|&b| b == 0)
+        );
         for array in &layout.arrays {
-            assert!(out[end..array.offset].iter().all(|&b| b == 0), "gap before {}", array.name);
+            assert!(
+                out[end..array.offset].iter().all(|&b| b == 0),
+                "gap before {}",
+                array.name
+            );
             end = array.offset + 3 * array.row_bytes;
         }
         assert!(out[end..].iter().all(|&b| b == 0), "tail");
@@ -1633,7 +1881,10 @@ mod tests {
         }
         step(&table, 0, 6, step_flags::TERMINAL, 1.0).unwrap();
         let keys = table.item_keys();
-        let updates: Vec<(u64, f64)> = keys.iter().map(|&k| (k, if k == 3 { 1000.0 } else { 1e-6 })).collect();
+        let updates: Vec<(u64, f64)> = keys
+            .iter()
+            .map(|&k| (k, if k == 3 { 1000.0 } else { 1e-6 }))
+            .collect();
         assert_eq!(table.update_priorities(&updates).unwrap(), keys.len());
         assert!(table.update_priorities(&[(3, f64::NAN)]).is_err());
         let req = request(&table, 100, 1, 0);
@@ -1641,7 +1892,10 @@ mod tests {
         table.sample_into(&req, &mut out).unwrap();
         let view = BatchView::parse(&out).unwrap();
         let picked = view.u64s("key").unwrap();
-        assert!(picked.iter().filter(|&&k| k == 3).count() >= 95, "{picked:?}");
+        assert!(
+            picked.iter().filter(|&&k| k == 3).count() >= 95,
+            "{picked:?}"
+        );
         let weights = view.f32s("priority_weight").unwrap();
         assert!(weights.iter().all(|&w| w > 0.0 && w <= 1.0));
     }
@@ -1666,6 +1920,9 @@ mod tests {
         }
         assert_eq!(seen, vec![0, 1, 2, 3]);
         assert_eq!(table.item_keys(), vec![4]);
-        assert!(table.sample_into(&req, &mut out).is_err(), "one item left, a batch of 2 waits");
+        assert!(
+            table.sample_into(&req, &mut out).is_err(),
+            "one item left, a batch of 2 waits"
+        );
     }
 }

@@ -28,7 +28,10 @@ fn config(capacity: u64) -> ReplayConfig {
         capacity,
         n_step: 3,
         workers: 2,
-        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, ..Default::default() },
+        rate_limiter: RateLimiterConfig {
+            min_size_to_sample: 1,
+            ..Default::default()
+        },
         ..Default::default()
     }
 }
@@ -68,7 +71,10 @@ fn sequential_round_trip_then_the_stream_goes_on() {
         driver.event(&table);
     }
     let first = checkpointer.write(&table).unwrap();
-    assert_eq!((first.from, first.cut), (table.next_id() - 40, table.next_id()));
+    assert_eq!(
+        (first.from, first.cut),
+        (table.next_id() - 40, table.next_id())
+    );
     for _ in 0..30 {
         driver.event(&table);
     }
@@ -80,7 +86,10 @@ fn sequential_round_trip_then_the_stream_goes_on() {
     let stats = table.stats();
 
     let (restored, info) = restore(&folder, spec, &config(40)).unwrap().unwrap();
-    assert_eq!((info.seq, info.cut, info.skipped), (second.seq, second.cut, 0));
+    assert_eq!(
+        (info.seq, info.cut, info.skipped),
+        (second.seq, second.cut, 0)
+    );
     assert_eq!(restored.limiter_counters(), counters);
     assert_eq!(restored.stats(), stats);
     check_against(&restored, &at_second.reference);
@@ -120,7 +129,10 @@ fn torn_checkpoints_are_detected_and_skipped() {
     flipped[good.len() / 2] ^= 0x40;
     std::fs::write(&second_path, &flipped).unwrap();
     let (restored, info) = restore(&folder, spec, &config(30)).unwrap().unwrap();
-    assert_eq!((info.seq, info.cut, info.skipped), (first.seq, first.cut, 1));
+    assert_eq!(
+        (info.seq, info.cut, info.skipped),
+        (first.seq, first.cut, 1)
+    );
     check_against(&restored, &at_first);
 
     // Truncated (a crash mid-write that still got renamed).
@@ -135,7 +147,10 @@ fn torn_checkpoints_are_detected_and_skipped() {
     let mut older = first_good.clone();
     older[100] ^= 1;
     std::fs::write(&first_path, &older).unwrap();
-    assert!(second.from > second.cut - 30, "the second file alone does not cover the window");
+    assert!(
+        second.from > second.cut - 30,
+        "the second file alone does not cover the window"
+    );
     assert!(restore(&folder, spec, &config(30)).unwrap().is_none());
 
     // Another table's checkpoint is refused by name, not silently mixed in.
@@ -182,16 +197,25 @@ fn checkpoints_under_concurrent_inserts_and_samples() {
     while infos.len() < 6 {
         std::thread::sleep(std::time::Duration::from_millis(15));
         let info = checkpointer.write(&table).unwrap();
-        if infos.last().is_none_or(|last: &mmrl_replay::checkpoint::CheckpointInfo| info.cut > last.cut) {
+        if infos
+            .last()
+            .is_none_or(|last: &mmrl_replay::checkpoint::CheckpointInfo| info.cut > last.cut)
+        {
             infos.push(info);
         }
     }
     stop.store(true, Ordering::Relaxed);
     inserter.join().unwrap();
     let served = sampler.join().unwrap();
-    assert!(served > 0, "the sampler was served while checkpoints were written");
+    assert!(
+        served > 0,
+        "the sampler was served while checkpoints were written"
+    );
     let last = *infos.last().unwrap();
-    assert!(table.next_id() > last.cut, "inserts went on past the last checkpoint");
+    assert!(
+        table.next_id() > last.cut,
+        "inserts went on past the last checkpoint"
+    );
     assert!(last.cut > capacity, "the ring wrapped");
 
     let (restored, info) = restore(&folder, spec, &config(capacity)).unwrap().unwrap();

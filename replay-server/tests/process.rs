@@ -43,15 +43,17 @@ impl Drop for Server {
 }
 
 fn start_server(dir: &Path, run_id: &str) -> Server {
-    Server(Command::new(env!("CARGO_BIN_EXE_mmrl-replay"))
-        .args(["--run-id", run_id, "--actors", "2"])
-        .arg("--spec")
-        .arg(dir.join("spec.toml"))
-        .arg("--config")
-        .arg(dir.join("replay.toml"))
-        .env("RUST_LOG", "warn")
-        .spawn()
-        .expect("starting mmrl-replay"))
+    Server(
+        Command::new(env!("CARGO_BIN_EXE_mmrl-replay"))
+            .args(["--run-id", run_id, "--actors", "2"])
+            .arg("--spec")
+            .arg(dir.join("spec.toml"))
+            .arg("--config")
+            .arg(dir.join("replay.toml"))
+            .env("RUST_LOG", "warn")
+            .spawn()
+            .expect("starting mmrl-replay"),
+    )
 }
 
 /// Frame byte of global step `id` (one publisher, so ids follow publish order).
@@ -89,12 +91,27 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
 
     // Named like actor 0's process: the server closes the open episodes of actors whose
     // node is gone.
-    let ipc = RunIpc::join(&run_id, "actor-0", RunLimits { actors: 2, evaluators: 0 }).unwrap();
+    let ipc = RunIpc::join(
+        &run_id,
+        "actor-0",
+        RunLimits {
+            actors: 2,
+            evaluators: 0,
+        },
+    )
+    .unwrap();
     let steps = ipc.steps(&spec).unwrap();
-    let publisher = ipc.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
+    let publisher = ipc
+        .step_publisher(&steps, &spec, Duration::from_secs(5))
+        .unwrap();
     let sample = ipc.sample(&spec).unwrap();
     let client = sample.client_builder().create().unwrap();
-    let stats_sub = ipc.replay_stats().unwrap().subscriber_builder().create().unwrap();
+    let stats_sub = ipc
+        .replay_stats()
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
 
     let request = |batch: u32, timeout_ms: u32| SampleRequest {
         schema_version: SCHEMA_VERSION,
@@ -139,7 +156,10 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
         }
         false
     };
-    assert!(wait_for_server(Duration::from_secs(20)), "the server never answered");
+    assert!(
+        wait_for_server(Duration::from_secs(20)),
+        "the server never answered"
+    );
 
     let mut next_id = 0u64;
     let publish_episode = |len: u32, next_id: &mut u64| {
@@ -162,13 +182,25 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
                 policy_version: 0,
                 layout_hash: spec.layout_hash,
                 reward: if index == 0 { 0.0 } else { reward_of(id) },
-                discount: if flags == step_flags::TERMINAL { 0.0 } else { 1.0 },
+                discount: if flags == step_flags::TERMINAL {
+                    0.0
+                } else {
+                    1.0
+                },
                 flags,
                 reserved: [0; 7],
             };
             let frame = frame_of(id);
-            let parts = StepParts { frame: &frame, proprio: &[0.0; 4], state: &[0.0; 2], action: &[0.1, -0.1] };
-            write_step(&publisher, &layout, &header, parts).unwrap().send().unwrap();
+            let parts = StepParts {
+                frame: &frame,
+                proprio: &[0.0; 4],
+                state: &[0.0; 2],
+                action: &[0.1, -0.1],
+            };
+            write_step(&publisher, &layout, &header, parts)
+                .unwrap()
+                .send()
+                .unwrap();
             *next_id += 1;
         }
     };
@@ -202,7 +234,10 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
 
     // Wait for a checkpoint that covers everything sent so far (period 0.3 s).
     std::thread::sleep(Duration::from_millis(1200));
-    assert!(std::fs::read_dir(&checkpoints).unwrap().count() > 0, "no checkpoint written");
+    assert!(
+        std::fs::read_dir(&checkpoints).unwrap().count() > 0,
+        "no checkpoint written"
+    );
     for _ in 0..3 {
         publish_episode(40, &mut next_id);
     }
@@ -211,7 +246,10 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
     while stats_sub.receive().unwrap().is_some() {} // the dead server's last stats
 
     let mut server = start_server(&dir, &run_id);
-    assert!(wait_for_server(Duration::from_secs(20)), "the restarted server never answered");
+    assert!(
+        wait_for_server(Duration::from_secs(20)),
+        "the restarted server never answered"
+    );
     let start = Instant::now();
     let mut restored = None;
     while restored.is_none() && start.elapsed() < Duration::from_secs(10) {
@@ -235,9 +273,19 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
     // liveness check its episode ends as truncated, so its last steps become sampleable.
     let first_id = restored.size;
     {
-        let peer = RunIpc::join(&run_id, "actor-1", RunLimits { actors: 2, evaluators: 0 }).unwrap();
+        let peer = RunIpc::join(
+            &run_id,
+            "actor-1",
+            RunLimits {
+                actors: 2,
+                evaluators: 0,
+            },
+        )
+        .unwrap();
         let steps = peer.steps(&spec).unwrap();
-        let publisher = peer.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
+        let publisher = peer
+            .step_publisher(&steps, &spec, Duration::from_secs(5))
+            .unwrap();
         for index in 0..6u32 {
             let header = StepHeader {
                 schema_version: SCHEMA_VERSION,
@@ -247,28 +295,52 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
                 episode: 1,
                 policy_version: 0,
                 layout_hash: spec.layout_hash,
-                reward: if index == 0 { 0.0 } else { reward_of(first_id + u64::from(index)) },
+                reward: if index == 0 {
+                    0.0
+                } else {
+                    reward_of(first_id + u64::from(index))
+                },
                 discount: 1.0,
                 flags: if index == 0 { step_flags::FIRST } else { 0 },
                 reserved: [0; 7],
             };
             let frame = frame_of(first_id + u64::from(index));
-            let parts = StepParts { frame: &frame, proprio: &[0.0; 4], state: &[0.0; 2], action: &[0.1, -0.1] };
-            write_step(&publisher, &layout, &header, parts).unwrap().send().unwrap();
+            let parts = StepParts {
+                frame: &frame,
+                proprio: &[0.0; 4],
+                state: &[0.0; 2],
+                action: &[0.1, -0.1],
+            };
+            write_step(&publisher, &layout, &header, parts)
+                .unwrap()
+                .send()
+                .unwrap();
         }
         std::thread::sleep(Duration::from_millis(200));
         let Some((batch_status::OK, keys, _, _)) = ask(4096, Duration::from_secs(5)) else {
             panic!("no batch while actor 1 lives");
         };
-        assert!(keys.contains(&(first_id + 2)), "n_step 3: step 2 of 6 is ready");
-        assert!(!keys.contains(&(first_id + 3)), "the open episode's last steps wait for their window");
+        assert!(
+            keys.contains(&(first_id + 2)),
+            "n_step 3: step 2 of 6 is ready"
+        );
+        assert!(
+            !keys.contains(&(first_id + 3)),
+            "the open episode's last steps wait for their window"
+        );
     }
     std::thread::sleep(Duration::from_millis(1500));
     let Some((batch_status::OK, keys, rewards, obs)) = ask(4096, Duration::from_secs(5)) else {
         panic!("no batch after actor 1 died");
     };
-    assert!(keys.contains(&(first_id + 3)) && keys.contains(&(first_id + 4)), "truncated episode's steps served");
-    assert!(!keys.contains(&(first_id + 5)), "the last step of an episode is never an item");
+    assert!(
+        keys.contains(&(first_id + 3)) && keys.contains(&(first_id + 4)),
+        "truncated episode's steps served"
+    );
+    assert!(
+        !keys.contains(&(first_id + 5)),
+        "the last step of an episode is never an item"
+    );
     check(&keys, &rewards, &obs, first_id + 6);
 
     // SIGTERM: a clean exit after a final checkpoint.

@@ -14,7 +14,14 @@ use mmrl_replay::{Reason, ReplayConfig, SampleError, SelectorKind, Table};
 use mmrl_shared::wire::{SCHEMA_VERSION, SampleRequest, sample_kind};
 use proptest::prelude::*;
 
-fn request(table: &Table, kind: u32, batch: u32, n_step: u32, len: u32, gamma: f32) -> SampleRequest {
+fn request(
+    table: &Table,
+    kind: u32,
+    batch: u32,
+    n_step: u32,
+    len: u32,
+    gamma: f32,
+) -> SampleRequest {
     SampleRequest {
         schema_version: SCHEMA_VERSION,
         kind,
@@ -29,14 +36,25 @@ fn request(table: &Table, kind: u32, batch: u32, n_step: u32, len: u32, gamma: f
     }
 }
 
-fn run(seed: u64, capacity: u64, n_step: u32, frame_stack: u32, selector: SelectorKind, actors: u32, workers: usize) {
+fn run(
+    seed: u64,
+    capacity: u64,
+    n_step: u32,
+    frame_stack: u32,
+    selector: SelectorKind,
+    actors: u32,
+    workers: usize,
+) {
     let spec = spec(frame_stack);
     let config = ReplayConfig {
         capacity,
         n_step,
         selector,
         workers,
-        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, ..Default::default() },
+        rate_limiter: RateLimiterConfig {
+            min_size_to_sample: 1,
+            ..Default::default()
+        },
         ..Default::default()
     };
     let table = Table::new(spec, &config).unwrap();
@@ -50,14 +68,25 @@ fn run(seed: u64, capacity: u64, n_step: u32, frame_stack: u32, selector: Select
             continue;
         }
         let reference = &driver.reference;
-        assert_eq!(table.item_keys(), reference.items(), "item set after event {event}");
+        assert_eq!(
+            table.item_keys(),
+            reference.items(),
+            "item set after event {event}"
+        );
         let n = 1 + driver.rng.below(u64::from(n_step)) as u32;
         let gamma = [0.99f32, 1.0, 0.5][driver.rng.below(3) as usize];
         let req = request(&table, sample_kind::TRANSITIONS, 12, n, 0, gamma);
         out.resize(table.response_bytes(&req).unwrap(), 0);
         match table.sample_into(&req, &mut out) {
-            Ok(_) => check_transitions(reference, &BatchView::parse(&out).unwrap(), n as usize, gamma),
-            Err(SampleError::Timeout { .. }) => assert!(reference.items().is_empty(), "timeout with items"),
+            Ok(_) => check_transitions(
+                reference,
+                &BatchView::parse(&out).unwrap(),
+                n as usize,
+                gamma,
+            ),
+            Err(SampleError::Timeout { .. }) => {
+                assert!(reference.items().is_empty(), "timeout with items")
+            }
             Err(err) => panic!("transitions: {err}"),
         }
         let len = 1 + driver.rng.below(5) as u32;
@@ -67,8 +96,14 @@ fn run(seed: u64, capacity: u64, n_step: u32, frame_stack: u32, selector: Select
         match table.sample_into(&req, &mut out) {
             Ok(_) => check_sequences(reference, &BatchView::parse(&out).unwrap(), len as usize),
             Err(SampleError::Timeout { .. }) => assert!(reference.items().is_empty()),
-            Err(SampleError::Rejected { reason: Reason::SequenceUnavailable, .. }) => {
-                let any = reference.items().into_iter().any(|id| reference.sequence(id, len as usize).is_some());
+            Err(SampleError::Rejected {
+                reason: Reason::SequenceUnavailable,
+                ..
+            }) => {
+                let any = reference
+                    .items()
+                    .into_iter()
+                    .any(|id| reference.sequence(id, len as usize).is_some());
                 assert!(!any, "a sequence of {len} existed but none was served");
             }
             Err(err) => panic!("sequences: {err}"),

@@ -39,7 +39,10 @@ fn frame(id: u64) -> Vec<u8> {
 
 fn id_of(frame: &[u8]) -> u64 {
     let id = u64::from_le_bytes(frame[..8].try_into().unwrap());
-    assert!(frame[8..].iter().all(|&b| b == id as u8), "frame of step {id} is torn");
+    assert!(
+        frame[8..].iter().all(|&b| b == id as u8),
+        "frame of step {id} is torn"
+    );
     id
 }
 
@@ -50,7 +53,11 @@ fn inserts_never_overwrite_a_window_being_served() {
         capacity: 64,
         n_step: 3,
         workers: 2,
-        rate_limiter: RateLimiterConfig { min_size_to_sample: 1, insert_timeout_ms: 5000, ..Default::default() },
+        rate_limiter: RateLimiterConfig {
+            min_size_to_sample: 1,
+            insert_timeout_ms: 5000,
+            ..Default::default()
+        },
         ..Default::default()
     };
     let table = Arc::new(Table::new(spec, &config).unwrap());
@@ -77,11 +84,17 @@ fn inserts_never_overwrite_a_window_being_served() {
                     policy_version: 0,
                     layout_hash: spec.layout_hash,
                     reward: 1.0,
-                    discount: if flags == step_flags::TERMINAL { 0.0 } else { 1.0 },
+                    discount: if flags == step_flags::TERMINAL {
+                        0.0
+                    } else {
+                        1.0
+                    },
                     flags,
                     reserved: [0; 7],
                 };
-                layout.write(&mut payload, &frame(id), &[id as f32], &[], &[0.0]).unwrap();
+                layout
+                    .write(&mut payload, &frame(id), &[id as f32], &[], &[0.0])
+                    .unwrap();
                 assert_eq!(table.insert(&header, &payload).unwrap(), id);
                 id += 1;
             }
@@ -116,7 +129,9 @@ fn inserts_never_overwrite_a_window_being_served() {
             let ids: Vec<u64> = stack.chunks_exact(FRAME).map(id_of).collect();
             assert_eq!(ids[2], key, "newest frame of row {row}");
             let first = key - key % 50;
-            let want: Vec<u64> = (0..3).map(|back| key.saturating_sub(2 - back).max(first)).collect();
+            let want: Vec<u64> = (0..3)
+                .map(|back| key.saturating_sub(2 - back).max(first))
+                .collect();
             assert_eq!(ids, want, "stack of {key}");
             assert_eq!(proprio[row], key as f32);
             let next = id_of(&next_obs[(row * 3 + 2) * FRAME..(row * 3 + 3) * FRAME]);
@@ -126,5 +141,8 @@ fn inserts_never_overwrite_a_window_being_served() {
     stop.store(true, Ordering::Relaxed);
     let inserted = inserter.join().unwrap();
     assert!(batches > 3, "{batches} batches");
-    assert!(inserted > 10 * 64, "the inserter lapped the ring ({inserted} steps)");
+    assert!(
+        inserted > 10 * 64,
+        "the inserter lapped the ring ({inserted} steps)"
+    );
 }

@@ -62,7 +62,12 @@ pub struct Reference {
 
 impl Reference {
     pub fn new(capacity: u64, n_step: usize, frame_stack: usize) -> Self {
-        Reference { capacity, n_step, frame_stack, ..Default::default() }
+        Reference {
+            capacity,
+            n_step,
+            frame_stack,
+            ..Default::default()
+        }
     }
 
     pub fn next_id(&self) -> u64 {
@@ -102,7 +107,10 @@ impl Reference {
             if let Some(episode) = self.open.remove(&key) {
                 self.truncate(episode);
             }
-            self.episodes.push(RefEpisode { ids: Vec::new(), closed: false });
+            self.episodes.push(RefEpisode {
+                ids: Vec::new(),
+                closed: false,
+            });
             self.open.insert(key, self.episodes.len() - 1);
         }
         let episode = self.open[&key];
@@ -125,7 +133,11 @@ impl Reference {
         let step = &self.steps[id as usize];
         let ep = &self.episodes[step.episode];
         let len = ep.ids.len();
-        let ready = if ep.closed { step.pos + 1 < len } else { step.pos + self.n_step < len };
+        let ready = if ep.closed {
+            step.pos + 1 < len
+        } else {
+            step.pos + self.n_step < len
+        };
         let first = step.pos.saturating_sub(self.frame_stack - 1);
         ready && ep.ids[first..=step.pos].iter().all(|&i| self.present(i))
     }
@@ -197,7 +209,15 @@ pub struct Driver {
 
 impl Driver {
     pub fn new(seed: u64, actors: u32, slots: u32, reference: Reference, spec: EnvSpec) -> Self {
-        Driver { steps_only: false, rng: SplitMix64(seed), actors, slots, streams: HashMap::new(), reference, spec }
+        Driver {
+            steps_only: false,
+            rng: SplitMix64(seed),
+            actors,
+            slots,
+            streams: HashMap::new(),
+            reference,
+            spec,
+        }
     }
 
     fn f(&mut self) -> f32 {
@@ -223,7 +243,11 @@ impl Driver {
         }
         let first = flags & step_flags::FIRST != 0;
         let terminal = flags & step_flags::TERMINAL != 0;
-        let reward = if first { 0.0 } else { (self.rng.below(9) as f32 - 4.0) * 0.25 };
+        let reward = if first {
+            0.0
+        } else {
+            (self.rng.below(9) as f32 - 4.0) * 0.25
+        };
         let discount = if terminal {
             0.0
         } else if first {
@@ -232,13 +256,20 @@ impl Driver {
             [1.0, 1.0, 0.9, 0.5][self.rng.below(4) as usize]
         };
         let layout = self.spec.step_layout();
-        let frame: Vec<u8> = (0..layout.frame_len).map(|_| self.rng.next_u64() as u8).collect();
+        let frame: Vec<u8> = (0..layout.frame_len)
+            .map(|_| self.rng.next_u64() as u8)
+            .collect();
         let proprio: Vec<f32> = (0..layout.proprio_len).map(|_| self.f()).collect();
         let state: Vec<f32> = (0..layout.state_len).map(|_| self.f()).collect();
-        let action: Vec<f32> =
-            if first { vec![0.0; layout.action_len] } else { (0..layout.action_len).map(|_| self.f()).collect() };
+        let action: Vec<f32> = if first {
+            vec![0.0; layout.action_len]
+        } else {
+            (0..layout.action_len).map(|_| self.f()).collect()
+        };
         let mut payload = vec![0u8; layout.total];
-        layout.write(&mut payload, &frame, &proprio, &state, &action).unwrap();
+        layout
+            .write(&mut payload, &frame, &proprio, &state, &action)
+            .unwrap();
         let header = StepHeader {
             schema_version: SCHEMA_VERSION,
             actor: key.0,
@@ -257,18 +288,35 @@ impl Driver {
             stream.open = false;
         }
         self.streams.insert(key, stream);
-        let step = RefStep { flags, reward, discount, frame, proprio, state, action, episode: 0, pos: 0 };
+        let step = RefStep {
+            flags,
+            reward,
+            discount,
+            frame,
+            proprio,
+            state,
+            action,
+            episode: 0,
+            pos: 0,
+        };
         (header, payload, step)
     }
 
     fn random_key(&mut self) -> (u32, u32) {
-        (self.rng.below(u64::from(self.actors)) as u32, self.rng.below(u64::from(self.slots)) as u32)
+        (
+            self.rng.below(u64::from(self.actors)) as u32,
+            self.rng.below(u64::from(self.slots)) as u32,
+        )
     }
 
     /// One random event: mostly a step, sometimes a dead actor or a gap. Returns the id
     /// of a stored step.
     pub fn event(&mut self, table: &Table) -> Option<u64> {
-        let roll = if self.steps_only { 100 } else { self.rng.below(100) };
+        let roll = if self.steps_only {
+            100
+        } else {
+            self.rng.below(100)
+        };
         if roll < 2 {
             let actor = self.rng.below(u64::from(self.actors)) as u32;
             table.close_actor(actor);
@@ -289,7 +337,13 @@ impl Driver {
             header.discount = header.discount.max(0.5);
             let err = table.insert(&header, &payload).unwrap_err();
             assert!(
-                matches!(err, InsertError::Rejected { reason: Reason::Invalid(Rejection::EpisodeOrder { .. }), .. }),
+                matches!(
+                    err,
+                    InsertError::Rejected {
+                        reason: Reason::Invalid(Rejection::EpisodeOrder { .. }),
+                        ..
+                    }
+                ),
                 "{err}"
             );
             self.reference.gap(key);
@@ -324,13 +378,32 @@ pub fn check_transitions(reference: &Reference, view: &BatchView<'_>, n: usize, 
     let next_state = view.f32s("next_state").unwrap();
     let items: BTreeSet<u64> = reference.items().into_iter().collect();
     let stack_bytes = obs.len() / keys.len();
-    let (p, x, a) = (proprio.len() / keys.len(), state.len() / keys.len(), action.len() / keys.len());
+    let (p, x, a) = (
+        proprio.len() / keys.len(),
+        state.len() / keys.len(),
+        action.len() / keys.len(),
+    );
     for (row, &key) in keys.iter().enumerate() {
-        assert!(items.contains(&key), "row {row}: key {key} is not an item; items {items:?}");
+        assert!(
+            items.contains(&key),
+            "row {row}: key {key} is not an item; items {items:?}"
+        );
         let (reward, discount, action_id, next_id) = reference.transition(key, n, gamma);
-        assert!(close(rewards[row], reward), "key {key} n {n}: reward {} != {reward}", rewards[row]);
-        assert!(close(discounts[row], discount), "key {key}: discount {} != {discount}", discounts[row]);
-        assert_eq!(&obs[row * stack_bytes..(row + 1) * stack_bytes], &reference.stack(key)[..], "obs of {key}");
+        assert!(
+            close(rewards[row], reward),
+            "key {key} n {n}: reward {} != {reward}",
+            rewards[row]
+        );
+        assert!(
+            close(discounts[row], discount),
+            "key {key}: discount {} != {discount}",
+            discounts[row]
+        );
+        assert_eq!(
+            &obs[row * stack_bytes..(row + 1) * stack_bytes],
+            &reference.stack(key)[..],
+            "obs of {key}"
+        );
         assert_eq!(
             &next_obs[row * stack_bytes..(row + 1) * stack_bytes],
             &reference.stack(next_id)[..],
@@ -340,7 +413,10 @@ pub fn check_transitions(reference: &Reference, view: &BatchView<'_>, n: usize, 
         let ns = &reference.steps[next_id as usize];
         assert_eq!(&proprio[row * p..(row + 1) * p], &s.proprio[..]);
         assert_eq!(&state[row * x..(row + 1) * x], &s.state[..]);
-        assert_eq!(&action[row * a..(row + 1) * a], &reference.steps[action_id as usize].action[..]);
+        assert_eq!(
+            &action[row * a..(row + 1) * a],
+            &reference.steps[action_id as usize].action[..]
+        );
         assert_eq!(&next_proprio[row * p..(row + 1) * p], &ns.proprio[..]);
         assert_eq!(&next_state[row * x..(row + 1) * x], &ns.state[..]);
     }
@@ -359,14 +435,24 @@ pub fn check_sequences(reference: &Reference, view: &BatchView<'_>, len: usize) 
     let terminal = view.u8s("terminal").unwrap();
     let rows = keys.len();
     let f = frames.len() / rows / len;
-    let (p, x, a) = (proprio.len() / rows / len, state.len() / rows / len, action.len() / rows / len);
+    let (p, x, a) = (
+        proprio.len() / rows / len,
+        state.len() / rows / len,
+        action.len() / rows / len,
+    );
     for (row, &key) in keys.iter().enumerate() {
         assert!(reference.is_item(key), "sequence key {key} is not an item");
-        let ids = reference.sequence(key, len).unwrap_or_else(|| panic!("no {len} steps from {key}"));
+        let ids = reference
+            .sequence(key, len)
+            .unwrap_or_else(|| panic!("no {len} steps from {key}"));
         for (t, &id) in ids.iter().enumerate() {
             let at = row * len + t;
             let s = &reference.steps[id as usize];
-            assert_eq!(&frames[at * f..(at + 1) * f], &s.frame[..], "frame {t} of sequence {key}");
+            assert_eq!(
+                &frames[at * f..(at + 1) * f],
+                &s.frame[..],
+                "frame {t} of sequence {key}"
+            );
             assert_eq!(&proprio[at * p..(at + 1) * p], &s.proprio[..]);
             assert_eq!(&state[at * x..(at + 1) * x], &s.state[..]);
             assert_eq!(&action[at * a..(at + 1) * a], &s.action[..]);
