@@ -60,7 +60,9 @@ pub struct CheckpointConfig {
     pub dir: Option<std::path::PathBuf>,
     /// Seconds between incremental checkpoints (one more is written on SIGTERM).
     pub period_s: f64,
-    /// Restore the newest complete checkpoint found in `dir` on start.
+    /// Restore the newest complete checkpoint found in `dir` on start (torn files are
+    /// skipped; a checkpoint of another table layout is an error). When false, or when no
+    /// complete checkpoint is found, the table starts empty and the old files are removed.
     pub restore: bool,
 }
 
