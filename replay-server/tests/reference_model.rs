@@ -124,7 +124,7 @@ fn selector() -> impl Strategy<Value = SelectorKind> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
 
     #[test]
     fn table_matches_the_reference(
