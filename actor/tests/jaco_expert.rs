@@ -35,7 +35,7 @@ fn expert_reaches_the_duplo() {
 fn expert_moves_the_box() {
     let (ok, mean) = play("jaco/move-box");
     assert!(ok >= 18, "{ok}/20");
-    assert!(mean > 90.0, "mean return {mean}");
+    assert!(mean > 140.0, "mean return {mean}");
 }
 
 #[test]
@@ -49,12 +49,12 @@ fn expert_lifts_the_box() {
 fn expert_moves_the_box_under_the_obstacle() {
     let (ok, mean) = play("jaco/push-box-with-obstacle");
     assert!(ok >= 18, "{ok}/20");
-    assert!(mean > 120.0, "mean return {mean}");
+    assert!(mean > 160.0, "mean return {mean}");
 }
 
 #[test]
 fn expert_stacks_the_box() {
     let (ok, mean) = play("jaco/pick-and-stack");
     assert!(ok >= 18, "{ok}/20");
-    assert!(mean > 110.0, "mean return {mean}");
+    assert!(mean > 150.0, "mean return {mean}");
 }

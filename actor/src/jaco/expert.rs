@@ -8,7 +8,8 @@
 //! It proves that each task is solvable with these dynamics and rewards, gives the return a
 //! solved episode earns, and serves the tests. Moving tasks (move-box, and
 //! push-box-with-obstacle, whose disk is an occluder that blocks nothing) are solved by
-//! carrying the box: grasp, lift it 2.5 cm, carry it over the target, set it down, let go.
+//! carrying the box: grasp, lift it 2.5 cm, carry it over the target, set it down and hold
+//! it there (pick-and-stack likewise holds the box on the cylinder).
 
 use super::JacoEnv;
 use super::kinematics::down_rotation;
@@ -31,10 +32,10 @@ const GRASP_OFFSET: f64 = 0.0;
 /// axis (the thumb side) and y axis, measured from successful grasps: the hand is placed
 /// so that the box centre starts there and the three fingers close on it evenly.
 const GRASP_CENTRE: [f64; 2] = [0.012, -0.006];
-/// The fingers count as closed on the box (or open) when every finger turns slower than
-/// this (rad/s) ...
+/// The fingers count as closed on the box when every finger turns slower than this (rad/s)
+/// ...
 const FINGER_STILL: f64 = 0.05;
-/// ... after at least this many control steps of closing (or opening) ...
+/// ... after at least this many control steps of closing ...
 const MIN_FINGER_STEPS: u32 = 5;
 /// ... or after this many at most.
 const MAX_FINGER_STEPS: u32 = 40;
@@ -54,14 +55,9 @@ pub enum Phase {
     Raise,
     /// Box held, over the target.
     Carry,
-    /// Box held, down onto the target.
+    /// Box held, down onto the target, and kept there to the end of the episode (letting
+    /// go and moving the hand away would close the reach gate and forfeit the later terms).
     Place,
-    /// Fingers opening, the TCP held.
-    Release,
-    /// Hand up and away, fingers open.
-    Retreat,
-    /// Hold the TCP where it is (reach-duplo once there).
-    Hold,
 }
 
 /// The scripted expert of one task.
@@ -99,7 +95,7 @@ fn grasp_point(obj: [f64; 3], yaw: f64) -> [f64; 3] {
     [obj[0] - cx * x_axis[0] - cy * y_axis[0], obj[1] - cx * x_axis[1] - cy * y_axis[1], obj[2]]
 }
 
-/// Whether the fingers have stopped moving (closed on the box, or fully open).
+/// Whether the fingers have stopped closing on the box.
 fn fingers_done(env: &JacoEnv, steps: u32) -> bool {
     let still = env.ids().finger_dof.iter().all(|&d| env.data().qvel()[d].abs() < FINGER_STILL);
     (steps >= MIN_FINGER_STEPS && still) || steps >= MAX_FINGER_STEPS
@@ -203,20 +199,8 @@ impl ScriptedExpert {
                 let offset = [tcp[0] - obj[0], tcp[1] - obj[1], tcp[2] - obj[2]];
                 let target = if self.task == JacoTask::PickAndStack { STACK_TARGET } else { MOVE_TARGET };
                 let goal = [target[0] + offset[0], target[1] + offset[1], target[2] + offset[2] + 0.002];
-                if (distance(&obj, &target) < 0.004 && self.phase_steps > 5) || self.phase_steps > 60 {
-                    self.go(Phase::Release, tcp);
-                }
                 (goal, 1.0)
             }
-            (_, Phase::Release) => {
-                let goal = self.hold;
-                if fingers_done(env, self.phase_steps) {
-                    self.go(Phase::Retreat, tcp);
-                }
-                (goal, -1.0)
-            }
-            (_, Phase::Retreat) => (above(self.hold, 0.08), -1.0),
-            (_, Phase::Hold) => (self.hold, -1.0),
         };
         self.command(env, goal, fingers)
     }
