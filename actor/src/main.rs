@@ -272,7 +272,7 @@ fn rollout(
 }
 
 fn render(task: &str, seconds: f64, out: &PathBuf, seed: u64, size: u32, fps: f64, policy: RenderPolicy) -> Result<()> {
-    if !(seconds > 0.0 && seconds.is_finite()) || !(fps > 0.0 && fps.is_finite()) || size == 0 {
+    if !(seconds > 0.0 && seconds.is_finite() && fps > 0.0 && fps.is_finite()) || size == 0 {
         bail!("--seconds and --fps must be positive and --size at least 1");
     }
     let mut env = TaskEnv::new(task, RenderConfig { height: size, width: size, ..RenderConfig::default() }, true)?;
