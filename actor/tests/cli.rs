@@ -1,5 +1,8 @@
 //! The `mmrl-actor` binary's `rollout` and `render` subcommands, run as processes.
 
+// Test code: helpers outside #[test] functions may panic on failure too.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use std::process::Command;
 
 fn bin() -> Command {

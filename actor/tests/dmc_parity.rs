@@ -13,6 +13,9 @@
 //!   rounding).
 //! - Episode length and the final discount.
 
+// Test code: helpers outside #[test] functions may panic on failure too.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use mmrl_actor::dmc::{DmcConfig, DmcEnv, PhysicsState};
 use mmrl_actor::env::Env;
 use serde::Deserialize;
