@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# deploy/test.sh — the whole test suite: setup (idempotent), the workspace's binaries (the
-# multi-process tests start them), every workspace test, then the single-host test mode
-# of a real run (`deploy/run.sh --test`).
+# deploy/test.sh — the whole test suite: setup (idempotent), every workspace test (their
+# build also builds the process binaries the multi-process tests start: each binary crate
+# has an integration test), then the single-host test mode of a real run
+# (`deploy/run.sh --test`).
 #
 # Prints nextest's per-test lines and summary, then the test run's PASS/FAIL lines; exits
 # non-zero on any failure. Extra arguments go to nextest (e.g. `deploy/test.sh -p mmrl-replay`).
@@ -9,7 +10,6 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 deploy/setup.sh
-cargo build --workspace --bins --quiet
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --workspace --no-fail-fast "$@"
   # nextest does not run doctests.

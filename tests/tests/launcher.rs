@@ -2,8 +2,8 @@
 //! actor and evaluator processes with tiny sizes; every stage must pass, the shutdown must
 //! be clean, and the run directory must hold what docs/architecture.md lists.
 //!
-//! It uses the binaries of the workspace's build (deploy/test.sh runs
-//! `cargo build --workspace --bins` before the tests).
+//! It uses the binaries of the workspace's test build (`cargo test/nextest --workspace`
+//! builds every binary crate's binary for its integration tests).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -14,7 +14,7 @@ fn binary(name: &str) -> PathBuf {
     let path = profile_dir.join(name);
     assert!(
         path.is_file(),
-        "{} is missing: build the workspace's binaries first (cargo build --workspace --bins; deploy/test.sh does)",
+        "{} is missing: run the tests of the whole workspace (cargo nextest run --workspace; deploy/test.sh does)",
         path.display()
     );
     path
