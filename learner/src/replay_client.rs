@@ -41,6 +41,10 @@ pub trait BatchSource {
     fn next_batch(&mut self) -> Result<Batch, ReplayError>;
     /// Env steps inserted so far, as far as the source knows.
     fn env_steps(&mut self) -> u64;
+    /// The replay's latest stats, when the source has a replay.
+    fn replay_stats(&mut self) -> Option<ReplayStats> {
+        None
+    }
 }
 
 /// A sample client of the run's replay server.
@@ -180,6 +184,10 @@ impl BatchSource for ReplaySource {
 
     fn env_steps(&mut self) -> u64 {
         self.stats().map_or(0, |stats| stats.inserts)
+    }
+
+    fn replay_stats(&mut self) -> Option<ReplayStats> {
+        self.stats()
     }
 }
 

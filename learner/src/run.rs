@@ -1,8 +1,9 @@
 //! The learner's update loop: batches from a [`BatchSource`], one agent update each,
 //! actor weights published every `publish_every` updates through one publish function,
 //! a checkpoint every `checkpoint_every` updates and when told to stop, and one
-//! `metrics.csv` row per `metrics_every` updates (window means of the agent's metrics,
-//! updates/s, time waiting for batches, policy version, env steps).
+//! `metrics.csv` row per `metrics_every` updates (updates/s, time waiting for batches,
+//! policy version, env steps, the replay's stats, and window means of the agent's
+//! metrics: losses, Q means, gradient norms, σ).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -148,6 +149,14 @@ pub fn train(
                 ("policy_version", summary.policy_version as f64),
                 ("env_steps", source.env_steps() as f64),
             ];
+            let replay = source.replay_stats().unwrap_or_default();
+            row.extend([
+                ("replay_size", replay.size as f64),
+                ("replay_samples", replay.samples as f64),
+                ("replay_sample_waits", replay.sample_waits as f64),
+                ("replay_insert_waits", replay.insert_waits as f64),
+                ("replay_rejected", replay.rejected as f64),
+            ]);
             row.extend(window.iter().map(|(k, v)| (*k, v / n)));
             metrics.row(&row)?;
             tracing::info!(updates, updates_per_s = row[1].1, "metrics window");

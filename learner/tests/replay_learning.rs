@@ -169,7 +169,12 @@ fn merl_learns_from_a_real_replay_server() {
 
     let metrics = std::fs::read_to_string(dir.join("run/metrics.csv")).unwrap();
     assert_eq!(metrics.lines().count() as u64, 1 + updates() / 100, "{metrics}");
-    assert!(metrics.lines().next().unwrap().contains("batch_wait_share"));
+    let header: Vec<&str> = metrics.lines().next().unwrap().split(',').collect();
+    let last: Vec<f64> = metrics.lines().last().unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+    let column = |name: &str| last[header.iter().position(|c| *c == name).unwrap_or_else(|| panic!("no {name} column"))];
+    assert!(column("replay_size") >= (2 * EPISODES) as f64 * 0.5, "replay stats reach the metrics: {metrics}");
+    assert!(column("batch_wait_share") < 0.5, "the learner mostly waited for batches: {metrics}");
+    assert!(column("critic_loss").is_finite() && column("policy_version") >= 2.0);
 
     let mut agent = MerlAgent::new(&merl, &task.dims(), Device::Cpu, 0).unwrap();
     agent.load(&checkpoint_dir(&dir.join("run"))).unwrap();
