@@ -6,7 +6,6 @@
 //! on SIGTERM / SIGINT, and continues exactly from the last checkpoint with `--resume`.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
@@ -21,8 +20,7 @@ use mmrl_learner::sac::SacAgent;
 use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
 use mmrl_shared::ipc::{RunIpc, RunLimits};
 use mmrl_shared::nets::ObsDims;
-use mmrl_shared::wire::{EnvSpec, EnvSpecParams};
-use serde::Deserialize;
+use mmrl_shared::wire::EnvSpec;
 
 /// Command line.
 #[derive(Debug, Parser)]
@@ -60,54 +58,8 @@ struct Cli {
     check: bool,
 }
 
-/// The environment spec file the launcher writes (same format as `mmrl-replay --spec`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct SpecFile {
-    /// Task name.
-    task: String,
-    /// Frame channels, height, width.
-    image: [u32; 3],
-    /// Proprio vector length.
-    proprio_size: u32,
-    /// Privileged state vector length.
-    state_size: u32,
-    /// Lower action bounds.
-    action_low: Vec<f32>,
-    /// Upper action bounds.
-    action_high: Vec<f32>,
-    /// Frames stacked.
-    frame_stack: u32,
-}
-
 fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading spec {}", path.display()))?;
-    let file: SpecFile = toml::from_str(&text).with_context(|| format!("parsing spec {}", path.display()))?;
-    EnvSpec::new(&EnvSpecParams {
-        task: &file.task,
-        image: (file.image[0], file.image[1], file.image[2]),
-        proprio_size: file.proprio_size,
-        state_size: file.state_size,
-        action_low: &file.action_low,
-        action_high: &file.action_high,
-        frame_stack: file.frame_stack,
-    })
-    .with_context(|| format!("spec {}", path.display()))
-}
-
-static TERMINATE: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    TERMINATE.store(true, Ordering::SeqCst);
-}
-
-fn install_signal_handlers() {
-    let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
-    // SAFETY: the handler only stores to an atomic (async-signal-safe).
-    unsafe {
-        libc::signal(libc::SIGTERM, handler);
-        libc::signal(libc::SIGINT, handler);
-    }
+    mmrl_shared::spec_file::SpecFile::read(path).context("reading the run's spec file")
 }
 
 fn build_agent(config: &AgentConfig, dims: &ObsDims, device: tch::Device, seed: u64) -> anyhow::Result<Box<dyn Agent>> {
@@ -142,7 +94,7 @@ fn main() -> anyhow::Result<()> {
     std::fs::create_dir_all(&cli.run_dir).with_context(|| format!("creating {}", cli.run_dir.display()))?;
     let resolved = toml::to_string(&config).context("serialising the resolved config")?;
     std::fs::write(cli.run_dir.join("learner-config.toml"), resolved).context("writing learner-config.toml")?;
-    install_signal_handlers();
+    mmrl_shared::signals::install();
     let (batch, n_step, gamma, modalities) = match &config.agent {
         AgentConfig::Merl(m) => (m.ddpg.batch_size, m.ddpg.n_step, m.ddpg.gamma, m.network.modalities.clone()),
         AgentConfig::SacState(s) => (s.batch_size, s.n_step, s.gamma, s.modalities.clone()),
@@ -170,7 +122,7 @@ fn main() -> anyhow::Result<()> {
             let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
             let source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout)
                 .context("connecting to the replay server")?
-                .with_stop(&TERMINATE);
+                .with_stop(mmrl_shared::signals::flag());
             (Box::new(source), agent, spec.layout_hash, Some(publisher))
         };
     if cli.resume {
@@ -183,7 +135,7 @@ fn main() -> anyhow::Result<()> {
         None => Ok(()),
     };
     tracing::info!(device = ?device, parameters = agent.actor_weights()?.len(), "learner starting");
-    let summary = train(agent.as_mut(), source.as_mut(), &mut publish, &config.run, env_hash, &cli.run_dir, &TERMINATE)
+    let summary = train(agent.as_mut(), source.as_mut(), &mut publish, &config.run, env_hash, &cli.run_dir, mmrl_shared::signals::flag())
         .context("training")?;
     tracing::info!(
         updates = summary.updates,

@@ -21,6 +21,11 @@ pub fn install() {
     }
 }
 
+/// The flag the handlers set, for code that takes a `&'static AtomicBool`.
+pub fn flag() -> &'static AtomicBool {
+    &TERMINATE
+}
+
 /// Whether SIGTERM or SIGINT arrived since [`install`].
 pub fn terminated() -> bool {
     TERMINATE.load(Ordering::SeqCst)
