@@ -36,6 +36,10 @@ pub struct EnvConfig {
     /// Action scaling, action repeat, frame stack.
     #[serde(default)]
     pub wrappers: WrapperConfig,
+    /// Perturbations of the frames (moving occluders, distracting backgrounds; DMC tasks).
+    /// The evaluator draws them from the eval split.
+    #[serde(default)]
+    pub perturb: crate::perturb::PerturbConfig,
 }
 
 /// The acting role's settings.
@@ -201,7 +205,17 @@ pub type WrappedEnv = FrameStack<ActionRepeat<NormalizeActions<Box<dyn Env>>>>;
 
 /// Builds the task's environment, wrapped as the run config says.
 pub fn make_env(config: &EnvConfig) -> Result<WrappedEnv, EnvError> {
-    let base: Box<dyn Env> = if config.task.starts_with("dmc/") {
+    make_env_for(config, crate::perturb::Split::Train)
+}
+
+/// [`make_env`] with the perturbations of `split` (the evaluator uses `Eval`).
+pub fn make_env_for(config: &EnvConfig, split: crate::perturb::Split) -> Result<WrappedEnv, EnvError> {
+    let perturbed = config.perturb.occlusions.is_some() || config.perturb.background.is_some();
+    let base: Box<dyn Env> = if config.task.starts_with("dmc/") && perturbed {
+        crate::perturb::perturbed_dmc(&config.task, &config.dmc, &config.perturb.for_split(split))?
+    } else if perturbed {
+        return Err(EnvError::Config(format!("env.perturb applies to dmc/ tasks only, not {}", config.task)));
+    } else if config.task.starts_with("dmc/") {
         Box::new(DmcEnv::new(&config.task, &config.dmc)?)
     } else if config.task.starts_with("jaco/") {
         // The Jaco tasks take the same render settings and pixels switch.
@@ -333,7 +347,8 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
     tch::set_num_threads(config.actor.torch_threads.max(1));
     let role = if who.eval { "eval" } else { "actor" };
     let ipc = RunIpc::join(&who.run_id, &format!("{role}-{}", who.index), who.limits)?;
-    let first_env = make_env(&config.env)?;
+    let split = if who.eval { crate::perturb::Split::Eval } else { crate::perturb::Split::Train };
+    let first_env = make_env_for(&config.env, split)?;
     let spec = *first_env.spec();
     let weights_service = ipc.weights()?;
     let weights = mmrl_shared::ipc::port(mmrl_shared::ipc::names::WEIGHTS, "subscriber", weights_service.subscriber_builder().create())?;
@@ -666,6 +681,22 @@ modalities = ["image", "proprio"]
         assert!(ActorRunConfig::from_toml(&sac, "t").unwrap_err().to_string().contains("sac_state"));
         let zero = CONFIG.replace("envs_per_actor = 2", "envs_per_actor = 0");
         assert!(ActorRunConfig::from_toml(&zero, "t").is_err());
+    }
+
+    #[test]
+    fn perturbations_come_from_the_config_and_only_for_dmc() {
+        let occluded = CONFIG.replace("[actor]", "[env.perturb.occlusions]\ndisks = 3\n[actor]");
+        let config = ActorRunConfig::from_toml(&occluded, "t").unwrap();
+        assert_eq!(config.env.perturb.occlusions.as_ref().map(|o| o.disks), Some(3));
+        let mut plain = make_env(&ActorRunConfig::from_toml(CONFIG, "t").unwrap().env).unwrap();
+        let mut with_disks = make_env(&config.env).unwrap();
+        let (a, b) = (plain.reset(5).unwrap(), with_disks.reset(5).unwrap());
+        assert_eq!(a.proprio, b.proprio, "occluders change pixels only");
+        assert_ne!(a.frame, b.frame, "the occluders are drawn");
+        let mut jaco = config.env.clone();
+        jaco.task = "jaco/reach-duplo".into();
+        let err = make_env(&jaco).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("dmc/ tasks only"), "{err}");
     }
 
     #[test]
