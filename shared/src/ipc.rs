@@ -82,6 +82,12 @@ pub mod names {
 const ATTR_LAYOUT_HASH: &str = "mmrl.layout_hash";
 const ATTR_ENV_SPEC: &str = "mmrl.env_spec";
 
+/// How long a publisher held back by a full step queue sleeps before it tries again, in
+/// microseconds: long enough to leave the core to the replay server (several publishers
+/// share few cores), short against the time the server takes to drain the queue
+/// (`STEPS_BUFFER` steps of ~2.5 µs each).
+pub const BACKPRESSURE_SLEEP_US: u64 = 200;
+
 /// Depth of the replay server's step queue per publisher.
 pub const STEPS_BUFFER: usize = 256;
 /// Depth of the episode-stats queue per subscriber.
@@ -345,7 +351,7 @@ impl RunIpc {
                     BackpressureAction::DiscardDataAndFail
                 } else {
                     // Give the replay server's core the time slice (2 cores, many actors).
-                    std::thread::sleep(Duration::from_micros(20));
+                    std::thread::sleep(Duration::from_micros(BACKPRESSURE_SLEEP_US));
                     BackpressureAction::Retry
                 }
             })
