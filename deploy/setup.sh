@@ -4,7 +4,7 @@
 # - Debian packages for headless EGL rendering (Mesa llvmpipe), only when missing.
 # - .venv/ with pinned wheels: the lean libtorch (torch without its CUDA math wheels, which
 #   is all tch needs on CPU), MuJoCo 3.17.0 (libmujoco.so) and dm-control 1.0.52 (--no-deps,
-#   for its model files).
+#   for its model files), and matplotlib with its dependencies for the learning-curve plot.
 # - .venv/mmrl-libs/: stable links that .cargo/config.toml points cargo at
 #   (libtorch, mujoco/libmujoco.so, dm_control).
 #
@@ -20,6 +20,10 @@ WHEELS=(
   "nvidia-cuda-cupti==13.5.76"
   "mujoco==3.17.0"
   "dm-control==1.0.52"
+  # plots/learning_curve.png (deploy/plot_run.py)
+  "matplotlib==3.9.2" "numpy==2.1.3" "contourpy==1.3.1" "cycler==0.12.1" "fonttools==4.55.3"
+  "kiwisolver==1.4.7" "packaging==24.2" "pillow==11.0.0" "pyparsing==3.2.0"
+  "python-dateutil==2.9.0.post0" "six==1.16.0"
 )
 DEBS=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
 

@@ -236,6 +236,19 @@ fn signal(child: &Child, sig: libc::c_int) {
     }
 }
 
+/// Draws `plots/learning_curve.png` with the project venv's matplotlib
+/// (`deploy/plot_run.py`); a missing venv or a failed plot is reported, not fatal.
+fn plot_learning_curve(run_dir: &Path) {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap_or(Path::new("."));
+    let python = repo.join(".venv").join("bin").join("python");
+    let script = repo.join("deploy").join("plot_run.py");
+    match std::process::Command::new(&python).arg(&script).arg(run_dir).output() {
+        Ok(out) if out.status.success() => {}
+        Ok(out) => eprintln!("mmrl: no learning-curve plot: {}", String::from_utf8_lossy(&out.stderr).trim()),
+        Err(e) => eprintln!("mmrl: no learning-curve plot ({}: {e})", python.display()),
+    }
+}
+
 /// Runs the run to its end; returns whether everything succeeded (and, in test mode,
 /// every check passed).
 pub async fn run(run: Run) -> Result<bool> {
@@ -466,6 +479,8 @@ pub async fn run(run: Run) -> Result<bool> {
         writeln!(eval_csv, "{},{},{:.6},{:.4}", p.version, p.env_steps, p.mean_return, p.success_rate)?;
     }
 
+    plot_learning_curve(&run.dir);
+
     let any_failed = failure || procs.iter().any(|p| p.failed);
     let mut summary = String::new();
     summary.push_str(&format!("run {} — stopped: {reason}\n\n", run.id));
@@ -516,6 +531,7 @@ pub async fn run(run: Run) -> Result<bool> {
         ("random-policy baseline evaluated", monitor.eval_points.iter().any(|p| p.version == 0)),
         ("evaluation of learned weights reported", monitor.eval_points.iter().any(|p| p.version > 0)),
         ("eval video written", run.dir.join("videos").join("eval.gif").is_file()),
+        ("learning curve plotted", run.dir.join("plots").join("learning_curve.png").is_file()),
         ("learner checkpoint written", nonempty(&run.dir.join("checkpoints"))),
         ("replay checkpoint written", nonempty(&run.dir.join("replay"))),
         ("clean shutdown (every process exited 0, none killed)", killed.is_empty() && !any_failed),

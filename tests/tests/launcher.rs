@@ -38,7 +38,7 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{stderr}");
     assert!(stdout.contains("0 failed") && !stdout.contains("FAIL"), "{stdout}");
     let dir = runs.join(&run_id);
-    for file in ["config.toml", "spec.toml", "metrics.csv", "episodes.csv", "eval.csv", "summary.txt", "videos/eval.gif"] {
+    for file in ["config.toml", "spec.toml", "metrics.csv", "episodes.csv", "eval.csv", "summary.txt", "videos/eval.gif", "plots/learning_curve.png"] {
         let path = dir.join(file);
         assert!(path.is_file() && std::fs::metadata(&path).unwrap().len() > 0, "{} missing or empty", path.display());
     }

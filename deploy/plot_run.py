@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""deploy/plot_run.py RUN_DIR — plots/learning_curve.png of an mmrl run.
+
+Reads RUN_DIR/eval.csv (written by the launcher: policy_version, env_steps, mean_return,
+success_rate) and RUN_DIR/config.toml (task, action repeat), and draws the evaluation
+return and success rate against environment frames (agent steps x action repeat). Where
+the task has a published DrQ-v2 curve (../shared/reference/drqv2_curves/dmc_<task>.csv,
+frames include DrQ-v2's action repeat 2), its mean over seeds is drawn beside ours.
+Run by deploy/run.sh at the end of a run, with the project venv's matplotlib.
+"""
+import csv
+import sys
+import tomllib
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def reference_file(task: str, repo: Path) -> Path | None:
+    """The DrQ-v2 reference curve of a task, if the reference folder has one."""
+    name = task.split("/", 1)[-1].replace("-", "_")
+    aliases = {"ball_in_cup_catch": "cup_catch"}
+    name = aliases.get(name, name)
+    path = repo.parent / "shared" / "reference" / "drqv2_curves" / f"dmc_{name}.csv"
+    return path if path.is_file() else None
+
+
+def main() -> int:
+    if len(sys.argv) != 2:
+        print(__doc__, file=sys.stderr)
+        return 2
+    run = Path(sys.argv[1])
+    config = tomllib.loads((run / "config.toml").read_text())
+    task = config["env"]["task"]
+    repeat = int(config["env"].get("wrappers", {}).get("action_repeat", 1))
+    rows = list(csv.DictReader((run / "eval.csv").open()))
+    if not rows:
+        print(f"plot_run: {run}/eval.csv has no evaluation yet; no plot", file=sys.stderr)
+        return 1
+    frames = [int(r["env_steps"]) * repeat for r in rows]
+    returns = [float(r["mean_return"]) for r in rows]
+    success = [float(r["success_rate"]) for r in rows]
+
+    fig, (ax_return, ax_success) = plt.subplots(1, 2, figsize=(11, 4))
+    ax_return.plot(frames, returns, marker="o", label=f"mmrl ({run.name})")
+    ref = reference_file(task, Path(__file__).resolve().parent.parent)
+    if ref is not None:
+        by_frame = defaultdict(list)
+        for r in csv.DictReader(ref.open()):
+            by_frame[int(r["frame"])].append(float(r["episode_reward"]))
+        limit = max(frames) * 4
+        xs = sorted(f for f in by_frame if f <= limit)
+        if xs:
+            ax_return.plot(xs, [sum(by_frame[x]) / len(by_frame[x]) for x in xs], label="DrQ-v2 (published, mean over seeds)")
+    ax_return.set_xlabel("environment frames")
+    ax_return.set_ylabel("evaluation return")
+    ax_return.set_title(task)
+    ax_return.legend()
+    ax_success.plot(frames, success, marker="o", color="tab:green")
+    ax_success.set_ylim(-0.05, 1.05)
+    ax_success.set_xlabel("environment frames")
+    ax_success.set_ylabel("evaluation success rate")
+    fig.tight_layout()
+    out = run / "plots" / "learning_curve.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    print(f"plot_run: wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
