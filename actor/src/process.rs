@@ -6,8 +6,9 @@
 //!
 //! It reads the run's one TOML config: `[env]` ([`EnvConfig`]), `[actor]`
 //! ([`ActorConfig`]), `[eval]` ([`EvalConfig`]) and, from `[learner.agent]`, the policy
-//! network (`network`) and exploration schedule (`ddpg.std_schedule`) of a MERL-family
-//! agent, so that it builds the same `PolicyNet` the learner trains.
+//! network and exploration of the agent (MERL-family: `network`, `ddpg.std_schedule`;
+//! `sac_state`: its tanh-Gaussian policy), so that it builds the same `PolicyNet` the
+//! learner trains.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -88,13 +89,52 @@ impl Default for EvalConfig {
     }
 }
 
+/// How the policy explores.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Exploration {
+    /// MERL / DrQ-v2 / DDPG: the deterministic action plus Gaussian noise of the
+    /// learner's σ schedule (`learner.agent.ddpg.std_schedule`), clipped to [-1, 1].
+    Noise(StdSchedule),
+    /// SAC: the network's 2|A| outputs are `tanh(μ)` and `tanh(raw log σ)`; the action is
+    /// `tanh(μ + σ ε)` with log σ mapped into `log_std_bounds` (as `learner/src/sac.rs`).
+    TanhGaussian {
+        /// `learner.agent.log_std_bounds`.
+        log_std_bounds: (f64, f64),
+    },
+}
+
 /// What the actor needs of the learner's agent config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PolicyConfig {
-    /// The policy network (`learner.agent.network`).
+    /// The policy network (`learner.agent.network` for MERL; SAC's identity encoders,
+    /// no fusion and `learner.agent.mlp` for `sac_state`).
     pub network: NetworkConfig,
-    /// Exploration noise (`learner.agent.ddpg.std_schedule`).
-    pub std_schedule: StdSchedule,
+    /// How it explores.
+    pub exploration: Exploration,
+}
+
+/// SAC-state's defaults, as `learner::config::SacConfig::default()` (the actor does not link
+/// the learner): proprio + state, 256-wide 3-layer MLP without LayerNorm, log σ in [−5, 2].
+/// A mismatch with the learner is caught by the weights' layout hash.
+fn sac_policy(agent: &toml::Value, bad: &dyn Fn(String) -> ProcessError) -> Result<PolicyConfig, ProcessError> {
+    use mmrl_shared::nets::{FusionArchitecture, MlpConfig, Modality, VectorEncoderKind};
+    let parse = |key: &str| -> Option<Result<toml::Value, ProcessError>> { agent.get(key).map(|v| Ok(v.clone())) };
+    let modalities: Vec<Modality> = match parse("modalities") {
+        None => vec![Modality::Proprio, Modality::State],
+        Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.modalities]: {e}")))?,
+    };
+    let mlp: MlpConfig = match parse("mlp") {
+        None => MlpConfig { hidden_dim: 256, layers: 3, layer_norm: false },
+        Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.mlp]: {e}")))?,
+    };
+    let log_std_bounds: (f64, f64) = match parse("log_std_bounds") {
+        None => (-5.0, 2.0),
+        Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.log_std_bounds]: {e}")))?,
+    };
+    let mut network = NetworkConfig { modalities, mlp, ..Default::default() };
+    network.vector_encoder.kind = VectorEncoderKind::Identity;
+    network.fusion.architecture = FusionArchitecture::None;
+    Ok(PolicyConfig { network, exploration: Exploration::TanhGaussian { log_std_bounds } })
 }
 
 /// Everything `mmrl-actor run` reads from the run config.
@@ -159,24 +199,28 @@ impl ActorRunConfig {
             .and_then(|l| l.get("agent"))
             .ok_or_else(|| bad("missing [learner.agent]".into()))?;
         let kind = agent.get("kind").and_then(toml::Value::as_str).unwrap_or("merl");
-        if kind != "merl" {
-            return Err(bad(format!(
-                "the actor runs MERL-family policies (learner.agent.kind = \"merl\"); \"{kind}\" \
-                 has no actor-side policy yet"
-            )));
-        }
-        let network: NetworkConfig = match agent.get("network") {
-            None => NetworkConfig::default(),
-            Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.network]: {e}")))?,
+        let policy = match kind {
+            "merl" => {
+                let network: NetworkConfig = match agent.get("network") {
+                    None => NetworkConfig::default(),
+                    Some(v) => v
+                        .clone()
+                        .try_into()
+                        .map_err(|e: toml::de::Error| bad(format!("[learner.agent.network]: {e}")))?,
+                };
+                let std_schedule: StdSchedule = match agent.get("ddpg").and_then(|d| d.get("std_schedule")) {
+                    None => StdSchedule::default(),
+                    Some(v) => v
+                        .clone()
+                        .try_into()
+                        .map_err(|e: toml::de::Error| bad(format!("[learner.agent.ddpg.std_schedule]: {e}")))?,
+                };
+                PolicyConfig { network, exploration: Exploration::Noise(std_schedule) }
+            }
+            "sac_state" => sac_policy(agent, &bad)?,
+            other => return Err(bad(format!("learner.agent.kind = \"{other}\" has no actor-side policy"))),
         };
-        let std_schedule: StdSchedule = match agent.get("ddpg").and_then(|d| d.get("std_schedule")) {
-            None => StdSchedule::default(),
-            Some(v) => v
-                .clone()
-                .try_into()
-                .map_err(|e: toml::de::Error| bad(format!("[learner.agent.ddpg.std_schedule]: {e}")))?,
-        };
-        let config = ActorRunConfig { env, actor, eval, policy: PolicyConfig { network, std_schedule } };
+        let config = ActorRunConfig { env, actor, eval, policy };
         if config.actor.envs_per_actor == 0 {
             return Err(bad("actor.envs_per_actor must be at least 1".into()));
         }
@@ -240,6 +284,8 @@ pub struct Policy {
     vs: VarStore,
     net: PolicyNet,
     dims: ObsDims,
+    exploration: Exploration,
+    action: usize,
     layout_hash: u64,
     parameters: u64,
     /// Version of the loaded weights (0: none yet).
@@ -248,13 +294,49 @@ pub struct Policy {
 
 impl Policy {
     /// Builds the network (random weights, version 0) on the CPU.
-    pub fn new(config: &NetworkConfig, spec: &EnvSpec) -> Result<Self, ProcessError> {
+    pub fn new(config: &PolicyConfig, spec: &EnvSpec) -> Result<Self, ProcessError> {
         let vs = VarStore::new(Device::Cpu);
-        let dims = ObsDims::from_spec(spec);
-        let net = PolicyNet::new(&vs.root(), config, &dims)?;
+        let action = spec.action_size as usize;
+        let mut dims = ObsDims::from_spec(spec);
+        if matches!(config.exploration, Exploration::TanhGaussian { .. }) {
+            dims.action *= 2;
+        }
+        let net = PolicyNet::new(&vs.root(), &config.network, &dims)?;
         let layout_hash = mmrl_shared::nets::weights_layout_hash(&vs);
         let parameters = mmrl_shared::nets::parameter_count(&vs) as u64;
-        Ok(Policy { vs, net, dims, layout_hash, parameters, version: 0 })
+        Ok(Policy { vs, net, dims, exploration: config.exploration.clone(), action, layout_hash, parameters, version: 0 })
+    }
+
+    /// Exploring actions in [-1, 1] after `agent_steps` steps of this actor.
+    pub fn explore(
+        &self,
+        stacks: &[Vec<u8>],
+        proprio: &[Vec<f32>],
+        state: &[Vec<f32>],
+        agent_steps: u64,
+        rng: &mut RandomState,
+    ) -> Result<Vec<Vec<f32>>, ProcessError> {
+        let outputs = self.outputs(stacks, proprio, state)?;
+        Ok(outputs
+            .iter()
+            .map(|out| match &self.exploration {
+                Exploration::Noise(schedule) => {
+                    let std = schedule.std_at(agent_steps);
+                    out.iter().map(|&m| (f64::from(m) + std * rng.standard_normal()).clamp(-1.0, 1.0) as f32).collect()
+                }
+                Exploration::TanhGaussian { log_std_bounds: (low, high) } => {
+                    let (mean, log_std) = out.split_at(self.action);
+                    mean.iter()
+                        .zip(log_std)
+                        .map(|(&m, &l)| {
+                            let mu = f64::from(m).clamp(-1.0 + 1e-6, 1.0 - 1e-6).atanh();
+                            let log_std = (f64::from(l) + 1.0) * 0.5 * (high - low) + low;
+                            (mu + log_std.exp() * rng.standard_normal()).tanh() as f32
+                        })
+                        .collect()
+                }
+            })
+            .collect())
     }
 
     /// Loads a weight broadcast if it is newer and matches this network.
@@ -274,8 +356,17 @@ impl Policy {
         Ok(true)
     }
 
-    /// Deterministic actions in [-1, 1] for a batch of observations.
+    /// Deterministic actions in [-1, 1] for a batch of observations (SAC: `tanh(μ)`).
     pub fn act(&self, stacks: &[Vec<u8>], proprio: &[Vec<f32>], state: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, ProcessError> {
+        let action = self.action;
+        Ok(self.outputs(stacks, proprio, state)?.into_iter().map(|mut out| {
+            out.truncate(action);
+            out
+        }).collect())
+    }
+
+    /// The network's tanh outputs per observation (|A|, or 2|A| for SAC).
+    fn outputs(&self, stacks: &[Vec<u8>], proprio: &[Vec<f32>], state: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, ProcessError> {
         let batch = stacks.len() as i64;
         let image = match self.dims.image {
             Some((c, h, w)) => {
@@ -356,7 +447,7 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
     let episodes = mmrl_shared::ipc::port(mmrl_shared::ipc::names::EPISODES, "publisher", episodes_service.publisher_builder().create())?;
     let control = ipc.control()?;
     let listener = mmrl_shared::ipc::port(mmrl_shared::ipc::names::CONTROL, "listener", control.listener_builder().create())?;
-    let mut policy = Policy::new(&config.policy.network, &spec)?;
+    let mut policy = Policy::new(&config.policy, &spec)?;
     let mut poll = |policy: &mut Policy| -> Result<(), ProcessError> {
         let mut shutdown = false;
         listener
@@ -435,12 +526,7 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
             let stacks: Vec<Vec<u8>> = slots.iter().map(|s| s.env.stacked()).collect();
             let proprio: Vec<Vec<f32>> = slots.iter().map(|s| s.last.proprio.clone()).collect();
             let state: Vec<Vec<f32>> = slots.iter().map(|s| s.last.state.clone()).collect();
-            let std = config.policy.std_schedule.std_at(agent_steps);
-            policy
-                .act(&stacks, &proprio, &state)?
-                .into_iter()
-                .map(|mean| mean.iter().map(|&m| (m as f64 + std * rng.standard_normal()).clamp(-1.0, 1.0) as f32).collect())
-                .collect()
+            policy.explore(&stacks, &proprio, &state, agent_steps, &mut rng)?
         };
         for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {
             slot.last = slot.env.step(&action)?;
@@ -625,7 +711,7 @@ pub fn cli_run(args: &RunArgs) -> Result<u64, ProcessError> {
 pub fn cli_spec(args: &SpecArgs) -> Result<EnvSpec, ProcessError> {
     let config = ActorRunConfig::from_file(&args.config)?;
     let spec = wire_spec(&config.env)?;
-    Policy::new(&config.policy.network, &spec)?;
+    Policy::new(&config.policy, &spec)?;
     mmrl_shared::spec_file::SpecFile::write(&spec, &args.out)
         .map_err(|e| ProcessError::Config { path: args.out.display().to_string(), detail: e.to_string() })?;
     Ok(spec)
@@ -677,8 +763,8 @@ modalities = ["image", "proprio"]
         let bad = CONFIG.replace("random_steps = 10", "random_stepz = 10");
         let err = ActorRunConfig::from_toml(&bad, "test.toml").unwrap_err().to_string();
         assert!(err.contains("[actor]") && err.contains("random_stepz"), "{err}");
-        let sac = CONFIG.replace("kind = \"merl\"", "kind = \"sac_state\"");
-        assert!(ActorRunConfig::from_toml(&sac, "t").unwrap_err().to_string().contains("sac_state"));
+        let other = CONFIG.replace("kind = \"merl\"", "kind = \"ppo\"");
+        assert!(ActorRunConfig::from_toml(&other, "t").unwrap_err().to_string().contains("ppo"));
         let zero = CONFIG.replace("envs_per_actor = 2", "envs_per_actor = 0");
         assert!(ActorRunConfig::from_toml(&zero, "t").is_err());
     }
@@ -700,6 +786,26 @@ modalities = ["image", "proprio"]
     }
 
     #[test]
+    fn sac_state_policies_act_deterministically_in_eval_and_explore_in_bounds() {
+        let sac = "[env]\ntask = \"dmc/cartpole-swingup\"\n[env.dmc]\npixels = false\n[learner.agent]\nkind = \"sac_state\"\n";
+        let config = ActorRunConfig::from_toml(sac, "t").unwrap();
+        assert!(matches!(config.policy.exploration, Exploration::TanhGaussian { .. }));
+        let env = make_env(&config.env).unwrap();
+        let spec = *env.spec();
+        let policy = Policy::new(&config.policy, &spec).unwrap();
+        let obs = (vec![env_stack(&spec)], vec![vec![0.3; spec.proprio_size as usize]], vec![vec![0.1; spec.state_size as usize]]);
+        let act = policy.act(&obs.0, &obs.1, &obs.2).unwrap();
+        assert_eq!(act[0].len(), spec.action_size as usize);
+        assert_eq!(act, policy.act(&obs.0, &obs.1, &obs.2).unwrap(), "eval actions are deterministic");
+        let mut rng = RandomState::new(3);
+        let a = policy.explore(&obs.0, &obs.1, &obs.2, 0, &mut rng).unwrap();
+        let b = policy.explore(&obs.0, &obs.1, &obs.2, 0, &mut rng).unwrap();
+        assert_eq!(a[0].len(), spec.action_size as usize);
+        assert_ne!(a, b, "exploration samples");
+        assert!(a.iter().chain(&b).flatten().all(|v| (-1.0..=1.0).contains(v)));
+    }
+
+    #[test]
     fn episode_seeds_differ_per_stream_and_fit_32_bits() {
         let a = episode_seed(1, 0, 0, 0);
         assert_ne!(a, episode_seed(1, 1, 0, 0));
@@ -714,7 +820,7 @@ modalities = ["image", "proprio"]
         let env = make_env(&config.env).unwrap();
         let spec = *env.spec();
         assert_eq!(spec.low(), &[-1.0]);
-        let mut policy = Policy::new(&config.policy.network, &spec).unwrap();
+        let mut policy = Policy::new(&config.policy, &spec).unwrap();
         let stacks = vec![env_stack(&spec); 2];
         let proprio = vec![vec![0.1; spec.proprio_size as usize]; 2];
         let state = vec![vec![0.0; spec.state_size as usize]; 2];

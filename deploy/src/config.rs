@@ -105,9 +105,9 @@ pub enum ConfigError {
     Invalid { key: &'static str, detail: String },
 }
 
-/// Sets dotted `key` to `value` in `table` (the value parsed as TOML, else as a string).
-/// Intermediate tables must exist, so that a typo in a section name is an error here;
-/// the last key may be new (its owner's deny-unknown-fields check catches typos there).
+/// Sets dotted `key` to `value` in `table` (the value parsed as TOML, else as a string),
+/// making missing tables on the way. A typo in a key or a table name is caught by the
+/// section's owner (deny-unknown-fields) before anything starts.
 pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), ConfigError> {
     let (key, raw) = assignment
         .split_once('=')
@@ -123,23 +123,14 @@ pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), C
         return Err(ConfigError::BadOverride(assignment.to_string()));
     };
     let mut cursor = table;
-    for (depth, part) in parents.iter().enumerate() {
-        if depth == 0 && !cursor.contains_key(*part) {
-            // Top-level sections may be absent from the file (defaults); make them.
-            cursor.insert((*part).to_string(), toml::Value::Table(toml::Table::new()));
-        }
-        cursor = match cursor.get_mut(*part) {
-            Some(toml::Value::Table(inner)) => inner,
-            Some(_) => {
+    for part in parents {
+        let entry = cursor.entry((*part).to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cursor = match entry {
+            toml::Value::Table(inner) => inner,
+            _ => {
                 return Err(ConfigError::OverridePath {
                     key: key.to_string(),
                     detail: format!("{part} is not a table"),
-                });
-            }
-            None => {
-                return Err(ConfigError::OverridePath {
-                    key: key.to_string(),
-                    detail: format!("no table {part} in the config"),
                 });
             }
         };
@@ -181,21 +172,9 @@ pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), Co
         sets.push(format!("replay.rate_limiter.samples_per_insert={:?}", updates_per_step * batch as f64));
     }
     for set in sets {
-        for section in ["replay", "replay.checkpoint", "replay.rate_limiter"] {
-            ensure_table(table, section);
-        }
         apply_override(table, &set)?;
     }
     Ok(())
-}
-
-fn ensure_table(table: &mut toml::Table, dotted: &str) {
-    let mut cursor = table;
-    for part in dotted.split('.') {
-        let entry = cursor.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        let toml::Value::Table(inner) = entry else { return };
-        cursor = inner;
-    }
 }
 
 impl RunFile {
@@ -265,9 +244,10 @@ mod tests {
         assert_eq!(t["learner"]["agent"]["kind"].as_str(), Some("sac_state"));
         assert_eq!(t["eval"]["episodes"].as_integer(), Some(3));
         assert!(matches!(apply_override(&mut t, "novalue"), Err(ConfigError::BadOverride(_))));
-        let err = apply_override(&mut t, "learner.agnt.kind=x").unwrap_err().to_string();
-        assert!(err.contains("agnt"), "{err}");
-        assert!(apply_override(&mut t, "env.task.x=1").is_err());
+        apply_override(&mut t, "replay.rate_limiter.min_size_to_sample=10").unwrap();
+        assert_eq!(t["replay"]["rate_limiter"]["min_size_to_sample"].as_integer(), Some(10));
+        let err = apply_override(&mut t, "env.task.x=1").unwrap_err().to_string();
+        assert!(err.contains("task is not a table"), "{err}");
     }
 
     #[test]
