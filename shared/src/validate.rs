@@ -740,4 +740,390 @@ mod tests {
             1
         );
     }
+
+    /// Property tests (proptest) over random bytes and random mutations of valid steps:
+    /// `check_step` never panics or reads out of bounds, agrees with a plain reference
+    /// reading of the rules (same verdict, same reason), accepts every valid step, and every
+    /// rejection's details are true of the input.
+    mod fuzz {
+        use super::*;
+        use proptest::prelude::*;
+
+        /// Any f32 bit pattern (NaN, infinities, subnormals) or a plain value.
+        fn any_f32() -> impl Strategy<Value = f32> {
+            prop_oneof![
+                any::<u32>().prop_map(f32::from_bits),
+                -3.0f32..3.0,
+                Just(0.0f32),
+                Just(1.0f32),
+                Just(f32::NAN),
+                Just(f32::INFINITY),
+            ]
+        }
+
+        /// Small specs of every shape: odd frame sizes (padding), no proprio or state.
+        fn arb_spec() -> impl Strategy<Value = EnvSpec> {
+            (
+                1u32..4,
+                1u32..7,
+                1u32..7,
+                0u32..6,
+                0u32..4,
+                prop::collection::vec((-3.0f32..0.0, 0.1f32..3.0), 1..5),
+            )
+                .prop_map(|(c, h, w, proprio_size, state_size, bounds)| {
+                    let low: Vec<f32> = bounds.iter().map(|b| b.0).collect();
+                    let high: Vec<f32> = bounds.iter().map(|b| b.1).collect();
+                    EnvSpec::new(&EnvSpecParams {
+                        task: "fuzz/step",
+                        image: (c, h, w),
+                        proprio_size,
+                        state_size,
+                        action_low: &low,
+                        action_high: &high,
+                        frame_stack: 3,
+                    })
+                    .unwrap()
+                })
+        }
+
+        fn arb_header(layout_hash: u64) -> impl Strategy<Value = StepHeader> {
+            (
+                prop_oneof![3 => Just(SCHEMA_VERSION), 1 => any::<u32>()],
+                prop_oneof![3 => Just(layout_hash), 1 => any::<u64>()],
+                prop_oneof![3 => 0u8..16, 1 => any::<u8>()],
+                prop_oneof![Just(0u32), Just(1u32), any::<u32>()],
+                any_f32(),
+                prop_oneof![0.0f32..=1.0, any_f32()],
+                (any::<u32>(), any::<u32>(), any::<u64>(), any::<u64>()),
+            )
+                .prop_map(
+                    |(version, hash, flags, step_index, reward, discount, ids)| StepHeader {
+                        schema_version: version,
+                        layout_hash: hash,
+                        flags,
+                        step_index,
+                        reward,
+                        discount,
+                        actor: ids.0,
+                        env_slot: ids.1,
+                        episode: ids.2,
+                        policy_version: ids.3,
+                        reserved: [0; 7],
+                    },
+                )
+        }
+
+        fn read(layout: &StepLayout, payload: &[u8]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+            let mut proprio = vec![0.0; layout.proprio_len];
+            let mut state = vec![0.0; layout.state_len];
+            let mut action = vec![0.0; layout.action_len];
+            layout.proprio(payload, &mut proprio);
+            layout.state(payload, &mut state);
+            layout.action(payload, &mut action);
+            (proprio, state, action)
+        }
+
+        /// The rules of `check_step` read plainly, in their documented order: the code of
+        /// the first one broken.
+        fn reference(spec: &EnvSpec, h: &StepHeader, payload: &[u8]) -> Result<(), usize> {
+            let layout = spec.step_layout();
+            let (first, terminal, truncated) = (
+                h.flags & step_flags::FIRST != 0,
+                h.flags & step_flags::TERMINAL != 0,
+                h.flags & step_flags::TRUNCATED != 0,
+            );
+            let rules = [
+                h.schema_version == SCHEMA_VERSION,
+                h.layout_hash == spec.layout_hash,
+                payload.len() == layout.total,
+                h.flags & !step_flags::ALL == 0,
+                !(terminal && truncated)
+                    && !(first && (terminal || truncated || h.step_index != 0)),
+                h.reward.is_finite(),
+                h.discount >= 0.0 && h.discount <= 1.0 && (!terminal || h.discount == 0.0),
+            ];
+            if let Some(code) = rules.iter().position(|ok| !ok) {
+                return Err(code);
+            }
+            let (proprio, state, action) = read(&layout, payload);
+            if proprio.iter().any(|v| !v.is_finite()) {
+                return Err(7);
+            }
+            if state.iter().any(|v| !v.is_finite()) {
+                return Err(8);
+            }
+            let in_bounds = action
+                .iter()
+                .zip(spec.low().iter().zip(spec.high()))
+                .all(|(&v, (&low, &high))| v >= low - 1e-5 && v <= high + 1e-5);
+            if !in_bounds {
+                return Err(9);
+            }
+            Ok(())
+        }
+
+        /// Whether what a rejection says is true of the input.
+        fn reason_is_true(spec: &EnvSpec, h: &StepHeader, payload: &[u8], r: &Rejection) -> bool {
+            let layout = spec.step_layout();
+            let finite_before = |values: &[f32], index: usize| {
+                index < values.len()
+                    && !values[index].is_finite()
+                    && values[..index].iter().all(|v| v.is_finite())
+            };
+            match *r {
+                Rejection::SchemaVersion { got } => got == h.schema_version,
+                Rejection::LayoutHash { got, want } => {
+                    got == h.layout_hash && want == spec.layout_hash
+                }
+                Rejection::PayloadLength { got, want } => {
+                    got == payload.len() && want == layout.total
+                }
+                Rejection::UnknownFlags(bits) => bits != 0 && bits == h.flags & !step_flags::ALL,
+                Rejection::ConflictingFlags(flags) => flags == h.flags,
+                Rejection::NonFiniteReward => !h.reward.is_finite(),
+                Rejection::BadDiscount(d) => d.to_bits() == h.discount.to_bits(),
+                Rejection::NonFiniteProprio { index } => {
+                    finite_before(&read(&layout, payload).0, index)
+                }
+                Rejection::NonFiniteState { index } => {
+                    finite_before(&read(&layout, payload).1, index)
+                }
+                Rejection::ActionOutOfBounds { index, value } => read(&layout, payload)
+                    .2
+                    .get(index)
+                    .is_some_and(|v| v.to_bits() == value.to_bits()),
+                _ => false,
+            }
+        }
+
+        fn assert_verdict(
+            spec: &EnvSpec,
+            h: &StepHeader,
+            payload: &[u8],
+        ) -> Result<(), TestCaseError> {
+            let verdict = check_step(spec, h, payload);
+            prop_assert_eq!(verdict.map_err(|r| r.code()), reference(spec, h, payload));
+            if let Err(rejection) = verdict {
+                prop_assert!(
+                    reason_is_true(spec, h, payload, &rejection),
+                    "{rejection:?} for {h:?}"
+                );
+                prop_assert!(!rejection.to_string().is_empty());
+            }
+            Ok(())
+        }
+
+        /// A valid step of `spec`: finite values, actions inside the bounds, coherent flags.
+        fn arb_valid_step(spec: EnvSpec) -> impl Strategy<Value = (EnvSpec, StepHeader, Vec<u8>)> {
+            let layout = spec.step_layout();
+            (
+                prop::collection::vec(any::<u8>(), layout.frame_len),
+                prop::collection::vec(-1e6f32..1e6, layout.proprio_len + layout.state_len),
+                prop::collection::vec(0.0f32..=1.0, layout.action_len),
+                0usize..4,
+                any::<bool>(),
+                -1e3f32..1e3,
+                0.0f32..=1.0,
+                1u32..1000,
+            )
+                .prop_map(
+                    move |(frame, values, fractions, end, success, reward, discount, index)| {
+                        let (proprio, state) = values.split_at(layout.proprio_len);
+                        let action: Vec<f32> = fractions
+                            .iter()
+                            .zip(spec.low().iter().zip(spec.high()))
+                            .map(|(f, (low, high))| (low + f * (high - low)).clamp(*low, *high))
+                            .collect();
+                        let mut payload = vec![0u8; layout.total];
+                        layout
+                            .write(&mut payload, &frame, proprio, state, &action)
+                            .unwrap();
+                        let flags = [
+                            step_flags::FIRST,
+                            0,
+                            step_flags::TERMINAL,
+                            step_flags::TRUNCATED,
+                        ][end]
+                            | if success { step_flags::SUCCESS } else { 0 };
+                        let header = StepHeader {
+                            layout_hash: spec.layout_hash,
+                            flags,
+                            step_index: if end == 0 { 0 } else { index },
+                            reward: if end == 0 { 0.0 } else { reward },
+                            discount: if end == 2 { 0.0 } else { discount },
+                            ..StepHeader::versioned()
+                        };
+                        (spec, header, payload)
+                    },
+                )
+        }
+
+        /// One edit of a step: header fields, bytes, length.
+        #[derive(Debug, Clone)]
+        enum Mutation {
+            FlipByte { at: usize, xor: u8 },
+            SetF32 { at: usize, bits: u32 },
+            Truncate(usize),
+            Extend(usize),
+            Version(u32),
+            Hash(u64),
+            Flags(u8),
+            StepIndex(u32),
+            Reward(f32),
+            Discount(f32),
+        }
+
+        fn arb_mutation() -> impl Strategy<Value = Mutation> {
+            prop_oneof![
+                (any::<usize>(), 1u8..=255).prop_map(|(at, xor)| Mutation::FlipByte { at, xor }),
+                (any::<usize>(), any::<u32>()).prop_map(|(at, bits)| Mutation::SetF32 { at, bits }),
+                (1usize..64).prop_map(Mutation::Truncate),
+                (1usize..64).prop_map(Mutation::Extend),
+                any::<u32>().prop_map(Mutation::Version),
+                any::<u64>().prop_map(Mutation::Hash),
+                any::<u8>().prop_map(Mutation::Flags),
+                any::<u32>().prop_map(Mutation::StepIndex),
+                any_f32().prop_map(Mutation::Reward),
+                any_f32().prop_map(Mutation::Discount),
+            ]
+        }
+
+        fn apply(
+            mutation: &Mutation,
+            layout: &StepLayout,
+            h: &mut StepHeader,
+            payload: &mut Vec<u8>,
+        ) {
+            match *mutation {
+                Mutation::FlipByte { at, xor } => {
+                    let len = payload.len();
+                    if len > 0 {
+                        payload[at % len] ^= xor;
+                    }
+                }
+                Mutation::SetF32 { at, bits } => {
+                    let floats = (layout.total - layout.proprio_offset) / 4;
+                    let offset = layout.proprio_offset + 4 * (at % floats.max(1));
+                    if floats > 0 && offset + 4 <= payload.len() {
+                        payload[offset..offset + 4].copy_from_slice(&bits.to_le_bytes());
+                    }
+                }
+                Mutation::Truncate(n) => payload.truncate(payload.len().saturating_sub(n)),
+                Mutation::Extend(n) => payload.resize(payload.len() + n, 0xa5),
+                Mutation::Version(v) => h.schema_version = v,
+                Mutation::Hash(v) => h.layout_hash = v,
+                Mutation::Flags(v) => h.flags = v,
+                Mutation::StepIndex(v) => h.step_index = v,
+                Mutation::Reward(v) => h.reward = v,
+                Mutation::Discount(v) => h.discount = v,
+            }
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig { cases: 512, ..ProptestConfig::default() })]
+
+            #[test]
+            fn random_headers_and_bytes_get_the_reference_verdict(
+                (spec, header, payload) in arb_spec().prop_flat_map(|spec| {
+                    let total = spec.step_layout().total;
+                    (
+                        Just(spec),
+                        arb_header(spec.layout_hash),
+                        prop_oneof![
+                            prop::collection::vec(any::<u8>(), total),
+                            prop::collection::vec(any::<u8>(), 0..2 * total + 8),
+                        ],
+                    )
+                })
+            ) {
+                assert_verdict(&spec, &header, &payload)?;
+            }
+
+            #[test]
+            fn valid_steps_pass_and_every_mutation_gets_the_reference_verdict(
+                (spec, header, payload) in arb_spec().prop_flat_map(arb_valid_step),
+                mutations in prop::collection::vec(arb_mutation(), 1..4),
+            ) {
+                prop_assert_eq!(check_step(&spec, &header, &payload), Ok(()));
+                let layout = spec.step_layout();
+                let (mut header, mut payload) = (header, payload);
+                for mutation in &mutations {
+                    apply(mutation, &layout, &mut header, &mut payload);
+                    assert_verdict(&spec, &header, &payload)?;
+                }
+                // A wrong length is always caught, whatever else was edited.
+                if matches!(mutations[0], Mutation::Truncate(_) | Mutation::Extend(_))
+                    && mutations.len() == 1
+                {
+                    prop_assert_eq!(check_step(&spec, &header, &payload).map_err(|r| r.code()), Err(2));
+                }
+            }
+
+            #[test]
+            fn the_tracker_only_admits_ordered_episodes(
+                steps in prop::collection::vec(
+                    (0u32..2, 0u64..4, 0u32..5, prop_oneof![
+                        Just(step_flags::FIRST), Just(0), Just(step_flags::TERMINAL), Just(step_flags::TRUNCATED)
+                    ]),
+                    1..64,
+                )
+            ) {
+                let mut tracker = EpisodeTracker::new();
+                let mut last: HashMap<u32, StepHeader> = HashMap::new();
+                for (actor, episode, step_index, flags) in steps {
+                    let header = StepHeader { actor, episode, step_index, flags, ..StepHeader::versioned() };
+                    let Ok(event) = tracker.accept(&header) else { continue };
+                    let previous = last.get(&actor);
+                    if header.has(step_flags::FIRST) {
+                        prop_assert!(previous.is_none_or(|p| episode > p.episode));
+                        let open = previous.is_some_and(|p| {
+                            !p.has(step_flags::TERMINAL) && !p.has(step_flags::TRUNCATED)
+                        });
+                        prop_assert_eq!(event, StreamEvent::Starts { truncated_previous: open });
+                    } else {
+                        let p = previous.ok_or_else(|| TestCaseError::fail("continued a stream that never started"))?;
+                        prop_assert!(!p.has(step_flags::TERMINAL) && !p.has(step_flags::TRUNCATED));
+                        prop_assert_eq!((p.episode, p.step_index + 1), (episode, step_index));
+                        prop_assert_eq!(event, StreamEvent::Continues);
+                    }
+                    last.insert(actor, header);
+                }
+            }
+
+            #[test]
+            fn random_sample_requests_are_accepted_only_within_limits(
+                version in prop_oneof![Just(SCHEMA_VERSION), any::<u32>()],
+                kind in 0u32..4,
+                batch in prop_oneof![0u32..600, any::<u32>()],
+                n_step in prop_oneof![0u32..12, any::<u32>()],
+                sequence_len in prop_oneof![0u32..70, any::<u32>()],
+                gamma in any_f32(),
+                hash_ok in any::<bool>(),
+            ) {
+                let spec = spec();
+                let limits = RequestLimits { max_batch: 512, max_n_step: 10, max_sequence_len: 64 };
+                let request = SampleRequest {
+                    schema_version: version,
+                    kind,
+                    batch,
+                    n_step,
+                    sequence_len,
+                    gamma,
+                    layout_hash: if hash_ok { spec.layout_hash } else { spec.layout_hash ^ 1 },
+                    ..Default::default()
+                };
+                let verdict = check_sample_request(&spec, &request, &limits);
+                let valid = version == SCHEMA_VERSION
+                    && hash_ok
+                    && (1..=512).contains(&batch)
+                    && match kind {
+                        sample_kind::TRANSITIONS => (1..=10).contains(&n_step) && (0.0..=1.0).contains(&gamma),
+                        sample_kind::SEQUENCES => (1..=64).contains(&sequence_len),
+                        _ => false,
+                    };
+                prop_assert_eq!(verdict.is_ok(), valid, "{:?} -> {:?}", request, verdict);
+            }
+        }
+    }
 }
