@@ -1,11 +1,13 @@
 //! tch network modules shared by the learner and the actors (feature `nets`): the MERL
-//! encoders, fusion and MLPs ([`modules`]), random-shift augmentation ([`augment`]), their
+//! encoders, fusion and MLPs ([`modules`]), the CoRAL RSSM, encoders and policy ([`rssm`]),
+//! random-shift augmentation ([`augment`]), their
 //! serde configs ([`config`]), and the flat-f32 weight format the learner publishes to
 //! the actors ([`flat_weights`], [`load_flat_weights`], [`weights_layout_hash`]).
 
 pub mod augment;
 pub mod config;
 pub mod modules;
+pub mod rssm;
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
