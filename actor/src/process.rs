@@ -54,6 +54,11 @@ pub struct ActorConfig {
     pub random_steps: u64,
     /// libtorch threads for the policy forward pass (1: actors scale by processes).
     pub torch_threads: i32,
+    /// Rasteriser threads of Mesa's llvmpipe (the CPU OpenGL driver) in this process, set as
+    /// `LP_NUM_THREADS` before the first render; 0 rasterises on the stepping thread. Mesa's
+    /// own default, one thread per core in every actor, oversubscribes a host that runs
+    /// several actors (`deploy/bench.sh scaling` measures both). Hardware GL drivers ignore it.
+    pub render_threads: u32,
     /// Seconds one send waits for the replay server to drain before it is logged and sent
     /// again (the replay's rate limiter holds actors back while the learner catches up).
     pub step_send_timeout_s: f64,
@@ -67,6 +72,7 @@ impl Default for ActorConfig {
             envs_per_actor: 1,
             random_steps: 4000,
             torch_threads: 1,
+            render_threads: 0,
             step_send_timeout_s: 10.0,
             seed: 1,
         }
@@ -500,9 +506,21 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         // Backpressure: while the replay's rate limiter holds inserts back (a slow
         // learner), the send waits up to `timeout` and then fails without delivering;
         // the same step is sent again until it is taken or the actor is told to stop.
+        // A send that reached no subscriber (the replay server not up yet, or restarting)
+        // is repeated too: a step is only ever dropped by the replay's own validation.
+        let mut waiting_since: Option<std::time::Instant> = None;
         loop {
             let sample = write_step(publisher, &layout, &header, parts).map_err(|e| ProcessError::Transport(e.to_string()))?;
             match sample.send() {
+                Ok(0) if !stopped(stop) => {
+                    let since = *waiting_since.get_or_insert_with(std::time::Instant::now);
+                    if since.elapsed() >= timeout {
+                        tracing::warn!(waited_s = timeout.as_secs_f64(), "actor/no_replay_server: no replay server subscribed to the steps; sending again");
+                        waiting_since = Some(std::time::Instant::now());
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                Ok(0) => return Err(ProcessError::Transport("step not delivered at shutdown: no replay server".into())),
                 Ok(_) => return Ok(()),
                 Err(e) if !stopped(stop) => {
                     tracing::warn!(error = ?e, waited_s = timeout.as_secs_f64(), "actor/backpressure_wait: the replay server holds steps back; sending again");
@@ -696,6 +714,9 @@ pub struct SpecArgs {
 /// Runs `mmrl-actor run`.
 pub fn cli_run(args: &RunArgs) -> Result<u64, ProcessError> {
     let config = ActorRunConfig::from_file(&args.config)?;
+    // SAFETY: the process is still single-threaded here (config parsed; no IPC node, no
+    // renderer, no libtorch pool yet), so nothing reads the environment concurrently.
+    unsafe { std::env::set_var("LP_NUM_THREADS", config.actor.render_threads.to_string()) };
     let stop = mmrl_shared::signals::stop_flag();
     let who = ActorIdentity {
         run_id: args.run_id.clone(),

@@ -5,6 +5,13 @@
 //! The launcher is one thread (a current-thread tokio runtime): it polls its children,
 //! its iceoryx2 subscribers (episodes, replay stats) and the learner's `metrics.csv` every
 //! 100 ms, and reacts to SIGINT/SIGTERM.
+//!
+//! Faults: a child that exits is restarted per the run's policies (actors with exponential
+//! backoff); a child that uses no CPU time for `run.hang_timeout_s` (SIGSTOPped, deadlocked)
+//! is SIGKILLed and handled as a crash; every child gets SIGTERM from the kernel when the
+//! launcher dies (`PR_SET_PDEATHSIG`), so a killed launcher leaves no process behind; and
+//! at start the launcher removes the iceoryx2 files of earlier runs none of whose nodes is
+//! alive (a crashed run's leftovers), besides its own run's.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -75,6 +82,110 @@ struct Proc {
     restart_at: Option<Instant>,
     last_exit: Option<String>,
     failed: bool,
+    /// CPU ticks (user + system) last seen and when they last changed.
+    progress: Option<(u64, Instant)>,
+    /// Times it was killed as hung.
+    hangs: u32,
+    /// When it was found gone (for the restart line).
+    down_since: Option<Instant>,
+}
+
+/// The state letter and the CPU ticks (user + system, all threads) of a process, from
+/// `/proc/<pid>/stat`.
+fn cpu_ticks(pid: u32) -> Option<(char, u64)> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name may hold spaces and parentheses: the fields start after the last ')'.
+    let rest = &text[text.rfind(')')? + 1..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let state = fields.first()?.chars().next()?;
+    let utime: u64 = fields.get(11)?.parse().ok()?;
+    let stime: u64 = fields.get(12)?.parse().ok()?;
+    Some((state, utime + stime))
+}
+
+/// Whether a process has used no CPU time for `timeout` (updating `progress`); returns its
+/// state letter when it is hung.
+fn hung(pid: u32, progress: &mut Option<(u64, Instant)>, timeout: Duration) -> Option<char> {
+    let (state, ticks) = cpu_ticks(pid)?;
+    let now = Instant::now();
+    match progress {
+        Some((seen, since)) if *seen == ticks => (now.duration_since(*since) >= timeout).then_some(state),
+        _ => {
+            *progress = Some((ticks, now));
+            None
+        }
+    }
+}
+
+/// The iceoryx2 run prefixes (`mmrl_<8 hex>_`) that files under `/dev/shm` carry.
+fn shm_run_prefixes() -> std::collections::BTreeSet<String> {
+    let mut prefixes = std::collections::BTreeSet::new();
+    let Ok(entries) = std::fs::read_dir(mmrl_shared::ipc::SHM_DIR) else { return prefixes };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        if let Some(hex) = name.strip_prefix("mmrl_").and_then(|rest| rest.get(..9))
+            && hex.ends_with('_')
+            && hex[..8].bytes().all(|b| b.is_ascii_hexdigit())
+        {
+            prefixes.insert(format!("mmrl_{hex}"));
+        }
+    }
+    prefixes
+}
+
+/// Files under `/dev/shm` and iceoryx2's root folder whose names start with `prefix`.
+fn prefix_files(prefix: &str, root: &Path) -> Vec<PathBuf> {
+    let mut found = Vec::new();
+    let mut dirs = vec![PathBuf::from(mmrl_shared::ipc::SHM_DIR), root.to_path_buf()];
+    while let Some(dir) = dirs.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        for entry in entries.flatten() {
+            if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                dirs.push(entry.path());
+            } else if entry.file_name().to_string_lossy().starts_with(prefix) {
+                found.push(entry.path());
+            }
+        }
+    }
+    found
+}
+
+/// Removes the iceoryx2 files of earlier runs (any run id) that have no live node: what a
+/// crashed or killed run left. A run whose files changed in the last 5 s is left alone
+/// (it may be starting). Returns (runs cleaned, files removed).
+pub fn remove_dead_runs_leftovers() -> (usize, usize) {
+    use iceoryx2::prelude::{CallbackProgression, FileName, Node, NodeState, SemanticString};
+    let (mut runs, mut files) = (0, 0);
+    for prefix in shm_run_prefixes() {
+        let mut config = iceoryx2::config::Config::default();
+        let Ok(name) = FileName::new(prefix.as_bytes()) else { continue };
+        config.global.prefix = name;
+        let mut live = 0;
+        let listed = Node::<mmrl_shared::ipc::Service>::list(&config, |state| {
+            if !matches!(state, NodeState::Dead(_)) {
+                live += 1;
+            }
+            CallbackProgression::Continue
+        });
+        if listed.is_err() || live > 0 {
+            continue;
+        }
+        let root = PathBuf::from(config.global.root_path().to_string());
+        let paths = prefix_files(&prefix, &root);
+        let recent = paths.iter().any(|path| {
+            std::fs::metadata(path)
+                .and_then(|m| m.modified())
+                .ok()
+                .and_then(|t| t.elapsed().ok())
+                .is_none_or(|age| age < Duration::from_secs(5))
+        });
+        if recent || paths.is_empty() {
+            continue;
+        }
+        runs += 1;
+        files += paths.iter().filter(|path| std::fs::remove_file(path).is_ok()).count();
+    }
+    (runs, files)
 }
 
 /// One evaluation round: the mean over its episodes.
@@ -88,6 +199,8 @@ struct EvalPoint {
 
 struct Monitor {
     episodes_csv: std::fs::File,
+    /// One row per replay-stats sample: the run's throughput timeline.
+    progress_csv: std::fs::File,
     episodes: u64,
     train_returns_random: Vec<f64>,
     max_train_version: u64,
@@ -102,6 +215,25 @@ struct Monitor {
 impl Monitor {
     fn env_steps(&self) -> u64 {
         self.replay.map_or(0, |s| s.inserts)
+    }
+
+    /// Keeps the newest replay stats and appends them to `progress.csv`.
+    fn record_replay(&mut self, stats: ReplayStats) -> Result<()> {
+        self.replay = Some(stats);
+        let unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        writeln!(
+            self.progress_csv,
+            "{unix_s:.3},{:.3},{},{},{},{},{},{},{}",
+            self.started.elapsed().as_secs_f64(),
+            stats.inserts,
+            stats.size,
+            stats.samples,
+            stats.insert_waits,
+            stats.sample_waits,
+            stats.rejected,
+            self.updates
+        )?;
+        Ok(())
     }
 
     fn record(&mut self, stats: &EpisodeStats) -> Result<()> {
@@ -204,6 +336,19 @@ impl Run {
             .with_context(|| format!("opening {}", log_path.display()))?;
         let err = log.try_clone()?;
         command.stdin(Stdio::null()).stdout(log).stderr(err).kill_on_drop(true);
+        let launcher = std::process::id();
+        // SAFETY: between fork and exec the closure calls only async-signal-safe functions
+        // (prctl, getppid) and allocates nothing.
+        unsafe {
+            command.pre_exec(move || {
+                // The child gets SIGTERM when the launcher dies (even by SIGKILL); if it
+                // died before this line, fail the start instead of leaving an orphan.
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 || libc::getppid() as u32 != launcher {
+                    return Err(std::io::Error::other("the launcher is gone"));
+                }
+                Ok(())
+            });
+        }
         command.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()));
         Ok(command)
     }
@@ -275,6 +420,10 @@ pub async fn run(run: Run) -> Result<bool> {
     println!("mmrl: run {} in {}", run.id, run.dir.display());
     println!("mmrl: {spec_line}");
     mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
+    let (dead_runs, dead_files) = remove_dead_runs_leftovers();
+    if dead_runs > 0 {
+        println!("mmrl: removed {dead_files} shared-memory files of {dead_runs} dead earlier run(s)");
+    }
 
     let ipc = RunIpc::join(&run.id, "launcher", run.limits())?;
     let episodes_service = ipc.episodes()?;
@@ -286,9 +435,12 @@ pub async fn run(run: Run) -> Result<bool> {
 
     let mut csv = std::fs::File::create(run.dir.join("episodes.csv"))?;
     writeln!(csv, "wall_s,actor,env_slot,episode,eval,policy_version,length,return,success,env_steps")?;
+    let mut progress_csv = std::fs::File::create(run.dir.join("progress.csv"))?;
+    writeln!(progress_csv, "unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates")?;
     let eval_episodes = run.file.eval.get("episodes").and_then(toml::Value::as_integer).unwrap_or(5).max(1) as u64;
     let mut monitor = Monitor {
         episodes_csv: csv,
+        progress_csv,
         episodes: 0,
         train_returns_random: Vec::new(),
         max_train_version: 0,
@@ -307,7 +459,17 @@ pub async fn run(run: Run) -> Result<bool> {
     }
     let mut procs: Vec<Proc> = kinds
         .into_iter()
-        .map(|kind| Proc { kind, child: None, restarts: 0, restart_at: None, last_exit: None, failed: false })
+        .map(|kind| Proc {
+            kind,
+            child: None,
+            restarts: 0,
+            restart_at: None,
+            last_exit: None,
+            failed: false,
+            progress: None,
+            hangs: 0,
+            down_since: None,
+        })
         .collect();
     for proc in &mut procs {
         spawn(&run, proc, false)?;
@@ -331,7 +493,7 @@ pub async fn run(run: Run) -> Result<bool> {
             monitor.record(&sample)?;
         }
         while let Ok(Some(sample)) = stats.receive() {
-            monitor.replay = Some(*sample);
+            monitor.record_replay(*sample)?;
         }
         if last_metrics.elapsed() >= Duration::from_secs(1) {
             if let Some(updates) = learner_updates(&run.dir) {
@@ -345,13 +507,29 @@ pub async fn run(run: Run) -> Result<bool> {
                     proc.restart_at = None;
                     let resume = proc.kind == Kind::Learner;
                     spawn(&run, proc, resume)?;
-                    println!("mmrl: restarted {} (restart {})", proc.kind.name(), proc.restarts);
+                    proc.progress = None;
+                    let down = proc.down_since.take().map_or(0.0, |t| t.elapsed().as_secs_f64());
+                    println!("mmrl: restarted {} (restart {}, {down:.1} s after it went down)", proc.kind.name(), proc.restarts);
                 }
                 continue;
             }
             let Some(child) = proc.child.as_mut() else { continue };
+            if settings.hang_timeout_s > 0.0
+                && let Some(pid) = child.id()
+                && let Some(state) = hung(pid, &mut proc.progress, Duration::from_secs_f64(settings.hang_timeout_s))
+            {
+                eprintln!(
+                    "mmrl: {} used no CPU time for {} s (process state {state}); killing it as hung",
+                    proc.kind.name(),
+                    settings.hang_timeout_s
+                );
+                signal(child, libc::SIGKILL);
+                proc.hangs += 1;
+                proc.progress = None;
+            }
             let Some(status) = child.try_wait()? else { continue };
             proc.child = None;
+            proc.down_since = Some(Instant::now());
             proc.last_exit = Some(status.to_string());
             let name = proc.kind.name();
             match proc.kind {
@@ -445,7 +623,7 @@ pub async fn run(run: Run) -> Result<bool> {
             monitor.record(&sample)?;
         }
         while let Ok(Some(sample)) = stats.receive() {
-            monitor.replay = Some(*sample);
+            monitor.record_replay(*sample)?;
         }
         if alive == 0 {
             break;
@@ -484,12 +662,13 @@ pub async fn run(run: Run) -> Result<bool> {
     let any_failed = failure || procs.iter().any(|p| p.failed);
     let mut summary = String::new();
     summary.push_str(&format!("run {} — stopped: {reason}\n\n", run.id));
-    summary.push_str("| process | restarts | last exit |\n|---|---:|---|\n");
+    summary.push_str("| process | restarts | killed as hung | last exit |\n|---|---:|---:|---|\n");
     for proc in &procs {
         summary.push_str(&format!(
-            "| {} | {} | {} |\n",
+            "| {} | {} | {} | {} |\n",
             proc.kind.name(),
             proc.restarts,
+            proc.hangs,
             proc.last_exit.as_deref().unwrap_or("-")
         ));
     }

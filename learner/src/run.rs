@@ -1,6 +1,7 @@
 //! The learner's update loop: batches from a [`BatchSource`], one agent update each,
 //! actor weights published every `publish_every` updates through one publish function,
-//! a checkpoint every `checkpoint_every` updates and when told to stop, and one
+//! a checkpoint every `checkpoint_every` updates (a failed one is logged and training
+//! goes on) and when told to stop (a failure then is the loop's error), and one
 //! `metrics.csv` row per `metrics_every` updates (updates/s, time waiting for batches,
 //! policy version, env steps, the replay's stats, and window means of the agent's
 //! metrics: losses, Q means, gradient norms, σ).
@@ -136,7 +137,11 @@ pub fn train(
             publish_now(agent, &mut summary)?;
         }
         if config.checkpoint_every > 0 && updates.is_multiple_of(config.checkpoint_every) {
-            agent.save(&checkpoint_dir(run_dir))?;
+            // A failed checkpoint (a full disk, say) is reported and training goes on: the
+            // previous checkpoint is left intact by `write_checkpoint`.
+            if let Err(err) = agent.save(&checkpoint_dir(run_dir)) {
+                tracing::error!(updates, %err, "learner/checkpoint_failed: the previous checkpoint stays");
+            }
         }
         if updates.is_multiple_of(config.metrics_every) {
             let elapsed = window_start.elapsed().as_secs_f64();
@@ -148,6 +153,7 @@ pub fn train(
                 ("batch_wait_share", window_wait / elapsed.max(1e-9)),
                 ("policy_version", summary.policy_version as f64),
                 ("env_steps", source.env_steps() as f64),
+                ("unix_s", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())),
             ];
             let replay = source.replay_stats().unwrap_or_default();
             row.extend([
