@@ -447,4 +447,296 @@ mod tests {
             BatchError::NonFinite { name: "reward".into() }
         );
     }
+
+    /// Property tests (proptest) over random headers and bytes and over random mutations of
+    /// a valid response: `parse_transitions` never panics or reads out of bounds, accepts
+    /// the valid response, every batch it accepts is what the bytes hold (every required
+    /// array present once, in bounds, finite), and every refusal's reason is true of the
+    /// input.
+    mod fuzz {
+        use super::*;
+        use proptest::prelude::*;
+
+        fn plain_name(desc: &ArrayDesc) -> Option<String> {
+            let end = desc.name.iter().position(|&b| b == 0).unwrap_or(ARRAY_NAME_LEN);
+            let ok = end > 0
+                && desc.name[..end].iter().all(u8::is_ascii_graphic)
+                && desc.name[end..].iter().all(|&b| b == 0);
+            ok.then(|| String::from_utf8_lossy(&desc.name[..end]).into_owned())
+        }
+
+        fn named<'a>(header: &'a BatchHeader, name: &str) -> Vec<&'a ArrayDesc> {
+            let count = (header.array_count as usize).min(MAX_ARRAYS);
+            header.arrays[..count].iter().filter(|d| plain_name(d).as_deref() == Some(name)).collect()
+        }
+
+        fn shape_of(desc: &ArrayDesc) -> Vec<i64> {
+            desc.shape[..(desc.ndim as usize).min(MAX_DIMS)].iter().map(|&d| i64::from(d)).collect()
+        }
+
+        fn f32s(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
+            bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        }
+
+        /// Every required array of `spec`: name, dtype, shape.
+        fn required(spec: &BatchSpec) -> Vec<(&'static str, u32, Vec<i64>)> {
+            let b = spec.batch as i64;
+            let image = spec.dims.image.map_or(vec![], |(c, h, w)| vec![b, c, h, w]);
+            vec![
+                (names::OBS, dtype::U8, image.clone()),
+                (names::NEXT_OBS, dtype::U8, image),
+                (names::PROPRIO, dtype::F32, vec![b, spec.dims.proprio]),
+                (names::NEXT_PROPRIO, dtype::F32, vec![b, spec.dims.proprio]),
+                (names::ACTION, dtype::F32, vec![b, spec.dims.action]),
+                (names::REWARD, dtype::F32, vec![b]),
+                (names::DISCOUNT, dtype::F32, vec![b]),
+            ]
+        }
+
+        /// An accepted batch holds exactly the bytes its descriptors point at.
+        fn accepted_is_sound(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec, batch: &Batch) -> Result<(), TestCaseError> {
+            prop_assert_eq!(header.schema_version, SCHEMA_VERSION);
+            prop_assert_eq!(header.status, batch_status::OK);
+            prop_assert_eq!(header.layout_hash, spec.layout_hash);
+            prop_assert!(header.array_count as usize <= MAX_ARRAYS);
+            prop_assert!(header.total_bytes <= bytes.len() as u64);
+            let tensors = [
+                batch.obs.image.as_ref(),
+                batch.next_obs.image.as_ref(),
+                batch.obs.proprio.as_ref(),
+                batch.next_obs.proprio.as_ref(),
+                Some(&batch.action),
+                Some(&batch.reward),
+                Some(&batch.discount),
+            ];
+            for ((name, kind, shape), tensor) in required(spec).into_iter().zip(tensors) {
+                let found = named(header, name);
+                prop_assert_eq!(found.len(), 1, "{} found {} times", name, found.len());
+                let desc = found[0];
+                prop_assert_eq!(desc.dtype, kind);
+                prop_assert_eq!(&shape_of(desc), &shape);
+                let element = dtype::size(kind).unwrap_or(1);
+                let len = shape.iter().product::<i64>() as u64 * element as u64;
+                prop_assert!(desc.offset.is_multiple_of(element as u64) && desc.offset + len <= header.total_bytes);
+                let data = &bytes[desc.offset as usize..(desc.offset + len) as usize];
+                let tensor = tensor.ok_or_else(|| TestCaseError::fail(format!("{name} not parsed")))?;
+                prop_assert_eq!(tensor.size(), shape);
+                let mut copied = vec![0u8; len as usize];
+                tensor.copy_data_u8(&mut copied, tensor.numel());
+                prop_assert!(copied == data, "{} differs from its bytes", name);
+                if kind == dtype::F32 {
+                    prop_assert!(f32s(data).all(f32::is_finite));
+                }
+            }
+            Ok(())
+        }
+
+        /// Whether what a refusal says is true of the input.
+        fn reason_is_true(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec, error: &BatchError) -> bool {
+            let count = header.array_count as usize;
+            let any = |name: &str, test: &dyn Fn(&ArrayDesc) -> bool| named(header, name).into_iter().any(test);
+            match error {
+                BatchError::Schema { got } => *got == header.schema_version && *got != SCHEMA_VERSION,
+                BatchError::Timeout => header.status == batch_status::TIMEOUT,
+                BatchError::Rejected(detail) => header.status == batch_status::REJECTED && *detail == header.detail,
+                BatchError::Shutdown => header.status == batch_status::SHUTDOWN,
+                BatchError::UnknownStatus(status) => *status == header.status && *status > batch_status::SHUTDOWN,
+                BatchError::LayoutHash { expected, got } => {
+                    *got == header.layout_hash && *expected == spec.layout_hash && got != expected
+                }
+                BatchError::ArrayCount { count: c } => *c == header.array_count && count > MAX_ARRAYS,
+                BatchError::TotalBytes { claimed, actual } => {
+                    *claimed == header.total_bytes && *actual == bytes.len() && *claimed > *actual as u64
+                }
+                BatchError::BadName { index } => *index < count && plain_name(&header.arrays[*index]).is_none(),
+                BatchError::Duplicate { name } => named(header, name).len() >= 2,
+                BatchError::UnknownDtype { name, dtype: kind } => {
+                    dtype::size(*kind).is_none() && any(name, &|d| d.dtype == *kind)
+                }
+                BatchError::WrongDtype { name, expected, got } => got != expected && any(name, &|d| d.dtype == *got),
+                BatchError::BadDims { name, ndim } => any(name, &|d| {
+                    d.ndim == *ndim && (*ndim as usize > MAX_DIMS || d.shape[*ndim as usize..].iter().any(|&x| x != 0))
+                }),
+                BatchError::WrongShape { name, expected, got } => got != expected && any(name, &|d| shape_of(d) == *got),
+                BatchError::Misaligned { name, offset, align } => {
+                    !offset.is_multiple_of(*align as u64) && any(name, &|d| d.offset == *offset)
+                }
+                BatchError::OutOfBounds { name, start, end, total } => {
+                    *total == header.total_bytes && end > total && any(name, &|d| d.offset == *start)
+                }
+                BatchError::Missing(name) => named(header, name).is_empty(),
+                BatchError::NonFinite { name } => {
+                    let found = named(header, name);
+                    found.len() == 1 && {
+                        let desc = found[0];
+                        let len = shape_of(desc).iter().product::<i64>() as usize * 4;
+                        let start = desc.offset as usize;
+                        bytes.get(start..start + len).is_some_and(|data| f32s(data).any(|v| !v.is_finite()))
+                    }
+                }
+            }
+        }
+
+        fn check(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec) -> Result<(), TestCaseError> {
+            match parse_transitions(header, bytes, spec) {
+                Ok(batch) => accepted_is_sound(header, bytes, spec, &batch),
+                Err(error) => {
+                    prop_assert!(reason_is_true(header, bytes, spec, &error), "untrue reason {:?}", error);
+                    prop_assert!(!error.to_string().is_empty());
+                    Ok(())
+                }
+            }
+        }
+
+        /// One edit of a response: a header field, a descriptor field, the bytes.
+        #[derive(Debug, Clone)]
+        enum Mutation {
+            Status(u32),
+            Schema(u32),
+            Hash(u64),
+            ArrayCount(u32),
+            TotalBytes(u64),
+            NameByte { array: usize, at: usize, value: u8 },
+            CopyName { from: usize, to: usize },
+            Dtype { array: usize, value: u32 },
+            Ndim { array: usize, value: u32 },
+            Shape { array: usize, dim: usize, value: u32 },
+            Offset { array: usize, value: u64 },
+            OffsetBy { array: usize, delta: i64 },
+            TruncateBytes(usize),
+            FlipByte { at: usize, xor: u8 },
+            SetF32 { at: usize, bits: u32 },
+        }
+
+        fn arb_mutation() -> BoxedStrategy<Mutation> {
+            let small = || prop_oneof![0u32..20, any::<u32>()];
+            prop_oneof![
+                (0u32..6).prop_map(Mutation::Status),
+                any::<u32>().prop_map(Mutation::Schema),
+                any::<u64>().prop_map(Mutation::Hash),
+                prop_oneof![0u32..20, any::<u32>()].prop_map(Mutation::ArrayCount),
+                prop_oneof![0u64..20_000, any::<u64>()].prop_map(Mutation::TotalBytes),
+                (0usize..16, 0usize..ARRAY_NAME_LEN, any::<u8>())
+                    .prop_map(|(array, at, value)| Mutation::NameByte { array, at, value }),
+                (0usize..16, 0usize..16).prop_map(|(from, to)| Mutation::CopyName { from, to }),
+                (0usize..16, 0u32..5).prop_map(|(array, value)| Mutation::Dtype { array, value }),
+                (0usize..16, prop_oneof![0u32..8, any::<u32>()]).prop_map(|(array, value)| Mutation::Ndim { array, value }),
+                (0usize..16, 0usize..MAX_DIMS, small())
+                    .prop_map(|(array, dim, value)| Mutation::Shape { array, dim, value }),
+                (0usize..16, prop_oneof![0u64..20_000, any::<u64>()])
+                    .prop_map(|(array, value)| Mutation::Offset { array, value }),
+                (0usize..16, -64i64..64).prop_map(|(array, delta)| Mutation::OffsetBy { array, delta }),
+                (1usize..4096).prop_map(Mutation::TruncateBytes),
+                (any::<usize>(), 1u8..=255).prop_map(|(at, xor)| Mutation::FlipByte { at, xor }),
+                (any::<usize>(), prop_oneof![Just(f32::NAN.to_bits()), Just(f32::INFINITY.to_bits()), any::<u32>()])
+                    .prop_map(|(at, bits)| Mutation::SetF32 { at, bits }),
+            ]
+            .boxed()
+        }
+
+        fn apply(mutation: &Mutation, header: &mut BatchHeader, bytes: &mut Vec<u8>) {
+            match *mutation {
+                Mutation::Status(v) => header.status = v,
+                Mutation::Schema(v) => header.schema_version = v,
+                Mutation::Hash(v) => header.layout_hash = v,
+                Mutation::ArrayCount(v) => header.array_count = v,
+                Mutation::TotalBytes(v) => header.total_bytes = v,
+                Mutation::NameByte { array, at, value } => header.arrays[array].name[at] = value,
+                Mutation::CopyName { from, to } => header.arrays[to].name = header.arrays[from].name,
+                Mutation::Dtype { array, value } => header.arrays[array].dtype = value,
+                Mutation::Ndim { array, value } => header.arrays[array].ndim = value,
+                Mutation::Shape { array, dim, value } => header.arrays[array].shape[dim] = value,
+                Mutation::Offset { array, value } => header.arrays[array].offset = value,
+                Mutation::OffsetBy { array, delta } => {
+                    let offset = &mut header.arrays[array].offset;
+                    *offset = offset.saturating_add_signed(delta);
+                }
+                Mutation::TruncateBytes(n) => bytes.truncate(bytes.len().saturating_sub(n)),
+                Mutation::FlipByte { at, xor } => {
+                    let len = bytes.len();
+                    if len > 0 {
+                        bytes[at % len] ^= xor;
+                    }
+                }
+                Mutation::SetF32 { at, bits } => {
+                    // Into one of the f32 arrays (action, reward, discount, proprio), 4-aligned.
+                    let f32_arrays: Vec<&ArrayDesc> = header.arrays[..(header.array_count as usize).min(MAX_ARRAYS)]
+                        .iter()
+                        .filter(|d| d.dtype == dtype::F32)
+                        .collect();
+                    if let Some(desc) = f32_arrays.get(at % f32_arrays.len().max(1)) {
+                        let n = shape_of(desc).iter().product::<i64>().max(1) as u64;
+                        let offset = (desc.offset + 4 * ((at as u64 / 7) % n)) as usize;
+                        if let Some(slot) = bytes.get_mut(offset..offset + 4) {
+                            slot.copy_from_slice(&bits.to_le_bytes());
+                        }
+                    }
+                }
+            }
+        }
+
+        fn arb_desc() -> impl Strategy<Value = ArrayDesc> {
+            let name = prop_oneof![
+                prop::sample::select(vec!["obs", "next_obs", "proprio", "next_proprio", "action", "reward", "discount", "key"])
+                    .prop_map(|n| {
+                        let mut name = [0u8; ARRAY_NAME_LEN];
+                        name[..n.len()].copy_from_slice(n.as_bytes());
+                        name
+                    }),
+                any::<[u8; ARRAY_NAME_LEN]>(),
+            ];
+            (
+                name,
+                0u32..5,
+                prop_oneof![1u32..5, any::<u32>()],
+                prop::array::uniform6(prop_oneof![0u32..10, Just(4u32), Just(8u32), any::<u32>()]),
+                prop_oneof![(0u64..512).prop_map(|x| x * 8), any::<u64>()],
+            )
+                .prop_map(|(name, dtype, ndim, shape, offset)| ArrayDesc { name, dtype, ndim, shape, offset })
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+            #[test]
+            fn random_headers_and_bytes_are_parsed_soundly_or_refused_with_a_true_reason(
+                status in prop_oneof![3 => Just(batch_status::OK), 1 => 0u32..6],
+                schema_ok in prop::bool::weighted(0.9),
+                hash_ok in prop::bool::weighted(0.9),
+                count in prop_oneof![0u32..17, any::<u32>()],
+                descs in prop::collection::vec(arb_desc().boxed(), MAX_ARRAYS),
+                total in prop_oneof![0u64..4096, any::<u64>()],
+                bytes in prop::collection::vec(any::<u8>(), 0..4096),
+            ) {
+                let spec = spec();
+                let header = BatchHeader {
+                    schema_version: if schema_ok { SCHEMA_VERSION } else { SCHEMA_VERSION + 1 },
+                    status,
+                    array_count: count,
+                    detail: 3,
+                    request_id: 0,
+                    layout_hash: if hash_ok { spec.layout_hash } else { !spec.layout_hash },
+                    total_bytes: total,
+                    arrays: std::array::from_fn(|i| descs[i]),
+                };
+                check(&header, &bytes, &spec)?;
+            }
+
+            #[test]
+            fn the_valid_response_parses_and_every_mutation_is_parsed_soundly_or_refused_with_a_true_reason(
+                mutations in prop::collection::vec(arb_mutation(), 1..4),
+            ) {
+                let (_, header, bytes) = encoded();
+                let spec = spec();
+                let parsed = parse_transitions(&header, &bytes, &spec);
+                prop_assert!(parsed.is_ok(), "{:?}", parsed.err());
+                check(&header, &bytes, &spec)?;
+                let (mut header, mut bytes) = (header, bytes);
+                for mutation in &mutations {
+                    apply(mutation, &mut header, &mut bytes);
+                    check(&header, &bytes, &spec)?;
+                }
+            }
+        }
+    }
 }
