@@ -242,6 +242,11 @@ impl Checkpointer {
         let (snapshot, pin) = self.snapshot(table);
         let result = self.write_file(table, &snapshot, pin);
         table.unpin(pin);
+        if result.is_err() {
+            // A failed write (a full disk, say) leaves no partial file taking the space;
+            // the next checkpoint starts from the same cut, and older files are untouched.
+            let _ = fs::remove_file(self.dir.join(format!("ckpt-{:010}.tmp", self.next_seq)));
+        }
         let info = result?;
         self.last_cut = snapshot.cut;
         self.keep_from = [self.keep_from[1], snapshot.oldest];

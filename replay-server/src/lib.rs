@@ -9,9 +9,11 @@
 //! - [`selector`], [`limiter`], [`ring`]: its parts.
 //! - [`batch`]: the response layout and a reader for it.
 //! - [`checkpoint`]: incremental checkpoints and restore.
+//! - [`consistency`]: a full check of a table's steps, links and windows.
 
 pub mod batch;
 pub mod checkpoint;
+pub mod consistency;
 pub mod config;
 pub mod limiter;
 pub mod ring;

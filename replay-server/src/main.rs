@@ -3,7 +3,8 @@
 //! answers `sample` requests with batches assembled straight into the loaned response
 //! memory, publishes [`mmrl_shared::wire::ReplayStats`] on `replay_stats` (and logs them),
 //! writes incremental checkpoints on a period and on SIGTERM / the control SHUTDOWN event,
-//! and restores the newest complete checkpoint on start.
+//! and restores the newest complete checkpoint on start. `--verify` restores it and runs the
+//! full consistency check instead of serving.
 //!
 //! Both sides wait without blocking each other: a step the rate limiter holds back stays
 //! borrowed from the subscriber and nothing more is drained (the actors feel
@@ -50,6 +51,11 @@ struct Cli {
     /// Check the spec and the config (build the table once) and exit, starting nothing.
     #[arg(long)]
     check: bool,
+    /// Restore the newest complete checkpoint of `checkpoint.dir`, check every stored step,
+    /// link and window (`Table::check_consistency`), print the report and exit (non-zero
+    /// when there is no checkpoint or a problem), starting nothing.
+    #[arg(long)]
+    verify: bool,
 }
 
 fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
@@ -109,6 +115,27 @@ fn main() -> anyhow::Result<()> {
     if cli.check {
         let capacity = Table::check_config(spec, &config).context("checking the replay config")?;
         println!("replay config ok: {spec}, capacity {capacity} steps");
+        return Ok(());
+    }
+    if cli.verify {
+        let dir = config
+            .checkpoint
+            .dir
+            .as_ref()
+            .context("--verify needs replay.checkpoint.dir")?;
+        let Some((table, info)) =
+            restore(dir, spec, &config).context("restoring the replay checkpoint")?
+        else {
+            bail!("no complete replay checkpoint in {}", dir.display());
+        };
+        let report = table.check_consistency();
+        println!(
+            "replay consistency of checkpoint {} (cut {}, {} newer skipped): {report}",
+            info.seq, info.cut, info.skipped
+        );
+        if !report.is_consistent() {
+            bail!("the replay checkpoint is inconsistent");
+        }
         return Ok(());
     }
     signals::install();
@@ -441,7 +468,7 @@ mod tests {
             "1",
         ])
         .unwrap();
-        assert!(cli.check);
+        assert!(cli.check && !cli.verify);
         assert_eq!((cli.actors, cli.evaluators), (3, 1));
         assert!(
             Cli::try_parse_from(["mmrl-replay", "--run-id", "r1"]).is_err(),
