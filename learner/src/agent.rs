@@ -1,8 +1,12 @@
 //! The [`Agent`] trait every learner agent implements (MERL-family DDPG in
 //! [`crate::merl`], SAC in [`crate::sac`]), its [`Metrics`], and the checkpoint format
 //! they share: one `agent.safetensors` with every tensor (networks, targets, optimiser
-//! moments) and one `state.json` with the counters, written to a temporary folder and
-//! renamed into place so a crash never leaves half a checkpoint.
+//! moments), one `state.json` with the counters and one `checksums` manifest (length and
+//! CRC-32 of both, and a CRC of the manifest itself), written to a temporary folder,
+//! fsynced and renamed into place so a crash never leaves half a checkpoint. The checkpoint
+//! before it is kept beside it (`<dir>.previous`); a torn or corrupted one is refused on
+//! load with the file and the mismatch named ([`read_checkpoint`]), and the learner then
+//! resumes from the previous one ([`checkpoint_candidates`]).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -69,28 +73,128 @@ fn checkpoint_error(path: &Path, message: impl ToString) -> AgentError {
     AgentError::Checkpoint { path: path.display().to_string(), message: message.to_string() }
 }
 
-/// Writes `tensors` and `state` into `dir` atomically.
-pub fn write_checkpoint(dir: &Path, tensors: &[(String, Tensor)], state: &CheckpointState) -> Result<(), AgentError> {
-    let tmp = PathBuf::from(format!("{}.tmp", dir.display()));
-    let old = PathBuf::from(format!("{}.old", dir.display()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| checkpoint_error(&tmp, e))?;
-    let cpu: Vec<(String, Tensor)> =
-        tensors.iter().map(|(name, t)| (name.clone(), t.detach().to_device(Device::Cpu).contiguous())).collect();
-    Tensor::write_safetensors(&cpu, tmp.join("agent.safetensors")).map_err(|e| checkpoint_error(&tmp, e))?;
-    let json = serde_json::to_string_pretty(state).map_err(|e| checkpoint_error(&tmp, e))?;
-    std::fs::write(tmp.join("state.json"), json).map_err(|e| checkpoint_error(&tmp, e))?;
-    let _ = std::fs::remove_dir_all(&old);
-    if dir.exists() {
-        std::fs::rename(dir, &old).map_err(|e| checkpoint_error(dir, e))?;
+/// First line of a checkpoint's `checksums` manifest.
+const MANIFEST_MAGIC: &str = "mmrl-learner-checkpoint v1";
+/// The files a checkpoint's manifest covers, in order.
+const CHECKPOINT_FILES: [&str; 2] = ["agent.safetensors", "state.json"];
+
+/// The folder the checkpoint before `dir` is kept in (`<dir>.previous`).
+pub fn previous_dir(dir: &Path) -> PathBuf {
+    PathBuf::from(format!("{}.previous", dir.display()))
+}
+
+/// The checkpoint folders to resume from, newest first: `dir`, then the one before it.
+pub fn checkpoint_candidates(dir: &Path) -> [PathBuf; 2] {
+    [dir.to_path_buf(), previous_dir(dir)]
+}
+
+fn file_checksum(path: &Path) -> Result<(u64, u32), AgentError> {
+    let bytes = std::fs::read(path).map_err(|e| checkpoint_error(path, e))?;
+    Ok((bytes.len() as u64, crc32fast::hash(&bytes)))
+}
+
+fn sync_file(path: &Path) -> Result<(), AgentError> {
+    std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| checkpoint_error(path, e))
+}
+
+/// The manifest text of a checkpoint folder's files (without its closing `self` line).
+fn manifest_body(dir: &Path) -> Result<String, AgentError> {
+    let mut body = format!("{MANIFEST_MAGIC}\n");
+    for name in CHECKPOINT_FILES {
+        let (len, crc) = file_checksum(&dir.join(name))?;
+        body.push_str(&format!("{name} {len} {crc:08x}\n"));
     }
-    std::fs::rename(&tmp, dir).map_err(|e| checkpoint_error(dir, e))?;
-    let _ = std::fs::remove_dir_all(&old);
+    Ok(body)
+}
+
+/// Checks a checkpoint folder against its `checksums` manifest: every file has the length
+/// and CRC-32 written with it, and the manifest its own CRC. The error names the file and
+/// the mismatch (a torn write, flipped bytes, a missing file).
+pub fn verify_checkpoint(dir: &Path) -> Result<(), AgentError> {
+    let manifest_path = dir.join("checksums");
+    let text = std::fs::read_to_string(&manifest_path)
+        .map_err(|e| checkpoint_error(dir, format!("no readable checksums manifest ({e}); not a complete checkpoint")))?;
+    let (body, last) = text
+        .trim_end_matches('\n')
+        .rsplit_once('\n')
+        .ok_or_else(|| checkpoint_error(dir, "checksums manifest is truncated"))?;
+    let body = format!("{body}\n");
+    let stored_self = last.strip_prefix("self ").and_then(|v| u32::from_str_radix(v, 16).ok());
+    if stored_self != Some(crc32fast::hash(body.as_bytes())) {
+        return Err(checkpoint_error(dir, "checksums manifest is corrupted (its own CRC-32 does not match)"));
+    }
+    let mut lines = body.lines();
+    if lines.next() != Some(MANIFEST_MAGIC) {
+        return Err(checkpoint_error(dir, format!("checksums manifest does not start with {MANIFEST_MAGIC:?}")));
+    }
+    for name in CHECKPOINT_FILES {
+        let line = lines.next().ok_or_else(|| checkpoint_error(dir, format!("checksums manifest lacks {name}")))?;
+        let fields: Vec<&str> = line.split(' ').collect();
+        let parsed = match fields.as_slice() {
+            [file, len, crc] if *file == name => len.parse::<u64>().ok().zip(u32::from_str_radix(crc, 16).ok()),
+            _ => None,
+        };
+        let (want_len, want_crc) =
+            parsed.ok_or_else(|| checkpoint_error(dir, format!("checksums manifest line {line:?} is not `{name} <len> <crc>`")))?;
+        let (len, crc) = file_checksum(&dir.join(name))?;
+        if len != want_len {
+            return Err(checkpoint_error(dir, format!("{name} is {len} bytes, {want_len} were written (torn write)")));
+        }
+        if crc != want_crc {
+            return Err(checkpoint_error(
+                dir,
+                format!("{name} fails its checksum (CRC-32 {crc:08x}, written {want_crc:08x}): the file is corrupted"),
+            ));
+        }
+    }
     Ok(())
 }
 
-/// Reads a checkpoint folder: its tensors by name and its counters.
+/// Writes `tensors` and `state` into `dir` atomically: a temporary folder with the files
+/// and their `checksums` manifest, fsynced, then renamed into place; the checkpoint that
+/// was there moves to [`previous_dir`] (the one before that is removed). On an error
+/// (a full disk, say) the temporary folder is removed and `dir` and the previous
+/// checkpoint are left as they were.
+pub fn write_checkpoint(dir: &Path, tensors: &[(String, Tensor)], state: &CheckpointState) -> Result<(), AgentError> {
+    let tmp = PathBuf::from(format!("{}.tmp", dir.display()));
+    let result = write_checkpoint_files(&tmp, tensors, state);
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return result;
+    }
+    let previous = previous_dir(dir);
+    if dir.exists() {
+        let _ = std::fs::remove_dir_all(&previous);
+        std::fs::rename(dir, &previous).map_err(|e| checkpoint_error(dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| checkpoint_error(dir, e))?;
+    if let Some(parent) = dir.parent() {
+        let _ = std::fs::File::open(parent).and_then(|f| f.sync_all());
+    }
+    Ok(())
+}
+
+fn write_checkpoint_files(tmp: &Path, tensors: &[(String, Tensor)], state: &CheckpointState) -> Result<(), AgentError> {
+    let _ = std::fs::remove_dir_all(tmp);
+    std::fs::create_dir_all(tmp).map_err(|e| checkpoint_error(tmp, e))?;
+    let cpu: Vec<(String, Tensor)> =
+        tensors.iter().map(|(name, t)| (name.clone(), t.detach().to_device(Device::Cpu).contiguous())).collect();
+    Tensor::write_safetensors(&cpu, tmp.join("agent.safetensors")).map_err(|e| checkpoint_error(tmp, e))?;
+    let json = serde_json::to_string_pretty(state).map_err(|e| checkpoint_error(tmp, e))?;
+    std::fs::write(tmp.join("state.json"), json).map_err(|e| checkpoint_error(tmp, e))?;
+    let body = manifest_body(tmp)?;
+    let manifest = format!("{body}self {:08x}\n", crc32fast::hash(body.as_bytes()));
+    std::fs::write(tmp.join("checksums"), manifest).map_err(|e| checkpoint_error(tmp, e))?;
+    for name in CHECKPOINT_FILES.iter().chain(&["checksums"]) {
+        sync_file(&tmp.join(name))?;
+    }
+    sync_file(tmp)
+}
+
+/// Reads a checkpoint folder, after [`verify_checkpoint`]: its tensors by name and its
+/// counters.
 pub fn read_checkpoint(dir: &Path) -> Result<(HashMap<String, Tensor>, CheckpointState), AgentError> {
+    verify_checkpoint(dir)?;
     let text = std::fs::read_to_string(dir.join("state.json")).map_err(|e| checkpoint_error(dir, e))?;
     let state: CheckpointState = serde_json::from_str(&text).map_err(|e| checkpoint_error(dir, e))?;
     let tensors = Tensor::read_safetensors(dir.join("agent.safetensors")).map_err(|e| checkpoint_error(dir, e))?;
@@ -151,8 +255,62 @@ mod tests {
         let (read, read_state) = read_checkpoint(&dir).unwrap();
         assert_eq!(read_state, second);
         assert!(read["a.w"].equal(&tensors[0].1));
+        // The one before is kept beside it.
+        let (_, previous_state) = read_checkpoint(&previous_dir(&dir)).unwrap();
+        assert_eq!(previous_state, state);
         std::fs::remove_dir_all(&dir).unwrap();
         assert!(matches!(read_checkpoint(&dir), Err(AgentError::Checkpoint { .. })));
+        std::fs::remove_dir_all(previous_dir(&dir)).unwrap();
+    }
+
+    #[test]
+    fn torn_or_corrupted_checkpoints_are_refused_with_the_file_named() {
+        let dir = std::env::temp_dir().join(format!("mmrl-ckpt-bad-{}", std::process::id()));
+        let state = CheckpointState {
+            agent: "merl".into(),
+            updates: 5,
+            env_steps: 9,
+            seed: 1,
+            optimiser_steps: vec![],
+            actor_layout_hash: 3,
+        };
+        let tensors = vec![("a.w".to_string(), Tensor::from_slice(&[1.0f32; 64]))];
+        let fresh = || {
+            let _ = std::fs::remove_dir_all(&dir);
+            write_checkpoint(&dir, &tensors, &state).unwrap();
+            verify_checkpoint(&dir).unwrap();
+        };
+        let message = |dir: &Path| match read_checkpoint(dir) {
+            Err(AgentError::Checkpoint { message, .. }) => message,
+            other => panic!("accepted: {:?}", other.map(|(_, s)| s)),
+        };
+        // Truncated tensors.
+        fresh();
+        let path = dir.join("agent.safetensors");
+        let len = std::fs::metadata(&path).unwrap().len();
+        std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len - 7).unwrap();
+        let m = message(&dir);
+        assert!(m.contains("agent.safetensors") && m.contains("torn"), "{m}");
+        // One byte flipped in the tensors, then in the counters.
+        for name in ["agent.safetensors", "state.json"] {
+            fresh();
+            let path = dir.join(name);
+            let mut bytes = std::fs::read(&path).unwrap();
+            let at = bytes.len() - 3;
+            bytes[at] ^= 0x10;
+            std::fs::write(&path, bytes).unwrap();
+            let m = message(&dir);
+            assert!(m.contains(name) && m.contains("checksum"), "{m}");
+        }
+        // A corrupted or missing manifest.
+        fresh();
+        let manifest = std::fs::read_to_string(dir.join("checksums")).unwrap();
+        std::fs::write(dir.join("checksums"), manifest.replacen("state.json", "state.jsom", 1)).unwrap();
+        assert!(message(&dir).contains("manifest"));
+        std::fs::remove_file(dir.join("checksums")).unwrap();
+        assert!(message(&dir).contains("manifest"));
+        let _ = std::fs::remove_dir_all(&dir);
+        let _ = std::fs::remove_dir_all(previous_dir(&dir));
     }
 
     #[test]

@@ -3,7 +3,8 @@
 //! batches from the run's replay server (`--run-id`, `--spec`) or, with `--synthetic`,
 //! from the in-process drawn-target task. Publishes actor weights on the run's `weights`
 //! service, writes `metrics.csv` and checkpoints into `--run-dir`, checkpoints and exits
-//! on SIGTERM / SIGINT, and continues exactly from the last checkpoint with `--resume`.
+//! on SIGTERM / SIGINT, and continues exactly from the last checkpoint with `--resume` (the
+//! one before it when the last fails its checksums; afresh when there is none).
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -69,6 +70,33 @@ fn build_agent(config: &AgentConfig, dims: &ObsDims, device: tch::Device, seed: 
     })
 }
 
+/// Loads the newest checkpoint that passes its checksums: `dir`, else the one before it
+/// (a torn or corrupted one is refused with the reason logged). No checkpoint at all (the
+/// learner died before its first) starts afresh; checkpoints that all fail are an error.
+fn resume(agent: &mut dyn Agent, dir: &Path) -> anyhow::Result<()> {
+    let mut refused = Vec::new();
+    for candidate in mmrl_learner::agent::checkpoint_candidates(dir) {
+        if !candidate.exists() {
+            continue;
+        }
+        match agent.load(&candidate) {
+            Ok(()) => {
+                tracing::info!(updates = agent.updates(), from = %candidate.display(), refused = refused.len(), "resumed");
+                return Ok(());
+            }
+            Err(err) => {
+                tracing::error!(%err, "learner/checkpoint_refused: trying the one before it");
+                refused.push(err.to_string());
+            }
+        }
+    }
+    if refused.is_empty() {
+        tracing::warn!(dir = %dir.display(), "no learner checkpoint to resume from; starting afresh");
+        return Ok(());
+    }
+    bail!("no usable learner checkpoint in {}: {}", dir.display(), refused.join("; "))
+}
+
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
@@ -126,9 +154,7 @@ fn main() -> anyhow::Result<()> {
             (Box::new(source), agent, spec.layout_hash, Some(publisher))
         };
     if cli.resume {
-        let dir = checkpoint_dir(&cli.run_dir);
-        agent.load(&dir).with_context(|| format!("resuming from {}", dir.display()))?;
-        tracing::info!(updates = agent.updates(), "resumed");
+        resume(agent.as_mut(), &checkpoint_dir(&cli.run_dir))?;
     }
     let mut publish = |weights: &[f32], version: WeightsVersion| match &publisher {
         Some(publisher) => replay_client::publish_weights(publisher, weights, version),

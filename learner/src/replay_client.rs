@@ -132,6 +132,12 @@ impl ReplaySource {
                         Err(e) => Err(e.into()),
                     };
                 }
+                // The server went away with the request (it was killed, and a restarted
+                // one does not know it): send it again to whichever server is there.
+                Ok(None) if !pending.is_connected() && !pending.has_response() => {
+                    tracing::warn!("learner/replay_lost: the replay server dropped the request; sending it again");
+                    return self.request_once(request);
+                }
                 Ok(None) => {}
                 Err(e) => return Err(ReplayError::Send(format!("{e:?}"))),
             }
