@@ -45,6 +45,11 @@ pub struct RunSection {
     pub shutdown_grace_s: f64,
     /// Seconds between progress lines.
     pub progress_every_s: f64,
+    /// A process that uses no CPU time for this many seconds (stopped by SIGSTOP,
+    /// deadlocked, blocked for good) is taken as hung: the launcher SIGKILLs it and handles
+    /// it as a crash (restart per the policies above). Every mmrl process polls while it
+    /// waits, so a live one always uses some. 0 turns the check off.
+    pub hang_timeout_s: f64,
 }
 
 impl Default for RunSection {
@@ -62,6 +67,7 @@ impl Default for RunSection {
             on_replay_crash: CrashPolicy::Stop,
             shutdown_grace_s: 30.0,
             progress_every_s: 10.0,
+            hang_timeout_s: 60.0,
         }
     }
 }
@@ -211,6 +217,9 @@ impl RunFile {
         if !(run.shutdown_grace_s > 0.0) || !(run.restart_backoff_s >= 0.0) || !(run.progress_every_s > 0.0) {
             return invalid("shutdown_grace_s", "grace and progress period must be positive, backoff not negative");
         }
+        if !(run.hang_timeout_s >= 0.0 && run.hang_timeout_s.is_finite()) {
+            return invalid("hang_timeout_s", "must be a finite number of seconds, 0 to turn the check off");
+        }
         if let Some(id) = &run.id {
             mmrl_shared::ipc::check_run_id(id)
                 .map_err(|e| ConfigError::Invalid { key: "id", detail: e.to_string() })?;
@@ -276,7 +285,7 @@ mod tests {
         let mut t = table();
         t.insert("bogus".into(), toml::Value::Table(toml::Table::new()));
         assert!(toml::Value::Table(t).try_into::<RunFile>().is_err());
-        for bad in ["run.actors=0", "run.actors=65", "run.evaluators=2", "run.max_seconds=-1", "run.id=\"a/b\""] {
+        for bad in ["run.actors=0", "run.actors=65", "run.evaluators=2", "run.max_seconds=-1", "run.id=\"a/b\"", "run.hang_timeout_s=-1"] {
             let mut t = table();
             apply_override(&mut t, bad).unwrap();
             let file: RunFile = toml::Value::Table(t).try_into().unwrap();
