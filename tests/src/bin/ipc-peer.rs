@@ -1,14 +1,21 @@
 //! `ipc-peer`: a real separate process for the multi-process IPC tests and the IPC
 //! benchmark. `publish` streams deterministic steps (or one kind of malformed step) on a
-//! run's `steps` service; `open-steps` only opens the service (for layout-mismatch tests).
+//! run's `steps` service; `open-steps` only opens the service (for layout-mismatch tests);
+//! `misbehave` plays a misbehaving actor (good episodes with NaN rewards, infinite proprio,
+//! out-of-range actions, another run's layout and steps after the episode's end between
+//! them) against a real replay server; `try-attach` tries every way into a run's shared
+//! memory (iceoryx2 ports, raw file opens) and prints one line per attempt (the isolation
+//! test runs it as another user).
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
 use iceoryx2::service::port_factory::PortFactory;
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
-use mmrl_shared::wire::{StepHeader, step_flags};
+use mmrl_shared::spec_file::SpecFile;
+use mmrl_shared::wire::{EnvSpec, StepHeader, step_flags};
 use mmrl_tests::{EPISODE_LEN, frame_byte, proprio_value, real_size_spec};
 
 #[derive(Parser)]
@@ -60,6 +67,43 @@ enum Command {
         #[arg(long)]
         proprio: u32,
     },
+    /// Play a misbehaving actor: episode 0 of `good` good steps, then `per-kind` steps of
+    /// each bad kind at the next index (NaN reward, infinite proprio, out-of-range action,
+    /// another run's layout hash), a good terminal step, `per-kind` steps after that end,
+    /// and episode 1 of `good` good steps (truncated). Good steps carry rewards 0, 1, 2, …
+    /// and the deterministic frame and proprio of that number.
+    Misbehave {
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        actor: u32,
+        #[arg(long, default_value_t = 40)]
+        good: u64,
+        #[arg(long, default_value_t = 25)]
+        per_kind: u64,
+        /// The run's spec file (default: the real-size test spec with 42 proprio).
+        #[arg(long)]
+        spec: Option<PathBuf>,
+        /// Actor processes the run was sized for.
+        #[arg(long, default_value_t = 2)]
+        actors: usize,
+        /// Evaluator processes the run was sized for.
+        #[arg(long, default_value_t = 0)]
+        evaluators: usize,
+        /// Stay this long after the last step so that it can be delivered.
+        #[arg(long, default_value_t = 500)]
+        linger_ms: u64,
+    },
+    /// Try to get into run `run`: join it, publish a step, subscribe to steps, and open
+    /// every file in `files` for reading and for writing. Prints `<attempt>: ok` or
+    /// `<attempt>: refused (<why>)` per attempt; exits 0 either way.
+    TryAttach {
+        #[arg(long)]
+        run: String,
+        #[arg(long, default_value_t = 42)]
+        proprio: u32,
+        files: Vec<PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -84,6 +128,31 @@ fn main() -> Result<()> {
             malformed,
             wait_for_subscriber,
         ),
+        Command::Misbehave {
+            run,
+            actor,
+            good,
+            per_kind,
+            spec,
+            actors,
+            evaluators,
+            linger_ms,
+        } => {
+            let spec = match spec {
+                Some(path) => SpecFile::read(&path)?,
+                None => real_size_spec(42)?,
+            };
+            let limits = RunLimits { actors, evaluators };
+            misbehave(&run, actor, (good, per_kind), &spec, limits, linger_ms)
+        }
+        Command::TryAttach {
+            run,
+            proprio,
+            files,
+        } => {
+            try_attach(&run, proprio, &files);
+            Ok(())
+        }
         Command::OpenSteps { run, proprio } => {
             let spec = real_size_spec(proprio)?;
             let ipc = RunIpc::join(
@@ -196,4 +265,203 @@ fn publish(
     std::thread::sleep(Duration::from_millis(linger_ms));
     println!("published {count}");
     Ok(())
+}
+
+/// What is wrong with one step of [`misbehave`].
+#[derive(Clone, Copy, PartialEq)]
+enum Defect {
+    None,
+    NanReward,
+    InfiniteProprio,
+    ActionOutOfBounds,
+    OtherRunsLayout,
+    /// A valid step, but after its episode's end (reward -1000 - index, so that it is
+    /// recognisable if it were ever stored).
+    AfterEnd,
+}
+
+fn misbehave(
+    run: &str,
+    actor: u32,
+    (good, per_kind): (u64, u64),
+    spec: &EnvSpec,
+    limits: RunLimits,
+    linger_ms: u64,
+) -> Result<()> {
+    let layout = spec.step_layout();
+    let ipc = RunIpc::join(run, &format!("misbehaving-{actor}"), limits)?;
+    let steps = ipc.steps(spec)?;
+    let publisher = ipc
+        .step_publisher(&steps, spec, Duration::from_secs(20))
+        .context("creating the step publisher")?;
+    let subscribed = mmrl_shared::ipc::wait_until(
+        ipc.node(),
+        Duration::from_secs(20),
+        Duration::from_millis(5),
+        || steps.dynamic_config().number_of_subscribers() > 0,
+    );
+    if !subscribed {
+        bail!("no subscriber on the steps service within 20 s");
+    }
+    // Another run's layout: the same task with one more proprio value.
+    let mut other = *spec;
+    other.proprio_size += 1;
+    let other_layout_hash = other.compute_layout_hash();
+    let mut frame = vec![0u8; layout.frame_len];
+    let mut proprio = vec![0f32; layout.proprio_len];
+    let state = vec![0f32; layout.state_len];
+    let good_sent = std::cell::Cell::new(0u64);
+    let mut send = |episode: u64, step_index: u32, flags: u8, defect: Defect| -> Result<()> {
+        let number = good_sent.get();
+        for (i, byte) in frame.iter_mut().enumerate() {
+            *byte = frame_byte(actor, number, i);
+        }
+        for (i, value) in proprio.iter_mut().enumerate() {
+            *value = proprio_value(actor, number, i);
+        }
+        // A valid action: the middle of each bound.
+        let mut action: Vec<f32> = spec
+            .low()
+            .iter()
+            .zip(spec.high())
+            .map(|(low, high)| 0.5 * (low + high))
+            .collect();
+        let mut header = StepHeader {
+            actor,
+            episode,
+            step_index,
+            layout_hash: spec.layout_hash,
+            reward: number as f32,
+            discount: if flags & step_flags::TERMINAL != 0 {
+                0.0
+            } else {
+                1.0
+            },
+            flags,
+            ..StepHeader::versioned()
+        };
+        let mut bad_proprio = proprio.clone();
+        match defect {
+            Defect::None => good_sent.set(number + 1),
+            Defect::NanReward => header.reward = f32::NAN,
+            Defect::InfiniteProprio => {
+                if let Some(value) = bad_proprio.last_mut() {
+                    *value = f32::INFINITY;
+                }
+            }
+            Defect::ActionOutOfBounds => action[0] = spec.high()[0] + 5.0,
+            Defect::OtherRunsLayout => header.layout_hash = other_layout_hash,
+            Defect::AfterEnd => header.reward = -1000.0 - step_index as f32,
+        }
+        let parts = StepParts {
+            frame: &frame,
+            proprio: &bad_proprio,
+            state: &state,
+            action: &action,
+        };
+        write_step(&publisher, &layout, &header, parts)?
+            .send()
+            .context("sending a step")?;
+        Ok(())
+    };
+    let bad_kinds = [
+        Defect::NanReward,
+        Defect::InfiniteProprio,
+        Defect::ActionOutOfBounds,
+        Defect::OtherRunsLayout,
+    ];
+    if layout.proprio_len == 0 && bad_kinds.contains(&Defect::InfiniteProprio) {
+        bail!("the spec has no proprio values to make infinite");
+    }
+    // Episode 0: good steps, then bad ones at the next index (each refused, so the good
+    // terminal step that follows still continues the episode), then steps after its end.
+    for index in 0..good {
+        let flags = if index == 0 { step_flags::FIRST } else { 0 };
+        send(0, index as u32, flags, Defect::None)?;
+    }
+    for defect in bad_kinds {
+        for _ in 0..per_kind {
+            send(0, good as u32, 0, defect)?;
+        }
+    }
+    send(0, good as u32, step_flags::TERMINAL, Defect::None)?;
+    for extra in 0..per_kind {
+        send(0, (good + 1 + extra) as u32, 0, Defect::AfterEnd)?;
+    }
+    // Episode 1: good again; the server must go on storing.
+    for index in 0..good {
+        let flags = match index {
+            0 => step_flags::FIRST,
+            i if i + 1 == good => step_flags::TRUNCATED,
+            _ => 0,
+        };
+        send(1, index as u32, flags, Defect::None)?;
+    }
+    std::thread::sleep(Duration::from_millis(linger_ms));
+    println!(
+        "good {} bad {}",
+        good_sent.get(),
+        per_kind * (bad_kinds.len() as u64 + 1)
+    );
+    Ok(())
+}
+
+/// Tries every way into a run's shared memory; one line per attempt.
+fn try_attach(run: &str, proprio: u32, files: &[PathBuf]) {
+    let report = |attempt: &str, result: Result<(), String>| match result {
+        Ok(()) => println!("{attempt}: ok"),
+        Err(why) => println!("{attempt}: refused ({})", why.replace('\n', " ")),
+    };
+    let limits = RunLimits {
+        actors: 2,
+        evaluators: 0,
+    };
+    let joined = RunIpc::join(run, "intruder", limits).map_err(|e| e.to_string());
+    match joined {
+        Err(why) => {
+            report("join", Err(why.clone()));
+            report("publish", Err(format!("not joined: {why}")));
+            report("subscribe", Err(format!("not joined: {why}")));
+        }
+        Ok(ipc) => {
+            report("join", Ok(()));
+            let spec = real_size_spec(proprio).map_err(|e| e.to_string());
+            let steps = spec
+                .clone()
+                .and_then(|spec| ipc.steps(&spec).map_err(|e| e.to_string()));
+            let published = steps.as_ref().map_err(Clone::clone).and_then(|service| {
+                let spec = spec.clone()?;
+                let publisher = ipc
+                    .step_publisher(service, &spec, Duration::from_millis(100))
+                    .map_err(|e| e.to_string())?;
+                let layout = spec.step_layout();
+                let sample = publisher
+                    .loan_slice_uninit(layout.total)
+                    .map_err(|e| format!("{e:?}"))?
+                    .write_from_fn(|_| 0u8);
+                sample.send().map(|_| ()).map_err(|e| format!("{e:?}"))
+            });
+            report("publish", published);
+            let subscribed = steps.as_ref().map_err(Clone::clone).and_then(|service| {
+                service
+                    .subscriber_builder()
+                    .create()
+                    .map(|_| ())
+                    .map_err(|e| format!("{e:?}"))
+            });
+            report("subscribe", subscribed);
+        }
+    }
+    for file in files {
+        let read = std::fs::File::open(file)
+            .map(|_| ())
+            .map_err(|e| e.to_string());
+        report(&format!("read {}", file.display()), read);
+        let write = std::fs::OpenOptions::new()
+            .write(true)
+            .open(file)
+            .map(|_| ())
+            .map_err(|e| e.to_string());
+        report(&format!("write {}", file.display()), write);
+    }
 }
