@@ -430,6 +430,7 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             tracing::info!(
                 size = stats.size,
                 mb = stats.bytes as f64 / 1e6,
+                inserts = stats.inserts,
                 inserts_per_s = (stats.inserts - last_stats.1.inserts) as f64 / seconds,
                 samples_per_s = (stats.samples - last_stats.1.samples) as f64 / seconds,
                 insert_waits = stats.insert_waits,

@@ -1,0 +1,684 @@
+//! Faults injected for real into real runs: the real launcher (`mmrl`) starts the real
+//! replay server, learner and actor with a tiny config (`deploy/configs/test.toml`, no
+//! evaluator), and the tests send signals to its processes, tear and corrupt real
+//! checkpoint files, fill a real (tmpfs) disk, kill the launcher itself and flood a real
+//! replay server with real processes over shared memory. Each test checks what
+//! `docs/reliability.md` promises: the run goes on, the restarted process takes up where
+//! the promise says, nothing invalid is ever stored or sampled (`mmrl-replay --verify`
+//! checks every stored window of the final checkpoint), and no shared-memory file is left.
+//!
+//! It uses the binaries of the workspace's test build, like `launcher.rs`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test exe");
+    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>");
+    let path = profile_dir.join(name);
+    assert!(
+        path.is_file(),
+        "{} is missing: run the tests of the whole workspace (cargo nextest run --workspace; deploy/test.sh does)",
+        path.display()
+    );
+    path
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("repo root").to_path_buf()
+}
+
+/// Text of a file with the ANSI colour codes of the tracing logs removed.
+fn read_plain(path: &Path) -> String {
+    strip_ansi(&std::fs::read_to_string(path).unwrap_or_default())
+}
+
+/// `text` without ANSI escape sequences.
+fn strip_ansi(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// Polls `done` every 100 ms until it holds or `timeout` passes; panics with `what`.
+fn wait_for(what: &str, timeout: Duration, mut done: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn send_signal(pid: u32, signal: libc::c_int) {
+    // SAFETY: kill(2) on a pid this test found as a child of its own launcher.
+    let rc = unsafe { libc::kill(pid as libc::pid_t, signal) };
+    assert_eq!(rc, 0, "kill({pid}, {signal}) failed");
+}
+
+/// Whether a process is gone (or a zombie nobody reaped).
+fn gone(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| s.rsplit_once(')').is_some_and(|(_, rest)| rest.trim_start().starts_with(['Z', 'X'])))
+        .unwrap_or(true)
+}
+
+/// The pids of the processes whose parent is `parent` and whose command line holds every
+/// word of `words`.
+fn children_matching(parent: u32, words: &[&str]) -> Vec<u32> {
+    let mut found = Vec::new();
+    let Ok(entries) = std::fs::read_dir("/proc") else { return found };
+    for entry in entries.flatten() {
+        let Some(pid) = entry.file_name().to_str().and_then(|n| n.parse::<u32>().ok()) else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { continue };
+        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+        if ppid != Some(parent) {
+            continue;
+        }
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        let args: Vec<String> = cmdline.split(|b| *b == 0).map(|a| String::from_utf8_lossy(a).to_string()).collect();
+        if words.iter().all(|w| args.iter().any(|a| a == w || a.ends_with(&format!("/{w}")))) && !gone(pid) {
+            found.push(pid);
+        }
+    }
+    found
+}
+
+/// The last value of `column` in a CSV file.
+fn last_csv_value(path: &Path, column: &str) -> Option<f64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let mut lines = text.lines();
+    let index = lines.next()?.split(',').position(|c| c == column)?;
+    text.lines().rev().find_map(|line| line.split(',').nth(index)?.parse::<f64>().ok())
+}
+
+/// Every value of `column` in a CSV file, in order.
+fn csv_column(path: &Path, column: &str) -> Vec<f64> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut lines = text.lines();
+    let Some(index) = lines.next().and_then(|h| h.split(',').position(|c| c == column)) else { return Vec::new() };
+    lines.filter_map(|line| line.split(',').nth(index)?.parse::<f64>().ok()).collect()
+}
+
+/// One run of the real launcher with the test config and fault-friendly settings.
+struct Launch {
+    child: Child,
+    run_id: String,
+    root: PathBuf,
+    dir: PathBuf,
+}
+
+/// A finished run's folder, removed when the test passes.
+struct Finished {
+    root: PathBuf,
+}
+
+impl Drop for Finished {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            std::fs::remove_dir_all(&self.root).ok();
+        }
+    }
+}
+
+/// The overrides every fault run uses: no evaluator, a long learner, short checkpoint
+/// periods, quick restarts, both crash policies on restart, a 4 s hang deadline.
+fn fault_settings(seconds: u32) -> Vec<String> {
+    [
+        "run.evaluators=0".to_string(),
+        format!("run.max_seconds={seconds}"),
+        "run.max_env_steps=100000000".into(),
+        "run.restart_backoff_s=0.2".into(),
+        "run.on_learner_crash=\"restart\"".into(),
+        "run.on_replay_crash=\"restart\"".into(),
+        "run.hang_timeout_s=4".into(),
+        "run.shutdown_grace_s=20".into(),
+        "replay.checkpoint.period_s=1.0".into(),
+        "learner.run.max_updates=100000000".into(),
+        "learner.run.checkpoint_every=20".into(),
+        "learner.run.sample_timeout_ms=3000".into(),
+    ]
+    .to_vec()
+}
+
+impl Launch {
+    fn unique(test: &str) -> (String, PathBuf) {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+        let run_id = format!("f-{test}-{}-{nanos}", std::process::id());
+        let root = std::env::temp_dir().join(format!("mmrl-faults-{run_id}"));
+        std::fs::create_dir_all(&root).expect("test folder");
+        (run_id, root)
+    }
+
+    fn command(run_id: &str, root: &Path, extra: &[String]) -> Command {
+        let mut command = Command::new(binary("mmrl"));
+        command.arg(repo().join("deploy/configs/test.toml"));
+        command.arg("--set").arg(format!("run.dir={:?}", root.display().to_string()));
+        command.arg("--set").arg(format!("run.id={run_id:?}"));
+        for set in extra {
+            command.arg("--set").arg(set);
+        }
+        command
+    }
+
+    fn start(test: &str, seconds: u32, extra: &[&str]) -> Launch {
+        let (run_id, root) = Self::unique(test);
+        let mut sets = fault_settings(seconds);
+        sets.extend(extra.iter().map(|s| s.to_string()));
+        let mut command = Self::command(&run_id, &root, &sets);
+        Self::spawn(&mut command, run_id, root)
+    }
+
+    fn spawn(command: &mut Command, run_id: String, root: PathBuf) -> Launch {
+        let out = std::fs::File::create(root.join("launcher.out")).expect("launcher.out");
+        let err = std::fs::File::create(root.join("launcher.err")).expect("launcher.err");
+        let child = command.stdin(Stdio::null()).stdout(out).stderr(err).spawn().expect("start mmrl");
+        let dir = root.join(&run_id);
+        Launch { child, run_id, root, dir }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn stdout(&self) -> String {
+        read_plain(&self.root.join("launcher.out"))
+    }
+
+    fn stderr(&self) -> String {
+        read_plain(&self.root.join("launcher.err"))
+    }
+
+    fn log(&self, process: &str) -> String {
+        read_plain(&self.dir.join("logs").join(format!("{process}.log")))
+    }
+
+    fn updates(&self) -> f64 {
+        last_csv_value(&self.dir.join("metrics.csv"), "update").unwrap_or(0.0)
+    }
+
+    /// The one live child of the launcher whose command line holds `words`.
+    fn process(&self, words: &[&str]) -> u32 {
+        let mut pids = Vec::new();
+        wait_for(&format!("a process {words:?}"), Duration::from_secs(30), || {
+            pids = children_matching(self.pid(), words);
+            pids.len() == 1
+        });
+        pids[0]
+    }
+
+    fn actor(&self) -> u32 {
+        self.process(&["mmrl-actor", "--index"])
+    }
+
+    fn learner(&self) -> u32 {
+        self.process(&["mmrl-learner"])
+    }
+
+    fn replay(&self) -> u32 {
+        self.process(&["mmrl-replay"])
+    }
+
+    /// Waits until the learner has done `updates` updates (the whole pipeline is up).
+    fn wait_updates(&self, updates: f64, timeout: Duration) {
+        wait_for(&format!("{updates} learner updates\n{}", self.stdout()), timeout, || self.updates() >= updates);
+    }
+
+    /// Waits for the launcher to end its run; returns its stdout and the run directory
+    /// (kept until the returned guard goes) after checking that it exited 0 and left no
+    /// shared-memory file of the run.
+    fn finish(mut self) -> (String, PathBuf, Finished) {
+        let deadline = Instant::now() + Duration::from_secs(120);
+        let status = loop {
+            if let Some(status) = self.child.try_wait().expect("wait mmrl") {
+                break status;
+            }
+            assert!(Instant::now() < deadline, "the run did not end\n{}", self.stdout());
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        let stdout = self.stdout();
+        assert!(status.success(), "mmrl failed ({status})\n{stdout}\n{}", self.stderr());
+        let left = mmrl_shared::ipc::run_files(&self.run_id);
+        assert!(left.is_empty(), "shared-memory files of the run left: {left:?}");
+        let root = std::mem::take(&mut self.root);
+        (stdout, self.dir.clone(), Finished { root })
+    }
+}
+
+impl Drop for Launch {
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            // A failed test: stop the run (its processes follow the launcher by their
+            // parent-death signal) and clean up.
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+            std::thread::sleep(Duration::from_secs(1));
+            mmrl_shared::ipc::remove_run_leftovers(&self.run_id).ok();
+        }
+        if !std::thread::panicking() && !self.root.as_os_str().is_empty() {
+            std::fs::remove_dir_all(&self.root).ok();
+        }
+    }
+}
+
+/// The row of the summary table of `process`: (restarts, killed as hung).
+fn summary_row(stdout: &str, process: &str) -> (u32, u32) {
+    let row = stdout
+        .lines()
+        .find(|l| l.starts_with(&format!("| {process} |")))
+        .unwrap_or_else(|| panic!("no summary row for {process}\n{stdout}"));
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    (cells[2].parse().expect("restarts"), cells[3].parse().expect("hangs"))
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).expect("mkdir");
+    for entry in std::fs::read_dir(from).expect("read_dir").flatten() {
+        std::fs::copy(entry.path(), to.join(entry.file_name())).expect("copy");
+    }
+}
+
+/// Runs `mmrl-replay --verify` on a finished run's replay checkpoints; returns its output.
+fn verify_replay(dir: &Path) -> (bool, String) {
+    let out = Command::new(binary("mmrl-replay"))
+        .args(["--verify", "--run-id", "verify"])
+        .arg("--spec")
+        .arg(dir.join("spec.toml"))
+        .arg("--config")
+        .arg(dir.join("replay.toml"))
+        .env("NO_COLOR", "1")
+        .output()
+        .expect("mmrl-replay --verify");
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), strip_ansi(&text))
+}
+
+fn assert_replay_consistent(dir: &Path) -> String {
+    let (ok, text) = verify_replay(dir);
+    assert!(ok && text.contains(" 0 problems"), "replay checkpoint inconsistent:\n{text}");
+    text
+}
+
+#[test]
+fn a_killed_actor_is_restarted_its_episode_truncated_and_nothing_partial_stored() {
+    let run = Launch::start("actor-kill", 22, &[]);
+    run.wait_updates(20.0, Duration::from_secs(60));
+    let actor = run.actor();
+    send_signal(actor, libc::SIGKILL);
+    wait_for("the actor restart", Duration::from_secs(30), || run.stdout().contains("restarted actor-0"));
+    // The replay closes the dead actor's open episode as truncated (its liveness check,
+    // or the restarted actor's first step, whichever comes first).
+    wait_for("the truncated episode", Duration::from_secs(20), || {
+        run.log("replay").contains("actor is gone; its open episodes end as truncated")
+            || run.log("replay").matches("\"actor-0\"").count() > 0
+    });
+    let new_actor = run.actor();
+    assert_ne!(new_actor, actor);
+    let updates_then = run.updates();
+    wait_for("updates after the restart", Duration::from_secs(30), || run.updates() > updates_then + 20.0);
+    let (stdout, dir, _finished) = run.finish();
+    assert_eq!(summary_row(&stdout, "actor-0").0, 1, "{stdout}");
+    assert_eq!(summary_row(&stdout, "learner").0, 0, "{stdout}");
+    assert_eq!(summary_row(&stdout, "replay").0, 0, "{stdout}");
+    // Nothing malformed arrived and every stored window is valid.
+    assert_eq!(last_csv_value(&dir.join("metrics.csv"), "replay_rejected"), Some(0.0));
+    let report = assert_replay_consistent(&dir);
+    assert!(!report.contains(" 0 truncated"), "no truncated episode stored: {report}");
+}
+
+#[test]
+fn a_stopped_actor_is_found_hung_by_the_deadline_killed_and_restarted() {
+    let run = Launch::start("actor-stop", 24, &[]);
+    run.wait_updates(20.0, Duration::from_secs(60));
+    let actor = run.actor();
+    let stopped = Instant::now();
+    send_signal(actor, libc::SIGSTOP);
+    wait_for("the hang verdict", Duration::from_secs(20), || run.stderr().contains("actor-0 used no CPU time"));
+    let detected = stopped.elapsed();
+    assert!(detected >= Duration::from_secs(4), "killed before the deadline ({detected:?})");
+    wait_for("the stopped actor gone", Duration::from_secs(10), || gone(actor));
+    wait_for("the actor restart", Duration::from_secs(30), || run.stdout().contains("restarted actor-0"));
+    assert_ne!(run.actor(), actor);
+    let updates_then = run.updates();
+    wait_for("updates after the restart", Duration::from_secs(30), || run.updates() > updates_then + 20.0);
+    let (stdout, dir, _finished) = run.finish();
+    assert_eq!(summary_row(&stdout, "actor-0"), (1, 1), "{stdout}");
+    assert_eq!(summary_row(&stdout, "learner"), (0, 0), "{stdout}");
+    assert_replay_consistent(&dir);
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_with_versions_increasing() {
+    let run = Launch::start("learner-kill", 26, &[]);
+    run.wait_updates(70.0, Duration::from_secs(60));
+    let learner = run.learner();
+    let before = run.updates();
+    send_signal(learner, libc::SIGKILL);
+    wait_for("the learner restart", Duration::from_secs(30), || run.stdout().contains("restarted learner"));
+    wait_for("the resume", Duration::from_secs(30), || run.log("learner").contains("resumed"));
+    let log = run.log("learner");
+    let resumed_line = log.lines().find(|l| l.contains("resumed")).unwrap_or_default().to_string();
+    let resumed_at: u64 = resumed_line
+        .split("updates=")
+        .nth(1)
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no update count in {resumed_line:?}"));
+    assert!(resumed_at >= 20 && resumed_at as f64 <= before + 20.0, "resumed at {resumed_at}, killed near {before}");
+    assert_eq!(resumed_at % 20, 0, "not a checkpoint boundary: {resumed_at}");
+    wait_for("updates past the kill", Duration::from_secs(40), || run.updates() > before + 20.0);
+    let (stdout, dir, _finished) = run.finish();
+    assert_eq!(summary_row(&stdout, "learner").0, 1, "{stdout}");
+    assert_eq!(summary_row(&stdout, "replay").0, 0, "the replay server kept serving\n{stdout}");
+    assert_eq!(summary_row(&stdout, "actor-0").0, 0, "{stdout}");
+    // The actors' weight versions never went back, and went past the one before the kill.
+    let versions = csv_column(&dir.join("episodes.csv"), "policy_version");
+    assert!(versions.windows(2).all(|w| w[1] >= w[0]), "versions went back: {versions:?}");
+    let published = csv_column(&dir.join("metrics.csv"), "policy_version");
+    let max_before = before / 10.0 + 1.0;
+    assert!(published.iter().copied().fold(0.0, f64::max) > max_before, "{published:?}");
+    assert_replay_consistent(&dir);
+}
+
+#[test]
+fn a_killed_replay_server_restores_its_checkpoint_and_everyone_reconnects() {
+    let run = Launch::start("replay-kill", 30, &[]);
+    run.wait_updates(40.0, Duration::from_secs(60));
+    wait_for("two replay checkpoints", Duration::from_secs(20), || {
+        run.log("replay").matches("replay checkpoint written").count() >= 2
+    });
+    let replay = run.replay();
+    let updates_before = run.updates();
+    send_signal(replay, libc::SIGKILL);
+    wait_for("the replay restart", Duration::from_secs(30), || run.stdout().contains("restarted replay"));
+    wait_for("the restore", Duration::from_secs(30), || run.log("replay").contains("restored replay checkpoint"));
+    // Actors and learner reconnect by themselves: new steps are stored and batches served.
+    let after_restore = |log: &str| log.split("restored replay checkpoint").nth(1).unwrap_or("").to_string();
+    wait_for("inserts and samples after the restore", Duration::from_secs(40), || {
+        let tail = after_restore(&run.log("replay"));
+        tail.lines().filter(|l| l.contains("replay stats")).any(|l| {
+            let value = |key: &str| {
+                l.split(&format!("{key}="))
+                    .nth(1)
+                    .and_then(|v| v.split_whitespace().next())
+                    .and_then(|v| v.parse::<f64>().ok())
+                    .unwrap_or(0.0)
+            };
+            value("inserts_per_s") > 0.0 && value("samples_per_s") > 0.0
+        })
+    });
+    wait_for("learner updates after the restart", Duration::from_secs(40), || run.updates() > updates_before + 20.0);
+    let (stdout, dir, _finished) = run.finish();
+    assert_eq!(summary_row(&stdout, "replay").0, 1, "{stdout}");
+    assert_eq!(summary_row(&stdout, "learner").0, 0, "the learner reconnected without a restart\n{stdout}");
+    assert_eq!(summary_row(&stdout, "actor-0").0, 0, "the actor reconnected without a restart\n{stdout}");
+    assert_replay_consistent(&dir);
+}
+
+#[test]
+fn torn_and_corrupted_checkpoints_are_refused_and_the_previous_ones_used() {
+    let run = Launch::start("corrupt", 12, &[]);
+    let (_, dir, _finished) = run.finish();
+    // Replay: the newest file truncated, then (a fresh copy) with bytes flipped.
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir.join("replay"))
+        .expect("replay folder")
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| e == "ckpt"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 2, "{files:?}");
+    let newest = files.last().expect("newest").clone();
+    let seq = |p: &Path| p.file_stem().and_then(|s| s.to_str()).and_then(|s| s.strip_prefix("ckpt-")?.parse::<u64>().ok());
+    let (newest_seq, previous_seq) = (seq(&newest).expect("seq"), seq(&files[files.len() - 2]).expect("seq"));
+    let good = std::fs::read(&newest).expect("read");
+    let (ok, text) = verify_replay(&dir);
+    assert!(ok && text.contains(&format!("checkpoint {newest_seq} ")), "{text}");
+    std::fs::write(&newest, &good[..good.len() - 100]).expect("truncate");
+    let (ok, text) = verify_replay(&dir);
+    assert!(ok && text.contains(&format!("checkpoint {previous_seq} ")) && text.contains("skipping torn replay checkpoint"), "{text}");
+    let mut flipped = good.clone();
+    let at = flipped.len() / 2;
+    flipped[at] ^= 0x5a;
+    std::fs::write(&newest, &flipped).expect("flip");
+    let (ok, text) = verify_replay(&dir);
+    assert!(ok && text.contains(&format!("checkpoint {previous_seq} ")) && text.contains("checksum"), "{text}");
+    assert!(text.contains(" 0 problems"), "{text}");
+
+    // Learner: the latest checkpoint with bytes flipped, then truncated; it resumes from
+    // the previous one and says why.
+    let latest = dir.join("checkpoints").join("latest");
+    let previous = dir.join("checkpoints").join("latest.previous");
+    let previous_updates = std::fs::read_to_string(previous.join("state.json")).expect("previous state");
+    let previous_updates: u64 = previous_updates
+        .split("\"updates\":")
+        .nth(1)
+        .and_then(|v| v.split(',').next())
+        .and_then(|v| v.trim().parse().ok())
+        .expect("updates in state.json");
+    let tensors = latest.join("agent.safetensors");
+    let good = std::fs::read(&tensors).expect("read");
+    for (what, bytes) in [("checksum", {
+        let mut b = good.clone();
+        let at = b.len() - 10;
+        b[at] ^= 0x01;
+        b
+    }), ("torn", good[..good.len() / 2].to_vec())] {
+        std::fs::write(&tensors, &bytes).expect("corrupt");
+        let out = Command::new(binary("mmrl-learner"))
+            .arg("--config")
+            .arg(dir.join("learner.toml"))
+            .arg("--run-dir")
+            .arg(&dir)
+            .args(["--run-id", &format!("{}-resume", std::process::id())])
+            .arg("--spec")
+            .arg(dir.join("spec.toml"))
+            .args(["--resume", "--max-updates", "1", "--actors", "1"])
+            .env("NO_COLOR", "1")
+            .output()
+            .expect("mmrl-learner --resume");
+        let log = strip_ansi(&format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)));
+        assert!(out.status.success(), "{log}");
+        assert!(log.contains("learner/checkpoint_refused") && log.contains("agent.safetensors") && log.contains(what), "{log}");
+        assert!(log.contains(&format!("updates={previous_updates}")) && log.contains("latest.previous"), "{log}");
+        mmrl_shared::ipc::remove_run_leftovers(&format!("{}-resume", std::process::id())).ok();
+        // The resume wrote a good checkpoint (the refused one became `previous`): make it
+        // the previous one again, and the next corruption goes into `latest`.
+        std::fs::remove_dir_all(&previous).expect("remove refused");
+        copy_dir(&latest, &previous);
+    }
+}
+
+#[test]
+fn a_full_disk_while_checkpointing_is_reported_the_run_goes_on_and_the_last_good_checkpoints_stay() {
+    // Both checkpoint folders on their own small tmpfs, in a private mount namespace of
+    // the run (`unshare --mount`: the mounts vanish with its last process). The replay's
+    // 3 MiB fill within seconds; the learner's hold two of its 1.5 MB checkpoints (latest
+    // and previous) but not a third.
+    let (run_id, root) = Launch::unique("disk-full");
+    let dir = root.join(&run_id);
+    for sub in ["replay", "checkpoints"] {
+        std::fs::create_dir_all(dir.join(sub)).expect("mkdir");
+    }
+    let script = r#"set -e
+mount -t tmpfs -o size=3m mmrl-test-full "$RUN/replay"
+mount -t tmpfs -o size=3800k mmrl-test-full "$RUN/checkpoints"
+set +e
+"$@"
+rc=$?
+cp -r "$RUN/replay" "$RUN/../replay-copy"
+mkdir -p "$RUN/../learner-copy"
+cp -r "$RUN/checkpoints" "$RUN/../learner-copy/checkpoints"
+df -k "$RUN/replay" "$RUN/checkpoints"
+exit $rc"#;
+    let mut sets = fault_settings(22);
+    sets.push("learner.run.checkpoint_every=50".into());
+    let launcher = Launch::command(&run_id, &root, &sets);
+    let mut command = Command::new("unshare");
+    command.args(["--mount", "--propagation", "private", "sh", "-c", script, "sh"]);
+    command.arg(launcher.get_program()).args(launcher.get_args()).env("RUN", &dir);
+    let mut run = Launch::spawn(&mut command, run_id.clone(), root.clone());
+    let status = run.child.wait().expect("wait");
+    let (stdout, stderr) = (run.stdout(), run.stderr());
+    assert!(!stderr.contains("mount:") && !stderr.contains("unshare:"), "cannot mount a tmpfs here (needs root / CAP_SYS_ADMIN):\n{stderr}");
+    let (replay_log, learner_log) = (run.log("replay"), run.log("learner"));
+    // Reported, with the cause.
+    assert!(replay_log.contains("replay checkpoint failed") && replay_log.contains("No space left on device"), "{replay_log}");
+    assert!(learner_log.contains("learner/checkpoint_failed") && learner_log.contains("No space left on device"), "{learner_log}");
+    // The run went on to its time limit with no restart; only the learner's final
+    // checkpoint, which could not be written either, makes the run end as failed.
+    assert!(stdout.contains("s wall time reached"), "{stdout}");
+    for process in ["replay", "learner", "actor-0"] {
+        assert_eq!(summary_row(&stdout, process).0, 0, "{stdout}");
+    }
+    assert!(stdout.contains("| replay | 0 | 0 | exit status: 0 |"), "{stdout}");
+    let failed_at = learner_log.lines().position(|l| l.contains("learner/checkpoint_failed")).expect("failure line");
+    assert!(learner_log.lines().skip(failed_at).filter(|l| l.contains("metrics window")).count() >= 2, "training stopped at the failure");
+    assert!(!status.success() && stdout.contains("| learner | 0 | 0 | exit status: 1 |"), "{status}\n{stdout}");
+    // The checkpoints left on the full disks are valid: the replay restores and checks.
+    let replay_toml = std::fs::read_to_string(dir.join("replay.toml")).expect("replay.toml");
+    let copy = root.join("replay-copy");
+    let moved = replay_toml.replace(&dir.join("replay").display().to_string(), &copy.display().to_string());
+    assert_ne!(moved, replay_toml);
+    std::fs::write(dir.join("replay.toml"), moved).expect("write");
+    let report = assert_replay_consistent(&dir);
+    assert!(report.contains("replay consistency of checkpoint"), "{report}");
+    // The learner resumes from the copy of its full disk without refusing anything.
+    let out = Command::new(binary("mmrl-learner"))
+        .arg("--config")
+        .arg(dir.join("learner.toml"))
+        .arg("--run-dir")
+        .arg(root.join("learner-copy"))
+        .args(["--run-id", &format!("{run_id}-r"), "--spec"])
+        .arg(dir.join("spec.toml"))
+        .args(["--resume", "--max-updates", "1", "--actors", "1"])
+        .env("NO_COLOR", "1")
+        .output()
+        .expect("mmrl-learner --resume");
+    let log = strip_ansi(&format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)));
+    mmrl_shared::ipc::remove_run_leftovers(&format!("{run_id}-r")).ok();
+    assert!(out.status.success() && log.contains("resumed") && !log.contains("refused"), "{log}");
+    assert!(mmrl_shared::ipc::run_files(&run_id).is_empty());
+}
+
+#[test]
+fn a_killed_launcher_takes_its_processes_along_and_the_next_start_removes_the_leftovers() {
+    let first = Launch::start("launcher-kill", 60, &[]);
+    first.wait_updates(10.0, Duration::from_secs(60));
+    let pids = [first.actor(), first.learner(), first.replay()];
+    let mut first = first;
+    send_signal(first.pid(), libc::SIGKILL);
+    first.child.wait().expect("reap the launcher");
+    // Its processes get SIGTERM from the kernel (parent-death signal) and exit.
+    wait_for("the run's processes gone", Duration::from_secs(30), || pids.iter().all(|&pid| gone(pid)));
+    let left = mmrl_shared::ipc::run_files(&first.run_id);
+    assert!(!left.is_empty(), "the killed launcher left nothing to clean (the test injects no fault)");
+    // Leftovers younger than 5 s may be a run that is starting: wait that out.
+    std::thread::sleep(Duration::from_secs(6));
+    let second = Launch::start("after-kill", 10, &[]);
+    let (stdout, _, _finished) = second.finish();
+    assert!(stdout.contains("dead earlier run"), "{stdout}");
+    let left = mmrl_shared::ipc::run_files(&first.run_id);
+    assert!(left.is_empty(), "leftovers of the killed run remain: {left:?}");
+}
+
+/// Peak resident memory of a process in bytes (`VmHWM`).
+fn peak_rss(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.split_whitespace().next()?.parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+#[test]
+fn the_replay_byte_budget_holds_under_a_flood_of_inserts() {
+    const BUDGET: u64 = 24 << 20;
+    let (run_id, root) = Launch::unique("flood");
+    let spec = mmrl_tests::real_size_spec(42).expect("spec");
+    let spec_path = root.join("spec.toml");
+    mmrl_shared::spec_file::SpecFile::write(&spec, &spec_path).expect("spec file");
+    let config = root.join("replay.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "capacity = 1000000\nbyte_budget = {BUDGET}\nn_step = 3\nworkers = 1\nstats_period_s = 0.5\n\
+             [rate_limiter]\nmin_size_to_sample = 64\n"
+        ),
+    )
+    .expect("config");
+    let log = std::fs::File::create(root.join("replay.log")).expect("log");
+    let mut replay = Command::new(binary("mmrl-replay"))
+        .args(["--run-id", &run_id, "--actors", "2"])
+        .arg("--spec")
+        .arg(&spec_path)
+        .arg("--config")
+        .arg(&config)
+        .env("NO_COLOR", "1")
+        .stdout(log.try_clone().expect("log"))
+        .stderr(log)
+        .spawn()
+        .expect("start mmrl-replay");
+    let log_text = || read_plain(&root.join("replay.log"));
+    wait_for("the replay server", Duration::from_secs(30), || log_text().contains("replay server serving"));
+    let ready_rss = peak_rss(replay.id());
+    // Two publishers, 12 000 steps of 21 KB each: 500 MB through a 24 MiB table.
+    let peers: Vec<Child> = (0..2)
+        .map(|actor| {
+            Command::new(env!("CARGO_BIN_EXE_ipc-peer"))
+                .args(["publish", "--run", &run_id, "--actor", &actor.to_string(), "--count", "12000"])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("ipc-peer")
+        })
+        .collect();
+    for mut peer in peers {
+        assert!(peer.wait().expect("peer").success(), "a publisher failed");
+    }
+    std::thread::sleep(Duration::from_millis(1200));
+    let peak = peak_rss(replay.id());
+    send_signal(replay.id(), libc::SIGTERM);
+    assert!(replay.wait().expect("replay").success(), "{}", log_text());
+    let text = log_text();
+    let last_stats = text.lines().rev().find(|l| l.contains("replay stats")).expect("stats").to_string();
+    let value = |key: &str| -> f64 {
+        last_stats
+            .split(&format!("{key}="))
+            .nth(1)
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(-1.0)
+    };
+    let capacity_line = text.lines().find(|l| l.contains("replay table ready")).expect("ready line").to_string();
+    let capacity: f64 = capacity_line
+        .split("capacity=")
+        .nth(1)
+        .and_then(|v| v.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .expect("capacity");
+    println!("budget {BUDGET} B, capacity {capacity} steps, {last_stats}, peak RSS {peak} B (at ready {ready_rss} B)");
+    // The budget capped the table, the flood went through it (eviction), and the table's
+    // bytes and the process's peak memory stayed within the budget plus fixed overhead
+    // (binary, libraries, the publishers' shared-memory queues).
+    assert!(capacity * 21_000.0 < BUDGET as f64 && capacity < 1_000_000.0, "{capacity_line}");
+    assert!(text.contains("the byte budget caps the replay capacity"), "{text}");
+    assert_eq!(value("size"), capacity, "{last_stats}");
+    assert!(value("inserts") > 4.0 * capacity, "the flood did not go through the table: {last_stats}");
+    assert!(value("mb") * 1e6 <= BUDGET as f64, "{last_stats}");
+    assert!(peak < ready_rss + BUDGET + (16 << 20), "peak RSS {peak} B, {ready_rss} B at ready, budget {BUDGET} B");
+    assert!(mmrl_shared::ipc::remove_run_leftovers(&run_id).is_ok());
+    std::fs::remove_dir_all(&root).ok();
+}
