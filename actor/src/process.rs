@@ -520,7 +520,8 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
                     }
                     std::thread::sleep(Duration::from_millis(5));
                 }
-                Ok(0) => return Err(ProcessError::Transport("step not delivered at shutdown: no replay server".into())),
+                // Ok(0) here: shutting down and the replay server has gone already (it
+                // exits first, checkpoint flushed), so this last step has nowhere to go.
                 Ok(_) => return Ok(()),
                 Err(e) if !stopped(stop) => {
                     tracing::warn!(error = ?e, waited_s = timeout.as_secs_f64(), "actor/backpressure_wait: the replay server holds steps back; sending again");
