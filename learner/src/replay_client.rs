@@ -122,6 +122,9 @@ impl ReplaySource {
         let start = Instant::now();
         // The server answers within the request's timeout; allow it a margin.
         let deadline = self.timeout + Duration::from_secs(2);
+        // Poll fast at first (a batch is usually ready in well under a millisecond), then
+        // back off to 1 ms so that a learner held by the rate limiter stays idle.
+        let mut idle = Duration::from_micros(50);
         loop {
             match pending.receive() {
                 Ok(Some(response)) => {
@@ -147,7 +150,8 @@ impl ReplaySource {
             if start.elapsed() > deadline {
                 return Err(ReplayError::NoResponse(deadline));
             }
-            let _ = self.ipc.node().wait(Duration::from_micros(100));
+            let _ = self.ipc.node().wait(idle);
+            idle = (idle * 2).min(Duration::from_millis(1));
         }
     }
 

@@ -270,6 +270,7 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
     let mut held_step = None;
     let mut pending: Vec<Pending<_>> = Vec::new();
     let max_pending = config.prefetch.max(1) * 4;
+    let mut idle = Duration::from_micros(20);
     loop {
         if signals::terminated() {
             tracing::info!("terminating on signal");
@@ -441,8 +442,13 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             );
             last_stats = (Instant::now(), stats);
         }
-        if !progressed {
-            std::thread::sleep(Duration::from_micros(50));
+        // Idle: back off from 20 µs to 1 ms, so that a server with nothing to do leaves
+        // the cores to the actors and the learner; any work resets it.
+        if progressed {
+            idle = Duration::from_micros(20);
+        } else {
+            std::thread::sleep(idle);
+            idle = (idle * 2).min(Duration::from_millis(1));
         }
     }
     Ok(())
