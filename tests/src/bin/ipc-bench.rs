@@ -215,9 +215,13 @@ fn shm_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> 
     let mut rejected = 0u64;
     let mut start = None;
     let deadline = Instant::now() + Duration::from_secs(120);
+    // An empty queue: spin briefly, then yield the core (the publishers need it more than
+    // a polling subscriber does when there are more processes than cores).
+    let mut empty_polls = 0u32;
     while received + rejected < total && Instant::now() < deadline {
         match subscriber.receive()? {
             Some(sample) => {
+                empty_polls = 0;
                 start.get_or_insert_with(Instant::now);
                 if check_step(spec, sample.user_header(), sample.payload()).is_ok() {
                     ring.store(sample.payload());
@@ -226,7 +230,10 @@ fn shm_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> 
                     rejected += 1;
                 }
             }
-            None => std::hint::spin_loop(),
+            None => {
+                empty_polls += 1;
+                if empty_polls < 64 { std::hint::spin_loop() } else { std::thread::yield_now() }
+            }
         }
     }
     let seconds = start.map_or(f64::NAN, |s| s.elapsed().as_secs_f64());
