@@ -52,6 +52,21 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     assert!(config.contains(&run_id) && config.contains("samples_per_insert"), "{config}");
     assert!(mmrl_shared::ipc::run_files(&run_id).is_empty(), "shared memory left behind");
+    // progress.csv: the replay's timeline grows, and no step of the well-behaved actors was
+    // rejected — in particular none of the first steps an actor sends before the replay
+    // server has subscribed (they used to be lost, then dropped as out of order).
+    let progress = std::fs::read_to_string(dir.join("progress.csv")).unwrap();
+    let mut lines = progress.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|c| *c == name).unwrap();
+    let rows: Vec<Vec<u64>> = lines
+        .map(|l| l.split(',').skip(2).map(|v| v.parse::<u64>().unwrap()).collect())
+        .collect();
+    assert!(rows.len() >= 2, "progress.csv has {} rows", rows.len());
+    let (inserts, rejected) = (column("env_steps") - 2, column("rejected") - 2);
+    let last = rows.last().unwrap();
+    assert!(last[inserts] > rows[0][inserts], "inserts did not grow: {progress}");
+    assert_eq!(last[rejected], 0, "steps were rejected: {progress}");
     std::fs::remove_dir_all(&runs).ok();
 }
 
