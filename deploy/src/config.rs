@@ -45,10 +45,11 @@ pub struct RunSection {
     pub shutdown_grace_s: f64,
     /// Seconds between progress lines.
     pub progress_every_s: f64,
-    /// A process that uses no CPU time for this many seconds (stopped by SIGSTOP,
-    /// deadlocked, blocked for good) is taken as hung: the launcher SIGKILLs it and handles
-    /// it as a crash (restart per the policies above). Every mmrl process polls while it
-    /// waits, so a live one always uses some. 0 turns the check off.
+    /// A process that uses no CPU time for this many seconds while not runnable (stopped by
+    /// SIGSTOP, deadlocked, blocked for good) is taken as hung: the launcher SIGKILLs it and
+    /// handles it as a crash (restart per the policies above). Every mmrl process polls
+    /// while it waits, so a live one always uses some; a runnable one starved by a busy host
+    /// is not hung. 0 turns the check off.
     pub hang_timeout_s: f64,
 }
 

@@ -82,7 +82,7 @@ struct Proc {
     restart_at: Option<Instant>,
     last_exit: Option<String>,
     failed: bool,
-    /// CPU ticks (user + system) last seen and when they last changed.
+    /// CPU time (ns) last seen and when it last changed.
     progress: Option<(u64, Instant)>,
     /// Times it was killed as hung.
     hangs: u32,
@@ -90,28 +90,31 @@ struct Proc {
     down_since: Option<Instant>,
 }
 
-/// The state letter and the CPU ticks (user + system, all threads) of a process, from
-/// `/proc/<pid>/stat`.
-fn cpu_ticks(pid: u32) -> Option<(char, u64)> {
+/// The state letter of a process (`/proc/<pid>/stat`) and the CPU time its threads have
+/// used, in nanoseconds (the sum of `/proc/<pid>/task/*/schedstat`, exact to the
+/// nanosecond, so a process that polls rarely still shows progress).
+fn cpu_time(pid: u32) -> Option<(char, u64)> {
     let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     // The command name may hold spaces and parentheses: the fields start after the last ')'.
-    let rest = &text[text.rfind(')')? + 1..];
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let state = fields.first()?.chars().next()?;
-    let utime: u64 = fields.get(11)?.parse().ok()?;
-    let stime: u64 = fields.get(12)?.parse().ok()?;
-    Some((state, utime + stime))
+    let state = text[text.rfind(')')? + 1..].split_whitespace().next()?.chars().next()?;
+    let mut nanos = 0u64;
+    for task in std::fs::read_dir(format!("/proc/{pid}/task")).ok()?.flatten() {
+        let Ok(stat) = std::fs::read_to_string(task.path().join("schedstat")) else { continue };
+        nanos += stat.split_whitespace().next().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+    }
+    Some((state, nanos))
 }
 
-/// Whether a process has used no CPU time for `timeout` (updating `progress`); returns its
-/// state letter when it is hung.
+/// Whether a process has made no progress for `timeout` (updating `progress`); returns its
+/// state letter when it is hung. Progress is CPU time used; a runnable process (`R`) that
+/// gets no CPU is starved by a busy host, not hung, and counts as progressing.
 fn hung(pid: u32, progress: &mut Option<(u64, Instant)>, timeout: Duration) -> Option<char> {
-    let (state, ticks) = cpu_ticks(pid)?;
+    let (state, used) = cpu_time(pid)?;
     let now = Instant::now();
     match progress {
-        Some((seen, since)) if *seen == ticks => (now.duration_since(*since) >= timeout).then_some(state),
+        Some((seen, since)) if *seen == used && state != 'R' => (now.duration_since(*since) >= timeout).then_some(state),
         _ => {
-            *progress = Some((ticks, now));
+            *progress = Some((used, now));
             None
         }
     }
