@@ -153,6 +153,7 @@ fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_
     // The server goes on: a well-behaved actor's steps are all stored, nothing refused.
     let good = Command::new(PEER)
         .args(["publish", "--run", &run, "--actor", "1", "--count", "200"])
+        .args(["--node", "actor-1", "--linger-ms", "3000"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()

@@ -59,6 +59,10 @@ enum Command {
         /// Wait for a subscriber before publishing.
         #[arg(long, default_value_t = true)]
         wait_for_subscriber: bool,
+        /// iceoryx2 node name (default `peer-<actor>`; a real replay server takes
+        /// `actor-<actor>` for a live actor).
+        #[arg(long)]
+        node: Option<String>,
     },
     /// Open the steps service with a spec of `proprio` values, then exit.
     OpenSteps {
@@ -94,8 +98,8 @@ enum Command {
         #[arg(long, default_value_t = 500)]
         linger_ms: u64,
     },
-    /// Try to get into run `run`: join it, publish a step, subscribe to steps, and open
-    /// every file in `files` for reading and for writing. Prints `<attempt>: ok` or
+    /// Try to get into run `run`: join it, publish a step, subscribe to steps, open every
+    /// file in `files` for reading and for writing (connect, for a socket). Prints `<attempt>: ok` or
     /// `<attempt>: refused (<why>)` per attempt; exits 0 either way.
     TryAttach {
         #[arg(long)]
@@ -118,9 +122,10 @@ fn main() -> Result<()> {
             malformed,
             linger_ms,
             wait_for_subscriber,
+            node,
         } => publish(
             &run,
-            actor,
+            (actor, node),
             count,
             first_episode,
             proprio,
@@ -173,7 +178,7 @@ fn main() -> Result<()> {
 #[allow(clippy::too_many_arguments)]
 fn publish(
     run: &str,
-    actor: u32,
+    (actor, node): (u32, Option<String>),
     count: u64,
     first_episode: u64,
     proprio_size: u32,
@@ -185,7 +190,7 @@ fn publish(
     let layout = spec.step_layout();
     let ipc = RunIpc::join(
         run,
-        &format!("peer-{actor}"),
+        &node.unwrap_or_else(|| format!("peer-{actor}")),
         RunLimits {
             actors: 2,
             evaluators: 0,
@@ -289,7 +294,9 @@ fn misbehave(
     linger_ms: u64,
 ) -> Result<()> {
     let layout = spec.step_layout();
-    let ipc = RunIpc::join(run, &format!("misbehaving-{actor}"), limits)?;
+    // `actor-<index>`: the replay server closes the open episodes of actors whose node of
+    // that name is gone.
+    let ipc = RunIpc::join(run, &format!("actor-{actor}"), limits)?;
     let steps = ipc.steps(spec)?;
     let publisher = ipc
         .step_publisher(&steps, spec, Duration::from_secs(20))
@@ -453,6 +460,16 @@ fn try_attach(run: &str, proprio: u32, files: &[PathBuf]) {
         }
     }
     for file in files {
+        use std::os::unix::fs::FileTypeExt;
+        let is_socket = std::fs::symlink_metadata(file).is_ok_and(|m| m.file_type().is_socket());
+        if is_socket {
+            // iceoryx2's event sockets: connecting needs write permission on the file.
+            let connect = std::os::unix::net::UnixDatagram::unbound()
+                .and_then(|socket| socket.connect(file))
+                .map_err(|e| e.to_string());
+            report(&format!("connect {}", file.display()), connect);
+            continue;
+        }
         let read = std::fs::File::open(file)
             .map(|_| ())
             .map_err(|e| e.to_string());
