@@ -212,11 +212,18 @@ impl RunFile {
         if run.evaluators > 1 {
             return invalid("evaluators", "must be 0 or 1");
         }
-        if !(run.max_seconds > 0.0) {
+        if run.max_seconds.is_nan() || run.max_seconds <= 0.0 {
             return invalid("max_seconds", "must be positive");
         }
-        if !(run.shutdown_grace_s > 0.0) || !(run.restart_backoff_s >= 0.0) || !(run.progress_every_s > 0.0) {
-            return invalid("shutdown_grace_s", "grace and progress period must be positive, backoff not negative");
+        // Each seconds field becomes a `Duration` or a deadline: finite, and named when wrong.
+        if !(run.shutdown_grace_s > 0.0 && run.shutdown_grace_s.is_finite()) {
+            return invalid("shutdown_grace_s", "must be a positive, finite number of seconds");
+        }
+        if !(run.restart_backoff_s >= 0.0 && run.restart_backoff_s.is_finite()) {
+            return invalid("restart_backoff_s", "must be a finite number of seconds, not negative");
+        }
+        if !(run.progress_every_s > 0.0 && run.progress_every_s.is_finite()) {
+            return invalid("progress_every_s", "must be a positive, finite number of seconds");
         }
         if !(run.hang_timeout_s >= 0.0 && run.hang_timeout_s.is_finite()) {
             return invalid("hang_timeout_s", "must be a finite number of seconds, 0 to turn the check off");
@@ -291,6 +298,152 @@ mod tests {
             apply_override(&mut t, bad).unwrap();
             let file: RunFile = toml::Value::Table(t).try_into().unwrap();
             assert!(file.validate().is_err(), "{bad} accepted");
+        }
+    }
+
+    /// Property tests (proptest): random edits of the real test config (`configs/test.toml`)
+    /// through the launcher's entry point (`RunFile::load` of a written file): a deleted
+    /// `[run]` key falls back to its default; an unknown key or section, a value of the
+    /// wrong type and an out-of-range number are refused with an error that names the key;
+    /// whatever is accepted satisfies every rule of `[run]`.
+    mod fuzz {
+        use super::*;
+        use proptest::prelude::*;
+
+        const TEST_CONFIG: &str = include_str!("../configs/test.toml");
+
+        /// The keys of `[run]`.
+        fn run_keys() -> Vec<String> {
+            let defaults = toml::Table::try_from(RunSection { id: Some("x".into()), ..RunSection::default() }).unwrap();
+            defaults.keys().cloned().collect()
+        }
+
+        #[derive(Debug, Clone)]
+        enum Edit {
+            /// Remove `[run]` key n.
+            Delete(usize),
+            /// Remove `task` from `[env]`.
+            DeleteTask,
+            /// Add an unknown key to `[run]`.
+            UnknownKey(u16),
+            /// Add an unknown top-level section.
+            UnknownSection(u16),
+            /// Give `[run]` key n a value no key of `[run]` has the type of.
+            WrongType(usize, u8),
+            /// Set `[run]` key n to a number.
+            Number(usize, toml::Value),
+        }
+
+        fn number() -> impl Strategy<Value = toml::Value> {
+            prop_oneof![
+                prop_oneof![Just(-5i64), Just(-1), Just(0), Just(1), Just(2), Just(64), Just(65), Just(i64::MAX), any::<i64>()]
+                    .prop_map(toml::Value::Integer),
+                prop_oneof![
+                    Just(f64::NAN),
+                    Just(f64::INFINITY),
+                    Just(f64::NEG_INFINITY),
+                    Just(-1.5),
+                    Just(0.0),
+                    Just(0.5),
+                    Just(1e300),
+                    any::<f64>()
+                ]
+                .prop_map(toml::Value::Float),
+            ]
+        }
+
+        fn edit() -> impl Strategy<Value = Edit> {
+            let keys = run_keys().len();
+            prop_oneof![
+                (0..keys).prop_map(Edit::Delete),
+                Just(Edit::DeleteTask),
+                any::<u16>().prop_map(Edit::UnknownKey),
+                any::<u16>().prop_map(Edit::UnknownSection),
+                (0..keys, 0u8..3).prop_map(|(k, t)| Edit::WrongType(k, t)),
+                (0..keys, number()).prop_map(|(k, v)| Edit::Number(k, v)),
+            ]
+        }
+
+        /// Every rule of `[run]` holds.
+        fn satisfies_the_rules(run: &RunSection) -> bool {
+            let seconds = |v: f64, zero_ok: bool| v.is_finite() && (v > 0.0 || (zero_ok && v == 0.0));
+            (1..=64).contains(&run.actors)
+                && run.evaluators <= 1
+                && run.max_seconds > 0.0
+                && seconds(run.shutdown_grace_s, false)
+                && seconds(run.restart_backoff_s, true)
+                && seconds(run.progress_every_s, false)
+                && seconds(run.hang_timeout_s, true)
+                && run.id.as_deref().is_none_or(|id| mmrl_shared::ipc::check_run_id(id).is_ok())
+        }
+
+        fn load(table: &toml::Table, case: u64) -> Result<(RunFile, toml::Table), ConfigError> {
+            let path = std::env::temp_dir().join(format!("mmrl-config-fuzz-{}-{case}.toml", std::process::id()));
+            std::fs::write(&path, toml::to_string(table).unwrap()).unwrap();
+            let loaded = RunFile::load(&path, &[]);
+            std::fs::remove_file(&path).ok();
+            loaded
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+            #[test]
+            fn random_edits_give_a_valid_run_section_or_an_error_naming_the_key(edit in edit(), case in any::<u64>()) {
+                let keys = run_keys();
+                let mut table: toml::Table = toml::from_str(TEST_CONFIG).unwrap();
+                let run = table.entry("run").or_insert_with(|| toml::Value::Table(toml::Table::new()));
+                let run = run.as_table_mut().unwrap();
+                // The key the error must name, and whether the edit must be refused.
+                let (named, must_fail) = match &edit {
+                    Edit::Delete(k) => {
+                        run.remove(&keys[*k]);
+                        (keys[*k].clone(), false)
+                    }
+                    Edit::DeleteTask => {
+                        table.get_mut("env").and_then(|e| e.as_table_mut()).unwrap().remove("task");
+                        ("task".to_string(), true)
+                    }
+                    Edit::UnknownKey(n) => {
+                        let key = format!("fuzz_key_{n}");
+                        run.insert(key.clone(), toml::Value::Integer(1));
+                        (key, true)
+                    }
+                    Edit::UnknownSection(n) => {
+                        let key = format!("fuzz_section_{n}");
+                        table.insert(key.clone(), toml::Value::Table(toml::Table::new()));
+                        (key, true)
+                    }
+                    Edit::WrongType(k, t) => {
+                        let value = match t {
+                            0 => toml::Value::Boolean(true),
+                            1 => toml::Value::Array(vec![toml::Value::Integer(1)]),
+                            _ => toml::Value::Table(toml::Table::from_iter([("a".to_string(), toml::Value::Integer(1))])),
+                        };
+                        run.insert(keys[*k].clone(), value);
+                        (keys[*k].clone(), true)
+                    }
+                    Edit::Number(k, value) => {
+                        run.insert(keys[*k].clone(), value.clone());
+                        (keys[*k].clone(), false)
+                    }
+                };
+                match load(&table, case) {
+                    Ok((file, _)) => {
+                        prop_assert!(!must_fail, "{:?} was accepted", edit);
+                        prop_assert!(satisfies_the_rules(&file.run), "{:?} accepted as {:?}", edit, file.run);
+                        if let Edit::Delete(k) = edit {
+                            let default = toml::Table::try_from(RunSection::default()).unwrap();
+                            let got = toml::Table::try_from(&file.run).unwrap();
+                            prop_assert_eq!(got.get(&keys[k]), default.get(&keys[k]), "{} is not its default", keys[k]);
+                        }
+                    }
+                    Err(err) => {
+                        let text = err.to_string();
+                        prop_assert!(text.contains(&named), "{:?}: the error does not name {}: {}", edit, named, text);
+                    }
+                }
+            }
         }
     }
 }

@@ -33,6 +33,11 @@ struct Args {
     /// or FAIL per check and exits 0 only if all pass.
     #[arg(long)]
     test: bool,
+    /// Check the config and exit: every process checks its own sections, as before a run,
+    /// in a scratch run directory removed afterwards. Starts no process of the run and
+    /// leaves no file; prints `mmrl: config ok: <spec>` (exit 0) or the error (exit 2).
+    #[arg(long)]
+    check: bool,
 }
 
 /// The repository's `deploy/configs/` folder (baked in at build time).
@@ -120,12 +125,34 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
     })
 }
 
+/// `--check`: prepares the run in a scratch folder, runs every process's check, removes
+/// the folder.
+fn check_only(mut args: Args) -> ExitCode {
+    let scratch = std::env::temp_dir().join(format!("mmrl-check-{}", std::process::id()));
+    args.overrides.push(format!("run.dir={}", toml::Value::String(scratch.display().to_string())));
+    let result = prepare(&args).and_then(|run| run.check());
+    std::fs::remove_dir_all(&scratch).ok();
+    match result {
+        Ok(spec_line) => {
+            println!("mmrl: config ok: {spec_line}");
+            ExitCode::SUCCESS
+        }
+        Err(err) => {
+            eprintln!("mmrl: {err:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    if args.check {
+        return check_only(args);
+    }
     let run = match prepare(&args) {
         Ok(run) => run,
         Err(err) => {

@@ -356,6 +356,31 @@ impl Run {
         Ok(command)
     }
 
+    /// Every process checks its own sections of the config, starting nothing that runs:
+    /// `mmrl-actor spec` (which also writes `spec.toml`), `mmrl-replay --check`,
+    /// `mmrl-learner --check`. Returns the spec line, or the first refusal with its
+    /// owner's message (which names the key).
+    pub fn check(&self) -> Result<String> {
+        let config = self.dir.join("config.toml");
+        let spec = self.spec_path();
+        let spec_line = self.preflight(
+            "mmrl-actor",
+            &self.binaries.actor,
+            &["spec".as_ref(), "--config".as_ref(), config.as_os_str(), "--out".as_ref(), spec.as_os_str()],
+        )?;
+        self.preflight(
+            "mmrl-replay",
+            &self.binaries.replay,
+            &["--check".as_ref(), "--run-id".as_ref(), self.id.as_ref(), "--spec".as_ref(), spec.as_os_str(), "--config".as_ref(), self.replay_config.as_os_str()],
+        )?;
+        self.preflight(
+            "mmrl-learner",
+            &self.binaries.learner,
+            &["--check".as_ref(), "--config".as_ref(), self.learner_config.as_os_str(), "--run-dir".as_ref(), self.dir.as_os_str(), "--spec".as_ref(), spec.as_os_str()],
+        )?;
+        Ok(spec_line)
+    }
+
     /// Runs a checking command before the run starts; fails with its output.
     fn preflight(&self, what: &str, program: &Path, args: &[&std::ffi::OsStr]) -> Result<String> {
         let out = std::process::Command::new(program)
@@ -402,24 +427,8 @@ fn plot_learning_curve(run_dir: &Path) {
 pub async fn run(run: Run) -> Result<bool> {
     let started = Instant::now();
     let settings = run.file.run.clone();
-    let config = run.dir.join("config.toml");
     // Every process checks its own sections before anything starts.
-    let spec_line = run.preflight(
-        "mmrl-actor",
-        &run.binaries.actor,
-        &["spec".as_ref(), "--config".as_ref(), config.as_os_str(), "--out".as_ref(), run.spec_path().as_os_str()],
-    )?;
-    let spec = run.spec_path();
-    run.preflight(
-        "mmrl-replay",
-        &run.binaries.replay,
-        &["--check".as_ref(), "--run-id".as_ref(), run.id.as_ref(), "--spec".as_ref(), spec.as_os_str(), "--config".as_ref(), run.replay_config.as_os_str()],
-    )?;
-    run.preflight(
-        "mmrl-learner",
-        &run.binaries.learner,
-        &["--check".as_ref(), "--config".as_ref(), run.learner_config.as_os_str(), "--run-dir".as_ref(), run.dir.as_os_str(), "--spec".as_ref(), spec.as_os_str()],
-    )?;
+    let spec_line = run.check()?;
     println!("mmrl: run {} in {}", run.id, run.dir.display());
     println!("mmrl: {spec_line}");
     mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
