@@ -11,8 +11,9 @@ its processes and files:
   learner_torn     bytes flipped in the learner's latest checkpoint, then SIGKILL of the
                    learner (the resume must refuse it and use the previous one)
 
-Recovery time (from the injection): actor = until the restarted actor completed its first
-episode (an upper bound on its first stored step); learner = until the replay serves
+Recovery time (from the injection): actor = until the restarted actor's first
+`actor/env_steps_per_s` report (it is stepping and publishing; the report comes every 10 s,
+so this is an upper bound); learner = until the replay serves
 samples again after the restart; replay = until the restarted replay stores new steps and
 serves samples (actors and learner reconnected). A fault is survived when it recovers
 within 90 s and the run goes on. Steps lost: for replay restarts, the inserts counter seen
@@ -26,8 +27,10 @@ Only the Python standard library; prints a table and a final `RESULT soak ...` l
 
 import argparse
 import csv
+import datetime
 import os
 import random
+import re
 import signal
 import statistics
 import subprocess
@@ -97,12 +100,26 @@ def find(parent: int, kind: str, index=None):
     return None
 
 
+ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def log_time(line: str):
+    """The Unix time of a tracing log line (`2026-12-13T04:58:19.463045Z ...`)."""
+    try:
+        stamp = line.split()[0].rstrip("Z")
+        return datetime.datetime.fromisoformat(stamp).replace(tzinfo=datetime.timezone.utc).timestamp()
+    except (IndexError, ValueError):
+        return None
+
+
 def read_csv(path: Path):
+    """The complete rows of a CSV file being appended to (a half-written last row is left out)."""
     try:
         with open(path, newline="") as f:
-            return list(csv.DictReader(f))
+            rows = list(csv.DictReader(f))
     except OSError:
         return []
+    return [r for r in rows if None not in r.values() and all(v != "" for v in r.values())]
 
 
 class Soak:
@@ -206,10 +223,21 @@ class Soak:
             event.update(survived=False, why="not restarted")
             return event
         if kind == "actor":
+            log = self.dir / "logs" / f"{name}.log"
+
             def productive():
-                for row in read_csv(self.dir / "episodes.csv"):
-                    if row["actor"] == str(index) and self.t_start + float(row["wall_s"]) > t_restart:
-                        return time.time()
+                # The restarted actor's first `actor/env_steps_per_s` report (it steps and
+                # publishes; reported every 10 s, so this is an upper bound).
+                try:
+                    text = ANSI.sub("", log.read_text(errors="replace"))
+                except OSError:
+                    return None
+                for line in text.splitlines():
+                    if "actor/env_steps_per_s" not in line:
+                        continue
+                    stamp = log_time(line)
+                    if stamp and stamp > t_restart:
+                        return stamp
                 return None
             t_ok = self.wait(f"{name} productive", productive, RECOVERY_LIMIT_S)
         else:

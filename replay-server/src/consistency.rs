@@ -80,6 +80,14 @@ impl Table {
                 report.problem(format!("step {id}: its slot holds step {}", meta.id));
                 continue;
             }
+            // The table marks the last stored step of an episode it closes (a dead actor,
+            // a gap) TRUNCATED after the insert; on a FIRST step (a one-step episode) that
+            // mark meets a flag an actor may not send with it: check what was inserted.
+            let inserted_flags = if meta.flags & step_flags::FIRST != 0 {
+                meta.flags & !step_flags::TRUNCATED
+            } else {
+                meta.flags
+            };
             let header = StepHeader {
                 schema_version: SCHEMA_VERSION,
                 actor: meta.actor,
@@ -90,7 +98,7 @@ impl Table {
                 layout_hash: self.spec.layout_hash,
                 reward: meta.reward,
                 discount: meta.discount,
-                flags: meta.flags,
+                flags: inserted_flags,
                 reserved: [0; 7],
             };
             // SAFETY: under the table lock; no insert can rewrite the slot meanwhile.
@@ -289,6 +297,10 @@ mod tests {
         }
         // Actor 1 "dies": its open episode ends as truncated.
         assert_eq!(table.close_actor(1), 1);
+        // Actor 2 dies right after the first step of an episode: a one-step episode,
+        // FIRST and (by the table) TRUNCATED, is consistent.
+        insert(&table, 2, 0, 0, step_flags::FIRST);
+        assert_eq!(table.close_actor(2), 1);
         insert(&table, 0, 1, 0, step_flags::FIRST);
         let report = table.check_consistency();
         assert!(report.is_consistent(), "{report}");
@@ -299,7 +311,7 @@ mod tests {
                 report.truncated,
                 report.open_episodes
             ),
-            (13, 2, 1, 1)
+            (14, 3, 2, 1)
         );
         assert!(report.items >= 8, "{report}");
 

@@ -8,6 +8,7 @@
 //! checks every stored window of the final checkpoint), and no shared-memory file is left.
 //!
 //! It uses the binaries of the workspace's test build, like `launcher.rs`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a failed step is a failed test
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
