@@ -1,5 +1,5 @@
 //! The [`Agent`] trait every learner agent implements (MERL-family DDPG in
-//! [`crate::merl`], SAC in [`crate::sac`]), its [`Metrics`], and the checkpoint format
+//! [`crate::merl`], SAC in [`crate::sac`], CoRAL on sub-sequences in [`crate::coral`]), its [`Metrics`], and the checkpoint format
 //! they share: one `agent.safetensors` with every tensor (networks, targets, optimiser
 //! moments), one `state.json` with the counters and one `checksums` manifest (length and
 //! CRC-32 of both, and a CRC of the manifest itself), written to a temporary folder,
@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
 
 use crate::batch::Batch;
+use crate::sequences::SequenceBatch;
 
 /// Named scalars of one update, in a fixed order per agent.
 pub type Metrics = Vec<(&'static str, f64)>;
@@ -50,6 +51,16 @@ pub trait Agent {
     fn save(&self, dir: &Path) -> Result<(), AgentError>;
     /// Restores a checkpoint folder written by `save` of the same config.
     fn load(&mut self, dir: &Path) -> Result<(), AgentError>;
+    /// The sub-sequence length when the agent trains on `Sequences` batches (CoRAL);
+    /// None for agents that train on n-step transitions.
+    fn sequence_len(&self) -> Option<usize> {
+        None
+    }
+    /// One gradient update on a batch of sub-sequences (agents whose
+    /// [`Agent::sequence_len`] is set).
+    fn update_sequences(&mut self, _batch: &SequenceBatch) -> Result<Metrics, AgentError> {
+        Err(AgentError::BatchMissing("n-step transitions (this agent does not train on sub-sequences)"))
+    }
 }
 
 /// The counters of a checkpoint (`state.json`).

@@ -58,6 +58,10 @@ impl LearnerConfig {
                 (merl.ddpg.batch_size, merl.ddpg.n_step, merl.ddpg.gamma)
             }
             AgentConfig::SacState(sac) => (sac.batch_size, sac.n_step, sac.gamma),
+            AgentConfig::Coral(coral) => {
+                coral.validate()?;
+                (coral.batch_size, 1, coral.sac.gamma)
+            }
         };
         if batch == 0 || n_step == 0 {
             return invalid("batch_size and n_step must be at least 1");
@@ -81,6 +85,9 @@ pub enum AgentConfig {
     Merl(MerlConfig),
     /// State-based SAC ([`crate::sac`]).
     SacState(SacConfig),
+    /// CoRAL: an RSSM representation with per-modality losses and SAC on its latent
+    /// ([`crate::coral`]); trained on sub-sequences.
+    Coral(CoralConfig),
 }
 
 impl Default for AgentConfig {
@@ -221,6 +228,244 @@ impl Default for SacConfig {
     }
 }
 
+/// Which objective trains the RSSM (CoRAL §3.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CoralObjective {
+    /// V-CoRAL (equation 3): per-modality terms on the posterior state, KL balancing
+    /// (0.8) with free nats (1).
+    Variational,
+    /// P-CoRAL (equation 4): per-modality terms predict one step ahead from the prior
+    /// sample, KL scaled by β = 0.001.
+    Predictive,
+}
+
+/// The self-supervised loss of one modality.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModalityLoss {
+    /// Gaussian likelihood with fixed variance 1 (image: the up-conv decoder on 64×64;
+    /// proprio: a 3 × 400 MLP).
+    Reconstruction,
+    /// Symmetric InfoNCE with score `exp(ρ_o(e)ᵀ ρ_z(z) / λ)` over all `batch × length`
+    /// pairs of the batch.
+    Contrastive,
+}
+
+/// The KL term of the RSSM objective.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KlConfig {
+    /// Scale of the whole term; V-CoRAL 1; P-CoRAL 2β = 0.002 with balance 0.5, which
+    /// gives both sides β·KL's gradient (β = 0.001, Appendix B.2).
+    pub scale: f64,
+    /// KL balancing α (DreamerV2): α·KL(sg(q) ‖ p) + (1 − α)·KL(q ‖ sg(p)); V-CoRAL 0.8,
+    /// P-CoRAL 0.5 (no balancing).
+    pub balance: f64,
+    /// Free nats: each side is clipped from below at this many nats per step (DreamerV3's
+    /// free bits) so no gradient flows below it; V-CoRAL 1, P-CoRAL 0.
+    pub free_nats: f64,
+}
+
+impl KlConfig {
+    /// The paper's KL settings for an objective (Appendix B.2).
+    pub fn paper(objective: CoralObjective) -> Self {
+        match objective {
+            CoralObjective::Variational => KlConfig { scale: 1.0, balance: 0.8, free_nats: 1.0 },
+            CoralObjective::Predictive => KlConfig { scale: 2.0 * 0.001, balance: 0.5, free_nats: 0.0 },
+        }
+    }
+}
+
+/// The InfoNCE score function's projections (Appendix B.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContrastiveConfig {
+    /// Dimension both projections map to; paper: 50.
+    pub projection_dim: i64,
+    /// Hidden layers of ρ_z (the latent-state projection); paper: 2.
+    pub state_layers: usize,
+    /// Units of ρ_z; paper: 256.
+    pub state_hidden_dim: i64,
+    /// Initial value of the learnable λ dividing the scores; 1.
+    pub initial_temperature: f64,
+}
+
+impl Default for ContrastiveConfig {
+    fn default() -> Self {
+        ContrastiveConfig { projection_dim: 50, state_layers: 2, state_hidden_dim: 256, initial_temperature: 1.0 }
+    }
+}
+
+/// Decoders and the reward head (Appendix B.1, B.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CoralHeadsConfig {
+    /// Hidden layers of the proprio decoder; paper (DMC): 3.
+    pub proprio_decoder_layers: usize,
+    /// Units of the proprio decoder; paper (DMC): 400.
+    pub proprio_decoder_hidden_dim: i64,
+    /// Hidden layers of the reward predictor; paper (model-free): 2.
+    pub reward_layers: usize,
+    /// Units of the reward predictor; paper (model-free): 128.
+    pub reward_hidden_dim: i64,
+}
+
+impl Default for CoralHeadsConfig {
+    fn default() -> Self {
+        CoralHeadsConfig { proprio_decoder_layers: 3, proprio_decoder_hidden_dim: 400, reward_layers: 2, reward_hidden_dim: 128 }
+    }
+}
+
+/// Adam of the representation (Appendix B.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CoralModelOptimConfig {
+    /// Learning rate; paper: 3e-4.
+    pub lr: f64,
+    /// β1; the paper lists 0.99.
+    pub beta1: f64,
+    /// β2; the paper lists 0.9.
+    pub beta2: f64,
+    /// ε; paper: 1e-8.
+    pub eps: f64,
+    /// Gradient norm clip; paper: 10.
+    pub grad_clip: f64,
+}
+
+impl Default for CoralModelOptimConfig {
+    fn default() -> Self {
+        CoralModelOptimConfig { lr: 3e-4, beta1: 0.99, beta2: 0.9, eps: 1e-8, grad_clip: 10.0 }
+    }
+}
+
+/// SAC on `[h_t, mean of s_t]` (Table 3, DMC column).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CoralSacConfig {
+    /// The twin critics; paper: 3 × 1024, tanh.
+    pub critic: mmrl_shared::nets::rssm::HeadConfig,
+    /// Discount γ; paper: 0.99.
+    pub gamma: f32,
+    /// Polyak rate of the target critics, 1 − decay; paper decay 0.995.
+    pub tau: f64,
+    /// Actor learning rate; paper: 1e-3.
+    pub actor_lr: f64,
+    /// Critic learning rate; paper: 1e-3.
+    pub critic_lr: f64,
+    /// Temperature learning rate; paper: 1e-3.
+    pub alpha_lr: f64,
+    /// Actor gradient norm clip; paper: 10.
+    pub actor_grad_clip: f64,
+    /// Critic gradient norm clip; paper: 100.
+    pub critic_grad_clip: f64,
+    /// Initial temperature α; paper: 0.1.
+    pub initial_temperature: f64,
+    /// Target entropy per action dimension (× |A|); paper: −1.
+    pub target_entropy_per_dim: f64,
+}
+
+impl Default for CoralSacConfig {
+    fn default() -> Self {
+        CoralSacConfig {
+            critic: mmrl_shared::nets::rssm::HeadConfig {
+                activation: mmrl_shared::nets::rssm::Activation::Tanh,
+                ..Default::default()
+            },
+            gamma: 0.99,
+            tau: 0.005,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            alpha_lr: 1e-3,
+            actor_grad_clip: 10.0,
+            critic_grad_clip: 100.0,
+            initial_temperature: 0.1,
+            target_entropy_per_dim: -1.0,
+        }
+    }
+}
+
+/// CoRAL (model-free). The paper's variants are these switches:
+/// V-CoRAL `objective = variational`, `image_loss = contrastive`,
+/// `proprio_loss = reconstruction`; P-CoRAL the same with `objective = predictive`;
+/// Same-Loss `proprio_loss = contrastive`; reconstruction for both (Dreamer-like)
+/// `image_loss = proprio_loss = reconstruction`; Img-Only `network.modalities = [image]`;
+/// Concat Img-Only plus `network.concat_proprio = true`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CoralConfig {
+    /// Encoders, RSSM and actor (shared with the actors).
+    pub network: mmrl_shared::nets::rssm::CoralNetworkConfig,
+    /// V-CoRAL or P-CoRAL.
+    pub objective: CoralObjective,
+    /// The image's loss; CoRAL: contrastive.
+    pub image_loss: ModalityLoss,
+    /// The proprio's loss; CoRAL: reconstruction.
+    pub proprio_loss: ModalityLoss,
+    /// The KL term; absent: the paper's setting for the objective ([`KlConfig::paper`]).
+    pub kl: Option<KlConfig>,
+    /// InfoNCE projections.
+    pub contrastive: ContrastiveConfig,
+    /// Decoders and reward head.
+    pub heads: CoralHeadsConfig,
+    /// Adam of the representation.
+    pub model_optim: CoralModelOptimConfig,
+    /// SAC on the latent.
+    pub sac: CoralSacConfig,
+    /// Sub-sequences per batch; paper (model-free): 32.
+    pub batch_size: usize,
+    /// Length of each sub-sequence; paper (model-free): 32.
+    pub sequence_len: usize,
+}
+
+impl Default for CoralConfig {
+    fn default() -> Self {
+        CoralConfig {
+            network: Default::default(),
+            objective: CoralObjective::Variational,
+            image_loss: ModalityLoss::Contrastive,
+            proprio_loss: ModalityLoss::Reconstruction,
+            kl: None,
+            contrastive: ContrastiveConfig::default(),
+            heads: CoralHeadsConfig::default(),
+            model_optim: CoralModelOptimConfig::default(),
+            sac: CoralSacConfig::default(),
+            batch_size: 32,
+            sequence_len: 32,
+        }
+    }
+}
+
+impl CoralConfig {
+    /// The KL settings in force.
+    pub fn kl(&self) -> KlConfig {
+        self.kl.clone().unwrap_or_else(|| KlConfig::paper(self.objective))
+    }
+
+    /// Checks what serde cannot.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |text: &str| Err(ConfigError::Invalid(text.to_string()));
+        self.network.validate().map_err(|e| ConfigError::Invalid(format!("agent.network: {e}")))?;
+        if self.sequence_len < 2 {
+            return invalid("agent.sequence_len must be at least 2 (SAC learns from steps t → t+1)");
+        }
+        let kl = self.kl();
+        if !(0.0..=1.0).contains(&kl.balance) || kl.scale < 0.0 || kl.free_nats < 0.0 {
+            return invalid("agent.kl: balance in [0, 1], scale and free_nats at least 0");
+        }
+        if !(0.0..=1.0).contains(&self.sac.tau) {
+            return invalid("agent.sac.tau must be in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.sac.gamma) {
+            return invalid("agent.sac.gamma must be in [0, 1]");
+        }
+        if self.contrastive.initial_temperature <= 0.0 {
+            return invalid("agent.contrastive.initial_temperature must be positive");
+        }
+        Ok(())
+    }
+}
+
 /// The loop around the agent.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -314,6 +559,23 @@ mod tests {
         assert!(matches!(preset("sac-state").agent, AgentConfig::SacState(_)));
         let AgentConfig::Merl(cpu) = preset("merl-cpu").agent else { panic!("cpu") };
         assert!(cpu.network.mlp.hidden_dim <= 256);
+    }
+
+    #[test]
+    fn coral_presets_and_defaults() {
+        let AgentConfig::Coral(coral) = preset("coral").agent else { panic!("coral") };
+        assert_eq!(coral, CoralConfig::default(), "the preset spells out the paper's values");
+        assert_eq!((coral.batch_size, coral.sequence_len), (32, 32));
+        assert_eq!(coral.network.rssm.deter_dim, 200);
+        assert_eq!(coral.kl(), KlConfig { scale: 1.0, balance: 0.8, free_nats: 1.0 });
+        let predictive = CoralConfig { objective: CoralObjective::Predictive, ..coral.clone() };
+        assert_eq!(predictive.kl().scale * predictive.kl().balance, 0.001, "β = 0.001");
+        let AgentConfig::Coral(cpu) = preset("coral-cpu").agent else { panic!("coral-cpu") };
+        assert!(cpu.network.rssm.deter_dim < 200 && cpu.network.encoder.conv_depth < 32);
+        let err = LearnerConfig::from_toml("[agent]\nkind = \"coral\"\nsequence_len = 1\n").unwrap_err();
+        assert!(err.to_string().contains("sequence_len"), "{err}");
+        let err = LearnerConfig::from_toml("[agent]\nkind = \"coral\"\n[agent.network]\nconcat_proprio = true\n").unwrap_err();
+        assert!(err.to_string().contains("concat_proprio"), "{err}");
     }
 
     #[test]

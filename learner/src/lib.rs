@@ -1,15 +1,18 @@
 //! mmrl-learner: the learner process's library. Agents ([`merl`] for MERL, DrQ-v2 and
-//! DDPG-state through its switches; [`sac`] for SAC-state) behind the [`agent::Agent`]
-//! trait, the batch format ([`batch`]), the optimiser ([`optim`]), the update loop with
+//! DDPG-state through its switches; [`sac`] for SAC-state; [`coral`] for CoRAL, trained on
+//! sub-sequences) behind the [`agent::Agent`] trait, the batch formats ([`batch`],
+//! [`sequences`]), the optimiser ([`optim`]), the update loop with
 //! metrics, weight publishing and checkpoints ([`run`]), and a small synthetic
 //! two-modality task for the learning test and benchmarks ([`synthetic`]).
 
 pub mod agent;
 pub mod batch;
 pub mod config;
+pub mod coral;
 pub mod merl;
 pub mod optim;
 pub mod synthetic;
 pub mod replay_client;
 pub mod run;
 pub mod sac;
+pub mod sequences;

@@ -14,6 +14,8 @@ use clap::Parser;
 use mmrl_learner::agent::Agent;
 use mmrl_learner::batch::BatchSpec;
 use mmrl_learner::config::{AgentConfig, LearnerConfig};
+use mmrl_learner::coral::CoralAgent;
+use mmrl_learner::sequences::{MovingTargetTask, SequenceSource, SequenceSpec};
 use mmrl_learner::merl::MerlAgent;
 use mmrl_learner::replay_client::{self, BatchSource, ReplaySource, WeightsVersion};
 use mmrl_learner::run::{checkpoint_dir, train};
@@ -25,7 +27,7 @@ use mmrl_shared::wire::EnvSpec;
 
 /// Command line.
 #[derive(Debug, Parser)]
-#[command(name = "mmrl-learner", about = "mmrl learner: MERL, DrQ-v2, DDPG-state, SAC-state")]
+#[command(name = "mmrl-learner", about = "mmrl learner: MERL, DrQ-v2, DDPG-state, SAC-state, CoRAL")]
 struct Cli {
     /// Learner config (TOML, a `LearnerConfig`).
     #[arg(long)]
@@ -63,10 +65,23 @@ fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
     mmrl_shared::spec_file::SpecFile::read(path).context("reading the run's spec file")
 }
 
-fn build_agent(config: &AgentConfig, dims: &ObsDims, device: tch::Device, seed: u64) -> anyhow::Result<Box<dyn Agent>> {
+/// Builds the configured agent; `dims.image` is the stacked image of `frame_stack` frames.
+fn build_agent(
+    config: &AgentConfig,
+    dims: &ObsDims,
+    frame_stack: i64,
+    device: tch::Device,
+    seed: u64,
+) -> anyhow::Result<Box<dyn Agent>> {
     Ok(match config {
         AgentConfig::Merl(merl) => Box::new(MerlAgent::new(merl, dims, device, seed).context("building the MERL agent")?),
         AgentConfig::SacState(sac) => Box::new(SacAgent::new(sac, dims, device, seed).context("building the SAC agent")?),
+        AgentConfig::Coral(coral) => {
+            // The RSSM takes single frames (the replay's sequences carry no stacks).
+            let (stacked, h, w) = dims.image.unwrap_or((3, 64, 64));
+            let frame = ObsDims { image: Some((stacked / frame_stack.max(1), h, w)), ..*dims };
+            Box::new(CoralAgent::new(coral, &frame, device, seed).context("building the CoRAL agent")?)
+        }
     })
 }
 
@@ -113,8 +128,9 @@ fn main() -> anyhow::Result<()> {
     let device = config.run.tch_device()?;
     if cli.check {
         if let Some(spec_path) = &cli.spec {
-            let dims = ObsDims::from_spec(&read_spec(spec_path)?);
-            build_agent(&config.agent, &dims, tch::Device::Cpu, config.run.seed)?;
+            let spec = read_spec(spec_path)?;
+            let dims = ObsDims::from_spec(&spec);
+            build_agent(&config.agent, &dims, i64::from(spec.frame_stack), tch::Device::Cpu, config.run.seed)?;
         }
         println!("learner config ok");
         return Ok(());
@@ -126,13 +142,19 @@ fn main() -> anyhow::Result<()> {
     let (batch, n_step, gamma, modalities) = match &config.agent {
         AgentConfig::Merl(m) => (m.ddpg.batch_size, m.ddpg.n_step, m.ddpg.gamma, m.network.modalities.clone()),
         AgentConfig::SacState(s) => (s.batch_size, s.n_step, s.gamma, s.modalities.clone()),
+        AgentConfig::Coral(c) => (c.batch_size, 1, c.sac.gamma, c.network.modalities.clone()),
     };
 
     // Weights go out through replay_client::publish_weights only.
     let (mut source, mut agent, env_hash, publisher): (Box<dyn BatchSource>, Box<dyn Agent>, u64, _) =
-        if cli.synthetic {
+        if cli.synthetic && matches!(config.agent, AgentConfig::Coral(_)) {
+            let task = MovingTargetTask::default();
+            let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
+            let len = agent.sequence_len().unwrap_or(2) as i64;
+            (Box::new(SequenceSource::new(task, 256, 64, batch as i64, len, config.run.seed)), agent, 0, None)
+        } else if cli.synthetic {
             let task = DrawnTargetTask::default();
-            let agent = build_agent(&config.agent, &task.dims(), device, config.run.seed)?;
+            let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
             (Box::new(SyntheticSource::new(task, 8192, batch as i64, config.run.seed as i64)), agent, 0, None)
         } else {
             let (Some(run_id), Some(spec_path)) = (&cli.run_id, &cli.spec) else {
@@ -140,17 +162,27 @@ fn main() -> anyhow::Result<()> {
             };
             let spec = read_spec(spec_path)?;
             let dims = ObsDims::from_spec(&spec);
-            let agent = build_agent(&config.agent, &dims, device, config.run.seed)?;
+            let agent = build_agent(&config.agent, &dims, i64::from(spec.frame_stack), device, config.run.seed)?;
             let limits = RunLimits { actors: cli.actors, evaluators: cli.evaluators };
             let ipc = RunIpc::join(run_id, "learner", limits).context("joining the run")?;
             let parameters = agent.actor_weights()?.len();
             let publisher =
                 replay_client::weights_publisher(&ipc, parameters).context("opening the weights publisher")?;
+            let sequence_spec = agent.sequence_len().map(|len| SequenceSpec {
+                batch,
+                len,
+                dims: ObsDims { image: Some((i64::from(spec.image_channels), dims.image.map_or(0, |d| d.1), dims.image.map_or(0, |d| d.2))), ..dims },
+                modalities: modalities.clone(),
+                layout_hash: spec.layout_hash,
+            });
             let batch_spec = BatchSpec { batch, dims, modalities, layout_hash: spec.layout_hash };
             let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
-            let source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout)
+            let mut source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout)
                 .context("connecting to the replay server")?
                 .with_stop(mmrl_shared::signals::flag());
+            if let Some(sequence_spec) = sequence_spec {
+                source = source.with_sequences(sequence_spec);
+            }
             (Box::new(source), agent, spec.layout_hash, Some(publisher))
         };
     if cli.resume {

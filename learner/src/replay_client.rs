@@ -1,6 +1,7 @@
 //! The learner's side of the replay server over iceoryx2 (`mmrl_shared::ipc`): sample
 //! requests for n-step transitions, parsed into [`Batch`]es by
-//! [`crate::batch::parse_transitions`]; the replay's stats (inserted steps, for σ
+//! [`crate::batch::parse_transitions`], and for sub-sequences (CoRAL), parsed into
+//! [`SequenceBatch`]es by [`crate::sequences::parse_sequences`]; the replay's stats (inserted steps, for σ
 //! schedules and metrics); and weight publishing to the actors ([`publish_weights`], the
 //! one function that puts weights on the wire).
 
@@ -16,6 +17,7 @@ use mmrl_shared::wire::{
 };
 
 use crate::batch::{Batch, BatchError, BatchSpec, parse_transitions};
+use crate::sequences::{SequenceBatch, SequenceSpec, parse_sequences};
 
 /// Why talking to the replay failed.
 #[derive(Debug, thiserror::Error)]
@@ -32,13 +34,22 @@ pub enum ReplayError {
     Batch(#[from] BatchError),
     #[error("weights publish failed: {0}")]
     Publish(String),
+    #[error("this batch source does not serve {0}")]
+    Unsupported(&'static str),
 }
+
+/// Parses one batch response (header and bytes) into a batch of some kind.
+type ParseFn<'a, T> = dyn Fn(&BatchHeader, &[u8]) -> Result<T, BatchError> + 'a;
 
 /// Where batches come from: the replay server, or a generator in-process (tests,
 /// benchmarks).
 pub trait BatchSource {
     /// The next batch (blocking up to the source's timeout).
     fn next_batch(&mut self) -> Result<Batch, ReplayError>;
+    /// The next batch of sub-sequences (CoRAL), for sources that serve them.
+    fn next_sequences(&mut self) -> Result<SequenceBatch, ReplayError> {
+        Err(ReplayError::Unsupported("sub-sequences"))
+    }
     /// Env steps inserted so far, as far as the source knows.
     fn env_steps(&mut self) -> u64;
     /// The replay's latest stats, when the source has a replay.
@@ -53,6 +64,7 @@ pub struct ReplaySource {
     client: Client<Service, SampleRequest, (), [u8], BatchHeader>,
     stats: Subscriber<Service, ReplayStats, ()>,
     spec: BatchSpec,
+    sequences: Option<SequenceSpec>,
     n_step: u32,
     gamma: f32,
     timeout: Duration,
@@ -83,7 +95,19 @@ impl ReplaySource {
         let stats_service = ipc.replay_stats()?;
         let stats_label = stats_service.name().to_string();
         let stats = ipc::port(&stats_label, "subscriber", stats_service.subscriber_builder().create())?;
-        Ok(ReplaySource { ipc, client, stats, spec, n_step, gamma, timeout, next_id: 1, last_stats: None, stop: None })
+        Ok(ReplaySource {
+            ipc,
+            client,
+            stats,
+            spec,
+            sequences: None,
+            n_step,
+            gamma,
+            timeout,
+            next_id: 1,
+            last_stats: None,
+            stop: None,
+        })
     }
 
     /// The latest replay stats seen.
@@ -92,6 +116,12 @@ impl ReplaySource {
             self.last_stats = Some(*sample);
         }
         self.last_stats
+    }
+
+    /// Makes [`BatchSource::next_sequences`] ask the replay for sub-sequences of `spec`.
+    pub fn with_sequences(mut self, spec: SequenceSpec) -> Self {
+        self.sequences = Some(spec);
+        self
     }
 
     /// Makes waiting for a batch give up (with [`ReplayError::Stopped`]) once `stop` is set.
@@ -108,7 +138,11 @@ impl ReplaySource {
     /// server answered TIMEOUT. A request sent while no server is connected (the replay
     /// server still starting, or restarting) reaches nobody: it waits for a server and
     /// sends again.
-    fn request_once(&mut self, request: &SampleRequest) -> Result<Option<Batch>, ReplayError> {
+    fn request_once<T>(
+        &mut self,
+        request: &SampleRequest,
+        parse: &ParseFn<'_, T>,
+    ) -> Result<Option<T>, ReplayError> {
         let pending = loop {
             if self.stopped() {
                 return Err(ReplayError::Stopped);
@@ -129,7 +163,7 @@ impl ReplaySource {
             match pending.receive() {
                 Ok(Some(response)) => {
                     let header = *response.user_header();
-                    return match parse_transitions(&header, response.payload(), &self.spec) {
+                    return match parse(&header, response.payload()) {
                         Ok(batch) => Ok(Some(batch)),
                         Err(BatchError::Timeout) => Ok(None),
                         Err(e) => Err(e.into()),
@@ -139,7 +173,7 @@ impl ReplaySource {
                 // one does not know it): send it again to whichever server is there.
                 Ok(None) if !pending.is_connected() && !pending.has_response() => {
                     tracing::warn!("learner/replay_lost: the replay server dropped the request; sending it again");
-                    return self.request_once(request);
+                    return self.request_once(request, parse);
                 }
                 Ok(None) => {}
                 Err(e) => return Err(ReplayError::Send(format!("{e:?}"))),
@@ -176,9 +210,48 @@ impl BatchSource for ReplaySource {
             layout_hash: self.spec.layout_hash,
         };
         self.next_id += 1;
+        let spec = self.spec.clone();
+        self.request_until_served(&request, &|header, bytes| parse_transitions(header, bytes, &spec))
+    }
+
+    fn next_sequences(&mut self) -> Result<SequenceBatch, ReplayError> {
+        let spec = self.sequences.clone().ok_or(ReplayError::Unsupported("sub-sequences (no sequence spec given)"))?;
+        let request = SampleRequest {
+            schema_version: SCHEMA_VERSION,
+            kind: sample_kind::SEQUENCES,
+            batch: spec.batch as u32,
+            n_step: 0,
+            sequence_len: spec.len as u32,
+            timeout_ms: self.timeout.as_millis().min(u128::from(u32::MAX)) as u32,
+            gamma: 0.0,
+            reserved: 0,
+            request_id: self.next_id,
+            layout_hash: spec.layout_hash,
+        };
+        self.next_id += 1;
+        self.request_until_served(&request, &|header, bytes| parse_sequences(header, bytes, &spec))
+    }
+
+    fn env_steps(&mut self) -> u64 {
+        self.stats().map_or(0, |stats| stats.inserts)
+    }
+
+    fn replay_stats(&mut self) -> Option<ReplayStats> {
+        self.stats()
+    }
+}
+
+impl ReplaySource {
+    /// Sends `request` until the replay serves it (a TIMEOUT answer, the rate limiter
+    /// holding it back, is asked again).
+    fn request_until_served<T>(
+        &mut self,
+        request: &SampleRequest,
+        parse: &ParseFn<'_, T>,
+    ) -> Result<T, ReplayError> {
         let mut last_log = Instant::now();
         loop {
-            match self.request_once(&request)? {
+            match self.request_once(request, parse)? {
                 Some(batch) => return Ok(batch),
                 // The rate limiter held the request past its timeout (the table is below
                 // `min_size_to_sample`, or the learner is ahead of the actors): ask again.
@@ -190,14 +263,6 @@ impl BatchSource for ReplaySource {
                 }
             }
         }
-    }
-
-    fn env_steps(&mut self) -> u64 {
-        self.stats().map_or(0, |stats| stats.inserts)
-    }
-
-    fn replay_stats(&mut self) -> Option<ReplayStats> {
-        self.stats()
     }
 }
 

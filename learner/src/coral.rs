@@ -1,0 +1,1170 @@
+//! CoRAL, model-free (Becker et al., "Combining Reconstruction and Contrastive Methods for
+//! Multimodal Representations in RL", §3 and Appendix B): an RSSM
+//! ([`mmrl_shared::nets::rssm`]) trained on sub-sequences with one self-supervised loss
+//! per modality (Gaussian reconstruction or symmetric InfoNCE), a reward head and a KL
+//! term, and SAC on `[h_t, mean of s_t]` with the representation cut from the actor's and
+//! critics' graphs.
+//!
+//! Each update, in the paper's alternating order: (1) the representation — V-CoRAL
+//! scores/decodes the posterior sample of step t (equation 3) with KL balancing and free
+//! nats, P-CoRAL the prior sample of step t, i.e. a one-step prediction from `z_{t−1}`
+//! (equation 4), with β·KL; (2) the critics on the steps `t → t+1` of the sub-sequences
+//! (reward and discount of step t+1, the action stored with step t+1); (3) the actor and
+//! the temperature; (4) the Polyak target. Gradient norms are clipped per optimiser.
+//!
+//! VarStores: `policy` (the actor-side [`CoralPolicyNet`]: encoders, RSSM, Concat
+//! projection, actor — its flat weights go to the actors), `model` (decoders, InfoNCE
+//! projections and temperatures, reward head), `critic` and `target` (twin tanh MLPs,
+//! Concat projection). Randomness is reseeded per update from `(seed, update index)`.
+
+use std::path::Path;
+
+use mmrl_shared::nets::rssm::{
+    ConvDecoder, CoralPolicyNet, DenseNet, Gaussian, Rollout, crop_sequences,
+};
+use mmrl_shared::nets::{self, Modality, NetError, ObsDims, ObsTensors};
+use tch::nn::{self, Module, VarStore};
+use tch::{Device, Kind, Reduction, Tensor};
+
+use crate::agent::{
+    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
+    update_seed, write_checkpoint,
+};
+use crate::batch::Batch;
+use crate::config::{CoralConfig, CoralObjective, KlConfig, ModalityLoss};
+use crate::optim::Adam;
+use crate::sequences::SequenceBatch;
+
+/// The symmetric InfoNCE loss of `N` pairs: `0.5·(CE(S, I) + CE(Sᵀ, I))` with scores
+/// `S = obs · stateᵀ / temperature` (`[N, D]` each), i.e. the negative of the paper's
+/// bound averaged over the pairs; every other pair of the batch is a negative.
+pub fn info_nce(obs: &Tensor, state: &Tensor, temperature: &Tensor) -> Tensor {
+    let logits = obs.matmul(&state.transpose(0, 1)) / temperature;
+    let n = logits.size()[0];
+    let labels = Tensor::arange(n, (Kind::Int64, logits.device()));
+    let rows = logits.cross_entropy_for_logits(&labels);
+    let cols = logits.transpose(0, 1).cross_entropy_for_logits(&labels);
+    (rows + cols) * 0.5
+}
+
+/// The KL term: `scale·(α·mean(max(KL(sg(q) ‖ p), free)) + (1 − α)·mean(max(KL(q ‖ sg(p)),
+/// free)))`, the clip per step (free bits: no gradient below `free_nats`). Returns the
+/// loss and the mean unclipped KL.
+pub fn kl_loss(posterior: &Gaussian, prior: &Gaussian, config: &KlConfig) -> (Tensor, Tensor) {
+    let lhs = posterior.detach().kl(prior);
+    let rhs = posterior.kl(&prior.detach());
+    let raw = lhs.detach().mean(Kind::Float);
+    let free = config.free_nats;
+    let loss = (lhs.clamp_min(free).mean(Kind::Float) * config.balance
+        + rhs.clamp_min(free).mean(Kind::Float) * (1.0 - config.balance))
+        * config.scale;
+    (loss, raw)
+}
+
+/// Scales the gradients of `params` so their joint L2 norm is at most `max_norm`
+/// (`torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
+pub fn clip_grad_norm(params: &[(String, Tensor)], max_norm: f64) -> f64 {
+    let grads: Vec<Tensor> = params
+        .iter()
+        .map(|(_, p)| p.grad())
+        .filter(Tensor::defined)
+        .collect();
+    if grads.is_empty() {
+        return 0.0;
+    }
+    let norms: Vec<Tensor> = grads.iter().map(|g| g.norm()).collect();
+    let total = Tensor::stack(&norms, 0)
+        .square()
+        .sum(Kind::Float)
+        .sqrt()
+        .double_value(&[]);
+    let factor = max_norm / (total + 1e-6);
+    if factor < 1.0 {
+        tch::no_grad(|| {
+            for mut grad in grads {
+                let _ = grad.g_mul_scalar_(factor);
+            }
+        });
+    }
+    total
+}
+
+/// One modality's InfoNCE score function: ρ_o (one Linear + LayerNorm) on the embedding,
+/// ρ_z (an ELU MLP + LayerNorm) on the latent state, and a learnable λ (log-parametrised).
+#[derive(Debug)]
+struct Contrastive {
+    obs_projection: nn::Linear,
+    obs_norm: nn::LayerNorm,
+    state_projection: DenseNet,
+    state_norm: nn::LayerNorm,
+    log_temperature: Tensor,
+}
+
+impl Contrastive {
+    fn new(
+        path: &nn::Path<'_>,
+        config: &CoralConfig,
+        embed_dim: i64,
+        latent_dim: i64,
+    ) -> Result<Self, NetError> {
+        let c = &config.contrastive;
+        let d = c.projection_dim;
+        Ok(Contrastive {
+            obs_projection: nn::linear(path / "obs_projection", embed_dim, d, Default::default()),
+            obs_norm: nn::layer_norm(path / "obs_norm", vec![d], Default::default()),
+            state_projection: DenseNet::new(
+                &(path / "state_projection"),
+                latent_dim,
+                c.state_layers,
+                c.state_hidden_dim,
+                Some(d),
+                nets::rssm::Activation::Elu,
+                false,
+            )?,
+            state_norm: nn::layer_norm(path / "state_norm", vec![d], Default::default()),
+            log_temperature: path.var(
+                "log_temperature",
+                &[1],
+                nn::Init::Const(c.initial_temperature.ln()),
+            ),
+        })
+    }
+
+    fn loss(&self, embed: &Tensor, latent: &Tensor) -> Tensor {
+        let obs = self.obs_norm.forward(&self.obs_projection.forward(embed));
+        let state = self
+            .state_norm
+            .forward(&self.state_projection.forward(latent));
+        info_nce(&obs, &state, &self.log_temperature.exp())
+    }
+}
+
+/// What one modality is trained with.
+#[derive(Debug)]
+enum ModalityHead {
+    ImageDecoder(ConvDecoder),
+    ProprioDecoder(DenseNet),
+    Contrastive(Box<Contrastive>),
+}
+
+/// The twin critics on `[features (, projected proprio)], action`.
+#[derive(Debug)]
+struct TwinCritic {
+    proprio_projection: Option<nn::Linear>,
+    q1: DenseNet,
+    q2: DenseNet,
+}
+
+impl TwinCritic {
+    fn new(path: &nn::Path<'_>, config: &CoralConfig, dims: &ObsDims) -> Result<Self, NetError> {
+        let latent = config.network.latent_dim();
+        let proprio_projection = config.network.concat_proprio.then(|| {
+            nn::linear(
+                path / "proprio_projection",
+                dims.proprio,
+                latent,
+                Default::default(),
+            )
+        });
+        let input = if config.network.concat_proprio {
+            2 * latent
+        } else {
+            latent
+        } + dims.action;
+        Ok(TwinCritic {
+            proprio_projection,
+            q1: DenseNet::head(&(path / "q1"), &config.sac.critic, input, 1)?,
+            q2: DenseNet::head(&(path / "q2"), &config.sac.critic, input, 1)?,
+        })
+    }
+
+    fn forward(
+        &self,
+        features: &Tensor,
+        proprio: Option<&Tensor>,
+        action: &Tensor,
+    ) -> Result<(Tensor, Tensor), NetError> {
+        let x = match &self.proprio_projection {
+            Some(projection) => {
+                let proprio = proprio.ok_or(NetError::MissingModality(Modality::Proprio))?;
+                Tensor::cat(&[features, &projection.forward(proprio), action], -1)
+            }
+            None => Tensor::cat(&[features, action], -1),
+        };
+        Ok((
+            self.q1.forward(&x).squeeze_dim(-1),
+            self.q2.forward(&x).squeeze_dim(-1),
+        ))
+    }
+}
+
+/// Detached SAC inputs of one batch, `[B·(L−1), ..]`: steps t and t+1.
+#[derive(Debug)]
+pub struct SacInputs {
+    /// `[h_t, mean s_t]`.
+    pub features: Tensor,
+    /// `[h_{t+1}, mean s_{t+1}]`.
+    pub next_features: Tensor,
+    /// Proprio at t (Concat).
+    pub proprio: Option<Tensor>,
+    /// Proprio at t+1 (Concat).
+    pub next_proprio: Option<Tensor>,
+    /// `a_t` (stored with step t+1).
+    pub action: Tensor,
+    /// `r_{t+1}`.
+    pub reward: Tensor,
+    /// Env discount of step t+1.
+    pub discount: Tensor,
+}
+
+/// The CoRAL agent.
+#[derive(Debug)]
+pub struct CoralAgent {
+    config: CoralConfig,
+    kl: KlConfig,
+    dims: ObsDims,
+    device: Device,
+    seed: u64,
+    updates: u64,
+    env_steps: u64,
+    policy_vs: VarStore,
+    policy: CoralPolicyNet,
+    model_vs: VarStore,
+    heads: Vec<(Modality, ModalityHead)>,
+    reward_head: DenseNet,
+    critic_vs: VarStore,
+    critic: TwinCritic,
+    target_vs: VarStore,
+    target: TwinCritic,
+    log_alpha: Tensor,
+    model_opt: Adam,
+    critic_opt: Adam,
+    actor_opt: Adam,
+    alpha_opt: Adam,
+}
+
+/// True for the policy variables the representation owns (encoders and RSSM).
+pub fn is_representation(name: &str) -> bool {
+    name.starts_with("image_encoder.")
+        || name.starts_with("proprio_encoder.")
+        || name.starts_with("rssm.")
+}
+
+impl CoralAgent {
+    /// Builds the agent for `dims` (`image` is one frame `(C, H, W)`, at least 64×64) on
+    /// `device`, initialised from `seed`.
+    pub fn new(
+        config: &CoralConfig,
+        dims: &ObsDims,
+        device: Device,
+        seed: u64,
+    ) -> Result<Self, AgentError> {
+        config.validate().map_err(|_| {
+            AgentError::Net(NetError::BadConfig(
+                "invalid coral config (see config check)",
+            ))
+        })?;
+        tch::manual_seed(update_seed(seed, u64::MAX) & 0x7fff_ffff);
+        let policy_vs = VarStore::new(device);
+        let policy = CoralPolicyNet::new(&policy_vs.root(), &config.network, dims)?;
+        let latent_dim = config.network.latent_dim();
+        let embed_dims = policy.encoders.output_dims();
+        let model_vs = VarStore::new(device);
+        let root = model_vs.root();
+        let mut heads = Vec::new();
+        for (modality, embed_dim) in config.network.modalities.iter().zip(&embed_dims) {
+            let loss = match modality {
+                Modality::Image => config.image_loss,
+                _ => config.proprio_loss,
+            };
+            let head = match (modality, loss) {
+                (_, ModalityLoss::Contrastive) => {
+                    let name = if *modality == Modality::Image {
+                        "image_nce"
+                    } else {
+                        "proprio_nce"
+                    };
+                    ModalityHead::Contrastive(Box::new(Contrastive::new(
+                        &(&root / name),
+                        config,
+                        *embed_dim,
+                        latent_dim,
+                    )?))
+                }
+                (Modality::Image, ModalityLoss::Reconstruction) => {
+                    let channels = dims.image.map_or(3, |(c, _, _)| c);
+                    ModalityHead::ImageDecoder(ConvDecoder::new(
+                        &(&root / "image_decoder"),
+                        latent_dim,
+                        channels,
+                        config.network.encoder.conv_depth,
+                    ))
+                }
+                (_, ModalityLoss::Reconstruction) => ModalityHead::ProprioDecoder(DenseNet::new(
+                    &(&root / "proprio_decoder"),
+                    latent_dim,
+                    config.heads.proprio_decoder_layers,
+                    config.heads.proprio_decoder_hidden_dim,
+                    Some(dims.proprio),
+                    nets::rssm::Activation::Elu,
+                    false,
+                )?),
+            };
+            heads.push((*modality, head));
+        }
+        let reward_head = DenseNet::new(
+            &(&root / "reward"),
+            latent_dim,
+            config.heads.reward_layers,
+            config.heads.reward_hidden_dim,
+            Some(1),
+            nets::rssm::Activation::Elu,
+            false,
+        )?;
+        let critic_vs = VarStore::new(device);
+        let critic = TwinCritic::new(&critic_vs.root(), config, dims)?;
+        let mut target_vs = VarStore::new(device);
+        let target = TwinCritic::new(&target_vs.root(), config, dims)?;
+        target_vs.copy(&critic_vs)?;
+        let log_alpha = Tensor::from_slice(&[config.sac.initial_temperature.ln() as f32])
+            .to_device(device)
+            .set_requires_grad(true);
+        let policy_vars = nets::sorted_variables(&policy_vs);
+        let (representation, actor): (Vec<_>, Vec<_>) = policy_vars
+            .into_iter()
+            .partition(|(name, _)| is_representation(name));
+        let mut model_params = representation;
+        model_params.extend(prefixed_vars(&model_vs, "model."));
+        let m = &config.model_optim;
+        let model_opt = Adam::new(model_params, m.lr, m.beta1, m.beta2, m.eps);
+        let sac = &config.sac;
+        let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
+        let critic_opt = adam(nets::sorted_variables(&critic_vs), sac.critic_lr);
+        let actor_opt = adam(actor, sac.actor_lr);
+        let alpha_opt = adam(
+            vec![("log_alpha".to_string(), log_alpha.shallow_clone())],
+            sac.alpha_lr,
+        );
+        Ok(CoralAgent {
+            config: config.clone(),
+            kl: config.kl(),
+            dims: *dims,
+            device,
+            seed,
+            updates: 0,
+            env_steps: 0,
+            policy_vs,
+            policy,
+            model_vs,
+            heads,
+            reward_head,
+            critic_vs,
+            critic,
+            target_vs,
+            target,
+            log_alpha,
+            model_opt,
+            critic_opt,
+            actor_opt,
+            alpha_opt,
+        })
+    }
+
+    /// The policy VarStore (what the actors load).
+    pub fn policy_vs(&self) -> &VarStore {
+        &self.policy_vs
+    }
+
+    /// The representation's heads (decoders, InfoNCE projections, reward).
+    pub fn model_vs(&self) -> &VarStore {
+        &self.model_vs
+    }
+
+    /// The critics.
+    pub fn critic_vs(&self) -> &VarStore {
+        &self.critic_vs
+    }
+
+    /// The actor-side network.
+    pub fn policy(&self) -> &CoralPolicyNet {
+        &self.policy
+    }
+
+    /// Current temperature α.
+    pub fn alpha(&self) -> f64 {
+        self.log_alpha.exp().double_value(&[0])
+    }
+
+    fn contrastive_images(&self) -> bool {
+        self.config.network.modalities.contains(&Modality::Image)
+            && self.config.image_loss == ModalityLoss::Contrastive
+    }
+
+    /// Frames cropped for the encoder: a random window per sub-sequence (the same for all
+    /// its steps) when `augment` and the image loss is contrastive, else the centre.
+    fn crop(&self, frames: &Tensor, augment: bool) -> Result<Tensor, NetError> {
+        let size = self.policy.image_size();
+        let dims = frames.size();
+        let (h, w) = (dims[3], dims[4]);
+        if augment && self.contrastive_images() && (h > size || w > size) {
+            let b = dims[0];
+            let tops = Vec::<i64>::try_from(&Tensor::randint(
+                h - size + 1,
+                [b],
+                (Kind::Int64, Device::Cpu),
+            ))?;
+            let lefts = Vec::<i64>::try_from(&Tensor::randint(
+                w - size + 1,
+                [b],
+                (Kind::Int64, Device::Cpu),
+            ))?;
+            let offsets: Vec<(i64, i64)> = tops.into_iter().zip(lefts).collect();
+            crop_sequences(frames, size, Some(&offsets))
+        } else {
+            crop_sequences(frames, size, None)
+        }
+    }
+
+    /// Per-modality embeddings `[B·L, E_k]` of a batch (frames cropped).
+    fn embed(&self, batch: &SequenceBatch, augment: bool) -> Result<Vec<Tensor>, AgentError> {
+        let flat = |t: &Tensor| t.flatten(0, 1);
+        let uses = |m| self.config.network.modalities.contains(&m);
+        let image = match (&batch.frames, uses(Modality::Image)) {
+            (Some(frames), true) => Some(flat(&self.crop(frames, augment)?)),
+            (None, true) => return Err(AgentError::BatchMissing("frames")),
+            _ => None,
+        };
+        let proprio = match (&batch.proprio, uses(Modality::Proprio)) {
+            (Some(p), true) => Some(flat(p)),
+            (None, true) => return Err(AgentError::BatchMissing("proprio")),
+            _ => None,
+        };
+        Ok(self.policy.encoders.forward(&ObsTensors {
+            image,
+            proprio,
+            state: None,
+        })?)
+    }
+
+    /// The RSSM over a batch: posterior and prior noise drawn when `noise`, else means.
+    pub fn rollout(
+        &self,
+        batch: &SequenceBatch,
+        augment: bool,
+        noise: bool,
+    ) -> Result<(Rollout, Vec<Tensor>), AgentError> {
+        let (b, l) = (batch.batch_size(), batch.len());
+        let embeds = self.embed(batch, augment)?;
+        let embed = Tensor::cat(&embeds, -1).view([b, l, -1]);
+        let s = self.config.network.rssm.stoch_dim;
+        let options = (Kind::Float, self.device);
+        let posterior_noise = noise.then(|| Tensor::randn([b, l, s], options));
+        let prior_noise = noise.then(|| Tensor::randn([b, l, s], options));
+        let rollout = self.policy.rssm.observe(
+            &embed,
+            &batch.action,
+            &batch.first,
+            posterior_noise.as_ref(),
+            prior_noise.as_ref(),
+        );
+        Ok((rollout, embeds))
+    }
+
+    /// The representation losses of a batch (total, metrics), without a step.
+    fn model_losses(&self, batch: &SequenceBatch) -> Result<(Tensor, Metrics, Tensor), AgentError> {
+        let (rollout, embeds) = self.rollout(batch, true, true)?;
+        let flat = |t: &Tensor| t.flatten(0, 1);
+        let posterior_latent = flat(&Tensor::cat(
+            &[&rollout.deter, &rollout.posterior_sample],
+            -1,
+        ));
+        let objective_latent = match self.config.objective {
+            CoralObjective::Variational => posterior_latent.shallow_clone(),
+            CoralObjective::Predictive => {
+                flat(&Tensor::cat(&[&rollout.deter, &rollout.prior_sample], -1))
+            }
+        };
+        let mut metrics: Metrics = Vec::new();
+        let mut total = Tensor::zeros([], (Kind::Float, self.device));
+        for ((modality, head), embed) in self.heads.iter().zip(&embeds) {
+            let loss = match head {
+                ModalityHead::Contrastive(nce) => nce.loss(embed, &objective_latent),
+                ModalityHead::ImageDecoder(decoder) => {
+                    let frames = batch
+                        .frames
+                        .as_ref()
+                        .ok_or(AgentError::BatchMissing("frames"))?;
+                    let target =
+                        flat(&self.crop(frames, false)?).to_kind(Kind::Float) / 255.0 - 0.5;
+                    gaussian_nll(&decoder.forward(&objective_latent), &target)
+                }
+                ModalityHead::ProprioDecoder(decoder) => {
+                    let target = flat(
+                        batch
+                            .proprio
+                            .as_ref()
+                            .ok_or(AgentError::BatchMissing("proprio"))?,
+                    );
+                    gaussian_nll(&decoder.forward(&objective_latent), &target)
+                }
+            };
+            metrics.push((metric_name(*modality, head), loss.double_value(&[])));
+            total += &loss;
+        }
+        let reward = flat(&batch.reward);
+        let reward_loss = gaussian_nll(
+            &self.reward_head.forward(&posterior_latent),
+            &reward.unsqueeze(-1),
+        );
+        let (kl, raw_kl) = kl_loss(&rollout.posterior, &rollout.prior, &self.kl);
+        total = total + &reward_loss + &kl;
+        metrics.push(("repr/reward_nll", reward_loss.double_value(&[])));
+        metrics.push(("repr/kl", raw_kl.double_value(&[])));
+        metrics.push(("repr/kl_loss", kl.double_value(&[])));
+        metrics.push(("repr/loss", total.double_value(&[])));
+        metrics.push((
+            "repr/posterior_std",
+            rollout.posterior.std.mean(Kind::Float).double_value(&[]),
+        ));
+        Ok((total, metrics, rollout.features().detach()))
+    }
+
+    /// One representation step; returns its metrics and the detached features
+    /// `[B, L, deter + stoch]` (computed before the step).
+    pub fn update_model(&mut self, batch: &SequenceBatch) -> Result<(Metrics, Tensor), AgentError> {
+        let (total, mut metrics, features) = self.model_losses(batch)?;
+        self.model_opt.zero_grad();
+        total.backward();
+        let norm = clip_grad_norm(self.model_opt.params(), self.config.model_optim.grad_clip);
+        self.model_opt.step();
+        metrics.push(("repr/grad_norm", norm));
+        for (modality, head) in &self.heads {
+            if let ModalityHead::Contrastive(nce) = head {
+                let name = if *modality == Modality::Image {
+                    "repr/image_temperature"
+                } else {
+                    "repr/proprio_temperature"
+                };
+                metrics.push((name, nce.log_temperature.exp().double_value(&[0])));
+            }
+        }
+        Ok((metrics, features))
+    }
+
+    /// The SAC inputs of a batch from its detached features.
+    pub fn sac_inputs(&self, batch: &SequenceBatch, features: &Tensor) -> SacInputs {
+        let l = batch.len();
+        let now = |t: &Tensor| t.narrow(1, 0, l - 1).flatten(0, 1);
+        let next = |t: &Tensor| t.narrow(1, 1, l - 1).flatten(0, 1);
+        let proprio = batch
+            .proprio
+            .as_ref()
+            .filter(|_| self.config.network.concat_proprio);
+        SacInputs {
+            features: now(features),
+            next_features: next(features),
+            proprio: proprio.map(now),
+            next_proprio: proprio.map(next),
+            action: next(&batch.action),
+            reward: next(&batch.reward),
+            discount: next(&batch.discount),
+        }
+    }
+
+    /// A reparameterised sample `(a, log π(a|x))`.
+    fn sample(
+        &self,
+        features: &Tensor,
+        proprio: Option<&Tensor>,
+    ) -> Result<(Tensor, Tensor), NetError> {
+        let input = self.policy.actor_input(features, proprio)?;
+        let (mean, log_std) = self.policy.actor_distribution(&input);
+        let eps = mean.randn_like();
+        let action = (&mean + log_std.exp() * &eps).tanh();
+        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
+            .sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+        let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist(
+            [-1i64].as_slice(),
+            false,
+            Kind::Float,
+        );
+        Ok((action, gaussian - squash))
+    }
+
+    /// One SAC step (critics, actor, temperature, target) on detached inputs.
+    pub fn update_sac(&mut self, inputs: &SacInputs) -> Result<Metrics, AgentError> {
+        let sac = self.config.sac.clone();
+        let alpha = self.log_alpha.exp().detach();
+        let target = tch::no_grad(|| -> Result<Tensor, NetError> {
+            let (next_action, next_log_prob) =
+                self.sample(&inputs.next_features, inputs.next_proprio.as_ref())?;
+            let (q1, q2) = self.target.forward(
+                &inputs.next_features,
+                inputs.next_proprio.as_ref(),
+                &next_action,
+            )?;
+            Ok(&inputs.reward
+                + &inputs.discount
+                    * f64::from(sac.gamma)
+                    * (q1.minimum(&q2) - &alpha * next_log_prob))
+        })?;
+        let (q1, q2) =
+            self.critic
+                .forward(&inputs.features, inputs.proprio.as_ref(), &inputs.action)?;
+        let critic_loss =
+            q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
+        self.critic_opt.zero_grad();
+        critic_loss.backward();
+        let critic_grad = clip_grad_norm(self.critic_opt.params(), sac.critic_grad_clip);
+        self.critic_opt.step();
+        let (action, log_prob) = self.sample(&inputs.features, inputs.proprio.as_ref())?;
+        let (pq1, pq2) = self
+            .critic
+            .forward(&inputs.features, inputs.proprio.as_ref(), &action)?;
+        let actor_loss = (&alpha * &log_prob - pq1.minimum(&pq2)).mean(Kind::Float);
+        self.actor_opt.zero_grad();
+        actor_loss.backward();
+        let actor_grad = clip_grad_norm(self.actor_opt.params(), sac.actor_grad_clip);
+        self.actor_opt.step();
+        let target_entropy = sac.target_entropy_per_dim * self.dims.action as f64;
+        let alpha_loss =
+            -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
+        self.alpha_opt.zero_grad();
+        alpha_loss.backward();
+        self.alpha_opt.step();
+        let source = self.critic_vs.variables();
+        tch::no_grad(|| {
+            for (name, mut var) in self.target_vs.variables() {
+                if let Some(src) = source.get(&name) {
+                    let _ = var.lerp_(src, sac.tau);
+                }
+            }
+        });
+        Ok(vec![
+            ("sac/critic_loss", critic_loss.double_value(&[])),
+            ("sac/actor_loss", actor_loss.double_value(&[])),
+            ("sac/q1_mean", q1.mean(Kind::Float).double_value(&[])),
+            (
+                "sac/target_q_mean",
+                target.mean(Kind::Float).double_value(&[]),
+            ),
+            ("sac/critic_grad_norm", critic_grad),
+            ("sac/actor_grad_norm", actor_grad),
+            ("sac/entropy", -log_prob.mean(Kind::Float).double_value(&[])),
+            ("sac/alpha", self.alpha()),
+            (
+                "sac/reward_mean",
+                inputs.reward.mean(Kind::Float).double_value(&[]),
+            ),
+        ])
+    }
+
+    /// One full update on a sequences batch: representation, then SAC.
+    pub fn update_sequences(&mut self, batch: &SequenceBatch) -> Result<Metrics, AgentError> {
+        if batch.len() < 2 {
+            return Err(AgentError::BatchMissing(
+                "sub-sequences of at least 2 steps",
+            ));
+        }
+        tch::manual_seed(update_seed(self.seed, self.updates));
+        let batch = batch.to_device(self.device);
+        let (mut metrics, features) = self.update_model(&batch)?;
+        let inputs = self.sac_inputs(&batch, &features);
+        metrics.extend(self.update_sac(&inputs)?);
+        self.updates += 1;
+        Ok(metrics)
+    }
+
+    fn all_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
+        tensors.extend(prefixed_vars(&self.model_vs, "model/"));
+        tensors.extend(prefixed_vars(&self.critic_vs, "critic/"));
+        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
+        tensors.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
+        tensors.extend(self.model_opt.state_tensors("model_opt/"));
+        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
+        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
+        tensors.extend(self.alpha_opt.state_tensors("alpha_opt/"));
+        tensors
+    }
+}
+
+fn metric_name(modality: Modality, head: &ModalityHead) -> &'static str {
+    match (modality, head) {
+        (Modality::Image, ModalityHead::Contrastive(_)) => "repr/image_nce",
+        (_, ModalityHead::Contrastive(_)) => "repr/proprio_nce",
+        (Modality::Image, _) => "repr/image_nll",
+        _ => "repr/proprio_nll",
+    }
+}
+
+/// Negative log-likelihood of a unit-variance Gaussian without its constant,
+/// `0.5·‖x − μ‖²` summed over each item's dimensions and averaged over items.
+pub fn gaussian_nll(mean: &Tensor, target: &Tensor) -> Tensor {
+    let n = mean.size()[0];
+    (mean - target).square().sum(Kind::Float) * (0.5 / n as f64)
+}
+
+impl Agent for CoralAgent {
+    fn update(&mut self, _batch: &Batch) -> Result<Metrics, AgentError> {
+        Err(AgentError::BatchMissing(
+            "sub-sequences (CoRAL trains on a Sequences batch, not transitions)",
+        ))
+    }
+
+    fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
+        Ok(nets::flat_weights(&self.policy_vs)?)
+    }
+
+    fn actor_layout_hash(&self) -> u64 {
+        nets::weights_layout_hash(&self.policy_vs)
+    }
+
+    fn set_env_steps(&mut self, env_steps: u64) {
+        self.env_steps = env_steps;
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// Deterministic actions for observations taken as the first step of an episode
+    /// (one filter step from the zero state; the actors run the filter over whole
+    /// episodes).
+    fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
+        let b = obs
+            .image
+            .as_ref()
+            .or(obs.proprio.as_ref())
+            .map_or(0, |t| t.size()[0]);
+        let obs = ObsTensors {
+            image: obs.image.as_ref().map(|t| t.to_device(self.device)),
+            proprio: obs.proprio.as_ref().map(|t| t.to_device(self.device)),
+            state: None,
+        };
+        let state = self.policy.rssm.initial(b, self.device);
+        let options = (Kind::Float, self.device);
+        let (_, action) = self.policy.act_step(
+            &state,
+            &Tensor::zeros([b, self.dims.action], options),
+            &obs,
+            &Tensor::ones([b], options),
+            None,
+            None,
+        )?;
+        Ok(action)
+    }
+
+    fn sequence_len(&self) -> Option<usize> {
+        Some(self.config.sequence_len)
+    }
+
+    fn update_sequences(&mut self, batch: &SequenceBatch) -> Result<Metrics, AgentError> {
+        CoralAgent::update_sequences(self, batch)
+    }
+
+    fn save(&self, dir: &Path) -> Result<(), AgentError> {
+        let state = CheckpointState {
+            agent: "coral".into(),
+            updates: self.updates,
+            env_steps: self.env_steps,
+            seed: self.seed,
+            optimiser_steps: vec![
+                ("model".into(), self.model_opt.step),
+                ("critic".into(), self.critic_opt.step),
+                ("actor".into(), self.actor_opt.step),
+                ("alpha".into(), self.alpha_opt.step),
+            ],
+            actor_layout_hash: self.actor_layout_hash(),
+        };
+        write_checkpoint(dir, &self.all_tensors(), &state)
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
+        let (tensors, state) = read_checkpoint(dir)?;
+        let fail = |message: String| AgentError::Checkpoint {
+            path: dir.display().to_string(),
+            message,
+        };
+        if state.agent != "coral" || state.actor_layout_hash != self.actor_layout_hash() {
+            return Err(fail(format!(
+                "written by agent {:?} with actor layout {:#018x}; this is coral with {:#018x}",
+                state.agent,
+                state.actor_layout_hash,
+                self.actor_layout_hash()
+            )));
+        }
+        restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
+        restore_vars(dir, &self.model_vs, "model/", &tensors)?;
+        restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
+        restore_vars(dir, &self.target_vs, "target/", &tensors)?;
+        let log_alpha = tensors
+            .get("log_alpha")
+            .ok_or_else(|| fail("log_alpha is missing".into()))?;
+        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
+        let step = |name: &str| {
+            state
+                .optimiser_steps
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, s)| *s)
+                .ok_or_else(|| fail(format!("no {name} optimiser step")))
+        };
+        self.model_opt
+            .load_state("model_opt/", &tensors, step("model")?)
+            .map_err(fail)?;
+        self.critic_opt
+            .load_state("critic_opt/", &tensors, step("critic")?)
+            .map_err(fail)?;
+        self.actor_opt
+            .load_state("actor_opt/", &tensors, step("actor")?)
+            .map_err(fail)?;
+        self.alpha_opt
+            .load_state("alpha_opt/", &tensors, step("alpha")?)
+            .map_err(fail)?;
+        self.updates = state.updates;
+        self.env_steps = state.env_steps;
+        self.seed = state.seed;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sequences::random_sequences;
+    use mmrl_shared::nets::rssm::RssmConfig;
+    use std::collections::HashMap;
+
+    /// A CPU-sized CoRAL of every switch's shape.
+    fn small() -> CoralConfig {
+        let mut config = CoralConfig::default();
+        let n = &mut config.network;
+        n.encoder.conv_depth = 4;
+        n.encoder.vector_hidden_dim = 32;
+        n.encoder.vector_layers = 2;
+        n.rssm = RssmConfig {
+            deter_dim: 24,
+            stoch_dim: 6,
+            hidden_dim: 32,
+            hidden_layers: 2,
+            min_std: 0.1,
+        };
+        n.actor.hidden_dim = 32;
+        n.actor.layers = 2;
+        config.sac.critic.hidden_dim = 32;
+        config.sac.critic.layers = 2;
+        config.contrastive.state_hidden_dim = 32;
+        config.heads.proprio_decoder_hidden_dim = 32;
+        config.heads.reward_hidden_dim = 16;
+        config.batch_size = 4;
+        config.sequence_len = 5;
+        config
+    }
+
+    fn dims() -> ObsDims {
+        ObsDims {
+            image: Some((3, 68, 68)),
+            proprio: 3,
+            state: 2,
+            action: 2,
+        }
+    }
+
+    fn agent(config: &CoralConfig, seed: u64) -> CoralAgent {
+        tch::set_num_threads(1);
+        CoralAgent::new(config, &dims(), Device::Cpu, seed).unwrap()
+    }
+
+    fn batch(seed: i64) -> SequenceBatch {
+        tch::manual_seed(seed);
+        random_sequences(&dims(), 4, 5)
+    }
+
+    fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
+        vs.variables()
+            .into_iter()
+            .map(|(k, v)| (k, v.detach().copy()))
+            .collect()
+    }
+
+    fn changed(before: &HashMap<String, Tensor>, vs: &VarStore) -> Vec<String> {
+        let mut names: Vec<String> = vs
+            .variables()
+            .into_iter()
+            .filter(|(k, v)| !v.equal(&before[k]))
+            .map(|(k, _)| k)
+            .collect();
+        names.sort();
+        names
+    }
+
+    #[test]
+    fn info_nce_equals_the_closed_form() {
+        // Three pairs in 2-d, temperature 0.5: S = O Zᵀ / 0.5.
+        let obs = Tensor::from_slice(&[1.0f32, 0.0, 0.0, 1.0, 0.6, 0.8]).view([3, 2]);
+        let state = Tensor::from_slice(&[0.8f32, 0.6, 0.0, 1.0, -1.0, 0.0]).view([3, 2]);
+        let o = [[1.0f64, 0.0], [0.0, 1.0], [0.6, 0.8]];
+        let z = [[0.8f64, 0.6], [0.0, 1.0], [-1.0, 0.0]];
+        let s = |i: usize, j: usize| (o[i][0] * z[j][0] + o[i][1] * z[j][1]) / 0.5;
+        let mut want = 0.0;
+        for i in 0..3 {
+            let row: f64 = (0..3).map(|j| s(i, j).exp()).sum();
+            let col: f64 = (0..3).map(|j| s(j, i).exp()).sum();
+            want += -0.5 * ((s(i, i).exp() / row).ln() + (s(i, i).exp() / col).ln()) / 3.0;
+        }
+        let got = info_nce(&obs, &state, &Tensor::from_slice(&[0.5f32])).double_value(&[]);
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        // Perfectly separated pairs at a low temperature: the loss goes to 0; identical
+        // rows give log N.
+        let eye = Tensor::eye(4, (Kind::Float, Device::Cpu));
+        assert!(info_nce(&eye, &eye, &Tensor::from_slice(&[0.01f32])).double_value(&[]) < 1e-6);
+        let same = Tensor::ones([4, 3], (Kind::Float, Device::Cpu));
+        assert!(
+            (info_nce(&same, &same, &Tensor::from_slice(&[1.0f32])).double_value(&[]) - 4f64.ln())
+                .abs()
+                < 1e-6
+        );
+    }
+
+    #[test]
+    fn kl_balancing_and_free_nats_on_known_gaussians() {
+        // q = N(1, 1), p = N(0, 2) in one dimension, 1 step: KL(q‖p) = log 2 + (1 + 1)/8 − 1/2.
+        let kl_value = 2f64.ln() + 2.0 / 8.0 - 0.5;
+        let make = |mean: f32, std: f32| {
+            let m = Tensor::from_slice(&[mean])
+                .view([1, 1])
+                .set_requires_grad(true);
+            let s = Tensor::from_slice(&[std])
+                .view([1, 1])
+                .set_requires_grad(true);
+            (
+                m.shallow_clone(),
+                s.shallow_clone(),
+                Gaussian { mean: m, std: s },
+            )
+        };
+        let (qm, _, q) = make(1.0, 1.0);
+        let (pm, _, p) = make(0.0, 2.0);
+        let config = KlConfig {
+            scale: 1.0,
+            balance: 0.8,
+            free_nats: 0.0,
+        };
+        let (loss, raw) = kl_loss(&q, &p, &config);
+        assert!((raw.double_value(&[]) - kl_value).abs() < 1e-6);
+        assert!(
+            (loss.double_value(&[]) - kl_value).abs() < 1e-6,
+            "balancing keeps the value"
+        );
+        loss.backward();
+        // dKL/dμq = (μq − μp)/σp² = 0.25: the posterior side gets (1 − α), the prior α.
+        assert!((qm.grad().double_value(&[0, 0]) - 0.2 * 0.25).abs() < 1e-6);
+        assert!((pm.grad().double_value(&[0, 0]) + 0.8 * 0.25).abs() < 1e-6);
+        // Free nats above the KL: the value is the floor and nothing moves.
+        let (qm, _, q) = make(1.0, 1.0);
+        let (pm, _, p) = make(0.0, 2.0);
+        let (loss, _) = kl_loss(
+            &q,
+            &p,
+            &KlConfig {
+                scale: 1.0,
+                balance: 0.8,
+                free_nats: 1.0,
+            },
+        );
+        assert!((loss.double_value(&[]) - 1.0).abs() < 1e-6);
+        loss.backward();
+        assert_eq!(qm.grad().double_value(&[0, 0]), 0.0);
+        assert_eq!(pm.grad().double_value(&[0, 0]), 0.0);
+        // P-CoRAL's setting: both sides get β·KL's gradient.
+        let (qm, _, q) = make(1.0, 1.0);
+        let (pm, _, p) = make(0.0, 2.0);
+        let (loss, _) = kl_loss(&q, &p, &KlConfig::paper(CoralObjective::Predictive));
+        loss.backward();
+        assert!((qm.grad().double_value(&[0, 0]) - 0.001 * 0.25).abs() < 1e-9);
+        assert!((pm.grad().double_value(&[0, 0]) + 0.001 * 0.25).abs() < 1e-9);
+    }
+
+    #[test]
+    fn gradients_stay_with_their_owners() {
+        let config = small();
+        let mut agent = agent(&config, 1);
+        let batch = batch(3);
+        let (policy0, model0, critic0) = (
+            snapshot(&agent.policy_vs),
+            snapshot(&agent.model_vs),
+            snapshot(&agent.critic_vs),
+        );
+        tch::manual_seed(4);
+        let (_, features) = agent.update_model(&batch).unwrap();
+        let policy_changed = changed(&policy0, &agent.policy_vs);
+        assert!(
+            policy_changed
+                .iter()
+                .any(|n| n.starts_with("image_encoder."))
+        );
+        assert!(
+            policy_changed
+                .iter()
+                .any(|n| n.starts_with("proprio_encoder."))
+        );
+        assert!(policy_changed.iter().any(|n| n.starts_with("rssm.")));
+        assert!(
+            policy_changed.iter().all(|n| is_representation(n)),
+            "representation step changed {policy_changed:?}"
+        );
+        assert!(!changed(&model0, &agent.model_vs).is_empty());
+        assert!(
+            changed(&critic0, &agent.critic_vs).is_empty(),
+            "representation step changed the critics"
+        );
+
+        let (policy1, model1, critic1) = (
+            snapshot(&agent.policy_vs),
+            snapshot(&agent.model_vs),
+            snapshot(&agent.critic_vs),
+        );
+        let inputs = agent.sac_inputs(&batch, &features);
+        agent.update_sac(&inputs).unwrap();
+        let policy_changed = changed(&policy1, &agent.policy_vs);
+        assert!(policy_changed.iter().any(|n| n.starts_with("actor.")));
+        assert!(
+            policy_changed.iter().all(|n| !is_representation(n)),
+            "SAC step changed {policy_changed:?}"
+        );
+        assert!(
+            changed(&model1, &agent.model_vs).is_empty(),
+            "SAC step changed the model heads"
+        );
+        assert_eq!(
+            changed(&critic1, &agent.critic_vs).len(),
+            agent.critic_vs.variables().len()
+        );
+    }
+
+    #[test]
+    fn variants_build_their_networks() {
+        let names = |vs: &VarStore| vs.variables().into_keys().collect::<Vec<_>>();
+        let base = small();
+        // V-CoRAL: contrastive image, reconstructed proprio.
+        let v = agent(&base, 1);
+        assert!(
+            names(&v.model_vs)
+                .iter()
+                .any(|n| n.starts_with("image_nce."))
+        );
+        assert!(
+            names(&v.model_vs)
+                .iter()
+                .any(|n| n.starts_with("proprio_decoder."))
+        );
+        assert!(
+            !names(&v.model_vs)
+                .iter()
+                .any(|n| n.starts_with("image_decoder."))
+        );
+        // Reconstruction for both.
+        let mut recon = base.clone();
+        recon.image_loss = ModalityLoss::Reconstruction;
+        let r = agent(&recon, 1);
+        assert!(
+            names(&r.model_vs)
+                .iter()
+                .any(|n| n.starts_with("image_decoder."))
+        );
+        assert!(!names(&r.model_vs).iter().any(|n| n.contains("nce")));
+        // Same-Loss (contrastive both).
+        let mut same = base.clone();
+        same.proprio_loss = ModalityLoss::Contrastive;
+        let s = agent(&same, 1);
+        assert!(
+            names(&s.model_vs)
+                .iter()
+                .any(|n| n.starts_with("proprio_nce."))
+        );
+        // Img-Only and Concat.
+        let mut img = base.clone();
+        img.network.modalities = vec![Modality::Image];
+        let i = agent(&img, 1);
+        assert!(
+            !names(&i.policy_vs)
+                .iter()
+                .any(|n| n.starts_with("proprio_encoder."))
+        );
+        assert!(!names(&i.model_vs).iter().any(|n| n.starts_with("proprio")));
+        let mut concat = img.clone();
+        concat.network.concat_proprio = true;
+        let mut c = agent(&concat, 1);
+        assert!(names(&c.policy_vs).contains(&"actor_proprio_projection.weight".to_string()));
+        assert!(names(&c.critic_vs).contains(&"proprio_projection.weight".to_string()));
+        // P-CoRAL and each variant runs an update with finite metrics.
+        let mut p = base.clone();
+        p.objective = CoralObjective::Predictive;
+        for config in [&base, &recon, &same, &img, &p] {
+            let mut a = agent(config, 2);
+            let metrics = a.update_sequences(&batch(5)).unwrap();
+            assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
+        }
+        let metrics = c.update_sequences(&batch(5)).unwrap();
+        assert!(metrics.iter().any(|(k, _)| *k == "sac/critic_loss"));
+        assert_eq!(
+            c.act(&ObsTensors {
+                image: batch(6).frames.map(|f| f.select(1, 0)),
+                proprio: Some(Tensor::zeros([4, 3], (Kind::Float, Device::Cpu))),
+                state: None
+            })
+            .unwrap()
+            .size(),
+            vec![4, 2]
+        );
+        let transitions = crate::synthetic::random_batch(&dims(), 2, &[Modality::Proprio]);
+        assert!(
+            matches!(c.update(&transitions), Err(AgentError::BatchMissing(_))),
+            "transitions are refused"
+        );
+    }
+
+    #[test]
+    fn resume_equals_uninterrupted() {
+        let config = small();
+        let batches: Vec<SequenceBatch> = (0..4).map(|i| batch(60 + i)).collect();
+        let mut straight = agent(&config, 9);
+        batches
+            .iter()
+            .for_each(|b| drop(straight.update_sequences(b).unwrap()));
+        let mut first = agent(&config, 9);
+        batches[..2]
+            .iter()
+            .for_each(|b| drop(first.update_sequences(b).unwrap()));
+        let dir = std::env::temp_dir().join(format!("mmrl-coral-resume-{}", std::process::id()));
+        first.save(&dir).unwrap();
+        drop(first);
+        let mut resumed = agent(&config, 77);
+        resumed.load(&dir).unwrap();
+        assert_eq!(resumed.updates(), 2);
+        batches[2..]
+            .iter()
+            .for_each(|b| drop(resumed.update_sequences(b).unwrap()));
+        let all = |a: &CoralAgent| {
+            a.all_tensors()
+                .into_iter()
+                .map(|(n, t)| (n, t.detach().copy()))
+                .collect::<Vec<_>>()
+        };
+        let (want, got) = (all(&straight), all(&resumed));
+        assert_eq!(want.len(), got.len());
+        for ((name, w), (name2, g)) in want.iter().zip(&got) {
+            assert_eq!(name, name2);
+            assert!(w.equal(g), "{name} differs after resume");
+        }
+        let mut other_config = config.clone();
+        other_config.network.rssm.deter_dim = 20;
+        assert!(matches!(
+            agent(&other_config, 1).load(&dir),
+            Err(AgentError::Checkpoint { .. })
+        ));
+        std::fs::remove_dir_all(&dir).unwrap();
+        let _ = std::fs::remove_dir_all(format!("{}.previous", dir.display()));
+    }
+}
