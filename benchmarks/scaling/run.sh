@@ -42,7 +42,7 @@ cpu_snapshot() {
     case "$cmd" in
       *mmrl-replay*) kind=replay ;;
       *mmrl-learner*) kind=learner ;;
-      *--eval*) kind=eval ;;
+      *" --eval "*) kind=eval ;;
       *mmrl-actor*) kind="actor-$(sed 's/.*--index \([0-9]*\).*/\1/' <<<"$cmd")" ;;
       *) kind=other ;;
     esac
