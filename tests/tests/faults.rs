@@ -14,17 +14,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn binary(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().expect("test exe");
-    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>");
-    let path = profile_dir.join(name);
-    assert!(
-        path.is_file(),
-        "{} is missing: run the tests of the whole workspace (cargo nextest run --workspace; deploy/test.sh does)",
-        path.display()
-    );
-    path
-}
+mod support;
+use support::{binary, strip_ansi};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("repo root").to_path_buf()
@@ -33,24 +24,6 @@ fn repo() -> PathBuf {
 /// Text of a file with the ANSI colour codes of the tracing logs removed.
 fn read_plain(path: &Path) -> String {
     strip_ansi(&std::fs::read_to_string(path).unwrap_or_default())
-}
-
-/// `text` without ANSI escape sequences.
-fn strip_ansi(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut chars = text.chars();
-    while let Some(c) = chars.next() {
-        if c == '\u{1b}' {
-            for d in chars.by_ref() {
-                if d.is_ascii_alphabetic() {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
 }
 
 /// Polls `done` every 100 ms until it holds or `timeout` passes; panics with `what`.

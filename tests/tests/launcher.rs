@@ -5,20 +5,10 @@
 //! It uses the binaries of the workspace's test build (`cargo test/nextest --workspace`
 //! builds every binary crate's binary for its integration tests).
 
-use std::path::PathBuf;
 use std::process::Command;
 
-fn binary(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().expect("test exe");
-    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>");
-    let path = profile_dir.join(name);
-    assert!(
-        path.is_file(),
-        "{} is missing: run the tests of the whole workspace (cargo nextest run --workspace; deploy/test.sh does)",
-        path.display()
-    );
-    path
-}
+mod support;
+use support::binary;
 
 #[test]
 fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
