@@ -7,6 +7,7 @@
 //! - [`config`]: [`ReplayConfig`], the serde config.
 //! - [`table`]: [`Table`], storage, items, sampling.
 //! - [`selector`], [`limiter`], [`ring`]: its parts.
+//! - [`intake`]: [`Intake`], received steps taken round-robin across actors.
 //! - [`batch`]: the response layout and a reader for it.
 //! - [`checkpoint`]: incremental checkpoints and restore.
 //! - [`consistency`]: a full check of a table's steps, links and windows.
@@ -15,6 +16,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod consistency;
 pub mod config;
+pub mod intake;
 pub mod limiter;
 pub mod ring;
 pub mod selector;
@@ -23,4 +25,5 @@ pub mod table;
 pub(crate) use mmrl_shared::wire::array_names as batch_names;
 
 pub use config::{ReplayConfig, SelectorKind};
+pub use intake::Intake;
 pub use table::{InsertError, Reason, SampleError, SampleSummary, Table};

@@ -6,9 +6,9 @@
 //! and restores the newest complete checkpoint on start. `--verify` restores it and runs the
 //! full consistency check instead of serving.
 //!
-//! Both sides wait without blocking each other: a step the rate limiter holds back stays
-//! borrowed from the subscriber and nothing more is drained (the actors feel
-//! backpressure), a request the limiter holds back stays pending until it can be served or
+//! Both sides wait without blocking each other: steps the rate limiter holds back stay
+//! borrowed from the subscriber in the [`Intake`] (a few per actor; then the actors feel
+//! backpressure) and are inserted from the actors in turn, so that no actor starves, a request the limiter holds back stays pending until it can be served or
 //! its `timeout_ms` passes (then it is answered TIMEOUT). The iceoryx2 ports live on the
 //! main thread; batch rows are copied by the table's worker threads, checkpoints are
 //! written by their own thread.
@@ -22,8 +22,9 @@ use anyhow::{Context, bail};
 use clap::Parser;
 use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_header};
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
-use mmrl_replay::{InsertError, ReplayConfig, SampleError, Table};
-use mmrl_shared::ipc::{RunIpc, RunLimits};
+use iceoryx2::port::ReceiveError;
+use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
+use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED};
 use mmrl_shared::signals;
 use mmrl_shared::spec_file::SpecFile;
 use mmrl_shared::validate::Rejection;
@@ -267,7 +268,10 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
     let stats_period = Duration::from_secs_f64(config.stats_period_s.max(0.1));
     let mut last_stats = (Instant::now(), table.stats());
     let mut last_liveness = Instant::now();
-    let mut held_step = None;
+    // Received steps not yet inserted (borrowed, no copy), and whether the limiter is
+    // holding the intake back.
+    let mut intake = Intake::new(STEPS_MAX_BORROWED * limits.step_publishers());
+    let mut held = false;
     let mut pending: Vec<Pending<_>> = Vec::new();
     let max_pending = config.prefetch.max(1) * 4;
     let mut idle = Duration::from_micros(20);
@@ -290,29 +294,38 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
         }
         let mut progressed = false;
 
-        // Steps: insert until the limiter holds one back (then keep it and stop draining).
+        // Steps: receive into the intake (every actor with data gets steps in: a
+        // connection at its borrow limit is skipped), then insert from the actors in turn
+        // until the limiter holds one back (it is kept, first in its actor's turn, and the
+        // actors feel backpressure).
         for _ in 0..512 {
-            let step = match held_step.take() {
-                Some(step) => step,
-                None => match subscriber
-                    .receive()
-                    .map_err(|e| anyhow::anyhow!("steps: {e:?}"))?
-                {
-                    Some(step) => step,
-                    None => break,
-                },
-            };
+            while intake.has_room() {
+                match subscriber.receive() {
+                    Ok(Some(step)) => {
+                        let actor = step.user_header().actor;
+                        intake.push(actor, step);
+                    }
+                    Ok(None) | Err(ReceiveError::ExceedsMaxBorrows) => break,
+                    Err(e) => bail!("steps: {e:?}"),
+                }
+            }
+            let Some((actor, step)) = intake.pop() else { break };
             match table.insert_with_timeout(step.user_header(), step.payload(), Duration::ZERO) {
-                Ok(_) => progressed = true,
+                Ok(_) => {
+                    progressed = true;
+                    held = false;
+                }
                 Err(InsertError::WouldWait { .. }) => {
-                    if held_step.is_none() {
+                    if !held {
                         table.note_wait(true, false);
                     }
-                    held_step = Some(step);
+                    held = true;
+                    intake.unpop(actor, step);
                     break;
                 }
                 Err(InsertError::Rejected { reason, detail }) => {
                     progressed = true;
+                    held = false;
                     tracing::debug!(reason = reason.name(), %detail, "step dropped");
                 }
                 Err(err) => bail!("insert: {err}"),

@@ -543,6 +543,13 @@ impl Table {
         };
         let prev = if first {
             if let Some(open) = state.episodes.remove(&key) {
+                tracing::warn!(
+                    actor = key.0,
+                    slot = key.1,
+                    episode = open.episode,
+                    "a new episode began while one was open (the actor restarted); the open \
+                     episode ends as truncated"
+                );
                 self.truncate_open(&mut state, open);
             }
             NONE

@@ -90,6 +90,10 @@ pub const BACKPRESSURE_SLEEP_US: u64 = 200;
 
 /// Depth of the replay server's step queue per publisher.
 pub const STEPS_BUFFER: usize = 256;
+
+/// Steps the replay server may hold borrowed from one `steps` publisher (its intake, see
+/// `mmrl_replay::Intake`): enough that every actor with data gets steps in.
+pub const STEPS_MAX_BORROWED: usize = 4;
 /// Depth of the episode-stats queue per subscriber.
 pub const EPISODES_BUFFER: usize = 1024;
 
@@ -327,7 +331,7 @@ impl RunIpc {
             .max_nodes(self.limits.nodes())
             .history_size(0)
             .subscriber_max_buffer_size(STEPS_BUFFER)
-            .subscriber_max_borrowed_samples(4)
+            .subscriber_max_borrowed_samples(STEPS_MAX_BORROWED)
             .enable_safe_overflow(false)
             .open_or_create_with_attributes(&verifier)
             .map_err(|e| self.mismatch_or(&label, spec, e, self.existing_spec_attribute(&name)))

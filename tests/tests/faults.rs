@@ -298,10 +298,13 @@ fn a_killed_actor_is_restarted_its_episode_truncated_and_nothing_partial_stored(
     let actor = run.actor();
     send_signal(actor, libc::SIGKILL);
     wait_for("the actor restart", Duration::from_secs(60), || run.stdout().contains("restarted actor-0"));
-    // The replay closes the dead actor's open episode as truncated (its liveness check,
-    // or the restarted actor's first step, whichever comes first).
+    // The replay closes the dead actor's open episode as truncated: by its liveness check
+    // (every second), or by the restarted actor's first step when the new `actor-0` node is
+    // up before that check runs. Either way it says so in its log.
     wait_for("the truncated episode", Duration::from_secs(60), || {
-        run.log("replay").contains("actor is gone; its open episodes end as truncated")
+        let log = run.log("replay");
+        log.contains("actor is gone; its open episodes end as truncated")
+            || log.contains("the open episode ends as truncated")
     });
     let new_actor = run.actor();
     assert_ne!(new_actor, actor);
