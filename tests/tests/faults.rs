@@ -677,3 +677,36 @@ fn the_replay_byte_budget_holds_under_a_flood_of_inserts() {
     assert!(mmrl_shared::ipc::remove_run_leftovers(&run_id).is_ok());
     std::fs::remove_dir_all(&root).ok();
 }
+
+/// The agent steps an actor's log says it made when it stopped.
+fn actor_steps(run_log: &str) -> u64 {
+    run_log
+        .lines()
+        .rev()
+        .find_map(|l| l.split("stopped after ").nth(1)?.split_whitespace().next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no final step count in\n{run_log}"))
+}
+
+#[test]
+fn two_actors_held_back_by_the_rate_limiter_get_equal_shares() {
+    // The limiter admits about one step per batch of 32 samples, far fewer than two free
+    // actors make: both sit in backpressure, and the replay's intake must take from both
+    // (iceoryx2's receive alone always favours the first publisher: the soak once saw
+    // 196 episodes of actor-0 against 18 of actor-1).
+    let run = Launch::start(
+        "fair",
+        150,
+        &["run.actors=2", "replay.rate_limiter.samples_per_insert=32.0", "replay.rate_limiter.error_buffer=64.0"],
+    );
+    run.wait_updates(300.0, Duration::from_secs(180));
+    let waits = last_csv_value(&run.dir.join("progress.csv"), "insert_waits").unwrap_or(0.0);
+    let (stdout, dir, _finished) = run.stop();
+    assert!(waits > 0.0, "the limiter never held the actors back\n{stdout}");
+    let logs = dir.join("logs");
+    let steps = [0, 1].map(|i| actor_steps(&read_plain(&logs.join(format!("actor-{i}.log")))));
+    let (low, high) = (steps[0].min(steps[1]) as f64, steps[0].max(steps[1]) as f64);
+    eprintln!("agent steps per actor: {steps:?}, insert waits {waits}");
+    assert!(high >= 100.0, "too few steps to compare: {steps:?}");
+    assert!(low >= 0.7 * high, "one actor starved: agent steps {steps:?}");
+    assert_replay_consistent(&dir);
+}
