@@ -268,7 +268,6 @@ fn uds_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> 
     let readers: Vec<_> = streams
         .into_iter()
         .map(|mut stream| {
-            let layout = layout;
             std::thread::spawn(move || -> Result<u64> {
                 let mut ring = Ring::new(layout.total);
                 let mut message = vec![0u8; UDS_PREFIX + layout.total];
