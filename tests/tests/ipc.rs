@@ -1,6 +1,7 @@
 //! Multi-process tests of the data plane: real `ipc-peer` processes publish real-size steps
 //! over iceoryx2 shared memory to a subscriber in the test process, which validates every
 //! step as the replay server does.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a failed step is a failed test
 
 use std::collections::HashMap;
 use std::os::unix::fs::PermissionsExt;
