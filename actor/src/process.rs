@@ -230,7 +230,7 @@ impl ActorRunConfig {
         if config.actor.envs_per_actor == 0 {
             return Err(bad("actor.envs_per_actor must be at least 1".into()));
         }
-        if !(config.actor.step_send_timeout_s > 0.0) {
+        if config.actor.step_send_timeout_s.is_nan() || config.actor.step_send_timeout_s <= 0.0 {
             return Err(bad("actor.step_send_timeout_s must be positive".into()));
         }
         if config.eval.every_versions == 0 || config.eval.episodes == 0 {

@@ -247,7 +247,7 @@ fn a_sigkilled_publisher_is_cleaned_up_and_its_restart_goes_on() {
     );
     // The old episode (open when killed) is reported as cut, unless the kill fell exactly
     // between two episodes.
-    let cut_mid_episode = before as u64 % EPISODE_LEN != 0;
+    let cut_mid_episode = !(before as u64).is_multiple_of(EPISODE_LEN);
     assert_eq!(collector.restarts, usize::from(cut_mid_episode));
     let tail: Vec<u64> = collector.steps[&0][before..].to_vec();
     assert_eq!(
