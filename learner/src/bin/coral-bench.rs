@@ -1,0 +1,232 @@
+//! `coral-bench`: times CoRAL's full update (`CoralAgent::update_sequences`: the
+//! representation step, then critics, actor, temperature and the Polyak target) on one
+//! fixed in-memory `SequenceBatch`, for `benchmarks/coral/run.sh`, which runs the same
+//! networks and losses in PyTorch (`benchmarks/coral/coral_torch.py`) beside it.
+//!
+//! Sizes: the CPU preset (`learner/configs/coral-cpu.toml`) and the paper's
+//! (`learner/configs/coral.toml`, 32 × 32 sub-sequences); variants `v` (V-CoRAL:
+//! contrastive image, reconstructed proprio), `p` (P-CoRAL) and `r` (reconstruction for
+//! both, Dreamer-like, 64×64 frames). Frames are 76×76 for the contrastive variants (the
+//! paper's renders, randomly cropped to 64), proprio 24 and action 6 (walker's sizes).
+//!
+//! Prints `key=value` lines: `<size>_<variant>_update_ms` (median of the timed updates
+//! after the warm-ups), `<size>_<variant>_repr_ms` and `_sac_ms` (the two halves timed
+//! apart), and `<size>_<variant>_params` (`group:count,...`, the parameter count of every
+//! top-level module, which the PyTorch side must match). With `--dump-configs FILE` it
+//! writes the resolved configs and sizes as JSON for the PyTorch side and exits.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Parser;
+use mmrl_learner::config::{AgentConfig, CoralConfig, CoralObjective, LearnerConfig, ModalityLoss};
+use mmrl_learner::coral::CoralAgent;
+use mmrl_learner::sequences::{SequenceBatch, random_sequences};
+use mmrl_shared::nets::ObsDims;
+use tch::Device;
+use tch::nn::VarStore;
+
+#[derive(Debug, Parser)]
+struct Cli {
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+    /// Timed updates at the paper's sizes (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    paper_repeats: usize,
+    /// Timed updates of the CPU preset (after three warm-ups).
+    #[arg(long, default_value_t = 10)]
+    cpu_repeats: usize,
+    /// Sizes to run: `cpu`, `paper` (comma-separated).
+    #[arg(long, default_value = "cpu,paper", value_delimiter = ',')]
+    sizes: Vec<String>,
+    /// Variants to run: `v` (V-CoRAL), `p` (P-CoRAL), `r` (reconstruction for both).
+    #[arg(long, default_value = "v,p", value_delimiter = ',')]
+    variants: Vec<String>,
+    /// The CPU preset file.
+    #[arg(long, default_value = "learner/configs/coral-cpu.toml")]
+    cpu_preset: PathBuf,
+    /// The paper preset file.
+    #[arg(long, default_value = "learner/configs/coral.toml")]
+    paper_preset: PathBuf,
+    /// Proprio length.
+    #[arg(long, default_value_t = 24)]
+    proprio: i64,
+    /// Action length.
+    #[arg(long, default_value_t = 6)]
+    action: i64,
+    /// Side of the rendered frames of the contrastive variants (cropped to 64).
+    #[arg(long, default_value_t = 76)]
+    render_size: i64,
+    /// Write the resolved configs and sizes as JSON to this file and exit.
+    #[arg(long)]
+    dump_configs: Option<PathBuf>,
+}
+
+/// One benchmark case: a size, a variant, its config and its observation sizes.
+struct Case {
+    name: String,
+    config: CoralConfig,
+    dims: ObsDims,
+    warmup: usize,
+    repeats: usize,
+}
+
+fn preset(path: &PathBuf) -> anyhow::Result<CoralConfig> {
+    let config =
+        LearnerConfig::from_file(path).with_context(|| format!("reading {}", path.display()))?;
+    match config.agent {
+        AgentConfig::Coral(coral) => Ok(coral),
+        _ => anyhow::bail!("{} is not a coral preset", path.display()),
+    }
+}
+
+fn cases(cli: &Cli) -> anyhow::Result<Vec<Case>> {
+    let mut out = Vec::new();
+    for size in &cli.sizes {
+        let (base, warmup, repeats) = match size.as_str() {
+            "cpu" => (preset(&cli.cpu_preset)?, 3, cli.cpu_repeats),
+            "paper" => (preset(&cli.paper_preset)?, 1, cli.paper_repeats),
+            other => anyhow::bail!("unknown size {other:?} (cpu, paper)"),
+        };
+        for variant in &cli.variants {
+            let mut config = base.clone();
+            match variant.as_str() {
+                "v" => {}
+                "p" => config.objective = CoralObjective::Predictive,
+                "r" => config.image_loss = ModalityLoss::Reconstruction,
+                other => anyhow::bail!("unknown variant {other:?} (v, p, r)"),
+            }
+            let side = if config.image_loss == ModalityLoss::Contrastive {
+                cli.render_size
+            } else {
+                config.network.encoder.image_size
+            };
+            let dims = ObsDims {
+                image: Some((3, side, side)),
+                proprio: cli.proprio,
+                state: 0,
+                action: cli.action,
+            };
+            out.push(Case {
+                name: format!("{size}_{variant}"),
+                config,
+                dims,
+                warmup,
+                repeats,
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+/// Parameter count per top-level module, keyed `<store>.<module>`.
+fn counts(into: &mut BTreeMap<String, usize>, store: &str, vs: &VarStore) {
+    for (name, tensor) in vs.variables() {
+        let module = name.split('.').next().unwrap_or(&name).to_string();
+        *into.entry(format!("{store}.{module}")).or_default() += tensor.numel();
+    }
+}
+
+fn run_case(case: &Case) -> anyhow::Result<()> {
+    let mut agent = CoralAgent::new(&case.config, &case.dims, Device::Cpu, 1)?;
+    let mut groups = BTreeMap::new();
+    counts(&mut groups, "policy", agent.policy_vs());
+    counts(&mut groups, "model", agent.model_vs());
+    if let Some(critic_vs) = agent.critic_vs() {
+        counts(&mut groups, "critic", critic_vs);
+    }
+    // The target critics are a copy of the critics; the temperature is one scalar.
+    let critic: usize = groups
+        .iter()
+        .filter(|(k, _)| k.starts_with("critic."))
+        .map(|(_, v)| v)
+        .sum();
+    groups.insert("target".into(), critic);
+    groups.insert("log_alpha".into(), 1);
+    let total: usize = groups.values().sum();
+    let listed: Vec<String> = groups.iter().map(|(k, v)| format!("{k}:{v}")).collect();
+    println!("{}_params={}", case.name, listed.join(","));
+    println!("{}_params_total={total}", case.name);
+
+    tch::manual_seed(0);
+    let (b, l) = (
+        case.config.batch_size as i64,
+        case.config.sequence_len as i64,
+    );
+    let batch: SequenceBatch = random_sequences(&case.dims, b, l);
+    for _ in 0..case.warmup {
+        agent.update_sequences(&batch)?;
+    }
+    let mut times = Vec::with_capacity(case.repeats);
+    for _ in 0..case.repeats {
+        let start = Instant::now();
+        let metrics = agent.update_sequences(&batch)?;
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+        if let Some((key, value)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
+            anyhow::bail!("{}: metric {key} = {value} is not finite", case.name);
+        }
+    }
+    let update_ms = median(times);
+    // The two halves apart: the representation step, then SAC on its detached features.
+    let (mut repr, mut sac) = (Vec::new(), Vec::new());
+    for _ in 0..case.repeats.div_ceil(2) {
+        let start = Instant::now();
+        let (_, features) = agent.update_model(&batch)?;
+        let middle = Instant::now();
+        let inputs = agent.sac_inputs(&batch, &features);
+        agent.update_sac(&inputs)?;
+        repr.push((middle - start).as_secs_f64() * 1e3);
+        sac.push(middle.elapsed().as_secs_f64() * 1e3);
+    }
+    println!(
+        "{name}_update_ms={update_ms:.2} {name}_repr_ms={:.2} {name}_sac_ms={:.2} {name}_batch={b}x{l}",
+        median(repr),
+        median(sac),
+        name = case.name
+    );
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    tch::set_num_threads(cli.threads);
+    let cases = cases(&cli)?;
+    if let Some(path) = &cli.dump_configs {
+        let json: BTreeMap<String, serde_json::Value> = cases
+            .iter()
+            .map(|case| {
+                let (c, h, w) = case.dims.image.unwrap_or((0, 0, 0));
+                let value = serde_json::json!({
+                    "config": case.config,
+                    "kl": case.config.kl(),
+                    "image": [c, h, w],
+                    "proprio": case.dims.proprio,
+                    "action": case.dims.action,
+                    "warmup": case.warmup,
+                    "repeats": case.repeats,
+                });
+                (case.name.clone(), value)
+            })
+            .collect();
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        return Ok(());
+    }
+    println!(
+        "threads={} torch_threads={}",
+        cli.threads,
+        tch::get_num_threads()
+    );
+    for case in &cases {
+        run_case(case).with_context(|| format!("case {}", case.name))?;
+    }
+    Ok(())
+}
