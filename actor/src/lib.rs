@@ -1,7 +1,8 @@
 //! mmrl-actor: MuJoCo environments with camera images and proprioception (the DeepMind
-//! Control tasks), their wrappers and perturbations, and (later) the actor process that
-//! steps them and publishes every step.
+//! Control tasks), their wrappers and perturbations, and the actor process that steps them,
+//! runs the policy (feedforward, or CoRAL's RSSM filter) and publishes every step.
 
+pub mod coral_policy;
 pub mod dmc;
 pub mod env;
 pub mod jaco;

@@ -7,8 +7,8 @@
 //! It reads the run's one TOML config: `[env]` ([`EnvConfig`]), `[actor]`
 //! ([`ActorConfig`]), `[eval]` ([`EvalConfig`]) and, from `[learner.agent]`, the policy
 //! network and exploration of the agent (MERL-family: `network`, `ddpg.std_schedule`;
-//! `sac_state`: its tanh-Gaussian policy), so that it builds the same `PolicyNet` the
-//! learner trains.
+//! `sac_state`: its tanh-Gaussian policy; `coral`: the RSSM filter and its actor head,
+//! [`crate::coral_policy`]), so that it builds the same network the learner trains.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -20,6 +20,7 @@ use mmrl_shared::wire::{EnvSpec, EpisodeStats, SCHEMA_VERSION, StepHeader, contr
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn::VarStore};
 
+use crate::coral_policy::{CoralPolicy, CoralPolicyConfig, SlotObservation};
 use crate::dmc::{DmcConfig, DmcEnv};
 use crate::env::{Env, EnvError, TimeStep};
 use crate::rng::RandomState;
@@ -111,12 +112,17 @@ pub enum Exploration {
 
 /// What the actor needs of the learner's agent config.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PolicyConfig {
-    /// The policy network (`learner.agent.network` for MERL; SAC's identity encoders,
-    /// no fusion and `learner.agent.mlp` for `sac_state`).
-    pub network: NetworkConfig,
-    /// How it explores.
-    pub exploration: Exploration,
+pub enum PolicyConfig {
+    /// A feedforward `PolicyNet` on frame stacks (MERL family, `sac_state`).
+    Feedforward {
+        /// The policy network (`learner.agent.network` for MERL; SAC's identity encoders,
+        /// no fusion and `learner.agent.mlp` for `sac_state`).
+        network: NetworkConfig,
+        /// How it explores.
+        exploration: Exploration,
+    },
+    /// CoRAL: the RSSM filter on single frames and the actor head on its state.
+    Coral(CoralPolicyConfig),
 }
 
 /// SAC-state's defaults, as `learner::config::SacConfig::default()` (the actor does not link
@@ -140,7 +146,7 @@ fn sac_policy(agent: &toml::Value, bad: &dyn Fn(String) -> ProcessError) -> Resu
     let mut network = NetworkConfig { modalities, mlp, ..Default::default() };
     network.vector_encoder.kind = VectorEncoderKind::Identity;
     network.fusion.architecture = FusionArchitecture::None;
-    Ok(PolicyConfig { network, exploration: Exploration::TanhGaussian { log_std_bounds } })
+    Ok(PolicyConfig::Feedforward { network, exploration: Exploration::TanhGaussian { log_std_bounds } })
 }
 
 /// Everything `mmrl-actor run` reads from the run config.
@@ -221,9 +227,10 @@ impl ActorRunConfig {
                         .try_into()
                         .map_err(|e: toml::de::Error| bad(format!("[learner.agent.ddpg.std_schedule]: {e}")))?,
                 };
-                PolicyConfig { network, exploration: Exploration::Noise(std_schedule) }
+                PolicyConfig::Feedforward { network, exploration: Exploration::Noise(std_schedule) }
             }
             "sac_state" => sac_policy(agent, &bad)?,
+            "coral" => PolicyConfig::Coral(CoralPolicyConfig::from_agent(agent, &bad)?),
             other => return Err(bad(format!("learner.agent.kind = \"{other}\" has no actor-side policy"))),
         };
         let config = ActorRunConfig { env, actor, eval, policy };
@@ -285,12 +292,29 @@ pub fn wire_spec(config: &EnvConfig) -> Result<EnvSpec, EnvError> {
     Ok(*make_env(config)?.spec())
 }
 
+/// One env slot's observation as the policy sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// The actor's frame stack (what feedforward policies see).
+    pub stack: &'a [u8],
+    /// The newest step: its single frame, proprio and state, and whether it is an
+    /// episode's first (CoRAL's filter takes the single frame and resets on first).
+    pub step: &'a TimeStep,
+    /// The action that led to this step (zeros on an episode's first step).
+    pub prev_action: &'a [f32],
+}
+
+/// The network behind a [`Policy`].
+enum PolicyKind {
+    /// A feedforward `PolicyNet` on frame stacks.
+    Feedforward { vs: VarStore, net: PolicyNet, dims: ObsDims, exploration: Exploration },
+    /// CoRAL's RSSM filter with per-slot state.
+    Coral(CoralPolicy),
+}
+
 /// The policy the actor runs, on the newest weights it has received.
 pub struct Policy {
-    vs: VarStore,
-    net: PolicyNet,
-    dims: ObsDims,
-    exploration: Exploration,
+    kind: PolicyKind,
     action: usize,
     layout_hash: u64,
     parameters: u64,
@@ -301,31 +325,51 @@ pub struct Policy {
 impl Policy {
     /// Builds the network (random weights, version 0) on the CPU.
     pub fn new(config: &PolicyConfig, spec: &EnvSpec) -> Result<Self, ProcessError> {
-        let vs = VarStore::new(Device::Cpu);
         let action = spec.action_size as usize;
-        let mut dims = ObsDims::from_spec(spec);
-        if matches!(config.exploration, Exploration::TanhGaussian { .. }) {
-            dims.action *= 2;
+        let (kind, layout_hash, parameters) = match config {
+            PolicyConfig::Feedforward { network, exploration } => {
+                let vs = VarStore::new(Device::Cpu);
+                let mut dims = ObsDims::from_spec(spec);
+                if matches!(exploration, Exploration::TanhGaussian { .. }) {
+                    dims.action *= 2;
+                }
+                let net = PolicyNet::new(&vs.root(), network, &dims)?;
+                let layout_hash = mmrl_shared::nets::weights_layout_hash(&vs);
+                let parameters = mmrl_shared::nets::parameter_count(&vs) as u64;
+                (PolicyKind::Feedforward { vs, net, dims, exploration: exploration.clone() }, layout_hash, parameters)
+            }
+            PolicyConfig::Coral(coral) => {
+                let policy = CoralPolicy::new(coral, spec)?;
+                let (hash, parameters) = (policy.layout_hash, policy.parameters);
+                (PolicyKind::Coral(policy), hash, parameters)
+            }
+        };
+        Ok(Policy { kind, action, layout_hash, parameters, version: 0 })
+    }
+
+    /// The policy did not act on this step (random actions): a recurrent policy's state
+    /// no longer follows the episodes, so each slot restarts from the zero state.
+    pub fn skip(&mut self) {
+        if let PolicyKind::Coral(coral) = &mut self.kind {
+            coral.forget();
         }
-        let net = PolicyNet::new(&vs.root(), &config.network, &dims)?;
-        let layout_hash = mmrl_shared::nets::weights_layout_hash(&vs);
-        let parameters = mmrl_shared::nets::parameter_count(&vs) as u64;
-        Ok(Policy { vs, net, dims, exploration: config.exploration.clone(), action, layout_hash, parameters, version: 0 })
     }
 
     /// Exploring actions in [-1, 1] after `agent_steps` steps of this actor.
     pub fn explore(
-        &self,
-        stacks: &[Vec<u8>],
-        proprio: &[Vec<f32>],
-        state: &[Vec<f32>],
+        &mut self,
+        obs: &[Observation<'_>],
         agent_steps: u64,
         rng: &mut RandomState,
     ) -> Result<Vec<Vec<f32>>, ProcessError> {
-        let outputs = self.outputs(stacks, proprio, state)?;
+        let exploration = match &mut self.kind {
+            PolicyKind::Coral(coral) => return coral.step(&coral_views(obs), Some(rng)),
+            PolicyKind::Feedforward { exploration, .. } => exploration.clone(),
+        };
+        let outputs = self.outputs(obs)?;
         Ok(outputs
             .iter()
-            .map(|out| match &self.exploration {
+            .map(|out| match &exploration {
                 Exploration::Noise(schedule) => {
                     let std = schedule.std_at(agent_steps);
                     out.iter().map(|&m| (f64::from(m) + std * rng.standard_normal()).clamp(-1.0, 1.0) as f32).collect()
@@ -357,43 +401,62 @@ impl Policy {
         }
         check_weights_header(header, weights.len(), self.layout_hash, self.parameters, env_layout_hash)
             .map_err(|r| ProcessError::Transport(format!("refused weights version {}: {r}", header.version)))?;
-        mmrl_shared::nets::load_flat_weights(&mut self.vs, header.layout_hash, weights)?;
+        let vs = match &mut self.kind {
+            PolicyKind::Feedforward { vs, .. } => vs,
+            PolicyKind::Coral(coral) => coral.var_store_mut(),
+        };
+        mmrl_shared::nets::load_flat_weights(vs, header.layout_hash, weights)?;
         self.version = header.version;
         Ok(true)
     }
 
-    /// Deterministic actions in [-1, 1] for a batch of observations (SAC: `tanh(μ)`).
-    pub fn act(&self, stacks: &[Vec<u8>], proprio: &[Vec<f32>], state: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, ProcessError> {
+    /// Deterministic actions in [-1, 1] for a batch of observations (SAC: `tanh(μ)`;
+    /// CoRAL: `tanh(μ)` on the posterior mean, advancing each slot's filter).
+    pub fn act(&mut self, obs: &[Observation<'_>]) -> Result<Vec<Vec<f32>>, ProcessError> {
+        if let PolicyKind::Coral(coral) = &mut self.kind {
+            return coral.step(&coral_views(obs), None);
+        }
         let action = self.action;
-        Ok(self.outputs(stacks, proprio, state)?.into_iter().map(|mut out| {
+        Ok(self.outputs(obs)?.into_iter().map(|mut out| {
             out.truncate(action);
             out
         }).collect())
     }
 
-    /// The network's tanh outputs per observation (|A|, or 2|A| for SAC).
-    fn outputs(&self, stacks: &[Vec<u8>], proprio: &[Vec<f32>], state: &[Vec<f32>]) -> Result<Vec<Vec<f32>>, ProcessError> {
-        let batch = stacks.len() as i64;
-        let image = match self.dims.image {
+    /// A feedforward network's tanh outputs per observation (|A|, or 2|A| for SAC).
+    fn outputs(&self, obs: &[Observation<'_>]) -> Result<Vec<Vec<f32>>, ProcessError> {
+        let PolicyKind::Feedforward { net, dims, .. } = &self.kind else {
+            return Err(ProcessError::Transport("a recurrent policy has no feedforward outputs".into()));
+        };
+        let batch = obs.len() as i64;
+        let image = match dims.image {
             Some((c, h, w)) => {
-                let flat: Vec<u8> = stacks.iter().flatten().copied().collect();
+                let flat: Vec<u8> = obs.iter().flat_map(|o| o.stack.iter().copied()).collect();
                 Some(Tensor::f_from_slice(&flat)?.view([batch, c, h, w]))
             }
             None => None,
         };
-        let vectors = |rows: &[Vec<f32>], width: i64| -> Result<Tensor, ProcessError> {
-            let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+        let vectors = |rows: &mut dyn Iterator<Item = &[f32]>, width: i64| -> Result<Tensor, ProcessError> {
+            let flat: Vec<f32> = rows.flatten().copied().collect();
             Ok(Tensor::f_from_slice(&flat)?.view([batch, width]))
         };
-        let obs = ObsTensors {
+        let obs_tensors = ObsTensors {
             image,
-            proprio: Some(vectors(proprio, self.dims.proprio)?),
-            state: Some(vectors(state, self.dims.state)?),
+            proprio: Some(vectors(&mut obs.iter().map(|o| o.step.proprio.as_slice()), dims.proprio)?),
+            state: Some(vectors(&mut obs.iter().map(|o| o.step.state.as_slice()), dims.state)?),
         };
-        let actions = self.net.act(&obs)?.to_kind(Kind::Float).contiguous();
+        let actions = net.act(&obs_tensors)?.to_kind(Kind::Float).contiguous();
         let flat: Vec<f32> = Vec::<f32>::try_from(actions.view([-1]))?;
-        Ok(flat.chunks(self.dims.action as usize).map(<[f32]>::to_vec).collect())
+        Ok(flat.chunks(dims.action as usize).map(<[f32]>::to_vec).collect())
     }
+}
+
+/// The CoRAL filter's view of the slots: the single newest frame, proprio, the previous
+/// action and the first flag.
+fn coral_views<'a>(obs: &[Observation<'a>]) -> Vec<SlotObservation<'a>> {
+    obs.iter()
+        .map(|o| SlotObservation { frame: &o.step.frame, proprio: &o.step.proprio, prev_action: o.prev_action, first: o.step.first })
+        .collect()
 }
 
 /// One environment slot of an actor.
@@ -540,12 +603,16 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         poll(&mut policy)?;
         let explore = policy.version == 0 || agent_steps < config.actor.random_steps;
         let actions: Vec<Vec<f32>> = if explore {
+            policy.skip();
             slots.iter().map(|_| (0..layout.action_len).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()).collect()
         } else {
             let stacks: Vec<Vec<u8>> = slots.iter().map(|s| s.env.stacked()).collect();
-            let proprio: Vec<Vec<f32>> = slots.iter().map(|s| s.last.proprio.clone()).collect();
-            let state: Vec<Vec<f32>> = slots.iter().map(|s| s.last.state.clone()).collect();
-            policy.explore(&stacks, &proprio, &state, agent_steps, &mut rng)?
+            let obs: Vec<Observation<'_>> = slots
+                .iter()
+                .zip(&stacks)
+                .map(|(s, stack)| Observation { stack, step: &s.last, prev_action: &s.prev_action })
+                .collect();
+            policy.explore(&obs, agent_steps, &mut rng)?
         };
         for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {
             slot.last = slot.env.step(&action)?;
@@ -627,16 +694,19 @@ fn run_eval(
             let mut t = env.reset(seed)?;
             let keep_frames = episode == 0 && who.run_dir.is_some() && !random_round;
             let (mut total, mut success, mut length) = (0.0, false, 0u32);
+            let mut prev_action = vec![0.0f32; env.spec().action_size as usize];
             while !t.last() && !stopped(stop) {
                 if keep_frames {
                     frames.push(t.frame.clone());
                 }
-                let action = if random_round {
+                let action: Vec<f32> = if random_round {
                     (0..env.spec().action_size).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()
                 } else {
-                    policy.act(&[env.stacked()], &[t.proprio.clone()], &[t.state.clone()])?.remove(0)
+                    let stack = env.stacked();
+                    policy.act(&[Observation { stack: &stack, step: &t, prev_action: &prev_action }])?.remove(0)
                 };
                 t = env.step(&action)?;
+                prev_action = action;
                 total += t.reward;
                 success |= t.success;
                 length += 1;
@@ -811,20 +881,100 @@ modalities = ["image", "proprio"]
     fn sac_state_policies_act_deterministically_in_eval_and_explore_in_bounds() {
         let sac = "[env]\ntask = \"dmc/cartpole-swingup\"\n[env.dmc]\npixels = false\n[learner.agent]\nkind = \"sac_state\"\n";
         let config = ActorRunConfig::from_toml(sac, "t").unwrap();
-        assert!(matches!(config.policy.exploration, Exploration::TanhGaussian { .. }));
+        assert!(matches!(config.policy, PolicyConfig::Feedforward { exploration: Exploration::TanhGaussian { .. }, .. }));
         let env = make_env(&config.env).unwrap();
         let spec = *env.spec();
-        let policy = Policy::new(&config.policy, &spec).unwrap();
-        let obs = (vec![env_stack(&spec)], vec![vec![0.3; spec.proprio_size as usize]], vec![vec![0.1; spec.state_size as usize]]);
-        let act = policy.act(&obs.0, &obs.1, &obs.2).unwrap();
+        let mut policy = Policy::new(&config.policy, &spec).unwrap();
+        let (stack, step) = (env_stack(&spec), time_step(&spec, 0.3, 0.1));
+        let prev = vec![0.0; spec.action_size as usize];
+        let obs = [Observation { stack: &stack, step: &step, prev_action: &prev }];
+        let act = policy.act(&obs).unwrap();
         assert_eq!(act[0].len(), spec.action_size as usize);
-        assert_eq!(act, policy.act(&obs.0, &obs.1, &obs.2).unwrap(), "eval actions are deterministic");
+        assert_eq!(act, policy.act(&obs).unwrap(), "eval actions are deterministic");
         let mut rng = RandomState::new(3);
-        let a = policy.explore(&obs.0, &obs.1, &obs.2, 0, &mut rng).unwrap();
-        let b = policy.explore(&obs.0, &obs.1, &obs.2, 0, &mut rng).unwrap();
+        let a = policy.explore(&obs, 0, &mut rng).unwrap();
+        let b = policy.explore(&obs, 0, &mut rng).unwrap();
         assert_eq!(a[0].len(), spec.action_size as usize);
         assert_ne!(a, b, "exploration samples");
         assert!(a.iter().chain(&b).flatten().all(|v| (-1.0..=1.0).contains(v)));
+    }
+
+    /// A tiny CoRAL agent on 68×68 renders with the frame stack of 3 left on.
+    const CORAL: &str = r#"
+[env]
+task = "dmc/cartpole-swingup"
+[env.dmc.render]
+height = 68
+width = 68
+[actor]
+envs_per_actor = 2
+[learner.agent]
+kind = "coral"
+[learner.agent.network.encoder]
+conv_depth = 2
+vector_layers = 1
+vector_hidden_dim = 8
+[learner.agent.network.rssm]
+deter_dim = 6
+stoch_dim = 3
+hidden_dim = 8
+hidden_layers = 1
+[learner.agent.network.actor]
+layers = 1
+hidden_dim = 8
+"#;
+
+    #[test]
+    fn coral_policies_filter_single_frames_load_learner_weights_and_name_bad_config() {
+        let config = ActorRunConfig::from_toml(CORAL, "t").unwrap();
+        let PolicyConfig::Coral(coral) = &config.policy else { panic!("coral kind gives the coral policy") };
+        assert_eq!(coral.behavior, crate::coral_policy::CoralBehavior::Sac);
+        let mut env = make_env(&config.env).unwrap();
+        let spec = *env.spec();
+        assert_eq!(spec.frame_stack, 3);
+        let mut policy = Policy::new(&config.policy, &spec).unwrap();
+        // The learner's policy VarStore: CoralPolicyNet at the root for one frame's channels.
+        let learner_vs = VarStore::new(Device::Cpu);
+        let dims = ObsDims { image: Some((i64::from(spec.image_channels), 68, 68)), ..ObsDims::from_spec(&spec) };
+        mmrl_shared::nets::rssm::CoralPolicyNet::new(&learner_vs.root(), &coral.network, &dims).unwrap();
+        let weights = mmrl_shared::nets::flat_weights(&learner_vs).unwrap();
+        let header = mmrl_shared::wire::WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            version: 2,
+            parameter_count: weights.len() as u64,
+            layout_hash: mmrl_shared::nets::weights_layout_hash(&learner_vs),
+            env_layout_hash: spec.layout_hash,
+            ..Default::default()
+        };
+        assert!(policy.maybe_load(&header, &weights, spec.layout_hash).unwrap(), "learner-layout weights load");
+        // Acting on a real episode: the newest single frame, the previous action, first flags.
+        let mut step = env.reset(3).unwrap();
+        assert!(step.first);
+        let mut prev = vec![0.0f32; spec.action_size as usize];
+        let mut rng = RandomState::new(1);
+        for t in 0..5 {
+            let stack = env.stacked();
+            assert_eq!(stack.len(), 3 * step.frame.len());
+            let obs = [Observation { stack: &stack, step: &step, prev_action: &prev }];
+            let action = if t % 2 == 0 { policy.explore(&obs, 0, &mut rng).unwrap() } else { policy.act(&obs).unwrap() };
+            assert_eq!(action[0].len(), spec.action_size as usize);
+            assert!(action[0].iter().all(|a| (-1.0..=1.0).contains(a)));
+            step = env.step(&action[0]).unwrap();
+            prev = action.into_iter().next().unwrap();
+        }
+        for (set, named) in [
+            ("kind = \"coral\"\nbehavior = \"planning\"", "planning"),
+            ("kind = \"coral\"\nbehavior = \"imagination\"\nimagination = { exploration_std = nan }", "exploration_std"),
+        ] {
+            let bad = CORAL.replace("kind = \"coral\"", set);
+            let err = ActorRunConfig::from_toml(&bad, "t").unwrap_err().to_string();
+            assert!(err.contains(named), "{set}: {err}");
+        }
+        let small = CORAL.replace("height = 68\nwidth = 68", "height = 48\nwidth = 48");
+        let config = ActorRunConfig::from_toml(&small, "t").unwrap();
+        let spec = *make_env(&config.env).unwrap().spec();
+        let err = Policy::new(&config.policy, &spec).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(err.contains("env.dmc.render"), "{err}");
     }
 
     #[test]
@@ -843,10 +993,10 @@ modalities = ["image", "proprio"]
         let spec = *env.spec();
         assert_eq!(spec.low(), &[-1.0]);
         let mut policy = Policy::new(&config.policy, &spec).unwrap();
-        let stacks = vec![env_stack(&spec); 2];
-        let proprio = vec![vec![0.1; spec.proprio_size as usize]; 2];
-        let state = vec![vec![0.0; spec.state_size as usize]; 2];
-        let actions = policy.act(&stacks, &proprio, &state).unwrap();
+        let (stack, step) = (env_stack(&spec), time_step(&spec, 0.1, 0.0));
+        let prev = vec![0.0; spec.action_size as usize];
+        let obs = [Observation { stack: &stack, step: &step, prev_action: &prev }; 2];
+        let actions = policy.act(&obs).unwrap();
         assert_eq!(actions.len(), 2);
         assert!(actions.iter().flatten().all(|a| (-1.0..=1.0).contains(a)));
 
@@ -862,13 +1012,28 @@ modalities = ["image", "proprio"]
         assert!(policy.maybe_load(&header, &weights, spec.layout_hash).unwrap());
         assert_eq!(policy.version, 3);
         // All-zero weights: the action is tanh(0) = 0.
-        let actions = policy.act(&stacks, &proprio, &state).unwrap();
+        let actions = policy.act(&obs).unwrap();
         assert!(actions.iter().flatten().all(|&a| a == 0.0));
         // An older version is ignored; another layout is refused.
         assert!(!policy.maybe_load(&header, &weights, spec.layout_hash).unwrap());
         let other = mmrl_shared::wire::WeightsHeader { version: 4, layout_hash: 1, ..header };
         assert!(policy.maybe_load(&other, &weights, spec.layout_hash).is_err());
         assert_eq!(policy.version, 3);
+    }
+
+    /// A step with constant proprio and state values and a grey frame.
+    fn time_step(spec: &EnvSpec, proprio: f32, state: f32) -> TimeStep {
+        TimeStep {
+            reward: 0.0,
+            discount: 1.0,
+            first: true,
+            terminal: false,
+            truncated: false,
+            success: false,
+            frame: vec![128u8; (spec.image_channels * spec.image_height * spec.image_width) as usize],
+            proprio: vec![proprio; spec.proprio_size as usize],
+            state: vec![state; spec.state_size as usize],
+        }
     }
 
     fn env_stack(spec: &EnvSpec) -> Vec<u8> {

@@ -373,11 +373,12 @@ def main():
         batch = random_sequences(case, b, l)
         for _ in range(case["warmup"]):
             agent.update(batch)
-        times = []
+        times, cpu_times = [], []
         for _ in range(case["repeats"]):
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             metrics = agent.update(batch)
             times.append((time.perf_counter() - start) * 1e3)
+            cpu_times.append((time.process_time() - cpu_start) * 1e3)
             bad = [k for k, v in metrics.items() if not math.isfinite(v)]
             if bad:
                 raise SystemExit(f"{name}: metrics {bad} are not finite")
@@ -389,7 +390,7 @@ def main():
             agent.update_sac(batch, features)
             repr_ms.append((middle - start) * 1e3)
             sac_ms.append((time.perf_counter() - middle) * 1e3)
-        print(f"{name}_update_ms={median(times):.2f} {name}_repr_ms={median(repr_ms):.2f} "
+        print(f"{name}_update_ms={median(times):.2f} {name}_cpu_ms={median(cpu_times):.2f} {name}_repr_ms={median(repr_ms):.2f} "
               f"{name}_sac_ms={median(sac_ms):.2f} {name}_batch={b}x{l}")
 
 

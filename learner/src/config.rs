@@ -60,7 +60,11 @@ impl LearnerConfig {
             AgentConfig::SacState(sac) => (sac.batch_size, sac.n_step, sac.gamma),
             AgentConfig::Coral(coral) => {
                 coral.validate()?;
-                (coral.batch_size, 1, coral.sac.gamma)
+                let gamma = match coral.behavior {
+                    CoralBehavior::Sac => coral.sac.gamma,
+                    CoralBehavior::Imagination => coral.imagination.discount,
+                };
+                (coral.batch_size, 1, gamma)
             }
         };
         if batch == 0 || n_step == 0 {
@@ -80,6 +84,7 @@ impl LearnerConfig {
 /// switches; `sac_state` is the SAC baseline).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
+#[allow(clippy::large_enum_variant)] // read once per process; boxing would only add noise
 pub enum AgentConfig {
     /// MERL-family DDPG ([`crate::merl`]).
     Merl(MerlConfig),
@@ -385,12 +390,132 @@ impl Default for CoralSacConfig {
     }
 }
 
+/// What trains the policy on the representation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CoralBehavior {
+    /// Model-free: SAC on `[h_t, mean of s_t]` of the replayed sequences (Appendix B.3).
+    #[default]
+    Sac,
+    /// Model-based: latent imagination (Dreamer; Appendix B.4) — an actor trained by
+    /// backpropagating λ-returns through the RSSM's prior dynamics and a value net
+    /// regressing them ([`crate::coral_imagination`]).
+    Imagination,
+}
+
+/// Latent imagination (Table 4; Hafner et al. 2020, 2021, 2023). The actor is the
+/// published `network.actor` head (3 × 300 ELU in the model-based presets); the value net
+/// and its slow copy are the learner's own.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImaginationConfig {
+    /// Imagined steps from every posterior state of the batch; paper: 15.
+    pub horizon: usize,
+    /// λ of the λ-returns; paper: 0.95.
+    pub lambda: f64,
+    /// Discount γ of the imagined rewards (constant: no continuation predictor); paper:
+    /// 0.99.
+    pub discount: f32,
+    /// The value MLP on `[h_t, mean of s_t]`; paper: 3 × 300, ELU.
+    pub value: mmrl_shared::nets::rssm::HeadConfig,
+    /// Adam learning rate of the actor; paper: 8e-5.
+    pub actor_lr: f64,
+    /// Adam learning rate of the value net; paper: 8e-5.
+    pub value_lr: f64,
+    /// Actor gradient norm clip; paper: 100.
+    pub actor_grad_clip: f64,
+    /// Value gradient norm clip; paper: 100.
+    pub value_grad_clip: f64,
+    /// Decay of the slow value net, an exponential moving average of the value net:
+    /// `slow ← decay·slow + (1 − decay)·value`; paper: 0.98.
+    pub slow_value_decay: f64,
+    /// Update the slow value net every this many updates; paper: 1.
+    pub slow_value_update_every: u64,
+    /// Weight of the value loss's pull towards the slow value's prediction (DreamerV3's
+    /// regulariser); paper: 1.
+    pub slow_value_regularizer: f64,
+    /// Bootstrap the λ-returns with the slow value net (the slow target, as DreamerV2);
+    /// false bootstraps with the value net itself (DreamerV3's default). The paper names a
+    /// slow value but not which net bootstraps; true.
+    pub slow_value_target: bool,
+    /// Weight of the policy entropy bonus in the actor loss (a one-sample estimate,
+    /// `−log π`); the paper lists none (Dreamer v1: none, DreamerV2: 1e-4): 0.
+    pub actor_entropy: f64,
+    /// σ of the Gaussian noise the actors add to `tanh(mean)` when collecting (clipped to
+    /// [−1, 1]); paper: a constant 0.3.
+    pub exploration_std: f64,
+}
+
+impl Default for ImaginationConfig {
+    fn default() -> Self {
+        ImaginationConfig {
+            horizon: 15,
+            lambda: 0.95,
+            discount: 0.99,
+            value: mmrl_shared::nets::rssm::HeadConfig { layers: 3, hidden_dim: 300, ..Default::default() },
+            actor_lr: 8e-5,
+            value_lr: 8e-5,
+            actor_grad_clip: 100.0,
+            value_grad_clip: 100.0,
+            slow_value_decay: 0.98,
+            slow_value_update_every: 1,
+            slow_value_regularizer: 1.0,
+            slow_value_target: true,
+            actor_entropy: 0.0,
+            exploration_std: 0.3,
+        }
+    }
+}
+
+impl ImaginationConfig {
+    /// Checks what serde cannot.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |text: &str| Err(ConfigError::Invalid(text.to_string()));
+        if self.horizon == 0 {
+            return invalid("agent.imagination.horizon must be at least 1");
+        }
+        if !(0.0..=1.0).contains(&self.lambda) {
+            return invalid("agent.imagination.lambda must be in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.discount) {
+            return invalid("agent.imagination.discount must be in [0, 1]");
+        }
+        if self.value.layers == 0 || self.value.hidden_dim <= 0 {
+            return invalid("agent.imagination.value: layers and hidden_dim must be positive");
+        }
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !positive(self.actor_lr) || !positive(self.value_lr) {
+            return invalid("agent.imagination.actor_lr and value_lr must be positive");
+        }
+        if !positive(self.actor_grad_clip) || !positive(self.value_grad_clip) {
+            return invalid("agent.imagination.actor_grad_clip and value_grad_clip must be positive");
+        }
+        if !(0.0..=1.0).contains(&self.slow_value_decay) {
+            return invalid("agent.imagination.slow_value_decay must be in [0, 1]");
+        }
+        if self.slow_value_update_every == 0 {
+            return invalid("agent.imagination.slow_value_update_every must be at least 1");
+        }
+        if !(self.slow_value_regularizer.is_finite() && self.slow_value_regularizer >= 0.0) {
+            return invalid("agent.imagination.slow_value_regularizer must be at least 0");
+        }
+        if !(self.actor_entropy.is_finite() && self.actor_entropy >= 0.0) {
+            return invalid("agent.imagination.actor_entropy must be at least 0");
+        }
+        if !(self.exploration_std.is_finite() && self.exploration_std >= 0.0) {
+            return invalid("agent.imagination.exploration_std must be at least 0");
+        }
+        Ok(())
+    }
+}
+
 /// CoRAL (model-free). The paper's variants are these switches:
 /// V-CoRAL `objective = variational`, `image_loss = contrastive`,
 /// `proprio_loss = reconstruction`; P-CoRAL the same with `objective = predictive`;
 /// Same-Loss `proprio_loss = contrastive`; reconstruction for both (Dreamer-like)
 /// `image_loss = proprio_loss = reconstruction`; Img-Only `network.modalities = [image]`;
-/// Concat Img-Only plus `network.concat_proprio = true`.
+/// Concat Img-Only plus `network.concat_proprio = true`. `behavior = imagination` makes
+/// any of them (but Concat) the model-based agent.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoralConfig {
@@ -412,9 +537,14 @@ pub struct CoralConfig {
     pub model_optim: CoralModelOptimConfig,
     /// SAC on the latent.
     pub sac: CoralSacConfig,
-    /// Sub-sequences per batch; paper (model-free): 32.
+    /// Model-free SAC (`sac`) or model-based latent imagination (`imagination`); the
+    /// actor processes read it to pick their exploration.
+    pub behavior: CoralBehavior,
+    /// Latent imagination (used when `behavior = imagination`).
+    pub imagination: ImaginationConfig,
+    /// Sub-sequences per batch; paper: 32 (model-free), 50 (model-based).
     pub batch_size: usize,
-    /// Length of each sub-sequence; paper (model-free): 32.
+    /// Length of each sub-sequence; paper: 32 (model-free), 50 (model-based).
     pub sequence_len: usize,
 }
 
@@ -430,6 +560,8 @@ impl Default for CoralConfig {
             heads: CoralHeadsConfig::default(),
             model_optim: CoralModelOptimConfig::default(),
             sac: CoralSacConfig::default(),
+            behavior: CoralBehavior::Sac,
+            imagination: ImaginationConfig::default(),
             batch_size: 32,
             sequence_len: 32,
         }
@@ -461,6 +593,16 @@ impl CoralConfig {
         }
         if self.contrastive.initial_temperature <= 0.0 {
             return invalid("agent.contrastive.initial_temperature must be positive");
+        }
+        if self.behavior == CoralBehavior::Imagination {
+            self.imagination.validate()?;
+            if self.network.concat_proprio {
+                return invalid(
+                    "agent.network.concat_proprio does not work with behavior = imagination: \
+                     imagined states have no proprio to append (the paper leaves Concat out of \
+                     the model-based agents)",
+                );
+            }
         }
         Ok(())
     }

@@ -12,15 +12,20 @@
 //! (reward and discount of step t+1, the action stored with step t+1); (3) the actor and
 //! the temperature; (4) the Polyak target. Gradient norms are clipped per optimiser.
 //!
+//! With `behavior = imagination` steps (2)–(4) are latent imagination instead
+//! ([`crate::coral_imagination`]): the actor and a value net learn from imagined
+//! trajectories that start at the batch's detached posterior states.
+//!
 //! VarStores: `policy` (the actor-side [`CoralPolicyNet`]: encoders, RSSM, Concat
 //! projection, actor — its flat weights go to the actors), `model` (decoders, InfoNCE
-//! projections and temperatures, reward head), `critic` and `target` (twin tanh MLPs,
-//! Concat projection). Randomness is reseeded per update from `(seed, update index)`.
+//! projections and temperatures, reward head), and per behaviour either `critic` and
+//! `target` (SAC: twin tanh MLPs, Concat projection) or the value net and its slow copy
+//! (imagination). Randomness is reseeded per update from `(seed, update index)`.
 
 use std::path::Path;
 
 use mmrl_shared::nets::rssm::{
-    ConvDecoder, CoralPolicyNet, DenseNet, Gaussian, Rollout, crop_sequences,
+    ConvDecoder, CoralPolicyNet, DenseNet, Gaussian, Rollout, RssmState, crop_sequences,
 };
 use mmrl_shared::nets::{self, Modality, NetError, ObsDims, ObsTensors};
 use tch::nn::{self, Module, VarStore};
@@ -31,7 +36,8 @@ use crate::agent::{
     update_seed, write_checkpoint,
 };
 use crate::batch::Batch;
-use crate::config::{CoralConfig, CoralObjective, KlConfig, ModalityLoss};
+use crate::config::{CoralBehavior, CoralConfig, CoralObjective, KlConfig, ModalityLoss};
+use crate::coral_imagination::{ActorStep, Imagination};
 use crate::optim::Adam;
 use crate::sequences::SequenceBatch;
 
@@ -232,15 +238,57 @@ pub struct CoralAgent {
     model_vs: VarStore,
     heads: Vec<(Modality, ModalityHead)>,
     reward_head: DenseNet,
+    model_opt: Adam,
+    behavior: Behavior,
+}
+
+/// SAC's part of the agent (model-free).
+#[derive(Debug)]
+struct SacBehavior {
     critic_vs: VarStore,
     critic: TwinCritic,
     target_vs: VarStore,
     target: TwinCritic,
     log_alpha: Tensor,
-    model_opt: Adam,
     critic_opt: Adam,
     actor_opt: Adam,
     alpha_opt: Adam,
+}
+
+/// What trains the actor on the representation.
+#[derive(Debug)]
+enum Behavior {
+    Sac(Box<SacBehavior>),
+    Imagination(Box<Imagination>),
+}
+
+/// Imagination's start states from a rollout: every posterior state `[B·L, ..]`
+/// (`h_t` and the posterior sample) and its features `[h_t, posterior mean]`, detached.
+pub fn imagination_start(rollout: &Rollout) -> (RssmState, Tensor) {
+    let flat = |t: &Tensor| t.detach().flatten(0, 1);
+    let start = RssmState { deter: flat(&rollout.deter), stoch: flat(&rollout.posterior_sample) };
+    (start, flat(&rollout.features()))
+}
+
+/// A reparameterised tanh-Gaussian sample of the policy's actor on `features` (with the
+/// projected proprio for Concat): `(a, log π(a|x), log σ)`.
+pub fn tanh_gaussian_sample(
+    policy: &CoralPolicyNet,
+    features: &Tensor,
+    proprio: Option<&Tensor>,
+) -> Result<(Tensor, Tensor, Tensor), NetError> {
+    let input = policy.actor_input(features, proprio)?;
+    let (mean, log_std) = policy.actor_distribution(&input);
+    let eps = mean.randn_like();
+    let action = (&mean + log_std.exp() * &eps).tanh();
+    let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
+        .sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+    let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist(
+        [-1i64].as_slice(),
+        false,
+        Kind::Float,
+    );
+    Ok((action, gaussian - squash, log_std))
 }
 
 /// True for the policy variables the representation owns (encoders and RSSM).
@@ -321,14 +369,6 @@ impl CoralAgent {
             nets::rssm::Activation::Elu,
             false,
         )?;
-        let critic_vs = VarStore::new(device);
-        let critic = TwinCritic::new(&critic_vs.root(), config, dims)?;
-        let mut target_vs = VarStore::new(device);
-        let target = TwinCritic::new(&target_vs.root(), config, dims)?;
-        target_vs.copy(&critic_vs)?;
-        let log_alpha = Tensor::from_slice(&[config.sac.initial_temperature.ln() as f32])
-            .to_device(device)
-            .set_requires_grad(true);
         let policy_vars = nets::sorted_variables(&policy_vs);
         let (representation, actor): (Vec<_>, Vec<_>) = policy_vars
             .into_iter()
@@ -337,14 +377,15 @@ impl CoralAgent {
         model_params.extend(prefixed_vars(&model_vs, "model."));
         let m = &config.model_optim;
         let model_opt = Adam::new(model_params, m.lr, m.beta1, m.beta2, m.eps);
-        let sac = &config.sac;
-        let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
-        let critic_opt = adam(nets::sorted_variables(&critic_vs), sac.critic_lr);
-        let actor_opt = adam(actor, sac.actor_lr);
-        let alpha_opt = adam(
-            vec![("log_alpha".to_string(), log_alpha.shallow_clone())],
-            sac.alpha_lr,
-        );
+        let behavior = match config.behavior {
+            CoralBehavior::Sac => Behavior::Sac(Box::new(SacBehavior::new(config, dims, actor, device)?)),
+            CoralBehavior::Imagination => Behavior::Imagination(Box::new(Imagination::new(
+                &config.imagination,
+                latent_dim,
+                actor,
+                device,
+            )?)),
+        };
         Ok(CoralAgent {
             config: config.clone(),
             kl: config.kl(),
@@ -358,15 +399,8 @@ impl CoralAgent {
             model_vs,
             heads,
             reward_head,
-            critic_vs,
-            critic,
-            target_vs,
-            target,
-            log_alpha,
             model_opt,
-            critic_opt,
-            actor_opt,
-            alpha_opt,
+            behavior,
         })
     }
 
@@ -380,9 +414,28 @@ impl CoralAgent {
         &self.model_vs
     }
 
-    /// The critics.
-    pub fn critic_vs(&self) -> &VarStore {
-        &self.critic_vs
+    /// The critics (SAC only).
+    pub fn critic_vs(&self) -> Option<&VarStore> {
+        match &self.behavior {
+            Behavior::Sac(sac) => Some(&sac.critic_vs),
+            Behavior::Imagination(_) => None,
+        }
+    }
+
+    /// The value nets and their optimisers (imagination only).
+    pub fn imagination(&self) -> Option<&Imagination> {
+        match &self.behavior {
+            Behavior::Imagination(imagination) => Some(imagination),
+            Behavior::Sac(_) => None,
+        }
+    }
+
+    /// The same, mutable.
+    pub fn imagination_mut(&mut self) -> Option<&mut Imagination> {
+        match &mut self.behavior {
+            Behavior::Imagination(imagination) => Some(imagination),
+            Behavior::Sac(_) => None,
+        }
     }
 
     /// The actor-side network.
@@ -390,9 +443,12 @@ impl CoralAgent {
         &self.policy
     }
 
-    /// Current temperature α.
-    pub fn alpha(&self) -> f64 {
-        self.log_alpha.exp().double_value(&[0])
+    /// Current SAC temperature α (None in imagination mode).
+    pub fn alpha(&self) -> Option<f64> {
+        match &self.behavior {
+            Behavior::Sac(sac) => Some(sac.alpha()),
+            Behavior::Imagination(_) => None,
+        }
     }
 
     fn contrastive_images(&self) -> bool {
@@ -471,7 +527,7 @@ impl CoralAgent {
     }
 
     /// The representation losses of a batch (total, metrics), without a step.
-    fn model_losses(&self, batch: &SequenceBatch) -> Result<(Tensor, Metrics, Tensor), AgentError> {
+    fn model_losses(&self, batch: &SequenceBatch) -> Result<(Tensor, Metrics, Rollout), AgentError> {
         let (rollout, embeds) = self.rollout(batch, true, true)?;
         let flat = |t: &Tensor| t.flatten(0, 1);
         let posterior_latent = flat(&Tensor::cat(
@@ -526,13 +582,20 @@ impl CoralAgent {
             "repr/posterior_std",
             rollout.posterior.std.mean(Kind::Float).double_value(&[]),
         ));
-        Ok((total, metrics, rollout.features().detach()))
+        Ok((total, metrics, rollout))
     }
 
     /// One representation step; returns its metrics and the detached features
     /// `[B, L, deter + stoch]` (computed before the step).
     pub fn update_model(&mut self, batch: &SequenceBatch) -> Result<(Metrics, Tensor), AgentError> {
-        let (total, mut metrics, features) = self.model_losses(batch)?;
+        let (metrics, rollout) = self.update_model_rollout(batch)?;
+        Ok((metrics, rollout.features()))
+    }
+
+    /// One representation step; returns its metrics and the detached rollout (computed
+    /// before the step).
+    pub fn update_model_rollout(&mut self, batch: &SequenceBatch) -> Result<(Metrics, Rollout), AgentError> {
+        let (total, mut metrics, rollout) = self.model_losses(batch)?;
         self.model_opt.zero_grad();
         total.backward();
         let norm = clip_grad_norm(self.model_opt.params(), self.config.model_optim.grad_clip);
@@ -548,7 +611,14 @@ impl CoralAgent {
                 metrics.push((name, nce.log_temperature.exp().double_value(&[0])));
             }
         }
-        Ok((metrics, features))
+        let rollout = Rollout {
+            deter: rollout.deter.detach(),
+            posterior: rollout.posterior.detach(),
+            prior: rollout.prior.detach(),
+            posterior_sample: rollout.posterior_sample.detach(),
+            prior_sample: rollout.prior_sample.detach(),
+        };
+        Ok((metrics, rollout))
     }
 
     /// The SAC inputs of a batch from its detached features.
@@ -571,33 +641,138 @@ impl CoralAgent {
         }
     }
 
-    /// A reparameterised sample `(a, log π(a|x))`.
-    fn sample(
-        &self,
-        features: &Tensor,
-        proprio: Option<&Tensor>,
-    ) -> Result<(Tensor, Tensor), NetError> {
-        let input = self.policy.actor_input(features, proprio)?;
-        let (mean, log_std) = self.policy.actor_distribution(&input);
-        let eps = mean.randn_like();
-        let action = (&mean + log_std.exp() * &eps).tanh();
-        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
-            .sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
-        let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist(
-            [-1i64].as_slice(),
-            false,
-            Kind::Float,
+    /// One SAC step (critics, actor, temperature, target) on detached inputs.
+    pub fn update_sac(&mut self, inputs: &SacInputs) -> Result<Metrics, AgentError> {
+        let Behavior::Sac(sac) = &mut self.behavior else {
+            return Err(AgentError::Net(NetError::BadConfig(
+                "update_sac needs behavior = sac",
+            )));
+        };
+        sac.update(&self.policy, &self.config, self.dims.action, inputs)
+    }
+
+    /// One imagination actor step from detached start states (imagination only); see
+    /// [`Imagination::actor_step`].
+    pub fn imagination_actor_step(
+        &mut self,
+        start: &RssmState,
+        start_features: &Tensor,
+    ) -> Result<ActorStep, AgentError> {
+        let frozen: Vec<Tensor> = self.model_opt.params().iter().map(|(_, p)| p.shallow_clone()).collect();
+        let Behavior::Imagination(imagination) = &mut self.behavior else {
+            return Err(AgentError::Net(NetError::BadConfig(
+                "imagination_actor_step needs behavior = imagination",
+            )));
+        };
+        imagination.actor_step(&self.policy, &self.reward_head, &frozen, start, start_features)
+    }
+
+    /// One full update on a sequences batch: representation, then SAC or imagination.
+    pub fn update_sequences(&mut self, batch: &SequenceBatch) -> Result<Metrics, AgentError> {
+        if batch.len() < 2 {
+            return Err(AgentError::BatchMissing(
+                "sub-sequences of at least 2 steps",
+            ));
+        }
+        tch::manual_seed(update_seed(self.seed, self.updates));
+        let batch = batch.to_device(self.device);
+        let (mut metrics, rollout) = self.update_model_rollout(&batch)?;
+        if matches!(self.behavior, Behavior::Sac(_)) {
+            let inputs = self.sac_inputs(&batch, &rollout.features());
+            metrics.extend(self.update_sac(&inputs)?);
+        } else {
+            let (start, features) = imagination_start(&rollout);
+            let step = self.imagination_actor_step(&start, &features)?;
+            let update_index = self.updates;
+            if let Some(imagination) = self.imagination_mut() {
+                metrics.extend(imagination.value_step(&step, update_index));
+            }
+            metrics.extend(step.metrics);
+        }
+        self.updates += 1;
+        Ok(metrics)
+    }
+
+    /// The checkpoint's name for this agent: `coral` (SAC) or `coral-imagination`.
+    fn agent_name(&self) -> &'static str {
+        match self.behavior {
+            Behavior::Sac(_) => "coral",
+            Behavior::Imagination(_) => "coral-imagination",
+        }
+    }
+
+    fn all_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
+        tensors.extend(prefixed_vars(&self.model_vs, "model/"));
+        tensors.extend(self.model_opt.state_tensors("model_opt/"));
+        match &self.behavior {
+            Behavior::Sac(sac) => tensors.extend(sac.tensors()),
+            Behavior::Imagination(imagination) => tensors.extend(imagination.tensors()),
+        }
+        tensors
+    }
+
+    /// Detached copies of everything a checkpoint holds, in its order (for tests).
+    pub fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
+        self.all_tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.detach().copy()))
+            .collect()
+    }
+}
+
+impl SacBehavior {
+    fn new(
+        config: &CoralConfig,
+        dims: &ObsDims,
+        actor: Vec<(String, Tensor)>,
+        device: Device,
+    ) -> Result<Self, AgentError> {
+        let critic_vs = VarStore::new(device);
+        let critic = TwinCritic::new(&critic_vs.root(), config, dims)?;
+        let mut target_vs = VarStore::new(device);
+        let target = TwinCritic::new(&target_vs.root(), config, dims)?;
+        target_vs.copy(&critic_vs)?;
+        let log_alpha = Tensor::from_slice(&[config.sac.initial_temperature.ln() as f32])
+            .to_device(device)
+            .set_requires_grad(true);
+        let sac = &config.sac;
+        let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
+        let critic_opt = adam(nets::sorted_variables(&critic_vs), sac.critic_lr);
+        let actor_opt = adam(actor, sac.actor_lr);
+        let alpha_opt = adam(
+            vec![("log_alpha".to_string(), log_alpha.shallow_clone())],
+            sac.alpha_lr,
         );
-        Ok((action, gaussian - squash))
+        Ok(SacBehavior {
+            critic_vs,
+            critic,
+            target_vs,
+            target,
+            log_alpha,
+            critic_opt,
+            actor_opt,
+            alpha_opt,
+        })
+    }
+
+    fn alpha(&self) -> f64 {
+        self.log_alpha.exp().double_value(&[0])
     }
 
     /// One SAC step (critics, actor, temperature, target) on detached inputs.
-    pub fn update_sac(&mut self, inputs: &SacInputs) -> Result<Metrics, AgentError> {
-        let sac = self.config.sac.clone();
+    fn update(
+        &mut self,
+        policy: &CoralPolicyNet,
+        config: &CoralConfig,
+        action_dim: i64,
+        inputs: &SacInputs,
+    ) -> Result<Metrics, AgentError> {
+        let sac = &config.sac;
         let alpha = self.log_alpha.exp().detach();
         let target = tch::no_grad(|| -> Result<Tensor, NetError> {
-            let (next_action, next_log_prob) =
-                self.sample(&inputs.next_features, inputs.next_proprio.as_ref())?;
+            let (next_action, next_log_prob, _) =
+                tanh_gaussian_sample(policy, &inputs.next_features, inputs.next_proprio.as_ref())?;
             let (q1, q2) = self.target.forward(
                 &inputs.next_features,
                 inputs.next_proprio.as_ref(),
@@ -617,7 +792,8 @@ impl CoralAgent {
         critic_loss.backward();
         let critic_grad = clip_grad_norm(self.critic_opt.params(), sac.critic_grad_clip);
         self.critic_opt.step();
-        let (action, log_prob) = self.sample(&inputs.features, inputs.proprio.as_ref())?;
+        let (action, log_prob, _) =
+            tanh_gaussian_sample(policy, &inputs.features, inputs.proprio.as_ref())?;
         let (pq1, pq2) = self
             .critic
             .forward(&inputs.features, inputs.proprio.as_ref(), &action)?;
@@ -626,7 +802,7 @@ impl CoralAgent {
         actor_loss.backward();
         let actor_grad = clip_grad_norm(self.actor_opt.params(), sac.actor_grad_clip);
         self.actor_opt.step();
-        let target_entropy = sac.target_entropy_per_dim * self.dims.action as f64;
+        let target_entropy = sac.target_entropy_per_dim * action_dim as f64;
         let alpha_loss =
             -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
         self.alpha_opt.zero_grad();
@@ -659,33 +835,57 @@ impl CoralAgent {
         ])
     }
 
-    /// One full update on a sequences batch: representation, then SAC.
-    pub fn update_sequences(&mut self, batch: &SequenceBatch) -> Result<Metrics, AgentError> {
-        if batch.len() < 2 {
-            return Err(AgentError::BatchMissing(
-                "sub-sequences of at least 2 steps",
-            ));
-        }
-        tch::manual_seed(update_seed(self.seed, self.updates));
-        let batch = batch.to_device(self.device);
-        let (mut metrics, features) = self.update_model(&batch)?;
-        let inputs = self.sac_inputs(&batch, &features);
-        metrics.extend(self.update_sac(&inputs)?);
-        self.updates += 1;
-        Ok(metrics)
-    }
-
-    fn all_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
-        tensors.extend(prefixed_vars(&self.model_vs, "model/"));
-        tensors.extend(prefixed_vars(&self.critic_vs, "critic/"));
+    fn tensors(&self) -> Vec<(String, Tensor)> {
+        let mut tensors = prefixed_vars(&self.critic_vs, "critic/");
         tensors.extend(prefixed_vars(&self.target_vs, "target/"));
         tensors.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
-        tensors.extend(self.model_opt.state_tensors("model_opt/"));
         tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
         tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
         tensors.extend(self.alpha_opt.state_tensors("alpha_opt/"));
         tensors
+    }
+
+    fn optimiser_steps(&self) -> Vec<(String, u64)> {
+        vec![
+            ("critic".into(), self.critic_opt.step),
+            ("actor".into(), self.actor_opt.step),
+            ("alpha".into(), self.alpha_opt.step),
+        ]
+    }
+
+    fn load(
+        &mut self,
+        dir: &Path,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        steps: &[(String, u64)],
+    ) -> Result<(), AgentError> {
+        let fail = |message: String| AgentError::Checkpoint {
+            path: dir.display().to_string(),
+            message,
+        };
+        let step = |name: &str| {
+            steps
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, s)| *s)
+                .ok_or_else(|| fail(format!("no {name} optimiser step")))
+        };
+        restore_vars(dir, &self.critic_vs, "critic/", tensors)?;
+        restore_vars(dir, &self.target_vs, "target/", tensors)?;
+        let log_alpha = tensors
+            .get("log_alpha")
+            .ok_or_else(|| fail("log_alpha is missing".into()))?;
+        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
+        self.critic_opt
+            .load_state("critic_opt/", tensors, step("critic")?)
+            .map_err(fail)?;
+        self.actor_opt
+            .load_state("actor_opt/", tensors, step("actor")?)
+            .map_err(fail)?;
+        self.alpha_opt
+            .load_state("alpha_opt/", tensors, step("alpha")?)
+            .map_err(fail)?;
+        Ok(())
     }
 }
 
@@ -764,17 +964,17 @@ impl Agent for CoralAgent {
     }
 
     fn save(&self, dir: &Path) -> Result<(), AgentError> {
+        let mut optimiser_steps = vec![("model".into(), self.model_opt.step)];
+        optimiser_steps.extend(match &self.behavior {
+            Behavior::Sac(sac) => sac.optimiser_steps(),
+            Behavior::Imagination(imagination) => imagination.optimiser_steps(),
+        });
         let state = CheckpointState {
-            agent: "coral".into(),
+            agent: self.agent_name().into(),
             updates: self.updates,
             env_steps: self.env_steps,
             seed: self.seed,
-            optimiser_steps: vec![
-                ("model".into(), self.model_opt.step),
-                ("critic".into(), self.critic_opt.step),
-                ("actor".into(), self.actor_opt.step),
-                ("alpha".into(), self.alpha_opt.step),
-            ],
+            optimiser_steps,
             actor_layout_hash: self.actor_layout_hash(),
         };
         write_checkpoint(dir, &self.all_tensors(), &state)
@@ -786,9 +986,10 @@ impl Agent for CoralAgent {
             path: dir.display().to_string(),
             message,
         };
-        if state.agent != "coral" || state.actor_layout_hash != self.actor_layout_hash() {
+        let name = self.agent_name();
+        if state.agent != name || state.actor_layout_hash != self.actor_layout_hash() {
             return Err(fail(format!(
-                "written by agent {:?} with actor layout {:#018x}; this is coral with {:#018x}",
+                "written by agent {:?} with actor layout {:#018x}; this is {name} with {:#018x}",
                 state.agent,
                 state.actor_layout_hash,
                 self.actor_layout_hash()
@@ -796,32 +997,21 @@ impl Agent for CoralAgent {
         }
         restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
         restore_vars(dir, &self.model_vs, "model/", &tensors)?;
-        restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
-        restore_vars(dir, &self.target_vs, "target/", &tensors)?;
-        let log_alpha = tensors
-            .get("log_alpha")
-            .ok_or_else(|| fail("log_alpha is missing".into()))?;
-        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
-        let step = |name: &str| {
-            state
-                .optimiser_steps
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, s)| *s)
-                .ok_or_else(|| fail(format!("no {name} optimiser step")))
-        };
+        let model_step = state
+            .optimiser_steps
+            .iter()
+            .find(|(n, _)| n == "model")
+            .map(|(_, s)| *s)
+            .ok_or_else(|| fail("no model optimiser step".into()))?;
         self.model_opt
-            .load_state("model_opt/", &tensors, step("model")?)
+            .load_state("model_opt/", &tensors, model_step)
             .map_err(fail)?;
-        self.critic_opt
-            .load_state("critic_opt/", &tensors, step("critic")?)
-            .map_err(fail)?;
-        self.actor_opt
-            .load_state("actor_opt/", &tensors, step("actor")?)
-            .map_err(fail)?;
-        self.alpha_opt
-            .load_state("alpha_opt/", &tensors, step("alpha")?)
-            .map_err(fail)?;
+        match &mut self.behavior {
+            Behavior::Sac(sac) => sac.load(dir, &tensors, &state.optimiser_steps)?,
+            Behavior::Imagination(imagination) => {
+                imagination.load(dir, &tensors, &state.optimiser_steps)?
+            }
+        }
         self.updates = state.updates;
         self.env_steps = state.env_steps;
         self.seed = state.seed;
@@ -994,7 +1184,7 @@ mod tests {
         let (policy0, model0, critic0) = (
             snapshot(&agent.policy_vs),
             snapshot(&agent.model_vs),
-            snapshot(&agent.critic_vs),
+            snapshot(agent.critic_vs().unwrap()),
         );
         tch::manual_seed(4);
         let (_, features) = agent.update_model(&batch).unwrap();
@@ -1016,14 +1206,14 @@ mod tests {
         );
         assert!(!changed(&model0, &agent.model_vs).is_empty());
         assert!(
-            changed(&critic0, &agent.critic_vs).is_empty(),
+            changed(&critic0, agent.critic_vs().unwrap()).is_empty(),
             "representation step changed the critics"
         );
 
         let (policy1, model1, critic1) = (
             snapshot(&agent.policy_vs),
             snapshot(&agent.model_vs),
-            snapshot(&agent.critic_vs),
+            snapshot(agent.critic_vs().unwrap()),
         );
         let inputs = agent.sac_inputs(&batch, &features);
         agent.update_sac(&inputs).unwrap();
@@ -1038,8 +1228,8 @@ mod tests {
             "SAC step changed the model heads"
         );
         assert_eq!(
-            changed(&critic1, &agent.critic_vs).len(),
-            agent.critic_vs.variables().len()
+            changed(&critic1, agent.critic_vs().unwrap()).len(),
+            agent.critic_vs().unwrap().variables().len()
         );
     }
 
@@ -1097,7 +1287,7 @@ mod tests {
         concat.network.concat_proprio = true;
         let mut c = agent(&concat, 1);
         assert!(names(&c.policy_vs).contains(&"actor_proprio_projection.weight".to_string()));
-        assert!(names(&c.critic_vs).contains(&"proprio_projection.weight".to_string()));
+        assert!(names(c.critic_vs().unwrap()).contains(&"proprio_projection.weight".to_string()));
         // P-CoRAL and each variant runs an update with finite metrics.
         let mut p = base.clone();
         p.objective = CoralObjective::Predictive;

@@ -16,7 +16,7 @@
 //! writes the resolved configs and sizes as JSON for the PyTorch side and exits.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -74,7 +74,7 @@ struct Case {
     repeats: usize,
 }
 
-fn preset(path: &PathBuf) -> anyhow::Result<CoralConfig> {
+fn preset(path: &Path) -> anyhow::Result<CoralConfig> {
     let config =
         LearnerConfig::from_file(path).with_context(|| format!("reading {}", path.display()))?;
     match config.agent {
@@ -122,6 +122,17 @@ fn cases(cli: &Cli) -> anyhow::Result<Vec<Case>> {
     Ok(out)
 }
 
+/// CPU time this process has used, in ms (all its threads).
+fn process_cpu_ms() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into the valid pointer it is given.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 / 1e6
+}
+
 fn median(mut values: Vec<f64>) -> f64 {
     values.sort_by(f64::total_cmp);
     values[values.len() / 2]
@@ -166,15 +177,19 @@ fn run_case(case: &Case) -> anyhow::Result<()> {
         agent.update_sequences(&batch)?;
     }
     let mut times = Vec::with_capacity(case.repeats);
+    let mut cpu_times = Vec::with_capacity(case.repeats);
     for _ in 0..case.repeats {
         let start = Instant::now();
+        let cpu_start = process_cpu_ms();
         let metrics = agent.update_sequences(&batch)?;
         times.push(start.elapsed().as_secs_f64() * 1e3);
+        cpu_times.push(process_cpu_ms() - cpu_start);
         if let Some((key, value)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
             anyhow::bail!("{}: metric {key} = {value} is not finite", case.name);
         }
     }
     let update_ms = median(times);
+    let cpu_ms = median(cpu_times);
     // The two halves apart: the representation step, then SAC on its detached features.
     let (mut repr, mut sac) = (Vec::new(), Vec::new());
     for _ in 0..case.repeats.div_ceil(2) {
@@ -187,7 +202,7 @@ fn run_case(case: &Case) -> anyhow::Result<()> {
         sac.push(middle.elapsed().as_secs_f64() * 1e3);
     }
     println!(
-        "{name}_update_ms={update_ms:.2} {name}_repr_ms={:.2} {name}_sac_ms={:.2} {name}_batch={b}x{l}",
+        "{name}_update_ms={update_ms:.2} {name}_cpu_ms={cpu_ms:.2} {name}_repr_ms={:.2} {name}_sac_ms={:.2} {name}_batch={b}x{l}",
         median(repr),
         median(sac),
         name = case.name
