@@ -721,6 +721,52 @@ mod tests {
     }
 
     #[test]
+    fn coral_imagination_presets_and_validation() {
+        let AgentConfig::Coral(mb) = preset("coral-imagination").agent else { panic!("coral-imagination") };
+        assert_eq!(mb.behavior, CoralBehavior::Imagination);
+        assert_eq!(mb.imagination, ImaginationConfig::default(), "the preset spells out Table 4");
+        assert_eq!((mb.imagination.horizon, mb.imagination.lambda, mb.imagination.exploration_std), (15, 0.95, 0.3));
+        assert_eq!((mb.imagination.value.layers, mb.imagination.value.hidden_dim), (3, 300));
+        assert_eq!((mb.network.actor.layers, mb.network.actor.hidden_dim), (3, 300));
+        assert_eq!((mb.heads.reward_layers, mb.heads.reward_hidden_dim), (3, 300));
+        assert_eq!((mb.batch_size, mb.sequence_len), (50, 50));
+        let representation = CoralConfig {
+            behavior: CoralBehavior::Sac,
+            imagination: ImaginationConfig::default(),
+            heads: CoralHeadsConfig::default(),
+            network: CoralConfig::default().network,
+            batch_size: 32,
+            sequence_len: 32,
+            ..mb.clone()
+        };
+        assert_eq!(representation, CoralConfig::default(), "the same representation as coral.toml");
+        let AgentConfig::Coral(cpu) = preset("coral-imagination-cpu").agent else { panic!("cpu") };
+        assert_eq!(cpu.behavior, CoralBehavior::Imagination);
+        assert!(cpu.network.rssm.deter_dim < 200 && cpu.imagination.value.hidden_dim < 300);
+        assert_eq!(CoralConfig::default().behavior, CoralBehavior::Sac, "model-free by default");
+        for (key, value) in [
+            ("horizon", "0"),
+            ("lambda", "1.5"),
+            ("discount", "-0.1"),
+            ("actor_lr", "0.0"),
+            ("value_grad_clip", "-1.0"),
+            ("slow_value_decay", "2.0"),
+            ("slow_value_update_every", "0"),
+            ("exploration_std", "-0.3"),
+        ] {
+            let text = format!("[agent]\nkind = \"coral\"\nbehavior = \"imagination\"\n[agent.imagination]\n{key} = {value}\n");
+            let err = LearnerConfig::from_toml(&text).unwrap_err();
+            assert!(err.to_string().contains(key), "{key}: {err}");
+        }
+        let err = LearnerConfig::from_toml("[agent]\nkind = \"coral\"\n[agent.imagination]\nhorizn = 3\n").unwrap_err();
+        assert!(err.to_string().contains("horizn"), "{err}");
+        let concat = "[agent]\nkind = \"coral\"\nbehavior = \"imagination\"\n[agent.network]\nmodalities = [\"image\"]\nconcat_proprio = true\n";
+        let err = LearnerConfig::from_toml(concat).unwrap_err();
+        assert!(err.to_string().contains("concat_proprio") && err.to_string().contains("imagination"), "{err}");
+        assert!(LearnerConfig::from_toml(&concat.replace("imagination", "sac")).is_ok(), "Concat stays for SAC");
+    }
+
+    #[test]
     fn bad_configs_are_refused_with_the_field_named() {
         let err = LearnerConfig::from_toml("[agent]\nkind = \"merl\"\n[agent.ddpg]\nbatchsize = 3\n").unwrap_err();
         assert!(err.to_string().contains("batchsize"), "{err}");

@@ -266,7 +266,10 @@ enum Behavior {
 /// (`h_t` and the posterior sample) and its features `[h_t, posterior mean]`, detached.
 pub fn imagination_start(rollout: &Rollout) -> (RssmState, Tensor) {
     let flat = |t: &Tensor| t.detach().flatten(0, 1);
-    let start = RssmState { deter: flat(&rollout.deter), stoch: flat(&rollout.posterior_sample) };
+    let start = RssmState {
+        deter: flat(&rollout.deter),
+        stoch: flat(&rollout.posterior_sample),
+    };
     (start, flat(&rollout.features()))
 }
 
@@ -378,7 +381,9 @@ impl CoralAgent {
         let m = &config.model_optim;
         let model_opt = Adam::new(model_params, m.lr, m.beta1, m.beta2, m.eps);
         let behavior = match config.behavior {
-            CoralBehavior::Sac => Behavior::Sac(Box::new(SacBehavior::new(config, dims, actor, device)?)),
+            CoralBehavior::Sac => {
+                Behavior::Sac(Box::new(SacBehavior::new(config, dims, actor, device)?))
+            }
             CoralBehavior::Imagination => Behavior::Imagination(Box::new(Imagination::new(
                 &config.imagination,
                 latent_dim,
@@ -527,7 +532,10 @@ impl CoralAgent {
     }
 
     /// The representation losses of a batch (total, metrics), without a step.
-    fn model_losses(&self, batch: &SequenceBatch) -> Result<(Tensor, Metrics, Rollout), AgentError> {
+    fn model_losses(
+        &self,
+        batch: &SequenceBatch,
+    ) -> Result<(Tensor, Metrics, Rollout), AgentError> {
         let (rollout, embeds) = self.rollout(batch, true, true)?;
         let flat = |t: &Tensor| t.flatten(0, 1);
         let posterior_latent = flat(&Tensor::cat(
@@ -594,7 +602,10 @@ impl CoralAgent {
 
     /// One representation step; returns its metrics and the detached rollout (computed
     /// before the step).
-    pub fn update_model_rollout(&mut self, batch: &SequenceBatch) -> Result<(Metrics, Rollout), AgentError> {
+    pub fn update_model_rollout(
+        &mut self,
+        batch: &SequenceBatch,
+    ) -> Result<(Metrics, Rollout), AgentError> {
         let (total, mut metrics, rollout) = self.model_losses(batch)?;
         self.model_opt.zero_grad();
         total.backward();
@@ -658,13 +669,24 @@ impl CoralAgent {
         start: &RssmState,
         start_features: &Tensor,
     ) -> Result<ActorStep, AgentError> {
-        let frozen: Vec<Tensor> = self.model_opt.params().iter().map(|(_, p)| p.shallow_clone()).collect();
+        let frozen: Vec<Tensor> = self
+            .model_opt
+            .params()
+            .iter()
+            .map(|(_, p)| p.shallow_clone())
+            .collect();
         let Behavior::Imagination(imagination) = &mut self.behavior else {
             return Err(AgentError::Net(NetError::BadConfig(
                 "imagination_actor_step needs behavior = imagination",
             )));
         };
-        imagination.actor_step(&self.policy, &self.reward_head, &frozen, start, start_features)
+        imagination.actor_step(
+            &self.policy,
+            &self.reward_head,
+            &frozen,
+            start,
+            start_features,
+        )
     }
 
     /// One full update on a sequences batch: representation, then SAC or imagination.
