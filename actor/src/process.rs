@@ -304,7 +304,8 @@ pub struct Observation<'a> {
     pub prev_action: &'a [f32],
 }
 
-/// The network behind a [`Policy`].
+/// The network behind a [`Policy`] (one per process, so the variants' sizes do not matter).
+#[allow(clippy::large_enum_variant)]
 enum PolicyKind {
     /// A feedforward `PolicyNet` on frame stacks.
     Feedforward { vs: VarStore, net: PolicyNet, dims: ObsDims, exploration: Exploration },
