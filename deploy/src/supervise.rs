@@ -224,7 +224,7 @@ impl Monitor {
     fn record_replay(&mut self, stats: ReplayStats) -> Result<()> {
         self.replay = Some(stats);
         let unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-        writeln!(
+        write!(
             self.progress_csv,
             "{unix_s:.3},{:.3},{},{},{},{},{},{},{}",
             self.started.elapsed().as_secs_f64(),
@@ -236,6 +236,11 @@ impl Monitor {
             stats.rejected,
             self.updates
         )?;
+        // Per reason (`dropped_nan_reward`, ...), so a refused step shows in the run's files.
+        for count in &stats.rejected_by_reason[..mmrl_shared::validate::REJECTION_KINDS] {
+            write!(self.progress_csv, ",{count}")?;
+        }
+        writeln!(self.progress_csv)?;
         Ok(())
     }
 
@@ -448,7 +453,11 @@ pub async fn run(run: Run) -> Result<bool> {
     let mut csv = std::fs::File::create(run.dir.join("episodes.csv"))?;
     writeln!(csv, "wall_s,actor,env_slot,episode,eval,policy_version,length,return,success,env_steps")?;
     let mut progress_csv = std::fs::File::create(run.dir.join("progress.csv"))?;
-    writeln!(progress_csv, "unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates")?;
+    write!(progress_csv, "unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates")?;
+    for code in 0..mmrl_shared::validate::REJECTION_KINDS {
+        write!(progress_csv, ",{}", mmrl_shared::validate::Rejection::name_of(code))?;
+    }
+    writeln!(progress_csv)?;
     let eval_episodes = run.file.eval.get("episodes").and_then(toml::Value::as_integer).unwrap_or(5).max(1) as u64;
     let mut monitor = Monitor {
         episodes_csv: csv,

@@ -510,6 +510,19 @@ fn a_test_mode_run_opens_no_network_socket_and_reports_refused_steps_in_its_metr
         Some(125.0),
         "progress.csv"
     );
+    for reason in [
+        "dropped_nan_reward",
+        "dropped_nan_proprio",
+        "dropped_action_bounds",
+        "dropped_layout_hash",
+        "dropped_episode_order",
+    ] {
+        assert_eq!(
+            last_value(&dir.join("progress.csv"), reason),
+            Some(25.0),
+            "progress.csv column {reason}"
+        );
+    }
     assert_eq!(
         last_value(&dir.join("metrics.csv"), "replay_rejected"),
         Some(125.0),

@@ -57,6 +57,10 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     let last = rows.last().unwrap();
     assert!(last[inserts] > rows[0][inserts], "inserts did not grow: {progress}");
     assert_eq!(last[rejected], 0, "steps were rejected: {progress}");
+    // Refused steps per reason, one column each, every row complete.
+    let by_reason = column("dropped_nan_reward") - 2;
+    assert!(rows.iter().all(|r| r.len() == header.len() - 2), "ragged progress.csv: {progress}");
+    assert_eq!(last[by_reason], 0, "{progress}");
     std::fs::remove_dir_all(&runs).ok();
 }
 
