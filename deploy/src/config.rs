@@ -35,7 +35,7 @@ pub struct RunSection {
     pub max_seconds: f64,
     /// Restarts allowed per actor before the run fails.
     pub actor_max_restarts: u32,
-    /// First restart delay (doubles per restart of the same actor), seconds.
+    /// First restart delay (doubles per restart of the same actor, up to 60 s), seconds.
     pub restart_backoff_s: f64,
     /// The learner died: stop or restart (`--resume` from its newest checkpoint).
     pub on_learner_crash: CrashPolicy,
@@ -151,10 +151,25 @@ fn get<'a>(table: &'a toml::Table, path: &[&str]) -> Option<&'a toml::Value> {
     rest.iter().try_fold(table.get(*first)?, |value, key| value.get(*key))
 }
 
+/// The learner's batch size and n-step defaults per `learner.agent.kind` (as the learner's
+/// config types; the launcher does not link the learner): MERL `ddpg.batch_size` 256,
+/// `ddpg.n_step` 3; `sac_state` 256 and 1; `coral` 32 sub-sequences and no n-step window
+/// (it samples sequences; 1 keeps every step sampleable at once).
+fn learner_defaults(kind: &str) -> (i64, i64) {
+    match kind {
+        "sac_state" => (256, 1),
+        "coral" => (32, 1),
+        _ => (256, 3),
+    }
+}
+
 /// Fills the settings one process derives from another's, unless the config sets them:
 /// the replay's checkpoint folder (`<run dir>/replay`), its n-step window (the learner's
 /// `n_step`) and its samples-per-insert ratio (`updates_per_step × batch_size`: the
-/// update-to-data ratio is enforced by the replay's rate limiter).
+/// update-to-data ratio is enforced by the replay's rate limiter). The limiter counts
+/// batch rows: a transition, or for CoRAL one sub-sequence of `sequence_len` steps, so
+/// `updates_per_step × batch_size` rows per inserted step is `updates_per_step` updates
+/// per step for both (a CoRAL batch reads `batch_size × sequence_len` steps).
 pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), ConfigError> {
     let agent = ["learner", "agent"];
     let kind = get(table, &[agent[0], agent[1], "kind"]).and_then(toml::Value::as_str).unwrap_or("merl");
@@ -162,8 +177,13 @@ pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), Co
     let from_agent = |key: &str| -> Option<&toml::Value> {
         if algo.is_empty() { get(table, &[agent[0], agent[1], key]) } else { get(table, &[agent[0], agent[1], algo, key]) }
     };
-    let batch = from_agent("batch_size").and_then(toml::Value::as_integer).unwrap_or(256);
-    let n_step = from_agent("n_step").and_then(toml::Value::as_integer).unwrap_or(3);
+    let (default_batch, default_n_step) = learner_defaults(kind);
+    let batch = from_agent("batch_size").and_then(toml::Value::as_integer).unwrap_or(default_batch);
+    let n_step = if kind == "coral" {
+        default_n_step
+    } else {
+        from_agent("n_step").and_then(toml::Value::as_integer).unwrap_or(default_n_step)
+    };
     let updates_per_step = get(table, &["learner", "run", "updates_per_step"])
         .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
         .unwrap_or(1.0);
@@ -280,6 +300,28 @@ mod tests {
         derive_settings(&mut t, Path::new("/r")).unwrap();
         assert_eq!(t["replay"]["n_step"].as_integer(), Some(2));
         assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(256.0));
+    }
+
+    #[test]
+    fn derived_settings_take_each_agents_own_defaults() {
+        // CoRAL: batch_size counts sub-sequences (default 32), no n-step window.
+        let mut t = table();
+        apply_override(&mut t, "learner.agent.kind=\"coral\"").unwrap();
+        apply_override(&mut t, "learner.run.updates_per_step=0.5").unwrap();
+        derive_settings(&mut t, Path::new("/r")).unwrap();
+        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(16.0));
+        assert_eq!(t["replay"]["n_step"].as_integer(), Some(1));
+        let mut t = table();
+        apply_override(&mut t, "learner.agent={ kind = \"coral\", batch_size = 16, sequence_len = 16 }").unwrap();
+        apply_override(&mut t, "learner.run.updates_per_step=0.5").unwrap();
+        derive_settings(&mut t, Path::new("/r")).unwrap();
+        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(8.0));
+        // SAC-state: its own n_step default (1), its batch_size at the agent's top level.
+        let mut t = table();
+        apply_override(&mut t, "learner.agent={ kind = \"sac_state\", batch_size = 128 }").unwrap();
+        derive_settings(&mut t, Path::new("/r")).unwrap();
+        assert_eq!(t["replay"]["n_step"].as_integer(), Some(1));
+        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(128.0));
     }
 
     #[test]

@@ -26,6 +26,9 @@ use tokio::process::{Child, Command};
 
 use crate::config::{CrashPolicy, RunFile};
 
+/// Longest delay before restarting a crashed actor, seconds (the doubling backoff stops here).
+const MAX_RESTART_BACKOFF_S: f64 = 60.0;
+
 /// Paths of the process binaries.
 #[derive(Debug, Clone)]
 pub struct Binaries {
@@ -572,7 +575,9 @@ pub async fn run(run: Run) -> Result<bool> {
                 Kind::Actor(_) | Kind::Eval => {
                     eprintln!("mmrl: {name} exited ({status}); see {}", run.dir.join("logs").join(format!("{name}.log")).display());
                     if proc.restarts < settings.actor_max_restarts {
-                        let backoff = settings.restart_backoff_s * 2f64.powi(proc.restarts as i32);
+                        // Doubling, capped (a large `actor_max_restarts` must not overflow).
+                        let backoff = (settings.restart_backoff_s * 2f64.powi(proc.restarts.min(30) as i32))
+                            .min(MAX_RESTART_BACKOFF_S.max(settings.restart_backoff_s));
                         proc.restarts += 1;
                         proc.restart_at = Some(Instant::now() + Duration::from_secs_f64(backoff));
                     } else {
