@@ -102,6 +102,7 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
     if dir.join("config.toml").exists() {
         bail!("run directory {} exists already: choose another run.id", dir.display());
     }
+    let fresh_dir = !dir.exists();
     for sub in ["logs", "checkpoints", "replay", "plots", "videos"] {
         std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.join(sub).display()))?;
     }
@@ -122,6 +123,7 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
         replay_config,
         learner_config,
         test_mode: args.test,
+        fresh_dir,
     })
 }
 

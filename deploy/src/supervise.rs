@@ -57,6 +57,8 @@ pub struct Run {
     pub learner_config: PathBuf,
     /// `--test`: check every stage and print PASS/FAIL.
     pub test_mode: bool,
+    /// Whether `dir` was made for this run (then a refused config removes it again).
+    pub fresh_dir: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -436,7 +438,16 @@ pub async fn run(run: Run) -> Result<bool> {
     let started = Instant::now();
     let settings = run.file.run.clone();
     // Every process checks its own sections before anything starts.
-    let spec_line = run.check()?;
+    let spec_line = match run.check() {
+        Ok(line) => line,
+        Err(err) => {
+            // Nothing started: leave nothing behind either.
+            if run.fresh_dir {
+                std::fs::remove_dir_all(&run.dir).ok();
+            }
+            return Err(err);
+        }
+    };
     println!("mmrl: run {} in {}", run.id, run.dir.display());
     println!("mmrl: {spec_line}");
     mmrl_shared::ipc::remove_run_leftovers(&run.id)?;

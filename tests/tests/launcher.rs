@@ -86,6 +86,9 @@ fn a_bad_config_fails_before_any_process_starts_and_names_the_key() {
         assert!(!out.status.success(), "{set} was accepted");
         assert!(stderr.contains(expected), "{set}: the error does not name {expected}:\n{stderr}");
         assert!(!String::from_utf8_lossy(&out.stdout).contains("mmrl: run "), "{set}: a run started");
+        // Nothing stored half-way: no run directory is left behind.
+        let left: Vec<_> = std::fs::read_dir(&runs).map(|d| d.flatten().map(|e| e.path()).collect()).unwrap_or_default();
+        assert!(left.is_empty(), "{set}: left {left:?}");
     }
     std::fs::remove_dir_all(&runs).ok();
 }
