@@ -348,7 +348,8 @@ impl Run {
             .open(&log_path)
             .with_context(|| format!("opening {}", log_path.display()))?;
         let err = log.try_clone()?;
-        command.stdin(Stdio::null()).stdout(log).stderr(err).kill_on_drop(true);
+        // The logs are files: plain text, no colour codes (tracing-subscriber honours NO_COLOR).
+        command.stdin(Stdio::null()).stdout(log).stderr(err).env("NO_COLOR", "1").kill_on_drop(true);
         let launcher = std::process::id();
         // SAFETY: between fork and exec the closure calls only async-signal-safe functions
         // (prctl, getppid) and allocates nothing.
