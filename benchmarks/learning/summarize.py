@@ -30,6 +30,7 @@ def read(run: Path):
     progress = list(csv.DictReader((run / "progress.csv").open())) if (run / "progress.csv").exists() else []
     return {
         "task": config["env"]["task"],
+        "agent": str(config.get("learner", {}).get("agent", {}).get("kind", "merl")),
         "repeat": repeat,
         "random": float(random_rows[0]["mean_return"]) if random_rows else float("nan"),
         "curve": [(int(r["env_steps"]) * repeat, float(r["mean_return"])) for r in trained],
@@ -81,7 +82,8 @@ def main() -> int:
                     label="DrQ-v2 published (mean, action repeat 2)")
     ax.set_xlabel("environment frames (agent steps × action repeat)")
     ax.set_ylabel("evaluation return")
-    ax.set_title(f"MERL on {task}")
+    agent = {"merl": "MERL", "coral": "CoRAL", "sac_state": "SAC-state"}.get(data[0][1]["agent"], data[0][1]["agent"])
+    ax.set_title(f"{agent} on {task}")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "learning_curves.png", dpi=100)
