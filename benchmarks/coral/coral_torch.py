@@ -12,13 +12,16 @@ The configs come from `coral-bench --dump-configs` (the tch side's resolved pres
 both sides build from one source; the parameter count of every top-level module is
 printed in the same `group:count` form, and run.sh refuses to compare when they differ.
 
-Prints key=value lines like coral-bench: <case>_params, <case>_update_ms, _repr_ms,
-_sac_ms.
+Prints key=value lines like coral-bench: <case>_params, <case>_update_ms, _cpu_ms,
+_repr_ms, _sac_ms. With `--lockstep <coral-bench command>` it alternates single updates
+with coral-bench's (tch) instead, pair by pair, and prints <case>_lockstep_* medians and
+the median per-pair ratio PyTorch/tch.
 """
 
 import argparse
 import json
 import math
+import subprocess
 import time
 
 import torch
@@ -151,6 +154,7 @@ class Coral:
     def __init__(self, case):
         cfg = case["config"]
         net = cfg["network"]
+        assert cfg.get("behavior", "sac") == "sac", "only the SAC (model-free) update is mirrored"
         assert not net["concat_proprio"], "Concat is not mirrored here"
         assert net["modalities"] == ["image", "proprio"], net["modalities"]
         self.cfg, self.kl_cfg = cfg, case["kl"]
@@ -353,10 +357,62 @@ def random_sequences(case, b, l):
     }
 
 
+def timed_update(agent, batch, name):
+    """One full update: (wall ms, process CPU ms); fails on a non-finite metric."""
+    start, cpu_start = time.perf_counter(), time.process_time()
+    metrics = agent.update(batch)
+    wall, cpu = (time.perf_counter() - start) * 1e3, (time.process_time() - cpu_start) * 1e3
+    bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+    if bad:
+        raise SystemExit(f"{name}: metrics {bad} are not finite")
+    return wall, cpu
+
+
+def lockstep(name, case, agent, batch, command):
+    """Alternates single updates with `coral-bench --lockstep name` (one `go` line per
+    update), tch first on even pairs and PyTorch first on odd ones, so both sides of a
+    pair meet the same load; prints the medians and the median of the per-pair ratios."""
+    tch = subprocess.Popen([*command, "--lockstep", name], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        if tch.stdout.readline().strip() != "ready":
+            raise SystemExit(f"{name}: coral-bench --lockstep did not start")
+
+        def tch_update():
+            tch.stdin.write("go\n")
+            tch.stdin.flush()
+            line = tch.stdout.readline()
+            if not line.startswith("ms="):
+                raise SystemExit(f"{name}: coral-bench --lockstep answered {line!r}")
+            fields = dict(kv.split("=") for kv in line.split())
+            return float(fields["ms"]), float(fields["cpu"])
+
+        pairs = []
+        for i in range(case["repeats"]):
+            if i % 2 == 0:
+                t = tch_update()
+                p = timed_update(agent, batch, name)
+            else:
+                p = timed_update(agent, batch, name)
+                t = tch_update()
+            pairs.append((t, p))
+    finally:
+        tch.stdin.close()
+        tch.wait()
+    ms = lambda side, k: median([pair[side][k] for pair in pairs])
+    ratio = median([p[0] / t[0] for t, p in pairs])
+    cpu_ratio = median([p[1] / t[1] for t, p in pairs])
+    print(f"{name}_lockstep_tch_ms={ms(0, 0):.2f} {name}_lockstep_pt_ms={ms(1, 0):.2f} "
+          f"{name}_lockstep_ratio={ratio:.3f} {name}_lockstep_tch_cpu_ms={ms(0, 1):.2f} "
+          f"{name}_lockstep_pt_cpu_ms={ms(1, 1):.2f} {name}_lockstep_cpu_ratio={cpu_ratio:.3f} "
+          f"{name}_lockstep_pairs={len(pairs)}", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--configs", required=True, help="JSON written by coral-bench --dump-configs")
+    parser.add_argument("--lockstep", nargs=argparse.REMAINDER,
+                        help="the coral-bench command (same sizes, variants, threads) to alternate with")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch={torch.__version__} threads={args.threads} torch_threads={torch.get_num_threads()}")
@@ -373,15 +429,14 @@ def main():
         batch = random_sequences(case, b, l)
         for _ in range(case["warmup"]):
             agent.update(batch)
+        if args.lockstep:
+            lockstep(name, case, agent, batch, args.lockstep)
+            continue
         times, cpu_times = [], []
         for _ in range(case["repeats"]):
-            start, cpu_start = time.perf_counter(), time.process_time()
-            metrics = agent.update(batch)
-            times.append((time.perf_counter() - start) * 1e3)
-            cpu_times.append((time.process_time() - cpu_start) * 1e3)
-            bad = [k for k, v in metrics.items() if not math.isfinite(v)]
-            if bad:
-                raise SystemExit(f"{name}: metrics {bad} are not finite")
+            wall, cpu = timed_update(agent, batch, name)
+            times.append(wall)
+            cpu_times.append(cpu)
         repr_ms, sac_ms = [], []
         for _ in range(-(-case["repeats"] // 2)):
             start = time.perf_counter()
@@ -391,7 +446,7 @@ def main():
             repr_ms.append((middle - start) * 1e3)
             sac_ms.append((time.perf_counter() - middle) * 1e3)
         print(f"{name}_update_ms={median(times):.2f} {name}_cpu_ms={median(cpu_times):.2f} {name}_repr_ms={median(repr_ms):.2f} "
-              f"{name}_sac_ms={median(sac_ms):.2f} {name}_batch={b}x{l}")
+              f"{name}_sac_ms={median(sac_ms):.2f} {name}_batch={b}x{l}", flush=True)
 
 
 if __name__ == "__main__":

@@ -7,13 +7,17 @@
 # parameter count of every module must agree or the run stops.
 #
 # Env: THREADS (2), SIZES (cpu,paper), VARIANTS (v,p; also r = reconstruction for both),
-#      CPU_REPEATS (10), PAPER_REPEATS (3), ROUNDS (2).
+#      CPU_REPEATS (10), PAPER_REPEATS (4), ROUNDS (1).
+# Two measurements: each side alone (ROUNDS rounds, alternating, best round's median), and
+# lock-step pairs (coral_torch.py drives `coral-bench --lockstep`, one update each in turn),
+# whose median per-pair ratio is the headline: on a shared machine both updates of a pair
+# meet the same load. The process CPU time per update is reported beside the wall time.
 # Ends with: RESULT coral key=value ...
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
 threads="${THREADS:-2}"; sizes="${SIZES:-cpu,paper}"; variants="${VARIANTS:-v,p}"
-rounds="${ROUNDS:-2}"
+rounds="${ROUNDS:-1}"
 venv="benchmarks/.venv-learner"
 if ! "$venv/bin/python" -c "import torch; assert torch.__version__.startswith('2.13.0')" 2>/dev/null; then
   echo "creating $venv (full torch 2.13.0, ~5 GB)" >&2
@@ -22,7 +26,7 @@ if ! "$venv/bin/python" -c "import torch; assert torch.__version__.startswith('2
 fi
 cargo build -q --release -p mmrl-learner --bin coral-bench
 bench=(target/release/coral-bench --threads "$threads" --sizes "$sizes" --variants "$variants"
-       --cpu-repeats "${CPU_REPEATS:-10}" --paper-repeats "${PAPER_REPEATS:-3}")
+       --cpu-repeats "${CPU_REPEATS:-10}" --paper-repeats "${PAPER_REPEATS:-4}")
 work="$(mktemp -d)"; trap 'rm -rf "$work"' EXIT
 "${bench[@]}" --dump-configs "$work/configs.json"
 cases="$("$venv/bin/python" -c "import json, sys; print(' '.join(json.load(open(sys.argv[1]))))" "$work/configs.json")"
@@ -54,21 +58,38 @@ for case in $cases; do
   fi
 done
 
+echo "== lock-step: single updates alternating between tch and PyTorch, pair by pair =="
+lock="$("$venv/bin/python" -W ignore benchmarks/coral/coral_torch.py --threads "$threads" --configs "$work/configs.json" --lockstep "${bench[@]}")"
+echo "$lock"
+
 echo
+echo "separate runs (each side alone, best of $rounds round(s) of the median update):"
 printf '%-9s %-6s %10s %10s %10s %9s %9s %8s %19s %19s\n' case batch params "tch ms" "pt ms" "tch up/s" "pt up/s" "pt/tch" "tch repr+sac ms" "pt repr+sac ms"
-result="RESULT coral threads=$threads"
-floor=holds
 for case in $cases; do
   t_ms="$(get "$tch_all" "${case}_update_ms")"; p_ms="$(get "$torch_all" "${case}_update_ms")"
   t_repr="$(get "$tch_all" "${case}_repr_ms")"; t_sac="$(get "$tch_all" "${case}_sac_ms")"
   p_repr="$(get "$torch_all" "${case}_repr_ms")"; p_sac="$(get "$torch_all" "${case}_sac_ms")"
   params="$(first "$tch_all" "${case}_params_total")"; batch="$(first "$tch_all" "${case}_batch")"
-  r="$(ratio "$p_ms" "$t_ms")"
   printf '%-9s %-6s %10s %10s %10s %9s %9s %8s %19s %19s\n' "$case" "$batch" "$params" "$t_ms" "$p_ms" \
-    "$(per_s "$t_ms")" "$(per_s "$p_ms")" "$r" "$t_repr+$t_sac" "$p_repr+$p_sac"
-  if awk -v r="$r" 'BEGIN { exit !(r < 1.0) }'; then floor=fails; fi
-  result+=" ${case}_ms=$t_ms ${case}_ms_pytorch=$p_ms ${case}_speedup=$r ${case}_params=$params"
+    "$(per_s "$t_ms")" "$(per_s "$p_ms")" "$(ratio "$p_ms" "$t_ms")" "$t_repr+$t_sac" "$p_repr+$p_sac"
 done
-echo "cases: <size>_<variant>, v = V-CoRAL, p = P-CoRAL, r = reconstruction for both; ms = best round's median full update"
-echo "floor (tch no slower than PyTorch in every case): $floor"
+echo
+echo "lock-step pairs (medians; pt/tch = median of the per-pair ratios):"
+printf '%-9s %6s %10s %10s %9s %9s %8s %11s %11s %8s\n' case pairs "tch ms" "pt ms" "tch up/s" "pt up/s" "pt/tch" "tch cpu ms" "pt cpu ms" "cpu pt/tch"
+result="RESULT coral threads=$threads"
+floor=holds
+for case in $cases; do
+  t_ms="$(first "$lock" "${case}_lockstep_tch_ms")"; p_ms="$(first "$lock" "${case}_lockstep_pt_ms")"
+  r="$(first "$lock" "${case}_lockstep_ratio")"; pairs="$(first "$lock" "${case}_lockstep_pairs")"
+  t_cpu="$(first "$lock" "${case}_lockstep_tch_cpu_ms")"; p_cpu="$(first "$lock" "${case}_lockstep_pt_cpu_ms")"
+  cpu_r="$(first "$lock" "${case}_lockstep_cpu_ratio")"
+  printf '%-9s %6s %10s %10s %9s %9s %8s %11s %11s %8s\n' "$case" "$pairs" "$t_ms" "$p_ms" \
+    "$(per_s "$t_ms")" "$(per_s "$p_ms")" "$r" "$t_cpu" "$p_cpu" "$cpu_r"
+  if awk -v r="$r" 'BEGIN { exit !(r < 1.0) }'; then floor=fails; fi
+  t_best="$(get "$tch_all" "${case}_update_ms")"; p_best="$(get "$torch_all" "${case}_update_ms")"
+  result+=" ${case}_ms=$t_ms ${case}_ms_pytorch=$p_ms ${case}_speedup=$r ${case}_cpu_speedup=$cpu_r"
+  result+=" ${case}_separate_speedup=$(ratio "$p_best" "$t_best") ${case}_params=$(first "$tch_all" "${case}_params_total")"
+done
+echo "cases: <size>_<variant>, v = V-CoRAL, p = P-CoRAL, r = reconstruction for both"
+echo "floor (tch no slower than PyTorch, median paired ratio >= 1 in every case): $floor"
 echo "$result floor=$floor"

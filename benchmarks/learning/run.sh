@@ -27,7 +27,7 @@ for seed in $seeds; do
   rm -rf "${out:?}/$id"
   echo "== seed $seed: $out/$id"
   target/release/mmrl "$config" --set "run.id=\"$id\"" --set "run.dir=\"$out\"" \
-    --set "actor.seed=$seed" --set "learner.run.seed=$seed" "${extra[@]}" | tee "$out/$id.out" | grep -E "^\[|^final|^random|stopping"
+    --set "actor.seed=$seed" --set "learner.run.seed=$seed" --set "replay.seed=$seed" "${extra[@]}" | tee "$out/$id.out" | grep -E "^\[|^final|^random|stopping"
 done
 dirs=(); for seed in $seeds; do dirs+=("$out/$name-s$seed"); done
 .venv/bin/python benchmarks/learning/summarize.py "$out" "${dirs[@]}"

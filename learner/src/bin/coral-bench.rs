@@ -13,9 +13,11 @@
 //! after the warm-ups), `<size>_<variant>_repr_ms` and `_sac_ms` (the two halves timed
 //! apart), and `<size>_<variant>_params` (`group:count,...`, the parameter count of every
 //! top-level module, which the PyTorch side must match). With `--dump-configs FILE` it
-//! writes the resolved configs and sizes as JSON for the PyTorch side and exits.
+//! writes the resolved configs and sizes as JSON for the PyTorch side and exits; with
+//! `--lockstep CASE` it times one update per `go` line on stdin (see [`lockstep`]).
 
 use std::collections::BTreeMap;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -63,6 +65,9 @@ struct Cli {
     /// Write the resolved configs and sizes as JSON to this file and exit.
     #[arg(long)]
     dump_configs: Option<PathBuf>,
+    /// Run this one case in lock-step with a driver on stdin/stdout (see `lockstep`).
+    #[arg(long)]
+    lockstep: Option<String>,
 }
 
 /// One benchmark case: a size, a variant, its config and its observation sizes.
@@ -124,7 +129,10 @@ fn cases(cli: &Cli) -> anyhow::Result<Vec<Case>> {
 
 /// CPU time this process has used, in ms (all its threads).
 fn process_cpu_ms() -> f64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime writes one timespec into the valid pointer it is given.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
     if rc != 0 {
@@ -146,8 +154,59 @@ fn counts(into: &mut BTreeMap<String, usize>, store: &str, vs: &VarStore) {
     }
 }
 
+/// One full update, timed: (wall ms, process CPU ms). Fails on a non-finite metric.
+fn timed_update(
+    agent: &mut CoralAgent,
+    batch: &SequenceBatch,
+    name: &str,
+) -> anyhow::Result<(f64, f64)> {
+    let start = Instant::now();
+    let cpu_start = process_cpu_ms();
+    let metrics = agent.update_sequences(batch)?;
+    let wall = start.elapsed().as_secs_f64() * 1e3;
+    let cpu = process_cpu_ms() - cpu_start;
+    if let Some((key, value)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
+        anyhow::bail!("{name}: metric {key} = {value} is not finite");
+    }
+    Ok((wall, cpu))
+}
+
+/// The agent and the fixed batch of a case.
+fn setup(case: &Case) -> anyhow::Result<(CoralAgent, SequenceBatch)> {
+    let agent = CoralAgent::new(&case.config, &case.dims, Device::Cpu, 1)?;
+    tch::manual_seed(0);
+    let (b, l) = (
+        case.config.batch_size as i64,
+        case.config.sequence_len as i64,
+    );
+    Ok((agent, random_sequences(&case.dims, b, l)))
+}
+
+/// Lock-step mode for `coral_torch.py --lockstep`: warm up, print `ready`, then one
+/// timed update per `go` line read from stdin, answering `ms=<wall> cpu=<cpu>`, until
+/// EOF or `quit`. The driver alternates these with its own PyTorch updates, so each
+/// pair of updates meets the same load on a shared machine.
+fn lockstep(case: &Case) -> anyhow::Result<()> {
+    let (mut agent, batch) = setup(case)?;
+    for _ in 0..case.warmup {
+        agent.update_sequences(&batch)?;
+    }
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "ready")?;
+    out.flush()?;
+    for line in std::io::stdin().lines() {
+        if line?.trim() != "go" {
+            break;
+        }
+        let (wall, cpu) = timed_update(&mut agent, &batch, &case.name)?;
+        writeln!(out, "ms={wall:.3} cpu={cpu:.3}")?;
+        out.flush()?;
+    }
+    Ok(())
+}
+
 fn run_case(case: &Case) -> anyhow::Result<()> {
-    let mut agent = CoralAgent::new(&case.config, &case.dims, Device::Cpu, 1)?;
+    let (mut agent, batch) = setup(case)?;
     let mut groups = BTreeMap::new();
     counts(&mut groups, "policy", agent.policy_vs());
     counts(&mut groups, "model", agent.model_vs());
@@ -167,26 +226,16 @@ fn run_case(case: &Case) -> anyhow::Result<()> {
     println!("{}_params={}", case.name, listed.join(","));
     println!("{}_params_total={total}", case.name);
 
-    tch::manual_seed(0);
-    let (b, l) = (
-        case.config.batch_size as i64,
-        case.config.sequence_len as i64,
-    );
-    let batch: SequenceBatch = random_sequences(&case.dims, b, l);
+    let (b, l) = (batch.batch_size(), batch.len());
     for _ in 0..case.warmup {
         agent.update_sequences(&batch)?;
     }
     let mut times = Vec::with_capacity(case.repeats);
     let mut cpu_times = Vec::with_capacity(case.repeats);
     for _ in 0..case.repeats {
-        let start = Instant::now();
-        let cpu_start = process_cpu_ms();
-        let metrics = agent.update_sequences(&batch)?;
-        times.push(start.elapsed().as_secs_f64() * 1e3);
-        cpu_times.push(process_cpu_ms() - cpu_start);
-        if let Some((key, value)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
-            anyhow::bail!("{}: metric {key} = {value} is not finite", case.name);
-        }
+        let (wall, cpu) = timed_update(&mut agent, &batch, &case.name)?;
+        times.push(wall);
+        cpu_times.push(cpu);
     }
     let update_ms = median(times);
     let cpu_ms = median(cpu_times);
@@ -234,6 +283,13 @@ fn main() -> anyhow::Result<()> {
         std::fs::write(path, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", path.display()))?;
         return Ok(());
+    }
+    if let Some(name) = &cli.lockstep {
+        let case = cases
+            .iter()
+            .find(|c| &c.name == name)
+            .with_context(|| format!("no case {name} among --sizes x --variants"))?;
+        return lockstep(case);
     }
     println!(
         "threads={} torch_threads={}",
