@@ -24,7 +24,7 @@ switches() {
     img_only) echo 'learner.agent.network.modalities=["image"]' ;;
     concat) echo 'learner.agent.network.modalities=["image"] learner.agent.network.concat_proprio=true' ;;
     same_loss) echo 'learner.agent.proprio_loss="contrastive"' ;;
-    reconstruction) echo 'learner.agent.image_loss="reconstruction"' ;;
+    reconstruction) echo 'learner.agent.image_loss="reconstruction" env.dmc.render.height=64 env.dmc.render.width=64' ;;
     *) echo "coral-learning: unknown variant $1 (v_coral p_coral img_only concat same_loss reconstruction)" >&2; return 2 ;;
   esac
 }
