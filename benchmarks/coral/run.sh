@@ -7,7 +7,11 @@
 # parameter count of every module must agree or the run stops.
 #
 # Env: THREADS (2), SIZES (cpu,paper), VARIANTS (v,p; also r = reconstruction for both),
-#      CPU_REPEATS (10), PAPER_REPEATS (4), ROUNDS (1).
+#      CPU_REPEATS (10), PAPER_REPEATS (4), ROUNDS (1), OMP_WAIT_POLICY (PASSIVE).
+# OMP_WAIT_POLICY is exported to both sides alike. PASSIVE by default: on a shared machine
+# with more runnable threads than cores, libgomp's default spin-waiting of the 2 intra-op
+# threads made every update of either side 3-6x slower and its time a lottery (measured
+# 2026-12-13, CPU preset, 2 threads: ~750 ms per update spinning, ~130 ms passive).
 # Two measurements: each side alone (ROUNDS rounds, alternating, best round's median), and
 # lock-step pairs (coral_torch.py drives `coral-bench --lockstep`, one update each in turn),
 # whose median per-pair ratio is the headline: on a shared machine both updates of a pair
@@ -16,6 +20,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
+export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
 threads="${THREADS:-2}"; sizes="${SIZES:-cpu,paper}"; variants="${VARIANTS:-v,p}"
 rounds="${ROUNDS:-1}"
 venv="benchmarks/.venv-learner"
@@ -76,7 +81,7 @@ done
 echo
 echo "lock-step pairs (medians; pt/tch = median of the per-pair ratios):"
 printf '%-9s %6s %10s %10s %9s %9s %8s %11s %11s %8s\n' case pairs "tch ms" "pt ms" "tch up/s" "pt up/s" "pt/tch" "tch cpu ms" "pt cpu ms" "cpu pt/tch"
-result="RESULT coral threads=$threads"
+result="RESULT coral threads=$threads omp_wait_policy=$OMP_WAIT_POLICY"
 floor=holds
 for case in $cases; do
   t_ms="$(first "$lock" "${case}_lockstep_tch_ms")"; p_ms="$(first "$lock" "${case}_lockstep_pt_ms")"
