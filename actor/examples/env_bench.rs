@@ -105,6 +105,52 @@ fn env_rate(task: &str, config: &DmcConfig, budget: Duration) -> anyhow::Result<
     }
 }
 
+/// Agent steps/s at action repeat `repeat` through the run's wrappers (only the last inner
+/// step rendered) against the same env stepped `repeat` times with `step` (every inner step
+/// rendered, the wrapper before it skipped them), interleaved in short rounds.
+fn repeat_rates(task: &str, config: &DmcConfig, repeat: u32, budget: Duration) -> anyhow::Result<(f64, f64)> {
+    use mmrl_actor::wrappers::{ActionRepeat, NormalizeActions};
+    let boxed = |env: BenchEnv| -> Box<dyn Env> {
+        match env {
+            BenchEnv::Dmc(e) => e,
+            BenchEnv::Jaco(e) => e,
+        }
+    };
+    let mut wrapped = ActionRepeat::new(NormalizeActions::new(boxed(BenchEnv::new(task, config)?))?, repeat)?;
+    let mut every = NormalizeActions::new(boxed(BenchEnv::new(task, config)?))?;
+    let action_size = wrapped.spec().action_size as usize;
+    wrapped.reset(0)?;
+    every.reset(0)?;
+    let mut rng = RandomState::new(0);
+    let (mut skip_n, mut skip_t, mut all_n, mut all_t) = (0u64, 0.0, 0u64, 0.0);
+    let rounds = 10;
+    let slice = budget / rounds;
+    for _ in 0..rounds {
+        let start = Instant::now();
+        while start.elapsed() < slice || skip_n == 0 {
+            let a: Vec<f32> = (0..action_size).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+            if wrapped.step(&a)?.last() {
+                wrapped.reset(0)?;
+            }
+            skip_n += 1;
+        }
+        skip_t += start.elapsed().as_secs_f64();
+        let start = Instant::now();
+        while start.elapsed() < slice || all_n == 0 {
+            let a: Vec<f32> = (0..action_size).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+            for _ in 0..repeat {
+                if every.step(&a)?.last() {
+                    every.reset(0)?;
+                    break;
+                }
+            }
+            all_n += 1;
+        }
+        all_t += start.elapsed().as_secs_f64();
+    }
+    Ok((skip_n as f64 / skip_t, all_n as f64 / all_t))
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let seconds: f64 = args.first().map(|s| s.parse()).transpose()?.unwrap_or(1.0);
@@ -180,10 +226,14 @@ fn main() -> anyhow::Result<()> {
                 data.step();
             }
         }) * 100.0;
+        let (repeat8, repeat8_every_frame) = repeat_rates(task, &fast, 8, budget)?;
         println!(
             "{}",
             serde_json::json!({
                 "task": task,
+                "agent_steps_per_s_repeat8": repeat8,
+                "agent_steps_per_s_repeat8_every_frame": repeat8_every_frame,
+                "repeat8_speedup": repeat8 / repeat8_every_frame,
                 "n_sub_steps": n_sub,
                 "env_steps_per_s": env_pixels,
                 "env_steps_per_s_no_pixels": env_no_pixels,

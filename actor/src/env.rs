@@ -120,6 +120,15 @@ pub trait Env {
     fn reset(&mut self, seed: u64) -> Result<TimeStep, EnvError>;
     /// Applies `action` (within the spec's bounds) and advances one control step.
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError>;
+    /// [`Env::step`] for a step whose frame nobody looks at (the inner steps of an action
+    /// repeat): an env that renders skips the render, and the perturbation wrappers their
+    /// drawing, unless the step ends the episode; a skipped frame is returned empty.
+    /// Everything else (physics, reward, proprio, state, flags) is exactly `step`'s. This
+    /// default renders anyway (correct, not faster); the renderers and the wrappers between
+    /// them and [`crate::wrappers::ActionRepeat`] override it.
+    fn step_unseen(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.step(action)
+    }
 }
 
 /// Checks an action's size and finiteness against a spec.
@@ -143,6 +152,9 @@ impl<E: Env + ?Sized> Env for Box<E> {
     }
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
         (**self).step(action)
+    }
+    fn step_unseen(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        (**self).step_unseen(action)
     }
 }
 

@@ -177,6 +177,15 @@ impl<E: Env> Env for Occlusions<E> {
         self.draw(&mut t.frame);
         Ok(t)
     }
+    fn step_unseen(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        // The disks move on every control step; they are drawn only on a frame.
+        let mut t = self.inner.step_unseen(action)?;
+        self.advance();
+        if !t.frame.is_empty() {
+            self.draw(&mut t.frame);
+        }
+        Ok(t)
+    }
 }
 
 /// The procedural background video.
@@ -374,6 +383,15 @@ impl Env for DistractingBackground {
         self.composite(&mut t)?;
         Ok(t)
     }
+    fn step_unseen(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        // The video plays on every control step; it is composited only on a frame.
+        let mut t = self.inner.step_unseen(action)?;
+        self.t += 1;
+        if !t.frame.is_empty() {
+            self.composite(&mut t)?;
+        }
+        Ok(t)
+    }
 }
 
 /// Which perturbations a DMC env gets (none by default).
@@ -436,6 +454,51 @@ mod tests {
 
     fn cheetah() -> DmcEnv {
         DmcEnv::new("dmc/cheetah-run", &DmcConfig::with_pixels()).unwrap()
+    }
+
+    #[test]
+    fn action_repeat_skips_inner_renders_and_gives_the_same_time_steps() {
+        // Occluders and the background video on cartpole, action repeat 4: the wrapper
+        // (inner steps unseen) against the same env stepped four times with `step`.
+        use crate::wrappers::{ActionRepeat, NormalizeActions};
+        let cfg: PerturbConfig = toml::from_str("[occlusions]\ndisks = 2\n[background]\nwaves = 2\n").unwrap();
+        let make = || perturbed_dmc("dmc/cartpole-swingup", &DmcConfig::with_pixels(), &cfg).unwrap();
+        let mut repeated = ActionRepeat::new(NormalizeActions::new(make()).unwrap(), 4).unwrap();
+        let mut manual = NormalizeActions::new(make()).unwrap();
+        assert_eq!(repeated.reset(3).unwrap().frame, manual.reset(3).unwrap().frame);
+        let mut steps = 0;
+        loop {
+            let action = [((steps as f32) * 0.37).sin()];
+            let a = repeated.step(&action).unwrap();
+            let mut reward = 0.0;
+            let mut b = manual.step(&action).unwrap();
+            reward += b.reward;
+            for _ in 1..4 {
+                if b.last() {
+                    break;
+                }
+                b = manual.step(&action).unwrap();
+                reward += b.reward;
+            }
+            assert_eq!(a.frame.len(), 3 * 84 * 84);
+            assert!(a.frame == b.frame, "frames differ at agent step {steps}");
+            assert_eq!((a.proprio, a.state, a.truncated), (b.proprio, b.state, b.truncated));
+            assert!((a.reward - reward).abs() < 1e-12);
+            steps += 1;
+            if a.truncated {
+                break;
+            }
+        }
+        assert_eq!(steps, 250);
+        // An unseen step skips the frame unless it ends the episode.
+        let mut env = make();
+        env.reset(0).unwrap();
+        assert!(env.step_unseen(&[0.0]).unwrap().frame.is_empty());
+        let mut last = env.step_unseen(&[0.0]).unwrap();
+        while !last.last() {
+            last = env.step_unseen(&[0.0]).unwrap();
+        }
+        assert_eq!(last.frame.len(), 3 * 84 * 84);
     }
 
     #[test]

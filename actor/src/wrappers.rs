@@ -82,16 +82,21 @@ impl<E: Env> Env for ActionRepeat<E> {
         self.inner.reset(seed)
     }
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        // Only the last inner step's frame is seen: the others skip rendering (an inner step
+        // that ends the episode is rendered all the same).
         let mut total = 0.0;
         let mut discount = 1.0;
-        let mut step = self.inner.step(action)?;
+        let mut inner_step = |index: u32| {
+            if index + 1 < self.repeat { self.inner.step_unseen(action) } else { self.inner.step(action) }
+        };
+        let mut step = inner_step(0)?;
         total += step.reward;
         discount *= step.discount;
-        for _ in 1..self.repeat {
+        for index in 1..self.repeat {
             if step.last() {
                 break;
             }
-            step = self.inner.step(action)?;
+            step = inner_step(index)?;
             total += step.reward;
             discount *= step.discount;
         }
@@ -131,6 +136,17 @@ impl<E: Env> Env for NormalizeActions<E> {
         self.inner.reset(seed)
     }
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.step_scaled(action, false)
+    }
+    fn step_unseen(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.step_scaled(action, true)
+    }
+}
+
+impl<E: Env> NormalizeActions<E> {
+    /// Maps `action` onto the inner bounds and steps the inner env (`unseen`: without its
+    /// frame, [`Env::step_unseen`]).
+    fn step_scaled(&mut self, action: &[f32], unseen: bool) -> Result<TimeStep, EnvError> {
         check_action(&self.spec, action)?;
         for (i, &a) in action.iter().enumerate() {
             let a = a.clamp(-1.0, 1.0);
@@ -138,7 +154,7 @@ impl<E: Env> Env for NormalizeActions<E> {
             self.scratch[i] = (lo + (a + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi);
         }
         let scaled = std::mem::take(&mut self.scratch);
-        let result = self.inner.step(&scaled);
+        let result = if unseen { self.inner.step_unseen(&scaled) } else { self.inner.step(&scaled) };
         self.scratch = scaled;
         result
     }

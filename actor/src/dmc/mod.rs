@@ -558,7 +558,9 @@ impl DmcEnv {
         Ok((reward, 1.0))
     }
 
-    fn time_step(&mut self, reward: f64, first: bool, truncated: bool) -> Result<TimeStep, EnvError> {
+    /// The time step after a reset or a step; `render`: with the camera frame (else an
+    /// empty `frame`).
+    fn time_step(&mut self, reward: f64, first: bool, truncated: bool, render: bool) -> Result<TimeStep, EnvError> {
         if self.data.qpos().iter().chain(self.data.qvel()).any(|v| !v.is_finite()) {
             self.needs_reset = true;
             return Err(EnvError::Diverged("qpos/qvel", self.def.name.to_string()));
@@ -567,8 +569,8 @@ impl DmcEnv {
         self.def.kind.observe(&self.view(), &self.ids, &mut proprio, &mut state);
         (self.proprio, self.state) = (proprio, state);
         let (h, w) = (self.spec.image_height as usize, self.spec.image_width as usize);
-        let mut frame = vec![0u8; 3 * h * w];
-        if self.renderer.is_some() {
+        let mut frame = if render { vec![0u8; 3 * h * w] } else { Vec::new() };
+        if render && self.renderer.is_some() {
             self.render_frame()?;
             hwc_to_chw(&self.frame_hwc, h, w, &mut frame);
         }
@@ -599,17 +601,28 @@ impl Env for DmcEnv {
         self.after_reset();
         self.step_count = 0;
         self.needs_reset = false;
-        self.time_step(0.0, true, false)
+        self.time_step(0.0, true, false, true)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.step_rendering(action, true)
+    }
+
+    fn step_unseen(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.step_rendering(action, false)
+    }
+}
+
+impl DmcEnv {
+    /// One control step; the frame is rendered when `render` or when the episode ends.
+    fn step_rendering(&mut self, action: &[f32], render: bool) -> Result<TimeStep, EnvError> {
         if self.needs_reset {
             return Err(EnvError::NeedsReset("before reset or after the last step"));
         }
         check_action(&self.spec, action)?;
         let action: Vec<f64> = action.iter().map(|&a| a as f64).collect();
         let (reward, truncated) = self.advance(&action);
-        self.time_step(reward, false, truncated)
+        self.time_step(reward, false, truncated, render || truncated)
     }
 }
 

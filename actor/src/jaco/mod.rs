@@ -430,14 +430,16 @@ impl JacoEnv {
         steps
     }
 
-    fn time_step(&mut self, reward: &Reward, first: bool, truncated: bool) -> Result<TimeStep, EnvError> {
+    /// The time step after a reset or a step; `render`: with the camera frame (else an
+    /// empty `frame`).
+    fn time_step(&mut self, reward: &Reward, first: bool, truncated: bool, render: bool) -> Result<TimeStep, EnvError> {
         if self.data.qpos().iter().chain(self.data.qvel()).any(|v| !v.is_finite()) {
             self.needs_reset = true;
             return Err(EnvError::Diverged("qpos/qvel", self.def.name.to_string()));
         }
         let (h, w) = (self.spec.image_height as usize, self.spec.image_width as usize);
-        let mut frame = vec![0u8; 3 * h * w];
-        if let Some(r) = self.renderer.as_mut() {
+        let mut frame = if render { vec![0u8; 3 * h * w] } else { Vec::new() };
+        if let Some(r) = self.renderer.as_mut().filter(|_| render) {
             r.render_hwc(&mut self.data, &mut self.frame_hwc)?;
             hwc_to_chw(&self.frame_hwc, h, w, &mut frame);
         }
@@ -488,10 +490,21 @@ impl Env for JacoEnv {
         self.step_count = 0;
         self.needs_reset = false;
         let reward = self.reward_now();
-        self.time_step(&reward, true, false)
+        self.time_step(&reward, true, false, true)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.step_rendering(action, true)
+    }
+
+    fn step_unseen(&mut self, action: &[f32]) -> Result<TimeStep, EnvError> {
+        self.step_rendering(action, false)
+    }
+}
+
+impl JacoEnv {
+    /// One control step; the frame is rendered when `render` or when the episode ends.
+    fn step_rendering(&mut self, action: &[f32], render: bool) -> Result<TimeStep, EnvError> {
         if self.needs_reset {
             return Err(EnvError::NeedsReset("before reset or after the last step"));
         }
@@ -509,7 +522,7 @@ impl Env for JacoEnv {
         if truncated {
             self.needs_reset = true;
         }
-        self.time_step(&reward, false, truncated)
+        self.time_step(&reward, false, truncated, render || truncated)
     }
 }
 
