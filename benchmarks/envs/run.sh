@@ -4,7 +4,8 @@
 #   per task: env steps/s (physics + render + proprio), the bare mj_step + render loop of the
 #   same model (env/bare floor 0.9), physics steps/s, frames/s; dm_control's env steps/s with
 #   pixels at the same render settings (floor 1.2x), without rendering (floor 2x), and both
-#   sides at their own default settings.
+#   sides at their own default settings; agent steps/s at action repeat 8 through the run's
+#   wrappers (only the seen frame rendered) against every inner frame rendered.
 # The two sides run alternately, task by task, for ENV_BENCH_ROUNDS rounds; each figure is the
 # best round (other processes on a shared machine only ever slow a run down).
 # Env: ENV_BENCH_SECONDS (per measurement, default 1), ENV_BENCH_ROUNDS (default 2),
