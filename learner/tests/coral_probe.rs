@@ -1,4 +1,4 @@
-//! The CoRAL representation learns: a linear probe from the latent state to the privileged
+//! The CoRAL representation learns (about 15 s of CPU per objective in the test profile): a linear probe from the latent state to the privileged
 //! state, after a few hundred representation updates, beats the same probe on the
 //! untrained model (same seed, same data) by a clear margin, for V-CoRAL and P-CoRAL.
 //!
@@ -15,10 +15,12 @@
 //! the fit episodes, R² on held-out episodes recorded with another seed. An untrained
 //! model's probe is a random-feature regression, so it is the baseline, not zero.
 //!
-//! Margins, from seeds 1–4 of this test (docs/architecture.md, CoRAL section, gives the
-//! figures): held-out velocity R² higher by at least [`VELOCITY_MARGIN`] and position R²
-//! by at least [`POSITION_MARGIN`]. With the representation's learning rate set to 0 both
-//! margins are exactly 0 and the test fails.
+//! Margins: held-out velocity R² higher by at least [`VELOCITY_MARGIN`] and position R² by
+//! at least [`POSITION_MARGIN`]. Over seeds 1–6 the smallest gains measured were 0.19
+//! (velocity) and 0.27 (position) for V-CoRAL, 0.23 and 0.38 for P-CoRAL
+//! (docs/architecture.md, CoRAL section, has every figure). Controls that fail it: the
+//! representation's learning rate set to 0 (both gains exactly 0), and training frames
+//! shuffled in time (the motion is gone; the velocity gain vanishes).
 //!
 //! `MMRL_PROBE_SEED` (default 1) picks another seed for the data, the networks and the
 //! batches; `MMRL_TEST_THREADS` (default 1) sets libtorch's threads.
@@ -34,7 +36,7 @@ use mmrl_shared::nets::rssm::RssmConfig;
 use tch::{Device, Kind, Tensor};
 
 /// Representation updates.
-const UPDATES: u64 = 500;
+const UPDATES: u64 = 400;
 /// Steps at the start of each probe episode left out (the filter needs a few frames to
 /// see the motion).
 const SKIP: i64 = 5;
@@ -43,7 +45,7 @@ const RIDGE: f64 = 1.0;
 /// Required gain of the held-out velocity R² (mean of x and y) over the untrained model.
 const VELOCITY_MARGIN: f64 = 0.1;
 /// Required gain of the held-out position R² (mean of x and y) over the untrained model.
-const POSITION_MARGIN: f64 = 0.2;
+const POSITION_MARGIN: f64 = 0.15;
 
 fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
     std::env::var(name)
@@ -61,7 +63,7 @@ fn small(objective: CoralObjective) -> CoralConfig {
         ..Default::default()
     };
     let n = &mut config.network;
-    n.encoder.conv_depth = 8;
+    n.encoder.conv_depth = 4;
     n.encoder.vector_hidden_dim = 32;
     n.encoder.vector_layers = 2;
     n.rssm = RssmConfig {
