@@ -1,6 +1,7 @@
-//! The CoRAL representation learns (about 15 s of CPU per objective in the test profile): a linear probe from the latent state to the privileged
+//! The CoRAL representation learns: a linear probe from the latent state to the privileged
 //! state, after a few hundred representation updates, beats the same probe on the
-//! untrained model (same seed, same data) by a clear margin, for V-CoRAL and P-CoRAL.
+//! untrained model (same seed, same data) by a clear margin, for V-CoRAL and P-CoRAL
+//! (about 17 s of CPU per objective in the test profile).
 //!
 //! Data: the moving-target task ([`MovingTargetTask`], 16-pixel square): a square of a
 //! random colour per episode moves at constant speed and bounces in 64×64 frames; proprio
@@ -20,7 +21,8 @@
 //! (velocity) and 0.27 (position) for V-CoRAL, 0.23 and 0.38 for P-CoRAL
 //! (docs/architecture.md, CoRAL section, has every figure). Controls that fail it: the
 //! representation's learning rate set to 0 (both gains exactly 0), and training frames
-//! shuffled in time (the motion is gone; the velocity gain vanishes).
+//! shuffled across all steps and episodes (nothing left to learn from the motion: gains of
+//! at most 0.05 on either target).
 //!
 //! `MMRL_PROBE_SEED` (default 1) picks another seed for the data, the networks and the
 //! batches; `MMRL_TEST_THREADS` (default 1) sets libtorch's threads.
