@@ -15,7 +15,7 @@ printed in the same `group:count` form, and run.sh refuses to compare when they 
 Prints key=value lines like coral-bench: <case>_params, <case>_update_ms, _cpu_ms,
 _repr_ms, _sac_ms. With `--lockstep <coral-bench command>` it alternates single updates
 with coral-bench's (tch) instead, pair by pair, and prints <case>_lockstep_* medians and
-the median per-pair ratio PyTorch/tch.
+the median per-pair ratio PyTorch/tch with its quartiles.
 """
 
 import argparse
@@ -399,10 +399,13 @@ def lockstep(name, case, agent, batch, command):
         tch.stdin.close()
         tch.wait()
     ms = lambda side, k: median([pair[side][k] for pair in pairs])
-    ratio = median([p[0] / t[0] for t, p in pairs])
+    ratios = sorted(p[0] / t[0] for t, p in pairs)
+    ratio = median(ratios)
+    q1, q3 = ratios[len(ratios) // 4], ratios[(3 * len(ratios)) // 4]
     cpu_ratio = median([p[1] / t[1] for t, p in pairs])
     print(f"{name}_lockstep_tch_ms={ms(0, 0):.2f} {name}_lockstep_pt_ms={ms(1, 0):.2f} "
-          f"{name}_lockstep_ratio={ratio:.3f} {name}_lockstep_tch_cpu_ms={ms(0, 1):.2f} "
+          f"{name}_lockstep_ratio={ratio:.3f} {name}_lockstep_ratio_q1={q1:.3f} {name}_lockstep_ratio_q3={q3:.3f} "
+          f"{name}_lockstep_tch_cpu_ms={ms(0, 1):.2f} "
           f"{name}_lockstep_pt_cpu_ms={ms(1, 1):.2f} {name}_lockstep_cpu_ratio={cpu_ratio:.3f} "
           f"{name}_lockstep_pairs={len(pairs)}", flush=True)
 

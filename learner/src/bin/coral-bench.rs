@@ -36,10 +36,10 @@ struct Cli {
     #[arg(long, default_value_t = 2)]
     threads: i32,
     /// Timed updates at the paper's sizes (after one warm-up).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 6)]
     paper_repeats: usize,
     /// Timed updates of the CPU preset (after three warm-ups).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 30)]
     cpu_repeats: usize,
     /// Sizes to run: `cpu`, `paper` (comma-separated).
     #[arg(long, default_value = "cpu,paper", value_delimiter = ',')]
