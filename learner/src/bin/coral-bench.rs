@@ -301,3 +301,78 @@ fn main() -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mmrl_shared::nets::parameter_count;
+
+    fn cli(args: &[&str]) -> Cli {
+        let mut all = vec!["coral-bench", "--cpu-preset", "configs/coral-cpu.toml"];
+        all.extend_from_slice(args);
+        all.extend_from_slice(&["--paper-preset", "configs/coral.toml"]);
+        Cli::parse_from(all)
+    }
+
+    #[test]
+    fn cases_follow_the_variant_switches() {
+        let all = cases(&cli(&["--sizes", "cpu,paper", "--variants", "v,p,r"])).unwrap();
+        let names: Vec<&str> = all.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["cpu_v", "cpu_p", "cpu_r", "paper_v", "paper_p", "paper_r"]
+        );
+        let by = |name: &str| all.iter().find(|c| c.name == name).unwrap();
+        assert_eq!(by("cpu_v").config.objective, CoralObjective::Variational);
+        assert_eq!(by("cpu_p").config.objective, CoralObjective::Predictive);
+        assert_eq!(by("cpu_r").config.image_loss, ModalityLoss::Reconstruction);
+        // Contrastive variants get the 76×76 renders they crop; reconstruction 64×64.
+        assert_eq!(by("cpu_v").dims.image, Some((3, 76, 76)));
+        assert_eq!(by("paper_r").dims.image, Some((3, 64, 64)));
+        assert_eq!(
+            (
+                by("paper_v").config.batch_size,
+                by("paper_v").config.sequence_len
+            ),
+            (32, 32)
+        );
+        assert_eq!((by("cpu_v").warmup, by("paper_v").warmup), (3, 1));
+        assert!(
+            cases(&cli(&["--variants", "x"])).is_err(),
+            "an unknown variant is refused"
+        );
+        assert!(
+            cases(&cli(&["--sizes", "huge"])).is_err(),
+            "an unknown size is refused"
+        );
+    }
+
+    #[test]
+    fn module_counts_cover_every_parameter() {
+        let case = cases(&cli(&["--sizes", "cpu", "--variants", "v"]))
+            .unwrap()
+            .remove(0);
+        let agent = CoralAgent::new(&case.config, &case.dims, Device::Cpu, 1).unwrap();
+        let mut groups = BTreeMap::new();
+        counts(&mut groups, "policy", agent.policy_vs());
+        counts(&mut groups, "model", agent.model_vs());
+        let keys: Vec<&str> = groups.keys().map(String::as_str).collect();
+        assert_eq!(
+            keys,
+            [
+                "model.image_nce",
+                "model.proprio_decoder",
+                "model.reward",
+                "policy.actor",
+                "policy.image_encoder",
+                "policy.proprio_encoder",
+                "policy.rssm"
+            ]
+        );
+        let total: usize = groups.values().sum();
+        assert_eq!(
+            total,
+            parameter_count(agent.policy_vs()) + parameter_count(agent.model_vs())
+        );
+    }
+}
