@@ -80,3 +80,33 @@ fn a_tiny_coral_run_trains_on_sequences_and_its_weights_reach_the_actors_filter(
     assert!(mmrl_shared::ipc::run_files(&run_id).is_empty(), "shared memory left behind");
     std::fs::remove_dir_all(&runs).ok();
 }
+
+#[test]
+fn the_concat_variant_reads_proprio_from_the_replay_outside_the_rssm() {
+    // Concat: an image-only RSSM, proprio projected beside it into the actor's and the
+    // critics' input. The learner must still ask the replay for proprio (it once did not,
+    // and failed at its first batch: "modality Proprio is configured but the input has none").
+    let runs = std::env::temp_dir().join(format!("mmrl-coral-concat-{}", std::process::id()));
+    std::fs::create_dir_all(&runs).unwrap();
+    let run_id = format!("coral-concat-{}", std::process::id());
+    let config = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs/coral-test.toml");
+    let out = Command::new(binary("mmrl"))
+        .arg("--test")
+        .arg(&config)
+        .args(["--set", &format!("run.dir={:?}", runs.display().to_string())])
+        .args(["--set", &format!("run.id={run_id:?}")])
+        .args(["--set", "learner.agent.network.modalities=[\"image\"]"])
+        .args(["--set", "learner.agent.network.concat_proprio=true"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "mmrl --test (Concat) failed\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let metrics = std::fs::read_to_string(runs.join(&run_id).join("metrics.csv")).unwrap();
+    assert_eq!(column(&metrics, "update").last().copied(), Some(150.0), "{metrics}");
+    let nce = column(&metrics, "repr/image_nce");
+    assert!(!nce.is_empty() && nce.iter().all(|v| v.is_finite()), "{metrics}");
+    // Proprio is not in the RSSM: no proprio loss.
+    assert!(!metrics.lines().next().unwrap_or_default().contains("repr/proprio"), "{metrics}");
+    assert!(mmrl_shared::ipc::run_files(&run_id).is_empty(), "shared memory left behind");
+    std::fs::remove_dir_all(&runs).ok();
+}
