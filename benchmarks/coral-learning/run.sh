@@ -34,7 +34,7 @@ dirs=()
 for variant in $variants; do
   sets="$(switches "$variant")"
   echo "== variant $variant: $sets $budget"
-  LEARNING_OUT="$out/$variant" LEARNING_SET="$sets $budget" benchmarks/learning/run.sh "$config"
+  LEARNING_OUT="$out/$variant" LEARNING_TAG="${variant//_/-}" LEARNING_SET="$sets $budget" benchmarks/learning/run.sh "$config"
   dirs+=("$variant=$out/$variant")
 done
 .venv/bin/python benchmarks/coral-learning/compare.py "$out" "${dirs[@]}"

@@ -6,7 +6,9 @@
 # where the task has one.
 # Default CONFIG: deploy/configs/merl-cartpole-cpu.toml (MERL, dmc/cartpole-swingup, 30 min).
 # Env: LEARNING_SEEDS (default "1 2 3"), LEARNING_OUT (default runs/learning-<config name>);
-#      LEARNING_SET: extra --set overrides for every run, space-separated key=value.
+#      LEARNING_SET: extra --set overrides for every run, space-separated key=value;
+#      LEARNING_TAG: a word added to the run ids (<config>-<tag>-s<seed>), so that runs of
+#      one config can go at the same time (a run id namespaces the shared memory).
 # Writes LEARNING_OUT/<name>-s<seed>/ (full run directories), LEARNING_OUT/learning_curves.png
 # and LEARNING_OUT/summary.txt. Ends with: RESULT learning key=value ...
 set -euo pipefail
@@ -22,12 +24,12 @@ mkdir -p "$out"
 extra=()
 for kv in ${LEARNING_SET:-}; do extra+=(--set "$kv"); done
 for seed in $seeds; do
-  id="$name-s$seed"
+  id="$name${LEARNING_TAG:+-$LEARNING_TAG}-s$seed"
   if [ -f "$out/$id/summary.txt" ]; then echo "== seed $seed: done already ($out/$id)"; continue; fi
   rm -rf "${out:?}/$id"
   echo "== seed $seed: $out/$id"
   target/release/mmrl "$config" --set "run.id=\"$id\"" --set "run.dir=\"$out\"" \
     --set "actor.seed=$seed" --set "learner.run.seed=$seed" --set "replay.seed=$seed" "${extra[@]}" | tee "$out/$id.out" | grep -E "^\[|^final|^random|stopping"
 done
-dirs=(); for seed in $seeds; do dirs+=("$out/$name-s$seed"); done
+dirs=(); for seed in $seeds; do dirs+=("$out/$name${LEARNING_TAG:+-$LEARNING_TAG}-s$seed"); done
 .venv/bin/python benchmarks/learning/summarize.py "$out" "${dirs[@]}"
