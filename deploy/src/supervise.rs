@@ -161,6 +161,25 @@ fn prefix_files(prefix: &str, root: &Path) -> Vec<PathBuf> {
 /// Removes the iceoryx2 files of earlier runs (any run id) that have no live node: what a
 /// crashed or killed run left. A run whose files changed in the last 5 s is left alone
 /// (it may be starting). Returns (runs cleaned, files removed).
+/// Fails when processes of a run with this id are alive on this host: the id namespaces
+/// every shared-memory service, so a second run with it would join the first one's.
+fn refuse_live_run(run_id: &str) -> Result<()> {
+    use iceoryx2::prelude::{CallbackProgression, Node, NodeState};
+    let config = mmrl_shared::ipc::run_config(run_id)?;
+    let mut live = 0;
+    Node::<mmrl_shared::ipc::Service>::list(&config, |state| {
+        if !matches!(state, NodeState::Dead(_)) {
+            live += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow::anyhow!("listing the nodes of run {run_id}: {e:?}"))?;
+    if live > 0 {
+        bail!("a run with id {run_id} is already running on this host ({live} live processes): choose another run.id");
+    }
+    Ok(())
+}
+
 pub fn remove_dead_runs_leftovers() -> (usize, usize) {
     use iceoryx2::prelude::{CallbackProgression, FileName, Node, NodeState, SemanticString};
     let (mut runs, mut files) = (0, 0);
@@ -439,7 +458,7 @@ pub async fn run(run: Run) -> Result<bool> {
     let started = Instant::now();
     let settings = run.file.run.clone();
     // Every process checks its own sections before anything starts.
-    let spec_line = match run.check() {
+    let spec_line = match run.check().and_then(|line| refuse_live_run(&run.id).map(|()| line)) {
         Ok(line) => line,
         Err(err) => {
             // Nothing started: leave nothing behind either.

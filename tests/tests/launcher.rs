@@ -15,14 +15,36 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     let runs = std::env::temp_dir().join(format!("mmrl-launcher-test-{}", std::process::id()));
     std::fs::create_dir_all(&runs).unwrap();
     let run_id = format!("launcher-test-{}", std::process::id());
-    let out = Command::new(binary("mmrl"))
+    let first = Command::new(binary("mmrl"))
         .arg("--test")
         .arg("--set")
         .arg(format!("run.dir={:?}", runs.display().to_string()))
         .arg("--set")
         .arg(format!("run.id={run_id:?}"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // While it runs, a second run with the same id (another folder) is refused before it
+    // starts anything: the id namespaces the shared memory.
+    let learner_log = runs.join(&run_id).join("logs").join("learner.log");
+    let start = std::time::Instant::now();
+    while !learner_log.is_file() && start.elapsed() < std::time::Duration::from_secs(120) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let other = std::env::temp_dir().join(format!("mmrl-launcher-twin-{}", std::process::id()));
+    let twin = Command::new(binary("mmrl"))
+        .arg("--test")
+        .args(["--set", &format!("run.dir={:?}", other.display().to_string())])
+        .args(["--set", &format!("run.id={run_id:?}")])
         .output()
         .unwrap();
+    let twin_err = String::from_utf8_lossy(&twin.stderr);
+    assert!(!twin.status.success() && twin_err.contains("already running"), "{twin_err}");
+    assert!(!other.join(&run_id).exists(), "the refused run left its folder");
+    std::fs::remove_dir_all(&other).ok();
+    let out = first.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{stderr}");
