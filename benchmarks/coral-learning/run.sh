@@ -8,7 +8,10 @@
 # Default CONFIG: deploy/configs/coral-cartpole-cpu.toml (V-CoRAL, occluded cartpole-swingup).
 # Env: CORAL_VARIANTS (default "v_coral p_coral img_only concat"), LEARNING_SEEDS ("1 2 3"),
 #      CORAL_MINUTES (wall minutes per run; default: the config's run.max_seconds),
-#      CORAL_OUT (default runs/coral-learning).
+#      CORAL_OUT (default runs/coral-learning), CORAL_SET (extra key=value overrides for every
+#      run, e.g. learner.run.threads=1), CORAL_PARALLEL=1: the variants of one seed run at
+#      the same time (each gets an equal share of the machine; seeds one after the other),
+#      so an interrupted benchmark still holds whole seeds of every variant.
 # Writes CORAL_OUT/<variant>/..., CORAL_OUT/variants.png, CORAL_OUT/variants.txt.
 # Ends with: RESULT coral_learning key=value ...
 set -euo pipefail
@@ -28,13 +31,33 @@ switches() {
     *) echo "coral-learning: unknown variant $1 (v_coral p_coral img_only concat same_loss reconstruction)" >&2; return 2 ;;
   esac
 }
+mkdir -p "$out"
+# Once here, so that the runs started side by side find everything built.
+deploy/setup.sh >/dev/null
+cargo build -q --release -p mmrl-deploy -p mmrl-actor -p mmrl-learner -p mmrl-replay
 budget=""
 [ -n "${CORAL_MINUTES:-}" ] && budget="run.max_seconds=$((CORAL_MINUTES * 60))"
+run_variant() { # variant seeds
+  local sets
+  sets="$(switches "$1")"
+  echo "== variant $1 seeds $2: $sets $budget ${CORAL_SET:-}"
+  LEARNING_SEEDS="$2" LEARNING_OUT="$out/$1" LEARNING_TAG="${1//_/-}" \
+    LEARNING_SET="$sets $budget ${CORAL_SET:-}" benchmarks/learning/run.sh "$config"
+}
+seeds="${LEARNING_SEEDS:-1 2 3}"
 dirs=()
-for variant in $variants; do
-  sets="$(switches "$variant")"
-  echo "== variant $variant: $sets $budget"
-  LEARNING_OUT="$out/$variant" LEARNING_TAG="${variant//_/-}" LEARNING_SET="$sets $budget" benchmarks/learning/run.sh "$config"
-  dirs+=("$variant=$out/$variant")
-done
+for variant in $variants; do switches "$variant" >/dev/null; dirs+=("$variant=$out/$variant"); done
+if [ "${CORAL_PARALLEL:-0}" = 1 ]; then
+  for seed in $seeds; do
+    pids=()
+    for variant in $variants; do
+      run_variant "$variant" "$seed" > "$out/$variant-s$seed.log" 2>&1 &
+      pids+=($!)
+    done
+    for pid in "${pids[@]}"; do wait "$pid"; done
+    for variant in $variants; do tail -n 2 "$out/$variant-s$seed.log"; done
+  done
+else
+  for variant in $variants; do run_variant "$variant" "$seeds"; done
+fi
 .venv/bin/python benchmarks/coral-learning/compare.py "$out" "${dirs[@]}"
