@@ -1,7 +1,10 @@
 """Compares CoRAL's representation variants run by benchmarks/coral-learning/run.sh: per
 variant, every seed's evaluation return at the largest env-step count all runs reached
-(the last evaluation at or before it), their mean and spread, one figure with each
-variant's mean curve, and whether V- or P-CoRAL ends above both Img-Only and Concat.
+(the last evaluation at or before it) and the mean of its evaluations over the last quarter
+of those frames (each evaluation is only 5 episodes, so one is noisy: the late mean is the
+headline), their means and spreads over seeds, one figure with each variant's mean curve,
+and whether V- or P-CoRAL ends above both Img-Only and Concat on the late mean, and by how
+many of its seeds' spread.
 
 Usage: compare.py OUT VARIANT=DIR [VARIANT=DIR ...]   (DIR holds <config>-s<seed>/ runs)
 """
@@ -24,6 +27,16 @@ def at(curve, frames):
     return before[-1] if before else None
 
 
+def late_mean(curve, frames, share=0.25):
+    """The mean evaluation return over the frames (1 − share)·frames … frames."""
+    window = [y for x, y in curve if (1.0 - share) * frames <= x <= frames]
+    return statistics.fmean(window) if window else None
+
+
+def spread(values):
+    return statistics.pstdev(values) if len(values) > 1 else 0.0
+
+
 def main() -> int:
     out = Path(sys.argv[1])
     variants = {}
@@ -37,21 +50,30 @@ def main() -> int:
         return 1
     ends = [max((x for x, _ in d["curve"]), default=0) for runs in variants.values() for d in runs]
     common = min(ends)
-    lines = [f"at {common} environment frames (the largest every run reached):",
-             f"{'variant':<16} {'seeds':>5} {'mean':>8} {'sd':>6}  per seed"]
-    means = {}
+    lines = [f"at {common} environment frames (the largest every run reached); late = the mean of",
+             f"the evaluations over frames {int(0.75 * common)}-{common}:",
+             f"{'variant':<16} {'seeds':>5} {'late mean':>9} {'sd':>6} {'last':>7} {'sd':>6}  late per seed | last per seed"]
+    means, sds = {}, {}
     for name, runs in variants.items():
-        values = [v for v in (at(d["curve"], common) for d in runs) if v is not None]
-        if not values:
+        last = [v for v in (at(d["curve"], common) for d in runs) if v is not None]
+        late = [v for v in (late_mean(d["curve"], common) for d in runs) if v is not None]
+        if not late:
             continue
-        means[name] = statistics.fmean(values)
-        sd = statistics.pstdev(values) if len(values) > 1 else 0.0
-        lines.append(f"{name:<16} {len(values):>5} {means[name]:>8.1f} {sd:>6.1f}  "
-                     + " ".join(f"{v:.1f}" for v in values))
-    baselines = [means[k] for k in ("img_only", "concat") if k in means]
-    best_coral = max((means[k] for k in ("v_coral", "p_coral") if k in means), default=float("nan"))
-    separated = bool(baselines) and best_coral > max(baselines)
-    lines.append(f"V-/P-CoRAL above Img-Only and Concat: {'yes' if separated else 'no'}")
+        means[name], sds[name] = statistics.fmean(late), spread(late)
+        lines.append(f"{name:<16} {len(late):>5} {means[name]:>9.1f} {sds[name]:>6.1f} "
+                     f"{statistics.fmean(last):>7.1f} {spread(last):>6.1f}  "
+                     + " ".join(f"{v:.1f}" for v in late) + " | " + " ".join(f"{v:.1f}" for v in last))
+    baselines = [k for k in ("img_only", "concat") if k in means]
+    corals = [k for k in ("v_coral", "p_coral") if k in means]
+    best = max(corals, key=lambda k: means[k]) if corals else None
+    separated = bool(baselines) and best is not None and means[best] > max(means[k] for k in baselines)
+    if best is not None and baselines:
+        rival = max(baselines, key=lambda k: means[k])
+        gap = means[best] - means[rival]
+        pooled = (sds[best] + sds[rival]) / 2
+        in_sd = f" = {gap / pooled:+.2f} × their mean sd" if pooled > 0 else " (one seed: no spread)"
+        lines.append(f"best CoRAL ({best}) − best baseline ({rival}): {gap:+.1f}{in_sd}")
+    lines.append(f"V-/P-CoRAL above Img-Only and Concat (late mean): {'yes' if separated else 'no'}")
     text = "\n".join(lines)
     print(text)
     (out / "variants.txt").write_text(text + "\n")
