@@ -52,16 +52,19 @@ def main() -> int:
     common = min(ends)
     lines = [f"at {common} environment frames (the largest every run reached); late = the mean of",
              f"the evaluations over frames {int(0.75 * common)}-{common}:",
-             f"{'variant':<16} {'seeds':>5} {'late mean':>9} {'sd':>6} {'last':>7} {'sd':>6}  late per seed | last per seed"]
+             f"{'variant':<16} {'seeds':>5} {'late mean':>9} {'sd':>6} {'last':>7} {'sd':>6} {'curve':>7} {'sd':>6}"
+             "  late per seed | last per seed (curve = the mean of every evaluation up to there)"]
     means, sds = {}, {}
     for name, runs in variants.items():
         last = [v for v in (at(d["curve"], common) for d in runs) if v is not None]
         late = [v for v in (late_mean(d["curve"], common) for d in runs) if v is not None]
+        whole = [v for v in (late_mean(d["curve"], common, share=1.0) for d in runs) if v is not None]
         if not late:
             continue
         means[name], sds[name] = statistics.fmean(late), spread(late)
         lines.append(f"{name:<16} {len(late):>5} {means[name]:>9.1f} {sds[name]:>6.1f} "
-                     f"{statistics.fmean(last):>7.1f} {spread(last):>6.1f}  "
+                     f"{statistics.fmean(last):>7.1f} {spread(last):>6.1f} "
+                     f"{statistics.fmean(whole):>7.1f} {spread(whole):>6.1f}  "
                      + " ".join(f"{v:.1f}" for v in late) + " | " + " ".join(f"{v:.1f}" for v in last))
     baselines = [k for k in ("img_only", "concat") if k in means]
     corals = [k for k in ("v_coral", "p_coral") if k in means]
