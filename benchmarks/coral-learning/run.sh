@@ -57,6 +57,11 @@ if [ "${CORAL_PARALLEL:-0}" = 1 ]; then
     for pid in "${pids[@]}"; do wait "$pid"; done
     for variant in $variants; do tail -n 2 "$out/$variant-s$seed.log"; done
   done
+  # Each run above summarised its own seed: one summary per variant over all the seeds.
+  for variant in $variants; do
+    runs=(); for seed in $seeds; do runs+=("$out/$variant/$(basename "$config" .toml)-${variant//_/-}-s$seed"); done
+    .venv/bin/python benchmarks/learning/summarize.py "$out/$variant" "${runs[@]}" | tail -n 1
+  done
 else
   for variant in $variants; do run_variant "$variant" "$seeds"; done
 fi
