@@ -191,7 +191,7 @@ impl CoralPolicy {
             proprio: dims.proprio,
             action: spec.action_size as usize,
             uses_image,
-            uses_proprio: network.modalities.contains(&Modality::Proprio) || network.concat_proprio,
+            uses_proprio: network.observed_modalities().contains(&Modality::Proprio),
             state: None,
             tracked: Vec::new(),
             layout_hash,

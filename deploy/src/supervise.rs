@@ -158,9 +158,6 @@ fn prefix_files(prefix: &str, root: &Path) -> Vec<PathBuf> {
     found
 }
 
-/// Removes the iceoryx2 files of earlier runs (any run id) that have no live node: what a
-/// crashed or killed run left. A run whose files changed in the last 5 s is left alone
-/// (it may be starting). Returns (runs cleaned, files removed).
 /// Fails when processes of a run with this id are alive on this host: the id namespaces
 /// every shared-memory service, so a second run with it would join the first one's.
 fn refuse_live_run(run_id: &str) -> Result<()> {
@@ -180,6 +177,9 @@ fn refuse_live_run(run_id: &str) -> Result<()> {
     Ok(())
 }
 
+/// Removes the iceoryx2 files of earlier runs (any run id) that have no live node: what a
+/// crashed or killed run left. A run whose files changed in the last 5 s is left alone
+/// (it may be starting). Returns (runs cleaned, files removed).
 pub fn remove_dead_runs_leftovers() -> (usize, usize) {
     use iceoryx2::prelude::{CallbackProgression, FileName, Node, NodeState, SemanticString};
     let (mut runs, mut files) = (0, 0);

@@ -22,7 +22,7 @@ use mmrl_learner::run::{checkpoint_dir, train};
 use mmrl_learner::sac::SacAgent;
 use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
 use mmrl_shared::ipc::{RunIpc, RunLimits};
-use mmrl_shared::nets::{Modality, ObsDims};
+use mmrl_shared::nets::ObsDims;
 use mmrl_shared::wire::EnvSpec;
 
 /// Command line.
@@ -142,14 +142,7 @@ fn main() -> anyhow::Result<()> {
     let (batch, n_step, gamma, modalities) = match &config.agent {
         AgentConfig::Merl(m) => (m.ddpg.batch_size, m.ddpg.n_step, m.ddpg.gamma, m.network.modalities.clone()),
         AgentConfig::SacState(s) => (s.batch_size, s.n_step, s.gamma, s.modalities.clone()),
-        AgentConfig::Coral(c) => {
-            // Concat takes proprio outside the RSSM, but it is still read from the batch.
-            let mut modalities = c.network.modalities.clone();
-            if c.network.concat_proprio && !modalities.contains(&Modality::Proprio) {
-                modalities.push(Modality::Proprio);
-            }
-            (c.batch_size, 1, c.sac.gamma, modalities)
-        }
+        AgentConfig::Coral(c) => (c.batch_size, 1, c.sac.gamma, c.network.observed_modalities()),
     };
 
     // Weights go out through replay_client::publish_weights only.

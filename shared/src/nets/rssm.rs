@@ -157,6 +157,16 @@ impl Default for CoralNetworkConfig {
 }
 
 impl CoralNetworkConfig {
+    /// The modalities read from every step: the RSSM's, and proprio for Concat (appended
+    /// to the actor's and critics' input, outside the RSSM).
+    pub fn observed_modalities(&self) -> Vec<Modality> {
+        let mut observed = self.modalities.clone();
+        if self.concat_proprio && !observed.contains(&Modality::Proprio) {
+            observed.push(Modality::Proprio);
+        }
+        observed
+    }
+
     /// Checks what serde cannot.
     pub fn validate(&self) -> Result<(), NetError> {
         if self.modalities.is_empty() {
@@ -1009,6 +1019,16 @@ mod tests {
             state: 2,
             action: 3,
         }
+    }
+
+    #[test]
+    fn concat_observes_proprio_outside_the_rssm() {
+        let mut config = CoralNetworkConfig::default();
+        assert_eq!(config.observed_modalities(), vec![Modality::Image, Modality::Proprio]);
+        config.modalities = vec![Modality::Image];
+        assert_eq!(config.observed_modalities(), vec![Modality::Image]);
+        config.concat_proprio = true;
+        assert_eq!(config.observed_modalities(), vec![Modality::Image, Modality::Proprio]);
     }
 
     #[test]
