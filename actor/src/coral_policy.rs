@@ -9,7 +9,7 @@
 //! (the replay's sequences carry single frames, never stacks), centre-cropped to the
 //! encoder's 64×64, the proprio vector and the action that led to the step, and resets its
 //! state at an episode's first step. A slot whose filter did not run on its previous step
-//! (random actions before the first weights or during `actor.random_steps`) restarts from
+//! (random actions before the first weights or during `actor.exploration_steps`) restarts from
 //! the zero state, as the learner's sub-sequences that begin mid-episode do.
 //!
 //! Acting: during collection the model-free agent (`behavior` absent or `"sac"`) samples

@@ -50,9 +50,11 @@ pub struct EnvConfig {
 pub struct ActorConfig {
     /// Environments stepped per actor process (their policy forward passes are batched).
     pub envs_per_actor: usize,
-    /// Agent steps (summed over this actor's envs) with uniform random actions before the
-    /// policy acts (MERL/DrQ-v2: 4000 frames; the policy also waits for its first weights).
-    pub random_steps: u64,
+    /// The run's agent steps (all actors together, as the replay counts its inserts) with
+    /// uniform random actions before the policy acts: MERL Table 1's "exploration steps"
+    /// 2000 (the policy also waits for its first weights). The run's "seed frames" (no
+    /// update before) are the replay's `rate_limiter.min_size_to_sample`.
+    pub exploration_steps: u64,
     /// libtorch threads for the policy forward pass (1: actors scale by processes).
     pub torch_threads: i32,
     /// Rasteriser threads of Mesa's llvmpipe (the CPU OpenGL driver) in this process, set as
@@ -71,7 +73,7 @@ impl Default for ActorConfig {
     fn default() -> Self {
         ActorConfig {
             envs_per_actor: 1,
-            random_steps: 4000,
+            exploration_steps: 2000,
             torch_threads: 1,
             render_threads: 0,
             step_send_timeout_s: 10.0,
@@ -136,7 +138,7 @@ fn sac_policy(agent: &toml::Value, bad: &dyn Fn(String) -> ProcessError) -> Resu
         Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.modalities]: {e}")))?,
     };
     let mlp: MlpConfig = match parse("mlp") {
-        None => MlpConfig { hidden_dim: 256, layers: 3, layer_norm: false },
+        None => MlpConfig { hidden_dim: 256, layers: 3, layer_norm: false, ..MlpConfig::default() },
         Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.mlp]: {e}")))?,
     };
     let log_std_bounds: (f64, f64) = match parse("log_std_bounds") {
@@ -198,7 +200,7 @@ impl ActorRunConfig {
     pub fn from_toml(text: &str, path: &str) -> Result<Self, ProcessError> {
         let bad = |detail: String| ProcessError::Config { path: path.to_string(), detail };
         let table: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
-        let env: EnvConfig = table
+        let mut env: EnvConfig = table
             .get("env")
             .ok_or_else(|| bad("missing [env] (at least `task`)".into()))?
             .clone()
@@ -211,6 +213,12 @@ impl ActorRunConfig {
             .and_then(|l| l.get("agent"))
             .ok_or_else(|| bad("missing [learner.agent]".into()))?;
         let kind = agent.get("kind").and_then(toml::Value::as_str).unwrap_or("merl");
+        // A CoRAL run acts at its paper's per-task repeat (App. A.1) unless the config
+        // names one.
+        let repeat_set = table.get("env").and_then(|e| e.get("wrappers")).and_then(|w| w.get("action_repeat")).is_some();
+        if kind == "coral" && !repeat_set {
+            env.wrappers.action_repeat = crate::wrappers::coral_action_repeat(&env.task);
+        }
         let policy = match kind {
             "merl" => {
                 let network: NetworkConfig = match agent.get("network") {
@@ -356,11 +364,12 @@ impl Policy {
         }
     }
 
-    /// Exploring actions in [-1, 1] after `agent_steps` steps of this actor.
+    /// Exploring actions in [-1, 1] when the run has taken `run_steps` env steps (the σ
+    /// schedule's clock, as the learner's).
     pub fn explore(
         &mut self,
         obs: &[Observation<'_>],
-        agent_steps: u64,
+        run_steps: u64,
         rng: &mut RandomState,
     ) -> Result<Vec<Vec<f32>>, ProcessError> {
         let exploration = match &mut self.kind {
@@ -372,7 +381,7 @@ impl Policy {
             .iter()
             .map(|out| match &exploration {
                 Exploration::Noise(schedule) => {
-                    let std = schedule.std_at(agent_steps);
+                    let std = schedule.std_at(run_steps);
                     out.iter().map(|&m| (f64::from(m) + std * rng.standard_normal()).clamp(-1.0, 1.0) as f32).collect()
                 }
                 Exploration::TanhGaussian { log_std_bounds: (low, high) } => {
@@ -481,6 +490,39 @@ pub fn episode_seed(base: u64, actor: u32, slot: usize, episode: u64) -> u64 {
     hash.finish() & 0xffff_ffff
 }
 
+/// The run's env steps (all actors together) as one actor knows them: the newest count
+/// reported (the replay's stats, or the learner's weights header), plus this actor's own
+/// steps since that report times the number of actors (which step at about the same
+/// rate). The uniform-action phase and the σ schedule follow it, as the learner's σ
+/// follows the replay's count, so that N actors explore as one would.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunSteps {
+    actors: u64,
+    reported: u64,
+    local_at_report: u64,
+}
+
+impl RunSteps {
+    /// No report yet, `actors` actors stepping.
+    pub fn new(actors: usize) -> Self {
+        RunSteps { actors: actors.max(1) as u64, reported: 0, local_at_report: 0 }
+    }
+
+    /// A report of `count` run steps, received when this actor had taken `local` steps.
+    /// An older (smaller) count than the estimate's base is ignored.
+    pub fn report(&mut self, count: u64, local: u64) {
+        if count > self.reported {
+            self.reported = count;
+            self.local_at_report = local;
+        }
+    }
+
+    /// The estimated run steps when this actor has taken `local` steps.
+    pub fn estimate(&self, local: u64) -> u64 {
+        self.reported + self.actors * local.saturating_sub(self.local_at_report)
+    }
+}
+
 /// Command-line identity of an actor process.
 #[derive(Debug, Clone)]
 pub struct ActorIdentity {
@@ -518,7 +560,18 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
     let control = ipc.control()?;
     let listener = mmrl_shared::ipc::port(mmrl_shared::ipc::names::CONTROL, "listener", control.listener_builder().create())?;
     let mut policy = Policy::new(&config.policy, &spec)?;
+    // The run's env-step count as the replay (stats) and the learner (weights) report it.
+    let replay_stats_service = ipc.replay_stats()?;
+    let replay_stats = mmrl_shared::ipc::port(
+        mmrl_shared::ipc::names::REPLAY_STATS,
+        "subscriber",
+        replay_stats_service.subscriber_builder().create(),
+    )?;
+    let reported_steps = std::cell::Cell::new(0u64);
     let mut poll = |policy: &mut Policy| -> Result<(), ProcessError> {
+        while let Ok(Some(stats)) = replay_stats.receive() {
+            reported_steps.set(reported_steps.get().max(stats.inserts));
+        }
         let mut shutdown = false;
         listener
             .try_wait(|activation| shutdown |= activation.id.as_value() == control_event::SHUTDOWN)
@@ -528,7 +581,8 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         }
         while let Some(sample) = weights.receive().map_err(|e| ProcessError::Transport(format!("weights: {e:?}")))? {
             if policy.maybe_load(sample.user_header(), sample.payload(), spec.layout_hash)? {
-                tracing::info!(version = policy.version, "loaded policy weights");
+                reported_steps.set(reported_steps.get().max(sample.user_header().env_steps));
+                tracing::info!(version = policy.version, run_env_steps = sample.user_header().env_steps, "loaded policy weights");
             }
         }
         Ok(())
@@ -598,11 +652,19 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         send(&publisher, index, slot, policy.version)?;
     }
     let mut agent_steps = 0u64;
+    let mut run_steps = RunSteps::new(who.limits.actors);
+    let mut exploring = true;
     let started = Instant::now();
     let mut last_log = Instant::now();
     while !stopped(stop) {
         poll(&mut policy)?;
-        let explore = policy.version == 0 || agent_steps < config.actor.random_steps;
+        run_steps.report(reported_steps.get(), agent_steps);
+        let global_steps = run_steps.estimate(agent_steps);
+        let explore = policy.version == 0 || global_steps < config.actor.exploration_steps;
+        if exploring && !explore {
+            exploring = false;
+            tracing::info!(run_env_steps = global_steps, agent_steps, "actor/exploration_done: the policy acts from now on");
+        }
         let actions: Vec<Vec<f32>> = if explore {
             policy.skip();
             slots.iter().map(|_| (0..layout.action_len).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()).collect()
@@ -613,7 +675,7 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
                 .zip(&stacks)
                 .map(|(s, stack)| Observation { stack, step: &s.last, prev_action: &s.prev_action })
                 .collect();
-            policy.explore(&obs, agent_steps, &mut rng)?
+            policy.explore(&obs, global_steps, &mut rng)?
         };
         for (index, (slot, action)) in slots.iter_mut().zip(actions).enumerate() {
             slot.last = slot.env.step(&action)?;
@@ -841,7 +903,7 @@ height = 32
 width = 32
 [actor]
 envs_per_actor = 2
-random_steps = 10
+exploration_steps = 10
 [learner.agent]
 kind = "merl"
 [learner.agent.network]
@@ -849,13 +911,44 @@ modalities = ["image", "proprio"]
 "#;
 
     #[test]
+    fn a_coral_run_acts_at_its_paper_s_action_repeat_unless_the_config_names_one() {
+        let base = "[env]\ntask = \"dmc/reacher-easy\"\n[learner.agent]\nkind = \"coral\"\n";
+        let config = ActorRunConfig::from_toml(base, "t").unwrap();
+        assert_eq!(config.env.wrappers.action_repeat, 4, "CoRAL App. A.1: reacher 4");
+        let walker = ActorRunConfig::from_toml(&base.replace("reacher-easy", "walker-walk"), "t").unwrap();
+        assert_eq!(walker.env.wrappers.action_repeat, 2);
+        let named = "[env]\ntask = \"dmc/reacher-easy\"\n[env.wrappers]\naction_repeat = 1\n[learner.agent]\nkind = \"coral\"\n";
+        let named = ActorRunConfig::from_toml(named, "t").unwrap();
+        assert_eq!(named.env.wrappers.action_repeat, 1);
+        let merl = ActorRunConfig::from_toml(&base.replace("coral", "merl"), "t").unwrap();
+        assert_eq!(merl.env.wrappers.action_repeat, 1, "MERL keeps the wrappers' default");
+    }
+
+    #[test]
+    fn two_actors_count_the_run_s_steps_not_their_own() {
+        // Two actors, exploration over 400 run steps: each actor ends its uniform phase
+        // after about 200 of its own steps, not 400.
+        let mut steps = RunSteps::new(2);
+        assert_eq!(steps.estimate(150), 300);
+        assert!(steps.estimate(199) < 400 && steps.estimate(200) >= 400);
+        // The replay's count arrives: it replaces the estimate's base.
+        steps.report(350, 160);
+        assert_eq!(steps.estimate(160), 350);
+        assert_eq!(steps.estimate(185), 400);
+        // An older report changes nothing.
+        steps.report(300, 170);
+        assert_eq!(steps.estimate(185), 400);
+        assert_eq!(RunSteps::new(0).estimate(5), 5, "at least one actor");
+    }
+
+    #[test]
     fn config_sections_parse_and_bad_ones_are_named() {
         let config = ActorRunConfig::from_toml(CONFIG, "test.toml").unwrap();
         assert_eq!(config.actor.envs_per_actor, 2);
         assert_eq!(config.eval, EvalConfig::default());
-        let bad = CONFIG.replace("random_steps = 10", "random_stepz = 10");
+        let bad = CONFIG.replace("exploration_steps = 10", "exploration_stepz = 10");
         let err = ActorRunConfig::from_toml(&bad, "test.toml").unwrap_err().to_string();
-        assert!(err.contains("[actor]") && err.contains("random_stepz"), "{err}");
+        assert!(err.contains("[actor]") && err.contains("exploration_stepz"), "{err}");
         let other = CONFIG.replace("kind = \"merl\"", "kind = \"ppo\"");
         assert!(ActorRunConfig::from_toml(&other, "t").unwrap_err().to_string().contains("ppo"));
         let zero = CONFIG.replace("envs_per_actor = 2", "envs_per_actor = 0");

@@ -4,7 +4,9 @@ variant, every seed's evaluation return at the largest env-step count all runs r
 of those frames (each evaluation is only 5 episodes, so one is noisy: the late mean is the
 headline), their means and spreads over seeds, one figure with each variant's mean curve,
 and whether V- or P-CoRAL ends above both Img-Only and Concat on the late mean, and by how
-many of its seeds' spread.
+many of its seeds' spread. Spreads are sample SDs (ddof 1); beside the means, the IQM over
+seeds with its 95 % bootstrap interval (benchmarks/compare/stats.py, the statistics of the
+comparison suite).
 
 Usage: compare.py OUT VARIANT=DIR [VARIANT=DIR ...]   (DIR holds <config>-s<seed>/ runs)
 """
@@ -20,6 +22,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "learning"))
 from summarize import read  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "compare"))
+import stats  # noqa: E402
+
 
 def at(curve, frames):
     """The last evaluation return at or before `frames` (None before the first)."""
@@ -34,7 +39,8 @@ def late_mean(curve, frames, share=0.25):
 
 
 def spread(values):
-    return statistics.pstdev(values) if len(values) > 1 else 0.0
+    """The sample SD over seeds (0 for one seed)."""
+    return stats.sample_sd(values) if len(values) > 1 else 0.0
 
 
 def main() -> int:
@@ -54,7 +60,7 @@ def main() -> int:
              f"the evaluations over frames {int(0.75 * common)}-{common}:",
              f"{'variant':<16} {'seeds':>5} {'late mean':>9} {'sd':>6} {'last':>7} {'sd':>6} {'curve':>7} {'sd':>6}"
              "  late per seed | last per seed (curve = the mean of every evaluation up to there)"]
-    means, sds = {}, {}
+    means, sds, iqms = {}, {}, {}
     for name, runs in variants.items():
         last = [v for v in (at(d["curve"], common) for d in runs) if v is not None]
         late = [v for v in (late_mean(d["curve"], common) for d in runs) if v is not None]
@@ -62,10 +68,14 @@ def main() -> int:
         if not late:
             continue
         means[name], sds[name] = statistics.fmean(late), spread(late)
+        iqms[name] = (stats.iqm_ci(late), stats.iqm_ci(last))
         lines.append(f"{name:<16} {len(late):>5} {means[name]:>9.1f} {sds[name]:>6.1f} "
                      f"{statistics.fmean(last):>7.1f} {spread(last):>6.1f} "
                      f"{statistics.fmean(whole):>7.1f} {spread(whole):>6.1f}  "
                      + " ".join(f"{v:.1f}" for v in late) + " | " + " ".join(f"{v:.1f}" for v in last))
+    lines.append("IQM over seeds [95 % bootstrap interval; none for one seed]:")
+    lines += [f"  {name:<14} late {stats.fmt_ci(*late):>24}   last {stats.fmt_ci(*last):>24}"
+              for name, (late, last) in iqms.items()]
     baselines = [k for k in ("img_only", "concat") if k in means]
     corals = [k for k in ("v_coral", "p_coral") if k in means]
     best = max(corals, key=lambda k: means[k]) if corals else None

@@ -1,6 +1,7 @@
 """Summary of benchmarks/learning/run.sh: per seed, the random policy's evaluation return,
 the last and the best evaluation return, env steps and updates reached, wall time; their
-mean over seeds; and OUT/learning_curves.png.
+mean and sample SD over seeds; and OUT/learning_curves.png. Its `read` (one run directory)
+is reused by benchmarks/coral-learning/compare.py and benchmarks/compare/compare.py.
 
 Usage: summarize.py OUT RUN_DIR [RUN_DIR ...]
 """
@@ -19,6 +20,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "deploy"))
 from plot_run import reference_file  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "compare"))
+from stats import sample_sd  # noqa: E402  (the sample SD, ddof = 1)
+
 
 def read(run: Path):
     config = tomllib.loads((run / "config.toml").read_text())
@@ -34,6 +38,8 @@ def read(run: Path):
         "repeat": repeat,
         "random": float(random_rows[0]["mean_return"]) if random_rows else float("nan"),
         "curve": [(int(r["env_steps"]) * repeat, float(r["mean_return"])) for r in trained],
+        "random_success": float(random_rows[0]["success_rate"]) if random_rows else float("nan"),
+        "success_curve": [(int(r["env_steps"]) * repeat, float(r["success_rate"])) for r in trained],
         "last": float(trained[-1]["mean_return"]) if trained else float("nan"),
         "best": max((float(r["mean_return"]) for r in trained), default=float("nan")),
         "env_steps": int(progress[-1]["env_steps"]) if progress else 0,
@@ -55,7 +61,7 @@ def main() -> int:
         lines.append(f"{name:<28} {d['random']:>8.1f} {d['last']:>10.1f} {d['best']:>10.1f} {d['env_steps']:>10} "
                      f"{d['env_steps'] * d['repeat']:>8} {d['updates']:>8} {d['wall_s']:>7.0f}")
     mean = lambda key: statistics.fmean(d[key] for _, d in data)  # noqa: E731
-    spread = lambda key: statistics.pstdev([d[key] for _, d in data]) if len(data) > 1 else 0.0  # noqa: E731
+    spread = lambda key: sample_sd([d[key] for _, d in data]) if len(data) > 1 else 0.0  # noqa: E731
     lines.append(f"{'mean ± sd':<28} {mean('random'):>8.1f} {mean('last'):>5.1f}±{spread('last'):<4.0f} {mean('best'):>5.1f}±{spread('best'):<4.0f}")
     above = sum(1 for _, d in data if d["last"] > d["random"])
     lines.append(f"last eval above the random policy's in {above} of {len(data)} seeds; "

@@ -165,7 +165,8 @@ fn learner_defaults(kind: &str) -> (i64, i64) {
 
 /// Fills the settings one process derives from another's, unless the config sets them:
 /// the replay's checkpoint folder (`<run dir>/replay`), its n-step window (the learner's
-/// `n_step`) and its samples-per-insert ratio (`updates_per_step × batch_size`: the
+/// `n_step`), the learner's requests in flight (the replay's `prefetch`) and the replay's
+/// samples-per-insert ratio (`updates_per_step × batch_size`: the
 /// update-to-data ratio is enforced by the replay's rate limiter). The limiter counts
 /// batch rows: a transition, or for CoRAL one sub-sequence of `sequence_len` steps, so
 /// `updates_per_step × batch_size` rows per inserted step is `updates_per_step` updates
@@ -194,6 +195,12 @@ pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), Co
     }
     if get(table, &["replay", "n_step"]).is_none() {
         sets.push(format!("replay.n_step={n_step}"));
+    }
+    // The learner keeps as many requests in flight as the replay is sized to hold.
+    if let Some(prefetch) = get(table, &["replay", "prefetch"]).and_then(toml::Value::as_integer)
+        && get(table, &["learner", "run", "prefetch"]).is_none()
+    {
+        sets.push(format!("learner.run.prefetch={prefetch}"));
     }
     if get(table, &["replay", "rate_limiter", "samples_per_insert"]).is_none() && updates_per_step > 0.0 {
         sets.push(format!("replay.rate_limiter.samples_per_insert={:?}", updates_per_step * batch as f64));

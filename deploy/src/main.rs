@@ -21,7 +21,8 @@ use config::RunFile;
 #[derive(Parser, Debug)]
 #[command(name = "mmrl", version, about)]
 struct Args {
-    /// Run config (TOML). Default: MERL on jaco/reach-duplo (CPU preset without a GPU).
+    /// Run config (TOML). Default: MERL on jaco/reach-duplo where the learner has a CUDA
+    /// device, MERL on dmc/cartpole-swingup (the 30-minute CPU run) otherwise.
     config: Option<PathBuf>,
     /// Number of actor processes (overrides run.actors).
     #[arg(long)]
@@ -45,20 +46,26 @@ fn configs_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs")
 }
 
-fn has_gpu() -> bool {
-    std::process::Command::new("nvidia-smi")
-        .arg("-L")
-        .output()
-        .is_ok_and(|o| o.status.success() && !o.stdout.is_empty())
+/// What the learner binary says it can train on (`mmrl-learner probe`): CUDA available
+/// and the device count. A learner that cannot be asked counts as CPU only.
+fn learner_has_cuda(learner: &Path) -> bool {
+    let Ok(out) = std::process::Command::new(learner).arg("probe").output() else { return false };
+    let text = String::from_utf8_lossy(&out.stdout);
+    out.status.success()
+        && text.lines().any(|l| l.trim() == "cuda_available=true")
+        && text.lines().any(|l| l.strip_prefix("device_count=").and_then(|n| n.trim().parse::<u32>().ok()).is_some_and(|n| n > 0))
 }
 
-fn default_config(test: bool) -> PathBuf {
+/// The config of a plain `deploy/run.sh`: MERL on jaco/reach-duplo at the paper's sizes
+/// where the learner has a CUDA device; on a CPU host MERL on cartpole-swingup, the run
+/// that visibly learns within 30 minutes on 2 cores.
+fn default_config(test: bool, binaries: &supervise::Binaries) -> PathBuf {
     let name = if test {
         "test.toml"
-    } else if has_gpu() {
+    } else if learner_has_cuda(&binaries.learner) {
         "merl-reach-duplo.toml"
     } else {
-        "merl-reach-duplo-cpu.toml"
+        "merl-cartpole-cpu.toml"
     };
     configs_dir().join(name)
 }
@@ -86,7 +93,8 @@ fn run_id(file: &RunFile) -> String {
 }
 
 fn prepare(args: &Args) -> Result<supervise::Run> {
-    let config_path = args.config.clone().unwrap_or_else(|| default_config(args.test));
+    let binaries = binaries()?;
+    let config_path = args.config.clone().unwrap_or_else(|| default_config(args.test, &binaries));
     let mut overrides = args.overrides.clone();
     if let Some(actors) = args.actors {
         overrides.push(format!("run.actors={actors}"));
@@ -119,7 +127,7 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
         id,
         dir,
         file,
-        binaries: binaries()?,
+        binaries,
         replay_config,
         learner_config,
         test_mode: args.test,
@@ -135,8 +143,11 @@ fn check_only(mut args: Args) -> ExitCode {
     let result = prepare(&args).and_then(|run| run.check());
     std::fs::remove_dir_all(&scratch).ok();
     match result {
-        Ok(spec_line) => {
-            println!("mmrl: config ok: {spec_line}");
+        Ok(checked) => {
+            for line in &checked.learner_lines {
+                println!("mmrl: {line}");
+            }
+            println!("mmrl: config ok: {}", checked.spec_line);
             ExitCode::SUCCESS
         }
         Err(err) => {

@@ -40,6 +40,17 @@ pub struct Binaries {
     pub learner: PathBuf,
 }
 
+/// What the processes' checks said of a config.
+#[derive(Debug, Clone)]
+pub struct Checked {
+    /// The actor's spec line (task, image, proprio, action sizes).
+    pub spec_line: String,
+    /// `cuda:0 (<name>)` or `cpu`: the device the learner resolved.
+    pub learner_device: String,
+    /// The learner's console lines: `learner device: …` and warnings.
+    pub learner_lines: Vec<String>,
+}
+
 /// A prepared run: config checked, run directory made.
 #[derive(Debug)]
 pub struct Run {
@@ -390,7 +401,7 @@ impl Run {
     /// `mmrl-actor spec` (which also writes `spec.toml`), `mmrl-replay --check`,
     /// `mmrl-learner --check`. Returns the spec line, or the first refusal with its
     /// owner's message (which names the key).
-    pub fn check(&self) -> Result<String> {
+    pub fn check(&self) -> Result<Checked> {
         let config = self.dir.join("config.toml");
         let spec = self.spec_path();
         let spec_line = self.preflight(
@@ -403,12 +414,23 @@ impl Run {
             &self.binaries.replay,
             &["--check".as_ref(), "--run-id".as_ref(), self.id.as_ref(), "--spec".as_ref(), spec.as_os_str(), "--config".as_ref(), self.replay_config.as_os_str()],
         )?;
-        self.preflight(
+        let learner = self.preflight(
             "mmrl-learner",
             &self.binaries.learner,
             &["--check".as_ref(), "--config".as_ref(), self.learner_config.as_os_str(), "--run-dir".as_ref(), self.dir.as_os_str(), "--spec".as_ref(), spec.as_os_str()],
         )?;
-        Ok(spec_line)
+        // `learner device: …` and any `warning: …` (a GPU-sized agent on the CPU).
+        let learner_lines: Vec<String> = learner
+            .lines()
+            .map(str::trim)
+            .filter(|l| l.starts_with("learner device:") || l.starts_with("warning:"))
+            .map(String::from)
+            .collect();
+        let learner_device = learner_lines
+            .iter()
+            .find_map(|l| l.strip_prefix("learner device:"))
+            .map_or_else(|| "unknown".to_string(), |d| d.trim().to_string());
+        Ok(Checked { spec_line, learner_device, learner_lines })
     }
 
     /// Runs a checking command before the run starts; fails with its output.
@@ -458,8 +480,8 @@ pub async fn run(run: Run) -> Result<bool> {
     let started = Instant::now();
     let settings = run.file.run.clone();
     // Every process checks its own sections before anything starts.
-    let spec_line = match run.check().and_then(|line| refuse_live_run(&run.id).map(|()| line)) {
-        Ok(line) => line,
+    let checked = match run.check().and_then(|checked| refuse_live_run(&run.id).map(|()| checked)) {
+        Ok(checked) => checked,
         Err(err) => {
             // Nothing started: leave nothing behind either.
             if run.fresh_dir {
@@ -468,8 +490,11 @@ pub async fn run(run: Run) -> Result<bool> {
             return Err(err);
         }
     };
+    for line in &checked.learner_lines {
+        println!("mmrl: {line}");
+    }
     println!("mmrl: run {} in {}", run.id, run.dir.display());
-    println!("mmrl: {spec_line}");
+    println!("mmrl: {}", checked.spec_line);
     mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
     let (dead_runs, dead_files) = remove_dead_runs_leftovers();
     if dead_runs > 0 {
@@ -718,7 +743,7 @@ pub async fn run(run: Run) -> Result<bool> {
 
     let any_failed = failure || procs.iter().any(|p| p.failed);
     let mut summary = String::new();
-    summary.push_str(&format!("run {} — stopped: {reason}\n\n", run.id));
+    summary.push_str(&format!("run {} — stopped: {reason}\nlearner device: {}\n\n", run.id, checked.learner_device));
     summary.push_str("| process | restarts | killed as hung | last exit |\n|---|---:|---:|---|\n");
     for proc in &procs {
         summary.push_str(&format!(

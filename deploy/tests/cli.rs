@@ -30,3 +30,65 @@ fn a_malformed_override_is_refused() {
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("expected key=value"), "{stderr}");
 }
+
+#[test]
+fn a_cuda_device_on_a_host_without_one_is_refused_naming_the_key_before_anything_starts() {
+    let learner = std::path::Path::new(MMRL).with_file_name("mmrl-learner");
+    let probe = Command::new(learner).arg("probe").output();
+    let has_cuda = probe.is_ok_and(|out| String::from_utf8_lossy(&out.stdout).contains("cuda_available=true"));
+    // Index 7: no host of this project has eight GPUs, so this holds on a GPU host too.
+    let device = if has_cuda { "cuda:7" } else { "cuda:0" };
+    let dir = std::env::temp_dir().join(format!("mmrl-cli-cuda-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let configs = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/test.toml");
+    for check in [true, false] {
+        let mut command = Command::new(MMRL);
+        command.arg(configs).args(["--set", &format!("learner.run.device=\"{device}\"")]);
+        command.args(["--set", &format!("run.dir={:?}", dir.display().to_string()), "--set", "run.id=\"cuda-refused\""]);
+        if check {
+            command.arg("--check");
+        }
+        let out = command.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "check={check}: {stderr}");
+        assert!(stderr.contains("learner.run.device") && stderr.contains(device), "check={check}: {stderr}");
+        assert!(!dir.join("cuda-refused").exists(), "a refused config left its run directory behind");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn setup_installs_no_cuda_wheel_for_a_cpu_host_and_every_one_for_a_cuda_host() {
+    let setup = concat!(env!("CARGO_MANIFEST_DIR"), "/setup.sh");
+    let wheels = |device: &str| {
+        let out = Command::new("bash").arg(setup).arg("--print-wheels").env("MMRL_DEVICE", device).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let cuda_math = ["nvidia-cublas", "nvidia-cudnn-cu13", "nvidia-nccl-cu13", "nvidia-cusparse", "nvidia-cufft", "nvidia-curand", "nvidia-cuda-nvrtc", "nvidia-cufile", "nvidia-cusparselt-cu13"];
+    let cpu = wheels("cpu");
+    assert!(cpu.starts_with("device=cpu\n") && cpu.contains("torch==2.11.0\n"), "{cpu}");
+    for name in cuda_math {
+        assert!(!cpu.contains(&format!("{name}==")), "a CPU host would download {name}:\n{cpu}");
+    }
+    let cuda = wheels("cuda");
+    assert!(cuda.starts_with("device=cuda\n") && cuda.contains("torch==2.11.0\n"));
+    for name in cuda_math {
+        assert!(cuda.contains(&format!("{name}==")), "a CUDA host would miss {name}:\n{cuda}");
+    }
+    let bad = Command::new("bash").arg(setup).arg("--print-wheels").env("MMRL_DEVICE", "tpu").output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("MMRL_DEVICE"));
+    // This checkout's own install, where setup ran for the CPU: no CUDA math wheel in it.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let installed = std::fs::read_to_string(root.join(".venv/mmrl-libs/DEVICE")).unwrap_or_default();
+    if installed == "cpu" {
+        let site = std::fs::read_dir(root.join(".venv/lib")).unwrap().flatten().next().unwrap().path().join("site-packages");
+        for entry in std::fs::read_dir(&site).unwrap().flatten() {
+            let name = entry.file_name().to_string_lossy().replace('_', "-").to_lowercase();
+            for wheel in cuda_math {
+                assert!(!name.starts_with(&format!("{wheel}-")), "{} is installed on a CPU setup", entry.path().display());
+            }
+        }
+    }
+}

@@ -41,19 +41,29 @@ impl Batch {
         self.len() == 0
     }
 
-    /// The batch on `device` (a no-op copy on the same device).
+    /// The batch on `device` (a no-op on the same device; asynchronous from pinned
+    /// memory to a CUDA device, see [`to_device_async`]).
     pub fn to_device(&self, device: Device) -> Batch {
-        let move_obs = |obs: &ObsTensors| ObsTensors {
-            image: obs.image.as_ref().map(|t| t.to_device(device)),
-            proprio: obs.proprio.as_ref().map(|t| t.to_device(device)),
-            state: obs.state.as_ref().map(|t| t.to_device(device)),
+        self.map(|t| to_device_async(t, device))
+    }
+
+    /// The batch in page-locked host memory ([`pin`]), for asynchronous copies to CUDA.
+    pub fn pinned(&self) -> Batch {
+        self.map(pin)
+    }
+
+    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> Batch {
+        let map_obs = |obs: &ObsTensors| ObsTensors {
+            image: obs.image.as_ref().map(&f),
+            proprio: obs.proprio.as_ref().map(&f),
+            state: obs.state.as_ref().map(&f),
         };
         Batch {
-            obs: move_obs(&self.obs),
-            action: self.action.to_device(device),
-            reward: self.reward.to_device(device),
-            discount: self.discount.to_device(device),
-            next_obs: move_obs(&self.next_obs),
+            obs: map_obs(&self.obs),
+            action: f(&self.action),
+            reward: f(&self.reward),
+            discount: f(&self.discount),
+            next_obs: map_obs(&self.next_obs),
             key: self.key.clone(),
         }
     }
@@ -62,6 +72,28 @@ impl Batch {
     pub fn shallow_clone(&self) -> Batch {
         self.to_device(self.action.device())
     }
+}
+
+/// `tensor` on `device`: the same tensor where it is there already; to a CUDA device a
+/// non-blocking copy (truly asynchronous from pinned memory, ordered on the device's
+/// current stream, so the update that reads it waits for it and the host does not).
+pub fn to_device_async(tensor: &Tensor, device: Device) -> Tensor {
+    if tensor.device() == device {
+        tensor.shallow_clone()
+    } else if device.is_cuda() {
+        tensor.to_device_(device, tensor.kind(), true, false)
+    } else {
+        tensor.to_device(device)
+    }
+}
+
+/// `tensor` copied into page-locked host memory where CUDA is there to pin it; the same
+/// tensor otherwise (or if pinning fails).
+pub fn pin(tensor: &Tensor) -> Tensor {
+    if tensor.device() != Device::Cpu || !tch::Cuda::is_available() {
+        return tensor.shallow_clone();
+    }
+    tensor.f_pin_memory(Device::Cuda(0)).unwrap_or_else(|_| tensor.shallow_clone())
 }
 
 /// What a learner expects of a batch: the sizes and the modalities it will read.

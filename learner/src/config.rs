@@ -57,7 +57,10 @@ impl LearnerConfig {
                 }
                 (merl.ddpg.batch_size, merl.ddpg.n_step, merl.ddpg.gamma)
             }
-            AgentConfig::SacState(sac) => (sac.batch_size, sac.n_step, sac.gamma),
+            AgentConfig::SacState(sac) => {
+                sac.validate()?;
+                (sac.batch_size, sac.n_step, sac.gamma)
+            }
             AgentConfig::Coral(coral) => {
                 coral.validate()?;
                 let gamma = match coral.behavior {
@@ -128,8 +131,10 @@ pub struct DdpgConfig {
     pub gamma: f32,
     /// Polyak rate of the target critic; paper: 0.01.
     pub tau: f64,
-    /// Exploration σ over env steps, also used for the actor loss and target smoothing;
-    /// paper: fixed 0.2.
+    /// Exploration σ over the run's agent steps (the replay's insert count, as DrQ-v2
+    /// evaluates its schedule at `global_step`, its agent-step count), also used for the
+    /// actor loss and target smoothing; MERL: fixed 0.2 (Table 1); DrQ-v2 (medium tasks):
+    /// linear(1.0, 0.1, 500000).
     pub std_schedule: StdSchedule,
     /// Clip of the sampled noise; paper: 0.3.
     pub std_clip: f64,
@@ -179,7 +184,8 @@ impl Default for AdamConfig {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AugmentationConfig {
-    /// Pixels of replicate padding, i.e. the largest shift; paper: 4 (0 turns it off).
+    /// Pixels of replicate padding, i.e. the largest shift (0 turns it off); DrQ-v2: 4
+    /// (MERL names random shifts, §4.1, but not the pad).
     pub pad: i64,
 }
 
@@ -189,27 +195,43 @@ impl Default for AugmentationConfig {
     }
 }
 
-/// State-based SAC (Haarnoja et al. 2018b), the paper's "SAC State" baseline.
+/// State-based SAC (Haarnoja et al. 2018b): the MERL paper's "SAC State" baseline
+/// (`learner/configs/sac-state.toml`) and, with CoRAL's Table 3 heads on proprio alone,
+/// CoRAL's ProprioSAC (`learner/configs/proprio-sac.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SacConfig {
-    /// Modalities fed (concatenated) to actor and critics.
+    /// Modalities fed (concatenated) to actor and critics; SAC State: proprio and state;
+    /// ProprioSAC: proprio.
     pub modalities: Vec<mmrl_shared::nets::Modality>,
-    /// Actor and critic MLPs; SAC paper: 2 hidden layers of 256, no LayerNorm.
+    /// The actor's MLP (the one the actors build), and the critics' too unless
+    /// `critic_mlp` is set; SAC paper: 2 hidden layers of 256, ReLU, no LayerNorm
+    /// (`layers = 3`); CoRAL Table 3 (DMC): 3 × 1024 ELU (`layers = 4`).
     pub mlp: mmrl_shared::nets::MlpConfig,
+    /// The twin critics' MLP; absent: `mlp`. CoRAL Table 3 (DMC): 3 × 1024 tanh.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub critic_mlp: Option<mmrl_shared::nets::MlpConfig>,
+    /// Gradient-norm clip of the actor; absent: none (SAC paper); CoRAL Table 3: 10.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actor_grad_clip: Option<f64>,
+    /// Gradient-norm clip of the critics; absent: none (SAC paper); CoRAL Table 3: 100.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub critic_grad_clip: Option<f64>,
     /// Mini-batch size; 256.
     pub batch_size: usize,
     /// n of the n-step return; 1 as in SAC (the batch's bootstrap discount is used).
     pub n_step: u32,
     /// Discount γ; 0.99.
     pub gamma: f32,
-    /// Polyak rate of the target critics; SAC paper: 0.005.
+    /// Polyak rate of the target critics; SAC paper: 0.005; CoRAL: 1 − decay 0.995 = 0.005.
     pub tau: f64,
-    /// Learning rate of actor, critics and temperature; SAC paper: 3e-4.
+    /// Learning rate of actor, critics and temperature; SAC paper: 3e-4; CoRAL's
+    /// ProprioSAC: 3e-4 (Appendix C.1: Table 3's rates "reduced to the SAC default").
     pub lr: f64,
-    /// Initial temperature α; 1.0.
+    /// Initial temperature α; 1.0; CoRAL Table 3 (DMC): 0.1.
     pub initial_temperature: f64,
-    /// Target entropy per action dimension (the target is this × action size); −1.
+    /// Target entropy per action dimension (the target is this × action size); −1 (SAC
+    /// paper and CoRAL Table 3).
     pub target_entropy_per_dim: f64,
     /// Bounds of the policy's log σ; [−5, 2] as in CleanRL / SAC+AE.
     pub log_std_bounds: (f64, f64),
@@ -220,7 +242,10 @@ impl Default for SacConfig {
         use mmrl_shared::nets::{MlpConfig, Modality};
         SacConfig {
             modalities: vec![Modality::Proprio, Modality::State],
-            mlp: MlpConfig { hidden_dim: 256, layers: 3, layer_norm: false },
+            mlp: MlpConfig { hidden_dim: 256, layers: 3, layer_norm: false, ..MlpConfig::default() },
+            critic_mlp: None,
+            actor_grad_clip: None,
+            critic_grad_clip: None,
             batch_size: 256,
             n_step: 1,
             gamma: 0.99,
@@ -230,6 +255,31 @@ impl Default for SacConfig {
             target_entropy_per_dim: -1.0,
             log_std_bounds: (-5.0, 2.0),
         }
+    }
+}
+
+impl SacConfig {
+    /// The critics' MLP in force: `critic_mlp`, else `mlp`.
+    pub fn effective_critic_mlp(&self) -> &mmrl_shared::nets::MlpConfig {
+        self.critic_mlp.as_ref().unwrap_or(&self.mlp)
+    }
+
+    /// Checks what serde cannot.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |text: &str| Err(ConfigError::Invalid(text.to_string()));
+        if !(0.0..=1.0).contains(&self.tau) {
+            return invalid("agent.tau must be in [0, 1]");
+        }
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !positive(self.lr) || !positive(self.initial_temperature) {
+            return invalid("agent.lr and agent.initial_temperature must be positive");
+        }
+        for (key, clip) in [("agent.actor_grad_clip", self.actor_grad_clip), ("agent.critic_grad_clip", self.critic_grad_clip)] {
+            if clip.is_some_and(|c| !positive(c)) {
+                return Err(ConfigError::Invalid(format!("{key} must be positive (leave it out for no clipping)")));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -633,6 +683,10 @@ pub struct RunConfig {
     pub updates_per_step: f64,
     /// How long one sample request may wait in the rate limiter, ms.
     pub sample_timeout_ms: u32,
+    /// Sample requests kept in flight to the replay, so that the next batches are
+    /// assembled, copied and parsed while the current one trains. The launcher sets it to
+    /// the run's `replay.prefetch` (both default to [`mmrl_shared::wire::DEFAULT_PREFETCH`]).
+    pub prefetch: usize,
 }
 
 impl Default for RunConfig {
@@ -647,21 +701,28 @@ impl Default for RunConfig {
             max_updates: 0,
             updates_per_step: 1.0,
             sample_timeout_ms: 10_000,
+            prefetch: mmrl_shared::wire::DEFAULT_PREFETCH,
         }
     }
 }
 
 impl RunConfig {
-    /// The libtorch device this config names.
+    /// The libtorch device this config names, resolved on this host (see
+    /// [`crate::device::resolve`]: a CUDA device this host lacks is refused).
     pub fn tch_device(&self) -> Result<tch::Device, ConfigError> {
+        crate::device::resolve(self, &crate::device::DeviceReport::probe())
+    }
+
+    /// The device this config names: `None` for `auto`.
+    pub fn tch_device_named(&self) -> Result<Option<tch::Device>, ConfigError> {
         match self.device.as_str() {
-            "auto" => Ok(tch::Device::cuda_if_available()),
-            "cpu" => Ok(tch::Device::Cpu),
+            "auto" => Ok(None),
+            "cpu" => Ok(Some(tch::Device::Cpu)),
             other => other
                 .strip_prefix("cuda:")
                 .and_then(|index| index.parse().ok())
-                .map(tch::Device::Cuda)
-                .ok_or_else(|| ConfigError::Invalid(format!("run.device {other:?}: use auto, cpu or cuda:N"))),
+                .map(|index| Some(tch::Device::Cuda(index)))
+                .ok_or_else(|| ConfigError::Invalid(format!("learner.run.device {other:?}: use auto, cpu or cuda:N"))),
         }
     }
 }
@@ -774,5 +835,135 @@ mod tests {
         assert!(err.to_string().contains("tau"), "{err}");
         let err = LearnerConfig::from_toml("[run]\ndevice = \"tpu\"\n").unwrap().run.tch_device().unwrap_err();
         assert!(err.to_string().contains("tpu"), "{err}");
+    }
+
+    /// The `[learner]` section of a run config in `deploy/configs/`, as the learner reads it,
+    /// and the whole file as a table.
+    fn deploy(name: &str) -> (LearnerConfig, toml::Table) {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs").join(format!("{name}.toml"));
+        let text = std::fs::read_to_string(&path).unwrap_or_else(|err| panic!("{name}: {err}"));
+        let table: toml::Table = toml::from_str(&text).unwrap_or_else(|err| panic!("{name}: {err}"));
+        let learner = table.get("learner").unwrap_or_else(|| panic!("{name}: no [learner]"));
+        let config = LearnerConfig::from_toml(&toml::to_string(learner).unwrap()).unwrap_or_else(|err| panic!("{name}: {err}"));
+        (config, table)
+    }
+
+    fn get<'a>(table: &'a toml::Table, path: &str) -> &'a toml::Value {
+        let mut parts = path.split('.');
+        let first = table.get(parts.next().unwrap()).unwrap_or_else(|| panic!("no {path}"));
+        parts.try_fold(first, |v, key| v.get(key)).unwrap_or_else(|| panic!("no {path}"))
+    }
+
+    fn merl(config: &LearnerConfig) -> &MerlConfig {
+        match &config.agent {
+            AgentConfig::Merl(merl) => merl,
+            other => panic!("not merl: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn deploy_configs_are_their_learner_presets() {
+        // One definition each: the deploy config's [learner] is the learner preset.
+        for (run, preset_name) in [("drqv2-dmc", "drqv2"), ("ddpg-state-dmc", "ddpg-state"), ("sac-proprio-coral", "proprio-sac")] {
+            let (config, _) = deploy(run);
+            let preset = preset(preset_name);
+            assert_eq!(config.agent, preset.agent, "{run}.toml [learner.agent] vs learner/configs/{preset_name}.toml");
+            assert_eq!(config.run.updates_per_step, preset.run.updates_per_step, "{run}: updates_per_step");
+        }
+    }
+
+    #[test]
+    fn drqv2_is_drqv2s_reference_code() {
+        let (config, run) = deploy("drqv2-dmc");
+        let drq = merl(&config);
+        let network = &drq.network;
+        assert_eq!(network.modalities, vec![Modality::Image]);
+        assert_eq!((network.image_encoder.conv_layers, network.image_encoder.channels), (4, 32));
+        // Actor and critic each their own trunk Linear → LayerNorm → tanh of 50.
+        assert_eq!(network.fusion.architecture, FusionArchitecture::Decoupled);
+        assert_eq!(network.fusion.latent_dim, 50);
+        assert!(network.fusion.layer_norm && network.fusion.tanh);
+        // Target critic = a copy of the whole critic, trunk included.
+        assert!(drq.ddpg.target_includes_fusion);
+        // 2 hidden ReLU layers of 1024, no LayerNorm.
+        assert_eq!((network.mlp.hidden_dim, network.mlp.layers, network.mlp.layer_norm), (1024, 3, false));
+        assert_eq!(network.mlp.activation, mmrl_shared::nets::config::Activation::Relu);
+        assert_eq!((drq.optim.critic_lr, drq.optim.actor_lr), (1e-4, 1e-4));
+        assert_eq!((drq.ddpg.batch_size, drq.ddpg.n_step, drq.ddpg.gamma, drq.ddpg.tau), (256, 3, 0.99, 0.01));
+        assert_eq!(drq.ddpg.std_schedule, StdSchedule::Linear { initial: 1.0, final_std: 0.1, duration: 500_000 }, "medium");
+        assert_eq!(drq.ddpg.std_clip, 0.3);
+        assert_eq!(drq.augmentation.pad, 4);
+        assert_eq!(config.run.updates_per_step, 0.5, "update_every_steps = 2");
+        // The run: action repeat 2, frame stack 3, 84×84, seed frames 4000, 2000 exploration steps.
+        assert_eq!(get(&run, "env.wrappers.action_repeat").as_integer(), Some(2));
+        assert_eq!(get(&run, "env.wrappers.frame_stack").as_integer(), Some(3));
+        assert_eq!(get(&run, "env.dmc.render.height").as_integer(), Some(84));
+        assert_eq!(get(&run, "env.dmc.render.width").as_integer(), Some(84));
+        assert_eq!(get(&run, "replay.rate_limiter.min_size_to_sample").as_integer(), Some(4000 / 2));
+        assert_eq!(get(&run, "actor.exploration_steps").as_integer(), Some(2000));
+        assert_eq!(get(&run, "replay.capacity").as_integer(), Some(1_000_000));
+
+        // Humanoid: DrQ-v2's hard group with lr 8e-5 and feature_dim 100, nothing else.
+        let (humanoid, humanoid_run) = deploy("drqv2-humanoid");
+        let mut want = drq.clone();
+        want.network.fusion.latent_dim = 100;
+        want.optim.critic_lr = 8e-5;
+        want.optim.actor_lr = 8e-5;
+        want.ddpg.std_schedule = StdSchedule::Linear { initial: 1.0, final_std: 0.1, duration: 2_000_000 };
+        assert_eq!(merl(&humanoid), &want);
+        assert_eq!(humanoid.run, config.run);
+        assert_eq!(get(&humanoid_run, "env.task").as_str(), Some("dmc/humanoid-walk"));
+        for key in ["env.wrappers", "env.dmc", "actor", "replay", "eval"] {
+            assert_eq!(get(&humanoid_run, key), get(&run, key), "drqv2-humanoid [{key}]");
+        }
+    }
+
+    #[test]
+    fn ddpg_state_is_plain_and_its_layernorm_variant_is_named() {
+        let (plain, plain_run) = deploy("ddpg-state-dmc");
+        let ddpg = merl(&plain);
+        assert_eq!(ddpg.network.modalities, vec![Modality::Proprio, Modality::State]);
+        assert_eq!(ddpg.network.fusion.architecture, FusionArchitecture::None, "state → MLP, no fusion");
+        assert!(!ddpg.network.mlp.layer_norm, "no LayerNorm");
+        assert_eq!(ddpg.network.vector_encoder.kind, mmrl_shared::nets::VectorEncoderKind::Identity);
+        assert_eq!(ddpg.ddpg.std_schedule, StdSchedule::Fixed { std: 0.2 });
+        let (ln, ln_run) = deploy("ddpg-state-ln-dmc");
+        let mut want = ddpg.clone();
+        want.network.mlp.layer_norm = true;
+        assert_eq!(merl(&ln), &want, "Appendix E: the same baseline with LayerNorm MLPs");
+        assert_eq!(ln.run, plain.run);
+        for key in ["run", "env", "actor", "replay", "eval"] {
+            assert_eq!(get(&ln_run, key), get(&plain_run, key), "ddpg-state-ln-dmc [{key}]");
+        }
+    }
+
+    #[test]
+    fn merl_configs_explore_with_fixed_sigma() {
+        // MERL (and DDPG-state, with MERL's DDPG) explores with a fixed σ 0.2 clipped at 0.3
+        // (Table 1); only DrQ-v2's own configs keep its schedule.
+        let mut checked = Vec::new();
+        for dir in ["../deploy/configs", "configs"] {
+            let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                let name = path.file_stem().unwrap().to_string_lossy().to_string();
+                if path.extension().is_none_or(|e| e != "toml") || name.starts_with("drqv2") {
+                    continue;
+                }
+                let text = std::fs::read_to_string(&path).unwrap();
+                let table: toml::Table = toml::from_str(&text).unwrap();
+                let learner = if dir.ends_with("deploy/configs") { table.get("learner").cloned() } else { Some(toml::Value::Table(table)) };
+                let Some(learner) = learner else { continue };
+                let config = LearnerConfig::from_toml(&toml::to_string(&learner).unwrap()).unwrap_or_else(|e| panic!("{name}: {e}"));
+                if let AgentConfig::Merl(merl) = &config.agent {
+                    assert_eq!(merl.ddpg.std_schedule, StdSchedule::Fixed { std: 0.2 }, "{}", path.display());
+                    assert_eq!(merl.ddpg.std_clip, 0.3, "{}", path.display());
+                    checked.push(name);
+                }
+            }
+        }
+        for name in ["merl-cartpole-cpu", "merl-reach-duplo", "merl-reach-duplo-cpu", "merl-jaco", "merl", "merl-cpu", "ddpg-state-dmc"] {
+            assert!(checked.iter().any(|c| c == name), "{name} not checked: {checked:?}");
+        }
     }
 }

@@ -10,6 +10,7 @@ pub mod batch;
 pub mod config;
 pub mod coral;
 pub mod coral_imagination;
+pub mod device;
 pub mod merl;
 pub mod optim;
 pub mod synthetic;

@@ -15,6 +15,7 @@ use mmrl_learner::agent::Agent;
 use mmrl_learner::batch::BatchSpec;
 use mmrl_learner::config::{AgentConfig, LearnerConfig};
 use mmrl_learner::coral::CoralAgent;
+use mmrl_learner::device::DeviceReport;
 use mmrl_learner::sequences::{MovingTargetTask, SequenceSource, SequenceSpec};
 use mmrl_learner::merl::MerlAgent;
 use mmrl_learner::replay_client::{self, BatchSource, ReplaySource, WeightsVersion};
@@ -27,14 +28,22 @@ use mmrl_shared::wire::EnvSpec;
 
 /// Command line.
 #[derive(Debug, Parser)]
-#[command(name = "mmrl-learner", about = "mmrl learner: MERL, DrQ-v2, DDPG-state, SAC-state, CoRAL")]
+#[command(
+    name = "mmrl-learner",
+    about = "mmrl learner: MERL, DrQ-v2, DDPG-state, SAC-state, CoRAL",
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true
+)]
 struct Cli {
+    /// `probe`: print what this host's libtorch can use, and exit.
+    #[command(subcommand)]
+    command: Option<Command>,
     /// Learner config (TOML, a `LearnerConfig`).
-    #[arg(long)]
-    config: PathBuf,
+    #[arg(long, required = true)]
+    config: Option<PathBuf>,
     /// Run directory (metrics.csv, checkpoints/).
-    #[arg(long)]
-    run_dir: PathBuf,
+    #[arg(long, required = true)]
+    run_dir: Option<PathBuf>,
     /// Run id of the replay and actors to join (not with --synthetic).
     #[arg(long)]
     run_id: Option<String>,
@@ -59,6 +68,14 @@ struct Cli {
     /// Check the config (and, with --spec, build the agent for the run's spec) and exit.
     #[arg(long)]
     check: bool,
+}
+
+/// Subcommands.
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Print `cuda_available=…`, `device_count=…` and `device.N=<name>` lines: what this
+    /// host's libtorch can train on (the launcher picks its default config from it).
+    Probe,
 }
 
 fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
@@ -118,26 +135,42 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let mut config = LearnerConfig::from_file(&cli.config).context("reading the learner config")?;
+    if let Some(Command::Probe) = cli.command {
+        print!("{}", DeviceReport::probe().to_lines());
+        return Ok(());
+    }
+    let (Some(config_path), Some(run_dir)) = (&cli.config, &cli.run_dir) else {
+        bail!("give --config and --run-dir (or the probe subcommand)");
+    };
+    let mut config = LearnerConfig::from_file(config_path).context("reading the learner config")?;
     if let Some(max_updates) = cli.max_updates {
         config.run.max_updates = max_updates;
     }
     if config.run.threads > 0 {
         tch::set_num_threads(config.run.threads);
     }
-    let device = config.run.tch_device()?;
+    let report = DeviceReport::probe();
+    let device = mmrl_learner::device::resolve(&config.run, &report)?;
     if cli.check {
         if let Some(spec_path) = &cli.spec {
             let spec = read_spec(spec_path)?;
             let dims = ObsDims::from_spec(&spec);
             build_agent(&config.agent, &dims, i64::from(spec.frame_stack), tch::Device::Cpu, config.run.seed)?;
         }
-        println!("learner config ok");
+        // The launcher prints these lines on the console and in summary.txt.
+        println!("learner device: {}", report.describe(device));
+        if device == tch::Device::Cpu && config.run.device == "auto" && mmrl_learner::device::gpu_sized(&config.agent) {
+            println!(
+                "warning: learner.run.device = \"auto\" resolved to the CPU, but this agent has the papers' \
+                 GPU sizes: one update will take seconds (use a CPU preset, or a host where \
+                 `mmrl-learner probe` reports CUDA)"
+            );
+        }
         return Ok(());
     }
-    std::fs::create_dir_all(&cli.run_dir).with_context(|| format!("creating {}", cli.run_dir.display()))?;
+    std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let resolved = toml::to_string(&config).context("serialising the resolved config")?;
-    std::fs::write(cli.run_dir.join("learner-config.toml"), resolved).context("writing learner-config.toml")?;
+    std::fs::write(run_dir.join("learner-config.toml"), resolved).context("writing learner-config.toml")?;
     mmrl_shared::signals::install();
     let (batch, n_step, gamma, modalities) = match &config.agent {
         AgentConfig::Merl(m) => (m.ddpg.batch_size, m.ddpg.n_step, m.ddpg.gamma, m.network.modalities.clone()),
@@ -177,23 +210,28 @@ fn main() -> anyhow::Result<()> {
             });
             let batch_spec = BatchSpec { batch, dims, modalities, layout_hash: spec.layout_hash };
             let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
-            let mut source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout)
+            let mut source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout, config.run.prefetch)
                 .context("connecting to the replay server")?
-                .with_stop(mmrl_shared::signals::flag());
+                .with_stop(mmrl_shared::signals::flag())
+                .with_pinned_memory(device.is_cuda());
+            let sequences = sequence_spec.is_some();
             if let Some(sequence_spec) = sequence_spec {
                 source = source.with_sequences(sequence_spec);
             }
+            // The first requests go out now, while the weights are published and the
+            // checkpoint (if any) is read.
+            source.prefetch(sequences).context("starting the sampler")?;
             (Box::new(source), agent, spec.layout_hash, Some(publisher))
         };
     if cli.resume {
-        resume(agent.as_mut(), &checkpoint_dir(&cli.run_dir))?;
+        resume(agent.as_mut(), &checkpoint_dir(run_dir))?;
     }
     let mut publish = |weights: &[f32], version: WeightsVersion| match &publisher {
         Some(publisher) => replay_client::publish_weights(publisher, weights, version),
         None => Ok(()),
     };
-    tracing::info!(device = ?device, parameters = agent.actor_weights()?.len(), "learner starting");
-    let summary = train(agent.as_mut(), source.as_mut(), &mut publish, &config.run, env_hash, &cli.run_dir, mmrl_shared::signals::flag())
+    tracing::info!(device = %report.describe(device), prefetch = config.run.prefetch, parameters = agent.actor_weights()?.len(), "learner starting");
+    let summary = train(agent.as_mut(), source.as_mut(), &mut publish, &config.run, env_hash, run_dir, mmrl_shared::signals::flag())
         .context("training")?;
     tracing::info!(
         updates = summary.updates,

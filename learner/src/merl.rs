@@ -81,6 +81,23 @@ pub struct MerlAgent {
     actor_opt: Adam,
 }
 
+/// `x` clamped to [−1, 1] in value, with the identity's gradient: `x − sg(x) + sg(clamp(x))`
+/// (DrQ-v2's `TruncatedNormal._clamp`, `utils.py`). A plain clamp has zero gradient
+/// wherever `x` is outside the bounds, which would cut the actor off from the critic for
+/// every sample whose noise pushes the action past a bound.
+pub fn clamp_straight_through(x: &Tensor) -> Tensor {
+    let clamped = x.detach().clamp(-1.0, 1.0);
+    x - x.detach() + clamped
+}
+
+/// The smoothed action of DDPG's target and actor loss (MERL §4.2, DrQ-v2's
+/// `dist.sample(clip = stddev_clip)`): `μ + clip(N(0, σ²), −c, c)`, clamped to [−1, 1]
+/// with a straight-through gradient ([`clamp_straight_through`]).
+pub fn noisy_action(mean: &Tensor, std: f64, clip: f64) -> Tensor {
+    let noise = (mean.randn_like() * std).clamp(-clip, clip);
+    clamp_straight_through(&(mean + noise))
+}
+
 fn named(vs: &VarStore, keep: impl Fn(&str) -> bool) -> Vec<(String, Tensor)> {
     nets::sorted_variables(vs).into_iter().filter(|(name, _)| keep(name)).collect()
 }
@@ -183,11 +200,10 @@ impl MerlAgent {
         self.config.ddpg.std_schedule.std_at(self.env_steps)
     }
 
-    /// `clamp(μ + clip(N(0, σ²), −c, c), −1, 1)`.
+    /// `μ + clip(N(0, σ²), −c, c)` clamped to [−1, 1] with a straight-through gradient
+    /// ([`noisy_action`]).
     fn noisy(&self, mean: &Tensor) -> Tensor {
-        let clip = self.config.ddpg.std_clip;
-        let noise = (mean.randn_like() * self.std()).clamp(-clip, clip);
-        (mean + noise).clamp(-1.0, 1.0)
+        noisy_action(mean, self.std(), self.config.ddpg.std_clip)
     }
 
     fn augmented(&self, obs: &ObsTensors) -> ObsTensors {
@@ -640,5 +656,68 @@ mod tests {
         let metrics = agent.update(&batch(&config, 4)).unwrap();
         assert!((metrics.iter().find(|(k, _)| *k == "std").unwrap().1 - 0.1).abs() < 1e-12);
         assert!(metrics.iter().all(|(_, v)| v.is_finite()));
+    }
+
+    #[test]
+    fn the_bound_clamp_passes_the_actor_gradient_through() {
+        tch::manual_seed(21);
+        // A mean at 0.99 and noise that is almost surely ±c: every sample with +c lands at
+        // 1.29 and is clamped to 1. DrQ-v2's straight-through clamp keeps dy/dμ = 1 there;
+        // a plain clamp gives 0 and the actor learns nothing from those samples.
+        let mean = Tensor::full([64, 3], 0.99, (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let action = noisy_action(&mean, 1e3, 0.3);
+        let values: Vec<f32> = Vec::try_from(&action.detach().flatten(0, -1)).unwrap();
+        assert!(values.iter().all(|v| (-1.0..=1.0).contains(v)), "values stay in [-1, 1]");
+        let clamped = values.iter().filter(|&&v| v == 1.0).count();
+        assert!(clamped > 20, "noise pushed {clamped} of 192 past 1");
+        action.sum(Kind::Float).backward();
+        let grad: Vec<f32> = Vec::try_from(&mean.grad().flatten(0, -1)).unwrap();
+        assert!(grad.iter().all(|&g| (g - 1.0).abs() < 1e-6), "straight-through gradient: {grad:?}");
+
+        // Through the agent: an actor whose mean sits at 0.99 on every dimension still gets
+        // a gradient from the samples pushed past 1 (the actor loss's own noise is random,
+        // so the check is on dQ/dμ of the clamped samples alone).
+        let agent = agent(&small(), 5);
+        let features = agent.policy.encoders.forward(&batch(&small(), 8).obs).unwrap();
+        let features: Vec<Tensor> = features.iter().map(Tensor::detach).collect();
+        let latent = tch::no_grad(|| agent.critic_latent(&features));
+        let mean = Tensor::full([8, 3], 0.99, (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let past = clamp_straight_through(&(&mean + 0.3));
+        let (q1, q2) = agent.critic.forward(&latent, &past);
+        q1.minimum(&q2).sum(Kind::Float).backward();
+        let norm = mean.grad().abs().sum(Kind::Float).double_value(&[]);
+        assert!(norm > 0.0, "no gradient reaches an action pushed past the bound");
+    }
+
+    #[test]
+    fn the_drqv2_preset_has_drqv2s_modules() {
+        // drqv2.py: Encoder (4 convs) → Actor.trunk / Critic.trunk (Linear → LayerNorm →
+        // tanh, 50) → policy / Q1, Q2 (Linear 1024, ReLU, Linear 1024, ReLU, Linear), and a
+        // critic_target that copies the whole critic, trunk included.
+        tch::set_num_threads(1);
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/drqv2.toml");
+        let crate::config::AgentConfig::Merl(config) = crate::config::LearnerConfig::from_file(&path).unwrap().agent else {
+            panic!("drqv2.toml is not merl")
+        };
+        let dims = ObsDims { image: Some((9, 84, 84)), proprio: 0, state: 0, action: 6 };
+        let agent = MerlAgent::new(&config, &dims, Device::Cpu, 1).unwrap();
+        let encoder = (9 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32);
+        let trunk = 39200 * 50 + 50 + 2 * 50;
+        let mlp = |input: i64, output: i64| (input * 1024 + 1024) + (1024 * 1024 + 1024) + (1024 * output + output);
+        assert_eq!(param_count(&agent.policy_vs), encoder + trunk + mlp(50, 6));
+        assert_eq!(param_count(&agent.critic_vs), trunk + 2 * mlp(50 + 6, 1));
+        let names = |vs: &VarStore| {
+            let mut names: Vec<String> = vs.variables().into_keys().collect();
+            names.sort();
+            names
+        };
+        assert_eq!(names(&agent.target_vs), names(&agent.critic_vs), "the target is the whole critic");
+        assert!(names(&agent.critic_vs).iter().any(|n| n == "critic_fusion.m0.norm.weight"), "critic trunk with LayerNorm");
+        assert!(names(&agent.policy_vs).iter().any(|n| n == "actor_fusion.m0.norm.weight"), "actor trunk with LayerNorm");
+        assert!(!names(&agent.policy_vs).iter().any(|n| n.starts_with("actor.norm")), "no LayerNorm in the MLPs");
+        // The actor's trunk is trained by the actor, the critic's by the critic, the encoder by the critic only.
+        let (critic_params, actor_params) = agent.optimiser_params();
+        assert!(critic_params.iter().any(|n| n.starts_with("image_encoder.")) && critic_params.iter().any(|n| n.starts_with("critic_fusion.")));
+        assert!(actor_params.iter().all(|n| n.starts_with("actor.") || n.starts_with("actor_fusion.")), "{actor_params:?}");
     }
 }

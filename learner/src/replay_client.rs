@@ -5,13 +5,13 @@
 //! schedules and metrics); and weight publishing to the actors ([`publish_weights`], the
 //! one function that puts weights on the wire).
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::client::Client;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::service::port_factory::PortFactory as _;
-use mmrl_shared::ipc::{self, RunIpc, Service};
+use mmrl_shared::ipc::{self, RunIpc, RunLimits, Service};
 use mmrl_shared::wire::{
     BatchHeader, EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, WeightsHeader, sample_kind,
 };
@@ -38,9 +38,6 @@ pub enum ReplayError {
     Unsupported(&'static str),
 }
 
-/// Parses one batch response (header and bytes) into a batch of some kind.
-type ParseFn<'a, T> = dyn Fn(&BatchHeader, &[u8]) -> Result<T, BatchError> + 'a;
-
 /// Where batches come from: the replay server, or a generator in-process (tests,
 /// benchmarks).
 pub trait BatchSource {
@@ -58,29 +55,74 @@ pub trait BatchSource {
     }
 }
 
-/// A sample client of the run's replay server.
-pub struct ReplaySource {
-    ipc: RunIpc,
-    client: Client<Service, SampleRequest, (), [u8], BatchHeader>,
-    stats: Subscriber<Service, ReplayStats, ()>,
+/// What the sampler thread asks for and how it hands batches over.
+#[derive(Debug, Clone)]
+struct SamplerPlan {
+    run_id: String,
+    limits: RunLimits,
+    env: EnvSpec,
     spec: BatchSpec,
     sequences: Option<SequenceSpec>,
     n_step: u32,
     gamma: f32,
     timeout: Duration,
-    next_id: u64,
+    prefetch: usize,
+    pin: bool,
+}
+
+/// One batch as the sampler thread delivers it: the id of the request that brought it.
+type Delivered = Result<(u64, Sampled), ReplayError>;
+
+/// A batch of either kind.
+enum Sampled {
+    Transitions(Batch),
+    Sequences(SequenceBatch),
+}
+
+/// The running sampler thread.
+struct Sampler {
+    batches: std::sync::mpsc::Receiver<Delivered>,
+    quit: std::sync::Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+    sequences: bool,
+}
+
+impl Drop for Sampler {
+    fn drop(&mut self) {
+        self.quit.store(true, Ordering::SeqCst);
+        // Unblock a thread waiting to hand over a batch.
+        while self.batches.try_recv().is_ok() {}
+        if let Some(handle) = self.handle.take() {
+            let _ = handle.join();
+        }
+    }
+}
+
+/// A sample client of the run's replay server. A sampler thread with its own iceoryx2
+/// node keeps `prefetch` requests in flight and parses each response as it arrives (into
+/// pinned memory when the learner trains on CUDA), so that the replay assembles, and this
+/// process copies and parses, the next batches while the current one trains. Batches are
+/// handed over in the order they were requested, each exactly once.
+pub struct ReplaySource {
+    ipc: RunIpc,
+    stats: Subscriber<Service, ReplayStats, ()>,
+    plan: SamplerPlan,
+    sampler: Option<Sampler>,
+    last_request_id: u64,
     last_stats: Option<ReplayStats>,
-    stop: Option<&'static std::sync::atomic::AtomicBool>,
+    stop: Option<&'static AtomicBool>,
 }
 
 impl std::fmt::Debug for ReplaySource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ReplaySource").field("run", &self.ipc.run_id()).field("spec", &self.spec).finish()
+        f.debug_struct("ReplaySource").field("run", &self.ipc.run_id()).field("spec", &self.plan.spec).finish()
     }
 }
 
 impl ReplaySource {
-    /// Connects to run `ipc`'s replay for batches of `spec`.
+    /// Connects to run `ipc`'s replay for batches of `spec`, keeping `prefetch` requests
+    /// in flight (at least 1, at most the service's 4 per client).
+    #[allow(clippy::too_many_arguments)]
     pub fn connect(
         ipc: RunIpc,
         env: &EnvSpec,
@@ -88,26 +130,27 @@ impl ReplaySource {
         n_step: u32,
         gamma: f32,
         timeout: Duration,
+        prefetch: usize,
     ) -> Result<Self, ReplayError> {
+        // Opening the service here checks the spec against the replay's before training.
         let sample = ipc.sample(env)?;
-        let label = sample.name().to_string();
-        let client = ipc::port(&label, "client", sample.client_builder().create())?;
+        drop(sample);
         let stats_service = ipc.replay_stats()?;
         let stats_label = stats_service.name().to_string();
         let stats = ipc::port(&stats_label, "subscriber", stats_service.subscriber_builder().create())?;
-        Ok(ReplaySource {
-            ipc,
-            client,
-            stats,
+        let plan = SamplerPlan {
+            run_id: ipc.run_id().to_string(),
+            limits: ipc.limits(),
+            env: *env,
             spec,
             sequences: None,
             n_step,
             gamma,
             timeout,
-            next_id: 1,
-            last_stats: None,
-            stop: None,
-        })
+            prefetch: prefetch.clamp(1, ipc::SAMPLE_REQUESTS_PER_CLIENT),
+            pin: false,
+        };
+        Ok(ReplaySource { ipc, stats, plan, sampler: None, last_request_id: 0, last_stats: None, stop: None })
     }
 
     /// The latest replay stats seen.
@@ -120,116 +163,71 @@ impl ReplaySource {
 
     /// Makes [`BatchSource::next_sequences`] ask the replay for sub-sequences of `spec`.
     pub fn with_sequences(mut self, spec: SequenceSpec) -> Self {
-        self.sequences = Some(spec);
+        self.plan.sequences = Some(spec);
         self
     }
 
     /// Makes waiting for a batch give up (with [`ReplayError::Stopped`]) once `stop` is set.
-    pub fn with_stop(mut self, stop: &'static std::sync::atomic::AtomicBool) -> Self {
+    pub fn with_stop(mut self, stop: &'static AtomicBool) -> Self {
         self.stop = Some(stop);
         self
     }
 
-    fn stopped(&self) -> bool {
-        self.stop.is_some_and(|s| s.load(std::sync::atomic::Ordering::SeqCst))
+    /// Parses batches into page-locked (pinned) host memory, so that the agent's copy to
+    /// its CUDA device is asynchronous. Only where CUDA is available.
+    pub fn with_pinned_memory(mut self, pin: bool) -> Self {
+        self.plan.pin = pin && tch::Cuda::is_available();
+        self
     }
 
-    /// Sends one request and waits for its answer: `Some(batch)`, or `None` when the
-    /// server answered TIMEOUT. A request sent while no server is connected (the replay
-    /// server still starting, or restarting) reaches nobody: it waits for a server and
-    /// sends again.
-    fn request_once<T>(
-        &mut self,
-        request: &SampleRequest,
-        parse: &ParseFn<'_, T>,
-    ) -> Result<Option<T>, ReplayError> {
-        let pending = loop {
-            if self.stopped() {
-                return Err(ReplayError::Stopped);
-            }
-            let pending = self.client.send_copy(*request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
-            if pending.number_of_server_connections() > 0 {
-                break pending;
-            }
-            let _ = self.ipc.node().wait(Duration::from_millis(20));
-        };
-        let start = Instant::now();
-        // The server answers within the request's timeout; allow it a margin.
-        let deadline = self.timeout + Duration::from_secs(2);
-        // Poll fast at first (a batch is usually ready in well under a millisecond), then
-        // back off to 1 ms so that a learner held by the rate limiter stays idle.
-        let mut idle = Duration::from_micros(50);
-        loop {
-            match pending.receive() {
-                Ok(Some(response)) => {
-                    let header = *response.user_header();
-                    return match parse(&header, response.payload()) {
-                        Ok(batch) => Ok(Some(batch)),
-                        Err(BatchError::Timeout) => Ok(None),
-                        Err(e) => Err(e.into()),
-                    };
-                }
-                // The server went away with the request (it was killed, and a restarted
-                // one does not know it): send it again to whichever server is there.
-                Ok(None) if !pending.is_connected() && !pending.has_response() => {
-                    tracing::warn!("learner/replay_lost: the replay server dropped the request; sending it again");
-                    return self.request_once(request, parse);
-                }
-                Ok(None) => {}
-                Err(e) => return Err(ReplayError::Send(format!("{e:?}"))),
-            }
-            if self.stopped() {
-                return Err(ReplayError::Stopped);
-            }
-            if start.elapsed() > deadline {
-                return Err(ReplayError::NoResponse(deadline));
-            }
-            let _ = self.ipc.node().wait(idle);
-            idle = (idle * 2).min(Duration::from_millis(1));
+    /// Starts the sampler thread now (for sub-sequences, or for transitions), so that the
+    /// first requests are in flight before the first batch is needed.
+    pub fn prefetch(&mut self, sequences: bool) -> Result<(), ReplayError> {
+        if sequences && self.plan.sequences.is_none() {
+            return Err(ReplayError::Unsupported("sub-sequences (no sequence spec given)"));
         }
+        if self.sampler.as_ref().is_some_and(|s| s.sequences != sequences) {
+            self.sampler = None;
+        }
+        if self.sampler.is_none() {
+            self.sampler = Some(start_sampler(self.plan.clone(), sequences, self.stop)?);
+        }
+        Ok(())
+    }
+
+    /// The id of the request whose batch was delivered last (ids count from 1).
+    pub fn last_request_id(&self) -> u64 {
+        self.last_request_id
     }
 
     /// The node, for publishing ports on the same run.
     pub fn ipc(&self) -> &RunIpc {
         &self.ipc
     }
+
+    /// The next batch from the sampler thread (started at the first call).
+    fn next(&mut self, sequences: bool) -> Result<Sampled, ReplayError> {
+        self.prefetch(sequences)?;
+        let sampler = self.sampler.as_ref().ok_or(ReplayError::Stopped)?;
+        let (request_id, batch) = sampler.batches.recv().map_err(|_| ReplayError::Stopped)??;
+        self.last_request_id = request_id;
+        Ok(batch)
+    }
 }
 
 impl BatchSource for ReplaySource {
     fn next_batch(&mut self) -> Result<Batch, ReplayError> {
-        let request = SampleRequest {
-            schema_version: SCHEMA_VERSION,
-            kind: sample_kind::TRANSITIONS,
-            batch: self.spec.batch as u32,
-            n_step: self.n_step,
-            sequence_len: 0,
-            timeout_ms: self.timeout.as_millis().min(u128::from(u32::MAX)) as u32,
-            gamma: self.gamma,
-            reserved: 0,
-            request_id: self.next_id,
-            layout_hash: self.spec.layout_hash,
-        };
-        self.next_id += 1;
-        let spec = self.spec.clone();
-        self.request_until_served(&request, &|header, bytes| parse_transitions(header, bytes, &spec))
+        match self.next(false)? {
+            Sampled::Transitions(batch) => Ok(batch),
+            Sampled::Sequences(_) => Err(ReplayError::Unsupported("transitions from a sequence sampler")),
+        }
     }
 
     fn next_sequences(&mut self) -> Result<SequenceBatch, ReplayError> {
-        let spec = self.sequences.clone().ok_or(ReplayError::Unsupported("sub-sequences (no sequence spec given)"))?;
-        let request = SampleRequest {
-            schema_version: SCHEMA_VERSION,
-            kind: sample_kind::SEQUENCES,
-            batch: spec.batch as u32,
-            n_step: 0,
-            sequence_len: spec.len as u32,
-            timeout_ms: self.timeout.as_millis().min(u128::from(u32::MAX)) as u32,
-            gamma: 0.0,
-            reserved: 0,
-            request_id: self.next_id,
-            layout_hash: spec.layout_hash,
-        };
-        self.next_id += 1;
-        self.request_until_served(&request, &|header, bytes| parse_sequences(header, bytes, &spec))
+        match self.next(true)? {
+            Sampled::Sequences(batch) => Ok(batch),
+            Sampled::Transitions(_) => Err(ReplayError::Unsupported("sub-sequences from a transition sampler")),
+        }
     }
 
     fn env_steps(&mut self) -> u64 {
@@ -241,28 +239,165 @@ impl BatchSource for ReplaySource {
     }
 }
 
-impl ReplaySource {
-    /// Sends `request` until the replay serves it (a TIMEOUT answer, the rate limiter
-    /// holding it back, is asked again).
-    fn request_until_served<T>(
-        &mut self,
-        request: &SampleRequest,
-        parse: &ParseFn<'_, T>,
-    ) -> Result<T, ReplayError> {
-        let mut last_log = Instant::now();
+/// Starts the sampler thread for batches of one kind.
+fn start_sampler(plan: SamplerPlan, sequences: bool, stop: Option<&'static AtomicBool>) -> Result<Sampler, ReplayError> {
+    // One parsed batch waits in the channel; `prefetch` more are requested behind it.
+    let (sender, batches) = std::sync::mpsc::sync_channel(1);
+    let quit = std::sync::Arc::new(AtomicBool::new(false));
+    let thread_quit = quit.clone();
+    let handle = std::thread::Builder::new()
+        .name("learner-sampler".into())
+        .spawn(move || {
+            let stopped = || thread_quit.load(Ordering::SeqCst) || stop.is_some_and(|s| s.load(Ordering::SeqCst));
+            if let Err(err) = sample_loop(&plan, sequences, &sender, &stopped) {
+                let _ = sender.send(Err(err));
+            }
+        })
+        .map_err(|e| ReplayError::Send(format!("cannot start the sampler thread: {e}")))?;
+    Ok(Sampler { batches, quit, handle: Some(handle), sequences })
+}
+
+/// A request in flight.
+struct InFlight {
+    request: SampleRequest,
+    pending: iceoryx2::pending_response::PendingResponse<Service, SampleRequest, (), [u8], BatchHeader>,
+    sent: Instant,
+}
+
+/// The sampler thread: keeps `plan.prefetch` requests in flight, hands their batches over
+/// in request order, asks again for a request the rate limiter timed out (in its place),
+/// and sends every request again to a restarted replay server.
+fn sample_loop(
+    plan: &SamplerPlan,
+    sequences: bool,
+    sender: &std::sync::mpsc::SyncSender<Delivered>,
+    stopped: &dyn Fn() -> bool,
+) -> Result<(), ReplayError> {
+    let ipc = RunIpc::join(&plan.run_id, "learner-sampler", plan.limits)?;
+    let sample = ipc.sample(&plan.env)?;
+    let label = sample.name().to_string();
+    let client = ipc::port(&label, "client", sample.client_builder().create())?;
+    let timeout_ms = plan.timeout.as_millis().min(u128::from(u32::MAX)) as u32;
+    let request_for = |request_id: u64| match (&plan.sequences, sequences) {
+        (Some(spec), true) => SampleRequest {
+            schema_version: SCHEMA_VERSION,
+            kind: sample_kind::SEQUENCES,
+            batch: spec.batch as u32,
+            n_step: 0,
+            sequence_len: spec.len as u32,
+            timeout_ms,
+            gamma: 0.0,
+            reserved: 0,
+            request_id,
+            layout_hash: spec.layout_hash,
+        },
+        _ => SampleRequest {
+            schema_version: SCHEMA_VERSION,
+            kind: sample_kind::TRANSITIONS,
+            batch: plan.spec.batch as u32,
+            n_step: plan.n_step,
+            sequence_len: 0,
+            timeout_ms,
+            gamma: plan.gamma,
+            reserved: 0,
+            request_id,
+            layout_hash: plan.spec.layout_hash,
+        },
+    };
+    let parse = |header: &BatchHeader, bytes: &[u8]| -> Result<Sampled, BatchError> {
+        Ok(match (&plan.sequences, sequences) {
+            (Some(spec), true) => {
+                let batch = parse_sequences(header, bytes, spec)?;
+                Sampled::Sequences(if plan.pin { batch.pinned() } else { batch })
+            }
+            _ => {
+                let batch = parse_transitions(header, bytes, &plan.spec)?;
+                Sampled::Transitions(if plan.pin { batch.pinned() } else { batch })
+            }
+        })
+    };
+    // Sends `request`, waiting for a server while none is connected (the replay server
+    // still starting, or restarting: a request then reaches nobody).
+    let send = |request: SampleRequest| -> Result<Option<InFlight>, ReplayError> {
         loop {
-            match self.request_once(request, parse)? {
-                Some(batch) => return Ok(batch),
-                // The rate limiter held the request past its timeout (the table is below
-                // `min_size_to_sample`, or the learner is ahead of the actors): ask again.
-                None => {
-                    if last_log.elapsed() > Duration::from_secs(30) {
-                        tracing::info!(stats = ?self.stats().map(|s| s.size), "learner/batch_wait: the replay holds requests back");
-                        last_log = Instant::now();
+            if stopped() {
+                return Ok(None);
+            }
+            let pending = client.send_copy(request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
+            if pending.number_of_server_connections() > 0 {
+                return Ok(Some(InFlight { request, pending, sent: Instant::now() }));
+            }
+            let _ = ipc.node().wait(Duration::from_millis(20));
+        }
+    };
+    // The server answers within the request's timeout; allow it a margin.
+    let deadline = plan.timeout + Duration::from_secs(2);
+    let mut in_flight: std::collections::VecDeque<InFlight> = std::collections::VecDeque::new();
+    let mut next_id = 1u64;
+    let mut last_log = Instant::now();
+    // Poll fast at first (a batch is usually ready in well under a millisecond), then
+    // back off to 1 ms so that a learner held by the rate limiter stays idle.
+    let mut idle = Duration::from_micros(50);
+    loop {
+        while in_flight.len() < plan.prefetch {
+            let Some(item) = send(request_for(next_id))? else { return Ok(()) };
+            in_flight.push_back(item);
+            next_id += 1;
+        }
+        if stopped() {
+            return Ok(());
+        }
+        let Some(front) = in_flight.front_mut() else { continue };
+        match front.pending.receive() {
+            Ok(Some(response)) => {
+                let header = *response.user_header();
+                let parsed = parse(&header, response.payload());
+                drop(response);
+                match parsed {
+                    Ok(batch) => {
+                        let request_id = front.request.request_id;
+                        in_flight.pop_front();
+                        if sender.send(Ok((request_id, batch))).is_err() {
+                            return Ok(());
+                        }
+                        idle = Duration::from_micros(50);
+                        continue;
                     }
+                    // The rate limiter held it past its timeout (the table is below
+                    // `min_size_to_sample`, or the learner is ahead of the actors): ask
+                    // again, in its place.
+                    Err(BatchError::Timeout) => {
+                        if last_log.elapsed() > Duration::from_secs(30) {
+                            tracing::info!("learner/batch_wait: the replay holds requests back");
+                            last_log = Instant::now();
+                        }
+                        let request = front.request;
+                        let Some(item) = send(request)? else { return Ok(()) };
+                        *front = item;
+                        continue;
+                    }
+                    Err(e) => return Err(e.into()),
                 }
             }
+            // The server went away with the requests (it was killed, and a restarted one
+            // does not know them): send each again to whichever server is there.
+            Ok(None) if !front.pending.is_connected() && !front.pending.has_response() => {
+                tracing::warn!("learner/replay_lost: the replay server dropped the requests; sending them again");
+                let requests: Vec<SampleRequest> = in_flight.drain(..).map(|item| item.request).collect();
+                for request in requests {
+                    let Some(item) = send(request)? else { return Ok(()) };
+                    in_flight.push_back(item);
+                }
+                continue;
+            }
+            Ok(None) => {}
+            Err(e) => return Err(ReplayError::Send(format!("{e:?}"))),
         }
+        if front.sent.elapsed() > deadline {
+            return Err(ReplayError::NoResponse(deadline));
+        }
+        let _ = ipc.node().wait(idle);
+        idle = (idle * 2).min(Duration::from_millis(1));
     }
 }
 
@@ -287,6 +422,8 @@ pub struct WeightsVersion {
     pub layout_hash: u64,
     /// The run's `EnvSpec::layout_hash`.
     pub env_layout_hash: u64,
+    /// The run's env steps inserted into the replay so far (all actors).
+    pub env_steps: u64,
 }
 
 /// Publishes actor weights: the one function that puts weights on the wire.
@@ -305,6 +442,7 @@ pub fn publish_weights(
         parameter_count: weights.len() as u64,
         layout_hash: version.layout_hash,
         env_layout_hash: version.env_layout_hash,
+        env_steps: version.env_steps,
     };
     sample.write_from_slice(weights).send().map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
     Ok(())

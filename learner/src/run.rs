@@ -107,15 +107,15 @@ pub fn train(
     let mut summary = RunSummary { updates: agent.updates(), published: 0, policy_version: 0, batch_wait_s: 0.0, update_s: 0.0 };
     let mut window: Vec<(&'static str, f64)> = Vec::new();
     let (mut window_updates, mut window_wait, mut window_start) = (0u64, 0.0f64, Instant::now());
-    let mut publish_now = |agent: &dyn Agent, summary: &mut RunSummary| -> Result<(), RunError> {
+    let mut publish_now = |agent: &dyn Agent, summary: &mut RunSummary, env_steps: u64| -> Result<(), RunError> {
         let version = policy_version(agent.updates(), config.publish_every);
         let weights = agent.actor_weights()?;
-        publish(&weights, WeightsVersion { version, learner_step: agent.updates(), layout_hash, env_layout_hash })?;
+        publish(&weights, WeightsVersion { version, learner_step: agent.updates(), layout_hash, env_layout_hash, env_steps })?;
         summary.published += 1;
         summary.policy_version = version;
         Ok(())
     };
-    publish_now(agent, &mut summary)?;
+    publish_now(agent, &mut summary, source.env_steps())?;
     let sequences = agent.sequence_len().is_some();
     while !stop.load(Ordering::Relaxed) && (config.max_updates == 0 || agent.updates() < config.max_updates) {
         let wait_start = Instant::now();
@@ -151,7 +151,7 @@ pub fn train(
         let updates = agent.updates();
         summary.updates = updates;
         if updates.is_multiple_of(config.publish_every) {
-            publish_now(agent, &mut summary)?;
+            publish_now(agent, &mut summary, source.env_steps())?;
         }
         if config.checkpoint_every > 0 && updates.is_multiple_of(config.checkpoint_every) {
             // A failed checkpoint (a full disk, say) is reported and training goes on: the

@@ -1,7 +1,10 @@
 //! SAC-state (Haarnoja et al. 2018b), the MERL paper's "SAC State" baseline: twin Q with
 //! Polyak targets, a tanh-squashed diagonal Gaussian actor, and a learned temperature α
 //! with target entropy `target_entropy_per_dim × |A|`, on the concatenated proprio and
-//! privileged state (no images, no fusion).
+//! privileged state (no images, no fusion). The same agent on proprio alone with CoRAL's
+//! Table 3 heads (3 × 1024, ELU actor, tanh critics, α₀ 0.1, gradient clips 10 / 100) is
+//! CoRAL's ProprioSAC (`learner/configs/proprio-sac.toml`): the actor's and the critics'
+//! activations are `mlp.activation` and `critic_mlp.activation` (ReLU by default).
 //!
 //! The actor is a [`PolicyNet`] with `2|A|` outputs, so the actors load it like any other
 //! policy: after the net's tanh, the first `|A|` outputs are the deterministic action
@@ -24,8 +27,18 @@ use crate::agent::{
 };
 use crate::batch::Batch;
 use crate::config::SacConfig;
+use crate::coral::clip_grad_norm;
 use crate::merl::TwinQ;
 use crate::optim::Adam;
+
+/// The gradient norm of an optimiser's parameters before clipping, clipping it to
+/// `max_norm` when one is set (`torch.nn.utils.clip_grad_norm_`).
+fn clipped_grad_norm(opt: &Adam, max_norm: Option<f64>) -> f64 {
+    match max_norm {
+        Some(max_norm) => clip_grad_norm(opt.params(), max_norm),
+        None => opt.grad_norm(),
+    }
+}
 
 /// The SAC agent.
 #[derive(Debug)]
@@ -68,9 +81,10 @@ impl SacAgent {
         let policy = PolicyNet::new(&policy_vs.root(), &network, &ObsDims { action: 2 * dims.action, ..*dims })?;
         let latent_dim = policy.latent.output_dim();
         let critic_vs = VarStore::new(device);
-        let critic = TwinQ::new(&critic_vs.root(), &config.mlp, latent_dim, dims.action)?;
+        let critic_mlp = config.effective_critic_mlp();
+        let critic = TwinQ::new(&critic_vs.root(), critic_mlp, latent_dim, dims.action)?;
         let mut target_vs = VarStore::new(device);
-        let target = TwinQ::new(&target_vs.root(), &config.mlp, latent_dim, dims.action)?;
+        let target = TwinQ::new(&target_vs.root(), critic_mlp, latent_dim, dims.action)?;
         target_vs.copy(&critic_vs)?;
         let log_alpha = Tensor::from_slice(&[config.initial_temperature.ln() as f32])
             .to_device(device)
@@ -169,7 +183,7 @@ impl Agent for SacAgent {
         let critic_loss = q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
         self.critic_opt.zero_grad();
         critic_loss.backward();
-        let critic_grad = self.critic_opt.grad_norm();
+        let critic_grad = clipped_grad_norm(&self.critic_opt, self.config.critic_grad_clip);
         self.critic_opt.step();
         // Actor.
         let (action, log_prob) = self.sample(&latent);
@@ -177,7 +191,7 @@ impl Agent for SacAgent {
         let actor_loss = (&alpha * &log_prob - pq1.minimum(&pq2)).mean(Kind::Float);
         self.actor_opt.zero_grad();
         actor_loss.backward();
-        let actor_grad = self.actor_opt.grad_norm();
+        let actor_grad = clipped_grad_norm(&self.actor_opt, self.config.actor_grad_clip);
         self.actor_opt.step();
         // Temperature.
         let target_entropy = self.config.target_entropy_per_dim * self.action_dim as f64;
@@ -270,6 +284,7 @@ impl Agent for SacAgent {
 mod tests {
     use super::*;
     use crate::synthetic::random_batch;
+    use mmrl_shared::nets::MlpConfig;
     use std::collections::HashMap;
 
     fn dims() -> ObsDims {
@@ -369,5 +384,65 @@ mod tests {
         let obs = ObsTensors { image: None, proprio: Some(Tensor::zeros([500, 2], options)), state: Some(state.shallow_clone()) };
         let earned = reward(&state, &agent.act(&obs).unwrap()).mean(Kind::Float).double_value(&[]);
         assert!(earned > 0.5, "SAC earned {earned}");
+    }
+
+    fn proprio_sac_preset() -> SacConfig {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/proprio-sac.toml");
+        match crate::config::LearnerConfig::from_file(&path).unwrap().agent {
+            crate::config::AgentConfig::SacState(sac) => sac,
+            other => panic!("proprio-sac.toml builds {other:?}"),
+        }
+    }
+
+    #[test]
+    fn proprio_sac_preset_builds_coral_table_3_heads_and_updates() {
+        use mmrl_shared::nets::rssm::Activation;
+        tch::set_num_threads(1);
+        let config = proprio_sac_preset();
+        assert_eq!(config.modalities, vec![Modality::Proprio]);
+        let dims = ObsDims { image: None, proprio: 6, state: 0, action: 2 };
+        let mut agent = SacAgent::new(&config, &dims, Device::Cpu, 3).unwrap();
+        // 3 × 1024 hidden layers each, ELU actor, tanh critics, α₀ 0.1.
+        assert_eq!(agent.policy.actor.activation(), Activation::Elu);
+        assert_eq!((agent.critic.q1.activation(), agent.critic.q2.activation()), (Activation::Tanh, Activation::Tanh));
+        assert_eq!(agent.target.q1.activation(), Activation::Tanh);
+        let policy = agent.policy_vs.variables();
+        assert_eq!(policy["actor.fc0.weight"].size(), vec![1024, 6]);
+        assert_eq!(policy["actor.fc2.weight"].size(), vec![1024, 1024]);
+        assert!(!policy.contains_key("actor.fc3.weight"), "three hidden layers");
+        assert_eq!(policy["actor.out.weight"].size(), vec![4, 1024]);
+        assert_eq!(agent.critic_vs.variables()["q1.fc2.weight"].size(), vec![1024, 1024]);
+        assert!((agent.alpha() - 0.1).abs() < 1e-6, "alpha {}", agent.alpha());
+        // The same seed with ReLU heads has the same weights but acts otherwise.
+        let relu = SacConfig {
+            mlp: MlpConfig { activation: Activation::Relu, ..config.mlp.clone() },
+            critic_mlp: None,
+            ..config.clone()
+        };
+        let relu_agent = SacAgent::new(&relu, &dims, Device::Cpu, 3).unwrap();
+        assert_eq!(relu_agent.policy.actor.activation(), Activation::Relu);
+        assert_eq!(relu_agent.critic.q1.activation(), Activation::Relu, "critic_mlp absent: the actor's");
+        let batch = random_batch(&dims, 32, &config.modalities);
+        let weights = |a: &SacAgent| nets::flat_weights(&a.policy_vs).unwrap();
+        assert_eq!(weights(&agent), weights(&relu_agent));
+        let gap = (agent.act(&batch.obs).unwrap() - relu_agent.act(&batch.obs).unwrap()).abs().max().double_value(&[]);
+        assert!(gap > 1e-4, "ELU and ReLU actors act alike (gap {gap})");
+        let metrics = agent.update(&batch).unwrap();
+        assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
+        assert_eq!(agent.updates(), 1);
+    }
+
+    #[test]
+    fn gradient_clips_bound_the_gradients_they_report() {
+        let x = Tensor::ones([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let opt = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
+        (&x * 3.0).sum(Kind::Float).backward();
+        assert!((clipped_grad_norm(&opt, None) - 6.0).abs() < 1e-5, "no clip: the norm, untouched");
+        assert!((opt.grad_norm() - 6.0).abs() < 1e-5);
+        assert!((clipped_grad_norm(&opt, Some(1.5)) - 6.0).abs() < 1e-5, "the norm before clipping");
+        assert!((opt.grad_norm() - 1.5).abs() < 1e-4, "clipped to 1.5: {}", opt.grad_norm());
+        let bad = "[agent]\nkind = \"sac_state\"\nactor_grad_clip = 0.0\n";
+        let err = crate::config::LearnerConfig::from_toml(bad).unwrap_err();
+        assert!(err.to_string().contains("actor_grad_clip"), "{err}");
     }
 }

@@ -59,18 +59,27 @@ impl SequenceBatch {
         self.batch_size() == 0 || self.len() == 0
     }
 
-    /// The batch on `device`.
+    /// The batch on `device` (asynchronous from pinned memory to CUDA, see
+    /// [`crate::batch::to_device_async`]).
     pub fn to_device(&self, device: Device) -> SequenceBatch {
-        let opt = |t: &Option<Tensor>| t.as_ref().map(|t| t.to_device(device));
+        self.map(|t| crate::batch::to_device_async(t, device))
+    }
+
+    /// The batch in page-locked host memory ([`crate::batch::pin`]).
+    pub fn pinned(&self) -> SequenceBatch {
+        self.map(crate::batch::pin)
+    }
+
+    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> SequenceBatch {
         SequenceBatch {
-            frames: opt(&self.frames),
-            proprio: opt(&self.proprio),
-            state: opt(&self.state),
-            action: self.action.to_device(device),
-            reward: self.reward.to_device(device),
-            discount: self.discount.to_device(device),
-            first: self.first.to_device(device),
-            terminal: self.terminal.to_device(device),
+            frames: self.frames.as_ref().map(&f),
+            proprio: self.proprio.as_ref().map(&f),
+            state: self.state.as_ref().map(&f),
+            action: f(&self.action),
+            reward: f(&self.reward),
+            discount: f(&self.discount),
+            first: f(&self.first),
+            terminal: f(&self.terminal),
         }
     }
 

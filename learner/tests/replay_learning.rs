@@ -196,3 +196,111 @@ fn merl_learns_from_a_real_replay_server() {
     let _ = mmrl_shared::ipc::remove_run_leftovers(&run_id);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
+    use mmrl_learner::batch::BatchSpec;
+    use mmrl_learner::replay_client::{BatchSource, ReplaySource};
+    let pid = std::process::id();
+    let run_id = format!("learner-prefetch-{pid}");
+    let dir = std::env::temp_dir().join(format!("mmrl-learner-prefetch-{pid}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let task = DrawnTargetTask::default();
+    let spec = task.spec().unwrap();
+    let side = task.image_size;
+    std::fs::write(
+        dir.join("spec.toml"),
+        format!(
+            "task = \"test/drawn-target\"\nimage = [3, {side}, {side}]\nproprio_size = 2\nstate_size = 0\n\
+             action_low = [-1.0, -1.0]\naction_high = [1.0, 1.0]\nframe_stack = 1\n"
+        ),
+    )
+    .unwrap();
+    // The rate limiter holds every request until 300 items (2-step episodes: one item
+    // each) are stored.
+    std::fs::write(
+        dir.join("replay.toml"),
+        "capacity = 20000\nbyte_budget = 268435456\nn_step = 3\nworkers = 1\nstats_period_s = 0.1\nprefetch = 2\n\
+         [rate_limiter]\nmin_size_to_sample = 300\n",
+    )
+    .unwrap();
+    let spec_path = dir.join("spec.toml").display().to_string();
+    let replay_config = dir.join("replay.toml").display().to_string();
+    let args = ["--run-id", run_id.as_str(), "--spec", spec_path.as_str(), "--actors", "1", "--evaluators", "0", "--config", replay_config.as_str()];
+    let mut replay = spawn(&replay_binary(), &args, &dir.join("replay.log"));
+
+    let limits = RunLimits { actors: 1, evaluators: 0 };
+    let filler = RunIpc::join(&run_id, "filler", limits).unwrap();
+    let steps = filler.steps(&spec).unwrap();
+    let publisher = filler.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
+    let layout = spec.step_layout();
+    let data = task.random_dataset(400, 31);
+    let mut episode = 0i64;
+    let start = Instant::now();
+    let mut publish = |count: i64| {
+        for _ in 0..count {
+            for step in data.episode_steps(episode).unwrap() {
+                let header = StepHeader {
+                    actor: 0,
+                    step_index: step.step_index,
+                    episode: episode as u64,
+                    layout_hash: spec.layout_hash,
+                    reward: step.reward,
+                    discount: step.discount,
+                    flags: step.flags,
+                    ..StepHeader::versioned()
+                };
+                let parts = StepParts { frame: &step.frame, proprio: &step.proprio, state: &[], action: &step.action };
+                loop {
+                    let sample = write_step(&publisher, &layout, &header, parts).unwrap();
+                    if matches!(sample.send(), Ok(n) if n > 0) {
+                        break;
+                    }
+                    assert!(start.elapsed() < Duration::from_secs(60), "the replay server never took a step");
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            }
+            episode += 1;
+        }
+    };
+    // 2-step episodes: 100 episodes are 100 items, below the limiter's minimum.
+    publish(100);
+
+    let dims = task.dims();
+    let batch_spec = BatchSpec { batch: 8, dims, modalities: vec![], layout_hash: spec.layout_hash };
+    let ipc = RunIpc::join(&run_id, "learner", limits).unwrap();
+    let mut source = ReplaySource::connect(ipc, &spec, batch_spec, 3, 0.99, Duration::from_secs(30), 2).unwrap();
+    source.prefetch(false).unwrap();
+    // Both requests reach the server and wait there; never more than two.
+    let mut most = 0;
+    while start.elapsed() < Duration::from_secs(60) {
+        let pending = source.replay_stats().map_or(0, |s| s.pending_requests);
+        most = most.max(pending);
+        if most == 2 {
+            break;
+        }
+        assert!(replay.try_wait().unwrap().is_none(), "the replay server exited; see {}", dir.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(most, 2, "the replay never held two requests of the learner's");
+    let held = Instant::now();
+    while held.elapsed() < Duration::from_millis(600) {
+        assert!(source.replay_stats().map_or(0, |s| s.pending_requests) <= 2, "more than prefetch requests in flight");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // Enough steps: the batches come, in request order, each once.
+    publish(300);
+    let ids: Vec<u64> = (0..12)
+        .map(|_| {
+            let batch = source.next_batch().unwrap();
+            assert_eq!(batch.len(), 8);
+            source.last_request_id()
+        })
+        .collect();
+    assert_eq!(ids, (1..=12).collect::<Vec<u64>>());
+    drop(source);
+    terminate(&mut replay);
+    let _ = mmrl_shared::ipc::remove_run_leftovers(&run_id);
+    std::fs::remove_dir_all(&dir).ok();
+}

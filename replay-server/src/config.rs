@@ -126,7 +126,7 @@ impl Default for ReplayConfig {
             importance_exponent: 0.4,
             rate_limiter: RateLimiterConfig::default(),
             workers: 0,
-            prefetch: 2,
+            prefetch: mmrl_shared::wire::DEFAULT_PREFETCH,
             seed: 0,
             checkpoint: CheckpointConfig::default(),
             stats_period_s: 10.0,

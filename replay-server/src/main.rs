@@ -28,7 +28,7 @@ use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED};
 use mmrl_shared::signals;
 use mmrl_shared::spec_file::SpecFile;
 use mmrl_shared::validate::Rejection;
-use mmrl_shared::wire::{EnvSpec, SampleRequest, batch_status, control_event};
+use mmrl_shared::wire::{EnvSpec, ReplayStats, SampleRequest, batch_status, control_event};
 
 /// Command line.
 #[derive(Debug, Parser)]
@@ -428,7 +428,7 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
 
         // Stats.
         if last_stats.0.elapsed() >= stats_period {
-            let stats = table.stats();
+            let stats = ReplayStats { pending_requests: pending.len() as u64, ..table.stats() };
             let seconds = last_stats.0.elapsed().as_secs_f64();
             let _ = stats_publisher.send_copy(stats);
             let dropped: Vec<String> = (0..stats.rejected_by_reason.len())

@@ -1352,6 +1352,7 @@ impl Table {
             sample_waits: c.sample_waits,
             rejected: c.rejected.iter().sum(),
             rejected_by_reason: c.rejected,
+            pending_requests: 0,
         }
     }
 

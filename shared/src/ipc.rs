@@ -154,6 +154,10 @@ pub fn run_config(run_id: &str) -> Result<Config, IpcError> {
     Ok(config)
 }
 
+/// Sample requests one learner may have in flight at once (`learner.run.prefetch` is
+/// clamped to it).
+pub const SAMPLE_REQUESTS_PER_CLIENT: usize = 4;
+
 /// Most processes a run's services admit: the sizes the services are created with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RunLimits {
@@ -170,10 +174,11 @@ impl RunLimits {
         2 * self.actors.max(1)
     }
 
-    /// Nodes of the run: actors and evaluators (twice, for restarts), replay, learner,
-    /// launcher, and two spare for tools and tests.
+    /// Nodes of the run: actors and evaluators (twice, for restarts), replay, learner and
+    /// its sampler thread (twice, for a restart), launcher, and two spare for tools and
+    /// tests.
     pub fn nodes(&self) -> usize {
-        2 * (self.actors + self.evaluators) + 5
+        2 * (self.actors + self.evaluators) + 8
     }
 }
 
@@ -376,7 +381,7 @@ impl RunIpc {
             .max_servers(1)
             .max_clients(4)
             .max_nodes(self.limits.nodes())
-            .max_active_requests_per_client(4)
+            .max_active_requests_per_client(SAMPLE_REQUESTS_PER_CLIENT)
             .max_response_buffer_size(4)
             .max_borrowed_responses_per_pending_response(2)
             .enable_safe_overflow_for_requests(false)
@@ -435,7 +440,8 @@ impl RunIpc {
             .service_builder(&name)
             .publish_subscribe::<ReplayStats>()
             .max_publishers(2)
-            .max_subscribers(4)
+            // The learner, the launcher, every actor (the run's step count) and a tool.
+            .max_subscribers(2 * (self.limits.actors + self.limits.evaluators) + 4)
             .max_nodes(self.limits.nodes())
             .history_size(1)
             .subscriber_max_buffer_size(1)

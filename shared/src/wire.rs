@@ -17,6 +17,10 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Version of this schema; bump on any layout change of a type in this file.
 pub const SCHEMA_VERSION: u32 = 1;
 
+/// Sample requests a learner keeps in flight to the replay by default (`replay.prefetch`,
+/// `learner.run.prefetch`).
+pub const DEFAULT_PREFETCH: usize = 2;
+
 /// Largest action vector any task uses (humanoid: 21, Jaco: 9), rounded up.
 pub const MAX_ACTION: usize = 32;
 
@@ -566,7 +570,7 @@ pub struct BatchHeader {
 /// Header of one weight broadcast on the `weights` service; the payload is every
 /// parameter as f32, in VarStore name order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Default)]
-#[type_name("mmrl.WeightsHeader.v1")]
+#[type_name("mmrl.WeightsHeader.v2")]
 #[repr(C)]
 pub struct WeightsHeader {
     /// [`SCHEMA_VERSION`] of the writer.
@@ -583,6 +587,10 @@ pub struct WeightsHeader {
     pub layout_hash: u64,
     /// [`EnvSpec::layout_hash`] of the run.
     pub env_layout_hash: u64,
+    /// The run's env steps (agent steps, all actors together) inserted into the replay
+    /// when these weights were taken: actors follow it, not their own count, for the
+    /// uniform-action phase and the exploration schedule.
+    pub env_steps: u64,
 }
 
 /// One finished episode, on the `episodes` service.
@@ -618,7 +626,7 @@ pub struct EpisodeStats {
 
 /// Replay-server telemetry, published beside the episodes.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
-#[type_name("mmrl.ReplayStats.v1")]
+#[type_name("mmrl.ReplayStats.v2")]
 #[repr(C)]
 pub struct ReplayStats {
     /// [`SCHEMA_VERSION`] of the writer.
@@ -641,6 +649,8 @@ pub struct ReplayStats {
     pub rejected: u64,
     /// Rejections per [`crate::validate::Rejection::code`].
     pub rejected_by_reason: [u64; 16],
+    /// Sample requests the server holds now (waiting for the limiter or queued).
+    pub pending_requests: u64,
 }
 
 /// Event ids on the `control` service.

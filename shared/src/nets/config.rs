@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use super::rssm::Activation;
+
 /// One input modality of the agent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -139,10 +141,14 @@ impl Default for FusionConfig {
 pub struct MlpConfig {
     /// Hidden width; paper: 1024.
     pub hidden_dim: i64,
-    /// Linear layers including the output one; paper: 3 for jaco-reach-duplo, 6 otherwise.
+    /// Linear layers including the output one (so `layers − 1` hidden layers); paper: 3
+    /// for jaco-reach-duplo, 6 otherwise. CoRAL's "3 × 1024" heads (Table 3) are 4.
     pub layers: usize,
-    /// LayerNorm before each hidden ReLU (paper: on; Appendix E ablation off).
+    /// LayerNorm before each hidden activation (paper: on; Appendix E ablation off).
     pub layer_norm: bool,
+    /// Activation after each hidden layer; MERL, DrQ-v2, DDPG and SAC: ReLU (the
+    /// default); CoRAL's SAC heads on DMC (Table 3): ELU actor, tanh critic.
+    pub activation: Activation,
 }
 
 impl Default for MlpConfig {
@@ -151,6 +157,7 @@ impl Default for MlpConfig {
             hidden_dim: 1024,
             layers: 6,
             layer_norm: true,
+            activation: Activation::Relu,
         }
     }
 }
@@ -235,6 +242,27 @@ mod tests {
         assert_eq!(again, config);
         let err = toml::from_str::<NetworkConfig>("[fusion]\nlatent = 3\n").unwrap_err();
         assert!(err.to_string().contains("latent"), "{err}");
+    }
+
+    #[test]
+    fn mlp_activation_defaults_to_relu_and_parses() {
+        assert_eq!(
+            MlpConfig::default().activation,
+            Activation::Relu,
+            "today's MLPs are ReLU"
+        );
+        let old: MlpConfig =
+            toml::from_str("hidden_dim = 256\nlayers = 3\nlayer_norm = false\n").unwrap();
+        assert_eq!(
+            old.activation,
+            Activation::Relu,
+            "a config without the key keeps ReLU"
+        );
+        let elu: MlpConfig = toml::from_str("activation = \"elu\"\n").unwrap();
+        assert_eq!(elu.activation, Activation::Elu);
+        let tanh: MlpConfig = toml::from_str("activation = \"tanh\"\n").unwrap();
+        assert_eq!(tanh.activation, Activation::Tanh);
+        assert!(toml::from_str::<MlpConfig>("activation = \"gelu\"\n").is_err());
     }
 
     #[test]

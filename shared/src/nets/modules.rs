@@ -9,8 +9,8 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use super::config::{
-    FusionArchitecture, FusionConfig, ImageEncoderConfig, MlpConfig, Modality, NetworkConfig,
-    VectorEncoderConfig, VectorEncoderKind,
+    Activation, FusionArchitecture, FusionConfig, ImageEncoderConfig, MlpConfig, Modality,
+    NetworkConfig, VectorEncoderConfig, VectorEncoderKind,
 };
 use super::{NetError, ObsDims, ObsTensors};
 
@@ -348,11 +348,13 @@ impl Latent {
     }
 }
 
-/// An MLP: `layers − 1` × (Linear → LayerNorm → ReLU), then a Linear.
+/// An MLP: `layers − 1` × (Linear → LayerNorm → activation), then a Linear. The
+/// activation is the config's (ReLU unless set; CoRAL's SAC: ELU actor, tanh critic).
 #[derive(Debug)]
 pub struct Mlp {
     hidden: Vec<(nn::Linear, Option<nn::LayerNorm>)>,
     output: nn::Linear,
+    activation: Activation,
 }
 
 impl Mlp {
@@ -386,7 +388,13 @@ impl Mlp {
         Ok(Mlp {
             hidden,
             output: linear(path / "out", width, output),
+            activation: config.activation,
         })
+    }
+
+    /// Its hidden activation.
+    pub fn activation(&self) -> Activation {
+        self.activation
     }
 
     /// `[B, input]` → `[B, output]`.
@@ -397,7 +405,7 @@ impl Mlp {
             if let Some(norm) = norm {
                 x = norm.forward(&x);
             }
-            x = x.relu();
+            x = self.activation.apply(&x);
         }
         self.output.forward(&x)
     }
@@ -552,6 +560,7 @@ mod tests {
                 hidden_dim: 64,
                 layers: 3,
                 layer_norm: true,
+                activation: Activation::Relu,
             },
             16,
             4,
@@ -651,5 +660,46 @@ mod tests {
             Encoders::new(&(vs.root() / "d"), &config, &dims()),
             Err(NetError::DuplicateModality(_))
         ));
+    }
+
+    #[test]
+    fn mlp_activation_is_the_configured_one() {
+        tch::manual_seed(3);
+        let x = Tensor::randn([16, 8], (Kind::Float, Device::Cpu)) * 3.0;
+        let build = |activation: Activation| {
+            tch::manual_seed(11);
+            let vs = VarStore::new(Device::Cpu);
+            let config = MlpConfig {
+                hidden_dim: 32,
+                layers: 2,
+                layer_norm: false,
+                activation,
+            };
+            let mlp = Mlp::new(&vs.root(), &config, 8, 4).unwrap();
+            (vs, mlp)
+        };
+        let (relu_vs, relu) = build(Activation::Relu);
+        let (elu_vs, elu) = build(Activation::Elu);
+        let (_tanh_vs, tanh) = build(Activation::Tanh);
+        assert_eq!(
+            (relu.activation(), elu.activation(), tanh.activation()),
+            (Activation::Relu, Activation::Elu, Activation::Tanh)
+        );
+        let vars = relu_vs.variables();
+        assert!(
+            vars["fc0.weight"].equal(&elu_vs.variables()["fc0.weight"]),
+            "same seed, same weights"
+        );
+        // By hand: out(act(fc0(x))).
+        let hidden = x.matmul(&vars["fc0.weight"].tr()) + &vars["fc0.bias"];
+        let by_hand = |h: Tensor| h.matmul(&vars["out.weight"].tr()) + &vars["out.bias"];
+        let close = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) < 1e-5;
+        assert!(close(&relu.forward(&x), &by_hand(hidden.relu())));
+        assert!(close(&elu.forward(&x), &by_hand(hidden.elu())));
+        assert!(close(&tanh.forward(&x), &by_hand(hidden.tanh())));
+        assert!(
+            !close(&relu.forward(&x), &elu.forward(&x)),
+            "ELU differs from ReLU"
+        );
     }
 }

@@ -81,7 +81,8 @@ pub struct RssmConfig {
     pub hidden_dim: i64,
     /// Hidden layers of those MLPs; paper: 2.
     pub hidden_layers: usize,
-    /// Minimum standard deviation of prior and posterior; paper: 0.1.
+    /// Minimum standard deviation of prior and posterior (`softplus(·) + min_std`); 0.1 as
+    /// in PlaNet / Dreamer (the CoRAL paper does not give it).
     pub min_std: f64,
 }
 

@@ -1,0 +1,118 @@
+"""End-to-end tests of the comparison suite without the real binaries: runner.py drives a
+stand-in launcher (fake_launcher.py, which writes a run directory as target/release/mmrl
+does: config.toml, eval.csv, progress.csv, summary.txt) through a small plan, and
+compare.py summarises the result. Checks: every run launched once with its budget, the
+done.json markers, a failed run not marked and run again on the next invocation while the
+finished ones are skipped, two at a time, and every output of the results folder.
+Run: .venv/bin/python -m unittest discover -s benchmarks/compare -p 'test_*.py'
+"""
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import textwrap
+import unittest
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+PY = sys.executable
+
+PLAN = """
+[plan]
+name = "unit"
+frames = 8000
+seeds = [1, 2, 3, 4, 5]
+parallel = 2
+max_seconds = 60
+candidate = "good"
+
+[[task]]
+name = "dmc/cartpole-swingup"
+
+[[task]]
+name = "dmc/walker-walk"
+
+[[agent]]
+name = "good"
+label = "Good"
+config = "deploy/configs/test.toml"
+action_repeat = 8
+
+[[agent]]
+name = "bad"
+label = "Bad"
+config = "deploy/configs/test.toml"
+action_repeat = 2
+set = ["learner.agent.network.modalities=[\\"proprio\\", \\"state\\"]"]
+"""
+
+
+class SuiteTest(unittest.TestCase):
+    def setUp(self):
+        self.tmp = tempfile.TemporaryDirectory()
+        self.dir = Path(self.tmp.name)
+        (self.dir / "plan.toml").write_text(PLAN)
+        self.out = self.dir / "out"
+        self.env = dict(os.environ, COMPARE_LAUNCHER=str(HERE / "fake_launcher.py"))
+
+    def tearDown(self):
+        self.tmp.cleanup()
+
+    def runner(self, **env):
+        return subprocess.run([PY, str(HERE / "runner.py"), str(self.dir / "plan.toml"), "--out", str(self.out)],
+                              env=dict(self.env, **env), capture_output=True, text=True, timeout=120)
+
+    def test_run_resume_summarise(self):
+        first = self.runner(FAKE_FAIL="unit-bad-dmc-walker-walk-s3")
+        self.assertEqual(first.returncode, 3, first.stdout + first.stderr)
+        self.assertIn("19 of 20 planned runs done", first.stdout)
+        runs = self.out / "runs"
+        self.assertTrue((runs / "unit-good-dmc-cartpole-swingup-s1" / "done.json").is_file())
+        self.assertFalse((runs / "unit-bad-dmc-walker-walk-s3" / "done.json").exists())
+        marker = json.loads((runs / "unit-bad-dmc-cartpole-swingup-s2" / "done.json").read_text())
+        self.assertEqual((marker["agent_steps"], marker["action_repeat"], marker["frames"]), (4000, 2, 8000))
+        config = (runs / "unit-bad-dmc-cartpole-swingup-s2" / "args.txt").read_text()
+        for kv in ("run.max_env_steps=4000", "env.wrappers.action_repeat=2", "actor.seed=2", "learner.run.seed=2",
+                   "replay.seed=2", 'env.task="dmc/cartpole-swingup"', 'modalities=["proprio", "state"]'):
+            self.assertIn(kv, config)
+
+        second = self.runner()
+        self.assertEqual(second.returncode, 0, second.stdout + second.stderr)
+        self.assertIn("19 done, 1 to run", second.stdout)
+        self.assertEqual(second.stdout.count("== start"), 1)
+        self.assertTrue((runs / "unit-bad-dmc-walker-walk-s3" / "done.json").is_file())
+        self.assertTrue(list((self.out / "logs").glob("unit-bad-dmc-walker-walk-s3.attempt-*.out")))
+        self.assertEqual(self.runner().stdout.count("== start"), 0)
+
+        summary = subprocess.run([PY, str(HERE / "compare.py"), str(self.dir / "plan.toml"), "--out", str(self.out)],
+                                 capture_output=True, text=True, timeout=120)
+        self.assertEqual(summary.returncode, 0, summary.stdout + summary.stderr)
+        for name in ("summary.md", "summary.txt", "summary.json", "profiles.png", "dmc-cartpole-swingup.png",
+                     "dmc-walker-walk.png", "curves/unit-good-dmc-walker-walk-s5.csv"):
+            self.assertTrue((self.out / name).is_file(), name)
+        data = json.loads((self.out / "summary.json").read_text())
+        self.assertEqual((data["runs_done"], data["runs_planned"]), (20, 20))
+        # The stand-in's "good" agent ends far above "bad" in every seed.
+        self.assertEqual(data["probability_of_improvement"]["bad"]["p"], [1.0, 1.0, 1.0])
+        task = data["tasks"]["dmc/cartpole-swingup"]
+        self.assertLessEqual(max(task["agents"]["good"]["final_frames"]), task["final_frames"])
+        low, high = task["agents"]["good"]["iqm"][1:]
+        self.assertTrue(low <= task["agents"]["good"]["iqm"][0] <= high)
+        self.assertIn("DrQ-v2 reference: none", (self.out / "summary.md").read_text())
+        self.assertEqual(data["references"]["dmc/walker-walk"], "none")
+        self.assertIn("reference/drqv2_curves/dmc_cartpole_swingup.csv", data["references"]["dmc/cartpole-swingup"])
+        result = summary.stdout.strip().splitlines()[-1]
+        self.assertTrue(result.startswith("RESULT compare plan=unit tasks=2 agents=2 runs_done=20 runs_planned=20"), result)
+        self.assertIn("p_improve_bad=1.00", result)
+
+    def test_changed_plan_is_refused(self):
+        self.assertEqual(self.runner().returncode, 0)
+        (self.dir / "plan.toml").write_text(PLAN.replace("frames = 8000", "frames = 16000"))
+        again = self.runner()
+        self.assertNotEqual(again.returncode, 0)
+        self.assertIn("finished with other settings", again.stderr)
+
+
+if __name__ == "__main__":
+    unittest.main()
