@@ -678,8 +678,8 @@ pub struct RunConfig {
     pub max_updates: u64,
     /// Updates per inserted step. Enforced by the replay's rate limiter, not here: the
     /// launcher gives the replay `samples_per_insert = updates_per_step × batch_size`,
-    /// and the replay holds sample requests that would exceed it. DrQ-v2 / MERL: one
-    /// update per env step (action repeat 1), i.e. 1.0.
+    /// and the replay holds sample requests that would exceed it. MERL: one update per
+    /// agent step, 1.0; DrQ-v2: one every 2 agent steps (`update_every_steps = 2`), 0.5.
     pub updates_per_step: f64,
     /// How long one sample request may wait in the rate limiter, ms.
     pub sample_timeout_ms: u32,

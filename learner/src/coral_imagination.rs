@@ -16,7 +16,7 @@
 //!   itself, `slow_value_target = false`), constant discount γ (no continuation head: DMC
 //!   has no terminals), weighted by `γ^t` as Dreamer does.
 //! - Actor: maximise the weighted λ-returns by backpropagation through the dynamics, the
-//!   reward head and the value net (plus an optional entropy bonus, 0 in the paper). The
+//!   reward head and the value net (plus an optional entropy bonus, 0 by default: the paper lists none). The
 //!   representation, reward head and value weights are frozen (`requires_grad = false`)
 //!   for that backward pass, so it computes no gradient for them and moves none of them.
 //! - Value: `0.5·γ^t·((v − sg(R^λ))² + reg·(v − sg(v_slow))²)` on the detached imagined

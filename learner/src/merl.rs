@@ -13,6 +13,8 @@
 //! The critic optimiser owns the encoders, the shared fusion (if any), and the critic
 //! VarStore; the actor optimiser owns the actor fusion and the actor. The actor loss
 //! sees detached encoder features, so only the critic's gradients reach the encoders.
+//! The noisy actions of the TD target and the actor loss are clamped to [−1, 1] with a
+//! straight-through gradient, as DrQ-v2's `TruncatedNormal` ([`noisy_action`]).
 //!
 //! Randomness: each update reseeds libtorch's generator from `(seed, update index)`, so
 //! a resumed run draws the same augmentation shifts and noise as an uninterrupted one.
