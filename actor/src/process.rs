@@ -62,6 +62,10 @@ pub struct ActorConfig {
     /// own default, one thread per core in every actor, oversubscribes a host that runs
     /// several actors (`deploy/bench.sh scaling` measures both). Hardware GL drivers ignore it.
     pub render_threads: u32,
+    /// Which EGL driver renders: `auto` (the NVIDIA GPU where its EGL driver is installed,
+    /// Mesa's llvmpipe otherwise), `nvidia` or `llvmpipe`. The policy forward stays on the
+    /// CPU (`torch_threads`).
+    pub render_device: crate::render::RenderDevice,
     /// Seconds one send waits for the replay server to drain before it is logged and sent
     /// again (the replay's rate limiter holds actors back while the learner catches up).
     pub step_send_timeout_s: f64,
@@ -76,6 +80,7 @@ impl Default for ActorConfig {
             exploration_steps: 2000,
             torch_threads: 1,
             render_threads: 0,
+            render_device: crate::render::RenderDevice::Auto,
             step_send_timeout_s: 10.0,
             seed: 1,
         }
@@ -553,6 +558,11 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
     let split = if who.eval { crate::perturb::Split::Eval } else { crate::perturb::Split::Train };
     let first_env = make_env_for(&config.env, split)?;
     let spec = *first_env.spec();
+    tracing::info!(
+        render_device = ?config.actor.render_device,
+        loaded = ?crate::render::loaded_renderers(),
+        "actor/renderer: the GL drivers this actor loaded"
+    );
     let weights_service = ipc.weights()?;
     let weights = mmrl_shared::ipc::port(mmrl_shared::ipc::names::WEIGHTS, "subscriber", weights_service.subscriber_builder().create())?;
     let episodes_service = ipc.episodes()?;
@@ -851,6 +861,8 @@ pub fn cli_run(args: &RunArgs) -> Result<u64, ProcessError> {
     // SAFETY: the process is still single-threaded here (config parsed; no IPC node, no
     // renderer, no libtorch pool yet), so nothing reads the environment concurrently.
     unsafe { std::env::set_var("LP_NUM_THREADS", config.actor.render_threads.to_string()) };
+    crate::render::select_render_device(config.actor.render_device)
+        .map_err(|detail| ProcessError::Config { path: args.config.display().to_string(), detail })?;
     let stop = mmrl_shared::signals::stop_flag();
     let who = ActorIdentity {
         run_id: args.run_id.clone(),

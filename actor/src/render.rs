@@ -340,6 +340,62 @@ pub fn write_png(path: &std::path::Path, hwc: &[u8], width: u32, height: u32) ->
     Ok(())
 }
 
+/// Which EGL driver renders the frames (`actor.render_device`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RenderDevice {
+    /// The first EGL device that opens a context: the NVIDIA GPU where its EGL driver is
+    /// installed (glvnd lists it before Mesa), Mesa's llvmpipe on a CPU-only host.
+    #[default]
+    Auto,
+    /// NVIDIA's EGL driver only (the first GPU): refused where it is not installed.
+    Nvidia,
+    /// Mesa only (llvmpipe, the CPU rasteriser), even on a GPU host.
+    Llvmpipe,
+}
+
+/// Folders where glvnd looks for EGL vendor files.
+const EGL_VENDOR_DIRS: [&str; 4] =
+    ["/etc/glvnd/egl_vendor.d", "/usr/share/glvnd/egl_vendor.d", "/usr/local/share/glvnd/egl_vendor.d", "/usr/local/nvidia/share/glvnd/egl_vendor.d"];
+
+/// The EGL vendor file of a driver (`nvidia` or `mesa`), if installed.
+fn egl_vendor_file(driver: &str) -> Option<std::path::PathBuf> {
+    EGL_VENDOR_DIRS.iter().filter_map(|dir| std::fs::read_dir(dir).ok()).flatten().flatten().map(|e| e.path()).find(|p| {
+        p.extension().is_some_and(|x| x == "json") && p.file_name().is_some_and(|n| n.to_string_lossy().contains(driver))
+    })
+}
+
+/// Restricts EGL to the chosen driver (glvnd's `__EGL_VENDOR_LIBRARY_FILENAMES`). Call
+/// before the first render, while the process is single-threaded.
+pub fn select_render_device(device: RenderDevice) -> Result<(), String> {
+    let driver = match device {
+        RenderDevice::Auto => return Ok(()),
+        RenderDevice::Nvidia => "nvidia",
+        RenderDevice::Llvmpipe => "mesa",
+    };
+    let file = egl_vendor_file(driver).ok_or_else(|| {
+        format!("actor.render_device = {device:?}: no {driver} EGL vendor file in {}", EGL_VENDOR_DIRS.join(", "))
+    })?;
+    // SAFETY: the caller runs this before any other thread starts.
+    unsafe { std::env::set_var("__EGL_VENDOR_LIBRARY_FILENAMES", &file) };
+    Ok(())
+}
+
+/// The GL drivers this process has loaded, from its memory map: "nvidia" (NVIDIA's GL
+/// core) and/or "llvmpipe" (Mesa's gallium / swrast). Read after the first frame to log
+/// which renderer an actor got.
+pub fn loaded_renderers() -> Vec<&'static str> {
+    let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
+    let mut found = Vec::new();
+    if maps.contains("libnvidia-glcore") || maps.contains("libnvidia-eglcore") {
+        found.push("nvidia");
+    }
+    if maps.contains("libgallium") || maps.contains("swrast_dri") {
+        found.push("llvmpipe");
+    }
+    found
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -362,5 +418,21 @@ mod tests {
         let parsed: RenderConfig = toml::from_str("shadow_size = 1024").unwrap();
         assert_eq!(parsed.shadow_size, 1024);
         assert!(toml::from_str::<RenderConfig>("shadows = 1").is_err());
+    }
+
+    #[test]
+    fn the_render_device_parses_and_a_missing_driver_is_named() {
+        #[derive(Deserialize)]
+        struct T {
+            d: RenderDevice,
+        }
+        let parsed: T = toml::from_str("d = \"llvmpipe\"").unwrap();
+        assert_eq!(parsed.d, RenderDevice::Llvmpipe);
+        assert!(toml::from_str::<T>("d = \"vulkan\"").is_err());
+        assert_eq!(select_render_device(RenderDevice::Auto), Ok(()));
+        if egl_vendor_file("nvidia").is_none() {
+            let err = select_render_device(RenderDevice::Nvidia).unwrap_err();
+            assert!(err.contains("actor.render_device") && err.contains("nvidia"), "{err}");
+        }
     }
 }
