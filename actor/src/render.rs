@@ -34,6 +34,10 @@ pub struct RenderConfig {
     pub offscreen_samples: u32,
     /// A fixed camera id to render from instead of the task's own (camera 0; quadruped 2).
     pub camera: Option<u32>,
+    /// Render with dm_control's own settings (shadows 2048, reflections, 4 samples), as the
+    /// papers and DrQ-v2's published curves do: for comparisons with them. Overrides the
+    /// three settings above; 10–20× slower on llvmpipe (DESIGN.md, "Measured facts").
+    pub dm_control: bool,
 }
 
 impl Default for RenderConfig {
@@ -45,6 +49,7 @@ impl Default for RenderConfig {
             reflections: false,
             offscreen_samples: 0,
             camera: None,
+            dm_control: false,
         }
     }
 }
@@ -58,6 +63,10 @@ impl RenderConfig {
 
     /// Writes the quality settings into `model` (before a rendering context is made for it).
     pub fn apply_to_model(&self, model: &mut MjModel) {
+        if self.dm_control {
+            let dm = RenderConfig { dm_control: false, ..Self::dm_control_defaults() };
+            return RenderConfig { height: self.height, width: self.width, camera: self.camera, ..dm }.apply_to_model(model);
+        }
         let quality = &mut model.vis_mut().quality;
         quality.shadowsize = self.shadow_size as i32;
         quality.offsamples = self.offscreen_samples as i32;
@@ -434,5 +443,21 @@ mod tests {
             let err = select_render_device(RenderDevice::Nvidia).unwrap_err();
             assert!(err.contains("actor.render_device") && err.contains("nvidia"), "{err}");
         }
+    }
+
+    #[test]
+    fn the_dm_control_switch_renders_with_dm_control_s_settings() {
+        let xml = "<mujoco><asset><material name='m' reflectance='0.3'/></asset><worldbody>\
+                   <geom type='plane' size='1 1 .1' material='m'/></worldbody></mujoco>";
+        let config: RenderConfig = toml::from_str("dm_control = true\nheight = 64").unwrap();
+        let mut model = MjModel::from_xml_string(xml).unwrap();
+        config.apply_to_model(&mut model);
+        assert_eq!((model.vis().quality.shadowsize, model.vis().quality.offsamples), (2048, 4));
+        assert!(model.mat_reflectance().iter().all(|&r| r > 0.0), "reflections kept");
+        assert!(model.vis().global.offheight >= 64);
+        let mut fast = MjModel::from_xml_string(xml).unwrap();
+        RenderConfig::default().apply_to_model(&mut fast);
+        assert_eq!((fast.vis().quality.shadowsize, fast.vis().quality.offsamples), (0, 0));
+        assert!(fast.mat_reflectance().iter().all(|&r| r == 0.0));
     }
 }

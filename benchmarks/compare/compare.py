@@ -140,14 +140,25 @@ def task_summary(plan: plan_mod.Plan, task: plan_mod.Task, by_agent):
     return result
 
 
+def distinct_frames(xs, ys):
+    """One point per frame count (the mean of the evaluations stamped with it: the launcher
+    stamps an evaluation with the replay's last reported step count, so in a fast run
+    several share one), for interpolation."""
+    by_frame = defaultdict(list)
+    for x, y in zip(xs, ys):
+        by_frame[x].append(y)
+    frames = sorted(by_frame)
+    return frames, [float(np.mean(by_frame[x])) for x in frames]
+
+
 def iqm_curve(runs):
     """The agent's IQM curve and 95 % band on a grid from the latest first evaluation to the
     earliest last one of its runs (so that every run covers every grid point)."""
-    curves = [run_curve(d) for _, d in runs]
-    start = max(xs[0] for xs, _, _ in curves)
-    end = min(xs[-1] for xs, _, _ in curves)
+    curves = [distinct_frames(*run_curve(d)[:2]) for _, d in runs]
+    start = max(xs[0] for xs, _ in curves)
+    end = min(xs[-1] for xs, _ in curves)
     grid = np.linspace(start, end, GRID_POINTS) if end > start else np.array([float(start)])
-    values = np.array([np.interp(grid, xs, ys) for xs, ys, _ in curves])
+    values = np.array([np.interp(grid, xs, ys) for xs, ys in curves])
     point, low, high = stats.iqm_curve_ci(values)
     return {"frames": grid.tolist(), "iqm": np.atleast_1d(point).tolist(), "low": np.atleast_1d(low).tolist(),
             "high": np.atleast_1d(high).tolist()}
@@ -222,6 +233,7 @@ def plot_profiles(plan: plan_mod.Plan, tasks, profiles) -> Path:
 def tables(plan: plan_mod.Plan, tasks, aggregate, improvement, missing, notes):
     """The summary as (markdown lines, plain-text lines)."""
     md, txt = [f"# Comparison `{plan.name}`", ""], [f"comparison {plan.name}"]
+    w = max(14, *(len(a.label) for a in plan.agents))  # the agent column's width
     head = (f"{len(plan.tasks)} task(s) × {len(plan.agents)} agent(s) × {len(plan.seeds)} seed(s), "
             f"{plan.frames} env frames a run (frames = agent steps × action repeat). "
             f"Final evaluation: each run's last evaluation at or before the largest frame count every "
@@ -244,12 +256,12 @@ def tables(plan: plan_mod.Plan, tasks, aggregate, improvement, missing, notes):
             cols.append("success IQM [95% CI]")
         cols += ["random IQM", "eval frames", "per seed"]
         md += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-        txt.append(f"  {'agent':<14} {'runs':>5} {'final IQM [95% CI]':>26} {'mean ± sd':>16} "
+        txt.append(f"  {'agent':<{w}} {'runs':>5} {'final IQM [95% CI]':>26} {'mean ± sd':>16} "
                    + (f"{'success IQM':>22} " if task.success else "") + f"{'random':>7} {'eval frames':>13}  per seed")
         for name, e in s["agents"].items():
             if not e["final"]:
                 md.append(f"| {e['label']} | 0/{e['planned']} |" + " - |" * (len(cols) - 2))
-                txt.append(f"  {e['label']:<14} {'0/' + str(e['planned']):>5}  -")
+                txt.append(f"  {e['label']:<{w}} {'0/' + str(e['planned']):>5}  -")
                 continue
             iqm_s = stats.fmt_ci(*e["iqm"])
             sd = "" if math.isnan(e["sd"]) else f" ± {e['sd']:.1f}"
@@ -260,7 +272,7 @@ def tables(plan: plan_mod.Plan, tasks, aggregate, improvement, missing, notes):
                 row.append(stats.fmt_ci(*e["success_iqm"], digits=2))
             row += [f"{e['random_iqm']:.1f}", frames, seeds]
             md.append("| " + " | ".join(row) + " |")
-            txt.append(f"  {e['label']:<14} {row[1]:>5} {iqm_s:>26} {row[3]:>16} "
+            txt.append(f"  {e['label']:<{w}} {row[1]:>5} {iqm_s:>26} {row[3]:>16} "
                        + (f"{row[4]:>22} " if task.success else "") + f"{e['random_iqm']:>7.1f} {frames:>13}  {seeds}")
         md.append("")
         txt.append("")
@@ -269,7 +281,7 @@ def tables(plan: plan_mod.Plan, tasks, aggregate, improvement, missing, notes):
     for name, a in aggregate.items():
         label = plan.agent(name).label
         md.append(f"| {label} | {a['tasks']} | {a['runs']} | {stats.fmt_ci(*a['iqm'], digits=3)} |")
-        txt.append(f"  {label:<14} {a['tasks']} task(s), {a['runs']:>3} runs: {stats.fmt_ci(*a['iqm'], digits=3)}")
+        txt.append(f"  {label:<{w}} {a['tasks']} task(s), {a['runs']:>3} runs: {stats.fmt_ci(*a['iqm'], digits=3)}")
     cand = plan.agent(plan.candidate).label
     md += ["", f"## Probability of improvement P({cand} > baseline)", "",
            "Per task the Mann–Whitney U statistic over n·m (ties count ½), averaged over the tasks both agents "
@@ -279,7 +291,7 @@ def tables(plan: plan_mod.Plan, tasks, aggregate, improvement, missing, notes):
         label = plan.agent(name).label
         per = " ".join(f"{t}:{v:.2f}" for t, v in p["per_task"].items())
         md.append(f"| {label} | {len(p['per_task'])} | {stats.fmt_ci(*p['p'], digits=2)} | {per} |")
-        txt.append(f"  vs {label:<11} {stats.fmt_ci(*p['p'], digits=2):>20}  {per}")
+        txt.append(f"  vs {label:<{w - 3}} {stats.fmt_ci(*p['p'], digits=2):>20}  {per}")
     md += ["", "Figures: " + ", ".join(f"`{t.slug}.png`" for t in plan.tasks if t.name in tasks) + ", `profiles.png`.", ""]
     if missing:
         md += [f"Missing ({len(missing)} of {len(plan.runs())} runs not finished): "

@@ -50,7 +50,12 @@ fn a_cuda_device_on_a_host_without_one_is_refused_naming_the_key_before_anything
         }
         let out = command.output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "check={check}: {stderr}");
+        // `--check` refuses with 2; a run refused by a process's check exits non-zero too.
+        if check {
+            assert_eq!(out.status.code(), Some(2), "{stderr}");
+        } else {
+            assert!(!out.status.success(), "{stderr}");
+        }
         assert!(stderr.contains("learner.run.device") && stderr.contains(device), "check={check}: {stderr}");
         assert!(!dir.join("cuda-refused").exists(), "a refused config left its run directory behind");
     }

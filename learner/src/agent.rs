@@ -47,6 +47,9 @@ pub trait Agent {
     fn updates(&self) -> u64;
     /// Deterministic actions for observations (evaluation), in `[-1, 1]`.
     fn act(&self, obs: &mmrl_shared::nets::ObsTensors) -> Result<Tensor, AgentError>;
+    /// Every tensor a checkpoint holds (networks, targets, optimiser moments), by name,
+    /// sharing storage with the agent's own.
+    fn tensors(&self) -> Vec<(String, Tensor)>;
     /// Writes a checkpoint folder.
     fn save(&self, dir: &Path) -> Result<(), AgentError>;
     /// Restores a checkpoint folder written by `save` of the same config.

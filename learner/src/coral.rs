@@ -985,6 +985,10 @@ impl Agent for CoralAgent {
         CoralAgent::update_sequences(self, batch)
     }
 
+    fn tensors(&self) -> Vec<(String, Tensor)> {
+        self.all_tensors()
+    }
+
     fn save(&self, dir: &Path) -> Result<(), AgentError> {
         let mut optimiser_steps = vec![("model".into(), self.model_opt.step)];
         optimiser_steps.extend(match &self.behavior {

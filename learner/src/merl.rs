@@ -345,6 +345,10 @@ impl Agent for MerlAgent {
         Ok(self.policy.act(&obs)?)
     }
 
+    fn tensors(&self) -> Vec<(String, Tensor)> {
+        self.all_tensors()
+    }
+
     fn save(&self, dir: &Path) -> Result<(), AgentError> {
         let state = CheckpointState {
             agent: "merl".into(),

@@ -240,6 +240,10 @@ impl Agent for SacAgent {
         Ok(self.policy.act(&obs)?.narrow(1, 0, self.action_dim))
     }
 
+    fn tensors(&self) -> Vec<(String, Tensor)> {
+        self.all_tensors()
+    }
+
     fn save(&self, dir: &Path) -> Result<(), AgentError> {
         let state = CheckpointState {
             agent: "sac_state".into(),

@@ -66,12 +66,20 @@ fn terminate(child: &mut Child) {
     let _ = child.wait();
 }
 
-#[test]
-fn merl_learns_from_a_real_replay_server() {
-    tch::set_num_threads(1);
+/// A fresh run of the drawn-target task: its folder with `spec.toml` and `replay.toml`
+/// (`replay_toml`), and a real replay server serving it.
+struct TestRun {
+    run_id: String,
+    dir: PathBuf,
+    task: DrawnTargetTask,
+    spec: mmrl_shared::wire::EnvSpec,
+    replay: Child,
+}
+
+fn start_run(tag: &str, replay_toml: &str) -> TestRun {
     let pid = std::process::id();
-    let run_id = format!("learner-replay-{pid}");
-    let dir = std::env::temp_dir().join(format!("mmrl-learner-replay-{pid}"));
+    let run_id = format!("learner-{tag}-{pid}");
+    let dir = std::env::temp_dir().join(format!("mmrl-learner-{tag}-{pid}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let task = DrawnTargetTask::default();
@@ -85,12 +93,56 @@ fn merl_learns_from_a_real_replay_server() {
         ),
     )
     .unwrap();
-    std::fs::write(
-        dir.join("replay.toml"),
+    std::fs::write(dir.join("replay.toml"), replay_toml).unwrap();
+    let spec_path = dir.join("spec.toml").display().to_string();
+    let replay_config = dir.join("replay.toml").display().to_string();
+    let args = ["--run-id", run_id.as_str(), "--spec", spec_path.as_str(), "--actors", "1", "--evaluators", "0", "--config", replay_config.as_str()];
+    let replay = spawn(&replay_binary(), &args, &dir.join("replay.log"));
+    TestRun { run_id, dir, task, spec, replay }
+}
+
+/// Publishes episodes `episodes` of `data` on the run's `steps` service, as an actor would.
+fn publish_episodes(run: &mut TestRun, publisher: &mmrl_shared::ipc::StepPublisher, data: &mmrl_learner::synthetic::Dataset, episodes: std::ops::Range<i64>) {
+    let layout = run.spec.step_layout();
+    let start = Instant::now();
+    for episode in episodes {
+        for step in data.episode_steps(episode).unwrap() {
+            let header = StepHeader {
+                actor: 0,
+                env_slot: 0,
+                step_index: step.step_index,
+                episode: episode as u64,
+                policy_version: 0,
+                layout_hash: run.spec.layout_hash,
+                reward: step.reward,
+                discount: step.discount,
+                flags: step.flags,
+                ..StepHeader::versioned()
+            };
+            let parts = StepParts { frame: &step.frame, proprio: &step.proprio, state: &[], action: &step.action };
+            // Until the replay's subscriber is connected a send reaches nobody: resend.
+            loop {
+                let sample = write_step(publisher, &layout, &header, parts).unwrap();
+                if matches!(sample.send(), Ok(n) if n > 0) {
+                    break;
+                }
+                assert!(start.elapsed() < Duration::from_secs(60), "the replay server never took a step");
+                assert!(run.replay.try_wait().unwrap().is_none(), "the replay server exited; see {}", run.dir.display());
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
+    }
+}
+
+#[test]
+fn merl_learns_from_a_real_replay_server() {
+    tch::set_num_threads(1);
+    let mut run = start_run(
+        "replay",
         "capacity = 20000\nbyte_budget = 268435456\nn_step = 3\nworkers = 1\nstats_period_s = 0.5\n\
          [rate_limiter]\nmin_size_to_sample = 1000\n",
-    )
-    .unwrap();
+    );
+    let (run_id, dir, task, spec) = (run.run_id.clone(), run.dir.clone(), run.task.clone(), run.spec);
     let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/merl-cpu.toml");
     let mut config = LearnerConfig::from_file(&preset).unwrap();
     config.run.threads = 1;
@@ -103,10 +155,6 @@ fn merl_learns_from_a_real_replay_server() {
 
     let spec_path = dir.join("spec.toml").display().to_string();
     let common = ["--run-id", run_id.as_str(), "--spec", spec_path.as_str(), "--actors", "1", "--evaluators", "0"];
-    let replay_config = dir.join("replay.toml").display().to_string();
-    let mut replay_args = common.to_vec();
-    replay_args.extend(["--config", replay_config.as_str()]);
-    let mut replay = spawn(&replay_binary(), &replay_args, &dir.join("replay.log"));
 
     // Fill the replay with random-action episodes, as an actor would publish them.
     let data = task.random_dataset(EPISODES, 21);
@@ -114,35 +162,7 @@ fn merl_learns_from_a_real_replay_server() {
         let ipc = RunIpc::join(&run_id, "filler", RunLimits { actors: 1, evaluators: 0 }).unwrap();
         let steps = ipc.steps(&spec).unwrap();
         let publisher = ipc.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
-        let layout = spec.step_layout();
-        let start = Instant::now();
-        for episode in 0..EPISODES {
-            for step in data.episode_steps(episode).unwrap() {
-                let header = StepHeader {
-                    actor: 0,
-                    env_slot: 0,
-                    step_index: step.step_index,
-                    episode: episode as u64,
-                    policy_version: 0,
-                    layout_hash: spec.layout_hash,
-                    reward: step.reward,
-                    discount: step.discount,
-                    flags: step.flags,
-                    ..StepHeader::versioned()
-                };
-                let parts = StepParts { frame: &step.frame, proprio: &step.proprio, state: &[], action: &step.action };
-                // Until the replay's subscriber is connected a send reaches nobody: resend.
-                loop {
-                    let sample = write_step(&publisher, &layout, &header, parts).unwrap();
-                    if matches!(sample.send(), Ok(n) if n > 0) {
-                        break;
-                    }
-                    assert!(start.elapsed() < Duration::from_secs(60), "the replay server never took a step");
-                    assert!(replay.try_wait().unwrap().is_none(), "the replay server exited; see {}", dir.display());
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-            }
-        }
+        publish_episodes(&mut run, &publisher, &data, 0..EPISODES);
     }
 
     let learner_bin = env!("CARGO_BIN_EXE_mmrl-learner");
@@ -158,12 +178,12 @@ fn merl_learns_from_a_real_replay_server() {
         }
         if start.elapsed() > Duration::from_secs(600) {
             terminate(&mut learner);
-            terminate(&mut replay);
+            terminate(&mut run.replay);
             panic!("the learner did not finish {UPDATES} updates in 600 s; see {}", dir.display());
         }
         std::thread::sleep(Duration::from_millis(200));
     };
-    terminate(&mut replay);
+    terminate(&mut run.replay);
     let log = std::fs::read_to_string(dir.join("learner.log")).unwrap_or_default();
     assert!(status.success(), "learner failed: {status}\n{log}");
 
@@ -201,86 +221,37 @@ fn merl_learns_from_a_real_replay_server() {
 fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
     use mmrl_learner::batch::BatchSpec;
     use mmrl_learner::replay_client::{BatchSource, ReplaySource};
-    let pid = std::process::id();
-    let run_id = format!("learner-prefetch-{pid}");
-    let dir = std::env::temp_dir().join(format!("mmrl-learner-prefetch-{pid}"));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let task = DrawnTargetTask::default();
-    let spec = task.spec().unwrap();
-    let side = task.image_size;
-    std::fs::write(
-        dir.join("spec.toml"),
-        format!(
-            "task = \"test/drawn-target\"\nimage = [3, {side}, {side}]\nproprio_size = 2\nstate_size = 0\n\
-             action_low = [-1.0, -1.0]\naction_high = [1.0, 1.0]\nframe_stack = 1\n"
-        ),
-    )
-    .unwrap();
     // The rate limiter holds every request until 300 items (2-step episodes: one item
     // each) are stored.
-    std::fs::write(
-        dir.join("replay.toml"),
+    let mut run = start_run(
+        "prefetch",
         "capacity = 20000\nbyte_budget = 268435456\nn_step = 3\nworkers = 1\nstats_period_s = 0.1\nprefetch = 2\n\
          [rate_limiter]\nmin_size_to_sample = 300\n",
-    )
-    .unwrap();
-    let spec_path = dir.join("spec.toml").display().to_string();
-    let replay_config = dir.join("replay.toml").display().to_string();
-    let args = ["--run-id", run_id.as_str(), "--spec", spec_path.as_str(), "--actors", "1", "--evaluators", "0", "--config", replay_config.as_str()];
-    let mut replay = spawn(&replay_binary(), &args, &dir.join("replay.log"));
-
+    );
+    let (run_id, spec) = (run.run_id.clone(), run.spec);
     let limits = RunLimits { actors: 1, evaluators: 0 };
     let filler = RunIpc::join(&run_id, "filler", limits).unwrap();
     let steps = filler.steps(&spec).unwrap();
     let publisher = filler.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
-    let layout = spec.step_layout();
-    let data = task.random_dataset(400, 31);
-    let mut episode = 0i64;
-    let start = Instant::now();
-    let mut publish = |count: i64| {
-        for _ in 0..count {
-            for step in data.episode_steps(episode).unwrap() {
-                let header = StepHeader {
-                    actor: 0,
-                    step_index: step.step_index,
-                    episode: episode as u64,
-                    layout_hash: spec.layout_hash,
-                    reward: step.reward,
-                    discount: step.discount,
-                    flags: step.flags,
-                    ..StepHeader::versioned()
-                };
-                let parts = StepParts { frame: &step.frame, proprio: &step.proprio, state: &[], action: &step.action };
-                loop {
-                    let sample = write_step(&publisher, &layout, &header, parts).unwrap();
-                    if matches!(sample.send(), Ok(n) if n > 0) {
-                        break;
-                    }
-                    assert!(start.elapsed() < Duration::from_secs(60), "the replay server never took a step");
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-            }
-            episode += 1;
-        }
-    };
+    let data = run.task.random_dataset(400, 31);
     // 2-step episodes: 100 episodes are 100 items, below the limiter's minimum.
-    publish(100);
+    publish_episodes(&mut run, &publisher, &data, 0..100);
 
-    let dims = task.dims();
+    let dims = run.task.dims();
     let batch_spec = BatchSpec { batch: 8, dims, modalities: vec![], layout_hash: spec.layout_hash };
     let ipc = RunIpc::join(&run_id, "learner", limits).unwrap();
     let mut source = ReplaySource::connect(ipc, &spec, batch_spec, 3, 0.99, Duration::from_secs(30), 2).unwrap();
     source.prefetch(false).unwrap();
     // Both requests reach the server and wait there; never more than two.
     let mut most = 0;
+    let start = Instant::now();
     while start.elapsed() < Duration::from_secs(60) {
         let pending = source.replay_stats().map_or(0, |s| s.pending_requests);
         most = most.max(pending);
         if most == 2 {
             break;
         }
-        assert!(replay.try_wait().unwrap().is_none(), "the replay server exited; see {}", dir.display());
+        assert!(run.replay.try_wait().unwrap().is_none(), "the replay server exited; see {}", run.dir.display());
         std::thread::sleep(Duration::from_millis(50));
     }
     assert_eq!(most, 2, "the replay never held two requests of the learner's");
@@ -290,7 +261,7 @@ fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
         std::thread::sleep(Duration::from_millis(50));
     }
     // Enough steps: the batches come, in request order, each once.
-    publish(300);
+    publish_episodes(&mut run, &publisher, &data, 100..400);
     let ids: Vec<u64> = (0..12)
         .map(|_| {
             let batch = source.next_batch().unwrap();
@@ -300,7 +271,7 @@ fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
         .collect();
     assert_eq!(ids, (1..=12).collect::<Vec<u64>>());
     drop(source);
-    terminate(&mut replay);
+    terminate(&mut run.replay);
     let _ = mmrl_shared::ipc::remove_run_leftovers(&run_id);
-    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(&run.dir).ok();
 }

@@ -32,9 +32,31 @@ struct Cli {
     /// The CPU preset file.
     #[arg(long, default_value = "learner/configs/merl-cpu.toml")]
     cpu_preset: PathBuf,
-    /// `cpu` or `cuda`.
+    /// `cpu` or `cuda:N` (`cuda` = `cuda:0`); a CUDA device this host's libtorch cannot
+    /// use is refused. On CUDA every timer is read after `tch::Cuda::synchronize`.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Skip the CPU preset (its 24×24 task says little on a GPU).
+    #[arg(long)]
+    paper_only: bool,
+}
+
+/// `--device` resolved on this host, as the learner's `run.device` is (`cuda` = `cuda:0`).
+fn device_of(name: &str) -> anyhow::Result<Device> {
+    let name = if name == "cuda" { "cuda:0" } else { name };
+    let run = mmrl_learner::config::RunConfig { device: name.to_string(), ..Default::default() };
+    match run.tch_device_named()? {
+        None => anyhow::bail!("--device {name:?}: use cpu or cuda:N"),
+        Some(_) => Ok(run.tch_device()?),
+    }
+}
+
+/// `cpu` or `cuda:N`.
+fn device_name(device: Device) -> String {
+    match device {
+        Device::Cuda(index) => format!("cuda:{index}"),
+        _ => "cpu".into(),
+    }
 }
 
 fn median(mut values: Vec<f64>) -> f64 {
@@ -80,8 +102,8 @@ fn time_ms(repeats: usize, device: Device, mut f: impl FnMut()) -> f64 {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     tch::set_num_threads(cli.threads);
-    let device = if cli.device == "cuda" { Device::Cuda(0) } else { Device::Cpu };
-    println!("device={} threads={}", cli.device, cli.threads);
+    let device = device_of(&cli.device)?;
+    println!("device={} threads={}", device_name(device), cli.threads);
 
     // Paper config.
     let paper = MerlConfig::default();
@@ -112,6 +134,9 @@ fn main() -> anyhow::Result<()> {
     });
     println!("paper_parse_ms={parse_ms:.2} paper_batch_mb={:.1}", bytes.len() as f64 / 1e6);
     drop(agent);
+    if cli.paper_only {
+        return Ok(());
+    }
 
     // CPU preset on the synthetic task.
     let config = LearnerConfig::from_file(&cli.cpu_preset)?;
