@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # deploy/test.sh — the whole test suite: setup (idempotent), every workspace test (their
 # build also builds the process binaries the multi-process tests start: each binary crate
-# has an integration test), then the single-host test mode of a real run
-# (`deploy/run.sh --test`).
+# has an integration test), the comparison suite's Python tests (benchmarks/compare), then
+# the single-host test mode of a real run (`deploy/run.sh --test`).
 #
 # Prints nextest's per-test lines and summary, then the test run's PASS/FAIL lines; exits
 # non-zero on any failure. Extra arguments go to nextest (e.g. `deploy/test.sh -p mmrl-replay`).
@@ -18,5 +18,7 @@ else
   cargo test --workspace --no-fail-fast "$@"
 fi
 if [ "$#" -eq 0 ]; then
+  # The comparison suite's statistics and runner (Python, the project venv).
+  .venv/bin/python -m unittest discover -s benchmarks/compare -p 'test_*.py'
   deploy/run.sh --test --set run.dir=\"target/test-runs\"
 fi

@@ -4,14 +4,25 @@
 //! x n_sub_steps + render of the same model, the baseline the env step is compared with.
 //! Prints one JSON line per task.
 //!
-//! Usage: env_bench [seconds per measurement] [task ...]
+//! Usage: env_bench [--quick] [--render-device auto|nvidia|llvmpipe] [--start-at UNIX_S]
+//!        [seconds per measurement] [task ...]
+//!
+//! `--quick` measures only the env step with pixels (physics + 84x84 render + proprio) for
+//! the given seconds and prints {"task", "env_steps_per_s", "steps", "seconds", "renderers",
+//! "gl_libs"}: `renderers` are the GL drivers this process loaded (`nvidia`, `llvmpipe`),
+//! `gl_libs` the EGL/GL/LLVM files it mapped, so a run shows which driver it measured
+//! (deploy/device-check.sh runs N of these side by side). `--render-device` restricts EGL
+//! to one driver as `actor.render_device` does; where `__EGL_VENDOR_LIBRARY_FILENAMES` is
+//! already set (a carried Mesa, say) it is kept. `--start-at` waits, after building the
+//! env and a warm-up, until that wall-clock time, so that processes started one after the
+//! other measure the same window.
 
 use std::time::{Duration, Instant};
 
 use mmrl_actor::dmc::{DmcConfig, DmcEnv, TASKS, find_task};
 use mmrl_actor::env::{Env, EnvError, TimeStep};
 use mmrl_actor::jaco::{JacoConfig, JacoEnv};
-use mmrl_actor::render::{CameraRenderer, RenderConfig};
+use mmrl_actor::render::{CameraRenderer, RenderConfig, RenderDevice};
 use mmrl_actor::rng::RandomState;
 use mujoco_rs::prelude::{MjData, MjModel};
 
@@ -151,8 +162,95 @@ fn repeat_rates(task: &str, config: &DmcConfig, repeat: u32, budget: Duration) -
     Ok((skip_n as f64 / skip_t, all_n as f64 / all_t))
 }
 
+/// The EGL/GL/LLVM libraries this process has mapped (which driver rendered, and from where).
+fn gl_libs() -> Vec<String> {
+    const KEYS: [&str; 9] =
+        ["libEGL", "libGLdispatch", "libglapi", "swrast", "libgallium", "libLLVM", "libz3", "libicudata", "nvidia"];
+    let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
+    let mut found: Vec<String> = maps
+        .lines()
+        .filter_map(|l| l.split_whitespace().nth(5))
+        .filter(|p| p.starts_with('/') && KEYS.iter().any(|k| p.contains(k)))
+        .map(String::from)
+        .collect();
+    found.sort();
+    found.dedup();
+    found
+}
+
+/// `--quick`: env steps/s with pixels only, measured from `start_at` (unix seconds) if given.
+fn quick(task: &str, budget: Duration, start_at: Option<f64>) -> anyhow::Result<()> {
+    let mut env = BenchEnv::new(task, &DmcConfig::with_pixels())?;
+    let spec = env.spec();
+    let mut rng = RandomState::new(0);
+    env.reset(0)?;
+    let step = |env: &mut BenchEnv, rng: &mut RandomState| -> anyhow::Result<()> {
+        let a: Vec<f32> = spec.low().iter().zip(spec.high()).map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32).collect();
+        if env.step(&a)?.last() {
+            env.reset(0)?;
+        }
+        Ok(())
+    };
+    for _ in 0..10 {
+        step(&mut env, &mut rng)?;
+    }
+    if let Some(at) = start_at {
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs_f64();
+        if at > now {
+            std::thread::sleep(Duration::from_secs_f64(at - now));
+        }
+    }
+    let start = Instant::now();
+    let mut n = 0u64;
+    while start.elapsed() < budget || n < 5 {
+        step(&mut env, &mut rng)?;
+        n += 1;
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    println!(
+        "{}",
+        serde_json::json!({
+            "task": task,
+            "env_steps_per_s": n as f64 / elapsed,
+            "steps": n,
+            "seconds": elapsed,
+            "renderers": mmrl_actor::render::loaded_renderers(),
+            "gl_libs": gl_libs(),
+        })
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let (mut quick_mode, mut render_device, mut start_at) = (false, RenderDevice::Auto, None);
+    while let Some(flag) = args.first().filter(|a| a.starts_with("--")).cloned() {
+        args.remove(0);
+        let mut value = || -> anyhow::Result<String> {
+            if args.is_empty() {
+                anyhow::bail!("{flag} needs a value");
+            }
+            Ok(args.remove(0))
+        };
+        match flag.as_str() {
+            "--quick" => quick_mode = true,
+            "--render-device" => {
+                render_device = match value()?.as_str() {
+                    "auto" => RenderDevice::Auto,
+                    "nvidia" => RenderDevice::Nvidia,
+                    "llvmpipe" => RenderDevice::Llvmpipe,
+                    other => anyhow::bail!("--render-device {other:?}: use auto, nvidia or llvmpipe"),
+                }
+            }
+            "--start-at" => start_at = Some(value()?.parse::<f64>()?),
+            other => anyhow::bail!("unknown flag {other} (--quick, --render-device, --start-at)"),
+        }
+    }
+    // Before the first render, while this process is single-threaded. A vendor file named
+    // by the caller (a carried Mesa) is kept.
+    if std::env::var_os("__EGL_VENDOR_LIBRARY_FILENAMES").is_none() {
+        mmrl_actor::render::select_render_device(render_device).map_err(anyhow::Error::msg)?;
+    }
     let seconds: f64 = args.first().map(|s| s.parse()).transpose()?.unwrap_or(1.0);
     let tasks: Vec<String> = if args.len() > 1 {
         args[1..].to_vec()
@@ -163,6 +261,10 @@ fn main() -> anyhow::Result<()> {
     for task in &tasks {
         if find_task(task).is_none() && mmrl_actor::jaco::find_task(task).is_none() {
             anyhow::bail!("unknown task {task}");
+        }
+        if quick_mode {
+            quick(task, budget, start_at)?;
+            continue;
         }
         let fast = DmcConfig::with_pixels();
         let env_no_pixels = env_rate(task, &DmcConfig::without_pixels(), budget)?;

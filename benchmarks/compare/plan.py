@@ -20,6 +20,8 @@ Plan format (TOML):
     name = "dmc/cartpole-swingup"
     max_return = 1000           # optional: the score normaliser (default 1000 for dmc/*)
     success = false             # optional: the task reports a success rate (default: jaco/*)
+    [task.set]                  # optional: overrides for one agent on this task only
+    drqv2 = ["learner.agent.ddpg.std_schedule.duration=100000"]
 
     [[agent]]
     name = "merl"               # [a-z0-9-]: names the runs
@@ -55,6 +57,7 @@ class Task:
     name: str
     max_return: float
     success: bool
+    sets: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (agent name, overrides)
 
     @property
     def slug(self) -> str:
@@ -104,7 +107,7 @@ class RunSpec:
         sets = [f"env.task={toml_str(self.task.name)}"]
         if self.agent.repeat_from_plan:
             sets.append(f"env.wrappers.action_repeat={self.agent.action_repeat}")
-        sets += list(self.plan.sets) + list(self.agent.sets)
+        sets += list(self.plan.sets) + list(self.agent.sets) + list(dict(self.task.sets).get(self.agent.name, ()))
         sets += [f"{key}={self.seed}" for key in SEED_KEYS]
         sets += [f"run.max_env_steps={self.agent_steps}", f"run.max_seconds={self.plan.max_seconds}",
                  f"run.id={toml_str(self.id)}", f"run.dir={toml_str(str(self.plan.runs_dir))}"]
@@ -179,12 +182,13 @@ def load(path: str | Path, out: str | Path | None = None) -> Plan:
         raise ValueError(f"{path}: plan name {name!r} must be lower-case letters, digits and '-'")
     tasks = []
     for t in data.get("task", []):
-        if set(t) - {"name", "max_return", "success"}:
-            raise ValueError(f"{path}: unknown [[task]] key(s) {sorted(set(t) - {'name', 'max_return', 'success'})}")
+        if set(t) - {"name", "max_return", "success", "set"}:
+            raise ValueError(f"{path}: unknown [[task]] key(s) {sorted(set(t) - {'name', 'max_return', 'success', 'set'})}")
         task_name = t["name"]
         if "max_return" not in t and not task_name.startswith("dmc/"):
             raise ValueError(f"{path}: task {task_name} needs max_return (the score normaliser)")
-        tasks.append(Task(task_name, float(t.get("max_return", 1000.0)), bool(t.get("success", task_name.startswith("jaco/")))))
+        sets = tuple((agent, tuple(kvs)) for agent, kvs in t.get("set", {}).items())
+        tasks.append(Task(task_name, float(t.get("max_return", 1000.0)), bool(t.get("success", task_name.startswith("jaco/"))), sets))
     agents = []
     for a in data.get("agent", []):
         if set(a) - {"name", "label", "config", "action_repeat", "set"}:
@@ -198,6 +202,10 @@ def load(path: str | Path, out: str | Path | None = None) -> Plan:
         agents.append(Agent(a["name"], a.get("label", a["name"]), a["config"], repeat, tuple(a.get("set", [])), "action_repeat" in a))
     if not tasks or not agents:
         raise ValueError(f"{path}: a plan needs at least one [[task]] and one [[agent]]")
+    for task in tasks:
+        for agent, _ in task.sets:
+            if agent not in {a.name for a in agents}:
+                raise ValueError(f"{path}: task {task.name}: [task.set] names {agent!r}, not an agent of the plan")
     for what, names in (("task", [t.name for t in tasks]), ("agent", [a.name for a in agents])):
         if len(set(names)) != len(names):
             raise ValueError(f"{path}: a {what} is listed twice")

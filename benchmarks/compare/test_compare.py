@@ -29,6 +29,8 @@ candidate = "good"
 
 [[task]]
 name = "dmc/cartpole-swingup"
+[task.set]
+bad = ["learner.agent.ddpg.std_schedule.duration=100"]
 
 [[task]]
 name = "dmc/walker-walk"
@@ -74,8 +76,11 @@ class SuiteTest(unittest.TestCase):
         self.assertEqual((marker["agent_steps"], marker["action_repeat"], marker["frames"]), (4000, 2, 8000))
         config = (runs / "unit-bad-dmc-cartpole-swingup-s2" / "args.txt").read_text()
         for kv in ("run.max_env_steps=4000", "env.wrappers.action_repeat=2", "actor.seed=2", "learner.run.seed=2",
-                   "replay.seed=2", 'env.task="dmc/cartpole-swingup"', 'modalities=["proprio", "state"]'):
+                   "replay.seed=2", 'env.task="dmc/cartpole-swingup"', 'modalities=["proprio", "state"]',
+                   "std_schedule.duration=100"):
             self.assertIn(kv, config)
+        for other in ("unit-good-dmc-cartpole-swingup-s2", "unit-bad-dmc-walker-walk-s2"):
+            self.assertNotIn("std_schedule", (runs / other / "args.txt").read_text())
 
         second = self.runner()
         self.assertEqual(second.returncode, 0, second.stdout + second.stderr)
@@ -112,6 +117,38 @@ class SuiteTest(unittest.TestCase):
         again = self.runner()
         self.assertNotEqual(again.returncode, 0)
         self.assertIn("finished with other settings", again.stderr)
+
+
+class PlanTest(unittest.TestCase):
+    def load(self, text):
+        sys.path.insert(0, str(HERE))
+        import plan
+        with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+            f.write(text)
+        try:
+            return plan.load(f.name, "/tmp/unused")
+        finally:
+            os.unlink(f.name)
+
+    def test_budget_in_agent_steps(self):
+        runs = self.load(PLAN).runs()
+        self.assertEqual(len(runs), 20)
+        good = next(r for r in runs if r.agent.name == "good")
+        bad = next(r for r in runs if r.agent.name == "bad")
+        self.assertEqual((good.agent_steps, bad.agent_steps), (1000, 4000))
+        self.assertIn("run.max_env_steps=1000", good.overrides())
+        # seeds first: a stopped suite holds whole seeds of every agent and task
+        self.assertEqual([r.seed for r in runs[:4]], [1, 1, 1, 1])
+
+    def test_mistakes_are_named(self):
+        for bad, message in ((PLAN.replace('candidate = "good"', 'candidate = "best"'), "candidate"),
+                             (PLAN.replace("parallel = 2", "parallel = 3"), "parallel"),
+                             (PLAN.replace("frames = 8000", "frames = 8000\nframe = 1"), "unknown [plan]"),
+                             (PLAN.replace('bad = ["learner', 'worse = ["learner'), "not an agent"),
+                             (PLAN.replace("deploy/configs/test.toml", "deploy/configs/nope.toml", 1), "no config")):
+            with self.assertRaises(ValueError) as err:
+                self.load(bad)
+            self.assertIn(message, str(err.exception))
 
 
 if __name__ == "__main__":

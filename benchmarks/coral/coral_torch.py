@@ -16,6 +16,9 @@ Prints key=value lines like coral-bench: <case>_params, <case>_update_ms, _cpu_m
 _repr_ms, _sac_ms. With `--lockstep <coral-bench command>` it alternates single updates
 with coral-bench's (tch) instead, pair by pair, and prints <case>_lockstep_* medians and
 the median per-pair ratio PyTorch/tch with its quartiles.
+
+`--device cpu|cuda|cuda:N` (default cpu) puts the networks and the fixed batch there, as
+`coral-bench --device` does; on CUDA every timer is read after torch.cuda.synchronize.
 """
 
 import argparse
@@ -150,8 +153,15 @@ class Critic(nn.Module):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
+def sync(device):
+    """Waits for the device's queued work (nothing to wait for on the CPU)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 class Coral:
-    def __init__(self, case):
+    def __init__(self, case, device=torch.device("cpu")):
+        self.device = device
         cfg = case["config"]
         net = cfg["network"]
         assert cfg.get("behavior", "sac") == "sac", "only the SAC (model-free) update is mirrored"
@@ -188,10 +198,13 @@ class Coral:
         sac = cfg["sac"]
         self.critic = Critic(sac["critic"], latent + self.action_dim)
         self.target = Critic(sac["critic"], latent + self.action_dim)
+        for module in [self.image_encoder, self.proprio_encoder, self.rssm, self.actor, self.reward,
+                       self.critic, self.target, *[mod for _, mod in self.heads.values()]]:
+            module.to(device)
         self.target.load_state_dict(self.critic.state_dict())
         for p in self.target.parameters():
             p.requires_grad_(False)
-        self.log_alpha = torch.tensor([math.log(sac["initial_temperature"])], requires_grad=True)
+        self.log_alpha = torch.tensor([math.log(sac["initial_temperature"])], device=device, requires_grad=True)
         m = cfg["model_optim"]
         self.model_params = [
             *self.image_encoder.parameters(), *self.proprio_encoder.parameters(), *self.rssm.parameters(),
@@ -241,7 +254,7 @@ class Coral:
             "proprio": self.proprio_encoder(proprio.flatten(0, 1)),
         }
         embed = torch.cat([embeds["image"], embeds["proprio"]], -1).view(b, l, -1)
-        post_noise, prior_noise = torch.randn(b, l, s), torch.randn(b, l, s)
+        post_noise, prior_noise = torch.randn(b, l, s, device=self.device), torch.randn(b, l, s, device=self.device)
         deter, post_m, post_s, prior_m, prior_s, post_sample, prior_sample = self.rssm.observe(
             embed, action, first, post_noise, prior_noise)
         posterior_latent = torch.cat([deter, post_sample], -1).flatten(0, 1)
@@ -249,7 +262,7 @@ class Coral:
             objective_latent = posterior_latent
         else:
             objective_latent = torch.cat([deter, prior_sample], -1).flatten(0, 1)
-        metrics, total = {}, torch.zeros(())
+        metrics, total = {}, torch.zeros((), device=self.device)
         for modality in ["image", "proprio"]:
             name, module = self.heads[modality]
             if name.endswith("_nce"):
@@ -342,12 +355,13 @@ def median(values):
     return sorted(values)[len(values) // 2]
 
 
-def random_sequences(case, b, l):
-    """learner/src/sequences.rs random_sequences: first flags at step 0 of every other row."""
+def random_sequences(case, b, l, device=torch.device("cpu")):
+    """learner/src/sequences.rs random_sequences: first flags at step 0 of every other row;
+    made on the CPU and uploaded once, like coral-bench's batch."""
     first = torch.zeros(b, l)
     first[::2, 0] = 1.0
     c, h, w = case["image"]
-    return {
+    batch = {
         "frames": torch.randint(0, 256, (b, l, c, h, w), dtype=torch.uint8),
         "proprio": torch.randn(b, l, case["proprio"]),
         "action": (torch.rand(b, l, case["action"]) * 2 - 1) * (1.0 - first).unsqueeze(-1),
@@ -355,12 +369,14 @@ def random_sequences(case, b, l):
         "discount": torch.ones(b, l),
         "first": first,
     }
+    return {k: v.to(device) for k, v in batch.items()}
 
 
 def timed_update(agent, batch, name):
     """One full update: (wall ms, process CPU ms); fails on a non-finite metric."""
     start, cpu_start = time.perf_counter(), time.process_time()
     metrics = agent.update(batch)
+    sync(agent.device)
     wall, cpu = (time.perf_counter() - start) * 1e3, (time.process_time() - cpu_start) * 1e3
     bad = [k for k, v in metrics.items() if not math.isfinite(v)]
     if bad:
@@ -414,24 +430,27 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--configs", required=True, help="JSON written by coral-bench --dump-configs")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (as coral-bench --device)")
     parser.add_argument("--lockstep", nargs=argparse.REMAINDER,
                         help="the coral-bench command (same sizes, variants, threads) to alternate with")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch={torch.__version__} threads={args.threads} torch_threads={torch.get_num_threads()}")
+    device = torch.device(args.device)
+    print(f"torch={torch.__version__} threads={args.threads} torch_threads={torch.get_num_threads()} device={device}")
     with open(args.configs) as f:
         cases = json.load(f)
     for name, case in cases.items():
         torch.manual_seed(0)
-        agent = Coral(case)
+        agent = Coral(case, device)
         groups = agent.param_groups()
         listed = ",".join(f"{k}:{v}" for k, v in sorted(groups.items()))
         print(f"{name}_params={listed}")
         print(f"{name}_params_total={sum(groups.values())}")
         b, l = case["config"]["batch_size"], case["config"]["sequence_len"]
-        batch = random_sequences(case, b, l)
+        batch = random_sequences(case, b, l, device)
         for _ in range(case["warmup"]):
             agent.update(batch)
+        sync(device)
         if args.lockstep:
             lockstep(name, case, agent, batch, args.lockstep)
             continue
@@ -444,8 +463,10 @@ def main():
         for _ in range(-(-case["repeats"] // 2)):
             start = time.perf_counter()
             _, features = agent.update_model(batch)
+            sync(device)
             middle = time.perf_counter()
             agent.update_sac(batch, features)
+            sync(device)
             repr_ms.append((middle - start) * 1e3)
             sac_ms.append((time.perf_counter() - middle) * 1e3)
         print(f"{name}_update_ms={median(times):.2f} {name}_cpu_ms={median(cpu_times):.2f} {name}_repr_ms={median(repr_ms):.2f} "

@@ -7,7 +7,9 @@
 # parameter count of every module must agree or the run stops.
 #
 # Env: THREADS (2), SIZES (cpu,paper), VARIANTS (v,p; also r = reconstruction for both),
-#      CPU_REPEATS (30), PAPER_REPEATS (6), ROUNDS (1), OMP_WAIT_POLICY (PASSIVE).
+#      CPU_REPEATS (30), PAPER_REPEATS (6), ROUNDS (1), OMP_WAIT_POLICY (PASSIVE),
+#      DEVICE (cpu; cuda:N on a GPU host puts both sides on that GPU, timers read after a
+#      device synchronise; the GPU test machine runs it through deploy/device-check.sh).
 # The repeats are the timed updates of each side alone and the lock-step pairs.
 # OMP_WAIT_POLICY is exported to both sides alike. PASSIVE by default: on a shared machine
 # with more runnable threads than cores, libgomp's default spin-waiting of the 2 intra-op
@@ -22,17 +24,17 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
 export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
-threads="${THREADS:-2}"; sizes="${SIZES:-cpu,paper}"; variants="${VARIANTS:-v,p}"
+threads="${THREADS:-2}"; sizes="${SIZES:-cpu,paper}"; variants="${VARIANTS:-v,p}"; device="${DEVICE:-cpu}"
 rounds="${ROUNDS:-1}"
 venv="benchmarks/.venv-learner"
-if ! "$venv/bin/python" -c "import torch; assert torch.__version__.startswith('2.13.0')" 2>/dev/null; then
-  echo "creating $venv (full torch 2.13.0, ~5 GB)" >&2
+if ! "$venv/bin/python" -c "import torch; assert torch.__version__.startswith('2.11.0')" 2>/dev/null; then
+  echo "creating $venv (full torch 2.11.0, ~5 GB)" >&2
   python3 -m venv "$venv"
-  "$venv/bin/pip" install -q torch==2.13.0 numpy
+  "$venv/bin/pip" install -q torch==2.11.0 numpy
 fi
 cargo build -q --release -p mmrl-learner --bin coral-bench
 bench=(target/release/coral-bench --threads "$threads" --sizes "$sizes" --variants "$variants"
-       --cpu-repeats "${CPU_REPEATS:-30}" --paper-repeats "${PAPER_REPEATS:-6}")
+       --cpu-repeats "${CPU_REPEATS:-30}" --paper-repeats "${PAPER_REPEATS:-6}" --device "$device")
 work="$(mktemp -d)"; trap 'rm -rf "$work"' EXIT
 "${bench[@]}" --dump-configs "$work/configs.json"
 cases="$("$venv/bin/python" -c "import json, sys; print(' '.join(json.load(open(sys.argv[1]))))" "$work/configs.json")"
@@ -44,7 +46,7 @@ for round in $(seq 1 "$rounds"); do
   echo "== round $round: tch (coral-bench) =="
   out="$("${bench[@]}")"; echo "$out"; tch_all+="$out"$'\n'
   echo "== round $round: PyTorch (coral_torch.py) =="
-  out="$("$venv/bin/python" -W ignore benchmarks/coral/coral_torch.py --threads "$threads" --configs "$work/configs.json")"
+  out="$("$venv/bin/python" -W ignore benchmarks/coral/coral_torch.py --threads "$threads" --device "$device" --configs "$work/configs.json")"
   echo "$out"; torch_all+="$out"$'\n'
 done
 
@@ -65,7 +67,7 @@ for case in $cases; do
 done
 
 echo "== lock-step: single updates alternating between tch and PyTorch, pair by pair =="
-lock="$("$venv/bin/python" -W ignore benchmarks/coral/coral_torch.py --threads "$threads" --configs "$work/configs.json" --lockstep "${bench[@]}")"
+lock="$("$venv/bin/python" -W ignore benchmarks/coral/coral_torch.py --threads "$threads" --device "$device" --configs "$work/configs.json" --lockstep "${bench[@]}")"
 echo "$lock"
 
 echo
@@ -82,7 +84,7 @@ done
 echo
 echo "lock-step pairs (medians; pt/tch = median of the per-pair ratios):"
 printf '%-9s %6s %10s %10s %9s %9s %8s %13s %11s %11s %8s\n' case pairs "tch ms" "pt ms" "tch up/s" "pt up/s" "pt/tch" "pt/tch q1-q3" "tch cpu ms" "pt cpu ms" "cpu pt/tch"
-result="RESULT coral threads=$threads omp_wait_policy=$OMP_WAIT_POLICY"
+result="RESULT coral device=$device threads=$threads omp_wait_policy=$OMP_WAIT_POLICY"
 floor=holds; within_noise=yes
 for case in $cases; do
   t_ms="$(first "$lock" "${case}_lockstep_tch_ms")"; p_ms="$(first "$lock" "${case}_lockstep_pt_ms")"

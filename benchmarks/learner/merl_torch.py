@@ -5,6 +5,8 @@ target of the Q MLPs), the same update order and losses, Adam, random-shift augm
 as the same clamped-index crop (and DrQ-v2's grid_sample for comparison).
 
 Prints key=value lines like learner-bench: paper_update_ms, paper_aug_ms, cpu_update_ms.
+`--device cpu|cuda|cuda:N` as learner-bench's; on CUDA every timer is read after
+torch.cuda.synchronize. `--paper-batch` (256) and `--paper-only` as learner-bench's.
 """
 
 import argparse
@@ -144,7 +146,7 @@ class Merl:
 
 def sync(device):
     if device.type == "cuda":
-        torch.cuda.synchronize()
+        torch.cuda.synchronize(device)
 
 
 def time_update(agent, batch, warmup, repeats, device):
@@ -175,16 +177,18 @@ def main():
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--paper-repeats", type=int, default=5)
     parser.add_argument("--cpu-repeats", type=int, default=30)
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    parser.add_argument("--paper-batch", type=int, default=256)
+    parser.add_argument("--paper-only", action="store_true", help="skip the CPU preset")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
     print(f"torch={torch.__version__} device={args.device} threads={args.threads}")
     agent = Merl(9, 84, 42, 9, 128, 1024, 6, 1e-4, 4, device)
-    batch = random_batch(256, 9, 84, 42, 9, device)
+    batch = random_batch(args.paper_batch, 9, 84, 42, 9, device)
     paper = time_update(agent, batch, 1, args.paper_repeats, device)
-    print(f"paper_update_ms={paper:.1f}")
+    print(f"paper_update_ms={paper:.1f} paper_batch={args.paper_batch}")
     images = batch[0]
 
     def timed(fn, repeats):
@@ -204,6 +208,8 @@ def main():
     print(f"paper_aug_ms={aug:.2f}")
     print(f"paper_grid_sample_aug_ms={grid:.2f}")
     del agent
+    if args.paper_only:
+        return
     # CPU preset: 24x24 RGB, proprio 2, action 2, d 64, hidden 256, 3 layers, B 128, lr 3e-4, pad 1.
     agent = Merl(3, 24, 2, 2, 64, 256, 3, 3e-4, 1, device)
     batch = random_batch(128, 3, 24, 2, 2, device)

@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
 # benchmarks/learner/run.sh — the learner's update time in tch against the same networks
-# and update in PyTorch (benchmarks/learner/merl_torch.py, own venv with torch 2.13.0),
+# and update in PyTorch (benchmarks/learner/merl_torch.py, own venv with torch 2.11.0,
+# the version tch 0.24 binds and the GPU test machine's),
 # same thread count and batch, on this machine; plus the augmentation's share of the
-# update and the batch parse time. On a GPU host, run with DEVICE=cuda for GPU figures.
+# update and the batch parse time. On a GPU host, run with DEVICE=cuda:0 for GPU figures (both sides on that GPU;
+# timers read after a device synchronise). The GPU test machine runs this through
+# deploy/device-check.sh (docs/gpu.md).
 #
 # Env: THREADS (default 2), PAPER_REPEATS (5), CPU_REPEATS (30), ROUNDS (2), DEVICE (cpu).
 # Ends with: RESULT learner key=value ...
@@ -11,10 +14,10 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
 threads="${THREADS:-2}"; paper="${PAPER_REPEATS:-5}"; cpu="${CPU_REPEATS:-30}"; device="${DEVICE:-cpu}"
 venv="benchmarks/.venv-learner"
-if ! "$venv/bin/python" -c "import torch; assert torch.__version__.startswith('2.13.0')" 2>/dev/null; then
-  echo "creating $venv (full torch 2.13.0, ~5 GB)" >&2
+if ! "$venv/bin/python" -c "import torch; assert torch.__version__.startswith('2.11.0')" 2>/dev/null; then
+  echo "creating $venv (full torch 2.11.0, ~5 GB)" >&2
   python3 -m venv "$venv"
-  "$venv/bin/pip" install -q torch==2.13.0 numpy
+  "$venv/bin/pip" install -q torch==2.11.0 numpy
 fi
 cargo build -q --release -p mmrl-learner --bin learner-bench
 args=(--threads "$threads" --paper-repeats "$paper" --cpu-repeats "$cpu" --device "$device")

@@ -6,8 +6,10 @@
 #     from it over the sample service; in-process transitions/s with 1 worker and all cores;
 #     sequences/s at 32x32; assembly GB/s against a random 21 KB-gather memcpy measured in
 #     the same process; resident bytes per stored step against frame + vectors);
-#   - TorchRL 0.14.1 (LazyTensorStorage, stacked obs and next obs) in its own venv
-#     benchmarks/.venv-replay (torch 2.13.0 from PyPI).
+#   - TorchRL 0.13.3 (LazyTensorStorage, stacked obs and next obs) in its own venv
+#     benchmarks/.venv-replay (torch 2.11.0 from PyPI, the project's pin). 0.13.3 is the
+#     newest TorchRL whose C++ extension (and tensordict 0.13's) links against torch
+#     2.11.0: 0.14.1's needs libtorch symbols that 2.11.0 does not export.
 # Floors: transitions/s >= 2x TorchRL's; memory per stored step <= 1.1x frame + vectors
 # and <= 1/5 of TorchRL's per transition.
 # Env: BENCH_CAPACITY (50000), BENCH_TORCHRL_CAPACITY (20000), BENCH_SECONDS (3),
@@ -18,10 +20,10 @@ cd "$(dirname "$0")/../.."
 cargo build --release -q -p mmrl-replay --example replay_bench --bin mmrl-replay
 
 venv=benchmarks/.venv-replay
-if ! "$venv/bin/python" -c "import torchrl" 2>/dev/null; then
-    echo "installing torch 2.13.0 + torchrl 0.14.1 into $venv (once)" >&2
+if ! "$venv/bin/python" -c "import torch, torchrl; assert torch.__version__.startswith('2.11.0') and torchrl.__version__.startswith('0.13.3')" 2>/dev/null; then
+    echo "installing torch 2.11.0 + torchrl 0.13.3 into $venv (once)" >&2
     python3 -m venv "$venv"
-    "$venv/bin/pip" install -q torch==2.13.0 torchrl==0.14.1
+    "$venv/bin/pip" install -q torch==2.11.0 torchrl==0.13.3 tensordict==0.13.0
 fi
 
 ours=$(target/release/examples/replay_bench)

@@ -114,3 +114,34 @@ fn a_bad_config_fails_before_any_process_starts_and_names_the_key() {
     }
     std::fs::remove_dir_all(&runs).ok();
 }
+
+#[test]
+fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
+    // 200 exploration steps for the run: each of two actors explores about 100 of its own
+    // steps (counting its own steps, each would explore 200).
+    let runs = std::env::temp_dir().join(format!("mmrl-launcher-explore-{}", std::process::id()));
+    let run_id = format!("launcher-explore-{}", std::process::id());
+    let out = Command::new(binary("mmrl"))
+        .arg("--test")
+        .args(["--actors", "2", "--set", "actor.exploration_steps=200", "--set", "replay.stats_period_s=0.5"])
+        .args(["--set", &format!("run.dir={:?}", runs.display().to_string()), "--set", &format!("run.id={run_id:?}")])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let field = |line: &str, key: &str| -> Option<u64> {
+        line.split_whitespace().find_map(|w| w.strip_prefix(&format!("{key}="))).and_then(|v| v.parse().ok())
+    };
+    for actor in 0..2 {
+        let log = std::fs::read_to_string(runs.join(&run_id).join("logs").join(format!("actor-{actor}.log"))).unwrap();
+        let log = support::strip_ansi(&log);
+        let line = log
+            .lines()
+            .find(|l| l.contains("actor/exploration_done"))
+            .unwrap_or_else(|| panic!("actor-{actor} never ended its uniform phase:\n{log}"));
+        let (run_steps, own_steps) = (field(line, "run_env_steps").unwrap(), field(line, "agent_steps").unwrap());
+        assert!(run_steps >= 200, "actor-{actor} ended at run step {run_steps}: {line}");
+        assert!(own_steps < 200, "actor-{actor} explored {own_steps} of its own steps, as if alone: {line}");
+    }
+    std::fs::remove_dir_all(&runs).ok();
+}

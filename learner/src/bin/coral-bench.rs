@@ -68,6 +68,29 @@ struct Cli {
     /// Run this one case in lock-step with a driver on stdin/stdout (see `lockstep`).
     #[arg(long)]
     lockstep: Option<String>,
+    /// `cpu` or `cuda:N` (`cuda` = `cuda:0`); a CUDA device this host's libtorch cannot
+    /// use is refused. The fixed batch is uploaded once; on CUDA every timer is read after
+    /// `tch::Cuda::synchronize`.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+/// `--device` resolved on this host, as the learner's `run.device` is (`cuda` = `cuda:0`).
+fn device_of(name: &str) -> anyhow::Result<Device> {
+    let name = if name == "cuda" { "cuda:0" } else { name };
+    let run = mmrl_learner::config::RunConfig { device: name.to_string(), ..Default::default() };
+    match run.tch_device_named()? {
+        None => anyhow::bail!("--device {name:?}: use cpu or cuda:N"),
+        Some(_) => Ok(run.tch_device()?),
+    }
+}
+
+/// Waits for the device's queued work (a no-op on the CPU), so that timers read after it
+/// cover the work, not only its launch.
+fn sync(device: Device) {
+    if let Device::Cuda(index) = device {
+        tch::Cuda::synchronize(index as i64);
+    }
 }
 
 /// One benchmark case: a size, a variant, its config and its observation sizes.
@@ -159,10 +182,12 @@ fn timed_update(
     agent: &mut CoralAgent,
     batch: &SequenceBatch,
     name: &str,
+    device: Device,
 ) -> anyhow::Result<(f64, f64)> {
     let start = Instant::now();
     let cpu_start = process_cpu_ms();
     let metrics = agent.update_sequences(batch)?;
+    sync(device);
     let wall = start.elapsed().as_secs_f64() * 1e3;
     let cpu = process_cpu_ms() - cpu_start;
     if let Some((key, value)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
@@ -171,26 +196,29 @@ fn timed_update(
     Ok((wall, cpu))
 }
 
-/// The agent and the fixed batch of a case.
-fn setup(case: &Case) -> anyhow::Result<(CoralAgent, SequenceBatch)> {
-    let agent = CoralAgent::new(&case.config, &case.dims, Device::Cpu, 1)?;
+/// The agent and the fixed batch of a case, both on `device`.
+fn setup(case: &Case, device: Device) -> anyhow::Result<(CoralAgent, SequenceBatch)> {
+    let agent = CoralAgent::new(&case.config, &case.dims, device, 1)?;
     tch::manual_seed(0);
     let (b, l) = (
         case.config.batch_size as i64,
         case.config.sequence_len as i64,
     );
-    Ok((agent, random_sequences(&case.dims, b, l)))
+    let batch = random_sequences(&case.dims, b, l).to_device(device);
+    sync(device);
+    Ok((agent, batch))
 }
 
 /// Lock-step mode for `coral_torch.py --lockstep`: warm up, print `ready`, then one
 /// timed update per `go` line read from stdin, answering `ms=<wall> cpu=<cpu>`, until
 /// EOF or `quit`. The driver alternates these with its own PyTorch updates, so each
 /// pair of updates meets the same load on a shared machine.
-fn lockstep(case: &Case) -> anyhow::Result<()> {
-    let (mut agent, batch) = setup(case)?;
+fn lockstep(case: &Case, device: Device) -> anyhow::Result<()> {
+    let (mut agent, batch) = setup(case, device)?;
     for _ in 0..case.warmup {
         agent.update_sequences(&batch)?;
     }
+    sync(device);
     let mut out = std::io::stdout().lock();
     writeln!(out, "ready")?;
     out.flush()?;
@@ -198,15 +226,15 @@ fn lockstep(case: &Case) -> anyhow::Result<()> {
         if line?.trim() != "go" {
             break;
         }
-        let (wall, cpu) = timed_update(&mut agent, &batch, &case.name)?;
+        let (wall, cpu) = timed_update(&mut agent, &batch, &case.name, device)?;
         writeln!(out, "ms={wall:.3} cpu={cpu:.3}")?;
         out.flush()?;
     }
     Ok(())
 }
 
-fn run_case(case: &Case) -> anyhow::Result<()> {
-    let (mut agent, batch) = setup(case)?;
+fn run_case(case: &Case, device: Device) -> anyhow::Result<()> {
+    let (mut agent, batch) = setup(case, device)?;
     let mut groups = BTreeMap::new();
     counts(&mut groups, "policy", agent.policy_vs());
     counts(&mut groups, "model", agent.model_vs());
@@ -230,10 +258,11 @@ fn run_case(case: &Case) -> anyhow::Result<()> {
     for _ in 0..case.warmup {
         agent.update_sequences(&batch)?;
     }
+    sync(device);
     let mut times = Vec::with_capacity(case.repeats);
     let mut cpu_times = Vec::with_capacity(case.repeats);
     for _ in 0..case.repeats {
-        let (wall, cpu) = timed_update(&mut agent, &batch, &case.name)?;
+        let (wall, cpu) = timed_update(&mut agent, &batch, &case.name, device)?;
         times.push(wall);
         cpu_times.push(cpu);
     }
@@ -244,9 +273,11 @@ fn run_case(case: &Case) -> anyhow::Result<()> {
     for _ in 0..case.repeats.div_ceil(2) {
         let start = Instant::now();
         let (_, features) = agent.update_model(&batch)?;
+        sync(device);
         let middle = Instant::now();
         let inputs = agent.sac_inputs(&batch, &features);
         agent.update_sac(&inputs)?;
+        sync(device);
         repr.push((middle - start).as_secs_f64() * 1e3);
         sac.push(middle.elapsed().as_secs_f64() * 1e3);
     }
@@ -289,15 +320,20 @@ fn main() -> anyhow::Result<()> {
             .iter()
             .find(|c| &c.name == name)
             .with_context(|| format!("no case {name} among --sizes x --variants"))?;
-        return lockstep(case);
+        return lockstep(case, device_of(&cli.device)?);
     }
+    let device = device_of(&cli.device)?;
     println!(
-        "threads={} torch_threads={}",
+        "threads={} torch_threads={} device={}",
         cli.threads,
-        tch::get_num_threads()
+        tch::get_num_threads(),
+        match device {
+            Device::Cuda(index) => format!("cuda:{index}"),
+            _ => "cpu".into(),
+        }
     );
     for case in &cases {
-        run_case(case).with_context(|| format!("case {}", case.name))?;
+        run_case(case, device).with_context(|| format!("case {}", case.name))?;
     }
     Ok(())
 }

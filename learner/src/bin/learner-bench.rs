@@ -36,6 +36,9 @@ struct Cli {
     /// use is refused. On CUDA every timer is read after `tch::Cuda::synchronize`.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Batch size of the paper config (256 in the paper; smaller for a quick check).
+    #[arg(long, default_value_t = 256)]
+    paper_batch: i64,
     /// Skip the CPU preset (its 24×24 task says little on a GPU).
     #[arg(long)]
     paper_only: bool,
@@ -110,16 +113,16 @@ fn main() -> anyhow::Result<()> {
     let dims = ObsDims { image: Some((9, 84, 84)), proprio: 42, state: 0, action: 9 };
     let mut agent = MerlAgent::new(&paper, &dims, device, 1)?;
     tch::manual_seed(0);
-    let batch = random_batch(&dims, 256, &paper.network.modalities);
+    let batch = random_batch(&dims, cli.paper_batch, &paper.network.modalities);
     let paper_ms = time_updates(&mut agent, &batch, 1, cli.paper_repeats, device)?;
-    println!("paper_update_ms={paper_ms:.1}");
+    println!("paper_update_ms={paper_ms:.1} paper_batch={}", cli.paper_batch);
     let images = batch.obs.image.as_ref().context("paper batch has images")?.to_device(device);
     let aug_ms = time_ms(20, device, || {
         let _ = augment::random_shift(&images, 4);
         let _ = augment::random_shift(&images, 4);
     });
     let float_images = images.to_kind(Kind::Float);
-    let shifts = augment::draw_shifts(256, 4, device);
+    let shifts = augment::draw_shifts(cli.paper_batch, 4, device);
     let grid_ms = time_ms(5, device, || {
         let _ = augment::shift_by_grid_sample(&float_images, &shifts, 4);
         let _ = augment::shift_by_grid_sample(&float_images, &shifts, 4);
@@ -127,7 +130,7 @@ fn main() -> anyhow::Result<()> {
     println!("paper_aug_ms={aug_ms:.2}");
     println!("paper_aug_share={:.4}", aug_ms / paper_ms);
     println!("paper_grid_sample_aug_ms={grid_ms:.2}");
-    let spec = BatchSpec { batch: 256, dims, modalities: paper.network.modalities.clone(), layout_hash: 1 };
+    let spec = BatchSpec { batch: cli.paper_batch as usize, dims, modalities: paper.network.modalities.clone(), layout_hash: 1 };
     let (header, bytes) = encode_arrays(&batch_arrays(&batch), 1);
     let parse_ms = time_ms(20, Device::Cpu, || {
         let _ = parse_transitions(&header, &bytes, &spec).map(|b| b.to_device(device));
