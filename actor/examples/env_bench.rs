@@ -170,7 +170,7 @@ fn gl_libs() -> Vec<String> {
     let mut found: Vec<String> = maps
         .lines()
         .filter_map(|l| l.split_whitespace().nth(5))
-        .filter(|p| p.starts_with('/') && KEYS.iter().any(|k| p.contains(k)))
+        .filter(|p| p.starts_with('/') && KEYS.iter().any(|k| p.rsplit('/').next().is_some_and(|name| name.contains(k))))
         .map(String::from)
         .collect();
     found.sort();

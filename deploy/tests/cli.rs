@@ -97,3 +97,25 @@ fn setup_installs_no_cuda_wheel_for_a_cpu_host_and_every_one_for_a_cuda_host() {
         }
     }
 }
+
+#[test]
+fn check_names_the_learner_device_and_warns_of_a_paper_size_agent_on_the_cpu() {
+    let learner = std::path::Path::new(MMRL).with_file_name("mmrl-learner");
+    let probe = Command::new(learner).arg("probe").output().unwrap();
+    let has_cuda = String::from_utf8_lossy(&probe.stdout).contains("cuda_available=true");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/merl-reach-duplo.toml");
+    let out = Command::new(MMRL).args([config, "--check"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    if has_cuda {
+        assert!(stdout.contains("mmrl: learner device: cuda:0 ("), "{stdout}");
+        assert!(!stdout.contains("warning:"), "{stdout}");
+    } else {
+        assert!(stdout.contains("mmrl: learner device: cpu\n"), "{stdout}");
+        assert!(stdout.contains("warning:") && stdout.contains("resolved to the CPU"), "{stdout}");
+    }
+    // A CPU preset on the CPU: no warning.
+    let small = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/merl-cartpole-cpu.toml");
+    let out = Command::new(MMRL).args([small, "--check"]).output().unwrap();
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("warning:"));
+}

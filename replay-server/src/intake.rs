@@ -83,6 +83,49 @@ impl<S> Intake<S> {
     }
 }
 
+/// Which step publisher speaks for each actor index: the newest one seen. A restarted
+/// actor gets a new publisher under the same index while steps of its killed predecessor
+/// may still be queued on the old one; `receive` hands out the two connections in any
+/// interleaving, so once the new publisher's first step (an episode's FIRST) has come,
+/// every later step of the old one would split episodes apart; and once the liveness
+/// check has closed a dead actor's episodes, its queued steps belong to no episode. Those
+/// are stale: dropped and counted (`replay/dropped_stale`), never inserted.
+#[derive(Debug)]
+pub struct Incarnations<P> {
+    current: BTreeMap<u32, P>,
+    retired: std::collections::HashSet<P>,
+}
+
+impl<P: Copy + Eq + std::hash::Hash> Default for Incarnations<P> {
+    fn default() -> Self {
+        Self { current: BTreeMap::new(), retired: std::collections::HashSet::new() }
+    }
+}
+
+impl<P: Copy + Eq + std::hash::Hash> Incarnations<P> {
+    /// Whether a step of `actor` from `publisher` may be inserted: yes from the actor's
+    /// current publisher or a new one (which replaces it), no from a replaced one.
+    pub fn admit(&mut self, actor: u32, publisher: P) -> bool {
+        if self.retired.contains(&publisher) {
+            return false;
+        }
+        if let Some(previous) = self.current.insert(actor, publisher)
+            && previous != publisher
+        {
+            self.retired.insert(previous);
+        }
+        true
+    }
+
+    /// The actor is gone (its node died and its open episodes were closed): whatever its
+    /// publisher still has queued is stale.
+    pub fn retire(&mut self, actor: u32) {
+        if let Some(publisher) = self.current.remove(&actor) {
+            self.retired.insert(publisher);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -145,5 +188,20 @@ mod tests {
         intake.pop();
         assert!(intake.has_room());
         assert_eq!(Intake::<u8>::new(0).capacity, 1);
+    }
+
+    #[test]
+    fn a_replaced_publisher_s_late_steps_are_stale() {
+        let mut who = Incarnations::default();
+        assert!(who.admit(0, 'a') && who.admit(0, 'a') && who.admit(1, 'x'));
+        // actor 0 restarted: its new publisher b replaces a.
+        assert!(who.admit(0, 'b'));
+        assert!(!who.admit(0, 'a'), "a's queued steps after b's first are stale");
+        assert!(who.admit(0, 'b') && who.admit(1, 'x'));
+        // and again.
+        assert!(who.admit(0, 'c') && !who.admit(0, 'b') && !who.admit(0, 'a'));
+        // actor 1 died (its episodes closed): its queued steps are stale, its restart's not.
+        who.retire(1);
+        assert!(!who.admit(1, 'x') && who.admit(1, 'y'));
     }
 }

@@ -23,6 +23,7 @@ use clap::Parser;
 use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_header};
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use iceoryx2::port::ReceiveError;
+use mmrl_replay::intake::Incarnations;
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
 use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED};
 use mmrl_shared::signals;
@@ -191,14 +192,15 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// Closes (as truncated) the open episodes of actors whose node (`actor-<index>`, see
-/// `mmrl-actor`) is no longer alive in the run. A restarted actor needs no help: its
-/// first step closes its old episode.
-fn close_dead_actors(ipc: &RunIpc, table: &Table) {
+/// `mmrl-actor`) is no longer alive in the run, and returns those actors (what their
+/// publishers still have queued is stale then). A restarted actor needs no help: its first
+/// step closes its old episode.
+fn close_dead_actors(ipc: &RunIpc, table: &Table) -> Vec<u32> {
     use iceoryx2::node::NodeView;
     use iceoryx2::prelude::{CallbackProgression, Node, NodeState};
     let open = table.actors_with_open_episodes();
     if open.is_empty() {
-        return;
+        return Vec::new();
     }
     let mut alive = std::collections::BTreeSet::new();
     let listed = Node::<mmrl_shared::ipc::Service>::list(ipc.node().config(), |state| {
@@ -212,8 +214,9 @@ fn close_dead_actors(ipc: &RunIpc, table: &Table) {
         CallbackProgression::Continue
     });
     if listed.is_err() {
-        return;
+        return Vec::new();
     }
+    let mut gone = Vec::new();
     for actor in open {
         if !alive.contains(&actor) {
             let closed = table.close_actor(actor);
@@ -222,8 +225,10 @@ fn close_dead_actors(ipc: &RunIpc, table: &Table) {
                 episodes = closed,
                 "actor is gone; its open episodes end as truncated"
             );
+            gone.push(actor);
         }
     }
+    gone
 }
 
 /// A request held until the limiter lets it through or its deadline passes.
@@ -271,6 +276,8 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
     // Received steps not yet inserted (borrowed, no copy), and whether the limiter is
     // holding the intake back.
     let mut intake = Intake::new(STEPS_MAX_BORROWED * limits.step_publishers());
+    let mut incarnations = Incarnations::default();
+    let mut stale_dropped = 0u64;
     let mut held = false;
     let mut pending: Vec<Pending<_>> = Vec::new();
     let max_pending = config.prefetch.max(1) * 4;
@@ -310,6 +317,19 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
                 }
             }
             let Some((actor, step)) = intake.pop() else { break };
+            if !incarnations.admit(actor, step.header().publisher_id()) {
+                if stale_dropped == 0 || stale_dropped.is_power_of_two() {
+                    tracing::warn!(
+                        actor,
+                        dropped = stale_dropped + 1,
+                        "replay/dropped_stale: a step still queued by a dead or replaced publisher \
+                         of this actor (it restarted); dropped"
+                    );
+                }
+                stale_dropped += 1;
+                progressed = true;
+                continue;
+            }
             match table.insert_with_timeout(step.user_header(), step.payload(), Duration::ZERO) {
                 Ok(_) => {
                     progressed = true;
@@ -423,12 +443,14 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
         // Dead actors: their open episodes end as truncated.
         if last_liveness.elapsed() >= Duration::from_secs(1) {
             last_liveness = Instant::now();
-            close_dead_actors(&ipc, table);
+            for actor in close_dead_actors(&ipc, table) {
+                incarnations.retire(actor);
+            }
         }
 
         // Stats.
         if last_stats.0.elapsed() >= stats_period {
-            let stats = ReplayStats { pending_requests: pending.len() as u64, ..table.stats() };
+            let stats = ReplayStats { pending_requests: pending.len() as u64, stale_dropped, ..table.stats() };
             let seconds = last_stats.0.elapsed().as_secs_f64();
             let _ = stats_publisher.send_copy(stats);
             let dropped: Vec<String> = (0..stats.rejected_by_reason.len())

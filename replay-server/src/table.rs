@@ -1353,6 +1353,7 @@ impl Table {
             rejected: c.rejected.iter().sum(),
             rejected_by_reason: c.rejected,
             pending_requests: 0,
+            stale_dropped: 0,
         }
     }
 

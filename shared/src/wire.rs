@@ -651,6 +651,9 @@ pub struct ReplayStats {
     pub rejected_by_reason: [u64; 16],
     /// Sample requests the server holds now (waiting for the limiter or queued).
     pub pending_requests: u64,
+    /// Steps dropped because they came from a replaced publisher of their actor (a killed
+    /// actor's queued steps that arrived after its restart's first step).
+    pub stale_dropped: u64,
 }
 
 /// Event ids on the `control` service.

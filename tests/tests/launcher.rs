@@ -117,13 +117,15 @@ fn a_bad_config_fails_before_any_process_starts_and_names_the_key() {
 
 #[test]
 fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
-    // 200 exploration steps for the run: each of two actors explores about 100 of its own
-    // steps (counting its own steps, each would explore 200).
+    // 1600 exploration steps for the run: each of two actors explores about 800 of its own
+    // steps (counting its own steps, each would explore 1600). The learner's 2200 updates
+    // keep the run going well past them.
     let runs = std::env::temp_dir().join(format!("mmrl-launcher-explore-{}", std::process::id()));
     let run_id = format!("launcher-explore-{}", std::process::id());
     let out = Command::new(binary("mmrl"))
         .arg("--test")
-        .args(["--actors", "2", "--set", "actor.exploration_steps=200", "--set", "replay.stats_period_s=0.5"])
+        .args(["--actors", "2", "--set", "actor.exploration_steps=1600", "--set", "replay.stats_period_s=0.5"])
+        .args(["--set", "learner.run.max_updates=2200"])
         .args(["--set", &format!("run.dir={:?}", runs.display().to_string()), "--set", &format!("run.id={run_id:?}")])
         .output()
         .unwrap();
@@ -140,8 +142,8 @@ fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
             .find(|l| l.contains("actor/exploration_done"))
             .unwrap_or_else(|| panic!("actor-{actor} never ended its uniform phase:\n{log}"));
         let (run_steps, own_steps) = (field(line, "run_env_steps").unwrap(), field(line, "agent_steps").unwrap());
-        assert!(run_steps >= 200, "actor-{actor} ended at run step {run_steps}: {line}");
-        assert!(own_steps < 200, "actor-{actor} explored {own_steps} of its own steps, as if alone: {line}");
+        assert!(run_steps >= 1600, "actor-{actor} ended at run step {run_steps}: {line}");
+        assert!(own_steps < 1300, "actor-{actor} explored {own_steps} of its own steps, as if alone: {line}");
     }
     std::fs::remove_dir_all(&runs).ok();
 }
