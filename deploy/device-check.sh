@@ -45,7 +45,8 @@
 # Env: DEVICE_CHECK_BUDGET_S (480), DEVICE_CHECK_RUN_S (240: the launcher run), DEVICE_CHECK_ACTORS
 # (14), DEVICE_CHECK_THREADS (4: libtorch threads of both update benchmarks),
 # DEVICE_CHECK_PYTHON (python3: the machine's PyTorch), DEVICE_CHECK_DRY_PYTHON (the dry run's
-# PyTorch: none by default, so that side is `na` there; the scripts are still byte-compiled).
+# PyTorch: none by default, so that side is `na` there; the scripts are still byte-compiled),
+# DEVICE_CHECK_NO_STOP=1 (go on after a CUDA probe that failed: tests this script off-GPU).
 set -uo pipefail
 export RUST_BACKTRACE=0  # errors print their cause chain; a backtrace would push it out of the tail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -131,7 +132,7 @@ steps() {
     if ! timed 1500 bundle.log deploy/device-bundle.sh "${bundle_args[@]}"; then
       echo "device-check: the bundle could not be built or is too large (see above)"; return 1
     fi
-    grep -E "^(archive|bundle folder|working tree|together):" "$logs/bundle.log" | sed 's/^/   /'
+    grep -E "^(archive|bundle folder|working tree[^:]*|together):" "$logs/bundle.log" | sed 's/^/   /'
     t0=$(date +%s)  # the dry run's 2 minutes start after the (cached) bundle
   fi
   step "0. unpack $archive"
@@ -216,7 +217,9 @@ steps() {
   timeout 60 env ${pre:+LD_PRELOAD="$pre"} "$B/mmrl-learner" probe > "$logs/probe.txt" 2>&1
   sed 's/^/   probe: /' "$logs/probe.txt"
   R[gpu]="$(sed -n 's/^device\.0=//p' "$logs/probe.txt" | tr ' ' '_')"; R[gpu]="${R[gpu]:-na}"
-  if [ "$dry" = 0 ] && ! grep -q "^cuda_available=true" "$logs/probe.txt"; then
+  if [ "$dry" = 0 ] && ! grep -q "^cuda_available=true" "$logs/probe.txt" && [ "${DEVICE_CHECK_NO_STOP:-0}" = 1 ]; then
+    note "probe: no CUDA; going on (DEVICE_CHECK_NO_STOP=1: a test of this script off the GPU machine)"
+  elif [ "$dry" = 0 ] && ! grep -q "^cuda_available=true" "$logs/probe.txt"; then
     echo "device-check: STOP: mmrl-learner probe does not report cuda_available=true. ldd of the learner (LD_PRELOAD=$pre):"
     env ${pre:+LD_PRELOAD="$pre"} ldd "$B/mmrl-learner" 2>&1 | sed 's/^/   | /'
     nvidia-smi -L 2>&1 | sed 's/^/   nvidia-smi: /'
@@ -272,23 +275,26 @@ steps() {
 
   local case=paper_v; [ "$dry" = 1 ] && case=cpu_v
   step "2b. V-CoRAL full update, $([ "$dry" = 1 ] && echo "CPU preset (16 x 16; dry run)" || echo "paper sizes (32 x 32)"), $dev: tch vs PyTorch"
-  if timed 30 coral-dump.log "$B/coral-bench" "${coral_args[@]}" --dump-configs "$work/coral.json" &&
-     timed 150 coral-tch.log env ${pre:+LD_PRELOAD="$pre"} "$B/coral-bench" "${coral_args[@]}" --device "$dev"; then
-    R[coral_tch_ms]="$(kv "${case}_update_ms" "$logs/coral-tch.log")"; R[coral_tch_ms]="${R[coral_tch_ms]:-na}"
-    grep -v "_params=" "$logs/coral-tch.log" | sed 's/^/   tch:     /'
-    if [ -n "$torch_py" ] && timed 150 coral-torch.log env PYTHONUNBUFFERED=1 "$torch_py" -W ignore \
+  if timed 30 coral-dump.log "$B/coral-bench" "${coral_args[@]}" --dump-configs "$work/coral.json"; then
+    if timed 150 coral-tch.log env ${pre:+LD_PRELOAD="$pre"} "$B/coral-bench" "${coral_args[@]}" --device "$dev"; then
+      R[coral_tch_ms]="$(kv "${case}_update_ms" "$logs/coral-tch.log")"; R[coral_tch_ms]="${R[coral_tch_ms]:-na}"
+      grep -v "_params=" "$logs/coral-tch.log" | sed 's/^/   tch:     /'
+    fi
+    if [ -z "$torch_py" ]; then
+      note "PyTorch side skipped: no python with an importable torch here"
+    elif timed 150 coral-torch.log env PYTHONUNBUFFERED=1 "$torch_py" -W ignore \
          "$dest/.venv/mmrl-device/py/coral_torch.py" --threads "${coral_args[1]}" --device "$dev" --configs "$work/coral.json"; then
       grep -v "_params=" "$logs/coral-torch.log" | sed 's/^/   pytorch: /'
-      if [ "$(kv "${case}_params" "$logs/coral-tch.log")" != "$(kv "${case}_params" "$logs/coral-torch.log")" ]; then
+      local tp pp
+      tp="$(kv "${case}_params" "$logs/coral-tch.log")"; pp="$(kv "${case}_params" "$logs/coral-torch.log")"
+      if [ -n "$tp" ] && [ "$tp" != "$pp" ]; then
         note "FAILED: parameter counts differ (the two sides do not build the same networks):"
-        note "  tch:     $(kv "${case}_params" "$logs/coral-tch.log")"
-        note "  pytorch: $(kv "${case}_params" "$logs/coral-torch.log")"
+        note "  tch:     $tp"
+        note "  pytorch: $pp"
       else
         R[coral_torch_ms]="$(kv "${case}_update_ms" "$logs/coral-torch.log")"; R[coral_torch_ms]="${R[coral_torch_ms]:-na}"
-        note "parameter counts equal ($(kv "${case}_params_total" "$logs/coral-tch.log"))"
+        [ -n "$tp" ] && note "parameter counts equal ($(kv "${case}_params_total" "$logs/coral-tch.log"))"
       fi
-    elif [ -z "$torch_py" ]; then
-      note "PyTorch side skipped: no python with an importable torch here"
     fi
   fi
   R[coral_ratio]="$(ratio "${R[coral_torch_ms]}" "${R[coral_tch_ms]}")"
@@ -343,7 +349,7 @@ import json, sys
 from pathlib import Path
 logs, driver, n, at, mesa = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), sys.argv[5]
 want = "nvidia" if driver == "nvidia" else "llvmpipe"
-rates, problems, libs = [], [], set()
+rates, problems, libs, late = [], [], set(), []
 for i in range(1, n + 1):
     text = (logs / f"jaco-{driver}-{n}-{i}.json").read_text().strip()
     if not text:
@@ -356,11 +362,13 @@ for i in range(1, n + 1):
     if driver != "nvidia" and not any(mesa in p for p in r.get("gl_libs", []) if "swrast" in p):
         problems.append(f"process {i} did not load the bundle's Mesa ({mesa})")
     rates.append(r["env_steps_per_s"])
+    late.append(max(0.0, r.get("start_unix", at) - at))
 if problems or len(rates) < n:
     print("na " + "; ".join(problems))
 else:
     per = " ".join(f"{x:.0f}" for x in rates)
-    print(f"{sum(rates):.1f} per process: {per}; libs: {', '.join(sorted(p.rsplit('/', 1)[-1] for p in libs))}")
+    print(f"{sum(rates):.1f} per process: {per}; latest start {max(late):.2f} s after the common one; "
+          f"libs: {', '.join(sorted(p.rsplit('/', 1)[-1] for p in libs))}")
 EOF
 )"
   if [ "$failed" -gt 0 ]; then

@@ -8,8 +8,8 @@
 //!        [seconds per measurement] [task ...]
 //!
 //! `--quick` measures only the env step with pixels (physics + 84x84 render + proprio) for
-//! the given seconds and prints {"task", "env_steps_per_s", "steps", "seconds", "renderers",
-//! "gl_libs"}: `renderers` are the GL drivers this process loaded (`nvidia`, `llvmpipe`),
+//! the given seconds and prints {"task", "env_steps_per_s", "steps", "seconds", "start_unix",
+//! "renderers", "gl_libs"}: `renderers` are the GL drivers this process loaded (`nvidia`, `llvmpipe`),
 //! `gl_libs` the EGL/GL/LLVM files it mapped, so a run shows which driver it measured
 //! (deploy/device-check.sh runs N of these side by side). `--render-device` restricts EGL
 //! to one driver as `actor.render_device` does; where `__EGL_VENDOR_LIBRARY_FILENAMES` is
@@ -200,6 +200,7 @@ fn quick(task: &str, budget: Duration, start_at: Option<f64>) -> anyhow::Result<
             std::thread::sleep(Duration::from_secs_f64(at - now));
         }
     }
+    let start_unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs_f64();
     let start = Instant::now();
     let mut n = 0u64;
     while start.elapsed() < budget || n < 5 {
@@ -214,6 +215,7 @@ fn quick(task: &str, budget: Duration, start_at: Option<f64>) -> anyhow::Result<
             "env_steps_per_s": n as f64 / elapsed,
             "steps": n,
             "seconds": elapsed,
+            "start_unix": start_unix,
             "renderers": mmrl_actor::render::loaded_renderers(),
             "gl_libs": gl_libs(),
         })

@@ -382,6 +382,11 @@ pub fn select_render_device(device: RenderDevice) -> Result<(), String> {
         RenderDevice::Nvidia => "nvidia",
         RenderDevice::Llvmpipe => "mesa",
     };
+    // A vendor file chosen by the environment already (a carried Mesa, say) names the
+    // driver's own file: keep it when it is that driver's.
+    if std::env::var("__EGL_VENDOR_LIBRARY_FILENAMES").is_ok_and(|f| f.contains(driver)) {
+        return Ok(());
+    }
     let file = egl_vendor_file(driver).ok_or_else(|| {
         format!("actor.render_device = {device:?}: no {driver} EGL vendor file in {}", EGL_VENDOR_DIRS.join(", "))
     })?;
