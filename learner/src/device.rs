@@ -90,6 +90,26 @@ pub fn gpu_sized(agent: &AgentConfig) -> bool {
     }
 }
 
+/// A device named on a command line (the benchmarks' `--device`): `cpu`, `cuda` (=
+/// `cuda:0`) or `cuda:N`, resolved on this host as `run.device` is (a CUDA device the host
+/// lacks is refused).
+pub fn parse_device(name: &str) -> Result<tch::Device, ConfigError> {
+    let name = if name == "cuda" { "cuda:0" } else { name };
+    let run = RunConfig { device: name.to_string(), ..Default::default() };
+    match run.tch_device_named()? {
+        None => Err(ConfigError::Invalid(format!("--device {name:?}: use cpu or cuda:N"))),
+        Some(_) => resolve(&run, &DeviceReport::probe()),
+    }
+}
+
+/// Waits for the device's queued work (a no-op on the CPU), so that a timer read after it
+/// covers the work, not only its launch.
+pub fn synchronize(device: tch::Device) {
+    if let tch::Device::Cuda(index) = device {
+        tch::Cuda::synchronize(index as i64);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -128,6 +148,15 @@ mod tests {
         assert!(report.to_lines().starts_with(&format!("cuda_available={}", report.cuda_available)));
         if !report.cuda_available {
             assert_eq!(report.device_count, 0);
+        }
+    }
+
+    #[test]
+    fn command_line_devices_parse() {
+        assert_eq!(parse_device("cpu").unwrap(), tch::Device::Cpu);
+        assert!(parse_device("auto").is_err() && parse_device("tpu").is_err());
+        if !tch::Cuda::is_available() {
+            assert!(parse_device("cuda").unwrap_err().to_string().contains("no CUDA device"));
         }
     }
 

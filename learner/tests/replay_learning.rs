@@ -142,7 +142,7 @@ fn merl_learns_from_a_real_replay_server() {
         "capacity = 20000\nbyte_budget = 268435456\nn_step = 3\nworkers = 1\nstats_period_s = 0.5\n\
          [rate_limiter]\nmin_size_to_sample = 1000\n",
     );
-    let (run_id, dir, task, spec) = (run.run_id.clone(), run.dir.clone(), run.task.clone(), run.spec);
+    let (run_id, dir, task, spec) = (run.run_id.clone(), run.dir.clone(), run.task, run.spec);
     let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/merl-cpu.toml");
     let mut config = LearnerConfig::from_file(&preset).unwrap();
     config.run.threads = 1;

@@ -75,22 +75,14 @@ struct Cli {
     device: String,
 }
 
-/// `--device` resolved on this host, as the learner's `run.device` is (`cuda` = `cuda:0`).
+/// `--device` resolved on this host ([`mmrl_learner::device::parse_device`]).
 fn device_of(name: &str) -> anyhow::Result<Device> {
-    let name = if name == "cuda" { "cuda:0" } else { name };
-    let run = mmrl_learner::config::RunConfig { device: name.to_string(), ..Default::default() };
-    match run.tch_device_named()? {
-        None => anyhow::bail!("--device {name:?}: use cpu or cuda:N"),
-        Some(_) => Ok(run.tch_device()?),
-    }
+    Ok(mmrl_learner::device::parse_device(name)?)
 }
 
-/// Waits for the device's queued work (a no-op on the CPU), so that timers read after it
-/// cover the work, not only its launch.
+/// Waits for the device's queued work ([`mmrl_learner::device::synchronize`]).
 fn sync(device: Device) {
-    if let Device::Cuda(index) = device {
-        tch::Cuda::synchronize(index as i64);
-    }
+    mmrl_learner::device::synchronize(device);
 }
 
 /// One benchmark case: a size, a variant, its config and its observation sizes.

@@ -44,14 +44,9 @@ struct Cli {
     paper_only: bool,
 }
 
-/// `--device` resolved on this host, as the learner's `run.device` is (`cuda` = `cuda:0`).
+/// `--device` resolved on this host ([`mmrl_learner::device::parse_device`]).
 fn device_of(name: &str) -> anyhow::Result<Device> {
-    let name = if name == "cuda" { "cuda:0" } else { name };
-    let run = mmrl_learner::config::RunConfig { device: name.to_string(), ..Default::default() };
-    match run.tch_device_named()? {
-        None => anyhow::bail!("--device {name:?}: use cpu or cuda:N"),
-        Some(_) => Ok(run.tch_device()?),
-    }
+    Ok(mmrl_learner::device::parse_device(name)?)
 }
 
 /// `cpu` or `cuda:N`.
@@ -67,10 +62,9 @@ fn median(mut values: Vec<f64>) -> f64 {
     values[values.len() / 2]
 }
 
+/// Waits for the device's queued work ([`mmrl_learner::device::synchronize`]).
 fn sync(device: Device) {
-    if let Device::Cuda(index) = device {
-        tch::Cuda::synchronize(index as i64);
-    }
+    mmrl_learner::device::synchronize(device);
 }
 
 fn time_updates(agent: &mut MerlAgent, batch: &mmrl_learner::batch::Batch, warmup: usize, repeats: usize, device: Device) -> anyhow::Result<f64> {
