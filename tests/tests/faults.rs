@@ -490,15 +490,17 @@ fn torn_and_corrupted_checkpoints_are_refused_and_the_previous_ones_used() {
 fn a_full_disk_while_checkpointing_is_reported_the_run_goes_on_and_the_last_good_checkpoints_stay() {
     // Both checkpoint folders on their own small tmpfs, in a private mount namespace of
     // the run (`unshare --mount`: the mounts vanish with its last process). The replay's
-    // 1 MiB fill within seconds; the learner's hold two of its 1.5 MB checkpoints (latest
-    // and previous) but not a third.
+    // 4 MiB fill within seconds (its first checkpoint, of the steps of the first second,
+    // must fit: 1 MiB was too small once the learner's prefetching let the actors insert
+    // more in that second); the learner's hold two of its 1.5 MB checkpoints (latest and
+    // previous) but not a third.
     let (run_id, root) = Launch::unique("disk-full");
     let dir = root.join(&run_id);
     for sub in ["replay", "checkpoints"] {
         std::fs::create_dir_all(dir.join(sub)).expect("mkdir");
     }
     let script = r#"set -e
-mount -t tmpfs -o size=1m mmrl-test-full "$RUN/replay"
+mount -t tmpfs -o size=4m mmrl-test-full "$RUN/replay"
 mount -t tmpfs -o size=3800k mmrl-test-full "$RUN/checkpoints"
 set +e
 "$@"
