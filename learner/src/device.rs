@@ -21,7 +21,8 @@ impl DeviceReport {
     pub fn probe() -> Self {
         let cuda_available = tch::Cuda::is_available();
         let device_count = if cuda_available { usize::try_from(tch::Cuda::device_count()).unwrap_or(0) } else { 0 };
-        let listed = gpu_names();
+        // Names only where there are devices to name (no `nvidia-smi` run on a CPU host).
+        let listed = if device_count > 0 { gpu_names() } else { Vec::new() };
         let names = (0..device_count).map(|i| listed.get(i).cloned().unwrap_or_else(|| "unknown".into())).collect();
         DeviceReport { cuda_available, device_count, names }
     }
