@@ -153,11 +153,9 @@ impl std::fmt::Debug for CoralPolicy {
 /// builds its CoRAL agent), proprio, state, and |A| (the net has 2|A| outputs itself).
 pub fn frame_dims(spec: &EnvSpec) -> ObsDims {
     ObsDims {
-        image: Some((
-            i64::from(spec.image_channels),
-            i64::from(spec.image_height),
-            i64::from(spec.image_width),
-        )),
+        image: spec.has_image().then(|| {
+            (i64::from(spec.image_channels), i64::from(spec.image_height), i64::from(spec.image_width))
+        }),
         ..ObsDims::from_spec(spec)
     }
 }

@@ -84,6 +84,9 @@ pub struct Occlusions<E> {
 impl<E: Env> Occlusions<E> {
     /// Wraps `inner`.
     pub fn new(inner: E, config: OcclusionConfig) -> Result<Self, EnvError> {
+        if !inner.spec().has_image() {
+            return Err(EnvError::Config("the occluders need pixels on (the task has no image)".into()));
+        }
         let [r0, r1] = config.radius;
         let [s0, s1] = config.speed;
         if !(r0 > 0.0 && r0 <= r1 && r1 <= 1.0 && s0 >= 0.0 && s0 <= s1 && s1 < 1.0) {
@@ -607,7 +610,11 @@ mod tests {
         let e = Occlusions::new(cheetah(), OcclusionConfig { radius: [0.3, 0.1], ..Default::default() }).unwrap_err();
         assert!(e.to_string().contains("radius"), "{e}");
         let blind = DmcEnv::new("dmc/cheetah-run", &DmcConfig::without_pixels()).unwrap();
+        assert!(!blind.spec().has_image(), "no pixels, no image modality");
         let e = DistractingBackground::new(blind, BackgroundConfig::default()).unwrap_err();
+        assert!(e.to_string().contains("pixels"), "{e}");
+        let blind = DmcEnv::new("dmc/cheetah-run", &DmcConfig::without_pixels()).unwrap();
+        let e = Occlusions::new(blind, OcclusionConfig::default()).unwrap_err();
         assert!(e.to_string().contains("pixels"), "{e}");
     }
 }

@@ -765,7 +765,7 @@ fn run_eval(
         for episode in 0..config.eval.episodes {
             let seed = episode_seed(config.actor.seed ^ 0xe5a1, who.index, episode as usize, round);
             let mut t = env.reset(seed)?;
-            let keep_frames = episode == 0 && who.run_dir.is_some() && !random_round;
+            let keep_frames = episode == 0 && who.run_dir.is_some() && !random_round && env.spec().has_image();
             let (mut total, mut success, mut length) = (0.0, false, 0u32);
             let mut prev_action = vec![0.0f32; env.spec().action_size as usize];
             while !t.last() && !stopped(stop) {
@@ -990,8 +990,10 @@ modalities = ["image", "proprio"]
         assert!(matches!(config.policy, PolicyConfig::Feedforward { exploration: Exploration::TanhGaussian { .. }, .. }));
         let env = make_env(&config.env).unwrap();
         let spec = *env.spec();
+        assert!(!spec.has_image(), "pixels off: no image modality");
         let mut policy = Policy::new(&config.policy, &spec).unwrap();
         let (stack, step) = (env_stack(&spec), time_step(&spec, 0.3, 0.1));
+        assert!(stack.is_empty() && step.frame.is_empty());
         let prev = vec![0.0; spec.action_size as usize];
         let obs = [Observation { stack: &stack, step: &step, prev_action: &prev }];
         let act = policy.act(&obs).unwrap();

@@ -783,6 +783,9 @@ pub async fn run(run: Run) -> Result<bool> {
     let replay = monitor.replay.unwrap_or_default();
     let nonempty = |dir: &Path| std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
     let metrics_rows = std::fs::read_to_string(run.dir.join("metrics.csv")).map_or(0, |t| t.lines().count());
+    // A task without an image modality renders nothing, so it has no video to write.
+    let has_image = mmrl_shared::spec_file::SpecFile::read(&run.spec_path()).map(|spec| spec.has_image()).unwrap_or(true);
+    let video = run.dir.join("videos").join("eval.gif").is_file();
     let checks = [
         ("all processes started and stayed up (no restart)", procs.iter().all(|p| p.restarts == 0)),
         ("steps stored in the replay", replay.inserts > 0 && replay.size > 0),
@@ -791,7 +794,7 @@ pub async fn run(run: Run) -> Result<bool> {
         ("weight versions reached the actors", monitor.max_train_version >= 1),
         ("random-policy baseline evaluated", monitor.eval_points.iter().any(|p| p.version == 0)),
         ("evaluation of learned weights reported", monitor.eval_points.iter().any(|p| p.version > 0)),
-        ("eval video written", run.dir.join("videos").join("eval.gif").is_file()),
+        (if has_image { "eval video written" } else { "no eval video (the task has no image)" }, video == has_image),
         ("learning curve plotted", run.dir.join("plots").join("learning_curve.png").is_file()),
         ("learner checkpoint written", nonempty(&run.dir.join("checkpoints"))),
         ("replay checkpoint written", nonempty(&run.dir.join("replay"))),

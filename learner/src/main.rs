@@ -95,8 +95,7 @@ fn build_agent(
         AgentConfig::SacState(sac) => Box::new(SacAgent::new(sac, dims, device, seed).context("building the SAC agent")?),
         AgentConfig::Coral(coral) => {
             // The RSSM takes single frames (the replay's sequences carry no stacks).
-            let (stacked, h, w) = dims.image.unwrap_or((3, 64, 64));
-            let frame = ObsDims { image: Some((stacked / frame_stack.max(1), h, w)), ..*dims };
+            let frame = ObsDims { image: dims.image.map(|(stacked, h, w)| (stacked / frame_stack.max(1), h, w)), ..*dims };
             Box::new(CoralAgent::new(coral, &frame, device, seed).context("building the CoRAL agent")?)
         }
     })
@@ -204,7 +203,7 @@ fn main() -> anyhow::Result<()> {
             let sequence_spec = agent.sequence_len().map(|len| SequenceSpec {
                 batch,
                 len,
-                dims: ObsDims { image: Some((i64::from(spec.image_channels), dims.image.map_or(0, |d| d.1), dims.image.map_or(0, |d| d.2))), ..dims },
+                dims: ObsDims { image: dims.image.map(|(_, h, w)| (i64::from(spec.image_channels), h, w)), ..dims },
                 modalities: modalities.clone(),
                 layout_hash: spec.layout_hash,
             });

@@ -24,6 +24,9 @@ pub const DEFAULT_PREFETCH: usize = 2;
 /// Largest action vector any task uses (humanoid: 21, Jaco: 9), rounded up.
 pub const MAX_ACTION: usize = 32;
 
+/// The image size `(channels, height, width)` of a task without an image modality.
+pub const NO_IMAGE: (u32, u32, u32) = (0, 0, 0);
+
 /// Length of the fixed task-name field of [`EnvSpec`].
 pub const TASK_NAME_LEN: usize = 48;
 
@@ -36,11 +39,12 @@ pub const TASK_NAME_LEN: usize = 48;
 pub struct EnvSpec {
     /// [`SCHEMA_VERSION`] of the writer.
     pub schema_version: u32,
-    /// Colour channels of one frame (3 for RGB).
+    /// Colour channels of one frame (3 for RGB); 0 when the task has no image modality
+    /// (then height and width are 0 too, and no frame is rendered, stored or sent).
     pub image_channels: u32,
-    /// Frame height in pixels.
+    /// Frame height in pixels (0: no image).
     pub image_height: u32,
-    /// Frame width in pixels.
+    /// Frame width in pixels (0: no image).
     pub image_width: u32,
     /// Length of the proprioceptive vector.
     pub proprio_size: u32,
@@ -77,6 +81,8 @@ pub enum SpecError {
     TaskNameTooLong(String),
     #[error("{field} must be at least 1")]
     Zero { field: &'static str },
+    #[error("image {channels}x{height}x{width} is neither a frame (every size at least 1) nor no image (every size 0)")]
+    PartialImage { channels: u32, height: u32, width: u32 },
 }
 
 /// The plain parameters of an [`EnvSpec`], for building one.
@@ -84,7 +90,7 @@ pub enum SpecError {
 pub struct EnvSpecParams<'a> {
     /// Task name (`dmc/cheetah-run`).
     pub task: &'a str,
-    /// Colour channels, height, width of one frame.
+    /// Colour channels, height, width of one frame; [`NO_IMAGE`] for a task without one.
     pub image: (u32, u32, u32),
     /// Proprio vector length.
     pub proprio_size: u32,
@@ -121,10 +127,11 @@ impl EnvSpec {
             return Err(SpecError::TaskNameTooLong(params.task.to_string()));
         }
         let (image_channels, image_height, image_width) = params.image;
+        let zeros = [image_channels, image_height, image_width].iter().filter(|&&size| size == 0).count();
+        if zeros != 0 && zeros != 3 {
+            return Err(SpecError::PartialImage { channels: image_channels, height: image_height, width: image_width });
+        }
         for (field, value) in [
-            ("image_channels", image_channels),
-            ("image_height", image_height),
-            ("image_width", image_width),
             ("frame_stack", params.frame_stack),
             ("action_size", size as u32),
         ] {
@@ -195,7 +202,12 @@ impl EnvSpec {
         &self.action_high[..(self.action_size as usize).min(MAX_ACTION)]
     }
 
-    /// Bytes of one frame (C × H × W u8).
+    /// Whether the task has an image modality (a spec without one has a 0×0×0 frame).
+    pub fn has_image(&self) -> bool {
+        self.frame_bytes() > 0
+    }
+
+    /// Bytes of one frame (C × H × W u8; 0 without an image modality).
     pub fn frame_bytes(&self) -> usize {
         self.image_channels as usize * self.image_height as usize * self.image_width as usize
     }
@@ -210,13 +222,15 @@ impl std::fmt::Display for EnvSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "EnvSpec {{ task: {:?}, schema: v{}, image: {}x{}x{}, proprio: {}, state: {}, \
+            "EnvSpec {{ task: {:?}, schema: v{}, image: {}, proprio: {}, state: {}, \
              action: {} in {:?}..{:?}, frame_stack: {}, layout_hash: {:#018x} }}",
             self.task_name(),
             self.schema_version,
-            self.image_channels,
-            self.image_height,
-            self.image_width,
+            if self.has_image() {
+                format!("{}x{}x{}", self.image_channels, self.image_height, self.image_width)
+            } else {
+                "none".to_string()
+            },
             self.proprio_size,
             self.state_size,
             self.action_size,
@@ -760,6 +774,33 @@ mod tests {
                 field: "frame_stack"
             })
         );
+    }
+
+    #[test]
+    fn a_spec_without_an_image_has_no_frame_bytes_and_a_partial_image_is_refused() {
+        let mut params = EnvSpecParams {
+            task: "dmc/cartpole-swingup",
+            image: NO_IMAGE,
+            proprio_size: 2,
+            state_size: 3,
+            action_low: &[-1.0],
+            action_high: &[1.0],
+            frame_stack: 3,
+        };
+        let blind = EnvSpec::new(&params).unwrap();
+        assert!(!blind.has_image());
+        assert_eq!(blind.frame_bytes(), 0);
+        let layout = blind.step_layout();
+        assert_eq!((layout.frame_len, layout.proprio_offset, layout.total), (0, 0, 4 * (2 + 3 + 1)));
+        assert!(blind.to_string().contains("image: none"), "{blind}");
+        params.image = (3, 8, 8);
+        let seeing = EnvSpec::new(&params).unwrap();
+        assert!(seeing.has_image());
+        assert_ne!(blind.layout_hash, seeing.layout_hash, "an image-less spec is another layout");
+        params.image = (3, 0, 8);
+        let err = EnvSpec::new(&params).unwrap_err();
+        assert_eq!(err, SpecError::PartialImage { channels: 3, height: 0, width: 8 });
+        assert!(err.to_string().contains("3x0x8"), "{err}");
     }
 
     #[test]

@@ -147,3 +147,42 @@ fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
     }
     std::fs::remove_dir_all(&runs).ok();
 }
+
+#[test]
+fn a_run_without_an_image_modality_renders_stores_and_sends_no_frame() {
+    // A state agent (proprio + privileged state) on a task with pixels off: the spec says
+    // "no image", the actors load no GL driver, the replay stores only the vectors and the
+    // learner trains on batches whose image arrays are empty.
+    let runs = std::env::temp_dir().join(format!("mmrl-launcher-blind-{}", std::process::id()));
+    let run_id = format!("launcher-blind-{}", std::process::id());
+    let out = Command::new(binary("mmrl"))
+        .arg("--test")
+        .args(["--set", "env.dmc.pixels=false", "--set", "learner.agent.network.modalities=[\"proprio\", \"state\"]"])
+        .args(["--set", "learner.run.max_updates=400"])
+        .args(["--set", &format!("run.dir={:?}", runs.display().to_string()), "--set", &format!("run.id={run_id:?}")])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("PASS no eval video (the task has no image)") && stdout.contains("0 failed"), "{stdout}");
+    let dir = runs.join(&run_id);
+    let spec = mmrl_shared::spec_file::SpecFile::read(&dir.join("spec.toml")).unwrap();
+    assert!(!spec.has_image() && spec.frame_bytes() == 0, "{spec}");
+    assert!(!dir.join("videos").join("eval.gif").exists(), "a video of no image was written");
+    let log = |name: &str| support::strip_ansi(&std::fs::read_to_string(dir.join("logs").join(format!("{name}.log"))).unwrap());
+    for actor in ["actor-0", "eval"] {
+        let text = log(actor);
+        let line = text.lines().find(|l| l.contains("actor/renderer")).unwrap_or_else(|| panic!("{actor}: {text}"));
+        assert!(line.contains("loaded=[]"), "{actor} loaded a GL driver: {line}");
+    }
+    // The replay's record is the step's vectors only: 4 bytes per proprio, state and
+    // action value (and the table's own metadata), no frame.
+    let replay = log("replay");
+    let line = replay.lines().find(|l| l.contains("replay table ready")).unwrap_or_else(|| panic!("{replay}"));
+    let bytes: usize = line.split_whitespace().find_map(|w| w.strip_prefix("bytes_per_step=")).unwrap().parse().unwrap();
+    let vectors = 4 * (spec.proprio_size + spec.state_size + spec.action_size) as usize;
+    assert!(bytes >= vectors && bytes < vectors + 256, "{bytes} bytes a step for {vectors} bytes of vectors: {line}");
+    let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    assert!(metrics.lines().next().unwrap().contains("critic_loss") && metrics.lines().count() >= 3, "{metrics}");
+    std::fs::remove_dir_all(&runs).ok();
+}

@@ -6,7 +6,7 @@
 
 pub mod tasks;
 
-use mmrl_shared::wire::{EnvSpec, EnvSpecParams};
+use mmrl_shared::wire::{EnvSpec, EnvSpecParams, NO_IMAGE};
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_editing::MjSpec;
 use serde::{Deserialize, Serialize};
@@ -23,8 +23,9 @@ use tasks::{HINGE_RANGE, Ids, View, axis_angle_quat, norm};
 pub struct DmcConfig {
     /// Camera rendering settings (size, shadows, reflections, multisampling, camera).
     pub render: RenderConfig,
-    /// Render a frame every step. Off: frames are all zeros and no GL context is made
-    /// (for state-only agents and benchmarks). Default on.
+    /// Render a frame every step. Off: the task has no image modality (its spec's image is
+    /// 0×0×0), no GL context is made and no frame is rendered, stored or sent (for
+    /// state-only agents and benchmarks). Default on.
     pub pixels: bool,
 }
 
@@ -212,7 +213,7 @@ impl DmcEnv {
         let camera = config.render.camera.unwrap_or(def.camera);
         let spec = EnvSpec::new(&EnvSpecParams {
             task: def.name,
-            image: (3, config.render.height, config.render.width),
+            image: if config.pixels { (3, config.render.height, config.render.width) } else { NO_IMAGE },
             proprio_size: proprio_size as u32,
             state_size: state_size as u32,
             action_low: &low,
@@ -221,7 +222,7 @@ impl DmcEnv {
         })
         .map_err(|e| model_error(def.name, e))?;
         let renderer = if config.pixels { Some(CameraRenderer::new(&model, camera, &config.render)?) } else { None };
-        let frame_hwc = vec![0; (config.render.height * config.render.width * 3) as usize];
+        let frame_hwc = vec![0; spec.frame_bytes()];
         let data = MjData::new(Box::new(model));
         Ok(DmcEnv {
             def,
@@ -682,6 +683,23 @@ mod tests {
             assert_ne!(f, frame(5), "{name}: another seed, another frame");
             assert_eq!(f, frame(4), "{name}: same seed, same frame");
         }
+    }
+
+    #[test]
+    fn without_pixels_the_task_has_no_image_and_its_steps_no_frame() {
+        use crate::wrappers::FrameStack;
+        let env = DmcEnv::new("dmc/cartpole-swingup", &DmcConfig::without_pixels()).unwrap();
+        let mut env = env;
+        assert!(env.renderer_mut().is_none(), "no GL context");
+        let mut stacked = FrameStack::new(env, 3).unwrap();
+        let spec = *stacked.spec();
+        assert!(!spec.has_image() && spec.frame_stack == 3, "{spec}");
+        assert_eq!(spec.step_layout().total, 4 * (spec.proprio_size + spec.state_size + spec.action_size) as usize);
+        let first = stacked.reset(1).unwrap();
+        let next = stacked.step(&[0.5]).unwrap();
+        assert!(first.frame.is_empty() && next.frame.is_empty());
+        assert!(stacked.stacked().is_empty(), "an empty stack of no frames");
+        assert_eq!(next.proprio.len(), spec.proprio_size as usize);
     }
 
     #[test]

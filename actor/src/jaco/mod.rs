@@ -27,7 +27,7 @@ pub mod kinematics;
 pub mod scene;
 pub mod tasks;
 
-use mmrl_shared::wire::{EnvSpec, EnvSpecParams};
+use mmrl_shared::wire::{EnvSpec, EnvSpecParams, NO_IMAGE};
 use mujoco_rs::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -67,8 +67,9 @@ pub struct JacoConfig {
     /// Camera rendering settings (size 84x84, shadows, reflections, multisampling, camera;
     /// the camera defaults to `front_close`, camera 0).
     pub render: RenderConfig,
-    /// Render a frame every step. Off: frames are all zeros and no GL context is made.
-    /// Default on.
+    /// Render a frame every step. Off: the task has no image modality (its spec's image is
+    /// 0×0×0), no GL context is made and no frame is rendered, stored or sent (for
+    /// state-only agents and benchmarks). Default on.
     pub pixels: bool,
 }
 
@@ -226,7 +227,7 @@ impl JacoEnv {
         }
         let spec = EnvSpec::new(&EnvSpecParams {
             task: def.name,
-            image: (3, config.render.height, config.render.width),
+            image: if config.pixels { (3, config.render.height, config.render.width) } else { NO_IMAGE },
             proprio_size: PROPRIO_SIZE as u32,
             state_size: STATE_SIZE as u32,
             action_low: &[-1.0; ACTION_SIZE],
@@ -236,7 +237,7 @@ impl JacoEnv {
         .map_err(|e| model_error(def.name, e))?;
         let camera = config.render.camera.unwrap_or(0);
         let renderer = if config.pixels { Some(CameraRenderer::new(&model, camera, &config.render)?) } else { None };
-        let frame_hwc = vec![0; (config.render.height * config.render.width * 3) as usize];
+        let frame_hwc = vec![0; spec.frame_bytes()];
         Ok(JacoEnv {
             def,
             data: MjData::new(Box::new(model)),

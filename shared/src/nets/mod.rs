@@ -24,7 +24,7 @@ pub use modules::{Encoders, Fusion, ImageEncoder, Latent, Mlp, PolicyNet, Vector
 pub enum NetError {
     #[error("invalid network config: {0}")]
     BadConfig(&'static str),
-    #[error("modality {0:?} is configured but the input has none")]
+    #[error("modality {0:?} is configured but the task's observations have none (a task with env.dmc.pixels = false has no image)")]
     MissingModality(Modality),
     #[error("modality {0:?} is listed twice")]
     DuplicateModality(Modality),
@@ -43,7 +43,8 @@ pub enum NetError {
 /// Input sizes of the networks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ObsDims {
-    /// Stacked image `(frame_stack · channels, height, width)`, if the task renders.
+    /// Stacked image `(frame_stack · channels, height, width)`; None when the task has no
+    /// image modality ([`EnvSpec::has_image`]).
     pub image: Option<(i64, i64, i64)>,
     /// Proprio vector length.
     pub proprio: i64,
@@ -57,11 +58,13 @@ impl ObsDims {
     /// The sizes a task's [`EnvSpec`] gives.
     pub fn from_spec(spec: &EnvSpec) -> Self {
         ObsDims {
-            image: Some((
-                i64::from(spec.frame_stack * spec.image_channels),
-                i64::from(spec.image_height),
-                i64::from(spec.image_width),
-            )),
+            image: spec.has_image().then(|| {
+                (
+                    i64::from(spec.frame_stack * spec.image_channels),
+                    i64::from(spec.image_height),
+                    i64::from(spec.image_width),
+                )
+            }),
             proprio: i64::from(spec.proprio_size),
             state: i64::from(spec.state_size),
             action: i64::from(spec.action_size),
