@@ -4,8 +4,12 @@
 //! x n_sub_steps + render of the same model, the baseline the env step is compared with.
 //! Prints one JSON line per task.
 //!
-//! Usage: env_bench [--quick] [--render-device auto|nvidia|llvmpipe] [--start-at UNIX_S]
-//!        [seconds per measurement] [task ...]
+//! Usage: env_bench [--quick | --render-cost SIZE] [--render-device auto|nvidia|llvmpipe]
+//!        [--start-at UNIX_S] [seconds per measurement] [task ...]
+//!
+//! `--render-cost SIZE` prints, per task, agent steps/s at SIZE×SIZE frames with mmrl's
+//! render defaults against dm_control's settings (shadows, reflections, 4× MSAA), at
+//! action repeat 8 and with every step rendered (the comparison suite's cost).
 //!
 //! `--quick` measures only the env step with pixels (physics + 84x84 render + proprio) for
 //! the given seconds and prints {"task", "env_steps_per_s", "steps", "seconds", "start_unix",
@@ -223,9 +227,44 @@ fn quick(task: &str, budget: Duration, start_at: Option<f64>) -> anyhow::Result<
     Ok(())
 }
 
+/// `--render-cost SIZE`: what dm_control's render settings cost at SIZE×SIZE frames, as
+/// the comparison suite runs (action repeat 8, only the last inner step rendered, and
+/// every step rendered): agent steps/s with mmrl's defaults and with dm_control's, in
+/// alternating rounds so that other load hits both alike.
+fn render_cost(task: &str, size: u32, budget: Duration) -> anyhow::Result<()> {
+    let sized = |dm_control: bool| {
+        let base = if dm_control { RenderConfig::dm_control_defaults() } else { RenderConfig::default() };
+        DmcConfig { render: RenderConfig { height: size, width: size, ..base }, pixels: true }
+    };
+    let (defaults, dm) = (sized(false), sized(true));
+    let rounds = 4;
+    let (mut repeat8, mut repeat8_dm, mut every, mut every_dm) = (0.0, 0.0, 0.0, 0.0);
+    for _ in 0..rounds {
+        repeat8 += repeat_rates(task, &defaults, 8, budget / (2 * rounds))?.0 / f64::from(rounds);
+        repeat8_dm += repeat_rates(task, &dm, 8, budget / (2 * rounds))?.0 / f64::from(rounds);
+        every += env_rate(task, &defaults, budget / (2 * rounds))? / f64::from(rounds);
+        every_dm += env_rate(task, &dm, budget / (2 * rounds))? / f64::from(rounds);
+    }
+    println!(
+        "{}",
+        serde_json::json!({
+            "task": task,
+            "size": size,
+            "agent_steps_per_s_repeat8": repeat8,
+            "agent_steps_per_s_repeat8_dm_control": repeat8_dm,
+            "repeat8_cost": repeat8 / repeat8_dm,
+            "env_steps_per_s_every_frame": every,
+            "env_steps_per_s_every_frame_dm_control": every_dm,
+            "every_frame_cost": every / every_dm,
+        })
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let mut args: Vec<String> = std::env::args().skip(1).collect();
     let (mut quick_mode, mut render_device, mut start_at) = (false, RenderDevice::Auto, None);
+    let mut render_cost_size = None;
     while let Some(flag) = args.first().filter(|a| a.starts_with("--")).cloned() {
         args.remove(0);
         let mut value = || -> anyhow::Result<String> {
@@ -245,7 +284,8 @@ fn main() -> anyhow::Result<()> {
                 }
             }
             "--start-at" => start_at = Some(value()?.parse::<f64>()?),
-            other => anyhow::bail!("unknown flag {other} (--quick, --render-device, --start-at)"),
+            "--render-cost" => render_cost_size = Some(value()?.parse::<u32>()?),
+            other => anyhow::bail!("unknown flag {other} (--quick, --render-cost, --render-device, --start-at)"),
         }
     }
     // Before the first render, while this process is single-threaded. A vendor file named
@@ -266,6 +306,10 @@ fn main() -> anyhow::Result<()> {
         }
         if quick_mode {
             quick(task, budget, start_at)?;
+            continue;
+        }
+        if let Some(size) = render_cost_size {
+            render_cost(task, size, budget)?;
             continue;
         }
         let fast = DmcConfig::with_pixels();
