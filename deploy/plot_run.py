@@ -4,7 +4,7 @@
 Reads RUN_DIR/eval.csv (written by the launcher: policy_version, env_steps, mean_return,
 success_rate) and RUN_DIR/config.toml (task, action repeat), and draws the evaluation
 return and success rate against environment frames (agent steps x action repeat). Where
-the task has a published DrQ-v2 curve (../shared/reference/drqv2_curves/dmc_<task>.csv,
+the task has a published DrQ-v2 curve (deploy/reference/drqv2_curves/dmc_<task>.csv,
 frames include DrQ-v2's action repeat 2), its mean over seeds is drawn beside ours.
 Run by deploy/run.sh at the end of a run, with the project venv's matplotlib.
 """
@@ -20,12 +20,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def reference_file(task: str, repo: Path) -> Path | None:
-    """The DrQ-v2 reference curve of a task, if the reference folder has one."""
+REFERENCE = Path(__file__).resolve().parent / "reference" / "drqv2_curves"
+
+
+def reference_file(task: str) -> Path | None:
+    """The published DrQ-v2 curve of a task (deploy/reference/drqv2_curves/dmc_<task>.csv,
+    in the repository), if there is one: DMC tasks and jaco/reach-duplo."""
+    if not task.startswith(("dmc/", "jaco/reach-duplo")):
+        return None
     name = task.split("/", 1)[-1].replace("-", "_")
     aliases = {"ball_in_cup_catch": "cup_catch"}
     name = aliases.get(name, name)
-    path = repo.parent / "shared" / "reference" / "drqv2_curves" / f"dmc_{name}.csv"
+    path = REFERENCE / f"dmc_{name}.csv"
     return path if path.is_file() else None
 
 
@@ -47,7 +53,7 @@ def main() -> int:
 
     fig, (ax_return, ax_success) = plt.subplots(1, 2, figsize=(11, 4))
     ax_return.plot(frames, returns, marker="o", label=f"mmrl ({run.name})")
-    ref = reference_file(task, Path(__file__).resolve().parent.parent)
+    ref = reference_file(task)
     if ref is not None:
         by_frame = defaultdict(list)
         for r in csv.DictReader(ref.open()):

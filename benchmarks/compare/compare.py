@@ -10,7 +10,7 @@ run (the ones with a done.json marker), and writes into the results folder
   on each other agent; the runs still missing;
 - <task>.png: every agent's IQM curve over seeds with its 95 % band, on a common frame
   grid, beside the published DrQ-v2 curve (IQM over its seeds) where
-  benchmarks/compare/reference/ has the task;
+  deploy/reference/drqv2_curves/ has the task;
 - profiles.png: performance profiles (fraction of runs with normalised score > τ).
 
 The final evaluation of a run is its last evaluation at or before F, the largest frame
@@ -42,19 +42,10 @@ sys.path.insert(0, str(HERE.parent / "learning"))
 import plan as plan_mod  # noqa: E402
 import stats  # noqa: E402
 from summarize import read  # noqa: E402
+from plot_run import reference_file  # noqa: E402  (summarize puts deploy/ on the path)
 
-REFERENCE = HERE / "reference" / "drqv2_curves"
 GRID_POINTS = 60
 TAUS = np.linspace(0.0, 1.0, 101)
-
-
-def reference_file(task: str) -> Path | None:
-    """The in-repository copy of a task's published DrQ-v2 curve (named as in
-    ../shared/reference/drqv2_curves/, the naming of deploy/plot_run.py), if there is one."""
-    name = task.split("/", 1)[-1].replace("-", "_")
-    name = {"ball_in_cup_catch": "cup_catch"}.get(name, name)
-    path = REFERENCE / f"dmc_{name}.csv"
-    return path if task.startswith(("dmc/", "jaco/reach-duplo")) and path.is_file() else None
 
 
 def reference_curve(path: Path, limit: float):
@@ -182,7 +173,7 @@ def plot_task(plan: plan_mod.Plan, summary) -> tuple[Path, str]:
         note = f"{ref.relative_to(plan_mod.ROOT)}"
     else:
         note = "none"
-        ax.text(0.02, 0.97, "no published DrQ-v2 curve for this task\nin benchmarks/compare/reference/",
+        ax.text(0.02, 0.97, "no published DrQ-v2 curve for this task\nin deploy/reference/drqv2_curves/",
                 transform=ax.transAxes, va="top", fontsize=8, color="grey")
     if summary["final_frames"]:
         ax.axvline(summary["final_frames"], color="grey", linestyle=":", linewidth=1,

@@ -33,7 +33,7 @@ name = "dmc/cartpole-swingup"
 bad = ["learner.agent.ddpg.std_schedule.duration=100"]
 
 [[task]]
-name = "dmc/walker-walk"
+name = "dmc/cheetah-walk"
 
 [[agent]]
 name = "good"
@@ -66,12 +66,12 @@ class SuiteTest(unittest.TestCase):
                               env=dict(self.env, **env), capture_output=True, text=True, timeout=120)
 
     def test_run_resume_summarise(self):
-        first = self.runner(FAKE_FAIL="unit-bad-dmc-walker-walk-s3")
+        first = self.runner(FAKE_FAIL="unit-bad-dmc-cheetah-walk-s3")
         self.assertEqual(first.returncode, 3, first.stdout + first.stderr)
         self.assertIn("19 of 20 planned runs done", first.stdout)
         runs = self.out / "runs"
         self.assertTrue((runs / "unit-good-dmc-cartpole-swingup-s1" / "done.json").is_file())
-        self.assertFalse((runs / "unit-bad-dmc-walker-walk-s3" / "done.json").exists())
+        self.assertFalse((runs / "unit-bad-dmc-cheetah-walk-s3" / "done.json").exists())
         marker = json.loads((runs / "unit-bad-dmc-cartpole-swingup-s2" / "done.json").read_text())
         self.assertEqual((marker["agent_steps"], marker["action_repeat"], marker["frames"]), (4000, 2, 8000))
         config = (runs / "unit-bad-dmc-cartpole-swingup-s2" / "args.txt").read_text()
@@ -79,22 +79,22 @@ class SuiteTest(unittest.TestCase):
                    "replay.seed=2", 'env.task="dmc/cartpole-swingup"', 'modalities=["proprio", "state"]',
                    "std_schedule.duration=100"):
             self.assertIn(kv, config)
-        for other in ("unit-good-dmc-cartpole-swingup-s2", "unit-bad-dmc-walker-walk-s2"):
+        for other in ("unit-good-dmc-cartpole-swingup-s2", "unit-bad-dmc-cheetah-walk-s2"):
             self.assertNotIn("std_schedule", (runs / other / "args.txt").read_text())
 
         second = self.runner()
         self.assertEqual(second.returncode, 0, second.stdout + second.stderr)
         self.assertIn("19 done, 1 to run", second.stdout)
         self.assertEqual(second.stdout.count("== start"), 1)
-        self.assertTrue((runs / "unit-bad-dmc-walker-walk-s3" / "done.json").is_file())
-        self.assertTrue(list((self.out / "logs").glob("unit-bad-dmc-walker-walk-s3.attempt-*.out")))
+        self.assertTrue((runs / "unit-bad-dmc-cheetah-walk-s3" / "done.json").is_file())
+        self.assertTrue(list((self.out / "logs").glob("unit-bad-dmc-cheetah-walk-s3.attempt-*.out")))
         self.assertEqual(self.runner().stdout.count("== start"), 0)
 
         summary = subprocess.run([PY, str(HERE / "compare.py"), str(self.dir / "plan.toml"), "--out", str(self.out)],
                                  capture_output=True, text=True, timeout=120)
         self.assertEqual(summary.returncode, 0, summary.stdout + summary.stderr)
         for name in ("summary.md", "summary.txt", "summary.json", "profiles.png", "dmc-cartpole-swingup.png",
-                     "dmc-walker-walk.png", "curves/unit-good-dmc-walker-walk-s5.csv"):
+                     "dmc-cheetah-walk.png", "curves/unit-good-dmc-cheetah-walk-s5.csv"):
             self.assertTrue((self.out / name).is_file(), name)
         data = json.loads((self.out / "summary.json").read_text())
         self.assertEqual((data["runs_done"], data["runs_planned"]), (20, 20))
@@ -105,7 +105,7 @@ class SuiteTest(unittest.TestCase):
         low, high = task["agents"]["good"]["iqm"][1:]
         self.assertTrue(low <= task["agents"]["good"]["iqm"][0] <= high)
         self.assertIn("DrQ-v2 reference: none", (self.out / "summary.md").read_text())
-        self.assertEqual(data["references"]["dmc/walker-walk"], "none")
+        self.assertEqual(data["references"]["dmc/cheetah-walk"], "none")
         self.assertIn("reference/drqv2_curves/dmc_cartpole_swingup.csv", data["references"]["dmc/cartpole-swingup"])
         result = summary.stdout.strip().splitlines()[-1]
         self.assertTrue(result.startswith("RESULT compare plan=unit tasks=2 agents=2 runs_done=20 runs_planned=20"), result)

@@ -76,7 +76,7 @@ def main() -> int:
         ys = [d["random"]] + [y for _, y in d["curve"]]
         ax.plot(xs, ys, marker="o", markersize=3, label=name)
     ax.axhline(mean("random"), color="grey", linestyle=":", label="random policy (mean)")
-    ref = reference_file(task, Path(__file__).resolve().parents[2])
+    ref = reference_file(task)
     limit = max(x for _, d in data for x, _ in d["curve"] or [(1, 0)])
     if ref is not None:
         by_frame = defaultdict(list)

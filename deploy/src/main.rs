@@ -7,6 +7,7 @@
 //! single-host test mode: a tiny run whose every stage is checked, PASS or FAIL.
 
 mod config;
+mod progress;
 mod supervise;
 
 use std::path::{Path, PathBuf};

@@ -657,16 +657,25 @@ pub async fn run(run: Run) -> Result<bool> {
             let eval = monitor.eval_points.last().map_or("-".to_string(), |p| {
                 format!("{:.1} (success {:.2}, v{})", p.mean_return, p.success_rate, p.version)
             });
+            let steps_per_s = (steps - steps_then.min(steps)) as f64 / dt;
+            let budget = crate::progress::BudgetProgress::of(
+                steps,
+                settings.max_env_steps,
+                started.elapsed(),
+                settings.max_seconds,
+                steps_per_s,
+            );
             println!(
-                "[{:>6.0}s] env steps {} ({:.0}/s) | updates {} ({:.1}/s) | episodes {} | eval return {} | replay size {}",
+                "[{:>6.0}s] env steps {} ({:.0}/s) | updates {} ({:.1}/s) | episodes {} | eval return {} | replay size {} | {}",
                 started.elapsed().as_secs_f64(),
                 steps,
-                (steps - steps_then.min(steps)) as f64 / dt,
+                steps_per_s,
                 monitor.updates,
                 (monitor.updates - updates_then.min(monitor.updates)) as f64 / dt,
                 monitor.episodes,
                 eval,
                 monitor.replay.map_or(0, |s| s.size),
+                budget.describe(),
             );
             last_steps = (Instant::now(), steps, monitor.updates);
             last_progress = Instant::now();
