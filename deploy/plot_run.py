@@ -6,7 +6,9 @@ success_rate) and RUN_DIR/config.toml (task, action repeat), and draws the evalu
 return and success rate against environment frames (agent steps x action repeat). Where
 the task has a published DrQ-v2 curve (deploy/reference/drqv2_curves/dmc_<task>.csv,
 frames include DrQ-v2's action repeat 2), its mean over seeds is drawn beside ours.
-Run by deploy/run.sh at the end of a run, with the project venv's matplotlib.
+Redrawn after every evaluation round by deploy/tb_export.py (the launcher's live-metrics
+exporter) and once more by the launcher at the end of a run, with the project venv's
+matplotlib.
 """
 import csv
 import sys
@@ -35,18 +37,33 @@ def reference_file(task: str) -> Path | None:
     return path if path.is_file() else None
 
 
+def task_and_repeat(run: Path) -> tuple[str, int]:
+    """The task and action repeat of a run (its config.toml): env frames = agent steps × repeat."""
+    config = tomllib.loads((run / "config.toml").read_text())
+    return config["env"]["task"], int(config["env"].get("wrappers", {}).get("action_repeat", 1))
+
+
 def main() -> int:
     if len(sys.argv) != 2:
         print(__doc__, file=sys.stderr)
         return 2
-    run = Path(sys.argv[1])
-    config = tomllib.loads((run / "config.toml").read_text())
-    task = config["env"]["task"]
-    repeat = int(config["env"].get("wrappers", {}).get("action_repeat", 1))
-    rows = list(csv.DictReader((run / "eval.csv").open()))
-    if not rows:
-        print(f"plot_run: {run}/eval.csv has no evaluation yet; no plot", file=sys.stderr)
+    out = plot(Path(sys.argv[1]))
+    if out is None:
+        print(f"plot_run: {sys.argv[1]}/eval.csv has no evaluation yet; no plot", file=sys.stderr)
         return 1
+    print(f"plot_run: wrote {out}")
+    return 0
+
+
+def plot(run: Path) -> Path | None:
+    """Draws RUN/plots/learning_curve.png from RUN/eval.csv (written atomically: a reader
+    never sees half a PNG); None while eval.csv has no row."""
+    task, repeat = task_and_repeat(run)
+    text = (run / "eval.csv").read_text()
+    whole = text[: text.rfind("\n") + 1]  # a row being appended is left for the next draw
+    rows = [r for r in csv.DictReader(whole.splitlines()) if None not in r.values()]
+    if not rows:
+        return None
     frames = [int(r["env_steps"]) * repeat for r in rows]
     returns = [float(r["mean_return"]) for r in rows]
     success = [float(r["success_rate"]) for r in rows]
@@ -73,9 +90,11 @@ def main() -> int:
     fig.tight_layout()
     out = run / "plots" / "learning_curve.png"
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    print(f"plot_run: wrote {out}")
-    return 0
+    partial = out.with_suffix(".png.tmp")
+    fig.savefig(partial, dpi=100, format="png")
+    plt.close(fig)
+    partial.replace(out)
+    return out
 
 
 if __name__ == "__main__":

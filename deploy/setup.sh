@@ -29,6 +29,11 @@ WHEELS=(
   "matplotlib==3.9.2" "numpy==2.1.3" "contourpy==1.3.1" "cycler==0.12.1" "fonttools==4.55.3"
   "kiwisolver==1.4.7" "packaging==24.2" "pillow==11.0.0" "pyparsing==3.2.0"
   "python-dateutil==2.9.0.post0" "six==1.16.0" "scipy==1.14.1"
+  # live metrics: deploy/tb_export.py writes TensorBoard event files with tensorboardX;
+  # `.venv/bin/tensorboard --logdir runs` shows them, tbparse reads them (pandas)
+  "tensorboardX==2.6.5" "protobuf==7.37.0" "tensorboard==2.21.0" "tensorboard-data-server==0.7.2"
+  "grpcio==1.86.1" "absl-py==2.5.1" "Markdown==3.11.4" "MarkupSafe==3.0.4" "Werkzeug==3.1.9"
+  "tbparse==0.0.9" "pandas==3.1.2" "typing_extensions==4.16.0"
 )
 TORCH_VERSION="2.11.0"
 # The lean libtorch: what libtorch_cpu.so and libc10.so load.

@@ -18,7 +18,9 @@ else
   cargo test --workspace --no-fail-fast "$@"
 fi
 if [ "$#" -eq 0 ]; then
-  # The comparison suite's statistics and runner (Python, the project venv).
+  # The comparison suite's statistics and runner, and the live-metrics exporter (Python,
+  # the project venv).
   .venv/bin/python -m unittest discover -s benchmarks/compare -p 'test_*.py'
+  .venv/bin/python -m unittest discover -s deploy -p 'test_*.py'
   deploy/run.sh --test --set run.dir=\"target/test-runs\"
 fi

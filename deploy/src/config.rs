@@ -51,6 +51,11 @@ pub struct RunSection {
     /// while it waits, so a live one always uses some; a runnable one starved by a busy host
     /// is not hung. 0 turns the check off.
     pub hang_timeout_s: f64,
+    /// Live TensorBoard metrics: the launcher starts `deploy/tb_export.py`, which writes
+    /// every CSV row of the run as TensorBoard scalars under `<run dir>/tb/` while the run
+    /// goes (x-axis env frames) and redraws the learning curve after each evaluation round.
+    /// Its death never stops the run.
+    pub tensorboard: bool,
 }
 
 impl Default for RunSection {
@@ -69,6 +74,7 @@ impl Default for RunSection {
             shutdown_grace_s: 30.0,
             progress_every_s: 10.0,
             hang_timeout_s: 60.0,
+            tensorboard: true,
         }
     }
 }

@@ -7,6 +7,7 @@
 //! single-host test mode: a tiny run whose every stage is checked, PASS or FAIL.
 
 mod config;
+mod exporter;
 mod progress;
 mod supervise;
 

@@ -237,6 +237,8 @@ struct EvalPoint {
 
 struct Monitor {
     episodes_csv: std::fs::File,
+    /// The learning curve, one row per evaluation round as it completes.
+    eval_csv: std::fs::File,
     /// One row per replay-stats sample: the run's throughput timeline.
     progress_csv: std::fs::File,
     episodes: u64,
@@ -259,8 +261,8 @@ impl Monitor {
     fn record_replay(&mut self, stats: ReplayStats) -> Result<()> {
         self.replay = Some(stats);
         let unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
-        write!(
-            self.progress_csv,
+        // Each row is written whole in one call: the metrics exporter tails these files.
+        let mut row = format!(
             "{unix_s:.3},{:.3},{},{},{},{},{},{},{}",
             self.started.elapsed().as_secs_f64(),
             stats.inserts,
@@ -270,19 +272,19 @@ impl Monitor {
             stats.sample_waits,
             stats.rejected,
             self.updates
-        )?;
+        );
         // Per reason (`dropped_nan_reward`, ...), so a refused step shows in the run's files.
         for count in &stats.rejected_by_reason[..mmrl_shared::validate::REJECTION_KINDS] {
-            write!(self.progress_csv, ",{count}")?;
+            row.push_str(&format!(",{count}"));
         }
-        writeln!(self.progress_csv)?;
+        row.push('\n');
+        self.progress_csv.write_all(row.as_bytes())?;
         Ok(())
     }
 
     fn record(&mut self, stats: &EpisodeStats) -> Result<()> {
-        writeln!(
-            self.episodes_csv,
-            "{:.3},{},{},{},{},{},{},{:.6},{},{}",
+        let row = format!(
+            "{:.3},{},{},{},{},{},{},{:.6},{},{}\n",
             self.started.elapsed().as_secs_f64(),
             stats.actor,
             stats.env_slot,
@@ -293,19 +295,23 @@ impl Monitor {
             stats.episode_return,
             stats.success,
             self.env_steps()
-        )?;
+        );
+        self.episodes_csv.write_all(row.as_bytes())?;
         let env_steps = self.env_steps();
         if stats.eval == 1 {
             let round = self.eval_rounds.entry(stats.policy_version).or_default();
             round.push(*stats);
             if round.len() as u64 == self.eval_episodes_per_round {
                 let n = round.len() as f64;
-                self.eval_points.push(EvalPoint {
+                let point = EvalPoint {
                     version: stats.policy_version,
                     env_steps,
                     mean_return: round.iter().map(|e| e.episode_return).sum::<f64>() / n,
                     success_rate: round.iter().map(|e| f64::from(e.success)).sum::<f64>() / n,
-                });
+                };
+                let row = format!("{},{},{:.6},{:.4}\n", point.version, point.env_steps, point.mean_return, point.success_rate);
+                self.eval_csv.write_all(row.as_bytes())?;
+                self.eval_points.push(point);
             }
         } else {
             self.episodes += 1;
@@ -316,6 +322,14 @@ impl Monitor {
         }
         Ok(())
     }
+}
+
+/// Whether `dir` holds a non-empty TensorBoard event file.
+fn has_events(dir: &Path) -> bool {
+    std::fs::read_dir(dir).into_iter().flatten().flatten().any(|entry| {
+        entry.file_name().to_string_lossy().starts_with("events.out.tfevents.")
+            && entry.metadata().is_ok_and(|m| m.len() > 0)
+    })
 }
 
 /// Reads the `update` column of the last row of `metrics.csv`.
@@ -461,19 +475,6 @@ fn signal(child: &Child, sig: libc::c_int) {
     }
 }
 
-/// Draws `plots/learning_curve.png` with the project venv's matplotlib
-/// (`deploy/plot_run.py`); a missing venv or a failed plot is reported, not fatal.
-fn plot_learning_curve(run_dir: &Path) {
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap_or(Path::new("."));
-    let python = repo.join(".venv").join("bin").join("python");
-    let script = repo.join("deploy").join("plot_run.py");
-    match std::process::Command::new(&python).arg(&script).arg(run_dir).output() {
-        Ok(out) if out.status.success() => {}
-        Ok(out) => eprintln!("mmrl: no learning-curve plot: {}", String::from_utf8_lossy(&out.stderr).trim()),
-        Err(e) => eprintln!("mmrl: no learning-curve plot ({}: {e})", python.display()),
-    }
-}
-
 /// Runs the run to its end; returns whether everything succeeded (and, in test mode,
 /// every check passed).
 pub async fn run(run: Run) -> Result<bool> {
@@ -517,9 +518,12 @@ pub async fn run(run: Run) -> Result<bool> {
         write!(progress_csv, ",{}", mmrl_shared::validate::Rejection::name_of(code))?;
     }
     writeln!(progress_csv)?;
+    let mut eval_csv = std::fs::File::create(run.dir.join("eval.csv"))?;
+    writeln!(eval_csv, "policy_version,env_steps,mean_return,success_rate")?;
     let eval_episodes = run.file.eval.get("episodes").and_then(toml::Value::as_integer).unwrap_or(5).max(1) as u64;
     let mut monitor = Monitor {
         episodes_csv: csv,
+        eval_csv,
         progress_csv,
         episodes: 0,
         train_returns_random: Vec::new(),
@@ -554,6 +558,7 @@ pub async fn run(run: Run) -> Result<bool> {
     for proc in &mut procs {
         spawn(&run, proc, false)?;
     }
+    let mut exporter = if settings.tensorboard { crate::exporter::MetricsExporter::start(&run.dir) } else { None };
 
     let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
     let mut tick = tokio::time::interval(Duration::from_millis(100));
@@ -578,6 +583,9 @@ pub async fn run(run: Run) -> Result<bool> {
         if last_metrics.elapsed() >= Duration::from_secs(1) {
             if let Some(updates) = learner_updates(&run.dir) {
                 monitor.updates = updates;
+            }
+            if let Some(exporter) = exporter.as_mut() {
+                exporter.poll();
             }
             last_metrics = Instant::now();
         }
@@ -741,14 +749,11 @@ pub async fn run(run: Run) -> Result<bool> {
     mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
     let leftovers = mmrl_shared::ipc::run_files(&run.id);
 
-    // eval.csv: the learning curve.
-    let mut eval_csv = std::fs::File::create(run.dir.join("eval.csv"))?;
-    writeln!(eval_csv, "policy_version,env_steps,mean_return,success_rate")?;
-    for p in &monitor.eval_points {
-        writeln!(eval_csv, "{},{},{:.6},{:.4}", p.version, p.env_steps, p.mean_return, p.success_rate)?;
+    // Every CSV row is written: the exporter's last pass, then the final plot.
+    if let Some(exporter) = exporter {
+        exporter.finish(Duration::from_secs(15));
     }
-
-    plot_learning_curve(&run.dir);
+    crate::exporter::plot_learning_curve(&run.dir);
 
     let any_failed = failure || procs.iter().any(|p| p.failed);
     let mut summary = String::new();
@@ -805,6 +810,7 @@ pub async fn run(run: Run) -> Result<bool> {
         ("evaluation of learned weights reported", monitor.eval_points.iter().any(|p| p.version > 0)),
         (if has_image { "eval video written" } else { "no eval video (the task has no image)" }, video == has_image),
         ("learning curve plotted", run.dir.join("plots").join("learning_curve.png").is_file()),
+        ("live TensorBoard metrics written (tb/)", !settings.tensorboard || has_events(&run.dir.join("tb"))),
         ("learner checkpoint written", nonempty(&run.dir.join("checkpoints"))),
         ("replay checkpoint written", nonempty(&run.dir.join("replay"))),
         ("clean shutdown (every process exited 0, none killed)", killed.is_empty() && !any_failed),

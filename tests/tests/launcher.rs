@@ -33,6 +33,20 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     std::thread::sleep(std::time::Duration::from_secs(1));
+    // While the run goes: eval.csv gets its rows as rounds complete, and the exporter's
+    // TensorBoard events appear (they used to be written only at shutdown).
+    let (eval_csv, tb) = (runs.join(&run_id).join("eval.csv"), runs.join(&run_id).join("tb"));
+    let live = |start: std::time::Instant| loop {
+        let rows = std::fs::read_to_string(&eval_csv).map_or(0, |t| t.lines().count());
+        let events = std::fs::read_dir(&tb).map_or(0, |d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with("events.")).count());
+        if (rows >= 2 && events > 0) || start.elapsed() > std::time::Duration::from_secs(60) {
+            break (rows, events);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    let (rows, events) = live(std::time::Instant::now());
+    let summary_written = runs.join(&run_id).join("summary.txt").is_file();
+    assert!(rows >= 2 && events > 0 && !summary_written, "live files: {rows} eval.csv lines, {events} event files, summary written: {summary_written}");
     let other = std::env::temp_dir().join(format!("mmrl-launcher-twin-{}", std::process::id()));
     let twin = Command::new(binary("mmrl"))
         .arg("--test")
@@ -50,11 +64,11 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{stderr}");
     assert!(stdout.contains("0 failed") && !stdout.contains("FAIL"), "{stdout}");
     let dir = runs.join(&run_id);
-    for file in ["config.toml", "spec.toml", "metrics.csv", "episodes.csv", "eval.csv", "summary.txt", "videos/eval.gif", "plots/learning_curve.png"] {
+    for file in ["config.toml", "spec.toml", "metrics.csv", "episodes.csv", "eval.csv", "summary.txt", "videos/eval.gif", "plots/learning_curve.png", "tb/export-state.json"] {
         let path = dir.join(file);
         assert!(path.is_file() && std::fs::metadata(&path).unwrap().len() > 0, "{} missing or empty", path.display());
     }
-    for log in ["replay", "learner", "actor-0", "eval"] {
+    for log in ["replay", "learner", "actor-0", "eval", "tb-export"] {
         assert!(dir.join("logs").join(format!("{log}.log")).is_file(), "log of {log} missing");
     }
     for folder in ["checkpoints", "replay"] {
