@@ -541,6 +541,19 @@ pub struct ActorIdentity {
     pub limits: RunLimits,
     /// Where the eval role writes `videos/eval.gif` (None: no video).
     pub run_dir: Option<std::path::PathBuf>,
+    /// How many times this actor's place in the run was started before (restarts after a
+    /// crash, resumed runs); mixed into its episode seeds so that a new incarnation does
+    /// not replay the first one's episodes. 0: the seeds of `actor.seed` alone.
+    pub incarnation: u64,
+    /// A resumed run: the evaluator skips its random-policy round (the run has one).
+    pub resumed: bool,
+}
+
+impl ActorIdentity {
+    /// The base of this process's episode seeds: `actor.seed`, mixed with the incarnation.
+    fn seed_base(&self, seed: u64) -> u64 {
+        if self.incarnation == 0 { seed } else { seed ^ self.incarnation.wrapping_mul(0x9e37_79b9_7f4a_7c15) }
+    }
 }
 
 /// Whether the process was told to stop (SIGTERM/SIGINT or the control SHUTDOWN event).
@@ -604,7 +617,8 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
     let timeout = Duration::from_secs_f64(config.actor.step_send_timeout_s);
     let publisher = ipc.step_publisher(&steps_service, &spec, timeout)?;
     let layout = spec.step_layout();
-    let mut rng = RandomState::new((episode_seed(config.actor.seed, who.index, usize::MAX, 0) & 0xffff_ffff) as u32);
+    let seed = who.seed_base(config.actor.seed);
+    let mut rng = RandomState::new((episode_seed(seed, who.index, usize::MAX, 0) & 0xffff_ffff) as u32);
     let mut slots = Vec::new();
     let mut env = Some(first_env);
     for slot in 0..config.actor.envs_per_actor {
@@ -613,7 +627,7 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
             None => make_env(&config.env)?,
         };
         let episode = 0;
-        let last = env.reset(episode_seed(config.actor.seed, who.index, slot, episode))?;
+        let last = env.reset(episode_seed(seed, who.index, slot, episode))?;
         slots.push(Slot { env, last, episode, step_index: 0, episode_return: 0.0, success: false, prev_action: vec![0.0; layout.action_len] });
     }
     let send = |publisher: &StepPublisher, slot_index: usize, slot: &Slot, version: u64| -> Result<(), ProcessError> {
@@ -716,7 +730,7 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
                 slot.episode_return = 0.0;
                 slot.success = false;
                 slot.prev_action.fill(0.0);
-                slot.last = slot.env.reset(episode_seed(config.actor.seed, who.index, index, slot.episode))?;
+                slot.last = slot.env.reset(episode_seed(seed, who.index, index, slot.episode))?;
                 send(&publisher, index, slot, policy.version)?;
             }
         }
@@ -746,8 +760,10 @@ fn run_eval(
     let mut steps = 0u64;
     let mut round = 0u64;
     // Round 0 is the uniform random policy (version 0): the baseline the launcher reports.
-    let mut rng = RandomState::new((episode_seed(config.actor.seed, who.index, usize::MAX - 1, 0) & 0xffff_ffff) as u32);
-    let mut random_done = false;
+    let seed = who.seed_base(config.actor.seed);
+    let mut rng = RandomState::new((episode_seed(seed, who.index, usize::MAX - 1, 0) & 0xffff_ffff) as u32);
+    // A resumed run has its random-policy round already (eval.csv's version 0).
+    let mut random_done = who.resumed;
     while !stopped(stop) {
         poll(policy)?;
         let random_round = !random_done;
@@ -763,7 +779,7 @@ fn run_eval(
         last_evaluated = version;
         let mut frames = Vec::new();
         for episode in 0..config.eval.episodes {
-            let seed = episode_seed(config.actor.seed ^ 0xe5a1, who.index, episode as usize, round);
+            let seed = episode_seed(seed ^ 0xe5a1, who.index, episode as usize, round);
             let mut t = env.reset(seed)?;
             let keep_frames = episode == 0 && who.run_dir.is_some() && !random_round && env.spec().has_image();
             let (mut total, mut success, mut length) = (0.0, false, 0u32);
@@ -841,6 +857,13 @@ pub struct RunArgs {
     /// Run directory (the eval role writes videos/eval.gif there).
     #[arg(long)]
     pub run_dir: Option<std::path::PathBuf>,
+    /// Earlier starts of this actor's place in the run (crash restarts, resumed runs):
+    /// mixed into the episode seeds.
+    #[arg(long, default_value_t = 0)]
+    pub incarnation: u64,
+    /// The run is resumed: the evaluator skips its random-policy round.
+    #[arg(long)]
+    pub resumed: bool,
 }
 
 /// `mmrl-actor spec`: check the actor's sections of a run config and write the run's
@@ -870,6 +893,8 @@ pub fn cli_run(args: &RunArgs) -> Result<u64, ProcessError> {
         eval: args.eval,
         limits: RunLimits { actors: args.actors, evaluators: args.evaluators },
         run_dir: args.run_dir.clone(),
+        incarnation: args.incarnation,
+        resumed: args.resumed,
     };
     run(&config, &who, &stop)
 }

@@ -5,31 +5,43 @@ comparison suite reads, in the launcher's formats (deploy/src/supervise.rs): con
 eval.csv (policy_version,env_steps,mean_return,success_rate), progress.csv, summary.txt
 ("env steps N | updates ..."), plus args.txt (its arguments). Agents "good" and "merl" learn to 800,
 any other agent to 200, with seed noise. FAKE_FAIL=<run id>: that run stops halfway and
-exits 1, as a crashed run would.
+exits 1, as a crashed run would; `--resume DIR` continues such a run to its end (its rows
+appended, "--resume" recorded in args.txt).
 """
+import json
 import os
 import random
 import sys
 import time
 from pathlib import Path
 
-sets = dict(a.split("=", 1) for a in sys.argv[2:] if a != "--set")
 unquote = lambda v: v.strip('"')  # noqa: E731
-run_id, run_dir = unquote(sets["run.id"]), Path(unquote(sets["run.dir"]))
+resumed = sys.argv[1] == "--resume"
+if resumed:  # --resume DIR --set ...: the run's own settings, the new ones on top
+    d = Path(sys.argv[2])
+    sets = json.loads((d / "sets.json").read_text())
+    sets.update(a.split("=", 1) for a in sys.argv[3:] if a != "--set")
+else:
+    sets = dict(a.split("=", 1) for a in sys.argv[2:] if a != "--set")
+    d = Path(unquote(sets["run.dir"])) / unquote(sets["run.id"])
+run_id = d.name
 steps, repeat = int(sets["run.max_env_steps"]), int(sets.get("env.wrappers.action_repeat", 1))
 seed = int(sets["actor.seed"])
-d = run_dir / run_id
-if (d / "config.toml").exists():
+if (d / "config.toml").exists() and not resumed:
     sys.exit(f"mmrl: run directory {d} exists already: choose another run.id")
-(d / "logs").mkdir(parents=True)
-(d / "args.txt").write_text(" ".join(sys.argv[1:]) + "\n")
+(d / "logs").mkdir(parents=True, exist_ok=True)
+(d / "sets.json").write_text(json.dumps(sets))
+with (d / "args.txt").open("a") as f:
+    f.write(" ".join(sys.argv[1:]) + "\n")
 (d / "config.toml").write_text(f'[env]\ntask = {sets["env.task"]}\n\n[env.wrappers]\naction_repeat = {repeat}\n\n'
                                '[learner.agent]\nkind = "merl"\n')
-fail = os.environ.get("FAKE_FAIL") == run_id
+fail = os.environ.get("FAKE_FAIL") == run_id and not resumed
 reached = steps // 2 if fail else steps
 top = 800.0 if "-good-" in run_id or "-merl-" in run_id else 200.0
 rng = random.Random(run_id)
 time.sleep(0.2)
+if resumed:
+    print("mmrl: resuming (launch 2) after 1 s, 3 episodes and 1 evaluation rounds")
 rows = ["policy_version,env_steps,mean_return,success_rate", f"0,{50 + seed},{100 + rng.uniform(-5, 5):.6f},0.0000"]
 every = max(1, steps // 10 + seed)  # evaluations at different points per seed
 for i, at in enumerate(range(every, reached + 1, every), start=1):

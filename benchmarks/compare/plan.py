@@ -50,6 +50,9 @@ MARKER = "done.json"
 # The seed keys of every process (as benchmarks/learning/run.sh sets them).
 SEED_KEYS = ("actor.seed", "learner.run.seed", "replay.seed")
 NAME = re.compile(r"^[a-z0-9][a-z0-9-]*$")
+# Overrides that change where and how safely a run goes, not what it learns: a run that
+# differs from the plan only in these is the same run.
+NOT_IDENTITY = ("run.dir=", "run.max_seconds=", "replay.checkpoint.period_s=", "learner.run.checkpoint_every=")
 
 
 @dataclass(frozen=True)
@@ -124,7 +127,7 @@ class RunSpec:
         return {"task": self.task.name, "agent": self.agent.name, "seed": self.seed, "config": self.agent.config,
                 "action_repeat": self.agent.action_repeat, "frames": self.plan.frames,
                 "agent_steps": self.agent_steps,
-                "overrides": [kv for kv in self.overrides() if not kv.startswith(("run.dir=", "run.max_seconds="))]}
+                "overrides": [kv for kv in self.overrides() if not kv.startswith(NOT_IDENTITY)]}
 
     def done(self) -> bool:
         return (self.dir / MARKER).is_file()

@@ -2,10 +2,13 @@
 target/release/mmrl, one run or two at a time: every (task, agent, seed) with the plan's
 budget in env frames. A run that finished (launcher exit 0, its agent steps reached, a
 trained policy evaluated) gets the marker done.json and is skipped from then on; a run
-found without one (stopped, crashed, cut short by its wall-time cap) is removed and
-started again from the beginning (the launcher has no whole-run resume), so a stopped
-suite resumes where it stopped. Each run is tried at most once per invocation. One runner
-per plan at a time (a lock file).
+found without one (stopped, crashed, cut short by its wall-time cap, its machine stopped)
+is continued with the launcher's whole-run resume (`mmrl --resume <run dir>`: the
+learner's and the replay's newest checkpoints, every CSV appended to) when its folder was
+started for the same run of the plan (compare-run.json); otherwise it is removed and
+started again. So a stopped suite resumes where it stopped, a long run across several
+sittings. Each run is tried at most once per invocation. One runner per plan at a time (a
+lock file).
 
 Usage: runner.py PLAN [--out DIR] [--parallel N] [--dry-run]
 Env: COMPARE_PARALLEL (1 or 2) overrides the plan's `parallel`.
@@ -35,7 +38,8 @@ import plan as plan_mod  # noqa: E402
 
 # COMPARE_LAUNCHER: another launcher binary (the tests use a stand-in).
 LAUNCHER = Path(os.environ.get("COMPARE_LAUNCHER") or plan_mod.ROOT / "target" / "release" / "mmrl")
-SHOWN = re.compile(r"^(\[|final|random|mmrl: stopping)")
+SHOWN = re.compile(r"^(\[|final|random|mmrl: stopping|mmrl: resuming)")
+STARTED = "compare-run.json"  # the run of the plan a folder was started for
 
 
 def agent_steps_reached(run_dir: Path) -> int:
@@ -73,6 +77,15 @@ def finish(run: plan_mod.RunSpec, code: int, started: float) -> tuple[bool, str]
     return True, f"{steps} agent steps = {steps * run.agent.action_repeat} frames in {marker['wall_s']:.0f} s"
 
 
+def resumable(run: plan_mod.RunSpec) -> bool:
+    """Whether an unfinished run's folder holds a launch of this very run of the plan."""
+    try:
+        started = json.loads((run.dir / STARTED).read_text())
+    except (OSError, ValueError):
+        return False
+    return started == run.identity() and (run.dir / "config.toml").is_file()
+
+
 def config_sha256(run: plan_mod.RunSpec) -> str:
     return hashlib.sha256((plan_mod.ROOT / run.agent.config).read_bytes()).hexdigest()
 
@@ -101,11 +114,17 @@ class Suite:
 
     def launch(self, run: plan_mod.RunSpec) -> tuple[bool, str]:
         log = self.logs / f"{run.id}.out"
-        if run.dir.exists():
-            if log.exists():
-                log.replace(self.logs / f"{run.id}.attempt-{int(log.stat().st_mtime)}.out")
-            shutil.rmtree(run.dir)
-        cmd = run.command(LAUNCHER)
+        if log.exists():
+            log.replace(self.logs / f"{run.id}.attempt-{int(log.stat().st_mtime)}.out")
+        if resumable(run):
+            cmd = [str(LAUNCHER), "--resume", str(run.dir), "--set", f"run.max_env_steps={run.agent_steps}",
+                   "--set", f"run.max_seconds={run.plan.max_seconds}"]
+        else:
+            if run.dir.exists():
+                shutil.rmtree(run.dir)
+            run.dir.mkdir(parents=True)
+            (run.dir / STARTED).write_text(json.dumps(run.identity(), indent=1) + "\n")
+            cmd = run.command(LAUNCHER)
         started = time.time()
         with log.open("w") as out:
             out.write("$ " + " ".join(cmd) + "\n")

@@ -88,6 +88,11 @@ class SuiteTest(unittest.TestCase):
         self.assertEqual(second.stdout.count("== start"), 1)
         self.assertTrue((runs / "unit-bad-dmc-cheetah-walk-s3" / "done.json").is_file())
         self.assertTrue(list((self.out / "logs").glob("unit-bad-dmc-cheetah-walk-s3.attempt-*.out")))
+        # The stopped run was continued with the launcher's --resume, not started again.
+        launches = (runs / "unit-bad-dmc-cheetah-walk-s3" / "args.txt").read_text().splitlines()
+        self.assertEqual(len(launches), 2, launches)
+        self.assertTrue(launches[1].startswith("--resume ") and "run.max_env_steps=4000" in launches[1], launches[1])
+        self.assertIn("mmrl: resuming", (self.out / "logs" / "unit-bad-dmc-cheetah-walk-s3.out").read_text())
         self.assertEqual(self.runner().stdout.count("== start"), 0)
 
         summary = subprocess.run([PY, str(HERE / "compare.py"), str(self.dir / "plan.toml"), "--out", str(self.out)],

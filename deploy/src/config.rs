@@ -152,7 +152,7 @@ pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), C
     Ok(())
 }
 
-fn get<'a>(table: &'a toml::Table, path: &[&str]) -> Option<&'a toml::Value> {
+pub(crate) fn get<'a>(table: &'a toml::Table, path: &[&str]) -> Option<&'a toml::Value> {
     let (first, rest) = path.split_first()?;
     rest.iter().try_fold(table.get(*first)?, |value, key| value.get(*key))
 }

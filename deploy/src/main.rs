@@ -9,6 +9,7 @@
 mod config;
 mod exporter;
 mod progress;
+mod resume;
 mod supervise;
 
 use std::path::{Path, PathBuf};
@@ -25,7 +26,14 @@ use config::RunFile;
 struct Args {
     /// Run config (TOML). Default: MERL on jaco/reach-duplo where the learner has a CUDA
     /// device, MERL on dmc/cartpole-swingup (the 30-minute CPU run) otherwise.
+    #[arg(conflicts_with = "resume")]
     config: Option<PathBuf>,
+    /// Continue a stopped or killed run: its own config (`RUN_DIR/config.toml`; `--set`
+    /// still applies, e.g. a larger `run.max_env_steps`), the learner's newest checkpoint
+    /// and the replay's; every CSV and event file is appended to, and the env-step count,
+    /// the versions and the wall time continue where they stopped.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["test", "check"])]
+    resume: Option<PathBuf>,
     /// Number of actor processes (overrides run.actors).
     #[arg(long)]
     actors: Option<usize>,
@@ -96,8 +104,29 @@ fn run_id(file: &RunFile) -> String {
 
 fn prepare(args: &Args) -> Result<supervise::Run> {
     let binaries = binaries()?;
-    let config_path = args.config.clone().unwrap_or_else(|| default_config(args.test, &binaries));
     let mut overrides = args.overrides.clone();
+    if let Some(resume) = &args.resume {
+        // The run's own config, under the id and parent folder it has now.
+        if !resume.join("config.toml").is_file() {
+            bail!("{} is not a run directory to resume: it has no config.toml", resume.display());
+        }
+        let name = resume.file_name().and_then(|n| n.to_str()).context("the run directory has no name")?;
+        let parent = resume.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        overrides.insert(0, format!("run.id={}", toml::Value::String(name.to_string())));
+        overrides.insert(1, format!("run.dir={}", toml::Value::String(parent.display().to_string())));
+        let recorded = toml::from_str::<toml::Table>(&std::fs::read_to_string(resume.join("config.toml"))?)
+            .ok()
+            .and_then(|t| config::get(&t, &["replay", "checkpoint", "dir"]).and_then(toml::Value::as_str).map(PathBuf::from));
+        if recorded.is_some_and(|dir| !dir.is_dir()) {
+            // The run folder was moved: its replay checkpoints moved with it.
+            overrides.insert(2, format!("replay.checkpoint.dir={}", toml::Value::String(resume.join("replay").display().to_string())));
+        }
+    }
+    let config_path = match (&args.resume, &args.config) {
+        (Some(dir), _) => dir.join("config.toml"),
+        (None, Some(config)) => config.clone(),
+        (None, None) => default_config(args.test, &binaries),
+    };
     if let Some(actors) = args.actors {
         overrides.push(format!("run.actors={actors}"));
     }
@@ -109,8 +138,12 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
     let dir = Path::new(&file.run.dir).join(&id);
     config::derive_settings(&mut table, &dir)?;
     file = toml::Value::Table(table.clone()).try_into().context("re-reading the derived config")?;
-    if dir.join("config.toml").exists() {
-        bail!("run directory {} exists already: choose another run.id", dir.display());
+    if dir.join("config.toml").exists() && args.resume.is_none() {
+        bail!(
+            "run directory {} exists already: choose another run.id, or continue it with --resume {}",
+            dir.display(),
+            dir.display()
+        );
     }
     let fresh_dir = !dir.exists();
     for sub in ["logs", "checkpoints", "replay", "plots", "videos"] {
@@ -123,6 +156,7 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
         std::fs::write(&path, toml::to_string(section)?).with_context(|| format!("writing {}", path.display()))?;
         Ok(path)
     };
+    let launch = resume::next_launch(&dir, args.resume.is_some()).context("writing the run's launch count")?;
     let replay_config = write_section("replay", &file.replay)?;
     let learner_config = write_section("learner", &file.learner)?;
     Ok(supervise::Run {
@@ -134,6 +168,8 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
         learner_config,
         test_mode: args.test,
         fresh_dir,
+        resumed: args.resume.is_some(),
+        launch,
     })
 }
 

@@ -25,6 +25,7 @@ use mmrl_shared::wire::{EpisodeStats, ReplayStats, control_event};
 use tokio::process::{Child, Command};
 
 use crate::config::{CrashPolicy, RunFile};
+use crate::resume::{self, EvalPoint};
 
 /// Longest delay before restarting a crashed actor, seconds (the doubling backoff stops here).
 const MAX_RESTART_BACKOFF_S: f64 = 60.0;
@@ -70,6 +71,11 @@ pub struct Run {
     pub test_mode: bool,
     /// Whether `dir` was made for this run (then a refused config removes it again).
     pub fresh_dir: bool,
+    /// `--resume`: the run continues in its directory from its checkpoints.
+    pub resumed: bool,
+    /// Which launch of the run this is (1: the first; each `--resume` one more; the file
+    /// `launches` of the run directory).
+    pub launch: u64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -226,15 +232,6 @@ pub fn remove_dead_runs_leftovers() -> (usize, usize) {
     (runs, files)
 }
 
-/// One evaluation round: the mean over its episodes.
-#[derive(Debug, Clone, Copy)]
-struct EvalPoint {
-    version: u64,
-    env_steps: u64,
-    mean_return: f64,
-    success_rate: f64,
-}
-
 struct Monitor {
     episodes_csv: std::fs::File,
     /// The learning curve, one row per evaluation round as it completes.
@@ -351,7 +348,7 @@ impl Run {
         self.dir.join("spec.toml")
     }
 
-    fn command(&self, kind: Kind, resume: bool) -> Result<Command> {
+    fn command(&self, kind: Kind, resume: bool, incarnation: u64) -> Result<Command> {
         let limits = self.limits();
         let (actors, evaluators) = (limits.actors.to_string(), limits.evaluators.to_string());
         let config = self.dir.join("config.toml");
@@ -374,13 +371,16 @@ impl Run {
             Kind::Actor(index) => {
                 let mut c = Command::new(&self.binaries.actor);
                 c.arg("run").arg("--config").arg(&config).arg("--run-id").arg(&self.id);
-                c.arg("--index").arg(index.to_string());
+                c.arg("--index").arg(index.to_string()).arg("--incarnation").arg(incarnation.to_string());
                 c
             }
             Kind::Eval => {
                 let mut c = Command::new(&self.binaries.actor);
                 c.arg("run").arg("--config").arg(&config).arg("--run-id").arg(&self.id);
-                c.arg("--eval").arg("--run-dir").arg(&self.dir);
+                c.arg("--eval").arg("--run-dir").arg(&self.dir).arg("--incarnation").arg(incarnation.to_string());
+                if self.resumed {
+                    c.arg("--resumed");
+                }
                 c
             }
         };
@@ -461,7 +461,10 @@ impl Run {
 }
 
 fn spawn(run: &Run, proc: &mut Proc, resume: bool) -> Result<()> {
-    let child = run.command(proc.kind, resume)?.spawn().with_context(|| format!("starting {}", proc.kind.name()))?;
+    // Each launch of a run counts 1000 incarnations, each restart within it one more.
+    let incarnation = run.launch.saturating_sub(1) * 1000 + u64::from(proc.restarts);
+    let child =
+        run.command(proc.kind, resume, incarnation)?.spawn().with_context(|| format!("starting {}", proc.kind.name()))?;
     proc.child = Some(child);
     Ok(())
 }
@@ -478,7 +481,9 @@ fn signal(child: &Child, sig: libc::c_int) {
 /// Runs the run to its end; returns whether everything succeeded (and, in test mode,
 /// every check passed).
 pub async fn run(run: Run) -> Result<bool> {
-    let started = Instant::now();
+    // A resumed run's clock goes on from the wall time its progress.csv reached.
+    let before = if run.resumed { resume::wall_seconds(&run.dir) } else { 0.0 };
+    let started = Instant::now().checked_sub(Duration::from_secs_f64(before)).unwrap_or_else(Instant::now);
     let settings = run.file.run.clone();
     // Every process checks its own sections before anything starts.
     let checked = match run.check().and_then(|checked| refuse_live_run(&run.id).map(|()| checked)) {
@@ -510,26 +515,34 @@ pub async fn run(run: Run) -> Result<bool> {
     let control = ipc.control()?;
     let notifier = control.notifier_builder().create().map_err(|e| anyhow::anyhow!("control notifier: {e:?}"))?;
 
-    let mut csv = std::fs::File::create(run.dir.join("episodes.csv"))?;
-    writeln!(csv, "wall_s,actor,env_slot,episode,eval,policy_version,length,return,success,env_steps")?;
-    let mut progress_csv = std::fs::File::create(run.dir.join("progress.csv"))?;
-    write!(progress_csv, "unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates")?;
+    // Appended to (a resumed run's rows go on after the earlier ones); the header once.
+    let csv = resume::append_csv(&run.dir.join("episodes.csv"), resume::EPISODES_HEADER)?;
+    let mut progress_header = String::from("unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates");
     for code in 0..mmrl_shared::validate::REJECTION_KINDS {
-        write!(progress_csv, ",{}", mmrl_shared::validate::Rejection::name_of(code))?;
+        progress_header.push_str(&format!(",{}", mmrl_shared::validate::Rejection::name_of(code)));
     }
-    writeln!(progress_csv)?;
-    let mut eval_csv = std::fs::File::create(run.dir.join("eval.csv"))?;
-    writeln!(eval_csv, "policy_version,env_steps,mean_return,success_rate")?;
+    let progress_csv = resume::append_csv(&run.dir.join("progress.csv"), &progress_header)?;
+    let eval_csv = resume::append_csv(&run.dir.join("eval.csv"), resume::EVAL_HEADER)?;
+    let earlier = if run.resumed { resume::Earlier::read(&run.dir) } else { resume::Earlier::default() };
+    if run.resumed {
+        println!(
+            "mmrl: resuming (launch {}) after {:.0} s, {} episodes and {} evaluation rounds; the learner and the replay restore their newest checkpoints",
+            run.launch,
+            before,
+            earlier.train_episodes,
+            earlier.eval_points.len()
+        );
+    }
     let eval_episodes = run.file.eval.get("episodes").and_then(toml::Value::as_integer).unwrap_or(5).max(1) as u64;
     let mut monitor = Monitor {
         episodes_csv: csv,
         eval_csv,
         progress_csv,
-        episodes: 0,
-        train_returns_random: Vec::new(),
-        max_train_version: 0,
+        episodes: earlier.train_episodes,
+        train_returns_random: earlier.train_returns_random,
+        max_train_version: earlier.max_train_version,
         eval_rounds: BTreeMap::new(),
-        eval_points: Vec::new(),
+        eval_points: earlier.eval_points,
         eval_episodes_per_round: eval_episodes,
         replay: None,
         updates: 0,
@@ -556,7 +569,8 @@ pub async fn run(run: Run) -> Result<bool> {
         })
         .collect();
     for proc in &mut procs {
-        spawn(&run, proc, false)?;
+        // A resumed run's learner loads its newest checkpoint.
+        spawn(&run, proc, run.resumed && proc.kind == Kind::Learner)?;
     }
     let mut exporter = if settings.tensorboard { crate::exporter::MetricsExporter::start(&run.dir) } else { None };
 

@@ -712,3 +712,68 @@ fn two_actors_held_back_by_the_rate_limiter_get_equal_shares() {
     assert!(low >= 0.7 * high, "one actor starved: agent steps {steps:?}");
     assert_replay_consistent(&dir);
 }
+
+#[test]
+fn a_killed_launcher_s_run_resumes_where_it_stopped() {
+    // The first launch is killed (SIGKILL) mid-run, after learned weights were evaluated;
+    // its processes exit on the parent-death signal, the replay and the learner writing
+    // their final checkpoints.
+    let mut first = Launch::start("resume", 400, &["run.evaluators=1", "eval.every_versions=2"]);
+    first.wait_updates(60.0, Duration::from_secs(180));
+    let (dir, eval_csv) = (first.dir.clone(), first.dir.join("eval.csv"));
+    wait_for("an evaluation of learned weights", Duration::from_secs(180), || {
+        csv_column(&eval_csv, "policy_version").iter().any(|&v| v > 0.0)
+    });
+    let pids = [first.actor(), first.learner(), first.replay()];
+    send_signal(first.pid(), libc::SIGKILL);
+    first.child.wait().expect("reap the launcher");
+    wait_for("the first launch's processes gone", Duration::from_secs(60), || pids.iter().all(|&pid| gone(pid)));
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+    let before: Vec<String> = ["eval.csv", "episodes.csv", "progress.csv", "metrics.csv"].iter().map(|f| read(f)).collect();
+    let steps_before = last_csv_value(&dir.join("progress.csv"), "env_steps").expect("progress rows");
+    let wall_before = last_csv_value(&dir.join("progress.csv"), "wall_s").expect("progress rows");
+    let updates_before = last_csv_value(&dir.join("metrics.csv"), "update").expect("metrics rows");
+    let versions_before = csv_column(&eval_csv, "policy_version");
+    let (run_id, root) = (first.run_id.clone(), std::mem::take(&mut first.root));
+    drop(first);
+
+    // The second launch: --resume, for 200 more updates.
+    let target = updates_before as u64 + 200;
+    let mut command = Command::new(binary("mmrl"));
+    command.arg("--resume").arg(&dir).arg("--set").arg(format!("learner.run.max_updates={target}"));
+    let second = Launch::spawn(&mut command, run_id, root);
+    let (stdout, _, _finished) = second.finish();
+    assert!(stdout.contains("mmrl: resuming (launch 2)"), "{stdout}");
+
+    // Nothing already written is rewritten: every CSV starts with the first launch's rows.
+    for (name, old) in ["eval.csv", "episodes.csv", "progress.csv", "metrics.csv"].iter().zip(&before) {
+        let now = read(name);
+        let whole = &old[..old.rfind('\n').map_or(0, |at| at + 1)];
+        assert!(now.starts_with(whole) && now.len() > whole.len(), "{name} was not appended to:\n{now}");
+        let header = now.lines().next().unwrap_or_default();
+        assert_eq!(now.lines().filter(|l| *l == header).count(), 1, "{name} got a second header");
+    }
+    // The counters go on: env steps from where the replay's checkpoint stood, the wall
+    // time, the updates, the evaluated versions; no second random-policy round.
+    let steps = csv_column(&dir.join("progress.csv"), "env_steps");
+    let walls = csv_column(&dir.join("progress.csv"), "wall_s");
+    let first_new = before[2].lines().count() - 1;
+    assert!(steps[first_new..].iter().all(|&s| s >= steps_before), "env steps restarted: {:?} after {steps_before}", &steps[first_new..]);
+    assert!(walls[first_new] >= wall_before, "wall time restarted: {} after {wall_before}", walls[first_new]);
+    let replay_log = read_plain(&dir.join("logs").join("replay.log"));
+    let restored = replay_log.lines().rev().find(|l| l.contains("replay table ready")).expect("replay log");
+    let cut: f64 = restored.split_whitespace().find_map(|w| w.strip_prefix("restored_cut=")?.parse().ok())
+        .unwrap_or_else(|| panic!("the replay did not restore: {restored}"));
+    assert!(cut >= steps_before, "the replay restored {cut} steps, {steps_before} had been reported");
+    let updates = csv_column(&dir.join("metrics.csv"), "update");
+    let new_updates = &updates[before[3].lines().count() - 1..];
+    assert!(new_updates.iter().all(|&u| u >= updates_before - 20.0), "updates restarted: {new_updates:?} after {updates_before}");
+    assert_eq!(*updates.last().unwrap() as u64, target);
+    let versions = csv_column(&eval_csv, "policy_version");
+    assert_eq!(versions.iter().filter(|&&v| v == 0.0).count(), 1, "a second random round: {versions:?}");
+    let newest_before = versions_before.iter().cloned().fold(0.0, f64::max);
+    assert!(versions.iter().cloned().fold(0.0, f64::max) > newest_before, "no newer version evaluated: {versions:?}");
+    assert_eq!(read("launches").trim(), "2");
+    let event_files = std::fs::read_dir(dir.join("tb")).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("events.")).count();
+    assert!(event_files >= 2, "one TensorBoard event file per launch, {event_files} found");
+}
