@@ -25,6 +25,12 @@ pub struct RunSection {
     pub id: Option<String>,
     /// Parent folder of run directories.
     pub dir: String,
+    /// The run's one seed: when set, every process's seed that the config does not set
+    /// itself derives from it (`actor.seed`, `learner.run.seed`, `replay.seed` = this
+    /// value; each process mixes in its role and index). None: each process's own default
+    /// (actor 1, learner 1, replay 0). See the README on what an asynchronous run
+    /// reproduces.
+    pub seed: Option<u64>,
     /// Actor processes.
     pub actors: usize,
     /// Evaluator processes (0 or 1).
@@ -63,6 +69,7 @@ impl Default for RunSection {
         RunSection {
             id: None,
             dir: "runs".into(),
+            seed: None,
             actors: 1,
             evaluators: 1,
             max_env_steps: 100_000,
@@ -195,6 +202,14 @@ pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), Co
         .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
         .unwrap_or(1.0);
     let mut sets = Vec::new();
+    // run.seed: one number seeds every process that has no seed of its own in the config.
+    if let Some(seed) = get(table, &["run", "seed"]).and_then(toml::Value::as_integer) {
+        for key in [&["actor", "seed"][..], &["learner", "run", "seed"], &["replay", "seed"]] {
+            if get(table, key).is_none() {
+                sets.push(format!("{}={seed}", key.join(".")));
+            }
+        }
+    }
     if get(table, &["replay", "checkpoint", "dir"]).is_none() {
         let dir = run_dir.join("replay").display().to_string();
         sets.push(format!("replay.checkpoint.dir={}", toml::Value::String(dir)));
@@ -316,6 +331,22 @@ mod tests {
     }
 
     #[test]
+    fn run_seed_seeds_every_process_without_a_seed_of_its_own() {
+        let mut t = table();
+        apply_override(&mut t, "run.seed=7").unwrap();
+        apply_override(&mut t, "replay.seed=3").unwrap();
+        derive_settings(&mut t, Path::new("/r")).unwrap();
+        assert_eq!(t["actor"]["seed"].as_integer(), Some(7));
+        assert_eq!(t["learner"]["run"]["seed"].as_integer(), Some(7));
+        assert_eq!(t["replay"]["seed"].as_integer(), Some(3), "a process's own seed wins");
+        let file: RunFile = toml::Value::Table(t).try_into().unwrap();
+        assert_eq!(file.run.seed, Some(7));
+        let mut t = table();
+        derive_settings(&mut t, Path::new("/r")).unwrap();
+        assert!(get(&t, &["actor", "seed"]).is_none(), "no run.seed: each process's default");
+    }
+
+    #[test]
     fn derived_settings_take_each_agents_own_defaults() {
         // CoRAL: batch_size counts sub-sequences (default 32), no n-step window.
         let mut t = table();
@@ -383,7 +414,7 @@ mod tests {
             UnknownKey(u16),
             /// Add an unknown top-level section.
             UnknownSection(u16),
-            /// Give `[run]` key n a value no key of `[run]` has the type of.
+            /// Give `[run]` key n a value of another type than its own.
             WrongType(usize, u8),
             /// Set `[run]` key n to a number.
             Number(usize, toml::Value),
@@ -470,7 +501,10 @@ mod tests {
                         (key, true)
                     }
                     Edit::WrongType(k, t) => {
+                        let defaults = toml::Table::try_from(RunSection::default()).unwrap();
+                        let is_bool = defaults.get(&keys[*k]).is_some_and(toml::Value::is_bool);
                         let value = match t {
+                            0 if is_bool => toml::Value::String("yes".into()),
                             0 => toml::Value::Boolean(true),
                             1 => toml::Value::Array(vec![toml::Value::Integer(1)]),
                             _ => toml::Value::Table(toml::Table::from_iter([("a".to_string(), toml::Value::Integer(1))])),
