@@ -5,6 +5,7 @@
 pub mod coral_policy;
 pub mod dmc;
 pub mod env;
+pub mod evaluate;
 pub mod jaco;
 pub mod render;
 pub mod perturb;

@@ -81,6 +81,9 @@ enum Command {
     Run(mmrl_actor::process::RunArgs),
     /// Checks the actor's sections of a run config and writes the run's EnvSpec TOML.
     Spec(mmrl_actor::process::SpecArgs),
+    /// Evaluates a saved policy (`mmrl-learner export-policy`) in fresh envs, without a
+    /// learner: returns, success, videos (`mmrl eval RUN_DIR` runs it).
+    Evaluate(mmrl_actor::evaluate::EvaluateArgs),
 }
 
 /// Actions of `rollout`.
@@ -181,6 +184,23 @@ fn main() -> Result<()> {
         Command::Spec(args) => {
             let spec = mmrl_actor::process::cli_spec(&args).context("actor spec")?;
             println!("{spec}");
+            Ok(())
+        }
+        Command::Evaluate(args) => {
+            let report = mmrl_actor::evaluate::evaluate(&args).context("actor evaluate")?;
+            println!(
+                "policy version {} ({} updates, {} env steps): {} episodes, mean return {:.2} (sd {:.2}), success rate {:.2}",
+                report.policy_version,
+                report.learner_step,
+                report.env_steps,
+                report.returns.len(),
+                report.mean_return,
+                report.sd_return,
+                report.success_rate
+            );
+            for video in &report.videos {
+                println!("video {}", video.display());
+            }
             Ok(())
         }
     }

@@ -91,15 +91,33 @@ impl Default for ActorConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvalConfig {
-    /// Evaluate every this many learner weight versions (M).
+    /// Evaluate every this many learner weight versions (M), unless `every_frames` is set.
     pub every_versions: u64,
+    /// Evaluate every this many env frames of the run (agent steps of all actors × action
+    /// repeat, the papers' x-axis): rounds line up across machines of any speed. 0: count
+    /// versions (`every_versions`).
+    pub every_frames: u64,
     /// Episodes per evaluation.
     pub episodes: u32,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { every_versions: 10, episodes: 5 }
+        EvalConfig { every_versions: 10, every_frames: 0, episodes: 5 }
+    }
+}
+
+impl EvalConfig {
+    /// Whether an evaluation round of trained weights is due: `version` (0: none yet) and
+    /// the run's env frames now, against the version and frames of the last round (None:
+    /// no trained round yet).
+    pub fn due(&self, version: u64, frames: u64, last: Option<(u64, u64)>) -> bool {
+        match last {
+            _ if version == 0 => false,
+            None => true,
+            Some((_, last_frames)) if self.every_frames > 0 => frames >= last_frames + self.every_frames,
+            Some((last_version, _)) => version >= last_version + self.every_versions,
+        }
     }
 }
 
@@ -611,7 +629,7 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         Ok(())
     };
     if who.eval {
-        return run_eval(config, who, first_env, &mut policy, &episodes, &mut poll, stop);
+        return run_eval(config, who, first_env, &mut policy, &episodes, &mut poll, &reported_steps, stop);
     }
     let steps_service = ipc.steps(&spec)?;
     let timeout = Duration::from_secs_f64(config.actor.step_send_timeout_s);
@@ -754,9 +772,12 @@ fn run_eval(
     policy: &mut Policy,
     episodes: &mmrl_shared::ipc::EpisodePublisher,
     poll: &mut dyn FnMut(&mut Policy) -> Result<(), ProcessError>,
+    run_steps: &std::cell::Cell<u64>,
     stop: &StopFlag,
 ) -> Result<u64, ProcessError> {
-    let mut last_evaluated = 0u64;
+    // (version, run frames) of the last round of trained weights.
+    let mut last_round: Option<(u64, u64)> = None;
+    let repeat = u64::from(config.env.wrappers.action_repeat.max(1));
     let mut steps = 0u64;
     let mut round = 0u64;
     // Round 0 is the uniform random policy (version 0): the baseline the launcher reports.
@@ -767,16 +788,16 @@ fn run_eval(
     while !stopped(stop) {
         poll(policy)?;
         let random_round = !random_done;
-        let due = random_round
-            || (policy.version > 0
-                && (last_evaluated == 0 || policy.version >= last_evaluated + config.eval.every_versions));
-        if !due {
+        let run_frames = run_steps.get() * repeat;
+        if !random_round && !config.eval.due(policy.version, run_frames, last_round) {
             std::thread::sleep(Duration::from_millis(50));
             continue;
         }
         random_done = true;
         let version = if random_round { 0 } else { policy.version };
-        last_evaluated = version;
+        if !random_round {
+            last_round = Some((version, run_frames));
+        }
         let mut frames = Vec::new();
         for episode in 0..config.eval.episodes {
             let seed = episode_seed(seed ^ 0xe5a1, who.index, episode as usize, round);
@@ -821,10 +842,17 @@ fn run_eval(
             tracing::info!(version, episode_return = total, success, "eval/episode");
         }
         if let (Some(dir), false) = (&who.run_dir, frames.is_empty()) {
+            // One video per round (`eval-v<version>-f<frames>.gif`), and `eval.gif` the newest.
             let spec = env.spec();
-            let path = dir.join("videos").join("eval.gif");
-            if let Err(e) = write_gif(&path, &frames, spec.image_width, spec.image_height, 4) {
-                tracing::warn!(error = %e, "cannot write the eval GIF");
+            let run_frames = last_round.map_or(0, |(_, f)| f);
+            let path = dir.join("videos").join(format!("eval-v{version}-f{run_frames}.gif"));
+            match write_gif(&path, &frames, spec.image_width, spec.image_height, 4) {
+                Ok(()) => {
+                    if let Err(e) = std::fs::copy(&path, dir.join("videos").join("eval.gif")) {
+                        tracing::warn!(error = %e, "cannot write videos/eval.gif");
+                    }
+                }
+                Err(e) => tracing::warn!(error = %e, "cannot write the eval GIF"),
             }
         }
         round += 1;
@@ -1006,6 +1034,21 @@ modalities = ["image", "proprio"]
         jaco.task = "jaco/reach-duplo".into();
         let err = make_env(&jaco).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(err.contains("dmc/ tasks only"), "{err}");
+    }
+
+    #[test]
+    fn evaluation_rounds_follow_versions_or_env_frames() {
+        let by_versions = EvalConfig { every_versions: 10, every_frames: 0, episodes: 1 };
+        assert!(!by_versions.due(0, 0, None), "no trained weights yet");
+        assert!(by_versions.due(3, 100, None), "the first trained weights at once");
+        assert!(!by_versions.due(12, 9_000, Some((3, 100))));
+        assert!(by_versions.due(13, 200, Some((3, 100))));
+        let by_frames = EvalConfig { every_versions: 10, every_frames: 10_000, episodes: 1 };
+        assert!(!by_frames.due(50, 10_099, Some((3, 100))), "versions do not count");
+        assert!(by_frames.due(4, 10_100, Some((3, 100))));
+        let toml = "[env]\ntask = \"dmc/cartpole-swingup\"\n[eval]\nevery_frames = 5000\n[learner.agent]\nkind = \"merl\"\n";
+        let config = ActorRunConfig::from_toml(toml, "t").unwrap();
+        assert_eq!(config.eval.every_frames, 5000);
     }
 
     #[test]

@@ -7,6 +7,7 @@
 //! single-host test mode: a tiny run whose every stage is checked, PASS or FAIL.
 
 mod config;
+mod evaluate;
 mod exporter;
 mod progress;
 mod resume;
@@ -22,8 +23,11 @@ use config::RunFile;
 
 /// Launch an mmrl run.
 #[derive(Parser, Debug)]
-#[command(name = "mmrl", version, about)]
+#[command(name = "mmrl", version, about, args_conflicts_with_subcommands = true)]
 struct Args {
+    /// `eval RUN_DIR`: evaluate a run's saved policy without training.
+    #[command(subcommand)]
+    command: Option<Sub>,
     /// Run config (TOML). Default: MERL on jaco/reach-duplo where the learner has a CUDA
     /// device, MERL on dmc/cartpole-swingup (the 30-minute CPU run) otherwise.
     #[arg(conflicts_with = "resume")]
@@ -49,6 +53,14 @@ struct Args {
     /// leaves no file; prints `mmrl: config ok: <spec>` (exit 0) or the error (exit 2).
     #[arg(long)]
     check: bool,
+}
+
+/// Subcommands.
+#[derive(clap::Subcommand, Debug)]
+enum Sub {
+    /// Evaluate a run's saved policy in fresh actors without a learner: returns, success
+    /// rate and videos (camera and size of your choice) into RUN_DIR/evals/.
+    Eval(evaluate::EvalArgs),
 }
 
 /// The repository's `deploy/configs/` folder (baked in at build time).
@@ -201,6 +213,15 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
+    if let Some(Sub::Eval(eval)) = &args.command {
+        return match binaries().and_then(|b| evaluate::run(eval, &b)) {
+            Ok(_) => ExitCode::SUCCESS,
+            Err(err) => {
+                eprintln!("mmrl eval: {err:#}");
+                ExitCode::from(2)
+            }
+        };
+    }
     if args.check {
         return check_only(args);
     }

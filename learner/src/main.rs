@@ -76,6 +76,56 @@ enum Command {
     /// Print `cuda_available=…`, `device_count=…` and `device.N=<name>` lines: what this
     /// host's libtorch can train on (the launcher picks its default config from it).
     Probe,
+    /// Write a checkpoint's actor weights as a policy file (`mmrl_shared::policy_file`),
+    /// the weights the learner would publish at that checkpoint; `mmrl eval` evaluates it.
+    /// Prints `version=… updates=… env_steps=… parameters=…`.
+    ExportPolicy {
+        /// Learner config of the run (`<run>/learner.toml`).
+        #[arg(long)]
+        config: PathBuf,
+        /// The run's environment spec (`<run>/spec.toml`).
+        #[arg(long)]
+        spec: PathBuf,
+        /// Checkpoint folder (`<run>/checkpoints/latest`).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The policy file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// `export-policy`: loads the checkpoint into the run's agent (on the CPU, checksums
+/// checked) and writes the actor weights with the header the learner publishes them with.
+fn export_policy(config: &Path, spec: &Path, checkpoint: &Path, out: &Path) -> anyhow::Result<()> {
+    let config = LearnerConfig::from_file(config).context("reading the learner config")?;
+    let spec = read_spec(spec)?;
+    let dims = ObsDims::from_spec(&spec);
+    let mut agent = build_agent(&config.agent, &dims, i64::from(spec.frame_stack), tch::Device::Cpu, config.run.seed)?;
+    agent.load(checkpoint).with_context(|| format!("loading the checkpoint {}", checkpoint.display()))?;
+    // The run's env steps at the checkpoint (state.json), for the evaluation's frame axis.
+    let state = std::fs::read_to_string(checkpoint.join("state.json")).unwrap_or_default();
+    let env_steps = serde_json::from_str::<serde_json::Value>(&state)
+        .ok()
+        .and_then(|v| v.get("env_steps")?.as_u64())
+        .unwrap_or(0);
+    let weights = agent.actor_weights()?;
+    let header = mmrl_shared::wire::WeightsHeader {
+        schema_version: mmrl_shared::wire::SCHEMA_VERSION,
+        reserved: 0,
+        version: mmrl_learner::run::policy_version(agent.updates(), config.run.publish_every),
+        learner_step: agent.updates(),
+        parameter_count: weights.len() as u64,
+        layout_hash: agent.actor_layout_hash(),
+        env_layout_hash: spec.layout_hash,
+        env_steps,
+    };
+    mmrl_shared::policy_file::write(out, &header, &weights).context("writing the policy file")?;
+    println!(
+        "version={} updates={} env_steps={} parameters={}",
+        header.version, header.learner_step, header.env_steps, header.parameter_count
+    );
+    Ok(())
 }
 
 fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
@@ -134,9 +184,13 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    if let Some(Command::Probe) = cli.command {
-        print!("{}", DeviceReport::probe().to_lines());
-        return Ok(());
+    match &cli.command {
+        Some(Command::Probe) => {
+            print!("{}", DeviceReport::probe().to_lines());
+            return Ok(());
+        }
+        Some(Command::ExportPolicy { config, spec, checkpoint, out }) => return export_policy(config, spec, checkpoint, out),
+        None => {}
     }
     let (Some(config_path), Some(run_dir)) = (&cli.config, &cli.run_dir) else {
         bail!("give --config and --run-dir (or the probe subcommand)");

@@ -4,6 +4,7 @@
 //! - [`ipc`]: the iceoryx2 services of a run (the only code that names them).
 //! - [`native`]: where the native libraries and model assets installed by `deploy/setup.sh` are.
 //! - [`spec_file`]: the run's EnvSpec as a TOML file for processes that do not link MuJoCo.
+//! - [`policy_file`]: a saved policy (actor weights and their header) for evaluation.
 //! - [`signals`]: SIGTERM/SIGINT as a stop flag.
 //! - [`validate`]: checks of everything read from shared memory, with typed rejection reasons.
 //! - `nets` (feature `nets`): tch network modules shared by the learner and the actors.
@@ -12,6 +13,7 @@ pub mod ipc;
 pub mod native;
 #[cfg(feature = "nets")]
 pub mod nets;
+pub mod policy_file;
 pub mod signals;
 pub mod spec_file;
 pub mod validate;

@@ -74,6 +74,31 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     for folder in ["checkpoints", "replay"] {
         assert!(std::fs::read_dir(dir.join(folder)).unwrap().next().is_some(), "{folder}/ is empty");
     }
+    // One video per evaluation round is kept beside the newest (eval.gif).
+    let rounds = std::fs::read_dir(dir.join("videos")).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("eval-v")).count();
+    assert!(rounds >= 1, "no per-round video in videos/");
+    // The saved policy evaluates without a training run: two episodes, filmed at 64×64.
+    let out = dir.join("evals").join("check");
+    let eval = Command::new(binary("mmrl"))
+        .arg("eval")
+        .arg(&dir)
+        .args(["--episodes", "2", "--videos", "2", "--video-size", "64", "--perturbation", "occlusions"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let eval_out = String::from_utf8_lossy(&eval.stdout);
+    assert!(eval.status.success(), "mmrl eval failed\n{eval_out}\n{}", String::from_utf8_lossy(&eval.stderr));
+    assert!(eval_out.contains("2 episodes, mean return"), "{eval_out}");
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["returns"].as_array().unwrap().len(), 2, "{summary}");
+    assert!(summary["policy_version"].as_u64().unwrap() >= 1, "{summary}");
+    let gif = std::fs::read(out.join("episode-1.gif")).unwrap();
+    assert_eq!((u16::from_le_bytes([gif[6], gif[7]]), u16::from_le_bytes([gif[8], gif[9]])), (64, 64), "the video's size");
+    let evaluated = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(evaluated.contains("occlusions"), "the occluders were not configured:\n{evaluated}");
+    let missing = Command::new(binary("mmrl")).args(["eval", "/nonexistent-run"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("not an mmrl run directory"), "{missing:?}");
     // The resolved config is complete: it names the run and the derived replay settings.
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     assert!(config.contains(&run_id) && config.contains("samples_per_insert"), "{config}");
