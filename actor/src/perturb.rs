@@ -19,7 +19,7 @@ use crate::rng::RandomState;
 
 /// Which split a perturbation draws from: train and eval episodes never share a video or
 /// an occluder layout (their seeds are hashed with the split's name).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Split {
     /// Training episodes.
@@ -43,7 +43,7 @@ fn stream_seed(what: &str, split: Split, seed: u64) -> u32 {
 }
 
 /// Moving opaque disks.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct OcclusionConfig {
     /// Disks drawn over every frame.
@@ -192,7 +192,7 @@ impl<E: Env> Env for Occlusions<E> {
 }
 
 /// The procedural background video.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct BackgroundConfig {
     /// Plane waves summed per colour pattern (more: busier video).
@@ -398,7 +398,7 @@ impl Env for DistractingBackground {
 }
 
 /// Which perturbations a DMC env gets (none by default).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct PerturbConfig {
     /// Moving occluders drawn over the frames.

@@ -27,7 +27,7 @@ use crate::rng::RandomState;
 use crate::wrappers::{ActionRepeat, FrameStack, NormalizeActions, WrapperConfig};
 
 /// The environment of a run: which task and how it is built and wrapped.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct EnvConfig {
     /// Task name (`dmc/cheetah-run`, `jaco/reach-duplo`).
@@ -45,7 +45,7 @@ pub struct EnvConfig {
 }
 
 /// The acting role's settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActorConfig {
     /// Environments stepped per actor process (their policy forward passes are batched).
@@ -88,7 +88,7 @@ impl Default for ActorConfig {
 }
 
 /// The evaluation role's settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvalConfig {
     /// Evaluate every this many learner weight versions (M), unless `every_frames` is set.

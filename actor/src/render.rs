@@ -16,7 +16,7 @@ use mujoco_rs::wrappers::mj_visualization::MjvScene;
 use serde::{Deserialize, Serialize};
 
 /// How frames are rendered.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RenderConfig {
     /// Frame height in pixels (84, as in DrQ-v2, MERL and CoRAL).
@@ -350,7 +350,7 @@ pub fn write_png(path: &std::path::Path, hwc: &[u8], width: u32, height: u32) ->
 }
 
 /// Which EGL driver renders the frames (`actor.render_device`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum RenderDevice {
     /// The first EGL device that opens a context: the NVIDIA GPU where its EGL driver is

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::{Env, EnvError, TimeStep, check_action};
 
 /// Which wrappers to apply, in the order action scaling → action repeat → frame stack.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct WrapperConfig {
     /// Control steps per agent action; rewards are summed and the repeat stops early at

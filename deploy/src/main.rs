@@ -10,6 +10,7 @@ mod config;
 mod evaluate;
 mod exporter;
 mod progress;
+mod reference;
 mod resume;
 mod supervise;
 
@@ -53,6 +54,10 @@ struct Args {
     /// leaves no file; prints `mmrl: config ok: <spec>` (exit 0) or the error (exit 2).
     #[arg(long)]
     check: bool,
+    /// Print the config reference (every key of every section: type, default, doc; the
+    /// page docs/config.md) as Markdown and exit.
+    #[arg(long, exclusive = true)]
+    config_reference: bool,
 }
 
 /// Subcommands.
@@ -218,6 +223,18 @@ fn main() -> ExitCode {
             Ok(_) => ExitCode::SUCCESS,
             Err(err) => {
                 eprintln!("mmrl eval: {err:#}");
+                ExitCode::from(2)
+            }
+        };
+    }
+    if args.config_reference {
+        return match binaries().and_then(|b| reference::schemas(&b)) {
+            Ok(sections) => {
+                print!("{}", reference::render(&sections));
+                ExitCode::SUCCESS
+            }
+            Err(err) => {
+                eprintln!("mmrl: {err:#}");
                 ExitCode::from(2)
             }
         };

@@ -119,3 +119,30 @@ fn check_names_the_learner_device_and_warns_of_a_paper_size_agent_on_the_cpu() {
     let out = Command::new(MMRL).args([small, "--check"]).output().unwrap();
     assert!(!String::from_utf8_lossy(&out.stdout).contains("warning:"));
 }
+
+#[test]
+fn the_config_reference_covers_every_section_and_docs_config_md_is_current() {
+    let out = Command::new(MMRL).arg("--config-reference").output().unwrap();
+    let page = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for needle in [
+        "## `[run]`",
+        "## `[env]`",
+        "## `[env.dmc.render]`",
+        "## `[actor]`",
+        "## `[eval]`",
+        "## `[replay.rate_limiter]`",
+        "## `[learner.agent]` with `kind = \"coral\"`",
+        "## `[learner.run]`",
+        "| `every_frames` | integer | `0` |",
+        "| `exploration_steps` | integer | `2000` |",
+    ] {
+        assert!(page.contains(needle), "{needle} missing from the reference:\n{page}");
+    }
+    let committed = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/config.md")).unwrap_or_default();
+    assert!(
+        committed == page,
+        "docs/config.md is stale (a config key, default or doc comment changed): regenerate it with \
+         `target/debug/mmrl --config-reference > docs/config.md`"
+    );
+}

@@ -19,7 +19,7 @@ pub enum ConfigError {
 }
 
 /// The whole learner config.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
     /// Which agent trains, and its settings.
@@ -85,7 +85,7 @@ impl LearnerConfig {
 
 /// The agent, tagged by `kind` (`merl` covers MERL, DrQ-v2 and DDPG-state through its
 /// switches; `sac_state` is the SAC baseline).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 #[allow(clippy::large_enum_variant)] // read once per process; boxing would only add noise
 pub enum AgentConfig {
@@ -105,7 +105,7 @@ impl Default for AgentConfig {
 }
 
 /// MERL: networks, DDPG, optimiser, augmentation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct MerlConfig {
     /// Encoders, fusion and MLPs (shared with the actors).
@@ -119,7 +119,7 @@ pub struct MerlConfig {
 }
 
 /// DDPG with clipped double Q and n-step returns (MERL §4.2, Table 1).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct DdpgConfig {
     /// Mini-batch size; paper: 256.
@@ -159,7 +159,7 @@ impl Default for DdpgConfig {
 }
 
 /// Adam (PyTorch's formulation, reimplemented so its state can be checkpointed).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct AdamConfig {
     /// Learning rate of the critic (and encoders); paper: 1e-4.
@@ -181,7 +181,7 @@ impl Default for AdamConfig {
 }
 
 /// Random-shift augmentation (§4.1).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct AugmentationConfig {
     /// Pixels of replicate padding, i.e. the largest shift (0 turns it off); DrQ-v2: 4
@@ -198,7 +198,7 @@ impl Default for AugmentationConfig {
 /// State-based SAC (Haarnoja et al. 2018b): the MERL paper's "SAC State" baseline
 /// (`learner/configs/sac-state.toml`) and, with CoRAL's Table 3 heads on proprio alone,
 /// CoRAL's ProprioSAC (`learner/configs/proprio-sac.toml`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct SacConfig {
     /// Modalities fed (concatenated) to actor and critics; SAC State: proprio and state;
@@ -284,7 +284,7 @@ impl SacConfig {
 }
 
 /// Which objective trains the RSSM (CoRAL §3.1).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum CoralObjective {
     /// V-CoRAL (equation 3): per-modality terms on the posterior state, KL balancing
@@ -296,7 +296,7 @@ pub enum CoralObjective {
 }
 
 /// The self-supervised loss of one modality.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ModalityLoss {
     /// Gaussian likelihood with fixed variance 1 (image: the up-conv decoder on 64×64;
@@ -308,7 +308,7 @@ pub enum ModalityLoss {
 }
 
 /// The KL term of the RSSM objective.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct KlConfig {
     /// Scale of the whole term; V-CoRAL 1; P-CoRAL 2β = 0.002 with balance 0.5, which
@@ -333,7 +333,7 @@ impl KlConfig {
 }
 
 /// The InfoNCE score function's projections (Appendix B.2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ContrastiveConfig {
     /// Dimension both projections map to; paper: 50.
@@ -353,7 +353,7 @@ impl Default for ContrastiveConfig {
 }
 
 /// Decoders and the reward head (Appendix B.1, B.2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoralHeadsConfig {
     /// Hidden layers of the proprio decoder; paper (DMC): 3.
@@ -373,7 +373,7 @@ impl Default for CoralHeadsConfig {
 }
 
 /// Adam of the representation (Appendix B.2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoralModelOptimConfig {
     /// Learning rate; paper: 3e-4.
@@ -395,7 +395,7 @@ impl Default for CoralModelOptimConfig {
 }
 
 /// SAC on `[h_t, mean of s_t]` (Table 3, DMC column).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoralSacConfig {
     /// The twin critics; paper: 3 × 1024, tanh.
@@ -441,7 +441,7 @@ impl Default for CoralSacConfig {
 }
 
 /// What trains the policy on the representation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum CoralBehavior {
     /// Model-free: SAC on `[h_t, mean of s_t]` of the replayed sequences (Appendix B.3).
@@ -456,7 +456,7 @@ pub enum CoralBehavior {
 /// Latent imagination (Table 4; Hafner et al. 2020, 2021, 2023). The actor is the
 /// published `network.actor` head (3 × 300 ELU in the model-based presets); the value net
 /// and its slow copy are the learner's own.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImaginationConfig {
     /// Imagined steps from every posterior state of the batch; paper: 15.
@@ -566,7 +566,7 @@ impl ImaginationConfig {
 /// `image_loss = proprio_loss = reconstruction`; Img-Only `network.modalities = [image]`;
 /// Concat Img-Only plus `network.concat_proprio = true`. `behavior = imagination` makes
 /// any of them (but Concat) the model-based agent.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoralConfig {
     /// Encoders, RSSM and actor (shared with the actors).
@@ -659,7 +659,7 @@ impl CoralConfig {
 }
 
 /// The loop around the agent.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
     /// Seed of the networks' initialisation and of every update's noise.

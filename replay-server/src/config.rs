@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 /// How items are chosen for a batch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SelectorKind {
     /// Uniform over transitions (every sampleable step equally likely).
@@ -21,7 +21,7 @@ pub enum SelectorKind {
 
 /// Reverb's rate limiter: `min_size_to_sample` plus an optional samples-per-insert ratio
 /// held within an error buffer. Inserts and samples count items (sampleable steps).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RateLimiterConfig {
     /// Items the table must hold before any sample is served (DrQ-v2: 4000 seed frames at
@@ -52,7 +52,7 @@ impl Default for RateLimiterConfig {
 }
 
 /// Checkpoint settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CheckpointConfig {
     /// Folder of the checkpoint files (`runs/<run-id>/replay` by the launcher); `None`
@@ -77,7 +77,7 @@ impl Default for CheckpointConfig {
 }
 
 /// The replay server's configuration (the `[replay]` table of the run config).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReplayConfig {
     /// Steps the table holds at most (MERL: 10^6).

@@ -35,12 +35,16 @@ use mmrl_shared::wire::{EnvSpec, ReplayStats, SampleRequest, batch_status, contr
 #[derive(Debug, Parser)]
 #[command(name = "mmrl-replay", about = "mmrl replay server")]
 struct Cli {
+    /// Print the JSON schema of `[replay]` (every key, its type, default and doc) and exit
+    /// (`mmrl --config-reference` renders it into docs/config.md).
+    #[arg(long, exclusive = true)]
+    config_schema: bool,
     /// Run id (namespaces every iceoryx2 service of the run).
-    #[arg(long)]
-    run_id: String,
+    #[arg(long, required_unless_present = "config_schema")]
+    run_id: Option<String>,
     /// TOML file with the run's environment spec (`mmrl_shared::spec_file`).
-    #[arg(long)]
-    spec: PathBuf,
+    #[arg(long, required_unless_present = "config_schema")]
+    spec: Option<PathBuf>,
     /// TOML file with the `ReplayConfig` (defaults when absent).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -104,7 +108,14 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let spec = read_spec(&cli.spec)?;
+    if cli.config_schema {
+        println!("{}", serde_json::json!({ "replay": schemars::schema_for!(ReplayConfig) }));
+        return Ok(());
+    }
+    let Some(spec_path) = &cli.spec else {
+        anyhow::bail!("give --run-id and --spec");
+    };
+    let spec = read_spec(spec_path)?;
     let config: ReplayConfig = match &cli.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -240,11 +251,12 @@ struct Pending<R> {
 
 /// The IPC loop (the transport wiring): drains steps, serves requests, publishes stats.
 fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> anyhow::Result<()> {
+    let run_id = cli.run_id.as_deref().context("no --run-id")?;
     let limits = RunLimits {
         actors: cli.actors,
         evaluators: cli.evaluators,
     };
-    let ipc = RunIpc::join(&cli.run_id, "replay", limits).context("joining the run")?;
+    let ipc = RunIpc::join(run_id, "replay", limits).context("joining the run")?;
     let steps = ipc.steps(spec).context("opening the steps service")?;
     let subscriber = steps
         .subscriber_builder()
@@ -267,7 +279,7 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
         .listener_builder()
         .create()
         .map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
-    tracing::info!(run_id = %cli.run_id, "replay server serving");
+    tracing::info!(run_id = %run_id, "replay server serving");
 
     let workers = config.worker_count();
     let stats_period = Duration::from_secs_f64(config.stats_period_s.max(0.1));

@@ -18,7 +18,7 @@ pub use tasks::{TASKS, TaskDef, TaskKind, find_task};
 use tasks::{HINGE_RANGE, Ids, View, axis_angle_quat, norm};
 
 /// How a DMC environment is built.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct DmcConfig {
     /// Camera rendering settings (size, shadows, reflections, multisampling, camera).
@@ -48,7 +48,7 @@ impl DmcConfig {
 }
 
 /// The physics state that `set_physics_state` writes (and the CLI's `--init-state` reads).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PhysicsState {
     /// Generalised positions (nq values).

@@ -61,7 +61,7 @@ pub const SETTLED_ANGULAR_SPEED: f64 = 1e-2;
 pub const MAX_SETTLE_STEPS: usize = 500;
 
 /// How a Jaco environment is built.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct JacoConfig {
     /// Camera rendering settings (size 84x84, shadows, reflections, multisampling, camera;

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 pub use super::rssm::Activation;
 
 /// One input modality of the agent.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Modality {
     /// Stacked RGB frames from the fixed camera (`obs` in a batch).
@@ -19,7 +19,7 @@ pub enum Modality {
 }
 
 /// Everything that fixes the shapes of the MERL-family networks.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct NetworkConfig {
     /// Modalities the agent sees, in fusion order (MERL: image and proprio).
@@ -47,7 +47,7 @@ impl Default for NetworkConfig {
 }
 
 /// The SAC+AE / DrQ convolutional encoder (Appendix C.1).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImageEncoderConfig {
     /// Number of 3×3 convolutions (the first has stride 2, the others 1); paper: 4.
@@ -66,7 +66,7 @@ impl Default for ImageEncoderConfig {
 }
 
 /// How proprio and state vectors are encoded before fusion.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum VectorEncoderKind {
     /// The vector itself (the paper's final choice, Appendix C.1, Figure 6).
@@ -76,7 +76,7 @@ pub enum VectorEncoderKind {
 }
 
 /// The proprio / state encoder.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct VectorEncoderConfig {
     /// Identity (paper default) or a 2-layer MLP.
@@ -95,7 +95,7 @@ impl Default for VectorEncoderConfig {
 }
 
 /// Which fusion networks exist and who trains them (§4.1, Appendix D).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum FusionArchitecture {
     /// One fusion for the actor (trained by the actor loss) and one for the critic
@@ -110,7 +110,7 @@ pub enum FusionArchitecture {
 
 /// The multimodal fusion: per modality Linear → LayerNorm → tanh, concatenated to
 /// `latent_dim`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct FusionConfig {
     /// Decoupled (paper), shared, or none.
@@ -136,7 +136,7 @@ impl Default for FusionConfig {
 }
 
 /// Actor and critic MLPs (Appendix C.1).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct MlpConfig {
     /// Hidden width; paper: 1024.
@@ -163,7 +163,7 @@ impl Default for MlpConfig {
 }
 
 /// Exploration standard deviation over training (§5.3 "Exploration Noise").
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum StdSchedule {
     /// A constant σ (MERL: 0.2).

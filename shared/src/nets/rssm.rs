@@ -21,7 +21,7 @@ use super::config::Modality;
 use super::{NetError, ObsDims, ObsTensors};
 
 /// The activation of a dense network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Activation {
     /// ELU (the CoRAL default, Appendix B).
@@ -44,7 +44,7 @@ impl Activation {
 }
 
 /// A dense head: `layers` hidden layers of `hidden_dim` units, then a linear output.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct HeadConfig {
     /// Hidden layers; CoRAL SAC actor and critic: 3.
@@ -69,7 +69,7 @@ impl Default for HeadConfig {
 }
 
 /// The RSSM's sizes (Appendix B.1, DMC column).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RssmConfig {
     /// GRU memory size (h_t); paper: 200.
@@ -99,7 +99,7 @@ impl Default for RssmConfig {
 }
 
 /// The per-modality encoders (Appendix B.1).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoralEncoderConfig {
     /// Channel multiplier of the 4-layer stride-2 conv encoder (channels d, 2d, 4d, 8d);
@@ -125,7 +125,7 @@ impl Default for CoralEncoderConfig {
 }
 
 /// Everything that fixes the shapes of the CoRAL networks the actors run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoralNetworkConfig {
     /// Modalities encoded into the RSSM: `[image, proprio]` for V-/P-CoRAL, Same-Loss and
