@@ -904,6 +904,9 @@ pub struct SpecArgs {
     /// Where to write the spec TOML.
     #[arg(long)]
     pub out: std::path::PathBuf,
+    /// Also write `[env]`, `[actor]` and `[eval]` with every default filled in (TOML) here.
+    #[arg(long)]
+    pub resolved: Option<std::path::PathBuf>,
 }
 
 /// Runs `mmrl-actor run`.
@@ -934,6 +937,19 @@ pub fn cli_spec(args: &SpecArgs) -> Result<EnvSpec, ProcessError> {
     Policy::new(&config.policy, &spec)?;
     mmrl_shared::spec_file::SpecFile::write(&spec, &args.out)
         .map_err(|e| ProcessError::Config { path: args.out.display().to_string(), detail: e.to_string() })?;
+    if let Some(path) = &args.resolved {
+        let bad = |detail: String| ProcessError::Config { path: path.display().to_string(), detail };
+        let mut sections = toml::Table::new();
+        for (name, value) in [
+            ("env", toml::Value::try_from(&config.env)),
+            ("actor", toml::Value::try_from(&config.actor)),
+            ("eval", toml::Value::try_from(&config.eval)),
+        ] {
+            sections.insert(name.to_string(), value.map_err(|e| bad(e.to_string()))?);
+        }
+        let text = toml::to_string(&sections).map_err(|e| bad(e.to_string()))?;
+        std::fs::write(path, text).map_err(|e| bad(e.to_string()))?;
+    }
     Ok(spec)
 }
 

@@ -54,6 +54,11 @@ struct Args {
     /// leaves no file; prints `mmrl: config ok: <spec>` (exit 0) or the error (exit 2).
     #[arg(long)]
     check: bool,
+    /// Print the fully resolved config of CONFIG (and the --set overrides): every key of
+    /// every section with its value, defaults filled in, as a run's config.toml holds it;
+    /// the config is checked as by --check; nothing starts.
+    #[arg(long, conflicts_with_all = ["check", "test", "resume"])]
+    print_config: bool,
     /// Print the config reference (every key of every section: type, default, doc; the
     /// page docs/config.md) as Markdown and exit.
     #[arg(long, exclusive = true)]
@@ -195,10 +200,18 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
 fn check_only(mut args: Args) -> ExitCode {
     let scratch = std::env::temp_dir().join(format!("mmrl-check-{}", std::process::id()));
     args.overrides.push(format!("run.dir={}", toml::Value::String(scratch.display().to_string())));
-    let result = prepare(&args).and_then(|run| run.check());
+    let result = prepare(&args).and_then(|run| {
+        let checked = run.check()?;
+        let resolved = std::fs::read_to_string(run.dir.join("config.toml")).context("reading the resolved config")?;
+        Ok((checked, resolved))
+    });
     std::fs::remove_dir_all(&scratch).ok();
     match result {
-        Ok(checked) => {
+        Ok((_, resolved)) if args.print_config => {
+            print!("{resolved}");
+            ExitCode::SUCCESS
+        }
+        Ok((checked, _)) => {
             for line in &checked.learner_lines {
                 println!("mmrl: {line}");
             }
@@ -239,7 +252,7 @@ fn main() -> ExitCode {
             }
         };
     }
-    if args.check {
+    if args.check || args.print_config {
         return check_only(args);
     }
     let run = match prepare(&args) {

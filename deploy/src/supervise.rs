@@ -418,21 +418,29 @@ impl Run {
     pub fn check(&self) -> Result<Checked> {
         let config = self.dir.join("config.toml");
         let spec = self.spec_path();
+        // Each process also writes its sections with every default filled in: config.toml
+        // becomes the fully resolved config (what the processes then read).
+        let resolved = self.dir.join(".resolved");
+        std::fs::create_dir_all(&resolved).with_context(|| format!("creating {}", resolved.display()))?;
+        let (actor_sections, replay_section, learner_section) =
+            (resolved.join("actor.toml"), resolved.join("replay.toml"), resolved.join("learner.toml"));
         let spec_line = self.preflight(
             "mmrl-actor",
             &self.binaries.actor,
-            &["spec".as_ref(), "--config".as_ref(), config.as_os_str(), "--out".as_ref(), spec.as_os_str()],
+            &["spec".as_ref(), "--config".as_ref(), config.as_os_str(), "--out".as_ref(), spec.as_os_str(), "--resolved".as_ref(), actor_sections.as_os_str()],
         )?;
         self.preflight(
             "mmrl-replay",
             &self.binaries.replay,
-            &["--check".as_ref(), "--run-id".as_ref(), self.id.as_ref(), "--spec".as_ref(), spec.as_os_str(), "--config".as_ref(), self.replay_config.as_os_str()],
+            &["--check".as_ref(), "--run-id".as_ref(), self.id.as_ref(), "--spec".as_ref(), spec.as_os_str(), "--config".as_ref(), self.replay_config.as_os_str(), "--resolved".as_ref(), replay_section.as_os_str()],
         )?;
         let learner = self.preflight(
             "mmrl-learner",
             &self.binaries.learner,
-            &["--check".as_ref(), "--config".as_ref(), self.learner_config.as_os_str(), "--run-dir".as_ref(), self.dir.as_os_str(), "--spec".as_ref(), spec.as_os_str()],
+            &["--check".as_ref(), "--config".as_ref(), self.learner_config.as_os_str(), "--run-dir".as_ref(), self.dir.as_os_str(), "--spec".as_ref(), spec.as_os_str(), "--resolved".as_ref(), learner_section.as_os_str()],
         )?;
+        self.write_resolved(&actor_sections, &replay_section, &learner_section)?;
+        std::fs::remove_dir_all(&resolved).ok();
         // `learner device: …` and any `warning: …` (a GPU-sized agent on the CPU).
         let learner_lines: Vec<String> = learner
             .lines()
@@ -445,6 +453,26 @@ impl Run {
             .find_map(|l| l.strip_prefix("learner device:"))
             .map_or_else(|| "unknown".to_string(), |d| d.trim().to_string());
         Ok(Checked { spec_line, learner_device, learner_lines })
+    }
+
+    /// Writes `config.toml` (and `replay.toml`, `learner.toml`) as the fully resolved
+    /// config: `[run]` as the launcher read it, every other section as its process
+    /// resolved it (every default filled in).
+    fn write_resolved(&self, actor: &Path, replay: &Path, learner: &Path) -> Result<()> {
+        let read = |path: &Path| -> Result<toml::Table> {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+        };
+        let mut table = toml::Table::new();
+        table.insert("run".into(), toml::Value::try_from(&self.file.run).context("serialising [run]")?);
+        table.extend(read(actor)?);
+        let (replay, learner) = (read(replay)?, read(learner)?);
+        std::fs::write(&self.replay_config, toml::to_string(&replay)?).context("writing replay.toml")?;
+        std::fs::write(&self.learner_config, toml::to_string(&learner)?).context("writing learner.toml")?;
+        table.insert("replay".into(), toml::Value::Table(replay));
+        table.insert("learner".into(), toml::Value::Table(learner));
+        std::fs::write(self.dir.join("config.toml"), toml::to_string(&table)?).context("writing config.toml")?;
+        Ok(())
     }
 
     /// Runs a checking command before the run starts; fails with its output.

@@ -146,3 +146,22 @@ fn the_config_reference_covers_every_section_and_docs_config_md_is_current() {
          `target/debug/mmrl --config-reference > docs/config.md`"
     );
 }
+
+#[test]
+fn print_config_shows_every_default_and_the_overrides_and_refuses_a_bad_key() {
+    let configs = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/merl-cartpole-cpu.toml");
+    let out = Command::new(MMRL).args(["--print-config", configs, "--set", "run.seed=3"]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table: toml::Table = toml::from_str(&text).unwrap();
+    assert_eq!(table["actor"]["seed"].as_integer(), Some(3), "run.seed reached the actor");
+    assert_eq!(table["replay"]["seed"].as_integer(), Some(3));
+    assert_eq!(table["env"]["dmc"]["render"]["shadow_size"].as_integer(), Some(0), "a default filled in");
+    assert_eq!(table["learner"]["run"]["publish_every"].as_integer(), Some(50), "the config's own value");
+    for section in ["run", "env", "actor", "eval", "replay", "learner"] {
+        assert!(table.contains_key(section), "[{section}] missing:\n{text}");
+    }
+    let bad = Command::new(MMRL).args(["--print-config", configs, "--set", "eval.every_framez=1"]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("every_framez"), "{}", String::from_utf8_lossy(&bad.stderr));
+}

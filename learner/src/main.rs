@@ -68,6 +68,9 @@ struct Cli {
     /// Check the config (and, with --spec, build the agent for the run's spec) and exit.
     #[arg(long)]
     check: bool,
+    /// With --check: write the config with every default filled in (TOML) to this file.
+    #[arg(long, requires = "check")]
+    resolved: Option<PathBuf>,
 }
 
 /// Subcommands.
@@ -216,6 +219,9 @@ fn main() -> anyhow::Result<()> {
             let spec = read_spec(spec_path)?;
             let dims = ObsDims::from_spec(&spec);
             build_agent(&config.agent, &dims, i64::from(spec.frame_stack), tch::Device::Cpu, config.run.seed)?;
+        }
+        if let Some(path) = &cli.resolved {
+            std::fs::write(path, toml::to_string(&config)?).with_context(|| format!("writing {}", path.display()))?;
         }
         // The launcher prints these lines on the console and in summary.txt.
         println!("learner device: {}", report.describe(device));

@@ -57,6 +57,9 @@ struct Cli {
     /// Check the spec and the config (build the table once) and exit, starting nothing.
     #[arg(long)]
     check: bool,
+    /// With --check: write the config with every default filled in (TOML) to this file.
+    #[arg(long, requires = "check")]
+    resolved: Option<PathBuf>,
     /// Restore the newest complete checkpoint of `checkpoint.dir`, check every stored step,
     /// link and window (`Table::check_consistency`), print the report and exit (non-zero
     /// when there is no checkpoint or a problem), starting nothing.
@@ -127,6 +130,9 @@ fn main() -> anyhow::Result<()> {
     };
     if cli.check {
         let capacity = Table::check_config(spec, &config).context("checking the replay config")?;
+        if let Some(path) = &cli.resolved {
+            std::fs::write(path, toml::to_string(&config)?).with_context(|| format!("writing {}", path.display()))?;
+        }
         println!("replay config ok: {spec}, capacity {capacity} steps");
         return Ok(());
     }

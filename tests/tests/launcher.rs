@@ -102,6 +102,10 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     // The resolved config is complete: it names the run and the derived replay settings.
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
     assert!(config.contains(&run_id) && config.contains("samples_per_insert"), "{config}");
+    // ... and every default of every section, resolved by the process that owns it.
+    for key in ["every_frames = 0", "shadow_size = 0", "render_device = \"auto\"", "[replay.checkpoint]", "[learner.run]", "tensorboard = true"] {
+        assert!(config.contains(key), "config.toml lacks {key}:\n{config}");
+    }
     assert!(mmrl_shared::ipc::run_files(&run_id).is_empty(), "shared memory left behind");
     // progress.csv: the replay's timeline grows, and no step of the well-behaved actors was
     // rejected — in particular none of the first steps an actor sends before the replay
