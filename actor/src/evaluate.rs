@@ -29,21 +29,22 @@ pub struct EvaluateArgs {
     /// Folder for `episodes.csv`, `summary.json` and the videos.
     #[arg(long)]
     pub out: PathBuf,
-    /// Episodes (default: the config's `eval.episodes`).
-    #[arg(long)]
-    pub episodes: Option<u32>,
-    /// Base of the episode seeds (episode i starts from a seed derived from it and i).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Episodes with a video (`episode-<i>.gif`), from the first.
-    #[arg(long, default_value_t = 1)]
-    pub videos: u32,
-    /// Video frame size in pixels (square); default the observation's.
-    #[arg(long)]
-    pub video_size: Option<u32>,
-    /// Video camera id; default the task's.
-    #[arg(long)]
-    pub camera: Option<u32>,
+    /// Episodes, seeds, videos, recording.
+    #[command(flatten)]
+    pub episodes: mmrl_shared::evaluation::EpisodeArgs,
+}
+
+/// One recorded step: what the policy saw and what it did.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RecordedStep {
+    /// The frame stack, `[frame_stack · channels, height, width]` u8, flattened (empty
+    /// without an image).
+    pub stack: Vec<u8>,
+    pub stack_shape: [u32; 3],
+    pub proprio: Vec<f32>,
+    pub state: Vec<f32>,
+    /// The deterministic action in [-1, 1].
+    pub action: Vec<f32>,
 }
 
 /// What an evaluation found.
@@ -70,10 +71,11 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> ProcessError + '_ {
 }
 
 /// Runs the evaluation and writes its files.
-pub fn evaluate(args: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
-    let config = ActorRunConfig::from_file(&args.config)?;
-    let (header, weights) = mmrl_shared::policy_file::read(&args.policy)
-        .map_err(|e| ProcessError::Config { path: args.policy.display().to_string(), detail: e.to_string() })?;
+pub fn evaluate(cli: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
+    let args = &cli.episodes;
+    let config = ActorRunConfig::from_file(&cli.config)?;
+    let (header, weights) = mmrl_shared::policy_file::read(&cli.policy)
+        .map_err(|e| ProcessError::Config { path: cli.policy.display().to_string(), detail: e.to_string() })?;
     let mut env = make_env_for(&config.env, Split::Eval)?;
     let spec = *env.spec();
     let mut policy = Policy::new(&config.policy, &spec)?;
@@ -98,7 +100,7 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
         }
         None
     };
-    std::fs::create_dir_all(&args.out).map_err(io(&args.out))?;
+    std::fs::create_dir_all(&cli.out).map_err(io(&cli.out))?;
     let episodes = args.episodes.unwrap_or(config.eval.episodes);
     let mut report = EvalReport {
         policy_version: header.version,
@@ -112,7 +114,7 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
         success_rate: 0.0,
         videos: vec![],
     };
-    let csv_path = args.out.join("episodes.csv");
+    let csv_path = cli.out.join("episodes.csv");
     let mut csv = std::fs::File::create(&csv_path).map_err(io(&csv_path))?;
     writeln!(csv, "episode,seed,return,length,success").map_err(io(&csv_path))?;
     for episode in 0..episodes {
@@ -126,6 +128,7 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
         let mut frames = Vec::new();
         let (mut total, mut success, mut length) = (0.0, false, 0u32);
         let mut prev_action = vec![0.0f32; spec.action_size as usize];
+        let mut recorded = Vec::new();
         loop {
             if filmed {
                 match &view {
@@ -139,6 +142,15 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
             }
             let stack = env.stacked();
             let action = policy.act(&[Observation { stack: &stack, step: &t, prev_action: &prev_action }])?.remove(0);
+            if episode == 0 && (recorded.len() as u32) < args.record {
+                recorded.push(RecordedStep {
+                    stack_shape: [spec.frame_stack * spec.image_channels, spec.image_height, spec.image_width],
+                    stack,
+                    proprio: t.proprio.clone(),
+                    state: t.state.clone(),
+                    action: action.clone(),
+                });
+            }
             t = env.step(&action)?;
             if let Some((step, video)) = view.as_mut() {
                 *step = video.step(&action)?;
@@ -154,13 +166,18 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
             length += 1;
         }
         writeln!(csv, "{episode},{seed},{total:.6},{length},{}", u8::from(success)).map_err(io(&csv_path))?;
+        if !recorded.is_empty() {
+            let path = cli.out.join("record.json");
+            let text = serde_json::to_string(&recorded).map_err(|e| ProcessError::Transport(e.to_string()))?;
+            std::fs::write(&path, text).map_err(io(&path))?;
+        }
         tracing::info!(episode, episode_return = total, length, success, "eval/episode");
         if !frames.is_empty() {
             let (w, h) = match &view {
                 Some((_, video)) => (video.spec().image_width, video.spec().image_height),
                 None => (spec.image_width, spec.image_height),
             };
-            let path = args.out.join(format!("episode-{episode}.gif"));
+            let path = cli.out.join(format!("episode-{episode}.gif"));
             write_gif(&path, &frames, w, h, 4)?;
             report.videos.push(path);
         }
@@ -177,7 +194,7 @@ pub fn evaluate(args: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
             report.sd_return = var.sqrt();
         }
     }
-    let summary_path = args.out.join("summary.json");
+    let summary_path = cli.out.join("summary.json");
     let text = serde_json::to_string_pretty(&report).map_err(|e| ProcessError::Transport(e.to_string()))?;
     std::fs::write(&summary_path, text + "\n").map_err(io(&summary_path))?;
     Ok(report)

@@ -51,38 +51,48 @@ def shift_grid_sample(x, pad):  # DrQ-v2's RandomShiftsAug, verbatim
 
 
 class Encoder(nn.Module):
-    def __init__(self, channels, size):
+    """DrQ-v2's conv encoder: `conv_layers` 3×3 convolutions of `filters` channels (stride 2
+    then 1), ReLU after each, on `pixels / 255 − 0.5` (shared/src/nets/modules.rs)."""
+
+    def __init__(self, channels, size, conv_layers=4, filters=32):
         super().__init__()
-        self.convs = nn.Sequential(
-            nn.Conv2d(channels, 32, 3, stride=2), nn.ReLU(),
-            nn.Conv2d(32, 32, 3, stride=1), nn.ReLU(),
-            nn.Conv2d(32, 32, 3, stride=1), nn.ReLU(),
-            nn.Conv2d(32, 32, 3, stride=1), nn.ReLU(),
-        )
-        side = (size - 3) // 2 + 1 - 6
-        self.out_dim = 32 * side * side
+        mods, c = [], channels
+        for index in range(conv_layers):
+            mods += [nn.Conv2d(c, filters, 3, stride=2 if index == 0 else 1), nn.ReLU()]
+            c = filters
+        self.convs = nn.Sequential(*mods)
+        side = (size - 3) // 2 + 1 - 2 * (conv_layers - 1)
+        self.out_dim = filters * side * side
 
     def forward(self, obs):
         return self.convs(obs.float() / 255.0 - 0.5).flatten(1)
 
 
 class Fusion(nn.Module):
-    def __init__(self, inputs, latent):
+    """MERL's fusion: per modality Linear → LayerNorm → tanh, concatenated to `latent`."""
+
+    def __init__(self, inputs, latent, layer_norm=True, tanh=True):
         super().__init__()
         share = latent // len(inputs)
         widths = [share + latent - share * len(inputs)] + [share] * (len(inputs) - 1)
         self.branches = nn.ModuleList(
-            nn.Sequential(nn.Linear(i, o), nn.LayerNorm(o), nn.Tanh()) for i, o in zip(inputs, widths)
+            nn.Sequential(nn.Linear(i, o), nn.LayerNorm(o) if layer_norm else nn.Identity(),
+                          nn.Tanh() if tanh else nn.Identity())
+            for i, o in zip(inputs, widths)
         )
 
     def forward(self, features):
         return torch.cat([b(f) for b, f in zip(self.branches, features)], 1)
 
 
-def mlp(inp, hidden, layers, out):
+ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
+
+
+def mlp(inp, hidden, layers, out, layer_norm=True, activation="relu"):
+    """`layers − 1` × (Linear → LayerNorm → activation), then a Linear (modules.rs `Mlp`)."""
     mods, width = [], inp
     for _ in range(layers - 1):
-        mods += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.ReLU()]
+        mods += [nn.Linear(width, hidden), nn.LayerNorm(hidden) if layer_norm else nn.Identity(), ACTIVATIONS[activation]()]
         width = hidden
     mods.append(nn.Linear(width, out))
     return nn.Sequential(*mods)

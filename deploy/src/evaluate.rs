@@ -38,24 +38,12 @@ pub struct EvalArgs {
     /// `latest`, `previous` (the one before it) or a checkpoint folder.
     #[arg(long, default_value = "latest")]
     pub checkpoint: String,
-    /// Episodes (default: the run's `eval.episodes`).
-    #[arg(long)]
-    pub episodes: Option<u32>,
     /// Perturbations of the evaluation's frames (default: the run's own).
     #[arg(long, value_enum, default_value_t = Perturbation::Run)]
     pub perturbation: Perturbation,
-    /// Episodes with a video, from the first.
-    #[arg(long, default_value_t = 1)]
-    pub videos: u32,
-    /// Video frame size in pixels (square); default the observation's.
-    #[arg(long)]
-    pub video_size: Option<u32>,
-    /// Video camera id; default the task's.
-    #[arg(long)]
-    pub camera: Option<u32>,
-    /// Base of the episode seeds.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// Episodes, seeds, videos, recording (handed to `mmrl-actor evaluate`).
+    #[command(flatten)]
+    pub episodes: mmrl_shared::evaluation::EpisodeArgs,
     /// Override a key of the run's config for the evaluation (`key=value`), repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
@@ -135,16 +123,7 @@ pub fn run(args: &EvalArgs, binaries: &Binaries) -> Result<PathBuf> {
     let log = std::fs::File::create(out.join("evaluate.log")).context("creating evaluate.log")?;
     let mut command = Command::new(&binaries.actor);
     command.arg("evaluate").arg("--config").arg(&config).arg("--policy").arg(&policy).arg("--out").arg(&out);
-    command.arg("--videos").arg(args.videos.to_string()).arg("--seed").arg(args.seed.to_string());
-    if let Some(episodes) = args.episodes {
-        command.arg("--episodes").arg(episodes.to_string());
-    }
-    if let Some(size) = args.video_size {
-        command.arg("--video-size").arg(size.to_string());
-    }
-    if let Some(camera) = args.camera {
-        command.arg("--camera").arg(camera.to_string());
-    }
+    command.args(args.episodes.to_args());
     let status = command
         .env("NO_COLOR", "1")
         .env("RUST_LOG", "info")

@@ -1,6 +1,7 @@
 //! mmrl-shared: what every mmrl process agrees on.
 //!
 //! - [`wire`]: the `#[repr(C)]` types that cross shared memory, and payload layouts.
+//! - [`evaluation`]: the options of an evaluation of a saved policy (launcher and actor).
 //! - [`ipc`]: the iceoryx2 services of a run (the only code that names them).
 //! - [`native`]: where the native libraries and model assets installed by `deploy/setup.sh` are.
 //! - [`spec_file`]: the run's EnvSpec as a TOML file for processes that do not link MuJoCo.
@@ -9,6 +10,7 @@
 //! - [`validate`]: checks of everything read from shared memory, with typed rejection reasons.
 //! - `nets` (feature `nets`): tch network modules shared by the learner and the actors.
 
+pub mod evaluation;
 pub mod ipc;
 pub mod native;
 #[cfg(feature = "nets")]
