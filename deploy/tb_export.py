@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""deploy/tb_export.py RUN_DIR [--once] — live TensorBoard metrics of an mmrl run.
+"""deploy/tb_export.py RUN_DIR [--once] [--wandb PROJECT] — live TensorBoard metrics of an mmrl run.
 
 Started by the launcher beside the run's processes (run.tensorboard, default on). It tails
 the CSVs the processes append to while the run goes and writes every new row as TensorBoard
@@ -20,6 +20,9 @@ Only whole lines are read; how far each CSV was exported is kept in tb/export-st
 so a restarted exporter (or a resumed run) continues without writing a point twice.
 It polls every second until SIGTERM or SIGINT, then exports what is left and exits 0;
 `--once` exports what is there and exits. Its death never stops the run.
+`--wandb PROJECT` (the launcher's `run.wandb_project`) also logs every point to Weights &
+Biases (`wandb.init(project, dir=RUN_DIR, name=<run id>, resume="allow")`, the same tags,
+step = env frames); without the `wandb` package it says so and exports to TensorBoard alone.
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ import csv
 import io
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -88,7 +92,22 @@ class Exporter:
         self.tails = {name: Tail(run / name, int(state.get(name, {}).get("offset", 0)), state.get(name, {}).get("header"))
                       for name in SOURCES}
         self.last_progress = state.get("last_progress")  # (wall_s, env_steps) of the previous row
-        self.writer = SummaryWriter(logdir=str(self.tb), flush_secs=5)
+        # A file of its own per exporter start: tensorboardX names files by the second, and
+        # a restart within the same second would otherwise overwrite the last one's points.
+        self.writer = SummaryWriter(logdir=str(self.tb), flush_secs=5, filename_suffix=f".{os.getpid()}.{time.time_ns()}")
+        self.wandb = None
+
+    def with_wandb(self, project: str) -> None:
+        """Also log to W&B (optional; a missing package is reported, not fatal)."""
+        try:
+            import wandb
+        except ImportError:
+            print("tb_export: --wandb given but the wandb package is not installed "
+                  "(.venv/bin/pip install wandb); TensorBoard only", file=sys.stderr, flush=True)
+            return
+        wandb.init(project=project, dir=str(self.run), name=self.run.name, id=self.run.name, resume="allow")
+        wandb.define_metric("*", step_metric="env_frames")
+        self.wandb = wandb
 
     def frames(self, row: dict[str, str]) -> int:
         steps = number(row.get("env_steps", ""))
@@ -97,6 +116,8 @@ class Exporter:
     def scalar(self, tag: str, value: float | None, step: int, walltime: float | None) -> None:
         if value is not None:
             self.writer.add_scalar(tag, value, global_step=step, walltime=walltime)
+            if self.wandb is not None:
+                self.wandb.log({tag: value, "env_frames": step})
 
     def metrics(self, row: dict[str, str]) -> None:
         step, wall = self.frames(row), number(row.get("unix_s", ""))
@@ -172,12 +193,22 @@ class Exporter:
 
     def close(self) -> None:
         self.writer.close()
+        if self.wandb is not None:
+            self.wandb.finish()
 
 
 def main() -> int:
     args = sys.argv[1:]
     once = "--once" in args
     args = [a for a in args if a != "--once"]
+    project = None
+    if "--wandb" in args:
+        at = args.index("--wandb")
+        if at + 1 >= len(args):
+            print("tb_export: --wandb needs a project name", file=sys.stderr)
+            return 2
+        project = args[at + 1]
+        del args[at:at + 2]
     if len(args) != 1:
         print(__doc__, file=sys.stderr)
         return 2
@@ -186,6 +217,8 @@ def main() -> int:
         print(f"tb_export: {run} is not a run directory (no config.toml)", file=sys.stderr)
         return 2
     exporter = Exporter(run)
+    if project:
+        exporter.with_wandb(project)
     stop = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.append(True))

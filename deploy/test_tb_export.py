@@ -85,6 +85,18 @@ class ExporterTest(unittest.TestCase):
         self.assertEqual([s for s, _ in got["eval/mean_return"]], [0, 8000, 12000])
         self.assertEqual(got["eval/policy_version"][-1][1], 11.0)
 
+    def test_wandb_without_the_package_is_reported_and_tensorboard_goes_on(self):
+        out = subprocess.run([sys.executable, str(EXPORTER), str(self.run), "--once", "--wandb", "mmrl-test"],
+                             capture_output=True, text=True, timeout=120)
+        self.assertEqual(out.returncode, 0, out.stderr)
+        try:
+            import wandb  # noqa: F401
+            self.skipTest("wandb is installed here: the fallback is not exercised")
+        except ImportError:
+            pass
+        self.assertIn("wandb package is not installed", out.stderr)
+        self.assertIn("eval/mean_return", scalars(self.run))
+
     def test_a_folder_that_is_no_run_is_refused(self):
         out = export(Path(self.dir.name))
         self.assertEqual(out.returncode, 2)

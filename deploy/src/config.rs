@@ -62,6 +62,12 @@ pub struct RunSection {
     /// goes (x-axis env frames) and redraws the learning curve after each evaluation round.
     /// Its death never stops the run.
     pub tensorboard: bool,
+    /// Weights & Biases project to log the same metrics to (the exporter calls
+    /// `wandb.init(project=…, dir=<run dir>)` and `wandb.log` with the same tags and the
+    /// env frames as the step). Needs `wandb` in the project venv and a login; off (None)
+    /// by default, never used by the tests. A missing `wandb` is reported and the
+    /// TensorBoard export goes on.
+    pub wandb_project: Option<String>,
 }
 
 impl Default for RunSection {
@@ -82,6 +88,7 @@ impl Default for RunSection {
             progress_every_s: 10.0,
             hang_timeout_s: 60.0,
             tensorboard: true,
+            wandb_project: None,
         }
     }
 }

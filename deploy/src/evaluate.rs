@@ -35,7 +35,8 @@ pub enum Perturbation {
 pub struct EvalArgs {
     /// The run directory (`runs/<id>`).
     pub run_dir: PathBuf,
-    /// `latest`, `previous` (the one before it) or a checkpoint folder.
+    /// `latest`, `previous` (the one before it), N (the checkpoint kept at N updates:
+    /// `learner.run.keep_checkpoint_every`) or a checkpoint folder.
     #[arg(long, default_value = "latest")]
     pub checkpoint: String,
     /// Perturbations of the evaluation's frames (default: the run's own).
@@ -57,6 +58,9 @@ fn checkpoint_dir(run_dir: &Path, name: &str) -> PathBuf {
     match name {
         "latest" => run_dir.join("checkpoints").join("latest"),
         "previous" => run_dir.join("checkpoints").join("latest.previous"),
+        updates if !updates.is_empty() && updates.bytes().all(|b| b.is_ascii_digit()) => {
+            run_dir.join("checkpoints").join(format!("updates-{updates}"))
+        }
         other => PathBuf::from(other),
     }
 }
@@ -87,7 +91,18 @@ pub fn run(args: &EvalArgs, binaries: &Binaries) -> Result<PathBuf> {
     }
     let checkpoint = checkpoint_dir(run_dir, &args.checkpoint);
     if !checkpoint.join("agent.safetensors").is_file() {
-        bail!("no checkpoint at {} (--checkpoint latest, previous or a checkpoint folder)", checkpoint.display());
+        let mut kept: Vec<String> = std::fs::read_dir(run_dir.join("checkpoints"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| e.file_name().to_str()?.strip_prefix("updates-").map(str::to_string))
+            .collect();
+        kept.sort_by_key(|n| n.parse::<u64>().unwrap_or(0));
+        bail!(
+            "no checkpoint at {} (--checkpoint latest, previous, N or a checkpoint folder; kept ones: {})",
+            checkpoint.display(),
+            if kept.is_empty() { "none (learner.run.keep_checkpoint_every)".to_string() } else { kept.join(", ") }
+        );
     }
     let out = args.out.clone().unwrap_or_else(|| {
         let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
@@ -165,5 +180,6 @@ mod tests {
         assert_eq!(checkpoint_dir(run, "latest"), Path::new("/runs/x/checkpoints/latest"));
         assert_eq!(checkpoint_dir(run, "previous"), Path::new("/runs/x/checkpoints/latest.previous"));
         assert_eq!(checkpoint_dir(run, "/tmp/ck"), Path::new("/tmp/ck"));
+        assert_eq!(checkpoint_dir(run, "2000"), Path::new("/runs/x/checkpoints/updates-2000"));
     }
 }

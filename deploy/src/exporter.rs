@@ -20,6 +20,7 @@ fn python_script(name: &str) -> (PathBuf, PathBuf) {
 #[derive(Debug)]
 pub struct MetricsExporter {
     run_dir: PathBuf,
+    wandb_project: Option<String>,
     child: Option<Child>,
     restarts: u32,
 }
@@ -27,8 +28,13 @@ pub struct MetricsExporter {
 impl MetricsExporter {
     /// Starts the exporter for `run_dir` (its log: `logs/tb-export.log`); None, with a
     /// warning, where it cannot start.
-    pub fn start(run_dir: &Path) -> Option<Self> {
-        let mut exporter = MetricsExporter { run_dir: run_dir.to_path_buf(), child: None, restarts: 0 };
+    pub fn start(run_dir: &Path, wandb_project: Option<&str>) -> Option<Self> {
+        let mut exporter = MetricsExporter {
+            run_dir: run_dir.to_path_buf(),
+            wandb_project: wandb_project.map(str::to_string),
+            child: None,
+            restarts: 0,
+        };
         match exporter.spawn() {
             Ok(child) => {
                 exporter.child = Some(child);
@@ -49,9 +55,12 @@ impl MetricsExporter {
     fn spawn(&self) -> std::io::Result<Child> {
         let (python, script) = python_script("tb_export.py");
         let log = std::fs::OpenOptions::new().create(true).append(true).open(self.run_dir.join("logs").join("tb-export.log"))?;
-        Command::new(&python)
-            .arg(&script)
-            .arg(&self.run_dir)
+        let mut command = Command::new(&python);
+        command.arg(&script).arg(&self.run_dir);
+        if let Some(project) = &self.wandb_project {
+            command.arg("--wandb").arg(project);
+        }
+        command
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
             .stderr(log)

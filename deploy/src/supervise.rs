@@ -600,7 +600,11 @@ pub async fn run(run: Run) -> Result<bool> {
         // A resumed run's learner loads its newest checkpoint.
         spawn(&run, proc, run.resumed && proc.kind == Kind::Learner)?;
     }
-    let mut exporter = if settings.tensorboard { crate::exporter::MetricsExporter::start(&run.dir) } else { None };
+    let mut exporter = if settings.tensorboard || settings.wandb_project.is_some() {
+        crate::exporter::MetricsExporter::start(&run.dir, settings.wandb_project.as_deref())
+    } else {
+        None
+    };
 
     let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
     let mut tick = tokio::time::interval(Duration::from_millis(100));

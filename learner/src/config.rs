@@ -672,6 +672,10 @@ pub struct RunConfig {
     pub publish_every: u64,
     /// Write a checkpoint every this many updates (0: only on shutdown).
     pub checkpoint_every: u64,
+    /// Also keep a checkpoint every this many updates for good, as
+    /// `checkpoints/updates-<N>` (for `mmrl eval RUN_DIR --checkpoint N`); 0 keeps only
+    /// `latest` and `latest.previous`. Each kept one costs a checkpoint's size on disk.
+    pub keep_checkpoint_every: u64,
     /// Write one `metrics.csv` row per this many updates.
     pub metrics_every: u64,
     /// Stop after this many updates (0: run until told to stop).
@@ -697,6 +701,7 @@ impl Default for RunConfig {
             threads: 0,
             publish_every: 100,
             checkpoint_every: 10_000,
+            keep_checkpoint_every: 0,
             metrics_every: 100,
             max_updates: 0,
             updates_per_step: 1.0,

@@ -57,6 +57,11 @@ pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     run_dir.join("checkpoints").join("latest")
 }
 
+/// The folder of the checkpoint kept for good at `updates` (`learner.run.keep_checkpoint_every`).
+pub fn kept_checkpoint_dir(run_dir: &Path, updates: u64) -> PathBuf {
+    run_dir.join("checkpoints").join(format!("updates-{updates}"))
+}
+
 /// Policy version of the weights taken after `updates` updates: versions count publishes
 /// from 1 and survive a resume (they derive from the update counter).
 pub fn policy_version(updates: u64, publish_every: u64) -> u64 {
@@ -160,6 +165,12 @@ pub fn train(
                 tracing::error!(updates, %err, "learner/checkpoint_failed: the previous checkpoint stays");
             }
         }
+        if config.keep_checkpoint_every > 0 && updates.is_multiple_of(config.keep_checkpoint_every) {
+            let kept = kept_checkpoint_dir(run_dir, updates);
+            if let Err(err) = agent.save(&kept) {
+                tracing::error!(updates, %err, dir = %kept.display(), "learner/checkpoint_failed: a kept checkpoint");
+            }
+        }
         if updates.is_multiple_of(config.metrics_every) {
             let elapsed = window_start.elapsed().as_secs_f64();
             let n = window_updates.max(1) as f64;
@@ -212,7 +223,14 @@ mod tests {
         let mut agent = MerlAgent::new(&merl, &dims, Device::Cpu, 1).unwrap();
         let run_dir = std::env::temp_dir().join(format!("mmrl-run-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&run_dir);
-        let config = RunConfig { publish_every: 3, checkpoint_every: 5, metrics_every: 2, max_updates: 6, ..Default::default() };
+        let config = RunConfig {
+            publish_every: 3,
+            checkpoint_every: 5,
+            keep_checkpoint_every: 2,
+            metrics_every: 2,
+            max_updates: 6,
+            ..Default::default()
+        };
         let mut versions = Vec::new();
         let expected_len = agent.actor_weights().unwrap().len();
         let mut publish = |weights: &[f32], version: WeightsVersion| {
@@ -229,6 +247,14 @@ mod tests {
         assert_eq!(lines.len(), 4, "{csv}");
         assert!(lines[0].starts_with("update,updates_per_s,batch_wait_s") && lines[0].contains("critic_loss"));
         assert!(lines[3].starts_with("6,"));
+        // Kept for good every 2 updates, each one loadable.
+        for updates in [2, 4, 6] {
+            assert!(kept_checkpoint_dir(&run_dir, updates).join("agent.safetensors").is_file(), "updates-{updates} missing");
+        }
+        assert!(!kept_checkpoint_dir(&run_dir, 3).exists());
+        let mut early = MerlAgent::new(&merl, &dims, Device::Cpu, 5).unwrap();
+        early.load(&kept_checkpoint_dir(&run_dir, 2)).unwrap();
+        assert_eq!(early.updates(), 2);
         // Resume: a fresh agent loads the checkpoint and goes on to 8, appending rows.
         let mut resumed = MerlAgent::new(&merl, &dims, Device::Cpu, 99).unwrap();
         resumed.load(&checkpoint_dir(&run_dir)).unwrap();

@@ -21,6 +21,7 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
         .arg(format!("run.dir={:?}", runs.display().to_string()))
         .arg("--set")
         .arg(format!("run.id={run_id:?}"))
+        .args(["--set", "learner.run.keep_checkpoint_every=100"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -82,7 +83,7 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     let eval = Command::new(binary("mmrl"))
         .arg("eval")
         .arg(&dir)
-        .args(["--episodes", "2", "--videos", "2", "--video-size", "64", "--perturbation", "occlusions"])
+        .args(["--checkpoint", "200", "--episodes", "2", "--videos", "2", "--video-size", "64", "--perturbation", "occlusions"])
         .arg("--out")
         .arg(&out)
         .output()
@@ -92,7 +93,7 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     assert!(eval_out.contains("2 episodes, mean return"), "{eval_out}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["returns"].as_array().unwrap().len(), 2, "{summary}");
-    assert!(summary["policy_version"].as_u64().unwrap() >= 1, "{summary}");
+    assert_eq!(summary["learner_step"].as_u64(), Some(200), "the checkpoint kept at 200 updates: {summary}");
     let gif = std::fs::read(out.join("episode-1.gif")).unwrap();
     assert_eq!((u16::from_le_bytes([gif[6], gif[7]]), u16::from_le_bytes([gif[8], gif[9]])), (64, 64), "the video's size");
     let evaluated = std::fs::read_to_string(out.join("config.toml")).unwrap();
