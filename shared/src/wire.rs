@@ -670,14 +670,11 @@ pub struct ReplayStats {
     pub stale_dropped: u64,
 }
 
-/// Event ids on the `control` service.
+/// Event ids on the `control` service. (DESIGN.md's PAUSE and RESUME were never sent or
+/// handled by any process; they are not defined until they work end to end.)
 pub mod control_event {
     /// Every process shuts down cleanly (checkpoints flushed).
     pub const SHUTDOWN: usize = 1;
-    /// Actors stop stepping until RESUME.
-    pub const PAUSE: usize = 2;
-    /// Actors go on.
-    pub const RESUME: usize = 3;
 }
 
 /// 64-bit FNV-1a, for layout hashes (stable across processes and builds).
