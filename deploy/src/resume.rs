@@ -72,6 +72,13 @@ pub fn wall_seconds(run_dir: &Path) -> f64 {
         .unwrap_or(0.0)
 }
 
+/// The env steps the run's last `progress.csv` row reported (0 without one): a resumed
+/// run's count until its restored replay reports again.
+pub fn env_steps(run_dir: &Path) -> u64 {
+    let (header, rows) = rows(&run_dir.join("progress.csv"));
+    column(&header, "env_steps").and_then(|at| rows.last()?.get(at)?.parse::<u64>().ok()).unwrap_or(0)
+}
+
 /// The next launch number of a run (1 for a new one), recorded in its `launches` file.
 pub fn next_launch(run_dir: &Path, resumed: bool) -> std::io::Result<u64> {
     let before = if resumed {
@@ -177,6 +184,7 @@ mod tests {
         assert_eq!((earlier.train_episodes, earlier.max_train_version), (2, 7));
         assert_eq!(earlier.train_returns_random, vec![80.5]);
         assert_eq!(wall_seconds(&dir), 17.25);
+        assert_eq!(env_steps(&dir), 900);
         assert_eq!(wall_seconds(&dir.join("none")), 0.0);
         assert_eq!(next_launch(&dir, false).unwrap(), 1);
         assert_eq!(next_launch(&dir, true).unwrap(), 2);

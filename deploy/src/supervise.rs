@@ -245,13 +245,16 @@ struct Monitor {
     eval_points: Vec<EvalPoint>,
     eval_episodes_per_round: u64,
     replay: Option<ReplayStats>,
+    /// A resumed run's env steps until its replay reports (0 for a new run): what the rows
+    /// written before that report are stamped with.
+    env_steps_before: u64,
     updates: u64,
     started: Instant,
 }
 
 impl Monitor {
     fn env_steps(&self) -> u64 {
-        self.replay.map_or(0, |s| s.inserts)
+        self.replay.map_or(self.env_steps_before, |s| s.inserts)
     }
 
     /// Keeps the newest replay stats and appends them to `progress.csv`.
@@ -573,6 +576,7 @@ pub async fn run(run: Run) -> Result<bool> {
         eval_points: earlier.eval_points,
         eval_episodes_per_round: eval_episodes,
         replay: None,
+        env_steps_before: if run.resumed { resume::env_steps(&run.dir) } else { 0 },
         updates: 0,
         started,
     };

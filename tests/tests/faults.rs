@@ -769,6 +769,9 @@ fn a_killed_launcher_s_run_resumes_where_it_stopped() {
     let new_updates = &updates[before[3].lines().count() - 1..];
     assert!(new_updates.iter().all(|&u| u >= updates_before - 20.0), "updates restarted: {new_updates:?} after {updates_before}");
     assert_eq!(*updates.last().unwrap() as u64, target);
+    let eval_steps = csv_column(&eval_csv, "env_steps");
+    let first_eval = before[0].lines().count() - 1;
+    assert!(eval_steps[first_eval..].iter().all(|&s| s >= steps_before), "a resumed round was stamped before the resume: {eval_steps:?}");
     let versions = csv_column(&eval_csv, "policy_version");
     assert_eq!(versions.iter().filter(|&&v| v == 0.0).count(), 1, "a second random round: {versions:?}");
     let newest_before = versions_before.iter().cloned().fold(0.0, f64::max);
