@@ -225,10 +225,11 @@ def main() -> int:
     print(f"tb_export: writing {exporter.tb} (x-axis: env frames = agent steps × {exporter.repeat})", flush=True)
     while True:
         exporter.export()
-        if once or stop:
+        if once or stop or not run.is_dir():  # the run folder removed: nothing to follow
             break
         time.sleep(1.0)
-    exporter.export()
+    if run.is_dir():
+        exporter.export()
     exporter.close()
     return 0
 

@@ -57,6 +57,11 @@ impl MetricsExporter {
         let log = std::fs::OpenOptions::new().create(true).append(true).open(self.run_dir.join("logs").join("tb-export.log"))?;
         let mut command = Command::new(&python);
         command.arg(&script).arg(&self.run_dir);
+        // Like every child of the launcher, it ends when the launcher dies.
+        // SAFETY: the hook calls only async-signal-safe functions between fork and exec.
+        unsafe {
+            std::os::unix::process::CommandExt::pre_exec(&mut command, crate::supervise::dies_with_launcher(std::process::id()));
+        }
         if let Some(project) = &self.wandb_project {
             command.arg("--wandb").arg(project);
         }

@@ -397,18 +397,10 @@ impl Run {
         let err = log.try_clone()?;
         // The logs are files: plain text, no colour codes (tracing-subscriber honours NO_COLOR).
         command.stdin(Stdio::null()).stdout(log).stderr(err).env("NO_COLOR", "1").kill_on_drop(true);
-        let launcher = std::process::id();
-        // SAFETY: between fork and exec the closure calls only async-signal-safe functions
-        // (prctl, getppid) and allocates nothing.
+        // SAFETY: `dies_with_launcher` calls only async-signal-safe functions (prctl,
+        // getppid) and allocates nothing between fork and exec.
         unsafe {
-            command.pre_exec(move || {
-                // The child gets SIGTERM when the launcher dies (even by SIGKILL); if it
-                // died before this line, fail the start instead of leaving an orphan.
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 || libc::getppid() as u32 != launcher {
-                    return Err(std::io::Error::other("the launcher is gone"));
-                }
-                Ok(())
-            });
+            command.pre_exec(dies_with_launcher(std::process::id()));
         }
         command.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()));
         Ok(command)
@@ -488,6 +480,19 @@ impl Run {
             bail!("{what} refused the config:\n{}", String::from_utf8_lossy(&out.stderr).trim());
         }
         Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
+    }
+}
+
+/// The `pre_exec` hook of every child of the launcher: the child gets SIGTERM when the
+/// launcher dies (even by SIGKILL); if it died before the hook ran, the start fails
+/// instead of leaving an orphan. Only async-signal-safe calls (prctl, getppid).
+pub(crate) fn dies_with_launcher(launcher: u32) -> impl FnMut() -> std::io::Result<()> + Send + Sync + 'static {
+    move || {
+        // SAFETY: prctl and getppid are async-signal-safe and touch no memory of ours.
+        if unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) } != 0 || unsafe { libc::getppid() } as u32 != launcher {
+            return Err(std::io::Error::other("the launcher is gone"));
+        }
+        Ok(())
     }
 }
 
