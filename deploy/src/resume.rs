@@ -62,21 +62,22 @@ fn column(header: &[String], name: &str) -> Option<usize> {
     header.iter().position(|c| c == name)
 }
 
+/// The value of `column` in the last whole row of a CSV, if it parses.
+fn last_value<T: std::str::FromStr>(path: &Path, column_name: &str) -> Option<T> {
+    let (header, rows) = rows(path);
+    column(&header, column_name).and_then(|at| rows.last()?.get(at)?.parse::<T>().ok())
+}
+
 /// Wall seconds the run had spent when its last `progress.csv` row was written (0 without
 /// one).
 pub fn wall_seconds(run_dir: &Path) -> f64 {
-    let (header, rows) = rows(&run_dir.join("progress.csv"));
-    column(&header, "wall_s")
-        .and_then(|at| rows.last()?.get(at)?.parse::<f64>().ok())
-        .filter(|s| s.is_finite() && *s >= 0.0)
-        .unwrap_or(0.0)
+    last_value::<f64>(&run_dir.join("progress.csv"), "wall_s").filter(|s| s.is_finite() && *s >= 0.0).unwrap_or(0.0)
 }
 
 /// The env steps the run's last `progress.csv` row reported (0 without one): a resumed
 /// run's count until its restored replay reports again.
 pub fn env_steps(run_dir: &Path) -> u64 {
-    let (header, rows) = rows(&run_dir.join("progress.csv"));
-    column(&header, "env_steps").and_then(|at| rows.last()?.get(at)?.parse::<u64>().ok()).unwrap_or(0)
+    last_value(&run_dir.join("progress.csv"), "env_steps").unwrap_or(0)
 }
 
 /// The next launch number of a run (1 for a new one), recorded in its `launches` file.
