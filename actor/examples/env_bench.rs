@@ -39,7 +39,10 @@ enum BenchEnv {
 impl BenchEnv {
     fn new(task: &str, config: &DmcConfig) -> Result<Self, EnvError> {
         Ok(if task.starts_with("jaco/") {
-            let jaco = JacoConfig { render: config.render.clone(), pixels: config.pixels };
+            let jaco = JacoConfig {
+                render: config.render.clone(),
+                pixels: config.pixels,
+            };
             BenchEnv::Jaco(Box::new(JacoEnv::new(task, &jaco)?))
         } else {
             BenchEnv::Dmc(Box::new(DmcEnv::new(task, config)?))
@@ -102,8 +105,12 @@ fn env_rate(task: &str, config: &DmcConfig, budget: Duration) -> anyhow::Result<
     env.reset(0)?;
     let mut failure = None;
     let r = rate(budget, || {
-        let a: Vec<f32> =
-            spec.low().iter().zip(spec.high()).map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32).collect();
+        let a: Vec<f32> = spec
+            .low()
+            .iter()
+            .zip(spec.high())
+            .map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32)
+            .collect();
         match env.step(&a) {
             Ok(t) if t.last() => {
                 if let Err(e) = env.reset(0) {
@@ -123,7 +130,12 @@ fn env_rate(task: &str, config: &DmcConfig, budget: Duration) -> anyhow::Result<
 /// Agent steps/s at action repeat `repeat` through the run's wrappers (only the last inner
 /// step rendered) against the same env stepped `repeat` times with `step` (every inner step
 /// rendered, the wrapper before it skipped them), interleaved in short rounds.
-fn repeat_rates(task: &str, config: &DmcConfig, repeat: u32, budget: Duration) -> anyhow::Result<(f64, f64)> {
+fn repeat_rates(
+    task: &str,
+    config: &DmcConfig,
+    repeat: u32,
+    budget: Duration,
+) -> anyhow::Result<(f64, f64)> {
     use mmrl_actor::wrappers::{ActionRepeat, NormalizeActions};
     let boxed = |env: BenchEnv| -> Box<dyn Env> {
         match env {
@@ -131,7 +143,10 @@ fn repeat_rates(task: &str, config: &DmcConfig, repeat: u32, budget: Duration) -
             BenchEnv::Jaco(e) => e,
         }
     };
-    let mut wrapped = ActionRepeat::new(NormalizeActions::new(boxed(BenchEnv::new(task, config)?))?, repeat)?;
+    let mut wrapped = ActionRepeat::new(
+        NormalizeActions::new(boxed(BenchEnv::new(task, config)?))?,
+        repeat,
+    )?;
     let mut every = NormalizeActions::new(boxed(BenchEnv::new(task, config)?))?;
     let action_size = wrapped.spec().action_size as usize;
     wrapped.reset(0)?;
@@ -143,7 +158,9 @@ fn repeat_rates(task: &str, config: &DmcConfig, repeat: u32, budget: Duration) -
     for _ in 0..rounds {
         let start = Instant::now();
         while start.elapsed() < slice || skip_n == 0 {
-            let a: Vec<f32> = (0..action_size).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+            let a: Vec<f32> = (0..action_size)
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect();
             if wrapped.step(&a)?.last() {
                 wrapped.reset(0)?;
             }
@@ -152,7 +169,9 @@ fn repeat_rates(task: &str, config: &DmcConfig, repeat: u32, budget: Duration) -
         skip_t += start.elapsed().as_secs_f64();
         let start = Instant::now();
         while start.elapsed() < slice || all_n == 0 {
-            let a: Vec<f32> = (0..action_size).map(|_| rng.uniform(-1.0, 1.0) as f32).collect();
+            let a: Vec<f32> = (0..action_size)
+                .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                .collect();
             for _ in 0..repeat {
                 if every.step(&a)?.last() {
                     every.reset(0)?;
@@ -168,13 +187,27 @@ fn repeat_rates(task: &str, config: &DmcConfig, repeat: u32, budget: Duration) -
 
 /// The EGL/GL/LLVM libraries this process has mapped (which driver rendered, and from where).
 fn gl_libs() -> Vec<String> {
-    const KEYS: [&str; 9] =
-        ["libEGL", "libGLdispatch", "libglapi", "swrast", "libgallium", "libLLVM", "libz3", "libicudata", "nvidia"];
+    const KEYS: [&str; 9] = [
+        "libEGL",
+        "libGLdispatch",
+        "libglapi",
+        "swrast",
+        "libgallium",
+        "libLLVM",
+        "libz3",
+        "libicudata",
+        "nvidia",
+    ];
     let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
     let mut found: Vec<String> = maps
         .lines()
         .filter_map(|l| l.split_whitespace().nth(5))
-        .filter(|p| p.starts_with('/') && KEYS.iter().any(|k| p.rsplit('/').next().is_some_and(|name| name.contains(k))))
+        .filter(|p| {
+            p.starts_with('/')
+                && KEYS
+                    .iter()
+                    .any(|k| p.rsplit('/').next().is_some_and(|name| name.contains(k)))
+        })
         .map(String::from)
         .collect();
     found.sort();
@@ -189,7 +222,12 @@ fn quick(task: &str, budget: Duration, start_at: Option<f64>) -> anyhow::Result<
     let mut rng = RandomState::new(0);
     env.reset(0)?;
     let step = |env: &mut BenchEnv, rng: &mut RandomState| -> anyhow::Result<()> {
-        let a: Vec<f32> = spec.low().iter().zip(spec.high()).map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32).collect();
+        let a: Vec<f32> = spec
+            .low()
+            .iter()
+            .zip(spec.high())
+            .map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32)
+            .collect();
         if env.step(&a)?.last() {
             env.reset(0)?;
         }
@@ -199,12 +237,16 @@ fn quick(task: &str, budget: Duration, start_at: Option<f64>) -> anyhow::Result<
         step(&mut env, &mut rng)?;
     }
     if let Some(at) = start_at {
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs_f64();
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)?
+            .as_secs_f64();
         if at > now {
             std::thread::sleep(Duration::from_secs_f64(at - now));
         }
     }
-    let start_unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs_f64();
+    let start_unix = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)?
+        .as_secs_f64();
     let start = Instant::now();
     let mut n = 0u64;
     while start.elapsed() < budget || n < 5 {
@@ -233,8 +275,19 @@ fn quick(task: &str, budget: Duration, start_at: Option<f64>) -> anyhow::Result<
 /// alternating rounds so that other load hits both alike.
 fn render_cost(task: &str, size: u32, budget: Duration) -> anyhow::Result<()> {
     let sized = |dm_control: bool| {
-        let base = if dm_control { RenderConfig::dm_control_defaults() } else { RenderConfig::default() };
-        DmcConfig { render: RenderConfig { height: size, width: size, ..base }, pixels: true }
+        let base = if dm_control {
+            RenderConfig::dm_control_defaults()
+        } else {
+            RenderConfig::default()
+        };
+        DmcConfig {
+            render: RenderConfig {
+                height: size,
+                width: size,
+                ..base
+            },
+            pixels: true,
+        }
     };
     let (defaults, dm) = (sized(false), sized(true));
     let rounds = 4;
@@ -280,12 +333,16 @@ fn main() -> anyhow::Result<()> {
                     "auto" => RenderDevice::Auto,
                     "nvidia" => RenderDevice::Nvidia,
                     "llvmpipe" => RenderDevice::Llvmpipe,
-                    other => anyhow::bail!("--render-device {other:?}: use auto, nvidia or llvmpipe"),
+                    other => {
+                        anyhow::bail!("--render-device {other:?}: use auto, nvidia or llvmpipe")
+                    }
                 }
             }
             "--start-at" => start_at = Some(value()?.parse::<f64>()?),
             "--render-cost" => render_cost_size = Some(value()?.parse::<u32>()?),
-            other => anyhow::bail!("unknown flag {other} (--quick, --render-cost, --render-device, --start-at)"),
+            other => anyhow::bail!(
+                "unknown flag {other} (--quick, --render-cost, --render-device, --start-at)"
+            ),
         }
     }
     // Before the first render, while this process is single-threaded. A vendor file named
@@ -297,7 +354,12 @@ fn main() -> anyhow::Result<()> {
     let tasks: Vec<String> = if args.len() > 1 {
         args[1..].to_vec()
     } else {
-        TASKS.iter().map(|t| t.name).chain(mmrl_actor::jaco::TASKS.iter().map(|t| t.name)).map(String::from).collect()
+        TASKS
+            .iter()
+            .map(|t| t.name)
+            .chain(mmrl_actor::jaco::TASKS.iter().map(|t| t.name))
+            .map(String::from)
+            .collect()
     };
     let budget = Duration::from_secs_f64(seconds);
     for task in &tasks {
@@ -314,7 +376,10 @@ fn main() -> anyhow::Result<()> {
         }
         let fast = DmcConfig::with_pixels();
         let env_no_pixels = env_rate(task, &DmcConfig::without_pixels(), budget)?;
-        let slow = DmcConfig { render: RenderConfig::dm_control_defaults(), pixels: true };
+        let slow = DmcConfig {
+            render: RenderConfig::dm_control_defaults(),
+            pixels: true,
+        };
         let env_pixels_dm_settings = env_rate(task, &slow, budget / 2)?;
 
         // The full env step against the bare loop (mj_step x n_sub_steps + one render) on the
@@ -332,8 +397,12 @@ fn main() -> anyhow::Result<()> {
         for _ in 0..rounds {
             let start = Instant::now();
             while start.elapsed() < slice || env_n == 0 {
-                let a: Vec<f32> =
-                    spec.low().iter().zip(spec.high()).map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32).collect();
+                let a: Vec<f32> = spec
+                    .low()
+                    .iter()
+                    .zip(spec.high())
+                    .map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32)
+                    .collect();
                 if env.step(&a)?.last() {
                     env.reset(0)?;
                 }
@@ -345,7 +414,11 @@ fn main() -> anyhow::Result<()> {
             let start = Instant::now();
             while start.elapsed() < slice || bare_n == 0 {
                 // The same kind of actions as the env gets, so both see similar states.
-                for (c, (&l, &h)) in data.ctrl_mut().iter_mut().zip(spec.low().iter().zip(spec.high())) {
+                for (c, (&l, &h)) in data
+                    .ctrl_mut()
+                    .iter_mut()
+                    .zip(spec.low().iter().zip(spec.high()))
+                {
                     *c = rng.uniform(l as f64, h as f64);
                 }
                 for _ in 0..n_sub {

@@ -9,10 +9,23 @@ use mmrl_actor::perturb::{BackgroundConfig, OcclusionConfig, PerturbConfig, pert
 use mmrl_actor::render::{chw_to_hwc, write_png};
 
 fn main() -> anyhow::Result<()> {
-    let dir = std::path::PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "docs/img".into()));
+    let dir =
+        std::path::PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "docs/img".into()));
     let cases = [
-        ("occlusions", PerturbConfig { occlusions: Some(OcclusionConfig::default()), background: None }),
-        ("background", PerturbConfig { occlusions: None, background: Some(BackgroundConfig::default()) }),
+        (
+            "occlusions",
+            PerturbConfig {
+                occlusions: Some(OcclusionConfig::default()),
+                background: None,
+            },
+        ),
+        (
+            "background",
+            PerturbConfig {
+                occlusions: None,
+                background: Some(BackgroundConfig::default()),
+            },
+        ),
     ];
     for (name, perturb) in cases {
         let mut env = perturbed_dmc("dmc/cheetah-run", &DmcConfig::with_pixels(), &perturb)?;

@@ -154,7 +154,11 @@ impl std::fmt::Debug for CoralPolicy {
 pub fn frame_dims(spec: &EnvSpec) -> ObsDims {
     ObsDims {
         image: spec.has_image().then(|| {
-            (i64::from(spec.image_channels), i64::from(spec.image_height), i64::from(spec.image_width))
+            (
+                i64::from(spec.image_channels),
+                i64::from(spec.image_height),
+                i64::from(spec.image_width),
+            )
         }),
         ..ObsDims::from_spec(spec)
     }

@@ -135,7 +135,11 @@ pub trait Env {
 pub fn check_action(spec: &EnvSpec, action: &[f32]) -> Result<(), EnvError> {
     let expected = spec.action_size as usize;
     if action.len() != expected {
-        return Err(EnvError::ActionSize { task: spec.task_name(), got: action.len(), expected });
+        return Err(EnvError::ActionSize {
+            task: spec.task_name(),
+            got: action.len(),
+            expected,
+        });
     }
     if let Some((index, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(EnvError::NonFiniteAction { index, value });
@@ -181,7 +185,10 @@ mod tests {
         let s = spec();
         assert!(check_action(&s, &[0.0, 0.5]).is_ok());
         let e = check_action(&s, &[0.0]).unwrap_err();
-        assert!(e.to_string().contains("1 values") && e.to_string().contains("expects 2"), "{e}");
+        assert!(
+            e.to_string().contains("1 values") && e.to_string().contains("expects 2"),
+            "{e}"
+        );
         let e = check_action(&s, &[0.0, f32::NAN]).unwrap_err();
         assert!(e.to_string().contains("value 1 is not finite"), "{e}");
     }

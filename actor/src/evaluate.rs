@@ -14,7 +14,9 @@ use std::path::{Path, PathBuf};
 
 use crate::env::Env;
 use crate::perturb::Split;
-use crate::process::{ActorRunConfig, Observation, Policy, ProcessError, episode_seed, make_env_for, write_gif};
+use crate::process::{
+    ActorRunConfig, Observation, Policy, ProcessError, episode_seed, make_env_for, write_gif,
+};
 
 /// `mmrl-actor evaluate`.
 #[derive(Debug, Clone, clap::Args)]
@@ -67,20 +69,29 @@ pub struct EvalReport {
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> ProcessError + '_ {
-    move |e| ProcessError::Config { path: path.display().to_string(), detail: e.to_string() }
+    move |e| ProcessError::Config {
+        path: path.display().to_string(),
+        detail: e.to_string(),
+    }
 }
 
 /// Runs the evaluation and writes its files.
 pub fn evaluate(cli: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
     let args = &cli.episodes;
     let config = ActorRunConfig::from_file(&cli.config)?;
-    let (header, weights) = mmrl_shared::policy_file::read(&cli.policy)
-        .map_err(|e| ProcessError::Config { path: cli.policy.display().to_string(), detail: e.to_string() })?;
+    let (header, weights) =
+        mmrl_shared::policy_file::read(&cli.policy).map_err(|e| ProcessError::Config {
+            path: cli.policy.display().to_string(),
+            detail: e.to_string(),
+        })?;
     let mut env = make_env_for(&config.env, Split::Eval)?;
     let spec = *env.spec();
     let mut policy = Policy::new(&config.policy, &spec)?;
     if !policy.maybe_load(&header, &weights, spec.layout_hash)? {
-        return Err(ProcessError::Transport(format!("the policy file holds version {}, no trained weights", header.version)));
+        return Err(ProcessError::Transport(format!(
+            "the policy file holds version {}, no trained weights",
+            header.version
+        )));
     }
     // The video's own view, if it differs from the observation's.
     let mut video_env = if args.video_size.is_some() || args.camera.is_some() {
@@ -141,10 +152,20 @@ pub fn evaluate(cli: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
                 break;
             }
             let stack = env.stacked();
-            let action = policy.act(&[Observation { stack: &stack, step: &t, prev_action: &prev_action }])?.remove(0);
+            let action = policy
+                .act(&[Observation {
+                    stack: &stack,
+                    step: &t,
+                    prev_action: &prev_action,
+                }])?
+                .remove(0);
             if episode == 0 && (recorded.len() as u32) < args.record {
                 recorded.push(RecordedStep {
-                    stack_shape: [spec.frame_stack * spec.image_channels, spec.image_height, spec.image_width],
+                    stack_shape: [
+                        spec.frame_stack * spec.image_channels,
+                        spec.image_height,
+                        spec.image_width,
+                    ],
                     stack,
                     proprio: t.proprio.clone(),
                     state: t.state.clone(),
@@ -165,13 +186,25 @@ pub fn evaluate(cli: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
             success |= t.success;
             length += 1;
         }
-        writeln!(csv, "{episode},{seed},{total:.6},{length},{}", u8::from(success)).map_err(io(&csv_path))?;
+        writeln!(
+            csv,
+            "{episode},{seed},{total:.6},{length},{}",
+            u8::from(success)
+        )
+        .map_err(io(&csv_path))?;
         if !recorded.is_empty() {
             let path = cli.out.join("record.json");
-            let text = serde_json::to_string(&recorded).map_err(|e| ProcessError::Transport(e.to_string()))?;
+            let text = serde_json::to_string(&recorded)
+                .map_err(|e| ProcessError::Transport(e.to_string()))?;
             std::fs::write(&path, text).map_err(io(&path))?;
         }
-        tracing::info!(episode, episode_return = total, length, success, "eval/episode");
+        tracing::info!(
+            episode,
+            episode_return = total,
+            length,
+            success,
+            "eval/episode"
+        );
         if !frames.is_empty() {
             let (w, h) = match &view {
                 Some((_, video)) => (video.spec().image_width, video.spec().image_height),
@@ -190,12 +223,18 @@ pub fn evaluate(cli: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
         report.mean_return = report.returns.iter().sum::<f64>() / n;
         report.success_rate = report.successes.iter().filter(|&&s| s).count() as f64 / n;
         if n > 1.0 {
-            let var = report.returns.iter().map(|r| (r - report.mean_return).powi(2)).sum::<f64>() / (n - 1.0);
+            let var = report
+                .returns
+                .iter()
+                .map(|r| (r - report.mean_return).powi(2))
+                .sum::<f64>()
+                / (n - 1.0);
             report.sd_return = var.sqrt();
         }
     }
     let summary_path = cli.out.join("summary.json");
-    let text = serde_json::to_string_pretty(&report).map_err(|e| ProcessError::Transport(e.to_string()))?;
+    let text = serde_json::to_string_pretty(&report)
+        .map_err(|e| ProcessError::Transport(e.to_string()))?;
     std::fs::write(&summary_path, text + "\n").map_err(io(&summary_path))?;
     Ok(report)
 }

@@ -15,7 +15,10 @@ use mmrl_actor::render::{RenderConfig, chw_to_hwc, write_png};
 use mmrl_actor::rng::RandomState;
 
 #[derive(Parser)]
-#[command(name = "mmrl-actor", about = "mmrl actor: MuJoCo environments with images and proprioception")]
+#[command(
+    name = "mmrl-actor",
+    about = "mmrl actor: MuJoCo environments with images and proprioception"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -116,9 +119,15 @@ enum TaskEnv {
 impl TaskEnv {
     fn new(task: &str, render: RenderConfig, pixels: bool) -> Result<Self> {
         Ok(if task.starts_with("jaco/") {
-            TaskEnv::Jaco(Box::new(JacoEnv::new(task, &JacoConfig { render, pixels }).with_context(|| format!("making task {task}"))?))
+            TaskEnv::Jaco(Box::new(
+                JacoEnv::new(task, &JacoConfig { render, pixels })
+                    .with_context(|| format!("making task {task}"))?,
+            ))
         } else {
-            TaskEnv::Dmc(Box::new(DmcEnv::new(task, &DmcConfig { render, pixels }).with_context(|| format!("making task {task}"))?))
+            TaskEnv::Dmc(Box::new(
+                DmcEnv::new(task, &DmcConfig { render, pixels })
+                    .with_context(|| format!("making task {task}"))?,
+            ))
         })
     }
 
@@ -139,7 +148,9 @@ impl TaskEnv {
     fn control_dt(&self) -> f64 {
         match self {
             TaskEnv::Dmc(e) => e.data().model().opt().timestep * e.n_sub_steps() as f64,
-            TaskEnv::Jaco(e) => e.data().model().opt().timestep * mmrl_actor::jaco::N_SUB_STEPS as f64,
+            TaskEnv::Jaco(e) => {
+                e.data().model().opt().timestep * mmrl_actor::jaco::N_SUB_STEPS as f64
+            }
         }
     }
 
@@ -154,7 +165,9 @@ impl TaskEnv {
     fn expert(&self, task: &str) -> Result<ScriptedExpert> {
         match self {
             TaskEnv::Jaco(e) => Ok(ScriptedExpert::new(e.task().task)),
-            TaskEnv::Dmc(_) => bail!("--policy scripted needs a jaco/<task>; {task} has no scripted expert"),
+            TaskEnv::Dmc(_) => {
+                bail!("--policy scripted needs a jaco/<task>; {task} has no scripted expert")
+            }
         }
     }
 
@@ -169,16 +182,30 @@ impl TaskEnv {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Rollout { task, seed, steps, policy, init_state, actions, frames } => {
-            rollout(&task, seed, steps, policy, init_state, actions, frames)
-        }
-        Command::Render { task, seconds, out, seed, size, fps, policy } => {
-            render(&task, seconds, &out, seed, size, fps, policy)
-        }
+        Command::Rollout {
+            task,
+            seed,
+            steps,
+            policy,
+            init_state,
+            actions,
+            frames,
+        } => rollout(&task, seed, steps, policy, init_state, actions, frames),
+        Command::Render {
+            task,
+            seconds,
+            out,
+            seed,
+            size,
+            fps,
+            policy,
+        } => render(&task, seconds, &out, seed, size, fps, policy),
         Command::Run(args) => {
             let steps = mmrl_actor::process::cli_run(&args).context("actor run")?;
             eprintln!("actor {} stopped after {steps} agent steps", args.index);
@@ -220,8 +247,10 @@ fn main() -> Result<()> {
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &PathBuf, what: &str) -> Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {what} file {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{what} file {} is malformed", path.display()))
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading {what} file {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{what} file {} is malformed", path.display()))
 }
 
 fn rollout(
@@ -243,13 +272,21 @@ fn rollout(
         }
         Policy::Zeros => None,
     };
-    let steps = steps.unwrap_or(if expert.is_some() { env.episode_steps() } else { 10 });
+    let steps = steps.unwrap_or(if expert.is_some() {
+        env.episode_steps()
+    } else {
+        10
+    });
     let n_act = env.env().spec().action_size as usize;
     let actions: Vec<Vec<f32>> = match &actions {
         Some(path) => {
             let list: Vec<Vec<f32>> = read_json(path, "actions")?;
             if list.len() < steps {
-                bail!("actions file {} has {} actions, --steps asks for {steps}", path.display(), list.len());
+                bail!(
+                    "actions file {} has {} actions, --steps asks for {steps}",
+                    path.display(),
+                    list.len()
+                );
             }
             list
         }
@@ -258,11 +295,15 @@ fn rollout(
     if let Some(dir) = &frames {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    env.env().reset(seed).with_context(|| format!("resetting {task} with seed {seed}"))?;
+    env.env()
+        .reset(seed)
+        .with_context(|| format!("resetting {task} with seed {seed}"))?;
     if let Some(path) = &init_state {
         let state: PhysicsState = read_json(path, "state")?;
         match &mut env {
-            TaskEnv::Dmc(e) => e.set_physics_state(&state).with_context(|| format!("state file {}", path.display()))?,
+            TaskEnv::Dmc(e) => e
+                .set_physics_state(&state)
+                .with_context(|| format!("state file {}", path.display()))?,
             TaskEnv::Jaco(_) => bail!("--init-state is for the dmc/ tasks"),
         }
     }
@@ -274,7 +315,10 @@ fn rollout(
             Some(x) => env.expert_action(x),
             None => action.clone(),
         };
-        let t = env.env().step(&action).with_context(|| format!("step {} (action {action:?})", i + 1))?;
+        let t = env
+            .env()
+            .step(&action)
+            .with_context(|| format!("step {} (action {action:?})", i + 1))?;
         episode_return += t.reward;
         success |= t.success;
         let (qpos, qvel) = env.qpos_qvel();
@@ -304,11 +348,27 @@ fn rollout(
     Ok(())
 }
 
-fn render(task: &str, seconds: f64, out: &PathBuf, seed: u64, size: u32, fps: f64, policy: RenderPolicy) -> Result<()> {
+fn render(
+    task: &str,
+    seconds: f64,
+    out: &PathBuf,
+    seed: u64,
+    size: u32,
+    fps: f64,
+    policy: RenderPolicy,
+) -> Result<()> {
     if !(seconds > 0.0 && seconds.is_finite() && fps > 0.0 && fps.is_finite()) || size == 0 {
         bail!("--seconds and --fps must be positive and --size at least 1");
     }
-    let mut env = TaskEnv::new(task, RenderConfig { height: size, width: size, ..RenderConfig::default() }, true)?;
+    let mut env = TaskEnv::new(
+        task,
+        RenderConfig {
+            height: size,
+            width: size,
+            ..RenderConfig::default()
+        },
+        true,
+    )?;
     let mut expert = match policy {
         RenderPolicy::Scripted => Some(env.expert(task)?),
         RenderPolicy::Random => None,
@@ -320,9 +380,12 @@ fn render(task: &str, seconds: f64, out: &PathBuf, seed: u64, size: u32, fps: f6
     let spec = *env.env().spec();
     let mut rng = RandomState::new(u32::try_from(seed).context("--seed must fit in 32 bits")?);
     let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut encoder = gif::Encoder::new(std::io::BufWriter::new(file), size as u16, size as u16, &[])
-        .context("starting the GIF")?;
-    encoder.set_repeat(gif::Repeat::Infinite).context("GIF repeat")?;
+    let mut encoder =
+        gif::Encoder::new(std::io::BufWriter::new(file), size as u16, size as u16, &[])
+            .context("starting the GIF")?;
+    encoder
+        .set_repeat(gif::Repeat::Infinite)
+        .context("GIF repeat")?;
     let mut t = env.env().reset(seed)?;
     let mut written = 0;
     for i in 0..steps {
@@ -335,13 +398,21 @@ fn render(task: &str, seconds: f64, out: &PathBuf, seed: u64, size: u32, fps: f6
         }
         let action: Vec<f32> = match expert.as_mut() {
             Some(x) => env.expert_action(x),
-            None => spec.low().iter().zip(spec.high()).map(|(&lo, &hi)| rng.uniform(lo as f64, hi as f64) as f32).collect(),
+            None => spec
+                .low()
+                .iter()
+                .zip(spec.high())
+                .map(|(&lo, &hi)| rng.uniform(lo as f64, hi as f64) as f32)
+                .collect(),
         };
         t = env.env().step(&action)?;
         if t.last() {
             break;
         }
     }
-    eprintln!("wrote {written} frames ({size}x{size}, every {every} control steps) to {}", out.display());
+    eprintln!(
+        "wrote {written} frames ({size}x{size}, every {every} control steps) to {}",
+        out.display()
+    );
     Ok(())
 }

@@ -19,7 +19,9 @@ use crate::rng::RandomState;
 
 /// Which split a perturbation draws from: train and eval episodes never share a video or
 /// an occluder layout (their seeds are hashed with the split's name).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Split {
     /// Training episodes.
@@ -59,7 +61,12 @@ pub struct OcclusionConfig {
 
 impl Default for OcclusionConfig {
     fn default() -> Self {
-        OcclusionConfig { disks: 2, radius: [0.12, 0.22], speed: [0.005, 0.015], split: Split::Train }
+        OcclusionConfig {
+            disks: 2,
+            radius: [0.12, 0.22],
+            speed: [0.005, 0.015],
+            split: Split::Train,
+        }
     }
 }
 
@@ -85,7 +92,9 @@ impl<E: Env> Occlusions<E> {
     /// Wraps `inner`.
     pub fn new(inner: E, config: OcclusionConfig) -> Result<Self, EnvError> {
         if !inner.spec().has_image() {
-            return Err(EnvError::Config("the occluders need pixels on (the task has no image)".into()));
+            return Err(EnvError::Config(
+                "the occluders need pixels on (the task has no image)".into(),
+            ));
         }
         let [r0, r1] = config.radius;
         let [s0, s1] = config.speed;
@@ -95,7 +104,11 @@ impl<E: Env> Occlusions<E> {
                 config.radius, config.speed
             )));
         }
-        Ok(Occlusions { inner, config, disks: vec![] })
+        Ok(Occlusions {
+            inner,
+            config,
+            disks: vec![],
+        })
     }
 
     /// The disks' current (centre x, centre y, radius) in pixels.
@@ -116,8 +129,14 @@ impl<E: Env> Occlusions<E> {
             return;
         }
         for d in &self.disks {
-            let (y0, y1) = ((d.y - d.r).floor().max(0.0) as usize, ((d.y + d.r).ceil() as usize).min(h));
-            let (x0, x1) = ((d.x - d.r).floor().max(0.0) as usize, ((d.x + d.r).ceil() as usize).min(w));
+            let (y0, y1) = (
+                (d.y - d.r).floor().max(0.0) as usize,
+                ((d.y + d.r).ceil() as usize).min(h),
+            );
+            let (x0, x1) = (
+                (d.x - d.r).floor().max(0.0) as usize,
+                ((d.x + d.r).ceil() as usize).min(w),
+            );
             for y in y0..y1 {
                 for x in x0..x1 {
                     let (dx, dy) = (x as f64 + 0.5 - d.x, y as f64 + 0.5 - d.y);
@@ -168,7 +187,14 @@ impl<E: Env> Env for Occlusions<E> {
                 let angle = rng.uniform(0.0, 2.0 * std::f64::consts::PI);
                 let speed = rng.uniform(c.speed[0], c.speed[1]) * w;
                 let colour = [0, 0, 0].map(|_: u8| (rng.random_sample() * 256.0) as u8);
-                Disk { x, y, vx: speed * angle.cos(), vy: speed * angle.sin(), r, colour }
+                Disk {
+                    x,
+                    y,
+                    vx: speed * angle.cos(),
+                    vy: speed * angle.sin(),
+                    r,
+                    colour,
+                }
             })
             .collect();
         self.draw(&mut t.frame);
@@ -207,7 +233,12 @@ pub struct BackgroundConfig {
 
 impl Default for BackgroundConfig {
     fn default() -> Self {
-        BackgroundConfig { waves: 4, blobs: 3, speed: 0.15, split: Split::Train }
+        BackgroundConfig {
+            waves: 4,
+            blobs: 3,
+            speed: 0.15,
+            split: Split::Train,
+        }
     }
 }
 
@@ -242,7 +273,13 @@ impl ProceduralVideo {
     /// The video of episode `seed` of `config.split`.
     pub fn new(config: &BackgroundConfig, seed: u64) -> Self {
         let mut rng = RandomState::new(stream_seed("background", config.split, seed));
-        let colour = |rng: &mut RandomState| [rng.random_sample(), rng.random_sample(), rng.random_sample()];
+        let colour = |rng: &mut RandomState| {
+            [
+                rng.random_sample(),
+                rng.random_sample(),
+                rng.random_sample(),
+            ]
+        };
         let base = colour(&mut rng);
         let waves = (0..config.waves)
             .map(|_| {
@@ -251,7 +288,9 @@ impl ProceduralVideo {
                 Wave {
                     kx: freq * angle.cos(),
                     ky: freq * angle.sin(),
-                    omega: config.speed * rng.uniform(0.5, 1.5) * if rng.random_sample() < 0.5 { -1.0 } else { 1.0 },
+                    omega: config.speed
+                        * rng.uniform(0.5, 1.5)
+                        * if rng.random_sample() < 0.5 { -1.0 } else { 1.0 },
                     phase: rng.uniform(0.0, 2.0 * std::f64::consts::PI),
                     colour: colour(&mut rng),
                 }
@@ -329,7 +368,10 @@ pub struct DistractingBackground {
 
 impl std::fmt::Debug for DistractingBackground {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("DistractingBackground").field("inner", &self.inner).field("config", &self.config).finish()
+        f.debug_struct("DistractingBackground")
+            .field("inner", &self.inner)
+            .field("config", &self.config)
+            .finish()
     }
 }
 
@@ -339,11 +381,19 @@ impl DistractingBackground {
         let floors = inner.floor_geoms();
         let (renderer, data) = inner.renderer_and_data();
         let Some(renderer) = renderer else {
-            return Err(EnvError::Config("the distracting background needs pixels on".into()));
+            return Err(EnvError::Config(
+                "the distracting background needs pixels on".into(),
+            ));
         };
         renderer.enable_segmentation(data.model(), floors)?;
         let n = (inner.spec().image_height * inner.spec().image_width) as usize;
-        Ok(DistractingBackground { inner, config, video: None, t: 0, mask: vec![false; n] })
+        Ok(DistractingBackground {
+            inner,
+            config,
+            video: None,
+            t: 0,
+            mask: vec![false; n],
+        })
     }
 
     /// The background mask of the last frame (H x W, true: sky or floor).
@@ -363,7 +413,13 @@ impl DistractingBackground {
         }
         let spec = self.inner.spec();
         if let Some(video) = &self.video {
-            video.paint(self.t, spec.image_height as usize, spec.image_width as usize, &self.mask, &mut t.frame);
+            video.paint(
+                self.t,
+                spec.image_height as usize,
+                spec.image_width as usize,
+                &self.mask,
+                &mut t.frame,
+            );
         }
         Ok(())
     }
@@ -423,7 +479,11 @@ impl PerturbConfig {
 
 /// A DMC task with `perturb` applied: the background first (it needs the simulation), the
 /// occluders on top.
-pub fn perturbed_dmc(task: &str, dmc: &crate::dmc::DmcConfig, perturb: &PerturbConfig) -> Result<Box<dyn Env>, EnvError> {
+pub fn perturbed_dmc(
+    task: &str,
+    dmc: &crate::dmc::DmcConfig,
+    perturb: &PerturbConfig,
+) -> Result<Box<dyn Env>, EnvError> {
     let base = DmcEnv::new(task, dmc)?;
     let with_background: Box<dyn Env> = match &perturb.background {
         Some(b) => Box::new(DistractingBackground::new(base, b.clone())?),
@@ -442,12 +502,14 @@ mod tests {
 
     #[test]
     fn perturb_config_builds_the_stack_and_switches_split() {
-        let cfg: PerturbConfig = toml::from_str("[occlusions]\ndisks = 1\n[background]\nwaves = 2\n").unwrap();
+        let cfg: PerturbConfig =
+            toml::from_str("[occlusions]\ndisks = 1\n[background]\nwaves = 2\n").unwrap();
         assert_eq!(cfg.occlusions.as_ref().unwrap().disks, 1);
         let eval = cfg.for_split(Split::Eval);
         assert_eq!(eval.background.as_ref().unwrap().split, Split::Eval);
         assert_eq!(eval.occlusions.as_ref().unwrap().split, Split::Eval);
-        let mut env = perturbed_dmc("dmc/cartpole-swingup", &DmcConfig::with_pixels(), &cfg).unwrap();
+        let mut env =
+            perturbed_dmc("dmc/cartpole-swingup", &DmcConfig::with_pixels(), &cfg).unwrap();
         let mut plain = DmcEnv::new("dmc/cartpole-swingup", &DmcConfig::with_pixels()).unwrap();
         let (a, b) = (env.reset(0).unwrap(), plain.reset(0).unwrap());
         assert_eq!(a.proprio, b.proprio);
@@ -464,11 +526,16 @@ mod tests {
         // Occluders and the background video on cartpole, action repeat 4: the wrapper
         // (inner steps unseen) against the same env stepped four times with `step`.
         use crate::wrappers::{ActionRepeat, NormalizeActions};
-        let cfg: PerturbConfig = toml::from_str("[occlusions]\ndisks = 2\n[background]\nwaves = 2\n").unwrap();
-        let make = || perturbed_dmc("dmc/cartpole-swingup", &DmcConfig::with_pixels(), &cfg).unwrap();
+        let cfg: PerturbConfig =
+            toml::from_str("[occlusions]\ndisks = 2\n[background]\nwaves = 2\n").unwrap();
+        let make =
+            || perturbed_dmc("dmc/cartpole-swingup", &DmcConfig::with_pixels(), &cfg).unwrap();
         let mut repeated = ActionRepeat::new(NormalizeActions::new(make()).unwrap(), 4).unwrap();
         let mut manual = NormalizeActions::new(make()).unwrap();
-        assert_eq!(repeated.reset(3).unwrap().frame, manual.reset(3).unwrap().frame);
+        assert_eq!(
+            repeated.reset(3).unwrap().frame,
+            manual.reset(3).unwrap().frame
+        );
         let mut steps = 0;
         loop {
             let action = [((steps as f32) * 0.37).sin()];
@@ -485,7 +552,10 @@ mod tests {
             }
             assert_eq!(a.frame.len(), 3 * 84 * 84);
             assert!(a.frame == b.frame, "frames differ at agent step {steps}");
-            assert_eq!((a.proprio, a.state, a.truncated), (b.proprio, b.state, b.truncated));
+            assert_eq!(
+                (a.proprio, a.state, a.truncated),
+                (b.proprio, b.state, b.truncated)
+            );
             assert!((a.reward - reward).abs() < 1e-12);
             steps += 1;
             if a.truncated {
@@ -520,8 +590,12 @@ mod tests {
                         let (dx, dy) = (x as f64 + 0.5 - cx, y as f64 + 0.5 - cy);
                         dx * dx + dy * dy <= r * r
                     });
-                    let differs = (0..3).any(|c| a.frame[c * h * w + y * w + x] != b.frame[c * h * w + y * w + x]);
-                    assert!(!differs || inside, "step {step}: pixel ({x}, {y}) changed outside every disk");
+                    let differs = (0..3)
+                        .any(|c| a.frame[c * h * w + y * w + x] != b.frame[c * h * w + y * w + x]);
+                    assert!(
+                        !differs || inside,
+                        "step {step}: pixel ({x}, {y}) changed outside every disk"
+                    );
                     changed += differs as usize;
                 }
             }
@@ -539,7 +613,14 @@ mod tests {
         let first = occluded.disk_geometry();
         occluded.reset(6).unwrap();
         assert_ne!(occluded.disk_geometry(), first);
-        let mut eval = Occlusions::new(cheetah(), OcclusionConfig { split: Split::Eval, ..Default::default() }).unwrap();
+        let mut eval = Occlusions::new(
+            cheetah(),
+            OcclusionConfig {
+                split: Split::Eval,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         occluded.reset(5).unwrap();
         eval.reset(5).unwrap();
         assert_ne!(eval.disk_geometry(), occluded.disk_geometry());
@@ -554,7 +635,10 @@ mod tests {
         let mask = env.mask().to_vec();
         let plane = 84 * 84;
         let background = mask.iter().filter(|&&m| m).count();
-        assert!(background > plane / 2 && background < plane - 100, "{background} background pixels");
+        assert!(
+            background > plane / 2 && background < plane - 100,
+            "{background} background pixels"
+        );
         // The cheetah's material is orange-brown (r > b); sky and floor are blue (b >= r).
         let (mut agent_warm, mut agent, mut bg_blue) = (0, 0, 0);
         for (i, &background_pixel) in mask.iter().enumerate() {
@@ -566,8 +650,14 @@ mod tests {
                 agent_warm += (r > b) as usize;
             }
         }
-        assert!(agent_warm * 10 >= agent * 8, "{agent_warm} of {agent} agent pixels are warm");
-        assert!(bg_blue * 10 >= background * 9, "{bg_blue} of {background} background pixels are blue");
+        assert!(
+            agent_warm * 10 >= agent * 8,
+            "{agent_warm} of {agent} agent pixels are warm"
+        );
+        assert!(
+            bg_blue * 10 >= background * 9,
+            "{bg_blue} of {background} background pixels are blue"
+        );
     }
 
     #[test]
@@ -582,7 +672,10 @@ mod tests {
             let mut changed = 0;
             for (i, &background_pixel) in mask.iter().enumerate() {
                 let differs = (0..3).any(|c| a.frame[c * plane + i] != b.frame[c * plane + i]);
-                assert!(!differs || background_pixel, "pixel {i} changed but is not background");
+                assert!(
+                    !differs || background_pixel,
+                    "pixel {i} changed but is not background"
+                );
                 changed += differs as usize;
             }
             assert!(changed > plane / 3, "only {changed} pixels replaced");
@@ -599,7 +692,10 @@ mod tests {
             out
         };
         let train = BackgroundConfig::default();
-        let eval = BackgroundConfig { split: Split::Eval, ..Default::default() };
+        let eval = BackgroundConfig {
+            split: Split::Eval,
+            ..Default::default()
+        };
         assert_ne!(paint(&train, 0), paint(&train, 1));
         assert_ne!(paint(&train, 0), paint(&eval, 0));
         assert_eq!(paint(&train, 0), paint(&train, 0));
@@ -607,7 +703,14 @@ mod tests {
 
     #[test]
     fn bad_configs_are_refused() {
-        let e = Occlusions::new(cheetah(), OcclusionConfig { radius: [0.3, 0.1], ..Default::default() }).unwrap_err();
+        let e = Occlusions::new(
+            cheetah(),
+            OcclusionConfig {
+                radius: [0.3, 0.1],
+                ..Default::default()
+            },
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("radius"), "{e}");
         let blind = DmcEnv::new("dmc/cheetah-run", &DmcConfig::without_pixels()).unwrap();
         assert!(!blind.spec().has_image(), "no pixels, no image modality");

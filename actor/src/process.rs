@@ -103,7 +103,11 @@ pub struct EvalConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { every_versions: 10, every_frames: 0, episodes: 5 }
+        EvalConfig {
+            every_versions: 10,
+            every_frames: 0,
+            episodes: 5,
+        }
     }
 }
 
@@ -115,7 +119,9 @@ impl EvalConfig {
         match last {
             _ if version == 0 => false,
             None => true,
-            Some((_, last_frames)) if self.every_frames > 0 => frames >= last_frames + self.every_frames,
+            Some((_, last_frames)) if self.every_frames > 0 => {
+                frames >= last_frames + self.every_frames
+            }
             Some((last_version, _)) => version >= last_version + self.every_versions,
         }
     }
@@ -153,25 +159,48 @@ pub enum PolicyConfig {
 /// SAC-state's defaults, as `learner::config::SacConfig::default()` (the actor does not link
 /// the learner): proprio + state, 256-wide 3-layer MLP without LayerNorm, log σ in [−5, 2].
 /// A mismatch with the learner is caught by the weights' layout hash.
-fn sac_policy(agent: &toml::Value, bad: &dyn Fn(String) -> ProcessError) -> Result<PolicyConfig, ProcessError> {
+fn sac_policy(
+    agent: &toml::Value,
+    bad: &dyn Fn(String) -> ProcessError,
+) -> Result<PolicyConfig, ProcessError> {
     use mmrl_shared::nets::{FusionArchitecture, MlpConfig, Modality, VectorEncoderKind};
-    let parse = |key: &str| -> Option<Result<toml::Value, ProcessError>> { agent.get(key).map(|v| Ok(v.clone())) };
+    let parse = |key: &str| -> Option<Result<toml::Value, ProcessError>> {
+        agent.get(key).map(|v| Ok(v.clone()))
+    };
     let modalities: Vec<Modality> = match parse("modalities") {
         None => vec![Modality::Proprio, Modality::State],
-        Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.modalities]: {e}")))?,
+        Some(v) => v?
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(format!("[learner.agent.modalities]: {e}")))?,
     };
     let mlp: MlpConfig = match parse("mlp") {
-        None => MlpConfig { hidden_dim: 256, layers: 3, layer_norm: false, ..MlpConfig::default() },
-        Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.mlp]: {e}")))?,
+        None => MlpConfig {
+            hidden_dim: 256,
+            layers: 3,
+            layer_norm: false,
+            ..MlpConfig::default()
+        },
+        Some(v) => v?
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(format!("[learner.agent.mlp]: {e}")))?,
     };
     let log_std_bounds: (f64, f64) = match parse("log_std_bounds") {
         None => (-5.0, 2.0),
-        Some(v) => v?.try_into().map_err(|e: toml::de::Error| bad(format!("[learner.agent.log_std_bounds]: {e}")))?,
+        Some(v) => v?
+            .try_into()
+            .map_err(|e: toml::de::Error| bad(format!("[learner.agent.log_std_bounds]: {e}")))?,
     };
-    let mut network = NetworkConfig { modalities, mlp, ..Default::default() };
+    let mut network = NetworkConfig {
+        modalities,
+        mlp,
+        ..Default::default()
+    };
     network.vector_encoder.kind = VectorEncoderKind::Identity;
     network.fusion.architecture = FusionArchitecture::None;
-    Ok(PolicyConfig::Feedforward { network, exploration: Exploration::TanhGaussian { log_std_bounds } })
+    Ok(PolicyConfig::Feedforward {
+        network,
+        exploration: Exploration::TanhGaussian { log_std_bounds },
+    })
 }
 
 /// Everything `mmrl-actor run` reads from the run config.
@@ -211,17 +240,25 @@ fn section<T: serde::de::DeserializeOwned + Default>(
 ) -> Result<T, ProcessError> {
     match table.get(key) {
         None => Ok(T::default()),
-        Some(value) => value.clone().try_into().map_err(|e: toml::de::Error| ProcessError::Config {
-            path: path.to_string(),
-            detail: format!("[{key}]: {e}"),
-        }),
+        Some(value) => {
+            value
+                .clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| ProcessError::Config {
+                    path: path.to_string(),
+                    detail: format!("[{key}]: {e}"),
+                })
+        }
     }
 }
 
 impl ActorRunConfig {
     /// Parses the actor's sections of a run config.
     pub fn from_toml(text: &str, path: &str) -> Result<Self, ProcessError> {
-        let bad = |detail: String| ProcessError::Config { path: path.to_string(), detail };
+        let bad = |detail: String| ProcessError::Config {
+            path: path.to_string(),
+            detail,
+        };
         let table: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         let mut env: EnvConfig = table
             .get("env")
@@ -235,10 +272,17 @@ impl ActorRunConfig {
             .get("learner")
             .and_then(|l| l.get("agent"))
             .ok_or_else(|| bad("missing [learner.agent]".into()))?;
-        let kind = agent.get("kind").and_then(toml::Value::as_str).unwrap_or("merl");
+        let kind = agent
+            .get("kind")
+            .and_then(toml::Value::as_str)
+            .unwrap_or("merl");
         // A CoRAL run acts at its paper's per-task repeat (App. A.1) unless the config
         // names one.
-        let repeat_set = table.get("env").and_then(|e| e.get("wrappers")).and_then(|w| w.get("action_repeat")).is_some();
+        let repeat_set = table
+            .get("env")
+            .and_then(|e| e.get("wrappers"))
+            .and_then(|w| w.get("action_repeat"))
+            .is_some();
         if kind == "coral" && !repeat_set {
             env.wrappers.action_repeat = crate::wrappers::coral_action_repeat(&env.task);
         }
@@ -246,25 +290,36 @@ impl ActorRunConfig {
             "merl" => {
                 let network: NetworkConfig = match agent.get("network") {
                     None => NetworkConfig::default(),
-                    Some(v) => v
-                        .clone()
-                        .try_into()
-                        .map_err(|e: toml::de::Error| bad(format!("[learner.agent.network]: {e}")))?,
+                    Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| {
+                        bad(format!("[learner.agent.network]: {e}"))
+                    })?,
                 };
-                let std_schedule: StdSchedule = match agent.get("ddpg").and_then(|d| d.get("std_schedule")) {
-                    None => StdSchedule::default(),
-                    Some(v) => v
-                        .clone()
-                        .try_into()
-                        .map_err(|e: toml::de::Error| bad(format!("[learner.agent.ddpg.std_schedule]: {e}")))?,
-                };
-                PolicyConfig::Feedforward { network, exploration: Exploration::Noise(std_schedule) }
+                let std_schedule: StdSchedule =
+                    match agent.get("ddpg").and_then(|d| d.get("std_schedule")) {
+                        None => StdSchedule::default(),
+                        Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| {
+                            bad(format!("[learner.agent.ddpg.std_schedule]: {e}"))
+                        })?,
+                    };
+                PolicyConfig::Feedforward {
+                    network,
+                    exploration: Exploration::Noise(std_schedule),
+                }
             }
             "sac_state" => sac_policy(agent, &bad)?,
             "coral" => PolicyConfig::Coral(CoralPolicyConfig::from_agent(agent, &bad)?),
-            other => return Err(bad(format!("learner.agent.kind = \"{other}\" has no actor-side policy"))),
+            other => {
+                return Err(bad(format!(
+                    "learner.agent.kind = \"{other}\" has no actor-side policy"
+                )));
+            }
         };
-        let config = ActorRunConfig { env, actor, eval, policy };
+        let config = ActorRunConfig {
+            env,
+            actor,
+            eval,
+            policy,
+        };
         if config.actor.envs_per_actor == 0 {
             return Err(bad("actor.envs_per_actor must be at least 1".into()));
         }
@@ -272,7 +327,9 @@ impl ActorRunConfig {
             return Err(bad("actor.step_send_timeout_s must be positive".into()));
         }
         if config.eval.every_versions == 0 || config.eval.episodes == 0 {
-            return Err(bad("eval.every_versions and eval.episodes must be at least 1".into()));
+            return Err(bad(
+                "eval.every_versions and eval.episodes must be at least 1".into(),
+            ));
         }
         Ok(config)
     }
@@ -297,21 +354,36 @@ pub fn make_env(config: &EnvConfig) -> Result<WrappedEnv, EnvError> {
 }
 
 /// [`make_env`] with the perturbations of `split` (the evaluator uses `Eval`).
-pub fn make_env_for(config: &EnvConfig, split: crate::perturb::Split) -> Result<WrappedEnv, EnvError> {
+pub fn make_env_for(
+    config: &EnvConfig,
+    split: crate::perturb::Split,
+) -> Result<WrappedEnv, EnvError> {
     let perturbed = config.perturb.occlusions.is_some() || config.perturb.background.is_some();
     let base: Box<dyn Env> = if config.task.starts_with("dmc/") && perturbed {
         crate::perturb::perturbed_dmc(&config.task, &config.dmc, &config.perturb.for_split(split))?
     } else if perturbed {
-        return Err(EnvError::Config(format!("env.perturb applies to dmc/ tasks only, not {}", config.task)));
+        return Err(EnvError::Config(format!(
+            "env.perturb applies to dmc/ tasks only, not {}",
+            config.task
+        )));
     } else if config.task.starts_with("dmc/") {
         Box::new(DmcEnv::new(&config.task, &config.dmc)?)
     } else if config.task.starts_with("jaco/") {
         // The Jaco tasks take the same render settings and pixels switch.
-        let jaco = crate::jaco::JacoConfig { render: config.dmc.render.clone(), pixels: config.dmc.pixels };
+        let jaco = crate::jaco::JacoConfig {
+            render: config.dmc.render.clone(),
+            pixels: config.dmc.pixels,
+        };
         Box::new(crate::jaco::JacoEnv::new(&config.task, &jaco)?)
     } else {
-        let names = crate::dmc::TASKS.iter().map(|t| t.name).chain(crate::jaco::TASKS.iter().map(|t| t.name));
-        return Err(EnvError::UnknownTask { name: config.task.clone(), known: names.collect::<Vec<_>>().join(", ") });
+        let names = crate::dmc::TASKS
+            .iter()
+            .map(|t| t.name)
+            .chain(crate::jaco::TASKS.iter().map(|t| t.name));
+        return Err(EnvError::UnknownTask {
+            name: config.task.clone(),
+            known: names.collect::<Vec<_>>().join(", "),
+        });
     };
     let normalized = NormalizeActions::new(base)?;
     let repeated = ActionRepeat::new(normalized, config.wrappers.action_repeat)?;
@@ -339,7 +411,12 @@ pub struct Observation<'a> {
 #[allow(clippy::large_enum_variant)]
 enum PolicyKind {
     /// A feedforward `PolicyNet` on frame stacks.
-    Feedforward { vs: VarStore, net: PolicyNet, dims: ObsDims, exploration: Exploration },
+    Feedforward {
+        vs: VarStore,
+        net: PolicyNet,
+        dims: ObsDims,
+        exploration: Exploration,
+    },
     /// CoRAL's RSSM filter with per-slot state.
     Coral(CoralPolicy),
 }
@@ -359,7 +436,10 @@ impl Policy {
     pub fn new(config: &PolicyConfig, spec: &EnvSpec) -> Result<Self, ProcessError> {
         let action = spec.action_size as usize;
         let (kind, layout_hash, parameters) = match config {
-            PolicyConfig::Feedforward { network, exploration } => {
+            PolicyConfig::Feedforward {
+                network,
+                exploration,
+            } => {
                 let vs = VarStore::new(Device::Cpu);
                 let mut dims = ObsDims::from_spec(spec);
                 if matches!(exploration, Exploration::TanhGaussian { .. }) {
@@ -368,7 +448,16 @@ impl Policy {
                 let net = PolicyNet::new(&vs.root(), network, &dims)?;
                 let layout_hash = mmrl_shared::nets::weights_layout_hash(&vs);
                 let parameters = mmrl_shared::nets::parameter_count(&vs) as u64;
-                (PolicyKind::Feedforward { vs, net, dims, exploration: exploration.clone() }, layout_hash, parameters)
+                (
+                    PolicyKind::Feedforward {
+                        vs,
+                        net,
+                        dims,
+                        exploration: exploration.clone(),
+                    },
+                    layout_hash,
+                    parameters,
+                )
             }
             PolicyConfig::Coral(coral) => {
                 let policy = CoralPolicy::new(coral, spec)?;
@@ -376,7 +465,13 @@ impl Policy {
                 (PolicyKind::Coral(policy), hash, parameters)
             }
         };
-        Ok(Policy { kind, action, layout_hash, parameters, version: 0 })
+        Ok(Policy {
+            kind,
+            action,
+            layout_hash,
+            parameters,
+            version: 0,
+        })
     }
 
     /// The policy did not act on this step (random actions): a recurrent policy's state
@@ -405,9 +500,15 @@ impl Policy {
             .map(|out| match &exploration {
                 Exploration::Noise(schedule) => {
                     let std = schedule.std_at(run_steps);
-                    out.iter().map(|&m| (f64::from(m) + std * rng.standard_normal()).clamp(-1.0, 1.0) as f32).collect()
+                    out.iter()
+                        .map(|&m| {
+                            (f64::from(m) + std * rng.standard_normal()).clamp(-1.0, 1.0) as f32
+                        })
+                        .collect()
                 }
-                Exploration::TanhGaussian { log_std_bounds: (low, high) } => {
+                Exploration::TanhGaussian {
+                    log_std_bounds: (low, high),
+                } => {
                     let (mean, log_std) = out.split_at(self.action);
                     mean.iter()
                         .zip(log_std)
@@ -432,8 +533,16 @@ impl Policy {
         if header.version <= self.version {
             return Ok(false);
         }
-        check_weights_header(header, weights.len(), self.layout_hash, self.parameters, env_layout_hash)
-            .map_err(|r| ProcessError::Transport(format!("refused weights version {}: {r}", header.version)))?;
+        check_weights_header(
+            header,
+            weights.len(),
+            self.layout_hash,
+            self.parameters,
+            env_layout_hash,
+        )
+        .map_err(|r| {
+            ProcessError::Transport(format!("refused weights version {}: {r}", header.version))
+        })?;
         let vs = match &mut self.kind {
             PolicyKind::Feedforward { vs, .. } => vs,
             PolicyKind::Coral(coral) => coral.var_store_mut(),
@@ -450,16 +559,22 @@ impl Policy {
             return coral.step(&coral_views(obs), None);
         }
         let action = self.action;
-        Ok(self.outputs(obs)?.into_iter().map(|mut out| {
-            out.truncate(action);
-            out
-        }).collect())
+        Ok(self
+            .outputs(obs)?
+            .into_iter()
+            .map(|mut out| {
+                out.truncate(action);
+                out
+            })
+            .collect())
     }
 
     /// A feedforward network's tanh outputs per observation (|A|, or 2|A| for SAC).
     fn outputs(&self, obs: &[Observation<'_>]) -> Result<Vec<Vec<f32>>, ProcessError> {
         let PolicyKind::Feedforward { net, dims, .. } = &self.kind else {
-            return Err(ProcessError::Transport("a recurrent policy has no feedforward outputs".into()));
+            return Err(ProcessError::Transport(
+                "a recurrent policy has no feedforward outputs".into(),
+            ));
         };
         let batch = obs.len() as i64;
         let image = match dims.image {
@@ -469,18 +584,28 @@ impl Policy {
             }
             None => None,
         };
-        let vectors = |rows: &mut dyn Iterator<Item = &[f32]>, width: i64| -> Result<Tensor, ProcessError> {
-            let flat: Vec<f32> = rows.flatten().copied().collect();
-            Ok(Tensor::f_from_slice(&flat)?.view([batch, width]))
-        };
+        let vectors =
+            |rows: &mut dyn Iterator<Item = &[f32]>, width: i64| -> Result<Tensor, ProcessError> {
+                let flat: Vec<f32> = rows.flatten().copied().collect();
+                Ok(Tensor::f_from_slice(&flat)?.view([batch, width]))
+            };
         let obs_tensors = ObsTensors {
             image,
-            proprio: Some(vectors(&mut obs.iter().map(|o| o.step.proprio.as_slice()), dims.proprio)?),
-            state: Some(vectors(&mut obs.iter().map(|o| o.step.state.as_slice()), dims.state)?),
+            proprio: Some(vectors(
+                &mut obs.iter().map(|o| o.step.proprio.as_slice()),
+                dims.proprio,
+            )?),
+            state: Some(vectors(
+                &mut obs.iter().map(|o| o.step.state.as_slice()),
+                dims.state,
+            )?),
         };
         let actions = net.act(&obs_tensors)?.to_kind(Kind::Float).contiguous();
         let flat: Vec<f32> = Vec::<f32>::try_from(actions.view([-1]))?;
-        Ok(flat.chunks(dims.action as usize).map(<[f32]>::to_vec).collect())
+        Ok(flat
+            .chunks(dims.action as usize)
+            .map(<[f32]>::to_vec)
+            .collect())
     }
 }
 
@@ -488,7 +613,12 @@ impl Policy {
 /// action and the first flag.
 fn coral_views<'a>(obs: &[Observation<'a>]) -> Vec<SlotObservation<'a>> {
     obs.iter()
-        .map(|o| SlotObservation { frame: &o.step.frame, proprio: &o.step.proprio, prev_action: o.prev_action, first: o.step.first })
+        .map(|o| SlotObservation {
+            frame: &o.step.frame,
+            proprio: &o.step.proprio,
+            prev_action: o.prev_action,
+            first: o.step.first,
+        })
         .collect()
 }
 
@@ -528,7 +658,11 @@ pub struct RunSteps {
 impl RunSteps {
     /// No report yet, `actors` actors stepping.
     pub fn new(actors: usize) -> Self {
-        RunSteps { actors: actors.max(1) as u64, reported: 0, local_at_report: 0 }
+        RunSteps {
+            actors: actors.max(1) as u64,
+            reported: 0,
+            local_at_report: 0,
+        }
     }
 
     /// A report of `count` run steps, received when this actor had taken `local` steps.
@@ -570,7 +704,11 @@ pub struct ActorIdentity {
 impl ActorIdentity {
     /// The base of this process's episode seeds: `actor.seed`, mixed with the incarnation.
     fn seed_base(&self, seed: u64) -> u64 {
-        if self.incarnation == 0 { seed } else { seed ^ self.incarnation.wrapping_mul(0x9e37_79b9_7f4a_7c15) }
+        if self.incarnation == 0 {
+            seed
+        } else {
+            seed ^ self.incarnation.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        }
     }
 }
 
@@ -582,11 +720,19 @@ fn stopped(stop: &StopFlag) -> bool {
 }
 
 /// Runs the actor until told to stop. Returns the agent steps it took.
-pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Result<u64, ProcessError> {
+pub fn run(
+    config: &ActorRunConfig,
+    who: &ActorIdentity,
+    stop: &StopFlag,
+) -> Result<u64, ProcessError> {
     tch::set_num_threads(config.actor.torch_threads.max(1));
     let role = if who.eval { "eval" } else { "actor" };
     let ipc = RunIpc::join(&who.run_id, &format!("{role}-{}", who.index), who.limits)?;
-    let split = if who.eval { crate::perturb::Split::Eval } else { crate::perturb::Split::Train };
+    let split = if who.eval {
+        crate::perturb::Split::Eval
+    } else {
+        crate::perturb::Split::Train
+    };
     let first_env = make_env_for(&config.env, split)?;
     let spec = *first_env.spec();
     tracing::info!(
@@ -595,11 +741,23 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         "actor/renderer: the GL drivers this actor loaded"
     );
     let weights_service = ipc.weights()?;
-    let weights = mmrl_shared::ipc::port(mmrl_shared::ipc::names::WEIGHTS, "subscriber", weights_service.subscriber_builder().create())?;
+    let weights = mmrl_shared::ipc::port(
+        mmrl_shared::ipc::names::WEIGHTS,
+        "subscriber",
+        weights_service.subscriber_builder().create(),
+    )?;
     let episodes_service = ipc.episodes()?;
-    let episodes = mmrl_shared::ipc::port(mmrl_shared::ipc::names::EPISODES, "publisher", episodes_service.publisher_builder().create())?;
+    let episodes = mmrl_shared::ipc::port(
+        mmrl_shared::ipc::names::EPISODES,
+        "publisher",
+        episodes_service.publisher_builder().create(),
+    )?;
     let control = ipc.control()?;
-    let listener = mmrl_shared::ipc::port(mmrl_shared::ipc::names::CONTROL, "listener", control.listener_builder().create())?;
+    let listener = mmrl_shared::ipc::port(
+        mmrl_shared::ipc::names::CONTROL,
+        "listener",
+        control.listener_builder().create(),
+    )?;
     let mut policy = Policy::new(&config.policy, &spec)?;
     // The run's env-step count as the replay (stats) and the learner (weights) report it.
     let replay_stats_service = ipc.replay_stats()?;
@@ -620,23 +778,40 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         if shutdown {
             stop.store(true, std::sync::atomic::Ordering::SeqCst);
         }
-        while let Some(sample) = weights.receive().map_err(|e| ProcessError::Transport(format!("weights: {e:?}")))? {
+        while let Some(sample) = weights
+            .receive()
+            .map_err(|e| ProcessError::Transport(format!("weights: {e:?}")))?
+        {
             if policy.maybe_load(sample.user_header(), sample.payload(), spec.layout_hash)? {
                 reported_steps.set(reported_steps.get().max(sample.user_header().env_steps));
-                tracing::info!(version = policy.version, run_env_steps = sample.user_header().env_steps, "loaded policy weights");
+                tracing::info!(
+                    version = policy.version,
+                    run_env_steps = sample.user_header().env_steps,
+                    "loaded policy weights"
+                );
             }
         }
         Ok(())
     };
     if who.eval {
-        return run_eval(config, who, first_env, &mut policy, &episodes, &mut poll, &reported_steps, stop);
+        return run_eval(
+            config,
+            who,
+            first_env,
+            &mut policy,
+            &episodes,
+            &mut poll,
+            &reported_steps,
+            stop,
+        );
     }
     let steps_service = ipc.steps(&spec)?;
     let timeout = Duration::from_secs_f64(config.actor.step_send_timeout_s);
     let publisher = ipc.step_publisher(&steps_service, &spec, timeout)?;
     let layout = spec.step_layout();
     let seed = who.seed_base(config.actor.seed);
-    let mut rng = RandomState::new((episode_seed(seed, who.index, usize::MAX, 0) & 0xffff_ffff) as u32);
+    let mut rng =
+        RandomState::new((episode_seed(seed, who.index, usize::MAX, 0) & 0xffff_ffff) as u32);
     let mut slots = Vec::new();
     let mut env = Some(first_env);
     for slot in 0..config.actor.envs_per_actor {
@@ -646,9 +821,21 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         };
         let episode = 0;
         let last = env.reset(episode_seed(seed, who.index, slot, episode))?;
-        slots.push(Slot { env, last, episode, step_index: 0, episode_return: 0.0, success: false, prev_action: vec![0.0; layout.action_len] });
+        slots.push(Slot {
+            env,
+            last,
+            episode,
+            step_index: 0,
+            episode_return: 0.0,
+            success: false,
+            prev_action: vec![0.0; layout.action_len],
+        });
     }
-    let send = |publisher: &StepPublisher, slot_index: usize, slot: &Slot, version: u64| -> Result<(), ProcessError> {
+    let send = |publisher: &StepPublisher,
+                slot_index: usize,
+                slot: &Slot,
+                version: u64|
+     -> Result<(), ProcessError> {
         let t = &slot.last;
         let header = StepHeader {
             actor: who.index,
@@ -662,7 +849,12 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
             flags: t.flags(),
             ..StepHeader::versioned()
         };
-        let parts = StepParts { frame: &t.frame, proprio: &t.proprio, state: &t.state, action: &slot.prev_action };
+        let parts = StepParts {
+            frame: &t.frame,
+            proprio: &t.proprio,
+            state: &t.state,
+            action: &slot.prev_action,
+        };
         // Backpressure: while the replay's rate limiter holds inserts back (a slow
         // learner), the send waits up to `timeout` and then fails without delivering;
         // the same step is sent again until it is taken or the actor is told to stop.
@@ -670,12 +862,16 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         // is repeated too: a step is only ever dropped by the replay's own validation.
         let mut waiting_since: Option<std::time::Instant> = None;
         loop {
-            let sample = write_step(publisher, &layout, &header, parts).map_err(|e| ProcessError::Transport(e.to_string()))?;
+            let sample = write_step(publisher, &layout, &header, parts)
+                .map_err(|e| ProcessError::Transport(e.to_string()))?;
             match sample.send() {
                 Ok(0) if !stopped(stop) => {
                     let since = *waiting_since.get_or_insert_with(std::time::Instant::now);
                     if since.elapsed() >= timeout {
-                        tracing::warn!(waited_s = timeout.as_secs_f64(), "actor/no_replay_server: no replay server subscribed to the steps; sending again");
+                        tracing::warn!(
+                            waited_s = timeout.as_secs_f64(),
+                            "actor/no_replay_server: no replay server subscribed to the steps; sending again"
+                        );
                         waiting_since = Some(std::time::Instant::now());
                     }
                     std::thread::sleep(Duration::from_millis(5));
@@ -686,7 +882,11 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
                 Err(e) if !stopped(stop) => {
                     tracing::warn!(error = ?e, waited_s = timeout.as_secs_f64(), "actor/backpressure_wait: the replay server holds steps back; sending again");
                 }
-                Err(e) => return Err(ProcessError::Transport(format!("step not delivered at shutdown: {e:?}"))),
+                Err(e) => {
+                    return Err(ProcessError::Transport(format!(
+                        "step not delivered at shutdown: {e:?}"
+                    )));
+                }
             }
         }
     };
@@ -705,17 +905,32 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
         let explore = policy.version == 0 || global_steps < config.actor.exploration_steps;
         if exploring && !explore {
             exploring = false;
-            tracing::info!(run_env_steps = global_steps, agent_steps, "actor/exploration_done: the policy acts from now on");
+            tracing::info!(
+                run_env_steps = global_steps,
+                agent_steps,
+                "actor/exploration_done: the policy acts from now on"
+            );
         }
         let actions: Vec<Vec<f32>> = if explore {
             policy.skip();
-            slots.iter().map(|_| (0..layout.action_len).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()).collect()
+            slots
+                .iter()
+                .map(|_| {
+                    (0..layout.action_len)
+                        .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                        .collect()
+                })
+                .collect()
         } else {
             let stacks: Vec<Vec<u8>> = slots.iter().map(|s| s.env.stacked()).collect();
             let obs: Vec<Observation<'_>> = slots
                 .iter()
                 .zip(&stacks)
-                .map(|(s, stack)| Observation { stack, step: &s.last, prev_action: &s.prev_action })
+                .map(|(s, stack)| Observation {
+                    stack,
+                    step: &s.last,
+                    prev_action: &s.prev_action,
+                })
                 .collect();
             policy.explore(&obs, global_steps, &mut rng)?
         };
@@ -742,19 +957,28 @@ pub fn run(config: &ActorRunConfig, who: &ActorIdentity, stop: &StopFlag) -> Res
                     truncated: u8::from(slot.last.truncated),
                     ..Default::default()
                 };
-                episodes.send_copy(stats).map_err(|e| ProcessError::Transport(format!("episodes: {e:?}")))?;
+                episodes
+                    .send_copy(stats)
+                    .map_err(|e| ProcessError::Transport(format!("episodes: {e:?}")))?;
                 slot.episode += 1;
                 slot.step_index = 0;
                 slot.episode_return = 0.0;
                 slot.success = false;
                 slot.prev_action.fill(0.0);
-                slot.last = slot.env.reset(episode_seed(seed, who.index, index, slot.episode))?;
+                slot.last = slot
+                    .env
+                    .reset(episode_seed(seed, who.index, index, slot.episode))?;
                 send(&publisher, index, slot, policy.version)?;
             }
         }
         if last_log.elapsed() > Duration::from_secs(10) {
             let rate = agent_steps as f64 / started.elapsed().as_secs_f64();
-            tracing::info!(agent_steps, policy_version = policy.version, steps_per_s = rate, "actor/env_steps_per_s");
+            tracing::info!(
+                agent_steps,
+                policy_version = policy.version,
+                steps_per_s = rate,
+                "actor/env_steps_per_s"
+            );
             last_log = Instant::now();
         }
     }
@@ -782,7 +1006,8 @@ fn run_eval(
     let mut round = 0u64;
     // Round 0 is the uniform random policy (version 0): the baseline the launcher reports.
     let seed = who.seed_base(config.actor.seed);
-    let mut rng = RandomState::new((episode_seed(seed, who.index, usize::MAX - 1, 0) & 0xffff_ffff) as u32);
+    let mut rng =
+        RandomState::new((episode_seed(seed, who.index, usize::MAX - 1, 0) & 0xffff_ffff) as u32);
     // A resumed run has its random-policy round already (eval.csv's version 0).
     let mut random_done = who.resumed;
     while !stopped(stop) {
@@ -802,7 +1027,8 @@ fn run_eval(
         for episode in 0..config.eval.episodes {
             let seed = episode_seed(seed ^ 0xe5a1, who.index, episode as usize, round);
             let mut t = env.reset(seed)?;
-            let keep_frames = episode == 0 && who.run_dir.is_some() && !random_round && env.spec().has_image();
+            let keep_frames =
+                episode == 0 && who.run_dir.is_some() && !random_round && env.spec().has_image();
             let (mut total, mut success, mut length) = (0.0, false, 0u32);
             let mut prev_action = vec![0.0f32; env.spec().action_size as usize];
             while !t.last() && !stopped(stop) {
@@ -810,10 +1036,18 @@ fn run_eval(
                     frames.push(t.frame.clone());
                 }
                 let action: Vec<f32> = if random_round {
-                    (0..env.spec().action_size).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()
+                    (0..env.spec().action_size)
+                        .map(|_| rng.uniform(-1.0, 1.0) as f32)
+                        .collect()
                 } else {
                     let stack = env.stacked();
-                    policy.act(&[Observation { stack: &stack, step: &t, prev_action: &prev_action }])?.remove(0)
+                    policy
+                        .act(&[Observation {
+                            stack: &stack,
+                            step: &t,
+                            prev_action: &prev_action,
+                        }])?
+                        .remove(0)
                 };
                 t = env.step(&action)?;
                 prev_action = action;
@@ -838,14 +1072,18 @@ fn run_eval(
                 truncated: u8::from(t.truncated),
                 ..Default::default()
             };
-            episodes.send_copy(stats).map_err(|e| ProcessError::Transport(format!("episodes: {e:?}")))?;
+            episodes
+                .send_copy(stats)
+                .map_err(|e| ProcessError::Transport(format!("episodes: {e:?}")))?;
             tracing::info!(version, episode_return = total, success, "eval/episode");
         }
         if let (Some(dir), false) = (&who.run_dir, frames.is_empty()) {
             // One video per round (`eval-v<version>-f<frames>.gif`), and `eval.gif` the newest.
             let spec = env.spec();
             let run_frames = last_round.map_or(0, |(_, f)| f);
-            let path = dir.join("videos").join(format!("eval-v{version}-f{run_frames}.gif"));
+            let path = dir
+                .join("videos")
+                .join(format!("eval-v{version}-f{run_frames}.gif"));
             match write_gif(&path, &frames, spec.image_width, spec.image_height, 4) {
                 Ok(()) => {
                     if let Err(e) = std::fs::copy(&path, dir.join("videos").join("eval.gif")) {
@@ -915,14 +1153,21 @@ pub fn cli_run(args: &RunArgs) -> Result<u64, ProcessError> {
     // SAFETY: the process is still single-threaded here (config parsed; no IPC node, no
     // renderer, no libtorch pool yet), so nothing reads the environment concurrently.
     unsafe { std::env::set_var("LP_NUM_THREADS", config.actor.render_threads.to_string()) };
-    crate::render::select_render_device(config.actor.render_device)
-        .map_err(|detail| ProcessError::Config { path: args.config.display().to_string(), detail })?;
+    crate::render::select_render_device(config.actor.render_device).map_err(|detail| {
+        ProcessError::Config {
+            path: args.config.display().to_string(),
+            detail,
+        }
+    })?;
     let stop = mmrl_shared::signals::stop_flag();
     let who = ActorIdentity {
         run_id: args.run_id.clone(),
         index: args.index,
         eval: args.eval,
-        limits: RunLimits { actors: args.actors, evaluators: args.evaluators },
+        limits: RunLimits {
+            actors: args.actors,
+            evaluators: args.evaluators,
+        },
         run_dir: args.run_dir.clone(),
         incarnation: args.incarnation,
         resumed: args.resumed,
@@ -935,10 +1180,17 @@ pub fn cli_spec(args: &SpecArgs) -> Result<EnvSpec, ProcessError> {
     let config = ActorRunConfig::from_file(&args.config)?;
     let spec = wire_spec(&config.env)?;
     Policy::new(&config.policy, &spec)?;
-    mmrl_shared::spec_file::SpecFile::write(&spec, &args.out)
-        .map_err(|e| ProcessError::Config { path: args.out.display().to_string(), detail: e.to_string() })?;
+    mmrl_shared::spec_file::SpecFile::write(&spec, &args.out).map_err(|e| {
+        ProcessError::Config {
+            path: args.out.display().to_string(),
+            detail: e.to_string(),
+        }
+    })?;
     if let Some(path) = &args.resolved {
-        let bad = |detail: String| ProcessError::Config { path: path.display().to_string(), detail };
+        let bad = |detail: String| ProcessError::Config {
+            path: path.display().to_string(),
+            detail,
+        };
         let mut sections = toml::Table::new();
         for (name, value) in [
             ("env", toml::Value::try_from(&config.env)),
@@ -954,15 +1206,31 @@ pub fn cli_spec(args: &SpecArgs) -> Result<EnvSpec, ProcessError> {
 }
 
 /// Writes CHW frames as an animated GIF (`delay_cs` hundredths of a second per frame).
-pub fn write_gif(path: &Path, frames_chw: &[Vec<u8>], width: u32, height: u32, delay_cs: u16) -> Result<(), ProcessError> {
-    let io = |e: String| ProcessError::Config { path: path.display().to_string(), detail: e };
+pub fn write_gif(
+    path: &Path,
+    frames_chw: &[Vec<u8>],
+    width: u32,
+    height: u32,
+    delay_cs: u16,
+) -> Result<(), ProcessError> {
+    let io = |e: String| ProcessError::Config {
+        path: path.display().to_string(),
+        detail: e,
+    };
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| io(e.to_string()))?;
     }
     let file = std::fs::File::create(path).map_err(|e| io(e.to_string()))?;
-    let mut encoder = gif::Encoder::new(std::io::BufWriter::new(file), width as u16, height as u16, &[])
+    let mut encoder = gif::Encoder::new(
+        std::io::BufWriter::new(file),
+        width as u16,
+        height as u16,
+        &[],
+    )
+    .map_err(|e| io(e.to_string()))?;
+    encoder
+        .set_repeat(gif::Repeat::Infinite)
         .map_err(|e| io(e.to_string()))?;
-    encoder.set_repeat(gif::Repeat::Infinite).map_err(|e| io(e.to_string()))?;
     for chw in frames_chw {
         let rgb = crate::render::chw_to_hwc(chw, height as usize, width as usize);
         let mut frame = gif::Frame::from_rgb_speed(width as u16, height as u16, &rgb, 10);
@@ -995,14 +1263,21 @@ modalities = ["image", "proprio"]
     fn a_coral_run_acts_at_its_paper_s_action_repeat_unless_the_config_names_one() {
         let base = "[env]\ntask = \"dmc/reacher-easy\"\n[learner.agent]\nkind = \"coral\"\n";
         let config = ActorRunConfig::from_toml(base, "t").unwrap();
-        assert_eq!(config.env.wrappers.action_repeat, 4, "CoRAL App. A.1: reacher 4");
-        let walker = ActorRunConfig::from_toml(&base.replace("reacher-easy", "walker-walk"), "t").unwrap();
+        assert_eq!(
+            config.env.wrappers.action_repeat, 4,
+            "CoRAL App. A.1: reacher 4"
+        );
+        let walker =
+            ActorRunConfig::from_toml(&base.replace("reacher-easy", "walker-walk"), "t").unwrap();
         assert_eq!(walker.env.wrappers.action_repeat, 2);
         let named = "[env]\ntask = \"dmc/reacher-easy\"\n[env.wrappers]\naction_repeat = 1\n[learner.agent]\nkind = \"coral\"\n";
         let named = ActorRunConfig::from_toml(named, "t").unwrap();
         assert_eq!(named.env.wrappers.action_repeat, 1);
         let merl = ActorRunConfig::from_toml(&base.replace("coral", "merl"), "t").unwrap();
-        assert_eq!(merl.env.wrappers.action_repeat, 1, "MERL keeps the wrappers' default");
+        assert_eq!(
+            merl.env.wrappers.action_repeat, 1,
+            "MERL keeps the wrappers' default"
+        );
     }
 
     #[test]
@@ -1028,10 +1303,20 @@ modalities = ["image", "proprio"]
         assert_eq!(config.actor.envs_per_actor, 2);
         assert_eq!(config.eval, EvalConfig::default());
         let bad = CONFIG.replace("exploration_steps = 10", "exploration_stepz = 10");
-        let err = ActorRunConfig::from_toml(&bad, "test.toml").unwrap_err().to_string();
-        assert!(err.contains("[actor]") && err.contains("exploration_stepz"), "{err}");
+        let err = ActorRunConfig::from_toml(&bad, "test.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("[actor]") && err.contains("exploration_stepz"),
+            "{err}"
+        );
         let other = CONFIG.replace("kind = \"merl\"", "kind = \"ppo\"");
-        assert!(ActorRunConfig::from_toml(&other, "t").unwrap_err().to_string().contains("ppo"));
+        assert!(
+            ActorRunConfig::from_toml(&other, "t")
+                .unwrap_err()
+                .to_string()
+                .contains("ppo")
+        );
         let zero = CONFIG.replace("envs_per_actor = 2", "envs_per_actor = 0");
         assert!(ActorRunConfig::from_toml(&zero, "t").is_err());
     }
@@ -1040,7 +1325,10 @@ modalities = ["image", "proprio"]
     fn perturbations_come_from_the_config_and_only_for_dmc() {
         let occluded = CONFIG.replace("[actor]", "[env.perturb.occlusions]\ndisks = 3\n[actor]");
         let config = ActorRunConfig::from_toml(&occluded, "t").unwrap();
-        assert_eq!(config.env.perturb.occlusions.as_ref().map(|o| o.disks), Some(3));
+        assert_eq!(
+            config.env.perturb.occlusions.as_ref().map(|o| o.disks),
+            Some(3)
+        );
         let mut plain = make_env(&ActorRunConfig::from_toml(CONFIG, "t").unwrap().env).unwrap();
         let mut with_disks = make_env(&config.env).unwrap();
         let (a, b) = (plain.reset(5).unwrap(), with_disks.reset(5).unwrap());
@@ -1048,19 +1336,36 @@ modalities = ["image", "proprio"]
         assert_ne!(a.frame, b.frame, "the occluders are drawn");
         let mut jaco = config.env.clone();
         jaco.task = "jaco/reach-duplo".into();
-        let err = make_env(&jaco).err().map(|e| e.to_string()).unwrap_or_default();
+        let err = make_env(&jaco)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
         assert!(err.contains("dmc/ tasks only"), "{err}");
     }
 
     #[test]
     fn evaluation_rounds_follow_versions_or_env_frames() {
-        let by_versions = EvalConfig { every_versions: 10, every_frames: 0, episodes: 1 };
+        let by_versions = EvalConfig {
+            every_versions: 10,
+            every_frames: 0,
+            episodes: 1,
+        };
         assert!(!by_versions.due(0, 0, None), "no trained weights yet");
-        assert!(by_versions.due(3, 100, None), "the first trained weights at once");
+        assert!(
+            by_versions.due(3, 100, None),
+            "the first trained weights at once"
+        );
         assert!(!by_versions.due(12, 9_000, Some((3, 100))));
         assert!(by_versions.due(13, 200, Some((3, 100))));
-        let by_frames = EvalConfig { every_versions: 10, every_frames: 10_000, episodes: 1 };
-        assert!(!by_frames.due(50, 10_099, Some((3, 100))), "versions do not count");
+        let by_frames = EvalConfig {
+            every_versions: 10,
+            every_frames: 10_000,
+            episodes: 1,
+        };
+        assert!(
+            !by_frames.due(50, 10_099, Some((3, 100))),
+            "versions do not count"
+        );
         assert!(by_frames.due(4, 10_100, Some((3, 100))));
         let toml = "[env]\ntask = \"dmc/cartpole-swingup\"\n[eval]\nevery_frames = 5000\n[learner.agent]\nkind = \"merl\"\n";
         let config = ActorRunConfig::from_toml(toml, "t").unwrap();
@@ -1071,7 +1376,13 @@ modalities = ["image", "proprio"]
     fn sac_state_policies_act_deterministically_in_eval_and_explore_in_bounds() {
         let sac = "[env]\ntask = \"dmc/cartpole-swingup\"\n[env.dmc]\npixels = false\n[learner.agent]\nkind = \"sac_state\"\n";
         let config = ActorRunConfig::from_toml(sac, "t").unwrap();
-        assert!(matches!(config.policy, PolicyConfig::Feedforward { exploration: Exploration::TanhGaussian { .. }, .. }));
+        assert!(matches!(
+            config.policy,
+            PolicyConfig::Feedforward {
+                exploration: Exploration::TanhGaussian { .. },
+                ..
+            }
+        ));
         let env = make_env(&config.env).unwrap();
         let spec = *env.spec();
         assert!(!spec.has_image(), "pixels off: no image modality");
@@ -1079,16 +1390,29 @@ modalities = ["image", "proprio"]
         let (stack, step) = (env_stack(&spec), time_step(&spec, 0.3, 0.1));
         assert!(stack.is_empty() && step.frame.is_empty());
         let prev = vec![0.0; spec.action_size as usize];
-        let obs = [Observation { stack: &stack, step: &step, prev_action: &prev }];
+        let obs = [Observation {
+            stack: &stack,
+            step: &step,
+            prev_action: &prev,
+        }];
         let act = policy.act(&obs).unwrap();
         assert_eq!(act[0].len(), spec.action_size as usize);
-        assert_eq!(act, policy.act(&obs).unwrap(), "eval actions are deterministic");
+        assert_eq!(
+            act,
+            policy.act(&obs).unwrap(),
+            "eval actions are deterministic"
+        );
         let mut rng = RandomState::new(3);
         let a = policy.explore(&obs, 0, &mut rng).unwrap();
         let b = policy.explore(&obs, 0, &mut rng).unwrap();
         assert_eq!(a[0].len(), spec.action_size as usize);
         assert_ne!(a, b, "exploration samples");
-        assert!(a.iter().chain(&b).flatten().all(|v| (-1.0..=1.0).contains(v)));
+        assert!(
+            a.iter()
+                .chain(&b)
+                .flatten()
+                .all(|v| (-1.0..=1.0).contains(v))
+        );
     }
 
     /// A tiny CoRAL agent on 68×68 renders with the frame stack of 3 left on.
@@ -1119,7 +1443,9 @@ hidden_dim = 8
     #[test]
     fn coral_policies_filter_single_frames_load_learner_weights_and_name_bad_config() {
         let config = ActorRunConfig::from_toml(CORAL, "t").unwrap();
-        let PolicyConfig::Coral(coral) = &config.policy else { panic!("coral kind gives the coral policy") };
+        let PolicyConfig::Coral(coral) = &config.policy else {
+            panic!("coral kind gives the coral policy")
+        };
         assert_eq!(coral.behavior, crate::coral_policy::CoralBehavior::Sac);
         let mut env = make_env(&config.env).unwrap();
         let spec = *env.spec();
@@ -1127,8 +1453,12 @@ hidden_dim = 8
         let mut policy = Policy::new(&config.policy, &spec).unwrap();
         // The learner's policy VarStore: CoralPolicyNet at the root for one frame's channels.
         let learner_vs = VarStore::new(Device::Cpu);
-        let dims = ObsDims { image: Some((i64::from(spec.image_channels), 68, 68)), ..ObsDims::from_spec(&spec) };
-        mmrl_shared::nets::rssm::CoralPolicyNet::new(&learner_vs.root(), &coral.network, &dims).unwrap();
+        let dims = ObsDims {
+            image: Some((i64::from(spec.image_channels), 68, 68)),
+            ..ObsDims::from_spec(&spec)
+        };
+        mmrl_shared::nets::rssm::CoralPolicyNet::new(&learner_vs.root(), &coral.network, &dims)
+            .unwrap();
         let weights = mmrl_shared::nets::flat_weights(&learner_vs).unwrap();
         let header = mmrl_shared::wire::WeightsHeader {
             schema_version: SCHEMA_VERSION,
@@ -1138,7 +1468,12 @@ hidden_dim = 8
             env_layout_hash: spec.layout_hash,
             ..Default::default()
         };
-        assert!(policy.maybe_load(&header, &weights, spec.layout_hash).unwrap(), "learner-layout weights load");
+        assert!(
+            policy
+                .maybe_load(&header, &weights, spec.layout_hash)
+                .unwrap(),
+            "learner-layout weights load"
+        );
         // Acting on a real episode: the newest single frame, the previous action, first flags.
         let mut step = env.reset(3).unwrap();
         assert!(step.first);
@@ -1147,8 +1482,16 @@ hidden_dim = 8
         for t in 0..5 {
             let stack = env.stacked();
             assert_eq!(stack.len(), 3 * step.frame.len());
-            let obs = [Observation { stack: &stack, step: &step, prev_action: &prev }];
-            let action = if t % 2 == 0 { policy.explore(&obs, 0, &mut rng).unwrap() } else { policy.act(&obs).unwrap() };
+            let obs = [Observation {
+                stack: &stack,
+                step: &step,
+                prev_action: &prev,
+            }];
+            let action = if t % 2 == 0 {
+                policy.explore(&obs, 0, &mut rng).unwrap()
+            } else {
+                policy.act(&obs).unwrap()
+            };
             assert_eq!(action[0].len(), spec.action_size as usize);
             assert!(action[0].iter().all(|a| (-1.0..=1.0).contains(a)));
             step = env.step(&action[0]).unwrap();
@@ -1156,16 +1499,24 @@ hidden_dim = 8
         }
         for (set, named) in [
             ("kind = \"coral\"\nbehavior = \"planning\"", "planning"),
-            ("kind = \"coral\"\nbehavior = \"imagination\"\nimagination = { exploration_std = nan }", "exploration_std"),
+            (
+                "kind = \"coral\"\nbehavior = \"imagination\"\nimagination = { exploration_std = nan }",
+                "exploration_std",
+            ),
         ] {
             let bad = CORAL.replace("kind = \"coral\"", set);
-            let err = ActorRunConfig::from_toml(&bad, "t").unwrap_err().to_string();
+            let err = ActorRunConfig::from_toml(&bad, "t")
+                .unwrap_err()
+                .to_string();
             assert!(err.contains(named), "{set}: {err}");
         }
         let small = CORAL.replace("height = 68\nwidth = 68", "height = 48\nwidth = 48");
         let config = ActorRunConfig::from_toml(&small, "t").unwrap();
         let spec = *make_env(&config.env).unwrap().spec();
-        let err = Policy::new(&config.policy, &spec).err().map(|e| e.to_string()).unwrap_or_default();
+        let err = Policy::new(&config.policy, &spec)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
         assert!(err.contains("env.dmc.render"), "{err}");
     }
 
@@ -1187,7 +1538,11 @@ hidden_dim = 8
         let mut policy = Policy::new(&config.policy, &spec).unwrap();
         let (stack, step) = (env_stack(&spec), time_step(&spec, 0.1, 0.0));
         let prev = vec![0.0; spec.action_size as usize];
-        let obs = [Observation { stack: &stack, step: &step, prev_action: &prev }; 2];
+        let obs = [Observation {
+            stack: &stack,
+            step: &step,
+            prev_action: &prev,
+        }; 2];
         let actions = policy.act(&obs).unwrap();
         assert_eq!(actions.len(), 2);
         assert!(actions.iter().flatten().all(|a| (-1.0..=1.0).contains(a)));
@@ -1201,15 +1556,31 @@ hidden_dim = 8
             env_layout_hash: spec.layout_hash,
             ..Default::default()
         };
-        assert!(policy.maybe_load(&header, &weights, spec.layout_hash).unwrap());
+        assert!(
+            policy
+                .maybe_load(&header, &weights, spec.layout_hash)
+                .unwrap()
+        );
         assert_eq!(policy.version, 3);
         // All-zero weights: the action is tanh(0) = 0.
         let actions = policy.act(&obs).unwrap();
         assert!(actions.iter().flatten().all(|&a| a == 0.0));
         // An older version is ignored; another layout is refused.
-        assert!(!policy.maybe_load(&header, &weights, spec.layout_hash).unwrap());
-        let other = mmrl_shared::wire::WeightsHeader { version: 4, layout_hash: 1, ..header };
-        assert!(policy.maybe_load(&other, &weights, spec.layout_hash).is_err());
+        assert!(
+            !policy
+                .maybe_load(&header, &weights, spec.layout_hash)
+                .unwrap()
+        );
+        let other = mmrl_shared::wire::WeightsHeader {
+            version: 4,
+            layout_hash: 1,
+            ..header
+        };
+        assert!(
+            policy
+                .maybe_load(&other, &weights, spec.layout_hash)
+                .is_err()
+        );
         assert_eq!(policy.version, 3);
     }
 
@@ -1222,13 +1593,19 @@ hidden_dim = 8
             terminal: false,
             truncated: false,
             success: false,
-            frame: vec![128u8; (spec.image_channels * spec.image_height * spec.image_width) as usize],
+            frame: vec![
+                128u8;
+                (spec.image_channels * spec.image_height * spec.image_width) as usize
+            ],
             proprio: vec![proprio; spec.proprio_size as usize],
             state: vec![state; spec.state_size as usize],
         }
     }
 
     fn env_stack(spec: &EnvSpec) -> Vec<u8> {
-        vec![128u8; (spec.frame_stack * spec.image_channels * spec.image_height * spec.image_width) as usize]
+        vec![
+            128u8;
+            (spec.frame_stack * spec.image_channels * spec.image_height * spec.image_width) as usize
+        ]
     }
 }

@@ -58,14 +58,28 @@ impl RenderConfig {
     /// dm_control's own settings for the suite (shadows 2048, reflections, 4 samples), for
     /// comparisons; slow on CPU.
     pub fn dm_control_defaults() -> Self {
-        RenderConfig { shadow_size: 2048, reflections: true, offscreen_samples: 4, ..Self::default() }
+        RenderConfig {
+            shadow_size: 2048,
+            reflections: true,
+            offscreen_samples: 4,
+            ..Self::default()
+        }
     }
 
     /// Writes the quality settings into `model` (before a rendering context is made for it).
     pub fn apply_to_model(&self, model: &mut MjModel) {
         if self.dm_control {
-            let dm = RenderConfig { dm_control: false, ..Self::dm_control_defaults() };
-            return RenderConfig { height: self.height, width: self.width, camera: self.camera, ..dm }.apply_to_model(model);
+            let dm = RenderConfig {
+                dm_control: false,
+                ..Self::dm_control_defaults()
+            };
+            return RenderConfig {
+                height: self.height,
+                width: self.width,
+                camera: self.camera,
+                ..dm
+            }
+            .apply_to_model(model);
         }
         let quality = &mut model.vis_mut().quality;
         quality.shadowsize = self.shadow_size as i32;
@@ -159,11 +173,17 @@ impl CameraRenderer {
     /// settings ([`RenderConfig::apply_to_model`]).
     pub fn new(model: &MjModel, camera: u32, config: &RenderConfig) -> Result<Self, RenderError> {
         if config.width == 0 || config.height == 0 {
-            return Err(RenderError::ZeroSize { width: config.width, height: config.height });
+            return Err(RenderError::ZeroSize {
+                width: config.width,
+                height: config.height,
+            });
         }
         let ncam = model.ffi().ncam;
         if camera as i64 >= ncam {
-            return Err(RenderError::NoSuchCamera { camera, ncam: ncam as i32 });
+            return Err(RenderError::NoSuchCamera {
+                camera,
+                ncam: ncam as i32,
+            });
         }
         let renderer = MjRenderer::builder()
             .width(config.width)
@@ -189,10 +209,15 @@ impl CameraRenderer {
     /// both passes (RGB and segmentation) therefore run through this pass's own context
     /// and scenes; the `MjRenderer` only holds the GL context. Multisampled models are
     /// refused (the segmentation ids must not be blended).
-    pub fn enable_segmentation(&mut self, model: &MjModel, background_geoms: Vec<i32>) -> Result<(), RenderError> {
+    pub fn enable_segmentation(
+        &mut self,
+        model: &MjModel,
+        background_geoms: Vec<i32>,
+    ) -> Result<(), RenderError> {
         if model.vis().quality.offsamples > 0 {
             return Err(RenderError::Segmentation(
-                "the background segmentation needs offscreen_samples = 0 (multisampling off)".into(),
+                "the background segmentation needs offscreen_samples = 0 (multisampling off)"
+                    .into(),
             ));
         }
         // The segmentation context is created in this renderer's GL context.
@@ -224,7 +249,8 @@ impl CameraRenderer {
     /// direct call for it; setting the font scale makes the context current first (and
     /// rebuilds the font textures, a few milliseconds), so this is for rare use only.
     fn make_current(&mut self) -> Result<(), RenderError> {
-        self.renderer.set_font_scale(MjtFontScale::mjFONTSCALE_100)?;
+        self.renderer
+            .set_font_scale(MjtFontScale::mjFONTSCALE_100)?;
         Ok(())
     }
 
@@ -239,7 +265,8 @@ impl CameraRenderer {
             // nothing (DMC models have none; quadruped's unused terrain is deleted).
             self.renderer.update_hfields_from(data.model())?;
             seg.context.offscreen();
-            seg.rgb_scene.update(data, &seg.option, &MjvPerturb::default(), &mut seg.camera);
+            seg.rgb_scene
+                .update(data, &seg.option, &MjvPerturb::default(), &mut seg.camera);
             let vp = MjrRectangle::new(0, 0, self.width as i32, self.height as i32);
             seg.rgb_scene.render(&vp, &seg.context);
             seg.context
@@ -268,10 +295,13 @@ impl CameraRenderer {
         mask: &mut [bool],
     ) -> Result<(), RenderError> {
         let Some(seg) = self.segmentation.as_mut() else {
-            return Err(RenderError::Segmentation("segmentation was not enabled".into()));
+            return Err(RenderError::Segmentation(
+                "segmentation was not enabled".into(),
+            ));
         };
         // The GL context is current: render_hwc made it so on this thread just before.
-        seg.scene.update(data, &seg.option, &MjvPerturb::default(), &mut seg.camera);
+        seg.scene
+            .update(data, &seg.option, &MjvPerturb::default(), &mut seg.camera);
         let vp = MjrRectangle::new(0, 0, self.width as i32, self.height as i32);
         // Bind this context's offscreen buffer: mjr_render draws into the bound one.
         seg.context.offscreen();
@@ -338,19 +368,28 @@ pub fn chw_to_hwc(chw: &[u8], height: usize, width: usize) -> Vec<u8> {
 }
 
 /// Writes an RGB (H x W x 3) image as PNG.
-pub fn write_png(path: &std::path::Path, hwc: &[u8], width: u32, height: u32) -> std::io::Result<()> {
+pub fn write_png(
+    path: &std::path::Path,
+    hwc: &[u8],
+    width: u32,
+    height: u32,
+) -> std::io::Result<()> {
     use mujoco_rs::renderer::png;
     let file = std::fs::File::create(path)?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header().map_err(std::io::Error::other)?;
-    writer.write_image_data(hwc).map_err(std::io::Error::other)?;
+    writer
+        .write_image_data(hwc)
+        .map_err(std::io::Error::other)?;
     Ok(())
 }
 
 /// Which EGL driver renders the frames (`actor.render_device`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum RenderDevice {
     /// The first EGL device that opens a context: the NVIDIA GPU where its EGL driver is
@@ -364,14 +403,26 @@ pub enum RenderDevice {
 }
 
 /// Folders where glvnd looks for EGL vendor files.
-const EGL_VENDOR_DIRS: [&str; 4] =
-    ["/etc/glvnd/egl_vendor.d", "/usr/share/glvnd/egl_vendor.d", "/usr/local/share/glvnd/egl_vendor.d", "/usr/local/nvidia/share/glvnd/egl_vendor.d"];
+const EGL_VENDOR_DIRS: [&str; 4] = [
+    "/etc/glvnd/egl_vendor.d",
+    "/usr/share/glvnd/egl_vendor.d",
+    "/usr/local/share/glvnd/egl_vendor.d",
+    "/usr/local/nvidia/share/glvnd/egl_vendor.d",
+];
 
 /// The EGL vendor file of a driver (`nvidia` or `mesa`), if installed.
 fn egl_vendor_file(driver: &str) -> Option<std::path::PathBuf> {
-    EGL_VENDOR_DIRS.iter().filter_map(|dir| std::fs::read_dir(dir).ok()).flatten().flatten().map(|e| e.path()).find(|p| {
-        p.extension().is_some_and(|x| x == "json") && p.file_name().is_some_and(|n| n.to_string_lossy().contains(driver))
-    })
+    EGL_VENDOR_DIRS
+        .iter()
+        .filter_map(|dir| std::fs::read_dir(dir).ok())
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            p.extension().is_some_and(|x| x == "json")
+                && p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().contains(driver))
+        })
 }
 
 /// Restricts EGL to the chosen driver (glvnd's `__EGL_VENDOR_LIBRARY_FILENAMES`). Call
@@ -388,7 +439,10 @@ pub fn select_render_device(device: RenderDevice) -> Result<(), String> {
         return Ok(());
     }
     let file = egl_vendor_file(driver).ok_or_else(|| {
-        format!("actor.render_device = {device:?}: no {driver} EGL vendor file in {}", EGL_VENDOR_DIRS.join(", "))
+        format!(
+            "actor.render_device = {device:?}: no {driver} EGL vendor file in {}",
+            EGL_VENDOR_DIRS.join(", ")
+        )
     })?;
     // SAFETY: the caller runs this before any other thread starts.
     unsafe { std::env::set_var("__EGL_VENDOR_LIBRARY_FILENAMES", &file) };
@@ -428,7 +482,16 @@ mod tests {
     #[test]
     fn defaults_are_the_fast_settings() {
         let c = RenderConfig::default();
-        assert_eq!((c.height, c.width, c.shadow_size, c.reflections, c.offscreen_samples), (84, 84, 0, false, 0));
+        assert_eq!(
+            (
+                c.height,
+                c.width,
+                c.shadow_size,
+                c.reflections,
+                c.offscreen_samples
+            ),
+            (84, 84, 0, false, 0)
+        );
         let parsed: RenderConfig = toml::from_str("shadow_size = 1024").unwrap();
         assert_eq!(parsed.shadow_size, 1024);
         assert!(toml::from_str::<RenderConfig>("shadows = 1").is_err());
@@ -446,7 +509,10 @@ mod tests {
         assert_eq!(select_render_device(RenderDevice::Auto), Ok(()));
         if egl_vendor_file("nvidia").is_none() {
             let err = select_render_device(RenderDevice::Nvidia).unwrap_err();
-            assert!(err.contains("actor.render_device") && err.contains("nvidia"), "{err}");
+            assert!(
+                err.contains("actor.render_device") && err.contains("nvidia"),
+                "{err}"
+            );
         }
     }
 
@@ -457,12 +523,24 @@ mod tests {
         let config: RenderConfig = toml::from_str("dm_control = true\nheight = 64").unwrap();
         let mut model = MjModel::from_xml_string(xml).unwrap();
         config.apply_to_model(&mut model);
-        assert_eq!((model.vis().quality.shadowsize, model.vis().quality.offsamples), (2048, 4));
-        assert!(model.mat_reflectance().iter().all(|&r| r > 0.0), "reflections kept");
+        assert_eq!(
+            (
+                model.vis().quality.shadowsize,
+                model.vis().quality.offsamples
+            ),
+            (2048, 4)
+        );
+        assert!(
+            model.mat_reflectance().iter().all(|&r| r > 0.0),
+            "reflections kept"
+        );
         assert!(model.vis().global.offheight >= 64);
         let mut fast = MjModel::from_xml_string(xml).unwrap();
         RenderConfig::default().apply_to_model(&mut fast);
-        assert_eq!((fast.vis().quality.shadowsize, fast.vis().quality.offsamples), (0, 0));
+        assert_eq!(
+            (fast.vis().quality.shadowsize, fast.vis().quality.offsamples),
+            (0, 0)
+        );
         assert!(fast.mat_reflectance().iter().all(|&r| r == 0.0));
     }
 }

@@ -48,15 +48,27 @@ fn sigmoid(x: f64, value_at_1: f64, kind: Sigmoid) -> f64 {
         Sigmoid::Cosine => {
             let scale = (2.0 * value_at_1 - 1.0).acos() / PI;
             let scaled = x * scale;
-            if scaled.abs() < 1.0 { (1.0 + (PI * scaled).cos()) / 2.0 } else { 0.0 }
+            if scaled.abs() < 1.0 {
+                (1.0 + (PI * scaled).cos()) / 2.0
+            } else {
+                0.0
+            }
         }
         Sigmoid::Linear => {
             let scaled = x * (1.0 - value_at_1);
-            if scaled.abs() < 1.0 { 1.0 - scaled } else { 0.0 }
+            if scaled.abs() < 1.0 {
+                1.0 - scaled
+            } else {
+                0.0
+            }
         }
         Sigmoid::Quadratic => {
             let scaled = x * (1.0 - value_at_1).sqrt();
-            if scaled.abs() < 1.0 { 1.0 - scaled * scaled } else { 0.0 }
+            if scaled.abs() < 1.0 {
+                1.0 - scaled * scaled
+            } else {
+                0.0
+            }
         }
         Sigmoid::TanhSquared => {
             let scale = (1.0 - value_at_1).sqrt().atanh();
@@ -69,7 +81,13 @@ fn sigmoid(x: f64, value_at_1: f64, kind: Sigmoid) -> f64 {
 /// outside, the sigmoid of the distance to the nearest bound divided by `margin` (0 outside
 /// when `margin` is 0). The callers pass constant, valid arguments (lower <= upper,
 /// margin >= 0, value_at_margin in the sigmoid's range), as the suite does.
-pub fn tolerance(x: f64, bounds: (f64, f64), margin: f64, kind: Sigmoid, value_at_margin: f64) -> f64 {
+pub fn tolerance(
+    x: f64,
+    bounds: (f64, f64),
+    margin: f64,
+    kind: Sigmoid,
+    value_at_margin: f64,
+) -> f64 {
     let (lower, upper) = bounds;
     let in_bounds = lower <= x && x <= upper;
     if in_bounds {
@@ -84,7 +102,13 @@ pub fn tolerance(x: f64, bounds: (f64, f64), margin: f64, kind: Sigmoid, value_a
 
 /// `tolerance` with the suite's defaults for the sigmoid (gaussian) and value at margin (0.1).
 pub fn tolerance_gaussian(x: f64, bounds: (f64, f64), margin: f64) -> f64 {
-    tolerance(x, bounds, margin, Sigmoid::Gaussian, DEFAULT_VALUE_AT_MARGIN)
+    tolerance(
+        x,
+        bounds,
+        margin,
+        Sigmoid::Gaussian,
+        DEFAULT_VALUE_AT_MARGIN,
+    )
 }
 
 #[cfg(test)]
@@ -119,8 +143,16 @@ mod tests {
     #[test]
     fn linear_with_zero_value_at_margin_reaches_zero() {
         // cheetah-run: tol(speed, (10, inf), margin 10, linear, 0)
-        assert_eq!(tolerance(0.0, (10.0, f64::INFINITY), 10.0, Sigmoid::Linear, 0.0), 0.0);
-        assert!((tolerance(5.0, (10.0, f64::INFINITY), 10.0, Sigmoid::Linear, 0.0) - 0.5).abs() < 1e-15);
-        assert_eq!(tolerance(12.0, (10.0, f64::INFINITY), 10.0, Sigmoid::Linear, 0.0), 1.0);
+        assert_eq!(
+            tolerance(0.0, (10.0, f64::INFINITY), 10.0, Sigmoid::Linear, 0.0),
+            0.0
+        );
+        assert!(
+            (tolerance(5.0, (10.0, f64::INFINITY), 10.0, Sigmoid::Linear, 0.0) - 0.5).abs() < 1e-15
+        );
+        assert_eq!(
+            tolerance(12.0, (10.0, f64::INFINITY), 10.0, Sigmoid::Linear, 0.0),
+            1.0
+        );
     }
 }

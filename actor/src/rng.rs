@@ -22,9 +22,15 @@ impl RandomState {
         let mut s = seed;
         for (pos, slot) in key.iter_mut().enumerate() {
             *slot = s;
-            s = 1_812_433_253u32.wrapping_mul(s ^ (s >> 30)).wrapping_add(pos as u32 + 1);
+            s = 1_812_433_253u32
+                .wrapping_mul(s ^ (s >> 30))
+                .wrapping_add(pos as u32 + 1);
         }
-        RandomState { key, pos: N, cached_gauss: None }
+        RandomState {
+            key,
+            pos: N,
+            cached_gauss: None,
+        }
     }
 
     fn regenerate(&mut self) {

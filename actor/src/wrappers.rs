@@ -25,7 +25,11 @@ pub struct WrapperConfig {
 
 impl Default for WrapperConfig {
     fn default() -> Self {
-        WrapperConfig { action_repeat: 1, normalize_actions: true, frame_stack: 3 }
+        WrapperConfig {
+            action_repeat: 1,
+            normalize_actions: true,
+            frame_stack: 3,
+        }
     }
 }
 
@@ -38,7 +42,12 @@ pub fn coral_action_repeat(task: &str) -> u32 {
     }
 }
 
-fn respec(spec: &EnvSpec, low: &[f32], high: &[f32], frame_stack: u32) -> Result<EnvSpec, EnvError> {
+fn respec(
+    spec: &EnvSpec,
+    low: &[f32],
+    high: &[f32],
+    frame_stack: u32,
+) -> Result<EnvSpec, EnvError> {
     EnvSpec::new(&EnvSpecParams {
         task: &spec.task_name(),
         image: (spec.image_channels, spec.image_height, spec.image_width),
@@ -87,7 +96,11 @@ impl<E: Env> Env for ActionRepeat<E> {
         let mut total = 0.0;
         let mut discount = 1.0;
         let mut inner_step = |index: u32| {
-            if index + 1 < self.repeat { self.inner.step_unseen(action) } else { self.inner.step(action) }
+            if index + 1 < self.repeat {
+                self.inner.step_unseen(action)
+            } else {
+                self.inner.step(action)
+            }
         };
         let mut step = inner_step(0)?;
         total += step.reward;
@@ -123,8 +136,19 @@ impl<E: Env> NormalizeActions<E> {
         let n = inner_spec.action_size as usize;
         let low = inner_spec.low().to_vec();
         let high = inner_spec.high().to_vec();
-        let spec = respec(inner_spec, &vec![-1.0; n], &vec![1.0; n], inner_spec.frame_stack)?;
-        Ok(NormalizeActions { inner, spec, low, high, scratch: vec![0.0; n.min(MAX_ACTION)] })
+        let spec = respec(
+            inner_spec,
+            &vec![-1.0; n],
+            &vec![1.0; n],
+            inner_spec.frame_stack,
+        )?;
+        Ok(NormalizeActions {
+            inner,
+            spec,
+            low,
+            high,
+            scratch: vec![0.0; n.min(MAX_ACTION)],
+        })
     }
 }
 
@@ -154,7 +178,11 @@ impl<E: Env> NormalizeActions<E> {
             self.scratch[i] = (lo + (a + 1.0) * 0.5 * (hi - lo)).clamp(lo, hi);
         }
         let scaled = std::mem::take(&mut self.scratch);
-        let result = if unseen { self.inner.step_unseen(&scaled) } else { self.inner.step(&scaled) };
+        let result = if unseen {
+            self.inner.step_unseen(&scaled)
+        } else {
+            self.inner.step(&scaled)
+        };
         self.scratch = scaled;
         result
     }
@@ -179,7 +207,12 @@ impl<E: Env> FrameStack<E> {
         }
         let s = inner.spec();
         let spec = respec(s, s.low(), s.high(), depth)?;
-        Ok(FrameStack { inner, spec, depth: depth as usize, frames: Default::default() })
+        Ok(FrameStack {
+            inner,
+            spec,
+            depth: depth as usize,
+            frames: Default::default(),
+        })
     }
 
     /// The stacked frames, oldest first (depth x 3 x H x W bytes); empty before a reset.
@@ -240,7 +273,12 @@ mod tests {
                 frame_stack: 1,
             })
             .unwrap();
-            Counter { spec, t: 0, len, actions: vec![] }
+            Counter {
+                spec,
+                t: 0,
+                len,
+                actions: vec![],
+            }
         }
         fn ts(&self) -> TimeStep {
             TimeStep {
@@ -298,7 +336,10 @@ mod tests {
         env.step(&[-1.0, 1.0]).unwrap();
         env.step(&[0.0, 0.0]).unwrap();
         env.step(&[5.0, -7.0]).unwrap();
-        assert_eq!(env.inner.actions, vec![vec![0.0, 6.0], vec![0.5, 2.0], vec![1.0, -2.0]]);
+        assert_eq!(
+            env.inner.actions,
+            vec![vec![0.0, 6.0], vec![0.5, 2.0], vec![1.0, -2.0]]
+        );
         assert!(env.step(&[f32::NAN, 0.0]).is_err());
         assert!(env.step(&[0.0]).is_err());
     }

@@ -85,7 +85,10 @@ const TASKS: &[&str] = &[
 ];
 
 fn load(task: &str) -> Fixture {
-    let path = format!("{}/../tests/fixtures/dmc/{task}.json", env!("CARGO_MANIFEST_DIR"));
+    let path = format!(
+        "{}/../tests/fixtures/dmc/{task}.json",
+        env!("CARGO_MANIFEST_DIR")
+    );
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{path}: {e}"))
 }
@@ -100,7 +103,9 @@ fn dm_order(task: &str, p: &[f64], s: &[f64]) -> Vec<f64> {
         "cartpole-swingup" => cat(&[&p[0..1], &s[0..2], &p[1..2], &s[2..3]]),
         "ball_in_cup-catch" => cat(&[&p[0..2], &s[0..2], &p[2..4], &s[2..4]]),
         "quadruped-walk" | "quadruped-run" => cat(&[p, s]),
-        "humanoid-stand" | "humanoid-walk" | "humanoid-run" => cat(&[&p[0..21], &s[0..19], &s[19..25], &p[21..42]]),
+        "humanoid-stand" | "humanoid-walk" | "humanoid-run" => {
+            cat(&[&p[0..21], &s[0..19], &s[19..25], &p[21..42]])
+        }
         other => panic!("no order for {other}"),
     }
 }
@@ -112,7 +117,10 @@ fn close(a: f64, b: f64, rel: f64, abs: f64) -> bool {
 fn assert_all_close(what: &str, got: &[f64], want: &[f64], rel: f64, abs: f64) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(close(*g, *w, rel, abs), "{what}[{i}]: rust {g} vs dm_control {w}\nrust {got:?}\ndm   {want:?}");
+        assert!(
+            close(*g, *w, rel, abs),
+            "{what}[{i}]: rust {g} vs dm_control {w}\nrust {got:?}\ndm   {want:?}"
+        );
     }
 }
 
@@ -130,8 +138,17 @@ fn rewards_and_observations_match_at_identical_states() {
         let rec = &f.seeds[0];
         env.reset(rec.seed).unwrap();
         for (k, c) in rec.checks.iter().enumerate() {
-            let act = if c.state.act.is_empty() { None } else { Some(c.state.act.clone()) };
-            env.set_physics_state(&PhysicsState { qpos: c.state.qpos.clone(), qvel: c.state.qvel.clone(), act }).unwrap();
+            let act = if c.state.act.is_empty() {
+                None
+            } else {
+                Some(c.state.act.clone())
+            };
+            env.set_physics_state(&PhysicsState {
+                qpos: c.state.qpos.clone(),
+                qvel: c.state.qvel.clone(),
+                act,
+            })
+            .unwrap();
             let ctrl: Vec<f32> = c.ctrl.iter().map(|&x| x as f32).collect();
             env.set_control(&ctrl).unwrap();
             // The fixture's control is f64; ours goes through the f32 action: recompute with
@@ -140,9 +157,19 @@ fn rewards_and_observations_match_at_identical_states() {
                 *dst = *src;
             }
             let reward = env.reward();
-            assert!(close(reward, c.reward, 1e-5, 1e-9), "{task} check {k}: reward {reward} vs dm_control {}", c.reward);
+            assert!(
+                close(reward, c.reward, 1e-5, 1e-9),
+                "{task} check {k}: reward {reward} vs dm_control {}",
+                c.reward
+            );
             let (p, s) = env.observation_f64();
-            assert_all_close(&format!("{task} check {k} observation"), &dm_order(task, &p, &s), &c.observation, 1e-5, 1e-9);
+            assert_all_close(
+                &format!("{task} check {k} observation"),
+                &dm_order(task, &p, &s),
+                &c.observation,
+                1e-5,
+                1e-9,
+            );
             checked += 1;
             if c.reward > 1e-3 {
                 nonzero += 1;
@@ -150,7 +177,10 @@ fn rewards_and_observations_match_at_identical_states() {
         }
     }
     assert!(checked >= 11 * 12, "{checked} checks");
-    assert!(nonzero >= 40, "only {nonzero} checks had a non-zero reward: the fixtures do not exercise the rewards");
+    assert!(
+        nonzero >= 40,
+        "only {nonzero} checks had a non-zero reward: the fixtures do not exercise the rewards"
+    );
 }
 
 #[test]
@@ -172,14 +202,42 @@ fn reset_draws_dm_control_initial_states() {
                     .collect();
                 assert_all_close(&format!("{what} draws"), &ours, draws, 1e-14, 0.0);
             }
-            assert_all_close(&format!("{what} qpos"), d.qpos(), &rec.initial.qpos, 1e-9, 1e-9);
-            assert_all_close(&format!("{what} qvel"), d.qvel(), &rec.initial.qvel, 1e-8, 1e-8);
+            assert_all_close(
+                &format!("{what} qpos"),
+                d.qpos(),
+                &rec.initial.qpos,
+                1e-9,
+                1e-9,
+            );
+            assert_all_close(
+                &format!("{what} qvel"),
+                d.qvel(),
+                &rec.initial.qvel,
+                1e-8,
+                1e-8,
+            );
             if let Some(target) = &rec.target_pos {
-                let id = env.data().model().name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_GEOM, "target").unwrap();
-                assert_all_close(&format!("{what} target"), &env.data().model().geom_pos()[id], target, 1e-12, 1e-12);
+                let id = env
+                    .data()
+                    .model()
+                    .name_to_id(mujoco_rs::prelude::MjtObjBase::mjOBJ_GEOM, "target")
+                    .unwrap();
+                assert_all_close(
+                    &format!("{what} target"),
+                    &env.data().model().geom_pos()[id],
+                    target,
+                    1e-12,
+                    1e-12,
+                );
             }
             let (p, s) = env.observation_f64();
-            assert_all_close(&format!("{what} initial observation"), &dm_order(task, &p, &s), &rec.initial_observation, 1e-4, 1e-5);
+            assert_all_close(
+                &format!("{what} initial observation"),
+                &dm_order(task, &p, &s),
+                &rec.initial_observation,
+                1e-4,
+                1e-5,
+            );
         }
     }
 }
@@ -191,14 +249,35 @@ fn open_loop_actions_track_dm_control() {
         let mut env = env_for(&f);
         assert_eq!(env.n_sub_steps(), f.n_sub_steps, "{task}");
         let spec = *env.spec();
-        assert_all_close(&format!("{task} action low"), &spec.low().iter().map(|&x| x as f64).collect::<Vec<_>>(), &f.action_low, 1e-7, 0.0);
-        assert_all_close(&format!("{task} action high"), &spec.high().iter().map(|&x| x as f64).collect::<Vec<_>>(), &f.action_high, 1e-7, 0.0);
+        assert_all_close(
+            &format!("{task} action low"),
+            &spec.low().iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            &f.action_low,
+            1e-7,
+            0.0,
+        );
+        assert_all_close(
+            &format!("{task} action high"),
+            &spec.high().iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            &f.action_high,
+            1e-7,
+            0.0,
+        );
         let rec = &f.seeds[0];
         env.reset(rec.seed).unwrap();
         // Start from dm_control's own initial state (so the comparison is of the steps).
         let i0 = &rec.initial;
-        let act = if i0.act.is_empty() { None } else { Some(i0.act.clone()) };
-        env.set_physics_state(&PhysicsState { qpos: i0.qpos.clone(), qvel: i0.qvel.clone(), act }).unwrap();
+        let act = if i0.act.is_empty() {
+            None
+        } else {
+            Some(i0.act.clone())
+        };
+        env.set_physics_state(&PhysicsState {
+            qpos: i0.qpos.clone(),
+            qvel: i0.qvel.clone(),
+            act,
+        })
+        .unwrap();
         for (i, st) in rec.steps.iter().enumerate() {
             // Ctrl gets the fixture's f64 action exactly (the f32 wire action would round it).
             for (dst, src) in env.data_mut().ctrl_mut().iter_mut().zip(&st.action) {
@@ -206,14 +285,37 @@ fn open_loop_actions_track_dm_control() {
             }
             let t = step_with_current_ctrl(&mut env);
             let what = format!("{task} open-loop step {i}");
-            assert!(close(t.0, st.reward, 1e-9, 1e-9), "{what}: reward {} vs {}", t.0, st.reward);
+            assert!(
+                close(t.0, st.reward, 1e-9, 1e-9),
+                "{what}: reward {} vs {}",
+                t.0,
+                st.reward
+            );
             assert_eq!(t.1, st.discount, "{what}");
             assert!(!st.last);
-            assert_all_close(&format!("{what} qpos"), env.data().qpos(), &st.qpos, 1e-9, 1e-9);
-            assert_all_close(&format!("{what} qvel"), env.data().qvel(), &st.qvel, 1e-8, 1e-8);
+            assert_all_close(
+                &format!("{what} qpos"),
+                env.data().qpos(),
+                &st.qpos,
+                1e-9,
+                1e-9,
+            );
+            assert_all_close(
+                &format!("{what} qvel"),
+                env.data().qvel(),
+                &st.qvel,
+                1e-8,
+                1e-8,
+            );
             let (p, s) = env.observation_f64();
             // Every observation, acceleration-stage sensors (quadruped's IMU, forces) included.
-            assert_all_close(&format!("{what} observation"), &dm_order(task, &p, &s), &st.observation, 1e-8, 1e-8);
+            assert_all_close(
+                &format!("{what} observation"),
+                &dm_order(task, &p, &s),
+                &st.observation,
+                1e-8,
+                1e-8,
+            );
         }
     }
 }

@@ -6,8 +6,8 @@
 
 use mmrl_actor::env::{Env, EnvError};
 use mmrl_actor::jaco::scene::{
-    BOX_HALF_SIZE, BOX_MASS, FINGER_JOINTS, LARGE_JOINT_MAX_TORQUE, LARGE_JOINT_MAX_VELOCITY, SMALL_JOINT_MAX_TORQUE,
-    SMALL_JOINT_MAX_VELOCITY,
+    BOX_HALF_SIZE, BOX_MASS, FINGER_JOINTS, LARGE_JOINT_MAX_TORQUE, LARGE_JOINT_MAX_VELOCITY,
+    SMALL_JOINT_MAX_TORQUE, SMALL_JOINT_MAX_VELOCITY,
 };
 use mmrl_actor::jaco::tasks::{self, JacoTask, LIFT_TARGET, MOVE_TARGET};
 use mmrl_actor::jaco::{JacoConfig, JacoEnv, TASKS, TCP_RESET_BOX, yaw_quat};
@@ -19,7 +19,9 @@ fn env(name: &str) -> JacoEnv {
 
 /// A deterministic pseudo-random action sequence.
 fn wiggle(i: usize) -> Vec<f32> {
-    (0..9).map(|j| ((i * 7 + j * 3) as f32 * 0.61).sin()).collect()
+    (0..9)
+        .map(|j| ((i * 7 + j * 3) as f32 * 0.61).sin())
+        .collect()
 }
 
 #[test]
@@ -30,12 +32,19 @@ fn scene_has_the_papers_actuators_timestep_and_objects() {
     assert_eq!(m.opt().timestep, 0.002);
     assert_eq!(m.ffi().nu, 9);
     assert_eq!(m.ffi().ncam, 1);
-    assert_eq!(m.id_to_name(MjtObjBase::mjOBJ_CAMERA, 0), Some("front_close"));
+    assert_eq!(
+        m.id_to_name(MjtObjBase::mjOBJ_CAMERA, 0),
+        Some("front_close")
+    );
     assert_eq!(m.cam_pos()[0], [0.0, -0.6, 0.75]);
     let base = m.name_to_id(MjtObjBase::mjOBJ_BODY, "arm/b_base").unwrap();
     assert_eq!(e.data().xpos()[base], [0.0, 0.4, 0.0]);
     for a in 0..9 {
-        let (gain, ctrl, force) = (m.actuator_gainprm()[a][0], m.actuator_ctrlrange()[a], m.actuator_forcerange()[a]);
+        let (gain, ctrl, force) = (
+            m.actuator_gainprm()[a][0],
+            m.actuator_ctrlrange()[a],
+            m.actuator_forcerange()[a],
+        );
         let (kv, v, f) = match a {
             0..3 => (500.0, LARGE_JOINT_MAX_VELOCITY, LARGE_JOINT_MAX_TORQUE),
             3..6 => (500.0, SMALL_JOINT_MAX_VELOCITY, SMALL_JOINT_MAX_TORQUE),
@@ -58,16 +67,31 @@ fn scene_has_the_papers_actuators_timestep_and_objects() {
     // The obstacle is only in push-box-with-obstacle, the cylinder only in pick-and-stack,
     // the duplo only in reach-duplo.
     let has = |task: &str, kind, name| env(task).data().model().name_to_id(kind, name).is_some();
-    assert!(has("jaco/push-box-with-obstacle", MjtObjBase::mjOBJ_GEOM, "obstacle"));
+    assert!(has(
+        "jaco/push-box-with-obstacle",
+        MjtObjBase::mjOBJ_GEOM,
+        "obstacle"
+    ));
     assert!(!has("jaco/move-box", MjtObjBase::mjOBJ_GEOM, "obstacle"));
-    assert!(has("jaco/pick-and-stack", MjtObjBase::mjOBJ_GEOM, "cylinder"));
-    assert!(has("jaco/reach-duplo", MjtObjBase::mjOBJ_SITE, "duplo/bounding_box"));
+    assert!(has(
+        "jaco/pick-and-stack",
+        MjtObjBase::mjOBJ_GEOM,
+        "cylinder"
+    ));
+    assert!(has(
+        "jaco/reach-duplo",
+        MjtObjBase::mjOBJ_SITE,
+        "duplo/bounding_box"
+    ));
 }
 
 #[test]
 fn resets_draw_within_the_documented_ranges_and_settle_the_object() {
     let (lo, hi) = TCP_RESET_BOX;
-    for (name, rest_z) in [("jaco/reach-duplo", 0.0119), ("jaco/lift-box", BOX_HALF_SIZE)] {
+    for (name, rest_z) in [
+        ("jaco/reach-duplo", 0.0119),
+        ("jaco/lift-box", BOX_HALF_SIZE),
+    ] {
         let mut e = env(name);
         let mut closures = Vec::new();
         for seed in 0..30 {
@@ -76,35 +100,65 @@ fn resets_draw_within_the_documented_ranges_and_settle_the_object() {
             assert!((0.0..1.0).contains(&d.finger_closure));
             closures.push(d.finger_closure);
             for f in e.finger_qpos() {
-                assert!((f - (0.15 + 1.2 * d.finger_closure)).abs() < 1e-9, "{name} seed {seed}: finger {f}");
+                assert!(
+                    (f - (0.15 + 1.2 * d.finger_closure)).abs() < 1e-9,
+                    "{name} seed {seed}: finger {f}"
+                );
             }
-            assert!(d.prop_xy.iter().all(|v| (-0.1..=0.1).contains(v)) && d.prop_yaw.abs() <= std::f64::consts::PI);
+            assert!(
+                d.prop_xy.iter().all(|v| (-0.1..=0.1).contains(v))
+                    && d.prop_yaw.abs() <= std::f64::consts::PI
+            );
             for i in 0..3 {
-                assert!((lo[i]..=hi[i]).contains(&d.tcp[i]), "{name} seed {seed}: {d:?}");
+                assert!(
+                    (lo[i]..=hi[i]).contains(&d.tcp[i]),
+                    "{name} seed {seed}: {d:?}"
+                );
             }
             let tcp = e.tcp();
-            assert!(tasks::distance(&tcp, &d.tcp) < 1e-3, "{name} seed {seed}: TCP {tcp:?} vs {:?}", d.tcp);
+            assert!(
+                tasks::distance(&tcp, &d.tcp) < 1e-3,
+                "{name} seed {seed}: TCP {tcp:?} vs {:?}",
+                d.tcp
+            );
             // Pointing down.
             let m = e.data().site_xmat()[e.ids().pinch_site];
             assert!(-m[8] > 0.9999, "{name} seed {seed}: hand axis z {}", m[8]);
             // Settled: at rest, on the table at its resting height, upright, where it was put.
             let obj = e.prop_centre();
             assert_eq!(e.prop_speeds(), (0.0, 0.0));
-            assert!((obj[2] - rest_z).abs() < 1.5e-3, "{name} seed {seed}: z {}", obj[2]);
+            assert!(
+                (obj[2] - rest_z).abs() < 1.5e-3,
+                "{name} seed {seed}: z {}",
+                obj[2]
+            );
             assert!((obj[0] - d.prop_xy[0]).abs() < 2e-3 && (obj[1] - d.prop_xy[1]).abs() < 2e-3);
             let q = e.prop_quat();
-            assert!(q[1].abs() < 1e-3 && q[2].abs() < 1e-3, "{name} seed {seed}: tilted {q:?}");
+            assert!(
+                q[1].abs() < 1e-3 && q[2].abs() < 1e-3,
+                "{name} seed {seed}: tilted {q:?}"
+            );
             let expect = yaw_quat(d.prop_yaw);
             let dot = (0..4).map(|i| q[i] * expect[i]).sum::<f64>().abs();
             assert!(dot > 0.9999, "{name} seed {seed}: yaw {q:?} vs {expect:?}");
             assert!(d.settle_steps < 500, "{name} seed {seed}: did not settle");
-            assert_eq!(t.state[..3].iter().map(|&v| v as f64).collect::<Vec<_>>(), obj.map(|v| v as f32 as f64).to_vec());
+            assert_eq!(
+                t.state[..3].iter().map(|&v| v as f64).collect::<Vec<_>>(),
+                obj.map(|v| v as f32 as f64).to_vec()
+            );
             // Nothing moves the object in the first step of a still arm.
             e.step(&[0.0; 9]).unwrap();
-            assert!(tasks::distance(&e.prop_centre(), &obj) < 1e-3, "{name} seed {seed}");
+            assert!(
+                tasks::distance(&e.prop_centre(), &obj) < 1e-3,
+                "{name} seed {seed}"
+            );
         }
-        let spread = closures.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - closures.iter().cloned().fold(f64::INFINITY, f64::min);
-        assert!(spread > 0.7, "the finger closure varies over [0, 1]: {closures:?}");
+        let spread = closures.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            - closures.iter().cloned().fold(f64::INFINITY, f64::min);
+        assert!(
+            spread > 0.7,
+            "the finger closure varies over [0, 1]: {closures:?}"
+        );
     }
 }
 
@@ -121,21 +175,37 @@ fn proprio_layout_matches_the_joint_state() {
     let close = |a: f64, b: f64| (a - b).abs() < 1e-5 * (1.0 + b.abs());
     let q = e.arm_qpos();
     for j in 0..6 {
-        assert!(close(p[2 * j], q[j].sin()) && close(p[2 * j + 1], q[j].cos()), "joint {j}");
-        assert!(close(p[12 + j], e.data().qvel()[e.ids().arm_dof[j]]), "velocity {j}");
+        assert!(
+            close(p[2 * j], q[j].sin()) && close(p[2 * j + 1], q[j].cos()),
+            "joint {j}"
+        );
+        assert!(
+            close(p[12 + j], e.data().qvel()[e.ids().arm_dof[j]]),
+            "velocity {j}"
+        );
     }
     let torques = e.arm_torques();
-    assert!(torques.iter().any(|t| t.abs() > 1.0), "the arm carries load: {torques:?}");
+    assert!(
+        torques.iter().any(|t| t.abs() > 1.0),
+        "the arm carries load: {torques:?}"
+    );
     for j in 0..6 {
         let want = torques[j].signum() * (1.0 + torques[j].abs()).ln();
-        assert!(close(p[18 + j], want), "torque {j}: {} vs {want}", p[18 + j]);
+        assert!(
+            close(p[18 + j], want),
+            "torque {j}: {} vs {want}",
+            p[18 + j]
+        );
     }
     // The torque sensor projected on the joint axis is the actuator's force there, less the
     // joint's own passive terms, so it follows the actuator force's sign on the big joints.
     let f = e.finger_qpos();
     for j in 0..3 {
         assert!(close(p[24 + j], f[j]), "finger {j}");
-        assert!(close(p[27 + j], e.data().qvel()[e.ids().finger_dof[j]]), "finger velocity {j}");
+        assert!(
+            close(p[27 + j], e.data().qvel()[e.ids().finger_dof[j]]),
+            "finger velocity {j}"
+        );
     }
     let tcp = e.tcp();
     let m = e.data().site_xmat()[e.ids().pinch_site];
@@ -178,8 +248,18 @@ fn rewards_stay_in_the_unit_interval_and_match_the_formulas_on_the_simulation() 
         for i in 0..60 {
             let t = e.step(&wiggle(i)).unwrap();
             let want = tasks::reward(def.task, &e.reward_inputs());
-            assert!((0.0..=1.0).contains(&t.reward), "{}: {}", def.name, t.reward);
-            assert_eq!((t.reward, t.success), (want.total, want.success), "{}", def.name);
+            assert!(
+                (0.0..=1.0).contains(&t.reward),
+                "{}: {}",
+                def.name,
+                t.reward
+            );
+            assert_eq!(
+                (t.reward, t.success),
+                (want.total, want.success),
+                "{}",
+                def.name
+            );
         }
     }
 }
@@ -196,12 +276,18 @@ fn gates_open_on_hand_made_states_of_the_simulation() {
     assert!(tasks::distance(&e.tcp(), &LIFT_TARGET) > 0.05);
     let r = e.reward_now();
     assert_eq!((r.float, r.place), (0.0, 0.0));
-    assert!(r.success, "success is the box at the target, whatever the hand does");
+    assert!(
+        r.success,
+        "success is the box at the target, whatever the hand does"
+    );
     // The box centre 3 cm under the TCP (reached) and 4 cm up (above the float gate).
     let obj = [tcp[0], tcp[1], tcp[2] - 0.03];
     e.set_configuration(&arm, &fingers, obj, [1.0, 0.0, 0.0, 0.0]);
     let r = e.reward_now();
-    assert!((r.float - 0.25 * (obj[2] / LIFT_TARGET[2]).min(1.0)).abs() < 1e-12, "{r:?}");
+    assert!(
+        (r.float - 0.25 * (obj[2] / LIFT_TARGET[2]).min(1.0)).abs() < 1e-12,
+        "{r:?}"
+    );
     assert!(r.place > 0.0, "{r:?}");
     // move-box: the box on its target with the hand away, then under the hand.
     let mut e = env("jaco/move-box");
@@ -210,7 +296,13 @@ fn gates_open_on_hand_made_states_of_the_simulation() {
     let r = e.reward_now();
     assert_eq!(r.place, 0.0);
     assert!(r.success);
-    let t = tasks::reward(JacoTask::MoveBox, &tasks::RewardInputs { tcp: MOVE_TARGET, ..e.reward_inputs() });
+    let t = tasks::reward(
+        JacoTask::MoveBox,
+        &tasks::RewardInputs {
+            tcp: MOVE_TARGET,
+            ..e.reward_inputs()
+        },
+    );
     assert_eq!(t.place, 0.5);
 }
 
@@ -227,10 +319,21 @@ fn episodes_truncate_after_250_steps_and_bad_inputs_get_clear_errors() {
     assert!(matches!(e.step(&[0.0; 9]), Err(EnvError::NeedsReset(_))));
     e.reset(1).unwrap();
     let err = e.step(&[0.0; 6]).unwrap_err().to_string();
-    assert!(err.contains("6 values") && err.contains("expects 9"), "{err}");
-    let err = e.step(&[0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap_err().to_string();
+    assert!(
+        err.contains("6 values") && err.contains("expects 9"),
+        "{err}"
+    );
+    let err = e
+        .step(&[0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("value 2 is not finite"), "{err}");
     assert!(matches!(e.reset(1 << 40), Err(EnvError::SeedTooLarge(_))));
-    let err = JacoEnv::new("jaco/lift-duplo", &JacoConfig::without_pixels()).unwrap_err().to_string();
-    assert!(err.contains("jaco/lift-duplo") && err.contains("jaco/lift-box"), "{err}");
+    let err = JacoEnv::new("jaco/lift-duplo", &JacoConfig::without_pixels())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("jaco/lift-duplo") && err.contains("jaco/lift-box"),
+        "{err}"
+    );
 }

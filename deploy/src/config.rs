@@ -151,7 +151,9 @@ pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), C
     };
     let mut cursor = table;
     for part in parents {
-        let entry = cursor.entry((*part).to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let entry = cursor
+            .entry((*part).to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
         cursor = match entry {
             toml::Value::Table(inner) => inner,
             _ => {
@@ -168,7 +170,8 @@ pub fn apply_override(table: &mut toml::Table, assignment: &str) -> Result<(), C
 
 pub(crate) fn get<'a>(table: &'a toml::Table, path: &[&str]) -> Option<&'a toml::Value> {
     let (first, rest) = path.split_first()?;
-    rest.iter().try_fold(table.get(*first)?, |value, key| value.get(*key))
+    rest.iter()
+        .try_fold(table.get(*first)?, |value, key| value.get(*key))
 }
 
 /// The learner's batch size and n-step defaults per `learner.agent.kind` (as the learner's
@@ -193,17 +196,27 @@ fn learner_defaults(kind: &str) -> (i64, i64) {
 /// per step for both (a CoRAL batch reads `batch_size × sequence_len` steps).
 pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), ConfigError> {
     let agent = ["learner", "agent"];
-    let kind = get(table, &[agent[0], agent[1], "kind"]).and_then(toml::Value::as_str).unwrap_or("merl");
+    let kind = get(table, &[agent[0], agent[1], "kind"])
+        .and_then(toml::Value::as_str)
+        .unwrap_or("merl");
     let algo = if kind == "merl" { "ddpg" } else { "" };
     let from_agent = |key: &str| -> Option<&toml::Value> {
-        if algo.is_empty() { get(table, &[agent[0], agent[1], key]) } else { get(table, &[agent[0], agent[1], algo, key]) }
+        if algo.is_empty() {
+            get(table, &[agent[0], agent[1], key])
+        } else {
+            get(table, &[agent[0], agent[1], algo, key])
+        }
     };
     let (default_batch, default_n_step) = learner_defaults(kind);
-    let batch = from_agent("batch_size").and_then(toml::Value::as_integer).unwrap_or(default_batch);
+    let batch = from_agent("batch_size")
+        .and_then(toml::Value::as_integer)
+        .unwrap_or(default_batch);
     let n_step = if kind == "coral" {
         default_n_step
     } else {
-        from_agent("n_step").and_then(toml::Value::as_integer).unwrap_or(default_n_step)
+        from_agent("n_step")
+            .and_then(toml::Value::as_integer)
+            .unwrap_or(default_n_step)
     };
     let updates_per_step = get(table, &["learner", "run", "updates_per_step"])
         .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
@@ -211,7 +224,11 @@ pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), Co
     let mut sets = Vec::new();
     // run.seed: one number seeds every process that has no seed of its own in the config.
     if let Some(seed) = get(table, &["run", "seed"]).and_then(toml::Value::as_integer) {
-        for key in [&["actor", "seed"][..], &["learner", "run", "seed"], &["replay", "seed"]] {
+        for key in [
+            &["actor", "seed"][..],
+            &["learner", "run", "seed"],
+            &["replay", "seed"],
+        ] {
             if get(table, key).is_none() {
                 sets.push(format!("{}={seed}", key.join(".")));
             }
@@ -219,7 +236,10 @@ pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), Co
     }
     if get(table, &["replay", "checkpoint", "dir"]).is_none() {
         let dir = run_dir.join("replay").display().to_string();
-        sets.push(format!("replay.checkpoint.dir={}", toml::Value::String(dir)));
+        sets.push(format!(
+            "replay.checkpoint.dir={}",
+            toml::Value::String(dir)
+        ));
     }
     if get(table, &["replay", "n_step"]).is_none() {
         sets.push(format!("replay.n_step={n_step}"));
@@ -230,8 +250,13 @@ pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), Co
     {
         sets.push(format!("learner.run.prefetch={prefetch}"));
     }
-    if get(table, &["replay", "rate_limiter", "samples_per_insert"]).is_none() && updates_per_step > 0.0 {
-        sets.push(format!("replay.rate_limiter.samples_per_insert={:?}", updates_per_step * batch as f64));
+    if get(table, &["replay", "rate_limiter", "samples_per_insert"]).is_none()
+        && updates_per_step > 0.0
+    {
+        sets.push(format!(
+            "replay.rate_limiter.samples_per_insert={:?}",
+            updates_per_step * batch as f64
+        ));
     }
     for set in sets {
         apply_override(table, &set)?;
@@ -243,16 +268,24 @@ impl RunFile {
     /// Reads a config file, applies overrides, and checks the launcher's section.
     pub fn load(path: &Path, overrides: &[String]) -> Result<(Self, toml::Table), ConfigError> {
         let name = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError::Read { path: name.clone(), detail: e.to_string() })?;
-        let mut table: toml::Table =
-            toml::from_str(&text).map_err(|e| ConfigError::Parse { path: name.clone(), detail: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: name.clone(),
+            detail: e.to_string(),
+        })?;
+        let mut table: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            path: name.clone(),
+            detail: e.to_string(),
+        })?;
         for assignment in overrides {
             apply_override(&mut table, assignment)?;
         }
-        let file: RunFile = toml::Value::Table(table.clone())
-            .try_into()
-            .map_err(|e: toml::de::Error| ConfigError::Parse { path: name, detail: e.to_string() })?;
+        let file: RunFile =
+            toml::Value::Table(table.clone())
+                .try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Parse {
+                    path: name,
+                    detail: e.to_string(),
+                })?;
         file.validate()?;
         Ok((file, table))
     }
@@ -260,9 +293,17 @@ impl RunFile {
     /// Checks what serde cannot in `[run]`.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let run = &self.run;
-        let invalid = |key: &'static str, detail: &str| Err(ConfigError::Invalid { key, detail: detail.into() });
+        let invalid = |key: &'static str, detail: &str| {
+            Err(ConfigError::Invalid {
+                key,
+                detail: detail.into(),
+            })
+        };
         if run.actors == 0 || run.actors > 64 {
-            return invalid("actors", "must be in 1..=64 (the services are sized for it)");
+            return invalid(
+                "actors",
+                "must be in 1..=64 (the services are sized for it)",
+            );
         }
         if run.evaluators > 1 {
             return invalid("evaluators", "must be 0 or 1");
@@ -272,23 +313,40 @@ impl RunFile {
         }
         // Each seconds field becomes a `Duration` or a deadline: finite, and named when wrong.
         if !(run.shutdown_grace_s > 0.0 && run.shutdown_grace_s.is_finite()) {
-            return invalid("shutdown_grace_s", "must be a positive, finite number of seconds");
+            return invalid(
+                "shutdown_grace_s",
+                "must be a positive, finite number of seconds",
+            );
         }
         if !(run.restart_backoff_s >= 0.0 && run.restart_backoff_s.is_finite()) {
-            return invalid("restart_backoff_s", "must be a finite number of seconds, not negative");
+            return invalid(
+                "restart_backoff_s",
+                "must be a finite number of seconds, not negative",
+            );
         }
         if !(run.progress_every_s > 0.0 && run.progress_every_s.is_finite()) {
-            return invalid("progress_every_s", "must be a positive, finite number of seconds");
+            return invalid(
+                "progress_every_s",
+                "must be a positive, finite number of seconds",
+            );
         }
         if !(run.hang_timeout_s >= 0.0 && run.hang_timeout_s.is_finite()) {
-            return invalid("hang_timeout_s", "must be a finite number of seconds, 0 to turn the check off");
+            return invalid(
+                "hang_timeout_s",
+                "must be a finite number of seconds, 0 to turn the check off",
+            );
         }
         if let Some(id) = &run.id {
-            mmrl_shared::ipc::check_run_id(id)
-                .map_err(|e| ConfigError::Invalid { key: "id", detail: e.to_string() })?;
+            mmrl_shared::ipc::check_run_id(id).map_err(|e| ConfigError::Invalid {
+                key: "id",
+                detail: e.to_string(),
+            })?;
         }
         if !self.env.contains_key("task") {
-            return Err(ConfigError::Parse { path: "config".into(), detail: "[env] needs `task`".into() });
+            return Err(ConfigError::Parse {
+                path: "config".into(),
+                detail: "[env] needs `task`".into(),
+            });
         }
         Ok(())
     }
@@ -315,10 +373,18 @@ mod tests {
         assert_eq!(t["env"]["task"].as_str(), Some("dmc/walker-walk"));
         assert_eq!(t["learner"]["agent"]["kind"].as_str(), Some("sac_state"));
         assert_eq!(t["eval"]["episodes"].as_integer(), Some(3));
-        assert!(matches!(apply_override(&mut t, "novalue"), Err(ConfigError::BadOverride(_))));
+        assert!(matches!(
+            apply_override(&mut t, "novalue"),
+            Err(ConfigError::BadOverride(_))
+        ));
         apply_override(&mut t, "replay.rate_limiter.min_size_to_sample=10").unwrap();
-        assert_eq!(t["replay"]["rate_limiter"]["min_size_to_sample"].as_integer(), Some(10));
-        let err = apply_override(&mut t, "env.task.x=1").unwrap_err().to_string();
+        assert_eq!(
+            t["replay"]["rate_limiter"]["min_size_to_sample"].as_integer(),
+            Some(10)
+        );
+        let err = apply_override(&mut t, "env.task.x=1")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("task is not a table"), "{err}");
     }
 
@@ -328,13 +394,22 @@ mod tests {
         apply_override(&mut t, "learner.agent.ddpg={ batch_size = 64, n_step = 5 }").unwrap();
         derive_settings(&mut t, Path::new("/runs/x")).unwrap();
         assert_eq!(t["replay"]["n_step"].as_integer(), Some(5));
-        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(64.0));
-        assert_eq!(t["replay"]["checkpoint"]["dir"].as_str(), Some("/runs/x/replay"));
+        assert_eq!(
+            t["replay"]["rate_limiter"]["samples_per_insert"].as_float(),
+            Some(64.0)
+        );
+        assert_eq!(
+            t["replay"]["checkpoint"]["dir"].as_str(),
+            Some("/runs/x/replay")
+        );
         let mut t = table();
         apply_override(&mut t, "replay.n_step=2").unwrap();
         derive_settings(&mut t, Path::new("/r")).unwrap();
         assert_eq!(t["replay"]["n_step"].as_integer(), Some(2));
-        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(256.0));
+        assert_eq!(
+            t["replay"]["rate_limiter"]["samples_per_insert"].as_float(),
+            Some(256.0)
+        );
     }
 
     #[test]
@@ -345,12 +420,19 @@ mod tests {
         derive_settings(&mut t, Path::new("/r")).unwrap();
         assert_eq!(t["actor"]["seed"].as_integer(), Some(7));
         assert_eq!(t["learner"]["run"]["seed"].as_integer(), Some(7));
-        assert_eq!(t["replay"]["seed"].as_integer(), Some(3), "a process's own seed wins");
+        assert_eq!(
+            t["replay"]["seed"].as_integer(),
+            Some(3),
+            "a process's own seed wins"
+        );
         let file: RunFile = toml::Value::Table(t).try_into().unwrap();
         assert_eq!(file.run.seed, Some(7));
         let mut t = table();
         derive_settings(&mut t, Path::new("/r")).unwrap();
-        assert!(get(&t, &["actor", "seed"]).is_none(), "no run.seed: each process's default");
+        assert!(
+            get(&t, &["actor", "seed"]).is_none(),
+            "no run.seed: each process's default"
+        );
     }
 
     #[test]
@@ -360,19 +442,36 @@ mod tests {
         apply_override(&mut t, "learner.agent.kind=\"coral\"").unwrap();
         apply_override(&mut t, "learner.run.updates_per_step=0.5").unwrap();
         derive_settings(&mut t, Path::new("/r")).unwrap();
-        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(16.0));
+        assert_eq!(
+            t["replay"]["rate_limiter"]["samples_per_insert"].as_float(),
+            Some(16.0)
+        );
         assert_eq!(t["replay"]["n_step"].as_integer(), Some(1));
         let mut t = table();
-        apply_override(&mut t, "learner.agent={ kind = \"coral\", batch_size = 16, sequence_len = 16 }").unwrap();
+        apply_override(
+            &mut t,
+            "learner.agent={ kind = \"coral\", batch_size = 16, sequence_len = 16 }",
+        )
+        .unwrap();
         apply_override(&mut t, "learner.run.updates_per_step=0.5").unwrap();
         derive_settings(&mut t, Path::new("/r")).unwrap();
-        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(8.0));
+        assert_eq!(
+            t["replay"]["rate_limiter"]["samples_per_insert"].as_float(),
+            Some(8.0)
+        );
         // SAC-state: its own n_step default (1), its batch_size at the agent's top level.
         let mut t = table();
-        apply_override(&mut t, "learner.agent={ kind = \"sac_state\", batch_size = 128 }").unwrap();
+        apply_override(
+            &mut t,
+            "learner.agent={ kind = \"sac_state\", batch_size = 128 }",
+        )
+        .unwrap();
         derive_settings(&mut t, Path::new("/r")).unwrap();
         assert_eq!(t["replay"]["n_step"].as_integer(), Some(1));
-        assert_eq!(t["replay"]["rate_limiter"]["samples_per_insert"].as_float(), Some(128.0));
+        assert_eq!(
+            t["replay"]["rate_limiter"]["samples_per_insert"].as_float(),
+            Some(128.0)
+        );
     }
 
     #[test]
@@ -381,12 +480,22 @@ mod tests {
         assert!(file.unwrap().validate().is_ok());
         let mut t = table();
         apply_override(&mut t, "run.actorz=1").unwrap();
-        let err = toml::Value::Table(t).try_into::<RunFile>().unwrap_err().to_string();
+        let err = toml::Value::Table(t)
+            .try_into::<RunFile>()
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("actorz"), "{err}");
         let mut t = table();
         t.insert("bogus".into(), toml::Value::Table(toml::Table::new()));
         assert!(toml::Value::Table(t).try_into::<RunFile>().is_err());
-        for bad in ["run.actors=0", "run.actors=65", "run.evaluators=2", "run.max_seconds=-1", "run.id=\"a/b\"", "run.hang_timeout_s=-1"] {
+        for bad in [
+            "run.actors=0",
+            "run.actors=65",
+            "run.evaluators=2",
+            "run.max_seconds=-1",
+            "run.id=\"a/b\"",
+            "run.hang_timeout_s=-1",
+        ] {
             let mut t = table();
             apply_override(&mut t, bad).unwrap();
             let file: RunFile = toml::Value::Table(t).try_into().unwrap();
@@ -407,7 +516,11 @@ mod tests {
 
         /// The keys of `[run]`.
         fn run_keys() -> Vec<String> {
-            let defaults = toml::Table::try_from(RunSection { id: Some("x".into()), ..RunSection::default() }).unwrap();
+            let defaults = toml::Table::try_from(RunSection {
+                id: Some("x".into()),
+                ..RunSection::default()
+            })
+            .unwrap();
             defaults.keys().cloned().collect()
         }
 
@@ -429,8 +542,18 @@ mod tests {
 
         fn number() -> impl Strategy<Value = toml::Value> {
             prop_oneof![
-                prop_oneof![Just(-5i64), Just(-1), Just(0), Just(1), Just(2), Just(64), Just(65), Just(i64::MAX), any::<i64>()]
-                    .prop_map(toml::Value::Integer),
+                prop_oneof![
+                    Just(-5i64),
+                    Just(-1),
+                    Just(0),
+                    Just(1),
+                    Just(2),
+                    Just(64),
+                    Just(65),
+                    Just(i64::MAX),
+                    any::<i64>()
+                ]
+                .prop_map(toml::Value::Integer),
                 prop_oneof![
                     Just(f64::NAN),
                     Just(f64::INFINITY),
@@ -459,7 +582,8 @@ mod tests {
 
         /// Every rule of `[run]` holds.
         fn satisfies_the_rules(run: &RunSection) -> bool {
-            let seconds = |v: f64, zero_ok: bool| v.is_finite() && (v > 0.0 || (zero_ok && v == 0.0));
+            let seconds =
+                |v: f64, zero_ok: bool| v.is_finite() && (v > 0.0 || (zero_ok && v == 0.0));
             (1..=64).contains(&run.actors)
                 && run.evaluators <= 1
                 && run.max_seconds > 0.0
@@ -467,11 +591,17 @@ mod tests {
                 && seconds(run.restart_backoff_s, true)
                 && seconds(run.progress_every_s, false)
                 && seconds(run.hang_timeout_s, true)
-                && run.id.as_deref().is_none_or(|id| mmrl_shared::ipc::check_run_id(id).is_ok())
+                && run
+                    .id
+                    .as_deref()
+                    .is_none_or(|id| mmrl_shared::ipc::check_run_id(id).is_ok())
         }
 
         fn load(table: &toml::Table, case: u64) -> Result<(RunFile, toml::Table), ConfigError> {
-            let path = std::env::temp_dir().join(format!("mmrl-config-fuzz-{}-{case}.toml", std::process::id()));
+            let path = std::env::temp_dir().join(format!(
+                "mmrl-config-fuzz-{}-{case}.toml",
+                std::process::id()
+            ));
             std::fs::write(&path, toml::to_string(table).unwrap()).unwrap();
             let loaded = RunFile::load(&path, &[]);
             std::fs::remove_file(&path).ok();

@@ -58,16 +58,21 @@ fn checkpoint_dir(run_dir: &Path, name: &str) -> PathBuf {
     match name {
         "latest" => run_dir.join("checkpoints").join("latest"),
         "previous" => run_dir.join("checkpoints").join("latest.previous"),
-        updates if !updates.is_empty() && updates.bytes().all(|b| b.is_ascii_digit()) => {
-            run_dir.join("checkpoints").join(format!("updates-{updates}"))
-        }
+        updates if !updates.is_empty() && updates.bytes().all(|b| b.is_ascii_digit()) => run_dir
+            .join("checkpoints")
+            .join(format!("updates-{updates}")),
         other => PathBuf::from(other),
     }
 }
 
 /// The run's config for the evaluation: its perturbations set as asked, then the overrides.
-pub fn eval_config(run_config: &str, perturbation: Perturbation, overrides: &[String]) -> Result<toml::Table> {
-    let mut table: toml::Table = toml::from_str(run_config).context("reading the run's config.toml")?;
+pub fn eval_config(
+    run_config: &str,
+    perturbation: Perturbation,
+    overrides: &[String],
+) -> Result<toml::Table> {
+    let mut table: toml::Table =
+        toml::from_str(run_config).context("reading the run's config.toml")?;
     let sets: &[&str] = match perturbation {
         Perturbation::Run => &[],
         Perturbation::None => &["env.perturb={}"],
@@ -75,7 +80,11 @@ pub fn eval_config(run_config: &str, perturbation: Perturbation, overrides: &[St
         Perturbation::Background => &["env.perturb={ background = {} }"],
         Perturbation::Both => &["env.perturb={ occlusions = {}, background = {} }"],
     };
-    for set in sets.iter().map(|s| s.to_string()).chain(overrides.iter().cloned()) {
+    for set in sets
+        .iter()
+        .map(|s| s.to_string())
+        .chain(overrides.iter().cloned())
+    {
         apply_override(&mut table, &set).with_context(|| format!("--set {set}"))?;
     }
     Ok(table)
@@ -86,7 +95,10 @@ pub fn run(args: &EvalArgs, binaries: &Binaries) -> Result<PathBuf> {
     let run_dir = &args.run_dir;
     for file in ["config.toml", "spec.toml", "learner.toml"] {
         if !run_dir.join(file).is_file() {
-            bail!("{} is not an mmrl run directory: it has no {file}", run_dir.display());
+            bail!(
+                "{} is not an mmrl run directory: it has no {file}",
+                run_dir.display()
+            );
         }
     }
     let checkpoint = checkpoint_dir(run_dir, &args.checkpoint);
@@ -95,26 +107,41 @@ pub fn run(args: &EvalArgs, binaries: &Binaries) -> Result<PathBuf> {
             .into_iter()
             .flatten()
             .flatten()
-            .filter_map(|e| e.file_name().to_str()?.strip_prefix("updates-").map(str::to_string))
+            .filter_map(|e| {
+                e.file_name()
+                    .to_str()?
+                    .strip_prefix("updates-")
+                    .map(str::to_string)
+            })
             .collect();
         kept.sort_by_key(|n| n.parse::<u64>().unwrap_or(0));
         bail!(
             "no checkpoint at {} (--checkpoint latest, previous, N or a checkpoint folder; kept ones: {})",
             checkpoint.display(),
-            if kept.is_empty() { "none (learner.run.keep_checkpoint_every)".to_string() } else { kept.join(", ") }
+            if kept.is_empty() {
+                "none (learner.run.keep_checkpoint_every)".to_string()
+            } else {
+                kept.join(", ")
+            }
         );
     }
     let out = args.out.clone().unwrap_or_else(|| {
-        let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-        let name = checkpoint.file_name().map_or("checkpoint".into(), |n| n.to_string_lossy().replace('.', "-"));
+        let secs = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
+        let name = checkpoint.file_name().map_or("checkpoint".into(), |n| {
+            n.to_string_lossy().replace('.', "-")
+        });
         run_dir.join("evals").join(format!("{name}-{secs}"))
     });
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     // The config first: a bad --set fails before anything runs.
-    let text = std::fs::read_to_string(run_dir.join("config.toml")).context("reading config.toml")?;
+    let text =
+        std::fs::read_to_string(run_dir.join("config.toml")).context("reading config.toml")?;
     let table = eval_config(&text, args.perturbation, &args.overrides)?;
     let config = out.join("config.toml");
-    std::fs::write(&config, toml::to_string(&table)?).context("writing the evaluation's config.toml")?;
+    std::fs::write(&config, toml::to_string(&table)?)
+        .context("writing the evaluation's config.toml")?;
 
     let policy = out.join("policy.bin");
     let export = Command::new(&binaries.learner)
@@ -131,13 +158,28 @@ pub fn run(args: &EvalArgs, binaries: &Binaries) -> Result<PathBuf> {
         .output()
         .context("starting mmrl-learner export-policy")?;
     if !export.status.success() {
-        bail!("exporting the policy of {}: {}", checkpoint.display(), String::from_utf8_lossy(&export.stderr).trim());
+        bail!(
+            "exporting the policy of {}: {}",
+            checkpoint.display(),
+            String::from_utf8_lossy(&export.stderr).trim()
+        );
     }
-    println!("mmrl: {} → {}", checkpoint.display(), String::from_utf8_lossy(&export.stdout).trim());
+    println!(
+        "mmrl: {} → {}",
+        checkpoint.display(),
+        String::from_utf8_lossy(&export.stdout).trim()
+    );
 
     let log = std::fs::File::create(out.join("evaluate.log")).context("creating evaluate.log")?;
     let mut command = Command::new(&binaries.actor);
-    command.arg("evaluate").arg("--config").arg(&config).arg("--policy").arg(&policy).arg("--out").arg(&out);
+    command
+        .arg("evaluate")
+        .arg("--config")
+        .arg(&config)
+        .arg("--policy")
+        .arg(&policy)
+        .arg("--out")
+        .arg(&out);
     command.args(args.episodes.to_args());
     let status = command
         .env("NO_COLOR", "1")
@@ -147,8 +189,19 @@ pub fn run(args: &EvalArgs, binaries: &Binaries) -> Result<PathBuf> {
         .context("starting mmrl-actor evaluate")?;
     if !status.success() {
         let log = std::fs::read_to_string(out.join("evaluate.log")).unwrap_or_default();
-        let last = log.lines().rev().take(5).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join("\n");
-        bail!("the evaluation failed ({status}); {}:\n{last}", out.join("evaluate.log").display());
+        let last = log
+            .lines()
+            .rev()
+            .take(5)
+            .collect::<Vec<_>>()
+            .into_iter()
+            .rev()
+            .collect::<Vec<_>>()
+            .join("\n");
+        bail!(
+            "the evaluation failed ({status}); {}:\n{last}",
+            out.join("evaluate.log").display()
+        );
     }
     println!("mmrl: evaluation written to {}", out.display());
     Ok(out)
@@ -163,10 +216,14 @@ mod tests {
     #[test]
     fn the_evaluation_config_sets_the_perturbations_then_the_overrides() {
         let keep = eval_config(RUN, Perturbation::Run, &[]).unwrap();
-        assert_eq!(keep["env"]["perturb"]["background"]["waves"].as_integer(), Some(2));
+        assert_eq!(
+            keep["env"]["perturb"]["background"]["waves"].as_integer(),
+            Some(2)
+        );
         let none = eval_config(RUN, Perturbation::None, &[]).unwrap();
         assert!(none["env"]["perturb"].as_table().unwrap().is_empty());
-        let occluded = eval_config(RUN, Perturbation::Occlusions, &["eval.episodes=2".into()]).unwrap();
+        let occluded =
+            eval_config(RUN, Perturbation::Occlusions, &["eval.episodes=2".into()]).unwrap();
         let perturb = occluded["env"]["perturb"].as_table().unwrap();
         assert!(perturb.contains_key("occlusions") && !perturb.contains_key("background"));
         assert_eq!(occluded["eval"]["episodes"].as_integer(), Some(2));
@@ -177,9 +234,18 @@ mod tests {
     #[test]
     fn checkpoints_are_named_latest_previous_or_a_folder() {
         let run = Path::new("/runs/x");
-        assert_eq!(checkpoint_dir(run, "latest"), Path::new("/runs/x/checkpoints/latest"));
-        assert_eq!(checkpoint_dir(run, "previous"), Path::new("/runs/x/checkpoints/latest.previous"));
+        assert_eq!(
+            checkpoint_dir(run, "latest"),
+            Path::new("/runs/x/checkpoints/latest")
+        );
+        assert_eq!(
+            checkpoint_dir(run, "previous"),
+            Path::new("/runs/x/checkpoints/latest.previous")
+        );
         assert_eq!(checkpoint_dir(run, "/tmp/ck"), Path::new("/tmp/ck"));
-        assert_eq!(checkpoint_dir(run, "2000"), Path::new("/runs/x/checkpoints/updates-2000"));
+        assert_eq!(
+            checkpoint_dir(run, "2000"),
+            Path::new("/runs/x/checkpoints/updates-2000")
+        );
     }
 }

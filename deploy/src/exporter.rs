@@ -12,8 +12,13 @@ const MAX_RESTARTS: u32 = 3;
 
 /// The project venv's Python and a script of `deploy/`.
 fn python_script(name: &str) -> (PathBuf, PathBuf) {
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap_or(Path::new("."));
-    (repo.join(".venv").join("bin").join("python"), repo.join("deploy").join(name))
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap_or(Path::new("."));
+    (
+        repo.join(".venv").join("bin").join("python"),
+        repo.join("deploy").join(name),
+    )
 }
 
 /// The running `deploy/tb_export.py` of one run.
@@ -54,13 +59,19 @@ impl MetricsExporter {
 
     fn spawn(&self) -> std::io::Result<Child> {
         let (python, script) = python_script("tb_export.py");
-        let log = std::fs::OpenOptions::new().create(true).append(true).open(self.run_dir.join("logs").join("tb-export.log"))?;
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.run_dir.join("logs").join("tb-export.log"))?;
         let mut command = Command::new(&python);
         command.arg(&script).arg(&self.run_dir);
         // Like every child of the launcher, it ends when the launcher dies.
         // SAFETY: the hook calls only async-signal-safe functions between fork and exec.
         unsafe {
-            std::os::unix::process::CommandExt::pre_exec(&mut command, crate::supervise::dies_with_launcher(std::process::id()));
+            std::os::unix::process::CommandExt::pre_exec(
+                &mut command,
+                crate::supervise::dies_with_launcher(std::process::id()),
+            );
         }
         if let Some(project) = &self.wandb_project {
             command.arg("--wandb").arg(project);
@@ -76,8 +87,12 @@ impl MetricsExporter {
     /// Restarts a dead exporter (it continues where its state file says), up to
     /// [`MAX_RESTARTS`] times; then the run goes on without live metrics.
     pub fn poll(&mut self) {
-        let Some(child) = self.child.as_mut() else { return };
-        let Ok(Some(status)) = child.try_wait() else { return };
+        let Some(child) = self.child.as_mut() else {
+            return;
+        };
+        let Ok(Some(status)) = child.try_wait() else {
+            return;
+        };
         self.child = None;
         if self.restarts >= MAX_RESTARTS {
             eprintln!(
@@ -88,17 +103,24 @@ impl MetricsExporter {
             return;
         }
         self.restarts += 1;
-        eprintln!("mmrl: the metrics exporter exited ({status}); restarting it (restart {})", self.restarts);
+        eprintln!(
+            "mmrl: the metrics exporter exited ({status}); restarting it (restart {})",
+            self.restarts
+        );
         match self.spawn() {
             Ok(child) => self.child = Some(child),
-            Err(e) => eprintln!("mmrl: warning: could not restart the metrics exporter ({e}); the run goes on without it"),
+            Err(e) => eprintln!(
+                "mmrl: warning: could not restart the metrics exporter ({e}); the run goes on without it"
+            ),
         }
     }
 
     /// After the run's last CSV rows: SIGTERM (the exporter writes what is left and exits),
     /// then SIGKILL after `grace`.
     pub fn finish(mut self, grace: Duration) {
-        let Some(mut child) = self.child.take() else { return };
+        let Some(mut child) = self.child.take() else {
+            return;
+        };
         // SAFETY: kill(2) on our own child's pid.
         unsafe {
             libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
@@ -110,7 +132,10 @@ impl MetricsExporter {
             }
             std::thread::sleep(Duration::from_millis(50));
         }
-        eprintln!("mmrl: warning: the metrics exporter did not finish within {} s; killed", grace.as_secs());
+        eprintln!(
+            "mmrl: warning: the metrics exporter did not finish within {} s; killed",
+            grace.as_secs()
+        );
         child.kill().ok();
         child.wait().ok();
     }
@@ -122,7 +147,10 @@ pub fn plot_learning_curve(run_dir: &Path) {
     let (python, script) = python_script("plot_run.py");
     match Command::new(&python).arg(&script).arg(run_dir).output() {
         Ok(out) if out.status.success() => {}
-        Ok(out) => eprintln!("mmrl: no learning-curve plot: {}", String::from_utf8_lossy(&out.stderr).trim()),
+        Ok(out) => eprintln!(
+            "mmrl: no learning-curve plot: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        ),
         Err(e) => eprintln!("mmrl: no learning-curve plot ({}: {e})", python.display()),
     }
 }

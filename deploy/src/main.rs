@@ -81,11 +81,17 @@ fn configs_dir() -> PathBuf {
 /// What the learner binary says it can train on (`mmrl-learner probe`): CUDA available
 /// and the device count. A learner that cannot be asked counts as CPU only.
 fn learner_has_cuda(learner: &Path) -> bool {
-    let Ok(out) = std::process::Command::new(learner).arg("probe").output() else { return false };
+    let Ok(out) = std::process::Command::new(learner).arg("probe").output() else {
+        return false;
+    };
     let text = String::from_utf8_lossy(&out.stdout);
     out.status.success()
         && text.lines().any(|l| l.trim() == "cuda_available=true")
-        && text.lines().any(|l| l.strip_prefix("device_count=").and_then(|n| n.trim().parse::<u32>().ok()).is_some_and(|n| n > 0))
+        && text.lines().any(|l| {
+            l.strip_prefix("device_count=")
+                .and_then(|n| n.trim().parse::<u32>().ok())
+                .is_some_and(|n| n > 0)
+        })
 }
 
 /// The config of a plain `deploy/run.sh`: MERL on jaco/reach-duplo at the paper's sizes
@@ -111,15 +117,25 @@ fn binaries() -> Result<supervise::Binaries> {
         if path.is_file() {
             Ok(path)
         } else {
-            bail!("{} not found beside {} (build the workspace: cargo build --release --workspace --bins)", name, exe.display())
+            bail!(
+                "{} not found beside {} (build the workspace: cargo build --release --workspace --bins)",
+                name,
+                exe.display()
+            )
         }
     };
-    Ok(supervise::Binaries { actor: find("mmrl-actor")?, replay: find("mmrl-replay")?, learner: find("mmrl-learner")? })
+    Ok(supervise::Binaries {
+        actor: find("mmrl-actor")?,
+        replay: find("mmrl-replay")?,
+        learner: find("mmrl-learner")?,
+    })
 }
 
 fn run_id(file: &RunFile) -> String {
     file.run.id.clone().unwrap_or_else(|| {
-        let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        let secs = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
         format!("run-{secs}-{}", std::process::id())
     })
 }
@@ -130,18 +146,47 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
     if let Some(resume) = &args.resume {
         // The run's own config, under the id and parent folder it has now.
         if !resume.join("config.toml").is_file() {
-            bail!("{} is not a run directory to resume: it has no config.toml", resume.display());
+            bail!(
+                "{} is not a run directory to resume: it has no config.toml",
+                resume.display()
+            );
         }
-        let name = resume.file_name().and_then(|n| n.to_str()).context("the run directory has no name")?;
-        let parent = resume.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        overrides.insert(0, format!("run.id={}", toml::Value::String(name.to_string())));
-        overrides.insert(1, format!("run.dir={}", toml::Value::String(parent.display().to_string())));
-        let recorded = toml::from_str::<toml::Table>(&std::fs::read_to_string(resume.join("config.toml"))?)
-            .ok()
-            .and_then(|t| config::get(&t, &["replay", "checkpoint", "dir"]).and_then(toml::Value::as_str).map(PathBuf::from));
+        let name = resume
+            .file_name()
+            .and_then(|n| n.to_str())
+            .context("the run directory has no name")?;
+        let parent = resume
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        overrides.insert(
+            0,
+            format!("run.id={}", toml::Value::String(name.to_string())),
+        );
+        overrides.insert(
+            1,
+            format!(
+                "run.dir={}",
+                toml::Value::String(parent.display().to_string())
+            ),
+        );
+        let recorded =
+            toml::from_str::<toml::Table>(&std::fs::read_to_string(resume.join("config.toml"))?)
+                .ok()
+                .and_then(|t| {
+                    config::get(&t, &["replay", "checkpoint", "dir"])
+                        .and_then(toml::Value::as_str)
+                        .map(PathBuf::from)
+                });
         if recorded.is_some_and(|dir| !dir.is_dir()) {
             // The run folder was moved: its replay checkpoints moved with it.
-            overrides.insert(2, format!("replay.checkpoint.dir={}", toml::Value::String(resume.join("replay").display().to_string())));
+            overrides.insert(
+                2,
+                format!(
+                    "replay.checkpoint.dir={}",
+                    toml::Value::String(resume.join("replay").display().to_string())
+                ),
+            );
         }
     }
     let config_path = match (&args.resume, &args.config) {
@@ -152,14 +197,16 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
     if let Some(actors) = args.actors {
         overrides.push(format!("run.actors={actors}"));
     }
-    let (mut file, mut table) =
-        RunFile::load(&config_path, &overrides).with_context(|| format!("config {}", config_path.display()))?;
+    let (mut file, mut table) = RunFile::load(&config_path, &overrides)
+        .with_context(|| format!("config {}", config_path.display()))?;
     let id = run_id(&file);
     file.run.id = Some(id.clone());
     config::apply_override(&mut table, &format!("run.id=\"{id}\""))?;
     let dir = Path::new(&file.run.dir).join(&id);
     config::derive_settings(&mut table, &dir)?;
-    file = toml::Value::Table(table.clone()).try_into().context("re-reading the derived config")?;
+    file = toml::Value::Table(table.clone())
+        .try_into()
+        .context("re-reading the derived config")?;
     if dir.join("config.toml").exists() && args.resume.is_none() {
         bail!(
             "run directory {} exists already: choose another run.id, or continue it with --resume {}",
@@ -169,16 +216,19 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
     }
     let fresh_dir = !dir.exists();
     for sub in ["logs", "checkpoints", "replay", "plots", "videos"] {
-        std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.join(sub).display()))?;
+        std::fs::create_dir_all(dir.join(sub))
+            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
     }
     let resolved = toml::to_string(&table).context("writing the resolved config")?;
     std::fs::write(dir.join("config.toml"), &resolved).context("writing config.toml")?;
     let write_section = |name: &str, section: &toml::Table| -> Result<PathBuf> {
         let path = dir.join(format!("{name}.toml"));
-        std::fs::write(&path, toml::to_string(section)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(&path, toml::to_string(section)?)
+            .with_context(|| format!("writing {}", path.display()))?;
         Ok(path)
     };
-    let launch = resume::next_launch(&dir, args.resume.is_some()).context("writing the run's launch count")?;
+    let launch = resume::next_launch(&dir, args.resume.is_some())
+        .context("writing the run's launch count")?;
     let replay_config = write_section("replay", &file.replay)?;
     let learner_config = write_section("learner", &file.learner)?;
     Ok(supervise::Run {
@@ -199,10 +249,14 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
 /// the folder.
 fn check_only(mut args: Args) -> ExitCode {
     let scratch = std::env::temp_dir().join(format!("mmrl-check-{}", std::process::id()));
-    args.overrides.push(format!("run.dir={}", toml::Value::String(scratch.display().to_string())));
+    args.overrides.push(format!(
+        "run.dir={}",
+        toml::Value::String(scratch.display().to_string())
+    ));
     let result = prepare(&args).and_then(|run| {
         let checked = run.check()?;
-        let resolved = std::fs::read_to_string(run.dir.join("config.toml")).context("reading the resolved config")?;
+        let resolved = std::fs::read_to_string(run.dir.join("config.toml"))
+            .context("reading the resolved config")?;
         Ok((checked, resolved))
     });
     std::fs::remove_dir_all(&scratch).ok();
@@ -227,7 +281,9 @@ fn check_only(mut args: Args) -> ExitCode {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let args = Args::parse();
@@ -262,7 +318,10 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let runtime = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+    let runtime = match tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    {
         Ok(runtime) => runtime,
         Err(err) => {
             eprintln!("mmrl: cannot start the async runtime: {err}");

@@ -20,18 +20,37 @@ pub struct BudgetProgress {
 impl BudgetProgress {
     /// The progress after `env_steps` of `max_env_steps` and `elapsed` of `max_seconds`,
     /// stepping at `steps_per_s` now.
-    pub fn of(env_steps: u64, max_env_steps: u64, elapsed: Duration, max_seconds: f64, steps_per_s: f64) -> Self {
+    pub fn of(
+        env_steps: u64,
+        max_env_steps: u64,
+        elapsed: Duration,
+        max_seconds: f64,
+        steps_per_s: f64,
+    ) -> Self {
         let elapsed = elapsed.as_secs_f64();
-        let step_share = if max_env_steps == 0 { 1.0 } else { env_steps as f64 / max_env_steps as f64 };
-        let time_share = if max_seconds.is_finite() && max_seconds > 0.0 { elapsed / max_seconds } else { 0.0 };
+        let step_share = if max_env_steps == 0 {
+            1.0
+        } else {
+            env_steps as f64 / max_env_steps as f64
+        };
+        let time_share = if max_seconds.is_finite() && max_seconds > 0.0 {
+            elapsed / max_seconds
+        } else {
+            0.0
+        };
         let by_steps = (steps_per_s > 0.0 && steps_per_s.is_finite())
             .then(|| max_env_steps.saturating_sub(env_steps) as f64 / steps_per_s);
-        let by_time = max_seconds.is_finite().then(|| (max_seconds - elapsed).max(0.0));
+        let by_time = max_seconds
+            .is_finite()
+            .then(|| (max_seconds - elapsed).max(0.0));
         let eta_s = match (by_steps, by_time) {
             (Some(a), Some(b)) => Some(a.min(b)),
             (a, b) => a.or(b),
         };
-        BudgetProgress { share: step_share.max(time_share).clamp(0.0, 1.0), eta_s }
+        BudgetProgress {
+            share: step_share.max(time_share).clamp(0.0, 1.0),
+            eta_s,
+        }
     }
 
     /// `37% of budget, ETA 12m05s` (`ETA -` while unknown).
@@ -74,9 +93,17 @@ mod tests {
         assert_eq!((p.share, p.eta_s), (0.0, None));
         assert_eq!(p.describe(), "0% of budget, ETA -");
         let p = BudgetProgress::of(0, 1000, Duration::from_secs(10), 60.0, 0.0);
-        assert_eq!(p.eta_s, Some(50.0), "no steps yet: the wall-time budget gives the ETA");
+        assert_eq!(
+            p.eta_s,
+            Some(50.0),
+            "no steps yet: the wall-time budget gives the ETA"
+        );
         let p = BudgetProgress::of(1200, 1000, Duration::from_secs(10), 60.0, 5.0);
-        assert_eq!((p.share, p.eta_s), (1.0, Some(0.0)), "past the budget: all spent, nothing left");
+        assert_eq!(
+            (p.share, p.eta_s),
+            (1.0, Some(0.0)),
+            "past the budget: all spent, nothing left"
+        );
     }
 
     #[test]

@@ -17,15 +17,26 @@ use crate::supervise::Binaries;
 
 /// The sections' JSON schemas, in the order of a run file.
 pub fn schemas(binaries: &Binaries) -> Result<Vec<(String, Value)>> {
-    let mut sections = vec![("run".to_string(), serde_json::to_value(schemars::schema_for!(RunSection))?)];
+    let mut sections = vec![(
+        "run".to_string(),
+        serde_json::to_value(schemars::schema_for!(RunSection))?,
+    )];
     for (binary, args) in [
         (&binaries.actor, &["config-schema"][..]),
         (&binaries.replay, &["--config-schema"][..]),
         (&binaries.learner, &["config-schema"][..]),
     ] {
-        let out = Command::new(binary).args(args).output().with_context(|| format!("running {}", binary.display()))?;
+        let out = Command::new(binary)
+            .args(args)
+            .output()
+            .with_context(|| format!("running {}", binary.display()))?;
         if !out.status.success() {
-            bail!("{} {}: {}", binary.display(), args.join(" "), String::from_utf8_lossy(&out.stderr).trim());
+            bail!(
+                "{} {}: {}",
+                binary.display(),
+                args.join(" "),
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
         }
         let value: Map<String, Value> = serde_json::from_slice(&out.stdout)
             .with_context(|| format!("reading the schema {} printed", binary.display()))?;
@@ -49,7 +60,10 @@ pub fn render(sections: &[(String, Value)]) -> String {
          papers' values and the deviations from them: `docs/deviations.md`.\n",
     );
     for (name, schema) in sections {
-        let mut renderer = Renderer { defs: schema.get("$defs").and_then(Value::as_object), out: String::new() };
+        let mut renderer = Renderer {
+            defs: schema.get("$defs").and_then(Value::as_object),
+            out: String::new(),
+        };
         renderer.section(name, schema, None);
         out.push_str(&renderer.out);
     }
@@ -63,7 +77,11 @@ struct Renderer<'a> {
 
 /// One line of a doc comment's text for a table cell.
 fn cell(text: &str) -> String {
-    text.split("\n\n").next().unwrap_or_default().replace('\n', " ").replace('|', "\\|")
+    text.split("\n\n")
+        .next()
+        .unwrap_or_default()
+        .replace('\n', " ")
+        .replace('|', "\\|")
 }
 
 /// A default value as TOML would write it.
@@ -79,9 +97,15 @@ fn toml_value(value: &Value) -> String {
             (_, _, Some(f)) => format!("{f:?}"),
             _ => n.to_string(),
         },
-        Value::Array(items) => format!("[{}]", items.iter().map(toml_value).collect::<Vec<_>>().join(", ")),
+        Value::Array(items) => format!(
+            "[{}]",
+            items.iter().map(toml_value).collect::<Vec<_>>().join(", ")
+        ),
         Value::Object(map) => {
-            let fields: Vec<String> = map.iter().map(|(k, v)| format!("{k} = {}", toml_value(v))).collect();
+            let fields: Vec<String> = map
+                .iter()
+                .map(|(k, v)| format!("{k} = {}", toml_value(v)))
+                .collect();
             format!("{{ {} }}", fields.join(", "))
         }
     }
@@ -90,7 +114,11 @@ fn toml_value(value: &Value) -> String {
 impl<'a> Renderer<'a> {
     /// A schema with its `$ref` followed.
     fn resolve(&self, schema: &'a Value) -> &'a Value {
-        match schema.get("$ref").and_then(Value::as_str).and_then(|r| r.strip_prefix("#/$defs/")) {
+        match schema
+            .get("$ref")
+            .and_then(Value::as_str)
+            .and_then(|r| r.strip_prefix("#/$defs/"))
+        {
             Some(name) => self.defs.and_then(|d| d.get(name)).unwrap_or(schema),
             None => schema,
         }
@@ -99,7 +127,10 @@ impl<'a> Renderer<'a> {
     /// The non-null alternative of an `Option<T>` (`anyOf: [T, null]`), else the schema.
     fn unwrap_optional(&self, schema: &'a Value) -> (&'a Value, bool) {
         if let Some(alts) = schema.get("anyOf").and_then(Value::as_array) {
-            let some: Vec<&Value> = alts.iter().filter(|a| a.get("type").and_then(Value::as_str) != Some("null")).collect();
+            let some: Vec<&Value> = alts
+                .iter()
+                .filter(|a| a.get("type").and_then(Value::as_str) != Some("null"))
+                .collect();
             if some.len() == 1 && alts.len() == 2 {
                 return (some[0], true);
             }
@@ -112,7 +143,16 @@ impl<'a> Renderer<'a> {
         let variants = self.resolve(schema).get("oneOf")?.as_array()?;
         variants
             .iter()
-            .map(|v| Some((v.get("properties")?.get("kind")?.get("const")?.as_str()?.to_string(), v)))
+            .map(|v| {
+                Some((
+                    v.get("properties")?
+                        .get("kind")?
+                        .get("const")?
+                        .as_str()?
+                        .to_string(),
+                    v,
+                ))
+            })
             .collect()
     }
 
@@ -120,16 +160,29 @@ impl<'a> Renderer<'a> {
     fn choices(&self, schema: &Value) -> Option<Vec<String>> {
         let schema = self.resolve(schema);
         if let Some(values) = schema.get("enum").and_then(Value::as_array) {
-            return values.iter().map(|v| v.as_str().map(|s| format!("{s:?}"))).collect();
+            return values
+                .iter()
+                .map(|v| v.as_str().map(|s| format!("{s:?}")))
+                .collect();
         }
         let variants = schema.get("oneOf")?.as_array()?;
         variants
             .iter()
             .map(|v| {
-                v.get("const").and_then(Value::as_str).map(|s| format!("{s:?}")).or_else(|| {
-                    let values = v.get("enum")?.as_array()?;
-                    Some(values.iter().filter_map(Value::as_str).map(|s| format!("{s:?}")).collect::<Vec<_>>().join(" \\| "))
-                })
+                v.get("const")
+                    .and_then(Value::as_str)
+                    .map(|s| format!("{s:?}"))
+                    .or_else(|| {
+                        let values = v.get("enum")?.as_array()?;
+                        Some(
+                            values
+                                .iter()
+                                .filter_map(Value::as_str)
+                                .map(|s| format!("{s:?}"))
+                                .collect::<Vec<_>>()
+                                .join(" \\| "),
+                        )
+                    })
             })
             .collect()
     }
@@ -150,25 +203,47 @@ impl<'a> Renderer<'a> {
         } else {
             match resolved.get("type") {
                 Some(Value::String(t)) if t == "array" => {
-                    let items = resolved.get("items").map_or("value".to_string(), |i| self.type_name(i, path));
+                    let items = resolved
+                        .get("items")
+                        .map_or("value".to_string(), |i| self.type_name(i, path));
                     format!("array of {items}")
                 }
                 Some(Value::String(t)) => t.clone(),
                 Some(Value::Array(types)) => {
-                    let types: Vec<&str> = types.iter().filter_map(Value::as_str).filter(|t| *t != "null").collect();
-                    let nullable = types.len() == 1 && resolved["type"].as_array().is_some_and(|a| a.len() == 2);
-                    return format!("{}{}", types.join(" or "), if nullable || optional { " (optional)" } else { "" });
+                    let types: Vec<&str> = types
+                        .iter()
+                        .filter_map(Value::as_str)
+                        .filter(|t| *t != "null")
+                        .collect();
+                    let nullable = types.len() == 1
+                        && resolved["type"].as_array().is_some_and(|a| a.len() == 2);
+                    return format!(
+                        "{}{}",
+                        types.join(" or "),
+                        if nullable || optional {
+                            " (optional)"
+                        } else {
+                            ""
+                        }
+                    );
                 }
                 _ => "value".into(),
             }
         };
-        if optional { format!("{name} (optional)") } else { name }
+        if optional {
+            format!("{name} (optional)")
+        } else {
+            name
+        }
     }
 
     fn description(&self, schema: &Value) -> String {
         let own = schema.get("description").and_then(Value::as_str);
         let resolved = self.resolve(self.unwrap_optional(schema).0);
-        cell(own.or_else(|| resolved.get("description").and_then(Value::as_str)).unwrap_or_default())
+        cell(
+            own.or_else(|| resolved.get("description").and_then(Value::as_str))
+                .unwrap_or_default(),
+        )
     }
 
     /// A `[path]` section: its keys' table, then its sub-tables.
@@ -177,9 +252,16 @@ impl<'a> Renderer<'a> {
         if tag.is_none()
             && let Some(variants) = self.tagged(schema)
         {
-            let about = schema.get("description").and_then(Value::as_str).map(cell).unwrap_or_default();
+            let about = schema
+                .get("description")
+                .and_then(Value::as_str)
+                .map(cell)
+                .unwrap_or_default();
             let kinds: Vec<String> = variants.iter().map(|(k, _)| format!("`{k}`")).collect();
-            self.out.push_str(&format!("\n## `[{path}]`\n\n{about} Chosen by `kind`: {}.\n", kinds.join(", ")));
+            self.out.push_str(&format!(
+                "\n## `[{path}]`\n\n{about} Chosen by `kind`: {}.\n",
+                kinds.join(", ")
+            ));
             for (kind, variant) in variants {
                 self.section(path, variant, Some(&kind));
             }
@@ -189,7 +271,11 @@ impl<'a> Renderer<'a> {
             Some(kind) => format!("`[{path}]` with `kind = \"{kind}\"`"),
             None => format!("`[{path}]`"),
         };
-        let about = schema.get("description").and_then(Value::as_str).map(cell).unwrap_or_default();
+        let about = schema
+            .get("description")
+            .and_then(Value::as_str)
+            .map(cell)
+            .unwrap_or_default();
         self.out.push_str(&format!("\n## {title}\n\n"));
         if !about.is_empty() {
             self.out.push_str(&format!("{about}\n\n"));
@@ -198,7 +284,8 @@ impl<'a> Renderer<'a> {
             self.out.push_str("(no keys)\n");
             return;
         };
-        self.out.push_str("| key | type | default | meaning |\n|---|---|---|---|\n");
+        self.out
+            .push_str("| key | type | default | meaning |\n|---|---|---|---|\n");
         let mut tables = Vec::new();
         for (key, property) in properties {
             if tag.is_some() && key == "kind" {
@@ -206,13 +293,19 @@ impl<'a> Renderer<'a> {
             }
             let sub = format!("{path}.{key}");
             let default = match property.get("default") {
-                Some(value) if self.tagged(self.unwrap_optional(property).0).is_some() => match value.get("kind") {
-                    Some(kind) => format!("`kind = {}`, see below", toml_value(kind)),
-                    None => "see below".to_string(),
-                },
+                Some(value) if self.tagged(self.unwrap_optional(property).0).is_some() => {
+                    match value.get("kind") {
+                        Some(kind) => format!("`kind = {}`, see below", toml_value(kind)),
+                        None => "see below".to_string(),
+                    }
+                }
                 Some(_) if self.is_table(property) => "see below".to_string(),
                 Some(value) => format!("`{}`", toml_value(value)),
-                None if schema.get("required").and_then(Value::as_array).is_some_and(|r| r.iter().any(|k| k == key)) => {
+                None if schema
+                    .get("required")
+                    .and_then(Value::as_array)
+                    .is_some_and(|r| r.iter().any(|k| k == key)) =>
+                {
                     "required".into()
                 }
                 None => "none".into(),
@@ -241,12 +334,36 @@ mod tests {
         let schema = serde_json::to_value(schemars::schema_for!(RunSection)).unwrap();
         let page = render(&[("run".to_string(), schema)]);
         assert!(page.contains("## `[run]`"), "{page}");
-        assert!(page.contains("| `max_seconds` | number | `1800.0` | Stop after this many seconds of wall time. |"), "{page}");
-        assert!(page.contains("| `on_learner_crash` | one of \"stop\", \"restart\""), "{page}");
-        assert!(page.contains("| `tensorboard` | boolean | `true` |"), "{page}");
-        assert!(page.contains("| `seed` | integer (optional) | `none` |"), "{page}");
-        for key in ["actors", "evaluators", "max_env_steps", "hang_timeout_s", "dir", "id"] {
-            assert!(page.contains(&format!("| `{key}` |")), "{key} missing:\n{page}");
+        assert!(
+            page.contains(
+                "| `max_seconds` | number | `1800.0` | Stop after this many seconds of wall time. |"
+            ),
+            "{page}"
+        );
+        assert!(
+            page.contains("| `on_learner_crash` | one of \"stop\", \"restart\""),
+            "{page}"
+        );
+        assert!(
+            page.contains("| `tensorboard` | boolean | `true` |"),
+            "{page}"
+        );
+        assert!(
+            page.contains("| `seed` | integer (optional) | `none` |"),
+            "{page}"
+        );
+        for key in [
+            "actors",
+            "evaluators",
+            "max_env_steps",
+            "hang_timeout_s",
+            "dir",
+            "id",
+        ] {
+            assert!(
+                page.contains(&format!("| `{key}` |")),
+                "{key} missing:\n{page}"
+            );
         }
     }
 
@@ -254,8 +371,14 @@ mod tests {
     fn defaults_read_as_toml() {
         assert_eq!(toml_value(&serde_json::json!(0.9900000095367432)), "0.99");
         assert_eq!(toml_value(&serde_json::json!(1e-8)), "1e-8");
-        assert_eq!(toml_value(&serde_json::json!(["image", "proprio"])), "[\"image\", \"proprio\"]");
-        assert_eq!(toml_value(&serde_json::json!({"kind": "fixed", "std": 0.2})), "{ kind = \"fixed\", std = 0.2 }");
+        assert_eq!(
+            toml_value(&serde_json::json!(["image", "proprio"])),
+            "[\"image\", \"proprio\"]"
+        );
+        assert_eq!(
+            toml_value(&serde_json::json!({"kind": "fixed", "std": 0.2})),
+            "{ kind = \"fixed\", std = 0.2 }"
+        );
         assert_eq!(toml_value(&Value::Null), "none");
     }
 }

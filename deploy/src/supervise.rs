@@ -118,11 +118,24 @@ struct Proc {
 fn cpu_time(pid: u32) -> Option<(char, u64)> {
     let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     // The command name may hold spaces and parentheses: the fields start after the last ')'.
-    let state = text[text.rfind(')')? + 1..].split_whitespace().next()?.chars().next()?;
+    let state = text[text.rfind(')')? + 1..]
+        .split_whitespace()
+        .next()?
+        .chars()
+        .next()?;
     let mut nanos = 0u64;
-    for task in std::fs::read_dir(format!("/proc/{pid}/task")).ok()?.flatten() {
-        let Ok(stat) = std::fs::read_to_string(task.path().join("schedstat")) else { continue };
-        nanos += stat.split_whitespace().next().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+    for task in std::fs::read_dir(format!("/proc/{pid}/task"))
+        .ok()?
+        .flatten()
+    {
+        let Ok(stat) = std::fs::read_to_string(task.path().join("schedstat")) else {
+            continue;
+        };
+        nanos += stat
+            .split_whitespace()
+            .next()
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0);
     }
     Some((state, nanos))
 }
@@ -134,7 +147,9 @@ fn hung(pid: u32, progress: &mut Option<(u64, Instant)>, timeout: Duration) -> O
     let (state, used) = cpu_time(pid)?;
     let now = Instant::now();
     match progress {
-        Some((seen, since)) if *seen == used && state != 'R' => (now.duration_since(*since) >= timeout).then_some(state),
+        Some((seen, since)) if *seen == used && state != 'R' => {
+            (now.duration_since(*since) >= timeout).then_some(state)
+        }
         _ => {
             *progress = Some((used, now));
             None
@@ -145,7 +160,9 @@ fn hung(pid: u32, progress: &mut Option<(u64, Instant)>, timeout: Duration) -> O
 /// The iceoryx2 run prefixes (`mmrl_<8 hex>_`) that files under `/dev/shm` carry.
 fn shm_run_prefixes() -> std::collections::BTreeSet<String> {
     let mut prefixes = std::collections::BTreeSet::new();
-    let Ok(entries) = std::fs::read_dir(mmrl_shared::ipc::SHM_DIR) else { return prefixes };
+    let Ok(entries) = std::fs::read_dir(mmrl_shared::ipc::SHM_DIR) else {
+        return prefixes;
+    };
     for entry in entries.flatten() {
         let name = entry.file_name().to_string_lossy().to_string();
         if let Some(hex) = name.strip_prefix("mmrl_").and_then(|rest| rest.get(..9))
@@ -163,7 +180,9 @@ fn prefix_files(prefix: &str, root: &Path) -> Vec<PathBuf> {
     let mut found = Vec::new();
     let mut dirs = vec![PathBuf::from(mmrl_shared::ipc::SHM_DIR), root.to_path_buf()];
     while let Some(dir) = dirs.pop() {
-        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
         for entry in entries.flatten() {
             if entry.file_type().is_ok_and(|t| t.is_dir()) {
                 dirs.push(entry.path());
@@ -189,7 +208,9 @@ fn refuse_live_run(run_id: &str) -> Result<()> {
     })
     .map_err(|e| anyhow::anyhow!("listing the nodes of run {run_id}: {e:?}"))?;
     if live > 0 {
-        bail!("a run with id {run_id} is already running on this host ({live} live processes): choose another run.id");
+        bail!(
+            "a run with id {run_id} is already running on this host ({live} live processes): choose another run.id"
+        );
     }
     Ok(())
 }
@@ -202,7 +223,9 @@ pub fn remove_dead_runs_leftovers() -> (usize, usize) {
     let (mut runs, mut files) = (0, 0);
     for prefix in shm_run_prefixes() {
         let mut config = iceoryx2::config::Config::default();
-        let Ok(name) = FileName::new(prefix.as_bytes()) else { continue };
+        let Ok(name) = FileName::new(prefix.as_bytes()) else {
+            continue;
+        };
         config.global.prefix = name;
         let mut live = 0;
         let listed = Node::<mmrl_shared::ipc::Service>::list(&config, |state| {
@@ -227,7 +250,10 @@ pub fn remove_dead_runs_leftovers() -> (usize, usize) {
             continue;
         }
         runs += 1;
-        files += paths.iter().filter(|path| std::fs::remove_file(path).is_ok()).count();
+        files += paths
+            .iter()
+            .filter(|path| std::fs::remove_file(path).is_ok())
+            .count();
     }
     (runs, files)
 }
@@ -260,7 +286,9 @@ impl Monitor {
     /// Keeps the newest replay stats and appends them to `progress.csv`.
     fn record_replay(&mut self, stats: ReplayStats) -> Result<()> {
         self.replay = Some(stats);
-        let unix_s = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+        let unix_s = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
         // Each row is written whole in one call: the metrics exporter tails these files.
         let mut row = format!(
             "{unix_s:.3},{:.3},{},{},{},{},{},{},{}",
@@ -309,7 +337,10 @@ impl Monitor {
                     mean_return: round.iter().map(|e| e.episode_return).sum::<f64>() / n,
                     success_rate: round.iter().map(|e| f64::from(e.success)).sum::<f64>() / n,
                 };
-                let row = format!("{},{},{:.6},{:.4}\n", point.version, point.env_steps, point.mean_return, point.success_rate);
+                let row = format!(
+                    "{},{},{:.6},{:.4}\n",
+                    point.version, point.env_steps, point.mean_return, point.success_rate
+                );
                 self.eval_csv.write_all(row.as_bytes())?;
                 self.eval_points.push(point);
             }
@@ -326,10 +357,17 @@ impl Monitor {
 
 /// Whether `dir` holds a non-empty TensorBoard event file.
 fn has_events(dir: &Path) -> bool {
-    std::fs::read_dir(dir).into_iter().flatten().flatten().any(|entry| {
-        entry.file_name().to_string_lossy().starts_with("events.out.tfevents.")
-            && entry.metadata().is_ok_and(|m| m.len() > 0)
-    })
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|entry| {
+            entry
+                .file_name()
+                .to_string_lossy()
+                .starts_with("events.out.tfevents.")
+                && entry.metadata().is_ok_and(|m| m.len() > 0)
+        })
 }
 
 /// Reads the `update` column of the last row of `metrics.csv`.
@@ -339,12 +377,19 @@ fn learner_updates(run_dir: &Path) -> Option<u64> {
     let header = lines.next()?;
     let column = header.split(',').position(|c| c == "update")?;
     let last = text.lines().last()?;
-    last.split(',').nth(column)?.parse::<f64>().ok().map(|v| v as u64)
+    last.split(',')
+        .nth(column)?
+        .parse::<f64>()
+        .ok()
+        .map(|v| v as u64)
 }
 
 impl Run {
     fn limits(&self) -> RunLimits {
-        RunLimits { actors: self.file.run.actors, evaluators: self.file.run.evaluators }
+        RunLimits {
+            actors: self.file.run.actors,
+            evaluators: self.file.run.evaluators,
+        }
     }
 
     fn spec_path(&self) -> PathBuf {
@@ -358,14 +403,23 @@ impl Run {
         let mut command = match kind {
             Kind::Replay => {
                 let mut c = Command::new(&self.binaries.replay);
-                c.arg("--run-id").arg(&self.id).arg("--spec").arg(self.spec_path());
+                c.arg("--run-id")
+                    .arg(&self.id)
+                    .arg("--spec")
+                    .arg(self.spec_path());
                 c.arg("--config").arg(&self.replay_config);
                 c
             }
             Kind::Learner => {
                 let mut c = Command::new(&self.binaries.learner);
-                c.arg("--config").arg(&self.learner_config).arg("--run-dir").arg(&self.dir);
-                c.arg("--run-id").arg(&self.id).arg("--spec").arg(self.spec_path());
+                c.arg("--config")
+                    .arg(&self.learner_config)
+                    .arg("--run-dir")
+                    .arg(&self.dir);
+                c.arg("--run-id")
+                    .arg(&self.id)
+                    .arg("--spec")
+                    .arg(self.spec_path());
                 if resume {
                     c.arg("--resume");
                 }
@@ -373,21 +427,40 @@ impl Run {
             }
             Kind::Actor(index) => {
                 let mut c = Command::new(&self.binaries.actor);
-                c.arg("run").arg("--config").arg(&config).arg("--run-id").arg(&self.id);
-                c.arg("--index").arg(index.to_string()).arg("--incarnation").arg(incarnation.to_string());
+                c.arg("run")
+                    .arg("--config")
+                    .arg(&config)
+                    .arg("--run-id")
+                    .arg(&self.id);
+                c.arg("--index")
+                    .arg(index.to_string())
+                    .arg("--incarnation")
+                    .arg(incarnation.to_string());
                 c
             }
             Kind::Eval => {
                 let mut c = Command::new(&self.binaries.actor);
-                c.arg("run").arg("--config").arg(&config).arg("--run-id").arg(&self.id);
-                c.arg("--eval").arg("--run-dir").arg(&self.dir).arg("--incarnation").arg(incarnation.to_string());
+                c.arg("run")
+                    .arg("--config")
+                    .arg(&config)
+                    .arg("--run-id")
+                    .arg(&self.id);
+                c.arg("--eval")
+                    .arg("--run-dir")
+                    .arg(&self.dir)
+                    .arg("--incarnation")
+                    .arg(incarnation.to_string());
                 if self.resumed {
                     c.arg("--resumed");
                 }
                 c
             }
         };
-        command.arg("--actors").arg(&actors).arg("--evaluators").arg(&evaluators);
+        command
+            .arg("--actors")
+            .arg(&actors)
+            .arg("--evaluators")
+            .arg(&evaluators);
         let log_path = self.dir.join("logs").join(format!("{}.log", kind.name()));
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -396,13 +469,21 @@ impl Run {
             .with_context(|| format!("opening {}", log_path.display()))?;
         let err = log.try_clone()?;
         // The logs are files: plain text, no colour codes (tracing-subscriber honours NO_COLOR).
-        command.stdin(Stdio::null()).stdout(log).stderr(err).env("NO_COLOR", "1").kill_on_drop(true);
+        command
+            .stdin(Stdio::null())
+            .stdout(log)
+            .stderr(err)
+            .env("NO_COLOR", "1")
+            .kill_on_drop(true);
         // SAFETY: `dies_with_launcher` calls only async-signal-safe functions (prctl,
         // getppid) and allocates nothing between fork and exec.
         unsafe {
             command.pre_exec(dies_with_launcher(std::process::id()));
         }
-        command.env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()));
+        command.env(
+            "RUST_LOG",
+            std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
+        );
         Ok(command)
     }
 
@@ -416,23 +497,55 @@ impl Run {
         // Each process also writes its sections with every default filled in: config.toml
         // becomes the fully resolved config (what the processes then read).
         let resolved = self.dir.join(".resolved");
-        std::fs::create_dir_all(&resolved).with_context(|| format!("creating {}", resolved.display()))?;
-        let (actor_sections, replay_section, learner_section) =
-            (resolved.join("actor.toml"), resolved.join("replay.toml"), resolved.join("learner.toml"));
+        std::fs::create_dir_all(&resolved)
+            .with_context(|| format!("creating {}", resolved.display()))?;
+        let (actor_sections, replay_section, learner_section) = (
+            resolved.join("actor.toml"),
+            resolved.join("replay.toml"),
+            resolved.join("learner.toml"),
+        );
         let spec_line = self.preflight(
             "mmrl-actor",
             &self.binaries.actor,
-            &["spec".as_ref(), "--config".as_ref(), config.as_os_str(), "--out".as_ref(), spec.as_os_str(), "--resolved".as_ref(), actor_sections.as_os_str()],
+            &[
+                "spec".as_ref(),
+                "--config".as_ref(),
+                config.as_os_str(),
+                "--out".as_ref(),
+                spec.as_os_str(),
+                "--resolved".as_ref(),
+                actor_sections.as_os_str(),
+            ],
         )?;
         self.preflight(
             "mmrl-replay",
             &self.binaries.replay,
-            &["--check".as_ref(), "--run-id".as_ref(), self.id.as_ref(), "--spec".as_ref(), spec.as_os_str(), "--config".as_ref(), self.replay_config.as_os_str(), "--resolved".as_ref(), replay_section.as_os_str()],
+            &[
+                "--check".as_ref(),
+                "--run-id".as_ref(),
+                self.id.as_ref(),
+                "--spec".as_ref(),
+                spec.as_os_str(),
+                "--config".as_ref(),
+                self.replay_config.as_os_str(),
+                "--resolved".as_ref(),
+                replay_section.as_os_str(),
+            ],
         )?;
         let learner = self.preflight(
             "mmrl-learner",
             &self.binaries.learner,
-            &["--check".as_ref(), "--config".as_ref(), self.learner_config.as_os_str(), "--run-dir".as_ref(), self.dir.as_os_str(), "--spec".as_ref(), spec.as_os_str(), "--resolved".as_ref(), learner_section.as_os_str()],
+            &[
+                "--check".as_ref(),
+                "--config".as_ref(),
+                self.learner_config.as_os_str(),
+                "--run-dir".as_ref(),
+                self.dir.as_os_str(),
+                "--spec".as_ref(),
+                spec.as_os_str(),
+                "--resolved".as_ref(),
+                learner_section.as_os_str(),
+            ],
         )?;
         self.write_resolved(&actor_sections, &replay_section, &learner_section)?;
         std::fs::remove_dir_all(&resolved).ok();
@@ -447,7 +560,11 @@ impl Run {
             .iter()
             .find_map(|l| l.strip_prefix("learner device:"))
             .map_or_else(|| "unknown".to_string(), |d| d.trim().to_string());
-        Ok(Checked { spec_line, learner_device, learner_lines })
+        Ok(Checked {
+            spec_line,
+            learner_device,
+            learner_lines,
+        })
     }
 
     /// Writes `config.toml` (and `replay.toml`, `learner.toml`) as the fully resolved
@@ -455,18 +572,25 @@ impl Run {
     /// resolved it (every default filled in).
     fn write_resolved(&self, actor: &Path, replay: &Path, learner: &Path) -> Result<()> {
         let read = |path: &Path| -> Result<toml::Table> {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
             toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
         };
         let mut table = toml::Table::new();
-        table.insert("run".into(), toml::Value::try_from(&self.file.run).context("serialising [run]")?);
+        table.insert(
+            "run".into(),
+            toml::Value::try_from(&self.file.run).context("serialising [run]")?,
+        );
         table.extend(read(actor)?);
         let (replay, learner) = (read(replay)?, read(learner)?);
-        std::fs::write(&self.replay_config, toml::to_string(&replay)?).context("writing replay.toml")?;
-        std::fs::write(&self.learner_config, toml::to_string(&learner)?).context("writing learner.toml")?;
+        std::fs::write(&self.replay_config, toml::to_string(&replay)?)
+            .context("writing replay.toml")?;
+        std::fs::write(&self.learner_config, toml::to_string(&learner)?)
+            .context("writing learner.toml")?;
         table.insert("replay".into(), toml::Value::Table(replay));
         table.insert("learner".into(), toml::Value::Table(learner));
-        std::fs::write(self.dir.join("config.toml"), toml::to_string(&table)?).context("writing config.toml")?;
+        std::fs::write(self.dir.join("config.toml"), toml::to_string(&table)?)
+            .context("writing config.toml")?;
         Ok(())
     }
 
@@ -477,7 +601,10 @@ impl Run {
             .output()
             .with_context(|| format!("running {}", program.display()))?;
         if !out.status.success() {
-            bail!("{what} refused the config:\n{}", String::from_utf8_lossy(&out.stderr).trim());
+            bail!(
+                "{what} refused the config:\n{}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
         }
         Ok(String::from_utf8_lossy(&out.stdout).trim().to_string())
     }
@@ -486,10 +613,14 @@ impl Run {
 /// The `pre_exec` hook of every child of the launcher: the child gets SIGTERM when the
 /// launcher dies (even by SIGKILL); if it died before the hook ran, the start fails
 /// instead of leaving an orphan. Only async-signal-safe calls (prctl, getppid).
-pub(crate) fn dies_with_launcher(launcher: u32) -> impl FnMut() -> std::io::Result<()> + Send + Sync + 'static {
+pub(crate) fn dies_with_launcher(
+    launcher: u32,
+) -> impl FnMut() -> std::io::Result<()> + Send + Sync + 'static {
     move || {
         // SAFETY: prctl and getppid are async-signal-safe and touch no memory of ours.
-        if unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) } != 0 || unsafe { libc::getppid() } as u32 != launcher {
+        if unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) } != 0
+            || unsafe { libc::getppid() } as u32 != launcher
+        {
             return Err(std::io::Error::other("the launcher is gone"));
         }
         Ok(())
@@ -499,8 +630,10 @@ pub(crate) fn dies_with_launcher(launcher: u32) -> impl FnMut() -> std::io::Resu
 fn spawn(run: &Run, proc: &mut Proc, resume: bool) -> Result<()> {
     // Each launch of a run counts 1000 incarnations, each restart within it one more.
     let incarnation = run.launch.saturating_sub(1) * 1000 + u64::from(proc.restarts);
-    let child =
-        run.command(proc.kind, resume, incarnation)?.spawn().with_context(|| format!("starting {}", proc.kind.name()))?;
+    let child = run
+        .command(proc.kind, resume, incarnation)?
+        .spawn()
+        .with_context(|| format!("starting {}", proc.kind.name()))?;
     proc.child = Some(child);
     Ok(())
 }
@@ -518,11 +651,20 @@ fn signal(child: &Child, sig: libc::c_int) {
 /// every check passed).
 pub async fn run(run: Run) -> Result<bool> {
     // A resumed run's clock goes on from the wall time its progress.csv reached.
-    let before = if run.resumed { resume::wall_seconds(&run.dir) } else { 0.0 };
-    let started = Instant::now().checked_sub(Duration::from_secs_f64(before)).unwrap_or_else(Instant::now);
+    let before = if run.resumed {
+        resume::wall_seconds(&run.dir)
+    } else {
+        0.0
+    };
+    let started = Instant::now()
+        .checked_sub(Duration::from_secs_f64(before))
+        .unwrap_or_else(Instant::now);
     let settings = run.file.run.clone();
     // Every process checks its own sections before anything starts.
-    let checked = match run.check().and_then(|checked| refuse_live_run(&run.id).map(|()| checked)) {
+    let checked = match run
+        .check()
+        .and_then(|checked| refuse_live_run(&run.id).map(|()| checked))
+    {
         Ok(checked) => checked,
         Err(err) => {
             // Nothing started: leave nothing behind either.
@@ -540,26 +682,46 @@ pub async fn run(run: Run) -> Result<bool> {
     mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
     let (dead_runs, dead_files) = remove_dead_runs_leftovers();
     if dead_runs > 0 {
-        println!("mmrl: removed {dead_files} shared-memory files of {dead_runs} dead earlier run(s)");
+        println!(
+            "mmrl: removed {dead_files} shared-memory files of {dead_runs} dead earlier run(s)"
+        );
     }
 
     let ipc = RunIpc::join(&run.id, "launcher", run.limits())?;
     let episodes_service = ipc.episodes()?;
-    let episodes = episodes_service.subscriber_builder().create().map_err(|e| anyhow::anyhow!("episodes subscriber: {e:?}"))?;
+    let episodes = episodes_service
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("episodes subscriber: {e:?}"))?;
     let stats_service = ipc.replay_stats()?;
-    let stats = stats_service.subscriber_builder().create().map_err(|e| anyhow::anyhow!("replay stats subscriber: {e:?}"))?;
+    let stats = stats_service
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("replay stats subscriber: {e:?}"))?;
     let control = ipc.control()?;
-    let notifier = control.notifier_builder().create().map_err(|e| anyhow::anyhow!("control notifier: {e:?}"))?;
+    let notifier = control
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow::anyhow!("control notifier: {e:?}"))?;
 
     // Appended to (a resumed run's rows go on after the earlier ones); the header once.
     let csv = resume::append_csv(&run.dir.join("episodes.csv"), resume::EPISODES_HEADER)?;
-    let mut progress_header = String::from("unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates");
+    let mut progress_header = String::from(
+        "unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates",
+    );
     for code in 0..mmrl_shared::validate::REJECTION_KINDS {
-        progress_header.push_str(&format!(",{}", mmrl_shared::validate::Rejection::name_of(code)));
+        progress_header.push_str(&format!(
+            ",{}",
+            mmrl_shared::validate::Rejection::name_of(code)
+        ));
     }
     let progress_csv = resume::append_csv(&run.dir.join("progress.csv"), &progress_header)?;
     let eval_csv = resume::append_csv(&run.dir.join("eval.csv"), resume::EVAL_HEADER)?;
-    let earlier = if run.resumed { resume::Earlier::read(&run.dir) } else { resume::Earlier::default() };
+    let earlier = if run.resumed {
+        resume::Earlier::read(&run.dir)
+    } else {
+        resume::Earlier::default()
+    };
     if run.resumed {
         println!(
             "mmrl: resuming (launch {}) after {:.0} s, {} episodes and {} evaluation rounds; the learner and the replay restore their newest checkpoints",
@@ -569,7 +731,13 @@ pub async fn run(run: Run) -> Result<bool> {
             earlier.eval_points.len()
         );
     }
-    let eval_episodes = run.file.eval.get("episodes").and_then(toml::Value::as_integer).unwrap_or(5).max(1) as u64;
+    let eval_episodes = run
+        .file
+        .eval
+        .get("episodes")
+        .and_then(toml::Value::as_integer)
+        .unwrap_or(5)
+        .max(1) as u64;
     let mut monitor = Monitor {
         episodes_csv: csv,
         eval_csv,
@@ -581,7 +749,11 @@ pub async fn run(run: Run) -> Result<bool> {
         eval_points: earlier.eval_points,
         eval_episodes_per_round: eval_episodes,
         replay: None,
-        env_steps_before: if run.resumed { resume::env_steps(&run.dir) } else { 0 },
+        env_steps_before: if run.resumed {
+            resume::env_steps(&run.dir)
+        } else {
+            0
+        },
         updates: 0,
         started,
     };
@@ -651,15 +823,28 @@ pub async fn run(run: Run) -> Result<bool> {
                     let resume = proc.kind == Kind::Learner;
                     spawn(&run, proc, resume)?;
                     proc.progress = None;
-                    let down = proc.down_since.take().map_or(0.0, |t| t.elapsed().as_secs_f64());
-                    println!("mmrl: restarted {} (restart {}, {down:.1} s after it went down)", proc.kind.name(), proc.restarts);
+                    let down = proc
+                        .down_since
+                        .take()
+                        .map_or(0.0, |t| t.elapsed().as_secs_f64());
+                    println!(
+                        "mmrl: restarted {} (restart {}, {down:.1} s after it went down)",
+                        proc.kind.name(),
+                        proc.restarts
+                    );
                 }
                 continue;
             }
-            let Some(child) = proc.child.as_mut() else { continue };
+            let Some(child) = proc.child.as_mut() else {
+                continue;
+            };
             if settings.hang_timeout_s > 0.0
                 && let Some(pid) = child.id()
-                && let Some(state) = hung(pid, &mut proc.progress, Duration::from_secs_f64(settings.hang_timeout_s))
+                && let Some(state) = hung(
+                    pid,
+                    &mut proc.progress,
+                    Duration::from_secs_f64(settings.hang_timeout_s),
+                )
             {
                 eprintln!(
                     "mmrl: {} used no CPU time for {} s (process state {state}); killing it as hung",
@@ -670,7 +855,9 @@ pub async fn run(run: Run) -> Result<bool> {
                 proc.hangs += 1;
                 proc.progress = None;
             }
-            let Some(status) = child.try_wait()? else { continue };
+            let Some(status) = child.try_wait()? else {
+                continue;
+            };
             proc.child = None;
             proc.down_since = Some(Instant::now());
             proc.last_exit = Some(status.to_string());
@@ -680,11 +867,21 @@ pub async fn run(run: Run) -> Result<bool> {
                     stop_reason.get_or_insert_with(|| "the learner finished its updates".into());
                 }
                 Kind::Learner | Kind::Replay => {
-                    let policy = if proc.kind == Kind::Learner { settings.on_learner_crash } else { settings.on_replay_crash };
-                    eprintln!("mmrl: {name} exited ({status}); see {}", run.dir.join("logs").join(format!("{name}.log")).display());
-                    if policy == CrashPolicy::Restart && proc.restarts < settings.actor_max_restarts {
+                    let policy = if proc.kind == Kind::Learner {
+                        settings.on_learner_crash
+                    } else {
+                        settings.on_replay_crash
+                    };
+                    eprintln!(
+                        "mmrl: {name} exited ({status}); see {}",
+                        run.dir.join("logs").join(format!("{name}.log")).display()
+                    );
+                    if policy == CrashPolicy::Restart && proc.restarts < settings.actor_max_restarts
+                    {
                         proc.restarts += 1;
-                        proc.restart_at = Some(Instant::now() + Duration::from_secs_f64(settings.restart_backoff_s));
+                        proc.restart_at = Some(
+                            Instant::now() + Duration::from_secs_f64(settings.restart_backoff_s),
+                        );
                     } else {
                         proc.failed = true;
                         failure = true;
@@ -692,33 +889,43 @@ pub async fn run(run: Run) -> Result<bool> {
                     }
                 }
                 Kind::Actor(_) | Kind::Eval => {
-                    eprintln!("mmrl: {name} exited ({status}); see {}", run.dir.join("logs").join(format!("{name}.log")).display());
+                    eprintln!(
+                        "mmrl: {name} exited ({status}); see {}",
+                        run.dir.join("logs").join(format!("{name}.log")).display()
+                    );
                     if proc.restarts < settings.actor_max_restarts {
                         // Doubling, capped (a large `actor_max_restarts` must not overflow).
-                        let backoff = (settings.restart_backoff_s * 2f64.powi(proc.restarts.min(30) as i32))
-                            .min(MAX_RESTART_BACKOFF_S.max(settings.restart_backoff_s));
+                        let backoff = (settings.restart_backoff_s
+                            * 2f64.powi(proc.restarts.min(30) as i32))
+                        .min(MAX_RESTART_BACKOFF_S.max(settings.restart_backoff_s));
                         proc.restarts += 1;
                         proc.restart_at = Some(Instant::now() + Duration::from_secs_f64(backoff));
                     } else {
                         proc.failed = true;
                         failure = true;
-                        stop_reason.get_or_insert_with(|| format!("{name} kept crashing ({status})"));
+                        stop_reason
+                            .get_or_insert_with(|| format!("{name} kept crashing ({status})"));
                     }
                 }
             }
         }
         if monitor.env_steps() >= settings.max_env_steps {
-            stop_reason.get_or_insert_with(|| format!("{} env steps reached", settings.max_env_steps));
+            stop_reason
+                .get_or_insert_with(|| format!("{} env steps reached", settings.max_env_steps));
         }
         if started.elapsed().as_secs_f64() >= settings.max_seconds {
-            stop_reason.get_or_insert_with(|| format!("{} s wall time reached", settings.max_seconds));
+            stop_reason
+                .get_or_insert_with(|| format!("{} s wall time reached", settings.max_seconds));
         }
         if last_progress.elapsed().as_secs_f64() >= settings.progress_every_s {
             let (then, steps_then, updates_then) = last_steps;
             let dt = then.elapsed().as_secs_f64().max(1e-9);
             let steps = monitor.env_steps();
             let eval = monitor.eval_points.last().map_or("-".to_string(), |p| {
-                format!("{:.1} (success {:.2}, v{})", p.mean_return, p.success_rate, p.version)
+                format!(
+                    "{:.1} (success {:.2}, v{})",
+                    p.mean_return, p.success_rate, p.version
+                )
             });
             let steps_per_s = (steps - steps_then.min(steps)) as f64 / dt;
             let budget = crate::progress::BudgetProgress::of(
@@ -748,7 +955,9 @@ pub async fn run(run: Run) -> Result<bool> {
     println!("mmrl: stopping: {reason}");
 
     // Shutdown: the control event and SIGTERM; processes flush checkpoints and exit.
-    notifier.notify_with_custom_event_id(iceoryx2::prelude::EventId::new(control_event::SHUTDOWN)).ok();
+    notifier
+        .notify_with_custom_event_id(iceoryx2::prelude::EventId::new(control_event::SHUTDOWN))
+        .ok();
     for proc in &mut procs {
         proc.restart_at = None;
         if let Some(child) = &proc.child {
@@ -800,7 +1009,15 @@ pub async fn run(run: Run) -> Result<bool> {
     if let Some(updates) = learner_updates(&run.dir) {
         monitor.updates = updates;
     }
-    drop((episodes, stats, notifier, episodes_service, stats_service, control, ipc));
+    drop((
+        episodes,
+        stats,
+        notifier,
+        episodes_service,
+        stats_service,
+        control,
+        ipc,
+    ));
     mmrl_shared::ipc::remove_run_leftovers(&run.id)?;
     let leftovers = mmrl_shared::ipc::run_files(&run.id);
 
@@ -812,7 +1029,10 @@ pub async fn run(run: Run) -> Result<bool> {
 
     let any_failed = failure || procs.iter().any(|p| p.failed);
     let mut summary = String::new();
-    summary.push_str(&format!("run {} — stopped: {reason}\nlearner device: {}\n\n", run.id, checked.learner_device));
+    summary.push_str(&format!(
+        "run {} — stopped: {reason}\nlearner device: {}\n\n",
+        run.id, checked.learner_device
+    ));
     summary.push_str("| process | restarts | killed as hung | last exit |\n|---|---:|---:|---|\n");
     for proc in &procs {
         summary.push_str(&format!(
@@ -826,16 +1046,28 @@ pub async fn run(run: Run) -> Result<bool> {
     // The evaluator's round 0 is the uniform random policy; without an evaluator, the
     // training episodes played before the first weights arrived stand in.
     let random = match monitor.eval_points.iter().find(|p| p.version == 0) {
-        Some(p) => format!("{:.2} (success rate {:.2}, evaluator)", p.mean_return, p.success_rate),
+        Some(p) => format!(
+            "{:.2} (success rate {:.2}, evaluator)",
+            p.mean_return, p.success_rate
+        ),
         None if !monitor.train_returns_random.is_empty() => format!(
             "{:.2} (training episodes before the first weights)",
-            monitor.train_returns_random.iter().sum::<f64>() / monitor.train_returns_random.len() as f64
+            monitor.train_returns_random.iter().sum::<f64>()
+                / monitor.train_returns_random.len() as f64
         ),
         None => "-".to_string(),
     };
-    let final_eval = monitor.eval_points.iter().rev().find(|p| p.version > 0).map_or("-".to_string(), |p| {
-        format!("{:.2} (success rate {:.2}, policy version {})", p.mean_return, p.success_rate, p.version)
-    });
+    let final_eval = monitor
+        .eval_points
+        .iter()
+        .rev()
+        .find(|p| p.version > 0)
+        .map_or("-".to_string(), |p| {
+            format!(
+                "{:.2} (success rate {:.2}, policy version {})",
+                p.mean_return, p.success_rate, p.version
+            )
+        });
     summary.push_str(&format!(
         "\nenv steps {} | updates {} | episodes {} | wall {:.0} s\nfinal eval return {final_eval}\nrandom policy return {random}\n",
         monitor.env_steps(),
@@ -850,25 +1082,72 @@ pub async fn run(run: Run) -> Result<bool> {
         return Ok(!any_failed);
     }
     let replay = monitor.replay.unwrap_or_default();
-    let nonempty = |dir: &Path| std::fs::read_dir(dir).map(|mut d| d.next().is_some()).unwrap_or(false);
-    let metrics_rows = std::fs::read_to_string(run.dir.join("metrics.csv")).map_or(0, |t| t.lines().count());
+    let nonempty = |dir: &Path| {
+        std::fs::read_dir(dir)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(false)
+    };
+    let metrics_rows =
+        std::fs::read_to_string(run.dir.join("metrics.csv")).map_or(0, |t| t.lines().count());
     // A task without an image modality renders nothing, so it has no video to write.
-    let has_image = mmrl_shared::spec_file::SpecFile::read(&run.spec_path()).map(|spec| spec.has_image()).unwrap_or(true);
+    let has_image = mmrl_shared::spec_file::SpecFile::read(&run.spec_path())
+        .map(|spec| spec.has_image())
+        .unwrap_or(true);
     let video = run.dir.join("videos").join("eval.gif").is_file();
     let checks = [
-        ("all processes started and stayed up (no restart)", procs.iter().all(|p| p.restarts == 0)),
-        ("steps stored in the replay", replay.inserts > 0 && replay.size > 0),
-        ("batches sampled by the learner", replay.samples > 0 && monitor.updates > 0),
+        (
+            "all processes started and stayed up (no restart)",
+            procs.iter().all(|p| p.restarts == 0),
+        ),
+        (
+            "steps stored in the replay",
+            replay.inserts > 0 && replay.size > 0,
+        ),
+        (
+            "batches sampled by the learner",
+            replay.samples > 0 && monitor.updates > 0,
+        ),
         ("learner metrics written", metrics_rows >= 2),
-        ("weight versions reached the actors", monitor.max_train_version >= 1),
-        ("random-policy baseline evaluated", monitor.eval_points.iter().any(|p| p.version == 0)),
-        ("evaluation of learned weights reported", monitor.eval_points.iter().any(|p| p.version > 0)),
-        (if has_image { "eval video written" } else { "no eval video (the task has no image)" }, video == has_image),
-        ("learning curve plotted", run.dir.join("plots").join("learning_curve.png").is_file()),
-        ("live TensorBoard metrics written (tb/)", !settings.tensorboard || has_events(&run.dir.join("tb"))),
-        ("learner checkpoint written", nonempty(&run.dir.join("checkpoints"))),
-        ("replay checkpoint written", nonempty(&run.dir.join("replay"))),
-        ("clean shutdown (every process exited 0, none killed)", killed.is_empty() && !any_failed),
+        (
+            "weight versions reached the actors",
+            monitor.max_train_version >= 1,
+        ),
+        (
+            "random-policy baseline evaluated",
+            monitor.eval_points.iter().any(|p| p.version == 0),
+        ),
+        (
+            "evaluation of learned weights reported",
+            monitor.eval_points.iter().any(|p| p.version > 0),
+        ),
+        (
+            if has_image {
+                "eval video written"
+            } else {
+                "no eval video (the task has no image)"
+            },
+            video == has_image,
+        ),
+        (
+            "learning curve plotted",
+            run.dir.join("plots").join("learning_curve.png").is_file(),
+        ),
+        (
+            "live TensorBoard metrics written (tb/)",
+            !settings.tensorboard || has_events(&run.dir.join("tb")),
+        ),
+        (
+            "learner checkpoint written",
+            nonempty(&run.dir.join("checkpoints")),
+        ),
+        (
+            "replay checkpoint written",
+            nonempty(&run.dir.join("replay")),
+        ),
+        (
+            "clean shutdown (every process exited 0, none killed)",
+            killed.is_empty() && !any_failed,
+        ),
         ("no shared-memory files left", leftovers.is_empty()),
     ];
     println!();

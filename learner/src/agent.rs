@@ -62,7 +62,9 @@ pub trait Agent {
     /// One gradient update on a batch of sub-sequences (agents whose
     /// [`Agent::sequence_len`] is set).
     fn update_sequences(&mut self, _batch: &SequenceBatch) -> Result<Metrics, AgentError> {
-        Err(AgentError::BatchMissing("n-step transitions (this agent does not train on sub-sequences)"))
+        Err(AgentError::BatchMissing(
+            "n-step transitions (this agent does not train on sub-sequences)",
+        ))
     }
 }
 
@@ -84,7 +86,10 @@ pub struct CheckpointState {
 }
 
 fn checkpoint_error(path: &Path, message: impl ToString) -> AgentError {
-    AgentError::Checkpoint { path: path.display().to_string(), message: message.to_string() }
+    AgentError::Checkpoint {
+        path: path.display().to_string(),
+        message: message.to_string(),
+    }
 }
 
 /// First line of a checkpoint's `checksums` manifest.
@@ -108,7 +113,9 @@ fn file_checksum(path: &Path) -> Result<(u64, u32), AgentError> {
 }
 
 fn sync_file(path: &Path) -> Result<(), AgentError> {
-    std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| checkpoint_error(path, e))
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| checkpoint_error(path, e))
 }
 
 /// The manifest text of a checkpoint folder's files (without its closing `self` line).
@@ -126,38 +133,64 @@ fn manifest_body(dir: &Path) -> Result<String, AgentError> {
 /// the mismatch (a torn write, flipped bytes, a missing file).
 pub fn verify_checkpoint(dir: &Path) -> Result<(), AgentError> {
     let manifest_path = dir.join("checksums");
-    let text = std::fs::read_to_string(&manifest_path)
-        .map_err(|e| checkpoint_error(dir, format!("no readable checksums manifest ({e}); not a complete checkpoint")))?;
+    let text = std::fs::read_to_string(&manifest_path).map_err(|e| {
+        checkpoint_error(
+            dir,
+            format!("no readable checksums manifest ({e}); not a complete checkpoint"),
+        )
+    })?;
     let (body, last) = text
         .trim_end_matches('\n')
         .rsplit_once('\n')
         .ok_or_else(|| checkpoint_error(dir, "checksums manifest is truncated"))?;
     let body = format!("{body}\n");
-    let stored_self = last.strip_prefix("self ").and_then(|v| u32::from_str_radix(v, 16).ok());
+    let stored_self = last
+        .strip_prefix("self ")
+        .and_then(|v| u32::from_str_radix(v, 16).ok());
     if stored_self != Some(crc32fast::hash(body.as_bytes())) {
-        return Err(checkpoint_error(dir, "checksums manifest is corrupted (its own CRC-32 does not match)"));
+        return Err(checkpoint_error(
+            dir,
+            "checksums manifest is corrupted (its own CRC-32 does not match)",
+        ));
     }
     let mut lines = body.lines();
     if lines.next() != Some(MANIFEST_MAGIC) {
-        return Err(checkpoint_error(dir, format!("checksums manifest does not start with {MANIFEST_MAGIC:?}")));
+        return Err(checkpoint_error(
+            dir,
+            format!("checksums manifest does not start with {MANIFEST_MAGIC:?}"),
+        ));
     }
     for name in CHECKPOINT_FILES {
-        let line = lines.next().ok_or_else(|| checkpoint_error(dir, format!("checksums manifest lacks {name}")))?;
+        let line = lines
+            .next()
+            .ok_or_else(|| checkpoint_error(dir, format!("checksums manifest lacks {name}")))?;
         let fields: Vec<&str> = line.split(' ').collect();
         let parsed = match fields.as_slice() {
-            [file, len, crc] if *file == name => len.parse::<u64>().ok().zip(u32::from_str_radix(crc, 16).ok()),
+            [file, len, crc] if *file == name => len
+                .parse::<u64>()
+                .ok()
+                .zip(u32::from_str_radix(crc, 16).ok()),
             _ => None,
         };
-        let (want_len, want_crc) =
-            parsed.ok_or_else(|| checkpoint_error(dir, format!("checksums manifest line {line:?} is not `{name} <len> <crc>`")))?;
+        let (want_len, want_crc) = parsed.ok_or_else(|| {
+            checkpoint_error(
+                dir,
+                format!("checksums manifest line {line:?} is not `{name} <len> <crc>`"),
+            )
+        })?;
         let (len, crc) = file_checksum(&dir.join(name))?;
         if len != want_len {
-            return Err(checkpoint_error(dir, format!("{name} is {len} bytes, {want_len} were written (torn write)")));
+            return Err(checkpoint_error(
+                dir,
+                format!("{name} is {len} bytes, {want_len} were written (torn write)"),
+            ));
         }
         if crc != want_crc {
             return Err(checkpoint_error(
                 dir,
-                format!("{name} fails its checksum (CRC-32 {crc:08x}, written {want_crc:08x}): the file is corrupted"),
+                format!(
+                    "{name} fails its checksum (CRC-32 {crc:08x}, written {want_crc:08x}): the file is corrupted"
+                ),
             ));
         }
     }
@@ -169,7 +202,11 @@ pub fn verify_checkpoint(dir: &Path) -> Result<(), AgentError> {
 /// was there moves to [`previous_dir`] (the one before that is removed). On an error
 /// (a full disk, say) the temporary folder is removed and `dir` and the previous
 /// checkpoint are left as they were.
-pub fn write_checkpoint(dir: &Path, tensors: &[(String, Tensor)], state: &CheckpointState) -> Result<(), AgentError> {
+pub fn write_checkpoint(
+    dir: &Path,
+    tensors: &[(String, Tensor)],
+    state: &CheckpointState,
+) -> Result<(), AgentError> {
     let tmp = PathBuf::from(format!("{}.tmp", dir.display()));
     let result = write_checkpoint_files(&tmp, tensors, state);
     if result.is_err() {
@@ -188,12 +225,19 @@ pub fn write_checkpoint(dir: &Path, tensors: &[(String, Tensor)], state: &Checkp
     Ok(())
 }
 
-fn write_checkpoint_files(tmp: &Path, tensors: &[(String, Tensor)], state: &CheckpointState) -> Result<(), AgentError> {
+fn write_checkpoint_files(
+    tmp: &Path,
+    tensors: &[(String, Tensor)],
+    state: &CheckpointState,
+) -> Result<(), AgentError> {
     let _ = std::fs::remove_dir_all(tmp);
     std::fs::create_dir_all(tmp).map_err(|e| checkpoint_error(tmp, e))?;
-    let cpu: Vec<(String, Tensor)> =
-        tensors.iter().map(|(name, t)| (name.clone(), t.detach().to_device(Device::Cpu).contiguous())).collect();
-    Tensor::write_safetensors(&cpu, tmp.join("agent.safetensors")).map_err(|e| checkpoint_error(tmp, e))?;
+    let cpu: Vec<(String, Tensor)> = tensors
+        .iter()
+        .map(|(name, t)| (name.clone(), t.detach().to_device(Device::Cpu).contiguous()))
+        .collect();
+    Tensor::write_safetensors(&cpu, tmp.join("agent.safetensors"))
+        .map_err(|e| checkpoint_error(tmp, e))?;
     let json = serde_json::to_string_pretty(state).map_err(|e| checkpoint_error(tmp, e))?;
     std::fs::write(tmp.join("state.json"), json).map_err(|e| checkpoint_error(tmp, e))?;
     let body = manifest_body(tmp)?;
@@ -207,11 +251,16 @@ fn write_checkpoint_files(tmp: &Path, tensors: &[(String, Tensor)], state: &Chec
 
 /// Reads a checkpoint folder, after [`verify_checkpoint`]: its tensors by name and its
 /// counters.
-pub fn read_checkpoint(dir: &Path) -> Result<(HashMap<String, Tensor>, CheckpointState), AgentError> {
+pub fn read_checkpoint(
+    dir: &Path,
+) -> Result<(HashMap<String, Tensor>, CheckpointState), AgentError> {
     verify_checkpoint(dir)?;
-    let text = std::fs::read_to_string(dir.join("state.json")).map_err(|e| checkpoint_error(dir, e))?;
-    let state: CheckpointState = serde_json::from_str(&text).map_err(|e| checkpoint_error(dir, e))?;
-    let tensors = Tensor::read_safetensors(dir.join("agent.safetensors")).map_err(|e| checkpoint_error(dir, e))?;
+    let text =
+        std::fs::read_to_string(dir.join("state.json")).map_err(|e| checkpoint_error(dir, e))?;
+    let state: CheckpointState =
+        serde_json::from_str(&text).map_err(|e| checkpoint_error(dir, e))?;
+    let tensors = Tensor::read_safetensors(dir.join("agent.safetensors"))
+        .map_err(|e| checkpoint_error(dir, e))?;
     Ok((tensors.into_iter().collect(), state))
 }
 
@@ -224,9 +273,18 @@ pub fn restore_vars(
 ) -> Result<(), AgentError> {
     for (name, mut var) in vs.variables() {
         let key = format!("{prefix}{name}");
-        let source = tensors.get(&key).ok_or_else(|| checkpoint_error(dir, format!("{key} is missing")))?;
+        let source = tensors
+            .get(&key)
+            .ok_or_else(|| checkpoint_error(dir, format!("{key} is missing")))?;
         if source.size() != var.size() {
-            return Err(checkpoint_error(dir, format!("{key} has shape {:?}, expected {:?}", source.size(), var.size())));
+            return Err(checkpoint_error(
+                dir,
+                format!(
+                    "{key} has shape {:?}, expected {:?}",
+                    source.size(),
+                    var.size()
+                ),
+            ));
         }
         tch::no_grad(|| var.f_copy_(source))?;
     }
@@ -235,7 +293,10 @@ pub fn restore_vars(
 
 /// The variables of a VarStore as `{prefix}{name}` tensors.
 pub fn prefixed_vars(vs: &tch::nn::VarStore, prefix: &str) -> Vec<(String, Tensor)> {
-    mmrl_shared::nets::sorted_variables(vs).into_iter().map(|(name, t)| (format!("{prefix}{name}"), t)).collect()
+    mmrl_shared::nets::sorted_variables(vs)
+        .into_iter()
+        .map(|(name, t)| (format!("{prefix}{name}"), t))
+        .collect()
 }
 
 /// Per-update seed: the run seed mixed with the update index (splitmix64), so the noise
@@ -264,7 +325,10 @@ mod tests {
         };
         let tensors = vec![("a.w".to_string(), Tensor::from_slice(&[1.0f32, 2.0]))];
         write_checkpoint(&dir, &tensors, &state).unwrap();
-        let second = CheckpointState { updates: 6, ..state.clone() };
+        let second = CheckpointState {
+            updates: 6,
+            ..state.clone()
+        };
         write_checkpoint(&dir, &tensors, &second).unwrap();
         let (read, read_state) = read_checkpoint(&dir).unwrap();
         assert_eq!(read_state, second);
@@ -273,7 +337,10 @@ mod tests {
         let (_, previous_state) = read_checkpoint(&previous_dir(&dir)).unwrap();
         assert_eq!(previous_state, state);
         std::fs::remove_dir_all(&dir).unwrap();
-        assert!(matches!(read_checkpoint(&dir), Err(AgentError::Checkpoint { .. })));
+        assert!(matches!(
+            read_checkpoint(&dir),
+            Err(AgentError::Checkpoint { .. })
+        ));
         std::fs::remove_dir_all(previous_dir(&dir)).unwrap();
     }
 
@@ -302,7 +369,12 @@ mod tests {
         fresh();
         let path = dir.join("agent.safetensors");
         let len = std::fs::metadata(&path).unwrap().len();
-        std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len - 7).unwrap();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(len - 7)
+            .unwrap();
         let m = message(&dir);
         assert!(m.contains("agent.safetensors") && m.contains("torn"), "{m}");
         // One byte flipped in the tensors, then in the counters.
@@ -319,7 +391,11 @@ mod tests {
         // A corrupted or missing manifest.
         fresh();
         let manifest = std::fs::read_to_string(dir.join("checksums")).unwrap();
-        std::fs::write(dir.join("checksums"), manifest.replacen("state.json", "state.jsom", 1)).unwrap();
+        std::fs::write(
+            dir.join("checksums"),
+            manifest.replacen("state.json", "state.jsom", 1),
+        )
+        .unwrap();
         assert!(message(&dir).contains("manifest"));
         std::fs::remove_file(dir.join("checksums")).unwrap();
         assert!(message(&dir).contains("manifest"));

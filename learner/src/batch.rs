@@ -8,8 +8,8 @@ use std::collections::HashMap;
 
 use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
 use mmrl_shared::wire::{
-    ARRAY_NAME_LEN, ArrayDesc, BatchHeader, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION, array_names as names,
-    batch_status, dtype,
+    ARRAY_NAME_LEN, ArrayDesc, BatchHeader, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION,
+    array_names as names, batch_status, dtype,
 };
 use tch::{Device, Kind, Tensor};
 
@@ -93,7 +93,9 @@ pub fn pin(tensor: &Tensor) -> Tensor {
     if tensor.device() != Device::Cpu || !tch::Cuda::is_available() {
         return tensor.shallow_clone();
     }
-    tensor.f_pin_memory(Device::Cuda(0)).unwrap_or_else(|_| tensor.shallow_clone())
+    tensor
+        .f_pin_memory(Device::Cuda(0))
+        .unwrap_or_else(|_| tensor.shallow_clone())
 }
 
 /// What a learner expects of a batch: the sizes and the modalities it will read.
@@ -135,15 +137,32 @@ pub enum BatchError {
     #[error("array {name:?} has unknown dtype {dtype}")]
     UnknownDtype { name: String, dtype: u32 },
     #[error("array {name:?} has dtype {got}, expected {expected}")]
-    WrongDtype { name: String, expected: u32, got: u32 },
+    WrongDtype {
+        name: String,
+        expected: u32,
+        got: u32,
+    },
     #[error("array {name:?} has ndim {ndim} (max {MAX_DIMS}) or non-zero unused dims")]
     BadDims { name: String, ndim: u32 },
     #[error("array {name:?} has shape {got:?}, expected {expected:?}")]
-    WrongShape { name: String, expected: Vec<i64>, got: Vec<i64> },
+    WrongShape {
+        name: String,
+        expected: Vec<i64>,
+        got: Vec<i64>,
+    },
     #[error("array {name:?} at offset {offset} is not aligned to its {align}-byte elements")]
-    Misaligned { name: String, offset: u64, align: usize },
+    Misaligned {
+        name: String,
+        offset: u64,
+        align: usize,
+    },
     #[error("array {name:?} spans bytes {start}..{end}, past the {total} used bytes")]
-    OutOfBounds { name: String, start: u64, end: u64, total: u64 },
+    OutOfBounds {
+        name: String,
+        start: u64,
+        end: u64,
+        total: u64,
+    },
     #[error("required array {0:?} is missing")]
     Missing(&'static str),
     #[error("array {name:?} holds a non-finite value")]
@@ -151,9 +170,16 @@ pub enum BatchError {
 }
 
 fn name_of(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {
-    let end = desc.name.iter().position(|&b| b == 0).unwrap_or(ARRAY_NAME_LEN);
+    let end = desc
+        .name
+        .iter()
+        .position(|&b| b == 0)
+        .unwrap_or(ARRAY_NAME_LEN);
     let (used, padding) = desc.name.split_at(end);
-    if used.is_empty() || !used.iter().all(|b| b.is_ascii_graphic()) || padding.iter().any(|&b| b != 0) {
+    if used.is_empty()
+        || !used.iter().all(|b| b.is_ascii_graphic())
+        || padding.iter().any(|&b| b != 0)
+    {
         return Err(BatchError::BadName { index });
     }
     Ok(String::from_utf8_lossy(used).into_owned())
@@ -162,9 +188,15 @@ fn name_of(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {
 /// Parses a transitions batch response into CPU tensors, checking the header and every
 /// array descriptor against `spec`. Arrays the learner does not read are still checked
 /// for bounds; f32 arrays that are read must be finite.
-pub fn parse_transitions(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec) -> Result<Batch, BatchError> {
+pub fn parse_transitions(
+    header: &BatchHeader,
+    bytes: &[u8],
+    spec: &BatchSpec,
+) -> Result<Batch, BatchError> {
     if header.schema_version != SCHEMA_VERSION {
-        return Err(BatchError::Schema { got: header.schema_version });
+        return Err(BatchError::Schema {
+            got: header.schema_version,
+        });
     }
     match header.status {
         batch_status::OK => {}
@@ -174,28 +206,50 @@ pub fn parse_transitions(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec) -
         other => return Err(BatchError::UnknownStatus(other)),
     }
     if header.layout_hash != spec.layout_hash {
-        return Err(BatchError::LayoutHash { expected: spec.layout_hash, got: header.layout_hash });
+        return Err(BatchError::LayoutHash {
+            expected: spec.layout_hash,
+            got: header.layout_hash,
+        });
     }
     if header.array_count as usize > MAX_ARRAYS {
-        return Err(BatchError::ArrayCount { count: header.array_count });
+        return Err(BatchError::ArrayCount {
+            count: header.array_count,
+        });
     }
     if header.total_bytes > bytes.len() as u64 {
-        return Err(BatchError::TotalBytes { claimed: header.total_bytes, actual: bytes.len() });
+        return Err(BatchError::TotalBytes {
+            claimed: header.total_bytes,
+            actual: bytes.len(),
+        });
     }
     let mut arrays: HashMap<String, (ArrayDesc, Vec<i64>)> = HashMap::new();
-    for (index, desc) in header.arrays[..header.array_count as usize].iter().enumerate() {
+    for (index, desc) in header.arrays[..header.array_count as usize]
+        .iter()
+        .enumerate()
+    {
         let name = name_of(desc, index)?;
-        let element = dtype::size(desc.dtype)
-            .ok_or_else(|| BatchError::UnknownDtype { name: name.clone(), dtype: desc.dtype })?;
+        let element = dtype::size(desc.dtype).ok_or_else(|| BatchError::UnknownDtype {
+            name: name.clone(),
+            dtype: desc.dtype,
+        })?;
         let ndim = desc.ndim as usize;
         if ndim > MAX_DIMS || desc.shape[ndim.min(MAX_DIMS)..].iter().any(|&d| d != 0) {
-            return Err(BatchError::BadDims { name, ndim: desc.ndim });
+            return Err(BatchError::BadDims {
+                name,
+                ndim: desc.ndim,
+            });
         }
         let shape: Vec<i64> = desc.shape[..ndim].iter().map(|&d| i64::from(d)).collect();
         if desc.offset % element as u64 != 0 {
-            return Err(BatchError::Misaligned { name, offset: desc.offset, align: element });
+            return Err(BatchError::Misaligned {
+                name,
+                offset: desc.offset,
+                align: element,
+            });
         }
-        let len = shape.iter().try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
+        let len = shape
+            .iter()
+            .try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
         let end = len.and_then(|len| desc.offset.checked_add(len));
         match end {
             Some(end) if end <= header.total_bytes => {}
@@ -216,10 +270,18 @@ pub fn parse_transitions(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec) -
     let take = |name: &'static str, kind: u32, expected: Vec<i64>| -> Result<Tensor, BatchError> {
         let (desc, shape) = arrays.get(name).ok_or(BatchError::Missing(name))?;
         if desc.dtype != kind {
-            return Err(BatchError::WrongDtype { name: name.into(), expected: kind, got: desc.dtype });
+            return Err(BatchError::WrongDtype {
+                name: name.into(),
+                expected: kind,
+                got: desc.dtype,
+            });
         }
         if *shape != expected {
-            return Err(BatchError::WrongShape { name: name.into(), expected, got: shape.clone() });
+            return Err(BatchError::WrongShape {
+                name: name.into(),
+                expected,
+                got: shape.clone(),
+            });
         }
         let element = dtype::size(kind).unwrap_or(1);
         let start = desc.offset as usize;
@@ -243,34 +305,64 @@ pub fn parse_transitions(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec) -
         }
         let mut full = vec![b];
         full.extend(dims);
-        Ok((Some(take(first, kind, full.clone())?), Some(take(next, kind, full)?)))
+        Ok((
+            Some(take(first, kind, full.clone())?),
+            Some(take(next, kind, full)?),
+        ))
     };
     let image_dims = spec.dims.image.map(|(c, h, w)| vec![c, h, w]);
     let (image, next_image) = match image_dims {
-        Some(dims) => obs_pair(Modality::Image, names::OBS, names::NEXT_OBS, dtype::U8, dims)?,
+        Some(dims) => obs_pair(
+            Modality::Image,
+            names::OBS,
+            names::NEXT_OBS,
+            dtype::U8,
+            dims,
+        )?,
         None if uses(Modality::Image) => return Err(BatchError::Missing(names::OBS)),
         None => (None, None),
     };
-    let (proprio, next_proprio) =
-        obs_pair(Modality::Proprio, names::PROPRIO, names::NEXT_PROPRIO, dtype::F32, vec![spec.dims.proprio])?;
-    let (state, next_state) =
-        obs_pair(Modality::State, names::STATE, names::NEXT_STATE, dtype::F32, vec![spec.dims.state])?;
+    let (proprio, next_proprio) = obs_pair(
+        Modality::Proprio,
+        names::PROPRIO,
+        names::NEXT_PROPRIO,
+        dtype::F32,
+        vec![spec.dims.proprio],
+    )?;
+    let (state, next_state) = obs_pair(
+        Modality::State,
+        names::STATE,
+        names::NEXT_STATE,
+        dtype::F32,
+        vec![spec.dims.state],
+    )?;
     let action = take(names::ACTION, dtype::F32, vec![b, spec.dims.action])?;
     let reward = take(names::REWARD, dtype::F32, vec![b])?;
     let discount = take(names::DISCOUNT, dtype::F32, vec![b])?;
     let key = match arrays.get(names::KEY) {
         Some(_) => {
             let keys = take(names::KEY, dtype::U64, vec![b])?;
-            Some(Vec::<i64>::try_from(&keys).map_or_else(|_| vec![], |v| v.into_iter().map(|k| k as u64).collect()))
+            Some(
+                Vec::<i64>::try_from(&keys)
+                    .map_or_else(|_| vec![], |v| v.into_iter().map(|k| k as u64).collect()),
+            )
         }
         None => None,
     };
     Ok(Batch {
-        obs: ObsTensors { image, proprio, state },
+        obs: ObsTensors {
+            image,
+            proprio,
+            state,
+        },
         action,
         reward,
         discount,
-        next_obs: ObsTensors { image: next_image, proprio: next_proprio, state: next_state },
+        next_obs: ObsTensors {
+            image: next_image,
+            proprio: next_proprio,
+            state: next_state,
+        },
         key,
     })
 }
@@ -291,7 +383,13 @@ pub struct EncodedArray {
 /// Lays arrays out as the replay does: each at an offset aligned to 8 bytes, in order.
 /// Panics never; arrays past [`MAX_ARRAYS`] are dropped (tests pass fewer).
 pub fn encode_arrays(arrays: &[EncodedArray], layout_hash: u64) -> (BatchHeader, Vec<u8>) {
-    let empty = ArrayDesc { name: [0; ARRAY_NAME_LEN], dtype: 0, ndim: 0, shape: [0; MAX_DIMS], offset: 0 };
+    let empty = ArrayDesc {
+        name: [0; ARRAY_NAME_LEN],
+        dtype: 0,
+        ndim: 0,
+        shape: [0; MAX_DIMS],
+        offset: 0,
+    };
     let mut header = BatchHeader {
         schema_version: SCHEMA_VERSION,
         status: batch_status::OK,
@@ -314,7 +412,13 @@ pub fn encode_arrays(arrays: &[EncodedArray], layout_hash: u64) -> (BatchHeader,
         for (dst, &src) in shape.iter_mut().zip(&array.shape) {
             *dst = src;
         }
-        *slot = ArrayDesc { name, dtype: array.dtype, ndim: array.shape.len() as u32, shape, offset: offset as u64 };
+        *slot = ArrayDesc {
+            name,
+            dtype: array.dtype,
+            ndim: array.shape.len() as u32,
+            shape,
+            offset: offset as u64,
+        };
         header.array_count += 1;
     }
     header.total_bytes = bytes.len() as u64;
@@ -330,10 +434,19 @@ pub fn batch_arrays(batch: &Batch) -> Vec<EncodedArray> {
             Kind::Int64 => (dtype::U64, 8),
             _ => (dtype::F32, 4),
         };
-        let tensor = if dtype == dtype::F32 { tensor.to_kind(Kind::Float) } else { tensor };
+        let tensor = if dtype == dtype::F32 {
+            tensor.to_kind(Kind::Float)
+        } else {
+            tensor
+        };
         let mut bytes = vec![0u8; tensor.numel() * element];
         tensor.copy_data_u8(&mut bytes, tensor.numel());
-        EncodedArray { name, dtype, shape: tensor.size().iter().map(|&d| d as u32).collect(), bytes }
+        EncodedArray {
+            name,
+            dtype,
+            shape: tensor.size().iter().map(|&d| d as u32).collect(),
+            bytes,
+        }
     }
     let mut out = Vec::new();
     let mut push = |name, tensor: &Option<Tensor>| {
@@ -360,7 +473,12 @@ mod tests {
     fn spec() -> BatchSpec {
         BatchSpec {
             batch: 4,
-            dims: ObsDims { image: Some((6, 8, 8)), proprio: 3, state: 2, action: 2 },
+            dims: ObsDims {
+                image: Some((6, 8, 8)),
+                proprio: 3,
+                state: 2,
+                action: 2,
+            },
             modalities: vec![Modality::Image, Modality::Proprio],
             layout_hash: 0xabc,
         }
@@ -370,7 +488,11 @@ mod tests {
         let options = (Kind::Float, Device::Cpu);
         Batch {
             obs: ObsTensors {
-                image: Some(Tensor::randint(256, [4, 6, 8, 8], (Kind::Uint8, Device::Cpu))),
+                image: Some(Tensor::randint(
+                    256,
+                    [4, 6, 8, 8],
+                    (Kind::Uint8, Device::Cpu),
+                )),
                 proprio: Some(Tensor::randn([4, 3], options)),
                 state: None,
             },
@@ -378,7 +500,11 @@ mod tests {
             reward: Tensor::rand([4], options),
             discount: Tensor::from_slice(&[0.99f32, 0.0, 0.97, 0.5]),
             next_obs: ObsTensors {
-                image: Some(Tensor::randint(256, [4, 6, 8, 8], (Kind::Uint8, Device::Cpu))),
+                image: Some(Tensor::randint(
+                    256,
+                    [4, 6, 8, 8],
+                    (Kind::Uint8, Device::Cpu),
+                )),
                 proprio: Some(Tensor::randn([4, 3], options)),
                 state: None,
             },
@@ -396,8 +522,22 @@ mod tests {
     fn round_trips_every_array() {
         let (batch, header, bytes) = encoded();
         let parsed = parse_transitions(&header, &bytes, &spec()).unwrap();
-        assert!(parsed.obs.image.as_ref().unwrap().equal(batch.obs.image.as_ref().unwrap()));
-        assert!(parsed.next_obs.proprio.as_ref().unwrap().equal(batch.next_obs.proprio.as_ref().unwrap()));
+        assert!(
+            parsed
+                .obs
+                .image
+                .as_ref()
+                .unwrap()
+                .equal(batch.obs.image.as_ref().unwrap())
+        );
+        assert!(
+            parsed
+                .next_obs
+                .proprio
+                .as_ref()
+                .unwrap()
+                .equal(batch.next_obs.proprio.as_ref().unwrap())
+        );
         assert!(parsed.action.equal(&batch.action));
         assert!(parsed.discount.equal(&batch.discount));
         assert!(parsed.obs.state.is_none());
@@ -408,16 +548,28 @@ mod tests {
     fn status_schema_and_hash_are_checked() {
         let (_, mut header, bytes) = encoded();
         header.status = batch_status::TIMEOUT;
-        assert_eq!(parse_transitions(&header, &bytes, &spec()).unwrap_err(), BatchError::Timeout);
+        assert_eq!(
+            parse_transitions(&header, &bytes, &spec()).unwrap_err(),
+            BatchError::Timeout
+        );
         header.status = batch_status::REJECTED;
         header.detail = 7;
-        assert_eq!(parse_transitions(&header, &bytes, &spec()).unwrap_err(), BatchError::Rejected(7));
+        assert_eq!(
+            parse_transitions(&header, &bytes, &spec()).unwrap_err(),
+            BatchError::Rejected(7)
+        );
         header.status = batch_status::OK;
         header.layout_hash = 1;
-        assert!(matches!(parse_transitions(&header, &bytes, &spec()), Err(BatchError::LayoutHash { .. })));
+        assert!(matches!(
+            parse_transitions(&header, &bytes, &spec()),
+            Err(BatchError::LayoutHash { .. })
+        ));
         header.layout_hash = 0xabc;
         header.schema_version = 99;
-        assert_eq!(parse_transitions(&header, &bytes, &spec()).unwrap_err(), BatchError::Schema { got: 99 });
+        assert_eq!(
+            parse_transitions(&header, &bytes, &spec()).unwrap_err(),
+            BatchError::Schema { got: 99 }
+        );
     }
 
     #[test]
@@ -429,17 +581,27 @@ mod tests {
         assert!(matches!(parse(&h, &bytes), BatchError::TotalBytes { .. }));
         let mut h = header;
         h.arrays[1].offset += 2;
-        assert!(matches!(parse(&h, &bytes), BatchError::Misaligned { ref name, .. } if name == "proprio"));
+        assert!(
+            matches!(parse(&h, &bytes), BatchError::Misaligned { ref name, .. } if name == "proprio")
+        );
         let mut h = header;
         h.arrays[0].shape[0] = 400;
-        assert!(matches!(parse(&h, &bytes), BatchError::OutOfBounds { ref name, .. } if name == "obs"));
+        assert!(
+            matches!(parse(&h, &bytes), BatchError::OutOfBounds { ref name, .. } if name == "obs")
+        );
         let mut h = header;
         h.arrays[0].shape[0] = u32::MAX;
         h.arrays[0].shape[1] = u32::MAX;
-        assert!(matches!(parse(&h, &bytes), BatchError::OutOfBounds { .. }), "overflow is caught");
+        assert!(
+            matches!(parse(&h, &bytes), BatchError::OutOfBounds { .. }),
+            "overflow is caught"
+        );
         let mut h = header;
         h.arrays[5].dtype = 9;
-        assert!(matches!(parse(&h, &bytes), BatchError::UnknownDtype { dtype: 9, .. }));
+        assert!(matches!(
+            parse(&h, &bytes),
+            BatchError::UnknownDtype { dtype: 9, .. }
+        ));
         let mut h = header;
         h.arrays[5].dtype = dtype::U8;
         assert!(matches!(parse(&h, &bytes), BatchError::WrongDtype { .. }));
@@ -448,10 +610,16 @@ mod tests {
         assert!(matches!(parse(&h, &bytes), BatchError::Duplicate { .. }));
         let mut h = header;
         h.arrays[2].name[0] = 0xff;
-        assert!(matches!(parse(&h, &bytes), BatchError::BadName { index: 2 }));
+        assert!(matches!(
+            parse(&h, &bytes),
+            BatchError::BadName { index: 2 }
+        ));
         let mut h = header;
         h.arrays[4].ndim = 1;
-        assert!(matches!(parse(&h, &bytes), BatchError::BadDims { .. }), "unused dims must be 0");
+        assert!(
+            matches!(parse(&h, &bytes), BatchError::BadDims { .. }),
+            "unused dims must be 0"
+        );
         let mut h = header;
         h.array_count = 17;
         assert!(matches!(parse(&h, &bytes), BatchError::ArrayCount { .. }));
@@ -466,7 +634,10 @@ mod tests {
         ));
         wrong = spec();
         wrong.modalities.push(Modality::State);
-        assert_eq!(parse_transitions(&header, &bytes, &wrong).unwrap_err(), BatchError::Missing("state"));
+        assert_eq!(
+            parse_transitions(&header, &bytes, &wrong).unwrap_err(),
+            BatchError::Missing("state")
+        );
     }
 
     #[test]
@@ -476,7 +647,9 @@ mod tests {
         let (header, bytes) = encode_arrays(&batch_arrays(&batch), 0xabc);
         assert_eq!(
             parse_transitions(&header, &bytes, &spec()).unwrap_err(),
-            BatchError::NonFinite { name: "reward".into() }
+            BatchError::NonFinite {
+                name: "reward".into()
+            }
         );
     }
 
@@ -490,7 +663,11 @@ mod tests {
         use proptest::prelude::*;
 
         fn plain_name(desc: &ArrayDesc) -> Option<String> {
-            let end = desc.name.iter().position(|&b| b == 0).unwrap_or(ARRAY_NAME_LEN);
+            let end = desc
+                .name
+                .iter()
+                .position(|&b| b == 0)
+                .unwrap_or(ARRAY_NAME_LEN);
             let ok = end > 0
                 && desc.name[..end].iter().all(u8::is_ascii_graphic)
                 && desc.name[end..].iter().all(|&b| b == 0);
@@ -499,15 +676,23 @@ mod tests {
 
         fn named<'a>(header: &'a BatchHeader, name: &str) -> Vec<&'a ArrayDesc> {
             let count = (header.array_count as usize).min(MAX_ARRAYS);
-            header.arrays[..count].iter().filter(|d| plain_name(d).as_deref() == Some(name)).collect()
+            header.arrays[..count]
+                .iter()
+                .filter(|d| plain_name(d).as_deref() == Some(name))
+                .collect()
         }
 
         fn shape_of(desc: &ArrayDesc) -> Vec<i64> {
-            desc.shape[..(desc.ndim as usize).min(MAX_DIMS)].iter().map(|&d| i64::from(d)).collect()
+            desc.shape[..(desc.ndim as usize).min(MAX_DIMS)]
+                .iter()
+                .map(|&d| i64::from(d))
+                .collect()
         }
 
         fn f32s(bytes: &[u8]) -> impl Iterator<Item = f32> + '_ {
-            bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
         }
 
         /// Every required array of `spec`: name, dtype, shape.
@@ -526,7 +711,12 @@ mod tests {
         }
 
         /// An accepted batch holds exactly the bytes its descriptors point at.
-        fn accepted_is_sound(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec, batch: &Batch) -> Result<(), TestCaseError> {
+        fn accepted_is_sound(
+            header: &BatchHeader,
+            bytes: &[u8],
+            spec: &BatchSpec,
+            batch: &Batch,
+        ) -> Result<(), TestCaseError> {
             prop_assert_eq!(header.schema_version, SCHEMA_VERSION);
             prop_assert_eq!(header.status, batch_status::OK);
             prop_assert_eq!(header.layout_hash, spec.layout_hash);
@@ -549,9 +739,13 @@ mod tests {
                 prop_assert_eq!(&shape_of(desc), &shape);
                 let element = dtype::size(kind).unwrap_or(1);
                 let len = shape.iter().product::<i64>() as u64 * element as u64;
-                prop_assert!(desc.offset.is_multiple_of(element as u64) && desc.offset + len <= header.total_bytes);
+                prop_assert!(
+                    desc.offset.is_multiple_of(element as u64)
+                        && desc.offset + len <= header.total_bytes
+                );
                 let data = &bytes[desc.offset as usize..(desc.offset + len) as usize];
-                let tensor = tensor.ok_or_else(|| TestCaseError::fail(format!("{name} not parsed")))?;
+                let tensor =
+                    tensor.ok_or_else(|| TestCaseError::fail(format!("{name} not parsed")))?;
                 prop_assert_eq!(tensor.size(), shape);
                 let mut copied = vec![0u8; len as usize];
                 tensor.copy_data_u8(&mut copied, tensor.numel());
@@ -564,37 +758,75 @@ mod tests {
         }
 
         /// Whether what a refusal says is true of the input.
-        fn reason_is_true(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec, error: &BatchError) -> bool {
+        fn reason_is_true(
+            header: &BatchHeader,
+            bytes: &[u8],
+            spec: &BatchSpec,
+            error: &BatchError,
+        ) -> bool {
             let count = header.array_count as usize;
-            let any = |name: &str, test: &dyn Fn(&ArrayDesc) -> bool| named(header, name).into_iter().any(test);
+            let any = |name: &str, test: &dyn Fn(&ArrayDesc) -> bool| {
+                named(header, name).into_iter().any(test)
+            };
             match error {
-                BatchError::Schema { got } => *got == header.schema_version && *got != SCHEMA_VERSION,
+                BatchError::Schema { got } => {
+                    *got == header.schema_version && *got != SCHEMA_VERSION
+                }
                 BatchError::Timeout => header.status == batch_status::TIMEOUT,
-                BatchError::Rejected(detail) => header.status == batch_status::REJECTED && *detail == header.detail,
+                BatchError::Rejected(detail) => {
+                    header.status == batch_status::REJECTED && *detail == header.detail
+                }
                 BatchError::Shutdown => header.status == batch_status::SHUTDOWN,
-                BatchError::UnknownStatus(status) => *status == header.status && *status > batch_status::SHUTDOWN,
+                BatchError::UnknownStatus(status) => {
+                    *status == header.status && *status > batch_status::SHUTDOWN
+                }
                 BatchError::LayoutHash { expected, got } => {
                     *got == header.layout_hash && *expected == spec.layout_hash && got != expected
                 }
-                BatchError::ArrayCount { count: c } => *c == header.array_count && count > MAX_ARRAYS,
-                BatchError::TotalBytes { claimed, actual } => {
-                    *claimed == header.total_bytes && *actual == bytes.len() && *claimed > *actual as u64
+                BatchError::ArrayCount { count: c } => {
+                    *c == header.array_count && count > MAX_ARRAYS
                 }
-                BatchError::BadName { index } => *index < count && plain_name(&header.arrays[*index]).is_none(),
+                BatchError::TotalBytes { claimed, actual } => {
+                    *claimed == header.total_bytes
+                        && *actual == bytes.len()
+                        && *claimed > *actual as u64
+                }
+                BatchError::BadName { index } => {
+                    *index < count && plain_name(&header.arrays[*index]).is_none()
+                }
                 BatchError::Duplicate { name } => named(header, name).len() >= 2,
                 BatchError::UnknownDtype { name, dtype: kind } => {
                     dtype::size(*kind).is_none() && any(name, &|d| d.dtype == *kind)
                 }
-                BatchError::WrongDtype { name, expected, got } => got != expected && any(name, &|d| d.dtype == *got),
+                BatchError::WrongDtype {
+                    name,
+                    expected,
+                    got,
+                } => got != expected && any(name, &|d| d.dtype == *got),
                 BatchError::BadDims { name, ndim } => any(name, &|d| {
-                    d.ndim == *ndim && (*ndim as usize > MAX_DIMS || d.shape[*ndim as usize..].iter().any(|&x| x != 0))
+                    d.ndim == *ndim
+                        && (*ndim as usize > MAX_DIMS
+                            || d.shape[*ndim as usize..].iter().any(|&x| x != 0))
                 }),
-                BatchError::WrongShape { name, expected, got } => got != expected && any(name, &|d| shape_of(d) == *got),
-                BatchError::Misaligned { name, offset, align } => {
-                    !offset.is_multiple_of(*align as u64) && any(name, &|d| d.offset == *offset)
-                }
-                BatchError::OutOfBounds { name, start, end, total } => {
-                    *total == header.total_bytes && end > total && any(name, &|d| d.offset == *start)
+                BatchError::WrongShape {
+                    name,
+                    expected,
+                    got,
+                } => got != expected && any(name, &|d| shape_of(d) == *got),
+                BatchError::Misaligned {
+                    name,
+                    offset,
+                    align,
+                } => !offset.is_multiple_of(*align as u64) && any(name, &|d| d.offset == *offset),
+                BatchError::OutOfBounds {
+                    name,
+                    start,
+                    end,
+                    total,
+                } => {
+                    *total == header.total_bytes
+                        && end > total
+                        && any(name, &|d| d.offset == *start)
                 }
                 BatchError::Missing(name) => named(header, name).is_empty(),
                 BatchError::NonFinite { name } => {
@@ -603,17 +835,27 @@ mod tests {
                         let desc = found[0];
                         let len = shape_of(desc).iter().product::<i64>() as usize * 4;
                         let start = desc.offset as usize;
-                        bytes.get(start..start + len).is_some_and(|data| f32s(data).any(|v| !v.is_finite()))
+                        bytes
+                            .get(start..start + len)
+                            .is_some_and(|data| f32s(data).any(|v| !v.is_finite()))
                     }
                 }
             }
         }
 
-        fn check(header: &BatchHeader, bytes: &[u8], spec: &BatchSpec) -> Result<(), TestCaseError> {
+        fn check(
+            header: &BatchHeader,
+            bytes: &[u8],
+            spec: &BatchSpec,
+        ) -> Result<(), TestCaseError> {
             match parse_transitions(header, bytes, spec) {
                 Ok(batch) => accepted_is_sound(header, bytes, spec, &batch),
                 Err(error) => {
-                    prop_assert!(reason_is_true(header, bytes, spec, &error), "untrue reason {:?}", error);
+                    prop_assert!(
+                        reason_is_true(header, bytes, spec, &error),
+                        "untrue reason {:?}",
+                        error
+                    );
                     prop_assert!(!error.to_string().is_empty());
                     Ok(())
                 }
@@ -628,16 +870,45 @@ mod tests {
             Hash(u64),
             ArrayCount(u32),
             TotalBytes(u64),
-            NameByte { array: usize, at: usize, value: u8 },
-            CopyName { from: usize, to: usize },
-            Dtype { array: usize, value: u32 },
-            Ndim { array: usize, value: u32 },
-            Shape { array: usize, dim: usize, value: u32 },
-            Offset { array: usize, value: u64 },
-            OffsetBy { array: usize, delta: i64 },
+            NameByte {
+                array: usize,
+                at: usize,
+                value: u8,
+            },
+            CopyName {
+                from: usize,
+                to: usize,
+            },
+            Dtype {
+                array: usize,
+                value: u32,
+            },
+            Ndim {
+                array: usize,
+                value: u32,
+            },
+            Shape {
+                array: usize,
+                dim: usize,
+                value: u32,
+            },
+            Offset {
+                array: usize,
+                value: u64,
+            },
+            OffsetBy {
+                array: usize,
+                delta: i64,
+            },
             TruncateBytes(usize),
-            FlipByte { at: usize, xor: u8 },
-            SetF32 { at: usize, bits: u32 },
+            FlipByte {
+                at: usize,
+                xor: u8,
+            },
+            SetF32 {
+                at: usize,
+                bits: u32,
+            },
         }
 
         fn arb_mutation() -> BoxedStrategy<Mutation> {
@@ -652,15 +923,24 @@ mod tests {
                     .prop_map(|(array, at, value)| Mutation::NameByte { array, at, value }),
                 (0usize..16, 0usize..16).prop_map(|(from, to)| Mutation::CopyName { from, to }),
                 (0usize..16, 0u32..5).prop_map(|(array, value)| Mutation::Dtype { array, value }),
-                (0usize..16, prop_oneof![0u32..8, any::<u32>()]).prop_map(|(array, value)| Mutation::Ndim { array, value }),
+                (0usize..16, prop_oneof![0u32..8, any::<u32>()])
+                    .prop_map(|(array, value)| Mutation::Ndim { array, value }),
                 (0usize..16, 0usize..MAX_DIMS, small())
                     .prop_map(|(array, dim, value)| Mutation::Shape { array, dim, value }),
                 (0usize..16, prop_oneof![0u64..20_000, any::<u64>()])
                     .prop_map(|(array, value)| Mutation::Offset { array, value }),
-                (0usize..16, -64i64..64).prop_map(|(array, delta)| Mutation::OffsetBy { array, delta }),
+                (0usize..16, -64i64..64)
+                    .prop_map(|(array, delta)| Mutation::OffsetBy { array, delta }),
                 (1usize..4096).prop_map(Mutation::TruncateBytes),
                 (any::<usize>(), 1u8..=255).prop_map(|(at, xor)| Mutation::FlipByte { at, xor }),
-                (any::<usize>(), prop_oneof![Just(f32::NAN.to_bits()), Just(f32::INFINITY.to_bits()), any::<u32>()])
+                (
+                    any::<usize>(),
+                    prop_oneof![
+                        Just(f32::NAN.to_bits()),
+                        Just(f32::INFINITY.to_bits()),
+                        any::<u32>()
+                    ]
+                )
                     .prop_map(|(at, bits)| Mutation::SetF32 { at, bits }),
             ]
             .boxed()
@@ -674,7 +954,9 @@ mod tests {
                 Mutation::ArrayCount(v) => header.array_count = v,
                 Mutation::TotalBytes(v) => header.total_bytes = v,
                 Mutation::NameByte { array, at, value } => header.arrays[array].name[at] = value,
-                Mutation::CopyName { from, to } => header.arrays[to].name = header.arrays[from].name,
+                Mutation::CopyName { from, to } => {
+                    header.arrays[to].name = header.arrays[from].name
+                }
                 Mutation::Dtype { array, value } => header.arrays[array].dtype = value,
                 Mutation::Ndim { array, value } => header.arrays[array].ndim = value,
                 Mutation::Shape { array, dim, value } => header.arrays[array].shape[dim] = value,
@@ -692,7 +974,8 @@ mod tests {
                 }
                 Mutation::SetF32 { at, bits } => {
                     // Into one of the f32 arrays (action, reward, discount, proprio), 4-aligned.
-                    let f32_arrays: Vec<&ArrayDesc> = header.arrays[..(header.array_count as usize).min(MAX_ARRAYS)]
+                    let f32_arrays: Vec<&ArrayDesc> = header.arrays
+                        [..(header.array_count as usize).min(MAX_ARRAYS)]
                         .iter()
                         .filter(|d| d.dtype == dtype::F32)
                         .collect();
@@ -709,12 +992,21 @@ mod tests {
 
         fn arb_desc() -> impl Strategy<Value = ArrayDesc> {
             let name = prop_oneof![
-                prop::sample::select(vec!["obs", "next_obs", "proprio", "next_proprio", "action", "reward", "discount", "key"])
-                    .prop_map(|n| {
-                        let mut name = [0u8; ARRAY_NAME_LEN];
-                        name[..n.len()].copy_from_slice(n.as_bytes());
-                        name
-                    }),
+                prop::sample::select(vec![
+                    "obs",
+                    "next_obs",
+                    "proprio",
+                    "next_proprio",
+                    "action",
+                    "reward",
+                    "discount",
+                    "key"
+                ])
+                .prop_map(|n| {
+                    let mut name = [0u8; ARRAY_NAME_LEN];
+                    name[..n.len()].copy_from_slice(n.as_bytes());
+                    name
+                }),
                 any::<[u8; ARRAY_NAME_LEN]>(),
             ];
             (
@@ -724,7 +1016,13 @@ mod tests {
                 prop::array::uniform6(prop_oneof![0u32..10, Just(4u32), Just(8u32), any::<u32>()]),
                 prop_oneof![(0u64..512).prop_map(|x| x * 8), any::<u64>()],
             )
-                .prop_map(|(name, dtype, ndim, shape, offset)| ArrayDesc { name, dtype, ndim, shape, offset })
+                .prop_map(|(name, dtype, ndim, shape, offset)| ArrayDesc {
+                    name,
+                    dtype,
+                    ndim,
+                    shape,
+                    offset,
+                })
         }
 
         proptest! {

@@ -11,9 +11,15 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("config {path} is invalid: {source}")]
-    Parse { path: String, source: toml::de::Error },
+    Parse {
+        path: String,
+        source: toml::de::Error,
+    },
     #[error("config is inconsistent: {0}")]
     Invalid(String),
 }
@@ -31,18 +37,25 @@ pub struct LearnerConfig {
 impl LearnerConfig {
     /// Reads and checks a TOML file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
         Self::from_toml(&text).map_err(|err| match err {
-            ConfigError::Parse { source, .. } => ConfigError::Parse { path: path.display().to_string(), source },
+            ConfigError::Parse { source, .. } => ConfigError::Parse {
+                path: path.display().to_string(),
+                source,
+            },
             other => other,
         })
     }
 
     /// Parses and checks TOML text.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let config: LearnerConfig =
-            toml::from_str(text).map_err(|source| ConfigError::Parse { path: "<text>".into(), source })?;
+        let config: LearnerConfig = toml::from_str(text).map_err(|source| ConfigError::Parse {
+            path: "<text>".into(),
+            source,
+        })?;
         config.validate()?;
         Ok(config)
     }
@@ -176,7 +189,13 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        AdamConfig { critic_lr: 1e-4, actor_lr: 1e-4, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        AdamConfig {
+            critic_lr: 1e-4,
+            actor_lr: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 }
 
@@ -242,7 +261,12 @@ impl Default for SacConfig {
         use mmrl_shared::nets::{MlpConfig, Modality};
         SacConfig {
             modalities: vec![Modality::Proprio, Modality::State],
-            mlp: MlpConfig { hidden_dim: 256, layers: 3, layer_norm: false, ..MlpConfig::default() },
+            mlp: MlpConfig {
+                hidden_dim: 256,
+                layers: 3,
+                layer_norm: false,
+                ..MlpConfig::default()
+            },
             critic_mlp: None,
             actor_grad_clip: None,
             critic_grad_clip: None,
@@ -274,9 +298,14 @@ impl SacConfig {
         if !positive(self.lr) || !positive(self.initial_temperature) {
             return invalid("agent.lr and agent.initial_temperature must be positive");
         }
-        for (key, clip) in [("agent.actor_grad_clip", self.actor_grad_clip), ("agent.critic_grad_clip", self.critic_grad_clip)] {
+        for (key, clip) in [
+            ("agent.actor_grad_clip", self.actor_grad_clip),
+            ("agent.critic_grad_clip", self.critic_grad_clip),
+        ] {
             if clip.is_some_and(|c| !positive(c)) {
-                return Err(ConfigError::Invalid(format!("{key} must be positive (leave it out for no clipping)")));
+                return Err(ConfigError::Invalid(format!(
+                    "{key} must be positive (leave it out for no clipping)"
+                )));
             }
         }
         Ok(())
@@ -326,8 +355,16 @@ impl KlConfig {
     /// The paper's KL settings for an objective (Appendix B.2).
     pub fn paper(objective: CoralObjective) -> Self {
         match objective {
-            CoralObjective::Variational => KlConfig { scale: 1.0, balance: 0.8, free_nats: 1.0 },
-            CoralObjective::Predictive => KlConfig { scale: 2.0 * 0.001, balance: 0.5, free_nats: 0.0 },
+            CoralObjective::Variational => KlConfig {
+                scale: 1.0,
+                balance: 0.8,
+                free_nats: 1.0,
+            },
+            CoralObjective::Predictive => KlConfig {
+                scale: 2.0 * 0.001,
+                balance: 0.5,
+                free_nats: 0.0,
+            },
         }
     }
 }
@@ -348,7 +385,12 @@ pub struct ContrastiveConfig {
 
 impl Default for ContrastiveConfig {
     fn default() -> Self {
-        ContrastiveConfig { projection_dim: 50, state_layers: 2, state_hidden_dim: 256, initial_temperature: 1.0 }
+        ContrastiveConfig {
+            projection_dim: 50,
+            state_layers: 2,
+            state_hidden_dim: 256,
+            initial_temperature: 1.0,
+        }
     }
 }
 
@@ -368,7 +410,12 @@ pub struct CoralHeadsConfig {
 
 impl Default for CoralHeadsConfig {
     fn default() -> Self {
-        CoralHeadsConfig { proprio_decoder_layers: 3, proprio_decoder_hidden_dim: 400, reward_layers: 2, reward_hidden_dim: 128 }
+        CoralHeadsConfig {
+            proprio_decoder_layers: 3,
+            proprio_decoder_hidden_dim: 400,
+            reward_layers: 2,
+            reward_hidden_dim: 128,
+        }
     }
 }
 
@@ -390,7 +437,13 @@ pub struct CoralModelOptimConfig {
 
 impl Default for CoralModelOptimConfig {
     fn default() -> Self {
-        CoralModelOptimConfig { lr: 3e-4, beta1: 0.99, beta2: 0.9, eps: 1e-8, grad_clip: 10.0 }
+        CoralModelOptimConfig {
+            lr: 3e-4,
+            beta1: 0.99,
+            beta2: 0.9,
+            eps: 1e-8,
+            grad_clip: 10.0,
+        }
     }
 }
 
@@ -441,7 +494,9 @@ impl Default for CoralSacConfig {
 }
 
 /// What trains the policy on the representation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum CoralBehavior {
     /// Model-free: SAC on `[h_t, mean of s_t]` of the replayed sequences (Appendix B.3).
@@ -502,7 +557,11 @@ impl Default for ImaginationConfig {
             horizon: 15,
             lambda: 0.95,
             discount: 0.99,
-            value: mmrl_shared::nets::rssm::HeadConfig { layers: 3, hidden_dim: 300, ..Default::default() },
+            value: mmrl_shared::nets::rssm::HeadConfig {
+                layers: 3,
+                hidden_dim: 300,
+                ..Default::default()
+            },
             actor_lr: 8e-5,
             value_lr: 8e-5,
             actor_grad_clip: 100.0,
@@ -538,7 +597,9 @@ impl ImaginationConfig {
             return invalid("agent.imagination.actor_lr and value_lr must be positive");
         }
         if !positive(self.actor_grad_clip) || !positive(self.value_grad_clip) {
-            return invalid("agent.imagination.actor_grad_clip and value_grad_clip must be positive");
+            return invalid(
+                "agent.imagination.actor_grad_clip and value_grad_clip must be positive",
+            );
         }
         if !(0.0..=1.0).contains(&self.slow_value_decay) {
             return invalid("agent.imagination.slow_value_decay must be in [0, 1]");
@@ -621,15 +682,21 @@ impl Default for CoralConfig {
 impl CoralConfig {
     /// The KL settings in force.
     pub fn kl(&self) -> KlConfig {
-        self.kl.clone().unwrap_or_else(|| KlConfig::paper(self.objective))
+        self.kl
+            .clone()
+            .unwrap_or_else(|| KlConfig::paper(self.objective))
     }
 
     /// Checks what serde cannot.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |text: &str| Err(ConfigError::Invalid(text.to_string()));
-        self.network.validate().map_err(|e| ConfigError::Invalid(format!("agent.network: {e}")))?;
+        self.network
+            .validate()
+            .map_err(|e| ConfigError::Invalid(format!("agent.network: {e}")))?;
         if self.sequence_len < 2 {
-            return invalid("agent.sequence_len must be at least 2 (SAC learns from steps t → t+1)");
+            return invalid(
+                "agent.sequence_len must be at least 2 (SAC learns from steps t → t+1)",
+            );
         }
         let kl = self.kl();
         if !(0.0..=1.0).contains(&kl.balance) || kl.scale < 0.0 || kl.free_nats < 0.0 {
@@ -727,7 +794,11 @@ impl RunConfig {
                 .strip_prefix("cuda:")
                 .and_then(|index| index.parse().ok())
                 .map(|index| Some(tch::Device::Cuda(index)))
-                .ok_or_else(|| ConfigError::Invalid(format!("learner.run.device {other:?}: use auto, cpu or cuda:N"))),
+                .ok_or_else(|| {
+                    ConfigError::Invalid(format!(
+                        "learner.run.device {other:?}: use auto, cpu or cuda:N"
+                    ))
+                }),
         }
     }
 }
@@ -738,13 +809,17 @@ mod tests {
     use mmrl_shared::nets::{FusionArchitecture, Modality};
 
     fn preset(name: &str) -> LearnerConfig {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(format!("{name}.toml"));
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("configs")
+            .join(format!("{name}.toml"));
         LearnerConfig::from_file(&path).unwrap_or_else(|err| panic!("{name}: {err}"))
     }
 
     #[test]
     fn defaults_are_the_paper_values() {
-        let AgentConfig::Merl(merl) = LearnerConfig::default().agent else { panic!("default agent") };
+        let AgentConfig::Merl(merl) = LearnerConfig::default().agent else {
+            panic!("default agent")
+        };
         assert_eq!(merl.ddpg.batch_size, 256);
         assert_eq!(merl.ddpg.n_step, 3);
         assert_eq!(merl.ddpg.tau, 0.01);
@@ -756,45 +831,104 @@ mod tests {
 
     #[test]
     fn presets_parse_and_name_their_baselines() {
-        let AgentConfig::Merl(merl) = preset("merl").agent else { panic!("merl") };
+        let AgentConfig::Merl(merl) = preset("merl").agent else {
+            panic!("merl")
+        };
         assert_eq!(merl, MerlConfig::default());
-        let AgentConfig::Merl(drq) = preset("drqv2").agent else { panic!("drqv2") };
+        let AgentConfig::Merl(drq) = preset("drqv2").agent else {
+            panic!("drqv2")
+        };
         assert_eq!(drq.network.modalities, vec![Modality::Image]);
         assert!(matches!(drq.ddpg.std_schedule, StdSchedule::Linear { .. }));
-        let AgentConfig::Merl(ddpg) = preset("ddpg-state").agent else { panic!("ddpg") };
+        let AgentConfig::Merl(ddpg) = preset("ddpg-state").agent else {
+            panic!("ddpg")
+        };
         assert_eq!(ddpg.network.fusion.architecture, FusionArchitecture::None);
         assert!(!ddpg.network.modalities.contains(&Modality::Image));
-        assert!(matches!(preset("sac-state").agent, AgentConfig::SacState(_)));
-        let AgentConfig::Merl(cpu) = preset("merl-cpu").agent else { panic!("cpu") };
+        assert!(matches!(
+            preset("sac-state").agent,
+            AgentConfig::SacState(_)
+        ));
+        let AgentConfig::Merl(cpu) = preset("merl-cpu").agent else {
+            panic!("cpu")
+        };
         assert!(cpu.network.mlp.hidden_dim <= 256);
     }
 
     #[test]
     fn coral_presets_and_defaults() {
-        let AgentConfig::Coral(coral) = preset("coral").agent else { panic!("coral") };
-        assert_eq!(coral, CoralConfig::default(), "the preset spells out the paper's values");
+        let AgentConfig::Coral(coral) = preset("coral").agent else {
+            panic!("coral")
+        };
+        assert_eq!(
+            coral,
+            CoralConfig::default(),
+            "the preset spells out the paper's values"
+        );
         assert_eq!((coral.batch_size, coral.sequence_len), (32, 32));
         assert_eq!(coral.network.rssm.deter_dim, 200);
-        assert_eq!(coral.kl(), KlConfig { scale: 1.0, balance: 0.8, free_nats: 1.0 });
-        let predictive = CoralConfig { objective: CoralObjective::Predictive, ..coral.clone() };
-        assert_eq!(predictive.kl().scale * predictive.kl().balance, 0.001, "β = 0.001");
-        let AgentConfig::Coral(cpu) = preset("coral-cpu").agent else { panic!("coral-cpu") };
+        assert_eq!(
+            coral.kl(),
+            KlConfig {
+                scale: 1.0,
+                balance: 0.8,
+                free_nats: 1.0
+            }
+        );
+        let predictive = CoralConfig {
+            objective: CoralObjective::Predictive,
+            ..coral.clone()
+        };
+        assert_eq!(
+            predictive.kl().scale * predictive.kl().balance,
+            0.001,
+            "β = 0.001"
+        );
+        let AgentConfig::Coral(cpu) = preset("coral-cpu").agent else {
+            panic!("coral-cpu")
+        };
         assert!(cpu.network.rssm.deter_dim < 200 && cpu.network.encoder.conv_depth < 32);
-        let err = LearnerConfig::from_toml("[agent]\nkind = \"coral\"\nsequence_len = 1\n").unwrap_err();
+        let err =
+            LearnerConfig::from_toml("[agent]\nkind = \"coral\"\nsequence_len = 1\n").unwrap_err();
         assert!(err.to_string().contains("sequence_len"), "{err}");
-        let err = LearnerConfig::from_toml("[agent]\nkind = \"coral\"\n[agent.network]\nconcat_proprio = true\n").unwrap_err();
+        let err = LearnerConfig::from_toml(
+            "[agent]\nkind = \"coral\"\n[agent.network]\nconcat_proprio = true\n",
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("concat_proprio"), "{err}");
     }
 
     #[test]
     fn coral_imagination_presets_and_validation() {
-        let AgentConfig::Coral(mb) = preset("coral-imagination").agent else { panic!("coral-imagination") };
+        let AgentConfig::Coral(mb) = preset("coral-imagination").agent else {
+            panic!("coral-imagination")
+        };
         assert_eq!(mb.behavior, CoralBehavior::Imagination);
-        assert_eq!(mb.imagination, ImaginationConfig::default(), "the preset spells out Table 4");
-        assert_eq!((mb.imagination.horizon, mb.imagination.lambda, mb.imagination.exploration_std), (15, 0.95, 0.3));
-        assert_eq!((mb.imagination.value.layers, mb.imagination.value.hidden_dim), (3, 300));
-        assert_eq!((mb.network.actor.layers, mb.network.actor.hidden_dim), (3, 300));
-        assert_eq!((mb.heads.reward_layers, mb.heads.reward_hidden_dim), (3, 300));
+        assert_eq!(
+            mb.imagination,
+            ImaginationConfig::default(),
+            "the preset spells out Table 4"
+        );
+        assert_eq!(
+            (
+                mb.imagination.horizon,
+                mb.imagination.lambda,
+                mb.imagination.exploration_std
+            ),
+            (15, 0.95, 0.3)
+        );
+        assert_eq!(
+            (mb.imagination.value.layers, mb.imagination.value.hidden_dim),
+            (3, 300)
+        );
+        assert_eq!(
+            (mb.network.actor.layers, mb.network.actor.hidden_dim),
+            (3, 300)
+        );
+        assert_eq!(
+            (mb.heads.reward_layers, mb.heads.reward_hidden_dim),
+            (3, 300)
+        );
         assert_eq!((mb.batch_size, mb.sequence_len), (50, 50));
         let representation = CoralConfig {
             behavior: CoralBehavior::Sac,
@@ -805,11 +939,21 @@ mod tests {
             sequence_len: 32,
             ..mb.clone()
         };
-        assert_eq!(representation, CoralConfig::default(), "the same representation as coral.toml");
-        let AgentConfig::Coral(cpu) = preset("coral-imagination-cpu").agent else { panic!("cpu") };
+        assert_eq!(
+            representation,
+            CoralConfig::default(),
+            "the same representation as coral.toml"
+        );
+        let AgentConfig::Coral(cpu) = preset("coral-imagination-cpu").agent else {
+            panic!("cpu")
+        };
         assert_eq!(cpu.behavior, CoralBehavior::Imagination);
         assert!(cpu.network.rssm.deter_dim < 200 && cpu.imagination.value.hidden_dim < 300);
-        assert_eq!(CoralConfig::default().behavior, CoralBehavior::Sac, "model-free by default");
+        assert_eq!(
+            CoralConfig::default().behavior,
+            CoralBehavior::Sac,
+            "model-free by default"
+        );
         for (key, value) in [
             ("horizon", "0"),
             ("lambda", "1.5"),
@@ -820,43 +964,71 @@ mod tests {
             ("slow_value_update_every", "0"),
             ("exploration_std", "-0.3"),
         ] {
-            let text = format!("[agent]\nkind = \"coral\"\nbehavior = \"imagination\"\n[agent.imagination]\n{key} = {value}\n");
+            let text = format!(
+                "[agent]\nkind = \"coral\"\nbehavior = \"imagination\"\n[agent.imagination]\n{key} = {value}\n"
+            );
             let err = LearnerConfig::from_toml(&text).unwrap_err();
             assert!(err.to_string().contains(key), "{key}: {err}");
         }
-        let err = LearnerConfig::from_toml("[agent]\nkind = \"coral\"\n[agent.imagination]\nhorizn = 3\n").unwrap_err();
+        let err = LearnerConfig::from_toml(
+            "[agent]\nkind = \"coral\"\n[agent.imagination]\nhorizn = 3\n",
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("horizn"), "{err}");
         let concat = "[agent]\nkind = \"coral\"\nbehavior = \"imagination\"\n[agent.network]\nmodalities = [\"image\"]\nconcat_proprio = true\n";
         let err = LearnerConfig::from_toml(concat).unwrap_err();
-        assert!(err.to_string().contains("concat_proprio") && err.to_string().contains("imagination"), "{err}");
-        assert!(LearnerConfig::from_toml(&concat.replace("imagination", "sac")).is_ok(), "Concat stays for SAC");
+        assert!(
+            err.to_string().contains("concat_proprio") && err.to_string().contains("imagination"),
+            "{err}"
+        );
+        assert!(
+            LearnerConfig::from_toml(&concat.replace("imagination", "sac")).is_ok(),
+            "Concat stays for SAC"
+        );
     }
 
     #[test]
     fn bad_configs_are_refused_with_the_field_named() {
-        let err = LearnerConfig::from_toml("[agent]\nkind = \"merl\"\n[agent.ddpg]\nbatchsize = 3\n").unwrap_err();
+        let err =
+            LearnerConfig::from_toml("[agent]\nkind = \"merl\"\n[agent.ddpg]\nbatchsize = 3\n")
+                .unwrap_err();
         assert!(err.to_string().contains("batchsize"), "{err}");
-        let err = LearnerConfig::from_toml("[agent]\nkind = \"merl\"\n[agent.ddpg]\ntau = 2.0\n").unwrap_err();
+        let err = LearnerConfig::from_toml("[agent]\nkind = \"merl\"\n[agent.ddpg]\ntau = 2.0\n")
+            .unwrap_err();
         assert!(err.to_string().contains("tau"), "{err}");
-        let err = LearnerConfig::from_toml("[run]\ndevice = \"tpu\"\n").unwrap().run.tch_device().unwrap_err();
+        let err = LearnerConfig::from_toml("[run]\ndevice = \"tpu\"\n")
+            .unwrap()
+            .run
+            .tch_device()
+            .unwrap_err();
         assert!(err.to_string().contains("tpu"), "{err}");
     }
 
     /// The `[learner]` section of a run config in `deploy/configs/`, as the learner reads it,
     /// and the whole file as a table.
     fn deploy(name: &str) -> (LearnerConfig, toml::Table) {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs").join(format!("{name}.toml"));
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/configs")
+            .join(format!("{name}.toml"));
         let text = std::fs::read_to_string(&path).unwrap_or_else(|err| panic!("{name}: {err}"));
-        let table: toml::Table = toml::from_str(&text).unwrap_or_else(|err| panic!("{name}: {err}"));
-        let learner = table.get("learner").unwrap_or_else(|| panic!("{name}: no [learner]"));
-        let config = LearnerConfig::from_toml(&toml::to_string(learner).unwrap()).unwrap_or_else(|err| panic!("{name}: {err}"));
+        let table: toml::Table =
+            toml::from_str(&text).unwrap_or_else(|err| panic!("{name}: {err}"));
+        let learner = table
+            .get("learner")
+            .unwrap_or_else(|| panic!("{name}: no [learner]"));
+        let config = LearnerConfig::from_toml(&toml::to_string(learner).unwrap())
+            .unwrap_or_else(|err| panic!("{name}: {err}"));
         (config, table)
     }
 
     fn get<'a>(table: &'a toml::Table, path: &str) -> &'a toml::Value {
         let mut parts = path.split('.');
-        let first = table.get(parts.next().unwrap()).unwrap_or_else(|| panic!("no {path}"));
-        parts.try_fold(first, |v, key| v.get(key)).unwrap_or_else(|| panic!("no {path}"))
+        let first = table
+            .get(parts.next().unwrap())
+            .unwrap_or_else(|| panic!("no {path}"));
+        parts
+            .try_fold(first, |v, key| v.get(key))
+            .unwrap_or_else(|| panic!("no {path}"))
     }
 
     fn merl(config: &LearnerConfig) -> &MerlConfig {
@@ -869,11 +1041,21 @@ mod tests {
     #[test]
     fn deploy_configs_are_their_learner_presets() {
         // One definition each: the deploy config's [learner] is the learner preset.
-        for (run, preset_name) in [("drqv2-dmc", "drqv2"), ("ddpg-state-dmc", "ddpg-state"), ("sac-proprio-coral", "proprio-sac")] {
+        for (run, preset_name) in [
+            ("drqv2-dmc", "drqv2"),
+            ("ddpg-state-dmc", "ddpg-state"),
+            ("sac-proprio-coral", "proprio-sac"),
+        ] {
             let (config, _) = deploy(run);
             let preset = preset(preset_name);
-            assert_eq!(config.agent, preset.agent, "{run}.toml [learner.agent] vs learner/configs/{preset_name}.toml");
-            assert_eq!(config.run.updates_per_step, preset.run.updates_per_step, "{run}: updates_per_step");
+            assert_eq!(
+                config.agent, preset.agent,
+                "{run}.toml [learner.agent] vs learner/configs/{preset_name}.toml"
+            );
+            assert_eq!(
+                config.run.updates_per_step, preset.run.updates_per_step,
+                "{run}: updates_per_step"
+            );
         }
     }
 
@@ -883,7 +1065,13 @@ mod tests {
         let drq = merl(&config);
         let network = &drq.network;
         assert_eq!(network.modalities, vec![Modality::Image]);
-        assert_eq!((network.image_encoder.conv_layers, network.image_encoder.channels), (4, 32));
+        assert_eq!(
+            (
+                network.image_encoder.conv_layers,
+                network.image_encoder.channels
+            ),
+            (4, 32)
+        );
         // Actor and critic each their own trunk Linear → LayerNorm → tanh of 50.
         assert_eq!(network.fusion.architecture, FusionArchitecture::Decoupled);
         assert_eq!(network.fusion.latent_dim, 50);
@@ -891,21 +1079,56 @@ mod tests {
         // Target critic = a copy of the whole critic, trunk included.
         assert!(drq.ddpg.target_includes_fusion);
         // 2 hidden ReLU layers of 1024, no LayerNorm.
-        assert_eq!((network.mlp.hidden_dim, network.mlp.layers, network.mlp.layer_norm), (1024, 3, false));
-        assert_eq!(network.mlp.activation, mmrl_shared::nets::config::Activation::Relu);
+        assert_eq!(
+            (
+                network.mlp.hidden_dim,
+                network.mlp.layers,
+                network.mlp.layer_norm
+            ),
+            (1024, 3, false)
+        );
+        assert_eq!(
+            network.mlp.activation,
+            mmrl_shared::nets::config::Activation::Relu
+        );
         assert_eq!((drq.optim.critic_lr, drq.optim.actor_lr), (1e-4, 1e-4));
-        assert_eq!((drq.ddpg.batch_size, drq.ddpg.n_step, drq.ddpg.gamma, drq.ddpg.tau), (256, 3, 0.99, 0.01));
-        assert_eq!(drq.ddpg.std_schedule, StdSchedule::Linear { initial: 1.0, final_std: 0.1, duration: 500_000 }, "medium");
+        assert_eq!(
+            (
+                drq.ddpg.batch_size,
+                drq.ddpg.n_step,
+                drq.ddpg.gamma,
+                drq.ddpg.tau
+            ),
+            (256, 3, 0.99, 0.01)
+        );
+        assert_eq!(
+            drq.ddpg.std_schedule,
+            StdSchedule::Linear {
+                initial: 1.0,
+                final_std: 0.1,
+                duration: 500_000
+            },
+            "medium"
+        );
         assert_eq!(drq.ddpg.std_clip, 0.3);
         assert_eq!(drq.augmentation.pad, 4);
         assert_eq!(config.run.updates_per_step, 0.5, "update_every_steps = 2");
         // The run: action repeat 2, frame stack 3, 84×84, seed frames 4000, 2000 exploration steps.
-        assert_eq!(get(&run, "env.wrappers.action_repeat").as_integer(), Some(2));
+        assert_eq!(
+            get(&run, "env.wrappers.action_repeat").as_integer(),
+            Some(2)
+        );
         assert_eq!(get(&run, "env.wrappers.frame_stack").as_integer(), Some(3));
         assert_eq!(get(&run, "env.dmc.render.height").as_integer(), Some(84));
         assert_eq!(get(&run, "env.dmc.render.width").as_integer(), Some(84));
-        assert_eq!(get(&run, "replay.rate_limiter.min_size_to_sample").as_integer(), Some(4000 / 2));
-        assert_eq!(get(&run, "actor.exploration_steps").as_integer(), Some(2000));
+        assert_eq!(
+            get(&run, "replay.rate_limiter.min_size_to_sample").as_integer(),
+            Some(4000 / 2)
+        );
+        assert_eq!(
+            get(&run, "actor.exploration_steps").as_integer(),
+            Some(2000)
+        );
         assert_eq!(get(&run, "replay.capacity").as_integer(), Some(1_000_000));
 
         // Humanoid: DrQ-v2's hard group with lr 8e-5 and feature_dim 100, nothing else.
@@ -914,12 +1137,23 @@ mod tests {
         want.network.fusion.latent_dim = 100;
         want.optim.critic_lr = 8e-5;
         want.optim.actor_lr = 8e-5;
-        want.ddpg.std_schedule = StdSchedule::Linear { initial: 1.0, final_std: 0.1, duration: 2_000_000 };
+        want.ddpg.std_schedule = StdSchedule::Linear {
+            initial: 1.0,
+            final_std: 0.1,
+            duration: 2_000_000,
+        };
         assert_eq!(merl(&humanoid), &want);
         assert_eq!(humanoid.run, config.run);
-        assert_eq!(get(&humanoid_run, "env.task").as_str(), Some("dmc/humanoid-walk"));
+        assert_eq!(
+            get(&humanoid_run, "env.task").as_str(),
+            Some("dmc/humanoid-walk")
+        );
         for key in ["env.wrappers", "env.dmc", "actor", "replay", "eval"] {
-            assert_eq!(get(&humanoid_run, key), get(&run, key), "drqv2-humanoid [{key}]");
+            assert_eq!(
+                get(&humanoid_run, key),
+                get(&run, key),
+                "drqv2-humanoid [{key}]"
+            );
         }
     }
 
@@ -927,18 +1161,36 @@ mod tests {
     fn ddpg_state_is_plain_and_its_layernorm_variant_is_named() {
         let (plain, plain_run) = deploy("ddpg-state-dmc");
         let ddpg = merl(&plain);
-        assert_eq!(ddpg.network.modalities, vec![Modality::Proprio, Modality::State]);
-        assert_eq!(ddpg.network.fusion.architecture, FusionArchitecture::None, "state → MLP, no fusion");
+        assert_eq!(
+            ddpg.network.modalities,
+            vec![Modality::Proprio, Modality::State]
+        );
+        assert_eq!(
+            ddpg.network.fusion.architecture,
+            FusionArchitecture::None,
+            "state → MLP, no fusion"
+        );
         assert!(!ddpg.network.mlp.layer_norm, "no LayerNorm");
-        assert_eq!(ddpg.network.vector_encoder.kind, mmrl_shared::nets::VectorEncoderKind::Identity);
+        assert_eq!(
+            ddpg.network.vector_encoder.kind,
+            mmrl_shared::nets::VectorEncoderKind::Identity
+        );
         assert_eq!(ddpg.ddpg.std_schedule, StdSchedule::Fixed { std: 0.2 });
         let (ln, ln_run) = deploy("ddpg-state-ln-dmc");
         let mut want = ddpg.clone();
         want.network.mlp.layer_norm = true;
-        assert_eq!(merl(&ln), &want, "Appendix E: the same baseline with LayerNorm MLPs");
+        assert_eq!(
+            merl(&ln),
+            &want,
+            "Appendix E: the same baseline with LayerNorm MLPs"
+        );
         assert_eq!(ln.run, plain.run);
         for key in ["run", "env", "actor", "replay", "eval"] {
-            assert_eq!(get(&ln_run, key), get(&plain_run, key), "ddpg-state-ln-dmc [{key}]");
+            assert_eq!(
+                get(&ln_run, key),
+                get(&plain_run, key),
+                "ddpg-state-ln-dmc [{key}]"
+            );
         }
     }
 
@@ -957,18 +1209,39 @@ mod tests {
                 }
                 let text = std::fs::read_to_string(&path).unwrap();
                 let table: toml::Table = toml::from_str(&text).unwrap();
-                let learner = if dir.ends_with("deploy/configs") { table.get("learner").cloned() } else { Some(toml::Value::Table(table)) };
+                let learner = if dir.ends_with("deploy/configs") {
+                    table.get("learner").cloned()
+                } else {
+                    Some(toml::Value::Table(table))
+                };
                 let Some(learner) = learner else { continue };
-                let config = LearnerConfig::from_toml(&toml::to_string(&learner).unwrap()).unwrap_or_else(|e| panic!("{name}: {e}"));
+                let config = LearnerConfig::from_toml(&toml::to_string(&learner).unwrap())
+                    .unwrap_or_else(|e| panic!("{name}: {e}"));
                 if let AgentConfig::Merl(merl) = &config.agent {
-                    assert_eq!(merl.ddpg.std_schedule, StdSchedule::Fixed { std: 0.2 }, "{}", path.display());
+                    assert_eq!(
+                        merl.ddpg.std_schedule,
+                        StdSchedule::Fixed { std: 0.2 },
+                        "{}",
+                        path.display()
+                    );
                     assert_eq!(merl.ddpg.std_clip, 0.3, "{}", path.display());
                     checked.push(name);
                 }
             }
         }
-        for name in ["merl-cartpole-cpu", "merl-reach-duplo", "merl-reach-duplo-cpu", "merl-jaco", "merl", "merl-cpu", "ddpg-state-dmc"] {
-            assert!(checked.iter().any(|c| c == name), "{name} not checked: {checked:?}");
+        for name in [
+            "merl-cartpole-cpu",
+            "merl-reach-duplo",
+            "merl-reach-duplo-cpu",
+            "merl-jaco",
+            "merl",
+            "merl-cpu",
+            "ddpg-state-dmc",
+        ] {
+            assert!(
+                checked.iter().any(|c| c == name),
+                "{name} not checked: {checked:?}"
+            );
         }
     }
 }

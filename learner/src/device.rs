@@ -20,16 +20,33 @@ impl DeviceReport {
     /// Asks libtorch (and, for the names, `nvidia-smi`).
     pub fn probe() -> Self {
         let cuda_available = tch::Cuda::is_available();
-        let device_count = if cuda_available { usize::try_from(tch::Cuda::device_count()).unwrap_or(0) } else { 0 };
+        let device_count = if cuda_available {
+            usize::try_from(tch::Cuda::device_count()).unwrap_or(0)
+        } else {
+            0
+        };
         // Names only where there are devices to name (no `nvidia-smi` run on a CPU host).
-        let listed = if device_count > 0 { gpu_names() } else { Vec::new() };
-        let names = (0..device_count).map(|i| listed.get(i).cloned().unwrap_or_else(|| "unknown".into())).collect();
-        DeviceReport { cuda_available, device_count, names }
+        let listed = if device_count > 0 {
+            gpu_names()
+        } else {
+            Vec::new()
+        };
+        let names = (0..device_count)
+            .map(|i| listed.get(i).cloned().unwrap_or_else(|| "unknown".into()))
+            .collect();
+        DeviceReport {
+            cuda_available,
+            device_count,
+            names,
+        }
     }
 
     /// One line per fact, `key=value`, as `mmrl-learner probe` prints it.
     pub fn to_lines(&self) -> String {
-        let mut text = format!("cuda_available={}\ndevice_count={}\n", self.cuda_available, self.device_count);
+        let mut text = format!(
+            "cuda_available={}\ndevice_count={}\n",
+            self.cuda_available, self.device_count
+        );
         for (i, name) in self.names.iter().enumerate() {
             text.push_str(&format!("device.{i}={name}\n"));
         }
@@ -40,7 +57,10 @@ impl DeviceReport {
     pub fn describe(&self, device: tch::Device) -> String {
         match device {
             tch::Device::Cuda(i) => {
-                format!("cuda:{i} ({})", self.names.get(i).map_or("unknown", String::as_str))
+                format!(
+                    "cuda:{i} ({})",
+                    self.names.get(i).map_or("unknown", String::as_str)
+                )
             }
             _ => "cpu".into(),
         }
@@ -54,7 +74,12 @@ fn gpu_names() -> Vec<String> {
         .output()
         .ok()
         .filter(|out| out.status.success())
-        .map(|out| String::from_utf8_lossy(&out.stdout).lines().map(|l| l.trim().to_string()).collect())
+        .map(|out| {
+            String::from_utf8_lossy(&out.stdout)
+                .lines()
+                .map(|l| l.trim().to_string())
+                .collect()
+        })
         .unwrap_or_default()
 }
 
@@ -85,7 +110,9 @@ pub fn resolve(run: &RunConfig, report: &DeviceReport) -> Result<tch::Device, Co
 /// seconds. MERL / SAC: batch ≥ 256 and 1024-wide MLPs; CoRAL: 32 × 32 sub-sequences.
 pub fn gpu_sized(agent: &AgentConfig) -> bool {
     match agent {
-        AgentConfig::Merl(merl) => merl.ddpg.batch_size >= 256 && merl.network.mlp.hidden_dim >= 1024,
+        AgentConfig::Merl(merl) => {
+            merl.ddpg.batch_size >= 256 && merl.network.mlp.hidden_dim >= 1024
+        }
         AgentConfig::SacState(sac) => sac.batch_size >= 256 && sac.mlp.hidden_dim >= 1024,
         AgentConfig::Coral(coral) => coral.batch_size >= 32 && coral.sequence_len >= 32,
     }
@@ -96,9 +123,14 @@ pub fn gpu_sized(agent: &AgentConfig) -> bool {
 /// lacks is refused).
 pub fn parse_device(name: &str) -> Result<tch::Device, ConfigError> {
     let name = if name == "cuda" { "cuda:0" } else { name };
-    let run = RunConfig { device: name.to_string(), ..Default::default() };
+    let run = RunConfig {
+        device: name.to_string(),
+        ..Default::default()
+    };
     match run.tch_device_named()? {
-        None => Err(ConfigError::Invalid(format!("--device {name:?}: use cpu or cuda:N"))),
+        None => Err(ConfigError::Invalid(format!(
+            "--device {name:?}: use cpu or cuda:N"
+        ))),
         Some(_) => resolve(&run, &DeviceReport::probe()),
     }
 }
@@ -116,18 +148,50 @@ mod tests {
     use super::*;
 
     fn cpu_host() -> DeviceReport {
-        DeviceReport { cuda_available: false, device_count: 0, names: vec![] }
+        DeviceReport {
+            cuda_available: false,
+            device_count: 0,
+            names: vec![],
+        }
     }
 
     #[test]
     fn cuda_on_a_host_without_it_is_refused_naming_the_key() {
-        let run = RunConfig { device: "cuda:0".into(), ..Default::default() };
+        let run = RunConfig {
+            device: "cuda:0".into(),
+            ..Default::default()
+        };
         let err = resolve(&run, &cpu_host()).unwrap_err().to_string();
-        assert!(err.contains("learner.run.device") && err.contains("no CUDA device"), "{err}");
-        let gpu = DeviceReport { cuda_available: true, device_count: 1, names: vec!["H200".into()] };
-        let run = RunConfig { device: "cuda:1".into(), ..Default::default() };
-        assert!(resolve(&run, &gpu).unwrap_err().to_string().contains("1 device(s)"));
-        assert_eq!(resolve(&RunConfig { device: "cuda:0".into(), ..Default::default() }, &gpu).unwrap(), tch::Device::Cuda(0));
+        assert!(
+            err.contains("learner.run.device") && err.contains("no CUDA device"),
+            "{err}"
+        );
+        let gpu = DeviceReport {
+            cuda_available: true,
+            device_count: 1,
+            names: vec!["H200".into()],
+        };
+        let run = RunConfig {
+            device: "cuda:1".into(),
+            ..Default::default()
+        };
+        assert!(
+            resolve(&run, &gpu)
+                .unwrap_err()
+                .to_string()
+                .contains("1 device(s)")
+        );
+        assert_eq!(
+            resolve(
+                &RunConfig {
+                    device: "cuda:0".into(),
+                    ..Default::default()
+                },
+                &gpu
+            )
+            .unwrap(),
+            tch::Device::Cuda(0)
+        );
         assert_eq!(gpu.describe(tch::Device::Cuda(0)), "cuda:0 (H200)");
     }
 
@@ -136,9 +200,23 @@ mod tests {
         let run = RunConfig::default();
         assert_eq!(run.device, "auto");
         assert_eq!(resolve(&run, &cpu_host()).unwrap(), tch::Device::Cpu);
-        let gpu = DeviceReport { cuda_available: true, device_count: 2, names: vec![] };
+        let gpu = DeviceReport {
+            cuda_available: true,
+            device_count: 2,
+            names: vec![],
+        };
         assert_eq!(resolve(&run, &gpu).unwrap(), tch::Device::Cuda(0));
-        assert_eq!(resolve(&RunConfig { device: "cpu".into(), ..run }, &gpu).unwrap(), tch::Device::Cpu);
+        assert_eq!(
+            resolve(
+                &RunConfig {
+                    device: "cpu".into(),
+                    ..run
+                },
+                &gpu
+            )
+            .unwrap(),
+            tch::Device::Cpu
+        );
         assert_eq!(cpu_host().describe(tch::Device::Cpu), "cpu");
     }
 
@@ -146,7 +224,11 @@ mod tests {
     fn this_host_probes_cleanly() {
         let report = DeviceReport::probe();
         assert_eq!(report.names.len(), report.device_count);
-        assert!(report.to_lines().starts_with(&format!("cuda_available={}", report.cuda_available)));
+        assert!(
+            report
+                .to_lines()
+                .starts_with(&format!("cuda_available={}", report.cuda_available))
+        );
         if !report.cuda_available {
             assert_eq!(report.device_count, 0);
         }
@@ -157,7 +239,12 @@ mod tests {
         assert_eq!(parse_device("cpu").unwrap(), tch::Device::Cpu);
         assert!(parse_device("auto").is_err() && parse_device("tpu").is_err());
         if !tch::Cuda::is_available() {
-            assert!(parse_device("cuda").unwrap_err().to_string().contains("no CUDA device"));
+            assert!(
+                parse_device("cuda")
+                    .unwrap_err()
+                    .to_string()
+                    .contains("no CUDA device")
+            );
         }
     }
 

@@ -16,11 +16,11 @@ use mmrl_learner::batch::BatchSpec;
 use mmrl_learner::config::{AgentConfig, LearnerConfig};
 use mmrl_learner::coral::CoralAgent;
 use mmrl_learner::device::DeviceReport;
-use mmrl_learner::sequences::{MovingTargetTask, SequenceSource, SequenceSpec};
 use mmrl_learner::merl::MerlAgent;
 use mmrl_learner::replay_client::{self, BatchSource, ReplaySource, WeightsVersion};
 use mmrl_learner::run::{checkpoint_dir, train};
 use mmrl_learner::sac::SacAgent;
+use mmrl_learner::sequences::{MovingTargetTask, SequenceSource, SequenceSpec};
 use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
 use mmrl_shared::ipc::{RunIpc, RunLimits};
 use mmrl_shared::nets::ObsDims;
@@ -107,8 +107,16 @@ fn export_policy(config: &Path, spec: &Path, checkpoint: &Path, out: &Path) -> a
     let config = LearnerConfig::from_file(config).context("reading the learner config")?;
     let spec = read_spec(spec)?;
     let dims = ObsDims::from_spec(&spec);
-    let mut agent = build_agent(&config.agent, &dims, i64::from(spec.frame_stack), tch::Device::Cpu, config.run.seed)?;
-    agent.load(checkpoint).with_context(|| format!("loading the checkpoint {}", checkpoint.display()))?;
+    let mut agent = build_agent(
+        &config.agent,
+        &dims,
+        i64::from(spec.frame_stack),
+        tch::Device::Cpu,
+        config.run.seed,
+    )?;
+    agent
+        .load(checkpoint)
+        .with_context(|| format!("loading the checkpoint {}", checkpoint.display()))?;
     // The run's env steps at the checkpoint (state.json), for the evaluation's frame axis.
     let state = std::fs::read_to_string(checkpoint.join("state.json")).unwrap_or_default();
     let env_steps = serde_json::from_str::<serde_json::Value>(&state)
@@ -147,12 +155,23 @@ fn build_agent(
     seed: u64,
 ) -> anyhow::Result<Box<dyn Agent>> {
     Ok(match config {
-        AgentConfig::Merl(merl) => Box::new(MerlAgent::new(merl, dims, device, seed).context("building the MERL agent")?),
-        AgentConfig::SacState(sac) => Box::new(SacAgent::new(sac, dims, device, seed).context("building the SAC agent")?),
+        AgentConfig::Merl(merl) => {
+            Box::new(MerlAgent::new(merl, dims, device, seed).context("building the MERL agent")?)
+        }
+        AgentConfig::SacState(sac) => {
+            Box::new(SacAgent::new(sac, dims, device, seed).context("building the SAC agent")?)
+        }
         AgentConfig::Coral(coral) => {
             // The RSSM takes single frames (the replay's sequences carry no stacks).
-            let frame = ObsDims { image: dims.image.map(|(stacked, h, w)| (stacked / frame_stack.max(1), h, w)), ..*dims };
-            Box::new(CoralAgent::new(coral, &frame, device, seed).context("building the CoRAL agent")?)
+            let frame = ObsDims {
+                image: dims
+                    .image
+                    .map(|(stacked, h, w)| (stacked / frame_stack.max(1), h, w)),
+                ..*dims
+            };
+            Box::new(
+                CoralAgent::new(coral, &frame, device, seed).context("building the CoRAL agent")?,
+            )
         }
     })
 }
@@ -181,12 +200,18 @@ fn resume(agent: &mut dyn Agent, dir: &Path) -> anyhow::Result<()> {
         tracing::warn!(dir = %dir.display(), "no learner checkpoint to resume from; starting afresh");
         return Ok(());
     }
-    bail!("no usable learner checkpoint in {}: {}", dir.display(), refused.join("; "))
+    bail!(
+        "no usable learner checkpoint in {}: {}",
+        dir.display(),
+        refused.join("; ")
+    )
 }
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
@@ -195,9 +220,17 @@ fn main() -> anyhow::Result<()> {
             print!("{}", DeviceReport::probe().to_lines());
             return Ok(());
         }
-        Some(Command::ExportPolicy { config, spec, checkpoint, out }) => return export_policy(config, spec, checkpoint, out),
+        Some(Command::ExportPolicy {
+            config,
+            spec,
+            checkpoint,
+            out,
+        }) => return export_policy(config, spec, checkpoint, out),
         Some(Command::ConfigSchema) => {
-            println!("{}", serde_json::json!({ "learner": schemars::schema_for!(LearnerConfig) }));
+            println!(
+                "{}",
+                serde_json::json!({ "learner": schemars::schema_for!(LearnerConfig) })
+            );
             return Ok(());
         }
         None => {}
@@ -218,14 +251,24 @@ fn main() -> anyhow::Result<()> {
         if let Some(spec_path) = &cli.spec {
             let spec = read_spec(spec_path)?;
             let dims = ObsDims::from_spec(&spec);
-            build_agent(&config.agent, &dims, i64::from(spec.frame_stack), tch::Device::Cpu, config.run.seed)?;
+            build_agent(
+                &config.agent,
+                &dims,
+                i64::from(spec.frame_stack),
+                tch::Device::Cpu,
+                config.run.seed,
+            )?;
         }
         if let Some(path) = &cli.resolved {
-            std::fs::write(path, toml::to_string(&config)?).with_context(|| format!("writing {}", path.display()))?;
+            std::fs::write(path, toml::to_string(&config)?)
+                .with_context(|| format!("writing {}", path.display()))?;
         }
         // The launcher prints these lines on the console and in summary.txt.
         println!("learner device: {}", report.describe(device));
-        if device == tch::Device::Cpu && config.run.device == "auto" && mmrl_learner::device::gpu_sized(&config.agent) {
+        if device == tch::Device::Cpu
+            && config.run.device == "auto"
+            && mmrl_learner::device::gpu_sized(&config.agent)
+        {
             println!(
                 "warning: learner.run.device = \"auto\" resolved to the CPU, but this agent has the papers' \
                  GPU sizes: one update will take seconds (use a CPU preset, or a host where \
@@ -236,59 +279,123 @@ fn main() -> anyhow::Result<()> {
     }
     std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let resolved = toml::to_string(&config).context("serialising the resolved config")?;
-    std::fs::write(run_dir.join("learner-config.toml"), resolved).context("writing learner-config.toml")?;
+    std::fs::write(run_dir.join("learner-config.toml"), resolved)
+        .context("writing learner-config.toml")?;
     mmrl_shared::signals::install();
     let (batch, n_step, gamma, modalities) = match &config.agent {
-        AgentConfig::Merl(m) => (m.ddpg.batch_size, m.ddpg.n_step, m.ddpg.gamma, m.network.modalities.clone()),
+        AgentConfig::Merl(m) => (
+            m.ddpg.batch_size,
+            m.ddpg.n_step,
+            m.ddpg.gamma,
+            m.network.modalities.clone(),
+        ),
         AgentConfig::SacState(s) => (s.batch_size, s.n_step, s.gamma, s.modalities.clone()),
-        AgentConfig::Coral(c) => (c.batch_size, 1, c.sac.gamma, c.network.observed_modalities()),
+        AgentConfig::Coral(c) => (
+            c.batch_size,
+            1,
+            c.sac.gamma,
+            c.network.observed_modalities(),
+        ),
     };
 
     // Weights go out through replay_client::publish_weights only.
-    let (mut source, mut agent, env_hash, publisher): (Box<dyn BatchSource>, Box<dyn Agent>, u64, _) =
-        if cli.synthetic && matches!(config.agent, AgentConfig::Coral(_)) {
-            let task = MovingTargetTask::default();
-            let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
-            let len = agent.sequence_len().unwrap_or(2) as i64;
-            (Box::new(SequenceSource::new(task, 256, 64, batch as i64, len, config.run.seed)), agent, 0, None)
-        } else if cli.synthetic {
-            let task = DrawnTargetTask::default();
-            let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
-            (Box::new(SyntheticSource::new(task, 8192, batch as i64, config.run.seed as i64)), agent, 0, None)
-        } else {
-            let (Some(run_id), Some(spec_path)) = (&cli.run_id, &cli.spec) else {
-                bail!("give --run-id and --spec to train from a replay server, or --synthetic");
-            };
-            let spec = read_spec(spec_path)?;
-            let dims = ObsDims::from_spec(&spec);
-            let agent = build_agent(&config.agent, &dims, i64::from(spec.frame_stack), device, config.run.seed)?;
-            let limits = RunLimits { actors: cli.actors, evaluators: cli.evaluators };
-            let ipc = RunIpc::join(run_id, "learner", limits).context("joining the run")?;
-            let parameters = agent.actor_weights()?.len();
-            let publisher =
-                replay_client::weights_publisher(&ipc, parameters).context("opening the weights publisher")?;
-            let sequence_spec = agent.sequence_len().map(|len| SequenceSpec {
-                batch,
+    let (mut source, mut agent, env_hash, publisher): (
+        Box<dyn BatchSource>,
+        Box<dyn Agent>,
+        u64,
+        _,
+    ) = if cli.synthetic && matches!(config.agent, AgentConfig::Coral(_)) {
+        let task = MovingTargetTask::default();
+        let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
+        let len = agent.sequence_len().unwrap_or(2) as i64;
+        (
+            Box::new(SequenceSource::new(
+                task,
+                256,
+                64,
+                batch as i64,
                 len,
-                dims: ObsDims { image: dims.image.map(|(_, h, w)| (i64::from(spec.image_channels), h, w)), ..dims },
-                modalities: modalities.clone(),
-                layout_hash: spec.layout_hash,
-            });
-            let batch_spec = BatchSpec { batch, dims, modalities, layout_hash: spec.layout_hash };
-            let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
-            let mut source = ReplaySource::connect(ipc, &spec, batch_spec, n_step, gamma, timeout, config.run.prefetch)
-                .context("connecting to the replay server")?
-                .with_stop(mmrl_shared::signals::flag())
-                .with_pinned_memory(device.is_cuda());
-            let sequences = sequence_spec.is_some();
-            if let Some(sequence_spec) = sequence_spec {
-                source = source.with_sequences(sequence_spec);
-            }
-            // The first requests go out now, while the weights are published and the
-            // checkpoint (if any) is read.
-            source.prefetch(sequences).context("starting the sampler")?;
-            (Box::new(source), agent, spec.layout_hash, Some(publisher))
+                config.run.seed,
+            )),
+            agent,
+            0,
+            None,
+        )
+    } else if cli.synthetic {
+        let task = DrawnTargetTask::default();
+        let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
+        (
+            Box::new(SyntheticSource::new(
+                task,
+                8192,
+                batch as i64,
+                config.run.seed as i64,
+            )),
+            agent,
+            0,
+            None,
+        )
+    } else {
+        let (Some(run_id), Some(spec_path)) = (&cli.run_id, &cli.spec) else {
+            bail!("give --run-id and --spec to train from a replay server, or --synthetic");
         };
+        let spec = read_spec(spec_path)?;
+        let dims = ObsDims::from_spec(&spec);
+        let agent = build_agent(
+            &config.agent,
+            &dims,
+            i64::from(spec.frame_stack),
+            device,
+            config.run.seed,
+        )?;
+        let limits = RunLimits {
+            actors: cli.actors,
+            evaluators: cli.evaluators,
+        };
+        let ipc = RunIpc::join(run_id, "learner", limits).context("joining the run")?;
+        let parameters = agent.actor_weights()?.len();
+        let publisher = replay_client::weights_publisher(&ipc, parameters)
+            .context("opening the weights publisher")?;
+        let sequence_spec = agent.sequence_len().map(|len| SequenceSpec {
+            batch,
+            len,
+            dims: ObsDims {
+                image: dims
+                    .image
+                    .map(|(_, h, w)| (i64::from(spec.image_channels), h, w)),
+                ..dims
+            },
+            modalities: modalities.clone(),
+            layout_hash: spec.layout_hash,
+        });
+        let batch_spec = BatchSpec {
+            batch,
+            dims,
+            modalities,
+            layout_hash: spec.layout_hash,
+        };
+        let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
+        let mut source = ReplaySource::connect(
+            ipc,
+            &spec,
+            batch_spec,
+            n_step,
+            gamma,
+            timeout,
+            config.run.prefetch,
+        )
+        .context("connecting to the replay server")?
+        .with_stop(mmrl_shared::signals::flag())
+        .with_pinned_memory(device.is_cuda());
+        let sequences = sequence_spec.is_some();
+        if let Some(sequence_spec) = sequence_spec {
+            source = source.with_sequences(sequence_spec);
+        }
+        // The first requests go out now, while the weights are published and the
+        // checkpoint (if any) is read.
+        source.prefetch(sequences).context("starting the sampler")?;
+        (Box::new(source), agent, spec.layout_hash, Some(publisher))
+    };
     if cli.resume {
         resume(agent.as_mut(), &checkpoint_dir(run_dir))?;
     }
@@ -297,8 +404,16 @@ fn main() -> anyhow::Result<()> {
         None => Ok(()),
     };
     tracing::info!(device = %report.describe(device), prefetch = config.run.prefetch, parameters = agent.actor_weights()?.len(), "learner starting");
-    let summary = train(agent.as_mut(), source.as_mut(), &mut publish, &config.run, env_hash, run_dir, mmrl_shared::signals::flag())
-        .context("training")?;
+    let summary = train(
+        agent.as_mut(),
+        source.as_mut(),
+        &mut publish,
+        &config.run,
+        env_hash,
+        run_dir,
+        mmrl_shared::signals::flag(),
+    )
+    .context("training")?;
     tracing::info!(
         updates = summary.updates,
         published = summary.published,

@@ -28,8 +28,8 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::agent::{
-    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars, update_seed,
-    write_checkpoint,
+    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
+    update_seed, write_checkpoint,
 };
 use crate::batch::Batch;
 use crate::config::MerlConfig;
@@ -46,7 +46,12 @@ pub struct TwinQ {
 
 impl TwinQ {
     /// Two MLPs `q1`, `q2` on `[latent, action]` under `path`.
-    pub fn new(path: &tch::nn::Path<'_>, mlp: &nets::MlpConfig, latent: i64, action: i64) -> Result<Self, AgentError> {
+    pub fn new(
+        path: &tch::nn::Path<'_>,
+        mlp: &nets::MlpConfig,
+        latent: i64,
+        action: i64,
+    ) -> Result<Self, AgentError> {
         Ok(TwinQ {
             q1: Mlp::new(&(path / "q1"), mlp, latent + action, 1)?,
             q2: Mlp::new(&(path / "q2"), mlp, latent + action, 1)?,
@@ -56,7 +61,10 @@ impl TwinQ {
     /// `(Q1, Q2)`, each `[B]`.
     pub fn forward(&self, latent: &Tensor, action: &Tensor) -> (Tensor, Tensor) {
         let input = Tensor::cat(&[latent, action], 1);
-        (self.q1.forward(&input).squeeze_dim(1), self.q2.forward(&input).squeeze_dim(1))
+        (
+            self.q1.forward(&input).squeeze_dim(1),
+            self.q2.forward(&input).squeeze_dim(1),
+        )
     }
 }
 
@@ -101,16 +109,26 @@ pub fn noisy_action(mean: &Tensor, std: f64, clip: f64) -> Tensor {
 }
 
 fn named(vs: &VarStore, keep: impl Fn(&str) -> bool) -> Vec<(String, Tensor)> {
-    nets::sorted_variables(vs).into_iter().filter(|(name, _)| keep(name)).collect()
+    nets::sorted_variables(vs)
+        .into_iter()
+        .filter(|(name, _)| keep(name))
+        .collect()
 }
 
 fn is_encoder(name: &str) -> bool {
-    ["image_encoder.", "proprio_encoder.", "state_encoder."].iter().any(|p| name.starts_with(p))
+    ["image_encoder.", "proprio_encoder.", "state_encoder."]
+        .iter()
+        .any(|p| name.starts_with(p))
 }
 
 impl MerlAgent {
     /// Builds the networks for `dims` on `device`, initialised from `seed`.
-    pub fn new(config: &MerlConfig, dims: &ObsDims, device: Device, seed: u64) -> Result<Self, AgentError> {
+    pub fn new(
+        config: &MerlConfig,
+        dims: &ObsDims,
+        device: Device,
+        seed: u64,
+    ) -> Result<Self, AgentError> {
         tch::manual_seed(update_seed(seed, u64::MAX) & 0x7fff_ffff);
         let network = &config.network;
         let policy_vs = VarStore::new(device);
@@ -120,14 +138,24 @@ impl MerlAgent {
         let target_vs = VarStore::new(device);
         let decoupled = network.fusion.architecture == FusionArchitecture::Decoupled;
         let critic_latent = if decoupled {
-            Some(Latent::new(&(critic_vs.root() / "critic_fusion"), &network.fusion, &feature_dims)?)
+            Some(Latent::new(
+                &(critic_vs.root() / "critic_fusion"),
+                &network.fusion,
+                &feature_dims,
+            )?)
         } else {
             None
         };
-        let latent_dim = critic_latent.as_ref().map_or(policy.latent.output_dim(), Latent::output_dim);
+        let latent_dim = critic_latent
+            .as_ref()
+            .map_or(policy.latent.output_dim(), Latent::output_dim);
         let critic = TwinQ::new(&critic_vs.root(), &network.mlp, latent_dim, dims.action)?;
         let target_latent = if decoupled && config.ddpg.target_includes_fusion {
-            Some(Latent::new(&(target_vs.root() / "critic_fusion"), &network.fusion, &feature_dims)?)
+            Some(Latent::new(
+                &(target_vs.root() / "critic_fusion"),
+                &network.fusion,
+                &feature_dims,
+            )?)
         } else {
             None
         };
@@ -136,14 +164,28 @@ impl MerlAgent {
         // The target store is the critic's or a subset of it (no fusion): copy by name.
         target_vs.copy(&critic_vs)?;
         let shared = network.fusion.architecture == FusionArchitecture::Shared;
-        let mut critic_params =
-            named(&policy_vs, |name| is_encoder(name) || (shared && name.starts_with("fusion.")));
+        let mut critic_params = named(&policy_vs, |name| {
+            is_encoder(name) || (shared && name.starts_with("fusion."))
+        });
         critic_params.extend(nets::sorted_variables(&critic_vs));
-        let actor_params =
-            named(&policy_vs, |name| name.starts_with("actor.") || name.starts_with("actor_fusion."));
+        let actor_params = named(&policy_vs, |name| {
+            name.starts_with("actor.") || name.starts_with("actor_fusion.")
+        });
         let optim = &config.optim;
-        let critic_opt = Adam::new(critic_params, optim.critic_lr, optim.beta1, optim.beta2, optim.eps);
-        let actor_opt = Adam::new(actor_params, optim.actor_lr, optim.beta1, optim.beta2, optim.eps);
+        let critic_opt = Adam::new(
+            critic_params,
+            optim.critic_lr,
+            optim.beta1,
+            optim.beta2,
+            optim.eps,
+        );
+        let actor_opt = Adam::new(
+            actor_params,
+            optim.actor_lr,
+            optim.beta1,
+            optim.beta2,
+            optim.eps,
+        );
         Ok(MerlAgent {
             config: config.clone(),
             device,
@@ -210,15 +252,26 @@ impl MerlAgent {
 
     fn augmented(&self, obs: &ObsTensors) -> ObsTensors {
         let pad = self.config.augmentation.pad;
-        obs.with_image(obs.image.as_ref().map(|image| augment::random_shift(image, pad)))
+        obs.with_image(
+            obs.image
+                .as_ref()
+                .map(|image| augment::random_shift(image, pad)),
+        )
     }
 
     /// The n-step TD target `y = R + D · min(Q̄1, Q̄2)(r̄_{t+n}, a_{t+n})`, with
     /// `a_{t+n} = π(r^a_{t+n}) + clipped noise`, on encoded next features.
-    pub fn td_target(&self, next_features: &[Tensor], reward: &Tensor, discount: &Tensor) -> Tensor {
+    pub fn td_target(
+        &self,
+        next_features: &[Tensor],
+        reward: &Tensor,
+        discount: &Tensor,
+    ) -> Tensor {
         tch::no_grad(|| {
             let next_action = self.noisy(&self.policy.actor_mean(next_features));
-            let (q1, q2) = self.target.forward(&self.target_latent(next_features), &next_action);
+            let (q1, q2) = self
+                .target
+                .forward(&self.target_latent(next_features), &next_action);
             reward + discount * q1.minimum(&q2)
         })
     }
@@ -231,7 +284,9 @@ impl MerlAgent {
         let features = self.policy.encoders.forward(&obs)?;
         let next_features = tch::no_grad(|| self.policy.encoders.forward(&next_obs))?;
         let target = self.td_target(&next_features, &batch.reward, &batch.discount);
-        let (q1, q2) = self.critic.forward(&self.critic_latent(&features), &batch.action);
+        let (q1, q2) = self
+            .critic
+            .forward(&self.critic_latent(&features), &batch.action);
         let loss = q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
         self.critic_opt.zero_grad();
         loss.backward();
@@ -302,7 +357,8 @@ impl Agent for MerlAgent {
         self.check_batch(batch)?;
         tch::manual_seed(update_seed(self.seed, self.updates));
         let batch = batch.to_device(self.device);
-        let ([critic_loss, q1, q2, target_q, critic_grad], features) = self.update_critic(&batch)?;
+        let ([critic_loss, q1, q2, target_q, critic_grad], features) =
+            self.update_critic(&batch)?;
         self.soft_update_target();
         let [actor_loss, actor_grad] = self.update_actor(&features);
         self.updates += 1;
@@ -314,7 +370,10 @@ impl Agent for MerlAgent {
             ("target_q_mean", target_q),
             ("critic_grad_norm", critic_grad),
             ("actor_grad_norm", actor_grad),
-            ("reward_mean", batch.reward.mean(Kind::Float).double_value(&[])),
+            (
+                "reward_mean",
+                batch.reward.mean(Kind::Float).double_value(&[]),
+            ),
             ("std", self.std()),
         ])
     }
@@ -355,7 +414,10 @@ impl Agent for MerlAgent {
             updates: self.updates,
             env_steps: self.env_steps,
             seed: self.seed,
-            optimiser_steps: vec![("critic".into(), self.critic_opt.step), ("actor".into(), self.actor_opt.step)],
+            optimiser_steps: vec![
+                ("critic".into(), self.critic_opt.step),
+                ("actor".into(), self.actor_opt.step),
+            ],
             actor_layout_hash: self.actor_layout_hash(),
         };
         write_checkpoint(dir, &self.all_tensors(), &state)
@@ -363,7 +425,10 @@ impl Agent for MerlAgent {
 
     fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
         let (tensors, state) = read_checkpoint(dir)?;
-        let fail = |message: String| AgentError::Checkpoint { path: dir.display().to_string(), message };
+        let fail = |message: String| AgentError::Checkpoint {
+            path: dir.display().to_string(),
+            message,
+        };
         if state.agent != "merl" || state.actor_layout_hash != self.actor_layout_hash() {
             return Err(fail(format!(
                 "written by agent {:?} with actor layout {:#018x}; this is merl with {:#018x}",
@@ -375,11 +440,21 @@ impl Agent for MerlAgent {
         restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
         restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
         restore_vars(dir, &self.target_vs, "target/", &tensors)?;
-        let step = |name: &str| state.optimiser_steps.iter().find(|(n, _)| n == name).map(|(_, s)| *s);
+        let step = |name: &str| {
+            state
+                .optimiser_steps
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, s)| *s)
+        };
         let critic_step = step("critic").ok_or_else(|| fail("no critic optimiser step".into()))?;
         let actor_step = step("actor").ok_or_else(|| fail("no actor optimiser step".into()))?;
-        self.critic_opt.load_state("critic_opt/", &tensors, critic_step).map_err(fail)?;
-        self.actor_opt.load_state("actor_opt/", &tensors, actor_step).map_err(fail)?;
+        self.critic_opt
+            .load_state("critic_opt/", &tensors, critic_step)
+            .map_err(fail)?;
+        self.actor_opt
+            .load_state("actor_opt/", &tensors, actor_step)
+            .map_err(fail)?;
         self.updates = state.updates;
         self.env_steps = state.env_steps;
         self.seed = state.seed;
@@ -395,7 +470,12 @@ mod tests {
     use std::collections::HashMap;
 
     fn dims() -> ObsDims {
-        ObsDims { image: Some((6, 20, 20)), proprio: 5, state: 4, action: 3 }
+        ObsDims {
+            image: Some((6, 20, 20)),
+            proprio: 5,
+            state: 4,
+            action: 3,
+        }
     }
 
     fn small() -> MerlConfig {
@@ -415,12 +495,19 @@ mod tests {
     }
 
     fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
-        vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect()
+        vs.variables()
+            .into_iter()
+            .map(|(k, v)| (k, v.detach().copy()))
+            .collect()
     }
 
     fn changed(before: &HashMap<String, Tensor>, vs: &VarStore) -> Vec<String> {
-        let mut names: Vec<String> =
-            vs.variables().into_iter().filter(|(k, v)| !v.equal(&before[k])).map(|(k, _)| k).collect();
+        let mut names: Vec<String> = vs
+            .variables()
+            .into_iter()
+            .filter(|(k, v)| !v.equal(&before[k]))
+            .map(|(k, _)| k)
+            .collect();
         names.sort();
         names
     }
@@ -442,21 +529,47 @@ mod tests {
         tch::manual_seed(5);
         let (_, features) = agent.update_critic(&batch).unwrap();
         let policy_changed = changed(&policy0, &agent.policy_vs);
-        assert!(policy_changed.iter().any(|n| n.starts_with("image_encoder.")), "{policy_changed:?}");
-        assert!(policy_changed.iter().any(|n| n.starts_with("proprio_encoder.")) || config.network.vector_encoder.kind == VectorEncoderKind::Identity);
         assert!(
-            policy_changed.iter().all(|n| !n.starts_with("actor.") && !n.starts_with("actor_fusion.")),
+            policy_changed
+                .iter()
+                .any(|n| n.starts_with("image_encoder.")),
+            "{policy_changed:?}"
+        );
+        assert!(
+            policy_changed
+                .iter()
+                .any(|n| n.starts_with("proprio_encoder."))
+                || config.network.vector_encoder.kind == VectorEncoderKind::Identity
+        );
+        assert!(
+            policy_changed
+                .iter()
+                .all(|n| !n.starts_with("actor.") && !n.starts_with("actor_fusion.")),
             "critic step changed {policy_changed:?}"
         );
-        assert_eq!(changed(&critic0, &agent.critic_vs).len(), agent.critic_vs.variables().len(), "every critic weight moves");
+        assert_eq!(
+            changed(&critic0, &agent.critic_vs).len(),
+            agent.critic_vs.variables().len(),
+            "every critic weight moves"
+        );
 
         let (policy1, critic1) = (snapshot(&agent.policy_vs), snapshot(&agent.critic_vs));
         agent.update_actor(&features);
         let policy_changed = changed(&policy1, &agent.policy_vs);
         assert!(policy_changed.iter().any(|n| n.starts_with("actor.")));
-        assert!(policy_changed.iter().any(|n| n.starts_with("actor_fusion.")));
-        assert!(policy_changed.iter().all(|n| !is_encoder(n)), "actor step changed encoders: {policy_changed:?}");
-        assert!(changed(&critic1, &agent.critic_vs).is_empty(), "actor step changed the critic");
+        assert!(
+            policy_changed
+                .iter()
+                .any(|n| n.starts_with("actor_fusion."))
+        );
+        assert!(
+            policy_changed.iter().all(|n| !is_encoder(n)),
+            "actor step changed encoders: {policy_changed:?}"
+        );
+        assert!(
+            changed(&critic1, &agent.critic_vs).is_empty(),
+            "actor step changed the critic"
+        );
     }
 
     #[test]
@@ -466,11 +579,18 @@ mod tests {
         let mut agent = agent(&config, 2);
         let (critic_names, actor_names) = agent.optimiser_params();
         assert!(critic_names.iter().any(|n| n.starts_with("fusion.")));
-        assert!(actor_names.iter().all(|n| n.starts_with("actor.")), "{actor_names:?}");
+        assert!(
+            actor_names.iter().all(|n| n.starts_with("actor.")),
+            "{actor_names:?}"
+        );
         let (_, features) = agent.update_critic(&batch(&config, 8)).unwrap();
         let before = snapshot(&agent.policy_vs);
         agent.update_actor(&features);
-        assert!(changed(&before, &agent.policy_vs).iter().all(|n| n.starts_with("actor.")));
+        assert!(
+            changed(&before, &agent.policy_vs)
+                .iter()
+                .all(|n| n.starts_with("actor."))
+        );
     }
 
     #[test]
@@ -485,12 +605,20 @@ mod tests {
         agent.update(&batch(&config, 8)).unwrap();
         let critic = agent.critic_vs.variables();
         for (name, after) in agent.target_vs.variables() {
-            let expected = &target0[&name] * (1.0 - config.ddpg.tau) + &critic[&name] * config.ddpg.tau;
+            let expected =
+                &target0[&name] * (1.0 - config.ddpg.tau) + &critic[&name] * config.ddpg.tau;
             let err = (&after - expected).abs().max().double_value(&[]);
             assert!(err < 1e-6, "{name}: off by {err}");
             assert!(!after.equal(&target0[&name]), "{name} did not move");
         }
-        assert!(!agent.target_vs.variables().keys().any(|n| n.starts_with("critic_fusion")), "MERL: no target fusion");
+        assert!(
+            !agent
+                .target_vs
+                .variables()
+                .keys()
+                .any(|n| n.starts_with("critic_fusion")),
+            "MERL: no target fusion"
+        );
     }
 
     #[test]
@@ -520,7 +648,8 @@ mod tests {
         let reward = Tensor::from_slice(&[1.0f32, 0.5, 0.0]);
         let gamma3 = 0.99f32.powi(3);
         let discount = Tensor::from_slice(&[gamma3, 0.0, 0.5]);
-        let y: Vec<f32> = Vec::try_from(&agent.td_target(&next_features, &reward, &discount)).unwrap();
+        let y: Vec<f32> =
+            Vec::try_from(&agent.td_target(&next_features, &reward, &discount)).unwrap();
         let expected = [1.0 + gamma3 * 2.0, 0.5, 1.0];
         for (got, want) in y.iter().zip(expected) {
             assert!((got - want).abs() < 1e-6, "{y:?} vs {expected:?}");
@@ -533,8 +662,16 @@ mod tests {
         let names = |vs: &VarStore| vs.variables().into_keys().collect::<Vec<_>>();
         // decoupled: actor and critic fusion
         let a = agent(&base, 1);
-        assert!(names(&a.policy_vs).iter().any(|n| n.starts_with("actor_fusion.")));
-        assert!(names(&a.critic_vs).iter().any(|n| n.starts_with("critic_fusion.")));
+        assert!(
+            names(&a.policy_vs)
+                .iter()
+                .any(|n| n.starts_with("actor_fusion."))
+        );
+        assert!(
+            names(&a.critic_vs)
+                .iter()
+                .any(|n| n.starts_with("critic_fusion."))
+        );
         // shared: one fusion in the policy, none in the critic
         let mut shared = base.clone();
         shared.network.fusion.architecture = FusionArchitecture::Shared;
@@ -549,25 +686,46 @@ mod tests {
             .map(|(_, t)| t.numel() as i64)
             .sum::<i64>();
         assert!(critic_fusion > 0);
-        assert_eq!(param_count(&s.policy_vs), param_count(&a.policy_vs), "same fusion, other name");
-        assert_eq!(param_count(&s.critic_vs), param_count(&a.critic_vs) - critic_fusion);
+        assert_eq!(
+            param_count(&s.policy_vs),
+            param_count(&a.policy_vs),
+            "same fusion, other name"
+        );
+        assert_eq!(
+            param_count(&s.critic_vs),
+            param_count(&a.critic_vs) - critic_fusion
+        );
         // d ∈ {64, 128, 256}: per-modality widths d/2, Q input d + A
         for d in [64i64, 128, 256] {
             let mut config = base.clone();
             config.network.fusion.latent_dim = d;
             let agent = agent(&config, 1);
             let policy = agent.policy_vs.variables();
-            assert_eq!(policy["actor_fusion.m0.linear.weight"].size(), vec![d / 2, 288]);
-            assert_eq!(policy["actor_fusion.m1.linear.weight"].size(), vec![d / 2, 5]);
+            assert_eq!(
+                policy["actor_fusion.m0.linear.weight"].size(),
+                vec![d / 2, 288]
+            );
+            assert_eq!(
+                policy["actor_fusion.m1.linear.weight"].size(),
+                vec![d / 2, 5]
+            );
             assert_eq!(policy["actor.fc0.weight"].size(), vec![32, d]);
-            assert_eq!(agent.critic_vs.variables()["q1.fc0.weight"].size(), vec![32, d + 3]);
+            assert_eq!(
+                agent.critic_vs.variables()["q1.fc0.weight"].size(),
+                vec![32, d + 3]
+            );
         }
         // LayerNorm off in fusion and in the MLPs
         let mut no_norm = base.clone();
         no_norm.network.fusion.layer_norm = false;
         no_norm.network.mlp.layer_norm = false;
         let n = agent(&no_norm, 1);
-        assert!(!names(&n.policy_vs).iter().chain(&names(&n.critic_vs)).any(|name| name.contains("norm")));
+        assert!(
+            !names(&n.policy_vs)
+                .iter()
+                .chain(&names(&n.critic_vs))
+                .any(|name| name.contains("norm"))
+        );
         // MLP proprio encoder: two Linears of 256
         let mut mlp = base.clone();
         mlp.network.vector_encoder.kind = VectorEncoderKind::Mlp;
@@ -582,12 +740,22 @@ mod tests {
         state.network.fusion.architecture = FusionArchitecture::None;
         let st = agent(&state, 1);
         assert!(names(&st.policy_vs).iter().all(|n| n.starts_with("actor.")));
-        assert_eq!(st.policy_vs.variables()["actor.fc0.weight"].size(), vec![32, 5 + 4]);
+        assert_eq!(
+            st.policy_vs.variables()["actor.fc0.weight"].size(),
+            vec![32, 5 + 4]
+        );
         let mut image_only = base.clone();
         image_only.network.modalities = vec![Modality::Image];
         let io = agent(&image_only, 1);
-        assert_eq!(io.policy_vs.variables()["actor_fusion.m0.linear.weight"].size(), vec![16, 288]);
-        assert!(!names(&io.policy_vs).iter().any(|n| n.starts_with("proprio")));
+        assert_eq!(
+            io.policy_vs.variables()["actor_fusion.m0.linear.weight"].size(),
+            vec![16, 288]
+        );
+        assert!(
+            !names(&io.policy_vs)
+                .iter()
+                .any(|n| n.starts_with("proprio"))
+        );
         // DrQ-v2's target keeps a fusion copy
         let mut drq = image_only.clone();
         drq.ddpg.target_includes_fusion = true;
@@ -598,12 +766,22 @@ mod tests {
     #[test]
     fn the_paper_network_has_the_paper_size() {
         tch::set_num_threads(1);
-        let dims = ObsDims { image: Some((9, 84, 84)), proprio: 27, state: 0, action: 9 };
+        let dims = ObsDims {
+            image: Some((9, 84, 84)),
+            proprio: 27,
+            state: 0,
+            action: 9,
+        };
         let agent = MerlAgent::new(&MerlConfig::default(), &dims, Device::Cpu, 1).unwrap();
         let encoder = (9 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32);
         let fusion = (39200 * 64 + 64 + 128) + (27 * 64 + 64 + 128);
-        let mlp = |input: i64, output: i64| (input * 1024 + 1024 + 2048) + 4 * (1024 * 1024 + 1024 + 2048) + 1024 * output + output;
-        assert_eq!(param_count(&agent.policy_vs), encoder + fusion + mlp(128, 9));
+        let mlp = |input: i64, output: i64| {
+            (input * 1024 + 1024 + 2048) + 4 * (1024 * 1024 + 1024 + 2048) + 1024 * output + output
+        };
+        assert_eq!(
+            param_count(&agent.policy_vs),
+            encoder + fusion + mlp(128, 9)
+        );
         assert_eq!(param_count(&agent.critic_vs), fusion + 2 * mlp(128 + 9, 1));
         assert_eq!(param_count(&agent.target_vs), 2 * mlp(128 + 9, 1));
     }
@@ -611,10 +789,12 @@ mod tests {
     #[test]
     fn resume_equals_uninterrupted() {
         let config = small();
-        let batches: Vec<Batch> = (0..6).map(|i| {
-            tch::manual_seed(100 + i);
-            batch(&config, 8)
-        }).collect();
+        let batches: Vec<Batch> = (0..6)
+            .map(|i| {
+                tch::manual_seed(100 + i);
+                batch(&config, 8)
+            })
+            .collect();
         let mut straight = agent(&config, 9);
         for b in &batches {
             straight.update(b).unwrap();
@@ -632,7 +812,12 @@ mod tests {
         for b in &batches[3..] {
             resumed.update(b).unwrap();
         }
-        let all = |a: &MerlAgent| a.all_tensors().into_iter().map(|(n, t)| (n, t.detach().copy())).collect::<Vec<_>>();
+        let all = |a: &MerlAgent| {
+            a.all_tensors()
+                .into_iter()
+                .map(|(n, t)| (n, t.detach().copy()))
+                .collect::<Vec<_>>()
+        };
         let (want, got) = (all(&straight), all(&resumed));
         assert_eq!(want.len(), got.len());
         for ((name, w), (name2, g)) in want.iter().zip(&got) {
@@ -644,18 +829,28 @@ mod tests {
         let mut other_config = config.clone();
         other_config.network.fusion.latent_dim = 32;
         let mut other = agent(&other_config, 1);
-        assert!(matches!(other.load(&dir), Err(AgentError::Checkpoint { .. })));
+        assert!(matches!(
+            other.load(&dir),
+            Err(AgentError::Checkpoint { .. })
+        ));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn missing_modalities_and_scheduled_std() {
         let mut config = small();
-        config.ddpg.std_schedule = StdSchedule::Linear { initial: 1.0, final_std: 0.1, duration: 100 };
+        config.ddpg.std_schedule = StdSchedule::Linear {
+            initial: 1.0,
+            final_std: 0.1,
+            duration: 100,
+        };
         let mut agent = agent(&config, 1);
         let mut b = batch(&config, 4);
         b.next_obs.proprio = None;
-        assert!(matches!(agent.update(&b), Err(AgentError::BatchMissing("proprio"))));
+        assert!(matches!(
+            agent.update(&b),
+            Err(AgentError::BatchMissing("proprio"))
+        ));
         let metrics = agent.update(&batch(&config, 4)).unwrap();
         assert_eq!(metrics.iter().find(|(k, _)| *k == "std").unwrap().1, 1.0);
         agent.set_env_steps(100);
@@ -673,18 +868,28 @@ mod tests {
         let mean = Tensor::full([64, 3], 0.99, (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let action = noisy_action(&mean, 1e3, 0.3);
         let values: Vec<f32> = Vec::try_from(&action.detach().flatten(0, -1)).unwrap();
-        assert!(values.iter().all(|v| (-1.0..=1.0).contains(v)), "values stay in [-1, 1]");
+        assert!(
+            values.iter().all(|v| (-1.0..=1.0).contains(v)),
+            "values stay in [-1, 1]"
+        );
         let clamped = values.iter().filter(|&&v| v == 1.0).count();
         assert!(clamped > 20, "noise pushed {clamped} of 192 past 1");
         action.sum(Kind::Float).backward();
         let grad: Vec<f32> = Vec::try_from(&mean.grad().flatten(0, -1)).unwrap();
-        assert!(grad.iter().all(|&g| (g - 1.0).abs() < 1e-6), "straight-through gradient: {grad:?}");
+        assert!(
+            grad.iter().all(|&g| (g - 1.0).abs() < 1e-6),
+            "straight-through gradient: {grad:?}"
+        );
 
         // Through the agent: an actor whose mean sits at 0.99 on every dimension still gets
         // a gradient from the samples pushed past 1 (the actor loss's own noise is random,
         // so the check is on dQ/dμ of the clamped samples alone).
         let agent = agent(&small(), 5);
-        let features = agent.policy.encoders.forward(&batch(&small(), 8).obs).unwrap();
+        let features = agent
+            .policy
+            .encoders
+            .forward(&batch(&small(), 8).obs)
+            .unwrap();
         let features: Vec<Tensor> = features.iter().map(Tensor::detach).collect();
         let latent = tch::no_grad(|| agent.critic_latent(&features));
         let mean = Tensor::full([8, 3], 0.99, (Kind::Float, Device::Cpu)).set_requires_grad(true);
@@ -692,7 +897,10 @@ mod tests {
         let (q1, q2) = agent.critic.forward(&latent, &past);
         q1.minimum(&q2).sum(Kind::Float).backward();
         let norm = mean.grad().abs().sum(Kind::Float).double_value(&[]);
-        assert!(norm > 0.0, "no gradient reaches an action pushed past the bound");
+        assert!(
+            norm > 0.0,
+            "no gradient reaches an action pushed past the bound"
+        );
     }
 
     #[test]
@@ -702,14 +910,25 @@ mod tests {
         // critic_target that copies the whole critic, trunk included.
         tch::set_num_threads(1);
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/drqv2.toml");
-        let crate::config::AgentConfig::Merl(config) = crate::config::LearnerConfig::from_file(&path).unwrap().agent else {
+        let crate::config::AgentConfig::Merl(config) =
+            crate::config::LearnerConfig::from_file(&path)
+                .unwrap()
+                .agent
+        else {
             panic!("drqv2.toml is not merl")
         };
-        let dims = ObsDims { image: Some((9, 84, 84)), proprio: 0, state: 0, action: 6 };
+        let dims = ObsDims {
+            image: Some((9, 84, 84)),
+            proprio: 0,
+            state: 0,
+            action: 6,
+        };
         let agent = MerlAgent::new(&config, &dims, Device::Cpu, 1).unwrap();
         let encoder = (9 * 32 * 9 + 32) + 3 * (32 * 32 * 9 + 32);
         let trunk = 39200 * 50 + 50 + 2 * 50;
-        let mlp = |input: i64, output: i64| (input * 1024 + 1024) + (1024 * 1024 + 1024) + (1024 * output + output);
+        let mlp = |input: i64, output: i64| {
+            (input * 1024 + 1024) + (1024 * 1024 + 1024) + (1024 * output + output)
+        };
         assert_eq!(param_count(&agent.policy_vs), encoder + trunk + mlp(50, 6));
         assert_eq!(param_count(&agent.critic_vs), trunk + 2 * mlp(50 + 6, 1));
         let names = |vs: &VarStore| {
@@ -717,13 +936,44 @@ mod tests {
             names.sort();
             names
         };
-        assert_eq!(names(&agent.target_vs), names(&agent.critic_vs), "the target is the whole critic");
-        assert!(names(&agent.critic_vs).iter().any(|n| n == "critic_fusion.m0.norm.weight"), "critic trunk with LayerNorm");
-        assert!(names(&agent.policy_vs).iter().any(|n| n == "actor_fusion.m0.norm.weight"), "actor trunk with LayerNorm");
-        assert!(!names(&agent.policy_vs).iter().any(|n| n.starts_with("actor.norm")), "no LayerNorm in the MLPs");
+        assert_eq!(
+            names(&agent.target_vs),
+            names(&agent.critic_vs),
+            "the target is the whole critic"
+        );
+        assert!(
+            names(&agent.critic_vs)
+                .iter()
+                .any(|n| n == "critic_fusion.m0.norm.weight"),
+            "critic trunk with LayerNorm"
+        );
+        assert!(
+            names(&agent.policy_vs)
+                .iter()
+                .any(|n| n == "actor_fusion.m0.norm.weight"),
+            "actor trunk with LayerNorm"
+        );
+        assert!(
+            !names(&agent.policy_vs)
+                .iter()
+                .any(|n| n.starts_with("actor.norm")),
+            "no LayerNorm in the MLPs"
+        );
         // The actor's trunk is trained by the actor, the critic's by the critic, the encoder by the critic only.
         let (critic_params, actor_params) = agent.optimiser_params();
-        assert!(critic_params.iter().any(|n| n.starts_with("image_encoder.")) && critic_params.iter().any(|n| n.starts_with("critic_fusion.")));
-        assert!(actor_params.iter().all(|n| n.starts_with("actor.") || n.starts_with("actor_fusion.")), "{actor_params:?}");
+        assert!(
+            critic_params
+                .iter()
+                .any(|n| n.starts_with("image_encoder."))
+                && critic_params
+                    .iter()
+                    .any(|n| n.starts_with("critic_fusion."))
+        );
+        assert!(
+            actor_params
+                .iter()
+                .all(|n| n.starts_with("actor.") || n.starts_with("actor_fusion.")),
+            "{actor_params:?}"
+        );
     }
 }

@@ -22,8 +22,18 @@ pub struct Adam {
 impl Adam {
     /// Adam over `params` (name, parameter tensor sharing the model's storage).
     pub fn new(params: Vec<(String, Tensor)>, lr: f64, beta1: f64, beta2: f64, eps: f64) -> Self {
-        let zeros = |params: &[(String, Tensor)]| params.iter().map(|(_, p)| p.zeros_like()).collect();
-        Adam { exp_avg: zeros(&params), exp_avg_sq: zeros(&params), params, step: 0, lr, beta1, beta2, eps }
+        let zeros =
+            |params: &[(String, Tensor)]| params.iter().map(|(_, p)| p.zeros_like()).collect();
+        Adam {
+            exp_avg: zeros(&params),
+            exp_avg_sq: zeros(&params),
+            params,
+            step: 0,
+            lr,
+            beta1,
+            beta2,
+            eps,
+        }
     }
 
     /// The parameters it updates.
@@ -50,7 +60,11 @@ impl Adam {
         if squares.is_empty() {
             return 0.0;
         }
-        Tensor::stack(&squares, 0).square().sum(Kind::Float).sqrt().double_value(&[])
+        Tensor::stack(&squares, 0)
+            .square()
+            .sum(Kind::Float)
+            .sqrt()
+            .double_value(&[])
     }
 
     /// One Adam step on the current gradients (parameters without one are skipped).
@@ -60,7 +74,12 @@ impl Adam {
         let bias1 = 1.0 - self.beta1.powi(t);
         let bias2 = 1.0 - self.beta2.powi(t);
         tch::no_grad(|| {
-            for (((_, param), m), v) in self.params.iter_mut().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq) {
+            for (((_, param), m), v) in self
+                .params
+                .iter_mut()
+                .zip(&mut self.exp_avg)
+                .zip(&mut self.exp_avg_sq)
+            {
                 let grad = param.grad();
                 if !grad.defined() {
                     continue;
@@ -97,11 +116,25 @@ impl Adam {
         tensors: &std::collections::HashMap<String, Tensor>,
         step: u64,
     ) -> Result<(), String> {
-        for (((name, _), m), v) in self.params.iter().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq) {
-            for (moment, key) in [(m, format!("{prefix}m.{name}")), (v, format!("{prefix}v.{name}"))] {
-                let source = tensors.get(&key).ok_or_else(|| format!("optimiser state {key} is missing"))?;
+        for (((name, _), m), v) in self
+            .params
+            .iter()
+            .zip(&mut self.exp_avg)
+            .zip(&mut self.exp_avg_sq)
+        {
+            for (moment, key) in [
+                (m, format!("{prefix}m.{name}")),
+                (v, format!("{prefix}v.{name}")),
+            ] {
+                let source = tensors
+                    .get(&key)
+                    .ok_or_else(|| format!("optimiser state {key} is missing"))?;
                 if source.size() != moment.size() {
-                    return Err(format!("optimiser state {key} has shape {:?}, expected {:?}", source.size(), moment.size()));
+                    return Err(format!(
+                        "optimiser state {key} has shape {:?}, expected {:?}",
+                        source.size(),
+                        moment.size()
+                    ));
                 }
                 tch::no_grad(|| moment.copy_(source));
             }
@@ -140,7 +173,16 @@ mod tests {
         }
         adam.zero_grad();
         x.square().sum(Kind::Float).backward();
-        assert!((adam.grad_norm() - (after.iter().map(|v| 4.0 * f64::from(*v).powi(2)).sum::<f64>()).sqrt()).abs() < 1e-4);
+        assert!(
+            (adam.grad_norm()
+                - (after
+                    .iter()
+                    .map(|v| 4.0 * f64::from(*v).powi(2))
+                    .sum::<f64>())
+                .sqrt())
+            .abs()
+                < 1e-4
+        );
         adam.step();
         let got: Vec<f32> = Vec::try_from(&x.detach()).unwrap();
         for (got, want) in got.iter().zip(expected) {
@@ -155,12 +197,23 @@ mod tests {
         let mut adam = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
         x.sum(Kind::Float).backward();
         adam.step();
-        let saved: std::collections::HashMap<String, Tensor> =
-            adam.state_tensors("opt.").into_iter().map(|(k, t)| (k, t.copy())).collect();
+        let saved: std::collections::HashMap<String, Tensor> = adam
+            .state_tensors("opt.")
+            .into_iter()
+            .map(|(k, t)| (k, t.copy()))
+            .collect();
         let y = Tensor::ones([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let mut other = Adam::new(vec![("x".into(), y.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
         other.load_state("opt.", &saved, adam.step).unwrap();
-        assert!(other.exp_avg[0].equal(&adam.exp_avg[0]) && other.exp_avg_sq[0].equal(&adam.exp_avg_sq[0]));
-        assert!(other.load_state("nope.", &saved, 1).unwrap_err().contains("nope.m.x"));
+        assert!(
+            other.exp_avg[0].equal(&adam.exp_avg[0])
+                && other.exp_avg_sq[0].equal(&adam.exp_avg_sq[0])
+        );
+        assert!(
+            other
+                .load_state("nope.", &saved, 1)
+                .unwrap_err()
+                .contains("nope.m.x")
+        );
     }
 }

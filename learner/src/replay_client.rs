@@ -115,7 +115,10 @@ pub struct ReplaySource {
 
 impl std::fmt::Debug for ReplaySource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ReplaySource").field("run", &self.ipc.run_id()).field("spec", &self.plan.spec).finish()
+        f.debug_struct("ReplaySource")
+            .field("run", &self.ipc.run_id())
+            .field("spec", &self.plan.spec)
+            .finish()
     }
 }
 
@@ -137,7 +140,11 @@ impl ReplaySource {
         drop(sample);
         let stats_service = ipc.replay_stats()?;
         let stats_label = stats_service.name().to_string();
-        let stats = ipc::port(&stats_label, "subscriber", stats_service.subscriber_builder().create())?;
+        let stats = ipc::port(
+            &stats_label,
+            "subscriber",
+            stats_service.subscriber_builder().create(),
+        )?;
         let plan = SamplerPlan {
             run_id: ipc.run_id().to_string(),
             limits: ipc.limits(),
@@ -150,7 +157,15 @@ impl ReplaySource {
             prefetch: prefetch.clamp(1, ipc::SAMPLE_REQUESTS_PER_CLIENT),
             pin: false,
         };
-        Ok(ReplaySource { ipc, stats, plan, sampler: None, last_request_id: 0, last_stats: None, stop: None })
+        Ok(ReplaySource {
+            ipc,
+            stats,
+            plan,
+            sampler: None,
+            last_request_id: 0,
+            last_stats: None,
+            stop: None,
+        })
     }
 
     /// The latest replay stats seen.
@@ -184,9 +199,15 @@ impl ReplaySource {
     /// first requests are in flight before the first batch is needed.
     pub fn prefetch(&mut self, sequences: bool) -> Result<(), ReplayError> {
         if sequences && self.plan.sequences.is_none() {
-            return Err(ReplayError::Unsupported("sub-sequences (no sequence spec given)"));
+            return Err(ReplayError::Unsupported(
+                "sub-sequences (no sequence spec given)",
+            ));
         }
-        if self.sampler.as_ref().is_some_and(|s| s.sequences != sequences) {
+        if self
+            .sampler
+            .as_ref()
+            .is_some_and(|s| s.sequences != sequences)
+        {
             self.sampler = None;
         }
         if self.sampler.is_none() {
@@ -219,14 +240,18 @@ impl BatchSource for ReplaySource {
     fn next_batch(&mut self) -> Result<Batch, ReplayError> {
         match self.next(false)? {
             Sampled::Transitions(batch) => Ok(batch),
-            Sampled::Sequences(_) => Err(ReplayError::Unsupported("transitions from a sequence sampler")),
+            Sampled::Sequences(_) => Err(ReplayError::Unsupported(
+                "transitions from a sequence sampler",
+            )),
         }
     }
 
     fn next_sequences(&mut self) -> Result<SequenceBatch, ReplayError> {
         match self.next(true)? {
             Sampled::Sequences(batch) => Ok(batch),
-            Sampled::Transitions(_) => Err(ReplayError::Unsupported("sub-sequences from a transition sampler")),
+            Sampled::Transitions(_) => Err(ReplayError::Unsupported(
+                "sub-sequences from a transition sampler",
+            )),
         }
     }
 
@@ -240,7 +265,11 @@ impl BatchSource for ReplaySource {
 }
 
 /// Starts the sampler thread for batches of one kind.
-fn start_sampler(plan: SamplerPlan, sequences: bool, stop: Option<&'static AtomicBool>) -> Result<Sampler, ReplayError> {
+fn start_sampler(
+    plan: SamplerPlan,
+    sequences: bool,
+    stop: Option<&'static AtomicBool>,
+) -> Result<Sampler, ReplayError> {
     // One parsed batch waits in the channel; `prefetch` more are requested behind it.
     let (sender, batches) = std::sync::mpsc::sync_channel(1);
     let quit = std::sync::Arc::new(AtomicBool::new(false));
@@ -248,19 +277,27 @@ fn start_sampler(plan: SamplerPlan, sequences: bool, stop: Option<&'static Atomi
     let handle = std::thread::Builder::new()
         .name("learner-sampler".into())
         .spawn(move || {
-            let stopped = || thread_quit.load(Ordering::SeqCst) || stop.is_some_and(|s| s.load(Ordering::SeqCst));
+            let stopped = || {
+                thread_quit.load(Ordering::SeqCst) || stop.is_some_and(|s| s.load(Ordering::SeqCst))
+            };
             if let Err(err) = sample_loop(&plan, sequences, &sender, &stopped) {
                 let _ = sender.send(Err(err));
             }
         })
         .map_err(|e| ReplayError::Send(format!("cannot start the sampler thread: {e}")))?;
-    Ok(Sampler { batches, quit, handle: Some(handle), sequences })
+    Ok(Sampler {
+        batches,
+        quit,
+        handle: Some(handle),
+        sequences,
+    })
 }
 
 /// A request in flight.
 struct InFlight {
     request: SampleRequest,
-    pending: iceoryx2::pending_response::PendingResponse<Service, SampleRequest, (), [u8], BatchHeader>,
+    pending:
+        iceoryx2::pending_response::PendingResponse<Service, SampleRequest, (), [u8], BatchHeader>,
     sent: Instant,
 }
 
@@ -323,9 +360,15 @@ fn sample_loop(
             if stopped() {
                 return Ok(None);
             }
-            let pending = client.send_copy(request).map_err(|e| ReplayError::Send(format!("{e:?}")))?;
+            let pending = client
+                .send_copy(request)
+                .map_err(|e| ReplayError::Send(format!("{e:?}")))?;
             if pending.number_of_server_connections() > 0 {
-                return Ok(Some(InFlight { request, pending, sent: Instant::now() }));
+                return Ok(Some(InFlight {
+                    request,
+                    pending,
+                    sent: Instant::now(),
+                }));
             }
             let _ = ipc.node().wait(Duration::from_millis(20));
         }
@@ -340,14 +383,18 @@ fn sample_loop(
     let mut idle = Duration::from_micros(50);
     loop {
         while in_flight.len() < plan.prefetch {
-            let Some(item) = send(request_for(next_id))? else { return Ok(()) };
+            let Some(item) = send(request_for(next_id))? else {
+                return Ok(());
+            };
             in_flight.push_back(item);
             next_id += 1;
         }
         if stopped() {
             return Ok(());
         }
-        let Some(front) = in_flight.front_mut() else { continue };
+        let Some(front) = in_flight.front_mut() else {
+            continue;
+        };
         match front.pending.receive() {
             Ok(Some(response)) => {
                 let header = *response.user_header();
@@ -372,7 +419,9 @@ fn sample_loop(
                             last_log = Instant::now();
                         }
                         let request = front.request;
-                        let Some(item) = send(request)? else { return Ok(()) };
+                        let Some(item) = send(request)? else {
+                            return Ok(());
+                        };
                         *front = item;
                         continue;
                     }
@@ -382,10 +431,15 @@ fn sample_loop(
             // The server went away with the requests (it was killed, and a restarted one
             // does not know them): send each again to whichever server is there.
             Ok(None) if !front.pending.is_connected() && !front.pending.has_response() => {
-                tracing::warn!("learner/replay_lost: the replay server dropped the requests; sending them again");
-                let requests: Vec<SampleRequest> = in_flight.drain(..).map(|item| item.request).collect();
+                tracing::warn!(
+                    "learner/replay_lost: the replay server dropped the requests; sending them again"
+                );
+                let requests: Vec<SampleRequest> =
+                    in_flight.drain(..).map(|item| item.request).collect();
                 for request in requests {
-                    let Some(item) = send(request)? else { return Ok(()) };
+                    let Some(item) = send(request)? else {
+                        return Ok(());
+                    };
                     in_flight.push_back(item);
                 }
                 continue;
@@ -405,10 +459,20 @@ fn sample_loop(
 pub type WeightsPublisher = Publisher<Service, [f32], WeightsHeader>;
 
 /// Opens the run's weights publisher for `parameter_count` f32s.
-pub fn weights_publisher(ipc: &RunIpc, parameter_count: usize) -> Result<WeightsPublisher, ReplayError> {
+pub fn weights_publisher(
+    ipc: &RunIpc,
+    parameter_count: usize,
+) -> Result<WeightsPublisher, ReplayError> {
     let service = ipc.weights()?;
     let label = service.name().to_string();
-    Ok(ipc::port(&label, "publisher", service.publisher_builder().initial_max_slice_len(parameter_count).create())?)
+    Ok(ipc::port(
+        &label,
+        "publisher",
+        service
+            .publisher_builder()
+            .initial_max_slice_len(parameter_count)
+            .create(),
+    )?)
 }
 
 /// What one weights message says about itself.
@@ -432,8 +496,9 @@ pub fn publish_weights(
     weights: &[f32],
     version: WeightsVersion,
 ) -> Result<(), ReplayError> {
-    let mut sample =
-        publisher.loan_slice_uninit(weights.len()).map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
+    let mut sample = publisher
+        .loan_slice_uninit(weights.len())
+        .map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
     *sample.user_header_mut() = WeightsHeader {
         schema_version: SCHEMA_VERSION,
         reserved: 0,
@@ -444,6 +509,9 @@ pub fn publish_weights(
         env_layout_hash: version.env_layout_hash,
         env_steps: version.env_steps,
     };
-    sample.write_from_slice(weights).send().map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
+    sample
+        .write_from_slice(weights)
+        .send()
+        .map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
     Ok(())
 }

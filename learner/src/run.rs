@@ -24,7 +24,10 @@ pub enum RunError {
     #[error(transparent)]
     Replay(#[from] ReplayError),
     #[error("cannot write {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 /// One batch from the source, of the kind the agent trains on.
@@ -59,7 +62,9 @@ pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
 
 /// The folder of the checkpoint kept for good at `updates` (`learner.run.keep_checkpoint_every`).
 pub fn kept_checkpoint_dir(run_dir: &Path, updates: u64) -> PathBuf {
-    run_dir.join("checkpoints").join(format!("updates-{updates}"))
+    run_dir
+        .join("checkpoints")
+        .join(format!("updates-{updates}"))
 }
 
 /// Policy version of the weights taken after `updates` updates: versions count publishes
@@ -77,15 +82,29 @@ struct MetricsWriter {
 impl MetricsWriter {
     fn open(run_dir: &Path) -> Result<Self, RunError> {
         let path = run_dir.join("metrics.csv");
-        let io = |source| RunError::Io { path: path.display().to_string(), source };
+        let io = |source| RunError::Io {
+            path: path.display().to_string(),
+            source,
+        };
         std::fs::create_dir_all(run_dir).map_err(io)?;
         let existing = path.metadata().map(|m| m.len() > 0).unwrap_or(false);
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io)?;
-        Ok(MetricsWriter { path, file, wrote_header: existing })
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io)?;
+        Ok(MetricsWriter {
+            path,
+            file,
+            wrote_header: existing,
+        })
     }
 
     fn row(&mut self, columns: &[(&str, f64)]) -> Result<(), RunError> {
-        let io = |source| RunError::Io { path: self.path.display().to_string(), source };
+        let io = |source| RunError::Io {
+            path: self.path.display().to_string(),
+            source,
+        };
         if !self.wrote_header {
             let header: Vec<&str> = columns.iter().map(|(k, _)| *k).collect();
             writeln!(self.file, "{}", header.join(",")).map_err(io)?;
@@ -109,20 +128,38 @@ pub fn train(
 ) -> Result<RunSummary, RunError> {
     let mut metrics = MetricsWriter::open(run_dir)?;
     let layout_hash = agent.actor_layout_hash();
-    let mut summary = RunSummary { updates: agent.updates(), published: 0, policy_version: 0, batch_wait_s: 0.0, update_s: 0.0 };
+    let mut summary = RunSummary {
+        updates: agent.updates(),
+        published: 0,
+        policy_version: 0,
+        batch_wait_s: 0.0,
+        update_s: 0.0,
+    };
     let mut window: Vec<(&'static str, f64)> = Vec::new();
     let (mut window_updates, mut window_wait, mut window_start) = (0u64, 0.0f64, Instant::now());
-    let mut publish_now = |agent: &dyn Agent, summary: &mut RunSummary, env_steps: u64| -> Result<(), RunError> {
-        let version = policy_version(agent.updates(), config.publish_every);
-        let weights = agent.actor_weights()?;
-        publish(&weights, WeightsVersion { version, learner_step: agent.updates(), layout_hash, env_layout_hash, env_steps })?;
-        summary.published += 1;
-        summary.policy_version = version;
-        Ok(())
-    };
+    let mut publish_now =
+        |agent: &dyn Agent, summary: &mut RunSummary, env_steps: u64| -> Result<(), RunError> {
+            let version = policy_version(agent.updates(), config.publish_every);
+            let weights = agent.actor_weights()?;
+            publish(
+                &weights,
+                WeightsVersion {
+                    version,
+                    learner_step: agent.updates(),
+                    layout_hash,
+                    env_layout_hash,
+                    env_steps,
+                },
+            )?;
+            summary.published += 1;
+            summary.policy_version = version;
+            Ok(())
+        };
     publish_now(agent, &mut summary, source.env_steps())?;
     let sequences = agent.sequence_len().is_some();
-    while !stop.load(Ordering::Relaxed) && (config.max_updates == 0 || agent.updates() < config.max_updates) {
+    while !stop.load(Ordering::Relaxed)
+        && (config.max_updates == 0 || agent.updates() < config.max_updates)
+    {
         let wait_start = Instant::now();
         // Sub-sequences for agents that train on them (CoRAL), n-step transitions otherwise.
         let fetched = if sequences {
@@ -165,7 +202,8 @@ pub fn train(
                 tracing::error!(updates, %err, "learner/checkpoint_failed: the previous checkpoint stays");
             }
         }
-        if config.keep_checkpoint_every > 0 && updates.is_multiple_of(config.keep_checkpoint_every) {
+        if config.keep_checkpoint_every > 0 && updates.is_multiple_of(config.keep_checkpoint_every)
+        {
             let kept = kept_checkpoint_dir(run_dir, updates);
             if let Err(err) = agent.save(&kept) {
                 tracing::error!(updates, %err, dir = %kept.display(), "learner/checkpoint_failed: a kept checkpoint");
@@ -181,7 +219,12 @@ pub fn train(
                 ("batch_wait_share", window_wait / elapsed.max(1e-9)),
                 ("policy_version", summary.policy_version as f64),
                 ("env_steps", source.env_steps() as f64),
-                ("unix_s", std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())),
+                (
+                    "unix_s",
+                    std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .map_or(0.0, |d| d.as_secs_f64()),
+                ),
             ];
             let replay = source.replay_stats().unwrap_or_default();
             row.extend([
@@ -239,17 +282,34 @@ mod tests {
             Ok(())
         };
         let stop = AtomicBool::new(false);
-        let summary = train(&mut agent, &mut source, &mut publish, &config, 7, &run_dir, &stop).unwrap();
+        let summary = train(
+            &mut agent,
+            &mut source,
+            &mut publish,
+            &config,
+            7,
+            &run_dir,
+            &stop,
+        )
+        .unwrap();
         assert_eq!(summary.updates, 6);
         assert_eq!(versions, vec![1, 2, 3]);
         let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
         let lines: Vec<&str> = csv.lines().collect();
         assert_eq!(lines.len(), 4, "{csv}");
-        assert!(lines[0].starts_with("update,updates_per_s,batch_wait_s") && lines[0].contains("critic_loss"));
+        assert!(
+            lines[0].starts_with("update,updates_per_s,batch_wait_s")
+                && lines[0].contains("critic_loss")
+        );
         assert!(lines[3].starts_with("6,"));
         // Kept for good every 2 updates, each one loadable.
         for updates in [2, 4, 6] {
-            assert!(kept_checkpoint_dir(&run_dir, updates).join("agent.safetensors").is_file(), "updates-{updates} missing");
+            assert!(
+                kept_checkpoint_dir(&run_dir, updates)
+                    .join("agent.safetensors")
+                    .is_file(),
+                "updates-{updates} missing"
+            );
         }
         assert!(!kept_checkpoint_dir(&run_dir, 3).exists());
         let mut early = MerlAgent::new(&merl, &dims, Device::Cpu, 5).unwrap();
@@ -259,20 +319,41 @@ mod tests {
         let mut resumed = MerlAgent::new(&merl, &dims, Device::Cpu, 99).unwrap();
         resumed.load(&checkpoint_dir(&run_dir)).unwrap();
         assert_eq!(resumed.updates(), 6);
-        let config = RunConfig { max_updates: 8, ..config };
+        let config = RunConfig {
+            max_updates: 8,
+            ..config
+        };
         let mut count = 0;
         let mut publish = |_: &[f32], version: WeightsVersion| {
             assert!(version.version >= 3);
             count += 1;
             Ok(())
         };
-        train(&mut resumed, &mut source, &mut publish, &config, 7, &run_dir, &stop).unwrap();
+        train(
+            &mut resumed,
+            &mut source,
+            &mut publish,
+            &config,
+            7,
+            &run_dir,
+            &stop,
+        )
+        .unwrap();
         let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
         assert_eq!(csv.lines().count(), 5, "one header, rows at 2, 4, 6, 8");
         assert!(count >= 1);
         // A stop flag ends the loop at once, still checkpointing.
         stop.store(true, Ordering::Relaxed);
-        let summary = train(&mut resumed, &mut source, &mut |_, _| Ok(()), &config, 7, &run_dir, &stop).unwrap();
+        let summary = train(
+            &mut resumed,
+            &mut source,
+            &mut |_, _| Ok(()),
+            &config,
+            7,
+            &run_dir,
+            &stop,
+        )
+        .unwrap();
         assert_eq!(summary.updates, 8);
         std::fs::remove_dir_all(&run_dir).unwrap();
     }

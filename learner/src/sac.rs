@@ -16,14 +16,15 @@
 use std::path::Path;
 
 use mmrl_shared::nets::{
-    self, FusionArchitecture, Modality, NetworkConfig, ObsDims, ObsTensors, PolicyNet, VectorEncoderKind,
+    self, FusionArchitecture, Modality, NetworkConfig, ObsDims, ObsTensors, PolicyNet,
+    VectorEncoderKind,
 };
 use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::agent::{
-    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars, update_seed,
-    write_checkpoint,
+    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
+    update_seed, write_checkpoint,
 };
 use crate::batch::Batch;
 use crate::config::SacConfig;
@@ -64,21 +65,39 @@ pub struct SacAgent {
 impl SacAgent {
     /// The network config SAC uses: its modalities, identity encoders, no fusion.
     pub fn network_config(config: &SacConfig) -> NetworkConfig {
-        let mut network = NetworkConfig { modalities: config.modalities.clone(), mlp: config.mlp.clone(), ..Default::default() };
+        let mut network = NetworkConfig {
+            modalities: config.modalities.clone(),
+            mlp: config.mlp.clone(),
+            ..Default::default()
+        };
         network.vector_encoder.kind = VectorEncoderKind::Identity;
         network.fusion.architecture = FusionArchitecture::None;
         network
     }
 
     /// Builds the agent for `dims` on `device`, initialised from `seed`.
-    pub fn new(config: &SacConfig, dims: &ObsDims, device: Device, seed: u64) -> Result<Self, AgentError> {
+    pub fn new(
+        config: &SacConfig,
+        dims: &ObsDims,
+        device: Device,
+        seed: u64,
+    ) -> Result<Self, AgentError> {
         if config.modalities.contains(&Modality::Image) {
-            return Err(AgentError::Net(nets::NetError::BadConfig("sac_state takes no image modality")));
+            return Err(AgentError::Net(nets::NetError::BadConfig(
+                "sac_state takes no image modality",
+            )));
         }
         tch::manual_seed(update_seed(seed, u64::MAX) & 0x7fff_ffff);
         let network = Self::network_config(config);
         let policy_vs = VarStore::new(device);
-        let policy = PolicyNet::new(&policy_vs.root(), &network, &ObsDims { action: 2 * dims.action, ..*dims })?;
+        let policy = PolicyNet::new(
+            &policy_vs.root(),
+            &network,
+            &ObsDims {
+                action: 2 * dims.action,
+                ..*dims
+            },
+        )?;
         let latent_dim = policy.latent.output_dim();
         let critic_vs = VarStore::new(device);
         let critic_mlp = config.effective_critic_mlp();
@@ -92,7 +111,10 @@ impl SacAgent {
         let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
         let critic_opt = adam(nets::sorted_variables(&critic_vs), config.lr);
         let actor_opt = adam(nets::sorted_variables(&policy_vs), config.lr);
-        let alpha_opt = adam(vec![("log_alpha".to_string(), log_alpha.shallow_clone())], config.lr);
+        let alpha_opt = adam(
+            vec![("log_alpha".to_string(), log_alpha.shallow_clone())],
+            config.lr,
+        );
         Ok(SacAgent {
             config: config.clone(),
             action_dim: dims.action,
@@ -133,12 +155,17 @@ impl SacAgent {
         let out = self.policy.actor.forward(latent);
         let mean = out.narrow(1, 0, self.action_dim);
         let (lo, hi) = self.config.log_std_bounds;
-        let log_std = (out.narrow(1, self.action_dim, self.action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+        let log_std =
+            (out.narrow(1, self.action_dim, self.action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
         let eps = mean.randn_like();
         let action = (&mean + log_std.exp() * &eps).tanh();
         let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
             .sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
-        let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
+        let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist(
+            [1i64].as_slice(),
+            false,
+            Kind::Float,
+        );
         (action, gaussian - squash)
     }
 
@@ -170,8 +197,14 @@ impl Agent for SacAgent {
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
         tch::manual_seed(update_seed(self.seed, self.updates));
         let batch = batch.to_device(self.device);
-        let latent = self.policy.latent.forward(&self.policy.encoders.forward(&batch.obs)?);
-        let next_latent = self.policy.latent.forward(&self.policy.encoders.forward(&batch.next_obs)?);
+        let latent = self
+            .policy
+            .latent
+            .forward(&self.policy.encoders.forward(&batch.obs)?);
+        let next_latent = self
+            .policy
+            .latent
+            .forward(&self.policy.encoders.forward(&batch.next_obs)?);
         let alpha = self.log_alpha.exp().detach();
         // Critic.
         let target = tch::no_grad(|| {
@@ -180,7 +213,8 @@ impl Agent for SacAgent {
             &batch.reward + &batch.discount * (q1.minimum(&q2) - &alpha * next_log_prob)
         });
         let (q1, q2) = self.critic.forward(&latent, &batch.action);
-        let critic_loss = q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
+        let critic_loss =
+            q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
         self.critic_opt.zero_grad();
         critic_loss.backward();
         let critic_grad = clipped_grad_norm(&self.critic_opt, self.config.critic_grad_clip);
@@ -195,7 +229,8 @@ impl Agent for SacAgent {
         self.actor_opt.step();
         // Temperature.
         let target_entropy = self.config.target_entropy_per_dim * self.action_dim as f64;
-        let alpha_loss = -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
+        let alpha_loss =
+            -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
         self.alpha_opt.zero_grad();
         alpha_loss.backward();
         self.alpha_opt.step();
@@ -211,7 +246,10 @@ impl Agent for SacAgent {
             ("actor_grad_norm", actor_grad),
             ("entropy", -log_prob.mean(Kind::Float).double_value(&[])),
             ("alpha", self.alpha()),
-            ("reward_mean", batch.reward.mean(Kind::Float).double_value(&[])),
+            (
+                "reward_mean",
+                batch.reward.mean(Kind::Float).double_value(&[]),
+            ),
         ])
     }
 
@@ -262,21 +300,40 @@ impl Agent for SacAgent {
 
     fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
         let (tensors, state) = read_checkpoint(dir)?;
-        let fail = |message: String| AgentError::Checkpoint { path: dir.display().to_string(), message };
+        let fail = |message: String| AgentError::Checkpoint {
+            path: dir.display().to_string(),
+            message,
+        };
         if state.agent != "sac_state" || state.actor_layout_hash != self.actor_layout_hash() {
-            return Err(fail(format!("written by agent {:?} with another layout", state.agent)));
+            return Err(fail(format!(
+                "written by agent {:?} with another layout",
+                state.agent
+            )));
         }
         restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
         restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
         restore_vars(dir, &self.target_vs, "target/", &tensors)?;
-        let log_alpha = tensors.get("log_alpha").ok_or_else(|| fail("log_alpha is missing".into()))?;
+        let log_alpha = tensors
+            .get("log_alpha")
+            .ok_or_else(|| fail("log_alpha is missing".into()))?;
         tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
         let step = |name: &str| {
-            state.optimiser_steps.iter().find(|(n, _)| n == name).map(|(_, s)| *s).ok_or_else(|| fail(format!("no {name} step")))
+            state
+                .optimiser_steps
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, s)| *s)
+                .ok_or_else(|| fail(format!("no {name} step")))
         };
-        self.critic_opt.load_state("critic_opt/", &tensors, step("critic")?).map_err(fail)?;
-        self.actor_opt.load_state("actor_opt/", &tensors, step("actor")?).map_err(fail)?;
-        self.alpha_opt.load_state("alpha_opt/", &tensors, step("alpha")?).map_err(fail)?;
+        self.critic_opt
+            .load_state("critic_opt/", &tensors, step("critic")?)
+            .map_err(fail)?;
+        self.actor_opt
+            .load_state("actor_opt/", &tensors, step("actor")?)
+            .map_err(fail)?;
+        self.alpha_opt
+            .load_state("alpha_opt/", &tensors, step("alpha")?)
+            .map_err(fail)?;
         self.updates = state.updates;
         self.env_steps = state.env_steps;
         self.seed = state.seed;
@@ -292,7 +349,12 @@ mod tests {
     use std::collections::HashMap;
 
     fn dims() -> ObsDims {
-        ObsDims { image: None, proprio: 2, state: 3, action: 2 }
+        ObsDims {
+            image: None,
+            proprio: 2,
+            state: 3,
+            action: 2,
+        }
     }
 
     fn small() -> SacConfig {
@@ -304,7 +366,10 @@ mod tests {
     }
 
     fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
-        vs.variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect()
+        vs.variables()
+            .into_iter()
+            .map(|(k, v)| (k, v.detach().copy()))
+            .collect()
     }
 
     #[test]
@@ -314,8 +379,15 @@ mod tests {
         let mut agent = SacAgent::new(&config, &dims(), Device::Cpu, 1).unwrap();
         let policy = agent.policy_vs.variables();
         assert_eq!(policy["actor.fc0.weight"].size(), vec![64, 5]);
-        assert_eq!(policy["actor.out.weight"].size(), vec![4, 64], "mean and log σ");
-        assert_eq!(agent.critic_vs.variables()["q1.fc0.weight"].size(), vec![64, 5 + 2]);
+        assert_eq!(
+            policy["actor.out.weight"].size(),
+            vec![4, 64],
+            "mean and log σ"
+        );
+        assert_eq!(
+            agent.critic_vs.variables()["q1.fc0.weight"].size(),
+            vec![64, 5 + 2]
+        );
         assert!((agent.alpha() - 1.0).abs() < 1e-6);
         let batch = random_batch(&dims(), 16, &config.modalities);
         agent.update(&batch).unwrap();
@@ -324,33 +396,55 @@ mod tests {
         let critic = agent.critic_vs.variables();
         for (name, after) in agent.target_vs.variables() {
             let expected = &target0[&name] * (1.0 - config.tau) + &critic[&name] * config.tau;
-            assert!((&after - expected).abs().max().double_value(&[]) < 1e-6, "{name}");
+            assert!(
+                (&after - expected).abs().max().double_value(&[]) < 1e-6,
+                "{name}"
+            );
         }
         // Entropy of a near-uniform tanh-Gaussian is far above −|A|, so α must fall.
         assert!(agent.alpha() < 1.0, "alpha {}", agent.alpha());
         assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
         let action = agent.act(&batch.obs).unwrap();
         assert_eq!(action.size(), vec![16, 2]);
-        assert!(SacAgent::new(&SacConfig { modalities: vec![Modality::Image], ..config }, &dims(), Device::Cpu, 1).is_err());
+        assert!(
+            SacAgent::new(
+                &SacConfig {
+                    modalities: vec![Modality::Image],
+                    ..config
+                },
+                &dims(),
+                Device::Cpu,
+                1
+            )
+            .is_err()
+        );
     }
 
     #[test]
     fn resume_equals_uninterrupted() {
         tch::set_num_threads(1);
         let config = small();
-        let batches: Vec<Batch> = (0..4).map(|i| {
-            tch::manual_seed(50 + i);
-            random_batch(&dims(), 16, &config.modalities)
-        }).collect();
+        let batches: Vec<Batch> = (0..4)
+            .map(|i| {
+                tch::manual_seed(50 + i);
+                random_batch(&dims(), 16, &config.modalities)
+            })
+            .collect();
         let mut straight = SacAgent::new(&config, &dims(), Device::Cpu, 4).unwrap();
-        batches.iter().for_each(|b| drop(straight.update(b).unwrap()));
+        batches
+            .iter()
+            .for_each(|b| drop(straight.update(b).unwrap()));
         let mut first = SacAgent::new(&config, &dims(), Device::Cpu, 4).unwrap();
-        batches[..2].iter().for_each(|b| drop(first.update(b).unwrap()));
+        batches[..2]
+            .iter()
+            .for_each(|b| drop(first.update(b).unwrap()));
         let dir = std::env::temp_dir().join(format!("mmrl-sac-resume-{}", std::process::id()));
         first.save(&dir).unwrap();
         let mut resumed = SacAgent::new(&config, &dims(), Device::Cpu, 5).unwrap();
         resumed.load(&dir).unwrap();
-        batches[2..].iter().for_each(|b| drop(resumed.update(b).unwrap()));
+        batches[2..]
+            .iter()
+            .for_each(|b| drop(resumed.update(b).unwrap()));
         for ((name, a), (_, b)) in straight.all_tensors().iter().zip(&resumed.all_tensors()) {
             assert!(a.equal(b), "{name} differs");
         }
@@ -365,14 +459,23 @@ mod tests {
         let config = small();
         let mut agent = SacAgent::new(&config, &dims(), Device::Cpu, 2).unwrap();
         let reward = |state: &Tensor, action: &Tensor| {
-            ((action - state.narrow(1, 0, 2)).square().sum_dim_intlist([1i64].as_slice(), false, Kind::Float) / -0.08).exp()
+            ((action - state.narrow(1, 0, 2)).square().sum_dim_intlist(
+                [1i64].as_slice(),
+                false,
+                Kind::Float,
+            ) / -0.08)
+                .exp()
         };
         let options = (Kind::Float, Device::Cpu);
         for step in 0..2000 {
             tch::manual_seed(7000 + step);
             let state = Tensor::rand([64, 3], options) - 0.5;
             let action = Tensor::rand([64, 2], options) * 2.0 - 1.0;
-            let obs = ObsTensors { image: None, proprio: Some(Tensor::zeros([64, 2], options)), state: Some(state.shallow_clone()) };
+            let obs = ObsTensors {
+                image: None,
+                proprio: Some(Tensor::zeros([64, 2], options)),
+                state: Some(state.shallow_clone()),
+            };
             let batch = Batch {
                 next_obs: obs.with_image(None),
                 reward: reward(&state, &action),
@@ -385,14 +488,24 @@ mod tests {
         }
         tch::manual_seed(1);
         let state = Tensor::rand([500, 3], options) - 0.5;
-        let obs = ObsTensors { image: None, proprio: Some(Tensor::zeros([500, 2], options)), state: Some(state.shallow_clone()) };
-        let earned = reward(&state, &agent.act(&obs).unwrap()).mean(Kind::Float).double_value(&[]);
+        let obs = ObsTensors {
+            image: None,
+            proprio: Some(Tensor::zeros([500, 2], options)),
+            state: Some(state.shallow_clone()),
+        };
+        let earned = reward(&state, &agent.act(&obs).unwrap())
+            .mean(Kind::Float)
+            .double_value(&[]);
         assert!(earned > 0.5, "SAC earned {earned}");
     }
 
     fn proprio_sac_preset() -> SacConfig {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/proprio-sac.toml");
-        match crate::config::LearnerConfig::from_file(&path).unwrap().agent {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/proprio-sac.toml");
+        match crate::config::LearnerConfig::from_file(&path)
+            .unwrap()
+            .agent
+        {
             crate::config::AgentConfig::SacState(sac) => sac,
             other => panic!("proprio-sac.toml builds {other:?}"),
         }
@@ -404,32 +517,60 @@ mod tests {
         tch::set_num_threads(1);
         let config = proprio_sac_preset();
         assert_eq!(config.modalities, vec![Modality::Proprio]);
-        let dims = ObsDims { image: None, proprio: 6, state: 0, action: 2 };
+        let dims = ObsDims {
+            image: None,
+            proprio: 6,
+            state: 0,
+            action: 2,
+        };
         let mut agent = SacAgent::new(&config, &dims, Device::Cpu, 3).unwrap();
         // 3 × 1024 hidden layers each, ELU actor, tanh critics, α₀ 0.1.
         assert_eq!(agent.policy.actor.activation(), Activation::Elu);
-        assert_eq!((agent.critic.q1.activation(), agent.critic.q2.activation()), (Activation::Tanh, Activation::Tanh));
+        assert_eq!(
+            (agent.critic.q1.activation(), agent.critic.q2.activation()),
+            (Activation::Tanh, Activation::Tanh)
+        );
         assert_eq!(agent.target.q1.activation(), Activation::Tanh);
         let policy = agent.policy_vs.variables();
         assert_eq!(policy["actor.fc0.weight"].size(), vec![1024, 6]);
         assert_eq!(policy["actor.fc2.weight"].size(), vec![1024, 1024]);
-        assert!(!policy.contains_key("actor.fc3.weight"), "three hidden layers");
+        assert!(
+            !policy.contains_key("actor.fc3.weight"),
+            "three hidden layers"
+        );
         assert_eq!(policy["actor.out.weight"].size(), vec![4, 1024]);
-        assert_eq!(agent.critic_vs.variables()["q1.fc2.weight"].size(), vec![1024, 1024]);
-        assert!((agent.alpha() - 0.1).abs() < 1e-6, "alpha {}", agent.alpha());
+        assert_eq!(
+            agent.critic_vs.variables()["q1.fc2.weight"].size(),
+            vec![1024, 1024]
+        );
+        assert!(
+            (agent.alpha() - 0.1).abs() < 1e-6,
+            "alpha {}",
+            agent.alpha()
+        );
         // The same seed with ReLU heads has the same weights but acts otherwise.
         let relu = SacConfig {
-            mlp: MlpConfig { activation: Activation::Relu, ..config.mlp.clone() },
+            mlp: MlpConfig {
+                activation: Activation::Relu,
+                ..config.mlp.clone()
+            },
             critic_mlp: None,
             ..config.clone()
         };
         let relu_agent = SacAgent::new(&relu, &dims, Device::Cpu, 3).unwrap();
         assert_eq!(relu_agent.policy.actor.activation(), Activation::Relu);
-        assert_eq!(relu_agent.critic.q1.activation(), Activation::Relu, "critic_mlp absent: the actor's");
+        assert_eq!(
+            relu_agent.critic.q1.activation(),
+            Activation::Relu,
+            "critic_mlp absent: the actor's"
+        );
         let batch = random_batch(&dims, 32, &config.modalities);
         let weights = |a: &SacAgent| nets::flat_weights(&a.policy_vs).unwrap();
         assert_eq!(weights(&agent), weights(&relu_agent));
-        let gap = (agent.act(&batch.obs).unwrap() - relu_agent.act(&batch.obs).unwrap()).abs().max().double_value(&[]);
+        let gap = (agent.act(&batch.obs).unwrap() - relu_agent.act(&batch.obs).unwrap())
+            .abs()
+            .max()
+            .double_value(&[]);
         assert!(gap > 1e-4, "ELU and ReLU actors act alike (gap {gap})");
         let metrics = agent.update(&batch).unwrap();
         assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
@@ -441,10 +582,20 @@ mod tests {
         let x = Tensor::ones([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
         let opt = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
         (&x * 3.0).sum(Kind::Float).backward();
-        assert!((clipped_grad_norm(&opt, None) - 6.0).abs() < 1e-5, "no clip: the norm, untouched");
+        assert!(
+            (clipped_grad_norm(&opt, None) - 6.0).abs() < 1e-5,
+            "no clip: the norm, untouched"
+        );
         assert!((opt.grad_norm() - 6.0).abs() < 1e-5);
-        assert!((clipped_grad_norm(&opt, Some(1.5)) - 6.0).abs() < 1e-5, "the norm before clipping");
-        assert!((opt.grad_norm() - 1.5).abs() < 1e-4, "clipped to 1.5: {}", opt.grad_norm());
+        assert!(
+            (clipped_grad_norm(&opt, Some(1.5)) - 6.0).abs() < 1e-5,
+            "the norm before clipping"
+        );
+        assert!(
+            (opt.grad_norm() - 1.5).abs() < 1e-4,
+            "clipped to 1.5: {}",
+            opt.grad_norm()
+        );
         let bad = "[agent]\nkind = \"sac_state\"\nactor_grad_clip = 0.0\n";
         let err = crate::config::LearnerConfig::from_toml(bad).unwrap_err();
         assert!(err.to_string().contains("actor_grad_clip"), "{err}");

@@ -26,7 +26,11 @@ pub struct DrawnTargetTask {
 
 impl Default for DrawnTargetTask {
     fn default() -> Self {
-        DrawnTargetTask { image_size: 24, target_size: 3, tolerance: 0.25 }
+        DrawnTargetTask {
+            image_size: 24,
+            target_size: 3,
+            tolerance: 0.25,
+        }
     }
 }
 
@@ -55,7 +59,12 @@ pub struct Dataset {
 impl DrawnTargetTask {
     /// Observation sizes (one RGB frame, 2-d proprio, no state, 2-d action).
     pub fn dims(&self) -> ObsDims {
-        ObsDims { image: Some((3, self.image_size, self.image_size)), proprio: 2, state: 0, action: 2 }
+        ObsDims {
+            image: Some((3, self.image_size, self.image_size)),
+            proprio: 2,
+            state: 0,
+            action: 2,
+        }
     }
 
     /// The task's wire spec: one RGB frame (no stacking), proprio 2, no state, actions in
@@ -96,16 +105,22 @@ impl DrawnTargetTask {
             }
         }
         let image = Tensor::from_slice(&pixels).view([n, 3, side, side]);
-        Contexts { obs: ObsTensors { image: Some(image), proprio: Some(hand.shallow_clone()), state: None }, goal, hand }
+        Contexts {
+            obs: ObsTensors {
+                image: Some(image),
+                proprio: Some(hand.shallow_clone()),
+                state: None,
+            },
+            goal,
+            hand,
+        }
     }
 
     /// Rewards of `action` (`[N, 2]`) in `contexts`.
     pub fn reward(&self, contexts: &Contexts, action: &Tensor) -> Tensor {
-        let miss = (&contexts.hand + action.to_device(Device::Cpu) - &contexts.goal).square().sum_dim_intlist(
-            [1i64].as_slice(),
-            false,
-            Kind::Float,
-        );
+        let miss = (&contexts.hand + action.to_device(Device::Cpu) - &contexts.goal)
+            .square()
+            .sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
         (miss / (-2.0 * self.tolerance * self.tolerance)).exp()
     }
 
@@ -114,7 +129,11 @@ impl DrawnTargetTask {
         let contexts = self.contexts(n, seed);
         let action = Tensor::rand([n, 2], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
         let reward = self.reward(&contexts, &action);
-        Dataset { contexts, action, reward }
+        Dataset {
+            contexts,
+            action,
+            reward,
+        }
     }
 
     /// A batch of `batch` items of a data set, drawn uniformly (one-step: discount 0,
@@ -164,7 +183,12 @@ impl Dataset {
     /// reached by the data set's action, carrying its reward (the terminal observation
     /// repeats the context; it is never bootstrapped from).
     pub fn episode_steps(&self, item: i64) -> Result<[StepRecord; 2], tch::TchError> {
-        let image = self.contexts.obs.image.as_ref().ok_or_else(|| tch::TchError::Kind("no image".into()))?;
+        let image = self
+            .contexts
+            .obs
+            .image
+            .as_ref()
+            .ok_or_else(|| tch::TchError::Kind("no image".into()))?;
         let frame_tensor = image.get(item).contiguous();
         let mut frame = vec![0u8; frame_tensor.numel()];
         frame_tensor.f_copy_data_u8(&mut frame, frame_tensor.numel())?;
@@ -180,7 +204,15 @@ impl Dataset {
             discount: 1.0,
             flags: step_flags::FIRST,
         };
-        let last = StepRecord { step_index: 1, frame, proprio, action, reward, discount: 0.0, flags: step_flags::TERMINAL };
+        let last = StepRecord {
+            step_index: 1,
+            frame,
+            proprio,
+            action,
+            reward,
+            discount: 0.0,
+            flags: step_flags::TERMINAL,
+        };
         Ok([first, last])
     }
 }
@@ -201,7 +233,13 @@ impl SyntheticSource {
     /// A data set of `size` random-action contexts, batches of `batch`.
     pub fn new(task: DrawnTargetTask, size: i64, batch: i64, seed: i64) -> Self {
         let data = task.random_dataset(size, seed);
-        SyntheticSource { task, data, batch, draws: 0, seed }
+        SyntheticSource {
+            task,
+            data,
+            batch,
+            draws: 0,
+            seed,
+        }
     }
 }
 
@@ -223,16 +261,25 @@ pub fn random_batch(dims: &ObsDims, batch: i64, modalities: &[Modality]) -> Batc
     let options = (Kind::Float, Device::Cpu);
     let obs = || ObsTensors {
         image: match dims.image {
-            Some((c, h, w)) if modalities.contains(&Modality::Image) => {
-                Some(Tensor::randint(256, [batch, c, h, w], (Kind::Uint8, Device::Cpu)))
-            }
+            Some((c, h, w)) if modalities.contains(&Modality::Image) => Some(Tensor::randint(
+                256,
+                [batch, c, h, w],
+                (Kind::Uint8, Device::Cpu),
+            )),
             _ => None,
         },
-        proprio: modalities.contains(&Modality::Proprio).then(|| Tensor::randn([batch, dims.proprio], options)),
-        state: modalities.contains(&Modality::State).then(|| Tensor::randn([batch, dims.state], options)),
+        proprio: modalities
+            .contains(&Modality::Proprio)
+            .then(|| Tensor::randn([batch, dims.proprio], options)),
+        state: modalities
+            .contains(&Modality::State)
+            .then(|| Tensor::randn([batch, dims.state], options)),
     };
     let discount = Tensor::full([batch], 0.99f64.powi(3), options)
-        * Tensor::arange(batch, (Kind::Int64, Device::Cpu)).remainder(4).ne(3).to_kind(Kind::Float);
+        * Tensor::arange(batch, (Kind::Int64, Device::Cpu))
+            .remainder(4)
+            .ne(3)
+            .to_kind(Kind::Float);
     Batch {
         obs: obs(),
         action: Tensor::rand([batch, dims.action], options) * 2.0 - 1.0,
@@ -251,14 +298,30 @@ mod tests {
     fn the_task_needs_both_modalities() {
         let task = DrawnTargetTask::default();
         let contexts = task.contexts(2000, 5);
-        let best = task.reward(&contexts, &(&contexts.goal - &contexts.hand)).mean(Kind::Float).double_value(&[]);
+        let best = task
+            .reward(&contexts, &(&contexts.goal - &contexts.hand))
+            .mean(Kind::Float)
+            .double_value(&[]);
         assert!(best > 0.999);
         // Knowing only proprio, the best guess aims at the mean target (0, 0).
-        let proprio_only = task.reward(&contexts, &(-&contexts.hand)).mean(Kind::Float).double_value(&[]);
+        let proprio_only = task
+            .reward(&contexts, &(-&contexts.hand))
+            .mean(Kind::Float)
+            .double_value(&[]);
         // Knowing only the image, aim from the mean hand (0, 0).
-        let image_only = task.reward(&contexts, &contexts.goal).mean(Kind::Float).double_value(&[]);
-        let random = task.random_dataset(2000, 6).reward.mean(Kind::Float).double_value(&[]);
-        assert!(proprio_only < 0.45 && image_only < 0.45, "{proprio_only} {image_only}");
+        let image_only = task
+            .reward(&contexts, &contexts.goal)
+            .mean(Kind::Float)
+            .double_value(&[]);
+        let random = task
+            .random_dataset(2000, 6)
+            .reward
+            .mean(Kind::Float)
+            .double_value(&[]);
+        assert!(
+            proprio_only < 0.45 && image_only < 0.45,
+            "{proprio_only} {image_only}"
+        );
         assert!(random < 0.15, "{random}");
         let spec = task.spec().unwrap();
         assert_eq!(ObsDims::from_spec(&spec), task.dims());
@@ -266,9 +329,15 @@ mod tests {
         let [first, last] = data.episode_steps(2).unwrap();
         assert_eq!(first.frame.len(), spec.frame_bytes());
         assert_eq!(first.frame, last.frame);
-        assert_eq!((first.flags, last.flags, last.discount), (step_flags::FIRST, step_flags::TERMINAL, 0.0));
+        assert_eq!(
+            (first.flags, last.flags, last.discount),
+            (step_flags::FIRST, step_flags::TERMINAL, 0.0)
+        );
         assert_eq!(last.reward, data.reward.get(2).double_value(&[]) as f32);
-        assert_eq!(last.action, Vec::<f32>::try_from(&data.action.get(2)).unwrap());
+        assert_eq!(
+            last.action,
+            Vec::<f32>::try_from(&data.action.get(2)).unwrap()
+        );
         // The target is drawn where the goal says.
         let image = contexts.obs.image.as_ref().unwrap();
         assert_eq!(image.get(0).sum(Kind::Int64).int64_value(&[]), 3 * 9 * 255);

@@ -21,7 +21,9 @@ use mmrl_learner::sequences::{MovingTargetTask, SequenceSource};
 use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
 
 fn preset(name: &str) -> LearnerConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(format!("{name}.toml"));
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("configs")
+        .join(format!("{name}.toml"));
     LearnerConfig::from_file(&path).unwrap_or_else(|e| panic!("{name}: {e}"))
 }
 
@@ -29,9 +31,18 @@ fn assert_on(agent: &dyn Agent, device: tch::Device, name: &str) {
     let tensors = agent.tensors();
     assert!(tensors.len() > 4, "{name}: {} tensors", tensors.len());
     let moments = tensors.iter().filter(|(n, _)| n.contains("opt")).count();
-    assert!(moments > 0, "{name}: no optimiser state among {:?}", tensors.iter().map(|(n, _)| n).collect::<Vec<_>>());
+    assert!(
+        moments > 0,
+        "{name}: no optimiser state among {:?}",
+        tensors.iter().map(|(n, _)| n).collect::<Vec<_>>()
+    );
     for (tensor_name, tensor) in &tensors {
-        assert_eq!(tensor.device(), device, "{name}: {tensor_name} is on {:?}", tensor.device());
+        assert_eq!(
+            tensor.device(),
+            device,
+            "{name}: {tensor_name} is on {:?}",
+            tensor.device()
+        );
     }
 }
 
@@ -45,7 +56,9 @@ fn every_agent_keeps_every_tensor_on_the_configured_device() {
         match &mut config.agent {
             AgentConfig::Merl(merl) => {
                 // The drawn-target task has an image and proprio, no privileged state.
-                merl.network.modalities.retain(|m| *m != mmrl_shared::nets::Modality::State);
+                merl.network
+                    .modalities
+                    .retain(|m| *m != mmrl_shared::nets::Modality::State);
                 if merl.network.modalities.is_empty() {
                     merl.network.modalities = vec![mmrl_shared::nets::Modality::Proprio];
                 }
@@ -73,19 +86,25 @@ fn every_agent_keeps_every_tensor_on_the_configured_device() {
             AgentConfig::Coral(_) => unreachable!(),
         };
         let batch = source.next_batch().unwrap();
-        agent.update(&batch).unwrap_or_else(|e| panic!("{name}: {e}"));
+        agent
+            .update(&batch)
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_on(agent.as_ref(), device, name);
     }
     for (name, len) in [("coral-cpu", 8), ("coral-imagination-cpu", 8)] {
         let config = preset(name);
-        let AgentConfig::Coral(mut coral) = config.agent else { panic!("{name} is not CoRAL") };
+        let AgentConfig::Coral(mut coral) = config.agent else {
+            panic!("{name} is not CoRAL")
+        };
         coral.batch_size = 4;
         coral.sequence_len = len;
         let task = MovingTargetTask::default();
         let mut agent = CoralAgent::new(&coral, &task.dims(), device, 1).unwrap();
         let mut source = SequenceSource::new(task, 32, 16, 4, len as i64, 1);
         let batch = source.next_sequences().unwrap();
-        agent.update_sequences(&batch).unwrap_or_else(|e| panic!("{name}: {e}"));
+        agent
+            .update_sequences(&batch)
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_on(&agent, device, name);
     }
 }

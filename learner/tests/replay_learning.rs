@@ -28,12 +28,18 @@ const EPISODES: i64 = 4096;
 const UPDATES: u64 = 800;
 
 fn updates() -> u64 {
-    std::env::var("MMRL_LEARNING_UPDATES").ok().and_then(|v| v.parse().ok()).unwrap_or(UPDATES)
+    std::env::var("MMRL_LEARNING_UPDATES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(UPDATES)
 }
 
 fn replay_binary() -> PathBuf {
     let exe = std::env::current_exe().expect("test exe");
-    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("target/<profile>");
+    let profile_dir = exe
+        .parent()
+        .and_then(|deps| deps.parent())
+        .expect("target/<profile>");
     let path = profile_dir.join("mmrl-replay");
     assert!(
         path.is_file(),
@@ -96,13 +102,35 @@ fn start_run(tag: &str, replay_toml: &str) -> TestRun {
     std::fs::write(dir.join("replay.toml"), replay_toml).unwrap();
     let spec_path = dir.join("spec.toml").display().to_string();
     let replay_config = dir.join("replay.toml").display().to_string();
-    let args = ["--run-id", run_id.as_str(), "--spec", spec_path.as_str(), "--actors", "1", "--evaluators", "0", "--config", replay_config.as_str()];
+    let args = [
+        "--run-id",
+        run_id.as_str(),
+        "--spec",
+        spec_path.as_str(),
+        "--actors",
+        "1",
+        "--evaluators",
+        "0",
+        "--config",
+        replay_config.as_str(),
+    ];
     let replay = spawn(&replay_binary(), &args, &dir.join("replay.log"));
-    TestRun { run_id, dir, task, spec, replay }
+    TestRun {
+        run_id,
+        dir,
+        task,
+        spec,
+        replay,
+    }
 }
 
 /// Publishes episodes `episodes` of `data` on the run's `steps` service, as an actor would.
-fn publish_episodes(run: &mut TestRun, publisher: &mmrl_shared::ipc::StepPublisher, data: &mmrl_learner::synthetic::Dataset, episodes: std::ops::Range<i64>) {
+fn publish_episodes(
+    run: &mut TestRun,
+    publisher: &mmrl_shared::ipc::StepPublisher,
+    data: &mmrl_learner::synthetic::Dataset,
+    episodes: std::ops::Range<i64>,
+) {
     let layout = run.spec.step_layout();
     let start = Instant::now();
     for episode in episodes {
@@ -119,15 +147,27 @@ fn publish_episodes(run: &mut TestRun, publisher: &mmrl_shared::ipc::StepPublish
                 flags: step.flags,
                 ..StepHeader::versioned()
             };
-            let parts = StepParts { frame: &step.frame, proprio: &step.proprio, state: &[], action: &step.action };
+            let parts = StepParts {
+                frame: &step.frame,
+                proprio: &step.proprio,
+                state: &[],
+                action: &step.action,
+            };
             // Until the replay's subscriber is connected a send reaches nobody: resend.
             loop {
                 let sample = write_step(publisher, &layout, &header, parts).unwrap();
                 if matches!(sample.send(), Ok(n) if n > 0) {
                     break;
                 }
-                assert!(start.elapsed() < Duration::from_secs(60), "the replay server never took a step");
-                assert!(run.replay.try_wait().unwrap().is_none(), "the replay server exited; see {}", run.dir.display());
+                assert!(
+                    start.elapsed() < Duration::from_secs(60),
+                    "the replay server never took a step"
+                );
+                assert!(
+                    run.replay.try_wait().unwrap().is_none(),
+                    "the replay server exited; see {}",
+                    run.dir.display()
+                );
                 std::thread::sleep(Duration::from_millis(20));
             }
         }
@@ -151,17 +191,38 @@ fn merl_learns_from_a_real_replay_server() {
     config.run.metrics_every = 100;
     config.run.sample_timeout_ms = 20_000;
     std::fs::write(dir.join("learner.toml"), toml::to_string(&config).unwrap()).unwrap();
-    let AgentConfig::Merl(merl) = config.agent.clone() else { panic!("merl-cpu is not a merl preset") };
+    let AgentConfig::Merl(merl) = config.agent.clone() else {
+        panic!("merl-cpu is not a merl preset")
+    };
 
     let spec_path = dir.join("spec.toml").display().to_string();
-    let common = ["--run-id", run_id.as_str(), "--spec", spec_path.as_str(), "--actors", "1", "--evaluators", "0"];
+    let common = [
+        "--run-id",
+        run_id.as_str(),
+        "--spec",
+        spec_path.as_str(),
+        "--actors",
+        "1",
+        "--evaluators",
+        "0",
+    ];
 
     // Fill the replay with random-action episodes, as an actor would publish them.
     let data = task.random_dataset(EPISODES, 21);
     {
-        let ipc = RunIpc::join(&run_id, "filler", RunLimits { actors: 1, evaluators: 0 }).unwrap();
+        let ipc = RunIpc::join(
+            &run_id,
+            "filler",
+            RunLimits {
+                actors: 1,
+                evaluators: 0,
+            },
+        )
+        .unwrap();
         let steps = ipc.steps(&spec).unwrap();
-        let publisher = ipc.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
+        let publisher = ipc
+            .step_publisher(&steps, &spec, Duration::from_secs(5))
+            .unwrap();
         publish_episodes(&mut run, &publisher, &data, 0..EPISODES);
     }
 
@@ -169,8 +230,17 @@ fn merl_learns_from_a_real_replay_server() {
     let learner_config = dir.join("learner.toml").display().to_string();
     let run_dir = dir.join("run").display().to_string();
     let mut learner_args = common.to_vec();
-    learner_args.extend(["--config", learner_config.as_str(), "--run-dir", run_dir.as_str()]);
-    let mut learner = spawn(Path::new(learner_bin), &learner_args, &dir.join("learner.log"));
+    learner_args.extend([
+        "--config",
+        learner_config.as_str(),
+        "--run-dir",
+        run_dir.as_str(),
+    ]);
+    let mut learner = spawn(
+        Path::new(learner_bin),
+        &learner_args,
+        &dir.join("learner.log"),
+    );
     let start = Instant::now();
     let status = loop {
         if let Some(status) = learner.try_wait().unwrap() {
@@ -179,7 +249,10 @@ fn merl_learns_from_a_real_replay_server() {
         if start.elapsed() > Duration::from_secs(600) {
             terminate(&mut learner);
             terminate(&mut run.replay);
-            panic!("the learner did not finish {UPDATES} updates in 600 s; see {}", dir.display());
+            panic!(
+                "the learner did not finish {UPDATES} updates in 600 s; see {}",
+                dir.display()
+            );
         }
         std::thread::sleep(Duration::from_millis(200));
     };
@@ -188,29 +261,69 @@ fn merl_learns_from_a_real_replay_server() {
     assert!(status.success(), "learner failed: {status}\n{log}");
 
     let metrics = std::fs::read_to_string(dir.join("run/metrics.csv")).unwrap();
-    assert_eq!(metrics.lines().count() as u64, 1 + updates() / 100, "{metrics}");
+    assert_eq!(
+        metrics.lines().count() as u64,
+        1 + updates() / 100,
+        "{metrics}"
+    );
     let header: Vec<&str> = metrics.lines().next().unwrap().split(',').collect();
-    let last: Vec<f64> = metrics.lines().last().unwrap().split(',').map(|v| v.parse().unwrap()).collect();
-    let column = |name: &str| last[header.iter().position(|c| *c == name).unwrap_or_else(|| panic!("no {name} column"))];
-    assert!(column("replay_size") >= (2 * EPISODES) as f64 * 0.5, "replay stats reach the metrics: {metrics}");
-    assert!(column("batch_wait_share") < 0.5, "the learner mostly waited for batches: {metrics}");
+    let last: Vec<f64> = metrics
+        .lines()
+        .last()
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    let column = |name: &str| {
+        last[header
+            .iter()
+            .position(|c| *c == name)
+            .unwrap_or_else(|| panic!("no {name} column"))]
+    };
+    assert!(
+        column("replay_size") >= (2 * EPISODES) as f64 * 0.5,
+        "replay stats reach the metrics: {metrics}"
+    );
+    assert!(
+        column("batch_wait_share") < 0.5,
+        "the learner mostly waited for batches: {metrics}"
+    );
     assert!(column("critic_loss").is_finite() && column("policy_version") >= 2.0);
 
     let mut agent = MerlAgent::new(&merl, &task.dims(), Device::Cpu, 0).unwrap();
     agent.load(&checkpoint_dir(&dir.join("run"))).unwrap();
     assert_eq!(agent.updates(), updates());
     let fresh = task.contexts(2000, 22);
-    let learned = task.reward(&fresh, &agent.act(&fresh.obs).unwrap()).mean(Kind::Float).double_value(&[]);
-    let random = task.random_dataset(2000, 23).reward.mean(Kind::Float).double_value(&[]);
-    let proprio_only = task.reward(&fresh, &(-&fresh.hand)).mean(Kind::Float).double_value(&[]);
-    let image_only = task.reward(&fresh, &fresh.goal).mean(Kind::Float).double_value(&[]);
+    let learned = task
+        .reward(&fresh, &agent.act(&fresh.obs).unwrap())
+        .mean(Kind::Float)
+        .double_value(&[]);
+    let random = task
+        .random_dataset(2000, 23)
+        .reward
+        .mean(Kind::Float)
+        .double_value(&[]);
+    let proprio_only = task
+        .reward(&fresh, &(-&fresh.hand))
+        .mean(Kind::Float)
+        .double_value(&[]);
+    let image_only = task
+        .reward(&fresh, &fresh.goal)
+        .mean(Kind::Float)
+        .double_value(&[]);
     println!(
         "learned {learned:.3} random {random:.3} proprio-only {proprio_only:.3} image-only {image_only:.3} \
          ({:.0} s of learner)",
         start.elapsed().as_secs_f64()
     );
-    assert!(learned > 3.0 * random && learned > random + 0.3, "learned {learned:.3} vs random {random:.3}\n{log}");
-    assert!(learned > proprio_only.max(image_only), "learned {learned:.3} does not beat one-modality policies");
+    assert!(
+        learned > 3.0 * random && learned > random + 0.3,
+        "learned {learned:.3} vs random {random:.3}\n{log}"
+    );
+    assert!(
+        learned > proprio_only.max(image_only),
+        "learned {learned:.3} does not beat one-modality policies"
+    );
     // This test process joined the run itself (as the filler), so iceoryx2's per-process
     // management segment of the run's prefix outlives the node: remove what is left.
     let _ = mmrl_shared::ipc::remove_run_leftovers(&run_id);
@@ -229,18 +342,29 @@ fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
          [rate_limiter]\nmin_size_to_sample = 300\n",
     );
     let (run_id, spec) = (run.run_id.clone(), run.spec);
-    let limits = RunLimits { actors: 1, evaluators: 0 };
+    let limits = RunLimits {
+        actors: 1,
+        evaluators: 0,
+    };
     let filler = RunIpc::join(&run_id, "filler", limits).unwrap();
     let steps = filler.steps(&spec).unwrap();
-    let publisher = filler.step_publisher(&steps, &spec, Duration::from_secs(5)).unwrap();
+    let publisher = filler
+        .step_publisher(&steps, &spec, Duration::from_secs(5))
+        .unwrap();
     let data = run.task.random_dataset(400, 31);
     // 2-step episodes: 100 episodes are 100 items, below the limiter's minimum.
     publish_episodes(&mut run, &publisher, &data, 0..100);
 
     let dims = run.task.dims();
-    let batch_spec = BatchSpec { batch: 8, dims, modalities: vec![], layout_hash: spec.layout_hash };
+    let batch_spec = BatchSpec {
+        batch: 8,
+        dims,
+        modalities: vec![],
+        layout_hash: spec.layout_hash,
+    };
     let ipc = RunIpc::join(&run_id, "learner", limits).unwrap();
-    let mut source = ReplaySource::connect(ipc, &spec, batch_spec, 3, 0.99, Duration::from_secs(30), 2).unwrap();
+    let mut source =
+        ReplaySource::connect(ipc, &spec, batch_spec, 3, 0.99, Duration::from_secs(30), 2).unwrap();
     source.prefetch(false).unwrap();
     // Both requests reach the server and wait there; never more than two.
     let mut most = 0;
@@ -251,13 +375,23 @@ fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
         if most == 2 {
             break;
         }
-        assert!(run.replay.try_wait().unwrap().is_none(), "the replay server exited; see {}", run.dir.display());
+        assert!(
+            run.replay.try_wait().unwrap().is_none(),
+            "the replay server exited; see {}",
+            run.dir.display()
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert_eq!(most, 2, "the replay never held two requests of the learner's");
+    assert_eq!(
+        most, 2,
+        "the replay never held two requests of the learner's"
+    );
     let held = Instant::now();
     while held.elapsed() < Duration::from_millis(600) {
-        assert!(source.replay_stats().map_or(0, |s| s.pending_requests) <= 2, "more than prefetch requests in flight");
+        assert!(
+            source.replay_stats().map_or(0, |s| s.pending_requests) <= 2,
+            "more than prefetch requests in flight"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     // Enough steps: the batches come, in request order, each once.

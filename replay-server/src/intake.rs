@@ -98,7 +98,10 @@ pub struct Incarnations<P> {
 
 impl<P: Copy + Eq + std::hash::Hash> Default for Incarnations<P> {
     fn default() -> Self {
-        Self { current: BTreeMap::new(), retired: std::collections::HashSet::new() }
+        Self {
+            current: BTreeMap::new(),
+            retired: std::collections::HashSet::new(),
+        }
     }
 }
 
@@ -140,7 +143,10 @@ mod tests {
         intake.push(1, (1, 1));
         intake.push(3, (3, 0));
         let order: Vec<(u32, u32)> = std::iter::from_fn(|| intake.pop().map(|(_, s)| s)).collect();
-        assert_eq!(order, vec![(0, 0), (1, 0), (3, 0), (0, 1), (1, 1), (0, 2), (0, 3)]);
+        assert_eq!(
+            order,
+            vec![(0, 0), (1, 0), (3, 0), (0, 1), (1, 1), (0, 2), (0, 3)]
+        );
         assert!(intake.is_empty());
     }
 
@@ -196,7 +202,10 @@ mod tests {
         assert!(who.admit(0, 'a') && who.admit(0, 'a') && who.admit(1, 'x'));
         // actor 0 restarted: its new publisher b replaces a.
         assert!(who.admit(0, 'b'));
-        assert!(!who.admit(0, 'a'), "a's queued steps after b's first are stale");
+        assert!(
+            !who.admit(0, 'a'),
+            "a's queued steps after b's first are stale"
+        );
         assert!(who.admit(0, 'b') && who.admit(1, 'x'));
         // and again.
         assert!(who.admit(0, 'c') && !who.admit(0, 'b') && !who.admit(0, 'a'));

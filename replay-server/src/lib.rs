@@ -14,8 +14,8 @@
 
 pub mod batch;
 pub mod checkpoint;
-pub mod consistency;
 pub mod config;
+pub mod consistency;
 pub mod intake;
 pub mod limiter;
 pub mod ring;

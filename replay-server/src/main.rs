@@ -20,9 +20,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
+use iceoryx2::port::ReceiveError;
 use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_header};
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
-use iceoryx2::port::ReceiveError;
 use mmrl_replay::intake::Incarnations;
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
 use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED};
@@ -112,7 +112,10 @@ fn main() -> anyhow::Result<()> {
         .init();
     let cli = Cli::parse();
     if cli.config_schema {
-        println!("{}", serde_json::json!({ "replay": schemars::schema_for!(ReplayConfig) }));
+        println!(
+            "{}",
+            serde_json::json!({ "replay": schemars::schema_for!(ReplayConfig) })
+        );
         return Ok(());
     }
     let Some(spec_path) = &cli.spec else {
@@ -131,7 +134,8 @@ fn main() -> anyhow::Result<()> {
     if cli.check {
         let capacity = Table::check_config(spec, &config).context("checking the replay config")?;
         if let Some(path) = &cli.resolved {
-            std::fs::write(path, toml::to_string(&config)?).with_context(|| format!("writing {}", path.display()))?;
+            std::fs::write(path, toml::to_string(&config)?)
+                .with_context(|| format!("writing {}", path.display()))?;
         }
         println!("replay config ok: {spec}, capacity {capacity} steps");
         return Ok(());
@@ -334,7 +338,9 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
                     Err(e) => bail!("steps: {e:?}"),
                 }
             }
-            let Some((actor, step)) = intake.pop() else { break };
+            let Some((actor, step)) = intake.pop() else {
+                break;
+            };
             if !incarnations.admit(actor, step.header().publisher_id()) {
                 if stale_dropped == 0 || stale_dropped.is_power_of_two() {
                     tracing::warn!(
@@ -468,7 +474,11 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
 
         // Stats.
         if last_stats.0.elapsed() >= stats_period {
-            let stats = ReplayStats { pending_requests: pending.len() as u64, stale_dropped, ..table.stats() };
+            let stats = ReplayStats {
+                pending_requests: pending.len() as u64,
+                stale_dropped,
+                ..table.stats()
+            };
             let seconds = last_stats.0.elapsed().as_secs_f64();
             let _ = stats_publisher.send_copy(stats);
             let dropped: Vec<String> = (0..stats.rejected_by_reason.len())

@@ -37,7 +37,11 @@ impl EpisodeArgs {
             "--record".into(),
             self.record.to_string(),
         ];
-        for (flag, value) in [("--episodes", self.episodes), ("--video-size", self.video_size), ("--camera", self.camera)] {
+        for (flag, value) in [
+            ("--episodes", self.episodes),
+            ("--video-size", self.video_size),
+            ("--camera", self.camera),
+        ] {
             if let Some(value) = value {
                 args.extend([flag.to_string(), value.to_string()]);
             }
@@ -59,11 +63,26 @@ mod tests {
 
     #[test]
     fn the_options_survive_the_trip_through_a_command_line() {
-        let given = EpisodeArgs { episodes: Some(3), seed: 9, videos: 2, video_size: Some(128), camera: None, record: 5 };
+        let given = EpisodeArgs {
+            episodes: Some(3),
+            seed: 9,
+            videos: 2,
+            video_size: Some(128),
+            camera: None,
+            record: 5,
+        };
         let mut line = vec!["x".to_string()];
         line.extend(given.to_args());
         assert_eq!(Cli::parse_from(line).episodes, given);
         let defaults = Cli::parse_from(["x"]).episodes;
-        assert_eq!((defaults.episodes, defaults.seed, defaults.videos, defaults.record), (None, 0, 1, 0));
+        assert_eq!(
+            (
+                defaults.episodes,
+                defaults.seed,
+                defaults.videos,
+                defaults.record
+            ),
+            (None, 0, 1, 0)
+        );
     }
 }

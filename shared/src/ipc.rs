@@ -508,11 +508,18 @@ pub fn restrict_to_owner(dir: &str, prefix: &str) -> usize {
 /// Every file of run `run_id` under `/dev/shm` and iceoryx2's root folder.
 pub fn run_files(run_id: &str) -> Vec<std::path::PathBuf> {
     let prefix = run_prefix(run_id);
-    let root = run_config(run_id).map(|c| c.global.root_path().to_string()).unwrap_or_default();
+    let root = run_config(run_id)
+        .map(|c| c.global.root_path().to_string())
+        .unwrap_or_default();
     let mut found = Vec::new();
-    let mut dirs = vec![std::path::PathBuf::from(SHM_DIR), std::path::PathBuf::from(root)];
+    let mut dirs = vec![
+        std::path::PathBuf::from(SHM_DIR),
+        std::path::PathBuf::from(root),
+    ];
     while let Some(dir) = dirs.pop() {
-        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
         for entry in entries.flatten() {
             if entry.file_type().is_ok_and(|t| t.is_dir()) {
                 dirs.push(entry.path());
@@ -530,7 +537,10 @@ pub fn run_files(run_id: &str) -> Vec<std::path::PathBuf> {
 /// after the last process). Returns how many files it removed.
 pub fn remove_run_leftovers(run_id: &str) -> Result<usize, IpcError> {
     check_run_id(run_id)?;
-    Ok(run_files(run_id).iter().filter(|path| std::fs::remove_file(path).is_ok()).count())
+    Ok(run_files(run_id)
+        .iter()
+        .filter(|path| std::fs::remove_file(path).is_ok())
+        .count())
 }
 
 fn port_error<E: std::fmt::Debug>(service: &str, port: &'static str, error: E) -> IpcError {

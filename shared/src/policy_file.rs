@@ -18,18 +18,28 @@ const HEADER_BYTES: usize = 8 + 4 + 4 + 6 * 8;
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyFileError {
     #[error("policy file {path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("policy file {path} is not an mmrl policy file or is torn: {why}")]
     Invalid { path: String, why: String },
 }
 
 /// Writes `weights` and their header to `path`.
 pub fn write(path: &Path, header: &WeightsHeader, weights: &[f32]) -> Result<(), PolicyFileError> {
-    let io = |source| PolicyFileError::Io { path: path.display().to_string(), source };
+    let io = |source| PolicyFileError::Io {
+        path: path.display().to_string(),
+        source,
+    };
     if header.parameter_count != weights.len() as u64 {
         return Err(PolicyFileError::Invalid {
             path: path.display().to_string(),
-            why: format!("the header counts {} parameters, {} given", header.parameter_count, weights.len()),
+            why: format!(
+                "the header counts {} parameters, {} given",
+                header.parameter_count,
+                weights.len()
+            ),
         });
     }
     let mut bytes = Vec::with_capacity(HEADER_BYTES + 4 * weights.len() + 4);
@@ -59,17 +69,26 @@ pub fn write(path: &Path, header: &WeightsHeader, weights: &[f32]) -> Result<(),
 /// Reads a policy file: its header and weights, checked (magic, schema, length, CRC).
 pub fn read(path: &Path) -> Result<(WeightsHeader, Vec<f32>), PolicyFileError> {
     let name = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| PolicyFileError::Io { path: name.clone(), source })?;
-    let invalid = |why: String| PolicyFileError::Invalid { path: name.clone(), why };
+    let bytes = std::fs::read(path).map_err(|source| PolicyFileError::Io {
+        path: name.clone(),
+        source,
+    })?;
+    let invalid = |why: String| PolicyFileError::Invalid {
+        path: name.clone(),
+        why,
+    };
     if bytes.len() < HEADER_BYTES + 4 || &bytes[..8] != MAGIC {
         return Err(invalid("no MMRLPOL1 header".into()));
     }
     let (body, trailer) = bytes.split_at(bytes.len() - 4);
     let crc = u32::from_le_bytes([trailer[0], trailer[1], trailer[2], trailer[3]]);
     if crc32fast::hash(body) != crc {
-        return Err(invalid("its CRC-32 does not match (truncated or altered)".into()));
+        return Err(invalid(
+            "its CRC-32 does not match (truncated or altered)".into(),
+        ));
     }
-    let u32_at = |at: usize| u32::from_le_bytes([body[at], body[at + 1], body[at + 2], body[at + 3]]);
+    let u32_at =
+        |at: usize| u32::from_le_bytes([body[at], body[at + 1], body[at + 2], body[at + 3]]);
     let u64_at = |at: usize| {
         let mut b = [0u8; 8];
         b.copy_from_slice(&body[at..at + 8]);
@@ -86,13 +105,23 @@ pub fn read(path: &Path) -> Result<(WeightsHeader, Vec<f32>), PolicyFileError> {
         env_steps: u64_at(56),
     };
     if header.schema_version != SCHEMA_VERSION {
-        return Err(invalid(format!("schema v{}, this build reads v{SCHEMA_VERSION}", header.schema_version)));
+        return Err(invalid(format!(
+            "schema v{}, this build reads v{SCHEMA_VERSION}",
+            header.schema_version
+        )));
     }
     let weights_bytes = &body[HEADER_BYTES..];
     if weights_bytes.len() as u64 != 4 * header.parameter_count {
-        return Err(invalid(format!("{} weight bytes for {} parameters", weights_bytes.len(), header.parameter_count)));
+        return Err(invalid(format!(
+            "{} weight bytes for {} parameters",
+            weights_bytes.len(),
+            header.parameter_count
+        )));
     }
-    let weights = weights_bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let weights = weights_bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
     Ok((header, weights))
 }
 

@@ -67,19 +67,32 @@ impl SpecFile {
     /// Reads and checks a spec file.
     pub fn read(path: &Path) -> Result<EnvSpec, SpecFileError> {
         let name = path.display().to_string();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| SpecFileError::Io { path: name.clone(), detail: e.to_string() })?;
-        let file: SpecFile = toml::from_str(&text)
-            .map_err(|e| SpecFileError::Invalid { path: name.clone(), detail: e.to_string() })?;
-        file.to_spec().map_err(|e| SpecFileError::Invalid { path: name, detail: e.to_string() })
+        let text = std::fs::read_to_string(path).map_err(|e| SpecFileError::Io {
+            path: name.clone(),
+            detail: e.to_string(),
+        })?;
+        let file: SpecFile = toml::from_str(&text).map_err(|e| SpecFileError::Invalid {
+            path: name.clone(),
+            detail: e.to_string(),
+        })?;
+        file.to_spec().map_err(|e| SpecFileError::Invalid {
+            path: name,
+            detail: e.to_string(),
+        })
     }
 
     /// Writes a spec file.
     pub fn write(spec: &EnvSpec, path: &Path) -> Result<(), SpecFileError> {
         let name = path.display().to_string();
-        let text = toml::to_string(&SpecFile::from_spec(spec))
-            .map_err(|e| SpecFileError::Invalid { path: name.clone(), detail: e.to_string() })?;
-        std::fs::write(path, text).map_err(|e| SpecFileError::Io { path: name, detail: e.to_string() })
+        let text =
+            toml::to_string(&SpecFile::from_spec(spec)).map_err(|e| SpecFileError::Invalid {
+                path: name.clone(),
+                detail: e.to_string(),
+            })?;
+        std::fs::write(path, text).map_err(|e| SpecFileError::Io {
+            path: name,
+            detail: e.to_string(),
+        })
     }
 }
 

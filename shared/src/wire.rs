@@ -81,8 +81,14 @@ pub enum SpecError {
     TaskNameTooLong(String),
     #[error("{field} must be at least 1")]
     Zero { field: &'static str },
-    #[error("image {channels}x{height}x{width} is neither a frame (every size at least 1) nor no image (every size 0)")]
-    PartialImage { channels: u32, height: u32, width: u32 },
+    #[error(
+        "image {channels}x{height}x{width} is neither a frame (every size at least 1) nor no image (every size 0)"
+    )]
+    PartialImage {
+        channels: u32,
+        height: u32,
+        width: u32,
+    },
 }
 
 /// The plain parameters of an [`EnvSpec`], for building one.
@@ -127,9 +133,16 @@ impl EnvSpec {
             return Err(SpecError::TaskNameTooLong(params.task.to_string()));
         }
         let (image_channels, image_height, image_width) = params.image;
-        let zeros = [image_channels, image_height, image_width].iter().filter(|&&size| size == 0).count();
+        let zeros = [image_channels, image_height, image_width]
+            .iter()
+            .filter(|&&size| size == 0)
+            .count();
         if zeros != 0 && zeros != 3 {
-            return Err(SpecError::PartialImage { channels: image_channels, height: image_height, width: image_width });
+            return Err(SpecError::PartialImage {
+                channels: image_channels,
+                height: image_height,
+                width: image_width,
+            });
         }
         for (field, value) in [
             ("frame_stack", params.frame_stack),
@@ -227,7 +240,10 @@ impl std::fmt::Display for EnvSpec {
             self.task_name(),
             self.schema_version,
             if self.has_image() {
-                format!("{}x{}x{}", self.image_channels, self.image_height, self.image_width)
+                format!(
+                    "{}x{}x{}",
+                    self.image_channels, self.image_height, self.image_width
+                )
             } else {
                 "none".to_string()
             },
@@ -788,15 +804,28 @@ mod tests {
         assert!(!blind.has_image());
         assert_eq!(blind.frame_bytes(), 0);
         let layout = blind.step_layout();
-        assert_eq!((layout.frame_len, layout.proprio_offset, layout.total), (0, 0, 4 * (2 + 3 + 1)));
+        assert_eq!(
+            (layout.frame_len, layout.proprio_offset, layout.total),
+            (0, 0, 4 * (2 + 3 + 1))
+        );
         assert!(blind.to_string().contains("image: none"), "{blind}");
         params.image = (3, 8, 8);
         let seeing = EnvSpec::new(&params).unwrap();
         assert!(seeing.has_image());
-        assert_ne!(blind.layout_hash, seeing.layout_hash, "an image-less spec is another layout");
+        assert_ne!(
+            blind.layout_hash, seeing.layout_hash,
+            "an image-less spec is another layout"
+        );
         params.image = (3, 0, 8);
         let err = EnvSpec::new(&params).unwrap_err();
-        assert_eq!(err, SpecError::PartialImage { channels: 3, height: 0, width: 8 });
+        assert_eq!(
+            err,
+            SpecError::PartialImage {
+                channels: 3,
+                height: 0,
+                width: 8
+            }
+        );
         assert!(err.to_string().contains("3x0x8"), "{err}");
     }
 

@@ -36,10 +36,17 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     std::thread::sleep(std::time::Duration::from_secs(1));
     // While the run goes: eval.csv gets its rows as rounds complete, and the exporter's
     // TensorBoard events appear (they used to be written only at shutdown).
-    let (eval_csv, tb) = (runs.join(&run_id).join("eval.csv"), runs.join(&run_id).join("tb"));
+    let (eval_csv, tb) = (
+        runs.join(&run_id).join("eval.csv"),
+        runs.join(&run_id).join("tb"),
+    );
     let live = |start: std::time::Instant| loop {
         let rows = std::fs::read_to_string(&eval_csv).map_or(0, |t| t.lines().count());
-        let events = std::fs::read_dir(&tb).map_or(0, |d| d.flatten().filter(|e| e.file_name().to_string_lossy().starts_with("events.")).count());
+        let events = std::fs::read_dir(&tb).map_or(0, |d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with("events."))
+                .count()
+        });
         if (rows >= 2 && events > 0) || start.elapsed() > std::time::Duration::from_secs(60) {
             break (rows, events);
         }
@@ -47,67 +54,161 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     };
     let (rows, events) = live(std::time::Instant::now());
     let summary_written = runs.join(&run_id).join("summary.txt").is_file();
-    assert!(rows >= 2 && events > 0 && !summary_written, "live files: {rows} eval.csv lines, {events} event files, summary written: {summary_written}");
+    assert!(
+        rows >= 2 && events > 0 && !summary_written,
+        "live files: {rows} eval.csv lines, {events} event files, summary written: {summary_written}"
+    );
     let other = std::env::temp_dir().join(format!("mmrl-launcher-twin-{}", std::process::id()));
     let twin = Command::new(binary("mmrl"))
         .arg("--test")
-        .args(["--set", &format!("run.dir={:?}", other.display().to_string())])
+        .args([
+            "--set",
+            &format!("run.dir={:?}", other.display().to_string()),
+        ])
         .args(["--set", &format!("run.id={run_id:?}")])
         .output()
         .unwrap();
     let twin_err = String::from_utf8_lossy(&twin.stderr);
-    assert!(!twin.status.success() && twin_err.contains("already running"), "{twin_err}");
-    assert!(!other.join(&run_id).exists(), "the refused run left its folder");
+    assert!(
+        !twin.status.success() && twin_err.contains("already running"),
+        "{twin_err}"
+    );
+    assert!(
+        !other.join(&run_id).exists(),
+        "the refused run left its folder"
+    );
     std::fs::remove_dir_all(&other).ok();
     let out = first.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{stderr}");
-    assert!(stdout.contains("0 failed") && !stdout.contains("FAIL"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "mmrl --test failed\n{stdout}\n{stderr}"
+    );
+    assert!(
+        stdout.contains("0 failed") && !stdout.contains("FAIL"),
+        "{stdout}"
+    );
     let dir = runs.join(&run_id);
-    for file in ["config.toml", "spec.toml", "metrics.csv", "episodes.csv", "eval.csv", "summary.txt", "videos/eval.gif", "plots/learning_curve.png", "tb/export-state.json"] {
+    for file in [
+        "config.toml",
+        "spec.toml",
+        "metrics.csv",
+        "episodes.csv",
+        "eval.csv",
+        "summary.txt",
+        "videos/eval.gif",
+        "plots/learning_curve.png",
+        "tb/export-state.json",
+    ] {
         let path = dir.join(file);
-        assert!(path.is_file() && std::fs::metadata(&path).unwrap().len() > 0, "{} missing or empty", path.display());
+        assert!(
+            path.is_file() && std::fs::metadata(&path).unwrap().len() > 0,
+            "{} missing or empty",
+            path.display()
+        );
     }
     for log in ["replay", "learner", "actor-0", "eval", "tb-export"] {
-        assert!(dir.join("logs").join(format!("{log}.log")).is_file(), "log of {log} missing");
+        assert!(
+            dir.join("logs").join(format!("{log}.log")).is_file(),
+            "log of {log} missing"
+        );
     }
     for folder in ["checkpoints", "replay"] {
-        assert!(std::fs::read_dir(dir.join(folder)).unwrap().next().is_some(), "{folder}/ is empty");
+        assert!(
+            std::fs::read_dir(dir.join(folder))
+                .unwrap()
+                .next()
+                .is_some(),
+            "{folder}/ is empty"
+        );
     }
     // One video per evaluation round is kept beside the newest (eval.gif).
-    let rounds = std::fs::read_dir(dir.join("videos")).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with("eval-v")).count();
+    let rounds = std::fs::read_dir(dir.join("videos"))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with("eval-v"))
+        .count();
     assert!(rounds >= 1, "no per-round video in videos/");
     // The saved policy evaluates without a training run: two episodes, filmed at 64×64.
     let out = dir.join("evals").join("check");
     let eval = Command::new(binary("mmrl"))
         .arg("eval")
         .arg(&dir)
-        .args(["--checkpoint", "200", "--episodes", "2", "--videos", "2", "--video-size", "64", "--perturbation", "occlusions"])
+        .args([
+            "--checkpoint",
+            "200",
+            "--episodes",
+            "2",
+            "--videos",
+            "2",
+            "--video-size",
+            "64",
+            "--perturbation",
+            "occlusions",
+        ])
         .arg("--out")
         .arg(&out)
         .output()
         .unwrap();
     let eval_out = String::from_utf8_lossy(&eval.stdout);
-    assert!(eval.status.success(), "mmrl eval failed\n{eval_out}\n{}", String::from_utf8_lossy(&eval.stderr));
+    assert!(
+        eval.status.success(),
+        "mmrl eval failed\n{eval_out}\n{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
     assert!(eval_out.contains("2 episodes, mean return"), "{eval_out}");
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["returns"].as_array().unwrap().len(), 2, "{summary}");
-    assert_eq!(summary["learner_step"].as_u64(), Some(200), "the checkpoint kept at 200 updates: {summary}");
+    assert_eq!(
+        summary["learner_step"].as_u64(),
+        Some(200),
+        "the checkpoint kept at 200 updates: {summary}"
+    );
     let gif = std::fs::read(out.join("episode-1.gif")).unwrap();
-    assert_eq!((u16::from_le_bytes([gif[6], gif[7]]), u16::from_le_bytes([gif[8], gif[9]])), (64, 64), "the video's size");
+    assert_eq!(
+        (
+            u16::from_le_bytes([gif[6], gif[7]]),
+            u16::from_le_bytes([gif[8], gif[9]])
+        ),
+        (64, 64),
+        "the video's size"
+    );
     let evaluated = std::fs::read_to_string(out.join("config.toml")).unwrap();
-    assert!(evaluated.contains("occlusions"), "the occluders were not configured:\n{evaluated}");
-    let missing = Command::new(binary("mmrl")).args(["eval", "/nonexistent-run"]).output().unwrap();
-    assert!(String::from_utf8_lossy(&missing.stderr).contains("not an mmrl run directory"), "{missing:?}");
+    assert!(
+        evaluated.contains("occlusions"),
+        "the occluders were not configured:\n{evaluated}"
+    );
+    let missing = Command::new(binary("mmrl"))
+        .args(["eval", "/nonexistent-run"])
+        .output()
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&missing.stderr).contains("not an mmrl run directory"),
+        "{missing:?}"
+    );
     // The resolved config is complete: it names the run and the derived replay settings.
     let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
-    assert!(config.contains(&run_id) && config.contains("samples_per_insert"), "{config}");
+    assert!(
+        config.contains(&run_id) && config.contains("samples_per_insert"),
+        "{config}"
+    );
     // ... and every default of every section, resolved by the process that owns it.
-    for key in ["every_frames = 0", "shadow_size = 0", "render_device = \"auto\"", "[replay.checkpoint]", "[learner.run]", "tensorboard = true"] {
+    for key in [
+        "every_frames = 0",
+        "shadow_size = 0",
+        "render_device = \"auto\"",
+        "[replay.checkpoint]",
+        "[learner.run]",
+        "tensorboard = true",
+    ] {
         assert!(config.contains(key), "config.toml lacks {key}:\n{config}");
     }
-    assert!(mmrl_shared::ipc::run_files(&run_id).is_empty(), "shared memory left behind");
+    assert!(
+        mmrl_shared::ipc::run_files(&run_id).is_empty(),
+        "shared memory left behind"
+    );
     // progress.csv: the replay's timeline grows, and no step of the well-behaved actors was
     // rejected — in particular none of the first steps an actor sends before the replay
     // server has subscribed (they used to be lost, then dropped as out of order).
@@ -116,16 +217,27 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let column = |name: &str| header.iter().position(|c| *c == name).unwrap();
     let rows: Vec<Vec<u64>> = lines
-        .map(|l| l.split(',').skip(2).map(|v| v.parse::<u64>().unwrap()).collect())
+        .map(|l| {
+            l.split(',')
+                .skip(2)
+                .map(|v| v.parse::<u64>().unwrap())
+                .collect()
+        })
         .collect();
     assert!(rows.len() >= 2, "progress.csv has {} rows", rows.len());
     let (inserts, rejected) = (column("env_steps") - 2, column("rejected") - 2);
     let last = rows.last().unwrap();
-    assert!(last[inserts] > rows[0][inserts], "inserts did not grow: {progress}");
+    assert!(
+        last[inserts] > rows[0][inserts],
+        "inserts did not grow: {progress}"
+    );
     assert_eq!(last[rejected], 0, "steps were rejected: {progress}");
     // Refused steps per reason, one column each, every row complete.
     let by_reason = column("dropped_nan_reward") - 2;
-    assert!(rows.iter().all(|r| r.len() == header.len() - 2), "ragged progress.csv: {progress}");
+    assert!(
+        rows.iter().all(|r| r.len() == header.len() - 2),
+        "ragged progress.csv: {progress}"
+    );
     assert_eq!(last[by_reason], 0, "{progress}");
     std::fs::remove_dir_all(&runs).ok();
 }
@@ -150,10 +262,18 @@ fn a_bad_config_fails_before_any_process_starts_and_names_the_key() {
             .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{set} was accepted");
-        assert!(stderr.contains(expected), "{set}: the error does not name {expected}:\n{stderr}");
-        assert!(!String::from_utf8_lossy(&out.stdout).contains("mmrl: run "), "{set}: a run started");
+        assert!(
+            stderr.contains(expected),
+            "{set}: the error does not name {expected}:\n{stderr}"
+        );
+        assert!(
+            !String::from_utf8_lossy(&out.stdout).contains("mmrl: run "),
+            "{set}: a run started"
+        );
         // Nothing stored half-way: no run directory is left behind.
-        let left: Vec<_> = std::fs::read_dir(&runs).map(|d| d.flatten().map(|e| e.path()).collect()).unwrap_or_default();
+        let left: Vec<_> = std::fs::read_dir(&runs)
+            .map(|d| d.flatten().map(|e| e.path()).collect())
+            .unwrap_or_default();
         assert!(left.is_empty(), "{set}: left {left:?}");
     }
     std::fs::remove_dir_all(&runs).ok();
@@ -168,26 +288,58 @@ fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
     let run_id = format!("launcher-explore-{}", std::process::id());
     let out = Command::new(binary("mmrl"))
         .arg("--test")
-        .args(["--actors", "2", "--set", "actor.exploration_steps=1600", "--set", "replay.stats_period_s=0.5"])
+        .args([
+            "--actors",
+            "2",
+            "--set",
+            "actor.exploration_steps=1600",
+            "--set",
+            "replay.stats_period_s=0.5",
+        ])
         .args(["--set", "learner.run.max_updates=2200"])
-        .args(["--set", &format!("run.dir={:?}", runs.display().to_string()), "--set", &format!("run.id={run_id:?}")])
+        .args([
+            "--set",
+            &format!("run.dir={:?}", runs.display().to_string()),
+            "--set",
+            &format!("run.id={run_id:?}"),
+        ])
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "mmrl --test failed\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let field = |line: &str, key: &str| -> Option<u64> {
-        line.split_whitespace().find_map(|w| w.strip_prefix(&format!("{key}="))).and_then(|v| v.parse().ok())
+        line.split_whitespace()
+            .find_map(|w| w.strip_prefix(&format!("{key}=")))
+            .and_then(|v| v.parse().ok())
     };
     for actor in 0..2 {
-        let log = std::fs::read_to_string(runs.join(&run_id).join("logs").join(format!("actor-{actor}.log"))).unwrap();
+        let log = std::fs::read_to_string(
+            runs.join(&run_id)
+                .join("logs")
+                .join(format!("actor-{actor}.log")),
+        )
+        .unwrap();
         let log = support::strip_ansi(&log);
         let line = log
             .lines()
             .find(|l| l.contains("actor/exploration_done"))
             .unwrap_or_else(|| panic!("actor-{actor} never ended its uniform phase:\n{log}"));
-        let (run_steps, own_steps) = (field(line, "run_env_steps").unwrap(), field(line, "agent_steps").unwrap());
-        assert!(run_steps >= 1600, "actor-{actor} ended at run step {run_steps}: {line}");
-        assert!(own_steps < 1300, "actor-{actor} explored {own_steps} of its own steps, as if alone: {line}");
+        let (run_steps, own_steps) = (
+            field(line, "run_env_steps").unwrap(),
+            field(line, "agent_steps").unwrap(),
+        );
+        assert!(
+            run_steps >= 1600,
+            "actor-{actor} ended at run step {run_steps}: {line}"
+        );
+        assert!(
+            own_steps < 1300,
+            "actor-{actor} explored {own_steps} of its own steps, as if alone: {line}"
+        );
     }
     std::fs::remove_dir_all(&runs).ok();
 }
@@ -201,32 +353,77 @@ fn a_run_without_an_image_modality_renders_stores_and_sends_no_frame() {
     let run_id = format!("launcher-blind-{}", std::process::id());
     let out = Command::new(binary("mmrl"))
         .arg("--test")
-        .args(["--set", "env.dmc.pixels=false", "--set", "learner.agent.network.modalities=[\"proprio\", \"state\"]"])
+        .args([
+            "--set",
+            "env.dmc.pixels=false",
+            "--set",
+            "learner.agent.network.modalities=[\"proprio\", \"state\"]",
+        ])
         .args(["--set", "learner.run.max_updates=400"])
-        .args(["--set", &format!("run.dir={:?}", runs.display().to_string()), "--set", &format!("run.id={run_id:?}")])
+        .args([
+            "--set",
+            &format!("run.dir={:?}", runs.display().to_string()),
+            "--set",
+            &format!("run.id={run_id:?}"),
+        ])
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "mmrl --test failed\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("PASS no eval video (the task has no image)") && stdout.contains("0 failed"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "mmrl --test failed\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("PASS no eval video (the task has no image)")
+            && stdout.contains("0 failed"),
+        "{stdout}"
+    );
     let dir = runs.join(&run_id);
     let spec = mmrl_shared::spec_file::SpecFile::read(&dir.join("spec.toml")).unwrap();
     assert!(!spec.has_image() && spec.frame_bytes() == 0, "{spec}");
-    assert!(!dir.join("videos").join("eval.gif").exists(), "a video of no image was written");
-    let log = |name: &str| support::strip_ansi(&std::fs::read_to_string(dir.join("logs").join(format!("{name}.log"))).unwrap());
+    assert!(
+        !dir.join("videos").join("eval.gif").exists(),
+        "a video of no image was written"
+    );
+    let log = |name: &str| {
+        support::strip_ansi(
+            &std::fs::read_to_string(dir.join("logs").join(format!("{name}.log"))).unwrap(),
+        )
+    };
     for actor in ["actor-0", "eval"] {
         let text = log(actor);
-        let line = text.lines().find(|l| l.contains("actor/renderer")).unwrap_or_else(|| panic!("{actor}: {text}"));
-        assert!(line.contains("loaded=[]"), "{actor} loaded a GL driver: {line}");
+        let line = text
+            .lines()
+            .find(|l| l.contains("actor/renderer"))
+            .unwrap_or_else(|| panic!("{actor}: {text}"));
+        assert!(
+            line.contains("loaded=[]"),
+            "{actor} loaded a GL driver: {line}"
+        );
     }
     // The replay's record is the step's vectors only: 4 bytes per proprio, state and
     // action value (and the table's own metadata), no frame.
     let replay = log("replay");
-    let line = replay.lines().find(|l| l.contains("replay table ready")).unwrap_or_else(|| panic!("{replay}"));
-    let bytes: usize = line.split_whitespace().find_map(|w| w.strip_prefix("bytes_per_step=")).unwrap().parse().unwrap();
+    let line = replay
+        .lines()
+        .find(|l| l.contains("replay table ready"))
+        .unwrap_or_else(|| panic!("{replay}"));
+    let bytes: usize = line
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix("bytes_per_step="))
+        .unwrap()
+        .parse()
+        .unwrap();
     let vectors = 4 * (spec.proprio_size + spec.state_size + spec.action_size) as usize;
-    assert!(bytes >= vectors && bytes < vectors + 256, "{bytes} bytes a step for {vectors} bytes of vectors: {line}");
+    assert!(
+        bytes >= vectors && bytes < vectors + 256,
+        "{bytes} bytes a step for {vectors} bytes of vectors: {line}"
+    );
     let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
-    assert!(metrics.lines().next().unwrap().contains("critic_loss") && metrics.lines().count() >= 3, "{metrics}");
+    assert!(
+        metrics.lines().next().unwrap().contains("critic_loss") && metrics.lines().count() >= 3,
+        "{metrics}"
+    );
     std::fs::remove_dir_all(&runs).ok();
 }

@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 use crate::env::{Env, EnvError, TimeStep, check_action};
 use crate::render::{CameraRenderer, RenderConfig, hwc_to_chw};
 use crate::rng::RandomState;
-pub use tasks::{TASKS, TaskDef, TaskKind, find_task};
 use tasks::{HINGE_RANGE, Ids, View, axis_angle_quat, norm};
+pub use tasks::{TASKS, TaskDef, TaskKind, find_task};
 
 /// How a DMC environment is built.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -38,12 +38,18 @@ impl Default for DmcConfig {
 impl DmcConfig {
     /// Pixels on, default render settings.
     pub fn with_pixels() -> Self {
-        DmcConfig { render: RenderConfig::default(), pixels: true }
+        DmcConfig {
+            render: RenderConfig::default(),
+            pixels: true,
+        }
     }
 
     /// No rendering.
     pub fn without_pixels() -> Self {
-        DmcConfig { render: RenderConfig::default(), pixels: false }
+        DmcConfig {
+            render: RenderConfig::default(),
+            pixels: false,
+        }
     }
 }
 
@@ -78,12 +84,18 @@ pub struct DmcEnv {
 
 impl std::fmt::Debug for DmcEnv {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("DmcEnv").field("task", &self.def.name).field("step", &self.step_count).finish()
+        f.debug_struct("DmcEnv")
+            .field("task", &self.def.name)
+            .field("step", &self.step_count)
+            .finish()
     }
 }
 
 fn model_error(task: &str, message: impl std::fmt::Display) -> EnvError {
-    EnvError::Model { task: task.to_string(), message: message.to_string() }
+    EnvError::Model {
+        task: task.to_string(),
+        message: message.to_string(),
+    }
 }
 
 /// Loads the suite model of `def`, with quadruped's `make_model` edits.
@@ -94,20 +106,27 @@ pub fn load_model(def: &TaskDef) -> Result<MjModel, EnvError> {
         TaskKind::Quadruped { desired_speed } => {
             // quadruped.make_model(floor_size=_DEFAULT_TIME_LIMIT * speed): no walls, ball,
             // target, terrain or rangefinders.
-            let mut spec = MjSpec::from_xml(&path).map_err(|e| model_error(def.name, format!("{}: {e}", path.display())))?;
+            let mut spec = MjSpec::from_xml(&path)
+                .map_err(|e| model_error(def.name, format!("{}: {e}", path.display())))?;
             let floor_size = def.time_limit * desired_speed;
             spec.geom_mut("floor")
                 .ok_or_else(|| model_error(def.name, "no floor geom"))?
                 .with_size([floor_size, floor_size, 0.5]);
             for wall in ["wall_px", "wall_py", "wall_nx", "wall_ny", "terrain"] {
-                let geom = spec.geom_mut(wall).ok_or_else(|| model_error(def.name, format!("no geom {wall}")))?;
+                let geom = spec
+                    .geom_mut(wall)
+                    .ok_or_else(|| model_error(def.name, format!("no geom {wall}")))?;
                 // SAFETY: the handle is dropped right after the deletion.
                 unsafe { geom.delete() }.map_err(|e| model_error(def.name, e))?;
             }
-            let ball = spec.body_mut("ball").ok_or_else(|| model_error(def.name, "no ball body"))?;
+            let ball = spec
+                .body_mut("ball")
+                .ok_or_else(|| model_error(def.name, "no ball body"))?;
             // SAFETY: as above.
             unsafe { ball.delete() }.map_err(|e| model_error(def.name, e))?;
-            let target = spec.site_mut("target").ok_or_else(|| model_error(def.name, "no target site"))?;
+            let target = spec
+                .site_mut("target")
+                .ok_or_else(|| model_error(def.name, "no target site"))?;
             // SAFETY: as above.
             unsafe { target.delete() }.map_err(|e| model_error(def.name, e))?;
             // The terrain's heightfield asset is unused without its geom; dropping it leaves
@@ -116,18 +135,24 @@ pub fn load_model(def: &TaskDef) -> Result<MjModel, EnvError> {
                 // SAFETY: as above.
                 unsafe { hfield.delete() }.map_err(|e| model_error(def.name, e))?;
             }
-            while let Some(rf) = spec.sensor_iter_mut().find(|s| s.type_() == MjtSensor::mjSENS_RANGEFINDER) {
+            while let Some(rf) = spec
+                .sensor_iter_mut()
+                .find(|s| s.type_() == MjtSensor::mjSENS_RANGEFINDER)
+            {
                 // SAFETY: one deletion per fresh iterator.
                 unsafe { rf.delete() }.map_err(|e| model_error(def.name, e))?;
             }
             spec.compile().map_err(|e| model_error(def.name, e))
         }
-        _ => MjModel::from_xml(&path).map_err(|e| model_error(def.name, format!("{}: {e}", path.display()))),
+        _ => MjModel::from_xml(&path)
+            .map_err(|e| model_error(def.name, format!("{}: {e}", path.display()))),
     }
 }
 
 fn id_of(model: &MjModel, task: &str, kind: MjtObjBase, name: &str) -> Result<usize, EnvError> {
-    model.name_to_id(kind, name).ok_or_else(|| model_error(task, format!("the model has no {kind:?} named {name}")))
+    model
+        .name_to_id(kind, name)
+        .ok_or_else(|| model_error(task, format!("the model has no {kind:?} named {name}")))
 }
 
 fn resolve_ids(model: &MjModel, def: &TaskDef) -> Result<Ids, EnvError> {
@@ -163,7 +188,10 @@ fn resolve_ids(model: &MjModel, def: &TaskDef) -> Result<Ids, EnvError> {
             ids.velocimeter = sensor_adr("velocimeter")?;
             for (j, jt) in model.jnt_type().iter().enumerate() {
                 if *jt == MjtJoint::mjJNT_HINGE {
-                    ids.hinges.push((model.jnt_qposadr()[j] as usize, model.jnt_dofadr()[j] as usize));
+                    ids.hinges.push((
+                        model.jnt_qposadr()[j] as usize,
+                        model.jnt_dofadr()[j] as usize,
+                    ));
                 }
             }
             for (s, st) in model.sensor_type().iter().enumerate() {
@@ -171,7 +199,9 @@ fn resolve_ids(model: &MjModel, def: &TaskDef) -> Result<Ids, EnvError> {
                 let range = (adr, adr + model.sensor_dim()[s] as usize);
                 match *st {
                     MjtSensor::mjSENS_GYRO | MjtSensor::mjSENS_ACCELEROMETER => ids.imu.push(range),
-                    MjtSensor::mjSENS_FORCE | MjtSensor::mjSENS_TORQUE => ids.force_torque.push(range),
+                    MjtSensor::mjSENS_FORCE | MjtSensor::mjSENS_TORQUE => {
+                        ids.force_torque.push(range)
+                    }
                     _ => {}
                 }
             }
@@ -181,7 +211,10 @@ fn resolve_ids(model: &MjModel, def: &TaskDef) -> Result<Ids, EnvError> {
             ids.torso = id_of(model, t, MjtObjBase::mjOBJ_BODY, "torso")?;
             ids.head = id_of(model, t, MjtObjBase::mjOBJ_BODY, "head")?;
             let mut ext = [0; 4];
-            for (slot, name) in ext.iter_mut().zip(["left_hand", "left_foot", "right_hand", "right_foot"]) {
+            for (slot, name) in
+                ext.iter_mut()
+                    .zip(["left_hand", "left_foot", "right_hand", "right_foot"])
+            {
                 *slot = id_of(model, t, MjtObjBase::mjOBJ_BODY, name)?;
             }
             ids.extremities = ext;
@@ -201,19 +234,32 @@ impl DmcEnv {
         config.render.apply_to_model(&mut model);
         let ids = resolve_ids(&model, def)?;
         let timestep = model.opt().timestep;
-        let n_sub_steps = tasks::n_sub_steps(def.control_timestep, timestep).map_err(|e| model_error(def.name, e))?;
+        let n_sub_steps = tasks::n_sub_steps(def.control_timestep, timestep)
+            .map_err(|e| model_error(def.name, e))?;
         // dm_control: time_limit / (physics timestep * n_sub_steps), compared as a float.
         let step_limit = def.time_limit / (timestep * n_sub_steps as f64);
         let f = model.ffi();
         let (nq, nv, nu, na) = (f.nq as usize, f.nv as usize, f.nu as usize, f.na as usize);
         let (proprio_size, state_size) = def.kind.sizes(nq, nv, &ids, na);
-        let low: Vec<f32> = model.actuator_ctrlrange().iter().map(|r| r[0] as f32).collect();
-        let high: Vec<f32> = model.actuator_ctrlrange().iter().map(|r| r[1] as f32).collect();
+        let low: Vec<f32> = model
+            .actuator_ctrlrange()
+            .iter()
+            .map(|r| r[0] as f32)
+            .collect();
+        let high: Vec<f32> = model
+            .actuator_ctrlrange()
+            .iter()
+            .map(|r| r[1] as f32)
+            .collect();
         debug_assert_eq!(low.len(), nu);
         let camera = config.render.camera.unwrap_or(def.camera);
         let spec = EnvSpec::new(&EnvSpecParams {
             task: def.name,
-            image: if config.pixels { (3, config.render.height, config.render.width) } else { NO_IMAGE },
+            image: if config.pixels {
+                (3, config.render.height, config.render.width)
+            } else {
+                NO_IMAGE
+            },
             proprio_size: proprio_size as u32,
             state_size: state_size as u32,
             action_low: &low,
@@ -221,7 +267,11 @@ impl DmcEnv {
             frame_stack: 1,
         })
         .map_err(|e| model_error(def.name, e))?;
-        let renderer = if config.pixels { Some(CameraRenderer::new(&model, camera, &config.render)?) } else { None };
+        let renderer = if config.pixels {
+            Some(CameraRenderer::new(&model, camera, &config.render)?)
+        } else {
+            None
+        };
         let frame_hwc = vec![0; spec.frame_bytes()];
         let data = MjData::new(Box::new(model));
         Ok(DmcEnv {
@@ -271,7 +321,9 @@ impl DmcEnv {
     }
 
     /// The renderer and the simulation together (for a second render pass).
-    pub fn renderer_and_data(&mut self) -> (Option<&mut CameraRenderer>, &mut MjData<Box<MjModel>>) {
+    pub fn renderer_and_data(
+        &mut self,
+    ) -> (Option<&mut CameraRenderer>, &mut MjData<Box<MjModel>>) {
         (self.renderer.as_mut(), &mut self.data)
     }
 
@@ -330,15 +382,23 @@ impl DmcEnv {
         let qpos = self.data.qpos_mut();
         for (jt, limited, [lo, hi], adr) in joints {
             match (limited, jt) {
-                (true, MjtJoint::mjJNT_HINGE | MjtJoint::mjJNT_SLIDE) => qpos[adr] = rng.uniform(lo, hi),
+                (true, MjtJoint::mjJNT_HINGE | MjtJoint::mjJNT_SLIDE) => {
+                    qpos[adr] = rng.uniform(lo, hi)
+                }
                 (true, MjtJoint::mjJNT_BALL) => {
-                    let mut axis = [rng.standard_normal(), rng.standard_normal(), rng.standard_normal()];
+                    let mut axis = [
+                        rng.standard_normal(),
+                        rng.standard_normal(),
+                        rng.standard_normal(),
+                    ];
                     let n = norm(&axis);
                     axis.iter_mut().for_each(|a| *a /= n);
                     let angle = rng.random_sample() * hi;
                     qpos[adr..adr + 4].copy_from_slice(&axis_angle_quat(axis, angle));
                 }
-                (false, MjtJoint::mjJNT_HINGE) => qpos[adr] = rng.uniform(HINGE_RANGE.0, HINGE_RANGE.1),
+                (false, MjtJoint::mjJNT_HINGE) => {
+                    qpos[adr] = rng.uniform(HINGE_RANGE.0, HINGE_RANGE.1)
+                }
                 (false, MjtJoint::mjJNT_BALL) => {
                     let mut q: Vec<f64> = (0..4).map(|_| rng.standard_normal()).collect();
                     let n = norm(&q);
@@ -357,7 +417,12 @@ impl DmcEnv {
     }
 
     fn qpos_adr(&self, joint: &str) -> Result<usize, EnvError> {
-        let id = id_of(self.data.model(), self.def.name, MjtObjBase::mjOBJ_JOINT, joint)?;
+        let id = id_of(
+            self.data.model(),
+            self.def.name,
+            MjtObjBase::mjOBJ_JOINT,
+            joint,
+        )?;
         Ok(self.data.model().jnt_qposadr()[id] as usize)
     }
 
@@ -437,7 +502,10 @@ impl DmcEnv {
                         break;
                     }
                     if attempts > 10_000 {
-                        return Err(model_error(self.def.name, "no non-contacting height in 10000 attempts"));
+                        return Err(model_error(
+                            self.def.name,
+                            "no non-contacting height in 10000 attempts",
+                        ));
                     }
                 }
             }
@@ -479,7 +547,9 @@ impl DmcEnv {
     /// The proprio and privileged state vectors at the current simulation state, in f64.
     pub fn observation_f64(&self) -> (Vec<f64>, Vec<f64>) {
         let (mut p, mut s) = (Vec::new(), Vec::new());
-        self.def.kind.observe(&self.view(), &self.ids, &mut p, &mut s);
+        self.def
+            .kind
+            .observe(&self.view(), &self.ids, &mut p, &mut s);
         (p, s)
     }
 
@@ -491,7 +561,11 @@ impl DmcEnv {
         let (nq, nv, na) = (f.nq as usize, f.nv as usize, f.na as usize);
         let check = |name: &str, values: &[f64], n: usize| -> Result<(), EnvError> {
             if values.len() != n {
-                return Err(EnvError::BadState(format!("{name} has {} values, task {} needs {n}", values.len(), self.def.name)));
+                return Err(EnvError::BadState(format!(
+                    "{name} has {} values, task {} needs {n}",
+                    values.len(),
+                    self.def.name
+                )));
             }
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                 return Err(EnvError::BadState(format!("{name}[{i}] is not finite")));
@@ -553,7 +627,10 @@ impl DmcEnv {
         let as_f32: Vec<f32> = action.iter().map(|&a| a as f32).collect();
         check_action(&self.spec, &as_f32)?;
         if let Some(index) = action.iter().position(|a| !a.is_finite()) {
-            return Err(EnvError::NonFiniteAction { index, value: action[index] as f32 });
+            return Err(EnvError::NonFiniteAction {
+                index,
+                value: action[index] as f32,
+            });
         }
         let (reward, _) = self.advance(action);
         Ok((reward, 1.0))
@@ -561,16 +638,40 @@ impl DmcEnv {
 
     /// The time step after a reset or a step; `render`: with the camera frame (else an
     /// empty `frame`).
-    fn time_step(&mut self, reward: f64, first: bool, truncated: bool, render: bool) -> Result<TimeStep, EnvError> {
-        if self.data.qpos().iter().chain(self.data.qvel()).any(|v| !v.is_finite()) {
+    fn time_step(
+        &mut self,
+        reward: f64,
+        first: bool,
+        truncated: bool,
+        render: bool,
+    ) -> Result<TimeStep, EnvError> {
+        if self
+            .data
+            .qpos()
+            .iter()
+            .chain(self.data.qvel())
+            .any(|v| !v.is_finite())
+        {
             self.needs_reset = true;
             return Err(EnvError::Diverged("qpos/qvel", self.def.name.to_string()));
         }
-        let (mut proprio, mut state) = (std::mem::take(&mut self.proprio), std::mem::take(&mut self.state));
-        self.def.kind.observe(&self.view(), &self.ids, &mut proprio, &mut state);
+        let (mut proprio, mut state) = (
+            std::mem::take(&mut self.proprio),
+            std::mem::take(&mut self.state),
+        );
+        self.def
+            .kind
+            .observe(&self.view(), &self.ids, &mut proprio, &mut state);
         (self.proprio, self.state) = (proprio, state);
-        let (h, w) = (self.spec.image_height as usize, self.spec.image_width as usize);
-        let mut frame = if render { vec![0u8; 3 * h * w] } else { Vec::new() };
+        let (h, w) = (
+            self.spec.image_height as usize,
+            self.spec.image_width as usize,
+        );
+        let mut frame = if render {
+            vec![0u8; 3 * h * w]
+        } else {
+            Vec::new()
+        };
         if render && self.renderer.is_some() {
             self.render_frame()?;
             hwc_to_chw(&self.frame_hwc, h, w, &mut frame);
@@ -627,7 +728,6 @@ impl DmcEnv {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -679,7 +779,10 @@ mod tests {
             };
             let f = frame(4);
             let (distinct, spread) = colour_stats(&crate::render::chw_to_hwc(&f, 84, 84));
-            assert!(distinct > 30 && spread > 8.0, "{name}: {distinct} colours, spread {spread}");
+            assert!(
+                distinct > 30 && spread > 8.0,
+                "{name}: {distinct} colours, spread {spread}"
+            );
             assert_ne!(f, frame(5), "{name}: another seed, another frame");
             assert_eq!(f, frame(4), "{name}: same seed, same frame");
         }
@@ -694,7 +797,10 @@ mod tests {
         let mut stacked = FrameStack::new(env, 3).unwrap();
         let spec = *stacked.spec();
         assert!(!spec.has_image() && spec.frame_stack == 3, "{spec}");
-        assert_eq!(spec.step_layout().total, 4 * (spec.proprio_size + spec.state_size + spec.action_size) as usize);
+        assert_eq!(
+            spec.step_layout().total,
+            4 * (spec.proprio_size + spec.state_size + spec.action_size) as usize
+        );
         let first = stacked.reset(1).unwrap();
         let next = stacked.step(&[0.5]).unwrap();
         assert!(first.frame.is_empty() && next.frame.is_empty());
@@ -706,7 +812,11 @@ mod tests {
     fn action_repeat_on_a_real_task_sums_the_single_steps() {
         use crate::wrappers::ActionRepeat;
         let mut single = DmcEnv::new("dmc/walker-run", &DmcConfig::without_pixels()).unwrap();
-        let mut repeated = ActionRepeat::new(DmcEnv::new("dmc/walker-run", &DmcConfig::without_pixels()).unwrap(), 2).unwrap();
+        let mut repeated = ActionRepeat::new(
+            DmcEnv::new("dmc/walker-run", &DmcConfig::without_pixels()).unwrap(),
+            2,
+        )
+        .unwrap();
         single.reset(9).unwrap();
         repeated.reset(9).unwrap();
         for i in 0..5 {
@@ -738,13 +848,21 @@ mod tests {
         for (name, obs, act, sub) in want {
             let mut env = DmcEnv::new(name, &DmcConfig::without_pixels()).unwrap();
             let spec = *env.spec();
-            assert_eq!((spec.proprio_size + spec.state_size) as usize, obs, "{name}");
+            assert_eq!(
+                (spec.proprio_size + spec.state_size) as usize,
+                obs,
+                "{name}"
+            );
             assert_eq!(spec.action_size as usize, act, "{name}");
             assert_eq!(env.n_sub_steps(), sub, "{name}");
             assert_eq!(env.episode_steps(), 1000, "{name}");
             env.reset(1).unwrap();
             let t = env.step(&vec![0.1; act]).unwrap();
-            assert!(t.reward.is_finite() && (0.0..=1.0).contains(&t.reward), "{name}: {}", t.reward);
+            assert!(
+                t.reward.is_finite() && (0.0..=1.0).contains(&t.reward),
+                "{name}: {}",
+                t.reward
+            );
             assert_eq!(t.proprio.len() + t.state.len(), obs, "{name}");
         }
     }
@@ -782,17 +900,39 @@ mod tests {
     #[test]
     fn bad_inputs_get_clear_errors() {
         let e = DmcEnv::new("dmc/cheetah-fly", &DmcConfig::without_pixels()).unwrap_err();
-        assert!(e.to_string().contains("unknown task \"dmc/cheetah-fly\"") && e.to_string().contains("dmc/cheetah-run"), "{e}");
+        assert!(
+            e.to_string().contains("unknown task \"dmc/cheetah-fly\"")
+                && e.to_string().contains("dmc/cheetah-run"),
+            "{e}"
+        );
         let mut env = DmcEnv::new("dmc/reacher-easy", &DmcConfig::without_pixels()).unwrap();
-        assert!(matches!(env.step(&[0.0, 0.0]), Err(EnvError::NeedsReset(_))));
+        assert!(matches!(
+            env.step(&[0.0, 0.0]),
+            Err(EnvError::NeedsReset(_))
+        ));
         env.reset(0).unwrap();
         let e = env.step(&[0.0]).unwrap_err();
         assert!(e.to_string().contains("expects 2"), "{e}");
         let e = env.step(&[0.0, f32::INFINITY]).unwrap_err();
         assert!(e.to_string().contains("not finite"), "{e}");
-        let e = env.set_physics_state(&PhysicsState { qpos: vec![0.0; 3], qvel: vec![0.0; 2], act: None }).unwrap_err();
-        assert!(e.to_string().contains("qpos has 3 values") && e.to_string().contains("needs 2"), "{e}");
-        let e = env.set_physics_state(&PhysicsState { qpos: vec![0.0, f64::NAN], qvel: vec![0.0; 2], act: None }).unwrap_err();
+        let e = env
+            .set_physics_state(&PhysicsState {
+                qpos: vec![0.0; 3],
+                qvel: vec![0.0; 2],
+                act: None,
+            })
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("qpos has 3 values") && e.to_string().contains("needs 2"),
+            "{e}"
+        );
+        let e = env
+            .set_physics_state(&PhysicsState {
+                qpos: vec![0.0, f64::NAN],
+                qvel: vec![0.0; 2],
+                act: None,
+            })
+            .unwrap_err();
         assert!(e.to_string().contains("qpos[1] is not finite"), "{e}");
         assert!(matches!(env.reset(1 << 40), Err(EnvError::SeedTooLarge(_))));
     }

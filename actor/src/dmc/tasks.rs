@@ -57,17 +57,94 @@ pub struct TaskDef {
 
 /// Every DMC task of TASKS.md.
 pub const TASKS: &[TaskDef] = &[
-    TaskDef { name: "dmc/cheetah-run", domain: "cheetah", time_limit: 10.0, control_timestep: None, camera: 0, kind: TaskKind::CheetahRun },
-    TaskDef { name: "dmc/walker-walk", domain: "walker", time_limit: 25.0, control_timestep: Some(0.025), camera: 0, kind: TaskKind::Walker { move_speed: 1.0 } },
-    TaskDef { name: "dmc/walker-run", domain: "walker", time_limit: 25.0, control_timestep: Some(0.025), camera: 0, kind: TaskKind::Walker { move_speed: 8.0 } },
-    TaskDef { name: "dmc/reacher-easy", domain: "reacher", time_limit: 20.0, control_timestep: None, camera: 0, kind: TaskKind::Reacher { target_size: 0.05 } },
-    TaskDef { name: "dmc/cartpole-swingup", domain: "cartpole", time_limit: 10.0, control_timestep: None, camera: 0, kind: TaskKind::CartpoleSwingup },
-    TaskDef { name: "dmc/ball_in_cup-catch", domain: "ball_in_cup", time_limit: 20.0, control_timestep: Some(0.02), camera: 0, kind: TaskKind::BallInCupCatch },
-    TaskDef { name: "dmc/quadruped-walk", domain: "quadruped", time_limit: 20.0, control_timestep: Some(0.02), camera: 2, kind: TaskKind::Quadruped { desired_speed: 0.5 } },
-    TaskDef { name: "dmc/quadruped-run", domain: "quadruped", time_limit: 20.0, control_timestep: Some(0.02), camera: 2, kind: TaskKind::Quadruped { desired_speed: 5.0 } },
-    TaskDef { name: "dmc/humanoid-stand", domain: "humanoid", time_limit: 25.0, control_timestep: Some(0.025), camera: 0, kind: TaskKind::Humanoid { move_speed: 0.0 } },
-    TaskDef { name: "dmc/humanoid-walk", domain: "humanoid", time_limit: 25.0, control_timestep: Some(0.025), camera: 0, kind: TaskKind::Humanoid { move_speed: 1.0 } },
-    TaskDef { name: "dmc/humanoid-run", domain: "humanoid", time_limit: 25.0, control_timestep: Some(0.025), camera: 0, kind: TaskKind::Humanoid { move_speed: 10.0 } },
+    TaskDef {
+        name: "dmc/cheetah-run",
+        domain: "cheetah",
+        time_limit: 10.0,
+        control_timestep: None,
+        camera: 0,
+        kind: TaskKind::CheetahRun,
+    },
+    TaskDef {
+        name: "dmc/walker-walk",
+        domain: "walker",
+        time_limit: 25.0,
+        control_timestep: Some(0.025),
+        camera: 0,
+        kind: TaskKind::Walker { move_speed: 1.0 },
+    },
+    TaskDef {
+        name: "dmc/walker-run",
+        domain: "walker",
+        time_limit: 25.0,
+        control_timestep: Some(0.025),
+        camera: 0,
+        kind: TaskKind::Walker { move_speed: 8.0 },
+    },
+    TaskDef {
+        name: "dmc/reacher-easy",
+        domain: "reacher",
+        time_limit: 20.0,
+        control_timestep: None,
+        camera: 0,
+        kind: TaskKind::Reacher { target_size: 0.05 },
+    },
+    TaskDef {
+        name: "dmc/cartpole-swingup",
+        domain: "cartpole",
+        time_limit: 10.0,
+        control_timestep: None,
+        camera: 0,
+        kind: TaskKind::CartpoleSwingup,
+    },
+    TaskDef {
+        name: "dmc/ball_in_cup-catch",
+        domain: "ball_in_cup",
+        time_limit: 20.0,
+        control_timestep: Some(0.02),
+        camera: 0,
+        kind: TaskKind::BallInCupCatch,
+    },
+    TaskDef {
+        name: "dmc/quadruped-walk",
+        domain: "quadruped",
+        time_limit: 20.0,
+        control_timestep: Some(0.02),
+        camera: 2,
+        kind: TaskKind::Quadruped { desired_speed: 0.5 },
+    },
+    TaskDef {
+        name: "dmc/quadruped-run",
+        domain: "quadruped",
+        time_limit: 20.0,
+        control_timestep: Some(0.02),
+        camera: 2,
+        kind: TaskKind::Quadruped { desired_speed: 5.0 },
+    },
+    TaskDef {
+        name: "dmc/humanoid-stand",
+        domain: "humanoid",
+        time_limit: 25.0,
+        control_timestep: Some(0.025),
+        camera: 0,
+        kind: TaskKind::Humanoid { move_speed: 0.0 },
+    },
+    TaskDef {
+        name: "dmc/humanoid-walk",
+        domain: "humanoid",
+        time_limit: 25.0,
+        control_timestep: Some(0.025),
+        camera: 0,
+        kind: TaskKind::Humanoid { move_speed: 1.0 },
+    },
+    TaskDef {
+        name: "dmc/humanoid-run",
+        domain: "humanoid",
+        time_limit: 25.0,
+        control_timestep: Some(0.025),
+        camera: 0,
+        kind: TaskKind::Humanoid { move_speed: 10.0 },
+    },
 ];
 
 /// Looks a task up by registry name.
@@ -77,13 +154,19 @@ pub fn find_task(name: &str) -> Option<&'static TaskDef> {
 
 /// dm_control's `compute_n_steps`: physics steps per control step.
 pub fn n_sub_steps(control_timestep: Option<f64>, physics_timestep: f64) -> Result<usize, String> {
-    let Some(control) = control_timestep else { return Ok(1) };
+    let Some(control) = control_timestep else {
+        return Ok(1);
+    };
     if control < physics_timestep {
-        return Err(format!("control timestep {control} is smaller than physics timestep {physics_timestep}"));
+        return Err(format!(
+            "control timestep {control} is smaller than physics timestep {physics_timestep}"
+        ));
     }
     let ratio = control / physics_timestep;
     if (ratio - ratio.round()).abs() > 1e-8 {
-        return Err(format!("control timestep {control} is not a multiple of physics timestep {physics_timestep}"));
+        return Err(format!(
+            "control timestep {control} is not a multiple of physics timestep {physics_timestep}"
+        ));
     }
     Ok(ratio.round() as usize)
 }
@@ -279,7 +362,13 @@ impl TaskKind {
                     return stand_reward;
                 }
                 let vx = v.sensordata[ids.subtreelinvel];
-                let move_reward = tolerance(vx, (move_speed, inf), move_speed / 2.0, Sigmoid::Linear, 0.5);
+                let move_reward = tolerance(
+                    vx,
+                    (move_speed, inf),
+                    move_speed / 2.0,
+                    Sigmoid::Linear,
+                    0.5,
+                );
                 stand_reward * (5.0 * move_reward + 1.0) / 6.0
             }
             TaskKind::Reacher { .. } => {
@@ -292,7 +381,8 @@ impl TaskKind {
             }
             TaskKind::CartpoleSwingup => {
                 let poles = &v.xmat[2..];
-                let upright: f64 = poles.iter().map(|m| (m[8] + 1.0) / 2.0).sum::<f64>() / poles.len() as f64;
+                let upright: f64 =
+                    poles.iter().map(|m| (m[8] + 1.0) / 2.0).sum::<f64>() / poles.len() as f64;
                 let centered = (1.0 + tolerance_gaussian(v.qpos[0], (0.0, 0.0), 2.0)) / 2.0;
                 let small_control = tolerance(v.ctrl[0], (0.0, 0.0), 1.0, Sigmoid::Quadratic, 0.0);
                 let small_control = (4.0 + small_control) / 5.0;
@@ -314,12 +404,19 @@ impl TaskKind {
             }
             TaskKind::Quadruped { desired_speed } => {
                 let vx = v.sensordata[ids.velocimeter];
-                let move_reward = tolerance(vx, (desired_speed, inf), desired_speed, Sigmoid::Linear, 0.5);
+                let move_reward = tolerance(
+                    vx,
+                    (desired_speed, inf),
+                    desired_speed,
+                    Sigmoid::Linear,
+                    0.5,
+                );
                 quadruped_upright(v, ids) * move_reward
             }
             TaskKind::Humanoid { move_speed } => {
                 let standing = tolerance_gaussian(v.xpos[ids.head][2], (1.4, inf), 1.4 / 4.0);
-                let upright = tolerance(v.xmat[ids.torso][8], (0.9, inf), 1.9, Sigmoid::Linear, 0.0);
+                let upright =
+                    tolerance(v.xmat[ids.torso][8], (0.9, inf), 1.9, Sigmoid::Linear, 0.0);
                 let stand_reward = standing * upright;
                 let small_control: f64 = v
                     .ctrl
@@ -348,7 +445,13 @@ impl TaskKind {
 /// quadruped's `_upright_reward(physics, deviation_angle=0)`.
 fn quadruped_upright(v: &View<'_>, ids: &Ids) -> f64 {
     let deviation = (0.0f64).to_radians().cos();
-    tolerance(v.xmat[ids.torso][8], (deviation, f64::INFINITY), 1.0 + deviation, Sigmoid::Linear, 0.0)
+    tolerance(
+        v.xmat[ids.torso][8],
+        (deviation, f64::INFINITY),
+        1.0 + deviation,
+        Sigmoid::Linear,
+        0.0,
+    )
 }
 
 /// `mju_axisAngle2Quat`.

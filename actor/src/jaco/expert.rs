@@ -92,19 +92,33 @@ fn grasp_point(obj: [f64; 3], yaw: f64) -> [f64; 3] {
     let r = down_rotation(yaw);
     let (x_axis, y_axis) = ([r[0], r[3]], [r[1], r[4]]);
     let [cx, cy] = GRASP_CENTRE;
-    [obj[0] - cx * x_axis[0] - cy * y_axis[0], obj[1] - cx * x_axis[1] - cy * y_axis[1], obj[2]]
+    [
+        obj[0] - cx * x_axis[0] - cy * y_axis[0],
+        obj[1] - cx * x_axis[1] - cy * y_axis[1],
+        obj[2],
+    ]
 }
 
 /// Whether the fingers have stopped closing on the box.
 fn fingers_done(env: &JacoEnv, steps: u32) -> bool {
-    let still = env.ids().finger_dof.iter().all(|&d| env.data().qvel()[d].abs() < FINGER_STILL);
+    let still = env
+        .ids()
+        .finger_dof
+        .iter()
+        .all(|&d| env.data().qvel()[d].abs() < FINGER_STILL);
     (steps >= MIN_FINGER_STEPS && still) || steps >= MAX_FINGER_STEPS
 }
 
 impl ScriptedExpert {
     /// A fresh expert for `task` (call [`Self::reset`] at each episode start).
     pub fn new(task: JacoTask) -> Self {
-        ScriptedExpert { task, phase: Phase::Approach, phase_steps: 0, yaw: 0.0, hold: [0.0; 3] }
+        ScriptedExpert {
+            task,
+            phase: Phase::Approach,
+            phase_steps: 0,
+            yaw: 0.0,
+            hold: [0.0; 3],
+        }
     }
 
     /// Starts a new episode.
@@ -189,7 +203,11 @@ impl ScriptedExpert {
                     JacoTask::PickAndStack => above(STACK_TARGET, 0.05),
                     _ => above(MOVE_TARGET, CARRY_CLEARANCE),
                 };
-                let goal = [target[0] + offset[0], target[1] + offset[1], target[2] + offset[2]];
+                let goal = [
+                    target[0] + offset[0],
+                    target[1] + offset[1],
+                    target[2] + offset[2],
+                ];
                 if distance(&obj, &target) < 0.005 && self.task != JacoTask::LiftBox {
                     self.go(Phase::Place, tcp);
                 }
@@ -197,8 +215,16 @@ impl ScriptedExpert {
             }
             (_, Phase::Place) => {
                 let offset = [tcp[0] - obj[0], tcp[1] - obj[1], tcp[2] - obj[2]];
-                let target = if self.task == JacoTask::PickAndStack { STACK_TARGET } else { MOVE_TARGET };
-                let goal = [target[0] + offset[0], target[1] + offset[1], target[2] + offset[2] + 0.002];
+                let target = if self.task == JacoTask::PickAndStack {
+                    STACK_TARGET
+                } else {
+                    MOVE_TARGET
+                };
+                let goal = [
+                    target[0] + offset[0],
+                    target[1] + offset[1],
+                    target[2] + offset[2] + 0.002,
+                ];
                 (goal, 1.0)
             }
         };
@@ -215,7 +241,14 @@ impl ScriptedExpert {
         }
         let m = env.data().site_xmat()[env.ids().pinch_site];
         let e = orientation_error(&m, &down_rotation(self.yaw));
-        let twist = [v[0], v[1], v[2], ORIENTATION_GAIN * e[0], ORIENTATION_GAIN * e[1], ORIENTATION_GAIN * e[2]];
+        let twist = [
+            v[0],
+            v[1],
+            v[2],
+            ORIENTATION_GAIN * e[0],
+            ORIENTATION_GAIN * e[1],
+            ORIENTATION_GAIN * e[2],
+        ];
         let qdot = env.joint_velocities_for_twist(&twist, DAMPING);
         let scale = env.action_scale();
         let mut a: [f64; 6] = std::array::from_fn(|i| qdot[i] / scale[i]);
@@ -250,7 +283,11 @@ pub fn run_episode(env: &mut JacoEnv, seed: u64) -> Result<ExpertEpisode, crate:
     use crate::env::Env;
     let mut expert = ScriptedExpert::new(env.task().task);
     env.reset(seed)?;
-    let mut out = ExpertEpisode { episode_return: 0.0, success: false, first_success_step: None };
+    let mut out = ExpertEpisode {
+        episode_return: 0.0,
+        success: false,
+        first_success_step: None,
+    };
     for step in 1..=env.episode_steps() {
         let action = expert.act(env);
         let t = env.step(&action)?;

@@ -80,10 +80,13 @@ impl JacoEnv {
         let mut jjt = [[0.0; 6]; 6];
         for r in 0..6 {
             for c in 0..6 {
-                jjt[r][c] = (0..6).map(|k| j[r][k] * j[c][k]).sum::<f64>() + if r == c { damping * damping } else { 0.0 };
+                jjt[r][c] = (0..6).map(|k| j[r][k] * j[c][k]).sum::<f64>()
+                    + if r == c { damping * damping } else { 0.0 };
             }
         }
-        let Some(y) = solve6(jjt, *twist) else { return [0.0; 6] };
+        let Some(y) = solve6(jjt, *twist) else {
+            return [0.0; 6];
+        };
         std::array::from_fn(|c| (0..6).map(|r| j[r][c] * y[r]).sum())
     }
 }
@@ -118,14 +121,16 @@ pub fn solve_tcp_pose(env: &mut JacoEnv, pos: [f64; 3], rot: [f64; 9]) -> Result
             let m = env.data().site_xmat()[ids.pinch_site];
             let ep = [pos[0] - x[0], pos[1] - x[1], pos[2] - x[2]];
             let er = orientation_error(&m, &rot);
-            let err = (ep.iter().map(|v| v * v).sum::<f64>()).sqrt() + 0.1 * (er.iter().map(|v| v * v).sum::<f64>()).sqrt();
+            let err = (ep.iter().map(|v| v * v).sum::<f64>()).sqrt()
+                + 0.1 * (er.iter().map(|v| v * v).sum::<f64>()).sqrt();
             if err < best.0 {
                 best = (err, q);
             }
             if err < 1e-5 {
                 return Ok(q);
             }
-            let dq = env.joint_velocities_for_twist(&[ep[0], ep[1], ep[2], er[0], er[1], er[2]], 0.02);
+            let dq =
+                env.joint_velocities_for_twist(&[ep[0], ep[1], ep[2], er[0], er[1], er[2]], 0.02);
             let norm = dq.iter().map(|v| v * v).sum::<f64>().sqrt();
             let scale = if norm > 0.3 { 0.3 / norm } else { 1.0 };
             for i in 0..6 {
@@ -136,7 +141,10 @@ pub fn solve_tcp_pose(env: &mut JacoEnv, pos: [f64; 3], rot: [f64; 9]) -> Result
             }
         }
     }
-    Err(format!("no arm configuration puts the TCP at {pos:?} pointing down (best error {:.2e})", best.0))
+    Err(format!(
+        "no arm configuration puts the TCP at {pos:?} pointing down (best error {:.2e})",
+        best.0
+    ))
 }
 
 #[cfg(test)]
@@ -160,13 +168,20 @@ mod tests {
         let mut a = [[0.0; 6]; 6];
         for (i, row) in a.iter_mut().enumerate() {
             for (j, v) in row.iter_mut().enumerate() {
-                *v = if i == j { 4.0 } else { 1.0 / (1.0 + i as f64 + j as f64) };
+                *v = if i == j {
+                    4.0
+                } else {
+                    1.0 / (1.0 + i as f64 + j as f64)
+                };
             }
         }
         let x = [1.0, -2.0, 3.0, 0.5, 0.0, -1.0];
         let b: [f64; 6] = std::array::from_fn(|i| (0..6).map(|j| a[i][j] * x[j]).sum());
         let got = solve6(a, b).unwrap();
-        assert!(got.iter().zip(x).all(|(g, w)| (g - w).abs() < 1e-12), "{got:?}");
+        assert!(
+            got.iter().zip(x).all(|(g, w)| (g - w).abs() < 1e-12),
+            "{got:?}"
+        );
         assert!(solve6([[0.0; 6]; 6], b).is_none());
     }
 }

@@ -75,14 +75,20 @@ pub struct JacoConfig {
 
 impl Default for JacoConfig {
     fn default() -> Self {
-        JacoConfig { render: RenderConfig::default(), pixels: true }
+        JacoConfig {
+            render: RenderConfig::default(),
+            pixels: true,
+        }
     }
 }
 
 impl JacoConfig {
     /// No rendering (experts, physics tests, benchmarks of the physics).
     pub fn without_pixels() -> Self {
-        JacoConfig { render: RenderConfig::default(), pixels: false }
+        JacoConfig {
+            render: RenderConfig::default(),
+            pixels: false,
+        }
     }
 }
 
@@ -119,11 +125,16 @@ pub struct JacoIds {
 }
 
 fn model_error(task: &str, message: impl std::fmt::Display) -> EnvError {
-    EnvError::Model { task: task.to_string(), message: message.to_string() }
+    EnvError::Model {
+        task: task.to_string(),
+        message: message.to_string(),
+    }
 }
 
 fn id_of(model: &MjModel, task: &str, kind: MjtObjBase, name: &str) -> Result<usize, EnvError> {
-    model.name_to_id(kind, name).ok_or_else(|| model_error(task, format!("the model has no {kind:?} named {name}")))
+    model
+        .name_to_id(kind, name)
+        .ok_or_else(|| model_error(task, format!("the model has no {kind:?} named {name}")))
 }
 
 fn resolve_ids(model: &MjModel, task: &str, prop: Prop) -> Result<JacoIds, EnvError> {
@@ -137,7 +148,12 @@ fn resolve_ids(model: &MjModel, task: &str, prop: Prop) -> Result<JacoIds, EnvEr
         arm_joint[i] = j;
         arm_qpos[i] = model.jnt_qposadr()[j] as usize;
         arm_dof[i] = model.jnt_dofadr()[j] as usize;
-        let s = id_of(model, task, MjtObjBase::mjOBJ_SENSOR, &format!("{name}_torque"))?;
+        let s = id_of(
+            model,
+            task,
+            MjtObjBase::mjOBJ_SENSOR,
+            &format!("{name}_torque"),
+        )?;
         torque_adr[i] = model.sensor_adr()[s] as usize;
     }
     let mut finger_qpos = [0; 3];
@@ -151,7 +167,15 @@ fn resolve_ids(model: &MjModel, task: &str, prop: Prop) -> Result<JacoIds, EnvEr
     }
     let prop_joint = joint("prop_joint")?;
     let (prop_centre_site, prop_rest_height) = match prop {
-        Prop::Duplo => (Some(id_of(model, task, MjtObjBase::mjOBJ_SITE, "duplo/bounding_box")?), 0.0),
+        Prop::Duplo => (
+            Some(id_of(
+                model,
+                task,
+                MjtObjBase::mjOBJ_SITE,
+                "duplo/bounding_box",
+            )?),
+            0.0,
+        ),
         Prop::Box => (None, scene::BOX_HALF_SIZE),
     };
     Ok(JacoIds {
@@ -202,7 +226,10 @@ pub struct JacoEnv {
 
 impl std::fmt::Debug for JacoEnv {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("JacoEnv").field("task", &self.def.name).field("step", &self.step_count).finish()
+        f.debug_struct("JacoEnv")
+            .field("task", &self.def.name)
+            .field("step", &self.step_count)
+            .finish()
     }
 }
 
@@ -219,7 +246,10 @@ impl JacoEnv {
         let ids = resolve_ids(&model, def.name, scene.prop)?;
         let nu = model.ffi().nu as usize;
         if nu != ACTION_SIZE {
-            return Err(model_error(def.name, format!("the scene has {nu} actuators, expected {ACTION_SIZE}")));
+            return Err(model_error(
+                def.name,
+                format!("the scene has {nu} actuators, expected {ACTION_SIZE}"),
+            ));
         }
         let mut action_scale = [0.0; ACTION_SIZE];
         for (scale, range) in action_scale.iter_mut().zip(model.actuator_ctrlrange()) {
@@ -227,7 +257,11 @@ impl JacoEnv {
         }
         let spec = EnvSpec::new(&EnvSpecParams {
             task: def.name,
-            image: if config.pixels { (3, config.render.height, config.render.width) } else { NO_IMAGE },
+            image: if config.pixels {
+                (3, config.render.height, config.render.width)
+            } else {
+                NO_IMAGE
+            },
             proprio_size: PROPRIO_SIZE as u32,
             state_size: STATE_SIZE as u32,
             action_low: &[-1.0; ACTION_SIZE],
@@ -236,7 +270,11 @@ impl JacoEnv {
         })
         .map_err(|e| model_error(def.name, e))?;
         let camera = config.render.camera.unwrap_or(0);
-        let renderer = if config.pixels { Some(CameraRenderer::new(&model, camera, &config.render)?) } else { None };
+        let renderer = if config.pixels {
+            Some(CameraRenderer::new(&model, camera, &config.render)?)
+        } else {
+            None
+        };
         let frame_hwc = vec![0; spec.frame_bytes()];
         Ok(JacoEnv {
             def,
@@ -268,7 +306,9 @@ impl JacoEnv {
     }
 
     /// The renderer and the simulation together (for benchmarks' bare render loop).
-    pub fn renderer_and_data(&mut self) -> (Option<&mut CameraRenderer>, &mut MjData<Box<MjModel>>) {
+    pub fn renderer_and_data(
+        &mut self,
+    ) -> (Option<&mut CameraRenderer>, &mut MjData<Box<MjModel>>) {
         (self.renderer.as_mut(), &mut self.data)
     }
 
@@ -319,7 +359,11 @@ impl JacoEnv {
     /// What the reward reads, from the current (forwarded) state.
     pub fn reward_inputs(&self) -> RewardInputs {
         let m = self.data.site_xmat()[self.ids.pinch_site];
-        RewardInputs { tcp: self.tcp(), obj: self.prop_centre(), hand_axis: [m[2], m[5], m[8]] }
+        RewardInputs {
+            tcp: self.tcp(),
+            obj: self.prop_centre(),
+            hand_axis: [m[2], m[5], m[8]],
+        }
     }
 
     /// The staged reward at the current state.
@@ -387,7 +431,13 @@ impl JacoEnv {
 
     /// Writes the arm joints, the fingers and the object pose, zeroes every velocity and
     /// forwards the model (for the reset and for hand-made test states).
-    pub fn set_configuration(&mut self, arm: &[f64; 6], fingers: &[f64; 3], prop_pos: [f64; 3], prop_quat: [f64; 4]) {
+    pub fn set_configuration(
+        &mut self,
+        arm: &[f64; 6],
+        fingers: &[f64; 3],
+        prop_pos: [f64; 3],
+        prop_quat: [f64; 4],
+    ) {
         let ids = self.ids.clone();
         let qpos = self.data.qpos_mut();
         for (a, q) in ids.arm_qpos.iter().zip(arm) {
@@ -413,8 +463,14 @@ impl JacoEnv {
         while steps < MAX_SETTLE_STEPS {
             self.data.step();
             steps += 1;
-            let (qpos, qvel) = (ids.arm_qpos.iter().chain(&ids.finger_qpos), ids.arm_dof.iter().chain(&ids.finger_dof));
-            let held: Vec<(usize, f64)> = qpos.copied().zip(arm.iter().chain(&fingers).copied()).collect();
+            let (qpos, qvel) = (
+                ids.arm_qpos.iter().chain(&ids.finger_qpos),
+                ids.arm_dof.iter().chain(&ids.finger_dof),
+            );
+            let held: Vec<(usize, f64)> = qpos
+                .copied()
+                .zip(arm.iter().chain(&fingers).copied())
+                .collect();
             for (a, q) in held {
                 self.data.qpos_mut()[a] = q;
             }
@@ -433,13 +489,32 @@ impl JacoEnv {
 
     /// The time step after a reset or a step; `render`: with the camera frame (else an
     /// empty `frame`).
-    fn time_step(&mut self, reward: &Reward, first: bool, truncated: bool, render: bool) -> Result<TimeStep, EnvError> {
-        if self.data.qpos().iter().chain(self.data.qvel()).any(|v| !v.is_finite()) {
+    fn time_step(
+        &mut self,
+        reward: &Reward,
+        first: bool,
+        truncated: bool,
+        render: bool,
+    ) -> Result<TimeStep, EnvError> {
+        if self
+            .data
+            .qpos()
+            .iter()
+            .chain(self.data.qvel())
+            .any(|v| !v.is_finite())
+        {
             self.needs_reset = true;
             return Err(EnvError::Diverged("qpos/qvel", self.def.name.to_string()));
         }
-        let (h, w) = (self.spec.image_height as usize, self.spec.image_width as usize);
-        let mut frame = if render { vec![0u8; 3 * h * w] } else { Vec::new() };
+        let (h, w) = (
+            self.spec.image_height as usize,
+            self.spec.image_width as usize,
+        );
+        let mut frame = if render {
+            vec![0u8; 3 * h * w]
+        } else {
+            Vec::new()
+        };
         if let Some(r) = self.renderer.as_mut().filter(|_| render) {
             r.render_hwc(&mut self.data, &mut self.frame_hwc)?;
             hwc_to_chw(&self.frame_hwc, h, w, &mut frame);
@@ -487,7 +562,13 @@ impl Env for JacoEnv {
         let settle_steps = self.settle();
         // SAFETY: a plain scalar of mjData.
         unsafe { self.data.ffi_mut().time = 0.0 };
-        self.last_draw = Some(ResetDraw { finger_closure, prop_xy, prop_yaw, tcp, settle_steps });
+        self.last_draw = Some(ResetDraw {
+            finger_closure,
+            prop_xy,
+            prop_yaw,
+            tcp,
+            settle_steps,
+        });
         self.step_count = 0;
         self.needs_reset = false;
         let reward = self.reward_now();
@@ -510,7 +591,13 @@ impl JacoEnv {
             return Err(EnvError::NeedsReset("before reset or after the last step"));
         }
         check_action(&self.spec, action)?;
-        for ((c, a), s) in self.data.ctrl_mut().iter_mut().zip(action).zip(self.action_scale) {
+        for ((c, a), s) in self
+            .data
+            .ctrl_mut()
+            .iter_mut()
+            .zip(action)
+            .zip(self.action_scale)
+        {
             *c = (*a as f64).clamp(-1.0, 1.0) * s;
         }
         for _ in 0..N_SUB_STEPS {
@@ -526,5 +613,3 @@ impl JacoEnv {
         self.time_step(&reward, false, truncated, render || truncated)
     }
 }
-
-

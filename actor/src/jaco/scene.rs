@@ -53,9 +53,20 @@ pub const CYLINDER_HALF_HEIGHT: f64 = 0.04;
 /// square (the box's reach from the square's edge is at most 0.1 + 0.036 m).
 pub const CYLINDER_XY: [f64; 2] = [0.2, 0.0];
 /// Names of the six arm joints (and of their actuators), after the arm's `arm/` prefix.
-pub const ARM_JOINTS: [&str; 6] = ["arm/joint_1", "arm/joint_2", "arm/joint_3", "arm/joint_4", "arm/joint_5", "arm/joint_6"];
+pub const ARM_JOINTS: [&str; 6] = [
+    "arm/joint_1",
+    "arm/joint_2",
+    "arm/joint_3",
+    "arm/joint_4",
+    "arm/joint_5",
+    "arm/joint_6",
+];
 /// Names of the three finger joints, after the `arm/` and `hand/` prefixes.
-pub const FINGER_JOINTS: [&str; 3] = ["arm/hand/finger_1", "arm/hand/finger_2", "arm/hand/finger_3"];
+pub const FINGER_JOINTS: [&str; 3] = [
+    "arm/hand/finger_1",
+    "arm/hand/finger_2",
+    "arm/hand/finger_3",
+];
 /// The tool centre point (dm_control's `use_pinch_site_as_tcp=True`).
 pub const PINCH_SITE: &str = "arm/hand/pinchsite";
 
@@ -82,7 +93,10 @@ pub struct SceneSpec {
 }
 
 fn model_error(task: &str, message: impl std::fmt::Display) -> EnvError {
-    EnvError::Model { task: task.to_string(), message: message.to_string() }
+    EnvError::Model {
+        task: task.to_string(),
+        message: message.to_string(),
+    }
 }
 
 /// The arena, camera, actuators, sensors and task objects, in MJCF.
@@ -134,7 +148,9 @@ fn arena_xml(scene: &SceneSpec) -> String {
     }
     let mut sensors = String::new();
     for joint in ARM_JOINTS {
-        sensors.push_str(&format!(r#"<torque name="{joint}_torque" site="{joint}_site"/>"#));
+        sensors.push_str(&format!(
+            r#"<torque name="{joint}_torque" site="{joint}_site"/>"#
+        ));
     }
     let [ax, ay, az] = ARM_OFFSET;
     format!(
@@ -179,21 +195,31 @@ pub fn build_model(task: &str, scene: &SceneSpec) -> Result<MjModel, EnvError> {
     // Named `joint_<i>_site` here, `arm/joint_<i>_site` after the attachment.
     for i in 1..=ARM_JOINTS.len() {
         let body = format!("b_{i}");
-        let b = arm.body_mut(&body).ok_or_else(|| model_error(task, format!("jaco_arm.xml has no body {body}")))?;
-        b.add_site().with_name(&format!("joint_{i}_site")).with_size([1e-3, 0.0, 0.0]).with_group(4);
+        let b = arm
+            .body_mut(&body)
+            .ok_or_else(|| model_error(task, format!("jaco_arm.xml has no body {body}")))?;
+        b.add_site()
+            .with_name(&format!("joint_{i}_site"))
+            .with_size([1e-3, 0.0, 0.0])
+            .with_group(4);
     }
     arm.site_mut("wristsite")
         .ok_or_else(|| model_error(task, "jaco_arm.xml has no site wristsite"))?
         .attach_by_deep_copy(&mut hand, "hand/", "")
         .map_err(|e| model_error(task, format!("attaching the hand: {e}")))?;
-    let mut world = MjSpec::from_xml_string(&arena_xml(scene)).map_err(|e| model_error(task, format!("scene MJCF: {e}")))?;
+    let mut world = MjSpec::from_xml_string(&arena_xml(scene))
+        .map_err(|e| model_error(task, format!("scene MJCF: {e}")))?;
     world
         .frame_mut("arm_mount")
         .ok_or_else(|| model_error(task, "no arm_mount frame"))?
         .attach_by_deep_copy(&mut arm, "arm/", "")
         .map_err(|e| model_error(task, format!("attaching the arm: {e}")))?;
     if scene.prop == Prop::Duplo {
-        let path = dir.join("entities").join("props").join("duplo").join("duplo2x4.xml");
+        let path = dir
+            .join("entities")
+            .join("props")
+            .join("duplo")
+            .join("duplo2x4.xml");
         let mut duplo = load(path)?;
         world
             .body_mut("prop")
@@ -201,12 +227,18 @@ pub fn build_model(task: &str, scene: &SceneSpec) -> Result<MjModel, EnvError> {
             .attach_by_deep_copy(&mut duplo, "duplo/", "")
             .map_err(|e| model_error(task, format!("attaching the duplo: {e}")))?;
     }
-    let mut model = world.compile().map_err(|e| model_error(task, format!("compiling the scene: {e}")))?;
+    let mut model = world
+        .compile()
+        .map_err(|e| model_error(task, format!("compiling the scene: {e}")))?;
     if scene.prop == Prop::Duplo {
         // dm_control's `Duplo(color=(1, 0, 0))` sets the default geom colour; the opaque
         // geoms of the brick (alpha 1) are the ones that inherited it.
         let names: Vec<bool> = (0..model.ffi().ngeom as usize)
-            .map(|g| model.id_to_name(MjtObjBase::mjOBJ_GEOM, g).is_some_and(|n| n.starts_with("duplo/")))
+            .map(|g| {
+                model
+                    .id_to_name(MjtObjBase::mjOBJ_GEOM, g)
+                    .is_some_and(|n| n.starts_with("duplo/"))
+            })
             .collect();
         for (rgba, is_duplo) in model.geom_rgba_mut().iter_mut().zip(names) {
             if is_duplo && rgba[3] == 1.0 {

@@ -19,7 +19,7 @@
 //! the float gate (`z_obj > 0.035`) are the paper's ε_reaching and ε_floating. Gates are
 //! cumulative: a later stage's term counts only while every earlier gate is open.
 
-use crate::rewards::{Sigmoid, tolerance, tolerance_gaussian, DEFAULT_VALUE_AT_MARGIN};
+use crate::rewards::{DEFAULT_VALUE_AT_MARGIN, Sigmoid, tolerance, tolerance_gaussian};
 
 use super::scene::{BOX_HALF_SIZE, CYLINDER_HALF_HEIGHT, CYLINDER_XY, Prop, SceneSpec};
 
@@ -45,7 +45,11 @@ pub const MOVE_TARGET: [f64; 3] = [0.0, -0.2, BOX_HALF_SIZE];
 /// The lift target, in the air.
 pub const LIFT_TARGET: [f64; 3] = [0.0, 0.0, 0.18];
 /// The stack target: the box centre one half-size above the cylinder's top centre.
-pub const STACK_TARGET: [f64; 3] = [CYLINDER_XY[0], CYLINDER_XY[1], 2.0 * CYLINDER_HALF_HEIGHT + BOX_HALF_SIZE];
+pub const STACK_TARGET: [f64; 3] = [
+    CYLINDER_XY[0],
+    CYLINDER_XY[1],
+    2.0 * CYLINDER_HALF_HEIGHT + BOX_HALF_SIZE,
+];
 
 /// Which task.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,11 +80,26 @@ pub struct JacoTaskDef {
 
 /// Every Jaco task of TASKS.md.
 pub const TASKS: &[JacoTaskDef] = &[
-    JacoTaskDef { name: "jaco/reach-duplo", task: JacoTask::ReachDuplo },
-    JacoTaskDef { name: "jaco/move-box", task: JacoTask::MoveBox },
-    JacoTaskDef { name: "jaco/lift-box", task: JacoTask::LiftBox },
-    JacoTaskDef { name: "jaco/push-box-with-obstacle", task: JacoTask::PushBoxWithObstacle },
-    JacoTaskDef { name: "jaco/pick-and-stack", task: JacoTask::PickAndStack },
+    JacoTaskDef {
+        name: "jaco/reach-duplo",
+        task: JacoTask::ReachDuplo,
+    },
+    JacoTaskDef {
+        name: "jaco/move-box",
+        task: JacoTask::MoveBox,
+    },
+    JacoTaskDef {
+        name: "jaco/lift-box",
+        task: JacoTask::LiftBox,
+    },
+    JacoTaskDef {
+        name: "jaco/push-box-with-obstacle",
+        task: JacoTask::PushBoxWithObstacle,
+    },
+    JacoTaskDef {
+        name: "jaco/pick-and-stack",
+        task: JacoTask::PickAndStack,
+    },
 ];
 
 /// Looks a task up by registry name.
@@ -92,13 +111,36 @@ impl JacoTask {
     /// The objects the task adds to the scene.
     pub fn scene(self) -> SceneSpec {
         match self {
-            JacoTask::ReachDuplo => SceneSpec { prop: Prop::Duplo, target_marker: None, obstacle: false, cylinder: false },
-            JacoTask::MoveBox => SceneSpec { prop: Prop::Box, target_marker: Some(MOVE_TARGET), obstacle: false, cylinder: false },
-            JacoTask::LiftBox => SceneSpec { prop: Prop::Box, target_marker: Some(LIFT_TARGET), obstacle: false, cylinder: false },
-            JacoTask::PushBoxWithObstacle => {
-                SceneSpec { prop: Prop::Box, target_marker: Some(MOVE_TARGET), obstacle: true, cylinder: false }
-            }
-            JacoTask::PickAndStack => SceneSpec { prop: Prop::Box, target_marker: None, obstacle: false, cylinder: true },
+            JacoTask::ReachDuplo => SceneSpec {
+                prop: Prop::Duplo,
+                target_marker: None,
+                obstacle: false,
+                cylinder: false,
+            },
+            JacoTask::MoveBox => SceneSpec {
+                prop: Prop::Box,
+                target_marker: Some(MOVE_TARGET),
+                obstacle: false,
+                cylinder: false,
+            },
+            JacoTask::LiftBox => SceneSpec {
+                prop: Prop::Box,
+                target_marker: Some(LIFT_TARGET),
+                obstacle: false,
+                cylinder: false,
+            },
+            JacoTask::PushBoxWithObstacle => SceneSpec {
+                prop: Prop::Box,
+                target_marker: Some(MOVE_TARGET),
+                obstacle: true,
+                cylinder: false,
+            },
+            JacoTask::PickAndStack => SceneSpec {
+                prop: Prop::Box,
+                target_marker: None,
+                obstacle: false,
+                cylinder: true,
+            },
         }
     }
 
@@ -158,7 +200,13 @@ pub fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 }
 
 fn place_term(obj: &[f64; 3], target: &[f64; 3]) -> f64 {
-    tolerance(distance(obj, target), (0.0, PLACE_BOUND), PLACE_MARGIN, Sigmoid::LongTail, DEFAULT_VALUE_AT_MARGIN)
+    tolerance(
+        distance(obj, target),
+        (0.0, PLACE_BOUND),
+        PLACE_MARGIN,
+        Sigmoid::LongTail,
+        DEFAULT_VALUE_AT_MARGIN,
+    )
 }
 
 /// The staged reward and the success flag of `task` at `inputs`.
@@ -170,7 +218,10 @@ pub fn reward(task: JacoTask, inputs: &RewardInputs) -> Reward {
     // cos(hand axis, -z) for a unit hand axis.
     let cos_down = -inputs.hand_axis[2];
     let vertical_term = || tolerance_gaussian(cos_down, (VERTICAL_COS, 1.0), VERTICAL_COS) / n;
-    let mut r = Reward { reach, ..Reward::default() };
+    let mut r = Reward {
+        reach,
+        ..Reward::default()
+    };
     match task {
         JacoTask::ReachDuplo => {
             r.success = d_reach < REACH_SUCCESS_RADIUS;
@@ -186,7 +237,11 @@ pub fn reward(task: JacoTask, inputs: &RewardInputs) -> Reward {
             r.success = distance(&inputs.obj, &target) < PLACE_SUCCESS_RADIUS;
         }
         JacoTask::LiftBox | JacoTask::PickAndStack => {
-            let target = if task == JacoTask::LiftBox { LIFT_TARGET } else { STACK_TARGET };
+            let target = if task == JacoTask::LiftBox {
+                LIFT_TARGET
+            } else {
+                STACK_TARGET
+            };
             r.vertical = vertical_term();
             if reached {
                 r.float = (inputs.obj[2] / target[2]).clamp(0.0, 1.0) / n;
@@ -208,7 +263,11 @@ mod tests {
     const DOWN: [f64; 3] = [0.0, 0.0, -1.0];
 
     fn at(tcp: [f64; 3], obj: [f64; 3], hand_axis: [f64; 3]) -> RewardInputs {
-        RewardInputs { tcp, obj, hand_axis }
+        RewardInputs {
+            tcp,
+            obj,
+            hand_axis,
+        }
     }
 
     #[test]
@@ -222,12 +281,18 @@ mod tests {
     #[test]
     fn push_term_is_zero_until_the_reach_gate_opens() {
         // The box sits on the target, the TCP is 6 cm away: only the reach term counts.
-        let far = reward(JacoTask::MoveBox, &at([0.0, -0.2, 0.085], MOVE_TARGET, DOWN));
+        let far = reward(
+            JacoTask::MoveBox,
+            &at([0.0, -0.2, 0.085], MOVE_TARGET, DOWN),
+        );
         assert_eq!(far.place, 0.0);
         assert!(far.success, "success is about the box only");
         assert!((far.total - far.reach).abs() < 1e-15);
         // 4 cm away: the gate is open and the push term is its full 1/2.
-        let near = reward(JacoTask::MoveBox, &at([0.0, -0.2, 0.065], MOVE_TARGET, DOWN));
+        let near = reward(
+            JacoTask::MoveBox,
+            &at([0.0, -0.2, 0.065], MOVE_TARGET, DOWN),
+        );
         assert_eq!(near.place, 0.5);
         assert_eq!(near.total, 1.0);
     }
@@ -244,9 +309,15 @@ mod tests {
         assert!((r.float - 0.25 * 0.025 / 0.18).abs() < 1e-12, "{r:?}");
         assert_eq!(r.place, 0.0);
         // Just below and just above the float gate.
-        let r = reward(JacoTask::LiftBox, &at([0.0, 0.0, 0.04], [0.0, 0.0, 0.0349], DOWN));
+        let r = reward(
+            JacoTask::LiftBox,
+            &at([0.0, 0.0, 0.04], [0.0, 0.0, 0.0349], DOWN),
+        );
         assert_eq!(r.place, 0.0);
-        let r = reward(JacoTask::LiftBox, &at([0.0, 0.0, 0.04], [0.0, 0.0, 0.0351], DOWN));
+        let r = reward(
+            JacoTask::LiftBox,
+            &at([0.0, 0.0, 0.04], [0.0, 0.0, 0.0351], DOWN),
+        );
         assert!(r.place > 0.0);
         // At the target with the hand on it: everything is full.
         let r = reward(JacoTask::LiftBox, &at([0.0, 0.0, 0.19], LIFT_TARGET, DOWN));
@@ -264,9 +335,19 @@ mod tests {
         let r_tilt = reward(JacoTask::PickAndStack, &at([0.0, 0.0, 0.3], obj, tilted));
         assert_eq!(r_down.vertical, 0.25);
         assert!(r_tilt.vertical < 0.25 && r_tilt.vertical > 0.0);
-        let r_up = reward(JacoTask::PushBoxWithObstacle, &at([0.0, 0.0, 0.3], obj, [0.0, 0.0, 1.0]));
+        let r_up = reward(
+            JacoTask::PushBoxWithObstacle,
+            &at([0.0, 0.0, 0.3], obj, [0.0, 0.0, 1.0]),
+        );
         assert!(r_up.vertical < 0.05 / 3.0, "{r_up:?}");
-        assert_eq!(reward(JacoTask::MoveBox, &at([0.0, 0.0, 0.3], obj, [0.0, 0.0, 1.0])).vertical, 0.0);
+        assert_eq!(
+            reward(
+                JacoTask::MoveBox,
+                &at([0.0, 0.0, 0.3], obj, [0.0, 0.0, 1.0])
+            )
+            .vertical,
+            0.0
+        );
     }
 
     #[test]
@@ -275,12 +356,22 @@ mod tests {
         let tcp = |d: f64| [duplo[0], duplo[1], duplo[2] + d];
         assert!(reward(JacoTask::ReachDuplo, &at(tcp(0.0499), duplo, DOWN)).success);
         assert!(!reward(JacoTask::ReachDuplo, &at(tcp(0.0501), duplo, DOWN)).success);
-        for task in [JacoTask::MoveBox, JacoTask::LiftBox, JacoTask::PushBoxWithObstacle, JacoTask::PickAndStack] {
-            let Some(t) = task.target() else { panic!("{task:?} has a target") };
+        for task in [
+            JacoTask::MoveBox,
+            JacoTask::LiftBox,
+            JacoTask::PushBoxWithObstacle,
+            JacoTask::PickAndStack,
+        ] {
+            let Some(t) = task.target() else {
+                panic!("{task:?} has a target")
+            };
             let inside = [t[0] + 0.0099, t[1], t[2]];
             let outside = [t[0], t[1] - 0.0101, t[2]];
             assert!(reward(task, &at(inside, inside, DOWN)).success, "{task:?}");
-            assert!(!reward(task, &at(outside, outside, DOWN)).success, "{task:?}");
+            assert!(
+                !reward(task, &at(outside, outside, DOWN)).success,
+                "{task:?}"
+            );
         }
     }
 
@@ -300,6 +391,9 @@ mod tests {
                 assert!((0.0..=1.0).contains(&r.total), "{task:?} {r:?}");
             }
         }
-        assert!(worst.0 < 0.01 && worst.1 > 0.3, "the sweep covers the range: {worst:?}");
+        assert!(
+            worst.0 < 0.01 && worst.1 > 0.3,
+            "the sweep covers the range: {worst:?}"
+        );
     }
 }

@@ -67,7 +67,13 @@ fn sync(device: Device) {
     mmrl_learner::device::synchronize(device);
 }
 
-fn time_updates(agent: &mut MerlAgent, batch: &mmrl_learner::batch::Batch, warmup: usize, repeats: usize, device: Device) -> anyhow::Result<f64> {
+fn time_updates(
+    agent: &mut MerlAgent,
+    batch: &mmrl_learner::batch::Batch,
+    warmup: usize,
+    repeats: usize,
+    device: Device,
+) -> anyhow::Result<f64> {
     let batch = batch.to_device(device);
     for _ in 0..warmup {
         agent.update(&batch)?;
@@ -104,13 +110,26 @@ fn main() -> anyhow::Result<()> {
 
     // Paper config.
     let paper = MerlConfig::default();
-    let dims = ObsDims { image: Some((9, 84, 84)), proprio: 42, state: 0, action: 9 };
+    let dims = ObsDims {
+        image: Some((9, 84, 84)),
+        proprio: 42,
+        state: 0,
+        action: 9,
+    };
     let mut agent = MerlAgent::new(&paper, &dims, device, 1)?;
     tch::manual_seed(0);
     let batch = random_batch(&dims, cli.paper_batch, &paper.network.modalities);
     let paper_ms = time_updates(&mut agent, &batch, 1, cli.paper_repeats, device)?;
-    println!("paper_update_ms={paper_ms:.1} paper_batch={}", cli.paper_batch);
-    let images = batch.obs.image.as_ref().context("paper batch has images")?.to_device(device);
+    println!(
+        "paper_update_ms={paper_ms:.1} paper_batch={}",
+        cli.paper_batch
+    );
+    let images = batch
+        .obs
+        .image
+        .as_ref()
+        .context("paper batch has images")?
+        .to_device(device);
     let aug_ms = time_ms(20, device, || {
         let _ = augment::random_shift(&images, 4);
         let _ = augment::random_shift(&images, 4);
@@ -124,12 +143,20 @@ fn main() -> anyhow::Result<()> {
     println!("paper_aug_ms={aug_ms:.2}");
     println!("paper_aug_share={:.4}", aug_ms / paper_ms);
     println!("paper_grid_sample_aug_ms={grid_ms:.2}");
-    let spec = BatchSpec { batch: cli.paper_batch as usize, dims, modalities: paper.network.modalities.clone(), layout_hash: 1 };
+    let spec = BatchSpec {
+        batch: cli.paper_batch as usize,
+        dims,
+        modalities: paper.network.modalities.clone(),
+        layout_hash: 1,
+    };
     let (header, bytes) = encode_arrays(&batch_arrays(&batch), 1);
     let parse_ms = time_ms(20, Device::Cpu, || {
         let _ = parse_transitions(&header, &bytes, &spec).map(|b| b.to_device(device));
     });
-    println!("paper_parse_ms={parse_ms:.2} paper_batch_mb={:.1}", bytes.len() as f64 / 1e6);
+    println!(
+        "paper_parse_ms={parse_ms:.2} paper_batch_mb={:.1}",
+        bytes.len() as f64 / 1e6
+    );
     drop(agent);
     if cli.paper_only {
         return Ok(());
@@ -137,13 +164,20 @@ fn main() -> anyhow::Result<()> {
 
     // CPU preset on the synthetic task.
     let config = LearnerConfig::from_file(&cli.cpu_preset)?;
-    let AgentConfig::Merl(cpu) = config.agent else { anyhow::bail!("the CPU preset is not a merl preset") };
+    let AgentConfig::Merl(cpu) = config.agent else {
+        anyhow::bail!("the CPU preset is not a merl preset")
+    };
     let task = DrawnTargetTask::default();
     let data = task.random_dataset(4096, 1);
     let mut agent = MerlAgent::new(&cpu, &task.dims(), device, 1)?;
     let batch = task.sample(&data, cpu.ddpg.batch_size as i64);
     let cpu_ms = time_updates(&mut agent, &batch, 5, cli.cpu_repeats, device)?;
-    let images = batch.obs.image.as_ref().context("cpu batch has images")?.to_device(device);
+    let images = batch
+        .obs
+        .image
+        .as_ref()
+        .context("cpu batch has images")?
+        .to_device(device);
     let cpu_aug_ms = time_ms(50, device, || {
         let _ = augment::random_shift(&images, cpu.augmentation.pad);
         let _ = augment::random_shift(&images, cpu.augmentation.pad);

@@ -24,7 +24,9 @@ pub use modules::{Encoders, Fusion, ImageEncoder, Latent, Mlp, PolicyNet, Vector
 pub enum NetError {
     #[error("invalid network config: {0}")]
     BadConfig(&'static str),
-    #[error("modality {0:?} is configured but the task's observations have none (a task with env.dmc.pixels = false has no image)")]
+    #[error(
+        "modality {0:?} is configured but the task's observations have none (a task with env.dmc.pixels = false has no image)"
+    )]
     MissingModality(Modality),
     #[error("modality {0:?} is listed twice")]
     DuplicateModality(Modality),

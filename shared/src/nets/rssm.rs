@@ -1025,11 +1025,17 @@ mod tests {
     #[test]
     fn concat_observes_proprio_outside_the_rssm() {
         let mut config = CoralNetworkConfig::default();
-        assert_eq!(config.observed_modalities(), vec![Modality::Image, Modality::Proprio]);
+        assert_eq!(
+            config.observed_modalities(),
+            vec![Modality::Image, Modality::Proprio]
+        );
         config.modalities = vec![Modality::Image];
         assert_eq!(config.observed_modalities(), vec![Modality::Image]);
         config.concat_proprio = true;
-        assert_eq!(config.observed_modalities(), vec![Modality::Image, Modality::Proprio]);
+        assert_eq!(
+            config.observed_modalities(),
+            vec![Modality::Image, Modality::Proprio]
+        );
     }
 
     #[test]

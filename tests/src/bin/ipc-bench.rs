@@ -47,10 +47,27 @@ struct Args {
 
 #[derive(Subcommand)]
 enum Role {
-    PubShm { run: String, actor: u32, count: u64 },
-    PubUds { socket: String, actor: u32, count: u64 },
-    SampleServer { run: String, bytes: usize, count: usize },
-    WeightsSub { run: String, id: u32, count: usize, floats: usize },
+    PubShm {
+        run: String,
+        actor: u32,
+        count: u64,
+    },
+    PubUds {
+        socket: String,
+        actor: u32,
+        count: u64,
+    },
+    SampleServer {
+        run: String,
+        bytes: usize,
+        count: usize,
+    },
+    WeightsSub {
+        run: String,
+        id: u32,
+        count: usize,
+        floats: usize,
+    },
 }
 
 fn main() -> Result<()> {
@@ -58,14 +75,26 @@ fn main() -> Result<()> {
     match args.role {
         None => orchestrate(args.steps, args.rounds),
         Some(Role::PubShm { run, actor, count }) => pub_shm(&run, actor, count),
-        Some(Role::PubUds { socket, actor, count }) => pub_uds(&socket, actor, count),
+        Some(Role::PubUds {
+            socket,
+            actor,
+            count,
+        }) => pub_uds(&socket, actor, count),
         Some(Role::SampleServer { run, bytes, count }) => sample_server(&run, bytes, count),
-        Some(Role::WeightsSub { run, id, count, floats }) => weights_sub(&run, id, count, floats),
+        Some(Role::WeightsSub {
+            run,
+            id,
+            count,
+            floats,
+        }) => weights_sub(&run, id, count, floats),
     }
 }
 
 fn limits() -> RunLimits {
-    RunLimits { actors: 2, evaluators: 2 }
+    RunLimits {
+        actors: 2,
+        evaluators: 2,
+    }
 }
 
 fn spec() -> Result<EnvSpec> {
@@ -77,9 +106,15 @@ fn sources(spec: &EnvSpec) -> Vec<(Vec<u8>, Vec<f32>, Vec<f32>)> {
     let layout = spec.step_layout();
     (0..SOURCES)
         .map(|k| {
-            let frame = (0..layout.frame_len).map(|i| ((i * 7 + k * 13) % 251) as u8).collect();
-            let proprio = (0..layout.proprio_len).map(|i| (i + k) as f32 * 0.01).collect();
-            let action = (0..layout.action_len).map(|i| ((i + k) % 3) as f32 * 0.5 - 0.5).collect();
+            let frame = (0..layout.frame_len)
+                .map(|i| ((i * 7 + k * 13) % 251) as u8)
+                .collect();
+            let proprio = (0..layout.proprio_len)
+                .map(|i| (i + k) as f32 * 0.01)
+                .collect();
+            let action = (0..layout.action_len)
+                .map(|i| ((i + k) % 3) as f32 * 0.5 - 0.5)
+                .collect();
             (frame, proprio, action)
         })
         .collect()
@@ -104,16 +139,24 @@ fn pub_shm(run: &str, actor: u32, count: u64) -> Result<()> {
     let ipc = RunIpc::join(run, &format!("bench-pub-{actor}"), limits())?;
     let steps = ipc.steps(&spec)?;
     let publisher = ipc.step_publisher(&steps, &spec, Duration::from_secs(30))?;
-    let ready = mmrl_shared::ipc::wait_until(ipc.node(), Duration::from_secs(30), Duration::from_millis(1), || {
-        steps.dynamic_config().number_of_subscribers() > 0
-    });
+    let ready = mmrl_shared::ipc::wait_until(
+        ipc.node(),
+        Duration::from_secs(30),
+        Duration::from_millis(1),
+        || steps.dynamic_config().number_of_subscribers() > 0,
+    );
     if !ready {
         bail!("no subscriber");
     }
     let sources = sources(&spec);
     for step in 0..count {
         let (frame, proprio, action) = &sources[step as usize % SOURCES];
-        let parts = StepParts { frame, proprio, state: &[], action };
+        let parts = StepParts {
+            frame,
+            proprio,
+            state: &[],
+            action,
+        };
         write_step(&publisher, &layout, &header(&spec, actor, step), parts)?.send()?;
     }
     std::thread::sleep(Duration::from_millis(500));
@@ -139,7 +182,10 @@ fn pub_uds(socket: &str, actor: u32, count: u64) -> Result<()> {
 }
 
 fn spawn(args: &[String]) -> Result<Child> {
-    Ok(Command::new(std::env::current_exe()?).args(args).stdin(Stdio::null()).spawn()?)
+    Ok(Command::new(std::env::current_exe()?)
+        .args(args)
+        .stdin(Stdio::null())
+        .spawn()?)
 }
 
 fn s(v: impl ToString) -> String {
@@ -156,7 +202,11 @@ struct Ring {
 impl Ring {
     fn new(slot_len: usize) -> Self {
         // Touch every page up front so that first-touch faults are not measured.
-        Ring { slots: vec![1u8; slot_len * RING_SLOTS], slot_len, next: 0 }
+        Ring {
+            slots: vec![1u8; slot_len * RING_SLOTS],
+            slot_len,
+            next: 0,
+        }
     }
 
     fn store(&mut self, bytes: &[u8]) {
@@ -197,7 +247,11 @@ fn memcpy_baseline(spec: &EnvSpec, count: u64) -> Throughput {
         ring.store(&sources[step as usize % SOURCES]);
     }
     std::hint::black_box(&ring.slots);
-    Throughput { steps: count, seconds: start.elapsed().as_secs_f64(), bytes_per_step: layout.total }
+    Throughput {
+        steps: count,
+        seconds: start.elapsed().as_secs_f64(),
+        bytes_per_step: layout.total,
+    }
 }
 
 fn shm_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> {
@@ -232,7 +286,11 @@ fn shm_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> 
             }
             None => {
                 empty_polls += 1;
-                if empty_polls < 64 { std::hint::spin_loop() } else { std::thread::yield_now() }
+                if empty_polls < 64 {
+                    std::hint::spin_loop()
+                } else {
+                    std::thread::yield_now()
+                }
             }
         }
     }
@@ -247,11 +305,18 @@ fn shm_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> 
     if received != total {
         bail!("shm: received {received} of {total} steps ({rejected} rejected)");
     }
-    Ok(Throughput { steps: total, seconds, bytes_per_step: layout.total })
+    Ok(Throughput {
+        steps: total,
+        seconds,
+        bytes_per_step: layout.total,
+    })
 }
 
 fn uds_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> {
-    let path = std::env::temp_dir().join(format!("mmrl-bench-{}-{publishers}.sock", std::process::id()));
+    let path = std::env::temp_dir().join(format!(
+        "mmrl-bench-{}-{publishers}.sock",
+        std::process::id()
+    ));
     std::fs::remove_file(&path).ok();
     let listener = UnixListener::bind(&path)?;
     let layout = spec.step_layout();
@@ -283,21 +348,30 @@ fn uds_steps(spec: &EnvSpec, publishers: u32, count: u64) -> Result<Throughput> 
         .collect();
     let mut received = 0;
     for reader in readers {
-        received += reader.join().map_err(|_| anyhow::anyhow!("reader panicked"))??;
+        received += reader
+            .join()
+            .map_err(|_| anyhow::anyhow!("reader panicked"))??;
     }
     let seconds = start.elapsed().as_secs_f64();
     for mut child in children {
         child.wait()?;
     }
     std::fs::remove_file(&path).ok();
-    Ok(Throughput { steps: received, seconds, bytes_per_step: layout.total })
+    Ok(Throughput {
+        steps: received,
+        seconds,
+        bytes_per_step: layout.total,
+    })
 }
 
 fn sample_server(run: &str, bytes: usize, count: usize) -> Result<()> {
     let spec = spec()?;
     let ipc = RunIpc::join(run, "bench-server", limits())?;
     let service = ipc.sample(&spec)?;
-    let server = service.server_builder().initial_max_slice_len(bytes).create()?;
+    let server = service
+        .server_builder()
+        .initial_max_slice_len(bytes)
+        .create()?;
     let source: Vec<u8> = (0..bytes).map(|i| (i % 253) as u8).collect();
     let mut served = 0;
     while served < count {
@@ -335,9 +409,12 @@ fn batch_latency(spec: &EnvSpec, bytes: usize, rounds: usize) -> Result<(f64, f6
     let service = ipc.sample(spec)?;
     let client = service.client_builder().create()?;
     let mut server = spawn(&[s("sample-server"), run.clone(), s(bytes), s(rounds + 3)])?;
-    let ready = mmrl_shared::ipc::wait_until(ipc.node(), Duration::from_secs(30), Duration::from_millis(1), || {
-        service.dynamic_config().number_of_servers() > 0
-    });
+    let ready = mmrl_shared::ipc::wait_until(
+        ipc.node(),
+        Duration::from_secs(30),
+        Duration::from_millis(1),
+        || service.dynamic_config().number_of_servers() > 0,
+    );
     if !ready {
         bail!("the sample server did not come up");
     }
@@ -406,7 +483,10 @@ fn weights_sub(run: &str, id: u32, count: usize, floats: usize) -> Result<()> {
         match subscriber.receive()? {
             Some(sample) => {
                 if sample.payload().len() != floats {
-                    bail!("weights of {} floats, expected {floats}", sample.payload().len());
+                    bail!(
+                        "weights of {} floats, expected {floats}",
+                        sample.payload().len()
+                    );
                 }
                 // Read every parameter, as an actor loading them does.
                 let sum: f32 = sample.payload().iter().sum();
@@ -431,16 +511,32 @@ fn weights_latency(floats: usize, rounds: usize) -> Result<(f64, f64)> {
     let run = format!("bench-weights-{}", std::process::id());
     let ipc = RunIpc::join(&run, "bench-learner", limits())?;
     let weights = ipc.weights()?;
-    let publisher = weights.publisher_builder().initial_max_slice_len(floats).create()?;
+    let publisher = weights
+        .publisher_builder()
+        .initial_max_slice_len(floats)
+        .create()?;
     let episodes = ipc.episodes()?;
     let acks = episodes.subscriber_builder().create()?;
     let mut subs: Vec<Child> = (0..2)
-        .map(|id| spawn(&[s("weights-sub"), run.clone(), s(id), s(rounds + 3), s(floats)]))
+        .map(|id| {
+            spawn(&[
+                s("weights-sub"),
+                run.clone(),
+                s(id),
+                s(rounds + 3),
+                s(floats),
+            ])
+        })
         .collect::<Result<_>>()?;
-    let ready = mmrl_shared::ipc::wait_until(ipc.node(), Duration::from_secs(30), Duration::from_millis(1), || {
-        weights.dynamic_config().number_of_subscribers() == 2
-            && episodes.dynamic_config().number_of_publishers() == 2
-    });
+    let ready = mmrl_shared::ipc::wait_until(
+        ipc.node(),
+        Duration::from_secs(30),
+        Duration::from_millis(1),
+        || {
+            weights.dynamic_config().number_of_subscribers() == 2
+                && episodes.dynamic_config().number_of_publishers() == 2
+        },
+    );
     if !ready {
         bail!("weight subscribers did not come up");
     }
@@ -500,8 +596,15 @@ fn orchestrate(steps: u64, rounds: usize) -> Result<()> {
     let uds2 = uds_steps(&spec, 2, steps / 2)?;
     println!("\n| path | steps/s | GB/s | × memcpy | × socket |");
     println!("|---|---:|---:|---:|---:|");
-    println!("| memcpy into ring (in-process) | {:.0} | {:.2} | 1.00 | |", memcpy.steps_per_s(), memcpy.gb_per_s());
-    for (label, shm, uds) in [("1 publisher", &shm1, &uds1), ("2 publishers", &shm2, &uds2)] {
+    println!(
+        "| memcpy into ring (in-process) | {:.0} | {:.2} | 1.00 | |",
+        memcpy.steps_per_s(),
+        memcpy.gb_per_s()
+    );
+    for (label, shm, uds) in [
+        ("1 publisher", &shm1, &uds1),
+        ("2 publishers", &shm2, &uds2),
+    ] {
         println!(
             "| iceoryx2, {label} | {:.0} | {:.2} | {:.2} | {:.2} |",
             shm.steps_per_s(),
@@ -523,7 +626,11 @@ fn orchestrate(steps: u64, rounds: usize) -> Result<()> {
     let (weights_p50, weights_p99) = weights_latency(weight_floats, rounds)?;
     println!("\n| latency | p50 ms | p99 ms | p50 × memcpy |");
     println!("|---|---:|---:|---:|");
-    println!("| memcpy 32 MB | {:.2} | {:.2} | 1.00 |", copy_p50 * 1e3, copy_p99 * 1e3);
+    println!(
+        "| memcpy 32 MB | {:.2} | {:.2} | 1.00 |",
+        copy_p50 * 1e3,
+        copy_p99 * 1e3
+    );
     println!(
         "| 32 MB batch response (request → readable) | {:.2} | {:.2} | {:.2} |",
         batch_p50 * 1e3,
