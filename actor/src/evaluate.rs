@@ -42,8 +42,11 @@ pub struct RecordedStep {
     /// The frame stack, `[frame_stack · channels, height, width]` u8, flattened (empty
     /// without an image).
     pub stack: Vec<u8>,
+    /// The stack's shape: `[frame_stack · channels, height, width]`.
     pub stack_shape: [u32; 3],
+    /// The proprioceptive vector.
     pub proprio: Vec<f32>,
+    /// The privileged state vector.
     pub state: Vec<f32>,
     /// The deterministic action in [-1, 1].
     pub action: Vec<f32>,
@@ -52,17 +55,23 @@ pub struct RecordedStep {
 /// What an evaluation found.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct EvalReport {
-    /// The policy's version, learner updates and the run's env steps when it was saved.
+    /// The policy's version.
     pub policy_version: u64,
+    /// Learner updates done when the policy was saved.
     pub learner_step: u64,
+    /// The run's env steps when the policy was saved.
     pub env_steps: u64,
-    /// Per episode: return, length (agent steps), success.
+    /// Per episode: the return.
     pub returns: Vec<f64>,
+    /// Per episode: the length in agent steps.
     pub lengths: Vec<u32>,
+    /// Per episode: whether it succeeded.
     pub successes: Vec<bool>,
-    /// Mean and sample SD (ddof 1; 0 for one episode) of the returns; success rate.
+    /// Mean of the returns.
     pub mean_return: f64,
+    /// Sample SD of the returns (ddof 1; 0 for one episode).
     pub sd_return: f64,
+    /// Fraction of the episodes that succeeded.
     pub success_rate: f64,
     /// The video files written.
     pub videos: Vec<PathBuf>,

@@ -220,8 +220,13 @@ impl CameraRenderer {
                     .into(),
             ));
         }
-        // The segmentation context is created in this renderer's GL context.
         self.make_current()?;
+        // SAFETY: `make_current` just made this renderer's GL context current on this
+        // thread (it returned early otherwise), so the context is created in it. The
+        // context lives in `self.segmentation`, which is not `Send` (neither is the
+        // renderer), so it stays on this thread; `Drop` makes the GL context current again
+        // and frees it before the renderer that owns the GL context; and it only renders
+        // scenes made from this same `model`.
         let mut context = unsafe { MjrContext::new(model) };
         context.offscreen();
         let rgb_scene = MjvScene::new(model, model.ffi().ngeom as usize + 100);

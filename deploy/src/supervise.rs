@@ -617,8 +617,10 @@ pub(crate) fn dies_with_launcher(
     launcher: u32,
 ) -> impl FnMut() -> std::io::Result<()> + Send + Sync + 'static {
     move || {
-        // SAFETY: prctl and getppid are async-signal-safe and touch no memory of ours.
+        // SAFETY: prctl(PR_SET_PDEATHSIG) is async-signal-safe and touches no memory of
+        // ours (its argument is a signal number, not a pointer).
         if unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) } != 0
+            // SAFETY: getppid is async-signal-safe, takes no arguments and cannot fail.
             || unsafe { libc::getppid() } as u32 != launcher
         {
             return Err(std::io::Error::other("the launcher is gone"));

@@ -23,12 +23,21 @@ pub type Metrics = Vec<(&'static str, f64)>;
 /// Why an agent could not be built, updated, saved or loaded.
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
+    /// Building a network or moving its weights failed.
     #[error(transparent)]
     Net(#[from] mmrl_shared::nets::NetError),
+    /// A libtorch call failed.
     #[error(transparent)]
     Tch(#[from] tch::TchError),
+    /// A checkpoint cannot be written, read or restored into this agent.
     #[error("checkpoint {path}: {message}")]
-    Checkpoint { path: String, message: String },
+    Checkpoint {
+        /// The checkpoint folder (or file).
+        path: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// The batch lacks something this agent reads; holds what.
     #[error("batch is missing {0}, which this agent reads")]
     BatchMissing(&'static str),
 }

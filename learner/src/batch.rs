@@ -114,59 +114,126 @@ pub struct BatchSpec {
 /// Why a batch response was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum BatchError {
+    /// The response speaks another wire schema version.
     #[error("batch schema version {got}, this learner speaks {SCHEMA_VERSION}")]
-    Schema { got: u32 },
-    #[error("the replay timed out the request (rate limiter or too few steps)")]
-    Timeout,
-    #[error("the replay rejected the request (detail code {0})")]
-    Rejected(u32),
-    #[error("the replay is shutting down")]
-    Shutdown,
-    #[error("unknown batch status {0}")]
-    UnknownStatus(u32),
-    #[error("batch layout hash {got:#018x}, the run's is {expected:#018x}")]
-    LayoutHash { expected: u64, got: u64 },
-    #[error("batch claims {count} arrays, at most {MAX_ARRAYS}")]
-    ArrayCount { count: u32 },
-    #[error("batch claims {claimed} bytes but the response has {actual}")]
-    TotalBytes { claimed: u64, actual: usize },
-    #[error("array {index} has a name that is not NUL-padded ASCII")]
-    BadName { index: usize },
-    #[error("array {name:?} appears twice")]
-    Duplicate { name: String },
-    #[error("array {name:?} has unknown dtype {dtype}")]
-    UnknownDtype { name: String, dtype: u32 },
-    #[error("array {name:?} has dtype {got}, expected {expected}")]
-    WrongDtype {
-        name: String,
-        expected: u32,
+    Schema {
+        /// The response's schema version.
         got: u32,
     },
+    /// The replay timed the request out (the rate limiter held it, or too few steps).
+    #[error("the replay timed out the request (rate limiter or too few steps)")]
+    Timeout,
+    /// The replay rejected the request; holds the rejection-reason code.
+    #[error("the replay rejected the request (detail code {0})")]
+    Rejected(u32),
+    /// The replay is shutting down.
+    #[error("the replay is shutting down")]
+    Shutdown,
+    /// The header's status is none this learner knows; holds it.
+    #[error("unknown batch status {0}")]
+    UnknownStatus(u32),
+    /// The batch was laid out for another environment layout than the run's.
+    #[error("batch layout hash {got:#018x}, the run's is {expected:#018x}")]
+    LayoutHash {
+        /// The run's layout hash.
+        expected: u64,
+        /// The response's layout hash.
+        got: u64,
+    },
+    /// The header claims more arrays than a batch can hold.
+    #[error("batch claims {count} arrays, at most {MAX_ARRAYS}")]
+    ArrayCount {
+        /// The claimed array count.
+        count: u32,
+    },
+    /// The header claims more bytes than the response holds.
+    #[error("batch claims {claimed} bytes but the response has {actual}")]
+    TotalBytes {
+        /// The header's total bytes.
+        claimed: u64,
+        /// The response's length in bytes.
+        actual: usize,
+    },
+    /// A descriptor's name is empty or not NUL-padded printable ASCII.
+    #[error("array {index} has a name that is not NUL-padded ASCII")]
+    BadName {
+        /// The descriptor's position in the header.
+        index: usize,
+    },
+    /// Two descriptors have the same name.
+    #[error("array {name:?} appears twice")]
+    Duplicate {
+        /// The array's name.
+        name: String,
+    },
+    /// A descriptor's dtype is not a `wire::dtype` value.
+    #[error("array {name:?} has unknown dtype {dtype}")]
+    UnknownDtype {
+        /// The array's name.
+        name: String,
+        /// The descriptor's dtype.
+        dtype: u32,
+    },
+    /// An array the learner reads has another dtype than it expects.
+    #[error("array {name:?} has dtype {got}, expected {expected}")]
+    WrongDtype {
+        /// The array's name.
+        name: String,
+        /// The dtype the learner reads.
+        expected: u32,
+        /// The descriptor's dtype.
+        got: u32,
+    },
+    /// A descriptor has more than [`MAX_DIMS`] dimensions, or non-zero sizes past its
+    /// `ndim`.
     #[error("array {name:?} has ndim {ndim} (max {MAX_DIMS}) or non-zero unused dims")]
-    BadDims { name: String, ndim: u32 },
+    BadDims {
+        /// The array's name.
+        name: String,
+        /// The descriptor's dimension count.
+        ndim: u32,
+    },
+    /// An array the learner reads has another shape than the batch spec gives.
     #[error("array {name:?} has shape {got:?}, expected {expected:?}")]
     WrongShape {
+        /// The array's name.
         name: String,
+        /// The shape the spec gives.
         expected: Vec<i64>,
+        /// The descriptor's shape.
         got: Vec<i64>,
     },
+    /// A descriptor's offset is not a multiple of its element size.
     #[error("array {name:?} at offset {offset} is not aligned to its {align}-byte elements")]
     Misaligned {
+        /// The array's name.
         name: String,
+        /// The descriptor's byte offset.
         offset: u64,
+        /// The element size in bytes.
         align: usize,
     },
+    /// A descriptor's byte range runs past the header's total bytes.
     #[error("array {name:?} spans bytes {start}..{end}, past the {total} used bytes")]
     OutOfBounds {
+        /// The array's name.
         name: String,
+        /// The range's first byte.
         start: u64,
+        /// The range's end (exclusive; `u64::MAX` where it overflows).
         end: u64,
+        /// The header's total bytes.
         total: u64,
     },
+    /// An array the learner reads is not in the batch; holds its name.
     #[error("required array {0:?} is missing")]
     Missing(&'static str),
+    /// An f32 array the learner reads holds a NaN or an infinity.
     #[error("array {name:?} holds a non-finite value")]
-    NonFinite { name: String },
+    NonFinite {
+        /// The array's name.
+        name: String,
+    },
 }
 
 fn name_of(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {

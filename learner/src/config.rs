@@ -10,16 +10,23 @@ use serde::{Deserialize, Serialize};
 /// Why a config could not be read.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
+    /// The file cannot be read.
     #[error("cannot read config {path}: {source}")]
     Read {
+        /// The config file.
         path: String,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// The text is not TOML of the config's shape (unknown keys, wrong types).
     #[error("config {path} is invalid: {source}")]
     Parse {
+        /// The config file (`<text>` for text parsed from memory).
         path: String,
+        /// The TOML error.
         source: toml::de::Error,
     },
+    /// The values parse but break a rule serde cannot check; says which.
     #[error("config is inconsistent: {0}")]
     Invalid(String),
 }

@@ -22,18 +22,26 @@ use crate::sequences::{SequenceBatch, SequenceSpec, parse_sequences};
 /// Why talking to the replay failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
+    /// Opening the run's iceoryx2 services or ports failed.
     #[error(transparent)]
     Ipc(#[from] ipc::IpcError),
+    /// A sample request could not be sent or its response not received (or the sampler
+    /// thread not started); says why.
     #[error("sample request failed: {0}")]
     Send(String),
+    /// The oldest request in flight got no response within this time.
     #[error("no batch response within {0:?}")]
     NoResponse(Duration),
+    /// The learner was told to stop (or the sampler thread ended) while it waited.
     #[error("stopped while waiting for a batch")]
     Stopped,
+    /// The batch response was refused.
     #[error(transparent)]
     Batch(#[from] BatchError),
+    /// Weights could not be put on the `weights` service; says why.
     #[error("weights publish failed: {0}")]
     Publish(String),
+    /// The source serves no batches of this kind; holds the kind.
     #[error("this batch source does not serve {0}")]
     Unsupported(&'static str),
 }

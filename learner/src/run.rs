@@ -19,13 +19,18 @@ use crate::replay_client::{BatchSource, ReplayError, WeightsVersion};
 /// Why the loop stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
+    /// The agent failed (an update, a save or a load).
     #[error(transparent)]
     Agent(#[from] AgentError),
+    /// Getting batches from the replay or publishing weights failed.
     #[error(transparent)]
     Replay(#[from] ReplayError),
+    /// Creating or writing `metrics.csv` (or its folder) failed.
     #[error("cannot write {path}: {source}")]
     Io {
+        /// The metrics file.
         path: String,
+        /// The I/O error.
         source: std::io::Error,
     },
 }

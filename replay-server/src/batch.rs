@@ -183,17 +183,32 @@ pub fn encode_header(header: &BatchHeader, out: &mut [u8]) {
 /// Why a response could not be read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ViewError {
+    /// The response is shorter than an encoded header; holds its length in bytes.
     #[error("response of {0} bytes is shorter than the header")]
     Short(usize),
+    /// A descriptor's byte range runs past the end of the response.
     #[error("array {name} ({offset} + {bytes} bytes) lies outside the {len}-byte response")]
     OutOfRange {
+        /// The array's name.
         name: String,
+        /// The descriptor's byte offset.
         offset: u64,
+        /// The array's length in bytes.
         bytes: usize,
+        /// The response's length in bytes.
         len: usize,
     },
+    /// A descriptor has an unknown dtype or more than [`MAX_DIMS`] dimensions.
     #[error("array {name} has unknown dtype {dtype} or {ndim} dims")]
-    BadDesc { name: String, dtype: u32, ndim: u32 },
+    BadDesc {
+        /// The array's name.
+        name: String,
+        /// The descriptor's dtype.
+        dtype: u32,
+        /// The descriptor's dimension count.
+        ndim: u32,
+    },
+    /// The header lists more arrays than fit in it; holds the listed count.
     #[error("the header lists {0} arrays, at most {MAX_ARRAYS} fit")]
     TooManyArrays(u32),
 }

@@ -38,21 +38,30 @@ const STATE_ENTRY_LEN: u64 = 16;
 /// Why a checkpoint could not be written or restored.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
+    /// A file operation on a checkpoint file or its folder failed.
     #[error("checkpoint i/o on {path}: {source}")]
     Io {
+        /// The file or folder.
         path: PathBuf,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// The checkpoint was written for a table of other settings than the current one.
     #[error(
         "checkpoint {path} was written for another table ({what}: checkpoint {found}, now \
          {expected}); move the folder away or restore with the old settings"
     )]
     Incompatible {
+        /// The checkpoint file.
         path: PathBuf,
+        /// The setting that differs (layout hash, capacity, ring slots, payload bytes).
         what: &'static str,
+        /// The checkpoint's value.
         found: u64,
+        /// The current table's value.
         expected: u64,
     },
+    /// The table to restore into could not be built.
     #[error("building the restored table: {0}")]
     Table(#[from] TableError),
 }

@@ -11,27 +11,51 @@ use crate::config::RateLimiterConfig;
 /// Why a rate-limiter configuration was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LimiterError {
+    /// `samples_per_insert` is not a finite number above 0; holds it.
     #[error("samples_per_insert must be a finite number > 0, got {0}")]
     BadRatio(f64),
+    /// `error_buffer` is negative or not finite; holds it.
     #[error("error_buffer must be a finite number >= 0, got {0}")]
     BadErrorBuffer(f64),
+    /// `error_buffer` is below `max(1, samples_per_insert)`, so after one insert neither
+    /// inserts nor samples could go on.
     #[error(
         "error_buffer {error_buffer} is smaller than max(1, samples_per_insert = {ratio}): \
          after one insert neither side could move, a deadlock"
     )]
-    BufferTooSmall { error_buffer: f64, ratio: f64 },
+    BufferTooSmall {
+        /// The configured `error_buffer`.
+        error_buffer: f64,
+        /// The configured `samples_per_insert`.
+        ratio: f64,
+    },
+    /// `min_size_to_sample` is 0.
     #[error("min_size_to_sample must be at least 1 (a sample needs an item)")]
     ZeroMinSize,
+    /// `min_size_to_sample` is above the table's capacity, so no sample would ever be
+    /// served.
     #[error(
         "min_size_to_sample {min_size} exceeds the table capacity {capacity}: the table can \
          never hold enough items, samples would wait forever"
     )]
-    MinSizeAboveCapacity { min_size: u64, capacity: u64 },
+    MinSizeAboveCapacity {
+        /// The configured `min_size_to_sample`.
+        min_size: u64,
+        /// The table's capacity in items.
+        capacity: u64,
+    },
+    /// `samples_per_insert` is above `max_times_sampled`: items are removed before the
+    /// ratio is met, and inserts and samples would both wait.
     #[error(
         "samples_per_insert {ratio} exceeds max_times_sampled {max_times}: items are removed \
          before the ratio is met, so inserts and samples would both wait (deadlock)"
     )]
-    RatioAboveMaxTimesSampled { ratio: f64, max_times: u32 },
+    RatioAboveMaxTimesSampled {
+        /// The configured `samples_per_insert`.
+        ratio: f64,
+        /// The configured `max_times_sampled`.
+        max_times: u32,
+    },
 }
 
 /// Counters the limiter decides from; checkpointed and restored.

@@ -90,11 +90,19 @@ impl SumTree {
 #[derive(Debug, Clone)]
 pub enum Selector {
     /// Dense array of keys; `positions[slot]` is the key's index in it.
-    Uniform { keys: Vec<u64>, positions: Vec<u32> },
+    Uniform {
+        /// The held items' keys, in no order.
+        keys: Vec<u64>,
+        /// Per ring slot, the index of its item's key in `keys` (`u32::MAX` for none).
+        positions: Vec<u32>,
+    },
     /// Sum tree of `priority^α` by slot; `max_priority` is given to new items.
     Prioritized {
+        /// `priority^α` per ring slot (0 where the slot holds no item).
         tree: SumTree,
+        /// Items held.
         count: u64,
+        /// The largest priority seen, given to items inserted without one.
         max_priority: f64,
     },
     /// Ordered keys, oldest first.

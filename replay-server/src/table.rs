@@ -121,35 +121,69 @@ impl Reason {
 /// Why a table could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum TableError {
+    /// The rate-limiter settings were refused.
     #[error("rate limiter: {0}")]
     Limiter(#[from] LimiterError),
+    /// The ring could not be allocated.
     #[error(transparent)]
     Alloc(#[from] RingAllocError),
+    /// A setting that must be at least 1 is 0.
     #[error("{field} must be at least 1")]
-    Zero { field: &'static str },
+    Zero {
+        /// The setting (`capacity`, `n_step`).
+        field: &'static str,
+    },
+    /// The byte budget holds fewer steps than one item's frame stack and n-step window.
     #[error(
         "byte_budget {budget} holds {fits} steps of {per_step} bytes; the table needs at \
          least frame_stack + n_step + 1 = {needed}"
     )]
     BudgetTooSmall {
+        /// The configured `byte_budget` in bytes.
         budget: u64,
+        /// Bytes one step takes (ring record, metadata, selector entry).
         per_step: usize,
+        /// Steps the budget holds.
         fits: u64,
+        /// Steps the table needs at least (`frame_stack + n_step + 1`).
         needed: u64,
     },
+    /// A priority or importance exponent is negative or not finite.
     #[error("{name} = {value} must be a finite number >= 0")]
-    BadExponent { name: &'static str, value: f64 },
+    BadExponent {
+        /// The setting (`priority_exponent`, `importance_exponent`).
+        name: &'static str,
+        /// Its configured value.
+        value: f64,
+    },
 }
 
 /// Why an insert did not store the step.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum InsertError {
+    /// The step failed validation or came out of its episode's order.
     #[error("step rejected ({}): {detail}", reason.name())]
-    Rejected { reason: Reason, detail: String },
+    Rejected {
+        /// Why, as counted in the stats.
+        reason: Reason,
+        /// What was wrong, for logs.
+        detail: String,
+    },
+    /// The insert waited its whole timeout.
     #[error("insert waited {waited_ms} ms for {why} and timed out")]
-    Timeout { waited_ms: u64, why: &'static str },
+    Timeout {
+        /// Milliseconds waited.
+        waited_ms: u64,
+        /// What it waited for (the rate limiter, or a batch reading the oldest slot).
+        why: &'static str,
+    },
+    /// The insert would have to wait, and its timeout is 0.
     #[error("insert would wait for {why}")]
-    WouldWait { why: &'static str },
+    WouldWait {
+        /// What it would wait for (the rate limiter, or a batch reading the oldest slot).
+        why: &'static str,
+    },
+    /// The table is shutting down.
     #[error("the table is shutting down")]
     Shutdown,
 }
@@ -157,10 +191,23 @@ pub enum InsertError {
 /// Why a sample request was not served (a header saying so was written when it fits).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SampleError {
+    /// The request failed validation or cannot be served by this table.
     #[error("request rejected ({}): {detail}", reason.name())]
-    Rejected { reason: Reason, detail: String },
+    Rejected {
+        /// Why, as counted in the stats and sent in the header's `detail`.
+        reason: Reason,
+        /// What was wrong, for logs.
+        detail: String,
+    },
+    /// The request waited its whole timeout.
     #[error("sample waited {waited_ms} ms for {why} and timed out")]
-    Timeout { waited_ms: u64, why: &'static str },
+    Timeout {
+        /// Milliseconds waited.
+        waited_ms: u64,
+        /// What it waited for (the rate limiter, or items in the table).
+        why: &'static str,
+    },
+    /// The table is shutting down.
     #[error("the table is shutting down")]
     Shutdown,
 }
@@ -1290,7 +1337,10 @@ impl Table {
         let proprio = l.proprio_offset..l.state_offset;
         let state = l.state_offset..l.action_offset;
         let action = l.action_offset..l.total;
-        // SAFETY (every `record` below): the plan's ids are pinned until the copy ends.
+        // SAFETY: `sample` pinned every id of the plan (from its oldest id on) under the
+        // table lock before `copy_rows` and unpins only after it returns, and no insert
+        // reuses a slot a pin covers, so no thread writes the records read here while
+        // their slices (used within this call) live.
         let record = |id: u64| unsafe { self.ring.record(self.slot(id)) };
         match plan.kind {
             PlanKind::Transitions { depth } => {

@@ -100,25 +100,46 @@ pub const EPISODES_BUFFER: usize = 1024;
 /// How an IPC operation failed.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {
+    /// The run id is not 1-64 characters of `[A-Za-z0-9_-]`; holds it.
     #[error("invalid run id {0:?}: use 1-64 characters of [A-Za-z0-9_-]")]
     BadRunId(String),
+    /// The process's iceoryx2 node could not be created.
     #[error("cannot create the iceoryx2 node {name:?}: {detail}")]
-    Node { name: String, detail: String },
+    Node {
+        /// The node's name.
+        name: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// A service could not be named, opened or created.
     #[error("cannot open or create service {service:?}: {detail}")]
-    Service { service: String, detail: String },
+    Service {
+        /// The service's name.
+        service: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// The service exists for another environment layout than this process's.
     #[error(
         "service {service:?} was created for another environment layout; refusing to mix \
          them.\n  this process: {ours}\n  the run's:    {theirs}"
     )]
     SpecMismatch {
+        /// The service's name.
         service: String,
+        /// This process's spec, summarised.
         ours: String,
+        /// The spec the service was created with, summarised.
         theirs: String,
     },
+    /// A port on a service could not be created.
     #[error("cannot create a {port} port on {service:?}: {detail}")]
     Port {
+        /// The service's name.
         service: String,
+        /// The port's kind (`publisher`, `client`, ...).
         port: &'static str,
+        /// iceoryx2's error.
         detail: String,
     },
 }
@@ -647,8 +668,10 @@ impl StepParts<'_> {
 /// A step could not be written.
 #[derive(Debug, thiserror::Error)]
 pub enum StepWriteError {
+    /// A part of the step, or the loaned payload, has another length than the layout's.
     #[error("step parts do not match the layout: {0}")]
     Layout(#[from] crate::wire::LayoutError),
+    /// No sample could be loaned from the publisher; holds iceoryx2's error.
     #[error("cannot loan a step sample: {0}")]
     Loan(String),
 }

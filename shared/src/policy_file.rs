@@ -17,13 +17,23 @@ const HEADER_BYTES: usize = 8 + 4 + 4 + 6 * 8;
 /// Why a policy file could not be written or read.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyFileError {
+    /// Reading, writing or renaming the file failed.
     #[error("policy file {path}: {source}")]
     Io {
+        /// The file.
         path: String,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// The file is not a policy file, is torn or altered, or the weights do not match
+    /// their header.
     #[error("policy file {path} is not an mmrl policy file or is torn: {why}")]
-    Invalid { path: String, why: String },
+    Invalid {
+        /// The file.
+        path: String,
+        /// What is wrong with it.
+        why: String,
+    },
 }
 
 /// Writes `weights` and their header to `path`.

@@ -31,10 +31,23 @@ pub struct SpecFile {
 /// A spec file could not be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum SpecFileError {
+    /// Reading or writing the file failed.
     #[error("{path}: {detail}")]
-    Io { path: String, detail: String },
+    Io {
+        /// The spec file.
+        path: String,
+        /// The I/O error.
+        detail: String,
+    },
+    /// The file is not a spec file's TOML, or its fields do not make a valid spec (or the
+    /// spec cannot be serialized).
     #[error("{path}: {detail}")]
-    Invalid { path: String, detail: String },
+    Invalid {
+        /// The spec file.
+        path: String,
+        /// What is wrong.
+        detail: String,
+    },
 }
 
 impl SpecFile {

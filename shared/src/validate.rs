@@ -19,39 +19,94 @@ use crate::wire::{
 /// [`crate::wire::ReplayStats::rejected_by_reason`].
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum Rejection {
+    /// The message speaks another wire schema version.
     #[error("schema version {got}, this build speaks {SCHEMA_VERSION}")]
-    SchemaVersion { got: u32 },
+    SchemaVersion {
+        /// The message's schema version.
+        got: u32,
+    },
+    /// The message was made for another layout (env spec, or a weights' network) than
+    /// the one expected.
     #[error("layout hash {got:#018x}, the run's is {want:#018x}")]
-    LayoutHash { got: u64, want: u64 },
+    LayoutHash {
+        /// The message's layout hash.
+        got: u64,
+        /// The expected layout hash.
+        want: u64,
+    },
+    /// The step's payload has another length than the run's step layout.
     #[error("payload of {got} bytes, the layout wants {want}")]
-    PayloadLength { got: usize, want: usize },
+    PayloadLength {
+        /// The payload's length in bytes.
+        got: usize,
+        /// The layout's length in bytes.
+        want: usize,
+    },
+    /// The step sets flag bits that mean nothing; holds those bits.
     #[error("unknown flag bits {0:#04x}")]
     UnknownFlags(u8),
+    /// The step's flags contradict each other or its index (terminal and truncated, first
+    /// and last, or first at a step index other than 0); holds the flags.
     #[error("flags {0:#04x} are contradictory (terminal and truncated, or first and last)")]
     ConflictingFlags(u8),
+    /// The step's reward is NaN or an infinity.
     #[error("reward is not finite")]
     NonFiniteReward,
+    /// The step's discount is outside [0, 1], or not 0 at a terminal; holds it.
     #[error("discount {0} is not in [0, 1] (or not 0 at a terminal)")]
     BadDiscount(f32),
+    /// A proprio value of the step is NaN or an infinity.
     #[error("proprio value {index} is not finite")]
-    NonFiniteProprio { index: usize },
+    NonFiniteProprio {
+        /// The value's position in the proprio vector.
+        index: usize,
+    },
+    /// A state value of the step is NaN or an infinity.
     #[error("state value {index} is not finite")]
-    NonFiniteState { index: usize },
+    NonFiniteState {
+        /// The value's position in the state vector.
+        index: usize,
+    },
+    /// An action value of the step is not finite or lies outside the task's bounds.
     #[error("action value {index} = {value} is not finite or outside the bounds")]
-    ActionOutOfBounds { index: usize, value: f32 },
+    ActionOutOfBounds {
+        /// The value's position in the action.
+        index: usize,
+        /// The value.
+        value: f32,
+    },
+    /// The step does not follow its stream's last one (see [`EpisodeTracker`]).
     #[error("step {step_index} of episode {episode} arrived out of order")]
-    EpisodeOrder { episode: u64, step_index: u32 },
+    EpisodeOrder {
+        /// The step's episode.
+        episode: u64,
+        /// The step's index in its episode.
+        step_index: u32,
+    },
+    /// The request's kind is not a `sample_kind` value; holds it.
     #[error("request kind {0} is unknown")]
     UnknownKind(u32),
+    /// A field of the request lies outside the server's limits.
     #[error("request field {field} = {value} is outside [{min}, {max}]")]
     RequestField {
+        /// The field's name.
         field: &'static str,
+        /// The field's value (-1 for a gamma that is not finite).
         value: f64,
+        /// The smallest value allowed.
         min: f64,
+        /// The largest value allowed.
         max: f64,
     },
+    /// The weights' header or payload holds another number of parameters than the
+    /// network has.
     #[error("weights carry {got} parameters, the network has {want}")]
-    ParameterCount { got: u64, want: u64 },
+    ParameterCount {
+        /// The smaller of the header's parameter count and the payload's length.
+        got: u64,
+        /// The network's parameter count.
+        want: u64,
+    },
 }
 
 /// Number of distinct [`Rejection`] codes.
@@ -214,7 +269,10 @@ pub enum StreamEvent {
     Continues,
     /// The step starts a new episode; `truncated_previous` when the stream still had an
     /// open episode (an actor restarted): the caller must close it as truncated.
-    Starts { truncated_previous: bool },
+    Starts {
+        /// The stream still had an open episode.
+        truncated_previous: bool,
+    },
 }
 
 /// Checks the order of steps per (actor, env slot).

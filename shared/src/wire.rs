@@ -67,26 +67,48 @@ pub struct EnvSpec {
 /// Why an [`EnvSpec`] could not be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SpecError {
+    /// The action has more values than the wire carries; holds its size.
     #[error("action size {0} exceeds the wire maximum {MAX_ACTION}")]
     ActionTooLarge(usize),
+    /// The low and high action bounds differ in length.
     #[error("action bounds have {low} low and {high} high values for action size {size}")]
     BoundsLength {
+        /// The action size (the low bounds' length).
         size: usize,
+        /// Low bounds given.
         low: usize,
+        /// High bounds given.
         high: usize,
     },
+    /// An action's bounds are not finite, or low is not below high.
     #[error("action bound {index} is not a finite interval: [{low}, {high}]")]
-    BadBound { index: usize, low: f32, high: f32 },
+    BadBound {
+        /// The bound's position in the action.
+        index: usize,
+        /// The low bound.
+        low: f32,
+        /// The high bound.
+        high: f32,
+    },
+    /// The task name does not fit the wire's task field; holds it.
     #[error("task name {0:?} is longer than {TASK_NAME_LEN} bytes")]
     TaskNameTooLong(String),
+    /// A size that must be at least 1 is 0.
     #[error("{field} must be at least 1")]
-    Zero { field: &'static str },
+    Zero {
+        /// The size (`frame_stack`, `action_size`).
+        field: &'static str,
+    },
+    /// Some image sizes are 0 and others not.
     #[error(
         "image {channels}x{height}x{width} is neither a frame (every size at least 1) nor no image (every size 0)"
     )]
     PartialImage {
+        /// Colour channels.
         channels: u32,
+        /// Height in pixels.
         height: u32,
+        /// Width in pixels.
         width: u32,
     },
 }
@@ -522,19 +544,36 @@ pub mod dtype {
 /// step), `reward` f32 [B, L], `discount` f32 [B, L], `first` u8 [B, L], `terminal` u8
 /// [B, L], `key` u64 [B].
 pub mod array_names {
+    /// Transitions: the frame stack at t, u8 [B, S·C, H, W].
     pub const OBS: &str = "obs";
+    /// Proprio vectors, f32 [B, P] (sequences: [B, L, P]).
     pub const PROPRIO: &str = "proprio";
+    /// Privileged state vectors, f32 [B, X] (sequences: [B, L, X]).
     pub const STATE: &str = "state";
+    /// Actions, f32 [B, A] (sequences: [B, L, A], the action leading to each step).
     pub const ACTION: &str = "action";
+    /// Transitions: the discounted n-step reward sum, f32 [B] (sequences: each step's
+    /// reward, [B, L]).
     pub const REWARD: &str = "reward";
+    /// Transitions: γ^k times the product of step discounts, 0 after a terminal, f32 [B]
+    /// (sequences: each step's discount, [B, L]).
     pub const DISCOUNT: &str = "discount";
+    /// Transitions: the frame stack at t+k, like `obs`.
     pub const NEXT_OBS: &str = "next_obs";
+    /// Transitions: the proprio vector at t+k, like `proprio`.
     pub const NEXT_PROPRIO: &str = "next_proprio";
+    /// Transitions: the state vector at t+k, like `state`.
     pub const NEXT_STATE: &str = "next_state";
+    /// Item keys for priority updates, u64 [B].
     pub const KEY: &str = "key";
+    /// Transitions: importance weights of the prioritized selector, f32 [B] (1 with the
+    /// other selectors).
     pub const PRIORITY_WEIGHT: &str = "priority_weight";
+    /// Sequences: the frames, u8 [B, L, C, H, W].
     pub const FRAMES: &str = "frames";
+    /// Sequences: 1 at an episode's first step, u8 [B, L].
     pub const FIRST: &str = "first";
+    /// Sequences: 1 at a terminal step, u8 [B, L].
     pub const TERMINAL: &str = "terminal";
 }
 

@@ -22,22 +22,53 @@ pub use modules::{Encoders, Fusion, ImageEncoder, Latent, Mlp, PolicyNet, Vector
 /// Why a network could not be built, run or loaded.
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {
+    /// A network setting (or an input's shape) is out of range or contradicts another;
+    /// says which.
     #[error("invalid network config: {0}")]
     BadConfig(&'static str),
+    /// A configured modality is not in the task's observations; holds it.
     #[error(
         "modality {0:?} is configured but the task's observations have none (a task with env.dmc.pixels = false has no image)"
     )]
     MissingModality(Modality),
+    /// A modality is listed twice; holds it.
     #[error("modality {0:?} is listed twice")]
     DuplicateModality(Modality),
+    /// The image is too small for the conv encoder: its layers leave no pixels, or it is
+    /// smaller than the crop.
     #[error("a {height}x{width} image is too small for the conv encoder")]
-    ImageTooSmall { height: i64, width: i64 },
+    ImageTooSmall {
+        /// The image's height in pixels.
+        height: i64,
+        /// The image's width in pixels.
+        width: i64,
+    },
+    /// The fusion's `latent_dim` is below the number of modalities (or there is none),
+    /// so some branch would get no output.
     #[error("latent_dim {latent_dim} is smaller than the number of modalities {modalities}")]
-    LatentTooSmall { latent_dim: i64, modalities: usize },
+    LatentTooSmall {
+        /// The configured `latent_dim`.
+        latent_dim: i64,
+        /// The modalities fused.
+        modalities: usize,
+    },
+    /// The weights were flattened from a network of another layout.
     #[error("weights layout hash {got:#018x} does not match this network's {expected:#018x}")]
-    LayoutMismatch { expected: u64, got: u64 },
+    LayoutMismatch {
+        /// This network's layout hash.
+        expected: u64,
+        /// The weights' layout hash.
+        got: u64,
+    },
+    /// The number of weights differs from the network's parameter count.
     #[error("{got} weights given, this network has {expected} parameters")]
-    WeightCount { expected: usize, got: usize },
+    WeightCount {
+        /// This network's parameter count.
+        expected: usize,
+        /// Weights given.
+        got: usize,
+    },
+    /// A libtorch call failed.
     #[error(transparent)]
     Tch(#[from] tch::TchError),
 }
