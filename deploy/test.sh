@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# deploy/test.sh — the whole test suite: setup (idempotent), every workspace test (their
+# deploy/test.sh — the whole test suite: setup (idempotent), the hygiene gates (`cargo fmt
+# --check`, `cargo clippy --all-targets -D warnings`, with `missing_docs` and
+# `undocumented_unsafe_blocks` on), every workspace test (their
 # build also builds the process binaries the multi-process tests start: each binary crate
 # has an integration test), the comparison suite's Python tests (benchmarks/compare), then
 # the single-host test mode of a real run (`deploy/run.sh --test`).
@@ -10,6 +12,11 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 deploy/setup.sh
+if [ "$#" -eq 0 ]; then
+  # Hygiene first (seconds when warm): the tree is formatted and lint-clean, or CI fails.
+  cargo fmt --all --check
+  cargo clippy --workspace --all-targets --quiet -- -D warnings
+fi
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --workspace --no-fail-fast "$@"
   # nextest does not run doctests.

@@ -10,7 +10,7 @@
 
 use std::process::Command;
 
-mod support;
+use crate::support;
 use support::{binary, strip_ansi};
 
 /// Column `name` of a CSV text, parsed as f64, one value per row.

@@ -5,7 +5,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-mod common;
+use crate::common;
 
 use common::{Driver, Reference, check_sequences, check_transitions, spec};
 use mmrl_replay::batch::BatchView;

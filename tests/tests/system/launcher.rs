@@ -7,7 +7,7 @@
 
 use std::process::Command;
 
-mod support;
+use crate::support;
 use support::binary;
 
 #[test]
