@@ -32,7 +32,6 @@ const END_MAGIC: &[u8; 8] = b"MMRLEND1";
 const FORMAT_VERSION: u32 = 1;
 const HEADER_LEN: u64 = 8 + 4 + 4 + 8 * 8;
 const TRAILER_LEN: u64 = 4 + 4 + 8 + 8;
-const RECORD_META_LEN: u64 = 8 * 3 + 4 * 6;
 const STATE_ENTRY_LEN: u64 = 16;
 
 /// Why a checkpoint could not be written or restored.
@@ -66,7 +65,7 @@ pub enum CheckpointError {
     Table(#[from] TableError),
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io {
         path: path.to_path_buf(),
         source,
@@ -94,6 +93,8 @@ pub struct Checkpointer {
     last_cut: u64,
     /// Oldest live step of the last two checkpoints (files wholly below are deleted).
     keep_from: [u64; 2],
+    /// Cuts of the last two checkpoints written or restored, older first.
+    cuts: [u64; 2],
 }
 
 fn file_name(seq: u64) -> String {
@@ -125,30 +126,88 @@ fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
 }
 
 /// A little-endian writer that keeps a CRC of what it wrote.
-struct CrcWriter<W: Write> {
-    inner: W,
-    crc: crc32fast::Hasher,
-    written: u64,
+pub(crate) struct CrcWriter<W: Write> {
+    pub(crate) inner: W,
+    pub(crate) crc: crc32fast::Hasher,
+    pub(crate) written: u64,
 }
 
 impl<W: Write> CrcWriter<W> {
-    fn bytes(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+    /// A writer over `inner` with an empty CRC.
+    pub(crate) fn new(inner: W) -> Self {
+        CrcWriter {
+            inner,
+            crc: crc32fast::Hasher::new(),
+            written: 0,
+        }
+    }
+    pub(crate) fn bytes(&mut self, bytes: &[u8]) -> std::io::Result<()> {
         self.crc.update(bytes);
         self.written += bytes.len() as u64;
         self.inner.write_all(bytes)
     }
-    fn u32(&mut self, v: u32) -> std::io::Result<()> {
+    pub(crate) fn u32(&mut self, v: u32) -> std::io::Result<()> {
         self.bytes(&v.to_le_bytes())
     }
-    fn u64(&mut self, v: u64) -> std::io::Result<()> {
+    pub(crate) fn u64(&mut self, v: u64) -> std::io::Result<()> {
         self.bytes(&v.to_le_bytes())
     }
-    fn f32(&mut self, v: f32) -> std::io::Result<()> {
+    pub(crate) fn f32(&mut self, v: f32) -> std::io::Result<()> {
         self.bytes(&v.to_le_bytes())
     }
-    fn f64(&mut self, v: f64) -> std::io::Result<()> {
+    pub(crate) fn f64(&mut self, v: f64) -> std::io::Result<()> {
         self.bytes(&v.to_le_bytes())
     }
+}
+
+/// Bytes of one step record on disk before its payload ([`write_step_record`]).
+pub(crate) const RECORD_META_LEN: u64 = 8 * 3 + 4 * 6;
+
+/// One stored step on disk, in checkpoints and in the journal: its immutable metadata
+/// (`RECORD_META_LEN` bytes), then its payload bytes.
+pub(crate) fn write_step_record<W: Write>(
+    w: &mut CrcWriter<W>,
+    meta: &StepMeta,
+    payload: &[u8],
+) -> std::io::Result<()> {
+    w.u64(meta.prev)?;
+    w.u64(meta.episode)?;
+    w.u64(meta.policy_version)?;
+    w.u32(meta.actor)?;
+    w.u32(meta.env_slot)?;
+    w.u32(meta.step_index)?;
+    w.u32(u32::from(meta.flags))?;
+    w.f32(meta.reward)?;
+    w.f32(meta.discount)?;
+    w.bytes(payload)
+}
+
+/// Reads the metadata [`write_step_record`] wrote for step `id` (its payload follows).
+pub(crate) fn read_step_meta<R: Read>(r: &mut Reader<R>, id: u64) -> std::io::Result<StepMeta> {
+    let prev = r.u64()?;
+    let episode = r.u64()?;
+    let policy_version = r.u64()?;
+    let actor = r.u32()?;
+    let env_slot = r.u32()?;
+    let step_index = r.u32()?;
+    let flags = r.u32()? as u8;
+    let reward = r.f32()?;
+    let discount = r.f32()?;
+    Ok(StepMeta {
+        id,
+        prev,
+        next: NONE,
+        episode,
+        policy_version,
+        actor,
+        env_slot,
+        step_index,
+        times_sampled: 0,
+        reward,
+        discount,
+        flags,
+        item: false,
+    })
 }
 
 /// The mutable state of a table as of a cut.
@@ -175,6 +234,7 @@ impl Checkpointer {
         let mut next_seq = files.last().map_or(1, |(seq, _)| seq + 1);
         let mut last_cut = 0;
         let mut keep_from = [0, 0];
+        let mut cuts = [0, 0];
         match restored {
             Some(info) => {
                 for (seq, path) in &files {
@@ -185,6 +245,7 @@ impl Checkpointer {
                 next_seq = info.seq + 1;
                 last_cut = info.cut;
                 keep_from = [info.oldest, info.oldest];
+                cuts = [info.cut, info.cut];
             }
             None => {
                 // A fresh table: older files would describe other step ids.
@@ -198,7 +259,14 @@ impl Checkpointer {
             next_seq,
             last_cut,
             keep_from,
+            cuts,
         })
+    }
+
+    /// The journal's floor: the cut of the older of the last two checkpoints. A restore
+    /// starts from one of them, so journal steps below it are never needed.
+    pub fn journal_floor(&self) -> u64 {
+        self.cuts[0]
     }
 
     /// The folder.
@@ -259,6 +327,7 @@ impl Checkpointer {
         let info = result?;
         self.last_cut = snapshot.cut;
         self.keep_from = [self.keep_from[1], snapshot.oldest];
+        self.cuts = [self.cuts[1], snapshot.cut];
         self.next_seq += 1;
         self.collect_garbage()?;
         Ok(info)
@@ -274,11 +343,7 @@ impl Checkpointer {
         let final_path = self.dir.join(file_name(seq));
         let tmp_path = self.dir.join(format!("ckpt-{seq:010}.tmp"));
         let file = File::create(&tmp_path).map_err(io(&tmp_path))?;
-        let mut w = CrcWriter {
-            inner: BufWriter::with_capacity(1 << 20, file),
-            crc: crc32fast::Hasher::new(),
-            written: 0,
-        };
+        let mut w = CrcWriter::new(BufWriter::with_capacity(1 << 20, file));
         let payload_len = table.layout.total;
         let e = io(&tmp_path);
         (|| -> std::io::Result<()> {
@@ -295,18 +360,9 @@ impl Checkpointer {
             w.u64(snap.oldest)?;
             for (index, meta) in snap.records.iter().enumerate() {
                 let id = snap.from + index as u64;
-                w.u64(meta.prev)?;
-                w.u64(meta.episode)?;
-                w.u64(meta.policy_version)?;
-                w.u32(meta.actor)?;
-                w.u32(meta.env_slot)?;
-                w.u32(meta.step_index)?;
-                w.u32(u32::from(meta.flags))?;
-                w.f32(meta.reward)?;
-                w.f32(meta.discount)?;
                 // SAFETY: the pin covers every id from here to the cut.
                 let record = unsafe { table.ring.record(table.slot(id)) };
-                w.bytes(&record[..payload_len])?;
+                write_step_record(&mut w, meta, &record[..payload_len])?;
                 if index % 256 == 255 {
                     table.repin(pin, id + 1);
                 }
@@ -600,26 +656,27 @@ pub fn restore(
     Ok(None)
 }
 
-struct Reader<R: Read> {
-    inner: R,
+/// A little-endian reader.
+pub(crate) struct Reader<R: Read> {
+    pub(crate) inner: R,
 }
 
 impl<R: Read> Reader<R> {
-    fn bytes<const N: usize>(&mut self) -> std::io::Result<[u8; N]> {
+    pub(crate) fn bytes<const N: usize>(&mut self) -> std::io::Result<[u8; N]> {
         let mut b = [0u8; N];
         self.inner.read_exact(&mut b)?;
         Ok(b)
     }
-    fn u32(&mut self) -> std::io::Result<u32> {
+    pub(crate) fn u32(&mut self) -> std::io::Result<u32> {
         Ok(u32::from_le_bytes(self.bytes()?))
     }
-    fn u64(&mut self) -> std::io::Result<u64> {
+    pub(crate) fn u64(&mut self) -> std::io::Result<u64> {
         Ok(u64::from_le_bytes(self.bytes()?))
     }
-    fn f32(&mut self) -> std::io::Result<f32> {
+    pub(crate) fn f32(&mut self) -> std::io::Result<f32> {
         Ok(f32::from_le_bytes(self.bytes()?))
     }
-    fn f64(&mut self) -> std::io::Result<f64> {
+    pub(crate) fn f64(&mut self) -> std::io::Result<f64> {
         Ok(f64::from_le_bytes(self.bytes()?))
     }
 }
@@ -648,33 +705,7 @@ fn load(
             .seek(SeekFrom::Start(HEADER_LEN + skip_bytes))
             .map_err(io(path))?;
         for id in header.from + skip..header.cut {
-            let meta = (|| -> std::io::Result<StepMeta> {
-                let prev = r.u64()?;
-                let episode = r.u64()?;
-                let policy_version = r.u64()?;
-                let actor = r.u32()?;
-                let env_slot = r.u32()?;
-                let step_index = r.u32()?;
-                let flags = r.u32()? as u8;
-                let reward = r.f32()?;
-                let discount = r.f32()?;
-                Ok(StepMeta {
-                    id,
-                    prev,
-                    next: NONE,
-                    episode,
-                    policy_version,
-                    actor,
-                    env_slot,
-                    step_index,
-                    times_sampled: 0,
-                    reward,
-                    discount,
-                    flags,
-                    item: false,
-                })
-            })()
-            .map_err(io(path))?;
+            let meta = read_step_meta(&mut r, id).map_err(io(path))?;
             let slot = table.slot(id);
             // SAFETY: the table is new and locked; nothing else reads its ring.
             let record = unsafe { table.ring.record_mut(slot) };

@@ -60,6 +60,11 @@ pub struct CheckpointConfig {
     pub dir: Option<std::path::PathBuf>,
     /// Seconds between incremental checkpoints (one more is written on SIGTERM).
     pub period_s: f64,
+    /// Seconds between appends of the insert journal (each fsynced; see
+    /// `replay-server/src/journal.rs`): a killed server loses at most the steps of the last
+    /// period and of the append in flight, not everything since its last checkpoint. 0
+    /// turns the journal off.
+    pub journal_period_s: f64,
     /// Restore the newest complete checkpoint found in `dir` on start (torn files are
     /// skipped; a checkpoint of another table layout is an error). When false, or when no
     /// complete checkpoint is found, the table starts empty and the old files are removed.
@@ -71,6 +76,7 @@ impl Default for CheckpointConfig {
         CheckpointConfig {
             dir: None,
             period_s: 300.0,
+            journal_period_s: 0.25,
             restore: true,
         }
     }

@@ -1,7 +1,7 @@
 //! mmrl-replay: the replay server's table as a transport-independent library — ring
 //! storage with frames stored once, episode tracking, selectors, a Reverb rate limiter,
 //! n-step transition and sequence assembly straight into response memory, incremental
-//! checkpoints — and (in `main.rs`) the `mmrl-replay` process that wires it to the
+//! checkpoints and an insert journal — and (in `main.rs`) the `mmrl-replay` process that wires it to the
 //! iceoryx2 services.
 //!
 //! - [`config`]: [`ReplayConfig`], the serde config.
@@ -10,6 +10,7 @@
 //! - [`intake`]: [`Intake`], received steps taken round-robin across actors.
 //! - [`batch`]: the response layout and a reader for it.
 //! - [`checkpoint`]: incremental checkpoints and restore.
+//! - [`journal`]: the insert journal between checkpoints, replayed on restore.
 //! - [`consistency`]: a full check of a table's steps, links and windows.
 
 pub mod batch;
@@ -17,6 +18,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod consistency;
 pub mod intake;
+pub mod journal;
 pub mod limiter;
 pub mod ring;
 pub mod selector;

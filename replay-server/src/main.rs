@@ -15,7 +15,7 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -24,6 +24,7 @@ use iceoryx2::port::ReceiveError;
 use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_header};
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::intake::Incarnations;
+use mmrl_replay::journal::{self, AfterReplay, Journal};
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
 use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED};
 use mmrl_shared::signals;
@@ -71,11 +72,13 @@ fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
     SpecFile::read(path).context("reading the run's spec file")
 }
 
-/// Writes checkpoints every `period` and once more when `stop` is set.
+/// Writes checkpoints every `period` and once more when `stop` is set; after each, tells
+/// the journal its new floor.
 fn checkpoint_thread(
     table: Arc<Table>,
     mut checkpointer: Checkpointer,
     period: Duration,
+    floor: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
 ) {
     let mut last = Instant::now();
@@ -94,6 +97,7 @@ fn checkpoint_thread(
                 ),
                 Err(err) => tracing::error!(%err, "replay checkpoint failed"),
             }
+            floor.store(checkpointer.journal_floor(), Ordering::SeqCst);
             last = Instant::now();
             if stopping {
                 return;
@@ -101,6 +105,72 @@ fn checkpoint_thread(
         }
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+/// Appends the insert journal every `period` and once more when `stop` is set, and starts
+/// a new journal file whenever a checkpoint raised the `floor` past the current one.
+fn journal_thread(
+    table: Arc<Table>,
+    mut journal: Journal,
+    period: Duration,
+    floor: Arc<AtomicU64>,
+    stop: Arc<AtomicBool>,
+) {
+    let mut failing = false;
+    loop {
+        let stopping = stop.load(Ordering::SeqCst);
+        let due = Instant::now() + period;
+        match journal.append(&table) {
+            Ok(info) => {
+                if failing {
+                    tracing::info!("the replay journal is written again");
+                    failing = false;
+                }
+                if info.lapped > 0 {
+                    tracing::warn!(
+                        lapped = info.lapped,
+                        "inserts outran the replay journal by a whole table; a crash before \
+                         the next checkpoint restores only the steps before them"
+                    );
+                }
+            }
+            Err(err) => {
+                if !failing {
+                    tracing::error!(%err, "replay journal append failed (retried every period)");
+                }
+                failing = true;
+            }
+        }
+        let floor = floor.load(Ordering::SeqCst);
+        if floor > journal.first()
+            && let Err(err) = journal.rotate(floor)
+        {
+            tracing::error!(%err, "starting a new replay journal file failed");
+        }
+        if stopping {
+            return;
+        }
+        while Instant::now() < due && !stop.load(Ordering::SeqCst) {
+            std::thread::sleep((due - Instant::now()).min(Duration::from_millis(20)));
+        }
+    }
+}
+
+/// The checkpoint settings a server cannot run with, named.
+fn check_checkpoint_config(config: &ReplayConfig) -> anyhow::Result<()> {
+    let checkpoint = &config.checkpoint;
+    for (key, value) in [
+        ("replay.checkpoint.period_s", checkpoint.period_s),
+        (
+            "replay.checkpoint.journal_period_s",
+            checkpoint.journal_period_s,
+        ),
+    ] {
+        if !(value.is_finite() && value >= 0.0) {
+            bail!("{key} = {value}: give a finite number of seconds ≥ 0");
+        }
+    }
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -131,6 +201,7 @@ fn main() -> anyhow::Result<()> {
         }
         None => ReplayConfig::default(),
     };
+    check_checkpoint_config(&config)?;
     if cli.check {
         let capacity = Table::check_config(spec, &config).context("checking the replay config")?;
         if let Some(path) = &cli.resolved {
@@ -146,15 +217,33 @@ fn main() -> anyhow::Result<()> {
             .dir
             .as_ref()
             .context("--verify needs replay.checkpoint.dir")?;
-        let Some((table, info)) =
-            restore(dir, spec, &config).context("restoring the replay checkpoint")?
-        else {
-            bail!("no complete replay checkpoint in {}", dir.display());
+        let restored = restore(dir, spec, &config).context("restoring the replay checkpoint")?;
+        let (table, what) = match restored {
+            Some((table, info)) => (
+                table,
+                format!(
+                    "checkpoint {} (cut {}, {} newer skipped)",
+                    info.seq, info.cut, info.skipped
+                ),
+            ),
+            None => (
+                Table::new(spec, &config).context("building the replay table")?,
+                "no checkpoint".to_string(),
+            ),
         };
+        let journaled = journal::replay(dir, &table, AfterReplay::Keep)
+            .context("replaying the replay journal")?;
+        if table.next_id() == 0 {
+            bail!(
+                "no complete replay checkpoint and no journal in {}",
+                dir.display()
+            );
+        }
         let report = table.check_consistency();
         println!(
-            "replay consistency of checkpoint {} (cut {}, {} newer skipped): {report}",
-            info.seq, info.cut, info.skipped
+            "replay consistency of {what} and {} journaled steps (next id {}): {report}",
+            journaled.steps,
+            table.next_id()
         );
         if !report.is_consistent() {
             bail!("the replay checkpoint is inconsistent");
@@ -164,17 +253,30 @@ fn main() -> anyhow::Result<()> {
     signals::install();
 
     let mut restored: Option<RestoreInfo> = None;
+    let journaling = config.checkpoint.journal_period_s > 0.0;
     let table = match (&config.checkpoint.dir, config.checkpoint.restore) {
         (Some(dir), true) => {
-            match restore(dir, spec, &config).context("restoring the replay checkpoint")? {
-                Some((table, info)) => {
-                    restored = Some(info);
-                    table
-                }
-                None => Table::new(spec, &config).context("building the replay table")?,
+            let table =
+                match restore(dir, spec, &config).context("restoring the replay checkpoint")? {
+                    Some((table, info)) => {
+                        restored = Some(info);
+                        table
+                    }
+                    None => Table::new(spec, &config).context("building the replay table")?,
+                };
+            // The steps stored after that checkpoint (or since the start, without one).
+            journal::replay(dir, &table, AfterReplay::Tidy)
+                .context("replaying the replay journal")?;
+            if !journaling {
+                journal::clear(dir).context("removing the replay journal")?;
             }
+            table
         }
-        _ => Table::new(spec, &config).context("building the replay table")?,
+        (Some(dir), false) => {
+            journal::clear(dir).context("removing the replay journal")?;
+            Table::new(spec, &config).context("building the replay table")?
+        }
+        (None, _) => Table::new(spec, &config).context("building the replay table")?,
     };
     let table = Arc::new(table);
     tracing::info!(
@@ -182,32 +284,47 @@ fn main() -> anyhow::Result<()> {
         capacity = table.capacity(),
         bytes_per_step = table.bytes_per_step(),
         restored_cut = restored.map(|info| info.cut),
+        next_id = table.next_id(),
         "replay table ready"
     );
 
-    let stop_checkpoints = Arc::new(AtomicBool::new(false));
-    let checkpoints = match &config.checkpoint.dir {
-        Some(dir) => {
-            let checkpointer = Checkpointer::new(dir, restored.as_ref())?;
-            let (table, stop) = (Arc::clone(&table), Arc::clone(&stop_checkpoints));
-            let period = Duration::from_secs_f64(config.checkpoint.period_s.max(0.1));
-            Some(
+    let stop_durability = Arc::new(AtomicBool::new(false));
+    let mut durability = Vec::new();
+    if let Some(dir) = &config.checkpoint.dir {
+        let checkpointer = Checkpointer::new(dir, restored.as_ref())?;
+        let floor = Arc::new(AtomicU64::new(checkpointer.journal_floor()));
+        if journaling {
+            let journal = Journal::start(dir, &table).context("starting the replay journal")?;
+            let (table, floor, stop) = (
+                Arc::clone(&table),
+                Arc::clone(&floor),
+                Arc::clone(&stop_durability),
+            );
+            let period = Duration::from_secs_f64(config.checkpoint.journal_period_s);
+            durability.push(
                 std::thread::Builder::new()
-                    .name("replay-checkpoint".into())
-                    .spawn(move || checkpoint_thread(table, checkpointer, period, stop))
-                    .context("starting the checkpoint thread")?,
-            )
+                    .name("replay-journal".into())
+                    .spawn(move || journal_thread(table, journal, period, floor, stop))
+                    .context("starting the journal thread")?,
+            );
         }
-        None => None,
-    };
+        let (table, stop) = (Arc::clone(&table), Arc::clone(&stop_durability));
+        let period = Duration::from_secs_f64(config.checkpoint.period_s.max(0.1));
+        durability.push(
+            std::thread::Builder::new()
+                .name("replay-checkpoint".into())
+                .spawn(move || checkpoint_thread(table, checkpointer, period, floor, stop))
+                .context("starting the checkpoint thread")?,
+        );
+    }
 
     let result = serve(&cli, &spec, &config, &table);
     table.shutdown();
-    stop_checkpoints.store(true, Ordering::SeqCst);
-    if let Some(handle) = checkpoints
-        && handle.join().is_err()
-    {
-        tracing::error!("the checkpoint thread panicked");
+    stop_durability.store(true, Ordering::SeqCst);
+    for handle in durability {
+        if handle.join().is_err() {
+            tracing::error!("a checkpoint or journal thread panicked");
+        }
     }
     result
 }

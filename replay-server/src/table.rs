@@ -303,6 +303,9 @@ pub(crate) struct State {
     pub rng: SplitMix64,
     pub counters: Counters,
     pub shutdown: bool,
+    /// With a journal attached: the episodes closed as truncated since its last append,
+    /// as (`next_id` when it happened, the episode's last step id), in order.
+    pub truncations: Option<Vec<(u64, u64)>>,
 }
 
 /// Sizes derived from the config.
@@ -359,6 +362,7 @@ impl Table {
             rng: SplitMix64(config.seed ^ 0x05ee_d0f7_ab1e),
             counters: Counters::default(),
             shutdown: false,
+            truncations: None,
         };
         Ok(Table {
             spec,
@@ -529,6 +533,47 @@ impl Table {
         payload: &[u8],
         timeout: Duration,
     ) -> Result<u64, InsertError> {
+        self.admit(header, payload, timeout, true)
+    }
+
+    /// Stores one step of the journal during a restore: as [`Table::insert`], but the rate
+    /// limiter does not hold it back (the samples that balanced it were never journaled)
+    /// and it never waits.
+    pub(crate) fn insert_restored(
+        &self,
+        header: &StepHeader,
+        payload: &[u8],
+    ) -> Result<u64, InsertError> {
+        self.admit(header, payload, Duration::ZERO, false)
+    }
+
+    /// Closes, as truncated, the open episode whose last step is `last_id` (a journaled
+    /// truncation during a restore); false when no open episode ends there.
+    pub(crate) fn close_restored(&self, last_id: u64) -> bool {
+        let mut state = self.lock();
+        let Some(key) = state
+            .episodes
+            .iter()
+            .find(|(_, open)| open.last_id == last_id)
+            .map(|(key, _)| *key)
+        else {
+            return false;
+        };
+        if let Some(open) = state.episodes.remove(&key) {
+            self.truncate_open(&mut state, open);
+        }
+        drop(state);
+        self.notify();
+        true
+    }
+
+    fn admit(
+        &self,
+        header: &StepHeader,
+        payload: &[u8],
+        timeout: Duration,
+        limited: bool,
+    ) -> Result<u64, InsertError> {
         if let Err(rejection) = check_step(&self.spec, header, payload) {
             let reason = Reason::Invalid(rejection);
             self.count_reject(reason);
@@ -546,7 +591,7 @@ impl Table {
             if state.shutdown {
                 return Err(InsertError::Shutdown);
             }
-            let limiter_ok = state.limiter.can_insert(1);
+            let limiter_ok = !limited || state.limiter.can_insert(1);
             let id = state.next_id;
             let reused = id.checked_sub(self.geometry.slots);
             let pin_ok = reused.is_none_or(|old| state.pins.iter().all(|&(_, min)| min > old));
@@ -717,6 +762,10 @@ impl Table {
     /// it shortened sampleable.
     fn truncate_open(&self, state: &mut State, open: OpenEpisode) {
         state.counters.episodes_truncated += 1;
+        let next_id = state.next_id;
+        if let Some(truncations) = &mut state.truncations {
+            truncations.push((next_id, open.last_id));
+        }
         if !self.present(state, open.last_id) {
             return;
         }

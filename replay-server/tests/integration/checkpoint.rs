@@ -1,6 +1,8 @@
 //! Checkpoint round trips: sequential (with truncations, restarts and gaps, then the
 //! stream goes on against the restored table), torn files skipped, and checkpoints taken
-//! while another thread inserts and samples.
+//! while another thread inserts and samples; the insert journal between checkpoints (a
+//! crash loses only what it had not written, a torn tail is cut off, a torn newest
+//! checkpoint falls back to the older one plus the journal).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -14,6 +16,7 @@ use common::{Driver, Reference, check_transitions, spec};
 use mmrl_replay::batch::BatchView;
 use mmrl_replay::checkpoint::{Checkpointer, restore};
 use mmrl_replay::config::RateLimiterConfig;
+use mmrl_replay::journal::{self, AfterReplay, Journal, ReplayInfo};
 use mmrl_replay::{ReplayConfig, Table};
 use mmrl_shared::wire::{SCHEMA_VERSION, SampleRequest, sample_kind};
 
@@ -231,5 +234,209 @@ fn checkpoints_under_concurrent_inserts_and_samples() {
     let (a, b) = (restored.limiter_counters(), replay_table.limiter_counters());
     assert_eq!((a.inserts, a.deletes), (b.inserts, b.deletes));
     assert_eq!(restored.stats().inserts, last.cut);
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+fn journal_files(folder: &std::path::Path) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(folder)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.extension().is_some_and(|ext| ext == "log"))
+        .collect();
+    files.sort();
+    files
+}
+
+/// Restores `folder` as a restarting server would: the newest checkpoint (or an empty
+/// table), then the journal.
+fn restart(folder: &std::path::Path, capacity: u64) -> (Table, ReplayInfo) {
+    let config = config(capacity);
+    let table = match restore(folder, spec(3), &config).unwrap() {
+        Some((table, _)) => table,
+        None => Table::new(spec(3), &config).unwrap(),
+    };
+    let info = journal::replay(folder, &table, AfterReplay::Tidy).unwrap();
+    (table, info)
+}
+
+#[test]
+fn a_crash_after_the_last_checkpoint_loses_only_what_the_journal_had_not_written() {
+    let folder = dir("journal-crash");
+    let spec = spec(3);
+    let table = Table::new(spec, &config(40)).unwrap();
+    // Dead actors and gaps too: their truncations are journaled with the steps.
+    let mut driver = Driver::new(31, 3, 2, Reference::new(40, 3, 3), spec);
+    let mut checkpointer = Checkpointer::new(&folder, None).unwrap();
+    let mut journal = Journal::start(&folder, &table).unwrap();
+    for round in 0..12 {
+        for _ in 0..25 {
+            driver.event(&table);
+        }
+        journal.append(&table).unwrap();
+        if round % 4 == 3 {
+            checkpointer.write(&table).unwrap();
+            journal.rotate(checkpointer.journal_floor()).unwrap();
+        }
+    }
+    for _ in 0..17 {
+        driver.event(&table);
+    }
+    journal.append(&table).unwrap();
+    let checkpointed = checkpointer.write(&table).unwrap();
+    journal.rotate(checkpointer.journal_floor()).unwrap();
+    for _ in 0..30 {
+        driver.event(&table);
+    }
+    let appended = journal.append(&table).unwrap();
+    assert!(appended.steps > 0 && appended.lapped == 0, "{appended:?}");
+    let at_append = driver.clone();
+    // Steps after the last append: a crash loses these (at most one journal period).
+    for _ in 0..9 {
+        driver.event(&table);
+    }
+    drop(journal);
+
+    let (restored, replayed) = restart(&folder, 40);
+    assert_eq!(restored.next_id(), at_append.reference.next_id());
+    assert_eq!(
+        replayed.steps,
+        at_append.reference.next_id() - checkpointed.cut,
+        "{replayed:?}"
+    );
+    assert!(!replayed.stopped_early, "{replayed:?}");
+    check_against(&restored, &at_append.reference);
+    assert!(restored.check_consistency().is_consistent());
+
+    // The stream goes on against the restored table, journaled again.
+    let mut journal = Journal::start(&folder, &restored).unwrap();
+    let mut resumed = at_append;
+    for event in 0..120 {
+        resumed.event(&restored);
+        if event % 30 == 29 {
+            journal.append(&restored).unwrap();
+            check_against(&restored, &resumed.reference);
+        }
+    }
+    drop(journal);
+    let (again, _) = restart(&folder, 40);
+    check_against(&again, &resumed.reference);
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+#[test]
+fn without_any_checkpoint_the_journal_alone_restores_the_table() {
+    let folder = dir("journal-only");
+    let spec = spec(3);
+    let table = Table::new(spec, &config(50)).unwrap();
+    let mut driver = Driver::new(8, 2, 2, Reference::new(50, 3, 3), spec);
+    let _checkpointer = Checkpointer::new(&folder, None).unwrap();
+    let mut journal = Journal::start(&folder, &table).unwrap();
+    for _ in 0..5 {
+        for _ in 0..30 {
+            driver.event(&table);
+        }
+        journal.append(&table).unwrap();
+    }
+    drop(journal);
+    assert!(restore(&folder, spec, &config(50)).unwrap().is_none());
+    let (restored, replayed) = restart(&folder, 50);
+    assert_eq!(replayed.steps, driver.reference.next_id());
+    check_against(&restored, &driver.reference);
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+#[test]
+fn a_torn_journal_tail_is_cut_off_and_never_mixed_with_the_next_life() {
+    let folder = dir("journal-torn");
+    let spec = spec(3);
+    let table = Table::new(spec, &config(60)).unwrap();
+    let mut driver = Driver::new(12, 2, 2, Reference::new(60, 3, 3), spec);
+    driver.steps_only = true;
+    let _checkpointer = Checkpointer::new(&folder, None).unwrap();
+    let mut journal = Journal::start(&folder, &table).unwrap();
+    for _ in 0..40 {
+        driver.event(&table);
+    }
+    journal.append(&table).unwrap();
+    let at_first = driver.clone();
+    let file = journal_files(&folder).pop().unwrap();
+    let first_len = std::fs::metadata(&file).unwrap().len();
+    for _ in 0..40 {
+        driver.event(&table);
+    }
+    journal.append(&table).unwrap();
+    drop(journal);
+    // A crash in the middle of the second append's write.
+    let full = std::fs::read(&file).unwrap();
+    let torn_len = first_len + (full.len() as u64 - first_len) / 2;
+    std::fs::write(&file, &full[..torn_len as usize]).unwrap();
+
+    let (restored, replayed) = restart(&folder, 60);
+    assert!(replayed.stopped_early, "{replayed:?}");
+    check_against(&restored, &at_first.reference);
+    assert_eq!(
+        std::fs::metadata(&file).unwrap().len(),
+        first_len,
+        "the torn chunk is cut off"
+    );
+
+    // The next life writes other steps under the same ids; a second crash restores them,
+    // never the first life's torn ones.
+    let mut journal = Journal::start(&folder, &restored).unwrap();
+    let mut next_life = at_first;
+    next_life.rng = mmrl_replay::selector::SplitMix64(999);
+    for _ in 0..50 {
+        next_life.event(&restored);
+    }
+    journal.append(&restored).unwrap();
+    drop(journal);
+    let (again, replayed) = restart(&folder, 60);
+    assert!(!replayed.stopped_early, "{replayed:?}");
+    check_against(&again, &next_life.reference);
+
+    // A flipped byte inside a chunk is refused the same way.
+    let last = journal_files(&folder).pop().unwrap();
+    let mut bytes = std::fs::read(&last).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x10;
+    std::fs::write(&last, &bytes).unwrap();
+    let (_, replayed) = restart(&folder, 60);
+    assert!(replayed.stopped_early, "{replayed:?}");
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+#[test]
+fn with_the_newest_checkpoint_torn_the_older_one_and_the_journal_restore_everything() {
+    let folder = dir("journal-fallback");
+    let spec = spec(3);
+    let table = Table::new(spec, &config(40)).unwrap();
+    let mut driver = Driver::new(21, 3, 2, Reference::new(40, 3, 3), spec);
+    let mut checkpointer = Checkpointer::new(&folder, None).unwrap();
+    let mut journal = Journal::start(&folder, &table).unwrap();
+    let mut written = Vec::new();
+    for _ in 0..3 {
+        for _ in 0..40 {
+            driver.event(&table);
+        }
+        journal.append(&table).unwrap();
+        written.push(checkpointer.write(&table).unwrap());
+        journal.rotate(checkpointer.journal_floor()).unwrap();
+    }
+    for _ in 0..25 {
+        driver.event(&table);
+    }
+    journal.append(&table).unwrap();
+    drop(journal);
+    let newest = folder.join(format!("ckpt-{:010}.ckpt", written[2].seq));
+    let mut bytes = std::fs::read(&newest).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x01;
+    std::fs::write(&newest, &bytes).unwrap();
+
+    let (_, info) = restore(&folder, spec, &config(40)).unwrap().unwrap();
+    assert_eq!(info.seq, written[1].seq, "the older checkpoint");
+    let (restored, replayed) = restart(&folder, 40);
+    assert_eq!(replayed.steps, driver.reference.next_id() - written[1].cut);
+    check_against(&restored, &driver.reference);
     std::fs::remove_dir_all(&folder).unwrap();
 }
