@@ -41,6 +41,13 @@ floors=$(awk -v s="$vs_torchrl" -v m="$(get memory_ratio)" -v t="$memory_vs_torc
     'BEGIN { print (s >= 2 && m <= 1.1 && t <= 0.2) ? "pass" : "fail" }')
 
 echo "RESULT replay insert_steps_per_s=$(get insert_steps_per_s)" \
+    "insert_steps_per_s_checkpointed=$(get insert_steps_per_s_checkpointed)" \
+    "insert_steps_per_s_journaled=$(get insert_steps_per_s_journaled)" \
+    "journal_vs_checkpointed=$(get journal_vs_checkpointed)" \
+    "paced_steps=$(get paced_steps) paced_lost_checkpointed=$(get paced_lost_checkpointed)" \
+    "paced_lost_journaled=$(get paced_lost_journaled)" \
+    "paced_server_cpu_us_per_step_checkpointed=$(get paced_server_cpu_us_per_step_checkpointed)" \
+    "paced_server_cpu_us_per_step_journaled=$(get paced_server_cpu_us_per_step_journaled)" \
     "transitions_per_s_1w=$(get transitions_per_s_1w)" \
     "transitions_per_s_all=$(get transitions_per_s_all)" \
     "transitions_per_s_ipc=$(get transitions_per_s_ipc)" \

@@ -1,7 +1,14 @@
 //! Replay benchmark (driven by `benchmarks/replay/run.sh`): 84×84×3 frames, frame stack 3,
 //! 42 proprio, 9 actions. Prints figures as `key=value` lines:
 //! - `insert_steps_per_s`: steps/s stored by the `mmrl-replay` binary from 2 actor
-//!   processes over iceoryx2 (this binary in `actor` mode);
+//!   processes over iceoryx2 (this binary in `actor` mode); `_checkpointed` with a
+//!   checkpoint folder and no journal (the durability before the journal), `_journaled`
+//!   with the insert journal at its default period, and `journal_vs_checkpointed` (each the
+//!   median of `BENCH_INSERT_REPEATS` = 5 interleaved runs);
+//! - `paced_lost_*`: 2 actors at `BENCH_PACED_RATE` (2500) steps/s each for 8 s, the server
+//!   SIGKILLed right after the last step was stored: the steps a restart does not restore,
+//!   with checkpoints only and with the journal; `paced_server_cpu_us_per_step_*`: the
+//!   server's CPU per stored step in those runs;
 //! - `transitions_per_s_1w` / `transitions_per_s_all`: batch 256, n-step 3, one worker and
 //!   every core;
 //! - `transitions_per_s_ipc`: the same batches received by a learner process over the
@@ -78,8 +85,9 @@ fn rss_bytes() -> u64 {
         .map_or(0, |kb| kb * 1024)
 }
 
-/// `actor` mode: publish `steps` steps as fast as backpressure allows.
-fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
+/// `actor` mode: publish `steps` steps as fast as backpressure allows, or at `rate` steps/s
+/// when it is above 0.
+fn actor(run_id: &str, actor: u32, steps: u64, rate: f64) -> anyhow::Result<()> {
     let spec = spec()?;
     let layout = spec.step_layout();
     let ipc = RunIpc::join(
@@ -95,7 +103,14 @@ fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
     let frames: Vec<Vec<u8>> = (0..16).map(|i| frame(i, layout.frame_len)).collect();
     let proprio = [0.25f32; 42];
     let action = [0.5f32; 9];
+    let started = Instant::now();
     for index in 0..steps {
+        if rate > 0.0 {
+            let due = started + Duration::from_secs_f64(index as f64 / rate);
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
         let h = header(&spec, actor, index);
         let parts = StepParts {
             frame: &frames[(index % 16) as usize],
@@ -110,14 +125,95 @@ fn actor(run_id: &str, actor: u32, steps: u64) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
-    let run_id = format!("replay-bench-{}", std::process::id());
+/// The server's durability in one insert measurement.
+#[derive(Clone, Copy, PartialEq)]
+enum Durability {
+    /// No checkpoint folder.
+    None,
+    /// Checkpoints (period 300 s: none falls in the measurement) without the journal: the
+    /// durability before the journal.
+    Checkpoints,
+    /// Checkpoints and the insert journal at its default period.
+    Journal,
+}
+
+/// One run of the server fed by 2 actor processes.
+#[derive(Clone, Copy)]
+struct Measure {
+    steps_per_actor: u64,
+    durability: Durability,
+    /// Then measure transitions/s a learner process receives.
+    sample: bool,
+    /// Steps/s of each actor; 0: as fast as backpressure allows.
+    rate_per_actor: f64,
+    /// Right after the last step was stored: the server's CPU seconds, then SIGKILL and
+    /// `mmrl-replay --verify` of what a restart would restore.
+    kill: bool,
+}
+
+/// What one [`Measure`] saw.
+#[derive(Clone, Copy, Default)]
+struct Measured {
+    insert_rate: f64,
+    sample_rate: f64,
+    /// Steps a restart after the kill restores.
+    restored: u64,
+    /// The server's CPU seconds (user + system) when it was killed.
+    server_cpu_s: f64,
+}
+
+/// CPU seconds (user + system) of a process so far.
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // Fields after the command's closing parenthesis; utime and stime are the 12th and
+    // 13th of them, in clock ticks (100 per second on Linux).
+    let fields: Vec<&str> = stat
+        .rsplit_once(')')
+        .map_or("", |(_, rest)| rest)
+        .split_whitespace()
+        .collect();
+    let tick = |index: usize| fields.get(index).and_then(|v| v.parse::<f64>().ok());
+    tick(11)
+        .zip(tick(12))
+        .map_or(0.0, |(user, system)| (user + system) / 100.0)
+}
+
+/// Steps/s the server stores from 2 actor processes, and what the [`Measure`] asks for.
+fn insert_from_processes(measure: Measure) -> anyhow::Result<Measured> {
+    let Measure {
+        steps_per_actor,
+        durability,
+        sample,
+        rate_per_actor,
+        kill,
+    } = measure;
+    // A run of its own per measurement: no peer of an earlier one is found.
+    let variant = match durability {
+        Durability::None => "none",
+        Durability::Checkpoints => "checkpoints",
+        Durability::Journal => "journal",
+    };
+    let run_id = format!("replay-bench-{}-{variant}", std::process::id());
     let dir = std::env::temp_dir().join(&run_id);
     std::fs::create_dir_all(&dir)?;
     std::fs::write(dir.join("spec.toml"), SPEC_TOML)?;
+    let checkpoints = dir.join("checkpoints");
+    let checkpoint = match durability {
+        Durability::None => String::new(),
+        Durability::Checkpoints => format!(
+            "[checkpoint]\ndir = {:?}\nperiod_s = 300\njournal_period_s = 0\n",
+            checkpoints.display().to_string()
+        ),
+        Durability::Journal => format!(
+            "[checkpoint]\ndir = {:?}\nperiod_s = 300\n",
+            checkpoints.display().to_string()
+        ),
+    };
     std::fs::write(
         dir.join("replay.toml"),
-        "capacity = 20000\nstats_period_s = 0.05\n[rate_limiter]\nmin_size_to_sample = 1\n",
+        format!(
+            "capacity = 20000\nstats_period_s = 0.05\n[rate_limiter]\nmin_size_to_sample = 1\n{checkpoint}"
+        ),
     )?;
     let exe = std::env::current_exe()?;
     let server_exe = exe
@@ -165,6 +261,7 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
                 &run_id,
                 &actor.to_string(),
                 &steps_per_actor.to_string(),
+                &rate_per_actor.to_string(),
             ])
             .spawn()?)
     };
@@ -190,6 +287,36 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
     }
     let (t0, n0) = first.ok_or_else(|| anyhow::anyhow!("no steps stored"))?;
     let insert_rate = (last.1 - n0) as f64 / (last.0 - t0).as_secs_f64().max(1e-9);
+    let mut measured = Measured {
+        insert_rate,
+        ..Measured::default()
+    };
+    if kill {
+        measured.server_cpu_s = cpu_seconds(server.id());
+        let _ = server.kill();
+        let _ = server.wait();
+        let verified = Command::new(&server_exe)
+            .args(["--run-id", &format!("{run_id}-verify"), "--verify"])
+            .arg("--spec")
+            .arg(dir.join("spec.toml"))
+            .arg("--config")
+            .arg(dir.join("replay.toml"))
+            .env("RUST_LOG", "error")
+            .output()?;
+        // "... (next id N): ..." when something was restored; an error when nothing was.
+        measured.restored = String::from_utf8_lossy(&verified.stdout)
+            .split("(next id ")
+            .nth(1)
+            .and_then(|rest| rest.split(')').next())
+            .and_then(|id| id.parse().ok())
+            .unwrap_or(0);
+    }
+    if !sample {
+        let _ = server.kill();
+        let _ = server.wait();
+        let _ = std::fs::remove_dir_all(&dir);
+        return Ok(measured);
+    }
 
     // A learner process's view: transitions/s over the `sample` service, 2 requests in flight.
     let spec = spec()?;
@@ -242,7 +369,8 @@ fn insert_from_processes(steps_per_actor: u64) -> anyhow::Result<(f64, f64)> {
     let _ = server.kill();
     let _ = server.wait();
     let _ = std::fs::remove_dir_all(&dir);
-    Ok((insert_rate, ipc_rate))
+    measured.sample_rate = ipc_rate;
+    Ok(measured)
 }
 
 fn request(spec: &EnvSpec, kind: u32, batch: u32, len: u32) -> SampleRequest {
@@ -265,7 +393,8 @@ fn main() -> anyhow::Result<()> {
     if args.get(1).map(String::as_str) == Some("actor") {
         let index: u32 = args[3].parse()?;
         let steps: u64 = args[4].parse()?;
-        return actor(&args[2], index, steps);
+        let rate: f64 = args.get(5).map_or(Ok(0.0), |rate| rate.parse())?;
+        return actor(&args[2], index, steps, rate);
     }
     let capacity: u64 = std::env::var("BENCH_CAPACITY")
         .ok()
@@ -359,17 +488,97 @@ fn main() -> anyhow::Result<()> {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(100_000);
-    let (insert_ipc, sample_ipc) = match insert_from_processes(steps_per_actor) {
-        Ok(rates) => rates,
-        Err(err) => {
+    let run = |measure: Measure| {
+        insert_from_processes(measure).unwrap_or_else(|err| {
             eprintln!("insert from processes failed: {err:#}");
-            (0.0, 0.0)
-        }
+            Measured::default()
+        })
     };
+    let full_speed = |durability: Durability, sample: bool| Measure {
+        steps_per_actor,
+        durability,
+        sample,
+        rate_per_actor: 0.0,
+        kill: false,
+    };
+    let measure = |durability: Durability, sample: bool| {
+        let measured = run(full_speed(durability, sample));
+        (measured.insert_rate, measured.sample_rate)
+    };
+    let (_, sample_ipc) = measure(Durability::None, true);
+    // Inserts: each durability `repeats` times, interleaved, the median of each (the
+    // machine's other load moves single figures by 10 % and more).
+    let repeats: usize = std::env::var("BENCH_INSERT_REPEATS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5);
+    let mut rates = [Vec::new(), Vec::new(), Vec::new()];
+    for _ in 0..repeats.max(1) {
+        for (index, durability) in [
+            Durability::None,
+            Durability::Checkpoints,
+            Durability::Journal,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            rates[index].push(measure(durability, false).0);
+        }
+    }
+    let median = |values: &mut Vec<f64>| {
+        values.sort_by(f64::total_cmp);
+        values[values.len() / 2]
+    };
+    let insert_ipc = median(&mut rates[0]);
+    let insert_checkpointed = median(&mut rates[1]);
+    let insert_journaled = median(&mut rates[2]);
+    // Paced below the disk's speed (the journal keeps up), SIGKILLed right after the last
+    // step was stored: what a restart restores, and the server's CPU per step.
+    let paced_rate: f64 = std::env::var("BENCH_PACED_RATE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2500.0);
+    let paced_steps = (paced_rate * 8.0) as u64;
+    let paced = |durability: Durability| {
+        run(Measure {
+            steps_per_actor: paced_steps,
+            durability,
+            sample: false,
+            rate_per_actor: paced_rate,
+            kill: true,
+        })
+    };
+    let paced_checkpoints = paced(Durability::Checkpoints);
+    let paced_journal = paced(Durability::Journal);
+    let paced_total = 2 * paced_steps;
 
     println!("cores={cores}");
     println!("capacity={capacity}");
     println!("insert_steps_per_s={insert_ipc:.0}");
+    println!("insert_steps_per_s_checkpointed={insert_checkpointed:.0}");
+    println!("insert_steps_per_s_journaled={insert_journaled:.0}");
+    println!(
+        "journal_vs_checkpointed={:.3}",
+        insert_journaled / insert_checkpointed.max(1e-9)
+    );
+    println!("paced_steps_per_s={:.0}", 2.0 * paced_rate);
+    println!("paced_steps={paced_total}");
+    println!(
+        "paced_lost_checkpointed={}",
+        paced_total.saturating_sub(paced_checkpoints.restored)
+    );
+    println!(
+        "paced_lost_journaled={}",
+        paced_total.saturating_sub(paced_journal.restored)
+    );
+    println!(
+        "paced_server_cpu_us_per_step_checkpointed={:.2}",
+        paced_checkpoints.server_cpu_s * 1e6 / paced_total as f64
+    );
+    println!(
+        "paced_server_cpu_us_per_step_journaled={:.2}",
+        paced_journal.server_cpu_s * 1e6 / paced_total as f64
+    );
     println!("insert_steps_per_s_in_process={insert_in_process:.0}");
     println!("transitions_per_s_1w={t1:.0}");
     println!("transitions_per_s_ipc={sample_ipc:.0}");

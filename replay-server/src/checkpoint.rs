@@ -263,10 +263,10 @@ impl Checkpointer {
         })
     }
 
-    /// The journal's floor: the cut of the older of the last two checkpoints. A restore
-    /// starts from one of them, so journal steps below it are never needed.
-    pub fn journal_floor(&self) -> u64 {
-        self.cuts[0]
+    /// Cuts of the last two checkpoints written (or restored), older first: a restore
+    /// starts from one of them, so the journal needs no step below the older one.
+    pub fn cuts(&self) -> [u64; 2] {
+        self.cuts
     }
 
     /// The folder.

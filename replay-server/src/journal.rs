@@ -22,8 +22,9 @@
 //! Not journaled (lost with a crash since the last checkpoint, as before): sample counts,
 //! priorities set by the learner, the rate limiter's sample counter and rejection counters.
 
+use std::collections::VecDeque;
 use std::fs::{self, File, OpenOptions};
-use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
+use std::io::{BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use mmrl_shared::wire::{SCHEMA_VERSION, StepHeader, step_flags};
@@ -31,7 +32,7 @@ use mmrl_shared::wire::{SCHEMA_VERSION, StepHeader, step_flags};
 use crate::checkpoint::{
     CheckpointError, CrcWriter, RECORD_META_LEN, Reader, io, read_step_meta, write_step_record,
 };
-use crate::table::Table;
+use crate::table::{StepMeta, Table};
 
 const MAGIC: &[u8; 8] = b"MMRLJNL1";
 const FORMAT_VERSION: u32 = 1;
@@ -41,8 +42,8 @@ const CHUNK_MAGIC: &[u8; 4] = b"JCHK";
 /// Magic, step count, truncation count, reserved, first id.
 const CHUNK_HEADER_LEN: u64 = 4 + 4 * 3 + 8;
 const TRUNCATION_LEN: u64 = 16;
-/// Records between two moves of the append's pin.
-const REPIN_EVERY: usize = 256;
+/// Steps per chunk at most (one pin, one copy out of the ring).
+const CHUNK_STEPS: u64 = 64;
 
 fn file_name(first: u64) -> String {
     format!("journal-{first:020}.log")
@@ -92,6 +93,8 @@ pub struct AppendInfo {
     /// Steps that left the table before the journal reached them (inserts outran it by a
     /// whole table between two appends); a restore stops before them.
     pub lapped: u64,
+    /// The journal pauses (it lapped) until the next checkpoint.
+    pub paused: bool,
 }
 
 /// Appends a table's new steps to its journal (see the module doc). Attaching one makes
@@ -100,7 +103,9 @@ pub struct AppendInfo {
 pub struct Journal {
     dir: PathBuf,
     path: PathBuf,
-    file: BufWriter<File>,
+    file: File,
+    /// The chunk being encoded.
+    chunk: Vec<u8>,
     /// First step id of the current file.
     first: u64,
     /// Next step id to journal.
@@ -109,6 +114,9 @@ pub struct Journal {
     good_len: u64,
     /// Truncations taken from the table but not yet written (a failed append keeps them).
     pending: Vec<(u64, u64)>,
+    /// The journal fell a whole table behind: until the next checkpoint nothing it writes
+    /// could be restored (a restore stops at the gap), so it writes nothing.
+    paused: bool,
     layout_hash: u64,
     payload_len: usize,
 }
@@ -129,10 +137,12 @@ impl Journal {
             dir: dir.to_path_buf(),
             path,
             file,
+            chunk: Vec::new(),
             first: next,
             next,
             good_len: HEADER_LEN,
             pending: Vec::new(),
+            paused: false,
             layout_hash,
             payload_len,
         })
@@ -143,109 +153,168 @@ impl Journal {
         self.first
     }
 
-    /// Writes the steps and truncations since the last append as one chunk and fsyncs it.
-    /// A failed write (a full disk, say) is cut off the file and retried next time.
+    /// Writes the steps and truncations since the last append, in chunks of at most
+    /// [`CHUNK_STEPS`] steps, and fsyncs them. Each chunk's payloads are copied out of the
+    /// ring under a pin held only for that copy, so inserts never wait for the disk; when
+    /// the disk is slower than the inserts, the steps that left the table first are
+    /// skipped (`lapped`). A failed write (a full disk, say) is cut off the file and
+    /// retried next time.
     pub fn append(&mut self, table: &Table) -> Result<AppendInfo, CheckpointError> {
-        let (first, metas, lapped, pin) = {
+        if self.paused {
+            // Keep the truncations: those after the next checkpoint's cut are needed then.
+            if let Some(taken) = table.lock().truncations.as_mut() {
+                self.pending.append(taken);
+            }
+            return Ok(AppendInfo {
+                paused: true,
+                ..AppendInfo::default()
+            });
+        }
+        let (first, cut, mut metas) = {
             let mut state = table.lock();
             let cut = state.next_id;
-            let oldest = table.oldest(&state);
-            let first = self.next.max(oldest);
-            let mut metas: Vec<_> = (first..cut).map(|id| state.meta[table.slot(id)]).collect();
+            let first = self.next.max(table.oldest(&state));
+            let metas: Vec<_> = if first > self.next {
+                Vec::new()
+            } else {
+                (first..cut).map(|id| state.meta[table.slot(id)]).collect()
+            };
             if let Some(taken) = state.truncations.as_mut() {
                 self.pending.append(taken);
             }
-            // A step truncated after it arrived is journaled as it arrived; its truncation
-            // event (in this chunk) closes it again on replay, where it happened.
-            for &(_, last_id) in &self.pending {
-                if let Some(index) = last_id.checked_sub(first)
-                    && let Some(meta) = metas.get_mut(index as usize)
-                {
-                    meta.flags &= !step_flags::TRUNCATED;
-                }
-            }
-            let pin = table.pin(&mut state, first);
-            (first, metas, first - self.next, pin)
+            (first, cut, metas)
         };
+        if first > self.next {
+            // Lapped between two appends: what follows the gap cannot be restored until a
+            // checkpoint passes it, so writing it would only cost the inserts.
+            self.paused = true;
+            return Ok(AppendInfo {
+                lapped: first - self.next,
+                paused: true,
+                ..AppendInfo::default()
+            });
+        }
         if metas.is_empty() && self.pending.is_empty() {
-            table.unpin(pin);
             return Ok(AppendInfo::default());
         }
-        let result = self.write_chunk(table, first, &metas, pin);
-        table.unpin(pin);
-        match result {
-            Ok(bytes) => {
-                let info = AppendInfo {
-                    steps: metas.len() as u64,
-                    truncations: self.pending.len() as u64,
-                    bytes,
-                    lapped,
-                };
-                self.next = first + metas.len() as u64;
-                self.good_len += bytes;
+        // A step truncated after it arrived is journaled as it arrived; its truncation
+        // event closes it again on replay, where it happened.
+        for &(_, last_id) in &self.pending {
+            if let Some(index) = last_id.checked_sub(first)
+                && let Some(meta) = metas.get_mut(index as usize)
+            {
+                meta.flags &= !step_flags::TRUNCATED;
+            }
+        }
+        let mut info = AppendInfo {
+            truncations: self.pending.len() as u64,
+            ..AppendInfo::default()
+        };
+        match self.write_chunks(table, first, cut, &metas, &mut info) {
+            Ok(()) => {
+                self.next = first + info.steps;
+                self.good_len += info.bytes;
                 self.pending.clear();
+                if info.lapped > 0 {
+                    self.paused = true;
+                    info.paused = true;
+                }
                 Ok(info)
             }
             Err(err) => {
-                // Drop what the failed write buffered and cut the file back to its whole
-                // chunks, so the next append follows the last good one.
-                let file = self.file.get_mut();
-                let _ = file.set_len(self.good_len);
-                let _ = file.seek(SeekFrom::Start(self.good_len));
-                let reopened = OpenOptions::new()
-                    .append(true)
-                    .open(&self.path)
-                    .map_err(io(&self.path))?;
-                self.file = BufWriter::with_capacity(1 << 20, reopened);
+                // Cut the file back to its whole chunks, so the next append follows the
+                // last good one.
+                let _ = self.file.set_len(self.good_len);
+                let _ = self.file.seek(SeekFrom::Start(self.good_len));
                 Err(err)
             }
         }
     }
 
-    fn write_chunk(
+    fn write_chunks(
         &mut self,
         table: &Table,
         first: u64,
-        metas: &[crate::table::StepMeta],
-        pin: u64,
-    ) -> Result<u64, CheckpointError> {
+        cut: u64,
+        metas: &[StepMeta],
+        info: &mut AppendInfo,
+    ) -> Result<(), CheckpointError> {
         let payload_len = self.payload_len;
-        let mut w = CrcWriter::new(&mut self.file);
-        let pending = &self.pending;
-        (|| -> std::io::Result<()> {
-            w.bytes(CHUNK_MAGIC)?;
-            w.u32(metas.len() as u32)?;
-            w.u32(pending.len() as u32)?;
-            w.u32(0)?;
-            w.u64(first)?;
-            for &(at, last_id) in pending {
-                w.u64(at)?;
-                w.u64(last_id)?;
+        let mut at = first;
+        let mut truncations_written = false;
+        while at < cut || !truncations_written {
+            // Steps that left the table since the snapshot are skipped. A pin at the
+            // oldest step holds an insert back only if more steps than the ring's slack
+            // (1/32 of the table) arrive while one chunk is copied.
+            let (begin, pin) = {
+                let mut state = table.lock();
+                let begin = at.max(table.oldest(&state)).min(cut);
+                let pin = table.pin(&mut state, begin);
+                (begin, pin)
+            };
+            if begin > at {
+                // Lapped while writing: stop at the gap (see `append`).
+                table.unpin(pin);
+                info.lapped += begin - at;
+                break;
             }
-            for (index, meta) in metas.iter().enumerate() {
-                let id = first + index as u64;
-                // SAFETY: the pin (moved forward only past written records) keeps every id
-                // from here to the append's cut in its slot.
-                let record = unsafe { table.ring.record(table.slot(id)) };
-                write_step_record(&mut w, meta, &record[..payload_len])?;
-                if index % REPIN_EVERY == REPIN_EVERY - 1 {
-                    table.repin(pin, id + 1);
+            let end = (begin + CHUNK_STEPS).min(cut);
+            let truncations: &[(u64, u64)] = if truncations_written {
+                &[]
+            } else {
+                &self.pending
+            };
+            self.chunk.clear();
+            let mut w = CrcWriter::new(&mut self.chunk);
+            let encoded = (|| -> std::io::Result<()> {
+                w.bytes(CHUNK_MAGIC)?;
+                w.u32((end - begin) as u32)?;
+                w.u32(truncations.len() as u32)?;
+                w.u32(0)?;
+                w.u64(begin)?;
+                for &(when, last_id) in truncations {
+                    w.u64(when)?;
+                    w.u64(last_id)?;
                 }
-            }
-            let crc = w.crc.clone().finalize();
-            w.inner.write_all(&crc.to_le_bytes())
-        })()
-        .map_err(io(&self.path))?;
-        let bytes = w.written + 4;
-        self.file.flush().map_err(io(&self.path))?;
-        self.file.get_ref().sync_data().map_err(io(&self.path))?;
-        Ok(bytes)
+                for id in begin..end {
+                    // SAFETY: the pin taken above at `begin` keeps every id from there to
+                    // the cut in its slot until the unpin below.
+                    let record = unsafe { table.ring.record(table.slot(id)) };
+                    write_step_record(
+                        &mut w,
+                        &metas[(id - first) as usize],
+                        &record[..payload_len],
+                    )?;
+                }
+                Ok(())
+            })();
+            table.unpin(pin);
+            encoded.map_err(io(&self.path))?;
+            let crc = w.crc.finalize();
+            self.chunk.extend_from_slice(&crc.to_le_bytes());
+            self.file.write_all(&self.chunk).map_err(io(&self.path))?;
+            info.bytes += self.chunk.len() as u64;
+            info.steps += end - begin;
+            truncations_written = true;
+            at = end;
+        }
+        self.file.sync_data().map_err(io(&self.path))
     }
 
-    /// Starts a new file at the next step to journal and removes the files wholly below
-    /// `floor` (the older of the last two checkpoints' cuts: no restore needs them).
-    pub fn rotate(&mut self, floor: u64) -> Result<(), CheckpointError> {
-        self.file.flush().map_err(io(&self.path))?;
+    /// Follows the checkpoints (`cuts`: the last two checkpoints' cuts, older first, as
+    /// [`crate::checkpoint::Checkpointer::cuts`]): after a new one, a paused journal
+    /// resumes at its cut, a new file starts at the next step to journal, and the files
+    /// wholly below the older cut (no restore needs them) are removed.
+    pub fn follow_checkpoints(&mut self, cuts: [u64; 2]) -> Result<(), CheckpointError> {
+        let [older, newest] = cuts;
+        if self.paused && newest > self.next {
+            self.paused = false;
+            self.next = newest;
+            self.pending.retain(|&(at, _)| at >= newest);
+        }
+        if older <= self.first {
+            return Ok(());
+        }
         if self.next > self.first {
             let (path, file) = create(&self.dir, self.next, self.layout_hash, self.payload_len)?;
             self.path = path;
@@ -256,7 +325,7 @@ impl Journal {
         let files = list(&self.dir)?;
         for pair in files.windows(2) {
             let ((_, path), (successor, _)) = (&pair[0], &pair[1]);
-            if *successor <= floor && *path != self.path {
+            if *successor <= older && *path != self.path {
                 fs::remove_file(path).map_err(io(path))?;
             }
         }
@@ -270,10 +339,10 @@ fn create(
     first: u64,
     layout_hash: u64,
     payload_len: usize,
-) -> Result<(PathBuf, BufWriter<File>), CheckpointError> {
+) -> Result<(PathBuf, File), CheckpointError> {
     let path = dir.join(file_name(first));
     let file = File::create(&path).map_err(io(&path))?;
-    let mut w = CrcWriter::new(BufWriter::with_capacity(1 << 20, file));
+    let mut w = CrcWriter::new(file);
     (|| -> std::io::Result<()> {
         w.bytes(MAGIC)?;
         w.u32(FORMAT_VERSION)?;
@@ -283,8 +352,7 @@ fn create(
         w.u64(first)?;
         let crc = w.crc.clone().finalize();
         w.inner.write_all(&crc.to_le_bytes())?;
-        w.inner.flush()?;
-        w.inner.get_ref().sync_all()
+        w.inner.sync_all()
     })()
     .map_err(io(&path))?;
     if let Ok(folder) = File::open(dir) {
@@ -331,6 +399,7 @@ pub fn replay(
 ) -> Result<ReplayInfo, CheckpointError> {
     let files = list(dir)?;
     let mut info = ReplayInfo::default();
+    let mut cuts = VecDeque::new();
     for (index, (first, path)) in files.iter().enumerate() {
         if *first > table.next_id() {
             let why = format!("it starts at step {first}, after step {}", table.next_id());
@@ -338,7 +407,7 @@ pub fn replay(
             break;
         }
         info.files += 1;
-        match replay_file(path, *first, table, &mut info)? {
+        match replay_file(path, *first, table, &mut cuts, &mut info)? {
             None => {}
             Some(stop) => {
                 stop_at(
@@ -403,6 +472,7 @@ fn replay_file(
     path: &Path,
     first: u64,
     table: &Table,
+    cuts: &mut VecDeque<(u64, u64)>,
     info: &mut ReplayInfo,
 ) -> Result<Option<Stop>, CheckpointError> {
     let file = File::open(path).map_err(io(path))?;
@@ -471,7 +541,7 @@ fn replay_file(
         if offset + CHUNK_HEADER_LEN + body + 4 > len {
             return torn("the file ends inside it");
         }
-        if chunk_first + steps < table.next_id() {
+        if truncations == 0 && chunk_first + steps < table.next_id() {
             // Wholly inside the restored checkpoint: nothing in it can apply.
             if r.inner.seek_relative(body as i64 + 4).is_err() {
                 return torn("short body");
@@ -490,7 +560,7 @@ fn replay_file(
         if crc.finalize() != stored {
             return torn("checksum mismatch");
         }
-        if let Some(why) = apply_chunk(table, chunk_first, steps, truncations, &chunk, info) {
+        if let Some(why) = apply_chunk(table, chunk_first, steps, truncations, &chunk, cuts, info) {
             return Ok(Some(Stop {
                 offset,
                 why: format!("chunk at byte {offset}: {why}"),
@@ -508,26 +578,26 @@ fn apply_chunk(
     steps: u64,
     truncations: u64,
     chunk: &[u8],
+    cuts: &mut VecDeque<(u64, u64)>,
     info: &mut ReplayInfo,
 ) -> Option<String> {
     let payload_len = table.layout.total;
     let mut r = Reader { inner: chunk };
-    let mut cuts = Vec::with_capacity(truncations as usize);
     for _ in 0..truncations {
         let at = r.u64().ok()?;
         let last_id = r.u64().ok()?;
-        cuts.push((at, last_id));
+        cuts.push_back((at, last_id));
     }
-    let mut cuts = cuts.into_iter().peekable();
     // Truncations that happened when the table's next id was `next`: a truncation before
     // the restored cut is in the checkpoint already; one at the cut may or may not be, and
-    // closing an episode that is no longer open changes nothing.
-    let mut apply_cuts = |next: u64, info: &mut ReplayInfo| {
-        while let Some(&(at, last_id)) = cuts.peek() {
+    // closing an episode that is no longer open changes nothing. The queue lives across
+    // chunks: an append's truncations come with its first chunk.
+    let apply_cuts = |next: u64, cuts: &mut VecDeque<(u64, u64)>, info: &mut ReplayInfo| {
+        while let Some(&(at, last_id)) = cuts.front() {
             if at > next {
                 break;
             }
-            cuts.next();
+            cuts.pop_front();
             if at == next && table.close_restored(last_id) {
                 info.truncations += 1;
             }
@@ -550,7 +620,7 @@ fn apply_chunk(
         if id > next {
             return Some(format!("a gap: step {id} after step {next}"));
         }
-        apply_cuts(id, info);
+        apply_cuts(id, cuts, info);
         let header = StepHeader {
             schema_version: SCHEMA_VERSION,
             actor: meta.actor,
@@ -570,7 +640,7 @@ fn apply_chunk(
             Err(err) => return Some(format!("step {id} was refused: {err}")),
         }
     }
-    apply_cuts(table.next_id(), info);
+    apply_cuts(table.next_id(), cuts, info);
     None
 }
 

@@ -72,13 +72,16 @@ fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
     SpecFile::read(path).context("reading the run's spec file")
 }
 
+/// The last two checkpoints' cuts, older first, for the journal thread.
+type Cuts = Arc<[AtomicU64; 2]>;
+
 /// Writes checkpoints every `period` and once more when `stop` is set; after each, tells
-/// the journal its new floor.
+/// the journal their cuts.
 fn checkpoint_thread(
     table: Arc<Table>,
     mut checkpointer: Checkpointer,
     period: Duration,
-    floor: Arc<AtomicU64>,
+    cuts: Cuts,
     stop: Arc<AtomicBool>,
 ) {
     let mut last = Instant::now();
@@ -97,7 +100,9 @@ fn checkpoint_thread(
                 ),
                 Err(err) => tracing::error!(%err, "replay checkpoint failed"),
             }
-            floor.store(checkpointer.journal_floor(), Ordering::SeqCst);
+            for (cut, stored) in checkpointer.cuts().iter().zip(cuts.iter()) {
+                stored.store(*cut, Ordering::SeqCst);
+            }
             last = Instant::now();
             if stopping {
                 return;
@@ -107,16 +112,17 @@ fn checkpoint_thread(
     }
 }
 
-/// Appends the insert journal every `period` and once more when `stop` is set, and starts
-/// a new journal file whenever a checkpoint raised the `floor` past the current one.
+/// Appends the insert journal every `period` and once more when `stop` is set, and lets it
+/// follow the checkpoints' `cuts`.
 fn journal_thread(
     table: Arc<Table>,
     mut journal: Journal,
     period: Duration,
-    floor: Arc<AtomicU64>,
+    cuts: Cuts,
     stop: Arc<AtomicBool>,
 ) {
     let mut failing = false;
+    let mut paused = false;
     loop {
         let stopping = stop.load(Ordering::SeqCst);
         let due = Instant::now() + period;
@@ -126,13 +132,17 @@ fn journal_thread(
                     tracing::info!("the replay journal is written again");
                     failing = false;
                 }
-                if info.lapped > 0 {
+                if info.paused && !paused {
                     tracing::warn!(
                         lapped = info.lapped,
-                        "inserts outran the replay journal by a whole table; a crash before \
-                         the next checkpoint restores only the steps before them"
+                        "inserts outran the replay journal by a whole table (the disk is \
+                         slower than the inserts): it pauses until the next checkpoint, and a \
+                         crash before then restores only the steps before the gap"
                     );
+                } else if paused && !info.paused {
+                    tracing::info!("the replay journal resumes after the checkpoint");
                 }
+                paused = info.paused;
             }
             Err(err) => {
                 if !failing {
@@ -141,10 +151,8 @@ fn journal_thread(
                 failing = true;
             }
         }
-        let floor = floor.load(Ordering::SeqCst);
-        if floor > journal.first()
-            && let Err(err) = journal.rotate(floor)
-        {
+        let cuts = [0, 1].map(|index| cuts[index].load(Ordering::SeqCst));
+        if let Err(err) = journal.follow_checkpoints(cuts) {
             tracing::error!(%err, "starting a new replay journal file failed");
         }
         if stopping {
@@ -292,19 +300,19 @@ fn main() -> anyhow::Result<()> {
     let mut durability = Vec::new();
     if let Some(dir) = &config.checkpoint.dir {
         let checkpointer = Checkpointer::new(dir, restored.as_ref())?;
-        let floor = Arc::new(AtomicU64::new(checkpointer.journal_floor()));
+        let cuts: Cuts = Arc::new(checkpointer.cuts().map(AtomicU64::new));
         if journaling {
             let journal = Journal::start(dir, &table).context("starting the replay journal")?;
-            let (table, floor, stop) = (
+            let (table, cuts, stop) = (
                 Arc::clone(&table),
-                Arc::clone(&floor),
+                Arc::clone(&cuts),
                 Arc::clone(&stop_durability),
             );
             let period = Duration::from_secs_f64(config.checkpoint.journal_period_s);
             durability.push(
                 std::thread::Builder::new()
                     .name("replay-journal".into())
-                    .spawn(move || journal_thread(table, journal, period, floor, stop))
+                    .spawn(move || journal_thread(table, journal, period, cuts, stop))
                     .context("starting the journal thread")?,
             );
         }
@@ -313,7 +321,7 @@ fn main() -> anyhow::Result<()> {
         durability.push(
             std::thread::Builder::new()
                 .name("replay-checkpoint".into())
-                .spawn(move || checkpoint_thread(table, checkpointer, period, floor, stop))
+                .spawn(move || checkpoint_thread(table, checkpointer, period, cuts, stop))
                 .context("starting the checkpoint thread")?,
         );
     }

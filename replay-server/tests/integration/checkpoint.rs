@@ -275,7 +275,7 @@ fn a_crash_after_the_last_checkpoint_loses_only_what_the_journal_had_not_written
         journal.append(&table).unwrap();
         if round % 4 == 3 {
             checkpointer.write(&table).unwrap();
-            journal.rotate(checkpointer.journal_floor()).unwrap();
+            journal.follow_checkpoints(checkpointer.cuts()).unwrap();
         }
     }
     for _ in 0..17 {
@@ -283,7 +283,7 @@ fn a_crash_after_the_last_checkpoint_loses_only_what_the_journal_had_not_written
     }
     journal.append(&table).unwrap();
     let checkpointed = checkpointer.write(&table).unwrap();
-    journal.rotate(checkpointer.journal_floor()).unwrap();
+    journal.follow_checkpoints(checkpointer.cuts()).unwrap();
     for _ in 0..30 {
         driver.event(&table);
     }
@@ -420,7 +420,7 @@ fn with_the_newest_checkpoint_torn_the_older_one_and_the_journal_restore_everyth
         }
         journal.append(&table).unwrap();
         written.push(checkpointer.write(&table).unwrap());
-        journal.rotate(checkpointer.journal_floor()).unwrap();
+        journal.follow_checkpoints(checkpointer.cuts()).unwrap();
     }
     for _ in 0..25 {
         driver.event(&table);
@@ -437,6 +437,46 @@ fn with_the_newest_checkpoint_torn_the_older_one_and_the_journal_restore_everyth
     assert_eq!(info.seq, written[1].seq, "the older checkpoint");
     let (restored, replayed) = restart(&folder, 40);
     assert_eq!(replayed.steps, driver.reference.next_id() - written[1].cut);
+    check_against(&restored, &driver.reference);
+    std::fs::remove_dir_all(&folder).unwrap();
+}
+
+#[test]
+fn a_journal_outrun_by_the_inserts_pauses_until_the_next_checkpoint_and_restores_from_it() {
+    let folder = dir("journal-lapped");
+    let spec = spec(3);
+    let table = Table::new(spec, &config(40)).unwrap();
+    let mut driver = Driver::new(44, 2, 2, Reference::new(40, 3, 3), spec);
+    let mut checkpointer = Checkpointer::new(&folder, None).unwrap();
+    let mut journal = Journal::start(&folder, &table).unwrap();
+    for _ in 0..30 {
+        driver.event(&table);
+    }
+    journal.append(&table).unwrap();
+    // More steps than the table holds between two appends: the journal lapped.
+    for _ in 0..120 {
+        driver.event(&table);
+    }
+    let lapped = journal.append(&table).unwrap();
+    assert!(lapped.lapped > 0 && lapped.paused, "{lapped:?}");
+    for _ in 0..10 {
+        driver.event(&table);
+    }
+    let paused = journal.append(&table).unwrap();
+    assert!(paused.paused && paused.steps == 0, "{paused:?}");
+
+    // The next checkpoint: the journal resumes at its cut.
+    let checkpointed = checkpointer.write(&table).unwrap();
+    journal.follow_checkpoints(checkpointer.cuts()).unwrap();
+    for _ in 0..25 {
+        driver.event(&table);
+    }
+    let resumed = journal.append(&table).unwrap();
+    assert!(!resumed.paused && resumed.lapped == 0, "{resumed:?}");
+    assert_eq!(resumed.steps, driver.reference.next_id() - checkpointed.cut);
+    drop(journal);
+    let (restored, replayed) = restart(&folder, 40);
+    assert_eq!(replayed.steps, resumed.steps);
     check_against(&restored, &driver.reference);
     std::fs::remove_dir_all(&folder).unwrap();
 }

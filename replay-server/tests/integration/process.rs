@@ -352,3 +352,127 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
     assert!(std::fs::read_dir(&checkpoints).unwrap().count() >= files_before.min(2));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Starts a server with checkpoints far apart (none falls in the test) and the given
+/// journal period, stores `steps` steps of one actor, waits `settle` after the server
+/// reported them stored, SIGKILLs it and restarts it; returns the restored table's size.
+fn stored_after_a_kill(name: &str, journal_period_s: f64, steps: u32, settle: Duration) -> u64 {
+    let run_id = format!("replay-{name}-{}", std::process::id());
+    let dir: PathBuf = std::env::temp_dir().join(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("spec.toml"), SPEC_TOML).unwrap();
+    let checkpoints = dir.join("checkpoints");
+    std::fs::write(
+        dir.join("replay.toml"),
+        format!(
+            "capacity = 5000\nstats_period_s = 0.05\n[rate_limiter]\nmin_size_to_sample = 1\n\
+             [checkpoint]\ndir = {:?}\nperiod_s = 3600\njournal_period_s = {journal_period_s}\n",
+            checkpoints.display().to_string()
+        ),
+    )
+    .unwrap();
+    let spec = spec();
+    let layout = spec.step_layout();
+    let ipc = RunIpc::join(
+        &run_id,
+        "actor-0",
+        RunLimits {
+            actors: 2,
+            evaluators: 0,
+        },
+    )
+    .unwrap();
+    let stats_sub = ipc
+        .replay_stats()
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .unwrap();
+    let latest_size = |timeout: Duration, want: Option<u64>| -> Option<u64> {
+        let start = Instant::now();
+        let mut size = None;
+        while start.elapsed() < timeout {
+            while let Some(stats) = stats_sub.receive().unwrap() {
+                size = Some(stats.payload().size);
+            }
+            if size.is_some() && (want.is_none() || size == want) {
+                return size;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        size
+    };
+    let mut server = start_server(&dir, &run_id);
+    assert!(
+        latest_size(Duration::from_secs(20), None).is_some(),
+        "the server never reported"
+    );
+    let steps_service = ipc.steps(&spec).unwrap();
+    let publisher = ipc
+        .step_publisher(&steps_service, &spec, Duration::from_secs(5))
+        .unwrap();
+    for id in 0..steps {
+        let flags = if id == 0 { step_flags::FIRST } else { 0 };
+        let header = StepHeader {
+            schema_version: SCHEMA_VERSION,
+            actor: 0,
+            env_slot: 0,
+            step_index: id,
+            episode: 1,
+            policy_version: 0,
+            layout_hash: spec.layout_hash,
+            reward: if id == 0 {
+                0.0
+            } else {
+                reward_of(u64::from(id))
+            },
+            discount: 1.0,
+            flags,
+            reserved: [0; 7],
+        };
+        let frame = frame_of(u64::from(id));
+        let parts = StepParts {
+            frame: &frame,
+            proprio: &[0.0; 4],
+            state: &[0.0; 2],
+            action: &[0.1, -0.1],
+        };
+        write_step(&publisher, &layout, &header, parts)
+            .unwrap()
+            .send()
+            .unwrap();
+        if id % 50 == 49 {
+            // In rounds the subscriber's buffer holds.
+            latest_size(Duration::from_secs(20), Some(u64::from(id + 1)));
+        }
+    }
+    assert_eq!(
+        latest_size(Duration::from_secs(20), Some(u64::from(steps))),
+        Some(u64::from(steps)),
+        "every step stored before the kill"
+    );
+    std::thread::sleep(settle);
+    server.0.kill().unwrap(); // SIGKILL
+    server.0.wait().unwrap();
+    while stats_sub.receive().unwrap().is_some() {} // the dead server's last stats
+    let _server = start_server(&dir, &run_id);
+    let restored = latest_size(Duration::from_secs(20), None).expect("the restarted server");
+    let _ = std::fs::remove_dir_all(&dir);
+    restored
+}
+
+#[test]
+fn a_sigkill_loses_no_step_stored_a_second_before_and_without_the_journal_it_loses_all() {
+    // Journal every 0.25 s, the kill 1 s after the last step was stored: nothing is lost,
+    // although no checkpoint was ever written.
+    assert_eq!(
+        stored_after_a_kill("journal-kill", 0.25, 300, Duration::from_secs(1)),
+        300
+    );
+    // The same without the journal: everything since the (never written) checkpoint.
+    assert_eq!(
+        stored_after_a_kill("no-journal-kill", 0.0, 300, Duration::from_secs(1)),
+        0
+    );
+}
