@@ -517,6 +517,10 @@ fn a_killed_replay_server_restores_its_checkpoint_and_everyone_reconnects() {
     wait_for("the restore", Duration::from_secs(90), || {
         run.log("replay").contains("restored replay checkpoint")
     });
+    // The steps stored after that checkpoint come back from the insert journal.
+    wait_for("the journal's replay", Duration::from_secs(30), || {
+        run.log("replay").contains("replayed the replay journal")
+    });
     // Actors and learner reconnect by themselves: new steps are stored and batches served.
     let after_restore = |log: &str| {
         log.split("restored replay checkpoint")
