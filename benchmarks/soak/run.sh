@@ -8,7 +8,7 @@
 # survived, the replay is consistent, no file leaked and the launcher exited 0.
 #
 # Usage: deploy/bench.sh soak [--duration SECONDS (600)] [--min-gap 30] [--max-gap 60]
-#        [--actors 2] [--seed N] [--profile debug|release]
+#        [--actors 2] [--seed N] [--profile debug|release] [--faults replay_kill,...]
 # It builds (dev profile unless --profile release) the four binaries it drives.
 set -euo pipefail
 cd "$(dirname "$0")/../.."

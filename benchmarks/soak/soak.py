@@ -287,7 +287,16 @@ def main():
     parser.add_argument("--seed", type=int, default=int(time.time()))
     parser.add_argument("--runs", default=str(ROOT / "target" / "soak-runs"))
     parser.add_argument("--profile", default="debug")
+    parser.add_argument(
+        "--faults",
+        default=",".join(FAULTS),
+        help=f"comma-separated faults to draw from (default all: {','.join(FAULTS)})",
+    )
     args = parser.parse_args()
+    faults = [f for f in args.faults.split(",") if f]
+    unknown = [f for f in faults if f not in FAULTS]
+    if unknown or not faults:
+        sys.exit(f"soak: unknown or no faults {unknown}; choose from {','.join(FAULTS)}")
     random.seed(args.seed)
 
     soak = Soak(args)
@@ -303,7 +312,7 @@ def main():
         if time.time() + gap > t_faults + args.duration:
             break
         time.sleep(gap)
-        fault = random.choice(FAULTS)
+        fault = random.choice(faults)
         try:
             event = soak.inject(fault)
         except RuntimeError as e:

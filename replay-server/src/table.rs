@@ -32,7 +32,8 @@ use mmrl_shared::wire::{
 };
 
 use mmrl_shared::validate::{
-    REJECTION_KINDS, Rejection, RequestLimits, check_sample_request, check_step,
+    OpenStream, REJECTION_KINDS, Rejection, RequestLimits, StreamEvent, check_sample_request,
+    check_step, episode_order,
 };
 
 use std::mem::MaybeUninit;
@@ -626,43 +627,35 @@ impl Table {
             state = recover(self.changed.wait_timeout(state, deadline - now)).0;
         }
         let key = (header.actor, header.env_slot);
-        let first = header.has(step_flags::FIRST);
-        let order = |header: &StepHeader| {
-            Reason::Invalid(Rejection::EpisodeOrder {
-                episode: header.episode,
-                step_index: header.step_index,
-            })
-        };
-        let prev = if first {
-            if let Some(open) = state.episodes.remove(&key) {
-                tracing::warn!(
-                    actor = key.0,
-                    slot = key.1,
-                    episode = open.episode,
-                    "a new episode began while one was open (the actor restarted); the open \
-                     episode ends as truncated"
-                );
-                self.truncate_open(&mut state, open);
-            }
-            NONE
-        } else {
-            match state.episodes.get(&key).copied() {
-                Some(open)
-                    if open.episode == header.episode
-                        && header.step_index == open.last_index.wrapping_add(1) =>
-                {
-                    open.last_id
-                }
-                Some(open) => {
-                    state.episodes.remove(&key);
+        let open = state.episodes.get(&key).copied();
+        let prev = match episode_order(
+            open.map(|open| OpenStream {
+                episode: open.episode,
+                last_index: open.last_index,
+            }),
+            header,
+        ) {
+            Ok(StreamEvent::Starts { .. }) => {
+                if let Some(open) = state.episodes.remove(&key) {
+                    tracing::warn!(
+                        actor = key.0,
+                        slot = key.1,
+                        episode = open.episode,
+                        "a new episode began while one was open (the actor restarted); the \
+                         open episode ends as truncated"
+                    );
                     self.truncate_open(&mut state, open);
-                    let reason = order(header);
-                    state.counters.rejected[reason.stat_slot()] += 1;
-                    drop(state);
-                    self.notify();
-                    return Err(InsertError::Rejected {
-                        reason,
-                        detail: format!(
+                }
+                NONE
+            }
+            Ok(StreamEvent::Continues) => open.map_or(NONE, |open| open.last_id),
+            Err(rejection) => {
+                let reason = Reason::Invalid(rejection);
+                state.counters.rejected[reason.stat_slot()] += 1;
+                let detail = match state.episodes.remove(&key) {
+                    Some(open) => {
+                        self.truncate_open(&mut state, open);
+                        format!(
                             "actor {} slot {}: step {} of episode {} after step {} of episode \
                              {}; the open episode was closed as truncated",
                             key.0,
@@ -671,21 +664,17 @@ impl Table {
                             header.episode,
                             open.last_index,
                             open.episode
-                        ),
-                    });
-                }
-                None => {
-                    let reason = order(header);
-                    state.counters.rejected[reason.stat_slot()] += 1;
-                    return Err(InsertError::Rejected {
-                        reason,
-                        detail: format!(
-                            "actor {} slot {}: step {} of episode {} without an open episode \
-                             (its FIRST step is missing)",
-                            key.0, key.1, header.step_index, header.episode
-                        ),
-                    });
-                }
+                        )
+                    }
+                    None => format!(
+                        "actor {} slot {}: step {} of episode {} without an open episode \
+                         (its FIRST step is missing)",
+                        key.0, key.1, header.step_index, header.episode
+                    ),
+                };
+                drop(state);
+                self.notify();
+                return Err(InsertError::Rejected { reason, detail });
             }
         };
         let id = state.next_id;

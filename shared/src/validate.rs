@@ -3,8 +3,9 @@
 //! failure is a typed [`Rejection`] that callers count per reason ([`RejectionCounts`]).
 //!
 //! - [`check_step`]: one step (header + payload) against the run's [`EnvSpec`].
-//! - [`EpisodeTracker`]: the order of steps per (actor, env slot): an episode starts with
-//!   a FIRST step, step indices increase by one, nothing arrives after its end.
+//! - [`episode_order`], the one episode-order rule, and [`EpisodeTracker`] that applies it
+//!   per (actor, env slot): an episode starts with a FIRST step, step indices increase by
+//!   one, nothing arrives after its end.
 //! - [`check_sample_request`]: a learner's request against the server's limits.
 //! - [`check_weights_header`]: a weight broadcast against the expected layout.
 
@@ -254,15 +255,16 @@ fn check_flags(header: &StepHeader) -> Result<(), Rejection> {
     Ok(())
 }
 
-/// Where one (actor, env slot) stream stands.
+/// The open episode of one (actor, env slot) stream, as far as the order rule needs it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct StreamPosition {
-    episode: u64,
-    step_index: u32,
-    ended: bool,
+pub struct OpenStream {
+    /// The episode's number.
+    pub episode: u64,
+    /// Step index of its last step so far.
+    pub last_index: u32,
 }
 
-/// What [`EpisodeTracker::accept`] says of a valid step.
+/// What [`episode_order`] says of a valid step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StreamEvent {
     /// The step continues (or ends) the open episode.
@@ -275,10 +277,39 @@ pub enum StreamEvent {
     },
 }
 
-/// Checks the order of steps per (actor, env slot).
+/// The one episode-order rule, applied by the replay table and by [`EpisodeTracker`]: a
+/// FIRST step always starts a new episode (an actor that restarts numbers its episodes
+/// from 0 again), closing the stream's open one as truncated; any other step must continue
+/// the stream's open episode at the next step index. A refused step also ends the open
+/// episode (as truncated: its continuity is broken), so nothing more joins it.
+pub fn episode_order(
+    open: Option<OpenStream>,
+    header: &StepHeader,
+) -> Result<StreamEvent, Rejection> {
+    if header.has(step_flags::FIRST) {
+        return Ok(StreamEvent::Starts {
+            truncated_previous: open.is_some(),
+        });
+    }
+    match open {
+        Some(open)
+            if open.episode == header.episode
+                && header.step_index == open.last_index.wrapping_add(1) =>
+        {
+            Ok(StreamEvent::Continues)
+        }
+        _ => Err(Rejection::EpisodeOrder {
+            episode: header.episode,
+            step_index: header.step_index,
+        }),
+    }
+}
+
+/// Follows the order of steps per (actor, env slot) by [`episode_order`], keeping the
+/// open episode of each stream.
 #[derive(Debug, Clone, Default)]
 pub struct EpisodeTracker {
-    streams: HashMap<(u32, u32), StreamPosition>,
+    streams: HashMap<(u32, u32), OpenStream>,
 }
 
 impl EpisodeTracker {
@@ -287,48 +318,33 @@ impl EpisodeTracker {
         Self::default()
     }
 
-    /// Accepts the step if it follows its stream's last one, and records it.
+    /// Accepts the step if it follows its stream's last one, and records it; a refused
+    /// step ends the stream's open episode.
     pub fn accept(&mut self, header: &StepHeader) -> Result<StreamEvent, Rejection> {
         let key = (header.actor, header.env_slot);
-        let out_of_order = Rejection::EpisodeOrder {
-            episode: header.episode,
-            step_index: header.step_index,
-        };
+        let verdict = episode_order(self.streams.get(&key).copied(), header);
         let ended = header.has(step_flags::TERMINAL) || header.has(step_flags::TRUNCATED);
-        let next = StreamPosition {
-            episode: header.episode,
-            step_index: header.step_index,
-            ended,
-        };
-        let event = match (self.streams.get(&key), header.has(step_flags::FIRST)) {
-            (None, true) => StreamEvent::Starts {
-                truncated_previous: false,
-            },
-            (Some(last), true) if header.episode > last.episode => StreamEvent::Starts {
-                truncated_previous: !last.ended,
-            },
-            (Some(last), false)
-                if !last.ended
-                    && header.episode == last.episode
-                    && header.step_index == last.step_index + 1 =>
-            {
-                StreamEvent::Continues
-            }
-            _ => return Err(out_of_order),
-        };
-        self.streams.insert(key, next);
-        Ok(event)
+        if verdict.is_err() || ended {
+            self.streams.remove(&key);
+        } else {
+            self.streams.insert(
+                key,
+                OpenStream {
+                    episode: header.episode,
+                    last_index: header.step_index,
+                },
+            );
+        }
+        verdict
     }
 
     /// Forgets every stream of an actor (it died): returns the slots whose episode was
     /// still open, which the caller closes as truncated.
     pub fn close_actor(&mut self, actor: u32) -> Vec<u32> {
         let mut open = Vec::new();
-        self.streams.retain(|&(a, slot), position| {
+        self.streams.retain(|&(a, slot), _| {
             if a == actor {
-                if !position.ended {
-                    open.push(slot);
-                }
+                open.push(slot);
                 false
             } else {
                 true
@@ -662,18 +678,18 @@ mod tests {
             tracker.accept(&step(0, 0, 1, 0)),
             Ok(StreamEvent::Continues)
         );
-        // A gap, a repeat and a step without a FIRST are refused.
-        assert!(tracker.accept(&step(0, 0, 3, 0)).is_err());
-        assert!(tracker.accept(&step(0, 0, 1, 0)).is_err());
-        assert!(tracker.accept(&step(1, 0, 5, 0)).is_err());
         assert_eq!(
             tracker.accept(&step(0, 0, 2, step_flags::TERMINAL)),
             Ok(StreamEvent::Continues)
         );
-        // Nothing after the end of an episode.
+        // Nothing after the end of an episode; a step without a FIRST is refused.
         assert!(tracker.accept(&step(0, 0, 3, 0)).is_err());
-        // An older episode cannot restart.
-        assert!(tracker.accept(&step(0, 0, 0, step_flags::FIRST)).is_err());
+        assert!(tracker.accept(&step(1, 0, 5, 0)).is_err());
+        // A restarted actor numbers its episodes from 0 again: a FIRST always starts one.
+        assert_eq!(tracker.accept(&step(0, 0, 0, step_flags::FIRST)), Ok(first));
+        // A gap is refused and ends the open episode, so a repeat or the next index is too.
+        assert!(tracker.accept(&step(0, 0, 2, 0)).is_err());
+        assert!(tracker.accept(&step(0, 0, 1, 0)).is_err());
         assert_eq!(tracker.accept(&step(0, 1, 0, step_flags::FIRST)), Ok(first));
         // A new episode while one is open: the open one is reported truncated.
         assert_eq!(
@@ -1128,24 +1144,34 @@ mod tests {
                 )
             ) {
                 let mut tracker = EpisodeTracker::new();
+                // The last accepted step of each actor's open episode (None: no open one).
                 let mut last: HashMap<u32, StepHeader> = HashMap::new();
                 for (actor, episode, step_index, flags) in steps {
                     let header = StepHeader { actor, episode, step_index, flags, ..StepHeader::versioned() };
-                    let Ok(event) = tracker.accept(&header) else { continue };
-                    let previous = last.get(&actor);
-                    if header.has(step_flags::FIRST) {
-                        prop_assert!(previous.is_none_or(|p| episode > p.episode));
-                        let open = previous.is_some_and(|p| {
-                            !p.has(step_flags::TERMINAL) && !p.has(step_flags::TRUNCATED)
-                        });
-                        prop_assert_eq!(event, StreamEvent::Starts { truncated_previous: open });
-                    } else {
-                        let p = previous.ok_or_else(|| TestCaseError::fail("continued a stream that never started"))?;
-                        prop_assert!(!p.has(step_flags::TERMINAL) && !p.has(step_flags::TRUNCATED));
-                        prop_assert_eq!((p.episode, p.step_index + 1), (episode, step_index));
-                        prop_assert_eq!(event, StreamEvent::Continues);
+                    let verdict = tracker.accept(&header);
+                    let previous = last.get(&actor).copied();
+                    let ends = header.has(step_flags::TERMINAL) || header.has(step_flags::TRUNCATED);
+                    match verdict {
+                        Ok(event) if header.has(step_flags::FIRST) => {
+                            prop_assert_eq!(event, StreamEvent::Starts { truncated_previous: previous.is_some() });
+                        }
+                        Ok(event) => {
+                            let p = previous.ok_or_else(|| TestCaseError::fail("continued a stream without an open episode"))?;
+                            prop_assert_eq!((p.episode, p.step_index + 1), (episode, step_index));
+                            prop_assert_eq!(event, StreamEvent::Continues);
+                        }
+                        Err(_) => {
+                            prop_assert!(!header.has(step_flags::FIRST), "a FIRST is never refused");
+                            prop_assert!(previous.is_none_or(|p| (p.episode, p.step_index + 1) != (episode, step_index)));
+                            last.remove(&actor);
+                            continue;
+                        }
                     }
-                    last.insert(actor, header);
+                    if ends {
+                        last.remove(&actor);
+                    } else {
+                        last.insert(actor, header);
+                    }
                 }
             }
 
