@@ -398,7 +398,7 @@ impl Checkpointer {
             ] {
                 w.u64(v)?;
             }
-            for v in c.rejected {
+            for v in c.rejected.by_reason {
                 w.u64(v)?;
             }
             w.f64(snap.max_priority)?;
@@ -783,7 +783,7 @@ fn load(
         ] {
             *v = r.u64()?;
         }
-        for v in c.rejected.iter_mut() {
+        for v in c.rejected.by_reason.iter_mut() {
             *v = r.u64()?;
         }
         let max = r.f64()?;

@@ -32,8 +32,8 @@ use mmrl_shared::wire::{
 };
 
 use mmrl_shared::validate::{
-    OpenStream, REJECTION_KINDS, Rejection, RequestLimits, StreamEvent, check_sample_request,
-    check_step, episode_order,
+    OpenStream, REJECTION_KINDS, Rejection, RejectionCounts, RequestLimits, StreamEvent,
+    check_sample_request, check_step, episode_order,
 };
 
 use std::mem::MaybeUninit;
@@ -287,7 +287,7 @@ pub(crate) struct Counters {
     pub insert_timeouts: u64,
     pub sample_timeouts: u64,
     pub episodes_truncated: u64,
-    pub rejected: [u64; 16],
+    pub rejected: RejectionCounts,
 }
 
 /// Everything behind the table lock.
@@ -514,7 +514,7 @@ impl Table {
     }
 
     fn count_reject(&self, reason: Reason) {
-        self.lock().counters.rejected[reason.stat_slot()] += 1;
+        self.lock().counters.rejected.count_slot(reason.stat_slot());
     }
 
     /// Stores one step from the wire. Waits (up to the limiter's `insert_timeout_ms`) while
@@ -651,7 +651,7 @@ impl Table {
             Ok(StreamEvent::Continues) => open.map_or(NONE, |open| open.last_id),
             Err(rejection) => {
                 let reason = Reason::Invalid(rejection);
-                state.counters.rejected[reason.stat_slot()] += 1;
+                state.counters.rejected.count_slot(reason.stat_slot());
                 let detail = match state.episodes.remove(&key) {
                     Some(open) => {
                         self.truncate_open(&mut state, open);
@@ -848,7 +848,10 @@ impl Table {
         let mut applied = 0;
         for &(key, priority) in updates {
             if !(priority.is_finite() && priority >= 0.0) {
-                state.counters.rejected[Reason::BadPriority.stat_slot()] += 1;
+                state
+                    .counters
+                    .rejected
+                    .count_slot(Reason::BadPriority.stat_slot());
                 return Err(SampleError::Rejected {
                     reason: Reason::BadPriority,
                     detail: format!("priority {priority} for key {key}"),
@@ -1438,8 +1441,8 @@ impl Table {
             samples: c.items_sampled,
             insert_waits: c.insert_waits,
             sample_waits: c.sample_waits,
-            rejected: c.rejected.iter().sum(),
-            rejected_by_reason: c.rejected,
+            rejected: c.rejected.total(),
+            rejected_by_reason: c.rejected.by_reason,
             pending_requests: 0,
             stale_dropped: 0,
         }

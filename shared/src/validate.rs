@@ -12,8 +12,8 @@
 use std::collections::HashMap;
 
 use crate::wire::{
-    EnvSpec, SCHEMA_VERSION, SampleRequest, StepHeader, StepLayout, WeightsHeader, sample_kind,
-    step_flags,
+    EnvSpec, REJECTION_SLOTS, SCHEMA_VERSION, SampleRequest, StepHeader, StepLayout, WeightsHeader,
+    sample_kind, step_flags,
 };
 
 /// Why a message from shared memory was refused. `code()` indexes
@@ -156,17 +156,30 @@ impl Rejection {
     }
 }
 
-/// Rejections counted per reason.
+/// Rejections counted per reason: the one counter of the validation and the replay table
+/// (the slots its `ReplayStats::rejected_by_reason` carries).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct RejectionCounts {
-    /// Count per [`Rejection::code`].
-    pub by_reason: [u64; REJECTION_KINDS],
+    /// Count per slot: a [`Rejection::code`], then (from [`REJECTION_KINDS`] on) the
+    /// replay table's own refusals.
+    pub by_reason: [u64; REJECTION_SLOTS],
 }
+
+const _: () = assert!(
+    REJECTION_KINDS < REJECTION_SLOTS,
+    "room for the table's refusals"
+);
 
 impl RejectionCounts {
     /// Counts one rejection.
     pub fn count(&mut self, rejection: &Rejection) {
         self.by_reason[rejection.code()] += 1;
+    }
+
+    /// Counts one rejection by slot (the replay table's own refusals have slots of their
+    /// own after the [`Rejection`] codes); a slot past the end counts in the last one.
+    pub fn count_slot(&mut self, slot: usize) {
+        self.by_reason[slot.min(REJECTION_SLOTS - 1)] += 1;
     }
 
     /// All rejections.

@@ -693,6 +693,10 @@ pub struct EpisodeStats {
     pub reserved: [u8; 5],
 }
 
+/// Slots of a rejection count (`ReplayStats::rejected_by_reason`): one per
+/// [`crate::validate::Rejection`] code, then the replay table's own refusals.
+pub const REJECTION_SLOTS: usize = 16;
+
 /// Replay-server telemetry, published beside the episodes.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
 #[type_name("mmrl.ReplayStats.v2")]
@@ -716,8 +720,9 @@ pub struct ReplayStats {
     pub sample_waits: u64,
     /// Steps rejected by validation, all reasons.
     pub rejected: u64,
-    /// Rejections per [`crate::validate::Rejection::code`].
-    pub rejected_by_reason: [u64; 16],
+    /// Rejections per slot of [`crate::validate::RejectionCounts`] (a
+    /// [`crate::validate::Rejection::code`], then the table's own refusals).
+    pub rejected_by_reason: [u64; REJECTION_SLOTS],
     /// Sample requests the server holds now (waiting for the limiter or queued).
     pub pending_requests: u64,
     /// Steps dropped because they came from a replaced publisher of their actor (a killed
