@@ -26,11 +26,13 @@ use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::intake::Incarnations;
 use mmrl_replay::journal::{self, AfterReplay, Journal};
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
-use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED};
+use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED, Service, StepSubscriber};
 use mmrl_shared::signals;
 use mmrl_shared::spec_file::SpecFile;
 use mmrl_shared::validate::Rejection;
-use mmrl_shared::wire::{EnvSpec, ReplayStats, SampleRequest, batch_status, control_event};
+use mmrl_shared::wire::{
+    BatchHeader, EnvSpec, ReplayStats, SampleRequest, StepHeader, batch_status, control_event,
+};
 
 /// Command line.
 #[derive(Debug, Parser)]
@@ -377,65 +379,136 @@ fn close_dead_actors(ipc: &RunIpc, table: &Table) -> Vec<u32> {
     gone
 }
 
+/// The iceoryx2 types of the server's ports.
+type StepSample = iceoryx2::sample::Sample<Service, [u8], StepHeader>;
+type SampleServer = iceoryx2::port::server::Server<Service, SampleRequest, (), [u8], BatchHeader>;
+type ActiveRequest =
+    iceoryx2::active_request::ActiveRequest<Service, SampleRequest, (), [u8], BatchHeader>;
+type StatsPublisher = iceoryx2::port::publisher::Publisher<Service, ReplayStats, ()>;
+type ControlListener = iceoryx2::port::listener::Listener<Service>;
+
 /// A request held until the limiter lets it through or its deadline passes.
-struct Pending<R> {
-    active: R,
+struct Pending {
+    active: ActiveRequest,
     request: SampleRequest,
     deadline: Instant,
 }
 
-/// The IPC loop (the transport wiring): drains steps, serves requests, publishes stats.
-fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> anyhow::Result<()> {
-    let run_id = cli.run_id.as_deref().context("no --run-id")?;
-    let limits = RunLimits {
-        actors: cli.actors,
-        evaluators: cli.evaluators,
-    };
-    let ipc = RunIpc::join(run_id, "replay", limits).context("joining the run")?;
-    let steps = ipc.steps(spec).context("opening the steps service")?;
-    let subscriber = steps
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("steps subscriber: {e:?}"))?;
-    let sample = ipc.sample(spec).context("opening the sample service")?;
-    let server = sample
-        .server_builder()
-        .initial_max_slice_len(HEADER_BYTES)
-        .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
-        .create()
-        .map_err(|e| anyhow::anyhow!("sample server: {e:?}"))?;
-    let stats_service = ipc.replay_stats().context("opening replay_stats")?;
-    let stats_publisher = stats_service
-        .publisher_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
-    let control = ipc.control().context("opening control")?;
-    let listener = control
-        .listener_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
-    tracing::info!(run_id = %run_id, "replay server serving");
+/// The replay server's side of the run's services, a method per service: steps in, sample
+/// requests answered, dead actors' episodes closed, stats out, control heard.
+struct ReplayServer<'a> {
+    spec: &'a EnvSpec,
+    table: &'a Table,
+    ipc: RunIpc,
+    steps: StepSubscriber,
+    sample: SampleServer,
+    stats: StatsPublisher,
+    control: ControlListener,
+    /// Received steps not yet inserted (borrowed, no copy), taken round-robin by actor.
+    intake: Intake<StepSample>,
+    incarnations: Incarnations<iceoryx2::identifiers::UniquePublisherId>,
+    stale_dropped: u64,
+    /// The limiter holds the intake back.
+    held: bool,
+    pending: Vec<Pending>,
+    max_pending: usize,
+    workers: usize,
+    stats_period: Duration,
+    last_stats: (Instant, ReplayStats),
+    last_liveness: Instant,
+}
 
-    let workers = config.worker_count();
-    let stats_period = Duration::from_secs_f64(config.stats_period_s.max(0.1));
-    let mut last_stats = (Instant::now(), table.stats());
-    let mut last_liveness = Instant::now();
-    // Received steps not yet inserted (borrowed, no copy), and whether the limiter is
-    // holding the intake back.
-    let mut intake = Intake::new(STEPS_MAX_BORROWED * limits.step_publishers());
-    let mut incarnations = Incarnations::default();
-    let mut stale_dropped = 0u64;
-    let mut held = false;
-    let mut pending: Vec<Pending<_>> = Vec::new();
-    let max_pending = config.prefetch.max(1) * 4;
-    let mut idle = Duration::from_micros(20);
-    loop {
+impl<'a> ReplayServer<'a> {
+    /// Joins the run and opens the server's ports.
+    fn open(
+        cli: &Cli,
+        spec: &'a EnvSpec,
+        config: &ReplayConfig,
+        table: &'a Table,
+    ) -> anyhow::Result<Self> {
+        let run_id = cli.run_id.as_deref().context("no --run-id")?;
+        let limits = RunLimits {
+            actors: cli.actors,
+            evaluators: cli.evaluators,
+        };
+        let ipc = RunIpc::join(run_id, "replay", limits).context("joining the run")?;
+        let steps = ipc
+            .steps(spec)
+            .context("opening the steps service")?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("steps subscriber: {e:?}"))?;
+        let sample = ipc
+            .sample(spec)
+            .context("opening the sample service")?
+            .server_builder()
+            .initial_max_slice_len(HEADER_BYTES)
+            .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| anyhow::anyhow!("sample server: {e:?}"))?;
+        let stats = ipc
+            .replay_stats()
+            .context("opening replay_stats")?
+            .publisher_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
+        let control = ipc
+            .control()
+            .context("opening control")?
+            .listener_builder()
+            .create()
+            .map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
+        tracing::info!(run_id = %run_id, "replay server serving");
+        Ok(ReplayServer {
+            spec,
+            table,
+            ipc,
+            steps,
+            sample,
+            stats,
+            control,
+            intake: Intake::new(STEPS_MAX_BORROWED * limits.step_publishers()),
+            incarnations: Incarnations::default(),
+            stale_dropped: 0,
+            held: false,
+            pending: Vec::new(),
+            max_pending: config.prefetch.max(1) * 4,
+            workers: config.worker_count(),
+            stats_period: Duration::from_secs_f64(config.stats_period_s.max(0.1)),
+            last_stats: (Instant::now(), table.stats()),
+            last_liveness: Instant::now(),
+        })
+    }
+
+    /// Serves until a signal or the control SHUTDOWN event; idle, it backs off from 20 µs
+    /// to 1 ms, so that a server with nothing to do leaves the cores to the actors and the
+    /// learner (any work resets it).
+    fn run(mut self) -> anyhow::Result<()> {
+        let mut idle = Duration::from_micros(20);
+        while !self.stop_requested()? {
+            let mut progressed = self.take_steps()?;
+            progressed |= self.take_requests()?;
+            progressed |= self.answer_requests()?;
+            self.close_dead_actors();
+            self.publish_stats();
+            if progressed {
+                idle = Duration::from_micros(20);
+            } else {
+                std::thread::sleep(idle);
+                idle = (idle * 2).min(Duration::from_millis(1));
+            }
+        }
+        Ok(())
+    }
+
+    /// A termination signal or the control service's SHUTDOWN event.
+    fn stop_requested(&self) -> anyhow::Result<bool> {
         if signals::terminated() {
             tracing::info!("terminating on signal");
-            break;
+            return Ok(true);
         }
         let mut shutdown = false;
-        listener
+        self.control
             .try_wait(|activation| {
                 if activation.id.as_value() == control_event::SHUTDOWN {
                     shutdown = true;
@@ -444,66 +517,94 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             .map_err(|e| anyhow::anyhow!("control: {e:?}"))?;
         if shutdown {
             tracing::info!("shutdown event");
-            break;
         }
-        let mut progressed = false;
+        Ok(shutdown)
+    }
 
-        // Steps: receive into the intake (every actor with data gets steps in: a
-        // connection at its borrow limit is skipped), then insert from the actors in turn
-        // until the limiter holds one back (it is kept, first in its actor's turn, and the
-        // actors feel backpressure).
+    /// Steps: receive into the intake (every actor with data gets steps in: a connection
+    /// at its borrow limit is skipped), then insert from the actors in turn until the
+    /// limiter holds one back (it is kept, first in its actor's turn, and the actors feel
+    /// backpressure). True when a step was stored or dropped.
+    fn take_steps(&mut self) -> anyhow::Result<bool> {
+        let mut progressed = false;
         for _ in 0..512 {
-            while intake.has_room() {
-                match subscriber.receive() {
+            while self.intake.has_room() {
+                match self.steps.receive() {
                     Ok(Some(step)) => {
                         let actor = step.user_header().actor;
-                        intake.push(actor, step);
+                        self.intake.push(actor, step);
                     }
                     Ok(None) | Err(ReceiveError::ExceedsMaxBorrows) => break,
                     Err(e) => bail!("steps: {e:?}"),
                 }
             }
-            let Some((actor, step)) = intake.pop() else {
+            let Some((actor, step)) = self.intake.pop() else {
                 break;
             };
-            if !incarnations.admit(actor, step.header().publisher_id()) {
-                if stale_dropped == 0 || stale_dropped.is_power_of_two() {
+            if !self.incarnations.admit(actor, step.header().publisher_id()) {
+                if self.stale_dropped == 0 || self.stale_dropped.is_power_of_two() {
                     tracing::warn!(
                         actor,
-                        dropped = stale_dropped + 1,
+                        dropped = self.stale_dropped + 1,
                         "replay/dropped_stale: a step still queued by a dead or replaced publisher \
                          of this actor (it restarted); dropped"
                     );
                 }
-                stale_dropped += 1;
+                self.stale_dropped += 1;
                 progressed = true;
                 continue;
             }
-            match table.insert_with_timeout(step.user_header(), step.payload(), Duration::ZERO) {
+            match self
+                .table
+                .insert_with_timeout(step.user_header(), step.payload(), Duration::ZERO)
+            {
                 Ok(_) => {
                     progressed = true;
-                    held = false;
+                    self.held = false;
                 }
                 Err(InsertError::WouldWait { .. }) => {
-                    if !held {
-                        table.note_wait(true, false);
+                    if !self.held {
+                        self.table.note_wait(true, false);
                     }
-                    held = true;
-                    intake.unpop(actor, step);
+                    self.held = true;
+                    self.intake.unpop(actor, step);
                     break;
                 }
                 Err(InsertError::Rejected { reason, detail }) => {
                     progressed = true;
-                    held = false;
+                    self.held = false;
                     tracing::debug!(reason = reason.name(), %detail, "step dropped");
                 }
                 Err(err) => bail!("insert: {err}"),
             }
         }
+        Ok(progressed)
+    }
 
-        // Requests: take new ones, serve those the limiter admits, time out the rest.
-        while pending.len() < max_pending {
-            let Some(active) = server
+    /// Sends a header-only answer (a refusal or a timeout).
+    fn answer_empty(
+        &self,
+        active: &ActiveRequest,
+        status: u32,
+        detail: u32,
+        request_id: u64,
+    ) -> anyhow::Result<()> {
+        let header = empty_header(status, detail, request_id, self.spec.layout_hash);
+        let mut response = active
+            .loan_slice(HEADER_BYTES)
+            .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+        encode_header(&header, response.payload_mut());
+        *response.user_header_mut() = header;
+        response.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))
+    }
+
+    /// Requests: take new ones (a bad one is refused at once) and hold them. True when one
+    /// was refused.
+    fn take_requests(&mut self) -> anyhow::Result<bool> {
+        let mut progressed = false;
+        while self.pending.len() < self.max_pending {
+            let Some(active) = self
+                .sample
                 .receive()
                 .map_err(|e| anyhow::anyhow!("sample: {e:?}"))?
             else {
@@ -511,73 +612,62 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
             };
             let request = *active.payload();
             let deadline = Instant::now() + Duration::from_millis(u64::from(request.timeout_ms));
-            if let Err(SampleError::Rejected { reason, detail }) = table.response_bytes(&request) {
+            if let Err(SampleError::Rejected { reason, detail }) =
+                self.table.response_bytes(&request)
+            {
                 tracing::warn!(reason = reason.name(), %detail, "sample request rejected");
-                let mut response = active
-                    .loan_slice(HEADER_BYTES)
-                    .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
-                let header = empty_header(
+                self.answer_empty(
+                    &active,
                     batch_status::REJECTED,
                     reason.code(),
                     request.request_id,
-                    spec.layout_hash,
-                );
-                encode_header(&header, response.payload_mut());
-                *response.user_header_mut() = header;
-                response
-                    .send()
-                    .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+                )?;
                 progressed = true;
                 continue;
             }
-            if !table.ready_to_sample(request.batch) {
-                table.note_wait(false, false);
+            if !self.table.ready_to_sample(request.batch) {
+                self.table.note_wait(false, false);
             }
-            pending.push(Pending {
+            self.pending.push(Pending {
                 active,
                 request,
                 deadline,
             });
         }
+        Ok(progressed)
+    }
+
+    /// Serves the held requests the limiter admits, straight into the response memory,
+    /// and times out the rest at their deadlines. True when one was answered.
+    fn answer_requests(&mut self) -> anyhow::Result<bool> {
+        let mut progressed = false;
         let mut index = 0;
-        while index < pending.len() {
-            let item = &pending[index];
-            let now = Instant::now();
-            let ready = table.ready_to_sample(item.request.batch);
-            if !ready && now < item.deadline {
+        while index < self.pending.len() {
+            let item = &self.pending[index];
+            let ready = self.table.ready_to_sample(item.request.batch);
+            if !ready && Instant::now() < item.deadline {
                 index += 1;
                 continue;
             }
-            let item = pending.remove(index);
+            let item = self.pending.remove(index);
             progressed = true;
             let mut request = item.request;
             request.timeout_ms = 0;
             if !ready {
-                table.note_wait(false, true);
-                let header = empty_header(
-                    batch_status::TIMEOUT,
-                    0,
-                    request.request_id,
-                    spec.layout_hash,
-                );
-                let mut response = item
-                    .active
-                    .loan_slice(HEADER_BYTES)
-                    .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
-                encode_header(&header, response.payload_mut());
-                *response.user_header_mut() = header;
-                response
-                    .send()
-                    .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+                self.table.note_wait(false, true);
+                self.answer_empty(&item.active, batch_status::TIMEOUT, 0, request.request_id)?;
                 continue;
             }
-            let bytes = table.response_bytes(&request).unwrap_or(HEADER_BYTES);
+            let bytes = self.table.response_bytes(&request).unwrap_or(HEADER_BYTES);
             let mut response = item
                 .active
                 .loan_slice_uninit(bytes)
                 .map_err(|e| anyhow::anyhow!("loan {bytes} bytes: {e:?}"))?;
             // Straight into the response memory, no zeroing pass first.
-            if let Err(err) = table.sample_into_uninit(&request, response.payload_mut(), workers) {
+            if let Err(err) =
+                self.table
+                    .sample_into_uninit(&request, response.payload_mut(), self.workers)
+            {
                 tracing::debug!(%err, "sample not served");
             }
             // SAFETY: `sample_into_uninit` initializes every byte of the slice it is given.
@@ -588,58 +678,63 @@ fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> any
                 .send()
                 .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
         }
+        Ok(progressed)
+    }
 
-        // Dead actors: their open episodes end as truncated.
-        if last_liveness.elapsed() >= Duration::from_secs(1) {
-            last_liveness = Instant::now();
-            for actor in close_dead_actors(&ipc, table) {
-                incarnations.retire(actor);
-            }
+    /// Once a second: the open episodes of actors whose process is gone end as truncated,
+    /// and what their publishers still have queued is stale.
+    fn close_dead_actors(&mut self) {
+        if self.last_liveness.elapsed() < Duration::from_secs(1) {
+            return;
         }
-
-        // Stats.
-        if last_stats.0.elapsed() >= stats_period {
-            let stats = ReplayStats {
-                pending_requests: pending.len() as u64,
-                stale_dropped,
-                ..table.stats()
-            };
-            let seconds = last_stats.0.elapsed().as_secs_f64();
-            let _ = stats_publisher.send_copy(stats);
-            let dropped: Vec<String> = (0..stats.rejected_by_reason.len())
-                .filter(|&code| stats.rejected_by_reason[code] > 0)
-                .map(|code| {
-                    format!(
-                        "{}={}",
-                        Rejection::name_of(code),
-                        stats.rejected_by_reason[code]
-                    )
-                })
-                .collect();
-            tracing::info!(
-                size = stats.size,
-                mb = stats.bytes as f64 / 1e6,
-                inserts = stats.inserts,
-                inserts_per_s = (stats.inserts - last_stats.1.inserts) as f64 / seconds,
-                samples_per_s = (stats.samples - last_stats.1.samples) as f64 / seconds,
-                insert_waits = stats.insert_waits,
-                sample_waits = stats.sample_waits,
-                rejected = stats.rejected,
-                dropped = %dropped.join(" "),
-                "replay stats"
-            );
-            last_stats = (Instant::now(), stats);
-        }
-        // Idle: back off from 20 µs to 1 ms, so that a server with nothing to do leaves
-        // the cores to the actors and the learner; any work resets it.
-        if progressed {
-            idle = Duration::from_micros(20);
-        } else {
-            std::thread::sleep(idle);
-            idle = (idle * 2).min(Duration::from_millis(1));
+        self.last_liveness = Instant::now();
+        for actor in close_dead_actors(&self.ipc, self.table) {
+            self.incarnations.retire(actor);
         }
     }
-    Ok(())
+
+    /// Every `stats_period`: the table's stats on `replay_stats` and in the log.
+    fn publish_stats(&mut self) {
+        if self.last_stats.0.elapsed() < self.stats_period {
+            return;
+        }
+        let stats = ReplayStats {
+            pending_requests: self.pending.len() as u64,
+            stale_dropped: self.stale_dropped,
+            ..self.table.stats()
+        };
+        let (then, before) = self.last_stats;
+        let seconds = then.elapsed().as_secs_f64();
+        let _ = self.stats.send_copy(stats);
+        let dropped: Vec<String> = (0..stats.rejected_by_reason.len())
+            .filter(|&code| stats.rejected_by_reason[code] > 0)
+            .map(|code| {
+                format!(
+                    "{}={}",
+                    Rejection::name_of(code),
+                    stats.rejected_by_reason[code]
+                )
+            })
+            .collect();
+        tracing::info!(
+            size = stats.size,
+            mb = stats.bytes as f64 / 1e6,
+            inserts = stats.inserts,
+            inserts_per_s = (stats.inserts - before.inserts) as f64 / seconds,
+            samples_per_s = (stats.samples - before.samples) as f64 / seconds,
+            insert_waits = stats.insert_waits,
+            sample_waits = stats.sample_waits,
+            rejected = stats.rejected,
+            dropped = %dropped.join(" "),
+            "replay stats"
+        );
+        self.last_stats = (Instant::now(), stats);
+    }
+}
+
+/// The IPC loop (the transport wiring): drains steps, serves requests, publishes stats.
+fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> anyhow::Result<()> {
+    ReplayServer::open(cli, spec, config, table)?.run()
 }
 
 #[cfg(test)]

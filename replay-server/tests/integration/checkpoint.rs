@@ -207,6 +207,12 @@ fn checkpoints_under_concurrent_inserts_and_samples() {
             infos.push(info);
         }
     }
+    // The inserter goes on past the last cut (on a loaded host it may need a moment).
+    let last_cut = infos.last().map_or(0, |info| info.cut);
+    let waited = std::time::Instant::now();
+    while table.next_id() <= last_cut && waited.elapsed() < std::time::Duration::from_secs(30) {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
     stop.store(true, Ordering::Relaxed);
     inserter.join().unwrap();
     let served = sampler.join().unwrap();
