@@ -422,7 +422,7 @@ pub fn replay(
             }
         }
     }
-    if info.steps > 0 || info.truncations > 0 {
+    if !files.is_empty() {
         tracing::info!(
             steps = info.steps,
             truncations = info.truncations,

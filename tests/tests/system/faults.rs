@@ -517,7 +517,8 @@ fn a_killed_replay_server_restores_its_checkpoint_and_everyone_reconnects() {
     wait_for("the restore", Duration::from_secs(90), || {
         run.log("replay").contains("restored replay checkpoint")
     });
-    // The steps stored after that checkpoint come back from the insert journal.
+    // The steps stored after that checkpoint (if any arrived before the kill) come back
+    // from the insert journal, read after it.
     wait_for("the journal's replay", Duration::from_secs(30), || {
         run.log("replay").contains("replayed the replay journal")
     });
