@@ -725,6 +725,27 @@ impl ActorIdentity {
     }
 }
 
+/// Seconds since this process started (`/proc/self/stat` start time against
+/// `/proc/uptime`, 10 ms resolution): what the start-up took, dynamic loading included.
+fn process_age_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Field 22 (starttime, clock ticks since boot); fields after the command's last ')'.
+    let start_ticks: f64 = stat[stat.rfind(')')? + 1..]
+        .split_whitespace()
+        .nth(19)?
+        .parse()
+        .ok()?;
+    let uptime: f64 = std::fs::read_to_string("/proc/uptime")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()?;
+    // SAFETY: sysconf reads a constant of the system; no memory is passed.
+    let ticks_per_s = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    (ticks_per_s > 0.0).then(|| (uptime - start_ticks / ticks_per_s).max(0.0))
+}
+
 /// Whether the process was told to stop (SIGTERM/SIGINT or the control SHUTDOWN event).
 pub type StopFlag = std::sync::Arc<std::sync::atomic::AtomicBool>;
 
@@ -795,11 +816,13 @@ pub fn run(
             .receive()
             .map_err(|e| ProcessError::Transport(format!("weights: {e:?}")))?
         {
+            let first = policy.version == 0;
             if policy.maybe_load(sample.user_header(), sample.payload(), spec.layout_hash)? {
                 reported_steps.set(reported_steps.get().max(sample.user_header().env_steps));
                 tracing::info!(
                     version = policy.version,
                     run_env_steps = sample.user_header().env_steps,
+                    since_start_s = first.then(process_age_s).flatten(),
                     "loaded policy weights"
                 );
             }
@@ -906,6 +929,12 @@ pub fn run(
     for (index, slot) in slots.iter().enumerate() {
         send(&publisher, index, slot, policy.version)?;
     }
+    // How long this start took (a restart's recovery, split in the soak's report).
+    tracing::info!(
+        since_start_s = process_age_s(),
+        policy_version = policy.version,
+        "actor/first_step: stepping and publishing"
+    );
     let mut agent_steps = 0u64;
     let mut run_steps = RunSteps::new(who.limits.actors);
     let mut exploring = true;
@@ -1540,6 +1569,17 @@ hidden_dim = 8
         assert_ne!(a, episode_seed(1, 0, 1, 0));
         assert_ne!(a, episode_seed(1, 0, 0, 1));
         assert!(a <= u64::from(u32::MAX));
+    }
+
+    #[test]
+    fn the_process_age_is_measured_from_its_start() {
+        let age = process_age_s().expect("/proc is readable");
+        let busy = std::time::Instant::now();
+        while busy.elapsed() < Duration::from_millis(50) {}
+        let later = process_age_s().expect("/proc is readable");
+        // The test binary has run for at least as long as this test; ticks are 10 ms.
+        assert!(age >= 0.0 && later >= age + 0.03, "{age} then {later}");
+        assert!(later < 24.0 * 3600.0, "{later} s");
     }
 
     #[test]

@@ -11,9 +11,10 @@ its processes and files:
   learner_torn     bytes flipped in the learner's latest checkpoint, then SIGKILL of the
                    learner (the resume must refuse it and use the previous one)
 
-Recovery time (from the injection): actor = until the restarted actor's first
-`actor/env_steps_per_s` report (it is stepping and publishing; the report comes every 10 s,
-so this is an upper bound); learner = until the replay serves
+Recovery time (from the injection): actor = until the restarted actor's first published
+step (its `actor/first_step` log line), split into the launcher's part (exit or hang
+detected, backoff, spawn) and the process's (start-up to the first step; to the first
+weights); learner = until the replay serves
 samples again after the restart; replay = until the restarted replay stores new steps and
 serves samples (actors and learner reconnected). A fault is survived when it recovers
 within 90 s and the run goes on. Steps lost: for replay restarts, the inserts counter seen
@@ -142,7 +143,6 @@ class Soak:
             f"run.max_seconds={self.args.duration + 600}",
             "run.max_env_steps=1000000000",
             "run.actor_max_restarts=1000",
-            "run.restart_backoff_s=0.5",
             'run.on_learner_crash="restart"',
             'run.on_replay_crash="restart"',
             f"run.hang_timeout_s={self.args.hang_timeout_s}",
@@ -225,21 +225,37 @@ class Soak:
         if kind == "actor":
             log = self.dir / "logs" / f"{name}.log"
 
-            def productive():
-                # The restarted actor's first `actor/env_steps_per_s` report (it steps and
-                # publishes; reported every 10 s, so this is an upper bound).
+            def first_line(marker):
+                """(stamp, since_start_s) of the first log line with `marker` after the fault."""
                 try:
                     text = ANSI.sub("", log.read_text(errors="replace"))
                 except OSError:
                     return None
                 for line in text.splitlines():
-                    if "actor/env_steps_per_s" not in line:
+                    if marker not in line:
                         continue
                     stamp = log_time(line)
-                    if stamp and stamp > t_restart:
-                        return stamp
+                    if stamp and stamp > t0:
+                        age = re.search(r"since_start_s=([0-9.]+)", line)
+                        return stamp, float(age.group(1)) if age else None
                 return None
-            t_ok = self.wait(f"{name} productive", productive, RECOVERY_LIMIT_S)
+
+            # The restarted actor's first published step (`actor/first_step`, logged with
+            # the process's age, so the start splits into launcher and process parts).
+            first = self.wait(f"{name} first step", lambda: first_line("actor/first_step"), RECOVERY_LIMIT_S)
+            t_ok = first and first[0]
+            if first:
+                restart = [l for l in self.launcher_lines() if l.startswith(f"mmrl: restarted {name} ")][-1]
+                backoff = re.search(r"backoff ([0-9.]+) s", restart)
+                if first[1] is not None:
+                    event["spawn_s"] = first[0] - first[1] - t0
+                    event["start_s"] = first[1]
+                if backoff:
+                    event["backoff_s"] = float(backoff.group(1))
+                # The newest weights reach a restarted actor at the learner's next update.
+                weights = self.wait(f"{name} first weights", lambda: first_line("loaded policy weights"), 30)
+                if weights and weights[1] is not None:
+                    event["weights_s"] = weights[1]
         else:
             def first_after():
                 rows = [r for r in self.progress() if float(r["unix_s"]) > t_restart]
@@ -360,6 +376,18 @@ def main():
         p50 = f"{statistics.median(rs):.1f}" if rs else "-"
         mx = f"{max(rs):.1f}" if rs else "-"
         print(f"| {kind} | {sum(1 for e in events if e['kind'] == kind)} | {p50} | {mx} |")
+    print()
+    print("Actor recovery, split (seconds from the fault): detected + backoff = until the new process")
+    print("was spawned (the hang deadline included for actor_stop); start = process start to its first")
+    print("published step; weights = process start to its first weights.")
+    print()
+    print("| fault | process | recovery | spawned at | of it backoff | start | first weights |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for e in events:
+        if e["kind"] != "actor" or "recovery_s" not in e:
+            continue
+        cell = lambda key: f"{e[key]:.2f}" if key in e else "-"
+        print(f"| {e['fault']} | {e['process']} | {e['recovery_s']:.2f} | {cell('spawn_s')} | {cell('backoff_s')} | {cell('start_s')} | {cell('weights_s')} |")
     steps_lost = sum(e.get("steps_lost", 0) for e in events)
     hung = [l for l in lines if "killing it as hung" in l]
     print()

@@ -17,8 +17,8 @@ use mmrl_learner::config::{AgentConfig, LearnerConfig};
 use mmrl_learner::coral::CoralAgent;
 use mmrl_learner::device::DeviceReport;
 use mmrl_learner::merl::MerlAgent;
-use mmrl_learner::replay_client::{self, BatchSource, ReplaySource, WeightsVersion};
-use mmrl_learner::run::{checkpoint_dir, train};
+use mmrl_learner::replay_client::{self, BatchSource, ReplaySource};
+use mmrl_learner::run::{WeightsOut, checkpoint_dir, train};
 use mmrl_learner::sac::SacAgent;
 use mmrl_learner::sequences::{MovingTargetTask, SequenceSource, SequenceSpec};
 use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
@@ -399,9 +399,12 @@ fn main() -> anyhow::Result<()> {
     if cli.resume {
         resume(agent.as_mut(), &checkpoint_dir(run_dir))?;
     }
-    let mut publish = |weights: &[f32], version: WeightsVersion| match &publisher {
-        Some(publisher) => replay_client::publish_weights(publisher, weights, version),
-        None => Ok(()),
+    let mut publish = |out: WeightsOut<'_>| match (&publisher, out) {
+        (Some(publisher), WeightsOut::Publish(weights, version)) => {
+            replay_client::publish_weights(publisher, weights, version)
+        }
+        (Some(publisher), WeightsOut::Connect) => replay_client::deliver_weights_history(publisher),
+        (None, _) => Ok(()),
     };
     tracing::info!(device = %report.describe(device), prefetch = config.run.prefetch, parameters = agent.actor_weights()?.len(), "learner starting");
     let summary = train(

@@ -483,6 +483,17 @@ pub fn weights_publisher(
     )?)
 }
 
+/// Hands the newest published weights to actors that subscribed since the last publish
+/// (a restarted actor): iceoryx2 delivers the service's history (1, the latest version)
+/// to a new subscriber only when the publisher updates its connections. Cheap when no
+/// subscriber came or went.
+pub fn deliver_weights_history(publisher: &WeightsPublisher) -> Result<(), ReplayError> {
+    use iceoryx2::port::update_connections::UpdateConnections as _;
+    publisher
+        .update_connections()
+        .map_err(|e| ReplayError::Publish(format!("{e:?}")))
+}
+
 /// What one weights message says about itself.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct WeightsVersion {

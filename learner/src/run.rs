@@ -56,9 +56,22 @@ pub struct RunSummary {
     pub update_s: f64,
 }
 
+/// What the loop asks of the weights channel to the actors.
+#[derive(Debug, Clone, Copy)]
+pub enum WeightsOut<'w> {
+    /// Publish these weights (every `publish_every` updates).
+    Publish(&'w [f32], WeightsVersion),
+    /// No new weights: hand the newest published ones to actors that subscribed since
+    /// (after every update), so that a restarted actor gets them at once rather than at
+    /// the next publish. iceoryx2 delivers a service's history to a new subscriber only
+    /// when the publisher updates its connections.
+    Connect,
+}
+
 /// How the loop hands weights to the actors (the binary passes
-/// [`crate::replay_client::publish_weights`]; tests record them).
-pub type PublishFn<'a> = dyn FnMut(&[f32], WeightsVersion) -> Result<(), ReplayError> + 'a;
+/// [`crate::replay_client::publish_weights`] and
+/// [`crate::replay_client::deliver_weights_history`]; tests record them).
+pub type PublishFn<'a> = dyn FnMut(WeightsOut<'_>) -> Result<(), ReplayError> + 'a;
 
 /// The checkpoint folder of a run directory.
 pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
@@ -142,25 +155,28 @@ pub fn train(
     };
     let mut window: Vec<(&'static str, f64)> = Vec::new();
     let (mut window_updates, mut window_wait, mut window_start) = (0u64, 0.0f64, Instant::now());
-    let mut publish_now =
-        |agent: &dyn Agent, summary: &mut RunSummary, env_steps: u64| -> Result<(), RunError> {
-            let version = policy_version(agent.updates(), config.publish_every);
-            let weights = agent.actor_weights()?;
-            publish(
-                &weights,
-                WeightsVersion {
-                    version,
-                    learner_step: agent.updates(),
-                    layout_hash,
-                    env_layout_hash,
-                    env_steps,
-                },
-            )?;
-            summary.published += 1;
-            summary.policy_version = version;
-            Ok(())
-        };
-    publish_now(agent, &mut summary, source.env_steps())?;
+    let publish_now = |publish: &mut PublishFn<'_>,
+                       agent: &dyn Agent,
+                       summary: &mut RunSummary,
+                       env_steps: u64|
+     -> Result<(), RunError> {
+        let version = policy_version(agent.updates(), config.publish_every);
+        let weights = agent.actor_weights()?;
+        publish(WeightsOut::Publish(
+            &weights,
+            WeightsVersion {
+                version,
+                learner_step: agent.updates(),
+                layout_hash,
+                env_layout_hash,
+                env_steps,
+            },
+        ))?;
+        summary.published += 1;
+        summary.policy_version = version;
+        Ok(())
+    };
+    publish_now(publish, agent, &mut summary, source.env_steps())?;
     let sequences = agent.sequence_len().is_some();
     while !stop.load(Ordering::Relaxed)
         && (config.max_updates == 0 || agent.updates() < config.max_updates)
@@ -198,7 +214,9 @@ pub fn train(
         let updates = agent.updates();
         summary.updates = updates;
         if updates.is_multiple_of(config.publish_every) {
-            publish_now(agent, &mut summary, source.env_steps())?;
+            publish_now(publish, agent, &mut summary, source.env_steps())?;
+        } else {
+            publish(WeightsOut::Connect)?;
         }
         if config.checkpoint_every > 0 && updates.is_multiple_of(config.checkpoint_every) {
             // A failed checkpoint (a full disk, say) is reported and training goes on: the
@@ -281,9 +299,15 @@ mod tests {
         };
         let mut versions = Vec::new();
         let expected_len = agent.actor_weights().unwrap().len();
-        let mut publish = |weights: &[f32], version: WeightsVersion| {
-            assert_eq!(weights.len(), expected_len);
-            versions.push(version.version);
+        let mut connects = 0;
+        let mut publish = |out: WeightsOut<'_>| {
+            match out {
+                WeightsOut::Publish(weights, version) => {
+                    assert_eq!(weights.len(), expected_len);
+                    versions.push(version.version);
+                }
+                WeightsOut::Connect => connects += 1,
+            }
             Ok(())
         };
         let stop = AtomicBool::new(false);
@@ -299,6 +323,8 @@ mod tests {
         .unwrap();
         assert_eq!(summary.updates, 6);
         assert_eq!(versions, vec![1, 2, 3]);
+        // Between publishes, after every update, new subscribers get the newest weights.
+        assert_eq!(connects, 4, "updates 1, 2, 4 and 5");
         let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
         let lines: Vec<&str> = csv.lines().collect();
         assert_eq!(lines.len(), 4, "{csv}");
@@ -329,9 +355,11 @@ mod tests {
             ..config
         };
         let mut count = 0;
-        let mut publish = |_: &[f32], version: WeightsVersion| {
-            assert!(version.version >= 3);
-            count += 1;
+        let mut publish = |out: WeightsOut<'_>| {
+            if let WeightsOut::Publish(_, version) = out {
+                assert!(version.version >= 3);
+                count += 1;
+            }
             Ok(())
         };
         train(
@@ -352,7 +380,7 @@ mod tests {
         let summary = train(
             &mut resumed,
             &mut source,
-            &mut |_, _| Ok(()),
+            &mut |_| Ok(()),
             &config,
             7,
             &run_dir,

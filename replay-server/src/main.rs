@@ -344,26 +344,17 @@ fn main() -> anyhow::Result<()> {
 /// publishers still have queued is stale then). A restarted actor needs no help: its first
 /// step closes its old episode.
 fn close_dead_actors(ipc: &RunIpc, table: &Table) -> Vec<u32> {
-    use iceoryx2::node::NodeView;
-    use iceoryx2::prelude::{CallbackProgression, Node, NodeState};
     let open = table.actors_with_open_episodes();
     if open.is_empty() {
         return Vec::new();
     }
-    let mut alive = std::collections::BTreeSet::new();
-    let listed = Node::<mmrl_shared::ipc::Service>::list(ipc.node().config(), |state| {
-        if let NodeState::Alive(view) = &state
-            && let Some(details) = view.details()
-            && let Some(index) = details.name().as_str().strip_prefix("actor-")
-            && let Ok(index) = index.parse::<u32>()
-        {
-            alive.insert(index);
-        }
-        CallbackProgression::Continue
-    });
-    if listed.is_err() {
+    let Ok(live) = ipc.live_nodes() else {
         return Vec::new();
-    }
+    };
+    let alive: std::collections::BTreeSet<u32> = live
+        .iter()
+        .filter_map(|node| node.name.as_deref()?.strip_prefix("actor-")?.parse().ok())
+        .collect();
     let mut gone = Vec::new();
     for actor in open {
         if !alive.contains(&actor) {

@@ -27,6 +27,7 @@
 use std::time::{Duration, Instant};
 
 use iceoryx2::config::Config;
+use iceoryx2::node::NodeView;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::backpressure_strategy::BackpressureStrategy;
 use iceoryx2::port::publisher::Publisher;
@@ -60,6 +61,10 @@ pub type EpisodePublisher = Publisher<Service, EpisodeStats, ()>;
 pub type EpisodesService = publish_subscribe::PortFactory<Service, EpisodeStats, ()>;
 /// The `replay_stats` service.
 pub type ReplayStatsService = publish_subscribe::PortFactory<Service, ReplayStats, ()>;
+/// The launcher's port on the `episodes` service.
+pub type EpisodeSubscriber = Subscriber<Service, EpisodeStats, ()>;
+/// A port on the `replay_stats` service (the launcher, the actors).
+pub type ReplayStatsSubscriber = Subscriber<Service, ReplayStats, ()>;
 /// The `control` service.
 pub type ControlService = event::PortFactory<Service>;
 
@@ -141,6 +146,24 @@ pub enum IpcError {
         port: &'static str,
         /// iceoryx2's error.
         detail: String,
+    },
+    /// The nodes of a run's domain could not be listed.
+    #[error("cannot list the iceoryx2 nodes of {prefix}")]
+    NodeList {
+        /// The domain's file prefix (`mmrl_<hash>_`).
+        prefix: String,
+        /// iceoryx2's error.
+        #[source]
+        source: iceoryx2::node::NodeListFailure,
+    },
+    /// A control event could not be sent.
+    #[error("cannot send control event {event}")]
+    Notify {
+        /// The event id ([`crate::wire::control_event`]).
+        event: usize,
+        /// iceoryx2's error.
+        #[source]
+        source: iceoryx2::port::notifier::NotifierNotifyError,
     },
 }
 
@@ -528,15 +551,16 @@ pub fn restrict_to_owner(dir: &str, prefix: &str) -> usize {
 
 /// Every file of run `run_id` under `/dev/shm` and iceoryx2's root folder.
 pub fn run_files(run_id: &str) -> Vec<std::path::PathBuf> {
-    let prefix = run_prefix(run_id);
     let root = run_config(run_id)
         .map(|c| c.global.root_path().to_string())
         .unwrap_or_default();
+    prefix_files(&run_prefix(run_id), std::path::Path::new(&root))
+}
+
+/// Files under `/dev/shm` and the folder `root` (recursively) whose names start with `prefix`.
+fn prefix_files(prefix: &str, root: &std::path::Path) -> Vec<std::path::PathBuf> {
     let mut found = Vec::new();
-    let mut dirs = vec![
-        std::path::PathBuf::from(SHM_DIR),
-        std::path::PathBuf::from(root),
-    ];
+    let mut dirs = vec![std::path::PathBuf::from(SHM_DIR), root.to_path_buf()];
     while let Some(dir) = dirs.pop() {
         let Ok(entries) = std::fs::read_dir(&dir) else {
             continue;
@@ -544,7 +568,7 @@ pub fn run_files(run_id: &str) -> Vec<std::path::PathBuf> {
         for entry in entries.flatten() {
             if entry.file_type().is_ok_and(|t| t.is_dir()) {
                 dirs.push(entry.path());
-            } else if entry.file_name().to_string_lossy().starts_with(&prefix) {
+            } else if entry.file_name().to_string_lossy().starts_with(prefix) {
                 found.push(entry.path());
             }
         }
@@ -562,6 +586,165 @@ pub fn remove_run_leftovers(run_id: &str) -> Result<usize, IpcError> {
         .iter()
         .filter(|path| std::fs::remove_file(path).is_ok())
         .count())
+}
+
+/// A node of a run's domain not known to be dead: alive, or one whose state cannot be read
+/// (being created, or another user's).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LiveNode {
+    /// Its name (`actor-3`, `replay`, `launcher`, …) when its details can be read.
+    pub name: Option<String>,
+}
+
+/// The nodes of the domain of `config` that are not dead: the one node listing of the
+/// workspace (the launcher's live-run check and dead-run cleanup, the replay server's scan
+/// for dead actors).
+fn live_nodes_of(config: &Config) -> Result<Vec<LiveNode>, IpcError> {
+    let mut live = Vec::new();
+    Node::<Service>::list(config, |state| {
+        match &state {
+            NodeState::Alive(view) => live.push(LiveNode {
+                name: view
+                    .details()
+                    .as_ref()
+                    .map(|d| d.name().as_str().to_string()),
+            }),
+            NodeState::Dead(_) => {}
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
+                live.push(LiveNode { name: None })
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|source| IpcError::NodeList {
+        prefix: config.global.prefix.to_string(),
+        source,
+    })?;
+    Ok(live)
+}
+
+/// The nodes of run `run_id` that are not dead (a run with any is running on this host).
+pub fn live_nodes(run_id: &str) -> Result<Vec<LiveNode>, IpcError> {
+    live_nodes_of(&run_config(run_id)?)
+}
+
+impl RunIpc {
+    /// The nodes of this run that are not dead ([`live_nodes`]).
+    pub fn live_nodes(&self) -> Result<Vec<LiveNode>, IpcError> {
+        live_nodes_of(self.node.config())
+    }
+
+    /// A subscriber to the `episodes` service (the launcher's).
+    pub fn episode_subscriber(&self) -> Result<EpisodeSubscriber, IpcError> {
+        port(
+            names::EPISODES,
+            "subscriber",
+            self.episodes()?.subscriber_builder().create(),
+        )
+    }
+
+    /// A subscriber to the `replay_stats` service.
+    pub fn replay_stats_subscriber(&self) -> Result<ReplayStatsSubscriber, IpcError> {
+        port(
+            names::REPLAY_STATS,
+            "subscriber",
+            self.replay_stats()?.subscriber_builder().create(),
+        )
+    }
+
+    /// The notifier of the `control` service, for the launcher.
+    pub fn control_notifier(&self) -> Result<ControlNotifier, IpcError> {
+        ControlNotifier::new(&self.control()?)
+    }
+}
+
+/// The launcher's port on the `control` event service: tells every process of the run to
+/// shut down.
+#[derive(Debug)]
+pub struct ControlNotifier {
+    notifier: iceoryx2::port::notifier::Notifier<Service>,
+}
+
+impl ControlNotifier {
+    fn new(control: &ControlService) -> Result<Self, IpcError> {
+        let notifier = port(
+            names::CONTROL,
+            "notifier",
+            control.notifier_builder().create(),
+        )?;
+        Ok(ControlNotifier { notifier })
+    }
+
+    /// Sends [`crate::wire::control_event::SHUTDOWN`] to every listener of the run.
+    pub fn shutdown(&self) -> Result<(), IpcError> {
+        let event = crate::wire::control_event::SHUTDOWN;
+        self.notifier
+            .notify_with_custom_event_id(EventId::new(event))
+            .map(|_listeners| ())
+            .map_err(|source| IpcError::Notify { event, source })
+    }
+}
+
+/// The iceoryx2 run prefixes (`mmrl_<8 hex>_`) that files under `/dev/shm` carry.
+fn shm_run_prefixes() -> std::collections::BTreeSet<String> {
+    let mut prefixes = std::collections::BTreeSet::new();
+    let Ok(entries) = std::fs::read_dir(SHM_DIR) else {
+        return prefixes;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        if let Some(hex) = name.strip_prefix("mmrl_").and_then(|rest| rest.get(..9))
+            && hex.ends_with('_')
+            && hex[..8].bytes().all(|b| b.is_ascii_hexdigit())
+        {
+            prefixes.insert(format!("mmrl_{hex}"));
+        }
+    }
+    prefixes
+}
+
+/// What [`remove_dead_runs_leftovers`] removed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DeadRunsCleanup {
+    /// Earlier runs whose files were removed.
+    pub runs: usize,
+    /// Files removed.
+    pub files: usize,
+}
+
+/// Removes the iceoryx2 files of earlier runs (any run id) that have no live node: what a
+/// crashed or killed run left. A run whose files changed in the last 5 s is left alone (it
+/// may be starting), and so is one whose nodes cannot be listed.
+pub fn remove_dead_runs_leftovers() -> DeadRunsCleanup {
+    let mut cleanup = DeadRunsCleanup::default();
+    for prefix in shm_run_prefixes() {
+        let mut config = Config::default();
+        let Ok(name) = FileName::new(prefix.as_bytes()) else {
+            continue;
+        };
+        config.global.prefix = name;
+        if !live_nodes_of(&config).is_ok_and(|live| live.is_empty()) {
+            continue;
+        }
+        let root = std::path::PathBuf::from(config.global.root_path().to_string());
+        let paths = prefix_files(&prefix, &root);
+        let recent = paths.iter().any(|path| {
+            std::fs::metadata(path)
+                .and_then(|m| m.modified())
+                .ok()
+                .and_then(|t| t.elapsed().ok())
+                .is_none_or(|age| age < Duration::from_secs(5))
+        });
+        if recent || paths.is_empty() {
+            continue;
+        }
+        cleanup.runs += 1;
+        cleanup.files += paths
+            .iter()
+            .filter(|path| std::fs::remove_file(path).is_ok())
+            .count();
+    }
+    cleanup
 }
 
 fn port_error<E: std::fmt::Debug>(service: &str, port: &'static str, error: E) -> IpcError {

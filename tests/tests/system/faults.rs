@@ -373,8 +373,15 @@ fn assert_replay_consistent(dir: &Path) -> String {
 
 #[test]
 fn a_killed_actor_is_restarted_its_episode_truncated_and_nothing_partial_stored() {
-    let run = Launch::start("actor-kill", 150, &[]);
+    // The learner publishes once, at its start (version 1): the restarted actor can only
+    // get weights from the service's history, which the learner hands to new subscribers
+    // after every update.
+    let run = Launch::start("actor-kill", 150, &["learner.run.publish_every=100000000"]);
     run.wait_updates(20.0, Duration::from_secs(180));
+    let loads = |log: &str| log.matches("loaded policy weights version=1").count();
+    wait_for("the first actor's weights", Duration::from_secs(60), || {
+        loads(&run.log("actor-0")) == 1
+    });
     let actor = run.actor();
     send_signal(actor, libc::SIGKILL);
     wait_for("the actor restart", Duration::from_secs(60), || {
@@ -390,6 +397,15 @@ fn a_killed_actor_is_restarted_its_episode_truncated_and_nothing_partial_stored(
     });
     let new_actor = run.actor();
     assert_ne!(new_actor, actor);
+    wait_for(
+        "the restarted actor's weights (no new publish)",
+        Duration::from_secs(60),
+        || loads(&run.log("actor-0")) == 2,
+    );
+    assert!(
+        run.log("actor-0").contains("actor/first_step"),
+        "the start is logged"
+    );
     let updates_then = run.updates();
     wait_for("updates after the restart", Duration::from_secs(90), || {
         run.updates() > updates_then + 20.0

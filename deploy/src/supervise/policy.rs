@@ -1,0 +1,243 @@
+//! The supervisor's decisions, as pure functions of what happened: what to do when a child
+//! exits (finish the run, restart it after a backoff, or fail the run) and whether a child
+//! that used no CPU time is hung. No process, clock or file is touched here, so every rule
+//! is unit-tested below.
+
+use std::time::{Duration, Instant};
+
+use crate::config::{CrashPolicy, RunSection};
+
+/// Longest delay before restarting a crashed actor, seconds (the doubling backoff stops here).
+pub const MAX_RESTART_BACKOFF_S: f64 = 60.0;
+
+/// The processes of a run, as the supervisor tells them apart.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Kind {
+    /// `mmrl-replay`.
+    Replay,
+    /// `mmrl-learner`.
+    Learner,
+    /// `mmrl-actor run --index i`.
+    Actor(u32),
+    /// `mmrl-actor run --eval`.
+    Eval,
+}
+
+impl Kind {
+    /// The name used in logs, log files and the summary (`actor-3`).
+    pub fn name(self) -> String {
+        match self {
+            Kind::Replay => "replay".into(),
+            Kind::Learner => "learner".into(),
+            Kind::Actor(i) => format!("actor-{i}"),
+            Kind::Eval => "eval".into(),
+        }
+    }
+}
+
+/// What the supervisor does after a child exited.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Decision {
+    /// The run is done (the learner finished its updates).
+    Finish(String),
+    /// Start the child again after this delay.
+    Restart {
+        /// The backoff before the new start.
+        after: Duration,
+    },
+    /// The run fails with this reason.
+    Fail(String),
+}
+
+/// The delay before restart number `restarts + 1` of a child: actors and the evaluator
+/// double `run.restart_backoff_s` per restart (capped at [`MAX_RESTART_BACKOFF_S`], or the
+/// configured backoff if that is larger); the learner and the replay wait the configured
+/// backoff each time (each restart costs them a checkpoint restore, not a crash loop).
+pub fn backoff(kind: Kind, restarts: u32, run: &RunSection) -> Duration {
+    let seconds = match kind {
+        Kind::Learner | Kind::Replay => run.restart_backoff_s,
+        // Doubling, capped (a large `actor_max_restarts` must not overflow).
+        Kind::Actor(_) | Kind::Eval => (run.restart_backoff_s * 2f64.powi(restarts.min(30) as i32))
+            .min(MAX_RESTART_BACKOFF_S.max(run.restart_backoff_s)),
+    };
+    Duration::from_secs_f64(seconds)
+}
+
+/// What to do when child `kind` exited (`success`: exit status 0; `status`: its
+/// description) after `restarts` restarts so far.
+pub fn on_exit(
+    kind: Kind,
+    success: bool,
+    status: &str,
+    restarts: u32,
+    run: &RunSection,
+) -> Decision {
+    let name = kind.name();
+    let may_restart = restarts < run.actor_max_restarts;
+    match kind {
+        Kind::Learner if success => Decision::Finish("the learner finished its updates".into()),
+        Kind::Learner | Kind::Replay => {
+            let policy = if kind == Kind::Learner {
+                run.on_learner_crash
+            } else {
+                run.on_replay_crash
+            };
+            if policy == CrashPolicy::Restart && may_restart {
+                Decision::Restart {
+                    after: backoff(kind, restarts, run),
+                }
+            } else {
+                Decision::Fail(format!("{name} exited ({status})"))
+            }
+        }
+        Kind::Actor(_) | Kind::Eval if may_restart => Decision::Restart {
+            after: backoff(kind, restarts, run),
+        },
+        Kind::Actor(_) | Kind::Eval => Decision::Fail(format!("{name} kept crashing ({status})")),
+    }
+}
+
+/// A child's CPU time as last seen, and since when it has not changed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CpuProgress {
+    /// CPU time of all its threads, nanoseconds.
+    pub used_ns: u64,
+    /// When `used_ns` was first seen at this value.
+    pub since: Instant,
+}
+
+/// Whether a child is hung, from one look at it: its state letter (`/proc/<pid>/stat`) and
+/// CPU time `used_ns` at `now`. `progress` is what the previous looks saw (updated here).
+/// A child is hung when its CPU time has not moved for `timeout` while it was not
+/// runnable; a runnable one (`R`) that gets no CPU is starved by a busy host, not hung, and
+/// counts as progressing. Returns the state letter of a hung child.
+pub fn hung(
+    progress: &mut Option<CpuProgress>,
+    state: char,
+    used_ns: u64,
+    now: Instant,
+    timeout: Duration,
+) -> Option<char> {
+    match progress {
+        Some(seen) if seen.used_ns == used_ns && state != 'R' => {
+            (now.duration_since(seen.since) >= timeout).then_some(state)
+        }
+        _ => {
+            *progress = Some(CpuProgress {
+                used_ns,
+                since: now,
+            });
+            None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(backoff_s: f64, max_restarts: u32) -> RunSection {
+        RunSection {
+            restart_backoff_s: backoff_s,
+            actor_max_restarts: max_restarts,
+            ..RunSection::default()
+        }
+    }
+
+    #[test]
+    fn actors_restart_with_a_doubling_capped_backoff_until_their_restarts_run_out() {
+        let settings = run(0.5, 3);
+        let delays: Vec<Decision> = (0..4)
+            .map(|restarts| on_exit(Kind::Actor(1), false, "signal: 9", restarts, &settings))
+            .collect();
+        assert_eq!(
+            delays[..3],
+            [0.5, 1.0, 2.0].map(|s| Decision::Restart {
+                after: Duration::from_secs_f64(s)
+            })
+        );
+        assert_eq!(
+            delays[3],
+            Decision::Fail("actor-1 kept crashing (signal: 9)".into())
+        );
+        // An exit with status 0 is restarted too: an actor never ends on its own.
+        assert!(matches!(
+            on_exit(Kind::Eval, true, "exit status: 0", 0, &settings),
+            Decision::Restart { .. }
+        ));
+        // The cap: 60 s, or the configured backoff when that is larger; no overflow.
+        let many = run(1.0, u32::MAX);
+        assert_eq!(backoff(Kind::Actor(0), 10, &many), Duration::from_secs(60));
+        assert_eq!(
+            backoff(Kind::Actor(0), 1000, &many),
+            Duration::from_secs(60)
+        );
+        assert_eq!(
+            backoff(Kind::Actor(0), 5, &run(90.0, 9)),
+            Duration::from_secs(90)
+        );
+    }
+
+    #[test]
+    fn the_learner_finishes_the_run_or_follows_its_crash_policy_and_the_replay_its_own() {
+        let mut settings = run(2.0, 2);
+        assert_eq!(
+            on_exit(Kind::Learner, true, "exit status: 0", 0, &settings),
+            Decision::Finish("the learner finished its updates".into())
+        );
+        // Default policies: stop.
+        assert_eq!(
+            on_exit(Kind::Learner, false, "exit status: 1", 0, &settings),
+            Decision::Fail("learner exited (exit status: 1)".into())
+        );
+        assert_eq!(
+            on_exit(Kind::Replay, false, "signal: 9", 0, &settings),
+            Decision::Fail("replay exited (signal: 9)".into())
+        );
+        settings.on_learner_crash = CrashPolicy::Restart;
+        settings.on_replay_crash = CrashPolicy::Restart;
+        // A constant backoff, no doubling, within the same restart budget.
+        for restarts in 0..2 {
+            for kind in [Kind::Learner, Kind::Replay] {
+                assert_eq!(
+                    on_exit(kind, false, "signal: 9", restarts, &settings),
+                    Decision::Restart {
+                        after: Duration::from_secs(2)
+                    }
+                );
+            }
+        }
+        assert!(matches!(
+            on_exit(Kind::Replay, false, "signal: 9", 2, &settings),
+            Decision::Fail(_)
+        ));
+        // A replay server that exits 0 on its own has still gone: the same policy.
+        assert!(matches!(
+            on_exit(Kind::Replay, true, "exit status: 0", 0, &settings),
+            Decision::Restart { .. }
+        ));
+    }
+
+    #[test]
+    fn a_child_is_hung_only_after_the_timeout_without_cpu_time_while_not_runnable() {
+        let timeout = Duration::from_secs(4);
+        let t0 = Instant::now();
+        let at = |s: f64| t0 + Duration::from_secs_f64(s);
+        let mut progress = None;
+        assert_eq!(hung(&mut progress, 'S', 100, at(0.0), timeout), None);
+        assert_eq!(hung(&mut progress, 'T', 100, at(3.9), timeout), None);
+        assert_eq!(hung(&mut progress, 'T', 100, at(4.0), timeout), Some('T'));
+        // CPU time moved: the clock starts again from that look.
+        let mut progress = None;
+        hung(&mut progress, 'S', 100, at(0.0), timeout);
+        assert_eq!(hung(&mut progress, 'S', 101, at(3.0), timeout), None);
+        assert_eq!(hung(&mut progress, 'S', 101, at(6.9), timeout), None);
+        assert_eq!(hung(&mut progress, 'S', 101, at(7.0), timeout), Some('S'));
+        // Runnable but starved: never hung, and the clock restarts.
+        let mut progress = None;
+        hung(&mut progress, 'S', 5, at(0.0), timeout);
+        assert_eq!(hung(&mut progress, 'R', 5, at(100.0), timeout), None);
+        assert_eq!(hung(&mut progress, 'S', 5, at(103.0), timeout), None);
+        assert_eq!(hung(&mut progress, 'S', 5, at(104.0), timeout), Some('S'));
+    }
+}
