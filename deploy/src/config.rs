@@ -41,7 +41,9 @@ pub struct RunSection {
     pub max_seconds: f64,
     /// Restarts allowed per actor before the run fails.
     pub actor_max_restarts: u32,
-    /// First restart delay (doubles per restart of the same actor, up to 60 s), seconds.
+    /// First restart delay, seconds. An actor's or the evaluator's doubles per restart in a
+    /// row (up to 60 s); a process that ran 60 s or more before it died starts again from
+    /// this delay. The learner and the replay server wait this delay each time.
     pub restart_backoff_s: f64,
     /// The learner died: stop or restart (`--resume` from its newest checkpoint).
     pub on_learner_crash: CrashPolicy,
@@ -81,7 +83,7 @@ impl Default for RunSection {
             max_env_steps: 100_000,
             max_seconds: 1800.0,
             actor_max_restarts: 5,
-            restart_backoff_s: 1.0,
+            restart_backoff_s: 0.5,
             on_learner_crash: CrashPolicy::Stop,
             on_replay_crash: CrashPolicy::Stop,
             shutdown_grace_s: 30.0,

@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 use tokio::process::{Child as Process, Command};
 
 use super::Run;
-use super::policy::{self, CpuProgress, Decision, Kind};
+use super::policy::{self, CpuProgress, Decision, Kind, Restarts};
 
 /// One child of the launcher and its history.
 #[derive(Debug)]
@@ -18,8 +18,10 @@ pub struct Child {
     /// Which process it is.
     pub kind: Kind,
     process: Option<Process>,
-    /// Restarts so far.
-    pub restarts: u32,
+    /// When the current process was started.
+    started_at: Instant,
+    /// Restarts so far, all and in a row.
+    pub restarts: Restarts,
     restart_at: Option<Instant>,
     /// How it last exited (`exit status: 0`, `signal: 9 (SIGKILL)`, …).
     pub last_exit: Option<String>,
@@ -73,7 +75,8 @@ impl Children {
             let mut child = Child {
                 kind,
                 process: None,
-                restarts: 0,
+                started_at: Instant::now(),
+                restarts: Restarts::default(),
                 restart_at: None,
                 last_exit: None,
                 failed: false,
@@ -106,7 +109,7 @@ impl Children {
                     println!(
                         "mmrl: restarted {} (restart {}, {down_s:.1} s after it went down, backoff {backoff_s:.2} s)",
                         child.kind.name(),
-                        child.restarts
+                        child.restarts.total
                     );
                 }
                 continue;
@@ -140,6 +143,7 @@ impl Children {
             child.process = None;
             child.last_exit = Some(status.to_string());
             let name = child.kind.name();
+            child.restarts = child.restarts.after_run(child.started_at.elapsed());
             let decision = policy::on_exit(
                 child.kind,
                 status.success(),
@@ -158,7 +162,7 @@ impl Children {
                     stop.get_or_insert(Stop::finished(reason));
                 }
                 Decision::Restart { after } => {
-                    child.restarts += 1;
+                    child.restarts = child.restarts.one_more();
                     child.restart_at = Some(Instant::now() + after);
                     child.down = Some((Instant::now(), after));
                 }
@@ -229,11 +233,12 @@ impl Children {
 impl Child {
     fn spawn(&mut self, run: &Run, resume: bool) -> Result<()> {
         // Each launch of a run counts 1000 incarnations, each restart within it one more.
-        let incarnation = run.launch.saturating_sub(1) * 1000 + u64::from(self.restarts);
+        let incarnation = run.launch.saturating_sub(1) * 1000 + u64::from(self.restarts.total);
         let process = command(run, self.kind, resume, incarnation)?
             .spawn()
             .with_context(|| format!("starting {}", self.kind.name()))?;
         self.process = Some(process);
+        self.started_at = Instant::now();
         Ok(())
     }
 }

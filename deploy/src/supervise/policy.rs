@@ -10,6 +10,44 @@ use crate::config::{CrashPolicy, RunSection};
 /// Longest delay before restarting a crashed actor, seconds (the doubling backoff stops here).
 pub const MAX_RESTART_BACKOFF_S: f64 = 60.0;
 
+/// A child that ran this long before it exited was stable: its backoff starts again from
+/// `run.restart_backoff_s` (as Kubernetes resets a crash-loop backoff), so one crash an
+/// hour is restarted as fast as the first, while a crash loop still backs off.
+pub const STABLE_RUN_S: f64 = 60.0;
+
+/// A child's restarts: all of them (bounded by `run.actor_max_restarts`) and those in a
+/// row, each after a run shorter than [`STABLE_RUN_S`] (they set the backoff).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Restarts {
+    /// Restarts so far.
+    pub total: u32,
+    /// Restarts since the child last ran for [`STABLE_RUN_S`] or more.
+    pub in_a_row: u32,
+}
+
+impl Restarts {
+    /// The count the next decision sees, after a run of `ran_for` ended: a stable run
+    /// clears the ones in a row.
+    pub fn after_run(self, ran_for: Duration) -> Restarts {
+        if ran_for.as_secs_f64() >= STABLE_RUN_S {
+            Restarts {
+                in_a_row: 0,
+                ..self
+            }
+        } else {
+            self
+        }
+    }
+
+    /// One restart more.
+    pub fn one_more(self) -> Restarts {
+        Restarts {
+            total: self.total + 1,
+            in_a_row: self.in_a_row + 1,
+        }
+    }
+}
+
 /// The processes of a run, as the supervisor tells them apart.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Kind {
@@ -49,10 +87,11 @@ pub enum Decision {
     Fail(String),
 }
 
-/// The delay before restart number `restarts + 1` of a child: actors and the evaluator
-/// double `run.restart_backoff_s` per restart (capped at [`MAX_RESTART_BACKOFF_S`], or the
-/// configured backoff if that is larger); the learner and the replay wait the configured
-/// backoff each time (each restart costs them a checkpoint restore, not a crash loop).
+/// The delay before the next restart of a child that was restarted `restarts` times in a
+/// row: actors and the evaluator double `run.restart_backoff_s` per restart in a row
+/// (capped at [`MAX_RESTART_BACKOFF_S`], or the configured backoff if that is larger); the
+/// learner and the replay wait the configured backoff each time (each restart costs them a
+/// checkpoint restore, not a crash loop).
 pub fn backoff(kind: Kind, restarts: u32, run: &RunSection) -> Duration {
     let seconds = match kind {
         Kind::Learner | Kind::Replay => run.restart_backoff_s,
@@ -64,16 +103,16 @@ pub fn backoff(kind: Kind, restarts: u32, run: &RunSection) -> Duration {
 }
 
 /// What to do when child `kind` exited (`success`: exit status 0; `status`: its
-/// description) after `restarts` restarts so far.
+/// description) with `restarts` so far ([`Restarts::after_run`] of the run that ended).
 pub fn on_exit(
     kind: Kind,
     success: bool,
     status: &str,
-    restarts: u32,
+    restarts: Restarts,
     run: &RunSection,
 ) -> Decision {
     let name = kind.name();
-    let may_restart = restarts < run.actor_max_restarts;
+    let may_restart = restarts.total < run.actor_max_restarts;
     match kind {
         Kind::Learner if success => Decision::Finish("the learner finished its updates".into()),
         Kind::Learner | Kind::Replay => {
@@ -84,14 +123,14 @@ pub fn on_exit(
             };
             if policy == CrashPolicy::Restart && may_restart {
                 Decision::Restart {
-                    after: backoff(kind, restarts, run),
+                    after: backoff(kind, restarts.in_a_row, run),
                 }
             } else {
                 Decision::Fail(format!("{name} exited ({status})"))
             }
         }
         Kind::Actor(_) | Kind::Eval if may_restart => Decision::Restart {
-            after: backoff(kind, restarts, run),
+            after: backoff(kind, restarts.in_a_row, run),
         },
         Kind::Actor(_) | Kind::Eval => Decision::Fail(format!("{name} kept crashing ({status})")),
     }
@@ -147,9 +186,20 @@ mod tests {
     #[test]
     fn actors_restart_with_a_doubling_capped_backoff_until_their_restarts_run_out() {
         let settings = run(0.5, 3);
-        let delays: Vec<Decision> = (0..4)
-            .map(|restarts| on_exit(Kind::Actor(1), false, "signal: 9", restarts, &settings))
-            .collect();
+        let mut restarts = Restarts::default();
+        let mut delays = Vec::new();
+        for _ in 0..4 {
+            // Each run shorter than a stable one: a crash loop.
+            restarts = restarts.after_run(Duration::from_secs(5));
+            delays.push(on_exit(
+                Kind::Actor(1),
+                false,
+                "signal: 9",
+                restarts,
+                &settings,
+            ));
+            restarts = restarts.one_more();
+        }
         assert_eq!(
             delays[..3],
             [0.5, 1.0, 2.0].map(|s| Decision::Restart {
@@ -162,7 +212,13 @@ mod tests {
         );
         // An exit with status 0 is restarted too: an actor never ends on its own.
         assert!(matches!(
-            on_exit(Kind::Eval, true, "exit status: 0", 0, &settings),
+            on_exit(
+                Kind::Eval,
+                true,
+                "exit status: 0",
+                Restarts::default(),
+                &settings
+            ),
             Decision::Restart { .. }
         ));
         // The cap: 60 s, or the configured backoff when that is larger; no overflow.
@@ -179,26 +235,70 @@ mod tests {
     }
 
     #[test]
+    fn a_stable_run_resets_the_backoff_but_not_the_restart_budget() {
+        let settings = run(0.5, 4);
+        let looping = Restarts {
+            total: 3,
+            in_a_row: 3,
+        };
+        let after_short = looping.after_run(Duration::from_secs(59));
+        assert_eq!(
+            on_exit(Kind::Actor(0), false, "signal: 9", after_short, &settings),
+            Decision::Restart {
+                after: Duration::from_secs(4)
+            }
+        );
+        let after_stable = looping.after_run(Duration::from_secs(60));
+        assert_eq!(
+            after_stable,
+            Restarts {
+                total: 3,
+                in_a_row: 0
+            }
+        );
+        assert_eq!(
+            on_exit(Kind::Actor(0), false, "signal: 9", after_stable, &settings),
+            Decision::Restart {
+                after: Duration::from_millis(500)
+            }
+        );
+        // The budget counts every restart, stable runs or not.
+        let spent = Restarts {
+            total: 4,
+            in_a_row: 0,
+        };
+        assert!(matches!(
+            on_exit(Kind::Actor(0), false, "signal: 9", spent, &settings),
+            Decision::Fail(_)
+        ));
+    }
+
+    #[test]
     fn the_learner_finishes_the_run_or_follows_its_crash_policy_and_the_replay_its_own() {
         let mut settings = run(2.0, 2);
+        let none = Restarts::default();
         assert_eq!(
-            on_exit(Kind::Learner, true, "exit status: 0", 0, &settings),
+            on_exit(Kind::Learner, true, "exit status: 0", none, &settings),
             Decision::Finish("the learner finished its updates".into())
         );
         // Default policies: stop.
         assert_eq!(
-            on_exit(Kind::Learner, false, "exit status: 1", 0, &settings),
+            on_exit(Kind::Learner, false, "exit status: 1", none, &settings),
             Decision::Fail("learner exited (exit status: 1)".into())
         );
         assert_eq!(
-            on_exit(Kind::Replay, false, "signal: 9", 0, &settings),
+            on_exit(Kind::Replay, false, "signal: 9", none, &settings),
             Decision::Fail("replay exited (signal: 9)".into())
         );
         settings.on_learner_crash = CrashPolicy::Restart;
         settings.on_replay_crash = CrashPolicy::Restart;
         // A constant backoff, no doubling, within the same restart budget.
-        for restarts in 0..2 {
+        for total in 0..2 {
             for kind in [Kind::Learner, Kind::Replay] {
+                let restarts = Restarts {
+                    total,
+                    in_a_row: total,
+                };
                 assert_eq!(
                     on_exit(kind, false, "signal: 9", restarts, &settings),
                     Decision::Restart {
@@ -208,12 +308,21 @@ mod tests {
             }
         }
         assert!(matches!(
-            on_exit(Kind::Replay, false, "signal: 9", 2, &settings),
+            on_exit(
+                Kind::Replay,
+                false,
+                "signal: 9",
+                Restarts {
+                    total: 2,
+                    in_a_row: 0
+                },
+                &settings
+            ),
             Decision::Fail(_)
         ));
         // A replay server that exits 0 on its own has still gone: the same policy.
         assert!(matches!(
-            on_exit(Kind::Replay, true, "exit status: 0", 0, &settings),
+            on_exit(Kind::Replay, true, "exit status: 0", none, &settings),
             Decision::Restart { .. }
         ));
     }

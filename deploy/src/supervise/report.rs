@@ -48,7 +48,7 @@ pub fn summary(run: &Run, checked: &Checked, monitor: &Monitor, ending: &Ending<
         summary.push_str(&format!(
             "| {} | {} | {} | {} |\n",
             child.kind.name(),
-            child.restarts,
+            child.restarts.total,
             child.hangs,
             child.last_exit.as_deref().unwrap_or("-")
         ));
@@ -107,7 +107,7 @@ pub fn test_checks(run: &Run, monitor: &Monitor, ending: &Ending<'_>) -> Vec<(&'
     vec![
         (
             "all processes started and stayed up (no restart)",
-            ending.children.iter().all(|c| c.restarts == 0),
+            ending.children.iter().all(|c| c.restarts.total == 0),
         ),
         (
             "steps stored in the replay",
