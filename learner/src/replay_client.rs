@@ -8,10 +8,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::service::port_factory::PortFactory as _;
-use mmrl_shared::ipc::{self, RunIpc, RunLimits, Service};
+use mmrl_shared::ipc::{self, RunIpc, RunLimits};
 use mmrl_shared::wire::{
     BatchHeader, EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, WeightsHeader, sample_kind,
 };
@@ -113,7 +110,7 @@ impl Drop for Sampler {
 /// handed over in the order they were requested, each exactly once.
 pub struct ReplaySource {
     ipc: RunIpc,
-    stats: Subscriber<Service, ReplayStats, ()>,
+    stats: ipc::ReplayStatsSubscriber,
     plan: SamplerPlan,
     sampler: Option<Sampler>,
     last_request_id: u64,
@@ -146,13 +143,7 @@ impl ReplaySource {
         // Opening the service here checks the spec against the replay's before training.
         let sample = ipc.sample(env)?;
         drop(sample);
-        let stats_service = ipc.replay_stats()?;
-        let stats_label = stats_service.name().to_string();
-        let stats = ipc::port(
-            &stats_label,
-            "subscriber",
-            stats_service.subscriber_builder().create(),
-        )?;
+        let stats = ipc.replay_stats_subscriber()?;
         let plan = SamplerPlan {
             run_id: ipc.run_id().to_string(),
             limits: ipc.limits(),
@@ -304,8 +295,7 @@ fn start_sampler(
 /// A request in flight.
 struct InFlight {
     request: SampleRequest,
-    pending:
-        iceoryx2::pending_response::PendingResponse<Service, SampleRequest, (), [u8], BatchHeader>,
+    pending: ipc::PendingBatch,
     sent: Instant,
 }
 
@@ -320,8 +310,11 @@ fn sample_loop(
 ) -> Result<(), ReplayError> {
     let ipc = RunIpc::join(&plan.run_id, "learner-sampler", plan.limits)?;
     let sample = ipc.sample(&plan.env)?;
-    let label = sample.name().to_string();
-    let client = ipc::port(&label, "client", sample.client_builder().create())?;
+    let client = ipc::port(
+        ipc::names::SAMPLE,
+        "client",
+        sample.client_builder().create(),
+    )?;
     let timeout_ms = plan.timeout.as_millis().min(u128::from(u32::MAX)) as u32;
     let request_for = |request_id: u64| match (&plan.sequences, sequences) {
         (Some(spec), true) => SampleRequest {
@@ -463,35 +456,20 @@ fn sample_loop(
     }
 }
 
-/// The learner's weights publisher (latest-only service).
-pub type WeightsPublisher = Publisher<Service, [f32], WeightsHeader>;
+pub use mmrl_shared::ipc::WeightsPublisher;
 
 /// Opens the run's weights publisher for `parameter_count` f32s.
 pub fn weights_publisher(
     ipc: &RunIpc,
     parameter_count: usize,
 ) -> Result<WeightsPublisher, ReplayError> {
-    let service = ipc.weights()?;
-    let label = service.name().to_string();
-    Ok(ipc::port(
-        &label,
-        "publisher",
-        service
-            .publisher_builder()
-            .initial_max_slice_len(parameter_count)
-            .create(),
-    )?)
+    Ok(ipc.weights_publisher(parameter_count)?)
 }
 
 /// Hands the newest published weights to actors that subscribed since the last publish
-/// (a restarted actor): iceoryx2 delivers the service's history (1, the latest version)
-/// to a new subscriber only when the publisher updates its connections. Cheap when no
-/// subscriber came or went.
+/// ([`mmrl_shared::ipc::deliver_history`]).
 pub fn deliver_weights_history(publisher: &WeightsPublisher) -> Result<(), ReplayError> {
-    use iceoryx2::port::update_connections::UpdateConnections as _;
-    publisher
-        .update_connections()
-        .map_err(|e| ReplayError::Publish(format!("{e:?}")))
+    Ok(ipc::deliver_history(publisher)?)
 }
 
 /// What one weights message says about itself.

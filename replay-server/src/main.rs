@@ -20,19 +20,19 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use iceoryx2::port::ReceiveError;
 use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_header};
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::intake::Incarnations;
 use mmrl_replay::journal::{self, AfterReplay, Journal};
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
-use mmrl_shared::ipc::{RunIpc, RunLimits, STEPS_MAX_BORROWED, Service, StepSubscriber};
+use mmrl_shared::ipc::{
+    ActiveSampleRequest, ControlListener, PublisherId, ReceivedStep, ReplayStatsPublisher, RunIpc,
+    RunLimits, STEPS_MAX_BORROWED, SampleServer, StepSubscriber,
+};
 use mmrl_shared::signals;
 use mmrl_shared::spec_file::SpecFile;
 use mmrl_shared::validate::Rejection;
-use mmrl_shared::wire::{
-    BatchHeader, EnvSpec, ReplayStats, SampleRequest, StepHeader, batch_status, control_event,
-};
+use mmrl_shared::wire::{EnvSpec, ReplayStats, SampleRequest, batch_status, control_event};
 
 /// Command line.
 #[derive(Debug, Parser)]
@@ -370,17 +370,9 @@ fn close_dead_actors(ipc: &RunIpc, table: &Table) -> Vec<u32> {
     gone
 }
 
-/// The iceoryx2 types of the server's ports.
-type StepSample = iceoryx2::sample::Sample<Service, [u8], StepHeader>;
-type SampleServer = iceoryx2::port::server::Server<Service, SampleRequest, (), [u8], BatchHeader>;
-type ActiveRequest =
-    iceoryx2::active_request::ActiveRequest<Service, SampleRequest, (), [u8], BatchHeader>;
-type StatsPublisher = iceoryx2::port::publisher::Publisher<Service, ReplayStats, ()>;
-type ControlListener = iceoryx2::port::listener::Listener<Service>;
-
 /// A request held until the limiter lets it through or its deadline passes.
 struct Pending {
-    active: ActiveRequest,
+    active: ActiveSampleRequest,
     request: SampleRequest,
     deadline: Instant,
 }
@@ -393,11 +385,11 @@ struct ReplayServer<'a> {
     ipc: RunIpc,
     steps: StepSubscriber,
     sample: SampleServer,
-    stats: StatsPublisher,
+    stats: ReplayStatsPublisher,
     control: ControlListener,
     /// Received steps not yet inserted (borrowed, no copy), taken round-robin by actor.
-    intake: Intake<StepSample>,
-    incarnations: Incarnations<iceoryx2::identifiers::UniquePublisherId>,
+    intake: Intake<ReceivedStep>,
+    incarnations: Incarnations<PublisherId>,
     stale_dropped: u64,
     /// The limiter holds the intake back.
     held: bool,
@@ -423,32 +415,12 @@ impl<'a> ReplayServer<'a> {
             evaluators: cli.evaluators,
         };
         let ipc = RunIpc::join(run_id, "replay", limits).context("joining the run")?;
-        let steps = ipc
-            .steps(spec)
-            .context("opening the steps service")?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("steps subscriber: {e:?}"))?;
-        let sample = ipc
-            .sample(spec)
-            .context("opening the sample service")?
-            .server_builder()
-            .initial_max_slice_len(HEADER_BYTES)
-            .allocation_strategy(iceoryx2::prelude::AllocationStrategy::PowerOfTwo)
-            .create()
-            .map_err(|e| anyhow::anyhow!("sample server: {e:?}"))?;
+        let steps = ipc.step_subscriber(spec).context("the steps subscriber")?;
+        let sample = (ipc.sample_server(spec, HEADER_BYTES)).context("the sample server")?;
         let stats = ipc
-            .replay_stats()
-            .context("opening replay_stats")?
-            .publisher_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("stats publisher: {e:?}"))?;
-        let control = ipc
-            .control()
-            .context("opening control")?
-            .listener_builder()
-            .create()
-            .map_err(|e| anyhow::anyhow!("control listener: {e:?}"))?;
+            .replay_stats_publisher()
+            .context("the stats publisher")?;
+        let control = ipc.control_listener().context("the control listener")?;
         tracing::info!(run_id = %run_id, "replay server serving");
         Ok(ReplayServer {
             spec,
@@ -520,14 +492,11 @@ impl<'a> ReplayServer<'a> {
         let mut progressed = false;
         for _ in 0..512 {
             while self.intake.has_room() {
-                match self.steps.receive() {
-                    Ok(Some(step)) => {
-                        let actor = step.user_header().actor;
-                        self.intake.push(actor, step);
-                    }
-                    Ok(None) | Err(ReceiveError::ExceedsMaxBorrows) => break,
-                    Err(e) => bail!("steps: {e:?}"),
-                }
+                let Some(step) = mmrl_shared::ipc::receive_step(&self.steps)? else {
+                    break;
+                };
+                let actor = step.user_header().actor;
+                self.intake.push(actor, step);
             }
             let Some((actor, step)) = self.intake.pop() else {
                 break;
@@ -575,7 +544,7 @@ impl<'a> ReplayServer<'a> {
     /// Sends a header-only answer (a refusal or a timeout).
     fn answer_empty(
         &self,
-        active: &ActiveRequest,
+        active: &ActiveSampleRequest,
         status: u32,
         detail: u32,
         request_id: u64,

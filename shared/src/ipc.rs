@@ -61,6 +61,25 @@ pub type EpisodePublisher = Publisher<Service, EpisodeStats, ()>;
 pub type EpisodesService = publish_subscribe::PortFactory<Service, EpisodeStats, ()>;
 /// The `replay_stats` service.
 pub type ReplayStatsService = publish_subscribe::PortFactory<Service, ReplayStats, ()>;
+/// The learner's port on the `weights` service (latest only).
+pub type WeightsPublisher = Publisher<Service, [f32], WeightsHeader>;
+/// A sample request in flight: the learner's handle on the replay's response.
+pub type PendingBatch =
+    iceoryx2::pending_response::PendingResponse<Service, SampleRequest, (), [u8], BatchHeader>;
+/// A step as the replay server received it (borrowed from shared memory until dropped).
+pub type ReceivedStep = iceoryx2::sample::Sample<Service, [u8], StepHeader>;
+/// The identity of a publisher (a replaced actor's queued steps carry the old one).
+pub type PublisherId = iceoryx2::identifiers::UniquePublisherId;
+/// The replay server's port on the `sample` service.
+pub type SampleServer =
+    iceoryx2::port::server::Server<Service, SampleRequest, (), [u8], BatchHeader>;
+/// A sample request the replay server has received and not yet answered.
+pub type ActiveSampleRequest =
+    iceoryx2::active_request::ActiveRequest<Service, SampleRequest, (), [u8], BatchHeader>;
+/// The replay server's port on the `replay_stats` service.
+pub type ReplayStatsPublisher = Publisher<Service, ReplayStats, ()>;
+/// A listener on the `control` service (every process but the launcher).
+pub type ControlListener = iceoryx2::port::listener::Listener<Service>;
 /// The launcher's port on the `episodes` service.
 pub type EpisodeSubscriber = Subscriber<Service, EpisodeStats, ()>;
 /// A port on the `replay_stats` service (the launcher, the actors).
@@ -155,6 +174,25 @@ pub enum IpcError {
         /// iceoryx2's error.
         #[source]
         source: iceoryx2::node::NodeListFailure,
+    },
+    /// A publisher could not update its connections (to hand its history to new
+    /// subscribers).
+    #[error("cannot update the connections of a publisher on {service:?}")]
+    Connections {
+        /// The service's name.
+        service: String,
+        /// iceoryx2's error.
+        #[source]
+        source: iceoryx2::port::update_connections::ConnectionFailure,
+    },
+    /// A subscriber could not receive.
+    #[error("cannot receive from {service:?}")]
+    Receive {
+        /// The service's name.
+        service: String,
+        /// iceoryx2's error.
+        #[source]
+        source: iceoryx2::port::ReceiveError,
     },
     /// A control event could not be sent.
     #[error("cannot send control event {event}")]
@@ -652,10 +690,94 @@ impl RunIpc {
         )
     }
 
+    /// The replay server's steps subscriber (the service opened for `spec`).
+    pub fn step_subscriber(&self, spec: &EnvSpec) -> Result<StepSubscriber, IpcError> {
+        port(
+            names::STEPS,
+            "subscriber",
+            self.steps(spec)?.subscriber_builder().create(),
+        )
+    }
+
+    /// The replay server's sample server: responses start at `initial_bytes` and grow by
+    /// powers of two up to the batch size.
+    pub fn sample_server(
+        &self,
+        spec: &EnvSpec,
+        initial_bytes: usize,
+    ) -> Result<SampleServer, IpcError> {
+        port(
+            names::SAMPLE,
+            "server",
+            self.sample(spec)?
+                .server_builder()
+                .initial_max_slice_len(initial_bytes)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .create(),
+        )
+    }
+
+    /// The replay server's stats publisher.
+    pub fn replay_stats_publisher(&self) -> Result<ReplayStatsPublisher, IpcError> {
+        port(
+            names::REPLAY_STATS,
+            "publisher",
+            self.replay_stats()?.publisher_builder().create(),
+        )
+    }
+
+    /// A listener on the `control` service.
+    pub fn control_listener(&self) -> Result<ControlListener, IpcError> {
+        port(
+            names::CONTROL,
+            "listener",
+            self.control()?.listener_builder().create(),
+        )
+    }
+
+    /// The learner's weights publisher, for `parameter_count` f32s.
+    pub fn weights_publisher(&self, parameter_count: usize) -> Result<WeightsPublisher, IpcError> {
+        port(
+            names::WEIGHTS,
+            "publisher",
+            self.weights()?
+                .publisher_builder()
+                .initial_max_slice_len(parameter_count)
+                .create(),
+        )
+    }
+
     /// The notifier of the `control` service, for the launcher.
     pub fn control_notifier(&self) -> Result<ControlNotifier, IpcError> {
         ControlNotifier::new(&self.control()?)
     }
+}
+
+/// The next step a steps subscriber holds, or None when there is none or the subscriber
+/// is at its borrow limit (steps it holds must be dropped before more can be taken).
+pub fn receive_step(subscriber: &StepSubscriber) -> Result<Option<ReceivedStep>, IpcError> {
+    match subscriber.receive() {
+        Ok(step) => Ok(step),
+        Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(None),
+        Err(source) => Err(IpcError::Receive {
+            service: names::STEPS.to_string(),
+            source,
+        }),
+    }
+}
+
+/// Hands the newest weights to subscribers that connected since the publisher last sent
+/// (a restarted actor): iceoryx2 delivers a service's history (1, the latest version) to a
+/// new subscriber only when the publisher updates its connections. Cheap when no
+/// subscriber came or went.
+pub fn deliver_history(publisher: &WeightsPublisher) -> Result<(), IpcError> {
+    use iceoryx2::port::update_connections::UpdateConnections as _;
+    publisher
+        .update_connections()
+        .map_err(|source| IpcError::Connections {
+            service: names::WEIGHTS.to_string(),
+            source,
+        })
 }
 
 /// The launcher's port on the `control` event service: tells every process of the run to
