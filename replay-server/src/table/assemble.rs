@@ -1,0 +1,201 @@
+//! Batch assembly: the rows of a plan copied from the ring straight into the caller's
+//! (possibly uninitialised) response memory, split across worker threads by row range,
+//! outside the table lock (the plan's pin keeps the slots it reads).
+
+use super::*;
+
+pub(super) type Out = MaybeUninit<u8>;
+
+/// Writes an encoded header into possibly uninitialized response memory.
+pub(super) fn put_header(header: &mmrl_shared::wire::BatchHeader, out: &mut [Out]) {
+    let mut bytes = [0u8; ENCODED_HEADER_BYTES];
+    encode_header(header, &mut bytes);
+    out[..ENCODED_HEADER_BYTES].write_copy_of_slice(&bytes);
+}
+
+pub(super) fn zero(out: &mut [Out]) {
+    for byte in out {
+        byte.write(0);
+    }
+}
+
+pub(super) fn copy_row(out: &mut [Out], row: usize, data: &[u8]) {
+    out[row * data.len()..][..data.len()].write_copy_of_slice(data);
+}
+
+pub(super) fn write_f32(
+    out: &mut [Out],
+    layout: &BatchLayout,
+    name: &str,
+    index: usize,
+    value: f32,
+) {
+    if let Some(array) = layout.array(name) {
+        out[array.offset + 4 * index..][..4].write_copy_of_slice(&value.to_le_bytes());
+    }
+}
+
+pub(super) fn write_u64(
+    out: &mut [Out],
+    layout: &BatchLayout,
+    name: &str,
+    index: usize,
+    value: u64,
+) {
+    if let Some(array) = layout.array(name) {
+        out[array.offset + 8 * index..][..8].write_copy_of_slice(&value.to_le_bytes());
+    }
+}
+
+pub(super) fn write_u8(out: &mut [Out], layout: &BatchLayout, name: &str, index: usize, value: u8) {
+    if let Some(array) = layout.array(name) {
+        out[array.offset + index].write(value);
+    }
+}
+
+/// Splits the regions of `arrays` (by increasing offset) into per-worker row ranges.
+pub(super) fn split_rows<'a>(
+    out: &'a mut [Out],
+    arrays: &[ArraySpec],
+    rows: usize,
+    bounds: &[usize],
+) -> Vec<Vec<&'a mut [Out]>> {
+    let workers = bounds.len() - 1;
+    let mut parts: Vec<Vec<&'a mut [Out]>> = (0..workers)
+        .map(|_| Vec::with_capacity(arrays.len()))
+        .collect();
+    let mut rest: &'a mut [Out] = out;
+    let mut at = 0;
+    for array in arrays {
+        let tail = std::mem::take(&mut rest);
+        let (_, tail) = tail.split_at_mut(array.offset - at);
+        let (mut region, tail) = tail.split_at_mut(rows * array.row_bytes);
+        rest = tail;
+        at = array.offset + rows * array.row_bytes;
+        for (worker, part) in parts.iter_mut().enumerate() {
+            let bytes = (bounds[worker + 1] - bounds[worker]) * array.row_bytes;
+            let (chunk, remaining) = std::mem::take(&mut region).split_at_mut(bytes);
+            part.push(chunk);
+            region = remaining;
+        }
+    }
+    parts
+}
+
+impl Table {
+    /// Copies the per-step payload parts of a plan into the response, rows split between
+    /// `workers` threads.
+    pub(super) fn copy_rows(
+        &self,
+        plan: &Plan,
+        layout: &BatchLayout,
+        out: &mut [Out],
+        workers: usize,
+    ) {
+        let names: &[&str] = match plan.kind {
+            PlanKind::Transitions { .. } => &[
+                crate::batch_names::OBS,
+                crate::batch_names::PROPRIO,
+                crate::batch_names::STATE,
+                crate::batch_names::ACTION,
+                crate::batch_names::NEXT_OBS,
+                crate::batch_names::NEXT_PROPRIO,
+                crate::batch_names::NEXT_STATE,
+            ],
+            PlanKind::Sequences { .. } => &[
+                crate::batch_names::FRAMES,
+                crate::batch_names::PROPRIO,
+                crate::batch_names::STATE,
+                crate::batch_names::ACTION,
+            ],
+        };
+        let arrays: Vec<ArraySpec> = names
+            .iter()
+            .filter_map(|name| layout.array(name).copied())
+            .collect();
+        let rows = layout.rows;
+        let bounds: Vec<usize> = (0..=workers).map(|w| w * rows / workers).collect();
+        let mut parts = split_rows(out, &arrays, rows, &bounds);
+        if workers == 1 {
+            if let Some(slices) = parts.pop() {
+                self.copy_part(plan, 0..rows, slices);
+            }
+            return;
+        }
+        std::thread::scope(|scope| {
+            let mut handles = Vec::with_capacity(workers);
+            let mut first = None;
+            for (worker, slices) in parts.into_iter().enumerate() {
+                let range = bounds[worker]..bounds[worker + 1];
+                if worker == 0 {
+                    first = Some((range, slices));
+                } else {
+                    handles.push(scope.spawn(move || self.copy_part(plan, range, slices)));
+                }
+            }
+            if let Some((range, slices)) = first {
+                self.copy_part(plan, range, slices);
+            }
+        });
+    }
+
+    pub(super) fn copy_part(
+        &self,
+        plan: &Plan,
+        rows: std::ops::Range<usize>,
+        mut slices: Vec<&mut [Out]>,
+    ) {
+        let l = &self.layout;
+        let frame = l.frame_len;
+        let proprio = l.proprio_offset..l.state_offset;
+        let state = l.state_offset..l.action_offset;
+        let action = l.action_offset..l.total;
+        // SAFETY: `sample` pinned every id of the plan (from its oldest id on) under the
+        // table lock before `copy_rows` and unpins only after it returns, and no insert
+        // reuses a slot a pin covers, so no thread writes the records read here while
+        // their slices (used within this call) live.
+        let record = |id: u64| unsafe { self.ring.record(self.slot(id)) };
+        match plan.kind {
+            PlanKind::Transitions { depth } => {
+                let [obs, prop, st, act, next_obs, next_prop, next_st] = &mut slices[..] else {
+                    return;
+                };
+                for (local, row) in rows.enumerate() {
+                    let ids = &plan.ids[row * plan.width..(row + 1) * plan.width];
+                    let stack = depth * frame;
+                    for (index, &id) in ids[..depth].iter().enumerate() {
+                        obs[local * stack + index * frame..][..frame]
+                            .write_copy_of_slice(&record(id)[..frame]);
+                    }
+                    for (index, &id) in ids[depth..2 * depth].iter().enumerate() {
+                        next_obs[local * stack + index * frame..][..frame]
+                            .write_copy_of_slice(&record(id)[..frame]);
+                    }
+                    let (key, action_id, next) =
+                        (ids[2 * depth], ids[2 * depth + 1], ids[2 * depth + 2]);
+                    copy_row(prop, local, &record(key)[proprio.clone()]);
+                    copy_row(st, local, &record(key)[state.clone()]);
+                    copy_row(act, local, &record(action_id)[action.clone()]);
+                    copy_row(next_prop, local, &record(next)[proprio.clone()]);
+                    copy_row(next_st, local, &record(next)[state.clone()]);
+                }
+            }
+            PlanKind::Sequences { len } => {
+                let [frames, prop, st, act] = &mut slices[..] else {
+                    return;
+                };
+                for (local, row) in rows.enumerate() {
+                    for step in 0..len {
+                        let id = plan.ids[row * len + step];
+                        let at = local * len + step;
+                        let data = record(id);
+                        frames[at * frame..][..frame].write_copy_of_slice(&data[..frame]);
+                        copy_row(prop, at, &data[proprio.clone()]);
+                        copy_row(st, at, &data[state.clone()]);
+                        copy_row(act, at, &data[action.clone()]);
+                    }
+                }
+            }
+        }
+    }
+}
