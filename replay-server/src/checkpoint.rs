@@ -25,7 +25,7 @@ use mmrl_shared::wire::EnvSpec;
 use crate::config::ReplayConfig;
 use crate::limiter::LimiterCounters;
 use crate::selector::{Selector, SplitMix64};
-use crate::table::{Counters, NONE, OpenEpisode, StepMeta, Table, TableError};
+use crate::table::{Counters, NONE, OpenEpisode, Pin, StepMeta, Table, TableError};
 
 const MAGIC: &[u8; 8] = b"MMRLRPC1";
 const END_MAGIC: &[u8; 8] = b"MMRLEND1";
@@ -59,6 +59,14 @@ pub enum CheckpointError {
         found: u64,
         /// The current table's value.
         expected: u64,
+    },
+    /// A restored step could not be written: the table being restored into has readers.
+    #[error("restoring {path}: step {id} would overwrite a record a reader holds")]
+    RestoreIntoLiveTable {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// The step.
+        id: u64,
     },
     /// The table to restore into could not be built.
     #[error("building the restored table: {0}")]
@@ -274,7 +282,7 @@ impl Checkpointer {
         &self.dir
     }
 
-    fn snapshot(&self, table: &Table) -> (Snapshot, u64) {
+    fn snapshot<'t>(&self, table: &'t Table) -> (Snapshot, Pin<'t>) {
         let mut state = table.lock();
         let cut = state.next_id;
         let oldest = table.oldest(&state);
@@ -316,9 +324,9 @@ impl Checkpointer {
 
     /// Writes one incremental checkpoint while the table keeps serving.
     pub fn write(&mut self, table: &Table) -> Result<CheckpointInfo, CheckpointError> {
-        let (snapshot, pin) = self.snapshot(table);
-        let result = self.write_file(table, &snapshot, pin);
-        table.unpin(pin);
+        let (snapshot, mut pin) = self.snapshot(table);
+        let result = self.write_file(table, &snapshot, &mut pin);
+        drop(pin);
         if result.is_err() {
             // A failed write (a full disk, say) leaves no partial file taking the space;
             // the next checkpoint starts from the same cut, and older files are untouched.
@@ -337,7 +345,7 @@ impl Checkpointer {
         &self,
         table: &Table,
         snap: &Snapshot,
-        pin: u64,
+        pin: &mut Pin<'_>,
     ) -> Result<CheckpointInfo, CheckpointError> {
         let seq = self.next_seq;
         let final_path = self.dir.join(file_name(seq));
@@ -360,11 +368,10 @@ impl Checkpointer {
             w.u64(snap.oldest)?;
             for (index, meta) in snap.records.iter().enumerate() {
                 let id = snap.from + index as u64;
-                // SAFETY: the pin covers every id from here to the cut.
-                let record = unsafe { table.ring.record(table.slot(id)) };
-                write_step_record(&mut w, meta, &record[..payload_len])?;
+                // The pin covers every id from here to the cut.
+                write_step_record(&mut w, meta, &pin.record(id)[..payload_len])?;
                 if index % 256 == 255 {
-                    table.repin(pin, id + 1);
+                    pin.advance(id + 1);
                 }
             }
             for &(flags, item, times, priority) in &snap.live {
@@ -707,10 +714,15 @@ fn load(
         for id in header.from + skip..header.cut {
             let meta = read_step_meta(&mut r, id).map_err(io(path))?;
             let slot = table.slot(id);
-            // SAFETY: the table is new and locked; nothing else reads its ring.
-            let record = unsafe { table.ring.record_mut(slot) };
-            r.inner
-                .read_exact(&mut record[..payload_len])
+            // The table is new and locked: nothing reads its ring.
+            table
+                .fill_record(&mut state, id, |record| {
+                    r.inner.read_exact(&mut record[..payload_len])
+                })
+                .ok_or_else(|| CheckpointError::RestoreIntoLiveTable {
+                    path: path.to_path_buf(),
+                    id,
+                })?
                 .map_err(io(path))?;
             state.meta[slot] = meta;
         }

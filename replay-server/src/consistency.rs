@@ -101,8 +101,7 @@ impl Table {
                 flags: inserted_flags,
                 reserved: [0; 7],
             };
-            // SAFETY: under the table lock; no insert can rewrite the slot meanwhile.
-            let payload = unsafe { &self.ring.record(slot)[..payload_len] };
+            let payload = &self.record_locked(&state, id)[..payload_len];
             if let Err(why) = check_step(&self.spec, &header, payload) {
                 report.problem(format!("step {id}: fails validation: {why}"));
             }

@@ -254,7 +254,7 @@ impl Journal {
             };
             if begin > at {
                 // Lapped while writing: stop at the gap (see `append`).
-                table.unpin(pin);
+                drop(pin);
                 info.lapped += begin - at;
                 break;
             }
@@ -277,9 +277,8 @@ impl Journal {
                     w.u64(last_id)?;
                 }
                 for id in begin..end {
-                    // SAFETY: the pin taken above at `begin` keeps every id from there to
-                    // the cut in its slot until the unpin below.
-                    let record = unsafe { table.ring.record(table.slot(id)) };
+                    // The pin taken above at `begin` covers every id from there to the cut.
+                    let record = pin.record(id);
                     write_step_record(
                         &mut w,
                         &metas[(id - first) as usize],
@@ -288,7 +287,7 @@ impl Journal {
                 }
                 Ok(())
             })();
-            table.unpin(pin);
+            drop(pin);
             encoded.map_err(io(&self.path))?;
             let crc = w.crc.finalize();
             self.chunk.extend_from_slice(&crc.to_le_bytes());

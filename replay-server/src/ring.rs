@@ -24,6 +24,8 @@ pub struct Ring {
     layout: Layout,
     record: usize,
     slots: usize,
+    /// A zeroed record, read in place of one a reader may not read.
+    blank: Vec<u8>,
 }
 
 // SAFETY: the ring is plain bytes; concurrent access is coordinated by the table's pins
@@ -54,12 +56,18 @@ impl Ring {
             layout,
             record,
             slots,
+            blank: vec![0; record],
         })
     }
 
     /// Bytes per record (a multiple of 64).
     pub fn record_bytes(&self) -> usize {
         self.record
+    }
+
+    /// A zeroed record of the ring's size.
+    pub fn blank(&self) -> &[u8] {
+        &self.blank
     }
 
     /// Number of slots.

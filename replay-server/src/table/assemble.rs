@@ -84,10 +84,11 @@ pub(super) fn split_rows<'a>(
 
 impl Table {
     /// Copies the per-step payload parts of a plan into the response, rows split between
-    /// `workers` threads.
+    /// `workers` threads, reading the records through `pin` (which covers the plan).
     pub(super) fn copy_rows(
         &self,
         plan: &Plan,
+        pin: &Pin<'_>,
         layout: &BatchLayout,
         out: &mut [Out],
         workers: usize,
@@ -118,7 +119,7 @@ impl Table {
         let mut parts = split_rows(out, &arrays, rows, &bounds);
         if workers == 1 {
             if let Some(slices) = parts.pop() {
-                self.copy_part(plan, 0..rows, slices);
+                self.copy_part(plan, pin, 0..rows, slices);
             }
             return;
         }
@@ -130,11 +131,11 @@ impl Table {
                 if worker == 0 {
                     first = Some((range, slices));
                 } else {
-                    handles.push(scope.spawn(move || self.copy_part(plan, range, slices)));
+                    handles.push(scope.spawn(move || self.copy_part(plan, pin, range, slices)));
                 }
             }
             if let Some((range, slices)) = first {
-                self.copy_part(plan, range, slices);
+                self.copy_part(plan, pin, range, slices);
             }
         });
     }
@@ -142,6 +143,7 @@ impl Table {
     pub(super) fn copy_part(
         &self,
         plan: &Plan,
+        pin: &Pin<'_>,
         rows: std::ops::Range<usize>,
         mut slices: Vec<&mut [Out]>,
     ) {
@@ -150,11 +152,7 @@ impl Table {
         let proprio = l.proprio_offset..l.state_offset;
         let state = l.state_offset..l.action_offset;
         let action = l.action_offset..l.total;
-        // SAFETY: `sample` pinned every id of the plan (from its oldest id on) under the
-        // table lock before `copy_rows` and unpins only after it returns, and no insert
-        // reuses a slot a pin covers, so no thread writes the records read here while
-        // their slices (used within this call) live.
-        let record = |id: u64| unsafe { self.ring.record(self.slot(id)) };
+        let record = |id: u64| pin.record(id);
         match plan.kind {
             PlanKind::Transitions { depth } => {
                 let [obs, prop, st, act, next_obs, next_prop, next_st] = &mut slices[..] else {

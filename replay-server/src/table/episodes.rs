@@ -115,6 +115,15 @@ impl Table {
             }
         };
         let id = state.next_id;
+        // The wait above saw no pin on the step this slot held.
+        let written = self.fill_record(&mut state, id, |record| {
+            record[..payload.len()].copy_from_slice(payload);
+        });
+        if written.is_none() {
+            return Err(InsertError::WouldWait {
+                why: "a batch reading the oldest slot",
+            });
+        }
         state.next_id = id + 1;
         if let Some(evicted) = (id + 1).checked_sub(self.geometry.capacity + 1) {
             self.evict(&mut state, evicted);
@@ -135,8 +144,6 @@ impl Table {
             flags: header.flags,
             item: false,
         };
-        // SAFETY: under the lock; the loop above saw no pin on the step this slot held.
-        unsafe { self.ring.record_mut(slot)[..payload.len()].copy_from_slice(payload) };
         if prev != NONE {
             let prev_slot = self.slot(prev);
             if state.meta[prev_slot].id == prev {

@@ -63,7 +63,7 @@ mod state;
 use assemble::{Out, put_header, write_f32, write_u8, write_u64, zero};
 pub use errors::{InsertError, Reason, SampleError, SampleSummary, TABLE_REFUSAL_SLOT, TableError};
 use plan::{Plan, PlanKind};
-pub(crate) use state::{Counters, Geometry, OpenEpisode, State, StepMeta};
+pub(crate) use state::{Counters, Geometry, OpenEpisode, Pin, State, StepMeta};
 use state::{WaitEnd, Waiter};
 
 #[cfg(target_endian = "big")]
@@ -403,9 +403,8 @@ impl Table {
         drop(state);
         self.notify();
 
-        self.copy_rows(&plan, &layout, out, workers.max(1).min(rows));
-
-        self.unpin(pin);
+        self.copy_rows(&plan, &pin, &layout, out, workers.max(1).min(rows));
+        drop(pin);
         put_header(
             &layout.header(request.request_id, self.spec.layout_hash),
             out,
@@ -844,14 +843,40 @@ mod tests {
     }
 
     #[test]
+    fn a_pin_reads_only_the_steps_it_covers_and_releases_them_on_advance_and_drop() {
+        let table = Table::new(spec(), &config(16, 1)).unwrap();
+        for index in 0..4 {
+            let flags = if index == 0 { step_flags::FIRST } else { 0 };
+            step(&table, 0, index, flags, 1.0).unwrap();
+        }
+        let mut state = table.lock();
+        let mut pin = table.pin(&mut state, 1);
+        drop(state);
+        step(&table, 0, 4, 0, 1.0).unwrap();
+        let blank = |record: &[u8]| record.iter().all(|&b| b == 0);
+        // Step 2's frame is [2; 4]: a real record; 0 (before the pin) and 4 (stored after
+        // it) are not covered and read blank.
+        assert_eq!(&pin.record(2)[..4], &[2; 4]);
+        assert!(blank(pin.record(0)) && blank(pin.record(4)));
+        assert_eq!(pin.record(3), table.record_locked(&table.lock(), 3));
+        // A covered, stored step is never rewritten while pinned.
+        assert!(table.fill_record(&mut table.lock(), 2, |_| ()).is_none());
+        pin.advance(3);
+        assert!(blank(pin.record(2)), "released by advance");
+        assert_eq!(table.lock().pins, vec![(0, 3)]);
+        drop(pin);
+        assert!(table.lock().pins.is_empty(), "released by drop");
+        assert!(blank(table.record_locked(&table.lock(), 99)), "not stored");
+    }
+
+    #[test]
     fn a_pinned_slot_is_never_overwritten() {
         let table = Table::new(spec(), &config(16, 1)).unwrap();
         let slots = table.geometry.slots;
         step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
-        let pin = {
-            let mut state = table.lock();
-            table.pin(&mut state, 0)
-        };
+        let mut state = table.lock();
+        let pin = table.pin(&mut state, 0);
+        drop(state);
         for index in 1..slots as u32 {
             step(&table, 0, index, 0, 1.0).unwrap();
         }
@@ -867,7 +892,7 @@ mod tests {
             ),
             "{err}"
         );
-        table.unpin(pin);
+        drop(pin);
         step(&table, 0, slots as u32, 0, 1.0).unwrap();
         assert_eq!(table.stats().size, 16);
     }

@@ -189,26 +189,66 @@ impl Table {
         self.changed.notify_all();
     }
 
-    /// Pins steps from `oldest_read` on: no insert overwrites their slots until unpinned.
-    pub(crate) fn pin(&self, state: &mut State, oldest_read: u64) -> u64 {
-        let pin = state.next_pin;
+    /// Pins the steps stored now from `oldest` on (under the lock `state`): until the pin
+    /// is dropped no insert reuses their slots, so their records can be read without the
+    /// lock ([`Pin::record`]).
+    pub(crate) fn pin<'t>(&'t self, state: &mut State, oldest: u64) -> Pin<'t> {
+        let id = state.next_pin;
         state.next_pin += 1;
-        state.pins.push((pin, oldest_read));
-        pin
+        state.pins.push((id, oldest));
+        Pin {
+            table: self,
+            id,
+            oldest,
+            end: state.next_id,
+        }
     }
 
-    /// Moves a pin forward (a reader that finished its oldest steps).
-    pub(crate) fn repin(&self, pin: u64, oldest_read: u64) {
+    /// The record of step `id` read under the table lock (`state` is the proof: no insert
+    /// runs while it is held); a blank record when `id` is not stored.
+    pub(crate) fn record_locked<'s>(&'s self, state: &'s State, id: u64) -> &'s [u8] {
+        if !self.present(state, id) {
+            return self.ring.blank();
+        }
+        // SAFETY: the caller holds the table lock (it lent `state`), and every write of a
+        // record happens under that lock (`fill_record`), so nothing writes this record
+        // while the returned slice, bound to the lock's borrow, lives.
+        unsafe { self.ring.record(self.slot(id)) }
+    }
+
+    /// Writes the record of step `id` with `fill`, under the table lock (`state`). Refused
+    /// (None) when a reader's pin may still read the slot: the slot's previous step is
+    /// pinned, or `id` itself is already stored while pins exist. An insert writes the next
+    /// id after its wait saw no pin on the slot; a restore writes into a table nobody reads.
+    pub(crate) fn fill_record<R>(
+        &self,
+        state: &mut State,
+        id: u64,
+        fill: impl FnOnce(&mut [u8]) -> R,
+    ) -> Option<R> {
+        let previous = id.checked_sub(self.geometry.slots);
+        let previous_free =
+            previous.is_none_or(|old| state.pins.iter().all(|&(_, oldest)| oldest > old));
+        let id_free = id >= state.next_id || state.pins.is_empty();
+        if !(previous_free && id_free) {
+            return None;
+        }
+        // SAFETY: under the table lock (`state`); no pin covers the slot's previous step or
+        // this step, and readers read a record only under the lock or through a pin that
+        // covers it, so no other reference to this record exists while `fill` runs.
+        Some(fill(unsafe { self.ring.record_mut(self.slot(id)) }))
+    }
+
+    fn repin(&self, pin: u64, oldest: u64) {
         let mut state = self.lock();
         if let Some(entry) = state.pins.iter_mut().find(|(id, _)| *id == pin) {
-            entry.1 = oldest_read;
+            entry.1 = oldest;
         }
         drop(state);
         self.notify();
     }
 
-    /// Drops a pin.
-    pub(crate) fn unpin(&self, pin: u64) {
+    fn unpin(&self, pin: u64) {
         let mut state = self.lock();
         state.pins.retain(|&(id, _)| id != pin);
         drop(state);
@@ -229,5 +269,45 @@ impl Table {
 
     pub(super) fn count_reject(&self, reason: Reason) {
         self.lock().counters.rejected.count_slot(reason.stat_slot());
+    }
+}
+
+/// A reader's pin on the ring ([`Table::pin`]): the one way to read stored records
+/// without the table lock. While it lives no insert reuses the slot of a step it covers
+/// (from `oldest` to the steps stored when it was taken); dropping it releases them (it
+/// takes the table lock: never drop one while holding the lock).
+#[derive(Debug)]
+pub(crate) struct Pin<'t> {
+    table: &'t Table,
+    id: u64,
+    oldest: u64,
+    /// `next_id` when the pin was taken: the steps below it were stored.
+    end: u64,
+}
+
+impl Pin<'_> {
+    /// The record of step `id`; a blank record for a step the pin does not cover.
+    pub(crate) fn record(&self, id: u64) -> &[u8] {
+        if id < self.oldest || id >= self.end {
+            return self.table.ring.blank();
+        }
+        // SAFETY: the step was stored before the pin was taken (id < end, under the lock,
+        // so its write happened before), and no insert reuses its slot while the pin holds
+        // `oldest <= id` (`fill_record` and the insert's wait check every pin). The slice
+        // borrows the pin, so `advance` or drop cannot end the cover while it lives.
+        unsafe { self.table.ring.record(self.table.slot(id)) }
+    }
+
+    /// Releases the steps before `oldest` (a reader done with them); inserts waiting for
+    /// their slots go on.
+    pub(crate) fn advance(&mut self, oldest: u64) {
+        self.oldest = oldest.max(self.oldest);
+        self.table.repin(self.id, self.oldest);
+    }
+}
+
+impl Drop for Pin<'_> {
+    fn drop(&mut self) {
+        self.table.unpin(self.id);
     }
 }
