@@ -78,7 +78,7 @@ def collect(plan: plan_mod.Plan):
     found, missing = defaultdict(lambda: defaultdict(list)), []
     for run in plan.runs():
         if run.done():
-            found[run.task.name][run.agent.name].append((run, read(run.dir)))
+            found[run.task.name][run.agent.name].append((run, read(run.results())))
         else:
             missing.append(run)
     return found, missing

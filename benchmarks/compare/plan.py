@@ -47,6 +47,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 MARKER = "done.json"
+# What the archive keeps of a finished run: everything the summary reads (the last rows of
+# metrics.csv and progress.csv stand for the whole files), a few kB a run.
+ARCHIVED = ("config.toml", "eval.csv", "summary.txt", MARKER)
+TAILED = ("metrics.csv", "progress.csv")
 # The seed keys of every process (as benchmarks/learning/run.sh sets them).
 SEED_KEYS = ("actor.seed", "learner.run.seed", "replay.seed")
 NAME = re.compile(r"^[a-z0-9][a-z0-9-]*$")
@@ -129,8 +133,17 @@ class RunSpec:
                 "agent_steps": self.agent_steps,
                 "overrides": [kv for kv in self.overrides() if not kv.startswith(NOT_IDENTITY)]}
 
+    @property
+    def archived(self) -> Path:
+        """Where the run's compact results are kept for good (`Plan.archive`)."""
+        return self.plan.archive / self.id
+
     def done(self) -> bool:
-        return (self.dir / MARKER).is_file()
+        return (self.dir / MARKER).is_file() or (self.archived / MARKER).is_file()
+
+    def results(self) -> Path:
+        """The folder to read a finished run from: its run directory, or its archive."""
+        return self.dir if (self.dir / MARKER).is_file() else self.archived
 
 
 @dataclass(frozen=True)
@@ -146,6 +159,7 @@ class Plan:
     tasks: tuple[Task, ...]
     agents: tuple[Agent, ...]
     out: Path = field(default=Path())
+    archive: Path = field(default=Path())
 
     @property
     def runs_dir(self) -> Path:
@@ -170,7 +184,11 @@ def config_repeat(config: Path) -> int:
 
 
 def load(path: str | Path, out: str | Path | None = None) -> Plan:
-    """Reads and checks a plan; `out` defaults to runs/compare-<name>/ under the repository."""
+    """Reads and checks a plan; `out` defaults to runs/compare-<name>/ under the repository.
+    The archive of finished runs' compact results (`ARCHIVED` files: what the summary
+    reads) is benchmarks/compare/results/<name>/, tracked in git so that a suite spread
+    over many sessions or machines keeps every finished run; with `out` given (tests,
+    experiments) it is <out>/archive."""
     path = Path(path)
     data = tomllib.loads(path.read_text())
     bad = set(data) - {"plan", "task", "agent"}
@@ -222,9 +240,11 @@ def load(path: str | Path, out: str | Path | None = None) -> Plan:
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"{path}: a seed is listed twice")
     out_dir = Path(out) if out else ROOT / "runs" / f"compare-{name}"
+    archive = out_dir / "archive" if out else ROOT / "benchmarks" / "compare" / "results" / name
     plan = Plan(path=path, name=name, frames=int(head["frames"]), seeds=seeds, parallel=parallel,
                 max_seconds=float(head.get("max_seconds", 86400)), candidate=candidate,
-                sets=tuple(head.get("set", [])), tasks=tuple(tasks), agents=tuple(agents), out=out_dir.resolve())
+                sets=tuple(head.get("set", [])), tasks=tuple(tasks), agents=tuple(agents), out=out_dir.resolve(),
+                archive=archive.resolve())
     for run in plan.runs():
         run.id  # noqa: B018 — raises if an id is too long
     return plan

@@ -74,7 +74,24 @@ def finish(run: plan_mod.RunSpec, code: int, started: float) -> tuple[bool, str]
     tmp = run.dir / (plan_mod.MARKER + ".tmp")
     tmp.write_text(json.dumps(marker, indent=1) + "\n")
     tmp.replace(run.dir / plan_mod.MARKER)
+    archive(run)
     return True, f"{steps} agent steps = {steps * run.agent.action_repeat} frames in {marker['wall_s']:.0f} s"
+
+
+def archive(run: plan_mod.RunSpec) -> None:
+    """Copies a finished run's compact results into the plan's archive (the marker last, so
+    an archive folder with a marker is whole): `ARCHIVED` files whole, and the header and
+    last row of each `TAILED` file."""
+    folder = run.archived
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in plan_mod.ARCHIVED:
+        if name != plan_mod.MARKER and (run.dir / name).is_file():
+            shutil.copyfile(run.dir / name, folder / name)
+    for name in plan_mod.TAILED:
+        if (run.dir / name).is_file():
+            lines = (run.dir / name).read_text().splitlines()
+            (folder / name).write_text("\n".join(lines[:1] + lines[-1:][: len(lines) - 1]) + "\n")
+    shutil.copyfile(run.dir / plan_mod.MARKER, folder / plan_mod.MARKER)
 
 
 def resumable(run: plan_mod.RunSpec) -> bool:
@@ -93,11 +110,11 @@ def config_sha256(run: plan_mod.RunSpec) -> str:
 def check_marker(run: plan_mod.RunSpec) -> None:
     """A finished run must be the run the plan asks for now (same config file, budget,
     overrides); a config file edited since is only warned about."""
-    marker = json.loads((run.dir / plan_mod.MARKER).read_text())
+    marker = json.loads((run.results() / plan_mod.MARKER).read_text())
     want = run.identity()
     diff = [k for k in want if marker.get(k) != want[k]]
     if diff:
-        raise SystemExit(f"runner: {run.dir} finished with other settings ({', '.join(diff)} differ from the plan): "
+        raise SystemExit(f"runner: {run.results()} finished with other settings ({', '.join(diff)} differ from the plan): "
                          "give the changed plan another name, or remove that run directory to run it again")
     if marker.get("config_sha256") != config_sha256(run):
         print(f"runner: warning: {run.id} ran an earlier version of {run.agent.config} "
@@ -196,6 +213,9 @@ def main() -> int:
     done = [r for r in runs if r.done()]
     for r in done:
         check_marker(r)
+        # A run finished before the archive existed, or whose archive was lost.
+        if not (r.archived / plan_mod.MARKER).is_file():
+            archive(r)
     todo = [r for r in runs if not r.done()]
     print(f"plan {plan.name}: {len(plan.tasks)} task(s) × {len(plan.agents)} agent(s) × {len(plan.seeds)} seed(s) "
           f"= {len(runs)} runs of {plan.frames} frames; {len(done)} done, {len(todo)} to run, {parallel} at a time; "

@@ -116,6 +116,23 @@ class SuiteTest(unittest.TestCase):
         self.assertTrue(result.startswith("RESULT compare plan=unit tasks=2 agents=2 runs_done=20 runs_planned=20"), result)
         self.assertIn("p_improve_bad=1.00", result)
 
+        # The archive keeps every finished run's compact results: with the run directories
+        # gone (another session's machine), nothing runs again and the summary is the same.
+        archived = self.out / "archive" / "unit-good-dmc-cartpole-swingup-s1"
+        self.assertEqual(sorted(p.name for p in archived.iterdir()),
+                         ["config.toml", "done.json", "eval.csv", "progress.csv", "summary.txt"])
+        progress = (runs / "unit-good-dmc-cartpole-swingup-s1" / "progress.csv").read_text().splitlines()
+        self.assertEqual((archived / "progress.csv").read_text().splitlines(), [progress[0], progress[-1]])
+        import shutil
+        shutil.rmtree(runs)
+        again = self.runner()
+        self.assertEqual(again.returncode, 0, again.stdout + again.stderr)
+        self.assertIn("20 done, 0 to run", again.stdout)
+        resummary = subprocess.run([PY, str(HERE / "compare.py"), str(self.dir / "plan.toml"), "--out", str(self.out)],
+                                   capture_output=True, text=True, timeout=120)
+        self.assertEqual(resummary.returncode, 0, resummary.stdout + resummary.stderr)
+        self.assertEqual(resummary.stdout.strip().splitlines()[-1], result)
+
     def test_changed_plan_is_refused(self):
         self.assertEqual(self.runner().returncode, 0)
         (self.dir / "plan.toml").write_text(PLAN.replace("frames = 8000", "frames = 16000"))
