@@ -121,6 +121,10 @@ pub const STEPS_MAX_BORROWED: usize = 4;
 /// Depth of the episode-stats queue per subscriber.
 pub const EPISODES_BUFFER: usize = 1024;
 
+/// An iceoryx2 error kept as the source of an [`IpcError`] (each iceoryx2 call has its
+/// own error type; the variants that name one keep it unboxed).
+pub type Iceoryx2Error = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 /// How an IPC operation failed.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {
@@ -128,20 +132,22 @@ pub enum IpcError {
     #[error("invalid run id {0:?}: use 1-64 characters of [A-Za-z0-9_-]")]
     BadRunId(String),
     /// The process's iceoryx2 node could not be created.
-    #[error("cannot create the iceoryx2 node {name:?}: {detail}")]
+    #[error("cannot create the iceoryx2 node {name:?}: {source}")]
     Node {
         /// The node's name.
         name: String,
         /// iceoryx2's error.
-        detail: String,
+        #[source]
+        source: Iceoryx2Error,
     },
     /// A service could not be named, opened or created.
-    #[error("cannot open or create service {service:?}: {detail}")]
+    #[error("cannot open or create service {service:?}: {source}")]
     Service {
         /// The service's name.
         service: String,
         /// iceoryx2's error.
-        detail: String,
+        #[source]
+        source: Iceoryx2Error,
     },
     /// The service exists for another environment layout than this process's.
     #[error(
@@ -157,14 +163,15 @@ pub enum IpcError {
         theirs: String,
     },
     /// A port on a service could not be created.
-    #[error("cannot create a {port} port on {service:?}: {detail}")]
+    #[error("cannot create a {port} port on {service:?}: {source}")]
     Port {
         /// The service's name.
         service: String,
         /// The port's kind (`publisher`, `client`, ...).
         port: &'static str,
         /// iceoryx2's error.
-        detail: String,
+        #[source]
+        source: Iceoryx2Error,
     },
     /// The nodes of a run's domain could not be listed.
     #[error("cannot list the iceoryx2 nodes of {prefix}")]
@@ -279,7 +286,7 @@ impl RunIpc {
         let config = run_config(run_id)?;
         let name = NodeName::new(node_name).map_err(|e| IpcError::Node {
             name: node_name.to_string(),
-            detail: format!("{e:?}"),
+            source: e.into(),
         })?;
         let node = NodeBuilder::new()
             .name(&name)
@@ -289,7 +296,7 @@ impl RunIpc {
             .create::<Service>()
             .map_err(|e| IpcError::Node {
                 name: node_name.to_string(),
-                detail: format!("{e:?}"),
+                source: e.into(),
             })?;
         let ipc = RunIpc {
             run_id: run_id.to_string(),
@@ -334,17 +341,17 @@ impl RunIpc {
         let full = format!("mmrl/{}/{}", self.run_id, service);
         ServiceName::new(&full).map_err(|e| IpcError::Service {
             service: full,
-            detail: format!("{e:?}"),
+            source: e.into(),
         })
     }
 
     fn spec_verifier(&self, spec: &EnvSpec, service: &str) -> Result<AttributeVerifier, IpcError> {
-        let err = |detail: String| IpcError::Service {
+        let err = |source: Iceoryx2Error| IpcError::Service {
             service: service.to_string(),
-            detail,
+            source,
         };
-        let key = |k: &str| AttributeKey::new(k.as_bytes()).map_err(|e| err(format!("{e:?}")));
-        let value = |v: &str| AttributeValue::new(v.as_bytes()).map_err(|e| err(format!("{e:?}")));
+        let key = |k: &str| AttributeKey::new(k.as_bytes()).map_err(|e| err(e.into()));
+        let value = |v: &str| AttributeValue::new(v.as_bytes()).map_err(|e| err(e.into()));
         let (hash_key, hash_value) = (
             key(ATTR_LAYOUT_HASH)?,
             value(&format!("{:016x}", spec.layout_hash))?,
@@ -353,19 +360,18 @@ impl RunIpc {
         AttributeVerifier::new()
             .require(&hash_key, &hash_value)
             .and_then(|v| v.require(&spec_key, &spec_value))
-            .map_err(|e| err(format!("{e:?}")))
+            .map_err(|e| err(e.into()))
     }
 
     /// Turns an attribute incompatibility into [`IpcError::SpecMismatch`] with both specs.
-    fn mismatch_or<E: std::fmt::Debug>(
+    fn mismatch_or<E: std::error::Error + Send + Sync + 'static>(
         &self,
         service: &str,
         spec: &EnvSpec,
         error: E,
         theirs: Option<String>,
     ) -> IpcError {
-        let detail = format!("{error:?}");
-        if detail.contains("IncompatibleAttributes") {
+        if format!("{error:?}").contains("IncompatibleAttributes") {
             IpcError::SpecMismatch {
                 service: service.to_string(),
                 ours: spec_summary(spec),
@@ -374,7 +380,7 @@ impl RunIpc {
         } else {
             IpcError::Service {
                 service: service.to_string(),
-                detail,
+                source: error.into(),
             }
         }
     }
@@ -490,7 +496,7 @@ impl RunIpc {
             .open_or_create()
             .map_err(|e| IpcError::Service {
                 service: label,
-                detail: format!("{e:?}"),
+                source: e.into(),
             })
     }
 
@@ -510,7 +516,7 @@ impl RunIpc {
             .open_or_create()
             .map_err(|e| IpcError::Service {
                 service: label,
-                detail: format!("{e:?}"),
+                source: e.into(),
             })
     }
 
@@ -531,7 +537,7 @@ impl RunIpc {
             .open_or_create()
             .map_err(|e| IpcError::Service {
                 service: label,
-                detail: format!("{e:?}"),
+                source: e.into(),
             })
     }
 
@@ -549,7 +555,7 @@ impl RunIpc {
             .open_or_create()
             .map_err(|e| IpcError::Service {
                 service: label,
-                detail: format!("{e:?}"),
+                source: e.into(),
             })
     }
 }
@@ -869,16 +875,20 @@ pub fn remove_dead_runs_leftovers() -> DeadRunsCleanup {
     cleanup
 }
 
-fn port_error<E: std::fmt::Debug>(service: &str, port: &'static str, error: E) -> IpcError {
+fn port_error<E: std::error::Error + Send + Sync + 'static>(
+    service: &str,
+    port: &'static str,
+    error: E,
+) -> IpcError {
     IpcError::Port {
         service: service.to_string(),
         port,
-        detail: format!("{error:?}"),
+        source: error.into(),
     }
 }
 
 /// Creates a port, naming the service and port kind on failure (for callers' builders).
-pub fn port<T, E: std::fmt::Debug>(
+pub fn port<T, E: std::error::Error + Send + Sync + 'static>(
     service: &str,
     port: &'static str,
     result: Result<T, E>,
@@ -1035,6 +1045,20 @@ mod tests {
             frame_stack: 3,
         })
         .unwrap()
+    }
+
+    #[test]
+    fn iceoryx2_errors_are_kept_as_the_source() {
+        let limits = RunLimits {
+            actors: 1,
+            evaluators: 0,
+        };
+        // A node name longer than iceoryx2 allows: refused before anything is created.
+        let err = RunIpc::join("unit-source", &"n".repeat(4096), limits).unwrap_err();
+        assert!(matches!(err, IpcError::Node { .. }), "{err}");
+        let source = std::error::Error::source(&err).expect("the iceoryx2 error");
+        assert!(err.to_string().ends_with(&source.to_string()), "{err}");
+        assert!(run_files("unit-source").is_empty());
     }
 
     fn unique_run(tag: &str) -> String {
