@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """A stand-in for target/release/mmrl in test_compare.py: takes the launcher's command line
 (CONFIG --set key=value ...), sleeps a moment and writes the run directory files that the
-comparison suite reads, in the launcher's formats (deploy/src/supervise.rs): config.toml,
+comparison suite reads, in the launcher's formats (deploy/src/supervise/monitor.rs): config.toml,
 eval.csv (policy_version,env_steps,mean_return,success_rate), progress.csv, summary.txt
 ("env steps N | updates ..."), plus args.txt (its arguments). Agents "good" and "merl" learn to 800,
 any other agent to 200, with seed noise. FAKE_FAIL=<run id>: that run stops halfway and

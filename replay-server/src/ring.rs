@@ -1,8 +1,9 @@
 //! Preallocated ring storage of step payloads (frame, proprio, state, action as on the
 //! wire), one fixed-size record per slot. Allocated zeroed (calloc: pages become resident
 //! only when a step is written), written under the table lock, read without it by batch
-//! workers and the checkpointer that pinned the slots they read (see `table.rs`): the pin
-//! protocol guarantees a slot is never written while a reader holds it.
+//! workers, the checkpointer and the journal through a pin on the slots they read (the
+//! table's `Pin`, `table/state.rs`, holds every record access): the pin protocol
+//! guarantees a slot is never written while a reader holds it.
 
 use std::alloc::{Layout, alloc_zeroed, dealloc};
 
