@@ -111,6 +111,16 @@ fn file_name(seq: u64) -> String {
 
 /// Checkpoint files of a folder, by sequence number ascending.
 fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
+    numbered_files(dir, "ckpt-", ".ckpt")
+}
+
+/// The files of `dir` named `<prefix><number><suffix>`, with their numbers, ascending (none
+/// when the folder does not exist): the replay's checkpoint and journal files.
+pub(crate) fn numbered_files(
+    dir: &Path,
+    prefix: &str,
+    suffix: &str,
+) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
     let mut files = Vec::new();
     let entries = match fs::read_dir(dir) {
         Ok(entries) => entries,
@@ -120,13 +130,13 @@ fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
     for entry in entries {
         let entry = entry.map_err(io(dir))?;
         let name = entry.file_name();
-        let name = name.to_string_lossy();
-        if let Some(seq) = name
-            .strip_prefix("ckpt-")
-            .and_then(|rest| rest.strip_suffix(".ckpt"))
+        if let Some(number) = name
+            .to_string_lossy()
+            .strip_prefix(prefix)
+            .and_then(|rest| rest.strip_suffix(suffix))
             .and_then(|digits| digits.parse::<u64>().ok())
         {
-            files.push((seq, entry.path()));
+            files.push((number, entry.path()));
         }
     }
     files.sort();

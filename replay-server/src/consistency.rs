@@ -6,7 +6,7 @@
 //! (or its episode's end) in the table, so every window a batch can be built from is valid.
 
 use mmrl_shared::validate::check_step;
-use mmrl_shared::wire::{SCHEMA_VERSION, StepHeader, step_flags};
+use mmrl_shared::wire::step_flags;
 
 use crate::table::{NONE, Table};
 
@@ -88,19 +88,7 @@ impl Table {
             } else {
                 meta.flags
             };
-            let header = StepHeader {
-                schema_version: SCHEMA_VERSION,
-                actor: meta.actor,
-                env_slot: meta.env_slot,
-                step_index: meta.step_index,
-                episode: meta.episode,
-                policy_version: meta.policy_version,
-                layout_hash: self.spec.layout_hash,
-                reward: meta.reward,
-                discount: meta.discount,
-                flags: inserted_flags,
-                reserved: [0; 7],
-            };
+            let header = meta.header(self.spec.layout_hash, inserted_flags);
             let payload = &self.record_locked(&state, id)[..payload_len];
             if let Err(why) = check_step(&self.spec, &header, payload) {
                 report.problem(format!("step {id}: fails validation: {why}"));
@@ -228,7 +216,7 @@ mod tests {
     use super::*;
     use crate::ReplayConfig;
     use crate::config::RateLimiterConfig;
-    use mmrl_shared::wire::{EnvSpec, EnvSpecParams};
+    use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SCHEMA_VERSION, StepHeader};
 
     fn table() -> Table {
         let spec = EnvSpec::new(&EnvSpecParams {

@@ -27,7 +27,7 @@ use std::fs::{self, File, OpenOptions};
 use std::io::{BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use mmrl_shared::wire::{SCHEMA_VERSION, StepHeader, step_flags};
+use mmrl_shared::wire::step_flags;
 
 use crate::checkpoint::{
     CheckpointError, CrcWriter, RECORD_META_LEN, Reader, io, read_step_meta, write_step_record,
@@ -51,26 +51,7 @@ fn file_name(first: u64) -> String {
 
 /// Journal files of a folder with their first step ids, ascending.
 fn list(dir: &Path) -> Result<Vec<(u64, PathBuf)>, CheckpointError> {
-    let mut files = Vec::new();
-    let entries = match fs::read_dir(dir) {
-        Ok(entries) => entries,
-        Err(err) if err.kind() == std::io::ErrorKind::NotFound => return Ok(files),
-        Err(err) => return Err(io(dir)(err)),
-    };
-    for entry in entries {
-        let entry = entry.map_err(io(dir))?;
-        let name = entry.file_name();
-        if let Some(first) = name
-            .to_string_lossy()
-            .strip_prefix("journal-")
-            .and_then(|rest| rest.strip_suffix(".log"))
-            .and_then(|digits| digits.parse::<u64>().ok())
-        {
-            files.push((first, entry.path()));
-        }
-    }
-    files.sort();
-    Ok(files)
+    crate::checkpoint::numbered_files(dir, "journal-", ".log")
 }
 
 /// Removes every journal file of `dir` (a table that starts empty on purpose).
@@ -620,19 +601,7 @@ fn apply_chunk(
             return Some(format!("a gap: step {id} after step {next}"));
         }
         apply_cuts(id, cuts, info);
-        let header = StepHeader {
-            schema_version: SCHEMA_VERSION,
-            actor: meta.actor,
-            env_slot: meta.env_slot,
-            step_index: meta.step_index,
-            episode: meta.episode,
-            policy_version: meta.policy_version,
-            layout_hash: table.spec.layout_hash,
-            reward: meta.reward,
-            discount: meta.discount,
-            flags: meta.flags,
-            reserved: [0; 7],
-        };
+        let header = meta.header(table.spec.layout_hash, meta.flags);
         match table.insert_restored(&header, payload) {
             Ok(stored) if stored == id => info.steps += 1,
             Ok(stored) => return Some(format!("step {id} was stored as {stored}")),

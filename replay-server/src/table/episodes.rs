@@ -47,8 +47,7 @@ impl Table {
         // step would reuse.
         let blocked = |state: &State| {
             let limiter_ok = !limited || state.limiter.can_insert(1);
-            let reused = state.next_id.checked_sub(self.geometry.slots);
-            let pin_ok = reused.is_none_or(|old| state.pins.iter().all(|&(_, min)| min > old));
+            let pin_ok = self.slot_reusable(state, state.next_id);
             match (limiter_ok, pin_ok) {
                 (true, true) => None,
                 (true, false) => Some("a batch reading the oldest slot"),

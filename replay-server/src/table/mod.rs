@@ -363,26 +363,23 @@ impl Table {
                 None
             }
         };
+        let timed_out = |out: &mut [Out], waited_ms: u64, why: &'static str| {
+            let header = empty_header(
+                batch_status::TIMEOUT,
+                0,
+                request.request_id,
+                self.spec.layout_hash,
+            );
+            put_header(&header, out);
+            Err(SampleError::Timeout { waited_ms, why })
+        };
         let (mut state, waited) = match self.wait_for(self.lock(), Waiter::Sample, timeout, blocked)
         {
             Ok(ready) => ready,
             Err(WaitEnd::Shutdown) => return Err(SampleError::Shutdown),
-            Err(end) => {
-                // A sample never answers "would wait": a zero timeout is a timeout.
-                let (waited_ms, why) = match end {
-                    WaitEnd::TimedOut { waited_ms, why } => (waited_ms, why),
-                    WaitEnd::WouldWait { why } => (0, why),
-                    WaitEnd::Shutdown => (0, "shutdown"),
-                };
-                let header = empty_header(
-                    batch_status::TIMEOUT,
-                    0,
-                    request.request_id,
-                    self.spec.layout_hash,
-                );
-                put_header(&header, out);
-                return Err(SampleError::Timeout { waited_ms, why });
-            }
+            Err(WaitEnd::TimedOut { waited_ms, why }) => return timed_out(out, waited_ms, why),
+            // Only an insert is answered "would wait" (`Waiter::Insert`).
+            Err(WaitEnd::WouldWait { why }) => return timed_out(out, 0, why),
         };
         let plan = match request.kind {
             sample_kind::TRANSITIONS => self.plan_transitions(&mut state, request, &layout, out),

@@ -45,6 +45,25 @@ impl StepMeta {
         item: false,
     };
 
+    /// The wire header of this step with `flags` (the table keeps every field of it but
+    /// the layout hash, which is the table's): what re-inserting (the journal's replay) and
+    /// re-validating (the consistency check) a stored step start from.
+    pub(crate) fn header(&self, layout_hash: u64, flags: u8) -> StepHeader {
+        StepHeader {
+            schema_version: SCHEMA_VERSION,
+            actor: self.actor,
+            env_slot: self.env_slot,
+            step_index: self.step_index,
+            episode: self.episode,
+            policy_version: self.policy_version,
+            layout_hash,
+            reward: self.reward,
+            discount: self.discount,
+            flags,
+            reserved: [0; 7],
+        }
+    }
+
     pub(super) fn ends(&self) -> bool {
         self.flags & (step_flags::TERMINAL | step_flags::TRUNCATED) != 0
     }
@@ -226,17 +245,21 @@ impl Table {
         id: u64,
         fill: impl FnOnce(&mut [u8]) -> R,
     ) -> Option<R> {
-        let previous = id.checked_sub(self.geometry.slots);
-        let previous_free =
-            previous.is_none_or(|old| state.pins.iter().all(|&(_, oldest)| oldest > old));
         let id_free = id >= state.next_id || state.pins.is_empty();
-        if !(previous_free && id_free) {
+        if !(self.slot_reusable(state, id) && id_free) {
             return None;
         }
         // SAFETY: under the table lock (`state`); no pin covers the slot's previous step or
         // this step, and readers read a record only under the lock or through a pin that
         // covers it, so no other reference to this record exists while `fill` runs.
         Some(fill(unsafe { self.ring.record_mut(self.slot(id)) }))
+    }
+
+    /// Whether the slot of step `id` may be written: no reader's pin covers the step the
+    /// slot holds now (`id - slots`).
+    pub(super) fn slot_reusable(&self, state: &State, id: u64) -> bool {
+        id.checked_sub(self.geometry.slots)
+            .is_none_or(|old| state.pins.iter().all(|&(_, oldest)| oldest > old))
     }
 
     fn repin(&self, pin: u64, oldest: u64) {
