@@ -354,8 +354,8 @@ fn main() -> anyhow::Result<()> {
         };
         let ipc = RunIpc::join(run_id, "learner", limits).context("joining the run")?;
         let parameters = agent.actor_weights()?.len();
-        let publisher = replay_client::weights_publisher(&ipc, parameters)
-            .context("opening the weights publisher")?;
+        let publisher =
+            (ipc.weights_publisher(parameters)).context("opening the weights publisher")?;
         let sequence_spec = agent.sequence_len().map(|len| SequenceSpec {
             batch,
             len,
@@ -403,7 +403,7 @@ fn main() -> anyhow::Result<()> {
         (Some(publisher), WeightsOut::Publish(weights, version)) => {
             replay_client::publish_weights(publisher, weights, version)
         }
-        (Some(publisher), WeightsOut::Connect) => replay_client::deliver_weights_history(publisher),
+        (Some(publisher), WeightsOut::Connect) => Ok(mmrl_shared::ipc::deliver_history(publisher)?),
         (None, _) => Ok(()),
     };
     tracing::info!(device = %report.describe(device), prefetch = config.run.prefetch, parameters = agent.actor_weights()?.len(), "learner starting");

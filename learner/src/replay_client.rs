@@ -458,20 +458,6 @@ fn sample_loop(
 
 pub use mmrl_shared::ipc::WeightsPublisher;
 
-/// Opens the run's weights publisher for `parameter_count` f32s.
-pub fn weights_publisher(
-    ipc: &RunIpc,
-    parameter_count: usize,
-) -> Result<WeightsPublisher, ReplayError> {
-    Ok(ipc.weights_publisher(parameter_count)?)
-}
-
-/// Hands the newest published weights to actors that subscribed since the last publish
-/// ([`mmrl_shared::ipc::deliver_history`]).
-pub fn deliver_weights_history(publisher: &WeightsPublisher) -> Result<(), ReplayError> {
-    Ok(ipc::deliver_history(publisher)?)
-}
-
 /// What one weights message says about itself.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct WeightsVersion {

@@ -120,22 +120,21 @@ impl Monitor {
 
     /// Takes every episode and replay-stats sample that arrived and writes their rows.
     pub fn receive(&mut self) -> Result<()> {
-        let Some((episodes, stats)) = self.ports.take() else {
+        let Some((episodes_in, stats_in)) = &self.ports else {
             return Ok(());
         };
-        let mut result = Ok(());
-        while result.is_ok()
-            && let Ok(Some(sample)) = episodes.receive()
-        {
-            result = self.record(&sample);
+        // Both are small `Copy` records: taken out first, recorded after.
+        let episodes: Vec<EpisodeStats> =
+            std::iter::from_fn(|| episodes_in.receive().ok().flatten().map(|s| *s)).collect();
+        let stats: Vec<ReplayStats> =
+            std::iter::from_fn(|| stats_in.receive().ok().flatten().map(|s| *s)).collect();
+        for episode in &episodes {
+            self.record(episode)?;
         }
-        while result.is_ok()
-            && let Ok(Some(sample)) = stats.receive()
-        {
-            result = self.record_replay(*sample);
+        for sample in stats {
+            self.record_replay(sample)?;
         }
-        self.ports = Some((episodes, stats));
-        result
+        Ok(())
     }
 
     /// Closes the subscribers (before the run's shared-memory files are removed); what is

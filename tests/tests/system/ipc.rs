@@ -13,37 +13,7 @@ use mmrl_shared::validate::{EpisodeTracker, RejectionCounts, StreamEvent, check_
 use mmrl_shared::wire::EnvSpec;
 use mmrl_tests::{EPISODE_LEN, frame_byte, proprio_value, real_size_spec};
 
-const PEER: &str = env!("CARGO_BIN_EXE_ipc-peer");
-
-/// A unique run id whose iceoryx2 files are removed when the test ends (and checked gone).
-struct TestRun(String);
-
-impl TestRun {
-    fn new(test: &str) -> Self {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.subsec_nanos())
-            .unwrap_or(0);
-        TestRun(format!("t-{test}-{}-{nanos}", std::process::id()))
-    }
-}
-
-impl std::ops::Deref for TestRun {
-    type Target = str;
-    fn deref(&self) -> &str {
-        &self.0
-    }
-}
-
-impl Drop for TestRun {
-    fn drop(&mut self) {
-        mmrl_shared::ipc::remove_run_leftovers(&self.0).ok();
-        let left = mmrl_shared::ipc::run_files(&self.0);
-        if !std::thread::panicking() {
-            assert!(left.is_empty(), "files of the run left behind: {left:?}");
-        }
-    }
-}
+use crate::support::{self, PEER, TestRun};
 
 fn publisher(run: &str, actor: u32, count: u64, extra: &[&str]) -> Child {
     Command::new(PEER)
@@ -149,16 +119,9 @@ impl Collector {
     }
 }
 
-fn finish(mut child: Child) -> std::process::Output {
-    let start = Instant::now();
-    while start.elapsed() < Duration::from_secs(60) {
-        if child.try_wait().unwrap().is_some() {
-            return child.wait_with_output().unwrap();
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    child.kill().ok();
-    panic!("peer did not finish within 60 s");
+/// A peer's output once it exited (at most 60 s).
+fn finish(child: Child) -> std::process::Output {
+    support::finish(child, Duration::from_secs(60))
 }
 
 #[test]
