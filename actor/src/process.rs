@@ -13,6 +13,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use mmrl_shared::ipc::wake::{Wake, WakeListener, flush_steps, wait_events};
 use mmrl_shared::ipc::{IpcError, RunIpc, RunLimits, StepParts, StepPublisher, write_step};
 use mmrl_shared::nets::{NetworkConfig, ObsDims, ObsTensors, PolicyNet, StdSchedule};
 use mmrl_shared::validate::check_weights_header;
@@ -753,6 +754,12 @@ fn stopped(stop: &StopFlag) -> bool {
     stop.load(std::sync::atomic::Ordering::SeqCst)
 }
 
+/// How long an actor that stops waits for the replay to confirm its last steps.
+const FLUSH_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// The longest an evaluator sleeps between looks at its control events and signals.
+const EVAL_IDLE_MAX: Duration = Duration::from_millis(200);
+
 /// Runs the actor until told to stop. Returns the agent steps it took.
 pub fn run(
     config: &ActorRunConfig,
@@ -800,6 +807,9 @@ pub fn run(
         "subscriber",
         replay_stats_service.subscriber_builder().create(),
     )?;
+    // Weights, replay stats and flush answers: the evaluator sleeps on it between rounds;
+    // an actor hears its flush answer on it before it exits.
+    let wake = ipc.wake_listener(Wake::Actors)?;
     let reported_steps = std::cell::Cell::new(0u64);
     let mut poll = |policy: &mut Policy| -> Result<(), ProcessError> {
         while let Ok(Some(stats)) = replay_stats.receive() {
@@ -838,12 +848,15 @@ pub fn run(
             &episodes,
             &mut poll,
             &reported_steps,
+            &wake,
             stop,
         );
     }
     let steps_service = ipc.steps(&spec)?;
     let timeout = Duration::from_secs_f64(config.actor.step_send_timeout_s);
     let publisher = ipc.step_publisher(&steps_service, &spec, timeout)?;
+    // The replay sleeps until a step (or a flush request) wakes it.
+    let replay_wake = ipc.wake_notifier(Wake::Replay)?;
     let layout = spec.step_layout();
     let seed = who.seed_base(config.actor.seed);
     let mut rng =
@@ -914,7 +927,11 @@ pub fn run(
                 }
                 // Ok(0) here: shutting down and the replay server has gone already (it
                 // exits first, checkpoint flushed), so this last step has nowhere to go.
-                Ok(_) => return Ok(()),
+                Ok(0) => return Ok(()),
+                Ok(_) => {
+                    replay_wake.notify();
+                    return Ok(());
+                }
                 Err(e) if !stopped(stop) => {
                     tracing::warn!(error = ?e, waited_s = timeout.as_secs_f64(), "actor/backpressure_wait: the replay server holds steps back; sending again");
                 }
@@ -1024,9 +1041,15 @@ pub fn run(
             last_log = Instant::now();
         }
     }
-    // Let the replay server take the last steps before the publisher goes (iceoryx2 drops
-    // what a gone publisher had not yet delivered).
-    std::thread::sleep(Duration::from_millis(300));
+    // iceoryx2 drops what a gone publisher had queued: before the publisher goes, hear
+    // from the replay that it holds every step sent (at once when it has gone already).
+    if !flush_steps(&replay_wake, &wake, who.index, FLUSH_TIMEOUT)? {
+        tracing::warn!(
+            waited_s = FLUSH_TIMEOUT.as_secs_f64(),
+            "actor/flush_unanswered: the replay did not confirm the last steps (gone, or \
+             holding them back); the ones still queued may be lost"
+        );
+    }
     Ok(agent_steps)
 }
 
@@ -1039,6 +1062,7 @@ fn run_eval(
     episodes: &mmrl_shared::ipc::EpisodePublisher,
     poll: &mut dyn FnMut(&mut Policy) -> Result<(), ProcessError>,
     run_steps: &std::cell::Cell<u64>,
+    wake: &WakeListener,
     stop: &StopFlag,
 ) -> Result<u64, ProcessError> {
     // (version, run frames) of the last round of trained weights.
@@ -1057,7 +1081,9 @@ fn run_eval(
         let random_round = !random_done;
         let run_frames = run_steps.get() * repeat;
         if !random_round && !config.eval.due(policy.version, run_frames, last_round) {
-            std::thread::sleep(Duration::from_millis(50));
+            // Asleep until new weights or replay stats (the run's env steps) arrive; the
+            // bound is for the control events and signals `poll` looks at.
+            wait_events(wake, EVAL_IDLE_MAX)?;
             continue;
         }
         random_done = true;
@@ -1201,7 +1227,8 @@ pub fn cli_run(args: &RunArgs) -> Result<u64, ProcessError> {
             detail,
         }
     })?;
-    let stop = mmrl_shared::signals::stop_flag();
+    let stop = mmrl_shared::signals::stop_flag()
+        .map_err(|e| ProcessError::Transport(format!("cannot install the signal handlers: {e}")))?;
     let who = ActorIdentity {
         run_id: args.run_id.clone(),
         index: args.index,

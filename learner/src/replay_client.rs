@@ -8,6 +8,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use mmrl_shared::ipc::wake::Wake;
 use mmrl_shared::ipc::{self, RunIpc, RunLimits};
 use mmrl_shared::wire::{
     BatchHeader, EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, WeightsHeader, sample_kind,
@@ -315,6 +316,9 @@ fn sample_loop(
         "client",
         sample.client_builder().create(),
     )?;
+    // The replay sleeps until a request wakes it; it wakes this thread when it answered.
+    let replay_wake = ipc.wake_notifier(Wake::Replay)?;
+    let answers = ipc.wake_listener(Wake::Learner)?;
     let timeout_ms = plan.timeout.as_millis().min(u128::from(u32::MAX)) as u32;
     let request_for = |request_id: u64| match (&plan.sequences, sequences) {
         (Some(spec), true) => SampleRequest {
@@ -365,6 +369,7 @@ fn sample_loop(
                 .send_copy(request)
                 .map_err(|e| ReplayError::Send(format!("{e:?}")))?;
             if pending.number_of_server_connections() > 0 {
+                replay_wake.notify();
                 return Ok(Some(InFlight {
                     request,
                     pending,
@@ -379,9 +384,6 @@ fn sample_loop(
     let mut in_flight: std::collections::VecDeque<InFlight> = std::collections::VecDeque::new();
     let mut next_id = 1u64;
     let mut last_log = Instant::now();
-    // Poll fast at first (a batch is usually ready in well under a millisecond), then
-    // back off to 1 ms so that a learner held by the rate limiter stays idle.
-    let mut idle = Duration::from_micros(50);
     loop {
         while in_flight.len() < plan.prefetch {
             let Some(item) = send(request_for(next_id))? else {
@@ -408,7 +410,6 @@ fn sample_loop(
                         if sender.send(Ok((request_id, batch))).is_err() {
                             return Ok(());
                         }
-                        idle = Duration::from_micros(50);
                         continue;
                     }
                     // The rate limiter held it past its timeout (the table is below
@@ -451,8 +452,10 @@ fn sample_loop(
         if front.sent.elapsed() > deadline {
             return Err(ReplayError::NoResponse(deadline));
         }
-        let _ = ipc.node().wait(idle);
-        idle = (idle * 2).min(Duration::from_millis(1));
+        // Asleep until the replay says it answered (a notification sent since the look
+        // above is kept, so none is missed), or 100 ms to look at `stopped` and
+        // at a replay that went away with the requests.
+        ipc::wake::wait_events(&answers, Duration::from_millis(100))?;
     }
 }
 

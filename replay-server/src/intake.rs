@@ -49,6 +49,13 @@ impl<S> Intake<S> {
         self.len < self.capacity
     }
 
+    /// Whether a step of `actor` waits here.
+    pub fn holds(&self, actor: u32) -> bool {
+        self.queues
+            .get(&actor)
+            .is_some_and(|queue| !queue.is_empty())
+    }
+
     /// Appends a step of `actor` (after the ones of that actor already held).
     pub fn push(&mut self, actor: u32, step: S) {
         self.queues.entry(actor).or_default().push_back(step);

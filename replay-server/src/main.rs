@@ -14,8 +14,8 @@
 //! written by their own thread.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -25,9 +25,12 @@ use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::intake::Incarnations;
 use mmrl_replay::journal::{self, AfterReplay, Journal};
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
+use mmrl_shared::ipc::wake::{
+    Flow, LoopEnd, Wake, WakeListener, WakeNotifier, event_loop, wake_event,
+};
 use mmrl_shared::ipc::{
     ActiveSampleRequest, ControlListener, PublisherId, ReceivedStep, ReplayStatsPublisher, RunIpc,
-    RunLimits, STEPS_MAX_BORROWED, SampleServer, StepSubscriber,
+    RunLimits, STEPS_MAX_BORROWED, SampleServer, StepReceipt, StepSubscriber,
 };
 use mmrl_shared::signals;
 use mmrl_shared::spec_file::SpecFile;
@@ -77,6 +80,38 @@ fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
 /// The last two checkpoints' cuts, older first, for the journal thread.
 type Cuts = Arc<[AtomicU64; 2]>;
 
+/// Tells the durability threads to write once more and end; they sleep on it between
+/// writes (no polling).
+#[derive(Debug, Default)]
+struct Stop {
+    stopped: Mutex<bool>,
+    changed: Condvar,
+}
+
+impl Stop {
+    fn set(&self) {
+        *self.stopped.lock().unwrap_or_else(PoisonError::into_inner) = true;
+        self.changed.notify_all();
+    }
+
+    /// Sleeps until `deadline` or until stopped; true when stopped.
+    fn wait_until(&self, deadline: Instant) -> bool {
+        let mut stopped = self.stopped.lock().unwrap_or_else(PoisonError::into_inner);
+        while !*stopped {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            stopped = self
+                .changed
+                .wait_timeout(stopped, left)
+                .unwrap_or_else(PoisonError::into_inner)
+                .0;
+        }
+        *stopped
+    }
+}
+
 /// Writes checkpoints every `period` and once more when `stop` is set; after each, tells
 /// the journal their cuts.
 fn checkpoint_thread(
@@ -84,11 +119,11 @@ fn checkpoint_thread(
     mut checkpointer: Checkpointer,
     period: Duration,
     cuts: Cuts,
-    stop: Arc<AtomicBool>,
+    stop: Arc<Stop>,
 ) {
     let mut last = Instant::now();
     loop {
-        let stopping = stop.load(Ordering::SeqCst);
+        let stopping = stop.wait_until(last + period);
         if stopping || last.elapsed() >= period {
             let started = Instant::now();
             match checkpointer.write(&table) {
@@ -110,7 +145,6 @@ fn checkpoint_thread(
                 return;
             }
         }
-        std::thread::sleep(Duration::from_millis(50));
     }
 }
 
@@ -121,12 +155,12 @@ fn journal_thread(
     mut journal: Journal,
     period: Duration,
     cuts: Cuts,
-    stop: Arc<AtomicBool>,
+    stop: Arc<Stop>,
 ) {
     let mut failing = false;
     let mut paused = false;
+    let mut stopping = false;
     loop {
-        let stopping = stop.load(Ordering::SeqCst);
         let due = Instant::now() + period;
         match journal.append(&table) {
             Ok(info) => {
@@ -160,9 +194,7 @@ fn journal_thread(
         if stopping {
             return;
         }
-        while Instant::now() < due && !stop.load(Ordering::SeqCst) {
-            std::thread::sleep((due - Instant::now()).min(Duration::from_millis(20)));
-        }
+        stopping = stop.wait_until(due);
     }
 }
 
@@ -260,7 +292,7 @@ fn main() -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    signals::install();
+    signals::install().context("installing the signal handlers")?;
 
     let mut restored: Option<RestoreInfo> = None;
     let journaling = config.checkpoint.journal_period_s > 0.0;
@@ -298,7 +330,7 @@ fn main() -> anyhow::Result<()> {
         "replay table ready"
     );
 
-    let stop_durability = Arc::new(AtomicBool::new(false));
+    let stop_durability = Arc::new(Stop::default());
     let mut durability = Vec::new();
     if let Some(dir) = &config.checkpoint.dir {
         let checkpointer = Checkpointer::new(dir, restored.as_ref())?;
@@ -330,7 +362,7 @@ fn main() -> anyhow::Result<()> {
 
     let result = serve(&cli, &spec, &config, &table);
     table.shutdown();
-    stop_durability.store(true, Ordering::SeqCst);
+    stop_durability.set();
     for handle in durability {
         if handle.join().is_err() {
             tracing::error!("a checkpoint or journal thread panicked");
@@ -370,6 +402,17 @@ fn close_dead_actors(ipc: &RunIpc, table: &Table) -> Vec<u32> {
     gone
 }
 
+/// How often the server looks for actors whose process is gone.
+const LIVENESS_PERIOD: Duration = Duration::from_secs(1);
+
+/// The listeners the server's event loop waits on.
+struct Wakeups {
+    /// Steps, sample requests and flush requests ([`Wake::Replay`]).
+    work: WakeListener,
+    /// The launcher's control events.
+    control: ControlListener,
+}
+
 /// A request held until the limiter lets it through or its deadline passes.
 struct Pending {
     active: ActiveSampleRequest,
@@ -386,7 +429,14 @@ struct ReplayServer<'a> {
     steps: StepSubscriber,
     sample: SampleServer,
     stats: ReplayStatsPublisher,
-    control: ControlListener,
+    /// What the event loop waits on (taken by [`ReplayServer::run`]).
+    wakeups: Option<Wakeups>,
+    /// Wakes the learner's sampler when answers were sent.
+    learner_wake: WakeNotifier,
+    /// Wakes the evaluators (stats) and answers actors' flush requests.
+    actors_wake: WakeNotifier,
+    /// Actors that asked to hear once the server holds every step they sent.
+    flush_asked: Vec<u32>,
     /// Received steps not yet inserted (borrowed, no copy), taken round-robin by actor.
     intake: Intake<ReceivedStep>,
     incarnations: Incarnations<PublisherId>,
@@ -420,7 +470,18 @@ impl<'a> ReplayServer<'a> {
         let stats = ipc
             .replay_stats_publisher()
             .context("the stats publisher")?;
-        let control = ipc.control_listener().context("the control listener")?;
+        let wakeups = Wakeups {
+            work: ipc
+                .wake_listener(Wake::Replay)
+                .context("the wake listener")?,
+            control: ipc.control_listener().context("the control listener")?,
+        };
+        let learner_wake = ipc
+            .wake_notifier(Wake::Learner)
+            .context("the learner's wake")?;
+        let actors_wake = ipc
+            .wake_notifier(Wake::Actors)
+            .context("the actors' wake")?;
         tracing::info!(run_id = %run_id, "replay server serving");
         Ok(ReplayServer {
             spec,
@@ -429,7 +490,10 @@ impl<'a> ReplayServer<'a> {
             steps,
             sample,
             stats,
-            control,
+            wakeups: Some(wakeups),
+            learner_wake,
+            actors_wake,
+            flush_asked: Vec::new(),
             intake: Intake::new(STEPS_MAX_BORROWED * limits.step_publishers()),
             incarnations: Incarnations::default(),
             stale_dropped: 0,
@@ -443,57 +507,102 @@ impl<'a> ReplayServer<'a> {
         })
     }
 
-    /// Serves until a signal or the control SHUTDOWN event; idle, it backs off from 20 µs
-    /// to 1 ms, so that a server with nothing to do leaves the cores to the actors and the
-    /// learner (any work resets it).
+    /// Serves until a signal or the control SHUTDOWN event, asleep on a WaitSet whenever
+    /// a turn finds nothing to do (steps, requests and control wake it, and its own next
+    /// deadline: stats, the liveness check, a held request's timeout).
     fn run(mut self) -> anyhow::Result<()> {
-        let mut idle = Duration::from_micros(20);
-        while !self.stop_requested()? {
-            let mut progressed = self.take_steps()?;
-            progressed |= self.take_requests()?;
-            progressed |= self.answer_requests()?;
-            self.close_dead_actors();
-            self.publish_stats();
-            if progressed {
-                idle = Duration::from_micros(20);
-            } else {
-                std::thread::sleep(idle);
-                idle = (idle * 2).min(Duration::from_millis(1));
-            }
+        let wakeups = self.wakeups.take().context("the server runs once")?;
+        let end = event_loop(&[&wakeups.work, &wakeups.control], |events| {
+            self.turn(&events[0], &events[1])
+        })?;
+        if end == LoopEnd::Signal {
+            tracing::info!("terminating on signal");
         }
         Ok(())
     }
 
-    /// A termination signal or the control service's SHUTDOWN event.
-    fn stop_requested(&self) -> anyhow::Result<bool> {
-        if signals::terminated() {
-            tracing::info!("terminating on signal");
-            return Ok(true);
-        }
-        let mut shutdown = false;
-        self.control
-            .try_wait(|activation| {
-                if activation.id.as_value() == control_event::SHUTDOWN {
-                    shutdown = true;
-                }
-            })
-            .map_err(|e| anyhow::anyhow!("control: {e:?}"))?;
-        if shutdown {
+    /// One turn over every service. `asks` are the wake ids (flush requests among them),
+    /// `control` the control ids heard since the last turn.
+    fn turn(&mut self, asks: &[usize], control: &[usize]) -> anyhow::Result<Flow> {
+        if control.contains(&(control_event::SHUTDOWN as usize)) {
             tracing::info!("shutdown event");
+            return Ok(Flow::Stop);
         }
-        Ok(shutdown)
+        for actor in asks
+            .iter()
+            .filter_map(|id| id.checked_sub(wake_event::FLUSH))
+        {
+            let actor = actor as u32;
+            if !self.flush_asked.contains(&actor) {
+                self.flush_asked.push(actor);
+            }
+        }
+        let (mut progressed, drained) = self.take_steps()?;
+        self.answer_flushes(drained);
+        let answered = self.take_requests()? | self.answer_requests()?;
+        if answered {
+            self.learner_wake.notify();
+        }
+        progressed |= answered;
+        self.close_dead_actors();
+        self.publish_stats();
+        Ok(if progressed {
+            Flow::Busy
+        } else {
+            Flow::Idle(self.next_deadline())
+        })
+    }
+
+    /// How long the server may sleep: until its next stats, liveness check or held
+    /// request's timeout.
+    fn next_deadline(&self) -> Duration {
+        let now = Instant::now();
+        let mut due = [
+            self.last_stats.0 + self.stats_period,
+            self.last_liveness + LIVENESS_PERIOD,
+        ]
+        .into_iter()
+        .chain(self.pending.iter().map(|item| item.deadline))
+        .min()
+        .unwrap_or(now);
+        due = due.max(now);
+        due - now
+    }
+
+    /// Tells each actor that asked, once the step queue was seen empty after its ask and
+    /// none of its steps waits in the intake, that the server holds every step it sent.
+    fn answer_flushes(&mut self, drained: bool) {
+        if !drained || self.flush_asked.is_empty() {
+            return;
+        }
+        let intake = &self.intake;
+        let wake = &self.actors_wake;
+        self.flush_asked.retain(|&actor| {
+            let holds = intake.holds(actor);
+            if !holds {
+                wake.notify_event(wake_event::FLUSH + actor as usize);
+            }
+            holds
+        });
     }
 
     /// Steps: receive into the intake (every actor with data gets steps in: a connection
     /// at its borrow limit is skipped), then insert from the actors in turn until the
     /// limiter holds one back (it is kept, first in its actor's turn, and the actors feel
-    /// backpressure). True when a step was stored or dropped.
-    fn take_steps(&mut self) -> anyhow::Result<bool> {
+    /// backpressure). Returns whether a step was stored or dropped, and whether the step
+    /// queue was seen empty (every step sent before this turn was received).
+    fn take_steps(&mut self) -> anyhow::Result<(bool, bool)> {
         let mut progressed = false;
+        let mut drained = false;
         for _ in 0..512 {
             while self.intake.has_room() {
-                let Some(step) = mmrl_shared::ipc::receive_step(&self.steps)? else {
-                    break;
+                let step = match mmrl_shared::ipc::receive_step(&self.steps)? {
+                    StepReceipt::Step(step) => step,
+                    StepReceipt::Empty => {
+                        drained = true;
+                        break;
+                    }
+                    StepReceipt::AtBorrowLimit => break,
                 };
                 let actor = step.user_header().actor;
                 self.intake.push(actor, step);
@@ -538,7 +647,7 @@ impl<'a> ReplayServer<'a> {
                 Err(err) => bail!("insert: {err}"),
             }
         }
-        Ok(progressed)
+        Ok((progressed, drained))
     }
 
     /// Sends a header-only answer (a refusal or a timeout).
@@ -644,7 +753,7 @@ impl<'a> ReplayServer<'a> {
     /// Once a second: the open episodes of actors whose process is gone end as truncated,
     /// and what their publishers still have queued is stale.
     fn close_dead_actors(&mut self) {
-        if self.last_liveness.elapsed() < Duration::from_secs(1) {
+        if self.last_liveness.elapsed() < LIVENESS_PERIOD {
             return;
         }
         self.last_liveness = Instant::now();
@@ -666,6 +775,7 @@ impl<'a> ReplayServer<'a> {
         let (then, before) = self.last_stats;
         let seconds = then.elapsed().as_secs_f64();
         let _ = self.stats.send_copy(stats);
+        self.actors_wake.notify_event(wake_event::STATS);
         let dropped: Vec<String> = (0..stats.rejected_by_reason.len())
             .filter(|&code| stats.rejected_by_reason[code] > 0)
             .map(|code| {

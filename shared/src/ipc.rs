@@ -13,6 +13,7 @@
 //! | `episodes` | pub/sub [`EpisodeStats`] | buffer 1024, overflow drops the oldest (telemetry must never stall an actor) |
 //! | `replay_stats` | pub/sub [`ReplayStats`] | latest only, beside the episodes |
 //! | `control` | event | ids of [`crate::wire::control_event`] |
+//! | `wake-replay`, `wake-learner`, `wake-actors` | event | ids of [`wake::wake_event`]: wake the role that waits ([`wake::Wake`]) |
 //!
 //! The `steps` and `sample` services carry the run's [`EnvSpec`] as service attributes; a
 //! process that opens them with another spec is refused with [`IpcError::SpecMismatch`],
@@ -88,6 +89,9 @@ pub type ReplayStatsSubscriber = Subscriber<Service, ReplayStats, ()>;
 pub type ControlService = event::PortFactory<Service>;
 
 /// Service names, relative to `mmrl/<run-id>/`.
+pub mod wake;
+
+/// The run's service names (under `mmrl/<run-id>/`; the wake services are [`wake::Wake`]'s).
 pub mod names {
     /// Actor → replay steps.
     pub const STEPS: &str = "steps";
@@ -191,6 +195,21 @@ pub enum IpcError {
         /// iceoryx2's error.
         #[source]
         source: iceoryx2::port::update_connections::ConnectionFailure,
+    },
+    /// A listener could not take or wait for notifications.
+    #[error("cannot wait on the listener of {service:?}")]
+    Wait {
+        /// The service's name.
+        service: String,
+        /// iceoryx2's error.
+        #[source]
+        source: iceoryx2::port::listener::ListenerWaitError,
+    },
+    /// A WaitSet could not be made or waited on.
+    #[error("event loop: {detail}")]
+    WaitSet {
+        /// What failed (iceoryx2's error, named).
+        detail: String,
     },
     /// A subscriber could not receive.
     #[error("cannot receive from {service:?}")]
@@ -759,12 +778,24 @@ impl RunIpc {
     }
 }
 
-/// The next step a steps subscriber holds, or None when there is none or the subscriber
-/// is at its borrow limit (steps it holds must be dropped before more can be taken).
-pub fn receive_step(subscriber: &StepSubscriber) -> Result<Option<ReceivedStep>, IpcError> {
+/// What [`receive_step`] found.
+#[derive(Debug)]
+pub enum StepReceipt {
+    /// The next step.
+    Step(ReceivedStep),
+    /// No step queued: every step sent so far has been received.
+    Empty,
+    /// The subscriber holds as many steps of a publisher as it may borrow: they must be
+    /// dropped before more can be taken.
+    AtBorrowLimit,
+}
+
+/// The next step a steps subscriber holds, if any.
+pub fn receive_step(subscriber: &StepSubscriber) -> Result<StepReceipt, IpcError> {
     match subscriber.receive() {
-        Ok(step) => Ok(step),
-        Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(None),
+        Ok(Some(step)) => Ok(StepReceipt::Step(step)),
+        Ok(None) => Ok(StepReceipt::Empty),
+        Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(StepReceipt::AtBorrowLimit),
         Err(source) => Err(IpcError::Receive {
             service: names::STEPS.to_string(),
             source,

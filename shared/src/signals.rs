@@ -1,24 +1,42 @@
-//! SIGTERM / SIGINT as a stop flag: every mmrl process checks it in its main loop, flushes
-//! what it promised to keep (checkpoints, the last steps) and exits cleanly.
+//! SIGTERM / SIGINT as a stop flag and a wake descriptor. Every mmrl process checks the
+//! flag in its loops, flushes what it promised to keep (checkpoints, the last steps) and
+//! exits cleanly; a loop blocked on a WaitSet (`shared::ipc::wake::event_loop`) has the
+//! descriptor attached, which turns readable when a signal arrives, so it wakes at once.
+//! Both are set by signal-hook's async-signal-safe handlers: no thread polls.
 
-use std::sync::Arc;
+use std::os::fd::{AsRawFd, RawFd};
+use std::os::unix::net::UnixStream;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, LazyLock, Mutex, OnceLock, PoisonError};
 
-static TERMINATE: AtomicBool = AtomicBool::new(false);
+use signal_hook::consts::{SIGINT, SIGTERM};
 
-extern "C" fn on_signal(_: libc::c_int) {
-    TERMINATE.store(true, Ordering::SeqCst);
-}
+/// The signals that ask a process to stop.
+const STOP_SIGNALS: [libc::c_int; 2] = [SIGTERM, SIGINT];
 
-/// Installs handlers for SIGTERM and SIGINT that only set a flag (async-signal-safe).
-pub fn install() {
-    let handler = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
-    // SAFETY: `signal` with a handler that only stores to a static atomic, which is
-    // async-signal-safe; no other state is touched from the handler.
-    unsafe {
-        libc::signal(libc::SIGTERM, handler);
-        libc::signal(libc::SIGINT, handler);
+static TERMINATE: LazyLock<Arc<AtomicBool>> = LazyLock::new(|| Arc::new(AtomicBool::new(false)));
+
+/// The read end of the wake pair; the handlers write a byte to the other end. It is never
+/// read: once a stop signal came, every wait returns at once (the process is stopping).
+static WAKE: OnceLock<UnixStream> = OnceLock::new();
+
+/// Installs the handlers for SIGTERM and SIGINT (once a process; later calls do nothing):
+/// they set [`flag`] and make [`wake_fd`] readable.
+pub fn install() -> std::io::Result<()> {
+    static INSTALLING: Mutex<()> = Mutex::new(());
+    let _once = INSTALLING.lock().unwrap_or_else(PoisonError::into_inner);
+    if WAKE.get().is_some() {
+        return Ok(());
     }
+    let (read, write) = UnixStream::pair()?;
+    read.set_nonblocking(true)?;
+    write.set_nonblocking(true)?;
+    for signal in STOP_SIGNALS {
+        signal_hook::flag::register(signal, Arc::clone(&TERMINATE))?;
+        signal_hook::low_level::pipe::register(signal, write.try_clone()?)?;
+    }
+    let _ = WAKE.set(read);
+    Ok(())
 }
 
 /// The flag the handlers set, for code that takes a `&'static AtomicBool`.
@@ -31,19 +49,21 @@ pub fn terminated() -> bool {
     TERMINATE.load(Ordering::SeqCst)
 }
 
-/// A stop flag that a thread copies [`terminated`] into, for code that takes an
-/// `Arc<AtomicBool>` (and can also be set by other stop reasons, e.g. a control event).
-pub fn stop_flag() -> Arc<AtomicBool> {
-    install();
-    let flag = Arc::new(AtomicBool::new(false));
-    let watched = Arc::clone(&flag);
-    std::thread::spawn(move || {
-        while !terminated() {
-            std::thread::sleep(std::time::Duration::from_millis(20));
-        }
-        watched.store(true, Ordering::SeqCst);
-    });
-    flag
+/// A descriptor that turns readable (and stays so) when a stop signal arrives; `None`
+/// before [`install`].
+pub fn wake_fd() -> Option<RawFd> {
+    WAKE.get().map(AsRawFd::as_raw_fd)
+}
+
+/// A stop flag of its own that the handlers set too, for code that takes an
+/// `Arc<AtomicBool>` and can also be stopped for other reasons (e.g. a control event).
+pub fn stop_flag() -> std::io::Result<Arc<AtomicBool>> {
+    install()?;
+    let stop = Arc::new(AtomicBool::new(terminated()));
+    for signal in STOP_SIGNALS {
+        signal_hook::flag::register(signal, Arc::clone(&stop))?;
+    }
+    Ok(stop)
 }
 
 #[cfg(test)]
@@ -51,17 +71,32 @@ mod tests {
     use super::*;
 
     #[test]
-    fn sigterm_sets_the_flag() {
-        let flag = stop_flag();
-        assert!(!flag.load(Ordering::SeqCst));
+    fn sigterm_sets_the_flags_and_wakes_the_descriptor() {
+        let stop = stop_flag().unwrap();
+        let fd = wake_fd().unwrap();
+        let mut poll = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: polls one valid descriptor owned by this module, without waiting.
+        assert_eq!(
+            unsafe { libc::poll(&mut poll, 1, 0) },
+            0,
+            "readable before a signal"
+        );
+        assert!(!stop.load(Ordering::SeqCst));
         // SAFETY: raising a signal this process handles.
         unsafe {
             libc::raise(libc::SIGTERM);
         }
-        let start = std::time::Instant::now();
-        while !flag.load(Ordering::SeqCst) && start.elapsed().as_secs() < 5 {
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
-        assert!(terminated() && flag.load(Ordering::SeqCst));
+        // The handler ran before `raise` returned (a signal raised by a thread to itself).
+        assert!(terminated() && stop.load(Ordering::SeqCst));
+        // SAFETY: as above, waiting up to 5 s.
+        assert_eq!(
+            unsafe { libc::poll(&mut poll, 1, 5000) },
+            1,
+            "woken by the signal"
+        );
     }
 }
