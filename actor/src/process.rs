@@ -14,7 +14,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use mmrl_shared::ipc::wake::{Wake, WakeListener, flush_steps, wait_events};
-use mmrl_shared::ipc::{IpcError, RunIpc, RunLimits, StepParts, StepPublisher, write_step};
+use mmrl_shared::ipc::{IpcError, RunIpc, RunLimits, StepParts, StepSender, write_step};
 use mmrl_shared::nets::{NetworkConfig, ObsDims, ObsTensors, PolicyNet, StdSchedule};
 use mmrl_shared::validate::check_weights_header;
 use mmrl_shared::wire::{EnvSpec, EpisodeStats, SCHEMA_VERSION, StepHeader, control_event};
@@ -854,9 +854,8 @@ pub fn run(
     }
     let steps_service = ipc.steps(&spec)?;
     let timeout = Duration::from_secs_f64(config.actor.step_send_timeout_s);
+    // Each step it delivers wakes the replay server (which sleeps until one comes).
     let publisher = ipc.step_publisher(&steps_service, &spec, timeout)?;
-    // The replay sleeps until a step (or a flush request) wakes it.
-    let replay_wake = ipc.wake_notifier(Wake::Replay)?;
     let layout = spec.step_layout();
     let seed = who.seed_base(config.actor.seed);
     let mut rng =
@@ -880,7 +879,7 @@ pub fn run(
             prev_action: vec![0.0; layout.action_len],
         });
     }
-    let send = |publisher: &StepPublisher,
+    let send = |publisher: &StepSender,
                 slot_index: usize,
                 slot: &Slot,
                 version: u64|
@@ -927,11 +926,7 @@ pub fn run(
                 }
                 // Ok(0) here: shutting down and the replay server has gone already (it
                 // exits first, checkpoint flushed), so this last step has nowhere to go.
-                Ok(0) => return Ok(()),
-                Ok(_) => {
-                    replay_wake.notify();
-                    return Ok(());
-                }
+                Ok(_) => return Ok(()),
                 Err(e) if !stopped(stop) => {
                     tracing::warn!(error = ?e, waited_s = timeout.as_secs_f64(), "actor/backpressure_wait: the replay server holds steps back; sending again");
                 }
@@ -1043,7 +1038,7 @@ pub fn run(
     }
     // iceoryx2 drops what a gone publisher had queued: before the publisher goes, hear
     // from the replay that it holds every step sent (at once when it has gone already).
-    if !flush_steps(&replay_wake, &wake, who.index, FLUSH_TIMEOUT)? {
+    if !flush_steps(publisher.wake(), &wake, who.index, FLUSH_TIMEOUT)? {
         tracing::warn!(
             waited_s = FLUSH_TIMEOUT.as_secs_f64(),
             "actor/flush_unanswered: the replay did not confirm the last steps (gone, or \

@@ -310,14 +310,9 @@ fn sample_loop(
     stopped: &dyn Fn() -> bool,
 ) -> Result<(), ReplayError> {
     let ipc = RunIpc::join(&plan.run_id, "learner-sampler", plan.limits)?;
-    let sample = ipc.sample(&plan.env)?;
-    let client = ipc::port(
-        ipc::names::SAMPLE,
-        "client",
-        sample.client_builder().create(),
-    )?;
-    // The replay sleeps until a request wakes it; it wakes this thread when it answered.
-    let replay_wake = ipc.wake_notifier(Wake::Replay)?;
+    // Each request wakes the replay (which sleeps until one comes); it wakes this thread
+    // when it answered.
+    let client = ipc.sample_client(&plan.env)?;
     let answers = ipc.wake_listener(Wake::Learner)?;
     let timeout_ms = plan.timeout.as_millis().min(u128::from(u32::MAX)) as u32;
     let request_for = |request_id: u64| match (&plan.sequences, sequences) {
@@ -365,11 +360,8 @@ fn sample_loop(
             if stopped() {
                 return Ok(None);
             }
-            let pending = client
-                .send_copy(request)
-                .map_err(|e| ReplayError::Send(format!("{e:?}")))?;
+            let pending = client.send_copy(request)?;
             if pending.number_of_server_connections() > 0 {
-                replay_wake.notify();
                 return Ok(Some(InFlight {
                     request,
                     pending,

@@ -320,11 +320,7 @@ fn insert_from_processes(measure: Measure) -> anyhow::Result<Measured> {
 
     // A learner process's view: transitions/s over the `sample` service, 2 requests in flight.
     let spec = spec()?;
-    let sample = ipc.sample(&spec)?;
-    let client = sample
-        .client_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let client = ipc.sample_client(&spec)?;
     let req = request(&spec, sample_kind::TRANSITIONS, 256, 0);
     let mut in_flight = std::collections::VecDeque::new();
     let mut received = 0u64;

@@ -211,6 +211,13 @@ pub enum IpcError {
         /// What failed (iceoryx2's error, named).
         detail: String,
     },
+    /// A sample request could not be sent.
+    #[error("cannot send a sample request: {source}")]
+    Request {
+        /// iceoryx2's error.
+        #[source]
+        source: Iceoryx2Error,
+    },
     /// A subscriber could not receive.
     #[error("cannot receive from {service:?}")]
     Receive {
@@ -451,13 +458,15 @@ impl RunIpc {
 
     /// A step publisher that waits (backpressure) up to `max_wait` for a full replay
     /// queue to drain, then fails the send.
+    /// With it, a notifier that wakes the replay server after each step it delivers (the
+    /// server sleeps until a step or request wakes it).
     pub fn step_publisher(
         &self,
         service: &StepsService,
         spec: &EnvSpec,
         max_wait: Duration,
-    ) -> Result<StepPublisher, IpcError> {
-        service
+    ) -> Result<StepSender, IpcError> {
+        let publisher = service
             .publisher_builder()
             .initial_max_slice_len(StepLayout::new(spec).total)
             .max_loaned_samples(2)
@@ -472,7 +481,20 @@ impl RunIpc {
                 }
             })
             .create()
-            .map_err(|e| port_error(service.name().as_str(), "publisher", e))
+            .map_err(|e| port_error(service.name().as_str(), "publisher", e))?;
+        let wake = self.wake_notifier(wake::Wake::Replay)?;
+        Ok(StepSender { publisher, wake })
+    }
+
+    /// A client of the `sample` service whose requests wake the replay server.
+    pub fn sample_client(&self, spec: &EnvSpec) -> Result<SampleClient, IpcError> {
+        let client = port(
+            names::SAMPLE,
+            "client",
+            self.sample(spec)?.client_builder().create(),
+        )?;
+        let wake = self.wake_notifier(wake::Wake::Replay)?;
+        Ok(SampleClient { client, wake })
     }
 
     /// The `sample` service (learner ↔ replay). `max_response_bytes` is the largest batch
@@ -933,16 +955,82 @@ pub type StepSampleUninit =
 /// A written step sample, ready to send.
 pub type StepSample = iceoryx2::sample_mut::SampleMut<Service, [u8], StepHeader>;
 
-/// Loans a step from `publisher` and writes header and payload into shared memory in one
+/// An actor's step publisher with the notifier that wakes the replay server: a step
+/// goes out through [`write_step`] and [`OutgoingStep::send`], which wakes the server.
+#[derive(Debug)]
+pub struct StepSender {
+    publisher: StepPublisher,
+    wake: wake::WakeNotifier,
+}
+
+impl StepSender {
+    /// The publisher, for a caller that loans and writes a sample itself (it then calls
+    /// [`StepSender::notify`] after sending).
+    pub fn publisher(&self) -> &StepPublisher {
+        &self.publisher
+    }
+
+    /// Wakes the replay server.
+    pub fn notify(&self) {
+        self.wake.notify();
+    }
+
+    /// The notifier that wakes the replay server (for [`wake::flush_steps`]).
+    pub fn wake(&self) -> &wake::WakeNotifier {
+        &self.wake
+    }
+}
+
+/// A written step, not yet sent.
+#[derive(Debug)]
+pub struct OutgoingStep<'s> {
+    sample: StepSample,
+    wake: &'s wake::WakeNotifier,
+}
+
+impl OutgoingStep<'_> {
+    /// Sends the step and, when a subscriber got it, wakes the replay server. Returns the
+    /// subscribers that got it (0: no replay server is connected).
+    pub fn send(self) -> Result<usize, iceoryx2::port::SendError> {
+        let delivered = self.sample.send()?;
+        if delivered > 0 {
+            self.wake.notify();
+        }
+        Ok(delivered)
+    }
+}
+
+/// A sample client whose requests wake the replay server.
+#[derive(Debug)]
+pub struct SampleClient {
+    client: iceoryx2::port::client::Client<Service, SampleRequest, (), [u8], BatchHeader>,
+    wake: wake::WakeNotifier,
+}
+
+impl SampleClient {
+    /// Sends `request` and wakes the replay server; the answer comes on the returned
+    /// pending response.
+    pub fn send_copy(&self, request: SampleRequest) -> Result<PendingBatch, IpcError> {
+        let pending = self
+            .client
+            .send_copy(request)
+            .map_err(|e| IpcError::Request { source: e.into() })?;
+        self.wake.notify();
+        Ok(pending)
+    }
+}
+
+/// Loans a step from `sender` and writes header and payload into shared memory in one
 /// pass (every byte written once, no staging copy).
-pub fn write_step(
-    publisher: &StepPublisher,
+pub fn write_step<'s>(
+    sender: &'s StepSender,
     layout: &StepLayout,
     header: &StepHeader,
     parts: StepParts<'_>,
-) -> Result<StepSample, StepWriteError> {
+) -> Result<OutgoingStep<'s>, StepWriteError> {
     parts.check(layout)?;
-    let mut sample: StepSampleUninit = publisher
+    let mut sample: StepSampleUninit = sender
+        .publisher
         .loan_slice_uninit(layout.total)
         .map_err(|e| StepWriteError::Loan(format!("{e:?}")))?;
     *sample.user_header_mut() = *header;
@@ -973,7 +1061,11 @@ pub fn write_step(
     // SAFETY: the payload is exactly `layout.total` bytes (checked above) and every byte
     // was written: the frame, the alignment padding, and the three f32 arrays whose
     // lengths `parts.check` matched to the layout's offsets.
-    Ok(unsafe { sample.assume_init() })
+    let sample = unsafe { sample.assume_init() };
+    Ok(OutgoingStep {
+        sample,
+        wake: &sender.wake,
+    })
 }
 
 fn write_f32s_uninit(out: &mut [std::mem::MaybeUninit<u8>], values: &[f32]) {
@@ -1125,7 +1217,10 @@ mod tests {
             .step_publisher(&steps, &spec_a, Duration::from_millis(100))
             .unwrap();
         let layout = spec_a.step_layout();
-        let sample = publisher.loan_slice_uninit(layout.total).unwrap();
+        let sample = publisher
+            .publisher()
+            .loan_slice_uninit(layout.total)
+            .unwrap();
         let mut sample = sample.write_from_fn(|i| (i % 7) as u8);
         sample.user_header_mut().reward = 0.5;
         sample.send().unwrap();

@@ -127,7 +127,7 @@ fn start_run(tag: &str, replay_toml: &str) -> TestRun {
 /// Publishes episodes `episodes` of `data` on the run's `steps` service, as an actor would.
 fn publish_episodes(
     run: &mut TestRun,
-    publisher: &mmrl_shared::ipc::StepPublisher,
+    publisher: &mmrl_shared::ipc::StepSender,
     data: &mmrl_learner::synthetic::Dataset,
     episodes: std::ops::Range<i64>,
 ) {

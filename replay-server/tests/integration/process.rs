@@ -104,8 +104,7 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
     let publisher = ipc
         .step_publisher(&steps, &spec, Duration::from_secs(5))
         .unwrap();
-    let sample = ipc.sample(&spec).unwrap();
-    let client = sample.client_builder().create().unwrap();
+    let client = ipc.sample_client(&spec).unwrap();
     let stats_sub = ipc
         .replay_stats()
         .unwrap()

@@ -250,7 +250,7 @@ pub fn event_loop<E: From<IpcError>>(
 }
 
 /// An actor's last act before its step publisher goes: asks the replay (through
-/// `replay`) to confirm that it holds every step `actor` sent so far, and waits up to
+/// `replay`, the [`super::StepSender::wake`] of its steps) to confirm that it holds every step `actor` sent so far, and waits up to
 /// `timeout` for the answer on `answers` (a listener on [`Wake::Actors`]). True when it
 /// came; false when the replay did not answer in time (gone, or holding steps back).
 pub fn flush_steps(

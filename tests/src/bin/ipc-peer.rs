@@ -256,10 +256,12 @@ fn publish(
             let sample = write_step(&publisher, &layout, &header, parts)?;
             sample.send().context("sending a step")?;
         } else {
-            let mut sample = publisher.loan_slice_uninit(len).context("loaning a step")?;
+            let mut sample =
+                (publisher.publisher().loan_slice_uninit(len)).context("loaning a step")?;
             *sample.user_header_mut() = header;
             let sample = sample.write_from_fn(|i| frame[i % frame.len()]);
             sample.send().context("sending a step")?;
+            publisher.notify();
         }
         if sleep_us > 0 {
             std::thread::sleep(Duration::from_micros(sleep_us));
@@ -443,6 +445,7 @@ fn try_attach(run: &str, proprio: u32, files: &[PathBuf]) {
                     .map_err(|e| e.to_string())?;
                 let layout = spec.step_layout();
                 let sample = publisher
+                    .publisher()
                     .loan_slice_uninit(layout.total)
                     .map_err(|e| format!("{e:?}"))?
                     .write_from_fn(|_| 0u8);

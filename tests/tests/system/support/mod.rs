@@ -215,8 +215,7 @@ impl Observer {
 
     /// Samples one transitions batch (n-step 1) and returns its arrays by name.
     pub fn sample(&self, batch: u32) -> Sampled {
-        let service = self.ipc.sample(&self.spec).expect("sample service");
-        let client = service.client_builder().create().expect("sample client");
+        let client = self.ipc.sample_client(&self.spec).expect("sample client");
         let request = SampleRequest {
             schema_version: SCHEMA_VERSION,
             kind: sample_kind::TRANSITIONS,
