@@ -197,10 +197,8 @@ pub enum IpcError {
         source: iceoryx2::port::update_connections::ConnectionFailure,
     },
     /// A listener could not take or wait for notifications.
-    #[error("cannot wait on the listener of {service:?}")]
+    #[error("cannot wait for a wake-up: {source}")]
     Wait {
-        /// The service's name.
-        service: String,
         /// iceoryx2's error.
         #[source]
         source: iceoryx2::port::listener::ListenerWaitError,

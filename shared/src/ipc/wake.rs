@@ -18,7 +18,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
@@ -138,26 +138,24 @@ impl RunIpc {
 
 /// The event ids a listener holds, taken without waiting (each id once).
 pub fn take_events(listener: &WakeListener, ids: &mut Vec<usize>) -> Result<(), IpcError> {
-    listener
-        .try_wait(|activation| ids.push(activation.id.as_value()))
-        .map(|_count| ())
-        .map_err(|source| IpcError::Wait {
-            service: listener.name().to_string(),
-            source,
-        })
+    wait_result(listener.try_wait(|activation| ids.push(activation.id.as_value())))
 }
 
 /// Waits up to `timeout` for a notification on `listener` and returns the event ids it
-/// held (empty on a timeout).
+/// held (empty on a timeout, or when a signal interrupted the wait: the caller looks at
+/// its stop flags).
 pub fn wait_events(listener: &WakeListener, timeout: Duration) -> Result<Vec<usize>, IpcError> {
     let mut ids = Vec::new();
-    listener
-        .timed_wait(|activation| ids.push(activation.id.as_value()), timeout)
-        .map_err(|source| IpcError::Wait {
-            service: listener.name().to_string(),
-            source,
-        })?;
+    wait_result(listener.timed_wait(|activation| ids.push(activation.id.as_value()), timeout))?;
     Ok(ids)
+}
+
+/// A listener's wait, with an interrupting signal counted as no event.
+fn wait_result(result: Result<u64, ListenerWaitError>) -> Result<(), IpcError> {
+    match result {
+        Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+        Err(source) => Err(IpcError::Wait { source }),
+    }
 }
 
 /// What an [`event_loop`] body did.
