@@ -524,7 +524,7 @@ impl<'a> ReplayServer<'a> {
     /// One turn over every service. `asks` are the wake ids (flush requests among them),
     /// `control` the control ids heard since the last turn.
     fn turn(&mut self, asks: &[usize], control: &[usize]) -> anyhow::Result<Flow> {
-        if control.contains(&(control_event::SHUTDOWN as usize)) {
+        if control.contains(&control_event::SHUTDOWN) {
             tracing::info!("shutdown event");
             return Ok(Flow::Stop);
         }

@@ -80,11 +80,8 @@ mod tests {
             revents: 0,
         };
         // SAFETY: polls one valid descriptor owned by this module, without waiting.
-        assert_eq!(
-            unsafe { libc::poll(&mut poll, 1, 0) },
-            0,
-            "readable before a signal"
-        );
+        let ready = unsafe { libc::poll(&mut poll, 1, 0) };
+        assert_eq!(ready, 0, "readable before a signal");
         assert!(!stop.load(Ordering::SeqCst));
         // SAFETY: raising a signal this process handles.
         unsafe {
@@ -93,10 +90,7 @@ mod tests {
         // The handler ran before `raise` returned (a signal raised by a thread to itself).
         assert!(terminated() && stop.load(Ordering::SeqCst));
         // SAFETY: as above, waiting up to 5 s.
-        assert_eq!(
-            unsafe { libc::poll(&mut poll, 1, 5000) },
-            1,
-            "woken by the signal"
-        );
+        let ready = unsafe { libc::poll(&mut poll, 1, 5000) };
+        assert_eq!(ready, 1, "woken by the signal");
     }
 }
