@@ -22,7 +22,6 @@ use mmrl_learner::run::{WeightsOut, checkpoint_dir, train};
 use mmrl_learner::sac::SacAgent;
 use mmrl_learner::sequences::{MovingTargetTask, SequenceSource, SequenceSpec};
 use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
-use mmrl_shared::ipc::wake::Wake;
 use mmrl_shared::ipc::{RunIpc, RunLimits};
 use mmrl_shared::nets::ObsDims;
 use mmrl_shared::wire::EnvSpec;
@@ -357,8 +356,6 @@ fn main() -> anyhow::Result<()> {
         let parameters = agent.actor_weights()?.len();
         let publisher =
             (ipc.weights_publisher(parameters)).context("opening the weights publisher")?;
-        // Wakes the evaluators, which wait for a new version.
-        let weights_wake = (ipc.wake_notifier(Wake::Actors)).context("opening the actors' wake")?;
         let sequence_spec = agent.sequence_len().map(|len| SequenceSpec {
             batch,
             len,
@@ -397,25 +394,16 @@ fn main() -> anyhow::Result<()> {
         // The first requests go out now, while the weights are published and the
         // checkpoint (if any) is read.
         source.prefetch(sequences).context("starting the sampler")?;
-        (
-            Box::new(source),
-            agent,
-            spec.layout_hash,
-            Some((publisher, weights_wake)),
-        )
+        (Box::new(source), agent, spec.layout_hash, Some(publisher))
     };
     if cli.resume {
         resume(agent.as_mut(), &checkpoint_dir(run_dir))?;
     }
     let mut publish = |out: WeightsOut<'_>| match (&publisher, out) {
-        (Some((publisher, wake)), WeightsOut::Publish(weights, version)) => {
-            replay_client::publish_weights(publisher, weights, version)?;
-            wake.notify();
-            Ok(())
+        (Some(publisher), WeightsOut::Publish(weights, version)) => {
+            replay_client::publish_weights(publisher, weights, version)
         }
-        (Some((publisher, _)), WeightsOut::Connect) => {
-            Ok(mmrl_shared::ipc::deliver_history(publisher)?)
-        }
+        (Some(publisher), WeightsOut::Connect) => Ok(publisher.deliver_history()?),
         (None, _) => Ok(()),
     };
     tracing::info!(device = %report.describe(device), prefetch = config.run.prefetch, parameters = agent.actor_weights()?.len(), "learner starting");

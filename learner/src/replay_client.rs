@@ -451,7 +451,7 @@ fn sample_loop(
     }
 }
 
-pub use mmrl_shared::ipc::WeightsPublisher;
+pub use mmrl_shared::ipc::WeightsSender;
 
 /// What one weights message says about itself.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -468,13 +468,15 @@ pub struct WeightsVersion {
     pub env_steps: u64,
 }
 
-/// Publishes actor weights: the one function that puts weights on the wire.
+/// Publishes actor weights and wakes the evaluators: the one function that puts weights
+/// on the wire.
 pub fn publish_weights(
-    publisher: &WeightsPublisher,
+    sender: &WeightsSender,
     weights: &[f32],
     version: WeightsVersion,
 ) -> Result<(), ReplayError> {
-    let mut sample = publisher
+    let mut sample = sender
+        .publisher()
         .loan_slice_uninit(weights.len())
         .map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
     *sample.user_header_mut() = WeightsHeader {
@@ -491,5 +493,6 @@ pub fn publish_weights(
         .write_from_slice(weights)
         .send()
         .map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
+    sender.sent();
     Ok(())
 }

@@ -70,7 +70,7 @@ pub enum WeightsOut<'w> {
 
 /// How the loop hands weights to the actors (the binary passes
 /// [`crate::replay_client::publish_weights`] and
-/// [`mmrl_shared::ipc::deliver_history`]; tests record them).
+/// [`mmrl_shared::ipc::WeightsSender::deliver_history`]; tests record them).
 pub type PublishFn<'a> = dyn FnMut(WeightsOut<'_>) -> Result<(), ReplayError> + 'a;
 
 /// The checkpoint folder of a run directory.

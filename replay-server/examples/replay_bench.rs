@@ -16,6 +16,13 @@
 //! - `sequences_per_s`: 32 sub-sequences of 32 steps per batch;
 //! - `assembly_gb_s` against `gather_gb_s`, a random 21 KB-gather memcpy measured here;
 //! - `rss_per_step` against `step_bytes` (one frame plus its vectors).
+//!
+//! `replay_bench latency` measures instead the step→stored latency through the real
+//! server: this process publishes one step every `BENCH_LATENCY_GAP_MS` (10) ms, its
+//! reward the step's number, and polls the server with one-transition LIFO requests until
+//! the newest stored transition ends at that step; it prints the p50/p99/max of send →
+//! seen over `BENCH_LATENCY_STEPS` (400) steps (`latency_us_p50=` …). Between steps the
+//! server has nothing to do, so the figure includes its wake-up.
 
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
@@ -195,8 +202,6 @@ fn insert_from_processes(measure: Measure) -> anyhow::Result<Measured> {
     };
     let run_id = format!("replay-bench-{}-{variant}", std::process::id());
     let dir = std::env::temp_dir().join(&run_id);
-    std::fs::create_dir_all(&dir)?;
-    std::fs::write(dir.join("spec.toml"), SPEC_TOML)?;
     let checkpoints = dir.join("checkpoints");
     let checkpoint = match durability {
         Durability::None => String::new(),
@@ -209,26 +214,14 @@ fn insert_from_processes(measure: Measure) -> anyhow::Result<Measured> {
             checkpoints.display().to_string()
         ),
     };
-    std::fs::write(
-        dir.join("replay.toml"),
-        format!(
+    let mut server = start_server(
+        &run_id,
+        &dir,
+        &format!(
             "capacity = 20000\nstats_period_s = 0.05\n[rate_limiter]\nmin_size_to_sample = 1\n{checkpoint}"
         ),
     )?;
     let exe = std::env::current_exe()?;
-    let server_exe = exe
-        .parent()
-        .and_then(|p| p.parent())
-        .map(|p| p.join("mmrl-replay"))
-        .ok_or_else(|| anyhow::anyhow!("no target folder"))?;
-    let mut server = Command::new(&server_exe)
-        .args(["--run-id", &run_id, "--actors", "2"])
-        .arg("--spec")
-        .arg(dir.join("spec.toml"))
-        .arg("--config")
-        .arg(dir.join("replay.toml"))
-        .env("RUST_LOG", "warn")
-        .spawn()?;
     let ipc = RunIpc::join(
         &run_id,
         "bench-main",
@@ -237,23 +230,7 @@ fn insert_from_processes(measure: Measure) -> anyhow::Result<Measured> {
             evaluators: 0,
         },
     )?;
-    let stats = ipc
-        .replay_stats()?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    // Wait for the server to publish stats (it is up).
-    let start = Instant::now();
-    while stats
-        .receive()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?
-        .is_none()
-    {
-        if start.elapsed() > Duration::from_secs(20) {
-            anyhow::bail!("the replay server did not start");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    let stats = wait_until_serving(&ipc)?;
     let spawn_actor = |actor: u32| -> anyhow::Result<Child> {
         Ok(Command::new(&exe)
             .args([
@@ -295,7 +272,7 @@ fn insert_from_processes(measure: Measure) -> anyhow::Result<Measured> {
         measured.server_cpu_s = cpu_seconds(server.id());
         let _ = server.kill();
         let _ = server.wait();
-        let verified = Command::new(&server_exe)
+        let verified = Command::new(server_exe()?)
             .args(["--run-id", &format!("{run_id}-verify"), "--verify"])
             .arg("--spec")
             .arg(dir.join("spec.toml"))
@@ -384,8 +361,145 @@ fn request(spec: &EnvSpec, kind: u32, batch: u32, len: u32) -> SampleRequest {
     }
 }
 
+/// The `mmrl-replay` binary of this build (the examples folder's parent holds it).
+fn server_exe() -> anyhow::Result<std::path::PathBuf> {
+    std::env::current_exe()?
+        .parent()
+        .and_then(|p| p.parent())
+        .map(|p| p.join("mmrl-replay"))
+        .ok_or_else(|| anyhow::anyhow!("no target folder"))
+}
+
+/// Starts `mmrl-replay` on run `run_id` with `config`, its files in `dir`.
+fn start_server(run_id: &str, dir: &std::path::Path, config: &str) -> anyhow::Result<Child> {
+    std::fs::create_dir_all(dir)?;
+    std::fs::write(dir.join("spec.toml"), SPEC_TOML)?;
+    std::fs::write(dir.join("replay.toml"), config)?;
+    Ok(Command::new(server_exe()?)
+        .args(["--run-id", run_id, "--actors", "2"])
+        .arg("--spec")
+        .arg(dir.join("spec.toml"))
+        .arg("--config")
+        .arg(dir.join("replay.toml"))
+        .env("RUST_LOG", "warn")
+        .spawn()?)
+}
+
+/// Waits until the run's replay server publishes stats (it is up); returns the subscriber.
+fn wait_until_serving(ipc: &RunIpc) -> anyhow::Result<mmrl_shared::ipc::ReplayStatsSubscriber> {
+    let stats = ipc.replay_stats_subscriber()?;
+    let start = Instant::now();
+    while stats
+        .receive()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?
+        .is_none()
+    {
+        if start.elapsed() > Duration::from_secs(20) {
+            anyhow::bail!("the replay server did not start");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Ok(stats)
+}
+
+/// `latency` mode (see the module docs).
+fn latency() -> anyhow::Result<()> {
+    let env = |key: &str, default: u64| {
+        std::env::var(key)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
+    };
+    let steps = env("BENCH_LATENCY_STEPS", 400);
+    let gap = Duration::from_millis(env("BENCH_LATENCY_GAP_MS", 10));
+    let run_id = format!("replay-bench-{}-latency", std::process::id());
+    let dir = std::env::temp_dir().join(&run_id);
+    let mut server = start_server(
+        &run_id,
+        &dir,
+        "capacity = 20000\nn_step = 1\nselector = \"lifo\"\n[rate_limiter]\nmin_size_to_sample = 1\n",
+    )?;
+    // The server goes whatever happens to the measurement.
+    let measured = (|| -> anyhow::Result<Vec<f64>> {
+        let spec = spec()?;
+        let layout = spec.step_layout();
+        let ipc = RunIpc::join(
+            &run_id,
+            "actor-0",
+            RunLimits {
+                actors: 2,
+                evaluators: 0,
+            },
+        )?;
+        let _stats = wait_until_serving(&ipc)?;
+        let service = ipc.steps(&spec)?;
+        let publisher = ipc.step_publisher(&service, &spec, Duration::from_secs(10))?;
+        let client = ipc.sample_client(&spec)?;
+        let frame = frame(0, layout.frame_len);
+        let (proprio, action) = ([0.25f32; 42], [0.5f32; 9]);
+        let mut request = request(&spec, sample_kind::TRANSITIONS, 1, 0);
+        request.n_step = 1;
+        // The reward of the newest stored transition's last step (None: no answer yet).
+        let newest_reward = || -> anyhow::Result<Option<f32>> {
+            let pending = (client.send_copy(request)).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let started = Instant::now();
+            loop {
+                if let Some(response) = pending.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+                    let view = mmrl_replay::batch::BatchView::parse(response.payload())?;
+                    return Ok(view.f32s("reward").and_then(|r| r.first().copied()));
+                }
+                if started.elapsed() > Duration::from_secs(5) {
+                    anyhow::bail!("no answer from the replay server in 5 s");
+                }
+                std::thread::yield_now();
+            }
+        };
+        let mut latencies = Vec::new();
+        for index in 0..=steps {
+            let mut h = header(&spec, 0, index);
+            h.reward = index as f32;
+            let parts = StepParts {
+                frame: &frame,
+                proprio: &proprio,
+                state: &[],
+                action: &action,
+            };
+            let sent = Instant::now();
+            write_step(&publisher, &layout, &h, parts)?
+                .send()
+                .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+            // Step 0 opens the episode: the first transition ends at step 1.
+            if index > 0 {
+                while newest_reward()? != Some(index as f32) {
+                    if sent.elapsed() > Duration::from_secs(10) {
+                        anyhow::bail!("step {index} was not stored within 10 s");
+                    }
+                }
+                latencies.push(sent.elapsed().as_secs_f64() * 1e6);
+            }
+            std::thread::sleep(gap);
+        }
+        Ok(latencies)
+    })();
+    let _ = server.kill();
+    let _ = server.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut latencies = measured?;
+    latencies.sort_by(f64::total_cmp);
+    let at = |q: f64| latencies[((latencies.len() - 1) as f64 * q).round() as usize];
+    println!("latency_steps={}", latencies.len());
+    println!("latency_gap_ms={}", gap.as_millis());
+    println!("latency_us_p50={:.0}", at(0.5));
+    println!("latency_us_p99={:.0}", at(0.99));
+    println!("latency_us_max={:.0}", at(1.0));
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("latency") {
+        return latency();
+    }
     if args.get(1).map(String::as_str) == Some("actor") {
         let index: u32 = args[3].parse()?;
         let steps: u64 = args[4].parse()?;

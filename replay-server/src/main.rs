@@ -429,8 +429,6 @@ struct ReplayServer<'a> {
     steps: StepSubscriber,
     sample: SampleServer,
     stats: ReplayStatsPublisher,
-    /// What the event loop waits on (taken by [`ReplayServer::run`]).
-    wakeups: Option<Wakeups>,
     /// Wakes the learner's sampler when answers were sent.
     learner_wake: WakeNotifier,
     /// Wakes the evaluators (stats) and answers actors' flush requests.
@@ -452,13 +450,13 @@ struct ReplayServer<'a> {
 }
 
 impl<'a> ReplayServer<'a> {
-    /// Joins the run and opens the server's ports.
+    /// Joins the run and opens the server's ports, and the listeners its loop waits on.
     fn open(
         cli: &Cli,
         spec: &'a EnvSpec,
         config: &ReplayConfig,
         table: &'a Table,
-    ) -> anyhow::Result<Self> {
+    ) -> anyhow::Result<(Self, Wakeups)> {
         let run_id = cli.run_id.as_deref().context("no --run-id")?;
         let limits = RunLimits {
             actors: cli.actors,
@@ -483,14 +481,13 @@ impl<'a> ReplayServer<'a> {
             .wake_notifier(Wake::Actors)
             .context("the actors' wake")?;
         tracing::info!(run_id = %run_id, "replay server serving");
-        Ok(ReplayServer {
+        let server = ReplayServer {
             spec,
             table,
             ipc,
             steps,
             sample,
             stats,
-            wakeups: Some(wakeups),
             learner_wake,
             actors_wake,
             flush_asked: Vec::new(),
@@ -504,14 +501,14 @@ impl<'a> ReplayServer<'a> {
             stats_period: Duration::from_secs_f64(config.stats_period_s.max(0.1)),
             last_stats: (Instant::now(), table.stats()),
             last_liveness: Instant::now(),
-        })
+        };
+        Ok((server, wakeups))
     }
 
     /// Serves until a signal or the control SHUTDOWN event, asleep on a WaitSet whenever
     /// a turn finds nothing to do (steps, requests and control wake it, and its own next
     /// deadline: stats, the liveness check, a held request's timeout).
-    fn run(mut self) -> anyhow::Result<()> {
-        let wakeups = self.wakeups.take().context("the server runs once")?;
+    fn run(mut self, wakeups: Wakeups) -> anyhow::Result<()> {
         let end = event_loop(&[&wakeups.work, &wakeups.control], |events| {
             self.turn(&events[0], &events[1])
         })?;
@@ -556,17 +553,16 @@ impl<'a> ReplayServer<'a> {
     /// How long the server may sleep: until its next stats, liveness check or held
     /// request's timeout.
     fn next_deadline(&self) -> Duration {
-        let now = Instant::now();
-        let mut due = [
+        let due = [
             self.last_stats.0 + self.stats_period,
             self.last_liveness + LIVENESS_PERIOD,
         ]
         .into_iter()
         .chain(self.pending.iter().map(|item| item.deadline))
-        .min()
-        .unwrap_or(now);
-        due = due.max(now);
-        due - now
+        .min();
+        due.map_or(Duration::ZERO, |due| {
+            due.saturating_duration_since(Instant::now())
+        })
     }
 
     /// Tells each actor that asked, once the step queue was seen empty after its ask and
@@ -804,7 +800,8 @@ impl<'a> ReplayServer<'a> {
 
 /// The IPC loop (the transport wiring): drains steps, serves requests, publishes stats.
 fn serve(cli: &Cli, spec: &EnvSpec, config: &ReplayConfig, table: &Table) -> anyhow::Result<()> {
-    ReplayServer::open(cli, spec, config, table)?.run()
+    let (server, wakeups) = ReplayServer::open(cli, spec, config, table)?;
+    server.run(wakeups)
 }
 
 #[cfg(test)]

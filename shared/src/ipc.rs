@@ -64,6 +64,7 @@ pub type EpisodesService = publish_subscribe::PortFactory<Service, EpisodeStats,
 pub type ReplayStatsService = publish_subscribe::PortFactory<Service, ReplayStats, ()>;
 /// The learner's port on the `weights` service (latest only).
 pub type WeightsPublisher = Publisher<Service, [f32], WeightsHeader>;
+
 /// A sample request in flight: the learner's handle on the replay's response.
 pub type PendingBatch =
     iceoryx2::pending_response::PendingResponse<Service, SampleRequest, (), [u8], BatchHeader>;
@@ -86,7 +87,9 @@ pub type EpisodeSubscriber = Subscriber<Service, EpisodeStats, ()>;
 /// A port on the `replay_stats` service (the launcher, the actors).
 pub type ReplayStatsSubscriber = Subscriber<Service, ReplayStats, ()>;
 /// The `control` service.
-pub type ControlService = event::PortFactory<Service>;
+pub type ControlService = EventService;
+/// An event service (the `control` service and the wake services).
+pub type EventService = event::PortFactory<Service>;
 
 /// Service names, relative to `mmrl/<run-id>/`.
 pub mod wake;
@@ -780,16 +783,19 @@ impl RunIpc {
         )
     }
 
-    /// The learner's weights publisher, for `parameter_count` f32s.
-    pub fn weights_publisher(&self, parameter_count: usize) -> Result<WeightsPublisher, IpcError> {
-        port(
+    /// The learner's weights publisher, for `parameter_count` f32s, with the notifier that
+    /// wakes the evaluators (they sleep until a new version or replay stats come).
+    pub fn weights_publisher(&self, parameter_count: usize) -> Result<WeightsSender, IpcError> {
+        let publisher = port(
             names::WEIGHTS,
             "publisher",
             self.weights()?
                 .publisher_builder()
                 .initial_max_slice_len(parameter_count)
                 .create(),
-        )
+        )?;
+        let wake = self.wake_notifier(wake::Wake::Actors)?;
+        Ok(WeightsSender { publisher, wake })
     }
 
     /// The notifier of the `control` service, for the launcher.
@@ -823,18 +829,39 @@ pub fn receive_step(subscriber: &StepSubscriber) -> Result<StepReceipt, IpcError
     }
 }
 
-/// Hands the newest weights to subscribers that connected since the publisher last sent
-/// (a restarted actor): iceoryx2 delivers a service's history (1, the latest version) to a
-/// new subscriber only when the publisher updates its connections. Cheap when no
-/// subscriber came or went.
-pub fn deliver_history(publisher: &WeightsPublisher) -> Result<(), IpcError> {
-    use iceoryx2::port::update_connections::UpdateConnections as _;
-    publisher
-        .update_connections()
-        .map_err(|source| IpcError::Connections {
-            service: names::WEIGHTS.to_string(),
-            source,
-        })
+/// The learner's weights publisher with the notifier that wakes the actors' side: a
+/// version is loaned from [`WeightsSender::publisher`], sent, and announced with
+/// [`WeightsSender::sent`] (`learner::replay_client::publish_weights` does all three).
+#[derive(Debug)]
+pub struct WeightsSender {
+    publisher: WeightsPublisher,
+    wake: wake::WakeNotifier,
+}
+
+impl WeightsSender {
+    /// The publisher.
+    pub fn publisher(&self) -> &WeightsPublisher {
+        &self.publisher
+    }
+
+    /// Wakes the evaluators after a version was sent.
+    pub fn sent(&self) {
+        self.wake.notify();
+    }
+
+    /// Hands the newest weights to subscribers that connected since the publisher last
+    /// sent (a restarted actor): iceoryx2 delivers a service's history (1, the latest
+    /// version) to a new subscriber only when the publisher updates its connections.
+    /// Cheap when no subscriber came or went.
+    pub fn deliver_history(&self) -> Result<(), IpcError> {
+        use iceoryx2::port::update_connections::UpdateConnections as _;
+        self.publisher
+            .update_connections()
+            .map_err(|source| IpcError::Connections {
+                service: names::WEIGHTS.to_string(),
+                source,
+            })
+    }
 }
 
 /// The launcher's port on the `control` event service: tells every process of the run to

@@ -94,7 +94,7 @@ impl WakeNotifier {
 }
 
 impl RunIpc {
-    fn wake_service(&self, wake: Wake) -> Result<super::ControlService, IpcError> {
+    fn wake_service(&self, wake: Wake) -> Result<super::EventService, IpcError> {
         let name = self.service_name(wake.service())?;
         let label = name.to_string();
         self.node

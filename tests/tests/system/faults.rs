@@ -916,7 +916,10 @@ fn the_replay_byte_budget_holds_under_a_flood_of_inserts() {
         log_text().contains("replay server serving")
     });
     let ready_rss = peak_rss(replay.id());
-    // Two publishers, 12 000 steps of 21 KB each: 500 MB through a 24 MiB table.
+    // Two publishers, 12 000 steps of 21 KB each: 500 MB through a 24 MiB table. They join
+    // as `actor-<index>`, the names the replay's liveness check looks for: under load the
+    // flood outlasts its first look, which would otherwise close their episodes and drop
+    // the rest of their steps as stale.
     let peers: Vec<Child> = (0..2)
         .map(|actor| {
             Command::new(env!("CARGO_BIN_EXE_ipc-peer"))
@@ -926,6 +929,8 @@ fn the_replay_byte_budget_holds_under_a_flood_of_inserts() {
                     &run_id,
                     "--actor",
                     &actor.to_string(),
+                    "--node",
+                    &format!("actor-{actor}"),
                     "--count",
                     "12000",
                 ])
