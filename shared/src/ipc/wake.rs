@@ -192,10 +192,16 @@ impl FileDescriptorBased for SignalWake {
 
 impl SynchronousMultiplexing for SignalWake {}
 
+/// How often a busy [`event_loop`] takes its listeners' events: a notification costs its
+/// sender only an atomic while the listener has not taken the previous one, so taking
+/// them on every turn of a busy receiver would make every step and request a syscall.
+const BUSY_TAKE_PERIOD: Duration = Duration::from_millis(1);
+
 /// Runs `body` until it stops or a stop signal arrives. Before each run it takes the
-/// event ids every listener holds (`events[i]` for `listeners[i]`, empty when none);
-/// after a [`Flow::Idle`] it first sleeps on a WaitSet over the listeners and the signal
-/// descriptor. A notification that comes while the body runs stays pending, so the next
+/// event ids every listener holds (`events[i]` for `listeners[i]`, empty when none;
+/// after a [`Flow::Busy`] turn only every [`BUSY_TAKE_PERIOD`], so a busy body hears an
+/// event at most that late); after a [`Flow::Idle`] it first sleeps on a WaitSet over
+/// the listeners and the signal descriptor. A notification that comes while the body runs stays pending, so the next
 /// wait returns at once: no wake-up is lost between a body's look and its sleep.
 pub fn event_loop<E: From<IpcError>>(
     listeners: &[&WakeListener],
@@ -227,7 +233,9 @@ pub fn event_loop<E: From<IpcError>>(
     );
     let mut events: Vec<Vec<usize>> = vec![Vec::new(); listeners.len()];
     let mut flow = Flow::Busy;
+    let mut taken = Instant::now();
     loop {
+        let idle = matches!(flow, Flow::Idle(_));
         if let Flow::Idle(timeout) = flow {
             waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
@@ -236,9 +244,17 @@ pub fn event_loop<E: From<IpcError>>(
         if crate::signals::terminated() {
             return Ok(LoopEnd::Signal);
         }
+        // Taking events resets each listener, so that the next notification costs its
+        // sender a syscall: a busy body takes them at most every BUSY_TAKE_PERIOD.
+        let take = idle || taken.elapsed() >= BUSY_TAKE_PERIOD;
         for (listener, ids) in listeners.iter().zip(events.iter_mut()) {
             ids.clear();
-            take_events(listener, ids)?;
+            if take {
+                take_events(listener, ids)?;
+            }
+        }
+        if take {
+            taken = Instant::now();
         }
         flow = body(&events)?;
         if flow == Flow::Stop {
