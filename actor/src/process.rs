@@ -13,7 +13,8 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use mmrl_shared::ipc::wake::{Wake, WakeListener, flush_steps, wait_events};
+use mmrl_shared::ipc::roles::ActorPorts;
+use mmrl_shared::ipc::wake::{WakeListener, flush_steps, wait_events};
 use mmrl_shared::ipc::{IpcError, RunIpc, RunLimits, StepParts, StepSender, write_step};
 use mmrl_shared::nets::{NetworkConfig, ObsDims, ObsTensors, PolicyNet, StdSchedule};
 use mmrl_shared::validate::check_weights_header;
@@ -781,42 +782,24 @@ pub fn run(
         loaded = ?crate::render::loaded_renderers(),
         "actor/renderer: the GL drivers this actor loaded"
     );
-    let weights_service = ipc.weights()?;
-    let weights = mmrl_shared::ipc::port(
-        mmrl_shared::ipc::names::WEIGHTS,
-        "subscriber",
-        weights_service.subscriber_builder().create(),
-    )?;
-    let episodes_service = ipc.episodes()?;
-    let episodes = mmrl_shared::ipc::port(
-        mmrl_shared::ipc::names::EPISODES,
-        "publisher",
-        episodes_service.publisher_builder().create(),
-    )?;
-    let control = ipc.control()?;
-    let listener = mmrl_shared::ipc::port(
-        mmrl_shared::ipc::names::CONTROL,
-        "listener",
-        control.listener_builder().create(),
-    )?;
+    // Weights and the replay's stats (the run's env-step count as the replay and the
+    // learner report it) in, episodes out, control; `wake`: the evaluator sleeps on it
+    // between rounds, an actor hears its flush answer on it before it exits.
+    let ActorPorts {
+        weights,
+        episodes,
+        control,
+        replay_stats,
+        wake,
+    } = ipc.actor_ports()?;
     let mut policy = Policy::new(&config.policy, &spec)?;
-    // The run's env-step count as the replay (stats) and the learner (weights) report it.
-    let replay_stats_service = ipc.replay_stats()?;
-    let replay_stats = mmrl_shared::ipc::port(
-        mmrl_shared::ipc::names::REPLAY_STATS,
-        "subscriber",
-        replay_stats_service.subscriber_builder().create(),
-    )?;
-    // Weights, replay stats and flush answers: the evaluator sleeps on it between rounds;
-    // an actor hears its flush answer on it before it exits.
-    let wake = ipc.wake_listener(Wake::Actors)?;
     let reported_steps = std::cell::Cell::new(0u64);
     let mut poll = |policy: &mut Policy| -> Result<(), ProcessError> {
         while let Ok(Some(stats)) = replay_stats.receive() {
             reported_steps.set(reported_steps.get().max(stats.inserts));
         }
         let mut shutdown = false;
-        listener
+        control
             .try_wait(|activation| shutdown |= activation.id.as_value() == control_event::SHUTDOWN)
             .map_err(|e| ProcessError::Transport(format!("control: {e:?}")))?;
         if shutdown {

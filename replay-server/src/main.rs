@@ -25,12 +25,11 @@ use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::intake::Incarnations;
 use mmrl_replay::journal::{self, AfterReplay, Journal};
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
-use mmrl_shared::ipc::wake::{
-    Flow, LoopEnd, Wake, WakeListener, WakeNotifier, event_loop, wake_event,
-};
+use mmrl_shared::ipc::roles::{ReplayPorts, ReplayWakeups};
+use mmrl_shared::ipc::wake::{Flow, LoopEnd, event_loop, wake_event};
 use mmrl_shared::ipc::{
-    ActiveSampleRequest, ControlListener, PublisherId, ReceivedStep, ReplayStatsPublisher, RunIpc,
-    RunLimits, STEPS_MAX_BORROWED, SampleServer, StepReceipt, StepSubscriber,
+    ActiveSampleRequest, PublisherId, ReceivedStep, RunIpc, RunLimits, STEPS_MAX_BORROWED,
+    StepReceipt,
 };
 use mmrl_shared::signals;
 use mmrl_shared::spec_file::SpecFile;
@@ -405,14 +404,6 @@ fn close_dead_actors(ipc: &RunIpc, table: &Table) -> Vec<u32> {
 /// How often the server looks for actors whose process is gone.
 const LIVENESS_PERIOD: Duration = Duration::from_secs(1);
 
-/// The listeners the server's event loop waits on.
-struct Wakeups {
-    /// Steps, sample requests and flush requests ([`Wake::Replay`]).
-    work: WakeListener,
-    /// The launcher's control events.
-    control: ControlListener,
-}
-
 /// A request held until the limiter lets it through or its deadline passes.
 struct Pending {
     active: ActiveSampleRequest,
@@ -426,13 +417,7 @@ struct ReplayServer<'a> {
     spec: &'a EnvSpec,
     table: &'a Table,
     ipc: RunIpc,
-    steps: StepSubscriber,
-    sample: SampleServer,
-    stats: ReplayStatsPublisher,
-    /// Wakes the learner's sampler when answers were sent.
-    learner_wake: WakeNotifier,
-    /// Wakes the evaluators (stats) and answers actors' flush requests.
-    actors_wake: WakeNotifier,
+    ports: ReplayPorts,
     /// Actors that asked to hear once the server holds every step they sent.
     flush_asked: Vec<u32>,
     /// Received steps not yet inserted (borrowed, no copy), taken round-robin by actor.
@@ -456,40 +441,20 @@ impl<'a> ReplayServer<'a> {
         spec: &'a EnvSpec,
         config: &ReplayConfig,
         table: &'a Table,
-    ) -> anyhow::Result<(Self, Wakeups)> {
+    ) -> anyhow::Result<(Self, ReplayWakeups)> {
         let run_id = cli.run_id.as_deref().context("no --run-id")?;
         let limits = RunLimits {
             actors: cli.actors,
             evaluators: cli.evaluators,
         };
         let ipc = RunIpc::join(run_id, "replay", limits).context("joining the run")?;
-        let steps = ipc.step_subscriber(spec).context("the steps subscriber")?;
-        let sample = (ipc.sample_server(spec, HEADER_BYTES)).context("the sample server")?;
-        let stats = ipc
-            .replay_stats_publisher()
-            .context("the stats publisher")?;
-        let wakeups = Wakeups {
-            work: ipc
-                .wake_listener(Wake::Replay)
-                .context("the wake listener")?,
-            control: ipc.control_listener().context("the control listener")?,
-        };
-        let learner_wake = ipc
-            .wake_notifier(Wake::Learner)
-            .context("the learner's wake")?;
-        let actors_wake = ipc
-            .wake_notifier(Wake::Actors)
-            .context("the actors' wake")?;
+        let (ports, wakeups) = (ipc.replay_ports(spec, HEADER_BYTES)).context("the ports")?;
         tracing::info!(run_id = %run_id, "replay server serving");
         let server = ReplayServer {
             spec,
             table,
             ipc,
-            steps,
-            sample,
-            stats,
-            learner_wake,
-            actors_wake,
+            ports,
             flush_asked: Vec::new(),
             intake: Intake::new(STEPS_MAX_BORROWED * limits.step_publishers()),
             incarnations: Incarnations::default(),
@@ -508,7 +473,7 @@ impl<'a> ReplayServer<'a> {
     /// Serves until a signal or the control SHUTDOWN event, asleep on a WaitSet whenever
     /// a turn finds nothing to do (steps, requests and control wake it, and its own next
     /// deadline: stats, the liveness check, a held request's timeout).
-    fn run(mut self, wakeups: Wakeups) -> anyhow::Result<()> {
+    fn run(mut self, wakeups: ReplayWakeups) -> anyhow::Result<()> {
         let end = event_loop(&[&wakeups.work, &wakeups.control], |events| {
             self.turn(&events[0], &events[1])
         })?;
@@ -538,7 +503,7 @@ impl<'a> ReplayServer<'a> {
         self.answer_flushes(drained);
         let answered = self.take_requests()? | self.answer_requests()?;
         if answered {
-            self.learner_wake.notify();
+            self.ports.learner_wake.notify();
         }
         progressed |= answered;
         self.close_dead_actors();
@@ -572,7 +537,7 @@ impl<'a> ReplayServer<'a> {
             return;
         }
         let intake = &self.intake;
-        let wake = &self.actors_wake;
+        let wake = &self.ports.actors_wake;
         self.flush_asked.retain(|&actor| {
             let holds = intake.holds(actor);
             if !holds {
@@ -592,7 +557,7 @@ impl<'a> ReplayServer<'a> {
         let mut drained = false;
         for _ in 0..512 {
             while self.intake.has_room() {
-                let step = match mmrl_shared::ipc::receive_step(&self.steps)? {
+                let step = match mmrl_shared::ipc::receive_step(&self.ports.steps)? {
                     StepReceipt::Step(step) => step,
                     StepReceipt::Empty => {
                         drained = true;
@@ -669,6 +634,7 @@ impl<'a> ReplayServer<'a> {
         let mut progressed = false;
         while self.pending.len() < self.max_pending {
             let Some(active) = self
+                .ports
                 .sample
                 .receive()
                 .map_err(|e| anyhow::anyhow!("sample: {e:?}"))?
@@ -770,8 +736,8 @@ impl<'a> ReplayServer<'a> {
         };
         let (then, before) = self.last_stats;
         let seconds = then.elapsed().as_secs_f64();
-        let _ = self.stats.send_copy(stats);
-        self.actors_wake.notify_event(wake_event::STATS);
+        let _ = self.ports.stats.send_copy(stats);
+        self.ports.actors_wake.notify_event(wake_event::STATS);
         let dropped: Vec<String> = (0..stats.rejected_by_reason.len())
             .filter(|&code| stats.rejected_by_reason[code] > 0)
             .map(|code| {

@@ -64,6 +64,8 @@ pub type EpisodesService = publish_subscribe::PortFactory<Service, EpisodeStats,
 pub type ReplayStatsService = publish_subscribe::PortFactory<Service, ReplayStats, ()>;
 /// The learner's port on the `weights` service (latest only).
 pub type WeightsPublisher = Publisher<Service, [f32], WeightsHeader>;
+/// An actor's weights subscriber.
+pub type WeightsSubscriber = Subscriber<Service, [f32], WeightsHeader>;
 
 /// A sample request in flight: the learner's handle on the replay's response.
 pub type PendingBatch =
@@ -92,6 +94,7 @@ pub type ControlService = EventService;
 pub type EventService = event::PortFactory<Service>;
 
 /// Service names, relative to `mmrl/<run-id>/`.
+pub mod roles;
 pub mod wake;
 
 /// The run's service names (under `mmrl/<run-id>/`; the wake services are [`wake::Wake`]'s).
