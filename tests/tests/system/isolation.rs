@@ -175,6 +175,10 @@ fn another_local_user_can_neither_attach_to_nor_write_a_runs_shared_memory() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(observer.wait_stats(Duration::from_secs(30), |s| s.inserts == 50));
+    // The gone publisher's connection goes when the idle replay next looks at its steps
+    // (at its stats deadline): list the run's files after three more of its turns (the
+    // first may be queued already, the second may have begun before the exit).
+    assert!(observer.wait_turns(3, Duration::from_secs(10)));
 
     // Every file of the run: shared memory owner-only, iceoryx2's descriptions not
     // writable by others.

@@ -196,6 +196,24 @@ impl Observer {
         }
     }
 
+    /// Waits until `count` more stats samples have come (each from a turn of the replay
+    /// server's loop, which looked at every service first); false after `timeout`.
+    pub fn wait_turns(&mut self, count: usize, timeout: Duration) -> bool {
+        let start = Instant::now();
+        let mut seen = 0;
+        while seen < count {
+            while let Ok(Some(sample)) = self.stats.receive() {
+                self.latest = Some(*sample);
+                seen += 1;
+            }
+            if start.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        true
+    }
+
     /// Waits until the newest stats satisfy `done` (at most `timeout`).
     pub fn wait_stats(&mut self, timeout: Duration, done: impl Fn(&ReplayStats) -> bool) -> bool {
         let start = Instant::now();
