@@ -24,8 +24,9 @@ use mmrl_shared::wire::EnvSpec;
 
 use crate::config::ReplayConfig;
 use crate::limiter::LimiterCounters;
-use crate::selector::{Selector, SplitMix64};
-use crate::table::{Counters, NONE, OpenEpisode, Pin, StepMeta, Table, TableError};
+use crate::table::{
+    Counters, Durable, ItemState, NONE, OpenEpisode, Pin, StepMeta, Table, TableError,
+};
 
 const MAGIC: &[u8; 8] = b"MMRLRPC1";
 const END_MAGIC: &[u8; 8] = b"MMRLEND1";
@@ -228,18 +229,13 @@ pub(crate) fn read_step_meta<R: Read>(r: &mut Reader<R>, id: u64) -> std::io::Re
     })
 }
 
-/// The mutable state of a table as of a cut.
+/// What one checkpoint writes: the records `from..cut` and the table's mutable state.
 struct Snapshot {
     cut: u64,
     oldest: u64,
     from: u64,
     records: Vec<StepMeta>,
-    live: Vec<(u8, bool, u32, f64)>,
-    episodes: Vec<((u32, u32), OpenEpisode)>,
-    limiter: LimiterCounters,
-    rng: u64,
-    counters: Counters,
-    max_priority: f64,
+    durable: Durable,
 }
 
 impl Checkpointer {
@@ -293,43 +289,18 @@ impl Checkpointer {
     }
 
     fn snapshot<'t>(&self, table: &'t Table) -> (Snapshot, Pin<'t>) {
-        let mut state = table.lock();
-        let cut = state.next_id;
-        let oldest = table.oldest(&state);
+        let store = table.store();
+        let cut = store.end();
+        let oldest = store.oldest();
         let from = self.last_cut.clamp(oldest, cut);
-        let records = (from..cut).map(|id| state.meta[table.slot(id)]).collect();
-        let live = (oldest..cut)
-            .map(|id| {
-                let slot = table.slot(id);
-                let meta = &state.meta[slot];
-                (
-                    meta.flags,
-                    meta.item,
-                    meta.times_sampled,
-                    state.selector.priority(slot),
-                )
-            })
-            .collect();
-        let mut episodes: Vec<_> = state.episodes.iter().map(|(k, v)| (*k, *v)).collect();
-        episodes.sort_by_key(|(key, _)| *key);
-        let max_priority = match &state.selector {
-            Selector::Prioritized { max_priority, .. } => *max_priority,
-            _ => 1.0,
-        };
         let snapshot = Snapshot {
             cut,
             oldest,
             from,
-            records,
-            live,
-            episodes,
-            limiter: state.limiter.counters,
-            rng: state.rng.0,
-            counters: state.counters,
-            max_priority,
+            records: store.metas(from..cut),
+            durable: store.durable(),
         };
-        let pin = table.pin(&mut state, from);
-        (snapshot, pin)
+        (snapshot, store.pin(from))
     }
 
     /// Writes one incremental checkpoint while the table keeps serving.
@@ -384,13 +355,14 @@ impl Checkpointer {
                     pin.advance(id + 1);
                 }
             }
-            for &(flags, item, times, priority) in &snap.live {
-                w.bytes(&[flags, u8::from(item), 0, 0])?;
-                w.u32(times)?;
-                w.f64(priority)?;
+            let durable = &snap.durable;
+            for live in &durable.live {
+                w.bytes(&[live.flags, u8::from(live.item), 0, 0])?;
+                w.u32(live.times_sampled)?;
+                w.f64(live.priority)?;
             }
-            w.u64(snap.episodes.len() as u64)?;
-            for ((actor, slot), open) in &snap.episodes {
+            w.u64(durable.episodes.len() as u64)?;
+            for ((actor, slot), open) in &durable.episodes {
                 w.u32(*actor)?;
                 w.u32(*slot)?;
                 w.u64(open.episode)?;
@@ -398,11 +370,11 @@ impl Checkpointer {
                 w.u32(open.last_index)?;
                 w.u32(0)?;
             }
-            let l = &snap.limiter;
-            for v in [l.inserts, l.samples, l.deletes, snap.rng] {
+            let l = &durable.limiter;
+            for v in [l.inserts, l.samples, l.deletes, durable.rng] {
                 w.u64(v)?;
             }
-            let c = &snap.counters;
+            let c = &durable.counters;
             for v in [
                 c.steps_inserted,
                 c.items_sampled,
@@ -418,7 +390,7 @@ impl Checkpointer {
             for v in c.rejected.by_reason {
                 w.u64(v)?;
             }
-            w.f64(snap.max_priority)?;
+            w.f64(durable.max_priority)?;
             let crc = w.crc.clone().finalize();
             let total = w.written + TRAILER_LEN;
             w.inner.write_all(&crc.to_le_bytes())?;
@@ -706,7 +678,14 @@ fn load(
     last: &FileHeader,
 ) -> Result<(), CheckpointError> {
     let payload_len = table.layout.total;
-    let mut state = table.lock();
+    let live_table = |path: &Path, id: u64| CheckpointError::RestoreIntoLiveTable {
+        path: path.to_path_buf(),
+        id,
+    };
+    let first_path = &files[chain[0].0].1;
+    let mut restore = table
+        .restore()
+        .ok_or_else(|| live_table(first_path, last.oldest))?;
     for (index, header) in chain {
         let path = &files[*index].1;
         let file = File::open(path).map_err(io(path))?;
@@ -723,18 +702,12 @@ fn load(
             .map_err(io(path))?;
         for id in header.from + skip..header.cut {
             let meta = read_step_meta(&mut r, id).map_err(io(path))?;
-            let slot = table.slot(id);
-            // The table is new and locked: nothing reads its ring.
-            table
-                .fill_record(&mut state, id, |record| {
+            restore
+                .record(id, meta, |record| {
                     r.inner.read_exact(&mut record[..payload_len])
                 })
-                .ok_or_else(|| CheckpointError::RestoreIntoLiveTable {
-                    path: path.to_path_buf(),
-                    id,
-                })?
+                .ok_or_else(|| live_table(path, id))?
                 .map_err(io(path))?;
-            state.meta[slot] = meta;
         }
     }
     // The last file's state section.
@@ -747,76 +720,69 @@ fn load(
     r.inner
         .seek(SeekFrom::Start(HEADER_LEN + records))
         .map_err(io(path))?;
-    let e = io(path);
-    (|| -> std::io::Result<()> {
-        state.next_id = last.cut;
-        let slots = table.geometry.slots as usize;
-        for id in last.oldest..last.cut {
-            let [flags, item, _, _] = r.bytes::<4>()?;
-            let times = r.u32()?;
-            let priority = r.f64()?;
-            let slot = table.slot(id);
-            state.meta[slot].flags = flags;
-            state.meta[slot].times_sampled = times;
-            state.meta[slot].item = item != 0;
-            if item != 0 {
-                state.selector.insert(id, slot, Some(priority));
-            }
-            let prev = state.meta[slot].prev;
-            if prev != NONE && prev >= last.oldest {
-                let prev_slot = (prev % slots as u64) as usize;
-                state.meta[prev_slot].next = id;
-            }
-        }
-        let count = r.u64()?;
-        state.episodes.clear();
-        for _ in 0..count {
-            let actor = r.u32()?;
-            let slot = r.u32()?;
-            let episode = r.u64()?;
-            let last_id = r.u64()?;
-            let last_index = r.u32()?;
-            let _ = r.u32()?;
-            state.episodes.insert(
-                (actor, slot),
-                OpenEpisode {
-                    episode,
-                    last_id,
-                    last_index,
-                },
-            );
-        }
-        state.limiter.counters = LimiterCounters {
-            inserts: r.u64()?,
-            samples: r.u64()?,
-            deletes: r.u64()?,
-        };
-        state.rng = SplitMix64(r.u64()?);
-        let c = &mut state.counters;
-        for v in [
-            &mut c.steps_inserted,
-            &mut c.items_sampled,
-            &mut c.batches,
-            &mut c.insert_waits,
-            &mut c.sample_waits,
-            &mut c.insert_timeouts,
-            &mut c.sample_timeouts,
-            &mut c.episodes_truncated,
-        ] {
-            *v = r.u64()?;
-        }
-        for v in c.rejected.by_reason.iter_mut() {
-            *v = r.u64()?;
-        }
-        let max = r.f64()?;
-        if let Selector::Prioritized { max_priority, .. } = &mut state.selector {
-            *max_priority = max;
-        }
-        Ok(())
-    })()
-    .map_err(e)?;
-    drop(state);
+    let durable = read_durable(&mut r, last.cut - last.oldest).map_err(io(path))?;
+    restore.finish(last.cut, durable);
     Ok(())
+}
+
+/// Reads the state section [`Checkpointer::write`] wrote after the records, for `live`
+/// live steps.
+fn read_durable<R: Read>(r: &mut Reader<R>, live: u64) -> std::io::Result<Durable> {
+    let live = (0..live)
+        .map(|_| {
+            let [flags, item, _, _] = r.bytes::<4>()?;
+            Ok(ItemState {
+                flags,
+                item: item != 0,
+                times_sampled: r.u32()?,
+                priority: r.f64()?,
+            })
+        })
+        .collect::<std::io::Result<Vec<_>>>()?;
+    let count = r.u64()?;
+    let mut episodes = Vec::new();
+    for _ in 0..count {
+        let actor = r.u32()?;
+        let slot = r.u32()?;
+        let open = OpenEpisode {
+            episode: r.u64()?,
+            last_id: r.u64()?,
+            last_index: r.u32()?,
+        };
+        let _ = r.u32()?;
+        episodes.push(((actor, slot), open));
+    }
+    let limiter = LimiterCounters {
+        inserts: r.u64()?,
+        samples: r.u64()?,
+        deletes: r.u64()?,
+    };
+    let rng = r.u64()?;
+    let mut counters = Counters::default();
+    let c = &mut counters;
+    for v in [
+        &mut c.steps_inserted,
+        &mut c.items_sampled,
+        &mut c.batches,
+        &mut c.insert_waits,
+        &mut c.sample_waits,
+        &mut c.insert_timeouts,
+        &mut c.sample_timeouts,
+        &mut c.episodes_truncated,
+    ] {
+        *v = r.u64()?;
+    }
+    for v in c.rejected.by_reason.iter_mut() {
+        *v = r.u64()?;
+    }
+    Ok(Durable {
+        live,
+        episodes,
+        limiter,
+        rng,
+        counters,
+        max_priority: r.f64()?,
+    })
 }
 
 #[cfg(test)]

@@ -66,16 +66,14 @@ impl Table {
     /// Checks every stored step, link and item (see the module doc). Takes the table lock
     /// for the whole walk: meant for a restored checkpoint or a quiet table.
     pub fn check_consistency(&self) -> ConsistencyReport {
-        let state = self.lock();
+        let store = self.store();
         let mut report = ConsistencyReport::default();
-        let oldest = self.oldest(&state);
-        let present = |id: u64| id != NONE && id >= oldest && id < state.next_id;
+        let (oldest, end) = (store.oldest(), store.end());
         let ends = |flags: u8| flags & (step_flags::TERMINAL | step_flags::TRUNCATED) != 0;
         let payload_len = self.layout.total;
-        for id in oldest..state.next_id {
+        for id in oldest..end {
             report.steps += 1;
-            let slot = self.slot(id);
-            let meta = state.meta[slot];
+            let meta = *store.slot_meta(id);
             if meta.id != id {
                 report.problem(format!("step {id}: its slot holds step {}", meta.id));
                 continue;
@@ -89,7 +87,7 @@ impl Table {
                 meta.flags
             };
             let header = meta.header(self.spec.layout_hash, inserted_flags);
-            let payload = &self.record_locked(&state, id)[..payload_len];
+            let payload = &store.record(id)[..payload_len];
             if let Err(why) = check_step(&self.spec, &header, payload) {
                 report.problem(format!("step {id}: fails validation: {why}"));
             }
@@ -103,8 +101,7 @@ impl Table {
             if !first && meta.prev == NONE {
                 report.problem(format!("step {id}: not FIRST and no predecessor"));
             }
-            if present(meta.prev) {
-                let prev = state.meta[self.slot(meta.prev)];
+            if let Some(prev) = store.meta(meta.prev) {
                 let same = (prev.actor, prev.env_slot, prev.episode)
                     == (meta.actor, meta.env_slot, meta.episode);
                 if !same
@@ -122,7 +119,7 @@ impl Table {
                     ));
                 }
             }
-            if meta.next != NONE && (meta.next <= id || meta.next >= state.next_id) {
+            if meta.next != NONE && (meta.next <= id || meta.next >= end) {
                 report.problem(format!(
                     "step {id}: next {} is outside the table",
                     meta.next
@@ -153,14 +150,14 @@ impl Table {
                     if current.flags & step_flags::FIRST != 0 {
                         break;
                     }
-                    if !present(current.prev) {
+                    let Some(prev) = store.meta(current.prev) else {
                         report.problem(format!(
                             "item {id}: its frame stack reaches the missing step {}",
                             current.prev
                         ));
                         break;
-                    }
-                    current = state.meta[self.slot(current.prev)];
+                    };
+                    current = *prev;
                 }
                 // The n-step window: n_step later steps, or the episode's end before them.
                 let mut current = meta;
@@ -169,15 +166,14 @@ impl Table {
                     if ends(current.flags) && k > 1 {
                         break;
                     }
-                    if !present(current.next) {
+                    let Some(&next) = store.meta(current.next) else {
                         report.problem(format!(
                             "item {id}: its {}-step window stops after {} steps without an episode end",
                             n_step,
                             k - 1
                         ));
                         break;
-                    }
-                    let next = state.meta[self.slot(current.next)];
+                    };
                     if next.episode != meta.episode
                         || next.actor != meta.actor
                         || next.env_slot != meta.env_slot
@@ -192,19 +188,17 @@ impl Table {
                 }
             }
         }
-        for ((actor, env_slot), open) in &state.episodes {
+        for ((actor, env_slot), open) in store.open_episodes() {
             report.open_episodes += 1;
-            if present(open.last_id) {
-                let last = state.meta[self.slot(open.last_id)];
-                if ends(last.flags)
+            if let Some(last) = store.meta(open.last_id)
+                && (ends(last.flags)
                     || last.next != NONE
-                    || (last.actor, last.env_slot) != (*actor, *env_slot)
-                {
-                    report.problem(format!(
-                        "open episode of actor {actor} slot {env_slot}: its last step {} ended or has a successor",
-                        open.last_id
-                    ));
-                }
+                    || (last.actor, last.env_slot) != (actor, env_slot))
+            {
+                report.problem(format!(
+                    "open episode of actor {actor} slot {env_slot}: its last step {} ended or has a successor",
+                    open.last_id
+                ));
             }
         }
         report
@@ -304,13 +298,10 @@ mod tests {
 
         // Corrupt a link, an end and a payload: each is named.
         {
-            let mut state = table.lock();
-            let slot = table.slot(3);
-            state.meta[slot].prev = 1;
-            let slot = table.slot(5);
-            state.meta[slot].next = 12;
-            let slot = table.slot(7);
-            state.meta[slot].reward = f32::NAN;
+            let mut store = table.store();
+            store.meta_mut(3).prev = 1;
+            store.meta_mut(5).next = 12;
+            store.meta_mut(7).reward = f32::NAN;
         }
         let report = table.check_consistency();
         assert!(!report.is_consistent());

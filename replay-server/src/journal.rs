@@ -107,9 +107,9 @@ impl Journal {
     pub fn start(dir: &Path, table: &Table) -> Result<Self, CheckpointError> {
         fs::create_dir_all(dir).map_err(io(dir))?;
         let next = {
-            let mut state = table.lock();
-            state.truncations = Some(Vec::new());
-            state.next_id
+            let mut store = table.store();
+            store.log_truncations();
+            store.end()
         };
         let layout_hash = table.spec.layout_hash;
         let payload_len = table.layout.total;
@@ -143,26 +143,22 @@ impl Journal {
     pub fn append(&mut self, table: &Table) -> Result<AppendInfo, CheckpointError> {
         if self.paused {
             // Keep the truncations: those after the next checkpoint's cut are needed then.
-            if let Some(taken) = table.lock().truncations.as_mut() {
-                self.pending.append(taken);
-            }
+            table.store().take_truncations(&mut self.pending);
             return Ok(AppendInfo {
                 paused: true,
                 ..AppendInfo::default()
             });
         }
         let (first, cut, mut metas) = {
-            let mut state = table.lock();
-            let cut = state.next_id;
-            let first = self.next.max(table.oldest(&state));
-            let metas: Vec<_> = if first > self.next {
+            let mut store = table.store();
+            let cut = store.end();
+            let first = self.next.max(store.oldest());
+            let metas = if first > self.next {
                 Vec::new()
             } else {
-                (first..cut).map(|id| state.meta[table.slot(id)]).collect()
+                store.metas(first..cut)
             };
-            if let Some(taken) = state.truncations.as_mut() {
-                self.pending.append(taken);
-            }
+            store.take_truncations(&mut self.pending);
             (first, cut, metas)
         };
         if first > self.next {
@@ -228,10 +224,9 @@ impl Journal {
             // oldest step holds an insert back only if more steps than the ring's slack
             // (1/32 of the table) arrive while one chunk is copied.
             let (begin, pin) = {
-                let mut state = table.lock();
-                let begin = at.max(table.oldest(&state)).min(cut);
-                let pin = table.pin(&mut state, begin);
-                (begin, pin)
+                let store = table.store();
+                let begin = at.max(store.oldest()).min(cut);
+                (begin, store.pin(begin))
             };
             if begin > at {
                 // Lapped while writing: stop at the gap (see `append`).

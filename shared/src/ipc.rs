@@ -93,9 +93,12 @@ pub type ControlService = EventService;
 /// An event service (the `control` service and the wake services).
 pub type EventService = event::PortFactory<Service>;
 
-/// Service names, relative to `mmrl/<run-id>/`.
 pub mod roles;
 pub mod wake;
+
+/// iceoryx2's view of a service's ports (`dynamic_config()`: how many publishers,
+/// subscribers, servers are connected), for the tests and benchmarks that wait for a peer.
+pub use iceoryx2::service::port_factory::PortFactory as ServicePorts;
 
 /// The run's service names (under `mmrl/<run-id>/`; the wake services are [`wake::Wake`]'s).
 pub mod names {
@@ -689,7 +692,13 @@ pub struct LiveNode {
 /// workspace (the launcher's live-run check and dead-run cleanup, the replay server's scan
 /// for dead actors).
 fn live_nodes_of(config: &Config) -> Result<Vec<LiveNode>, IpcError> {
+    list_nodes(config).map(|(live, _)| live)
+}
+
+/// The nodes of the domain of `config`: those not known to be dead, and how many are dead.
+fn list_nodes(config: &Config) -> Result<(Vec<LiveNode>, u64), IpcError> {
     let mut live = Vec::new();
+    let mut dead = 0;
     Node::<Service>::list(config, |state| {
         match &state {
             NodeState::Alive(view) => live.push(LiveNode {
@@ -698,7 +707,7 @@ fn live_nodes_of(config: &Config) -> Result<Vec<LiveNode>, IpcError> {
                     .as_ref()
                     .map(|d| d.name().as_str().to_string()),
             }),
-            NodeState::Dead(_) => {}
+            NodeState::Dead(_) => dead += 1,
             NodeState::Inaccessible(_) | NodeState::Undefined(_) => {
                 live.push(LiveNode { name: None })
             }
@@ -709,7 +718,7 @@ fn live_nodes_of(config: &Config) -> Result<Vec<LiveNode>, IpcError> {
         prefix: config.global.prefix.to_string(),
         source,
     })?;
-    Ok(live)
+    Ok((live, dead))
 }
 
 /// The nodes of run `run_id` that are not dead (a run with any is running on this host).
@@ -721,6 +730,11 @@ impl RunIpc {
     /// The nodes of this run that are not dead ([`live_nodes`]).
     pub fn live_nodes(&self) -> Result<Vec<LiveNode>, IpcError> {
         live_nodes_of(self.node.config())
+    }
+
+    /// How many nodes of this run are dead and not cleaned up yet.
+    pub fn dead_node_count(&self) -> Result<u64, IpcError> {
+        list_nodes(self.node.config()).map(|(_, dead)| dead)
     }
 
     /// A subscriber to the `episodes` service (the launcher's).

@@ -22,11 +22,13 @@
 //! - An actor that dies (`close_actor`), or a FIRST step for a slot whose episode is still
 //!   open, closes the open episode as truncated.
 //!
-//! This file is the table's public API; its parts, after Reverb's seams: [`state`] (what
-//! the lock guards, the one wait loop, pins, slots), [`episodes`] (an insert's admission
-//! and episode order, truncation), [`items`] (the item lifecycle and priorities),
-//! [`plan`] (which steps each row of a batch reads), [`assemble`] (the parallel copy into
-//! the response), [`errors`].
+//! This file is the table's public API; its parts, after Reverb's seams: [`geometry`]
+//! (sizes from the config), [`state`] (what the lock guards, the one wait loop, pins,
+//! slots), [`store`] (the store's API for checkpoints, the journal and the consistency
+//! check), [`episodes`] (an insert's admission and episode order, truncation), [`items`]
+//! (the item lifecycle and priorities), [`sample`] (a request from admission to the
+//! response), [`plan`] (which steps each row of a batch reads), [`assemble`] (the
+//! parallel copy into the response), [`errors`].
 
 use std::collections::HashMap;
 use std::sync::{Condvar, Mutex, MutexGuard};
@@ -56,15 +58,21 @@ use crate::selector::{Selector, SplitMix64};
 mod assemble;
 mod episodes;
 mod errors;
+mod geometry;
 mod items;
 mod plan;
+mod sample;
 mod state;
+mod store;
 
 use assemble::{Out, put_header, write_f32, write_u8, write_u64, zero};
 pub use errors::{InsertError, Reason, SampleError, SampleSummary, TABLE_REFUSAL_SLOT, TableError};
+use geometry::Geometry;
 use plan::{Plan, PlanKind};
-pub(crate) use state::{Counters, Geometry, OpenEpisode, Pin, State, StepMeta};
+use state::State;
+pub(crate) use state::{Counters, OpenEpisode, Pin, StepMeta};
 use state::{WaitEnd, Waiter};
+pub(crate) use store::{Durable, ItemState};
 
 #[cfg(target_endian = "big")]
 compile_error!("the replay table copies little-endian wire f32s verbatim into batches");
@@ -81,8 +89,8 @@ pub struct Table {
     pub(crate) layout: StepLayout,
     pub(crate) config: ReplayConfig,
     pub(crate) geometry: Geometry,
-    pub(crate) ring: Ring,
-    pub(crate) state: Mutex<State>,
+    ring: Ring,
+    state: Mutex<State>,
     changed: Condvar,
     frame_stack: u64,
     n_step: u32,
@@ -93,7 +101,7 @@ impl Table {
     /// Builds an empty table for `spec`, checking the config (rate-limiter deadlocks,
     /// budget) and allocating the ring.
     pub fn new(spec: EnvSpec, config: &ReplayConfig) -> Result<Self, TableError> {
-        let (geometry, limiter) = Self::check(spec, config)?;
+        let (geometry, limiter) = Geometry::check(spec, config)?;
         let layout = spec.step_layout();
         if geometry.capacity < config.capacity {
             tracing::warn!(
@@ -135,55 +143,7 @@ impl Table {
     /// byte budget leaves, and the rate limiter (deadlocks refused with the reason).
     /// Returns the capacity in steps.
     pub fn check_config(spec: EnvSpec, config: &ReplayConfig) -> Result<u64, TableError> {
-        Self::check(spec, config).map(|(geometry, _)| geometry.capacity)
-    }
-
-    fn check(spec: EnvSpec, config: &ReplayConfig) -> Result<(Geometry, RateLimiter), TableError> {
-        if config.capacity == 0 {
-            return Err(TableError::Zero { field: "capacity" });
-        }
-        if config.n_step == 0 {
-            return Err(TableError::Zero { field: "n_step" });
-        }
-        for (name, value) in [
-            ("priority_exponent", config.priority_exponent),
-            ("importance_exponent", config.importance_exponent),
-        ] {
-            if !(value.is_finite() && value >= 0.0) {
-                return Err(TableError::BadExponent { name, value });
-            }
-        }
-        let layout = spec.step_layout();
-        let record = layout.total.max(1).next_multiple_of(64);
-        let selector_bytes = match config.selector {
-            SelectorKind::Uniform => 12,
-            SelectorKind::Prioritized => 32,
-            SelectorKind::Fifo | SelectorKind::Lifo => 24,
-        };
-        let per_step = record + std::mem::size_of::<StepMeta>() + selector_bytes;
-        let fits = config.byte_budget / per_step as u64;
-        // Keep room in the budget for the ring's slack slots (about 1/32 of the capacity).
-        let mut capacity = config.capacity.min(fits.saturating_sub((fits / 33).max(8)));
-        let needed = u64::from(spec.frame_stack) + u64::from(config.n_step) + 1;
-        if capacity < needed {
-            return Err(TableError::BudgetTooSmall {
-                budget: config.byte_budget,
-                per_step,
-                fits,
-                needed,
-            });
-        }
-        capacity = capacity.max(needed);
-        let slack = (capacity / 32)
-            .max(8)
-            .min(fits.saturating_sub(capacity))
-            .max(1);
-        let geometry = Geometry {
-            capacity,
-            slots: capacity + slack,
-        };
-        let limiter = RateLimiter::new(&config.rate_limiter, capacity, config.max_times_sampled)?;
-        Ok((geometry, limiter))
+        Geometry::check(spec, config).map(|(geometry, _)| geometry.capacity)
     }
 
     /// The table's spec.
@@ -198,12 +158,7 @@ impl Table {
 
     /// Bytes of storage per stored step (ring record, metadata, selector entry).
     pub fn bytes_per_step(&self) -> usize {
-        let selector = match self.config.selector {
-            SelectorKind::Uniform => 12,
-            SelectorKind::Prioritized => 32,
-            SelectorKind::Fifo | SelectorKind::Lifo => 24,
-        };
-        self.ring.record_bytes() + std::mem::size_of::<StepMeta>() + selector
+        self.ring.record_bytes() + geometry::step_overhead(self.config.selector)
     }
 
     /// Response bytes a request needs (header included), or the rejection.
@@ -283,137 +238,7 @@ impl Table {
         out: &mut [Out],
         workers: usize,
     ) -> Result<SampleSummary, SampleError> {
-        match self.sample_impl(request, out, workers) {
-            Ok((summary, layout)) => {
-                zero(&mut out[ENCODED_HEADER_BYTES..HEADER_BYTES]);
-                let mut end = HEADER_BYTES;
-                for array in &layout.arrays {
-                    zero(&mut out[end..array.offset]);
-                    end = array.offset + layout.rows * array.row_bytes;
-                }
-                zero(&mut out[end..]);
-                Ok(summary)
-            }
-            Err(err) => {
-                if err == SampleError::Shutdown && out.len() >= HEADER_BYTES {
-                    let header = empty_header(
-                        batch_status::SHUTDOWN,
-                        0,
-                        request.request_id,
-                        self.spec.layout_hash,
-                    );
-                    put_header(&header, out);
-                }
-                let written = if out.len() >= HEADER_BYTES {
-                    ENCODED_HEADER_BYTES
-                } else {
-                    0
-                };
-                zero(&mut out[written..]);
-                Err(err)
-            }
-        }
-    }
-
-    fn sample_impl(
-        &self,
-        request: &SampleRequest,
-        out: &mut [Out],
-        workers: usize,
-    ) -> Result<(SampleSummary, BatchLayout), SampleError> {
-        let reject = |table: &Table, out: &mut [Out], reason: Reason, detail: String| {
-            table.count_reject(reason);
-            if out.len() >= HEADER_BYTES {
-                let header = empty_header(
-                    batch_status::REJECTED,
-                    reason.code(),
-                    request.request_id,
-                    table.spec.layout_hash,
-                );
-                put_header(&header, out);
-            }
-            Err(SampleError::Rejected { reason, detail })
-        };
-        let layout = match self.request_layout(request) {
-            Ok(layout) => layout,
-            Err((reason, detail)) => return reject(self, out, reason, detail),
-        };
-        if out.len() < layout.total {
-            let detail = format!(
-                "response of {} bytes, the batch needs {}",
-                out.len(),
-                layout.total
-            );
-            return reject(self, out, Reason::BufferTooSmall, detail);
-        }
-        let rows = layout.rows;
-        let timeout = Duration::from_millis(u64::from(request.timeout_ms));
-        let need_items = if self.config.max_times_sampled > 0 {
-            rows as u64
-        } else {
-            1
-        };
-        // Wait while the limiter holds samples back or too few items are in the table.
-        let blocked = |state: &State| {
-            if !state.limiter.can_sample(rows as u64) {
-                Some("the rate limiter")
-            } else if state.selector.len() < need_items {
-                Some("items in the table")
-            } else {
-                None
-            }
-        };
-        let timed_out = |out: &mut [Out], waited_ms: u64, why: &'static str| {
-            let header = empty_header(
-                batch_status::TIMEOUT,
-                0,
-                request.request_id,
-                self.spec.layout_hash,
-            );
-            put_header(&header, out);
-            Err(SampleError::Timeout { waited_ms, why })
-        };
-        let (mut state, waited) = match self.wait_for(self.lock(), Waiter::Sample, timeout, blocked)
-        {
-            Ok(ready) => ready,
-            Err(WaitEnd::Shutdown) => return Err(SampleError::Shutdown),
-            Err(WaitEnd::TimedOut { waited_ms, why }) => return timed_out(out, waited_ms, why),
-            // Only an insert is answered "would wait" (`Waiter::Insert`).
-            Err(WaitEnd::WouldWait { why }) => return timed_out(out, 0, why),
-        };
-        let plan = match request.kind {
-            sample_kind::TRANSITIONS => self.plan_transitions(&mut state, request, &layout, out),
-            _ => self.plan_sequences(&mut state, request, &layout, out),
-        };
-        let plan = match plan {
-            Ok(plan) => plan,
-            Err((reason, detail)) => {
-                drop(state);
-                return reject(self, out, reason, detail);
-            }
-        };
-        state.limiter.sampled(rows as u64);
-        state.counters.items_sampled += rows as u64;
-        state.counters.batches += 1;
-        let oldest_read = plan.ids.iter().copied().min().unwrap_or(NONE);
-        let pin = self.pin(&mut state, oldest_read);
-        drop(state);
-        self.notify();
-
-        self.copy_rows(&plan, &pin, &layout, out, workers.max(1).min(rows));
-        drop(pin);
-        put_header(
-            &layout.header(request.request_id, self.spec.layout_hash),
-            out,
-        );
-        Ok((
-            SampleSummary {
-                rows,
-                bytes: layout.total,
-                waited,
-            },
-            layout,
-        ))
+        self.sample(request, out, workers)
     }
 
     /// True when a batch of `batch` items would be served now without waiting.
@@ -505,7 +330,7 @@ mod tests {
     use mmrl_shared::wire::EnvSpecParams;
     use std::sync::Arc;
 
-    fn spec() -> EnvSpec {
+    pub(super) fn spec() -> EnvSpec {
         EnvSpec::new(&EnvSpecParams {
             task: "test/tiny",
             image: (1, 2, 2),
@@ -518,7 +343,7 @@ mod tests {
         .unwrap()
     }
 
-    fn config(capacity: u64, min_size: u64) -> ReplayConfig {
+    pub(super) fn config(capacity: u64, min_size: u64) -> ReplayConfig {
         ReplayConfig {
             capacity,
             n_step: 2,
@@ -532,7 +357,7 @@ mod tests {
         }
     }
 
-    fn step(
+    pub(super) fn step(
         table: &Table,
         actor: u32,
         index: u32,
@@ -572,7 +397,12 @@ mod tests {
         table.insert(&header, &payload)
     }
 
-    fn request(table: &Table, batch: u32, n_step: u32, timeout_ms: u32) -> SampleRequest {
+    pub(super) fn request(
+        table: &Table,
+        batch: u32,
+        n_step: u32,
+        timeout_ms: u32,
+    ) -> SampleRequest {
         SampleRequest {
             schema_version: SCHEMA_VERSION,
             kind: sample_kind::TRANSITIONS,

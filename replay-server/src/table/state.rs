@@ -1,5 +1,5 @@
 //! What the table lock guards ([`State`]: step metadata, open episodes, the selector, the
-//! rate limiter, pins, counters), the ring's geometry, and the table's primitives over
+//! rate limiter, pins, counters) and the table's primitives over
 //! them: locking and waking, the one wait loop shared by insert and sample
 //! ([`Table::wait_for`]), pins (the guard that keeps a batch's oldest slots from being
 //! overwritten while they are copied), and slot arithmetic.
@@ -108,15 +108,6 @@ pub(crate) struct State {
     /// With a journal attached: the episodes closed as truncated since its last append,
     /// as (`next_id` when it happened, the episode's last step id), in order.
     pub truncations: Option<Vec<(u64, u64)>>,
-}
-
-/// Sizes derived from the config.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) struct Geometry {
-    /// Steps held (logical capacity).
-    pub capacity: u64,
-    /// Ring slots (capacity plus slack for in-flight readers).
-    pub slots: u64,
 }
 
 pub(super) fn recover<T>(result: std::sync::LockResult<T>) -> T {

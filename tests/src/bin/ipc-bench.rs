@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
-use iceoryx2::service::port_factory::PortFactory;
+use mmrl_shared::ipc::ServicePorts;
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, remove_run_leftovers, write_step};
 use mmrl_shared::validate::check_step;
 use mmrl_shared::wire::{

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
-use iceoryx2::service::port_factory::PortFactory;
+use mmrl_shared::ipc::ServicePorts;
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
 use mmrl_shared::spec_file::SpecFile;
 use mmrl_shared::wire::{EnvSpec, StepHeader, step_flags};

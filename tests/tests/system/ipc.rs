@@ -227,14 +227,7 @@ fn a_sigkilled_publisher_is_cleaned_up_and_its_restart_goes_on() {
     );
 
     // No dead node of this run is left.
-    let mut dead = 0;
-    iceoryx2::node::Node::<mmrl_shared::ipc::Service>::list(ipc.node().config(), |state| {
-        if matches!(state, iceoryx2::node::NodeState::Dead(_)) {
-            dead += 1;
-        }
-        iceoryx2::prelude::CallbackProgression::Continue
-    })
-    .unwrap();
+    let dead = ipc.dead_node_count().unwrap();
     assert_eq!(dead, 0, "dead nodes left after the restart");
 }
 

@@ -15,7 +15,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use iceoryx2::node::NodeView;
 use mmrl_shared::ipc::{RunLimits, run_files, run_prefix};
 use mmrl_tests::real_size_spec;
 use support::{Observer, PEER, ReplayServer, Scratch, TestRun, binary, finish};
@@ -250,19 +249,13 @@ fn another_local_user_can_neither_attach_to_nor_write_a_runs_shared_memory() {
         (stats.inserts, stats.rejected),
         (after_owner.inserts, after_owner.rejected)
     );
-    let mut names = Vec::new();
-    iceoryx2::node::Node::<mmrl_shared::ipc::Service>::list(
-        observer.ipc.node().config(),
-        |state| {
-            if let iceoryx2::node::NodeState::Alive(view) = &state
-                && let Some(details) = view.details()
-            {
-                names.push(details.name().as_str().to_string());
-            }
-            iceoryx2::prelude::CallbackProgression::Continue
-        },
-    )
-    .unwrap();
+    let names: Vec<_> = observer
+        .ipc
+        .live_nodes()
+        .unwrap()
+        .into_iter()
+        .filter_map(|node| node.name)
+        .collect();
     assert!(
         !names.iter().any(|n| n == "intruder"),
         "the intruder's node is alive: {names:?}"

@@ -175,7 +175,7 @@ impl Drop for ReplayServer {
 pub struct Observer {
     pub ipc: RunIpc,
     pub spec: EnvSpec,
-    stats: iceoryx2::port::subscriber::Subscriber<mmrl_shared::ipc::Service, ReplayStats, ()>,
+    stats: mmrl_shared::ipc::ReplayStatsSubscriber,
     pub latest: Option<ReplayStats>,
 }
 
