@@ -25,11 +25,11 @@
 use std::path::Path;
 
 use mmrl_shared::nets::rssm::{
-    ConvDecoder, CoralPolicyNet, DenseNet, Gaussian, Rollout, RssmState, crop_sequences,
+    ConvDecoder, CoralPolicyNet, Gaussian, Rollout, RssmState, crop_sequences,
 };
-use mmrl_shared::nets::{self, Modality, NetError, ObsDims, ObsTensors};
+use mmrl_shared::nets::{self, Mlp, Modality, NetError, ObsDims, ObsTensors};
 use tch::nn::{self, Module, VarStore};
-use tch::{Device, Kind, Reduction, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::agent::{
     Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
@@ -38,7 +38,9 @@ use crate::agent::{
 use crate::batch::Batch;
 use crate::config::{CoralBehavior, CoralConfig, CoralObjective, KlConfig, ModalityLoss};
 use crate::coral_imagination::{ActorStep, Imagination};
+use crate::critic::TwinQ;
 use crate::optim::Adam;
+use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
 use crate::sequences::SequenceBatch;
 
 /// The symmetric InfoNCE loss of `N` pairs: `0.5·(CE(S, I) + CE(Sᵀ, I))` with scores
@@ -67,41 +69,13 @@ pub fn kl_loss(posterior: &Gaussian, prior: &Gaussian, config: &KlConfig) -> (Te
     (loss, raw)
 }
 
-/// Scales the gradients of `params` so their joint L2 norm is at most `max_norm`
-/// (`torch.nn.utils.clip_grad_norm_`); returns the norm before clipping.
-pub fn clip_grad_norm(params: &[(String, Tensor)], max_norm: f64) -> f64 {
-    let grads: Vec<Tensor> = params
-        .iter()
-        .map(|(_, p)| p.grad())
-        .filter(Tensor::defined)
-        .collect();
-    if grads.is_empty() {
-        return 0.0;
-    }
-    let norms: Vec<Tensor> = grads.iter().map(|g| g.norm()).collect();
-    let total = Tensor::stack(&norms, 0)
-        .square()
-        .sum(Kind::Float)
-        .sqrt()
-        .double_value(&[]);
-    let factor = max_norm / (total + 1e-6);
-    if factor < 1.0 {
-        tch::no_grad(|| {
-            for mut grad in grads {
-                let _ = grad.g_mul_scalar_(factor);
-            }
-        });
-    }
-    total
-}
-
 /// One modality's InfoNCE score function: ρ_o (one Linear + LayerNorm) on the embedding,
 /// ρ_z (an ELU MLP + LayerNorm) on the latent state, and a learnable λ (log-parametrised).
 #[derive(Debug)]
 struct Contrastive {
     obs_projection: nn::Linear,
     obs_norm: nn::LayerNorm,
-    state_projection: DenseNet,
+    state_projection: Mlp,
     state_norm: nn::LayerNorm,
     log_temperature: Tensor,
 }
@@ -118,7 +92,7 @@ impl Contrastive {
         Ok(Contrastive {
             obs_projection: nn::linear(path / "obs_projection", embed_dim, d, Default::default()),
             obs_norm: nn::layer_norm(path / "obs_norm", vec![d], Default::default()),
-            state_projection: DenseNet::new(
+            state_projection: Mlp::dense(
                 &(path / "state_projection"),
                 latent_dim,
                 c.state_layers,
@@ -149,59 +123,8 @@ impl Contrastive {
 #[derive(Debug)]
 enum ModalityHead {
     ImageDecoder(ConvDecoder),
-    ProprioDecoder(DenseNet),
+    ProprioDecoder(Mlp),
     Contrastive(Box<Contrastive>),
-}
-
-/// The twin critics on `[features (, projected proprio)], action`.
-#[derive(Debug)]
-struct TwinCritic {
-    proprio_projection: Option<nn::Linear>,
-    q1: DenseNet,
-    q2: DenseNet,
-}
-
-impl TwinCritic {
-    fn new(path: &nn::Path<'_>, config: &CoralConfig, dims: &ObsDims) -> Result<Self, NetError> {
-        let latent = config.network.latent_dim();
-        let proprio_projection = config.network.concat_proprio.then(|| {
-            nn::linear(
-                path / "proprio_projection",
-                dims.proprio,
-                latent,
-                Default::default(),
-            )
-        });
-        let input = if config.network.concat_proprio {
-            2 * latent
-        } else {
-            latent
-        } + dims.action;
-        Ok(TwinCritic {
-            proprio_projection,
-            q1: DenseNet::head(&(path / "q1"), &config.sac.critic, input, 1)?,
-            q2: DenseNet::head(&(path / "q2"), &config.sac.critic, input, 1)?,
-        })
-    }
-
-    fn forward(
-        &self,
-        features: &Tensor,
-        proprio: Option<&Tensor>,
-        action: &Tensor,
-    ) -> Result<(Tensor, Tensor), NetError> {
-        let x = match &self.proprio_projection {
-            Some(projection) => {
-                let proprio = proprio.ok_or(NetError::MissingModality(Modality::Proprio))?;
-                Tensor::cat(&[features, &projection.forward(proprio), action], -1)
-            }
-            None => Tensor::cat(&[features, action], -1),
-        };
-        Ok((
-            self.q1.forward(&x).squeeze_dim(-1),
-            self.q2.forward(&x).squeeze_dim(-1),
-        ))
-    }
 }
 
 /// Detached SAC inputs of one batch, `[B·(L−1), ..]`: steps t and t+1.
@@ -237,28 +160,15 @@ pub struct CoralAgent {
     policy: CoralPolicyNet,
     model_vs: VarStore,
     heads: Vec<(Modality, ModalityHead)>,
-    reward_head: DenseNet,
+    reward_head: Mlp,
     model_opt: Adam,
     behavior: Behavior,
-}
-
-/// SAC's part of the agent (model-free).
-#[derive(Debug)]
-struct SacBehavior {
-    critic_vs: VarStore,
-    critic: TwinCritic,
-    target_vs: VarStore,
-    target: TwinCritic,
-    log_alpha: Tensor,
-    critic_opt: Adam,
-    actor_opt: Adam,
-    alpha_opt: Adam,
 }
 
 /// What trains the actor on the representation.
 #[derive(Debug)]
 enum Behavior {
-    Sac(Box<SacBehavior>),
+    Sac(Box<SacCore>),
     Imagination(Box<Imagination>),
 }
 
@@ -282,16 +192,8 @@ pub fn tanh_gaussian_sample(
 ) -> Result<(Tensor, Tensor, Tensor), NetError> {
     let input = policy.actor_input(features, proprio)?;
     let (mean, log_std) = policy.actor_distribution(&input);
-    let eps = mean.randn_like();
-    let action = (&mean + log_std.exp() * &eps).tanh();
-    let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
-        .sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
-    let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist(
-        [-1i64].as_slice(),
-        false,
-        Kind::Float,
-    );
-    Ok((action, gaussian - squash, log_std))
+    let (action, log_prob) = tanh_gaussian(&mean, &log_std);
+    Ok((action, log_prob, log_std))
 }
 
 /// True for the policy variables the representation owns (encoders and RSSM).
@@ -351,7 +253,7 @@ impl CoralAgent {
                         config.network.encoder.conv_depth,
                     ))
                 }
-                (_, ModalityLoss::Reconstruction) => ModalityHead::ProprioDecoder(DenseNet::new(
+                (_, ModalityLoss::Reconstruction) => ModalityHead::ProprioDecoder(Mlp::dense(
                     &(&root / "proprio_decoder"),
                     latent_dim,
                     config.heads.proprio_decoder_layers,
@@ -363,7 +265,7 @@ impl CoralAgent {
             };
             heads.push((*modality, head));
         }
-        let reward_head = DenseNet::new(
+        let reward_head = Mlp::dense(
             &(&root / "reward"),
             latent_dim,
             config.heads.reward_layers,
@@ -381,9 +283,7 @@ impl CoralAgent {
         let m = &config.model_optim;
         let model_opt = Adam::new(model_params, m.lr, m.beta1, m.beta2, m.eps);
         let behavior = match config.behavior {
-            CoralBehavior::Sac => {
-                Behavior::Sac(Box::new(SacBehavior::new(config, dims, actor, device)?))
-            }
+            CoralBehavior::Sac => Behavior::Sac(Box::new(sac_core(config, dims, actor, device)?)),
             CoralBehavior::Imagination => Behavior::Imagination(Box::new(Imagination::new(
                 &config.imagination,
                 latent_dim,
@@ -422,7 +322,7 @@ impl CoralAgent {
     /// The critics (SAC only).
     pub fn critic_vs(&self) -> Option<&VarStore> {
         match &self.behavior {
-            Behavior::Sac(sac) => Some(&sac.critic_vs),
+            Behavior::Sac(sac) => Some(sac.critic_vs()),
             Behavior::Imagination(_) => None,
         }
     }
@@ -609,7 +509,9 @@ impl CoralAgent {
         let (total, mut metrics, rollout) = self.model_losses(batch)?;
         self.model_opt.zero_grad();
         total.backward();
-        let norm = clip_grad_norm(self.model_opt.params(), self.config.model_optim.grad_clip);
+        let norm = self
+            .model_opt
+            .clip_grad_norm(Some(self.config.model_optim.grad_clip));
         self.model_opt.step();
         metrics.push(("repr/grad_norm", norm));
         for (modality, head) in &self.heads {
@@ -659,7 +561,22 @@ impl CoralAgent {
                 "update_sac needs behavior = sac",
             )));
         };
-        sac.update(&self.policy, &self.config, self.dims.action, inputs)
+        let gamma = f64::from(self.config.sac.gamma);
+        let discount = &inputs.discount * gamma;
+        let batch = SacBatch {
+            features: &inputs.features,
+            next_features: &inputs.next_features,
+            proprio: inputs.proprio.as_ref(),
+            next_proprio: inputs.next_proprio.as_ref(),
+            action: &inputs.action,
+            reward: &inputs.reward,
+            discount: &discount,
+        };
+        let policy = &self.policy;
+        let sample = |features: &Tensor, proprio: Option<&Tensor>| {
+            tanh_gaussian_sample(policy, features, proprio).map(|(a, log_prob, _)| (a, log_prob))
+        };
+        Ok(sac.update(&batch, sample)?.named(&SAC_METRICS))
     }
 
     /// One imagination actor step from detached start states (imagination only); see
@@ -743,172 +660,44 @@ impl CoralAgent {
     }
 }
 
-impl SacBehavior {
-    fn new(
-        config: &CoralConfig,
-        dims: &ObsDims,
-        actor: Vec<(String, Tensor)>,
-        device: Device,
-    ) -> Result<Self, AgentError> {
-        let critic_vs = VarStore::new(device);
-        let critic = TwinCritic::new(&critic_vs.root(), config, dims)?;
-        let mut target_vs = VarStore::new(device);
-        let target = TwinCritic::new(&target_vs.root(), config, dims)?;
-        target_vs.copy(&critic_vs)?;
-        let log_alpha = Tensor::from_slice(&[config.sac.initial_temperature.ln() as f32])
-            .to_device(device)
-            .set_requires_grad(true);
-        let sac = &config.sac;
-        let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
-        let critic_opt = adam(nets::sorted_variables(&critic_vs), sac.critic_lr);
-        let actor_opt = adam(actor, sac.actor_lr);
-        let alpha_opt = adam(
-            vec![("log_alpha".to_string(), log_alpha.shallow_clone())],
-            sac.alpha_lr,
-        );
-        Ok(SacBehavior {
-            critic_vs,
-            critic,
-            target_vs,
-            target,
-            log_alpha,
-            critic_opt,
-            actor_opt,
-            alpha_opt,
-        })
-    }
+/// The metric names of [`crate::sac_core::SacStats`] for CoRAL's model-free behaviour.
+const SAC_METRICS: [Option<&str>; 10] = [
+    Some("sac/critic_loss"),
+    Some("sac/actor_loss"),
+    Some("sac/q1_mean"),
+    None,
+    Some("sac/target_q_mean"),
+    Some("sac/critic_grad_norm"),
+    Some("sac/actor_grad_norm"),
+    Some("sac/entropy"),
+    Some("sac/alpha"),
+    Some("sac/reward_mean"),
+];
 
-    fn alpha(&self) -> f64 {
-        self.log_alpha.exp().double_value(&[0])
-    }
-
-    /// One SAC step (critics, actor, temperature, target) on detached inputs.
-    fn update(
-        &mut self,
-        policy: &CoralPolicyNet,
-        config: &CoralConfig,
-        action_dim: i64,
-        inputs: &SacInputs,
-    ) -> Result<Metrics, AgentError> {
-        let sac = &config.sac;
-        let alpha = self.log_alpha.exp().detach();
-        let target = tch::no_grad(|| -> Result<Tensor, NetError> {
-            let (next_action, next_log_prob, _) =
-                tanh_gaussian_sample(policy, &inputs.next_features, inputs.next_proprio.as_ref())?;
-            let (q1, q2) = self.target.forward(
-                &inputs.next_features,
-                inputs.next_proprio.as_ref(),
-                &next_action,
-            )?;
-            Ok(&inputs.reward
-                + &inputs.discount
-                    * f64::from(sac.gamma)
-                    * (q1.minimum(&q2) - &alpha * next_log_prob))
-        })?;
-        let (q1, q2) =
-            self.critic
-                .forward(&inputs.features, inputs.proprio.as_ref(), &inputs.action)?;
-        let critic_loss =
-            q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
-        self.critic_opt.zero_grad();
-        critic_loss.backward();
-        let critic_grad = clip_grad_norm(self.critic_opt.params(), sac.critic_grad_clip);
-        self.critic_opt.step();
-        let (action, log_prob, _) =
-            tanh_gaussian_sample(policy, &inputs.features, inputs.proprio.as_ref())?;
-        let (pq1, pq2) = self
-            .critic
-            .forward(&inputs.features, inputs.proprio.as_ref(), &action)?;
-        let actor_loss = (&alpha * &log_prob - pq1.minimum(&pq2)).mean(Kind::Float);
-        self.actor_opt.zero_grad();
-        actor_loss.backward();
-        let actor_grad = clip_grad_norm(self.actor_opt.params(), sac.actor_grad_clip);
-        self.actor_opt.step();
-        let target_entropy = sac.target_entropy_per_dim * action_dim as f64;
-        let alpha_loss =
-            -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
-        self.alpha_opt.zero_grad();
-        alpha_loss.backward();
-        self.alpha_opt.step();
-        let source = self.critic_vs.variables();
-        tch::no_grad(|| {
-            for (name, mut var) in self.target_vs.variables() {
-                if let Some(src) = source.get(&name) {
-                    let _ = var.lerp_(src, sac.tau);
-                }
-            }
-        });
-        Ok(vec![
-            ("sac/critic_loss", critic_loss.double_value(&[])),
-            ("sac/actor_loss", actor_loss.double_value(&[])),
-            ("sac/q1_mean", q1.mean(Kind::Float).double_value(&[])),
-            (
-                "sac/target_q_mean",
-                target.mean(Kind::Float).double_value(&[]),
-            ),
-            ("sac/critic_grad_norm", critic_grad),
-            ("sac/actor_grad_norm", actor_grad),
-            ("sac/entropy", -log_prob.mean(Kind::Float).double_value(&[])),
-            ("sac/alpha", self.alpha()),
-            (
-                "sac/reward_mean",
-                inputs.reward.mean(Kind::Float).double_value(&[]),
-            ),
-        ])
-    }
-
-    fn tensors(&self) -> Vec<(String, Tensor)> {
-        let mut tensors = prefixed_vars(&self.critic_vs, "critic/");
-        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
-        tensors.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
-        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
-        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
-        tensors.extend(self.alpha_opt.state_tensors("alpha_opt/"));
-        tensors
-    }
-
-    fn optimiser_steps(&self) -> Vec<(String, u64)> {
-        vec![
-            ("critic".into(), self.critic_opt.step),
-            ("actor".into(), self.actor_opt.step),
-            ("alpha".into(), self.alpha_opt.step),
-        ]
-    }
-
-    fn load(
-        &mut self,
-        dir: &Path,
-        tensors: &std::collections::HashMap<String, Tensor>,
-        steps: &[(String, u64)],
-    ) -> Result<(), AgentError> {
-        let fail = |message: String| AgentError::Checkpoint {
-            path: dir.display().to_string(),
-            message,
-        };
-        let step = |name: &str| {
-            steps
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, s)| *s)
-                .ok_or_else(|| fail(format!("no {name} optimiser step")))
-        };
-        restore_vars(dir, &self.critic_vs, "critic/", tensors)?;
-        restore_vars(dir, &self.target_vs, "target/", tensors)?;
-        let log_alpha = tensors
-            .get("log_alpha")
-            .ok_or_else(|| fail("log_alpha is missing".into()))?;
-        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
-        self.critic_opt
-            .load_state("critic_opt/", tensors, step("critic")?)
-            .map_err(fail)?;
-        self.actor_opt
-            .load_state("actor_opt/", tensors, step("actor")?)
-            .map_err(fail)?;
-        self.alpha_opt
-            .load_state("alpha_opt/", tensors, step("alpha")?)
-            .map_err(fail)?;
-        Ok(())
-    }
+/// CoRAL's SAC (Table 3) on the actor parameters `actor`: critics on `[h, s]` (and the
+/// projected proprio with `concat_proprio`).
+fn sac_core(
+    config: &CoralConfig,
+    dims: &ObsDims,
+    actor: Vec<(String, Tensor)>,
+    device: Device,
+) -> Result<SacCore, AgentError> {
+    let sac = &config.sac;
+    let settings = SacSettings {
+        critic_lr: sac.critic_lr,
+        actor_lr: sac.actor_lr,
+        alpha_lr: sac.alpha_lr,
+        initial_temperature: sac.initial_temperature,
+        target_entropy_per_dim: sac.target_entropy_per_dim,
+        tau: sac.tau,
+        critic_grad_clip: Some(sac.critic_grad_clip),
+        actor_grad_clip: Some(sac.actor_grad_clip),
+    };
+    let latent = config.network.latent_dim();
+    let proprio = config.network.concat_proprio.then_some(dims.proprio);
+    SacCore::new(settings, dims.action, actor, device, |vs| {
+        TwinQ::coral(&vs.root(), &sac.critic, latent, proprio, dims.action)
+    })
 }
 
 fn metric_name(modality: Modality, head: &ModalityHead) -> &'static str {

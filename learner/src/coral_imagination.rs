@@ -27,15 +27,15 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use mmrl_shared::nets::rssm::{CoralPolicyNet, DenseNet, RssmState};
-use mmrl_shared::nets::{self, NetError};
+use mmrl_shared::nets::rssm::{CoralPolicyNet, RssmState};
+use mmrl_shared::nets::{self, Mlp, NetError};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 use crate::agent::{AgentError, Metrics, prefixed_vars, restore_vars};
 use crate::config::ImaginationConfig;
-use crate::coral::{clip_grad_norm, tanh_gaussian_sample};
-use crate::optim::Adam;
+use crate::coral::tanh_gaussian_sample;
+use crate::optim::{Adam, polyak_update};
 
 /// λ-returns of an imagined trajectory. `rewards[t]` is `r_{t+1}` and `next_values[t]` is
 /// `v(x_{t+1})` for `t = 0..H−1` (`[H, N]` each); returns `R_0..R_{H−1}` (`[H, N]`) with
@@ -143,9 +143,9 @@ pub struct ActorStep {
 pub struct Imagination {
     config: ImaginationConfig,
     value_vs: VarStore,
-    value: DenseNet,
+    value: Mlp,
     slow_vs: VarStore,
-    slow_value: DenseNet,
+    slow_value: Mlp,
     actor_opt: Adam,
     value_opt: Adam,
 }
@@ -160,9 +160,9 @@ impl Imagination {
         device: Device,
     ) -> Result<Self, AgentError> {
         let value_vs = VarStore::new(device);
-        let value = DenseNet::head(&(value_vs.root() / "value"), &config.value, latent_dim, 1)?;
+        let value = Mlp::head(&(value_vs.root() / "value"), &config.value, latent_dim, 1)?;
         let mut slow_vs = VarStore::new(device);
-        let slow_value = DenseNet::head(&(slow_vs.root() / "value"), &config.value, latent_dim, 1)?;
+        let slow_value = Mlp::head(&(slow_vs.root() / "value"), &config.value, latent_dim, 1)?;
         slow_vs.copy(&value_vs)?;
         slow_vs.freeze();
         let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
@@ -202,7 +202,7 @@ impl Imagination {
     pub fn actor_step(
         &mut self,
         policy: &CoralPolicyNet,
-        reward_head: &DenseNet,
+        reward_head: &Mlp,
         frozen: &[Tensor],
         start: &RssmState,
         start_features: &Tensor,
@@ -236,7 +236,7 @@ impl Imagination {
             let actor_loss = -(&weights * objective).mean(Kind::Float);
             self.actor_opt.zero_grad();
             actor_loss.backward();
-            let grad_norm = clip_grad_norm(self.actor_opt.params(), c.actor_grad_clip);
+            let grad_norm = self.actor_opt.clip_grad_norm(Some(c.actor_grad_clip));
             self.actor_opt.step();
             let metrics = vec![
                 ("imag/actor_loss", actor_loss.double_value(&[])),
@@ -279,18 +279,10 @@ impl Imagination {
             (&weights * (&fit + &pull * c.slow_value_regularizer)).mean(Kind::Float) * 0.5;
         self.value_opt.zero_grad();
         value_loss.backward();
-        let grad_norm = clip_grad_norm(self.value_opt.params(), c.value_grad_clip);
+        let grad_norm = self.value_opt.clip_grad_norm(Some(c.value_grad_clip));
         self.value_opt.step();
         if (update_index + 1).is_multiple_of(c.slow_value_update_every) {
-            let source = self.value_vs.variables();
-            let rate = 1.0 - c.slow_value_decay;
-            tch::no_grad(|| {
-                for (name, mut var) in self.slow_vs.variables() {
-                    if let Some(src) = source.get(&name) {
-                        let _ = var.lerp_(src, rate);
-                    }
-                }
-            });
+            polyak_update(&self.slow_vs, &self.value_vs, 1.0 - c.slow_value_decay);
         }
         vec![
             ("imag/value_loss", value_loss.double_value(&[])),
@@ -311,7 +303,7 @@ impl Imagination {
     pub fn update(
         &mut self,
         policy: &CoralPolicyNet,
-        reward_head: &DenseNet,
+        reward_head: &Mlp,
         frozen: &[Tensor],
         start: &RssmState,
         start_features: &Tensor,

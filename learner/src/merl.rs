@@ -22,7 +22,7 @@
 use std::path::Path;
 
 use mmrl_shared::nets::{
-    self, FusionArchitecture, Latent, Mlp, Modality, ObsDims, ObsTensors, PolicyNet, augment,
+    self, FusionArchitecture, Latent, Modality, ObsDims, ObsTensors, PolicyNet, augment,
 };
 use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
@@ -33,40 +33,8 @@ use crate::agent::{
 };
 use crate::batch::Batch;
 use crate::config::MerlConfig;
-use crate::optim::Adam;
-
-/// The twin Q-functions on a latent and an action.
-#[derive(Debug)]
-pub struct TwinQ {
-    /// Q1.
-    pub q1: Mlp,
-    /// Q2.
-    pub q2: Mlp,
-}
-
-impl TwinQ {
-    /// Two MLPs `q1`, `q2` on `[latent, action]` under `path`.
-    pub fn new(
-        path: &tch::nn::Path<'_>,
-        mlp: &nets::MlpConfig,
-        latent: i64,
-        action: i64,
-    ) -> Result<Self, AgentError> {
-        Ok(TwinQ {
-            q1: Mlp::new(&(path / "q1"), mlp, latent + action, 1)?,
-            q2: Mlp::new(&(path / "q2"), mlp, latent + action, 1)?,
-        })
-    }
-
-    /// `(Q1, Q2)`, each `[B]`.
-    pub fn forward(&self, latent: &Tensor, action: &Tensor) -> (Tensor, Tensor) {
-        let input = Tensor::cat(&[latent, action], 1);
-        (
-            self.q1.forward(&input).squeeze_dim(1),
-            self.q2.forward(&input).squeeze_dim(1),
-        )
-    }
-}
+use crate::critic::TwinQ;
+use crate::optim::{Adam, polyak_update};
 
 /// The MERL agent.
 #[derive(Debug)]
@@ -315,19 +283,6 @@ impl MerlAgent {
         [loss.double_value(&[]), grad_norm]
     }
 
-    /// `θ̄ ← (1 − τ) θ̄ + τ θ` for every target variable.
-    fn soft_update_target(&mut self) {
-        let tau = self.config.ddpg.tau;
-        let source = self.critic_vs.variables();
-        tch::no_grad(|| {
-            for (name, mut var) in self.target_vs.variables() {
-                if let Some(src) = source.get(&name) {
-                    let _ = var.lerp_(src, tau);
-                }
-            }
-        });
-    }
-
     fn check_batch(&self, batch: &Batch) -> Result<(), AgentError> {
         for modality in &self.config.network.modalities {
             let (first, next, name) = match modality {
@@ -359,7 +314,7 @@ impl Agent for MerlAgent {
         let batch = batch.to_device(self.device);
         let ([critic_loss, q1, q2, target_q, critic_grad], features) =
             self.update_critic(&batch)?;
-        self.soft_update_target();
+        polyak_update(&self.target_vs, &self.critic_vs, self.config.ddpg.tau);
         let [actor_loss, actor_grad] = self.update_actor(&features);
         self.updates += 1;
         Ok(vec![

@@ -1,8 +1,24 @@
 //! Adam, PyTorch's formulation (`torch.optim.Adam`, no weight decay, not amsgrad),
 //! written over tch tensors so that its moments and step count can go into a checkpoint
-//! and come back bit for bit (tch's libtorch optimiser does not expose its state).
+//! and come back bit for bit (tch's libtorch optimiser does not expose its state); the
+//! one gradient clip ([`Adam::clip_grad_norm`]) and the one Polyak average
+//! ([`polyak_update`]) of every agent.
 
+use tch::nn::VarStore;
 use tch::{Kind, Tensor};
+
+/// `θ̄ ← (1 − τ) θ̄ + τ θ` for every variable of `target` that `source` has by name:
+/// target networks (τ = `tau`) and Dreamer's slow value (τ = 1 − decay).
+pub fn polyak_update(target: &VarStore, source: &VarStore, tau: f64) {
+    let source = source.variables();
+    tch::no_grad(|| {
+        for (name, mut var) in target.variables() {
+            if let Some(src) = source.get(&name) {
+                let _ = var.lerp_(src, tau);
+            }
+        }
+    });
+}
 
 /// Adam over a named set of parameters.
 #[derive(Debug)]
@@ -65,6 +81,26 @@ impl Adam {
             .sum(Kind::Float)
             .sqrt()
             .double_value(&[])
+    }
+
+    /// The L2 norm of all gradients together before clipping; with `max_norm`, scales
+    /// them so that the norm is at most `max_norm` (`torch.nn.utils.clip_grad_norm_`).
+    pub fn clip_grad_norm(&self, max_norm: Option<f64>) -> f64 {
+        let total = self.grad_norm();
+        if let Some(max_norm) = max_norm {
+            let factor = max_norm / (total + 1e-6);
+            if factor < 1.0 {
+                tch::no_grad(|| {
+                    for (_, param) in &self.params {
+                        let mut grad = param.grad();
+                        if grad.defined() {
+                            let _ = grad.g_mul_scalar_(factor);
+                        }
+                    }
+                });
+            }
+        }
+        total
     }
 
     /// One Adam step on the current gradients (parameters without one are skipped).

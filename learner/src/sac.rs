@@ -16,11 +16,11 @@
 use std::path::Path;
 
 use mmrl_shared::nets::{
-    self, FusionArchitecture, Modality, NetworkConfig, ObsDims, ObsTensors, PolicyNet,
+    self, FusionArchitecture, Modality, NetError, NetworkConfig, ObsDims, ObsTensors, PolicyNet,
     VectorEncoderKind,
 };
 use tch::nn::VarStore;
-use tch::{Device, Kind, Reduction, Tensor};
+use tch::{Device, Tensor};
 
 use crate::agent::{
     Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
@@ -28,18 +28,22 @@ use crate::agent::{
 };
 use crate::batch::Batch;
 use crate::config::SacConfig;
-use crate::coral::clip_grad_norm;
-use crate::merl::TwinQ;
-use crate::optim::Adam;
+use crate::critic::TwinQ;
+use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
 
-/// The gradient norm of an optimiser's parameters before clipping, clipping it to
-/// `max_norm` when one is set (`torch.nn.utils.clip_grad_norm_`).
-fn clipped_grad_norm(opt: &Adam, max_norm: Option<f64>) -> f64 {
-    match max_norm {
-        Some(max_norm) => clip_grad_norm(opt.params(), max_norm),
-        None => opt.grad_norm(),
-    }
-}
+/// The metric names of [`crate::sac_core::SacStats`] for this agent.
+const METRICS: [Option<&str>; 10] = [
+    Some("critic_loss"),
+    Some("actor_loss"),
+    Some("q1_mean"),
+    Some("q2_mean"),
+    Some("target_q_mean"),
+    Some("critic_grad_norm"),
+    Some("actor_grad_norm"),
+    Some("entropy"),
+    Some("alpha"),
+    Some("reward_mean"),
+];
 
 /// The SAC agent.
 #[derive(Debug)]
@@ -52,14 +56,8 @@ pub struct SacAgent {
     env_steps: u64,
     policy_vs: VarStore,
     policy: PolicyNet,
-    critic_vs: VarStore,
-    critic: TwinQ,
-    target_vs: VarStore,
-    target: TwinQ,
-    log_alpha: Tensor,
-    critic_opt: Adam,
-    actor_opt: Adam,
-    alpha_opt: Adam,
+    /// Critics, targets, α and the optimisers.
+    pub sac: SacCore,
 }
 
 impl SacAgent {
@@ -99,22 +97,24 @@ impl SacAgent {
             },
         )?;
         let latent_dim = policy.latent.output_dim();
-        let critic_vs = VarStore::new(device);
         let critic_mlp = config.effective_critic_mlp();
-        let critic = TwinQ::new(&critic_vs.root(), critic_mlp, latent_dim, dims.action)?;
-        let mut target_vs = VarStore::new(device);
-        let target = TwinQ::new(&target_vs.root(), critic_mlp, latent_dim, dims.action)?;
-        target_vs.copy(&critic_vs)?;
-        let log_alpha = Tensor::from_slice(&[config.initial_temperature.ln() as f32])
-            .to_device(device)
-            .set_requires_grad(true);
-        let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
-        let critic_opt = adam(nets::sorted_variables(&critic_vs), config.lr);
-        let actor_opt = adam(nets::sorted_variables(&policy_vs), config.lr);
-        let alpha_opt = adam(
-            vec![("log_alpha".to_string(), log_alpha.shallow_clone())],
-            config.lr,
-        );
+        let settings = SacSettings {
+            critic_lr: config.lr,
+            actor_lr: config.lr,
+            alpha_lr: config.lr,
+            initial_temperature: config.initial_temperature,
+            target_entropy_per_dim: config.target_entropy_per_dim,
+            tau: config.tau,
+            critic_grad_clip: config.critic_grad_clip,
+            actor_grad_clip: config.actor_grad_clip,
+        };
+        let sac = SacCore::new(
+            settings,
+            dims.action,
+            nets::sorted_variables(&policy_vs),
+            device,
+            |vs| TwinQ::new(&vs.root(), critic_mlp, latent_dim, dims.action),
+        )?;
         Ok(SacAgent {
             config: config.clone(),
             action_dim: dims.action,
@@ -124,25 +124,18 @@ impl SacAgent {
             env_steps: 0,
             policy_vs,
             policy,
-            critic_vs,
-            critic,
-            target_vs,
-            target,
-            log_alpha,
-            critic_opt,
-            actor_opt,
-            alpha_opt,
+            sac,
         })
     }
 
     /// Current temperature α.
     pub fn alpha(&self) -> f64 {
-        self.log_alpha.exp().double_value(&[0])
+        self.sac.alpha()
     }
 
     /// The critic VarStore.
     pub fn critic_vs(&self) -> &VarStore {
-        &self.critic_vs
+        self.sac.critic_vs()
     }
 
     /// The policy VarStore.
@@ -150,107 +143,56 @@ impl SacAgent {
         &self.policy_vs
     }
 
-    /// A reparameterised sample `(a, log π(a|s))` on a latent.
-    fn sample(&self, latent: &Tensor) -> (Tensor, Tensor) {
-        let out = self.policy.actor.forward(latent);
-        let mean = out.narrow(1, 0, self.action_dim);
-        let (lo, hi) = self.config.log_std_bounds;
-        let log_std =
-            (out.narrow(1, self.action_dim, self.action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
-        let eps = mean.randn_like();
-        let action = (&mean + log_std.exp() * &eps).tanh();
-        let gaussian = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
-            .sum_dim_intlist([1i64].as_slice(), false, Kind::Float);
-        let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist(
-            [1i64].as_slice(),
-            false,
-            Kind::Float,
-        );
-        (action, gaussian - squash)
-    }
-
-    fn soft_update_target(&mut self) {
-        let tau = self.config.tau;
-        let source = self.critic_vs.variables();
-        tch::no_grad(|| {
-            for (name, mut var) in self.target_vs.variables() {
-                if let Some(src) = source.get(&name) {
-                    let _ = var.lerp_(src, tau);
-                }
-            }
-        });
-    }
-
     fn all_tensors(&self) -> Vec<(String, Tensor)> {
         let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
-        tensors.extend(prefixed_vars(&self.critic_vs, "critic/"));
-        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
-        tensors.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
-        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
-        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
-        tensors.extend(self.alpha_opt.state_tensors("alpha_opt/"));
+        tensors.extend(self.sac.tensors());
         tensors
     }
+}
+
+/// A reparameterised sample `(a, log π(a|s))` of `policy` on a latent: the actor's first
+/// `|A|` outputs are μ, the last `|A|` map to log σ within `(lo, hi)`.
+fn sample_policy(
+    policy: &PolicyNet,
+    action_dim: i64,
+    (lo, hi): (f64, f64),
+    latent: &Tensor,
+) -> (Tensor, Tensor) {
+    let out = policy.actor.forward(latent);
+    let mean = out.narrow(1, 0, action_dim);
+    let log_std = (out.narrow(1, action_dim, action_dim).tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+    tanh_gaussian(&mean, &log_std)
 }
 
 impl Agent for SacAgent {
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
         tch::manual_seed(update_seed(self.seed, self.updates));
         let batch = batch.to_device(self.device);
-        let latent = self
-            .policy
-            .latent
-            .forward(&self.policy.encoders.forward(&batch.obs)?);
-        let next_latent = self
-            .policy
-            .latent
-            .forward(&self.policy.encoders.forward(&batch.next_obs)?);
-        let alpha = self.log_alpha.exp().detach();
-        // Critic.
-        let target = tch::no_grad(|| {
-            let (next_action, next_log_prob) = self.sample(&next_latent);
-            let (q1, q2) = self.target.forward(&next_latent, &next_action);
-            &batch.reward + &batch.discount * (q1.minimum(&q2) - &alpha * next_log_prob)
-        });
-        let (q1, q2) = self.critic.forward(&latent, &batch.action);
-        let critic_loss =
-            q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
-        self.critic_opt.zero_grad();
-        critic_loss.backward();
-        let critic_grad = clipped_grad_norm(&self.critic_opt, self.config.critic_grad_clip);
-        self.critic_opt.step();
-        // Actor.
-        let (action, log_prob) = self.sample(&latent);
-        let (pq1, pq2) = self.critic.forward(&latent, &action);
-        let actor_loss = (&alpha * &log_prob - pq1.minimum(&pq2)).mean(Kind::Float);
-        self.actor_opt.zero_grad();
-        actor_loss.backward();
-        let actor_grad = clipped_grad_norm(&self.actor_opt, self.config.actor_grad_clip);
-        self.actor_opt.step();
-        // Temperature.
-        let target_entropy = self.config.target_entropy_per_dim * self.action_dim as f64;
-        let alpha_loss =
-            -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
-        self.alpha_opt.zero_grad();
-        alpha_loss.backward();
-        self.alpha_opt.step();
-        self.soft_update_target();
+        let encode = |obs| -> Result<Tensor, NetError> {
+            Ok(self
+                .policy
+                .latent
+                .forward(&self.policy.encoders.forward(obs)?))
+        };
+        let latent = encode(&batch.obs)?;
+        let next_latent = encode(&batch.next_obs)?;
+        let sac_batch = SacBatch {
+            features: &latent,
+            next_features: &next_latent,
+            proprio: None,
+            next_proprio: None,
+            action: &batch.action,
+            reward: &batch.reward,
+            discount: &batch.discount,
+        };
+        let policy = &self.policy;
+        let (action_dim, log_std_bounds) = (self.action_dim, self.config.log_std_bounds);
+        let sample = |latent: &Tensor, _: Option<&Tensor>| {
+            Ok(sample_policy(policy, action_dim, log_std_bounds, latent))
+        };
+        let stats = self.sac.update(&sac_batch, sample)?;
         self.updates += 1;
-        Ok(vec![
-            ("critic_loss", critic_loss.double_value(&[])),
-            ("actor_loss", actor_loss.double_value(&[])),
-            ("q1_mean", q1.mean(Kind::Float).double_value(&[])),
-            ("q2_mean", q2.mean(Kind::Float).double_value(&[])),
-            ("target_q_mean", target.mean(Kind::Float).double_value(&[])),
-            ("critic_grad_norm", critic_grad),
-            ("actor_grad_norm", actor_grad),
-            ("entropy", -log_prob.mean(Kind::Float).double_value(&[])),
-            ("alpha", self.alpha()),
-            (
-                "reward_mean",
-                batch.reward.mean(Kind::Float).double_value(&[]),
-            ),
-        ])
+        Ok(stats.named(&METRICS))
     }
 
     fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
@@ -288,11 +230,7 @@ impl Agent for SacAgent {
             updates: self.updates,
             env_steps: self.env_steps,
             seed: self.seed,
-            optimiser_steps: vec![
-                ("critic".into(), self.critic_opt.step),
-                ("actor".into(), self.actor_opt.step),
-                ("alpha".into(), self.alpha_opt.step),
-            ],
+            optimiser_steps: self.sac.optimiser_steps(),
             actor_layout_hash: self.actor_layout_hash(),
         };
         write_checkpoint(dir, &self.all_tensors(), &state)
@@ -300,40 +238,14 @@ impl Agent for SacAgent {
 
     fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
         let (tensors, state) = read_checkpoint(dir)?;
-        let fail = |message: String| AgentError::Checkpoint {
-            path: dir.display().to_string(),
-            message,
-        };
         if state.agent != "sac_state" || state.actor_layout_hash != self.actor_layout_hash() {
-            return Err(fail(format!(
-                "written by agent {:?} with another layout",
-                state.agent
-            )));
+            return Err(AgentError::Checkpoint {
+                path: dir.display().to_string(),
+                message: format!("written by agent {:?} with another layout", state.agent),
+            });
         }
         restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
-        restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
-        restore_vars(dir, &self.target_vs, "target/", &tensors)?;
-        let log_alpha = tensors
-            .get("log_alpha")
-            .ok_or_else(|| fail("log_alpha is missing".into()))?;
-        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
-        let step = |name: &str| {
-            state
-                .optimiser_steps
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, s)| *s)
-                .ok_or_else(|| fail(format!("no {name} step")))
-        };
-        self.critic_opt
-            .load_state("critic_opt/", &tensors, step("critic")?)
-            .map_err(fail)?;
-        self.actor_opt
-            .load_state("actor_opt/", &tensors, step("actor")?)
-            .map_err(fail)?;
-        self.alpha_opt
-            .load_state("alpha_opt/", &tensors, step("alpha")?)
-            .map_err(fail)?;
+        self.sac.load(dir, &tensors, &state.optimiser_steps)?;
         self.updates = state.updates;
         self.env_steps = state.env_steps;
         self.seed = state.seed;
@@ -344,9 +256,11 @@ impl Agent for SacAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::optim::Adam;
     use crate::synthetic::random_batch;
     use mmrl_shared::nets::MlpConfig;
     use std::collections::HashMap;
+    use tch::Kind;
 
     fn dims() -> ObsDims {
         ObsDims {
@@ -385,16 +299,16 @@ mod tests {
             "mean and log σ"
         );
         assert_eq!(
-            agent.critic_vs.variables()["q1.fc0.weight"].size(),
+            agent.sac.critic_vs().variables()["q1.fc0.weight"].size(),
             vec![64, 5 + 2]
         );
         assert!((agent.alpha() - 1.0).abs() < 1e-6);
         let batch = random_batch(&dims(), 16, &config.modalities);
         agent.update(&batch).unwrap();
-        let target0 = snapshot(&agent.target_vs);
+        let target0 = snapshot(agent.sac.target_vs());
         let metrics = agent.update(&batch).unwrap();
-        let critic = agent.critic_vs.variables();
-        for (name, after) in agent.target_vs.variables() {
+        let critic = agent.sac.critic_vs().variables();
+        for (name, after) in agent.sac.target_vs().variables() {
             let expected = &target0[&name] * (1.0 - config.tau) + &critic[&name] * config.tau;
             assert!(
                 (&after - expected).abs().max().double_value(&[]) < 1e-6,
@@ -527,10 +441,13 @@ mod tests {
         // 3 × 1024 hidden layers each, ELU actor, tanh critics, α₀ 0.1.
         assert_eq!(agent.policy.actor.activation(), Activation::Elu);
         assert_eq!(
-            (agent.critic.q1.activation(), agent.critic.q2.activation()),
+            (
+                agent.sac.critic.q1.activation(),
+                agent.sac.critic.q2.activation()
+            ),
             (Activation::Tanh, Activation::Tanh)
         );
-        assert_eq!(agent.target.q1.activation(), Activation::Tanh);
+        assert_eq!(agent.sac.target.q1.activation(), Activation::Tanh);
         let policy = agent.policy_vs.variables();
         assert_eq!(policy["actor.fc0.weight"].size(), vec![1024, 6]);
         assert_eq!(policy["actor.fc2.weight"].size(), vec![1024, 1024]);
@@ -540,7 +457,7 @@ mod tests {
         );
         assert_eq!(policy["actor.out.weight"].size(), vec![4, 1024]);
         assert_eq!(
-            agent.critic_vs.variables()["q1.fc2.weight"].size(),
+            agent.sac.critic_vs().variables()["q1.fc2.weight"].size(),
             vec![1024, 1024]
         );
         assert!(
@@ -560,7 +477,7 @@ mod tests {
         let relu_agent = SacAgent::new(&relu, &dims, Device::Cpu, 3).unwrap();
         assert_eq!(relu_agent.policy.actor.activation(), Activation::Relu);
         assert_eq!(
-            relu_agent.critic.q1.activation(),
+            relu_agent.sac.critic.q1.activation(),
             Activation::Relu,
             "critic_mlp absent: the actor's"
         );
@@ -583,12 +500,12 @@ mod tests {
         let opt = Adam::new(vec![("x".into(), x.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
         (&x * 3.0).sum(Kind::Float).backward();
         assert!(
-            (clipped_grad_norm(&opt, None) - 6.0).abs() < 1e-5,
+            (opt.clip_grad_norm(None) - 6.0).abs() < 1e-5,
             "no clip: the norm, untouched"
         );
         assert!((opt.grad_norm() - 6.0).abs() < 1e-5);
         assert!(
-            (clipped_grad_norm(&opt, Some(1.5)) - 6.0).abs() < 1e-5,
+            (opt.clip_grad_norm(Some(1.5)) - 6.0).abs() < 1e-5,
             "the norm before clipping"
         );
         assert!(

@@ -12,6 +12,7 @@ use super::config::{
     Activation, FusionArchitecture, FusionConfig, ImageEncoderConfig, MlpConfig, Modality,
     NetworkConfig, VectorEncoderConfig, VectorEncoderKind,
 };
+use super::rssm::HeadConfig;
 use super::{NetError, ObsDims, ObsTensors};
 
 fn linear(path: nn::Path<'_>, input: i64, output: i64) -> nn::Linear {
@@ -348,17 +349,34 @@ impl Latent {
     }
 }
 
-/// An MLP: `layers − 1` × (Linear → LayerNorm → activation), then a Linear. The
-/// activation is the config's (ReLU unless set; CoRAL's SAC: ELU actor, tanh critic).
+/// How an [`Mlp`]'s linear layers start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinearInit {
+    /// Orthogonal weights, zero biases: DrQ-v2's `utils.weight_init` (MERL and its
+    /// baselines).
+    Orthogonal,
+    /// PyTorch's default `nn.Linear` start (Kaiming-uniform weights and biases): Dreamer's
+    /// dense layers (CoRAL).
+    Torch,
+}
+
+/// The one MLP of the workspace: hidden layers (Linear → optional LayerNorm →
+/// activation), then an optional Linear output (VarStore paths `fc{i}`, `norm{i}`, `out`).
+/// Without an output its last hidden layer is the output. [`Mlp::new`] builds MERL's
+/// (an [`MlpConfig`], orthogonal start), [`Mlp::dense`] and [`Mlp::head`] CoRAL's
+/// (Dreamer's start).
 #[derive(Debug)]
 pub struct Mlp {
     hidden: Vec<(nn::Linear, Option<nn::LayerNorm>)>,
-    output: nn::Linear,
+    output: Option<nn::Linear>,
     activation: Activation,
+    /// Length of the output.
+    pub output_dim: i64,
 }
 
 impl Mlp {
-    /// Builds it under `path` (`fc{i}`, `norm{i}`, `out`).
+    /// MERL's MLP under `path`: `config.layers − 1` hidden layers and a Linear to
+    /// `output`, orthogonally initialised.
     pub fn new(
         path: &nn::Path<'_>,
         config: &MlpConfig,
@@ -370,26 +388,94 @@ impl Mlp {
                 "an MLP needs at least 2 layers and a positive width",
             ));
         }
+        Ok(Self::build(
+            path,
+            input,
+            (config.layers - 1, config.hidden_dim),
+            Some(output),
+            (config.activation, config.layer_norm),
+            LinearInit::Orthogonal,
+        ))
+    }
+
+    /// A dense network under `path` with PyTorch's default start: `layers` hidden layers
+    /// of `hidden_dim` units, then a Linear to `output` when given.
+    pub fn dense(
+        path: &nn::Path<'_>,
+        input: i64,
+        layers: usize,
+        hidden_dim: i64,
+        output: Option<i64>,
+        activation: Activation,
+        layer_norm: bool,
+    ) -> Result<Self, NetError> {
+        if input <= 0 || hidden_dim <= 0 || (layers == 0 && output.is_none()) {
+            return Err(NetError::BadConfig(
+                "a dense network needs a positive input, width and a layer",
+            ));
+        }
+        Ok(Self::build(
+            path,
+            input,
+            (layers, hidden_dim),
+            output,
+            (activation, layer_norm),
+            LinearInit::Torch,
+        ))
+    }
+
+    /// A dense head of a [`HeadConfig`] with `output` outputs ([`Mlp::dense`]).
+    pub fn head(
+        path: &nn::Path<'_>,
+        config: &HeadConfig,
+        input: i64,
+        output: i64,
+    ) -> Result<Self, NetError> {
+        Self::dense(
+            path,
+            input,
+            config.layers,
+            config.hidden_dim,
+            Some(output),
+            config.activation,
+            config.layer_norm,
+        )
+    }
+
+    fn build(
+        path: &nn::Path<'_>,
+        input: i64,
+        (layers, hidden_dim): (usize, i64),
+        output: Option<i64>,
+        (activation, layer_norm): (Activation, bool),
+        init: LinearInit,
+    ) -> Self {
+        let linear = |path: nn::Path<'_>, input: i64, output: i64| match init {
+            LinearInit::Orthogonal => linear(path, input, output),
+            LinearInit::Torch => nn::linear(path, input, output, Default::default()),
+        };
         let mut width = input;
-        let hidden = (0..config.layers - 1)
+        let hidden = (0..layers)
             .map(|index| {
-                let layer = linear(path / format!("fc{index}"), width, config.hidden_dim);
-                width = config.hidden_dim;
-                let norm = config.layer_norm.then(|| {
+                let layer = linear(path / format!("fc{index}"), width, hidden_dim);
+                width = hidden_dim;
+                let norm = layer_norm.then(|| {
                     nn::layer_norm(
                         path / format!("norm{index}"),
-                        vec![config.hidden_dim],
+                        vec![hidden_dim],
                         Default::default(),
                     )
                 });
                 (layer, norm)
             })
             .collect();
-        Ok(Mlp {
+        let output_layer = output.map(|out| linear(path / "out", width, out));
+        Mlp {
             hidden,
-            output: linear(path / "out", width, output),
-            activation: config.activation,
-        })
+            output: output_layer,
+            activation,
+            output_dim: output.unwrap_or(width),
+        }
     }
 
     /// Its hidden activation.
@@ -397,7 +483,7 @@ impl Mlp {
         self.activation
     }
 
-    /// `[B, input]` → `[B, output]`.
+    /// `[.., input]` → `[.., output_dim]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let mut x = x.shallow_clone();
         for (layer, norm) in &self.hidden {
@@ -407,7 +493,10 @@ impl Mlp {
             }
             x = self.activation.apply(&x);
         }
-        self.output.forward(&x)
+        match &self.output {
+            Some(output) => output.forward(&x),
+            None => x,
+        }
     }
 }
 

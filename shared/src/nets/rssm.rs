@@ -18,6 +18,7 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use super::config::Modality;
+use super::modules::Mlp;
 use super::{NetError, ObsDims, ObsTensors};
 
 /// The activation of a dense network.
@@ -227,99 +228,6 @@ impl CoralNetworkConfig {
     }
 }
 
-/// Hidden layers (Linear → optional LayerNorm → activation), then an optional Linear
-/// output (`fc{i}`, `norm{i}`, `out`). Without an output its last hidden layer is the
-/// output.
-#[derive(Debug)]
-pub struct DenseNet {
-    hidden: Vec<(nn::Linear, Option<nn::LayerNorm>)>,
-    output: Option<nn::Linear>,
-    activation: Activation,
-    /// Length of the output.
-    pub output_dim: i64,
-}
-
-impl DenseNet {
-    /// Builds it under `path`.
-    pub fn new(
-        path: &nn::Path<'_>,
-        input: i64,
-        layers: usize,
-        hidden_dim: i64,
-        output: Option<i64>,
-        activation: Activation,
-        layer_norm: bool,
-    ) -> Result<Self, NetError> {
-        if input <= 0 || hidden_dim <= 0 || (layers == 0 && output.is_none()) {
-            return Err(NetError::BadConfig(
-                "a dense network needs a positive input, width and a layer",
-            ));
-        }
-        let mut width = input;
-        let hidden = (0..layers)
-            .map(|index| {
-                let layer = nn::linear(
-                    path / format!("fc{index}"),
-                    width,
-                    hidden_dim,
-                    Default::default(),
-                );
-                width = hidden_dim;
-                let norm = layer_norm.then(|| {
-                    nn::layer_norm(
-                        path / format!("norm{index}"),
-                        vec![hidden_dim],
-                        Default::default(),
-                    )
-                });
-                (layer, norm)
-            })
-            .collect();
-        let output_layer =
-            output.map(|out| nn::linear(path / "out", width, out, Default::default()));
-        Ok(DenseNet {
-            hidden,
-            output: output_layer,
-            activation,
-            output_dim: output.unwrap_or(width),
-        })
-    }
-
-    /// A head of a [`HeadConfig`] with `output` outputs.
-    pub fn head(
-        path: &nn::Path<'_>,
-        config: &HeadConfig,
-        input: i64,
-        output: i64,
-    ) -> Result<Self, NetError> {
-        DenseNet::new(
-            path,
-            input,
-            config.layers,
-            config.hidden_dim,
-            Some(output),
-            config.activation,
-            config.layer_norm,
-        )
-    }
-
-    /// `[.., input]` → `[.., output_dim]`.
-    pub fn forward(&self, x: &Tensor) -> Tensor {
-        let mut x = x.shallow_clone();
-        for (layer, norm) in &self.hidden {
-            x = layer.forward(&x);
-            if let Some(norm) = norm {
-                x = norm.forward(&x);
-            }
-            x = self.activation.apply(&x);
-        }
-        match &self.output {
-            Some(output) => output.forward(&x),
-            None => x,
-        }
-    }
-}
-
 /// The conv encoder of Ha & Schmidhuber (2018) used by PlaNet and Dreamer: four 4×4
 /// convolutions with stride 2 and d, 2d, 4d, 8d channels, ELU after each, on
 /// `pixels / 255 − 0.5`; 64×64 → 8d × 2 × 2.
@@ -438,7 +346,7 @@ pub struct CoralEncoders {
     /// The image encoder, when the RSSM sees images.
     pub image: Option<ConvEncoder>,
     /// The proprio encoder, when the RSSM sees proprio.
-    pub proprio: Option<DenseNet>,
+    pub proprio: Option<Mlp>,
 }
 
 impl CoralEncoders {
@@ -468,7 +376,7 @@ impl CoralEncoders {
                     )?);
                 }
                 Modality::Proprio => {
-                    encoders.proprio = Some(DenseNet::new(
+                    encoders.proprio = Some(Mlp::dense(
                         &(path / "proprio_encoder"),
                         dims.proprio,
                         e.vector_layers,
@@ -619,11 +527,11 @@ impl Rollout {
 /// std = softplus(·) + min_std. The GRU is PyTorch's `GRUCell` (`gru_ih`, `gru_hh`).
 #[derive(Debug)]
 pub struct Rssm {
-    input: DenseNet,
+    input: Mlp,
     gru_ih: nn::Linear,
     gru_hh: nn::Linear,
-    prior_net: DenseNet,
-    posterior_net: DenseNet,
+    prior_net: Mlp,
+    posterior_net: Mlp,
     /// `h` size.
     pub deter_dim: i64,
     /// `s` size.
@@ -646,7 +554,7 @@ impl Rssm {
             config.hidden_dim,
             config.hidden_layers,
         );
-        let input = DenseNet::new(
+        let input = Mlp::dense(
             &(path / "input"),
             s + action_dim,
             layers,
@@ -657,7 +565,7 @@ impl Rssm {
         )?;
         let gru_ih = nn::linear(path / "gru_ih", input.output_dim, 3 * d, Default::default());
         let gru_hh = nn::linear(path / "gru_hh", d, 3 * d, Default::default());
-        let prior_net = DenseNet::new(
+        let prior_net = Mlp::dense(
             &(path / "prior"),
             d,
             layers,
@@ -666,7 +574,7 @@ impl Rssm {
             Activation::Elu,
             false,
         )?;
-        let posterior_net = DenseNet::new(
+        let posterior_net = Mlp::dense(
             &(path / "posterior"),
             d + embed_dim,
             layers,
@@ -871,7 +779,7 @@ pub struct CoralPolicyNet {
     /// Concat: Linear(proprio → deter + stoch) appended to the actor's input.
     pub proprio_projection: Option<nn::Linear>,
     /// The actor MLP (outputs: mean, raw log σ).
-    pub actor: DenseNet,
+    pub actor: Mlp,
     action_dim: i64,
     log_std_bounds: (f64, f64),
     image_size: i64,
@@ -910,7 +818,7 @@ impl CoralPolicyNet {
         } else {
             latent
         };
-        let actor = DenseNet::head(&(path / "actor"), &config.actor, input, 2 * dims.action)?;
+        let actor = Mlp::head(&(path / "actor"), &config.actor, input, 2 * dims.action)?;
         Ok(CoralPolicyNet {
             encoders,
             rssm,

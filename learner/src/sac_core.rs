@@ -1,0 +1,344 @@
+//! The one SAC update (Haarnoja et al. 2018b; CleanRL's `sac_continuous_action.py`),
+//! shared by SAC-state / ProprioSAC ([`crate::sac`]) and CoRAL's model-free behaviour
+//! ([`crate::coral`]): twin Q with Polyak targets, a tanh-squashed Gaussian actor and a
+//! learned temperature α with target entropy `target_entropy_per_dim × |A|`.
+//!
+//! ```text
+//! y      = r + D · (min(Q̄1, Q̄2)(x', a') − α log π(a'|x')),   a' ~ π(·|x')
+//! L_Q    = Σ_i (Q_i(x, a) − y)²
+//! L_π    = α log π(ã|x) − min(Q1, Q2)(x, ã),                   ã ~ π(·|x)
+//! L_α    = −log α · (log π(ã|x) + H̄)
+//! ```
+//! D is the bootstrap weight the caller gives (γⁿ times the episode's discounts). The
+//! agent owns the actor (its parameters go to the core's actor optimiser) and hands the
+//! core a reparameterised sampler; the core owns the critics, targets, α and the three
+//! optimisers, and their checkpoint part.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use mmrl_shared::nets::{self, NetError};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Reduction, Tensor};
+
+use crate::agent::{AgentError, Metrics, prefixed_vars, restore_vars};
+use crate::critic::TwinQ;
+use crate::optim::{Adam, polyak_update};
+
+/// A reparameterised sample of a tanh-squashed diagonal Gaussian with mean `mean` and
+/// log σ `log_std`: `(a, log π(a))`, `a = tanh(μ + σ ε)`, the log-density summed over the
+/// last dimension with the squash's correction `log(1 − a² + 1e−6)`.
+pub fn tanh_gaussian(mean: &Tensor, log_std: &Tensor) -> (Tensor, Tensor) {
+    let eps = mean.randn_like();
+    let action = (mean + log_std.exp() * &eps).tanh();
+    let gaussian = (eps.square() * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
+        .sum_dim_intlist([-1i64].as_slice(), false, Kind::Float);
+    let squash = (-action.square() + 1.0 + 1e-6).log().sum_dim_intlist(
+        [-1i64].as_slice(),
+        false,
+        Kind::Float,
+    );
+    (action, gaussian - squash)
+}
+
+/// The settings of one SAC core (each agent's config section maps to them).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SacSettings {
+    /// Critic learning rate.
+    pub critic_lr: f64,
+    /// Actor learning rate.
+    pub actor_lr: f64,
+    /// Temperature learning rate.
+    pub alpha_lr: f64,
+    /// Initial temperature α.
+    pub initial_temperature: f64,
+    /// Target entropy: this × the action size.
+    pub target_entropy_per_dim: f64,
+    /// Polyak rate of the target critics.
+    pub tau: f64,
+    /// Gradient-norm clip of the critics, if any.
+    pub critic_grad_clip: Option<f64>,
+    /// Gradient-norm clip of the actor, if any.
+    pub actor_grad_clip: Option<f64>,
+}
+
+/// One SAC batch: `x`, `a`, `r`, `D`, `x'` (the features the critics and the actor see,
+/// with the proprioception for a critic that projects it).
+#[derive(Debug)]
+pub struct SacBatch<'a> {
+    /// Features at t.
+    pub features: &'a Tensor,
+    /// Features at t + n.
+    pub next_features: &'a Tensor,
+    /// Proprio at t (critics with a projection).
+    pub proprio: Option<&'a Tensor>,
+    /// Proprio at t + n.
+    pub next_proprio: Option<&'a Tensor>,
+    /// The action taken at t.
+    pub action: &'a Tensor,
+    /// The (n-step) reward.
+    pub reward: &'a Tensor,
+    /// The bootstrap weight D.
+    pub discount: &'a Tensor,
+}
+
+/// What one SAC step measured.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SacStats {
+    /// L_Q.
+    pub critic_loss: f64,
+    /// L_π.
+    pub actor_loss: f64,
+    /// Mean Q1 on the batch.
+    pub q1_mean: f64,
+    /// Mean Q2 on the batch.
+    pub q2_mean: f64,
+    /// Mean TD target y.
+    pub target_q_mean: f64,
+    /// The critics' gradient norm before clipping.
+    pub critic_grad_norm: f64,
+    /// The actor's gradient norm before clipping.
+    pub actor_grad_norm: f64,
+    /// −mean log π(ã|x).
+    pub entropy: f64,
+    /// α after the step.
+    pub alpha: f64,
+    /// Mean reward of the batch.
+    pub reward_mean: f64,
+}
+
+impl SacStats {
+    /// The stats under `names` (one per field, in field order; `None` leaves one out).
+    pub fn named(&self, names: &[Option<&'static str>; 10]) -> Metrics {
+        let values = [
+            self.critic_loss,
+            self.actor_loss,
+            self.q1_mean,
+            self.q2_mean,
+            self.target_q_mean,
+            self.critic_grad_norm,
+            self.actor_grad_norm,
+            self.entropy,
+            self.alpha,
+            self.reward_mean,
+        ];
+        names
+            .iter()
+            .zip(values)
+            .filter_map(|(name, value)| name.map(|name| (name, value)))
+            .collect()
+    }
+}
+
+/// The critics, their targets, α and the optimisers of one SAC learner.
+#[derive(Debug)]
+pub struct SacCore {
+    settings: SacSettings,
+    action_dim: i64,
+    critic_vs: VarStore,
+    /// The twin critics.
+    pub critic: TwinQ,
+    target_vs: VarStore,
+    /// The target critics.
+    pub target: TwinQ,
+    log_alpha: Tensor,
+    critic_opt: Adam,
+    actor_opt: Adam,
+    alpha_opt: Adam,
+}
+
+impl SacCore {
+    /// Builds the critics with `build` (twice: critic, then target, which starts as a
+    /// copy), α and the optimisers; `actor` are the actor's parameters.
+    pub fn new(
+        settings: SacSettings,
+        action_dim: i64,
+        actor: Vec<(String, Tensor)>,
+        device: Device,
+        build: impl Fn(&VarStore) -> Result<TwinQ, NetError>,
+    ) -> Result<Self, AgentError> {
+        let critic_vs = VarStore::new(device);
+        let critic = build(&critic_vs)?;
+        let mut target_vs = VarStore::new(device);
+        let target = build(&target_vs)?;
+        target_vs.copy(&critic_vs)?;
+        let log_alpha = Tensor::from_slice(&[settings.initial_temperature.ln() as f32])
+            .to_device(device)
+            .set_requires_grad(true);
+        let adam = |params, lr| Adam::new(params, lr, 0.9, 0.999, 1e-8);
+        let critic_opt = adam(nets::sorted_variables(&critic_vs), settings.critic_lr);
+        let actor_opt = adam(actor, settings.actor_lr);
+        let alpha_opt = adam(
+            vec![("log_alpha".to_string(), log_alpha.shallow_clone())],
+            settings.alpha_lr,
+        );
+        Ok(SacCore {
+            settings,
+            action_dim,
+            critic_vs,
+            critic,
+            target_vs,
+            target,
+            log_alpha,
+            critic_opt,
+            actor_opt,
+            alpha_opt,
+        })
+    }
+
+    /// The current temperature α.
+    pub fn alpha(&self) -> f64 {
+        self.log_alpha.exp().double_value(&[0])
+    }
+
+    /// The critics' VarStore.
+    pub fn critic_vs(&self) -> &VarStore {
+        &self.critic_vs
+    }
+
+    /// The target critics' VarStore.
+    pub fn target_vs(&self) -> &VarStore {
+        &self.target_vs
+    }
+
+    /// One step of critics, actor, temperature and targets (the module doc's losses);
+    /// `sample` draws `(a, log π(a|x))` from the actor on features and proprio.
+    pub fn update(
+        &mut self,
+        batch: &SacBatch<'_>,
+        sample: impl Fn(&Tensor, Option<&Tensor>) -> Result<(Tensor, Tensor), NetError>,
+    ) -> Result<SacStats, AgentError> {
+        let s = self.settings;
+        let alpha = self.log_alpha.exp().detach();
+        let target = tch::no_grad(|| -> Result<Tensor, NetError> {
+            let (next_action, next_log_prob) = sample(batch.next_features, batch.next_proprio)?;
+            let (q1, q2) = self.target.forward_with_proprio(
+                batch.next_features,
+                batch.next_proprio,
+                &next_action,
+            )?;
+            Ok(batch.reward + batch.discount * (q1.minimum(&q2) - &alpha * next_log_prob))
+        })?;
+        let (q1, q2) =
+            self.critic
+                .forward_with_proprio(batch.features, batch.proprio, batch.action)?;
+        let critic_loss =
+            q1.mse_loss(&target, Reduction::Mean) + q2.mse_loss(&target, Reduction::Mean);
+        self.critic_opt.zero_grad();
+        critic_loss.backward();
+        let critic_grad_norm = self.critic_opt.clip_grad_norm(s.critic_grad_clip);
+        self.critic_opt.step();
+        let (action, log_prob) = sample(batch.features, batch.proprio)?;
+        let (pq1, pq2) =
+            self.critic
+                .forward_with_proprio(batch.features, batch.proprio, &action)?;
+        let actor_loss = (&alpha * &log_prob - pq1.minimum(&pq2)).mean(Kind::Float);
+        self.actor_opt.zero_grad();
+        actor_loss.backward();
+        let actor_grad_norm = self.actor_opt.clip_grad_norm(s.actor_grad_clip);
+        self.actor_opt.step();
+        let target_entropy = s.target_entropy_per_dim * self.action_dim as f64;
+        let alpha_loss =
+            -(&self.log_alpha * (log_prob.detach() + target_entropy)).mean(Kind::Float);
+        self.alpha_opt.zero_grad();
+        alpha_loss.backward();
+        self.alpha_opt.step();
+        polyak_update(&self.target_vs, &self.critic_vs, s.tau);
+        let mean = |t: &Tensor| t.mean(Kind::Float).double_value(&[]);
+        Ok(SacStats {
+            critic_loss: critic_loss.double_value(&[]),
+            actor_loss: actor_loss.double_value(&[]),
+            q1_mean: mean(&q1),
+            q2_mean: mean(&q2),
+            target_q_mean: mean(&target),
+            critic_grad_norm,
+            actor_grad_norm,
+            entropy: -mean(&log_prob),
+            alpha: self.alpha(),
+            reward_mean: mean(batch.reward),
+        })
+    }
+
+    /// Its checkpoint part: `critic/…`, `target/…`, `log_alpha`, and the optimisers'
+    /// moments under `critic_opt/`, `actor_opt/`, `alpha_opt/`.
+    pub fn tensors(&self) -> Vec<(String, Tensor)> {
+        let mut tensors = prefixed_vars(&self.critic_vs, "critic/");
+        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
+        tensors.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
+        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
+        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
+        tensors.extend(self.alpha_opt.state_tensors("alpha_opt/"));
+        tensors
+    }
+
+    /// The optimisers' step counts, by name (`critic`, `actor`, `alpha`).
+    pub fn optimiser_steps(&self) -> Vec<(String, u64)> {
+        vec![
+            ("critic".into(), self.critic_opt.step),
+            ("actor".into(), self.actor_opt.step),
+            ("alpha".into(), self.alpha_opt.step),
+        ]
+    }
+
+    /// Restores what [`SacCore::tensors`] and [`SacCore::optimiser_steps`] saved.
+    pub fn load(
+        &mut self,
+        dir: &Path,
+        tensors: &HashMap<String, Tensor>,
+        steps: &[(String, u64)],
+    ) -> Result<(), AgentError> {
+        let fail = |message: String| AgentError::Checkpoint {
+            path: dir.display().to_string(),
+            message,
+        };
+        let step = |name: &str| {
+            steps
+                .iter()
+                .find(|(n, _)| n == name)
+                .map(|(_, s)| *s)
+                .ok_or_else(|| fail(format!("no {name} optimiser step")))
+        };
+        restore_vars(dir, &self.critic_vs, "critic/", tensors)?;
+        restore_vars(dir, &self.target_vs, "target/", tensors)?;
+        let log_alpha = tensors
+            .get("log_alpha")
+            .ok_or_else(|| fail("log_alpha is missing".into()))?;
+        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
+        self.critic_opt
+            .load_state("critic_opt/", tensors, step("critic")?)
+            .map_err(fail)?;
+        self.actor_opt
+            .load_state("actor_opt/", tensors, step("actor")?)
+            .map_err(fail)?;
+        self.alpha_opt
+            .load_state("alpha_opt/", tensors, step("alpha")?)
+            .map_err(fail)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tanh_gaussian_log_density_is_the_change_of_variables_of_its_action() {
+        tch::manual_seed(3);
+        let mean = Tensor::from_slice(&[0.3f64, -1.2, 0.0, 2.0]).view([2, 2]);
+        let log_std = Tensor::from_slice(&[-0.5f64, 0.2, -1.0, -2.0]).view([2, 2]);
+        let (action, log_prob) = tanh_gaussian(&mean, &log_std);
+        assert_eq!(action.size(), vec![2, 2]);
+        assert_eq!(log_prob.size(), vec![2]);
+        // p(a) = N(atanh a; μ, σ) / (1 − a²), from the action alone.
+        let x = action.atanh();
+        let std = log_std.exp();
+        let normal = ((&x - &mean) / &std).square() * -0.5
+            - &log_std
+            - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        let jacobian = (-action.square() + 1.0).log();
+        let expected = (normal - jacobian).sum_dim_intlist([-1i64].as_slice(), false, Kind::Double);
+        let gap = (&log_prob - &expected).abs().max().double_value(&[]);
+        assert!(gap < 1e-3, "log π off by {gap}");
+        assert!(action.abs().max().double_value(&[]) < 1.0);
+    }
+}
