@@ -12,9 +12,11 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
 use crate::batch::Batch;
+use crate::optim::Adam;
 use crate::sequences::SequenceBatch;
 
 /// Named scalars of one update, in a fixed order per agent.
@@ -56,13 +58,25 @@ pub trait Agent {
     fn updates(&self) -> u64;
     /// Deterministic actions for observations (evaluation), in `[-1, 1]`.
     fn act(&self, obs: &mmrl_shared::nets::ObsTensors) -> Result<Tensor, AgentError>;
+    /// What a checkpoint of the agent holds: its named parts and its counters.
+    fn checkpoint(&self) -> Checkpoint<'_>;
+    /// Sets the counters a checkpoint restored.
+    fn set_progress(&mut self, progress: Progress);
     /// Every tensor a checkpoint holds (networks, targets, optimiser moments), by name,
     /// sharing storage with the agent's own.
-    fn tensors(&self) -> Vec<(String, Tensor)>;
+    fn tensors(&self) -> Vec<(String, Tensor)> {
+        self.checkpoint().tensors()
+    }
     /// Writes a checkpoint folder.
-    fn save(&self, dir: &Path) -> Result<(), AgentError>;
+    fn save(&self, dir: &Path) -> Result<(), AgentError> {
+        self.checkpoint().save(dir)
+    }
     /// Restores a checkpoint folder written by `save` of the same config.
-    fn load(&mut self, dir: &Path) -> Result<(), AgentError>;
+    fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
+        let progress = self.checkpoint().load(dir)?;
+        self.set_progress(progress);
+        Ok(())
+    }
     /// The sub-sequence length when the agent trains on `Sequences` batches (CoRAL);
     /// None for agents that train on n-step transitions.
     fn sequence_len(&self) -> Option<usize> {
@@ -271,6 +285,133 @@ pub fn read_checkpoint(
     let tensors = Tensor::read_safetensors(dir.join("agent.safetensors"))
         .map_err(|e| checkpoint_error(dir, e))?;
     Ok((tensors.into_iter().collect(), state))
+}
+
+/// The counters every agent keeps beside its tensors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Progress {
+    /// Updates done.
+    pub updates: u64,
+    /// Env steps last reported.
+    pub env_steps: u64,
+    /// The run seed.
+    pub seed: u64,
+}
+
+/// One named part of an agent's checkpoint.
+#[derive(Debug)]
+pub enum Part<'a> {
+    /// The variables of a VarStore, saved as `{prefix}{name}`.
+    Vars(&'static str, &'a VarStore),
+    /// One tensor under its name (a learnable scalar such as log α), copied in place on
+    /// load.
+    Tensor(&'static str, &'a Tensor),
+    /// An optimiser: its step count under `name` in `state.json`, its moments under
+    /// `prefix`.
+    Optimiser {
+        /// The name of its step count.
+        name: &'static str,
+        /// The prefix of its moments.
+        prefix: &'static str,
+        /// The optimiser.
+        opt: &'a Adam,
+    },
+}
+
+/// An agent's checkpoint, declared once ([`Agent::checkpoint`]): [`Checkpoint::save`]
+/// writes it and [`Checkpoint::load`] restores it in place, refusing a checkpoint of
+/// another agent or actor network.
+#[derive(Debug)]
+pub struct Checkpoint<'a> {
+    /// The agent's kind as `state.json` names it (`merl`, `sac_state`, `coral`, …).
+    pub agent: &'static str,
+    /// Its counters.
+    pub progress: Progress,
+    /// Layout hash of its actor weights.
+    pub actor_layout_hash: u64,
+    /// Its parts, in the order of [`Agent::tensors`].
+    pub parts: Vec<Part<'a>>,
+}
+
+impl Checkpoint<'_> {
+    /// Every tensor of the parts, by name, sharing the agent's storage.
+    pub fn tensors(&self) -> Vec<(String, Tensor)> {
+        let mut tensors = Vec::new();
+        for part in &self.parts {
+            match part {
+                Part::Vars(prefix, vs) => tensors.extend(prefixed_vars(vs, prefix)),
+                Part::Tensor(name, tensor) => {
+                    tensors.push(((*name).to_string(), tensor.shallow_clone()))
+                }
+                Part::Optimiser { prefix, opt, .. } => tensors.extend(opt.state_tensors(prefix)),
+            }
+        }
+        tensors
+    }
+
+    /// Writes the checkpoint into `dir` ([`write_checkpoint`]).
+    pub fn save(&self, dir: &Path) -> Result<(), AgentError> {
+        let optimiser_steps = self
+            .parts
+            .iter()
+            .filter_map(|part| match part {
+                Part::Optimiser { name, opt, .. } => Some(((*name).to_string(), opt.steps())),
+                _ => None,
+            })
+            .collect();
+        let state = CheckpointState {
+            agent: self.agent.into(),
+            updates: self.progress.updates,
+            env_steps: self.progress.env_steps,
+            seed: self.progress.seed,
+            optimiser_steps,
+            actor_layout_hash: self.actor_layout_hash,
+        };
+        write_checkpoint(dir, &self.tensors(), &state)
+    }
+
+    /// Restores every part from the checkpoint in `dir` ([`read_checkpoint`]) and returns
+    /// its counters.
+    pub fn load(&self, dir: &Path) -> Result<Progress, AgentError> {
+        let (tensors, state) = read_checkpoint(dir)?;
+        if state.agent != self.agent || state.actor_layout_hash != self.actor_layout_hash {
+            return Err(checkpoint_error(
+                dir,
+                format!(
+                    "written by agent {:?} with actor layout {:#018x}; this is {} with {:#018x}",
+                    state.agent, state.actor_layout_hash, self.agent, self.actor_layout_hash
+                ),
+            ));
+        }
+        for part in &self.parts {
+            match part {
+                Part::Vars(prefix, vs) => restore_vars(dir, vs, prefix, &tensors)?,
+                Part::Tensor(name, tensor) => {
+                    let source = tensors
+                        .get(*name)
+                        .ok_or_else(|| checkpoint_error(dir, format!("{name} is missing")))?;
+                    tch::no_grad(|| tensor.shallow_clone().f_copy_(source))?;
+                }
+                Part::Optimiser { name, prefix, opt } => {
+                    let step = state
+                        .optimiser_steps
+                        .iter()
+                        .find(|(n, _)| n == name)
+                        .map(|(_, step)| *step)
+                        .ok_or_else(|| {
+                            checkpoint_error(dir, format!("no {name} optimiser step"))
+                        })?;
+                    opt.load_state(prefix, &tensors, step)
+                        .map_err(|message| checkpoint_error(dir, message))?;
+                }
+            }
+        }
+        Ok(Progress {
+            updates: state.updates,
+            env_steps: state.env_steps,
+            seed: state.seed,
+        })
+    }
 }
 
 /// Copies `{prefix}{name}` tensors of a checkpoint into the variables of a VarStore.

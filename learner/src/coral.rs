@@ -22,8 +22,6 @@
 //! `target` (SAC: twin tanh MLPs, Concat projection) or the value net and its slow copy
 //! (imagination). Randomness is reseeded per update from `(seed, update index)`.
 
-use std::path::Path;
-
 use mmrl_shared::nets::rssm::{
     ConvDecoder, CoralPolicyNet, Gaussian, Rollout, RssmState, crop_sequences,
 };
@@ -32,8 +30,7 @@ use tch::nn::{self, Module, VarStore};
 use tch::{Device, Kind, Tensor};
 
 use crate::agent::{
-    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
-    update_seed, write_checkpoint,
+    Agent, AgentError, Checkpoint, Metrics, Part, Progress, prefixed_vars, update_seed,
 };
 use crate::batch::Batch;
 use crate::config::{CoralBehavior, CoralConfig, CoralObjective, KlConfig, ModalityLoss};
@@ -640,20 +637,9 @@ impl CoralAgent {
         }
     }
 
-    fn all_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
-        tensors.extend(prefixed_vars(&self.model_vs, "model/"));
-        tensors.extend(self.model_opt.state_tensors("model_opt/"));
-        match &self.behavior {
-            Behavior::Sac(sac) => tensors.extend(sac.tensors()),
-            Behavior::Imagination(imagination) => tensors.extend(imagination.tensors()),
-        }
-        tensors
-    }
-
     /// Detached copies of everything a checkpoint holds, in its order (for tests).
     pub fn checkpoint_tensors(&self) -> Vec<(String, Tensor)> {
-        self.all_tensors()
+        self.tensors()
             .into_iter()
             .map(|(n, t)| (n, t.detach().copy()))
             .collect()
@@ -774,63 +760,36 @@ impl Agent for CoralAgent {
         CoralAgent::update_sequences(self, batch)
     }
 
-    fn tensors(&self) -> Vec<(String, Tensor)> {
-        self.all_tensors()
-    }
-
-    fn save(&self, dir: &Path) -> Result<(), AgentError> {
-        let mut optimiser_steps = vec![("model".into(), self.model_opt.step)];
-        optimiser_steps.extend(match &self.behavior {
-            Behavior::Sac(sac) => sac.optimiser_steps(),
-            Behavior::Imagination(imagination) => imagination.optimiser_steps(),
+    fn checkpoint(&self) -> Checkpoint<'_> {
+        let mut parts = vec![
+            Part::Vars("policy/", &self.policy_vs),
+            Part::Vars("model/", &self.model_vs),
+            Part::Optimiser {
+                name: "model",
+                prefix: "model_opt/",
+                opt: &self.model_opt,
+            },
+        ];
+        parts.extend(match &self.behavior {
+            Behavior::Sac(sac) => sac.parts(),
+            Behavior::Imagination(imagination) => imagination.parts(),
         });
-        let state = CheckpointState {
-            agent: self.agent_name().into(),
-            updates: self.updates,
-            env_steps: self.env_steps,
-            seed: self.seed,
-            optimiser_steps,
+        Checkpoint {
+            agent: self.agent_name(),
+            progress: Progress {
+                updates: self.updates,
+                env_steps: self.env_steps,
+                seed: self.seed,
+            },
             actor_layout_hash: self.actor_layout_hash(),
-        };
-        write_checkpoint(dir, &self.all_tensors(), &state)
+            parts,
+        }
     }
 
-    fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
-        let (tensors, state) = read_checkpoint(dir)?;
-        let fail = |message: String| AgentError::Checkpoint {
-            path: dir.display().to_string(),
-            message,
-        };
-        let name = self.agent_name();
-        if state.agent != name || state.actor_layout_hash != self.actor_layout_hash() {
-            return Err(fail(format!(
-                "written by agent {:?} with actor layout {:#018x}; this is {name} with {:#018x}",
-                state.agent,
-                state.actor_layout_hash,
-                self.actor_layout_hash()
-            )));
-        }
-        restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
-        restore_vars(dir, &self.model_vs, "model/", &tensors)?;
-        let model_step = state
-            .optimiser_steps
-            .iter()
-            .find(|(n, _)| n == "model")
-            .map(|(_, s)| *s)
-            .ok_or_else(|| fail("no model optimiser step".into()))?;
-        self.model_opt
-            .load_state("model_opt/", &tensors, model_step)
-            .map_err(fail)?;
-        match &mut self.behavior {
-            Behavior::Sac(sac) => sac.load(dir, &tensors, &state.optimiser_steps)?,
-            Behavior::Imagination(imagination) => {
-                imagination.load(dir, &tensors, &state.optimiser_steps)?
-            }
-        }
-        self.updates = state.updates;
-        self.env_steps = state.env_steps;
-        self.seed = state.seed;
-        Ok(())
+    fn set_progress(&mut self, progress: Progress) {
+        self.updates = progress.updates;
+        self.env_steps = progress.env_steps;
+        self.seed = progress.seed;
     }
 }
 
@@ -1152,7 +1111,7 @@ mod tests {
             .iter()
             .for_each(|b| drop(resumed.update_sequences(b).unwrap()));
         let all = |a: &CoralAgent| {
-            a.all_tensors()
+            a.tensors()
                 .into_iter()
                 .map(|(n, t)| (n, t.detach().copy()))
                 .collect::<Vec<_>>()

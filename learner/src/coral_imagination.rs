@@ -24,15 +24,12 @@
 //! - Slow value: `slow ← decay·slow + (1 − decay)·value` every `slow_value_update_every`
 //!   updates.
 
-use std::collections::HashMap;
-use std::path::Path;
-
 use mmrl_shared::nets::rssm::{CoralPolicyNet, RssmState};
 use mmrl_shared::nets::{self, Mlp, NetError};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::agent::{AgentError, Metrics, prefixed_vars, restore_vars};
+use crate::agent::{AgentError, Metrics, Part};
 use crate::config::ImaginationConfig;
 use crate::coral::tanh_gaussian_sample;
 use crate::optim::{Adam, polyak_update};
@@ -315,50 +312,23 @@ impl Imagination {
         Ok(metrics)
     }
 
-    /// Checkpoint tensors: `value/`, `slow_value/`, `imag_actor_opt/`, `value_opt/`.
-    pub fn tensors(&self) -> Vec<(String, Tensor)> {
-        let mut tensors = prefixed_vars(&self.value_vs, "value/");
-        tensors.extend(prefixed_vars(&self.slow_vs, "slow_value/"));
-        tensors.extend(self.actor_opt.state_tensors("imag_actor_opt/"));
-        tensors.extend(self.value_opt.state_tensors("value_opt/"));
-        tensors
-    }
-
-    /// The optimisers' step counts, for the checkpoint state.
-    pub fn optimiser_steps(&self) -> Vec<(String, u64)> {
+    /// Its checkpoint parts: `value/`, `slow_value/`, and the optimisers (`actor`,
+    /// `value`, moments under `imag_actor_opt/`, `value_opt/`).
+    pub fn parts(&self) -> Vec<Part<'_>> {
         vec![
-            ("actor".into(), self.actor_opt.step),
-            ("value".into(), self.value_opt.step),
+            Part::Vars("value/", &self.value_vs),
+            Part::Vars("slow_value/", &self.slow_vs),
+            Part::Optimiser {
+                name: "actor",
+                prefix: "imag_actor_opt/",
+                opt: &self.actor_opt,
+            },
+            Part::Optimiser {
+                name: "value",
+                prefix: "value_opt/",
+                opt: &self.value_opt,
+            },
         ]
-    }
-
-    /// Restores what [`Imagination::tensors`] and [`Imagination::optimiser_steps`] wrote.
-    pub fn load(
-        &mut self,
-        dir: &Path,
-        tensors: &HashMap<String, Tensor>,
-        steps: &[(String, u64)],
-    ) -> Result<(), AgentError> {
-        let fail = |message: String| AgentError::Checkpoint {
-            path: dir.display().to_string(),
-            message,
-        };
-        let step = |name: &str| {
-            steps
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, s)| *s)
-                .ok_or_else(|| fail(format!("no {name} optimiser step")))
-        };
-        restore_vars(dir, &self.value_vs, "value/", tensors)?;
-        restore_vars(dir, &self.slow_vs, "slow_value/", tensors)?;
-        self.actor_opt
-            .load_state("imag_actor_opt/", tensors, step("actor")?)
-            .map_err(fail)?;
-        self.value_opt
-            .load_state("value_opt/", tensors, step("value")?)
-            .map_err(fail)?;
-        Ok(())
     }
 }
 

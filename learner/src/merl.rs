@@ -19,18 +19,13 @@
 //! Randomness: each update reseeds libtorch's generator from `(seed, update index)`, so
 //! a resumed run draws the same augmentation shifts and noise as an uninterrupted one.
 
-use std::path::Path;
-
 use mmrl_shared::nets::{
     self, FusionArchitecture, Latent, Modality, ObsDims, ObsTensors, PolicyNet, augment,
 };
 use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
-use crate::agent::{
-    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
-    update_seed, write_checkpoint,
-};
+use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
 use crate::batch::Batch;
 use crate::config::MerlConfig;
 use crate::critic::TwinQ;
@@ -296,15 +291,6 @@ impl MerlAgent {
         }
         Ok(())
     }
-
-    fn all_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
-        tensors.extend(prefixed_vars(&self.critic_vs, "critic/"));
-        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
-        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
-        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
-        tensors
-    }
 }
 
 impl Agent for MerlAgent {
@@ -359,61 +345,37 @@ impl Agent for MerlAgent {
         Ok(self.policy.act(&obs)?)
     }
 
-    fn tensors(&self) -> Vec<(String, Tensor)> {
-        self.all_tensors()
-    }
-
-    fn save(&self, dir: &Path) -> Result<(), AgentError> {
-        let state = CheckpointState {
-            agent: "merl".into(),
-            updates: self.updates,
-            env_steps: self.env_steps,
-            seed: self.seed,
-            optimiser_steps: vec![
-                ("critic".into(), self.critic_opt.step),
-                ("actor".into(), self.actor_opt.step),
-            ],
+    fn checkpoint(&self) -> Checkpoint<'_> {
+        Checkpoint {
+            agent: "merl",
+            progress: Progress {
+                updates: self.updates,
+                env_steps: self.env_steps,
+                seed: self.seed,
+            },
             actor_layout_hash: self.actor_layout_hash(),
-        };
-        write_checkpoint(dir, &self.all_tensors(), &state)
+            parts: vec![
+                Part::Vars("policy/", &self.policy_vs),
+                Part::Vars("critic/", &self.critic_vs),
+                Part::Vars("target/", &self.target_vs),
+                Part::Optimiser {
+                    name: "critic",
+                    prefix: "critic_opt/",
+                    opt: &self.critic_opt,
+                },
+                Part::Optimiser {
+                    name: "actor",
+                    prefix: "actor_opt/",
+                    opt: &self.actor_opt,
+                },
+            ],
+        }
     }
 
-    fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
-        let (tensors, state) = read_checkpoint(dir)?;
-        let fail = |message: String| AgentError::Checkpoint {
-            path: dir.display().to_string(),
-            message,
-        };
-        if state.agent != "merl" || state.actor_layout_hash != self.actor_layout_hash() {
-            return Err(fail(format!(
-                "written by agent {:?} with actor layout {:#018x}; this is merl with {:#018x}",
-                state.agent,
-                state.actor_layout_hash,
-                self.actor_layout_hash()
-            )));
-        }
-        restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
-        restore_vars(dir, &self.critic_vs, "critic/", &tensors)?;
-        restore_vars(dir, &self.target_vs, "target/", &tensors)?;
-        let step = |name: &str| {
-            state
-                .optimiser_steps
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, s)| *s)
-        };
-        let critic_step = step("critic").ok_or_else(|| fail("no critic optimiser step".into()))?;
-        let actor_step = step("actor").ok_or_else(|| fail("no actor optimiser step".into()))?;
-        self.critic_opt
-            .load_state("critic_opt/", &tensors, critic_step)
-            .map_err(fail)?;
-        self.actor_opt
-            .load_state("actor_opt/", &tensors, actor_step)
-            .map_err(fail)?;
-        self.updates = state.updates;
-        self.env_steps = state.env_steps;
-        self.seed = state.seed;
-        Ok(())
+    fn set_progress(&mut self, progress: Progress) {
+        self.updates = progress.updates;
+        self.env_steps = progress.env_steps;
+        self.seed = progress.seed;
     }
 }
 
@@ -768,7 +730,7 @@ mod tests {
             resumed.update(b).unwrap();
         }
         let all = |a: &MerlAgent| {
-            a.all_tensors()
+            a.tensors()
                 .into_iter()
                 .map(|(n, t)| (n, t.detach().copy()))
                 .collect::<Vec<_>>()
@@ -779,7 +741,7 @@ mod tests {
             assert_eq!(name, name2);
             assert!(w.equal(g), "{name} differs after resume");
         }
-        assert_eq!(straight.critic_opt.step, resumed.critic_opt.step);
+        assert_eq!(straight.critic_opt.steps(), resumed.critic_opt.steps());
         // A checkpoint of another network is refused.
         let mut other_config = config.clone();
         other_config.network.fusion.latent_dim = 32;

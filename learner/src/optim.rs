@@ -4,6 +4,8 @@
 //! one gradient clip ([`Adam::clip_grad_norm`]) and the one Polyak average
 //! ([`polyak_update`]) of every agent.
 
+use std::cell::Cell;
+
 use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
@@ -26,8 +28,9 @@ pub struct Adam {
     params: Vec<(String, Tensor)>,
     exp_avg: Vec<Tensor>,
     exp_avg_sq: Vec<Tensor>,
-    /// Steps taken.
-    pub step: u64,
+    /// Steps taken (a cell: a checkpoint restores it through a shared reference, as it
+    /// restores the moments in place).
+    steps: Cell<u64>,
     /// Learning rate.
     pub lr: f64,
     beta1: f64,
@@ -44,7 +47,7 @@ impl Adam {
             exp_avg: zeros(&params),
             exp_avg_sq: zeros(&params),
             params,
-            step: 0,
+            steps: Cell::new(0),
             lr,
             beta1,
             beta2,
@@ -103,10 +106,15 @@ impl Adam {
         total
     }
 
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps.get()
+    }
+
     /// One Adam step on the current gradients (parameters without one are skipped).
     pub fn step(&mut self) {
-        self.step += 1;
-        let t = self.step as i32;
+        self.steps.set(self.steps.get() + 1);
+        let t = self.steps.get() as i32;
         let bias1 = 1.0 - self.beta1.powi(t);
         let bias2 = 1.0 - self.beta2.powi(t);
         tch::no_grad(|| {
@@ -147,17 +155,14 @@ impl Adam {
 
     /// Restores the state from named tensors written by [`Adam::state_tensors`].
     pub fn load_state(
-        &mut self,
+        &self,
         prefix: &str,
         tensors: &std::collections::HashMap<String, Tensor>,
         step: u64,
     ) -> Result<(), String> {
-        for (((name, _), m), v) in self
-            .params
-            .iter()
-            .zip(&mut self.exp_avg)
-            .zip(&mut self.exp_avg_sq)
-        {
+        for (((name, _), m), v) in self.params.iter().zip(&self.exp_avg).zip(&self.exp_avg_sq) {
+            // A shallow clone shares the moment's storage: copying into it restores it.
+            let (m, v) = (&mut m.shallow_clone(), &mut v.shallow_clone());
             for (moment, key) in [
                 (m, format!("{prefix}m.{name}")),
                 (v, format!("{prefix}v.{name}")),
@@ -175,7 +180,7 @@ impl Adam {
                 tch::no_grad(|| moment.copy_(source));
             }
         }
-        self.step = step;
+        self.steps.set(step);
         Ok(())
     }
 }
@@ -224,7 +229,7 @@ mod tests {
         for (got, want) in got.iter().zip(expected) {
             assert!((f64::from(*got) - want).abs() < 1e-5);
         }
-        assert_eq!(adam.step, 2);
+        assert_eq!(adam.steps(), 2);
     }
 
     #[test]
@@ -239,8 +244,8 @@ mod tests {
             .map(|(k, t)| (k, t.copy()))
             .collect();
         let y = Tensor::ones([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-        let mut other = Adam::new(vec![("x".into(), y.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
-        other.load_state("opt.", &saved, adam.step).unwrap();
+        let other = Adam::new(vec![("x".into(), y.shallow_clone())], 0.1, 0.9, 0.999, 1e-8);
+        other.load_state("opt.", &saved, adam.steps()).unwrap();
         assert!(
             other.exp_avg[0].equal(&adam.exp_avg[0])
                 && other.exp_avg_sq[0].equal(&adam.exp_avg_sq[0])

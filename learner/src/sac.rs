@@ -13,8 +13,6 @@
 //!
 //! Randomness is reseeded per update from `(seed, update index)`, as in [`crate::merl`].
 
-use std::path::Path;
-
 use mmrl_shared::nets::{
     self, FusionArchitecture, Modality, NetError, NetworkConfig, ObsDims, ObsTensors, PolicyNet,
     VectorEncoderKind,
@@ -22,10 +20,7 @@ use mmrl_shared::nets::{
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use crate::agent::{
-    Agent, AgentError, CheckpointState, Metrics, prefixed_vars, read_checkpoint, restore_vars,
-    update_seed, write_checkpoint,
-};
+use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
 use crate::batch::Batch;
 use crate::config::SacConfig;
 use crate::critic::TwinQ;
@@ -142,12 +137,6 @@ impl SacAgent {
     pub fn policy_vs(&self) -> &VarStore {
         &self.policy_vs
     }
-
-    fn all_tensors(&self) -> Vec<(String, Tensor)> {
-        let mut tensors = prefixed_vars(&self.policy_vs, "policy/");
-        tensors.extend(self.sac.tensors());
-        tensors
-    }
 }
 
 /// A reparameterised sample `(a, log π(a|s))` of `policy` on a latent: the actor's first
@@ -220,36 +209,25 @@ impl Agent for SacAgent {
         Ok(self.policy.act(&obs)?.narrow(1, 0, self.action_dim))
     }
 
-    fn tensors(&self) -> Vec<(String, Tensor)> {
-        self.all_tensors()
-    }
-
-    fn save(&self, dir: &Path) -> Result<(), AgentError> {
-        let state = CheckpointState {
-            agent: "sac_state".into(),
-            updates: self.updates,
-            env_steps: self.env_steps,
-            seed: self.seed,
-            optimiser_steps: self.sac.optimiser_steps(),
+    fn checkpoint(&self) -> Checkpoint<'_> {
+        let mut parts = vec![Part::Vars("policy/", &self.policy_vs)];
+        parts.extend(self.sac.parts());
+        Checkpoint {
+            agent: "sac_state",
+            progress: Progress {
+                updates: self.updates,
+                env_steps: self.env_steps,
+                seed: self.seed,
+            },
             actor_layout_hash: self.actor_layout_hash(),
-        };
-        write_checkpoint(dir, &self.all_tensors(), &state)
+            parts,
+        }
     }
 
-    fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
-        let (tensors, state) = read_checkpoint(dir)?;
-        if state.agent != "sac_state" || state.actor_layout_hash != self.actor_layout_hash() {
-            return Err(AgentError::Checkpoint {
-                path: dir.display().to_string(),
-                message: format!("written by agent {:?} with another layout", state.agent),
-            });
-        }
-        restore_vars(dir, &self.policy_vs, "policy/", &tensors)?;
-        self.sac.load(dir, &tensors, &state.optimiser_steps)?;
-        self.updates = state.updates;
-        self.env_steps = state.env_steps;
-        self.seed = state.seed;
-        Ok(())
+    fn set_progress(&mut self, progress: Progress) {
+        self.updates = progress.updates;
+        self.env_steps = progress.env_steps;
+        self.seed = progress.seed;
     }
 }
 
@@ -359,7 +337,7 @@ mod tests {
         batches[2..]
             .iter()
             .for_each(|b| drop(resumed.update(b).unwrap()));
-        for ((name, a), (_, b)) in straight.all_tensors().iter().zip(&resumed.all_tensors()) {
+        for ((name, a), (_, b)) in straight.tensors().iter().zip(&resumed.tensors()) {
             assert!(a.equal(b), "{name} differs");
         }
         std::fs::remove_dir_all(&dir).unwrap();

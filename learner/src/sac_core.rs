@@ -14,14 +14,11 @@
 //! core a reparameterised sampler; the core owns the critics, targets, α and the three
 //! optimisers, and their checkpoint part.
 
-use std::collections::HashMap;
-use std::path::Path;
-
 use mmrl_shared::nets::{self, NetError};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
-use crate::agent::{AgentError, Metrics, prefixed_vars, restore_vars};
+use crate::agent::{AgentError, Metrics, Part};
 use crate::critic::TwinQ;
 use crate::optim::{Adam, polyak_update};
 
@@ -259,61 +256,30 @@ impl SacCore {
         })
     }
 
-    /// Its checkpoint part: `critic/…`, `target/…`, `log_alpha`, and the optimisers'
-    /// moments under `critic_opt/`, `actor_opt/`, `alpha_opt/`.
-    pub fn tensors(&self) -> Vec<(String, Tensor)> {
-        let mut tensors = prefixed_vars(&self.critic_vs, "critic/");
-        tensors.extend(prefixed_vars(&self.target_vs, "target/"));
-        tensors.push(("log_alpha".into(), self.log_alpha.shallow_clone()));
-        tensors.extend(self.critic_opt.state_tensors("critic_opt/"));
-        tensors.extend(self.actor_opt.state_tensors("actor_opt/"));
-        tensors.extend(self.alpha_opt.state_tensors("alpha_opt/"));
-        tensors
-    }
-
-    /// The optimisers' step counts, by name (`critic`, `actor`, `alpha`).
-    pub fn optimiser_steps(&self) -> Vec<(String, u64)> {
+    /// Its checkpoint parts: `critic/…`, `target/…`, `log_alpha`, and the optimisers
+    /// (`critic`, `actor`, `alpha`, moments under `critic_opt/`, `actor_opt/`,
+    /// `alpha_opt/`).
+    pub fn parts(&self) -> Vec<Part<'_>> {
         vec![
-            ("critic".into(), self.critic_opt.step),
-            ("actor".into(), self.actor_opt.step),
-            ("alpha".into(), self.alpha_opt.step),
+            Part::Vars("critic/", &self.critic_vs),
+            Part::Vars("target/", &self.target_vs),
+            Part::Tensor("log_alpha", &self.log_alpha),
+            Part::Optimiser {
+                name: "critic",
+                prefix: "critic_opt/",
+                opt: &self.critic_opt,
+            },
+            Part::Optimiser {
+                name: "actor",
+                prefix: "actor_opt/",
+                opt: &self.actor_opt,
+            },
+            Part::Optimiser {
+                name: "alpha",
+                prefix: "alpha_opt/",
+                opt: &self.alpha_opt,
+            },
         ]
-    }
-
-    /// Restores what [`SacCore::tensors`] and [`SacCore::optimiser_steps`] saved.
-    pub fn load(
-        &mut self,
-        dir: &Path,
-        tensors: &HashMap<String, Tensor>,
-        steps: &[(String, u64)],
-    ) -> Result<(), AgentError> {
-        let fail = |message: String| AgentError::Checkpoint {
-            path: dir.display().to_string(),
-            message,
-        };
-        let step = |name: &str| {
-            steps
-                .iter()
-                .find(|(n, _)| n == name)
-                .map(|(_, s)| *s)
-                .ok_or_else(|| fail(format!("no {name} optimiser step")))
-        };
-        restore_vars(dir, &self.critic_vs, "critic/", tensors)?;
-        restore_vars(dir, &self.target_vs, "target/", tensors)?;
-        let log_alpha = tensors
-            .get("log_alpha")
-            .ok_or_else(|| fail("log_alpha is missing".into()))?;
-        tch::no_grad(|| self.log_alpha.f_copy_(log_alpha))?;
-        self.critic_opt
-            .load_state("critic_opt/", tensors, step("critic")?)
-            .map_err(fail)?;
-        self.actor_opt
-            .load_state("actor_opt/", tensors, step("actor")?)
-            .map_err(fail)?;
-        self.alpha_opt
-            .load_state("alpha_opt/", tensors, step("alpha")?)
-            .map_err(fail)?;
-        Ok(())
     }
 }
 
