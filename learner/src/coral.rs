@@ -150,9 +150,8 @@ pub struct CoralAgent {
     kl: KlConfig,
     dims: ObsDims,
     device: Device,
-    seed: u64,
-    updates: u64,
-    env_steps: u64,
+    /// Updates, env steps and the run seed (checkpointed).
+    progress: Progress,
     policy_vs: VarStore,
     policy: CoralPolicyNet,
     model_vs: VarStore,
@@ -293,9 +292,10 @@ impl CoralAgent {
             kl: config.kl(),
             dims: *dims,
             device,
-            seed,
-            updates: 0,
-            env_steps: 0,
+            progress: Progress {
+                seed,
+                ..Progress::default()
+            },
             policy_vs,
             policy,
             model_vs,
@@ -610,7 +610,7 @@ impl CoralAgent {
                 "sub-sequences of at least 2 steps",
             ));
         }
-        tch::manual_seed(update_seed(self.seed, self.updates));
+        tch::manual_seed(update_seed(self.progress.seed, self.progress.updates));
         let batch = batch.to_device(self.device);
         let (mut metrics, rollout) = self.update_model_rollout(&batch)?;
         if matches!(self.behavior, Behavior::Sac(_)) {
@@ -619,13 +619,13 @@ impl CoralAgent {
         } else {
             let (start, features) = imagination_start(&rollout);
             let step = self.imagination_actor_step(&start, &features)?;
-            let update_index = self.updates;
+            let update_index = self.progress.updates;
             if let Some(imagination) = self.imagination_mut() {
                 metrics.extend(imagination.value_step(&step, update_index));
             }
             metrics.extend(step.metrics);
         }
-        self.updates += 1;
+        self.progress.updates += 1;
         Ok(metrics)
     }
 
@@ -718,11 +718,11 @@ impl Agent for CoralAgent {
     }
 
     fn set_env_steps(&mut self, env_steps: u64) {
-        self.env_steps = env_steps;
+        self.progress.env_steps = env_steps;
     }
 
     fn updates(&self) -> u64 {
-        self.updates
+        self.progress.updates
     }
 
     /// Deterministic actions for observations taken as the first step of an episode
@@ -776,20 +776,14 @@ impl Agent for CoralAgent {
         });
         Checkpoint {
             agent: self.agent_name(),
-            progress: Progress {
-                updates: self.updates,
-                env_steps: self.env_steps,
-                seed: self.seed,
-            },
+            progress: self.progress,
             actor_layout_hash: self.actor_layout_hash(),
             parts,
         }
     }
 
     fn set_progress(&mut self, progress: Progress) {
-        self.updates = progress.updates;
-        self.env_steps = progress.env_steps;
-        self.seed = progress.seed;
+        self.progress = progress;
     }
 }
 

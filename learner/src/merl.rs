@@ -36,9 +36,8 @@ use crate::optim::{Adam, polyak_update};
 pub struct MerlAgent {
     config: MerlConfig,
     device: Device,
-    seed: u64,
-    updates: u64,
-    env_steps: u64,
+    /// Updates, env steps and the run seed (checkpointed).
+    progress: Progress,
     policy_vs: VarStore,
     /// Encoders, actor fusion (or shared fusion), actor.
     pub policy: PolicyNet,
@@ -152,9 +151,10 @@ impl MerlAgent {
         Ok(MerlAgent {
             config: config.clone(),
             device,
-            seed,
-            updates: 0,
-            env_steps: 0,
+            progress: Progress {
+                seed,
+                ..Progress::default()
+            },
             policy_vs,
             policy,
             critic_vs,
@@ -204,7 +204,7 @@ impl MerlAgent {
     }
 
     fn std(&self) -> f64 {
-        self.config.ddpg.std_schedule.std_at(self.env_steps)
+        self.config.ddpg.std_schedule.std_at(self.progress.env_steps)
     }
 
     /// `μ + clip(N(0, σ²), −c, c)` clamped to [−1, 1] with a straight-through gradient
@@ -296,13 +296,13 @@ impl MerlAgent {
 impl Agent for MerlAgent {
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
         self.check_batch(batch)?;
-        tch::manual_seed(update_seed(self.seed, self.updates));
+        tch::manual_seed(update_seed(self.progress.seed, self.progress.updates));
         let batch = batch.to_device(self.device);
         let ([critic_loss, q1, q2, target_q, critic_grad], features) =
             self.update_critic(&batch)?;
         polyak_update(&self.target_vs, &self.critic_vs, self.config.ddpg.tau);
         let [actor_loss, actor_grad] = self.update_actor(&features);
-        self.updates += 1;
+        self.progress.updates += 1;
         Ok(vec![
             ("critic_loss", critic_loss),
             ("actor_loss", actor_loss),
@@ -328,11 +328,11 @@ impl Agent for MerlAgent {
     }
 
     fn set_env_steps(&mut self, env_steps: u64) {
-        self.env_steps = env_steps;
+        self.progress.env_steps = env_steps;
     }
 
     fn updates(&self) -> u64 {
-        self.updates
+        self.progress.updates
     }
 
     fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
@@ -348,11 +348,7 @@ impl Agent for MerlAgent {
     fn checkpoint(&self) -> Checkpoint<'_> {
         Checkpoint {
             agent: "merl",
-            progress: Progress {
-                updates: self.updates,
-                env_steps: self.env_steps,
-                seed: self.seed,
-            },
+            progress: self.progress,
             actor_layout_hash: self.actor_layout_hash(),
             parts: vec![
                 Part::Vars("policy/", &self.policy_vs),
@@ -373,9 +369,7 @@ impl Agent for MerlAgent {
     }
 
     fn set_progress(&mut self, progress: Progress) {
-        self.updates = progress.updates;
-        self.env_steps = progress.env_steps;
-        self.seed = progress.seed;
+        self.progress = progress;
     }
 }
 

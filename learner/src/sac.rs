@@ -46,9 +46,8 @@ pub struct SacAgent {
     config: SacConfig,
     action_dim: i64,
     device: Device,
-    seed: u64,
-    updates: u64,
-    env_steps: u64,
+    /// Updates, env steps and the run seed (checkpointed).
+    progress: Progress,
     policy_vs: VarStore,
     policy: PolicyNet,
     /// Critics, targets, α and the optimisers.
@@ -114,9 +113,10 @@ impl SacAgent {
             config: config.clone(),
             action_dim: dims.action,
             device,
-            seed,
-            updates: 0,
-            env_steps: 0,
+            progress: Progress {
+                seed,
+                ..Progress::default()
+            },
             policy_vs,
             policy,
             sac,
@@ -155,7 +155,7 @@ fn sample_policy(
 
 impl Agent for SacAgent {
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
-        tch::manual_seed(update_seed(self.seed, self.updates));
+        tch::manual_seed(update_seed(self.progress.seed, self.progress.updates));
         let batch = batch.to_device(self.device);
         let encode = |obs| -> Result<Tensor, NetError> {
             Ok(self
@@ -180,7 +180,7 @@ impl Agent for SacAgent {
             Ok(sample_policy(policy, action_dim, log_std_bounds, latent))
         };
         let stats = self.sac.update(&sac_batch, sample)?;
-        self.updates += 1;
+        self.progress.updates += 1;
         Ok(stats.named(&METRICS))
     }
 
@@ -193,11 +193,11 @@ impl Agent for SacAgent {
     }
 
     fn set_env_steps(&mut self, env_steps: u64) {
-        self.env_steps = env_steps;
+        self.progress.env_steps = env_steps;
     }
 
     fn updates(&self) -> u64 {
-        self.updates
+        self.progress.updates
     }
 
     fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
@@ -214,20 +214,14 @@ impl Agent for SacAgent {
         parts.extend(self.sac.parts());
         Checkpoint {
             agent: "sac_state",
-            progress: Progress {
-                updates: self.updates,
-                env_steps: self.env_steps,
-                seed: self.seed,
-            },
+            progress: self.progress,
             actor_layout_hash: self.actor_layout_hash(),
             parts,
         }
     }
 
     fn set_progress(&mut self, progress: Progress) {
-        self.updates = progress.updates;
-        self.env_steps = progress.env_steps;
-        self.seed = progress.seed;
+        self.progress = progress;
     }
 }
 
