@@ -23,7 +23,7 @@ use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
 use mmrl_shared::wire::EnvSpec;
 use tch::{Device, Kind, Tensor, nn::VarStore};
 
-use crate::process::ProcessError;
+use crate::error::ProcessError;
 use crate::rng::RandomState;
 
 /// The model-based agents' exploration noise (CoRAL Appendix B: constant σ = 0.3).

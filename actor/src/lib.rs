@@ -5,6 +5,7 @@
 pub mod coral_policy;
 pub mod dmc;
 pub mod env;
+pub mod error;
 pub mod evaluate;
 pub mod jaco;
 pub mod perturb;

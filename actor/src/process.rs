@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use mmrl_shared::ipc::roles::ActorPorts;
 use mmrl_shared::ipc::wake::{WakeListener, flush_steps, wait_events};
-use mmrl_shared::ipc::{IpcError, RunIpc, RunLimits, StepParts, StepSender, write_step};
+use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, StepSender, write_step};
 use mmrl_shared::nets::{NetworkConfig, ObsDims, ObsTensors, PolicyNet, StdSchedule};
 use mmrl_shared::validate::check_weights_header;
 use mmrl_shared::wire::{EnvSpec, EpisodeStats, SCHEMA_VERSION, StepHeader, control_event};
@@ -25,6 +25,7 @@ use tch::{Device, Kind, Tensor, nn::VarStore};
 use crate::coral_policy::{CoralPolicy, CoralPolicyConfig, SlotObservation};
 use crate::dmc::{DmcConfig, DmcEnv};
 use crate::env::{Env, EnvError, TimeStep};
+pub use crate::error::ProcessError;
 use crate::rng::RandomState;
 use crate::wrappers::{ActionRepeat, FrameStack, NormalizeActions, WrapperConfig};
 
@@ -216,36 +217,6 @@ pub struct ActorRunConfig {
     pub eval: EvalConfig,
     /// From `[learner.agent]`.
     pub policy: PolicyConfig,
-}
-
-/// Why the actor process failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ProcessError {
-    /// A config (or a file it names) cannot be read, parsed or used.
-    #[error("cannot read config {path}: {detail}")]
-    Config {
-        /// The config file, or the section at fault.
-        path: String,
-        /// What is wrong.
-        detail: String,
-    },
-    /// The environment failed.
-    #[error(transparent)]
-    Env(#[from] EnvError),
-    /// The shared-memory transport failed.
-    #[error(transparent)]
-    Ipc(#[from] IpcError),
-    /// Building the policy network or loading its weights failed.
-    #[error("policy network: {0}")]
-    Net(#[from] mmrl_shared::nets::NetError),
-    /// A libtorch call failed.
-    #[error("libtorch: {0}")]
-    Torch(#[from] tch::TchError),
-    /// Any other failure, in words: a message not received, sent or accepted (control,
-    /// weights, steps, episodes), a policy without trained weights or given inputs of the
-    /// wrong size, a result that cannot be serialized.
-    #[error("{0}")]
-    Transport(String),
 }
 
 fn section<T: serde::de::DeserializeOwned + Default>(

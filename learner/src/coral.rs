@@ -37,7 +37,7 @@ use crate::config::{CoralBehavior, CoralConfig, CoralObjective, KlConfig, Modali
 use crate::coral_imagination::{ActorStep, Imagination};
 use crate::critic::TwinQ;
 use crate::optim::Adam;
-use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
+use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian_sample};
 use crate::sequences::SequenceBatch;
 
 /// The symmetric InfoNCE loss of `N` pairs: `0.5·(CE(S, I) + CE(Sᵀ, I))` with scores
@@ -177,19 +177,6 @@ pub fn imagination_start(rollout: &Rollout) -> (RssmState, Tensor) {
         stoch: flat(&rollout.posterior_sample),
     };
     (start, flat(&rollout.features()))
-}
-
-/// A reparameterised tanh-Gaussian sample of the policy's actor on `features` (with the
-/// projected proprio for Concat): `(a, log π(a|x), log σ)`.
-pub fn tanh_gaussian_sample(
-    policy: &CoralPolicyNet,
-    features: &Tensor,
-    proprio: Option<&Tensor>,
-) -> Result<(Tensor, Tensor, Tensor), NetError> {
-    let input = policy.actor_input(features, proprio)?;
-    let (mean, log_std) = policy.actor_distribution(&input);
-    let (action, log_prob) = tanh_gaussian(&mean, &log_std);
-    Ok((action, log_prob, log_std))
 }
 
 /// True for the policy variables the representation owns (encoders and RSSM).

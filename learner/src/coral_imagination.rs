@@ -31,8 +31,8 @@ use tch::{Device, Kind, Tensor};
 
 use crate::agent::{AgentError, Metrics, Part};
 use crate::config::ImaginationConfig;
-use crate::coral::tanh_gaussian_sample;
 use crate::optim::{Adam, polyak_update};
+use crate::sac_core::tanh_gaussian_sample;
 
 /// λ-returns of an imagined trajectory. `rewards[t]` is `r_{t+1}` and `next_values[t]` is
 /// `v(x_{t+1})` for `t = 0..H−1` (`[H, N]` each); returns `R_0..R_{H−1}` (`[H, N]`) with

@@ -204,7 +204,10 @@ impl MerlAgent {
     }
 
     fn std(&self) -> f64 {
-        self.config.ddpg.std_schedule.std_at(self.progress.env_steps)
+        self.config
+            .ddpg
+            .std_schedule
+            .std_at(self.progress.env_steps)
     }
 
     /// `μ + clip(N(0, σ²), −c, c)` clamped to [−1, 1] with a straight-through gradient

@@ -14,6 +14,7 @@
 //! core a reparameterised sampler; the core owns the critics, targets, α and the three
 //! optimisers, and their checkpoint part.
 
+use mmrl_shared::nets::rssm::CoralPolicyNet;
 use mmrl_shared::nets::{self, NetError};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
@@ -36,6 +37,19 @@ pub fn tanh_gaussian(mean: &Tensor, log_std: &Tensor) -> (Tensor, Tensor) {
         Kind::Float,
     );
     (action, gaussian - squash)
+}
+
+/// A reparameterised tanh-Gaussian sample of CoRAL's actor on `features` (with the
+/// projected proprio for Concat): `(a, log π(a|x), log σ)`.
+pub fn tanh_gaussian_sample(
+    policy: &CoralPolicyNet,
+    features: &Tensor,
+    proprio: Option<&Tensor>,
+) -> Result<(Tensor, Tensor, Tensor), NetError> {
+    let input = policy.actor_input(features, proprio)?;
+    let (mean, log_std) = policy.actor_distribution(&input);
+    let (action, log_prob) = tanh_gaussian(&mean, &log_std);
+    Ok((action, log_prob, log_std))
 }
 
 /// The settings of one SAC core (each agent's config section maps to them).
