@@ -15,9 +15,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use crate::batch::Batch;
 use crate::optim::Adam;
-use crate::sequences::SequenceBatch;
+use crate::source::{Batch, Sampling};
 
 /// Named scalars of one update, in a fixed order per agent.
 pub type Metrics = Vec<(&'static str, f64)>;
@@ -42,11 +41,32 @@ pub enum AgentError {
     /// The batch lacks something this agent reads; holds what.
     #[error("batch is missing {0}, which this agent reads")]
     BatchMissing(&'static str),
+    /// The batch is of another kind than the agent trains on.
+    #[error("this agent trains on {expected}, the batch holds {got}")]
+    WrongBatch {
+        /// The kind the agent trains on.
+        expected: &'static str,
+        /// The kind it was given.
+        got: &'static str,
+    },
+}
+
+impl AgentError {
+    /// An agent that trains on `expected` was given `got`.
+    pub fn wrong_batch(expected: &'static str, got: &Batch) -> Self {
+        AgentError::WrongBatch {
+            expected,
+            got: got.kind(),
+        }
+    }
 }
 
 /// A learner agent.
 pub trait Agent {
-    /// One gradient update on a batch (already on the agent's device or CPU).
+    /// What the agent trains on: the learner asks its batch source for exactly this.
+    fn sampling(&self) -> Sampling;
+    /// One gradient update on a batch of the kind [`Agent::sampling`] says (already on
+    /// the agent's device or CPU).
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError>;
     /// The weights the actors load, flat f32 in VarStore name order.
     fn actor_weights(&self) -> Result<Vec<f32>, AgentError>;
@@ -76,18 +96,6 @@ pub trait Agent {
         let progress = self.checkpoint().load(dir)?;
         self.set_progress(progress);
         Ok(())
-    }
-    /// The sub-sequence length when the agent trains on `Sequences` batches (CoRAL);
-    /// None for agents that train on n-step transitions.
-    fn sequence_len(&self) -> Option<usize> {
-        None
-    }
-    /// One gradient update on a batch of sub-sequences (agents whose
-    /// [`Agent::sequence_len`] is set).
-    fn update_sequences(&mut self, _batch: &SequenceBatch) -> Result<Metrics, AgentError> {
-        Err(AgentError::BatchMissing(
-            "n-step transitions (this agent does not train on sub-sequences)",
-        ))
     }
 }
 

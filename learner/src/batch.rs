@@ -1,8 +1,8 @@
-//! The learner's [`Batch`]: n-step transitions as tensors, parsed from a replay batch
-//! response (a [`BatchHeader`] and the response bytes) by [`parse_transitions`], a pure
-//! function that checks every descriptor (name, dtype, shape, offset, bounds) before
-//! touching the bytes, since they come from another process. [`encode_transitions`]
-//! writes the same layout (tests, benchmarks, in-process feeding).
+//! The learner's [`TransitionBatch`]: n-step transitions as tensors, parsed from a replay
+//! batch response (a [`BatchHeader`] and the response bytes) by [`parse_transitions`], a
+//! pure function that checks every descriptor (name, dtype, shape, offset, bounds) before
+//! touching the bytes, since they come from another process. [`encode_arrays`] writes
+//! the same layout (tests, benchmarks, in-process feeding).
 
 use std::collections::HashMap;
 
@@ -15,7 +15,7 @@ use tch::{Device, Kind, Tensor};
 
 /// A batch of n-step transitions `(o_t, a_t, Σγ^i r_{t+i}, γ^n·∏d, o_{t+n})`.
 #[derive(Debug)]
-pub struct Batch {
+pub struct TransitionBatch {
     /// `o_t`.
     pub obs: ObsTensors,
     /// f32 `[B, A]`, `a_t`.
@@ -30,7 +30,7 @@ pub struct Batch {
     pub key: Option<Vec<u64>>,
 }
 
-impl Batch {
+impl TransitionBatch {
     /// Items in the batch.
     pub fn len(&self) -> i64 {
         self.action.size()[0]
@@ -43,22 +43,22 @@ impl Batch {
 
     /// The batch on `device` (a no-op on the same device; asynchronous from pinned
     /// memory to a CUDA device, see [`to_device_async`]).
-    pub fn to_device(&self, device: Device) -> Batch {
+    pub fn to_device(&self, device: Device) -> TransitionBatch {
         self.map(|t| to_device_async(t, device))
     }
 
     /// The batch in page-locked host memory ([`pin`]), for asynchronous copies to CUDA.
-    pub fn pinned(&self) -> Batch {
+    pub fn pinned(&self) -> TransitionBatch {
         self.map(pin)
     }
 
-    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> Batch {
+    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> TransitionBatch {
         let map_obs = |obs: &ObsTensors| ObsTensors {
             image: obs.image.as_ref().map(&f),
             proprio: obs.proprio.as_ref().map(&f),
             state: obs.state.as_ref().map(&f),
         };
-        Batch {
+        TransitionBatch {
             obs: map_obs(&self.obs),
             action: f(&self.action),
             reward: f(&self.reward),
@@ -69,7 +69,7 @@ impl Batch {
     }
 
     /// The same items, shallow (shares storage).
-    pub fn shallow_clone(&self) -> Batch {
+    pub fn shallow_clone(&self) -> TransitionBatch {
         self.to_device(self.action.device())
     }
 }
@@ -259,7 +259,7 @@ pub fn parse_transitions(
     header: &BatchHeader,
     bytes: &[u8],
     spec: &BatchSpec,
-) -> Result<Batch, BatchError> {
+) -> Result<TransitionBatch, BatchError> {
     if header.schema_version != SCHEMA_VERSION {
         return Err(BatchError::Schema {
             got: header.schema_version,
@@ -416,7 +416,7 @@ pub fn parse_transitions(
         }
         None => None,
     };
-    Ok(Batch {
+    Ok(TransitionBatch {
         obs: ObsTensors {
             image,
             proprio,
@@ -493,7 +493,7 @@ pub fn encode_arrays(arrays: &[EncodedArray], layout_hash: u64) -> (BatchHeader,
 }
 
 /// The arrays of a batch's tensors, for [`encode_arrays`].
-pub fn batch_arrays(batch: &Batch) -> Vec<EncodedArray> {
+pub fn batch_arrays(batch: &TransitionBatch) -> Vec<EncodedArray> {
     fn array(name: &'static str, tensor: &Tensor) -> EncodedArray {
         let tensor = tensor.to_device(Device::Cpu).contiguous();
         let (dtype, element) = match tensor.kind() {
@@ -551,9 +551,9 @@ mod tests {
         }
     }
 
-    fn sample_batch() -> Batch {
+    fn sample_batch() -> TransitionBatch {
         let options = (Kind::Float, Device::Cpu);
-        Batch {
+        TransitionBatch {
             obs: ObsTensors {
                 image: Some(Tensor::randint(
                     256,
@@ -579,7 +579,7 @@ mod tests {
         }
     }
 
-    fn encoded() -> (Batch, BatchHeader, Vec<u8>) {
+    fn encoded() -> (TransitionBatch, BatchHeader, Vec<u8>) {
         let batch = sample_batch();
         let (header, bytes) = encode_arrays(&batch_arrays(&batch), 0xabc);
         (batch, header, bytes)
@@ -782,7 +782,7 @@ mod tests {
             header: &BatchHeader,
             bytes: &[u8],
             spec: &BatchSpec,
-            batch: &Batch,
+            batch: &TransitionBatch,
         ) -> Result<(), TestCaseError> {
             prop_assert_eq!(header.schema_version, SCHEMA_VERSION);
             prop_assert_eq!(header.status, batch_status::OK);

@@ -32,13 +32,13 @@ use tch::{Device, Kind, Tensor};
 use crate::agent::{
     Agent, AgentError, Checkpoint, Metrics, Part, Progress, prefixed_vars, update_seed,
 };
-use crate::batch::Batch;
 use crate::config::{CoralBehavior, CoralConfig, CoralObjective, KlConfig, ModalityLoss};
 use crate::coral_imagination::{ActorStep, Imagination};
 use crate::critic::TwinQ;
 use crate::optim::Adam;
 use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian_sample};
 use crate::sequences::SequenceBatch;
+use crate::source::{Batch, SampleKind, Sampling};
 
 /// The symmetric InfoNCE loss of `N` pairs: `0.5·(CE(S, I) + CE(Sᵀ, I))` with scores
 /// `S = obs · stateᵀ / temperature` (`[N, D]` each), i.e. the negative of the paper's
@@ -690,10 +690,21 @@ pub fn gaussian_nll(mean: &Tensor, target: &Tensor) -> Tensor {
 }
 
 impl Agent for CoralAgent {
-    fn update(&mut self, _batch: &Batch) -> Result<Metrics, AgentError> {
-        Err(AgentError::BatchMissing(
-            "sub-sequences (CoRAL trains on a Sequences batch, not transitions)",
-        ))
+    fn sampling(&self) -> Sampling {
+        Sampling {
+            batch: self.config.batch_size,
+            kind: SampleKind::Sequences {
+                len: self.config.sequence_len,
+            },
+            modalities: self.config.network.observed_modalities(),
+        }
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
+        match batch {
+            Batch::Sequences(batch) => self.update_sequences(batch),
+            other => Err(AgentError::wrong_batch("sub-sequences", other)),
+        }
     }
 
     fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
@@ -737,14 +748,6 @@ impl Agent for CoralAgent {
             None,
         )?;
         Ok(action)
-    }
-
-    fn sequence_len(&self) -> Option<usize> {
-        Some(self.config.sequence_len)
-    }
-
-    fn update_sequences(&mut self, batch: &SequenceBatch) -> Result<Metrics, AgentError> {
-        CoralAgent::update_sequences(self, batch)
     }
 
     fn checkpoint(&self) -> Checkpoint<'_> {
@@ -1065,7 +1068,10 @@ mod tests {
         );
         let transitions = crate::synthetic::random_batch(&dims(), 2, &[Modality::Proprio]);
         assert!(
-            matches!(c.update(&transitions), Err(AgentError::BatchMissing(_))),
+            matches!(
+                c.update(&Batch::Transitions(transitions)),
+                Err(AgentError::WrongBatch { .. })
+            ),
             "transitions are refused"
         );
     }

@@ -12,16 +12,16 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Parser;
 use mmrl_learner::agent::Agent;
-use mmrl_learner::batch::BatchSpec;
 use mmrl_learner::config::{AgentConfig, LearnerConfig};
 use mmrl_learner::coral::CoralAgent;
 use mmrl_learner::device::DeviceReport;
 use mmrl_learner::merl::MerlAgent;
-use mmrl_learner::replay_client::{self, BatchSource, ReplaySource};
+use mmrl_learner::replay_client::{self, BatchSource, ReplaySource, Request};
 use mmrl_learner::run::{WeightsOut, checkpoint_dir, train};
 use mmrl_learner::sac::SacAgent;
-use mmrl_learner::sequences::{MovingTargetTask, SequenceSource, SequenceSpec};
-use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
+use mmrl_learner::sequences::MovingTargetTask;
+use mmrl_learner::source::SampleKind;
+use mmrl_learner::synthetic::{DrawnTargetTask, SequenceSource, SyntheticSource};
 use mmrl_shared::ipc::{RunIpc, RunLimits};
 use mmrl_shared::nets::ObsDims;
 use mmrl_shared::wire::EnvSpec;
@@ -282,22 +282,6 @@ fn main() -> anyhow::Result<()> {
     std::fs::write(run_dir.join("learner-config.toml"), resolved)
         .context("writing learner-config.toml")?;
     mmrl_shared::signals::install().context("installing the signal handlers")?;
-    let (batch, n_step, gamma, modalities) = match &config.agent {
-        AgentConfig::Merl(m) => (
-            m.ddpg.batch_size,
-            m.ddpg.n_step,
-            m.ddpg.gamma,
-            m.network.modalities.clone(),
-        ),
-        AgentConfig::SacState(s) => (s.batch_size, s.n_step, s.gamma, s.modalities.clone()),
-        AgentConfig::Coral(c) => (
-            c.batch_size,
-            1,
-            c.sac.gamma,
-            c.network.observed_modalities(),
-        ),
-    };
-
     // Weights go out through replay_client::publish_weights only.
     let (mut source, mut agent, env_hash, publisher): (
         Box<dyn BatchSource>,
@@ -307,14 +291,17 @@ fn main() -> anyhow::Result<()> {
     ) = if cli.synthetic && matches!(config.agent, AgentConfig::Coral(_)) {
         let task = MovingTargetTask::default();
         let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
-        let len = agent.sequence_len().unwrap_or(2) as i64;
+        let sampling = agent.sampling();
+        let SampleKind::Sequences { len } = sampling.kind else {
+            bail!("CoRAL samples sub-sequences");
+        };
         (
             Box::new(SequenceSource::new(
                 task,
                 256,
                 64,
-                batch as i64,
-                len,
+                sampling.batch as i64,
+                len as i64,
                 config.run.seed,
             )),
             agent,
@@ -324,11 +311,12 @@ fn main() -> anyhow::Result<()> {
     } else if cli.synthetic {
         let task = DrawnTargetTask::default();
         let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
+        let batch = agent.sampling().batch as i64;
         (
             Box::new(SyntheticSource::new(
                 task,
                 8192,
-                batch as i64,
+                batch,
                 config.run.seed as i64,
             )),
             agent,
@@ -356,44 +344,15 @@ fn main() -> anyhow::Result<()> {
         let parameters = agent.actor_weights()?.len();
         let publisher =
             (ipc.weights_publisher(parameters)).context("opening the weights publisher")?;
-        let sequence_spec = agent.sequence_len().map(|len| SequenceSpec {
-            batch,
-            len,
-            dims: ObsDims {
-                image: dims
-                    .image
-                    .map(|(_, h, w)| (i64::from(spec.image_channels), h, w)),
-                ..dims
-            },
-            modalities: modalities.clone(),
-            layout_hash: spec.layout_hash,
-        });
-        let batch_spec = BatchSpec {
-            batch,
-            dims,
-            modalities,
-            layout_hash: spec.layout_hash,
-        };
+        let request = Request::for_sampling(&agent.sampling(), &spec);
         let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
-        let mut source = ReplaySource::connect(
-            ipc,
-            &spec,
-            batch_spec,
-            n_step,
-            gamma,
-            timeout,
-            config.run.prefetch,
-        )
-        .context("connecting to the replay server")?
-        .with_stop(mmrl_shared::signals::flag())
-        .with_pinned_memory(device.is_cuda());
-        let sequences = sequence_spec.is_some();
-        if let Some(sequence_spec) = sequence_spec {
-            source = source.with_sequences(sequence_spec);
-        }
+        let mut source = ReplaySource::connect(ipc, &spec, request, timeout, config.run.prefetch)
+            .context("connecting to the replay server")?
+            .with_stop(mmrl_shared::signals::flag())
+            .with_pinned_memory(device.is_cuda());
         // The first requests go out now, while the weights are published and the
         // checkpoint (if any) is read.
-        source.prefetch(sequences).context("starting the sampler")?;
+        source.prefetch().context("starting the sampler")?;
         (Box::new(source), agent, spec.layout_hash, Some(publisher))
     };
     if cli.resume {

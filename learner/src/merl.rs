@@ -26,10 +26,11 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
-use crate::batch::Batch;
+use crate::batch::TransitionBatch;
 use crate::config::MerlConfig;
 use crate::critic::TwinQ;
 use crate::optim::{Adam, polyak_update};
+use crate::source::{Batch, SampleKind, Sampling};
 
 /// The MERL agent.
 #[derive(Debug)]
@@ -244,7 +245,10 @@ impl MerlAgent {
 
     /// Critic step; returns (loss, Q1 mean, Q2 mean, target mean, grad norm) and the
     /// encoded (augmented) features of `o_t` for the actor step.
-    fn update_critic(&mut self, batch: &Batch) -> Result<([f64; 5], Vec<Tensor>), AgentError> {
+    fn update_critic(
+        &mut self,
+        batch: &TransitionBatch,
+    ) -> Result<([f64; 5], Vec<Tensor>), AgentError> {
         let obs = self.augmented(&batch.obs);
         let next_obs = self.augmented(&batch.next_obs);
         let features = self.policy.encoders.forward(&obs)?;
@@ -281,7 +285,7 @@ impl MerlAgent {
         [loss.double_value(&[]), grad_norm]
     }
 
-    fn check_batch(&self, batch: &Batch) -> Result<(), AgentError> {
+    fn check_batch(&self, batch: &TransitionBatch) -> Result<(), AgentError> {
         for modality in &self.config.network.modalities {
             let (first, next, name) = match modality {
                 Modality::Image => (&batch.obs.image, &batch.next_obs.image, "obs"),
@@ -296,8 +300,9 @@ impl MerlAgent {
     }
 }
 
-impl Agent for MerlAgent {
-    fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
+impl MerlAgent {
+    /// One DDPG update (critic, target, actor) on a batch of n-step transitions.
+    pub fn update_transitions(&mut self, batch: &TransitionBatch) -> Result<Metrics, AgentError> {
         self.check_batch(batch)?;
         tch::manual_seed(update_seed(self.progress.seed, self.progress.updates));
         let batch = batch.to_device(self.device);
@@ -320,6 +325,27 @@ impl Agent for MerlAgent {
             ),
             ("std", self.std()),
         ])
+    }
+}
+
+impl Agent for MerlAgent {
+    fn sampling(&self) -> Sampling {
+        let ddpg = &self.config.ddpg;
+        Sampling {
+            batch: ddpg.batch_size,
+            kind: SampleKind::Transitions {
+                n_step: ddpg.n_step,
+                gamma: ddpg.gamma,
+            },
+            modalities: self.config.network.modalities.clone(),
+        }
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
+        match batch {
+            Batch::Transitions(batch) => self.update_transitions(batch),
+            other => Err(AgentError::wrong_batch("n-step transitions", other)),
+        }
     }
 
     fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
@@ -426,7 +452,7 @@ mod tests {
         names
     }
 
-    fn batch(config: &MerlConfig, size: i64) -> Batch {
+    fn batch(config: &MerlConfig, size: i64) -> TransitionBatch {
         random_batch(&dims(), size, &config.network.modalities)
     }
 
@@ -513,10 +539,10 @@ mod tests {
         let mut agent = agent(&config, 3);
         // Make target and critic differ first.
         for _ in 0..2 {
-            agent.update(&batch(&config, 8)).unwrap();
+            agent.update_transitions(&batch(&config, 8)).unwrap();
         }
         let target0 = snapshot(&agent.target_vs);
-        agent.update(&batch(&config, 8)).unwrap();
+        agent.update_transitions(&batch(&config, 8)).unwrap();
         let critic = agent.critic_vs.variables();
         for (name, after) in agent.target_vs.variables() {
             let expected =
@@ -703,7 +729,7 @@ mod tests {
     #[test]
     fn resume_equals_uninterrupted() {
         let config = small();
-        let batches: Vec<Batch> = (0..6)
+        let batches: Vec<TransitionBatch> = (0..6)
             .map(|i| {
                 tch::manual_seed(100 + i);
                 batch(&config, 8)
@@ -711,11 +737,11 @@ mod tests {
             .collect();
         let mut straight = agent(&config, 9);
         for b in &batches {
-            straight.update(b).unwrap();
+            straight.update_transitions(b).unwrap();
         }
         let mut first = agent(&config, 9);
         for b in &batches[..3] {
-            first.update(b).unwrap();
+            first.update_transitions(b).unwrap();
         }
         let dir = std::env::temp_dir().join(format!("mmrl-merl-resume-{}", std::process::id()));
         first.save(&dir).unwrap();
@@ -724,7 +750,7 @@ mod tests {
         resumed.load(&dir).unwrap();
         assert_eq!(resumed.updates(), 3);
         for b in &batches[3..] {
-            resumed.update(b).unwrap();
+            resumed.update_transitions(b).unwrap();
         }
         let all = |a: &MerlAgent| {
             a.tensors()
@@ -762,13 +788,13 @@ mod tests {
         let mut b = batch(&config, 4);
         b.next_obs.proprio = None;
         assert!(matches!(
-            agent.update(&b),
+            agent.update_transitions(&b),
             Err(AgentError::BatchMissing("proprio"))
         ));
-        let metrics = agent.update(&batch(&config, 4)).unwrap();
+        let metrics = agent.update_transitions(&batch(&config, 4)).unwrap();
         assert_eq!(metrics.iter().find(|(k, _)| *k == "std").unwrap().1, 1.0);
         agent.set_env_steps(100);
-        let metrics = agent.update(&batch(&config, 4)).unwrap();
+        let metrics = agent.update_transitions(&batch(&config, 4)).unwrap();
         assert!((metrics.iter().find(|(k, _)| *k == "std").unwrap().1 - 0.1).abs() < 1e-12);
         assert!(metrics.iter().all(|(_, v)| v.is_finite()));
     }

@@ -1,8 +1,8 @@
 //! The learner's side of the replay server over iceoryx2 (`mmrl_shared::ipc`): sample
-//! requests for n-step transitions, parsed into [`Batch`]es by
-//! [`crate::batch::parse_transitions`], and for sub-sequences (CoRAL), parsed into
-//! [`SequenceBatch`]es by [`crate::sequences::parse_sequences`]; the replay's stats (inserted steps, for σ
-//! schedules and metrics); and weight publishing to the actors ([`publish_weights`], the
+//! requests for n-step transitions, parsed by [`crate::batch::parse_transitions`], or for
+//! sub-sequences (CoRAL), parsed by [`crate::sequences::parse_sequences`], delivered as
+//! [`Batch`]es of the one kind its agent samples; the replay's stats (inserted steps, for
+//! σ schedules and metrics); and weight publishing to the actors ([`publish_weights`], the
 //! one function that puts weights on the wire).
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -10,54 +10,61 @@ use std::time::{Duration, Instant};
 
 use mmrl_shared::ipc::wake::Wake;
 use mmrl_shared::ipc::{self, RunIpc, RunLimits};
+use mmrl_shared::nets::ObsDims;
 use mmrl_shared::wire::{
     BatchHeader, EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, WeightsHeader, sample_kind,
 };
 
-use crate::batch::{Batch, BatchError, BatchSpec, parse_transitions};
-use crate::sequences::{SequenceBatch, SequenceSpec, parse_sequences};
+use crate::batch::{BatchError, BatchSpec, parse_transitions};
+use crate::sequences::{SequenceSpec, parse_sequences};
+pub use crate::source::{Batch, BatchSource, ReplayError};
+use crate::source::{SampleKind, Sampling};
 
-/// Why talking to the replay failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ReplayError {
-    /// Opening the run's iceoryx2 services or ports failed.
-    #[error(transparent)]
-    Ipc(#[from] ipc::IpcError),
-    /// A sample request could not be sent or its response not received (or the sampler
-    /// thread not started); says why.
-    #[error("sample request failed: {0}")]
-    Send(String),
-    /// The oldest request in flight got no response within this time.
-    #[error("no batch response within {0:?}")]
-    NoResponse(Duration),
-    /// The learner was told to stop (or the sampler thread ended) while it waited.
-    #[error("stopped while waiting for a batch")]
-    Stopped,
-    /// The batch response was refused.
-    #[error(transparent)]
-    Batch(#[from] BatchError),
-    /// Weights could not be put on the `weights` service; says why.
-    #[error("weights publish failed: {0}")]
-    Publish(String),
-    /// The source serves no batches of this kind; holds the kind.
-    #[error("this batch source does not serve {0}")]
-    Unsupported(&'static str),
+/// What a learner asks the replay for: the one kind of batch its agent samples.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Request {
+    /// n-step transitions of `spec`, the return summed over `n_step` rewards by `gamma`.
+    Transitions {
+        /// Sizes and modalities.
+        spec: BatchSpec,
+        /// n of the n-step return.
+        n_step: u32,
+        /// Discount γ.
+        gamma: f32,
+    },
+    /// Sub-sequences of `spec`.
+    Sequences(SequenceSpec),
 }
 
-/// Where batches come from: the replay server, or a generator in-process (tests,
-/// benchmarks).
-pub trait BatchSource {
-    /// The next batch (blocking up to the source's timeout).
-    fn next_batch(&mut self) -> Result<Batch, ReplayError>;
-    /// The next batch of sub-sequences (CoRAL), for sources that serve them.
-    fn next_sequences(&mut self) -> Result<SequenceBatch, ReplayError> {
-        Err(ReplayError::Unsupported("sub-sequences"))
-    }
-    /// Env steps inserted so far, as far as the source knows.
-    fn env_steps(&mut self) -> u64;
-    /// The replay's latest stats, when the source has a replay.
-    fn replay_stats(&mut self) -> Option<ReplayStats> {
-        None
+impl Request {
+    /// The request for an agent's `sampling` in a run of `env` (transitions carry the
+    /// stacked frames, sub-sequences single frames).
+    pub fn for_sampling(sampling: &Sampling, env: &EnvSpec) -> Self {
+        let dims = ObsDims::from_spec(env);
+        match sampling.kind {
+            SampleKind::Transitions { n_step, gamma } => Request::Transitions {
+                spec: BatchSpec {
+                    batch: sampling.batch,
+                    dims,
+                    modalities: sampling.modalities.clone(),
+                    layout_hash: env.layout_hash,
+                },
+                n_step,
+                gamma,
+            },
+            SampleKind::Sequences { len } => Request::Sequences(SequenceSpec {
+                batch: sampling.batch,
+                len,
+                dims: ObsDims {
+                    image: dims
+                        .image
+                        .map(|(_, h, w)| (i64::from(env.image_channels), h, w)),
+                    ..dims
+                },
+                modalities: sampling.modalities.clone(),
+                layout_hash: env.layout_hash,
+            }),
+        }
     }
 }
 
@@ -67,30 +74,20 @@ struct SamplerPlan {
     run_id: String,
     limits: RunLimits,
     env: EnvSpec,
-    spec: BatchSpec,
-    sequences: Option<SequenceSpec>,
-    n_step: u32,
-    gamma: f32,
+    request: Request,
     timeout: Duration,
     prefetch: usize,
     pin: bool,
 }
 
 /// One batch as the sampler thread delivers it: the id of the request that brought it.
-type Delivered = Result<(u64, Sampled), ReplayError>;
-
-/// A batch of either kind.
-enum Sampled {
-    Transitions(Batch),
-    Sequences(SequenceBatch),
-}
+type Delivered = Result<(u64, Batch), ReplayError>;
 
 /// The running sampler thread.
 struct Sampler {
     batches: std::sync::mpsc::Receiver<Delivered>,
     quit: std::sync::Arc<AtomicBool>,
     handle: Option<std::thread::JoinHandle<()>>,
-    sequences: bool,
 }
 
 impl Drop for Sampler {
@@ -123,21 +120,18 @@ impl std::fmt::Debug for ReplaySource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("ReplaySource")
             .field("run", &self.ipc.run_id())
-            .field("spec", &self.plan.spec)
+            .field("request", &self.plan.request)
             .finish()
     }
 }
 
 impl ReplaySource {
-    /// Connects to run `ipc`'s replay for batches of `spec`, keeping `prefetch` requests
-    /// in flight (at least 1, at most the service's 4 per client).
-    #[allow(clippy::too_many_arguments)]
+    /// Connects to run `ipc`'s replay for batches of `request`, keeping `prefetch`
+    /// requests in flight (at least 1, at most the service's 4 per client).
     pub fn connect(
         ipc: RunIpc,
         env: &EnvSpec,
-        spec: BatchSpec,
-        n_step: u32,
-        gamma: f32,
+        request: Request,
         timeout: Duration,
         prefetch: usize,
     ) -> Result<Self, ReplayError> {
@@ -149,10 +143,7 @@ impl ReplaySource {
             run_id: ipc.run_id().to_string(),
             limits: ipc.limits(),
             env: *env,
-            spec,
-            sequences: None,
-            n_step,
-            gamma,
+            request,
             timeout,
             prefetch: prefetch.clamp(1, ipc::SAMPLE_REQUESTS_PER_CLIENT),
             pin: false,
@@ -176,12 +167,6 @@ impl ReplaySource {
         self.last_stats
     }
 
-    /// Makes [`BatchSource::next_sequences`] ask the replay for sub-sequences of `spec`.
-    pub fn with_sequences(mut self, spec: SequenceSpec) -> Self {
-        self.plan.sequences = Some(spec);
-        self
-    }
-
     /// Makes waiting for a batch give up (with [`ReplayError::Stopped`]) once `stop` is set.
     pub fn with_stop(mut self, stop: &'static AtomicBool) -> Self {
         self.stop = Some(stop);
@@ -195,23 +180,11 @@ impl ReplaySource {
         self
     }
 
-    /// Starts the sampler thread now (for sub-sequences, or for transitions), so that the
-    /// first requests are in flight before the first batch is needed.
-    pub fn prefetch(&mut self, sequences: bool) -> Result<(), ReplayError> {
-        if sequences && self.plan.sequences.is_none() {
-            return Err(ReplayError::Unsupported(
-                "sub-sequences (no sequence spec given)",
-            ));
-        }
-        if self
-            .sampler
-            .as_ref()
-            .is_some_and(|s| s.sequences != sequences)
-        {
-            self.sampler = None;
-        }
+    /// Starts the sampler thread now, so that the first requests are in flight before the
+    /// first batch is needed.
+    pub fn prefetch(&mut self) -> Result<(), ReplayError> {
         if self.sampler.is_none() {
-            self.sampler = Some(start_sampler(self.plan.clone(), sequences, self.stop)?);
+            self.sampler = Some(start_sampler(self.plan.clone(), self.stop)?);
         }
         Ok(())
     }
@@ -225,34 +198,17 @@ impl ReplaySource {
     pub fn ipc(&self) -> &RunIpc {
         &self.ipc
     }
+}
 
-    /// The next batch from the sampler thread (started at the first call).
-    fn next(&mut self, sequences: bool) -> Result<Sampled, ReplayError> {
-        self.prefetch(sequences)?;
+impl BatchSource for ReplaySource {
+    /// The next batch from the sampler thread (started at the first call), of the kind
+    /// of its [`Request`].
+    fn next_batch(&mut self) -> Result<Batch, ReplayError> {
+        self.prefetch()?;
         let sampler = self.sampler.as_ref().ok_or(ReplayError::Stopped)?;
         let (request_id, batch) = sampler.batches.recv().map_err(|_| ReplayError::Stopped)??;
         self.last_request_id = request_id;
         Ok(batch)
-    }
-}
-
-impl BatchSource for ReplaySource {
-    fn next_batch(&mut self) -> Result<Batch, ReplayError> {
-        match self.next(false)? {
-            Sampled::Transitions(batch) => Ok(batch),
-            Sampled::Sequences(_) => Err(ReplayError::Unsupported(
-                "transitions from a sequence sampler",
-            )),
-        }
-    }
-
-    fn next_sequences(&mut self) -> Result<SequenceBatch, ReplayError> {
-        match self.next(true)? {
-            Sampled::Sequences(batch) => Ok(batch),
-            Sampled::Transitions(_) => Err(ReplayError::Unsupported(
-                "sub-sequences from a transition sampler",
-            )),
-        }
     }
 
     fn env_steps(&mut self) -> u64 {
@@ -264,10 +220,9 @@ impl BatchSource for ReplaySource {
     }
 }
 
-/// Starts the sampler thread for batches of one kind.
+/// Starts the sampler thread for the plan's kind of batches.
 fn start_sampler(
     plan: SamplerPlan,
-    sequences: bool,
     stop: Option<&'static AtomicBool>,
 ) -> Result<Sampler, ReplayError> {
     // One parsed batch waits in the channel; `prefetch` more are requested behind it.
@@ -280,7 +235,7 @@ fn start_sampler(
             let stopped = || {
                 thread_quit.load(Ordering::SeqCst) || stop.is_some_and(|s| s.load(Ordering::SeqCst))
             };
-            if let Err(err) = sample_loop(&plan, sequences, &sender, &stopped) {
+            if let Err(err) = sample_loop(&plan, &sender, &stopped) {
                 let _ = sender.send(Err(err));
             }
         })
@@ -289,7 +244,6 @@ fn start_sampler(
         batches,
         quit,
         handle: Some(handle),
-        sequences,
     })
 }
 
@@ -305,7 +259,6 @@ struct InFlight {
 /// and sends every request again to a restarted replay server.
 fn sample_loop(
     plan: &SamplerPlan,
-    sequences: bool,
     sender: &std::sync::mpsc::SyncSender<Delivered>,
     stopped: &dyn Fn() -> bool,
 ) -> Result<(), ReplayError> {
@@ -315,8 +268,8 @@ fn sample_loop(
     let client = ipc.sample_client(&plan.env)?;
     let answers = ipc.wake_listener(Wake::Learner)?;
     let timeout_ms = plan.timeout.as_millis().min(u128::from(u32::MAX)) as u32;
-    let request_for = |request_id: u64| match (&plan.sequences, sequences) {
-        (Some(spec), true) => SampleRequest {
+    let request_for = |request_id: u64| match &plan.request {
+        Request::Sequences(spec) => SampleRequest {
             schema_version: SCHEMA_VERSION,
             kind: sample_kind::SEQUENCES,
             batch: spec.batch as u32,
@@ -328,28 +281,32 @@ fn sample_loop(
             request_id,
             layout_hash: spec.layout_hash,
         },
-        _ => SampleRequest {
+        Request::Transitions {
+            spec,
+            n_step,
+            gamma,
+        } => SampleRequest {
             schema_version: SCHEMA_VERSION,
             kind: sample_kind::TRANSITIONS,
-            batch: plan.spec.batch as u32,
-            n_step: plan.n_step,
+            batch: spec.batch as u32,
+            n_step: *n_step,
             sequence_len: 0,
             timeout_ms,
-            gamma: plan.gamma,
+            gamma: *gamma,
             reserved: 0,
             request_id,
-            layout_hash: plan.spec.layout_hash,
+            layout_hash: spec.layout_hash,
         },
     };
-    let parse = |header: &BatchHeader, bytes: &[u8]| -> Result<Sampled, BatchError> {
-        Ok(match (&plan.sequences, sequences) {
-            (Some(spec), true) => {
+    let parse = |header: &BatchHeader, bytes: &[u8]| -> Result<Batch, BatchError> {
+        Ok(match &plan.request {
+            Request::Sequences(spec) => {
                 let batch = parse_sequences(header, bytes, spec)?;
-                Sampled::Sequences(if plan.pin { batch.pinned() } else { batch })
+                Batch::Sequences(if plan.pin { batch.pinned() } else { batch })
             }
-            _ => {
-                let batch = parse_transitions(header, bytes, &plan.spec)?;
-                Sampled::Transitions(if plan.pin { batch.pinned() } else { batch })
+            Request::Transitions { spec, .. } => {
+                let batch = parse_transitions(header, bytes, spec)?;
+                Batch::Transitions(if plan.pin { batch.pinned() } else { batch })
             }
         })
     };

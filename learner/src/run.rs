@@ -1,5 +1,5 @@
-//! The learner's update loop: batches from a [`BatchSource`] (sub-sequences for agents
-//! with a [`Agent::sequence_len`], transitions otherwise), one agent update each,
+//! The learner's update loop: batches from a [`BatchSource`] (of the kind its agent
+//! samples, [`crate::agent::Agent::sampling`]), one agent update each,
 //! actor weights published every `publish_every` updates through one publish function,
 //! a checkpoint every `checkpoint_every` updates (a failed one is logged and training
 //! goes on) and when told to stop (a failure then is the loop's error), and one
@@ -33,12 +33,6 @@ pub enum RunError {
         /// The I/O error.
         source: std::io::Error,
     },
-}
-
-/// One batch from the source, of the kind the agent trains on.
-enum Fetched {
-    Transitions(crate::batch::Batch),
-    Sequences(crate::sequences::SequenceBatch),
 }
 
 /// What a finished loop did.
@@ -177,18 +171,11 @@ pub fn train(
         Ok(())
     };
     publish_now(publish, agent, &mut summary, source.env_steps())?;
-    let sequences = agent.sequence_len().is_some();
     while !stop.load(Ordering::Relaxed)
         && (config.max_updates == 0 || agent.updates() < config.max_updates)
     {
         let wait_start = Instant::now();
-        // Sub-sequences for agents that train on them (CoRAL), n-step transitions otherwise.
-        let fetched = if sequences {
-            source.next_sequences().map(Fetched::Sequences)
-        } else {
-            source.next_batch().map(Fetched::Transitions)
-        };
-        let batch = match fetched {
+        let batch = match source.next_batch() {
             Ok(batch) => batch,
             // Told to stop while waiting: leave the loop and write the final checkpoint.
             Err(ReplayError::Stopped) => break,
@@ -197,10 +184,7 @@ pub fn train(
         let waited = wait_start.elapsed().as_secs_f64();
         agent.set_env_steps(source.env_steps());
         let update_start = Instant::now();
-        let values = match &batch {
-            Fetched::Transitions(batch) => agent.update(batch)?,
-            Fetched::Sequences(batch) => agent.update_sequences(batch)?,
-        };
+        let values = agent.update(&batch)?;
         summary.update_s += update_start.elapsed().as_secs_f64();
         summary.batch_wait_s += waited;
         window_wait += waited;

@@ -21,10 +21,11 @@ use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
 use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
-use crate::batch::Batch;
+use crate::batch::TransitionBatch;
 use crate::config::SacConfig;
 use crate::critic::TwinQ;
 use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
+use crate::source::{Batch, SampleKind, Sampling};
 
 /// The metric names of [`crate::sac_core::SacStats`] for this agent.
 const METRICS: [Option<&str>; 10] = [
@@ -153,8 +154,9 @@ fn sample_policy(
     tanh_gaussian(&mean, &log_std)
 }
 
-impl Agent for SacAgent {
-    fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
+impl SacAgent {
+    /// One SAC update on a batch of n-step transitions.
+    pub fn update_transitions(&mut self, batch: &TransitionBatch) -> Result<Metrics, AgentError> {
         tch::manual_seed(update_seed(self.progress.seed, self.progress.updates));
         let batch = batch.to_device(self.device);
         let encode = |obs| -> Result<Tensor, NetError> {
@@ -182,6 +184,26 @@ impl Agent for SacAgent {
         let stats = self.sac.update(&sac_batch, sample)?;
         self.progress.updates += 1;
         Ok(stats.named(&METRICS))
+    }
+}
+
+impl Agent for SacAgent {
+    fn sampling(&self) -> Sampling {
+        Sampling {
+            batch: self.config.batch_size,
+            kind: SampleKind::Transitions {
+                n_step: self.config.n_step,
+                gamma: self.config.gamma,
+            },
+            modalities: self.config.modalities.clone(),
+        }
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
+        match batch {
+            Batch::Transitions(batch) => self.update_transitions(batch),
+            other => Err(AgentError::wrong_batch("n-step transitions", other)),
+        }
     }
 
     fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
@@ -276,9 +298,9 @@ mod tests {
         );
         assert!((agent.alpha() - 1.0).abs() < 1e-6);
         let batch = random_batch(&dims(), 16, &config.modalities);
-        agent.update(&batch).unwrap();
+        agent.update_transitions(&batch).unwrap();
         let target0 = snapshot(agent.sac.target_vs());
-        let metrics = agent.update(&batch).unwrap();
+        let metrics = agent.update_transitions(&batch).unwrap();
         let critic = agent.sac.critic_vs().variables();
         for (name, after) in agent.sac.target_vs().variables() {
             let expected = &target0[&name] * (1.0 - config.tau) + &critic[&name] * config.tau;
@@ -310,7 +332,7 @@ mod tests {
     fn resume_equals_uninterrupted() {
         tch::set_num_threads(1);
         let config = small();
-        let batches: Vec<Batch> = (0..4)
+        let batches: Vec<TransitionBatch> = (0..4)
             .map(|i| {
                 tch::manual_seed(50 + i);
                 random_batch(&dims(), 16, &config.modalities)
@@ -319,18 +341,18 @@ mod tests {
         let mut straight = SacAgent::new(&config, &dims(), Device::Cpu, 4).unwrap();
         batches
             .iter()
-            .for_each(|b| drop(straight.update(b).unwrap()));
+            .for_each(|b| drop(straight.update_transitions(b).unwrap()));
         let mut first = SacAgent::new(&config, &dims(), Device::Cpu, 4).unwrap();
         batches[..2]
             .iter()
-            .for_each(|b| drop(first.update(b).unwrap()));
+            .for_each(|b| drop(first.update_transitions(b).unwrap()));
         let dir = std::env::temp_dir().join(format!("mmrl-sac-resume-{}", std::process::id()));
         first.save(&dir).unwrap();
         let mut resumed = SacAgent::new(&config, &dims(), Device::Cpu, 5).unwrap();
         resumed.load(&dir).unwrap();
         batches[2..]
             .iter()
-            .for_each(|b| drop(resumed.update(b).unwrap()));
+            .for_each(|b| drop(resumed.update_transitions(b).unwrap()));
         for ((name, a), (_, b)) in straight.tensors().iter().zip(&resumed.tensors()) {
             assert!(a.equal(b), "{name} differs");
         }
@@ -362,7 +384,7 @@ mod tests {
                 proprio: Some(Tensor::zeros([64, 2], options)),
                 state: Some(state.shallow_clone()),
             };
-            let batch = Batch {
+            let batch = TransitionBatch {
                 next_obs: obs.with_image(None),
                 reward: reward(&state, &action),
                 obs,
@@ -370,7 +392,7 @@ mod tests {
                 discount: Tensor::zeros([64], options),
                 key: None,
             };
-            agent.update(&batch).unwrap();
+            agent.update_transitions(&batch).unwrap();
         }
         tch::manual_seed(1);
         let state = Tensor::rand([500, 3], options) - 0.5;
@@ -461,7 +483,7 @@ mod tests {
             .max()
             .double_value(&[]);
         assert!(gap > 1e-4, "ELU and ReLU actors act alike (gap {gap})");
-        let metrics = agent.update(&batch).unwrap();
+        let metrics = agent.update_transitions(&batch).unwrap();
         assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
         assert_eq!(agent.updates(), 1);
     }

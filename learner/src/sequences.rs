@@ -514,55 +514,6 @@ impl Episodes {
     }
 }
 
-/// A [`BatchSource`] of sub-sequences drawn from recorded moving-target episodes
-/// (in-process: the learner's `--synthetic` mode for CoRAL, the benchmark).
-#[derive(Debug)]
-pub struct SequenceSource {
-    episodes: Episodes,
-    batch: i64,
-    len: i64,
-    draws: i64,
-    seed: i64,
-}
-
-impl SequenceSource {
-    /// `episodes` random-action episodes of `steps` steps; batches of `batch` × `len`.
-    pub fn new(
-        task: MovingTargetTask,
-        episodes: usize,
-        steps: usize,
-        batch: i64,
-        len: i64,
-        seed: u64,
-    ) -> Self {
-        SequenceSource {
-            episodes: task.record(episodes, steps, seed),
-            batch,
-            len,
-            draws: 0,
-            seed: seed as i64,
-        }
-    }
-}
-
-impl crate::replay_client::BatchSource for SequenceSource {
-    fn next_batch(&mut self) -> Result<crate::batch::Batch, crate::replay_client::ReplayError> {
-        Err(crate::replay_client::ReplayError::Unsupported(
-            "n-step transitions",
-        ))
-    }
-
-    fn next_sequences(&mut self) -> Result<SequenceBatch, crate::replay_client::ReplayError> {
-        tch::manual_seed(self.seed.wrapping_mul(1_000_003).wrapping_add(self.draws));
-        self.draws += 1;
-        Ok(self.episodes.sample(self.batch, self.len))
-    }
-
-    fn env_steps(&mut self) -> u64 {
-        self.episodes.reward.numel() as u64
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

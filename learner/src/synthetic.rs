@@ -4,14 +4,16 @@
 //! reward is `exp(−‖p + a − g‖² / (2 w²))`. The best action `g − p` needs both the image
 //! (g) and proprio (p). Every episode is one step long (discount 0).
 //!
-//! Also [`random_batch`], a batch of random arrays of any shape for unit tests.
+//! Also [`SequenceSource`], sub-sequences of recorded [`MovingTargetTask`] episodes, and
+//! [`random_batch`], a batch of random arrays of any shape for unit tests.
 
 use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
 use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SpecError, step_flags};
 use tch::{Device, Kind, Tensor};
 
-use crate::batch::Batch;
-use crate::replay_client::{BatchSource, ReplayError};
+use crate::batch::TransitionBatch;
+use crate::sequences::{Episodes, MovingTargetTask};
+use crate::source::{Batch, BatchSource, ReplayError};
 
 /// The reach-the-drawn-target task.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -138,7 +140,7 @@ impl DrawnTargetTask {
 
     /// A batch of `batch` items of a data set, drawn uniformly (one-step: discount 0,
     /// next obs = obs).
-    pub fn sample(&self, data: &Dataset, batch: i64) -> Batch {
+    pub fn sample(&self, data: &Dataset, batch: i64) -> TransitionBatch {
         let n = data.action.size()[0];
         let index = Tensor::randint(n, [batch], (Kind::Int64, Device::Cpu));
         let pick = |t: &Tensor| t.index_select(0, &index);
@@ -147,7 +149,7 @@ impl DrawnTargetTask {
             proprio: data.contexts.obs.proprio.as_ref().map(pick),
             state: None,
         };
-        Batch {
+        TransitionBatch {
             next_obs: obs.with_image(obs.image.as_ref().map(Tensor::shallow_clone)),
             obs,
             action: pick(&data.action),
@@ -247,7 +249,7 @@ impl BatchSource for SyntheticSource {
     fn next_batch(&mut self) -> Result<Batch, ReplayError> {
         tch::manual_seed(self.seed.wrapping_mul(1_000_003).wrapping_add(self.draws));
         self.draws += 1;
-        Ok(self.task.sample(&self.data, self.batch))
+        Ok(Batch::Transitions(self.task.sample(&self.data, self.batch)))
     }
 
     fn env_steps(&mut self) -> u64 {
@@ -255,9 +257,52 @@ impl BatchSource for SyntheticSource {
     }
 }
 
+/// A [`BatchSource`] of sub-sequences drawn from recorded moving-target episodes
+/// (in-process: the learner's `--synthetic` mode for CoRAL, the benchmark).
+#[derive(Debug)]
+pub struct SequenceSource {
+    episodes: Episodes,
+    batch: i64,
+    len: i64,
+    draws: i64,
+    seed: i64,
+}
+
+impl SequenceSource {
+    /// `episodes` random-action episodes of `steps` steps; batches of `batch` × `len`.
+    pub fn new(
+        task: MovingTargetTask,
+        episodes: usize,
+        steps: usize,
+        batch: i64,
+        len: i64,
+        seed: u64,
+    ) -> Self {
+        SequenceSource {
+            episodes: task.record(episodes, steps, seed),
+            batch,
+            len,
+            draws: 0,
+            seed: seed as i64,
+        }
+    }
+}
+
+impl BatchSource for SequenceSource {
+    fn next_batch(&mut self) -> Result<Batch, ReplayError> {
+        tch::manual_seed(self.seed.wrapping_mul(1_000_003).wrapping_add(self.draws));
+        self.draws += 1;
+        Ok(Batch::Sequences(self.episodes.sample(self.batch, self.len)))
+    }
+
+    fn env_steps(&mut self) -> u64 {
+        self.episodes.reward.numel() as u64
+    }
+}
+
 /// A batch of random arrays: u8 images, normal vectors, uniform actions in [-1, 1],
 /// rewards in [0, 1], discounts γ^3 (0 for every fourth item).
-pub fn random_batch(dims: &ObsDims, batch: i64, modalities: &[Modality]) -> Batch {
+pub fn random_batch(dims: &ObsDims, batch: i64, modalities: &[Modality]) -> TransitionBatch {
     let options = (Kind::Float, Device::Cpu);
     let obs = || ObsTensors {
         image: match dims.image {
@@ -280,7 +325,7 @@ pub fn random_batch(dims: &ObsDims, batch: i64, modalities: &[Modality]) -> Batc
             .remainder(4)
             .ne(3)
             .to_kind(Kind::Float);
-    Batch {
+    TransitionBatch {
         obs: obs(),
         action: Tensor::rand([batch, dims.action], options) * 2.0 - 1.0,
         reward: Tensor::rand([batch], options),

@@ -10,7 +10,6 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Parser;
-use mmrl_learner::agent::Agent;
 use mmrl_learner::batch::{BatchSpec, batch_arrays, encode_arrays, parse_transitions};
 use mmrl_learner::config::{AgentConfig, LearnerConfig, MerlConfig};
 use mmrl_learner::merl::MerlAgent;
@@ -69,20 +68,20 @@ fn sync(device: Device) {
 
 fn time_updates(
     agent: &mut MerlAgent,
-    batch: &mmrl_learner::batch::Batch,
+    batch: &mmrl_learner::batch::TransitionBatch,
     warmup: usize,
     repeats: usize,
     device: Device,
 ) -> anyhow::Result<f64> {
     let batch = batch.to_device(device);
     for _ in 0..warmup {
-        agent.update(&batch)?;
+        agent.update_transitions(&batch)?;
     }
     sync(device);
     let mut times = Vec::with_capacity(repeats);
     for _ in 0..repeats {
         let start = Instant::now();
-        agent.update(&batch)?;
+        agent.update_transitions(&batch)?;
         sync(device);
         times.push(start.elapsed().as_secs_f64() * 1e3);
     }

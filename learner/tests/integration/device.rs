@@ -17,8 +17,8 @@ use mmrl_learner::device::{DeviceReport, resolve};
 use mmrl_learner::merl::MerlAgent;
 use mmrl_learner::replay_client::BatchSource;
 use mmrl_learner::sac::SacAgent;
-use mmrl_learner::sequences::{MovingTargetTask, SequenceSource};
-use mmrl_learner::synthetic::{DrawnTargetTask, SyntheticSource};
+use mmrl_learner::sequences::MovingTargetTask;
+use mmrl_learner::synthetic::{DrawnTargetTask, SequenceSource, SyntheticSource};
 
 fn preset(name: &str) -> LearnerConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -101,9 +101,9 @@ fn every_agent_keeps_every_tensor_on_the_configured_device() {
         let task = MovingTargetTask::default();
         let mut agent = CoralAgent::new(&coral, &task.dims(), device, 1).unwrap();
         let mut source = SequenceSource::new(task, 32, 16, 4, len as i64, 1);
-        let batch = source.next_sequences().unwrap();
+        let batch = source.next_batch().unwrap();
         agent
-            .update_sequences(&batch)
+            .update(&batch)
             .unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_on(&agent, device, name);
     }

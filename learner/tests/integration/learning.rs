@@ -47,7 +47,7 @@ fn merl_learns_a_task_that_needs_both_modalities() {
     for update in 0..updates {
         tch::manual_seed(1000 + update as i64);
         let batch = task.sample(&data, merl.ddpg.batch_size as i64);
-        let metrics = agent.update(&batch).unwrap();
+        let metrics = agent.update_transitions(&batch).unwrap();
         if update % 250 == 0 {
             println!(
                 "update {update}: {metrics:?} eval {:.3} ({:.1}s)",

@@ -333,7 +333,7 @@ fn merl_learns_from_a_real_replay_server() {
 #[test]
 fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
     use mmrl_learner::batch::BatchSpec;
-    use mmrl_learner::replay_client::{BatchSource, ReplaySource};
+    use mmrl_learner::replay_client::{Batch, BatchSource, ReplaySource, Request};
     // The rate limiter holds every request until 300 items (2-step episodes: one item
     // each) are stored.
     let mut run = start_run(
@@ -356,16 +356,20 @@ fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
     publish_episodes(&mut run, &publisher, &data, 0..100);
 
     let dims = run.task.dims();
-    let batch_spec = BatchSpec {
-        batch: 8,
-        dims,
-        modalities: vec![],
-        layout_hash: spec.layout_hash,
+    let request = Request::Transitions {
+        spec: BatchSpec {
+            batch: 8,
+            dims,
+            modalities: vec![],
+            layout_hash: spec.layout_hash,
+        },
+        n_step: 3,
+        gamma: 0.99,
     };
     let ipc = RunIpc::join(&run_id, "learner", limits).unwrap();
     let mut source =
-        ReplaySource::connect(ipc, &spec, batch_spec, 3, 0.99, Duration::from_secs(30), 2).unwrap();
-    source.prefetch(false).unwrap();
+        ReplaySource::connect(ipc, &spec, request, Duration::from_secs(30), 2).unwrap();
+    source.prefetch().unwrap();
     // Both requests reach the server and wait there; never more than two.
     let mut most = 0;
     let start = Instant::now();
@@ -398,7 +402,9 @@ fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
     publish_episodes(&mut run, &publisher, &data, 100..400);
     let ids: Vec<u64> = (0..12)
         .map(|_| {
-            let batch = source.next_batch().unwrap();
+            let Batch::Transitions(batch) = source.next_batch().unwrap() else {
+                panic!("a transitions request answered with another kind");
+            };
             assert_eq!(batch.len(), 8);
             source.last_request_id()
         })

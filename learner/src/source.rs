@@ -1,0 +1,97 @@
+//! The learner's sample contract: a [`Batch`] is n-step transitions (MERL, DrQ-v2,
+//! DDPG-state, SAC-state) or sub-sequences (CoRAL); each agent says what it samples
+//! ([`Sampling`], from its own config), the learner builds its [`BatchSource`] from that,
+//! and the source hands over batches of exactly that kind.
+
+use std::time::Duration;
+
+use mmrl_shared::ipc;
+use mmrl_shared::nets::Modality;
+use mmrl_shared::wire::ReplayStats;
+
+use crate::batch::{BatchError, TransitionBatch};
+use crate::sequences::SequenceBatch;
+
+/// One batch as an agent trains on it.
+#[derive(Debug)]
+pub enum Batch {
+    /// n-step transitions.
+    Transitions(TransitionBatch),
+    /// Sub-sequences of episodes.
+    Sequences(SequenceBatch),
+}
+
+impl Batch {
+    /// What kind of batch it is, in words (errors).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Batch::Transitions(_) => "n-step transitions",
+            Batch::Sequences(_) => "sub-sequences",
+        }
+    }
+}
+
+/// The kind of batch an agent trains on, with its kind's parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SampleKind {
+    /// n-step transitions: the replay sums `n_step` rewards discounted by `gamma`.
+    Transitions {
+        /// n of the n-step return.
+        n_step: u32,
+        /// Discount γ of the return and of the bootstrap weight.
+        gamma: f32,
+    },
+    /// Sub-sequences of `len` steps of one episode each.
+    Sequences {
+        /// Steps per sub-sequence.
+        len: usize,
+    },
+}
+
+/// What an agent samples: the learner asks the replay for exactly this.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sampling {
+    /// Items (transitions or sub-sequences) per batch.
+    pub batch: usize,
+    /// Transitions or sub-sequences.
+    pub kind: SampleKind,
+    /// The modalities the agent reads (a batch must carry them).
+    pub modalities: Vec<Modality>,
+}
+
+/// Why a batch could not be had.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// Opening the run's iceoryx2 services or ports failed.
+    #[error(transparent)]
+    Ipc(#[from] ipc::IpcError),
+    /// A sample request could not be sent or its response not received (or the sampler
+    /// thread not started); says why.
+    #[error("sample request failed: {0}")]
+    Send(String),
+    /// The oldest request in flight got no response within this time.
+    #[error("no batch response within {0:?}")]
+    NoResponse(Duration),
+    /// The learner was told to stop (or the sampler thread ended) while it waited.
+    #[error("stopped while waiting for a batch")]
+    Stopped,
+    /// The batch response was refused.
+    #[error(transparent)]
+    Batch(#[from] BatchError),
+    /// Weights could not be put on the `weights` service; says why.
+    #[error("weights publish failed: {0}")]
+    Publish(String),
+}
+
+/// Where batches come from: the replay server, or a generator in-process (tests,
+/// benchmarks). A source serves one kind of batch, the one it was built for.
+pub trait BatchSource {
+    /// The next batch (blocking up to the source's timeout).
+    fn next_batch(&mut self) -> Result<Batch, ReplayError>;
+    /// Env steps inserted so far, as far as the source knows.
+    fn env_steps(&mut self) -> u64;
+    /// The replay's latest stats, when the source has a replay.
+    fn replay_stats(&mut self) -> Option<ReplayStats> {
+        None
+    }
+}
