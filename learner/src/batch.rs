@@ -252,90 +252,112 @@ fn name_of(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {
     Ok(String::from_utf8_lossy(used).into_owned())
 }
 
-/// Parses a transitions batch response into CPU tensors, checking the header and every
-/// array descriptor against `spec`. Arrays the learner does not read are still checked
-/// for bounds; f32 arrays that are read must be finite.
-pub fn parse_transitions(
-    header: &BatchHeader,
-    bytes: &[u8],
-    spec: &BatchSpec,
-) -> Result<TransitionBatch, BatchError> {
-    if header.schema_version != SCHEMA_VERSION {
-        return Err(BatchError::Schema {
-            got: header.schema_version,
-        });
-    }
-    match header.status {
-        batch_status::OK => {}
-        batch_status::TIMEOUT => return Err(BatchError::Timeout),
-        batch_status::REJECTED => return Err(BatchError::Rejected(header.detail)),
-        batch_status::SHUTDOWN => return Err(BatchError::Shutdown),
-        other => return Err(BatchError::UnknownStatus(other)),
-    }
-    if header.layout_hash != spec.layout_hash {
-        return Err(BatchError::LayoutHash {
-            expected: spec.layout_hash,
-            got: header.layout_hash,
-        });
-    }
-    if header.array_count as usize > MAX_ARRAYS {
-        return Err(BatchError::ArrayCount {
-            count: header.array_count,
-        });
-    }
-    if header.total_bytes > bytes.len() as u64 {
-        return Err(BatchError::TotalBytes {
-            claimed: header.total_bytes,
-            actual: bytes.len(),
-        });
-    }
-    let mut arrays: HashMap<String, (ArrayDesc, Vec<i64>)> = HashMap::new();
-    for (index, desc) in header.arrays[..header.array_count as usize]
-        .iter()
-        .enumerate()
-    {
-        let name = name_of(desc, index)?;
-        let element = dtype::size(desc.dtype).ok_or_else(|| BatchError::UnknownDtype {
-            name: name.clone(),
-            dtype: desc.dtype,
-        })?;
-        let ndim = desc.ndim as usize;
-        if ndim > MAX_DIMS || desc.shape[ndim.min(MAX_DIMS)..].iter().any(|&d| d != 0) {
-            return Err(BatchError::BadDims {
-                name,
-                ndim: desc.ndim,
+/// The arrays of a batch response whose header and every descriptor were checked (schema,
+/// status, layout hash, count, names, dtypes, dims, alignment, bounds, duplicates): the
+/// one reader of the batch wire format, for transitions and sequences alike.
+#[derive(Debug)]
+pub(crate) struct CheckedArrays<'a> {
+    arrays: HashMap<String, (ArrayDesc, Vec<i64>)>,
+    bytes: &'a [u8],
+}
+
+impl<'a> CheckedArrays<'a> {
+    /// Checks `header` (of a run with `layout_hash`) and its descriptors against `bytes`.
+    pub(crate) fn check(
+        header: &BatchHeader,
+        bytes: &'a [u8],
+        layout_hash: u64,
+    ) -> Result<Self, BatchError> {
+        if header.schema_version != SCHEMA_VERSION {
+            return Err(BatchError::Schema {
+                got: header.schema_version,
             });
         }
-        let shape: Vec<i64> = desc.shape[..ndim].iter().map(|&d| i64::from(d)).collect();
-        if desc.offset % element as u64 != 0 {
-            return Err(BatchError::Misaligned {
-                name,
-                offset: desc.offset,
-                align: element,
+        match header.status {
+            batch_status::OK => {}
+            batch_status::TIMEOUT => return Err(BatchError::Timeout),
+            batch_status::REJECTED => return Err(BatchError::Rejected(header.detail)),
+            batch_status::SHUTDOWN => return Err(BatchError::Shutdown),
+            other => return Err(BatchError::UnknownStatus(other)),
+        }
+        if header.layout_hash != layout_hash {
+            return Err(BatchError::LayoutHash {
+                expected: layout_hash,
+                got: header.layout_hash,
             });
         }
-        let len = shape
+        if header.array_count as usize > MAX_ARRAYS {
+            return Err(BatchError::ArrayCount {
+                count: header.array_count,
+            });
+        }
+        if header.total_bytes > bytes.len() as u64 {
+            return Err(BatchError::TotalBytes {
+                claimed: header.total_bytes,
+                actual: bytes.len(),
+            });
+        }
+        let mut arrays: HashMap<String, (ArrayDesc, Vec<i64>)> = HashMap::new();
+        for (index, desc) in header.arrays[..header.array_count as usize]
             .iter()
-            .try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
-        let end = len.and_then(|len| desc.offset.checked_add(len));
-        match end {
-            Some(end) if end <= header.total_bytes => {}
-            _ => {
-                return Err(BatchError::OutOfBounds {
+            .enumerate()
+        {
+            let name = name_of(desc, index)?;
+            let element = dtype::size(desc.dtype).ok_or_else(|| BatchError::UnknownDtype {
+                name: name.clone(),
+                dtype: desc.dtype,
+            })?;
+            let ndim = desc.ndim as usize;
+            if ndim > MAX_DIMS || desc.shape[ndim.min(MAX_DIMS)..].iter().any(|&d| d != 0) {
+                return Err(BatchError::BadDims {
                     name,
-                    start: desc.offset,
-                    end: end.unwrap_or(u64::MAX),
-                    total: header.total_bytes,
+                    ndim: desc.ndim,
                 });
             }
+            let shape: Vec<i64> = desc.shape[..ndim].iter().map(|&d| i64::from(d)).collect();
+            if desc.offset % element as u64 != 0 {
+                return Err(BatchError::Misaligned {
+                    name,
+                    offset: desc.offset,
+                    align: element,
+                });
+            }
+            let len = shape
+                .iter()
+                .try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
+            let end = len.and_then(|len| desc.offset.checked_add(len));
+            match end {
+                Some(end) if end <= header.total_bytes => {}
+                _ => {
+                    return Err(BatchError::OutOfBounds {
+                        name,
+                        start: desc.offset,
+                        end: end.unwrap_or(u64::MAX),
+                        total: header.total_bytes,
+                    });
+                }
+            }
+            if arrays.insert(name.clone(), (*desc, shape)).is_some() {
+                return Err(BatchError::Duplicate { name });
+            }
         }
-        if arrays.insert(name.clone(), (*desc, shape)).is_some() {
-            return Err(BatchError::Duplicate { name });
-        }
+        Ok(CheckedArrays { arrays, bytes })
     }
-    let b = spec.batch as i64;
-    let take = |name: &'static str, kind: u32, expected: Vec<i64>| -> Result<Tensor, BatchError> {
-        let (desc, shape) = arrays.get(name).ok_or(BatchError::Missing(name))?;
+
+    /// Whether the response holds an array `name`.
+    pub(crate) fn has(&self, name: &str) -> bool {
+        self.arrays.contains_key(name)
+    }
+
+    /// Copies array `name` into a CPU tensor after checking its dtype is `kind` and its
+    /// shape `expected`; an f32 array must be finite.
+    pub(crate) fn take(
+        &self,
+        name: &'static str,
+        kind: u32,
+        expected: Vec<i64>,
+    ) -> Result<Tensor, BatchError> {
+        let (desc, shape) = self.arrays.get(name).ok_or(BatchError::Missing(name))?;
         if desc.dtype != kind {
             return Err(BatchError::WrongDtype {
                 name: name.into(),
@@ -359,12 +381,25 @@ pub fn parse_transitions(
             _ => (Kind::Int64, false),
         };
         // Copies (from_data_size owns its storage), so the response can be released.
-        let tensor = Tensor::from_data_size(&bytes[start..start + len], &expected, tch_kind);
+        let tensor = Tensor::from_data_size(&self.bytes[start..start + len], &expected, tch_kind);
         if check_finite && tensor.isfinite().all().int64_value(&[]) == 0 {
             return Err(BatchError::NonFinite { name: name.into() });
         }
         Ok(tensor)
-    };
+    }
+}
+
+/// Parses a transitions batch response into CPU tensors, checking the header and every
+/// array descriptor against `spec`. Arrays the learner does not read are still checked
+/// for bounds; f32 arrays that are read must be finite.
+pub fn parse_transitions(
+    header: &BatchHeader,
+    bytes: &[u8],
+    spec: &BatchSpec,
+) -> Result<TransitionBatch, BatchError> {
+    let arrays = CheckedArrays::check(header, bytes, spec.layout_hash)?;
+    let b = spec.batch as i64;
+    let take = |name, kind, expected| arrays.take(name, kind, expected);
     let uses = |modality| spec.modalities.contains(&modality);
     let obs_pair = |modality, first: &'static str, next: &'static str, kind, dims: Vec<i64>| {
         if !uses(modality) {
@@ -406,15 +441,15 @@ pub fn parse_transitions(
     let action = take(names::ACTION, dtype::F32, vec![b, spec.dims.action])?;
     let reward = take(names::REWARD, dtype::F32, vec![b])?;
     let discount = take(names::DISCOUNT, dtype::F32, vec![b])?;
-    let key = match arrays.get(names::KEY) {
-        Some(_) => {
+    let key = match arrays.has(names::KEY) {
+        true => {
             let keys = take(names::KEY, dtype::U64, vec![b])?;
             Some(
                 Vec::<i64>::try_from(&keys)
                     .map_or_else(|_| vec![], |v| v.into_iter().map(|k| k as u64).collect()),
             )
         }
-        None => None,
+        false => None,
     };
     Ok(TransitionBatch {
         obs: ObsTensors {

@@ -11,16 +11,11 @@
 //! hand–target distance. The privileged state (target position and velocity) is only in
 //! the images, and its velocity only in two or more of them.
 
-use std::collections::HashMap;
-
 use mmrl_shared::nets::{Modality, ObsDims};
-use mmrl_shared::wire::{
-    ARRAY_NAME_LEN, ArrayDesc, BatchHeader, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION,
-    array_names as names, batch_status, dtype,
-};
+use mmrl_shared::wire::{BatchHeader, array_names as names, dtype};
 use tch::{Device, Kind, Tensor};
 
-use crate::batch::{BatchError, EncodedArray, encode_arrays};
+use crate::batch::{BatchError, CheckedArrays, EncodedArray, encode_arrays};
 
 /// B sub-sequences of length L.
 #[derive(Debug)]
@@ -114,22 +109,6 @@ pub struct SequenceSpec {
     pub layout_hash: u64,
 }
 
-fn name_of(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {
-    let end = desc
-        .name
-        .iter()
-        .position(|&b| b == 0)
-        .unwrap_or(ARRAY_NAME_LEN);
-    let (used, padding) = desc.name.split_at(end);
-    if used.is_empty()
-        || !used.iter().all(|b| b.is_ascii_graphic())
-        || padding.iter().any(|&b| b != 0)
-    {
-        return Err(BatchError::BadName { index });
-    }
-    Ok(String::from_utf8_lossy(used).into_owned())
-}
-
 /// Parses a sequences batch response into CPU tensors, checking the header and every
 /// array descriptor against `spec` (the same checks as [`crate::batch::parse_transitions`]).
 pub fn parse_sequences(
@@ -137,109 +116,8 @@ pub fn parse_sequences(
     bytes: &[u8],
     spec: &SequenceSpec,
 ) -> Result<SequenceBatch, BatchError> {
-    if header.schema_version != SCHEMA_VERSION {
-        return Err(BatchError::Schema {
-            got: header.schema_version,
-        });
-    }
-    match header.status {
-        batch_status::OK => {}
-        batch_status::TIMEOUT => return Err(BatchError::Timeout),
-        batch_status::REJECTED => return Err(BatchError::Rejected(header.detail)),
-        batch_status::SHUTDOWN => return Err(BatchError::Shutdown),
-        other => return Err(BatchError::UnknownStatus(other)),
-    }
-    if header.layout_hash != spec.layout_hash {
-        return Err(BatchError::LayoutHash {
-            expected: spec.layout_hash,
-            got: header.layout_hash,
-        });
-    }
-    if header.array_count as usize > MAX_ARRAYS {
-        return Err(BatchError::ArrayCount {
-            count: header.array_count,
-        });
-    }
-    if header.total_bytes > bytes.len() as u64 {
-        return Err(BatchError::TotalBytes {
-            claimed: header.total_bytes,
-            actual: bytes.len(),
-        });
-    }
-    let mut arrays: HashMap<String, (ArrayDesc, Vec<i64>)> = HashMap::new();
-    for (index, desc) in header.arrays[..header.array_count as usize]
-        .iter()
-        .enumerate()
-    {
-        let name = name_of(desc, index)?;
-        let element = dtype::size(desc.dtype).ok_or_else(|| BatchError::UnknownDtype {
-            name: name.clone(),
-            dtype: desc.dtype,
-        })?;
-        let ndim = desc.ndim as usize;
-        if ndim > MAX_DIMS || desc.shape[ndim.min(MAX_DIMS)..].iter().any(|&d| d != 0) {
-            return Err(BatchError::BadDims {
-                name,
-                ndim: desc.ndim,
-            });
-        }
-        let shape: Vec<i64> = desc.shape[..ndim].iter().map(|&d| i64::from(d)).collect();
-        if desc.offset % element as u64 != 0 {
-            return Err(BatchError::Misaligned {
-                name,
-                offset: desc.offset,
-                align: element,
-            });
-        }
-        let len = shape
-            .iter()
-            .try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
-        let end = len.and_then(|len| desc.offset.checked_add(len));
-        match end {
-            Some(end) if end <= header.total_bytes => {}
-            _ => {
-                let end = end.unwrap_or(u64::MAX);
-                return Err(BatchError::OutOfBounds {
-                    name,
-                    start: desc.offset,
-                    end,
-                    total: header.total_bytes,
-                });
-            }
-        }
-        if arrays.insert(name.clone(), (*desc, shape)).is_some() {
-            return Err(BatchError::Duplicate { name });
-        }
-    }
-    let take = |name: &'static str, kind: u32, expected: Vec<i64>| -> Result<Tensor, BatchError> {
-        let (desc, shape) = arrays.get(name).ok_or(BatchError::Missing(name))?;
-        if desc.dtype != kind {
-            return Err(BatchError::WrongDtype {
-                name: name.into(),
-                expected: kind,
-                got: desc.dtype,
-            });
-        }
-        if *shape != expected {
-            return Err(BatchError::WrongShape {
-                name: name.into(),
-                expected,
-                got: shape.clone(),
-            });
-        }
-        let start = desc.offset as usize;
-        let len = shape.iter().product::<i64>() as usize * dtype::size(kind).unwrap_or(1);
-        let tch_kind = if kind == dtype::U8 {
-            Kind::Uint8
-        } else {
-            Kind::Float
-        };
-        let tensor = Tensor::from_data_size(&bytes[start..start + len], &expected, tch_kind);
-        if kind == dtype::F32 && tensor.isfinite().all().int64_value(&[]) == 0 {
-            return Err(BatchError::NonFinite { name: name.into() });
-        }
-        Ok(tensor)
-    };
+    let arrays = CheckedArrays::check(header, bytes, spec.layout_hash)?;
+    let take = |name, kind, expected| arrays.take(name, kind, expected);
     let (b, l) = (spec.batch as i64, spec.len as i64);
     let uses = |m| spec.modalities.contains(&m);
     let frames = match (uses(Modality::Image), spec.dims.image) {
