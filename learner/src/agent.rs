@@ -68,20 +68,32 @@ pub trait Agent {
     /// One gradient update on a batch of the kind [`Agent::sampling`] says (already on
     /// the agent's device or CPU).
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError>;
+    /// The policy's VarStore: what the actors load.
+    fn policy_vs(&self) -> &VarStore;
+    /// The agent's counters.
+    fn progress(&self) -> &Progress;
+    /// The agent's counters, writable.
+    fn progress_mut(&mut self) -> &mut Progress;
     /// The weights the actors load, flat f32 in VarStore name order.
-    fn actor_weights(&self) -> Result<Vec<f32>, AgentError>;
+    fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
+        Ok(mmrl_shared::nets::flat_weights(self.policy_vs())?)
+    }
     /// Layout hash of those weights (`nets::weights_layout_hash` of the policy).
-    fn actor_layout_hash(&self) -> u64;
+    fn actor_layout_hash(&self) -> u64 {
+        mmrl_shared::nets::weights_layout_hash(self.policy_vs())
+    }
     /// Tells the agent how many env steps the replay has seen (for σ schedules).
-    fn set_env_steps(&mut self, env_steps: u64);
+    fn set_env_steps(&mut self, env_steps: u64) {
+        self.progress_mut().env_steps = env_steps;
+    }
     /// Updates done so far.
-    fn updates(&self) -> u64;
+    fn updates(&self) -> u64 {
+        self.progress().updates
+    }
     /// Deterministic actions for observations (evaluation), in `[-1, 1]`.
     fn act(&self, obs: &mmrl_shared::nets::ObsTensors) -> Result<Tensor, AgentError>;
     /// What a checkpoint of the agent holds: its named parts and its counters.
     fn checkpoint(&self) -> Checkpoint<'_>;
-    /// Sets the counters a checkpoint restored.
-    fn set_progress(&mut self, progress: Progress);
     /// Every tensor a checkpoint holds (networks, targets, optimiser moments), by name,
     /// sharing storage with the agent's own.
     fn tensors(&self) -> Vec<(String, Tensor)> {
@@ -93,8 +105,7 @@ pub trait Agent {
     }
     /// Restores a checkpoint folder written by `save` of the same config.
     fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
-        let progress = self.checkpoint().load(dir)?;
-        self.set_progress(progress);
+        *self.progress_mut() = self.checkpoint().load(dir)?;
         Ok(())
     }
 }

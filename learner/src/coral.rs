@@ -293,11 +293,6 @@ impl CoralAgent {
         })
     }
 
-    /// The policy VarStore (what the actors load).
-    pub fn policy_vs(&self) -> &VarStore {
-        &self.policy_vs
-    }
-
     /// The representation's heads (decoders, InfoNCE projections, reward).
     pub fn model_vs(&self) -> &VarStore {
         &self.model_vs
@@ -707,20 +702,16 @@ impl Agent for CoralAgent {
         }
     }
 
-    fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
-        Ok(nets::flat_weights(&self.policy_vs)?)
+    fn policy_vs(&self) -> &VarStore {
+        &self.policy_vs
     }
 
-    fn actor_layout_hash(&self) -> u64 {
-        nets::weights_layout_hash(&self.policy_vs)
+    fn progress(&self) -> &Progress {
+        &self.progress
     }
 
-    fn set_env_steps(&mut self, env_steps: u64) {
-        self.progress.env_steps = env_steps;
-    }
-
-    fn updates(&self) -> u64 {
-        self.progress.updates
+    fn progress_mut(&mut self) -> &mut Progress {
+        &mut self.progress
     }
 
     /// Deterministic actions for observations taken as the first step of an episode
@@ -770,10 +761,6 @@ impl Agent for CoralAgent {
             actor_layout_hash: self.actor_layout_hash(),
             parts,
         }
-    }
-
-    fn set_progress(&mut self, progress: Progress) {
-        self.progress = progress;
     }
 }
 

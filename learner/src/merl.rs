@@ -169,11 +169,6 @@ impl MerlAgent {
         })
     }
 
-    /// The policy VarStore (what the actors load).
-    pub fn policy_vs(&self) -> &VarStore {
-        &self.policy_vs
-    }
-
     /// The critic VarStore (critic fusion and twin Q).
     pub fn critic_vs(&self) -> &VarStore {
         &self.critic_vs
@@ -348,20 +343,16 @@ impl Agent for MerlAgent {
         }
     }
 
-    fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
-        Ok(nets::flat_weights(&self.policy_vs)?)
+    fn policy_vs(&self) -> &VarStore {
+        &self.policy_vs
     }
 
-    fn actor_layout_hash(&self) -> u64 {
-        nets::weights_layout_hash(&self.policy_vs)
+    fn progress(&self) -> &Progress {
+        &self.progress
     }
 
-    fn set_env_steps(&mut self, env_steps: u64) {
-        self.progress.env_steps = env_steps;
-    }
-
-    fn updates(&self) -> u64 {
-        self.progress.updates
+    fn progress_mut(&mut self) -> &mut Progress {
+        &mut self.progress
     }
 
     fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
@@ -395,10 +386,6 @@ impl Agent for MerlAgent {
                 },
             ],
         }
-    }
-
-    fn set_progress(&mut self, progress: Progress) {
-        self.progress = progress;
     }
 }
 

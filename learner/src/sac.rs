@@ -133,11 +133,6 @@ impl SacAgent {
     pub fn critic_vs(&self) -> &VarStore {
         self.sac.critic_vs()
     }
-
-    /// The policy VarStore.
-    pub fn policy_vs(&self) -> &VarStore {
-        &self.policy_vs
-    }
 }
 
 /// A reparameterised sample `(a, log π(a|s))` of `policy` on a latent: the actor's first
@@ -206,20 +201,16 @@ impl Agent for SacAgent {
         }
     }
 
-    fn actor_weights(&self) -> Result<Vec<f32>, AgentError> {
-        Ok(nets::flat_weights(&self.policy_vs)?)
+    fn policy_vs(&self) -> &VarStore {
+        &self.policy_vs
     }
 
-    fn actor_layout_hash(&self) -> u64 {
-        nets::weights_layout_hash(&self.policy_vs)
+    fn progress(&self) -> &Progress {
+        &self.progress
     }
 
-    fn set_env_steps(&mut self, env_steps: u64) {
-        self.progress.env_steps = env_steps;
-    }
-
-    fn updates(&self) -> u64 {
-        self.progress.updates
+    fn progress_mut(&mut self) -> &mut Progress {
+        &mut self.progress
     }
 
     fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
@@ -240,10 +231,6 @@ impl Agent for SacAgent {
             actor_layout_hash: self.actor_layout_hash(),
             parts,
         }
-    }
-
-    fn set_progress(&mut self, progress: Progress) {
-        self.progress = progress;
     }
 }
 

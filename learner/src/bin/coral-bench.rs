@@ -23,6 +23,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Parser;
+use mmrl_learner::agent::Agent;
 use mmrl_learner::config::{AgentConfig, CoralConfig, CoralObjective, LearnerConfig, ModalityLoss};
 use mmrl_learner::coral::CoralAgent;
 use mmrl_learner::sequences::{SequenceBatch, random_sequences};
