@@ -24,16 +24,21 @@ fn linear(path: nn::Path<'_>, input: i64, output: i64) -> nn::Linear {
     nn::linear(path, input, output, config)
 }
 
-/// Four 3×3 convolutions (stride 2 then 1), ReLU after each; input `pixels / 255 − 0.5`.
+/// The one conv encoder family: convolutions on `pixels / 255 − 0.5`, an activation after
+/// each, flattened. [`ImageEncoder::new`] is DrQ-v2's (MERL and its baselines: 3×3
+/// convolutions, stride 2 then 1, ReLU, orthogonal start); [`ImageEncoder::dreamer`] is
+/// the encoder of Ha & Schmidhuber (2018) used by PlaNet and Dreamer (CoRAL: four 4×4
+/// convolutions with stride 2 and d, 2d, 4d, 8d channels, ELU; 64×64 → 8d × 2 × 2).
 #[derive(Debug)]
 pub struct ImageEncoder {
     convs: Vec<nn::Conv2D>,
+    activation: Activation,
     /// Length of the flattened output.
     pub output_dim: i64,
 }
 
 impl ImageEncoder {
-    /// Builds the encoder for `[channels, height, width]` inputs.
+    /// DrQ-v2's encoder for `[channels, height, width]` inputs.
     pub fn new(
         path: &nn::Path<'_>,
         config: &ImageEncoderConfig,
@@ -80,15 +85,55 @@ impl ImageEncoder {
         }
         Ok(ImageEncoder {
             convs,
+            activation: Activation::Relu,
             output_dim: c * h * w,
         })
     }
 
-    /// `[B, C, H, W]` u8 (or float 0..255) frames → `[B, output_dim]`.
+    /// Dreamer's encoder (see the type's doc) for `channels × size × size` inputs, depth
+    /// `depth`, PyTorch's default start.
+    pub fn dreamer(
+        path: &nn::Path<'_>,
+        channels: i64,
+        size: i64,
+        depth: i64,
+    ) -> Result<Self, NetError> {
+        let mut side = size;
+        let mut input = channels;
+        let mut convs = Vec::with_capacity(4);
+        for (index, multiplier) in [1i64, 2, 4, 8].into_iter().enumerate() {
+            let config = nn::ConvConfig {
+                stride: 2,
+                ..Default::default()
+            };
+            convs.push(nn::conv2d(
+                path / format!("conv{index}"),
+                input,
+                depth * multiplier,
+                4,
+                config,
+            ));
+            input = depth * multiplier;
+            side = (side - 4) / 2 + 1;
+            if side <= 0 {
+                return Err(NetError::ImageTooSmall {
+                    height: size,
+                    width: size,
+                });
+            }
+        }
+        Ok(ImageEncoder {
+            convs,
+            activation: Activation::Elu,
+            output_dim: input * side * side,
+        })
+    }
+
+    /// `[N, C, H, W]` u8 (or float 0..255) frames → `[N, output_dim]`.
     pub fn forward(&self, images: &Tensor) -> Tensor {
         let mut x = images.to_kind(Kind::Float) / 255.0 - 0.5;
         for conv in &self.convs {
-            x = conv.forward(&x).relu();
+            x = self.activation.apply(&conv.forward(&x));
         }
         x.flatten(1, -1)
     }

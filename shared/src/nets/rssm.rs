@@ -18,7 +18,7 @@ use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
 use super::config::Modality;
-use super::modules::Mlp;
+use super::modules::{ImageEncoder, Mlp};
 use super::{NetError, ObsDims, ObsTensors};
 
 /// The activation of a dense network.
@@ -228,64 +228,6 @@ impl CoralNetworkConfig {
     }
 }
 
-/// The conv encoder of Ha & Schmidhuber (2018) used by PlaNet and Dreamer: four 4×4
-/// convolutions with stride 2 and d, 2d, 4d, 8d channels, ELU after each, on
-/// `pixels / 255 − 0.5`; 64×64 → 8d × 2 × 2.
-#[derive(Debug)]
-pub struct ConvEncoder {
-    convs: Vec<nn::Conv2D>,
-    /// Length of the flattened output (32 d for 64×64 inputs).
-    pub output_dim: i64,
-}
-
-impl ConvEncoder {
-    /// Builds it for `channels × size × size` inputs.
-    pub fn new(
-        path: &nn::Path<'_>,
-        channels: i64,
-        size: i64,
-        depth: i64,
-    ) -> Result<Self, NetError> {
-        let mut side = size;
-        let mut input = channels;
-        let mut convs = Vec::with_capacity(4);
-        for (index, multiplier) in [1i64, 2, 4, 8].into_iter().enumerate() {
-            let config = nn::ConvConfig {
-                stride: 2,
-                ..Default::default()
-            };
-            convs.push(nn::conv2d(
-                path / format!("conv{index}"),
-                input,
-                depth * multiplier,
-                4,
-                config,
-            ));
-            input = depth * multiplier;
-            side = (side - 4) / 2 + 1;
-            if side <= 0 {
-                return Err(NetError::ImageTooSmall {
-                    height: size,
-                    width: size,
-                });
-            }
-        }
-        Ok(ConvEncoder {
-            convs,
-            output_dim: input * side * side,
-        })
-    }
-
-    /// `[N, C, H, W]` u8 frames → `[N, output_dim]`.
-    pub fn forward(&self, images: &Tensor) -> Tensor {
-        let mut x = images.to_kind(Kind::Float) / 255.0 - 0.5;
-        for conv in &self.convs {
-            x = conv.forward(&x).elu();
-        }
-        x.flatten(1, -1)
-    }
-}
-
 /// The matching up-convolutional decoder: Linear to 32 d, then 5×5, 5×5, 6×6, 6×6
 /// transposed convolutions with stride 2 (4d, 2d, d, C channels, ELU between) to the mean
 /// of a `C × 64 × 64` image in `pixels / 255 − 0.5` units.
@@ -344,7 +286,7 @@ impl ConvDecoder {
 pub struct CoralEncoders {
     modalities: Vec<Modality>,
     /// The image encoder, when the RSSM sees images.
-    pub image: Option<ConvEncoder>,
+    pub image: Option<ImageEncoder>,
     /// The proprio encoder, when the RSSM sees proprio.
     pub proprio: Option<Mlp>,
 }
@@ -368,7 +310,7 @@ impl CoralEncoders {
                     let (channels, _, _) = dims
                         .image
                         .ok_or(NetError::MissingModality(Modality::Image))?;
-                    encoders.image = Some(ConvEncoder::new(
+                    encoders.image = Some(ImageEncoder::dreamer(
                         &(path / "image_encoder"),
                         channels,
                         e.image_size,
