@@ -119,6 +119,33 @@ pub struct ObsTensors {
 }
 
 impl ObsTensors {
+    /// The tensor of `modality`, when present.
+    pub fn get(&self, modality: Modality) -> Option<&Tensor> {
+        match modality {
+            Modality::Image => self.image.as_ref(),
+            Modality::Proprio => self.proprio.as_ref(),
+            Modality::State => self.state.as_ref(),
+        }
+    }
+
+    /// The one modality dispatch of the encoders: each of `modalities` of these
+    /// observations through `encode`, in order; a modality missing from the observations,
+    /// or without an encoder (`encode` answers None), is refused.
+    pub fn encode_each(
+        &self,
+        modalities: &[Modality],
+        encode: impl Fn(Modality, &Tensor) -> Option<Tensor>,
+    ) -> Result<Vec<Tensor>, NetError> {
+        modalities
+            .iter()
+            .map(|&modality| {
+                self.get(modality)
+                    .and_then(|input| encode(modality, input))
+                    .ok_or(NetError::MissingModality(modality))
+            })
+            .collect()
+    }
+
     /// The same observations with the image replaced (e.g. by its augmented version).
     pub fn with_image(&self, image: Option<Tensor>) -> ObsTensors {
         ObsTensors {

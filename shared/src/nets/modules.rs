@@ -262,29 +262,11 @@ impl Encoders {
 
     /// Encodes each configured modality of `obs` (images already augmented, if at all).
     pub fn forward(&self, obs: &ObsTensors) -> Result<Vec<Tensor>, NetError> {
-        self.modalities
-            .iter()
-            .map(|&modality| {
-                let missing = NetError::MissingModality(modality);
-                Ok(match modality {
-                    Modality::Image => self.image.as_ref().ok_or(missing)?.forward(
-                        obs.image
-                            .as_ref()
-                            .ok_or(NetError::MissingModality(modality))?,
-                    ),
-                    Modality::Proprio => self.proprio.as_ref().ok_or(missing)?.forward(
-                        obs.proprio
-                            .as_ref()
-                            .ok_or(NetError::MissingModality(modality))?,
-                    ),
-                    Modality::State => self.state.as_ref().ok_or(missing)?.forward(
-                        obs.state
-                            .as_ref()
-                            .ok_or(NetError::MissingModality(modality))?,
-                    ),
-                })
-            })
-            .collect()
+        obs.encode_each(&self.modalities, |modality, input| match modality {
+            Modality::Image => self.image.as_ref().map(|e| e.forward(input)),
+            Modality::Proprio => self.proprio.as_ref().map(|e| e.forward(input)),
+            Modality::State => self.state.as_ref().map(|e| e.forward(input)),
+        })
     }
 }
 

@@ -358,25 +358,11 @@ impl CoralEncoders {
     /// Per-modality embeddings of `[N, ..]` observations (images already cropped to the
     /// encoder's size), in modality order.
     pub fn forward(&self, obs: &ObsTensors) -> Result<Vec<Tensor>, NetError> {
-        self.modalities
-            .iter()
-            .map(|&modality| {
-                let missing = NetError::MissingModality(modality);
-                Ok(match modality {
-                    Modality::Image => self.image.as_ref().ok_or(missing)?.forward(
-                        obs.image
-                            .as_ref()
-                            .ok_or(NetError::MissingModality(modality))?,
-                    ),
-                    Modality::Proprio => self.proprio.as_ref().ok_or(missing)?.forward(
-                        obs.proprio
-                            .as_ref()
-                            .ok_or(NetError::MissingModality(modality))?,
-                    ),
-                    Modality::State => return Err(missing),
-                })
-            })
-            .collect()
+        obs.encode_each(&self.modalities, |modality, input| match modality {
+            Modality::Image => self.image.as_ref().map(|e| e.forward(input)),
+            Modality::Proprio => self.proprio.as_ref().map(|e| e.forward(input)),
+            Modality::State => None,
+        })
     }
 }
 
