@@ -16,7 +16,7 @@ use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
 use crate::optim::Adam;
-use crate::source::{Batch, Sampling};
+use crate::source::{Batch, Sampling, WrongBatch};
 
 /// Named scalars of one update, in a fixed order per agent.
 pub type Metrics = Vec<(&'static str, f64)>;
@@ -42,23 +42,8 @@ pub enum AgentError {
     #[error("batch is missing {0}, which this agent reads")]
     BatchMissing(&'static str),
     /// The batch is of another kind than the agent trains on.
-    #[error("this agent trains on {expected}, the batch holds {got}")]
-    WrongBatch {
-        /// The kind the agent trains on.
-        expected: &'static str,
-        /// The kind it was given.
-        got: &'static str,
-    },
-}
-
-impl AgentError {
-    /// An agent that trains on `expected` was given `got`.
-    pub fn wrong_batch(expected: &'static str, got: &Batch) -> Self {
-        AgentError::WrongBatch {
-            expected,
-            got: got.kind(),
-        }
-    }
+    #[error(transparent)]
+    WrongBatch(#[from] WrongBatch),
 }
 
 /// A learner agent.

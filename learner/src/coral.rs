@@ -696,10 +696,7 @@ impl Agent for CoralAgent {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
-        match batch {
-            Batch::Sequences(batch) => self.update_sequences(batch),
-            other => Err(AgentError::wrong_batch("sub-sequences", other)),
-        }
+        self.update_sequences(batch.sequences()?)
     }
 
     fn policy_vs(&self) -> &VarStore {
@@ -1057,7 +1054,7 @@ mod tests {
         assert!(
             matches!(
                 c.update(&Batch::Transitions(transitions)),
-                Err(AgentError::WrongBatch { .. })
+                Err(AgentError::WrongBatch(_))
             ),
             "transitions are refused"
         );

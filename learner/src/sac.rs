@@ -195,10 +195,7 @@ impl Agent for SacAgent {
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {
-        match batch {
-            Batch::Transitions(batch) => self.update_transitions(batch),
-            other => Err(AgentError::wrong_batch("n-step transitions", other)),
-        }
+        self.update_transitions(batch.transitions()?)
     }
 
     fn policy_vs(&self) -> &VarStore {

@@ -25,11 +25,46 @@ impl Batch {
     /// What kind of batch it is, in words (errors).
     pub fn kind(&self) -> &'static str {
         match self {
-            Batch::Transitions(_) => "n-step transitions",
-            Batch::Sequences(_) => "sub-sequences",
+            Batch::Transitions(_) => TRANSITIONS,
+            Batch::Sequences(_) => SEQUENCES,
+        }
+    }
+
+    /// The transitions, for an agent that trains on them.
+    pub fn transitions(&self) -> Result<&TransitionBatch, WrongBatch> {
+        match self {
+            Batch::Transitions(batch) => Ok(batch),
+            other => Err(WrongBatch {
+                expected: TRANSITIONS,
+                got: other.kind(),
+            }),
+        }
+    }
+
+    /// The sub-sequences, for an agent that trains on them.
+    pub fn sequences(&self) -> Result<&SequenceBatch, WrongBatch> {
+        match self {
+            Batch::Sequences(batch) => Ok(batch),
+            other => Err(WrongBatch {
+                expected: SEQUENCES,
+                got: other.kind(),
+            }),
         }
     }
 }
+
+/// A batch of another kind than the agent trains on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("this agent trains on {expected}, the batch holds {got}")]
+pub struct WrongBatch {
+    /// The kind the agent trains on.
+    pub expected: &'static str,
+    /// The kind it was given.
+    pub got: &'static str,
+}
+
+const TRANSITIONS: &str = "n-step transitions";
+const SEQUENCES: &str = "sub-sequences";
 
 /// The kind of batch an agent trains on, with its kind's parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
