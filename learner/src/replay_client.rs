@@ -10,9 +10,10 @@ use std::time::{Duration, Instant};
 
 use mmrl_shared::ipc::wake::Wake;
 use mmrl_shared::ipc::{self, RunIpc, RunLimits};
-use mmrl_shared::nets::ObsDims;
+use mmrl_shared::nets::{Modality, ObsDims};
 use mmrl_shared::wire::{
-    BatchHeader, EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, WeightsHeader, sample_kind,
+    BatchHeader, EnvSpec, ReplayStats, SCHEMA_VERSION, SampleRequest, WeightsHeader, modality_bits,
+    sample_kind,
 };
 
 use crate::batch::{BatchError, BatchSpec, parse_transitions};
@@ -66,6 +67,19 @@ impl Request {
             }),
         }
     }
+}
+
+/// The request's [`modality_bits`] mask for the modalities a learner reads (none listed:
+/// every one), so the replay copies nothing the agent ignores.
+pub fn modality_mask(modalities: &[Modality]) -> u32 {
+    modalities
+        .iter()
+        .map(|modality| match modality {
+            Modality::Image => modality_bits::IMAGE,
+            Modality::Proprio => modality_bits::PROPRIO,
+            Modality::State => modality_bits::STATE,
+        })
+        .fold(0, |mask, bit| mask | bit)
 }
 
 /// What the sampler thread asks for and how it hands batches over.
@@ -270,6 +284,7 @@ fn sample_loop(
     let timeout_ms = plan.timeout.as_millis().min(u128::from(u32::MAX)) as u32;
     let request_for = |request_id: u64| match &plan.request {
         Request::Sequences(spec) => SampleRequest {
+            modalities: modality_mask(&spec.modalities),
             schema_version: SCHEMA_VERSION,
             kind: sample_kind::SEQUENCES,
             batch: spec.batch as u32,
@@ -277,7 +292,6 @@ fn sample_loop(
             sequence_len: spec.len as u32,
             timeout_ms,
             gamma: 0.0,
-            reserved: 0,
             request_id,
             layout_hash: spec.layout_hash,
         },
@@ -286,6 +300,7 @@ fn sample_loop(
             n_step,
             gamma,
         } => SampleRequest {
+            modalities: modality_mask(&spec.modalities),
             schema_version: SCHEMA_VERSION,
             kind: sample_kind::TRANSITIONS,
             batch: spec.batch as u32,
@@ -293,7 +308,6 @@ fn sample_loop(
             sequence_len: 0,
             timeout_ms,
             gamma: *gamma,
-            reserved: 0,
             request_id,
             layout_hash: spec.layout_hash,
         },

@@ -355,7 +355,7 @@ fn request(spec: &EnvSpec, kind: u32, batch: u32, len: u32) -> SampleRequest {
         sequence_len: len,
         timeout_ms: 1000,
         gamma: 0.99,
-        reserved: 0,
+        modalities: 0,
         request_id: 0,
         layout_hash: spec.layout_hash,
     }

@@ -6,7 +6,7 @@
 
 use mmrl_shared::wire::{
     ARRAY_NAME_LEN, ArrayDesc, BatchHeader, EnvSpec, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION,
-    array_names, batch_status, dtype,
+    array_names, batch_status, dtype, modality_bits,
 };
 
 /// Bytes reserved for the encoded header at the start of a response (≥ its 936 bytes).
@@ -48,10 +48,11 @@ pub struct BatchLayout {
 }
 
 impl BatchLayout {
-    fn build(rows: usize, parts: &[(&'static str, u32, &[u32])]) -> Self {
+    fn build(rows: usize, parts: &[(&'static str, u32, Vec<u32>)]) -> Self {
         let mut offset = HEADER_BYTES;
         let mut arrays = Vec::with_capacity(parts.len());
-        for &(name, kind, inner) in parts {
+        for (name, kind, inner) in parts {
+            let (name, kind, inner) = (*name, *kind, inner.as_slice());
             let mut shape = [0u32; MAX_DIMS];
             shape[0] = rows as u32;
             shape[1..=inner.len()].copy_from_slice(inner);
@@ -74,48 +75,116 @@ impl BatchLayout {
         }
     }
 
-    /// The layout of a transitions batch.
+    /// The layout of a transitions batch with every modality.
     pub fn transitions(spec: &EnvSpec, batch: usize) -> Self {
+        Self::transitions_of(spec, batch, modality_bits::ALL)
+    }
+
+    /// The layout of a transitions batch with the observation arrays of the modalities in
+    /// `modalities` (a [`modality_bits`] mask; 0: every one).
+    pub fn transitions_of(spec: &EnvSpec, batch: usize, modalities: u32) -> Self {
         let (c, h, w) = (spec.image_channels, spec.image_height, spec.image_width);
         let stack = spec.frame_stack * c;
         let (p, x, a) = (spec.proprio_size, spec.state_size, spec.action_size);
-        Self::build(
-            batch,
-            &[
-                (array_names::OBS, dtype::U8, &[stack, h, w]),
-                (array_names::PROPRIO, dtype::F32, &[p]),
-                (array_names::STATE, dtype::F32, &[x]),
-                (array_names::ACTION, dtype::F32, &[a]),
-                (array_names::REWARD, dtype::F32, &[]),
-                (array_names::DISCOUNT, dtype::F32, &[]),
-                (array_names::NEXT_OBS, dtype::U8, &[stack, h, w]),
-                (array_names::NEXT_PROPRIO, dtype::F32, &[p]),
-                (array_names::NEXT_STATE, dtype::F32, &[x]),
-                (array_names::KEY, dtype::U64, &[]),
-                (array_names::PRIORITY_WEIGHT, dtype::F32, &[]),
-            ],
-        )
+        let wants = |bit| modality_bits::wants(modalities, bit);
+        let sent = |parts: &[(&'static str, u32, &[u32], bool)]| -> Vec<_> {
+            parts
+                .iter()
+                .filter(|&&(.., sent)| sent)
+                .map(|&(name, kind, inner, _)| (name, kind, inner.to_vec()))
+                .collect()
+        };
+        let arrays = sent(&[
+            (
+                array_names::OBS,
+                dtype::U8,
+                &[stack, h, w][..],
+                wants(modality_bits::IMAGE),
+            ),
+            (
+                array_names::PROPRIO,
+                dtype::F32,
+                &[p],
+                wants(modality_bits::PROPRIO),
+            ),
+            (
+                array_names::STATE,
+                dtype::F32,
+                &[x],
+                wants(modality_bits::STATE),
+            ),
+            (array_names::ACTION, dtype::F32, &[a], true),
+            (array_names::REWARD, dtype::F32, &[], true),
+            (array_names::DISCOUNT, dtype::F32, &[], true),
+            (
+                array_names::NEXT_OBS,
+                dtype::U8,
+                &[stack, h, w],
+                wants(modality_bits::IMAGE),
+            ),
+            (
+                array_names::NEXT_PROPRIO,
+                dtype::F32,
+                &[p],
+                wants(modality_bits::PROPRIO),
+            ),
+            (
+                array_names::NEXT_STATE,
+                dtype::F32,
+                &[x],
+                wants(modality_bits::STATE),
+            ),
+            (array_names::KEY, dtype::U64, &[], true),
+            (array_names::PRIORITY_WEIGHT, dtype::F32, &[], true),
+        ]);
+        Self::build(batch, &arrays)
     }
 
-    /// The layout of a sequences batch.
+    /// The layout of a sequences batch with every modality.
     pub fn sequences(spec: &EnvSpec, batch: usize, len: usize) -> Self {
+        Self::sequences_of(spec, batch, len, modality_bits::ALL)
+    }
+
+    /// The layout of a sequences batch with the arrays of the modalities in `modalities`.
+    pub fn sequences_of(spec: &EnvSpec, batch: usize, len: usize, modalities: u32) -> Self {
         let (c, h, w) = (spec.image_channels, spec.image_height, spec.image_width);
         let (p, x, a) = (spec.proprio_size, spec.state_size, spec.action_size);
         let l = len as u32;
-        Self::build(
-            batch,
-            &[
-                (array_names::FRAMES, dtype::U8, &[l, c, h, w]),
-                (array_names::PROPRIO, dtype::F32, &[l, p]),
-                (array_names::STATE, dtype::F32, &[l, x]),
-                (array_names::ACTION, dtype::F32, &[l, a]),
-                (array_names::REWARD, dtype::F32, &[l]),
-                (array_names::DISCOUNT, dtype::F32, &[l]),
-                (array_names::FIRST, dtype::U8, &[l]),
-                (array_names::TERMINAL, dtype::U8, &[l]),
-                (array_names::KEY, dtype::U64, &[]),
-            ],
-        )
+        let wants = |bit| modality_bits::wants(modalities, bit);
+        let sent = |parts: &[(&'static str, u32, &[u32], bool)]| -> Vec<_> {
+            parts
+                .iter()
+                .filter(|&&(.., sent)| sent)
+                .map(|&(name, kind, inner, _)| (name, kind, inner.to_vec()))
+                .collect()
+        };
+        let arrays = sent(&[
+            (
+                array_names::FRAMES,
+                dtype::U8,
+                &[l, c, h, w][..],
+                wants(modality_bits::IMAGE),
+            ),
+            (
+                array_names::PROPRIO,
+                dtype::F32,
+                &[l, p],
+                wants(modality_bits::PROPRIO),
+            ),
+            (
+                array_names::STATE,
+                dtype::F32,
+                &[l, x],
+                wants(modality_bits::STATE),
+            ),
+            (array_names::ACTION, dtype::F32, &[l, a], true),
+            (array_names::REWARD, dtype::F32, &[l], true),
+            (array_names::DISCOUNT, dtype::F32, &[l], true),
+            (array_names::FIRST, dtype::U8, &[l], true),
+            (array_names::TERMINAL, dtype::U8, &[l], true),
+            (array_names::KEY, dtype::U64, &[], true),
+        ]);
+        Self::build(batch, &arrays)
     }
 
     /// The array of a name.

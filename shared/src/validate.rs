@@ -13,7 +13,7 @@ use std::collections::HashMap;
 
 use crate::wire::{
     EnvSpec, REJECTION_SLOTS, SCHEMA_VERSION, SampleRequest, StepHeader, StepLayout, WeightsHeader,
-    sample_kind, step_flags,
+    modality_bits, sample_kind, step_flags,
 };
 
 /// Why a message from shared memory was refused. `code()` indexes
@@ -413,6 +413,12 @@ pub fn check_sample_request(
         f64::from(request.batch),
         1.0,
         f64::from(limits.max_batch),
+    )?;
+    field(
+        "modalities",
+        f64::from(request.modalities),
+        0.0,
+        f64::from(modality_bits::ALL),
     )?;
     match request.kind {
         sample_kind::TRANSITIONS => {

@@ -503,12 +503,30 @@ pub struct SampleRequest {
     pub timeout_ms: u32,
     /// Discount of the n-step return (transitions).
     pub gamma: f32,
-    /// Zero.
-    pub reserved: u32,
+    /// The observation modalities to send, a [`modality_bits`] mask; 0 sends every one
+    /// (the arrays of the others are left out of the batch and never copied).
+    pub modalities: u32,
     /// Echoed in the response.
     pub request_id: u64,
     /// [`EnvSpec::layout_hash`] the learner expects.
     pub layout_hash: u64,
+}
+
+/// Bits of [`SampleRequest::modalities`].
+pub mod modality_bits {
+    /// Frames (`obs`, `next_obs`, `frames`).
+    pub const IMAGE: u32 = 1;
+    /// Proprioception (`proprio`, `next_proprio`).
+    pub const PROPRIO: u32 = 2;
+    /// Privileged state (`state`, `next_state`).
+    pub const STATE: u32 = 4;
+    /// Every modality.
+    pub const ALL: u32 = IMAGE | PROPRIO | STATE;
+
+    /// Whether a request's mask (`0` = every modality) asks for `bit`.
+    pub fn wants(mask: u32, bit: u32) -> bool {
+        mask == 0 || mask & bit != 0
+    }
 }
 
 /// Element type of one array of a batch.

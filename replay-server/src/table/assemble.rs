@@ -19,8 +19,11 @@ pub(super) fn zero(out: &mut [Out]) {
     }
 }
 
-pub(super) fn copy_row(out: &mut [Out], row: usize, data: &[u8]) {
-    out[row * data.len()..][..data.len()].write_copy_of_slice(data);
+/// Writes `data` as row `row` of an array the request asked for (`None`: left out).
+pub(super) fn copy_row(out: &mut Option<&mut [Out]>, row: usize, data: &[u8]) {
+    if let Some(out) = out {
+        out[row * data.len()..][..data.len()].write_copy_of_slice(data);
+    }
 }
 
 pub(super) fn write_f32(
@@ -110,13 +113,24 @@ impl Table {
                 crate::batch_names::ACTION,
             ],
         };
+        // The arrays the request asked for (a modality left out has none), and per worker
+        // one slot per name: its row range of that array, or None.
         let arrays: Vec<ArraySpec> = names
             .iter()
             .filter_map(|name| layout.array(name).copied())
             .collect();
         let rows = layout.rows;
         let bounds: Vec<usize> = (0..=workers).map(|w| w * rows / workers).collect();
-        let mut parts = split_rows(out, &arrays, rows, &bounds);
+        let mut parts: Vec<Vec<Option<&mut [Out]>>> = split_rows(out, &arrays, rows, &bounds)
+            .into_iter()
+            .map(|part| {
+                let mut present = part.into_iter();
+                names
+                    .iter()
+                    .map(|name| layout.array(name).and_then(|_| present.next()))
+                    .collect()
+            })
+            .collect();
         if workers == 1 {
             if let Some(slices) = parts.pop() {
                 self.copy_part(plan, pin, 0..rows, slices);
@@ -145,7 +159,7 @@ impl Table {
         plan: &Plan,
         pin: &Pin<'_>,
         rows: std::ops::Range<usize>,
-        mut slices: Vec<&mut [Out]>,
+        mut slices: Vec<Option<&mut [Out]>>,
     ) {
         let l = &self.layout;
         let frame = l.frame_len;
@@ -158,17 +172,19 @@ impl Table {
                 let [obs, prop, st, act, next_obs, next_prop, next_st] = &mut slices[..] else {
                     return;
                 };
+                let stack = depth * frame;
+                let copy_stack = |out: &mut Option<&mut [Out]>, local: usize, ids: &[u64]| {
+                    if let Some(out) = out {
+                        for (index, &id) in ids.iter().enumerate() {
+                            out[local * stack + index * frame..][..frame]
+                                .write_copy_of_slice(&record(id)[..frame]);
+                        }
+                    }
+                };
                 for (local, row) in rows.enumerate() {
                     let ids = &plan.ids[row * plan.width..(row + 1) * plan.width];
-                    let stack = depth * frame;
-                    for (index, &id) in ids[..depth].iter().enumerate() {
-                        obs[local * stack + index * frame..][..frame]
-                            .write_copy_of_slice(&record(id)[..frame]);
-                    }
-                    for (index, &id) in ids[depth..2 * depth].iter().enumerate() {
-                        next_obs[local * stack + index * frame..][..frame]
-                            .write_copy_of_slice(&record(id)[..frame]);
-                    }
+                    copy_stack(obs, local, &ids[..depth]);
+                    copy_stack(next_obs, local, &ids[depth..2 * depth]);
                     let (key, action_id, next) =
                         (ids[2 * depth], ids[2 * depth + 1], ids[2 * depth + 2]);
                     copy_row(prop, local, &record(key)[proprio.clone()]);
@@ -187,7 +203,7 @@ impl Table {
                         let id = plan.ids[row * len + step];
                         let at = local * len + step;
                         let data = record(id);
-                        frames[at * frame..][..frame].write_copy_of_slice(&data[..frame]);
+                        copy_row(frames, at, &data[..frame]);
                         copy_row(prop, at, &data[proprio.clone()]);
                         copy_row(st, at, &data[state.clone()]);
                         copy_row(act, at, &data[action.clone()]);

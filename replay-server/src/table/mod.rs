@@ -411,7 +411,7 @@ mod tests {
             sequence_len: 0,
             timeout_ms,
             gamma: 0.5,
-            reserved: 0,
+            modalities: 0,
             request_id: 9,
             layout_hash: table.spec.layout_hash,
         }
@@ -775,6 +775,62 @@ mod tests {
         bad.kind = 99;
         assert!(table.sample_into(&bad, &mut out).is_err());
         assert!(out[ENCODED_HEADER_BYTES..].iter().all(|&b| b == 0));
+    }
+
+    #[test]
+    fn a_modality_mask_leaves_the_other_modalities_out_and_copies_the_rest_in_place() {
+        use mmrl_shared::wire::modality_bits;
+        let table = Table::new(spec(), &config(100, 1)).unwrap();
+        step(&table, 0, 0, step_flags::FIRST, 0.0).unwrap();
+        for index in 1..8 {
+            step(&table, 0, index, 0, 1.0).unwrap();
+        }
+        let full = request(&table, 4, 1, 0);
+        let masked = SampleRequest {
+            modalities: modality_bits::PROPRIO,
+            ..full
+        };
+        let full_bytes = table.response_bytes(&full).unwrap();
+        let masked_bytes = table.response_bytes(&masked).unwrap();
+        assert!(masked_bytes < full_bytes, "{masked_bytes} vs {full_bytes}");
+        // Poisoned: every byte must be written (data or zero gaps).
+        let mut out = vec![0xAAu8; masked_bytes];
+        table.sample_into(&masked, &mut out).unwrap();
+        let view = BatchView::parse(&out).unwrap();
+        for absent in ["obs", "next_obs", "state", "next_state"] {
+            assert!(view.array(absent).is_none(), "{absent} was sent");
+        }
+        // Step i's proprio is [i, −i]; item t's next step (n = 1) is t + 1.
+        let keys = view.u64s("key").unwrap();
+        let proprio = view.f32s("proprio").unwrap();
+        let next = view.f32s("next_proprio").unwrap();
+        for (row, &key) in keys.iter().enumerate() {
+            let v = key as f32;
+            assert_eq!(&proprio[2 * row..2 * row + 2], &[v, -v], "row {row}");
+            assert_eq!(
+                &next[2 * row..2 * row + 2],
+                &[v + 1.0, -v - 1.0],
+                "row {row}"
+            );
+        }
+        assert_eq!(view.f32s("action").unwrap().len(), 4);
+        let layout = BatchLayout::transitions_of(&table.spec, 4, modality_bits::PROPRIO);
+        let mut end = HEADER_BYTES;
+        for array in &layout.arrays {
+            assert!(
+                out[end..array.offset].iter().all(|&b| b == 0),
+                "gap before {}",
+                array.name
+            );
+            end = array.offset + 4 * array.row_bytes;
+        }
+        assert!(out[end..].iter().all(|&b| b == 0), "tail");
+        // A bit no modality has is refused.
+        let bad = SampleRequest {
+            modalities: 8,
+            ..full
+        };
+        assert!(table.response_bytes(&bad).is_err());
     }
 
     #[test]

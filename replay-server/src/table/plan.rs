@@ -52,8 +52,15 @@ impl Table {
         }
         let batch = request.batch as usize;
         Ok(match request.kind {
-            sample_kind::TRANSITIONS => BatchLayout::transitions(&self.spec, batch),
-            _ => BatchLayout::sequences(&self.spec, batch, request.sequence_len as usize),
+            sample_kind::TRANSITIONS => {
+                BatchLayout::transitions_of(&self.spec, batch, request.modalities)
+            }
+            _ => BatchLayout::sequences_of(
+                &self.spec,
+                batch,
+                request.sequence_len as usize,
+                request.modalities,
+            ),
         })
     }
 

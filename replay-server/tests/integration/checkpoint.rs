@@ -48,7 +48,7 @@ fn transitions(table: &Table, batch: u32) -> SampleRequest {
         sequence_len: 0,
         timeout_ms: 0,
         gamma: 0.9,
-        reserved: 0,
+        modalities: 0,
         request_id: 1,
         layout_hash: table.spec().layout_hash,
     }

@@ -120,7 +120,7 @@ fn serves_batches_survives_sigkill_and_stops_on_sigterm() {
         sequence_len: 0,
         timeout_ms,
         gamma: 0.5,
-        reserved: 0,
+        modalities: 0,
         request_id: 7,
         layout_hash: spec.layout_hash,
     };

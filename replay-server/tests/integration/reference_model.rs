@@ -30,7 +30,7 @@ fn request(
         sequence_len: len,
         timeout_ms: 0,
         gamma,
-        reserved: 0,
+        modalities: 0,
         request_id: 1,
         layout_hash: table.spec().layout_hash,
     }

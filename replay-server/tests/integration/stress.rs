@@ -109,7 +109,7 @@ fn inserts_never_overwrite_a_window_being_served() {
         sequence_len: 0,
         timeout_ms: 1000,
         gamma: 0.9,
-        reserved: 0,
+        modalities: 0,
         request_id: 0,
         layout_hash: spec.layout_hash,
     };
