@@ -48,11 +48,16 @@ pub struct BatchLayout {
 }
 
 impl BatchLayout {
-    fn build(rows: usize, parts: &[(&'static str, u32, Vec<u32>)]) -> Self {
+    /// The layout of `parts` (name, dtype, shape of one row, and the [`modality_bits`] bit
+    /// of the modality it carries, 0 for an array every batch has) for a request asking
+    /// for `modalities`.
+    fn build(rows: usize, modalities: u32, parts: &[(&'static str, u32, &[u32], u32)]) -> Self {
         let mut offset = HEADER_BYTES;
         let mut arrays = Vec::with_capacity(parts.len());
-        for (name, kind, inner) in parts {
-            let (name, kind, inner) = (*name, *kind, inner.as_slice());
+        for &(name, kind, inner, bit) in parts {
+            if bit != 0 && !modality_bits::wants(modalities, bit) {
+                continue;
+            }
             let mut shape = [0u32; MAX_DIMS];
             shape[0] = rows as u32;
             shape[1..=inner.len()].copy_from_slice(inner);
@@ -83,61 +88,27 @@ impl BatchLayout {
     /// The layout of a transitions batch with the observation arrays of the modalities in
     /// `modalities` (a [`modality_bits`] mask; 0: every one).
     pub fn transitions_of(spec: &EnvSpec, batch: usize, modalities: u32) -> Self {
+        use modality_bits::{IMAGE, PROPRIO, STATE};
         let (c, h, w) = (spec.image_channels, spec.image_height, spec.image_width);
         let stack = spec.frame_stack * c;
         let (p, x, a) = (spec.proprio_size, spec.state_size, spec.action_size);
-        let wants = |bit| modality_bits::wants(modalities, bit);
-        let sent = |parts: &[(&'static str, u32, &[u32], bool)]| -> Vec<_> {
-            parts
-                .iter()
-                .filter(|&&(.., sent)| sent)
-                .map(|&(name, kind, inner, _)| (name, kind, inner.to_vec()))
-                .collect()
-        };
-        let arrays = sent(&[
-            (
-                array_names::OBS,
-                dtype::U8,
-                &[stack, h, w][..],
-                wants(modality_bits::IMAGE),
-            ),
-            (
-                array_names::PROPRIO,
-                dtype::F32,
-                &[p],
-                wants(modality_bits::PROPRIO),
-            ),
-            (
-                array_names::STATE,
-                dtype::F32,
-                &[x],
-                wants(modality_bits::STATE),
-            ),
-            (array_names::ACTION, dtype::F32, &[a], true),
-            (array_names::REWARD, dtype::F32, &[], true),
-            (array_names::DISCOUNT, dtype::F32, &[], true),
-            (
-                array_names::NEXT_OBS,
-                dtype::U8,
-                &[stack, h, w],
-                wants(modality_bits::IMAGE),
-            ),
-            (
-                array_names::NEXT_PROPRIO,
-                dtype::F32,
-                &[p],
-                wants(modality_bits::PROPRIO),
-            ),
-            (
-                array_names::NEXT_STATE,
-                dtype::F32,
-                &[x],
-                wants(modality_bits::STATE),
-            ),
-            (array_names::KEY, dtype::U64, &[], true),
-            (array_names::PRIORITY_WEIGHT, dtype::F32, &[], true),
-        ]);
-        Self::build(batch, &arrays)
+        Self::build(
+            batch,
+            modalities,
+            &[
+                (array_names::OBS, dtype::U8, &[stack, h, w], IMAGE),
+                (array_names::PROPRIO, dtype::F32, &[p], PROPRIO),
+                (array_names::STATE, dtype::F32, &[x], STATE),
+                (array_names::ACTION, dtype::F32, &[a], 0),
+                (array_names::REWARD, dtype::F32, &[], 0),
+                (array_names::DISCOUNT, dtype::F32, &[], 0),
+                (array_names::NEXT_OBS, dtype::U8, &[stack, h, w], IMAGE),
+                (array_names::NEXT_PROPRIO, dtype::F32, &[p], PROPRIO),
+                (array_names::NEXT_STATE, dtype::F32, &[x], STATE),
+                (array_names::KEY, dtype::U64, &[], 0),
+                (array_names::PRIORITY_WEIGHT, dtype::F32, &[], 0),
+            ],
+        )
     }
 
     /// The layout of a sequences batch with every modality.
@@ -147,44 +118,25 @@ impl BatchLayout {
 
     /// The layout of a sequences batch with the arrays of the modalities in `modalities`.
     pub fn sequences_of(spec: &EnvSpec, batch: usize, len: usize, modalities: u32) -> Self {
+        use modality_bits::{IMAGE, PROPRIO, STATE};
         let (c, h, w) = (spec.image_channels, spec.image_height, spec.image_width);
         let (p, x, a) = (spec.proprio_size, spec.state_size, spec.action_size);
         let l = len as u32;
-        let wants = |bit| modality_bits::wants(modalities, bit);
-        let sent = |parts: &[(&'static str, u32, &[u32], bool)]| -> Vec<_> {
-            parts
-                .iter()
-                .filter(|&&(.., sent)| sent)
-                .map(|&(name, kind, inner, _)| (name, kind, inner.to_vec()))
-                .collect()
-        };
-        let arrays = sent(&[
-            (
-                array_names::FRAMES,
-                dtype::U8,
-                &[l, c, h, w][..],
-                wants(modality_bits::IMAGE),
-            ),
-            (
-                array_names::PROPRIO,
-                dtype::F32,
-                &[l, p],
-                wants(modality_bits::PROPRIO),
-            ),
-            (
-                array_names::STATE,
-                dtype::F32,
-                &[l, x],
-                wants(modality_bits::STATE),
-            ),
-            (array_names::ACTION, dtype::F32, &[l, a], true),
-            (array_names::REWARD, dtype::F32, &[l], true),
-            (array_names::DISCOUNT, dtype::F32, &[l], true),
-            (array_names::FIRST, dtype::U8, &[l], true),
-            (array_names::TERMINAL, dtype::U8, &[l], true),
-            (array_names::KEY, dtype::U64, &[], true),
-        ]);
-        Self::build(batch, &arrays)
+        Self::build(
+            batch,
+            modalities,
+            &[
+                (array_names::FRAMES, dtype::U8, &[l, c, h, w], IMAGE),
+                (array_names::PROPRIO, dtype::F32, &[l, p], PROPRIO),
+                (array_names::STATE, dtype::F32, &[l, x], STATE),
+                (array_names::ACTION, dtype::F32, &[l, a], 0),
+                (array_names::REWARD, dtype::F32, &[l], 0),
+                (array_names::DISCOUNT, dtype::F32, &[l], 0),
+                (array_names::FIRST, dtype::U8, &[l], 0),
+                (array_names::TERMINAL, dtype::U8, &[l], 0),
+                (array_names::KEY, dtype::U64, &[], 0),
+            ],
+        )
     }
 
     /// The array of a name.
