@@ -281,9 +281,10 @@ fn a_bad_config_fails_before_any_process_starts_and_names_the_key() {
 
 #[test]
 fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
-    // 1600 exploration steps for the run: each of two actors explores about 800 of its own
-    // steps (counting its own steps, each would explore 1600). The learner's 2200 updates
-    // keep the run going well past them.
+    // 1600 exploration steps for the run: the two actors' own steps at the end of their
+    // uniform phases add up to about 1600 however the load splits them (counting its own
+    // steps, each would explore 1600: 3200 together). The learner's 2200 updates keep the
+    // run going well past them.
     let runs = std::env::temp_dir().join(format!("mmrl-launcher-explore-{}", std::process::id()));
     let run_id = format!("launcher-explore-{}", std::process::id());
     let out = Command::new(binary("mmrl"))
@@ -316,6 +317,8 @@ fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
             .find_map(|w| w.strip_prefix(&format!("{key}=")))
             .and_then(|v| v.parse().ok())
     };
+    let mut own_total = 0;
+    let mut lines = Vec::new();
     for actor in 0..2 {
         let log = std::fs::read_to_string(
             runs.join(&run_id)
@@ -336,11 +339,15 @@ fn two_actors_end_their_uniform_phase_at_the_run_s_global_count() {
             run_steps >= 1600,
             "actor-{actor} ended at run step {run_steps}: {line}"
         );
-        assert!(
-            own_steps < 1300,
-            "actor-{actor} explored {own_steps} of its own steps, as if alone: {line}"
-        );
+        own_total += own_steps;
+        lines.push(line.to_string());
     }
+    // Halfway between the run's count (1600) and two actors each counting alone (3200).
+    assert!(
+        own_total < 2400,
+        "the actors explored {own_total} of their own steps together, as if each were alone:\n{}",
+        lines.join("\n")
+    );
     std::fs::remove_dir_all(&runs).ok();
 }
 
