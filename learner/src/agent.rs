@@ -86,11 +86,13 @@ pub trait Agent {
     }
     /// Writes a checkpoint folder.
     fn save(&self, dir: &Path) -> Result<(), AgentError> {
-        self.checkpoint().save(dir)
+        self.checkpoint()
+            .save(dir, self.progress(), self.actor_layout_hash())
     }
     /// Restores a checkpoint folder written by `save` of the same config.
     fn load(&mut self, dir: &Path) -> Result<(), AgentError> {
-        *self.progress_mut() = self.checkpoint().load(dir)?;
+        let progress = self.checkpoint().load(dir, self.actor_layout_hash())?;
+        *self.progress_mut() = progress;
         Ok(())
     }
 }
@@ -310,29 +312,18 @@ pub enum Part<'a> {
     /// One tensor under its name (a learnable scalar such as log α), copied in place on
     /// load.
     Tensor(&'static str, &'a Tensor),
-    /// An optimiser: its step count under `name` in `state.json`, its moments under
-    /// `prefix`.
-    Optimiser {
-        /// The name of its step count.
-        name: &'static str,
-        /// The prefix of its moments.
-        prefix: &'static str,
-        /// The optimiser.
-        opt: &'a Adam,
-    },
+    /// An optimiser: its step count under the first name in `state.json`, its moments
+    /// under the prefix.
+    Optimiser(&'static str, &'static str, &'a Adam),
 }
 
 /// An agent's checkpoint, declared once ([`Agent::checkpoint`]): [`Checkpoint::save`]
-/// writes it and [`Checkpoint::load`] restores it in place, refusing a checkpoint of
-/// another agent or actor network.
+/// writes it with the agent's counters and [`Checkpoint::load`] restores it in place,
+/// refusing a checkpoint of another agent or actor network.
 #[derive(Debug)]
 pub struct Checkpoint<'a> {
     /// The agent's kind as `state.json` names it (`merl`, `sac_state`, `coral`, …).
     pub agent: &'static str,
-    /// Its counters.
-    pub progress: Progress,
-    /// Layout hash of its actor weights.
-    pub actor_layout_hash: u64,
     /// Its parts, in the order of [`Agent::tensors`].
     pub parts: Vec<Part<'a>>,
 }
@@ -347,43 +338,49 @@ impl Checkpoint<'_> {
                 Part::Tensor(name, tensor) => {
                     tensors.push(((*name).to_string(), tensor.shallow_clone()))
                 }
-                Part::Optimiser { prefix, opt, .. } => tensors.extend(opt.state_tensors(prefix)),
+                Part::Optimiser(_, prefix, opt) => tensors.extend(opt.state_tensors(prefix)),
             }
         }
         tensors
     }
 
-    /// Writes the checkpoint into `dir` ([`write_checkpoint`]).
-    pub fn save(&self, dir: &Path) -> Result<(), AgentError> {
+    /// Writes the checkpoint into `dir` ([`write_checkpoint`]) with the agent's counters
+    /// and its actor weights' layout hash.
+    pub fn save(
+        &self,
+        dir: &Path,
+        progress: &Progress,
+        actor_layout_hash: u64,
+    ) -> Result<(), AgentError> {
         let optimiser_steps = self
             .parts
             .iter()
             .filter_map(|part| match part {
-                Part::Optimiser { name, opt, .. } => Some(((*name).to_string(), opt.steps())),
+                Part::Optimiser(name, _, opt) => Some(((*name).to_string(), opt.steps())),
                 _ => None,
             })
             .collect();
         let state = CheckpointState {
             agent: self.agent.into(),
-            updates: self.progress.updates,
-            env_steps: self.progress.env_steps,
-            seed: self.progress.seed,
+            updates: progress.updates,
+            env_steps: progress.env_steps,
+            seed: progress.seed,
             optimiser_steps,
-            actor_layout_hash: self.actor_layout_hash,
+            actor_layout_hash,
         };
         write_checkpoint(dir, &self.tensors(), &state)
     }
 
-    /// Restores every part from the checkpoint in `dir` ([`read_checkpoint`]) and returns
-    /// its counters.
-    pub fn load(&self, dir: &Path) -> Result<Progress, AgentError> {
+    /// Restores every part from the checkpoint in `dir` ([`read_checkpoint`]), written
+    /// for actor weights of `actor_layout_hash`, and returns its counters.
+    pub fn load(&self, dir: &Path, actor_layout_hash: u64) -> Result<Progress, AgentError> {
         let (tensors, state) = read_checkpoint(dir)?;
-        if state.agent != self.agent || state.actor_layout_hash != self.actor_layout_hash {
+        if state.agent != self.agent || state.actor_layout_hash != actor_layout_hash {
             return Err(checkpoint_error(
                 dir,
                 format!(
                     "written by agent {:?} with actor layout {:#018x}; this is {} with {:#018x}",
-                    state.agent, state.actor_layout_hash, self.agent, self.actor_layout_hash
+                    state.agent, state.actor_layout_hash, self.agent, actor_layout_hash
                 ),
             ));
         }
@@ -396,7 +393,7 @@ impl Checkpoint<'_> {
                         .ok_or_else(|| checkpoint_error(dir, format!("{name} is missing")))?;
                     tch::no_grad(|| tensor.shallow_clone().f_copy_(source))?;
                 }
-                Part::Optimiser { name, prefix, opt } => {
+                Part::Optimiser(name, prefix, opt) => {
                     let step = state
                         .optimiser_steps
                         .iter()

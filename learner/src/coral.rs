@@ -742,11 +742,7 @@ impl Agent for CoralAgent {
         let mut parts = vec![
             Part::Vars("policy/", &self.policy_vs),
             Part::Vars("model/", &self.model_vs),
-            Part::Optimiser {
-                name: "model",
-                prefix: "model_opt/",
-                opt: &self.model_opt,
-            },
+            Part::Optimiser("model", "model_opt/", &self.model_opt),
         ];
         parts.extend(match &self.behavior {
             Behavior::Sac(sac) => sac.parts(),
@@ -754,8 +750,6 @@ impl Agent for CoralAgent {
         });
         Checkpoint {
             agent: self.agent_name(),
-            progress: self.progress,
-            actor_layout_hash: self.actor_layout_hash(),
             parts,
         }
     }

@@ -318,16 +318,8 @@ impl Imagination {
         vec![
             Part::Vars("value/", &self.value_vs),
             Part::Vars("slow_value/", &self.slow_vs),
-            Part::Optimiser {
-                name: "actor",
-                prefix: "imag_actor_opt/",
-                opt: &self.actor_opt,
-            },
-            Part::Optimiser {
-                name: "value",
-                prefix: "value_opt/",
-                opt: &self.value_opt,
-            },
+            Part::Optimiser("actor", "imag_actor_opt/", &self.actor_opt),
+            Part::Optimiser("value", "value_opt/", &self.value_opt),
         ]
     }
 }

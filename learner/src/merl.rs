@@ -365,22 +365,12 @@ impl Agent for MerlAgent {
     fn checkpoint(&self) -> Checkpoint<'_> {
         Checkpoint {
             agent: "merl",
-            progress: self.progress,
-            actor_layout_hash: self.actor_layout_hash(),
             parts: vec![
                 Part::Vars("policy/", &self.policy_vs),
                 Part::Vars("critic/", &self.critic_vs),
                 Part::Vars("target/", &self.target_vs),
-                Part::Optimiser {
-                    name: "critic",
-                    prefix: "critic_opt/",
-                    opt: &self.critic_opt,
-                },
-                Part::Optimiser {
-                    name: "actor",
-                    prefix: "actor_opt/",
-                    opt: &self.actor_opt,
-                },
+                Part::Optimiser("critic", "critic_opt/", &self.critic_opt),
+                Part::Optimiser("actor", "actor_opt/", &self.actor_opt),
             ],
         }
     }

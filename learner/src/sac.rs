@@ -224,8 +224,6 @@ impl Agent for SacAgent {
         parts.extend(self.sac.parts());
         Checkpoint {
             agent: "sac_state",
-            progress: self.progress,
-            actor_layout_hash: self.actor_layout_hash(),
             parts,
         }
     }

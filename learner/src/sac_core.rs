@@ -278,21 +278,9 @@ impl SacCore {
             Part::Vars("critic/", &self.critic_vs),
             Part::Vars("target/", &self.target_vs),
             Part::Tensor("log_alpha", &self.log_alpha),
-            Part::Optimiser {
-                name: "critic",
-                prefix: "critic_opt/",
-                opt: &self.critic_opt,
-            },
-            Part::Optimiser {
-                name: "actor",
-                prefix: "actor_opt/",
-                opt: &self.actor_opt,
-            },
-            Part::Optimiser {
-                name: "alpha",
-                prefix: "alpha_opt/",
-                opt: &self.alpha_opt,
-            },
+            Part::Optimiser("critic", "critic_opt/", &self.critic_opt),
+            Part::Optimiser("actor", "actor_opt/", &self.actor_opt),
+            Part::Optimiser("alpha", "alpha_opt/", &self.alpha_opt),
         ]
     }
 }

@@ -56,20 +56,25 @@ pub(super) fn write_u8(out: &mut [Out], layout: &BatchLayout, name: &str, index:
     }
 }
 
-/// Splits the regions of `arrays` (by increasing offset) into per-worker row ranges.
+/// Splits the regions of `arrays` (by increasing offset; `None` for an array the request
+/// left out) into per-worker row ranges: per worker, one slot per array.
 pub(super) fn split_rows<'a>(
     out: &'a mut [Out],
-    arrays: &[ArraySpec],
+    arrays: &[Option<ArraySpec>],
     rows: usize,
     bounds: &[usize],
-) -> Vec<Vec<&'a mut [Out]>> {
+) -> Vec<Vec<Option<&'a mut [Out]>>> {
     let workers = bounds.len() - 1;
-    let mut parts: Vec<Vec<&'a mut [Out]>> = (0..workers)
+    let mut parts: Vec<Vec<Option<&'a mut [Out]>>> = (0..workers)
         .map(|_| Vec::with_capacity(arrays.len()))
         .collect();
     let mut rest: &'a mut [Out] = out;
     let mut at = 0;
     for array in arrays {
+        let Some(array) = array else {
+            parts.iter_mut().for_each(|part| part.push(None));
+            continue;
+        };
         let tail = std::mem::take(&mut rest);
         let (_, tail) = tail.split_at_mut(array.offset - at);
         let (mut region, tail) = tail.split_at_mut(rows * array.row_bytes);
@@ -78,7 +83,7 @@ pub(super) fn split_rows<'a>(
         for (worker, part) in parts.iter_mut().enumerate() {
             let bytes = (bounds[worker + 1] - bounds[worker]) * array.row_bytes;
             let (chunk, remaining) = std::mem::take(&mut region).split_at_mut(bytes);
-            part.push(chunk);
+            part.push(Some(chunk));
             region = remaining;
         }
     }
@@ -113,24 +118,14 @@ impl Table {
                 crate::batch_names::ACTION,
             ],
         };
-        // The arrays the request asked for (a modality left out has none), and per worker
-        // one slot per name: its row range of that array, or None.
-        let arrays: Vec<ArraySpec> = names
+        // The arrays the request asked for (a modality left out has none).
+        let arrays: Vec<Option<ArraySpec>> = names
             .iter()
-            .filter_map(|name| layout.array(name).copied())
+            .map(|name| layout.array(name).copied())
             .collect();
         let rows = layout.rows;
         let bounds: Vec<usize> = (0..=workers).map(|w| w * rows / workers).collect();
-        let mut parts: Vec<Vec<Option<&mut [Out]>>> = split_rows(out, &arrays, rows, &bounds)
-            .into_iter()
-            .map(|part| {
-                let mut present = part.into_iter();
-                names
-                    .iter()
-                    .map(|name| layout.array(name).and_then(|_| present.next()))
-                    .collect()
-            })
-            .collect();
+        let mut parts = split_rows(out, &arrays, rows, &bounds);
         if workers == 1 {
             if let Some(slices) = parts.pop() {
                 self.copy_part(plan, pin, 0..rows, slices);

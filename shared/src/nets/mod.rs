@@ -17,9 +17,7 @@ pub use config::{
     FusionArchitecture, FusionConfig, ImageEncoderConfig, MlpConfig, Modality, NetworkConfig,
     StdSchedule, VectorEncoderConfig, VectorEncoderKind,
 };
-pub use modules::{
-    Encoders, Fusion, ImageEncoder, Latent, LinearInit, Mlp, PolicyNet, VectorEncoder,
-};
+pub use modules::{Encoders, Fusion, ImageEncoder, Latent, Mlp, PolicyNet, VectorEncoder};
 
 /// Why a network could not be built, run or loaded.
 #[derive(Debug, thiserror::Error)]

@@ -378,7 +378,7 @@ impl Latent {
 
 /// How an [`Mlp`]'s linear layers start.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum LinearInit {
+enum LinearInit {
     /// Orthogonal weights, zero biases: DrQ-v2's `utils.weight_init` (MERL and its
     /// baselines).
     Orthogonal,
