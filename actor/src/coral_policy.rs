@@ -2,8 +2,9 @@
 //! one recurrent state per env slot, and the actor head on `[h_t, mean of s_t]`.
 //!
 //! The network is [`CoralPolicyNet`] from `mmrl-shared`, built from
-//! `[learner.agent.network]` (a [`CoralNetworkConfig`]; absent keys take the learner's
-//! `CoralConfig` defaults, which are that type's defaults) for one frame's channels — the
+//! `[learner.agent.network]` (the [`CoralPolicyConfig`] that
+//! `mmrl_shared::config::learner::AgentConfig::policy` gives, from the one config model the
+//! learner reads too) for one frame's channels — the
 //! same layout as the learner's `policy` VarStore, so its flat weights load here (the
 //! weights' layout hash says whether they do). The filter sees the newest single frame
 //! (the replay's sequences carry single frames, never stacks), centre-cropped to the
@@ -18,92 +19,14 @@
 //! `[learner.agent.imagination].exploration_std` (0.3), clipped to [-1, 1]. Evaluation
 //! is deterministic: `tanh(mean)` on the posterior mean.
 
-use mmrl_shared::nets::rssm::{CoralNetworkConfig, CoralPolicyNet, RssmState};
+use mmrl_shared::config::learner::{CoralExploration, CoralPolicyConfig};
+use mmrl_shared::nets::rssm::{CoralPolicyNet, RssmState};
 use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
 use mmrl_shared::wire::EnvSpec;
 use tch::{Device, Kind, Tensor, nn::VarStore};
 
 use crate::error::ProcessError;
 use crate::rng::RandomState;
-
-/// The model-based agents' exploration noise (CoRAL Appendix B: constant σ = 0.3).
-pub const DEFAULT_EXPLORATION_STD: f64 = 0.3;
-
-/// How a CoRAL policy collects data (`learner.agent.behavior`).
-#[derive(Debug, Clone, PartialEq)]
-pub enum CoralBehavior {
-    /// Model-free SAC (`behavior` absent or `"sac"`): sample the actor's tanh-Gaussian.
-    Sac,
-    /// Model-based latent imagination (`behavior = "imagination"`): `tanh(mean)` plus
-    /// Gaussian noise, clipped to [-1, 1].
-    Imagination {
-        /// `learner.agent.imagination.exploration_std`; paper: 0.3.
-        exploration_std: f64,
-    },
-}
-
-/// What the actor needs of a CoRAL `[learner.agent]`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CoralPolicyConfig {
-    /// `[learner.agent.network]`: encoders, RSSM, Concat projection, actor head.
-    pub network: CoralNetworkConfig,
-    /// How it explores while collecting.
-    pub behavior: CoralBehavior,
-}
-
-impl CoralPolicyConfig {
-    /// Reads the actor's part of a CoRAL `[learner.agent]` table; `bad` makes the error
-    /// (it names the key). The learner checks the rest of the table.
-    pub fn from_agent(
-        agent: &toml::Value,
-        bad: &dyn Fn(String) -> ProcessError,
-    ) -> Result<Self, ProcessError> {
-        let network: CoralNetworkConfig = match agent.get("network") {
-            None => CoralNetworkConfig::default(),
-            Some(v) => v
-                .clone()
-                .try_into()
-                .map_err(|e: toml::de::Error| bad(format!("[learner.agent.network]: {e}")))?,
-        };
-        network
-            .validate()
-            .map_err(|e| bad(format!("[learner.agent.network]: {e}")))?;
-        let behavior = match agent.get("behavior") {
-            None => CoralBehavior::Sac,
-            Some(toml::Value::String(name)) if name == "sac" => CoralBehavior::Sac,
-            Some(toml::Value::String(name)) if name == "imagination" => {
-                let std = match agent.get("imagination") {
-                    None => None,
-                    Some(toml::Value::Table(table)) => table.get("exploration_std"),
-                    Some(other) => {
-                        return Err(bad(format!(
-                            "learner.agent.imagination must be a table, not {}",
-                            other.type_str()
-                        )));
-                    }
-                };
-                let exploration_std = match std {
-                    None => DEFAULT_EXPLORATION_STD,
-                    Some(value) => value.as_float().or_else(|| value.as_integer().map(|i| i as f64)).ok_or_else(|| {
-                        bad(format!("learner.agent.imagination.exploration_std must be a number, not {value}"))
-                    })?,
-                };
-                if !(exploration_std.is_finite() && exploration_std >= 0.0) {
-                    return Err(bad(format!(
-                        "learner.agent.imagination.exploration_std must be finite and at least 0, not {exploration_std}"
-                    )));
-                }
-                CoralBehavior::Imagination { exploration_std }
-            }
-            Some(other) => {
-                return Err(bad(format!(
-                    "learner.agent.behavior = {other} is not a CoRAL behavior: use \"sac\" (model-free) or \"imagination\" (model-based)"
-                )));
-            }
-        };
-        Ok(CoralPolicyConfig { network, behavior })
-    }
-}
 
 /// One env slot's input to a filter step.
 #[derive(Debug, Clone, Copy)]
@@ -122,7 +45,7 @@ pub struct SlotObservation<'a> {
 pub struct CoralPolicy {
     vs: VarStore,
     net: CoralPolicyNet,
-    behavior: CoralBehavior,
+    exploration: CoralExploration,
     frame: (i64, i64, i64),
     proprio: i64,
     action: usize,
@@ -141,7 +64,7 @@ pub struct CoralPolicy {
 impl std::fmt::Debug for CoralPolicy {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("CoralPolicy")
-            .field("behavior", &self.behavior)
+            .field("exploration", &self.exploration)
             .field("frame", &self.frame)
             .field("layout_hash", &self.layout_hash)
             .field("parameters", &self.parameters)
@@ -188,7 +111,7 @@ impl CoralPolicy {
         Ok(CoralPolicy {
             vs,
             net,
-            behavior: config.behavior.clone(),
+            exploration: config.exploration.clone(),
             frame: dims.image.unwrap_or((0, 0, 0)),
             proprio: dims.proprio,
             action: spec.action_size as usize,
@@ -207,8 +130,8 @@ impl CoralPolicy {
     }
 
     /// How it explores.
-    pub fn behavior(&self) -> &CoralBehavior {
-        &self.behavior
+    pub fn exploration(&self) -> &CoralExploration {
+        &self.exploration
     }
 
     /// Forgets every slot's state (the policy did not act on this step): each slot's next
@@ -301,9 +224,9 @@ impl CoralPolicy {
             let values: Vec<f32> = (0..count).map(|_| rng.standard_normal() as f32).collect();
             Ok(Tensor::f_from_slice(&values)?)
         };
-        let (state_noise, action_noise, added) = match (rng, &self.behavior) {
+        let (state_noise, action_noise, added) = match (rng, &self.exploration) {
             (None, _) => (None, None, None),
-            (Some(rng), CoralBehavior::Sac) => {
+            (Some(rng), CoralExploration::Sac) => {
                 let state = gaussians(rng, batch * self.net.rssm.stoch_dim)?
                     .view([batch, self.net.rssm.stoch_dim]);
                 (
@@ -312,7 +235,7 @@ impl CoralPolicy {
                     None,
                 )
             }
-            (Some(rng), CoralBehavior::Imagination { exploration_std }) => {
+            (Some(rng), CoralExploration::Imagination { exploration_std }) => {
                 let state = gaussians(rng, batch * self.net.rssm.stoch_dim)?
                     .view([batch, self.net.rssm.stoch_dim]);
                 let noise = gaussians(rng, batch * a)?.view([batch, a]) * *exploration_std;
@@ -366,15 +289,24 @@ layers = 1
 hidden_dim = 8
 "#;
 
-    fn bad(detail: String) -> ProcessError {
-        ProcessError::Config {
-            path: "t".into(),
-            detail,
-        }
-    }
-
     fn agent(extra: &str) -> toml::Value {
         toml::Value::Table(toml::from_str(&format!("{extra}\n{AGENT}")).unwrap())
+    }
+
+    /// The actor's policy of a `[learner.agent]` table, as the actor reads it (through the
+    /// learner's config model).
+    fn coral_config(
+        agent: &toml::Value,
+    ) -> Result<CoralPolicyConfig, mmrl_shared::config::ConfigError> {
+        let mut learner = toml::Table::new();
+        learner.insert("agent".into(), agent.clone());
+        match mmrl_shared::config::learner::LearnerConfig::from_table(&learner)?
+            .agent
+            .policy()
+        {
+            mmrl_shared::config::learner::PolicyConfig::Coral(coral) => Ok(coral),
+            other => panic!("not a CoRAL policy: {other:?}"),
+        }
     }
 
     fn spec(frame_stack: u32) -> EnvSpec {
@@ -407,28 +339,26 @@ hidden_dim = 8
 
     #[test]
     fn config_defaults_behaviors_and_bad_values_are_named() {
-        let config = CoralPolicyConfig::from_agent(
-            &toml::Value::Table(toml::from_str("kind = \"coral\"").unwrap()),
-            &bad,
-        )
+        let config = coral_config(&toml::Value::Table(
+            toml::from_str("kind = \"coral\"").unwrap(),
+        ))
         .unwrap();
         assert_eq!(
             config.network,
-            CoralNetworkConfig::default(),
+            mmrl_shared::nets::rssm::CoralNetworkConfig::default(),
             "the learner's defaults"
         );
-        assert_eq!(config.behavior, CoralBehavior::Sac);
+        assert_eq!(config.exploration, CoralExploration::Sac);
         assert_eq!(
-            CoralPolicyConfig::from_agent(&agent("behavior = \"sac\""), &bad)
+            coral_config(&agent("behavior = \"sac\""))
                 .unwrap()
-                .behavior,
-            CoralBehavior::Sac
+                .exploration,
+            CoralExploration::Sac
         );
-        let imagination =
-            CoralPolicyConfig::from_agent(&agent("behavior = \"imagination\""), &bad).unwrap();
+        let imagination = coral_config(&agent("behavior = \"imagination\"")).unwrap();
         assert_eq!(
-            imagination.behavior,
-            CoralBehavior::Imagination {
+            imagination.exploration,
+            CoralExploration::Imagination {
                 exploration_std: 0.3
             }
         );
@@ -436,8 +366,8 @@ hidden_dim = 8
             "behavior = \"imagination\"\nimagination = { exploration_std = 0.5, horizon = 15 }",
         );
         assert_eq!(
-            CoralPolicyConfig::from_agent(&set, &bad).unwrap().behavior,
-            CoralBehavior::Imagination {
+            coral_config(&set).unwrap().exploration,
+            CoralExploration::Imagination {
                 exploration_std: 0.5
             }
         );
@@ -457,9 +387,7 @@ hidden_dim = 8
                 "learner.agent.imagination",
             ),
         ] {
-            let err = CoralPolicyConfig::from_agent(&agent(extra), &bad)
-                .unwrap_err()
-                .to_string();
+            let err = coral_config(&agent(extra)).unwrap_err().to_string();
             assert!(err.contains(named), "{extra}: {err}");
         }
         let typo = agent("").as_table().unwrap().clone();
@@ -468,15 +396,20 @@ hidden_dim = 8
             .as_table_mut()
             .unwrap()
             .insert("stoch".into(), toml::Value::Integer(3));
-        let err = CoralPolicyConfig::from_agent(&toml::Value::Table(typo), &bad)
+        let err = coral_config(&toml::Value::Table(typo))
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("[learner.agent.network]") && err.contains("stoch"),
+            err.contains("learner.agent.network") && err.contains("stoch"),
             "{err}"
         );
-        let concat = agent("[network]\nconcat_proprio = true");
-        let err = CoralPolicyConfig::from_agent(&concat, &bad)
+        // Concat with proprio still in the RSSM's modalities.
+        let mut concat = agent("").as_table().unwrap().clone();
+        concat["network"]
+            .as_table_mut()
+            .unwrap()
+            .insert("concat_proprio".into(), toml::Value::Boolean(true));
+        let err = coral_config(&toml::Value::Table(concat))
             .unwrap_err()
             .to_string();
         assert!(err.contains("concat_proprio"), "{err}");
@@ -484,7 +417,7 @@ hidden_dim = 8
 
     #[test]
     fn frames_smaller_than_the_encoder_are_refused_with_the_render_key() {
-        let config = CoralPolicyConfig::from_agent(&agent(""), &bad).unwrap();
+        let config = coral_config(&agent("")).unwrap();
         let small = EnvSpec::new(&EnvSpecParams {
             task: "t",
             image: (3, 48, 48),
@@ -506,7 +439,7 @@ hidden_dim = 8
     fn learner_layout_weights_load_whatever_the_frame_stack() {
         // The learner builds its `policy` VarStore as CoralPolicyNet at the root, for one
         // frame's channels (its build_agent divides the stacked channels by frame_stack).
-        let config = CoralPolicyConfig::from_agent(&agent(""), &bad).unwrap();
+        let config = coral_config(&agent("")).unwrap();
         let spec = spec(3);
         let stacked = ObsDims::from_spec(&spec);
         let (channels, h, w) = stacked.image.unwrap();
@@ -573,7 +506,7 @@ hidden_dim = 8
     #[test]
     fn the_per_slot_filter_equals_the_batched_pass_and_resets_on_first_and_after_random_steps() {
         tch::manual_seed(5);
-        let config = CoralPolicyConfig::from_agent(&agent(""), &bad).unwrap();
+        let config = coral_config(&agent("")).unwrap();
         let spec = spec(1);
         let mut policy = CoralPolicy::new(&config, &spec).unwrap();
         // Two slots over 9 steps: slot 0's episode restarts at step 4; slot 1's runs on.
@@ -664,7 +597,7 @@ hidden_dim = 8
             "behavior = \"imagination\"\nimagination = { exploration_std = 0.2 }",
             "behavior = \"imagination\"\nimagination = { exploration_std = 0.0 }",
         ] {
-            let config = CoralPolicyConfig::from_agent(&agent(extra), &bad).unwrap();
+            let config = coral_config(&agent(extra)).unwrap();
             let mut policy = CoralPolicy::new(&config, &spec).unwrap();
             let eval = policy.step(&view, None).unwrap();
             assert_eq!(
@@ -685,17 +618,17 @@ hidden_dim = 8
                 .flat_map(|a| a.iter().zip(&eval[0]).map(|(x, m)| f64::from(x - m)))
                 .collect();
             let std = (diffs.iter().map(|d| d * d).sum::<f64>() / diffs.len() as f64).sqrt();
-            match &config.behavior {
-                CoralBehavior::Imagination { exploration_std } if *exploration_std == 0.0 => {
+            match &config.exploration {
+                CoralExploration::Imagination { exploration_std } if *exploration_std == 0.0 => {
                     assert_eq!(std, 0.0, "no noise: collection acts with tanh(mean)");
                 }
-                CoralBehavior::Imagination { exploration_std } => {
+                CoralExploration::Imagination { exploration_std } => {
                     assert!(
                         (std - exploration_std).abs() < 0.03,
                         "noise std {std}, configured {exploration_std}"
                     );
                 }
-                CoralBehavior::Sac => {
+                CoralExploration::Sac => {
                     // tanh(μ + σ ε): the samples' (atanh(a) − μ) / σ are standard normal.
                     let (c, h, w) = policy.frame;
                     let obs = ObsTensors {

@@ -5,24 +5,27 @@
 //! success rate and nothing to the replay.
 //!
 //! It reads the run's one TOML config: `[env]` ([`EnvConfig`]), `[actor]`
-//! ([`ActorConfig`]), `[eval]` ([`EvalConfig`]) and, from `[learner.agent]`, the policy
-//! network and exploration of the agent (MERL-family: `network`, `ddpg.std_schedule`;
-//! `sac_state`: its tanh-Gaussian policy; `coral`: the RSSM filter and its actor head,
-//! [`crate::coral_policy`]), so that it builds the same network the learner trains.
+//! ([`ActorConfig`]), `[eval]` ([`EvalConfig`]) and `[learner]`, parsed with the learner's
+//! own config types (`mmrl_shared::config::learner`), whose
+//! [`AgentConfig::policy`] gives the policy network and exploration of the agent
+//! (MERL-family: `network`, `ddpg.std_schedule`; `sac_state`: its tanh-Gaussian policy;
+//! `coral`: the RSSM filter and its actor head, [`crate::coral_policy`]), so that it builds
+//! the same network the learner trains.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use mmrl_shared::config::learner::{AgentConfig, Exploration, LearnerConfig, PolicyConfig};
 use mmrl_shared::ipc::roles::ActorPorts;
 use mmrl_shared::ipc::wake::{WakeListener, flush_steps, wait_events};
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, StepSender, write_step};
-use mmrl_shared::nets::{NetworkConfig, ObsDims, ObsTensors, PolicyNet, StdSchedule};
+use mmrl_shared::nets::{ObsDims, ObsTensors, PolicyNet};
 use mmrl_shared::validate::check_weights_header;
 use mmrl_shared::wire::{EnvSpec, EpisodeStats, SCHEMA_VERSION, StepHeader, control_event};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn::VarStore};
 
-use crate::coral_policy::{CoralPolicy, CoralPolicyConfig, SlotObservation};
+use crate::coral_policy::{CoralPolicy, SlotObservation};
 use crate::dmc::{DmcConfig, DmcEnv};
 use crate::env::{Env, EnvError, TimeStep};
 pub use crate::error::ProcessError;
@@ -130,82 +133,6 @@ impl EvalConfig {
     }
 }
 
-/// How the policy explores.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Exploration {
-    /// MERL / DrQ-v2 / DDPG: the deterministic action plus Gaussian noise of the
-    /// learner's σ schedule (`learner.agent.ddpg.std_schedule`), clipped to [-1, 1].
-    Noise(StdSchedule),
-    /// SAC: the network's 2|A| outputs are `tanh(μ)` and `tanh(raw log σ)`; the action is
-    /// `tanh(μ + σ ε)` with log σ mapped into `log_std_bounds` (as `learner/src/sac.rs`).
-    TanhGaussian {
-        /// `learner.agent.log_std_bounds`.
-        log_std_bounds: (f64, f64),
-    },
-}
-
-/// What the actor needs of the learner's agent config.
-#[derive(Debug, Clone, PartialEq)]
-pub enum PolicyConfig {
-    /// A feedforward `PolicyNet` on frame stacks (MERL family, `sac_state`).
-    Feedforward {
-        /// The policy network (`learner.agent.network` for MERL; SAC's identity encoders,
-        /// no fusion and `learner.agent.mlp` for `sac_state`).
-        network: NetworkConfig,
-        /// How it explores.
-        exploration: Exploration,
-    },
-    /// CoRAL: the RSSM filter on single frames and the actor head on its state.
-    Coral(CoralPolicyConfig),
-}
-
-/// SAC-state's defaults, as `learner::config::SacConfig::default()` (the actor does not link
-/// the learner): proprio + state, 256-wide 3-layer MLP without LayerNorm, log σ in [−5, 2].
-/// A mismatch with the learner is caught by the weights' layout hash.
-fn sac_policy(
-    agent: &toml::Value,
-    bad: &dyn Fn(String) -> ProcessError,
-) -> Result<PolicyConfig, ProcessError> {
-    use mmrl_shared::nets::{FusionArchitecture, MlpConfig, Modality, VectorEncoderKind};
-    let parse = |key: &str| -> Option<Result<toml::Value, ProcessError>> {
-        agent.get(key).map(|v| Ok(v.clone()))
-    };
-    let modalities: Vec<Modality> = match parse("modalities") {
-        None => vec![Modality::Proprio, Modality::State],
-        Some(v) => v?
-            .try_into()
-            .map_err(|e: toml::de::Error| bad(format!("[learner.agent.modalities]: {e}")))?,
-    };
-    let mlp: MlpConfig = match parse("mlp") {
-        None => MlpConfig {
-            hidden_dim: 256,
-            layers: 3,
-            layer_norm: false,
-            ..MlpConfig::default()
-        },
-        Some(v) => v?
-            .try_into()
-            .map_err(|e: toml::de::Error| bad(format!("[learner.agent.mlp]: {e}")))?,
-    };
-    let log_std_bounds: (f64, f64) = match parse("log_std_bounds") {
-        None => (-5.0, 2.0),
-        Some(v) => v?
-            .try_into()
-            .map_err(|e: toml::de::Error| bad(format!("[learner.agent.log_std_bounds]: {e}")))?,
-    };
-    let mut network = NetworkConfig {
-        modalities,
-        mlp,
-        ..Default::default()
-    };
-    network.vector_encoder.kind = VectorEncoderKind::Identity;
-    network.fusion.architecture = FusionArchitecture::None;
-    Ok(PolicyConfig::Feedforward {
-        network,
-        exploration: Exploration::TanhGaussian { log_std_bounds },
-    })
-}
-
 /// Everything `mmrl-actor run` reads from the run config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ActorRunConfig {
@@ -254,14 +181,17 @@ impl ActorRunConfig {
             .map_err(|e: toml::de::Error| bad(format!("[env]: {e}")))?;
         let actor = section(&table, "actor", path)?;
         let eval = section(&table, "eval", path)?;
-        let agent = table
-            .get("learner")
-            .and_then(|l| l.get("agent"))
-            .ok_or_else(|| bad("missing [learner.agent]".into()))?;
-        let kind = agent
-            .get("kind")
-            .and_then(toml::Value::as_str)
-            .unwrap_or("merl");
+        let learner = match table.get("learner") {
+            None => return Err(bad("missing [learner.agent]".into())),
+            Some(toml::Value::Table(learner)) => LearnerConfig::from_table(learner),
+            Some(other) => {
+                return Err(bad(format!(
+                    "[learner] must be a table, not {}",
+                    other.type_str()
+                )));
+            }
+        }
+        .map_err(|e| bad(e.to_string()))?;
         // A CoRAL run acts at its paper's per-task repeat (App. A.1) unless the config
         // names one.
         let repeat_set = table
@@ -269,37 +199,10 @@ impl ActorRunConfig {
             .and_then(|e| e.get("wrappers"))
             .and_then(|w| w.get("action_repeat"))
             .is_some();
-        if kind == "coral" && !repeat_set {
+        if matches!(learner.agent, AgentConfig::Coral(_)) && !repeat_set {
             env.wrappers.action_repeat = crate::wrappers::coral_action_repeat(&env.task);
         }
-        let policy = match kind {
-            "merl" => {
-                let network: NetworkConfig = match agent.get("network") {
-                    None => NetworkConfig::default(),
-                    Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| {
-                        bad(format!("[learner.agent.network]: {e}"))
-                    })?,
-                };
-                let std_schedule: StdSchedule =
-                    match agent.get("ddpg").and_then(|d| d.get("std_schedule")) {
-                        None => StdSchedule::default(),
-                        Some(v) => v.clone().try_into().map_err(|e: toml::de::Error| {
-                            bad(format!("[learner.agent.ddpg.std_schedule]: {e}"))
-                        })?,
-                    };
-                PolicyConfig::Feedforward {
-                    network,
-                    exploration: Exploration::Noise(std_schedule),
-                }
-            }
-            "sac_state" => sac_policy(agent, &bad)?,
-            "coral" => PolicyConfig::Coral(CoralPolicyConfig::from_agent(agent, &bad)?),
-            other => {
-                return Err(bad(format!(
-                    "learner.agent.kind = \"{other}\" has no actor-side policy"
-                )));
-            }
-        };
+        let policy = learner.agent.policy();
         let config = ActorRunConfig {
             env,
             actor,
@@ -1464,7 +1367,10 @@ hidden_dim = 8
         let PolicyConfig::Coral(coral) = &config.policy else {
             panic!("coral kind gives the coral policy")
         };
-        assert_eq!(coral.behavior, crate::coral_policy::CoralBehavior::Sac);
+        assert_eq!(
+            coral.exploration,
+            mmrl_shared::config::learner::CoralExploration::Sac
+        );
         let mut env = make_env(&config.env).unwrap();
         let spec = *env.spec();
         assert_eq!(spec.frame_stack, 3);

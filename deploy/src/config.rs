@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use mmrl_shared::config::learner::LearnerConfig;
 use serde::{Deserialize, Serialize};
 
 /// What to do when the learner or the replay server dies.
@@ -132,6 +133,9 @@ pub enum ConfigError {
     OverridePath { key: String, detail: String },
     #[error("run.{key}: {detail}")]
     Invalid { key: &'static str, detail: String },
+    /// `[learner]`, which the launcher reads for the settings it derives, is invalid.
+    #[error(transparent)]
+    Learner(#[from] mmrl_shared::config::ConfigError),
 }
 
 /// Sets dotted `key` to `value` in `table` (the value parsed as TOML, else as a string),
@@ -176,19 +180,9 @@ pub(crate) fn get<'a>(table: &'a toml::Table, path: &[&str]) -> Option<&'a toml:
         .try_fold(table.get(*first)?, |value, key| value.get(*key))
 }
 
-/// The learner's batch size and n-step defaults per `learner.agent.kind` (as the learner's
-/// config types; the launcher does not link the learner): MERL `ddpg.batch_size` 256,
-/// `ddpg.n_step` 3; `sac_state` 256 and 1; `coral` 32 sub-sequences and no n-step window
-/// (it samples sequences; 1 keeps every step sampleable at once).
-fn learner_defaults(kind: &str) -> (i64, i64) {
-    match kind {
-        "sac_state" => (256, 1),
-        "coral" => (32, 1),
-        _ => (256, 3),
-    }
-}
-
-/// Fills the settings one process derives from another's, unless the config sets them:
+/// Fills the settings one process derives from another's, unless the config sets them
+/// (the learner's through its own config types, `mmrl_shared::config::learner`, so a
+/// default exists once):
 /// the replay's checkpoint folder (`<run dir>/replay`), its n-step window (the learner's
 /// `n_step`), the learner's requests in flight (the replay's `prefetch`) and the replay's
 /// samples-per-insert ratio (`updates_per_step × batch_size`: the
@@ -197,32 +191,19 @@ fn learner_defaults(kind: &str) -> (i64, i64) {
 /// `updates_per_step × batch_size` rows per inserted step is `updates_per_step` updates
 /// per step for both (a CoRAL batch reads `batch_size × sequence_len` steps).
 pub fn derive_settings(table: &mut toml::Table, run_dir: &Path) -> Result<(), ConfigError> {
-    let agent = ["learner", "agent"];
-    let kind = get(table, &[agent[0], agent[1], "kind"])
-        .and_then(toml::Value::as_str)
-        .unwrap_or("merl");
-    let algo = if kind == "merl" { "ddpg" } else { "" };
-    let from_agent = |key: &str| -> Option<&toml::Value> {
-        if algo.is_empty() {
-            get(table, &[agent[0], agent[1], key])
-        } else {
-            get(table, &[agent[0], agent[1], algo, key])
+    let learner = match table.get("learner") {
+        None => LearnerConfig::default(),
+        Some(toml::Value::Table(learner)) => LearnerConfig::from_table(learner)?,
+        Some(other) => {
+            return Err(ConfigError::Invalid {
+                key: "learner",
+                detail: format!("must be a table, not {}", other.type_str()),
+            });
         }
     };
-    let (default_batch, default_n_step) = learner_defaults(kind);
-    let batch = from_agent("batch_size")
-        .and_then(toml::Value::as_integer)
-        .unwrap_or(default_batch);
-    let n_step = if kind == "coral" {
-        default_n_step
-    } else {
-        from_agent("n_step")
-            .and_then(toml::Value::as_integer)
-            .unwrap_or(default_n_step)
-    };
-    let updates_per_step = get(table, &["learner", "run", "updates_per_step"])
-        .and_then(|v| v.as_float().or_else(|| v.as_integer().map(|i| i as f64)))
-        .unwrap_or(1.0);
+    let sampling = learner.agent.sampling();
+    let (batch, n_step) = (sampling.batch, sampling.n_step());
+    let updates_per_step = learner.run.updates_per_step;
     let mut sets = Vec::new();
     // run.seed: one number seeds every process that has no seed of its own in the config.
     if let Some(seed) = get(table, &["run", "seed"]).and_then(toml::Value::as_integer) {
@@ -503,6 +484,142 @@ mod tests {
             let file: RunFile = toml::Value::Table(t).try_into().unwrap();
             assert!(file.validate().is_err(), "{bad} accepted");
         }
+    }
+
+    /// Every preset of `deploy/configs/` (a run file) and `learner/configs/` (a learner
+    /// section, run here as the `[learner]` of the test config): what the launcher derives
+    /// for the replay, and what the actors act with, is the learner's one definition.
+    #[test]
+    fn every_preset_s_mirrored_values_come_from_the_learner_s_definition() {
+        use mmrl_shared::config::learner::{
+            AgentConfig, CoralBehavior, CoralExploration, Exploration, PolicyConfig, SampleKind,
+        };
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut checked = Vec::new();
+        for dir in ["deploy/configs", "learner/configs"] {
+            let mut paths: Vec<_> = std::fs::read_dir(root.join(dir))
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+                .collect();
+            paths.sort();
+            for path in paths {
+                let name = format!("{dir}/{}", path.file_name().unwrap().to_string_lossy());
+                let text = std::fs::read_to_string(&path).unwrap();
+                let mut table: toml::Table = toml::from_str(&text).unwrap();
+                if dir == "learner/configs" {
+                    let mut run = table_of(include_str!("../configs/test.toml"));
+                    run.insert("learner".into(), toml::Value::Table(table));
+                    table = run;
+                }
+                let preset = table.clone();
+                derive_settings(&mut table, Path::new("/r"))
+                    .unwrap_or_else(|e| panic!("{name}: {e}"));
+                let learner = LearnerConfig::from_table(table["learner"].as_table().unwrap())
+                    .unwrap_or_else(|e| panic!("{name}: {e}"));
+                let sampling = learner.agent.sampling();
+                // The replay's n-step window and its rate limiter, as the launcher derives them.
+                let n_step = match sampling.kind {
+                    SampleKind::Transitions { n_step, .. } => i64::from(n_step),
+                    SampleKind::Sequences { .. } => 1,
+                };
+                assert_eq!(
+                    table["replay"]["n_step"].as_integer(),
+                    Some(n_step),
+                    "{name}"
+                );
+                if get(&preset, &["replay", "rate_limiter", "samples_per_insert"]).is_none() {
+                    assert_eq!(
+                        table["replay"]["rate_limiter"]["samples_per_insert"].as_float(),
+                        Some(learner.run.updates_per_step * sampling.batch as f64),
+                        "{name}"
+                    );
+                }
+                // Batch, n-step, γ and modalities of the sample requests; the policy the actors
+                // build and its exploration.
+                let policy = learner.agent.policy();
+                match (&learner.agent, &policy) {
+                    (
+                        AgentConfig::Merl(merl),
+                        PolicyConfig::Feedforward {
+                            network,
+                            exploration: Exploration::Noise(schedule),
+                        },
+                    ) => {
+                        assert_eq!(sampling.batch, merl.ddpg.batch_size, "{name}");
+                        assert_eq!(
+                            sampling.kind,
+                            SampleKind::Transitions {
+                                n_step: merl.ddpg.n_step,
+                                gamma: merl.ddpg.gamma
+                            },
+                            "{name}"
+                        );
+                        assert_eq!(network, &merl.network, "{name}");
+                        assert_eq!(sampling.modalities, merl.network.modalities, "{name}");
+                        assert_eq!(schedule, &merl.ddpg.std_schedule, "{name}");
+                    }
+                    (
+                        AgentConfig::SacState(sac),
+                        PolicyConfig::Feedforward {
+                            network,
+                            exploration: Exploration::TanhGaussian { log_std_bounds },
+                        },
+                    ) => {
+                        assert_eq!(sampling.batch, sac.batch_size, "{name}");
+                        assert_eq!(
+                            sampling.kind,
+                            SampleKind::Transitions {
+                                n_step: sac.n_step,
+                                gamma: sac.gamma
+                            },
+                            "{name}"
+                        );
+                        assert_eq!(sampling.modalities, sac.modalities, "{name}");
+                        assert_eq!(network.modalities, sac.modalities, "{name}");
+                        assert_eq!(network.mlp, sac.mlp, "{name}");
+                        assert_eq!(log_std_bounds, &sac.log_std_bounds, "{name}");
+                    }
+                    (AgentConfig::Coral(coral), PolicyConfig::Coral(acting)) => {
+                        assert_eq!(sampling.batch, coral.batch_size, "{name}");
+                        assert_eq!(
+                            sampling.kind,
+                            SampleKind::Sequences {
+                                len: coral.sequence_len
+                            },
+                            "{name}"
+                        );
+                        assert_eq!(sampling.modalities, coral.network.observed_modalities());
+                        assert_eq!(acting.network, coral.network, "{name}");
+                        let expected = match coral.behavior {
+                            CoralBehavior::Sac => CoralExploration::Sac,
+                            CoralBehavior::Imagination => CoralExploration::Imagination {
+                                exploration_std: coral.imagination.exploration_std,
+                            },
+                        };
+                        assert_eq!(acting.exploration, expected, "{name}");
+                    }
+                    (agent, policy) => panic!("{name}: {} acts as {policy:?}", agent.kind()),
+                }
+                checked.push(name);
+            }
+        }
+        for name in [
+            "deploy/configs/coral-test.toml",
+            "deploy/configs/sac-state-dmc.toml",
+            "deploy/configs/merl-jaco.toml",
+            "learner/configs/coral-imagination.toml",
+            "learner/configs/proprio-sac.toml",
+        ] {
+            assert!(
+                checked.iter().any(|c| c == name),
+                "{name} not checked: {checked:?}"
+            );
+        }
+    }
+
+    fn table_of(text: &str) -> toml::Table {
+        toml::from_str(text).unwrap()
     }
 
     /// Property tests (proptest): random edits of the real test config (`configs/test.toml`)

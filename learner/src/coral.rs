@@ -38,7 +38,7 @@ use crate::critic::TwinQ;
 use crate::optim::Adam;
 use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian_sample};
 use crate::sequences::SequenceBatch;
-use crate::source::{Batch, SampleKind, Sampling};
+use crate::source::{Batch, Sampling};
 
 /// The symmetric InfoNCE loss of `N` pairs: `0.5·(CE(S, I) + CE(Sᵀ, I))` with scores
 /// `S = obs · stateᵀ / temperature` (`[N, D]` each), i.e. the negative of the paper's
@@ -686,13 +686,7 @@ pub fn gaussian_nll(mean: &Tensor, target: &Tensor) -> Tensor {
 
 impl Agent for CoralAgent {
     fn sampling(&self) -> Sampling {
-        Sampling {
-            batch: self.config.batch_size,
-            kind: SampleKind::Sequences {
-                len: self.config.sequence_len,
-            },
-            modalities: self.config.network.observed_modalities(),
-        }
+        self.config.sampling()
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {

@@ -83,10 +83,33 @@ fn gpu_names() -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// The device `run.device` names: `None` for `auto`.
+fn named_device(run: &RunConfig) -> Result<Option<tch::Device>, ConfigError> {
+    match run.device.as_str() {
+        "auto" => Ok(None),
+        "cpu" => Ok(Some(tch::Device::Cpu)),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|index| index.parse().ok())
+            .map(|index| Some(tch::Device::Cuda(index)))
+            .ok_or_else(|| {
+                ConfigError::Invalid(format!(
+                    "learner.run.device {other:?}: use auto, cpu or cuda:N"
+                ))
+            }),
+    }
+}
+
+/// `run.device` resolved on this host (see [`resolve`]: a CUDA device this host lacks is
+/// refused).
+pub fn tch_device(run: &RunConfig) -> Result<tch::Device, ConfigError> {
+    resolve(run, &DeviceReport::probe())
+}
+
 /// `run.device` resolved on a host that has `report`: `auto` is the first CUDA device
 /// where there is one and the CPU otherwise; `cuda:N` must exist.
 pub fn resolve(run: &RunConfig, report: &DeviceReport) -> Result<tch::Device, ConfigError> {
-    let named = run.tch_device_named()?;
+    let named = named_device(run)?;
     match named {
         None if report.cuda_available && report.device_count > 0 => Ok(tch::Device::Cuda(0)),
         None => Ok(tch::Device::Cpu),
@@ -127,7 +150,7 @@ pub fn parse_device(name: &str) -> Result<tch::Device, ConfigError> {
         device: name.to_string(),
         ..Default::default()
     };
-    match run.tch_device_named()? {
+    match named_device(&run)? {
         None => Err(ConfigError::Invalid(format!(
             "--device {name:?}: use cpu or cuda:N"
         ))),
@@ -153,6 +176,15 @@ mod tests {
             device_count: 0,
             names: vec![],
         }
+    }
+
+    #[test]
+    fn an_unknown_device_name_is_refused_naming_it() {
+        let run = crate::config::LearnerConfig::from_toml("[run]\ndevice = \"tpu\"\n")
+            .unwrap()
+            .run;
+        let err = tch_device(&run).unwrap_err();
+        assert!(err.to_string().contains("tpu"), "{err}");
     }
 
     #[test]

@@ -30,7 +30,7 @@ use crate::batch::TransitionBatch;
 use crate::config::MerlConfig;
 use crate::critic::TwinQ;
 use crate::optim::{Adam, polyak_update};
-use crate::source::{Batch, SampleKind, Sampling};
+use crate::source::{Batch, Sampling};
 
 /// The MERL agent.
 #[derive(Debug)]
@@ -325,15 +325,7 @@ impl MerlAgent {
 
 impl Agent for MerlAgent {
     fn sampling(&self) -> Sampling {
-        let ddpg = &self.config.ddpg;
-        Sampling {
-            batch: ddpg.batch_size,
-            kind: SampleKind::Transitions {
-                n_step: ddpg.n_step,
-                gamma: ddpg.gamma,
-            },
-            modalities: self.config.network.modalities.clone(),
-        }
+        self.config.sampling()
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {

@@ -13,10 +13,7 @@
 //!
 //! Randomness is reseeded per update from `(seed, update index)`, as in [`crate::merl`].
 
-use mmrl_shared::nets::{
-    self, FusionArchitecture, Modality, NetError, NetworkConfig, ObsDims, ObsTensors, PolicyNet,
-    VectorEncoderKind,
-};
+use mmrl_shared::nets::{self, Modality, NetError, ObsDims, ObsTensors, PolicyNet};
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
@@ -25,7 +22,7 @@ use crate::batch::TransitionBatch;
 use crate::config::SacConfig;
 use crate::critic::TwinQ;
 use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
-use crate::source::{Batch, SampleKind, Sampling};
+use crate::source::{Batch, Sampling};
 
 /// The metric names of [`crate::sac_core::SacStats`] for this agent.
 const METRICS: [Option<&str>; 10] = [
@@ -56,18 +53,6 @@ pub struct SacAgent {
 }
 
 impl SacAgent {
-    /// The network config SAC uses: its modalities, identity encoders, no fusion.
-    pub fn network_config(config: &SacConfig) -> NetworkConfig {
-        let mut network = NetworkConfig {
-            modalities: config.modalities.clone(),
-            mlp: config.mlp.clone(),
-            ..Default::default()
-        };
-        network.vector_encoder.kind = VectorEncoderKind::Identity;
-        network.fusion.architecture = FusionArchitecture::None;
-        network
-    }
-
     /// Builds the agent for `dims` on `device`, initialised from `seed`.
     pub fn new(
         config: &SacConfig,
@@ -81,7 +66,7 @@ impl SacAgent {
             )));
         }
         tch::manual_seed(update_seed(seed, u64::MAX) & 0x7fff_ffff);
-        let network = Self::network_config(config);
+        let network = config.policy_network();
         let policy_vs = VarStore::new(device);
         let policy = PolicyNet::new(
             &policy_vs.root(),
@@ -184,14 +169,7 @@ impl SacAgent {
 
 impl Agent for SacAgent {
     fn sampling(&self) -> Sampling {
-        Sampling {
-            batch: self.config.batch_size,
-            kind: SampleKind::Transitions {
-                n_step: self.config.n_step,
-                gamma: self.config.gamma,
-            },
-            modalities: self.config.modalities.clone(),
-        }
+        self.config.sampling()
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics, AgentError> {

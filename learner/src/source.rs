@@ -1,12 +1,12 @@
 //! The learner's sample contract: a [`Batch`] is n-step transitions (MERL, DrQ-v2,
 //! DDPG-state, SAC-state) or sub-sequences (CoRAL); each agent says what it samples
-//! ([`Sampling`], from its own config), the learner builds its [`BatchSource`] from that,
+//! ([`Sampling`], from its config: `mmrl_shared::config::learner`), the learner builds its [`BatchSource`] from that,
 //! and the source hands over batches of exactly that kind.
 
 use std::time::Duration;
 
+pub use mmrl_shared::config::learner::{SampleKind, Sampling};
 use mmrl_shared::ipc;
-use mmrl_shared::nets::Modality;
 use mmrl_shared::wire::ReplayStats;
 
 use crate::batch::{BatchError, TransitionBatch};
@@ -65,34 +65,6 @@ pub struct WrongBatch {
 
 const TRANSITIONS: &str = "n-step transitions";
 const SEQUENCES: &str = "sub-sequences";
-
-/// The kind of batch an agent trains on, with its kind's parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum SampleKind {
-    /// n-step transitions: the replay sums `n_step` rewards discounted by `gamma`.
-    Transitions {
-        /// n of the n-step return.
-        n_step: u32,
-        /// Discount γ of the return and of the bootstrap weight.
-        gamma: f32,
-    },
-    /// Sub-sequences of `len` steps of one episode each.
-    Sequences {
-        /// Steps per sub-sequence.
-        len: usize,
-    },
-}
-
-/// What an agent samples: the learner asks the replay for exactly this.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Sampling {
-    /// Items (transitions or sub-sequences) per batch.
-    pub batch: usize,
-    /// Transitions or sub-sequences.
-    pub kind: SampleKind,
-    /// The modalities the agent reads (a batch must carry them).
-    pub modalities: Vec<Modality>,
-}
 
 /// Why a batch could not be had.
 #[derive(Debug, thiserror::Error)]

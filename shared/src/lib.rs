@@ -1,5 +1,7 @@
 //! mmrl-shared: what every mmrl process agrees on.
 //!
+//! - [`config`]: the config model of every section a process reads of another's
+//!   (network switches, the learner and its agents), with the typed accessors.
 //! - [`wire`]: the `#[repr(C)]` types that cross shared memory, and payload layouts.
 //! - [`evaluation`]: the options of an evaluation of a saved policy (launcher and actor).
 //! - [`ipc`]: the iceoryx2 services of a run (the only code that names them).
@@ -10,6 +12,7 @@
 //! - [`validate`]: checks of everything read from shared memory, with typed rejection reasons.
 //! - `nets` (feature `nets`): tch network modules shared by the learner and the actors.
 
+pub mod config;
 pub mod evaluation;
 pub mod ipc;
 pub mod native;

@@ -1,22 +1,21 @@
 //! tch network modules shared by the learner and the actors (feature `nets`): the MERL
 //! encoders, fusion and MLPs ([`modules`]), the CoRAL RSSM, encoders and policy ([`rssm`]),
 //! random-shift augmentation ([`augment`]), their
-//! serde configs ([`config`]), and the flat-f32 weight format the learner publishes to
+//! serde configs (in [`crate::config::network`]), and the flat-f32 weight format the learner publishes to
 //! the actors ([`flat_weights`], [`load_flat_weights`], [`weights_layout_hash`]).
 
 pub mod augment;
-pub mod config;
 pub mod modules;
 pub mod rssm;
 
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::wire::{EnvSpec, Fnv1a};
-pub use config::{
+pub use crate::config::network::{
     FusionArchitecture, FusionConfig, ImageEncoderConfig, MlpConfig, Modality, NetworkConfig,
     StdSchedule, VectorEncoderConfig, VectorEncoderKind,
 };
+use crate::wire::{EnvSpec, Fnv1a};
 pub use modules::{Encoders, Fusion, ImageEncoder, Latent, Mlp, PolicyNet, VectorEncoder};
 
 /// Why a network could not be built, run or loaded.
@@ -68,6 +67,9 @@ pub enum NetError {
         /// Weights given.
         got: usize,
     },
+    /// A network config breaks a rule.
+    #[error(transparent)]
+    Config(#[from] crate::config::network::NetworkConfigError),
     /// A libtorch call failed.
     #[error(transparent)]
     Tch(#[from] tch::TchError),

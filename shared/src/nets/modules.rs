@@ -8,12 +8,12 @@
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-use super::config::{
+use super::rssm::HeadConfig;
+use super::{NetError, ObsDims, ObsTensors};
+use crate::config::network::{
     Activation, FusionArchitecture, FusionConfig, ImageEncoderConfig, MlpConfig, Modality,
     NetworkConfig, VectorEncoderConfig, VectorEncoderKind,
 };
-use super::rssm::HeadConfig;
-use super::{NetError, ObsDims, ObsTensors};
 
 fn linear(path: nn::Path<'_>, input: i64, output: i64) -> nn::Linear {
     let config = nn::LinearConfig {

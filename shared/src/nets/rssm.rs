@@ -13,25 +13,16 @@
 //! VarStore paths of [`CoralPolicyNet`]: `image_encoder.*`, `proprio_encoder.*`,
 //! `rssm.*`, `actor_proprio_projection.*` (Concat only), `actor.*`.
 
-use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-use super::config::Modality;
 use super::modules::{ImageEncoder, Mlp};
 use super::{NetError, ObsDims, ObsTensors};
+use crate::config::network::Modality;
 
-/// The activation of a dense network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum Activation {
-    /// ELU (the CoRAL default, Appendix B).
-    Elu,
-    /// tanh (the SAC critic on DMC, Table 3).
-    Tanh,
-    /// ReLU.
-    Relu,
-}
+pub use crate::config::network::{
+    Activation, CoralEncoderConfig, CoralNetworkConfig, HeadConfig, RssmConfig,
+};
 
 impl Activation {
     /// Applies it.
@@ -41,190 +32,6 @@ impl Activation {
             Activation::Tanh => x.tanh(),
             Activation::Relu => x.relu(),
         }
-    }
-}
-
-/// A dense head: `layers` hidden layers of `hidden_dim` units, then a linear output.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct HeadConfig {
-    /// Hidden layers; CoRAL SAC actor and critic: 3.
-    pub layers: usize,
-    /// Units per hidden layer; CoRAL SAC actor and critic (DMC): 1024.
-    pub hidden_dim: i64,
-    /// Hidden activation; actor: ELU, critic: tanh (DMC, Table 3).
-    pub activation: Activation,
-    /// LayerNorm after each hidden layer (the paper's Manipulation setting; off on DMC).
-    pub layer_norm: bool,
-}
-
-impl Default for HeadConfig {
-    fn default() -> Self {
-        HeadConfig {
-            layers: 3,
-            hidden_dim: 1024,
-            activation: Activation::Elu,
-            layer_norm: false,
-        }
-    }
-}
-
-/// The RSSM's sizes (Appendix B.1, DMC column).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct RssmConfig {
-    /// GRU memory size (h_t); paper: 200.
-    pub deter_dim: i64,
-    /// Size of the Gaussian stochastic state s_t; 30 as in PlaNet / Dreamer (the CoRAL
-    /// paper does not list it).
-    pub stoch_dim: i64,
-    /// Units of the 2-layer MLPs ψ_det, ψ_dyn and ψ_var; paper: 400.
-    pub hidden_dim: i64,
-    /// Hidden layers of those MLPs; paper: 2.
-    pub hidden_layers: usize,
-    /// Minimum standard deviation of prior and posterior (`softplus(·) + min_std`); 0.1 as
-    /// in PlaNet / Dreamer (the CoRAL paper does not give it).
-    pub min_std: f64,
-}
-
-impl Default for RssmConfig {
-    fn default() -> Self {
-        RssmConfig {
-            deter_dim: 200,
-            stoch_dim: 30,
-            hidden_dim: 400,
-            hidden_layers: 2,
-            min_std: 0.1,
-        }
-    }
-}
-
-/// The per-modality encoders (Appendix B.1).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct CoralEncoderConfig {
-    /// Channel multiplier of the 4-layer stride-2 conv encoder (channels d, 2d, 4d, 8d);
-    /// Ha & Schmidhuber / Dreamer: 32.
-    pub conv_depth: i64,
-    /// Side of the (cropped) square image the encoder and decoder work on; paper: 64.
-    pub image_size: i64,
-    /// Hidden layers of the proprio encoder; paper (DMC): 3.
-    pub vector_layers: usize,
-    /// Units of the proprio encoder; paper (DMC): 400.
-    pub vector_hidden_dim: i64,
-}
-
-impl Default for CoralEncoderConfig {
-    fn default() -> Self {
-        CoralEncoderConfig {
-            conv_depth: 32,
-            image_size: 64,
-            vector_layers: 3,
-            vector_hidden_dim: 400,
-        }
-    }
-}
-
-/// Everything that fixes the shapes of the CoRAL networks the actors run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct CoralNetworkConfig {
-    /// Modalities encoded into the RSSM: `[image, proprio]` for V-/P-CoRAL, Same-Loss and
-    /// the reconstruction variant; `[image]` for Img-Only and Concat.
-    pub modalities: Vec<Modality>,
-    /// Concat ablation: proprio (not in the RSSM) is projected by one Linear to the
-    /// latent size (deter + stoch) and appended to the actor's and critics' input.
-    pub concat_proprio: bool,
-    /// The encoders.
-    pub encoder: CoralEncoderConfig,
-    /// The RSSM.
-    pub rssm: RssmConfig,
-    /// The SAC actor (Table 3: 3 × 1024, ELU).
-    pub actor: HeadConfig,
-    /// Bounds of the actor's log σ (tanh-squashed), as SAC+AE / CleanRL.
-    pub log_std_bounds: (f64, f64),
-}
-
-impl Default for CoralNetworkConfig {
-    fn default() -> Self {
-        CoralNetworkConfig {
-            modalities: vec![Modality::Image, Modality::Proprio],
-            concat_proprio: false,
-            encoder: CoralEncoderConfig::default(),
-            rssm: RssmConfig::default(),
-            actor: HeadConfig::default(),
-            log_std_bounds: (-5.0, 2.0),
-        }
-    }
-}
-
-impl CoralNetworkConfig {
-    /// The modalities read from every step: the RSSM's, and proprio for Concat (appended
-    /// to the actor's and critics' input, outside the RSSM).
-    pub fn observed_modalities(&self) -> Vec<Modality> {
-        let mut observed = self.modalities.clone();
-        if self.concat_proprio && !observed.contains(&Modality::Proprio) {
-            observed.push(Modality::Proprio);
-        }
-        observed
-    }
-
-    /// Checks what serde cannot.
-    pub fn validate(&self) -> Result<(), NetError> {
-        if self.modalities.is_empty() {
-            return Err(NetError::BadConfig("coral: no modality configured"));
-        }
-        for (index, modality) in self.modalities.iter().enumerate() {
-            if self.modalities[..index].contains(modality) {
-                return Err(NetError::DuplicateModality(*modality));
-            }
-        }
-        if self.modalities.contains(&Modality::State) {
-            return Err(NetError::BadConfig(
-                "coral encodes image and proprio, not the privileged state",
-            ));
-        }
-        if self.concat_proprio && self.modalities.contains(&Modality::Proprio) {
-            return Err(NetError::BadConfig(
-                "coral: concat_proprio takes proprio out of the RSSM; drop it from modalities",
-            ));
-        }
-        if self.encoder.image_size != 64 && self.modalities.contains(&Modality::Image) {
-            return Err(NetError::BadConfig(
-                "coral: the conv encoder and decoder work on 64x64 images",
-            ));
-        }
-        let r = &self.rssm;
-        if r.deter_dim <= 0
-            || r.stoch_dim <= 0
-            || r.hidden_dim <= 0
-            || r.hidden_layers == 0
-            || r.min_std <= 0.0
-        {
-            return Err(NetError::BadConfig(
-                "coral: rssm sizes and min_std must be positive",
-            ));
-        }
-        if self.encoder.conv_depth <= 0
-            || self.encoder.vector_hidden_dim <= 0
-            || self.encoder.vector_layers == 0
-        {
-            return Err(NetError::BadConfig("coral: encoder sizes must be positive"));
-        }
-        if self.actor.layers == 0 || self.actor.hidden_dim <= 0 {
-            return Err(NetError::BadConfig("coral: actor sizes must be positive"));
-        }
-        if self.log_std_bounds.0 >= self.log_std_bounds.1 {
-            return Err(NetError::BadConfig(
-                "coral: log_std_bounds must be (low, high) with low < high",
-            ));
-        }
-        Ok(())
-    }
-
-    /// Length of `[h_t, s_t]`.
-    pub fn latent_dim(&self) -> i64 {
-        self.rssm.deter_dim + self.rssm.stoch_dim
     }
 }
 
@@ -831,6 +638,7 @@ impl CoralPolicyNet {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::network::NetworkConfigError;
     use tch::Device;
     use tch::nn::VarStore;
 
@@ -1035,12 +843,15 @@ mod tests {
         assert!(action.abs().max().double_value(&[]) <= 1.0);
         let mut bad = small();
         bad.concat_proprio = true;
-        assert!(matches!(bad.validate(), Err(NetError::BadConfig(_))));
+        assert!(matches!(
+            bad.validate(),
+            Err(NetworkConfigError::BadConfig(_))
+        ));
         let mut bad = small();
         bad.modalities = vec![Modality::Proprio, Modality::Proprio];
         assert!(matches!(
             bad.validate(),
-            Err(NetError::DuplicateModality(Modality::Proprio))
+            Err(NetworkConfigError::DuplicateModality(Modality::Proprio))
         ));
         let mut bad = small();
         bad.encoder.image_size = 48;
