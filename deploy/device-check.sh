@@ -459,7 +459,7 @@ import report  # the scaling benchmark's parsing: steady rates, batch wait, poli
 
 run, warmup, gpu = Path(sys.argv[1]), float(sys.argv[2]), Path(sys.argv[3])
 progress = report.rows(run / "progress.csv")
-env_rate = report.steady_rate(progress, warmup, "env_steps")
+env_rate = report.steady_rate(progress, warmup, "agent_step")
 config = tomllib.loads((run / "config.toml").read_text())
 repeat = config.get("env", {}).get("wrappers", {}).get("action_repeat", 1)
 updates, wait, _ = report.learner_window(run, warmup)

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """deploy/plot_run.py RUN_DIR — plots/learning_curve.png of an mmrl run.
 
-Reads RUN_DIR/eval.csv (written by the launcher: policy_version, env_steps, mean_return,
-success_rate) and RUN_DIR/config.toml (task, action repeat), and draws the evaluation
+Reads RUN_DIR/eval.csv (written by the launcher: agent_step, frame, eval/policy_version,
+eval/mean_return, eval/success_rate) and RUN_DIR/config.toml (task, action repeat), and draws the evaluation
 return and success rate against environment frames (agent steps x action repeat). Where
 the task has a published DrQ-v2 curve (deploy/reference/drqv2_curves/dmc_<task>.csv,
 frames include DrQ-v2's action repeat 2), its mean over seeds is drawn beside ours.
@@ -58,15 +58,15 @@ def main() -> int:
 def plot(run: Path) -> Path | None:
     """Draws RUN/plots/learning_curve.png from RUN/eval.csv (written atomically: a reader
     never sees half a PNG); None while eval.csv has no row."""
-    task, repeat = task_and_repeat(run)
+    task, _ = task_and_repeat(run)
     text = (run / "eval.csv").read_text()
     whole = text[: text.rfind("\n") + 1]  # a row being appended is left for the next draw
     rows = [r for r in csv.DictReader(whole.splitlines()) if None not in r.values()]
     if not rows:
         return None
-    frames = [int(r["env_steps"]) * repeat for r in rows]
-    returns = [float(r["mean_return"]) for r in rows]
-    success = [float(r["success_rate"]) for r in rows]
+    frames = [int(r["frame"]) for r in rows]
+    returns = [float(r["eval/mean_return"]) for r in rows]
+    success = [float(r["eval/success_rate"]) for r in rows]
 
     fig, (ax_return, ax_success) = plt.subplots(1, 2, figsize=(11, 4))
     ax_return.plot(frames, returns, marker="o", label=f"mmrl ({run.name})")

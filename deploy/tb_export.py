@@ -5,14 +5,16 @@ Started by the launcher beside the run's processes (run.tensorboard, default on)
 the CSVs the processes append to while the run goes and writes every new row as TensorBoard
 scalars under RUN_DIR/tb/ with tensorboardX, so that a stock `.venv/bin/tensorboard
 --logdir runs` (or tbparse) shows the run live. The x-axis (the event's step) is env
-frames = agent steps × action repeat (config.toml), the papers' axis.
+frames (every CSV's `frame` column = agent steps × action repeat), the papers' axis, and
+each tag is the CSV column's own name in the run's one namespace (shared/src/metrics.rs):
 
-    metrics.csv  (learner)   train/<loss or figure>; learner/updates_per_s, batch_wait_s,
-                             batch_wait_share, policy_version, update; replay/<counter>
-    progress.csv (replay)    replay/size, samples, insert_waits, sample_waits, rejected,
-                             dropped_<reason>; actor/env_steps_per_s, actor/env_frames_per_s
-    episodes.csv (actors)    actor/episode_return, actor/episode_length, actor/episode_success
-                             (training episodes; evaluation episodes are in eval/)
+    metrics.csv  (learner)   train/…, losses/…, perf/… (updates/s, batch waits), replay/…
+    progress.csv (launcher)  replay/… (size, samples, waits, rejected, dropped_<reason>),
+                             train/update; perf/env_steps_per_s, perf/env_frames_per_s
+                             computed from consecutive rows
+    episodes.csv (launcher)  train/episode_return, train/episode_length,
+                             train/episode_success (training episodes; evaluation rounds
+                             are eval.csv's)
     eval.csv     (launcher)  eval/mean_return, eval/success_rate, eval/policy_version
 
 After each new evaluation round it redraws plots/learning_curve.png (deploy/plot_run.py).
@@ -43,7 +45,8 @@ from plot_run import plot, task_and_repeat  # noqa: E402
 
 SOURCES = ("metrics.csv", "progress.csv", "episodes.csv", "eval.csv")
 STATE = "export-state.json"
-LEARNER_COLUMNS = {"update", "updates_per_s", "batch_wait_s", "batch_wait_share", "policy_version"}
+# Axes and clocks: the step and walltime of a point, not points themselves.
+AXES = {"agent_step", "frame", "perf/unix_s", "perf/wall_s"}
 
 
 def number(text: str) -> float | None:
@@ -62,8 +65,8 @@ class Tail:
 
     def rows(self) -> list[dict[str, str]]:
         try:
-            if self.path.stat().st_size < self.offset:  # rewritten from the start: read it anew
-                self.offset, self.header = 0, None
+            if self.path.stat().st_size < self.offset or not self.same_header():
+                self.offset, self.header = 0, None  # rewritten from the start: read it anew
             with self.path.open("rb") as f:
                 f.seek(self.offset)
                 data = f.read()
@@ -80,18 +83,28 @@ class Tail:
         return [dict(zip(self.header, line)) for line in lines if len(line) == len(self.header)]
 
 
+    def same_header(self) -> bool:
+        """The file still has the header read before (a resumed run of a newer build
+        rewrites an earlier build's file under its own header)."""
+        if self.header is None:
+            return True
+        with self.path.open("rb") as f:
+            first = f.readline().decode(errors="replace").rstrip("\n")
+        return first == ",".join(self.header)
+
+
 class Exporter:
     def __init__(self, run: Path):
         self.run = run
         self.tb = run / "tb"
         self.tb.mkdir(parents=True, exist_ok=True)
-        _, self.repeat = task_and_repeat(run)
+        _, self.repeat = task_and_repeat(run)  # for the banner; points take each row's frame
         state = {}
         if (self.tb / STATE).is_file():
             state = json.loads((self.tb / STATE).read_text())
         self.tails = {name: Tail(run / name, int(state.get(name, {}).get("offset", 0)), state.get(name, {}).get("header"))
                       for name in SOURCES}
-        self.last_progress = state.get("last_progress")  # (wall_s, env_steps) of the previous row
+        self.last_progress = state.get("last_progress")  # (wall_s, agent_step, frame) of the previous row
         # A file of its own per exporter start: tensorboardX names files by the second, and
         # a restart within the same second would otherwise overwrite the last one's points.
         self.writer = SummaryWriter(logdir=str(self.tb), flush_secs=5, filename_suffix=f".{os.getpid()}.{time.time_ns()}")
@@ -109,9 +122,9 @@ class Exporter:
         wandb.define_metric("*", step_metric="env_frames")
         self.wandb = wandb
 
-    def frames(self, row: dict[str, str]) -> int:
-        steps = number(row.get("env_steps", ""))
-        return int(steps or 0) * self.repeat
+    @staticmethod
+    def frames(row: dict[str, str]) -> int:
+        return int(number(row.get("frame", "")) or 0)
 
     def scalar(self, tag: str, value: float | None, step: int, walltime: float | None) -> None:
         if value is not None:
@@ -119,34 +132,26 @@ class Exporter:
             if self.wandb is not None:
                 self.wandb.log({tag: value, "env_frames": step})
 
-    def metrics(self, row: dict[str, str]) -> None:
-        step, wall = self.frames(row), number(row.get("unix_s", ""))
+    def columns(self, row: dict[str, str], walltime: float | None) -> None:
+        """Every namespaced column of a row, tagged by its name."""
+        step = self.frames(row)
         for column, text in row.items():
-            if column in ("env_steps", "unix_s"):
-                continue
-            if column in LEARNER_COLUMNS:
-                tag = f"learner/{column}"
-            elif column.startswith("replay_"):
-                tag = f"replay/{column.removeprefix('replay_')}"
-            else:
-                tag = f"train/{column}"
-            self.scalar(tag, number(text), step, wall)
+            if "/" in column and column not in AXES:
+                self.scalar(column, number(text), step, walltime)
+
+    def metrics(self, row: dict[str, str]) -> None:
+        self.columns(row, number(row.get("perf/unix_s", "")))
 
     def progress(self, row: dict[str, str]) -> None:
-        step, wall = self.frames(row), number(row.get("unix_s", ""))
-        names = {"replay_size": "size", "samples": "samples", "insert_waits": "insert_waits",
-                 "sample_waits": "sample_waits", "rejected": "rejected"}
-        for column, text in row.items():
-            if column in names:
-                self.scalar(f"replay/{names[column]}", number(text), step, wall)
-            elif column.startswith("dropped_"):
-                self.scalar(f"replay/{column}", number(text), step, wall)
-        now = (number(row.get("wall_s", "")), number(row.get("env_steps", "")))
-        if self.last_progress is not None and None not in now:
-            dt, steps = now[0] - self.last_progress[0], now[1] - self.last_progress[1]
+        wall = number(row.get("perf/unix_s", ""))
+        self.columns(row, wall)
+        now = (number(row.get("perf/wall_s", "")), number(row.get("agent_step", "")), number(row.get("frame", "")))
+        if self.last_progress is not None and len(self.last_progress) == 3 and None not in now:
+            dt = now[0] - self.last_progress[0]
+            steps, frames = now[1] - self.last_progress[1], now[2] - self.last_progress[2]
             if dt > 0 and steps >= 0:
-                self.scalar("actor/env_steps_per_s", steps / dt, step, wall)
-                self.scalar("actor/env_frames_per_s", steps * self.repeat / dt, step, wall)
+                self.scalar("perf/env_steps_per_s", steps / dt, self.frames(row), wall)
+                self.scalar("perf/env_frames_per_s", frames / dt, self.frames(row), wall)
         if None not in now:
             self.last_progress = list(now)
 
@@ -154,14 +159,11 @@ class Exporter:
         if row.get("eval") == "1":
             return
         step = self.frames(row)
-        self.scalar("actor/episode_return", number(row.get("return", "")), step, None)
-        self.scalar("actor/episode_length", number(row.get("length", "")), step, None)
-        self.scalar("actor/episode_success", number(row.get("success", "")), step, None)
+        for column in ("return", "length", "success"):
+            self.scalar(f"train/episode_{column}", number(row.get(column, "")), step, None)
 
     def evaluation(self, row: dict[str, str]) -> None:
-        step = self.frames(row)
-        for column in ("mean_return", "success_rate", "policy_version"):
-            self.scalar(f"eval/{column}", number(row.get(column, "")), step, None)
+        self.columns(row, None)
 
     def export(self) -> int:
         """One pass over every CSV; returns the number of rows exported."""

@@ -72,25 +72,10 @@ impl std::fmt::Debug for CoralPolicy {
     }
 }
 
-/// The network's input sizes for a run's spec: one frame's channels (as the learner
-/// builds its CoRAL agent), proprio, state, and |A| (the net has 2|A| outputs itself).
-pub fn frame_dims(spec: &EnvSpec) -> ObsDims {
-    ObsDims {
-        image: spec.has_image().then(|| {
-            (
-                i64::from(spec.image_channels),
-                i64::from(spec.image_height),
-                i64::from(spec.image_width),
-            )
-        }),
-        ..ObsDims::from_spec(spec)
-    }
-}
-
 impl CoralPolicy {
     /// Builds the network (random weights) on the CPU for `spec`.
     pub fn new(config: &CoralPolicyConfig, spec: &EnvSpec) -> Result<Self, ProcessError> {
-        let dims = frame_dims(spec);
+        let dims = ObsDims::one_frame(spec);
         let network = &config.network;
         let uses_image = network.modalities.contains(&Modality::Image);
         let size = network.encoder.image_size;

@@ -136,7 +136,19 @@ pub fn evaluate(cli: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
     };
     let csv_path = cli.out.join("episodes.csv");
     let mut csv = std::fs::File::create(&csv_path).map_err(io(&csv_path))?;
-    writeln!(csv, "episode,seed,return,length,success").map_err(io(&csv_path))?;
+    // Every row is the policy at its training agent step and frame (the run's namespace,
+    // `mmrl_shared::metrics`).
+    let (agent_step, frame) = (
+        header.env_steps,
+        mmrl_shared::metrics::frames(header.env_steps, config.env.wrappers.action_repeat),
+    );
+    writeln!(
+        csv,
+        "{},{},episode,seed,return,length,success",
+        mmrl_shared::metrics::AGENT_STEP,
+        mmrl_shared::metrics::FRAME
+    )
+    .map_err(io(&csv_path))?;
     for episode in 0..episodes {
         let seed = episode_seed(args.seed ^ 0xe5a1, 0, episode as usize, u64::MAX);
         let mut t = env.reset(seed)?;
@@ -197,7 +209,7 @@ pub fn evaluate(cli: &EvaluateArgs) -> Result<EvalReport, ProcessError> {
         }
         writeln!(
             csv,
-            "{episode},{seed},{total:.6},{length},{}",
+            "{agent_step},{frame},{episode},{seed},{total:.6},{length},{}",
             u8::from(success)
         )
         .map_err(io(&csv_path))?;

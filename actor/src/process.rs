@@ -1101,12 +1101,11 @@ pub fn cli_spec(args: &SpecArgs) -> Result<EnvSpec, ProcessError> {
     let config = ActorRunConfig::from_file(&args.config)?;
     let spec = wire_spec(&config.env)?;
     Policy::new(&config.policy, &spec)?;
-    mmrl_shared::spec_file::SpecFile::write(&spec, &args.out).map_err(|e| {
-        ProcessError::Config {
+    mmrl_shared::spec_file::SpecFile::write(&spec, config.env.wrappers.action_repeat, &args.out)
+        .map_err(|e| ProcessError::Config {
             path: args.out.display().to_string(),
             detail: e.to_string(),
-        }
-    })?;
+        })?;
     if let Some(path) = &args.resolved {
         let bad = |detail: String| ProcessError::Config {
             path: path.display().to_string(),

@@ -93,10 +93,10 @@ def write_curves(plan: plan_mod.Plan, found) -> None:
                 xs, ys, ss = run_curve(d)
                 with (folder / f"{run.id}.csv").open("w", newline="") as f:
                     w = csv.writer(f)
-                    w.writerow(["frames", "agent_steps", "mean_return", "success_rate", "policy"])
+                    w.writerow(["agent_step", "frame", "eval/mean_return", "eval/success_rate", "policy"])
                     for i, (x, y, s) in enumerate(zip(xs, ys, ss)):
                         policy = "random" if i == 0 and xs[0] == 0 and not math.isnan(d["random"]) else "trained"
-                        w.writerow([x, x // d["repeat"], f"{y:.6f}", f"{s:.4f}", policy])
+                        w.writerow([x // d["repeat"], x, f"{y:.6f}", f"{s:.4f}", policy])
 
 
 def task_summary(plan: plan_mod.Plan, task: plan_mod.Task, by_agent):

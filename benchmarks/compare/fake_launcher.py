@@ -2,7 +2,7 @@
 """A stand-in for target/release/mmrl in test_compare.py: takes the launcher's command line
 (CONFIG --set key=value ...), sleeps a moment and writes the run directory files that the
 comparison suite reads, in the launcher's formats (deploy/src/supervise/monitor.rs): config.toml,
-eval.csv (policy_version,env_steps,mean_return,success_rate), progress.csv, summary.txt
+eval.csv (agent_step,frame,eval/policy_version,eval/mean_return,eval/success_rate), progress.csv, summary.txt
 ("env steps N | updates ..."), plus args.txt (its arguments). Agents "good" and "merl" learn to 800,
 any other agent to 200, with seed noise. FAKE_FAIL=<run id>: that run stops halfway and
 exits 1, as a crashed run would; `--resume DIR` continues such a run to its end (its rows
@@ -42,13 +42,14 @@ rng = random.Random(run_id)
 time.sleep(0.2)
 if resumed:
     print("mmrl: resuming (launch 2) after 1 s, 3 episodes and 1 evaluation rounds")
-rows = ["policy_version,env_steps,mean_return,success_rate", f"0,{50 + seed},{100 + rng.uniform(-5, 5):.6f},0.0000"]
+rows = ["agent_step,frame,eval/policy_version,eval/mean_return,eval/success_rate",
+        f"{50 + seed},{(50 + seed) * repeat},0,{100 + rng.uniform(-5, 5):.6f},0.0000"]
 every = max(1, steps // 10 + seed)  # evaluations at different points per seed
 for i, at in enumerate(range(every, reached + 1, every), start=1):
     ret = 100 + (top - 100) * at / steps + rng.uniform(-20, 20)
-    rows.append(f"{i * 10},{at},{ret:.6f},0.0000")
+    rows.append(f"{at},{at * repeat},{i * 10},{ret:.6f},0.0000")
 (d / "eval.csv").write_text("\n".join(rows) + "\n")
-(d / "progress.csv").write_text(f"unix_s,wall_s,env_steps\n0,1.0,{reached}\n")
+(d / "progress.csv").write_text(f"agent_step,frame,perf/unix_s,perf/wall_s\n{reached},{reached * repeat},0,1.0\n")
 stop = f"{steps} env steps reached" if not fail else "learner exited (exit status: 1)"
 (d / "summary.txt").write_text(f"run {run_id} — stopped: {stop}\n\nenv steps {reached} | updates {reached} | "
                                f"episodes 3 | wall 1 s\nfinal eval return -\nrandom policy return -\n")

@@ -55,7 +55,7 @@ def trained_evaluations(run_dir: Path) -> int:
     """Rows of eval.csv after the random policy's round (policy version > 0)."""
     try:
         with (run_dir / "eval.csv").open() as f:
-            return sum(1 for row in csv.DictReader(f) if row["policy_version"] != "0")
+            return sum(1 for row in csv.DictReader(f) if row["eval/policy_version"] != "0")
     except (OSError, KeyError):
         return 0
 

@@ -28,23 +28,23 @@ def read(run: Path):
     config = tomllib.loads((run / "config.toml").read_text())
     repeat = int(config["env"].get("wrappers", {}).get("action_repeat", 1))
     evals = list(csv.DictReader((run / "eval.csv").open()))
-    random_rows = [r for r in evals if r["policy_version"] == "0"]
-    trained = [r for r in evals if r["policy_version"] != "0"]
+    random_rows = [r for r in evals if r["eval/policy_version"] == "0"]
+    trained = [r for r in evals if r["eval/policy_version"] != "0"]
     metrics = list(csv.DictReader((run / "metrics.csv").open())) if (run / "metrics.csv").exists() else []
     progress = list(csv.DictReader((run / "progress.csv").open())) if (run / "progress.csv").exists() else []
     return {
         "task": config["env"]["task"],
         "agent": str(config.get("learner", {}).get("agent", {}).get("kind", "merl")),
         "repeat": repeat,
-        "random": float(random_rows[0]["mean_return"]) if random_rows else float("nan"),
-        "curve": [(int(r["env_steps"]) * repeat, float(r["mean_return"])) for r in trained],
-        "random_success": float(random_rows[0]["success_rate"]) if random_rows else float("nan"),
-        "success_curve": [(int(r["env_steps"]) * repeat, float(r["success_rate"])) for r in trained],
-        "last": float(trained[-1]["mean_return"]) if trained else float("nan"),
-        "best": max((float(r["mean_return"]) for r in trained), default=float("nan")),
-        "env_steps": int(progress[-1]["env_steps"]) if progress else 0,
-        "updates": int(float(metrics[-1]["update"])) if metrics else 0,
-        "wall_s": float(progress[-1]["wall_s"]) if progress else float("nan"),
+        "random": float(random_rows[0]["eval/mean_return"]) if random_rows else float("nan"),
+        "curve": [(int(r["frame"]), float(r["eval/mean_return"])) for r in trained],
+        "random_success": float(random_rows[0]["eval/success_rate"]) if random_rows else float("nan"),
+        "success_curve": [(int(r["frame"]), float(r["eval/success_rate"])) for r in trained],
+        "last": float(trained[-1]["eval/mean_return"]) if trained else float("nan"),
+        "best": max((float(r["eval/mean_return"]) for r in trained), default=float("nan")),
+        "env_steps": int(progress[-1]["agent_step"]) if progress else 0,
+        "updates": int(float(metrics[-1]["train/update"])) if metrics else 0,
+        "wall_s": float(progress[-1]["perf/wall_s"]) if progress else float("nan"),
     }
 
 

@@ -16,11 +16,11 @@ def rows(path):
 
 def steady_rate(progress, warmup, key):
     """(value at end - value at first row after warmup) / seconds between them."""
-    window = [r for r in progress if float(r["wall_s"]) >= warmup]
+    window = [r for r in progress if float(r["perf/wall_s"]) >= warmup]
     if len(window) < 2:
         return float("nan")
     a, b = window[0], window[-1]
-    dt = float(b["wall_s"]) - float(a["wall_s"])
+    dt = float(b["perf/wall_s"]) - float(a["perf/wall_s"])
     return (float(b[key]) - float(a[key])) / dt if dt > 0 else float("nan")
 
 
@@ -29,23 +29,23 @@ def learner_window(run, warmup):
     progress = rows(run / "progress.csv")
     if not progress or not (run / "metrics.csv").exists():
         return float("nan"), float("nan"), []
-    start_unix = float(progress[0]["unix_s"]) - float(progress[0]["wall_s"])
-    metrics = [r for r in rows(run / "metrics.csv") if float(r["unix_s"]) - start_unix >= warmup]
+    start_unix = float(progress[0]["perf/unix_s"]) - float(progress[0]["perf/wall_s"])
+    metrics = [r for r in rows(run / "metrics.csv") if float(r["perf/unix_s"]) - start_unix >= warmup]
     if len(metrics) < 2:
         return float("nan"), float("nan"), metrics
     a, b = metrics[0], metrics[-1]
-    rate = (float(b["update"]) - float(a["update"])) / (float(b["unix_s"]) - float(a["unix_s"]))
-    share = sum(float(r["batch_wait_share"]) for r in metrics[1:]) / (len(metrics) - 1)
+    rate = (float(b["train/update"]) - float(a["train/update"])) / (float(b["perf/unix_s"]) - float(a["perf/unix_s"]))
+    share = sum(float(r["perf/batch_wait_share"]) for r in metrics[1:]) / (len(metrics) - 1)
     return rate, share, metrics
 
 
 def policy_lag(run, warmup):
     """Learner version when each training episode ended minus the version that acted."""
     progress = rows(run / "progress.csv")
-    start_unix = float(progress[0]["unix_s"]) - float(progress[0]["wall_s"])
+    start_unix = float(progress[0]["perf/unix_s"]) - float(progress[0]["perf/wall_s"])
     metrics = rows(run / "metrics.csv") if (run / "metrics.csv").exists() else []
     publish_every = tomllib.loads((run / "learner.toml").read_text())["run"]["publish_every"]
-    points = [(float(r["unix_s"]) - start_unix, float(r["update"])) for r in metrics]
+    points = [(float(r["perf/unix_s"]) - start_unix, float(r["train/update"])) for r in metrics]
     if len(points) < 2:
         return float("nan"), float("nan"), 0
 
@@ -60,7 +60,7 @@ def policy_lag(run, warmup):
 
     lags = []
     for e in rows(run / "episodes.csv"):
-        t, version = float(e["wall_s"]), int(e["policy_version"])
+        t, version = float(e["perf/wall_s"]), int(e["policy_version"])
         if e["eval"] != "0" or t < warmup or version == 0:
             continue
         updates = updates_at(t)
@@ -92,9 +92,9 @@ def main():
     out, warmup, config = Path(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
     counts = [int(n) for n in sys.argv[4:]]
     task = tomllib.loads(Path(config).read_text()).get("env", {}).get("task", "?")
-    idle = {n: steady_rate(rows(out / f"A_{n}" / "progress.csv"), warmup, "env_steps") for n in counts}
+    idle = {n: steady_rate(rows(out / f"A_{n}" / "progress.csv"), warmup, "agent_step") for n in counts}
     alone_rate, alone_wait, _ = learner_window(out / "B", warmup)
-    alone_env = steady_rate(rows(out / "B" / "progress.csv"), warmup, "env_steps")
+    alone_env = steady_rate(rows(out / "B" / "progress.csv"), warmup, "agent_step")
     print()
     print(f"config {config} (task {task}); figures over each phase after the first {warmup:.0f} s")
     print(f"{'phase':<34} {'env steps/s':>12} {'x 1 actor':>10} {'updates/s':>10} {'batch wait':>11} {'lag mean':>9} {'lag max':>8}")
@@ -104,7 +104,7 @@ def main():
     result = {}
     for n in counts:
         run = out / f"C_{n}"
-        env = steady_rate(rows(run / "progress.csv"), warmup, "env_steps")
+        env = steady_rate(rows(run / "progress.csv"), warmup, "agent_step")
         rate, wait, _ = learner_window(run, warmup)
         lag_mean, lag_max, episodes = policy_lag(run, warmup)
         print(f"{'C ' + str(n) + ' actor(s) + learner, free':<34} {env:>12.1f} {env / idle[counts[0]]:>10.2f} {rate:>10.2f} {wait:>11.3f} {lag_mean:>9.2f} {lag_max:>8}")

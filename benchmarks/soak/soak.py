@@ -258,7 +258,7 @@ class Soak:
                     event["weights_s"] = weights[1]
         else:
             def first_after():
-                rows = [r for r in self.progress() if float(r["unix_s"]) > t_restart]
+                rows = [r for r in self.progress() if float(r["perf/unix_s"]) > t_restart]
                 return rows
             def recovered():
                 rows = first_after()
@@ -266,16 +266,16 @@ class Soak:
                     return None
                 base = rows[0]
                 for r in rows[1:]:
-                    samples_up = int(r["samples"]) > int(base["samples"])
-                    steps_up = int(r["env_steps"]) > int(base["env_steps"])
+                    samples_up = int(r["replay/samples"]) > int(base["replay/samples"])
+                    steps_up = int(r["agent_step"]) > int(base["agent_step"])
                     if samples_up and (kind == "learner" or steps_up):
-                        return float(r["unix_s"])
+                        return float(r["perf/unix_s"])
                 return None
             t_ok = self.wait(f"{name} recovered", recovered, RECOVERY_LIMIT_S)
             if kind == "replay" and t_ok and before:
                 rows = first_after()
                 if rows:
-                    event["steps_lost"] = max(0, int(before["env_steps"]) - int(rows[0]["env_steps"]))
+                    event["steps_lost"] = max(0, int(before["agent_step"]) - int(rows[0]["agent_step"]))
         if not t_ok:
             event.update(survived=False, why="no progress after the restart")
             return event
@@ -318,7 +318,7 @@ def main():
     soak = Soak(args)
     soak.start()
     print(f"soak: run {soak.run_id} in {soak.dir}, {args.duration:.0f} s, faults every {args.min_gap:.0f}-{args.max_gap:.0f} s, seed {args.seed}", flush=True)
-    ok = soak.wait("the first learner updates", lambda: (r := soak.last_row()) and int(r["updates"]) >= 20, 180)
+    ok = soak.wait("the first learner updates", lambda: (r := soak.last_row()) and int(r["train/update"]) >= 20, 180)
     if not ok:
         soak.stop()
         sys.exit("soak: the run did not start")
@@ -391,7 +391,7 @@ def main():
     steps_lost = sum(e.get("steps_lost", 0) for e in events)
     hung = [l for l in lines if "killing it as hung" in l]
     print()
-    print(f"env steps {final.get('env_steps', '?')}, learner updates {final.get('updates', '?')}, launcher exit {rc}")
+    print(f"env steps {final.get('agent_step', '?')}, learner updates {final.get('train/update', '?')}, launcher exit {rc}")
     print(f"hang kills by the launcher: {len(hung)} (actor_stop faults: {sum(1 for e in events if e['fault'] == 'actor_stop')})")
     print(f"steps lost by replay restarts (not yet checkpointed): {steps_lost}")
     print(f"replay check: {verify_line}")

@@ -1,19 +1,89 @@
 //! What a resumed run (`mmrl --resume RUN_DIR`) takes over from its earlier launches: the
-//! launcher-written CSVs, appended to (a row torn by a killed launcher is cut off first),
+//! launcher-written CSVs (their headers here, in the run's metric namespace), appended to
+//! through [`mmrl_shared::metrics::CsvLog`] (a row torn by a killed launcher is cut off
+//! first; a file of an earlier build's header is rewritten under this one),
 //! the evaluation rounds and training episodes already recorded (for the summary and the
 //! checks), the wall time already spent, and the launch count (`launches`, which the
 //! actors' seeds mix in so that a new launch does not replay the first one's episodes).
 
-use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::Path;
 
-/// `episodes.csv`'s header.
-pub const EPISODES_HEADER: &str =
-    "wall_s,actor,env_slot,episode,eval,policy_version,length,return,success,env_steps";
-/// `eval.csv`'s header.
-pub const EVAL_HEADER: &str = "policy_version,env_steps,mean_return,success_rate";
+use mmrl_shared::metrics::{AGENT_STEP, FRAME};
+
+/// `episodes.csv`'s header: one row per finished episode (training and evaluation).
+pub const EPISODES_HEADER: [&str; 11] = [
+    AGENT_STEP,
+    FRAME,
+    "perf/wall_s",
+    "actor",
+    "env_slot",
+    "episode",
+    "eval",
+    "policy_version",
+    "length",
+    "return",
+    "success",
+];
+/// `episodes.csv` columns of earlier builds and their names now.
+pub const EPISODES_RENAMED: &[(&str, &str)] =
+    &[("wall_s", "perf/wall_s"), ("env_steps", AGENT_STEP)];
+/// `eval.csv`'s header: one row per evaluation round.
+pub const EVAL_HEADER: [&str; 5] = [
+    AGENT_STEP,
+    FRAME,
+    "eval/policy_version",
+    "eval/mean_return",
+    "eval/success_rate",
+];
+/// `eval.csv` columns of earlier builds and their names now.
+pub const EVAL_RENAMED: &[(&str, &str)] = &[
+    ("policy_version", "eval/policy_version"),
+    ("env_steps", AGENT_STEP),
+    ("mean_return", "eval/mean_return"),
+    ("success_rate", "eval/success_rate"),
+];
+/// `progress.csv`'s columns before the replay's refusal counts (`replay/dropped_<reason>`).
+pub const PROGRESS_HEADER: [&str; 10] = [
+    AGENT_STEP,
+    FRAME,
+    "perf/unix_s",
+    "perf/wall_s",
+    "replay/size",
+    "replay/samples",
+    "replay/insert_waits",
+    "replay/sample_waits",
+    "replay/rejected",
+    "train/update",
+];
+/// `progress.csv` columns of earlier builds and their names now (and `dropped_<reason>`
+/// → `replay/dropped_<reason>`, [`progress_renamed`]).
+const PROGRESS_RENAMED: &[(&str, &str)] = &[
+    ("unix_s", "perf/unix_s"),
+    ("wall_s", "perf/wall_s"),
+    ("env_steps", AGENT_STEP),
+    ("replay_size", "replay/size"),
+    ("samples", "replay/samples"),
+    ("insert_waits", "replay/insert_waits"),
+    ("sample_waits", "replay/sample_waits"),
+    ("rejected", "replay/rejected"),
+    ("updates", "train/update"),
+];
 /// The file counting a run's launches.
 const LAUNCHES: &str = "launches";
+
+/// `progress.csv`'s renamed columns, with each refusal reason's (`dropped_nan_reward` →
+/// `replay/dropped_nan_reward`) for `reasons`.
+pub fn progress_renamed(reasons: &[String]) -> Vec<(String, String)> {
+    PROGRESS_RENAMED
+        .iter()
+        .map(|(old, new)| ((*old).to_string(), (*new).to_string()))
+        .chain(
+            reasons
+                .iter()
+                .map(|reason| (reason.clone(), format!("replay/{reason}"))),
+        )
+        .collect()
+}
 
 /// One evaluation round: the mean over its episodes.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -22,35 +92,6 @@ pub struct EvalPoint {
     pub env_steps: u64,
     pub mean_return: f64,
     pub success_rate: f64,
-}
-
-/// Opens a CSV for appending whole rows: writes `header` into a new or empty file, and cuts
-/// a torn last row (no newline: its writer died mid-row) off an existing one.
-pub fn append_csv(path: &Path, header: &str) -> std::io::Result<std::fs::File> {
-    let mut file = std::fs::OpenOptions::new()
-        .create(true)
-        .read(true)
-        .append(true)
-        .open(path)?;
-    let len = file.metadata()?.len();
-    if len == 0 {
-        file.write_all(format!("{header}\n").as_bytes())?;
-        return Ok(file);
-    }
-    let mut text = Vec::with_capacity(len as usize);
-    file.seek(SeekFrom::Start(0))?;
-    file.read_to_end(&mut text)?;
-    if text.last() != Some(&b'\n') {
-        let keep = text
-            .iter()
-            .rposition(|&b| b == b'\n')
-            .map_or(0, |at| at + 1);
-        file.set_len(keep as u64)?;
-        if keep == 0 {
-            file.write_all(format!("{header}\n").as_bytes())?;
-        }
-    }
-    Ok(file)
 }
 
 /// The rows of a CSV as (header, rows of fields), whole lines only.
@@ -71,20 +112,25 @@ fn rows(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
     (header, rows)
 }
 
-fn column(header: &[String], name: &str) -> Option<usize> {
-    header.iter().position(|c| c == name)
+/// The column `name` of `header`, under its name now or an earlier one (`renamed`), so
+/// that a resumed run's file of an earlier build reads the same before it is rewritten.
+fn column(header: &[String], name: &str, renamed: &[(&str, &str)]) -> Option<usize> {
+    header
+        .iter()
+        .position(|c| c == name || renamed.iter().any(|(old, new)| *new == name && c == old))
 }
 
-/// The value of `column` in the last whole row of a CSV, if it parses.
-fn last_value<T: std::str::FromStr>(path: &Path, column_name: &str) -> Option<T> {
+/// The value of `column` in the last whole row of `progress.csv`, if it parses.
+fn last_progress_value<T: std::str::FromStr>(path: &Path, column_name: &str) -> Option<T> {
     let (header, rows) = rows(path);
-    column(&header, column_name).and_then(|at| rows.last()?.get(at)?.parse::<T>().ok())
+    column(&header, column_name, PROGRESS_RENAMED)
+        .and_then(|at| rows.last()?.get(at)?.parse::<T>().ok())
 }
 
 /// Wall seconds the run had spent when its last `progress.csv` row was written (0 without
 /// one).
 pub fn wall_seconds(run_dir: &Path) -> f64 {
-    last_value::<f64>(&run_dir.join("progress.csv"), "wall_s")
+    last_progress_value::<f64>(&run_dir.join("progress.csv"), "perf/wall_s")
         .filter(|s| s.is_finite() && *s >= 0.0)
         .unwrap_or(0.0)
 }
@@ -92,7 +138,7 @@ pub fn wall_seconds(run_dir: &Path) -> f64 {
 /// The env steps the run's last `progress.csv` row reported (0 without one): a resumed
 /// run's count until its restored replay reports again.
 pub fn env_steps(run_dir: &Path) -> u64 {
-    last_value(&run_dir.join("progress.csv"), "env_steps").unwrap_or(0)
+    last_progress_value(&run_dir.join("progress.csv"), AGENT_STEP).unwrap_or(0)
 }
 
 /// The next launch number of a run (1 for a new one), recorded in its `launches` file.
@@ -129,10 +175,10 @@ impl Earlier {
         let mut earlier = Earlier::default();
         let (header, evals) = rows(&run_dir.join("eval.csv"));
         if let (Some(v), Some(s), Some(r), Some(w)) = (
-            column(&header, "policy_version"),
-            column(&header, "env_steps"),
-            column(&header, "mean_return"),
-            column(&header, "success_rate"),
+            column(&header, "eval/policy_version", EVAL_RENAMED),
+            column(&header, AGENT_STEP, EVAL_RENAMED),
+            column(&header, "eval/mean_return", EVAL_RENAMED),
+            column(&header, "eval/success_rate", EVAL_RENAMED),
         ) {
             for row in &evals {
                 if let (Ok(version), Ok(env_steps), Ok(mean_return), Ok(success_rate)) = (
@@ -152,9 +198,9 @@ impl Earlier {
         }
         let (header, episodes) = rows(&run_dir.join("episodes.csv"));
         if let (Some(e), Some(v), Some(r)) = (
-            column(&header, "eval"),
-            column(&header, "policy_version"),
-            column(&header, "return"),
+            column(&header, "eval", EPISODES_RENAMED),
+            column(&header, "policy_version", EPISODES_RENAMED),
+            column(&header, "return", EPISODES_RENAMED),
         ) {
             for row in episodes.iter().filter(|row| row[e] == "0") {
                 earlier.train_episodes += 1;
@@ -183,30 +229,35 @@ mod tests {
     }
 
     #[test]
-    fn csvs_get_one_header_and_lose_only_a_torn_last_row() {
+    fn evaluations_are_read_back_from_this_build_s_and_an_earlier_one_s_eval_csv() {
         let dir = scratch("csv");
         let path = dir.join("eval.csv");
-        {
-            let mut f = append_csv(&path, EVAL_HEADER).unwrap();
-            f.write_all(b"0,0,99.5,0.0000\n10,1000,2").unwrap(); // the launcher died mid-row
-        }
-        let mut f = append_csv(&path, EVAL_HEADER).unwrap();
-        f.write_all(b"12,1200,300.0,0.5000\n").unwrap();
-        let text = std::fs::read_to_string(&path).unwrap();
-        assert_eq!(
-            text,
-            format!("{EVAL_HEADER}\n0,0,99.5,0.0000\n12,1200,300.0,0.5000\n")
-        );
+        std::fs::write(
+            &path,
+            format!(
+                "{}\n0,0,0,99.5,0.0000\n1200,2400,12,300.0,0.5000\n",
+                EVAL_HEADER.join(",")
+            ),
+        )
+        .unwrap();
+        let expected = EvalPoint {
+            version: 12,
+            env_steps: 1200,
+            mean_return: 300.0,
+            success_rate: 0.5,
+        };
         let earlier = Earlier::read(&dir);
         assert_eq!(earlier.eval_points.len(), 2);
+        assert_eq!(earlier.eval_points[1], expected);
+        std::fs::write(
+            &path,
+            "policy_version,env_steps,mean_return,success_rate\n0,0,99.5,0.0000\n12,1200,300.0,0.5000\n",
+        )
+        .unwrap();
         assert_eq!(
-            earlier.eval_points[1],
-            EvalPoint {
-                version: 12,
-                env_steps: 1200,
-                mean_return: 300.0,
-                success_rate: 0.5
-            }
+            Earlier::read(&dir).eval_points[1],
+            expected,
+            "an earlier build's"
         );
         std::fs::remove_dir_all(&dir).ok();
     }
@@ -216,12 +267,12 @@ mod tests {
         let dir = scratch("earlier");
         std::fs::write(
             dir.join("episodes.csv"),
-            format!("{EPISODES_HEADER}\n2.7,0,0,0,1,0,125,149.1,0,0\n3.0,0,0,1,0,0,125,80.5,0,125\n9.0,0,0,2,0,7,125,300.0,1,900\n"),
+            format!("{}\n0,0,2.7,0,0,0,1,0,125,149.1,0\n125,250,3.0,0,0,1,0,0,125,80.5,0\n900,1800,9.0,0,0,2,0,7,125,300.0,1\n", EPISODES_HEADER.join(",")),
         )
         .unwrap();
         std::fs::write(
             dir.join("progress.csv"),
-            "unix_s,wall_s,env_steps\n1.0,7.5,700\n2.0,17.25,900\n",
+            "agent_step,frame,perf/unix_s,perf/wall_s\n700,1400,1.0,7.5\n900,1800,2.0,17.25\n",
         )
         .unwrap();
         let earlier = Earlier::read(&dir);
@@ -229,6 +280,16 @@ mod tests {
         assert_eq!(earlier.train_returns_random, vec![80.5]);
         assert_eq!(wall_seconds(&dir), 17.25);
         assert_eq!(env_steps(&dir), 900);
+        std::fs::write(
+            dir.join("progress.csv"),
+            "unix_s,wall_s,env_steps\n1.0,7.5,700\n2.0,17.25,900\n",
+        )
+        .unwrap();
+        assert_eq!(
+            (wall_seconds(&dir), env_steps(&dir)),
+            (17.25, 900),
+            "an earlier build's progress.csv"
+        );
         assert_eq!(wall_seconds(&dir.join("none")), 0.0);
         assert_eq!(next_launch(&dir, false).unwrap(), 1);
         assert_eq!(next_launch(&dir, true).unwrap(), 2);

@@ -461,12 +461,12 @@ impl CoralAgent {
         );
         let (kl, raw_kl) = kl_loss(&rollout.posterior, &rollout.prior, &self.kl);
         total = total + &reward_loss + &kl;
-        metrics.push(("repr/reward_nll", reward_loss.double_value(&[])));
-        metrics.push(("repr/kl", raw_kl.double_value(&[])));
-        metrics.push(("repr/kl_loss", kl.double_value(&[])));
-        metrics.push(("repr/loss", total.double_value(&[])));
+        metrics.push(("losses/reward_nll", reward_loss.double_value(&[])));
+        metrics.push(("train/kl", raw_kl.double_value(&[])));
+        metrics.push(("losses/kl_loss", kl.double_value(&[])));
+        metrics.push(("losses/model_loss", total.double_value(&[])));
         metrics.push((
-            "repr/posterior_std",
+            "train/posterior_std",
             rollout.posterior.std.mean(Kind::Float).double_value(&[]),
         ));
         Ok((total, metrics, rollout))
@@ -492,13 +492,13 @@ impl CoralAgent {
             .model_opt
             .clip_grad_norm(Some(self.config.model_optim.grad_clip));
         self.model_opt.step();
-        metrics.push(("repr/grad_norm", norm));
+        metrics.push(("train/model_grad_norm", norm));
         for (modality, head) in &self.heads {
             if let ModalityHead::Contrastive(nce) = head {
                 let name = if *modality == Modality::Image {
-                    "repr/image_temperature"
+                    "train/image_temperature"
                 } else {
-                    "repr/proprio_temperature"
+                    "train/proprio_temperature"
                 };
                 metrics.push((name, nce.log_temperature.exp().double_value(&[0])));
             }
@@ -555,7 +555,7 @@ impl CoralAgent {
         let sample = |features: &Tensor, proprio: Option<&Tensor>| {
             tanh_gaussian_sample(policy, features, proprio).map(|(a, log_prob, _)| (a, log_prob))
         };
-        Ok(sac.update(&batch, sample)?.named(&SAC_METRICS))
+        Ok(sac.update(&batch, sample)?.metrics())
     }
 
     /// One imagination actor step from detached start states (imagination only); see
@@ -628,20 +628,6 @@ impl CoralAgent {
     }
 }
 
-/// The metric names of [`crate::sac_core::SacStats`] for CoRAL's model-free behaviour.
-const SAC_METRICS: [Option<&str>; 10] = [
-    Some("sac/critic_loss"),
-    Some("sac/actor_loss"),
-    Some("sac/q1_mean"),
-    None,
-    Some("sac/target_q_mean"),
-    Some("sac/critic_grad_norm"),
-    Some("sac/actor_grad_norm"),
-    Some("sac/entropy"),
-    Some("sac/alpha"),
-    Some("sac/reward_mean"),
-];
-
 /// CoRAL's SAC (Table 3) on the actor parameters `actor`: critics on `[h, s]` (and the
 /// projected proprio with `concat_proprio`).
 fn sac_core(
@@ -670,10 +656,10 @@ fn sac_core(
 
 fn metric_name(modality: Modality, head: &ModalityHead) -> &'static str {
     match (modality, head) {
-        (Modality::Image, ModalityHead::Contrastive(_)) => "repr/image_nce",
-        (_, ModalityHead::Contrastive(_)) => "repr/proprio_nce",
-        (Modality::Image, _) => "repr/image_nll",
-        _ => "repr/proprio_nll",
+        (Modality::Image, ModalityHead::Contrastive(_)) => "losses/image_nce",
+        (_, ModalityHead::Contrastive(_)) => "losses/proprio_nce",
+        (Modality::Image, _) => "losses/image_nll",
+        _ => "losses/proprio_nll",
     }
 }
 
@@ -1027,7 +1013,7 @@ mod tests {
             assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
         }
         let metrics = c.update_sequences(&batch(5)).unwrap();
-        assert!(metrics.iter().any(|(k, _)| *k == "sac/critic_loss"));
+        assert!(metrics.iter().any(|(k, _)| *k == "losses/critic_loss"));
         assert_eq!(
             c.act(&ObsTensors {
                 image: batch(6).frames.map(|f| f.select(1, 0)),

@@ -236,21 +236,24 @@ impl Imagination {
             let grad_norm = self.actor_opt.clip_grad_norm(Some(c.actor_grad_clip));
             self.actor_opt.step();
             let metrics = vec![
-                ("imag/actor_loss", actor_loss.double_value(&[])),
+                ("losses/actor_loss", actor_loss.double_value(&[])),
                 (
-                    "imag/return_mean",
+                    "train/imagined_return_mean",
                     returns.mean(Kind::Float).double_value(&[]),
                 ),
                 (
-                    "imag/reward_mean",
+                    "train/imagined_reward_mean",
                     rewards.mean(Kind::Float).double_value(&[]),
                 ),
                 (
-                    "imag/entropy",
+                    "train/entropy",
                     -imagined.log_probs.mean(Kind::Float).double_value(&[]),
                 ),
-                ("imag/action_std", imagined.action_std.double_value(&[])),
-                ("imag/actor_grad_norm", grad_norm),
+                (
+                    "train/imagined_action_std",
+                    imagined.action_std.double_value(&[]),
+                ),
+                ("train/actor_grad_norm", grad_norm),
             ];
             Ok(ActorStep {
                 features: imagined.features.narrow(0, 0, h).detach(),
@@ -282,17 +285,20 @@ impl Imagination {
             polyak_update(&self.slow_vs, &self.value_vs, 1.0 - c.slow_value_decay);
         }
         vec![
-            ("imag/value_loss", value_loss.double_value(&[])),
+            ("losses/value_loss", value_loss.double_value(&[])),
             (
-                "imag/value_fit",
+                "train/value_fit",
                 fit.mean(Kind::Float).double_value(&[]) * 0.5,
             ),
-            ("imag/value_mean", value.mean(Kind::Float).double_value(&[])),
             (
-                "imag/slow_value_mean",
+                "train/value_mean",
+                value.mean(Kind::Float).double_value(&[]),
+            ),
+            (
+                "train/slow_value_mean",
                 slow.mean(Kind::Float).double_value(&[]),
             ),
-            ("imag/value_grad_norm", grad_norm),
+            ("train/value_grad_norm", grad_norm),
         ]
     }
 
@@ -548,8 +554,13 @@ mod tests {
             let mut a = agent(config, 2);
             let metrics = a.update_sequences(&batch(5)).unwrap();
             assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{metrics:?}");
-            assert!(metrics.iter().any(|(k, _)| *k == "imag/actor_loss"));
-            assert!(!metrics.iter().any(|(k, _)| k.starts_with("sac/")));
+            assert!(metrics.iter().any(|(k, _)| *k == "losses/actor_loss"));
+            assert!(
+                !metrics
+                    .iter()
+                    .any(|(k, _)| *k == "losses/critic_loss" || *k == "train/alpha"),
+                "no SAC update in imagination mode: {metrics:?}"
+            );
             assert!(
                 a.critic_vs().is_none(),
                 "no SAC critics in imagination mode"

@@ -17,7 +17,7 @@ use mmrl_learner::coral::CoralAgent;
 use mmrl_learner::device::DeviceReport;
 use mmrl_learner::merl::MerlAgent;
 use mmrl_learner::replay_client::{self, BatchSource, ReplaySource, Request};
-use mmrl_learner::run::{WeightsOut, checkpoint_dir, train};
+use mmrl_learner::run::{RunEnv, WeightsOut, checkpoint_dir, train};
 use mmrl_learner::sac::SacAgent;
 use mmrl_learner::sequences::MovingTargetTask;
 use mmrl_learner::source::SampleKind;
@@ -106,11 +106,9 @@ enum Command {
 fn export_policy(config: &Path, spec: &Path, checkpoint: &Path, out: &Path) -> anyhow::Result<()> {
     let config = LearnerConfig::from_file(config).context("reading the learner config")?;
     let spec = read_spec(spec)?;
-    let dims = ObsDims::from_spec(&spec);
     let mut agent = build_agent(
         &config.agent,
-        &dims,
-        i64::from(spec.frame_stack),
+        &agent_dims(&config.agent, &spec),
         tch::Device::Cpu,
         config.run.seed,
     )?;
@@ -146,11 +144,19 @@ fn read_spec(path: &Path) -> anyhow::Result<EnvSpec> {
     mmrl_shared::spec_file::SpecFile::read(path).context("reading the run's spec file")
 }
 
-/// Builds the configured agent; `dims.image` is the stacked image of `frame_stack` frames.
+/// The observation sizes the configured agent trains on: MERL and SAC on frame stacks,
+/// CoRAL's RSSM on single frames (the replay's sequences carry no stacks).
+fn agent_dims(config: &AgentConfig, spec: &EnvSpec) -> ObsDims {
+    match config {
+        AgentConfig::Coral(_) => ObsDims::one_frame(spec),
+        AgentConfig::Merl(_) | AgentConfig::SacState(_) => ObsDims::from_spec(spec),
+    }
+}
+
+/// Builds the configured agent for `dims` ([`agent_dims`] of the run's spec).
 fn build_agent(
     config: &AgentConfig,
     dims: &ObsDims,
-    frame_stack: i64,
     device: tch::Device,
     seed: u64,
 ) -> anyhow::Result<Box<dyn Agent>> {
@@ -161,18 +167,9 @@ fn build_agent(
         AgentConfig::SacState(sac) => {
             Box::new(SacAgent::new(sac, dims, device, seed).context("building the SAC agent")?)
         }
-        AgentConfig::Coral(coral) => {
-            // The RSSM takes single frames (the replay's sequences carry no stacks).
-            let frame = ObsDims {
-                image: dims
-                    .image
-                    .map(|(stacked, h, w)| (stacked / frame_stack.max(1), h, w)),
-                ..*dims
-            };
-            Box::new(
-                CoralAgent::new(coral, &frame, device, seed).context("building the CoRAL agent")?,
-            )
-        }
+        AgentConfig::Coral(coral) => Box::new(
+            CoralAgent::new(coral, dims, device, seed).context("building the CoRAL agent")?,
+        ),
     })
 }
 
@@ -250,11 +247,9 @@ fn main() -> anyhow::Result<()> {
     if cli.check {
         if let Some(spec_path) = &cli.spec {
             let spec = read_spec(spec_path)?;
-            let dims = ObsDims::from_spec(&spec);
             build_agent(
                 &config.agent,
-                &dims,
-                i64::from(spec.frame_stack),
+                &agent_dims(&config.agent, &spec),
                 tch::Device::Cpu,
                 config.run.seed,
             )?;
@@ -283,78 +278,83 @@ fn main() -> anyhow::Result<()> {
         .context("writing learner-config.toml")?;
     mmrl_shared::signals::install().context("installing the signal handlers")?;
     // Weights go out through replay_client::publish_weights only.
-    let (mut source, mut agent, env_hash, publisher): (
-        Box<dyn BatchSource>,
-        Box<dyn Agent>,
-        u64,
-        _,
-    ) = if cli.synthetic && matches!(config.agent, AgentConfig::Coral(_)) {
-        let task = MovingTargetTask::default();
-        let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
-        let sampling = agent.sampling();
-        let SampleKind::Sequences { len } = sampling.kind else {
-            bail!("CoRAL samples sub-sequences");
-        };
-        (
-            Box::new(SequenceSource::new(
-                task,
-                256,
-                64,
-                sampling.batch as i64,
-                len as i64,
-                config.run.seed,
-            )),
-            agent,
-            0,
-            None,
-        )
-    } else if cli.synthetic {
-        let task = DrawnTargetTask::default();
-        let agent = build_agent(&config.agent, &task.dims(), 1, device, config.run.seed)?;
-        let batch = agent.sampling().batch as i64;
-        (
-            Box::new(SyntheticSource::new(
-                task,
-                8192,
-                batch,
-                config.run.seed as i64,
-            )),
-            agent,
-            0,
-            None,
-        )
-    } else {
-        let (Some(run_id), Some(spec_path)) = (&cli.run_id, &cli.spec) else {
-            bail!("give --run-id and --spec to train from a replay server, or --synthetic");
-        };
-        let spec = read_spec(spec_path)?;
-        let dims = ObsDims::from_spec(&spec);
-        let agent = build_agent(
-            &config.agent,
-            &dims,
-            i64::from(spec.frame_stack),
-            device,
-            config.run.seed,
-        )?;
-        let limits = RunLimits {
-            actors: cli.actors,
-            evaluators: cli.evaluators,
-        };
-        let ipc = RunIpc::join(run_id, "learner", limits).context("joining the run")?;
-        let parameters = agent.actor_weights()?.len();
-        let publisher =
-            (ipc.weights_publisher(parameters)).context("opening the weights publisher")?;
-        let request = Request::for_sampling(&agent.sampling(), &spec);
-        let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
-        let mut source = ReplaySource::connect(ipc, &spec, request, timeout, config.run.prefetch)
-            .context("connecting to the replay server")?
-            .with_stop(mmrl_shared::signals::flag())
-            .with_pinned_memory(device.is_cuda());
-        // The first requests go out now, while the weights are published and the
-        // checkpoint (if any) is read.
-        source.prefetch().context("starting the sampler")?;
-        (Box::new(source), agent, spec.layout_hash, Some(publisher))
+    let synthetic_env = RunEnv {
+        layout_hash: 0,
+        action_repeat: 1,
     };
+    let (mut source, mut agent, env, publisher): (Box<dyn BatchSource>, Box<dyn Agent>, RunEnv, _) =
+        if cli.synthetic && matches!(config.agent, AgentConfig::Coral(_)) {
+            let task = MovingTargetTask::default();
+            let agent = build_agent(&config.agent, &task.dims(), device, config.run.seed)?;
+            let sampling = agent.sampling();
+            let SampleKind::Sequences { len } = sampling.kind else {
+                bail!("CoRAL samples sub-sequences");
+            };
+            (
+                Box::new(SequenceSource::new(
+                    task,
+                    256,
+                    64,
+                    sampling.batch as i64,
+                    len as i64,
+                    config.run.seed,
+                )),
+                agent,
+                synthetic_env,
+                None,
+            )
+        } else if cli.synthetic {
+            let task = DrawnTargetTask::default();
+            let agent = build_agent(&config.agent, &task.dims(), device, config.run.seed)?;
+            let batch = agent.sampling().batch as i64;
+            (
+                Box::new(SyntheticSource::new(
+                    task,
+                    8192,
+                    batch,
+                    config.run.seed as i64,
+                )),
+                agent,
+                synthetic_env,
+                None,
+            )
+        } else {
+            let (Some(run_id), Some(spec_path)) = (&cli.run_id, &cli.spec) else {
+                bail!("give --run-id and --spec to train from a replay server, or --synthetic");
+            };
+            let (spec, action_repeat) =
+                mmrl_shared::spec_file::SpecFile::read_with_repeat(spec_path)
+                    .context("reading the run's spec file")?;
+            let agent = build_agent(
+                &config.agent,
+                &agent_dims(&config.agent, &spec),
+                device,
+                config.run.seed,
+            )?;
+            let limits = RunLimits {
+                actors: cli.actors,
+                evaluators: cli.evaluators,
+            };
+            let ipc = RunIpc::join(run_id, "learner", limits).context("joining the run")?;
+            let parameters = agent.actor_weights()?.len();
+            let publisher =
+                (ipc.weights_publisher(parameters)).context("opening the weights publisher")?;
+            let request = Request::for_sampling(&agent.sampling(), &spec);
+            let timeout = Duration::from_millis(u64::from(config.run.sample_timeout_ms));
+            let mut source =
+                ReplaySource::connect(ipc, &spec, request, timeout, config.run.prefetch)
+                    .context("connecting to the replay server")?
+                    .with_stop(mmrl_shared::signals::flag())
+                    .with_pinned_memory(device.is_cuda());
+            // The first requests go out now, while the weights are published and the
+            // checkpoint (if any) is read.
+            source.prefetch().context("starting the sampler")?;
+            let env = RunEnv {
+                layout_hash: spec.layout_hash,
+                action_repeat,
+            };
+            (Box::new(source), agent, env, Some(publisher))
+        };
     if cli.resume {
         resume(agent.as_mut(), &checkpoint_dir(run_dir))?;
     }
@@ -371,7 +371,7 @@ fn main() -> anyhow::Result<()> {
         source.as_mut(),
         &mut publish,
         &config.run,
-        env_hash,
+        env,
         run_dir,
         mmrl_shared::signals::flag(),
     )

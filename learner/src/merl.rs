@@ -307,18 +307,18 @@ impl MerlAgent {
         let [actor_loss, actor_grad] = self.update_actor(&features);
         self.progress.updates += 1;
         Ok(vec![
-            ("critic_loss", critic_loss),
-            ("actor_loss", actor_loss),
-            ("q1_mean", q1),
-            ("q2_mean", q2),
-            ("target_q_mean", target_q),
-            ("critic_grad_norm", critic_grad),
-            ("actor_grad_norm", actor_grad),
+            ("losses/critic_loss", critic_loss),
+            ("losses/actor_loss", actor_loss),
+            ("train/q1_mean", q1),
+            ("train/q2_mean", q2),
+            ("train/target_q_mean", target_q),
+            ("train/critic_grad_norm", critic_grad),
+            ("train/actor_grad_norm", actor_grad),
             (
-                "reward_mean",
+                "train/reward_mean",
                 batch.reward.mean(Kind::Float).double_value(&[]),
             ),
-            ("std", self.std()),
+            ("train/exploration_std", self.std()),
         ])
     }
 }
@@ -758,10 +758,26 @@ mod tests {
             Err(AgentError::BatchMissing("proprio"))
         ));
         let metrics = agent.update_transitions(&batch(&config, 4)).unwrap();
-        assert_eq!(metrics.iter().find(|(k, _)| *k == "std").unwrap().1, 1.0);
+        assert_eq!(
+            metrics
+                .iter()
+                .find(|(k, _)| *k == "train/exploration_std")
+                .unwrap()
+                .1,
+            1.0
+        );
         agent.set_env_steps(100);
         let metrics = agent.update_transitions(&batch(&config, 4)).unwrap();
-        assert!((metrics.iter().find(|(k, _)| *k == "std").unwrap().1 - 0.1).abs() < 1e-12);
+        assert!(
+            (metrics
+                .iter()
+                .find(|(k, _)| *k == "train/exploration_std")
+                .unwrap()
+                .1
+                - 0.1)
+                .abs()
+                < 1e-12
+        );
         assert!(metrics.iter().all(|(_, v)| v.is_finite()));
     }
 

@@ -56,12 +56,7 @@ impl Request {
             SampleKind::Sequences { len } => Request::Sequences(SequenceSpec {
                 batch: sampling.batch,
                 len,
-                dims: ObsDims {
-                    image: dims
-                        .image
-                        .map(|(_, h, w)| (i64::from(env.image_channels), h, w)),
-                    ..dims
-                },
+                dims: ObsDims::one_frame(env),
                 modalities: sampling.modalities.clone(),
                 layout_hash: env.layout_hash,
             }),

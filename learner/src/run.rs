@@ -3,14 +3,16 @@
 //! actor weights published every `publish_every` updates through one publish function,
 //! a checkpoint every `checkpoint_every` updates (a failed one is logged and training
 //! goes on) and when told to stop (a failure then is the loop's error), and one
-//! `metrics.csv` row per `metrics_every` updates (updates/s, time waiting for batches,
-//! policy version, env steps, the replay's stats, and window means of the agent's
-//! metrics: losses, Q means, gradient norms, σ).
+//! `metrics.csv` row per `metrics_every` updates (agent steps and frames, the update and
+//! policy version, updates/s, time waiting for batches, the replay's stats, and window
+//! means of the agent's metrics: losses, Q means, gradient norms, σ), named in the run's
+//! one namespace ([`mmrl_shared::metrics`]).
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
+
+use mmrl_shared::metrics::{self, CsvError, CsvLog};
 
 use crate::agent::{Agent, AgentError};
 use crate::config::RunConfig;
@@ -25,14 +27,17 @@ pub enum RunError {
     /// Getting batches from the replay or publishing weights failed.
     #[error(transparent)]
     Replay(#[from] ReplayError),
-    /// Creating or writing `metrics.csv` (or its folder) failed.
-    #[error("cannot write {path}: {source}")]
+    /// Creating the run directory failed.
+    #[error("cannot create {path}: {source}")]
     Io {
-        /// The metrics file.
+        /// The run directory.
         path: String,
         /// The I/O error.
         source: std::io::Error,
     },
+    /// Writing `metrics.csv` failed.
+    #[error(transparent)]
+    Csv(#[from] CsvError),
 }
 
 /// What a finished loop did.
@@ -85,47 +90,112 @@ pub fn policy_version(updates: u64, publish_every: u64) -> u64 {
     updates / publish_every.max(1) + 1
 }
 
+/// Where the loop's rows go: `metrics.csv`, opened at the first row (its header is the
+/// loop's columns and the agent's metric names).
 struct MetricsWriter {
     path: PathBuf,
-    file: std::fs::File,
-    wrote_header: bool,
+    action_repeat: u32,
+    log: Option<CsvLog>,
 }
 
 impl MetricsWriter {
-    fn open(run_dir: &Path) -> Result<Self, RunError> {
-        let path = run_dir.join("metrics.csv");
-        let io = |source| RunError::Io {
-            path: path.display().to_string(),
+    fn open(run_dir: &Path, action_repeat: u32) -> Result<Self, RunError> {
+        std::fs::create_dir_all(run_dir).map_err(|source| RunError::Io {
+            path: run_dir.display().to_string(),
             source,
-        };
-        std::fs::create_dir_all(run_dir).map_err(io)?;
-        let existing = path.metadata().map(|m| m.len() > 0).unwrap_or(false);
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(io)?;
+        })?;
         Ok(MetricsWriter {
-            path,
-            file,
-            wrote_header: existing,
+            path: run_dir.join("metrics.csv"),
+            action_repeat,
+            log: None,
         })
     }
 
     fn row(&mut self, columns: &[(&str, f64)]) -> Result<(), RunError> {
-        let io = |source| RunError::Io {
-            path: self.path.display().to_string(),
-            source,
+        let log = match &mut self.log {
+            Some(log) => log,
+            None => {
+                let header: Vec<&str> = columns.iter().map(|(k, _)| *k).collect();
+                self.log.insert(CsvLog::open(
+                    &self.path,
+                    &header,
+                    METRICS_RENAMED,
+                    self.action_repeat,
+                )?)
+            }
         };
-        if !self.wrote_header {
-            let header: Vec<&str> = columns.iter().map(|(k, _)| *k).collect();
-            writeln!(self.file, "{}", header.join(",")).map_err(io)?;
-            self.wrote_header = true;
-        }
         let values: Vec<String> = columns.iter().map(|(_, v)| format!("{v}")).collect();
-        writeln!(self.file, "{}", values.join(",")).map_err(io)?;
-        self.file.flush().map_err(io)
+        Ok(log.write_row(&values)?)
     }
+}
+
+/// `metrics.csv` columns of earlier builds and their names now (a resumed run's file is
+/// rewritten under the new header, [`CsvLog::open`]).
+const METRICS_RENAMED: &[(&str, &str)] = &[
+    ("update", "train/update"),
+    ("updates_per_s", "perf/updates_per_s"),
+    ("batch_wait_s", "perf/batch_wait_s"),
+    ("batch_wait_share", "perf/batch_wait_share"),
+    ("policy_version", "train/policy_version"),
+    ("env_steps", metrics::AGENT_STEP),
+    ("unix_s", "perf/unix_s"),
+    ("replay_size", "replay/size"),
+    ("replay_samples", "replay/samples"),
+    ("replay_sample_waits", "replay/sample_waits"),
+    ("replay_insert_waits", "replay/insert_waits"),
+    ("replay_rejected", "replay/rejected"),
+    ("critic_loss", "losses/critic_loss"),
+    ("actor_loss", "losses/actor_loss"),
+    ("q1_mean", "train/q1_mean"),
+    ("q2_mean", "train/q2_mean"),
+    ("target_q_mean", "train/target_q_mean"),
+    ("critic_grad_norm", "train/critic_grad_norm"),
+    ("actor_grad_norm", "train/actor_grad_norm"),
+    ("entropy", "train/entropy"),
+    ("alpha", "train/alpha"),
+    ("reward_mean", "train/reward_mean"),
+    ("std", "train/exploration_std"),
+    ("sac/critic_loss", "losses/critic_loss"),
+    ("sac/actor_loss", "losses/actor_loss"),
+    ("sac/q1_mean", "train/q1_mean"),
+    ("sac/target_q_mean", "train/target_q_mean"),
+    ("sac/critic_grad_norm", "train/critic_grad_norm"),
+    ("sac/actor_grad_norm", "train/actor_grad_norm"),
+    ("sac/entropy", "train/entropy"),
+    ("sac/alpha", "train/alpha"),
+    ("sac/reward_mean", "train/reward_mean"),
+    ("repr/image_nll", "losses/image_nll"),
+    ("repr/proprio_nll", "losses/proprio_nll"),
+    ("repr/image_nce", "losses/image_nce"),
+    ("repr/proprio_nce", "losses/proprio_nce"),
+    ("repr/reward_nll", "losses/reward_nll"),
+    ("repr/kl", "train/kl"),
+    ("repr/kl_loss", "losses/kl_loss"),
+    ("repr/loss", "losses/model_loss"),
+    ("repr/posterior_std", "train/posterior_std"),
+    ("repr/grad_norm", "train/model_grad_norm"),
+    ("repr/image_temperature", "train/image_temperature"),
+    ("repr/proprio_temperature", "train/proprio_temperature"),
+    ("imag/actor_loss", "losses/actor_loss"),
+    ("imag/return_mean", "train/imagined_return_mean"),
+    ("imag/reward_mean", "train/imagined_reward_mean"),
+    ("imag/entropy", "train/entropy"),
+    ("imag/action_std", "train/imagined_action_std"),
+    ("imag/actor_grad_norm", "train/actor_grad_norm"),
+    ("imag/value_loss", "losses/value_loss"),
+    ("imag/value_fit", "train/value_fit"),
+    ("imag/value_mean", "train/value_mean"),
+    ("imag/slow_value_mean", "train/slow_value_mean"),
+    ("imag/value_grad_norm", "train/value_grad_norm"),
+];
+
+/// The run's environment as the loop needs it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunEnv {
+    /// The EnvSpec's layout hash (published with the weights).
+    pub layout_hash: u64,
+    /// Env steps per agent step, for the `frame` column.
+    pub action_repeat: u32,
 }
 
 /// Runs updates until `stop` is set or `max_updates` is reached, then checkpoints.
@@ -134,11 +204,11 @@ pub fn train(
     source: &mut dyn BatchSource,
     publish: &mut PublishFn<'_>,
     config: &RunConfig,
-    env_layout_hash: u64,
+    env: RunEnv,
     run_dir: &Path,
     stop: &AtomicBool,
 ) -> Result<RunSummary, RunError> {
-    let mut metrics = MetricsWriter::open(run_dir)?;
+    let mut metrics = MetricsWriter::open(run_dir, env.action_repeat)?;
     let layout_hash = agent.actor_layout_hash();
     let mut summary = RunSummary {
         updates: agent.updates(),
@@ -162,7 +232,7 @@ pub fn train(
                 version,
                 learner_step: agent.updates(),
                 layout_hash,
-                env_layout_hash,
+                env_layout_hash: env.layout_hash,
                 env_steps,
             },
         ))?;
@@ -219,31 +289,39 @@ pub fn train(
         if updates.is_multiple_of(config.metrics_every) {
             let elapsed = window_start.elapsed().as_secs_f64();
             let n = window_updates.max(1) as f64;
-            let mut row: Vec<(&str, f64)> = vec![
-                ("update", updates as f64),
-                ("updates_per_s", window_updates as f64 / elapsed.max(1e-9)),
-                ("batch_wait_s", window_wait),
-                ("batch_wait_share", window_wait / elapsed.max(1e-9)),
-                ("policy_version", summary.policy_version as f64),
-                ("env_steps", source.env_steps() as f64),
+            let agent_steps = source.env_steps();
+            let replay = source.replay_stats().unwrap_or_default();
+            let row: Vec<(&str, f64)> = [
+                (metrics::AGENT_STEP, agent_steps as f64),
                 (
-                    "unix_s",
+                    metrics::FRAME,
+                    metrics::frames(agent_steps, env.action_repeat) as f64,
+                ),
+                ("train/update", updates as f64),
+                ("train/policy_version", summary.policy_version as f64),
+                (
+                    "perf/updates_per_s",
+                    window_updates as f64 / elapsed.max(1e-9),
+                ),
+                ("perf/batch_wait_s", window_wait),
+                ("perf/batch_wait_share", window_wait / elapsed.max(1e-9)),
+                (
+                    "perf/unix_s",
                     std::time::SystemTime::now()
                         .duration_since(std::time::UNIX_EPOCH)
                         .map_or(0.0, |d| d.as_secs_f64()),
                 ),
-            ];
-            let replay = source.replay_stats().unwrap_or_default();
-            row.extend([
-                ("replay_size", replay.size as f64),
-                ("replay_samples", replay.samples as f64),
-                ("replay_sample_waits", replay.sample_waits as f64),
-                ("replay_insert_waits", replay.insert_waits as f64),
-                ("replay_rejected", replay.rejected as f64),
-            ]);
-            row.extend(window.iter().map(|(k, v)| (*k, v / n)));
+                ("replay/size", replay.size as f64),
+                ("replay/samples", replay.samples as f64),
+                ("replay/sample_waits", replay.sample_waits as f64),
+                ("replay/insert_waits", replay.insert_waits as f64),
+                ("replay/rejected", replay.rejected as f64),
+            ]
+            .into_iter()
+            .chain(window.iter().map(|(k, v)| (*k, v / n)))
+            .collect();
             metrics.row(&row)?;
-            tracing::info!(updates, updates_per_s = row[1].1, "metrics window");
+            tracing::info!(updates, updates_per_s = row[4].1, "metrics window");
             window.clear();
             (window_updates, window_wait, window_start) = (0, 0.0, Instant::now());
         }
@@ -300,7 +378,10 @@ mod tests {
             &mut source,
             &mut publish,
             &config,
-            7,
+            RunEnv {
+                layout_hash: 7,
+                action_repeat: 2,
+            },
             &run_dir,
             &stop,
         )
@@ -313,10 +394,19 @@ mod tests {
         let lines: Vec<&str> = csv.lines().collect();
         assert_eq!(lines.len(), 4, "{csv}");
         assert!(
-            lines[0].starts_with("update,updates_per_s,batch_wait_s")
-                && lines[0].contains("critic_loss")
+            lines[0].starts_with(
+                "agent_step,frame,train/update,train/policy_version,perf/updates_per_s"
+            ) && lines[0].contains("losses/critic_loss"),
+            "{csv}"
         );
-        assert!(lines[3].starts_with("6,"));
+        let last: Vec<&str> = lines[3].split(',').collect();
+        let steps: f64 = last[0].parse().unwrap();
+        assert_eq!(
+            last[1].parse::<f64>().unwrap(),
+            2.0 * steps,
+            "frames at repeat 2"
+        );
+        assert_eq!(last[2], "6");
         // Kept for good every 2 updates, each one loadable.
         for updates in [2, 4, 6] {
             assert!(
@@ -351,7 +441,10 @@ mod tests {
             &mut source,
             &mut publish,
             &config,
-            7,
+            RunEnv {
+                layout_hash: 7,
+                action_repeat: 2,
+            },
             &run_dir,
             &stop,
         )
@@ -366,7 +459,10 @@ mod tests {
             &mut source,
             &mut |_| Ok(()),
             &config,
-            7,
+            RunEnv {
+                layout_hash: 7,
+                action_repeat: 2,
+            },
             &run_dir,
             &stop,
         )

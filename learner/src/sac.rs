@@ -24,20 +24,6 @@ use crate::critic::TwinQ;
 use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
 use crate::source::{Batch, Sampling};
 
-/// The metric names of [`crate::sac_core::SacStats`] for this agent.
-const METRICS: [Option<&str>; 10] = [
-    Some("critic_loss"),
-    Some("actor_loss"),
-    Some("q1_mean"),
-    Some("q2_mean"),
-    Some("target_q_mean"),
-    Some("critic_grad_norm"),
-    Some("actor_grad_norm"),
-    Some("entropy"),
-    Some("alpha"),
-    Some("reward_mean"),
-];
-
 /// The SAC agent.
 #[derive(Debug)]
 pub struct SacAgent {
@@ -163,7 +149,7 @@ impl SacAgent {
         };
         let stats = self.sac.update(&sac_batch, sample)?;
         self.progress.updates += 1;
-        Ok(stats.named(&METRICS))
+        Ok(stats.metrics())
     }
 }
 

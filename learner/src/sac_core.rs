@@ -119,25 +119,20 @@ pub struct SacStats {
 }
 
 impl SacStats {
-    /// The stats under `names` (one per field, in field order; `None` leaves one out).
-    pub fn named(&self, names: &[Option<&'static str>; 10]) -> Metrics {
-        let values = [
-            self.critic_loss,
-            self.actor_loss,
-            self.q1_mean,
-            self.q2_mean,
-            self.target_q_mean,
-            self.critic_grad_norm,
-            self.actor_grad_norm,
-            self.entropy,
-            self.alpha,
-            self.reward_mean,
-        ];
-        names
-            .iter()
-            .zip(values)
-            .filter_map(|(name, value)| name.map(|name| (name, value)))
-            .collect()
+    /// The stats under the run's metric names (the same for SAC-state and CoRAL).
+    pub fn metrics(&self) -> Metrics {
+        vec![
+            ("losses/critic_loss", self.critic_loss),
+            ("losses/actor_loss", self.actor_loss),
+            ("train/q1_mean", self.q1_mean),
+            ("train/q2_mean", self.q2_mean),
+            ("train/target_q_mean", self.target_q_mean),
+            ("train/critic_grad_norm", self.critic_grad_norm),
+            ("train/actor_grad_norm", self.actor_grad_norm),
+            ("train/entropy", self.entropy),
+            ("train/alpha", self.alpha),
+            ("train/reward_mean", self.reward_mean),
+        ]
     }
 }
 

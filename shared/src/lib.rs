@@ -4,6 +4,8 @@
 //!   (network switches, the learner and its agents), with the typed accessors.
 //! - [`wire`]: the `#[repr(C)]` types that cross shared memory, and payload layouts.
 //! - [`evaluation`]: the options of an evaluation of a saved policy (launcher and actor).
+//! - [`metrics`]: the metric namespace (`train/`, `losses/`, `eval/`, `perf/`, `replay/`)
+//!   and the one CSV writer, with `agent_step` and `frame` in every file.
 //! - [`ipc`]: the iceoryx2 services of a run (the only code that names them).
 //! - [`native`]: where the native libraries and model assets installed by `deploy/setup.sh` are.
 //! - [`spec_file`]: the run's EnvSpec as a TOML file for processes that do not link MuJoCo.
@@ -15,6 +17,7 @@
 pub mod config;
 pub mod evaluation;
 pub mod ipc;
+pub mod metrics;
 pub mod native;
 #[cfg(feature = "nets")]
 pub mod nets;

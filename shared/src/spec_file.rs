@@ -26,6 +26,15 @@ pub struct SpecFile {
     pub action_high: Vec<f32>,
     /// Frames stacked for acting (the replay's stack depth).
     pub frame_stack: u32,
+    /// Env steps per agent step (the action repeat), for the `frame` column of the run's
+    /// CSVs. Not part of the [`EnvSpec`]: nothing on the wire depends on it. Absent (a spec
+    /// file of an earlier build): 1.
+    #[serde(default = "one")]
+    pub action_repeat: u32,
+}
+
+fn one() -> u32 {
+    1
 }
 
 /// A spec file could not be read or written.
@@ -51,8 +60,8 @@ pub enum SpecFileError {
 }
 
 impl SpecFile {
-    /// The file form of a spec.
-    pub fn from_spec(spec: &EnvSpec) -> Self {
+    /// The file form of a spec of a task run at `action_repeat`.
+    pub fn from_spec(spec: &EnvSpec, action_repeat: u32) -> Self {
         SpecFile {
             task: spec.task_name(),
             image: [spec.image_channels, spec.image_height, spec.image_width],
@@ -61,6 +70,7 @@ impl SpecFile {
             action_low: spec.low().to_vec(),
             action_high: spec.high().to_vec(),
             frame_stack: spec.frame_stack,
+            action_repeat,
         }
     }
 
@@ -79,6 +89,11 @@ impl SpecFile {
 
     /// Reads and checks a spec file.
     pub fn read(path: &Path) -> Result<EnvSpec, SpecFileError> {
+        Self::read_with_repeat(path).map(|(spec, _)| spec)
+    }
+
+    /// Reads and checks a spec file: the spec and the action repeat.
+    pub fn read_with_repeat(path: &Path) -> Result<(EnvSpec, u32), SpecFileError> {
         let name = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| SpecFileError::Io {
             path: name.clone(),
@@ -88,20 +103,28 @@ impl SpecFile {
             path: name.clone(),
             detail: e.to_string(),
         })?;
-        file.to_spec().map_err(|e| SpecFileError::Invalid {
+        if file.action_repeat == 0 {
+            return Err(SpecFileError::Invalid {
+                path: name,
+                detail: "action_repeat must be at least 1".into(),
+            });
+        }
+        let spec = file.to_spec().map_err(|e| SpecFileError::Invalid {
             path: name,
             detail: e.to_string(),
-        })
+        })?;
+        Ok((spec, file.action_repeat))
     }
 
-    /// Writes a spec file.
-    pub fn write(spec: &EnvSpec, path: &Path) -> Result<(), SpecFileError> {
+    /// Writes the spec file of a task run at `action_repeat`.
+    pub fn write(spec: &EnvSpec, action_repeat: u32, path: &Path) -> Result<(), SpecFileError> {
         let name = path.display().to_string();
-        let text =
-            toml::to_string(&SpecFile::from_spec(spec)).map_err(|e| SpecFileError::Invalid {
+        let text = toml::to_string(&SpecFile::from_spec(spec, action_repeat)).map_err(|e| {
+            SpecFileError::Invalid {
                 path: name.clone(),
                 detail: e.to_string(),
-            })?;
+            }
+        })?;
         std::fs::write(path, text).map_err(|e| SpecFileError::Io {
             path: name,
             detail: e.to_string(),
@@ -128,8 +151,18 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mmrl-specfile-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("spec.toml");
-        SpecFile::write(&spec, &path).unwrap();
-        assert_eq!(SpecFile::read(&path).unwrap().layout_hash, spec.layout_hash);
+        SpecFile::write(&spec, 4, &path).unwrap();
+        let (read, action_repeat) = SpecFile::read_with_repeat(&path).unwrap();
+        assert_eq!((read.layout_hash, action_repeat), (spec.layout_hash, 4));
+        // A spec file of an earlier build has no action repeat: 1.
+        let text = std::fs::read_to_string(&path).unwrap();
+        let old: String = text
+            .lines()
+            .filter(|l| !l.starts_with("action_repeat"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        std::fs::write(&path, old).unwrap();
+        assert_eq!(SpecFile::read_with_repeat(&path).unwrap().1, 1);
         std::fs::write(&path, "task = \"x\"\nbogus = 1\n").unwrap();
         let err = SpecFile::read(&path).unwrap_err().to_string();
         assert!(err.contains("bogus") || err.contains("unknown"), "{err}");

@@ -4,12 +4,12 @@
 //! the console's progress line.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use mmrl_shared::ipc::{EpisodeSubscriber, ReplayStatsSubscriber, RunIpc};
+use mmrl_shared::metrics::{self, CsvLog};
 use mmrl_shared::validate::{REJECTION_KINDS, Rejection};
 use mmrl_shared::wire::{EpisodeStats, ReplayStats};
 
@@ -20,11 +20,13 @@ use crate::resume::{self, EvalPoint};
 pub struct Monitor {
     /// The subscribers to `episodes` and `replay_stats` (None once closed).
     ports: Option<(EpisodeSubscriber, ReplayStatsSubscriber)>,
-    episodes_csv: std::fs::File,
+    episodes_csv: CsvLog,
     /// The learning curve, one row per evaluation round as it completes.
-    eval_csv: std::fs::File,
+    eval_csv: CsvLog,
     /// One row per replay-stats sample: the run's throughput timeline.
-    progress_csv: std::fs::File,
+    progress_csv: CsvLog,
+    /// Env steps per agent step (the run's spec file), for the `frame` columns.
+    action_repeat: u32,
     /// Training episodes finished (a resumed run's earlier ones included).
     pub episodes: u64,
     /// Returns of the training episodes played before the first weights arrived.
@@ -53,16 +55,39 @@ impl Monitor {
     /// the run's clock (a resumed run's goes on from its earlier wall time).
     pub fn open(run: &Run, ipc: &RunIpc, started: Instant) -> Result<Monitor> {
         let ports = Some((ipc.episode_subscriber()?, ipc.replay_stats_subscriber()?));
-        let episodes_csv =
-            resume::append_csv(&run.dir.join("episodes.csv"), resume::EPISODES_HEADER)?;
-        let mut progress_header = String::from(
-            "unix_s,wall_s,env_steps,replay_size,samples,insert_waits,sample_waits,rejected,updates",
-        );
-        for code in 0..REJECTION_KINDS {
-            progress_header.push_str(&format!(",{}", Rejection::name_of(code)));
-        }
-        let progress_csv = resume::append_csv(&run.dir.join("progress.csv"), &progress_header)?;
-        let eval_csv = resume::append_csv(&run.dir.join("eval.csv"), resume::EVAL_HEADER)?;
+        let (_, action_repeat) =
+            mmrl_shared::spec_file::SpecFile::read_with_repeat(&run.spec_path())
+                .context("reading the run's spec file")?;
+        let open = |name: &str, header: &[&str], renamed: &[(&str, &str)]| {
+            CsvLog::open(&run.dir.join(name), header, renamed, action_repeat)
+                .with_context(|| format!("opening {name}"))
+        };
+        let episodes_csv = open(
+            "episodes.csv",
+            &resume::EPISODES_HEADER,
+            resume::EPISODES_RENAMED,
+        )?;
+        let reasons: Vec<String> = (0..REJECTION_KINDS)
+            .map(|code| Rejection::name_of(code).to_string())
+            .collect();
+        let progress_header: Vec<String> = resume::PROGRESS_HEADER
+            .iter()
+            .map(|c| (*c).to_string())
+            .chain(reasons.iter().map(|reason| format!("replay/{reason}")))
+            .collect();
+        let progress_renamed = resume::progress_renamed(&reasons);
+        let progress_csv = open(
+            "progress.csv",
+            &progress_header
+                .iter()
+                .map(String::as_str)
+                .collect::<Vec<_>>(),
+            &progress_renamed
+                .iter()
+                .map(|(old, new)| (old.as_str(), new.as_str()))
+                .collect::<Vec<_>>(),
+        )?;
+        let eval_csv = open("eval.csv", &resume::EVAL_HEADER, resume::EVAL_RENAMED)?;
         let earlier = if run.resumed {
             resume::Earlier::read(&run.dir)
         } else {
@@ -89,6 +114,7 @@ impl Monitor {
             episodes_csv,
             eval_csv,
             progress_csv,
+            action_repeat,
             episodes: earlier.train_episodes,
             train_returns_random: earlier.train_returns_random,
             max_train_version: earlier.max_train_version,
@@ -156,45 +182,48 @@ impl Monitor {
         let unix_s = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0.0, |d| d.as_secs_f64());
-        // Each row is written whole in one call: the metrics exporter tails these files.
-        let mut row = format!(
-            "{unix_s:.3},{:.3},{},{},{},{},{},{},{}",
-            self.started.elapsed().as_secs_f64(),
-            stats.inserts,
-            stats.size,
-            stats.samples,
-            stats.insert_waits,
-            stats.sample_waits,
-            stats.rejected,
-            self.updates
+        let mut row = vec![
+            stats.inserts.to_string(),
+            metrics::frames(stats.inserts, self.action_repeat).to_string(),
+            format!("{unix_s:.3}"),
+            format!("{:.3}", self.started.elapsed().as_secs_f64()),
+            stats.size.to_string(),
+            stats.samples.to_string(),
+            stats.insert_waits.to_string(),
+            stats.sample_waits.to_string(),
+            stats.rejected.to_string(),
+            self.updates.to_string(),
+        ];
+        // Per reason (`replay/dropped_nan_reward`, ...), so a refused step shows in the
+        // run's files.
+        row.extend(
+            stats.rejected_by_reason[..REJECTION_KINDS]
+                .iter()
+                .map(u64::to_string),
         );
-        // Per reason (`dropped_nan_reward`, ...), so a refused step shows in the run's files.
-        for count in &stats.rejected_by_reason[..REJECTION_KINDS] {
-            row.push_str(&format!(",{count}"));
-        }
-        row.push('\n');
         self.progress_csv
-            .write_all(row.as_bytes())
+            .write_row(&row)
             .context("writing progress.csv")
     }
 
     fn record(&mut self, stats: &EpisodeStats) -> Result<()> {
         let env_steps = self.env_steps();
-        let row = format!(
-            "{:.3},{},{},{},{},{},{},{:.6},{},{}\n",
-            self.started.elapsed().as_secs_f64(),
-            stats.actor,
-            stats.env_slot,
-            stats.episode,
-            stats.eval,
-            stats.policy_version,
-            stats.length,
-            stats.episode_return,
-            stats.success,
-            env_steps
-        );
+        let frames = metrics::frames(env_steps, self.action_repeat);
+        let row = vec![
+            env_steps.to_string(),
+            frames.to_string(),
+            format!("{:.3}", self.started.elapsed().as_secs_f64()),
+            stats.actor.to_string(),
+            stats.env_slot.to_string(),
+            stats.episode.to_string(),
+            stats.eval.to_string(),
+            stats.policy_version.to_string(),
+            stats.length.to_string(),
+            format!("{:.6}", stats.episode_return),
+            stats.success.to_string(),
+        ];
         self.episodes_csv
-            .write_all(row.as_bytes())
+            .write_row(&row)
             .context("writing episodes.csv")?;
         if stats.eval == 1 {
             let round = self.eval_rounds.entry(stats.policy_version).or_default();
@@ -207,13 +236,14 @@ impl Monitor {
                     mean_return: round.iter().map(|e| e.episode_return).sum::<f64>() / n,
                     success_rate: round.iter().map(|e| f64::from(e.success)).sum::<f64>() / n,
                 };
-                let row = format!(
-                    "{},{},{:.6},{:.4}\n",
-                    point.version, point.env_steps, point.mean_return, point.success_rate
-                );
-                self.eval_csv
-                    .write_all(row.as_bytes())
-                    .context("writing eval.csv")?;
+                let row = vec![
+                    point.env_steps.to_string(),
+                    frames.to_string(),
+                    point.version.to_string(),
+                    format!("{:.6}", point.mean_return),
+                    format!("{:.4}", point.success_rate),
+                ];
+                self.eval_csv.write_row(&row).context("writing eval.csv")?;
                 self.eval_points.push(point);
             }
         } else {
@@ -262,12 +292,12 @@ impl Monitor {
     }
 }
 
-/// Reads the `update` column of the last row of `metrics.csv`.
+/// Reads the `train/update` column of the last row of `metrics.csv`.
 fn learner_updates(run_dir: &Path) -> Option<u64> {
     let text = std::fs::read_to_string(run_dir.join("metrics.csv")).ok()?;
     let mut lines = text.lines();
     let header = lines.next()?;
-    let column = header.split(',').position(|c| c == "update")?;
+    let column = header.split(',').position(|c| c == "train/update")?;
     let last = text.lines().last()?;
     last.split(',')
         .nth(column)?
@@ -287,7 +317,7 @@ mod tests {
         assert_eq!(learner_updates(&dir), None, "no metrics.csv yet");
         std::fs::write(
             dir.join("metrics.csv"),
-            "agent_step,update,losses/critic\n10,100,0.5\n20,200.0,0.4\n",
+            "agent_step,frame,train/update,losses/critic_loss\n10,20,100,0.5\n20,40,200.0,0.4\n",
         )
         .unwrap();
         assert_eq!(learner_updates(&dir), Some(200));

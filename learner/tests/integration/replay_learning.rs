@@ -281,14 +281,14 @@ fn merl_learns_from_a_real_replay_server() {
             .unwrap_or_else(|| panic!("no {name} column"))]
     };
     assert!(
-        column("replay_size") >= (2 * EPISODES) as f64 * 0.5,
+        column("replay/size") >= (2 * EPISODES) as f64 * 0.5,
         "replay stats reach the metrics: {metrics}"
     );
     assert!(
-        column("batch_wait_share") < 0.5,
+        column("perf/batch_wait_share") < 0.5,
         "the learner mostly waited for batches: {metrics}"
     );
-    assert!(column("critic_loss").is_finite() && column("policy_version") >= 2.0);
+    assert!(column("losses/critic_loss").is_finite() && column("train/policy_version") >= 2.0);
 
     let mut agent = MerlAgent::new(&merl, &task.dims(), Device::Cpu, 0).unwrap();
     agent.load(&checkpoint_dir(&dir.join("run"))).unwrap();

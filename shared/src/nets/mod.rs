@@ -107,6 +107,23 @@ impl ObsDims {
     }
 }
 
+impl ObsDims {
+    /// The sizes for networks on single frames (CoRAL's RSSM: the replay's sequences carry
+    /// single frames, never stacks): one frame's channels, proprio, state, action.
+    pub fn one_frame(spec: &EnvSpec) -> Self {
+        ObsDims {
+            image: spec.has_image().then(|| {
+                (
+                    i64::from(spec.image_channels),
+                    i64::from(spec.image_height),
+                    i64::from(spec.image_width),
+                )
+            }),
+            ..Self::from_spec(spec)
+        }
+    }
+}
+
 /// One batch of observations as tensors; modalities the agent does not use may be None.
 #[derive(Debug)]
 pub struct ObsTensors {

@@ -64,13 +64,13 @@ fn a_tiny_coral_run_trains_on_sequences_and_its_weights_reach_the_actors_filter(
 
     // The learner ran CoRAL updates (representation and SAC metrics) to max_updates.
     let metrics = read("metrics.csv");
-    let updates = column(&metrics, "update");
+    let updates = column(&metrics, "train/update");
     assert_eq!(updates.last().copied(), Some(150.0), "{metrics}");
     for name in [
-        "repr/image_nce",
-        "repr/proprio_nll",
-        "repr/kl",
-        "sac/critic_loss",
+        "losses/image_nce",
+        "losses/proprio_nll",
+        "train/kl",
+        "losses/critic_loss",
     ] {
         let values = column(&metrics, name);
         assert!(
@@ -79,7 +79,7 @@ fn a_tiny_coral_run_trains_on_sequences_and_its_weights_reach_the_actors_filter(
         );
     }
     assert!(
-        column(&metrics, "replay_samples")
+        column(&metrics, "replay/samples")
             .last()
             .is_some_and(|&s| s > 0.0),
         "{metrics}"
@@ -125,11 +125,15 @@ fn a_tiny_coral_run_trains_on_sequences_and_its_weights_reach_the_actors_filter(
     );
     let curve = read("eval.csv");
     assert!(
-        column(&curve, "policy_version").iter().any(|&v| v > 0.0),
+        column(&curve, "eval/policy_version")
+            .iter()
+            .any(|&v| v > 0.0),
         "{curve}"
     );
     assert!(
-        column(&curve, "mean_return").iter().all(|r| r.is_finite()),
+        column(&curve, "eval/mean_return")
+            .iter()
+            .all(|r| r.is_finite()),
         "{curve}"
     );
     assert!(
@@ -169,11 +173,11 @@ fn the_concat_variant_reads_proprio_from_the_replay_outside_the_rssm() {
     );
     let metrics = std::fs::read_to_string(runs.join(&run_id).join("metrics.csv")).unwrap();
     assert_eq!(
-        column(&metrics, "update").last().copied(),
+        column(&metrics, "train/update").last().copied(),
         Some(150.0),
         "{metrics}"
     );
-    let nce = column(&metrics, "repr/image_nce");
+    let nce = column(&metrics, "losses/image_nce");
     assert!(
         !nce.is_empty() && nce.iter().all(|v| v.is_finite()),
         "{metrics}"
@@ -184,7 +188,7 @@ fn the_concat_variant_reads_proprio_from_the_replay_outside_the_rssm() {
             .lines()
             .next()
             .unwrap_or_default()
-            .contains("repr/proprio"),
+            .contains("losses/proprio"),
         "{metrics}"
     );
     assert!(

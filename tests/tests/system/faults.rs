@@ -230,7 +230,7 @@ impl Launch {
     }
 
     fn updates(&self) -> f64 {
-        last_csv_value(&self.dir.join("metrics.csv"), "update").unwrap_or(0.0)
+        last_csv_value(&self.dir.join("metrics.csv"), "train/update").unwrap_or(0.0)
     }
 
     /// The one live child of the launcher whose command line holds `words`.
@@ -416,7 +416,7 @@ fn a_killed_actor_is_restarted_its_episode_truncated_and_nothing_partial_stored(
     assert_eq!(summary_row(&stdout, "replay").0, 0, "{stdout}");
     // Nothing malformed arrived and every stored window is valid.
     assert_eq!(
-        last_csv_value(&dir.join("metrics.csv"), "replay_rejected"),
+        last_csv_value(&dir.join("metrics.csv"), "replay/rejected"),
         Some(0.0)
     );
     assert_replay_consistent(&dir);
@@ -505,7 +505,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_with_versions_increasing() {
         versions.windows(2).all(|w| w[1] >= w[0]),
         "versions went back: {versions:?}"
     );
-    let published = csv_column(&dir.join("metrics.csv"), "policy_version");
+    let published = csv_column(&dir.join("metrics.csv"), "train/policy_version");
     let max_before = before / 10.0 + 1.0;
     assert!(
         published.iter().copied().fold(0.0, f64::max) > max_before,
@@ -889,7 +889,7 @@ fn the_replay_byte_budget_holds_under_a_flood_of_inserts() {
     let (run_id, root) = Launch::unique("flood");
     let spec = mmrl_tests::real_size_spec(42).expect("spec");
     let spec_path = root.join("spec.toml");
-    mmrl_shared::spec_file::SpecFile::write(&spec, &spec_path).expect("spec file");
+    mmrl_shared::spec_file::SpecFile::write(&spec, 1, &spec_path).expect("spec file");
     let config = root.join("replay.toml");
     std::fs::write(
         &config,
@@ -1033,7 +1033,7 @@ fn two_actors_held_back_by_the_rate_limiter_get_equal_shares() {
         ],
     );
     run.wait_updates(300.0, Duration::from_secs(180));
-    let waits = last_csv_value(&run.dir.join("progress.csv"), "insert_waits").unwrap_or(0.0);
+    let waits = last_csv_value(&run.dir.join("progress.csv"), "replay/insert_waits").unwrap_or(0.0);
     let (stdout, dir, _finished) = run.stop();
     assert!(
         waits > 0.0,
@@ -1067,7 +1067,7 @@ fn a_killed_launcher_s_run_resumes_where_it_stopped() {
         "an evaluation of learned weights",
         Duration::from_secs(180),
         || {
-            csv_column(&eval_csv, "policy_version")
+            csv_column(&eval_csv, "eval/policy_version")
                 .iter()
                 .any(|&v| v > 0.0)
         },
@@ -1086,10 +1086,12 @@ fn a_killed_launcher_s_run_resumes_where_it_stopped() {
         .map(|f| read(f))
         .collect();
     let steps_before =
-        last_csv_value(&dir.join("progress.csv"), "env_steps").expect("progress rows");
-    let wall_before = last_csv_value(&dir.join("progress.csv"), "wall_s").expect("progress rows");
-    let updates_before = last_csv_value(&dir.join("metrics.csv"), "update").expect("metrics rows");
-    let versions_before = csv_column(&eval_csv, "policy_version");
+        last_csv_value(&dir.join("progress.csv"), "agent_step").expect("progress rows");
+    let wall_before =
+        last_csv_value(&dir.join("progress.csv"), "perf/wall_s").expect("progress rows");
+    let updates_before =
+        last_csv_value(&dir.join("metrics.csv"), "train/update").expect("metrics rows");
+    let versions_before = csv_column(&eval_csv, "eval/policy_version");
     let (run_id, root) = (first.run_id.clone(), std::mem::take(&mut first.root));
     drop(first);
 
@@ -1125,8 +1127,8 @@ fn a_killed_launcher_s_run_resumes_where_it_stopped() {
     }
     // The counters go on: env steps from where the replay's checkpoint stood, the wall
     // time, the updates, the evaluated versions; no second random-policy round.
-    let steps = csv_column(&dir.join("progress.csv"), "env_steps");
-    let walls = csv_column(&dir.join("progress.csv"), "wall_s");
+    let steps = csv_column(&dir.join("progress.csv"), "agent_step");
+    let walls = csv_column(&dir.join("progress.csv"), "perf/wall_s");
     let first_new = before[2].lines().count() - 1;
     assert!(
         steps[first_new..].iter().all(|&s| s >= steps_before),
@@ -1152,20 +1154,20 @@ fn a_killed_launcher_s_run_resumes_where_it_stopped() {
         cut >= steps_before,
         "the replay restored {cut} steps, {steps_before} had been reported"
     );
-    let updates = csv_column(&dir.join("metrics.csv"), "update");
+    let updates = csv_column(&dir.join("metrics.csv"), "train/update");
     let new_updates = &updates[before[3].lines().count() - 1..];
     assert!(
         new_updates.iter().all(|&u| u >= updates_before - 20.0),
         "updates restarted: {new_updates:?} after {updates_before}"
     );
     assert_eq!(*updates.last().unwrap() as u64, target);
-    let eval_steps = csv_column(&eval_csv, "env_steps");
+    let eval_steps = csv_column(&eval_csv, "agent_step");
     let first_eval = before[0].lines().count() - 1;
     assert!(
         eval_steps[first_eval..].iter().all(|&s| s >= steps_before),
         "a resumed round was stamped before the resume: {eval_steps:?}"
     );
-    let versions = csv_column(&eval_csv, "policy_version");
+    let versions = csv_column(&eval_csv, "eval/policy_version");
     assert_eq!(
         versions.iter().filter(|&&v| v == 0.0).count(),
         1,

@@ -503,7 +503,7 @@ fn a_test_mode_run_opens_no_network_socket_and_reports_refused_steps_in_its_metr
         );
     }
     assert_eq!(
-        last_value(&dir.join("progress.csv"), "rejected"),
+        last_value(&dir.join("progress.csv"), "replay/rejected"),
         Some(125.0),
         "progress.csv"
     );
@@ -515,13 +515,13 @@ fn a_test_mode_run_opens_no_network_socket_and_reports_refused_steps_in_its_metr
         "dropped_episode_order",
     ] {
         assert_eq!(
-            last_value(&dir.join("progress.csv"), reason),
+            last_value(&dir.join("progress.csv"), &format!("replay/{reason}")),
             Some(25.0),
             "progress.csv column {reason}"
         );
     }
     assert_eq!(
-        last_value(&dir.join("metrics.csv"), "replay_rejected"),
+        last_value(&dir.join("metrics.csv"), "replay/rejected"),
         Some(125.0),
         "metrics.csv"
     );

@@ -216,24 +216,40 @@ fn the_test_mode_runs_every_process_and_leaves_a_complete_run_directory() {
     let mut lines = progress.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     let column = |name: &str| header.iter().position(|c| *c == name).unwrap();
+    // Every column is a count but the two clocks (perf/unix_s, perf/wall_s).
+    let clocks = [column("perf/unix_s"), column("perf/wall_s")];
     let rows: Vec<Vec<u64>> = lines
         .map(|l| {
             l.split(',')
-                .skip(2)
-                .map(|v| v.parse::<u64>().unwrap())
+                .enumerate()
+                .filter(|(at, _)| !clocks.contains(at))
+                .map(|(_, v)| v.parse::<u64>().unwrap())
                 .collect()
         })
         .collect();
+    let count_column = |name: &str| {
+        let at = column(name);
+        at - clocks.iter().filter(|&&c| c < at).count()
+    };
     assert!(rows.len() >= 2, "progress.csv has {} rows", rows.len());
-    let (inserts, rejected) = (column("env_steps") - 2, column("rejected") - 2);
+    let (inserts, rejected) = (count_column("agent_step"), count_column("replay/rejected"));
     let last = rows.last().unwrap();
     assert!(
         last[inserts] > rows[0][inserts],
         "inserts did not grow: {progress}"
     );
     assert_eq!(last[rejected], 0, "steps were rejected: {progress}");
+    // The frame column is agent steps × the run's action repeat.
+    let repeat = toml::from_str::<toml::Table>(&config).unwrap()["env"]["wrappers"]["action_repeat"]
+        .as_integer()
+        .unwrap() as u64;
+    assert_eq!(
+        last[count_column("frame")],
+        repeat * last[inserts],
+        "{progress}"
+    );
     // Refused steps per reason, one column each, every row complete.
-    let by_reason = column("dropped_nan_reward") - 2;
+    let by_reason = count_column("replay/dropped_nan_reward");
     assert!(
         rows.iter().all(|r| r.len() == header.len() - 2),
         "ragged progress.csv: {progress}"
@@ -429,7 +445,12 @@ fn a_run_without_an_image_modality_renders_stores_and_sends_no_frame() {
     );
     let metrics = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
     assert!(
-        metrics.lines().next().unwrap().contains("critic_loss") && metrics.lines().count() >= 3,
+        metrics
+            .lines()
+            .next()
+            .unwrap()
+            .contains("losses/critic_loss")
+            && metrics.lines().count() >= 3,
         "{metrics}"
     );
     std::fs::remove_dir_all(&runs).ok();

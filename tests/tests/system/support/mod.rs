@@ -116,7 +116,7 @@ pub const REPLAY_CONFIG: &str = "capacity = 4000\nn_step = 1\nworkers = 1\nstats
 impl ReplayServer {
     pub fn start(run: &str, spec: &EnvSpec, limits: RunLimits, dir: &Path) -> Self {
         let spec_path = dir.join(format!("{run}-spec.toml"));
-        SpecFile::write(spec, &spec_path).expect("spec file");
+        SpecFile::write(spec, 1, &spec_path).expect("spec file");
         let config = dir.join(format!("{run}-replay.toml"));
         std::fs::write(&config, REPLAY_CONFIG).expect("replay config");
         let log = dir.join(format!("{run}-replay.log"));
