@@ -1,4 +1,4 @@
-"""CoRAL's model-free update of mmrl-learner (learner/src/coral.rs, networks in
+"""CoRAL's model-free update of mmrl-learner (learner/src/agents/coral.rs, networks in
 shared/src/nets/rssm.rs) written in PyTorch, for benchmarks/coral/run.sh: the same
 networks layer by layer (the 4 x 4x4 stride-2 conv encoder, the ELU proprio MLP, the RSSM
 with a GRUCell and prior/posterior MLPs with softplus + min std, the InfoNCE projections
@@ -356,7 +356,7 @@ def median(values):
 
 
 def random_sequences(case, b, l, device=torch.device("cpu")):
-    """learner/src/sequences.rs random_sequences: first flags at step 0 of every other row;
+    """learner/src/data/sequences.rs random_sequences: first flags at step 0 of every other row;
     made on the CPU and uploaded once, like coral-bench's batch."""
     first = torch.zeros(b, l)
     first[::2, 0] = 1.0

@@ -1,4 +1,4 @@
-"""The MERL update of mmrl-learner (learner/src/merl.rs) written in PyTorch, for the
+"""The MERL update of mmrl-learner (learner/src/agents/merl.rs) written in PyTorch, for the
 learner benchmark: the same networks (DrQ-v2 conv encoder, per-modality Linear ->
 LayerNorm -> tanh fusion, decoupled for actor and critic, LayerNorm MLPs, twin Q, Polyak
 target of the Q MLPs), the same update order and losses, Adam, random-shift augmentation

@@ -1,5 +1,5 @@
 //! The [`Agent`] trait every learner agent implements (MERL-family DDPG in
-//! [`crate::merl`], SAC in [`crate::sac`], CoRAL on sub-sequences in [`crate::coral`]), its [`Metrics`], and the checkpoint format
+//! [`crate::agents::merl`], SAC in [`crate::agents::sac`], CoRAL on sub-sequences in [`crate::agents::coral`]), its [`Metrics`], and the checkpoint format
 //! they share: one `agent.safetensors` with every tensor (networks, targets, optimiser
 //! moments), one `state.json` with the counters and one `checksums` manifest (length and
 //! CRC-32 of both, and a CRC of the manifest itself), written to a temporary folder,
@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use crate::optim::Adam;
-use crate::source::{Batch, Sampling, WrongBatch};
+use crate::core::optim::Adam;
+use crate::data::source::{Batch, Sampling, WrongBatch};
 
 /// Named scalars of one update, in a fixed order per agent.
 pub type Metrics = Vec<(&'static str, f64)>;

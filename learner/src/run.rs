@@ -16,7 +16,7 @@ use mmrl_shared::metrics::{self, CsvError, CsvLog};
 
 use crate::agent::{Agent, AgentError};
 use crate::config::RunConfig;
-use crate::replay_client::{BatchSource, ReplayError, WeightsVersion};
+use crate::data::replay_client::{BatchSource, ReplayError, WeightsVersion};
 
 /// Why the loop stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -68,7 +68,7 @@ pub enum WeightsOut<'w> {
 }
 
 /// How the loop hands weights to the actors (the binary passes
-/// [`crate::replay_client::publish_weights`] and
+/// [`crate::data::replay_client::publish_weights`] and
 /// [`mmrl_shared::ipc::WeightsSender::deliver_history`]; tests record them).
 pub type PublishFn<'a> = dyn FnMut(WeightsOut<'_>) -> Result<(), ReplayError> + 'a;
 
@@ -333,9 +333,9 @@ pub fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agents::merl::MerlAgent;
     use crate::config::MerlConfig;
-    use crate::merl::MerlAgent;
-    use crate::synthetic::SyntheticSource;
+    use crate::data::synthetic::SyntheticSource;
     use tch::Device;
 
     #[test]

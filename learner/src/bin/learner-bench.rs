@@ -10,10 +10,10 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Parser;
-use mmrl_learner::batch::{BatchSpec, batch_arrays, encode_arrays, parse_transitions};
+use mmrl_learner::agents::merl::MerlAgent;
 use mmrl_learner::config::{AgentConfig, LearnerConfig, MerlConfig};
-use mmrl_learner::merl::MerlAgent;
-use mmrl_learner::synthetic::{DrawnTargetTask, random_batch};
+use mmrl_learner::data::batch::{BatchSpec, batch_arrays, encode_arrays, parse_transitions};
+use mmrl_learner::data::synthetic::{DrawnTargetTask, random_batch};
 use mmrl_shared::nets::{ObsDims, augment};
 use tch::{Device, Kind, Tensor};
 
@@ -68,7 +68,7 @@ fn sync(device: Device) {
 
 fn time_updates(
     agent: &mut MerlAgent,
-    batch: &mmrl_learner::batch::TransitionBatch,
+    batch: &mmrl_learner::data::batch::TransitionBatch,
     warmup: usize,
     repeats: usize,
     device: Device,

@@ -31,9 +31,9 @@
 
 use std::time::Instant;
 
+use mmrl_learner::agents::coral::CoralAgent;
 use mmrl_learner::config::{CoralConfig, CoralObjective};
-use mmrl_learner::coral::CoralAgent;
-use mmrl_learner::sequences::{Episodes, MovingTargetTask};
+use mmrl_learner::data::sequences::{Episodes, MovingTargetTask};
 use mmrl_shared::nets::rssm::RssmConfig;
 use tch::{Device, Kind, Tensor};
 

@@ -11,14 +11,14 @@
 use std::path::Path;
 
 use mmrl_learner::agent::Agent;
+use mmrl_learner::agents::coral::CoralAgent;
+use mmrl_learner::agents::merl::MerlAgent;
+use mmrl_learner::agents::sac::SacAgent;
 use mmrl_learner::config::{AgentConfig, LearnerConfig, RunConfig};
-use mmrl_learner::coral::CoralAgent;
+use mmrl_learner::data::replay_client::BatchSource;
+use mmrl_learner::data::sequences::MovingTargetTask;
+use mmrl_learner::data::synthetic::{DrawnTargetTask, SequenceSource, SyntheticSource};
 use mmrl_learner::device::{DeviceReport, resolve};
-use mmrl_learner::merl::MerlAgent;
-use mmrl_learner::replay_client::BatchSource;
-use mmrl_learner::sac::SacAgent;
-use mmrl_learner::sequences::MovingTargetTask;
-use mmrl_learner::synthetic::{DrawnTargetTask, SequenceSource, SyntheticSource};
 
 fn preset(name: &str) -> LearnerConfig {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -1,5 +1,5 @@
 //! Learning test, in-process: MERL with the CPU preset learns the two-modality
-//! drawn-target task (`mmrl_learner::synthetic`) from random-action data and earns
+//! drawn-target task (`mmrl_learner::data::synthetic`) from random-action data and earns
 //! clearly more on fresh contexts than the random policy, and more than the best policy
 //! that ignores either modality.
 //!
@@ -11,9 +11,9 @@ use std::path::Path;
 use std::time::Instant;
 
 use mmrl_learner::agent::Agent;
+use mmrl_learner::agents::merl::MerlAgent;
 use mmrl_learner::config::{AgentConfig, LearnerConfig};
-use mmrl_learner::merl::MerlAgent;
-use mmrl_learner::synthetic::DrawnTargetTask;
+use mmrl_learner::data::synthetic::DrawnTargetTask;
 use tch::{Device, Kind};
 
 #[test]

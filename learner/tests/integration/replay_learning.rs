@@ -1,6 +1,6 @@
 //! Learning test through the real processes: a real `mmrl-replay` server is filled (by
 //! this test, publishing on the run's `steps` service as an actor would) with random-action
-//! episodes of the two-modality drawn-target task (`mmrl_learner::synthetic`); a real
+//! episodes of the two-modality drawn-target task (`mmrl_learner::data::synthetic`); a real
 //! `mmrl-learner` process with the CPU preset trains from it over iceoryx2 and stops
 //! after its updates, writing a checkpoint; the policy in that checkpoint must earn
 //! clearly more than the random policy on fresh contexts, and more than the best policy
@@ -16,10 +16,10 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use mmrl_learner::agent::Agent;
+use mmrl_learner::agents::merl::MerlAgent;
 use mmrl_learner::config::{AgentConfig, LearnerConfig};
-use mmrl_learner::merl::MerlAgent;
+use mmrl_learner::data::synthetic::DrawnTargetTask;
 use mmrl_learner::run::checkpoint_dir;
-use mmrl_learner::synthetic::DrawnTargetTask;
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
 use mmrl_shared::wire::StepHeader;
 use tch::{Device, Kind};
@@ -128,7 +128,7 @@ fn start_run(tag: &str, replay_toml: &str) -> TestRun {
 fn publish_episodes(
     run: &mut TestRun,
     publisher: &mmrl_shared::ipc::StepSender,
-    data: &mmrl_learner::synthetic::Dataset,
+    data: &mmrl_learner::data::synthetic::Dataset,
     episodes: std::ops::Range<i64>,
 ) {
     let layout = run.spec.step_layout();
@@ -332,8 +332,8 @@ fn merl_learns_from_a_real_replay_server() {
 
 #[test]
 fn prefetch_keeps_its_requests_in_flight_and_delivers_batches_in_order() {
-    use mmrl_learner::batch::BatchSpec;
-    use mmrl_learner::replay_client::{Batch, BatchSource, ReplaySource, Request};
+    use mmrl_learner::data::batch::BatchSpec;
+    use mmrl_learner::data::replay_client::{Batch, BatchSource, ReplaySource, Request};
     // The rate limiter holds every request until 300 items (2-step episodes: one item
     // each) are stored.
     let mut run = start_run(

@@ -112,12 +112,12 @@ impl LearnerConfig {
 #[serde(tag = "kind", rename_all = "snake_case")]
 #[allow(clippy::large_enum_variant)] // read once per process; boxing would only add noise
 pub enum AgentConfig {
-    /// MERL-family DDPG (`learner/src/merl.rs`).
+    /// MERL-family DDPG (`learner/src/agents/merl.rs`).
     Merl(MerlConfig),
-    /// State-based SAC (`learner/src/sac.rs`).
+    /// State-based SAC (`learner/src/agents/sac.rs`).
     SacState(SacConfig),
     /// CoRAL: an RSSM representation with per-modality losses and SAC on its latent
-    /// (`learner/src/coral.rs`); trained on sub-sequences.
+    /// (`learner/src/agents/coral.rs`); trained on sub-sequences.
     Coral(CoralConfig),
 }
 
@@ -514,7 +514,7 @@ pub enum CoralBehavior {
     Sac,
     /// Model-based: latent imagination (Dreamer; Appendix B.4) — an actor trained by
     /// backpropagating λ-returns through the RSSM's prior dynamics and a value net
-    /// regressing them (`learner/src/coral_imagination.rs`).
+    /// regressing them (`learner/src/agents/coral_imagination.rs`).
     Imagination,
 }
 

@@ -9,8 +9,8 @@ pub use mmrl_shared::config::learner::{SampleKind, Sampling};
 use mmrl_shared::ipc;
 use mmrl_shared::wire::ReplayStats;
 
-use crate::batch::{BatchError, TransitionBatch};
-use crate::sequences::SequenceBatch;
+use crate::data::batch::{BatchError, TransitionBatch};
+use crate::data::sequences::SequenceBatch;
 
 /// One batch as an agent trains on it.
 #[derive(Debug)]

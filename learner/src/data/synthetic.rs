@@ -11,9 +11,9 @@ use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
 use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SpecError, step_flags};
 use tch::{Device, Kind, Tensor};
 
-use crate::batch::TransitionBatch;
-use crate::sequences::{Episodes, MovingTargetTask};
-use crate::source::{Batch, BatchSource, ReplayError};
+use crate::data::batch::TransitionBatch;
+use crate::data::sequences::{Episodes, MovingTargetTask};
+use crate::data::source::{Batch, BatchSource, ReplayError};
 
 /// The reach-the-drawn-target task.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -13,7 +13,7 @@
 //! the temperature; (4) the Polyak target. Gradient norms are clipped per optimiser.
 //!
 //! With `behavior = imagination` steps (2)–(4) are latent imagination instead
-//! ([`crate::coral_imagination`]): the actor and a value net learn from imagined
+//! ([`crate::agents::coral_imagination`]): the actor and a value net learn from imagined
 //! trajectories that start at the batch's detached posterior states.
 //!
 //! VarStores: `policy` (the actor-side [`CoralPolicyNet`]: encoders, RSSM, Concat
@@ -32,13 +32,13 @@ use tch::{Device, Kind, Tensor};
 use crate::agent::{
     Agent, AgentError, Checkpoint, Metrics, Part, Progress, prefixed_vars, update_seed,
 };
+use crate::agents::coral_imagination::{ActorStep, Imagination};
 use crate::config::{CoralBehavior, CoralConfig, CoralObjective, KlConfig, ModalityLoss};
-use crate::coral_imagination::{ActorStep, Imagination};
-use crate::critic::TwinQ;
-use crate::optim::Adam;
-use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian_sample};
-use crate::sequences::SequenceBatch;
-use crate::source::{Batch, Sampling};
+use crate::core::critic::TwinQ;
+use crate::core::optim::Adam;
+use crate::core::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian_sample};
+use crate::data::sequences::SequenceBatch;
+use crate::data::source::{Batch, Sampling};
 
 /// The symmetric InfoNCE loss of `N` pairs: `0.5·(CE(S, I) + CE(Sᵀ, I))` with scores
 /// `S = obs · stateᵀ / temperature` (`[N, D]` each), i.e. the negative of the paper's
@@ -738,7 +738,7 @@ impl Agent for CoralAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sequences::random_sequences;
+    use crate::data::sequences::random_sequences;
     use mmrl_shared::nets::rssm::RssmConfig;
     use std::collections::HashMap;
 
@@ -1024,7 +1024,7 @@ mod tests {
             .size(),
             vec![4, 2]
         );
-        let transitions = crate::synthetic::random_batch(&dims(), 2, &[Modality::Proprio]);
+        let transitions = crate::data::synthetic::random_batch(&dims(), 2, &[Modality::Proprio]);
         assert!(
             matches!(
                 c.update(&Batch::Transitions(transitions)),

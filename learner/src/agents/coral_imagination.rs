@@ -1,6 +1,6 @@
 //! CoRAL's model-based behaviour: latent imagination (Becker et al., Appendix B.4 and
 //! Table 4, following Dreamer, Hafner et al. 2020; 2021; 2023). Used by
-//! [`crate::coral::CoralAgent`] when `behavior = imagination`, after its representation
+//! [`crate::agents::coral::CoralAgent`] when `behavior = imagination`, after its representation
 //! step, on the detached posterior states of the same batch.
 //!
 //! From every posterior state `x_0 = (h, s)` of the batch (`B·L` starts) the actor and the
@@ -31,8 +31,8 @@ use tch::{Device, Kind, Tensor};
 
 use crate::agent::{AgentError, Metrics, Part};
 use crate::config::ImaginationConfig;
-use crate::optim::{Adam, polyak_update};
-use crate::sac_core::tanh_gaussian_sample;
+use crate::core::optim::{Adam, polyak_update};
+use crate::core::sac_core::tanh_gaussian_sample;
 
 /// λ-returns of an imagined trajectory. `rewards[t]` is `r_{t+1}` and `next_values[t]` is
 /// `v(x_{t+1})` for `t = 0..H−1` (`[H, N]` each); returns `R_0..R_{H−1}` (`[H, N]`) with
@@ -334,9 +334,9 @@ impl Imagination {
 mod tests {
     use super::*;
     use crate::agent::Agent;
+    use crate::agents::coral::CoralAgent;
     use crate::config::{CoralBehavior, CoralConfig};
-    use crate::coral::CoralAgent;
-    use crate::sequences::{SequenceBatch, random_sequences};
+    use crate::data::sequences::{SequenceBatch, random_sequences};
     use mmrl_shared::nets::rssm::RssmConfig;
     use mmrl_shared::nets::{Modality, ObsDims};
     use std::collections::HashMap;
@@ -447,7 +447,7 @@ mod tests {
     fn imagination_rollout_has_the_documented_shapes() {
         let agent = agent(&small(), 1);
         let (rollout, _) = agent.rollout(&batch(2), false, true).unwrap();
-        let (start, features) = crate::coral::imagination_start(&rollout);
+        let (start, features) = crate::agents::coral::imagination_start(&rollout);
         assert_eq!(start.deter.size(), vec![12, 24]);
         let imagined = imagine(agent.policy(), &start, &features, 4).unwrap();
         assert_eq!(imagined.features.size(), vec![5, 12, 30]);
@@ -471,7 +471,7 @@ mod tests {
         let mut agent = agent(&small(), 3);
         let batch = batch(4);
         let (_, rollout) = agent.update_model_rollout(&batch).unwrap();
-        let (start, features) = crate::coral::imagination_start(&rollout);
+        let (start, features) = crate::agents::coral::imagination_start(&rollout);
         let policy0 = snapshot(agent.policy_vs());
         let model0 = snapshot(agent.model_vs());
         let value0 = snapshot(agent.imagination().unwrap().value_vs());

@@ -26,11 +26,11 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
-use crate::batch::TransitionBatch;
 use crate::config::MerlConfig;
-use crate::critic::TwinQ;
-use crate::optim::{Adam, polyak_update};
-use crate::source::{Batch, Sampling};
+use crate::core::critic::TwinQ;
+use crate::core::optim::{Adam, polyak_update};
+use crate::data::batch::TransitionBatch;
+use crate::data::source::{Batch, Sampling};
 
 /// The MERL agent.
 #[derive(Debug)]
@@ -371,7 +371,7 @@ impl Agent for MerlAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synthetic::random_batch;
+    use crate::data::synthetic::random_batch;
     use mmrl_shared::nets::{StdSchedule, VectorEncoderKind};
     use std::collections::HashMap;
 

@@ -11,18 +11,18 @@
 //! `tanh(μ)` and the last `|A|` are `tanh(raw log σ)`, which map to
 //! `log σ = lo + (hi − lo)(x + 1)/2` (CleanRL / SAC+AE bounds).
 //!
-//! Randomness is reseeded per update from `(seed, update index)`, as in [`crate::merl`].
+//! Randomness is reseeded per update from `(seed, update index)`, as in [`crate::agents::merl`].
 
 use mmrl_shared::nets::{self, Modality, NetError, ObsDims, ObsTensors, PolicyNet};
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
 use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
-use crate::batch::TransitionBatch;
 use crate::config::SacConfig;
-use crate::critic::TwinQ;
-use crate::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
-use crate::source::{Batch, Sampling};
+use crate::core::critic::TwinQ;
+use crate::core::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
+use crate::data::batch::TransitionBatch;
+use crate::data::source::{Batch, Sampling};
 
 /// The SAC agent.
 #[derive(Debug)]
@@ -196,8 +196,8 @@ impl Agent for SacAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::optim::Adam;
-    use crate::synthetic::random_batch;
+    use crate::core::optim::Adam;
+    use crate::data::synthetic::random_batch;
     use mmrl_shared::nets::MlpConfig;
     use std::collections::HashMap;
     use tch::Kind;

@@ -15,7 +15,7 @@ use mmrl_shared::nets::{Modality, ObsDims};
 use mmrl_shared::wire::{BatchHeader, array_names as names, dtype};
 use tch::{Device, Kind, Tensor};
 
-use crate::batch::{BatchError, CheckedArrays, EncodedArray, encode_arrays};
+use crate::data::batch::{BatchError, CheckedArrays, EncodedArray, encode_arrays};
 
 /// B sub-sequences of length L.
 #[derive(Debug)]
@@ -55,14 +55,14 @@ impl SequenceBatch {
     }
 
     /// The batch on `device` (asynchronous from pinned memory to CUDA, see
-    /// [`crate::batch::to_device_async`]).
+    /// [`crate::data::batch::to_device_async`]).
     pub fn to_device(&self, device: Device) -> SequenceBatch {
-        self.map(|t| crate::batch::to_device_async(t, device))
+        self.map(|t| crate::data::batch::to_device_async(t, device))
     }
 
-    /// The batch in page-locked host memory ([`crate::batch::pin`]).
+    /// The batch in page-locked host memory ([`crate::data::batch::pin`]).
     pub fn pinned(&self) -> SequenceBatch {
-        self.map(crate::batch::pin)
+        self.map(crate::data::batch::pin)
     }
 
     fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> SequenceBatch {
@@ -110,7 +110,7 @@ pub struct SequenceSpec {
 }
 
 /// Parses a sequences batch response into CPU tensors, checking the header and every
-/// array descriptor against `spec` (the same checks as [`crate::batch::parse_transitions`]).
+/// array descriptor against `spec` (the same checks as [`crate::data::batch::parse_transitions`]).
 pub fn parse_sequences(
     header: &BatchHeader,
     bytes: &[u8],

@@ -1,6 +1,6 @@
 //! The one SAC update (Haarnoja et al. 2018b; CleanRL's `sac_continuous_action.py`),
-//! shared by SAC-state / ProprioSAC ([`crate::sac`]) and CoRAL's model-free behaviour
-//! ([`crate::coral`]): twin Q with Polyak targets, a tanh-squashed Gaussian actor and a
+//! shared by SAC-state / ProprioSAC ([`crate::agents::sac`]) and CoRAL's model-free behaviour
+//! ([`crate::agents::coral`]): twin Q with Polyak targets, a tanh-squashed Gaussian actor and a
 //! learned temperature α with target entropy `target_entropy_per_dim × |A|`.
 //!
 //! ```text
@@ -20,8 +20,8 @@ use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::agent::{AgentError, Metrics, Part};
-use crate::critic::TwinQ;
-use crate::optim::{Adam, polyak_update};
+use crate::core::critic::TwinQ;
+use crate::core::optim::{Adam, polyak_update};
 
 /// A reparameterised sample of a tanh-squashed diagonal Gaussian with mean `mean` and
 /// log σ `log_std`: `(a, log π(a))`, `a = tanh(μ + σ ε)`, the log-density summed over the

@@ -1,6 +1,6 @@
 //! The learner's side of the replay server over iceoryx2 (`mmrl_shared::ipc`): sample
-//! requests for n-step transitions, parsed by [`crate::batch::parse_transitions`], or for
-//! sub-sequences (CoRAL), parsed by [`crate::sequences::parse_sequences`], delivered as
+//! requests for n-step transitions, parsed by [`crate::data::batch::parse_transitions`], or for
+//! sub-sequences (CoRAL), parsed by [`crate::data::sequences::parse_sequences`], delivered as
 //! [`Batch`]es of the one kind its agent samples; the replay's stats (inserted steps, for
 //! σ schedules and metrics); and weight publishing to the actors ([`publish_weights`], the
 //! one function that puts weights on the wire).
@@ -16,10 +16,10 @@ use mmrl_shared::wire::{
     sample_kind,
 };
 
-use crate::batch::{BatchError, BatchSpec, parse_transitions};
-use crate::sequences::{SequenceSpec, parse_sequences};
-pub use crate::source::{Batch, BatchSource, ReplayError};
-use crate::source::{SampleKind, Sampling};
+use crate::data::batch::{BatchError, BatchSpec, parse_transitions};
+use crate::data::sequences::{SequenceSpec, parse_sequences};
+pub use crate::data::source::{Batch, BatchSource, ReplayError};
+use crate::data::source::{SampleKind, Sampling};
 
 /// What a learner asks the replay for: the one kind of batch its agent samples.
 #[derive(Debug, Clone, PartialEq)]
