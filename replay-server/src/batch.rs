@@ -80,15 +80,16 @@ impl BatchLayout {
         }
     }
 
-    /// The layout of a transitions batch with every modality.
+    /// The layout of a transitions batch with every array (modalities and item info).
     pub fn transitions(spec: &EnvSpec, batch: usize) -> Self {
-        Self::transitions_of(spec, batch, modality_bits::ALL)
+        Self::transitions_of(spec, batch, modality_bits::EVERYTHING)
     }
 
-    /// The layout of a transitions batch with the observation arrays of the modalities in
-    /// `modalities` (a [`modality_bits`] mask; 0: every one).
+    /// The layout of a transitions batch with the arrays `modalities` asks for (a
+    /// [`modality_bits`] mask: the modalities' observation arrays, the item info; 0: every
+    /// one).
     pub fn transitions_of(spec: &EnvSpec, batch: usize, modalities: u32) -> Self {
-        use modality_bits::{IMAGE, PROPRIO, STATE};
+        use modality_bits::{IMAGE, ITEM_INFO, PROPRIO, STATE};
         let (c, h, w) = (spec.image_channels, spec.image_height, spec.image_width);
         let stack = spec.frame_stack * c;
         let (p, x, a) = (spec.proprio_size, spec.state_size, spec.action_size);
@@ -105,20 +106,20 @@ impl BatchLayout {
                 (array_names::NEXT_OBS, dtype::U8, &[stack, h, w], IMAGE),
                 (array_names::NEXT_PROPRIO, dtype::F32, &[p], PROPRIO),
                 (array_names::NEXT_STATE, dtype::F32, &[x], STATE),
-                (array_names::KEY, dtype::U64, &[], 0),
-                (array_names::PRIORITY_WEIGHT, dtype::F32, &[], 0),
+                (array_names::KEY, dtype::U64, &[], ITEM_INFO),
+                (array_names::PRIORITY_WEIGHT, dtype::F32, &[], ITEM_INFO),
             ],
         )
     }
 
-    /// The layout of a sequences batch with every modality.
+    /// The layout of a sequences batch with every array (modalities and item info).
     pub fn sequences(spec: &EnvSpec, batch: usize, len: usize) -> Self {
-        Self::sequences_of(spec, batch, len, modality_bits::ALL)
+        Self::sequences_of(spec, batch, len, modality_bits::EVERYTHING)
     }
 
     /// The layout of a sequences batch with the arrays of the modalities in `modalities`.
     pub fn sequences_of(spec: &EnvSpec, batch: usize, len: usize, modalities: u32) -> Self {
-        use modality_bits::{IMAGE, PROPRIO, STATE};
+        use modality_bits::{IMAGE, ITEM_INFO, PROPRIO, STATE};
         let (c, h, w) = (spec.image_channels, spec.image_height, spec.image_width);
         let (p, x, a) = (spec.proprio_size, spec.state_size, spec.action_size);
         let l = len as u32;
@@ -134,7 +135,7 @@ impl BatchLayout {
                 (array_names::DISCOUNT, dtype::F32, &[l], 0),
                 (array_names::FIRST, dtype::U8, &[l], 0),
                 (array_names::TERMINAL, dtype::U8, &[l], 0),
-                (array_names::KEY, dtype::U64, &[], 0),
+                (array_names::KEY, dtype::U64, &[], ITEM_INFO),
             ],
         )
     }

@@ -418,7 +418,7 @@ pub fn check_sample_request(
         "modalities",
         f64::from(request.modalities),
         0.0,
-        f64::from(modality_bits::ALL),
+        f64::from(modality_bits::EVERYTHING),
     )?;
     match request.kind {
         sample_kind::TRANSITIONS => {

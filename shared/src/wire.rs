@@ -522,6 +522,12 @@ pub mod modality_bits {
     pub const STATE: u32 = 4;
     /// Every modality.
     pub const ALL: u32 = IMAGE | PROPRIO | STATE;
+    /// The sampled items' `key` and (transitions) `priority_weight` arrays. No learner
+    /// asks for them: priorities are not updated over IPC (the papers' agents sample
+    /// uniformly); the replay's tests check what was sampled through them.
+    pub const ITEM_INFO: u32 = 8;
+    /// Every array a batch can carry (what a mask of 0 asks for).
+    pub const EVERYTHING: u32 = ALL | ITEM_INFO;
 
     /// Whether a request's mask (`0` = every modality) asks for `bit`.
     pub fn wants(mask: u32, bit: u32) -> bool {
@@ -555,12 +561,13 @@ pub mod dtype {
 /// `proprio` f32 [B, P], `state` f32 [B, X], `action` f32 [B, A], `reward` f32 [B]
 /// (discounted n-step sum), `discount` f32 [B] (γ^k times the product of step discounts,
 /// 0 after a terminal), `next_obs`, `next_proprio`, `next_state` like their firsts, and
-/// `key` u64 [B] (item keys for priority updates), `priority_weight` f32 [B].
+/// `key` u64 [B] (item keys), `priority_weight` f32 [B] (these two only for a request
+/// asking for [`modality_bits::ITEM_INFO`]).
 ///
 /// Sequences (B sub-sequences of length L): `frames` u8 [B, L, C, H, W], `proprio` f32
 /// [B, L, P], `state` f32 [B, L, X], `action` f32 [B, L, A] (the action leading to each
 /// step), `reward` f32 [B, L], `discount` f32 [B, L], `first` u8 [B, L], `terminal` u8
-/// [B, L], `key` u64 [B].
+/// [B, L], `key` u64 [B] (only for [`modality_bits::ITEM_INFO`]).
 pub mod array_names {
     /// Transitions: the frame stack at t, u8 [B, S·C, H, W].
     pub const OBS: &str = "obs";
@@ -582,7 +589,7 @@ pub mod array_names {
     pub const NEXT_PROPRIO: &str = "next_proprio";
     /// Transitions: the state vector at t+k, like `state`.
     pub const NEXT_STATE: &str = "next_state";
-    /// Item keys for priority updates, u64 [B].
+    /// Item keys, u64 [B] (only for a request asking for `modality_bits::ITEM_INFO`).
     pub const KEY: &str = "key";
     /// Transitions: importance weights of the prioritized selector, f32 [B] (1 with the
     /// other selectors).

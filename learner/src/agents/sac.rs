@@ -336,7 +336,6 @@ mod tests {
                 obs,
                 action,
                 discount: Tensor::zeros([64], options),
-                key: None,
             };
             agent.update_transitions(&batch).unwrap();
         }

@@ -26,8 +26,6 @@ pub struct TransitionBatch {
     pub discount: Tensor,
     /// `o_{t+n}`.
     pub next_obs: ObsTensors,
-    /// Item keys for priority updates, when the replay sent them.
-    pub key: Option<Vec<u64>>,
 }
 
 impl TransitionBatch {
@@ -64,7 +62,6 @@ impl TransitionBatch {
             reward: f(&self.reward),
             discount: f(&self.discount),
             next_obs: map_obs(&self.next_obs),
-            key: self.key.clone(),
         }
     }
 
@@ -344,11 +341,6 @@ impl<'a> CheckedArrays<'a> {
         Ok(CheckedArrays { arrays, bytes })
     }
 
-    /// Whether the response holds an array `name`.
-    pub(crate) fn has(&self, name: &str) -> bool {
-        self.arrays.contains_key(name)
-    }
-
     /// Copies array `name` into a CPU tensor after checking its dtype is `kind` and its
     /// shape `expected`; an f32 array must be finite.
     pub(crate) fn take(
@@ -441,16 +433,6 @@ pub fn parse_transitions(
     let action = take(names::ACTION, dtype::F32, vec![b, spec.dims.action])?;
     let reward = take(names::REWARD, dtype::F32, vec![b])?;
     let discount = take(names::DISCOUNT, dtype::F32, vec![b])?;
-    let key = match arrays.has(names::KEY) {
-        true => {
-            let keys = take(names::KEY, dtype::U64, vec![b])?;
-            Some(
-                Vec::<i64>::try_from(&keys)
-                    .map_or_else(|_| vec![], |v| v.into_iter().map(|k| k as u64).collect()),
-            )
-        }
-        false => None,
-    };
     Ok(TransitionBatch {
         obs: ObsTensors {
             image,
@@ -465,7 +447,6 @@ pub fn parse_transitions(
             proprio: next_proprio,
             state: next_state,
         },
-        key,
     })
 }
 
@@ -610,7 +591,6 @@ mod tests {
                 proprio: Some(Tensor::randn([4, 3], options)),
                 state: None,
             },
-            key: None,
         }
     }
 

@@ -155,7 +155,6 @@ impl DrawnTargetTask {
             action: pick(&data.action),
             reward: pick(&data.reward),
             discount: Tensor::zeros([batch], (Kind::Float, Device::Cpu)),
-            key: None,
         }
     }
 }
@@ -331,7 +330,6 @@ pub fn random_batch(dims: &ObsDims, batch: i64, modalities: &[Modality]) -> Tran
         reward: Tensor::rand([batch], options),
         discount,
         next_obs: obs(),
-        key: None,
     }
 }
 

@@ -786,8 +786,9 @@ mod tests {
             step(&table, 0, index, 0, 1.0).unwrap();
         }
         let full = request(&table, 4, 1, 0);
+        // Proprio, and the items' keys to check the rows by.
         let masked = SampleRequest {
-            modalities: modality_bits::PROPRIO,
+            modalities: modality_bits::PROPRIO | modality_bits::ITEM_INFO,
             ..full
         };
         let full_bytes = table.response_bytes(&full).unwrap();
@@ -814,7 +815,11 @@ mod tests {
             );
         }
         assert_eq!(view.f32s("action").unwrap().len(), 4);
-        let layout = BatchLayout::transitions_of(&table.spec, 4, modality_bits::PROPRIO);
+        let layout = BatchLayout::transitions_of(
+            &table.spec,
+            4,
+            modality_bits::PROPRIO | modality_bits::ITEM_INFO,
+        );
         let mut end = HEADER_BYTES;
         for array in &layout.arrays {
             assert!(
@@ -825,9 +830,21 @@ mod tests {
             end = array.offset + 4 * array.row_bytes;
         }
         assert!(out[end..].iter().all(|&b| b == 0), "tail");
-        // A bit no modality has is refused.
+        // Without the item-info bit (what a learner asks for) no key or weight is sent.
+        let learner = SampleRequest {
+            modalities: modality_bits::PROPRIO,
+            ..full
+        };
+        let mut out = vec![0u8; table.response_bytes(&learner).unwrap()];
+        table.sample_into(&learner, &mut out).unwrap();
+        let view = BatchView::parse(&out).unwrap();
+        for absent in ["key", "priority_weight", "obs"] {
+            assert!(view.array(absent).is_none(), "{absent} was sent");
+        }
+        assert_eq!(view.f32s("proprio").unwrap().len(), 8);
+        // A bit no array has is refused.
         let bad = SampleRequest {
-            modalities: 8,
+            modalities: 16,
             ..full
         };
         assert!(table.response_bytes(&bad).is_err());

@@ -132,26 +132,15 @@ impl Table {
                 offset += 1;
             }
         }
-        // Importance weights (N·P)^-β normalised by the batch maximum; 1 for uniform.
-        let count = state.selector.len().max(1) as f64;
-        let beta = self.config.importance_exponent;
-        let weights: Vec<f64> = probabilities
-            .iter()
-            .map(|&p| (count * p).powf(-beta))
-            .collect();
-        let max = weights.iter().copied().fold(f64::MIN_POSITIVE, f64::max);
-        for (row, weight) in weights.iter().enumerate() {
-            let value = if self.config.selector == SelectorKind::Prioritized {
-                weight / max
-            } else {
-                1.0
-            };
-            write_f32(
+        // Importance weights (N·P)^-β normalised by the batch maximum; 1 for uniform. Only
+        // for a request that asked for the item info.
+        if layout.array(crate::batch_names::PRIORITY_WEIGHT).is_some() {
+            write_priority_weights(
                 out,
                 layout,
-                crate::batch_names::PRIORITY_WEIGHT,
-                row,
-                value as f32,
+                &probabilities,
+                state.selector.len(),
+                &self.config,
             );
         }
         Ok(Plan {
@@ -277,5 +266,37 @@ impl Table {
             }
         }
         true
+    }
+}
+
+/// The prioritized selector's importance weights `(N·P)^-β`, normalised by the batch
+/// maximum (1 for the other selectors), into `priority_weight`.
+fn write_priority_weights(
+    out: &mut [Out],
+    layout: &BatchLayout,
+    probabilities: &[f64],
+    items: u64,
+    config: &ReplayConfig,
+) {
+    let count = items.max(1) as f64;
+    let beta = config.importance_exponent;
+    let weights: Vec<f64> = probabilities
+        .iter()
+        .map(|&p| (count * p).powf(-beta))
+        .collect();
+    let max = weights.iter().copied().fold(f64::MIN_POSITIVE, f64::max);
+    for (row, weight) in weights.iter().enumerate() {
+        let value = if config.selector == SelectorKind::Prioritized {
+            weight / max
+        } else {
+            1.0
+        };
+        write_f32(
+            out,
+            layout,
+            crate::batch_names::PRIORITY_WEIGHT,
+            row,
+            value as f32,
+        );
     }
 }
