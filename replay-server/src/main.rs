@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use mmrl_replay::batch::{HEADER_BYTES, decode_header, empty_header, encode_header};
+use mmrl_replay::batch::{HEADER_BYTES, empty_header, encode_header};
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::intake::Incarnations;
 use mmrl_replay::journal::{self, AfterReplay, Journal};
@@ -694,16 +694,21 @@ impl<'a> ReplayServer<'a> {
                 .active
                 .loan_slice_uninit(bytes)
                 .map_err(|e| anyhow::anyhow!("loan {bytes} bytes: {e:?}"))?;
-            // Straight into the response memory, no zeroing pass first.
-            if let Err(err) =
-                self.table
+            // Straight into the response memory, no zeroing pass first; the header it wrote
+            // there comes back with the result.
+            let header =
+                match self
+                    .table
                     .sample_into_uninit(&request, response.payload_mut(), self.workers)
-            {
-                tracing::debug!(%err, "sample not served");
-            }
+                {
+                    Ok(summary) => summary.header,
+                    Err(err) => {
+                        tracing::debug!(%err, "sample not served");
+                        err.header(request.request_id, self.spec.layout_hash)
+                    }
+                };
             // SAFETY: `sample_into_uninit` initializes every byte of the slice it is given.
             let mut response = unsafe { response.assume_init() };
-            let header = decode_header(response.payload()).map_err(|e| anyhow::anyhow!("{e}"))?;
             *response.user_header_mut() = header;
             response
                 .send()

@@ -3,6 +3,7 @@
 //! building the table, inserting and sampling, and what a served batch was.
 
 use super::*;
+use mmrl_shared::wire::BatchHeader;
 
 /// Why a step or request was refused. Validation failures are the shared
 /// [`Rejection`]s (their code indexes `ReplayStats::rejected_by_reason`); the rest are
@@ -148,8 +149,21 @@ pub enum SampleError {
     Shutdown,
 }
 
+impl SampleError {
+    /// The header that answers a request this error ended (written at the start of the
+    /// response and sent as its user header).
+    pub fn header(&self, request_id: u64, layout_hash: u64) -> BatchHeader {
+        let (status, detail) = match self {
+            SampleError::Rejected { reason, .. } => (batch_status::REJECTED, reason.code()),
+            SampleError::Timeout { .. } => (batch_status::TIMEOUT, 0),
+            SampleError::Shutdown => (batch_status::SHUTDOWN, 0),
+        };
+        empty_header(status, detail, request_id, layout_hash)
+    }
+}
+
 /// What a served batch held.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SampleSummary {
     /// Rows.
     pub rows: usize,
@@ -157,4 +171,6 @@ pub struct SampleSummary {
     pub bytes: usize,
     /// Whether the request had to wait for the rate limiter or an empty table.
     pub waited: bool,
+    /// The header written at the start of the response.
+    pub header: BatchHeader,
 }

@@ -541,6 +541,12 @@ mod tests {
             BatchView::parse(&out).unwrap().header.status,
             batch_status::TIMEOUT
         );
+        // The header handed back is the one written (the server sends it as the user
+        // header without decoding the payload).
+        assert_eq!(
+            err.header(req.request_id, table.spec.layout_hash),
+            BatchView::parse(&out).unwrap().header
+        );
         let inserter = {
             let table = Arc::clone(&table);
             std::thread::spawn(move || {
@@ -558,6 +564,7 @@ mod tests {
             BatchView::parse(&out).unwrap().header.status,
             batch_status::OK
         );
+        assert_eq!(summary.header, BatchView::parse(&out).unwrap().header);
         assert_eq!(table.stats().sample_waits, 2);
         assert_eq!(table.timeouts().1, 1);
     }

@@ -1,7 +1,9 @@
 //! One sample request from admission to the written response: the request's layout
 //! checked against the response, the wait for the rate limiter and for items, the plan
 //! under the lock, the copy under a pin without it, and a response whose every byte is
-//! written whatever the outcome (header, arrays, zeros in the gaps).
+//! written whatever the outcome (header, arrays, zeros in the gaps). The header written
+//! is also handed back (`SampleSummary::header`, `SampleError::header`), so the server
+//! sets the response's user header without decoding the payload.
 
 use super::*;
 
@@ -25,16 +27,8 @@ impl Table {
                 Ok(summary)
             }
             Err(err) => {
-                if err == SampleError::Shutdown && out.len() >= HEADER_BYTES {
-                    let header = empty_header(
-                        batch_status::SHUTDOWN,
-                        0,
-                        request.request_id,
-                        self.spec.layout_hash,
-                    );
-                    put_header(&header, out);
-                }
                 let written = if out.len() >= HEADER_BYTES {
+                    put_header(&err.header(request.request_id, self.spec.layout_hash), out);
                     ENCODED_HEADER_BYTES
                 } else {
                     0
@@ -51,22 +45,13 @@ impl Table {
         out: &mut [Out],
         workers: usize,
     ) -> Result<(SampleSummary, BatchLayout), SampleError> {
-        let reject = |table: &Table, out: &mut [Out], reason: Reason, detail: String| {
+        let reject = |table: &Table, reason: Reason, detail: String| {
             table.count_reject(reason);
-            if out.len() >= HEADER_BYTES {
-                let header = empty_header(
-                    batch_status::REJECTED,
-                    reason.code(),
-                    request.request_id,
-                    table.spec.layout_hash,
-                );
-                put_header(&header, out);
-            }
             Err(SampleError::Rejected { reason, detail })
         };
         let layout = match self.request_layout(request) {
             Ok(layout) => layout,
-            Err((reason, detail)) => return reject(self, out, reason, detail),
+            Err((reason, detail)) => return reject(self, reason, detail),
         };
         if out.len() < layout.total {
             let detail = format!(
@@ -74,7 +59,7 @@ impl Table {
                 out.len(),
                 layout.total
             );
-            return reject(self, out, Reason::BufferTooSmall, detail);
+            return reject(self, Reason::BufferTooSmall, detail);
         }
         let rows = layout.rows;
         let timeout = Duration::from_millis(u64::from(request.timeout_ms));
@@ -93,23 +78,15 @@ impl Table {
                 None
             }
         };
-        let timed_out = |out: &mut [Out], waited_ms: u64, why: &'static str| {
-            let header = empty_header(
-                batch_status::TIMEOUT,
-                0,
-                request.request_id,
-                self.spec.layout_hash,
-            );
-            put_header(&header, out);
-            Err(SampleError::Timeout { waited_ms, why })
-        };
+        let timed_out =
+            |waited_ms: u64, why: &'static str| Err(SampleError::Timeout { waited_ms, why });
         let (mut state, waited) = match self.wait_for(self.lock(), Waiter::Sample, timeout, blocked)
         {
             Ok(ready) => ready,
             Err(WaitEnd::Shutdown) => return Err(SampleError::Shutdown),
-            Err(WaitEnd::TimedOut { waited_ms, why }) => return timed_out(out, waited_ms, why),
+            Err(WaitEnd::TimedOut { waited_ms, why }) => return timed_out(waited_ms, why),
             // Only an insert is answered "would wait" (`Waiter::Insert`).
-            Err(WaitEnd::WouldWait { why }) => return timed_out(out, 0, why),
+            Err(WaitEnd::WouldWait { why }) => return timed_out(0, why),
         };
         let plan = match request.kind {
             sample_kind::TRANSITIONS => self.plan_transitions(&mut state, request, &layout, out),
@@ -119,7 +96,7 @@ impl Table {
             Ok(plan) => plan,
             Err((reason, detail)) => {
                 drop(state);
-                return reject(self, out, reason, detail);
+                return reject(self, reason, detail);
             }
         };
         state.limiter.sampled(rows as u64);
@@ -132,15 +109,14 @@ impl Table {
 
         self.copy_rows(&plan, &pin, &layout, out, workers.max(1).min(rows));
         drop(pin);
-        put_header(
-            &layout.header(request.request_id, self.spec.layout_hash),
-            out,
-        );
+        let header = layout.header(request.request_id, self.spec.layout_hash);
+        put_header(&header, out);
         Ok((
             SampleSummary {
                 rows,
                 bytes: layout.total,
                 waited,
+                header,
             },
             layout,
         ))
