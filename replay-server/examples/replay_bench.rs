@@ -445,7 +445,7 @@ fn latency() -> anyhow::Result<()> {
             let started = Instant::now();
             loop {
                 if let Some(response) = pending.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
-                    let view = mmrl_replay::batch::BatchView::parse(response.payload())?;
+                    let view = mmrl_shared::batch::BatchView::parse(response.payload())?;
                     return Ok(view.f32s("reward").and_then(|r| r.first().copied()));
                 }
                 if started.elapsed() > Duration::from_secs(5) {

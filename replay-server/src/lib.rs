@@ -8,12 +8,11 @@
 //! - [`table`]: [`Table`], storage, items, sampling.
 //! - [`selector`], [`limiter`], [`ring`]: its parts.
 //! - [`intake`]: [`Intake`], received steps taken round-robin across actors.
-//! - [`batch`]: the response layout and a reader for it.
+//! - the batch response codec is `mmrl_shared::batch` (the learner encodes with it too).
 //! - [`checkpoint`]: incremental checkpoints and restore.
 //! - [`journal`]: the insert journal between checkpoints, replayed on restore.
 //! - [`consistency`]: a full check of a table's steps, links and windows.
 
-pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod consistency;

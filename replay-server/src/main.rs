@@ -20,11 +20,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use mmrl_replay::batch::{HEADER_BYTES, empty_header, encode_header};
 use mmrl_replay::checkpoint::{Checkpointer, RestoreInfo, restore};
 use mmrl_replay::intake::Incarnations;
 use mmrl_replay::journal::{self, AfterReplay, Journal};
 use mmrl_replay::{InsertError, Intake, ReplayConfig, SampleError, Table};
+use mmrl_shared::batch::{HEADER_BYTES, empty_header, encode_header};
 use mmrl_shared::ipc::roles::{ReplayPorts, ReplayWakeups};
 use mmrl_shared::ipc::wake::{Flow, LoopEnd, event_loop, wake_event};
 use mmrl_shared::ipc::{

@@ -1,5 +1,6 @@
 //! mmrl-shared: what every mmrl process agrees on.
 //!
+//! - [`batch`]: the batch response codec (layout, header, reader) of the replay and the learner.
 //! - [`config`]: the config model of every section a process reads of another's
 //!   (network switches, the learner and its agents), with the typed accessors.
 //! - [`wire`]: the `#[repr(C)]` types that cross shared memory, and payload layouts.
@@ -14,6 +15,7 @@
 //! - [`validate`]: checks of everything read from shared memory, with typed rejection reasons.
 //! - `nets` (feature `nets`): tch network modules shared by the learner and the actors.
 
+pub mod batch;
 pub mod config;
 pub mod evaluation;
 pub mod ipc;

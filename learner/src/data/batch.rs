@@ -2,10 +2,12 @@
 //! batch response (a [`BatchHeader`] and the response bytes) by [`parse_transitions`], a
 //! pure function that checks every descriptor (name, dtype, shape, offset, bounds) before
 //! touching the bytes, since they come from another process. [`encode_arrays`] writes
-//! the same layout (tests, benchmarks, in-process feeding).
+//! the same layout with the replay's own codec, `mmrl_shared::batch` (tests, benchmarks,
+//! in-process feeding).
 
 use std::collections::HashMap;
 
+use mmrl_shared::batch::{BatchLayout, encode_header};
 use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
 use mmrl_shared::wire::{
     ARRAY_NAME_LEN, ArrayDesc, BatchHeader, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION,
@@ -463,48 +465,26 @@ pub struct EncodedArray {
     pub bytes: Vec<u8>,
 }
 
-/// Lays arrays out as the replay does: each at an offset aligned to 8 bytes, in order.
+/// Lays arrays out as the replay does, with its codec ([`mmrl_shared::batch`]): the
+/// encoded header at the start, each array at the next 64-byte aligned offset, in order.
 /// Panics never; arrays past [`MAX_ARRAYS`] are dropped (tests pass fewer).
 pub fn encode_arrays(arrays: &[EncodedArray], layout_hash: u64) -> (BatchHeader, Vec<u8>) {
-    let empty = ArrayDesc {
-        name: [0; ARRAY_NAME_LEN],
-        dtype: 0,
-        ndim: 0,
-        shape: [0; MAX_DIMS],
-        offset: 0,
-    };
-    let mut header = BatchHeader {
-        schema_version: SCHEMA_VERSION,
-        status: batch_status::OK,
-        array_count: 0,
-        detail: 0,
-        request_id: 0,
-        layout_hash,
-        total_bytes: 0,
-        arrays: [empty; MAX_ARRAYS],
-    };
-    let mut bytes = Vec::new();
-    for (slot, array) in header.arrays.iter_mut().zip(arrays) {
-        let offset = bytes.len().next_multiple_of(8);
-        bytes.resize(offset, 0);
-        bytes.extend_from_slice(&array.bytes);
-        let mut name = [0u8; ARRAY_NAME_LEN];
-        let len = array.name.len().min(ARRAY_NAME_LEN);
-        name[..len].copy_from_slice(&array.name.as_bytes()[..len]);
-        let mut shape = [0u32; MAX_DIMS];
-        for (dst, &src) in shape.iter_mut().zip(&array.shape) {
-            *dst = src;
-        }
-        *slot = ArrayDesc {
-            name,
-            dtype: array.dtype,
-            ndim: array.shape.len() as u32,
-            shape,
-            offset: offset as u64,
-        };
-        header.array_count += 1;
+    let layout = BatchLayout::of_arrays(
+        arrays
+            .iter()
+            .map(|array| (array.name, array.dtype, array.shape.as_slice())),
+    );
+    let header = layout.header(0, layout_hash);
+    let mut bytes = vec![0u8; layout.total];
+    encode_header(&header, &mut bytes);
+    for (spec, array) in layout.arrays.iter().zip(arrays) {
+        // Each array's bytes in its own slot (a test's mismatched bytes never spill over).
+        let len = array
+            .bytes
+            .len()
+            .min(spec.shape[0] as usize * spec.row_bytes);
+        bytes[spec.offset..spec.offset + len].copy_from_slice(&array.bytes[..len]);
     }
-    header.total_bytes = bytes.len() as u64;
     (header, bytes)
 }
 

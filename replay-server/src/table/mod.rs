@@ -46,7 +46,7 @@ use mmrl_shared::validate::{
 
 use std::mem::MaybeUninit;
 
-use crate::batch::{
+use mmrl_shared::batch::{
     ArraySpec, BatchLayout, ENCODED_HEADER_BYTES, HEADER_BYTES, empty_header, encode_header,
 };
 
@@ -325,8 +325,8 @@ impl Table {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::batch::BatchView;
     use crate::config::RateLimiterConfig;
+    use mmrl_shared::batch::BatchView;
     use mmrl_shared::wire::EnvSpecParams;
     use std::sync::Arc;
 

@@ -13,11 +13,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use common::{Driver, Reference, check_transitions, spec};
-use mmrl_replay::batch::BatchView;
 use mmrl_replay::checkpoint::{Checkpointer, restore};
 use mmrl_replay::config::RateLimiterConfig;
 use mmrl_replay::journal::{self, AfterReplay, Journal, ReplayInfo};
 use mmrl_replay::{ReplayConfig, Table};
+use mmrl_shared::batch::BatchView;
 use mmrl_shared::wire::{SCHEMA_VERSION, SampleRequest, sample_kind};
 
 fn dir(name: &str) -> PathBuf {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use mmrl_replay::batch::BatchView;
+use mmrl_shared::batch::BatchView;
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
 use mmrl_shared::wire::{
     EnvSpec, EnvSpecParams, ReplayStats, SCHEMA_VERSION, SampleRequest, StepHeader, batch_status,

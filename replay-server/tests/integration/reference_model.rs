@@ -8,9 +8,9 @@
 use crate::common;
 
 use common::{Driver, Reference, check_sequences, check_transitions, spec};
-use mmrl_replay::batch::BatchView;
 use mmrl_replay::config::RateLimiterConfig;
 use mmrl_replay::{Reason, ReplayConfig, SampleError, SelectorKind, Table};
+use mmrl_shared::batch::BatchView;
 use mmrl_shared::wire::{SCHEMA_VERSION, SampleRequest, sample_kind};
 use proptest::prelude::*;
 

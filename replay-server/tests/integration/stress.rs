@@ -8,9 +8,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use mmrl_replay::batch::BatchView;
 use mmrl_replay::config::RateLimiterConfig;
 use mmrl_replay::{ReplayConfig, Table};
+use mmrl_shared::batch::BatchView;
 use mmrl_shared::wire::{
     EnvSpec, EnvSpecParams, SCHEMA_VERSION, SampleRequest, StepHeader, sample_kind, step_flags,
 };

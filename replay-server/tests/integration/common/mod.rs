@@ -7,9 +7,9 @@
 
 use std::collections::{BTreeSet, HashMap};
 
-use mmrl_replay::batch::BatchView;
 use mmrl_replay::selector::SplitMix64;
 use mmrl_replay::{InsertError, Reason, Table};
+use mmrl_shared::batch::BatchView;
 use mmrl_shared::validate::Rejection;
 use mmrl_shared::wire::{EnvSpec, EnvSpecParams, SCHEMA_VERSION, StepHeader, step_flags};
 

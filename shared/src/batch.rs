@@ -1,10 +1,11 @@
-//! Batch response layout: a [`BatchHeader`] at the start of the response slice (encoded
+//! The batch response codec, the one the replay writes with and the learner's tests and
+//! benchmarks encode with: a [`BatchHeader`] at the start of the response slice (encoded
 //! little-endian field by field, [`HEADER_BYTES`] reserved), then every array at a
 //! 64-byte aligned offset, rows first (`[B, ...]`), so that batch rows can be written by
 //! different worker threads into disjoint parts of the slice. The names, dtypes and shapes
-//! are those of [`mmrl_shared::wire::array_names`]. [`BatchView`] reads a response back.
+//! are those of [`crate::wire::array_names`]. [`BatchView`] reads a response back.
 
-use mmrl_shared::wire::{
+use crate::wire::{
     ARRAY_NAME_LEN, ArrayDesc, BatchHeader, EnvSpec, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION,
     array_names, batch_status, dtype, modality_bits,
 };
@@ -52,29 +53,54 @@ impl BatchLayout {
     /// of the modality it carries, 0 for an array every batch has) for a request asking
     /// for `modalities`.
     fn build(rows: usize, modalities: u32, parts: &[(&'static str, u32, &[u32], u32)]) -> Self {
+        let wanted = parts
+            .iter()
+            .filter(|&&(_, _, _, bit)| bit == 0 || modality_bits::wants(modalities, bit))
+            .map(|&(name, kind, inner, _)| {
+                let mut shape = vec![rows as u32];
+                shape.extend_from_slice(inner);
+                (name, kind, shape)
+            });
+        Self::place(rows, wanted)
+    }
+
+    /// The layout of arrays of any shapes (name, dtype, whole shape, batch dimension
+    /// first), in order: what the learner's tests and benchmarks encode with.
+    pub fn of_arrays<'s>(arrays: impl IntoIterator<Item = (&'static str, u32, &'s [u32])>) -> Self {
+        let arrays: Vec<(&'static str, u32, Vec<u32>)> = arrays
+            .into_iter()
+            .take(MAX_ARRAYS)
+            .map(|(name, kind, shape)| (name, kind, shape.to_vec()))
+            .collect();
+        let rows = arrays
+            .first()
+            .and_then(|(_, _, shape)| shape.first())
+            .map_or(0, |&rows| rows as usize);
+        Self::place(rows, arrays.into_iter())
+    }
+
+    /// Places each array after the header at the next [`ARRAY_ALIGN`] offset.
+    fn place(rows: usize, arrays: impl Iterator<Item = (&'static str, u32, Vec<u32>)>) -> Self {
         let mut offset = HEADER_BYTES;
-        let mut arrays = Vec::with_capacity(parts.len());
-        for &(name, kind, inner, bit) in parts {
-            if bit != 0 && !modality_bits::wants(modalities, bit) {
-                continue;
-            }
+        let mut placed = Vec::new();
+        for (name, kind, whole) in arrays {
+            let ndim = whole.len().clamp(1, MAX_DIMS);
             let mut shape = [0u32; MAX_DIMS];
-            shape[0] = rows as u32;
-            shape[1..=inner.len()].copy_from_slice(inner);
-            let elements: usize = inner.iter().map(|&d| d as usize).product();
+            shape[..ndim].copy_from_slice(&whole[..ndim]);
+            let elements: usize = shape[1..ndim].iter().map(|&d| d as usize).product();
             let row_bytes = elements * dtype::size(kind).unwrap_or(1);
-            arrays.push(ArraySpec {
+            placed.push(ArraySpec {
                 name,
                 dtype: kind,
                 shape,
-                ndim: 1 + inner.len(),
+                ndim,
                 offset,
                 row_bytes,
             });
-            offset = (offset + rows * row_bytes).next_multiple_of(ARRAY_ALIGN);
+            offset = (offset + shape[0] as usize * row_bytes).next_multiple_of(ARRAY_ALIGN);
         }
         BatchLayout {
-            arrays,
+            arrays: placed,
             total: offset,
             rows,
         }
@@ -398,7 +424,7 @@ impl<'a> ByteReader<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mmrl_shared::wire::EnvSpecParams;
+    use crate::wire::EnvSpecParams;
 
     fn spec() -> EnvSpec {
         EnvSpec::new(&EnvSpecParams {
