@@ -10,8 +10,10 @@
 //! - [`replay`]: the `[replay]` section (table, selector, rate limiter, checkpoints),
 //!   whose n-step window and samples-per-insert the launcher derives from the learner's.
 //!
-//! The `[run]` section is the launcher's and `[env]`, `[actor]`, `[eval]` the actor's
-//! alone (no other process reads them); they stay with their one reader.
+//! - [`run`]: the launcher's `[run]` section.
+//!
+//! `[env]`, `[actor]` and `[eval]` are the actor's alone (no other process reads them,
+//! and their impls build MuJoCo tasks, renderers and perturbations); they stay with it.
 //!
 //! No process re-reads another's section as raw TOML: the launcher and the actors parse
 //! `[learner]` with these types, so a default exists here and nowhere else.
@@ -19,6 +21,7 @@
 pub mod learner;
 pub mod network;
 pub mod replay;
+pub mod run;
 
 /// Why a config could not be read.
 #[derive(Debug, thiserror::Error)]
