@@ -87,9 +87,6 @@ enum Command {
     /// Evaluates a saved policy (`mmrl-learner export-policy`) in fresh envs, without a
     /// learner: returns, success, videos (`mmrl eval RUN_DIR` runs it).
     Evaluate(mmrl_actor::evaluate::EvaluateArgs),
-    /// Print the JSON schema of `[env]`, `[actor]` and `[eval]` (every key, its type,
-    /// default and doc) and exit (`mmrl --config-reference` renders it into docs/config.md).
-    ConfigSchema,
 }
 
 /// Actions of `rollout`.
@@ -214,16 +211,6 @@ fn main() -> Result<()> {
         Command::Spec(args) => {
             let spec = mmrl_actor::process::cli_spec(&args).context("actor spec")?;
             println!("{spec}");
-            Ok(())
-        }
-        Command::ConfigSchema => {
-            use mmrl_actor::process::{ActorConfig, EnvConfig, EvalConfig};
-            let schema = serde_json::json!({
-                "env": schemars::schema_for!(EnvConfig),
-                "actor": schemars::schema_for!(ActorConfig),
-                "eval": schemars::schema_for!(EvalConfig),
-            });
-            println!("{schema}");
             Ok(())
         }
         Command::Evaluate(args) => {

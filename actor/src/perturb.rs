@@ -10,26 +10,12 @@
 //!
 //! Both are deterministic given the episode seed.
 
+pub use mmrl_shared::config::env::{BackgroundConfig, OcclusionConfig, PerturbConfig, Split};
 use mmrl_shared::wire::{EnvSpec, Fnv1a};
-use serde::{Deserialize, Serialize};
 
 use crate::dmc::DmcEnv;
 use crate::env::{Env, EnvError, TimeStep};
 use crate::rng::RandomState;
-
-/// Which split a perturbation draws from: train and eval episodes never share a video or
-/// an occluder layout (their seeds are hashed with the split's name).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
-)]
-#[serde(rename_all = "snake_case")]
-pub enum Split {
-    /// Training episodes.
-    #[default]
-    Train,
-    /// Evaluation episodes.
-    Eval,
-}
 
 /// The 32-bit seed of a perturbation stream for `(what, split, episode seed)`.
 fn stream_seed(what: &str, split: Split, seed: u64) -> u32 {
@@ -42,32 +28,6 @@ fn stream_seed(what: &str, split: Split, seed: u64) -> u32 {
     h.write(&seed.to_le_bytes());
     let v = h.finish();
     (v ^ (v >> 32)) as u32
-}
-
-/// Moving opaque disks.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct OcclusionConfig {
-    /// Disks drawn over every frame.
-    pub disks: u32,
-    /// Disk radius range, as fractions of the image width.
-    pub radius: [f64; 2],
-    /// Speed range, as fractions of the image width per control step (0.005–0.015 is
-    /// 0.4–1.3 pixels per step at 84 px, so a disk covers a spot for ~20+ steps).
-    pub speed: [f64; 2],
-    /// Train or eval split.
-    pub split: Split,
-}
-
-impl Default for OcclusionConfig {
-    fn default() -> Self {
-        OcclusionConfig {
-            disks: 2,
-            radius: [0.12, 0.22],
-            speed: [0.005, 0.015],
-            split: Split::Train,
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -214,31 +174,6 @@ impl<E: Env> Env for Occlusions<E> {
             self.draw(&mut t.frame);
         }
         Ok(t)
-    }
-}
-
-/// The procedural background video.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct BackgroundConfig {
-    /// Plane waves summed per colour pattern (more: busier video).
-    pub waves: u32,
-    /// Moving coloured blobs over the waves.
-    pub blobs: u32,
-    /// Pattern motion in radians (waves) per control step; blobs move at the same pace.
-    pub speed: f64,
-    /// Train or eval split.
-    pub split: Split,
-}
-
-impl Default for BackgroundConfig {
-    fn default() -> Self {
-        BackgroundConfig {
-            waves: 4,
-            blobs: 3,
-            speed: 0.15,
-            split: Split::Train,
-        }
     }
 }
 
@@ -450,30 +385,6 @@ impl Env for DistractingBackground {
             self.composite(&mut t)?;
         }
         Ok(t)
-    }
-}
-
-/// Which perturbations a DMC env gets (none by default).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct PerturbConfig {
-    /// Moving occluders drawn over the frames.
-    pub occlusions: Option<OcclusionConfig>,
-    /// Procedural video in place of the sky and floor.
-    pub background: Option<BackgroundConfig>,
-}
-
-impl PerturbConfig {
-    /// The same perturbations drawn from `split` (the eval role uses [`Split::Eval`]).
-    pub fn for_split(&self, split: Split) -> Self {
-        let mut c = self.clone();
-        if let Some(o) = c.occlusions.as_mut() {
-            o.split = split;
-        }
-        if let Some(b) = c.background.as_mut() {
-            b.split = split;
-        }
-        c
     }
 }
 

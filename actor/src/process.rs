@@ -15,123 +15,24 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+pub use mmrl_shared::config::actor::{ActorConfig, EvalConfig};
+pub use mmrl_shared::config::env::EnvConfig;
 use mmrl_shared::config::learner::{AgentConfig, Exploration, LearnerConfig, PolicyConfig};
+use mmrl_shared::config::root_section;
 use mmrl_shared::ipc::roles::ActorPorts;
 use mmrl_shared::ipc::wake::{WakeListener, flush_steps, wait_events};
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, StepSender, write_step};
 use mmrl_shared::nets::{ObsDims, ObsTensors, PolicyNet};
 use mmrl_shared::validate::check_weights_header;
 use mmrl_shared::wire::{EnvSpec, EpisodeStats, SCHEMA_VERSION, StepHeader, control_event};
-use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn::VarStore};
 
 use crate::coral_policy::{CoralPolicy, SlotObservation};
-use crate::dmc::{DmcConfig, DmcEnv};
+use crate::dmc::DmcEnv;
 use crate::env::{Env, EnvError, TimeStep};
 pub use crate::error::ProcessError;
 use crate::rng::RandomState;
-use crate::wrappers::{ActionRepeat, FrameStack, NormalizeActions, WrapperConfig};
-
-/// The environment of a run: which task and how it is built and wrapped.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct EnvConfig {
-    /// Task name (`dmc/cheetah-run`, `jaco/reach-duplo`).
-    pub task: String,
-    /// How a DMC task is built (rendering settings, pixels on/off).
-    #[serde(default)]
-    pub dmc: DmcConfig,
-    /// Action scaling, action repeat, frame stack.
-    #[serde(default)]
-    pub wrappers: WrapperConfig,
-    /// Perturbations of the frames (moving occluders, distracting backgrounds; DMC tasks).
-    /// The evaluator draws them from the eval split.
-    #[serde(default)]
-    pub perturb: crate::perturb::PerturbConfig,
-}
-
-/// The acting role's settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct ActorConfig {
-    /// Environments stepped per actor process (their policy forward passes are batched).
-    pub envs_per_actor: usize,
-    /// The run's agent steps (all actors together, as the replay counts its inserts) with
-    /// uniform random actions before the policy acts: MERL Table 1's "exploration steps"
-    /// 2000 (the policy also waits for its first weights). The run's "seed frames" (no
-    /// update before) are the replay's `rate_limiter.min_size_to_sample`.
-    pub exploration_steps: u64,
-    /// libtorch threads for the policy forward pass (1: actors scale by processes).
-    pub torch_threads: i32,
-    /// Rasteriser threads of Mesa's llvmpipe (the CPU OpenGL driver) in this process, set as
-    /// `LP_NUM_THREADS` before the first render; 0 rasterises on the stepping thread. Mesa's
-    /// own default, one thread per core in every actor, oversubscribes a host that runs
-    /// several actors (`deploy/bench.sh scaling` measures both). Hardware GL drivers ignore it.
-    pub render_threads: u32,
-    /// Which EGL driver renders: `auto` (the NVIDIA GPU where its EGL driver is installed,
-    /// Mesa's llvmpipe otherwise), `nvidia` or `llvmpipe`. The policy forward stays on the
-    /// CPU (`torch_threads`).
-    pub render_device: crate::render::RenderDevice,
-    /// Seconds one send waits for the replay server to drain before it is logged and sent
-    /// again (the replay's rate limiter holds actors back while the learner catches up).
-    pub step_send_timeout_s: f64,
-    /// Base seed; env slot s of actor a gets episode seeds derived from (seed, a, s, episode).
-    pub seed: u64,
-}
-
-impl Default for ActorConfig {
-    fn default() -> Self {
-        ActorConfig {
-            envs_per_actor: 1,
-            exploration_steps: 2000,
-            torch_threads: 1,
-            render_threads: 0,
-            render_device: crate::render::RenderDevice::Auto,
-            step_send_timeout_s: 10.0,
-            seed: 1,
-        }
-    }
-}
-
-/// The evaluation role's settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct EvalConfig {
-    /// Evaluate every this many learner weight versions (M), unless `every_frames` is set.
-    pub every_versions: u64,
-    /// Evaluate every this many env frames of the run (agent steps of all actors × action
-    /// repeat, the papers' x-axis): rounds line up across machines of any speed. 0: count
-    /// versions (`every_versions`).
-    pub every_frames: u64,
-    /// Episodes per evaluation.
-    pub episodes: u32,
-}
-
-impl Default for EvalConfig {
-    fn default() -> Self {
-        EvalConfig {
-            every_versions: 10,
-            every_frames: 0,
-            episodes: 5,
-        }
-    }
-}
-
-impl EvalConfig {
-    /// Whether an evaluation round of trained weights is due: `version` (0: none yet) and
-    /// the run's env frames now, against the version and frames of the last round (None:
-    /// no trained round yet).
-    pub fn due(&self, version: u64, frames: u64, last: Option<(u64, u64)>) -> bool {
-        match last {
-            _ if version == 0 => false,
-            None => true,
-            Some((_, last_frames)) if self.every_frames > 0 => {
-                frames >= last_frames + self.every_frames
-            }
-            Some((last_version, _)) => version >= last_version + self.every_versions,
-        }
-    }
-}
+use crate::wrappers::{ActionRepeat, FrameStack, NormalizeActions};
 
 /// Everything `mmrl-actor run` reads from the run config.
 #[derive(Debug, Clone, PartialEq)]
@@ -146,25 +47,6 @@ pub struct ActorRunConfig {
     pub policy: PolicyConfig,
 }
 
-fn section<T: serde::de::DeserializeOwned + Default>(
-    table: &toml::Table,
-    key: &str,
-    path: &str,
-) -> Result<T, ProcessError> {
-    match table.get(key) {
-        None => Ok(T::default()),
-        Some(value) => {
-            value
-                .clone()
-                .try_into()
-                .map_err(|e: toml::de::Error| ProcessError::Config {
-                    path: path.to_string(),
-                    detail: format!("[{key}]: {e}"),
-                })
-        }
-    }
-}
-
 impl ActorRunConfig {
     /// Parses the actor's sections of a run config.
     pub fn from_toml(text: &str, path: &str) -> Result<Self, ProcessError> {
@@ -173,14 +55,9 @@ impl ActorRunConfig {
             detail,
         };
         let table: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
-        let mut env: EnvConfig = table
-            .get("env")
-            .ok_or_else(|| bad("missing [env] (at least `task`)".into()))?
-            .clone()
-            .try_into()
-            .map_err(|e: toml::de::Error| bad(format!("[env]: {e}")))?;
-        let actor = section(&table, "actor", path)?;
-        let eval = section(&table, "eval", path)?;
+        let mut env: EnvConfig = root_section(&table, "env").map_err(|e| bad(e.to_string()))?;
+        let actor = root_section(&table, "actor").map_err(|e| bad(e.to_string()))?;
+        let eval = root_section(&table, "eval").map_err(|e| bad(e.to_string()))?;
         let learner = match table.get("learner") {
             None => return Err(bad("missing [learner.agent]".into())),
             Some(toml::Value::Table(learner)) => LearnerConfig::from_table(learner),
@@ -1226,10 +1103,7 @@ modalities = ["image", "proprio"]
         let err = ActorRunConfig::from_toml(&bad, "test.toml")
             .unwrap_err()
             .to_string();
-        assert!(
-            err.contains("[actor]") && err.contains("exploration_stepz"),
-            "{err}"
-        );
+        assert!(err.contains("actor.exploration_stepz"), "{err}");
         let other = CONFIG.replace("kind = \"merl\"", "kind = \"ppo\"");
         assert!(
             ActorRunConfig::from_toml(&other, "t")

@@ -13,86 +13,25 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::{MjRenderer, RendererError};
 use mujoco_rs::wrappers::mj_rendering::MjrContext;
 use mujoco_rs::wrappers::mj_visualization::MjvScene;
-use serde::{Deserialize, Serialize};
 
-/// How frames are rendered.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct RenderConfig {
-    /// Frame height in pixels (84, as in DrQ-v2, MERL and CoRAL).
-    pub height: u32,
-    /// Frame width in pixels (84).
-    pub width: u32,
-    /// Shadow-map size in texels; 0 turns shadows off. dm_control's suite uses 2048, which
-    /// costs tens of milliseconds per frame on llvmpipe (the largest single cost). Default 0.
-    pub shadow_size: u32,
-    /// Keep the floor's reflections (material reflectance). Reflections re-render the scene
-    /// mirrored; off by default (reflectance set to 0 on every material).
-    pub reflections: bool,
-    /// Multisample anti-aliasing samples of the offscreen buffer (MuJoCo's default is 4);
-    /// each sample multiplies the fragment work. Default 0 (off).
-    pub offscreen_samples: u32,
-    /// A fixed camera id to render from instead of the task's own (camera 0; quadruped 2).
-    pub camera: Option<u32>,
-    /// Render with dm_control's own settings (shadows 2048, reflections, 4 samples), as the
-    /// papers and DrQ-v2's published curves do: for comparisons with them. Overrides the
-    /// three settings above; 10–20× slower on llvmpipe (DESIGN.md, "Measured facts").
-    pub dm_control: bool,
-}
+pub use mmrl_shared::config::actor::RenderDevice;
+pub use mmrl_shared::config::env::RenderConfig;
 
-impl Default for RenderConfig {
-    fn default() -> Self {
-        RenderConfig {
-            height: 84,
-            width: 84,
-            shadow_size: 0,
-            reflections: false,
-            offscreen_samples: 0,
-            camera: None,
-            dm_control: false,
+/// Writes the quality settings of `config` ([`RenderConfig::resolved`]) into `model`,
+/// before a rendering context is made for it.
+pub fn apply_render_config(config: &RenderConfig, model: &mut MjModel) {
+    let config = config.resolved();
+    let quality = &mut model.vis_mut().quality;
+    quality.shadowsize = config.shadow_size as i32;
+    quality.offsamples = config.offscreen_samples as i32;
+    if !config.reflections {
+        for r in model.mat_reflectance_mut() {
+            *r = 0.0;
         }
     }
-}
-
-impl RenderConfig {
-    /// dm_control's own settings for the suite (shadows 2048, reflections, 4 samples), for
-    /// comparisons; slow on CPU.
-    pub fn dm_control_defaults() -> Self {
-        RenderConfig {
-            shadow_size: 2048,
-            reflections: true,
-            offscreen_samples: 4,
-            ..Self::default()
-        }
-    }
-
-    /// Writes the quality settings into `model` (before a rendering context is made for it).
-    pub fn apply_to_model(&self, model: &mut MjModel) {
-        if self.dm_control {
-            let dm = RenderConfig {
-                dm_control: false,
-                ..Self::dm_control_defaults()
-            };
-            return RenderConfig {
-                height: self.height,
-                width: self.width,
-                camera: self.camera,
-                ..dm
-            }
-            .apply_to_model(model);
-        }
-        let quality = &mut model.vis_mut().quality;
-        quality.shadowsize = self.shadow_size as i32;
-        quality.offsamples = self.offscreen_samples as i32;
-        if !self.reflections {
-            for r in model.mat_reflectance_mut() {
-                *r = 0.0;
-            }
-        }
-        let global = &mut model.vis_mut().global;
-        global.offwidth = global.offwidth.max(self.width as i32);
-        global.offheight = global.offheight.max(self.height as i32);
-    }
+    let global = &mut model.vis_mut().global;
+    global.offwidth = global.offwidth.max(config.width as i32);
+    global.offheight = global.offheight.max(config.height as i32);
 }
 
 /// Rendering failed.
@@ -170,7 +109,7 @@ impl std::fmt::Debug for CameraRenderer {
 
 impl CameraRenderer {
     /// A renderer of `camera` at `config`'s size. The model must already carry the quality
-    /// settings ([`RenderConfig::apply_to_model`]).
+    /// settings ([`apply_render_config`]).
     pub fn new(model: &MjModel, camera: u32, config: &RenderConfig) -> Result<Self, RenderError> {
         if config.width == 0 || config.height == 0 {
             return Err(RenderError::ZeroSize {
@@ -391,22 +330,6 @@ pub fn write_png(
     Ok(())
 }
 
-/// Which EGL driver renders the frames (`actor.render_device`).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
-)]
-#[serde(rename_all = "snake_case")]
-pub enum RenderDevice {
-    /// The first EGL device that opens a context: the NVIDIA GPU where its EGL driver is
-    /// installed (glvnd lists it before Mesa), Mesa's llvmpipe on a CPU-only host.
-    #[default]
-    Auto,
-    /// NVIDIA's EGL driver only (the first GPU): refused where it is not installed.
-    Nvidia,
-    /// Mesa only (llvmpipe, the CPU rasteriser), even on a GPU host.
-    Llvmpipe,
-}
-
 /// Folders where glvnd looks for EGL vendor files.
 const EGL_VENDOR_DIRS: [&str; 4] = [
     "/etc/glvnd/egl_vendor.d",
@@ -504,7 +427,7 @@ mod tests {
 
     #[test]
     fn the_render_device_parses_and_a_missing_driver_is_named() {
-        #[derive(Deserialize)]
+        #[derive(serde::Deserialize)]
         struct T {
             d: RenderDevice,
         }
@@ -527,7 +450,7 @@ mod tests {
                    <geom type='plane' size='1 1 .1' material='m'/></worldbody></mujoco>";
         let config: RenderConfig = toml::from_str("dm_control = true\nheight = 64").unwrap();
         let mut model = MjModel::from_xml_string(xml).unwrap();
-        config.apply_to_model(&mut model);
+        apply_render_config(&config, &mut model);
         assert_eq!(
             (
                 model.vis().quality.shadowsize,
@@ -541,7 +464,7 @@ mod tests {
         );
         assert!(model.vis().global.offheight >= 64);
         let mut fast = MjModel::from_xml_string(xml).unwrap();
-        RenderConfig::default().apply_to_model(&mut fast);
+        apply_render_config(&RenderConfig::default(), &mut fast);
         assert_eq!(
             (fast.vis().quality.shadowsize, fast.vis().quality.offsamples),
             (0, 0)

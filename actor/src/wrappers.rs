@@ -2,45 +2,10 @@
 //! stack the actor keeps for acting (the replay receives single frames and rebuilds stacks
 //! itself).
 
+pub use mmrl_shared::config::env::{WrapperConfig, coral_action_repeat};
 use mmrl_shared::wire::{EnvSpec, EnvSpecParams, MAX_ACTION};
-use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, EnvError, TimeStep, check_action};
-
-/// Which wrappers to apply, in the order action scaling → action repeat → frame stack.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct WrapperConfig {
-    /// Control steps per agent action; rewards are summed and the repeat stops early at
-    /// the episode's end. MERL (paper Table: "Action repeat 1") uses 1; DrQ-v2 uses 2; CoRAL
-    /// uses 2, except cartpole 8 and cheetah, ball_in_cup, reacher 4
-    /// ([`coral_action_repeat`]).
-    pub action_repeat: u32,
-    /// Present actions in [-1, 1] and map them affinely onto the task's bounds (the
-    /// agent's input is clipped to [-1, 1] first).
-    pub normalize_actions: bool,
-    /// Frames stacked for acting (3 in MERL and DrQ-v2).
-    pub frame_stack: u32,
-}
-
-impl Default for WrapperConfig {
-    fn default() -> Self {
-        WrapperConfig {
-            action_repeat: 1,
-            normalize_actions: true,
-            frame_stack: 3,
-        }
-    }
-}
-
-/// CoRAL's model-free action repeat per DMC task (its appendix A.1).
-pub fn coral_action_repeat(task: &str) -> u32 {
-    match task {
-        "dmc/cartpole-swingup" => 8,
-        "dmc/cheetah-run" | "dmc/ball_in_cup-catch" | "dmc/reacher-easy" => 4,
-        _ => 2,
-    }
-}
 
 fn respec(
     spec: &EnvSpec,

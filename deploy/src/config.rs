@@ -1,30 +1,35 @@
-//! The run config: one TOML file for every process of a run. The launcher owns `[run]`
-//! ([`RunSection`]); `[env]`, `[actor]` and `[eval]` belong to `mmrl-actor`, `[replay]` to
-//! `mmrl-replay` and `[learner]` to `mmrl-learner`, each of which checks its sections
-//! (deny-unknown-fields) before the run starts. `--set key=value` overrides one key.
+//! The run config: one TOML file for every process of a run, each section a type of
+//! `mmrl_shared::config`. The launcher owns `[run]` ([`RunSection`]) and reads `[env]`,
+//! `[actor]` and `[eval]` typed (an error names the key before anything starts); `[replay]`
+//! and `[learner]` go to `mmrl-replay` and `mmrl-learner` as written, after the settings
+//! derived from the learner's section are filled in ([`derive_settings`]), and each checks
+//! its own (deny-unknown-fields) in the preflight. `--set key=value` overrides one key.
 
 use std::path::Path;
 
+use mmrl_shared::config::actor::{ActorConfig, EvalConfig};
+use mmrl_shared::config::env::EnvConfig;
 use mmrl_shared::config::learner::LearnerConfig;
+use mmrl_shared::config::root_section;
 pub use mmrl_shared::config::run::{CrashPolicy, RunSection};
 use serde::{Deserialize, Serialize};
 
-/// The whole run file as the launcher sees it: its section typed, the others opaque
-/// (their owners check them).
+/// The whole run file as the launcher sees it: `[run]`, `[env]`, `[actor]` and `[eval]`
+/// typed; `[replay]` and `[learner]` as written, for their processes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunFile {
     /// The launcher's section.
     #[serde(default)]
     pub run: RunSection,
-    /// `mmrl-actor`: the task and its wrappers.
-    pub env: toml::Table,
-    /// `mmrl-actor`: acting settings.
+    /// The task and its wrappers.
+    pub env: EnvConfig,
+    /// Acting settings.
     #[serde(default)]
-    pub actor: toml::Table,
-    /// `mmrl-actor --eval`: evaluation settings.
+    pub actor: ActorConfig,
+    /// Evaluation settings.
     #[serde(default)]
-    pub eval: toml::Table,
+    pub eval: EvalConfig,
     /// `mmrl-replay`: the table.
     #[serde(default)]
     pub replay: toml::Table,
@@ -46,9 +51,10 @@ pub enum ConfigError {
     OverridePath { key: String, detail: String },
     #[error("run.{key}: {detail}")]
     Invalid { key: &'static str, detail: String },
-    /// `[learner]`, which the launcher reads for the settings it derives, is invalid.
+    /// A section the launcher reads with its shared type (`[env]`, `[actor]`, `[eval]`, and
+    /// `[learner]` for the settings it derives) is invalid; the error names the key.
     #[error(transparent)]
-    Learner(#[from] mmrl_shared::config::ConfigError),
+    Section(#[from] mmrl_shared::config::ConfigError),
 }
 
 /// Sets dotted `key` to `value` in `table` (the value parsed as TOML, else as a string),
@@ -175,6 +181,10 @@ impl RunFile {
         for assignment in overrides {
             apply_override(&mut table, assignment)?;
         }
+        // The actor's sections first, so that an error names the whole key.
+        let _: EnvConfig = root_section(&table, "env")?;
+        let _: ActorConfig = root_section(&table, "actor")?;
+        let _: EvalConfig = root_section(&table, "eval")?;
         let file: RunFile =
             toml::Value::Table(table.clone())
                 .try_into()
@@ -237,12 +247,6 @@ impl RunFile {
                 key: "id",
                 detail: e.to_string(),
             })?;
-        }
-        if !self.env.contains_key("task") {
-            return Err(ConfigError::Parse {
-                path: "config".into(),
-                detail: "[env] needs `task`".into(),
-            });
         }
         Ok(())
     }

@@ -297,7 +297,7 @@ fn main() -> ExitCode {
         };
     }
     if args.config_reference {
-        return match binaries().and_then(|b| reference::schemas(&b)) {
+        return match reference::schemas() {
             Ok(sections) => {
                 print!("{}", reference::render(&sections));
                 ExitCode::SUCCESS

@@ -1,51 +1,46 @@
 //! `mmrl --config-reference`: every key of a run config, with its type, default and doc
 //! comment, as Markdown (`docs/config.md`; a test fails when that page is stale).
 //!
-//! The schemas come from the code: each config type derives `schemars::JsonSchema`, which
-//! records its fields' doc comments and the defaults of its `Default`; each binary prints
-//! the schemas of the sections it owns (`mmrl-actor config-schema`: `[env]`, `[actor]`,
-//! `[eval]`; `mmrl-replay --config-schema`: `[replay]`; `mmrl-learner config-schema`:
-//! `[learner]`) and the launcher adds `[run]`. This module renders them.
+//! The schemas come from the code: each section's type in `mmrl_shared::config` derives
+//! `schemars::JsonSchema`, which records its fields' doc comments and the defaults of its
+//! `Default`. This module renders them.
 
-use std::process::Command;
-
-use anyhow::{Context, Result, bail};
 use serde_json::{Map, Value};
 
-use crate::config::RunSection;
-use crate::supervise::Binaries;
+use mmrl_shared::config::actor::{ActorConfig, EvalConfig};
+use mmrl_shared::config::env::EnvConfig;
+use mmrl_shared::config::learner::LearnerConfig;
+use mmrl_shared::config::replay::ReplayConfig;
+use mmrl_shared::config::run::RunSection;
 
 /// The sections' JSON schemas, in the order of a run file.
-pub fn schemas(binaries: &Binaries) -> Result<Vec<(String, Value)>> {
-    let mut sections = vec![(
-        "run".to_string(),
-        serde_json::to_value(schemars::schema_for!(RunSection))?,
-    )];
-    for (binary, args) in [
-        (&binaries.actor, &["config-schema"][..]),
-        (&binaries.replay, &["--config-schema"][..]),
-        (&binaries.learner, &["config-schema"][..]),
-    ] {
-        let out = Command::new(binary)
-            .args(args)
-            .output()
-            .with_context(|| format!("running {}", binary.display()))?;
-        if !out.status.success() {
-            bail!(
-                "{} {}: {}",
-                binary.display(),
-                args.join(" "),
-                String::from_utf8_lossy(&out.stderr).trim()
-            );
-        }
-        let value: Map<String, Value> = serde_json::from_slice(&out.stdout)
-            .with_context(|| format!("reading the schema {} printed", binary.display()))?;
-        sections.extend(value);
-    }
-    // The actor prints env, actor, eval; serde_json's map sorts them: put them in file order.
-    let order = ["run", "env", "actor", "eval", "replay", "learner"];
-    sections.sort_by_key(|(name, _)| order.iter().position(|o| o == name).unwrap_or(order.len()));
-    Ok(sections)
+pub fn schemas() -> Result<Vec<(String, Value)>, serde_json::Error> {
+    Ok(vec![
+        (
+            "run".into(),
+            serde_json::to_value(schemars::schema_for!(RunSection))?,
+        ),
+        (
+            "env".into(),
+            serde_json::to_value(schemars::schema_for!(EnvConfig))?,
+        ),
+        (
+            "actor".into(),
+            serde_json::to_value(schemars::schema_for!(ActorConfig))?,
+        ),
+        (
+            "eval".into(),
+            serde_json::to_value(schemars::schema_for!(EvalConfig))?,
+        ),
+        (
+            "replay".into(),
+            serde_json::to_value(schemars::schema_for!(ReplayConfig))?,
+        ),
+        (
+            "learner".into(),
+            serde_json::to_value(schemars::schema_for!(LearnerConfig))?,
+        ),
+    ])
 }
 
 /// The Markdown page.

@@ -97,6 +97,26 @@ pub trait Agent {
     }
 }
 
+/// The three state accessors of [`Agent`] for an agent struct whose fields are named
+/// `policy_vs` (a `VarStore`) and `progress` (a [`Progress`]), written once for every
+/// agent: `impl Agent for X { agent_state_accessors!(); … }`.
+macro_rules! agent_state_accessors {
+    () => {
+        fn policy_vs(&self) -> &tch::nn::VarStore {
+            &self.policy_vs
+        }
+
+        fn progress(&self) -> &$crate::agent::Progress {
+            &self.progress
+        }
+
+        fn progress_mut(&mut self) -> &mut $crate::agent::Progress {
+            &mut self.progress
+        }
+    };
+}
+pub(crate) use agent_state_accessors;
+
 /// The counters of a checkpoint (`state.json`).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CheckpointState {

@@ -79,9 +79,6 @@ enum Command {
     /// Print `cuda_available=…`, `device_count=…` and `device.N=<name>` lines: what this
     /// host's libtorch can train on (the launcher picks its default config from it).
     Probe,
-    /// Print the JSON schema of `[learner]` (every key, its type, default and doc) and exit
-    /// (`mmrl --config-reference` renders it into docs/config.md).
-    ConfigSchema,
     /// Write a checkpoint's actor weights as a policy file (`mmrl_shared::policy_file`),
     /// the weights the learner would publish at that checkpoint; `mmrl eval` evaluates it.
     /// Prints `version=… updates=… env_steps=… parameters=…`.
@@ -223,13 +220,6 @@ fn main() -> anyhow::Result<()> {
             checkpoint,
             out,
         }) => return export_policy(config, spec, checkpoint, out),
-        Some(Command::ConfigSchema) => {
-            println!(
-                "{}",
-                serde_json::json!({ "learner": schemars::schema_for!(LearnerConfig) })
-            );
-            return Ok(());
-        }
         None => {}
     }
     let (Some(config_path), Some(run_dir)) = (&cli.config, &cli.run_dir) else {

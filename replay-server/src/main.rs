@@ -40,16 +40,12 @@ use mmrl_shared::wire::{EnvSpec, ReplayStats, SampleRequest, batch_status, contr
 #[derive(Debug, Parser)]
 #[command(name = "mmrl-replay", about = "mmrl replay server")]
 struct Cli {
-    /// Print the JSON schema of `[replay]` (every key, its type, default and doc) and exit
-    /// (`mmrl --config-reference` renders it into docs/config.md).
-    #[arg(long, exclusive = true)]
-    config_schema: bool,
     /// Run id (namespaces every iceoryx2 service of the run).
-    #[arg(long, required_unless_present = "config_schema")]
-    run_id: Option<String>,
+    #[arg(long)]
+    run_id: String,
     /// TOML file with the run's environment spec (`mmrl_shared::spec_file`).
-    #[arg(long, required_unless_present = "config_schema")]
-    spec: Option<PathBuf>,
+    #[arg(long)]
+    spec: PathBuf,
     /// TOML file with the `ReplayConfig` (defaults when absent).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -222,17 +218,7 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    if cli.config_schema {
-        println!(
-            "{}",
-            serde_json::json!({ "replay": schemars::schema_for!(ReplayConfig) })
-        );
-        return Ok(());
-    }
-    let Some(spec_path) = &cli.spec else {
-        anyhow::bail!("give --run-id and --spec");
-    };
-    let spec = read_spec(spec_path)?;
+    let spec = read_spec(&cli.spec)?;
     let config: ReplayConfig = match &cli.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -442,7 +428,7 @@ impl<'a> ReplayServer<'a> {
         config: &ReplayConfig,
         table: &'a Table,
     ) -> anyhow::Result<(Self, ReplayWakeups)> {
-        let run_id = cli.run_id.as_deref().context("no --run-id")?;
+        let run_id = cli.run_id.as_str();
         let limits = RunLimits {
             actors: cli.actors,
             evaluators: cli.evaluators,

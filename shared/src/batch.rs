@@ -5,6 +5,8 @@
 //! different worker threads into disjoint parts of the slice. The names, dtypes and shapes
 //! are those of [`crate::wire::array_names`]. [`BatchView`] reads a response back.
 
+use std::collections::HashMap;
+
 use crate::wire::{
     ARRAY_NAME_LEN, ArrayDesc, BatchHeader, EnvSpec, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION,
     array_names, batch_status, dtype, modality_bits,
@@ -228,43 +230,139 @@ pub fn encode_header(header: &BatchHeader, out: &mut [u8]) {
     }
 }
 
-/// Why a response could not be read.
+/// Why a batch response was refused: its status, or a header or descriptor that does not
+/// describe the bytes, or an array that is not what the reader needs.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum ViewError {
+pub enum BatchError {
     /// The response is shorter than an encoded header; holds its length in bytes.
     #[error("response of {0} bytes is shorter than the header")]
     Short(usize),
-    /// A descriptor's byte range runs past the end of the response.
-    #[error("array {name} ({offset} + {bytes} bytes) lies outside the {len}-byte response")]
-    OutOfRange {
+    /// The response speaks another wire schema version.
+    #[error("batch schema version {got}, this reader speaks {SCHEMA_VERSION}")]
+    Schema {
+        /// The response's schema version.
+        got: u32,
+    },
+    /// The replay timed the request out (the rate limiter held it, or too few steps).
+    #[error("the replay timed out the request (rate limiter or too few steps)")]
+    Timeout,
+    /// The replay rejected the request; holds the rejection-reason code.
+    #[error("the replay rejected the request (detail code {0})")]
+    Rejected(u32),
+    /// The replay is shutting down.
+    #[error("the replay is shutting down")]
+    Shutdown,
+    /// The header's status is none this reader knows; holds it.
+    #[error("unknown batch status {0}")]
+    UnknownStatus(u32),
+    /// The batch was laid out for another environment layout than the run's.
+    #[error("batch layout hash {got:#018x}, the run's is {expected:#018x}")]
+    LayoutHash {
+        /// The run's layout hash.
+        expected: u64,
+        /// The response's layout hash.
+        got: u64,
+    },
+    /// The header claims more arrays than a batch can hold.
+    #[error("batch claims {count} arrays, at most {MAX_ARRAYS}")]
+    ArrayCount {
+        /// The claimed array count.
+        count: u32,
+    },
+    /// The header claims more bytes than the response holds.
+    #[error("batch claims {claimed} bytes but the response has {actual}")]
+    TotalBytes {
+        /// The header's total bytes.
+        claimed: u64,
+        /// The response's length in bytes.
+        actual: usize,
+    },
+    /// A descriptor's name is empty or not NUL-padded printable ASCII.
+    #[error("array {index} has a name that is not NUL-padded ASCII")]
+    BadName {
+        /// The descriptor's position in the header.
+        index: usize,
+    },
+    /// Two descriptors have the same name.
+    #[error("array {name:?} appears twice")]
+    Duplicate {
         /// The array's name.
         name: String,
-        /// The descriptor's byte offset.
-        offset: u64,
-        /// The array's length in bytes.
-        bytes: usize,
-        /// The response's length in bytes.
-        len: usize,
     },
-    /// A descriptor has an unknown dtype or more than [`MAX_DIMS`] dimensions.
-    #[error("array {name} has unknown dtype {dtype} or {ndim} dims")]
-    BadDesc {
+    /// A descriptor's dtype is not a `wire::dtype` value.
+    #[error("array {name:?} has unknown dtype {dtype}")]
+    UnknownDtype {
         /// The array's name.
         name: String,
         /// The descriptor's dtype.
         dtype: u32,
+    },
+    /// An array the reader needs has another dtype than it expects.
+    #[error("array {name:?} has dtype {got}, expected {expected}")]
+    WrongDtype {
+        /// The array's name.
+        name: String,
+        /// The dtype the reader needs.
+        expected: u32,
+        /// The descriptor's dtype.
+        got: u32,
+    },
+    /// A descriptor has more than [`MAX_DIMS`] dimensions, or non-zero sizes past its
+    /// `ndim`.
+    #[error("array {name:?} has ndim {ndim} (max {MAX_DIMS}) or non-zero unused dims")]
+    BadDims {
+        /// The array's name.
+        name: String,
         /// The descriptor's dimension count.
         ndim: u32,
     },
-    /// The header lists more arrays than fit in it; holds the listed count.
-    #[error("the header lists {0} arrays, at most {MAX_ARRAYS} fit")]
-    TooManyArrays(u32),
+    /// An array the reader needs has another shape than it expects.
+    #[error("array {name:?} has shape {got:?}, expected {expected:?}")]
+    WrongShape {
+        /// The array's name.
+        name: String,
+        /// The shape the reader expects.
+        expected: Vec<i64>,
+        /// The descriptor's shape.
+        got: Vec<i64>,
+    },
+    /// A descriptor's offset is not a multiple of its element size.
+    #[error("array {name:?} at offset {offset} is not aligned to its {align}-byte elements")]
+    Misaligned {
+        /// The array's name.
+        name: String,
+        /// The descriptor's byte offset.
+        offset: u64,
+        /// The element size in bytes.
+        align: usize,
+    },
+    /// A descriptor's byte range runs past the header's total bytes.
+    #[error("array {name:?} spans bytes {start}..{end}, past the {total} used bytes")]
+    OutOfBounds {
+        /// The array's name.
+        name: String,
+        /// The range's first byte.
+        start: u64,
+        /// The range's end (exclusive; `u64::MAX` where it overflows).
+        end: u64,
+        /// The header's total bytes.
+        total: u64,
+    },
+    /// An array the reader needs is not in the batch; holds its name.
+    #[error("required array {0:?} is missing")]
+    Missing(&'static str),
+    /// An f32 array the reader needs holds a NaN or an infinity.
+    #[error("array {name:?} holds a non-finite value")]
+    NonFinite {
+        /// The array's name.
+        name: String,
+    },
 }
 
 /// Decodes a header written by [`encode_header`].
-pub fn decode_header(bytes: &[u8]) -> Result<BatchHeader, ViewError> {
+pub fn decode_header(bytes: &[u8]) -> Result<BatchHeader, BatchError> {
     if bytes.len() < ENCODED_HEADER_BYTES {
-        return Err(ViewError::Short(bytes.len()));
+        return Err(BatchError::Short(bytes.len()));
     }
     let mut reader = ByteReader { bytes, at: 0 };
     let mut header = empty_header(0, 0, 0, 0);
@@ -287,60 +385,141 @@ pub fn decode_header(bytes: &[u8]) -> Result<BatchHeader, ViewError> {
     Ok(header)
 }
 
-/// A decoded response: its header and bounds-checked array access.
+fn check_schema(header: &BatchHeader) -> Result<(), BatchError> {
+    if header.schema_version == SCHEMA_VERSION {
+        Ok(())
+    } else {
+        Err(BatchError::Schema {
+            got: header.schema_version,
+        })
+    }
+}
+
+/// Refuses a header whose status is not OK, or that was laid out for another run
+/// (`layout_hash`).
+pub fn check_status(header: &BatchHeader, layout_hash: u64) -> Result<(), BatchError> {
+    match header.status {
+        batch_status::OK => {}
+        batch_status::TIMEOUT => return Err(BatchError::Timeout),
+        batch_status::REJECTED => return Err(BatchError::Rejected(header.detail)),
+        batch_status::SHUTDOWN => return Err(BatchError::Shutdown),
+        other => return Err(BatchError::UnknownStatus(other)),
+    }
+    if header.layout_hash != layout_hash {
+        return Err(BatchError::LayoutHash {
+            expected: layout_hash,
+            got: header.layout_hash,
+        });
+    }
+    Ok(())
+}
+
+/// One checked descriptor: where its bytes are and its shape.
+#[derive(Debug, Clone)]
+struct CheckedArray {
+    desc: ArrayDesc,
+    shape: Vec<i64>,
+    start: usize,
+    len: usize,
+}
+
+/// A batch response whose header and every descriptor were checked against its bytes
+/// (schema, count, names, dtypes, dims, alignment, bounds, duplicates): the one reader of
+/// the batch wire format, for transitions and sequences alike, in the learner and in the
+/// replay's tests and benchmarks. The bytes come from another process, so nothing is read
+/// before its descriptor is checked.
 #[derive(Debug)]
 pub struct BatchView<'a> {
     /// The header.
     pub header: BatchHeader,
+    arrays: HashMap<String, CheckedArray>,
     bytes: &'a [u8],
 }
 
 impl<'a> BatchView<'a> {
-    /// Decodes and checks every array's bounds.
-    pub fn parse(bytes: &'a [u8]) -> Result<Self, ViewError> {
+    /// Decodes the header at the start of `bytes` and checks every descriptor; the status
+    /// is left to the caller ([`check_status`]), so a refusal can be read too.
+    pub fn parse(bytes: &'a [u8]) -> Result<Self, BatchError> {
         let header = decode_header(bytes)?;
+        Self::new(&header, bytes)
+    }
+
+    /// Checks a header that came beside the bytes (the service's user header): its status
+    /// is OK and its layout hash the run's, then every descriptor against `bytes`.
+    pub fn checked(
+        header: &BatchHeader,
+        bytes: &'a [u8],
+        layout_hash: u64,
+    ) -> Result<Self, BatchError> {
+        check_schema(header)?;
+        check_status(header, layout_hash)?;
+        Self::new(header, bytes)
+    }
+
+    fn new(header: &BatchHeader, bytes: &'a [u8]) -> Result<Self, BatchError> {
+        check_schema(header)?;
         if header.array_count as usize > MAX_ARRAYS {
-            return Err(ViewError::TooManyArrays(header.array_count));
+            return Err(BatchError::ArrayCount {
+                count: header.array_count,
+            });
         }
-        for desc in &header.arrays[..header.array_count as usize] {
-            let name = desc_name(desc).to_string();
-            let size = dtype::size(desc.dtype);
-            let (Some(size), true) = (size, desc.ndim as usize <= MAX_DIMS) else {
-                return Err(ViewError::BadDesc {
-                    name,
-                    dtype: desc.dtype,
-                    ndim: desc.ndim,
-                });
-            };
-            let elements: usize = desc.shape[..desc.ndim as usize]
-                .iter()
-                .map(|&d| d as usize)
-                .product();
-            let end = (desc.offset as usize).checked_add(elements * size);
-            if end.is_none_or(|end| end > bytes.len()) {
-                return Err(ViewError::OutOfRange {
-                    name,
-                    offset: desc.offset,
-                    bytes: elements * size,
-                    len: bytes.len(),
-                });
+        if header.total_bytes > bytes.len() as u64 {
+            return Err(BatchError::TotalBytes {
+                claimed: header.total_bytes,
+                actual: bytes.len(),
+            });
+        }
+        let mut arrays = HashMap::new();
+        for (index, desc) in header.arrays[..header.array_count as usize]
+            .iter()
+            .enumerate()
+        {
+            let name = checked_name(desc, index)?;
+            let array = check_desc(desc, &name, header.total_bytes)?;
+            if arrays.insert(name.clone(), array).is_some() {
+                return Err(BatchError::Duplicate { name });
             }
         }
-        Ok(BatchView { header, bytes })
+        Ok(BatchView {
+            header: *header,
+            arrays,
+            bytes,
+        })
+    }
+
+    /// The bytes of array `name` after checking that its dtype is `dtype` and its shape
+    /// `expected`.
+    pub fn read(
+        &self,
+        name: &'static str,
+        dtype: u32,
+        expected: &[i64],
+    ) -> Result<&'a [u8], BatchError> {
+        let array = self.arrays.get(name).ok_or(BatchError::Missing(name))?;
+        if array.desc.dtype != dtype {
+            return Err(BatchError::WrongDtype {
+                name: name.into(),
+                expected: dtype,
+                got: array.desc.dtype,
+            });
+        }
+        if array.shape != expected {
+            return Err(BatchError::WrongShape {
+                name: name.into(),
+                expected: expected.to_vec(),
+                got: array.shape.clone(),
+            });
+        }
+        Ok(&self.bytes[array.start..array.start + array.len])
     }
 
     /// The descriptor and bytes of a named array.
     pub fn array(&self, name: &str) -> Option<(&ArrayDesc, &'a [u8])> {
-        let desc = self.header.arrays[..self.header.array_count as usize]
-            .iter()
-            .find(|d| desc_name(d) == name)?;
-        let elements: usize = desc.shape[..desc.ndim as usize]
-            .iter()
-            .map(|&d| d as usize)
-            .product();
-        let size = dtype::size(desc.dtype)?;
-        let start = desc.offset as usize;
-        Some((desc, &self.bytes[start..start + elements * size]))
+        let array = self.arrays.get(name)?;
+        Some((
+            &array.desc,
+            &self.bytes[array.start..array.start + array.len],
+        ))
     }
 
     /// A named f32 array, copied out.
@@ -372,14 +551,61 @@ impl<'a> BatchView<'a> {
     }
 }
 
-/// The name of a descriptor, up to its first NUL.
-pub fn desc_name(desc: &ArrayDesc) -> &str {
+/// A descriptor's name: NUL-padded printable ASCII, not empty.
+fn checked_name(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {
     let end = desc
         .name
         .iter()
         .position(|&b| b == 0)
         .unwrap_or(ARRAY_NAME_LEN);
-    std::str::from_utf8(&desc.name[..end]).unwrap_or("")
+    let (used, padding) = desc.name.split_at(end);
+    if used.is_empty()
+        || !used.iter().all(|b| b.is_ascii_graphic())
+        || padding.iter().any(|&b| b != 0)
+    {
+        return Err(BatchError::BadName { index });
+    }
+    Ok(String::from_utf8_lossy(used).into_owned())
+}
+
+/// Checks one descriptor's dtype, dims, alignment and bounds (within `total` bytes).
+fn check_desc(desc: &ArrayDesc, name: &str, total: u64) -> Result<CheckedArray, BatchError> {
+    let element = dtype::size(desc.dtype).ok_or_else(|| BatchError::UnknownDtype {
+        name: name.into(),
+        dtype: desc.dtype,
+    })?;
+    let ndim = desc.ndim as usize;
+    if ndim > MAX_DIMS || desc.shape[ndim.min(MAX_DIMS)..].iter().any(|&d| d != 0) {
+        return Err(BatchError::BadDims {
+            name: name.into(),
+            ndim: desc.ndim,
+        });
+    }
+    if !desc.offset.is_multiple_of(element as u64) {
+        return Err(BatchError::Misaligned {
+            name: name.into(),
+            offset: desc.offset,
+            align: element,
+        });
+    }
+    let shape: Vec<i64> = desc.shape[..ndim].iter().map(|&d| i64::from(d)).collect();
+    let len = shape
+        .iter()
+        .try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
+    match len.and_then(|len| Some((len, desc.offset.checked_add(len)?))) {
+        Some((len, end)) if end <= total => Ok(CheckedArray {
+            desc: *desc,
+            shape,
+            start: desc.offset as usize,
+            len: len as usize,
+        }),
+        end => Err(BatchError::OutOfBounds {
+            name: name.into(),
+            start: desc.offset,
+            end: end.map_or(u64::MAX, |(_, end)| end),
+            total,
+        }),
+    }
 }
 
 struct ByteWriter<'a> {
@@ -479,11 +705,11 @@ mod tests {
         encode_header(&header, &mut out);
         assert!(matches!(
             BatchView::parse(&out),
-            Err(ViewError::OutOfRange { .. })
+            Err(BatchError::OutOfBounds { .. })
         ));
         assert!(matches!(
             BatchView::parse(&out[..10]),
-            Err(ViewError::Short(10))
+            Err(BatchError::Short(10))
         ));
     }
 }

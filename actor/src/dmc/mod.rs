@@ -11,47 +11,13 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_editing::MjSpec;
 use serde::{Deserialize, Serialize};
 
+pub use mmrl_shared::config::env::DmcConfig;
+
 use crate::env::{Env, EnvError, TimeStep, check_action};
-use crate::render::{CameraRenderer, RenderConfig, hwc_to_chw};
+use crate::render::{CameraRenderer, apply_render_config, hwc_to_chw};
 use crate::rng::RandomState;
 use tasks::{HINGE_RANGE, Ids, View, axis_angle_quat, norm};
 pub use tasks::{TASKS, TaskDef, TaskKind, find_task};
-
-/// How a DMC environment is built.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields, default)]
-pub struct DmcConfig {
-    /// Camera rendering settings (size, shadows, reflections, multisampling, camera).
-    pub render: RenderConfig,
-    /// Render a frame every step. Off: the task has no image modality (its spec's image is
-    /// 0×0×0), no GL context is made and no frame is rendered, stored or sent (for
-    /// state-only agents and benchmarks). Default on.
-    pub pixels: bool,
-}
-
-impl Default for DmcConfig {
-    fn default() -> Self {
-        Self::with_pixels()
-    }
-}
-
-impl DmcConfig {
-    /// Pixels on, default render settings.
-    pub fn with_pixels() -> Self {
-        DmcConfig {
-            render: RenderConfig::default(),
-            pixels: true,
-        }
-    }
-
-    /// No rendering.
-    pub fn without_pixels() -> Self {
-        DmcConfig {
-            render: RenderConfig::default(),
-            pixels: false,
-        }
-    }
-}
 
 /// The physics state that `set_physics_state` writes (and the CLI's `--init-state` reads).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -231,7 +197,7 @@ impl DmcEnv {
             known: TASKS.iter().map(|t| t.name).collect::<Vec<_>>().join(", "),
         })?;
         let mut model = load_model(def)?;
-        config.render.apply_to_model(&mut model);
+        apply_render_config(&config.render, &mut model);
         let ids = resolve_ids(&model, def)?;
         let timestep = model.opt().timestep;
         let n_sub_steps = tasks::n_sub_steps(def.control_timestep, timestep)

@@ -32,7 +32,7 @@ use mujoco_rs::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, EnvError, TimeStep, check_action};
-use crate::render::{CameraRenderer, RenderConfig, hwc_to_chw};
+use crate::render::{CameraRenderer, RenderConfig, apply_render_config, hwc_to_chw};
 use crate::rng::RandomState;
 use scene::{ARM_JOINTS, FINGER_JOINTS, PINCH_SITE, Prop};
 pub use tasks::{JacoTask, JacoTaskDef, TASKS, find_task};
@@ -242,7 +242,7 @@ impl JacoEnv {
         })?;
         let scene = def.task.scene();
         let mut model = scene::build_model(def.name, &scene)?;
-        config.render.apply_to_model(&mut model);
+        apply_render_config(&config.render, &mut model);
         let ids = resolve_ids(&model, def.name, scene.prop)?;
         let nu = model.ffi().nu as usize;
         if nu != ACTION_SIZE {

@@ -93,13 +93,7 @@ impl Monitor {
         } else {
             resume::Earlier::default()
         };
-        let eval_episodes_per_round = run
-            .file
-            .eval
-            .get("episodes")
-            .and_then(toml::Value::as_integer)
-            .unwrap_or(5)
-            .max(1) as u64;
+        let eval_episodes_per_round = u64::from(run.file.eval.episodes.max(1));
         if run.resumed {
             println!(
                 "mmrl: resuming (launch {}) after {:.0} s, {} episodes and {} evaluation rounds; the learner and the replay restore their newest checkpoints",

@@ -30,7 +30,8 @@ use tch::nn::{self, Module, VarStore};
 use tch::{Device, Kind, Tensor};
 
 use crate::agent::{
-    Agent, AgentError, Checkpoint, Metrics, Part, Progress, prefixed_vars, update_seed,
+    Agent, AgentError, Checkpoint, Metrics, Part, Progress, agent_state_accessors, prefixed_vars,
+    update_seed,
 };
 use crate::agents::coral_imagination::{ActorStep, Imagination};
 use crate::config::{CoralBehavior, CoralConfig, CoralObjective, KlConfig, ModalityLoss};
@@ -679,17 +680,7 @@ impl Agent for CoralAgent {
         self.update_sequences(batch.sequences()?)
     }
 
-    fn policy_vs(&self) -> &VarStore {
-        &self.policy_vs
-    }
-
-    fn progress(&self) -> &Progress {
-        &self.progress
-    }
-
-    fn progress_mut(&mut self) -> &mut Progress {
-        &mut self.progress
-    }
+    agent_state_accessors!();
 
     /// Deterministic actions for observations taken as the first step of an episode
     /// (one filter step from the zero state; the actors run the filter over whole
@@ -738,9 +729,9 @@ impl Agent for CoralAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agents::test_support::{changed, snapshot};
     use crate::data::sequences::random_sequences;
     use mmrl_shared::nets::rssm::RssmConfig;
-    use std::collections::HashMap;
 
     /// A CPU-sized CoRAL of every switch's shape.
     fn small() -> CoralConfig {
@@ -785,24 +776,6 @@ mod tests {
     fn batch(seed: i64) -> SequenceBatch {
         tch::manual_seed(seed);
         random_sequences(&dims(), 4, 5)
-    }
-
-    fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
-        vs.variables()
-            .into_iter()
-            .map(|(k, v)| (k, v.detach().copy()))
-            .collect()
-    }
-
-    fn changed(before: &HashMap<String, Tensor>, vs: &VarStore) -> Vec<String> {
-        let mut names: Vec<String> = vs
-            .variables()
-            .into_iter()
-            .filter(|(k, v)| !v.equal(&before[k]))
-            .map(|(k, _)| k)
-            .collect();
-        names.sort();
-        names
     }
 
     #[test]

@@ -335,11 +335,11 @@ mod tests {
     use super::*;
     use crate::agent::Agent;
     use crate::agents::coral::CoralAgent;
+    use crate::agents::test_support::{changed, snapshot};
     use crate::config::{CoralBehavior, CoralConfig};
     use crate::data::sequences::{SequenceBatch, random_sequences};
     use mmrl_shared::nets::rssm::RssmConfig;
     use mmrl_shared::nets::{Modality, ObsDims};
-    use std::collections::HashMap;
 
     #[test]
     fn lambda_returns_match_a_hand_computation() {
@@ -423,24 +423,6 @@ mod tests {
     fn batch(seed: i64) -> SequenceBatch {
         tch::manual_seed(seed);
         random_sequences(&dims(), 3, 4)
-    }
-
-    fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
-        vs.variables()
-            .into_iter()
-            .map(|(k, v)| (k, v.detach().copy()))
-            .collect()
-    }
-
-    fn changed(before: &HashMap<String, Tensor>, vs: &VarStore) -> Vec<String> {
-        let mut names: Vec<String> = vs
-            .variables()
-            .into_iter()
-            .filter(|(k, v)| !v.equal(&before[k]))
-            .map(|(k, _)| k)
-            .collect();
-        names.sort();
-        names
     }
 
     #[test]

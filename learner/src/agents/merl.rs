@@ -25,7 +25,9 @@ use mmrl_shared::nets::{
 use tch::nn::VarStore;
 use tch::{Device, Kind, Reduction, Tensor};
 
-use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
+use crate::agent::{
+    Agent, AgentError, Checkpoint, Metrics, Part, Progress, agent_state_accessors, update_seed,
+};
 use crate::config::MerlConfig;
 use crate::core::critic::TwinQ;
 use crate::core::optim::{Adam, polyak_update};
@@ -332,17 +334,7 @@ impl Agent for MerlAgent {
         self.update_transitions(batch.transitions()?)
     }
 
-    fn policy_vs(&self) -> &VarStore {
-        &self.policy_vs
-    }
-
-    fn progress(&self) -> &Progress {
-        &self.progress
-    }
-
-    fn progress_mut(&mut self) -> &mut Progress {
-        &mut self.progress
-    }
+    agent_state_accessors!();
 
     fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
         let obs = obs.with_image(obs.image.as_ref().map(|t| t.to_device(self.device)));
@@ -371,9 +363,9 @@ impl Agent for MerlAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agents::test_support::{changed, snapshot};
     use crate::data::synthetic::random_batch;
     use mmrl_shared::nets::{StdSchedule, VectorEncoderKind};
-    use std::collections::HashMap;
 
     fn dims() -> ObsDims {
         ObsDims {
@@ -398,24 +390,6 @@ mod tests {
     fn agent(config: &MerlConfig, seed: u64) -> MerlAgent {
         tch::set_num_threads(1);
         MerlAgent::new(config, &dims(), Device::Cpu, seed).unwrap()
-    }
-
-    fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
-        vs.variables()
-            .into_iter()
-            .map(|(k, v)| (k, v.detach().copy()))
-            .collect()
-    }
-
-    fn changed(before: &HashMap<String, Tensor>, vs: &VarStore) -> Vec<String> {
-        let mut names: Vec<String> = vs
-            .variables()
-            .into_iter()
-            .filter(|(k, v)| !v.equal(&before[k]))
-            .map(|(k, _)| k)
-            .collect();
-        names.sort();
-        names
     }
 
     fn batch(config: &MerlConfig, size: i64) -> TransitionBatch {

@@ -17,7 +17,9 @@ use mmrl_shared::nets::{self, Modality, NetError, ObsDims, ObsTensors, PolicyNet
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
-use crate::agent::{Agent, AgentError, Checkpoint, Metrics, Part, Progress, update_seed};
+use crate::agent::{
+    Agent, AgentError, Checkpoint, Metrics, Part, Progress, agent_state_accessors, update_seed,
+};
 use crate::config::SacConfig;
 use crate::core::critic::TwinQ;
 use crate::core::sac_core::{SacBatch, SacCore, SacSettings, tanh_gaussian};
@@ -162,17 +164,7 @@ impl Agent for SacAgent {
         self.update_transitions(batch.transitions()?)
     }
 
-    fn policy_vs(&self) -> &VarStore {
-        &self.policy_vs
-    }
-
-    fn progress(&self) -> &Progress {
-        &self.progress
-    }
-
-    fn progress_mut(&mut self) -> &mut Progress {
-        &mut self.progress
-    }
+    agent_state_accessors!();
 
     fn act(&self, obs: &ObsTensors) -> Result<Tensor, AgentError> {
         let obs = ObsTensors {
@@ -196,10 +188,10 @@ impl Agent for SacAgent {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::agents::test_support::snapshot;
     use crate::core::optim::Adam;
     use crate::data::synthetic::random_batch;
     use mmrl_shared::nets::MlpConfig;
-    use std::collections::HashMap;
     use tch::Kind;
 
     fn dims() -> ObsDims {
@@ -217,13 +209,6 @@ mod tests {
         config.lr = 1e-3;
         config.batch_size = 64;
         config
-    }
-
-    fn snapshot(vs: &VarStore) -> HashMap<String, Tensor> {
-        vs.variables()
-            .into_iter()
-            .map(|(k, v)| (k, v.detach().copy()))
-            .collect()
     }
 
     #[test]

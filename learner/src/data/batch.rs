@@ -5,14 +5,9 @@
 //! the same layout with the replay's own codec, `mmrl_shared::batch` (tests, benchmarks,
 //! in-process feeding).
 
-use std::collections::HashMap;
-
-use mmrl_shared::batch::{BatchLayout, encode_header};
+use mmrl_shared::batch::{BatchLayout, BatchView, encode_header};
 use mmrl_shared::nets::{Modality, ObsDims, ObsTensors};
-use mmrl_shared::wire::{
-    ARRAY_NAME_LEN, ArrayDesc, BatchHeader, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION,
-    array_names as names, batch_status, dtype,
-};
+use mmrl_shared::wire::{BatchHeader, array_names as names, dtype};
 use tch::{Device, Kind, Tensor};
 
 /// A batch of n-step transitions `(o_t, a_t, Σγ^i r_{t+i}, γ^n·∏d, o_{t+n})`.
@@ -110,277 +105,28 @@ pub struct BatchSpec {
     pub layout_hash: u64,
 }
 
-/// Why a batch response was refused.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum BatchError {
-    /// The response speaks another wire schema version.
-    #[error("batch schema version {got}, this learner speaks {SCHEMA_VERSION}")]
-    Schema {
-        /// The response's schema version.
-        got: u32,
-    },
-    /// The replay timed the request out (the rate limiter held it, or too few steps).
-    #[error("the replay timed out the request (rate limiter or too few steps)")]
-    Timeout,
-    /// The replay rejected the request; holds the rejection-reason code.
-    #[error("the replay rejected the request (detail code {0})")]
-    Rejected(u32),
-    /// The replay is shutting down.
-    #[error("the replay is shutting down")]
-    Shutdown,
-    /// The header's status is none this learner knows; holds it.
-    #[error("unknown batch status {0}")]
-    UnknownStatus(u32),
-    /// The batch was laid out for another environment layout than the run's.
-    #[error("batch layout hash {got:#018x}, the run's is {expected:#018x}")]
-    LayoutHash {
-        /// The run's layout hash.
-        expected: u64,
-        /// The response's layout hash.
-        got: u64,
-    },
-    /// The header claims more arrays than a batch can hold.
-    #[error("batch claims {count} arrays, at most {MAX_ARRAYS}")]
-    ArrayCount {
-        /// The claimed array count.
-        count: u32,
-    },
-    /// The header claims more bytes than the response holds.
-    #[error("batch claims {claimed} bytes but the response has {actual}")]
-    TotalBytes {
-        /// The header's total bytes.
-        claimed: u64,
-        /// The response's length in bytes.
-        actual: usize,
-    },
-    /// A descriptor's name is empty or not NUL-padded printable ASCII.
-    #[error("array {index} has a name that is not NUL-padded ASCII")]
-    BadName {
-        /// The descriptor's position in the header.
-        index: usize,
-    },
-    /// Two descriptors have the same name.
-    #[error("array {name:?} appears twice")]
-    Duplicate {
-        /// The array's name.
-        name: String,
-    },
-    /// A descriptor's dtype is not a `wire::dtype` value.
-    #[error("array {name:?} has unknown dtype {dtype}")]
-    UnknownDtype {
-        /// The array's name.
-        name: String,
-        /// The descriptor's dtype.
-        dtype: u32,
-    },
-    /// An array the learner reads has another dtype than it expects.
-    #[error("array {name:?} has dtype {got}, expected {expected}")]
-    WrongDtype {
-        /// The array's name.
-        name: String,
-        /// The dtype the learner reads.
-        expected: u32,
-        /// The descriptor's dtype.
-        got: u32,
-    },
-    /// A descriptor has more than [`MAX_DIMS`] dimensions, or non-zero sizes past its
-    /// `ndim`.
-    #[error("array {name:?} has ndim {ndim} (max {MAX_DIMS}) or non-zero unused dims")]
-    BadDims {
-        /// The array's name.
-        name: String,
-        /// The descriptor's dimension count.
-        ndim: u32,
-    },
-    /// An array the learner reads has another shape than the batch spec gives.
-    #[error("array {name:?} has shape {got:?}, expected {expected:?}")]
-    WrongShape {
-        /// The array's name.
-        name: String,
-        /// The shape the spec gives.
-        expected: Vec<i64>,
-        /// The descriptor's shape.
-        got: Vec<i64>,
-    },
-    /// A descriptor's offset is not a multiple of its element size.
-    #[error("array {name:?} at offset {offset} is not aligned to its {align}-byte elements")]
-    Misaligned {
-        /// The array's name.
-        name: String,
-        /// The descriptor's byte offset.
-        offset: u64,
-        /// The element size in bytes.
-        align: usize,
-    },
-    /// A descriptor's byte range runs past the header's total bytes.
-    #[error("array {name:?} spans bytes {start}..{end}, past the {total} used bytes")]
-    OutOfBounds {
-        /// The array's name.
-        name: String,
-        /// The range's first byte.
-        start: u64,
-        /// The range's end (exclusive; `u64::MAX` where it overflows).
-        end: u64,
-        /// The header's total bytes.
-        total: u64,
-    },
-    /// An array the learner reads is not in the batch; holds its name.
-    #[error("required array {0:?} is missing")]
-    Missing(&'static str),
-    /// An f32 array the learner reads holds a NaN or an infinity.
-    #[error("array {name:?} holds a non-finite value")]
-    NonFinite {
-        /// The array's name.
-        name: String,
-    },
-}
+pub use mmrl_shared::batch::BatchError;
 
-fn name_of(desc: &ArrayDesc, index: usize) -> Result<String, BatchError> {
-    let end = desc
-        .name
-        .iter()
-        .position(|&b| b == 0)
-        .unwrap_or(ARRAY_NAME_LEN);
-    let (used, padding) = desc.name.split_at(end);
-    if used.is_empty()
-        || !used.iter().all(|b| b.is_ascii_graphic())
-        || padding.iter().any(|&b| b != 0)
-    {
-        return Err(BatchError::BadName { index });
+/// Copies array `name` of a checked response into a CPU tensor after checking that its
+/// dtype is `kind` and its shape `expected`; an f32 array must be finite.
+pub(crate) fn take(
+    view: &BatchView<'_>,
+    name: &'static str,
+    kind: u32,
+    expected: Vec<i64>,
+) -> Result<Tensor, BatchError> {
+    let bytes = view.read(name, kind, &expected)?;
+    let (tch_kind, check_finite) = match kind {
+        dtype::U8 => (Kind::Uint8, false),
+        dtype::F32 => (Kind::Float, true),
+        _ => (Kind::Int64, false),
+    };
+    // Copies (from_data_size owns its storage), so the response can be released.
+    let tensor = Tensor::from_data_size(bytes, &expected, tch_kind);
+    if check_finite && tensor.isfinite().all().int64_value(&[]) == 0 {
+        return Err(BatchError::NonFinite { name: name.into() });
     }
-    Ok(String::from_utf8_lossy(used).into_owned())
-}
-
-/// The arrays of a batch response whose header and every descriptor were checked (schema,
-/// status, layout hash, count, names, dtypes, dims, alignment, bounds, duplicates): the
-/// one reader of the batch wire format, for transitions and sequences alike.
-#[derive(Debug)]
-pub(crate) struct CheckedArrays<'a> {
-    arrays: HashMap<String, (ArrayDesc, Vec<i64>)>,
-    bytes: &'a [u8],
-}
-
-impl<'a> CheckedArrays<'a> {
-    /// Checks `header` (of a run with `layout_hash`) and its descriptors against `bytes`.
-    pub(crate) fn check(
-        header: &BatchHeader,
-        bytes: &'a [u8],
-        layout_hash: u64,
-    ) -> Result<Self, BatchError> {
-        if header.schema_version != SCHEMA_VERSION {
-            return Err(BatchError::Schema {
-                got: header.schema_version,
-            });
-        }
-        match header.status {
-            batch_status::OK => {}
-            batch_status::TIMEOUT => return Err(BatchError::Timeout),
-            batch_status::REJECTED => return Err(BatchError::Rejected(header.detail)),
-            batch_status::SHUTDOWN => return Err(BatchError::Shutdown),
-            other => return Err(BatchError::UnknownStatus(other)),
-        }
-        if header.layout_hash != layout_hash {
-            return Err(BatchError::LayoutHash {
-                expected: layout_hash,
-                got: header.layout_hash,
-            });
-        }
-        if header.array_count as usize > MAX_ARRAYS {
-            return Err(BatchError::ArrayCount {
-                count: header.array_count,
-            });
-        }
-        if header.total_bytes > bytes.len() as u64 {
-            return Err(BatchError::TotalBytes {
-                claimed: header.total_bytes,
-                actual: bytes.len(),
-            });
-        }
-        let mut arrays: HashMap<String, (ArrayDesc, Vec<i64>)> = HashMap::new();
-        for (index, desc) in header.arrays[..header.array_count as usize]
-            .iter()
-            .enumerate()
-        {
-            let name = name_of(desc, index)?;
-            let element = dtype::size(desc.dtype).ok_or_else(|| BatchError::UnknownDtype {
-                name: name.clone(),
-                dtype: desc.dtype,
-            })?;
-            let ndim = desc.ndim as usize;
-            if ndim > MAX_DIMS || desc.shape[ndim.min(MAX_DIMS)..].iter().any(|&d| d != 0) {
-                return Err(BatchError::BadDims {
-                    name,
-                    ndim: desc.ndim,
-                });
-            }
-            let shape: Vec<i64> = desc.shape[..ndim].iter().map(|&d| i64::from(d)).collect();
-            if desc.offset % element as u64 != 0 {
-                return Err(BatchError::Misaligned {
-                    name,
-                    offset: desc.offset,
-                    align: element,
-                });
-            }
-            let len = shape
-                .iter()
-                .try_fold(element as u64, |acc, &d| acc.checked_mul(d as u64));
-            let end = len.and_then(|len| desc.offset.checked_add(len));
-            match end {
-                Some(end) if end <= header.total_bytes => {}
-                _ => {
-                    return Err(BatchError::OutOfBounds {
-                        name,
-                        start: desc.offset,
-                        end: end.unwrap_or(u64::MAX),
-                        total: header.total_bytes,
-                    });
-                }
-            }
-            if arrays.insert(name.clone(), (*desc, shape)).is_some() {
-                return Err(BatchError::Duplicate { name });
-            }
-        }
-        Ok(CheckedArrays { arrays, bytes })
-    }
-
-    /// Copies array `name` into a CPU tensor after checking its dtype is `kind` and its
-    /// shape `expected`; an f32 array must be finite.
-    pub(crate) fn take(
-        &self,
-        name: &'static str,
-        kind: u32,
-        expected: Vec<i64>,
-    ) -> Result<Tensor, BatchError> {
-        let (desc, shape) = self.arrays.get(name).ok_or(BatchError::Missing(name))?;
-        if desc.dtype != kind {
-            return Err(BatchError::WrongDtype {
-                name: name.into(),
-                expected: kind,
-                got: desc.dtype,
-            });
-        }
-        if *shape != expected {
-            return Err(BatchError::WrongShape {
-                name: name.into(),
-                expected,
-                got: shape.clone(),
-            });
-        }
-        let element = dtype::size(kind).unwrap_or(1);
-        let start = desc.offset as usize;
-        let len = shape.iter().product::<i64>() as usize * element;
-        let (tch_kind, check_finite) = match kind {
-            dtype::U8 => (Kind::Uint8, false),
-            dtype::F32 => (Kind::Float, true),
-            _ => (Kind::Int64, false),
-        };
-        // Copies (from_data_size owns its storage), so the response can be released.
-        let tensor = Tensor::from_data_size(&self.bytes[start..start + len], &expected, tch_kind);
-        if check_finite && tensor.isfinite().all().int64_value(&[]) == 0 {
-            return Err(BatchError::NonFinite { name: name.into() });
-        }
-        Ok(tensor)
-    }
+    Ok(tensor)
 }
 
 /// Parses a transitions batch response into CPU tensors, checking the header and every
@@ -391,9 +137,9 @@ pub fn parse_transitions(
     bytes: &[u8],
     spec: &BatchSpec,
 ) -> Result<TransitionBatch, BatchError> {
-    let arrays = CheckedArrays::check(header, bytes, spec.layout_hash)?;
+    let view = BatchView::checked(header, bytes, spec.layout_hash)?;
     let b = spec.batch as i64;
-    let take = |name, kind, expected| arrays.take(name, kind, expected);
+    let take = |name, kind, expected| take(&view, name, kind, expected);
     let uses = |modality| spec.modalities.contains(&modality);
     let obs_pair = |modality, first: &'static str, next: &'static str, kind, dims: Vec<i64>| {
         if !uses(modality) {
@@ -467,7 +213,7 @@ pub struct EncodedArray {
 
 /// Lays arrays out as the replay does, with its codec ([`mmrl_shared::batch`]): the
 /// encoded header at the start, each array at the next 64-byte aligned offset, in order.
-/// Panics never; arrays past [`MAX_ARRAYS`] are dropped (tests pass fewer).
+/// Panics never; arrays past `wire::MAX_ARRAYS` are dropped (tests pass fewer).
 pub fn encode_arrays(arrays: &[EncodedArray], layout_hash: u64) -> (BatchHeader, Vec<u8>) {
     let layout = BatchLayout::of_arrays(
         arrays
@@ -532,6 +278,9 @@ pub fn batch_arrays(batch: &TransitionBatch) -> Vec<EncodedArray> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mmrl_shared::wire::{
+        ARRAY_NAME_LEN, ArrayDesc, MAX_ARRAYS, MAX_DIMS, SCHEMA_VERSION, batch_status,
+    };
 
     fn spec() -> BatchSpec {
         BatchSpec {
@@ -831,6 +580,8 @@ mod tests {
                 named(header, name).into_iter().any(test)
             };
             match error {
+                // The header comes beside the bytes: nothing is decoded, so never short.
+                BatchError::Short(_) => false,
                 BatchError::Schema { got } => {
                     *got == header.schema_version && *got != SCHEMA_VERSION
                 }

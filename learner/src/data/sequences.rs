@@ -11,11 +11,12 @@
 //! hand–target distance. The privileged state (target position and velocity) is only in
 //! the images, and its velocity only in two or more of them.
 
+use mmrl_shared::batch::BatchView;
 use mmrl_shared::nets::{Modality, ObsDims};
 use mmrl_shared::wire::{BatchHeader, array_names as names, dtype};
 use tch::{Device, Kind, Tensor};
 
-use crate::data::batch::{BatchError, CheckedArrays, EncodedArray, encode_arrays};
+use crate::data::batch::{BatchError, EncodedArray, encode_arrays, take};
 
 /// B sub-sequences of length L.
 #[derive(Debug)]
@@ -116,8 +117,8 @@ pub fn parse_sequences(
     bytes: &[u8],
     spec: &SequenceSpec,
 ) -> Result<SequenceBatch, BatchError> {
-    let arrays = CheckedArrays::check(header, bytes, spec.layout_hash)?;
-    let take = |name, kind, expected| arrays.take(name, kind, expected);
+    let view = BatchView::checked(header, bytes, spec.layout_hash)?;
+    let take = |name, kind, expected| take(&view, name, kind, expected);
     let (b, l) = (spec.batch as i64, spec.len as i64);
     let uses = |m| spec.modalities.contains(&m);
     let frames = match (uses(Modality::Image), spec.dims.image) {

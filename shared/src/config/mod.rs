@@ -12,12 +12,16 @@
 //!
 //! - [`run`]: the launcher's `[run]` section.
 //!
-//! `[env]`, `[actor]` and `[eval]` are the actor's alone (no other process reads them,
-//! and their impls build MuJoCo tasks, renderers and perturbations); they stay with it.
+//! - [`env`]: the `[env]` section (task, rendering, wrappers, perturbations) and
+//!   [`actor`]: `[actor]` and `[eval]`, plain data here; the actor builds MuJoCo tasks,
+//!   renderers and perturbations from them.
 //!
 //! No process re-reads another's section as raw TOML: the launcher and the actors parse
-//! `[learner]` with these types, so a default exists here and nowhere else.
+//! every section they need with these types ([`root_section`]), so a default exists here
+//! and nowhere else.
 
+pub mod actor;
+pub mod env;
 pub mod learner;
 pub mod network;
 pub mod replay;
@@ -101,6 +105,22 @@ pub fn parse_section<T: serde::de::DeserializeOwned>(
         ),
         detail: e.message().to_string(),
     })
+}
+
+/// Parses the run config's `[key]` section of `root` as `T` (an absent section as an empty
+/// table, so its defaults, or an error naming a required key); an error names the key.
+pub fn root_section<T: serde::de::DeserializeOwned>(
+    root: &toml::Table,
+    key: &str,
+) -> Result<T, ConfigError> {
+    match root.get(key) {
+        None => parse_section(key, &toml::Table::new()),
+        Some(toml::Value::Table(table)) => parse_section(key, table),
+        Some(other) => Err(ConfigError::Key {
+            key: key.to_string(),
+            detail: format!("must be a table, not {}", other.type_str()),
+        }),
+    }
 }
 
 #[cfg(test)]
