@@ -234,6 +234,14 @@ pub enum IpcError {
         #[source]
         source: iceoryx2::port::ReceiveError,
     },
+    /// A sample could not be loaned or sent on a publish-subscribe service.
+    #[error("cannot publish on {service:?}: {detail}")]
+    Publish {
+        /// The service's name.
+        service: String,
+        /// iceoryx2's error, named.
+        detail: String,
+    },
     /// A control event could not be sent.
     #[error("cannot send control event {event}")]
     Notify {
@@ -866,6 +874,33 @@ impl WeightsSender {
         self.wake.notify();
     }
 
+    /// Sends one version: `header` (its `parameter_count` must be `values.len()`) and the
+    /// values, then wakes the actors' side.
+    pub fn publish(&self, header: &WeightsHeader, values: &[f32]) -> Result<(), IpcError> {
+        let failed = |detail: String| IpcError::Publish {
+            service: names::WEIGHTS.to_string(),
+            detail,
+        };
+        if header.parameter_count != values.len() as u64 {
+            return Err(failed(format!(
+                "the header says {} parameters, {} were given",
+                header.parameter_count,
+                values.len()
+            )));
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(values.len())
+            .map_err(|e| failed(format!("{e:?}")))?;
+        *sample.user_header_mut() = *header;
+        sample
+            .write_from_slice(values)
+            .send()
+            .map_err(|e| failed(format!("{e:?}")))?;
+        self.sent();
+        Ok(())
+    }
+
     /// Hands the newest weights to subscribers that connected since the publisher last
     /// sent (a restarted actor): iceoryx2 delivers a service's history (1, the latest
     /// version) to a new subscriber only when the publisher updates its connections.
@@ -1103,6 +1138,44 @@ pub fn write_step<'s>(
     // SAFETY: the payload is exactly `layout.total` bytes (checked above) and every byte
     // was written: the frame, the alignment padding, and the three f32 arrays whose
     // lengths `parts.check` matched to the layout's offsets.
+    let sample = unsafe { sample.assume_init() };
+    Ok(OutgoingStep {
+        sample,
+        wake: &sender.wake,
+    })
+}
+
+/// Loans a step from `sender` and copies into it a whole step payload that arrived over
+/// another transport (the cross-host bridge), after checking its length against `layout`
+/// (its contents are checked by the replay's intake, as every step's are).
+pub fn write_step_payload<'s>(
+    sender: &'s StepSender,
+    layout: &StepLayout,
+    header: &StepHeader,
+    payload: &[u8],
+) -> Result<OutgoingStep<'s>, StepWriteError> {
+    if payload.len() != layout.total {
+        return Err(StepWriteError::Layout(crate::wire::LayoutError {
+            part: "step payload",
+            got: payload.len(),
+            want: layout.total,
+        }));
+    }
+    let mut sample: StepSampleUninit = sender
+        .publisher
+        .loan_slice_uninit(layout.total)
+        .map_err(|e| StepWriteError::Loan(format!("{e:?}")))?;
+    *sample.user_header_mut() = *header;
+    let out = sample.payload_mut();
+    if out.len() != payload.len() {
+        return Err(StepWriteError::Layout(crate::wire::LayoutError {
+            part: "loaned payload",
+            got: out.len(),
+            want: layout.total,
+        }));
+    }
+    out.write_copy_of_slice(payload);
+    // SAFETY: every byte of the payload was written by the copy (lengths checked equal).
     let sample = unsafe { sample.assume_init() };
     Ok(OutgoingStep {
         sample,

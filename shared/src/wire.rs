@@ -433,7 +433,9 @@ pub mod step_flags {
 
 /// User header of one step on the `steps` service; the payload is laid out by
 /// [`StepLayout`].
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, ZeroCopySend, Default, serde::Serialize, serde::Deserialize,
+)]
 #[type_name("mmrl.StepHeader.v1")]
 #[repr(C)]
 pub struct StepHeader {
@@ -663,7 +665,9 @@ pub struct BatchHeader {
 
 /// Header of one weight broadcast on the `weights` service; the payload is every
 /// parameter as f32, in VarStore name order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Default, serde::Serialize, serde::Deserialize,
+)]
 #[type_name("mmrl.WeightsHeader.v2")]
 #[repr(C)]
 pub struct WeightsHeader {
@@ -688,7 +692,9 @@ pub struct WeightsHeader {
 }
 
 /// One finished episode, on the `episodes` service.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, ZeroCopySend, Default, serde::Serialize, serde::Deserialize,
+)]
 #[type_name("mmrl.EpisodeStats.v1")]
 #[repr(C)]
 pub struct EpisodeStats {
@@ -723,7 +729,9 @@ pub struct EpisodeStats {
 pub const REJECTION_SLOTS: usize = 16;
 
 /// Replay-server telemetry, published beside the episodes.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, ZeroCopySend, Default, serde::Serialize, serde::Deserialize,
+)]
 #[type_name("mmrl.ReplayStats.v2")]
 #[repr(C)]
 pub struct ReplayStats {

@@ -441,11 +441,7 @@ pub fn publish_weights(
     weights: &[f32],
     version: WeightsVersion,
 ) -> Result<(), ReplayError> {
-    let mut sample = sender
-        .publisher()
-        .loan_slice_uninit(weights.len())
-        .map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
-    *sample.user_header_mut() = WeightsHeader {
+    let header = WeightsHeader {
         schema_version: SCHEMA_VERSION,
         reserved: 0,
         version: version.version,
@@ -455,10 +451,7 @@ pub fn publish_weights(
         env_layout_hash: version.env_layout_hash,
         env_steps: version.env_steps,
     };
-    sample
-        .write_from_slice(weights)
-        .send()
-        .map_err(|e| ReplayError::Publish(format!("{e:?}")))?;
-    sender.sent();
-    Ok(())
+    sender
+        .publish(&header, weights)
+        .map_err(|e| ReplayError::Publish(e.to_string()))
 }

@@ -5,7 +5,8 @@
 //! out-of-range actions, another run's layout and steps after the episode's end between
 //! them) against a real replay server; `try-attach` tries every way into a run's shared
 //! memory (iceoryx2 ports, raw file opens) and prints one line per attempt (the isolation
-//! test runs it as another user).
+//! test runs it as another user); `await-weights` waits for a weights version as an actor
+//! (the cross-host tests run it on an actor host).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -108,6 +109,17 @@ enum Command {
         proprio: u32,
         files: Vec<PathBuf>,
     },
+    /// Wait on run `run`'s `weights` service, as an actor does, until a version of at
+    /// least `version` arrives; print `weights version=<v> parameters=<n> first=<x>` and
+    /// exit 0, or fail after `timeout_s`.
+    AwaitWeights {
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        version: u64,
+        #[arg(long, default_value_t = 60.0)]
+        timeout_s: f64,
+    },
 }
 
 fn main() -> Result<()> {
@@ -158,6 +170,11 @@ fn main() -> Result<()> {
             try_attach(&run, proprio, &files);
             Ok(())
         }
+        Command::AwaitWeights {
+            run,
+            version,
+            timeout_s,
+        } => await_weights(&run, version, Duration::from_secs_f64(timeout_s)),
         Command::OpenSteps { run, proprio } => {
             let spec = real_size_spec(proprio)?;
             let ipc = RunIpc::join(
@@ -173,6 +190,36 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn await_weights(run: &str, version: u64, timeout: Duration) -> Result<()> {
+    let limits = RunLimits {
+        actors: 2,
+        evaluators: 0,
+    };
+    let ipc = RunIpc::join(run, "peer-weights", limits)?;
+    let ports = ipc.actor_ports()?;
+    let start = std::time::Instant::now();
+    while start.elapsed() < timeout {
+        while let Some(sample) = ports
+            .weights
+            .receive()
+            .map_err(|e| anyhow::anyhow!("weights: {e:?}"))?
+        {
+            let header = *sample.user_header();
+            if header.version >= version {
+                println!(
+                    "weights version={} parameters={} first={}",
+                    header.version,
+                    sample.payload().len(),
+                    sample.payload().first().copied().unwrap_or(f32::NAN)
+                );
+                return Ok(());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    bail!("no weights of version {version} within {timeout:?}")
 }
 
 #[allow(clippy::too_many_arguments)]

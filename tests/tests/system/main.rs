@@ -5,6 +5,7 @@ mod bad_input;
 mod config_fuzz;
 mod coral_run;
 mod faults;
+mod hosts;
 mod ipc;
 mod isolation;
 mod launcher;

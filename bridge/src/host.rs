@@ -1,0 +1,337 @@
+//! An actor host's bridge (`mmrl-bridge host`): takes the place of the replay server and
+//! the learner for the host's actors. It subscribes to the host's `steps` and `episodes`
+//! and sends them to the hub; it publishes the hub's weights and replay stats on the
+//! host's services and passes the hub's shutdown on to the host's processes.
+//!
+//! Before anything flows it asks the hub for the run's spec and refuses to start, printing
+//! both, when the host's differs. Backpressure: while no hub subscribes (a partition, a hub
+//! restart) the bridge stops taking steps, so they wait in the host's bounded `steps`
+//! queues (`mmrl_shared::ipc::STEPS_BUFFER` per actor) and the actors then block in their
+//! sends, as they do when a local replay holds them back; memory never grows. The Zenoh
+//! client keeps reconnecting; once the hub is back, the steps flow again, and the newest
+//! weights come with the hub's hello. Steps of an episode cut by a partition that the hub
+//! gave up on are refused by the replay's episode-order rule: no episode is stored
+//! half-way.
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use mmrl_shared::ipc::wake::{Wake, take_events, wait_events, wake_event};
+use mmrl_shared::ipc::{RunIpc, RunLimits, StepReceipt, WeightsSender, receive_step, spec_summary};
+use mmrl_shared::wire::EnvSpec;
+use zenoh::Wait as _;
+use zenoh::qos::CongestionControl;
+
+use crate::codec::{self, Down, Hello, Up};
+use crate::link::{self, Keys, Role, Tls};
+
+/// `mmrl-bridge host` arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct HostArgs {
+    /// Run id (the hub's).
+    #[arg(long)]
+    pub run_id: String,
+    /// This host's EnvSpec file: it must be the hub's.
+    #[arg(long)]
+    pub spec: PathBuf,
+    /// The hub's Zenoh endpoints (`tcp/10.0.0.1:7447`, `tls/hub:7447`; repeatable).
+    #[arg(long, required = true)]
+    pub connect: Vec<String>,
+    /// This host's name on the link (unique per run; letters, digits, `-`, `_`).
+    #[arg(long)]
+    pub host: String,
+    /// Actor processes of the whole run (sizes the host's services as the hub's).
+    #[arg(long)]
+    pub actors: usize,
+    /// Seconds to wait for the hub's hello before giving up.
+    #[arg(long, default_value_t = 30.0)]
+    pub hello_timeout_s: f64,
+    #[command(flatten)]
+    pub tls: crate::TlsArgs,
+}
+
+/// Most steps one message carries.
+const STEPS_PER_MESSAGE: usize = 32;
+/// How often the host says which of its actors are alive ...
+const ALIVE_PERIOD: Duration = Duration::from_secs(1);
+/// ... and how often it looks (a change is sent at once).
+const ALIVE_CHECK_PERIOD: Duration = Duration::from_millis(250);
+
+/// Asks the hub for the run's spec until it answers; refuses a hub of another spec.
+/// Returns the hub's newest weights message, if it has one.
+fn hello(
+    session: &zenoh::Session,
+    keys: &Keys,
+    spec: &EnvSpec,
+    timeout: Duration,
+) -> Result<Option<Vec<u8>>> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let replies = session
+            .get(keys.hello())
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .map_err(|e| anyhow::anyhow!("asking the hub for the run's spec: {e}"))?;
+        let (mut spec_answer, mut weights_answer) = (None, None);
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                let bytes = sample.payload().to_bytes().into_owned();
+                let key = sample.key_expr().as_str();
+                if key == keys.hello_spec() {
+                    spec_answer = Some(bytes);
+                } else if key == keys.hello_weights() {
+                    weights_answer = Some(bytes);
+                }
+            }
+        }
+        if let Some(answer) = spec_answer {
+            let (hub, _): (Hello, _) = codec::decode(&answer).context("the hub's hello")?;
+            if hub.layout_hash != spec.layout_hash {
+                bail!(
+                    "this host's environment differs from the hub's; refusing to join.\n  \
+                     this host: {}\n  the hub:   {}",
+                    spec_summary(spec),
+                    hub.spec_summary
+                );
+            }
+            return Ok(weights_answer);
+        }
+        if Instant::now() >= deadline {
+            bail!("the hub did not answer in {:.0} s", timeout.as_secs_f64());
+        }
+    }
+}
+
+/// The host's side of what the hub sends.
+struct Local {
+    ipc: RunIpc,
+    weights: Option<WeightsSender>,
+    stats: mmrl_shared::ipc::ReplayStatsPublisher,
+    actors_wake: mmrl_shared::ipc::wake::WakeNotifier,
+    control: mmrl_shared::ipc::ControlNotifier,
+}
+
+impl Local {
+    /// Acts on one message of the hub; true on shutdown.
+    fn down(&mut self, bytes: &[u8]) -> Result<bool> {
+        let (message, bulk) = match codec::decode::<Down>(bytes) {
+            Ok(decoded) => decoded,
+            Err(e) => {
+                tracing::warn!("bridge/dropped_message from the hub: {e}");
+                return Ok(false);
+            }
+        };
+        match message {
+            Down::Weights(header) => {
+                let values = match codec::f32s(bulk, header.parameter_count) {
+                    Ok(values) => values,
+                    Err(e) => {
+                        tracing::warn!("bridge/dropped_message: weights: {e}");
+                        return Ok(false);
+                    }
+                };
+                if self.weights.is_none() {
+                    self.weights = Some(self.ipc.weights_publisher(values.len())?);
+                }
+                if let Some(sender) = &self.weights {
+                    sender.publish(&header, &values)?;
+                    tracing::debug!(version = header.version, "weights from the hub");
+                }
+            }
+            Down::Stats(stats) => {
+                if let Err(e) = self.stats.send_copy(stats) {
+                    tracing::warn!("publishing replay stats: {e:?}");
+                }
+                self.actors_wake.notify();
+            }
+            Down::Shutdown => {
+                tracing::info!("the hub ends the run");
+                self.control.shutdown()?;
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+}
+
+/// Runs an actor host's bridge until the hub's shutdown or SIGTERM.
+pub fn run(args: &HostArgs) -> Result<()> {
+    mmrl_shared::ipc::check_run_id(&args.host).context("--host")?;
+    let spec = mmrl_shared::spec_file::SpecFile::read(&args.spec)
+        .with_context(|| format!("reading the spec {}", args.spec.display()))?;
+    let tls: Option<Tls> = args.tls.files()?;
+    let hello_timeout = Duration::from_secs_f64(args.hello_timeout_s);
+    let started = Instant::now();
+    // A client session opens only once the hub takes the link (it may start later).
+    let session = loop {
+        match link::open(
+            &Role::Host {
+                connect: args.connect.clone(),
+            },
+            tls.as_ref(),
+        ) {
+            Ok(session) => break session,
+            Err(e) if started.elapsed() >= hello_timeout => {
+                bail!(
+                    "the hub did not answer in {:.0} s: {e:#}",
+                    hello_timeout.as_secs_f64()
+                )
+            }
+            Err(e) => {
+                tracing::info!("no link to the hub yet ({e:#}); trying again");
+                std::thread::sleep(Duration::from_millis(500));
+            }
+        }
+    };
+    let keys = Keys::new(&args.run_id);
+    let newest_weights = hello(
+        &session,
+        &keys,
+        &spec,
+        hello_timeout.saturating_sub(started.elapsed()),
+    )?;
+    tracing::info!(host = args.host, "joined the hub");
+    let limits = RunLimits {
+        actors: args.actors,
+        evaluators: 0,
+    };
+    let ipc = RunIpc::join(&args.run_id, "bridge-host", limits).context("joining the run")?;
+    let steps = ipc.step_subscriber(&spec)?;
+    let episodes = ipc.episode_subscriber()?;
+    let work = ipc.wake_listener(Wake::Replay)?;
+    let mut local = Local {
+        stats: ipc.replay_stats_publisher()?,
+        actors_wake: ipc.wake_notifier(Wake::Actors)?,
+        control: ipc.control_notifier()?,
+        weights: None,
+        ipc,
+    };
+    if let Some(message) = newest_weights {
+        local.down(&message)?;
+    }
+    let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
+    let down = session
+        .declare_subscriber(keys.down())
+        .wait()
+        .map_err(|e| zerr("declaring the down subscriber", e))?;
+    let up = session
+        .declare_publisher(keys.up(&args.host))
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(|e| zerr("declaring the up publisher", e))?;
+    let mut last_alive: Option<(Instant, BTreeSet<u32>)> = None;
+    let mut last_check = Instant::now() - ALIVE_CHECK_PERIOD;
+    let mut linked = true;
+    let mut sent: u64 = 0;
+    loop {
+        if mmrl_shared::signals::terminated() {
+            break;
+        }
+        let mut events = wait_events(&work, Duration::from_millis(5))?;
+        take_events(&work, &mut events)?;
+        while let Ok(Some(sample)) = down.try_recv() {
+            if local.down(&sample.payload().to_bytes())? {
+                return Ok(());
+            }
+        }
+        if let Some(sender) = &local.weights {
+            sender.deliver_history()?;
+        }
+        let matching = up
+            .matching_status()
+            .wait()
+            .map(|s| s.matching())
+            .unwrap_or(false);
+        if matching != linked {
+            linked = matching;
+            if linked {
+                tracing::info!("the hub is back: steps flow again");
+            } else {
+                tracing::warn!(
+                    "no hub on the link: steps wait in the host's queues (actors block once they are full)"
+                );
+            }
+        }
+        if !linked {
+            continue;
+        }
+        // Steps, a message of up to STEPS_PER_MESSAGE at a time, until the queues are empty.
+        loop {
+            let mut headers = Vec::new();
+            let mut payload_bytes = Vec::new();
+            let mut bulk: Vec<u8> = Vec::new();
+            while headers.len() < STEPS_PER_MESSAGE {
+                match receive_step(&steps)? {
+                    StepReceipt::Step(step) => {
+                        headers.push(*step.user_header());
+                        payload_bytes.push(step.payload().len() as u32);
+                        bulk.extend_from_slice(step.payload());
+                    }
+                    StepReceipt::Empty | StepReceipt::AtBorrowLimit => break,
+                }
+            }
+            if headers.is_empty() {
+                break;
+            }
+            sent += headers.len() as u64;
+            let message = codec::encode(
+                &Up::Steps {
+                    headers,
+                    payload_bytes,
+                },
+                &[&bulk],
+            )?;
+            up.put(message)
+                .wait()
+                .map_err(|e| zerr("sending steps", e))?;
+        }
+        // Every step received so far went out: answer the actors' flush requests.
+        for id in events {
+            if let Some(actor) = id.checked_sub(wake_event::FLUSH) {
+                local.actors_wake.notify_event(wake_event::FLUSH + actor);
+            }
+        }
+        let mut finished = Vec::new();
+        while let Some(sample) = episodes
+            .receive()
+            .map_err(|e| anyhow::anyhow!("episodes: {e:?}"))?
+        {
+            if sample.payload().eval == 0 {
+                finished.push(*sample.payload());
+            }
+        }
+        if !finished.is_empty() {
+            up.put(codec::encode(&Up::Episodes(finished), &[])?)
+                .wait()
+                .map_err(|e| zerr("sending episodes", e))?;
+        }
+        if last_check.elapsed() < ALIVE_CHECK_PERIOD {
+            continue;
+        }
+        last_check = Instant::now();
+        let alive: BTreeSet<u32> = local
+            .ipc
+            .live_nodes()?
+            .iter()
+            .filter_map(|n| n.name.as_deref()?.strip_prefix("actor-")?.parse().ok())
+            .collect();
+        let due = last_alive
+            .as_ref()
+            .is_none_or(|(at, last)| at.elapsed() >= ALIVE_PERIOD || *last != alive);
+        if due {
+            up.put(codec::encode(
+                &Up::Alive {
+                    actors: alive.iter().copied().collect(),
+                },
+                &[],
+            )?)
+            .wait()
+            .map_err(|e| zerr("sending the alive actors", e))?;
+            tracing::debug!(sent, actors = ?alive, "host bridge");
+            last_alive = Some((Instant::now(), alive));
+        }
+    }
+    Ok(())
+}

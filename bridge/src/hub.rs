@@ -1,0 +1,367 @@
+//! The hub's bridge (`mmrl-bridge hub`): steps from every actor host go into the run's
+//! `steps` service as if from local actors, weights, replay stats and shutdown go out.
+//!
+//! Each remote actor keeps its identity: the bridge opens, for actor `a` of a host, an
+//! iceoryx2 node named `actor-<a>` with its own step publisher, so the replay's fair
+//! intake (one queue per actor), its incarnation check (a new publisher for a restarted
+//! actor) and its truncation of a dead actor's open episodes (the node is gone) work as
+//! for a local actor. An actor that its host no longer lists as alive, or every actor of a
+//! host not heard from for `host_timeout`, is dropped that way. An actor index belongs to
+//! the first host that sends it; another host's steps for it are refused (logged). A
+//! step's bytes pass the replay's validation like any other; the bridge checks only the
+//! framing and the payload length.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use mmrl_shared::ipc::{RunIpc, RunLimits, StepSender, port, spec_summary, write_step_payload};
+use mmrl_shared::wire::{EnvSpec, StepHeader, StepLayout, WeightsHeader, control_event};
+use zenoh::Wait as _;
+use zenoh::qos::CongestionControl;
+
+use crate::codec::{self, Down, Hello, Up};
+use crate::link::{self, Keys, Role, Tls};
+
+/// `mmrl-bridge hub` arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct HubArgs {
+    /// Run id (namespaces the run's iceoryx2 services and Zenoh keys).
+    #[arg(long)]
+    pub run_id: String,
+    /// The run's EnvSpec file (`mmrl_shared::spec_file`); a host with another is refused.
+    #[arg(long)]
+    pub spec: PathBuf,
+    /// Zenoh endpoints to listen on (repeatable); loopback only unless given.
+    #[arg(long, default_value = link::DEFAULT_LISTEN)]
+    pub listen: Vec<String>,
+    /// Actor processes of the whole run, on every host (sizes the services).
+    #[arg(long)]
+    pub actors: usize,
+    /// Evaluator processes of the run.
+    #[arg(long, default_value_t = 0)]
+    pub evaluators: usize,
+    /// Seconds without a word from a host before its actors count as gone.
+    #[arg(long, default_value_t = 5.0)]
+    pub host_timeout_s: f64,
+    /// Seconds a step waits for the replay to take it before it is dropped (logged).
+    #[arg(long, default_value_t = 10.0)]
+    pub step_send_timeout_s: f64,
+    #[command(flatten)]
+    pub tls: crate::TlsArgs,
+}
+
+/// A remote actor as the replay sees it: its own node and step publisher.
+struct RemoteActor {
+    host: String,
+    sender: StepSender,
+    // Dropped last: the node is what the replay's liveness check looks for.
+    _ipc: RunIpc,
+}
+
+/// What the hub knows of one actor host.
+struct HostState {
+    last_heard: Instant,
+    steps: u64,
+}
+
+/// How long a gone actor's node stays, for the replay to take its last steps.
+const RETIRE_GRACE: Duration = Duration::from_secs(2);
+
+/// The hub's state between messages.
+struct Hub {
+    run_id: String,
+    spec: EnvSpec,
+    layout: StepLayout,
+    limits: RunLimits,
+    send_timeout: Duration,
+    actors: BTreeMap<u32, RemoteActor>,
+    /// Actors gone, kept until [`RETIRE_GRACE`] has passed so that the replay takes the
+    /// steps their publishers still hold (iceoryx2 discards what a dropped publisher left
+    /// undelivered) before their node goes.
+    retiring: Vec<(Instant, RemoteActor)>,
+    hosts: BTreeMap<String, HostState>,
+    refused: u64,
+}
+
+impl Hub {
+    fn remote(&mut self, host: &str, actor: u32) -> Result<Option<&RemoteActor>> {
+        if let Some(owner) = self.actors.get(&actor).map(|a| a.host.clone()) {
+            if owner != host {
+                self.refused += 1;
+                if self.refused.is_power_of_two() {
+                    tracing::warn!(
+                        actor,
+                        host,
+                        owner,
+                        refused = self.refused,
+                        "bridge/refused_actor: a second host sends steps for an actor index another host owns"
+                    );
+                }
+                return Ok(None);
+            }
+            return Ok(self.actors.get(&actor));
+        }
+        let ipc = RunIpc::join(&self.run_id, &format!("actor-{actor}"), self.limits)
+            .with_context(|| format!("joining the run for remote actor {actor}"))?;
+        let service = ipc.steps(&self.spec)?;
+        let sender = ipc.step_publisher(&service, &self.spec, self.send_timeout)?;
+        tracing::info!(actor, host, "remote actor joined");
+        self.actors.insert(
+            actor,
+            RemoteActor {
+                host: host.to_string(),
+                sender,
+                _ipc: ipc,
+            },
+        );
+        Ok(self.actors.get(&actor))
+    }
+
+    fn steps(&mut self, host: &str, headers: &[StepHeader], payloads: &[&[u8]]) -> Result<()> {
+        for (header, payload) in headers.iter().zip(payloads) {
+            let layout = self.layout;
+            let Some(remote) = self.remote(host, header.actor)? else {
+                continue;
+            };
+            match write_step_payload(&remote.sender, &layout, header, payload) {
+                Ok(step) => {
+                    if let Err(e) = step.send() {
+                        tracing::warn!(
+                            actor = header.actor,
+                            "a remote step was not delivered: {e:?}"
+                        );
+                    }
+                }
+                Err(e) => tracing::warn!(
+                    actor = header.actor,
+                    host,
+                    "bridge/dropped_payload_length: {e}"
+                ),
+            }
+        }
+        if let Some(state) = self.hosts.get_mut(host) {
+            state.steps += headers.len() as u64;
+        }
+        Ok(())
+    }
+
+    /// Drops the actors of `host` that are not in `alive` (every one for `None`).
+    fn drop_actors(&mut self, host: &str, alive: Option<&BTreeSet<u32>>, why: &str) {
+        let gone: Vec<u32> = self
+            .actors
+            .iter()
+            .filter(|(id, a)| a.host == host && alive.is_none_or(|alive| !alive.contains(id)))
+            .map(|(id, _)| *id)
+            .collect();
+        for actor in gone {
+            if let Some(remote) = self.actors.remove(&actor) {
+                self.retiring.push((Instant::now(), remote));
+            }
+            tracing::warn!(
+                actor,
+                host,
+                "remote actor gone ({why}); the replay truncates its open episodes"
+            );
+        }
+    }
+
+    fn heard(&mut self, host: &str) {
+        let state = self.hosts.entry(host.to_string()).or_insert_with(|| {
+            tracing::info!(host, "actor host connected");
+            HostState {
+                last_heard: Instant::now(),
+                steps: 0,
+            }
+        });
+        state.last_heard = Instant::now();
+    }
+}
+
+/// Runs the hub's bridge until the run's control SHUTDOWN or SIGTERM.
+pub fn run(args: &HubArgs) -> Result<()> {
+    let spec = mmrl_shared::spec_file::SpecFile::read(&args.spec)
+        .with_context(|| format!("reading the spec {}", args.spec.display()))?;
+    let limits = RunLimits {
+        actors: args.actors,
+        evaluators: args.evaluators,
+    };
+    let ipc = RunIpc::join(&args.run_id, "bridge-hub", limits).context("joining the run")?;
+    let weights = port(
+        "weights",
+        "subscriber",
+        ipc.weights()?.subscriber_builder().create(),
+    )?;
+    let replay_stats = ipc.replay_stats_subscriber()?;
+    let episodes = port(
+        "episodes",
+        "publisher",
+        ipc.episodes()?.publisher_builder().create(),
+    )?;
+    let control = ipc.control_listener()?;
+    let tls: Option<Tls> = args.tls.files()?;
+    let session = link::open(
+        &Role::Hub {
+            listen: args.listen.clone(),
+        },
+        tls.as_ref(),
+    )?;
+    let keys = Keys::new(&args.run_id);
+    let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
+    let up = session
+        .declare_subscriber(keys.up_any())
+        .wait()
+        .map_err(|e| zerr("declaring the steps subscriber", e))?;
+    let down = session
+        .declare_publisher(keys.down())
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(|e| zerr("declaring the down publisher", e))?;
+    let hello_queries = session
+        .declare_queryable(keys.hello())
+        .wait()
+        .map_err(|e| zerr("declaring the hello queryable", e))?;
+    let hello = codec::encode(
+        &Hello {
+            run_id: args.run_id.clone(),
+            layout_hash: spec.layout_hash,
+            spec_summary: spec_summary(&spec),
+        },
+        &[],
+    )?;
+    tracing::info!(listen = ?args.listen, tls = tls.is_some(), "hub bridge serving");
+    let mut hub = Hub {
+        run_id: args.run_id.clone(),
+        layout: StepLayout::new(&spec),
+        spec,
+        limits,
+        send_timeout: Duration::from_secs_f64(args.step_send_timeout_s),
+        actors: BTreeMap::new(),
+        hosts: BTreeMap::new(),
+        refused: 0,
+        retiring: Vec::new(),
+    };
+    let host_timeout = Duration::from_secs_f64(args.host_timeout_s);
+    let mut latest_weights: Option<Vec<u8>> = None;
+    let mut last_stats = Instant::now();
+    let mut last_report = Instant::now();
+    loop {
+        let mut shutdown = mmrl_shared::signals::terminated();
+        control
+            .try_wait(|event| shutdown |= event.id.as_value() == control_event::SHUTDOWN)
+            .map_err(|e| anyhow::anyhow!("control: {e:?}"))?;
+        if shutdown {
+            let message = codec::encode(&Down::Shutdown, &[])?;
+            down.put(message)
+                .wait()
+                .map_err(|e| zerr("sending shutdown", e))?;
+            tracing::info!("hub bridge: shutdown sent to every actor host");
+            break;
+        }
+        // Steps and the rest from the hosts, up to a few ms of them at a time.
+        let deadline = Instant::now() + Duration::from_millis(20);
+        while let Some(sample) = up
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            .map_err(|e| zerr("receiving from the hosts", e))?
+        {
+            let key = sample.key_expr().as_str().to_string();
+            let Some(host) = keys.host_of(&key).map(str::to_string) else {
+                continue;
+            };
+            hub.heard(&host);
+            let bytes = sample.payload().to_bytes();
+            let (message, bulk) = match codec::decode::<Up>(&bytes) {
+                Ok(decoded) => decoded,
+                Err(e) => {
+                    tracing::warn!(host, "bridge/dropped_message: {e}");
+                    continue;
+                }
+            };
+            match message {
+                Up::Steps {
+                    headers,
+                    payload_bytes,
+                } => match codec::step_payloads(&headers, &payload_bytes, bulk) {
+                    Ok(payloads) => hub.steps(&host, &headers, &payloads)?,
+                    Err(e) => tracing::warn!(host, "bridge/dropped_message: {e}"),
+                },
+                Up::Alive { actors } => {
+                    let alive: BTreeSet<u32> = actors.into_iter().collect();
+                    hub.drop_actors(&host, Some(&alive), "its process ended");
+                }
+                Up::Episodes(stats) => {
+                    for episode in stats {
+                        if let Err(e) = episodes.send_copy(episode) {
+                            tracing::warn!("forwarding an episode: {e:?}");
+                        }
+                    }
+                }
+            }
+            if Instant::now() >= deadline {
+                break;
+            }
+        }
+        // New weights: to every host, and kept for hosts that join later.
+        let mut newest: Option<(WeightsHeader, Vec<f32>)> = None;
+        while let Some(sample) = weights
+            .receive()
+            .map_err(|e| anyhow::anyhow!("weights: {e:?}"))?
+        {
+            newest = Some((*sample.user_header(), sample.payload().to_vec()));
+        }
+        if let Some((header, values)) = newest {
+            let message = codec::encode(&Down::Weights(header), &[&codec::f32_bytes(&values)])?;
+            down.put(message.clone())
+                .wait()
+                .map_err(|e| zerr("sending weights", e))?;
+            latest_weights = Some(message);
+        }
+        if last_stats.elapsed() >= Duration::from_millis(200) {
+            last_stats = Instant::now();
+            let mut stats = None;
+            while let Some(sample) = replay_stats
+                .receive()
+                .map_err(|e| anyhow::anyhow!("replay stats: {e:?}"))?
+            {
+                stats = Some(*sample.payload());
+            }
+            if let Some(stats) = stats {
+                down.put(codec::encode(&Down::Stats(stats), &[])?)
+                    .wait()
+                    .map_err(|e| zerr("sending replay stats", e))?;
+            }
+        }
+        // Joining hosts: the spec, then the newest weights.
+        while let Ok(Some(query)) = hello_queries.try_recv() {
+            let mut replies = vec![(keys.hello_spec(), hello.clone())];
+            replies.extend(latest_weights.clone().map(|w| (keys.hello_weights(), w)));
+            for (key, reply) in replies {
+                if let Err(e) = query.reply(key, reply).wait() {
+                    tracing::warn!("answering a joining host: {e}");
+                }
+            }
+        }
+        // Hosts gone quiet: their actors are gone (a partition, a dead host).
+        let quiet: Vec<String> = hub
+            .hosts
+            .iter()
+            .filter(|(_, s)| s.last_heard.elapsed() > host_timeout)
+            .map(|(h, _)| h.clone())
+            .collect();
+        for host in quiet {
+            hub.drop_actors(&host, None, "its host is not heard from");
+            hub.hosts.remove(&host);
+            tracing::warn!(host, "actor host lost");
+        }
+        hub.retiring
+            .retain(|(since, _)| since.elapsed() < RETIRE_GRACE);
+        if last_report.elapsed() >= Duration::from_secs(10) {
+            last_report = Instant::now();
+            for (host, state) in &hub.hosts {
+                tracing::info!(host, steps = state.steps, "actor host");
+            }
+        }
+    }
+    Ok(())
+}
