@@ -53,7 +53,9 @@ impl Hosts {
             "the cross-host tests make network namespaces and veth links: run them as root (CI does)"
         );
         let tag = std::process::id() % 100_000;
-        let subnet = 100 + std::process::id() % 150;
+        // A /24 of this process's own (tests run in parallel processes).
+        let pid = std::process::id();
+        let subnet = format!("10.{}.{}", 200 + (pid / 256) % 50, pid % 256);
         let mut hosts = Hosts {
             namespaces: Vec::new(),
             links: Vec::new(),
@@ -62,8 +64,8 @@ impl Hosts {
         for i in 0..count {
             let ns = format!("mmrl-{tag}-h{i}");
             let (outer, inner) = (format!("mv{tag}h{i}a"), format!("mv{tag}h{i}b"));
-            let hub = format!("10.231.{subnet}.{}", 4 * i + 1);
-            let host = format!("10.231.{subnet}.{}", 4 * i + 2);
+            let hub = format!("{subnet}.{}", 4 * i + 1);
+            let host = format!("{subnet}.{}", 4 * i + 2);
             ip(&["netns", "add", &ns]);
             hosts.namespaces.push(ns.clone());
             ip(&[
@@ -111,9 +113,10 @@ mount -t tmpfs tmpfs /tmp/iceoryx2
 "$BRIDGE" host --run-id "$RUN" --spec "$SPEC" --connect "$HUB" --host "$HOST" --actors 2 \
   --tls-ca "$CERTS/ca.pem" --tls-cert "$CERTS/$HOST.pem" --tls-key "$CERTS/$HOST.key" 2> "$LOG" &
 bridge=$!
-"$PEER" publish --run "$RUN" --actor "$A" --count "$STEPS" --node "actor-$A" --linger-ms 3000 &
+echo $bridge > "$PIDFILE"
+"$PEER" publish --run "$RUN" --actor "$A" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$A" --linger-ms 3000 &
 first=$!
-"$PEER" publish --run "$RUN" --actor "$B" --count "$STEPS" --node "actor-$B" --linger-ms 3000 &
+"$PEER" publish --run "$RUN" --actor "$B" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$B" --linger-ms 3000 &
 second=$!
 "$PEER" await-weights --run "$RUN" --version 1 --timeout-s 60 > "$WEIGHTS"
 wait $first
@@ -121,29 +124,6 @@ wait $second
 # The peers are gone: nothing of the run's but the bridge is left in this namespace.
 wait $bridge
 "#;
-
-fn start_host(ns: &str, run: &str, spec: &Path, hub: &str, index: usize, dir: &Path) -> Child {
-    let (a, b) = (2 * index as u32, 2 * index as u32 + 1);
-    Command::new("ip")
-        .args(["netns", "exec", ns, "sh", "-c", HOST_SCRIPT])
-        .env("BRIDGE", binary("mmrl-bridge"))
-        .env("PEER", PEER)
-        .env("RUN", run)
-        .env("SPEC", spec)
-        .env("HUB", hub)
-        .env("HOST", format!("h{index}"))
-        .env("CERTS", dir.join("certs"))
-        .env("A", a.to_string())
-        .env("B", b.to_string())
-        .env("STEPS", STEPS_PER_ACTOR.to_string())
-        .env("LOG", dir.join(format!("h{index}-bridge.log")))
-        .env("WEIGHTS", dir.join(format!("h{index}-weights.out")))
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn an actor host")
-}
 
 /// A run's TLS material in `dir` (`deploy/make-certs.sh`): a CA and a pair for each name.
 fn make_certs(dir: &Path, names: &[&str]) {
@@ -178,80 +158,191 @@ fn actors_in(sampled: &crate::support::Sampled) -> BTreeSet<u32> {
         .collect()
 }
 
+/// A hub (replay server, hub bridge over TLS, the test as learner and observer) and
+/// `count` actor-host namespaces, ready for [`Cluster::start_host`].
+struct Cluster {
+    observer: Observer,
+    replay: ReplayServer,
+    hub: Option<Child>,
+    port: u32,
+    spec_path: std::path::PathBuf,
+    scratch: Scratch,
+    run: TestRun,
+    // Dropped last: the namespaces and links.
+    hosts: Hosts,
+}
+
+impl Cluster {
+    fn new(count: usize, host_timeout_s: f64) -> Self {
+        let hosts = Hosts::new(count);
+        let run = TestRun::new("hosts");
+        let scratch = Scratch::new("hosts");
+        let spec = real_size_spec(42).unwrap();
+        let limits = RunLimits {
+            actors: 2 * count,
+            evaluators: 0,
+        };
+        let replay = ReplayServer::start(&run, &spec, limits, &scratch.0);
+        let spec_path = scratch.0.join(format!("{}-spec.toml", &*run));
+        let port = 20_000 + std::process::id() % 20_000;
+        let certs = scratch.0.join("certs");
+        let mut names = vec!["hub".to_string()];
+        names.extend((0..count).map(|i| format!("h{i}")));
+        make_certs(
+            &certs,
+            &names.iter().map(String::as_str).collect::<Vec<_>>(),
+        );
+        let mut hub = Command::new(binary("mmrl-bridge"));
+        hub.args(["hub", "--run-id", &run, "--spec"])
+            .arg(&spec_path)
+            .args(["--actors", &limits.actors.to_string()])
+            .args(["--host-timeout-s", &host_timeout_s.to_string()]);
+        for (address, _) in &hosts.addresses {
+            hub.args(["--listen", &format!("tls/{address}:{port}")]);
+        }
+        hub.args(hub_tls(&certs));
+        let hub = hub
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(scratch.0.join("hub-bridge.log")).unwrap())
+            .spawn()
+            .expect("spawn the hub bridge");
+        let observer = Observer::join(&run, spec, limits);
+        // The test plays the learner: one weights version, before any host has joined (a
+        // host gets it with the hub's hello).
+        let weights = observer.ipc.weights_publisher(16).unwrap();
+        let values: Vec<f32> = (0..16).map(|i| i as f32 * 0.5).collect();
+        let header = WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            version: 1,
+            parameter_count: 16,
+            env_layout_hash: observer.spec.layout_hash,
+            ..Default::default()
+        };
+        std::thread::sleep(Duration::from_millis(500));
+        weights.publish(&header, &values).unwrap();
+        Cluster {
+            observer,
+            replay,
+            hub: Some(hub),
+            port,
+            spec_path,
+            scratch,
+            run,
+            hosts,
+        }
+    }
+
+    /// Starts actor host `index`: its bridge, actors `2·index` and `2·index + 1` publishing
+    /// `steps` steps each (`sleep_us` apart), and a process that waits for weights.
+    fn start_host(&self, index: usize, steps: u64, sleep_us: u64) -> Child {
+        let (a, b) = (2 * index as u32, 2 * index as u32 + 1);
+        let dir = &self.scratch.0;
+        Command::new("ip")
+            .args([
+                "netns",
+                "exec",
+                &self.hosts.namespaces[index],
+                "sh",
+                "-c",
+                HOST_SCRIPT,
+            ])
+            .env("BRIDGE", binary("mmrl-bridge"))
+            .env("PEER", PEER)
+            .env("RUN", &*self.run)
+            .env("SPEC", &self.spec_path)
+            .env(
+                "HUB",
+                format!("tls/{}:{}", self.hosts.addresses[index].0, self.port),
+            )
+            .env("HOST", format!("h{index}"))
+            .env("CERTS", dir.join("certs"))
+            .env("A", a.to_string())
+            .env("B", b.to_string())
+            .env("STEPS", steps.to_string())
+            .env("SLEEP_US", sleep_us.to_string())
+            .env("LOG", dir.join(format!("h{index}-bridge.log")))
+            .env("PIDFILE", dir.join(format!("h{index}-bridge.pid")))
+            .env("WEIGHTS", dir.join(format!("h{index}-weights.out")))
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn an actor host")
+    }
+
+    fn read(&self, name: &str) -> String {
+        std::fs::read_to_string(self.scratch.0.join(name)).unwrap_or_default()
+    }
+
+    /// Every log of the run, for a failed assertion.
+    fn logs(&self) -> String {
+        let mut text = format!("hub bridge:\n{}\n", self.read("hub-bridge.log"));
+        for i in 0..self.hosts.namespaces.len() {
+            text += &format!("h{i} bridge:\n{}\n", self.read(&format!("h{i}-bridge.log")));
+        }
+        text + &format!("replay:\n{}", self.replay.log_text())
+    }
+
+    /// Ends the run with its control SHUTDOWN: the hub bridge must exit cleanly, and so
+    /// must every host (its bridge gets the shutdown over the link); then nothing of the
+    /// namespaces is left.
+    fn shut_down(mut self, hosts: Vec<Child>) {
+        self.observer
+            .ipc
+            .control_notifier()
+            .unwrap()
+            .shutdown()
+            .unwrap();
+        let hub_out = finish(self.hub.take().unwrap(), Duration::from_secs(30));
+        assert!(hub_out.status.success(), "hub bridge: {}", self.logs());
+        for (i, child) in hosts.into_iter().enumerate() {
+            let out = finish(child, Duration::from_secs(60));
+            assert!(
+                out.status.success(),
+                "actor host h{i} did not end cleanly: {}\n{}\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr),
+                self.logs()
+            );
+        }
+        let (replay_ok, replay_log) = self.replay.stop();
+        assert!(replay_ok, "{replay_log}");
+        let names = self.hosts.namespaces.clone();
+        drop(self);
+        let out = Command::new("ip").args(["netns", "list"]).output().unwrap();
+        let listed = String::from_utf8_lossy(&out.stdout);
+        for ns in names {
+            assert!(!listed.contains(&ns), "namespace {ns} left behind");
+        }
+    }
+}
+
 #[test]
 fn a_hub_and_two_actor_hosts_store_every_remote_actor_s_steps_deliver_weights_and_shut_down_clean()
 {
-    let hosts = Hosts::new(2);
-    let run = TestRun::new("hosts");
-    let scratch = Scratch::new("hosts");
-    let spec = real_size_spec(42).unwrap();
-    let limits = RunLimits {
-        actors: 4,
-        evaluators: 0,
-    };
-    let mut replay = ReplayServer::start(&run, &spec, limits, &scratch.0);
-    let spec_path = scratch.0.join(format!("{}-spec.toml", &*run));
-    let port = 20_000 + std::process::id() % 20_000;
-    let certs = scratch.0.join("certs");
-    make_certs(&certs, &["hub", "h0", "h1"]);
-    let hub_log = scratch.0.join("hub-bridge.log");
-    let mut hub = Command::new(binary("mmrl-bridge"));
-    hub.args(["hub", "--run-id", &run, "--actors", "4", "--spec"])
-        .arg(&spec_path);
-    for (address, _) in &hosts.addresses {
-        hub.args(["--listen", &format!("tls/{address}:{port}")]);
-    }
-    hub.args(hub_tls(&certs));
-    let hub = hub
-        .env("RUST_LOG", "info")
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&hub_log).unwrap())
-        .spawn()
-        .expect("spawn the hub bridge");
-    let mut observer = Observer::join(&run, spec, limits);
-    // The test plays the learner: one weights version, before any host has joined (a host
-    // gets it with the hub's hello).
-    let weights = observer.ipc.weights_publisher(16).unwrap();
-    let values: Vec<f32> = (0..16).map(|i| i as f32 * 0.5).collect();
-    let header = WeightsHeader {
-        schema_version: SCHEMA_VERSION,
-        version: 1,
-        parameter_count: 16,
-        env_layout_hash: observer.spec.layout_hash,
-        ..Default::default()
-    };
-    std::thread::sleep(Duration::from_millis(500));
-    weights.publish(&header, &values).unwrap();
-    let children: Vec<Child> = hosts
-        .namespaces
-        .iter()
-        .enumerate()
-        .map(|(i, ns)| {
-            let hub = format!("tls/{}:{port}", hosts.addresses[i].0);
-            start_host(ns, &run, &spec_path, &hub, i, &scratch.0)
-        })
+    let mut cluster = Cluster::new(2, 5.0);
+    let children: Vec<Child> = (0..2)
+        .map(|i| cluster.start_host(i, STEPS_PER_ACTOR, 0))
         .collect();
-    let logs = || {
-        let read = |name: &str| std::fs::read_to_string(scratch.0.join(name)).unwrap_or_default();
-        format!(
-            "hub bridge:\n{}\nh0 bridge:\n{}\nh1 bridge:\n{}\nreplay:\n{}",
-            read("hub-bridge.log"),
-            read("h0-bridge.log"),
-            read("h1-bridge.log"),
-            replay.log_text()
-        )
-    };
     let total = 4 * STEPS_PER_ACTOR;
     assert!(
-        observer.wait_stats(Duration::from_secs(90), |s| s.inserts >= total),
+        cluster
+            .observer
+            .wait_stats(Duration::from_secs(90), |s| s.inserts >= total),
         "the replay did not get the {total} remote steps: {:?}\n{}",
-        observer.latest,
-        logs()
+        cluster.observer.latest,
+        cluster.logs()
     );
-    let stats = observer.latest.unwrap();
+    let stats = cluster.observer.latest.unwrap();
     assert_eq!(stats.inserts, total, "every remote step stored once");
-    assert_eq!(stats.rejected, 0, "no remote step refused\n{}", logs());
-    let sampled = observer.sample(256);
+    assert_eq!(
+        stats.rejected,
+        0,
+        "no remote step refused\n{}",
+        cluster.logs()
+    );
+    let sampled = cluster.observer.sample(256);
     assert!(sampled.ok());
     assert_eq!(
         actors_in(&sampled),
@@ -260,49 +351,124 @@ fn a_hub_and_two_actor_hosts_store_every_remote_actor_s_steps_deliver_weights_an
     );
     // Weights reached both hosts' actors.
     for i in 0..2 {
-        let path = scratch.0.join(format!("h{i}-weights.out"));
+        let name = format!("h{i}-weights.out");
         let deadline = std::time::Instant::now() + Duration::from_secs(60);
-        while std::fs::read_to_string(&path)
-            .unwrap_or_default()
-            .is_empty()
-        {
+        while cluster.read(&name).is_empty() {
             assert!(
                 std::time::Instant::now() < deadline,
                 "host h{i} got no weights\n{}",
-                logs()
+                cluster.logs()
             );
             std::thread::sleep(Duration::from_millis(50));
         }
-        let got = std::fs::read_to_string(&path).unwrap();
+        let got = cluster.read(&name);
         assert!(
             got.contains("weights version=1 parameters=16 first=0"),
             "host h{i}: {got}"
         );
     }
-    // The run's shutdown reaches every host: their bridges and scripts end cleanly.
-    observer.ipc.control_notifier().unwrap().shutdown().unwrap();
-    let hub_out = finish(hub, Duration::from_secs(30));
-    assert!(hub_out.status.success(), "hub bridge: {}", logs());
-    for (i, child) in children.into_iter().enumerate() {
-        let out = finish(child, Duration::from_secs(60));
-        assert!(
-            out.status.success(),
-            "actor host h{i} did not end cleanly: {}\n{}\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr),
-            logs()
-        );
-    }
-    let (replay_ok, replay_log) = replay.stop();
-    assert!(replay_ok, "{replay_log}");
-    drop(observer);
-    let names = hosts.namespaces.clone();
-    drop(hosts);
-    let out = Command::new("ip").args(["netns", "list"]).output().unwrap();
-    let listed = String::from_utf8_lossy(&out.stdout);
-    for ns in names {
-        assert!(!listed.contains(&ns), "namespace {ns} left behind");
-    }
+    cluster.shut_down(children);
+}
+
+/// Resident memory of process `pid`, in KiB.
+fn rss_kib(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_cut_link_holds_the_host_s_actors_back_and_the_steps_flow_again_when_it_returns() {
+    // Two actors publish 500 steps/s each; the link is cut twice: for 2 s (the hub waits:
+    // its host timeout, 6 s, outlasts the cut and TCP's retransmission backoff after it)
+    // and for 12 s (the hub gives the host up, and the replay truncates the actors' open
+    // episodes).
+    let mut cluster = Cluster::new(1, 6.0);
+    let host = cluster.start_host(0, 6000, 2000);
+    let link = cluster.hosts.links[0].clone();
+    let inserts = |cluster: &mut Cluster| {
+        cluster.observer.wait_turns(2, Duration::from_secs(10));
+        cluster.observer.latest.map_or(0, |s| s.inserts)
+    };
+    assert!(
+        cluster
+            .observer
+            .wait_stats(Duration::from_secs(60), |s| s.inserts >= 200),
+        "no steps before the cut\n{}",
+        cluster.logs()
+    );
+    let pid: u32 = cluster.read("h0-bridge.pid").trim().parse().unwrap();
+    // Short cut.
+    ip(&["link", "set", &link, "down"]);
+    std::thread::sleep(Duration::from_millis(500));
+    let during = inserts(&mut cluster);
+    let rss_before = rss_kib(pid);
+    std::thread::sleep(Duration::from_millis(1500));
+    let still = inserts(&mut cluster);
+    assert!(
+        still <= during + 8,
+        "steps got through a cut link: {during} then {still}"
+    );
+    ip(&["link", "set", &link, "up"]);
+    assert!(
+        cluster
+            .observer
+            .wait_stats(Duration::from_secs(30), |s| s.inserts > still + 200),
+        "the steps did not flow again after a short cut: {:?}\n{}",
+        cluster.observer.latest,
+        cluster.logs()
+    );
+    assert!(
+        !cluster.read("hub-bridge.log").contains("actor host lost"),
+        "a 2 s cut made the hub give the host up\n{}",
+        cluster.logs()
+    );
+    // Long cut: the hub gives the host up; memory on the host stays bounded.
+    ip(&["link", "set", &link, "down"]);
+    std::thread::sleep(Duration::from_secs(12));
+    let rss_during = rss_kib(pid);
+    assert!(
+        rss_during < rss_before + 64 * 1024,
+        "the host bridge grew from {rss_before} KiB to {rss_during} KiB while cut off"
+    );
+    let before_return = inserts(&mut cluster);
+    ip(&["link", "set", &link, "up"]);
+    assert!(
+        cluster
+            .observer
+            .wait_stats(Duration::from_secs(60), |s| s.inserts > before_return + 200),
+        "the steps did not flow again after a long cut: {:?}\n{}",
+        cluster.observer.latest,
+        cluster.logs()
+    );
+    assert!(
+        cluster.read("hub-bridge.log").contains("actor host lost"),
+        "{}",
+        cluster.logs()
+    );
+    // The rest of each cut episode came after its truncation: refused by the replay's
+    // episode-order rule, so no episode is stored half-way.
+    let episode_order = (0..mmrl_shared::wire::REJECTION_SLOTS)
+        .find(|&code| mmrl_shared::validate::Rejection::name_of(code) == "dropped_episode_order")
+        .unwrap();
+    let latest = cluster.observer.latest.unwrap();
+    assert!(
+        latest.rejected_by_reason[episode_order] > 0,
+        "no step after the truncation was refused: {latest:?}\n{}",
+        cluster.logs()
+    );
+    assert!(
+        cluster
+            .replay
+            .log_text()
+            .contains("open episodes end as truncated"),
+        "the episodes cut by the partition were not truncated\n{}",
+        cluster.logs()
+    );
+    cluster.shut_down(vec![host]);
 }
 
 #[test]
