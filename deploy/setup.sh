@@ -62,7 +62,9 @@ if [ "$device" = cuda ]; then
 else
   TORCH_WHEELS=("${TORCH_CPU[@]}")
 fi
-DEBS=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
+# iptables: the cross-host tests drop packets at random on a host's link (its `statistic`
+# match; this machine's kernel has no `netem` qdisc).
+DEBS=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iptables)
 
 venv="$root/.venv"
 libs="$venv/mmrl-libs"

@@ -6,7 +6,8 @@
 //! them) against a real replay server; `try-attach` tries every way into a run's shared
 //! memory (iceoryx2 ports, raw file opens) and prints one line per attempt (the isolation
 //! test runs it as another user); `await-weights` waits for a weights version as an actor
-//! (the cross-host tests run it on an actor host).
+//! (the cross-host tests run it on an actor host); `publish-weights`, `tcp-send` and
+//! `tcp-sink` serve the cross-host benchmark (a weight broadcast, a plain TCP baseline).
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -109,6 +110,41 @@ enum Command {
         proprio: u32,
         files: Vec<PathBuf>,
     },
+    /// Publish one weights version of `parameters` f32s on run `run` (as the learner),
+    /// print `published unix_s=<t>`, and stay `linger_ms` (the service keeps it).
+    PublishWeights {
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        version: u64,
+        #[arg(long)]
+        parameters: usize,
+        #[arg(long, default_value_t = 0)]
+        linger_ms: u64,
+    },
+    /// Write the real-size test spec (`proprio` values) to `out`, for a replay server.
+    WriteSpec {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 42)]
+        proprio: u32,
+    },
+    /// A plain TCP stream of `count` messages of `bytes` bytes to `to` (`tcp-sink` at the
+    /// other end): the baseline of the cross-host benchmark.
+    TcpSend {
+        #[arg(long)]
+        to: String,
+        #[arg(long)]
+        count: u64,
+        #[arg(long)]
+        bytes: usize,
+    },
+    /// Accept one TCP stream on `listen`, read it to its end, print
+    /// `tcp bytes=<n> seconds=<s>` (first byte to last).
+    TcpSink {
+        #[arg(long)]
+        listen: String,
+    },
     /// Wait on run `run`'s `weights` service, as an actor does, until a version of at
     /// least `version` arrives; print `weights version=<v> parameters=<n> first=<x>` and
     /// exit 0, or fail after `timeout_s`.
@@ -170,6 +206,67 @@ fn main() -> Result<()> {
             try_attach(&run, proprio, &files);
             Ok(())
         }
+        Command::PublishWeights {
+            run,
+            version,
+            parameters,
+            linger_ms,
+        } => {
+            let ipc = RunIpc::join(
+                &run,
+                "peer-learner",
+                RunLimits {
+                    actors: 2,
+                    evaluators: 0,
+                },
+            )?;
+            let sender = ipc.weights_publisher(parameters)?;
+            let values: Vec<f32> = (0..parameters).map(|i| i as f32).collect();
+            let header = mmrl_shared::wire::WeightsHeader {
+                schema_version: mmrl_shared::wire::SCHEMA_VERSION,
+                version,
+                parameter_count: parameters as u64,
+                ..Default::default()
+            };
+            sender.publish(&header, &values)?;
+            println!("published unix_s={:.6}", unix_s());
+            std::thread::sleep(Duration::from_millis(linger_ms));
+            Ok(())
+        }
+        Command::WriteSpec { out, proprio } => {
+            SpecFile::write(&real_size_spec(proprio)?, 1, &out)?;
+            let layout = real_size_spec(proprio)?.step_layout();
+            println!("step_bytes={}", layout.total);
+            Ok(())
+        }
+        Command::TcpSend { to, count, bytes } => {
+            use std::io::Write as _;
+            let mut stream = std::net::TcpStream::connect(&to).context("connecting")?;
+            let message = vec![7u8; bytes];
+            for _ in 0..count {
+                stream.write_all(&message)?;
+            }
+            Ok(())
+        }
+        Command::TcpSink { listen } => {
+            use std::io::Read as _;
+            let listener = std::net::TcpListener::bind(&listen).context("binding")?;
+            println!("listening");
+            let (mut stream, _) = listener.accept()?;
+            let mut buffer = vec![0u8; 1 << 20];
+            let (mut total, mut first) = (0u64, None);
+            loop {
+                let n = stream.read(&mut buffer)?;
+                if n == 0 {
+                    break;
+                }
+                first.get_or_insert_with(std::time::Instant::now);
+                total += n as u64;
+            }
+            let seconds = first.map_or(0.0, |f| f.elapsed().as_secs_f64());
+            println!("tcp bytes={total} seconds={seconds:.6}");
+            Ok(())
+        }
         Command::AwaitWeights {
             run,
             version,
@@ -192,6 +289,12 @@ fn main() -> Result<()> {
     }
 }
 
+fn unix_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
 fn await_weights(run: &str, version: u64, timeout: Duration) -> Result<()> {
     let limits = RunLimits {
         actors: 2,
@@ -209,10 +312,11 @@ fn await_weights(run: &str, version: u64, timeout: Duration) -> Result<()> {
             let header = *sample.user_header();
             if header.version >= version {
                 println!(
-                    "weights version={} parameters={} first={}",
+                    "weights version={} parameters={} first={} unix_s={:.6}",
                     header.version,
                     sample.payload().len(),
-                    sample.payload().first().copied().unwrap_or(f32::NAN)
+                    sample.payload().first().copied().unwrap_or(f32::NAN),
+                    unix_s()
                 );
                 return Ok(());
             }

@@ -617,3 +617,55 @@ fn a_host_without_a_certificate_of_the_run_s_ca_or_with_another_spec_is_refused_
     );
     assert!(joined_out.status.success() && hub_out.status.success());
 }
+
+#[test]
+fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
+    let mut cluster = Cluster::new(1, 6.0);
+    // 5 % of the packets dropped each way, in the host's namespace (iptables' `statistic`
+    // match: this kernel has no `netem` qdisc, so no delay is added).
+    for chain in ["INPUT", "OUTPUT"] {
+        let rule = [
+            "netns",
+            "exec",
+            &cluster.hosts.namespaces[0],
+            "iptables",
+            "-A",
+            chain,
+            "-m",
+            "statistic",
+            "--mode",
+            "random",
+            "--probability",
+            "0.05",
+            "-j",
+            "DROP",
+        ];
+        ip(&rule);
+    }
+    let host = cluster.start_host(0, 500, 0);
+    assert!(
+        cluster
+            .observer
+            .wait_stats(Duration::from_secs(120), |s| s.inserts >= 1000),
+        "the steps did not all arrive over a lossy link: {:?}\n{}",
+        cluster.observer.latest,
+        cluster.logs()
+    );
+    cluster.observer.wait_turns(5, Duration::from_secs(10));
+    let stats = cluster.observer.latest.unwrap();
+    assert_eq!(stats.inserts, 1000, "a step stored twice or lost");
+    assert_eq!(stats.rejected, 0, "{}", cluster.logs());
+    // The loss was real: the rules dropped packets.
+    let counters = Command::new("ip")
+        .args(["netns", "exec", &cluster.hosts.namespaces[0]])
+        .args(["iptables", "-L", "-v", "-n", "-x"])
+        .output()
+        .unwrap();
+    let dropped: u64 = String::from_utf8_lossy(&counters.stdout)
+        .lines()
+        .filter(|l| l.contains("DROP") && l.contains("statistic"))
+        .filter_map(|l| l.split_whitespace().next()?.parse::<u64>().ok())
+        .sum();
+    assert!(dropped > 0, "no packet was dropped");
+    cluster.shut_down(vec![host]);
+}

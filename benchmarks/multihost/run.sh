@@ -1,0 +1,164 @@
+#!/usr/bin/env bash
+# benchmarks/multihost/run.sh — the cross-host data path (mmrl-bridge over Zenoh, TLS with
+# mutual authentication, as a real cross-host run uses it) between network namespaces
+# joined by veth pairs on this machine: real-size steps (one 84×84×3 frame + 42 proprio +
+# 9 action + header) from 1 and 2 actor hosts (2 publishing actor processes each, as fast
+# as they can) into a real replay server on the hub. Against the same machine's plain TCP
+# stream of messages of the same size between the same namespaces (ratio of bytes/s), the
+# weight broadcast time of a 1M-parameter (4 MB) version to two hosts, and the bridges'
+# CPU per 1 000 steps/s. Env: STEPS (per actor, default 10000), PARAMETERS (1000000).
+# Needs root (network namespaces). Ends with: RESULT multihost key=value ...
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
+cd "$root"
+if [ "$(id -u)" != 0 ]; then echo "benchmarks/multihost needs root (network namespaces)" >&2; exit 2; fi
+steps="${STEPS:-10000}"
+parameters="${PARAMETERS:-1000000}"
+cargo build --release -q -p mmrl-bridge -p mmrl-replay -p mmrl-tests --bins
+bin="$root/target/release"
+tag=$(( $$ % 100000 ))
+subnet="10.$((200 + ($$ / 256) % 50)).$(( $$ % 256 ))"
+work="$(mktemp -d /tmp/mmrl-multihost-XXXXXX)"
+pids=()
+cleanup() {
+  for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+  wait 2>/dev/null || true
+  for i in 0 1; do
+    ip link del "mv${tag}h${i}a" 2>/dev/null || true
+    ip netns del "mmrl-${tag}-h${i}" 2>/dev/null || true
+  done
+  rm -rf "$work"
+}
+trap cleanup EXIT
+for i in 0 1; do
+  ns="mmrl-${tag}-h${i}"; a="mv${tag}h${i}a"; b="mv${tag}h${i}b"
+  ip netns add "$ns"
+  ip link add "$a" type veth peer name "$b"
+  ip link set "$b" netns "$ns"
+  ip addr add "$subnet.$((4 * i + 1))/30" dev "$a"; ip link set "$a" up
+  ip -n "$ns" addr add "$subnet.$((4 * i + 2))/30" dev "$b"
+  ip -n "$ns" link set "$b" up; ip -n "$ns" link set lo up
+done
+deploy/make-certs.sh "$work/certs" hub h0 h1 >/dev/null
+step_bytes="$("$bin/ipc-peer" write-spec --out "$work/spec.toml" | sed 's/step_bytes=//')"
+message_bytes=$((step_bytes + 56))   # the payload and its StepHeader
+port=$(( 20000 + $$ % 20000 ))
+
+echo "== plain TCP: $steps × 2 messages of $message_bytes bytes per host"
+tcp_rate() {  # hosts -> aggregate bytes/s
+  local hosts="$1" outs=() i
+  for i in $(seq 0 $((hosts - 1))); do
+    "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
+    pids+=($!)
+  done
+  sleep 0.5
+  for i in $(seq 0 $((hosts - 1))); do
+    ip netns exec "mmrl-${tag}-h${i}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
+      --count $((2 * steps)) --bytes "$message_bytes" > /dev/null 2>&1 &
+  done
+  wait_for() { while ! grep -q "tcp bytes" "$1" 2>/dev/null; do sleep 0.1; done; }
+  for i in $(seq 0 $((hosts - 1))); do wait_for "$work/sink$i.out"; done
+  python3 - "$work" "$hosts" <<'PY'
+import re, sys
+work, hosts = sys.argv[1], int(sys.argv[2])
+total, longest = 0, 0.0
+for i in range(hosts):
+    m = re.search(r"bytes=(\d+) seconds=([\d.]+)", open(f"{work}/sink{i}.out").read())
+    total += int(m.group(1)); longest = max(longest, float(m.group(2)))
+print(total / longest)
+PY
+}
+tcp1="$(tcp_rate 1)"; tcp2="$(tcp_rate 2)"
+
+cpu_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null || echo 0; }
+bridge_run() {  # hosts -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s"
+  local hosts="$1" run="mh-${tag}-$1" i
+  cat > "$work/replay.toml" <<TOML
+capacity = $((2 * hosts * steps + 100))
+n_step = 1
+workers = 1
+stats_period_s = 0.1
+[rate_limiter]
+min_size_to_sample = 8
+TOML
+  "$bin/mmrl-replay" --run-id "$run" --spec "$work/spec.toml" --config "$work/replay.toml" \
+    --actors $((2 * hosts)) --evaluators 0 > "$work/replay-$hosts.log" 2>&1 &
+  local replay=$!; pids+=($replay)
+  local listen=()
+  for i in $(seq 0 $((hosts - 1))); do listen+=(--listen "tls/$subnet.$((4 * i + 1)):$port"); done
+  "$bin/mmrl-bridge" hub --run-id "$run" --spec "$work/spec.toml" --actors $((2 * hosts)) "${listen[@]}" \
+    --tls-ca "$work/certs/ca.pem" --tls-cert "$work/certs/hub.pem" --tls-key "$work/certs/hub.key" \
+    2> "$work/hub-$hosts.log" &
+  local hub=$!; pids+=($hub)
+  sleep 1
+  for i in $(seq 0 $((hosts - 1))); do
+    export BIN="$bin" RUN="$run" WORK="$work" HUB="$subnet.$((4 * i + 1)):$port" I="$i" HOSTS="$hosts" STEPS="$steps"
+    ip netns exec "mmrl-${tag}-h${i}" sh -c '
+      mount -t tmpfs tmpfs /dev/shm; mkdir -p /tmp/iceoryx2; mount -t tmpfs tmpfs /tmp/iceoryx2
+      "$BIN/mmrl-bridge" host --run-id "$RUN" --spec "$WORK/spec.toml" --connect "tls/$HUB" --host "h$I" \
+        --actors 2 --tls-ca "$WORK/certs/ca.pem" --tls-cert "$WORK/certs/h$I.pem" --tls-key "$WORK/certs/h$I.key" \
+        2> "$WORK/host$I-$HOSTS.log" &
+      echo $! > "$WORK/host$I-$HOSTS.pid"
+      "$BIN/ipc-peer" await-weights --run "$RUN" --version 2 --timeout-s 600 > "$WORK/weights$I-$HOSTS.out" &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --node "actor-$((2 * I))" --linger-ms 2000 &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --node "actor-$((2 * I + 1))" --linger-ms 2000 &
+      wait' > "$work/hostscript$i-$hosts.out" 2>&1 &
+    pids+=($!)
+  done
+  wait_log() { while ! [ -s "$1" ]; do sleep 0.05; done; }
+  for i in $(seq 0 $((hosts - 1))); do wait_log "$work/host$i-$hosts.pid"; done
+  local host_pids=() c0=0 c1=0 p
+  for i in $(seq 0 $((hosts - 1))); do host_pids+=("$(cat "$work/host$i-$hosts.pid")"); done
+  for p in "$hub" "${host_pids[@]}"; do c0=$((c0 + $(cpu_ticks "$p"))); done
+  local total=$((2 * hosts * steps)) t0 t1
+  t0="$(date +%s.%N)"
+  while ! grep -q "inserts=$total " "$work/replay-$hosts.log"; do sleep 0.05; done
+  t1="$(date +%s.%N)"
+  for p in "$hub" "${host_pids[@]}"; do c1=$((c1 + $(cpu_ticks "$p"))); done
+  # A weights version of $parameters f32s, from the hub to every host.
+  "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$hosts.out"
+  for i in $(seq 0 $((hosts - 1))); do while ! grep -q unix_s "$work/weights$i-$hosts.out"; do sleep 0.05; done; done
+  kill -TERM "$hub"; wait "$hub" || true
+  kill -TERM "$replay"; wait "$replay" || true
+  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" <<'PY'
+import re, sys, datetime
+work, hosts, t0, t1, c0, c1, total, size, hz = sys.argv[1:]
+hosts, total, size, hz = int(hosts), int(total), int(size), int(hz)
+# Rate from the replay's own stats lines: first insert to the last.
+first = last = None
+for line in open(f"{work}/replay-{hosts}.log"):
+    m = re.search(r"^\S*?(\d{4}-\d\d-\d\dT[\d:.]+)Z.*replay stats .*inserts=(\d+) ", line)
+    if not m:
+        continue
+    t = datetime.datetime.fromisoformat(m.group(1)).timestamp()
+    n = int(m.group(2))
+    if n > 0 and first is None:
+        first = (t, n)
+    if n >= total:
+        last = (t, n)
+        break
+rate = (last[1] - first[1]) / (last[0] - first[0])
+cpu = (int(c1) - int(c0)) / hz / (float(t1) - float(t0))
+published = float(re.search(r"unix_s=([\d.]+)", open(f"{work}/published-{hosts}.out").read()).group(1))
+got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{hosts}.out").read()).group(1)) for i in range(hosts))
+print(rate, rate * size, cpu / (rate / 1000.0), got - published)
+PY
+}
+read -r s1 b1 c1 w1 < <(bridge_run 1)
+read -r s2 b2 c2 w2 < <(bridge_run 2)
+python3 - "$tcp1" "$tcp2" "$s1" "$b1" "$c1" "$s2" "$b2" "$c2" "$w2" "$message_bytes" "$parameters" <<'PY'
+import sys
+tcp1, tcp2, s1, b1, c1, s2, b2, c2, w2, size, params = map(float, sys.argv[1:])
+print()
+print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'bridge CPU / 1k steps/s':>26}")
+print(f"{'plain TCP, 1 host':<28}{tcp1/size:>10.0f}{tcp1/1e6:>9.1f}{1:>8.2f}{'':>26}")
+print(f"{'bridge (TLS), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core")
+print(f"{'plain TCP, 2 hosts':<28}{tcp2/size:>10.0f}{tcp2/1e6:>9.1f}{1:>8.2f}{'':>26}")
+print(f"{'bridge (TLS), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core")
+print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
+ten_gbit = 10e9 / 8 / size
+print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge moved {s2:.0f}/s here")
+print(f"RESULT multihost steps_per_s_1host={s1:.0f} steps_per_s_2hosts={s2:.0f} mb_per_s_2hosts={b2/1e6:.1f} "
+      f"ratio_vs_tcp_1host={b1/tcp1:.2f} ratio_vs_tcp_2hosts={b2/tcp2:.2f} weights_broadcast_ms={w2*1000:.0f} "
+      f"bridge_cpu_per_1k_steps_s={c2:.3f} ten_gbit_steps_per_s={ten_gbit:.0f}")
+PY
