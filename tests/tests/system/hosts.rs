@@ -110,10 +110,18 @@ const HOST_SCRIPT: &str = r#"set -eu
 mount -t tmpfs tmpfs /dev/shm
 mkdir -p /tmp/iceoryx2
 mount -t tmpfs tmpfs /tmp/iceoryx2
-"$BRIDGE" host --run-id "$RUN" --spec "$SPEC" --connect "$HUB" --host "$HOST" --actors 2 \
-  --tls-ca "$CERTS/ca.pem" --tls-cert "$CERTS/$HOST.pem" --tls-key "$CERTS/$HOST.key" 2> "$LOG" &
+# The bridge, restarted when it dies (as the launcher restarts a crashed process).
+(
+  while :; do
+    "$BRIDGE" host --run-id "$RUN" --spec "$SPEC" --connect "$HUB" --host "$HOST" --actors 2 \
+      --tls-ca "$CERTS/ca.pem" --tls-cert "$CERTS/$HOST.pem" --tls-key "$CERTS/$HOST.key" 2>> "$LOG" &
+    echo $! > "$PIDFILE"
+    if wait $!; then break; fi
+    echo "the bridge died; restarting it" >> "$LOG"
+    sleep 0.2
+  done
+) &
 bridge=$!
-echo $bridge > "$PIDFILE"
 "$PEER" publish --run "$RUN" --actor "$A" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$A" --linger-ms 3000 &
 first=$!
 "$PEER" publish --run "$RUN" --actor "$B" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$B" --linger-ms 3000 &
@@ -164,6 +172,7 @@ struct Cluster {
     observer: Observer,
     replay: ReplayServer,
     hub: Option<Child>,
+    host_timeout_s: f64,
     port: u32,
     spec_path: std::path::PathBuf,
     scratch: Scratch,
@@ -192,45 +201,57 @@ impl Cluster {
             &certs,
             &names.iter().map(String::as_str).collect::<Vec<_>>(),
         );
-        let mut hub = Command::new(binary("mmrl-bridge"));
-        hub.args(["hub", "--run-id", &run, "--spec"])
-            .arg(&spec_path)
-            .args(["--actors", &limits.actors.to_string()])
-            .args(["--host-timeout-s", &host_timeout_s.to_string()]);
-        for (address, _) in &hosts.addresses {
-            hub.args(["--listen", &format!("tls/{address}:{port}")]);
-        }
-        hub.args(hub_tls(&certs));
-        let hub = hub
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(scratch.0.join("hub-bridge.log")).unwrap())
-            .spawn()
-            .expect("spawn the hub bridge");
         let observer = Observer::join(&run, spec, limits);
-        // The test plays the learner: one weights version, before any host has joined (a
-        // host gets it with the hub's hello).
-        let weights = observer.ipc.weights_publisher(16).unwrap();
-        let values: Vec<f32> = (0..16).map(|i| i as f32 * 0.5).collect();
-        let header = WeightsHeader {
-            schema_version: SCHEMA_VERSION,
-            version: 1,
-            parameter_count: 16,
-            env_layout_hash: observer.spec.layout_hash,
-            ..Default::default()
-        };
-        std::thread::sleep(Duration::from_millis(500));
-        weights.publish(&header, &values).unwrap();
-        Cluster {
+        let mut cluster = Cluster {
             observer,
             replay,
-            hub: Some(hub),
+            hub: None,
+            host_timeout_s,
             port,
             spec_path,
             scratch,
             run,
             hosts,
+        };
+        cluster.hub = Some(cluster.spawn_hub());
+        // The test plays the learner: one weights version, before any host has joined (a
+        // host gets it with the hub's hello).
+        let weights = cluster.observer.ipc.weights_publisher(16).unwrap();
+        let values: Vec<f32> = (0..16).map(|i| i as f32 * 0.5).collect();
+        let header = WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            version: 1,
+            parameter_count: 16,
+            env_layout_hash: cluster.observer.spec.layout_hash,
+            ..Default::default()
+        };
+        std::thread::sleep(Duration::from_millis(500));
+        weights.publish(&header, &values).unwrap();
+        cluster
+    }
+
+    /// Starts the hub bridge (its log appended to `hub-bridge.log`).
+    fn spawn_hub(&self) -> Child {
+        let certs = self.scratch.0.join("certs");
+        let mut hub = Command::new(binary("mmrl-bridge"));
+        hub.args(["hub", "--run-id", &self.run, "--spec"])
+            .arg(&self.spec_path)
+            .args(["--actors", &(2 * self.hosts.namespaces.len()).to_string()])
+            .args(["--host-timeout-s", &self.host_timeout_s.to_string()]);
+        for (address, _) in &self.hosts.addresses {
+            hub.args(["--listen", &format!("tls/{address}:{}", self.port)]);
         }
+        hub.args(hub_tls(&certs));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.scratch.0.join("hub-bridge.log"))
+            .unwrap();
+        hub.env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("spawn the hub bridge")
     }
 
     /// Starts actor host `index`: its bridge, actors `2·index` and `2·index + 1` publishing
@@ -667,5 +688,63 @@ fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
         .filter_map(|l| l.split_whitespace().next()?.parse::<u64>().ok())
         .sum();
     assert!(dropped > 0, "no packet was dropped");
+    cluster.shut_down(vec![host]);
+}
+
+/// SIGKILL to process `pid`.
+fn kill_hard(pid: u32) {
+    // SAFETY: kill(2) on a process this test started.
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGKILL);
+    }
+}
+
+#[test]
+fn a_killed_bridge_on_either_side_comes_back_and_the_steps_flow_again() {
+    let mut cluster = Cluster::new(1, 6.0);
+    let host = cluster.start_host(0, 6000, 2000);
+    let inserts_above = |cluster: &mut Cluster, floor: u64, what: &str| {
+        assert!(
+            cluster
+                .observer
+                .wait_stats(Duration::from_secs(60), |s| s.inserts > floor),
+            "{what}: {:?}\n{}",
+            cluster.observer.latest,
+            cluster.logs()
+        );
+        cluster.observer.latest.map_or(0, |s| s.inserts)
+    };
+    let before = inserts_above(&mut cluster, 200, "no steps at first");
+    // The host's bridge, killed: its restart loop (the launcher's part) brings it back.
+    let pid: u32 = cluster.read("h0-bridge.pid").trim().parse().unwrap();
+    kill_hard(pid);
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while cluster.read("h0-bridge.pid").trim().parse::<u32>().ok() == Some(pid) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the host bridge was not restarted"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let after_host = inserts_above(
+        &mut cluster,
+        before + 200,
+        "no steps after the host bridge's restart",
+    );
+    // The hub's bridge, killed and started again: the host finds it again.
+    let hub = cluster.hub.take().unwrap();
+    kill_hard(hub.id());
+    finish(hub, Duration::from_secs(10));
+    cluster.hub = Some(cluster.spawn_hub());
+    inserts_above(
+        &mut cluster,
+        after_host + 200,
+        "no steps after the hub bridge's restart",
+    );
+    assert!(
+        cluster
+            .read("h0-bridge.log")
+            .contains("the bridge died; restarting it")
+    );
     cluster.shut_down(vec![host]);
 }
