@@ -6,9 +6,11 @@
 # as they can) into a real replay server on the hub. Against the same machine's plain TCP
 # stream of messages of the same size between the same namespaces (ratio of bytes/s), the
 # weight broadcast time of a 1M-parameter (4 MB) version to two hosts, and the bridges'
-# CPU per 1 000 steps/s. Env: STEPS (per actor, default 10000), PARAMETERS (1000000).
+# CPU per 1 000 steps/s; the bridge over TLS (as across hosts) and over plain TCP (its own
+# cost without encryption). Env: STEPS (per actor, default 10000), PARAMETERS (1000000).
 # Needs root (network namespaces). Ends with: RESULT multihost key=value ...
 set -euo pipefail
+export NO_COLOR=1   # plain logs: the figures are read from the replay's stats lines
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
 if [ "$(id -u)" != 0 ]; then echo "benchmarks/multihost needs root (network namespaces)" >&2; exit 2; fi
@@ -30,6 +32,7 @@ cleanup() {
   rm -rf "$work"
 }
 trap cleanup EXIT
+trap "exit 130" INT TERM
 for i in 0 1; do
   ns="mmrl-${tag}-h${i}"; a="mv${tag}h${i}a"; b="mv${tag}h${i}b"
   ip netns add "$ns"
@@ -71,8 +74,12 @@ PY
 tcp1="$(tcp_rate 1)"; tcp2="$(tcp_rate 2)"
 
 cpu_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null || echo 0; }
-bridge_run() {  # hosts -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s"
-  local hosts="$1" run="mh-${tag}-$1" i
+bridge_run() {  # hosts tls(1/0) -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s"
+  local hosts="$1" tls="$2" run="mh-${tag}-$1-$2" i proto=tcp hub_tls=()
+  if [ "$tls" = 1 ]; then
+    proto=tls
+    hub_tls=(--tls-ca "$work/certs/ca.pem" --tls-cert "$work/certs/hub.pem" --tls-key "$work/certs/hub.key")
+  fi
   cat > "$work/replay.toml" <<TOML
 capacity = $((2 * hosts * steps + 100))
 n_step = 1
@@ -85,23 +92,26 @@ TOML
     --actors $((2 * hosts)) --evaluators 0 > "$work/replay-$hosts.log" 2>&1 &
   local replay=$!; pids+=($replay)
   local listen=()
-  for i in $(seq 0 $((hosts - 1))); do listen+=(--listen "tls/$subnet.$((4 * i + 1)):$port"); done
+  for i in $(seq 0 $((hosts - 1))); do listen+=(--listen "$proto/$subnet.$((4 * i + 1)):$port"); done
   "$bin/mmrl-bridge" hub --run-id "$run" --spec "$work/spec.toml" --actors $((2 * hosts)) "${listen[@]}" \
-    --tls-ca "$work/certs/ca.pem" --tls-cert "$work/certs/hub.pem" --tls-key "$work/certs/hub.key" \
-    2> "$work/hub-$hosts.log" &
+    "${hub_tls[@]}" 2> "$work/hub-$hosts.log" &
   local hub=$!; pids+=($hub)
   sleep 1
   for i in $(seq 0 $((hosts - 1))); do
-    export BIN="$bin" RUN="$run" WORK="$work" HUB="$subnet.$((4 * i + 1)):$port" I="$i" HOSTS="$hosts" STEPS="$steps"
+    export BIN="$bin" RUN="$run" WORK="$work" HUB="$proto/$subnet.$((4 * i + 1)):$port" I="$i" HOSTS="$hosts" STEPS="$steps"
+    if [ "$tls" = 1 ]; then
+      export HOST_TLS="--tls-ca $work/certs/ca.pem --tls-cert $work/certs/h$i.pem --tls-key $work/certs/h$i.key"
+    else
+      export HOST_TLS=""
+    fi
     ip netns exec "mmrl-${tag}-h${i}" sh -c '
       mount -t tmpfs tmpfs /dev/shm; mkdir -p /tmp/iceoryx2; mount -t tmpfs tmpfs /tmp/iceoryx2
-      "$BIN/mmrl-bridge" host --run-id "$RUN" --spec "$WORK/spec.toml" --connect "tls/$HUB" --host "h$I" \
-        --actors 2 --tls-ca "$WORK/certs/ca.pem" --tls-cert "$WORK/certs/h$I.pem" --tls-key "$WORK/certs/h$I.key" \
-        2> "$WORK/host$I-$HOSTS.log" &
+      "$BIN/mmrl-bridge" host --run-id "$RUN" --spec "$WORK/spec.toml" --connect "$HUB" --host "h$I" \
+        --actors 2 $HOST_TLS 2> "$WORK/host$I-$HOSTS.log" &
       echo $! > "$WORK/host$I-$HOSTS.pid"
       "$BIN/ipc-peer" await-weights --run "$RUN" --version 2 --timeout-s 600 > "$WORK/weights$I-$HOSTS.out" &
-      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --node "actor-$((2 * I))" --linger-ms 2000 &
-      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --node "actor-$((2 * I + 1))" --linger-ms 2000 &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --node "actor-$((2 * I))" --linger-ms 120000 &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --node "actor-$((2 * I + 1))" --linger-ms 120000 &
       wait' > "$work/hostscript$i-$hosts.out" 2>&1 &
     pids+=($!)
   done
@@ -112,7 +122,16 @@ TOML
   for p in "$hub" "${host_pids[@]}"; do c0=$((c0 + $(cpu_ticks "$p"))); done
   local total=$((2 * hosts * steps)) t0 t1
   t0="$(date +%s.%N)"
-  while ! grep -q "inserts=$total " "$work/replay-$hosts.log"; do sleep 0.05; done
+  # (The actors linger: a publisher that exits drops what it still has queued.)
+  # Until every step is in, or the count (stored + refused) has not moved for 5 s: steps
+  # lost in transit are counted, not waited for.
+  local last_count=-1 still_since=$SECONDS count
+  while ! grep -qs "inserts=$total " "$work/replay-$hosts.log"; do
+    sleep 0.2
+    count="$(grep -a -o 'inserts=[0-9]*' "$work/replay-$hosts.log" 2>/dev/null | tail -1)"
+    if [ "$count" != "$last_count" ]; then last_count="$count"; still_since=$SECONDS; fi
+    if [ $((SECONDS - still_since)) -ge 5 ] && [ -n "$count" ]; then break; fi
+  done
   t1="$(date +%s.%N)"
   for p in "$hub" "${host_pids[@]}"; do c1=$((c1 + $(cpu_ticks "$p"))); done
   # A weights version of $parameters f32s, from the hub to every host.
@@ -126,39 +145,52 @@ work, hosts, t0, t1, c0, c1, total, size, hz = sys.argv[1:]
 hosts, total, size, hz = int(hosts), int(total), int(size), int(hz)
 # Rate from the replay's own stats lines: first insert to the last.
 first = last = None
+rejected = 0
 for line in open(f"{work}/replay-{hosts}.log"):
-    m = re.search(r"^\S*?(\d{4}-\d\d-\d\dT[\d:.]+)Z.*replay stats .*inserts=(\d+) ", line)
+    m = re.search(r"^\S*?(\d{4}-\d\d-\d\dT[\d:.]+)Z.*replay stats .*inserts=(\d+) .*rejected=(\d+)", line)
     if not m:
         continue
     t = datetime.datetime.fromisoformat(m.group(1)).timestamp()
     n = int(m.group(2))
     if n > 0 and first is None:
         first = (t, n)
-    if n >= total:
+    if last is None or n > last[1]:
         last = (t, n)
+        rejected = int(m.group(3))
+    if n >= total:
         break
 rate = (last[1] - first[1]) / (last[0] - first[0])
+lost = total - last[1] - rejected
 cpu = (int(c1) - int(c0)) / hz / (float(t1) - float(t0))
 published = float(re.search(r"unix_s=([\d.]+)", open(f"{work}/published-{hosts}.out").read()).group(1))
 got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{hosts}.out").read()).group(1)) for i in range(hosts))
-print(rate, rate * size, cpu / (rate / 1000.0), got - published)
+print(rate, rate * size, cpu / (rate / 1000.0), got - published, lost, rejected)
 PY
 }
-read -r s1 b1 c1 w1 < <(bridge_run 1)
-read -r s2 b2 c2 w2 < <(bridge_run 2)
-python3 - "$tcp1" "$tcp2" "$s1" "$b1" "$c1" "$s2" "$b2" "$c2" "$w2" "$message_bytes" "$parameters" <<'PY'
+read -r s1 b1 c1 w1 l1 j1 < <(bridge_run 1 1)
+read -r s2 b2 c2 w2 l2 j2 < <(bridge_run 2 1)
+read -r p1 q1 r1 x1 m1 k1 < <(bridge_run 1 0)
+read -r p2 q2 r2 x2 m2 k2 < <(bridge_run 2 0)
+python3 - "$tcp1" "$tcp2" "$s1" "$b1" "$c1" "$s2" "$b2" "$c2" "$w2" "$message_bytes" "$parameters" \
+  "$p1" "$q1" "$r1" "$p2" "$q2" "$r2" "$l1" "$l2" "$m1" "$m2" "$j1" "$j2" "$k1" "$k2" "$((2 * steps))" <<'PY'
 import sys
-tcp1, tcp2, s1, b1, c1, s2, b2, c2, w2, size, params = map(float, sys.argv[1:])
+(tcp1, tcp2, s1, b1, c1, s2, b2, c2, w2, size, params, p1, q1, r1, p2, q2, r2,
+ l1, l2, m1, m2, j1, j2, k1, k2, per_host) = map(float, sys.argv[1:])
 print()
-print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'bridge CPU / 1k steps/s':>26}")
+print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'bridge CPU / 1k steps/s':>26}{'lost, refused':>16}")
 print(f"{'plain TCP, 1 host':<28}{tcp1/size:>10.0f}{tcp1/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (TLS), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core")
+print(f"{'bridge (TLS), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core{l1:>8.0f},{j1:>6.0f}")
+print(f"{'bridge (TCP), 1 host':<28}{p1:>10.0f}{q1/1e6:>9.1f}{q1/tcp1:>8.2f}{r1:>23.3f} core{m1:>8.0f},{k1:>6.0f}")
 print(f"{'plain TCP, 2 hosts':<28}{tcp2/size:>10.0f}{tcp2/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (TLS), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core")
+print(f"{'bridge (TLS), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core{l2:>8.0f},{j2:>6.0f}")
+print(f"{'bridge (TCP), 2 hosts':<28}{p2:>10.0f}{q2/1e6:>9.1f}{q2/tcp2:>8.2f}{r2:>23.3f} core{m2:>8.0f},{k2:>6.0f}")
+print(f"steps per host: {per_host:.0f}; lost: never reached the hub; refused: the rest of an episode a loss cut")
 print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
 ten_gbit = 10e9 / 8 / size
 print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge moved {s2:.0f}/s here")
 print(f"RESULT multihost steps_per_s_1host={s1:.0f} steps_per_s_2hosts={s2:.0f} mb_per_s_2hosts={b2/1e6:.1f} "
       f"ratio_vs_tcp_1host={b1/tcp1:.2f} ratio_vs_tcp_2hosts={b2/tcp2:.2f} weights_broadcast_ms={w2*1000:.0f} "
-      f"bridge_cpu_per_1k_steps_s={c2:.3f} ten_gbit_steps_per_s={ten_gbit:.0f}")
+      f"bridge_cpu_per_1k_steps_s={c2:.3f} ten_gbit_steps_per_s={ten_gbit:.0f} "
+      f"steps_per_s_2hosts_plain_tcp_bridge={p2:.0f} ratio_vs_tcp_2hosts_plain_tcp_bridge={q2/tcp2:.2f} "
+      f"lost_tls_1host={l1:.0f} lost_tls_2hosts={l2:.0f} lost_tcp_1host={m1:.0f} lost_tcp_2hosts={m2:.0f}")
 PY

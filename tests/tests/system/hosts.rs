@@ -292,6 +292,20 @@ impl Cluster {
             .expect("spawn an actor host")
     }
 
+    /// Waits until the replay has stored more than `floor` steps; returns how many it has.
+    fn inserts_above(&mut self, floor: u64, what: &str) -> u64 {
+        let reached = self
+            .observer
+            .wait_stats(Duration::from_secs(60), |s| s.inserts > floor);
+        assert!(
+            reached,
+            "{what}: {:?}\n{}",
+            self.observer.latest,
+            self.logs()
+        );
+        self.observer.latest.map_or(0, |s| s.inserts)
+    }
+
     fn read(&self, name: &str) -> String {
         std::fs::read_to_string(self.scratch.0.join(name)).unwrap_or_default()
     }
@@ -414,13 +428,7 @@ fn a_cut_link_holds_the_host_s_actors_back_and_the_steps_flow_again_when_it_retu
         cluster.observer.wait_turns(2, Duration::from_secs(10));
         cluster.observer.latest.map_or(0, |s| s.inserts)
     };
-    assert!(
-        cluster
-            .observer
-            .wait_stats(Duration::from_secs(60), |s| s.inserts >= 200),
-        "no steps before the cut\n{}",
-        cluster.logs()
-    );
+    cluster.inserts_above(199, "no steps before the cut");
     let pid: u32 = cluster.read("h0-bridge.pid").trim().parse().unwrap();
     // Short cut.
     ip(&["link", "set", &link, "down"]);
@@ -434,13 +442,9 @@ fn a_cut_link_holds_the_host_s_actors_back_and_the_steps_flow_again_when_it_retu
         "steps got through a cut link: {during} then {still}"
     );
     ip(&["link", "set", &link, "up"]);
-    assert!(
-        cluster
-            .observer
-            .wait_stats(Duration::from_secs(30), |s| s.inserts > still + 200),
-        "the steps did not flow again after a short cut: {:?}\n{}",
-        cluster.observer.latest,
-        cluster.logs()
+    cluster.inserts_above(
+        still + 200,
+        "the steps did not flow again after a short cut",
     );
     assert!(
         !cluster.read("hub-bridge.log").contains("actor host lost"),
@@ -457,13 +461,9 @@ fn a_cut_link_holds_the_host_s_actors_back_and_the_steps_flow_again_when_it_retu
     );
     let before_return = inserts(&mut cluster);
     ip(&["link", "set", &link, "up"]);
-    assert!(
-        cluster
-            .observer
-            .wait_stats(Duration::from_secs(60), |s| s.inserts > before_return + 200),
-        "the steps did not flow again after a long cut: {:?}\n{}",
-        cluster.observer.latest,
-        cluster.logs()
+    cluster.inserts_above(
+        before_return + 200,
+        "the steps did not flow again after a long cut",
     );
     assert!(
         cluster.read("hub-bridge.log").contains("actor host lost"),
@@ -703,18 +703,7 @@ fn kill_hard(pid: u32) {
 fn a_killed_bridge_on_either_side_comes_back_and_the_steps_flow_again() {
     let mut cluster = Cluster::new(1, 6.0);
     let host = cluster.start_host(0, 6000, 2000);
-    let inserts_above = |cluster: &mut Cluster, floor: u64, what: &str| {
-        assert!(
-            cluster
-                .observer
-                .wait_stats(Duration::from_secs(60), |s| s.inserts > floor),
-            "{what}: {:?}\n{}",
-            cluster.observer.latest,
-            cluster.logs()
-        );
-        cluster.observer.latest.map_or(0, |s| s.inserts)
-    };
-    let before = inserts_above(&mut cluster, 200, "no steps at first");
+    let before = cluster.inserts_above(200, "no steps at first");
     // The host's bridge, killed: its restart loop (the launcher's part) brings it back.
     let pid: u32 = cluster.read("h0-bridge.pid").trim().parse().unwrap();
     kill_hard(pid);
@@ -726,21 +715,14 @@ fn a_killed_bridge_on_either_side_comes_back_and_the_steps_flow_again() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
-    let after_host = inserts_above(
-        &mut cluster,
-        before + 200,
-        "no steps after the host bridge's restart",
-    );
+    let after_host =
+        cluster.inserts_above(before + 200, "no steps after the host bridge's restart");
     // The hub's bridge, killed and started again: the host finds it again.
     let hub = cluster.hub.take().unwrap();
     kill_hard(hub.id());
     finish(hub, Duration::from_secs(10));
     cluster.hub = Some(cluster.spawn_hub());
-    inserts_above(
-        &mut cluster,
-        after_host + 200,
-        "no steps after the hub bridge's restart",
-    );
+    cluster.inserts_above(after_host + 200, "no steps after the hub bridge's restart");
     assert!(
         cluster
             .read("h0-bridge.log")
