@@ -62,9 +62,10 @@ if [ "$device" = cuda ]; then
 else
   TORCH_WHEELS=("${TORCH_CPU[@]}")
 fi
-# iptables: the cross-host tests drop packets at random on a host's link (its `statistic`
-# match; this machine's kernel has no `netem` qdisc).
-DEBS=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iptables)
+# iproute2, iptables, openssl: the cross-host tests make network namespaces and veth links,
+# drop packets at random on a host's link (iptables' `statistic` match; this machine's
+# kernel has no `netem` qdisc) and make a run's TLS certificates (deploy/make-certs.sh).
+DEBS=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iproute2 iptables openssl)
 
 venv="$root/.venv"
 libs="$venv/mmrl-libs"
