@@ -159,9 +159,9 @@ impl Local {
 /// Runs an actor host's bridge until the hub's shutdown or SIGTERM.
 pub fn run(args: &HostArgs) -> Result<()> {
     mmrl_shared::ipc::check_run_id(&args.host).context("--host")?;
+    let tls: Option<Tls> = args.tls.files()?;
     let spec = mmrl_shared::spec_file::SpecFile::read(&args.spec)
         .with_context(|| format!("reading the spec {}", args.spec.display()))?;
-    let tls: Option<Tls> = args.tls.files()?;
     let hello_timeout = Duration::from_secs_f64(args.hello_timeout_s);
     let started = Instant::now();
     // A client session opens only once the hub takes the link (it may start later).

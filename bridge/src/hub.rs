@@ -181,6 +181,7 @@ impl Hub {
 
 /// Runs the hub's bridge until the run's control SHUTDOWN or SIGTERM.
 pub fn run(args: &HubArgs) -> Result<()> {
+    let tls: Option<Tls> = args.tls.files()?;
     let spec = mmrl_shared::spec_file::SpecFile::read(&args.spec)
         .with_context(|| format!("reading the spec {}", args.spec.display()))?;
     let limits = RunLimits {
@@ -200,7 +201,6 @@ pub fn run(args: &HubArgs) -> Result<()> {
         ipc.episodes()?.publisher_builder().create(),
     )?;
     let control = ipc.control_listener()?;
-    let tls: Option<Tls> = args.tls.files()?;
     let session = link::open(
         &Role::Hub {
             listen: args.listen.clone(),
