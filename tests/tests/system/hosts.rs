@@ -16,7 +16,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use mmrl_shared::ipc::RunLimits;
+use mmrl_shared::ipc::{RunLimits, ServicePorts as _};
 use mmrl_shared::wire::{SCHEMA_VERSION, WeightsHeader};
 use mmrl_tests::real_size_spec;
 
@@ -192,6 +192,14 @@ impl Cluster {
             evaluators: 0,
         };
         let replay = ReplayServer::start(&run, &spec, limits, &scratch.0);
+        // The replay serves before the hub bridge opens its remote actors' publishers (as
+        // the launcher starts it first): a step published before a subscriber connects
+        // is not delivered.
+        let mut observer = Observer::join(&run, spec, limits);
+        assert!(
+            observer.wait_stats(Duration::from_secs(60), |_| true),
+            "the replay server did not start"
+        );
         let spec_path = scratch.0.join(format!("{}-spec.toml", &*run));
         let port = 20_000 + std::process::id() % 20_000;
         let certs = scratch.0.join("certs");
@@ -201,7 +209,6 @@ impl Cluster {
             &certs,
             &names.iter().map(String::as_str).collect::<Vec<_>>(),
         );
-        let observer = Observer::join(&run, spec, limits);
         let mut cluster = Cluster {
             observer,
             replay,
@@ -225,7 +232,19 @@ impl Cluster {
             env_layout_hash: cluster.observer.spec.layout_hash,
             ..Default::default()
         };
-        std::thread::sleep(Duration::from_millis(500));
+        // Sent once the hub bridge subscribes (iceoryx2 hands a late subscriber the
+        // newest version only when the publisher updates its connections, as the learner
+        // does every round; this stand-in sends once).
+        let service = cluster.observer.ipc.weights().unwrap();
+        let deadline = std::time::Instant::now() + Duration::from_secs(60);
+        while service.dynamic_config().number_of_subscribers() == 0 {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the hub bridge did not subscribe to the weights\n{}",
+                cluster.logs()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
         weights.publish(&header, &values).unwrap();
         cluster
     }
