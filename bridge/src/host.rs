@@ -4,12 +4,14 @@
 //! host's services and passes the hub's shutdown on to the host's processes.
 //!
 //! Before anything flows it asks the hub for the run's spec and refuses to start, printing
-//! both, when the host's differs. Backpressure: while no hub subscribes (a partition, a hub
-//! restart) the bridge stops taking steps, so they wait in the host's bounded `steps`
-//! queues (`mmrl_shared::ipc::STEPS_BUFFER` per actor) and the actors then block in their
-//! sends, as they do when a local replay holds them back; memory never grows. The Zenoh
-//! client keeps reconnecting; once the hub is back, the steps flow again, and the newest
-//! weights come with the hub's hello. Steps of an episode cut by a partition that the hub
+//! both, when the host's differs. Every step message is held until the hub acknowledges
+//! it and sent again when it did not arrive ([`crate::reliable`]). Backpressure: while no
+//! hub subscribes (a partition, a hub restart), or once the held messages fill
+//! [`OUTBOX_BYTES`], the bridge stops taking steps, so they wait in the host's bounded
+//! `steps` queues (`mmrl_shared::ipc::STEPS_BUFFER` per actor) and the actors then block in
+//! their sends, as they do when a local replay holds them back; memory never grows. The
+//! Zenoh client keeps reconnecting; once the hub is back, what the host holds goes out
+//! again and the steps flow again. Steps of an episode cut by a partition that the hub
 //! gave up on are refused by the replay's episode-order rule: no episode is stored
 //! half-way.
 
@@ -22,10 +24,12 @@ use mmrl_shared::ipc::wake::{Wake, take_events, wait_events, wake_event};
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepReceipt, WeightsSender, receive_step, spec_summary};
 use mmrl_shared::wire::EnvSpec;
 use zenoh::Wait as _;
+use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 
 use crate::codec::{self, Down, Hello, Up};
 use crate::link::{self, Keys, Role, Tls};
+use crate::reliable::{Ack, Envelope, Outbox};
 
 /// `mmrl-bridge host` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -54,10 +58,22 @@ pub struct HostArgs {
 
 /// Most steps one message carries.
 const STEPS_PER_MESSAGE: usize = 32;
+/// Most bytes of step messages held unacknowledged (about 780 real-size steps: some tens
+/// of ms of a fast link's flow, so that waiting for acknowledgements does not slow it).
+pub const OUTBOX_BYTES: usize = 16 << 20;
 /// How often the host says which of its actors are alive ...
 const ALIVE_PERIOD: Duration = Duration::from_secs(1);
 /// ... and how often it looks (a change is sent at once).
 const ALIVE_CHECK_PERIOD: Duration = Duration::from_millis(250);
+
+/// A number for this start of the host's bridge, unlike any other start's (the hub tells
+/// a restarted host bridge's messages from the last one's by it).
+fn incarnation() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut hasher = std::collections::hash_map::RandomState::new().build_hasher();
+    hasher.write_u32(std::process::id());
+    hasher.finish()
+}
 
 /// Asks the hub for the run's spec until it answers; refuses a hub of another spec.
 /// Returns the hub's newest weights message, if it has one.
@@ -216,15 +232,26 @@ pub fn run(args: &HostArgs) -> Result<()> {
         .declare_subscriber(keys.down())
         .wait()
         .map_err(|e| zerr("declaring the down subscriber", e))?;
+    let acks = session
+        .declare_subscriber(keys.ack(&args.host))
+        .wait()
+        .map_err(|e| zerr("declaring the ack subscriber", e))?;
     let up = session
         .declare_publisher(keys.up(&args.host))
         .congestion_control(CongestionControl::Block)
         .wait()
         .map_err(|e| zerr("declaring the up publisher", e))?;
+    let send = |envelope: Envelope, message: ZBytes| {
+        up.put(message)
+            .attachment(envelope.to_bytes().to_vec())
+            .wait()
+            .map_err(|e| zerr("sending steps", e))
+    };
+    let mut outbox: Outbox<ZBytes> = Outbox::new(incarnation(), OUTBOX_BYTES, Instant::now());
     let mut last_alive: Option<(Instant, BTreeSet<u32>)> = None;
     let mut last_check = Instant::now() - ALIVE_CHECK_PERIOD;
     let mut linked = true;
-    let mut sent: u64 = 0;
+    let (mut sent, mut resent): (u64, u64) = (0, 0);
     loop {
         if mmrl_shared::signals::terminated() {
             break;
@@ -239,6 +266,13 @@ pub fn run(args: &HostArgs) -> Result<()> {
         if let Some(sender) = &local.weights {
             sender.deliver_history()?;
         }
+        let mut resend_now = false;
+        while let Ok(Some(sample)) = acks.try_recv() {
+            match codec::decode::<Ack>(&sample.payload().to_bytes()) {
+                Ok((ack, _)) => resend_now |= outbox.ack(ack, Instant::now()),
+                Err(e) => tracing::warn!("bridge/dropped_message: an ack from the hub: {e}"),
+            }
+        }
         let matching = up
             .matching_status()
             .wait()
@@ -247,9 +281,14 @@ pub fn run(args: &HostArgs) -> Result<()> {
         if matching != linked {
             linked = matching;
             if linked {
-                tracing::info!("the hub is back: steps flow again");
+                tracing::info!(
+                    held = outbox.held(),
+                    "the hub is back: what the host holds goes out again, and steps flow again"
+                );
+                resend_now = true;
             } else {
                 tracing::warn!(
+                    held = outbox.held(),
                     "no hub on the link: steps wait in the host's queues (actors block once they are full)"
                 );
             }
@@ -257,8 +296,17 @@ pub fn run(args: &HostArgs) -> Result<()> {
         if !linked {
             continue;
         }
-        // Steps, a message of up to STEPS_PER_MESSAGE at a time, until the queues are empty.
-        loop {
+        if resend_now || outbox.resend_due(Instant::now()) {
+            let again = outbox.resend(Instant::now());
+            resent += again.len() as u64;
+            tracing::debug!(messages = again.len(), resent, "bridge/resent");
+            for (envelope, message) in again {
+                send(envelope, message)?;
+            }
+        }
+        // Steps, a message of up to STEPS_PER_MESSAGE at a time, until the queues are empty
+        // or the outbox is full.
+        while outbox.has_room() {
             let mut headers = Vec::new();
             let mut payload_bytes = Vec::new();
             let mut bulk: Vec<u8> = Vec::new();
@@ -283,9 +331,10 @@ pub fn run(args: &HostArgs) -> Result<()> {
                 },
                 &[&bulk],
             )?;
-            up.put(message)
-                .wait()
-                .map_err(|e| zerr("sending steps", e))?;
+            let bytes = message.len();
+            let message = ZBytes::from(message);
+            let envelope = outbox.push(message.clone(), bytes, Instant::now());
+            send(envelope, message)?;
         }
         // Every step received so far went out: answer the actors' flush requests.
         for id in events {
@@ -329,7 +378,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
             )?)
             .wait()
             .map_err(|e| zerr("sending the alive actors", e))?;
-            tracing::debug!(sent, actors = ?alive, "host bridge");
+            tracing::debug!(sent, resent, held = outbox.held(), actors = ?alive, "host bridge");
             last_alive = Some((Instant::now(), alive));
         }
     }

@@ -9,7 +9,8 @@
 //! host not heard from for `host_timeout`, is dropped that way. An actor index belongs to
 //! the first host that sends it; another host's steps for it are refused (logged). A
 //! step's bytes pass the replay's validation like any other; the bridge checks only the
-//! framing and the payload length.
+//! framing and the payload length. Each host's step messages pass through its
+//! [`Inbox`]: once each, in order, each acknowledged to the host ([`crate::reliable`]).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -23,6 +24,7 @@ use zenoh::qos::CongestionControl;
 
 use crate::codec::{self, Down, Hello, Up};
 use crate::link::{self, Keys, Role, Tls};
+use crate::reliable::{Envelope, Inbox, Verdict};
 
 /// `mmrl-bridge hub` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -64,7 +66,22 @@ struct RemoteActor {
 struct HostState {
     last_heard: Instant,
     steps: u64,
+    /// Its step messages' numbers.
+    inbox: Inbox,
+    /// An acknowledgement is owed (messages arrived since the last).
+    ack_due: bool,
+    /// Duplicates and messages past a gap, dropped.
+    refused_messages: u64,
 }
+
+/// The hub says shutdown for at least this long, and until no host subscribes ...
+const SHUTDOWN_LINGER_MIN: Duration = Duration::from_secs(1);
+/// ... or this long at most (a host cut off at the end does not hold the hub).
+const SHUTDOWN_LINGER_MAX: Duration = Duration::from_secs(5);
+
+/// How often every host hears an acknowledgement, new messages or not (a lost one is
+/// repaired by the next).
+const ACK_PERIOD: Duration = Duration::from_millis(250);
 
 /// How long a gone actor's node stays, for the replay to take its last steps.
 const RETIRE_GRACE: Duration = Duration::from_secs(2);
@@ -173,9 +190,49 @@ impl Hub {
             HostState {
                 last_heard: Instant::now(),
                 steps: 0,
+                inbox: Inbox::default(),
+                ack_due: false,
+                refused_messages: 0,
             }
         });
         state.last_heard = Instant::now();
+    }
+
+    /// Judges a step message of `host` by its envelope (none: refused).
+    fn judge(&mut self, host: &str, envelope: Option<Envelope>) -> Verdict {
+        let Some(state) = self.hosts.get_mut(host) else {
+            return Verdict::Duplicate;
+        };
+        let verdict = match envelope {
+            Some(envelope) => state.inbox.accept(envelope),
+            None => {
+                tracing::warn!(
+                    host,
+                    "bridge/dropped_message: steps without sequence numbers"
+                );
+                return Verdict::Duplicate;
+            }
+        };
+        state.ack_due = true;
+        if verdict != Verdict::Deliver {
+            state.refused_messages += 1;
+        }
+        verdict
+    }
+
+    /// The acknowledgements owed now (every host's when `all`), as (host, message).
+    fn acks(&mut self, all: bool) -> Result<Vec<(String, Vec<u8>)>> {
+        let mut out = Vec::new();
+        for (host, state) in &mut self.hosts {
+            if !(all || state.ack_due) {
+                continue;
+            }
+            if let Some(ack) = state.inbox.ack() {
+                out.push((host.clone(), codec::encode(&ack, &[])?));
+            }
+            state.ack_due = false;
+        }
+        Ok(out)
     }
 }
 
@@ -246,17 +303,36 @@ pub fn run(args: &HubArgs) -> Result<()> {
     let mut latest_weights: Option<Vec<u8>> = None;
     let mut last_stats = Instant::now();
     let mut last_report = Instant::now();
+    let mut last_ack = Instant::now();
     loop {
         let mut shutdown = mmrl_shared::signals::terminated();
         control
             .try_wait(|event| shutdown |= event.id.as_value() == control_event::SHUTDOWN)
             .map_err(|e| anyhow::anyhow!("control: {e:?}"))?;
         if shutdown {
+            // Said again until every host has left (a host that just reconnected may not
+            // have subscribed again yet), for at least SHUTDOWN_LINGER_MIN.
             let message = codec::encode(&Down::Shutdown, &[])?;
-            down.put(message)
-                .wait()
-                .map_err(|e| zerr("sending shutdown", e))?;
-            tracing::info!("hub bridge: shutdown sent to every actor host");
+            let since = Instant::now();
+            loop {
+                down.put(message.clone())
+                    .wait()
+                    .map_err(|e| zerr("sending shutdown", e))?;
+                let matching = down
+                    .matching_status()
+                    .wait()
+                    .map(|s| s.matching())
+                    .unwrap_or(false);
+                let waited = since.elapsed();
+                if waited >= SHUTDOWN_LINGER_MAX || (!matching && waited >= SHUTDOWN_LINGER_MIN) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            tracing::info!(
+                waited_s = since.elapsed().as_secs_f64(),
+                "hub bridge: shutdown sent to every actor host"
+            );
             break;
         }
         // Steps and the rest from the hosts, up to a few ms of them at a time.
@@ -282,10 +358,18 @@ pub fn run(args: &HubArgs) -> Result<()> {
                 Up::Steps {
                     headers,
                     payload_bytes,
-                } => match codec::step_payloads(&headers, &payload_bytes, bulk) {
-                    Ok(payloads) => hub.steps(&host, &headers, &payloads)?,
-                    Err(e) => tracing::warn!(host, "bridge/dropped_message: {e}"),
-                },
+                } => {
+                    let envelope = sample
+                        .attachment()
+                        .and_then(|a| Envelope::from_bytes(&a.to_bytes()));
+                    if hub.judge(&host, envelope) != Verdict::Deliver {
+                        continue;
+                    }
+                    match codec::step_payloads(&headers, &payload_bytes, bulk) {
+                        Ok(payloads) => hub.steps(&host, &headers, &payloads)?,
+                        Err(e) => tracing::warn!(host, "bridge/dropped_message: {e}"),
+                    }
+                }
                 Up::Alive { actors } => {
                     let alive: BTreeSet<u32> = actors.into_iter().collect();
                     hub.drop_actors(&host, Some(&alive), "its process ended");
@@ -300,6 +384,16 @@ pub fn run(args: &HubArgs) -> Result<()> {
             }
             if Instant::now() >= deadline {
                 break;
+            }
+        }
+        // Acknowledgements: to the hosts heard from, and to every host now and then.
+        let all = last_ack.elapsed() >= ACK_PERIOD;
+        if all {
+            last_ack = Instant::now();
+        }
+        for (host, ack) in hub.acks(all)? {
+            if let Err(e) = session.put(keys.ack(&host), ack).wait() {
+                tracing::warn!(host, "acknowledging steps: {e}");
             }
         }
         // New weights: to every host, and kept for hosts that join later.
@@ -359,7 +453,12 @@ pub fn run(args: &HubArgs) -> Result<()> {
         if last_report.elapsed() >= Duration::from_secs(10) {
             last_report = Instant::now();
             for (host, state) in &hub.hosts {
-                tracing::info!(host, steps = state.steps, "actor host");
+                tracing::info!(
+                    host,
+                    steps = state.steps,
+                    refused_messages = state.refused_messages,
+                    "actor host"
+                );
             }
         }
     }

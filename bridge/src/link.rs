@@ -39,6 +39,11 @@ impl Keys {
         format!("mmrl/{}/up/*", self.run_id)
     }
 
+    /// The hub's acknowledgements of actor host `host`'s steps ([`crate::reliable::Ack`]).
+    pub fn ack(&self, host: &str) -> String {
+        format!("mmrl/{}/ack/{host}", self.run_id)
+    }
+
     /// What the hub sends every actor host ([`crate::codec::Down`]).
     pub fn down(&self) -> String {
         format!("mmrl/{}/down", self.run_id)
@@ -177,6 +182,7 @@ mod tests {
     fn keys_name_the_run_and_the_host() {
         let keys = Keys::new("run-1");
         assert_eq!(keys.up("h2"), "mmrl/run-1/up/h2");
+        assert_eq!(keys.ack("h2"), "mmrl/run-1/ack/h2");
         assert_eq!(keys.host_of("mmrl/run-1/up/h2"), Some("h2"));
         assert_eq!(keys.host_of("mmrl/run-2/up/h2"), None);
         assert_eq!(keys.host_of("mmrl/run-1/up/"), None);

@@ -6,6 +6,7 @@
 //!
 //! - [`codec`]: the messages between hosts;
 //! - [`link`]: Zenoh keys and session settings;
+//! - [`reliable`]: numbered step messages, held until the hub acknowledges them;
 //! - [`hub`]: steps in as remote actors, weights / stats / shutdown out;
 //! - [`host`]: the host's steps and episodes out, the hub's weights / stats / shutdown in.
 
@@ -13,6 +14,7 @@ mod codec;
 mod host;
 mod hub;
 mod link;
+mod reliable;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -94,6 +94,15 @@ impl Hosts {
 
 impl Drop for Hosts {
     fn drop(&mut self) {
+        // Whatever a failed test left running in a namespace (a bridge its host script
+        // left behind) goes first, so that no process outlives the test or holds its pipes.
+        for ns in &self.namespaces {
+            if let Ok(out) = Command::new("ip").args(["netns", "pids", ns]).output() {
+                for pid in String::from_utf8_lossy(&out.stdout).split_whitespace() {
+                    Command::new("kill").args(["-9", pid]).output().ok();
+                }
+            }
+        }
         for link in &self.links {
             Command::new("ip").args(["link", "del", link]).output().ok();
         }
