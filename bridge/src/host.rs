@@ -25,6 +25,7 @@ use mmrl_shared::ipc::{RunIpc, RunLimits, StepReceipt, WeightsSender, receive_st
 use mmrl_shared::wire::EnvSpec;
 use zenoh::Wait as _;
 use zenoh::bytes::ZBytes;
+use zenoh::handlers::RingChannel;
 use zenoh::qos::CongestionControl;
 
 use crate::codec::{self, Down, Hello, Up};
@@ -61,6 +62,10 @@ const STEPS_PER_MESSAGE: usize = 32;
 /// Most bytes of step messages held unacknowledged (about 780 real-size steps: some tens
 /// of ms of a fast link's flow, so that waiting for acknowledgements does not slow it).
 pub const OUTBOX_BYTES: usize = 16 << 20;
+/// Messages of the hub kept while the host's bridge is busy (the newest; see `run`) ...
+const DOWN_QUEUE: usize = 16;
+/// ... and acknowledgements.
+const ACK_QUEUE: usize = 8;
 /// How often the host says which of its actors are alive ...
 const ALIVE_PERIOD: Duration = Duration::from_secs(1);
 /// ... and how often it looks (a change is sent at once).
@@ -228,12 +233,19 @@ pub fn run(args: &HostArgs) -> Result<()> {
         local.down(&message)?;
     }
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
+    // Ring channels: while this thread waits in a put (the hub is slow to take steps), what
+    // the hub sends is kept without ever holding up Zenoh's receiving side, which would
+    // hold up the hub's sends and so its taking of steps: a deadlock. What the hub sends
+    // is the newest state (acknowledgements are cumulative, weights and stats latest-only,
+    // shutdown said until every host has left), so the oldest may go.
     let down = session
         .declare_subscriber(keys.down())
+        .with(RingChannel::new(DOWN_QUEUE))
         .wait()
         .map_err(|e| zerr("declaring the down subscriber", e))?;
     let acks = session
         .declare_subscriber(keys.ack(&args.host))
+        .with(RingChannel::new(ACK_QUEUE))
         .wait()
         .map_err(|e| zerr("declaring the ack subscriber", e))?;
     let up = session
@@ -273,11 +285,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
                 Err(e) => tracing::warn!("bridge/dropped_message: an ack from the hub: {e}"),
             }
         }
-        let matching = up
-            .matching_status()
-            .wait()
-            .map(|s| s.matching())
-            .unwrap_or(false);
+        let matching = link::has_subscribers(&up);
         if matching != linked {
             linked = matching;
             if linked {

@@ -72,6 +72,10 @@ struct HostState {
     ack_due: bool,
     /// Duplicates and messages past a gap, dropped.
     refused_messages: u64,
+    /// Not heard from for the host timeout: its actors were dropped. It keeps its
+    /// [`Inbox`], so that what the hub passed on before the cut and the host sends again
+    /// after it (the acknowledgements were lost in the cut) is not passed on twice.
+    lost: bool,
 }
 
 /// The hub says shutdown for at least this long, and until no host subscribes ...
@@ -193,8 +197,13 @@ impl Hub {
                 inbox: Inbox::default(),
                 ack_due: false,
                 refused_messages: 0,
+                lost: false,
             }
         });
+        if state.lost {
+            tracing::info!(host, "actor host connected again");
+            state.lost = false;
+        }
         state.last_heard = Instant::now();
     }
 
@@ -318,11 +327,7 @@ pub fn run(args: &HubArgs) -> Result<()> {
                 down.put(message.clone())
                     .wait()
                     .map_err(|e| zerr("sending shutdown", e))?;
-                let matching = down
-                    .matching_status()
-                    .wait()
-                    .map(|s| s.matching())
-                    .unwrap_or(false);
+                let matching = link::has_subscribers(&down);
                 let waited = since.elapsed();
                 if waited >= SHUTDOWN_LINGER_MAX || (!matching && waited >= SHUTDOWN_LINGER_MIN) {
                     break;
@@ -392,7 +397,9 @@ pub fn run(args: &HubArgs) -> Result<()> {
             last_ack = Instant::now();
         }
         for (host, ack) in hub.acks(all)? {
-            if let Err(e) = session.put(keys.ack(&host), ack).wait() {
+            // Dropped rather than waited for when the link is full: the next one repairs it.
+            let put = session.put(keys.ack(&host), ack);
+            if let Err(e) = put.congestion_control(CongestionControl::Drop).wait() {
                 tracing::warn!(host, "acknowledging steps: {e}");
             }
         }
@@ -440,19 +447,21 @@ pub fn run(args: &HubArgs) -> Result<()> {
         let quiet: Vec<String> = hub
             .hosts
             .iter()
-            .filter(|(_, s)| s.last_heard.elapsed() > host_timeout)
+            .filter(|(_, s)| !s.lost && s.last_heard.elapsed() > host_timeout)
             .map(|(h, _)| h.clone())
             .collect();
         for host in quiet {
             hub.drop_actors(&host, None, "its host is not heard from");
-            hub.hosts.remove(&host);
+            if let Some(state) = hub.hosts.get_mut(&host) {
+                state.lost = true;
+            }
             tracing::warn!(host, "actor host lost");
         }
         hub.retiring
             .retain(|(since, _)| since.elapsed() < RETIRE_GRACE);
         if last_report.elapsed() >= Duration::from_secs(10) {
             last_report = Instant::now();
-            for (host, state) in &hub.hosts {
+            for (host, state) in hub.hosts.iter().filter(|(_, s)| !s.lost) {
                 tracing::info!(
                     host,
                     steps = state.steps,

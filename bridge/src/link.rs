@@ -166,6 +166,15 @@ pub fn config(role: &Role, tls: Option<&Tls>) -> Result<zenoh::Config, LinkConfi
     Ok(config)
 }
 
+/// Whether a subscriber matches `publisher` now (no, when Zenoh cannot say).
+pub fn has_subscribers(publisher: &zenoh::pubsub::Publisher<'_>) -> bool {
+    publisher
+        .matching_status()
+        .wait()
+        .map(|s| s.matching())
+        .unwrap_or(false)
+}
+
 /// Opens a session of `role`.
 pub fn open(role: &Role, tls: Option<&Tls>) -> anyhow::Result<zenoh::Session> {
     let config = config(role, tls)?;

@@ -445,7 +445,7 @@ fn rss_kib(pid: u32) -> u64 {
 
 #[test]
 fn a_cut_link_holds_the_host_s_actors_back_and_the_steps_flow_again_when_it_returns() {
-    // Two actors publish 500 steps/s each; the link is cut twice: for 2 s (the hub waits:
+    // Two actors publish 6000 steps at 500 steps/s each; the link is cut twice: for 2 s (the hub waits:
     // its host timeout, 6 s, outlasts the cut and TCP's retransmission backoff after it)
     // and for 12 s (the hub gives the host up, and the replay truncates the actors' open
     // episodes).
@@ -515,6 +515,20 @@ fn a_cut_link_holds_the_host_s_actors_back_and_the_steps_flow_again_when_it_retu
             .log_text()
             .contains("open episodes end as truncated"),
         "the episodes cut by the partition were not truncated\n{}",
+        cluster.logs()
+    );
+    // Nothing was lost on the way, across both cuts and the links re-established after
+    // them: every step the two actors published reached the replay, stored or refused.
+    let published = 2 * 6000;
+    let reached = cluster.observer.wait_stats(Duration::from_secs(90), |s| {
+        s.inserts + s.rejected >= published
+    });
+    let latest = cluster.observer.latest.unwrap();
+    assert!(
+        reached && latest.inserts + latest.rejected == published,
+        "{published} steps published, {} stored and {} refused: {latest:?}\n{}",
+        latest.inserts,
+        latest.rejected,
         cluster.logs()
     );
     cluster.shut_down(vec![host]);
