@@ -38,6 +38,10 @@ pub struct HostArgs {
     /// Run id (the hub's).
     #[arg(long)]
     pub run_id: String,
+    /// The run's name on the link (the Zenoh key prefix; `cluster.name`), the same on the
+    /// hub and every actor host. Default: the run id.
+    #[arg(long)]
+    pub link_name: Option<String>,
     /// This host's EnvSpec file: it must be the hub's.
     #[arg(long)]
     pub spec: PathBuf,
@@ -50,6 +54,14 @@ pub struct HostArgs {
     /// Actor processes of the whole run (sizes the host's services as the hub's).
     #[arg(long)]
     pub actors: usize,
+    /// Started by the launcher (`mmrl --role actors`): on the hub's shutdown this bridge
+    /// only exits (0), and the launcher stops the host's processes as it stops a run.
+    /// Without it the bridge sends the host's processes the run's shutdown itself.
+    #[arg(long)]
+    pub launched: bool,
+    /// Evaluator processes on this host (0: the evaluator runs on the hub).
+    #[arg(long, default_value_t = 0)]
+    pub evaluators: usize,
     /// Seconds to wait for the hub's hello before giving up.
     #[arg(long, default_value_t = 30.0)]
     pub hello_timeout_s: f64,
@@ -62,6 +74,10 @@ const STEPS_PER_MESSAGE: usize = 32;
 /// Most bytes of step messages held unacknowledged (about 780 real-size steps: some tens
 /// of ms of a fast link's flow, so that waiting for acknowledgements does not slow it).
 pub const OUTBOX_BYTES: usize = 16 << 20;
+/// ... and most messages: fewer than the hub's Zenoh subscriber queues (256), so that a
+/// slow hub holds this host back through its acknowledgements, never by a put that waits
+/// (a put that waits 5 s makes Zenoh close the link).
+pub const OUTBOX_MESSAGES: usize = 128;
 /// Messages of the hub kept while the host's bridge is busy (the newest; see `run`) ...
 const DOWN_QUEUE: usize = 16;
 /// ... and acknowledgements.
@@ -132,6 +148,8 @@ struct Local {
     stats: mmrl_shared::ipc::ReplayStatsPublisher,
     actors_wake: mmrl_shared::ipc::wake::WakeNotifier,
     control: mmrl_shared::ipc::ControlNotifier,
+    /// `--launched`.
+    launched: bool,
 }
 
 impl Local {
@@ -168,12 +186,20 @@ impl Local {
                 self.actors_wake.notify();
             }
             Down::Shutdown => {
-                tracing::info!("the hub ends the run");
-                self.control.shutdown()?;
+                self.end()?;
                 return Ok(true);
             }
         }
         Ok(false)
+    }
+
+    /// The hub ended the run: the host's processes are told (unless the launcher does it).
+    fn end(&self) -> Result<()> {
+        tracing::info!("the hub ends the run");
+        if !self.launched {
+            self.control.shutdown()?;
+        }
+        Ok(())
     }
 }
 
@@ -206,7 +232,9 @@ pub fn run(args: &HostArgs) -> Result<()> {
             }
         }
     };
-    let keys = Keys::new(&args.run_id);
+    let link_name = args.link_name.as_deref().unwrap_or(&args.run_id);
+    mmrl_shared::ipc::check_run_id(link_name).context("--link-name")?;
+    let keys = Keys::new(link_name);
     let newest_weights = hello(
         &session,
         &keys,
@@ -216,7 +244,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
     tracing::info!(host = args.host, "joined the hub");
     let limits = RunLimits {
         actors: args.actors,
-        evaluators: 0,
+        evaluators: args.evaluators,
     };
     let ipc = RunIpc::join(&args.run_id, "bridge-host", limits).context("joining the run")?;
     let steps = ipc.step_subscriber(&spec)?;
@@ -227,6 +255,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
         actors_wake: ipc.wake_notifier(Wake::Actors)?,
         control: ipc.control_notifier()?,
         weights: None,
+        launched: args.launched,
         ipc,
     };
     if let Some(message) = newest_weights {
@@ -243,6 +272,20 @@ pub fn run(args: &HostArgs) -> Result<()> {
         .with(RingChannel::new(DOWN_QUEUE))
         .wait()
         .map_err(|e| zerr("declaring the down subscriber", e))?;
+    // The hub's shutdown is also watched on Zenoh's side, so that it is seen while this
+    // thread waits in a put to a hub that has stopped taking steps to end the run.
+    let hub_ended = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let watch = hub_ended.clone();
+    let _shutdown_watch = session
+        .declare_subscriber(keys.down())
+        .callback(move |sample| {
+            let bytes = sample.payload().to_bytes();
+            if matches!(codec::decode::<Down>(&bytes), Ok((Down::Shutdown, _))) {
+                watch.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .map_err(|e| zerr("declaring the shutdown watch", e))?;
     let acks = session
         .declare_subscriber(keys.ack(&args.host))
         .with(RingChannel::new(ACK_QUEUE))
@@ -259,7 +302,8 @@ pub fn run(args: &HostArgs) -> Result<()> {
             .wait()
             .map_err(|e| zerr("sending steps", e))
     };
-    let mut outbox: Outbox<ZBytes> = Outbox::new(incarnation(), OUTBOX_BYTES, Instant::now());
+    let mut outbox: Outbox<ZBytes> =
+        Outbox::new(incarnation(), OUTBOX_BYTES, OUTBOX_MESSAGES, Instant::now());
     let mut last_alive: Option<(Instant, BTreeSet<u32>)> = None;
     let mut last_check = Instant::now() - ALIVE_CHECK_PERIOD;
     let mut linked = true;
@@ -267,6 +311,9 @@ pub fn run(args: &HostArgs) -> Result<()> {
     loop {
         if mmrl_shared::signals::terminated() {
             break;
+        }
+        if hub_ended.load(std::sync::atomic::Ordering::Relaxed) {
+            return local.end();
         }
         let mut events = wait_events(&work, Duration::from_millis(5))?;
         take_events(&work, &mut events)?;
@@ -309,7 +356,10 @@ pub fn run(args: &HostArgs) -> Result<()> {
             resent += again.len() as u64;
             tracing::debug!(messages = again.len(), resent, "bridge/resent");
             for (envelope, message) in again {
-                send(envelope, message)?;
+                if let Err(e) = send(envelope, message) {
+                    tracing::warn!("resending steps: {e:#}; they stay held");
+                    break;
+                }
             }
         }
         // Steps, a message of up to STEPS_PER_MESSAGE at a time, until the queues are empty
@@ -342,7 +392,11 @@ pub fn run(args: &HostArgs) -> Result<()> {
             let bytes = message.len();
             let message = ZBytes::from(message);
             let envelope = outbox.push(message.clone(), bytes, Instant::now());
-            send(envelope, message)?;
+            if let Err(e) = send(envelope, message) {
+                // Held: it goes out again with the rest once the link is back.
+                tracing::warn!("sending steps: {e:#}; they stay held");
+                break;
+            }
         }
         // Every step received so far went out: answer the actors' flush requests.
         for id in events {

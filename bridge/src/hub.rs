@@ -32,6 +32,10 @@ pub struct HubArgs {
     /// Run id (namespaces the run's iceoryx2 services and Zenoh keys).
     #[arg(long)]
     pub run_id: String,
+    /// The run's name on the link (the Zenoh key prefix; `cluster.name`), the same on the
+    /// hub and every actor host. Default: the run id.
+    #[arg(long)]
+    pub link_name: Option<String>,
     /// The run's EnvSpec file (`mmrl_shared::spec_file`); a host with another is refused.
     #[arg(long)]
     pub spec: PathBuf,
@@ -45,11 +49,15 @@ pub struct HubArgs {
     #[arg(long, default_value_t = 0)]
     pub evaluators: usize,
     /// Seconds without a word from a host before its actors count as gone.
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = mmrl_shared::config::cluster::DEFAULT_HOST_TIMEOUT_S)]
     pub host_timeout_s: f64,
-    /// Seconds a step waits for the replay to take it before it is dropped (logged).
+    /// Seconds a step waits for the replay to take it before it is logged and sent again.
     #[arg(long, default_value_t = 10.0)]
     pub step_send_timeout_s: f64,
+    /// A file the hub rewrites every 10 s and at its end with one line per actor host:
+    /// `host steps steps_per_s state` (the launcher's summary lists them).
+    #[arg(long)]
+    pub hosts_file: Option<PathBuf>,
     #[command(flatten)]
     pub tls: crate::TlsArgs,
 }
@@ -64,6 +72,7 @@ struct RemoteActor {
 
 /// What the hub knows of one actor host.
 struct HostState {
+    first_heard: Instant,
     last_heard: Instant,
     steps: u64,
     /// Its step messages' numbers.
@@ -146,20 +155,38 @@ impl Hub {
             let Some(remote) = self.remote(host, header.actor)? else {
                 continue;
             };
-            match write_step_payload(&remote.sender, &layout, header, payload) {
-                Ok(step) => {
-                    if let Err(e) = step.send() {
+            // A step the replay does not take within the send timeout (its rate limiter
+            // holds the run back) is sent again, as an actor does: never dropped.
+            let mut waits = 0u64;
+            loop {
+                match write_step_payload(&remote.sender, &layout, header, payload) {
+                    Ok(step) => match step.send() {
+                        Ok(_) => break,
+                        Err(e) if !mmrl_shared::signals::terminated() => {
+                            waits += 1;
+                            tracing::info!(
+                                actor = header.actor,
+                                waits,
+                                "the replay holds the remote steps back ({e:?}); sending again"
+                            );
+                        }
+                        Err(e) => {
+                            tracing::warn!(
+                                actor = header.actor,
+                                "a remote step was not delivered at the end: {e:?}"
+                            );
+                            break;
+                        }
+                    },
+                    Err(e) => {
                         tracing::warn!(
                             actor = header.actor,
-                            "a remote step was not delivered: {e:?}"
+                            host,
+                            "bridge/dropped_payload_length: {e}"
                         );
+                        break;
                     }
                 }
-                Err(e) => tracing::warn!(
-                    actor = header.actor,
-                    host,
-                    "bridge/dropped_payload_length: {e}"
-                ),
             }
         }
         if let Some(state) = self.hosts.get_mut(host) {
@@ -192,6 +219,7 @@ impl Hub {
         let state = self.hosts.entry(host.to_string()).or_insert_with(|| {
             tracing::info!(host, "actor host connected");
             HostState {
+                first_heard: Instant::now(),
                 last_heard: Instant::now(),
                 steps: 0,
                 inbox: Inbox::default(),
@@ -227,6 +255,29 @@ impl Hub {
             state.refused_messages += 1;
         }
         verdict
+    }
+
+    /// Writes `path` with a line per host: `host steps steps_per_s state` (whole file at
+    /// once, so that a reader never sees half of it).
+    fn write_hosts(&self, path: &std::path::Path) -> Result<()> {
+        let mut text = String::from("host\tsteps\tsteps_per_s\tstate\n");
+        for (host, state) in &self.hosts {
+            let seconds = state
+                .last_heard
+                .duration_since(state.first_heard)
+                .as_secs_f64();
+            let rate = if seconds > 0.0 {
+                state.steps as f64 / seconds
+            } else {
+                0.0
+            };
+            let status = if state.lost { "lost" } else { "connected" };
+            text += &format!("{host}\t{}\t{rate:.1}\t{status}\n", state.steps);
+        }
+        let partial = path.with_extension("partial");
+        std::fs::write(&partial, text)
+            .and_then(|()| std::fs::rename(&partial, path))
+            .with_context(|| format!("writing {}", path.display()))
     }
 
     /// The acknowledgements owed now (every host's when `all`), as (host, message).
@@ -273,7 +324,9 @@ pub fn run(args: &HubArgs) -> Result<()> {
         },
         tls.as_ref(),
     )?;
-    let keys = Keys::new(&args.run_id);
+    let link_name = args.link_name.as_deref().unwrap_or(&args.run_id);
+    mmrl_shared::ipc::check_run_id(link_name).context("--link-name")?;
+    let keys = Keys::new(link_name);
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
     let up = session
         .declare_subscriber(keys.up_any())
@@ -338,6 +391,9 @@ pub fn run(args: &HubArgs) -> Result<()> {
                 waited_s = since.elapsed().as_secs_f64(),
                 "hub bridge: shutdown sent to every actor host"
             );
+            if let Some(path) = &args.hosts_file {
+                hub.write_hosts(path)?;
+            }
             break;
         }
         // Steps and the rest from the hosts, up to a few ms of them at a time.
@@ -461,6 +517,9 @@ pub fn run(args: &HubArgs) -> Result<()> {
             .retain(|(since, _)| since.elapsed() < RETIRE_GRACE);
         if last_report.elapsed() >= Duration::from_secs(10) {
             last_report = Instant::now();
+            if let Some(path) = &args.hosts_file {
+                hub.write_hosts(path)?;
+            }
             for (host, state) in hub.hosts.iter().filter(|(_, s)| !s.lost) {
                 tracing::info!(
                     host,

@@ -11,8 +11,7 @@ use std::path::PathBuf;
 
 use zenoh::Wait as _;
 
-/// Where the hub listens unless told: loopback only.
-pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
+pub use mmrl_shared::config::cluster::DEFAULT_LISTEN;
 
 /// The key expressions of run `run_id`.
 #[derive(Debug, Clone)]

@@ -11,7 +11,7 @@
 //!
 //! - The host ([`Outbox`]) gives each message the next sequence number of its incarnation
 //!   (`tag`, new at every start of the host's bridge) and holds it until the hub's
-//!   [`Ack`] says it arrived. It holds at most `capacity_bytes`; once full it takes no
+//!   [`Ack`] says it arrived. It holds at most `capacity_bytes` in `capacity_messages`; once full it takes no
 //!   more steps, so they wait in the host's bounded iceoryx2 queues and the actors block:
 //!   memory stays bounded. What it holds is sent again when the hub reports a gap, when
 //!   the link comes back, or when no acknowledgement has come for [`RESEND_AFTER`].
@@ -29,7 +29,9 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 /// How long the host waits for an acknowledgement before it sends again what it holds.
-pub const RESEND_AFTER: Duration = Duration::from_secs(2);
+/// (A hub held back by its replay's rate limiter acknowledges late; what it gets twice it
+/// drops, at the cost of the bytes.)
+pub const RESEND_AFTER: Duration = Duration::from_secs(3);
 /// Least time between two resends asked for by the hub's gap reports (every message in
 /// flight behind a gap reports it).
 pub const GAP_RESEND_INTERVAL: Duration = Duration::from_millis(200);
@@ -157,20 +159,23 @@ pub struct Outbox<M> {
     held: VecDeque<Held<M>>,
     held_bytes: usize,
     capacity_bytes: usize,
+    capacity_messages: usize,
     /// When the hub last acknowledged something new, or the held messages last went out.
     last_progress: Instant,
     last_gap_resend: Option<Instant>,
 }
 
 impl<M: Clone> Outbox<M> {
-    /// An empty outbox of incarnation `tag` holding up to `capacity_bytes`.
-    pub fn new(tag: u64, capacity_bytes: usize, now: Instant) -> Self {
+    /// An empty outbox of incarnation `tag` holding up to `capacity_bytes` in at most
+    /// `capacity_messages` messages.
+    pub fn new(tag: u64, capacity_bytes: usize, capacity_messages: usize, now: Instant) -> Self {
         Outbox {
             tag,
             next_seq: 0,
             held: VecDeque::new(),
             held_bytes: 0,
             capacity_bytes,
+            capacity_messages,
             last_progress: now,
             last_gap_resend: None,
         }
@@ -178,7 +183,8 @@ impl<M: Clone> Outbox<M> {
 
     /// Whether another message may be taken (the first always may, however large).
     pub fn has_room(&self) -> bool {
-        self.held.is_empty() || self.held_bytes < self.capacity_bytes
+        self.held.is_empty()
+            || (self.held_bytes < self.capacity_bytes && self.held.len() < self.capacity_messages)
     }
 
     /// Messages held.
@@ -312,7 +318,7 @@ mod tests {
     #[test]
     fn the_host_holds_until_acknowledged_and_resends_from_the_oldest() {
         let t0 = Instant::now();
-        let mut outbox: Outbox<&str> = Outbox::new(9, 100, t0);
+        let mut outbox: Outbox<&str> = Outbox::new(9, 100, 10, t0);
         assert!(outbox.has_room());
         assert_eq!(outbox.push("a", 60, t0), env(9, 0, 0));
         assert_eq!(outbox.push("b", 60, t0), env(9, 1, 0));
@@ -359,9 +365,19 @@ mod tests {
     }
 
     #[test]
+    fn the_host_holds_at_most_its_message_count_however_small_they_are() {
+        let t0 = Instant::now();
+        let mut outbox: Outbox<u8> = Outbox::new(1, 1 << 20, 2, t0);
+        outbox.push(0, 1, t0);
+        assert!(outbox.has_room());
+        outbox.push(1, 1, t0);
+        assert!(!outbox.has_room());
+    }
+
+    #[test]
     fn gap_reports_ask_for_a_resend_at_most_once_per_interval() {
         let t0 = Instant::now();
-        let mut outbox: Outbox<u8> = Outbox::new(1, 1 << 20, t0);
+        let mut outbox: Outbox<u8> = Outbox::new(1, 1 << 20, 10, t0);
         for m in 0..4 {
             outbox.push(m, 1, t0);
         }
@@ -381,7 +397,7 @@ mod tests {
         // Host and hub over a link that drops every fifth message and every other ack; an
         // ack reaches the host at its next turn.
         let t0 = Instant::now();
-        let mut outbox: Outbox<u64> = Outbox::new(3, 8, t0);
+        let mut outbox: Outbox<u64> = Outbox::new(3, 1 << 20, 8, t0);
         let mut inbox = Inbox::default();
         let mut delivered = Vec::new();
         let mut in_flight_acks: Vec<Ack> = Vec::new();

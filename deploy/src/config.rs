@@ -8,6 +8,7 @@
 use std::path::Path;
 
 use mmrl_shared::config::actor::{ActorConfig, EvalConfig};
+use mmrl_shared::config::cluster::{ClusterConfig, Role};
 use mmrl_shared::config::env::EnvConfig;
 use mmrl_shared::config::learner::LearnerConfig;
 use mmrl_shared::config::root_section;
@@ -30,6 +31,9 @@ pub struct RunFile {
     /// Evaluation settings.
     #[serde(default)]
     pub eval: EvalConfig,
+    /// One run over several hosts (`--role`).
+    #[serde(default)]
+    pub cluster: ClusterConfig,
     /// `mmrl-replay`: the table.
     #[serde(default)]
     pub replay: toml::Table,
@@ -51,6 +55,8 @@ pub enum ConfigError {
     OverridePath { key: String, detail: String },
     #[error("run.{key}: {detail}")]
     Invalid { key: &'static str, detail: String },
+    #[error("cluster.{key}: {detail}")]
+    Cluster { key: &'static str, detail: String },
     /// A section the launcher reads with its shared type (`[env]`, `[actor]`, `[eval]`, and
     /// `[learner]` for the settings it derives) is invalid; the error names the key.
     #[error(transparent)]
@@ -185,6 +191,7 @@ impl RunFile {
         let _: EnvConfig = root_section(&table, "env")?;
         let _: ActorConfig = root_section(&table, "actor")?;
         let _: EvalConfig = root_section(&table, "eval")?;
+        let _: ClusterConfig = root_section(&table, "cluster")?;
         let file: RunFile =
             toml::Value::Table(table.clone())
                 .try_into()
@@ -205,10 +212,11 @@ impl RunFile {
                 detail: detail.into(),
             })
         };
-        if run.actors == 0 || run.actors > 64 {
+        let hub = self.cluster.role == Role::Hub;
+        if (run.actors == 0 && !hub) || run.actors > 64 {
             return invalid(
                 "actors",
-                "must be in 1..=64 (the services are sized for it)",
+                "must be in 1..=64 (the services are sized for it; 0 only on a cluster's hub)",
             );
         }
         if run.evaluators > 1 {
@@ -248,7 +256,50 @@ impl RunFile {
                 detail: e.to_string(),
             })?;
         }
-        Ok(())
+        self.validate_cluster()
+    }
+
+    /// Checks `[cluster]` for this host's role (a single-host run ignores it).
+    fn validate_cluster(&self) -> Result<(), ConfigError> {
+        let cluster = &self.cluster;
+        let invalid = |key: &'static str, detail: String| Err(ConfigError::Cluster { key, detail });
+        if cluster.role == Role::Single {
+            return Ok(());
+        }
+        if let Err(e) = mmrl_shared::ipc::check_run_id(&cluster.name) {
+            return invalid("name", e.to_string());
+        }
+        if let Err(detail) = cluster.tls() {
+            return invalid("tls_ca", detail);
+        }
+        if !(cluster.host_timeout_s > 0.0 && cluster.host_timeout_s.is_finite()) {
+            return invalid(
+                "host_timeout_s",
+                "must be a positive, finite number of seconds".into(),
+            );
+        }
+        let total = cluster.run_actors(self.run.actors);
+        if total == 0 || total > 64 {
+            return invalid(
+                "actors_total",
+                format!("the run has {total} actors on every host together; must be in 1..=64"),
+            );
+        }
+        match cluster.role {
+            Role::Hub if cluster.listen.is_empty() => {
+                invalid("listen", "the hub listens on at least one endpoint".into())
+            }
+            Role::Actors if cluster.connect.is_empty() => invalid(
+                "connect",
+                "an actor host connects to the hub: give its endpoint (--connect tcp/HUB:7447)"
+                    .into(),
+            ),
+            Role::Actors if !cluster.host.is_empty() => {
+                mmrl_shared::ipc::check_run_id(&cluster.host)
+                    .or_else(|e| invalid("host", e.to_string()))
+            }
+            _ => Ok(()),
+        }
     }
 }
 
@@ -401,6 +452,62 @@ mod tests {
             let file: RunFile = toml::Value::Table(t).try_into().unwrap();
             assert!(file.validate().is_err(), "{bad} accepted");
         }
+    }
+
+    #[test]
+    fn a_cluster_role_s_settings_are_checked_and_named_by_key() {
+        let check = |overrides: &[&str]| {
+            let mut t = table();
+            for o in overrides {
+                apply_override(&mut t, o).unwrap();
+            }
+            let file: RunFile = toml::Value::Table(t).try_into().unwrap();
+            file.validate().map_err(|e| e.to_string())
+        };
+        // A hub may run no actor of its own, in a run with actors elsewhere.
+        assert_eq!(
+            check(&[
+                "cluster.role=\"hub\"",
+                "run.actors=0",
+                "cluster.actors_total=4"
+            ]),
+            Ok(())
+        );
+        assert!(
+            check(&["cluster.role=\"hub\"", "run.actors=0"])
+                .unwrap_err()
+                .contains("cluster.actors_total")
+        );
+        assert!(
+            check(&["run.actors=0", "cluster.actors_total=4"])
+                .unwrap_err()
+                .contains("run.actors")
+        );
+        assert!(
+            check(&["cluster.role=\"actors\""])
+                .unwrap_err()
+                .contains("cluster.connect")
+        );
+        assert_eq!(
+            check(&[
+                "cluster.role=\"actors\"",
+                "cluster.connect=[\"tcp/10.0.0.1:7447\"]",
+                "cluster.first_actor=2"
+            ]),
+            Ok(())
+        );
+        assert!(
+            check(&["cluster.role=\"hub\"", "cluster.tls_ca=\"ca.pem\""])
+                .unwrap_err()
+                .contains("all three")
+        );
+        assert!(
+            check(&["cluster.role=\"hub\"", "cluster.name=\"a/b\""])
+                .unwrap_err()
+                .contains("cluster.name")
+        );
+        // A single-host run ignores the section.
+        assert_eq!(check(&["cluster.name=\"a/b\""]), Ok(()));
     }
 
     /// Every preset of `deploy/configs/` (a run file) and `learner/configs/` (a learner

@@ -21,6 +21,7 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 
 use config::RunFile;
+use mmrl_shared::config::cluster::Role;
 
 /// Launch an mmrl run.
 #[derive(Parser, Debug)]
@@ -42,6 +43,15 @@ struct Args {
     /// Number of actor processes (overrides run.actors).
     #[arg(long)]
     actors: Option<usize>,
+    /// This host's part of a run over several hosts (overrides cluster.role): `hub` (the
+    /// replay server, the learner, the evaluator, `run.actors` actors and the hub's bridge)
+    /// or `actors` (actors and a bridge to the hub at `--connect`).
+    #[arg(long, value_enum, conflicts_with = "test")]
+    role: Option<Role>,
+    /// The hub's Zenoh endpoint for `--role actors` (`tcp/10.0.0.1:7447`, `tls/hub:7447`;
+    /// repeatable; overrides cluster.connect).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
     /// Override one config key (`key=value`), repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -128,6 +138,8 @@ fn binaries() -> Result<supervise::Binaries> {
         actor: find("mmrl-actor")?,
         replay: find("mmrl-replay")?,
         learner: find("mmrl-learner")?,
+        // Needed by a cluster's roles only: looked for when one is asked for.
+        bridge: dir.join("mmrl-bridge"),
     })
 }
 
@@ -197,8 +209,30 @@ fn prepare(args: &Args) -> Result<supervise::Run> {
     if let Some(actors) = args.actors {
         overrides.push(format!("run.actors={actors}"));
     }
+    if let Some(role) = args
+        .role
+        .and_then(|r| clap::ValueEnum::to_possible_value(&r))
+    {
+        overrides.push(format!("cluster.role=\"{}\"", role.get_name()));
+    }
+    if !args.connect.is_empty() {
+        let endpoints = toml::Value::Array(
+            args.connect
+                .iter()
+                .map(|e| toml::Value::String(e.clone()))
+                .collect(),
+        );
+        overrides.push(format!("cluster.connect={endpoints}"));
+    }
     let (mut file, mut table) = RunFile::load(&config_path, &overrides)
         .with_context(|| format!("config {}", config_path.display()))?;
+    if file.cluster.role != Role::Single && !binaries.bridge.is_file() {
+        bail!(
+            "--role {:?} needs {} (build the workspace: cargo build --release --workspace --bins)",
+            file.cluster.role,
+            binaries.bridge.display()
+        );
+    }
     let id = run_id(&file);
     file.run.id = Some(id.clone());
     config::apply_override(&mut table, &format!("run.id=\"{id}\""))?;

@@ -8,6 +8,7 @@
 use serde_json::{Map, Value};
 
 use mmrl_shared::config::actor::{ActorConfig, EvalConfig};
+use mmrl_shared::config::cluster::ClusterConfig;
 use mmrl_shared::config::env::EnvConfig;
 use mmrl_shared::config::learner::LearnerConfig;
 use mmrl_shared::config::replay::ReplayConfig;
@@ -31,6 +32,10 @@ pub fn schemas() -> Result<Vec<(String, Value)>, serde_json::Error> {
         (
             "eval".into(),
             serde_json::to_value(schemars::schema_for!(EvalConfig))?,
+        ),
+        (
+            "cluster".into(),
+            serde_json::to_value(schemars::schema_for!(ClusterConfig))?,
         ),
         (
             "replay".into(),

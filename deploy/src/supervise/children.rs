@@ -11,6 +11,7 @@ use tokio::process::{Child as Process, Command};
 
 use super::Run;
 use super::policy::{self, CpuProgress, Decision, Kind, Restarts};
+use mmrl_shared::config::cluster::Role;
 
 /// One child of the launcher and its history.
 #[derive(Debug)]
@@ -65,9 +66,19 @@ impl Children {
     /// Starts every process of `run` (a resumed run's learner loads its newest checkpoint).
     pub fn start(run: &Run) -> Result<Children> {
         let settings = &run.file.run;
-        let mut kinds = vec![Kind::Replay, Kind::Learner];
-        kinds.extend((0..settings.actors as u32).map(Kind::Actor));
-        if settings.evaluators == 1 {
+        let first = run.file.cluster.own_first_actor();
+        let actors = (first..first + settings.actors).map(|i| Kind::Actor(i as u32));
+        let mut kinds = Vec::new();
+        if run.role() != Role::Actors {
+            kinds.extend([Kind::Replay, Kind::Learner]);
+        }
+        kinds.extend(actors);
+        match run.role() {
+            Role::Single => {}
+            Role::Hub => kinds.push(Kind::HubBridge),
+            Role::Actors => kinds.push(Kind::HostBridge),
+        }
+        if settings.evaluators == 1 && run.role() != Role::Actors {
             kinds.push(Kind::Eval);
         }
         let mut all = Vec::new();
@@ -289,6 +300,7 @@ fn command(run: &Run, kind: Kind, resume: bool, incarnation: u64) -> Result<Comm
             }
             c
         }
+        Kind::HubBridge | Kind::HostBridge => bridge_command(run, kind)?,
     };
     command.arg("--actors").arg(limits.actors.to_string());
     command
@@ -318,6 +330,67 @@ fn command(run: &Run, kind: Kind, resume: bool, incarnation: u64) -> Result<Comm
         std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
     );
     Ok(command)
+}
+
+/// The bridge's command line: `mmrl-bridge hub` listening on `cluster.listen`, or
+/// `mmrl-bridge host` connecting to `cluster.connect`, over TLS when the cluster has its
+/// files.
+fn bridge_command(run: &Run, kind: Kind) -> Result<Command> {
+    let cluster = &run.file.cluster;
+    let mut c = Command::new(&run.binaries.bridge);
+    c.arg(if kind == Kind::HubBridge {
+        "hub"
+    } else {
+        "host"
+    });
+    c.arg("--run-id").arg(&run.id);
+    c.arg("--link-name").arg(&cluster.name);
+    c.arg("--spec").arg(run.spec_path());
+    if kind == Kind::HubBridge {
+        for endpoint in &cluster.listen {
+            c.arg("--listen").arg(endpoint);
+        }
+        c.arg("--host-timeout-s")
+            .arg(cluster.host_timeout_s.to_string());
+        c.arg("--hosts-file").arg(run.hosts_path());
+    } else {
+        for endpoint in &cluster.connect {
+            c.arg("--connect").arg(endpoint);
+        }
+        c.arg("--host").arg(host_name(&cluster.host)?);
+        c.arg("--launched");
+    }
+    if let Some([ca, cert, key]) = cluster.tls().map_err(anyhow::Error::msg)? {
+        c.arg("--tls-ca").arg(ca);
+        c.arg("--tls-cert").arg(cert);
+        c.arg("--tls-key").arg(key);
+    }
+    Ok(c)
+}
+
+/// An actor host's name on the link: `configured`, or the machine's host name made a valid
+/// name (`[A-Za-z0-9_-]`).
+fn host_name(configured: &str) -> Result<String> {
+    if !configured.is_empty() {
+        return Ok(configured.to_string());
+    }
+    let name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .context("reading this machine's host name (or set cluster.host)")?;
+    let name: String = name
+        .trim()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if name.is_empty() {
+        anyhow::bail!("this machine has no host name: set cluster.host");
+    }
+    Ok(name)
 }
 
 /// The `pre_exec` hook of every child of the launcher: the child gets SIGTERM when the

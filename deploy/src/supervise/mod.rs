@@ -23,6 +23,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
+use mmrl_shared::config::cluster::Role;
 use mmrl_shared::ipc::{RunIpc, RunLimits};
 
 pub(crate) use children::dies_with_launcher;
@@ -42,6 +43,8 @@ pub struct Binaries {
     pub replay: PathBuf,
     /// `mmrl-learner`.
     pub learner: PathBuf,
+    /// `mmrl-bridge` (a run over several hosts).
+    pub bridge: PathBuf,
 }
 
 /// What the processes' checks said of a config.
@@ -82,11 +85,28 @@ pub struct Run {
 }
 
 impl Run {
+    /// The run's process counts as this host sizes its services (in a cluster, every
+    /// host's actors together).
     pub(crate) fn limits(&self) -> RunLimits {
+        let cluster = &self.file.cluster;
         RunLimits {
-            actors: self.file.run.actors,
-            evaluators: self.file.run.evaluators,
+            actors: cluster.run_actors(self.file.run.actors),
+            evaluators: match cluster.role {
+                Role::Actors => 0,
+                Role::Single | Role::Hub => self.file.run.evaluators,
+            },
         }
+    }
+
+    /// This host's part of the run.
+    pub(crate) fn role(&self) -> Role {
+        self.file.cluster.role
+    }
+
+    /// The file where a hub's bridge lists the actor hosts (`host steps steps_per_s
+    /// state`).
+    pub(crate) fn hosts_path(&self) -> PathBuf {
+        self.dir.join("hosts.tsv")
     }
 
     pub(crate) fn spec_path(&self) -> PathBuf {

@@ -59,6 +59,10 @@ pub enum Kind {
     Actor(u32),
     /// `mmrl-actor run --eval`.
     Eval,
+    /// `mmrl-bridge hub`, on a cluster's hub.
+    HubBridge,
+    /// `mmrl-bridge host`, on an actor host.
+    HostBridge,
 }
 
 impl Kind {
@@ -69,6 +73,7 @@ impl Kind {
             Kind::Learner => "learner".into(),
             Kind::Actor(i) => format!("actor-{i}"),
             Kind::Eval => "eval".into(),
+            Kind::HubBridge | Kind::HostBridge => "bridge".into(),
         }
     }
 }
@@ -88,7 +93,7 @@ pub enum Decision {
 }
 
 /// The delay before the next restart of a child that was restarted `restarts` times in a
-/// row: actors and the evaluator double `run.restart_backoff_s` per restart in a row
+/// row: actors, the evaluator and the bridge double `run.restart_backoff_s` per restart in a row
 /// (capped at [`MAX_RESTART_BACKOFF_S`], or the configured backoff if that is larger); the
 /// learner and the replay wait the configured backoff each time (each restart costs them a
 /// checkpoint restore, not a crash loop).
@@ -96,8 +101,9 @@ pub fn backoff(kind: Kind, restarts: u32, run: &RunSection) -> Duration {
     let seconds = match kind {
         Kind::Learner | Kind::Replay => run.restart_backoff_s,
         // Doubling, capped (a large `actor_max_restarts` must not overflow).
-        Kind::Actor(_) | Kind::Eval => (run.restart_backoff_s * 2f64.powi(restarts.min(30) as i32))
-            .min(MAX_RESTART_BACKOFF_S.max(run.restart_backoff_s)),
+        Kind::Actor(_) | Kind::Eval | Kind::HubBridge | Kind::HostBridge => (run.restart_backoff_s
+            * 2f64.powi(restarts.min(30) as i32))
+        .min(MAX_RESTART_BACKOFF_S.max(run.restart_backoff_s)),
     };
     Duration::from_secs_f64(seconds)
 }
@@ -129,10 +135,16 @@ pub fn on_exit(
                 Decision::Fail(format!("{name} exited ({status})"))
             }
         }
-        Kind::Actor(_) | Kind::Eval if may_restart => Decision::Restart {
-            after: backoff(kind, restarts.in_a_row, run),
-        },
-        Kind::Actor(_) | Kind::Eval => Decision::Fail(format!("{name} kept crashing ({status})")),
+        // An actor host's bridge ends when the hub ends the run.
+        Kind::HostBridge if success => Decision::Finish("the hub ended the run".into()),
+        Kind::Actor(_) | Kind::Eval | Kind::HubBridge | Kind::HostBridge if may_restart => {
+            Decision::Restart {
+                after: backoff(kind, restarts.in_a_row, run),
+            }
+        }
+        Kind::Actor(_) | Kind::Eval | Kind::HubBridge | Kind::HostBridge => {
+            Decision::Fail(format!("{name} kept crashing ({status})"))
+        }
     }
 }
 
@@ -181,6 +193,27 @@ mod tests {
             actor_max_restarts: max_restarts,
             ..RunSection::default()
         }
+    }
+
+    #[test]
+    fn a_bridge_is_restarted_and_an_actor_host_s_ends_the_run_when_the_hub_does() {
+        let settings = run(0.5, 3);
+        let once = Restarts::default().after_run(Duration::from_secs(5));
+        assert_eq!(
+            on_exit(Kind::HostBridge, true, "exit status: 0", once, &settings),
+            Decision::Finish("the hub ended the run".into())
+        );
+        for kind in [Kind::HostBridge, Kind::HubBridge] {
+            assert!(matches!(
+                on_exit(kind, false, "signal: 9", once, &settings),
+                Decision::Restart { .. }
+            ));
+        }
+        // A hub's bridge that exits 0 during the run is started again too.
+        assert!(matches!(
+            on_exit(Kind::HubBridge, true, "exit status: 0", once, &settings),
+            Decision::Restart { .. }
+        ));
     }
 
     #[test]

@@ -85,7 +85,30 @@ pub fn summary(run: &Run, checked: &Checked, monitor: &Monitor, ending: &Ending<
         monitor.episodes,
         monitor.wall_seconds()
     ));
+    summary.push_str(&actor_hosts(&run.hosts_path()));
     summary
+}
+
+/// A hub's actor hosts, from the file its bridge keeps (`host steps steps_per_s state`):
+/// a table, or nothing where there is no such file (one host, an actor host).
+fn actor_hosts(path: &std::path::Path) -> String {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return String::new();
+    };
+    let mut table =
+        String::from("\n| actor host | steps | steps/s | state |\n|---|---:|---:|---|\n");
+    let mut rows = 0;
+    for line in text.lines().skip(1) {
+        let fields: Vec<&str> = line.split('\t').collect();
+        if let [host, steps, rate, state] = fields[..] {
+            table.push_str(&format!("| {host} | {steps} | {rate} | {state} |\n"));
+            rows += 1;
+        }
+    }
+    if rows == 0 {
+        table = "\nactor hosts: none joined\n".into();
+    }
+    table
 }
 
 /// The test mode's checks of every stage, each (what, passed).
@@ -192,6 +215,23 @@ fn has_events(dir: &Path) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_hub_s_summary_lists_its_actor_hosts() {
+        let dir = std::env::temp_dir().join(format!("mmrl-hosts-summary-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("hosts.tsv");
+        assert_eq!(actor_hosts(&path), "");
+        std::fs::write(
+            &path,
+            "host\tsteps\tsteps_per_s\tstate\nh0\t1200\t300.5\tconnected\n",
+        )
+        .unwrap();
+        assert!(actor_hosts(&path).contains("| h0 | 1200 | 300.5 | connected |"));
+        std::fs::write(&path, "host\tsteps\tsteps_per_s\tstate\n").unwrap();
+        assert!(actor_hosts(&path).contains("none joined"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn event_files_count_only_when_not_empty() {

@@ -21,6 +21,7 @@
 //! and nowhere else.
 
 pub mod actor;
+pub mod cluster;
 pub mod env;
 pub mod learner;
 pub mod network;

@@ -772,3 +772,133 @@ fn a_killed_bridge_on_either_side_comes_back_and_the_steps_flow_again() {
     );
     cluster.shut_down(vec![host]);
 }
+
+/// What the actor host of [`the_launcher_runs_a_hub_and_an_actor_host_to_the_run_s_end`]
+/// runs in its namespace: a private `/dev/shm` and iceoryx2 root, then the launcher.
+const LAUNCHER_HOST_SCRIPT: &str = r#"set -eu
+mount -t tmpfs tmpfs /dev/shm
+mkdir -p /tmp/iceoryx2
+mount -t tmpfs tmpfs /tmp/iceoryx2
+exec "$MMRL" "$CONFIG" --role actors --connect "$HUB" --actors 1 \
+  --set cluster.actors_total=1 --set cluster.host=h0 \
+  --set "cluster.tls_ca=\"$CERTS/ca.pem\"" --set "cluster.tls_cert=\"$CERTS/h0.pem\"" \
+  --set "cluster.tls_key=\"$CERTS/h0.key\"" --set "run.dir=\"$RUNS\"" --set run.id="$RUN"
+"#;
+
+#[test]
+fn the_launcher_runs_a_hub_and_an_actor_host_to_the_run_s_end() {
+    // The test config's run (real MuJoCo actor, learner, evaluator, replay), with its one
+    // actor on another host: the hub runs none of its own, so every step it trains on came
+    // over the link.
+    let hosts = Hosts::new(1);
+    let scratch = Scratch::new("launcher-hosts");
+    let certs = scratch.0.join("certs");
+    make_certs(&certs, &["hub", "h0"]);
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs/test.toml");
+    let endpoint = format!(
+        "tls/{}:{}",
+        hosts.addresses[0].0,
+        30_000 + std::process::id() % 20_000
+    );
+    let set = |key: &str, value: String| ["--set".to_string(), format!("{key}={value}")];
+    let quoted = |path: &Path| format!("{:?}", path.display().to_string());
+    let hub_args: Vec<String> = [
+        set("run.actors", "0".into()),
+        set("cluster.actors_total", "1".into()),
+        set("cluster.listen", format!("[{endpoint:?}]")),
+        set("cluster.tls_ca", quoted(&certs.join("ca.pem"))),
+        set("cluster.tls_cert", quoted(&certs.join("hub.pem"))),
+        set("cluster.tls_key", quoted(&certs.join("hub.key"))),
+        set("run.dir", quoted(&scratch.0.join("hub"))),
+        set("run.id", format!("\"lh-hub-{}\"", std::process::id())),
+    ]
+    .concat();
+    let hub = Command::new(binary("mmrl"))
+        .arg(&config)
+        .args(["--role", "hub"])
+        .args(&hub_args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let host = Command::new("ip")
+        .args(["netns", "exec", &hosts.namespaces[0], "sh", "-c"])
+        .arg(LAUNCHER_HOST_SCRIPT)
+        .env("MMRL", binary("mmrl"))
+        .env("CONFIG", &config)
+        .env("HUB", &endpoint)
+        .env("CERTS", &certs)
+        .env("RUNS", scratch.0.join("h0"))
+        .env("RUN", format!("lh-h0-{}", std::process::id()))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let hub_out = finish(hub, Duration::from_secs(300));
+    let host_out = finish(host, Duration::from_secs(60));
+    let text = |out: &std::process::Output| {
+        format!(
+            "{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )
+    };
+    let (hub_text, host_text) = (text(&hub_out), text(&host_out));
+    let bridge_log = |side: &str, id: String| {
+        std::fs::read_to_string(scratch.0.join(side).join(id).join("logs/bridge.log"))
+            .unwrap_or_default()
+    };
+    let pid = std::process::id();
+    let both = format!(
+        "hub:\n{hub_text}\nactor host:\n{host_text}\nhub bridge:\n{}\nhost bridge:\n{}",
+        bridge_log("hub", format!("lh-hub-{pid}")),
+        bridge_log("h0", format!("lh-h0-{pid}"))
+    );
+    assert!(hub_out.status.success(), "{both}");
+    assert!(host_out.status.success(), "{both}");
+    // The hub trained on the remote actor's steps (it has none of its own) to the end of
+    // the run, and lists the host with at least every step the replay stored.
+    assert!(
+        hub_text.contains("mmrl: stopping: the learner finished its updates"),
+        "{both}"
+    );
+    let summary_count = |text: &str, key: &str| -> u64 {
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("env steps ") && l.contains(" | updates "))
+            .unwrap_or_else(|| panic!("no summary line\n{both}"));
+        let after = line.split(key).nth(1).unwrap().trim_start();
+        after.split_whitespace().next().unwrap().parse().unwrap()
+    };
+    let hub_steps = summary_count(&hub_text, "env steps");
+    assert!(
+        hub_steps > 0 && summary_count(&hub_text, "updates") > 0,
+        "{both}"
+    );
+    let row = hub_text
+        .lines()
+        .find(|l| l.starts_with("| h0 |"))
+        .unwrap_or_else(|| panic!("the hub's summary lists no actor host h0\n{both}"));
+    let steps: u64 = row.split('|').nth(2).unwrap().trim().parse().unwrap();
+    assert!(steps >= hub_steps, "{row}\n{both}");
+    // The host followed the run's env-step count (the hub's replay stats reach it).
+    let host_steps = summary_count(&host_text, "env steps");
+    assert!(
+        host_steps * 10 >= hub_steps * 9,
+        "the actor host saw {host_steps} env steps, the hub {hub_steps}\n{both}"
+    );
+    // The actor host ended with the hub, and cleanly.
+    assert!(
+        host_text.contains("stopping: the hub ended the run"),
+        "{both}"
+    );
+    let left = Command::new("ip")
+        .args(["netns", "pids", &hosts.namespaces[0]])
+        .output()
+        .unwrap();
+    assert!(
+        left.stdout.is_empty(),
+        "processes left in the actor host's namespace: {}",
+        String::from_utf8_lossy(&left.stdout)
+    );
+}
