@@ -5,9 +5,9 @@
 # 9 action + header) from 1 and 2 actor hosts (2 publishing actor processes each, as fast
 # as they can) into a real replay server on the hub. Against the same machine's plain TCP
 # stream of messages of the same size between the same namespaces (ratio of bytes/s), the
-# weight broadcast time of a 1M-parameter (4 MB) version to two hosts, and the bridges'
-# CPU per 1 000 steps/s; the bridge over TLS (as across hosts) and over plain TCP (its own
-# cost without encryption). Env: STEPS (per actor, default 10000), PARAMETERS (1000000).
+# weight broadcast time of a 1M-parameter (4 MB) version to two hosts, the bridges' CPU
+# per 1 000 steps/s and the latency p50/p99 of a message; the bridge over TLS (as across
+# hosts) and over plain TCP (its own cost without encryption). Env: STEPS (per actor, default 10000), PARAMETERS (1000000).
 # Needs root (network namespaces). Ends with: RESULT multihost key=value ...
 set -euo pipefail
 export NO_COLOR=1   # plain logs: the figures are read from the replay's stats lines
@@ -94,7 +94,7 @@ TOML
   local listen=()
   for i in $(seq 0 $((hosts - 1))); do listen+=(--listen "$proto/$subnet.$((4 * i + 1)):$port"); done
   "$bin/mmrl-bridge" hub --run-id "$run" --spec "$work/spec.toml" --actors $((2 * hosts)) "${listen[@]}" \
-    "${hub_tls[@]}" 2> "$work/hub-$hosts.log" &
+    "${hub_tls[@]}" --hosts-file "$work/hosts-$hosts-$tls.tsv" 2> "$work/hub-$hosts.log" &
   local hub=$!; pids+=($hub)
   sleep 1
   for i in $(seq 0 $((hosts - 1))); do
@@ -139,9 +139,9 @@ TOML
   for i in $(seq 0 $((hosts - 1))); do while ! grep -q unix_s "$work/weights$i-$hosts.out"; do sleep 0.05; done; done
   kill -TERM "$hub"; wait "$hub" || true
   kill -TERM "$replay"; wait "$replay" || true
-  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" <<'PY'
+  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$tls" <<'PY'
 import re, sys, datetime
-work, hosts, t0, t1, c0, c1, total, size, hz = sys.argv[1:]
+work, hosts, t0, t1, c0, c1, total, size, hz, tls = sys.argv[1:]
 hosts, total, size, hz = int(hosts), int(total), int(size), int(hz)
 # Rate from the replay's own stats lines: first insert to the last.
 first = last = None
@@ -164,27 +164,36 @@ lost = total - last[1] - rejected
 cpu = (int(c1) - int(c0)) / hz / (float(t1) - float(t0))
 published = float(re.search(r"unix_s=([\d.]+)", open(f"{work}/published-{hosts}.out").read()).group(1))
 got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{hosts}.out").read()).group(1)) for i in range(hosts))
-print(rate, rate * size, cpu / (rate / 1000.0), got - published, lost, rejected)
+# Message latency (host bridge's first send to the replay holding the steps) over the
+# newest 8192 messages of each host, as the hub's bridge wrote it at its end: the worst host.
+rows = [l.split("\t") for l in open(f"{work}/hosts-{hosts}-{tls}.tsv").read().splitlines()[1:]]
+p50 = max(float(r[3]) for r in rows)
+p99 = max(float(r[4]) for r in rows)
+print(rate, rate * size, cpu / (rate / 1000.0), got - published, lost, rejected, p50, p99)
 PY
 }
-read -r s1 b1 c1 w1 l1 j1 < <(bridge_run 1 1)
-read -r s2 b2 c2 w2 l2 j2 < <(bridge_run 2 1)
-read -r p1 q1 r1 x1 m1 k1 < <(bridge_run 1 0)
-read -r p2 q2 r2 x2 m2 k2 < <(bridge_run 2 0)
+read -r s1 b1 c1 w1 l1 j1 a1 z1 < <(bridge_run 1 1)
+read -r s2 b2 c2 w2 l2 j2 a2 z2 < <(bridge_run 2 1)
+read -r p1 q1 r1 x1 m1 k1 e1 y1 < <(bridge_run 1 0)
+read -r p2 q2 r2 x2 m2 k2 e2 y2 < <(bridge_run 2 0)
 python3 - "$tcp1" "$tcp2" "$s1" "$b1" "$c1" "$s2" "$b2" "$c2" "$w2" "$message_bytes" "$parameters" \
-  "$p1" "$q1" "$r1" "$p2" "$q2" "$r2" "$l1" "$l2" "$m1" "$m2" "$j1" "$j2" "$k1" "$k2" "$((2 * steps))" <<'PY'
+  "$p1" "$q1" "$r1" "$p2" "$q2" "$r2" "$l1" "$l2" "$m1" "$m2" "$j1" "$j2" "$k1" "$k2" "$((2 * steps))" \
+  "$a1" "$z1" "$a2" "$z2" "$e1" "$y1" "$e2" "$y2" <<'PY'
 import sys
 (tcp1, tcp2, s1, b1, c1, s2, b2, c2, w2, size, params, p1, q1, r1, p2, q2, r2,
- l1, l2, m1, m2, j1, j2, k1, k2, per_host) = map(float, sys.argv[1:])
+ l1, l2, m1, m2, j1, j2, k1, k2, per_host, a1, z1, a2, z2, e1, y1, e2, y2) = map(float, sys.argv[1:])
 print()
-print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'bridge CPU / 1k steps/s':>26}{'lost, refused':>16}")
+print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'bridge CPU / 1k steps/s':>26}{'lost, refused':>16}{'latency p50, p99 ms':>22}")
 print(f"{'plain TCP, 1 host':<28}{tcp1/size:>10.0f}{tcp1/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (TLS), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core{l1:>8.0f},{j1:>6.0f}")
-print(f"{'bridge (TCP), 1 host':<28}{p1:>10.0f}{q1/1e6:>9.1f}{q1/tcp1:>8.2f}{r1:>23.3f} core{m1:>8.0f},{k1:>6.0f}")
+print(f"{'bridge (TLS), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core{l1:>8.0f},{j1:>6.0f}{a1:>14.1f},{z1:>7.1f}")
+print(f"{'bridge (TCP), 1 host':<28}{p1:>10.0f}{q1/1e6:>9.1f}{q1/tcp1:>8.2f}{r1:>23.3f} core{m1:>8.0f},{k1:>6.0f}{e1:>14.1f},{y1:>7.1f}")
 print(f"{'plain TCP, 2 hosts':<28}{tcp2/size:>10.0f}{tcp2/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (TLS), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core{l2:>8.0f},{j2:>6.0f}")
-print(f"{'bridge (TCP), 2 hosts':<28}{p2:>10.0f}{q2/1e6:>9.1f}{q2/tcp2:>8.2f}{r2:>23.3f} core{m2:>8.0f},{k2:>6.0f}")
+print(f"{'bridge (TLS), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core{l2:>8.0f},{j2:>6.0f}{a2:>14.1f},{z2:>7.1f}")
+print(f"{'bridge (TCP), 2 hosts':<28}{p2:>10.0f}{q2/1e6:>9.1f}{q2/tcp2:>8.2f}{r2:>23.3f} core{m2:>8.0f},{k2:>6.0f}{e2:>14.1f},{y2:>7.1f}")
 print(f"steps per host: {per_host:.0f}; lost: never reached the hub; refused: the rest of an episode a loss cut")
+print("latency: of a 32-step message, from the host bridge's first send to the replay holding its steps, "
+      "over each host's newest 8192 messages (the worst host), with the actors publishing as fast as they can: "
+      "mostly queueing")
 print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
 ten_gbit = 10e9 / 8 / size
 print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge moved {s2:.0f}/s here")
@@ -192,5 +201,6 @@ print(f"RESULT multihost steps_per_s_1host={s1:.0f} steps_per_s_2hosts={s2:.0f} 
       f"ratio_vs_tcp_1host={b1/tcp1:.2f} ratio_vs_tcp_2hosts={b2/tcp2:.2f} weights_broadcast_ms={w2*1000:.0f} "
       f"bridge_cpu_per_1k_steps_s={c2:.3f} ten_gbit_steps_per_s={ten_gbit:.0f} "
       f"steps_per_s_2hosts_plain_tcp_bridge={p2:.0f} ratio_vs_tcp_2hosts_plain_tcp_bridge={q2/tcp2:.2f} "
-      f"lost_tls_1host={l1:.0f} lost_tls_2hosts={l2:.0f} lost_tcp_1host={m1:.0f} lost_tcp_2hosts={m2:.0f}")
+      f"lost_tls_1host={l1:.0f} lost_tls_2hosts={l2:.0f} lost_tcp_1host={m1:.0f} lost_tcp_2hosts={m2:.0f} "
+      f"latency_p50_ms_tls_2hosts={a2:.1f} latency_p99_ms_tls_2hosts={z2:.1f}")
 PY

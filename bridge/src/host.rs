@@ -30,7 +30,7 @@ use zenoh::qos::CongestionControl;
 
 use crate::codec::{self, Down, Hello, Up};
 use crate::link::{self, Keys, Role, Tls};
-use crate::reliable::{Ack, Envelope, Outbox};
+use crate::reliable::{Ack, Envelope, Outbox, unix_us};
 
 /// `mmrl-bridge host` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -391,7 +391,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
             )?;
             let bytes = message.len();
             let message = ZBytes::from(message);
-            let envelope = outbox.push(message.clone(), bytes, Instant::now());
+            let envelope = outbox.push(message.clone(), bytes, Instant::now(), unix_us());
             if let Err(e) = send(envelope, message) {
                 // Held: it goes out again with the rest once the link is back.
                 tracing::warn!("sending steps: {e:#}; they stay held");

@@ -24,7 +24,7 @@ use zenoh::qos::CongestionControl;
 
 use crate::codec::{self, Down, Hello, Up};
 use crate::link::{self, Keys, Role, Tls};
-use crate::reliable::{Envelope, Inbox, Verdict};
+use crate::reliable::{Envelope, Inbox, Verdict, unix_us};
 
 /// `mmrl-bridge hub` arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -54,8 +54,10 @@ pub struct HubArgs {
     /// Seconds a step waits for the replay to take it before it is logged and sent again.
     #[arg(long, default_value_t = 10.0)]
     pub step_send_timeout_s: f64,
-    /// A file the hub rewrites every 10 s and at its end with one line per actor host:
-    /// `host steps steps_per_s state` (the launcher's summary lists them).
+    /// A file the hub rewrites every 2 s and at its end with one line per actor host:
+    /// `host steps steps_per_s latency_p50_ms latency_p99_ms state` (the launcher's summary
+    /// lists them; the latency is from the host bridge's first send of a message to the
+    /// replay holding its steps, over the newest 8192 messages).
     #[arg(long)]
     pub hosts_file: Option<PathBuf>,
     #[command(flatten)]
@@ -81,6 +83,9 @@ struct HostState {
     ack_due: bool,
     /// Duplicates and messages past a gap, dropped.
     refused_messages: u64,
+    /// Latencies of the newest [`LATENCY_WINDOW`] messages passed on, µs: from the host's
+    /// first send to the replay holding the message's last step.
+    latencies_us: std::collections::VecDeque<u64>,
     /// Not heard from for the host timeout: its actors were dropped. It keeps its
     /// [`Inbox`], so that what the hub passed on before the cut and the host sends again
     /// after it (the acknowledgements were lost in the cut) is not passed on twice.
@@ -91,6 +96,9 @@ struct HostState {
 const SHUTDOWN_LINGER_MIN: Duration = Duration::from_secs(1);
 /// ... or this long at most (a host cut off at the end does not hold the hub).
 const SHUTDOWN_LINGER_MAX: Duration = Duration::from_secs(5);
+
+/// Messages whose latency a host's percentiles are taken over.
+const LATENCY_WINDOW: usize = 8192;
 
 /// How often every host hears an acknowledgement, new messages or not (a lost one is
 /// repaired by the next).
@@ -225,6 +233,7 @@ impl Hub {
                 inbox: Inbox::default(),
                 ack_due: false,
                 refused_messages: 0,
+                latencies_us: std::collections::VecDeque::new(),
                 lost: false,
             }
         });
@@ -257,10 +266,11 @@ impl Hub {
         verdict
     }
 
-    /// Writes `path` with a line per host: `host steps steps_per_s state` (whole file at
-    /// once, so that a reader never sees half of it).
+    /// Writes `path` with a line per host (`HubArgs::hosts_file`), the whole file at once,
+    /// so that a reader never sees half of it.
     fn write_hosts(&self, path: &std::path::Path) -> Result<()> {
-        let mut text = String::from("host\tsteps\tsteps_per_s\tstate\n");
+        let mut text =
+            String::from("host\tsteps\tsteps_per_s\tlatency_p50_ms\tlatency_p99_ms\tstate\n");
         for (host, state) in &self.hosts {
             let seconds = state
                 .last_heard
@@ -272,7 +282,19 @@ impl Hub {
                 0.0
             };
             let status = if state.lost { "lost" } else { "connected" };
-            text += &format!("{host}\t{}\t{rate:.1}\t{status}\n", state.steps);
+            let mut sorted: Vec<u64> = state.latencies_us.iter().copied().collect();
+            sorted.sort_unstable();
+            let [p50, p99] = [0.50, 0.99].map(|q| {
+                // Nearest rank; "-" before the first message.
+                let rank = ((q * sorted.len() as f64).ceil() as usize).saturating_sub(1);
+                sorted
+                    .get(rank)
+                    .map_or("-".to_string(), |us| format!("{:.1}", *us as f64 / 1000.0))
+            });
+            text += &format!(
+                "{host}\t{}\t{rate:.1}\t{p50}\t{p99}\t{status}\n",
+                state.steps
+            );
         }
         let partial = path.with_extension("partial");
         std::fs::write(&partial, text)
@@ -366,6 +388,7 @@ pub fn run(args: &HubArgs) -> Result<()> {
     let mut last_stats = Instant::now();
     let mut last_report = Instant::now();
     let mut last_ack = Instant::now();
+    let mut last_hosts_file = Instant::now();
     loop {
         let mut shutdown = mmrl_shared::signals::terminated();
         control
@@ -427,7 +450,18 @@ pub fn run(args: &HubArgs) -> Result<()> {
                         continue;
                     }
                     match codec::step_payloads(&headers, &payload_bytes, bulk) {
-                        Ok(payloads) => hub.steps(&host, &headers, &payloads)?,
+                        Ok(payloads) => {
+                            hub.steps(&host, &headers, &payloads)?;
+                            if let (Some(envelope), Some(state)) =
+                                (envelope, hub.hosts.get_mut(&host))
+                            {
+                                if state.latencies_us.len() == LATENCY_WINDOW {
+                                    state.latencies_us.pop_front();
+                                }
+                                let latency = unix_us().saturating_sub(envelope.sent_unix_us);
+                                state.latencies_us.push_back(latency);
+                            }
+                        }
                         Err(e) => tracing::warn!(host, "bridge/dropped_message: {e}"),
                     }
                 }
@@ -515,11 +549,14 @@ pub fn run(args: &HubArgs) -> Result<()> {
         }
         hub.retiring
             .retain(|(since, _)| since.elapsed() < RETIRE_GRACE);
-        if last_report.elapsed() >= Duration::from_secs(10) {
-            last_report = Instant::now();
+        if last_hosts_file.elapsed() >= Duration::from_secs(2) {
+            last_hosts_file = Instant::now();
             if let Some(path) = &args.hosts_file {
                 hub.write_hosts(path)?;
             }
+        }
+        if last_report.elapsed() >= Duration::from_secs(10) {
+            last_report = Instant::now();
             for (host, state) in hub.hosts.iter().filter(|(_, s)| !s.lost) {
                 tracing::info!(
                     host,

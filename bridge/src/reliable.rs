@@ -45,18 +45,29 @@ pub struct Envelope {
     pub seq: u64,
     /// The oldest message the host still holds when it sends this one.
     pub oldest: u64,
+    /// When the host first sent it, µs since the UNIX epoch on the host's clock (the hub's
+    /// step latency; across machines it holds only as well as their clocks agree).
+    pub sent_unix_us: u64,
 }
 
 /// Bytes of an encoded [`Envelope`].
-pub const ENVELOPE_BYTES: usize = 24;
+pub const ENVELOPE_BYTES: usize = 32;
+
+/// Now, µs since the UNIX epoch (0 on a clock before it).
+pub fn unix_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
+}
 
 impl Envelope {
-    /// Little-endian `tag`, `seq`, `oldest`.
+    /// Little-endian `tag`, `seq`, `oldest`, `sent_unix_us`.
     pub fn to_bytes(self) -> [u8; ENVELOPE_BYTES] {
         let mut out = [0u8; ENVELOPE_BYTES];
         out[..8].copy_from_slice(&self.tag.to_le_bytes());
         out[8..16].copy_from_slice(&self.seq.to_le_bytes());
-        out[16..].copy_from_slice(&self.oldest.to_le_bytes());
+        out[16..24].copy_from_slice(&self.oldest.to_le_bytes());
+        out[24..].copy_from_slice(&self.sent_unix_us.to_le_bytes());
         out
     }
 
@@ -74,6 +85,7 @@ impl Envelope {
             tag: word(0),
             seq: word(8),
             oldest: word(16),
+            sent_unix_us: word(24),
         };
         (envelope.oldest <= envelope.seq).then_some(envelope)
     }
@@ -148,6 +160,7 @@ impl Inbox {
 struct Held<M> {
     seq: u64,
     bytes: usize,
+    sent_unix_us: u64,
     message: M,
 }
 
@@ -192,16 +205,18 @@ impl<M: Clone> Outbox<M> {
         self.held.len()
     }
 
-    fn envelope(&self, seq: u64) -> Envelope {
+    fn envelope(&self, seq: u64, sent_unix_us: u64) -> Envelope {
         Envelope {
             tag: self.tag,
             seq,
             oldest: self.held.front().map_or(seq, |h| h.seq),
+            sent_unix_us,
         }
     }
 
-    /// Holds `message` (`bytes` long) and returns the envelope to send it with.
-    pub fn push(&mut self, message: M, bytes: usize, now: Instant) -> Envelope {
+    /// Holds `message` (`bytes` long, first sent at `sent_unix_us`) and returns the
+    /// envelope to send it with.
+    pub fn push(&mut self, message: M, bytes: usize, now: Instant, sent_unix_us: u64) -> Envelope {
         if self.held.is_empty() {
             self.last_progress = now;
         }
@@ -210,10 +225,11 @@ impl<M: Clone> Outbox<M> {
         self.held.push_back(Held {
             seq,
             bytes,
+            sent_unix_us,
             message,
         });
         self.held_bytes += bytes;
-        self.envelope(seq)
+        self.envelope(seq, sent_unix_us)
     }
 
     /// Applies the hub's acknowledgement; true when the hub asks for a resend now (a gap,
@@ -253,7 +269,7 @@ impl<M: Clone> Outbox<M> {
         self.last_progress = now;
         self.held
             .iter()
-            .map(|h| (self.envelope(h.seq), h.message.clone()))
+            .map(|h| (self.envelope(h.seq, h.sent_unix_us), h.message.clone()))
             .collect()
     }
 }
@@ -263,14 +279,22 @@ mod tests {
     use super::*;
 
     fn env(tag: u64, seq: u64, oldest: u64) -> Envelope {
-        Envelope { tag, seq, oldest }
+        Envelope {
+            tag,
+            seq,
+            oldest,
+            sent_unix_us: 0,
+        }
     }
 
     #[test]
     fn envelopes_round_trip_and_malformed_ones_are_refused() {
-        let e = env(7, 12, 10);
+        let e = Envelope {
+            sent_unix_us: 1_766_000_000_000_000,
+            ..env(7, 12, 10)
+        };
         assert_eq!(Envelope::from_bytes(&e.to_bytes()), Some(e));
-        assert_eq!(Envelope::from_bytes(&e.to_bytes()[..23]), None);
+        assert_eq!(Envelope::from_bytes(&e.to_bytes()[..31]), None);
         assert_eq!(Envelope::from_bytes(&env(7, 3, 4).to_bytes()), None);
     }
 
@@ -320,8 +344,8 @@ mod tests {
         let t0 = Instant::now();
         let mut outbox: Outbox<&str> = Outbox::new(9, 100, 10, t0);
         assert!(outbox.has_room());
-        assert_eq!(outbox.push("a", 60, t0), env(9, 0, 0));
-        assert_eq!(outbox.push("b", 60, t0), env(9, 1, 0));
+        assert_eq!(outbox.push("a", 60, t0, 0), env(9, 0, 0));
+        assert_eq!(outbox.push("b", 60, t0, 0), env(9, 1, 0));
         // Full: no more steps taken until the hub answers.
         assert!(!outbox.has_room());
         // An answer to another incarnation changes nothing.
@@ -351,7 +375,7 @@ mod tests {
         assert_eq!(outbox.held(), 1);
         assert!(outbox.has_room());
         // The next message names 1 as the oldest held.
-        assert_eq!(outbox.push("c", 10, t1), env(9, 2, 1));
+        assert_eq!(outbox.push("c", 10, t1, 0), env(9, 2, 1));
         outbox.ack(
             Ack {
                 tag: 9,
@@ -368,10 +392,18 @@ mod tests {
     fn the_host_holds_at_most_its_message_count_however_small_they_are() {
         let t0 = Instant::now();
         let mut outbox: Outbox<u8> = Outbox::new(1, 1 << 20, 2, t0);
-        outbox.push(0, 1, t0);
+        outbox.push(0, 1, t0, 0);
         assert!(outbox.has_room());
-        outbox.push(1, 1, t0);
+        outbox.push(1, 1, t0, 0);
         assert!(!outbox.has_room());
+    }
+
+    #[test]
+    fn a_message_sent_again_keeps_its_first_send_time() {
+        let t0 = Instant::now();
+        let mut outbox: Outbox<u8> = Outbox::new(1, 1 << 20, 4, t0);
+        assert_eq!(outbox.push(0, 1, t0, 5).sent_unix_us, 5);
+        assert_eq!(outbox.resend(t0)[0].0.sent_unix_us, 5);
     }
 
     #[test]
@@ -379,7 +411,7 @@ mod tests {
         let t0 = Instant::now();
         let mut outbox: Outbox<u8> = Outbox::new(1, 1 << 20, 10, t0);
         for m in 0..4 {
-            outbox.push(m, 1, t0);
+            outbox.push(m, 1, t0, 0);
         }
         let gap = Ack {
             tag: 1,
@@ -428,7 +460,7 @@ mod tests {
                 sends = outbox.resend(now);
             }
             while outbox.has_room() && next_message < 100 {
-                sends.push((outbox.push(next_message, 1, now), next_message));
+                sends.push((outbox.push(next_message, 1, now, 0), next_message));
                 next_message += 1;
             }
             for (e, m) in sends {

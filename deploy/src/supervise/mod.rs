@@ -103,8 +103,8 @@ impl Run {
         self.file.cluster.role
     }
 
-    /// The file where a hub's bridge lists the actor hosts (`host steps steps_per_s
-    /// state`).
+    /// The file where a hub's bridge lists the actor hosts (`mmrl-bridge hub
+    /// --hosts-file`).
     pub(crate) fn hosts_path(&self) -> PathBuf {
         self.dir.join("hosts.tsv")
     }

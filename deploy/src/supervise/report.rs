@@ -89,19 +89,23 @@ pub fn summary(run: &Run, checked: &Checked, monitor: &Monitor, ending: &Ending<
     summary
 }
 
-/// A hub's actor hosts, from the file its bridge keeps (`host steps steps_per_s state`):
+/// A hub's actor hosts, from the file its bridge keeps (`mmrl-bridge hub --hosts-file`):
 /// a table, or nothing where there is no such file (one host, an actor host).
 fn actor_hosts(path: &std::path::Path) -> String {
     let Ok(text) = std::fs::read_to_string(path) else {
         return String::new();
     };
-    let mut table =
-        String::from("\n| actor host | steps | steps/s | state |\n|---|---:|---:|---|\n");
+    let mut table = String::from(
+        "\n| actor host | steps | steps/s | latency p50 ms | latency p99 ms | state |\n\
+         |---|---:|---:|---:|---:|---|\n",
+    );
     let mut rows = 0;
     for line in text.lines().skip(1) {
         let fields: Vec<&str> = line.split('\t').collect();
-        if let [host, steps, rate, state] = fields[..] {
-            table.push_str(&format!("| {host} | {steps} | {rate} | {state} |\n"));
+        if let [host, steps, rate, p50, p99, state] = fields[..] {
+            table.push_str(&format!(
+                "| {host} | {steps} | {rate} | {p50} | {p99} | {state} |\n"
+            ));
             rows += 1;
         }
     }
@@ -222,13 +226,14 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("hosts.tsv");
         assert_eq!(actor_hosts(&path), "");
+        let header = "host\tsteps\tsteps_per_s\tlatency_p50_ms\tlatency_p99_ms\tstate\n";
         std::fs::write(
             &path,
-            "host\tsteps\tsteps_per_s\tstate\nh0\t1200\t300.5\tconnected\n",
+            format!("{header}h0\t1200\t300.5\t2.5\t9.0\tconnected\n"),
         )
         .unwrap();
-        assert!(actor_hosts(&path).contains("| h0 | 1200 | 300.5 | connected |"));
-        std::fs::write(&path, "host\tsteps\tsteps_per_s\tstate\n").unwrap();
+        assert!(actor_hosts(&path).contains("| h0 | 1200 | 300.5 | 2.5 | 9.0 | connected |"));
+        std::fs::write(&path, header).unwrap();
         assert!(actor_hosts(&path).contains("none joined"));
         std::fs::remove_dir_all(&dir).ok();
     }

@@ -881,6 +881,15 @@ fn the_launcher_runs_a_hub_and_an_actor_host_to_the_run_s_end() {
         .unwrap_or_else(|| panic!("the hub's summary lists no actor host h0\n{both}"));
     let steps: u64 = row.split('|').nth(2).unwrap().trim().parse().unwrap();
     assert!(steps >= hub_steps, "{row}\n{both}");
+    let latency_ms = |column: usize| -> f64 {
+        let cell = row.split('|').nth(column).unwrap().trim();
+        cell.parse()
+            .unwrap_or_else(|_| panic!("no latency in {row}\n{both}"))
+    };
+    assert!(
+        latency_ms(4) > 0.0 && latency_ms(5) >= latency_ms(4),
+        "{row}"
+    );
     // The host followed the run's env-step count (the hub's replay stats reach it).
     let host_steps = summary_count(&host_text, "env steps");
     assert!(
