@@ -153,13 +153,13 @@ struct Local {
 }
 
 impl Local {
-    /// Acts on one message of the hub; true on shutdown.
-    fn down(&mut self, bytes: &[u8]) -> Result<bool> {
+    /// Acts on one message of the hub (its shutdown is the watch's, in `run`).
+    fn down(&mut self, bytes: &[u8]) -> Result<()> {
         let (message, bulk) = match codec::decode::<Down>(bytes) {
             Ok(decoded) => decoded,
             Err(e) => {
                 tracing::warn!("bridge/dropped_message from the hub: {e}");
-                return Ok(false);
+                return Ok(());
             }
         };
         match message {
@@ -168,7 +168,7 @@ impl Local {
                     Ok(values) => values,
                     Err(e) => {
                         tracing::warn!("bridge/dropped_message: weights: {e}");
-                        return Ok(false);
+                        return Ok(());
                     }
                 };
                 if self.weights.is_none() {
@@ -185,12 +185,10 @@ impl Local {
                 }
                 self.actors_wake.notify();
             }
-            Down::Shutdown => {
-                self.end()?;
-                return Ok(true);
-            }
+            // Seen by the shutdown watch, which also sees it while `run` waits in a put.
+            Down::Shutdown => {}
         }
-        Ok(false)
+        Ok(())
     }
 
     /// The hub ended the run: the host's processes are told (unless the launcher does it).
@@ -232,9 +230,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
             }
         }
     };
-    let link_name = args.link_name.as_deref().unwrap_or(&args.run_id);
-    mmrl_shared::ipc::check_run_id(link_name).context("--link-name")?;
-    let keys = Keys::new(link_name);
+    let keys = Keys::for_link(args.link_name.as_deref(), &args.run_id)?;
     let newest_weights = hello(
         &session,
         &keys,
@@ -272,7 +268,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
         .with(RingChannel::new(DOWN_QUEUE))
         .wait()
         .map_err(|e| zerr("declaring the down subscriber", e))?;
-    // The hub's shutdown is also watched on Zenoh's side, so that it is seen while this
+    // The hub's shutdown is watched on Zenoh's side, so that it is seen even while this
     // thread waits in a put to a hub that has stopped taking steps to end the run.
     let hub_ended = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let watch = hub_ended.clone();
@@ -318,9 +314,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
         let mut events = wait_events(&work, Duration::from_millis(5))?;
         take_events(&work, &mut events)?;
         while let Ok(Some(sample)) = down.try_recv() {
-            if local.down(&sample.payload().to_bytes())? {
-                return Ok(());
-            }
+            local.down(&sample.payload().to_bytes())?;
         }
         if let Some(sender) = &local.weights {
             sender.deliver_history()?;

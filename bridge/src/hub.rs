@@ -157,7 +157,15 @@ impl Hub {
         Ok(self.actors.get(&actor))
     }
 
-    fn steps(&mut self, host: &str, headers: &[StepHeader], payloads: &[&[u8]]) -> Result<()> {
+    /// Passes on the steps of one message of `host` (sent as `envelope`) and records its
+    /// latency.
+    fn steps(
+        &mut self,
+        host: &str,
+        headers: &[StepHeader],
+        payloads: &[&[u8]],
+        envelope: Envelope,
+    ) -> Result<()> {
         for (header, payload) in headers.iter().zip(payloads) {
             let layout = self.layout;
             let Some(remote) = self.remote(host, header.actor)? else {
@@ -199,6 +207,11 @@ impl Hub {
         }
         if let Some(state) = self.hosts.get_mut(host) {
             state.steps += headers.len() as u64;
+            if state.latencies_us.len() == LATENCY_WINDOW {
+                state.latencies_us.pop_front();
+            }
+            let latency = unix_us().saturating_sub(envelope.sent_unix_us);
+            state.latencies_us.push_back(latency);
         }
         Ok(())
     }
@@ -244,26 +257,25 @@ impl Hub {
         state.last_heard = Instant::now();
     }
 
-    /// Judges a step message of `host` by its envelope (none: refused).
-    fn judge(&mut self, host: &str, envelope: Option<Envelope>) -> Verdict {
-        let Some(state) = self.hosts.get_mut(host) else {
-            return Verdict::Duplicate;
-        };
-        let verdict = match envelope {
-            Some(envelope) => state.inbox.accept(envelope),
-            None => {
-                tracing::warn!(
-                    host,
-                    "bridge/dropped_message: steps without sequence numbers"
-                );
-                return Verdict::Duplicate;
-            }
+    /// Judges a step message of `host` by its envelope: the envelope when the message is
+    /// the one to pass on now, `None` when it is dropped (a duplicate, past a gap, or
+    /// without sequence numbers).
+    fn judge(&mut self, host: &str, envelope: Option<Envelope>) -> Option<Envelope> {
+        let state = self.hosts.get_mut(host)?;
+        let Some(envelope) = envelope else {
+            tracing::warn!(
+                host,
+                "bridge/dropped_message: steps without sequence numbers"
+            );
+            return None;
         };
         state.ack_due = true;
-        if verdict != Verdict::Deliver {
+        if state.inbox.accept(envelope) == Verdict::Deliver {
+            Some(envelope)
+        } else {
             state.refused_messages += 1;
+            None
         }
-        verdict
     }
 
     /// Writes `path` with a line per host (`HubArgs::hosts_file`), the whole file at once,
@@ -346,9 +358,7 @@ pub fn run(args: &HubArgs) -> Result<()> {
         },
         tls.as_ref(),
     )?;
-    let link_name = args.link_name.as_deref().unwrap_or(&args.run_id);
-    mmrl_shared::ipc::check_run_id(link_name).context("--link-name")?;
-    let keys = Keys::new(link_name);
+    let keys = Keys::for_link(args.link_name.as_deref(), &args.run_id)?;
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
     let up = session
         .declare_subscriber(keys.up_any())
@@ -446,22 +456,11 @@ pub fn run(args: &HubArgs) -> Result<()> {
                     let envelope = sample
                         .attachment()
                         .and_then(|a| Envelope::from_bytes(&a.to_bytes()));
-                    if hub.judge(&host, envelope) != Verdict::Deliver {
+                    let Some(envelope) = hub.judge(&host, envelope) else {
                         continue;
-                    }
+                    };
                     match codec::step_payloads(&headers, &payload_bytes, bulk) {
-                        Ok(payloads) => {
-                            hub.steps(&host, &headers, &payloads)?;
-                            if let (Some(envelope), Some(state)) =
-                                (envelope, hub.hosts.get_mut(&host))
-                            {
-                                if state.latencies_us.len() == LATENCY_WINDOW {
-                                    state.latencies_us.pop_front();
-                                }
-                                let latency = unix_us().saturating_sub(envelope.sent_unix_us);
-                                state.latencies_us.push_back(latency);
-                            }
-                        }
+                        Ok(payloads) => hub.steps(&host, &headers, &payloads, envelope)?,
                         Err(e) => tracing::warn!(host, "bridge/dropped_message: {e}"),
                     }
                 }

@@ -28,6 +28,15 @@ impl Keys {
         }
     }
 
+    /// The keys of link `link_name` (`--link-name`), or of run `run_id` when none is given;
+    /// refuses a name that is not `[A-Za-z0-9_-]`.
+    pub fn for_link(link_name: Option<&str>, run_id: &str) -> anyhow::Result<Self> {
+        let name = link_name.unwrap_or(run_id);
+        mmrl_shared::ipc::check_run_id(name)
+            .map_err(|e| anyhow::anyhow!("--link-name {name:?}: {e}"))?;
+        Ok(Keys::new(name))
+    }
+
     /// What actor host `host` sends the hub ([`crate::codec::Up`]).
     pub fn up(&self, host: &str) -> String {
         format!("mmrl/{}/up/{host}", self.run_id)
