@@ -203,6 +203,9 @@ def main() -> int:
     parser.add_argument("--out", help="results folder (default runs/compare-<plan name>)")
     parser.add_argument("--parallel", type=int, help="runs at a time (1 or 2)")
     parser.add_argument("--dry-run", action="store_true", help="print the launcher commands, run nothing")
+    parser.add_argument("--agent", action="append", default=[],
+                        help="run only this agent's runs (repeatable; default every agent of the plan): "
+                             "the cheap cells first when a session's time is short")
     args = parser.parse_args()
     plan = plan_mod.load(args.plan, args.out)
     parallel = args.parallel or int(os.environ.get("COMPARE_PARALLEL") or plan.parallel)
@@ -216,7 +219,13 @@ def main() -> int:
         # A run finished before the archive existed, or whose archive was lost.
         if not (r.archived / plan_mod.MARKER).is_file():
             archive(r)
-    todo = [r for r in runs if not r.done()]
+    names = {a.name for a in plan.agents}
+    unknown = sorted(set(args.agent) - names)
+    if unknown:
+        print(f"runner: --agent {', '.join(unknown)}: not an agent of the plan ({', '.join(sorted(names))})",
+              file=sys.stderr)
+        return 2
+    todo = [r for r in runs if not r.done() and (not args.agent or r.agent.name in args.agent)]
     print(f"plan {plan.name}: {len(plan.tasks)} task(s) × {len(plan.agents)} agent(s) × {len(plan.seeds)} seed(s) "
           f"= {len(runs)} runs of {plan.frames} frames; {len(done)} done, {len(todo)} to run, {parallel} at a time; "
           f"results in {plan.out}")

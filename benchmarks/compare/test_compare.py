@@ -61,8 +61,8 @@ class SuiteTest(unittest.TestCase):
     def tearDown(self):
         self.tmp.cleanup()
 
-    def runner(self, **env):
-        return subprocess.run([PY, str(HERE / "runner.py"), str(self.dir / "plan.toml"), "--out", str(self.out)],
+    def runner(self, *args, **env):
+        return subprocess.run([PY, str(HERE / "runner.py"), str(self.dir / "plan.toml"), "--out", str(self.out), *args],
                               env=dict(self.env, **env), capture_output=True, text=True, timeout=120)
 
     def test_run_resume_summarise(self):
@@ -132,6 +132,22 @@ class SuiteTest(unittest.TestCase):
                                    capture_output=True, text=True, timeout=120)
         self.assertEqual(resummary.returncode, 0, resummary.stdout + resummary.stderr)
         self.assertEqual(resummary.stdout.strip().splitlines()[-1], result)
+
+    def test_only_the_named_agents_run(self):
+        first = self.runner("--agent", "bad")
+        self.assertEqual(first.returncode, 3, first.stdout + first.stderr)
+        self.assertIn("0 done, 10 to run", first.stdout)
+        self.assertEqual(first.stdout.count("== start"), 10)
+        runs = self.out / "runs"
+        self.assertEqual(sorted(p.name.split("-")[1] for p in runs.iterdir() if (p / "done.json").is_file()),
+                         ["bad"] * 10)
+        # The rest of the plan runs next time; what ran is skipped.
+        rest = self.runner()
+        self.assertEqual(rest.returncode, 0, rest.stdout + rest.stderr)
+        self.assertIn("10 done, 10 to run", rest.stdout)
+        wrong = self.runner("--agent", "nobody")
+        self.assertEqual(wrong.returncode, 2)
+        self.assertIn("--agent nobody: not an agent of the plan (bad, good)", wrong.stderr)
 
     def test_changed_plan_is_refused(self):
         self.assertEqual(self.runner().returncode, 0)
