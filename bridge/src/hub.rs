@@ -97,6 +97,18 @@ const SHUTDOWN_LINGER_MIN: Duration = Duration::from_secs(1);
 /// ... or this long at most (a host cut off at the end does not hold the hub).
 const SHUTDOWN_LINGER_MAX: Duration = Duration::from_secs(5);
 
+/// After a stop signal, how long the hub waits for the run's shutdown (which the launcher
+/// sends whenever it stops the run) before it goes without telling the hosts that the run
+/// ended: a signal alone ends this process, not the run (a hub restarted or resumed later
+/// is found again by every host).
+const SIGNAL_GRACE: Duration = Duration::from_secs(2);
+
+/// Outbox windows of every host the hub's queue of step messages holds (the first send
+/// and resends after silences: [`crate::reliable::Outbox::resend_due`] backs off, so a
+/// hub that stalls for `step_send_timeout_s` gets at most two resends). Memory: at most
+/// this many times [`crate::host::OUTBOX_BYTES`] per host.
+const UP_QUEUE_WINDOWS: usize = 4;
+
 /// Messages whose latency a host's percentiles are taken over.
 const LATENCY_WINDOW: usize = 8192;
 
@@ -158,14 +170,15 @@ impl Hub {
     }
 
     /// Passes on the steps of one message of `host` (sent as `envelope`) and records its
-    /// latency.
+    /// latency. `false`: a step could not be passed on because this bridge is stopping;
+    /// the message must not be acknowledged (the host sends it again to the next hub).
     fn steps(
         &mut self,
         host: &str,
         headers: &[StepHeader],
         payloads: &[&[u8]],
         envelope: Envelope,
-    ) -> Result<()> {
+    ) -> Result<bool> {
         for (header, payload) in headers.iter().zip(payloads) {
             let layout = self.layout;
             let Some(remote) = self.remote(host, header.actor)? else {
@@ -189,9 +202,10 @@ impl Hub {
                         Err(e) => {
                             tracing::warn!(
                                 actor = header.actor,
-                                "a remote step was not delivered at the end: {e:?}"
+                                "a remote step was not delivered at the end ({e:?}); its \
+                                 message stays unacknowledged"
                             );
-                            break;
+                            return Ok(false);
                         }
                     },
                     Err(e) => {
@@ -213,7 +227,7 @@ impl Hub {
             let latency = unix_us().saturating_sub(envelope.sent_unix_us);
             state.latencies_us.push_back(latency);
         }
-        Ok(())
+        Ok(true)
     }
 
     /// Drops the actors of `host` that are not in `alive` (every one for `None`).
@@ -330,7 +344,8 @@ impl Hub {
     }
 }
 
-/// Runs the hub's bridge until the run's control SHUTDOWN or SIGTERM.
+/// Runs the hub's bridge until the run's control SHUTDOWN (told to every host) or a stop
+/// signal without it ([`SIGNAL_GRACE`]: the hosts wait for the next hub).
 pub fn run(args: &HubArgs) -> Result<()> {
     let tls: Option<Tls> = args.tls.files()?;
     let spec = mmrl_shared::spec_file::SpecFile::read(&args.spec)
@@ -360,8 +375,14 @@ pub fn run(args: &HubArgs) -> Result<()> {
     )?;
     let keys = Keys::for_link(args.link_name.as_deref(), &args.run_id)?;
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
+    // Every host's messages in flight fit, so that Zenoh never blocks a link on a full
+    // queue (Zenoh closes a link whose sender waits too long): a host has at most one
+    // outbox window unacknowledged, and sends it again after a silence
+    // ([`crate::reliable::RESEND_AFTER`], backing off), so a few windows per host.
+    let up_queue = UP_QUEUE_WINDOWS * crate::host::OUTBOX_MESSAGES * args.actors.max(1) + 64;
     let up = session
         .declare_subscriber(keys.up_any())
+        .with(zenoh::handlers::FifoChannel::new(up_queue))
         .wait()
         .map_err(|e| zerr("declaring the steps subscriber", e))?;
     let down = session
@@ -399,11 +420,34 @@ pub fn run(args: &HubArgs) -> Result<()> {
     let mut last_report = Instant::now();
     let mut last_ack = Instant::now();
     let mut last_hosts_file = Instant::now();
-    loop {
-        let mut shutdown = mmrl_shared::signals::terminated();
+    let run_ended = |ended: &mut bool| {
         control
-            .try_wait(|event| shutdown |= event.id.as_value() == control_event::SHUTDOWN)
-            .map_err(|e| anyhow::anyhow!("control: {e:?}"))?;
+            .try_wait(|event| *ended |= event.id.as_value() == control_event::SHUTDOWN)
+            .map_err(|e| anyhow::anyhow!("control: {e:?}"))
+    };
+    loop {
+        let mut shutdown = false;
+        run_ended(&mut shutdown)?;
+        if !shutdown && mmrl_shared::signals::terminated() {
+            // A stop signal: the run's own shutdown follows at once when the launcher
+            // stops the run; without it this process alone goes (its launcher died, or it
+            // was stopped by hand), and the hosts keep their steps for the next hub.
+            let since = Instant::now();
+            while !shutdown && since.elapsed() < SIGNAL_GRACE {
+                std::thread::sleep(Duration::from_millis(50));
+                run_ended(&mut shutdown)?;
+            }
+            if !shutdown {
+                tracing::info!(
+                    "hub bridge: stopped by a signal, not by the run's shutdown; the actor \
+                     hosts hold their steps for the next hub"
+                );
+                if let Some(path) = &args.hosts_file {
+                    hub.write_hosts(path)?;
+                }
+                break;
+            }
+        }
         if shutdown {
             // Said again until every host has left (a host that just reconnected may not
             // have subscribed again yet), for at least SHUTDOWN_LINGER_MIN.
@@ -431,6 +475,10 @@ pub fn run(args: &HubArgs) -> Result<()> {
         }
         // Steps and the rest from the hosts, up to a few ms of them at a time.
         let deadline = Instant::now() + Duration::from_millis(20);
+        let mut undelivered = false;
+        // Messages were still queued when the pass ended: the hub is behind, and a host
+        // whose messages wait in the queue is not quiet.
+        let mut behind = false;
         while let Some(sample) = up
             .recv_timeout(deadline.saturating_duration_since(Instant::now()))
             .map_err(|e| zerr("receiving from the hosts", e))?
@@ -460,7 +508,12 @@ pub fn run(args: &HubArgs) -> Result<()> {
                         continue;
                     };
                     match codec::step_payloads(&headers, &payload_bytes, bulk) {
-                        Ok(payloads) => hub.steps(&host, &headers, &payloads, envelope)?,
+                        Ok(payloads) => {
+                            if !hub.steps(&host, &headers, &payloads, envelope)? {
+                                undelivered = true;
+                                break;
+                            }
+                        }
                         Err(e) => tracing::warn!(host, "bridge/dropped_message: {e}"),
                     }
                 }
@@ -477,8 +530,16 @@ pub fn run(args: &HubArgs) -> Result<()> {
                 }
             }
             if Instant::now() >= deadline {
+                behind = true;
                 break;
             }
+        }
+        if undelivered {
+            // Stopping: no acknowledgement of what did not reach the replay.
+            if let Some(path) = &args.hosts_file {
+                hub.write_hosts(path)?;
+            }
+            break;
         }
         // Acknowledgements: to the hosts heard from, and to every host now and then.
         let all = last_ack.elapsed() >= ACK_PERIOD;
@@ -532,11 +593,13 @@ pub fn run(args: &HubArgs) -> Result<()> {
                 }
             }
         }
-        // Hosts gone quiet: their actors are gone (a partition, a dead host).
+        // Hosts gone quiet: their actors are gone (a partition, a dead host). Judged only
+        // once the hub has read every queued message (a busy hub has not heard yet what
+        // waits in its queue).
         let quiet: Vec<String> = hub
             .hosts
             .iter()
-            .filter(|(_, s)| !s.lost && s.last_heard.elapsed() > host_timeout)
+            .filter(|(_, s)| !behind && !s.lost && s.last_heard.elapsed() > host_timeout)
             .map(|(h, _)| h.clone())
             .collect();
         for host in quiet {

@@ -14,7 +14,8 @@
 //!   [`Ack`] says it arrived. It holds at most `capacity_bytes` in `capacity_messages`; once full it takes no
 //!   more steps, so they wait in the host's bounded iceoryx2 queues and the actors block:
 //!   memory stays bounded. What it holds is sent again when the hub reports a gap, when
-//!   the link comes back, or when no acknowledgement has come for [`RESEND_AFTER`].
+//!   the link comes back, or after a timeout: no word of the hub for [`RESEND_AFTER`],
+//!   or no progress for [`RESEND_WITHOUT_PROGRESS`] (both backing off).
 //! - The hub ([`Inbox`], one per host) passes on only the message it expects next, drops
 //!   a duplicate, and refuses a message past a gap (asking for the rest again). A new
 //!   incarnation of a host, or any host seen first (a restarted hub), starts at the oldest
@@ -28,10 +29,17 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-/// How long the host waits for an acknowledgement before it sends again what it holds.
-/// (A hub held back by its replay's rate limiter acknowledges late; what it gets twice it
-/// drops, at the cost of the bytes.)
+/// How long the host waits with no word from the hub (no acknowledgement at all, new or
+/// not: the hub acknowledges every host every 250 ms while its loop runs) before it sends
+/// again what it holds ...
 pub const RESEND_AFTER: Duration = Duration::from_secs(3);
+/// ... and how long while the hub answers without progress: a slow hub whose queue holds
+/// the messages, or one that never got them (lost with a link the host did not see go).
+pub const RESEND_WITHOUT_PROGRESS: Duration = Duration::from_secs(10);
+/// Each resend of either kind doubles both waits until the hub acknowledges progress, up
+/// to this, so that a stalled hub's queue gets few copies (it drops them, at the cost of
+/// the bytes).
+pub const RESEND_AFTER_MAX: Duration = Duration::from_secs(40);
 /// Least time between two resends asked for by the hub's gap reports (every message in
 /// flight behind a gap reports it).
 pub const GAP_RESEND_INTERVAL: Duration = Duration::from_millis(200);
@@ -175,7 +183,12 @@ pub struct Outbox<M> {
     capacity_messages: usize,
     /// When the hub last acknowledged something new, or the held messages last went out.
     last_progress: Instant,
+    /// When the hub last acknowledged anything (of this incarnation), or the held messages
+    /// last went out.
+    last_word: Instant,
     last_gap_resend: Option<Instant>,
+    /// Resends on a timeout since the last progress (each doubles the waits).
+    timeout_resends: u32,
 }
 
 impl<M: Clone> Outbox<M> {
@@ -190,7 +203,9 @@ impl<M: Clone> Outbox<M> {
             capacity_bytes,
             capacity_messages,
             last_progress: now,
+            last_word: now,
             last_gap_resend: None,
+            timeout_resends: 0,
         }
     }
 
@@ -219,6 +234,7 @@ impl<M: Clone> Outbox<M> {
     pub fn push(&mut self, message: M, bytes: usize, now: Instant, sent_unix_us: u64) -> Envelope {
         if self.held.is_empty() {
             self.last_progress = now;
+            self.last_word = now;
         }
         let seq = self.next_seq;
         self.next_seq += 1;
@@ -245,8 +261,10 @@ impl<M: Clone> Outbox<M> {
                 self.held_bytes -= done.bytes;
             }
         }
+        self.last_word = now;
         if self.held.len() != before {
             self.last_progress = now;
+            self.timeout_resends = 0;
         }
         let asks = ack.gap
             && !self.held.is_empty()
@@ -259,13 +277,25 @@ impl<M: Clone> Outbox<M> {
         asks
     }
 
-    /// Whether what is held has waited [`RESEND_AFTER`] without an acknowledgement.
+    /// Whether what is held is due to go again: no word from the hub for
+    /// [`RESEND_AFTER`], or no progress for [`RESEND_WITHOUT_PROGRESS`], each doubled for
+    /// every timeout resend since the last progress (at most [`RESEND_AFTER_MAX`]).
     pub fn resend_due(&self, now: Instant) -> bool {
-        !self.held.is_empty() && now.duration_since(self.last_progress) >= RESEND_AFTER
+        let backed_off = |wait: Duration| {
+            wait.saturating_mul(1 << self.timeout_resends.min(8))
+                .min(RESEND_AFTER_MAX)
+        };
+        !self.held.is_empty()
+            && (now.duration_since(self.last_word) >= backed_off(RESEND_AFTER)
+                || now.duration_since(self.last_progress) >= backed_off(RESEND_WITHOUT_PROGRESS))
     }
 
     /// Every held message, oldest first, with the envelope to send it again with.
     pub fn resend(&mut self, now: Instant) -> Vec<(Envelope, M)> {
+        if self.resend_due(now) {
+            self.timeout_resends += 1;
+        }
+        self.last_word = now;
         self.last_progress = now;
         self.held
             .iter()
@@ -389,6 +419,49 @@ mod tests {
     }
 
     #[test]
+    fn a_slow_hub_gets_no_copies_while_it_answers_and_a_silent_one_few() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let stalled = Ack {
+            tag: 3,
+            next: 0,
+            gap: false,
+        };
+        let mut outbox: Outbox<u8> = Outbox::new(3, 1 << 20, 8, t0);
+        outbox.push(0, 1, t0, 0);
+        outbox.push(1, 1, t0, 0);
+        // The hub answers every 250 ms without progress (its queue holds the messages):
+        // nothing goes again until RESEND_WITHOUT_PROGRESS, then not for twice that.
+        let mut resends = Vec::new();
+        for ms in (250..=40_000).step_by(250) {
+            outbox.ack(stalled, at(ms));
+            if outbox.resend_due(at(ms)) {
+                resends.push(ms);
+                outbox.resend(at(ms));
+            }
+        }
+        assert_eq!(resends, vec![10_000, 30_000]);
+        // Progress resets the waits; then a silent hub gets a copy after RESEND_AFTER,
+        // the next after twice that, and so on.
+        outbox.ack(
+            Ack {
+                tag: 3,
+                next: 1,
+                gap: false,
+            },
+            at(40_000),
+        );
+        let mut silent = Vec::new();
+        for ms in (40_250..=70_000).step_by(250) {
+            if outbox.resend_due(at(ms)) {
+                silent.push(ms - 40_000);
+                outbox.resend(at(ms));
+            }
+        }
+        assert_eq!(silent, vec![3_000, 9_000, 21_000]);
+    }
+
+    #[test]
     fn the_host_holds_at_most_its_message_count_however_small_they_are() {
         let t0 = Instant::now();
         let mut outbox: Outbox<u8> = Outbox::new(1, 1 << 20, 2, t0);
@@ -427,7 +500,8 @@ mod tests {
     #[test]
     fn a_lossy_link_still_delivers_every_message_once_in_order() {
         // Host and hub over a link that drops every fifth message and every other ack; an
-        // ack reaches the host at its next turn.
+        // ack reaches the host at its next turn. (A lost last message has no later one to
+        // show the gap: it goes again after RESEND_WITHOUT_PROGRESS, so 40 s of turns.)
         let t0 = Instant::now();
         let mut outbox: Outbox<u64> = Outbox::new(3, 1 << 20, 8, t0);
         let mut inbox = Inbox::default();
@@ -445,7 +519,7 @@ mod tests {
             }
             (verdict == Verdict::Deliver).then_some(m)
         };
-        for turn in 0..1000 {
+        for turn in 0..2000 {
             now += Duration::from_millis(20);
             // The hub's periodic acknowledgement.
             if turn % 13 == 0 {

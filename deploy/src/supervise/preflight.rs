@@ -123,8 +123,9 @@ impl Run {
     }
 
     /// Writes `config.toml` (and `replay.toml`, `learner.toml`) as the fully resolved
-    /// config: `[run]` as the launcher read it, every other section as its process
-    /// resolved it (every default filled in).
+    /// config: `[run]` and `[cluster]` as the launcher read them, every other section as
+    /// its process resolved it (every default filled in). `mmrl --resume` reads it back:
+    /// a hub resumes as a hub, with its links and certificates.
     fn write_resolved(&self, actor: &Path, replay: &Path, learner: &Path) -> Result<()> {
         let read = |path: &Path| -> Result<toml::Table> {
             let text = std::fs::read_to_string(path)
@@ -135,6 +136,10 @@ impl Run {
         table.insert(
             "run".into(),
             toml::Value::try_from(&self.file.run).context("serialising [run]")?,
+        );
+        table.insert(
+            "cluster".into(),
+            toml::Value::try_from(&self.file.cluster).context("serialising [cluster]")?,
         );
         table.extend(read(actor)?);
         let (replay, learner) = (read(replay)?, read(learner)?);

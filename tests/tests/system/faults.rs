@@ -15,30 +15,16 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::support;
-use support::{binary, strip_ansi};
+use support::{
+    assert_replay_consistent, binary, csv_column, last_csv_value, read_plain, strip_ansi,
+    verify_replay, wait_for,
+};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
         .expect("repo root")
         .to_path_buf()
-}
-
-/// Text of a file with the ANSI colour codes of the tracing logs removed.
-fn read_plain(path: &Path) -> String {
-    strip_ansi(&std::fs::read_to_string(path).unwrap_or_default())
-}
-
-/// Polls `done` every 100 ms until it holds or `timeout` passes; panics with `what`.
-fn wait_for(what: &str, timeout: Duration, mut done: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !done() {
-        assert!(
-            start.elapsed() < timeout,
-            "timed out after {timeout:?} waiting for {what}"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
 }
 
 fn send_signal(pid: u32, signal: libc::c_int) {
@@ -95,31 +81,6 @@ fn children_matching(parent: u32, words: &[&str]) -> Vec<u32> {
         }
     }
     found
-}
-
-/// The last value of `column` in a CSV file.
-fn last_csv_value(path: &Path, column: &str) -> Option<f64> {
-    let text = std::fs::read_to_string(path).ok()?;
-    let mut lines = text.lines();
-    let index = lines.next()?.split(',').position(|c| c == column)?;
-    text.lines()
-        .rev()
-        .find_map(|line| line.split(',').nth(index)?.parse::<f64>().ok())
-}
-
-/// Every value of `column` in a CSV file, in order.
-fn csv_column(path: &Path, column: &str) -> Vec<f64> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let mut lines = text.lines();
-    let Some(index) = lines
-        .next()
-        .and_then(|h| h.split(',').position(|c| c == column))
-    else {
-        return Vec::new();
-    };
-    lines
-        .filter_map(|line| line.split(',').nth(index)?.parse::<f64>().ok())
-        .collect()
 }
 
 /// One run of the real launcher with the test config and fault-friendly settings.
@@ -344,32 +305,6 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 /// Runs `mmrl-replay --verify` on a finished run's replay checkpoints; returns its output.
-fn verify_replay(dir: &Path) -> (bool, String) {
-    let out = Command::new(binary("mmrl-replay"))
-        .args(["--verify", "--run-id", "verify"])
-        .arg("--spec")
-        .arg(dir.join("spec.toml"))
-        .arg("--config")
-        .arg(dir.join("replay.toml"))
-        .env("NO_COLOR", "1")
-        .output()
-        .expect("mmrl-replay --verify");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    (out.status.success(), strip_ansi(&text))
-}
-
-fn assert_replay_consistent(dir: &Path) -> String {
-    let (ok, text) = verify_replay(dir);
-    assert!(
-        ok && text.contains(" 0 problems"),
-        "replay checkpoint inconsistent:\n{text}"
-    );
-    text
-}
 
 #[test]
 fn a_killed_actor_is_restarted_its_episode_truncated_and_nothing_partial_stored() {

@@ -20,7 +20,10 @@ use mmrl_shared::ipc::{RunLimits, ServicePorts as _};
 use mmrl_shared::wire::{SCHEMA_VERSION, WeightsHeader};
 use mmrl_tests::real_size_spec;
 
-use crate::support::{Observer, PEER, ReplayServer, Scratch, TestRun, binary, finish};
+use crate::support::{
+    Observer, PEER, ReplayServer, Scratch, TestRun, assert_replay_consistent, binary, finish,
+    finish_within, last_csv_value, read_plain, wait_for,
+};
 
 /// Steps each remote actor publishes.
 const STEPS_PER_ACTOR: u64 = 300;
@@ -269,6 +272,8 @@ impl Cluster {
         for (address, _) in &self.hosts.addresses {
             hub.args(["--listen", &format!("tls/{address}:{}", self.port)]);
         }
+        hub.arg("--hosts-file")
+            .arg(self.scratch.0.join("hosts.tsv"));
         hub.args(hub_tls(&certs));
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -285,6 +290,12 @@ impl Cluster {
     /// Starts actor host `index`: its bridge, actors `2·index` and `2·index + 1` publishing
     /// `steps` steps each (`sleep_us` apart), and a process that waits for weights.
     fn start_host(&self, index: usize, steps: u64, sleep_us: u64) -> Child {
+        self.start_host_via(index, steps, sleep_us, self.port)
+    }
+
+    /// [`Cluster::start_host`], the host's bridge connecting to `port` of the hub's address
+    /// on its link (a relay's, in front of the hub bridge's).
+    fn start_host_via(&self, index: usize, steps: u64, sleep_us: u64, port: u32) -> Child {
         let (a, b) = (2 * index as u32, 2 * index as u32 + 1);
         let dir = &self.scratch.0;
         Command::new("ip")
@@ -302,7 +313,7 @@ impl Cluster {
             .env("SPEC", &self.spec_path)
             .env(
                 "HUB",
-                format!("tls/{}:{}", self.hosts.addresses[index].0, self.port),
+                format!("tls/{}:{port}", self.hosts.addresses[index].0),
             )
             .env("HOST", format!("h{index}"))
             .env("CERTS", dir.join("certs"))
@@ -332,6 +343,27 @@ impl Cluster {
             self.logs()
         );
         self.observer.latest.map_or(0, |s| s.inserts)
+    }
+
+    /// The hub's `hosts.tsv` row of `host` once it lists `steps` steps for it (the hub
+    /// rewrites the file every 2 s): the columns after the host's name.
+    fn hosts_row(&self, host: &str, steps: u64) -> Vec<String> {
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            let text = self.read("hosts.tsv");
+            let row = text
+                .lines()
+                .map(|l| l.split('\t').map(str::to_string).collect::<Vec<_>>())
+                .find(|cells| cells[0] == host);
+            if let Some(row) = row.filter(|r| r[1] == steps.to_string()) {
+                return row[1..].to_vec();
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "hosts.tsv does not list {steps} steps of {host}:\n{text}"
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
     }
 
     fn read(&self, name: &str) -> String {
@@ -733,6 +765,141 @@ fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
     cluster.shut_down(vec![host]);
 }
 
+/// A TCP relay in front of the hub bridge that holds every chunk it forwards for `delay`,
+/// each way: the link's delay, added in user space (this kernel has no `netem` qdisc). The
+/// bytes keep their order; the TLS session runs through it end to end.
+struct DelayRelay {
+    listen: std::net::SocketAddr,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    /// Bytes forwarded, both ways.
+    forwarded: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl DelayRelay {
+    fn start(listen: &str, target: &str, delay: Duration) -> Self {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+        let listener = std::net::TcpListener::bind(listen).expect("bind the delay relay");
+        let target: std::net::SocketAddr = target.parse().unwrap();
+        let relay = DelayRelay {
+            listen: listener.local_addr().unwrap(),
+            stop: Arc::new(AtomicBool::new(false)),
+            forwarded: Arc::new(AtomicU64::new(0)),
+        };
+        let (stop, forwarded) = (relay.stop.clone(), relay.forwarded.clone());
+        std::thread::spawn(move || {
+            for inbound in listener.incoming() {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let Ok(inbound) = inbound else { continue };
+                let Ok(outbound) = std::net::TcpStream::connect(target) else {
+                    continue;
+                };
+                let (Ok(inbound_copy), Ok(outbound_copy)) =
+                    (inbound.try_clone(), outbound.try_clone())
+                else {
+                    continue;
+                };
+                pump(inbound, outbound_copy, delay, forwarded.clone());
+                pump(outbound, inbound_copy, delay, forwarded.clone());
+            }
+        });
+        relay
+    }
+
+    fn forwarded(&self) -> u64 {
+        self.forwarded.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
+impl Drop for DelayRelay {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        // Wakes the accept loop, which then sees the stop.
+        std::net::TcpStream::connect(self.listen).ok();
+    }
+}
+
+/// Forwards what `from` reads to `to`, each chunk `delay` after it was read.
+fn pump(
+    mut from: std::net::TcpStream,
+    mut to: std::net::TcpStream,
+    delay: Duration,
+    forwarded: std::sync::Arc<std::sync::atomic::AtomicU64>,
+) {
+    use std::io::{Read as _, Write as _};
+    let (chunks, held) = std::sync::mpsc::channel::<(std::time::Instant, Vec<u8>)>();
+    std::thread::spawn(move || {
+        for (read_at, chunk) in held {
+            std::thread::sleep(
+                (read_at + delay).saturating_duration_since(std::time::Instant::now()),
+            );
+            if to.write_all(&chunk).is_err() {
+                break;
+            }
+        }
+        to.shutdown(std::net::Shutdown::Both).ok();
+    });
+    std::thread::spawn(move || {
+        let mut buffer = vec![0u8; 1 << 16];
+        while let Ok(read @ 1..) = from.read(&mut buffer) {
+            forwarded.fetch_add(read as u64, std::sync::atomic::Ordering::Relaxed);
+            if chunks
+                .send((std::time::Instant::now(), buffer[..read].to_vec()))
+                .is_err()
+            {
+                break;
+            }
+        }
+    });
+}
+
+#[test]
+fn a_delayed_link_loses_no_step_stores_none_twice_and_the_hub_measures_the_delay() {
+    let mut cluster = Cluster::new(1, 6.0);
+    // 40 ms each way: an 80 ms round trip, as between two data centres.
+    let delay = Duration::from_millis(40);
+    let hub_address = cluster.hosts.addresses[0].0.clone();
+    let relay_port = cluster.port + 1;
+    let relay = DelayRelay::start(
+        &format!("{hub_address}:{relay_port}"),
+        &format!("{hub_address}:{}", cluster.port),
+        delay,
+    );
+    let host = cluster.start_host_via(0, 500, 500, relay_port);
+    assert!(
+        cluster
+            .observer
+            .wait_stats(Duration::from_secs(120), |s| s.inserts >= 1000),
+        "the steps did not all arrive over a delayed link: {:?}\n{}",
+        cluster.observer.latest,
+        cluster.logs()
+    );
+    cluster.observer.wait_turns(5, Duration::from_secs(10));
+    let stats = cluster.observer.latest.unwrap();
+    assert_eq!(stats.inserts, 1000, "a step stored twice or lost");
+    assert_eq!(stats.rejected, 0, "{}", cluster.logs());
+    // Every message crossed the relay once: its latency (the host bridge's first send to
+    // the replay holding it) is at least the delay.
+    let row = cluster.hosts_row("h0", 1000);
+    let p50_ms: f64 = row[2].parse().unwrap();
+    let p99_ms: f64 = row[3].parse().unwrap();
+    assert!(
+        p50_ms >= delay.as_secs_f64() * 1e3 && p99_ms >= p50_ms,
+        "latency p50 {p50_ms} ms, p99 {p99_ms} ms over a {delay:?} link: {row:?}"
+    );
+    // The steps went through the relay (1000 steps of about 21 kB).
+    assert!(
+        relay.forwarded() > 20_000_000,
+        "{} bytes",
+        relay.forwarded()
+    );
+    // Weights reached the host and the shutdown too, through the delay.
+    cluster.shut_down(vec![host]);
+    drop(relay);
+}
+
 /// SIGKILL to process `pid`.
 fn kill_hard(pid: u32) {
     // SAFETY: kill(2) on a process this test started.
@@ -773,86 +940,192 @@ fn a_killed_bridge_on_either_side_comes_back_and_the_steps_flow_again() {
     cluster.shut_down(vec![host]);
 }
 
-/// What the actor host of [`the_launcher_runs_a_hub_and_an_actor_host_to_the_run_s_end`]
-/// runs in its namespace: a private `/dev/shm` and iceoryx2 root, then the launcher.
+/// What an actor host of the launcher tests runs in its namespace: a private `/dev/shm`
+/// and iceoryx2 root, then the launcher with one actor (`$FIRST` of `$TOTAL`).
 const LAUNCHER_HOST_SCRIPT: &str = r#"set -eu
 mount -t tmpfs tmpfs /dev/shm
 mkdir -p /tmp/iceoryx2
 mount -t tmpfs tmpfs /tmp/iceoryx2
 exec "$MMRL" "$CONFIG" --role actors --connect "$HUB" --actors 1 \
-  --set cluster.actors_total=1 --set cluster.host=h0 \
-  --set "cluster.tls_ca=\"$CERTS/ca.pem\"" --set "cluster.tls_cert=\"$CERTS/h0.pem\"" \
-  --set "cluster.tls_key=\"$CERTS/h0.key\"" --set "run.dir=\"$RUNS\"" --set run.id="$RUN"
+  --set cluster.actors_total="$TOTAL" --set cluster.first_actor="$FIRST" --set cluster.host="$HOST" \
+  --set "cluster.tls_ca=\"$CERTS/ca.pem\"" --set "cluster.tls_cert=\"$CERTS/$HOST.pem\"" \
+  --set "cluster.tls_key=\"$CERTS/$HOST.key\"" --set "run.dir=\"$RUNS\"" --set run.id="$RUN"
 "#;
+
+/// The launcher tests' run: the test config (real MuJoCo actors, learner, evaluator,
+/// replay) with a hub that runs no actor of its own, so every step it trains on came over
+/// the link, and one actor host per namespace with one actor each, over mutual TLS.
+struct Launchers {
+    hosts: Hosts,
+    scratch: Scratch,
+    config: std::path::PathBuf,
+    port: u32,
+    /// The test's tag: the runs' ids start with it.
+    tag: String,
+    hub_id: String,
+}
+
+impl Launchers {
+    fn new(count: usize, tag: &str) -> Self {
+        let hosts = Hosts::new(count);
+        let scratch = Scratch::new(tag);
+        let mut names = vec!["hub".to_string()];
+        names.extend((0..count).map(|i| format!("h{i}")));
+        make_certs(
+            &scratch.0.join("certs"),
+            &names.iter().map(String::as_str).collect::<Vec<_>>(),
+        );
+        Launchers {
+            hosts,
+            scratch,
+            config: Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs/test.toml"),
+            port: 30_000 + std::process::id() % 20_000,
+            tag: tag.to_string(),
+            hub_id: format!("{tag}-hub-{}", std::process::id()),
+        }
+    }
+
+    fn endpoint(&self, host: usize) -> String {
+        format!("tls/{}:{}", self.hosts.addresses[host].0, self.port)
+    }
+
+    /// The hub's run directory.
+    fn hub_dir(&self) -> std::path::PathBuf {
+        self.scratch.0.join("hub").join(&self.hub_id)
+    }
+
+    /// Host `host`'s run id (the hub's id is not part of it: [`pids_with`] tells the
+    /// hub's processes by theirs).
+    fn host_id(&self, host: usize) -> String {
+        format!("{}-h{host}-{}", self.tag, std::process::id())
+    }
+
+    /// Host `host`'s run directory.
+    fn host_dir(&self, host: usize) -> std::path::PathBuf {
+        self.scratch
+            .0
+            .join(format!("h{host}"))
+            .join(self.host_id(host))
+    }
+
+    /// The hub's launcher (`--role hub`), with `extra` overrides.
+    fn hub(&self, extra: &[&str]) -> Command {
+        let set = |key: &str, value: String| ["--set".to_string(), format!("{key}={value}")];
+        let quoted = |path: &Path| format!("{:?}", path.display().to_string());
+        let certs = self.scratch.0.join("certs");
+        let listen: Vec<String> = (0..self.hosts.namespaces.len())
+            .map(|i| self.endpoint(i))
+            .collect();
+        let args: Vec<String> = [
+            set("run.actors", "0".into()),
+            set("cluster.actors_total", listen.len().to_string()),
+            set("cluster.listen", format!("{listen:?}")),
+            set("cluster.tls_ca", quoted(&certs.join("ca.pem"))),
+            set("cluster.tls_cert", quoted(&certs.join("hub.pem"))),
+            set("cluster.tls_key", quoted(&certs.join("hub.key"))),
+            set("run.dir", quoted(&self.scratch.0.join("hub"))),
+            set("run.id", format!("{:?}", self.hub_id)),
+        ]
+        .concat();
+        let mut command = Command::new(binary("mmrl"));
+        command
+            .arg(&self.config)
+            .args(["--role", "hub"])
+            .args(args)
+            .args(extra.iter().flat_map(|kv| ["--set", kv]));
+        command
+    }
+
+    /// Actor host `host`'s launcher, in its namespace.
+    fn start_host(&self, host: usize) -> Child {
+        Command::new("ip")
+            .args(["netns", "exec", &self.hosts.namespaces[host], "sh", "-c"])
+            .arg(LAUNCHER_HOST_SCRIPT)
+            .env("MMRL", binary("mmrl"))
+            .env("CONFIG", &self.config)
+            .env("HUB", self.endpoint(host))
+            .env("CERTS", self.scratch.0.join("certs"))
+            .env("HOST", format!("h{host}"))
+            .env("FIRST", host.to_string())
+            .env("TOTAL", self.hosts.namespaces.len().to_string())
+            .env("RUNS", self.scratch.0.join(format!("h{host}")))
+            .env("RUN", self.host_id(host))
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    }
+
+    /// The bridges' logs, for a failed assertion.
+    fn bridge_logs(&self) -> String {
+        let read = |dir: std::path::PathBuf| {
+            std::fs::read_to_string(dir.join("logs/bridge.log")).unwrap_or_default()
+        };
+        let mut text = format!("hub bridge:\n{}\n", read(self.hub_dir()));
+        for host in 0..self.hosts.namespaces.len() {
+            text += &format!("h{host} bridge:\n{}\n", read(self.host_dir(host)));
+        }
+        text
+    }
+
+    /// Asserts that nothing is left running in any actor host's namespace.
+    fn assert_namespaces_empty(&self) {
+        for ns in &self.hosts.namespaces {
+            let left = Command::new("ip")
+                .args(["netns", "pids", ns])
+                .output()
+                .unwrap();
+            assert!(
+                left.stdout.is_empty(),
+                "processes left in {ns}: {}",
+                String::from_utf8_lossy(&left.stdout)
+            );
+        }
+    }
+}
+
+/// A finished launcher's stdout and stderr.
+fn output_text(out: &std::process::Output) -> String {
+    format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// A count from the summary line of a launcher's output (`env steps N | updates M …`).
+fn summary_count(text: &str, key: &str) -> Option<u64> {
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("env steps ") && l.contains(" | updates "))?;
+    let after = line.split(key).nth(1)?.trim_start();
+    after.split_whitespace().next()?.parse().ok()
+}
+
+/// The cells of the hub summary's row for actor host `host` (`| h0 | steps | … |`).
+fn host_row(text: &str, host: &str) -> Option<Vec<String>> {
+    let row = text
+        .lines()
+        .find(|l| l.starts_with(&format!("| {host} |")))?;
+    Some(row.split('|').map(|c| c.trim().to_string()).collect())
+}
 
 #[test]
 fn the_launcher_runs_a_hub_and_an_actor_host_to_the_run_s_end() {
-    // The test config's run (real MuJoCo actor, learner, evaluator, replay), with its one
-    // actor on another host: the hub runs none of its own, so every step it trains on came
-    // over the link.
-    let hosts = Hosts::new(1);
-    let scratch = Scratch::new("launcher-hosts");
-    let certs = scratch.0.join("certs");
-    make_certs(&certs, &["hub", "h0"]);
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs/test.toml");
-    let endpoint = format!(
-        "tls/{}:{}",
-        hosts.addresses[0].0,
-        30_000 + std::process::id() % 20_000
-    );
-    let set = |key: &str, value: String| ["--set".to_string(), format!("{key}={value}")];
-    let quoted = |path: &Path| format!("{:?}", path.display().to_string());
-    let hub_args: Vec<String> = [
-        set("run.actors", "0".into()),
-        set("cluster.actors_total", "1".into()),
-        set("cluster.listen", format!("[{endpoint:?}]")),
-        set("cluster.tls_ca", quoted(&certs.join("ca.pem"))),
-        set("cluster.tls_cert", quoted(&certs.join("hub.pem"))),
-        set("cluster.tls_key", quoted(&certs.join("hub.key"))),
-        set("run.dir", quoted(&scratch.0.join("hub"))),
-        set("run.id", format!("\"lh-hub-{}\"", std::process::id())),
-    ]
-    .concat();
-    let hub = Command::new(binary("mmrl"))
-        .arg(&config)
-        .args(["--role", "hub"])
-        .args(&hub_args)
+    let launchers = Launchers::new(1, "lh");
+    let hub = launchers
+        .hub(&[])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let host = Command::new("ip")
-        .args(["netns", "exec", &hosts.namespaces[0], "sh", "-c"])
-        .arg(LAUNCHER_HOST_SCRIPT)
-        .env("MMRL", binary("mmrl"))
-        .env("CONFIG", &config)
-        .env("HUB", &endpoint)
-        .env("CERTS", &certs)
-        .env("RUNS", scratch.0.join("h0"))
-        .env("RUN", format!("lh-h0-{}", std::process::id()))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let host = launchers.start_host(0);
     let hub_out = finish(hub, Duration::from_secs(300));
     let host_out = finish(host, Duration::from_secs(60));
-    let text = |out: &std::process::Output| {
-        format!(
-            "{}\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        )
-    };
-    let (hub_text, host_text) = (text(&hub_out), text(&host_out));
-    let bridge_log = |side: &str, id: String| {
-        std::fs::read_to_string(scratch.0.join(side).join(id).join("logs/bridge.log"))
-            .unwrap_or_default()
-    };
-    let pid = std::process::id();
+    let (hub_text, host_text) = (output_text(&hub_out), output_text(&host_out));
     let both = format!(
-        "hub:\n{hub_text}\nactor host:\n{host_text}\nhub bridge:\n{}\nhost bridge:\n{}",
-        bridge_log("hub", format!("lh-hub-{pid}")),
-        bridge_log("h0", format!("lh-h0-{pid}"))
+        "hub:\n{hub_text}\nactor host:\n{host_text}\n{}",
+        launchers.bridge_logs()
     );
     assert!(hub_out.status.success(), "{both}");
     assert!(host_out.status.success(), "{both}");
@@ -862,36 +1135,26 @@ fn the_launcher_runs_a_hub_and_an_actor_host_to_the_run_s_end() {
         hub_text.contains("mmrl: stopping: the learner finished its updates"),
         "{both}"
     );
-    let summary_count = |text: &str, key: &str| -> u64 {
-        let line = text
-            .lines()
-            .find(|l| l.starts_with("env steps ") && l.contains(" | updates "))
-            .unwrap_or_else(|| panic!("no summary line\n{both}"));
-        let after = line.split(key).nth(1).unwrap().trim_start();
-        after.split_whitespace().next().unwrap().parse().unwrap()
+    let count = |text: &str, key: &str| {
+        summary_count(text, key).unwrap_or_else(|| panic!("no summary line\n{both}"))
     };
-    let hub_steps = summary_count(&hub_text, "env steps");
-    assert!(
-        hub_steps > 0 && summary_count(&hub_text, "updates") > 0,
-        "{both}"
-    );
-    let row = hub_text
-        .lines()
-        .find(|l| l.starts_with("| h0 |"))
+    let hub_steps = count(&hub_text, "env steps");
+    assert!(hub_steps > 0 && count(&hub_text, "updates") > 0, "{both}");
+    let row = host_row(&hub_text, "h0")
         .unwrap_or_else(|| panic!("the hub's summary lists no actor host h0\n{both}"));
-    let steps: u64 = row.split('|').nth(2).unwrap().trim().parse().unwrap();
-    assert!(steps >= hub_steps, "{row}\n{both}");
+    let steps: u64 = row[2].parse().unwrap();
+    assert!(steps >= hub_steps, "{row:?}\n{both}");
     let latency_ms = |column: usize| -> f64 {
-        let cell = row.split('|').nth(column).unwrap().trim();
-        cell.parse()
-            .unwrap_or_else(|_| panic!("no latency in {row}\n{both}"))
+        row[column]
+            .parse()
+            .unwrap_or_else(|_| panic!("no latency in {row:?}\n{both}"))
     };
     assert!(
         latency_ms(4) > 0.0 && latency_ms(5) >= latency_ms(4),
-        "{row}"
+        "{row:?}"
     );
     // The host followed the run's env-step count (the hub's replay stats reach it).
-    let host_steps = summary_count(&host_text, "env steps");
+    let host_steps = count(&host_text, "env steps");
     assert!(
         host_steps * 10 >= hub_steps * 9,
         "the actor host saw {host_steps} env steps, the hub {hub_steps}\n{both}"
@@ -901,13 +1164,164 @@ fn the_launcher_runs_a_hub_and_an_actor_host_to_the_run_s_end() {
         host_text.contains("stopping: the hub ended the run"),
         "{both}"
     );
-    let left = Command::new("ip")
-        .args(["netns", "pids", &hosts.namespaces[0]])
-        .output()
+    launchers.assert_namespaces_empty();
+}
+
+/// Pids of the processes whose command line holds `word`.
+fn pids_with(word: &str) -> Vec<u32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = entry.file_name().to_str().and_then(|n| n.parse().ok()) else {
+            continue;
+        };
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        if String::from_utf8_lossy(&cmdline).contains(word) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+/// The newest weights version an actor host's actor loaded (its log's "loaded policy
+/// weights version=N" lines).
+fn newest_loaded_version(run_dir: &Path) -> u64 {
+    let mut newest = 0;
+    for entry in std::fs::read_dir(run_dir.join("logs")).unwrap().flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        if !(name.starts_with("actor-") && name.ends_with(".log")) {
+            continue;
+        }
+        for line in read_plain(&entry.path()).lines() {
+            if let Some(rest) = line.split("loaded policy weights").nth(1) {
+                let version = rest
+                    .split("version=")
+                    .nth(1)
+                    .and_then(|v| v.split_whitespace().next()?.parse().ok());
+                newest = newest.max(version.unwrap_or(0));
+            }
+        }
+    }
+    newest
+}
+
+#[test]
+fn a_restarted_hub_resumes_from_its_checkpoint_and_every_actor_host_finds_it_again() {
+    // A hub whose launcher dies hard (SIGKILL: its processes go with it on the parent-death
+    // signal, the replay and the learner writing their last checkpoints) while two actor
+    // hosts step; then `mmrl --resume` on the hub's run directory.
+    let launchers = Launchers::new(2, "rh");
+    let budget = ["learner.run.max_updates=500", "run.max_seconds=600"];
+    let hub_log = |launch: u32| launchers.scratch.0.join(format!("hub-{launch}.out"));
+    let to_file = |path: std::path::PathBuf| std::fs::File::create(path).unwrap();
+    let mut first = launchers
+        .hub(&budget)
+        .stdout(to_file(hub_log(1)))
+        .stderr(to_file(launchers.scratch.0.join("hub-1.err")))
+        .spawn()
         .unwrap();
-    assert!(
-        left.stdout.is_empty(),
-        "processes left in the actor host's namespace: {}",
-        String::from_utf8_lossy(&left.stdout)
+    let mut hosts: Vec<Child> = (0..2).map(|i| launchers.start_host(i)).collect();
+    let dir = launchers.hub_dir();
+    let hosts_listed = |text: &str, host: &str| {
+        text.lines().any(|l| {
+            let cells: Vec<&str> = l.split('\t').collect();
+            cells[0] == host && cells.get(1).and_then(|c| c.parse::<u64>().ok()) > Some(0)
+        })
+    };
+    wait_for(
+        "150 updates on both hosts' steps, and a replay checkpoint",
+        Duration::from_secs(240),
+        || {
+            let listed = std::fs::read_to_string(dir.join("hosts.tsv")).unwrap_or_default();
+            last_csv_value(&dir.join("metrics.csv"), "train/update").unwrap_or(0.0) >= 150.0
+                && hosts_listed(&listed, "h0")
+                && hosts_listed(&listed, "h1")
+                && read_plain(&dir.join("logs/replay.log")).contains("replay checkpoint written")
+        },
     );
+    let versions_before: Vec<u64> = (0..2)
+        .map(|i| newest_loaded_version(&launchers.host_dir(i)))
+        .collect();
+    assert!(
+        versions_before.iter().all(|&v| v > 0),
+        "no host had learned weights before the hub's end: {versions_before:?}"
+    );
+    kill_hard(first.id());
+    first.wait().unwrap();
+    wait_for("the hub's processes gone", Duration::from_secs(60), || {
+        pids_with(&launchers.hub_id).is_empty()
+    });
+    // The actor hosts wait for the hub: their launchers are still running.
+    std::thread::sleep(Duration::from_secs(2));
+    for (i, host) in hosts.iter_mut().enumerate() {
+        assert!(
+            host.try_wait().unwrap().is_none(),
+            "actor host h{i} ended while the hub was down\n{}",
+            launchers.bridge_logs()
+        );
+    }
+    // The run's own config (its role, links and certificates included) comes from its
+    // directory.
+    let second = Command::new(binary("mmrl"))
+        .arg("--resume")
+        .arg(&dir)
+        .args(budget.iter().flat_map(|kv| ["--set", kv]))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let hub_out = finish(second, Duration::from_secs(300));
+    let hub_text = output_text(&hub_out);
+    let host_outs: Vec<(bool, std::process::Output)> = hosts
+        .into_iter()
+        .map(|h| finish_within(h, Duration::from_secs(60)))
+        .collect();
+    let host_texts: Vec<String> = host_outs.iter().map(|(_, out)| output_text(out)).collect();
+    let all = format!(
+        "hub, first launch:\n{}\n{}\nhub, resumed:\n{hub_text}\nh0:\n{}\nh1:\n{}\n{}",
+        std::fs::read_to_string(hub_log(1)).unwrap_or_default(),
+        std::fs::read_to_string(launchers.scratch.0.join("hub-1.err")).unwrap_or_default(),
+        host_texts[0],
+        host_texts[1],
+        launchers.bridge_logs()
+    );
+    assert!(hub_out.status.success(), "{all}");
+    assert!(hub_text.contains("mmrl: resuming (launch 2)"), "{all}");
+    assert!(
+        hub_text.contains("mmrl: stopping: the learner finished its updates"),
+        "{all}"
+    );
+    // The resumed replay restored its checkpoint, and the learner its own.
+    assert!(
+        read_plain(&dir.join("logs/replay.log")).contains("restored replay checkpoint"),
+        "{all}"
+    );
+    assert!(
+        read_plain(&dir.join("logs/learner.log")).contains("resumed"),
+        "{all}"
+    );
+    for host in 0..2 {
+        let name = format!("h{host}");
+        // Found again: the resumed hub's bridge passed on steps of every host ...
+        let row = host_row(&hub_text, &name)
+            .unwrap_or_else(|| panic!("the resumed hub lists no {name}\n{all}"));
+        assert!(row[2].parse::<u64>().unwrap() > 0, "{row:?}\n{all}");
+        // ... and every host got the resumed learner's weights, newer than before.
+        let after = newest_loaded_version(&launchers.host_dir(host));
+        assert!(
+            after > versions_before[host],
+            "{name}'s actor loaded version {after}, {} before the hub's end\n{all}",
+            versions_before[host]
+        );
+        let (in_time, out) = &host_outs[host];
+        assert!(
+            *in_time
+                && out.status.success()
+                && host_texts[host].contains("stopping: the hub ended the run"),
+            "{name} did not end with the hub (in time: {in_time})\n{all}"
+        );
+    }
+    // Every stored window is valid: the episodes cut by the hub's end were closed, none
+    // stored half-way.
+    assert_replay_consistent(&dir);
+    launchers.assert_namespaces_empty();
 }

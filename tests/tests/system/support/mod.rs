@@ -86,21 +86,29 @@ pub fn binary(name: &str) -> PathBuf {
 }
 
 /// Waits for a child to exit (at most `timeout`), then returns its output.
-pub fn finish(mut child: Child, timeout: Duration) -> std::process::Output {
-    let start = Instant::now();
-    while start.elapsed() < timeout {
-        if child.try_wait().expect("try_wait").is_some() {
-            return child.wait_with_output().expect("output");
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    child.kill().ok();
-    let out = child.wait_with_output().expect("output");
-    panic!(
+pub fn finish(child: Child, timeout: Duration) -> std::process::Output {
+    let (in_time, out) = finish_within(child, timeout);
+    assert!(
+        in_time,
         "process did not finish within {timeout:?}\n{}\n{}",
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
+    out
+}
+
+/// Waits for a child to exit, killing it after `timeout`: whether it exited in time, and
+/// its output either way.
+pub fn finish_within(mut child: Child, timeout: Duration) -> (bool, std::process::Output) {
+    let start = Instant::now();
+    while start.elapsed() < timeout {
+        if child.try_wait().expect("try_wait").is_some() {
+            return (true, child.wait_with_output().expect("output"));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    child.kill().ok();
+    (false, child.wait_with_output().expect("output"))
 }
 
 /// A real replay server process of run `run`, with its spec, config and log in `dir`.
@@ -327,4 +335,76 @@ pub fn strip_ansi(text: &str) -> String {
         }
     }
     out
+}
+
+/// Text of a file with the ANSI colour codes of the tracing logs removed.
+pub fn read_plain(path: &Path) -> String {
+    strip_ansi(&std::fs::read_to_string(path).unwrap_or_default())
+}
+
+/// Polls `done` every 100 ms until it holds or `timeout` passes; panics with `what`.
+pub fn wait_for(what: &str, timeout: Duration, mut done: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        assert!(
+            start.elapsed() < timeout,
+            "timed out after {timeout:?} waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// The last value of `column` in a CSV file.
+pub fn last_csv_value(path: &Path, column: &str) -> Option<f64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let mut lines = text.lines();
+    let index = lines.next()?.split(',').position(|c| c == column)?;
+    text.lines()
+        .rev()
+        .find_map(|line| line.split(',').nth(index)?.parse::<f64>().ok())
+}
+
+/// Every value of `column` in a CSV file, in order.
+pub fn csv_column(path: &Path, column: &str) -> Vec<f64> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut lines = text.lines();
+    let Some(index) = lines
+        .next()
+        .and_then(|h| h.split(',').position(|c| c == column))
+    else {
+        return Vec::new();
+    };
+    lines
+        .filter_map(|line| line.split(',').nth(index)?.parse::<f64>().ok())
+        .collect()
+}
+
+/// `mmrl-replay --verify` on a run directory's replay checkpoint: whether it passed, and
+/// its report.
+pub fn verify_replay(dir: &Path) -> (bool, String) {
+    let out = Command::new(binary("mmrl-replay"))
+        .args(["--verify", "--run-id", "verify"])
+        .arg("--spec")
+        .arg(dir.join("spec.toml"))
+        .arg("--config")
+        .arg(dir.join("replay.toml"))
+        .env("NO_COLOR", "1")
+        .output()
+        .expect("mmrl-replay --verify");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), strip_ansi(&text))
+}
+
+/// [`verify_replay`], asserting that it found no problem.
+pub fn assert_replay_consistent(dir: &Path) -> String {
+    let (ok, text) = verify_replay(dir);
+    assert!(
+        ok && text.contains(" 0 problems"),
+        "replay checkpoint inconsistent:\n{text}"
+    );
+    text
 }
