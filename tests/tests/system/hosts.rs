@@ -345,6 +345,22 @@ impl Cluster {
         self.observer.latest.map_or(0, |s| s.inserts)
     }
 
+    /// Waits until the replay has stored `steps` steps, then asserts that it stores no
+    /// more and refused none: every step arrived over `link` exactly once.
+    fn assert_stored_once(&mut self, steps: u64, link: &str) {
+        assert!(
+            self.observer
+                .wait_stats(Duration::from_secs(120), |s| s.inserts >= steps),
+            "the steps did not all arrive over {link}: {:?}\n{}",
+            self.observer.latest,
+            self.logs()
+        );
+        self.observer.wait_turns(5, Duration::from_secs(10));
+        let stats = self.observer.latest.unwrap();
+        assert_eq!(stats.inserts, steps, "a step stored twice or lost");
+        assert_eq!(stats.rejected, 0, "{}", self.logs());
+    }
+
     /// The hub's `hosts.tsv` row of `host` once it lists `steps` steps for it (the hub
     /// rewrites the file every 2 s): the columns after the host's name.
     fn hosts_row(&self, host: &str, steps: u64) -> Vec<String> {
@@ -738,18 +754,7 @@ fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
         ip(&rule);
     }
     let host = cluster.start_host(0, 500, 0);
-    assert!(
-        cluster
-            .observer
-            .wait_stats(Duration::from_secs(120), |s| s.inserts >= 1000),
-        "the steps did not all arrive over a lossy link: {:?}\n{}",
-        cluster.observer.latest,
-        cluster.logs()
-    );
-    cluster.observer.wait_turns(5, Duration::from_secs(10));
-    let stats = cluster.observer.latest.unwrap();
-    assert_eq!(stats.inserts, 1000, "a step stored twice or lost");
-    assert_eq!(stats.rejected, 0, "{}", cluster.logs());
+    cluster.assert_stored_once(1000, "a lossy link");
     // The loss was real: the rules dropped packets.
     let counters = Command::new("ip")
         .args(["netns", "exec", &cluster.hosts.namespaces[0]])
@@ -868,18 +873,7 @@ fn a_delayed_link_loses_no_step_stores_none_twice_and_the_hub_measures_the_delay
         delay,
     );
     let host = cluster.start_host_via(0, 500, 500, relay_port);
-    assert!(
-        cluster
-            .observer
-            .wait_stats(Duration::from_secs(120), |s| s.inserts >= 1000),
-        "the steps did not all arrive over a delayed link: {:?}\n{}",
-        cluster.observer.latest,
-        cluster.logs()
-    );
-    cluster.observer.wait_turns(5, Duration::from_secs(10));
-    let stats = cluster.observer.latest.unwrap();
-    assert_eq!(stats.inserts, 1000, "a step stored twice or lost");
-    assert_eq!(stats.rejected, 0, "{}", cluster.logs());
+    cluster.assert_stored_once(1000, "a delayed link");
     // Every message crossed the relay once: its latency (the host bridge's first send to
     // the replay holding it) is at least the delay.
     let row = cluster.hosts_row("h0", 1000);
