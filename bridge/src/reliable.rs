@@ -14,8 +14,7 @@
 //!   [`Ack`] says it arrived. It holds at most `capacity_bytes` in `capacity_messages`; once full it takes no
 //!   more steps, so they wait in the host's bounded iceoryx2 queues and the actors block:
 //!   memory stays bounded. What it holds is sent again when the hub reports a gap, when
-//!   the link comes back, or after a timeout: no word of the hub for [`RESEND_AFTER`],
-//!   or no progress for [`RESEND_WITHOUT_PROGRESS`] (both backing off).
+//!   the link comes back, or after [`RESEND_AFTER`] without progress (backing off).
 //! - The hub ([`Inbox`], one per host) passes on only the message it expects next, drops
 //!   a duplicate, and refuses a message past a gap (asking for the rest again). A new
 //!   incarnation of a host, or any host seen first (a restarted hub), starts at the oldest
@@ -29,16 +28,13 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-/// How long the host waits with no word from the hub (no acknowledgement at all, new or
-/// not: the hub acknowledges every host every 250 ms while its loop runs) before it sends
-/// again what it holds ...
+/// How long the host waits for an acknowledgement of progress before it sends again what
+/// it holds (a message lost with a link the host did not see go has no later one to show
+/// the gap) ...
 pub const RESEND_AFTER: Duration = Duration::from_secs(3);
-/// ... and how long while the hub answers without progress: a slow hub whose queue holds
-/// the messages, or one that never got them (lost with a link the host did not see go).
-pub const RESEND_WITHOUT_PROGRESS: Duration = Duration::from_secs(10);
-/// Each resend of either kind doubles both waits until the hub acknowledges progress, up
-/// to this, so that a stalled hub's queue gets few copies (it drops them, at the cost of
-/// the bytes).
+/// ... doubled by each such resend until the hub acknowledges progress, up to this, so
+/// that a slow or stalled hub's queue gets few copies (it drops them, at the cost of the
+/// bytes).
 pub const RESEND_AFTER_MAX: Duration = Duration::from_secs(40);
 /// Least time between two resends asked for by the hub's gap reports (every message in
 /// flight behind a gap reports it).
@@ -183,9 +179,6 @@ pub struct Outbox<M> {
     capacity_messages: usize,
     /// When the hub last acknowledged something new, or the held messages last went out.
     last_progress: Instant,
-    /// When the hub last acknowledged anything (of this incarnation), or the held messages
-    /// last went out.
-    last_word: Instant,
     last_gap_resend: Option<Instant>,
     /// Resends on a timeout since the last progress (each doubles the waits).
     timeout_resends: u32,
@@ -203,7 +196,6 @@ impl<M: Clone> Outbox<M> {
             capacity_bytes,
             capacity_messages,
             last_progress: now,
-            last_word: now,
             last_gap_resend: None,
             timeout_resends: 0,
         }
@@ -234,7 +226,6 @@ impl<M: Clone> Outbox<M> {
     pub fn push(&mut self, message: M, bytes: usize, now: Instant, sent_unix_us: u64) -> Envelope {
         if self.held.is_empty() {
             self.last_progress = now;
-            self.last_word = now;
         }
         let seq = self.next_seq;
         self.next_seq += 1;
@@ -261,7 +252,6 @@ impl<M: Clone> Outbox<M> {
                 self.held_bytes -= done.bytes;
             }
         }
-        self.last_word = now;
         if self.held.len() != before {
             self.last_progress = now;
             self.timeout_resends = 0;
@@ -277,17 +267,13 @@ impl<M: Clone> Outbox<M> {
         asks
     }
 
-    /// Whether what is held is due to go again: no word from the hub for
-    /// [`RESEND_AFTER`], or no progress for [`RESEND_WITHOUT_PROGRESS`], each doubled for
-    /// every timeout resend since the last progress (at most [`RESEND_AFTER_MAX`]).
+    /// Whether what is held is due to go again: no progress for [`RESEND_AFTER`], doubled
+    /// for every such resend since the last progress (at most [`RESEND_AFTER_MAX`]).
     pub fn resend_due(&self, now: Instant) -> bool {
-        let backed_off = |wait: Duration| {
-            wait.saturating_mul(1 << self.timeout_resends.min(8))
-                .min(RESEND_AFTER_MAX)
-        };
-        !self.held.is_empty()
-            && (now.duration_since(self.last_word) >= backed_off(RESEND_AFTER)
-                || now.duration_since(self.last_progress) >= backed_off(RESEND_WITHOUT_PROGRESS))
+        let wait = RESEND_AFTER
+            .saturating_mul(1 << self.timeout_resends.min(8))
+            .min(RESEND_AFTER_MAX);
+        !self.held.is_empty() && now.duration_since(self.last_progress) >= wait
     }
 
     /// Every held message, oldest first, with the envelope to send it again with.
@@ -295,7 +281,6 @@ impl<M: Clone> Outbox<M> {
         if self.resend_due(now) {
             self.timeout_resends += 1;
         }
-        self.last_word = now;
         self.last_progress = now;
         self.held
             .iter()
@@ -419,7 +404,7 @@ mod tests {
     }
 
     #[test]
-    fn a_slow_hub_gets_no_copies_while_it_answers_and_a_silent_one_few() {
+    fn a_slow_or_silent_hub_gets_copies_ever_more_rarely() {
         let t0 = Instant::now();
         let at = |ms: u64| t0 + Duration::from_millis(ms);
         let stalled = Ack {
@@ -430,8 +415,8 @@ mod tests {
         let mut outbox: Outbox<u8> = Outbox::new(3, 1 << 20, 8, t0);
         outbox.push(0, 1, t0, 0);
         outbox.push(1, 1, t0, 0);
-        // The hub answers every 250 ms without progress (its queue holds the messages):
-        // nothing goes again until RESEND_WITHOUT_PROGRESS, then not for twice that.
+        // The hub answers every 250 ms without progress (its queue holds the messages): a
+        // copy after RESEND_AFTER, the next after twice that, and so on.
         let mut resends = Vec::new();
         for ms in (250..=40_000).step_by(250) {
             outbox.ack(stalled, at(ms));
@@ -440,9 +425,8 @@ mod tests {
                 outbox.resend(at(ms));
             }
         }
-        assert_eq!(resends, vec![10_000, 30_000]);
-        // Progress resets the waits; then a silent hub gets a copy after RESEND_AFTER,
-        // the next after twice that, and so on.
+        assert_eq!(resends, vec![3_000, 9_000, 21_000]);
+        // Progress resets the waits; a silent hub gets the same.
         outbox.ack(
             Ack {
                 tag: 3,
@@ -501,7 +485,7 @@ mod tests {
     fn a_lossy_link_still_delivers_every_message_once_in_order() {
         // Host and hub over a link that drops every fifth message and every other ack; an
         // ack reaches the host at its next turn. (A lost last message has no later one to
-        // show the gap: it goes again after RESEND_WITHOUT_PROGRESS, so 40 s of turns.)
+        // show the gap: it goes again after RESEND_AFTER, backing off: 40 s of turns.)
         let t0 = Instant::now();
         let mut outbox: Outbox<u64> = Outbox::new(3, 1 << 20, 8, t0);
         let mut inbox = Inbox::default();
