@@ -24,6 +24,10 @@ work="$(mktemp -d /tmp/mmrl-multihost-XXXXXX)"
 pids=()
 cleanup() {
   for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+  # Whatever is left in the host namespaces (a bridge of a failed phase) goes too.
+  for i in 0 1; do
+    for p in $(ip netns pids "mmrl-${tag}-h${i}" 2>/dev/null); do kill -9 "$p" 2>/dev/null || true; done
+  done
   wait 2>/dev/null || true
   for i in 0 1; do
     ip link del "mv${tag}h${i}a" 2>/dev/null || true
@@ -137,7 +141,10 @@ TOML
   # A weights version of $parameters f32s, from the hub to every host.
   "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$hosts.out"
   for i in $(seq 0 $((hosts - 1))); do while ! grep -q unix_s "$work/weights$i-$hosts.out"; do sleep 0.05; done; done
+  # A hub bridge stopped by a signal does not end the hosts' runs (they wait for the
+  # next hub): each host bridge is stopped too.
   kill -TERM "$hub"; wait "$hub" || true
+  for p in "${host_pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
   kill -TERM "$replay"; wait "$replay" || true
   python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$tls" <<'PY'
 import re, sys, datetime
