@@ -104,7 +104,7 @@ const SHUTDOWN_LINGER_MAX: Duration = Duration::from_secs(5);
 const SIGNAL_GRACE: Duration = Duration::from_secs(2);
 
 /// Outbox windows of every host the hub's queue of step messages holds (the first send
-/// and resends after silences: [`crate::reliable::Outbox::resend_due`] backs off, so a
+/// and resends without progress: [`crate::reliable::Outbox::resend_due`] backs off, so a
 /// hub that stalls for `step_send_timeout_s` gets at most two resends). Memory: at most
 /// this many times [`crate::host::OUTBOX_BYTES`] per host.
 const UP_QUEUE_WINDOWS: usize = 4;
@@ -377,7 +377,7 @@ pub fn run(args: &HubArgs) -> Result<()> {
     let zerr = |what: &str, e: zenoh::Error| anyhow::anyhow!("{what}: {e}");
     // Every host's messages in flight fit, so that Zenoh never blocks a link on a full
     // queue (Zenoh closes a link whose sender waits too long): a host has at most one
-    // outbox window unacknowledged, and sends it again after a silence
+    // outbox window unacknowledged, and sends it again after a time without progress
     // ([`crate::reliable::RESEND_AFTER`], backing off), so a few windows per host.
     let up_queue = UP_QUEUE_WINDOWS * crate::host::OUTBOX_MESSAGES * args.actors.max(1) + 64;
     let up = session
@@ -442,9 +442,6 @@ pub fn run(args: &HubArgs) -> Result<()> {
                     "hub bridge: stopped by a signal, not by the run's shutdown; the actor \
                      hosts hold their steps for the next hub"
                 );
-                if let Some(path) = &args.hosts_file {
-                    hub.write_hosts(path)?;
-                }
                 break;
             }
         }
@@ -468,9 +465,6 @@ pub fn run(args: &HubArgs) -> Result<()> {
                 waited_s = since.elapsed().as_secs_f64(),
                 "hub bridge: shutdown sent to every actor host"
             );
-            if let Some(path) = &args.hosts_file {
-                hub.write_hosts(path)?;
-            }
             break;
         }
         // Steps and the rest from the hosts, up to a few ms of them at a time.
@@ -536,9 +530,6 @@ pub fn run(args: &HubArgs) -> Result<()> {
         }
         if undelivered {
             // Stopping: no acknowledgement of what did not reach the replay.
-            if let Some(path) = &args.hosts_file {
-                hub.write_hosts(path)?;
-            }
             break;
         }
         // Acknowledgements: to the hosts heard from, and to every host now and then.
@@ -628,6 +619,10 @@ pub fn run(args: &HubArgs) -> Result<()> {
                 );
             }
         }
+    }
+    // The last word on every host, however the loop ended.
+    if let Some(path) = &args.hosts_file {
+        hub.write_hosts(path)?;
     }
     Ok(())
 }
