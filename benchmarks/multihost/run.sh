@@ -6,8 +6,11 @@
 # as they can) into a real replay server on the hub. Against the same machine's plain TCP
 # stream of messages of the same size between the same namespaces (ratio of bytes/s), the
 # weight broadcast time of a 1M-parameter (4 MB) version to two hosts, the bridges' CPU
-# per 1 000 steps/s and the latency p50/p99 of a message; the bridge over TLS (as across
-# hosts) and over plain TCP (its own cost without encryption). Env: STEPS (per actor, default 10000), PARAMETERS (1000000).
+# per 1 000 steps/s and the latency p50/p99 of a message; the bridge over an authenticated
+# link (as across hosts: QUIC with mutual TLS by default, SECURE=tls for Zenoh's TLS over
+# TCP, whose session is unsound under load: eclipse-zenoh/zenoh#2557) and over plain TCP
+# (its own cost without encryption). Env: STEPS (per actor, default 10000, at least 2000),
+# PARAMETERS (1000000), SECURE (quic).
 # Needs root (network namespaces). Ends with: RESULT multihost key=value ...
 set -euo pipefail
 export NO_COLOR=1   # plain logs: the figures are read from the replay's stats lines
@@ -16,6 +19,10 @@ cd "$root"
 if [ "$(id -u)" != 0 ]; then echo "benchmarks/multihost needs root (network namespaces)" >&2; exit 2; fi
 steps="${STEPS:-10000}"
 parameters="${PARAMETERS:-1000000}"
+secure="${SECURE:-quic}"
+case "$secure" in quic|tls) ;; *) echo "SECURE must be quic or tls, not '$secure'" >&2; exit 2;; esac
+# Fewer steps make a phase shorter than the replay's stats period can time.
+if [ "$steps" -lt 2000 ]; then echo "STEPS must be at least 2000 (got $steps)" >&2; exit 2; fi
 cargo build --release -q -p mmrl-bridge -p mmrl-replay -p mmrl-tests --bins
 bin="$root/target/release"
 tag=$(( $$ % 100000 ))
@@ -80,8 +87,9 @@ tcp1="$(tcp_rate 1)"; tcp2="$(tcp_rate 2)"
 cpu_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null || echo 0; }
 bridge_run() {  # hosts tls(1/0) -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s"
   local hosts="$1" tls="$2" run="mh-${tag}-$1-$2" i proto=tcp hub_tls=()
+  local ph="$1-$2"   # this phase's files: hosts-tls
   if [ "$tls" = 1 ]; then
-    proto=tls
+    proto="$secure"
     hub_tls=(--tls-ca "$work/certs/ca.pem" --tls-cert "$work/certs/hub.pem" --tls-key "$work/certs/hub.key")
   fi
   cat > "$work/replay.toml" <<TOML
@@ -93,16 +101,16 @@ stats_period_s = 0.1
 min_size_to_sample = 8
 TOML
   "$bin/mmrl-replay" --run-id "$run" --spec "$work/spec.toml" --config "$work/replay.toml" \
-    --actors $((2 * hosts)) --evaluators 0 > "$work/replay-$hosts.log" 2>&1 &
+    --actors $((2 * hosts)) --evaluators 0 > "$work/replay-$ph.log" 2>&1 &
   local replay=$!; pids+=($replay)
   local listen=()
   for i in $(seq 0 $((hosts - 1))); do listen+=(--listen "$proto/$subnet.$((4 * i + 1)):$port"); done
   "$bin/mmrl-bridge" hub --run-id "$run" --spec "$work/spec.toml" --actors $((2 * hosts)) "${listen[@]}" \
-    "${hub_tls[@]}" --hosts-file "$work/hosts-$hosts-$tls.tsv" 2> "$work/hub-$hosts.log" &
+    "${hub_tls[@]}" --hosts-file "$work/hosts-$hosts-$tls.tsv" 2> "$work/hub-$ph.log" &
   local hub=$!; pids+=($hub)
   sleep 1
   for i in $(seq 0 $((hosts - 1))); do
-    export BIN="$bin" RUN="$run" WORK="$work" HUB="$proto/$subnet.$((4 * i + 1)):$port" I="$i" HOSTS="$hosts" STEPS="$steps"
+    export BIN="$bin" RUN="$run" WORK="$work" HUB="$proto/$subnet.$((4 * i + 1)):$port" I="$i" HOSTS="$ph" STEPS="$steps"
     if [ "$tls" = 1 ]; then
       export HOST_TLS="--tls-ca $work/certs/ca.pem --tls-cert $work/certs/h$i.pem --tls-key $work/certs/h$i.key"
     else
@@ -116,13 +124,13 @@ TOML
       "$BIN/ipc-peer" await-weights --run "$RUN" --version 2 --timeout-s 600 > "$WORK/weights$I-$HOSTS.out" &
       "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --node "actor-$((2 * I))" --linger-ms 120000 &
       "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --node "actor-$((2 * I + 1))" --linger-ms 120000 &
-      wait' > "$work/hostscript$i-$hosts.out" 2>&1 &
+      wait' > "$work/hostscript$i-$ph.out" 2>&1 &
     pids+=($!)
   done
   wait_log() { while ! [ -s "$1" ]; do sleep 0.05; done; }
-  for i in $(seq 0 $((hosts - 1))); do wait_log "$work/host$i-$hosts.pid"; done
+  for i in $(seq 0 $((hosts - 1))); do wait_log "$work/host$i-$ph.pid"; done
   local host_pids=() c0=0 c1=0 p
-  for i in $(seq 0 $((hosts - 1))); do host_pids+=("$(cat "$work/host$i-$hosts.pid")"); done
+  for i in $(seq 0 $((hosts - 1))); do host_pids+=("$(cat "$work/host$i-$ph.pid")"); done
   for p in "$hub" "${host_pids[@]}"; do c0=$((c0 + $(cpu_ticks "$p"))); done
   local total=$((2 * hosts * steps)) t0 t1
   t0="$(date +%s.%N)"
@@ -130,30 +138,49 @@ TOML
   # Until every step is in, or the count (stored + refused) has not moved for 5 s: steps
   # lost in transit are counted, not waited for.
   local last_count=-1 still_since=$SECONDS count
-  while ! grep -qs "inserts=$total " "$work/replay-$hosts.log"; do
+  while ! grep -qs "inserts=$total " "$work/replay-$ph.log"; do
     sleep 0.2
-    count="$(grep -a -o 'inserts=[0-9]*' "$work/replay-$hosts.log" 2>/dev/null | tail -1)"
+    count="$(grep -a -o 'inserts=[0-9]*' "$work/replay-$ph.log" 2>/dev/null | tail -1)"
     if [ "$count" != "$last_count" ]; then last_count="$count"; still_since=$SECONDS; fi
     if [ $((SECONDS - still_since)) -ge 5 ] && [ -n "$count" ]; then break; fi
   done
   t1="$(date +%s.%N)"
   for p in "$hub" "${host_pids[@]}"; do c1=$((c1 + $(cpu_ticks "$p"))); done
   # A weights version of $parameters f32s, from the hub to every host.
-  "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$hosts.out"
-  for i in $(seq 0 $((hosts - 1))); do while ! grep -q unix_s "$work/weights$i-$hosts.out"; do sleep 0.05; done; done
+  "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$ph.out"
+  local waited
+  for i in $(seq 0 $((hosts - 1))); do
+    waited=$SECONDS
+    while ! grep -q unix_s "$work/weights$i-$ph.out"; do
+      sleep 0.05
+      if [ $((SECONDS - waited)) -ge 60 ]; then
+        echo "host h$i got no weights within 60 s; its bridge's log ends:" >&2
+        tail -n 5 "$work/host$i-$ph.log" >&2
+        exit 1
+      fi
+    done
+  done
+  # A phase counts only if every bridge lived through it.
+  for p in "$hub" "${host_pids[@]}"; do
+    if ! kill -0 "$p" 2>/dev/null; then
+      echo "a bridge ($p) ended during the $hosts-host phase (over $proto); the logs end:" >&2
+      tail -n 3 "$work/hub-$ph.log" "$work"/host*-"$ph".log >&2
+      exit 1
+    fi
+  done
   # A hub bridge stopped by a signal does not end the hosts' runs (they wait for the
   # next hub): each host bridge is stopped too.
   kill -TERM "$hub"; wait "$hub" || true
   for p in "${host_pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
   kill -TERM "$replay"; wait "$replay" || true
-  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$tls" <<'PY'
+  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$tls" "$ph" <<'PY'
 import re, sys, datetime
-work, hosts, t0, t1, c0, c1, total, size, hz, tls = sys.argv[1:]
+work, hosts, t0, t1, c0, c1, total, size, hz, tls, ph = sys.argv[1:]
 hosts, total, size, hz = int(hosts), int(total), int(size), int(hz)
 # Rate from the replay's own stats lines: first insert to the last.
 first = last = None
 rejected = 0
-for line in open(f"{work}/replay-{hosts}.log"):
+for line in open(f"{work}/replay-{ph}.log"):
     m = re.search(r"^\S*?(\d{4}-\d\d-\d\dT[\d:.]+)Z.*replay stats .*inserts=(\d+) .*rejected=(\d+)", line)
     if not m:
         continue
@@ -166,11 +193,13 @@ for line in open(f"{work}/replay-{hosts}.log"):
         rejected = int(m.group(3))
     if n >= total:
         break
+if first is None or last[0] <= first[0]:
+    sys.exit(f"the replay's stats show no insert rate for the {hosts}-host phase (too few steps?)")
 rate = (last[1] - first[1]) / (last[0] - first[0])
 lost = total - last[1] - rejected
 cpu = (int(c1) - int(c0)) / hz / (float(t1) - float(t0))
-published = float(re.search(r"unix_s=([\d.]+)", open(f"{work}/published-{hosts}.out").read()).group(1))
-got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{hosts}.out").read()).group(1)) for i in range(hosts))
+published = float(re.search(r"unix_s=([\d.]+)", open(f"{work}/published-{ph}.out").read()).group(1))
+got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{ph}.out").read()).group(1)) for i in range(hosts))
 # Message latency (host bridge's first send to the replay holding the steps) over the
 # newest 8192 messages of each host, as the hub's bridge wrote it at its end: the worst host.
 rows = [l.split("\t") for l in open(f"{work}/hosts-{hosts}-{tls}.tsv").read().splitlines()[1:]]
@@ -185,17 +214,19 @@ read -r p1 q1 r1 x1 m1 k1 e1 y1 < <(bridge_run 1 0)
 read -r p2 q2 r2 x2 m2 k2 e2 y2 < <(bridge_run 2 0)
 python3 - "$tcp1" "$tcp2" "$s1" "$b1" "$c1" "$s2" "$b2" "$c2" "$w2" "$message_bytes" "$parameters" \
   "$p1" "$q1" "$r1" "$p2" "$q2" "$r2" "$l1" "$l2" "$m1" "$m2" "$j1" "$j2" "$k1" "$k2" "$((2 * steps))" \
-  "$a1" "$z1" "$a2" "$z2" "$e1" "$y1" "$e2" "$y2" <<'PY'
+  "$a1" "$z1" "$a2" "$z2" "$e1" "$y1" "$e2" "$y2" "$secure" <<'PY'
 import sys
 (tcp1, tcp2, s1, b1, c1, s2, b2, c2, w2, size, params, p1, q1, r1, p2, q2, r2,
- l1, l2, m1, m2, j1, j2, k1, k2, per_host, a1, z1, a2, z2, e1, y1, e2, y2) = map(float, sys.argv[1:])
+ l1, l2, m1, m2, j1, j2, k1, k2, per_host, a1, z1, a2, z2, e1, y1, e2, y2) = map(float, sys.argv[1:-1])
+secure = sys.argv[-1]
+label = {"quic": "QUIC+mTLS", "tls": "TLS"}[secure]
 print()
 print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'bridge CPU / 1k steps/s':>26}{'lost, refused':>16}{'latency p50, p99 ms':>22}")
 print(f"{'plain TCP, 1 host':<28}{tcp1/size:>10.0f}{tcp1/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (TLS), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core{l1:>8.0f},{j1:>6.0f}{a1:>14.1f},{z1:>7.1f}")
+print(f"{'bridge (' + label + '), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core{l1:>8.0f},{j1:>6.0f}{a1:>14.1f},{z1:>7.1f}")
 print(f"{'bridge (TCP), 1 host':<28}{p1:>10.0f}{q1/1e6:>9.1f}{q1/tcp1:>8.2f}{r1:>23.3f} core{m1:>8.0f},{k1:>6.0f}{e1:>14.1f},{y1:>7.1f}")
 print(f"{'plain TCP, 2 hosts':<28}{tcp2/size:>10.0f}{tcp2/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (TLS), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core{l2:>8.0f},{j2:>6.0f}{a2:>14.1f},{z2:>7.1f}")
+print(f"{'bridge (' + label + '), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core{l2:>8.0f},{j2:>6.0f}{a2:>14.1f},{z2:>7.1f}")
 print(f"{'bridge (TCP), 2 hosts':<28}{p2:>10.0f}{q2/1e6:>9.1f}{q2/tcp2:>8.2f}{r2:>23.3f} core{m2:>8.0f},{k2:>6.0f}{e2:>14.1f},{y2:>7.1f}")
 print(f"steps per host: {per_host:.0f}; lost: never reached the hub; refused: the rest of an episode a loss cut")
 print("latency: of a 32-step message, from the host bridge's first send to the replay holding its steps, "
@@ -204,10 +235,10 @@ print("latency: of a 32-step message, from the host bridge's first send to the r
 print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
 ten_gbit = 10e9 / 8 / size
 print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge moved {s2:.0f}/s here")
-print(f"RESULT multihost steps_per_s_1host={s1:.0f} steps_per_s_2hosts={s2:.0f} mb_per_s_2hosts={b2/1e6:.1f} "
+print(f"RESULT multihost secure={secure} steps_per_s_1host={s1:.0f} steps_per_s_2hosts={s2:.0f} mb_per_s_2hosts={b2/1e6:.1f} "
       f"ratio_vs_tcp_1host={b1/tcp1:.2f} ratio_vs_tcp_2hosts={b2/tcp2:.2f} weights_broadcast_ms={w2*1000:.0f} "
       f"bridge_cpu_per_1k_steps_s={c2:.3f} ten_gbit_steps_per_s={ten_gbit:.0f} "
       f"steps_per_s_2hosts_plain_tcp_bridge={p2:.0f} ratio_vs_tcp_2hosts_plain_tcp_bridge={q2/tcp2:.2f} "
-      f"lost_tls_1host={l1:.0f} lost_tls_2hosts={l2:.0f} lost_tcp_1host={m1:.0f} lost_tcp_2hosts={m2:.0f} "
-      f"latency_p50_ms_tls_2hosts={a2:.1f} latency_p99_ms_tls_2hosts={z2:.1f}")
+      f"lost_secure_1host={l1:.0f} lost_secure_2hosts={l2:.0f} lost_tcp_1host={m1:.0f} lost_tcp_2hosts={m2:.0f} "
+      f"latency_p50_ms_secure_2hosts={a2:.1f} latency_p99_ms_secure_2hosts={z2:.1f}")
 PY

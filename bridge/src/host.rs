@@ -45,7 +45,7 @@ pub struct HostArgs {
     /// This host's EnvSpec file: it must be the hub's.
     #[arg(long)]
     pub spec: PathBuf,
-    /// The hub's Zenoh endpoints (`tcp/10.0.0.1:7447`, `tls/hub:7447`; repeatable).
+    /// The hub's Zenoh endpoints (`tcp/10.0.0.1:7447`, `quic/hub:7447`; repeatable).
     #[arg(long, required = true)]
     pub connect: Vec<String>,
     /// This host's name on the link (unique per run; letters, digits, `-`, `_`).

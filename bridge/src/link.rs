@@ -4,8 +4,15 @@
 //! The hub listens on the endpoints it is given and nowhere else (`tcp/127.0.0.1:7447`
 //! unless configured); an actor host is a Zenoh client that connects to the hub and
 //! listens on nothing. Multicast and gossip scouting are off, so no socket is opened that
-//! the config does not name. With [`Tls`] the link is `tls/…` with mutual authentication:
-//! each side presents a certificate signed by the run's CA and refuses a peer without one.
+//! the config does not name. With [`Tls`] the link is authenticated both ways: each side
+//! presents a certificate signed by the run's CA and refuses a peer without one.
+//!
+//! The authenticated link is `quic/…` (QUIC: TLS 1.3 inside, over UDP). Zenoh's `tls/…`
+//! (TLS over TCP) works too, but its session is unsound under load: zenoh-link-tls 1.10
+//! reads and writes one rustls connection from two tasks at once through an `UnsafeCell`
+//! (eclipse-zenoh/zenoh#2557, open). Here it made links reset over and over and once ended
+//! a host's bridge with a corrupted allocation, in the multihost benchmark's 2-host phase;
+//! the bridge warns when it is given a `tls/` endpoint.
 
 use std::path::PathBuf;
 
@@ -96,7 +103,7 @@ pub struct Tls {
 pub enum Role {
     /// The hub: listens on these endpoints.
     Hub {
-        /// Zenoh endpoints (`tcp/10.0.0.1:7447`, `tls/hub.example:7447`).
+        /// Zenoh endpoints (`tcp/10.0.0.1:7447`, `quic/hub.example:7447`).
         listen: Vec<String>,
     },
     /// An actor host: connects to these endpoints of the hub.
@@ -114,8 +121,31 @@ pub struct LinkConfigError {
     detail: String,
 }
 
-/// The Zenoh config of `role`, over TLS when `tls` is given.
+/// Checks every endpoint of `role` against `tls`
+/// ([`mmrl_shared::config::cluster::check_endpoint`]), and warns of a `tls/` one.
+pub fn check_endpoints(role: &Role, tls: Option<&Tls>) -> Result<(), LinkConfigError> {
+    let (key, endpoints) = match role {
+        Role::Hub { listen } => ("listen/endpoints", listen),
+        Role::Host { connect } => ("connect/endpoints", connect),
+    };
+    for endpoint in endpoints {
+        mmrl_shared::config::cluster::check_endpoint(endpoint, tls.is_some())
+            .map_err(|detail| LinkConfigError { key, detail })?;
+        if endpoint.starts_with("tls/") {
+            tracing::warn!(
+                endpoint,
+                "Zenoh's tls/ link is unsound under load (eclipse-zenoh/zenoh#2557: links \
+                 reset, a process may crash); quic/ is authenticated the same way"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The Zenoh config of `role`, authenticated when `tls` is given (the same settings serve
+/// `quic/` and `tls/` endpoints).
 pub fn config(role: &Role, tls: Option<&Tls>) -> Result<zenoh::Config, LinkConfigError> {
+    check_endpoints(role, tls)?;
     let mut config = zenoh::Config::default();
     let mut set = |key: &'static str, value: String| {
         config
@@ -231,5 +261,25 @@ mod tests {
             format!("[\"{DEFAULT_LISTEN}\"]")
         );
         assert_eq!(hub.get_json("scouting/gossip/enabled").unwrap(), "false");
+    }
+
+    #[test]
+    fn the_config_refuses_an_endpoint_that_does_not_match_the_tls_files() {
+        let tls = Tls {
+            ca: "ca.pem".into(),
+            certificate: "h.pem".into(),
+            key: "h.key".into(),
+        };
+        let hub = |endpoint: &str| Role::Hub {
+            listen: vec![endpoint.into()],
+        };
+        let host = |endpoint: &str| Role::Host {
+            connect: vec![endpoint.into()],
+        };
+        assert!(config(&hub("quic/0.0.0.0:7447"), Some(&tls)).is_ok());
+        let plain = config(&hub("tcp/0.0.0.0:7447"), Some(&tls)).unwrap_err();
+        assert!(plain.to_string().contains("listen/endpoints"), "{plain}");
+        let bare = config(&host("quic/10.0.0.1:7447"), None).unwrap_err();
+        assert!(bare.to_string().contains("connect/endpoints"), "{bare}");
     }
 }

@@ -285,6 +285,16 @@ impl RunFile {
                 format!("the run has {total} actors on every host together; must be in 1..=64"),
             );
         }
+        let tls = cluster.tls().is_ok_and(|files| files.is_some());
+        let endpoints = match cluster.role {
+            Role::Hub => ("listen", &cluster.listen),
+            Role::Actors | Role::Single => ("connect", &cluster.connect),
+        };
+        for endpoint in endpoints.1 {
+            if let Err(detail) = mmrl_shared::config::cluster::check_endpoint(endpoint, tls) {
+                return invalid(endpoints.0, detail);
+            }
+        }
         match cluster.role {
             Role::Hub if cluster.listen.is_empty() => {
                 invalid("listen", "the hub listens on at least one endpoint".into())
@@ -505,6 +515,30 @@ mod tests {
             check(&["cluster.role=\"hub\"", "cluster.name=\"a/b\""])
                 .unwrap_err()
                 .contains("cluster.name")
+        );
+        // An endpoint's transport matches the TLS files: certificates with plain TCP (the
+        // default loopback listen) are refused, and QUIC needs them.
+        let certificates = [
+            "cluster.tls_ca=\"ca.pem\"",
+            "cluster.tls_cert=\"hub.pem\"",
+            "cluster.tls_key=\"hub.key\"",
+        ];
+        let hub_tcp = [&["cluster.role=\"hub\""][..], &certificates[..]].concat();
+        let refused = check(&hub_tcp).unwrap_err();
+        assert!(
+            refused.contains("cluster.listen") && refused.contains("plain TCP"),
+            "{refused}"
+        );
+        let listen_quic = "cluster.listen=[\"quic/0.0.0.0:7447\"]";
+        assert_eq!(check(&[&hub_tcp[..], &[listen_quic][..]].concat()), Ok(()));
+        let bare = check(&[
+            "cluster.role=\"actors\"",
+            "cluster.connect=[\"quic/10.0.0.1:7447\"]",
+        ])
+        .unwrap_err();
+        assert!(
+            bare.contains("cluster.connect") && bare.contains("TLS files"),
+            "{bare}"
         );
         // A single-host run ignores the section.
         assert_eq!(check(&["cluster.name=\"a/b\""]), Ok(()));

@@ -12,6 +12,31 @@ pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// Seconds without a word from an actor host before the hub counts its actors as gone.
 pub const DEFAULT_HOST_TIMEOUT_S: f64 = 5.0;
 
+/// The transports a Zenoh endpoint of the run may name, and whether each is authenticated
+/// (needs the TLS files).
+const TRANSPORTS: [(&str, bool); 3] = [("tcp", false), ("quic", true), ("tls", true)];
+
+/// Checks that `endpoint` names a known transport that matches the link: an authenticated
+/// one (`quic/`, `tls/`) when the TLS files are given (`authenticated`), plain `tcp/`
+/// when they are not. Certificates given with a `tcp/` endpoint would be ignored in
+/// silence, and a `quic/` endpoint cannot open without them.
+pub fn check_endpoint(endpoint: &str, authenticated: bool) -> Result<(), String> {
+    let scheme = endpoint.split_once('/').map_or("", |(scheme, _)| scheme);
+    match TRANSPORTS.iter().find(|(name, _)| *name == scheme) {
+        None => Err(format!(
+            "{endpoint:?}: the transport must be tcp/, quic/ or tls/"
+        )),
+        Some((_, true)) if !authenticated => Err(format!(
+            "{endpoint:?} is an authenticated transport: give the TLS files (cluster.tls_ca, \
+             tls_cert, tls_key; --tls-ca, --tls-cert, --tls-key) or use tcp/"
+        )),
+        Some((_, false)) if authenticated => Err(format!(
+            "{endpoint:?} is plain TCP, which would ignore the TLS files: use quic/"
+        )),
+        Some(_) => Ok(()),
+    }
+}
+
 /// Which part of a run this host runs.
 #[derive(
     Debug,
@@ -48,7 +73,9 @@ pub struct ClusterConfig {
     /// the same; their run ids, which name each host's own run directory and shared
     /// memory, may differ. Letters, digits, `-`, `_`.
     pub name: String,
-    /// Zenoh endpoints the hub's bridge listens on (`tcp/10.0.0.1:7447`, `tls/0.0.0.0:7447`).
+    /// Zenoh endpoints the hub's bridge listens on (`tcp/10.0.0.1:7447`, `quic/0.0.0.0:7447`;
+    /// `tls/` works too but is unsound under load: `bridge/src/link.rs`). With the TLS files,
+    /// every endpoint is `quic/` or `tls/`; without them, `tcp/`.
     /// Loopback only unless configured.
     pub listen: Vec<String>,
     /// The hub's endpoints an actor host connects to (`--connect` on the command line).
@@ -65,7 +92,7 @@ pub struct ClusterConfig {
     /// Empty: the machine's host name.
     pub host: String,
     /// The run's CA certificate (`deploy/make-certs.sh`): with `tls_cert` and `tls_key`, the
-    /// link is TLS with mutual authentication, and a peer without a certificate the CA
+    /// link (`quic/`) is TLS 1.3 with mutual authentication, and a peer without a certificate the CA
     /// signed is refused. All three or none.
     pub tls_ca: Option<PathBuf>,
     /// This host's certificate, signed by `tls_ca`.
@@ -128,6 +155,27 @@ impl ClusterConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_endpoint_must_name_a_transport_that_matches_the_tls_files() {
+        assert_eq!(check_endpoint(DEFAULT_LISTEN, false), Ok(()));
+        assert_eq!(check_endpoint("quic/10.0.0.1:7447", true), Ok(()));
+        assert_eq!(check_endpoint("tls/0.0.0.0:7447", true), Ok(()));
+        let plain = check_endpoint("tcp/0.0.0.0:7447", true).unwrap_err();
+        assert!(
+            plain.contains("plain TCP") && plain.contains("quic/"),
+            "{plain}"
+        );
+        let bare = check_endpoint("quic/10.0.0.1:7447", false).unwrap_err();
+        assert!(bare.contains("give the TLS files"), "{bare}");
+        let unknown = check_endpoint("udp/0.0.0.0:7447", false).unwrap_err();
+        assert!(unknown.contains("tcp/, quic/ or tls/"), "{unknown}");
+        assert!(
+            check_endpoint("0.0.0.0:7447", false)
+                .unwrap_err()
+                .contains("\"0.0.0.0:7447\"")
+        );
+    }
 
     #[test]
     fn tls_files_come_all_three_or_none() {

@@ -4,9 +4,9 @@
 //! iceoryx2 root (tmpfs mounts in the namespace's private mount table), so no host can see
 //! another's shared memory. On each actor host `mmrl-bridge host` and two real publisher
 //! processes (`ipc-peer publish`, as actors `actor-<a>`) and one that waits for weights
-//! as an actor does. The link is TLS with mutual authentication (certificates made by
-//! `deploy/make-certs.sh` for the test); a peer without a certificate of the run's CA is
-//! refused. The test makes the namespaces and links itself, on addresses of its own, and
+//! as an actor does. The link is QUIC with mutual TLS authentication (certificates made
+//! by `deploy/make-certs.sh` for the test; [`SECURE`]); a peer without a certificate of
+//! the run's CA is refused. The test makes the namespaces and links itself, on addresses of its own, and
 //! removes them. Needs root (network namespaces), as CI has.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a failed step is a failed test
@@ -27,6 +27,9 @@ use crate::support::{
 
 /// Steps each remote actor publishes.
 const STEPS_PER_ACTOR: u64 = 300;
+/// The authenticated transport of the tests' links, as a cross-host run should use it
+/// (Zenoh's `tls/` is unsound under load: `bridge/src/link.rs`).
+const SECURE: &str = "quic";
 
 fn ip(args: &[&str]) {
     let out = Command::new("ip").args(args).output().expect("run ip");
@@ -270,7 +273,7 @@ impl Cluster {
             .args(["--actors", &(2 * self.hosts.namespaces.len()).to_string()])
             .args(["--host-timeout-s", &self.host_timeout_s.to_string()]);
         for (address, _) in &self.hosts.addresses {
-            hub.args(["--listen", &format!("tls/{address}:{}", self.port)]);
+            hub.args(["--listen", &format!("{SECURE}/{address}:{}", self.port)]);
         }
         hub.arg("--hosts-file")
             .arg(self.scratch.0.join("hosts.tsv"));
@@ -313,7 +316,7 @@ impl Cluster {
             .env("SPEC", &self.spec_path)
             .env(
                 "HUB",
-                format!("tls/{}:{port}", self.hosts.addresses[index].0),
+                format!("{SECURE}/{}:{port}", self.hosts.addresses[index].0),
             )
             .env("HOST", format!("h{index}"))
             .env("CERTS", dir.join("certs"))
@@ -599,6 +602,7 @@ fn a_host_without_a_certificate_of_the_run_s_ca_or_with_another_spec_is_refused_
     let mut hub = Command::new(binary("mmrl-bridge"))
         .args(["hub", "--run-id", &run, "--actors", "2", "--spec"])
         .arg(&spec_path)
+        .args(["--listen", &format!("{SECURE}/127.0.0.1:{port}")])
         .args(["--listen", &format!("tls/127.0.0.1:{port}")])
         .args(hub_tls(&certs))
         .stdout(Stdio::null())
@@ -633,12 +637,18 @@ fn a_host_without_a_certificate_of_the_run_s_ca_or_with_another_spec_is_refused_
             String::from_utf8_lossy(&out.stderr).to_string(),
         )
     };
-    let tls_endpoint = format!("tls/127.0.0.1:{port}");
-    // A certificate of another CA, and no certificate at all: neither gets the hello.
+    let tls_endpoint = format!("{SECURE}/127.0.0.1:{port}");
+    // A certificate of another CA (over QUIC and over Zenoh's TLS), and no certificate at
+    // all: none gets the hello.
     for (what, endpoint, tls) in [
         (
             "another CA's certificate",
             tls_endpoint.as_str(),
+            Some(stranger.as_path()),
+        ),
+        (
+            "another CA's certificate, over tls/",
+            &format!("tls/127.0.0.1:{port}"),
             Some(stranger.as_path()),
         ),
         ("no TLS", &format!("tcp/127.0.0.1:{port}"), None),
@@ -770,44 +780,65 @@ fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
     cluster.shut_down(vec![host]);
 }
 
-/// A TCP relay in front of the hub bridge that holds every chunk it forwards for `delay`,
-/// each way: the link's delay, added in user space (this kernel has no `netem` qdisc). The
-/// bytes keep their order; the TLS session runs through it end to end.
+/// A UDP relay in front of the hub bridge (the link is QUIC) that holds every datagram it
+/// forwards for `delay`, each way: the link's delay, added in user space (this kernel has
+/// no `netem` qdisc). Each client address gets its own socket towards the hub, as a NAT
+/// would give it.
 struct DelayRelay {
-    listen: std::net::SocketAddr,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     /// Bytes forwarded, both ways.
     forwarded: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
+/// Datagrams of up to this size (QUIC's stay under the path MTU).
+const RELAY_DATAGRAM: usize = 1 << 16;
+
 impl DelayRelay {
     fn start(listen: &str, target: &str, delay: Duration) -> Self {
+        use std::collections::HashMap;
+        use std::net::{SocketAddr, UdpSocket};
         use std::sync::Arc;
         use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-        let listener = std::net::TcpListener::bind(listen).expect("bind the delay relay");
-        let target: std::net::SocketAddr = target.parse().unwrap();
+        let front = UdpSocket::bind(listen).expect("bind the delay relay");
+        front
+            .set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        let target: SocketAddr = target.parse().unwrap();
         let relay = DelayRelay {
-            listen: listener.local_addr().unwrap(),
             stop: Arc::new(AtomicBool::new(false)),
             forwarded: Arc::new(AtomicU64::new(0)),
         };
         let (stop, forwarded) = (relay.stop.clone(), relay.forwarded.clone());
         std::thread::spawn(move || {
-            for inbound in listener.incoming() {
-                if stop.load(Ordering::Relaxed) {
-                    break;
-                }
-                let Ok(inbound) = inbound else { continue };
-                let Ok(outbound) = std::net::TcpStream::connect(target) else {
+            let mut upstreams: HashMap<SocketAddr, DelayedSender> = HashMap::new();
+            let mut buffer = vec![0u8; RELAY_DATAGRAM];
+            while !stop.load(Ordering::Relaxed) {
+                let Ok((read, client)) = front.recv_from(&mut buffer) else {
                     continue;
                 };
-                let (Ok(inbound_copy), Ok(outbound_copy)) =
-                    (inbound.try_clone(), outbound.try_clone())
-                else {
-                    continue;
-                };
-                pump(inbound, outbound_copy, delay, forwarded.clone());
-                pump(outbound, inbound_copy, delay, forwarded.clone());
+                forwarded.fetch_add(read as u64, Ordering::Relaxed);
+                let upstream = upstreams.entry(client).or_insert_with(|| {
+                    let back = UdpSocket::bind("0.0.0.0:0").expect("bind towards the hub");
+                    back.connect(target).unwrap();
+                    back.set_read_timeout(Some(Duration::from_millis(100)))
+                        .unwrap();
+                    // The hub's answers, back to this client after the delay.
+                    let answers =
+                        DelayedSender::start(front.try_clone().unwrap(), Some(client), delay);
+                    let (reader, stop, forwarded) =
+                        (back.try_clone().unwrap(), stop.clone(), forwarded.clone());
+                    std::thread::spawn(move || {
+                        let mut buffer = vec![0u8; RELAY_DATAGRAM];
+                        while !stop.load(Ordering::Relaxed) {
+                            if let Ok(read) = reader.recv(&mut buffer) {
+                                forwarded.fetch_add(read as u64, Ordering::Relaxed);
+                                answers.send(&buffer[..read]);
+                            }
+                        }
+                    });
+                    DelayedSender::start(back, None, delay)
+                });
+                upstream.send(&buffer[..read]);
             }
         });
         relay
@@ -820,44 +851,43 @@ impl DelayRelay {
 
 impl Drop for DelayRelay {
     fn drop(&mut self) {
+        // Every loop reads with a timeout and sees the stop.
         self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        // Wakes the accept loop, which then sees the stop.
-        std::net::TcpStream::connect(self.listen).ok();
     }
 }
 
-/// Forwards what `from` reads to `to`, each chunk `delay` after it was read.
-fn pump(
-    mut from: std::net::TcpStream,
-    mut to: std::net::TcpStream,
-    delay: Duration,
-    forwarded: std::sync::Arc<std::sync::atomic::AtomicU64>,
-) {
-    use std::io::{Read as _, Write as _};
-    let (chunks, held) = std::sync::mpsc::channel::<(std::time::Instant, Vec<u8>)>();
-    std::thread::spawn(move || {
-        for (read_at, chunk) in held {
-            std::thread::sleep(
-                (read_at + delay).saturating_duration_since(std::time::Instant::now()),
-            );
-            if to.write_all(&chunk).is_err() {
-                break;
+/// Sends each datagram given to it `delay` after it was given, in order, from `socket` (to
+/// `to`, or to the socket's connected peer).
+struct DelayedSender(std::sync::mpsc::Sender<(std::time::Instant, Vec<u8>)>);
+
+impl DelayedSender {
+    fn start(
+        socket: std::net::UdpSocket,
+        to: Option<std::net::SocketAddr>,
+        delay: Duration,
+    ) -> Self {
+        let (datagrams, held) = std::sync::mpsc::channel::<(std::time::Instant, Vec<u8>)>();
+        std::thread::spawn(move || {
+            for (read_at, datagram) in held {
+                std::thread::sleep(
+                    (read_at + delay).saturating_duration_since(std::time::Instant::now()),
+                );
+                // A datagram the kernel refuses is lost, as on a real link.
+                match to {
+                    Some(to) => socket.send_to(&datagram, to).ok(),
+                    None => socket.send(&datagram).ok(),
+                };
             }
-        }
-        to.shutdown(std::net::Shutdown::Both).ok();
-    });
-    std::thread::spawn(move || {
-        let mut buffer = vec![0u8; 1 << 16];
-        while let Ok(read @ 1..) = from.read(&mut buffer) {
-            forwarded.fetch_add(read as u64, std::sync::atomic::Ordering::Relaxed);
-            if chunks
-                .send((std::time::Instant::now(), buffer[..read].to_vec()))
-                .is_err()
-            {
-                break;
-            }
-        }
-    });
+        });
+        DelayedSender(datagrams)
+    }
+
+    fn send(&self, datagram: &[u8]) {
+        // The sending thread ends only with the relay.
+        self.0
+            .send((std::time::Instant::now(), datagram.to_vec()))
+            .ok();
+    }
 }
 
 #[test]
@@ -980,7 +1010,7 @@ impl Launchers {
     }
 
     fn endpoint(&self, host: usize) -> String {
-        format!("tls/{}:{}", self.hosts.addresses[host].0, self.port)
+        format!("{SECURE}/{}:{}", self.hosts.addresses[host].0, self.port)
     }
 
     /// The hub's run directory.
