@@ -592,6 +592,13 @@ pub fn run(
     let publisher = ipc.step_publisher(&steps_service, &spec, timeout)?;
     let layout = spec.step_layout();
     let seed = who.seed_base(config.actor.seed);
+    // The steps' episode numbers start at this process's own base, apart from every
+    // earlier process of this actor (the replay tells a resent step by them); the seeds
+    // and the episode stats use the process's own count.
+    let started_unix_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |since| since.as_millis() as u64);
+    let first_episode = mmrl_shared::validate::episode_base(started_unix_ms);
     let mut rng =
         RandomState::new((episode_seed(seed, who.index, usize::MAX, 0) & 0xffff_ffff) as u32);
     let mut slots = Vec::new();
@@ -623,7 +630,7 @@ pub fn run(
             actor: who.index,
             env_slot: slot_index as u32,
             step_index: slot.step_index,
-            episode: slot.episode,
+            episode: first_episode.wrapping_add(slot.episode),
             policy_version: version,
             layout_hash: spec.layout_hash,
             reward: t.reward as f32,

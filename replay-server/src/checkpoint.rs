@@ -5,7 +5,9 @@
 //! checkpoint (their immutable metadata and payload bytes) and the table's whole mutable
 //! state as of its cut: per live step its flags (truncations come later), item status,
 //! times sampled and priority; the open episodes; the rate-limiter counters; the selector's
-//! random state and the event counters. A restore of checkpoint k reads its state and the
+//! random state and the event counters; (from format 2) each stream's last closed episode,
+//! by which a step sent again is known after a restore, and the count of such repeats.
+//! Format 1 files (without those) are still restored. A restore of checkpoint k reads its state and the
 //! steps of the live window [cut − capacity, cut) from k and the files before it, which
 //! must chain without gaps.
 //!
@@ -20,6 +22,7 @@ use std::fs::{self, File};
 use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
+use mmrl_shared::validate::OpenStream;
 use mmrl_shared::wire::EnvSpec;
 
 use crate::config::ReplayConfig;
@@ -30,7 +33,10 @@ use crate::table::{
 
 const MAGIC: &[u8; 8] = b"MMRLRPC1";
 const END_MAGIC: &[u8; 8] = b"MMRLEND1";
-const FORMAT_VERSION: u32 = 1;
+/// 2: the streams' last closed episodes and the repeat count follow the state section.
+const FORMAT_VERSION: u32 = 2;
+/// The oldest format a restore reads.
+const OLDEST_FORMAT_VERSION: u32 = 1;
 const HEADER_LEN: u64 = 8 + 4 + 4 + 8 * 8;
 const TRAILER_LEN: u64 = 4 + 4 + 8 + 8;
 const STATE_ENTRY_LEN: u64 = 16;
@@ -391,6 +397,15 @@ impl Checkpointer {
                 w.u64(v)?;
             }
             w.f64(durable.max_priority)?;
+            w.u64(durable.closed.len() as u64)?;
+            for ((actor, slot), closed) in &durable.closed {
+                w.u32(*actor)?;
+                w.u32(*slot)?;
+                w.u64(closed.episode)?;
+                w.u32(closed.last_index)?;
+                w.u32(0)?;
+            }
+            w.u64(c.repeats)?;
             let crc = w.crc.clone().finalize();
             let total = w.written + TRAILER_LEN;
             w.inner.write_all(&crc.to_le_bytes())?;
@@ -442,6 +457,7 @@ impl Checkpointer {
 /// The fixed header of a checkpoint file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct FileHeader {
+    version: u32,
     seq: u64,
     layout_hash: u64,
     capacity: u64,
@@ -467,10 +483,11 @@ fn read_header(path: &Path) -> Result<FileHeader, String> {
         return Err("bad magic".into());
     }
     let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-    if version != FORMAT_VERSION {
+    if !(OLDEST_FORMAT_VERSION..=FORMAT_VERSION).contains(&version) {
         return Err(format!("format version {version}"));
     }
     Ok(FileHeader {
+        version,
         seq: read_u64(&bytes, 16),
         layout_hash: read_u64(&bytes, 24),
         capacity: read_u64(&bytes, 32),
@@ -720,14 +737,14 @@ fn load(
     r.inner
         .seek(SeekFrom::Start(HEADER_LEN + records))
         .map_err(io(path))?;
-    let durable = read_durable(&mut r, last.cut - last.oldest).map_err(io(path))?;
+    let durable = read_durable(&mut r, last.cut - last.oldest, last.version).map_err(io(path))?;
     restore.finish(last.cut, durable);
     Ok(())
 }
 
 /// Reads the state section [`Checkpointer::write`] wrote after the records, for `live`
-/// live steps.
-fn read_durable<R: Read>(r: &mut Reader<R>, live: u64) -> std::io::Result<Durable> {
+/// live steps, in format `version`.
+fn read_durable<R: Read>(r: &mut Reader<R>, live: u64, version: u32) -> std::io::Result<Durable> {
     let live = (0..live)
         .map(|_| {
             let [flags, item, _, _] = r.bytes::<4>()?;
@@ -775,13 +792,30 @@ fn read_durable<R: Read>(r: &mut Reader<R>, live: u64) -> std::io::Result<Durabl
     for v in c.rejected.by_reason.iter_mut() {
         *v = r.u64()?;
     }
+    let max_priority = r.f64()?;
+    let mut closed = Vec::new();
+    if version >= 2 {
+        let count = r.u64()?;
+        for _ in 0..count {
+            let actor = r.u32()?;
+            let slot = r.u32()?;
+            let stream = OpenStream {
+                episode: r.u64()?,
+                last_index: r.u32()?,
+            };
+            let _ = r.u32()?;
+            closed.push(((actor, slot), stream));
+        }
+        counters.repeats = r.u64()?;
+    }
     Ok(Durable {
         live,
         episodes,
+        closed,
         limiter,
         rng,
         counters,
-        max_priority: r.f64()?,
+        max_priority,
     })
 }
 

@@ -591,6 +591,11 @@ impl<'a> ReplayServer<'a> {
                     self.held = false;
                     tracing::debug!(reason = reason.name(), %detail, "step dropped");
                 }
+                Err(InsertError::Repeat) => {
+                    // Counted (and logged) by the table.
+                    progressed = true;
+                    self.held = false;
+                }
                 Err(err) => bail!("insert: {err}"),
             }
         }
@@ -749,6 +754,8 @@ impl<'a> ReplayServer<'a> {
             sample_waits = stats.sample_waits,
             rejected = stats.rejected,
             dropped = %dropped.join(" "),
+            dropped_repeat = stats.repeats_dropped,
+            dropped_stale = stats.stale_dropped,
             "replay stats"
         );
         self.last_stats = (Instant::now(), stats);

@@ -5,7 +5,8 @@
 //! - [`check_step`]: one step (header + payload) against the run's [`EnvSpec`].
 //! - [`episode_order`], the one episode-order rule, and [`EpisodeTracker`] that applies it
 //!   per (actor, env slot): an episode starts with a FIRST step, step indices increase by
-//!   one, nothing arrives after its end.
+//!   one, nothing arrives after its end, and a step the stream already holds (a resend) is
+//!   a repeat, dropped without harm.
 //! - [`check_sample_request`]: a learner's request against the server's limits.
 //! - [`check_weights_header`]: a weight broadcast against the expected layout.
 
@@ -268,13 +269,35 @@ fn check_flags(header: &StepHeader) -> Result<(), Rejection> {
     Ok(())
 }
 
-/// The open episode of one (actor, env slot) stream, as far as the order rule needs it.
+/// An episode's place in its stream, as far as the order rule needs it: its number and
+/// the index of its last step so far (or, for a closed episode, its last step held).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct OpenStream {
     /// The episode's number.
     pub episode: u64,
     /// Step index of its last step so far.
     pub last_index: u32,
+}
+
+/// Where one (actor, env slot) stream stands: its open episode, and the last episode it
+/// closed (ended, or cut as truncated). The closed one is kept for good, so that a step
+/// sent again (a host bridge's resend to a restarted hub) is known as one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StreamPosition {
+    /// The open episode, if any.
+    pub open: Option<OpenStream>,
+    /// The last closed episode, if any.
+    pub closed: Option<OpenStream>,
+}
+
+impl StreamPosition {
+    /// The open episode ends (a last step, a truncation, a refused step): it becomes the
+    /// stream's closed one.
+    pub fn close(&mut self) {
+        if let Some(open) = self.open.take() {
+            self.closed = Some(open);
+        }
+    }
 }
 
 /// What [`episode_order`] says of a valid step.
@@ -288,23 +311,43 @@ pub enum StreamEvent {
         /// The stream still had an open episode.
         truncated_previous: bool,
     },
+    /// The stream already holds this step (same episode, an index at or before the last
+    /// one held): a message sent again after its acknowledgement was lost, by a host
+    /// bridge to a restarted hub. The caller drops it and leaves the stream as it is.
+    Repeat,
 }
 
-/// The one episode-order rule, applied by the replay table and by [`EpisodeTracker`]: a
-/// FIRST step always starts a new episode (an actor that restarts numbers its episodes
-/// from 0 again), closing the stream's open one as truncated; any other step must continue
-/// the stream's open episode at the next step index. A refused step also ends the open
-/// episode (as truncated: its continuity is broken), so nothing more joins it.
+/// The one episode-order rule, applied by the replay table and by [`EpisodeTracker`]:
+/// - a step of the stream's open or last closed episode, at an index already held, is a
+///   [`StreamEvent::Repeat`]: dropped, and nothing else changes (so a resend neither
+///   stores an episode twice nor cuts the open one);
+/// - otherwise a FIRST step starts a new episode, closing the stream's open one as
+///   truncated;
+/// - any other step must continue the stream's open episode at the next step index. A
+///   refused step also ends the open episode (as truncated: its continuity is broken), so
+///   nothing more joins it.
+///
+/// Episode numbers are unique per stream across actor restarts (each actor process
+/// numbers its episodes from its own base, [`episode_base`]), so a restarted actor's
+/// first episode is never taken for a repeat of its predecessor's.
 pub fn episode_order(
-    open: Option<OpenStream>,
+    stream: StreamPosition,
     header: &StepHeader,
 ) -> Result<StreamEvent, Rejection> {
+    let holds = |held: Option<OpenStream>| {
+        held.is_some_and(|held| {
+            held.episode == header.episode && header.step_index <= held.last_index
+        })
+    };
+    if holds(stream.open) || holds(stream.closed) {
+        return Ok(StreamEvent::Repeat);
+    }
     if header.has(step_flags::FIRST) {
         return Ok(StreamEvent::Starts {
-            truncated_previous: open.is_some(),
+            truncated_previous: stream.open.is_some(),
         });
     }
-    match open {
+    match stream.open {
         Some(open)
             if open.episode == header.episode
                 && header.step_index == open.last_index.wrapping_add(1) =>
@@ -318,11 +361,26 @@ pub fn episode_order(
     }
 }
 
+/// Bits of an episode number below an actor process's base: the episodes one process
+/// numbers (about a million) before its numbers could meet those of a process started a
+/// millisecond later.
+pub const EPISODE_BASE_SHIFT: u32 = 20;
+
+/// The number an actor process gives its first episode: the Unix time in milliseconds
+/// at its start, shifted by [`EPISODE_BASE_SHIFT`]. A restarted actor (a crash, a resumed
+/// run, an actor host launched again) thus numbers its episodes apart from every earlier
+/// process of its place in the run, which [`episode_order`]'s repeat rule needs. (A clock
+/// stepped back by exactly the time between two starts could make them meet; the
+/// damage is bounded by the two episodes a stream remembers.)
+pub fn episode_base(start_unix_ms: u64) -> u64 {
+    start_unix_ms.wrapping_shl(EPISODE_BASE_SHIFT)
+}
+
 /// Follows the order of steps per (actor, env slot) by [`episode_order`], keeping the
-/// open episode of each stream.
+/// position of each stream.
 #[derive(Debug, Clone, Default)]
 pub struct EpisodeTracker {
-    streams: HashMap<(u32, u32), OpenStream>,
+    streams: HashMap<(u32, u32), StreamPosition>,
 }
 
 impl EpisodeTracker {
@@ -332,37 +390,44 @@ impl EpisodeTracker {
     }
 
     /// Accepts the step if it follows its stream's last one, and records it; a refused
-    /// step ends the stream's open episode.
+    /// step ends the stream's open episode; a repeat changes nothing.
     pub fn accept(&mut self, header: &StepHeader) -> Result<StreamEvent, Rejection> {
         let key = (header.actor, header.env_slot);
-        let verdict = episode_order(self.streams.get(&key).copied(), header);
+        let stream = self.streams.entry(key).or_default();
+        let verdict = episode_order(*stream, header);
         let ended = header.has(step_flags::TERMINAL) || header.has(step_flags::TRUNCATED);
-        if verdict.is_err() || ended {
-            self.streams.remove(&key);
-        } else {
-            self.streams.insert(
-                key,
-                OpenStream {
+        match verdict {
+            Ok(StreamEvent::Repeat) => {}
+            Err(_) => stream.close(),
+            Ok(StreamEvent::Starts { .. } | StreamEvent::Continues) => {
+                if matches!(verdict, Ok(StreamEvent::Starts { .. })) {
+                    stream.close();
+                }
+                stream.open = Some(OpenStream {
                     episode: header.episode,
                     last_index: header.step_index,
-                },
-            );
+                });
+                if ended {
+                    stream.close();
+                }
+            }
         }
         verdict
     }
 
-    /// Forgets every stream of an actor (it died): returns the slots whose episode was
-    /// still open, which the caller closes as truncated.
+    /// Closes every open episode of an actor (it died): returns the slots whose episode
+    /// was still open, which the caller closes as truncated. The streams' closed episodes
+    /// are kept: the actor's steps may still arrive again.
     pub fn close_actor(&mut self, actor: u32) -> Vec<u32> {
-        let mut open = Vec::new();
-        self.streams.retain(|&(a, slot), _| {
-            if a == actor {
-                open.push(slot);
-                false
-            } else {
-                true
-            }
-        });
+        let mut open: Vec<u32> = self
+            .streams
+            .iter_mut()
+            .filter(|((a, _), stream)| *a == actor && stream.open.is_some())
+            .map(|((_, slot), stream)| {
+                stream.close();
+                *slot
+            })
+            .collect();
         open.sort_unstable();
         open
     }
@@ -704,12 +769,43 @@ mod tests {
         // Nothing after the end of an episode; a step without a FIRST is refused.
         assert!(tracker.accept(&step(0, 0, 3, 0)).is_err());
         assert!(tracker.accept(&step(1, 0, 5, 0)).is_err());
-        // A restarted actor numbers its episodes from 0 again: a FIRST always starts one.
-        assert_eq!(tracker.accept(&step(0, 0, 0, step_flags::FIRST)), Ok(first));
-        // A gap is refused and ends the open episode, so a repeat or the next index is too.
-        assert!(tracker.accept(&step(0, 0, 2, 0)).is_err());
-        assert!(tracker.accept(&step(0, 0, 1, 0)).is_err());
+        // The closed episode's steps sent again are repeats, its FIRST too: nothing starts.
+        for index in 0..3 {
+            let flags = if index == 0 { step_flags::FIRST } else { 0 };
+            assert_eq!(
+                tracker.accept(&step(0, 0, index, flags)),
+                Ok(StreamEvent::Repeat)
+            );
+        }
+        // A restarted actor numbers its episodes from its own base: a FIRST starts one.
+        let restarted = episode_base(1_000);
+        assert_eq!(
+            tracker.accept(&step(0, restarted, 0, step_flags::FIRST)),
+            Ok(first)
+        );
+        // A gap is refused and ends the open episode, so the next index is refused too;
+        // the steps it held are still repeats.
+        assert!(tracker.accept(&step(0, restarted, 2, 0)).is_err());
+        assert!(tracker.accept(&step(0, restarted, 1, 0)).is_err());
+        assert_eq!(
+            tracker.accept(&step(0, restarted, 0, step_flags::FIRST)),
+            Ok(StreamEvent::Repeat)
+        );
         assert_eq!(tracker.accept(&step(0, 1, 0, step_flags::FIRST)), Ok(first));
+        // Within the open episode, a step sent again is a repeat and the episode goes on.
+        assert_eq!(
+            tracker.accept(&step(0, 1, 1, 0)),
+            Ok(StreamEvent::Continues)
+        );
+        assert_eq!(
+            tracker.accept(&step(0, 1, 0, step_flags::FIRST)),
+            Ok(StreamEvent::Repeat)
+        );
+        assert_eq!(tracker.accept(&step(0, 1, 1, 0)), Ok(StreamEvent::Repeat));
+        assert_eq!(
+            tracker.accept(&step(0, 1, 2, 0)),
+            Ok(StreamEvent::Continues)
+        );
         // A new episode while one is open: the open one is reported truncated.
         assert_eq!(
             tracker.accept(&step(0, 2, 0, step_flags::FIRST)),
@@ -722,6 +818,21 @@ mod tests {
         tracker.accept(&slot1).unwrap();
         assert_eq!(tracker.close_actor(0), vec![0, 1]);
         assert_eq!(tracker.accept(&step(0, 7, 0, step_flags::FIRST)), Ok(first));
+        // A dead actor's closed episodes are remembered: its steps sent again are repeats.
+        assert_eq!(tracker.accept(&slot1), Ok(StreamEvent::Repeat));
+    }
+
+    #[test]
+    fn each_actor_process_numbers_its_episodes_apart() {
+        // One process's million episodes stay below the next process's first, started a
+        // millisecond later.
+        let first = episode_base(1_766_000_000_000);
+        let next = episode_base(1_766_000_000_001);
+        assert!(first + (1 << EPISODE_BASE_SHIFT) - 1 < next);
+        assert!(
+            episode_base(4_102_444_800_000) > first,
+            "no wrap before 2100"
+        );
     }
 
     #[test]
@@ -1163,16 +1274,25 @@ mod tests {
                 )
             ) {
                 let mut tracker = EpisodeTracker::new();
-                // The last accepted step of each actor's open episode (None: no open one).
+                // The last accepted step of each actor's open episode (None: no open one),
+                // and the last step held of its last closed one.
                 let mut last: HashMap<u32, StepHeader> = HashMap::new();
+                let mut closed: HashMap<u32, StepHeader> = HashMap::new();
                 for (actor, episode, step_index, flags) in steps {
                     let header = StepHeader { actor, episode, step_index, flags, ..StepHeader::versioned() };
                     let verdict = tracker.accept(&header);
                     let previous = last.get(&actor).copied();
+                    let held = |h: Option<&StepHeader>| h.is_some_and(|h| h.episode == episode && step_index <= h.step_index);
+                    let repeat = held(previous.as_ref()) || held(closed.get(&actor));
+                    prop_assert_eq!(verdict == Ok(StreamEvent::Repeat), repeat, "a repeat is exactly a step held");
                     let ends = header.has(step_flags::TERMINAL) || header.has(step_flags::TRUNCATED);
                     match verdict {
+                        Ok(StreamEvent::Repeat) => continue,
                         Ok(event) if header.has(step_flags::FIRST) => {
                             prop_assert_eq!(event, StreamEvent::Starts { truncated_previous: previous.is_some() });
+                            if let Some(p) = last.remove(&actor) {
+                                closed.insert(actor, p);
+                            }
                         }
                         Ok(event) => {
                             let p = previous.ok_or_else(|| TestCaseError::fail("continued a stream without an open episode"))?;
@@ -1182,12 +1302,15 @@ mod tests {
                         Err(_) => {
                             prop_assert!(!header.has(step_flags::FIRST), "a FIRST is never refused");
                             prop_assert!(previous.is_none_or(|p| (p.episode, p.step_index + 1) != (episode, step_index)));
-                            last.remove(&actor);
+                            if let Some(p) = last.remove(&actor) {
+                                closed.insert(actor, p);
+                            }
                             continue;
                         }
                     }
                     if ends {
                         last.remove(&actor);
+                        closed.insert(actor, header);
                     } else {
                         last.insert(actor, header);
                     }

@@ -447,7 +447,9 @@ pub struct StepHeader {
     pub env_slot: u32,
     /// Step index within the episode (0 on the first step).
     pub step_index: u32,
-    /// Episode counter of this (actor, slot), increasing.
+    /// Episode number of this (actor, slot): the actor process's first number
+    /// ([`crate::validate::episode_base`]) plus its count of the slot's episodes, so
+    /// unique across the actor's restarts; increasing within one process.
     pub episode: u64,
     /// Version of the policy weights that chose the action leading here.
     pub policy_version: u64,
@@ -706,7 +708,8 @@ pub struct EpisodeStats {
     pub env_slot: u32,
     /// Steps in the episode (agent steps, after action repeat).
     pub length: u32,
-    /// Episode counter of this (actor, slot).
+    /// This actor process's count of the slot's episodes before this one (0: its first;
+    /// the steps' `episode` adds the process's base to it).
     pub episode: u64,
     /// Policy version at the episode's end.
     pub policy_version: u64,
@@ -732,7 +735,7 @@ pub const REJECTION_SLOTS: usize = 16;
 #[derive(
     Debug, Clone, Copy, PartialEq, ZeroCopySend, Default, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("mmrl.ReplayStats.v2")]
+#[type_name("mmrl.ReplayStats.v3")]
 #[repr(C)]
 pub struct ReplayStats {
     /// [`SCHEMA_VERSION`] of the writer.
@@ -761,6 +764,9 @@ pub struct ReplayStats {
     /// Steps dropped because they came from a replaced publisher of their actor (a killed
     /// actor's queued steps that arrived after its restart's first step).
     pub stale_dropped: u64,
+    /// Steps dropped because the replay already held them (a host bridge's resend to a
+    /// restarted hub, whose acknowledgement was lost): `replay/dropped_repeat`.
+    pub repeats_dropped: u64,
 }
 
 /// Event ids on the `control` service. (DESIGN.md's PAUSE and RESUME were never sent or

@@ -20,7 +20,7 @@ impl Table {
             return false;
         };
         if let Some(open) = state.episodes.remove(&key) {
-            self.truncate_open(&mut state, open);
+            self.truncate_open(&mut state, key, open);
         }
         drop(state);
         self.notify();
@@ -64,13 +64,30 @@ impl Table {
         };
         let key = (header.actor, header.env_slot);
         let open = state.episodes.get(&key).copied();
-        let prev = match episode_order(
-            open.map(|open| OpenStream {
+        let stream = StreamPosition {
+            open: open.map(|open| OpenStream {
                 episode: open.episode,
                 last_index: open.last_index,
             }),
-            header,
-        ) {
+            closed: state.closed.get(&key).copied(),
+        };
+        let prev = match episode_order(stream, header) {
+            Ok(StreamEvent::Repeat) => {
+                state.counters.repeats += 1;
+                let repeats = state.counters.repeats;
+                if repeats.is_power_of_two() {
+                    tracing::info!(
+                        actor = key.0,
+                        slot = key.1,
+                        episode = header.episode,
+                        step = header.step_index,
+                        repeats,
+                        "replay/dropped_repeat: a step the table already holds came again \
+                         (a host's resend after a restart); dropped"
+                    );
+                }
+                return Err(InsertError::Repeat);
+            }
             Ok(StreamEvent::Starts { .. }) => {
                 if let Some(open) = state.episodes.remove(&key) {
                     tracing::warn!(
@@ -80,7 +97,7 @@ impl Table {
                         "a new episode began while one was open (the actor restarted); the \
                          open episode ends as truncated"
                     );
-                    self.truncate_open(&mut state, open);
+                    self.truncate_open(&mut state, key, open);
                 }
                 NONE
             }
@@ -90,7 +107,7 @@ impl Table {
                 state.counters.rejected.count_slot(reason.stat_slot());
                 let detail = match state.episodes.remove(&key) {
                     Some(open) => {
-                        self.truncate_open(&mut state, open);
+                        self.truncate_open(&mut state, key, open);
                         format!(
                             "actor {} slot {}: step {} of episode {} after step {} of episode \
                              {}; the open episode was closed as truncated",
@@ -152,6 +169,13 @@ impl Table {
         let ends = header.flags & (step_flags::TERMINAL | step_flags::TRUNCATED) != 0;
         if ends {
             state.episodes.remove(&key);
+            state.closed.insert(
+                key,
+                OpenStream {
+                    episode: header.episode,
+                    last_index: header.step_index,
+                },
+            );
         } else {
             state.episodes.insert(
                 key,
@@ -182,7 +206,7 @@ impl Table {
         keys.sort_unstable();
         for key in &keys {
             if let Some(open) = state.episodes.remove(key) {
-                self.truncate_open(&mut state, open);
+                self.truncate_open(&mut state, *key, open);
             }
         }
         drop(state);
@@ -190,10 +214,18 @@ impl Table {
         keys.len()
     }
 
-    /// Marks the last step of an open episode truncated and makes the steps whose window
-    /// it shortened sampleable.
-    pub(super) fn truncate_open(&self, state: &mut State, open: OpenEpisode) {
+    /// Marks the last step of the open episode of stream `key` (already taken out of the
+    /// open ones) truncated, keeps it as the stream's closed episode, and makes the steps
+    /// whose window it shortened sampleable.
+    pub(super) fn truncate_open(&self, state: &mut State, key: (u32, u32), open: OpenEpisode) {
         state.counters.episodes_truncated += 1;
+        state.closed.insert(
+            key,
+            OpenStream {
+                episode: open.episode,
+                last_index: open.last_index,
+            },
+        );
         let next_id = state.next_id;
         if let Some(truncations) = &mut state.truncations {
             truncations.push((next_id, open.last_id));

@@ -123,6 +123,11 @@ pub enum InsertError {
     /// The table is shutting down.
     #[error("the table is shutting down")]
     Shutdown,
+    /// Not a fault: the table already holds this step (same stream, episode and an index
+    /// at or before the last held), so it came again (a host bridge's resend after a
+    /// restart). Dropped and counted (`replay/dropped_repeat`); the stream is unchanged.
+    #[error("the table already holds this step (a repeat)")]
+    Repeat,
 }
 
 /// Why a sample request was not served (a header saying so was written when it fits).

@@ -41,7 +41,7 @@ use mmrl_shared::wire::{
 
 use mmrl_shared::validate::{
     OpenStream, REJECTION_KINDS, Rejection, RejectionCounts, RequestLimits, StreamEvent,
-    check_sample_request, check_step, episode_order,
+    StreamPosition, check_sample_request, check_step, episode_order,
 };
 
 use std::mem::MaybeUninit;
@@ -116,6 +116,7 @@ impl Table {
             next_id: 0,
             meta: vec![StepMeta::EMPTY; geometry.slots as usize],
             episodes: HashMap::new(),
+            closed: HashMap::new(),
             selector: Selector::new(config.selector, geometry.slots as usize),
             limiter,
             pins: Vec::new(),
@@ -285,6 +286,7 @@ impl Table {
             rejected_by_reason: c.rejected.by_reason,
             pending_requests: 0,
             stale_dropped: 0,
+            repeats_dropped: c.repeats,
         }
     }
 
@@ -357,9 +359,35 @@ mod tests {
         }
     }
 
+    /// Inserts step `index` of actor `actor` (slot 0) as an actor would number it: a FIRST
+    /// starts the stream's next episode, any other step belongs to its newest one.
     pub(super) fn step(
         table: &Table,
         actor: u32,
+        index: u32,
+        flags: u8,
+        reward: f32,
+    ) -> Result<u64, InsertError> {
+        let newest = {
+            let state = table.lock();
+            let key = (actor, 0);
+            let open = state.episodes.get(&key).map(|open| open.episode);
+            let closed = state.closed.get(&key).map(|closed| closed.episode);
+            open.max(closed)
+        };
+        let episode = match newest {
+            Some(newest) if flags & step_flags::FIRST != 0 => newest + 1,
+            Some(newest) => newest,
+            None => 0,
+        };
+        step_of(table, actor, episode, index, flags, reward)
+    }
+
+    /// Inserts step `index` of episode `episode` of actor `actor` (slot 0).
+    pub(super) fn step_of(
+        table: &Table,
+        actor: u32,
+        episode: u64,
         index: u32,
         flags: u8,
         reward: f32,
@@ -382,7 +410,7 @@ mod tests {
             actor,
             env_slot: 0,
             step_index: index,
-            episode: 0,
+            episode,
             policy_version: 0,
             layout_hash: spec.layout_hash,
             reward,
@@ -653,6 +681,50 @@ mod tests {
             ),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_step_sent_again_is_dropped_as_a_repeat_and_the_stream_goes_on() {
+        let table = Table::new(spec(), &config(100, 1)).unwrap();
+        let repeat = |table: &Table, episode, index, flags| {
+            assert_eq!(
+                step_of(table, 0, episode, index, flags, 1.0),
+                Err(InsertError::Repeat)
+            );
+        };
+        for index in 0..3 {
+            let flags = if index == 0 { step_flags::FIRST } else { 0 };
+            step_of(&table, 0, 7, index, flags, 1.0).unwrap();
+        }
+        // A resend of the open episode from its FIRST: nothing is stored twice, the open
+        // episode is not cut, and it goes on at the next index.
+        repeat(&table, 7, 0, step_flags::FIRST);
+        repeat(&table, 7, 1, 0);
+        repeat(&table, 7, 2, 0);
+        step_of(&table, 0, 7, 3, step_flags::TERMINAL, 1.0).unwrap();
+        // The closed episode's steps again, its last one too.
+        repeat(&table, 7, 0, step_flags::FIRST);
+        repeat(&table, 7, 3, step_flags::TERMINAL);
+        let stats = table.stats();
+        assert_eq!(
+            (stats.inserts, stats.repeats_dropped, stats.rejected),
+            (4, 5, 0)
+        );
+        assert_eq!(table.lock().counters.episodes_truncated, 0);
+        // After the end, a later index of it is still out of order, not a repeat.
+        assert!(matches!(
+            step_of(&table, 0, 7, 4, 0, 1.0),
+            Err(InsertError::Rejected { .. })
+        ));
+        // An actor that died: its open episode is cut, and its steps that come again later
+        // are repeats, not a new copy of the episode.
+        step_of(&table, 0, 8, 0, step_flags::FIRST, 1.0).unwrap();
+        step_of(&table, 0, 8, 1, 0, 1.0).unwrap();
+        assert_eq!(table.close_actor(0), 1);
+        repeat(&table, 8, 0, step_flags::FIRST);
+        // A restarted actor (another base) starts its own episode.
+        step_of(&table, 0, 1 << 40, 0, step_flags::FIRST, 1.0).unwrap();
+        assert_eq!(table.stats().inserts, 7);
     }
 
     #[test]

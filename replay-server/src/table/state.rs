@@ -88,6 +88,8 @@ pub(crate) struct Counters {
     pub insert_timeouts: u64,
     pub sample_timeouts: u64,
     pub episodes_truncated: u64,
+    /// Steps dropped as repeats of steps the table already holds (a host's resend).
+    pub repeats: u64,
     pub rejected: RejectionCounts,
 }
 
@@ -97,6 +99,9 @@ pub(crate) struct State {
     pub next_id: u64,
     pub meta: Vec<StepMeta>,
     pub episodes: HashMap<(u32, u32), OpenEpisode>,
+    /// The last closed episode of each (actor, env slot) that ever closed one, kept for
+    /// good: how a step sent again is known as a repeat.
+    pub closed: HashMap<(u32, u32), OpenStream>,
     pub selector: Selector,
     pub limiter: RateLimiter,
     /// In-flight readers: (pin id, oldest step id they read).

@@ -32,6 +32,8 @@ pub(crate) struct Durable {
     pub live: Vec<ItemState>,
     /// Open episodes by (actor, env slot), sorted by that key.
     pub episodes: Vec<((u32, u32), OpenEpisode)>,
+    /// Each stream's last closed episode, sorted by (actor, env slot).
+    pub closed: Vec<((u32, u32), OpenStream)>,
     /// The rate limiter's counters.
     pub limiter: LimiterCounters,
     /// The sampling generator's state.
@@ -123,6 +125,8 @@ impl<'t> Store<'t> {
             .collect();
         let mut episodes: Vec<_> = self.open_episodes().collect();
         episodes.sort_by_key(|(key, _)| *key);
+        let mut closed: Vec<_> = state.closed.iter().map(|(key, c)| (*key, *c)).collect();
+        closed.sort_by_key(|(key, _)| *key);
         let max_priority = match &state.selector {
             Selector::Prioritized { max_priority, .. } => *max_priority,
             _ => 1.0,
@@ -130,6 +134,7 @@ impl<'t> Store<'t> {
         Durable {
             live,
             episodes,
+            closed,
             limiter: state.limiter.counters,
             rng: state.rng.0,
             counters: state.counters,
@@ -211,6 +216,7 @@ impl Restore<'_> {
             }
         }
         state.episodes = durable.episodes.into_iter().collect();
+        state.closed = durable.closed.into_iter().collect();
         state.limiter.counters = durable.limiter;
         state.rng = SplitMix64(durable.rng);
         state.counters = durable.counters;

@@ -486,3 +486,86 @@ fn a_journal_outrun_by_the_inserts_pauses_until_the_next_checkpoint_and_restores
     check_against(&restored, &driver.reference);
     std::fs::remove_dir_all(&folder).unwrap();
 }
+
+/// A valid step of `spec` (zero frame, proprio and action) at `index` of `episode` of
+/// stream `key`.
+fn plain_step(
+    spec: &mmrl_shared::wire::EnvSpec,
+    key: (u32, u32),
+    episode: u64,
+    index: u32,
+    flags: u8,
+) -> (mmrl_shared::wire::StepHeader, Vec<u8>) {
+    use mmrl_shared::wire::step_flags;
+    let header = mmrl_shared::wire::StepHeader {
+        actor: key.0,
+        env_slot: key.1,
+        episode,
+        step_index: index,
+        layout_hash: spec.layout_hash,
+        reward: if index == 0 { 0.0 } else { 1.0 },
+        discount: if flags & step_flags::TERMINAL != 0 {
+            0.0
+        } else {
+            1.0
+        },
+        flags,
+        ..mmrl_shared::wire::StepHeader::versioned()
+    };
+    (header, vec![0u8; spec.step_layout().total])
+}
+
+#[test]
+fn a_restored_table_knows_a_step_sent_again_and_stores_it_once() {
+    use mmrl_replay::InsertError;
+    use mmrl_shared::wire::step_flags;
+    let folder = dir("repeats");
+    let spec = spec(3);
+    let table = Table::new(spec, &config(40)).unwrap();
+    // Stream (0, 0) has episode 5 open at step 4; stream (1, 0) closed episode 9 at step 2.
+    let mut sent = Vec::new();
+    for index in 0..5 {
+        let flags = if index == 0 { step_flags::FIRST } else { 0 };
+        sent.push(plain_step(&spec, (0, 0), 5, index, flags));
+    }
+    for (index, flags) in [(0, step_flags::FIRST), (1, 0), (2, step_flags::TERMINAL)] {
+        sent.push(plain_step(&spec, (1, 0), 9, index, flags));
+    }
+    for (header, payload) in &sent {
+        table.insert(header, payload).unwrap();
+    }
+    Checkpointer::new(&folder, None)
+        .unwrap()
+        .write(&table)
+        .unwrap();
+    let (restored, _) = restore(&folder, spec, &config(40)).unwrap().unwrap();
+
+    // Every step comes again (a host's resend to the restarted hub): each is a repeat;
+    // nothing is stored twice and no episode is cut.
+    for (header, payload) in &sent {
+        assert_eq!(restored.insert(header, payload), Err(InsertError::Repeat));
+    }
+    let stats = restored.stats();
+    assert_eq!(
+        (stats.inserts, stats.repeats_dropped, stats.rejected),
+        (8, 8, 0)
+    );
+    assert!(restored.check_consistency().is_consistent());
+    // The open episode goes on at its next step; the closed stream starts its next one.
+    let (header, payload) = plain_step(&spec, (0, 0), 5, 5, 0);
+    restored.insert(&header, &payload).unwrap();
+    let (header, payload) = plain_step(&spec, (1, 0), 10, 0, step_flags::FIRST);
+    restored.insert(&header, &payload).unwrap();
+    assert_eq!(restored.next_id(), 10);
+
+    // The count of repeats and the closed episodes survive the next checkpoint too.
+    Checkpointer::new(&folder, None)
+        .unwrap()
+        .write(&restored)
+        .unwrap();
+    let (again, _) = restore(&folder, spec, &config(40)).unwrap().unwrap();
+    assert_eq!(again.stats().repeats_dropped, 8);
+    let (header, payload) = &sent[7];
+    assert_eq!(again.insert(header, payload), Err(InsertError::Repeat));
+    std::fs::remove_dir_all(&folder).unwrap();
+}
