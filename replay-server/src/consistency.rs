@@ -3,7 +3,8 @@
 //! validation as an insert (finite numbers, actions in bounds, flags), the episode links
 //! agree both ways and never cross an episode, actor or env slot, nothing follows an
 //! episode's end, and every sampleable item has its frame stack and its n-step window
-//! (or its episode's end) in the table, so every window a batch can be built from is valid.
+//! (or its episode's end) in the table, so every window a batch can be built from is valid;
+//! and no step is stored twice (one (actor, env slot, episode, step index) per stored step).
 
 use mmrl_shared::validate::check_step;
 use mmrl_shared::wire::step_flags;
@@ -71,12 +72,22 @@ impl Table {
         let (oldest, end) = (store.oldest(), store.end());
         let ends = |flags: u8| flags & (step_flags::TERMINAL | step_flags::TRUNCATED) != 0;
         let payload_len = self.layout.total;
+        // Where each (actor, env slot, episode, step index) was first seen.
+        let mut seen = std::collections::HashMap::new();
         for id in oldest..end {
             report.steps += 1;
             let meta = *store.slot_meta(id);
             if meta.id != id {
                 report.problem(format!("step {id}: its slot holds step {}", meta.id));
                 continue;
+            }
+            let place = (meta.actor, meta.env_slot, meta.episode, meta.step_index);
+            if let Some(first) = seen.insert(place, id) {
+                report.problem(format!(
+                    "step {id}: stored twice (also as step {first}): actor {} slot {} \
+                     episode {} step {}",
+                    place.0, place.1, place.2, place.3
+                ));
             }
             // The table marks the last stored step of an episode it closes (a dead actor,
             // a gap) TRUNCATED after the insert; on a FIRST step (a one-step episode) that
@@ -309,5 +320,22 @@ mod tests {
         assert!(text.contains("step 3: broken link"), "{text}");
         assert!(text.contains("step 5: its episode ended"), "{text}");
         assert!(text.contains("step 7: fails validation"), "{text}");
+    }
+
+    #[test]
+    fn a_step_stored_twice_is_found() {
+        let table = table();
+        for index in 0..3 {
+            let flags = if index == 0 { step_flags::FIRST } else { 0 };
+            insert(&table, 0, 4, index, flags);
+        }
+        assert!(table.check_consistency().is_consistent());
+        // Step 2 rewritten as a copy of step 1 (its links kept, so only the copy is wrong).
+        table.store().meta_mut(2).step_index = 1;
+        let text = table.check_consistency().to_string();
+        assert!(
+            text.contains("step 2: stored twice (also as step 1)"),
+            "{text}"
+        );
     }
 }

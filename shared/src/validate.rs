@@ -320,7 +320,9 @@ pub enum StreamEvent {
 /// The one episode-order rule, applied by the replay table and by [`EpisodeTracker`]:
 /// - a step of the stream's open or last closed episode, at an index already held, is a
 ///   [`StreamEvent::Repeat`]: dropped, and nothing else changes (so a resend neither
-///   stores an episode twice nor cuts the open one);
+///   stores an episode twice nor cuts the open one); so is a step of an earlier episode
+///   of the same actor process (the same base, [`episode_process`]) than the stream's
+///   newest, whose steps were all stored or refused once already;
 /// - otherwise a FIRST step starts a new episode, closing the stream's open one as
 ///   truncated;
 /// - any other step must continue the stream's open episode at the next step index. A
@@ -339,7 +341,14 @@ pub fn episode_order(
             held.episode == header.episode && header.step_index <= held.last_index
         })
     };
-    if holds(stream.open) || holds(stream.closed) {
+    let newest = stream
+        .open
+        .map(|open| open.episode)
+        .max(stream.closed.map(|closed| closed.episode));
+    let earlier_of_the_same_process = newest.is_some_and(|newest| {
+        episode_process(newest) == episode_process(header.episode) && header.episode < newest
+    });
+    if holds(stream.open) || holds(stream.closed) || earlier_of_the_same_process {
         return Ok(StreamEvent::Repeat);
     }
     if header.has(step_flags::FIRST) {
@@ -371,9 +380,17 @@ pub const EPISODE_BASE_SHIFT: u32 = 20;
 /// run, an actor host launched again) thus numbers its episodes apart from every earlier
 /// process of its place in the run, which [`episode_order`]'s repeat rule needs. (A clock
 /// stepped back by exactly the time between two starts could make them meet; the
-/// damage is bounded by the two episodes a stream remembers.)
+/// damage is bounded by the two episodes a stream remembers exactly.)
 pub fn episode_base(start_unix_ms: u64) -> u64 {
     start_unix_ms.wrapping_shl(EPISODE_BASE_SHIFT)
+}
+
+/// Which actor process numbered an episode: its number without the process's own count
+/// (the start time of [`episode_base`]). Episodes of one process are ordered; those of
+/// two processes are only told apart (a clock stepped back must not make a restarted
+/// actor's episodes look old).
+pub fn episode_process(episode: u64) -> u64 {
+    episode >> EPISODE_BASE_SHIFT
 }
 
 /// Follows the order of steps per (actor, env slot) by [`episode_order`], keeping the
@@ -820,6 +837,38 @@ mod tests {
         assert_eq!(tracker.accept(&step(0, 7, 0, step_flags::FIRST)), Ok(first));
         // A dead actor's closed episodes are remembered: its steps sent again are repeats.
         assert_eq!(tracker.accept(&slot1), Ok(StreamEvent::Repeat));
+        // Two episodes back, of the same process: a repeat too, and the open one goes on.
+        let mut tracker = EpisodeTracker::new();
+        let base = episode_base(2_000);
+        for episode in base..base + 3 {
+            tracker
+                .accept(&step(2, episode, 0, step_flags::FIRST))
+                .unwrap();
+            tracker
+                .accept(&step(2, episode, 1, step_flags::TERMINAL))
+                .unwrap();
+        }
+        tracker
+            .accept(&step(2, base + 3, 0, step_flags::FIRST))
+            .unwrap();
+        for (index, flags) in [(0, step_flags::FIRST), (1, step_flags::TERMINAL)] {
+            assert_eq!(
+                tracker.accept(&step(2, base, index, flags)),
+                Ok(StreamEvent::Repeat)
+            );
+        }
+        assert_eq!(
+            tracker.accept(&step(2, base + 3, 1, 0)),
+            Ok(StreamEvent::Continues)
+        );
+        // A process started at an earlier clock reading (a clock stepped back) is not
+        // taken for an old one: its FIRST starts an episode.
+        assert_eq!(
+            tracker.accept(&step(2, episode_base(1_500), 0, step_flags::FIRST)),
+            Ok(StreamEvent::Starts {
+                truncated_previous: true
+            })
+        );
     }
 
     #[test]
@@ -1283,7 +1332,10 @@ mod tests {
                     let verdict = tracker.accept(&header);
                     let previous = last.get(&actor).copied();
                     let held = |h: Option<&StepHeader>| h.is_some_and(|h| h.episode == episode && step_index <= h.step_index);
-                    let repeat = held(previous.as_ref()) || held(closed.get(&actor));
+                    let newest = previous.map(|p| p.episode).max(closed.get(&actor).map(|c| c.episode));
+                    // One process numbered every episode here (all below its base's unit).
+                    let earlier = newest.is_some_and(|newest| episode < newest);
+                    let repeat = held(previous.as_ref()) || held(closed.get(&actor)) || earlier;
                     prop_assert_eq!(verdict == Ok(StreamEvent::Repeat), repeat, "a repeat is exactly a step held");
                     let ends = header.has(step_flags::TERMINAL) || header.has(step_flags::TRUNCATED);
                     match verdict {
