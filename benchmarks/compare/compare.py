@@ -123,7 +123,11 @@ def task_summary(plan: plan_mod.Plan, task: plan_mod.Task, by_agent):
         if entry["final"]:
             entry["iqm"] = stats.iqm_ci(entry["final"])
             entry["mean"], entry["sd"] = float(np.mean(entry["final"])), stats.sample_sd(entry["final"])
-            entry["random_iqm"] = float(stats.iqm(entry["random"]))
+            # Over the runs whose evaluator measured the random policy (a run whose first
+            # weights came before the evaluator's first round has none: NaN).
+            measured = [r for r in entry["random"] if not math.isnan(r)]
+            entry["random_iqm"] = float(stats.iqm(measured)) if measured else math.nan
+            entry["random_runs"] = len(measured)
             if task.success:
                 entry["success_iqm"] = stats.iqm_ci(entry["success"])
             entry["curve"] = iqm_curve(runs)
@@ -261,10 +265,13 @@ def tables(plan: plan_mod.Plan, tasks, aggregate, improvement, missing, notes):
             row = [e["label"], f"{len(e['final'])}/{e['planned']}", iqm_s, f"{e['mean']:.1f}{sd}"]
             if task.success:
                 row.append(stats.fmt_ci(*e["success_iqm"], digits=2))
-            row += [f"{e['random_iqm']:.1f}", frames, seeds]
+            random_s = f"{e['random_iqm']:.1f}"
+            if e["random_runs"] < len(e["final"]):
+                random_s += f" ({e['random_runs']} of {len(e['final'])} runs)"
+            row += [random_s, frames, seeds]
             md.append("| " + " | ".join(row) + " |")
             txt.append(f"  {e['label']:<{w}} {row[1]:>5} {iqm_s:>26} {row[3]:>16} "
-                       + (f"{row[4]:>22} " if task.success else "") + f"{e['random_iqm']:>7.1f} {frames:>13}  {seeds}")
+                       + (f"{row[4]:>22} " if task.success else "") + f"{random_s:>7} {frames:>13}  {seeds}")
         md.append("")
         txt.append("")
     md += ["## All tasks: IQM of the normalised final return", "", "| agent | tasks | runs | IQM [95% CI] |", "|---|---|---|---|"]

@@ -42,8 +42,10 @@ rng = random.Random(run_id)
 time.sleep(0.2)
 if resumed:
     print("mmrl: resuming (launch 2) after 1 s, 3 episodes and 1 evaluation rounds")
-rows = ["agent_step,frame,eval/policy_version,eval/mean_return,eval/success_rate",
-        f"{50 + seed},{(50 + seed) * repeat},0,{100 + rng.uniform(-5, 5):.6f},0.0000"]
+rows = ["agent_step,frame,eval/policy_version,eval/mean_return,eval/success_rate"]
+# One run's evaluator missed the random policy's round (its first weights came first).
+if not run_id.endswith("-good-dmc-cartpole-swingup-s4"):
+    rows.append(f"{50 + seed},{(50 + seed) * repeat},0,{100 + rng.uniform(-5, 5):.6f},0.0000")
 every = max(1, steps // 10 + seed)  # evaluations at different points per seed
 for i, at in enumerate(range(every, reached + 1, every), start=1):
     ret = 100 + (top - 100) * at / steps + rng.uniform(-20, 20)

@@ -110,6 +110,11 @@ class SuiteTest(unittest.TestCase):
         low, high = task["agents"]["good"]["iqm"][1:]
         self.assertTrue(low <= task["agents"]["good"]["iqm"][0] <= high)
         self.assertIn("DrQ-v2 reference: none", (self.out / "summary.md").read_text())
+        # A run without the random policy's round leaves the random IQM to the others.
+        good = task["agents"]["good"]
+        self.assertEqual(good["random_runs"], 4)
+        self.assertTrue(95 <= good["random_iqm"] <= 105, good["random_iqm"])
+        self.assertIn("(4 of 5 runs)", (self.out / "summary.md").read_text())
         self.assertEqual(data["references"]["dmc/cheetah-walk"], "none")
         self.assertIn("reference/drqv2_curves/dmc_cartpole_swingup.csv", data["references"]["dmc/cartpole-swingup"])
         result = summary.stdout.strip().splitlines()[-1]
