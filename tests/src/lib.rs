@@ -30,3 +30,6 @@ pub fn proprio_value(actor: u32, step: u64, index: usize) -> f32 {
 
 /// Steps per episode in the peer's stream.
 pub const EPISODE_LEN: u64 = 100;
+
+/// The action every step of the peer's `publish` stream carries, in every dimension.
+pub const PUBLISH_ACTION: f32 = 0.25;

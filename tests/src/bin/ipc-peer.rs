@@ -18,7 +18,7 @@ use mmrl_shared::ipc::ServicePorts;
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
 use mmrl_shared::spec_file::SpecFile;
 use mmrl_shared::wire::{EnvSpec, StepHeader, step_flags};
-use mmrl_tests::{EPISODE_LEN, frame_byte, proprio_value, real_size_spec};
+use mmrl_tests::{EPISODE_LEN, PUBLISH_ACTION, frame_byte, proprio_value, real_size_spec};
 
 #[derive(Parser)]
 struct Args {
@@ -364,7 +364,7 @@ fn publish(
     }
     let mut frame = vec![0u8; layout.frame_len];
     let mut proprio = vec![0f32; layout.proprio_len];
-    let action = vec![0.25f32; layout.action_len];
+    let action = vec![PUBLISH_ACTION; layout.action_len];
     for step in 0..count {
         let episode = first_episode + step / EPISODE_LEN;
         let step_index = (step % EPISODE_LEN) as u32;

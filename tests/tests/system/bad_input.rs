@@ -3,8 +3,9 @@
 //! is counted under its reason in the replay's stats (the `replay_stats` service the
 //! launcher and the learner turn into metrics) and in its log, nothing of it is stored
 //! (checked by sampling through the real `sample` service), and the server goes on
-//! storing and serving good data. Config fuzzing through the launcher is in
-//! `config_fuzz.rs`.
+//! storing and serving good data; and steps sent a second time by another process (as a
+//! restarted hub bridge sends what its host had not seen acknowledged) are stored once.
+//! Config fuzzing through the launcher is in `config_fuzz.rs`.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a failed step is a failed test
 
@@ -42,8 +43,8 @@ fn by_reason(stats: &mmrl_shared::wire::ReplayStats) -> BTreeMap<&'static str, u
 
 /// Checks a sampled batch holds only the good steps of actor 0's stream: transitions
 /// from good step `s` to good step `s + 1` (n-step 1), with `s`'s proprio and `s + 1`'s
-/// reward, the mid-bound action, all finite.
-fn assert_only_good_transitions(sampled: &support::Sampled, good: u64) {
+/// reward, the stream's one `action` value everywhere, all finite.
+fn assert_only_good_transitions(sampled: &support::Sampled, good: u64, action: f32) {
     assert!(sampled.ok(), "batch status {}", sampled.header.status);
     let (shape, rewards) = sampled.f32s("reward");
     let (_, proprio) = sampled.f32s("proprio");
@@ -52,7 +53,7 @@ fn assert_only_good_transitions(sampled: &support::Sampled, good: u64) {
     let batch = shape[0];
     let width = proprio.len() / batch;
     assert!(
-        actions.iter().all(|&a| a == 0.0),
+        actions.iter().all(|&a| a == action),
         "an action other than the good one was stored: {actions:?}"
     );
     for row in 0..batch {
@@ -148,7 +149,8 @@ fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_
 
     // Nothing bad was stored: every sampled transition is made of good steps.
     let sampled = observer.sample(64);
-    assert_only_good_transitions(&sampled, 81);
+    // The misbehaving actor's good action is the middle of each bound: 0 here.
+    assert_only_good_transitions(&sampled, 81, 0.0);
 
     // The server goes on: a well-behaved actor's steps are all stored, nothing refused.
     let good = Command::new(PEER)
@@ -188,4 +190,80 @@ fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_
         );
     }
     assert!(last_stats.contains("rejected=125"), "{last_stats}");
+}
+
+/// Publishes actor 0's first `count` peer steps from a process of its own (node
+/// `actor-0`, as the hub bridge does for a remote actor) and waits for it to end.
+fn publish_actor_0(run: &str, count: u64) {
+    let peer = Command::new(PEER)
+        .args(["publish", "--run", run, "--actor", "0", "--count"])
+        .arg(count.to_string())
+        .args(["--node", "actor-0", "--linger-ms", "500"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = finish(peer, Duration::from_secs(60));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn steps_sent_again_by_another_process_are_dropped_as_repeats_and_stored_once() {
+    let run = TestRun::new("resend");
+    let scratch = Scratch::new("resend");
+    let spec = real_size_spec(42).unwrap();
+    let limits = RunLimits {
+        actors: 2,
+        evaluators: 0,
+    };
+    let mut replay = ReplayServer::start(&run, &spec, limits, &scratch.0);
+    let mut observer = Observer::join(&run, spec, limits);
+    assert!(
+        observer.wait_stats(Duration::from_secs(30), |_| true),
+        "the replay server published no stats:\n{}",
+        replay.log_text()
+    );
+    // 2.5 episodes of actor 0; its third episode is open at step 49 when it ends.
+    let first = 2 * mmrl_tests::EPISODE_LEN + mmrl_tests::EPISODE_LEN / 2;
+    publish_actor_0(&run, first);
+    assert!(
+        observer.wait_stats(Duration::from_secs(30), |s| s.inserts == first),
+        "{:?}\n{}",
+        observer.latest,
+        replay.log_text()
+    );
+    // Another process sends all of it again, and the rest of the third episode: the
+    // 250 steps held are repeats; the other 50 continue the open episode, or (once the
+    // replay has closed the first process's episode as truncated) are refused as out of
+    // order. Either way no step is stored twice and none is lost unaccounted.
+    let again = 3 * mmrl_tests::EPISODE_LEN;
+    publish_actor_0(&run, again);
+    let settled = observer.wait_stats(Duration::from_secs(30), |s| {
+        s.repeats_dropped == first && s.inserts + s.rejected == again
+    });
+    let stats = observer.latest.unwrap();
+    assert!(
+        settled,
+        "repeats {} inserts {} rejected {} ({:?})\n{}",
+        stats.repeats_dropped,
+        stats.inserts,
+        stats.rejected,
+        by_reason(&stats),
+        replay.log_text()
+    );
+    assert!(stats.inserts >= first, "{stats:?}");
+    // Every stored step is a good transition of the stream, in order, once.
+    assert_only_good_transitions(
+        &observer.sample(64),
+        stats.inserts,
+        mmrl_tests::PUBLISH_ACTION,
+    );
+    let (clean, log) = replay.stop();
+    let log = support::strip_ansi(&log);
+    assert!(clean, "the replay server did not exit cleanly:\n{log}");
+    assert!(log.contains("replay/dropped_repeat"), "{log}");
 }
