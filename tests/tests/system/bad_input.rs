@@ -87,23 +87,30 @@ fn assert_only_good_transitions(sampled: &support::Sampled, good: u64, action: f
     }
 }
 
-#[test]
-fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_serving_good_data()
-{
-    let run = TestRun::new("misbehave");
-    let scratch = Scratch::new("misbehave");
+/// A real replay server for a run of its own (real-size spec, room for 2 actors), and an
+/// observer that has seen its first stats. Bound in this order, they drop observer first.
+fn serve(name: &str) -> (TestRun, Scratch, ReplayServer, Observer) {
+    let run = TestRun::new(name);
+    let scratch = Scratch::new(name);
     let spec = real_size_spec(42).unwrap();
     let limits = RunLimits {
         actors: 2,
         evaluators: 0,
     };
-    let mut replay = ReplayServer::start(&run, &spec, limits, &scratch.0);
+    let replay = ReplayServer::start(&run, &spec, limits, &scratch.0);
     let mut observer = Observer::join(&run, spec, limits);
     assert!(
         observer.wait_stats(Duration::from_secs(30), |_| true),
         "the replay server published no stats:\n{}",
         replay.log_text()
     );
+    (run, scratch, replay, observer)
+}
+
+#[test]
+fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_serving_good_data()
+{
+    let (run, _scratch, mut replay, mut observer) = serve("misbehave");
 
     // The misbehaving actor: 81 good steps, 25 each of NaN reward, infinite proprio,
     // out-of-range action, another run's layout, and steps after its episode's end.
@@ -213,20 +220,7 @@ fn publish_actor_0(run: &str, count: u64) {
 
 #[test]
 fn steps_sent_again_by_another_process_are_dropped_as_repeats_and_stored_once() {
-    let run = TestRun::new("resend");
-    let scratch = Scratch::new("resend");
-    let spec = real_size_spec(42).unwrap();
-    let limits = RunLimits {
-        actors: 2,
-        evaluators: 0,
-    };
-    let mut replay = ReplayServer::start(&run, &spec, limits, &scratch.0);
-    let mut observer = Observer::join(&run, spec, limits);
-    assert!(
-        observer.wait_stats(Duration::from_secs(30), |_| true),
-        "the replay server published no stats:\n{}",
-        replay.log_text()
-    );
+    let (run, _scratch, mut replay, mut observer) = serve("resend");
     // 2.5 episodes of actor 0; its third episode is open at step 49 when it ends.
     let first = 2 * mmrl_tests::EPISODE_LEN + mmrl_tests::EPISODE_LEN / 2;
     publish_actor_0(&run, first);
