@@ -107,6 +107,27 @@ fn serve(name: &str) -> (TestRun, Scratch, ReplayServer, Observer) {
     (run, scratch, replay, observer)
 }
 
+/// Publishes `actor`'s first `count` peer steps from a process of its own (node
+/// `actor-<actor>`, as an actor or the hub bridge for a remote actor), which stays
+/// `linger_ms` after its last step, and waits for it to end.
+fn publish(run: &str, actor: u32, count: u64, linger_ms: u64) {
+    let peer = Command::new(PEER)
+        .args(["publish", "--run", run, "--actor", &actor.to_string()])
+        .args(["--count", &count.to_string()])
+        .args(["--node", &format!("actor-{actor}")])
+        .args(["--linger-ms", &linger_ms.to_string()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = finish(peer, Duration::from_secs(60));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 #[test]
 fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_serving_good_data()
 {
@@ -160,19 +181,7 @@ fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_
     assert_only_good_transitions(&sampled, 81, 0.0);
 
     // The server goes on: a well-behaved actor's steps are all stored, nothing refused.
-    let good = Command::new(PEER)
-        .args(["publish", "--run", &run, "--actor", "1", "--count", "200"])
-        .args(["--node", "actor-1", "--linger-ms", "3000"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = finish(good, Duration::from_secs(60));
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    publish(&run, 1, 200, 3000);
     assert!(
         observer.wait_stats(Duration::from_secs(30), |s| s.inserts == 281),
         "{:?}",
@@ -199,31 +208,12 @@ fn a_misbehaving_actor_is_refused_and_counted_per_reason_and_the_replay_goes_on_
     assert!(last_stats.contains("rejected=125"), "{last_stats}");
 }
 
-/// Publishes actor 0's first `count` peer steps from a process of its own (node
-/// `actor-0`, as the hub bridge does for a remote actor) and waits for it to end.
-fn publish_actor_0(run: &str, count: u64) {
-    let peer = Command::new(PEER)
-        .args(["publish", "--run", run, "--actor", "0", "--count"])
-        .arg(count.to_string())
-        .args(["--node", "actor-0", "--linger-ms", "500"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let out = finish(peer, Duration::from_secs(60));
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
 #[test]
 fn steps_sent_again_by_another_process_are_dropped_as_repeats_and_stored_once() {
     let (run, _scratch, mut replay, mut observer) = serve("resend");
     // 2.5 episodes of actor 0; its third episode is open at step 49 when it ends.
     let first = 2 * mmrl_tests::EPISODE_LEN + mmrl_tests::EPISODE_LEN / 2;
-    publish_actor_0(&run, first);
+    publish(&run, 0, first, 500);
     assert!(
         observer.wait_stats(Duration::from_secs(30), |s| s.inserts == first),
         "{:?}\n{}",
@@ -235,7 +225,7 @@ fn steps_sent_again_by_another_process_are_dropped_as_repeats_and_stored_once() 
     // replay has closed the first process's episode as truncated) are refused as out of
     // order. Either way no step is stored twice and none is lost unaccounted.
     let again = 3 * mmrl_tests::EPISODE_LEN;
-    publish_actor_0(&run, again);
+    publish(&run, 0, again, 500);
     let settled = observer.wait_stats(Duration::from_secs(30), |s| {
         s.repeats_dropped == first && s.inserts + s.rejected == again
     });
