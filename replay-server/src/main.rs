@@ -466,6 +466,7 @@ impl<'a> ReplayServer<'a> {
         if end == LoopEnd::Signal {
             tracing::info!("terminating on signal");
         }
+        self.publish_stats();
         Ok(())
     }
 
@@ -493,7 +494,9 @@ impl<'a> ReplayServer<'a> {
         }
         progressed |= answered;
         self.close_dead_actors();
-        self.publish_stats();
+        if self.last_stats.0.elapsed() >= self.stats_period {
+            self.publish_stats();
+        }
         Ok(if progressed {
             Flow::Busy
         } else {
@@ -720,18 +723,16 @@ impl<'a> ReplayServer<'a> {
         }
     }
 
-    /// Every `stats_period`: the table's stats on `replay_stats` and in the log.
+    /// The table's stats on `replay_stats` and in the log: every `stats_period`, and once
+    /// more on the way out, so that a run shorter than one period is reported too.
     fn publish_stats(&mut self) {
-        if self.last_stats.0.elapsed() < self.stats_period {
-            return;
-        }
         let stats = ReplayStats {
             pending_requests: self.pending.len() as u64,
             stale_dropped: self.stale_dropped,
             ..self.table.stats()
         };
         let (then, before) = self.last_stats;
-        let seconds = then.elapsed().as_secs_f64();
+        let seconds = then.elapsed().as_secs_f64().max(1e-3);
         let _ = self.ports.stats.send_copy(stats);
         self.ports.actors_wake.notify_event(wake_event::STATS);
         let dropped: Vec<String> = (0..stats.rejected_by_reason.len())

@@ -22,7 +22,7 @@ use mmrl_tests::real_size_spec;
 
 use crate::support::{
     Observer, PEER, ReplayServer, Scratch, TestRun, assert_replay_consistent, binary, finish,
-    finish_within, last_csv_value, read_plain, wait_for,
+    finish_within, last_csv_value, read_plain, wait_for, wait_for_all,
 };
 
 /// Steps each remote actor publishes.
@@ -1234,7 +1234,13 @@ fn a_restarted_hub_resumes_from_its_checkpoint_and_every_actor_host_finds_it_aga
     // signal, the replay and the learner writing their last checkpoints) while two actor
     // hosts step; then `mmrl --resume` on the hub's run directory.
     let launchers = Launchers::new(2, "rh");
-    let budget = ["learner.run.max_updates=500", "run.max_seconds=600"];
+    // Only the learner's updates end the hub (the test config's env-step budget could end
+    // it, under load, before the kill).
+    let budget = [
+        "learner.run.max_updates=500",
+        "run.max_env_steps=10000000",
+        "run.max_seconds=600",
+    ];
     let hub_log = |launch: u32| launchers.scratch.0.join(format!("hub-{launch}.out"));
     let to_file = |path: std::path::PathBuf| std::fs::File::create(path).unwrap();
     let mut first = launchers
@@ -1251,15 +1257,47 @@ fn a_restarted_hub_resumes_from_its_checkpoint_and_every_actor_host_finds_it_aga
             cells[0] == host && cells.get(1).and_then(|c| c.parse::<u64>().ok()) > Some(0)
         })
     };
-    wait_for(
-        "150 updates on both hosts' steps, and a replay checkpoint",
+    wait_for_all(
         Duration::from_secs(240),
         || {
+            if let Some(status) = first.try_wait().map_err(|e| e.to_string())? {
+                return Err(format!(
+                    "the hub's launcher ended before the kill: {status}"
+                ));
+            }
             let listed = std::fs::read_to_string(dir.join("hosts.tsv")).unwrap_or_default();
-            last_csv_value(&dir.join("metrics.csv"), "train/update").unwrap_or(0.0) >= 150.0
-                && hosts_listed(&listed, "h0")
-                && hosts_listed(&listed, "h1")
-                && read_plain(&dir.join("logs/replay.log")).contains("replay checkpoint written")
+            Ok(vec![
+                (
+                    "150 updates",
+                    last_csv_value(&dir.join("metrics.csv"), "train/update").unwrap_or(0.0)
+                        >= 150.0,
+                ),
+                ("steps from h0", hosts_listed(&listed, "h0")),
+                ("steps from h1", hosts_listed(&listed, "h1")),
+                (
+                    "a replay checkpoint",
+                    read_plain(&dir.join("logs/replay.log")).contains("replay checkpoint written"),
+                ),
+            ])
+        },
+        || {
+            let tail = |path: std::path::PathBuf| {
+                let text = read_plain(&path);
+                let lines: Vec<&str> = text.lines().collect();
+                let from = lines.len().saturating_sub(40);
+                format!("--- {} ---\n{}\n", path.display(), lines[from..].join("\n"))
+            };
+            let mut text = String::new();
+            for path in [
+                hub_log(1),
+                launchers.scratch.0.join("hub-1.err"),
+                dir.join("hosts.tsv"),
+                dir.join("logs/replay.log"),
+                dir.join("logs/learner.log"),
+            ] {
+                text += &tail(path);
+            }
+            text + &launchers.bridge_logs()
         },
     );
     let versions_before: Vec<u64> = (0..2)

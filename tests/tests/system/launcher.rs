@@ -383,6 +383,10 @@ fn a_run_without_an_image_modality_renders_stores_and_sends_no_frame() {
             "learner.agent.network.modalities=[\"proprio\", \"state\"]",
         ])
         .args(["--set", "learner.run.max_updates=400"])
+        // The run is shorter than one stats period: the replay's last stats, sent on its
+        // way out, are all the launcher learns of its steps (the check "steps stored in
+        // the replay" fails without them).
+        .args(["--set", "replay.stats_period_s=600"])
         .args([
             "--set",
             &format!("run.dir={:?}", runs.display().to_string()),

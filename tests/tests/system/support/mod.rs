@@ -354,6 +354,40 @@ pub fn wait_for(what: &str, timeout: Duration, mut done: impl FnMut() -> bool) {
     }
 }
 
+/// Polls `conditions` (each named) every 100 ms until all hold or `timeout` passes, and
+/// then panics naming the ones that did not hold, followed by `context()` (the logs to
+/// read). `conditions` returns an error, and the wait stops at once, when none of them can
+/// hold any more (the run under test ended).
+pub fn wait_for_all(
+    timeout: Duration,
+    mut conditions: impl FnMut() -> Result<Vec<(&'static str, bool)>, String>,
+    context: impl FnOnce() -> String,
+) {
+    let start = Instant::now();
+    loop {
+        let states = match conditions() {
+            Ok(states) => states,
+            Err(why) => panic!("{why}\n{}", context()),
+        };
+        if states.iter().all(|(_, held)| *held) {
+            return;
+        }
+        if start.elapsed() >= timeout {
+            let missing: Vec<&str> = states
+                .iter()
+                .filter(|(_, held)| !held)
+                .map(|(name, _)| *name)
+                .collect();
+            panic!(
+                "timed out after {timeout:?}; not reached: {}\n{}",
+                missing.join(", "),
+                context()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// The last value of `column` in a CSV file.
 pub fn last_csv_value(path: &Path, column: &str) -> Option<f64> {
     let text = std::fs::read_to_string(path).ok()?;
