@@ -195,6 +195,8 @@ pub struct Policy {
     parameters: u64,
     /// Version of the loaded weights (0: none yet).
     pub version: u64,
+    /// The learner start that published them (`WeightsHeader::learner_start`).
+    pub learner_start: u32,
 }
 
 impl Policy {
@@ -237,6 +239,7 @@ impl Policy {
             layout_hash,
             parameters,
             version: 0,
+            learner_start: 0,
         })
     }
 
@@ -289,14 +292,16 @@ impl Policy {
             .collect())
     }
 
-    /// Loads a weight broadcast if it is newer and matches this network.
+    /// Loads a weight broadcast if it is newer (a later learner start, or a later version
+    /// of the same start: a resumed learner's versions are newer than its predecessor's
+    /// even where their numbers are not) and matches this network.
     pub fn maybe_load(
         &mut self,
         header: &mmrl_shared::wire::WeightsHeader,
         weights: &[f32],
         env_layout_hash: u64,
     ) -> Result<bool, ProcessError> {
-        if header.version <= self.version {
+        if !header.is_newer_than(self.learner_start, self.version) {
             return Ok(false);
         }
         check_weights_header(
@@ -315,6 +320,7 @@ impl Policy {
         };
         mmrl_shared::nets::load_flat_weights(vs, header.layout_hash, weights)?;
         self.version = header.version;
+        self.learner_start = header.learner_start;
         Ok(true)
     }
 
@@ -565,6 +571,7 @@ pub fn run(
                 reported_steps.set(reported_steps.get().max(sample.user_header().env_steps));
                 tracing::info!(
                     version = policy.version,
+                    learner_start = policy.learner_start,
                     run_env_steps = sample.user_header().env_steps,
                     since_start_s = first.then(process_age_s).flatten(),
                     "loaded policy weights"
@@ -1397,6 +1404,41 @@ hidden_dim = 8
                 .is_err()
         );
         assert_eq!(policy.version, 3);
+        // A restarted learner goes on from its checkpoint: its version 2 comes after the
+        // first start's version 3 (other weights under a number already seen) ...
+        let ones = vec![1.0f32; policy.parameters as usize];
+        let resumed = mmrl_shared::wire::WeightsHeader {
+            learner_start: 2,
+            version: 2,
+            ..header
+        };
+        assert!(
+            policy
+                .maybe_load(&resumed, &ones, spec.layout_hash)
+                .unwrap(),
+            "the resumed learner's weights"
+        );
+        assert_eq!((policy.learner_start, policy.version), (2, 2));
+        assert!(
+            policy
+                .act(&obs)
+                .unwrap()
+                .iter()
+                .flatten()
+                .all(|&a| a != 0.0)
+        );
+        // ... and the first start's weights, arriving late, no longer replace them.
+        let late = mmrl_shared::wire::WeightsHeader {
+            learner_start: 1,
+            version: 9,
+            ..header
+        };
+        assert!(
+            !policy
+                .maybe_load(&late, &weights, spec.layout_hash)
+                .unwrap()
+        );
+        assert_eq!((policy.learner_start, policy.version), (2, 2));
     }
 
     /// A step with constant proprio and state values and a grey frame.

@@ -6,7 +6,9 @@
 # as they can) into a real replay server on the hub. Against the same machine's plain TCP
 # stream of messages of the same size between the same namespaces (ratio of bytes/s), the
 # weight broadcast time of a 1M-parameter (4 MB) version to two hosts, the bridges' CPU
-# per 1 000 steps/s and the latency p50/p99 of a message; the bridge over an authenticated
+# per 1 000 steps/s against the plain stream's own (its sender's and sink's), the cores the
+# bridges, the publishing actors and the replay server each used (where the 2 cores went),
+# and the latency p50/p99 of a message; the bridge over an authenticated
 # link (as across hosts: QUIC with mutual TLS by default, SECURE=tls for Zenoh's TLS over
 # TCP, whose session is unsound under load: eclipse-zenoh/zenoh#2557) and over plain TCP
 # (its own cost without encryption). Env: STEPS (per actor, default 10000, at least 2000),
@@ -58,9 +60,13 @@ step_bytes="$("$bin/ipc-peer" write-spec --out "$work/spec.toml" | sed 's/step_b
 message_bytes=$((step_bytes + 56))   # the payload and its StepHeader
 port=$(( 20000 + $$ % 20000 ))
 
-echo "== plain TCP: $steps × 2 messages of $message_bytes bytes per host"
-tcp_rate() {  # hosts -> aggregate bytes/s
-  local hosts="$1" outs=() i
+# The baseline: 5× the bridge phases' messages per host (a stream of a few seconds, not a
+# fraction of one), 3 times; its median run counts.
+tcp_messages=$((10 * steps))
+echo "== plain TCP: $tcp_messages messages of $message_bytes bytes per host, 3 times (the median)"
+tcp_once() {  # hosts -> "aggregate bytes/s, CPU per 1k messages/s"; runs in this shell
+  local hosts="$1" i
+  times > "$work/times-before.txt"
   for i in $(seq 0 $((hosts - 1))); do
     "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
     pids+=($!)
@@ -68,23 +74,45 @@ tcp_rate() {  # hosts -> aggregate bytes/s
   sleep 0.5
   for i in $(seq 0 $((hosts - 1))); do
     ip netns exec "mmrl-${tag}-h${i}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
-      --count $((2 * steps)) --bytes "$message_bytes" > /dev/null 2>&1 &
+      --count "$tcp_messages" --bytes "$message_bytes" > /dev/null 2>&1 &
   done
   wait_for() { while ! grep -q "tcp bytes" "$1" 2>/dev/null; do sleep 0.1; done; }
   for i in $(seq 0 $((hosts - 1))); do wait_for "$work/sink$i.out"; done
-  python3 - "$work" "$hosts" <<'PY'
+  wait
+  # The senders' and sinks' CPU: user + system of the shell's finished children, after
+  # less before (`times` writes to a file: in a pipe or `$( )` it would count a subshell's;
+  # the kernel's network work in softirqs is in neither this nor the bridges' figure).
+  times > "$work/times-after.txt"
+  python3 - "$work" "$hosts" "$message_bytes" <<'PY'
 import re, sys
-work, hosts = sys.argv[1], int(sys.argv[2])
+work, hosts, size = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+def children(path):  # the second line of `times`: the children's user and system time
+    line = open(path).read().splitlines()[1]
+    return sum(float(m) * 60 + float(s) for m, s in re.findall(r"(\d+)m([\d.]+)s", line))
+cpu_s = children(f"{work}/times-after.txt") - children(f"{work}/times-before.txt")
 total, longest = 0, 0.0
 for i in range(hosts):
     m = re.search(r"bytes=(\d+) seconds=([\d.]+)", open(f"{work}/sink{i}.out").read())
     total += int(m.group(1)); longest = max(longest, float(m.group(2)))
-print(total / longest)
+rate = total / longest
+# CPU (cores) per 1 000 messages/s: the stream's own cost of a step, beside the bridges'.
+print(rate, cpu_s / longest / (rate / size / 1000.0))
 PY
 }
-tcp1="$(tcp_rate 1)"; tcp2="$(tcp_rate 2)"
+tcp_rate() {  # hosts -> the median of 3 runs' "bytes/s CPU-per-1k"
+  local r
+  for r in 1 2 3; do tcp_once "$1"; done | sort -g | sed -n 2p
+}
+tcp_rate 1 > "$work/tcp-1.txt"; tcp_rate 2 > "$work/tcp-2.txt"
 
 cpu_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null || echo 0; }
+ns_ticks() {  # hosts -> CPU ticks of every process in the first `hosts` host namespaces
+  local sum=0 i p
+  for i in $(seq 0 $(($1 - 1))); do
+    for p in $(ip netns pids "mmrl-${tag}-h${i}" 2>/dev/null); do sum=$((sum + $(cpu_ticks "$p"))); done
+  done
+  echo "$sum"
+}
 bridge_run() {  # hosts tls(1/0) -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s"
   local hosts="$1" tls="$2" run="mh-${tag}-$1-$2" i proto=tcp hub_tls=()
   local ph="$1-$2"   # this phase's files: hosts-tls
@@ -129,9 +157,13 @@ TOML
   done
   wait_log() { while ! [ -s "$1" ]; do sleep 0.05; done; }
   for i in $(seq 0 $((hosts - 1))); do wait_log "$work/host$i-$ph.pid"; done
-  local host_pids=() c0=0 c1=0 p
+  local host_pids=() c0=0 c1=0 p n0 n1 r0 r1
   for i in $(seq 0 $((hosts - 1))); do host_pids+=("$(cat "$work/host$i-$ph.pid")"); done
   for p in "$hub" "${host_pids[@]}"; do c0=$((c0 + $(cpu_ticks "$p"))); done
+  # The rest of the 2 cores' work: everything else in the hosts' namespaces (the
+  # publishing actors), and the hub's replay server.
+  n0="$(ns_ticks "$hosts")"; r0="$(cpu_ticks "$replay")"; local h0=0 h1=0
+  for p in "${host_pids[@]}"; do h0=$((h0 + $(cpu_ticks "$p"))); done
   local total=$((2 * hosts * steps)) t0 t1
   t0="$(date +%s.%N)"
   # (The actors linger: a publisher that exits drops what it still has queued.)
@@ -146,6 +178,8 @@ TOML
   done
   t1="$(date +%s.%N)"
   for p in "$hub" "${host_pids[@]}"; do c1=$((c1 + $(cpu_ticks "$p"))); done
+  n1="$(ns_ticks "$hosts")"; r1="$(cpu_ticks "$replay")"
+  for p in "${host_pids[@]}"; do h1=$((h1 + $(cpu_ticks "$p"))); done
   # A weights version of $parameters f32s, from the hub to every host.
   "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$ph.out"
   local waited
@@ -173,9 +207,10 @@ TOML
   kill -TERM "$hub"; wait "$hub" || true
   for p in "${host_pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
   kill -TERM "$replay"; wait "$replay" || true
-  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$tls" "$ph" <<'PY'
+  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$tls" "$ph" \
+    "$((n1 - n0 - (h1 - h0)))" "$((r1 - r0))" <<'PY'
 import re, sys, datetime
-work, hosts, t0, t1, c0, c1, total, size, hz, tls, ph = sys.argv[1:]
+work, hosts, t0, t1, c0, c1, total, size, hz, tls, ph, actor_ticks, replay_ticks = sys.argv[1:]
 hosts, total, size, hz = int(hosts), int(total), int(size), int(hz)
 # Rate from the replay's own stats lines: first insert to the last.
 first = last = None
@@ -197,7 +232,12 @@ if first is None or last[0] <= first[0]:
     sys.exit(f"the replay's stats show no insert rate for the {hosts}-host phase (too few steps?)")
 rate = (last[1] - first[1]) / (last[0] - first[0])
 lost = total - last[1] - rejected
-cpu = (int(c1) - int(c0)) / hz / (float(t1) - float(t0))
+seconds = float(t1) - float(t0)
+cpu = (int(c1) - int(c0)) / hz / seconds
+# Cores the publishing actors and the replay server used over the phase (the bridges':
+# `cpu`): where the 2 cores went.
+actor_cores = int(actor_ticks) / hz / seconds
+replay_cores = int(replay_ticks) / hz / seconds
 published = float(re.search(r"unix_s=([\d.]+)", open(f"{work}/published-{ph}.out").read()).group(1))
 got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{ph}.out").read()).group(1)) for i in range(hosts))
 # Message latency (host bridge's first send to the replay holding the steps) over the
@@ -205,40 +245,53 @@ got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{ph}.out"
 rows = [l.split("\t") for l in open(f"{work}/hosts-{hosts}-{tls}.tsv").read().splitlines()[1:]]
 p50 = max(float(r[3]) for r in rows)
 p99 = max(float(r[4]) for r in rows)
-print(rate, rate * size, cpu / (rate / 1000.0), got - published, lost, rejected, p50, p99)
+print(rate, rate * size, cpu / (rate / 1000.0), got - published, lost, rejected, p50, p99,
+      cpu, actor_cores, replay_cores)
 PY
 }
-read -r s1 b1 c1 w1 l1 j1 a1 z1 < <(bridge_run 1 1)
-read -r s2 b2 c2 w2 l2 j2 a2 z2 < <(bridge_run 2 1)
-read -r p1 q1 r1 x1 m1 k1 e1 y1 < <(bridge_run 1 0)
-read -r p2 q2 r2 x2 m2 k2 e2 y2 < <(bridge_run 2 0)
-python3 - "$tcp1" "$tcp2" "$s1" "$b1" "$c1" "$s2" "$b2" "$c2" "$w2" "$message_bytes" "$parameters" \
-  "$p1" "$q1" "$r1" "$p2" "$q2" "$r2" "$l1" "$l2" "$m1" "$m2" "$j1" "$j2" "$k1" "$k2" "$((2 * steps))" \
-  "$a1" "$z1" "$a2" "$z2" "$e1" "$y1" "$e2" "$y2" "$secure" <<'PY'
+# Each phase's figures in its file: hosts-tls.
+for phase in "1 1" "2 1" "1 0" "2 0"; do
+  set -- $phase
+  bridge_run "$1" "$2" > "$work/phase-$1-$2.txt"
+done
+python3 - "$work" "$message_bytes" "$parameters" "$((2 * steps))" "$secure" <<'PY'
 import sys
-(tcp1, tcp2, s1, b1, c1, s2, b2, c2, w2, size, params, p1, q1, r1, p2, q2, r2,
- l1, l2, m1, m2, j1, j2, k1, k2, per_host, a1, z1, a2, z2, e1, y1, e2, y2) = map(float, sys.argv[1:-1])
-secure = sys.argv[-1]
+work, size, params, per_host, secure = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 label = {"quic": "QUIC+mTLS", "tls": "TLS"}[secure]
+read = lambda name: [float(x) for x in open(f"{work}/{name}.txt").read().split()]
+tcp = {h: read(f"tcp-{h}") for h in (1, 2)}           # bytes/s, CPU per 1k steps/s
+keys = ("rate", "bytes", "cpu_k", "weights_s", "lost", "refused", "p50", "p99", "bridges", "actors", "replay")
+phase = {(h, t): dict(zip(keys, read(f"phase-{h}-{t}"))) for h in (1, 2) for t in (1, 0)}
 print()
-print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'bridge CPU / 1k steps/s':>26}{'lost, refused':>16}{'latency p50, p99 ms':>22}")
-print(f"{'plain TCP, 1 host':<28}{tcp1/size:>10.0f}{tcp1/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (' + label + '), 1 host':<28}{s1:>10.0f}{b1/1e6:>9.1f}{b1/tcp1:>8.2f}{c1:>23.3f} core{l1:>8.0f},{j1:>6.0f}{a1:>14.1f},{z1:>7.1f}")
-print(f"{'bridge (TCP), 1 host':<28}{p1:>10.0f}{q1/1e6:>9.1f}{q1/tcp1:>8.2f}{r1:>23.3f} core{m1:>8.0f},{k1:>6.0f}{e1:>14.1f},{y1:>7.1f}")
-print(f"{'plain TCP, 2 hosts':<28}{tcp2/size:>10.0f}{tcp2/1e6:>9.1f}{1:>8.2f}{'':>26}")
-print(f"{'bridge (' + label + '), 2 hosts':<28}{s2:>10.0f}{b2/1e6:>9.1f}{b2/tcp2:>8.2f}{c2:>23.3f} core{l2:>8.0f},{j2:>6.0f}{a2:>14.1f},{z2:>7.1f}")
-print(f"{'bridge (TCP), 2 hosts':<28}{p2:>10.0f}{q2/1e6:>9.1f}{q2/tcp2:>8.2f}{r2:>23.3f} core{m2:>8.0f},{k2:>6.0f}{e2:>14.1f},{y2:>7.1f}")
-print(f"steps per host: {per_host:.0f}; lost: never reached the hub; refused: the rest of an episode a loss cut")
+print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'CPU / 1k steps/s':>18}{'× TCP CPU':>11}"
+      f"{'cores: bridges, actors, replay':>33}{'lost, refused':>15}{'latency p50, p99 ms':>21}")
+for hosts in (1, 2):
+    rate, cpu_k = tcp[hosts]
+    print(f"{'plain TCP, ' + str(hosts) + ' host' + 's' * (hosts > 1):<28}{rate/size:>10.0f}{rate/1e6:>9.1f}{1:>8.2f}{cpu_k:>13.3f} core{1:>11.2f}")
+    for tls, name in ((1, label), (0, "TCP")):
+        f = phase[(hosts, tls)]
+        print(f"{'bridge (' + name + '), ' + str(hosts) + ' host' + 's' * (hosts > 1):<28}{f['rate']:>10.0f}{f['bytes']/1e6:>9.1f}"
+              f"{f['bytes']/rate:>8.2f}{f['cpu_k']:>13.3f} core{f['cpu_k']/cpu_k:>11.2f}"
+              f"{f['bridges']:>15.2f},{f['actors']:>8.2f},{f['replay']:>8.2f}"
+              f"{f['lost']:>9.0f},{f['refused']:>5.0f}{f['p50']:>13.1f},{f['p99']:>7.1f}")
+print(f"steps per host: {per_host}; lost: never reached the hub; refused: the rest of an episode a loss cut")
+print("CPU / 1k steps/s: plain TCP, its sender's and sink's; a bridge, both ends' bridges (the actors and the replay not counted);"
+      " cores: what the bridges, the publishing actors and the replay server used of the 2 cores over the phase")
 print("latency: of a 32-step message, from the host bridge's first send to the replay holding its steps, "
       "over each host's newest 8192 messages (the worst host), with the actors publishing as fast as they can: "
       "mostly queueing")
+w2 = phase[(2, 1)]["weights_s"]
 print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
 ten_gbit = 10e9 / 8 / size
-print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge moved {s2:.0f}/s here")
-print(f"RESULT multihost secure={secure} steps_per_s_1host={s1:.0f} steps_per_s_2hosts={s2:.0f} mb_per_s_2hosts={b2/1e6:.1f} "
-      f"ratio_vs_tcp_1host={b1/tcp1:.2f} ratio_vs_tcp_2hosts={b2/tcp2:.2f} weights_broadcast_ms={w2*1000:.0f} "
-      f"bridge_cpu_per_1k_steps_s={c2:.3f} ten_gbit_steps_per_s={ten_gbit:.0f} "
-      f"steps_per_s_2hosts_plain_tcp_bridge={p2:.0f} ratio_vs_tcp_2hosts_plain_tcp_bridge={q2/tcp2:.2f} "
-      f"lost_secure_1host={l1:.0f} lost_secure_2hosts={l2:.0f} lost_tcp_1host={m1:.0f} lost_tcp_2hosts={m2:.0f} "
-      f"latency_p50_ms_secure_2hosts={a2:.1f} latency_p99_ms_secure_2hosts={z2:.1f}")
+s1, s2, p2 = phase[(1, 1)], phase[(2, 1)], phase[(2, 0)]
+print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge moved {s2['rate']:.0f}/s here")
+print(f"RESULT multihost secure={secure} steps_per_s_1host={s1['rate']:.0f} steps_per_s_2hosts={s2['rate']:.0f} "
+      f"mb_per_s_2hosts={s2['bytes']/1e6:.1f} ratio_vs_tcp_1host={s1['bytes']/tcp[1][0]:.2f} "
+      f"ratio_vs_tcp_2hosts={s2['bytes']/tcp[2][0]:.2f} weights_broadcast_ms={w2*1000:.0f} "
+      f"bridge_cpu_per_1k_steps_s={s2['cpu_k']:.3f} tcp_cpu_per_1k_steps_s={tcp[2][1]:.3f} "
+      f"cpu_ratio_vs_tcp_2hosts={s2['cpu_k']/tcp[2][1]:.2f} cpu_ratio_vs_tcp_2hosts_plain_tcp_bridge={p2['cpu_k']/tcp[2][1]:.2f} "
+      f"ten_gbit_steps_per_s={ten_gbit:.0f} "
+      f"steps_per_s_2hosts_plain_tcp_bridge={p2['rate']:.0f} ratio_vs_tcp_2hosts_plain_tcp_bridge={p2['bytes']/tcp[2][0]:.2f} "
+      f"lost_secure_1host={s1['lost']:.0f} lost_secure_2hosts={s2['lost']:.0f} lost_tcp_1host={phase[(1, 0)]['lost']:.0f} "
+      f"lost_tcp_2hosts={p2['lost']:.0f} latency_p50_ms_secure_2hosts={s2['p50']:.1f} latency_p99_ms_secure_2hosts={s2['p99']:.1f}")
 PY

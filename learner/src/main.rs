@@ -121,7 +121,8 @@ fn export_policy(config: &Path, spec: &Path, checkpoint: &Path, out: &Path) -> a
     let weights = agent.actor_weights()?;
     let header = mmrl_shared::wire::WeightsHeader {
         schema_version: mmrl_shared::wire::SCHEMA_VERSION,
-        reserved: 0,
+        // Which start took them is not in the checkpoint: the file is loaded alone.
+        learner_start: 0,
         version: mmrl_learner::run::policy_version(agent.updates(), config.run.publish_every),
         learner_step: agent.updates(),
         parameter_count: weights.len() as u64,

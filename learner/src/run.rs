@@ -35,6 +35,14 @@ pub enum RunError {
         /// The I/O error.
         source: std::io::Error,
     },
+    /// The run directory's count of learner starts could not be read or written.
+    #[error("the count of learner starts {path}: {detail}")]
+    LearnerStarts {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        detail: String,
+    },
     /// Writing `metrics.csv` failed.
     #[error(transparent)]
     Csv(#[from] CsvError),
@@ -84,8 +92,36 @@ pub fn kept_checkpoint_dir(run_dir: &Path, updates: u64) -> PathBuf {
         .join(format!("updates-{updates}"))
 }
 
+/// The file of a run directory that counts the learner's starts.
+const LEARNER_STARTS_FILE: &str = "learner-starts";
+
+/// Counts this start of the learner in `run_dir` and returns its number (1 for the first):
+/// `WeightsHeader::learner_start` of every version it publishes. Written before the first
+/// publish (`.tmp`, then renamed), so a learner that dies later still counted its start.
+pub fn next_learner_start(run_dir: &Path) -> Result<u32, RunError> {
+    let path = run_dir.join(LEARNER_STARTS_FILE);
+    let io = |detail: String| RunError::LearnerStarts {
+        path: path.display().to_string(),
+        detail,
+    };
+    let before = match std::fs::read_to_string(&path) {
+        Ok(text) => text
+            .trim()
+            .parse::<u32>()
+            .map_err(|_| io(format!("holds {:?}, not a number", text.trim())))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(io(e.to_string())),
+    };
+    let start = before.saturating_add(1);
+    let tmp = run_dir.join(format!("{LEARNER_STARTS_FILE}.tmp"));
+    std::fs::write(&tmp, format!("{start}\n")).map_err(|e| io(e.to_string()))?;
+    std::fs::rename(&tmp, &path).map_err(|e| io(e.to_string()))?;
+    Ok(start)
+}
+
 /// Policy version of the weights taken after `updates` updates: versions count publishes
-/// from 1 and survive a resume (they derive from the update counter).
+/// from 1 and derive from the update counter, so a resumed learner numbers its versions
+/// again from its checkpoint's (its `learner_start` tells them from its predecessor's).
 pub fn policy_version(updates: u64, publish_every: u64) -> u64 {
     updates / publish_every.max(1) + 1
 }
@@ -209,6 +245,7 @@ pub fn train(
     stop: &AtomicBool,
 ) -> Result<RunSummary, RunError> {
     let mut metrics = MetricsWriter::open(run_dir, env.action_repeat)?;
+    let learner_start = next_learner_start(run_dir)?;
     let layout_hash = agent.actor_layout_hash();
     let mut summary = RunSummary {
         updates: agent.updates(),
@@ -229,6 +266,7 @@ pub fn train(
         publish(WeightsOut::Publish(
             &weights,
             WeightsVersion {
+                learner_start,
                 version,
                 learner_step: agent.updates(),
                 layout_hash,
@@ -366,6 +404,7 @@ mod tests {
             match out {
                 WeightsOut::Publish(weights, version) => {
                     assert_eq!(weights.len(), expected_len);
+                    assert_eq!(version.learner_start, 1, "the run's first learner start");
                     versions.push(version.version);
                 }
                 WeightsOut::Connect => connects += 1,
@@ -432,6 +471,8 @@ mod tests {
         let mut publish = |out: WeightsOut<'_>| {
             if let WeightsOut::Publish(_, version) = out {
                 assert!(version.version >= 3);
+                // The versions after the checkpoint come again, from another start.
+                assert_eq!(version.learner_start, 2, "the resumed learner's start");
                 count += 1;
             }
             Ok(())
@@ -468,6 +509,24 @@ mod tests {
         )
         .unwrap();
         assert_eq!(summary.updates, 8);
+        std::fs::remove_dir_all(&run_dir).unwrap();
+    }
+
+    #[test]
+    fn learner_starts_are_counted_in_the_run_directory_and_a_garbled_count_is_refused() {
+        let run_dir =
+            std::env::temp_dir().join(format!("mmrl-learner-starts-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&run_dir);
+        std::fs::create_dir_all(&run_dir).unwrap();
+        assert_eq!(next_learner_start(&run_dir).unwrap(), 1);
+        assert_eq!(next_learner_start(&run_dir).unwrap(), 2);
+        assert_eq!(next_learner_start(&run_dir).unwrap(), 3);
+        std::fs::write(run_dir.join(LEARNER_STARTS_FILE), "three").unwrap();
+        let err = next_learner_start(&run_dir).unwrap_err().to_string();
+        assert!(
+            err.contains(LEARNER_STARTS_FILE) && err.contains("three"),
+            "{err}"
+        );
         std::fs::remove_dir_all(&run_dir).unwrap();
     }
 }

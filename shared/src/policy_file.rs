@@ -3,7 +3,7 @@
 //! checkpoint, `mmrl-actor evaluate` loads it; `mmrl eval RUN_DIR` runs both).
 //!
 //! Layout, little-endian: the magic `MMRLPOL1`, the header's eight fields (schema version
-//! and reserved as u32, then version, learner step, parameter count, layout hash, env
+//! and learner start as u32, then version, learner step, parameter count, layout hash, env
 //! layout hash, env steps as u64), the `parameter_count` f32 weights, and a CRC-32 of every
 //! byte before it. Written as `.tmp` and renamed; a torn or altered file is refused.
 
@@ -55,7 +55,7 @@ pub fn write(path: &Path, header: &WeightsHeader, weights: &[f32]) -> Result<(),
     let mut bytes = Vec::with_capacity(HEADER_BYTES + 4 * weights.len() + 4);
     bytes.extend_from_slice(MAGIC);
     bytes.extend_from_slice(&header.schema_version.to_le_bytes());
-    bytes.extend_from_slice(&header.reserved.to_le_bytes());
+    bytes.extend_from_slice(&header.learner_start.to_le_bytes());
     for value in [
         header.version,
         header.learner_step,
@@ -106,7 +106,7 @@ pub fn read(path: &Path) -> Result<(WeightsHeader, Vec<f32>), PolicyFileError> {
     };
     let header = WeightsHeader {
         schema_version: u32_at(8),
-        reserved: u32_at(12),
+        learner_start: u32_at(12),
         version: u64_at(16),
         learner_step: u64_at(24),
         parameter_count: u64_at(32),
@@ -142,7 +142,7 @@ mod tests {
     fn header(count: u64) -> WeightsHeader {
         WeightsHeader {
             schema_version: SCHEMA_VERSION,
-            reserved: 0,
+            learner_start: 3,
             version: 42,
             learner_step: 2100,
             parameter_count: count,

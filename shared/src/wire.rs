@@ -670,14 +670,19 @@ pub struct BatchHeader {
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Default, serde::Serialize, serde::Deserialize,
 )]
-#[type_name("mmrl.WeightsHeader.v2")]
+#[type_name("mmrl.WeightsHeader.v3")]
 #[repr(C)]
 pub struct WeightsHeader {
     /// [`SCHEMA_VERSION`] of the writer.
     pub schema_version: u32,
-    /// Zero.
-    pub reserved: u32,
-    /// Policy version, increasing from 1.
+    /// Which start of the run's learner took these weights: 1 for its first, one more at
+    /// each restart or resume (0: not known, a policy file exported from a checkpoint). A
+    /// restarted learner goes on from its last checkpoint, so it publishes again version
+    /// numbers its predecessor had already published after that checkpoint, with other
+    /// weights: weights are newer than others when their `(learner_start, version)` is
+    /// greater ([`WeightsHeader::is_newer_than`]), never by `version` alone.
+    pub learner_start: u32,
+    /// Policy version, increasing from 1 within one learner start.
     pub version: u64,
     /// Learner updates done when these weights were taken.
     pub learner_step: u64,
@@ -691,6 +696,14 @@ pub struct WeightsHeader {
     /// when these weights were taken: actors follow it, not their own count, for the
     /// uniform-action phase and the exploration schedule.
     pub env_steps: u64,
+}
+
+impl WeightsHeader {
+    /// Whether these weights come after weights of `learner_start` and `version`: a later
+    /// learner start, or a later version of the same start.
+    pub fn is_newer_than(&self, learner_start: u32, version: u64) -> bool {
+        (self.learner_start, self.version) > (learner_start, version)
+    }
 }
 
 /// One finished episode, on the `episodes` service.

@@ -422,6 +422,8 @@ pub use mmrl_shared::ipc::WeightsSender;
 /// What one weights message says about itself.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct WeightsVersion {
+    /// This start of the learner in the run (`WeightsHeader::learner_start`).
+    pub learner_start: u32,
     /// Policy version, increasing from 1.
     pub version: u64,
     /// Learner updates done.
@@ -443,7 +445,7 @@ pub fn publish_weights(
 ) -> Result<(), ReplayError> {
     let header = WeightsHeader {
         schema_version: SCHEMA_VERSION,
-        reserved: 0,
+        learner_start: version.learner_start,
         version: version.version,
         learner_step: version.learner_step,
         parameter_count: weights.len() as u64,

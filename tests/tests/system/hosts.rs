@@ -1206,26 +1206,40 @@ fn pids_with(word: &str) -> Vec<u32> {
     pids
 }
 
-/// The newest weights version an actor host's actor loaded (its log's "loaded policy
-/// weights version=N" lines).
-fn newest_loaded_version(run_dir: &Path) -> u64 {
-    let mut newest = 0;
+/// The weights each actor of an actor host loaded, in order: `(learner_start, version)`
+/// from its log's "loaded policy weights" lines, one list per actor log.
+fn loaded_versions(run_dir: &Path) -> Vec<Vec<(u32, u64)>> {
+    let mut loaded = Vec::new();
     for entry in std::fs::read_dir(run_dir.join("logs")).unwrap().flatten() {
         let name = entry.file_name().to_string_lossy().to_string();
         if !(name.starts_with("actor-") && name.ends_with(".log")) {
             continue;
         }
+        let mut actor = Vec::new();
         for line in read_plain(&entry.path()).lines() {
             if let Some(rest) = line.split("loaded policy weights").nth(1) {
-                let version = rest
-                    .split("version=")
-                    .nth(1)
-                    .and_then(|v| v.split_whitespace().next()?.parse().ok());
-                newest = newest.max(version.unwrap_or(0));
+                let field = |key: &str| {
+                    rest.split(&format!("{key}="))
+                        .nth(1)
+                        .and_then(|v| v.split_whitespace().next()?.parse::<u64>().ok())
+                        .unwrap_or(0)
+                };
+                actor.push((field("learner_start") as u32, field("version")));
             }
         }
+        loaded.push(actor);
     }
-    newest
+    loaded
+}
+
+/// The newest weights version an actor host's actors loaded.
+fn newest_loaded_version(run_dir: &Path) -> u64 {
+    loaded_versions(run_dir)
+        .into_iter()
+        .flatten()
+        .map(|(_, version)| version)
+        .max()
+        .unwrap_or(0)
 }
 
 #[test]
@@ -1367,13 +1381,22 @@ fn a_restarted_hub_resumes_from_its_checkpoint_and_every_actor_host_finds_it_aga
         let row = host_row(&hub_text, &name)
             .unwrap_or_else(|| panic!("the resumed hub lists no {name}\n{all}"));
         assert!(row[2].parse::<u64>().unwrap() > 0, "{row:?}\n{all}");
-        // ... and every host got the resumed learner's weights, newer than before.
+        // ... and every host got the resumed learner's weights, newer than before: its
+        // second start's (the first version it loads may carry a number the first start
+        // had published too).
         let after = newest_loaded_version(&launchers.host_dir(host));
         assert!(
             after > versions_before[host],
             "{name}'s actor loaded version {after}, {} before the hub's end\n{all}",
             versions_before[host]
         );
+        for loaded in loaded_versions(&launchers.host_dir(host)) {
+            let starts: Vec<u32> = loaded.iter().map(|&(start, _)| start).collect();
+            assert!(
+                starts.contains(&1) && starts.contains(&2) && starts.is_sorted(),
+                "{name}'s actor loaded weights of learner starts {starts:?}, not 1 then 2\n{all}"
+            );
+        }
         let (in_time, out) = &host_outs[host];
         assert!(
             *in_time
