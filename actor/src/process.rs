@@ -15,6 +15,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use mmrl_shared::config::actor::EvalPoint;
 pub use mmrl_shared::config::actor::{ActorConfig, EvalConfig};
 pub use mmrl_shared::config::env::EnvConfig;
 use mmrl_shared::config::learner::{AgentConfig, Exploration, LearnerConfig, PolicyConfig};
@@ -808,8 +809,8 @@ fn run_eval(
     wake: &WakeListener,
     stop: &StopFlag,
 ) -> Result<u64, ProcessError> {
-    // (version, run frames) of the last round of trained weights.
-    let mut last_round: Option<(u64, u64)> = None;
+    // The last round of trained weights: their start and version, and the run's frames.
+    let mut last_round: Option<EvalPoint> = None;
     let repeat = u64::from(config.env.wrappers.action_repeat.max(1));
     let mut steps = 0u64;
     let mut round = 0u64;
@@ -823,7 +824,12 @@ fn run_eval(
         poll(policy)?;
         let random_round = !random_done;
         let run_frames = run_steps.get() * repeat;
-        if !random_round && !config.eval.due(policy.version, run_frames, last_round) {
+        let now = EvalPoint {
+            learner_start: policy.learner_start,
+            version: policy.version,
+            frames: run_frames,
+        };
+        if !random_round && !config.eval.due(now, last_round) {
             // Asleep until new weights or replay stats (the run's env steps) arrive; the
             // bound is for the control events and signals `poll` looks at.
             wait_events(wake, EVAL_IDLE_MAX)?;
@@ -832,7 +838,7 @@ fn run_eval(
         random_done = true;
         let version = if random_round { 0 } else { policy.version };
         if !random_round {
-            last_round = Some((version, run_frames));
+            last_round = Some(now);
         }
         let mut frames = Vec::new();
         for episode in 0..config.eval.episodes {
@@ -891,7 +897,7 @@ fn run_eval(
         if let (Some(dir), false) = (&who.run_dir, frames.is_empty()) {
             // One video per round (`eval-v<version>-f<frames>.gif`), and `eval.gif` the newest.
             let spec = env.spec();
-            let run_frames = last_round.map_or(0, |(_, f)| f);
+            let run_frames = last_round.map_or(0, |last| last.frames);
             let path = dir
                 .join("videos")
                 .join(format!("eval-v{version}-f{run_frames}.gif"));
@@ -1158,23 +1164,41 @@ modalities = ["image", "proprio"]
             every_frames: 0,
             episodes: 1,
         };
-        assert!(!by_versions.due(0, 0, None), "no trained weights yet");
+        let at = |learner_start, version, frames| EvalPoint {
+            learner_start,
+            version,
+            frames,
+        };
         assert!(
-            by_versions.due(3, 100, None),
+            !by_versions.due(at(1, 0, 0), None),
+            "no trained weights yet"
+        );
+        assert!(
+            by_versions.due(at(1, 3, 100), None),
             "the first trained weights at once"
         );
-        assert!(!by_versions.due(12, 9_000, Some((3, 100))));
-        assert!(by_versions.due(13, 200, Some((3, 100))));
+        assert!(!by_versions.due(at(1, 12, 9_000), Some(at(1, 3, 100))));
+        assert!(by_versions.due(at(1, 13, 200), Some(at(1, 3, 100))));
+        // A restarted learner's first weights, under a number below the last round's.
+        assert!(
+            by_versions.due(at(2, 8, 9_500), Some(at(1, 13, 200))),
+            "another learner start at once"
+        );
+        assert!(!by_versions.due(at(2, 17, 9_600), Some(at(2, 8, 9_500))));
         let by_frames = EvalConfig {
             every_versions: 10,
             every_frames: 10_000,
             episodes: 1,
         };
         assert!(
-            !by_frames.due(50, 10_099, Some((3, 100))),
+            !by_frames.due(at(1, 50, 10_099), Some(at(1, 3, 100))),
             "versions do not count"
         );
-        assert!(by_frames.due(4, 10_100, Some((3, 100))));
+        assert!(
+            !by_frames.due(at(2, 50, 10_099), Some(at(1, 3, 100))),
+            "nor learner starts"
+        );
+        assert!(by_frames.due(at(1, 4, 10_100), Some(at(1, 3, 100))));
         let toml = "[env]\ntask = \"dmc/cartpole-swingup\"\n[eval]\nevery_frames = 5000\n[learner.agent]\nkind = \"merl\"\n";
         let config = ActorRunConfig::from_toml(toml, "t").unwrap();
         assert_eq!(config.eval.every_frames, 5000);

@@ -87,17 +87,29 @@ impl Default for EvalConfig {
 }
 
 impl EvalConfig {
-    /// Whether an evaluation round of trained weights is due: `version` (0: none yet) and
-    /// the run's env frames now, against the version and frames of the last round (None:
-    /// no trained round yet).
-    pub fn due(&self, version: u64, frames: u64, last: Option<(u64, u64)>) -> bool {
+    /// Whether an evaluation round of trained weights is due: the weights' learner start
+    /// and `version` (0: none yet) and the run's env frames now, against the last round's
+    /// (None: no trained round yet). Counted in versions, the first weights of another
+    /// learner start (a restarted or resumed learner, whose versions repeat numbers from
+    /// its checkpoint on) are due at once, and the count goes on from them.
+    pub fn due(&self, now: EvalPoint, last: Option<EvalPoint>) -> bool {
         match last {
-            _ if version == 0 => false,
+            _ if now.version == 0 => false,
             None => true,
-            Some((_, last_frames)) if self.every_frames > 0 => {
-                frames >= last_frames + self.every_frames
-            }
-            Some((last_version, _)) => version >= last_version + self.every_versions,
+            Some(last) if self.every_frames > 0 => now.frames >= last.frames + self.every_frames,
+            Some(last) if now.learner_start != last.learner_start => true,
+            Some(last) => now.version >= last.version + self.every_versions,
         }
     }
+}
+
+/// Where the evaluator's policy and the run stand, for [`EvalConfig::due`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EvalPoint {
+    /// The learner start that published the weights (`WeightsHeader::learner_start`).
+    pub learner_start: u32,
+    /// Their version (0: none yet).
+    pub version: u64,
+    /// The run's env frames.
+    pub frames: u64,
 }
