@@ -8,21 +8,31 @@
 # weight broadcast time of a 1M-parameter (4 MB) version to two hosts, the bridges' CPU
 # per 1 000 steps/s against the plain stream's own (its sender's and sink's), the cores the
 # bridges, the publishing actors and the replay server each used (where the 2 cores went),
-# and the latency p50/p99 of a message; the bridge over an authenticated
-# link (as across hosts: QUIC with mutual TLS by default, SECURE=tls for Zenoh's TLS over
-# TCP, whose session is unsound under load: eclipse-zenoh/zenoh#2557) and over plain TCP
-# (its own cost without encryption). Env: STEPS (per actor, default 10000, at least 2000),
-# PARAMETERS (1000000), SECURE (quic).
+# and the latency p50/p99 of a message; the bridge over each of Zenoh's links: `tls/` (TLS
+# 1.3 over TCP with mutual authentication, as across hosts; on the patched zenoh-link-tls,
+# bridge/vendor/zenoh-link-tls), `quic/` (QUIC, the same authentication, over UDP) and plain
+# `tcp/` (the bridge's own cost without encryption). Env: STEPS (per actor, default 10000,
+# at least 2000), PARAMETERS (1000000), KEEP_WORK (1: keep the phases' logs), PIN (1: one
+# host only, its processes on CPU 0 and the hub's on CPU 1, the plain stream's sender and
+# sink likewise: a core per machine, in place of 2 cores shared by all).
 # Needs root (network namespaces). Ends with: RESULT multihost key=value ...
-set -euo pipefail
+set -Eeuo pipefail
+# A command that fails ends the run: say which, rather than end in silence.
+trap 'echo "benchmarks/multihost: line $LINENO failed: $BASH_COMMAND" >&2' ERR
 export NO_COLOR=1   # plain logs: the figures are read from the replay's stats lines
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
 if [ "$(id -u)" != 0 ]; then echo "benchmarks/multihost needs root (network namespaces)" >&2; exit 2; fi
 steps="${STEPS:-10000}"
 parameters="${PARAMETERS:-1000000}"
-secure="${SECURE:-quic}"
-case "$secure" in quic|tls) ;; *) echo "SECURE must be quic or tls, not '$secure'" >&2; exit 2;; esac
+pin="${PIN:-0}"
+case "$pin" in 0|1) ;; *) echo "PIN must be 0 or 1, not '$pin'" >&2; exit 2;; esac
+hub_cpu=(); host_cpu=(); host_counts="1 2"
+if [ "$pin" = 1 ]; then
+  if [ "$(nproc)" -lt 2 ]; then echo "PIN=1 needs 2 CPUs" >&2; exit 2; fi
+  hub_cpu=(taskset -c 1); host_cpu=(taskset -c 0); host_counts="1"
+fi
+if [ -n "${SECURE:-}" ]; then echo "SECURE is gone: every run measures tls/, quic/ and tcp/" >&2; exit 2; fi
 # Fewer steps make a phase shorter than the replay's stats period can time.
 if [ "$steps" -lt 2000 ]; then echo "STEPS must be at least 2000 (got $steps)" >&2; exit 2; fi
 cargo build --release -q -p mmrl-bridge -p mmrl-replay -p mmrl-tests --bins
@@ -42,7 +52,8 @@ cleanup() {
     ip link del "mv${tag}h${i}a" 2>/dev/null || true
     ip netns del "mmrl-${tag}-h${i}" 2>/dev/null || true
   done
-  rm -rf "$work"
+  # KEEP_WORK=1 keeps the phases' logs (the bridges', the replay's) for a look at a loss.
+  if [ -n "${KEEP_WORK:-}" ]; then echo "the phases' logs are kept in $work" >&2; else rm -rf "$work"; fi
 }
 trap cleanup EXIT
 trap "exit 130" INT TERM
@@ -68,12 +79,12 @@ tcp_once() {  # hosts -> "aggregate bytes/s, CPU per 1k messages/s"; runs in thi
   local hosts="$1" i
   times > "$work/times-before.txt"
   for i in $(seq 0 $((hosts - 1))); do
-    "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
+    "${hub_cpu[@]}" "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
     pids+=($!)
   done
   sleep 0.5
   for i in $(seq 0 $((hosts - 1))); do
-    ip netns exec "mmrl-${tag}-h${i}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
+    ip netns exec "mmrl-${tag}-h${i}" "${host_cpu[@]}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
       --count "$tcp_messages" --bytes "$message_bytes" > /dev/null 2>&1 &
   done
   wait_for() { while ! grep -q "tcp bytes" "$1" 2>/dev/null; do sleep 0.1; done; }
@@ -103,7 +114,8 @@ tcp_rate() {  # hosts -> the median of 3 runs' "bytes/s CPU-per-1k"
   local r
   for r in 1 2 3; do tcp_once "$1"; done | sort -g | sed -n 2p
 }
-tcp_rate 1 > "$work/tcp-1.txt"; tcp_rate 2 > "$work/tcp-2.txt"
+tcp_rate 1 > "$work/tcp-1.txt"
+if [ "$pin" = 0 ]; then tcp_rate 2 > "$work/tcp-2.txt"; fi
 
 cpu_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null || echo 0; }
 ns_ticks() {  # hosts -> CPU ticks of every process in the first `hosts` host namespaces
@@ -113,11 +125,11 @@ ns_ticks() {  # hosts -> CPU ticks of every process in the first `hosts` host na
   done
   echo "$sum"
 }
-bridge_run() {  # hosts tls(1/0) -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s"
-  local hosts="$1" tls="$2" run="mh-${tag}-$1-$2" i proto=tcp hub_tls=()
-  local ph="$1-$2"   # this phase's files: hosts-tls
-  if [ "$tls" = 1 ]; then
-    proto="$secure"
+bridge_run() {  # hosts path(tls/quic/tcp) [sleep_us steps] -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s ..."
+  local hosts="$1" proto="$2" sleep_us="${3:-0}" steps="${4:-$steps}" i hub_tls=()
+  local ph="$1-$2${3:+-paced}"   # this phase's files: hosts-path[-paced]
+  local run="mh-${tag}-$ph"
+  if [ "$proto" != tcp ]; then
     hub_tls=(--tls-ca "$work/certs/ca.pem" --tls-cert "$work/certs/hub.pem" --tls-key "$work/certs/hub.key")
   fi
   cat > "$work/replay.toml" <<TOML
@@ -128,30 +140,30 @@ stats_period_s = 0.1
 [rate_limiter]
 min_size_to_sample = 8
 TOML
-  "$bin/mmrl-replay" --run-id "$run" --spec "$work/spec.toml" --config "$work/replay.toml" \
+  "${hub_cpu[@]}" "$bin/mmrl-replay" --run-id "$run" --spec "$work/spec.toml" --config "$work/replay.toml" \
     --actors $((2 * hosts)) --evaluators 0 > "$work/replay-$ph.log" 2>&1 &
   local replay=$!; pids+=($replay)
   local listen=()
   for i in $(seq 0 $((hosts - 1))); do listen+=(--listen "$proto/$subnet.$((4 * i + 1)):$port"); done
-  "$bin/mmrl-bridge" hub --run-id "$run" --spec "$work/spec.toml" --actors $((2 * hosts)) "${listen[@]}" \
-    "${hub_tls[@]}" --hosts-file "$work/hosts-$hosts-$tls.tsv" 2> "$work/hub-$ph.log" &
+  "${hub_cpu[@]}" "$bin/mmrl-bridge" hub --run-id "$run" --spec "$work/spec.toml" --actors $((2 * hosts)) "${listen[@]}" \
+    "${hub_tls[@]}" --hosts-file "$work/hosts-$ph.tsv" 2> "$work/hub-$ph.log" &
   local hub=$!; pids+=($hub)
   sleep 1
   for i in $(seq 0 $((hosts - 1))); do
-    export BIN="$bin" RUN="$run" WORK="$work" HUB="$proto/$subnet.$((4 * i + 1)):$port" I="$i" HOSTS="$ph" STEPS="$steps"
-    if [ "$tls" = 1 ]; then
+    export BIN="$bin" RUN="$run" WORK="$work" HUB="$proto/$subnet.$((4 * i + 1)):$port" I="$i" HOSTS="$ph" STEPS="$steps" SLEEP_US="$sleep_us"
+    if [ "$proto" != tcp ]; then
       export HOST_TLS="--tls-ca $work/certs/ca.pem --tls-cert $work/certs/h$i.pem --tls-key $work/certs/h$i.key"
     else
       export HOST_TLS=""
     fi
-    ip netns exec "mmrl-${tag}-h${i}" sh -c '
+    ip netns exec "mmrl-${tag}-h${i}" "${host_cpu[@]}" sh -c '
       mount -t tmpfs tmpfs /dev/shm; mkdir -p /tmp/iceoryx2; mount -t tmpfs tmpfs /tmp/iceoryx2
       "$BIN/mmrl-bridge" host --run-id "$RUN" --spec "$WORK/spec.toml" --connect "$HUB" --host "h$I" \
         --actors 2 $HOST_TLS 2> "$WORK/host$I-$HOSTS.log" &
       echo $! > "$WORK/host$I-$HOSTS.pid"
       "$BIN/ipc-peer" await-weights --run "$RUN" --version 2 --timeout-s 600 > "$WORK/weights$I-$HOSTS.out" &
-      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --node "actor-$((2 * I))" --linger-ms 120000 &
-      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --node "actor-$((2 * I + 1))" --linger-ms 120000 &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$((2 * I))" --linger-ms 120000 &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$((2 * I + 1))" --linger-ms 120000 &
       wait' > "$work/hostscript$i-$ph.out" 2>&1 &
     pids+=($!)
   done
@@ -172,7 +184,8 @@ TOML
   local last_count=-1 still_since=$SECONDS count
   while ! grep -qs "inserts=$total " "$work/replay-$ph.log"; do
     sleep 0.2
-    count="$(grep -a -o 'inserts=[0-9]*' "$work/replay-$ph.log" 2>/dev/null | tail -1)"
+    # (No stats line yet is no count: with pipefail a grep that finds none would end the script.)
+    count="$(grep -a -o 'inserts=[0-9]*' "$work/replay-$ph.log" 2>/dev/null | tail -1 || true)"
     if [ "$count" != "$last_count" ]; then last_count="$count"; still_since=$SECONDS; fi
     if [ $((SECONDS - still_since)) -ge 5 ] && [ -n "$count" ]; then break; fi
   done
@@ -181,7 +194,7 @@ TOML
   n1="$(ns_ticks "$hosts")"; r1="$(cpu_ticks "$replay")"
   for p in "${host_pids[@]}"; do h1=$((h1 + $(cpu_ticks "$p"))); done
   # A weights version of $parameters f32s, from the hub to every host.
-  "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$ph.out"
+  "${hub_cpu[@]}" "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$ph.out"
   local waited
   for i in $(seq 0 $((hosts - 1))); do
     waited=$SECONDS
@@ -207,10 +220,10 @@ TOML
   kill -TERM "$hub"; wait "$hub" || true
   for p in "${host_pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
   kill -TERM "$replay"; wait "$replay" || true
-  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$tls" "$ph" \
+  python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$ph" \
     "$((n1 - n0 - (h1 - h0)))" "$((r1 - r0))" <<'PY'
 import re, sys, datetime
-work, hosts, t0, t1, c0, c1, total, size, hz, tls, ph, actor_ticks, replay_ticks = sys.argv[1:]
+work, hosts, t0, t1, c0, c1, total, size, hz, ph, actor_ticks, replay_ticks = sys.argv[1:]
 hosts, total, size, hz = int(hosts), int(total), int(size), int(hz)
 # Rate from the replay's own stats lines: first insert to the last.
 first = last = None
@@ -242,35 +255,49 @@ published = float(re.search(r"unix_s=([\d.]+)", open(f"{work}/published-{ph}.out
 got = max(float(re.search(r"unix_s=([\d.]+)", open(f"{work}/weights{i}-{ph}.out").read()).group(1)) for i in range(hosts))
 # Message latency (host bridge's first send to the replay holding the steps) over the
 # newest 8192 messages of each host, as the hub's bridge wrote it at its end: the worst host.
-rows = [l.split("\t") for l in open(f"{work}/hosts-{hosts}-{tls}.tsv").read().splitlines()[1:]]
+rows = [l.split("\t") for l in open(f"{work}/hosts-{ph}.tsv").read().splitlines()[1:]]
 p50 = max(float(r[3]) for r in rows)
 p99 = max(float(r[4]) for r in rows)
 print(rate, rate * size, cpu / (rate / 1000.0), got - published, lost, rejected, p50, p99,
       cpu, actor_cores, replay_cores)
 PY
 }
-# Each phase's figures in its file: hosts-tls.
-for phase in "1 1" "2 1" "1 0" "2 0"; do
-  set -- $phase
-  bridge_run "$1" "$2" > "$work/phase-$1-$2.txt"
+# Each phase's figures in its file: hosts-path.
+for path in tls quic tcp; do
+  for hosts in $host_counts; do bridge_run "$hosts" "$path" > "$work/phase-$hosts-$path.txt"; done
 done
-python3 - "$work" "$message_bytes" "$parameters" "$((2 * steps))" "$secure" <<'PY'
+# The latency of a paced flow, far below what the link carries: each actor sleeps
+# $pace_us µs after each step (about 1 000 steps/s per actor), so a message's latency is
+# the link's and the bridges', not the queues'.
+# (Not with PIN=1, which measures one host's throughput only.)
+pace_us=1000
+if [ "$pin" = 0 ]; then
+  for path in tls tcp; do
+    for hosts in 1 2; do
+      bridge_run "$hosts" "$path" "$pace_us" $((steps / 2)) > "$work/phase-$hosts-$path-paced.txt"
+    done
+  done
+fi
+python3 - "$work" "$message_bytes" "$parameters" "$((2 * steps))" "$pace_us" "$pin" <<'PY'
 import sys
-work, size, params, per_host, secure = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
-label = {"quic": "QUIC+mTLS", "tls": "TLS"}[secure]
+work, size, params, per_host, pace_us = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+pinned = sys.argv[6] == "1"
+host_counts = (1,) if pinned else (1, 2)
+paths = (("tls", "tls/ mTLS"), ("quic", "quic/ mTLS"), ("tcp", "tcp/ plain"))
 read = lambda name: [float(x) for x in open(f"{work}/{name}.txt").read().split()]
-tcp = {h: read(f"tcp-{h}") for h in (1, 2)}           # bytes/s, CPU per 1k steps/s
+tcp = {h: read(f"tcp-{h}") for h in host_counts}           # bytes/s, CPU per 1k steps/s
 keys = ("rate", "bytes", "cpu_k", "weights_s", "lost", "refused", "p50", "p99", "bridges", "actors", "replay")
-phase = {(h, t): dict(zip(keys, read(f"phase-{h}-{t}"))) for h in (1, 2) for t in (1, 0)}
+phase = {(h, p): dict(zip(keys, read(f"phase-{h}-{p}"))) for h in host_counts for p, _ in paths}
+paced = {} if pinned else {(h, p): dict(zip(keys, read(f"phase-{h}-{p}-paced"))) for h in (1, 2) for p in ("tls", "tcp")}
 print()
-print(f"{'path':<28}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'CPU / 1k steps/s':>18}{'× TCP CPU':>11}"
+print(f"{'path':<30}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'CPU / 1k steps/s':>18}{'× TCP CPU':>11}"
       f"{'cores: bridges, actors, replay':>33}{'lost, refused':>15}{'latency p50, p99 ms':>21}")
-for hosts in (1, 2):
+for hosts in host_counts:
     rate, cpu_k = tcp[hosts]
-    print(f"{'plain TCP, ' + str(hosts) + ' host' + 's' * (hosts > 1):<28}{rate/size:>10.0f}{rate/1e6:>9.1f}{1:>8.2f}{cpu_k:>13.3f} core{1:>11.2f}")
-    for tls, name in ((1, label), (0, "TCP")):
-        f = phase[(hosts, tls)]
-        print(f"{'bridge (' + name + '), ' + str(hosts) + ' host' + 's' * (hosts > 1):<28}{f['rate']:>10.0f}{f['bytes']/1e6:>9.1f}"
+    print(f"{'plain TCP, ' + str(hosts) + ' host' + 's' * (hosts > 1):<30}{rate/size:>10.0f}{rate/1e6:>9.1f}{1:>8.2f}{cpu_k:>13.3f} core{1:>11.2f}")
+    for path, name in paths:
+        f = phase[(hosts, path)]
+        print(f"{'bridge (' + name + '), ' + str(hosts) + ' host' + 's' * (hosts > 1):<30}{f['rate']:>10.0f}{f['bytes']/1e6:>9.1f}"
               f"{f['bytes']/rate:>8.2f}{f['cpu_k']:>13.3f} core{f['cpu_k']/cpu_k:>11.2f}"
               f"{f['bridges']:>15.2f},{f['actors']:>8.2f},{f['replay']:>8.2f}"
               f"{f['lost']:>9.0f},{f['refused']:>5.0f}{f['p50']:>13.1f},{f['p99']:>7.1f}")
@@ -280,18 +307,41 @@ print("CPU / 1k steps/s: plain TCP, its sender's and sink's; a bridge, both ends
 print("latency: of a 32-step message, from the host bridge's first send to the replay holding its steps, "
       "over each host's newest 8192 messages (the worst host), with the actors publishing as fast as they can: "
       "mostly queueing")
-w2 = phase[(2, 1)]["weights_s"]
+if pinned:
+    s1, q1, p1 = phase[(1, "tls")], phase[(1, "quic")], phase[(1, "tcp")]
+    print("pinned: the actor host's processes on CPU 0, the hub's (bridge, replay, the weights' publisher) on CPU 1; "
+          "the plain stream's sender on CPU 0, its sink on CPU 1 (the kernel's network work runs where it falls)")
+    print(f"RESULT multihost pinned=1 secure=tls steps_per_s_1host={s1['rate']:.0f} ratio_vs_tcp_1host={s1['bytes']/tcp[1][0]:.2f} "
+          f"steps_per_s_1host_quic={q1['rate']:.0f} ratio_vs_tcp_1host_quic={q1['bytes']/tcp[1][0]:.2f} "
+          f"steps_per_s_1host_plain_tcp_bridge={p1['rate']:.0f} ratio_vs_tcp_1host_plain_tcp_bridge={p1['bytes']/tcp[1][0]:.2f} "
+          f"lost_1host={s1['lost'] + q1['lost'] + p1['lost']:.0f}")
+    sys.exit(0)
+for path, name in paths:
+    if path == "quic":
+        continue
+    cells = ", ".join(f"{h} host{'s' * (h > 1)} {paced[(h, path)]['rate']:.0f} steps/s: {paced[(h, path)]['p50']:.1f} / {paced[(h, path)]['p99']:.1f} ms"
+                      for h in (1, 2))
+    lost = sum(paced[(h, path)]["lost"] for h in (1, 2))
+    print(f"paced ({pace_us} µs after each step, 2 actors a host), {name}, latency p50 / p99: {cells}; lost {lost:.0f}")
+w2 = phase[(2, "tls")]["weights_s"]
 print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
 ten_gbit = 10e9 / 8 / size
-s1, s2, p2 = phase[(1, 1)], phase[(2, 1)], phase[(2, 0)]
-print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge moved {s2['rate']:.0f}/s here")
-print(f"RESULT multihost secure={secure} steps_per_s_1host={s1['rate']:.0f} steps_per_s_2hosts={s2['rate']:.0f} "
+s1, s2, p2 = phase[(1, "tls")], phase[(2, "tls")], phase[(2, "tcp")]
+q1, q2 = phase[(1, "quic")], phase[(2, "quic")]
+print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge over tls/ moved {s2['rate']:.0f}/s here")
+print(f"RESULT multihost secure=tls steps_per_s_1host={s1['rate']:.0f} steps_per_s_2hosts={s2['rate']:.0f} "
       f"mb_per_s_2hosts={s2['bytes']/1e6:.1f} ratio_vs_tcp_1host={s1['bytes']/tcp[1][0]:.2f} "
       f"ratio_vs_tcp_2hosts={s2['bytes']/tcp[2][0]:.2f} weights_broadcast_ms={w2*1000:.0f} "
       f"bridge_cpu_per_1k_steps_s={s2['cpu_k']:.3f} tcp_cpu_per_1k_steps_s={tcp[2][1]:.3f} "
       f"cpu_ratio_vs_tcp_2hosts={s2['cpu_k']/tcp[2][1]:.2f} cpu_ratio_vs_tcp_2hosts_plain_tcp_bridge={p2['cpu_k']/tcp[2][1]:.2f} "
       f"ten_gbit_steps_per_s={ten_gbit:.0f} "
       f"steps_per_s_2hosts_plain_tcp_bridge={p2['rate']:.0f} ratio_vs_tcp_2hosts_plain_tcp_bridge={p2['bytes']/tcp[2][0]:.2f} "
-      f"lost_secure_1host={s1['lost']:.0f} lost_secure_2hosts={s2['lost']:.0f} lost_tcp_1host={phase[(1, 0)]['lost']:.0f} "
-      f"lost_tcp_2hosts={p2['lost']:.0f} latency_p50_ms_secure_2hosts={s2['p50']:.1f} latency_p99_ms_secure_2hosts={s2['p99']:.1f}")
+      f"lost_secure_1host={s1['lost']:.0f} lost_secure_2hosts={s2['lost']:.0f} lost_tcp_1host={phase[(1, 'tcp')]['lost']:.0f} "
+      f"lost_tcp_2hosts={p2['lost']:.0f} latency_p50_ms_secure_2hosts={s2['p50']:.1f} latency_p99_ms_secure_2hosts={s2['p99']:.1f} "
+      f"steps_per_s_1host_quic={q1['rate']:.0f} steps_per_s_2hosts_quic={q2['rate']:.0f} "
+      f"ratio_vs_tcp_1host_quic={q1['bytes']/tcp[1][0]:.2f} ratio_vs_tcp_2hosts_quic={q2['bytes']/tcp[2][0]:.2f} "
+      f"lost_quic_1host={q1['lost']:.0f} lost_quic_2hosts={q2['lost']:.0f} "
+      f"paced_latency_p50_ms_1host={paced[(1, 'tls')]['p50']:.1f} paced_latency_p99_ms_1host={paced[(1, 'tls')]['p99']:.1f} "
+      f"paced_latency_p50_ms_2hosts={paced[(2, 'tls')]['p50']:.1f} paced_latency_p99_ms_2hosts={paced[(2, 'tls')]['p99']:.1f} "
+      f"paced_lost={sum(paced[k]['lost'] for k in paced):.0f}")
 PY

@@ -96,17 +96,25 @@ fn config() -> impl bincode::config::Config {
 
 /// Encodes `meta` and the bulk `parts` (concatenated) into one message.
 pub fn encode<M: Serialize>(meta: &M, parts: &[&[u8]]) -> Result<Vec<u8>, CodecError> {
+    let bulk: usize = parts.iter().map(|p| p.len()).sum();
+    let mut out = head(meta, bulk)?;
+    for part in parts {
+        out.extend_from_slice(part);
+    }
+    Ok(out)
+}
+
+/// The start of a message of `meta` (prefix and metadata), with room for `bulk` more
+/// bytes: followed by the bulk, it is [`encode`]'s message. A sender that holds the bulk
+/// in a buffer of its own sends the two as one message without copying the bulk again.
+pub fn head<M: Serialize>(meta: &M, bulk: usize) -> Result<Vec<u8>, CodecError> {
     let meta = bincode::serde::encode_to_vec(meta, config())
         .map_err(|e| CodecError::Meta(e.to_string()))?;
-    let bulk: usize = parts.iter().map(|p| p.len()).sum();
     let mut out = Vec::with_capacity(PREFIX_BYTES + meta.len() + bulk);
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&SCHEMA_VERSION.to_le_bytes());
     out.extend_from_slice(&(meta.len() as u32).to_le_bytes());
     out.extend_from_slice(&meta);
-    for part in parts {
-        out.extend_from_slice(part);
-    }
     Ok(out)
 }
 
@@ -229,6 +237,18 @@ mod tests {
             step_payloads(&got, &payload_bytes, bulk).unwrap(),
             payloads.to_vec()
         );
+        // A head followed by the bulk (what an actor host sends, as two parts) is the same
+        // message.
+        let mut parts = head(
+            &Up::Steps {
+                headers,
+                payload_bytes: vec![3, 5],
+            },
+            8,
+        )
+        .unwrap();
+        parts.extend_from_slice(&payloads.concat());
+        assert_eq!(parts, message);
     }
 
     #[test]

@@ -45,7 +45,7 @@ pub struct HostArgs {
     /// This host's EnvSpec file: it must be the hub's.
     #[arg(long)]
     pub spec: PathBuf,
-    /// The hub's Zenoh endpoints (`tcp/10.0.0.1:7447`, `quic/hub:7447`; repeatable).
+    /// The hub's Zenoh endpoints (`tcp/10.0.0.1:7447`, `tls/hub:7447`; repeatable).
     #[arg(long, required = true)]
     pub connect: Vec<String>,
     /// This host's name on the link (unique per run; letters, digits, `-`, `_`).
@@ -361,10 +361,15 @@ pub fn run(args: &HostArgs) -> Result<()> {
         while outbox.has_room() {
             let mut headers = Vec::new();
             let mut payload_bytes = Vec::new();
+            // Every step of the run has the same payload size: room for a full message
+            // at the first step, so the bulk is not moved as it grows.
             let mut bulk: Vec<u8> = Vec::new();
             while headers.len() < STEPS_PER_MESSAGE {
                 match receive_step(&steps)? {
                     StepReceipt::Step(step) => {
+                        if bulk.capacity() == 0 {
+                            bulk.reserve_exact(STEPS_PER_MESSAGE * step.payload().len());
+                        }
                         headers.push(*step.user_header());
                         payload_bytes.push(step.payload().len() as u32);
                         bulk.extend_from_slice(step.payload());
@@ -376,15 +381,20 @@ pub fn run(args: &HostArgs) -> Result<()> {
                 break;
             }
             sent += headers.len() as u64;
-            let message = codec::encode(
+            // The head and the bulk as one message of two parts: the bulk is not copied
+            // again (Zenoh reads both parts into its batches).
+            let head = codec::head(
                 &Up::Steps {
                     headers,
                     payload_bytes,
                 },
-                &[&bulk],
+                0,
             )?;
-            let bytes = message.len();
-            let message = ZBytes::from(message);
+            let bytes = head.len() + bulk.len();
+            let mut writer = ZBytes::writer();
+            writer.append(ZBytes::from(head));
+            writer.append(ZBytes::from(bulk));
+            let message = writer.finish();
             let envelope = outbox.push(message.clone(), bytes, Instant::now(), unix_us());
             if let Err(e) = send(envelope, message) {
                 // Held: it goes out again with the rest once the link is back.

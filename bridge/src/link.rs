@@ -7,12 +7,13 @@
 //! the config does not name. With [`Tls`] the link is authenticated both ways: each side
 //! presents a certificate signed by the run's CA and refuses a peer without one.
 //!
-//! The authenticated link is `quic/…` (QUIC: TLS 1.3 inside, over UDP). Zenoh's `tls/…`
-//! (TLS over TCP) works too, but its session is unsound under load: zenoh-link-tls 1.10
-//! reads and writes one rustls connection from two tasks at once through an `UnsafeCell`
-//! (eclipse-zenoh/zenoh#2557, open). Here it made links reset over and over and once ended
-//! a host's bridge with a corrupted allocation, in the multihost benchmark's 2-host phase;
-//! the bridge warns when it is given a `tls/` endpoint.
+//! The authenticated link is `tls/…` (TLS 1.3 over TCP) or `quic/…` (QUIC: TLS 1.3 inside,
+//! over UDP). `tls/` is the one to use: on this machine it carries about twice QUIC's steps/s
+//! (`deploy/bench.sh multihost`). It runs on a patched zenoh-link-tls
+//! (`bridge/vendor/zenoh-link-tls`): upstream 1.10.2 reads and writes a link's one rustls
+//! connection from two tasks at once (eclipse-zenoh/zenoh#2557), which lost and corrupted
+//! messages under load ([`tests::a_tls_link_carries_heavy_traffic_both_ways_at_once_intact`]
+//! fails on it).
 
 use std::path::PathBuf;
 
@@ -103,7 +104,7 @@ pub struct Tls {
 pub enum Role {
     /// The hub: listens on these endpoints.
     Hub {
-        /// Zenoh endpoints (`tcp/10.0.0.1:7447`, `quic/hub.example:7447`).
+        /// Zenoh endpoints (`tcp/10.0.0.1:7447`, `tls/hub.example:7447`).
         listen: Vec<String>,
     },
     /// An actor host: connects to these endpoints of the hub.
@@ -122,7 +123,7 @@ pub struct LinkConfigError {
 }
 
 /// Checks every endpoint of `role` against `tls`
-/// ([`mmrl_shared::config::cluster::check_endpoint`]), and warns of a `tls/` one.
+/// ([`mmrl_shared::config::cluster::check_endpoint`]).
 pub fn check_endpoints(role: &Role, tls: Option<&Tls>) -> Result<(), LinkConfigError> {
     let (key, endpoints) = match role {
         Role::Hub { listen } => ("listen/endpoints", listen),
@@ -131,19 +132,12 @@ pub fn check_endpoints(role: &Role, tls: Option<&Tls>) -> Result<(), LinkConfigE
     for endpoint in endpoints {
         mmrl_shared::config::cluster::check_endpoint(endpoint, tls.is_some())
             .map_err(|detail| LinkConfigError { key, detail })?;
-        if endpoint.starts_with("tls/") {
-            tracing::warn!(
-                endpoint,
-                "Zenoh's tls/ link is unsound under load (eclipse-zenoh/zenoh#2557: links \
-                 reset, a process may crash); quic/ is authenticated the same way"
-            );
-        }
     }
     Ok(())
 }
 
 /// The Zenoh config of `role`, authenticated when `tls` is given (the same settings serve
-/// `quic/` and `tls/` endpoints).
+/// `tls/` and `quic/` endpoints).
 pub fn config(role: &Role, tls: Option<&Tls>) -> Result<zenoh::Config, LinkConfigError> {
     check_endpoints(role, tls)?;
     let mut config = zenoh::Config::default();
@@ -281,5 +275,150 @@ mod tests {
         assert!(plain.to_string().contains("listen/endpoints"), "{plain}");
         let bare = config(&host("quic/10.0.0.1:7447"), None).unwrap_err();
         assert!(bare.to_string().contains("connect/endpoints"), "{bare}");
+    }
+
+    /// Payload `index` of a stream seeded `seed`: its bytes depend on both, so a message
+    /// that arrives corrupted, out of order or from the other stream is told apart.
+    fn payload(seed: u8, index: u32, bytes: usize) -> Vec<u8> {
+        let mut state = u64::from(index) << 8 | u64::from(seed);
+        (0..bytes)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (state >> 56) as u8
+            })
+            .collect()
+    }
+
+    /// The regression test of the patched `zenoh-link-tls` (bridge/vendor/zenoh-link-tls,
+    /// eclipse-zenoh/zenoh#2557): upstream reads and writes a link's one rustls connection
+    /// from two tasks at once, and with heavy traffic both ways the link resets (messages
+    /// lost across the reconnect) or memory is corrupted. Here both sides of an
+    /// authenticated `tls/` link send 256 KiB messages to each other at the same time, and
+    /// every message must arrive, in order, byte for byte.
+    #[test]
+    fn a_tls_link_carries_heavy_traffic_both_ways_at_once_intact() {
+        use std::sync::mpsc;
+        use std::time::{Duration, Instant};
+        use zenoh::qos::CongestionControl;
+
+        const MESSAGES: u32 = 600;
+        const BYTES: usize = 256 << 10;
+        let dir = std::env::temp_dir().join(format!("mmrl-link-tls-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let script =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/make-certs.sh");
+        let out = std::process::Command::new(script)
+            .arg(&dir)
+            .args(["hub", "host"])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "make-certs: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let tls = |name: &str| Tls {
+            ca: dir.join("ca.pem"),
+            certificate: dir.join(format!("{name}.pem")),
+            key: dir.join(format!("{name}.key")),
+        };
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let endpoint = format!("tls/127.0.0.1:{port}");
+        let hub = open(
+            &Role::Hub {
+                listen: vec![endpoint.clone()],
+            },
+            Some(&tls("hub")),
+        )
+        .unwrap();
+        let host = open(
+            &Role::Host {
+                connect: vec![endpoint],
+            },
+            Some(&tls("host")),
+        )
+        .unwrap();
+
+        // Each side checks what it receives on its own key, and reports the count (or the
+        // first fault) when its stream is complete.
+        let receive = |session: &zenoh::Session, key: &'static str, seed: u8| {
+            let (done, result) = mpsc::channel::<Result<u32, String>>();
+            // Zenoh calls back from its own threads, one sample at a time per subscriber.
+            let next = std::sync::Mutex::new(0u32);
+            let subscriber = session
+                .declare_subscriber(key)
+                .callback(move |sample| {
+                    let mut next = next.lock().unwrap();
+                    if *next == MESSAGES {
+                        return;
+                    }
+                    let got = sample.payload().to_bytes();
+                    if got.as_ref() != payload(seed, *next, BYTES).as_slice() {
+                        // A later message in its place: the ones between were lost (a link
+                        // reset); none: the bytes were corrupted.
+                        let later = (*next + 1..MESSAGES.min(*next + 64))
+                            .find(|&i| got.as_ref() == payload(seed, i, BYTES).as_slice());
+                        let fault = match later {
+                            Some(i) => format!("messages {}..{i} lost", *next),
+                            None => format!("message {} corrupted ({} bytes)", *next, got.len()),
+                        };
+                        let _ = done.send(Err(format!("{key}: {fault}")));
+                        *next = MESSAGES;
+                        return;
+                    }
+                    *next += 1;
+                    if *next == MESSAGES {
+                        let _ = done.send(Ok(*next));
+                    }
+                })
+                .wait()
+                .unwrap();
+            (subscriber, result)
+        };
+        let (_at_hub, hub_result) = receive(&hub, "mmrl/test/up", 1);
+        let (_at_host, host_result) = receive(&host, "mmrl/test/down", 2);
+        let send = |session: &zenoh::Session, key: &'static str, seed: u8| {
+            let publisher = session
+                .declare_publisher(key)
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .unwrap();
+            let deadline = Instant::now() + Duration::from_secs(30);
+            while !has_subscribers(&publisher) {
+                assert!(
+                    Instant::now() < deadline,
+                    "{key}: no subscriber across the link"
+                );
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let messages: Vec<Vec<u8>> = (0..MESSAGES).map(|i| payload(seed, i, BYTES)).collect();
+            move || {
+                for message in messages {
+                    publisher.put(message).wait().unwrap();
+                }
+            }
+        };
+        let up = send(&host, "mmrl/test/up", 1);
+        let down = send(&hub, "mmrl/test/down", 2);
+        let senders = [std::thread::spawn(up), std::thread::spawn(down)];
+        for (name, result) in [("hub", hub_result), ("host", host_result)] {
+            let got = result
+                .recv_timeout(Duration::from_secs(120))
+                .unwrap_or_else(|_| {
+                    panic!("the {name} did not get all {MESSAGES} messages in 120 s")
+                });
+            assert_eq!(got, Ok(MESSAGES), "at the {name}");
+        }
+        for sender in senders {
+            sender.join().unwrap();
+        }
+        drop((host, hub));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

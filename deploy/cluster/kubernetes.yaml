@@ -1,7 +1,7 @@
 # deploy/cluster/kubernetes.yaml — one mmrl run on Kubernetes: a hub pod (replay server,
 # learner on a GPU, evaluator, mmrl-bridge hub) behind a Service, and a StatefulSet of actor
 # hosts (ACTORS_PER_HOST actors and mmrl-bridge host each; pod ordinal k runs actor indices
-# k*ACTORS_PER_HOST ...), linked by Zenoh over QUIC with mutual TLS (UDP).
+# k*ACTORS_PER_HOST ...), linked by Zenoh over TLS over TCP with mutual authentication.
 #
 # WRITTEN, NOT TESTED: no Kubernetes cluster was at hand. The roles it starts are tested on
 # one machine between network namespaces (tests/tests/system/hosts.rs).
@@ -19,7 +19,7 @@ metadata:
   name: mmrl-hub
 spec:
   selector: {app: mmrl-hub}
-  ports: [{name: zenoh, port: 7447, targetPort: 7447, protocol: UDP}]   # QUIC
+  ports: [{name: zenoh, port: 7447, targetPort: 7447, protocol: TCP}]   # tls/
 ---
 apiVersion: batch/v1
 kind: Job
@@ -39,12 +39,12 @@ spec:
           command: ["deploy/run.sh", "deploy/configs/merl-reach-duplo.toml", "--role", "hub",
                     "--actors", "0",
                     "--set", "cluster.actors_total=28",
-                    "--set", "cluster.listen=[\"quic/0.0.0.0:7447\"]",
+                    "--set", "cluster.listen=[\"tls/0.0.0.0:7447\"]",
                     "--set", "cluster.tls_ca=\"/certs/ca.pem\"",
                     "--set", "cluster.tls_cert=\"/certs/hub.pem\"",
                     "--set", "cluster.tls_key=\"/certs/hub.key\"",
                     "--set", "run.dir=\"/runs\""]
-          ports: [{containerPort: 7447, protocol: UDP}]
+          ports: [{containerPort: 7447, protocol: TCP}]
           resources:
             limits: {nvidia.com/gpu: 1, cpu: "16", memory: 64Gi}
           volumeMounts:
@@ -80,7 +80,7 @@ spec:
               set -eu
               k="${HOSTNAME##*-}"
               exec deploy/run.sh deploy/configs/merl-reach-duplo.toml --role actors \
-                --connect quic/mmrl-hub:7447 --actors "$ACTORS_PER_HOST" \
+                --connect tls/mmrl-hub:7447 --actors "$ACTORS_PER_HOST" \
                 --set cluster.actors_total=28 \
                 --set cluster.first_actor=$(( k * ACTORS_PER_HOST )) \
                 --set cluster.host="\"$HOSTNAME\"" \

@@ -2,7 +2,7 @@
 # deploy/cluster/slurm.sbatch — one mmrl run over a Slurm allocation: the first node is
 # the hub (replay server, learner on its GPU, evaluator, mmrl-bridge hub), every other
 # node an actor host (ACTORS_PER_HOST actors and mmrl-bridge host), linked by Zenoh over
-# QUIC with mutual TLS (UDP), with certificates made for this job.
+# TLS over TCP with mutual authentication, with certificates made for this job.
 #
 # WRITTEN, NOT TESTED: no Slurm cluster was at hand. The roles it starts are tested on one
 # machine between network namespaces (tests/tests/system/hosts.rs).
@@ -35,12 +35,12 @@ tls() {  # the --set arguments of host $1's certificate
 mapfile -t hub_tls < <(tls hub)
 srun --nodes=1 --ntasks=1 -w "$hub" deploy/run.sh "$config" --role hub --actors 0 \
   --set cluster.name="\"job-$SLURM_JOB_ID\"" --set cluster.actors_total="$total" \
-  --set "cluster.listen=[\"quic/$hub_ip:$port\"]" "${hub_tls[@]}" &
+  --set "cluster.listen=[\"tls/$hub_ip:$port\"]" "${hub_tls[@]}" &
 hub_pid=$!
 for i in $(seq 1 $(( ${#nodes[@]} - 1 ))); do
   mapfile -t host_tls < <(tls "h$i")
   srun --nodes=1 --ntasks=1 -w "${nodes[$i]}" deploy/run.sh "$config" --role actors \
-    --connect "quic/$hub_ip:$port" --actors "$actors_per_host" \
+    --connect "tls/$hub_ip:$port" --actors "$actors_per_host" \
     --set cluster.name="\"job-$SLURM_JOB_ID\"" --set cluster.actors_total="$total" \
     --set cluster.first_actor=$(( (i - 1) * actors_per_host )) --set cluster.host="\"h$i\"" \
     "${host_tls[@]}" &

@@ -48,7 +48,7 @@ struct Args {
     /// or `actors` (actors and a bridge to the hub at `--connect`).
     #[arg(long, value_enum, conflicts_with = "test")]
     role: Option<Role>,
-    /// The hub's Zenoh endpoint for `--role actors` (`tcp/10.0.0.1:7447`, `quic/hub:7447`;
+    /// The hub's Zenoh endpoint for `--role actors` (`tcp/10.0.0.1:7447`, `tls/hub:7447`;
     /// repeatable; overrides cluster.connect).
     #[arg(long, value_name = "ENDPOINT")]
     connect: Vec<String>,

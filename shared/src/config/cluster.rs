@@ -14,24 +14,24 @@ pub const DEFAULT_HOST_TIMEOUT_S: f64 = 5.0;
 
 /// The transports a Zenoh endpoint of the run may name, and whether each is authenticated
 /// (needs the TLS files).
-const TRANSPORTS: [(&str, bool); 3] = [("tcp", false), ("quic", true), ("tls", true)];
+const TRANSPORTS: [(&str, bool); 3] = [("tcp", false), ("tls", true), ("quic", true)];
 
 /// Checks that `endpoint` names a known transport that matches the link: an authenticated
-/// one (`quic/`, `tls/`) when the TLS files are given (`authenticated`), plain `tcp/`
+/// one (`tls/`, `quic/`) when the TLS files are given (`authenticated`), plain `tcp/`
 /// when they are not. Certificates given with a `tcp/` endpoint would be ignored in
-/// silence, and a `quic/` endpoint cannot open without them.
+/// silence, and a `tls/` or `quic/` endpoint cannot open without them.
 pub fn check_endpoint(endpoint: &str, authenticated: bool) -> Result<(), String> {
     let scheme = endpoint.split_once('/').map_or("", |(scheme, _)| scheme);
     match TRANSPORTS.iter().find(|(name, _)| *name == scheme) {
         None => Err(format!(
-            "{endpoint:?}: the transport must be tcp/, quic/ or tls/"
+            "{endpoint:?}: the transport must be tcp/, tls/ or quic/"
         )),
         Some((_, true)) if !authenticated => Err(format!(
             "{endpoint:?} is an authenticated transport: give the TLS files (cluster.tls_ca, \
              tls_cert, tls_key; --tls-ca, --tls-cert, --tls-key) or use tcp/"
         )),
         Some((_, false)) if authenticated => Err(format!(
-            "{endpoint:?} is plain TCP, which would ignore the TLS files: use quic/"
+            "{endpoint:?} is plain TCP, which would ignore the TLS files: use tls/"
         )),
         Some(_) => Ok(()),
     }
@@ -73,9 +73,9 @@ pub struct ClusterConfig {
     /// the same; their run ids, which name each host's own run directory and shared
     /// memory, may differ. Letters, digits, `-`, `_`.
     pub name: String,
-    /// Zenoh endpoints the hub's bridge listens on (`tcp/10.0.0.1:7447`, `quic/0.0.0.0:7447`;
-    /// `tls/` works too but is unsound under load: `bridge/src/link.rs`). With the TLS files,
-    /// every endpoint is `quic/` or `tls/`; without them, `tcp/`.
+    /// Zenoh endpoints the hub's bridge listens on (`tcp/10.0.0.1:7447`, `tls/0.0.0.0:7447`).
+    /// With the TLS files, every endpoint is `tls/` (TLS 1.3 over TCP) or `quic/` (over UDP,
+    /// about half `tls/`'s throughput: `bridge/src/link.rs`); without them, `tcp/`.
     /// Loopback only unless configured.
     pub listen: Vec<String>,
     /// The hub's endpoints an actor host connects to (`--connect` on the command line).
@@ -92,8 +92,8 @@ pub struct ClusterConfig {
     /// Empty: the machine's host name.
     pub host: String,
     /// The run's CA certificate (`deploy/make-certs.sh`): with `tls_cert` and `tls_key`, the
-    /// link (`quic/`) is TLS 1.3 with mutual authentication, and a peer without a certificate the CA
-    /// signed is refused. All three or none.
+    /// link (`tls/` or `quic/`) is TLS 1.3 with mutual authentication, and a peer without a
+    /// certificate the CA signed is refused. All three or none.
     pub tls_ca: Option<PathBuf>,
     /// This host's certificate, signed by `tls_ca`.
     pub tls_cert: Option<PathBuf>,
@@ -163,13 +163,15 @@ mod tests {
         assert_eq!(check_endpoint("tls/0.0.0.0:7447", true), Ok(()));
         let plain = check_endpoint("tcp/0.0.0.0:7447", true).unwrap_err();
         assert!(
-            plain.contains("plain TCP") && plain.contains("quic/"),
+            plain.contains("plain TCP") && plain.contains("use tls/"),
             "{plain}"
         );
-        let bare = check_endpoint("quic/10.0.0.1:7447", false).unwrap_err();
-        assert!(bare.contains("give the TLS files"), "{bare}");
+        for bare in ["quic/10.0.0.1:7447", "tls/10.0.0.1:7447"] {
+            let bare = check_endpoint(bare, false).unwrap_err();
+            assert!(bare.contains("give the TLS files"), "{bare}");
+        }
         let unknown = check_endpoint("udp/0.0.0.0:7447", false).unwrap_err();
-        assert!(unknown.contains("tcp/, quic/ or tls/"), "{unknown}");
+        assert!(unknown.contains("tcp/, tls/ or quic/"), "{unknown}");
         assert!(
             check_endpoint("0.0.0.0:7447", false)
                 .unwrap_err()

@@ -4,8 +4,9 @@
 //! iceoryx2 root (tmpfs mounts in the namespace's private mount table), so no host can see
 //! another's shared memory. On each actor host `mmrl-bridge host` and two real publisher
 //! processes (`ipc-peer publish`, as actors `actor-<a>`) and one that waits for weights
-//! as an actor does. The link is QUIC with mutual TLS authentication (certificates made
-//! by `deploy/make-certs.sh` for the test; [`SECURE`]); a peer without a certificate of
+//! as an actor does. The link is Zenoh's TLS over TCP with mutual authentication
+//! (certificates made by `deploy/make-certs.sh` for the test; [`SECURE`]; the delayed-link
+//! and refusal tests also run over QUIC); a peer without a certificate of
 //! the run's CA is refused. The test makes the namespaces and links itself, on addresses of its own, and
 //! removes them. Needs root (network namespaces), as CI has.
 
@@ -28,8 +29,9 @@ use crate::support::{
 /// Steps each remote actor publishes.
 const STEPS_PER_ACTOR: u64 = 300;
 /// The authenticated transport of the tests' links, as a cross-host run should use it
-/// (Zenoh's `tls/` is unsound under load: `bridge/src/link.rs`).
-const SECURE: &str = "quic";
+/// (`tls/`, on the patched zenoh-link-tls: `bridge/src/link.rs`). The refusal test also
+/// tries `quic/`.
+const SECURE: &str = "tls";
 
 fn ip(args: &[&str]) {
     let out = Command::new("ip").args(args).output().expect("run ip");
@@ -184,6 +186,8 @@ fn actors_in(sampled: &crate::support::Sampled) -> BTreeSet<u32> {
 /// A hub (replay server, hub bridge over TLS, the test as learner and observer) and
 /// `count` actor-host namespaces, ready for [`Cluster::start_host`].
 struct Cluster {
+    /// The link's authenticated transport (`tls` or `quic`).
+    transport: &'static str,
     observer: Observer,
     replay: ReplayServer,
     hub: Option<Child>,
@@ -198,6 +202,11 @@ struct Cluster {
 
 impl Cluster {
     fn new(count: usize, host_timeout_s: f64) -> Self {
+        Cluster::over(SECURE, count, host_timeout_s)
+    }
+
+    /// [`Cluster::new`] over `transport` (`tls` or `quic`).
+    fn over(transport: &'static str, count: usize, host_timeout_s: f64) -> Self {
         let hosts = Hosts::new(count);
         let run = TestRun::new("hosts");
         let scratch = Scratch::new("hosts");
@@ -225,6 +234,7 @@ impl Cluster {
             &names.iter().map(String::as_str).collect::<Vec<_>>(),
         );
         let mut cluster = Cluster {
+            transport,
             observer,
             replay,
             hub: None,
@@ -273,7 +283,10 @@ impl Cluster {
             .args(["--actors", &(2 * self.hosts.namespaces.len()).to_string()])
             .args(["--host-timeout-s", &self.host_timeout_s.to_string()]);
         for (address, _) in &self.hosts.addresses {
-            hub.args(["--listen", &format!("{SECURE}/{address}:{}", self.port)]);
+            hub.args([
+                "--listen",
+                &format!("{}/{address}:{}", self.transport, self.port),
+            ]);
         }
         hub.arg("--hosts-file")
             .arg(self.scratch.0.join("hosts.tsv"));
@@ -316,7 +329,10 @@ impl Cluster {
             .env("SPEC", &self.spec_path)
             .env(
                 "HUB",
-                format!("{SECURE}/{}:{port}", self.hosts.addresses[index].0),
+                format!(
+                    "{}/{}:{port}",
+                    self.transport, self.hosts.addresses[index].0
+                ),
             )
             .env("HOST", format!("h{index}"))
             .env("CERTS", dir.join("certs"))
@@ -603,7 +619,7 @@ fn a_host_without_a_certificate_of_the_run_s_ca_or_with_another_spec_is_refused_
         .args(["hub", "--run-id", &run, "--actors", "2", "--spec"])
         .arg(&spec_path)
         .args(["--listen", &format!("{SECURE}/127.0.0.1:{port}")])
-        .args(["--listen", &format!("tls/127.0.0.1:{port}")])
+        .args(["--listen", &format!("quic/127.0.0.1:{port}")])
         .args(hub_tls(&certs))
         .stdout(Stdio::null())
         .stderr(std::fs::File::create(&hub_log).unwrap())
@@ -638,7 +654,7 @@ fn a_host_without_a_certificate_of_the_run_s_ca_or_with_another_spec_is_refused_
         )
     };
     let tls_endpoint = format!("{SECURE}/127.0.0.1:{port}");
-    // A certificate of another CA (over QUIC and over Zenoh's TLS), and no certificate at
+    // A certificate of another CA (over Zenoh's TLS and over QUIC), and no certificate at
     // all: none gets the hello.
     for (what, endpoint, tls) in [
         (
@@ -647,8 +663,8 @@ fn a_host_without_a_certificate_of_the_run_s_ca_or_with_another_spec_is_refused_
             Some(stranger.as_path()),
         ),
         (
-            "another CA's certificate, over tls/",
-            &format!("tls/127.0.0.1:{port}"),
+            "another CA's certificate, over quic/",
+            &format!("quic/127.0.0.1:{port}"),
             Some(stranger.as_path()),
         ),
         ("no TLS", &format!("tcp/127.0.0.1:{port}"), None),
@@ -780,38 +796,47 @@ fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
     cluster.shut_down(vec![host]);
 }
 
-/// A UDP relay in front of the hub bridge (the link is QUIC) that holds every datagram it
-/// forwards for `delay`, each way: the link's delay, added in user space (this kernel has
-/// no `netem` qdisc). Each client address gets its own socket towards the hub, as a NAT
-/// would give it.
+/// A relay in front of the hub bridge that holds everything it forwards for `delay`, each
+/// way: the link's delay, added in user space (this kernel has no `netem` qdisc). Over
+/// `tls` a TCP relay (each connection gets its own towards the hub); over `quic` a UDP
+/// one (each client address gets its own socket towards the hub, as a NAT would give it).
 struct DelayRelay {
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     /// Bytes forwarded, both ways.
     forwarded: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
-/// Datagrams of up to this size (QUIC's stay under the path MTU).
-const RELAY_DATAGRAM: usize = 1 << 16;
+/// Datagrams, or reads of a TCP stream, of up to this size (QUIC's datagrams stay under
+/// the path MTU).
+const RELAY_CHUNK: usize = 1 << 16;
 
 impl DelayRelay {
-    fn start(listen: &str, target: &str, delay: Duration) -> Self {
+    fn start(transport: &str, listen: &str, target: &str, delay: Duration) -> Self {
+        let relay = DelayRelay {
+            stop: std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)),
+            forwarded: std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0)),
+        };
+        let target: std::net::SocketAddr = target.parse().unwrap();
+        match transport {
+            "quic" => relay.start_udp(listen, target, delay),
+            "tls" => relay.start_tcp(listen, target, delay),
+            other => panic!("no relay for transport {other}"),
+        }
+        relay
+    }
+
+    fn start_udp(&self, listen: &str, target: std::net::SocketAddr, delay: Duration) {
         use std::collections::HashMap;
         use std::net::{SocketAddr, UdpSocket};
-        use std::sync::Arc;
-        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+        use std::sync::atomic::Ordering;
         let front = UdpSocket::bind(listen).expect("bind the delay relay");
         front
             .set_read_timeout(Some(Duration::from_millis(100)))
             .unwrap();
-        let target: SocketAddr = target.parse().unwrap();
-        let relay = DelayRelay {
-            stop: Arc::new(AtomicBool::new(false)),
-            forwarded: Arc::new(AtomicU64::new(0)),
-        };
-        let (stop, forwarded) = (relay.stop.clone(), relay.forwarded.clone());
+        let (stop, forwarded) = (self.stop.clone(), self.forwarded.clone());
         std::thread::spawn(move || {
-            let mut upstreams: HashMap<SocketAddr, DelayedSender> = HashMap::new();
-            let mut buffer = vec![0u8; RELAY_DATAGRAM];
+            let mut upstreams: HashMap<SocketAddr, Delayed> = HashMap::new();
+            let mut buffer = vec![0u8; RELAY_CHUNK];
             while !stop.load(Ordering::Relaxed) {
                 let Ok((read, client)) = front.recv_from(&mut buffer) else {
                     continue;
@@ -822,13 +847,17 @@ impl DelayRelay {
                     back.connect(target).unwrap();
                     back.set_read_timeout(Some(Duration::from_millis(100)))
                         .unwrap();
-                    // The hub's answers, back to this client after the delay.
-                    let answers =
-                        DelayedSender::start(front.try_clone().unwrap(), Some(client), delay);
+                    // The hub's answers, back to this client after the delay. A datagram
+                    // the kernel refuses is lost, as on a real link.
+                    let to_client = front.try_clone().unwrap();
+                    let answers = Delayed::start(delay, move |datagram| {
+                        to_client.send_to(datagram, client).ok();
+                        true
+                    });
                     let (reader, stop, forwarded) =
                         (back.try_clone().unwrap(), stop.clone(), forwarded.clone());
                     std::thread::spawn(move || {
-                        let mut buffer = vec![0u8; RELAY_DATAGRAM];
+                        let mut buffer = vec![0u8; RELAY_CHUNK];
                         while !stop.load(Ordering::Relaxed) {
                             if let Ok(read) = reader.recv(&mut buffer) {
                                 forwarded.fetch_add(read as u64, Ordering::Relaxed);
@@ -836,12 +865,84 @@ impl DelayRelay {
                             }
                         }
                     });
-                    DelayedSender::start(back, None, delay)
+                    Delayed::start(delay, move |datagram| {
+                        back.send(datagram).ok();
+                        true
+                    })
                 });
                 upstream.send(&buffer[..read]);
             }
         });
-        relay
+    }
+
+    fn start_tcp(&self, listen: &str, target: std::net::SocketAddr, delay: Duration) {
+        use std::net::{TcpListener, TcpStream};
+        use std::sync::atomic::Ordering;
+        let front = TcpListener::bind(listen).expect("bind the delay relay");
+        front.set_nonblocking(true).unwrap();
+        let (stop, forwarded) = (self.stop.clone(), self.forwarded.clone());
+        std::thread::spawn(move || {
+            while !stop.load(Ordering::Relaxed) {
+                let Ok((client, _)) = front.accept() else {
+                    std::thread::sleep(Duration::from_millis(20));
+                    continue;
+                };
+                client.set_nonblocking(false).unwrap();
+                // A hub that is away refuses the connection, and the client's is dropped.
+                let Ok(upstream) = TcpStream::connect(target) else {
+                    continue;
+                };
+                for (from, to) in [
+                    (client.try_clone().unwrap(), upstream.try_clone().unwrap()),
+                    (upstream, client),
+                ] {
+                    DelayRelay::pipe(from, to, delay, stop.clone(), forwarded.clone());
+                }
+            }
+        });
+    }
+
+    /// Forwards what `from` reads to `to`, `delay` later; the end of `from` ends `to`'s
+    /// sending side once everything read before it is written.
+    fn pipe(
+        mut from: std::net::TcpStream,
+        to: std::net::TcpStream,
+        delay: Duration,
+        stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+        forwarded: std::sync::Arc<std::sync::atomic::AtomicU64>,
+    ) {
+        use std::io::{Read as _, Write as _};
+        use std::sync::atomic::Ordering;
+        from.set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        let mut writer = to;
+        let out = Delayed::start(delay, move |chunk| {
+            if chunk.is_empty() {
+                writer.shutdown(std::net::Shutdown::Write).ok();
+                return false;
+            }
+            writer.write_all(chunk).is_ok()
+        });
+        std::thread::spawn(move || {
+            let mut buffer = vec![0u8; RELAY_CHUNK];
+            while !stop.load(Ordering::Relaxed) {
+                match from.read(&mut buffer) {
+                    Ok(0) => break,
+                    Ok(read) => {
+                        forwarded.fetch_add(read as u64, Ordering::Relaxed);
+                        out.send(&buffer[..read]);
+                    }
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                        ) => {}
+                    Err(_) => break,
+                }
+            }
+            // The end of the stream, passed on after the delay too.
+            out.send(&[]);
+        });
     }
 
     fn forwarded(&self) -> u64 {
@@ -856,54 +957,50 @@ impl Drop for DelayRelay {
     }
 }
 
-/// Sends each datagram given to it `delay` after it was given, in order, from `socket` (to
-/// `to`, or to the socket's connected peer).
-struct DelayedSender(std::sync::mpsc::Sender<(std::time::Instant, Vec<u8>)>);
+/// Hands each chunk given to it to `sink` `delay` after it was given, in order, until the
+/// sink returns false.
+struct Delayed(std::sync::mpsc::Sender<(std::time::Instant, Vec<u8>)>);
 
-impl DelayedSender {
-    fn start(
-        socket: std::net::UdpSocket,
-        to: Option<std::net::SocketAddr>,
-        delay: Duration,
-    ) -> Self {
-        let (datagrams, held) = std::sync::mpsc::channel::<(std::time::Instant, Vec<u8>)>();
+impl Delayed {
+    fn start(delay: Duration, mut sink: impl FnMut(&[u8]) -> bool + Send + 'static) -> Self {
+        let (chunks, held) = std::sync::mpsc::channel::<(std::time::Instant, Vec<u8>)>();
         std::thread::spawn(move || {
-            for (read_at, datagram) in held {
+            for (read_at, chunk) in held {
                 std::thread::sleep(
                     (read_at + delay).saturating_duration_since(std::time::Instant::now()),
                 );
-                // A datagram the kernel refuses is lost, as on a real link.
-                match to {
-                    Some(to) => socket.send_to(&datagram, to).ok(),
-                    None => socket.send(&datagram).ok(),
-                };
+                if !sink(&chunk) {
+                    break;
+                }
             }
         });
-        DelayedSender(datagrams)
+        Delayed(chunks)
     }
 
-    fn send(&self, datagram: &[u8]) {
-        // The sending thread ends only with the relay.
+    fn send(&self, chunk: &[u8]) {
+        // The sending thread ends only with the relay, or when its sink refuses.
         self.0
-            .send((std::time::Instant::now(), datagram.to_vec()))
+            .send((std::time::Instant::now(), chunk.to_vec()))
             .ok();
     }
 }
 
-#[test]
-fn a_delayed_link_loses_no_step_stores_none_twice_and_the_hub_measures_the_delay() {
-    let mut cluster = Cluster::new(1, 6.0);
+/// Over `transport`: a 40 ms link each way loses no step, stores none twice, and the hub's
+/// latency figures see the delay.
+fn a_delayed_link(transport: &'static str) {
+    let mut cluster = Cluster::over(transport, 1, 6.0);
     // 40 ms each way: an 80 ms round trip, as between two data centres.
     let delay = Duration::from_millis(40);
     let hub_address = cluster.hosts.addresses[0].0.clone();
     let relay_port = cluster.port + 1;
     let relay = DelayRelay::start(
+        transport,
         &format!("{hub_address}:{relay_port}"),
         &format!("{hub_address}:{}", cluster.port),
         delay,
     );
     let host = cluster.start_host_via(0, 500, 500, relay_port);
-    cluster.assert_stored_once(1000, "a delayed link");
+    cluster.assert_stored_once(1000, &format!("a delayed {transport} link"));
     // Every message crossed the relay once: its latency (the host bridge's first send to
     // the replay holding it) is at least the delay.
     let row = cluster.hosts_row("h0", 1000);
@@ -922,6 +1019,16 @@ fn a_delayed_link_loses_no_step_stores_none_twice_and_the_hub_measures_the_delay
     // Weights reached the host and the shutdown too, through the delay.
     cluster.shut_down(vec![host]);
     drop(relay);
+}
+
+#[test]
+fn a_delayed_link_loses_no_step_stores_none_twice_and_the_hub_measures_the_delay() {
+    a_delayed_link(SECURE);
+}
+
+#[test]
+fn a_delayed_quic_link_loses_no_step_stores_none_twice_and_the_hub_measures_the_delay() {
+    a_delayed_link("quic");
 }
 
 /// SIGKILL to process `pid`.
