@@ -86,6 +86,9 @@ const ACK_QUEUE: usize = 8;
 const ALIVE_PERIOD: Duration = Duration::from_secs(1);
 /// ... and how often it looks (a change is sent at once).
 const ALIVE_CHECK_PERIOD: Duration = Duration::from_millis(250);
+/// The longest the loop waits for steps (or, with a full outbox, for an acknowledgement)
+/// before it looks at the rest again.
+const WAIT: Duration = Duration::from_millis(5);
 
 /// A number for this start of the host's bridge, unlike any other start's (the hub tells
 /// a restarted host bridge's messages from the last one's by it).
@@ -311,7 +314,17 @@ pub fn run(args: &HostArgs) -> Result<()> {
         if hub_ended.load(std::sync::atomic::Ordering::Relaxed) {
             return local.end();
         }
-        let mut events = wait_events(&work, Duration::from_millis(5))?;
+        // A full outbox is freed by an acknowledgement, not by a step (the actors, blocked
+        // on their full queues, send no wake-up): then wait for that.
+        let mut first_ack = None;
+        let mut events = if linked && !outbox.has_room() {
+            first_ack = acks
+                .recv_timeout(WAIT)
+                .map_err(|e| zerr("receiving acknowledgements", e))?;
+            Vec::new()
+        } else {
+            wait_events(&work, WAIT)?
+        };
         take_events(&work, &mut events)?;
         while let Ok(Some(sample)) = down.try_recv() {
             local.down(&sample.payload().to_bytes())?;
@@ -320,7 +333,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
             sender.deliver_history()?;
         }
         let mut resend_now = false;
-        while let Ok(Some(sample)) = acks.try_recv() {
+        while let Some(sample) = first_ack.take().or_else(|| acks.try_recv().ok().flatten()) {
             match codec::decode::<Ack>(&sample.payload().to_bytes()) {
                 Ok((ack, _)) => resend_now |= outbox.ack(ack, Instant::now()),
                 Err(e) => tracing::warn!("bridge/dropped_message: an ack from the hub: {e}"),

@@ -116,6 +116,13 @@ const LATENCY_WINDOW: usize = 8192;
 /// repaired by the next).
 const ACK_PERIOD: Duration = Duration::from_millis(250);
 
+/// The longest pass over the hosts' messages before the hub acknowledges and looks at the
+/// rest (weights, the run's shutdown, quiet hosts).
+const PASS: Duration = Duration::from_millis(20);
+
+/// How often a step that reached no replay server is sent again.
+const NO_REPLAY_RETRY: Duration = Duration::from_millis(5);
+
 /// How long a gone actor's node stays, for the replay to take its last steps.
 const RETIRE_GRACE: Duration = Duration::from_secs(2);
 
@@ -170,7 +177,8 @@ impl Hub {
     }
 
     /// Passes on the steps of one message of `host` (sent as `envelope`) and records its
-    /// latency. `false`: a step could not be passed on because this bridge is stopping;
+    /// latency, waiting while no replay server subscribes. `false`: a step could not be
+    /// passed on because this bridge or the run is stopping;
     /// the message must not be acknowledged (the host sends it again to the next hub).
     fn steps(
         &mut self,
@@ -178,18 +186,44 @@ impl Hub {
         headers: &[StepHeader],
         payloads: &[&[u8]],
         envelope: Envelope,
+        stopping: &dyn Fn() -> bool,
     ) -> Result<bool> {
+        let send_timeout = self.send_timeout;
         for (header, payload) in headers.iter().zip(payloads) {
             let layout = self.layout;
             let Some(remote) = self.remote(host, header.actor)? else {
                 continue;
             };
             // A step the replay does not take within the send timeout (its rate limiter
-            // holds the run back) is sent again, as an actor does: never dropped.
+            // holds the run back) is sent again, as an actor does: never dropped. So is
+            // one that reached no subscriber (the replay server not up yet, or restarting):
+            // acknowledged, it would be gone from the host too.
             let mut waits = 0u64;
+            let mut no_replay_since: Option<Instant> = None;
             loop {
                 match write_step_payload(&remote.sender, &layout, header, payload) {
                     Ok(step) => match step.send() {
+                        Ok(0) if !stopping() => {
+                            let since = *no_replay_since.get_or_insert_with(Instant::now);
+                            if since.elapsed() >= send_timeout {
+                                tracing::warn!(
+                                    actor = header.actor,
+                                    waited_s = send_timeout.as_secs_f64(),
+                                    "bridge/no_replay_server: no replay server subscribed to \
+                                     the steps; the remote steps wait"
+                                );
+                                no_replay_since = Some(Instant::now());
+                            }
+                            std::thread::sleep(NO_REPLAY_RETRY);
+                        }
+                        Ok(0) => {
+                            tracing::warn!(
+                                actor = header.actor,
+                                "no replay server at the end: a remote step was not \
+                                 delivered; its message stays unacknowledged"
+                            );
+                            return Ok(false);
+                        }
                         Ok(_) => break,
                         Err(e) if !mmrl_shared::signals::terminated() => {
                             waits += 1;
@@ -420,10 +454,22 @@ pub fn run(args: &HubArgs) -> Result<()> {
     let mut last_report = Instant::now();
     let mut last_ack = Instant::now();
     let mut last_hosts_file = Instant::now();
+    // The run's shutdown, once seen (also while a step waits for a replay server).
+    let shutdown_seen = std::cell::Cell::new(false);
     let run_ended = |ended: &mut bool| {
+        let mut seen = shutdown_seen.get();
         control
-            .try_wait(|event| *ended |= event.id.as_value() == control_event::SHUTDOWN)
-            .map_err(|e| anyhow::anyhow!("control: {e:?}"))
+            .try_wait(|event| seen |= event.id.as_value() == control_event::SHUTDOWN)
+            .map_err(|e| anyhow::anyhow!("control: {e:?}"))?;
+        shutdown_seen.set(seen);
+        *ended |= seen;
+        Ok::<(), anyhow::Error>(())
+    };
+    let stopping = || {
+        let mut ended = false;
+        // A control error here is seen again, and returned, by the loop's own check.
+        let _ = run_ended(&mut ended);
+        ended || mmrl_shared::signals::terminated()
     };
     loop {
         let mut shutdown = false;
@@ -467,16 +513,26 @@ pub fn run(args: &HubArgs) -> Result<()> {
             );
             break;
         }
-        // Steps and the rest from the hosts, up to a few ms of them at a time.
-        let deadline = Instant::now() + Duration::from_millis(20);
+        // Steps and the rest from the hosts: up to PASS for the first message, then what is
+        // queued, until the queue is empty or PASS is over. The pass ends as soon as the
+        // queue is empty, so a host hears its acknowledgement at once and its outbox (a
+        // bounded window of messages in flight) never waits on the hub's timer.
+        let deadline = Instant::now() + PASS;
         let mut undelivered = false;
         // Messages were still queued when the pass ended: the hub is behind, and a host
         // whose messages wait in the queue is not quiet.
         let mut behind = false;
-        while let Some(sample) = up
-            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
-            .map_err(|e| zerr("receiving from the hosts", e))?
-        {
+        let mut first = true;
+        loop {
+            let received = if first {
+                up.recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            } else {
+                up.try_recv()
+            };
+            let Some(sample) = received.map_err(|e| zerr("receiving from the hosts", e))? else {
+                break;
+            };
+            first = false;
             let key = sample.key_expr().as_str().to_string();
             let Some(host) = keys.host_of(&key).map(str::to_string) else {
                 continue;
@@ -503,7 +559,7 @@ pub fn run(args: &HubArgs) -> Result<()> {
                     };
                     match codec::step_payloads(&headers, &payload_bytes, bulk) {
                         Ok(payloads) => {
-                            if !hub.steps(&host, &headers, &payloads, envelope)? {
+                            if !hub.steps(&host, &headers, &payloads, envelope, &stopping)? {
                                 undelivered = true;
                                 break;
                             }

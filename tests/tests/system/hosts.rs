@@ -796,6 +796,54 @@ fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
     cluster.shut_down(vec![host]);
 }
 
+/// A replay server that is away (not up yet, or restarting) while remote steps reach the
+/// hub bridge: the hub holds them and acknowledges none (a send that reached no subscriber
+/// is sent again, as an actor's is), so every step is stored once a replay server comes.
+/// Before, the hub counted such a send as delivered, acknowledged it, and the host let the
+/// steps go: all of them were lost.
+#[test]
+fn remote_steps_wait_for_a_replay_server_that_is_away_and_are_all_stored_once_it_comes() {
+    let mut cluster = Cluster::new(1, 30.0);
+    let (stopped, log) = cluster.replay.stop();
+    assert!(
+        stopped,
+        "the first replay server did not stop cleanly: {log}"
+    );
+    let host = cluster.start_host(0, 500, 0);
+    wait_for(
+        "the hub bridge to get the host's steps",
+        Duration::from_secs(60),
+        || {
+            cluster
+                .read("hub-bridge.log")
+                .contains("remote actor joined")
+        },
+    );
+    // Long enough for every step to be lost, had the hub taken a send to no one as done,
+    // and for the hub to say that it waits (after its step send timeout, 10 s).
+    wait_for(
+        "the hub bridge to say that no replay server takes the steps",
+        Duration::from_secs(40),
+        || {
+            cluster
+                .read("hub-bridge.log")
+                .contains("bridge/no_replay_server")
+        },
+    );
+    let limits = RunLimits {
+        actors: 2,
+        evaluators: 0,
+    };
+    cluster.replay = ReplayServer::start(
+        &cluster.run,
+        &real_size_spec(42).unwrap(),
+        limits,
+        &cluster.scratch.0,
+    );
+    cluster.assert_stored_once(1000, "a replay server that came late");
+    cluster.shut_down(vec![host]);
+}
+
 /// A relay in front of the hub bridge that holds everything it forwards for `delay`, each
 /// way: the link's delay, added in user space (this kernel has no `netem` qdisc). Over
 /// `tls` a TCP relay (each connection gets its own towards the hub); over `quic` a UDP
