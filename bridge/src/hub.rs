@@ -585,7 +585,12 @@ pub fn run(args: &HubArgs) -> Result<()> {
             }
         }
         if undelivered {
-            // Stopping: no acknowledgement of what did not reach the replay.
+            // Stopping: no acknowledgement of what did not reach the replay. The run's
+            // shutdown (seen while a step waited) is still said to every host first, at
+            // the top of the loop; a stop signal alone ends this process here.
+            if shutdown_seen.get() {
+                continue;
+            }
             break;
         }
         // Acknowledgements: to the hosts heard from, and to every host now and then.
