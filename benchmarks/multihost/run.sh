@@ -143,6 +143,17 @@ TOML
   "${hub_cpu[@]}" "$bin/mmrl-replay" --run-id "$run" --spec "$work/spec.toml" --config "$work/replay.toml" \
     --actors $((2 * hosts)) --evaluators 0 > "$work/replay-$ph.log" 2>&1 &
   local replay=$!; pids+=($replay)
+  # The replay's table (up to 2 * hosts * STEPS steps) is made before it serves: the phase
+  # starts once it serves, so that its time and CPU are the flow's.
+  local replay_since=$SECONDS
+  while ! grep -qs "replay server serving" "$work/replay-$ph.log"; do
+    if ! kill -0 "$replay" 2>/dev/null || [ $((SECONDS - replay_since)) -ge 300 ]; then
+      echo "the replay server did not come up for the $hosts-host phase; its log ends:" >&2
+      tail -n 5 "$work/replay-$ph.log" >&2
+      exit 1
+    fi
+    sleep 0.1
+  done
   local listen=()
   for i in $(seq 0 $((hosts - 1))); do listen+=(--listen "$proto/$subnet.$((4 * i + 1)):$port"); done
   "${hub_cpu[@]}" "$bin/mmrl-bridge" hub --run-id "$run" --spec "$work/spec.toml" --actors $((2 * hosts)) "${listen[@]}" \
@@ -271,10 +282,12 @@ done
 # the link's and the bridges', not the queues'.
 # (Not with PIN=1, which measures one host's throughput only.)
 pace_us=1000
+# (5 000 steps per actor at most: about 6 s a phase.)
+paced_steps=$(( steps / 2 < 5000 ? steps / 2 : 5000 ))
 if [ "$pin" = 0 ]; then
   for path in tls tcp; do
     for hosts in 1 2; do
-      bridge_run "$hosts" "$path" "$pace_us" $((steps / 2)) > "$work/phase-$hosts-$path-paced.txt"
+      bridge_run "$hosts" "$path" "$pace_us" "$paced_steps" > "$work/phase-$hosts-$path-paced.txt"
     done
   done
 fi

@@ -15,7 +15,7 @@
 //! gave up on are refused by the replay's episode-order rule: no episode is stored
 //! half-way.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -304,6 +304,8 @@ pub fn run(args: &HostArgs) -> Result<()> {
     let mut outbox: Outbox<ZBytes> =
         Outbox::new(incarnation(), OUTBOX_BYTES, OUTBOX_MESSAGES, Instant::now());
     let mut last_alive: Option<(Instant, BTreeSet<u32>)> = None;
+    // Actors whose process ended, with the first sequence number after their last steps.
+    let mut ending: BTreeMap<u32, u64> = BTreeMap::new();
     let mut last_check = Instant::now() - ALIVE_CHECK_PERIOD;
     let mut linked = true;
     let (mut sent, mut resent): (u64, u64) = (0, 0);
@@ -439,12 +441,18 @@ pub fn run(args: &HostArgs) -> Result<()> {
             continue;
         }
         last_check = Instant::now();
-        let alive: BTreeSet<u32> = local
+        let live: BTreeSet<u32> = local
             .ipc
             .live_nodes()?
             .iter()
             .filter_map(|n| n.name.as_deref()?.strip_prefix("actor-")?.parse().ok())
             .collect();
+        let alive = reported_alive(
+            &live,
+            last_alive.as_ref().map(|(_, reported)| reported),
+            &mut ending,
+            &outbox,
+        );
         let due = last_alive
             .as_ref()
             .is_none_or(|(at, last)| at.elapsed() >= ALIVE_PERIOD || *last != alive);
@@ -462,4 +470,81 @@ pub fn run(args: &HostArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The actors to report alive: the live ones, and those whose process ended (`ending`:
+/// each with the sequence number of the first message after its last steps) until the hub
+/// has acknowledged every message before that. The alive report goes outside the numbered
+/// messages, so a report that an actor is gone could overtake its last steps while they
+/// are sent again (a lossy link): the hub would drop the actor, the replay truncate its
+/// episode, and the late steps be lost or refused. An actor that ended has sent every step
+/// (its flush handshake), so the steps pushed so far are all of them.
+fn reported_alive(
+    live: &BTreeSet<u32>,
+    reported: Option<&BTreeSet<u32>>,
+    ending: &mut BTreeMap<u32, u64>,
+    outbox: &Outbox<ZBytes>,
+) -> BTreeSet<u32> {
+    for actor in reported.into_iter().flatten() {
+        if !live.contains(actor) {
+            ending.entry(*actor).or_insert_with(|| outbox.next_seq());
+        }
+    }
+    ending.retain(|actor, after| !live.contains(actor) && !outbox.acknowledged_below(*after));
+    live.iter().chain(ending.keys()).copied().collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_ended_actor_is_reported_gone_only_once_its_last_steps_are_acknowledged() {
+        let now = Instant::now();
+        let mut outbox: Outbox<ZBytes> = Outbox::new(1, 1 << 20, 16, now);
+        let mut ending = BTreeMap::new();
+        let set = |actors: &[u32]| actors.iter().copied().collect::<BTreeSet<u32>>();
+        // Actors 0 and 1 live; two messages of their steps are in flight.
+        let first = reported_alive(&set(&[0, 1]), None, &mut ending, &outbox);
+        assert_eq!(first, set(&[0, 1]));
+        outbox.push(ZBytes::from(vec![0u8]), 1, now, 0);
+        outbox.push(ZBytes::from(vec![1u8]), 1, now, 0);
+        // Actor 1 ended: still reported while its steps are unacknowledged.
+        let second = reported_alive(&set(&[0]), Some(&first), &mut ending, &outbox);
+        assert_eq!(second, set(&[0, 1]));
+        // Later messages (actor 0's) do not hold it back once the earlier are acknowledged.
+        outbox.push(ZBytes::from(vec![2u8]), 1, now, 0);
+        outbox.ack(
+            Ack {
+                tag: 1,
+                next: 1,
+                gap: false,
+            },
+            now,
+        );
+        assert_eq!(
+            reported_alive(&set(&[0]), Some(&second), &mut ending, &outbox),
+            set(&[0, 1])
+        );
+        outbox.ack(
+            Ack {
+                tag: 1,
+                next: 2,
+                gap: false,
+            },
+            now,
+        );
+        let third = reported_alive(&set(&[0]), Some(&second), &mut ending, &outbox);
+        assert_eq!(
+            third,
+            set(&[0]),
+            "every message before its end is acknowledged"
+        );
+        assert!(ending.is_empty());
+        // An actor that comes back (a restart) is live again at once.
+        assert_eq!(
+            reported_alive(&set(&[0, 1]), Some(&third), &mut ending, &outbox),
+            set(&[0, 1])
+        );
+    }
 }

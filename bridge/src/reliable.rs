@@ -212,6 +212,16 @@ impl<M: Clone> Outbox<M> {
         self.held.len()
     }
 
+    /// The sequence number the next message pushed will get.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Whether the hub has acknowledged every message numbered below `seq`.
+    pub fn acknowledged_below(&self, seq: u64) -> bool {
+        self.held.front().is_none_or(|h| h.seq >= seq)
+    }
+
     fn envelope(&self, seq: u64, sent_unix_us: u64) -> Envelope {
         Envelope {
             tag: self.tag,
@@ -443,6 +453,48 @@ mod tests {
             }
         }
         assert_eq!(silent, vec![3_000, 9_000, 21_000]);
+    }
+
+    #[test]
+    fn acknowledged_below_holds_once_every_earlier_message_is_acknowledged() {
+        let now = Instant::now();
+        let mut outbox: Outbox<u32> = Outbox::new(7, 1 << 20, 16, now);
+        assert!(
+            outbox.acknowledged_below(0),
+            "an empty outbox holds nothing"
+        );
+        for m in 0..3 {
+            outbox.push(m, 10, now, 0);
+        }
+        let boundary = outbox.next_seq();
+        assert_eq!(boundary, 3);
+        outbox.push(3, 10, now, 0);
+        assert!(!outbox.acknowledged_below(boundary));
+        outbox.ack(
+            Ack {
+                tag: 7,
+                next: 2,
+                gap: false,
+            },
+            now,
+        );
+        assert!(
+            !outbox.acknowledged_below(boundary),
+            "message 2 is still held"
+        );
+        outbox.ack(
+            Ack {
+                tag: 7,
+                next: 3,
+                gap: false,
+            },
+            now,
+        );
+        assert!(
+            outbox.acknowledged_below(boundary),
+            "only message 3, after it, is held"
+        );
+        assert!(!outbox.acknowledged_below(4));
     }
 
     #[test]
