@@ -11,7 +11,7 @@
 # and the latency p50/p99 of a message; the bridge over each of Zenoh's links: `tls/` (TLS
 # 1.3 over TCP with mutual authentication, as across hosts; on the patched zenoh-link-tls,
 # bridge/vendor/zenoh-link-tls), `quic/` (QUIC, the same authentication, over UDP) and plain
-# `tcp/` (the bridge's own cost without encryption). Env: STEPS (per actor, default 10000,
+# `tcp/` (the bridge's own cost without encryption). Env: STEPS (per actor, default 40000: about 2.5 s of flow a phase;
 # at least 2000), PARAMETERS (1000000), KEEP_WORK (1: keep the phases' logs), PIN (1: one
 # host only, its processes on CPU 0 and the hub's on CPU 1, the plain stream's sender and
 # sink likewise: a core per machine, in place of 2 cores shared by all).
@@ -23,7 +23,7 @@ export NO_COLOR=1   # plain logs: the figures are read from the replay's stats l
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)"
 cd "$root"
 if [ "$(id -u)" != 0 ]; then echo "benchmarks/multihost needs root (network namespaces)" >&2; exit 2; fi
-steps="${STEPS:-10000}"
+steps="${STEPS:-40000}"
 parameters="${PARAMETERS:-1000000}"
 pin="${PIN:-0}"
 case "$pin" in 0|1) ;; *) echo "PIN must be 0 or 1, not '$pin'" >&2; exit 2;; esac
@@ -118,13 +118,19 @@ tcp_rate 1 > "$work/tcp-1.txt"
 if [ "$pin" = 0 ]; then tcp_rate 2 > "$work/tcp-2.txt"; fi
 
 cpu_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null || echo 0; }
-ns_ticks() {  # hosts -> CPU ticks of every process in the first `hosts` host namespaces
-  local sum=0 i p
+ns_pid_ticks() {  # hosts -> "pid ticks" of every process in the first `hosts` host namespaces
+  local i p
   for i in $(seq 0 $(($1 - 1))); do
-    for p in $(ip netns pids "mmrl-${tag}-h${i}" 2>/dev/null); do sum=$((sum + $(cpu_ticks "$p"))); done
+    for p in $(ip netns pids "mmrl-${tag}-h${i}" 2>/dev/null); do
+      # (One that ends as it is listed is left out.)
+      if t="$(awk '{print $14 + $15}' "/proc/$p/stat" 2>/dev/null)"; then echo "$p $t"; fi
+    done
   done
-  echo "$sum"
 }
+# CPU ticks the namespaces' processes used between two ns_pid_ticks listings: per process
+# that lives at the second (from 0 for one started since), so one that ended in between
+# takes nothing away.
+ticks_between() { awk 'NR == FNR { before[$1] = $2; next } { used += $2 - before[$1] } END { print used + 0 }' "$1" "$2"; }
 bridge_run() {  # hosts path(tls/quic/tcp) [sleep_us steps] -> "steps_per_s bytes_per_s cpu_per_1000 broadcast_s ..."
   local hosts="$1" proto="$2" sleep_us="${3:-0}" steps="${4:-$steps}" i hub_tls=()
   local ph="$1-$2${3:+-paced}"   # this phase's files: hosts-path[-paced]
@@ -180,12 +186,12 @@ TOML
   done
   wait_log() { while ! [ -s "$1" ]; do sleep 0.05; done; }
   for i in $(seq 0 $((hosts - 1))); do wait_log "$work/host$i-$ph.pid"; done
-  local host_pids=() c0=0 c1=0 p n0 n1 r0 r1
+  local host_pids=() c0=0 c1=0 p r0 r1
   for i in $(seq 0 $((hosts - 1))); do host_pids+=("$(cat "$work/host$i-$ph.pid")"); done
   for p in "$hub" "${host_pids[@]}"; do c0=$((c0 + $(cpu_ticks "$p"))); done
   # The rest of the 2 cores' work: everything else in the hosts' namespaces (the
   # publishing actors), and the hub's replay server.
-  n0="$(ns_ticks "$hosts")"; r0="$(cpu_ticks "$replay")"; local h0=0 h1=0
+  ns_pid_ticks "$hosts" > "$work/ticks0-$ph.txt"; r0="$(cpu_ticks "$replay")"; local h0=0 h1=0
   for p in "${host_pids[@]}"; do h0=$((h0 + $(cpu_ticks "$p"))); done
   local total=$((2 * hosts * steps)) t0 t1
   t0="$(date +%s.%N)"
@@ -202,7 +208,7 @@ TOML
   done
   t1="$(date +%s.%N)"
   for p in "$hub" "${host_pids[@]}"; do c1=$((c1 + $(cpu_ticks "$p"))); done
-  n1="$(ns_ticks "$hosts")"; r1="$(cpu_ticks "$replay")"
+  ns_pid_ticks "$hosts" > "$work/ticks1-$ph.txt"; r1="$(cpu_ticks "$replay")"
   for p in "${host_pids[@]}"; do h1=$((h1 + $(cpu_ticks "$p"))); done
   # A weights version of $parameters f32s, from the hub to every host.
   "${hub_cpu[@]}" "$bin/ipc-peer" publish-weights --run "$run" --version 2 --parameters "$parameters" --linger-ms 100 > "$work/published-$ph.out"
@@ -232,7 +238,7 @@ TOML
   for p in "${host_pids[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
   kill -TERM "$replay"; wait "$replay" || true
   python3 - "$work" "$hosts" "$t0" "$t1" "$c0" "$c1" "$total" "$message_bytes" "$(getconf CLK_TCK)" "$ph" \
-    "$((n1 - n0 - (h1 - h0)))" "$((r1 - r0))" <<'PY'
+    "$(( $(ticks_between "$work/ticks0-$ph.txt" "$work/ticks1-$ph.txt") - (h1 - h0) ))" "$((r1 - r0))" <<'PY'
 import re, sys, datetime
 work, hosts, t0, t1, c0, c1, total, size, hz, ph, actor_ticks, replay_ticks = sys.argv[1:]
 hosts, total, size, hz = int(hosts), int(total), int(size), int(hz)
