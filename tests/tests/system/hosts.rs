@@ -1492,10 +1492,18 @@ fn a_restarted_hub_resumes_from_its_checkpoint_and_every_actor_host_finds_it_aga
     }
     // The run's own config (its role, links and certificates included) comes from its
     // directory.
+    // The resumed hub runs long enough for both hosts to find it: a Zenoh client tries
+    // again after 1, 2, 4, 4, ... s, so a host can take several seconds, while the 350
+    // updates left of the first budget take about 5 s.
+    let resumed_budget = [
+        "learner.run.max_updates=1500",
+        "run.max_env_steps=10000000",
+        "run.max_seconds=600",
+    ];
     let second = Command::new(binary("mmrl"))
         .arg("--resume")
         .arg(&dir)
-        .args(budget.iter().flat_map(|kv| ["--set", kv]))
+        .args(resumed_budget.iter().flat_map(|kv| ["--set", kv]))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
