@@ -117,13 +117,14 @@ tcp_rate() {  # hosts -> the median of 3 runs' "bytes/s CPU-per-1k"
 tcp_rate 1 > "$work/tcp-1.txt"
 if [ "$pin" = 0 ]; then tcp_rate 2 > "$work/tcp-2.txt"; fi
 
-cpu_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null || echo 0; }
+proc_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null; }  # fails once $1 is gone
+cpu_ticks() { proc_ticks "$1" || echo 0; }
 ns_pid_ticks() {  # hosts -> "pid ticks" of every process in the first `hosts` host namespaces
-  local i p
+  local i p t
   for i in $(seq 0 $(($1 - 1))); do
     for p in $(ip netns pids "mmrl-${tag}-h${i}" 2>/dev/null); do
       # (One that ends as it is listed is left out.)
-      if t="$(awk '{print $14 + $15}' "/proc/$p/stat" 2>/dev/null)"; then echo "$p $t"; fi
+      if t="$(proc_ticks "$p")"; then echo "$p $t"; fi
     done
   done
 }
