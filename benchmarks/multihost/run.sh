@@ -75,16 +75,18 @@ port=$(( 20000 + $$ % 20000 ))
 # fraction of one), 3 times; its median run counts.
 tcp_messages=$((10 * steps))
 echo "== plain TCP: $tcp_messages messages of $message_bytes bytes per host, 3 times (the median)"
-tcp_once() {  # hosts -> "aggregate bytes/s, CPU per 1k messages/s"; runs in this shell
-  local hosts="$1" i
+tcp_once() {  # hosts [one-core] -> "aggregate bytes/s, CPU per 1k messages/s"; runs in this shell
+  local hosts="$1" i sink_cpu=("${hub_cpu[@]}") send_cpu=("${host_cpu[@]}")
+  # one-core: the sender and its sink both on CPU 0 (as no two hosts can be).
+  if [ "${2:-}" = one-core ]; then sink_cpu=(taskset -c 0); send_cpu=(taskset -c 0); fi
   times > "$work/times-before.txt"
   for i in $(seq 0 $((hosts - 1))); do
-    "${hub_cpu[@]}" "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
+    "${sink_cpu[@]}" "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
     pids+=($!)
   done
   sleep 0.5
   for i in $(seq 0 $((hosts - 1))); do
-    ip netns exec "mmrl-${tag}-h${i}" "${host_cpu[@]}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
+    ip netns exec "mmrl-${tag}-h${i}" "${send_cpu[@]}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
       --count "$tcp_messages" --bytes "$message_bytes" > /dev/null 2>&1 &
   done
   wait_for() { while ! grep -q "tcp bytes" "$1" 2>/dev/null; do sleep 0.1; done; }
@@ -110,12 +112,19 @@ rate = total / longest
 print(rate, cpu_s / longest / (rate / size / 1000.0))
 PY
 }
-tcp_rate() {  # hosts -> the median of 3 runs' "bytes/s CPU-per-1k"
+tcp_rate() {  # hosts [one-core] -> the median of 3 runs' "bytes/s CPU-per-1k"
   local r
-  for r in 1 2 3; do tcp_once "$1"; done | sort -g | sed -n 2p
+  for r in 1 2 3; do tcp_once "$@"; done | sort -g | sed -n 2p
 }
 tcp_rate 1 > "$work/tcp-1.txt"
-if [ "$pin" = 0 ]; then tcp_rate 2 > "$work/tcp-2.txt"; fi
+if [ "$pin" = 0 ]; then
+  tcp_rate 2 > "$work/tcp-2.txt"
+  # One stream with its sender and sink on one core: on this machine (a VM) a wake-up
+  # across cores costs so much that it moves about twice the bytes of one spread over two.
+  # Not the baseline (two hosts never share a core; the bridges run unpinned too), but
+  # printed beside it, with the bridge's ratio against it.
+  tcp_rate 1 one-core > "$work/tcp-1-one-core.txt"
+fi
 
 proc_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null; }  # fails once $1 is gone
 cpu_ticks() { proc_ticks "$1" || echo 0; }
@@ -306,6 +315,7 @@ host_counts = (1,) if pinned else (1, 2)
 paths = (("tls", "tls/ mTLS"), ("quic", "quic/ mTLS"), ("tcp", "tcp/ plain"))
 read = lambda name: [float(x) for x in open(f"{work}/{name}.txt").read().split()]
 tcp = {h: read(f"tcp-{h}") for h in host_counts}           # bytes/s, CPU per 1k steps/s
+one_core = None if pinned else read("tcp-1-one-core")     # 1 host, sender and sink on CPU 0
 keys = ("rate", "bytes", "cpu_k", "weights_s", "lost", "refused", "p50", "p99", "bridges", "actors", "replay")
 phase = {(h, p): dict(zip(keys, read(f"phase-{h}-{p}"))) for h in host_counts for p, _ in paths}
 paced = {} if pinned else {(h, p): dict(zip(keys, read(f"phase-{h}-{p}-paced"))) for h in (1, 2) for p in ("tls", "tcp")}
@@ -343,6 +353,10 @@ for path, name in paths:
                       for h in (1, 2))
     lost = sum(paced[(h, path)]["lost"] for h in (1, 2))
     print(f"paced ({pace_us} µs after each step, 2 actors a host), {name}, latency p50 / p99: {cells}; lost {lost:.0f}")
+s1 = phase[(1, "tls")]
+print(f"plain TCP, 1 host, its sender and sink on one core (not a placement two hosts can have): "
+      f"{one_core[0]/size:.0f} steps/s, {one_core[0]/1e6:.1f} MB/s, {one_core[0]/tcp[1][0]:.2f}× the baseline; "
+      f"the bridge over tls/ from 1 host is {s1['bytes']/one_core[0]:.2f}× that")
 w2 = phase[(2, "tls")]["weights_s"]
 print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
 ten_gbit = 10e9 / 8 / size
@@ -351,6 +365,7 @@ q1, q2 = phase[(1, "quic")], phase[(2, "quic")]
 print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge over tls/ moved {s2['rate']:.0f}/s here")
 print(f"RESULT multihost secure=tls steps_per_s_1host={s1['rate']:.0f} steps_per_s_2hosts={s2['rate']:.0f} "
       f"mb_per_s_2hosts={s2['bytes']/1e6:.1f} ratio_vs_tcp_1host={s1['bytes']/tcp[1][0]:.2f} "
+      f"ratio_vs_tcp_1host_one_core={s1['bytes']/one_core[0]:.2f} "
       f"ratio_vs_tcp_2hosts={s2['bytes']/tcp[2][0]:.2f} weights_broadcast_ms={w2*1000:.0f} "
       f"bridge_cpu_per_1k_steps_s={s2['cpu_k']:.3f} tcp_cpu_per_1k_steps_s={tcp[2][1]:.3f} "
       f"cpu_ratio_vs_tcp_2hosts={s2['cpu_k']/tcp[2][1]:.2f} cpu_ratio_vs_tcp_2hosts_plain_tcp_bridge={p2['cpu_k']/tcp[2][1]:.2f} "

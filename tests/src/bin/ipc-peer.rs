@@ -18,7 +18,7 @@ use mmrl_shared::ipc::ServicePorts;
 use mmrl_shared::ipc::{RunIpc, RunLimits, StepParts, write_step};
 use mmrl_shared::spec_file::SpecFile;
 use mmrl_shared::wire::{EnvSpec, StepHeader, step_flags};
-use mmrl_tests::{EPISODE_LEN, PUBLISH_ACTION, frame_byte, proprio_value, real_size_spec};
+use mmrl_tests::{EPISODE_LEN, PUBLISH_ACTION, fill_frame, proprio_value, real_size_spec};
 
 #[derive(Parser)]
 struct Args {
@@ -368,9 +368,7 @@ fn publish(
     for step in 0..count {
         let episode = first_episode + step / EPISODE_LEN;
         let step_index = (step % EPISODE_LEN) as u32;
-        for (i, byte) in frame.iter_mut().enumerate() {
-            *byte = frame_byte(actor, step, i);
-        }
+        fill_frame(&mut frame, actor, step);
         for (i, value) in proprio.iter_mut().enumerate() {
             *value = proprio_value(actor, step, i);
         }
@@ -473,9 +471,7 @@ fn misbehave(
     let good_sent = std::cell::Cell::new(0u64);
     let mut send = |episode: u64, step_index: u32, flags: u8, defect: Defect| -> Result<()> {
         let number = good_sent.get();
-        for (i, byte) in frame.iter_mut().enumerate() {
-            *byte = frame_byte(actor, number, i);
-        }
+        fill_frame(&mut frame, actor, number);
         for (i, value) in proprio.iter_mut().enumerate() {
             *value = proprio_value(actor, number, i);
         }
