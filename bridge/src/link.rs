@@ -99,6 +99,9 @@ pub struct Tls {
     pub key: PathBuf,
 }
 
+/// Batches in a link's data queue (Zenoh allows 1 to 16; its default is 2).
+pub const TX_QUEUE_BATCHES: u32 = 16;
+
 /// Which side of the link a session is.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Role {
@@ -177,6 +180,12 @@ pub fn config(role: &Role, tls: Option<&Tls>) -> Result<zenoh::Config, LinkConfi
             set("connect/exit_on_failure", "false".into())?;
         }
     }
+    // A step message (32 real-size steps, about 690 KB) is sent as 64 KB batches; with
+    // Zenoh's default of 2 batches in a link's data queue the sending thread blocks after
+    // every 128 KB and is woken for each batch sent (about 10 000 wake-ups a second at
+    // 20 000 steps/s, a cost of its own on a VM). 16 batches, Zenoh's most, hold a whole
+    // message (1 MiB a link, allocated as it is used).
+    set("transport/link/tx/queue/size/data", TX_QUEUE_BATCHES.to_string())?;
     if let Some(tls) = tls {
         let path = |p: &PathBuf| format!("{:?}", p.display().to_string());
         set("transport/link/tls/root_ca_certificate", path(&tls.ca))?;
