@@ -185,7 +185,10 @@ pub fn config(role: &Role, tls: Option<&Tls>) -> Result<zenoh::Config, LinkConfi
     // every 128 KB and is woken for each batch sent (about 10 000 wake-ups a second at
     // 20 000 steps/s, a cost of its own on a VM). 16 batches, Zenoh's most, hold a whole
     // message (1 MiB a link, allocated as it is used).
-    set("transport/link/tx/queue/size/data", TX_QUEUE_BATCHES.to_string())?;
+    set(
+        "transport/link/tx/queue/size/data",
+        TX_QUEUE_BATCHES.to_string(),
+    )?;
     if let Some(tls) = tls {
         let path = |p: &PathBuf| format!("{:?}", p.display().to_string());
         set("transport/link/tls/root_ca_certificate", path(&tls.ca))?;
