@@ -4,7 +4,8 @@
 # joined by veth pairs on this machine: real-size steps (one 84×84×3 frame + 42 proprio +
 # 9 action + header) from 1 and 2 actor hosts (2 publishing actor processes each, as fast
 # as they can) into a real replay server on the hub. Against the same machine's plain TCP
-# stream of messages of the same size between the same namespaces (ratio of bytes/s), the
+# stream of messages of the same size between the same namespaces (ratio of bytes/s; one
+# stream with its sender and sink on one core is printed beside it, not the baseline), the
 # weight broadcast time of a 1M-parameter (4 MB) version to two hosts, the bridges' CPU
 # per 1 000 steps/s against the plain stream's own (its sender's and sink's), the cores the
 # bridges, the publishing actors and the replay server each used (where the 2 cores went),
