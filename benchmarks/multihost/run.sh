@@ -4,8 +4,8 @@
 # joined by veth pairs on this machine: real-size steps (one 84×84×3 frame + 42 proprio +
 # 9 action + header) from 1 and 2 actor hosts (2 publishing actor processes each, as fast
 # as they can) into a real replay server on the hub. Against the same machine's plain TCP
-# stream of messages of the same size between the same namespaces (ratio of bytes/s; one
-# stream with its sender and sink on one core is printed beside it, not the baseline), the
+# stream of the same messages between the same namespaces, written 32 steps at a time as
+# the bridge sends them (ratio of bytes/s; the same stream a step a write beside it), the
 # weight broadcast time of a 1M-parameter (4 MB) version to two hosts, the bridges' CPU
 # per 1 000 steps/s against the plain stream's own (its sender's and sink's), the cores the
 # bridges, the publishing actors and the replay server each used (where the 2 cores went),
@@ -73,22 +73,24 @@ message_bytes=$((step_bytes + 56))   # the payload and its StepHeader
 port=$(( 20000 + $$ % 20000 ))
 
 # The baseline: 5× the bridge phases' messages per host (a stream of a few seconds, not a
-# fraction of one), 3 times; its median run counts.
+# fraction of one), 3 times; its median run counts. It writes the steps as the bridge sends
+# them, 32 to a message (`STEPS_PER_MESSAGE` of bridge/src/host.rs); the same stream
+# written a step at a time is measured beside it (on this VM far slower from one host: a
+# reader woken for each 21 KB write across cores costs more than the bytes).
 tcp_messages=$((10 * steps))
-echo "== plain TCP: $tcp_messages messages of $message_bytes bytes per host, 3 times (the median)"
-tcp_once() {  # hosts [one-core] -> "aggregate bytes/s, CPU per 1k messages/s"; runs in this shell
-  local hosts="$1" i sink_cpu=("${hub_cpu[@]}") send_cpu=("${host_cpu[@]}")
-  # one-core: the sender and its sink both on CPU 0 (as no two hosts can be).
-  if [ "${2:-}" = one-core ]; then sink_cpu=(taskset -c 0); send_cpu=(taskset -c 0); fi
+steps_per_write=32
+echo "== plain TCP: $tcp_messages messages of $message_bytes bytes per host, $steps_per_write and 1 to a write, 3 times each (the median)"
+tcp_once() {  # hosts steps-per-write -> "aggregate bytes/s, CPU per 1k messages/s"; runs in this shell
+  local hosts="$1" per_write="$2" i
   times > "$work/times-before.txt"
   for i in $(seq 0 $((hosts - 1))); do
-    "${sink_cpu[@]}" "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
+    "${hub_cpu[@]}" "$bin/ipc-peer" tcp-sink --listen "$subnet.$((4 * i + 1)):$((port + 100 + i))" > "$work/sink$i.out" &
     pids+=($!)
   done
   sleep 0.5
   for i in $(seq 0 $((hosts - 1))); do
-    ip netns exec "mmrl-${tag}-h${i}" "${send_cpu[@]}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
-      --count "$tcp_messages" --bytes "$message_bytes" > /dev/null 2>&1 &
+    ip netns exec "mmrl-${tag}-h${i}" "${host_cpu[@]}" "$bin/ipc-peer" tcp-send --to "$subnet.$((4 * i + 1)):$((port + 100 + i))" \
+      --count "$((tcp_messages / per_write))" --bytes "$((per_write * message_bytes))" > /dev/null 2>&1 &
   done
   wait_for() { while ! grep -q "tcp bytes" "$1" 2>/dev/null; do sleep 0.1; done; }
   for i in $(seq 0 $((hosts - 1))); do wait_for "$work/sink$i.out"; done
@@ -113,19 +115,14 @@ rate = total / longest
 print(rate, cpu_s / longest / (rate / size / 1000.0))
 PY
 }
-tcp_rate() {  # hosts [one-core] -> the median of 3 runs' "bytes/s CPU-per-1k"
+tcp_rate() {  # hosts steps-per-write -> the median of 3 runs' "bytes/s CPU-per-1k"
   local r
   for r in 1 2 3; do tcp_once "$@"; done | sort -g | sed -n 2p
 }
-tcp_rate 1 > "$work/tcp-1.txt"
-if [ "$pin" = 0 ]; then
-  tcp_rate 2 > "$work/tcp-2.txt"
-  # One stream with its sender and sink on one core: on this machine (a VM) a wake-up
-  # across cores costs so much that it moves about twice the bytes of one spread over two.
-  # Not the baseline (two hosts never share a core; the bridges run unpinned too), but
-  # printed beside it, with the bridge's ratio against it.
-  tcp_rate 1 one-core > "$work/tcp-1-one-core.txt"
-fi
+for hosts in $host_counts; do
+  tcp_rate "$hosts" "$steps_per_write" > "$work/tcp-$hosts.txt"
+  tcp_rate "$hosts" 1 > "$work/tcp-$hosts-step.txt"
+done
 
 proc_ticks() { awk '{print $14 + $15}' "/proc/$1/stat" 2>/dev/null; }  # fails once $1 is gone
 cpu_ticks() { proc_ticks "$1" || echo 0; }
@@ -184,14 +181,16 @@ TOML
     else
       export HOST_TLS=""
     fi
+    # (The publishers send a step that reached no subscriber again, as an actor does:
+    # iceoryx2 may deliver a new publisher's first sends to none for a moment.)
     ip netns exec "mmrl-${tag}-h${i}" "${host_cpu[@]}" sh -c '
       mount -t tmpfs tmpfs /dev/shm; mkdir -p /tmp/iceoryx2; mount -t tmpfs tmpfs /tmp/iceoryx2
       "$BIN/mmrl-bridge" host --run-id "$RUN" --spec "$WORK/spec.toml" --connect "$HUB" --host "h$I" \
         --actors 2 $HOST_TLS 2> "$WORK/host$I-$HOSTS.log" &
       echo $! > "$WORK/host$I-$HOSTS.pid"
       "$BIN/ipc-peer" await-weights --run "$RUN" --version 2 --timeout-s 600 > "$WORK/weights$I-$HOSTS.out" &
-      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$((2 * I))" --linger-ms 120000 &
-      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$((2 * I + 1))" --linger-ms 120000 &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I)) --count "$STEPS" --sleep-us "$SLEEP_US" --resend --node "actor-$((2 * I))" --linger-ms 120000 &
+      "$BIN/ipc-peer" publish --run "$RUN" --actor $((2 * I + 1)) --count "$STEPS" --sleep-us "$SLEEP_US" --resend --node "actor-$((2 * I + 1))" --linger-ms 120000 &
       wait' > "$work/hostscript$i-$ph.out" 2>&1 &
     pids+=($!)
   done
@@ -316,7 +315,7 @@ host_counts = (1,) if pinned else (1, 2)
 paths = (("tls", "tls/ mTLS"), ("quic", "quic/ mTLS"), ("tcp", "tcp/ plain"))
 read = lambda name: [float(x) for x in open(f"{work}/{name}.txt").read().split()]
 tcp = {h: read(f"tcp-{h}") for h in host_counts}           # bytes/s, CPU per 1k steps/s
-one_core = None if pinned else read("tcp-1-one-core")     # 1 host, sender and sink on CPU 0
+tcp_step = {h: read(f"tcp-{h}-step") for h in host_counts}  # the same, a step per write
 keys = ("rate", "bytes", "cpu_k", "weights_s", "lost", "refused", "p50", "p99", "bridges", "actors", "replay")
 phase = {(h, p): dict(zip(keys, read(f"phase-{h}-{p}"))) for h in host_counts for p, _ in paths}
 paced = {} if pinned else {(h, p): dict(zip(keys, read(f"phase-{h}-{p}-paced"))) for h in (1, 2) for p in ("tls", "tcp")}
@@ -326,12 +325,17 @@ print(f"{'path':<30}{'steps/s':>10}{'MB/s':>9}{'× TCP':>8}{'CPU / 1k steps/s':>
 for hosts in host_counts:
     rate, cpu_k = tcp[hosts]
     print(f"{'plain TCP, ' + str(hosts) + ' host' + 's' * (hosts > 1):<30}{rate/size:>10.0f}{rate/1e6:>9.1f}{1:>8.2f}{cpu_k:>13.3f} core{1:>11.2f}")
+    step_rate, step_cpu_k = tcp_step[hosts]
+    print(f"{'  the same, a step a write':<30}{step_rate/size:>10.0f}{step_rate/1e6:>9.1f}{step_rate/rate:>8.2f}"
+          f"{step_cpu_k:>13.3f} core{step_cpu_k/cpu_k:>11.2f}")
     for path, name in paths:
         f = phase[(hosts, path)]
         print(f"{'bridge (' + name + '), ' + str(hosts) + ' host' + 's' * (hosts > 1):<30}{f['rate']:>10.0f}{f['bytes']/1e6:>9.1f}"
               f"{f['bytes']/rate:>8.2f}{f['cpu_k']:>13.3f} core{f['cpu_k']/cpu_k:>11.2f}"
               f"{f['bridges']:>15.2f},{f['actors']:>8.2f},{f['replay']:>8.2f}"
               f"{f['lost']:>9.0f},{f['refused']:>5.0f}{f['p50']:>13.1f},{f['p99']:>7.1f}")
+print(f"plain TCP: the steps written 32 to a write, as the bridge sends them (the baseline of × TCP); "
+      f"a step a write beside it")
 print(f"steps per host: {per_host}; lost: never reached the hub; refused: the rest of an episode a loss cut")
 print("CPU / 1k steps/s: plain TCP, its sender's and sink's; a bridge, both ends' bridges (the actors and the replay not counted);"
       " cores: what the bridges, the publishing actors and the replay server used of the 2 cores over the phase")
@@ -343,6 +347,7 @@ if pinned:
     print("pinned: the actor host's processes on CPU 0, the hub's (bridge, replay, the weights' publisher) on CPU 1; "
           "the plain stream's sender on CPU 0, its sink on CPU 1 (the kernel's network work runs where it falls)")
     print(f"RESULT multihost pinned=1 secure=tls steps_per_s_1host={s1['rate']:.0f} ratio_vs_tcp_1host={s1['bytes']/tcp[1][0]:.2f} "
+          f"ratio_vs_tcp_step_writes_1host={s1['bytes']/tcp_step[1][0]:.2f} "
           f"steps_per_s_1host_quic={q1['rate']:.0f} ratio_vs_tcp_1host_quic={q1['bytes']/tcp[1][0]:.2f} "
           f"steps_per_s_1host_plain_tcp_bridge={p1['rate']:.0f} ratio_vs_tcp_1host_plain_tcp_bridge={p1['bytes']/tcp[1][0]:.2f} "
           f"lost_1host={s1['lost'] + q1['lost'] + p1['lost']:.0f}")
@@ -354,10 +359,6 @@ for path, name in paths:
                       for h in (1, 2))
     lost = sum(paced[(h, path)]["lost"] for h in (1, 2))
     print(f"paced ({pace_us} µs after each step, 2 actors a host), {name}, latency p50 / p99: {cells}; lost {lost:.0f}")
-s1 = phase[(1, "tls")]
-print(f"plain TCP, 1 host, its sender and sink on one core (not a placement two hosts can have): "
-      f"{one_core[0]/size:.0f} steps/s, {one_core[0]/1e6:.1f} MB/s, {one_core[0]/tcp[1][0]:.2f}× the baseline; "
-      f"the bridge over tls/ from 1 host is {s1['bytes']/one_core[0]:.2f}× that")
 w2 = phase[(2, "tls")]["weights_s"]
 print(f"weights broadcast, {params/1e6:.1f}M parameters ({params*4/1e6:.0f} MB) to 2 hosts: {w2*1000:.0f} ms")
 ten_gbit = 10e9 / 8 / size
@@ -366,7 +367,7 @@ q1, q2 = phase[(1, "quic")], phase[(2, "quic")]
 print(f"a 10 Gb/s link carries at most {ten_gbit:.0f} steps/s of this size; the bridge over tls/ moved {s2['rate']:.0f}/s here")
 print(f"RESULT multihost secure=tls steps_per_s_1host={s1['rate']:.0f} steps_per_s_2hosts={s2['rate']:.0f} "
       f"mb_per_s_2hosts={s2['bytes']/1e6:.1f} ratio_vs_tcp_1host={s1['bytes']/tcp[1][0]:.2f} "
-      f"ratio_vs_tcp_1host_one_core={s1['bytes']/one_core[0]:.2f} "
+      f"ratio_vs_tcp_step_writes_1host={s1['bytes']/tcp_step[1][0]:.2f} ratio_vs_tcp_step_writes_2hosts={s2['bytes']/tcp_step[2][0]:.2f} "
       f"ratio_vs_tcp_2hosts={s2['bytes']/tcp[2][0]:.2f} weights_broadcast_ms={w2*1000:.0f} "
       f"bridge_cpu_per_1k_steps_s={s2['cpu_k']:.3f} tcp_cpu_per_1k_steps_s={tcp[2][1]:.3f} "
       f"cpu_ratio_vs_tcp_2hosts={s2['cpu_k']/tcp[2][1]:.2f} cpu_ratio_vs_tcp_2hosts_plain_tcp_bridge={p2['cpu_k']/tcp[2][1]:.2f} "

@@ -120,6 +120,13 @@ const ACK_PERIOD: Duration = Duration::from_millis(250);
 /// rest (weights, the run's shutdown, quiet hosts).
 const PASS: Duration = Duration::from_millis(20);
 
+/// Most remote steps sent before the replay server is woken. Far below its queue of
+/// [`mmrl_shared::ipc::STEPS_BUFFER`] steps per actor: it sleeps only after a turn that
+/// took no step (its queues empty, or its rate limiter holding steps back until a
+/// learner's request wakes it), so the steps sent before a wake-up always fit.
+const WAKE_EVERY: usize = 32;
+const _: () = assert!(WAKE_EVERY < mmrl_shared::ipc::STEPS_BUFFER);
+
 /// How often a step that reached no replay server is sent again.
 const NO_REPLAY_RETRY: Duration = Duration::from_millis(5);
 
@@ -189,6 +196,11 @@ impl Hub {
         stopping: &dyn Fn() -> bool,
     ) -> Result<bool> {
         let send_timeout = self.send_timeout;
+        // Steps sent since the replay server was last woken, and the actor that sent the
+        // last of them: it is woken once per WAKE_EVERY steps and once after the message,
+        // not after each step (a system call and often a wake-up each).
+        let mut unwoken = 0usize;
+        let mut last_sender = None;
         for (header, payload) in headers.iter().zip(payloads) {
             let layout = self.layout;
             let Some(remote) = self.remote(host, header.actor)? else {
@@ -202,7 +214,7 @@ impl Hub {
             let mut no_replay_since: Option<Instant> = None;
             loop {
                 match write_step_payload(&remote.sender, &layout, header, payload) {
-                    Ok(step) => match step.send() {
+                    Ok(step) => match step.send_without_wake() {
                         Ok(0) if !stopping() => {
                             let since = *no_replay_since.get_or_insert_with(Instant::now);
                             if since.elapsed() >= send_timeout {
@@ -224,8 +236,15 @@ impl Hub {
                             );
                             return Ok(false);
                         }
-                        Ok(_) => break,
+                        Ok(_) => {
+                            unwoken += 1;
+                            last_sender = Some(header.actor);
+                            break;
+                        }
                         Err(e) if !mmrl_shared::signals::terminated() => {
+                            // (Steps already sent wait for it to take these.)
+                            remote.sender.notify();
+                            unwoken = 0;
                             waits += 1;
                             tracing::info!(
                                 actor = header.actor,
@@ -252,6 +271,15 @@ impl Hub {
                     }
                 }
             }
+            if unwoken >= WAKE_EVERY {
+                remote.sender.notify();
+                unwoken = 0;
+            }
+        }
+        if unwoken > 0
+            && let Some(remote) = last_sender.and_then(|actor| self.actors.get(&actor))
+        {
+            remote.sender.notify();
         }
         if let Some(state) = self.hosts.get_mut(host) {
             state.steps += headers.len() as u64;

@@ -1069,11 +1069,21 @@ impl OutgoingStep<'_> {
     /// Sends the step and, when a subscriber got it, wakes the replay server. Returns the
     /// subscribers that got it (0: no replay server is connected).
     pub fn send(self) -> Result<usize, iceoryx2::port::SendError> {
-        let delivered = self.sample.send()?;
+        let wake = self.wake;
+        let delivered = self.send_without_wake()?;
         if delivered > 0 {
-            self.wake.notify();
+            wake.notify();
         }
         Ok(delivered)
+    }
+
+    /// Sends the step without waking the replay server, for a sender of many steps at once
+    /// that wakes it once after them ([`StepSender::notify`]). The replay server sleeps only
+    /// after a turn that took no step (its queues empty, or its rate limiter holding steps
+    /// back until a learner's request wakes it), so fewer than [`STEPS_BUFFER`] steps sent
+    /// this way before the wake-up wait in its queue, not in the sender's backpressure.
+    pub fn send_without_wake(self) -> Result<usize, iceoryx2::port::SendError> {
+        self.sample.send()
     }
 }
 

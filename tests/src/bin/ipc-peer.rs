@@ -10,7 +10,7 @@
 //! `tcp-sink` serve the cross-host benchmark (a weight broadcast, a plain TCP baseline).
 
 use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -61,6 +61,11 @@ enum Command {
         /// Wait for a subscriber before publishing.
         #[arg(long, default_value_t = true)]
         wait_for_subscriber: bool,
+        /// Send a step that reached no subscriber again (every 5 ms, for up to 20 s), as
+        /// an actor does, rather than let it go: for a stream that must arrive whole (the
+        /// multihost benchmark). Without it such a step is lost, and counted at the end.
+        #[arg(long)]
+        resend: bool,
         /// iceoryx2 node name (default `peer-<actor>`; a real replay server takes
         /// `actor-<actor>` for a live actor).
         #[arg(long)]
@@ -170,6 +175,7 @@ fn main() -> Result<()> {
             malformed,
             linger_ms,
             wait_for_subscriber,
+            resend,
             node,
         } => publish(
             &run,
@@ -179,7 +185,7 @@ fn main() -> Result<()> {
             proprio,
             (sleep_us, linger_ms),
             malformed,
-            wait_for_subscriber,
+            (wait_for_subscriber, resend),
         ),
         Command::Misbehave {
             run,
@@ -326,6 +332,9 @@ fn await_weights(run: &str, version: u64, timeout: Duration) -> Result<()> {
     bail!("no weights of version {version} within {timeout:?}")
 }
 
+/// How long `publish` sends a step again that reaches no subscriber before it fails.
+const UNDELIVERED_LIMIT: Duration = Duration::from_secs(20);
+
 #[allow(clippy::too_many_arguments)]
 fn publish(
     run: &str,
@@ -335,7 +344,7 @@ fn publish(
     proprio_size: u32,
     (sleep_us, linger_ms): (u64, u64),
     malformed: Option<Malformed>,
-    wait_for_subscriber: bool,
+    (wait_for_subscriber, resend): (bool, bool),
 ) -> Result<()> {
     let spec = real_size_spec(proprio_size)?;
     let layout = spec.step_layout();
@@ -365,6 +374,7 @@ fn publish(
     let mut frame = vec![0u8; layout.frame_len];
     let mut proprio = vec![0f32; layout.proprio_len];
     let action = vec![PUBLISH_ACTION; layout.action_len];
+    let mut undelivered = 0u64;
     for step in 0..count {
         let episode = first_episode + step / EPISODE_LEN;
         let step_index = (step % EPISODE_LEN) as u32;
@@ -402,8 +412,30 @@ fn publish(
                 state: &[],
                 action: &action,
             };
-            let sample = write_step(&publisher, &layout, &header, parts)?;
-            sample.send().context("sending a step")?;
+            // With `resend`, a step that reached no subscriber is sent again, as an
+            // actor does (`actor::process`): even after a subscriber is listed, iceoryx2
+            // may deliver a new publisher's first sends to none for a moment. Said once.
+            let mut since: Option<Instant> = None;
+            while write_step(&publisher, &layout, &header, parts)?
+                .send()
+                .context("sending a step")?
+                == 0
+            {
+                let since = *since.get_or_insert_with(Instant::now);
+                if undelivered == 0 {
+                    eprintln!("actor {actor}: step {step} reached no subscriber");
+                }
+                undelivered += 1;
+                if !resend {
+                    break;
+                }
+                if since.elapsed() >= UNDELIVERED_LIMIT {
+                    bail!(
+                        "no subscriber took step {step} of actor {actor} within {UNDELIVERED_LIMIT:?}"
+                    );
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
         } else {
             let mut sample =
                 (publisher.publisher().loan_slice_uninit(len)).context("loaning a step")?;
@@ -419,7 +451,7 @@ fn publish(
     // iceoryx2 drops the undelivered samples of a publisher that is gone: stay until the
     // subscriber has had time to take them (the actor does the same on a clean shutdown).
     std::thread::sleep(Duration::from_millis(linger_ms));
-    println!("published {count}");
+    println!("published {count} reached_no_subscriber={undelivered}");
     Ok(())
 }
 
