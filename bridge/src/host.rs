@@ -308,6 +308,8 @@ pub fn run(args: &HostArgs) -> Result<()> {
     let mut ending: BTreeMap<u32, u64> = BTreeMap::new();
     let mut last_check = Instant::now() - ALIVE_CHECK_PERIOD;
     let mut linked = true;
+    // Actors whose flush requests are not answered yet.
+    let mut flush_asked: BTreeSet<usize> = BTreeSet::new();
     let (mut sent, mut resent): (u64, u64) = (0, 0);
     loop {
         if mmrl_shared::signals::terminated() {
@@ -328,6 +330,11 @@ pub fn run(args: &HostArgs) -> Result<()> {
             wait_events(&work, WAIT)?
         };
         take_events(&work, &mut events)?;
+        flush_asked.extend(
+            events
+                .iter()
+                .filter_map(|id| id.checked_sub(wake_event::FLUSH)),
+        );
         while let Ok(Some(sample)) = down.try_recv() {
             local.down(&sample.payload().to_bytes())?;
         }
@@ -373,6 +380,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
         }
         // Steps, a message of up to STEPS_PER_MESSAGE at a time, until the queues are empty
         // or the outbox is full.
+        let mut drained = false;
         while outbox.has_room() {
             let mut headers = Vec::new();
             let mut payload_bytes = Vec::new();
@@ -393,6 +401,7 @@ pub fn run(args: &HostArgs) -> Result<()> {
                 }
             }
             if headers.is_empty() {
+                drained = true;
                 break;
             }
             sent += headers.len() as u64;
@@ -417,9 +426,12 @@ pub fn run(args: &HostArgs) -> Result<()> {
                 break;
             }
         }
-        // Every step received so far went out: answer the actors' flush requests.
-        for id in events {
-            if let Some(actor) = id.checked_sub(wake_event::FLUSH) {
+        // The queues were seen empty, so every step an actor sent before its flush request
+        // is held here (its publisher may go): answer the requests. Not while steps still
+        // wait in the queues behind a full outbox (iceoryx2 drops what a gone publisher
+        // left queued): those requests wait for a pass that empties the queues.
+        if drained {
+            for actor in std::mem::take(&mut flush_asked) {
                 local.actors_wake.notify_event(wake_event::FLUSH + actor);
             }
         }

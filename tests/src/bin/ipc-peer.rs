@@ -66,6 +66,11 @@ enum Command {
         /// multihost benchmark). Without it such a step is lost, and counted at the end.
         #[arg(long)]
         resend: bool,
+        /// After the last step, ask the subscriber (a host bridge or replay server) to
+        /// confirm that it holds every step, as an actor does before it ends, and wait up
+        /// to this long (0: no such ask; the linger alone).
+        #[arg(long, default_value_t = 0.0)]
+        flush_timeout_s: f64,
         /// iceoryx2 node name (default `peer-<actor>`; a real replay server takes
         /// `actor-<actor>` for a live actor).
         #[arg(long)]
@@ -176,6 +181,7 @@ fn main() -> Result<()> {
             linger_ms,
             wait_for_subscriber,
             resend,
+            flush_timeout_s,
             node,
         } => publish(
             &run,
@@ -183,7 +189,7 @@ fn main() -> Result<()> {
             count,
             first_episode,
             proprio,
-            (sleep_us, linger_ms),
+            (sleep_us, linger_ms, flush_timeout_s),
             malformed,
             (wait_for_subscriber, resend),
         ),
@@ -342,7 +348,7 @@ fn publish(
     count: u64,
     first_episode: u64,
     proprio_size: u32,
-    (sleep_us, linger_ms): (u64, u64),
+    (sleep_us, linger_ms, flush_timeout_s): (u64, u64, f64),
     malformed: Option<Malformed>,
     (wait_for_subscriber, resend): (bool, bool),
 ) -> Result<()> {
@@ -448,8 +454,16 @@ fn publish(
             std::thread::sleep(Duration::from_micros(sleep_us));
         }
     }
-    // iceoryx2 drops the undelivered samples of a publisher that is gone: stay until the
-    // subscriber has had time to take them (the actor does the same on a clean shutdown).
+    // iceoryx2 drops the undelivered samples of a publisher that is gone: hear from the
+    // subscriber that it holds every step (as an actor does before it ends), and stay
+    // until it has had time to take them.
+    if flush_timeout_s > 0.0 {
+        let answers = ipc.wake_listener(mmrl_shared::ipc::wake::Wake::Actors)?;
+        let timeout = Duration::from_secs_f64(flush_timeout_s);
+        if !mmrl_shared::ipc::wake::flush_steps(publisher.wake(), &answers, actor, timeout)? {
+            eprintln!("actor {actor}: no answer to the flush within {timeout:?}");
+        }
+    }
     std::thread::sleep(Duration::from_millis(linger_ms));
     println!("published {count} reached_no_subscriber={undelivered}");
     Ok(())

@@ -121,8 +121,9 @@ impl Drop for Hosts {
 }
 
 /// What one actor host runs, in its namespace, with a private `/dev/shm` and iceoryx2
-/// root: its bridge, two publishing actors, and a process that waits for weights. Exits
-/// non-zero if any of them fails.
+/// root: its bridge, two publishing actors (which, as actors do, ask the bridge to confirm
+/// that it holds their last steps before they end: iceoryx2 drops what a gone publisher
+/// left queued), and a process that waits for weights. Exits non-zero if any of them fails.
 const HOST_SCRIPT: &str = r#"set -eu
 mount -t tmpfs tmpfs /dev/shm
 mkdir -p /tmp/iceoryx2
@@ -139,9 +140,9 @@ mount -t tmpfs tmpfs /tmp/iceoryx2
   done
 ) &
 bridge=$!
-"$PEER" publish --run "$RUN" --actor "$A" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$A" --linger-ms 3000 &
+"$PEER" publish --run "$RUN" --actor "$A" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$A" --flush-timeout-s 15 --linger-ms 3000 &
 first=$!
-"$PEER" publish --run "$RUN" --actor "$B" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$B" --linger-ms 3000 &
+"$PEER" publish --run "$RUN" --actor "$B" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$B" --flush-timeout-s 15 --linger-ms 3000 &
 second=$!
 "$PEER" await-weights --run "$RUN" --version 1 --timeout-s 60 > "$WEIGHTS"
 wait $first
