@@ -140,9 +140,9 @@ mount -t tmpfs tmpfs /tmp/iceoryx2
   done
 ) &
 bridge=$!
-"$PEER" publish --run "$RUN" --actor "$A" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$A" --flush-timeout-s 15 --linger-ms 3000 &
+"$PEER" publish --run "$RUN" --actor "$A" --count "$STEPS" --sleep-us "$SLEEP_US" $RESEND --node "actor-$A" --flush-timeout-s 15 --linger-ms 3000 &
 first=$!
-"$PEER" publish --run "$RUN" --actor "$B" --count "$STEPS" --sleep-us "$SLEEP_US" --node "actor-$B" --flush-timeout-s 15 --linger-ms 3000 &
+"$PEER" publish --run "$RUN" --actor "$B" --count "$STEPS" --sleep-us "$SLEEP_US" $RESEND --node "actor-$B" --flush-timeout-s 15 --linger-ms 3000 &
 second=$!
 "$PEER" await-weights --run "$RUN" --version 1 --timeout-s 60 > "$WEIGHTS"
 wait $first
@@ -194,6 +194,9 @@ struct Cluster {
     hub: Option<Child>,
     host_timeout_s: f64,
     port: u32,
+    /// The publishing peers send a step that reached no subscriber again, as actors do
+    /// (`ipc-peer publish --resend`): for a test whose peers finish before the run ends.
+    resend: bool,
     spec_path: std::path::PathBuf,
     scratch: Scratch,
     run: TestRun,
@@ -241,6 +244,7 @@ impl Cluster {
             hub: None,
             host_timeout_s,
             port,
+            resend: false,
             spec_path,
             scratch,
             run,
@@ -341,6 +345,7 @@ impl Cluster {
             .env("B", b.to_string())
             .env("STEPS", steps.to_string())
             .env("SLEEP_US", sleep_us.to_string())
+            .env("RESEND", if self.resend { "--resend" } else { "" })
             .env("LOG", dir.join(format!("h{index}-bridge.log")))
             .env("PIDFILE", dir.join(format!("h{index}-bridge.pid")))
             .env("WEIGHTS", dir.join(format!("h{index}-weights.out")))
@@ -780,6 +785,11 @@ fn packet_loss_on_the_link_loses_no_step_and_stores_none_twice() {
         ];
         ip(&rule);
     }
+    // Published as fast as they go, the peers fill the host's queues while its outbox
+    // waits on a resend, and iceoryx2 then reports some sends delivered to no subscriber
+    // (a full used-chunk list, eclipse-iceoryx/iceoryx2#1511): an actor sends those again,
+    // and so do these peers (without, 244 of 1 000 were lost at the source in CI).
+    cluster.resend = true;
     let host = cluster.start_host(0, 500, 0);
     cluster.assert_stored_once(1000, "a lossy link");
     // The loss was real: the rules dropped packets.
