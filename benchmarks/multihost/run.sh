@@ -182,7 +182,7 @@ TOML
       export HOST_TLS=""
     fi
     # (The publishers send a step that reached no subscriber again, as an actor does:
-    # iceoryx2 may deliver a new publisher's first sends to none for a moment.)
+    # with a full queue iceoryx2 can count a send delivered to none, iceoryx2#1511.)
     ip netns exec "mmrl-${tag}-h${i}" "${host_cpu[@]}" sh -c '
       mount -t tmpfs tmpfs /dev/shm; mkdir -p /tmp/iceoryx2; mount -t tmpfs tmpfs /tmp/iceoryx2
       "$BIN/mmrl-bridge" host --run-id "$RUN" --spec "$WORK/spec.toml" --connect "$HUB" --host "h$I" \

@@ -419,8 +419,9 @@ fn publish(
                 action: &action,
             };
             // With `resend`, a step that reached no subscriber is sent again, as an
-            // actor does (`actor::process`): even after a subscriber is listed, iceoryx2
-            // may deliver a new publisher's first sends to none for a moment. Said once.
+            // actor does (`actor::process`): with the subscriber's queue full, iceoryx2
+            // can count a send delivered to none (a full used-chunk list,
+            // eclipse-iceoryx/iceoryx2#1511). Said once.
             let mut since: Option<Instant> = None;
             while write_step(&publisher, &layout, &header, parts)?
                 .send()
